@@ -1,0 +1,128 @@
+"""The Argoverse 2 Motion Forecasting DataModule.
+
+Reads AV2's own layout, ``<data_root>/{train,val,test}/<scenario_id>/scenario_<scenario_id>.parquet`` and
+``log_map_archive_<scenario_id>.json`` (see :mod:`datamodules.av2_extractor` for what a scene holds). Caching,
+loaders and split handling come from :class:`~datamodules.base.SceneDataModule`; AV2's official test split has no
+future, so its scenes have ``has_future=False``: ``test`` refuses it (the default ``test_split`` is ``val``) and
+``predict`` (default ``predict_split="test"``) works.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from datamodules.av2_extractor import (
+    EXTRACTOR_VERSION,
+    MAX_FUTURE_STEPS,
+    PRESENT_INDEX,
+    Av2Extractor,
+)
+from datamodules.base import SceneDataModule
+from datamodules.cache import SceneCache, Source
+
+
+class Av2DataModule(SceneDataModule):
+    """Argoverse 2 Motion Forecasting scenarios as :class:`~datamodules.batch.SceneBatch` batches.
+
+    Parameters
+    ----------
+    data_root : the AV2 download (or generated data in the same layout), holding ``train``/``val``/``test``.
+    include_lane_boundaries : add each nearby lane's left and right boundaries to its centerline.
+    The others are :class:`~datamodules.base.SceneDataModule`'s; for AV2 ``horizon_s`` is at most 6 s and
+    ``num_history_steps`` at most 50 (the present is step 49 of 110). ``map_radius_m`` is av2's nearby radius
+    (L-infinity norm, see :mod:`datamodules.av2_extractor`).
+
+    Attributes
+    ----------
+    num_skipped : dict split -> number of scenarios skipped as bad by the last build of that split
+        (``skip_bad=True``; otherwise the first bad one raises :class:`~datamodules.errors.DataError`).
+    """
+
+    cache_name = "av2"
+
+    def __init__(
+        self,
+        data_root: str,
+        cache_dir: str | None = None,
+        batch_size: int = 16,
+        eval_batch_size: int | None = None,
+        num_workers: int = 0,
+        preprocess_workers: int | None = None,
+        horizon_s: float = 6.0,
+        num_history_steps: int = 40,
+        map_radius_m: float = 150.0,
+        max_polyline_points: int = 20,
+        train_split: str = "train",
+        val_split: str = "val",
+        test_split: str = "val",
+        predict_split: str = "test",
+        skip_bad: bool = False,
+        max_scenes_per_split: int | None = None,
+        include_lane_boundaries: bool = True,
+    ):
+        # The base's parameters are spelled out (not **kwargs) so that the CLI sees every option.
+        super().__init__(
+            data_root,
+            cache_dir=cache_dir,
+            batch_size=batch_size,
+            eval_batch_size=eval_batch_size,
+            num_workers=num_workers,
+            preprocess_workers=preprocess_workers,
+            horizon_s=horizon_s,
+            num_history_steps=num_history_steps,
+            map_radius_m=map_radius_m,
+            max_polyline_points=max_polyline_points,
+            train_split=train_split,
+            val_split=val_split,
+            test_split=test_split,
+            predict_split=predict_split,
+            skip_bad=skip_bad,
+            max_scenes_per_split=max_scenes_per_split,
+        )
+        if self.num_future_steps > MAX_FUTURE_STEPS:
+            raise ValueError(f"horizon_s is at most {MAX_FUTURE_STEPS / 10:g} s for AV2, got {self.horizon_s}")
+        if not 1 <= self.num_history_steps <= PRESENT_INDEX + 1:
+            raise ValueError(
+                f"num_history_steps must be in [1, {PRESENT_INDEX + 1}] for AV2, got {self.num_history_steps}"
+            )
+        self.include_lane_boundaries = include_lane_boundaries
+        self.num_skipped: dict[str, int] = {}
+
+    def list_sources(self, split: str) -> list[Source]:
+        """Every scenario folder of the split, sorted by id (an empty list when the split folder is absent)."""
+        split_dir = self.data_root / split
+        if not split_dir.is_dir():
+            return []
+        return [
+            Source(source_id=entry.name, path=str(entry), split=split)
+            for entry in sorted(split_dir.iterdir(), key=lambda p: p.name)
+            if entry.is_dir() and not entry.name.startswith(".")
+        ]
+
+    def extractor(self) -> Av2Extractor:
+        return Av2Extractor(
+            num_history_steps=self.num_history_steps,
+            num_future_steps=self.num_future_steps,
+            map_radius_m=self.map_radius_m,
+            max_polyline_points=self.max_polyline_points,
+            include_lane_boundaries=self.include_lane_boundaries,
+        )
+
+    def extractor_settings(self) -> dict:
+        return {
+            **super().extractor_settings(),
+            "dataset": "av2",
+            "av2_extractor_version": EXTRACTOR_VERSION,
+            "include_lane_boundaries": self.include_lane_boundaries,
+        }
+
+    @property
+    def cache(self) -> SceneCache:
+        # Remember the cache object of the last build, whose ``num_skipped`` the base class does not keep.
+        self._last_cache = super().cache
+        return self._last_cache
+
+    def scene_files(self, split: str) -> list[Path]:
+        files = super().scene_files(split)
+        self.num_skipped[split] = int(getattr(self._last_cache, "num_skipped", 0))
+        return files

@@ -1,0 +1,462 @@
+"""Argoverse 2 Motion Forecasting: one scenario folder to one :class:`~datamodules.scene.SceneArrays`.
+
+The layout is AV2's own: ``<split>/<scenario_id>/scenario_<scenario_id>.parquet`` and
+``<split>/<scenario_id>/log_map_archive_<scenario_id>.json``.
+
+* Tracks: a columnar read (pyarrow) of the same parquet that
+  :func:`av2.datasets.motion_forecasting.scenario_serialization.load_argoverse_scenario_parquet` reads, scattered
+  into a ``(num_tracks, 110)`` grid in one numpy pass (the av2 loader builds one Python object per state: ~25 ms).
+  A step is valid when the track has a row there (AV2 writes rows only for steps where the object was tracked; the
+  ``observed`` column only says whether the step is in the first 5 s, so it is not a validity flag).
+* Kept agents: every track with a row in the observation window ``[49 - num_history_steps + 1, 49]``, whatever
+  its type (static, background, unknown included; :class:`~datamodules.vocabulary.AgentType`). Rows keep the
+  parquet's first-appearance order; the ego is the ``AV`` track (``ego_index``).
+* Scored agents: ``SCORED_TRACK`` and ``FOCAL_TRACK`` tracks observed at the present (index 49) with every step of
+  the horizon present. On a split without ground truth (AV2 test: no row after 49 in the whole scenario) the scene
+  has ``has_future=False``, all future masks are False, and the scored agents are the scored/focal tracks observed
+  at the present (the ones AV2's test server asks predictions for).
+* Map: read with :meth:`av2.map.map_api.ArgoverseStaticMap.from_json` (never by hand). A lane segment or a
+  pedestrian crossing is *nearby* with av2's own definition (:meth:`ArgoverseStaticMap.get_nearby_lane_segments`):
+  some point of one of its two lines, resampled at 50 points by arc length, lies within ``map_radius_m`` of the
+  ego at the present by the L-infinity norm. Every nearby lane gives its centerline (av2's
+  :meth:`get_lane_segment_centerline`: the mean of both boundaries resampled at 10 points, computed here for all
+  lanes at once; identical values) and, with ``include_lane_boundaries``, its left and right boundaries; every
+  nearby crossing gives its two edges (``edge1``, ``edge2``). The lines are kept whole (not clipped) and split by
+  :func:`~datamodules.scene.make_scene` into pieces of at most ``max_polyline_points`` points.
+* Bad input raises :class:`~datamodules.errors.DataError` naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from datamodules.cache import Source
+from datamodules.errors import DataError
+from datamodules.scene import SceneArrays, make_scene
+from datamodules.vocabulary import AgentType, PolylineType
+
+#: AV2 scenarios: 11 s at 10 Hz, the present is the last of the first 50 steps.
+NUM_STEPS = 110
+PRESENT_INDEX = 49
+MAX_FUTURE_STEPS = NUM_STEPS - PRESENT_INDEX - 1
+EGO_TRACK_ID = "AV"
+#: ``object_category`` values (``av2.datasets.motion_forecasting.data_schema.TrackCategory``).
+SCORED_CATEGORIES = (2, 3)  # SCORED_TRACK, FOCAL_TRACK
+#: av2's resampling for its nearby query (``WPT_INFINITY_NORM_INTERP_NUM``) and centerlines
+#: (``NUM_CENTERLINE_INTERP_PTS``).
+NEARBY_INTERP_POINTS = 50
+CENTERLINE_POINTS = 10
+#: Bump when this module changes what it extracts (it keys the cache).
+EXTRACTOR_VERSION = 1
+
+#: The parquet columns this reader needs (a subset of what av2's serializer writes).
+REQUIRED_COLUMNS = (
+    "track_id",
+    "object_type",
+    "object_category",
+    "timestep",
+    "position_x",
+    "position_y",
+    "heading",
+    "velocity_x",
+    "velocity_y",
+    "scenario_id",
+)
+STATE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+
+#: AV2 ``ObjectType`` value -> :class:`AgentType`.
+_AGENT_TYPE_BY_NAME = {t.name.lower(): int(t) for t in AgentType}
+
+
+def scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:
+    """The parquet and map JSON of a scenario folder, by AV2's naming."""
+    scenario_dir = Path(scenario_dir)
+    scenario_id = scenario_dir.name
+    return (
+        scenario_dir / f"scenario_{scenario_id}.parquet",
+        scenario_dir / f"log_map_archive_{scenario_id}.json",
+    )
+
+
+# --- tracks ------------------------------------------------------------------------------------------------------
+@dataclass
+class Av2Tracks:
+    """All tracks of a scenario on the 10 Hz grid, in the dataset (city) frame."""
+
+    scenario_id: str
+    track_ids: np.ndarray  # (N,) str, first-appearance order
+    states: np.ndarray  # (N, 110, 5) float64: x, y, heading, vx, vy (zeros where invalid)
+    valid: np.ndarray  # (N, 110) bool: the track has a row at that step
+    object_type: np.ndarray  # (N,) int64 AgentType
+    category: np.ndarray  # (N,) int64 TrackCategory value
+
+
+def read_tracks(parquet_path: str | Path) -> Av2Tracks:
+    """Read a scenario parquet into a track grid, validating it.
+
+    Raises
+    ------
+    DataError
+        Missing or unreadable (truncated, corrupt) file, missing columns, no rows, non-finite states, steps
+        outside ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
+    """
+    import pyarrow as pa
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    path = Path(parquet_path)
+    if not path.is_file():
+        raise DataError(path, "scenario parquet not found")
+    try:
+        parquet = pq.ParquetFile(path)
+        names = set(parquet.schema_arrow.names)
+        missing = [c for c in REQUIRED_COLUMNS if c not in names]
+        if missing:
+            raise DataError(path, f"missing column(s) {missing}; this is not an AV2 scenario parquet")
+        table = parquet.read(columns=list(REQUIRED_COLUMNS), use_threads=False)
+    except DataError:
+        raise
+    except (OSError, pa.ArrowException, ValueError) as error:
+        raise DataError(path, f"cannot read the parquet (truncated or corrupt?): {error}") from error
+    if table.num_rows == 0:
+        raise DataError(path, "empty scene: the parquet has no track rows")
+
+    try:
+        ids = table.column("track_id").combine_chunks().dictionary_encode()
+        track_index = ids.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+        track_ids = np.asarray(ids.dictionary.to_pylist(), dtype=str)
+        timestep = table.column("timestep").to_numpy().astype(np.int64)
+        values = np.stack([table.column(c).to_numpy().astype(np.float64) for c in STATE_COLUMNS], axis=-1)
+        scenario_values = pc.unique(table.column("scenario_id")).to_pylist()
+        type_names = table.column("object_type").to_numpy(zero_copy_only=False)
+        category_values = table.column("object_category").to_numpy()
+    except (pa.ArrowException, TypeError, ValueError) as error:
+        raise DataError(path, f"unexpected column types: {error}") from error
+    if len(scenario_values) != 1:
+        raise DataError(path, f"expected one scenario_id, found {scenario_values[:5]}")
+    if pc.sum(pc.is_null(table.column("track_id"))).as_py():
+        raise DataError(path, "null track_id")
+
+    if not np.isfinite(values).all():
+        row = int(np.argwhere(~np.isfinite(values).all(axis=-1))[0, 0])
+        bad_cols = [c for c, ok in zip(STATE_COLUMNS, np.isfinite(values[row])) if not ok]
+        raise DataError(
+            path,
+            f"non-finite {bad_cols} for track {track_ids[track_index[row]]!r} at timestep {timestep[row]}",
+        )
+    if timestep.min() < 0 or timestep.max() >= NUM_STEPS:
+        raise DataError(path, f"timesteps span [{timestep.min()}, {timestep.max()}], outside [0, {NUM_STEPS})")
+
+    num_tracks = len(track_ids)
+    flat = track_index * NUM_STEPS + timestep
+    valid_flat = np.zeros(num_tracks * NUM_STEPS, dtype=bool)
+    valid_flat[flat] = True
+    if int(valid_flat.sum()) != len(flat):
+        counts = np.bincount(flat, minlength=num_tracks * NUM_STEPS)
+        dup = int(np.argmax(counts > 1))
+        raise DataError(path, f"duplicate rows for track {track_ids[dup // NUM_STEPS]!r} at timestep {dup % NUM_STEPS}")
+    states = np.zeros((num_tracks * NUM_STEPS, 5))
+    states[flat] = values
+
+    # Per-track attributes from each track's first row.
+    first_row = np.full(num_tracks, len(flat), dtype=np.int64)
+    np.minimum.at(first_row, track_index, np.arange(len(flat)))
+    try:
+        object_type = np.array([_AGENT_TYPE_BY_NAME[str(type_names[r])] for r in first_row], dtype=np.int64)
+    except KeyError as error:
+        raise DataError(path, f"unknown object_type {error.args[0]!r}; expected one of {sorted(_AGENT_TYPE_BY_NAME)}")
+    category = np.asarray(category_values[first_row], dtype=np.int64)
+
+    return Av2Tracks(
+        scenario_id=str(scenario_values[0]),
+        track_ids=track_ids,
+        states=states.reshape(num_tracks, NUM_STEPS, 5),
+        valid=valid_flat.reshape(num_tracks, NUM_STEPS),
+        object_type=object_type,
+        category=category,
+    )
+
+
+# --- map ---------------------------------------------------------------------------------------------------------
+def load_static_map(map_path: str | Path):
+    """:meth:`ArgoverseStaticMap.from_json`, with failures as :class:`DataError`."""
+    from av2.map.map_api import ArgoverseStaticMap
+
+    path = Path(map_path)
+    if not path.is_file():
+        raise DataError(path, "map JSON (log_map_archive_<id>.json) not found")
+    try:
+        return ArgoverseStaticMap.from_json(path)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}") from error
+    except (KeyError, TypeError, ValueError, IndexError) as error:
+        raise DataError(path, f"not an AV2 map JSON: {type(error).__name__}: {error}") from error
+
+
+def _interp_arc_padded(points: np.ndarray, lengths: np.ndarray, num: int) -> np.ndarray:
+    """av2's :func:`av2.geometry.interpolate.interp_arc` for many polylines at once.
+
+    ``points`` (K, M, D) padded polylines of ``lengths`` (K,) >= 2 points; returns (K, num, D). Same arithmetic as
+    av2 (chordal parameterization, ``np.digitize`` bins, the same end clamping), vectorized over K.
+    """
+    k, m, _ = points.shape
+    seg_valid = np.arange(m - 1)[None, :] < (lengths - 1)[:, None]
+    chord = np.where(seg_valid, np.linalg.norm(np.diff(points, axis=1), axis=-1), 0.0)
+    total = chord.sum(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        chord = chord / total
+    cumarc = np.zeros((k, m))
+    cumarc[:, 1:] = np.cumsum(chord, axis=1)
+    cumarc = np.where(np.arange(m)[None, :] < lengths[:, None], cumarc, np.inf)
+    eq = np.linspace(0.0, 1.0, num)
+    # np.digitize(eq, cumarc) == number of bins <= eq, for increasing bins.
+    tbins = (cumarc[:, None, :] <= eq[None, :, None]).sum(axis=-1)
+    n = lengths[:, None]
+    tbins = np.where((tbins <= 0) | (eq[None, :] <= 0), 1, tbins)
+    tbins = np.where((tbins >= n) | (eq[None, :] >= 1), n - 1, tbins)
+    rows = np.arange(k)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = (eq[None, :] - cumarc[rows, tbins - 1]) / chord[rows, tbins - 1]
+    s = np.nan_to_num(s, nan=0.0, posinf=0.0, neginf=0.0)  # degenerate (zero-length) polylines
+    anchors = points[rows, tbins - 1]
+    return anchors + (points[rows, tbins] - anchors) * s[..., None]
+
+
+def _pad(lines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    lengths = np.array([len(line) for line in lines], dtype=np.int64)
+    dim = lines[0].shape[1]
+    padded = np.zeros((len(lines), int(lengths.max()), dim))
+    flat = np.concatenate(lines, axis=0)
+    rows = np.repeat(np.arange(len(lines)), lengths)
+    cols = np.arange(len(flat)) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    padded[rows, cols] = flat
+    # Repeat the last point into the padding so that gathers past the end stay finite.
+    last = padded[np.arange(len(lines)), lengths - 1]
+    pad_mask = np.arange(padded.shape[1])[None, :] >= lengths[:, None]
+    padded[pad_mask] = np.repeat(last, padded.shape[1] - lengths, axis=0)
+    return padded, lengths
+
+
+def _xyz(polyline) -> np.ndarray:
+    """(N, 3) points of an av2 ``Polyline`` (its ``.xyz``, without one array per waypoint)."""
+    return np.array([(p.x, p.y, p.z) for p in polyline.waypoints], dtype=np.float64).reshape(-1, 3)
+
+
+@dataclass
+class MapPolylines:
+    """Map polylines near a query point, in the dataset frame, with where each came from (for checks)."""
+
+    polylines: list[np.ndarray] = field(default_factory=list)  # (N_i, 2) each
+    types: list[int] = field(default_factory=list)  # PolylineType
+    source_ids: list[int] = field(default_factory=list)  # lane segment or pedestrian crossing id
+    lane_ids: list[int] = field(default_factory=list)  # the nearby lane segments, av2 order
+    crossing_ids: list[int] = field(default_factory=list)  # the nearby pedestrian crossings
+
+
+def map_polylines(
+    static_map, center: np.ndarray, radius_m: float, include_lane_boundaries: bool = True
+) -> MapPolylines:
+    """Centerlines (and boundaries) of the lanes and edges of the crossings near ``center``, av2's definition.
+
+    A lane is nearby exactly when ``static_map.get_nearby_lane_segments(center, radius_m)`` returns it (L-infinity
+    norm on both boundaries resampled at 50 points); crossings use the same test on their two edges.
+    """
+    from av2.geometry.interpolate import compute_midpoint_line
+
+    out = MapPolylines()
+    lanes = list(static_map.vector_lane_segments.values())
+    crossings = list(static_map.vector_pedestrian_crossings.values())
+    lines = []  # left, right per lane, then edge1, edge2 per crossing
+    for lane in lanes:
+        lines.append(_xyz(lane.left_lane_boundary))
+        lines.append(_xyz(lane.right_lane_boundary))
+    for crossing in crossings:
+        lines.append(_xyz(crossing.edge1))
+        lines.append(_xyz(crossing.edge2))
+    if not lines:
+        return out
+    padded, lengths = _pad(lines)
+    center = np.asarray(center, dtype=np.float64).reshape(-1)[:2]
+
+    # Nearby test: av2 resamples each line at 50 points in 2D (a line of one point stays as it is).
+    regular = lengths >= 2
+    near_line = np.zeros(len(lines), dtype=bool)
+    if regular.any():
+        resampled = _interp_arc_padded(padded[regular, :, :2], lengths[regular], NEARBY_INTERP_POINTS)
+        near_line[regular] = np.linalg.norm(resampled - center, axis=-1).min(axis=-1) < radius_m
+    for i in np.flatnonzero(~regular):
+        near_line[i] = np.abs(padded[i, 0, :2] - center).max() < radius_m
+    near = near_line[0::2] | near_line[1::2]
+    num_lanes = len(lanes)
+    near_lanes = np.flatnonzero(near[:num_lanes])
+    near_crossings = np.flatnonzero(near[num_lanes:])
+
+    # Centerlines of the nearby lanes: av2's compute_midpoint_line (3D resampling, 10 points), vectorized.
+    centerlines: dict[int, np.ndarray] = {}
+    regular_lanes = [i for i in near_lanes if lengths[2 * i] >= 2 and lengths[2 * i + 1] >= 2]
+    if regular_lanes:
+        sel = np.array(regular_lanes)
+        both = np.concatenate([2 * sel, 2 * sel + 1])
+        sub_len = lengths[both]
+        sub = padded[both, : int(sub_len.max())]
+        resampled = _interp_arc_padded(sub, sub_len, CENTERLINE_POINTS)
+        mid = (resampled[: len(sel)] + resampled[len(sel) :]) / 2.0
+        centerlines = {int(i): mid[j, :, :2] for j, i in enumerate(sel)}
+    for i in near_lanes:
+        if int(i) not in centerlines:  # a boundary of one point: av2's pivot arc
+            centerline, _ = compute_midpoint_line(lines[2 * i], lines[2 * i + 1], CENTERLINE_POINTS)
+            centerlines[int(i)] = centerline[:, :2]
+
+    for i in near_lanes:
+        lane_id = int(lanes[i].id)
+        out.lane_ids.append(lane_id)
+        out.polylines.append(centerlines[int(i)])
+        out.types.append(int(PolylineType.LANE_CENTERLINE))
+        out.source_ids.append(lane_id)
+        if include_lane_boundaries:
+            for line in (lines[2 * i], lines[2 * i + 1]):
+                out.polylines.append(line[:, :2])
+                out.types.append(int(PolylineType.LANE_BOUNDARY))
+                out.source_ids.append(lane_id)
+    for i in near_crossings:
+        crossing_id = int(crossings[i].id)
+        out.crossing_ids.append(crossing_id)
+        for line in lines[2 * (num_lanes + i) : 2 * (num_lanes + i) + 2]:
+            out.polylines.append(line[:, :2])
+            out.types.append(int(PolylineType.CROSSWALK))
+            out.source_ids.append(crossing_id)
+    return out
+
+
+# --- the scene ---------------------------------------------------------------------------------------------------
+def extract_scenario(
+    scenario_dir: str | Path,
+    *,
+    num_history_steps: int = 40,
+    num_future_steps: int = 60,
+    map_radius_m: float = 150.0,
+    max_polyline_points: int = 20,
+    include_lane_boundaries: bool = True,
+) -> SceneArrays:
+    """One AV2 scenario folder to its scene (see the module docstring for the rules).
+
+    Raises
+    ------
+    DataError
+        On any bad input: the message names the file and the problem.
+    """
+    if not 1 <= num_history_steps <= PRESENT_INDEX + 1:
+        raise ValueError(f"num_history_steps must be in [1, {PRESENT_INDEX + 1}] for AV2, got {num_history_steps}")
+    if not 1 <= num_future_steps <= MAX_FUTURE_STEPS:
+        raise ValueError(f"num_future_steps must be in [1, {MAX_FUTURE_STEPS}] for AV2, got {num_future_steps}")
+    scenario_dir = Path(scenario_dir)
+    parquet_path, map_path = scenario_files(scenario_dir)
+    if not map_path.is_file():  # before the parquet read: a cheap check first
+        raise DataError(map_path, "map JSON (log_map_archive_<id>.json) not found")
+    tracks = read_tracks(parquet_path)
+    if tracks.scenario_id != scenario_dir.name:
+        raise DataError(
+            parquet_path, f"scenario_id {tracks.scenario_id!r} does not match its folder {scenario_dir.name!r}"
+        )
+
+    ego = np.flatnonzero(tracks.track_ids == EGO_TRACK_ID)
+    if len(ego) == 0:
+        raise DataError(parquet_path, f"empty scene: no ego track {EGO_TRACK_ID!r}")
+    if not tracks.valid[ego[0], PRESENT_INDEX]:
+        raise DataError(parquet_path, f"the ego track {EGO_TRACK_ID!r} is not observed at the present step {PRESENT_INDEX}")
+
+    start = PRESENT_INDEX - num_history_steps + 1
+    keep = tracks.valid[:, start : PRESENT_INDEX + 1].any(axis=1)
+    keep_idx = np.flatnonzero(keep)
+    ego_index = int(np.searchsorted(keep_idx, ego[0]))
+    valid = tracks.valid[keep_idx]
+    has_future = bool(tracks.valid[:, PRESENT_INDEX + 1 :].any())
+    scored = np.isin(tracks.category[keep_idx], SCORED_CATEGORIES) & valid[:, PRESENT_INDEX]
+    if has_future:
+        scored &= valid[:, PRESENT_INDEX + 1 : PRESENT_INDEX + 1 + num_future_steps].all(axis=1)
+
+    static_map = load_static_map(map_path)
+    ego_xy = tracks.states[ego[0], PRESENT_INDEX, :2]
+    try:
+        lines = map_polylines(static_map, ego_xy, map_radius_m, include_lane_boundaries)
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
+        raise DataError(map_path, f"malformed map content: {type(error).__name__}: {error}") from error
+
+    try:
+        return make_scene(
+            scenario_id=tracks.scenario_id,
+            track_ids=tracks.track_ids[keep_idx],
+            states=tracks.states[keep_idx],
+            valid=valid,
+            agent_type=tracks.object_type[keep_idx],
+            scored_mask=scored,
+            ego_index=ego_index,
+            present_index=PRESENT_INDEX,
+            num_history_steps=num_history_steps,
+            num_future_steps=num_future_steps,
+            polylines=lines.polylines,
+            polyline_types=lines.types,
+            # Already cropped above with av2's nearby rule; whole lines are kept.
+            map_radius_m=float("inf"),
+            max_polyline_points=max_polyline_points,
+            has_future=has_future,
+        )
+    except ValueError as error:
+        raise DataError(parquet_path, str(error)) from error
+
+
+@dataclass(frozen=True)
+class Av2Extractor:
+    """The picklable extractor the cache runs: a scenario :class:`Source` to its one scene."""
+
+    num_history_steps: int = 40
+    num_future_steps: int = 60
+    map_radius_m: float = 150.0
+    max_polyline_points: int = 20
+    include_lane_boundaries: bool = True
+
+    def __call__(self, source: Source) -> list[SceneArrays]:
+        return [
+            extract_scenario(
+                source.path,
+                num_history_steps=self.num_history_steps,
+                num_future_steps=self.num_future_steps,
+                map_radius_m=self.map_radius_m,
+                max_polyline_points=self.max_polyline_points,
+                include_lane_boundaries=self.include_lane_boundaries,
+            )
+        ]
+
+
+# --- test and benchmark tooling ----------------------------------------------------------------------------------
+def write_scenario_copy(source_dir: str | Path, dest_split_dir: str | Path, scenario_id: str | None = None, edit=None) -> Path:
+    """Copy an AV2 scenario folder into ``dest_split_dir/<scenario_id>/`` under AV2's naming, optionally edited.
+
+    The parquet is rewritten with pyarrow (its ``scenario_id`` column set to the new id); ``edit``, if given, maps
+    the ``pyarrow.Table`` to the table to write (drop columns, truncate tracks ...). The map JSON is copied as is.
+    Returns the new scenario folder.
+    """
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    source_dir = Path(source_dir)
+    parquet_path, map_path = scenario_files(source_dir)
+    scenario_id = scenario_id or source_dir.name
+    dest = Path(dest_split_dir) / scenario_id
+    dest.mkdir(parents=True, exist_ok=True)
+    table = pq.read_table(parquet_path)
+    if "scenario_id" in table.column_names:
+        column = table.column_names.index("scenario_id")
+        table = table.set_column(column, "scenario_id", pa.array([scenario_id] * table.num_rows, pa.string()))
+    if edit is not None:
+        table = edit(table)
+    new_parquet, new_map = scenario_files(dest)
+    pq.write_table(table, new_parquet)
+    shutil.copyfile(map_path, new_map)
+    return dest

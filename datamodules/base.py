@@ -1,0 +1,170 @@
+"""The DataModule machinery every dataset shares: cached preprocessing, loaders, and split handling."""
+
+from __future__ import annotations
+
+import logging
+from abc import abstractmethod
+from pathlib import Path
+
+import lightning.pytorch as pl
+from torch.utils.data import DataLoader, Dataset
+
+from datamodules.batch import SceneBatch
+from datamodules.cache import Extractor, SceneCache, Source
+from datamodules.scene import SceneArrays
+
+log = logging.getLogger(__name__)
+
+SPLITS = ("train", "val", "test")
+
+
+class CachedSceneDataset(Dataset):
+    """Scenes read back from the cache, one ``.npz`` per item."""
+
+    def __init__(self, files: list[Path]):
+        self.files = list(files)
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, index: int) -> SceneArrays:
+        return SceneArrays.load(self.files[index])
+
+
+class SceneDataModule(pl.LightningDataModule):
+    """Base of every dataset: a subclass lists its raw sources and extracts scenes; this class does the rest.
+
+    Parameters
+    ----------
+    data_root : folder of the raw download (or of generated data in the same format).
+    cache_dir : where preprocessed scenes go; default ``<data_root>/.vrd_cache``.
+    horizon_s : prediction horizon, 3.0 or 6.0 in the paper.
+    num_history_steps : observation window at 10 Hz, ending at the present (40 = 4 s).
+    test_split : the split that ``vrd test`` scores (``predict`` uses ``predict_split``).
+    skip_bad : skip scenarios that cannot be read, logging how many, instead of stopping.
+    max_scenes_per_split : keep only the first N sources per split (quick experiments).
+    """
+
+    #: Name of the cache folder; subclasses override.
+    cache_name = "scenes"
+
+    def __init__(
+        self,
+        data_root: str,
+        cache_dir: str | None = None,
+        batch_size: int = 16,
+        eval_batch_size: int | None = None,
+        num_workers: int = 0,
+        preprocess_workers: int | None = None,
+        horizon_s: float = 6.0,
+        num_history_steps: int = 40,
+        map_radius_m: float = 150.0,
+        max_polyline_points: int = 20,
+        train_split: str = "train",
+        val_split: str = "val",
+        test_split: str = "val",
+        predict_split: str = "test",
+        skip_bad: bool = False,
+        max_scenes_per_split: int | None = None,
+    ):
+        super().__init__()
+        if round(horizon_s * 10) != horizon_s * 10 or horizon_s <= 0:
+            raise ValueError(f"horizon_s must be a positive multiple of 0.1 s, got {horizon_s}")
+        self.data_root = Path(data_root)
+        self.cache_dir = Path(cache_dir) if cache_dir else self.data_root / ".vrd_cache"
+        self.batch_size = batch_size
+        self.eval_batch_size = eval_batch_size or batch_size
+        self.num_workers = num_workers
+        self.preprocess_workers = preprocess_workers
+        self.horizon_s = horizon_s
+        self.num_history_steps = num_history_steps
+        self.map_radius_m = map_radius_m
+        self.max_polyline_points = max_polyline_points
+        self.splits = {"fit": train_split, "validate": val_split, "test": test_split, "predict": predict_split}
+        self.skip_bad = skip_bad
+        self.max_scenes_per_split = max_scenes_per_split
+        self.datasets: dict[str, CachedSceneDataset] = {}
+
+    @property
+    def num_future_steps(self) -> int:
+        return int(round(self.horizon_s * 10))
+
+    # --- what a dataset implements -------------------------------------------------------------------------
+    @abstractmethod
+    def list_sources(self, split: str) -> list[Source]:
+        """The raw sources of a split, in a deterministic order."""
+
+    @abstractmethod
+    def extractor(self) -> Extractor:
+        """A picklable callable from a :class:`Source` to its scenes, with the settings bound."""
+
+    def extractor_settings(self) -> dict:
+        """Everything that changes the extracted content; it keys the cache."""
+        return {
+            "num_history_steps": self.num_history_steps,
+            "num_future_steps": self.num_future_steps,
+            "map_radius_m": self.map_radius_m,
+            "max_polyline_points": self.max_polyline_points,
+        }
+
+    # --- shared machinery ----------------------------------------------------------------------------------
+    @property
+    def cache(self) -> SceneCache:
+        return SceneCache(self.cache_dir, self.cache_name, self.extractor_settings())
+
+    def scene_files(self, split: str) -> list[Path]:
+        """Preprocess a split (cached, parallel, resumable) and return its scene files."""
+        sources = self.list_sources(split)
+        if self.max_scenes_per_split is not None:
+            sources = sources[: self.max_scenes_per_split]
+        if not sources:
+            raise FileNotFoundError(f"no scenarios found for split {split!r} under {self.data_root}")
+        return self.cache.build(
+            split, sources, self.extractor(), num_workers=self.preprocess_workers, skip_bad=self.skip_bad
+        )
+
+    def dataset(self, split: str) -> CachedSceneDataset:
+        if split not in self.datasets:
+            self.datasets[split] = CachedSceneDataset(self.scene_files(split))
+        return self.datasets[split]
+
+    def prepare_data(self) -> None:
+        # Lightning calls this on one process per node: the cache is built once, then every rank reads it.
+        pass
+
+    def setup(self, stage: str) -> None:
+        if stage == "fit":
+            self.dataset(self.splits["fit"])
+            self.dataset(self.splits["validate"])
+        elif stage in ("validate", "test"):
+            split = self.splits[stage]
+            dataset = self.dataset(split)
+            if len(dataset) and not SceneArrays.load(dataset.files[0]).has_future:
+                raise ValueError(
+                    f"split {split!r} has no ground-truth future, so it cannot be scored by `{stage}`; "
+                    f"choose a split with ground truth (e.g. --data.test_split val) or use `vrd predict`"
+                )
+        elif stage == "predict":
+            self.dataset(self.splits["predict"])
+
+    def _loader(self, split: str, shuffle: bool, batch_size: int) -> DataLoader:
+        return DataLoader(
+            self.dataset(split),
+            batch_size=batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            collate_fn=SceneBatch.collate,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.splits["fit"], True, self.batch_size)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader(self.splits["validate"], False, self.eval_batch_size)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader(self.splits["test"], False, self.eval_batch_size)
+
+    def predict_dataloader(self) -> DataLoader:
+        return self._loader(self.splits["predict"], False, self.eval_batch_size)

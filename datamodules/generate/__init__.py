@@ -1,0 +1,28 @@
+"""Synthetic datasets: procedural road networks, a small traffic simulator and writers in real dataset formats."""
+
+from datamodules.generate.roads import (
+    Crosswalk,
+    Lane,
+    LaneKind,
+    MarkType,
+    RoadNetwork,
+    intersection_network,
+    random_network,
+    road_network,
+)
+from datamodules.generate.traffic import Simulation, TrafficConfig, apply_observation_noise, simulate
+
+__all__ = [
+    "Crosswalk",
+    "Lane",
+    "LaneKind",
+    "MarkType",
+    "RoadNetwork",
+    "Simulation",
+    "TrafficConfig",
+    "apply_observation_noise",
+    "intersection_network",
+    "random_network",
+    "road_network",
+    "simulate",
+]

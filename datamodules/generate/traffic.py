@@ -1,0 +1,768 @@
+"""A small, vectorized microscopic traffic simulator on a :class:`~datamodules.generate.roads.RoadNetwork`.
+
+Every moving agent follows a fixed *path* chosen when it spawns (a route of lanes for vehicles and cyclists, a
+sidewalk/crosswalk polyline for pedestrians), so its state is just the arc length ``s`` and speed ``v`` along it. Each
+step updates all agents at once with numpy:
+
+* vehicles, buses, motorcyclists and cyclists accelerate with the Intelligent Driver Model (IDM) behind the nearest
+  agent ahead on their own route (the ego "AV" included), slow for curves, stop before a junction when a conflicting
+  movement has priority (first come, first served by arrival time; agents already committed keep going), and stop
+  before crosswalks that pedestrians are using;
+* pedestrians walk their paths, wait at the kerb while a vehicle is about to pass, then cross;
+* agents spawn at the network entries (Poisson arrivals) and leave at the exits; parked cars and construction
+  objects stand at the road side.
+
+Positions are reconstructed from ``s`` after the run, and a separate step (:func:`apply_observation_noise`) adds
+tracker-like noise, so the ground-truth kinematics stay smooth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+from typing import Optional
+
+import numpy as np
+
+from datamodules.generate.roads import LaneKind, RoadNetwork, polyline_length, polyline_normals
+
+# Agent classes inside the simulator (rows of the per-class parameter table below).
+CAR, BUS, MOTORCYCLE, BICYCLE, WALKER, STATIC = range(6)
+_OBJECT_TYPE = {CAR: "vehicle", BUS: "bus", MOTORCYCLE: "motorcyclist", BICYCLE: "cyclist", WALKER: "pedestrian"}
+
+#: Per class: length range, width range (m), desired speed range (m/s), max acceleration (m/s^2), IDM jam gap (m).
+_CLASS_PARAMS = {
+    CAR: ((4.2, 5.2), (1.8, 2.1), None, (1.2, 2.2), 2.0),
+    BUS: ((11.0, 13.0), (2.5, 2.6), (6.0, 10.0), (0.8, 1.2), 3.0),
+    MOTORCYCLE: ((2.0, 2.3), (0.7, 0.9), (8.0, 15.0), (2.0, 3.0), 1.5),
+    BICYCLE: ((1.7, 1.9), (0.6, 0.8), None, (0.8, 1.2), 1.0),
+    WALKER: ((0.4, 0.6), (0.4, 0.6), None, (0.5, 0.8), 0.5),
+}
+_COMFORT_DECEL = 2.5  # IDM comfortable deceleration b, m/s^2
+_MAX_DECEL = 8.0  # physical braking limit, m/s^2
+_ROUTE_WINDOW = 4  # route lanes (from the current one) searched for a leader
+_MAX_CROSSINGS = 4  # crosswalks remembered per route
+
+
+@dataclass
+class TrafficConfig:
+    """Parameters of :func:`simulate`. Rates are Poisson arrivals; initial densities fill the map at t=0.
+
+    Attributes
+    ----------
+    vehicle_rate_per_lane : arrivals per second at each vehicle entry lane.
+    vehicle_spacing_m : mean gap between vehicles placed along the lanes at the start.
+    desired_speed_mps : range of vehicles' desired speeds.
+    speed_change_interval_s : mean time between changes of a vehicle's desired speed (braking/speeding up).
+    bus_fraction, motorcyclist_fraction : share of spawned vehicles that are buses / motorcyclists.
+    turn_probability : chance of taking a turning connector rather than going straight at a junction.
+    pedestrian_rate : arrivals per second over the whole network.
+    pedestrians_per_100m : sidewalk density at the start (per 100 m of sidewalk).
+    crossing_probability : share of pedestrians whose path crosses the road on a crosswalk.
+    pedestrian_speed_mps : range of walking speeds.
+    cyclist_rate : arrivals per second over the whole network.
+    initial_cyclists : mean count placed at the start.
+    cyclist_speed_mps : range of riding speeds.
+    num_static : inclusive range of parked vehicles / construction objects.
+    with_ego : add the "AV" that drives through the network for the whole run.
+    warmup_s : simulated before the first recorded step so queues and gaps look settled.
+    max_agents : capacity of moving agents at one time (spawns wait when full).
+    observation_noise : apply :func:`apply_observation_noise` to the result.
+    position_noise_m, heading_noise_rad, pedestrian_heading_noise_rad, velocity_noise_mps : noise standard deviations.
+    noise_correlation_s : time constant of the (AR(1)) noise.
+    lateral_wander_m : amplitude of slow weaving inside the lane (ground truth, not noise).
+    sensor_range_m : with an ego, agents farther than this from it are not observed (None: no limit).
+    """
+
+    vehicle_rate_per_lane: float = 0.18
+    vehicle_spacing_m: float = 40.0
+    desired_speed_mps: tuple[float, float] = (5.0, 15.0)
+    speed_change_interval_s: float = 10.0
+    bus_fraction: float = 0.04
+    motorcyclist_fraction: float = 0.03
+    turn_probability: float = 0.45
+    pedestrian_rate: float = 0.15
+    pedestrians_per_100m: float = 1.5
+    crossing_probability: float = 0.7
+    pedestrian_speed_mps: tuple[float, float] = (1.0, 1.8)
+    cyclist_rate: float = 0.05
+    initial_cyclists: float = 1.5
+    cyclist_speed_mps: tuple[float, float] = (3.0, 6.0)
+    num_static: tuple[int, int] = (0, 6)
+    with_ego: bool = True
+    warmup_s: float = 3.0
+    max_agents: int = 256
+    observation_noise: bool = True
+    position_noise_m: float = 0.1
+    heading_noise_rad: float = 0.02
+    pedestrian_heading_noise_rad: float = 0.15
+    velocity_noise_mps: float = 0.15
+    noise_correlation_s: float = 1.0
+    lateral_wander_m: float = 0.2
+    sensor_range_m: Optional[float] = 100.0
+
+
+@dataclass
+class Simulation:
+    """Recorded tracks of one run, ``N`` tracks over ``S`` steps.
+
+    Attributes
+    ----------
+    track_ids : list[str] -- "AV" for the ego, numeric strings otherwise.
+    object_types : list[str] -- AV2 ``ObjectType`` values ("vehicle", "pedestrian", ...).
+    positions : (N, S, 2) float32
+    headings : (N, S) float32 -- radians.
+    velocities : (N, S, 2) float32 -- m/s.
+    valid : (N, S) bool -- the track is observed at the step; values elsewhere are 0.
+    ego_index : int or None
+    length, width : (N,) float32 -- bounding box size, metres.
+    rate_hz : float
+    network : RoadNetwork
+    """
+
+    track_ids: list[str]
+    object_types: list[str]
+    positions: np.ndarray
+    headings: np.ndarray
+    velocities: np.ndarray
+    valid: np.ndarray
+    ego_index: Optional[int]
+    length: np.ndarray
+    width: np.ndarray
+    rate_hz: float
+    network: Optional[RoadNetwork] = field(default=None, repr=False)
+
+    @property
+    def timestamps_s(self) -> np.ndarray:
+        """(S,) seconds from the first recorded step."""
+        return np.arange(self.valid.shape[1]) / self.rate_hz
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Static precomputation on the network
+# --------------------------------------------------------------------------------------------------------------------
+
+
+def _inside_quad(points: np.ndarray, quad: np.ndarray) -> np.ndarray:
+    """Points (P, 2) inside a convex quadrilateral (4, 2), either winding."""
+    edges = np.roll(quad, -1, axis=0) - quad
+    rel = points[:, None, :] - quad[None, :, :]
+    cross = edges[None, :, 0] * rel[..., 1] - edges[None, :, 1] * rel[..., 0]
+    return np.all(cross >= 0, axis=1) | np.all(cross <= 0, axis=1)
+
+
+class _NetworkIndex:
+    """Per-lane data the simulator looks up every step, as arrays indexed by a dense lane index."""
+
+    def __init__(self, network: RoadNetwork, lateral_accel: float = 2.5):
+        self.network = network
+        self.lane_ids = list(network.lanes)
+        self.index_of = {lane_id: k for k, lane_id in enumerate(self.lane_ids)}
+        lanes = [network.lanes[i] for i in self.lane_ids]
+        self.centerlines = [lane.centerline for lane in lanes]
+        self.lengths = np.array([polyline_length(c)[-1] for c in self.centerlines])
+        self.is_connector = np.array([lane.is_intersection for lane in lanes])
+        self.successors = [[self.index_of[s] for s in lane.successors] for lane in lanes]
+        self.kinds = [lane.kind for lane in lanes]
+        self.widths = np.array([lane.width for lane in lanes])
+        self.has_right_neighbor = np.array([lane.right_neighbor is not None for lane in lanes])
+
+        # Curve speed limit from the sharpest curvature along the lane (heading change over ~3 m windows).
+        self.speed_limit = np.full(len(lanes), np.inf)
+        for k, line in enumerate(self.centerlines):
+            d = np.diff(line, axis=0)
+            heading = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+            seg = np.linalg.norm(d, axis=1)
+            if len(heading) >= 3:
+                curvature = np.abs(heading[2:] - heading[:-2]) / np.maximum(seg[1:-1] + seg[2:], 1e-3)
+                kappa = float(curvature.max())
+                if kappa > 1e-3:
+                    self.speed_limit[k] = math.sqrt(lateral_accel / kappa)
+
+        # Turn class of each connector (heading change end vs start), for route choice.
+        self.turn_angle = np.zeros(len(lanes))
+        for k, line in enumerate(self.centerlines):
+            a, b = line[1] - line[0], line[-1] - line[-2]
+            self.turn_angle[k] = math.atan2(a[0] * b[1] - a[1] * b[0], a @ b)
+
+        # Connector conflicts: paths that cross or merge. Diverging connectors (same start) share the entry point,
+        # so they conflict too; that keeps a follower behind a turner until it has cleared the junction.
+        connectors = np.flatnonzero(self.is_connector)
+        self.conflict = np.zeros((len(lanes), len(lanes)), dtype=bool)
+        for a_pos, a in enumerate(connectors):
+            for b in connectors[a_pos + 1 :]:
+                la, lb = self.centerlines[a], self.centerlines[b]
+                clearance = 0.5 * (self.widths[a] + self.widths[b]) * 0.7
+                close = np.min(np.linalg.norm(la[:, None, :] - lb[None, :, :], axis=2)) < clearance
+                merge = bool(set(self.successors[a]) & set(self.successors[b]))
+                if close or merge:
+                    self.conflict[a, b] = self.conflict[b, a] = True
+
+        # Where each lane passes each crosswalk: (crosswalk index, s_enter, s_exit) in lane coordinates.
+        self.crossings: list[list[tuple[int, float, float]]] = [[] for _ in lanes]
+        for c, cw in enumerate(network.crosswalks):
+            quad = cw.polygon
+            for k, line in enumerate(self.centerlines):
+                inside = _inside_quad(line, quad)
+                if inside.any():
+                    cum = polyline_length(line)
+                    self.crossings[k].append((c, float(cum[inside].min()) - 1.0, float(cum[inside].max()) + 1.0))
+
+        self.entry_vehicle = [k for k, lane in enumerate(lanes) if not lane.predecessors and lane.kind == LaneKind.VEHICLE]
+        self.entry_bike = [k for k, lane in enumerate(lanes) if not lane.predecessors and lane.kind == LaneKind.BIKE]
+        # Cyclists without a bike lane ride at the right edge of the rightmost vehicle lane.
+        self.entry_right_edge = [k for k in self.entry_vehicle if not self.has_right_neighbor[k]]
+        self.pedestrian_paths = _pedestrian_paths(network)
+
+
+def _pedestrian_paths(network: RoadNetwork) -> list[tuple[np.ndarray, int, float, float]]:
+    """Candidate walking paths: (polyline, crosswalk index or -1, s where crossing starts, s where it ends).
+
+    Plain sidewalk walks in both directions, and for each crosswalk the four ways of walking to it along one
+    sidewalk, crossing, and walking away along the sidewalk on the other side (plus their reverses).
+    """
+    paths = []
+    for walk in network.sidewalks:
+        paths.append((walk, -1, np.inf, np.inf))
+        paths.append((walk[::-1].copy(), -1, np.inf, np.inf))
+    for c, (cw, (side_a, side_b)) in enumerate(zip(network.crosswalks, network.crosswalk_sidewalks)):
+        walk_a, walk_b = network.sidewalks[side_a], network.sidewalks[side_b]
+        line = cw.centerline
+        ia = int(np.argmin(np.linalg.norm(walk_a - line[0], axis=1)))
+        ib = int(np.argmin(np.linalg.norm(walk_b - line[1], axis=1)))
+        approaches = [walk_a[ia:][::-1], walk_a[: ia + 1]]
+        departures = [walk_b[ib:], walk_b[: ib + 1][::-1]]
+        for before in approaches:
+            for after in departures:
+                if len(before) < 2 or len(after) < 2:
+                    continue
+                path = np.concatenate([before, line, after])
+                cum = polyline_length(path)
+                s0, s1 = cum[len(before)], cum[len(before) + 1]
+                paths.append((path, c, s0, s1))
+                reverse = path[::-1].copy()
+                paths.append((reverse, c, cum[-1] - s1, cum[-1] - s0))
+    return paths
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# The simulator
+# --------------------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Track:
+    """One agent's life: its path and where it is stored."""
+
+    agent_class: int
+    path: np.ndarray  # (P, 2) centerline the agent follows
+    lateral: float  # constant sideways offset from the path (cyclists ride at the lane edge)
+    length: float
+    width: float
+    slot: int = -1
+    start_step: int = 0
+    end_step: int = -1  # exclusive; -1 while alive
+    position: Optional[np.ndarray] = None  # static objects only
+    heading: float = 0.0  # static objects only
+    object_type: str = ""  # static objects only (moving ones take it from their class)
+
+
+class _Simulator:
+    def __init__(self, network: RoadNetwork, rng: np.random.Generator, config: TrafficConfig, dt: float):
+        self.net = _NetworkIndex(network)
+        self.rng, self.config, self.dt = rng, config, dt
+        cap = config.max_agents
+        self.capacity = cap
+        R, K = 12, _MAX_CROSSINGS
+        self.active = np.zeros(cap, dtype=bool)
+        self.on_lanes = np.zeros(cap, dtype=bool)  # vehicles and cyclists (IDM agents); else pedestrians
+        self.is_ego = np.zeros(cap, dtype=bool)
+        self.track = np.full(cap, -1)
+        self.s = np.zeros(cap)
+        self.v = np.zeros(cap)
+        self.v0 = np.ones(cap)
+        self.v0_base = np.ones(cap)
+        self.length = np.ones(cap)
+        self.a_max = np.ones(cap)
+        self.headway = np.ones(cap)
+        self.jam_gap = np.ones(cap)
+        self.path_end = np.zeros(cap)
+        self.route_lane = np.full((cap, R), -1)
+        self.route_start = np.full((cap, R), np.inf)
+        self.route_limit = np.full((cap, R), np.inf)
+        self.route_connector = np.zeros((cap, R), dtype=bool)
+        self.cross_cw = np.full((cap, K), -1)
+        self.cross_enter = np.full((cap, K), np.inf)
+        self.cross_exit = np.full((cap, K), np.inf)
+        # Pedestrians: the crosswalk of their path and where on the path it starts/ends.
+        self.walk_cw = np.full(cap, -1)
+        self.walk_s0 = np.full(cap, np.inf)
+        self.walk_s1 = np.full(cap, np.inf)
+        self.tracks: list[_Track] = []
+        self.ego_track: Optional[_Track] = None
+        self.route_slots = R
+
+    # ---- spawning ---------------------------------------------------------------------------------------------
+
+    def _free_slot(self) -> int:
+        free = np.flatnonzero(~self.active)
+        return int(free[0]) if len(free) else -1
+
+    def _route_from(self, lane: int, turn_probability: float) -> list[int]:
+        route = [lane]
+        while self.net.successors[route[-1]] and len(route) < self.route_slots:
+            options = self.net.successors[route[-1]]
+            if len(options) > 1:
+                straight = [o for o in options if abs(self.net.turn_angle[o]) < math.radians(30)]
+                turning = [o for o in options if o not in straight]
+                pool = turning if (turning and (not straight or self.rng.random() < turn_probability)) else straight
+                route.append(pool[int(self.rng.integers(len(pool)))])
+            else:
+                route.append(options[0])
+        return route
+
+    def _spawn_lane_agent(self, agent_class: int, route: list[int], s: float, step: int, ego: bool = False) -> int:
+        slot = self._free_slot()
+        if slot < 0:
+            return -1
+        cfg, rng, net = self.config, self.rng, self.net
+        (l_lo, l_hi), (w_lo, w_hi), speed_range, (a_lo, a_hi), jam = _CLASS_PARAMS[agent_class]
+        if agent_class == BICYCLE:
+            speed_range = cfg.cyclist_speed_mps
+        elif speed_range is None:
+            speed_range = cfg.desired_speed_mps
+        lines = [net.centerlines[route[0]]] + [net.centerlines[k][1:] for k in route[1:]]
+        path = np.concatenate(lines)
+        starts = np.concatenate([[0.0], np.cumsum(net.lengths[route])[:-1]])
+        lateral = 0.0
+        if agent_class == BICYCLE and net.kinds[route[0]] == LaneKind.VEHICLE:
+            lateral = -(0.5 * net.widths[route[0]] - 0.7)  # keep right, leave room for cars
+        length, width = rng.uniform(l_lo, l_hi), rng.uniform(w_lo, w_hi)
+        track = _Track(agent_class, path, lateral, length, width, slot=slot, start_step=step)
+        self.tracks.append(track)
+        n = len(route)
+        self.active[slot], self.on_lanes[slot], self.is_ego[slot] = True, True, ego
+        self.track[slot] = len(self.tracks) - 1
+        v0 = rng.uniform(*speed_range)
+        self.v0[slot] = self.v0_base[slot] = v0
+        self.s[slot], self.v[slot] = s, v0 * rng.uniform(0.6, 1.0)
+        self.length[slot] = length
+        self.a_max[slot] = rng.uniform(a_lo, a_hi)
+        self.headway[slot] = rng.uniform(1.0, 1.8)
+        self.jam_gap[slot] = jam
+        self.path_end[slot] = starts[-1] + net.lengths[route[-1]]
+        self.route_lane[slot] = -1
+        self.route_lane[slot, :n] = route
+        self.route_start[slot] = np.inf
+        self.route_start[slot, :n] = starts
+        # Drivers differ in how fast they take curves.
+        self.route_limit[slot] = np.inf
+        self.route_limit[slot, :n] = net.speed_limit[route] * rng.uniform(0.85, 1.15)
+        self.route_connector[slot] = False
+        self.route_connector[slot, :n] = net.is_connector[route]
+        crossings = [(c, starts[r] + a, starts[r] + b) for r, k in enumerate(route) for c, a, b in net.crossings[k]]
+        crossings = crossings[:_MAX_CROSSINGS]
+        self.cross_cw[slot], self.cross_enter[slot], self.cross_exit[slot] = -1, np.inf, np.inf
+        for q, (c, a, b) in enumerate(crossings):
+            self.cross_cw[slot, q], self.cross_enter[slot, q], self.cross_exit[slot, q] = c, a, b
+        return slot
+
+    def _spawn_vehicle(self, lane: int, s: float, step: int) -> int:
+        draw = self.rng.random()
+        cfg = self.config
+        agent_class = BUS if draw < cfg.bus_fraction else MOTORCYCLE if draw < cfg.bus_fraction + cfg.motorcyclist_fraction else CAR
+        return self._spawn_lane_agent(agent_class, self._route_from(lane, cfg.turn_probability), s, step)
+
+    def _spawn_cyclist(self, step: int, s: Optional[float] = None) -> None:
+        entries = self.net.entry_bike or self.net.entry_right_edge
+        if not entries:
+            return
+        lane = entries[int(self.rng.integers(len(entries)))]
+        route = self._route_from(lane, self.config.turn_probability * 0.5)
+        start = 0.0 if s is None else self.rng.uniform(0.0, 0.6) * float(self.net.lengths[route].sum())
+        self._spawn_lane_agent(BICYCLE, route, start, step)
+
+    def _spawn_pedestrian(self, step: int, s: Optional[float] = None) -> None:
+        paths = self.net.pedestrian_paths
+        crossing = [p for p in paths if p[1] >= 0]
+        walking = [p for p in paths if p[1] < 0]
+        pool = crossing if (crossing and self.rng.random() < self.config.crossing_probability) or not walking else walking
+        path, cw, s0, s1 = pool[int(self.rng.integers(len(pool)))]
+        slot = self._free_slot()
+        if slot < 0:
+            return
+        rng = self.rng
+        cum = polyline_length(path)
+        if s is None:
+            start = 0.0
+        elif cw >= 0 and rng.random() < 0.6:
+            start = max(0.0, s0 - rng.uniform(0.0, 15.0))  # many start close to the kerb, so crossings happen
+        else:
+            start = rng.uniform(0.0, cum[-1] * 0.8)
+        (l_lo, l_hi), (w_lo, w_hi), _, (a_lo, a_hi), jam = _CLASS_PARAMS[WALKER]
+        self.tracks.append(_Track(WALKER, path, 0.0, rng.uniform(l_lo, l_hi), rng.uniform(w_lo, w_hi), slot, step))
+        self.active[slot], self.on_lanes[slot], self.is_ego[slot] = True, False, False
+        self.track[slot] = len(self.tracks) - 1
+        v0 = rng.uniform(*self.config.pedestrian_speed_mps)
+        self.v0[slot] = self.v0_base[slot] = v0
+        self.s[slot], self.v[slot] = start, v0
+        self.length[slot] = self.tracks[-1].length
+        self.a_max[slot] = rng.uniform(a_lo, a_hi)
+        self.path_end[slot] = cum[-1]
+        self.route_lane[slot] = -1
+        self.route_start[slot] = np.inf
+        self.cross_cw[slot] = -1
+        self.walk_cw[slot], self.walk_s0[slot], self.walk_s1[slot] = cw, s0, s1
+
+    def _spawn_ego(self, step: int) -> None:
+        net, rng = self.net, self.rng
+        # Prefer entries whose route meets a junction, so the AV drives through it.
+        entries = net.entry_vehicle
+        lane = entries[int(rng.integers(len(entries)))]
+        route = self._route_from(lane, max(self.config.turn_probability, 0.5))
+        starts = np.concatenate([[0.0], np.cumsum(net.lengths[route])[:-1]])
+        v0 = rng.uniform(8.0, 13.0)
+        connectors = [r for r, k in enumerate(route) if net.is_connector[k]]
+        if connectors:
+            # Reach the junction 2-7 s into the recording, typically around the AV2 "present" step.
+            s = starts[connectors[0]] - v0 * (self.config.warmup_s + rng.uniform(2.0, 7.0))
+        else:
+            s = rng.uniform(0.0, 30.0)
+        slot = self._spawn_lane_agent(CAR, route, max(0.0, s), step, ego=True)
+        self.v0[slot] = self.v0_base[slot] = v0
+        self.ego_track = self.tracks[-1]
+
+    def populate(self) -> None:
+        """Fill the map at t=0: vehicles spread along the non-junction vehicle lanes, pedestrians on sidewalks."""
+        cfg, rng, net = self.config, self.rng, self.net
+        if cfg.with_ego:
+            self._spawn_ego(0)
+        ego_slot = int(np.flatnonzero(self.is_ego)[0]) if cfg.with_ego else -1
+        for k in range(len(net.lane_ids)):
+            if net.is_connector[k] or net.kinds[k] != LaneKind.VEHICLE:
+                continue
+            s = rng.exponential(cfg.vehicle_spacing_m) * 0.5
+            while s < net.lengths[k] - 2.0:
+                clear = True
+                if ego_slot >= 0 and self.route_lane[ego_slot, 0] == k and abs(self.s[ego_slot] - s) < 15.0:
+                    clear = False  # keep the AV's start free
+                if clear:
+                    self._spawn_vehicle(k, s, 0)
+                s += 12.0 + rng.exponential(max(cfg.vehicle_spacing_m - 12.0, 1.0))
+        sidewalk_m = sum(polyline_length(w)[-1] for w in net.network.sidewalks)
+        for _ in range(rng.poisson(cfg.pedestrians_per_100m * sidewalk_m / 100.0)):
+            self._spawn_pedestrian(0, s=0.0)
+        for _ in range(rng.poisson(cfg.initial_cyclists)):
+            self._spawn_cyclist(0, s=0.0)
+
+    def add_static_objects(self) -> None:
+        """Parked cars and construction objects just beyond the right boundary of outer lanes, off the junction."""
+        cfg, rng, net = self.config, self.rng, self.net
+        candidates = [k for k in range(len(net.lane_ids)) if not net.is_connector[k] and not net.has_right_neighbor[k]]
+        for _ in range(int(rng.integers(cfg.num_static[0], cfg.num_static[1] + 1)) if candidates else 0):
+            k = candidates[int(rng.integers(len(candidates)))]
+            line = net.centerlines[k]
+            i = int(rng.integers(len(line)))
+            normal = polyline_normals(line)[i]
+            tangent = np.array([normal[1], -normal[0]])
+            kind = rng.choice(["static", "static", "construction", "riderless_bicycle"])
+            size = {"static": (4.5, 1.9), "construction": (0.5, 0.5), "riderless_bicycle": (1.8, 0.6)}[kind]
+            offset = 0.5 * net.widths[k] + 0.3 + size[1] / 2 + (1.5 if kind == "riderless_bicycle" else 0.0)
+            track = _Track(STATIC, line, 0.0, size[0], size[1], position=line[i] - offset * normal)
+            track.heading = float(math.atan2(tangent[1], tangent[0]) + (math.pi if rng.random() < 0.1 else 0.0))
+            track.object_type = str(kind)
+            self.tracks.append(track)
+
+    def spawn_arrivals(self, step: int) -> None:
+        cfg, rng, net, dt = self.config, self.rng, self.net, self.dt
+        entries = net.entry_vehicle
+        fires = rng.random(len(entries)) < cfg.vehicle_rate_per_lane * dt
+        for lane in np.asarray(entries)[fires]:
+            # Only enter when the lane start is clear, at a speed that lets the newcomer stop behind what is there.
+            on_lane = self.active & self.on_lanes & (self.route_lane[:, 0] == lane) & (self.s < net.lengths[lane])
+            free = float(self.s[on_lane].min() - 0.5 * self.length[on_lane].max()) if on_lane.any() else 100.0
+            if free < 12.0:
+                continue
+            slot = self._spawn_vehicle(int(lane), 0.0, step)
+            if slot >= 0:
+                self.v[slot] = min(self.v[slot], math.sqrt(2 * 2.0 * max(free - 10.0, 0.0)))
+        if rng.random() < cfg.pedestrian_rate * dt:
+            self._spawn_pedestrian(step)
+        if rng.random() < cfg.cyclist_rate * dt:
+            self._spawn_cyclist(step)
+
+    # ---- one step ---------------------------------------------------------------------------------------------
+
+    def step(self, step: int) -> None:
+        dt, cfg, rng, net = self.dt, self.config, self.rng, self.net
+        idx = np.flatnonzero(self.active & self.on_lanes)
+        walkers = np.flatnonzero(self.active & ~self.on_lanes)
+        crosswalk_busy = np.zeros(len(net.network.crosswalks) + 1, dtype=bool)  # last entry: "no crosswalk"
+
+        # Pedestrians on (or stepping onto) a crosswalk make it busy for vehicles.
+        if len(walkers):
+            ws = self.s[walkers]
+            on_cw = (self.walk_cw[walkers] >= 0) & (ws > self.walk_s0[walkers] - 0.6) & (ws < self.walk_s1[walkers])
+            crosswalk_busy[self.walk_cw[walkers][on_cw]] = True
+
+        if len(idx):
+            s, v, L = self.s[idx], self.v[idx], self.length[idx]
+            starts = self.route_start[idx]
+            cur = np.maximum((starts <= s[:, None]).sum(axis=1) - 1, 0)
+            rows = np.arange(len(idx))
+            lane_now = self.route_lane[idx, cur]
+            s_in_lane = s - starts[rows, cur]
+
+            # Leader: the nearest agent whose current lane is one of the next route lanes.
+            window = np.minimum(cur[:, None] + np.arange(_ROUTE_WINDOW)[None, :], self.route_slots - 1)
+            w_lane = np.where(window - cur[:, None] == np.arange(_ROUTE_WINDOW), self.route_lane[idx][rows[:, None], window], -1)
+            w_start = starts[rows[:, None], window]
+            match = w_lane[:, :, None] == lane_now[None, None, :]
+            along = w_start[:, :, None] + s_in_lane[None, None, :]
+            gap_all = along - s[:, None, None] - 0.5 * (L[:, None, None] + L[None, None, :])
+            ok = match & (along > s[:, None, None]) & (rows[:, None, None] != rows[None, None, :])
+            gap_all = np.where(ok, gap_all, np.inf).reshape(len(idx), -1)
+            best = gap_all.argmin(axis=1)
+            leader_gap = gap_all[rows, best]
+            leader_v = v[best % len(idx)]
+
+            # Virtual stopped obstacles: the stop line when yielding, a busy crosswalk, the path end for the AV.
+            stop_gap = np.full(len(idx), np.inf)
+            conn_r = np.where(self.route_connector[idx] & (np.arange(self.route_slots) >= cur[:, None]), np.arange(self.route_slots), self.route_slots)
+            first_conn = conn_r.min(axis=1)
+            has_conn = first_conn < self.route_slots
+            conn_r_safe = np.minimum(first_conn, self.route_slots - 1)
+            conn_lane = np.where(has_conn, self.route_lane[idx, conn_r_safe], -1)
+            inside = has_conn & (first_conn == cur)
+            dist_entry = np.where(has_conn, starts[rows, conn_r_safe] - s - 0.5 * L, np.inf)
+            committed = inside | (dist_entry < v**2 / (2 * 4.0) + 0.5)
+            approaching = has_conn & ~inside & (dist_entry < 50.0)
+            eta = np.where(committed, 0.0, dist_entry / np.maximum(v, 1.0))
+            relevant = (inside | approaching) & ((eta < 6.0) | committed)
+            part = np.flatnonzero(relevant)
+            if len(part) > 1:
+                conflict = net.conflict[np.ix_(conn_lane[part], conn_lane[part])]
+                e = eta[part]
+                priority = committed[part][None, :] | (e[None, :] < e[:, None]) | ((e[None, :] == e[:, None]) & (part[None, :] < part[:, None]))
+                must_yield = ~committed[part] & np.any(conflict & priority, axis=1)
+                yielders = part[must_yield]
+                stop_gap[yielders] = np.maximum(dist_entry[yielders] - 1.0, 0.0)
+
+            cross_cw = self.cross_cw[idx]
+            enter_gap = self.cross_enter[idx] - s[:, None] - 0.5 * L[:, None]
+            busy = crosswalk_busy[np.where(cross_cw >= 0, cross_cw, -1)] & (enter_gap > -0.5) & (enter_gap < 40.0)
+            stop_gap = np.minimum(stop_gap, np.where(busy, np.maximum(enter_gap - 1.0, 0.0), np.inf).min(axis=1))
+            ego = self.is_ego[idx]
+            stop_gap = np.where(ego, np.minimum(stop_gap, self.path_end[idx] - 2.0 - s - 0.5 * L), stop_gap)
+
+            # Curves ahead: the speed that still allows braking to each lane's curve limit at comfortable decel.
+            ahead = np.maximum(starts - s[:, None], 0.0)
+            allowed = np.sqrt(self.route_limit[idx] ** 2 + 2 * _COMFORT_DECEL * ahead)
+            allowed = np.where(np.arange(self.route_slots) >= cur[:, None], allowed, np.inf).min(axis=1)
+            v0 = np.minimum(self.v0[idx], allowed)
+
+            acc = _idm(v, v0, leader_gap, leader_v, self.a_max[idx], self.headway[idx], self.jam_gap[idx])
+            acc = np.minimum(acc, _idm(v, v0, stop_gap, 0.0, self.a_max[idx], self.headway[idx], self.jam_gap[idx] * 0.25))
+            acc = np.clip(acc, -_MAX_DECEL, self.a_max[idx])
+            v_new = np.maximum(v + acc * dt, 0.0)
+            self.s[idx] = s + 0.5 * (v + v_new) * dt
+            self.v[idx] = v_new
+            crosswalk_threat = np.zeros(len(crosswalk_busy), dtype=bool)
+            threat = (cross_cw >= 0) & (enter_gap < 2.5 * v[:, None] + 3.0) & (self.cross_exit[idx] > s[:, None] - 0.5 * L[:, None])
+            threat &= (v[:, None] > 0.5) | (enter_gap < 0.5)
+            crosswalk_threat[cross_cw[threat]] = True
+        else:
+            crosswalk_threat = np.zeros(len(crosswalk_busy), dtype=bool)
+
+        if len(walkers):
+            ws, wv = self.s[walkers], self.v[walkers]
+            cw = self.walk_cw[walkers]
+            kerb = self.walk_s0[walkers] - 0.6
+            # Wait at the kerb while a vehicle is about to pass; once on the crosswalk, keep going.
+            hold = (cw >= 0) & crosswalk_threat[np.where(cw >= 0, cw, -1)] & (ws <= kerb) & (ws > kerb - 4.0)
+            target = np.where(hold, 0.0, self.v0[walkers])
+            wv_new = wv + np.clip(target - wv, -1.5 * dt, self.a_max[walkers] * dt)
+            ws_new = ws + wv_new * dt
+            ws_new = np.where(hold, np.minimum(ws_new, kerb), ws_new)
+            wv_new = np.where(hold & (ws_new >= kerb), 0.0, wv_new)
+            self.s[walkers], self.v[walkers] = ws_new, wv_new
+
+        # Occasional changes of desired speed (a driver easing off or speeding up; a walker slowing down).
+        moving = np.flatnonzero(self.active & ~self.is_ego)
+        change = moving[rng.random(len(moving)) < dt / cfg.speed_change_interval_s]
+        self.v0[change] = self.v0_base[change] * rng.uniform(0.55, 1.15, len(change))
+
+        # Leave at the end of the path (the AV stops there instead).
+        gone = np.flatnonzero(self.active & ~self.is_ego & (self.s >= self.path_end))
+        for slot in gone:
+            self.tracks[self.track[slot]].end_step = step + 1
+        self.active[gone] = False
+
+
+def _idm(v, v0, gap, v_lead, a_max, headway, jam_gap):
+    """Intelligent Driver Model acceleration; ``gap`` may be inf (free road)."""
+    desired_gap = jam_gap + np.maximum(v * headway + v * (v - v_lead) / (2 * np.sqrt(a_max * _COMFORT_DECEL)), 0.0)
+    free = 1.0 - (v / np.maximum(v0, 0.1)) ** 4
+    interaction = (desired_gap / np.maximum(gap, 0.1)) ** 2
+    return a_max * (free - interaction)
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Public API
+# --------------------------------------------------------------------------------------------------------------------
+
+
+def simulate(
+    network: RoadNetwork,
+    rng: np.random.Generator,
+    *,
+    duration_s: float,
+    rate_hz: float = 10.0,
+    config: Optional[TrafficConfig] = None,
+) -> Simulation:
+    """Simulate traffic on ``network`` and record every agent at ``rate_hz``.
+
+    Parameters
+    ----------
+    network : RoadNetwork
+    rng : numpy.random.Generator
+        The only source of randomness: the same seed gives the same result.
+    duration_s : float
+        Recorded time; ``round(duration_s * rate_hz)`` steps.
+    rate_hz : float
+        Simulation and recording rate.
+    config : TrafficConfig, optional
+
+    Returns
+    -------
+    Simulation
+        With observation noise unless ``config.observation_noise`` is False.
+    """
+    config = config or TrafficConfig()
+    dt = 1.0 / rate_hz
+    num_steps = int(round(duration_s * rate_hz))
+    warmup = int(round(config.warmup_s * rate_hz))
+    sim = _Simulator(network, rng, config, dt)
+    sim.populate()
+    sim.add_static_objects()
+
+    total = warmup + num_steps
+    s_log = np.zeros((num_steps, sim.capacity))
+    v_log = np.zeros((num_steps, sim.capacity))
+    for step in range(total):
+        record = step - warmup
+        if record >= 0:
+            s_log[record] = sim.s
+            v_log[record] = sim.v
+        sim.step(record)
+        sim.spawn_arrivals(record + 1)
+    for track in sim.tracks:
+        if track.end_step == -1:
+            track.end_step = num_steps
+    result = _assemble(sim, s_log, v_log, num_steps, rate_hz, rng)
+    if config.observation_noise:
+        result = apply_observation_noise(result, rng, config)
+    if config.with_ego and config.sensor_range_m is not None and result.ego_index is not None:
+        ego_xy = result.positions[result.ego_index]
+        far = np.linalg.norm(result.positions - ego_xy[None], axis=2) > config.sensor_range_m
+        result.valid &= ~far
+        result.positions[~result.valid] = 0.0
+        result.velocities[~result.valid] = 0.0
+        result.headings[~result.valid] = 0.0
+    return result
+
+
+def _assemble(sim: _Simulator, s_log, v_log, num_steps: int, rate_hz: float, rng: np.random.Generator) -> Simulation:
+    """Turn logged arc lengths into positions, headings and velocities per track (steps before warm-up dropped)."""
+    tracks = [t for t in sim.tracks if t.end_step > max(t.start_step, 0)]
+    n = len(tracks)
+    positions = np.zeros((n, num_steps, 2), dtype=np.float32)
+    headings = np.zeros((n, num_steps), dtype=np.float32)
+    velocities = np.zeros((n, num_steps, 2), dtype=np.float32)
+    valid = np.zeros((n, num_steps), dtype=bool)
+    t_all = np.arange(num_steps) / rate_hz
+    wander = sim.config.lateral_wander_m
+    ego_index = None
+    types = []
+    for row, track in enumerate(tracks):
+        a, b = max(track.start_step, 0), track.end_step
+        valid[row, a:b] = True
+        if track.agent_class == STATIC:
+            positions[row, a:b] = track.position
+            headings[row, a:b] = track.heading
+            types.append(track.object_type)
+            continue
+        types.append(_OBJECT_TYPE[track.agent_class])
+        if track is sim.ego_track:
+            ego_index = row
+        s, v = s_log[a:b, track.slot], v_log[a:b, track.slot]
+        cum = polyline_length(track.path)
+        d = np.gradient(track.path, axis=0)
+        angle = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        theta = np.interp(s, cum, angle)
+        tangent = np.stack([np.cos(theta), np.sin(theta)], axis=1)
+        normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
+        # Slow weaving inside the lane, a few tenths of a metre over several seconds.
+        amplitude = rng.uniform(0.0, wander) * (2.0 if track.agent_class == WALKER else 1.0)
+        lateral = track.lateral + amplitude * np.sin(2 * np.pi * t_all[a:b] / rng.uniform(4.0, 10.0) + rng.uniform(0, 6.3))
+        xy = np.stack([np.interp(s, cum, track.path[:, 0]), np.interp(s, cum, track.path[:, 1])], axis=1)
+        positions[row, a:b] = xy + lateral[:, None] * normal
+        headings[row, a:b] = _wrap(theta)
+        velocities[row, a:b] = v[:, None] * tangent
+    ids = [str(x) for x in (int(rng.integers(10_000, 200_000)) + np.arange(n) * 1 + np.cumsum(rng.integers(0, 40, n)))]
+    if ego_index is not None:
+        ids[ego_index] = "AV"
+    return Simulation(
+        track_ids=ids,
+        object_types=types,
+        positions=positions,
+        headings=headings,
+        velocities=velocities,
+        valid=valid,
+        ego_index=ego_index,
+        length=np.array([t.length for t in tracks], dtype=np.float32),
+        width=np.array([t.width for t in tracks], dtype=np.float32),
+        rate_hz=rate_hz,
+        network=sim.net.network,
+    )
+
+
+def _wrap(angle):
+    return (angle + np.pi) % (2 * np.pi) - np.pi
+
+
+def _ar1_noise(rng: np.random.Generator, shape: tuple, sigma: np.ndarray, rho: float) -> np.ndarray:
+    """Zero-mean noise correlated over the last-but-one axis (time): x_t = rho x_{t-1} + sqrt(1-rho^2) sigma e_t."""
+    eps = rng.standard_normal(shape)
+    out = np.empty(shape)
+    out[:, 0] = eps[:, 0]
+    gain = math.sqrt(1 - rho**2)
+    for t in range(1, shape[1]):
+        out[:, t] = rho * out[:, t - 1] + gain * eps[:, t]
+    sigma = np.asarray(sigma).reshape((-1,) + (1,) * (len(shape) - 1))
+    return out * sigma
+
+
+def apply_observation_noise(sim: Simulation, rng: np.random.Generator, config: TrafficConfig) -> Simulation:
+    """Tracker-like noise: time-correlated position jitter, heading noise and velocity noise on observed steps.
+
+    The jitter scales with the object (a bus' box centre wobbles more than a pedestrian's), between 0.5 and 2 times
+    ``config.position_noise_m``.
+    """
+    n, steps = sim.valid.shape
+    if n == 0:
+        return sim
+    rho = math.exp(-1.0 / (sim.rate_hz * config.noise_correlation_s))
+    size_scale = np.clip(sim.length / 4.5, 0.5, 2.0)
+    walker = np.array([t == "pedestrian" for t in sim.object_types])
+    pos_sigma = config.position_noise_m * size_scale
+    head_sigma = np.where(walker, config.pedestrian_heading_noise_rad, config.heading_noise_rad)
+    vel_sigma = np.full(n, config.velocity_noise_mps)
+    positions = sim.positions + _ar1_noise(rng, (n, steps, 2), pos_sigma, rho).astype(np.float32)
+    headings = _wrap(sim.headings + _ar1_noise(rng, (n, steps), head_sigma, rho)).astype(np.float32)
+    velocities = sim.velocities + _ar1_noise(rng, (n, steps, 2), vel_sigma, rho).astype(np.float32)
+    static = np.array([t in ("static", "construction", "riderless_bicycle", "background") for t in sim.object_types])
+    velocities[static] = sim.velocities[static] + 0.3 * (velocities[static] - sim.velocities[static])
+    invalid = ~sim.valid
+    positions[invalid], headings[invalid], velocities[invalid] = 0.0, 0.0, 0.0
+    return replace(sim, positions=positions, headings=headings, velocities=velocities)

@@ -1,0 +1,282 @@
+"""One scenario as numpy arrays, before padding: what every extractor produces and every cache stores.
+
+This module imports numpy only, so the torch-free serving process featurizes requests with the very code that the
+datasets use (:func:`make_scene`, :func:`pad_scenes`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+#: Columns of ``agent_history`` and ``agent_future``.
+STATE_FEATURES = ("x", "y", "heading", "vx", "vy")
+TIMESTEP_S = 0.1
+
+
+@dataclass
+class SceneArrays:
+    """One scenario in its scene frame (the ego at the present step is the origin, its heading the x axis).
+
+    ``A`` agents, ``T`` observed steps (oldest first, the last is the present), ``H`` future steps at 10 Hz,
+    ``P`` map polylines of at most ``L`` points. Padded and masked to common sizes by :func:`pad_scenes`.
+
+    Attributes
+    ----------
+    scenario_id : str
+    track_ids : (A,) str
+    agent_history : (A, T, 5) float32 -- x, y, heading, vx, vy in the scene frame.
+    agent_history_mask : (A, T) bool -- the step was observed.
+    agent_future : (A, H, 5) float32 -- as ``agent_history``, for the steps after the present.
+    agent_future_mask : (A, H) bool -- the future step has ground truth.
+    agent_type : (A,) int64 -- :class:`datamodules.vocabulary.AgentType`.
+    scored_mask : (A,) bool -- the agent counts in the metrics.
+    ego_index : int -- the ego's row.
+    map_points : (P, L, 2) float32 -- polyline points in the scene frame.
+    map_point_mask : (P, L) bool
+    map_type : (P,) int64 -- :class:`datamodules.vocabulary.PolylineType`.
+    origin : (2,) float64 -- the scene origin in the dataset frame.
+    rotation : float -- the scene's x axis in the dataset frame, radians.
+    has_future : bool -- False for splits without ground truth (AV2 test).
+    """
+
+    scenario_id: str
+    track_ids: np.ndarray
+    agent_history: np.ndarray
+    agent_history_mask: np.ndarray
+    agent_future: np.ndarray
+    agent_future_mask: np.ndarray
+    agent_type: np.ndarray
+    scored_mask: np.ndarray
+    ego_index: int
+    map_points: np.ndarray
+    map_point_mask: np.ndarray
+    map_type: np.ndarray
+    origin: np.ndarray
+    rotation: float
+    has_future: bool = True
+
+    @property
+    def num_agents(self) -> int:
+        return int(self.agent_history.shape[0])
+
+    @property
+    def num_polylines(self) -> int:
+        return int(self.map_points.shape[0])
+
+    def save(self, path: str | Path) -> None:
+        """Write an ``.npz`` atomically: a temporary file in the same folder, then a rename."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fields = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+        try:
+            with os.fdopen(fd, "wb") as handle:
+                np.savez(handle, **fields)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
+
+    @classmethod
+    def load(cls, path: str | Path) -> "SceneArrays":
+        """Read an ``.npz`` written by :meth:`save` (no pickle is ever loaded)."""
+        with np.load(path, allow_pickle=False) as data:
+            values = {f.name: data[f.name] for f in dataclasses.fields(cls)}
+        values["scenario_id"] = str(values["scenario_id"])
+        values["ego_index"] = int(values["ego_index"])
+        values["rotation"] = float(values["rotation"])
+        values["has_future"] = bool(values["has_future"])
+        return cls(**values)
+
+
+def rotation_matrix(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
+    """Wrap to [-pi, pi)."""
+    return (np.asarray(angle) + np.pi) % (2 * np.pi) - np.pi
+
+
+def to_scene_frame(points: np.ndarray, origin: np.ndarray, rotation: float) -> np.ndarray:
+    """Dataset-frame points (..., 2) to the scene frame: p_scene = R(-rotation) (p - origin)."""
+    return (np.asarray(points, dtype=np.float64) - origin) @ rotation_matrix(rotation)
+
+
+def to_dataset_frame(points: np.ndarray, origin: np.ndarray, rotation: float) -> np.ndarray:
+    """Inverse of :func:`to_scene_frame`: p = R(rotation) p_scene + origin."""
+    return np.asarray(points, dtype=np.float64) @ rotation_matrix(rotation).T + origin
+
+
+def states_to_scene_frame(states: np.ndarray, origin: np.ndarray, rotation: float) -> np.ndarray:
+    """(..., 5) x, y, heading, vx, vy from the dataset frame into the scene frame."""
+    out = np.empty(states.shape, dtype=np.float64)
+    out[..., :2] = to_scene_frame(states[..., :2], origin, rotation)
+    out[..., 2] = wrap_angle(states[..., 2] - rotation)
+    out[..., 3:5] = states[..., 3:5] @ rotation_matrix(rotation)
+    return out
+
+
+def states_to_dataset_frame(states: np.ndarray, origin: np.ndarray, rotation: float) -> np.ndarray:
+    """Inverse of :func:`states_to_scene_frame`."""
+    out = np.empty(states.shape, dtype=np.float64)
+    out[..., :2] = to_dataset_frame(states[..., :2], origin, rotation)
+    out[..., 2] = wrap_angle(states[..., 2] + rotation)
+    out[..., 3:5] = states[..., 3:5] @ rotation_matrix(rotation).T
+    return out
+
+
+def split_polyline(points: np.ndarray, max_points: int) -> list[np.ndarray]:
+    """Cut a polyline into pieces of at most ``max_points`` points that share their end points."""
+    points = np.asarray(points)
+    if len(points) <= max_points:
+        return [points]
+    step = max_points - 1
+    return [points[i : i + max_points] for i in range(0, len(points) - 1, step)]
+
+
+def make_scene(
+    *,
+    scenario_id: str,
+    track_ids: list[str] | np.ndarray,
+    states: np.ndarray,
+    valid: np.ndarray,
+    agent_type: np.ndarray,
+    scored_mask: np.ndarray,
+    ego_index: int,
+    present_index: int,
+    num_history_steps: int,
+    num_future_steps: int,
+    polylines: list[np.ndarray],
+    polyline_types: list[int],
+    map_radius_m: float = 150.0,
+    max_polyline_points: int = 20,
+    has_future: bool = True,
+) -> SceneArrays:
+    """Build a :class:`SceneArrays` from tracks on the 10 Hz grid, all in the dataset frame.
+
+    Parameters
+    ----------
+    states : (A, S, 5) x, y, heading, vx, vy on the 10 Hz grid of the whole scenario (S steps).
+    valid : (A, S) bool, the step was observed.
+    present_index : index into S of the present step; the ego must be valid there.
+    num_history_steps : steps up to and including the present that form the observation window.
+    num_future_steps : steps after the present that form the horizon (missing steps are masked).
+    polylines : map polylines (N_i, 2) in the dataset frame; cropped to ``map_radius_m`` around the ego and split
+        into pieces of at most ``max_polyline_points`` points.
+
+    Raises
+    ------
+    ValueError
+        If the ego is not observed at the present step, or positions are not finite where they are valid.
+    """
+    states = np.asarray(states, dtype=np.float64)
+    valid = np.asarray(valid, dtype=bool)
+    if not valid[ego_index, present_index]:
+        raise ValueError(f"scenario {scenario_id}: the ego is not observed at the present step {present_index}")
+    bad = valid & ~np.isfinite(states).all(axis=-1)
+    if bad.any():
+        agent, step = np.argwhere(bad)[0]
+        raise ValueError(
+            f"scenario {scenario_id}: non-finite state for track {track_ids[agent]!r} at step {step}"
+        )
+    origin = states[ego_index, present_index, :2].copy()
+    rotation = float(states[ego_index, present_index, 2])
+
+    start = present_index - num_history_steps + 1
+    stop = present_index + 1 + num_future_steps
+    window = np.zeros((states.shape[0], num_history_steps + num_future_steps, 5))
+    window_valid = np.zeros(window.shape[:2], dtype=bool)
+    src_lo, src_hi = max(start, 0), min(stop, states.shape[1])
+    window[:, src_lo - start : src_hi - start] = states[:, src_lo:src_hi]
+    window_valid[:, src_lo - start : src_hi - start] = valid[:, src_lo:src_hi]
+    window = np.where(window_valid[..., None], states_to_scene_frame(window, origin, rotation), 0.0)
+
+    pieces, piece_types = [], []
+    radius_sq = map_radius_m**2
+    for line, kind in zip(polylines, polyline_types):
+        local = to_scene_frame(line, origin, rotation)
+        if (np.einsum("ij,ij->i", local, local) > radius_sq).all():
+            continue
+        for piece in split_polyline(local, max_polyline_points):
+            pieces.append(piece)
+            piece_types.append(kind)
+    map_points = np.zeros((len(pieces), max_polyline_points, 2), dtype=np.float32)
+    map_point_mask = np.zeros((len(pieces), max_polyline_points), dtype=bool)
+    for i, piece in enumerate(pieces):
+        map_points[i, : len(piece)] = piece
+        map_point_mask[i, : len(piece)] = True
+
+    return SceneArrays(
+        scenario_id=str(scenario_id),
+        track_ids=np.asarray(track_ids, dtype=str),
+        agent_history=window[:, :num_history_steps].astype(np.float32),
+        agent_history_mask=window_valid[:, :num_history_steps],
+        agent_future=window[:, num_history_steps:].astype(np.float32),
+        agent_future_mask=window_valid[:, num_history_steps:] & has_future,
+        agent_type=np.asarray(agent_type, dtype=np.int64),
+        scored_mask=np.asarray(scored_mask, dtype=bool),
+        ego_index=int(ego_index),
+        map_points=map_points,
+        map_point_mask=map_point_mask,
+        map_type=np.asarray(piece_types, dtype=np.int64),
+        origin=origin,
+        rotation=rotation,
+        has_future=has_future,
+    )
+
+
+#: The array fields of :class:`SceneArrays` that :func:`pad_scenes` stacks, with the axes that are padded.
+PADDED_FIELDS = {
+    "agent_history": ("agents",),
+    "agent_history_mask": ("agents",),
+    "agent_future": ("agents",),
+    "agent_future_mask": ("agents",),
+    "agent_type": ("agents",),
+    "scored_mask": ("agents",),
+    "map_points": ("polylines", "points"),
+    "map_point_mask": ("polylines", "points"),
+    "map_type": ("polylines",),
+}
+
+
+def pad_scenes(scenes: list[SceneArrays], min_polylines: int = 1) -> dict[str, np.ndarray | list]:
+    """Pad scenes to common sizes and stack them: the numpy form of :class:`datamodules.batch.SceneBatch`.
+
+    Adds ``agent_mask`` (B, A) and ``map_mask`` (B, P). At least ``min_polylines`` polyline slots exist even for
+    map-less scenes, so that attention always has a key.
+    """
+    if not scenes:
+        raise ValueError("cannot batch an empty list of scenes")
+    num_agents = max(s.num_agents for s in scenes)
+    num_polylines = max(max(s.num_polylines for s in scenes), min_polylines)
+    num_points = max(s.map_points.shape[1] for s in scenes)
+    sizes = {"agents": num_agents, "polylines": num_polylines, "points": num_points}
+    out: dict[str, np.ndarray | list] = {}
+    for name, axes in PADDED_FIELDS.items():
+        first = getattr(scenes[0], name)
+        shape = [len(scenes), *[sizes[a] for a in axes], *first.shape[len(axes) :]]
+        stacked = np.zeros(shape, dtype=first.dtype)
+        for b, scene in enumerate(scenes):
+            value = getattr(scene, name)
+            stacked[(b, *[slice(0, n) for n in value.shape[: len(axes)]])] = value
+        out[name] = stacked
+    out["agent_mask"] = np.zeros((len(scenes), num_agents), dtype=bool)
+    out["map_mask"] = np.zeros((len(scenes), num_polylines), dtype=bool)
+    for b, scene in enumerate(scenes):
+        out["agent_mask"][b, : scene.num_agents] = True
+        out["map_mask"][b, : scene.num_polylines] = True
+    out["ego_index"] = np.array([s.ego_index for s in scenes], dtype=np.int64)
+    out["origin"] = np.stack([np.asarray(s.origin, dtype=np.float64) for s in scenes])
+    out["rotation"] = np.array([s.rotation for s in scenes], dtype=np.float64)
+    out["has_future"] = np.array([s.has_future for s in scenes], dtype=bool)
+    out["scenario_id"] = [s.scenario_id for s in scenes]
+    out["track_ids"] = [list(map(str, s.track_ids)) for s in scenes]
+    return out

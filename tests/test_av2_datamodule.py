@@ -1,0 +1,390 @@
+"""The Argoverse 2 DataModule on the real scenario in ``../shared/data/av2`` (copied to tmp_path where a layout is needed)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import pytest
+import torch
+
+from datamodules import av2_extractor
+from datamodules.av2_datamodule import Av2DataModule
+from datamodules.av2_extractor import (
+    Av2Extractor,
+    extract_scenario,
+    load_static_map,
+    map_polylines,
+    scenario_files,
+    write_scenario_copy,
+)
+from datamodules.batch import SceneBatch
+from datamodules.cache import Source
+from datamodules.errors import DataError
+from datamodules.scene import SceneArrays, states_to_dataset_frame, to_dataset_frame
+from datamodules.vocabulary import AgentType, PolylineType
+
+SCENARIO_ID = "0a1e6f0a-1817-4a98-b02e-db8c9327d151"
+PRESENT = 49
+
+
+@pytest.fixture(scope="module")
+def scenario_dir(real_av2_dir: Path) -> Path:
+    path = real_av2_dir / SCENARIO_ID
+    if not path.is_dir():
+        pytest.skip(f"the real AV2 scenario {SCENARIO_ID} is absent from {real_av2_dir}")
+    return path
+
+
+@pytest.fixture(scope="module")
+def raw(scenario_dir: Path) -> pd.DataFrame:
+    """The parquet, read independently of the extractor."""
+    return pd.read_parquet(scenario_files(scenario_dir)[0])
+
+
+@pytest.fixture(scope="module")
+def scene(scenario_dir: Path) -> SceneArrays:
+    return extract_scenario(scenario_dir)
+
+
+def expected_scored(raw: pd.DataFrame, num_future: int) -> set[str]:
+    out = set()
+    for track_id, rows in raw.groupby("track_id"):
+        steps = set(rows.timestep)
+        if rows.object_category.iloc[0] in (2, 3) and PRESENT in steps:
+            if all(t in steps for t in range(PRESENT + 1, PRESENT + 1 + num_future)):
+                out.add(str(track_id))
+    return out
+
+
+def assert_same_point_sets(got: np.ndarray, ref: np.ndarray, tol: float = 1e-3) -> None:
+    """Same number of points, and each point of either set within ``tol`` metres of one of the other."""
+    assert got.shape == ref.shape
+    dist = np.linalg.norm(got[:, None, :] - ref[None, :, :], axis=-1)
+    assert dist.min(axis=0).max() < tol and dist.min(axis=1).max() < tol
+
+
+def make_root(tmp_path: Path, scenario_dir: Path, split: str = "val", ids=(SCENARIO_ID,), edit=None) -> Path:
+    root = tmp_path / "av2"
+    for scenario_id in ids:
+        write_scenario_copy(scenario_dir, root / split, scenario_id, edit=edit)
+    return root
+
+
+# --- tracks ------------------------------------------------------------------------------------------------------
+def test_tracks_match_raw_parquet(scene: SceneArrays, raw: pd.DataFrame):
+    window = set(range(PRESENT - 40 + 1, PRESENT + 1))
+    expected_kept = {str(t) for t, rows in raw.groupby("track_id") if window & set(rows.timestep)}
+    assert set(scene.track_ids) == expected_kept
+    assert len(expected_kept) < raw.track_id.nunique()  # some tracks only exist before the window or after 49
+    assert scene.track_ids[scene.ego_index] == "AV"
+    assert scene.agent_history.shape == (len(expected_kept), 40, 5)
+    assert scene.agent_future.shape == (len(expected_kept), 60, 5)
+    assert scene.has_future
+
+    # The ego at the present is the origin, heading along +x.
+    np.testing.assert_allclose(scene.agent_history[scene.ego_index, -1, :3], 0.0, atol=1e-6)
+    av_present = raw[(raw.track_id == "AV") & (raw.timestep == PRESENT)].iloc[0]
+    np.testing.assert_allclose(scene.origin, [av_present.position_x, av_present.position_y])
+    assert scene.rotation == pytest.approx(av_present.heading)
+
+    states = np.concatenate([scene.agent_history, scene.agent_future], axis=1)
+    mask = np.concatenate([scene.agent_history_mask, scene.agent_future_mask], axis=1)
+    back = states_to_dataset_frame(states.astype(np.float64), scene.origin, scene.rotation)
+    by_track = {t: rows.set_index("timestep") for t, rows in raw.groupby("track_id")}
+    checked = 0
+    for row, track_id in enumerate(scene.track_ids):
+        rows = by_track[track_id]
+        steps = np.arange(PRESENT - 39, PRESENT + 61)
+        present = np.isin(steps, rows.index)
+        np.testing.assert_array_equal(mask[row], present)
+        ref = rows.loc[steps[present], ["position_x", "position_y", "heading", "velocity_x", "velocity_y"]].to_numpy()
+        got = back[row, present]
+        np.testing.assert_allclose(got[:, :2], ref[:, :2], atol=1e-4, rtol=0)
+        np.testing.assert_allclose(got[:, 3:], ref[:, 3:], atol=1e-4, rtol=0)
+        heading_error = (got[:, 2] - ref[:, 2] + np.pi) % (2 * np.pi) - np.pi
+        np.testing.assert_allclose(heading_error, 0.0, atol=1e-5)
+        assert (states[row, ~present] == 0).all()
+        assert scene.agent_type[row] == AgentType.from_name(rows.object_type.iloc[0])
+        checked += int(present.sum())
+    assert checked == raw[raw.track_id.isin(expected_kept) & raw.timestep.between(10, 109)].shape[0]
+
+    # The same through the batch contract's own inverse transform.
+    batch = SceneBatch.collate([scene])
+    xy = batch.to_dataset_frame(batch.agent_history[..., :2])[0].numpy()
+    av = raw[raw.track_id == "AV"].set_index("timestep").loc[range(10, 50), ["position_x", "position_y"]].to_numpy()
+    np.testing.assert_allclose(xy[scene.ego_index], av, atol=1e-4, rtol=0)
+
+
+def test_static_and_unknown_types_are_kept(scene: SceneArrays):
+    types = set(scene.agent_type.tolist())
+    assert {AgentType.VEHICLE, AgentType.PEDESTRIAN, AgentType.STATIC, AgentType.RIDERLESS_BICYCLE} <= types
+
+
+@pytest.mark.parametrize("horizon_steps", [30, 60])
+def test_scored_agents_match_categories(scenario_dir: Path, raw: pd.DataFrame, horizon_steps: int):
+    scene = extract_scenario(scenario_dir, num_future_steps=horizon_steps)
+    got = set(scene.track_ids[scene.scored_mask])
+    assert got == expected_scored(raw, horizon_steps)
+    focal = str(raw.focal_track_id.iloc[0])
+    assert focal in got
+    assert "AV" not in got  # the AV is UNSCORED_TRACK in AV2
+    categories = raw.groupby("track_id").object_category.first()
+    assert all(categories[t] in (2, 3) for t in got)
+    rows = scene.scored_mask
+    assert scene.agent_history_mask[rows, -1].all() and scene.agent_future_mask[rows].all()
+
+
+# --- map ---------------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("radius", [15.0, 40.0, 150.0])
+def test_lanes_match_av2_nearby_query(scenario_dir: Path, radius: float):
+    static_map = load_static_map(scenario_files(scenario_dir)[1])
+    scene = extract_scenario(scenario_dir, map_radius_m=radius)
+    center = scene.origin
+    reference = static_map.get_nearby_lane_segments(center, radius)
+    lines = map_polylines(static_map, center, radius)
+    assert set(lines.lane_ids) == {ls.id for ls in reference}
+    if radius < 100:
+        assert 0 < len(reference) < len(static_map.vector_lane_segments)
+
+    # The scene's centerline points are av2's own centerlines of exactly those lanes.
+    centerline = scene.map_type == PolylineType.LANE_CENTERLINE
+    assert centerline.sum() == len(reference)
+    got = to_dataset_frame(scene.map_points[centerline][scene.map_point_mask[centerline]], center, scene.rotation)
+    ref = np.concatenate([static_map.get_lane_segment_centerline(ls.id)[:, :2] for ls in reference])
+    assert got.shape == ref.shape
+    assert_same_point_sets(got, ref)
+
+    # Boundaries: the left and right boundary of each nearby lane, points equal av2's.
+    boundary = scene.map_type == PolylineType.LANE_BOUNDARY
+    expected_points = sum(
+        len(ls.left_lane_boundary.waypoints) + len(ls.right_lane_boundary.waypoints) for ls in reference
+    )
+    # Splitting into pieces of <= 20 points repeats the shared end points.
+    assert scene.map_point_mask[boundary].sum() >= expected_points
+    assert boundary.sum() >= 2 * len(reference)
+
+
+def test_crosswalks_boundaries_and_splitting(scenario_dir: Path):
+    static_map = load_static_map(scenario_files(scenario_dir)[1])
+    scene = extract_scenario(scenario_dir, max_polyline_points=4)
+    crossings = static_map.vector_pedestrian_crossings
+    assert (scene.map_type == PolylineType.CROSSWALK).sum() == 2 * len(crossings) > 0
+    assert scene.map_points.shape[1] == 4 and scene.map_point_mask.sum(axis=1).max() <= 4
+    assert scene.map_point_mask[:, :2].all()  # every piece has at least two points
+    edges = np.concatenate([np.concatenate(c.get_edges_2d()) for c in crossings.values()])
+    got = to_dataset_frame(scene.map_points[scene.map_type == PolylineType.CROSSWALK][:, :2].reshape(-1, 2), scene.origin, scene.rotation)
+    assert_same_point_sets(got, edges)
+
+    no_boundaries = extract_scenario(scenario_dir, include_lane_boundaries=False)
+    assert (no_boundaries.map_type != PolylineType.LANE_BOUNDARY).all()
+    assert (no_boundaries.map_type == PolylineType.LANE_CENTERLINE).sum() == len(static_map.vector_lane_segments)
+
+
+# --- bad input ---------------------------------------------------------------------------------------------------
+def _set_column(table: pa.Table, name: str, values) -> pa.Table:
+    return table.set_column(table.column_names.index(name), name, pa.array(values, table.schema.field(name).type))
+
+
+def _nan_position(table: pa.Table) -> pa.Table:
+    x = table.column("position_x").to_numpy().copy()
+    x[5] = np.nan
+    return _set_column(table, "position_x", x)
+
+
+def _no_av(table: pa.Table) -> pa.Table:
+    return table.filter(pc.not_equal(table.column("track_id"), "AV"))
+
+
+BAD_CASES = {
+    "truncated": (None, "cannot read the parquet"),
+    "missing_map": (None, "map JSON"),
+    "corrupt_map": (None, "cannot read the map JSON"),
+    "missing_columns": (lambda t: t.drop_columns(["heading"]), "missing column"),
+    "nan_positions": (_nan_position, "non-finite ['position_x']"),
+    "empty": (lambda t: t.slice(0, 0), "empty scene"),
+    "no_av": (_no_av, "no ego track"),
+}
+
+
+def _write_bad(scenario_dir: Path, split_dir: Path, case: str) -> tuple[Path, Path]:
+    """A broken copy under id ``bad-<case>``; returns (folder, the file the error must name)."""
+    edit, _ = BAD_CASES[case]
+    folder = write_scenario_copy(scenario_dir, split_dir, f"bad-{case}", edit=edit)
+    parquet_path, map_path = scenario_files(folder)
+    if case == "truncated":
+        data = parquet_path.read_bytes()
+        parquet_path.write_bytes(data[: len(data) // 2])
+    elif case == "missing_map":
+        map_path.unlink()
+        return folder, map_path
+    elif case == "corrupt_map":
+        map_path.write_text(map_path.read_text()[:1000])
+        return folder, map_path
+    return folder, parquet_path
+
+
+@pytest.mark.parametrize("case", sorted(BAD_CASES))
+def test_bad_input_raises_data_error(tmp_path: Path, scenario_dir: Path, case: str):
+    folder, named = _write_bad(scenario_dir, tmp_path / "val", case)
+    with pytest.raises(DataError) as info:
+        extract_scenario(folder)
+    assert str(named) in str(info.value) and info.value.path == str(named)
+    assert BAD_CASES[case][1] in str(info.value)
+
+
+def test_skip_bad_skips_and_counts(tmp_path: Path, scenario_dir: Path):
+    root = make_root(tmp_path, scenario_dir)
+    for case in ("truncated", "missing_map", "nan_positions"):
+        _write_bad(scenario_dir, root / "val", case)
+    strict = Av2DataModule(str(root), preprocess_workers=1, test_split="val")
+    with pytest.raises(DataError):
+        strict.setup("test")
+    lenient = Av2DataModule(str(root), preprocess_workers=1, skip_bad=True, test_split="val")
+    lenient.setup("test")
+    assert lenient.num_skipped == {"val": 3}
+    assert len(lenient.dataset("val")) == 1
+
+
+# --- cache -------------------------------------------------------------------------------------------------------
+def _count_extractions(monkeypatch) -> list[str]:
+    calls: list[str] = []
+    original = av2_extractor.extract_scenario
+
+    def counting(path, **kwargs):
+        calls.append(Path(path).name)
+        return original(path, **kwargs)
+
+    monkeypatch.setattr(av2_extractor, "extract_scenario", counting)
+    return calls
+
+
+def test_cache_reuse_and_invalidation(tmp_path: Path, scenario_dir: Path, monkeypatch):
+    root = make_root(tmp_path, scenario_dir)
+    calls = _count_extractions(monkeypatch)
+    dm = Av2DataModule(str(root), preprocess_workers=1)
+    files = dm.scene_files("val")
+    assert calls == [SCENARIO_ID] and len(files) == 1
+    mtime = files[0].stat().st_mtime_ns
+
+    again = Av2DataModule(str(root), preprocess_workers=1).scene_files("val")
+    assert calls == [SCENARIO_ID] and again == files and files[0].stat().st_mtime_ns == mtime
+
+    changed = Av2DataModule(str(root), preprocess_workers=1, include_lane_boundaries=False)
+    assert changed.cache.directory != dm.cache.directory
+    assert "include_lane_boundaries" in changed.extractor_settings()
+    other = changed.scene_files("val")
+    assert calls == [SCENARIO_ID, SCENARIO_ID] and other[0].parent.parent != files[0].parent.parent
+    assert (SceneArrays.load(other[0]).map_type != PolylineType.LANE_BOUNDARY).all()
+    assert (SceneArrays.load(files[0]).map_type == PolylineType.LANE_BOUNDARY).any()
+    assert json.loads((changed.cache.directory / "settings.json").read_text())["include_lane_boundaries"] is False
+
+    horizon = Av2DataModule(str(root), preprocess_workers=1, horizon_s=3.0)
+    assert horizon.cache.directory not in (dm.cache.directory, changed.cache.directory)
+
+
+def test_cache_atomic_writes(tmp_path: Path, scenario_dir: Path, monkeypatch):
+    root = make_root(tmp_path, scenario_dir)
+    dm = Av2DataModule(str(root), preprocess_workers=1)
+    split_dir = dm.cache.split_dir("val")
+
+    # A failure while writing the scene leaves neither a temp file nor a marker.
+    def failing_savez(handle, **fields):
+        handle.write(b"partial")
+        raise OSError("disk full")
+
+    with monkeypatch.context() as patch:
+        patch.setattr(np, "savez", failing_savez)
+        with pytest.raises(OSError, match="disk full"):
+            dm.scene_files("val")
+    assert not list(split_dir.rglob("*.tmp")) and not list(split_dir.glob("*.npz"))
+    assert not (split_dir / "_done" / f"{SCENARIO_ID}.json").exists()
+
+    # A temp file left by a killed writer is never read as a scene; the marker is written after the scene.
+    stray = split_dir / f".{SCENARIO_ID}.npz.killed.tmp"
+    stray.write_bytes(b"half a file")
+    import datamodules.cache as cache_module
+
+    order: list[str] = []
+    original_save, original_marker = SceneArrays.save, cache_module.write_json_atomic
+    monkeypatch.setattr(SceneArrays, "save", lambda self, path: (order.append("scene"), original_save(self, path))[1])
+    monkeypatch.setattr(
+        cache_module, "write_json_atomic", lambda path, payload: (order.append("marker"), original_marker(path, payload))[1]
+    )
+    files = dm.scene_files("val")
+    assert order == ["scene", "marker"]
+    assert files == [split_dir / f"{SCENARIO_ID}.npz"]
+    assert SceneArrays.load(files[0]).scenario_id == SCENARIO_ID
+
+
+def test_parallel_build(tmp_path: Path, scenario_dir: Path):
+    ids = [f"{SCENARIO_ID[:-1]}{i}" for i in range(3)]
+    root = make_root(tmp_path, scenario_dir, split="train", ids=ids)
+    dm = Av2DataModule(str(root), preprocess_workers=2)
+    files = dm.scene_files("train")
+    assert sorted(f.stem for f in files) == ids
+    assert dm.num_skipped == {"train": 0}
+
+
+# --- the DataModule end to end -----------------------------------------------------------------------------------
+def _truncate_at_present(table: pa.Table) -> pa.Table:
+    return table.filter(pc.less_equal(table.column("timestep"), PRESENT))
+
+
+def test_datamodule_end_to_end(tmp_path: Path, scenario_dir: Path, raw: pd.DataFrame):
+    ids = [SCENARIO_ID, SCENARIO_ID[:-1] + "0"]
+    root = make_root(tmp_path, scenario_dir, split="train", ids=ids)
+    make_root(tmp_path, scenario_dir, split="val", ids=ids[:1])
+    make_root(tmp_path, scenario_dir, split="test", ids=ids[:1], edit=_truncate_at_present)
+    dm = Av2DataModule(str(root), batch_size=2, preprocess_workers=1, horizon_s=3.0)
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    assert isinstance(batch, SceneBatch) and batch.batch_size == 2
+    b, a = batch.agent_mask.shape
+    p, l = batch.map_mask.shape[1], batch.map_points.shape[2]
+    assert batch.agent_history.shape == (b, a, 40, 5) and batch.agent_future.shape == (b, a, 30, 5)
+    assert batch.agent_history_mask.shape == (b, a, 40) and batch.agent_future_mask.shape == (b, a, 30)
+    assert batch.map_points.shape == (b, p, l, 2) and l == 20 and batch.map_type.shape == (b, p)
+    assert batch.agent_type.dtype == torch.long and batch.scored_mask.dtype == torch.bool
+    assert batch.has_future.all() and len(batch.track_ids[0]) == int(batch.agent_mask[0].sum())
+    assert batch.ego_mask().sum() == b
+    assert int(batch.scored_mask.sum()) == 2 * len(expected_scored(raw, 30))
+
+    dm.setup("test")  # val has ground truth
+    assert next(iter(dm.test_dataloader())).has_future.all()
+
+    no_future = Av2DataModule(str(root), preprocess_workers=1, test_split="test")
+    with pytest.raises(ValueError, match="no ground-truth future"):
+        no_future.setup("test")
+    no_future.setup("predict")
+    batch = next(iter(no_future.predict_dataloader()))
+    assert not batch.has_future.any() and not batch.agent_future_mask.any()
+    assert batch.agent_history_mask.any()
+    # Without a future, the scored agents are the scored/focal tracks observed at the present.
+    scored = set(np.asarray(batch.track_ids[0])[batch.scored_mask[0, : len(batch.track_ids[0])].numpy()])
+    present = raw[raw.timestep == PRESENT]
+    assert scored == set(present[present.object_category.isin([2, 3])].track_id)
+
+
+def test_listing_and_settings(tmp_path: Path, scenario_dir: Path):
+    root = make_root(tmp_path, scenario_dir)
+    (root / "val" / ".hidden").mkdir()
+    (root / "val" / "notes.txt").write_text("x")
+    dm = Av2DataModule(str(root))
+    assert dm.list_sources("val") == [Source(SCENARIO_ID, str(root / "val" / SCENARIO_ID), "val")]
+    assert dm.list_sources("train") == []
+    with pytest.raises(FileNotFoundError, match="train"):
+        dm.scene_files("train")
+    with pytest.raises(ValueError, match="at most 6"):
+        Av2DataModule(str(root), horizon_s=8.0)
+    extractor = dm.extractor()
+    assert isinstance(extractor, Av2Extractor) and extractor.num_future_steps == 60
+    import pickle
+
+    assert pickle.loads(pickle.dumps(extractor)) == extractor

@@ -1,0 +1,135 @@
+"""``vrd``: the Lightning CLI (fit, validate, test, predict) and the project's own subcommands beside it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+TRAINER_SUBCOMMANDS = {
+    "fit": "train a model (Lightning)",
+    "validate": "score a model on the validation split (Lightning)",
+    "test": "score a model on --data.test_split; --metrics_out FILE writes the metrics as JSON (Lightning)",
+    "predict": "forecast --data.predict_split; --predictions_out FILE writes an AV2 submission parquet (Lightning)",
+}
+TOOL_SUBCOMMANDS = {
+    "generate": "write simulated traffic in the real Argoverse 2 (`generate av2`) or inD (`generate ind`) format",
+    "demo": "generate data, train VRD, and compare it with constant velocity (README's first command)",
+    "plot": "draw dreamed rollouts against the ground truth as PNGs",
+    "export": "export a checkpoint's encoder and RSSM step to ONNX",
+    "serve": "serve exported ONNX graphs over HTTP with onnxruntime",
+}
+
+
+def print_overview() -> None:
+    print("usage: vrd SUBCOMMAND [options]   (vrd SUBCOMMAND --help for details)\n")
+    print("subcommands:")
+    for name, text in {**TRAINER_SUBCOMMANDS, **TOOL_SUBCOMMANDS}.items():
+        print(f"  {name:<10} {text}")
+
+
+def run_lightning_cli(args: list[str] | None = None) -> None:
+    from lightning.pytorch.cli import LightningCLI
+
+    import datamodules.registry  # noqa: F401  (makes every DataModule selectable by class name)
+    import vrd_lightning.registry  # noqa: F401  (likewise every model)
+    from datamodules.base import SceneDataModule
+    from vrd_lightning.forecasting import ForecastModule
+
+    class VRDCLI(LightningCLI):
+        def add_arguments_to_parser(self, parser) -> None:
+            parser.add_argument("--metrics_out", type=str | None, default=None, help="test: write metrics JSON here")
+            parser.add_argument(
+                "--predictions_out", type=str | None, default=None, help="predict: write an AV2 submission parquet"
+            )
+            parser.add_argument("--predict_num_worlds", type=int, default=1, help="predict: 1 or 6 worlds")
+
+        def before_predict(self) -> None:
+            self.model.predict_num_worlds = self.config["predict"]["predict_num_worlds"]
+            out = self.config["predict"]["predictions_out"]
+            if out:
+                from vrd_lightning.submission import SubmissionWriter
+
+                self.trainer.callbacks.append(SubmissionWriter(out))
+
+        def after_test(self) -> None:
+            out = self.config["test"]["metrics_out"]
+            if out and self.trainer.is_global_zero:
+                path = Path(out)
+                path.parent.mkdir(parents=True, exist_ok=True)
+                path.write_text(json.dumps(self.model.test_results, indent=2))
+                print(f"metrics written to {path}")
+
+    VRDCLI(
+        ForecastModule,
+        SceneDataModule,
+        subclass_mode_model=True,
+        subclass_mode_data=True,
+        args=args,
+        save_config_kwargs={"overwrite": True},
+        auto_configure_optimizers=False,
+    )
+
+
+def run_generate(args: list[str]) -> None:
+    parser = argparse.ArgumentParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
+    sub = parser.add_subparsers(dest="format", required=True)
+    av2 = sub.add_parser("av2", help="Argoverse 2 motion-forecasting scenarios (parquet + map JSON)")
+    av2.add_argument("--out", required=True, help="output folder; train/val/test are written inside")
+    av2.add_argument("--num-scenarios", type=int, default=2000)
+    av2.add_argument("--seed", type=int, default=0)
+    av2.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    ind = sub.add_parser("ind", help="inD recordings (tracks CSVs + Lanelet2 maps)")
+    ind.add_argument("--out", required=True, help="output folder; data/ and maps/ are written inside")
+    ind.add_argument("--num-recordings", type=int, default=4)
+    ind.add_argument("--seed", type=int, default=0)
+    ind.add_argument("--duration-s", type=float, default=None, help="length of each recording")
+    ind.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    opts = parser.parse_args(args)
+    if opts.format == "av2":
+        from datamodules.generate.av2_format import generate_av2_dataset
+
+        summary = generate_av2_dataset(opts.out, opts.num_scenarios, opts.seed, num_workers=opts.workers)
+    else:
+        from datamodules.generate.ind_format import generate_ind_dataset
+
+        extra = {} if opts.duration_s is None else {"duration_s": opts.duration_s}
+        summary = generate_ind_dataset(opts.out, opts.num_recordings, opts.seed, num_workers=opts.workers, **extra)
+    print(json.dumps(summary, indent=2, default=str))
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help", "help"):
+        print_overview()
+        return
+    command, rest = args[0], args[1:]
+    if command in TRAINER_SUBCOMMANDS:
+        run_lightning_cli(args)
+    elif command == "generate":
+        run_generate(rest)
+    elif command == "demo":
+        from vrd_lightning.demo import main as demo_main
+
+        demo_main(rest)
+    elif command == "plot":
+        from vrd_lightning.plotting import main as plot_main
+
+        plot_main(rest)
+    elif command == "export":
+        from vrd_lightning.export import main as export_main
+
+        export_main(rest)
+    elif command == "serve":
+        from serve.__main__ import main as serve_main
+
+        serve_main(rest)
+    else:
+        print(f"vrd: unknown subcommand {command!r}\n", file=sys.stderr)
+        print_overview()
+        raise SystemExit(2)
+
+
+if __name__ == "__main__":
+    main()

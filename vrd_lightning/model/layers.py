@@ -1,0 +1,84 @@
+"""Small building blocks, written with export-friendly ops (no in-place masking, no data-dependent shapes)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+# A large finite negative: masked max-pools and attention stay NaN-free even when every entry is masked.
+NEG_LARGE = -1e4
+
+
+class MLP(nn.Module):
+    """Linear -> LayerNorm -> ReLU blocks, then a final Linear."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, out_dim: int, num_layers: int = 2):
+        super().__init__()
+        layers: list[nn.Module] = []
+        dim = in_dim
+        for _ in range(num_layers - 1):
+            layers += [nn.Linear(dim, hidden_dim), nn.LayerNorm(hidden_dim), nn.ReLU()]
+            dim = hidden_dim
+        layers.append(nn.Linear(dim, out_dim))
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+def masked_max(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
+    """Max over ``dim`` of the entries where ``mask``; all-masked rows give 0."""
+    mask = mask.unsqueeze(-1)
+    filled = torch.where(mask, x, torch.full_like(x, NEG_LARGE))
+    pooled = filled.amax(dim=dim)
+    return torch.where(mask.any(dim=dim), pooled, torch.zeros_like(pooled))
+
+
+class PolylineSubgraph(nn.Module):
+    """VectorNet's polyline subgraph: per-vector MLP, max-pool, concatenation, repeated; then a final max-pool."""
+
+    def __init__(self, in_dim: int, hidden_dim: int, num_layers: int = 3):
+        super().__init__()
+        self.layers = nn.ModuleList()
+        dim = in_dim
+        for _ in range(num_layers):
+            self.layers.append(
+                nn.Sequential(nn.Linear(dim, hidden_dim // 2), nn.LayerNorm(hidden_dim // 2), nn.ReLU())
+            )
+            dim = hidden_dim
+        self.out = nn.Linear(hidden_dim, hidden_dim)
+
+    def forward(self, vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(..., N, F) vectors with (..., N) mask -> (..., hidden_dim) polyline features."""
+        x = vectors
+        for layer in self.layers:
+            encoded = layer(x)
+            pooled = masked_max(encoded, mask, dim=-2)
+            x = torch.cat([encoded, pooled.unsqueeze(-2).expand_as(encoded)], dim=-1)
+        return self.out(masked_max(x, mask, dim=-2))
+
+
+class AttentionBlock(nn.Module):
+    """Pre-norm multi-head self-attention plus a feed-forward layer, with a key padding mask."""
+
+    def __init__(self, dim: int, num_heads: int = 4, ff_mult: int = 2):
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"hidden size {dim} is not divisible by {num_heads} heads")
+        self.num_heads = num_heads
+        self.norm1 = nn.LayerNorm(dim)
+        self.qkv = nn.Linear(dim, 3 * dim)
+        self.proj = nn.Linear(dim, dim)
+        self.norm2 = nn.LayerNorm(dim)
+        self.ff = nn.Sequential(nn.Linear(dim, ff_mult * dim), nn.ReLU(), nn.Linear(ff_mult * dim, dim))
+
+    def forward(self, x: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+        """x: (B, N, D); key_mask: (B, N) True for real tokens."""
+        b, n, d = x.shape
+        heads = self.num_heads
+        q, k, v = self.qkv(self.norm1(x)).reshape(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4)
+        scores = q @ k.transpose(-1, -2) * (d // heads) ** -0.5  # (B, H, N, N)
+        bias = torch.where(key_mask, torch.zeros_like(scores[:, 0, 0]), torch.full_like(scores[:, 0, 0], NEG_LARGE))
+        attended = torch.softmax(scores + bias[:, None, None, :], dim=-1) @ v
+        x = x + self.proj(attended.transpose(1, 2).reshape(b, n, d))
+        return x + self.ff(self.norm2(x))

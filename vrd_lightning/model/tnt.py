@@ -1,0 +1,121 @@
+"""TNT, the ego's open-loop planner: target candidates on lanes, target scores and offsets, trajectories, scorer."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from datamodules.vocabulary import PolylineType
+from vrd_lightning.model.layers import MLP, NEG_LARGE
+from vrd_lightning.model.vectornet import POSITION_SCALE, rotate
+
+#: Cost given to points that cannot be candidates; anything above half of it is masked out.
+FAR = 1e6
+
+
+def sample_target_candidates(
+    map_points: torch.Tensor,
+    map_point_mask: torch.Tensor,
+    map_type: torch.Tensor,
+    map_mask: torch.Tensor,
+    origin: torch.Tensor,
+    num_candidates: int,
+    stride: int,
+    max_distance: float,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The ``num_candidates`` lane-centerline points nearest to ``origin``, taking every ``stride``-th point.
+
+    Parameters
+    ----------
+    map_points : (B, P, L, 2); map_point_mask (B, P, L); map_type, map_mask (B, P).
+    origin : (B, 2) where the ego stands.
+
+    Returns
+    -------
+    candidates : (B, N, 2) points in the scene frame, nearest first.
+    mask : (B, N) bool, False for padding (fewer centerline points than N within ``max_distance``).
+    """
+    points = map_points[:, :, ::stride]
+    valid = map_point_mask[:, :, ::stride] & (map_mask & (map_type == int(PolylineType.LANE_CENTERLINE)))[..., None]
+    points = points.reshape(points.shape[0], -1, 2)
+    valid = valid.reshape(valid.shape[0], -1)
+    distance = torch.linalg.norm(points - origin[:, None, :], dim=-1)
+    cost = torch.where(valid & (distance <= max_distance), distance, torch.full_like(distance, FAR))
+    # Padding guarantees at least N entries, so top-k has a constant k whatever the map size.
+    pad_points = origin[:, None, :].expand(-1, num_candidates, -1)
+    cost = torch.cat([cost, torch.full_like(cost[:, :1], FAR).expand(-1, num_candidates)], dim=1)
+    points = torch.cat([points, pad_points], dim=1)
+    neg_cost, index = torch.topk(-cost, num_candidates, dim=1)
+    candidates = torch.gather(points, 1, index[..., None].expand(-1, -1, 2))
+    return candidates, -neg_cost < FAR / 2
+
+
+class TNTPlanner(nn.Module):
+    """Target prediction (softmax score u, offsets v), a trajectory MLP per target, and a max-entropy scorer φ.
+
+    Every position the planner sees or emits is in the ego's current frame: the same net replans from any step.
+    """
+
+    def __init__(self, latent_dim: int, hidden_dim: int, num_plan_steps: int):
+        super().__init__()
+        self.num_plan_steps = num_plan_steps
+        self.target_score = MLP(latent_dim + 2, hidden_dim, 1, num_layers=3)
+        self.target_offset = MLP(latent_dim + 2, hidden_dim, 2, num_layers=3)
+        self.trajectory = MLP(latent_dim + 3, hidden_dim * 2, num_plan_steps * 2, num_layers=3)
+        self.scorer = MLP(latent_dim + num_plan_steps * 2, hidden_dim, 1, num_layers=3)
+
+    def score_targets(
+        self, z_ego: torch.Tensor, candidates_local: torch.Tensor, candidate_mask: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Log-softmax scores (B, N) and offsets (B, N, 2) in metres, of candidates in the ego frame."""
+        inputs = torch.cat([z_ego[:, None].expand(-1, candidates_local.shape[1], -1), candidates_local / POSITION_SCALE], -1)
+        logits = self.target_score(inputs).squeeze(-1)
+        logits = torch.where(candidate_mask, logits, torch.full_like(logits, NEG_LARGE))
+        return torch.log_softmax(logits, dim=-1), self.target_offset(inputs)
+
+    def plan(self, z_ego: torch.Tensor, targets_local: torch.Tensor, remaining: torch.Tensor) -> torch.Tensor:
+        """Trajectories (B, M, S, 2) in the ego frame, one per target (B, M, 2); ``remaining`` (B,) in [0, 1].
+
+        ``remaining`` is the share of the horizon still to go: a replan from step k of the dream asks for the
+        target to be reached in fewer steps. Point ``i`` is the position ``i + 1`` model steps ahead.
+        """
+        m = targets_local.shape[1]
+        inputs = torch.cat(
+            [
+                z_ego[:, None].expand(-1, m, -1),
+                targets_local / POSITION_SCALE,
+                remaining[:, None, None].expand(-1, m, 1),
+            ],
+            dim=-1,
+        )
+        return self.trajectory(inputs).reshape(z_ego.shape[0], m, self.num_plan_steps, 2) * POSITION_SCALE
+
+    def score_trajectories(self, z_ego: torch.Tensor, trajectories: torch.Tensor) -> torch.Tensor:
+        """φ: log-softmax (B, M) over the trajectories."""
+        m = trajectories.shape[1]
+        inputs = torch.cat([z_ego[:, None].expand(-1, m, -1), trajectories.flatten(2) / POSITION_SCALE], dim=-1)
+        return torch.log_softmax(self.scorer(inputs).squeeze(-1), dim=-1)
+
+
+def to_local(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """Scene-frame points (B, ..., 2) into the frame of ``pose`` (B, 4: x, y, yaw, v)."""
+    shape = [pose.shape[0]] + [1] * (points.dim() - 2)
+    cos, sin = torch.cos(pose[:, 2]).reshape(shape), torch.sin(pose[:, 2]).reshape(shape)
+    return rotate(points - pose[:, :2].reshape(shape + [2]), cos, -sin)
+
+
+def to_scene(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`to_local`."""
+    shape = [pose.shape[0]] + [1] * (points.dim() - 2)
+    cos, sin = torch.cos(pose[:, 2]).reshape(shape), torch.sin(pose[:, 2]).reshape(shape)
+    return rotate(points, cos, sin) + pose[:, :2].reshape(shape + [2])
+
+
+def max_displacement_target(trajectories: torch.Tensor, truth: torch.Tensor, mask: torch.Tensor, temperature: float):
+    """TNT's scorer target: softmax of minus each trajectory's largest pointwise distance to the truth.
+
+    trajectories (B, M, S, 2), truth (B, S, 2), mask (B, S) -> (B, M) probabilities.
+    """
+    distance = torch.linalg.norm(trajectories - truth[:, None], dim=-1)
+    distance = torch.where(mask[:, None], distance, torch.zeros_like(distance))
+    return torch.softmax(-distance.amax(dim=-1) / temperature, dim=-1)

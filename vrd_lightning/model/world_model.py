@@ -1,0 +1,438 @@
+"""VRD: the world model (g, f, p), the kinematic head, the TNT planner, and the dream that ties them together."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from vrd_lightning.model.kinematics import (
+    BASE_STEP_S,
+    KinematicHead,
+    controls_from_states,
+    integrate,
+    states_from_features,
+)
+from vrd_lightning.model.rssm import RecurrentModel, TransitionPredictor, modified_cosine_loss, transition_context
+from vrd_lightning.model.tnt import (
+    TNTPlanner,
+    max_displacement_target,
+    sample_target_candidates,
+    to_local,
+    to_scene,
+)
+from vrd_lightning.model.vectornet import VectorNetEncoder
+
+
+@dataclass
+class VRDConfig:
+    """Every architectural setting of VRD (the paper's ablation axes are ``model_dt_s`` and ``sequence_length``).
+
+    Attributes
+    ----------
+    hidden_dim : width of z, h and the MLPs.
+    model_dt_s : the RSSM step; 0.1, 0.2 or 0.5 s in the paper. Steps between are filled at 10 Hz.
+    horizon_s : the dream's horizon (3 or 6 s); it fixes the planner's output length.
+    sequence_length : T, how many teacher steps the open-loop phase trains the RSSM over.
+    num_candidates : N, TNT target candidates sampled on lane centerlines.
+    num_targets : M, the targets kept (and the most worlds a forecast can have).
+    interaction : ``"attention"`` across agents in the transition, or ``"none"`` (per-agent GRU only).
+    """
+
+    hidden_dim: int = 64
+    subgraph_layers: int = 3
+    global_layers: int = 2
+    num_heads: int = 4
+    model_dt_s: float = 0.5
+    horizon_s: float = 6.0
+    sequence_length: int = 2
+    num_candidates: int = 128
+    candidate_stride: int = 2
+    max_target_distance_m: float = 120.0
+    num_targets: int = 6
+    interaction: str = "attention"
+    score_temperature_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        substeps = self.model_dt_s / BASE_STEP_S
+        if abs(substeps - round(substeps)) > 1e-6 or round(substeps) < 1:
+            raise ValueError(f"model_dt_s must be a multiple of {BASE_STEP_S} s, got {self.model_dt_s}")
+        if abs(self.horizon_s / self.model_dt_s - round(self.horizon_s / self.model_dt_s)) > 1e-6:
+            raise ValueError(f"horizon_s {self.horizon_s} is not a whole number of model steps of {self.model_dt_s}")
+        if self.sequence_length * self.substeps > self.horizon_steps:
+            raise ValueError("sequence_length model steps must fit within the horizon")
+
+    @property
+    def substeps(self) -> int:
+        return int(round(self.model_dt_s / BASE_STEP_S))
+
+    @property
+    def num_model_steps(self) -> int:
+        return int(round(self.horizon_s / self.model_dt_s))
+
+    @property
+    def horizon_steps(self) -> int:
+        return int(round(self.horizon_s / BASE_STEP_S))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def select_rows(values: torch.Tensor, one_hot: torch.Tensor) -> torch.Tensor:
+    """(B, A, ...) -> (B, ...) at the rows where ``one_hot`` (B, A) is 1: a gather that exports everywhere."""
+    weights = one_hot.to(values.dtype).reshape(one_hot.shape + (1,) * (values.dim() - 2))
+    return (values * weights).sum(dim=1)
+
+
+def replace_rows(values: torch.Tensor, one_hot: torch.Tensor, new_rows: torch.Tensor) -> torch.Tensor:
+    """``values`` (B, A, ...) with the ``one_hot`` rows replaced by ``new_rows`` (B, ...)."""
+    mask = one_hot.reshape(one_hot.shape + (1,) * (values.dim() - 2))
+    return torch.where(mask, new_rows[:, None].expand_as(values), values)
+
+
+class VRDModel(nn.Module):
+    """The whole of VRD as a plain module: :meth:`encode_scene` and :meth:`dream_step` are also the ONNX graphs."""
+
+    def __init__(self, config: VRDConfig | None = None):
+        super().__init__()
+        self.config = config = config or VRDConfig()
+        dim = config.hidden_dim
+        self.encoder = VectorNetEncoder(dim, config.subgraph_layers, config.global_layers, config.num_heads)
+        self.recurrent = RecurrentModel(dim, dim, config.interaction, config.num_heads)
+        self.predictor = TransitionPredictor(dim, dim)
+        self.kinematic_head = KinematicHead(dim, dim)
+        self.planner = TNTPlanner(dim, dim, config.num_model_steps)
+
+    # --- the two exported graphs ---------------------------------------------------------------------------------
+    def encode_scene(
+        self,
+        agent_history: torch.Tensor,
+        agent_history_mask: torch.Tensor,
+        agent_type: torch.Tensor,
+        agent_mask: torch.Tensor,
+        map_points: torch.Tensor,
+        map_point_mask: torch.Tensor,
+        map_type: torch.Tensor,
+        map_mask: torch.Tensor,
+        ego_mask: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """Encode the present and plan the ego's first step for each of the M worlds, best world first.
+
+        Returns
+        -------
+        dict with ``z`` (B, A, D), ``h`` (B, A, D), ``state`` (B, A, 4), ``active`` (B, A) agents observed at the
+        present, ``targets`` (B, M, 2), ``world_log_prob`` (B, M) and ``actions`` (B, M, 2), all in the scene frame.
+        """
+        history_mask = agent_history_mask & agent_mask[..., None]
+        map_tokens = self.encoder.encode_map(map_points, map_point_mask, map_type)
+        z, _ = self.encoder(agent_history, history_mask, agent_type, map_tokens, map_mask)
+        active = history_mask[..., -1]
+        state = states_from_features(agent_history[:, :, -1]) * active[..., None].to(agent_history.dtype)
+        ego_state = select_rows(state, ego_mask)
+        z_ego = select_rows(z, ego_mask)
+        candidates, candidate_mask = sample_target_candidates(
+            map_points, map_point_mask, map_type, map_mask, ego_state[:, :2],
+            self.config.num_candidates, self.config.candidate_stride, self.config.max_target_distance_m,
+        )
+        candidates_local = to_local(candidates, ego_state)
+        log_u, offsets = self.planner.score_targets(z_ego, candidates_local, candidate_mask)
+        _, top = torch.topk(log_u, self.config.num_targets, dim=1)
+        targets_local = torch.gather(candidates_local + offsets, 1, top[..., None].expand(-1, -1, 2))
+        remaining = torch.ones_like(ego_state[:, 0])
+        plans = self.planner.plan(z_ego, targets_local, remaining)
+        world_log_prob = self.planner.score_trajectories(z_ego, plans)
+        world_log_prob, order = torch.sort(world_log_prob, dim=1, descending=True)
+        targets_local = torch.gather(targets_local, 1, order[..., None].expand(-1, -1, 2))
+        first_steps = torch.gather(plans[:, :, 0], 1, order[..., None].expand(-1, -1, 2))
+        actions = to_scene(first_steps, ego_state) - ego_state[:, None, :2]
+        return {
+            "z": z,
+            "h": self.recurrent.initial_state(z),
+            "state": state,
+            "active": active,
+            "targets": to_scene(targets_local, ego_state),
+            "world_log_prob": world_log_prob,
+            "actions": actions,
+        }
+
+    def dream_step(
+        self,
+        h: torch.Tensor,
+        z: torch.Tensor,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        target: torch.Tensor,
+        active: torch.Tensor,
+        ego_mask: torch.Tensor,
+        remaining: torch.Tensor,
+        ego_plan: torch.Tensor,
+        use_ego_plan: torch.Tensor,
+    ) -> dict[str, torch.Tensor]:
+        """One closed-loop step: f, p, the kinematic head for every agent, integration, and the ego's replan.
+
+        Parameters
+        ----------
+        h, z : (B, A, D) the recurrent state and the latent of the current step.
+        state : (B, A, 4) x, y, yaw, v now; action (B, 2) the ego's displacement for this step.
+        target : (B, 2) the ego's original target; remaining (B,) share of the horizon left after this step.
+        active : (B, A) agents in the dream; ego_mask (B, A) one-hot.
+        ego_plan : (B, 2 S, 2) a given ego future at 10 Hz for this step and the next (S = substeps), used where
+            ``use_ego_plan`` (B,) is True instead of the ego's dreamed motion and its planner.
+
+        Returns
+        -------
+        dict with ``h``, ``z`` (the predicted ẑ), ``controls`` (B, A, 2), ``state`` (B, A, 4), ``substates``
+        (B, A, S, 4) at 10 Hz, and ``action`` (B, 2) for the next step.
+        """
+        substeps = self.config.substeps
+        ego_state = select_rows(state, ego_mask)
+        context = transition_context(state, ego_state, action)
+        h_next = self.recurrent(h, z, context, active)
+        z_next = self.predictor(h_next)
+        controls = self.kinematic_head(z_next)
+        substates, state_next = integrate(state, controls, substeps)
+
+        # A given ego future replaces the ego's own dream: its positions, and the heading and speed they imply.
+        previous = torch.cat([ego_state[:, None, :2], ego_plan[:, : substeps - 1]], dim=1)
+        plan_now = ego_plan[:, :substeps]
+        delta = plan_now - previous
+        plan_states = torch.cat(
+            [
+                plan_now,
+                torch.atan2(delta[..., 1], delta[..., 0])[..., None],
+                torch.linalg.norm(delta, dim=-1, keepdim=True) / BASE_STEP_S,
+            ],
+            dim=-1,
+        )
+        dreamed_ego = select_rows(substates, ego_mask)
+        ego_substates = torch.where(use_ego_plan[:, None, None], plan_states, dreamed_ego)
+        substates = replace_rows(substates, ego_mask, ego_substates)
+        state_next = substates[:, :, -1]
+
+        ego_next = state_next.masked_fill(~ego_mask[..., None], 0.0).sum(dim=1)
+        target_local = to_local(target[:, None], ego_next)
+        plan = self.planner.plan(select_rows(z_next, ego_mask), target_local, remaining)[:, 0]
+        planned_action = to_scene(plan[:, :1], ego_next)[:, 0] - ego_next[:, :2]
+        given_action = ego_plan[:, 2 * substeps - 1] - ego_next[:, :2]
+        next_action = torch.where(use_ego_plan[:, None], given_action, planned_action)
+        return {
+            "h": h_next,
+            "z": z_next,
+            "controls": controls,
+            "state": state_next,
+            "substates": substates,
+            "action": next_action,
+        }
+
+    # --- rollouts -------------------------------------------------------------------------------------------------
+    def dream(
+        self,
+        encoded: dict[str, torch.Tensor],
+        ego_mask: torch.Tensor,
+        world: int = 0,
+        ego_plan: torch.Tensor | None = None,
+        num_steps: int | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """Roll the world model forward from :meth:`encode_scene`'s output in world ``world``.
+
+        ``ego_plan`` (B, H, 2) at 10 Hz, scene frame, conditions the dream on a given ego future.
+
+        Returns ``positions`` (B, A, H, 2) and ``yaw_speed`` (B, A, H, 2) at 10 Hz, and ``controls``
+        (B, A, N, 2) at the model step.
+        """
+        cfg = self.config
+        steps = num_steps or cfg.num_model_steps
+        substeps = cfg.substeps
+        batch = encoded["z"].shape[0]
+        if ego_plan is None:
+            plan = encoded["z"].new_zeros(batch, (steps + 1) * substeps, 2)
+            use_plan = torch.zeros(batch, dtype=torch.bool, device=plan.device)
+        else:
+            last = ego_plan[:, -1:].expand(-1, (steps + 1) * substeps - ego_plan.shape[1], -1)
+            plan = torch.cat([ego_plan, last], dim=1)
+            use_plan = torch.ones(batch, dtype=torch.bool, device=plan.device)
+        h, z, state = encoded["h"], encoded["z"], encoded["state"]
+        target = encoded["targets"][:, world]
+        if ego_plan is None:
+            action = encoded["actions"][:, world]
+        else:
+            action = plan[:, substeps - 1] - select_rows(state, ego_mask)[:, :2]
+        substates, controls = [], []
+        for k in range(steps):
+            remaining = torch.full_like(state[:, 0, 0], (steps - k - 1) / cfg.num_model_steps)
+            out = self.dream_step(
+                h, z, state, action, target, encoded["active"], ego_mask, remaining,
+                plan[:, k * substeps : (k + 2) * substeps], use_plan,
+            )
+            h, z, state, action = out["h"], out["z"], out["state"], out["action"]
+            substates.append(out["substates"])
+            controls.append(out["controls"])
+        substates_all = torch.cat(substates, dim=2)
+        return {
+            "positions": substates_all[..., :2],
+            "yaw_speed": substates_all[..., 2:],
+            "controls": torch.stack(controls, dim=2),
+        }
+
+    def forecast(self, scene: dict[str, torch.Tensor], num_worlds: int = 1, ego_plan: torch.Tensor | None = None):
+        """Joint forecasts (B, K, A, H, 2) and world probabilities (B, K) for ``num_worlds`` ≤ M worlds."""
+        if not 1 <= num_worlds <= self.config.num_targets:
+            raise ValueError(f"num_worlds must be in 1..{self.config.num_targets}, got {num_worlds}")
+        encoded = self.encode_scene(**scene)
+        ego_mask = scene["ego_mask"]
+        worlds = []
+        for k in range(num_worlds):
+            worlds.append(self.dream(encoded, ego_mask, world=k, ego_plan=ego_plan)["positions"])
+        probabilities = torch.softmax(encoded["world_log_prob"][:, :num_worlds], dim=1)
+        return torch.stack(worlds, dim=1), probabilities
+
+    # --- training objectives ----------------------------------------------------------------------------------
+    def teacher_sequence(self, batch, num_steps: int) -> dict[str, torch.Tensor]:
+        """Ground truth at the model step from the present: states (B, A, n+1, 4) and their mask."""
+        full = torch.cat([batch.agent_history, batch.agent_future], dim=2)
+        full_mask = torch.cat([batch.agent_history_mask, batch.agent_future_mask], dim=2) & batch.agent_mask[..., None]
+        present = batch.num_history_steps - 1
+        index = [present + j * self.config.substeps for j in range(num_steps + 1)]
+        return {
+            "full": full,
+            "full_mask": full_mask,
+            "states": states_from_features(full[:, :, index]),
+            "mask": full_mask[:, :, index],
+        }
+
+    def open_loop_losses(self, batch) -> dict[str, torch.Tensor]:
+        """TNT's losses, the kinematic reconstruction, and the RSSM's world-model loss over T teacher steps."""
+        cfg = self.config
+        s, seq_len = cfg.substeps, cfg.sequence_length
+        ego_mask = batch.ego_mask()
+        teacher = self.teacher_sequence(batch, cfg.num_model_steps)
+        full, full_mask = teacher["full"], teacher["full_mask"]
+        num_obs = batch.num_history_steps
+        map_tokens = self.encoder.encode_map(batch.map_points, batch.map_point_mask, batch.map_type)
+
+        # Teacher latents: the observation window slides forward over the ground truth, one model step at a time.
+        latents = []
+        for j in range(seq_len + 1):
+            window = full[:, :, j * s : j * s + num_obs]
+            window_mask = full_mask[:, :, j * s : j * s + num_obs]
+            z, _ = self.encoder(window, window_mask, batch.agent_type, map_tokens, batch.map_mask)
+            latents.append(z)
+
+        # Kinematic reconstruction: each teacher latent decodes the controls of the step into it.
+        present = num_obs - 1
+        recon_losses = []
+        for j, z in enumerate(latents):
+            now, before = present + j * s, present + (j - 1) * s
+            if before < 0:
+                continue
+            pair = states_from_features(full[:, :, [before, now]])
+            target, mask = controls_from_states(pair, full_mask[:, :, [before, now]], cfg.model_dt_s)
+            recon_losses.append(masked_smooth_l1(self.kinematic_head(z), target[:, :, 0], mask[:, :, 0]))
+        kinematic = torch.stack(recon_losses).mean()
+
+        # World model: h follows the teacher latents and actions; p must predict the next teacher latent.
+        states, mask = teacher["states"], teacher["mask"]
+        ego_positions = select_rows(states[..., :2], ego_mask)  # (B, n + 1, 2)
+        h = self.recurrent.initial_state(latents[0].detach())
+        world = []
+        for j in range(1, seq_len + 1):
+            prev_state = states[:, :, j - 1] * mask[:, :, j - 1, None]
+            action = ego_positions[:, j] - ego_positions[:, j - 1]
+            context = transition_context(prev_state, select_rows(prev_state, ego_mask), action)
+            h = self.recurrent(h, latents[j - 1].detach(), context, mask[:, :, j - 1])
+            world.append(modified_cosine_loss(self.predictor(h), latents[j], mask[:, :, j] & mask[:, :, j - 1]))
+        world_model = torch.stack(world).mean()
+
+        # TNT on the ego: targets at the present, trajectories from every teacher start, the scorer at the present.
+        ego_valid = select_rows(mask.to(states.dtype), ego_mask) > 0.5  # (B, n + 1)
+        ego_states = select_rows(states, ego_mask)
+        has_end = ego_valid[:, -1] & ego_valid[:, 0]
+        z_ego0 = select_rows(latents[0], ego_mask)
+        candidates, candidate_mask = sample_target_candidates(
+            batch.map_points, batch.map_point_mask, batch.map_type, batch.map_mask, ego_states[:, 0, :2],
+            cfg.num_candidates, cfg.candidate_stride, cfg.max_target_distance_m,
+        )
+        pose0 = ego_states[:, 0]
+        candidates_local = to_local(candidates, pose0)
+        end_local = to_local(ego_states[:, -1:, :2], pose0)[:, 0]
+        log_u, offsets = self.planner.score_targets(z_ego0, candidates_local, candidate_mask)
+        distance = torch.linalg.norm(candidates_local - end_local[:, None], dim=-1).masked_fill(~candidate_mask, 1e6)
+        closest = distance.argmin(dim=1)
+        has_target = has_end & candidate_mask.any(dim=1)
+        weights = has_target.to(log_u.dtype)
+        picked_log_u = torch.gather(log_u, 1, closest[:, None])[:, 0]
+        target_ce = -(picked_log_u * weights).sum() / weights.sum().clamp(min=1)
+        picked_offset = torch.gather(offsets, 1, closest[:, None, None].expand(-1, 1, 2))[:, 0]
+        picked_candidate = torch.gather(candidates_local, 1, closest[:, None, None].expand(-1, 1, 2))[:, 0]
+        offset = masked_smooth_l1(picked_offset, end_local - picked_candidate, has_target)
+
+        trajectory_losses = []
+        for j in range(seq_len + 1):
+            pose = ego_states[:, j]
+            future_local = to_local(ego_states[:, j + 1 :, :2], pose)  # (B, n - j, 2)
+            goal = to_local(ego_states[:, -1:, :2], pose)
+            remaining = torch.full_like(pose[:, 0], (cfg.num_model_steps - j) / cfg.num_model_steps)
+            plan = self.planner.plan(select_rows(latents[j], ego_mask), goal, remaining)[:, 0, : future_local.shape[1]]
+            step_mask = ego_valid[:, j + 1 :] & ego_valid[:, j : j + 1] & has_end[:, None]
+            trajectory_losses.append(masked_smooth_l1(plan, future_local, step_mask))
+        trajectory = torch.stack(trajectory_losses).mean()
+
+        _, top = torch.topk(log_u.detach(), cfg.num_targets, dim=1)
+        predicted_targets = torch.gather((candidates_local + offsets).detach(), 1, top[..., None].expand(-1, -1, 2))
+        plans = self.planner.plan(z_ego0, predicted_targets, torch.ones_like(pose0[:, 0])).detach()
+        truth_local = to_local(ego_states[:, 1:, :2], pose0)
+        score_target = max_displacement_target(plans, truth_local, ego_valid[:, 1:], cfg.score_temperature_m)
+        log_phi = self.planner.score_trajectories(z_ego0, plans)
+        score = -((score_target * log_phi).sum(-1) * has_end).sum() / has_end.sum().clamp(min=1)
+
+        return {
+            "target": target_ce,
+            "offset": offset,
+            "trajectory": trajectory,
+            "score": score,
+            "kinematic": kinematic,
+            "world_model": world_model,
+        }
+
+    def dream_losses(self, batch) -> dict[str, torch.Tensor]:
+        """Closed loop to the horizon from the planner's top trajectory; smooth-L1 on x, y, a, w of every agent."""
+        cfg = self.config
+        scene = scene_inputs(batch)
+        encoded = self.encode_scene(**scene)
+        rollout = self.dream(encoded, scene["ego_mask"])
+        horizon = rollout["positions"].shape[2]
+        valid = batch.agent_future_mask[:, :, :horizon] & encoded["active"][..., None]
+        position = masked_smooth_l1(rollout["positions"], batch.agent_future[:, :, :horizon, :2], valid)
+        teacher = self.teacher_sequence(batch, cfg.num_model_steps)
+        target_controls, control_mask = controls_from_states(teacher["states"], teacher["mask"], cfg.model_dt_s)
+        control_mask = control_mask & encoded["active"][..., None]
+        controls = masked_smooth_l1(rollout["controls"], target_controls, control_mask)
+        return {"dream_position": position, "dream_kinematic": controls}
+
+
+def masked_smooth_l1(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Smooth-L1 summed over the last axis, averaged over ``mask`` (prediction's shape less the last axis)."""
+    loss = F.smooth_l1_loss(prediction, target, reduction="none").sum(-1)
+    weights = mask.to(loss.dtype)
+    return (loss * weights).sum() / weights.sum().clamp(min=1.0)
+
+
+SCENE_INPUTS = (
+    "agent_history",
+    "agent_history_mask",
+    "agent_type",
+    "agent_mask",
+    "map_points",
+    "map_point_mask",
+    "map_type",
+    "map_mask",
+)
+
+
+def scene_inputs(batch) -> dict[str, torch.Tensor]:
+    """The encoder's inputs from a :class:`datamodules.batch.SceneBatch`."""
+    inputs = {name: getattr(batch, name) for name in SCENE_INPUTS}
+    inputs["ego_mask"] = batch.ego_mask()
+    return inputs

@@ -1,0 +1,139 @@
+"""The LightningModule of VRD: alternates the open-loop and dream phases; the model itself is a plain module."""
+
+from __future__ import annotations
+
+import torch
+
+from datamodules.batch import SceneBatch
+from vrd_lightning.forecasting import Forecast, ForecastModule
+from vrd_lightning.model.world_model import VRDConfig, VRDModel, scene_inputs
+
+SCHEDULES = ("alternate", "open_loop_only")
+OPEN_LOOP, DREAM = "open_loop", "dream"
+
+
+class VRD(ForecastModule):
+    """Vectorized Representation Dreamer.
+
+    Parameters
+    ----------
+    hidden_dim, subgraph_layers, global_layers, num_heads : VectorNet and RSSM sizes.
+    model_dt_s : RSSM step (0.1, 0.2 or 0.5 s); sequence_length : T teacher steps (2 or 4).
+    horizon_s : dream horizon (3 or 6 s); must match the data's ``horizon_s``.
+    num_candidates, num_targets : TNT's N and M.
+    interaction : ``"attention"`` (agents attend to each other in the transition) or ``"none"``.
+    schedule : ``"alternate"`` open-loop and dream phases, or ``"open_loop_only"`` (the paper's control).
+    alternate_every_n_steps : phase length in optimizer steps; open_loop_warmup_epochs : open loop only before.
+    weight_* : loss weights.
+    eval_num_worlds : K values scored in validation/test, e.g. ``[1, 6]``.
+    """
+
+    def __init__(
+        self,
+        hidden_dim: int = 64,
+        subgraph_layers: int = 3,
+        global_layers: int = 2,
+        num_heads: int = 4,
+        model_dt_s: float = 0.5,
+        horizon_s: float = 6.0,
+        sequence_length: int = 2,
+        num_candidates: int = 128,
+        candidate_stride: int = 2,
+        max_target_distance_m: float = 120.0,
+        num_targets: int = 6,
+        interaction: str = "attention",
+        score_temperature_m: float = 1.0,
+        schedule: str = "alternate",
+        alternate_every_n_steps: int = 1,
+        open_loop_warmup_epochs: int = 0,
+        learning_rate: float = 1e-3,
+        weight_decay: float = 1e-4,
+        weight_target: float = 1.0,
+        weight_offset: float = 1.0,
+        weight_trajectory: float = 1.0,
+        weight_score: float = 1.0,
+        weight_kinematic: float = 1.0,
+        weight_world_model: float = 1.0,
+        weight_dream_position: float = 1.0,
+        weight_dream_kinematic: float = 1.0,
+        eval_num_worlds: list[int] = [1],  # noqa: B006 (jsonargparse shows the default)
+    ):
+        super().__init__(eval_num_worlds=tuple(eval_num_worlds))
+        if schedule not in SCHEDULES:
+            raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
+        if alternate_every_n_steps < 1:
+            raise ValueError("alternate_every_n_steps must be at least 1")
+        self.save_hyperparameters()
+        self.config = VRDConfig(
+            hidden_dim=hidden_dim,
+            subgraph_layers=subgraph_layers,
+            global_layers=global_layers,
+            num_heads=num_heads,
+            model_dt_s=model_dt_s,
+            horizon_s=horizon_s,
+            sequence_length=sequence_length,
+            num_candidates=num_candidates,
+            candidate_stride=candidate_stride,
+            max_target_distance_m=max_target_distance_m,
+            num_targets=num_targets,
+            interaction=interaction,
+            score_temperature_m=score_temperature_m,
+        )
+        self.model = VRDModel(self.config)
+        self.loss_weights = {
+            "target": weight_target,
+            "offset": weight_offset,
+            "trajectory": weight_trajectory,
+            "score": weight_score,
+            "kinematic": weight_kinematic,
+            "world_model": weight_world_model,
+            "dream_position": weight_dream_position,
+            "dream_kinematic": weight_dream_kinematic,
+        }
+
+    def phase(self, step: int | None = None, epoch: int | None = None) -> str:
+        """Which phase an optimizer step belongs to; a function of the step and epoch, so resuming restores it."""
+        step = self.global_step if step is None else step
+        epoch = self.current_epoch if epoch is None else epoch
+        hp = self.hparams
+        if hp.schedule == "open_loop_only" or epoch < hp.open_loop_warmup_epochs:
+            return OPEN_LOOP
+        return OPEN_LOOP if (step // hp.alternate_every_n_steps) % 2 == 0 else DREAM
+
+    def training_step(self, batch: SceneBatch, batch_idx: int) -> torch.Tensor:
+        phase = self.phase()
+        if batch.num_future_steps < self.config.horizon_steps:
+            raise ValueError(
+                f"the data's horizon ({batch.num_future_steps / 10:g} s) is shorter than the model's "
+                f"({self.config.horizon_s:g} s); set --model.init_args.horizon_s to match --data.init_args.horizon_s"
+            )
+        losses = self.model.open_loop_losses(batch) if phase == OPEN_LOOP else self.model.dream_losses(batch)
+        total = sum(self.loss_weights[name] * value for name, value in losses.items())
+        size = batch.batch_size
+        for name, value in losses.items():
+            self.log(f"train/{name}", value, batch_size=size)
+        self.log(f"train/loss_{phase}", total, batch_size=size, prog_bar=True)
+        self.log("train/phase_is_dream", float(phase == DREAM), batch_size=size)
+        return total
+
+    def forecast(self, batch: SceneBatch, num_worlds: int = 1) -> Forecast:
+        horizon = min(batch.num_future_steps, self.config.horizon_steps)
+        if batch.num_future_steps > self.config.horizon_steps:
+            raise ValueError(
+                f"the model dreams {self.config.horizon_s:g} s but the data asks for {batch.num_future_steps / 10:g} s"
+            )
+        trajectories, probabilities = self.model.forecast(scene_inputs(batch), num_worlds)
+        return Forecast(trajectories[:, :, :, :horizon], probabilities)
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["vrd_phase"] = {"phase": self.phase(), "global_step": self.global_step}
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.AdamW(
+            self.parameters(), lr=self.hparams.learning_rate, weight_decay=self.hparams.weight_decay
+        )
+        total = self.trainer.estimated_stepping_batches if self.trainer is not None else 1000
+        scheduler = torch.optim.lr_scheduler.OneCycleLR(
+            optimizer, max_lr=self.hparams.learning_rate, total_steps=max(int(total), 1), pct_start=0.1
+        )
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}

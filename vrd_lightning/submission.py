@@ -1,0 +1,57 @@
+"""Writes ``vrd predict`` output as an Argoverse 2 multi-world submission parquet through av2's own class."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from lightning.pytorch.callbacks import BasePredictionWriter
+
+AV2_PREDICTION_STEPS = 60
+
+
+def build_submission(predictions: list[dict]):
+    """Turn ``predict_step`` outputs into an ``av2`` ``ChallengeSubmission`` of the scored tracks.
+
+    Raises
+    ------
+    ValueError
+        If the forecasts are not 6 s long (60 steps), which the Argoverse 2 challenge requires.
+    """
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    scenarios = {}
+    for output in predictions:
+        trajectories = output["trajectories"].numpy()  # (B, K, A, H, 2)
+        if trajectories.shape[3] != AV2_PREDICTION_STEPS:
+            raise ValueError(
+                f"an Argoverse 2 submission needs 6 s forecasts ({AV2_PREDICTION_STEPS} steps), got "
+                f"{trajectories.shape[3]}; set --data.horizon_s 6.0"
+            )
+        probabilities = output["probabilities"].numpy()
+        for b, scenario_id in enumerate(output["scenario_id"]):
+            scored = output["scored_mask"][b].numpy()
+            tracks = {
+                track_id: trajectories[b, :, a].astype(np.float64)
+                for a, track_id in enumerate(output["track_ids"][b])
+                if scored[a]
+            }
+            world_probabilities = probabilities[b] / probabilities[b].sum()
+            scenarios[scenario_id] = (world_probabilities, tracks)
+    return ChallengeSubmission(scenarios)
+
+
+class SubmissionWriter(BasePredictionWriter):
+    """At the end of ``predict``, writes every scene's worlds to ``output_path`` (one file per rank in DDP)."""
+
+    def __init__(self, output_path: str | Path):
+        super().__init__(write_interval="epoch")
+        self.output_path = Path(output_path)
+
+    def write_on_epoch_end(self, trainer, pl_module, predictions, batch_indices) -> None:
+        path = self.output_path
+        if trainer.world_size > 1:
+            path = path.with_name(f"{path.stem}.rank{trainer.global_rank}{path.suffix}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        build_submission(predictions).to_parquet(path)
+        print(f"submission written to {path}")
