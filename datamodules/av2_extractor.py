@@ -287,7 +287,7 @@ def map_polylines(
     near_line = np.zeros(len(lines), dtype=bool)
     if regular.any():
         resampled = _interp_arc_padded(padded[regular, :, :2], lengths[regular], NEARBY_INTERP_POINTS)
-        near_line[regular] = np.linalg.norm(resampled - center, axis=-1).min(axis=-1) < radius_m
+        near_line[regular] = (np.abs(resampled - center).max(axis=-1).min(axis=-1)) < radius_m
     for i in np.flatnonzero(~regular):
         near_line[i] = np.abs(padded[i, 0, :2] - center).max() < radius_m
     near = near_line[0::2] | near_line[1::2]

@@ -57,6 +57,12 @@ def _counts(total: int, fractions: tuple[float, float, float]) -> list[int]:
     counts = np.floor(raw).astype(int)
     for i in np.argsort(-(raw - counts), kind="stable")[: total - counts.sum()]:
         counts[i] += 1
+    # Every split with a positive fraction gets at least one item when there are enough (3 recordings: 1/1/1).
+    for i in np.flatnonzero((fr > 0) & (counts == 0)):
+        donor = int(np.argmax(counts))
+        if counts[donor] > 1:
+            counts[donor] -= 1
+            counts[i] += 1
     return counts.tolist()
 
 
@@ -296,6 +302,17 @@ def frame_runs_for(recording: Recording, split: str, settings: IndSettings) -> l
     return split_frame_runs(recording.num_frames, labels, split)
 
 
+def scenario_name(prefix: str, present_step: int, suffix: str = "") -> str:
+    """``ind-<recording>-<present step on the 10 Hz grid, i.e. the present time in 0.1 s>[-<ego track id>]``."""
+    return f"ind-{prefix}-{present_step:06d}{suffix}"
+
+
+def parse_scenario_name(name: str) -> tuple[str, int, str | None]:
+    """Inverse of :func:`scenario_name`: (recording prefix, present step, ego track id or None)."""
+    parts = name.split("-")
+    return parts[1], int(parts[2]), parts[3] if len(parts) > 3 else None
+
+
 def window_scenes(recording: Recording, split: str, settings: IndSettings) -> list[SceneArrays]:
     """The scenes of one split of a recording."""
     w = settings.windows
@@ -347,12 +364,11 @@ def window_scenes(recording: Recording, split: str, settings: IndSettings) -> li
             else:
                 egos = [int(c) for c in candidates]
             track_ids = [str(int(t)) for t in ids[rows]]
-            present_frame = int(round(k_present * recording.frame_rate / GRID_HZ))
             for ego in egos:
                 suffix = "" if settings.ego_selection == "nearest_center" else f"-{track_ids[ego]}"
                 scenes.append(
                     make_scene(
-                        scenario_id=f"ind-{recording.prefix}-{present_frame:06d}{suffix}",
+                        scenario_id=scenario_name(recording.prefix, int(k_present), suffix),
                         track_ids=track_ids,
                         states=win,
                         valid=valid,

@@ -1,4 +1,4 @@
 """Imports every DataModule, so that the CLI selects them by name (``--data=Argoverse2DataModule``)."""
 
-from datamodules.av2_datamodule import Argoverse2DataModule  # noqa: F401
+from datamodules.av2_datamodule import Av2DataModule  # noqa: F401
 from datamodules.ind_datamodule import InDDataModule  # noqa: F401

@@ -25,3 +25,57 @@ def real_av2_dir(shared_data_dir: Path) -> Path:
     if not path.is_dir() or not any(p.is_dir() for p in path.iterdir()):
         pytest.skip(f"real Argoverse 2 scenarios are absent: expected folders under {path}")
     return path
+
+
+# --- ONNX export and serving (tests/test_export.py, tests/test_serve.py) ------------------------------------------
+@pytest.fixture(scope="session")
+def export_checkpoint(tmp_path_factory) -> Path:
+    """A small random-init VRD (hidden_dim 32) saved in the format ``VRD.load_from_checkpoint`` reads."""
+    import lightning
+    import torch
+
+    from vrd_lightning.module import VRD
+
+    torch.manual_seed(0)
+    module = VRD(hidden_dim=32)
+    path = tmp_path_factory.mktemp("export_ckpt") / "vrd-small.ckpt"
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": dict(module.hparams),
+            "pytorch-lightning_version": lightning.__version__,
+        },
+        path,
+    )
+    return path
+
+
+@pytest.fixture(scope="session")
+def export_artifacts(export_checkpoint, tmp_path_factory) -> Path:
+    """``vrd export`` of :func:`export_checkpoint`, once per session."""
+    from vrd_lightning.export import main as export_main
+
+    out = tmp_path_factory.mktemp("export_artifacts")
+    export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(out)])
+    return out
+
+
+# --- generated datasets, shared by the CLI, metric and training tests -----------------------------------------------
+@pytest.fixture(scope="session")
+def generated_av2_root(tmp_path_factory) -> Path:
+    """A small generated Argoverse 2 dataset (train/val/test), written once per session."""
+    from datamodules.generate.av2_format import generate_av2_dataset
+
+    root = tmp_path_factory.mktemp("generated_av2")
+    generate_av2_dataset(root, 24, seed=7, num_workers=2, progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def generated_ind_root(tmp_path_factory) -> Path:
+    """One short generated inD recording in the download's layout."""
+    from datamodules.generate.ind_format import generate_ind_dataset
+
+    root = tmp_path_factory.mktemp("generated_ind")
+    generate_ind_dataset(root, 1, seed=3, duration_s=60.0, num_workers=1, progress=False)
+    return root

@@ -106,7 +106,8 @@ def main(argv: list[str] | None = None) -> None:
         return
     command, rest = args[0], args[1:]
     if command in TRAINER_SUBCOMMANDS:
-        run_lightning_cli(args)
+        # From the shell LightningCLI reads sys.argv itself; `args` is only for calls from Python.
+        run_lightning_cli(None if argv is None else args)
     elif command == "generate":
         run_generate(rest)
     elif command == "demo":

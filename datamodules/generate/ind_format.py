@@ -152,12 +152,15 @@ def ind_traffic_config(**overrides):
         with_ego=False,
         sensor_range_m=None,
         num_static=(0, 0),
-        turn_probability=0.7,
-        pedestrian_rate=0.45,
-        pedestrians_per_100m=3.0,
+        motorcyclist_fraction=0.0,  # inD has no motorcycle class
+        vehicle_rate_per_lane=0.1,
+        vehicle_spacing_m=60.0,
+        turn_probability=0.7,  # AV2 generator: 0.45
+        pedestrian_rate=0.3,  # AV2: 0.15
+        pedestrians_per_100m=2.0,
         crossing_probability=0.85,
-        cyclist_rate=0.2,
-        initial_cyclists=4.0,
+        cyclist_rate=0.15,  # AV2: 0.05
+        initial_cyclists=3.0,
     )
     values.update(overrides)
     return TrafficConfig(**values)
@@ -231,6 +234,7 @@ def simulation_to_tables(sim, recording_id: int, offset=JUNCTION_OFFSET, min_fra
             **{k: np.concatenate(v) for k, v in cols.items()},
         }
     )
+    meta_rows = [(*r[:5], round(r[5], 5), round(r[6], 5), r[7]) for r in meta_rows]
     meta = pl.DataFrame(
         meta_rows,
         schema=["recordingId", "trackId", "initialFrame", "finalFrame", "numFrames", "width", "length", "class"],

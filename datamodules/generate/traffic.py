@@ -42,6 +42,7 @@ _COMFORT_DECEL = 2.5  # IDM comfortable deceleration b, m/s^2
 _MAX_DECEL = 8.0  # physical braking limit, m/s^2
 _ROUTE_WINDOW = 4  # route lanes (from the current one) searched for a leader
 _MAX_CROSSINGS = 4  # crosswalks remembered per route
+_LANE_KEY = 1e4  # lane index scale in sort keys; lanes are far shorter than this
 
 
 @dataclass
@@ -74,7 +75,7 @@ class TrafficConfig:
     sensor_range_m : with an ego, agents farther than this from it are not observed (None: no limit).
     """
 
-    vehicle_rate_per_lane: float = 0.18
+    vehicle_rate_per_lane: float = 0.06
     vehicle_spacing_m: float = 40.0
     desired_speed_mps: tuple[float, float] = (5.0, 15.0)
     speed_change_interval_s: float = 10.0
@@ -90,7 +91,7 @@ class TrafficConfig:
     cyclist_speed_mps: tuple[float, float] = (3.0, 6.0)
     num_static: tuple[int, int] = (0, 6)
     with_ego: bool = True
-    warmup_s: float = 3.0
+    warmup_s: float = 2.0
     max_agents: int = 256
     observation_noise: bool = True
     position_noise_m: float = 0.1
@@ -189,24 +190,43 @@ class _NetworkIndex:
         # so they conflict too; that keeps a follower behind a turner until it has cleared the junction.
         connectors = np.flatnonzero(self.is_connector)
         self.conflict = np.zeros((len(lanes), len(lanes)), dtype=bool)
+        # clear_at[a, b]: arc length on connector b beyond which an agent on b (its rear) no longer blocks a, so
+        # traffic flows through a junction as soon as the shared area is free, not when the whole junction is.
+        self.clear_at = np.zeros((len(lanes), len(lanes)))
+        coarse = [self.centerlines[k] for k in connectors]
+        coarse_s = [polyline_length(self.centerlines[k]) for k in connectors]
+        boxes = np.array([[c[:, 0].min(), c[:, 1].min(), c[:, 0].max(), c[:, 1].max()] for c in coarse]).reshape(-1, 4)
         for a_pos, a in enumerate(connectors):
-            for b in connectors[a_pos + 1 :]:
-                la, lb = self.centerlines[a], self.centerlines[b]
-                clearance = 0.5 * (self.widths[a] + self.widths[b]) * 0.7
-                close = np.min(np.linalg.norm(la[:, None, :] - lb[None, :, :], axis=2)) < clearance
-                merge = bool(set(self.successors[a]) & set(self.successors[b]))
-                if close or merge:
+            for b_pos in range(a_pos + 1, len(connectors)):
+                b = connectors[b_pos]
+                # About a car width plus margin for two 3.5 m lanes: side-by-side connectors (3.5 m apart) do not
+                # conflict, crossing or converging ones do.
+                clearance = 0.35 * (self.widths[a] + self.widths[b]) + 0.2
+                if set(self.successors[a]) & set(self.successors[b]):  # merging: shared until the end
                     self.conflict[a, b] = self.conflict[b, a] = True
+                    self.clear_at[a, b], self.clear_at[b, a] = self.lengths[b], self.lengths[a]
+                    continue
+                ba, bb = boxes[a_pos], boxes[b_pos]
+                if ba[0] - clearance > bb[2] or bb[0] - clearance > ba[2] or ba[1] - clearance > bb[3] or bb[1] - clearance > ba[3]:
+                    continue
+                diff = coarse[a_pos][:, None, :] - coarse[b_pos][None, :, :]
+                close = np.einsum("ijk,ijk->ij", diff, diff) < clearance**2
+                if close.any():
+                    self.conflict[a, b] = self.conflict[b, a] = True
+                    self.clear_at[a, b] = coarse_s[b_pos][close.any(axis=0)].max() + 1.5
+                    self.clear_at[b, a] = coarse_s[a_pos][close.any(axis=1)].max() + 1.5
 
         # Where each lane passes each crosswalk: (crosswalk index, s_enter, s_exit) in lane coordinates.
         self.crossings: list[list[tuple[int, float, float]]] = [[] for _ in lanes]
+        all_points = np.concatenate(self.centerlines)
+        owner = np.repeat(np.arange(len(lanes)), [len(c) for c in self.centerlines])
+        first_point = np.concatenate([[0], np.cumsum([len(c) for c in self.centerlines])[:-1]])
+        cums = [polyline_length(c) for c in self.centerlines]
         for c, cw in enumerate(network.crosswalks):
-            quad = cw.polygon
-            for k, line in enumerate(self.centerlines):
-                inside = _inside_quad(line, quad)
-                if inside.any():
-                    cum = polyline_length(line)
-                    self.crossings[k].append((c, float(cum[inside].min()) - 1.0, float(cum[inside].max()) + 1.0))
+            inside = np.flatnonzero(_inside_quad(all_points, cw.polygon))
+            for k in np.unique(owner[inside]):
+                s_inside = cums[k][inside[owner[inside] == k] - first_point[k]]
+                self.crossings[k].append((c, float(s_inside.min()) - 1.0, float(s_inside.max()) + 1.0))
 
         self.entry_vehicle = [k for k, lane in enumerate(lanes) if not lane.predecessors and lane.kind == LaneKind.VEHICLE]
         self.entry_bike = [k for k, lane in enumerate(lanes) if not lane.predecessors and lane.kind == LaneKind.BIKE]
@@ -287,10 +307,15 @@ class _Simulator:
         self.headway = np.ones(cap)
         self.jam_gap = np.ones(cap)
         self.path_end = np.zeros(cap)
-        self.route_lane = np.full((cap, R), -1)
-        self.route_start = np.full((cap, R), np.inf)
-        self.route_limit = np.full((cap, R), np.inf)
-        self.route_connector = np.zeros((cap, R), dtype=bool)
+        # Route arrays carry _ROUTE_WINDOW padding columns so "the next few lanes" is a plain slice-free gather.
+        self.route_lane = np.full((cap, R + _ROUTE_WINDOW), -1)
+        self.route_start = np.full((cap, R + _ROUTE_WINDOW), np.inf)
+        self.route_limit = np.full((cap, R + _ROUTE_WINDOW), np.inf)
+        # Route position of the first junction connector at or after each route position (R: none ahead).
+        self.next_connector = np.full((cap, R + _ROUTE_WINDOW), R)
+        # Where to wait for the connector at each route position: before the crosswalk in front of the junction if
+        # there is one (so waiting cars leave it free), else at the junction edge.
+        self.junction_stop = np.full((cap, R + _ROUTE_WINDOW), np.inf)
         self.cross_cw = np.full((cap, K), -1)
         self.cross_enter = np.full((cap, K), np.inf)
         self.cross_exit = np.full((cap, K), np.inf)
@@ -358,8 +383,18 @@ class _Simulator:
         # Drivers differ in how fast they take curves.
         self.route_limit[slot] = np.inf
         self.route_limit[slot, :n] = net.speed_limit[route] * rng.uniform(0.85, 1.15)
-        self.route_connector[slot] = False
-        self.route_connector[slot, :n] = net.is_connector[route]
+        self.next_connector[slot] = self.route_slots
+        self.junction_stop[slot] = np.inf
+        following = self.route_slots
+        for r in range(n - 1, -1, -1):
+            if net.is_connector[route[r]]:
+                following = r
+                stop = starts[r]
+                if r > 0:
+                    before = [starts[r - 1] + a for _, a, _ in net.crossings[route[r - 1]] if starts[r] - (starts[r - 1] + a) < 12.0]
+                    stop = min([stop] + [b - 0.5 for b in before])
+                self.junction_stop[slot, r] = stop
+            self.next_connector[slot, r] = following
         crossings = [(c, starts[r] + a, starts[r] + b) for r, k in enumerate(route) for c, a, b in net.crossings[k]]
         crossings = crossings[:_MAX_CROSSINGS]
         self.cross_cw[slot], self.cross_enter[slot], self.cross_exit[slot] = -1, np.inf, np.inf
@@ -505,74 +540,103 @@ class _Simulator:
             on_cw = (self.walk_cw[walkers] >= 0) & (ws > self.walk_s0[walkers] - 0.6) & (ws < self.walk_s1[walkers])
             crosswalk_busy[self.walk_cw[walkers][on_cw]] = True
 
+        crosswalk_threat = np.zeros(len(crosswalk_busy), dtype=bool)
         if len(idx):
+            n = len(idx)
+            rows = np.arange(n)
             s, v, L = self.s[idx], self.v[idx], self.length[idx]
-            starts = self.route_start[idx]
-            cur = np.maximum((starts <= s[:, None]).sum(axis=1) - 1, 0)
-            rows = np.arange(len(idx))
-            lane_now = self.route_lane[idx, cur]
-            s_in_lane = s - starts[rows, cur]
+            starts_all = self.route_start[idx]
+            cur = np.maximum((starts_all <= s[:, None]).sum(axis=1) - 1, 0)
+            # The current and the next few route lanes of every agent, gathered once and reused below.
+            window = cur[:, None] + np.arange(_ROUTE_WINDOW)[None, :]
+            w_lane = self.route_lane[idx[:, None], window]
+            w_start = starts_all[rows[:, None], window]
+            lane_now = w_lane[:, 0]
+            s_in_lane = s - w_start[:, 0]
 
-            # Leader: the nearest agent whose current lane is one of the next route lanes.
-            window = np.minimum(cur[:, None] + np.arange(_ROUTE_WINDOW)[None, :], self.route_slots - 1)
-            w_lane = np.where(window - cur[:, None] == np.arange(_ROUTE_WINDOW), self.route_lane[idx][rows[:, None], window], -1)
-            w_start = starts[rows[:, None], window]
-            match = w_lane[:, :, None] == lane_now[None, None, :]
-            along = w_start[:, :, None] + s_in_lane[None, None, :]
-            gap_all = along - s[:, None, None] - 0.5 * (L[:, None, None] + L[None, None, :])
-            ok = match & (along > s[:, None, None]) & (rows[:, None, None] != rows[None, None, :])
-            gap_all = np.where(ok, gap_all, np.inf).reshape(len(idx), -1)
-            best = gap_all.argmin(axis=1)
-            leader_gap = gap_all[rows, best]
-            leader_v = v[best % len(idx)]
+            # Leader: the nearest agent ahead on my current lane or, failing that, on one of my next route lanes.
+            # Agents sorted by (lane, position in lane) turn "first agent on lane q beyond x" into one searchsorted.
+            half = 0.5 * L
+            key = lane_now * _LANE_KEY + s_in_lane
+            order = np.argsort(key)
+            sorted_key = key[order]
+            query = w_lane * _LANE_KEY + np.where(np.arange(_ROUTE_WINDOW) == 0, s_in_lane[:, None] + 1e-6, -1.0)
+            pos = np.minimum(np.searchsorted(sorted_key, query), n - 1)
+            cand = order[pos]
+            found = (lane_now[cand] == w_lane) & (w_lane >= 0) & (cand != rows[:, None])
+            gaps = np.where(found, w_start + s_in_lane[cand] - (s + half)[:, None] - half[cand], np.inf)
+            best = gaps.argmin(axis=1)
+            leader_gap = gaps[rows, best]
+            leader_v = v[cand[rows, best]]
 
-            # Virtual stopped obstacles: the stop line when yielding, a busy crosswalk, the path end for the AV.
-            stop_gap = np.full(len(idx), np.inf)
-            conn_r = np.where(self.route_connector[idx] & (np.arange(self.route_slots) >= cur[:, None]), np.arange(self.route_slots), self.route_slots)
-            first_conn = conn_r.min(axis=1)
-            has_conn = first_conn < self.route_slots
-            conn_r_safe = np.minimum(first_conn, self.route_slots - 1)
-            conn_lane = np.where(has_conn, self.route_lane[idx, conn_r_safe], -1)
-            inside = has_conn & (first_conn == cur)
-            dist_entry = np.where(has_conn, starts[rows, conn_r_safe] - s - 0.5 * L, np.inf)
-            committed = inside | (dist_entry < v**2 / (2 * 4.0) + 0.5)
-            approaching = has_conn & ~inside & (dist_entry < 50.0)
-            eta = np.where(committed, 0.0, dist_entry / np.maximum(v, 1.0))
-            relevant = (inside | approaching) & ((eta < 6.0) | committed)
-            part = np.flatnonzero(relevant)
-            if len(part) > 1:
-                conflict = net.conflict[np.ix_(conn_lane[part], conn_lane[part])]
-                e = eta[part]
-                priority = committed[part][None, :] | (e[None, :] < e[:, None]) | ((e[None, :] == e[:, None]) & (part[None, :] < part[:, None]))
-                must_yield = ~committed[part] & np.any(conflict & priority, axis=1)
-                yielders = part[must_yield]
-                stop_gap[yielders] = np.maximum(dist_entry[yielders] - 1.0, 0.0)
-
+            # Crosswalks: stop before a busy one (unless already on it).
             cross_cw = self.cross_cw[idx]
-            enter_gap = self.cross_enter[idx] - s[:, None] - 0.5 * L[:, None]
-            busy = crosswalk_busy[np.where(cross_cw >= 0, cross_cw, -1)] & (enter_gap > -0.5) & (enter_gap < 40.0)
-            stop_gap = np.minimum(stop_gap, np.where(busy, np.maximum(enter_gap - 1.0, 0.0), np.inf).min(axis=1))
+            any_crossing = bool(np.any(cross_cw >= 0))
+            crosswalk_gap = np.full(n, np.inf)
+            if any_crossing:
+                enter_gap = self.cross_enter[idx] - (s + half)[:, None]
+                busy = crosswalk_busy[cross_cw] & (enter_gap > -0.5) & (enter_gap < 40.0)
+                crosswalk_gap = np.where(busy, np.maximum(enter_gap - 1.0, 0.0), np.inf).min(axis=1)
+
+            # Junction priority: first come, first served by arrival time; agents inside or too close to stop go on.
+            first_conn = self.next_connector[idx, cur]
+            has_conn = first_conn < self.route_slots
+            dist_entry = self.junction_stop[idx, first_conn] - s - half  # inf when there is no connector ahead
+            inside = first_conn == cur
+            dist_entry = np.where(inside, 0.0, dist_entry)
+            committed = inside | (dist_entry < v * v * (1 / 8.0) + 0.5)
+            eta = np.where(committed, 0.0, dist_entry / np.maximum(v, 1.0))
+            part = np.flatnonzero(has_conn & (eta < 6.0))
+            stop_gap = crosswalk_gap.copy()
+            yielding = np.zeros(n, dtype=bool)
+            if len(part) > 1:
+                conn_lane = self.route_lane[idx[part], first_conn[part]]
+                conflict = net.conflict[conn_lane[:, None], conn_lane[None, :]]
+                e = eta[part]
+                # Whoever cannot go anyway (a busy crosswalk first, or a stopped queue just past the junction) claims
+                # no priority; otherwise one waiting car would hold up the whole junction.
+                pd_gap, pd_entry = leader_gap[part], dist_entry[part]
+                blocked = (crosswalk_gap[part] < pd_entry + 0.5) | ((pd_gap < pd_entry + 8.0) & (leader_v[part] < 1.0))
+                claims = committed[part] | ~blocked
+                earlier = (e[None, :] < e[:, None]) | ((e[None, :] == e[:, None]) & (part[None, :] < part[:, None]))
+                # An agent already on its connector blocks only until its rear has left the shared area.
+                not_clear = (s_in_lane[part] - half[part])[None, :] < net.clear_at[conn_lane[:, None], conn_lane[None, :]]
+                yields = np.zeros(len(part), dtype=bool)
+                # Two passes: an agent that itself has to wait claims nothing, so a car whose path crosses only the
+                # waiting one may go (otherwise waits chain across the whole junction).
+                for _ in range(2):
+                    ahead_in_order = committed[part][None, :] | ((claims & ~yields)[None, :] & earlier)
+                    blocks = conflict & np.where(inside[part][None, :], not_clear, ahead_in_order)
+                    yields = ~committed[part] & np.any(blocks, axis=1)
+                yielding[part] = yields
+                stop_gap[yielding] = np.minimum(stop_gap[yielding], np.maximum(dist_entry[yielding] - 1.0, 0.0))
+
+            if any_crossing:
+                # Tell pedestrians which crosswalks are unsafe: moving vehicles about to pass, and vehicles waiting at
+                # the line for this crosswalk (they go as soon as it clears, so newcomers let them). Cars waiting for
+                # the junction or queued on the crosswalk are walked around.
+                threat = (cross_cw >= 0) & (enter_gap < (2.5 * v + 3.0)[:, None]) & (self.cross_exit[idx] > (s - half)[:, None])
+                threat &= (v[:, None] > 0.5) | ((enter_gap > -0.5) & (enter_gap < 3.0) & ~yielding[:, None])
+                crosswalk_threat[cross_cw[threat]] = True
             ego = self.is_ego[idx]
-            stop_gap = np.where(ego, np.minimum(stop_gap, self.path_end[idx] - 2.0 - s - 0.5 * L), stop_gap)
+            if ego.any():
+                stop_gap[ego] = np.minimum(stop_gap[ego], self.path_end[idx[ego]] - 2.0 - s[ego] - half[ego])
 
             # Curves ahead: the speed that still allows braking to each lane's curve limit at comfortable decel.
-            ahead = np.maximum(starts - s[:, None], 0.0)
-            allowed = np.sqrt(self.route_limit[idx] ** 2 + 2 * _COMFORT_DECEL * ahead)
-            allowed = np.where(np.arange(self.route_slots) >= cur[:, None], allowed, np.inf).min(axis=1)
+            ahead = np.maximum(w_start - s[:, None], 0.0)
+            allowed = np.sqrt(self.route_limit[idx[:, None], window] ** 2 + (2 * _COMFORT_DECEL) * ahead).min(axis=1)
             v0 = np.minimum(self.v0[idx], allowed)
 
-            acc = _idm(v, v0, leader_gap, leader_v, self.a_max[idx], self.headway[idx], self.jam_gap[idx])
-            acc = np.minimum(acc, _idm(v, v0, stop_gap, 0.0, self.a_max[idx], self.headway[idx], self.jam_gap[idx] * 0.25))
-            acc = np.clip(acc, -_MAX_DECEL, self.a_max[idx])
+            a_max, headway, jam = self.a_max[idx], self.headway[idx], self.jam_gap[idx]
+            # One IDM evaluation against whichever obstacle is more restrictive: the leader or a stopped virtual one.
+            acc = np.minimum(
+                _idm(v, v0, leader_gap, leader_v, a_max, headway, jam),
+                _idm(v, v0, stop_gap, 0.0, a_max, headway, jam * 0.25),
+            )
+            acc = np.clip(acc, -_MAX_DECEL, a_max)
             v_new = np.maximum(v + acc * dt, 0.0)
             self.s[idx] = s + 0.5 * (v + v_new) * dt
             self.v[idx] = v_new
-            crosswalk_threat = np.zeros(len(crosswalk_busy), dtype=bool)
-            threat = (cross_cw >= 0) & (enter_gap < 2.5 * v[:, None] + 3.0) & (self.cross_exit[idx] > s[:, None] - 0.5 * L[:, None])
-            threat &= (v[:, None] > 0.5) | (enter_gap < 0.5)
-            crosswalk_threat[cross_cw[threat]] = True
-        else:
-            crosswalk_threat = np.zeros(len(crosswalk_busy), dtype=bool)
 
         if len(walkers):
             ws, wv = self.s[walkers], self.v[walkers]

@@ -1,0 +1,8 @@
+# Paper ablation: RSSM sequence length T=2, step dt=0.1 s.
+#   vrd fit --config configs/av2.yaml --config configs/ablation/T2_dt0.1.yaml
+model:
+  init_args:
+    sequence_length: 2
+    model_dt_s: 0.1
+trainer:
+  default_root_dir: runs/ablation/T2_dt0.1

@@ -1,0 +1,8 @@
+# Paper ablation: RSSM sequence length T=4, step dt=0.2 s.
+#   vrd fit --config configs/av2.yaml --config configs/ablation/T4_dt0.2.yaml
+model:
+  init_args:
+    sequence_length: 4
+    model_dt_s: 0.2
+trainer:
+  default_root_dir: runs/ablation/T4_dt0.2

@@ -1,0 +1,35 @@
+# VRD on Argoverse 2 (a real download, or `vrd generate av2` output): 4 s observed, 6 s dreamed.
+#   vrd fit  --config configs/av2.yaml --data.data_root /path/to/av2
+#   vrd test --config configs/av2.yaml --data.data_root /path/to/av2 --ckpt_path last --metrics_out m.json
+seed_everything: 0
+trainer:
+  max_epochs: 40
+  accelerator: auto
+  devices: auto
+  gradient_clip_val: 5.0
+  default_root_dir: runs/av2
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        monitor: val/minFDE1_6s
+        mode: min
+    - class_path: lightning.pytorch.callbacks.LearningRateMonitor
+      init_args:
+        logging_interval: step
+model:
+  class_path: vrd_lightning.module.VRD
+  init_args:
+    horizon_s: 6.0
+    model_dt_s: 0.5
+    sequence_length: 2
+    hidden_dim: 128
+    eval_num_worlds: [1, 6]
+data:
+  class_path: datamodules.av2_datamodule.Av2DataModule
+  init_args:
+    data_root: data/av2
+    horizon_s: 6.0
+    batch_size: 32
+    num_workers: 2
+    test_split: val

@@ -1,0 +1,36 @@
+# VRD on inD (a download unpacked to data_root/{data,maps}, or `vrd generate ind` output).
+# The recordings are cut into 11 s windows (4 s observed, then the horizon) at 10 Hz.
+#   vrd fit  --config configs/ind.yaml --data.data_root /path/to/inD
+#   vrd test --config configs/ind.yaml --data.data_root /path/to/inD --ckpt_path last --metrics_out m.json
+seed_everything: 0
+trainer:
+  max_epochs: 40
+  accelerator: auto
+  devices: auto
+  gradient_clip_val: 5.0
+  default_root_dir: runs/ind
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        monitor: val/minFDE1_6s
+        mode: min
+model:
+  class_path: vrd_lightning.module.VRD
+  init_args:
+    horizon_s: 6.0
+    model_dt_s: 0.5
+    sequence_length: 2
+    hidden_dim: 128
+    eval_num_worlds: [1, 6]
+data:
+  class_path: datamodules.ind_datamodule.InDDataModule
+  init_args:
+    data_root: data/ind
+    horizon_s: 6.0
+    batch_size: 32
+    num_workers: 2
+    window_stride_s: 1.0
+    split_mode: time_blocks
+    ego_selection: nearest_center
+    test_split: test

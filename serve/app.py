@@ -1,0 +1,408 @@
+"""The forecast service: FastAPI over onnxruntime on CPU (torch is never imported here).
+
+``create_app(artifacts_dir, settings)`` loads and checks the artifacts at once (a bad artifact set raises here, so
+the server never starts half-working). For ``uvicorn serve.app:create_app --factory`` the folder comes from the
+``VRD_ARTIFACTS`` environment variable.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import re
+import sys
+import tempfile
+import time
+import uuid
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+from fastapi import FastAPI, File, Form, HTTPException, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from serve.featurize import (
+    RequestError,
+    plan_to_scene,
+    request_to_scene,
+    scene_feeds,
+    trajectories_to_request_frame,
+)
+from serve.runtime import ArtifactError, Runtime, encoder_inputs
+from serve.schemas import ForecastRequest, ForecastResponse
+
+ARTIFACTS_ENV = "VRD_ARTIFACTS"
+log = logging.getLogger("serve")
+_SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+
+
+@dataclass
+class Settings:
+    """Limits and runtime options; each can be set by an environment variable ``VRD_<NAME upper-cased>``."""
+
+    max_agents: int = 256
+    max_polylines: int = 1024
+    max_body_bytes: int = 8 * 1024 * 1024
+    map_radius_m: float = 150.0
+    intra_op_threads: int = 1
+    inter_op_threads: int = 1
+    warmup: bool = True
+
+    @classmethod
+    def from_env(cls, environ=None) -> "Settings":
+        environ = os.environ if environ is None else environ
+        values = {}
+        for f in fields(cls):
+            raw = environ.get(f"VRD_{f.name.upper()}")
+            if raw is None:
+                continue
+            kind = type(f.default)
+            values[f.name] = raw.strip().lower() in ("1", "true", "yes") if kind is bool else kind(raw)
+        return cls(**values)
+
+
+# --- middleware ----------------------------------------------------------------------------------------------------
+class _BodyTooLarge(HTTPException):
+    def __init__(self, limit: int):
+        super().__init__(status_code=413, detail=f"request body exceeds the limit of {limit} bytes")
+
+
+async def _send_json(send, status: int, payload: dict, headers: list | None = None) -> None:
+    body = json.dumps(payload).encode()
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+            + (headers or []),
+        }
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+class ServiceMiddleware:
+    """Pure ASGI: body size limit (Content-Length and the streamed size), request ids, one JSON log line each."""
+
+    def __init__(self, app, max_body_bytes: int):
+        self.app = app
+        self.max_body_bytes = max_body_bytes
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        started = time.perf_counter()
+        request_id = uuid.uuid4().hex[:16]
+        scope.setdefault("state", {})["request_id"] = request_id
+        status = {"code": 500, "started": False}
+        limit = self.max_body_bytes
+        id_header = (b"x-request-id", request_id.encode())
+
+        async def send_wrapper(message):
+            if message["type"] == "http.response.start":
+                status["code"], status["started"] = message["status"], True
+                message = {**message, "headers": [*message.get("headers", []), id_header]}
+            await send(message)
+
+        try:
+            length = dict(scope.get("headers") or []).get(b"content-length")
+            if length is not None and (not length.isdigit() or int(length) > limit):
+                status["code"] = 413 if length.isdigit() else 400
+                detail = f"request body exceeds the limit of {limit} bytes" if status["code"] == 413 else "bad Content-Length"
+                await _send_json(send, status["code"], {"detail": detail}, [id_header])
+                return
+            received = 0
+
+            async def limited_receive():
+                nonlocal received
+                message = await receive()
+                if message["type"] == "http.request":
+                    received += len(message.get("body", b""))
+                    if received > limit:
+                        raise _BodyTooLarge(limit)
+                return message
+
+            try:
+                await self.app(scope, limited_receive, send_wrapper)
+            except _BodyTooLarge as error:
+                if status["started"]:
+                    raise
+                status["code"] = 413
+                await _send_json(send, 413, {"detail": error.detail}, [id_header])
+        finally:
+            record = {
+                "event": "request",
+                "request_id": request_id,
+                "method": scope.get("method"),
+                "path": scope.get("path"),
+                "status": status["code"],
+                "duration_ms": round((time.perf_counter() - started) * 1e3, 3),
+            }
+            record.update(scope["state"].get("log", {}))
+            log.info(json.dumps(record))
+
+
+class _JsonLineFormatter(logging.Formatter):
+    def format(self, record: logging.LogRecord) -> str:
+        message = record.getMessage()
+        if message.startswith("{"):
+            return message[:1] + f'"ts": {record.created:.3f}, "level": "{record.levelname}", ' + message[1:]
+        return json.dumps({"ts": round(record.created, 3), "level": record.levelname, "message": message})
+
+
+def configure_logging(level: int = logging.INFO) -> None:
+    if not any(getattr(h, "_vrd_serve", False) for h in log.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(_JsonLineFormatter())
+        handler._vrd_serve = True  # type: ignore[attr-defined]
+        log.addHandler(handler)
+    log.setLevel(level)
+    log.propagate = False
+
+
+# --- helpers -------------------------------------------------------------------------------------------------------
+def _error(loc: tuple, message: str, status: int = 422) -> JSONResponse:
+    return JSONResponse(status_code=status, content={"detail": [{"loc": list(loc), "msg": message, "type": "value_error"}]})
+
+
+def _model_summary(runtime: Runtime) -> dict:
+    m = runtime.manifest
+    return {
+        "name": m.get("model", "VRD"),
+        "dt_s": runtime.dt_s,
+        "horizon_s": runtime.horizon_s,
+        "num_targets": runtime.num_targets,
+        "version": m.get("versions", {}).get("vrd_lightning"),
+        "encoder_sha256": m["graphs"]["encoder"]["sha256"],
+        "rssm_step_sha256": m["graphs"]["rssm_step"]["sha256"],
+    }
+
+
+def _check_forecast_options(runtime: Runtime, horizon_s: float, num_worlds: int, loc_prefix: tuple) -> None:
+    if not 0.1 - 1e-9 <= horizon_s <= runtime.horizon_s + 1e-9 or abs(horizon_s * 10 - round(horizon_s * 10)) > 1e-6:
+        raise RequestError(
+            (*loc_prefix, "horizon_s"), f"must be a multiple of 0.1 s in [0.1, {runtime.horizon_s:g}] (the model's horizon)"
+        )
+    if not 1 <= num_worlds <= min(6, runtime.num_targets):
+        raise RequestError((*loc_prefix, "num_worlds"), f"must be in 1..{min(6, runtime.num_targets)}")
+
+
+def _worlds(positions: np.ndarray, probabilities: np.ndarray, scene, rows: np.ndarray, scored=None) -> list[dict]:
+    """(K, A, H, 2) scene-frame positions -> the response's worlds (request frame) for agent ``rows``."""
+    xy = trajectories_to_request_frame(positions[:, rows], scene)
+    ids = [str(scene.track_ids[r]) for r in rows]
+    worlds = []
+    for k in range(xy.shape[0]):
+        agents = []
+        for j, agent_id in enumerate(ids):
+            entry = {"id": agent_id, "trajectory": xy[k, j].tolist()}
+            if scored is not None:
+                entry["scored"] = bool(scored[j])
+            agents.append(entry)
+        worlds.append({"probability": float(probabilities[k]), "agents": agents})
+    return worlds
+
+
+def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, settings: Settings):
+    """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario; DataError on bad input."""
+    from datamodules.av2_extractor import extract_scenario, read_tracks
+    from datamodules.errors import DataError
+
+    with tempfile.TemporaryDirectory(prefix="vrd-av2-") as tmp:
+        staging = Path(tmp) / "upload.parquet"
+        staging.write_bytes(parquet_bytes)
+        scenario_id = read_tracks(staging).scenario_id
+        if not _SAFE_ID.match(scenario_id) or scenario_id in (".", ".."):
+            raise DataError("scenario", f"scenario_id {scenario_id!r} is not a plain identifier")
+        folder = Path(tmp) / scenario_id
+        folder.mkdir()
+        staging.rename(folder / f"scenario_{scenario_id}.parquet")
+        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes)
+        return extract_scenario(folder, num_history_steps=40, map_radius_m=settings.map_radius_m)
+
+
+# --- the app -------------------------------------------------------------------------------------------------------
+def create_app(artifacts_dir: str | Path | None = None, settings: Settings | None = None) -> FastAPI:
+    """Build the service; raises :class:`ArtifactError` at once when the artifacts cannot be served."""
+    settings = settings or Settings.from_env()
+    artifacts_dir = artifacts_dir or os.environ.get(ARTIFACTS_ENV)
+    if not artifacts_dir:
+        raise ArtifactError(f"no artifacts folder: pass artifacts_dir or set {ARTIFACTS_ENV}")
+    configure_logging()
+    runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads)
+    if settings.warmup:
+        _warmup(runtime)
+        try:  # the AV2 route's readers, imported now rather than on its first request (~2 s)
+            import av2.map.map_api  # noqa: F401
+
+            import datamodules.av2_extractor  # noqa: F401
+        except ImportError:
+            pass
+    summary = _model_summary(runtime)
+
+    app = FastAPI(title="VRD forecast service", version=str(summary["version"]))
+    app.state.runtime = runtime
+    app.state.settings = settings
+    app.add_middleware(ServiceMiddleware, max_body_bytes=settings.max_body_bytes)
+    log.info(json.dumps({"event": "startup", "artifacts": str(artifacts_dir), **summary, "settings": asdict(settings)}))
+
+    @app.exception_handler(RequestError)
+    async def _request_error(request: Request, error: RequestError):
+        return _error(error.loc, error.message)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, error: RequestValidationError):
+        errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in error.errors()]
+        return JSONResponse(status_code=422, content={"detail": errors})
+
+    @app.get("/healthz")
+    def healthz():
+        return {"status": "ok"}
+
+    @app.get("/v1/model")
+    def model_info():
+        m = runtime.manifest
+        return {
+            **summary,
+            "timestep_s": 0.1,
+            "substeps": runtime.substeps,
+            "observation_steps": runtime.observation_steps,
+            "agent_types": m.get("agent_types"),
+            "polyline_types": m.get("polyline_types"),
+            "config": m.get("config"),
+            "versions": m.get("versions"),
+            "limits": {
+                "max_agents": settings.max_agents,
+                "max_polylines": settings.max_polylines,
+                "max_body_bytes": settings.max_body_bytes,
+                "max_num_worlds": min(6, runtime.num_targets),
+                "max_horizon_s": runtime.horizon_s,
+                "max_ego_plan_points": runtime.horizon_steps,
+            },
+        }
+
+    def run_forecast(request: Request, scene, horizon_s: float, num_worlds: int, ego_plan=None) -> tuple:
+        horizon_steps = int(round(horizon_s * 10))
+        feeds = scene_feeds(scene)
+        result = runtime.forecast(feeds, num_worlds, ego_plan, horizon_steps)
+        return result.trajectories[0], result.probabilities[0], result.timing_ms
+
+    @app.post("/v1/forecast", response_model=ForecastResponse)
+    def forecast(body: ForecastRequest, request: Request):
+        t0 = time.perf_counter()
+        if len(body.agents) > settings.max_agents:
+            raise RequestError(("body", "agents"), f"{len(body.agents)} agents; at most {settings.max_agents} are served")
+        num_lines = len(body.lanes) + len(body.crosswalks)
+        if num_lines > settings.max_polylines:
+            raise RequestError(("body", "lanes"), f"{num_lines} lanes and crosswalks; at most {settings.max_polylines}")
+        _check_forecast_options(runtime, body.horizon_s, body.num_worlds, ("body",))
+        if body.ego_plan is not None and len(body.ego_plan) > runtime.horizon_steps:
+            raise RequestError(("body", "ego_plan"), f"at most {runtime.horizon_steps} points (the model's horizon at 10 Hz)")
+        try:
+            scene = request_to_scene(body, map_radius_m=settings.map_radius_m, max_polylines=settings.max_polylines)
+        except ValueError as error:
+            if isinstance(error, RequestError):
+                raise
+            raise RequestError(("body", "agents"), str(error)) from error
+        plan = None if body.ego_plan is None else plan_to_scene(body.ego_plan, scene)
+        t1 = time.perf_counter()
+        positions, probabilities, timing = run_forecast(request, scene, body.horizon_s, body.num_worlds, plan)
+        t2 = time.perf_counter()
+        worlds = _worlds(positions, probabilities, scene, np.arange(scene.num_agents))
+        timing_ms = {
+            "featurize": round((t1 - t0) * 1e3, 3),
+            "encode": round(timing["encode"], 3),
+            "dream": round(timing["dream"], 3),
+            "model": round((t2 - t1) * 1e3, 3),
+            "total": round((time.perf_counter() - t0) * 1e3, 3),
+        }
+        request.scope["state"]["log"] = {
+            "agents": scene.num_agents, "polylines": scene.num_polylines, "num_worlds": body.num_worlds,
+            "horizon_s": body.horizon_s, "ego_plan": plan is not None, "timing_ms": timing_ms,
+        }
+        return JSONResponse(
+            {
+                "scenario_id": body.scenario_id,
+                "horizon_s": body.horizon_s,
+                "timestep_s": 0.1,
+                "worlds": worlds,
+                "model": summary,
+                "timing_ms": timing_ms,
+            }
+        )
+
+    @app.post("/v1/forecast/av2", response_model=ForecastResponse)
+    def forecast_av2(
+        request: Request,
+        scenario: UploadFile = File(..., description="the scenario parquet (scenario_<id>.parquet)"),
+        map_file: UploadFile = File(..., alias="map", description="the map JSON (log_map_archive_<id>.json)"),
+        horizon_s: float = Form(6.0),
+        num_worlds: int = Form(1),
+    ):
+        from datamodules.errors import DataError
+
+        t0 = time.perf_counter()
+        _check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
+        try:
+            scene = _scene_from_av2_upload(scenario.file.read(), map_file.file.read(), settings)
+        except DataError as error:
+            field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
+            raise RequestError(("body", field), error.problem) from error
+        except (ValueError, KeyError, TypeError, IndexError, AttributeError, OSError) as error:
+            raise RequestError(("body", "scenario"), f"{type(error).__name__}: {error}") from error
+        if scene.num_agents > settings.max_agents:
+            raise RequestError(("body", "scenario"), f"{scene.num_agents} tracks; at most {settings.max_agents}")
+        if scene.num_polylines > settings.max_polylines:
+            raise RequestError(("body", "map"), f"{scene.num_polylines} polylines; at most {settings.max_polylines}")
+        t1 = time.perf_counter()
+        positions, probabilities, timing = run_forecast(request, scene, horizon_s, num_worlds)
+        t2 = time.perf_counter()
+        present = np.flatnonzero(scene.agent_history_mask[:, -1])
+        worlds = _worlds(positions, probabilities, scene, present, scored=scene.scored_mask[present])
+        timing_ms = {
+            "featurize": round((t1 - t0) * 1e3, 3),
+            "encode": round(timing["encode"], 3),
+            "dream": round(timing["dream"], 3),
+            "model": round((t2 - t1) * 1e3, 3),
+            "total": round((time.perf_counter() - t0) * 1e3, 3),
+        }
+        request.scope["state"]["log"] = {
+            "scenario_id": scene.scenario_id, "agents": scene.num_agents, "polylines": scene.num_polylines,
+            "num_worlds": num_worlds, "horizon_s": horizon_s, "timing_ms": timing_ms,
+        }
+        return JSONResponse(
+            {
+                "scenario_id": scene.scenario_id,
+                "horizon_s": round(horizon_s * 10) / 10,
+                "timestep_s": 0.1,
+                "scored_track_ids": [str(t) for t in scene.track_ids[scene.scored_mask]],
+                "worlds": worlds,
+                "model": summary,
+                "timing_ms": timing_ms,
+            }
+        )
+
+    return app
+
+
+def _warmup(runtime: Runtime) -> None:
+    """One tiny forecast at start-up: a graph that loads but cannot run fails here, not on the first request."""
+    from datamodules.scene import make_scene, pad_scenes
+
+    t = np.arange(40) * 0.1
+    states = np.zeros((2, 40, 5))
+    states[0, :, 0], states[0, :, 3] = 5 * t, 5.0
+    states[1, :, 0], states[1, :, 1], states[1, :, 3] = 5 * t - 10, 3.5, 5.0
+    line = np.stack([np.linspace(-50, 50, 30), np.zeros(30)], axis=1)
+    scene = make_scene(
+        scenario_id="warmup", track_ids=["ego", "other"], states=states, valid=np.ones((2, 40), bool),
+        agent_type=np.zeros(2, np.int64), scored_mask=np.ones(2, bool), ego_index=0, present_index=39,
+        num_history_steps=40, num_future_steps=0, polylines=[line], polyline_types=[0], has_future=False,
+    )
+    try:
+        result = runtime.forecast(encoder_inputs(pad_scenes([scene])), 1)
+    except Exception as error:  # onnxruntime's own errors
+        raise ArtifactError(f"{runtime.artifacts_dir}: the graphs load but do not run: {error}") from error
+    if not np.isfinite(result.trajectories).all():
+        raise ArtifactError(f"{runtime.artifacts_dir}: the warm-up forecast is not finite")

@@ -1,0 +1,85 @@
+"""The `vrd` command line as a user runs it: subcommands, the baseline's metrics file, fit/test on each dataset."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIGS = REPO / "configs"
+
+
+def vrd(*args: str, cwd: Path | None = None, timeout: int = 600) -> subprocess.CompletedProcess:
+    """Run ``vrd`` in a fresh interpreter, as the console script does."""
+    return subprocess.run(
+        [sys.executable, "-c", "from vrd_lightning.cli import main; main()", *args],
+        cwd=cwd or REPO, capture_output=True, text=True, timeout=timeout,
+    )
+
+
+def test_help_lists_every_subcommand():
+    result = vrd("--help")
+    assert result.returncode == 0
+    for name in ("fit", "validate", "test", "predict", "generate", "demo", "plot", "export", "serve"):
+        assert f"  {name} " in result.stdout
+
+
+def test_unknown_subcommand_fails_clearly():
+    result = vrd("tarin")
+    assert result.returncode == 2 and "unknown subcommand 'tarin'" in result.stderr
+
+
+def test_constant_velocity_metrics_file(generated_av2_root, tmp_path):
+    out = tmp_path / "m.json"
+    result = vrd(
+        "test", "--config", str(CONFIGS / "av2.yaml"), "--model=ConstantVelocity",
+        "--data.data_root", str(generated_av2_root), "--data.num_workers", "0",
+        "--data.cache_dir", str(tmp_path / "cache"), "--metrics_out", str(out),
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads(out.read_text())
+    assert set(metrics) == {
+        "minADE1_3s", "minFDE1_3s", "actorMR1_3s", "minADE1_6s", "minFDE1_6s", "actorMR1_6s",
+        "num_scenarios", "num_scored_agents",
+    }
+    assert metrics["num_scenarios"] > 0 and metrics["num_scored_agents"] >= metrics["num_scenarios"]
+    assert 0 < metrics["minADE1_3s"] < metrics["minADE1_6s"] < metrics["minFDE1_6s"]
+    assert 0 <= metrics["actorMR1_3s"] <= metrics["actorMR1_6s"] <= 1
+
+
+def test_test_refuses_a_split_without_ground_truth(generated_av2_root, tmp_path):
+    result = vrd(
+        "test", "--config", str(CONFIGS / "av2.yaml"), "--model=ConstantVelocity",
+        "--data.data_root", str(generated_av2_root), "--data.test_split", "test", "--data.num_workers", "0",
+        "--data.cache_dir", str(tmp_path / "cache"),
+    )
+    assert result.returncode != 0
+    assert "has no ground-truth future" in result.stderr
+
+
+@pytest.mark.parametrize("dataset", ["av2", "ind"])
+def test_fast_dev_run_fit_and_test_with_one_model_config(dataset, generated_av2_root, generated_ind_root, tmp_path):
+    """The same model config trains on either dataset: only `--data` changes."""
+    root = generated_av2_root if dataset == "av2" else generated_ind_root
+    data = "Av2DataModule" if dataset == "av2" else "InDDataModule"
+    common = [
+        "--config", str(CONFIGS / "av2.yaml"), f"--data={data}", "--data.data_root", str(root),
+        "--data.num_workers", "0", "--data.batch_size", "2", "--data.cache_dir", str(tmp_path / "cache"),
+        "--model.hidden_dim", "32", "--trainer.default_root_dir", str(tmp_path / "runs"),
+    ]
+    if dataset == "ind":
+        common += ["--data.test_split", "test"]
+    fit = vrd("fit", *common, "--trainer.fast_dev_run", "2")
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    out = tmp_path / "m.json"
+    test = vrd("test", *common, "--trainer.fast_dev_run", "1", "--metrics_out", str(out))
+    assert test.returncode == 0, test.stderr[-3000:]
+    metrics = json.loads(out.read_text())
+    assert metrics["num_scenarios"] >= 1
+    for key in ("minADE1_6s", "minFDE1_6s", "actorMR1_6s", "avgMinFDE6_6s"):
+        assert key in metrics
+    assert metrics["avgMinFDE6_6s"] <= metrics["minFDE1_6s"] + 1e-9

@@ -1,0 +1,177 @@
+"""The synthetic AV2 generator: files load with av2's own readers, and the traffic has something to learn."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from datamodules.generate import TrafficConfig, intersection_network, random_network, simulate
+from datamodules.generate.av2_format import (
+    NUM_STEPS,
+    PRESENT_INDEX,
+    build_scenario,
+    generate_av2_dataset,
+    serialize_scenario_parquet,
+)
+
+av2_serialization = pytest.importorskip("av2.datasets.motion_forecasting.scenario_serialization")
+from av2.datasets.motion_forecasting.data_schema import TrackCategory  # noqa: E402
+from av2.map.map_api import ArgoverseStaticMap  # noqa: E402
+
+NUM_SCENARIOS = 6
+SEED = 7
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("av2_synthetic")
+    summary = generate_av2_dataset(out, NUM_SCENARIOS, SEED, num_workers=1, progress=False)
+    assert summary["written"] == NUM_SCENARIOS and summary["skipped"] == 0
+    return out
+
+
+def _scenario_dirs(root: Path) -> list[Path]:
+    return sorted(p for p in root.glob("*/*") if p.is_dir())
+
+
+def _load(folder: Path):
+    scenario = av2_serialization.load_argoverse_scenario_parquet(next(folder.glob("scenario_*.parquet")))
+    static_map = ArgoverseStaticMap.from_json(next(folder.glob("log_map_archive_*.json")))
+    return scenario, static_map
+
+
+def test_layout_and_splits(dataset: Path):
+    dirs = _scenario_dirs(dataset)
+    assert len(dirs) == NUM_SCENARIOS
+    assert {d.parent.name for d in dirs} <= {"train", "val", "test"}
+    for d in dirs:
+        assert (d / f"scenario_{d.name}.parquet").is_file()
+        assert (d / f"log_map_archive_{d.name}.json").is_file()
+        assert not list(d.glob("*.tmp*"))
+
+
+def test_scenarios_load_with_av2_and_follow_its_conventions(dataset: Path):
+    for folder in _scenario_dirs(dataset):
+        scenario, _ = _load(folder)
+        assert scenario.scenario_id == folder.name
+        assert len(scenario.timestamps_ns) == NUM_STEPS
+        assert np.allclose(np.diff(scenario.timestamps_ns), 1e8)
+        focal = [t for t in scenario.tracks if t.category == TrackCategory.FOCAL_TRACK]
+        assert len(focal) == 1 and focal[0].track_id == scenario.focal_track_id != "AV"
+        assert [s.timestep for s in focal[0].object_states] == list(range(NUM_STEPS))
+        av = [t for t in scenario.tracks if t.track_id == "AV"]
+        assert len(av) == 1 and [s.timestep for s in av[0].object_states] == list(range(NUM_STEPS))
+        for track in scenario.tracks:
+            for state in track.object_states:
+                assert state.observed == (state.timestep <= PRESENT_INDEX)
+        # Agents appear and leave: some tracks are not observed over all steps.
+        assert any(len(t.object_states) < NUM_STEPS for t in scenario.tracks)
+        assert all(t.track_id == "AV" or t.track_id.isdigit() for t in scenario.tracks)
+        # City-like coordinates: far from the origin.
+        assert np.linalg.norm(np.array(av[0].object_states[0].position)) > 100.0
+
+
+def test_maps_load_and_lane_graph_is_consistent(dataset: Path):
+    for folder in _scenario_dirs(dataset):
+        scenario, static_map = _load(folder)
+        lane_ids = set(static_map.vector_lane_segments)
+        assert len(lane_ids) > 5 and static_map.vector_pedestrian_crossings
+        for lane in static_map.vector_lane_segments.values():
+            assert set(lane.successors) <= lane_ids and set(lane.predecessors) <= lane_ids
+            for neighbor in (lane.left_neighbor_id, lane.right_neighbor_id):
+                assert neighbor is None or neighbor in lane_ids
+            assert static_map.get_lane_segment_centerline(lane.id).shape[1] == 3
+        av = next(t for t in scenario.tracks if t.track_id == "AV")
+        nearby = static_map.get_nearby_lane_segments(np.array(av.object_states[PRESENT_INDEX].position), 10.0)
+        assert nearby
+        some_lane = next(iter(lane_ids))
+        assert isinstance(static_map.get_lane_segment_successor_ids(some_lane), list)
+
+
+def test_vehicles_drive_on_lanes(dataset: Path):
+    distances = []
+    for folder in _scenario_dirs(dataset)[:3]:
+        scenario, static_map = _load(folder)
+        centerlines = np.concatenate(
+            [static_map.get_lane_segment_centerline(i)[:, :2] for i in static_map.vector_lane_segments]
+        )
+        for track in scenario.tracks:
+            if track.object_type.value == "vehicle":
+                xy = np.array([s.position for s in track.object_states[::10]])
+                d = np.linalg.norm(xy[:, None, :] - centerlines[None, :, :], axis=2).min(axis=1)
+                distances.extend(d.tolist())
+    assert np.median(distances) < 1.0
+
+
+def test_motion_is_not_constant_velocity(dataset: Path):
+    yaw_rates, speed_ranges = [], []
+    for folder in _scenario_dirs(dataset):
+        scenario, _ = _load(folder)
+        for track in scenario.tracks:
+            if track.object_type.value != "vehicle" or len(track.object_states) < 50:
+                continue
+            heading = np.unwrap([s.heading for s in track.object_states])
+            speed = np.linalg.norm([s.velocity for s in track.object_states], axis=1)
+            yaw_rates.append(np.abs(np.diff(heading)).max() * 10.0)
+            speed_ranges.append(speed.max() - speed.min())
+    assert max(yaw_rates) > 0.3  # rad/s: somebody turns
+    assert sum(r > 4.0 for r in speed_ranges) >= 3  # m/s: several brake or accelerate
+
+
+def test_determinism_and_resume(dataset: Path, tmp_path: Path):
+    again = tmp_path / "again"
+    generate_av2_dataset(again, 2, SEED, num_workers=1, progress=False)
+    first = {d.name: d for d in _scenario_dirs(dataset)}
+    for d in _scenario_dirs(again):
+        # Scenario i depends only on (seed, i), not on how many are generated.
+        assert d.name in first
+        a = pd.read_parquet(d / f"scenario_{d.name}.parquet")
+        b = pd.read_parquet(first[d.name] / f"scenario_{d.name}.parquet")
+        pd.testing.assert_frame_equal(a, b)
+        map_name = f"log_map_archive_{d.name}.json"
+        assert json.loads((d / map_name).read_text()) == json.loads((first[d.name] / map_name).read_text())
+    other = build_scenario(SEED + 1, 0)[0]
+    assert other.scenario_id not in first
+    summary = generate_av2_dataset(again, 2, SEED, num_workers=1, progress=False)
+    assert summary["written"] == 0 and summary["skipped"] == 2
+
+
+def test_fast_serializer_writes_what_av2_writes(tmp_path: Path):
+    scenario, _ = build_scenario(SEED, 3)
+    av2_serialization.serialize_argoverse_scenario_parquet(tmp_path / "a.parquet", scenario)
+    serialize_scenario_parquet(tmp_path / "b.parquet", scenario)
+    assert (tmp_path / "a.parquet").read_bytes() == (tmp_path / "b.parquet").read_bytes()
+
+
+def test_parallel_workers_match_serial(dataset: Path, tmp_path: Path):
+    generate_av2_dataset(tmp_path, 2, SEED, num_workers=2, progress=False)
+    first = {d.name: d for d in _scenario_dirs(dataset)}
+    for d in _scenario_dirs(tmp_path):
+        a = (d / f"scenario_{d.name}.parquet").read_bytes()
+        assert a == (first[d.name] / f"scenario_{d.name}.parquet").read_bytes()
+
+
+def test_long_simulation_keeps_spawning_without_ego():
+    rng = np.random.default_rng(3)
+    network = intersection_network(rng, "4way")
+    config = TrafficConfig(with_ego=False, pedestrian_rate=0.3, cyclist_rate=0.1, turn_probability=0.6)
+    sim = simulate(network, rng, duration_s=120.0, rate_hz=25.0, config=config)
+    assert sim.ego_index is None and "AV" not in sim.track_ids
+    concurrent = sim.valid.sum(axis=0)
+    assert concurrent[-500:].mean() > 0.5 * concurrent[:500].mean()  # traffic does not die out
+    assert {"vehicle", "pedestrian", "cyclist"} <= set(sim.object_types)
+    assert sim.valid.shape[1] == 3000 and len(set(sim.track_ids)) == len(sim.track_ids)
+
+
+def test_simulation_is_deterministic():
+    def run(seed):
+        rng = np.random.default_rng(seed)
+        return simulate(random_network(rng, "T"), rng, duration_s=5.0)
+
+    a, b, c = run(1), run(1), run(2)
+    assert np.array_equal(a.positions, b.positions) and a.track_ids == b.track_ids
+    assert a.positions.shape != c.positions.shape or not np.array_equal(a.positions, c.positions)

@@ -1,0 +1,110 @@
+"""The multi-world metrics against av2's own functions, and their reduction across DDP-style shards."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from av2.datasets.motion_forecasting.eval.metrics import compute_world_ade, compute_world_fde, compute_world_misses
+
+from datamodules.batch import SceneBatch
+from vrd_lightning.forecasting import ConstantVelocity
+from vrd_lightning.metrics import MultiWorldMetrics
+
+
+def av2_reference(forecasts: np.ndarray, truth: np.ndarray, scored: np.ndarray, steps: int) -> dict:
+    """The metrics through av2's functions, scene by scene: (B, K, A, H, 2), (B, A, H, 2), (B, A)."""
+    ades, fdes, misses, agents = [], [], 0, 0
+    for b in range(forecasts.shape[0]):
+        if not scored[b].any():
+            continue
+        pred = forecasts[b][:, scored[b], :steps].transpose(1, 0, 2, 3)  # (M, K, N, 2)
+        gt = truth[b][scored[b], :steps]
+        world_fde = compute_world_fde(pred, gt)
+        best = int(np.argmin(world_fde))
+        ades.append(compute_world_ade(pred, gt)[best])
+        fdes.append(world_fde[best])
+        misses += int(compute_world_misses(pred, gt)[:, best].sum())
+        agents += int(scored[b].sum())
+    return {"minADE": np.mean(ades), "minFDE": np.mean(fdes), "actorMR": misses / agents, "agents": agents}
+
+
+def test_random_worlds_match_av2():
+    rng = np.random.default_rng(0)
+    truth = rng.normal(size=(5, 7, 60, 2)).cumsum(axis=2)
+    forecasts = truth[:, None] + rng.normal(scale=2.0, size=(5, 6, 7, 60, 2))
+    scored = rng.random((5, 7)) < 0.6
+    scored[3] = False  # a scene with nothing scored counts nowhere
+    for steps in (30, 60):
+        metric = MultiWorldMetrics(steps)
+        metric.update(torch.from_numpy(forecasts), torch.from_numpy(truth), torch.from_numpy(scored))
+        ours = metric.compute()
+        ref = av2_reference(forecasts, truth, scored, steps)
+        assert float(ours["minADE"]) == pytest.approx(ref["minADE"], rel=1e-9)
+        assert float(ours["minFDE"]) == pytest.approx(ref["minFDE"], rel=1e-9)
+        assert float(ours["actorMR"]) == pytest.approx(ref["actorMR"], rel=1e-12)
+        assert int(ours["num_scenarios"]) == 4 and int(ours["num_scored_agents"]) == ref["agents"]
+
+
+def test_sharded_updates_reduce_like_one_pass():
+    """DDP sums each state across ranks; summing shard states must equal one pass over all scenes."""
+    rng = np.random.default_rng(1)
+    truth = torch.from_numpy(rng.normal(size=(8, 4, 30, 2)))
+    forecasts = truth[:, None] + torch.from_numpy(rng.normal(size=(8, 1, 4, 30, 2)))
+    scored = torch.from_numpy(rng.random((8, 4)) < 0.7)
+    whole = MultiWorldMetrics(30)
+    whole.update(forecasts, truth, scored)
+    shards = [MultiWorldMetrics(30) for _ in range(2)]
+    shards[0].update(forecasts[:5], truth[:5], scored[:5])
+    shards[1].update(forecasts[5:], truth[5:], scored[5:])
+    merged = MultiWorldMetrics(30)
+    for name in ("sum_ade", "sum_fde", "num_scenes", "num_misses", "num_agents"):
+        setattr(merged, name, sum(getattr(s, name) for s in shards))
+    merged._update_count = 1
+    for key, value in whole.compute().items():
+        assert float(merged.compute()[key]) == pytest.approx(float(value), rel=1e-12)
+
+
+def test_bad_shapes_are_refused():
+    metric = MultiWorldMetrics(30)
+    with pytest.raises(ValueError, match="B, K, A, H, 2"):
+        metric.update(torch.zeros(2, 3, 30, 2), torch.zeros(2, 3, 30, 2), torch.ones(2, 3, dtype=torch.bool))
+    with pytest.raises(ValueError, match="need 30 steps"):
+        metric.update(torch.zeros(2, 1, 3, 20, 2), torch.zeros(2, 3, 20, 2), torch.ones(2, 3, dtype=torch.bool))
+
+
+def constant_velocity_against_av2(scenes) -> None:
+    batch = SceneBatch.collate(scenes)
+    forecast = ConstantVelocity().forecast(batch).trajectories
+    # errors in the dataset frame, as the metrics file reports them
+    pred = batch.to_dataset_frame(forecast).numpy()
+    truth = batch.to_dataset_frame(batch.agent_future[..., :2]).numpy()
+    scored = batch.scored_mask.numpy()
+    metric = MultiWorldMetrics(60)
+    metric.update(forecast, batch.agent_future[..., :2], batch.scored_mask)
+    ours = metric.compute()
+    ref = av2_reference(pred, truth, scored, 60)
+    assert float(ours["minFDE"]) == pytest.approx(ref["minFDE"], rel=1e-5)
+    assert float(ours["minADE"]) == pytest.approx(ref["minADE"], rel=1e-5)
+    assert float(ours["actorMR"]) == pytest.approx(ref["actorMR"])
+
+
+def test_constant_velocity_on_real_scene_matches_av2(real_av2_dir, tmp_path):
+    from datamodules.av2_datamodule import Av2DataModule
+
+    split = tmp_path / "data" / "val"
+    split.mkdir(parents=True)
+    for scenario in real_av2_dir.iterdir():
+        (split / scenario.name).symlink_to(scenario)
+    datamodule = Av2DataModule(str(tmp_path / "data"), cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
+    scenes = [datamodule.dataset("val")[i] for i in range(len(datamodule.dataset("val")))]
+    assert sum(int(s.scored_mask.sum()) for s in scenes) > 0
+    constant_velocity_against_av2(scenes)
+
+
+def test_constant_velocity_on_generated_scenes_matches_av2(generated_av2_root, tmp_path):
+    from datamodules.av2_datamodule import Av2DataModule
+
+    datamodule = Av2DataModule(str(generated_av2_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
+    dataset = datamodule.dataset("val")
+    constant_velocity_against_av2([dataset[i] for i in range(len(dataset))])

@@ -1,0 +1,123 @@
+"""Pictures of dreamed rollouts against the ground truth, like the paper's Figure 3."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # files only: no display is needed, on a server or in CI
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from datamodules.batch import SceneBatch  # noqa: E402
+from datamodules.vocabulary import PolylineType  # noqa: E402
+
+MAP_STYLE = {
+    int(PolylineType.LANE_CENTERLINE): dict(color="#b0b0b0", lw=0.8, ls="--", zorder=1),
+    int(PolylineType.LANE_BOUNDARY): dict(color="#d8d8d8", lw=0.8, zorder=0),
+    int(PolylineType.CROSSWALK): dict(color="#e0a050", lw=1.2, zorder=1),
+}
+
+
+def scene_errors(forecast: np.ndarray, truth: np.ndarray, scored: np.ndarray) -> tuple[float, float]:
+    """Scene minADE1 and minFDE1 over its scored agents: forecast (A, H, 2), truth (A, H, 2), scored (A,)."""
+    if not scored.any():
+        return float("nan"), float("nan")
+    errors = np.linalg.norm(forecast[scored] - truth[scored], axis=-1)
+    return float(errors.mean()), float(errors[:, -1].mean())
+
+
+def plot_scene(batch: SceneBatch, index: int, forecast: torch.Tensor, path: str | Path, title: str = "") -> Path:
+    """Draw scene ``index`` of a batch: map, histories, ground truth, and the dream coloured by time.
+
+    ``forecast`` is (B, A, H, 2) in the scene frame (world 0 of a :class:`vrd_lightning.forecasting.Forecast`).
+    """
+    history = batch.agent_history[index].numpy()
+    history_mask = batch.agent_history_mask[index].numpy()
+    future = batch.agent_future[index, :, : forecast.shape[2], :2].numpy()
+    future_mask = batch.agent_future_mask[index, :, : forecast.shape[2]].numpy()
+    active = (batch.agent_mask[index] & batch.agent_history_mask[index, :, -1]).numpy()
+    scored = batch.scored_mask[index].numpy()
+    ego = int(batch.ego_index[index])
+    dream = forecast[index].detach().cpu().numpy()
+    ade, fde = scene_errors(dream, future, scored)
+
+    fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
+    points, point_mask = batch.map_points[index].numpy(), batch.map_point_mask[index].numpy()
+    for p in np.flatnonzero(batch.map_mask[index].numpy()):
+        line = points[p][point_mask[p]]
+        ax.plot(line[:, 0], line[:, 1], **MAP_STYLE.get(int(batch.map_type[index, p]), MAP_STYLE[0]))
+    times = np.arange(1, dream.shape[1] + 1) * 0.1
+    for a in np.flatnonzero(active):
+        is_ego = a == ego
+        past = history[a][history_mask[a]]
+        ax.plot(past[:, 0], past[:, 1], color="#d62728" if is_ego else "#1f77b4", lw=2.0 if is_ego else 1.2, zorder=3)
+        truth = future[a][future_mask[a]]
+        if len(truth):
+            ax.plot(truth[:, 0], truth[:, 1], color="#2ca02c", lw=1.2, ls=(0, (3, 2)), zorder=3)
+        dots = ax.scatter(
+            dream[a, :, 0], dream[a, :, 1], c=times, cmap="plasma", s=10 if is_ego else 5,
+            marker="s" if is_ego else "o", zorder=4, vmin=0, vmax=times[-1],
+        )
+        if scored[a]:
+            ax.plot(*history[a, -1, :2], marker="o", mfc="none", mec="black", ms=7, zorder=5)
+    fig.colorbar(dots, ax=ax, fraction=0.04, label="dream time (s)")
+    keep = active & history_mask[:, -1]
+    extent = np.concatenate([history[keep, -1, :2], dream[keep].reshape(-1, 2)])
+    lo, hi = extent.min(0) - 15, extent.max(0) + 15
+    centre, half = (lo + hi) / 2, max(hi - lo) / 2
+    ax.set_xlim(centre[0] - half, centre[0] + half)
+    ax.set_ylim(centre[1] - half, centre[1] + half)
+    ax.set_aspect("equal")
+    ax.plot([], [], color="#d62728", lw=2, label="ego history")
+    ax.plot([], [], color="#1f77b4", label="agent history")
+    ax.plot([], [], color="#2ca02c", ls="--", label="ground truth")
+    ax.scatter([], [], c="#f0a030", s=8, label="dream (colour = time)")
+    ax.plot([], [], marker="o", mfc="none", mec="black", ls="", label="scored agent")
+    ax.legend(loc="upper left", fontsize=8)
+    ax.set_title(f"{title}{batch.scenario_id[index]}\nminADE1 {ade:.2f} m   minFDE1 {fde:.2f} m", fontsize=10)
+    ax.set_xlabel("x (m, ego frame)")
+    ax.set_ylabel("y (m, ego frame)")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, bbox_inches="tight")
+    plt.close(fig)
+    return path
+
+
+@torch.no_grad()
+def plot_rollouts(model, datamodule, split: str, num_scenes: int, out_dir: str | Path, title: str = "") -> list[Path]:
+    """Forecast the first ``num_scenes`` scenes of ``split`` and write one PNG each."""
+    model.eval()
+    dataset = datamodule.dataset(split)
+    scenes = [dataset[i] for i in range(min(num_scenes, len(dataset)))]
+    batch = SceneBatch.collate(scenes)
+    forecast = model.forecast(batch.to(model.device), num_worlds=1).trajectories[:, 0].cpu()
+    return [
+        plot_scene(batch, i, forecast, Path(out_dir) / f"{batch.scenario_id[i]}.png", title)
+        for i in range(batch.batch_size)
+    ]
+
+
+def main(argv: list[str]) -> None:
+    parser = argparse.ArgumentParser(prog="vrd plot", description="draw dreamed rollouts against the ground truth")
+    parser.add_argument("--ckpt_path", required=True, help="a VRD checkpoint")
+    parser.add_argument("--data_root", required=True, help="dataset folder (Argoverse 2 or inD layout)")
+    parser.add_argument("--dataset", choices=("av2", "ind"), default="av2")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--num_scenes", type=int, default=4)
+    parser.add_argument("--out_dir", default="plots")
+    opts = parser.parse_args(argv)
+    from vrd_lightning.module import VRD
+
+    model = VRD.load_from_checkpoint(opts.ckpt_path, map_location="cpu", weights_only=True)
+    if opts.dataset == "av2":
+        from datamodules.av2_datamodule import Av2DataModule as DataModule
+    else:
+        from datamodules.ind_datamodule import InDDataModule as DataModule
+    datamodule = DataModule(data_root=opts.data_root, horizon_s=model.config.horizon_s)
+    for path in plot_rollouts(model, datamodule, opts.split, opts.num_scenes, opts.out_dir):
+        print(path)
