@@ -182,18 +182,64 @@ def read_tracks(parquet_path: str | Path) -> Av2Tracks:
 
 
 # --- map ---------------------------------------------------------------------------------------------------------
-def load_static_map(map_path: str | Path):
-    """:meth:`ArgoverseStaticMap.from_json`, with failures as :class:`DataError`."""
+def _static_map_from_json_bytes(path: Path, data: bytes):
+    """The body of :meth:`ArgoverseStaticMap.from_json` (av2 0.3.x), with orjson as the JSON parser.
+
+    Every object is built by av2's own constructors (``LaneSegment.from_dict`` ...), exactly as ``from_json`` does;
+    only the parse of the file differs (orjson: ~8x faster than ``json``, half of ``from_json``'s time).
+    """
+    import orjson
+    from av2.map.drivable_area import DrivableArea
+    from av2.map.lane_segment import LaneSegment
+    from av2.map.map_api import ArgoverseStaticMap
+    from av2.map.pedestrian_crossing import PedestrianCrossing
+
+    vector_data = orjson.loads(data)
+    return ArgoverseStaticMap(
+        log_id=path.stem.split("log_map_archive_")[1],
+        vector_drivable_areas={da["id"]: DrivableArea.from_dict(da) for da in vector_data["drivable_areas"].values()},
+        vector_lane_segments={ls["id"]: LaneSegment.from_dict(ls) for ls in vector_data["lane_segments"].values()},
+        vector_pedestrian_crossings={
+            pc["id"]: PedestrianCrossing.from_dict(pc)
+            for pc in vector_data.get("pedestrian_crossings", {}).values()
+        },
+        raster_drivable_area_layer=None,
+        raster_roi_layer=None,
+        raster_ground_height_layer=None,
+    )
+
+
+try:
+    import orjson as _orjson  # noqa: F401
+
+    HAVE_ORJSON = True
+except ImportError:  # pragma: no cover - orjson is optional
+    HAVE_ORJSON = False
+
+
+def load_static_map(map_path: str | Path, fast: bool = True):
+    """The scenario's ``ArgoverseStaticMap``, with failures as :class:`DataError`.
+
+    ``fast`` (and orjson installed): av2's ``from_json`` construction with a faster JSON parser (same objects);
+    otherwise :meth:`ArgoverseStaticMap.from_json` itself.
+    """
     from av2.map.map_api import ArgoverseStaticMap
 
     path = Path(map_path)
     if not path.is_file():
         raise DataError(path, "map JSON (log_map_archive_<id>.json) not found")
     try:
+        if fast and HAVE_ORJSON:
+            import orjson
+
+            try:
+                return _static_map_from_json_bytes(path, path.read_bytes())
+            except orjson.JSONDecodeError as error:
+                raise json.JSONDecodeError(str(error), "", 0) from error
         return ArgoverseStaticMap.from_json(path)
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as error:
         raise DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}") from error
-    except (KeyError, TypeError, ValueError, IndexError) as error:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
         raise DataError(path, f"not an AV2 map JSON: {type(error).__name__}: {error}") from error
 
 

@@ -22,6 +22,8 @@ import numpy as np
 from fastapi import FastAPI, File, Form, HTTPException, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from serve.featurize import (
     RequestError,
@@ -204,6 +206,33 @@ def _worlds(positions: np.ndarray, probabilities: np.ndarray, scene, rows: np.nd
     return worlds
 
 
+def _request_body_schema() -> dict:
+    """The OpenAPI request body of ``POST /v1/forecast`` (the route parses the raw body itself)."""
+    return {
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ForecastRequest"}}},
+        }
+    }
+
+
+def _add_request_schemas(app: FastAPI) -> None:
+    """Put :class:`ForecastRequest` and its parts into the OpenAPI components (see :func:`_request_body_schema`)."""
+    base = app.openapi
+
+    def openapi():
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = base()
+        request = ForecastRequest.model_json_schema(ref_template="#/components/schemas/{model}")
+        components = schema.setdefault("components", {}).setdefault("schemas", {})
+        components.update(request.pop("$defs", {}))
+        components["ForecastRequest"] = request
+        return schema
+
+    app.openapi = openapi
+
+
 def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, settings: Settings):
     """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario; DataError on bad input."""
     from datamodules.av2_extractor import extract_scenario, read_tracks
@@ -288,9 +317,20 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         result = runtime.forecast(feeds, num_worlds, ego_plan, horizon_steps)
         return result.trajectories[0], result.probabilities[0], result.timing_ms
 
-    @app.post("/v1/forecast", response_model=ForecastResponse)
-    def forecast(body: ForecastRequest, request: Request):
+    @app.post("/v1/forecast", response_model=ForecastResponse, openapi_extra=_request_body_schema())
+    async def forecast(request: Request):
+        raw = await request.body()  # the size limit applies while this streams in
+        return await run_in_threadpool(forecast_sync, raw, request)
+
+    def forecast_sync(raw: bytes, request: Request):
         t0 = time.perf_counter()
+        try:
+            # pydantic-core parses and validates in one pass: several times faster than json.loads + validation.
+            body = ForecastRequest.model_validate_json(raw)
+        except ValidationError as error:
+            raise RequestValidationError(
+                [{**e, "loc": ("body", *e.get("loc", ()))} for e in error.errors(include_url=False, include_context=False)]
+            ) from None
         if len(body.agents) > settings.max_agents:
             raise RequestError(("body", "agents"), f"{len(body.agents)} agents; at most {settings.max_agents} are served")
         num_lines = len(body.lanes) + len(body.crosswalks)
@@ -383,6 +423,7 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
             }
         )
 
+    _add_request_schemas(app)
     return app
 
 

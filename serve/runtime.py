@@ -82,6 +82,7 @@ class Runtime:
     artifacts_dir : what ``vrd export`` wrote.
     intra_op_threads : onnxruntime's intra-op threads per ``run`` (0 = onnxruntime's default, all cores).
     verify : check each graph's sha256 against the manifest.
+    allow_spinning : let idle intra-op threads spin (lower latency on an idle machine, wasted cores under load).
 
     Raises
     ------
@@ -89,7 +90,14 @@ class Runtime:
         On a missing or corrupt file, a sha256 mismatch, or graph inputs/outputs other than the manifest's.
     """
 
-    def __init__(self, artifacts_dir: str | Path, intra_op_threads: int = 1, inter_op_threads: int = 1, verify: bool = True):
+    def __init__(
+        self,
+        artifacts_dir: str | Path,
+        intra_op_threads: int = 1,
+        inter_op_threads: int = 1,
+        verify: bool = True,
+        allow_spinning: bool = False,
+    ):
         import onnxruntime as ort
 
         self.artifacts_dir = Path(artifacts_dir)
@@ -107,6 +115,9 @@ class Runtime:
         options.intra_op_num_threads = int(intra_op_threads)
         options.inter_op_num_threads = int(inter_op_threads)
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        # Idle intra-op threads sleep instead of spinning: requests run concurrently in the server's thread pool,
+        # and spinning workers would steal the cores those requests need.
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
         self.sessions = {}
         for graph in GRAPHS:
             entry = manifest["graphs"][graph]

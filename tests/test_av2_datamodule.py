@@ -171,6 +171,22 @@ def test_lanes_match_av2_nearby_query(scenario_dir: Path, radius: float):
     assert boundary.sum() >= 2 * len(reference)
 
 
+def test_fast_map_load_equals_av2_from_json(scenario_dir: Path):
+    from av2.map.map_api import ArgoverseStaticMap
+
+    map_path = scenario_files(scenario_dir)[1]
+    reference = ArgoverseStaticMap.from_json(map_path)
+    fast = load_static_map(map_path)
+    assert fast.log_id == reference.log_id
+    assert fast.vector_lane_segments.keys() == reference.vector_lane_segments.keys()
+    for lane_id, lane in reference.vector_lane_segments.items():
+        assert fast.vector_lane_segments[lane_id] == lane
+    assert fast.vector_pedestrian_crossings == reference.vector_pedestrian_crossings
+    assert fast.vector_drivable_areas.keys() == reference.vector_drivable_areas.keys()
+    slow = load_static_map(map_path, fast=False)
+    assert slow.vector_lane_segments.keys() == reference.vector_lane_segments.keys()
+
+
 def test_crosswalks_boundaries_and_splitting(scenario_dir: Path):
     static_map = load_static_map(scenario_files(scenario_dir)[1])
     scene = extract_scenario(scenario_dir, max_polyline_points=4)

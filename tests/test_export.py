@@ -19,7 +19,11 @@ TOLERANCE_M = 1e-3
 
 @pytest.fixture(scope="module")
 def torch_model(export_checkpoint):
-    return load_model(export_checkpoint)
+    # One thread: the reference is small, and on a busy 2-core machine more threads only contend.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield load_model(export_checkpoint)
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -310,7 +310,7 @@ class _Simulator:
         # Route arrays carry _ROUTE_WINDOW padding columns so "the next few lanes" is a plain slice-free gather.
         self.route_lane = np.full((cap, R + _ROUTE_WINDOW), -1)
         self.route_start = np.full((cap, R + _ROUTE_WINDOW), np.inf)
-        self.route_limit = np.full((cap, R + _ROUTE_WINDOW), np.inf)
+        self.route_limit = np.full((cap, R + _ROUTE_WINDOW), np.inf)  # curve speed limit squared, (m/s)^2
         # Route position of the first junction connector at or after each route position (R: none ahead).
         self.next_connector = np.full((cap, R + _ROUTE_WINDOW), R)
         # Where to wait for the connector at each route position: before the crosswalk in front of the junction if
@@ -325,7 +325,9 @@ class _Simulator:
         self.walk_s1 = np.full(cap, np.inf)
         self.tracks: list[_Track] = []
         self.ego_track: Optional[_Track] = None
+        self.ego_slot = -1
         self.route_slots = R
+        self.cur = np.zeros(cap, dtype=np.int64)  # route position of the lane each agent is on
 
     # ---- spawning ---------------------------------------------------------------------------------------------
 
@@ -371,6 +373,7 @@ class _Simulator:
         v0 = rng.uniform(*speed_range)
         self.v0[slot] = self.v0_base[slot] = v0
         self.s[slot], self.v[slot] = s, v0 * rng.uniform(0.6, 1.0)
+        self.cur[slot] = int(np.searchsorted(starts, s, side="right") - 1)
         self.length[slot] = length
         self.a_max[slot] = rng.uniform(a_lo, a_hi)
         self.headway[slot] = rng.uniform(1.0, 1.8)
@@ -382,7 +385,7 @@ class _Simulator:
         self.route_start[slot, :n] = starts
         # Drivers differ in how fast they take curves.
         self.route_limit[slot] = np.inf
-        self.route_limit[slot, :n] = net.speed_limit[route] * rng.uniform(0.85, 1.15)
+        self.route_limit[slot, :n] = (net.speed_limit[route] * rng.uniform(0.85, 1.15)) ** 2  # stored squared
         self.next_connector[slot] = self.route_slots
         self.junction_stop[slot] = np.inf
         following = self.route_slots
@@ -466,6 +469,7 @@ class _Simulator:
         slot = self._spawn_lane_agent(CAR, route, max(0.0, s), step, ego=True)
         self.v0[slot] = self.v0_base[slot] = v0
         self.ego_track = self.tracks[-1]
+        self.ego_slot = slot
 
     def populate(self) -> None:
         """Fill the map at t=0: vehicles spread along the non-junction vehicle lanes, pedestrians on sidewalks."""
@@ -511,7 +515,8 @@ class _Simulator:
     def spawn_arrivals(self, step: int) -> None:
         cfg, rng, net, dt = self.config, self.rng, self.net, self.dt
         entries = net.entry_vehicle
-        fires = rng.random(len(entries)) < cfg.vehicle_rate_per_lane * dt
+        draws = rng.random(len(entries) + 2)  # one draw per entry lane, one for pedestrians, one for cyclists
+        fires = draws[:-2] < cfg.vehicle_rate_per_lane * dt
         for lane in np.asarray(entries)[fires]:
             # Only enter when the lane start is clear, at a speed that lets the newcomer stop behind what is there.
             on_lane = self.active & self.on_lanes & (self.route_lane[:, 0] == lane) & (self.s < net.lengths[lane])
@@ -521,9 +526,9 @@ class _Simulator:
             slot = self._spawn_vehicle(int(lane), 0.0, step)
             if slot >= 0:
                 self.v[slot] = min(self.v[slot], math.sqrt(2 * 2.0 * max(free - 10.0, 0.0)))
-        if rng.random() < cfg.pedestrian_rate * dt:
+        if draws[-2] < cfg.pedestrian_rate * dt:
             self._spawn_pedestrian(step)
-        if rng.random() < cfg.cyclist_rate * dt:
+        if draws[-1] < cfg.cyclist_rate * dt:
             self._spawn_cyclist(step)
 
     # ---- one step ---------------------------------------------------------------------------------------------
@@ -535,10 +540,13 @@ class _Simulator:
         crosswalk_busy = np.zeros(len(net.network.crosswalks) + 1, dtype=bool)  # last entry: "no crosswalk"
 
         # Pedestrians on (or stepping onto) a crosswalk make it busy for vehicles.
+        near_kerb = False
         if len(walkers):
             ws = self.s[walkers]
-            on_cw = (self.walk_cw[walkers] >= 0) & (ws > self.walk_s0[walkers] - 0.6) & (ws < self.walk_s1[walkers])
+            to_kerb = self.walk_s0[walkers] - 0.6 - ws
+            on_cw = (to_kerb < 0) & (ws < self.walk_s1[walkers])
             crosswalk_busy[self.walk_cw[walkers][on_cw]] = True
+            near_kerb = bool(np.any((to_kerb >= 0) & (to_kerb < 4.0)))
 
         crosswalk_threat = np.zeros(len(crosswalk_busy), dtype=bool)
         if len(idx):
@@ -546,7 +554,7 @@ class _Simulator:
             rows = np.arange(n)
             s, v, L = self.s[idx], self.v[idx], self.length[idx]
             starts_all = self.route_start[idx]
-            cur = np.maximum((starts_all <= s[:, None]).sum(axis=1) - 1, 0)
+            cur = self.cur[idx]
             # The current and the next few route lanes of every agent, gathered once and reused below.
             window = cur[:, None] + np.arange(_ROUTE_WINDOW)[None, :]
             w_lane = self.route_lane[idx[:, None], window]
@@ -611,20 +619,20 @@ class _Simulator:
                 yielding[part] = yields
                 stop_gap[yielding] = np.minimum(stop_gap[yielding], np.maximum(dist_entry[yielding] - 1.0, 0.0))
 
-            if any_crossing:
+            if any_crossing and near_kerb:
                 # Tell pedestrians which crosswalks are unsafe: moving vehicles about to pass, and vehicles waiting at
                 # the line for this crosswalk (they go as soon as it clears, so newcomers let them). Cars waiting for
                 # the junction or queued on the crosswalk are walked around.
                 threat = (cross_cw >= 0) & (enter_gap < (2.5 * v + 3.0)[:, None]) & (self.cross_exit[idx] > (s - half)[:, None])
                 threat &= (v[:, None] > 0.5) | ((enter_gap > -0.5) & (enter_gap < 3.0) & ~yielding[:, None])
                 crosswalk_threat[cross_cw[threat]] = True
-            ego = self.is_ego[idx]
-            if ego.any():
-                stop_gap[ego] = np.minimum(stop_gap[ego], self.path_end[idx[ego]] - 2.0 - s[ego] - half[ego])
+            if self.ego_slot >= 0:
+                row = int(np.searchsorted(idx, self.ego_slot))  # idx is sorted; the AV never leaves
+                stop_gap[row] = min(stop_gap[row], self.path_end[self.ego_slot] - 2.0 - s[row] - half[row])
 
             # Curves ahead: the speed that still allows braking to each lane's curve limit at comfortable decel.
             ahead = np.maximum(w_start - s[:, None], 0.0)
-            allowed = np.sqrt(self.route_limit[idx[:, None], window] ** 2 + (2 * _COMFORT_DECEL) * ahead).min(axis=1)
+            allowed = np.sqrt((self.route_limit[idx[:, None], window] + (2 * _COMFORT_DECEL) * ahead).min(axis=1))
             v0 = np.minimum(self.v0[idx], allowed)
 
             a_max, headway, jam = self.a_max[idx], self.headway[idx], self.jam_gap[idx]
@@ -635,8 +643,11 @@ class _Simulator:
             )
             acc = np.clip(acc, -_MAX_DECEL, a_max)
             v_new = np.maximum(v + acc * dt, 0.0)
-            self.s[idx] = s + 0.5 * (v + v_new) * dt
+            s_new = s + 0.5 * (v + v_new) * dt
+            self.s[idx] = s_new
             self.v[idx] = v_new
+            # Lanes are >= 10 m and agents move < 2 m per step, so at most one lane boundary is crossed per step.
+            self.cur[idx] = cur + (s_new >= starts_all[rows, cur + 1])
 
         if len(walkers):
             ws, wv = self.s[walkers], self.v[walkers]
@@ -653,8 +664,10 @@ class _Simulator:
 
         # Occasional changes of desired speed (a driver easing off or speeding up; a walker slowing down).
         moving = np.flatnonzero(self.active & ~self.is_ego)
-        change = moving[rng.random(len(moving)) < dt / cfg.speed_change_interval_s]
-        self.v0[change] = self.v0_base[change] * rng.uniform(0.55, 1.15, len(change))
+        changes = rng.binomial(len(moving), dt / cfg.speed_change_interval_s) if len(moving) else 0
+        if changes:
+            change = rng.choice(moving, size=changes, replace=False)
+            self.v0[change] = self.v0_base[change] * rng.uniform(0.55, 1.15, changes)
 
         # Leave at the end of the path (the AV stops there instead).
         gone = np.flatnonzero(self.active & ~self.is_ego & (self.s >= self.path_end))
