@@ -9,8 +9,6 @@ future, so its scenes have ``has_future=False``: ``test`` refuses it (the defaul
 
 from __future__ import annotations
 
-from pathlib import Path
-
 from datamodules.av2_extractor import (
     EXTRACTOR_VERSION,
     MAX_FUTURE_STEPS,
@@ -18,7 +16,7 @@ from datamodules.av2_extractor import (
     Av2Extractor,
 )
 from datamodules.base import SceneDataModule
-from datamodules.cache import SceneCache, Source
+from datamodules.cache import Source
 
 
 class Av2DataModule(SceneDataModule):
@@ -31,11 +29,6 @@ class Av2DataModule(SceneDataModule):
     The others are :class:`~datamodules.base.SceneDataModule`'s; for AV2 ``horizon_s`` is at most 6 s and
     ``num_history_steps`` at most 50 (the present is step 49 of 110). ``map_radius_m`` is av2's nearby radius
     (L-infinity norm, see :mod:`datamodules.av2_extractor`).
-
-    Attributes
-    ----------
-    num_skipped : dict split -> number of scenarios skipped as bad by the last build of that split
-        (``skip_bad=True``; otherwise the first bad one raises :class:`~datamodules.errors.DataError`).
     """
 
     cache_name = "av2"
@@ -86,7 +79,6 @@ class Av2DataModule(SceneDataModule):
                 f"num_history_steps must be in [1, {PRESENT_INDEX + 1}] for AV2, got {self.num_history_steps}"
             )
         self.include_lane_boundaries = include_lane_boundaries
-        self.num_skipped: dict[str, int] = {}
 
     def list_sources(self, split: str) -> list[Source]:
         """Every scenario folder of the split, sorted by id (an empty list when the split folder is absent)."""
@@ -115,14 +107,3 @@ class Av2DataModule(SceneDataModule):
             "av2_extractor_version": EXTRACTOR_VERSION,
             "include_lane_boundaries": self.include_lane_boundaries,
         }
-
-    @property
-    def cache(self) -> SceneCache:
-        # Remember the cache object of the last build, whose ``num_skipped`` the base class does not keep.
-        self._last_cache = super().cache
-        return self._last_cache
-
-    def scene_files(self, split: str) -> list[Path]:
-        files = super().scene_files(split)
-        self.num_skipped[split] = int(getattr(self._last_cache, "num_skipped", 0))
-        return files

@@ -7,7 +7,8 @@ from abc import abstractmethod
 from pathlib import Path
 
 import lightning.pytorch as pl
-from torch.utils.data import DataLoader, Dataset
+from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, SceneCache, Source
@@ -84,6 +85,8 @@ class SceneDataModule(pl.LightningDataModule):
         self.skip_bad = skip_bad
         self.max_scenes_per_split = max_scenes_per_split
         self.datasets: dict[str, CachedSceneDataset] = {}
+        #: split -> scenarios skipped as bad by the last build of that split (with ``skip_bad``).
+        self.num_skipped: dict[str, int] = {}
 
     @property
     def num_future_steps(self) -> int:
@@ -119,9 +122,12 @@ class SceneDataModule(pl.LightningDataModule):
             sources = sources[: self.max_scenes_per_split]
         if not sources:
             raise FileNotFoundError(f"no scenarios found for split {split!r} under {self.data_root}")
-        return self.cache.build(
+        cache = self.cache
+        files = cache.build(
             split, sources, self.extractor(), num_workers=self.preprocess_workers, skip_bad=self.skip_bad
         )
+        self.num_skipped[split] = cache.num_skipped
+        return files
 
     def dataset(self, split: str) -> CachedSceneDataset:
         if split not in self.datasets:
@@ -147,11 +153,38 @@ class SceneDataModule(pl.LightningDataModule):
         elif stage == "predict":
             self.dataset(self.splits["predict"])
 
+    def _eval_sampler(self, dataset: Dataset) -> Sampler | None:
+        """Under DDP, a sampler that gives each scene to exactly one rank (for validate, test and predict).
+
+        Lightning's default ``DistributedSampler`` pads the dataset to a multiple of the world size by repeating
+        scenes, so the metrics, reduced across ranks, would count those scenes twice. This one leaves the ranks a
+        batch apart instead, which evaluation allows (no collective runs per step); Lightning keeps a sampler that
+        already is a ``DistributedSampler``. ``None`` outside DDP, or where ``use_distributed_sampler`` is off.
+        """
+        trainer = getattr(self, "trainer", None)
+        kwargs = trainer.distributed_sampler_kwargs if trainer is not None else None
+        if not kwargs or kwargs.get("num_replicas", 1) <= 1:
+            return None
+        if not trainer._accelerator_connector.use_distributed_sampler:
+            return None
+        if len(dataset) < kwargs["num_replicas"]:
+            log.warning(
+                "%d scene(s) for %d processes: some rank would get none, so Lightning's padding sampler is used and "
+                "repeated scenes are counted twice in the metrics",
+                len(dataset),
+                kwargs["num_replicas"],
+            )
+            return None
+        return UnrepeatedDistributedSampler(dataset, num_replicas=kwargs["num_replicas"], rank=kwargs["rank"])
+
     def _loader(self, split: str, shuffle: bool, batch_size: int) -> DataLoader:
+        dataset = self.dataset(split)
+        sampler = None if shuffle else self._eval_sampler(dataset)
         return DataLoader(
-            self.dataset(split),
+            dataset,
             batch_size=batch_size,
             shuffle=shuffle,
+            sampler=sampler,
             num_workers=self.num_workers,
             collate_fn=SceneBatch.collate,
             persistent_workers=self.num_workers > 0,

@@ -85,6 +85,7 @@ class SceneCache:
 
     def __init__(self, root: str | Path, name: str, settings: dict):
         self.settings = settings
+        self.num_skipped = 0
         self.directory = Path(root) / f"{name}-{settings_key(settings)}"
 
     def split_dir(self, split: str) -> Path:

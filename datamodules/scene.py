@@ -199,20 +199,9 @@ def make_scene(
     window_valid[:, src_lo - start : src_hi - start] = valid[:, src_lo:src_hi]
     window = np.where(window_valid[..., None], states_to_scene_frame(window, origin, rotation), 0.0)
 
-    pieces, piece_types = [], []
-    radius_sq = map_radius_m**2
-    for line, kind in zip(polylines, polyline_types):
-        local = to_scene_frame(line, origin, rotation)
-        if (np.einsum("ij,ij->i", local, local) > radius_sq).all():
-            continue
-        for piece in split_polyline(local, max_polyline_points):
-            pieces.append(piece)
-            piece_types.append(kind)
-    map_points = np.zeros((len(pieces), max_polyline_points, 2), dtype=np.float32)
-    map_point_mask = np.zeros((len(pieces), max_polyline_points), dtype=bool)
-    for i, piece in enumerate(pieces):
-        map_points[i, : len(piece)] = piece
-        map_point_mask[i, : len(piece)] = True
+    map_points, map_point_mask, map_type = _crop_and_split_polylines(
+        polylines, polyline_types, origin, rotation, map_radius_m, max_polyline_points
+    )
 
     return SceneArrays(
         scenario_id=str(scenario_id),
@@ -226,11 +215,49 @@ def make_scene(
         ego_index=int(ego_index),
         map_points=map_points,
         map_point_mask=map_point_mask,
-        map_type=np.asarray(piece_types, dtype=np.int64),
+        map_type=map_type,
         origin=origin,
         rotation=rotation,
         has_future=has_future,
     )
+
+
+def _crop_and_split_polylines(
+    polylines: list[np.ndarray],
+    polyline_types: list[int],
+    origin: np.ndarray,
+    rotation: float,
+    radius_m: float,
+    max_points: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Polylines into the scene frame, keeping those with a point within ``radius_m``, cut like
+    :func:`split_polyline`; all lines at once, since real maps hold hundreds of them."""
+    lines = [np.asarray(line, dtype=np.float64).reshape(-1, 2) for line in polylines]
+    lengths = np.array([len(line) for line in lines], dtype=np.int64)
+    keep_nonempty = lengths > 0
+    if not keep_nonempty.any():
+        return np.zeros((0, max_points, 2), np.float32), np.zeros((0, max_points), bool), np.zeros(0, np.int64)
+    lines = [line for line, ok in zip(lines, keep_nonempty) if ok]
+    kinds = np.asarray(polyline_types, dtype=np.int64)[keep_nonempty]
+    lengths = lengths[keep_nonempty]
+    points = to_scene_frame(np.concatenate(lines), origin, rotation)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    nearest_sq = np.minimum.reduceat(np.einsum("ij,ij->i", points, points), starts)
+    kept = nearest_sq <= radius_m**2
+    starts, lengths, kinds = starts[kept], lengths[kept], kinds[kept]
+    # A line of n points becomes ceil((n - 1) / (L - 1)) pieces of at most L points sharing their end points.
+    step = max_points - 1
+    num_pieces = np.where(lengths <= max_points, 1, -(-(lengths - 1) // step))
+    line_of_piece = np.repeat(np.arange(len(lengths)), num_pieces)
+    first_piece = np.concatenate([[0], np.cumsum(num_pieces)[:-1]])
+    piece_rank = np.arange(len(line_of_piece)) - np.repeat(first_piece, num_pieces)
+    piece_start = starts[line_of_piece] + piece_rank * step
+    piece_length = np.minimum(max_points, starts[line_of_piece] + lengths[line_of_piece] - piece_start)
+    offsets = np.arange(max_points)
+    mask = offsets[None, :] < piece_length[:, None]
+    index = np.where(mask, piece_start[:, None] + offsets[None, :], 0)
+    map_points = np.where(mask[..., None], points[index], 0.0).astype(np.float32)
+    return map_points, mask, kinds[line_of_piece]
 
 
 #: The array fields of :class:`SceneArrays` that :func:`pad_scenes` stacks, with the axes that are padded.

@@ -64,7 +64,7 @@ def main(argv: list[str]) -> None:
         print(f"[demo] generating {config['num_scenarios']} scenarios into {data_root}")
         generate_av2_dataset(data_root, config["num_scenarios"], config["seed"])
     datamodule = Av2DataModule(data_root=str(data_root), **config.get("data", {}))
-    trainer_kwargs = {"max_epochs": 10_000, **config.get("trainer", {})}
+    trainer_kwargs = dict(config.get("trainer", {}))
 
     results, checkpoints = {}, {}
     variants = [

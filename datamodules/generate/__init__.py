@@ -11,6 +11,7 @@ from datamodules.generate.roads import (
     road_network,
 )
 from datamodules.generate.traffic import Simulation, TrafficConfig, apply_observation_noise, simulate
+from datamodules.generate.av2_format import generate_av2_dataset  # noqa: E402  (imports av2 only when called)
 
 __all__ = [
     "Crosswalk",
@@ -21,6 +22,7 @@ __all__ = [
     "Simulation",
     "TrafficConfig",
     "apply_observation_noise",
+    "generate_av2_dataset",
     "intersection_network",
     "random_network",
     "road_network",

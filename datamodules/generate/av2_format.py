@@ -16,6 +16,7 @@ import json
 import math
 import multiprocessing
 import os
+import re
 import time
 import uuid
 from pathlib import Path
@@ -179,6 +180,38 @@ def build_scenario(seed: int, index: int, config: Optional[TrafficConfig] = None
     return scenario, map_to_json(network, frame)
 
 
+def map_json_text(map_json: dict) -> str:
+    """``json.dumps(map_json, separators=(",", ":"))``, identical output, ~3x faster for the long point lists.
+
+    Point lists are formatted directly (``%r`` of a float is exactly what ``json`` writes) and spliced into the
+    dump of the remaining structure.
+    """
+    pieces: list[str] = []
+
+    def mark(points: list[dict]) -> str:
+        pieces.append("[" + ",".join('{"x":%r,"y":%r,"z":%r}' % (p["x"], p["y"], p["z"]) for p in points) + "]")
+        return f"@@{len(pieces) - 1}@@"
+
+    skeleton = {
+        "drivable_areas": {
+            k: {**area, "area_boundary": mark(area["area_boundary"])} for k, area in map_json["drivable_areas"].items()
+        },
+        "lane_segments": {
+            k: {
+                **lane,
+                **{key: mark(lane[key]) for key in ("centerline", "left_lane_boundary", "right_lane_boundary")},
+            }
+            for k, lane in map_json["lane_segments"].items()
+        },
+        "pedestrian_crossings": {
+            k: {**cw, "edge1": mark(cw["edge1"]), "edge2": mark(cw["edge2"])}
+            for k, cw in map_json["pedestrian_crossings"].items()
+        },
+    }
+    text = json.dumps(skeleton, separators=(",", ":"))
+    return re.sub(r'"@@(\d+)@@"', lambda m: pieces[int(m.group(1))], text)
+
+
 def _xyz(points: np.ndarray, frame: _CityFrame) -> list[dict]:
     city = frame.points(points)
     # Centimetres, like the real files; rounding in numpy keeps this cheap for thousands of points.
@@ -230,20 +263,26 @@ def serialize_scenario_parquet(save_path: Path, scenario) -> None:
     import pandas as pd
 
     counts = [len(track.object_states) for track in scenario.tracks]
-    states = [state for track in scenario.tracks for state in track.object_states]
-    position = np.array([state.position for state in states], dtype=np.float64).reshape(-1, 2)
-    velocity = np.array([state.velocity for state in states], dtype=np.float64).reshape(-1, 2)
+    # One pass over the states into a float table (bools and step indices are exact in float64).
+    table = np.array(
+        [
+            (s.observed, s.timestep, s.position[0], s.position[1], s.heading, s.velocity[0], s.velocity[1])
+            for track in scenario.tracks
+            for s in track.object_states
+        ],
+        dtype=np.float64,
+    ).reshape(-1, 7)
     columns = {
-        "observed": np.array([state.observed for state in states], dtype=bool),
+        "observed": table[:, 0].astype(bool),
         "track_id": np.repeat(np.array([track.track_id for track in scenario.tracks], dtype=object), counts),
         "object_type": np.repeat(np.array([track.object_type.value for track in scenario.tracks], dtype=object), counts),
         "object_category": np.repeat(np.array([track.category.value for track in scenario.tracks], dtype=np.int64), counts),
-        "timestep": np.array([state.timestep for state in states], dtype=np.int64),
-        "position_x": position[:, 0],
-        "position_y": position[:, 1],
-        "heading": np.array([state.heading for state in states], dtype=np.float64),
-        "velocity_x": velocity[:, 0],
-        "velocity_y": velocity[:, 1],
+        "timestep": table[:, 1].astype(np.int64),
+        "position_x": table[:, 2].copy(),
+        "position_y": table[:, 3].copy(),
+        "heading": table[:, 4].copy(),
+        "velocity_x": table[:, 5].copy(),
+        "velocity_y": table[:, 6].copy(),
     }
     frame = pd.DataFrame({name: pd.Series(values) for name, values in columns.items()})
     # The scenario-level columns, assigned as scalars in av2's order so their dtypes match.
@@ -280,11 +319,13 @@ def _write_one(task: tuple[str, int, int, str]) -> bool:
         return False
     scenario, map_json = build_scenario(seed, index)
     parquet_path.parent.mkdir(parents=True, exist_ok=True)
+    for stale in parquet_path.parent.glob("*.tmp*"):  # left by an interrupted run
+        stale.unlink(missing_ok=True)
     # Temp names in the same folder, then os.replace: a crash never leaves a half-written file under the real name.
     # The map goes first and the parquet last, so "both exist" means the scenario is complete.
     suffix = f".tmp{os.getpid()}"
     tmp_map = map_path.with_name(map_path.name + suffix)
-    tmp_map.write_text(json.dumps(map_json, separators=(",", ":")))
+    tmp_map.write_text(map_json_text(map_json))
     os.replace(tmp_map, map_path)
     tmp_parquet = parquet_path.with_name(parquet_path.name + suffix)
     serialize_scenario_parquet(tmp_parquet, scenario)

@@ -305,7 +305,6 @@ def _build_arm(
         incoming_chains.append(
             lane_chain((k + 0.5) * LANE_WIDTH_M, LANE_WIDTH_M, True, LaneKind.VEHICLE, marks(k, n_incoming, bike_lanes))
         )
-    outgoing_bike = incoming_bike = None
     if bike_lanes:
         bike_marks = (MarkType.DASHED_WHITE, MarkType.SOLID_WHITE)
         out_off = -(n_outgoing * LANE_WIDTH_M + BIKE_LANE_WIDTH_M / 2)

@@ -51,7 +51,9 @@ class TrafficConfig:
 
     Attributes
     ----------
-    vehicle_rate_per_lane : arrivals per second at each vehicle entry lane.
+    vehicle_rate_per_lane : arrivals per second at each vehicle entry lane. The junction has no signals (first come,
+        first served), so it serves roughly 0.3-0.6 vehicles/s in all; well above ~0.06 per lane on a 3-lane 4-way,
+        queues grow over long runs (harmless for 11 s scenarios, visible over 10 minutes).
     vehicle_spacing_m : mean gap between vehicles placed along the lanes at the start.
     desired_speed_mps : range of vehicles' desired speeds.
     speed_change_interval_s : mean time between changes of a vehicle's desired speed (braking/speeding up).
@@ -326,6 +328,7 @@ class _Simulator:
         self.tracks: list[_Track] = []
         self.ego_track: Optional[_Track] = None
         self.ego_slot = -1
+        self._member_cache: Optional[_Members] = None
         self.route_slots = R
         self.cur = np.zeros(cap, dtype=np.int64)  # route position of the lane each agent is on
 
@@ -365,6 +368,7 @@ class _Simulator:
         if agent_class == BICYCLE and net.kinds[route[0]] == LaneKind.VEHICLE:
             lateral = -(0.5 * net.widths[route[0]] - 0.7)  # keep right, leave room for cars
         length, width = rng.uniform(l_lo, l_hi), rng.uniform(w_lo, w_hi)
+        self._member_cache = None
         track = _Track(agent_class, path, lateral, length, width, slot=slot, start_step=step)
         self.tracks.append(track)
         n = len(route)
@@ -437,6 +441,7 @@ class _Simulator:
             start = max(0.0, s0 - rng.uniform(0.0, 15.0))  # many start close to the kerb, so crossings happen
         else:
             start = rng.uniform(0.0, cum[-1] * 0.8)
+        self._member_cache = None
         (l_lo, l_hi), (w_lo, w_hi), _, (a_lo, a_hi), jam = _CLASS_PARAMS[WALKER]
         self.tracks.append(_Track(WALKER, path, 0.0, rng.uniform(l_lo, l_hi), rng.uniform(w_lo, w_hi), slot, step))
         self.active[slot], self.on_lanes[slot], self.is_ego[slot] = True, False, False
@@ -533,38 +538,42 @@ class _Simulator:
 
     # ---- one step ---------------------------------------------------------------------------------------------
 
+    def _members(self) -> "_Members":
+        """Per-agent constants of the active agents, gathered once per change of membership (spawn or exit)."""
+        if self._member_cache is None:
+            self._member_cache = _Members(self)
+        return self._member_cache
+
     def step(self, step: int) -> None:
         dt, cfg, rng, net = self.dt, self.config, self.rng, self.net
-        idx = np.flatnonzero(self.active & self.on_lanes)
-        walkers = np.flatnonzero(self.active & ~self.on_lanes)
+        g = self._members()
+        idx, walkers = g.idx, g.walkers
         crosswalk_busy = np.zeros(len(net.network.crosswalks) + 1, dtype=bool)  # last entry: "no crosswalk"
 
         # Pedestrians on (or stepping onto) a crosswalk make it busy for vehicles.
         near_kerb = False
         if len(walkers):
             ws = self.s[walkers]
-            to_kerb = self.walk_s0[walkers] - 0.6 - ws
-            on_cw = (to_kerb < 0) & (ws < self.walk_s1[walkers])
-            crosswalk_busy[self.walk_cw[walkers][on_cw]] = True
+            to_kerb = g.walk_s0 - 0.6 - ws
+            on_cw = (to_kerb < 0) & (ws < g.walk_s1)
+            crosswalk_busy[g.walk_cw[on_cw]] = True
             near_kerb = bool(np.any((to_kerb >= 0) & (to_kerb < 4.0)))
 
         crosswalk_threat = np.zeros(len(crosswalk_busy), dtype=bool)
         if len(idx):
-            n = len(idx)
-            rows = np.arange(n)
-            s, v, L = self.s[idx], self.v[idx], self.length[idx]
-            starts_all = self.route_start[idx]
+            n, rows, half = len(idx), g.rows, g.half
+            s, v = self.s[idx], self.v[idx]
+            starts_all = g.starts
             cur = self.cur[idx]
             # The current and the next few route lanes of every agent, gathered once and reused below.
             window = cur[:, None] + np.arange(_ROUTE_WINDOW)[None, :]
-            w_lane = self.route_lane[idx[:, None], window]
+            w_lane = g.route_lane[rows[:, None], window]
             w_start = starts_all[rows[:, None], window]
             lane_now = w_lane[:, 0]
             s_in_lane = s - w_start[:, 0]
 
             # Leader: the nearest agent ahead on my current lane or, failing that, on one of my next route lanes.
             # Agents sorted by (lane, position in lane) turn "first agent on lane q beyond x" into one searchsorted.
-            half = 0.5 * L
             key = lane_now * _LANE_KEY + s_in_lane
             order = np.argsort(key)
             sorted_key = key[order]
@@ -578,18 +587,18 @@ class _Simulator:
             leader_v = v[cand[rows, best]]
 
             # Crosswalks: stop before a busy one (unless already on it).
-            cross_cw = self.cross_cw[idx]
-            any_crossing = bool(np.any(cross_cw >= 0))
+            cross_cw = g.cross_cw
+            any_crossing = g.any_crossing
             crosswalk_gap = np.full(n, np.inf)
             if any_crossing:
-                enter_gap = self.cross_enter[idx] - (s + half)[:, None]
+                enter_gap = g.cross_enter - (s + half)[:, None]
                 busy = crosswalk_busy[cross_cw] & (enter_gap > -0.5) & (enter_gap < 40.0)
                 crosswalk_gap = np.where(busy, np.maximum(enter_gap - 1.0, 0.0), np.inf).min(axis=1)
 
             # Junction priority: first come, first served by arrival time; agents inside or too close to stop go on.
-            first_conn = self.next_connector[idx, cur]
+            first_conn = g.next_connector[rows, cur]
             has_conn = first_conn < self.route_slots
-            dist_entry = self.junction_stop[idx, first_conn] - s - half  # inf when there is no connector ahead
+            dist_entry = g.junction_stop[rows, first_conn] - s - half  # inf when there is no connector ahead
             inside = first_conn == cur
             dist_entry = np.where(inside, 0.0, dist_entry)
             committed = inside | (dist_entry < v * v * (1 / 8.0) + 0.5)
@@ -598,7 +607,7 @@ class _Simulator:
             stop_gap = crosswalk_gap.copy()
             yielding = np.zeros(n, dtype=bool)
             if len(part) > 1:
-                conn_lane = self.route_lane[idx[part], first_conn[part]]
+                conn_lane = g.route_lane[part, first_conn[part]]
                 conflict = net.conflict[conn_lane[:, None], conn_lane[None, :]]
                 e = eta[part]
                 # Whoever cannot go anyway (a busy crosswalk first, or a stopped queue just past the junction) claims
@@ -623,19 +632,19 @@ class _Simulator:
                 # Tell pedestrians which crosswalks are unsafe: moving vehicles about to pass, and vehicles waiting at
                 # the line for this crosswalk (they go as soon as it clears, so newcomers let them). Cars waiting for
                 # the junction or queued on the crosswalk are walked around.
-                threat = (cross_cw >= 0) & (enter_gap < (2.5 * v + 3.0)[:, None]) & (self.cross_exit[idx] > (s - half)[:, None])
+                threat = (cross_cw >= 0) & (enter_gap < (2.5 * v + 3.0)[:, None]) & (g.cross_exit > (s - half)[:, None])
                 threat &= (v[:, None] > 0.5) | ((enter_gap > -0.5) & (enter_gap < 3.0) & ~yielding[:, None])
                 crosswalk_threat[cross_cw[threat]] = True
-            if self.ego_slot >= 0:
-                row = int(np.searchsorted(idx, self.ego_slot))  # idx is sorted; the AV never leaves
+            if g.ego_row >= 0:
+                row = g.ego_row
                 stop_gap[row] = min(stop_gap[row], self.path_end[self.ego_slot] - 2.0 - s[row] - half[row])
 
             # Curves ahead: the speed that still allows braking to each lane's curve limit at comfortable decel.
             ahead = np.maximum(w_start - s[:, None], 0.0)
-            allowed = np.sqrt((self.route_limit[idx[:, None], window] + (2 * _COMFORT_DECEL) * ahead).min(axis=1))
+            allowed = np.sqrt((g.route_limit[rows[:, None], window] + (2 * _COMFORT_DECEL) * ahead).min(axis=1))
             v0 = np.minimum(self.v0[idx], allowed)
 
-            a_max, headway, jam = self.a_max[idx], self.headway[idx], self.jam_gap[idx]
+            a_max, headway, jam = g.a_max, g.headway, g.jam_gap
             # One IDM evaluation against whichever obstacle is more restrictive: the leader or a stopped virtual one.
             acc = np.minimum(
                 _idm(v, v0, leader_gap, leader_v, a_max, headway, jam),
@@ -651,12 +660,12 @@ class _Simulator:
 
         if len(walkers):
             ws, wv = self.s[walkers], self.v[walkers]
-            cw = self.walk_cw[walkers]
-            kerb = self.walk_s0[walkers] - 0.6
+            cw = g.walk_cw
+            kerb = g.walk_s0 - 0.6
             # Wait at the kerb while a vehicle is about to pass; once on the crosswalk, keep going.
             hold = (cw >= 0) & crosswalk_threat[np.where(cw >= 0, cw, -1)] & (ws <= kerb) & (ws > kerb - 4.0)
             target = np.where(hold, 0.0, self.v0[walkers])
-            wv_new = wv + np.clip(target - wv, -1.5 * dt, self.a_max[walkers] * dt)
+            wv_new = wv + np.clip(target - wv, -1.5 * dt, g.walker_a_max * dt)
             ws_new = ws + wv_new * dt
             ws_new = np.where(hold, np.minimum(ws_new, kerb), ws_new)
             wv_new = np.where(hold & (ws_new >= kerb), 0.0, wv_new)
@@ -673,7 +682,33 @@ class _Simulator:
         gone = np.flatnonzero(self.active & ~self.is_ego & (self.s >= self.path_end))
         for slot in gone:
             self.tracks[self.track[slot]].end_step = step + 1
-        self.active[gone] = False
+        if len(gone):
+            self.active[gone] = False
+            self._member_cache = None
+
+
+class _Members:
+    """Compressed copies of the constant per-agent arrays for the agents active now (rows follow ``idx``)."""
+
+    def __init__(self, sim: "_Simulator"):
+        idx = np.flatnonzero(sim.active & sim.on_lanes)
+        self.idx, self.rows = idx, np.arange(len(idx))
+        self.walkers = np.flatnonzero(sim.active & ~sim.on_lanes)
+        self.half = 0.5 * sim.length[idx]
+        self.starts = sim.route_start[idx]
+        self.route_lane = sim.route_lane[idx]
+        self.route_limit = sim.route_limit[idx]
+        self.next_connector = sim.next_connector[idx]
+        self.junction_stop = sim.junction_stop[idx]
+        self.cross_cw = sim.cross_cw[idx]
+        self.cross_enter = sim.cross_enter[idx]
+        self.cross_exit = sim.cross_exit[idx]
+        self.any_crossing = bool(np.any(self.cross_cw >= 0))
+        self.a_max, self.headway, self.jam_gap = sim.a_max[idx], sim.headway[idx], sim.jam_gap[idx]
+        self.ego_row = int(np.searchsorted(idx, sim.ego_slot)) if sim.ego_slot >= 0 else -1
+        w = self.walkers
+        self.walk_cw, self.walk_s0, self.walk_s1 = sim.walk_cw[w], sim.walk_s0[w], sim.walk_s1[w]
+        self.walker_a_max = sim.a_max[w]
 
 
 def _idm(v, v0, gap, v_lead, a_max, headway, jam_gap):
@@ -718,8 +753,10 @@ def simulate(
     config = config or TrafficConfig()
     dt = 1.0 / rate_hz
     num_steps = int(round(duration_s * rate_hz))
-    warmup = int(round(config.warmup_s * rate_hz))
-    sim = _Simulator(network, rng, config, dt)
+    # The warm-up only has to settle gaps and queues, so it runs at a coarser step (IDM is stable at 0.2 s).
+    warmup_dt = max(dt, 0.2)
+    warmup = int(round(config.warmup_s / warmup_dt))
+    sim = _Simulator(network, rng, config, warmup_dt)
     sim.populate()
     sim.add_static_objects()
 
@@ -728,6 +765,8 @@ def simulate(
     v_log = np.zeros((num_steps, sim.capacity))
     for step in range(total):
         record = step - warmup
+        if record == 0:
+            sim.dt = dt
         if record >= 0:
             s_log[record] = sim.s
             v_log[record] = sim.v
@@ -809,15 +848,17 @@ def _wrap(angle):
 
 
 def _ar1_noise(rng: np.random.Generator, shape: tuple, sigma: np.ndarray, rho: float) -> np.ndarray:
-    """Zero-mean noise correlated over the last-but-one axis (time): x_t = rho x_{t-1} + sqrt(1-rho^2) sigma e_t."""
-    eps = rng.standard_normal(shape)
-    out = np.empty(shape)
-    out[:, 0] = eps[:, 0]
-    gain = math.sqrt(1 - rho**2)
+    """Zero-mean noise correlated over axis 1 (time): ``x_t = rho x_{t-1} + sqrt(1 - rho^2) e_t``, scaled per row.
+
+    float32 throughout: a 600 s, 25 Hz run has ~500 tracks x 15,000 steps.
+    """
+    out = rng.standard_normal(shape, dtype=np.float32)
+    gain = np.float32(math.sqrt(1 - rho**2))
+    rho32 = np.float32(rho)
     for t in range(1, shape[1]):
-        out[:, t] = rho * out[:, t - 1] + gain * eps[:, t]
-    sigma = np.asarray(sigma).reshape((-1,) + (1,) * (len(shape) - 1))
-    return out * sigma
+        out[:, t] = rho32 * out[:, t - 1] + gain * out[:, t]
+    out *= np.asarray(sigma, dtype=np.float32).reshape((-1,) + (1,) * (len(shape) - 1))
+    return out
 
 
 def apply_observation_noise(sim: Simulation, rng: np.random.Generator, config: TrafficConfig) -> Simulation:
@@ -835,9 +876,9 @@ def apply_observation_noise(sim: Simulation, rng: np.random.Generator, config: T
     pos_sigma = config.position_noise_m * size_scale
     head_sigma = np.where(walker, config.pedestrian_heading_noise_rad, config.heading_noise_rad)
     vel_sigma = np.full(n, config.velocity_noise_mps)
-    positions = sim.positions + _ar1_noise(rng, (n, steps, 2), pos_sigma, rho).astype(np.float32)
+    positions = sim.positions + _ar1_noise(rng, (n, steps, 2), pos_sigma, rho)
     headings = _wrap(sim.headings + _ar1_noise(rng, (n, steps), head_sigma, rho)).astype(np.float32)
-    velocities = sim.velocities + _ar1_noise(rng, (n, steps, 2), vel_sigma, rho).astype(np.float32)
+    velocities = sim.velocities + _ar1_noise(rng, (n, steps, 2), vel_sigma, rho)
     static = np.array([t in ("static", "construction", "riderless_bicycle", "background") for t in sim.object_types])
     velocities[static] = sim.velocities[static] + 0.3 * (velocities[static] - sim.velocities[static])
     invalid = ~sim.valid
