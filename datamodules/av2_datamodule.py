@@ -33,45 +33,9 @@ class Av2DataModule(SceneDataModule):
 
     cache_name = "av2"
 
-    def __init__(
-        self,
-        data_root: str,
-        cache_dir: str | None = None,
-        batch_size: int = 16,
-        eval_batch_size: int | None = None,
-        num_workers: int = 0,
-        preprocess_workers: int | None = None,
-        horizon_s: float = 6.0,
-        num_history_steps: int = 40,
-        map_radius_m: float = 150.0,
-        max_polyline_points: int = 20,
-        train_split: str = "train",
-        val_split: str = "val",
-        test_split: str = "val",
-        predict_split: str = "test",
-        skip_bad: bool = False,
-        max_scenes_per_split: int | None = None,
-        include_lane_boundaries: bool = True,
-    ):
-        # The base's parameters are spelled out (not **kwargs) so that the CLI sees every option.
-        super().__init__(
-            data_root,
-            cache_dir=cache_dir,
-            batch_size=batch_size,
-            eval_batch_size=eval_batch_size,
-            num_workers=num_workers,
-            preprocess_workers=preprocess_workers,
-            horizon_s=horizon_s,
-            num_history_steps=num_history_steps,
-            map_radius_m=map_radius_m,
-            max_polyline_points=max_polyline_points,
-            train_split=train_split,
-            val_split=val_split,
-            test_split=test_split,
-            predict_split=predict_split,
-            skip_bad=skip_bad,
-            max_scenes_per_split=max_scenes_per_split,
-        )
+    def __init__(self, data_root: str, include_lane_boundaries: bool = True, **kwargs):
+        # The base's settings pass through **kwargs; the CLI still lists them (jsonargparse follows super()).
+        super().__init__(data_root, **kwargs)
         if self.num_future_steps > MAX_FUTURE_STEPS:
             raise ValueError(f"horizon_s is at most {MAX_FUTURE_STEPS / 10:g} s for AV2, got {self.horizon_s}")
         if not 1 <= self.num_history_steps <= PRESENT_INDEX + 1:

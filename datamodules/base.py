@@ -12,7 +12,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, SceneCache, Source
-from datamodules.scene import SceneArrays
+from datamodules.scene import SceneArrays, limit_agents
 
 log = logging.getLogger(__name__)
 
@@ -20,16 +20,18 @@ SPLITS = ("train", "val", "test")
 
 
 class CachedSceneDataset(Dataset):
-    """Scenes read back from the cache, one ``.npz`` per item."""
+    """Scenes read back from the cache, one ``.npz`` per item, optionally cut to ``max_agents`` agents."""
 
-    def __init__(self, files: list[Path]):
+    def __init__(self, files: list[Path], max_agents: int | None = None):
         self.files = list(files)
+        self.max_agents = max_agents
 
     def __len__(self) -> int:
         return len(self.files)
 
     def __getitem__(self, index: int) -> SceneArrays:
-        return SceneArrays.load(self.files[index])
+        scene = SceneArrays.load(self.files[index])
+        return scene if self.max_agents is None else limit_agents(scene, self.max_agents)
 
 
 class SceneDataModule(pl.LightningDataModule):
@@ -44,6 +46,8 @@ class SceneDataModule(pl.LightningDataModule):
     test_split : the split that ``vrd test`` scores (``predict`` uses ``predict_split``).
     skip_bad : skip scenarios that cannot be read, logging how many, instead of stopping.
     max_scenes_per_split : keep only the first N sources per split (quick experiments).
+    max_train_agents : in training only, keep the ego, the scored agents, then the nearest, up to this many per
+        scene; evaluation always sees every agent.
     """
 
     #: Name of the cache folder; subclasses override.
@@ -67,6 +71,7 @@ class SceneDataModule(pl.LightningDataModule):
         predict_split: str = "test",
         skip_bad: bool = False,
         max_scenes_per_split: int | None = None,
+        max_train_agents: int | None = None,
     ):
         super().__init__()
         if round(horizon_s * 10) != horizon_s * 10 or horizon_s <= 0:
@@ -84,6 +89,7 @@ class SceneDataModule(pl.LightningDataModule):
         self.splits = {"fit": train_split, "validate": val_split, "test": test_split, "predict": predict_split}
         self.skip_bad = skip_bad
         self.max_scenes_per_split = max_scenes_per_split
+        self.max_train_agents = max_train_agents
         self.datasets: dict[str, CachedSceneDataset] = {}
         #: split -> scenarios skipped as bad by the last build of that split (with ``skip_bad``).
         self.num_skipped: dict[str, int] = {}
@@ -131,7 +137,13 @@ class SceneDataModule(pl.LightningDataModule):
 
     def dataset(self, split: str) -> CachedSceneDataset:
         if split not in self.datasets:
-            self.datasets[split] = CachedSceneDataset(self.scene_files(split))
+            files = self.scene_files(split)
+            if not files:
+                raise ValueError(
+                    f"split {split!r} under {self.data_root} yields no scenes with these settings "
+                    f"(skipped as bad: {self.num_skipped.get(split, 0)})"
+                )
+            self.datasets[split] = CachedSceneDataset(files)
         return self.datasets[split]
 
     def prepare_data(self) -> None:
@@ -177,27 +189,28 @@ class SceneDataModule(pl.LightningDataModule):
             return None
         return UnrepeatedDistributedSampler(dataset, num_replicas=kwargs["num_replicas"], rank=kwargs["rank"])
 
-    def _loader(self, split: str, shuffle: bool, batch_size: int) -> DataLoader:
-        dataset = self.dataset(split)
-        sampler = None if shuffle else self._eval_sampler(dataset)
+    def _loader(self, dataset: Dataset, shuffle: bool, batch_size: int) -> DataLoader:
         return DataLoader(
             dataset,
             batch_size=batch_size,
             shuffle=shuffle,
-            sampler=sampler,
+            sampler=None if shuffle else self._eval_sampler(dataset),
             num_workers=self.num_workers,
             collate_fn=SceneBatch.collate,
             persistent_workers=self.num_workers > 0,
         )
 
     def train_dataloader(self) -> DataLoader:
-        return self._loader(self.splits["fit"], True, self.batch_size)
+        train = self.dataset(self.splits["fit"])
+        if self.max_train_agents:
+            train = CachedSceneDataset(train.files, self.max_train_agents)
+        return self._loader(train, True, self.batch_size)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.splits["validate"], False, self.eval_batch_size)
+        return self._loader(self.dataset(self.splits["validate"]), False, self.eval_batch_size)
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader(self.splits["test"], False, self.eval_batch_size)
+        return self._loader(self.dataset(self.splits["test"]), False, self.eval_batch_size)
 
     def predict_dataloader(self) -> DataLoader:
-        return self._loader(self.splits["predict"], False, self.eval_batch_size)
+        return self._loader(self.dataset(self.splits["predict"]), False, self.eval_batch_size)

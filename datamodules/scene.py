@@ -95,6 +95,24 @@ class SceneArrays:
         return cls(**values)
 
 
+def limit_agents(scene: SceneArrays, max_agents: int) -> SceneArrays:
+    """Keep at most ``max_agents`` agents: the ego, then the scored agents, then the nearest to the ego.
+
+    Distances are taken at each agent's last observed step; the order of the kept rows is preserved.
+    """
+    if scene.num_agents <= max_agents:
+        return scene
+    last = np.where(scene.agent_history_mask.any(1), scene.agent_history.shape[1] - 1 - np.argmax(scene.agent_history_mask[:, ::-1], 1), 0)
+    positions = scene.agent_history[np.arange(scene.num_agents), last, :2]
+    distance = np.linalg.norm(positions, axis=1)  # the ego sits at the scene origin
+    priority = np.where(np.arange(scene.num_agents) == scene.ego_index, -2.0, np.where(scene.scored_mask, -1.0, 0.0))
+    keep = np.sort(np.lexsort((distance, priority))[:max_agents])
+    rows = {name: getattr(scene, name)[keep] for name in ("track_ids", "agent_history", "agent_history_mask",
+                                                           "agent_future", "agent_future_mask", "agent_type",
+                                                           "scored_mask")}
+    return dataclasses.replace(scene, ego_index=int(np.flatnonzero(keep == scene.ego_index)[0]), **rows)
+
+
 def rotation_matrix(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s], [s, c]])
@@ -259,6 +277,19 @@ def _crop_and_split_polylines(
     map_points = np.where(mask[..., None], points[index], 0.0).astype(np.float32)
     return map_points, mask, kinds[line_of_piece]
 
+
+#: What the encoder (in torch and in ONNX) reads: padded scene fields, then ``ego_mask`` (one-hot of ``ego_index``).
+ENCODER_INPUTS = (
+    "agent_history",
+    "agent_history_mask",
+    "agent_type",
+    "agent_mask",
+    "map_points",
+    "map_point_mask",
+    "map_type",
+    "map_mask",
+    "ego_mask",
+)
 
 #: The array fields of :class:`SceneArrays` that :func:`pad_scenes` stacks, with the axes that are padded.
 PADDED_FIELDS = {

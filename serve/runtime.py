@@ -14,19 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+from datamodules.scene import ENCODER_INPUTS
+
 MANIFEST_NAME = "manifest.json"
 GRAPHS = ("encoder", "rssm_step")
-ENCODER_INPUTS = (
-    "agent_history",
-    "agent_history_mask",
-    "agent_type",
-    "agent_mask",
-    "map_points",
-    "map_point_mask",
-    "map_type",
-    "map_mask",
-    "ego_mask",
-)
 #: What the manifest must state (besides ``graphs``) for the rollout to be well defined.
 REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "graphs")
 _NP_DTYPES = {"float32": np.float32, "bool": np.bool_, "int64": np.int64}

@@ -73,9 +73,9 @@ def generated_av2_root(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def generated_ind_root(tmp_path_factory) -> Path:
-    """One short generated inD recording in the download's layout."""
+    """One generated inD recording of 200 s (ten 20 s time blocks, so every split has windows)."""
     from datamodules.generate.ind_format import generate_ind_dataset
 
     root = tmp_path_factory.mktemp("generated_ind")
-    generate_ind_dataset(root, 1, seed=3, duration_s=60.0, num_workers=1, progress=False)
+    generate_ind_dataset(root, 1, seed=3, duration_s=200.0, num_workers=1, progress=False)
     return root

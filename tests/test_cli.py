@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
@@ -72,7 +73,7 @@ def test_fast_dev_run_fit_and_test_with_one_model_config(dataset, generated_av2_
         "--model.hidden_dim", "32", "--trainer.default_root_dir", str(tmp_path / "runs"),
     ]
     if dataset == "ind":
-        common += ["--data.test_split", "test"]
+        common += ["--data.test_split", "test", "--data.window_stride_s", "4.0"]
     fit = vrd("fit", *common, "--trainer.fast_dev_run", "2")
     assert fit.returncode == 0, fit.stderr[-3000:]
     out = tmp_path / "m.json"
@@ -83,3 +84,29 @@ def test_fast_dev_run_fit_and_test_with_one_model_config(dataset, generated_av2_
     for key in ("minADE1_6s", "minFDE1_6s", "actorMR1_6s", "avgMinFDE6_6s"):
         assert key in metrics
     assert metrics["avgMinFDE6_6s"] <= metrics["minFDE1_6s"] + 1e-9
+
+
+def test_predict_writes_an_av2_submission(generated_av2_root, tmp_path):
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    common = [
+        "--config", str(CONFIGS / "av2.yaml"), "--data.data_root", str(generated_av2_root),
+        "--data.num_workers", "0", "--data.batch_size", "4", "--data.cache_dir", str(tmp_path / "cache"),
+        "--model.hidden_dim", "32", "--trainer.default_root_dir", str(tmp_path / "runs"),
+    ]
+    fit = vrd("fit", *common, "--trainer.max_steps", "1", "--trainer.limit_val_batches", "1")
+    assert fit.returncode == 0, fit.stderr[-3000:]
+    checkpoint = next((tmp_path / "runs").rglob("last.ckpt"))
+    out = tmp_path / "submission.parquet"
+    predict = vrd(
+        "predict", *common, "--ckpt_path", str(checkpoint), "--predict_num_worlds", "6",
+        "--predictions_out", str(out),
+    )
+    assert predict.returncode == 0, predict.stderr[-3000:]
+    submission = ChallengeSubmission.from_parquet(out)
+    test_ids = sorted(p.name for p in (generated_av2_root / "test").iterdir() if p.is_dir())
+    assert sorted(submission.predictions) == test_ids
+    for probabilities, tracks in submission.predictions.values():
+        assert probabilities.shape == (6,) and abs(probabilities.sum() - 1) < 1e-6
+        assert tracks and all(t.shape == (6, 60, 2) for t in tracks.values())
+        assert all(np.isfinite(t).all() for t in tracks.values())

@@ -39,15 +39,19 @@ def test_ddp_fit_then_test_reduces_metrics_like_one_process(generated_av2_root, 
     # machine): then the forecasts are bitwise the same, and only the float64 sums' order differs.
     one_thread = {"OMP_NUM_THREADS": "1"}
     ddp = ["--trainer.strategy", "ddp", "--trainer.devices", "2"]
-    # 18 train scenes, batch 4 per rank: 3 steps an epoch, so 4 steps cross an epoch end (validation under DDP)
-    # and run both phases of the alternate schedule twice.
-    fit = vrd("fit", *common, *ddp, "--trainer.max_steps", "4", "--trainer.max_epochs", "-1", env=one_thread)
+    # The dream phase leaves the planner's scorer heads out of the loss, so training under DDP needs the detection
+    # of unused parameters (plain "ddp" stops at the second dream step); testing does not wrap the model in DDP.
+    ddp_fit = ["--trainer.strategy", "ddp_find_unused_parameters_true", "--trainer.devices", "2"]
+    # 18 train scenes, batch 4 per rank: one epoch is 3 steps (open loop, dream, open loop), then validation runs
+    # under DDP on uneven shards (2 + 1 scenes) and the checkpoint is written.
+    fit = vrd("fit", *common, *ddp_fit, "--trainer.max_epochs", "1", env=one_thread)
     assert fit.returncode == 0, fit.stderr[-4000:]
     assert "All distributed processes registered. Starting with 2 processes" in fit.stderr + fit.stdout
     (last,) = (tmp_path / "runs").rglob("last.ckpt")
     checkpoint = torch.load(last, weights_only=True)
-    assert checkpoint["global_step"] == 4
-    assert checkpoint["vrd_phase"] == {"phase": "open_loop", "global_step": 4}
+    assert checkpoint["global_step"] == 3
+    assert checkpoint["vrd_phase"] == {"phase": "dream", "global_step": 3}
+    assert "val/minFDE1_6s" in str(checkpoint["callbacks"])  # validation ran and was monitored
 
     test_args = ["--ckpt_path", str(last), "--trainer.logger", "false"]
     ddp_out, single_out = tmp_path / "ddp.json", tmp_path / "single.json"

@@ -60,11 +60,14 @@ def test_scenarios_load_with_av2_and_follow_its_conventions(dataset: Path):
         assert scenario.scenario_id == folder.name
         assert len(scenario.timestamps_ns) == NUM_STEPS
         assert np.allclose(np.diff(scenario.timestamps_ns), 1e8)
+        # As in the official release, the test split stops at the present.
+        last_step = PRESENT_INDEX if folder.parent.name == "test" else NUM_STEPS - 1
+        assert max(s.timestep for t in scenario.tracks for s in t.object_states) == last_step
         focal = [t for t in scenario.tracks if t.category == TrackCategory.FOCAL_TRACK]
         assert len(focal) == 1 and focal[0].track_id == scenario.focal_track_id != "AV"
-        assert [s.timestep for s in focal[0].object_states] == list(range(NUM_STEPS))
+        assert [s.timestep for s in focal[0].object_states] == list(range(last_step + 1))
         av = [t for t in scenario.tracks if t.track_id == "AV"]
-        assert len(av) == 1 and [s.timestep for s in av[0].object_states] == list(range(NUM_STEPS))
+        assert len(av) == 1 and [s.timestep for s in av[0].object_states] == list(range(last_step + 1))
         for track in scenario.tracks:
             for state in track.object_states:
                 assert state.observed == (state.timestep <= PRESENT_INDEX)

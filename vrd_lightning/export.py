@@ -26,6 +26,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from datamodules.scene import ENCODER_INPUTS
+
 MANIFEST_NAME = "manifest.json"
 ENCODER_NAME = "encoder.onnx"
 STEP_NAME = "rssm_step.onnx"
@@ -34,17 +36,6 @@ NUM_OBSERVATION_STEPS = 40
 STATE_WIDTH = 5
 OPSET = 17
 
-ENCODER_INPUTS = (
-    "agent_history",
-    "agent_history_mask",
-    "agent_type",
-    "agent_mask",
-    "map_points",
-    "map_point_mask",
-    "map_type",
-    "map_mask",
-    "ego_mask",
-)
 ENCODER_OUTPUTS = ("z", "h", "state", "active", "targets", "world_log_prob", "actions")
 STEP_INPUTS = ("h", "z", "state", "action", "target", "active", "ego_mask", "remaining", "ego_plan", "use_ego_plan")
 STEP_OUTPUTS = ("h", "z", "controls", "state", "substates", "action")

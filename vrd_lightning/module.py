@@ -18,6 +18,7 @@ class VRD(ForecastModule):
     Parameters
     ----------
     hidden_dim, subgraph_layers, global_layers, num_heads : VectorNet and RSSM sizes.
+    history_stride : VectorNet reads every n-th observed step (1 = all 40 at 10 Hz).
     model_dt_s : RSSM step (0.1, 0.2 or 0.5 s); sequence_length : T teacher steps (2 or 4).
     horizon_s : dream horizon (3 or 6 s); must match the data's ``horizon_s``.
     num_candidates, num_targets : TNT's N and M.
@@ -34,6 +35,7 @@ class VRD(ForecastModule):
         subgraph_layers: int = 3,
         global_layers: int = 2,
         num_heads: int = 4,
+        history_stride: int = 1,
         model_dt_s: float = 0.5,
         horizon_s: float = 6.0,
         sequence_length: int = 2,
@@ -69,6 +71,7 @@ class VRD(ForecastModule):
             subgraph_layers=subgraph_layers,
             global_layers=global_layers,
             num_heads=num_heads,
+            history_stride=history_stride,
             model_dt_s=model_dt_s,
             horizon_s=horizon_s,
             sequence_length=sequence_length,

@@ -5,13 +5,15 @@ Layout::
     out_dir/{train,val,test}/<scenario_id>/scenario_<scenario_id>.parquet
     out_dir/{train,val,test}/<scenario_id>/log_map_archive_<scenario_id>.json
 
-Each scenario is 11 s at 10 Hz (110 steps, the present at index 49), serialized with av2's own
-``serialize_argoverse_scenario_parquet``; the map JSON loads with ``ArgoverseStaticMap.from_json``. Like the real
-test split, our test split keeps its future (a synthetic set has nothing to hide); the files are otherwise alike.
+Each scenario is 11 s at 10 Hz (110 steps, the present at index 49), built as av2's ``ArgoverseScenario`` and written
+by :func:`serialize_scenario_parquet`, whose bytes equal av2's ``serialize_argoverse_scenario_parquet`` (a test
+checks) at a fraction of its cost; the map JSON loads with ``ArgoverseStaticMap.from_json``. As in the official
+release, the test split stops at the present: its tracks have no future, so only ``vrd predict`` runs on it.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -310,6 +312,16 @@ def _paths(out_dir: Path, split: str, scenario_id: str) -> tuple[Path, Path]:
     return folder / f"scenario_{scenario_id}.parquet", folder / f"log_map_archive_{scenario_id}.json"
 
 
+def without_future(scenario):
+    """The scenario cut at the present, as the official AV2 test split is: later states and empty tracks go."""
+    tracks = []
+    for track in scenario.tracks:
+        states = [state for state in track.object_states if state.timestep <= PRESENT_INDEX]
+        if states:
+            tracks.append(dataclasses.replace(track, object_states=states))
+    return dataclasses.replace(scenario, tracks=tracks)
+
+
 def _write_one(task: tuple[str, int, int, str]) -> bool:
     """Build and write one scenario; False when it was already complete on disk (resume)."""
     out_dir, seed, index, split = task
@@ -318,6 +330,8 @@ def _write_one(task: tuple[str, int, int, str]) -> bool:
     if parquet_path.exists() and map_path.exists():
         return False
     scenario, map_json = build_scenario(seed, index)
+    if split == "test":
+        scenario = without_future(scenario)
     parquet_path.parent.mkdir(parents=True, exist_ok=True)
     for stale in parquet_path.parent.glob("*.tmp*"):  # left by an interrupted run
         stale.unlink(missing_ok=True)

@@ -299,6 +299,7 @@ class _Simulator:
         self.active = np.zeros(cap, dtype=bool)
         self.on_lanes = np.zeros(cap, dtype=bool)  # vehicles and cyclists (IDM agents); else pedestrians
         self.is_ego = np.zeros(cap, dtype=bool)
+        self.edge_rider = np.zeros(cap, dtype=bool)  # cyclists at the edge of a vehicle lane: cars pass them
         self.track = np.full(cap, -1)
         self.s = np.zeros(cap)
         self.v = np.zeros(cap)
@@ -323,6 +324,8 @@ class _Simulator:
         self.cross_exit = np.full((cap, K), np.inf)
         # Pedestrians: the crosswalk of their path and where on the path it starts/ends.
         self.walk_cw = np.full(cap, -1)
+        self.waited = np.zeros(cap)  # seconds a pedestrian has waited at the kerb
+        self.patience = np.zeros(cap)  # after this, a pedestrian no longer lets waiting cars go first
         self.walk_s0 = np.full(cap, np.inf)
         self.walk_s1 = np.full(cap, np.inf)
         self.tracks: list[_Track] = []
@@ -366,13 +369,14 @@ class _Simulator:
         starts = np.concatenate([[0.0], np.cumsum(net.lengths[route])[:-1]])
         lateral = 0.0
         if agent_class == BICYCLE and net.kinds[route[0]] == LaneKind.VEHICLE:
-            lateral = -(0.5 * net.widths[route[0]] - 0.7)  # keep right, leave room for cars
+            lateral = -(0.5 * net.widths[route[0]] - 0.4)  # keep right, so cars can pass in the lane
         length, width = rng.uniform(l_lo, l_hi), rng.uniform(w_lo, w_hi)
         self._member_cache = None
         track = _Track(agent_class, path, lateral, length, width, slot=slot, start_step=step)
         self.tracks.append(track)
         n = len(route)
         self.active[slot], self.on_lanes[slot], self.is_ego[slot] = True, True, ego
+        self.edge_rider[slot] = lateral != 0.0
         self.track[slot] = len(self.tracks) - 1
         v0 = rng.uniform(*speed_range)
         self.v0[slot] = self.v0_base[slot] = v0
@@ -445,6 +449,7 @@ class _Simulator:
         (l_lo, l_hi), (w_lo, w_hi), _, (a_lo, a_hi), jam = _CLASS_PARAMS[WALKER]
         self.tracks.append(_Track(WALKER, path, 0.0, rng.uniform(l_lo, l_hi), rng.uniform(w_lo, w_hi), slot, step))
         self.active[slot], self.on_lanes[slot], self.is_ego[slot] = True, False, False
+        self.edge_rider[slot] = False
         self.track[slot] = len(self.tracks) - 1
         v0 = rng.uniform(*self.config.pedestrian_speed_mps)
         self.v0[slot] = self.v0_base[slot] = v0
@@ -456,6 +461,7 @@ class _Simulator:
         self.route_start[slot] = np.inf
         self.cross_cw[slot] = -1
         self.walk_cw[slot], self.walk_s0[slot], self.walk_s1[slot] = cw, s0, s1
+        self.waited[slot], self.patience[slot] = 0.0, rng.uniform(2.0, 8.0)
 
     def _spawn_ego(self, step: int) -> None:
         net, rng = self.net, self.rng
@@ -538,6 +544,25 @@ class _Simulator:
 
     # ---- one step ---------------------------------------------------------------------------------------------
 
+    @staticmethod
+    def _nearest_ahead(key, query, w_lane, w_start, s, v_c, half, lane_c, rows, subset=None):
+        """Gap to and speed of the nearest candidate ahead along each agent's route window.
+
+        Candidates (``key``, ``v_c``, ``lane_c``: all agents or the ``subset`` rows) sorted by (lane, position in
+        lane) turn "first candidate on lane q beyond x" into one searchsorted per window lane.
+        """
+        if len(key) == 0:
+            return np.full(len(rows), np.inf), np.zeros(len(rows))
+        order = np.argsort(key)
+        pos = np.minimum(np.searchsorted(key[order], query), len(key) - 1)
+        cand = order[pos]  # index into the candidates
+        agent = cand if subset is None else subset[cand]  # index into all agents
+        found = (lane_c[cand] == w_lane) & (w_lane >= 0) & (agent != rows[:, None])
+        s_in_lane_c = key[cand] - lane_c[cand] * _LANE_KEY
+        gaps = np.where(found, w_start + s_in_lane_c - (s + half)[:, None] - half[agent], np.inf)
+        best = gaps.argmin(axis=1)
+        return gaps[rows, best], v_c[cand[rows, best]]
+
     def _members(self) -> "_Members":
         """Per-agent constants of the active agents, gathered once per change of membership (spawn or exit)."""
         if self._member_cache is None:
@@ -560,6 +585,7 @@ class _Simulator:
             near_kerb = bool(np.any((to_kerb >= 0) & (to_kerb < 4.0)))
 
         crosswalk_threat = np.zeros(len(crosswalk_busy), dtype=bool)
+        crosswalk_waiting = np.zeros(len(crosswalk_busy), dtype=bool)
         if len(idx):
             n, rows, half = len(idx), g.rows, g.half
             s, v = self.s[idx], self.v[idx]
@@ -575,16 +601,15 @@ class _Simulator:
             # Leader: the nearest agent ahead on my current lane or, failing that, on one of my next route lanes.
             # Agents sorted by (lane, position in lane) turn "first agent on lane q beyond x" into one searchsorted.
             key = lane_now * _LANE_KEY + s_in_lane
-            order = np.argsort(key)
-            sorted_key = key[order]
-            query = w_lane * _LANE_KEY + np.where(np.arange(_ROUTE_WINDOW) == 0, s_in_lane[:, None] + 1e-6, -1.0)
-            pos = np.minimum(np.searchsorted(sorted_key, query), n - 1)
-            cand = order[pos]
-            found = (lane_now[cand] == w_lane) & (w_lane >= 0) & (cand != rows[:, None])
-            gaps = np.where(found, w_start + s_in_lane[cand] - (s + half)[:, None] - half[cand], np.inf)
-            best = gaps.argmin(axis=1)
-            leader_gap = gaps[rows, best]
-            leader_v = v[cand[rows, best]]
+            query = w_lane * _LANE_KEY + np.where(g.first_window, s_in_lane[:, None] + 1e-6, -1.0)
+            leader_gap, leader_v = self._nearest_ahead(key, query, w_lane, w_start, s, v, half, lane_now, rows)
+            if g.edge_riders.any():
+                # Cars and buses overtake cyclists riding at the lane edge: search again without those cyclists.
+                keep = np.flatnonzero(~g.edge_riders)
+                gap_k, v_k = self._nearest_ahead(key[keep], query, w_lane, w_start, s, v[keep], half, lane_now[keep], rows, keep)
+                passes = ~g.edge_riders
+                leader_gap = np.where(passes, gap_k, leader_gap)
+                leader_v = np.where(passes, v_k, leader_v)
 
             # Crosswalks: stop before a busy one (unless already on it).
             cross_cw = g.cross_cw
@@ -629,12 +654,16 @@ class _Simulator:
                 stop_gap[yielding] = np.minimum(stop_gap[yielding], np.maximum(dist_entry[yielding] - 1.0, 0.0))
 
             if any_crossing and near_kerb:
-                # Tell pedestrians which crosswalks are unsafe: moving vehicles about to pass, and vehicles waiting at
-                # the line for this crosswalk (they go as soon as it clears, so newcomers let them). Cars waiting for
-                # the junction or queued on the crosswalk are walked around.
+                # Tell pedestrians which crosswalks are unsafe: moving vehicles about to pass (always respected), and
+                # vehicles waiting at the line (respected for a few seconds of patience: a car waiting for both the
+                # junction and the crosswalk would otherwise never find both free, and pedestrians must not starve
+                # either). Cars queued on the crosswalk are walked around. Vehicles only ever wait for pedestrians
+                # already crossing, who always finish, so nothing deadlocks.
                 threat = (cross_cw >= 0) & (enter_gap < (2.5 * v + 3.0)[:, None]) & (g.cross_exit > (s - half)[:, None])
-                threat &= (v[:, None] > 0.5) | ((enter_gap > -0.5) & (enter_gap < 3.0) & ~yielding[:, None])
-                crosswalk_threat[cross_cw[threat]] = True
+                moving_threat = threat & (v[:, None] > 0.5)
+                waiting = threat & ~moving_threat & (enter_gap > -0.5) & (enter_gap < 3.0)
+                crosswalk_threat[cross_cw[moving_threat]] = True
+                crosswalk_waiting[cross_cw[waiting]] = True
             if g.ego_row >= 0:
                 row = g.ego_row
                 stop_gap[row] = min(stop_gap[row], self.path_end[self.ego_slot] - 2.0 - s[row] - half[row])
@@ -663,7 +692,11 @@ class _Simulator:
             cw = g.walk_cw
             kerb = g.walk_s0 - 0.6
             # Wait at the kerb while a vehicle is about to pass; once on the crosswalk, keep going.
-            hold = (cw >= 0) & crosswalk_threat[np.where(cw >= 0, cw, -1)] & (ws <= kerb) & (ws > kerb - 4.0)
+            at_kerb = (cw >= 0) & (ws <= kerb) & (ws > kerb - 4.0)
+            cw_safe = np.where(cw >= 0, cw, -1)
+            patient = self.waited[walkers] < self.patience[walkers]
+            hold = at_kerb & (crosswalk_threat[cw_safe] | (crosswalk_waiting[cw_safe] & patient))
+            self.waited[walkers] += np.where(hold, dt, 0.0)
             target = np.where(hold, 0.0, self.v0[walkers])
             wv_new = wv + np.clip(target - wv, -1.5 * dt, g.walker_a_max * dt)
             ws_new = ws + wv_new * dt
@@ -709,6 +742,8 @@ class _Members:
         w = self.walkers
         self.walk_cw, self.walk_s0, self.walk_s1 = sim.walk_cw[w], sim.walk_s0[w], sim.walk_s1[w]
         self.walker_a_max = sim.a_max[w]
+        self.edge_riders = sim.edge_rider[idx]
+        self.first_window = np.arange(_ROUTE_WINDOW) == 0
 
 
 def _idm(v, v0, gap, v_lead, a_max, headway, jam_gap):

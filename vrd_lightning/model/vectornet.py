@@ -84,9 +84,19 @@ class VectorNetEncoder(nn.Module):
     embedding: the same manoeuvre anywhere in the scene gives the same shape feature.
     """
 
-    def __init__(self, hidden_dim: int = 64, subgraph_layers: int = 3, global_layers: int = 2, num_heads: int = 4):
+    def __init__(
+        self,
+        hidden_dim: int = 64,
+        subgraph_layers: int = 3,
+        global_layers: int = 2,
+        num_heads: int = 4,
+        history_stride: int = 1,
+    ):
         super().__init__()
+        if history_stride < 1:
+            raise ValueError(f"history_stride must be at least 1, got {history_stride}")
         self.hidden_dim = hidden_dim
+        self.history_stride = history_stride
         self.agent_subgraph = PolylineSubgraph(AGENT_VECTOR_FEATURES, hidden_dim, subgraph_layers)
         self.map_subgraph = PolylineSubgraph(MAP_VECTOR_FEATURES, hidden_dim, subgraph_layers)
         self.agent_type_embedding = nn.Embedding(NUM_AGENT_TYPES, hidden_dim)
@@ -110,6 +120,11 @@ class VectorNetEncoder(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Latent world ``z`` for agents (B, A, D) and map polylines (B, P, D)."""
         pose, observed = reference_pose(agent_history, agent_history_mask)
+        if self.history_stride > 1:
+            # Every stride-th step, ending at the present: a coarser history costs a fraction to encode.
+            offset = (agent_history.shape[2] - 1) % self.history_stride
+            agent_history = agent_history[:, :, offset :: self.history_stride]
+            agent_history_mask = agent_history_mask[:, :, offset :: self.history_stride]
         vectors = agent_vectors(agent_history, agent_history_mask, pose)
         agent_tokens = self.agent_subgraph(vectors, agent_history_mask)
         agent_tokens = agent_tokens + self.agent_type_embedding(agent_type) + self.pose_embedding(pose_features(pose))

@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from datamodules.scene import ENCODER_INPUTS
 from vrd_lightning.model.kinematics import (
     BASE_STEP_S,
     KinematicHead,
@@ -33,6 +34,7 @@ class VRDConfig:
     Attributes
     ----------
     hidden_dim : width of z, h and the MLPs.
+    history_stride : the encoder reads every n-th observed step (ending at the present); 1 reads all 40.
     model_dt_s : the RSSM step; 0.1, 0.2 or 0.5 s in the paper. Steps between are filled at 10 Hz.
     horizon_s : the dream's horizon (3 or 6 s); it fixes the planner's output length.
     sequence_length : T, how many teacher steps the open-loop phase trains the RSSM over.
@@ -45,6 +47,7 @@ class VRDConfig:
     subgraph_layers: int = 3
     global_layers: int = 2
     num_heads: int = 4
+    history_stride: int = 1
     model_dt_s: float = 0.5
     horizon_s: float = 6.0
     sequence_length: int = 2
@@ -99,7 +102,9 @@ class VRDModel(nn.Module):
         super().__init__()
         self.config = config = config or VRDConfig()
         dim = config.hidden_dim
-        self.encoder = VectorNetEncoder(dim, config.subgraph_layers, config.global_layers, config.num_heads)
+        self.encoder = VectorNetEncoder(
+            dim, config.subgraph_layers, config.global_layers, config.num_heads, config.history_stride
+        )
         self.recurrent = RecurrentModel(dim, dim, config.interaction, config.num_heads)
         self.predictor = TransitionPredictor(dim, dim)
         self.kinematic_head = KinematicHead(dim, dim)
@@ -419,20 +424,10 @@ def masked_smooth_l1(prediction: torch.Tensor, target: torch.Tensor, mask: torch
     return (loss * weights).sum() / weights.sum().clamp(min=1.0)
 
 
-SCENE_INPUTS = (
-    "agent_history",
-    "agent_history_mask",
-    "agent_type",
-    "agent_mask",
-    "map_points",
-    "map_point_mask",
-    "map_type",
-    "map_mask",
-)
 
 
 def scene_inputs(batch) -> dict[str, torch.Tensor]:
     """The encoder's inputs from a :class:`datamodules.batch.SceneBatch`."""
-    inputs = {name: getattr(batch, name) for name in SCENE_INPUTS}
+    inputs = {name: getattr(batch, name) for name in ENCODER_INPUTS[:-1]}
     inputs["ego_mask"] = batch.ego_mask()
     return inputs

@@ -1,0 +1,187 @@
+"""Kill a `vrd fit` (SIGKILL) after its first checkpoints and resume it with `--ckpt_path last`: the step count,
+the optimizer and LR-scheduler state and the dream/open-loop phase carry on from the checkpoint."""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+MAX_STEPS = 6
+
+SLOW_CALLBACK = '''
+import os, time
+from lightning.pytorch.callbacks import Callback
+
+class SlowSteps(Callback):
+    """Sleeps before each step when VRD_TEST_SLOW_S is set, so that the test can kill the run mid-training."""
+
+    def on_train_batch_start(self, trainer, pl_module, batch, batch_idx):
+        time.sleep(float(os.environ.get("VRD_TEST_SLOW_S", "0")))
+'''
+
+CONFIG = """
+seed_everything: 0
+trainer:
+  accelerator: cpu
+  devices: 1
+  max_steps: {max_steps}
+  max_epochs: -1
+  num_sanity_val_steps: 0
+  limit_val_batches: 0
+  log_every_n_steps: 1
+  enable_progress_bar: false
+  default_root_dir: {root}/runs
+  logger:
+    class_path: lightning.pytorch.loggers.CSVLogger
+    init_args:
+      save_dir: {root}/logs
+      name: resume
+  callbacks:
+    - class_path: slowcb.SlowSteps
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        dirpath: {root}/ckpts
+        filename: "{{step}}"
+        save_top_k: -1
+        save_last: true
+        every_n_train_steps: 1
+model:
+  class_path: vrd_lightning.module.VRD
+  init_args:
+    hidden_dim: 32
+    global_layers: 1
+    schedule: alternate
+    alternate_every_n_steps: 1
+    learning_rate: 0.002
+data:
+  class_path: datamodules.av2_datamodule.Av2DataModule
+  init_args:
+    data_root: {data_root}
+    cache_dir: {root}/cache
+    batch_size: 2
+    num_workers: 0
+    preprocess_workers: 1
+"""
+
+
+def vrd_command(*args: str) -> list[str]:
+    return [sys.executable, "-m", "vrd_lightning.cli", *args]
+
+
+def logged_phases(metrics_csv: Path) -> dict[int, float]:
+    """step -> train/phase_is_dream, as the CSV logger wrote it."""
+    with metrics_csv.open() as handle:
+        rows = [r for r in csv.DictReader(handle) if r.get("train/phase_is_dream")]
+    return {int(r["step"]): float(r["train/phase_is_dream"]) for r in rows}
+
+
+def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
+    from vrd_lightning.module import VRD
+
+    (tmp_path / "slowcb.py").write_text(SLOW_CALLBACK)
+    config = tmp_path / "resume.yaml"
+    config.write_text(CONFIG.format(max_steps=MAX_STEPS, root=tmp_path, data_root=generated_av2_root))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    ckpts, last = tmp_path / "ckpts", tmp_path / "ckpts" / "last.ckpt"
+
+    # --- run 1: killed with SIGKILL once last.ckpt holds at least two steps ----------------------------------
+    log_file = tmp_path / "run1.log"  # a file, not a pipe: a full pipe would stall the run
+    with log_file.open("wb") as log:
+        first = subprocess.Popen(
+            vrd_command("fit", "--config", str(config), "--trainer.logger.init_args.version", "run1"),
+            cwd=REPO, env={**env, "VRD_TEST_SLOW_S": "1.5"}, stdout=log, stderr=subprocess.STDOUT,
+        )
+    killed_at = None
+    deadline = time.monotonic() + 60
+    try:
+        while time.monotonic() < deadline and first.poll() is None:
+            try:
+                step = torch.load(last, weights_only=True)["global_step"] if last.exists() else 0
+            except Exception:  # noqa: BLE001 (being written right now)
+                step = 0
+            if step >= 2:
+                first.send_signal(signal.SIGKILL)  # lands in the 1.5 s sleep before the next step
+                killed_at = step
+                break
+            time.sleep(0.05)
+        first.wait(timeout=30)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    stderr = log_file.read_text(errors="replace")
+    assert killed_at is not None, f"no checkpoint at step 2 within 60 s (rc {first.returncode}): {stderr[-3000:]}"
+    assert first.returncode == -signal.SIGKILL
+    saved = tmp_path / "killed_last.ckpt"
+    shutil.copy(last, saved)
+
+    # --- the checkpoint left behind ----------------------------------------------------------------------
+    before = torch.load(saved, weights_only=True)  # plain tensors and containers only, no arbitrary pickles
+    step = before["global_step"]
+    assert 2 <= step < MAX_STEPS
+    for path in ckpts.glob("*.ckpt"):
+        torch.load(path, weights_only=True)
+    hparams = {k: v for k, v in before["hyper_parameters"].items() if not k.startswith("_")}
+    module = VRD(**hparams)
+    assert before["vrd_phase"] == {"phase": module.phase(step=step, epoch=before["epoch"]), "global_step": step}
+    assert before["vrd_phase"]["phase"] == ("dream" if step % 2 else "open_loop")
+    (optimizer,) = before["optimizer_states"]
+    (scheduler,) = before["lr_schedulers"]
+    # AdamW counts steps per parameter: the planner's scorer heads sit out the dream steps (no gradient), the rest
+    # took every step.
+    open_loop_steps = sum(1 for s in range(step) if s % 2 == 0)
+    assert {int(s["step"]) for s in optimizer["state"].values()} == {step, open_loop_steps}
+    assert scheduler["last_epoch"] == step and scheduler["total_steps"] == MAX_STEPS
+    phases_run1 = logged_phases(tmp_path / "logs" / "resume" / "run1" / "metrics.csv")
+    assert phases_run1 == {s: float(s % 2) for s in range(step)}
+
+    # --- run 2: resume -----------------------------------------------------------------------------------
+    second = subprocess.run(
+        vrd_command(
+            "fit", "--config", str(config), "--trainer.logger.init_args.version", "run2", "--ckpt_path", "last"
+        ),
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+    )
+    assert second.returncode == 0, second.stderr[-4000:]
+    assert "Restoring states from the checkpoint path" in second.stderr + second.stdout
+
+    phases_run2 = logged_phases(tmp_path / "logs" / "resume" / "run2" / "metrics.csv")
+    assert sorted(phases_run2) == list(range(step, MAX_STEPS)), "the resumed run did not continue at the saved step"
+    assert phases_run2[step] == float(before["vrd_phase"]["phase"] == "dream")
+    assert phases_run2 == {s: float(s % 2) for s in range(step, MAX_STEPS)}
+
+    after = torch.load(ckpts / f"step={step + 1}.ckpt", weights_only=True)
+    final = torch.load(last, weights_only=True)
+    assert after["global_step"] == step + 1 and final["global_step"] == MAX_STEPS
+    (optimizer_after,) = after["optimizer_states"]
+    (scheduler_after,) = after["lr_schedulers"]
+    # The optimizer went on from the saved state: each parameter took one more step (none in the dream phase for
+    # the scorer heads), where a fresh optimizer would count 1...
+    open_loop_steps_after = open_loop_steps + (step % 2 == 0)
+    assert {int(s["step"]) for s in optimizer_after["state"].values()} == {step + 1, open_loop_steps_after}
+    assert set(optimizer_after["state"]) == set(optimizer["state"])
+    for index, state in optimizer["state"].items():
+        assert int(optimizer_after["state"][index]["step"]) - int(state["step"]) in (0, 1), index
+    for index, state in optimizer["state"].items():
+        moment, moment_after = state["exp_avg_sq"], optimizer_after["state"][index]["exp_avg_sq"]
+        # ...so exp_avg_sq = beta2 * saved + (1 - beta2) * g^2 >= beta2 * saved (a fresh one would be 0.001 g^2).
+        assert torch.all(moment_after >= 0.999 * moment * (1 - 1e-5)), index
+    # ...and the one-cycle schedule went on too: its LR at step + 1 is the uninterrupted schedule's.
+    assert scheduler_after["last_epoch"] == step + 1 and scheduler_after["total_steps"] == MAX_STEPS
+    reference = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=hparams["learning_rate"])
+    schedule = torch.optim.lr_scheduler.OneCycleLR(
+        reference, max_lr=hparams["learning_rate"], total_steps=MAX_STEPS, pct_start=0.1
+    )
+    for _ in range(step + 1):
+        reference.step()
+        schedule.step()
+    assert abs(optimizer_after["param_groups"][0]["lr"] - reference.param_groups[0]["lr"]) < 1e-12
+    assert after["vrd_phase"] == {"phase": module.phase(step=step + 1, epoch=after["epoch"]), "global_step": step + 1}
