@@ -9,10 +9,10 @@ torch_threads: 2
 num_plots: 4
 # Each variant trains for a fixed number of epochs (so the learning-rate schedule runs its course);
 # the time limits are only a safety net on a slow machine.
-train_minutes: 6.0
-open_loop_train_minutes: 4.0
+train_minutes: 9.0
+open_loop_train_minutes: 7.0
 trainer:
-  max_epochs: 12
+  max_epochs: 30
   gradient_clip_val: 5.0
   num_sanity_val_steps: 0
   limit_val_batches: 0
@@ -24,9 +24,12 @@ data:
   horizon_s: 6.0
   include_lane_boundaries: false
   map_radius_m: 80.0
+  # speed: train on the ego, the scored agents and the nearest others, at most 32 a scene (tests see all)
+  max_train_agents: 32
 model:
   hidden_dim: 64
   global_layers: 1
+  history_stride: 2
   model_dt_s: 0.5
   sequence_length: 2
   horizon_s: 6.0

@@ -7,14 +7,12 @@ import json
 import logging
 import os
 import tempfile
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Sequence
-
-from tqdm.auto import tqdm
+from typing import Callable, Sequence
 
 from datamodules.errors import DataError
+from datamodules.parallel import parallel_map
 from datamodules.scene import SceneArrays
 
 log = logging.getLogger(__name__)
@@ -113,17 +111,11 @@ class SceneCache:
         if not settings_file.exists():
             write_json_atomic(settings_file, self.settings)
         todo = [s for s in sources if not (split_dir / "_done" / f"{s.source_id}.json").exists()]
-        workers = num_workers if num_workers is not None else (os.cpu_count() or 1)
         if todo:
             jobs = [(extract, source, split_dir, skip_bad) for source in todo]
             desc = f"preprocessing {split} ({len(sources) - len(todo)} of {len(sources)} cached)"
-            results: Iterable[dict]
-            if workers > 1 and len(todo) > 1:
-                with ProcessPoolExecutor(max_workers=min(workers, len(todo))) as pool:
-                    results = list(tqdm(pool.map(_process_job, jobs, chunksize=4), total=len(jobs), desc=desc))
-            else:
-                results = [_process_job(job) for job in tqdm(jobs, desc=desc)]
-            del results
+            for _ in parallel_map(_process_job, jobs, num_workers=num_workers, desc=desc, chunksize=4):
+                pass
         return self.collect(split, sources)
 
     def collect(self, split: str, sources: Sequence[Source]) -> list[Path]:

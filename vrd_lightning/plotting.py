@@ -57,16 +57,17 @@ def plot_scene(batch: SceneBatch, index: int, forecast: torch.Tensor, path: str 
         ax.plot(past[:, 0], past[:, 1], color="#d62728" if is_ego else "#1f77b4", lw=2.0 if is_ego else 1.2, zorder=3)
         truth = future[a][future_mask[a]]
         if len(truth):
-            ax.plot(truth[:, 0], truth[:, 1], color="#2ca02c", lw=1.2, ls=(0, (3, 2)), zorder=3)
+            ax.plot(truth[:, 0], truth[:, 1], color="#2ca02c", lw=1.8, ls=(0, (3, 2)), zorder=6)
         dots = ax.scatter(
-            dream[a, :, 0], dream[a, :, 1], c=times, cmap="plasma", s=10 if is_ego else 5,
-            marker="s" if is_ego else "o", zorder=4, vmin=0, vmax=times[-1],
+            dream[a, :, 0], dream[a, :, 1], c=times, cmap="plasma", s=12 if is_ego else 4,
+            marker="s" if is_ego else "o", zorder=4, vmin=0, vmax=times[-1], alpha=0.85, linewidths=0,
         )
         if scored[a]:
             ax.plot(*history[a, -1, :2], marker="o", mfc="none", mec="black", ms=7, zorder=5)
     fig.colorbar(dots, ax=ax, fraction=0.04, label="dream time (s)")
-    keep = active & history_mask[:, -1]
-    extent = np.concatenate([history[keep, -1, :2], dream[keep].reshape(-1, 2)])
+    # Frame the ego and the scored agents: they are what the errors in the title are about.
+    keep = active & (scored | (np.arange(len(active)) == ego))
+    extent = np.concatenate([history[keep, -1, :2], dream[keep].reshape(-1, 2), future[keep & future_mask[:, -1], -1]])
     lo, hi = extent.min(0) - 15, extent.max(0) + 15
     centre, half = (lo + hi) / 2, max(hi - lo) / 2
     ax.set_xlim(centre[0] - half, centre[0] + half)

@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import multiprocessing
 import os
 import re
 import time
@@ -26,6 +25,7 @@ from typing import Optional
 
 import numpy as np
 
+from datamodules.parallel import parallel_map
 from datamodules.generate.roads import RoadNetwork, random_network
 from datamodules.generate.traffic import Simulation, TrafficConfig, simulate
 
@@ -381,30 +381,7 @@ def generate_av2_dataset(
     out.mkdir(parents=True, exist_ok=True)
     splits = assign_splits(num_scenarios, seed, split_fractions)
     tasks = [(str(out), int(seed), i, splits[i]) for i in range(num_scenarios)]
-    workers = (os.cpu_count() or 1) if num_workers is None else num_workers
-    workers = max(1, min(workers, num_scenarios)) if num_scenarios else 1
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=num_scenarios, desc="generate av2", unit="scenario")
-    written = 0
-    if workers <= 1:
-        for task in tasks:
-            written += _write_one(task)
-            if bar is not None:
-                bar.update(1)
-    else:
-        # "spawn": the caller may have torch (and its thread pools) loaded, which does not survive fork safely.
-        context = multiprocessing.get_context("spawn")
-        with context.Pool(workers) as pool:
-            for done in pool.imap_unordered(_write_one, tasks, chunksize=max(1, min(16, num_scenarios // (4 * workers)))):
-                written += done
-                if bar is not None:
-                    bar.update(1)
-    if bar is not None:
-        bar.close()
+    written = sum(parallel_map(_write_one, tasks, num_workers=num_workers, desc="generate av2", progress=progress))
     return {
         "out_dir": str(out),
         "num_scenarios": num_scenarios,

@@ -15,7 +15,6 @@ import json
 import math
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
@@ -23,6 +22,7 @@ import numpy as np
 import polars as pl
 
 from datamodules.ind_map import local_to_latlon
+from datamodules.parallel import parallel_map
 
 FRAME_RATE = 25
 SPEED_LIMIT = 13.88889
@@ -153,13 +153,15 @@ def ind_traffic_config(**overrides):
         sensor_range_m=None,
         num_static=(0, 0),
         motorcyclist_fraction=0.0,  # inD has no motorcycle class
-        vehicle_rate_per_lane=0.1,
+        # An unsignalised junction clears about 0.3-0.6 vehicles/s: higher arrival rates build queues that grow
+        # without bound over a long recording, unlike inD's steady ~35 agents.
+        vehicle_rate_per_lane=0.04,
         vehicle_spacing_m=60.0,
         turn_probability=0.7,  # AV2 generator: 0.45
         pedestrian_rate=0.3,  # AV2: 0.15
         pedestrians_per_100m=2.0,
         crossing_probability=0.85,
-        cyclist_rate=0.15,  # AV2: 0.05
+        cyclist_rate=0.06,  # AV2: 0.05, and cyclists queue with the cars
         initial_cyclists=3.0,
     )
     values.update(overrides)
@@ -336,18 +338,9 @@ def generate_ind_dataset(
         path = out / "maps" / "lanelets" / folder / f"{folder}.osm"
         maps[folder] = write_lanelet_osm(path, location_network(loc, seed), x0, y0)
     jobs = [(out, i, loc, seed, duration_s, config) for i, loc in enumerate(locations)]
-    workers = num_workers if num_workers is not None else (os.cpu_count() or 1)
-    if progress:
-        from tqdm.auto import tqdm
-    else:
-        tqdm = None
-    if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=min(workers, len(jobs))) as pool:
-            it = pool.map(_write_job, jobs)
-            recordings = list(tqdm(it, total=len(jobs), desc="inD recordings") if tqdm else it)
-    else:
-        it = map(_write_job, jobs)
-        recordings = list(tqdm(it, total=len(jobs), desc="inD recordings") if tqdm else it)
+    recordings = list(
+        parallel_map(_write_job, jobs, num_workers=num_workers, desc="inD recordings", progress=progress, chunksize=1)
+    )
     summary = {
         "out_dir": str(out),
         "seed": seed,
