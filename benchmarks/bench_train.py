@@ -35,9 +35,9 @@ DEMO_FALLBACK = {"hidden_dim": 64, "global_layers": 1, "batch_size": 16, "includ
 PAPER = {"hidden_dim": 128, "global_layers": 3, "batch_size": 32, "include_lane_boundaries": True,
          "map_radius_m": 150.0}
 MODEL_KEYS = ("hidden_dim", "subgraph_layers", "global_layers", "num_heads", "model_dt_s", "horizon_s",
-              "sequence_length", "num_candidates", "num_targets", "interaction")
+              "sequence_length", "num_candidates", "num_targets", "interaction", "history_stride")
 DATA_KEYS = ("batch_size", "include_lane_boundaries", "map_radius_m", "horizon_s", "num_history_steps",
-             "max_polyline_points")
+             "max_polyline_points", "max_train_agents")
 
 
 def demo_setting() -> tuple[dict, str]:
@@ -80,6 +80,7 @@ def worker(opts) -> None:
     import torch
     from torch.utils.data import DataLoader
 
+    from datamodules.base import CachedSceneDataset
     from datamodules.batch import SceneBatch
     from vrd_lightning.module import VRD
 
@@ -88,7 +89,8 @@ def worker(opts) -> None:
     setting = json.loads(opts.setting)
     model_args, data_args = split_setting(setting)
     dm = datamodule(opts.data_root, opts.cache_dir, data_args, preprocess_workers=1)
-    dataset = dm.dataset("train")
+    # What training sees: the demo caps the agents of a training scene (evaluation sees them all).
+    dataset = CachedSceneDataset(dm.dataset("train").files, data_args.get("max_train_agents"))
     batch_size = data_args["batch_size"]
     if len(dataset) < batch_size:
         raise SystemExit(f"{len(dataset)} train scenes < batch {batch_size}: generate more (--num_scenarios)")

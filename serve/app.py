@@ -350,13 +350,7 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         positions, probabilities, timing = run_forecast(request, scene, body.horizon_s, body.num_worlds, plan)
         t2 = time.perf_counter()
         worlds = _worlds(positions, probabilities, scene, np.arange(scene.num_agents))
-        timing_ms = {
-            "featurize": round((t1 - t0) * 1e3, 3),
-            "encode": round(timing["encode"], 3),
-            "dream": round(timing["dream"], 3),
-            "model": round((t2 - t1) * 1e3, 3),
-            "total": round((time.perf_counter() - t0) * 1e3, 3),
-        }
+        timing_ms = _timing_ms(t0, t1, t2, timing)
         request.scope["state"]["log"] = {
             "agents": scene.num_agents, "polylines": scene.num_polylines, "num_worlds": body.num_worlds,
             "horizon_s": body.horizon_s, "ego_plan": plan is not None, "timing_ms": timing_ms,
@@ -400,13 +394,7 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         t2 = time.perf_counter()
         present = np.flatnonzero(scene.agent_history_mask[:, -1])
         worlds = _worlds(positions, probabilities, scene, present, scored=scene.scored_mask[present])
-        timing_ms = {
-            "featurize": round((t1 - t0) * 1e3, 3),
-            "encode": round(timing["encode"], 3),
-            "dream": round(timing["dream"], 3),
-            "model": round((t2 - t1) * 1e3, 3),
-            "total": round((time.perf_counter() - t0) * 1e3, 3),
-        }
+        timing_ms = _timing_ms(t0, t1, t2, timing)
         request.scope["state"]["log"] = {
             "scenario_id": scene.scenario_id, "agents": scene.num_agents, "polylines": scene.num_polylines,
             "num_worlds": num_worlds, "horizon_s": horizon_s, "timing_ms": timing_ms,
@@ -425,6 +413,17 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
 
     _add_request_schemas(app)
     return app
+
+
+def _timing_ms(started: float, featurized: float, forecast: float, model_timing: dict) -> dict:
+    """A request's timings in milliseconds, from its ``time.perf_counter()`` marks and the runtime's own split."""
+    return {
+        "featurize": round((featurized - started) * 1e3, 3),
+        "encode": round(model_timing["encode"], 3),
+        "dream": round(model_timing["dream"], 3),
+        "model": round((forecast - featurized) * 1e3, 3),
+        "total": round((time.perf_counter() - started) * 1e3, 3),
+    }
 
 
 def _warmup(runtime: Runtime) -> None:

@@ -54,7 +54,10 @@ def plot_scene(batch: SceneBatch, index: int, forecast: torch.Tensor, path: str 
     for a in np.flatnonzero(active):
         is_ego = a == ego
         past = history[a][history_mask[a]]
-        ax.plot(past[:, 0], past[:, 1], color="#d62728" if is_ego else "#1f77b4", lw=2.0 if is_ego else 1.2, zorder=3)
+        ax.plot(
+            past[:, 0], past[:, 1], color="#d62728" if is_ego else "#1f77b4", lw=2.5 if is_ego else 1.2,
+            zorder=7 if is_ego else 3,
+        )
         truth = future[a][future_mask[a]]
         if len(truth):
             ax.plot(truth[:, 0], truth[:, 1], color="#2ca02c", lw=1.8, ls=(0, (3, 2)), zorder=6)
