@@ -74,6 +74,8 @@ class SceneDataModule(pl.LightningDataModule):
         max_train_agents: int | None = None,
     ):
         super().__init__()
+        # Stored in checkpoints, so `vrd plot` and `vrd export` can rebuild the data exactly as it was trained on.
+        self.save_hyperparameters()
         if round(horizon_s * 10) != horizon_s * 10 or horizon_s <= 0:
             raise ValueError(f"horizon_s must be a positive multiple of 0.1 s, got {horizon_s}")
         self.data_root = Path(data_root)

@@ -122,6 +122,11 @@ def main(argv: list[str]) -> None:
         from datamodules.av2_datamodule import Av2DataModule as DataModule
     else:
         from datamodules.ind_datamodule import InDDataModule as DataModule
-    datamodule = DataModule(data_root=opts.data_root, horizon_s=model.config.horizon_s)
+    # The data settings the model was trained with (map radius, boundaries...), where the checkpoint has them.
+    checkpoint = torch.load(opts.ckpt_path, map_location="cpu", weights_only=True)
+    stored = checkpoint.get("datamodule_hyper_parameters") or {}
+    settings = {key: value for key, value in stored.items() if not key.startswith("_")}
+    settings.update(data_root=opts.data_root, horizon_s=model.config.horizon_s)
+    datamodule = DataModule(**settings)
     for path in plot_rollouts(model, datamodule, opts.split, opts.num_scenes, opts.out_dir):
         print(path)
