@@ -50,6 +50,20 @@ def export_checkpoint(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture(scope="module")
+def torch_model(export_checkpoint):
+    """:func:`export_checkpoint` loaded in torch: the reference the ONNX graphs and the service must match."""
+    import torch
+
+    from vrd_lightning.export import load_model
+
+    # One thread: the reference is small, and on a busy 2-core machine more threads only contend.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield load_model(export_checkpoint)
+    torch.set_num_threads(threads)
+
+
 @pytest.fixture(scope="session")
 def export_artifacts(export_checkpoint, tmp_path_factory) -> Path:
     """``vrd export`` of :func:`export_checkpoint`, once per session."""

@@ -12,18 +12,9 @@ import torch
 from datamodules.scene import pad_scenes
 from model_fixtures import straight_road_scene
 from serve.runtime import ArtifactError, Runtime, encoder_inputs
-from vrd_lightning.export import ENCODER_INPUTS, STEP_INPUTS, load_model, sha256_file
+from vrd_lightning.export import ENCODER_INPUTS, STEP_INPUTS, sha256_file
 
 TOLERANCE_M = 1e-3
-
-
-@pytest.fixture(scope="module")
-def torch_model(export_checkpoint):
-    # One thread: the reference is small, and on a busy 2-core machine more threads only contend.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield load_model(export_checkpoint)
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")

@@ -57,18 +57,6 @@ def client(export_artifacts):
         yield c
 
 
-@pytest.fixture(scope="module")
-def torch_model(export_checkpoint):
-    import torch
-
-    from vrd_lightning.export import load_model
-
-    # One thread: the reference is small, and on a busy 2-core machine more threads only contend.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield load_model(export_checkpoint)
-    torch.set_num_threads(threads)
-
 
 def test_health_and_model_summary(client, export_artifacts):
     assert client.get("/healthz").json() == {"status": "ok"}

@@ -12,7 +12,6 @@ No real inD data is used or shipped: these files only share its layout.
 from __future__ import annotations
 
 import json
-import math
 import os
 import time
 from pathlib import Path
