@@ -53,8 +53,7 @@ def test_kinematics_circle_matches_closed_form():
     radius = circle_radius(speed, yaw_rate)
     centre_offset = radius * math.cos(yaw_rate * 0.1 / 2)
     first_heading = yaw_rate * 0.1
-    centre = np.array([0.0, 0.0]) + 0.0
-    # centre: perpendicular to the first chord at its midpoint, on the left of the motion
+    # The centre lies on the perpendicular to the first chord at its midpoint, left of the motion.
     chord_mid = points[0] / 2
     normal = np.array([-math.sin(first_heading), math.cos(first_heading)])
     centre = chord_mid + normal * centre_offset

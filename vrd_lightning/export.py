@@ -43,24 +43,26 @@ STEP_OUTPUTS = ("h", "z", "controls", "state", "substates", "action")
 STEP_OUTPUT_NAMES = tuple(f"{name}_next" for name in STEP_OUTPUTS)
 
 
-class _EncoderGraph(nn.Module):
-    def __init__(self, model):
+class _Graph(nn.Module):
+    """One of the model's methods as a module whose outputs are a tuple in a fixed order, as ONNX wants them."""
+
+    def __init__(self, model, method: str, outputs: tuple[str, ...]):
         super().__init__()
         self.model = model
+        self.method = method
+        self.outputs = outputs
 
     def forward(self, *inputs):
-        out = self.model.encode_scene(*inputs)
-        return tuple(out[name] for name in ENCODER_OUTPUTS)
+        out = getattr(self.model, self.method)(*inputs)
+        return tuple(out[name] for name in self.outputs)
 
 
-class _StepGraph(nn.Module):
-    def __init__(self, model):
-        super().__init__()
-        self.model = model
+def encoder_graph(model) -> _Graph:
+    return _Graph(model, "encode_scene", ENCODER_OUTPUTS)
 
-    def forward(self, *inputs):
-        out = self.model.dream_step(*inputs)
-        return tuple(out[name] for name in STEP_OUTPUTS)
+
+def step_graph(model) -> _Graph:
+    return _Graph(model, "dream_step", STEP_OUTPUTS)
 
 
 def example_inputs(config, batch: int = 2, agents: int = 5, polylines: int = 7, points: int = 20, seed: int = 0):
@@ -234,8 +236,8 @@ def export_model(model, out_dir: str | Path, check: bool = True) -> dict:
         # Write to temporary names first: a failed export never leaves a half-written artifact set behind.
         tmp = Path(tempfile.mkdtemp(dir=out, prefix=".export."))
         try:
-            _export_one(_EncoderGraph(model), encoder_inputs, spec["encoder"], tmp / ENCODER_NAME)
-            _export_one(_StepGraph(model), step_inputs, spec["rssm_step"], tmp / STEP_NAME)
+            _export_one(encoder_graph(model), encoder_inputs, spec["encoder"], tmp / ENCODER_NAME)
+            _export_one(step_graph(model), step_inputs, spec["rssm_step"], tmp / STEP_NAME)
             if check:
                 check_parity(model, tmp)
             for name in (ENCODER_NAME, STEP_NAME):
@@ -283,8 +285,8 @@ def check_parity(model, artifacts: Path, atol: float = 1e-4) -> None:
 
     enc_in, step_in = example_inputs(model.config, batch=3, agents=9, polylines=4, points=12, seed=1)
     checks = [
-        (ENCODER_NAME, _EncoderGraph(model), enc_in, ENCODER_INPUTS, ENCODER_OUTPUTS),
-        (STEP_NAME, _StepGraph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
+        (ENCODER_NAME, encoder_graph(model), enc_in, ENCODER_INPUTS, ENCODER_OUTPUTS),
+        (STEP_NAME, step_graph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
     ]
     for name, module, inputs, in_names, out_names in checks:
         session = ort.InferenceSession(str(artifacts / name), providers=["CPUExecutionProvider"])

@@ -46,6 +46,8 @@ class ForecastModule(pl.LightningModule):
         self.eval_num_worlds = tuple(int(k) for k in eval_num_worlds)
         self.metrics = nn.ModuleDict()
         self.test_results: dict[str, float] = {}
+        #: Worlds per scene that ``predict`` writes (``vrd predict --predict_num_worlds``).
+        self.predict_num_worlds = 1
 
     def forecast(self, batch: SceneBatch, num_worlds: int = 1) -> Forecast:
         raise NotImplementedError
@@ -105,7 +107,7 @@ class ForecastModule(pl.LightningModule):
     # --- prediction --------------------------------------------------------------------------------------------
     def predict_step(self, batch: SceneBatch, batch_idx: int, dataloader_idx: int = 0) -> dict:
         """Forecasts in the dataset frame, with the ids that tie them to the input tracks."""
-        forecast = self.forecast(batch, num_worlds=getattr(self, "predict_num_worlds", 1))
+        forecast = self.forecast(batch, num_worlds=self.predict_num_worlds)
         trajectories = batch.to_dataset_frame(forecast.trajectories)
         return {
             "scenario_id": batch.scenario_id,

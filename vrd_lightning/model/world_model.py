@@ -216,7 +216,7 @@ class VRDModel(nn.Module):
         substates = replace_rows(substates, ego_mask, ego_substates)
         state_next = substates[:, :, -1]
 
-        ego_next = state_next.masked_fill(~ego_mask[..., None], 0.0).sum(dim=1)
+        ego_next = select_rows(state_next, ego_mask)
         target_local = to_local(target[:, None], ego_next)
         plan = self.planner.plan(select_rows(z_next, ego_mask), target_local, remaining)[:, 0]
         planned_action = to_scene(plan[:, :1], ego_next)[:, 0] - ego_next[:, :2]
