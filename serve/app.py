@@ -17,12 +17,14 @@ import time
 import uuid
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 from fastapi import FastAPI, File, Form, HTTPException, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
-from pydantic import ValidationError
+from fastapi.responses import FileResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from serve.featurize import (
@@ -33,11 +35,18 @@ from serve.featurize import (
     trajectories_to_request_frame,
 )
 from serve.runtime import ArtifactError, Runtime, encoder_inputs
+from serve.scene_view import scene_view
 from serve.schemas import ForecastRequest, ForecastResponse
 
 ARTIFACTS_ENV = "VRD_ARTIFACTS"
 log = logging.getLogger("serve")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+#: The browser viewer (``GET /``): static files only, and a policy that keeps the page on this host.
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+VIEWER_HEADERS = {"Content-Security-Policy": "default-src 'self'; img-src 'self' data:; base-uri 'none'; form-action 'none'"}
+#: ``ego_plan`` exactly as the JSON route declares it, for the AV2 route's form field.
+_EGO_PLAN_FIELD = ForecastRequest.model_fields["ego_plan"]
+_EGO_PLAN = TypeAdapter(Annotated[_EGO_PLAN_FIELD.annotation, _EGO_PLAN_FIELD])
 
 
 @dataclass
@@ -190,6 +199,24 @@ def _check_forecast_options(runtime: Runtime, horizon_s: float, num_worlds: int,
         raise RequestError((*loc_prefix, "num_worlds"), f"must be in 1..{min(6, runtime.num_targets)}")
 
 
+def _check_ego_plan(runtime: Runtime, ego_plan, loc: tuple) -> None:
+    if ego_plan is not None and len(ego_plan) > runtime.horizon_steps:
+        raise RequestError(loc, f"at most {runtime.horizon_steps} points (the model's horizon at 10 Hz)")
+
+
+def _ego_plan_field(raw: str | None) -> list | None:
+    """The AV2 route's ``ego_plan`` form field (JSON text) validated as the JSON route's field; 422 naming it."""
+    if raw is None or not raw.strip():
+        return None
+    try:
+        plan = _EGO_PLAN.validate_json(raw)
+    except ValidationError as error:
+        first = error.errors(include_url=False)[0]
+        where = "".join(f"[{p}]" for p in first.get("loc", ()))
+        raise RequestError(("body", "ego_plan"), f"{where or 'value'}: {first['msg']}") from None
+    return plan
+
+
 def _worlds(positions: np.ndarray, probabilities: np.ndarray, scene, rows: np.ndarray, scored=None) -> list[dict]:
     """(K, A, H, 2) scene-frame positions -> the response's worlds (request frame) for agent ``rows``."""
     xy = trajectories_to_request_frame(positions[:, rows], scene)
@@ -285,6 +312,12 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in error.errors()]
         return JSONResponse(status_code=422, content={"detail": errors})
 
+    app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+    @app.get("/", include_in_schema=False)
+    def viewer():
+        return FileResponse(STATIC_DIR / "index.html", headers=VIEWER_HEADERS)
+
     @app.get("/healthz")
     def healthz():
         return {"status": "ok"}
@@ -337,8 +370,7 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         if num_lines > settings.max_polylines:
             raise RequestError(("body", "lanes"), f"{num_lines} lanes and crosswalks; at most {settings.max_polylines}")
         _check_forecast_options(runtime, body.horizon_s, body.num_worlds, ("body",))
-        if body.ego_plan is not None and len(body.ego_plan) > runtime.horizon_steps:
-            raise RequestError(("body", "ego_plan"), f"at most {runtime.horizon_steps} points (the model's horizon at 10 Hz)")
+        _check_ego_plan(runtime, body.ego_plan, ("body", "ego_plan"))
         try:
             scene = request_to_scene(body, map_radius_m=settings.map_radius_m, max_polylines=settings.max_polylines)
         except ValueError as error:
@@ -373,11 +405,15 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         map_file: UploadFile = File(..., alias="map", description="the map JSON (log_map_archive_<id>.json)"),
         horizon_s: float = Form(6.0),
         num_worlds: int = Form(1),
+        ego_plan: str | None = Form(None, description="JSON [[x, y], ...]: the ego's future at 10 Hz, city frame"),
+        include_scene: bool = Form(False, description="add `scene`: the histories, types and map that were read"),
     ):
         from datamodules.errors import DataError
 
         t0 = time.perf_counter()
         _check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
+        plan_points = _ego_plan_field(ego_plan)
+        _check_ego_plan(runtime, plan_points, ("body", "ego_plan"))
         try:
             scene = _scene_from_av2_upload(scenario.file.read(), map_file.file.read(), settings)
         except DataError as error:
@@ -390,14 +426,15 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         if scene.num_polylines > settings.max_polylines:
             raise RequestError(("body", "map"), f"{scene.num_polylines} polylines; at most {settings.max_polylines}")
         t1 = time.perf_counter()
-        positions, probabilities, timing = run_forecast(request, scene, horizon_s, num_worlds)
+        plan = None if plan_points is None else plan_to_scene(plan_points, scene)
+        positions, probabilities, timing = run_forecast(request, scene, horizon_s, num_worlds, plan)
         t2 = time.perf_counter()
         present = np.flatnonzero(scene.agent_history_mask[:, -1])
         worlds = _worlds(positions, probabilities, scene, present, scored=scene.scored_mask[present])
         timing_ms = _timing_ms(t0, t1, t2, timing)
         request.scope["state"]["log"] = {
             "scenario_id": scene.scenario_id, "agents": scene.num_agents, "polylines": scene.num_polylines,
-            "num_worlds": num_worlds, "horizon_s": horizon_s, "timing_ms": timing_ms,
+            "num_worlds": num_worlds, "horizon_s": horizon_s, "ego_plan": plan is not None, "timing_ms": timing_ms,
         }
         return JSONResponse(
             {
@@ -408,6 +445,7 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
                 "worlds": worlds,
                 "model": summary,
                 "timing_ms": timing_ms,
+                **({"scene": scene_view(scene, present)} if include_scene else {}),
             }
         )
 
