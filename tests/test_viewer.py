@@ -241,9 +241,9 @@ def _ink(browser) -> float:
 
 
 def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_path):
-    import httpx
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
 
     with served(export_artifacts) as url:
         browser.get(url + "/")
@@ -302,8 +302,6 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
             last = last + step
         chain.release().perform()
         assert _wait_state(browser) == "ready", by_id("error").text
-        from selenium.webdriver.support.ui import WebDriverWait
-
         WebDriverWait(browser, 30).until(lambda b: b.execute_script("return window.vrdViewer.state.cf !== null"))
         plan = browser.execute_script("return window.vrdViewer.state.plan")
         assert len(plan) == 60
@@ -330,7 +328,27 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
         if os.environ.get("VRD_VIEWER_SCREENSHOTS"):  # to look at them: a folder to copy them to
             shutil.copy(screenshot, Path(os.environ["VRD_VIEWER_SCREENSHOTS"]) / "viewer_av2.png")
 
-        # 4. Play animates at 10 Hz.
+        # 4. Drag the end of the ego's dreamed path: the plan bends towards the new end, in proportion to time.
+        by_id("clear-plan").click()
+        browser.find_element(By.CSS_SELECTOR, "input[name=mode][value=drag]").click()
+        planned = np.asarray(next(a for a in base["worlds"][0]["agents"] if a["id"] == "AV")["trajectory"])
+        end = browser.execute_script("return window.vrdViewer.toScreen(arguments[0])", planned[-1].tolist())
+        ActionChains(browser).move_to_element_with_offset(
+            canvas, int(round(end[0] - size["width"] / 2)), int(round(end[1] - size["height"] / 2))
+        ).click_and_hold().move_by_offset(20, 0).move_by_offset(20, 0).release().perform()
+        WebDriverWait(browser, 30).until(lambda b: b.execute_script("return window.vrdViewer.state.cf !== null"))
+        assert _wait_state(browser) == "ready", by_id("error").text
+        dragged = np.asarray(browser.execute_script("return window.vrdViewer.state.plan"))
+        scale = browser.execute_script("return window.vrdViewer.state.view.scale")
+        shift = dragged - planned
+        np.testing.assert_allclose(shift[-1], [40 / scale, 0.0], atol=1e-6)
+        np.testing.assert_allclose(shift, shift[-1] * (np.arange(1, 61) / 60)[:, None], atol=1e-9)
+        direct = av2_post(_poster(url), real_scene, num_worlds=3, ego_plan=json.dumps(dragged.tolist())).json()
+        moved, highlighted = moved_and_highlighted(base, direct)
+        shown = browser.execute_script("return [...document.querySelectorAll('#moved-list li')].map(l => l.dataset.id)")
+        assert shown == highlighted
+
+        # 5. Play animates at 10 Hz.
         by_id("play").click()
         t0 = browser.execute_script("return window.vrdViewer.state.t")
         time.sleep(0.6)
@@ -338,7 +356,7 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
         by_id("play").click()
         assert 3 <= (t1 - t0) % 61 <= 8, (t0, t1)
 
-        # 5. A server error is shown as the server's message.
+        # 6. A server error is shown as the server's message.
         bad = tmp_path / "scenario_bad.parquet"
         bad.write_bytes(b"not a parquet")
         by_id("scenario-file").send_keys(str(bad))
@@ -347,7 +365,7 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
         error = by_id("error").text
         assert "HTTP 422" in error and "body.scenario" in error, error
 
-        # 6. An example scene shipped with the service.
+        # 7. An example scene shipped with the service.
         by_id("example-submit").click()
         assert _wait_state(browser) == "ready", by_id("error").text
         example = json.loads((EXAMPLES / json.loads((EXAMPLES / "index.json").read_text())[0]["file"]).read_text())

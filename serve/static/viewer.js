@@ -527,7 +527,8 @@
       return;
     }
     if (gesture && gesture.kind === "drag") {
-      state.draft = warpToEnd(gesture.original, toWorld(x, y));
+      const p = toWorld(x, y), last = gesture.original[gesture.original.length - 1];
+      state.draft = warpToEnd(gesture.original, [last[0] + p[0] - gesture.from[0], last[1] + p[1] - gesture.from[1]]);
       draw();
       return;
     }
@@ -562,7 +563,7 @@
       const original = state.plan || worldById(state.base, 0).get(ego().id);
       const [ex, ey] = toScreen(original[original.length - 1]);
       if (Math.hypot(ex - x, ey - y) > 3 * HOVER_PX) return;
-      gesture = { kind: "drag", original };
+      gesture = { kind: "drag", original, from: toWorld(x, y) };
     } else {
       gesture = { kind: "pan", x, y };
     }
@@ -576,7 +577,7 @@
     let plan = null;
     if (g.kind === "sketch" && g.points.length > 2) {
       plan = resampleAtSpeed(g.points, Math.max(0, Number($("plan-speed").value) || 0), horizonSteps());
-    } else if (g.kind === "drag") {
+    } else if (g.kind === "drag" && state.draft) {
       plan = state.draft;
     }
     if (plan) { state.draft = plan; sendPlan(plan); } else { state.draft = null; draw(); }
