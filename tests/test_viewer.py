@@ -213,6 +213,7 @@ def browser(tmp_path_factory):
                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
                  "--disable-dev-shm-usage", f"--user-data-dir={profile}", "--window-size=1400,900"):
         options.add_argument(flag)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
     chrome = webdriver.Chrome(service=Service(driver), options=options)
     chrome.set_page_load_timeout(30)
     yield chrome
@@ -376,6 +377,8 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
         if os.environ.get("VRD_VIEWER_SCREENSHOTS"):
             shutil.copy(shot, Path(os.environ["VRD_VIEWER_SCREENSHOTS"]) / "viewer_example.png")
 
-        # Nothing was fetched from another host.
+        # Nothing was fetched from another host, and the page logged no error but the 422 it was sent.
         resources = browser.execute_script("return performance.getEntriesByType('resource').map(e => e.name)")
         assert resources and all(name.startswith(url + "/") for name in resources), resources
+        errors = [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+        assert all("status of 422" in message for message in errors), errors
