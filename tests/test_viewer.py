@@ -61,7 +61,7 @@ def test_page_and_its_files_are_served(client):
     assert "default-src 'self'" in page.headers["content-security-policy"]
     for asset in ("/static/viewer.js", "/static/viewer.css", "/static/examples/index.json"):
         assert client.get(asset).status_code == 200, asset
-    assert client.get("/static/../app.py").status_code == 404
+    assert client.get("/static/%2e%2e/app.py").status_code == 404  # no way out of serve/static
     assert "/" not in client.get("/openapi.json").json()["paths"]
 
 

@@ -79,13 +79,17 @@
   function sceneFromBody(body) {
     const map = [];
     for (const lane of body.lanes || []) {
-      map.push({ type: "lane_centerline", points: lane.centerline });
+      if (lane.centerline) map.push({ type: "lane_centerline", points: lane.centerline });
       for (const side of [lane.left_boundary, lane.right_boundary]) if (side) map.push({ type: "lane_boundary", points: side });
     }
-    for (const cw of body.crosswalks || []) map.push({ type: "crosswalk", points: [...cw.polygon, cw.polygon[0]] });
-    const agents = body.agents.map((a) => ({
-      id: a.id, type: a.type || "vehicle", is_ego: !!a.is_ego, scored: true, history: a.history.map((r) => [r[0], r[1]]),
-    }));
+    for (const cw of body.crosswalks || []) {
+      const ring = cw.polygon || [...cw.edges[0], ...[...cw.edges[1]].reverse()];
+      map.push({ type: "crosswalk", points: [...ring, ring[0]] });
+    }
+    const agents = body.agents.map((a) => ({  // rows may be null where the agent was not observed
+      id: a.id, type: a.type || "vehicle", is_ego: !!a.is_ego, scored: true,
+      history: a.history.filter((r) => r).map((r) => [r[0], r[1]]),
+    })).filter((a) => a.history.length);
     return { agents, map };
   }
 
