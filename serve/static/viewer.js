@@ -469,7 +469,7 @@
     if (!state.base) return;
     drawMap();
     drawAnswer(state.base, (k) => WORLD_COLOURS[k % WORLD_COLOURS.length], [], 3);
-    if (state.cf) drawAnswer(state.cf, () => PLAN_COLOUR, [7, 4], 2.5);
+    if (state.cf) drawAnswer(state.cf, () => PLAN_COLOUR, [7, 4], 1.6);  // thinner: the dream beneath shows
     drawAgents(state.cf || state.base);
     drawPlan();
     drawHighlights();
