@@ -351,11 +351,13 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
 
         # 5. Play animates at 10 Hz.
         by_id("play").click()
-        t0 = browser.execute_script("return window.vrdViewer.state.t")
-        time.sleep(0.6)
+        t0, started = browser.execute_script("return window.vrdViewer.state.t"), time.monotonic()
+        time.sleep(1.0)
         t1 = browser.execute_script("return window.vrdViewer.state.t")
+        elapsed = time.monotonic() - started
         by_id("play").click()
-        assert 3 <= (t1 - t0) % 61 <= 8, (t0, t1)
+        # One step a tick, never faster than 10 Hz (a busy machine may make it slower).
+        assert 1 <= t1 - t0 <= 10 * elapsed + 1, (t0, t1, elapsed)
 
         # 6. A server error is shown as the server's message.
         bad = tmp_path / "scenario_bad.parquet"

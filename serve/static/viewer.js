@@ -187,11 +187,13 @@
     }
   }
 
-  async function loadSource(source, sceneOf) {
+  /** Forecast a new scene: `getSource()` gives the source, `sceneOf(answer, source)` the drawable scene. */
+  async function loadSource(getSource, sceneOf) {
     await run("Forecasting", async () => {
+      const source = await getSource();
       const answer = await requestForecast(source, null);
       state.source = source;
-      state.scene = sceneOf(answer);
+      state.scene = sceneOf(answer, source);
       state.base = answer;
       clearPlan();
       setupTime();
@@ -624,16 +626,18 @@
       e.preventDefault();
       const scenario = $("scenario-file").files[0], map = $("map-file").files[0];
       if (!scenario || !map) return showError("choose both files: scenario_<id>.parquet and log_map_archive_<id>.json");
-      loadSource({ kind: "av2", scenario, map }, (answer) => answer.scene).then(afterLoad);
+      loadSource(async () => ({ kind: "av2", scenario, map }), (answer) => answer.scene).then(afterLoad);
     };
-    $("example-form").onsubmit = async (e) => {
+    $("example-form").onsubmit = (e) => {
       e.preventDefault();
       const file = $("example-select").value;
       if (!file) return;
-      const response = await fetch(`/static/examples/${encodeURIComponent(file)}`);
-      if (!response.ok) return showError(await errorMessage(response));
-      const body = await response.json();
-      loadSource({ kind: "json", body }, () => sceneFromBody(body)).then(afterLoad);
+      const getSource = async () => {
+        const response = await fetch(`/static/examples/${encodeURIComponent(file)}`);
+        if (!response.ok) throw new Error(await errorMessage(response));
+        return { kind: "json", body: await response.json() };
+      };
+      loadSource(getSource, (answer, source) => sceneFromBody(source.body)).then(afterLoad);
     };
     $("play").onclick = togglePlay;
     $("time").oninput = (e) => setTime(Number(e.target.value));
