@@ -10,6 +10,7 @@ import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -154,15 +155,18 @@ def served(artifacts: Path):
     import httpx
 
     port = _free_port()
+    log = tempfile.TemporaryFile()  # not a pipe: a full pipe would block the server's request log
     process = subprocess.Popen(
         [sys.executable, "-m", "serve", "--artifacts", str(artifacts), "--port", str(port), "--log-level", "warning"],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=log, stderr=log,
     )
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 60
         while True:
-            assert process.poll() is None, process.stderr.read().decode()[-2000:]
+            if process.poll() is not None:
+                log.seek(0)
+                raise AssertionError(log.read().decode()[-2000:])
             with contextlib.suppress(httpx.TransportError):
                 if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
                     break
@@ -176,6 +180,7 @@ def served(artifacts: Path):
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait()
+        log.close()
 
 
 def _poster(url: str):
