@@ -150,15 +150,19 @@ def _free_port() -> int:
 
 
 @contextlib.contextmanager
-def served(artifacts: Path):
-    """``python -m serve`` (what ``vrd serve`` runs) on a free 127.0.0.1 port, until it answers /healthz."""
+def served(artifacts: Path, env: dict | None = None):
+    """``vrd serve`` (its console script's module) on a free 127.0.0.1 port, with ``env`` added, until it answers.
+
+    It listens only once the app is built and warmed, so any HTTP answer (a 401 too, with a key) means it is up.
+    """
     import httpx
 
     port = _free_port()
     log = tempfile.TemporaryFile()  # not a pipe: a full pipe would block the server's request log
     process = subprocess.Popen(
-        [sys.executable, "-m", "serve", "--artifacts", str(artifacts), "--port", str(port), "--log-level", "warning"],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=log, stderr=log,
+        [sys.executable, "-m", "vrd_lightning.cli", "serve", "--artifacts", str(artifacts), "--port", str(port),
+         "--log-level", "warning"],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})}, stdout=log, stderr=log,
     )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -168,8 +172,8 @@ def served(artifacts: Path):
                 log.seek(0)
                 raise AssertionError(log.read().decode()[-2000:])
             with contextlib.suppress(httpx.TransportError):
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
+                httpx.get(f"{url}/healthz", timeout=1)
+                break
             assert time.monotonic() < deadline, "the server did not come up within 60 s"
             time.sleep(0.2)
         yield url
