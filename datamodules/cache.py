@@ -52,13 +52,21 @@ Extractor = Callable[[Source], list[SceneArrays]]
 
 
 def _process_source(extract: Extractor, source: Source, split_dir: Path, skip_bad: bool) -> dict:
-    """Extract one source and write its scenes, then its completion marker, each atomically."""
+    """Extract one source and write its scenes, then its completion marker, each atomically.
+
+    Without ``skip_bad`` a :class:`DataError` propagates (it pickles, so it reaches the parent from a worker);
+    with it, the marker records the file and the problem, and the source yields no scenes.
+    """
     try:
         scenes = extract(source)
     except DataError as error:
         if not skip_bad:
             raise
-        record = {"scenes": [], "error": str(error)}
+        record = {"scenes": [], "error": str(error), "path": error.path, "problem": error.problem}
+    except Exception as error:
+        # A bug, not bad data: stop either way, but say which source it was working on.
+        error.add_note(f"while preprocessing source {source.source_id!r} ({source.path})")
+        raise
     else:
         names = []
         for scene in scenes:
@@ -100,33 +108,66 @@ class SceneCache:
     ) -> list[Path]:
         """Extract every source not yet done, in parallel with a progress bar; return the split's scene files.
 
+        One rule for bad sources, in the parent and in worker processes alike:
+
+        * without ``skip_bad``, the first bad source stops the run with its :class:`DataError` (file and problem).
+          A source recorded as bad by an earlier ``skip_bad`` run is extracted again, so it raises too (or is
+          read, if it was fixed);
+        * with ``skip_bad``, bad sources are skipped, counted (:attr:`num_skipped`) and listed with their reasons
+          in :meth:`skipped_report` (``<cache>/skipped_<split>.json``, beside the split's folder).
+
         Raises
         ------
         DataError
-            From the first bad source, unless ``skip_bad``; then bad sources are logged and counted.
+            From the first bad source, unless ``skip_bad``.
         """
         split_dir = self.split_dir(split)
         (split_dir / "_done").mkdir(parents=True, exist_ok=True)
         settings_file = self.directory / "settings.json"
         if not settings_file.exists():
             write_json_atomic(settings_file, self.settings)
-        todo = [s for s in sources if not (split_dir / "_done" / f"{s.source_id}.json").exists()]
+        todo = [s for s in sources if not self._done(split_dir, s, skip_bad)]
         if todo:
             jobs = [(extract, source, split_dir, skip_bad) for source in todo]
             desc = f"preprocessing {split} ({len(sources) - len(todo)} of {len(sources)} cached)"
             for _ in parallel_map(_process_job, jobs, num_workers=num_workers, desc=desc, chunksize=4):
                 pass
-        return self.collect(split, sources)
+        return self.collect(split, sources, skip_bad=skip_bad)
 
-    def collect(self, split: str, sources: Sequence[Source]) -> list[Path]:
+    @staticmethod
+    def _done(split_dir: Path, source: Source, skip_bad: bool) -> bool:
+        marker = split_dir / "_done" / f"{source.source_id}.json"
+        if not marker.exists():
+            return False
+        return skip_bad or not json.loads(marker.read_text())["error"]
+
+    def skipped_report(self, split: str) -> Path:
+        """The JSON file listing the sources of ``split`` skipped as bad, with their reasons."""
+        return self.directory / f"skipped_{split}.json"
+
+    def collect(self, split: str, sources: Sequence[Source], *, skip_bad: bool = True) -> list[Path]:
         split_dir = self.split_dir(split)
         files, failures = [], []
         for source in sources:
             record = json.loads((split_dir / "_done" / f"{source.source_id}.json").read_text())
             if record["error"]:
-                failures.append(record["error"])
+                if not skip_bad:
+                    raise DataError(record.get("path", source.path), record.get("problem", record["error"]))
+                failures.append(
+                    {
+                        "source_id": source.source_id,
+                        "path": record.get("path", source.path),
+                        "problem": record.get("problem", record["error"]),
+                    }
+                )
             files.extend(split_dir / name for name in record["scenes"])
-        if failures:
-            log.warning("skipped %d bad source(s) in split %r; first: %s", len(failures), split, failures[0])
         self.num_skipped = len(failures)
+        if skip_bad:
+            report = self.skipped_report(split)
+            write_json_atomic(report, {"split": split, "num_sources": len(sources), "num_skipped": len(failures),
+                                       "skipped": failures})
+            if failures:
+                first = failures[0]
+                log.warning("skipped %d bad source(s) of %d in split %r (listed in %s); first: %s: %s",
+                            len(failures), len(sources), split, report, first["path"], first["problem"])
         return files

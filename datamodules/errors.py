@@ -4,9 +4,16 @@ from __future__ import annotations
 
 
 class DataError(ValueError):
-    """A file or scenario that cannot be read; the message names the path and what is wrong."""
+    """A file or scenario that cannot be read; the message names the path and what is wrong.
+
+    It pickles with both of its fields, so a worker process of the preprocessing pool can raise it to the parent.
+    """
 
     def __init__(self, path: object, problem: str):
         self.path = str(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
+
+    def __reduce__(self):
+        # Exception's default rebuilds from ``self.args`` (the one message), which this __init__ does not take.
+        return (type(self), (self.path, self.problem), self.__dict__)

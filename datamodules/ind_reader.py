@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
 from datamodules.errors import DataError
@@ -156,8 +157,56 @@ def _read_csv(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType
     try:
         return pacsv.read_csv(path, convert_options=convert)
     except (pa.ArrowInvalid, pa.ArrowTypeError) as error:
-        # pyarrow names the column and the row ("Row #N" counts the header as row 1... of the CSV block).
-        raise DataError(path, f"unreadable value: {error}") from None
+        # pyarrow names the column but not the row: find it (only on this failure path) and name it.
+        located = _locate_bad_value(path, columns, types)
+        raise DataError(path, located or f"unreadable value: {error}") from None
+
+
+def _first_failing_cast(values: pa.Array, dtype: pa.DataType) -> int | None:
+    """Index of the first value of ``values`` (strings) that does not convert to ``dtype``; None if all do.
+
+    A binary search over prefixes: O(log n) vectorised casts instead of a Python loop over a million rows.
+    """
+
+    def converts(array: pa.Array) -> bool:
+        try:
+            pc.cast(array, dtype)
+        except (pa.ArrowInvalid, pa.ArrowTypeError, pa.ArrowNotImplementedError):
+            return False
+        return True
+
+    if converts(values):
+        return None
+    low, high = 0, len(values) - 1  # the prefix [0, high] fails; find the shortest such prefix
+    while low < high:
+        middle = (low + high) // 2
+        if converts(values.slice(0, middle + 1)):
+            low = middle + 1
+        else:
+            high = middle
+    return low
+
+
+def _locate_bad_value(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType]) -> str | None:
+    """The row, line, column and value of the first value of ``path`` that pyarrow cannot convert."""
+    as_text = pacsv.ConvertOptions(
+        include_columns=list(columns), column_types={name: pa.string() for name in columns}, strings_can_be_null=True
+    )
+    try:
+        table = pacsv.read_csv(path, convert_options=as_text)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        return None
+    for name in columns:
+        if name not in types:
+            continue
+        values = table.column(name).combine_chunks()
+        row = _first_failing_cast(values, types[name])
+        if row is not None:
+            return (
+                f"row {row + 1} (line {row + 2}): unreadable value {values[row].as_py()!r} in column {name!r} "
+                f"(expected {types[name]})"
+            )
+    return None
 
 
 def _first_null_row(column: pa.ChunkedArray) -> int:

@@ -28,7 +28,8 @@ def parallel_map(
 ) -> Iterator[R]:
     """``map(function, items)`` over ``num_workers`` processes (all cores by default), in order, with a bar.
 
-    Workers are spawned, not forked: the caller may hold torch's or polars' thread pools, whose locks a forked
+    The first exception a worker raises (it must pickle) is raised here, and the items not yet started are
+    cancelled. Workers are spawned, not forked: the caller may hold torch's or polars' thread pools, whose locks a forked
     child inherits in whatever state they were, and can then wait on forever.
     """
     workers = min(num_workers if num_workers is not None else default_workers(), len(items))
@@ -41,9 +42,15 @@ def parallel_map(
             return
         chunk = chunksize or max(1, min(16, len(items) // (4 * workers)))
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+        try:
             for result in pool.map(function, items, chunksize=chunk):
                 yield result
                 bar.update(1)
+        except BaseException:
+            # The first failure stops the run now: the queued items are dropped, not worked through first.
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+        pool.shutdown(wait=True)
     finally:
         bar.close()

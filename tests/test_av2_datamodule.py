@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -170,19 +171,24 @@ def test_lanes_match_av2_nearby_query(scenario_dir: Path, radius: float):
 
 
 def test_fast_map_load_equals_av2_from_json(scenario_dir: Path):
+    """The fast path follows av2: a new av2 that builds its maps otherwise breaks this test, not the data."""
     from av2.map.map_api import ArgoverseStaticMap
 
     map_path = scenario_files(scenario_dir)[1]
     reference = ArgoverseStaticMap.from_json(map_path)
     fast = load_static_map(map_path)
-    assert fast.log_id == reference.log_id
-    assert fast.vector_lane_segments.keys() == reference.vector_lane_segments.keys()
-    for lane_id, lane in reference.vector_lane_segments.items():
-        assert fast.vector_lane_segments[lane_id] == lane
-    assert fast.vector_pedestrian_crossings == reference.vector_pedestrian_crossings
-    assert fast.vector_drivable_areas.keys() == reference.vector_drivable_areas.keys()
+    assert type(fast) is type(reference) and fast.log_id == reference.log_id
+    # av2's map primitives are dataclasses of plain values: == compares every field (ids, types, neighbours,
+    # every waypoint's x, y, z), in dict order too.
+    for field in ("vector_lane_segments", "vector_pedestrian_crossings", "vector_drivable_areas"):
+        got, expected = getattr(fast, field), getattr(reference, field)
+        assert list(got) == list(expected) and len(expected) > 0, field
+        for key, value in expected.items():
+            assert type(got[key]) is type(value) and got[key] == value, (field, key)
+    for raster in ("raster_drivable_area_layer", "raster_roi_layer", "raster_ground_height_layer"):
+        assert getattr(fast, raster) is None and getattr(reference, raster) is None
     slow = load_static_map(map_path, fast=False)
-    assert slow.vector_lane_segments.keys() == reference.vector_lane_segments.keys()
+    assert slow.vector_lane_segments == reference.vector_lane_segments
 
 
 def test_crosswalks_boundaries_and_splitting(scenario_dir: Path):
@@ -253,17 +259,41 @@ def test_bad_input_raises_data_error(tmp_path: Path, scenario_dir: Path, case: s
     assert BAD_CASES[case][1] in str(info.value)
 
 
-def test_skip_bad_skips_and_counts(tmp_path: Path, scenario_dir: Path):
-    root = make_root(tmp_path, scenario_dir)
-    for case in ("truncated", "missing_map", "nan_positions"):
-        _write_bad(scenario_dir, root / "val", case)
-    strict = Av2DataModule(str(root), preprocess_workers=1, test_split="val")
-    with pytest.raises(DataError):
+def test_data_error_pickles_with_its_fields():
+    error = DataError("some/scenario.parquet", "cannot read the parquet")
+    copy = pickle.loads(pickle.dumps(error))
+    assert type(copy) is DataError and (copy.path, copy.problem, str(copy)) == (error.path, error.problem, str(error))
+
+
+def test_one_rule_for_bad_sources_through_the_process_pool(tmp_path: Path, scenario_dir: Path):
+    """A truncated parquet and a folder without its map among good scenarios, preprocessed by 2 spawned workers."""
+    good = [f"good-{i}" for i in range(5)]
+    root = make_root(tmp_path, scenario_dir, ids=good)
+    _, truncated = _write_bad(scenario_dir, root / "val", "truncated")
+    _, no_map = _write_bad(scenario_dir, root / "val", "missing_map")
+    settings = dict(preprocess_workers=2, test_split="val", cache_dir=str(tmp_path / "cache"))
+
+    # Without skip_bad: the run stops with the DataError of the first bad source in order (the folders sort as
+    # bad-missing_map, bad-truncated, good-*), raised in a worker and carried to the parent intact.
+    strict = Av2DataModule(str(root), **settings)
+    with pytest.raises(DataError) as info:
         strict.setup("test")
-    lenient = Av2DataModule(str(root), preprocess_workers=1, skip_bad=True, test_split="val")
+    assert info.value.path == str(no_map) and "map JSON" in info.value.problem
+
+    lenient = Av2DataModule(str(root), skip_bad=True, **settings)
     lenient.setup("test")
-    assert lenient.num_skipped == {"val": 3}
-    assert len(lenient.dataset("val")) == 1
+    assert lenient.num_skipped == {"val": 2}
+    assert sorted(SceneArrays.load(f).scenario_id for f in lenient.dataset("val").files) == good
+    report = json.loads(lenient.cache.skipped_report("val").read_text())
+    assert report["num_skipped"] == 2 and report["num_sources"] == 7
+    reasons = {entry["source_id"]: (entry["path"], entry["problem"]) for entry in report["skipped"]}
+    assert reasons["bad-truncated"][0] == str(truncated) and "cannot read the parquet" in reasons["bad-truncated"][1]
+    assert reasons["bad-missing_map"][0] == str(no_map)
+
+    # The skipped sources stay bad for a later run without skip_bad: it extracts them again, and stops.
+    with pytest.raises(DataError) as again:
+        Av2DataModule(str(root), **settings).setup("test")
+    assert again.value.path == str(no_map)
 
 
 # --- cache -------------------------------------------------------------------------------------------------------

@@ -293,6 +293,20 @@ def test_nan(small_copy, value):
     assert str(path) in str(info.value)
 
 
+@pytest.mark.parametrize(("column", "row", "value"), [("trackId", 1234, "abc"), ("xCenter", 7, "1.5.2")])
+def test_unconvertible_value_names_the_row(small_copy, column, row, value):
+    tmp, lines = small_copy
+    index = lines[0].split(",").index(column)
+    fields = lines[row].split(",")
+    fields[index] = value
+    lines[row] = ",".join(fields)
+    path = _write(tmp / "00_tracks.csv", lines)
+    with pytest.raises(DataError) as info:
+        read_tracks(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: row {row} (line {row + 1}): unreadable value {value!r} in column {column!r}")
+
+
 def test_gap_in_frames(small_copy):
     tmp, lines = small_copy
     del lines[500]  # data row 500 disappears: row 500 is now the frame after the gap
