@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 from abc import abstractmethod
 from pathlib import Path
 
 import lightning.pytorch as pl
 from lightning.pytorch.overrides.distributed import UnrepeatedDistributedSampler
+import torch
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from datamodules.batch import SceneBatch
@@ -17,6 +20,27 @@ from datamodules.scene import SceneArrays, limit_agents
 log = logging.getLogger(__name__)
 
 SPLITS = ("train", "val", "test")
+
+
+def default_loader_workers(processes_per_node: int = 1) -> int:
+    """Loader worker processes per training process: its share of the cores, less one for the process itself.
+
+    At most 8: a worker reads and collates ``.npz`` scenes, and a few keep a GPU step fed.
+    """
+    share = (os.cpu_count() or 1) // max(1, processes_per_node)
+    return max(0, min(8, share - 1))
+
+
+def eval_subset(files: list[Path], limit: int | None) -> list[Path]:
+    """A fixed subset of ``limit`` scenes: those whose scenario id has the smallest SHA-256, in the files' order.
+
+    The rule depends on the ids alone (not on the listing order, the machine or a seed), so every run, rank and
+    ablation scores the same scenes, spread over the whole split.
+    """
+    if limit is None or len(files) <= limit:
+        return list(files)
+    keep = set(sorted(files, key=lambda f: hashlib.sha256(f.stem.encode()).hexdigest())[:limit])
+    return [f for f in files if f in keep]
 
 
 class CachedSceneDataset(Dataset):
@@ -44,8 +68,13 @@ class SceneDataModule(pl.LightningDataModule):
     horizon_s : prediction horizon, 3.0 or 6.0 in the paper.
     num_history_steps : observation window at 10 Hz, ending at the present (40 = 4 s).
     test_split : the split that ``vrd test`` scores (``predict`` uses ``predict_split``).
-    skip_bad : skip scenarios that cannot be read, logging how many, instead of stopping.
+    num_workers : loader worker processes per training process; default (None) from the CPU count
+        (:func:`default_loader_workers`).
+    skip_bad : skip bad sources (counted, and listed with their reasons in ``skipped_<split>.json`` beside the
+        cache) instead of stopping at the first with its :class:`~datamodules.errors.DataError`.
     max_scenes_per_split : keep only the first N sources per split (quick experiments).
+    limit_eval_scenarios : validate and test on a fixed subset of N scenes of their split (:func:`eval_subset`);
+        the paper's ablations use 7,500 of AV2's validation scenarios.
     max_train_agents : in training only, keep the ego, the scored agents, then the nearest, up to this many per
         scene; evaluation always sees every agent.
     """
@@ -59,7 +88,7 @@ class SceneDataModule(pl.LightningDataModule):
         cache_dir: str | None = None,
         batch_size: int = 16,
         eval_batch_size: int | None = None,
-        num_workers: int = 0,
+        num_workers: int | None = None,
         preprocess_workers: int | None = None,
         horizon_s: float = 6.0,
         num_history_steps: int = 40,
@@ -72,6 +101,7 @@ class SceneDataModule(pl.LightningDataModule):
         skip_bad: bool = False,
         max_scenes_per_split: int | None = None,
         max_train_agents: int | None = None,
+        limit_eval_scenarios: int | None = None,
     ):
         super().__init__()
         # Stored in checkpoints, so `vrd plot` and `vrd export` can rebuild the data exactly as it was trained on.
@@ -92,7 +122,10 @@ class SceneDataModule(pl.LightningDataModule):
         self.skip_bad = skip_bad
         self.max_scenes_per_split = max_scenes_per_split
         self.max_train_agents = max_train_agents
-        self.datasets: dict[str, CachedSceneDataset] = {}
+        if limit_eval_scenarios is not None and limit_eval_scenarios < 1:
+            raise ValueError(f"limit_eval_scenarios must be at least 1, got {limit_eval_scenarios}")
+        self.limit_eval_scenarios = limit_eval_scenarios
+        self.datasets: dict[tuple[str, bool], CachedSceneDataset] = {}
         #: split -> scenarios skipped as bad by the last build of that split (with ``skip_bad``).
         self.num_skipped: dict[str, int] = {}
 
@@ -137,16 +170,20 @@ class SceneDataModule(pl.LightningDataModule):
         self.num_skipped[split] = cache.num_skipped
         return files
 
-    def dataset(self, split: str) -> CachedSceneDataset:
-        if split not in self.datasets:
+    def dataset(self, split: str, evaluation: bool = False) -> CachedSceneDataset:
+        """The scenes of ``split``; for ``evaluation`` (validate, test), limited by ``limit_eval_scenarios``."""
+        key = (split, evaluation and self.limit_eval_scenarios is not None)
+        if key not in self.datasets:
             files = self.scene_files(split)
             if not files:
                 raise ValueError(
                     f"split {split!r} under {self.data_root} yields no scenes with these settings "
                     f"(skipped as bad: {self.num_skipped.get(split, 0)})"
                 )
-            self.datasets[split] = CachedSceneDataset(files)
-        return self.datasets[split]
+            if key[1]:
+                files = eval_subset(files, self.limit_eval_scenarios)
+            self.datasets[key] = CachedSceneDataset(files)
+        return self.datasets[key]
 
     def prepare_data(self) -> None:
         # Lightning calls this on one process per node: the cache is built once, then every rank reads it.
@@ -155,10 +192,10 @@ class SceneDataModule(pl.LightningDataModule):
     def setup(self, stage: str) -> None:
         if stage == "fit":
             self.dataset(self.splits["fit"])
-            self.dataset(self.splits["validate"])
+            self.dataset(self.splits["validate"], evaluation=True)
         elif stage in ("validate", "test"):
             split = self.splits[stage]
-            dataset = self.dataset(split)
+            dataset = self.dataset(split, evaluation=True)
             if len(dataset) and not SceneArrays.load(dataset.files[0]).has_future:
                 raise ValueError(
                     f"split {split!r} has no ground-truth future, so it cannot be scored by `{stage}`; "
@@ -191,15 +228,31 @@ class SceneDataModule(pl.LightningDataModule):
             return None
         return UnrepeatedDistributedSampler(dataset, num_replicas=kwargs["num_replicas"], rank=kwargs["rank"])
 
+    def loader_workers(self) -> int:
+        if self.num_workers is not None:
+            return self.num_workers
+        trainer = getattr(self, "trainer", None)
+        per_node = getattr(trainer, "num_devices", 1) if trainer is not None else 1
+        return default_loader_workers(per_node)
+
+    def _pin_memory(self) -> bool:
+        """Page-locked batches (copied to the GPU asynchronously) when training on CUDA."""
+        trainer = getattr(self, "trainer", None)
+        if trainer is None:
+            return False
+        return trainer.strategy.root_device.type == "cuda" and torch.cuda.is_available()
+
     def _loader(self, dataset: Dataset, shuffle: bool, batch_size: int) -> DataLoader:
+        workers = self.loader_workers()
         return DataLoader(
             dataset,
             batch_size=batch_size,
             shuffle=shuffle,
             sampler=None if shuffle else self._eval_sampler(dataset),
-            num_workers=self.num_workers,
+            num_workers=workers,
             collate_fn=SceneBatch.collate,
-            persistent_workers=self.num_workers > 0,
+            pin_memory=self._pin_memory(),
+            persistent_workers=workers > 0,
         )
 
     def train_dataloader(self) -> DataLoader:
@@ -209,10 +262,10 @@ class SceneDataModule(pl.LightningDataModule):
         return self._loader(train, True, self.batch_size)
 
     def val_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset(self.splits["validate"]), False, self.eval_batch_size)
+        return self._loader(self.dataset(self.splits["validate"], evaluation=True), False, self.eval_batch_size)
 
     def test_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset(self.splits["test"]), False, self.eval_batch_size)
+        return self._loader(self.dataset(self.splits["test"], evaluation=True), False, self.eval_batch_size)
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader(self.dataset(self.splits["predict"]), False, self.eval_batch_size)

@@ -85,14 +85,20 @@ class SceneBatch:
     def num_future_steps(self) -> int:
         return int(self.agent_future.shape[2])
 
+    def _tensors(self) -> dict[str, torch.Tensor]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if isinstance(getattr(self, f.name), torch.Tensor)}
+
     def to(self, device: torch.device | str) -> "SceneBatch":
-        """Move every tensor (Lightning calls this to put the batch on the accelerator)."""
-        moved = {
-            f.name: getattr(self, f.name).to(device)
-            for f in fields(self)
-            if isinstance(getattr(self, f.name), torch.Tensor)
-        }
+        """Move every tensor (Lightning calls this to put the batch on the accelerator).
+
+        Page-locked tensors (:meth:`pin_memory`) are copied asynchronously: the step does not wait for the copy.
+        """
+        moved = {name: value.to(device, non_blocking=value.is_pinned()) for name, value in self._tensors().items()}
         return replace(self, **moved)
+
+    def pin_memory(self) -> "SceneBatch":
+        """Page-locked copies of the tensors; a DataLoader with ``pin_memory=True`` calls this in its pin thread."""
+        return replace(self, **{name: value.pin_memory() for name, value in self._tensors().items()})
 
     def ego_mask(self) -> torch.Tensor:
         """(B, A) bool, True at each scene's ego row."""

@@ -326,11 +326,8 @@ def pad_scenes(scenes: list[SceneArrays], min_polylines: int = 1) -> dict[str, n
             value = getattr(scene, name)
             stacked[(b, *[slice(0, n) for n in value.shape[: len(axes)]])] = value
         out[name] = stacked
-    out["agent_mask"] = np.zeros((len(scenes), num_agents), dtype=bool)
-    out["map_mask"] = np.zeros((len(scenes), num_polylines), dtype=bool)
-    for b, scene in enumerate(scenes):
-        out["agent_mask"][b, : scene.num_agents] = True
-        out["map_mask"][b, : scene.num_polylines] = True
+    out["agent_mask"] = np.arange(num_agents) < np.array([s.num_agents for s in scenes])[:, None]
+    out["map_mask"] = np.arange(num_polylines) < np.array([s.num_polylines for s in scenes])[:, None]
     out["ego_index"] = np.array([s.ego_index for s in scenes], dtype=np.int64)
     out["origin"] = np.stack([np.asarray(s.origin, dtype=np.float64) for s in scenes])
     out["rotation"] = np.array([s.rotation for s in scenes], dtype=np.float64)

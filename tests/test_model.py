@@ -9,15 +9,16 @@ import pytest
 import torch
 
 from datamodules.batch import SceneBatch
-from datamodules.vocabulary import PolylineType
+from datamodules.vocabulary import AgentType, PolylineType
 from model_fixtures import straight_batch, straight_road_scene
 from vrd_lightning.model.kinematics import circle_radius, controls_from_states, integrate
 from vrd_lightning.model.rssm import modified_cosine_loss, transition_context
 from vrd_lightning.model.tnt import sample_target_candidates, to_local, to_scene
-from vrd_lightning.model.world_model import VRDConfig, VRDModel, scene_inputs
+from vrd_lightning.model.world_model import VRDConfig, VRDModel, loss_agent_mask, scene_inputs
 from vrd_lightning.module import VRD
 
-SMALL = dict(hidden_dim=32, global_layers=1, num_candidates=32, num_targets=4)
+# dt 0.5 s keeps the dream at 12 steps: these tests are not about the step size.
+SMALL = dict(hidden_dim=32, global_layers=1, num_candidates=32, num_targets=4, model_dt_s=0.5)
 
 
 @pytest.fixture(scope="module")
@@ -181,3 +182,94 @@ def test_lightning_module_rejects_bad_settings():
         VRD(model_dt_s=0.25)
     with pytest.raises(ValueError, match="num_worlds"):
         VRDModel(VRDConfig(**SMALL)).forecast(scene_inputs(straight_batch()), num_worlds=7)
+
+
+def partially_observed_batch() -> SceneBatch:
+    """Agents first seen mid-window, after a gap, and seen only in the past (not at the present)."""
+    scenes = [straight_road_scene(6, 3, seed=0), straight_road_scene(4, 2, seed=1)]
+    scenes[0].agent_history_mask[1, :25] = False  # first seen at step 25 of 40
+    scenes[0].agent_history_mask[2, 10:30] = False  # a gap
+    scenes[0].agent_history_mask[3, 20:] = False  # gone before the present
+    scenes[1].agent_history_mask[2, :39] = False  # seen at the present only
+    return SceneBatch.collate(scenes)
+
+
+def test_forecast_ignores_what_unobserved_slots_hold(model):
+    """Every feature of a history step depends on observed steps only: fill the rest with noise, same forecast."""
+    batch = partially_observed_batch()
+    inputs = scene_inputs(batch)
+    unobserved = ~(batch.agent_history_mask & batch.agent_mask[..., None])
+    assert unobserved[batch.agent_mask].any(dim=-1).sum() >= 4
+    noisy = dict(inputs)
+    generator = torch.Generator().manual_seed(1)
+    noise = torch.randn(inputs["agent_history"].shape, generator=generator) * 80.0
+    noisy["agent_history"] = torch.where(unobserved[..., None], noise, inputs["agent_history"])
+    assert not torch.equal(noisy["agent_history"], inputs["agent_history"])
+    with torch.no_grad():
+        clean_z = model.encode_scene(**inputs)["z"]
+        noisy_z = model.encode_scene(**noisy)["z"]
+        clean, _ = model.forecast(inputs, num_worlds=2)
+        dirty, _ = model.forecast(noisy, num_worlds=2)
+    torch.testing.assert_close(noisy_z, clean_z, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(dirty, clean, atol=1e-4, rtol=1e-4)
+
+
+def test_every_parameter_takes_part_in_both_phases():
+    """What plain DDP needs: each phase's loss reaches every parameter (the scorer heads in the dream too)."""
+    torch.manual_seed(0)
+    vrd = VRDModel(VRDConfig(**SMALL))
+    batch = straight_batch()
+    for objective in (vrd.open_loop_losses, vrd.dream_losses):
+        vrd.zero_grad(set_to_none=True)
+        sum(objective(batch).values()).backward()
+        missing = [name for name, p in vrd.named_parameters() if p.grad is None]
+        assert not missing, (objective.__name__, missing)
+
+
+def test_dream_loss_covers_dynamic_agents_by_default():
+    torch.manual_seed(0)
+    vrd = VRDModel(VRDConfig(**SMALL))
+    scenes = [straight_road_scene(5, 3, seed=0), straight_road_scene(3, 2, seed=1)]
+    scenes[0].agent_type[3] = int(AgentType.STATIC)
+    scenes[1].agent_type[2] = int(AgentType.BACKGROUND)
+    batch = SceneBatch.collate(scenes)
+    assert loss_agent_mask(batch, "dynamic").tolist() == [[True, True, True, False, True], [True, True, False, False, False]]
+    assert torch.equal(loss_agent_mask(batch, "all"), batch.agent_mask)
+    # Moving the static agents' ground truth changes the loss over all tracks, not the default one.
+    moved = SceneBatch.collate(scenes)
+    moved.agent_future[0, 3, :, :2] += 7.0
+    moved.agent_future[1, 2, :, :2] -= 5.0
+    with torch.no_grad():
+        for agents, same in (("dynamic", True), ("all", False)):
+            torch.manual_seed(0)
+            before = vrd.dream_losses(batch, agents)
+            torch.manual_seed(0)
+            after = vrd.dream_losses(moved, agents)
+            assert torch.equal(before["dream_position"], after["dream_position"]) is same, agents
+    with pytest.raises(ValueError, match="loss_agents"):
+        loss_agent_mask(batch, "some")
+
+
+def test_bf16_autocast_training_is_finite_and_learns():
+    """bf16-mixed on the CPU: the cosine loss, the softmaxes and the integrator stay in fp32; the loss goes down."""
+    torch.manual_seed(0)
+    vrd = VRDModel(VRDConfig(**SMALL))
+    batch = straight_batch()
+    optimizer = torch.optim.AdamW(vrd.parameters(), lr=3e-3)
+    totals = {"open_loop": [], "dream": []}
+    for step in range(16):
+        phase = "open_loop" if step % 2 == 0 else "dream"
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            losses = (vrd.open_loop_losses if phase == "open_loop" else vrd.dream_losses)(batch)
+            encoded = vrd.encode_scene(**scene_inputs(batch))
+        assert all(value.dtype == torch.float32 for value in losses.values())
+        assert encoded["world_log_prob"].dtype == torch.float32 and encoded["state"].dtype == torch.float32
+        total = sum(losses.values())
+        assert torch.isfinite(total), (step, {k: v.item() for k, v in losses.items()})
+        optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        assert all(torch.isfinite(p.grad).all() for p in vrd.parameters() if p.grad is not None)
+        optimizer.step()
+        totals[phase].append(total.item())
+    for phase, values in totals.items():
+        assert values[-1] < 0.7 * values[0], (phase, values)

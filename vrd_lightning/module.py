@@ -6,7 +6,7 @@ import torch
 
 from datamodules.batch import SceneBatch
 from vrd_lightning.forecasting import Forecast, ForecastModule
-from vrd_lightning.model.world_model import VRDConfig, VRDModel, scene_inputs
+from vrd_lightning.model.world_model import LOSS_AGENTS, VRDConfig, VRDModel, scene_inputs
 
 SCHEDULES = ("alternate", "open_loop_only")
 OPEN_LOOP, DREAM = "open_loop", "dream"
@@ -19,14 +19,18 @@ class VRD(ForecastModule):
     ----------
     hidden_dim, subgraph_layers, global_layers, num_heads : VectorNet and RSSM sizes.
     history_stride : VectorNet reads every n-th observed step (1 = all 40 at 10 Hz).
-    model_dt_s : RSSM step (0.1, 0.2 or 0.5 s); sequence_length : T teacher steps (2 or 4).
+    model_dt_s : RSSM step (0.1, 0.2 or 0.5 s; 0.1 is the paper's best, Table I); sequence_length : T teacher
+        steps (2 or 4).
     horizon_s : dream horizon (3 or 6 s); must match the data's ``horizon_s``.
     num_candidates, num_targets : TNT's N and M.
     interaction : ``"attention"`` (agents attend to each other in the transition) or ``"none"``.
     schedule : ``"alternate"`` open-loop and dream phases, or ``"open_loop_only"`` (the paper's control).
     alternate_every_n_steps : phase length in optimizer steps; open_loop_warmup_epochs : open loop only before.
+    loss_agents : ``"dynamic"`` (the paper's "all dynamic objects") or ``"all"`` kept tracks, STATIC and
+        BACKGROUND included: the agents the kinematic reconstruction and the dream losses cover.
     weight_* : loss weights.
     eval_num_worlds : K values scored in validation/test, e.g. ``[1, 6]``.
+    compile : wrap the world model's training objectives in ``torch.compile`` (CUDA runs; off in CPU tests).
     """
 
     def __init__(
@@ -36,7 +40,7 @@ class VRD(ForecastModule):
         global_layers: int = 2,
         num_heads: int = 4,
         history_stride: int = 1,
-        model_dt_s: float = 0.5,
+        model_dt_s: float = 0.1,
         horizon_s: float = 6.0,
         sequence_length: int = 2,
         num_candidates: int = 128,
@@ -48,6 +52,7 @@ class VRD(ForecastModule):
         schedule: str = "alternate",
         alternate_every_n_steps: int = 1,
         open_loop_warmup_epochs: int = 0,
+        loss_agents: str = "dynamic",
         learning_rate: float = 1e-3,
         weight_decay: float = 1e-4,
         weight_target: float = 1.0,
@@ -59,12 +64,15 @@ class VRD(ForecastModule):
         weight_dream_position: float = 1.0,
         weight_dream_kinematic: float = 1.0,
         eval_num_worlds: list[int] = [1],  # noqa: B006 (jsonargparse shows the default)
+        compile: bool = False,
     ):
         super().__init__(eval_num_worlds=tuple(eval_num_worlds))
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         if alternate_every_n_steps < 1:
             raise ValueError("alternate_every_n_steps must be at least 1")
+        if loss_agents not in LOSS_AGENTS:
+            raise ValueError(f"loss_agents must be one of {LOSS_AGENTS}, got {loss_agents!r}")
         self.save_hyperparameters()
         self.config = VRDConfig(
             hidden_dim=hidden_dim,
@@ -83,6 +91,10 @@ class VRD(ForecastModule):
             score_temperature_m=score_temperature_m,
         )
         self.model = VRDModel(self.config)
+        # The objectives, compiled or not; the module's parameters (and checkpoint keys) are the model's either way.
+        self._objectives = {OPEN_LOOP: self.model.open_loop_losses, DREAM: self.model.dream_losses}
+        if compile:
+            self._objectives = {name: torch.compile(fn, dynamic=True) for name, fn in self._objectives.items()}
         self.loss_weights = {
             "target": weight_target,
             "offset": weight_offset,
@@ -110,7 +122,8 @@ class VRD(ForecastModule):
                 f"the data's horizon ({batch.num_future_steps / 10:g} s) is shorter than the model's "
                 f"({self.config.horizon_s:g} s); set --model.init_args.horizon_s to match --data.init_args.horizon_s"
             )
-        losses = self.model.open_loop_losses(batch) if phase == OPEN_LOOP else self.model.dream_losses(batch)
+        # No host sync in this step: no .item(), no branch on a tensor's value (the phase is the step count's).
+        losses = self._objectives[phase](batch, self.hparams.loss_agents)
         total = sum(self.loss_weights[name] * value for name, value in losses.items())
         size = batch.batch_size
         for name, value in losses.items():

@@ -30,7 +30,8 @@ class KinematicHead(nn.Module):
 
     def forward(self, latent: torch.Tensor) -> torch.Tensor:
         """(..., D) -> (..., 2) acceleration (m/s^2) and yaw rate (rad/s)."""
-        return torch.tanh(self.mlp(latent) / self.scale) * self.scale
+        # fp32 (also under mixed precision): the controls feed the integrator, whose errors add up over the dream.
+        return torch.tanh(self.mlp(latent).float() / self.scale) * self.scale
 
 
 def integrate(state: torch.Tensor, controls: torch.Tensor, num_substeps: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -48,8 +49,10 @@ def integrate(state: torch.Tensor, controls: torch.Tensor, num_substeps: int) ->
     substates : (..., num_substeps, 4), the state after each 0.1 s.
     final : (..., 4), the last of them.
     """
-    x, y, yaw, v = state.unbind(-1)
-    a, w = controls.unbind(-1)
+    # fp32 at least: positions of tens of metres moved by centimetres per step need more than bf16's 8 bits.
+    dtype = torch.promote_types(torch.promote_types(state.dtype, controls.dtype), torch.float32)
+    x, y, yaw, v = state.to(dtype).unbind(-1)
+    a, w = controls.to(dtype).unbind(-1)
     out = []
     for _ in range(num_substeps):
         v = v + a * BASE_STEP_S

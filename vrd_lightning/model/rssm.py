@@ -89,7 +89,8 @@ def modified_cosine_loss(z_pred: torch.Tensor, z_target: torch.Tensor, mask: tor
     The denominator ``max(|z|², |ẑ|²)`` (the paper writes ``max(|z|, |ẑ|)``, which is not scale-free) makes the
     loss 0 exactly when ``ẑ = z``: it penalises both direction and length.
     """
-    target = z_target.detach()
+    # fp32 under mixed precision: 1 - dot / |z|² cancels to small values that bf16's 8 bits would round away.
+    z_pred, target = z_pred.float(), z_target.detach().float()
     dot = (z_pred * target).sum(-1)
     denominator = torch.maximum((target * target).sum(-1), (z_pred * z_pred).sum(-1)).clamp(min=1e-8)
     loss = 1.0 - dot / denominator

@@ -69,7 +69,7 @@ class TNTPlanner(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Log-softmax scores (B, N) and offsets (B, N, 2) in metres, of candidates in the ego frame."""
         inputs = torch.cat([z_ego[:, None].expand(-1, candidates_local.shape[1], -1), candidates_local / POSITION_SCALE], -1)
-        logits = self.target_score(inputs).squeeze(-1)
+        logits = self.target_score(inputs).squeeze(-1).float()  # the softmax in fp32 under mixed precision
         logits = torch.where(candidate_mask, logits, torch.full_like(logits, NEG_LARGE))
         return torch.log_softmax(logits, dim=-1), self.target_offset(inputs)
 
@@ -94,7 +94,7 @@ class TNTPlanner(nn.Module):
         """φ: log-softmax (B, M) over the trajectories."""
         m = trajectories.shape[1]
         inputs = torch.cat([z_ego[:, None].expand(-1, m, -1), trajectories.flatten(2) / POSITION_SCALE], dim=-1)
-        return torch.log_softmax(self.scorer(inputs).squeeze(-1), dim=-1)
+        return torch.log_softmax(self.scorer(inputs).squeeze(-1).float(), dim=-1)  # fp32 under mixed precision
 
 
 def to_local(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:

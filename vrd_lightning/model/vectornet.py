@@ -26,14 +26,24 @@ def reference_pose(history: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Ten
     steps = torch.arange(1, history.shape[2] + 1, device=history.device)
     last = (mask.to(steps.dtype) * steps).argmax(dim=-1)  # (B, A)
     index = last[..., None, None].expand(-1, -1, 1, history.shape[-1])
-    return torch.gather(history, 2, index).squeeze(2), mask.any(dim=-1)
+    observed = mask.any(dim=-1)
+    pose = torch.gather(history, 2, index).squeeze(2)
+    # An agent never observed (padding) gets the zero pose, not whatever its first slot holds.
+    return torch.where(observed[..., None], pose, torch.zeros_like(pose)), observed
 
 
 def agent_vectors(history: torch.Tensor, mask: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
-    """History features in each agent's own frame (its last observed pose): what the subgraph sees."""
+    """History features in each agent's own frame (its last observed pose): what the subgraph sees.
+
+    Every feature of a step depends on observed steps only: ``step`` (the displacement from the previous slot) is
+    zero where that slot is unobserved (an agent's first observed step, or the first after a gap), rather than
+    taken against whatever the padding holds.
+    """
     cos, sin = torch.cos(pose[..., 2]), torch.sin(pose[..., 2])
     rel = rotate(history[..., :2] - pose[..., None, :2], cos[..., None], -sin[..., None])
-    step = torch.cat([torch.zeros_like(rel[..., :1, :]), rel[..., 1:, :] - rel[..., :-1, :]], dim=-2)
+    step = rel[..., 1:, :] - rel[..., :-1, :]
+    step = torch.where(mask[..., :-1, None], step, torch.zeros_like(step))
+    step = torch.cat([torch.zeros_like(rel[..., :1, :]), step], dim=-2)
     dheading = history[..., 2] - pose[..., None, 2]
     vel = rotate(history[..., 3:5], cos[..., None], -sin[..., None])
     num_steps = history.shape[2]

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from datamodules.scene import ENCODER_INPUTS
+from datamodules.vocabulary import DYNAMIC_AGENT_TYPES
 from vrd_lightning.model.kinematics import (
     BASE_STEP_S,
     KinematicHead,
@@ -48,7 +49,7 @@ class VRDConfig:
     global_layers: int = 2
     num_heads: int = 4
     history_stride: int = 1
-    model_dt_s: float = 0.5
+    model_dt_s: float = 0.1
     horizon_s: float = 6.0
     sequence_length: int = 2
     num_candidates: int = 128
@@ -307,9 +308,15 @@ class VRDModel(nn.Module):
             "mask": full_mask[:, :, index],
         }
 
-    def open_loop_losses(self, batch) -> dict[str, torch.Tensor]:
-        """TNT's losses, the kinematic reconstruction, and the RSSM's world-model loss over T teacher steps."""
+    def open_loop_losses(self, batch, loss_agents: str = "dynamic") -> dict[str, torch.Tensor]:
+        """TNT's losses, the kinematic reconstruction, and the RSSM's world-model loss over T teacher steps.
+
+        ``loss_agents`` (:data:`LOSS_AGENTS`) chooses the agents of the kinematic reconstruction: ``"dynamic"``
+        (the paper's "all dynamic objects", :data:`datamodules.vocabulary.DYNAMIC_AGENT_TYPES`) or ``"all"`` kept
+        tracks. The world-model loss covers every agent: each one's latent is part of the dreamed world.
+        """
         cfg = self.config
+        covered = loss_agent_mask(batch, loss_agents)
         s, seq_len = cfg.substeps, cfg.sequence_length
         ego_mask = batch.ego_mask()
         teacher = self.teacher_sequence(batch, cfg.num_model_steps)
@@ -334,7 +341,7 @@ class VRDModel(nn.Module):
                 continue
             pair = states_from_features(full[:, :, [before, now]])
             target, mask = controls_from_states(pair, full_mask[:, :, [before, now]], cfg.model_dt_s)
-            recon_losses.append(masked_smooth_l1(self.kinematic_head(z), target[:, :, 0], mask[:, :, 0]))
+            recon_losses.append(masked_smooth_l1(self.kinematic_head(z), target[:, :, 0], mask[:, :, 0] & covered))
         kinematic = torch.stack(recon_losses).mean()
 
         # World model: h follows the teacher latents and actions; p must predict the next teacher latent.
@@ -350,28 +357,11 @@ class VRDModel(nn.Module):
             world.append(modified_cosine_loss(self.predictor(h), latents[j], mask[:, :, j] & mask[:, :, j - 1]))
         world_model = torch.stack(world).mean()
 
-        # TNT on the ego: targets at the present, trajectories from every teacher start, the scorer at the present.
+        # TNT on the ego: targets and the scorer at the present, trajectories from every teacher start.
         ego_valid = select_rows(mask.to(states.dtype), ego_mask) > 0.5  # (B, n + 1)
         ego_states = select_rows(states, ego_mask)
         has_end = ego_valid[:, -1] & ego_valid[:, 0]
-        z_ego0 = select_rows(latents[0], ego_mask)
-        candidates, candidate_mask = sample_target_candidates(
-            batch.map_points, batch.map_point_mask, batch.map_type, batch.map_mask, ego_states[:, 0, :2],
-            cfg.num_candidates, cfg.candidate_stride, cfg.max_target_distance_m,
-        )
-        pose0 = ego_states[:, 0]
-        candidates_local = to_local(candidates, pose0)
-        end_local = to_local(ego_states[:, -1:, :2], pose0)[:, 0]
-        log_u, offsets = self.planner.score_targets(z_ego0, candidates_local, candidate_mask)
-        distance = torch.linalg.norm(candidates_local - end_local[:, None], dim=-1).masked_fill(~candidate_mask, 1e6)
-        closest = distance.argmin(dim=1)
-        has_target = has_end & candidate_mask.any(dim=1)
-        weights = has_target.to(log_u.dtype)
-        picked_log_u = torch.gather(log_u, 1, closest[:, None])[:, 0]
-        target_ce = -(picked_log_u * weights).sum() / weights.sum().clamp(min=1)
-        picked_offset = torch.gather(offsets, 1, closest[:, None, None].expand(-1, 1, 2))[:, 0]
-        picked_candidate = torch.gather(candidates_local, 1, closest[:, None, None].expand(-1, 1, 2))[:, 0]
-        offset = masked_smooth_l1(picked_offset, end_local - picked_candidate, has_target)
+        present = self.planner_losses(batch, select_rows(latents[0], ego_mask), ego_states, ego_valid)
 
         trajectory_losses = []
         for j in range(seq_len + 1):
@@ -384,46 +374,98 @@ class VRDModel(nn.Module):
             trajectory_losses.append(masked_smooth_l1(plan, future_local, step_mask))
         trajectory = torch.stack(trajectory_losses).mean()
 
+        return {**present, "trajectory": trajectory, "kinematic": kinematic, "world_model": world_model}
+
+    def planner_losses(
+        self, batch, z_ego: torch.Tensor, ego_states: torch.Tensor, ego_valid: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """TNT at the present from the ego's latent: target cross-entropy, offset, and the max-entropy scorer.
+
+        Both phases train these on the present's latent: the open loop, and the dream, which follows the worlds
+        this planner chooses (so every parameter takes part in every step, and plain DDP works).
+
+        Parameters
+        ----------
+        z_ego : (B, D) the ego's latent at the present.
+        ego_states : (B, n + 1, 4) the ego's ground truth at the model steps from the present; ego_valid (B, n + 1).
+        """
+        cfg = self.config
+        has_end = ego_valid[:, -1] & ego_valid[:, 0]
+        candidates, candidate_mask = sample_target_candidates(
+            batch.map_points, batch.map_point_mask, batch.map_type, batch.map_mask, ego_states[:, 0, :2],
+            cfg.num_candidates, cfg.candidate_stride, cfg.max_target_distance_m,
+        )
+        pose0 = ego_states[:, 0]
+        candidates_local = to_local(candidates, pose0)
+        end_local = to_local(ego_states[:, -1:, :2], pose0)[:, 0]
+        log_u, offsets = self.planner.score_targets(z_ego, candidates_local, candidate_mask)
+        distance = torch.linalg.norm(candidates_local - end_local[:, None], dim=-1).masked_fill(~candidate_mask, 1e6)
+        closest = distance.argmin(dim=1)
+        has_target = has_end & candidate_mask.any(dim=1)
+        weights = has_target.to(log_u.dtype)
+        picked_log_u = torch.gather(log_u, 1, closest[:, None])[:, 0]
+        target_ce = -(picked_log_u * weights).sum() / weights.sum().clamp(min=1)
+        picked_offset = torch.gather(offsets, 1, closest[:, None, None].expand(-1, 1, 2))[:, 0]
+        picked_candidate = torch.gather(candidates_local, 1, closest[:, None, None].expand(-1, 1, 2))[:, 0]
+        offset = masked_smooth_l1(picked_offset, end_local - picked_candidate, has_target)
+
         _, top = torch.topk(log_u.detach(), cfg.num_targets, dim=1)
         predicted_targets = torch.gather((candidates_local + offsets).detach(), 1, top[..., None].expand(-1, -1, 2))
-        plans = self.planner.plan(z_ego0, predicted_targets, torch.ones_like(pose0[:, 0])).detach()
+        plans = self.planner.plan(z_ego, predicted_targets, torch.ones_like(pose0[:, 0])).detach()
         truth_local = to_local(ego_states[:, 1:, :2], pose0)
         score_target = max_displacement_target(plans, truth_local, ego_valid[:, 1:], cfg.score_temperature_m)
-        log_phi = self.planner.score_trajectories(z_ego0, plans)
-        score = -((score_target * log_phi).sum(-1) * has_end).sum() / has_end.sum().clamp(min=1)
+        log_phi = self.planner.score_trajectories(z_ego, plans)
+        has_end_w = has_end.to(log_phi.dtype)
+        score = -((score_target * log_phi).sum(-1) * has_end_w).sum() / has_end_w.sum().clamp(min=1)
+        return {"target": target_ce, "offset": offset, "score": score}
 
-        return {
-            "target": target_ce,
-            "offset": offset,
-            "trajectory": trajectory,
-            "score": score,
-            "kinematic": kinematic,
-            "world_model": world_model,
-        }
+    def dream_losses(self, batch, loss_agents: str = "dynamic") -> dict[str, torch.Tensor]:
+        """Closed loop to the horizon from the planner's top world, and TNT's present losses (:meth:`planner_losses`).
 
-    def dream_losses(self, batch) -> dict[str, torch.Tensor]:
-        """Closed loop to the horizon from the planner's top trajectory; smooth-L1 on x, y, a, w of every agent."""
+        ``dream_position``: smooth-L1 on x, y at 10 Hz; ``dream_kinematic``: smooth-L1 on a, w at the model step;
+        each averaged over the (agent, step) pairs with ground truth, of the agents observed at the present that
+        ``loss_agents`` covers (see :meth:`open_loop_losses`), backpropagated through every step of the dream.
+        """
         cfg = self.config
         scene = scene_inputs(batch)
         encoded = self.encode_scene(**scene)
         rollout = self.dream(encoded, scene["ego_mask"])
+        covered = encoded["active"] & loss_agent_mask(batch, loss_agents)
         horizon = rollout["positions"].shape[2]
-        valid = batch.agent_future_mask[:, :, :horizon] & encoded["active"][..., None]
+        valid = batch.agent_future_mask[:, :, :horizon] & covered[..., None]
         position = masked_smooth_l1(rollout["positions"], batch.agent_future[:, :, :horizon, :2], valid)
         teacher = self.teacher_sequence(batch, cfg.num_model_steps)
         target_controls, control_mask = controls_from_states(teacher["states"], teacher["mask"], cfg.model_dt_s)
-        control_mask = control_mask & encoded["active"][..., None]
+        control_mask = control_mask & covered[..., None]
         controls = masked_smooth_l1(rollout["controls"], target_controls, control_mask)
-        return {"dream_position": position, "dream_kinematic": controls}
+        ego_mask = scene["ego_mask"]
+        ego_valid = select_rows(teacher["mask"].to(teacher["states"].dtype), ego_mask) > 0.5
+        present = self.planner_losses(
+            batch, select_rows(encoded["z"], ego_mask), select_rows(teacher["states"], ego_mask), ego_valid
+        )
+        return {"dream_position": position, "dream_kinematic": controls, **present}
+
+
+#: Which agents the kinematic reconstruction and the dream losses cover (``loss_agents``).
+LOSS_AGENTS = ("dynamic", "all")
+
+
+def loss_agent_mask(batch, loss_agents: str) -> torch.Tensor:
+    """(B, A) bool: the agents ``loss_agents`` covers, ``"dynamic"`` (the paper's reading) or ``"all"`` kept tracks."""
+    if loss_agents == "all":
+        return batch.agent_mask
+    if loss_agents != "dynamic":
+        raise ValueError(f"loss_agents must be one of {LOSS_AGENTS}, got {loss_agents!r}")
+    dynamic = torch.tensor(sorted(int(t) for t in DYNAMIC_AGENT_TYPES), device=batch.agent_type.device)
+    return batch.agent_mask & torch.isin(batch.agent_type, dynamic)
 
 
 def masked_smooth_l1(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Smooth-L1 summed over the last axis, averaged over ``mask`` (prediction's shape less the last axis)."""
-    loss = F.smooth_l1_loss(prediction, target, reduction="none").sum(-1)
+    # fp32 under mixed precision: the errors are metres summed over thousands of (agent, step) pairs.
+    loss = F.smooth_l1_loss(prediction.float(), target.float(), reduction="none").sum(-1)
     weights = mask.to(loss.dtype)
     return (loss * weights).sum() / weights.sum().clamp(min=1.0)
-
-
 
 
 def scene_inputs(batch) -> dict[str, torch.Tensor]:
