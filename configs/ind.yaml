@@ -4,7 +4,7 @@
 #   vrd test --config configs/ind.yaml --data.data_root /path/to/inD --ckpt_path last --metrics_out m.json
 seed_everything: 0
 trainer:
-  max_epochs: 40
+  max_epochs: 70  # the paper's main runs
   accelerator: auto
   devices: auto
   gradient_clip_val: 5.0
@@ -19,7 +19,7 @@ model:
   class_path: vrd_lightning.module.VRD
   init_args:
     horizon_s: 6.0
-    model_dt_s: 0.5
+    model_dt_s: 0.1  # T=2, dt=0.1 s: the paper's headline row (Table I, Table III)
     sequence_length: 2
     hidden_dim: 128
     eval_num_worlds: [1, 6]
@@ -29,7 +29,6 @@ data:
     data_root: data/ind
     horizon_s: 6.0
     batch_size: 32
-    num_workers: 2
     window_stride_s: 1.0
     split_mode: time_blocks
     ego_selection: nearest_center

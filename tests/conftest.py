@@ -30,14 +30,14 @@ def real_av2_dir(shared_data_dir: Path) -> Path:
 # --- ONNX export and serving (tests/test_export.py, tests/test_serve.py) ------------------------------------------
 @pytest.fixture(scope="session")
 def export_checkpoint(tmp_path_factory) -> Path:
-    """A small random-init VRD (hidden_dim 32) saved in the format ``VRD.load_from_checkpoint`` reads."""
+    """A small random-init VRD (hidden_dim 32, dt 0.5 s) saved in the format ``VRD.load_from_checkpoint`` reads."""
     import lightning
     import torch
 
     from vrd_lightning.module import VRD
 
     torch.manual_seed(0)
-    module = VRD(hidden_dim=32)
+    module = VRD(hidden_dim=32, model_dt_s=0.5)
     path = tmp_path_factory.mktemp("export_ckpt") / "vrd-small.ckpt"
     torch.save(
         {

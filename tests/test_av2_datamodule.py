@@ -432,3 +432,21 @@ def test_listing_and_settings(tmp_path: Path, scenario_dir: Path):
     import pickle
 
     assert pickle.loads(pickle.dumps(extractor)) == extractor
+
+
+def test_limit_eval_scenarios_is_a_fixed_subset(generated_av2_root: Path, tmp_path: Path):
+    import hashlib
+
+    val_ids = sorted(p.name for p in (generated_av2_root / "val").iterdir() if p.is_dir())
+    assert len(val_ids) > 2
+    expected = sorted(sorted(val_ids, key=lambda i: hashlib.sha256(i.encode()).hexdigest())[:2])
+    dm = Av2DataModule(str(generated_av2_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1,
+                       limit_eval_scenarios=2, test_split="val")
+    dm.setup("validate")
+    chosen = [f.stem for f in dm.dataset("val", evaluation=True).files]
+    assert chosen == expected
+    assert [f.stem for f in dm.val_dataloader().dataset.files] == expected
+    # Only evaluation is limited: the same split read for training (or predict) keeps every scene.
+    assert len(dm.dataset("val").files) == len(val_ids)
+    with pytest.raises(ValueError, match="limit_eval_scenarios"):
+        Av2DataModule(str(generated_av2_root), limit_eval_scenarios=0)

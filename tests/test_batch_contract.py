@@ -98,7 +98,7 @@ class TinyDataModule(pl.LightningDataModule):
 def test_a_third_party_datamodule_plugs_in(tmp_path):
     torch.manual_seed(0)
     trainer = pl.Trainer(fast_dev_run=2, logger=False, enable_progress_bar=False, default_root_dir=tmp_path)
-    model = VRD(hidden_dim=32, num_candidates=16, global_layers=1)
+    model = VRD(hidden_dim=32, num_candidates=16, global_layers=1, model_dt_s=0.5)
     trainer.fit(model, TinyDataModule())
     assert trainer.global_step == 2
     baseline = ConstantVelocity()

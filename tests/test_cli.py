@@ -70,7 +70,7 @@ def test_fast_dev_run_fit_and_test_with_one_model_config(dataset, generated_av2_
     common = [
         "--config", str(CONFIGS / "av2.yaml"), f"--data={data}", "--data.data_root", str(root),
         "--data.num_workers", "0", "--data.batch_size", "2", "--data.cache_dir", str(tmp_path / "cache"),
-        "--model.hidden_dim", "32", "--trainer.default_root_dir", str(tmp_path / "runs"),
+        "--model.hidden_dim", "32", "--model.model_dt_s", "0.5", "--trainer.default_root_dir", str(tmp_path / "runs"),
     ]
     if dataset == "ind":
         common += ["--data.test_split", "test", "--data.window_stride_s", "4.0"]
@@ -92,7 +92,7 @@ def test_predict_writes_an_av2_submission(generated_av2_root, tmp_path):
     common = [
         "--config", str(CONFIGS / "av2.yaml"), "--data.data_root", str(generated_av2_root),
         "--data.num_workers", "0", "--data.batch_size", "4", "--data.cache_dir", str(tmp_path / "cache"),
-        "--model.hidden_dim", "32", "--trainer.default_root_dir", str(tmp_path / "runs"),
+        "--model.hidden_dim", "32", "--model.model_dt_s", "0.5", "--trainer.default_root_dir", str(tmp_path / "runs"),
     ]
     fit = vrd("fit", *common, "--trainer.max_steps", "1", "--trainer.limit_val_batches", "1")
     assert fit.returncode == 0, fit.stderr[-3000:]

@@ -32,19 +32,19 @@ def test_ddp_fit_then_test_reduces_metrics_like_one_process(generated_av2_root, 
         "--config", str(CONFIGS / "av2.yaml"), "--data.data_root", str(generated_av2_root),
         "--data.cache_dir", str(tmp_path / "cache"), "--data.num_workers", "0", "--data.preprocess_workers", "1",
         "--data.batch_size", "4", "--data.eval_batch_size", "1", "--data.test_split", "val",
-        "--model.hidden_dim", "32", "--trainer.accelerator", "cpu", "--trainer.enable_progress_bar", "false",
+        "--model.hidden_dim", "32", "--model.model_dt_s", "0.5", "--trainer.accelerator", "cpu",
+        "--trainer.enable_progress_bar", "false",
         "--trainer.default_root_dir", str(tmp_path / "runs"),
     ]
     # One thread per process everywhere (Lightning gives each of the two DDP ranks cores // 2 = 1 thread on this
     # machine): then the forecasts are bitwise the same, and only the float64 sums' order differs.
     one_thread = {"OMP_NUM_THREADS": "1"}
+    # Plain "ddp" (no search for unused parameters): every parameter takes part in both phases' losses, so the
+    # step after a dream step (the third) finds every gradient reduced.
     ddp = ["--trainer.strategy", "ddp", "--trainer.devices", "2"]
-    # The dream phase leaves the planner's scorer heads out of the loss, so training under DDP needs the detection
-    # of unused parameters (plain "ddp" stops at the second dream step); testing does not wrap the model in DDP.
-    ddp_fit = ["--trainer.strategy", "ddp_find_unused_parameters_true", "--trainer.devices", "2"]
     # 18 train scenes, batch 4 per rank: one epoch is 3 steps (open loop, dream, open loop), then validation runs
     # under DDP on uneven shards (2 + 1 scenes) and the checkpoint is written.
-    fit = vrd("fit", *common, *ddp_fit, "--trainer.max_epochs", "1", env=one_thread)
+    fit = vrd("fit", *common, *ddp, "--trainer.max_epochs", "1", env=one_thread)
     assert fit.returncode == 0, fit.stderr[-4000:]
     assert "All distributed processes registered. Starting with 2 processes" in fit.stderr + fit.stdout
     (last,) = (tmp_path / "runs").rglob("last.ckpt")

@@ -35,7 +35,7 @@ def test_vrd_overfits_eight_scenes_well_below_constant_velocity(generated_av2_ro
     train = datamodule.dataset("train")
     data = FixedScenes([train[i] for i in range(NUM_SCENES)])
     torch.manual_seed(0)
-    model = VRD(hidden_dim=64, global_layers=1, num_candidates=64, learning_rate=3e-3)
+    model = VRD(hidden_dim=64, global_layers=1, num_candidates=64, model_dt_s=0.5, learning_rate=3e-3)
     trainer = pl.Trainer(
         max_steps=STEPS, logger=False, enable_checkpointing=False, enable_progress_bar=False,
         gradient_clip_val=5.0, default_root_dir=tmp_path,

@@ -59,6 +59,7 @@ model:
   init_args:
     hidden_dim: 32
     global_layers: 1
+    model_dt_s: 0.5
     schedule: alternate
     alternate_every_n_steps: 1
     learning_rate: 0.002
