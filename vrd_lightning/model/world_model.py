@@ -325,12 +325,16 @@ class VRDModel(nn.Module):
         map_tokens = self.encoder.encode_map(batch.map_points, batch.map_point_mask, batch.map_type)
 
         # Teacher latents: the observation window slides forward over the ground truth, one model step at a time.
-        latents = []
-        for j in range(seq_len + 1):
-            window = full[:, :, j * s : j * s + num_obs]
-            window_mask = full_mask[:, :, j * s : j * s + num_obs]
-            z, _ = self.encoder(window, window_mask, batch.agent_type, map_tokens, batch.map_mask)
-            latents.append(z)
+        # The T + 1 windows go through g as one batch (windows major): a few large ops instead of T + 1 rounds of
+        # small ones, which is what a GPU needs; the map tokens are shared by the windows of a scene.
+        windows = seq_len + 1
+        latents = self.encoder(
+            torch.cat([full[:, :, j * s : j * s + num_obs] for j in range(windows)]),
+            torch.cat([full_mask[:, :, j * s : j * s + num_obs] for j in range(windows)]),
+            batch.agent_type.repeat(windows, 1),
+            map_tokens.repeat(windows, 1, 1),
+            batch.map_mask.repeat(windows, 1),
+        )[0].unflatten(0, (windows, -1)).unbind(0)
 
         # Kinematic reconstruction: each teacher latent decodes the controls of the step into it.
         present = num_obs - 1
