@@ -6,8 +6,8 @@
     python benchmarks/bench_train.py --data_root /path/to/av2 --settings paper --precisions bf16
 
 Settings: ``demo`` is ``configs/demo.yaml``'s model and data sizes (dt 0.5 s, 32 agents a training scene);
-``paper`` is ``configs/av2.yaml``'s (hidden_dim 128, dt 0.1 s, T = 2, every agent, lane boundaries, 150 m, batch
-32) with ``global_layers`` 3. Each (code, setting, precision, phase) runs in its own subprocess, so the peak
+``paper`` is what ``vrd fit --config configs/av2.yaml`` resolves to (hidden_dim 128, global_layers 2, dt 0.1 s,
+T = 2, every agent, lane boundaries, 150 m, batch 32). Each (code, setting, precision, phase) runs in its own subprocess, so the peak
 memory is that run's alone: ``warmup`` steps, then ``steps`` timed optimizer steps of one phase (AdamW, gradient
 clipping at 5), batches from a DataLoader over the preprocessed cache with ``loader_workers`` workers (default:
 :func:`datamodules.base.default_loader_workers`, as training uses) and pinned memory on CUDA. The parent builds the
@@ -43,7 +43,7 @@ AV2_TRAIN_SCENARIOS = 199_908
 PAPER_EPOCHS = 70
 DEMO_FALLBACK = {"hidden_dim": 64, "global_layers": 1, "batch_size": 16, "include_lane_boundaries": False,
                  "map_radius_m": 80.0, "model_dt_s": 0.5}
-PAPER = {"hidden_dim": 128, "global_layers": 3, "batch_size": 32, "include_lane_boundaries": True,
+PAPER = {"hidden_dim": 128, "global_layers": 2, "batch_size": 32, "include_lane_boundaries": True,
          "map_radius_m": 150.0, "model_dt_s": 0.1, "sequence_length": 2, "horizon_s": 6.0}
 MODEL_KEYS = ("hidden_dim", "subgraph_layers", "global_layers", "num_heads", "model_dt_s", "horizon_s",
               "sequence_length", "num_candidates", "num_targets", "interaction", "history_stride")
