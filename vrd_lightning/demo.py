@@ -85,6 +85,8 @@ def main(argv: list[str]) -> None:
     (out_dir / "results.json").write_text(json.dumps(results, indent=2))
     print(f"\n[demo] test split '{datamodule.splits['test']}' ({results['VRD'].get('num_scenarios', 0)} scenarios)")
     print(format_table(results))
+    print(f"[demo] VRD here steps its dream by dt = {models['VRD'].config.model_dt_s:g} s, for speed on a CPU; "
+          f"the paper's setup (configs/av2.yaml) uses T = 2, dt = 0.1 s")
     gain = 1 - results["VRD"]["minFDE1_6s"] / results["constant velocity"]["minFDE1_6s"]
     print(f"\n[demo] VRD's minFDE1 at 6 s is {gain:.0%} below constant velocity's")
     for name, path in checkpoints.items():

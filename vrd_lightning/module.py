@@ -129,7 +129,9 @@ class VRD(ForecastModule):
         for name, value in losses.items():
             self.log(f"train/{name}", value, batch_size=size)
         self.log(f"train/loss_{phase}", total, batch_size=size, prog_bar=True)
-        self.log("train/phase_is_dream", float(phase == DREAM), batch_size=size)
+        # A device-side constant (a fill, not a host-to-device copy, which would wait for the queued kernels).
+        flag = torch.ones_like(total) if phase == DREAM else torch.zeros_like(total)
+        self.log("train/phase_is_dream", flag.detach(), batch_size=size)
         return total
 
     def forecast(self, batch: SceneBatch, num_worlds: int = 1) -> Forecast:

@@ -460,8 +460,11 @@ def loss_agent_mask(batch, loss_agents: str) -> torch.Tensor:
         return batch.agent_mask
     if loss_agents != "dynamic":
         raise ValueError(f"loss_agents must be one of {LOSS_AGENTS}, got {loss_agents!r}")
-    dynamic = torch.tensor(sorted(int(t) for t in DYNAMIC_AGENT_TYPES), device=batch.agent_type.device)
-    return batch.agent_mask & torch.isin(batch.agent_type, dynamic)
+    # Comparisons with Python scalars: no index tensor copied to the device in every step.
+    dynamic = torch.zeros_like(batch.agent_mask)
+    for agent_type in sorted(int(t) for t in DYNAMIC_AGENT_TYPES):
+        dynamic = dynamic | (batch.agent_type == agent_type)
+    return batch.agent_mask & dynamic
 
 
 def masked_smooth_l1(prediction: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
