@@ -136,10 +136,8 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
     assert before["vrd_phase"]["phase"] == ("dream" if step % 2 else "open_loop")
     (optimizer,) = before["optimizer_states"]
     (scheduler,) = before["lr_schedulers"]
-    # AdamW counts steps per parameter: the planner's scorer heads sit out the dream steps (no gradient), the rest
-    # took every step.
-    open_loop_steps = sum(1 for s in range(step) if s % 2 == 0)
-    assert {int(s["step"]) for s in optimizer["state"].values()} == {step, open_loop_steps}
+    # AdamW counts steps per parameter: every parameter takes part in both phases, so each took every step.
+    assert {int(s["step"]) for s in optimizer["state"].values()} == {step}
     assert scheduler["last_epoch"] == step and scheduler["total_steps"] == MAX_STEPS
     phases_run1 = logged_phases(tmp_path / "logs" / "resume" / "run1" / "metrics.csv")
     assert phases_run1 == {s: float(s % 2) for s in range(step)}
@@ -164,13 +162,10 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
     assert after["global_step"] == step + 1 and final["global_step"] == MAX_STEPS
     (optimizer_after,) = after["optimizer_states"]
     (scheduler_after,) = after["lr_schedulers"]
-    # The optimizer went on from the saved state: each parameter took one more step (none in the dream phase for
-    # the scorer heads), where a fresh optimizer would count 1...
-    open_loop_steps_after = open_loop_steps + (step % 2 == 0)
-    assert {int(s["step"]) for s in optimizer_after["state"].values()} == {step + 1, open_loop_steps_after}
+    # The optimizer went on from the saved state: each parameter took one more step, where a fresh optimizer
+    # would count 1...
+    assert {int(s["step"]) for s in optimizer_after["state"].values()} == {step + 1}
     assert set(optimizer_after["state"]) == set(optimizer["state"])
-    for index, state in optimizer["state"].items():
-        assert int(optimizer_after["state"][index]["step"]) - int(state["step"]) in (0, 1), index
     for index, state in optimizer["state"].items():
         moment, moment_after = state["exp_avg_sq"], optimizer_after["state"][index]["exp_avg_sq"]
         # ...so exp_avg_sq = beta2 * saved + (1 - beta2) * g^2 >= beta2 * saved (a fresh one would be 0.001 g^2).
