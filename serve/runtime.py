@@ -1,4 +1,6 @@
-"""onnxruntime sessions for the exported graphs, and the numpy rollout that mirrors :meth:`VRDModel.dream`.
+"""onnxruntime sessions for the exported graphs, and the rollout over the step graph.
+
+The rollout is :func:`vrd_lightning.model.dream_loop.run_dream`, the very loop :meth:`VRDModel.dream` runs in torch.
 
 No torch here: the serving process needs numpy and onnxruntime only.
 """
@@ -15,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from datamodules.scene import ENCODER_INPUTS
+from vrd_lightning.model.dream_loop import DreamSchedule, first_action, pad_ego_plan, run_dream
 
 MANIFEST_NAME = "manifest.json"
 GRAPHS = ("encoder", "rssm_step")
@@ -100,6 +103,7 @@ class Runtime:
         self.horizon_s = float(manifest["horizon_s"])
         self.horizon_steps = self.num_model_steps * self.substeps
         self.num_targets = int(manifest["num_targets"])
+        self.schedule = DreamSchedule(self.num_model_steps, self.substeps)
 
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -151,7 +155,7 @@ class Runtime:
     # --- the rollout ----------------------------------------------------------------------------------------------
     def num_steps_for(self, horizon_steps: int) -> int:
         """Model steps that cover ``horizon_steps`` 10 Hz steps (the next whole step when not a multiple)."""
-        return min(self.num_model_steps, max(1, math.ceil(horizon_steps / self.substeps)))
+        return self.schedule.num_steps_for(horizon_steps)
 
     def dream(
         self,
@@ -161,45 +165,38 @@ class Runtime:
         ego_plan: np.ndarray | None = None,
         num_steps: int | None = None,
     ) -> np.ndarray:
-        """:meth:`VRDModel.dream` in numpy for a batch whose row ``i`` dreams world ``worlds[i]``.
+        """:meth:`VRDModel.dream` over the step graph, for a batch whose row ``i`` dreams world ``worlds[i]``.
 
-        ``remaining`` is computed against the model's full horizon, so stopping after ``num_steps`` (< full) gives
-        exactly the first steps of the full dream. Returns positions (B, A, num_steps * S, 2).
+        The loop is :func:`vrd_lightning.model.dream_loop.run_dream`, the one torch runs. Returns positions
+        (B, A, num_steps * S, 2).
         """
-        s, n_full = self.substeps, self.num_model_steps
-        steps = n_full if num_steps is None else int(num_steps)
+        schedule = self.schedule
+        steps = schedule.num_model_steps if num_steps is None else int(num_steps)
         batch = encoded["z"].shape[0]
         rows = np.arange(batch)
-        ego_state = (encoded["state"] * ego_mask[..., None]).sum(axis=1)
-        plan_len = (n_full + 1) * s
         if ego_plan is None:
-            plan = np.zeros((batch, plan_len, 2), np.float32)
-            use_plan = np.zeros(batch, dtype=bool)
-            action = encoded["actions"][rows, worlds]
+            plan = np.zeros((batch, schedule.plan_length, 2), np.float32)
         else:
-            ego_plan = np.asarray(ego_plan, np.float32)[:, :plan_len]
-            last = np.repeat(ego_plan[:, -1:], plan_len - ego_plan.shape[1], axis=1)
-            plan = np.concatenate([ego_plan, last], axis=1)
-            use_plan = np.ones(batch, dtype=bool)
-            action = plan[:, s - 1] - ego_state[:, :2]
-        feeds = {
+            plan = pad_ego_plan(np.asarray(ego_plan, np.float32), schedule, _NUMPY_OPS)
+        ego_xy = (encoded["state"] * ego_mask[..., None]).sum(axis=1)[:, :2]
+        initial = {
             "h": encoded["h"],
             "z": encoded["z"],
             "state": encoded["state"],
-            "action": np.ascontiguousarray(action, np.float32),
+            "action": np.ascontiguousarray(
+                first_action(schedule, encoded["actions"][rows, worlds], None if ego_plan is None else plan, ego_xy),
+                np.float32,
+            ),
             "target": np.ascontiguousarray(encoded["targets"][rows, worlds], np.float32),
             "active": encoded["active"],
             "ego_mask": ego_mask,
-            "use_ego_plan": use_plan,
+            "use_ego_plan": np.full(batch, ego_plan is not None, dtype=bool),
         }
-        substates = []
-        for k in range(steps):
-            feeds["remaining"] = np.full(batch, (n_full - k - 1) / n_full, np.float32)
-            feeds["ego_plan"] = np.ascontiguousarray(plan[:, k * s : (k + 2) * s])
-            out = self.step(feeds)
-            feeds["h"], feeds["z"], feeds["state"], feeds["action"] = out["h"], out["z"], out["state"], out["action"]
-            substates.append(out["substates"][..., :2])
-        return np.concatenate(substates, axis=2)
+        substates, _ = run_dream(self._step_kwargs, initial, plan, steps, schedule, _NUMPY_OPS)
+        return np.concatenate([s[..., :2] for s in substates], axis=2)
+
+    def _step_kwargs(self, **feeds: np.ndarray) -> dict[str, np.ndarray]:
+        return self.step({name: np.ascontiguousarray(value) for name, value in feeds.items()})
 
     def forecast(
         self,
@@ -238,6 +235,25 @@ class Runtime:
             probabilities.astype(np.float32),
             {"encode": (t1 - t0) * 1e3, "dream": (t2 - t1) * 1e3},
         )
+
+
+class _NumpyOps:
+    """:class:`vrd_lightning.model.dream_loop.ArrayOps` in numpy."""
+
+    @staticmethod
+    def cat(arrays, axis):
+        return np.concatenate(arrays, axis=axis)
+
+    @staticmethod
+    def repeat_last(plan, count):
+        return np.repeat(plan[:, -1:], count, axis=1)
+
+    @staticmethod
+    def full(batch_like, value):
+        return np.full(batch_like.shape[0], value, np.float32)
+
+
+_NUMPY_OPS = _NumpyOps()
 
 
 def ego_mask_from_index(ego_index: np.ndarray, num_agents: int) -> np.ndarray:

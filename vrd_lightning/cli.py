@@ -30,14 +30,29 @@ def print_overview() -> None:
 
 
 def run_lightning_cli(args: list[str] | None = None) -> None:
+    """Lightning's CLI on ``[subcommand, *options]`` (default ``sys.argv[1:]``), reading ``--ckpt_path``'s settings."""
     from lightning.pytorch.cli import LightningCLI
+
+    from vrd_lightning.checkpoint_config import warn_on_changed_inputs, with_checkpoint_config
 
     import datamodules.registry  # noqa: F401  (makes every DataModule selectable by class name)
     import vrd_lightning.registry  # noqa: F401  (likewise every model)
     from datamodules.base import SceneDataModule
     from vrd_lightning.forecasting import ForecastModule
 
+    args, checkpoint_sections = with_checkpoint_config(list(sys.argv[1:] if args is None else args))
+
     class VRDCLI(LightningCLI):
+        def _parse_ckpt_path(self) -> None:
+            # The checkpoint's model and DataModule are already in the arguments (with_checkpoint_config), below
+            # the command line's flags; Lightning's version would put the model's above them.
+            if checkpoint_sections:
+                config = self.config[self.config["subcommand"]]
+                init = {key: config[key].get("init_args") for key in ("model", "data")}
+                warn_on_changed_inputs(
+                    checkpoint_sections, *(init[k].as_dict() if init[k] is not None else {} for k in ("model", "data"))
+                )
+
         def add_arguments_to_parser(self, parser) -> None:
             parser.add_argument("--metrics_out", type=str | None, default=None, help="test: write metrics JSON here")
             parser.add_argument(
@@ -106,8 +121,7 @@ def main(argv: list[str] | None = None) -> None:
         return
     command, rest = args[0], args[1:]
     if command in TRAINER_SUBCOMMANDS:
-        # From the shell LightningCLI reads sys.argv itself; `args` is only for calls from Python.
-        run_lightning_cli(None if argv is None else args)
+        run_lightning_cli(args)
     elif command == "generate":
         run_generate(rest)
     elif command == "demo":

@@ -1,4 +1,8 @@
-"""``vrd demo``: generate data, train VRD and its open-loop-only control, and compare with constant velocity."""
+"""``vrd demo``: generate data, train VRD and its open-loop-only control, and compare with constant velocity.
+
+Training and testing go through the Lightning CLI (``vrd fit --config configs/demo_fit.yaml``, ``vrd test
+--ckpt_path``), so the demo's checkpoints are the CLI's: self-describing, and resumable from ``last.ckpt``.
+"""
 
 from __future__ import annotations
 
@@ -22,24 +26,31 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-def train_and_test(name: str, model, datamodule, minutes: float, out_dir: Path, trainer_kwargs: dict):
-    import lightning.pytorch as pl
-    from lightning.pytorch.callbacks import ModelCheckpoint
+def _fit_config(path: str | Path) -> dict:
+    return yaml.safe_load(Path(path).read_text())
 
-    checkpoint = ModelCheckpoint(dirpath=out_dir / "checkpoints", save_last=True, save_top_k=0)
-    trainer = pl.Trainer(
-        max_time={"minutes": minutes},
-        default_root_dir=str(out_dir),
-        callbacks=[checkpoint],
-        **trainer_kwargs,
+
+def fit(fit_config: str, root_dir: Path, overrides: list[str]) -> Path:
+    """``vrd fit --config fit_config`` into ``root_dir``, resuming from its last checkpoint; returns last.ckpt."""
+    from vrd_lightning.cli import run_lightning_cli
+
+    run_lightning_cli(
+        ["fit", "--config", fit_config, "--trainer.default_root_dir", str(root_dir), *overrides, "--ckpt_path", "last"]
     )
-    started = time.monotonic()
-    # A previous demo run is resumed, not redone: a killed demo picks up from its last checkpoint.
-    last = out_dir / "checkpoints" / "last.ckpt"
-    trainer.fit(model, datamodule, ckpt_path=str(last) if last.exists() else None, weights_only=True)
-    print(f"[demo] {name}: trained {trainer.global_step} steps in {time.monotonic() - started:.0f} s")
-    pl.Trainer(logger=False, enable_progress_bar=False).test(model, datamodule)
-    return model.test_results, checkpoint.last_model_path
+    return root_dir / "checkpoints" / "last.ckpt"
+
+
+def test(out: Path, root_dir: Path, *source: str) -> dict:
+    """``vrd test`` (a checkpoint, or a config and a model) writing its metrics to ``out``; returns them."""
+    from vrd_lightning.cli import run_lightning_cli
+
+    run_lightning_cli(
+        [
+            "test", *source, "--metrics_out", str(out), "--trainer.logger", "false",
+            "--trainer.enable_progress_bar", "false", "--trainer.default_root_dir", str(root_dir),
+        ]
+    )
+    return json.loads(out.read_text())
 
 
 def main(argv: list[str]) -> None:
@@ -47,43 +58,50 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--config", default="configs/demo.yaml")
     opts = parser.parse_args(argv)
     config = yaml.safe_load(Path(opts.config).read_text())
+    fit_config = config["fit_config"]
+    data_root = Path(_fit_config(fit_config)["data"]["init_args"]["data_root"])
 
-    import lightning.pytorch as pl
     import torch
 
-    from datamodules.av2_datamodule import Av2DataModule
     from datamodules.generate.av2_format import generate_av2_dataset
-    from vrd_lightning.forecasting import ConstantVelocity
-    from vrd_lightning.module import VRD
+    from vrd_lightning.checkpoint_config import load_datamodule, load_model_module
     from vrd_lightning.plotting import plot_rollouts
 
     torch.set_num_threads(config.get("torch_threads", 2))
-    data_root = Path(config["data_root"])
     out_dir = Path(config["output_dir"])
     if not (data_root / "train").is_dir():
         print(f"[demo] generating {config['num_scenarios']} scenarios into {data_root}")
         generate_av2_dataset(data_root, config["num_scenarios"], config["seed"])
-    datamodule = Av2DataModule(data_root=str(data_root), **config.get("data", {}))
-    trainer_kwargs = dict(config.get("trainer", {}))
 
+    variants = {
+        "VRD": (out_dir / "vrd", []),
+        "VRD open-loop only": (
+            out_dir / "vrd_open_loop_only",
+            [
+                "--model.init_args.schedule", "open_loop_only",
+                "--trainer.max_epochs", str(config["control_max_epochs"]),
+                "--trainer.max_time", f"00:00:{int(config['control_max_minutes'])}:{round(config['control_max_minutes'] % 1 * 60):02d}",
+            ],
+        ),
+    }
     results, checkpoints = {}, {}
-    variants = [
-        ("VRD", config["model"], config["train_minutes"]),
-        ("VRD open-loop only", {**config["model"], "schedule": "open_loop_only"}, config["open_loop_train_minutes"]),
-    ]
-    models = {}
-    for name, model_kwargs, minutes in variants:
-        pl.seed_everything(config["seed"])
-        model = VRD(**model_kwargs)
-        folder = out_dir / name.lower().replace(" ", "_").replace("-", "_")
-        results[name], checkpoints[name] = train_and_test(name, model, datamodule, minutes, folder, trainer_kwargs)
-        models[name] = model
-    pl.Trainer(logger=False, enable_progress_bar=False).test(baseline := ConstantVelocity(), datamodule)
-    results["constant velocity"] = baseline.test_results
+    for name, (folder, overrides) in variants.items():
+        started = time.monotonic()
+        checkpoints[name] = fit(fit_config, folder, overrides)
+        step = torch.load(checkpoints[name], map_location="cpu", weights_only=True)["global_step"]
+        print(f"[demo] {name}: {step} steps trained; this run took {time.monotonic() - started:.0f} s")
+        results[name] = test(folder / "metrics.json", folder, "--ckpt_path", str(checkpoints[name]))
+    cv_dir = out_dir / "constant_velocity"
+    results["constant velocity"] = test(
+        cv_dir / "metrics.json", cv_dir, "--config", fit_config, "--model=ConstantVelocity"
+    )
 
-    plots = plot_rollouts(models["VRD"], datamodule, datamodule.splits["test"], config["num_plots"], out_dir / "plots")
+    model = load_model_module(checkpoints["VRD"])
+    datamodule = load_datamodule(checkpoints["VRD"])
+    split = datamodule.splits["test"]
+    plots = plot_rollouts(model, datamodule, split, config["num_plots"], out_dir / "plots")
     (out_dir / "results.json").write_text(json.dumps(results, indent=2))
-    print(f"\n[demo] test split '{datamodule.splits['test']}' ({results['VRD'].get('num_scenarios', 0)} scenarios)")
+    print(f"\n[demo] test split '{split}' ({results['VRD'].get('num_scenarios', 0)} scenarios)")
     print(format_table(results))
     gain = 1 - results["VRD"]["minFDE1_6s"] / results["constant velocity"]["minFDE1_6s"]
     print(f"\n[demo] VRD's minFDE1 at 6 s is {gain:.0%} below constant velocity's")

@@ -9,6 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from datamodules.scene import ENCODER_INPUTS
+from vrd_lightning.model.dream_loop import DreamSchedule, first_action, pad_ego_plan, run_dream
 from vrd_lightning.model.kinematics import (
     BASE_STEP_S,
     KinematicHead,
@@ -81,6 +82,25 @@ class VRDConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+class _TorchOps:
+    """:class:`vrd_lightning.model.dream_loop.ArrayOps` in torch (traceable by ``torch.onnx.export``)."""
+
+    @staticmethod
+    def cat(arrays, axis):
+        return torch.cat(arrays, dim=axis)
+
+    @staticmethod
+    def repeat_last(plan, count):
+        return plan[:, -1:].expand(-1, count, -1)
+
+    @staticmethod
+    def full(batch_like, value):
+        return torch.full_like(batch_like[:, 0, 0], value)
+
+
+_TORCH_OPS = _TorchOps()
 
 
 def select_rows(values: torch.Tensor, one_hot: torch.Tensor) -> torch.Tensor:
@@ -232,6 +252,10 @@ class VRDModel(nn.Module):
         }
 
     # --- rollouts -------------------------------------------------------------------------------------------------
+    @property
+    def schedule(self) -> DreamSchedule:
+        return DreamSchedule(self.config.num_model_steps, self.config.substeps)
+
     def dream(
         self,
         encoded: dict[str, torch.Tensor],
@@ -242,38 +266,33 @@ class VRDModel(nn.Module):
     ) -> dict[str, torch.Tensor]:
         """Roll the world model forward from :meth:`encode_scene`'s output in world ``world``.
 
-        ``ego_plan`` (B, H, 2) at 10 Hz, scene frame, conditions the dream on a given ego future.
+        The loop itself is :func:`vrd_lightning.model.dream_loop.run_dream` (shared with the ONNX runtime).
+        ``ego_plan`` (B, H, 2) at 10 Hz, scene frame, conditions the dream on a given ego future; ``num_steps``
+        (default: the full horizon) stops early, giving the first steps of the full dream.
 
-        Returns ``positions`` (B, A, H, 2) and ``yaw_speed`` (B, A, H, 2) at 10 Hz, and ``controls``
-        (B, A, N, 2) at the model step.
+        Returns ``positions`` (B, A, num_steps S, 2) and ``yaw_speed`` (B, A, num_steps S, 2) at 10 Hz, and
+        ``controls`` (B, A, num_steps, 2) at the model step.
         """
-        cfg = self.config
-        steps = num_steps or cfg.num_model_steps
-        substeps = cfg.substeps
+        schedule = self.schedule
+        steps = schedule.num_model_steps if num_steps is None else int(num_steps)
         batch = encoded["z"].shape[0]
         if ego_plan is None:
-            plan = encoded["z"].new_zeros(batch, (steps + 1) * substeps, 2)
-            use_plan = torch.zeros(batch, dtype=torch.bool, device=plan.device)
+            plan = encoded["z"].new_zeros(batch, schedule.plan_length, 2)
         else:
-            last = ego_plan[:, -1:].expand(-1, (steps + 1) * substeps - ego_plan.shape[1], -1)
-            plan = torch.cat([ego_plan, last], dim=1)
-            use_plan = torch.ones(batch, dtype=torch.bool, device=plan.device)
-        h, z, state = encoded["h"], encoded["z"], encoded["state"]
-        target = encoded["targets"][:, world]
-        if ego_plan is None:
-            action = encoded["actions"][:, world]
-        else:
-            action = plan[:, substeps - 1] - select_rows(state, ego_mask)[:, :2]
-        substates, controls = [], []
-        for k in range(steps):
-            remaining = torch.full_like(state[:, 0, 0], (steps - k - 1) / cfg.num_model_steps)
-            out = self.dream_step(
-                h, z, state, action, target, encoded["active"], ego_mask, remaining,
-                plan[:, k * substeps : (k + 2) * substeps], use_plan,
-            )
-            h, z, state, action = out["h"], out["z"], out["state"], out["action"]
-            substates.append(out["substates"])
-            controls.append(out["controls"])
+            plan = pad_ego_plan(ego_plan, schedule, _TORCH_OPS)
+        use_plan = torch.full((batch,), ego_plan is not None, dtype=torch.bool, device=plan.device)
+        ego_xy = select_rows(encoded["state"], ego_mask)[:, :2]
+        initial = {
+            "h": encoded["h"],
+            "z": encoded["z"],
+            "state": encoded["state"],
+            "action": first_action(schedule, encoded["actions"][:, world], None if ego_plan is None else plan, ego_xy),
+            "target": encoded["targets"][:, world],
+            "active": encoded["active"],
+            "ego_mask": ego_mask,
+            "use_ego_plan": use_plan,
+        }
+        substates, controls = run_dream(self.dream_step, initial, plan, steps, schedule, _TORCH_OPS)
         substates_all = torch.cat(substates, dim=2)
         return {
             "positions": substates_all[..., :2],
@@ -281,15 +300,31 @@ class VRDModel(nn.Module):
             "controls": torch.stack(controls, dim=2),
         }
 
-    def forecast(self, scene: dict[str, torch.Tensor], num_worlds: int = 1, ego_plan: torch.Tensor | None = None):
-        """Joint forecasts (B, K, A, H, 2) and world probabilities (B, K) for ``num_worlds`` ≤ M worlds."""
+    def forecast(
+        self,
+        scene: dict[str, torch.Tensor],
+        num_worlds: int = 1,
+        ego_plan: torch.Tensor | None = None,
+        horizon_steps: int | None = None,
+    ):
+        """Joint forecasts (B, K, A, H, 2) and world probabilities (B, K) for ``num_worlds`` ≤ M worlds.
+
+        ``horizon_steps`` (default: the model's horizon) 10 Hz steps are returned; the dream stops at the first
+        whole model step that covers them.
+        """
         if not 1 <= num_worlds <= self.config.num_targets:
             raise ValueError(f"num_worlds must be in 1..{self.config.num_targets}, got {num_worlds}")
+        schedule = self.schedule
+        horizon_steps = schedule.horizon_steps if horizon_steps is None else int(horizon_steps)
+        if not 1 <= horizon_steps <= schedule.horizon_steps:
+            raise ValueError(f"horizon_steps must be in 1..{schedule.horizon_steps}, got {horizon_steps}")
         encoded = self.encode_scene(**scene)
         ego_mask = scene["ego_mask"]
+        steps = schedule.num_steps_for(horizon_steps)
         worlds = []
         for k in range(num_worlds):
-            worlds.append(self.dream(encoded, ego_mask, world=k, ego_plan=ego_plan)["positions"])
+            positions = self.dream(encoded, ego_mask, world=k, ego_plan=ego_plan, num_steps=steps)["positions"]
+            worlds.append(positions[:, :, :horizon_steps])
         probabilities = torch.softmax(encoded["world_log_prob"][:, :num_worlds], dim=1)
         return torch.stack(worlds, dim=1), probabilities
 

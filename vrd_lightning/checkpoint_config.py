@@ -1,0 +1,125 @@
+"""Self-describing checkpoints: the model and the DataModule of a checkpoint, as a config for the Lightning CLI.
+
+A checkpoint written through the CLI (``vrd fit``, and ``vrd demo``, which runs ``vrd fit``) holds the model's
+``hyper_parameters`` and the DataModule's ``datamodule_hyper_parameters``, each with its ``_class_path``. With
+``--ckpt_path CKPT``, :func:`with_checkpoint_config` puts both into the arguments as a config placed after the
+user's ``--config`` files and before every other flag. So the checkpoint's settings override a generic config file,
+and a flag given on the command line overrides the checkpoint (``--data.data_root``, ``--data.test_split`` ...).
+Lightning's own ``_parse_ckpt_path`` (model only, and overriding the command line) is replaced by this.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import yaml
+
+#: DataModule settings that change the encoder's inputs (overriding one prints a warning).
+MODEL_INPUT_DATA_SETTINGS = ("num_history_steps", "map_radius_m", "include_lane_boundaries", "max_polyline_points")
+#: Model settings that change what the encoder reads from those inputs.
+MODEL_INPUT_MODEL_SETTINGS = ("history_stride",)
+
+
+def _option_value(args: list[str], name: str) -> str | None:
+    """The value of ``--name V`` or ``--name=V`` in ``args`` (the last one given), else None."""
+    value = None
+    for i, token in enumerate(args):
+        if token == name and i + 1 < len(args):
+            value = args[i + 1]
+        elif token.startswith(name + "="):
+            value = token.split("=", 1)[1]
+    return value
+
+
+def _section(hparams: dict | None) -> dict | None:
+    """``{"_class_path": C, **kwargs}`` (what the CLI stores) -> ``{"class_path": C, "init_args": kwargs}``."""
+    if not hparams or "_class_path" not in hparams:
+        return None
+    init_args = {k: v for k, v in hparams.items() if not k.startswith("_")}
+    # JSON round trip: tuples and other containers become plain YAML-safe lists.
+    return {"class_path": hparams["_class_path"], "init_args": json.loads(json.dumps(init_args, default=list))}
+
+
+def load_checkpoint_sections(ckpt_path: str | Path) -> dict:
+    """``{"model": ..., "data": ...}`` config sections of a checkpoint (those it can describe), read weights-only."""
+    import torch
+
+    checkpoint = torch.load(str(ckpt_path), weights_only=True, map_location="cpu")
+    sections = {
+        "model": _section(checkpoint.get("hyper_parameters")),
+        "data": _section(checkpoint.get("datamodule_hyper_parameters")),
+    }
+    return {key: value for key, value in sections.items() if value is not None}
+
+
+def with_checkpoint_config(args: list[str]) -> tuple[list[str], dict]:
+    """``[subcommand, *options]`` with the checkpoint's config inserted; also returns the sections used.
+
+    Arguments without ``--ckpt_path`` naming an existing file (``--ckpt_path last`` included) come back unchanged.
+    """
+    ckpt_path = _option_value(args, "--ckpt_path")
+    if not ckpt_path or not Path(ckpt_path).is_file():
+        return args, {}
+    sections = load_checkpoint_sections(ckpt_path)
+    if not sections:
+        return args, {}
+    subcommand, rest = args[0], args[1:]
+    configs, others, i = [], [], 0
+    while i < len(rest):
+        token = rest[i]
+        if token in ("--config", "-c") and i + 1 < len(rest):
+            configs += rest[i : i + 2]
+            i += 2
+            continue
+        (configs if token.startswith("--config=") else others).append(token)
+        i += 1
+    inserted = ["--config", yaml.safe_dump(sections, sort_keys=False)]
+    return [subcommand, *configs, *inserted, *others], sections
+
+
+def warn_on_changed_inputs(sections: dict, model_init: dict, data_init: dict) -> list[str]:
+    """Warn for every setting that differs from the checkpoint's and changes what the model sees."""
+    changed = []
+    for key, names, final in (("data", MODEL_INPUT_DATA_SETTINGS, data_init), ("model", MODEL_INPUT_MODEL_SETTINGS, model_init)):
+        saved = sections.get(key, {}).get("init_args", {})
+        for name in names:
+            if name in saved and name in final and final[name] != saved[name]:
+                changed.append(f"{key}.{name}")
+                warnings.warn(
+                    f"{key}.{name} is {final[name]!r} here but {saved[name]!r} in the checkpoint: the model was "
+                    f"trained on other inputs than it will see now",
+                    UserWarning,
+                    stacklevel=2,
+                )
+    return changed
+
+
+def load_model_module(ckpt_path: str | Path):
+    """The checkpoint's LightningModule (its own class, from ``_class_path``), read with ``weights_only=True``."""
+    import torch
+    from lightning.pytorch.cli import instantiate_module
+
+    checkpoint = torch.load(str(ckpt_path), weights_only=True, map_location="cpu")
+    section = _section(checkpoint.get("hyper_parameters"))
+    if section is None:
+        raise ValueError(f"{ckpt_path}: the checkpoint does not name its model class (not written by `vrd fit`)")
+    from vrd_lightning.forecasting import ForecastModule
+
+    module = instantiate_module(ForecastModule, {"_class_path": section["class_path"], **section["init_args"]})
+    module.load_state_dict(checkpoint["state_dict"])
+    return module.eval()
+
+
+def load_datamodule(ckpt_path: str | Path, **overrides):
+    """The checkpoint's DataModule with its stored settings, ``overrides`` replacing some (warned as in the CLI)."""
+    import lightning.pytorch as pl
+    from lightning.pytorch.cli import instantiate_module
+
+    sections = load_checkpoint_sections(ckpt_path)
+    if "data" not in sections:
+        raise ValueError(f"{ckpt_path}: the checkpoint holds no DataModule settings (not written by `vrd fit`)")
+    init_args = {**sections["data"]["init_args"], **overrides}
+    warn_on_changed_inputs(sections, {}, init_args)
+    return instantiate_module(pl.LightningDataModule, {"_class_path": sections["data"]["class_path"], **init_args})
