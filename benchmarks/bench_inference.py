@@ -80,13 +80,20 @@ def main(argv=None) -> dict:
 
     from datamodules.scene import pad_scenes
     from serve.runtime import Runtime, encoder_inputs
-    from vrd_lightning.export import export_model, load_model
+    from datamodules.av2_datamodule import Av2DataModule
+    from vrd_lightning.export import checkpoint_input_contract, export_model, input_contract, load_model
     from vrd_lightning.model.world_model import VRDModel
 
     torch.manual_seed(0)
     model = load_model(opts.ckpt_path) if opts.ckpt_path else VRDModel().eval()
+    # A random model has no training data: the AV2 DataModule's default settings stand in for them.
+    inputs = (
+        checkpoint_input_contract(opts.ckpt_path, model.config)
+        if opts.ckpt_path
+        else input_contract(Av2DataModule("unused"), model.config)
+    )
     tmp = tempfile.mkdtemp(prefix="vrd-bench-")
-    export_model(model, tmp)
+    export_model(model, tmp, inputs)
 
     results = []
     for threads in opts.threads:

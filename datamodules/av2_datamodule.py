@@ -17,6 +17,7 @@ from datamodules.av2_extractor import (
 )
 from datamodules.base import SceneDataModule
 from datamodules.cache import Source
+from datamodules.scene import MAP_RULE_AV2_NEARBY
 
 
 class Av2DataModule(SceneDataModule):
@@ -32,6 +33,7 @@ class Av2DataModule(SceneDataModule):
     """
 
     cache_name = "av2"
+    map_rule = MAP_RULE_AV2_NEARBY
 
     def __init__(self, data_root: str, include_lane_boundaries: bool = True, **kwargs):
         # The base's settings pass through **kwargs; the CLI still lists them (jsonargparse follows super()).

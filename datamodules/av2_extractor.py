@@ -311,68 +311,99 @@ def map_polylines(
     A lane is nearby exactly when ``static_map.get_nearby_lane_segments(center, radius_m)`` returns it (L-infinity
     norm on both boundaries resampled at 50 points); crossings use the same test on their two edges.
     """
-    from av2.geometry.interpolate import compute_midpoint_line
-
-    out = MapPolylines()
     lanes = list(static_map.vector_lane_segments.values())
     crossings = list(static_map.vector_pedestrian_crossings.values())
-    lines = []  # left, right per lane, then edge1, edge2 per crossing
-    for lane in lanes:
-        lines.append(_xyz(lane.left_lane_boundary))
-        lines.append(_xyz(lane.right_lane_boundary))
-    for crossing in crossings:
-        lines.append(_xyz(crossing.edge1))
-        lines.append(_xyz(crossing.edge2))
-    if not lines:
-        return out
-    padded, lengths = _pad(lines)
-    center = np.asarray(center, dtype=np.float64).reshape(-1)[:2]
+    return nearby_map_polylines(
+        [(_xyz(lane.left_lane_boundary), _xyz(lane.right_lane_boundary)) for lane in lanes],
+        [(_xyz(crossing.edge1), _xyz(crossing.edge2)) for crossing in crossings],
+        center,
+        radius_m,
+        include_lane_boundaries,
+        lane_ids=[int(lane.id) for lane in lanes],
+        crossing_ids=[int(crossing.id) for crossing in crossings],
+    )
 
-    # Nearby test: av2 resamples each line at 50 points in 2D (a line of one point stays as it is).
+
+def nearby_lines(lines: list[np.ndarray], center: np.ndarray, radius_m: float) -> np.ndarray:
+    """(N,) bool: av2's nearby test for each line (N_i, 2 or 3): resampled at 50 points by arc length in 2D, some
+    point lies within ``radius_m`` of ``center`` by the L-infinity norm (a line of one point is tested as it is)."""
+    if not lines:
+        return np.zeros(0, dtype=bool)
+    padded, lengths = _pad([np.asarray(line, dtype=np.float64) for line in lines])
+    center = np.asarray(center, dtype=np.float64).reshape(-1)[:2]
     regular = lengths >= 2
-    near_line = np.zeros(len(lines), dtype=bool)
+    near = np.zeros(len(lines), dtype=bool)
     if regular.any():
         resampled = _interp_arc_padded(padded[regular, :, :2], lengths[regular], NEARBY_INTERP_POINTS)
-        near_line[regular] = (np.abs(resampled - center).max(axis=-1).min(axis=-1)) < radius_m
+        near[regular] = (np.abs(resampled - center).max(axis=-1).min(axis=-1)) < radius_m
     for i in np.flatnonzero(~regular):
-        near_line[i] = np.abs(padded[i, 0, :2] - center).max() < radius_m
+        near[i] = np.abs(padded[i, 0, :2] - center).max() < radius_m
+    return near
+
+
+def lane_centerlines(boundaries: list[tuple[np.ndarray, np.ndarray]]) -> list[np.ndarray]:
+    """av2's lane centerline (:meth:`ArgoverseStaticMap.get_lane_segment_centerline`: both boundaries resampled at
+    10 points by 3D arc length, averaged) of each (left, right) pair, as (10, 2); vectorized over the lanes."""
+    from av2.geometry.interpolate import compute_midpoint_line
+
+    out: list[np.ndarray | None] = [None] * len(boundaries)
+    regular = [i for i, (left, right) in enumerate(boundaries) if len(left) >= 2 and len(right) >= 2]
+    if regular:
+        padded, lengths = _pad([np.asarray(boundaries[i][side], np.float64) for side in (0, 1) for i in regular])
+        resampled = _interp_arc_padded(padded, lengths, CENTERLINE_POINTS)
+        mid = (resampled[: len(regular)] + resampled[len(regular) :]) / 2.0
+        for j, i in enumerate(regular):
+            out[i] = mid[j, :, :2]
+    for i, (left, right) in enumerate(boundaries):
+        if out[i] is None:  # a boundary of one point: av2's pivot arc
+            centerline, _ = compute_midpoint_line(np.asarray(left), np.asarray(right), CENTERLINE_POINTS)
+            out[i] = centerline[:, :2]
+    return out
+
+
+def nearby_map_polylines(
+    lanes: list[tuple[np.ndarray, np.ndarray]],
+    crossings: list[tuple[np.ndarray, np.ndarray]],
+    center: np.ndarray,
+    radius_m: float,
+    include_lane_boundaries: bool = True,
+    lane_ids: list[int] | None = None,
+    crossing_ids: list[int] | None = None,
+) -> MapPolylines:
+    """The extractor's map rule on raw lines: lanes as (left, right) boundaries and crossings as (edge1, edge2),
+    each (N_i, 2 or 3) in the dataset frame, in the map's order.
+
+    A lane or crossing is nearby when one of its two lines passes :func:`nearby_lines`. Each nearby lane gives its
+    :func:`lane_centerlines` centerline and, with ``include_lane_boundaries``, its boundaries; each nearby crossing
+    its two edges. The serving process runs this same function on JSON requests.
+    """
+    out = MapPolylines()
+    lane_ids = list(range(len(lanes))) if lane_ids is None else lane_ids
+    crossing_ids = list(range(len(crossings))) if crossing_ids is None else crossing_ids
+    lines = [line for pair in (*lanes, *crossings) for line in pair]
+    if not lines:
+        return out
+    near_line = nearby_lines(lines, center, radius_m)
     near = near_line[0::2] | near_line[1::2]
-    num_lanes = len(lanes)
-    near_lanes = np.flatnonzero(near[:num_lanes])
-    near_crossings = np.flatnonzero(near[num_lanes:])
-
-    # Centerlines of the nearby lanes: av2's compute_midpoint_line (3D resampling, 10 points), vectorized.
-    centerlines: dict[int, np.ndarray] = {}
-    regular_lanes = [i for i in near_lanes if lengths[2 * i] >= 2 and lengths[2 * i + 1] >= 2]
-    if regular_lanes:
-        sel = np.array(regular_lanes)
-        both = np.concatenate([2 * sel, 2 * sel + 1])
-        sub_len = lengths[both]
-        sub = padded[both, : int(sub_len.max())]
-        resampled = _interp_arc_padded(sub, sub_len, CENTERLINE_POINTS)
-        mid = (resampled[: len(sel)] + resampled[len(sel) :]) / 2.0
-        centerlines = {int(i): mid[j, :, :2] for j, i in enumerate(sel)}
-    for i in near_lanes:
-        if int(i) not in centerlines:  # a boundary of one point: av2's pivot arc
-            centerline, _ = compute_midpoint_line(lines[2 * i], lines[2 * i + 1], CENTERLINE_POINTS)
-            centerlines[int(i)] = centerline[:, :2]
-
-    for i in near_lanes:
-        lane_id = int(lanes[i].id)
+    near_lanes = np.flatnonzero(near[: len(lanes)])
+    near_crossings = np.flatnonzero(near[len(lanes) :])
+    centerlines = lane_centerlines([lanes[i] for i in near_lanes])
+    for i, centerline in zip(near_lanes, centerlines):
+        lane_id = int(lane_ids[i])
         out.lane_ids.append(lane_id)
-        out.polylines.append(centerlines[int(i)])
+        out.polylines.append(centerline)
         out.types.append(int(PolylineType.LANE_CENTERLINE))
         out.source_ids.append(lane_id)
         if include_lane_boundaries:
-            for line in (lines[2 * i], lines[2 * i + 1]):
-                out.polylines.append(line[:, :2])
+            for line in lanes[i]:
+                out.polylines.append(np.asarray(line)[:, :2])
                 out.types.append(int(PolylineType.LANE_BOUNDARY))
                 out.source_ids.append(lane_id)
     for i in near_crossings:
-        crossing_id = int(crossings[i].id)
+        crossing_id = int(crossing_ids[i])
         out.crossing_ids.append(crossing_id)
-        for line in lines[2 * (num_lanes + i) : 2 * (num_lanes + i) + 2]:
-            out.polylines.append(line[:, :2])
+        for line in crossings[i]:
+            out.polylines.append(np.asarray(line)[:, :2])
             out.types.append(int(PolylineType.CROSSWALK))
             out.source_ids.append(crossing_id)
     return out

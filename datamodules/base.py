@@ -12,7 +12,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, SceneCache, Source
-from datamodules.scene import SceneArrays, limit_agents
+from datamodules.scene import MAP_RULE_EUCLIDEAN, SceneArrays, limit_agents
 
 log = logging.getLogger(__name__)
 
@@ -52,6 +52,8 @@ class SceneDataModule(pl.LightningDataModule):
 
     #: Name of the cache folder; subclasses override.
     cache_name = "scenes"
+    #: Which map polylines a scene keeps (:data:`datamodules.scene.MAP_RULES`); the export records it.
+    map_rule = MAP_RULE_EUCLIDEAN
 
     def __init__(
         self,

@@ -18,6 +18,28 @@ import numpy as np
 STATE_FEATURES = ("x", "y", "heading", "vx", "vy")
 TIMESTEP_S = 0.1
 
+#: The rules by which a DataModule decides which map polylines a scene keeps (``SceneDataModule.map_rule``); the
+#: export records the rule in its manifest, and the server applies the same one.
+MAP_RULE_EUCLIDEAN = "euclidean_any_point"
+MAP_RULE_AV2_NEARBY = "av2_nearby_linf"
+MAP_RULES = {
+    MAP_RULE_EUCLIDEAN: "a polyline is kept whole when one of its points lies within map_radius_m of the ego at the "
+    "present (Euclidean norm); datamodules.scene.make_scene",
+    MAP_RULE_AV2_NEARBY: "a lane (crossing) is kept whole when one of its two boundaries (edges), resampled at 50 "
+    "points by arc length, has a point within map_radius_m of the ego at the present by the L-infinity norm: av2's "
+    "get_nearby_lane_segments; datamodules.av2_extractor.nearby_map_polylines",
+}
+#: The frame conventions of the encoder's inputs and of every forecast (recorded in the export's manifest).
+FRAME_CONVENTIONS = {
+    "scene_origin": "the ego's position at the present step",
+    "scene_x_axis": "the ego's heading at the present step",
+    "state_features": list(STATE_FEATURES),
+    "units": {"position": "m", "heading": "rad", "velocity": "m/s"},
+    "timestep_s": TIMESTEP_S,
+    "history_order": "oldest first; the last row is the present",
+    "forecast": "10 Hz steps after the present, returned in the caller's (dataset) frame",
+}
+
 
 @dataclass
 class SceneArrays:

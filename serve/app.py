@@ -32,7 +32,7 @@ from serve.featurize import (
     scene_feeds,
     trajectories_to_request_frame,
 )
-from serve.runtime import ArtifactError, Runtime, encoder_inputs
+from serve.runtime import ArtifactError, InputSettings, Runtime, encoder_inputs
 from serve.schemas import ForecastRequest, ForecastResponse
 
 ARTIFACTS_ENV = "VRD_ARTIFACTS"
@@ -47,7 +47,6 @@ class Settings:
     max_agents: int = 256
     max_polylines: int = 1024
     max_body_bytes: int = 8 * 1024 * 1024
-    map_radius_m: float = 150.0
     intra_op_threads: int = 1
     inter_op_threads: int = 1
     warmup: bool = True
@@ -233,8 +232,9 @@ def _add_request_schemas(app: FastAPI) -> None:
     app.openapi = openapi
 
 
-def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, settings: Settings):
-    """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario; DataError on bad input."""
+def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings):
+    """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario, with the manifest's input
+    settings (those of the DataModule the model was trained with); DataError on bad input."""
     from datamodules.av2_extractor import extract_scenario, read_tracks
     from datamodules.errors import DataError
 
@@ -248,7 +248,13 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, settings: Set
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
         (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes)
-        return extract_scenario(folder, num_history_steps=40, map_radius_m=settings.map_radius_m)
+        return extract_scenario(
+            folder,
+            num_history_steps=inputs.num_history_steps,
+            map_radius_m=inputs.map_radius_m,
+            max_polyline_points=inputs.max_polyline_points,
+            include_lane_boundaries=inputs.include_lane_boundaries,
+        )
 
 
 # --- the app -------------------------------------------------------------------------------------------------------
@@ -297,6 +303,7 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
             "timestep_s": 0.1,
             "substeps": runtime.substeps,
             "observation_steps": runtime.observation_steps,
+            "inputs": m.get("inputs"),
             "agent_types": m.get("agent_types"),
             "polyline_types": m.get("polyline_types"),
             "config": m.get("config"),
@@ -340,7 +347,7 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         if body.ego_plan is not None and len(body.ego_plan) > runtime.horizon_steps:
             raise RequestError(("body", "ego_plan"), f"at most {runtime.horizon_steps} points (the model's horizon at 10 Hz)")
         try:
-            scene = request_to_scene(body, map_radius_m=settings.map_radius_m, max_polylines=settings.max_polylines)
+            scene = request_to_scene(body, runtime.inputs, max_polylines=settings.max_polylines)
         except ValueError as error:
             if isinstance(error, RequestError):
                 raise
@@ -349,7 +356,8 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         t1 = time.perf_counter()
         positions, probabilities, timing = run_forecast(request, scene, body.horizon_s, body.num_worlds, plan)
         t2 = time.perf_counter()
-        worlds = _worlds(positions, probabilities, scene, np.arange(scene.num_agents))
+        # The agents observed at the present: the ones the model forecasts (as on the AV2 route).
+        worlds = _worlds(positions, probabilities, scene, np.flatnonzero(scene.agent_history_mask[:, -1]))
         timing_ms = _timing_ms(t0, t1, t2, timing)
         request.scope["state"]["log"] = {
             "agents": scene.num_agents, "polylines": scene.num_polylines, "num_worlds": body.num_worlds,
@@ -379,7 +387,7 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         t0 = time.perf_counter()
         _check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
         try:
-            scene = _scene_from_av2_upload(scenario.file.read(), map_file.file.read(), settings)
+            scene = _scene_from_av2_upload(scenario.file.read(), map_file.file.read(), runtime.inputs)
         except DataError as error:
             field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
             raise RequestError(("body", field), error.problem) from error
@@ -430,15 +438,17 @@ def _warmup(runtime: Runtime) -> None:
     """One tiny forecast at start-up: a graph that loads but cannot run fails here, not on the first request."""
     from datamodules.scene import make_scene, pad_scenes
 
-    t = np.arange(40) * 0.1
-    states = np.zeros((2, 40, 5))
+    steps = runtime.observation_steps
+    t = np.arange(steps) * 0.1
+    states = np.zeros((2, steps, 5))
     states[0, :, 0], states[0, :, 3] = 5 * t, 5.0
     states[1, :, 0], states[1, :, 1], states[1, :, 3] = 5 * t - 10, 3.5, 5.0
     line = np.stack([np.linspace(-50, 50, 30), np.zeros(30)], axis=1)
     scene = make_scene(
-        scenario_id="warmup", track_ids=["ego", "other"], states=states, valid=np.ones((2, 40), bool),
-        agent_type=np.zeros(2, np.int64), scored_mask=np.ones(2, bool), ego_index=0, present_index=39,
-        num_history_steps=40, num_future_steps=0, polylines=[line], polyline_types=[0], has_future=False,
+        scenario_id="warmup", track_ids=["ego", "other"], states=states, valid=np.ones((2, steps), bool),
+        agent_type=np.zeros(2, np.int64), scored_mask=np.ones(2, bool), ego_index=0, present_index=steps - 1,
+        num_history_steps=steps, num_future_steps=0, polylines=[line], polyline_types=[0], has_future=False,
+        max_polyline_points=runtime.inputs.max_polyline_points,
     )
     try:
         result = runtime.forecast(encoder_inputs(pad_scenes([scene])), 1)

@@ -1,16 +1,19 @@
-"""A forecast request to the scene arrays the encoder reads, with the very code the datasets use (numpy only)."""
+"""A forecast request to the scene arrays the encoder reads, with the very code the datasets use (numpy only).
+
+The settings come from the export's manifest (:class:`serve.runtime.InputSettings`, the training DataModule's):
+history steps, map radius and rule, lane boundaries, polyline points. Tracks go through
+:func:`datamodules.scene.make_scene`, as every extractor's do; with the AV2 map rule the map goes through
+:func:`datamodules.av2_extractor.nearby_map_polylines`, the function the AV2 extractor runs on av2's map objects.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from datamodules.scene import SceneArrays, make_scene, pad_scenes, to_dataset_frame, to_scene_frame
+from datamodules.scene import MAP_RULE_AV2_NEARBY, SceneArrays, make_scene, pad_scenes, to_dataset_frame, to_scene_frame
 from datamodules.vocabulary import AgentType, PolylineType
-from serve.runtime import encoder_inputs
-from serve.schemas import ForecastRequest
-
-NUM_HISTORY_STEPS = 40
-MAX_POLYLINE_POINTS = 20
+from serve.runtime import InputSettings, encoder_inputs
+from serve.schemas import CrosswalkIn, ForecastRequest
 
 
 class RequestError(ValueError):
@@ -22,65 +25,117 @@ class RequestError(ValueError):
         super().__init__(f"{'.'.join(map(str, loc))}: {message}")
 
 
-def request_to_scene(
-    request: ForecastRequest,
-    *,
-    num_history_steps: int = NUM_HISTORY_STEPS,
-    map_radius_m: float = 150.0,
-    max_polylines: int = 1024,
-) -> SceneArrays:
-    """Tracks and map of a request (any fixed metric frame) to a scene in the ego-centred frame.
+def _xyz(points) -> np.ndarray:
+    """(N, 2 or 3) request points -> (N, 3) float64, z = 0 where not given."""
+    out = np.zeros((len(points), 3))
+    for i, point in enumerate(points):
+        out[i, : len(point)] = point
+    return out
 
-    Histories are right-aligned on the present (the last row of each); shorter ones are padded and masked, longer
-    ones keep their last ``num_history_steps`` rows.
-    """
-    agents = request.agents
-    num_agents = len(agents)
-    states = np.zeros((num_agents, num_history_steps, 5), dtype=np.float64)
-    valid = np.zeros((num_agents, num_history_steps), dtype=bool)
-    for i, agent in enumerate(agents):
-        rows = np.asarray(agent.history[-num_history_steps:], dtype=np.float64)
-        states[i, num_history_steps - len(rows) :] = rows
-        valid[i, num_history_steps - len(rows) :] = True
-    ego_index = next(i for i, a in enumerate(agents) if a.is_ego)
 
+def crosswalk_edges(crosswalk: CrosswalkIn) -> tuple[np.ndarray, np.ndarray]:
+    """AV2's two edges of a crosswalk; a polygon's first n // 2 corners are edge1, the rest reversed edge2."""
+    if crosswalk.edges is not None:
+        return _xyz(crosswalk.edges[0]), _xyz(crosswalk.edges[1])
+    ring = _xyz(crosswalk.polygon)
+    if len(ring) > 3 and np.array_equal(ring[0], ring[-1]):
+        ring = ring[:-1]
+    half = len(ring) // 2
+    return ring[:half], ring[half:][::-1]
+
+
+def _map_lines(request: ForecastRequest, center: np.ndarray, settings: InputSettings) -> tuple[list, list]:
+    """The request's map polylines (dataset frame) and types, selected and ordered as the DataModule does."""
+    crossings = [crosswalk_edges(c) for c in request.crosswalks]
+    if settings.map_rule == MAP_RULE_AV2_NEARBY:
+        from datamodules.av2_extractor import lane_centerlines, nearby_lines, nearby_map_polylines
+
+        with_bounds = [i for i, lane in enumerate(request.lanes) if lane.left_boundary is not None]
+        bounds = {i: (_xyz(request.lanes[i].left_boundary), _xyz(request.lanes[i].right_boundary)) for i in with_bounds}
+        if all(lane.centerline is None for lane in request.lanes) and len(with_bounds) == len(request.lanes):
+            # Lanes as AV2 gives them: the extractor's own function, whole.
+            lines = nearby_map_polylines(
+                [bounds[i] for i in range(len(request.lanes))], crossings, center, settings.map_radius_m,
+                settings.include_lane_boundaries,
+            )
+            return lines.polylines, lines.types
+        # Lanes by centerline, with or without boundaries: near by their boundaries where given (AV2's rule), else
+        # by their centerline; then the crossings, as the extractor orders them.
+        computed = dict(zip(with_bounds, lane_centerlines([bounds[i] for i in with_bounds])))
+        polylines, types = [], []
+        for i, lane in enumerate(request.lanes):
+            centerline = _xyz(lane.centerline)[:, :2] if lane.centerline is not None else computed[i]
+            tested = list(bounds[i]) if i in bounds else [centerline]
+            if not nearby_lines(tested, center, settings.map_radius_m).any():
+                continue
+            polylines.append(centerline)
+            types.append(int(PolylineType.LANE_CENTERLINE))
+            if settings.include_lane_boundaries and i in bounds:
+                polylines += [line[:, :2] for line in bounds[i]]
+                types += [int(PolylineType.LANE_BOUNDARY)] * 2
+        crossing_lines = nearby_map_polylines([], crossings, center, settings.map_radius_m)
+        return polylines + crossing_lines.polylines, types + crossing_lines.types
+    # The Euclidean rule: every line goes to make_scene, which keeps those with a point within the radius.
     polylines, types = [], []
     for lane in request.lanes:
-        polylines.append(np.asarray(lane.centerline, dtype=np.float64))
-        types.append(int(PolylineType.LANE_CENTERLINE))
-        for boundary in (lane.left_boundary, lane.right_boundary):
-            if boundary is not None:
-                polylines.append(np.asarray(boundary, dtype=np.float64))
-                types.append(int(PolylineType.LANE_BOUNDARY))
-    for crosswalk in request.crosswalks:
-        ring = np.asarray(crosswalk.polygon, dtype=np.float64)
-        if len(ring) > 2 and not np.array_equal(ring[0], ring[-1]):
-            ring = np.concatenate([ring, ring[:1]])
-        polylines.append(ring)
-        types.append(int(PolylineType.CROSSWALK))
+        if lane.centerline is not None:
+            polylines.append(_xyz(lane.centerline)[:, :2])
+            types.append(int(PolylineType.LANE_CENTERLINE))
+        if settings.include_lane_boundaries and lane.left_boundary is not None:
+            polylines += [_xyz(lane.left_boundary)[:, :2], _xyz(lane.right_boundary)[:, :2]]
+            types += [int(PolylineType.LANE_BOUNDARY)] * 2
+    for edges in crossings:
+        polylines += [edge[:, :2] for edge in edges]
+        types += [int(PolylineType.CROSSWALK)] * 2
+    return polylines, types
+
+
+def request_to_scene(request: ForecastRequest, settings: InputSettings, *, max_polylines: int = 1024) -> SceneArrays:
+    """Tracks and map of a request (any fixed metric frame) to a scene in the ego-centred frame.
+
+    Histories are right-aligned on the present (the last row of each) and keep their last ``num_history_steps``
+    rows; null rows and missing steps are masked. As in the DataModules, an agent with no observed row in that
+    window is left out.
+    """
+    steps = settings.num_history_steps
+    states = np.zeros((len(request.agents), steps, 5), dtype=np.float64)
+    valid = np.zeros((len(request.agents), steps), dtype=bool)
+    for i, agent in enumerate(request.agents):
+        rows = agent.history[-steps:]
+        offset = steps - len(rows)
+        for j, row in enumerate(rows):
+            if row is not None:
+                states[i, offset + j] = row
+                valid[i, offset + j] = True
+    keep = np.flatnonzero(valid.any(axis=1))
+    agents = [request.agents[i] for i in keep]
+    ego_index = next(i for i, a in enumerate(agents) if a.is_ego)
+    center = states[keep[ego_index], -1, :2]
+    polylines, types = _map_lines(request, center, settings)
 
     scene = make_scene(
         scenario_id=request.scenario_id or "request",
         track_ids=[a.id for a in agents],
-        states=states,
-        valid=valid,
+        states=states[keep],
+        valid=valid[keep],
         agent_type=np.array([int(AgentType.from_name(a.type)) for a in agents], dtype=np.int64),
-        scored_mask=np.ones(num_agents, dtype=bool),
+        scored_mask=np.ones(len(agents), dtype=bool),
         ego_index=ego_index,
-        present_index=num_history_steps - 1,
-        num_history_steps=num_history_steps,
+        present_index=steps - 1,
+        num_history_steps=steps,
         num_future_steps=0,
         polylines=polylines,
         polyline_types=types,
-        map_radius_m=map_radius_m,
-        max_polyline_points=MAX_POLYLINE_POINTS,
+        # With the AV2 rule the lines are already selected and kept whole, as the extractor does.
+        map_radius_m=float("inf") if settings.map_rule == MAP_RULE_AV2_NEARBY else settings.map_radius_m,
+        max_polyline_points=settings.max_polyline_points,
         has_future=False,
     )
     if scene.num_polylines > max_polylines:
         raise RequestError(
             ("body", "lanes"),
-            f"the map gives {scene.num_polylines} polylines of at most {MAX_POLYLINE_POINTS} points within "
-            f"{map_radius_m:g} m of the ego; at most {max_polylines} are served",
+            f"the map gives {scene.num_polylines} polylines of at most {settings.max_polyline_points} points within "
+            f"{settings.map_radius_m:g} m of the ego; at most {max_polylines} are served",
         )
     return scene
 

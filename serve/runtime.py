@@ -16,13 +16,15 @@ from pathlib import Path
 
 import numpy as np
 
-from datamodules.scene import ENCODER_INPUTS
+from datamodules.scene import ENCODER_INPUTS, MAP_RULES
 from vrd_lightning.model.dream_loop import DreamSchedule, first_action, pad_ego_plan, run_dream
 
 MANIFEST_NAME = "manifest.json"
 GRAPHS = ("encoder", "rssm_step")
 #: What the manifest must state (besides ``graphs``) for the rollout to be well defined.
-REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "graphs")
+REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "inputs", "graphs")
+#: The input contract's settings (``manifest["inputs"]``) that featurizing a request needs.
+REQUIRED_INPUTS = ("num_history_steps", "map_radius_m", "map_rule", "include_lane_boundaries", "max_polyline_points")
 _NP_DTYPES = {"float32": np.float32, "bool": np.bool_, "int64": np.int64}
 
 
@@ -54,11 +56,39 @@ def load_manifest(artifacts_dir: str | Path) -> dict:
     missing = [k for k in REQUIRED_KEYS if k not in manifest]
     if missing:
         raise ArtifactError(f"{path}: missing key(s) {missing}")
+    inputs = manifest["inputs"]
+    missing = [k for k in REQUIRED_INPUTS if not isinstance(inputs, dict) or k not in inputs]
+    if missing:
+        raise ArtifactError(f"{path}: inputs lacks {missing} (re-export with this version of `vrd export`)")
+    if inputs["map_rule"] not in MAP_RULES:
+        raise ArtifactError(f"{path}: unknown inputs.map_rule {inputs['map_rule']!r}; known: {sorted(MAP_RULES)}")
     for graph in GRAPHS:
         entry = manifest["graphs"].get(graph) if isinstance(manifest["graphs"], dict) else None
         if not isinstance(entry, dict) or not {"file", "sha256", "inputs", "outputs"} <= set(entry):
             raise ArtifactError(f"{path}: graphs.{graph} must give file, sha256, inputs and outputs")
     return manifest
+
+
+@dataclass(frozen=True)
+class InputSettings:
+    """How raw tracks and maps become the encoder's inputs: the manifest's ``inputs`` (the training DataModule's)."""
+
+    num_history_steps: int
+    map_radius_m: float
+    map_rule: str
+    include_lane_boundaries: bool
+    max_polyline_points: int
+
+    @classmethod
+    def from_manifest(cls, manifest: dict) -> "InputSettings":
+        inputs = manifest["inputs"]
+        return cls(
+            num_history_steps=int(inputs["num_history_steps"]),
+            map_radius_m=float(inputs["map_radius_m"]),
+            map_rule=str(inputs["map_rule"]),
+            include_lane_boundaries=bool(inputs["include_lane_boundaries"]),
+            max_polyline_points=int(inputs["max_polyline_points"]),
+        )
 
 
 @dataclass
@@ -100,6 +130,12 @@ class Runtime:
         self.substeps = int(manifest["substeps"])
         self.num_model_steps = int(manifest["num_model_steps"])
         self.observation_steps = int(manifest["observation_steps"])
+        self.inputs = InputSettings.from_manifest(manifest)
+        if self.inputs.num_history_steps != self.observation_steps:
+            raise ArtifactError(
+                f"{self.artifacts_dir}: inputs.num_history_steps {self.inputs.num_history_steps} != "
+                f"observation_steps {self.observation_steps}"
+            )
         self.horizon_s = float(manifest["horizon_s"])
         self.horizon_steps = self.num_model_steps * self.substeps
         self.num_targets = int(manifest["num_targets"])

@@ -30,7 +30,8 @@ def real_av2_dir(shared_data_dir: Path) -> Path:
 # --- ONNX export and serving (tests/test_export.py, tests/test_serve.py) ------------------------------------------
 @pytest.fixture(scope="session")
 def export_checkpoint(tmp_path_factory) -> Path:
-    """A small random-init VRD (hidden_dim 32) saved in the format ``VRD.load_from_checkpoint`` reads."""
+    """A small random-init VRD (hidden_dim 32) saved as ``vrd fit`` saves it: model and DataModule settings, each
+    with its class path (the DataModule's are the AV2 defaults)."""
     import lightning
     import torch
 
@@ -42,7 +43,8 @@ def export_checkpoint(tmp_path_factory) -> Path:
     torch.save(
         {
             "state_dict": module.state_dict(),
-            "hyper_parameters": dict(module.hparams),
+            "hyper_parameters": {"_class_path": "vrd_lightning.module.VRD", **dict(module.hparams)},
+            "datamodule_hyper_parameters": {"_class_path": "datamodules.av2_datamodule.Av2DataModule", "data_root": "unused"},
             "pytorch-lightning_version": lightning.__version__,
         },
         path,

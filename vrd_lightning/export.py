@@ -1,15 +1,16 @@
 """``vrd export``: a checkpoint's encoder and RSSM step as two self-contained ONNX graphs plus a manifest.
 
-The serving process (:mod:`serve`) runs these graphs with onnxruntime and loops over the step graph in numpy, the
-way :meth:`VRDModel.dream` loops over :meth:`VRDModel.dream_step`; it never imports torch.
+The serving process (:mod:`serve`) runs these graphs with onnxruntime and loops over the step graph with the loop
+:meth:`VRDModel.dream` runs (:mod:`vrd_lightning.model.dream_loop`); it never imports torch.
 
 Outputs in ``--out_dir``:
 
 * ``encoder.onnx`` -- :meth:`VRDModel.encode_scene`; batch, agents, polylines and points are dynamic.
 * ``rssm_step.onnx`` -- :meth:`VRDModel.dream_step`; batch and agents are dynamic.
 * ``manifest.json`` -- input/output names and shapes (dynamic axes by name), the model's time step, substeps,
-  horizon, observation steps, number of targets, the type vocabularies, ``config.to_dict()``, versions and the
-  sha256 of each graph.
+  horizon, number of targets, ``config.to_dict()``, versions and the sha256 of each graph, and ``inputs``: the input
+  contract (:func:`input_contract`: history steps and stride, map radius and rule, lane boundaries, polyline points,
+  vocabularies, frame conventions), taken from the checkpoint's DataModule settings.
 """
 
 from __future__ import annotations
@@ -31,8 +32,7 @@ from datamodules.scene import ENCODER_INPUTS
 MANIFEST_NAME = "manifest.json"
 ENCODER_NAME = "encoder.onnx"
 STEP_NAME = "rssm_step.onnx"
-MANIFEST_FORMAT = 1
-NUM_OBSERVATION_STEPS = 40
+MANIFEST_FORMAT = 2
 STATE_WIDTH = 5
 OPSET = 17
 
@@ -65,10 +65,12 @@ def step_graph(model) -> _Graph:
     return _Graph(model, "dream_step", STEP_OUTPUTS)
 
 
-def example_inputs(config, batch: int = 2, agents: int = 5, polylines: int = 7, points: int = 20, seed: int = 0):
-    """Random but valid inputs of both graphs (the export traces these sizes; every one of them is dynamic)."""
+def example_inputs(
+    config, num_history_steps: int, batch: int = 2, agents: int = 5, polylines: int = 7, points: int = 20, seed: int = 0
+):
+    """Random but valid inputs of both graphs (the export traces these sizes; all but the history's are dynamic)."""
     g = torch.Generator().manual_seed(seed)
-    t = NUM_OBSERVATION_STEPS
+    t = num_history_steps
     history = torch.randn(batch, agents, t, STATE_WIDTH, generator=g) * 5
     ego_mask = torch.zeros(batch, agents, dtype=torch.bool)
     ego_mask[:, 0] = True
@@ -101,10 +103,10 @@ def example_inputs(config, batch: int = 2, agents: int = 5, polylines: int = 7, 
     return encoder, step
 
 
-def io_spec(config) -> dict:
+def io_spec(config, num_history_steps: int) -> dict:
     """Names, dtypes and shapes of both graphs; strings in a shape are dynamic axes."""
     d, s, m = config.hidden_dim, config.substeps, config.num_targets
-    t = NUM_OBSERVATION_STEPS
+    t = num_history_steps
     encoder_inputs = {
         "agent_history": ("float32", ["batch", "agents", t, STATE_WIDTH]),
         "agent_history_mask": ("bool", ["batch", "agents", t]),
@@ -219,19 +221,49 @@ def load_model(ckpt_path: str | Path):
     return module.model.eval()
 
 
-def export_model(model, out_dir: str | Path, check: bool = True) -> dict:
-    """Export ``model`` (a :class:`VRDModel`) into ``out_dir``; returns the manifest (also written there)."""
+def input_contract(datamodule, config) -> dict:
+    """Everything that turns raw tracks and maps into the encoder's inputs, from the DataModule the model was
+    trained with (its settings) and the model's config: the manifest's ``inputs``, which the server applies."""
+    from datamodules.scene import FRAME_CONVENTIONS, MAP_RULES
+    from datamodules.vocabulary import agent_type_names, polyline_type_names
+
+    return {
+        "datamodule": f"{type(datamodule).__module__}.{type(datamodule).__qualname__}",
+        "num_history_steps": int(datamodule.num_history_steps),
+        "history_stride": int(config.history_stride),
+        "map_radius_m": float(datamodule.map_radius_m),
+        "map_rule": datamodule.map_rule,
+        "map_rule_text": MAP_RULES[datamodule.map_rule],
+        # Datasets without the switch (inD) always keep their lane boundaries.
+        "include_lane_boundaries": bool(getattr(datamodule, "include_lane_boundaries", True)),
+        "max_polyline_points": int(datamodule.max_polyline_points),
+        "agent_types": agent_type_names(),
+        "polyline_types": polyline_type_names(),
+        "frame": FRAME_CONVENTIONS,
+    }
+
+
+def checkpoint_input_contract(ckpt_path: str | Path, config) -> dict:
+    """:func:`input_contract` of a checkpoint's own DataModule settings (``datamodule_hyper_parameters``)."""
+    from vrd_lightning.checkpoint_config import load_datamodule
+
+    return input_contract(load_datamodule(ckpt_path), config)
+
+
+def export_model(model, out_dir: str | Path, inputs: dict, check: bool = True) -> dict:
+    """Export ``model`` (a :class:`VRDModel`) into ``out_dir`` with its :func:`input_contract` ``inputs``; returns
+    the manifest (also written there)."""
     import onnx
 
     import vrd_lightning
-    from datamodules.vocabulary import agent_type_names, polyline_type_names
 
     model = model.eval()
     config = model.config
+    num_history_steps = inputs["num_history_steps"]
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    spec = io_spec(config)
-    encoder_inputs, step_inputs = example_inputs(config)
+    spec = io_spec(config, num_history_steps)
+    encoder_inputs, step_inputs = example_inputs(config, num_history_steps)
     with torch.no_grad():
         # Write to temporary names first: a failed export never leaves a half-written artifact set behind.
         tmp = Path(tempfile.mkdtemp(dir=out, prefix=".export."))
@@ -239,7 +271,7 @@ def export_model(model, out_dir: str | Path, check: bool = True) -> dict:
             _export_one(encoder_graph(model), encoder_inputs, spec["encoder"], tmp / ENCODER_NAME)
             _export_one(step_graph(model), step_inputs, spec["rssm_step"], tmp / STEP_NAME)
             if check:
-                check_parity(model, tmp)
+                check_parity(model, tmp, num_history_steps)
             for name in (ENCODER_NAME, STEP_NAME):
                 os.replace(tmp / name, out / name)
         finally:
@@ -254,13 +286,14 @@ def export_model(model, out_dir: str | Path, check: bool = True) -> dict:
         "timestep_s": 0.1,
         "substeps": config.substeps,
         "num_model_steps": config.num_model_steps,
-        "observation_steps": NUM_OBSERVATION_STEPS,
+        "observation_steps": num_history_steps,
         "horizon_s": config.horizon_s,
         "horizon_steps": config.horizon_steps,
         "num_targets": config.num_targets,
         "hidden_dim": config.hidden_dim,
-        "agent_types": agent_type_names(),
-        "polyline_types": polyline_type_names(),
+        "inputs": inputs,
+        "agent_types": inputs["agent_types"],
+        "polyline_types": inputs["polyline_types"],
         "config": config.to_dict(),
         "versions": {
             "torch": torch.__version__,
@@ -279,11 +312,11 @@ def export_model(model, out_dir: str | Path, check: bool = True) -> dict:
     return manifest
 
 
-def check_parity(model, artifacts: Path, atol: float = 1e-4) -> None:
+def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1e-4) -> None:
     """Run both graphs with onnxruntime on inputs of other sizes than the export's; raise if they disagree."""
     import onnxruntime as ort
 
-    enc_in, step_in = example_inputs(model.config, batch=3, agents=9, polylines=4, points=12, seed=1)
+    enc_in, step_in = example_inputs(model.config, num_history_steps, batch=3, agents=9, polylines=4, points=12, seed=1)
     checks = [
         (ENCODER_NAME, encoder_graph(model), enc_in, ENCODER_INPUTS, ENCODER_OUTPUTS),
         (STEP_NAME, step_graph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
@@ -308,7 +341,11 @@ def main(argv: list[str] | None = None) -> None:
     if not Path(opts.ckpt_path).is_file():
         parser.error(f"checkpoint not found: {opts.ckpt_path}")
     model = load_model(opts.ckpt_path)
-    manifest = export_model(model, opts.out_dir, check=not opts.no_check)
+    try:
+        inputs = checkpoint_input_contract(opts.ckpt_path, model.config)
+    except ValueError as error:
+        parser.error(f"{error}: the export needs the data settings the model was trained with")
+    manifest = export_model(model, opts.out_dir, inputs, check=not opts.no_check)
     summary = {
         "out_dir": str(Path(opts.out_dir)),
         "files": {k: {"file": v["file"], "sha256": v["sha256"]} for k, v in manifest["graphs"].items()},
