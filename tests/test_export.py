@@ -22,11 +22,11 @@ def runtime(export_artifacts):
     return Runtime(export_artifacts)
 
 
-def torch_forecast(model, feeds, num_worlds, ego_plan=None):
+def torch_forecast(model, feeds, num_worlds, ego_plan=None, horizon_steps=None):
     with torch.no_grad():
         scene = {k: torch.from_numpy(v) for k, v in feeds.items()}
         plan = None if ego_plan is None else torch.from_numpy(ego_plan)
-        trajectories, probabilities = model.forecast(scene, num_worlds, plan)
+        trajectories, probabilities = model.forecast(scene, num_worlds, plan, horizon_steps)
     return trajectories.numpy(), probabilities.numpy()
 
 
@@ -111,6 +111,24 @@ def test_rollout_parity_on_the_real_av2_scenario(torch_model, runtime, real_av2_
     scene = extract_scenario(folder)
     feeds = encoder_inputs(pad_scenes([scene]))
     assert_parity(torch_model, runtime, feeds, num_worlds=6)
+
+
+@pytest.mark.parametrize("horizon_steps", [1, 5, 23, 30])
+@pytest.mark.parametrize("with_plan", [False, True])
+def test_partial_horizons_agree_between_torch_and_onnx(torch_model, runtime, horizon_steps, with_plan):
+    """Fewer steps than the full horizon in both backends: the same dream to 1e-4 m, and the full dream's start."""
+    feeds = encoder_inputs(pad_scenes([straight_road_scene(num_agents=7, seed=2), straight_road_scene(num_agents=4, seed=8)]))
+    plan = None
+    if with_plan:  # 2.5 s of given future, shorter than some horizons here and longer than others
+        plan = np.repeat(np.stack([np.arange(1, 26) * 0.7, np.linspace(0, 1, 25)], -1)[None], 2, 0).astype(np.float32)
+    expected, expected_p = torch_forecast(torch_model, feeds, 3, plan, horizon_steps=horizon_steps)
+    got = runtime.forecast(feeds, 3, plan, horizon_steps=horizon_steps)
+    assert got.trajectories.shape == expected.shape and expected.shape[3] == horizon_steps
+    valid = feeds["agent_mask"][:, None, :, None, None]
+    assert np.abs(np.where(valid, got.trajectories - expected, 0.0)).max() <= 1e-4
+    np.testing.assert_allclose(got.probabilities, expected_p, atol=1e-5)
+    full, _ = torch_forecast(torch_model, feeds, 3, plan)
+    np.testing.assert_allclose(expected, full[:, :, :, :horizon_steps], atol=1e-5)
 
 
 def test_shorter_horizons_are_prefixes_of_the_full_dream(runtime):

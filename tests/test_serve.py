@@ -96,27 +96,141 @@ def test_shorter_horizon_is_a_prefix_of_the_full_one(client):
             np.testing.assert_allclose(ap["trajectory"], af["trajectory"][:23], atol=1e-6)
 
 
-def test_http_answer_matches_the_torch_model(client, torch_model):
+@pytest.fixture(scope="module")
+def av2_scenes(generated_av2_root, real_av2_dir, tmp_path_factory) -> Path:
+    """A val split of the shared real scene and one generated scene."""
+    root = tmp_path_factory.mktemp("serve_av2")
+    (root / "val").mkdir()
+    folders = [p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()]
+    folders.append(next(p for p in sorted((generated_av2_root / "val").iterdir()) if p.is_dir()))
+    for folder in folders:
+        (root / "val" / folder.name).symlink_to(folder)
+    return root
+
+
+def test_http_answer_matches_the_torch_model(client, torch_model, export_checkpoint, av2_scenes, tmp_path):
+    """Both routes against the reference built the training way: the checkpoint's DataModule, then the model."""
     import torch
 
-    from datamodules.scene import to_dataset_frame
-    from serve.featurize import plan_to_scene, request_to_scene, scene_feeds
+    from datamodules.batch import SceneBatch
+    from serve.client import av2_request
+    from vrd_lightning.checkpoint_config import load_datamodule
+    from vrd_lightning.model.world_model import scene_inputs
+
+    datamodule = load_datamodule(
+        export_checkpoint, data_root=str(av2_scenes), cache_dir=str(tmp_path / "cache"), preprocess_workers=1
+    )
+    dataset = datamodule.dataset("val")
+    assert len(dataset) == 2
+    for index in range(len(dataset)):
+        batch = SceneBatch.collate([dataset[index]])
+        folder = av2_scenes / "val" / batch.scenario_id[0]
+        present = batch.agent_history_mask[0, :, -1].numpy()
+        ids = np.asarray(batch.track_ids[0])[present]
+        ego_now = batch.agent_history[0, batch.ego_index[0], -1, :2]
+        # A given ego future in the city frame: straight ahead at 6 m/s for 3 s.
+        plan_scene = torch.stack([ego_now[0] + 0.6 * torch.arange(1, 31), torch.full((30,), float(ego_now[1]))], -1)
+        plan_city = batch.to_dataset_frame(plan_scene[None, None])[0, 0].numpy()
+        for num_worlds, plan in ((6, None), (2, plan_scene[None])):
+            with torch.no_grad():
+                trajectories, probabilities = torch_model.forecast(scene_inputs(batch), num_worlds, plan)
+            expected = batch.to_dataset_frame(trajectories).numpy()[0][:, present]  # (K, A_present, H, 2)
+            body = av2_request(folder, num_worlds=num_worlds)
+            answers = {"json": client.post("/v1/forecast", json={**body, "ego_plan": None if plan is None else plan_city.tolist()})}
+            if plan is None:
+                files = {
+                    "scenario": (folder / f"scenario_{folder.name}.parquet").read_bytes(),
+                    "map": (folder / f"log_map_archive_{folder.name}.json").read_bytes(),
+                }
+                answers["av2"] = client.post("/v1/forecast/av2", files=files, data={"num_worlds": str(num_worlds)})
+            for route, response in answers.items():
+                assert response.status_code == 200, response.text[:1000]
+                worlds = response.json()["worlds"]
+                assert [a["id"] for a in worlds[0]["agents"]] == ids.tolist(), route
+                got = np.array([[a["trajectory"] for a in w["agents"]] for w in worlds])
+                assert got.shape == expected.shape
+                error = np.abs(got - expected).max()
+                assert error <= 1e-3, f"{folder.name} {route} K={num_worlds}: {error:.2e} m from torch"
+                np.testing.assert_allclose([w["probability"] for w in worlds], probabilities[0].numpy(), atol=1e-5)
+
+
+def test_json_history_may_have_gaps(client):
+    """A null row is an unobserved step: the same answer as the agent's row left out of the DataModule's mask."""
+    from serve.featurize import request_to_scene
     from serve.schemas import ForecastRequest
 
-    plan = to_world([[8.0 * 0.1 * (i + 1), 0.0] for i in range(30)]).tolist()
-    for extra in ({"num_worlds": 6}, {"num_worlds": 2, "ego_plan": plan}):
-        body = make_request(num_agents=9, **extra)
-        out = client.post("/v1/forecast", json=body).json()
-        scene = request_to_scene(ForecastRequest.model_validate(body))
-        feeds = {k: torch.from_numpy(v) for k, v in scene_feeds(scene).items()}
-        ego_plan = None if "ego_plan" not in extra else torch.from_numpy(plan_to_scene(plan, scene))
-        with torch.no_grad():
-            trajectories, probabilities = torch_model.forecast(feeds, extra["num_worlds"], ego_plan)
-        expected = to_dataset_frame(trajectories[0].double().numpy(), scene.origin, scene.rotation)
-        got = np.array([[a["trajectory"] for a in w["agents"]] for w in out["worlds"]])
-        assert got.shape == expected.shape
-        assert np.abs(got - expected).max() <= 1e-3
-        np.testing.assert_allclose([w["probability"] for w in out["worlds"]], probabilities[0].numpy(), atol=1e-5)
+    runtime = client.app.state.runtime
+    body = make_request(num_agents=4)
+    gappy = json.loads(json.dumps(body))
+    gappy["agents"][1]["history"][3:9] = [None] * 6  # the follower: 25 rows, six of them unobserved
+    gappy["agents"][2]["history"][-1] = None  # car2 is not observed at the present
+    scene = request_to_scene(ForecastRequest.model_validate(gappy), runtime.inputs)
+    follower_mask = scene.agent_history_mask[list(scene.track_ids).index("follower")]
+    steps = runtime.inputs.num_history_steps
+    expected = np.zeros(steps, bool)
+    expected[steps - 25 :] = True
+    expected[steps - 25 + 3 : steps - 25 + 9] = False
+    np.testing.assert_array_equal(follower_mask, expected)
+    out = client.post("/v1/forecast", json=gappy)
+    assert out.status_code == 200, out.text
+    # Agents not observed at the present have no forecast; the others do.
+    assert [a["id"] for a in out.json()["worlds"][0]["agents"]] == ["AV", "follower", "car3"]
+    assert client.post("/v1/forecast", json=body).json()["worlds"][0]["agents"][1]["trajectory"] != (
+        out.json()["worlds"][0]["agents"][1]["trajectory"]
+    )
+    no_ego = json.loads(json.dumps(body))
+    no_ego["agents"][0]["history"][-1] = None
+    response = client.post("/v1/forecast", json=no_ego)
+    assert response.status_code == 422 and "observed at the present" in response.text
+
+
+def test_every_av2_object_type_is_accepted(client):
+    from av2.datasets.motion_forecasting.data_schema import ObjectType
+
+    body = make_request(num_agents=2 + len(ObjectType))
+    for agent, kind in zip(body["agents"][2:], ObjectType):
+        agent["type"] = kind.value
+    assert client.post("/v1/forecast", json=body).status_code == 200
+
+
+def test_crosswalk_polygon_is_its_av2_edges():
+    """The documented conversion inverts av2's own PedestrianCrossing.polygon."""
+    from av2.map.map_primitives import Polyline
+    from av2.map.pedestrian_crossing import PedestrianCrossing
+
+    from serve.featurize import crosswalk_edges
+    from serve.schemas import CrosswalkIn
+
+    edge1 = np.array([[0.0, 0.0, 1.0], [4.0, 0.5, 1.0]])
+    edge2 = np.array([[0.2, 6.0, 1.0], [4.1, 6.2, 1.0]])
+    crossing = PedestrianCrossing(7, Polyline.from_array(edge1), Polyline.from_array(edge2))
+    from_polygon = crosswalk_edges(CrosswalkIn(polygon=crossing.polygon.tolist()))
+    from_edges = crosswalk_edges(CrosswalkIn(edges=(edge1.tolist(), edge2.tolist())))
+    for got in (from_polygon, from_edges):
+        np.testing.assert_allclose(got[0], edge1)
+        np.testing.assert_allclose(got[1], edge2)
+    with pytest.raises(ValueError, match="either as polygon or as edges"):
+        CrosswalkIn(polygon=crossing.polygon.tolist(), edges=(edge1.tolist(), edge2.tolist()))
+
+
+def test_client_request_featurizes_like_the_extractor(export_artifacts, av2_scenes):
+    """serve.client.av2_request through the JSON featurizer gives the AV2 extractor's scene, array for array."""
+    from datamodules.av2_extractor import extract_scenario
+    from serve.client import av2_request
+    from serve.featurize import request_to_scene
+    from serve.runtime import InputSettings
+    from serve.schemas import ForecastRequest
+
+    for folder in sorted((av2_scenes / "val").iterdir()):
+        for radius, boundaries in ((150.0, True), (40.0, False)):
+            settings = InputSettings(30, radius, "av2_nearby_linf", boundaries, 12)
+            got = request_to_scene(ForecastRequest.model_validate(av2_request(folder)), settings)
+            want = extract_scenario(folder, num_history_steps=30, map_radius_m=radius,
+                                    include_lane_boundaries=boundaries, max_polyline_points=12)
+            for name in ("track_ids", "agent_history_mask", "agent_type", "map_point_mask", "map_type", "ego_index"):
+                np.testing.assert_array_equal(getattr(got, name), getattr(want, name), err_msg=name)
+            for name in ("agent_history", "map_points", "origin"):
+                np.testing.assert_allclose(getattr(got, name), getattr(want, name), atol=1e-4, err_msg=name)
 
 
 def test_ego_plan_conditions_the_follower(client):
