@@ -277,7 +277,9 @@ def bad_requests():
     yield "worlds 7", edit(lambda b: b.update(num_worlds=7)), "num_worlds"
     yield "plan too long", edit(lambda b: b.update(ego_plan=[[0, 0]] * 61)), "ego_plan"
     yield "plan nan", edit(lambda b: b.update(ego_plan=[[0, float("nan")]])), "ego_plan"
-    yield "lane point width", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [1, 2, 3])), "centerline"
+    yield "lane point width", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [1, 2, 3, 4])), "centerline"
+    yield "one boundary", edit(lambda b: b["lanes"][0].update(left_boundary=[[0, 1], [5, 1]])), "lanes"
+    yield "crosswalk two forms", edit(lambda b: b["crosswalks"][0].update(edges=[[[0, 0]], [[1, 1]]])), "crosswalks"
     yield "unknown field", edit(lambda b: b.update(extra=1)), "extra"
 
 
