@@ -99,10 +99,27 @@ def test_a_third_party_datamodule_plugs_in(tmp_path):
     torch.manual_seed(0)
     trainer = pl.Trainer(fast_dev_run=2, logger=False, enable_progress_bar=False, default_root_dir=tmp_path)
     model = VRD(hidden_dim=32, num_candidates=16, global_layers=1)
-    trainer.fit(model, TinyDataModule())
+    datamodule = TinyDataModule()
+    trainer.fit(model, datamodule)
     assert trainer.global_step == 2
+    # The batches of scenes of 3, 4 and 5 agents are padded: every scene's forecast must be the one it gets alone
+    # (a collate that misaligned rows, or masks that let padding in, would change it).
+    model.eval()
+    with torch.no_grad():
+        batch = next(iter(datamodule.test_dataloader()))
+        assert batch.agent_mask.sum(1).tolist() == [3, 4, 5]
+        together = model.forecast(batch, num_worlds=2).trajectories
+        for b, scene in enumerate(datamodule.scenes[:3]):
+            alone = model.forecast(SceneBatch.collate([scene]), num_worlds=2).trajectories[0]
+            n = scene.num_agents
+            torch.testing.assert_close(together[b, :, :n], alone, atol=1e-4, rtol=0)
+    # Through the test loop: every scene and scored agent is counted once, and constant velocity is exact on
+    # constant-speed straight lines -- in the dataset frame the metrics use, which a wrong transform would break.
+    trainer = pl.Trainer(logger=False, enable_progress_bar=False)
+    trainer.test(model, datamodule)
+    scored = sum(int(s.scored_mask.sum()) for s in datamodule.scenes)
+    assert model.test_results["num_scenarios"] == 6 and model.test_results["num_scored_agents"] == scored
     baseline = ConstantVelocity()
     pl.Trainer(logger=False, enable_progress_bar=False).test(baseline, TinyDataModule())
-    # constant velocity is exact on constant-speed straight lines
     assert baseline.test_results["minFDE1_6s"] == pytest.approx(0.0, abs=1e-4)
     assert baseline.test_results["num_scenarios"] == 6

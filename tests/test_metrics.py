@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -73,20 +75,51 @@ def test_bad_shapes_are_refused():
         metric.update(torch.zeros(2, 1, 3, 20, 2), torch.zeros(2, 3, 20, 2), torch.ones(2, 3, dtype=torch.bool))
 
 
-def constant_velocity_against_av2(scenes) -> None:
+def constant_velocity_from_parquet(folder: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Constant velocity straight from the raw scenario, by av2's loader: each scored track (scored or focal,
+    observed at step 49, with all 60 future steps) keeps its recorded velocity at step 49. (1, N, 60, 2) forecasts
+    and ground truth in the city frame."""
+    from av2.datasets.motion_forecasting.data_schema import TrackCategory
+    from av2.datasets.motion_forecasting.scenario_serialization import load_argoverse_scenario_parquet
+
+    scenario = load_argoverse_scenario_parquet(folder / f"scenario_{folder.name}.parquet")
+    forecasts, truths = [], []
+    for track in scenario.tracks:
+        if track.category not in (TrackCategory.SCORED_TRACK, TrackCategory.FOCAL_TRACK):
+            continue
+        states = {s.timestep: s for s in track.object_states}
+        if 49 not in states or not all(t in states for t in range(50, 110)):
+            continue
+        present = states[49]
+        steps = np.arange(1, 61)[:, None] * 0.1
+        forecasts.append(np.asarray(present.position) + np.asarray(present.velocity) * steps)
+        truths.append(np.array([states[t].position for t in range(50, 110)]))
+    return np.array(forecasts).reshape(1, -1, 60, 2), np.array(truths).reshape(-1, 60, 2)
+
+
+def constant_velocity_against_av2(datamodule, split: str) -> None:
+    """ConstantVelocity through the DataModule and our metric against av2's metric of the parquet's own numbers."""
+    dataset = datamodule.dataset(split)
+    scenes = [dataset[i] for i in range(len(dataset))]
     batch = SceneBatch.collate(scenes)
-    forecast = ConstantVelocity().forecast(batch).trajectories
-    # errors in the dataset frame, as the metrics file reports them
-    pred = batch.to_dataset_frame(forecast).numpy()
-    truth = batch.to_dataset_frame(batch.agent_future[..., :2]).numpy()
-    scored = batch.scored_mask.numpy()
     metric = MultiWorldMetrics(60)
-    metric.update(forecast, batch.agent_future[..., :2], batch.scored_mask)
+    metric.update(ConstantVelocity().forecast(batch).trajectories, batch.agent_future[..., :2], batch.scored_mask)
     ours = metric.compute()
-    ref = av2_reference(pred, truth, scored, 60)
-    assert float(ours["minFDE"]) == pytest.approx(ref["minFDE"], rel=1e-5)
-    assert float(ours["minADE"]) == pytest.approx(ref["minADE"], rel=1e-5)
-    assert float(ours["actorMR"]) == pytest.approx(ref["actorMR"])
+    ades, fdes, misses, agents = [], [], 0.0, 0
+    for scene in scenes:
+        forecast, truth = constant_velocity_from_parquet(datamodule.data_root / split / scene.scenario_id)
+        assert forecast.shape[1] == int(scene.scored_mask.sum())
+        if not forecast.shape[1]:
+            continue
+        ref = av2_reference(forecast[None], truth[None], np.ones((1, truth.shape[0]), bool), 60)
+        ades.append(ref["minADE"])
+        fdes.append(ref["minFDE"])
+        misses += ref["actorMR"] * ref["agents"]
+        agents += ref["agents"]
+    assert agents > 0 and int(ours["num_scored_agents"]) == agents
+    assert float(ours["minFDE"]) == pytest.approx(np.mean(fdes), rel=1e-5)
+    assert float(ours["minADE"]) == pytest.approx(np.mean(ades), rel=1e-5)
+    assert float(ours["actorMR"]) == pytest.approx(misses / agents)
 
 
 def test_constant_velocity_on_real_scene_matches_av2(real_av2_dir, tmp_path):
@@ -97,14 +130,11 @@ def test_constant_velocity_on_real_scene_matches_av2(real_av2_dir, tmp_path):
     for scenario in real_av2_dir.iterdir():
         (split / scenario.name).symlink_to(scenario)
     datamodule = Av2DataModule(str(tmp_path / "data"), cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
-    scenes = [datamodule.dataset("val")[i] for i in range(len(datamodule.dataset("val")))]
-    assert sum(int(s.scored_mask.sum()) for s in scenes) > 0
-    constant_velocity_against_av2(scenes)
+    constant_velocity_against_av2(datamodule, "val")
 
 
 def test_constant_velocity_on_generated_scenes_matches_av2(generated_av2_root, tmp_path):
     from datamodules.av2_datamodule import Av2DataModule
 
     datamodule = Av2DataModule(str(generated_av2_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
-    dataset = datamodule.dataset("val")
-    constant_velocity_against_av2([dataset[i] for i in range(len(dataset))])
+    constant_velocity_against_av2(datamodule, "val")
