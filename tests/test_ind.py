@@ -204,14 +204,31 @@ def test_map_backends_and_projection_agree(ind_root):
     xy = latlon_to_local(np.array([float(node.get("lat"))]), np.array([float(node.get("lon"))]),
                          rec.x_utm_origin, rec.y_utm_origin)[0]  # fmt: skip
     assert np.isclose(np.concatenate(xml_map.polylines), xy, atol=1e-6).all(axis=1).any()
-    if not lanelet2_available():
-        pytest.skip("lanelet2 does not import here; the XML back end is used")
+    # lanelet2 is a declared dependency (pyproject.toml): the comparison always runs.
+    assert lanelet2_available()
     l2_map = load_lanelet_map(osm, rec.x_utm_origin, rec.y_utm_origin, backend="lanelet2")
     assert l2_map.types == xml_map.types
+    centerlines = 0
     for a, b, kind in zip(l2_map.polylines, xml_map.polylines, l2_map.types):
         if kind != PolylineType.LANE_CENTERLINE:  # bounds and crosswalks: the same nodes
             np.testing.assert_allclose(a, b, atol=1e-3)
+            continue
+        # Centerlines: Lanelet2 computes its own, the XML back end averages the resampled bounds. Other points, the
+        # same line: equal ends, and every point of each within 5 cm of the other's segments.
+        centerlines += 1
+        np.testing.assert_allclose(a[[0, -1]], b[[0, -1]], atol=1e-3)
+        assert max(_distance_to_polyline(a, b).max(), _distance_to_polyline(b, a).max()) < 0.05
+    assert centerlines == len(l2_map.centerlines) > 0
     assert np.abs(l2_map.center() - xml_map.center()).max() < 0.5
+
+
+def _distance_to_polyline(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """(N,) distance of each point to the nearest segment of ``line``."""
+    start, end = line[:-1], line[1:]
+    seg = end - start
+    t = ((points[:, None] - start[None]) * seg[None]).sum(-1) / np.maximum((seg**2).sum(-1), 1e-12)[None]
+    nearest = start[None] + np.clip(t, 0, 1)[..., None] * seg[None]
+    return np.linalg.norm(points[:, None] - nearest, axis=-1).min(axis=1)
 
 
 # --- splits -------------------------------------------------------------------------------------------------------
