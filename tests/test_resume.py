@@ -185,3 +185,55 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
         schedule.step()
     assert abs(optimizer_after["param_groups"][0]["lr"] - reference.param_groups[0]["lr"]) < 1e-12
     assert after["vrd_phase"] == {"phase": module.phase(step=step + 1, epoch=after["epoch"]), "global_step": step + 1}
+
+
+def test_demo_config_resumes_from_its_first_epoch_checkpoint(generated_av2_root, tmp_path):
+    """The shipped demo config (which `vrd demo` runs) writes last.ckpt every epoch: killed right after its first
+    checkpoint, `--ckpt_path last` carries on from the next epoch instead of starting over."""
+    (tmp_path / "slowcb.py").write_text(SLOW_CALLBACK)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    run, epochs, steps_per_epoch = tmp_path / "run", 3, 2
+    command = vrd_command(
+        "fit", "--config", str(REPO / "configs" / "demo_fit.yaml"),
+        "--data.init_args.data_root", str(generated_av2_root), "--data.init_args.cache_dir", str(tmp_path / "cache"),
+        "--data.init_args.preprocess_workers", "1", "--data.init_args.batch_size", "2",
+        "--model.init_args.hidden_dim", "16", "--trainer.max_epochs", str(epochs), "--trainer.max_time", "null",
+        "--trainer.limit_train_batches", str(steps_per_epoch), "--trainer.enable_progress_bar", "false",
+        "--trainer.default_root_dir", str(run), "--trainer.callbacks+=slowcb.SlowSteps", "--ckpt_path", "last",
+    )
+    last = run / "checkpoints" / "last.ckpt"
+    log_file = tmp_path / "run1.log"
+    with log_file.open("wb") as log:
+        first = subprocess.Popen(command, cwd=REPO, env={**env, "VRD_TEST_SLOW_S": "2.0"}, stdout=log,
+                                 stderr=subprocess.STDOUT)
+    saved = None
+    deadline = time.monotonic() + 180
+    try:
+        while time.monotonic() < deadline and first.poll() is None:
+            try:
+                saved = torch.load(last, weights_only=True) if last.exists() else None
+            except Exception:  # noqa: BLE001 (being written right now)
+                saved = None
+            if saved is not None:
+                first.send_signal(signal.SIGKILL)
+                break
+            time.sleep(0.05)
+        first.wait(timeout=30)
+    finally:
+        if first.poll() is None:
+            first.kill()
+    assert saved is not None, f"no last.ckpt within 180 s: {log_file.read_text(errors='replace')[-3000:]}"
+    assert first.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert saved["epoch"] == 0 and saved["global_step"] == steps_per_epoch
+    # Self-describing: both classes and their settings are in it.
+    assert saved["hyper_parameters"]["_class_path"] == "vrd_lightning.module.VRD"
+    assert saved["datamodule_hyper_parameters"]["_class_path"] == "datamodules.av2_datamodule.Av2DataModule"
+
+    second = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr[-4000:]
+    assert "Restoring states from the checkpoint path" in second.stderr + second.stdout
+    final = torch.load(last, weights_only=True)
+    assert final["epoch"] == epochs - 1 and final["global_step"] == epochs * steps_per_epoch
+    (optimizer,) = final["optimizer_states"]
+    # One optimizer over the whole run: its step count is the run's, not the second half's.
+    assert max(int(s["step"]) for s in optimizer["state"].values()) == epochs * steps_per_epoch
