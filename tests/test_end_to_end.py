@@ -14,11 +14,8 @@ configs/demo_fit.yaml` (the demo's setup: 80 m map radius, no lane boundaries, h
 from __future__ import annotations
 
 import json
-import os
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -78,45 +75,15 @@ def checkpoint(request, data_root, tmp_path_factory) -> Path:
     return next(runs.rglob("last.ckpt"))
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def server(checkpoint, tmp_path_factory):
     """`vrd export` of the checkpoint, served by `python -m serve` (uvicorn) on a free port."""
-    import httpx
+    from server_process import running_server
 
     artifacts = tmp_path_factory.mktemp("e2e_artifacts")
     vrd("export", "--ckpt_path", str(checkpoint), "--out_dir", str(artifacts))
-    port = free_port()
-    log = open(artifacts.parent / f"server-{port}.log", "w")
-    process = subprocess.Popen(
-        [sys.executable, "-m", "serve", "--artifacts", str(artifacts), "--port", str(port)],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=log, stderr=subprocess.STDOUT,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 90
-        while True:
-            assert process.poll() is None, Path(log.name).read_text()[-2000:]
-            try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not come up within 90 s"
-            time.sleep(0.2)
+    with running_server(artifacts, artifacts.parent / f"{artifacts.name}-server.log") as url:
         yield url, json.loads((artifacts / "manifest.json").read_text())
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-        log.close()
 
 
 def served(url: str, folder: Path, num_worlds: int) -> dict[str, dict]:

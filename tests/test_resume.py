@@ -77,6 +77,29 @@ def vrd_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "vrd_lightning.cli", *args]
 
 
+def kill_once_saved(process: subprocess.Popen, path: Path, ready, timeout_s: float) -> dict | None:
+    """SIGKILL ``process`` as soon as the checkpoint at ``path`` loads and satisfies ``ready``; returns that
+    checkpoint (None if it never did within ``timeout_s`` or the process ended first)."""
+    saved = None
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline and process.poll() is None:
+            try:
+                checkpoint = torch.load(path, weights_only=True) if path.exists() else None
+            except Exception:  # noqa: BLE001 (being written right now)
+                checkpoint = None
+            if checkpoint is not None and ready(checkpoint):
+                process.send_signal(signal.SIGKILL)
+                saved = checkpoint
+                break
+            time.sleep(0.05)
+        process.wait(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    return saved
+
+
 def logged_phases(metrics_csv: Path) -> dict[int, float]:
     """step -> train/phase_is_dream, as the CSV logger wrote it."""
     with metrics_csv.open() as handle:
@@ -100,23 +123,9 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
             vrd_command("fit", "--config", str(config), "--trainer.logger.init_args.version", "run1"),
             cwd=REPO, env={**env, "VRD_TEST_SLOW_S": "1.5"}, stdout=log, stderr=subprocess.STDOUT,
         )
-    killed_at = None
-    deadline = time.monotonic() + 60
-    try:
-        while time.monotonic() < deadline and first.poll() is None:
-            try:
-                step = torch.load(last, weights_only=True)["global_step"] if last.exists() else 0
-            except Exception:  # noqa: BLE001 (being written right now)
-                step = 0
-            if step >= 2:
-                first.send_signal(signal.SIGKILL)  # lands in the 1.5 s sleep before the next step
-                killed_at = step
-                break
-            time.sleep(0.05)
-        first.wait(timeout=30)
-    finally:
-        if first.poll() is None:
-            first.kill()
+    # The kill lands in the 1.5 s sleep before the next step.
+    saved_then = kill_once_saved(first, last, lambda ckpt: ckpt["global_step"] >= 2, timeout_s=60)
+    killed_at = None if saved_then is None else saved_then["global_step"]
     stderr = log_file.read_text(errors="replace")
     assert killed_at is not None, f"no checkpoint at step 2 within 60 s (rc {first.returncode}): {stderr[-3000:]}"
     assert first.returncode == -signal.SIGKILL
@@ -206,22 +215,7 @@ def test_demo_config_resumes_from_its_first_epoch_checkpoint(generated_av2_root,
     with log_file.open("wb") as log:
         first = subprocess.Popen(command, cwd=REPO, env={**env, "VRD_TEST_SLOW_S": "2.0"}, stdout=log,
                                  stderr=subprocess.STDOUT)
-    saved = None
-    deadline = time.monotonic() + 180
-    try:
-        while time.monotonic() < deadline and first.poll() is None:
-            try:
-                saved = torch.load(last, weights_only=True) if last.exists() else None
-            except Exception:  # noqa: BLE001 (being written right now)
-                saved = None
-            if saved is not None:
-                first.send_signal(signal.SIGKILL)
-                break
-            time.sleep(0.05)
-        first.wait(timeout=30)
-    finally:
-        if first.poll() is None:
-            first.kill()
+    saved = kill_once_saved(first, last, lambda ckpt: True, timeout_s=180)
     assert saved is not None, f"no last.ckpt within 180 s: {log_file.read_text(errors='replace')[-3000:]}"
     assert first.returncode == -signal.SIGKILL, "the run ended before it could be killed"
     assert saved["epoch"] == 0 and saved["global_step"] == steps_per_epoch

@@ -4,12 +4,9 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import shutil
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -387,45 +384,18 @@ def test_serving_never_imports_torch(export_artifacts):
     assert json.loads(result.stdout.strip().splitlines()[-1]) == []
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def test_real_uvicorn_process(export_artifacts):
+def test_real_uvicorn_process(export_artifacts, tmp_path):
     import httpx
 
-    port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    process = subprocess.Popen(
-        [sys.executable, "-m", "serve", "--artifacts", str(export_artifacts), "--port", str(port)],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
-    try:
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            assert process.poll() is None, process.stderr.read()[-2000:]
-            try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not come up within 60 s"
-            time.sleep(0.2)
+    from server_process import running_server
+
+    log_path = tmp_path / "server.log"
+    with running_server(export_artifacts, log_path) as url:
         response = httpx.post(f"{url}/v1/forecast", json=make_request(num_agents=4, num_worlds=2), timeout=30)
         assert response.status_code == 200
         assert len(response.json()["worlds"]) == 2
         assert httpx.post(f"{url}/v1/forecast", json={"agents": []}, timeout=30).status_code == 422
-    finally:
-        process.terminate()
-        try:
-            _, stderr = process.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            _, stderr = process.communicate()
-    lines = [json.loads(line) for line in stderr.splitlines() if line.startswith("{")]
+    lines = [json.loads(line) for line in log_path.read_text().splitlines() if line.startswith("{")]
     requests = [r for r in lines if r.get("event") == "request" and r.get("path") == "/v1/forecast"]
     assert [r["status"] for r in requests] == [200, 422]
     assert "timing_ms" in requests[0] and requests[0]["duration_ms"] > 0
