@@ -110,23 +110,26 @@ def main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="vrd plot", description="draw dreamed rollouts against the ground truth")
     parser.add_argument("--ckpt_path", required=True, help="a VRD checkpoint")
     parser.add_argument("--data_root", required=True, help="dataset folder (Argoverse 2 or inD layout)")
-    parser.add_argument("--dataset", choices=("av2", "ind"), default="av2")
+    parser.add_argument("--dataset", choices=("av2", "ind"), default="av2", help="for checkpoints without DataModule settings")
     parser.add_argument("--split", default="val")
     parser.add_argument("--num_scenes", type=int, default=4)
     parser.add_argument("--out_dir", default="plots")
     opts = parser.parse_args(argv)
     from vrd_lightning.module import VRD
 
+    from vrd_lightning.checkpoint_config import load_checkpoint_sections, load_datamodule
+
     model = VRD.load_from_checkpoint(opts.ckpt_path, map_location="cpu", weights_only=True)
-    if opts.dataset == "av2":
-        from datamodules.av2_datamodule import Av2DataModule as DataModule
+    if "data" in load_checkpoint_sections(opts.ckpt_path):
+        # The DataModule the model was trained with, and its settings (map radius, boundaries...).
+        datamodule = load_datamodule(opts.ckpt_path, data_root=opts.data_root, horizon_s=model.config.horizon_s)
+    elif opts.dataset == "av2":
+        from datamodules.av2_datamodule import Av2DataModule
+
+        datamodule = Av2DataModule(data_root=opts.data_root, horizon_s=model.config.horizon_s)
     else:
-        from datamodules.ind_datamodule import InDDataModule as DataModule
-    # The data settings the model was trained with (map radius, boundaries...), where the checkpoint has them.
-    checkpoint = torch.load(opts.ckpt_path, map_location="cpu", weights_only=True)
-    stored = checkpoint.get("datamodule_hyper_parameters") or {}
-    settings = {key: value for key, value in stored.items() if not key.startswith("_")}
-    settings.update(data_root=opts.data_root, horizon_s=model.config.horizon_s)
-    datamodule = DataModule(**settings)
+        from datamodules.ind_datamodule import InDDataModule
+
+        datamodule = InDDataModule(data_root=opts.data_root, horizon_s=model.config.horizon_s)
     for path in plot_rollouts(model, datamodule, opts.split, opts.num_scenes, opts.out_dir):
         print(path)
