@@ -110,3 +110,45 @@ def test_predict_writes_an_av2_submission(generated_av2_root, tmp_path):
         assert probabilities.shape == (6,) and abs(probabilities.sum() - 1) < 1e-6
         assert tracks and all(t.shape == (6, 60, 2) for t in tracks.values())
         assert all(np.isfinite(t).all() for t in tracks.values())
+
+
+def test_a_checkpoint_describes_its_model_and_data(generated_av2_root, tmp_path):
+    """`vrd test --ckpt_path` with no `--config`: both classes and their settings come from the checkpoint, flags
+    override it (with a warning when the model would see other inputs), and a generic `--config` does not."""
+    import lightning
+    import torch
+
+    from vrd_lightning.module import VRD
+
+    module = VRD(hidden_dim=16, history_stride=2)
+    checkpoint = tmp_path / "vrd.ckpt"
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": {"_class_path": "vrd_lightning.module.VRD", **dict(module.hparams)},
+            "datamodule_hyper_parameters": {
+                "_class_path": "datamodules.av2_datamodule.Av2DataModule", "data_root": "elsewhere",
+                "map_radius_m": 80.0, "include_lane_boundaries": False, "eval_batch_size": 4,
+            },
+            "pytorch-lightning_version": lightning.__version__,
+        },
+        checkpoint,
+    )
+    common = [
+        "--ckpt_path", str(checkpoint), "--data.data_root", str(generated_av2_root),
+        "--data.cache_dir", str(tmp_path / "cache"), "--data.preprocess_workers", "1", "--data.num_workers", "0",
+        "--trainer.logger", "false",
+        "--trainer.limit_test_batches", "1", "--trainer.default_root_dir", str(tmp_path),
+    ]
+    overridden = vrd("test", *common, "--data.map_radius_m", "60", "--metrics_out", str(tmp_path / "a.json"))
+    assert overridden.returncode == 0, overridden.stderr[-3000:]
+    assert "data.map_radius_m is 60.0 here but 80.0 in the checkpoint" in overridden.stderr
+    # av2.yaml says hidden_dim 128 and boundaries on by default: the checkpoint's 16 and its data settings win.
+    generic = vrd("test", "--config", str(CONFIGS / "av2.yaml"), *common, "--metrics_out", str(tmp_path / "b.json"))
+    assert generic.returncode == 0, generic.stderr[-3000:]
+    assert "in the checkpoint" not in generic.stderr
+    radius_80 = json.loads((tmp_path / "b.json").read_text())
+    radius_60 = json.loads((tmp_path / "a.json").read_text())
+    num_val = sum(1 for p in (generated_av2_root / "val").iterdir() if p.is_dir())
+    assert radius_80["num_scenarios"] == radius_60["num_scenarios"] == min(num_val, 4)  # one batch of at most 4
+    assert radius_80["minFDE1_6s"] != radius_60["minFDE1_6s"]  # the map the model saw did change
