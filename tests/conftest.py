@@ -30,15 +30,15 @@ def real_av2_dir(shared_data_dir: Path) -> Path:
 # --- ONNX export and serving (tests/test_export.py, tests/test_serve.py) ------------------------------------------
 @pytest.fixture(scope="session")
 def export_checkpoint(tmp_path_factory) -> Path:
-    """A small random-init VRD (hidden_dim 32) saved as ``vrd fit`` saves it: model and DataModule settings, each
-    with its class path (the DataModule's are the AV2 defaults)."""
+    """A small random-init VRD (hidden_dim 32, dt 0.5 s) saved as ``vrd fit`` saves it: model and DataModule
+    settings, each with its class path (the DataModule's are the AV2 defaults)."""
     import lightning
     import torch
 
     from vrd_lightning.module import VRD
 
     torch.manual_seed(0)
-    module = VRD(hidden_dim=32)
+    module = VRD(hidden_dim=32, model_dt_s=0.5)
     path = tmp_path_factory.mktemp("export_ckpt") / "vrd-small.ckpt"
     torch.save(
         {
