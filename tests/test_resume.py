@@ -78,6 +78,29 @@ def vrd_command(*args: str) -> list[str]:
     return [sys.executable, "-m", "vrd_lightning.cli", *args]
 
 
+def kill_once_saved(process: subprocess.Popen, path: Path, ready, timeout_s: float) -> dict | None:
+    """SIGKILL ``process`` as soon as the checkpoint at ``path`` loads and satisfies ``ready``; returns that
+    checkpoint (None if it never did within ``timeout_s`` or the process ended first)."""
+    saved = None
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline and process.poll() is None:
+            try:
+                checkpoint = torch.load(path, weights_only=True) if path.exists() else None
+            except Exception:  # noqa: BLE001 (being written right now)
+                checkpoint = None
+            if checkpoint is not None and ready(checkpoint):
+                process.send_signal(signal.SIGKILL)
+                saved = checkpoint
+                break
+            time.sleep(0.05)
+        process.wait(timeout=30)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    return saved
+
+
 def logged_phases(metrics_csv: Path) -> dict[int, float]:
     """step -> train/phase_is_dream, as the CSV logger wrote it."""
     with metrics_csv.open() as handle:
@@ -101,23 +124,9 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
             vrd_command("fit", "--config", str(config), "--trainer.logger.init_args.version", "run1"),
             cwd=REPO, env={**env, "VRD_TEST_SLOW_S": "1.5"}, stdout=log, stderr=subprocess.STDOUT,
         )
-    killed_at = None
-    deadline = time.monotonic() + 60
-    try:
-        while time.monotonic() < deadline and first.poll() is None:
-            try:
-                step = torch.load(last, weights_only=True)["global_step"] if last.exists() else 0
-            except Exception:  # noqa: BLE001 (being written right now)
-                step = 0
-            if step >= 2:
-                first.send_signal(signal.SIGKILL)  # lands in the 1.5 s sleep before the next step
-                killed_at = step
-                break
-            time.sleep(0.05)
-        first.wait(timeout=30)
-    finally:
-        if first.poll() is None:
-            first.kill()
+    # The kill lands in the 1.5 s sleep before the next step.
+    saved_then = kill_once_saved(first, last, lambda ckpt: ckpt["global_step"] >= 2, timeout_s=60)
+    killed_at = None if saved_then is None else saved_then["global_step"]
     stderr = log_file.read_text(errors="replace")
     assert killed_at is not None, f"no checkpoint at step 2 within 60 s (rc {first.returncode}): {stderr[-3000:]}"
     assert first.returncode == -signal.SIGKILL
@@ -136,10 +145,8 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
     assert before["vrd_phase"]["phase"] == ("dream" if step % 2 else "open_loop")
     (optimizer,) = before["optimizer_states"]
     (scheduler,) = before["lr_schedulers"]
-    # AdamW counts steps per parameter: the planner's scorer heads sit out the dream steps (no gradient), the rest
-    # took every step.
-    open_loop_steps = sum(1 for s in range(step) if s % 2 == 0)
-    assert {int(s["step"]) for s in optimizer["state"].values()} == {step, open_loop_steps}
+    # AdamW counts steps per parameter: every parameter takes part in both phases, so each took every step.
+    assert {int(s["step"]) for s in optimizer["state"].values()} == {step}
     assert scheduler["last_epoch"] == step and scheduler["total_steps"] == MAX_STEPS
     phases_run1 = logged_phases(tmp_path / "logs" / "resume" / "run1" / "metrics.csv")
     assert phases_run1 == {s: float(s % 2) for s in range(step)}
@@ -164,13 +171,10 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
     assert after["global_step"] == step + 1 and final["global_step"] == MAX_STEPS
     (optimizer_after,) = after["optimizer_states"]
     (scheduler_after,) = after["lr_schedulers"]
-    # The optimizer went on from the saved state: each parameter took one more step (none in the dream phase for
-    # the scorer heads), where a fresh optimizer would count 1...
-    open_loop_steps_after = open_loop_steps + (step % 2 == 0)
-    assert {int(s["step"]) for s in optimizer_after["state"].values()} == {step + 1, open_loop_steps_after}
+    # The optimizer went on from the saved state: each parameter took one more step, where a fresh optimizer
+    # would count 1...
+    assert {int(s["step"]) for s in optimizer_after["state"].values()} == {step + 1}
     assert set(optimizer_after["state"]) == set(optimizer["state"])
-    for index, state in optimizer["state"].items():
-        assert int(optimizer_after["state"][index]["step"]) - int(state["step"]) in (0, 1), index
     for index, state in optimizer["state"].items():
         moment, moment_after = state["exp_avg_sq"], optimizer_after["state"][index]["exp_avg_sq"]
         # ...so exp_avg_sq = beta2 * saved + (1 - beta2) * g^2 >= beta2 * saved (a fresh one would be 0.001 g^2).
@@ -186,3 +190,40 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
         schedule.step()
     assert abs(optimizer_after["param_groups"][0]["lr"] - reference.param_groups[0]["lr"]) < 1e-12
     assert after["vrd_phase"] == {"phase": module.phase(step=step + 1, epoch=after["epoch"]), "global_step": step + 1}
+
+
+def test_demo_config_resumes_from_its_first_epoch_checkpoint(generated_av2_root, tmp_path):
+    """The shipped demo config (which `vrd demo` runs) writes last.ckpt every epoch: killed right after its first
+    checkpoint, `--ckpt_path last` carries on from the next epoch instead of starting over."""
+    (tmp_path / "slowcb.py").write_text(SLOW_CALLBACK)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    run, epochs, steps_per_epoch = tmp_path / "run", 3, 2
+    command = vrd_command(
+        "fit", "--config", str(REPO / "configs" / "demo_fit.yaml"),
+        "--data.init_args.data_root", str(generated_av2_root), "--data.init_args.cache_dir", str(tmp_path / "cache"),
+        "--data.init_args.preprocess_workers", "1", "--data.init_args.batch_size", "2",
+        "--model.init_args.hidden_dim", "16", "--trainer.max_epochs", str(epochs), "--trainer.max_time", "null",
+        "--trainer.limit_train_batches", str(steps_per_epoch), "--trainer.enable_progress_bar", "false",
+        "--trainer.default_root_dir", str(run), "--trainer.callbacks+=slowcb.SlowSteps", "--ckpt_path", "last",
+    )
+    last = run / "checkpoints" / "last.ckpt"
+    log_file = tmp_path / "run1.log"
+    with log_file.open("wb") as log:
+        first = subprocess.Popen(command, cwd=REPO, env={**env, "VRD_TEST_SLOW_S": "2.0"}, stdout=log,
+                                 stderr=subprocess.STDOUT)
+    saved = kill_once_saved(first, last, lambda ckpt: True, timeout_s=180)
+    assert saved is not None, f"no last.ckpt within 180 s: {log_file.read_text(errors='replace')[-3000:]}"
+    assert first.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert saved["epoch"] == 0 and saved["global_step"] == steps_per_epoch
+    # Self-describing: both classes and their settings are in it.
+    assert saved["hyper_parameters"]["_class_path"] == "vrd_lightning.module.VRD"
+    assert saved["datamodule_hyper_parameters"]["_class_path"] == "datamodules.av2_datamodule.Av2DataModule"
+
+    second = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=300)
+    assert second.returncode == 0, second.stderr[-4000:]
+    assert "Restoring states from the checkpoint path" in second.stderr + second.stdout
+    final = torch.load(last, weights_only=True)
+    assert final["epoch"] == epochs - 1 and final["global_step"] == epochs * steps_per_epoch
+    (optimizer,) = final["optimizer_states"]
+    # One optimizer over the whole run: its step count is the run's, not the second half's.
+    assert max(int(s["step"]) for s in optimizer["state"].values()) == epochs * steps_per_epoch
