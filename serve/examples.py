@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from datamodules.av2_extractor import EGO_TRACK_ID, PRESENT_INDEX
-from serve.featurize import NUM_HISTORY_STEPS
 
 EXAMPLES_DIR = Path(__file__).resolve().parent / "static" / "examples"
 #: The map kept around the ego: enough for a 6 s forecast at city speeds, small enough to ship.
 MAP_RADIUS_M = 60.0
+#: Every step AV2 observes; the service keeps as many of the last ones as its model reads.
+MAX_HISTORY_ROWS = PRESENT_INDEX + 1
 
 
 def _xy(points: list[dict]) -> list[list[float]]:
@@ -28,7 +29,7 @@ def example_body(seed: int, index: int, map_radius_m: float = MAP_RADIUS_M) -> d
     """Scenario ``index`` of the generator's dataset ``seed``, cut at AV2's present, as a forecast request.
 
     Every track observed at the present within ``map_radius_m`` of the ego is an agent, with its last contiguous
-    run of observed rows (at most :data:`NUM_HISTORY_STEPS`); lanes and crosswalks with a point that near are the
+    run of observed rows (at most :data:`MAX_HISTORY_ROWS`); lanes and crosswalks with a point that near are the
     map. Values are rounded to the centimetre (and the centiradian) to keep the files small.
     """
     from datamodules.generate.av2_format import build_scenario
@@ -40,7 +41,7 @@ def example_body(seed: int, index: int, map_radius_m: float = MAP_RADIUS_M) -> d
         if PRESENT_INDEX not in by_step:
             continue
         first = PRESENT_INDEX
-        while first - 1 in by_step and PRESENT_INDEX - first + 1 < NUM_HISTORY_STEPS:
+        while first - 1 in by_step and PRESENT_INDEX - first + 1 < MAX_HISTORY_ROWS:
             first -= 1
         rows = [
             [round(float(v), 2) for v in (*s.position, s.heading, *s.velocity)]

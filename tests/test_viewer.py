@@ -91,7 +91,7 @@ def test_examples_come_from_the_generator():
     np.testing.assert_allclose(ego["history"][-1][:2], state.position, atol=0.006)
     for agent in body["agents"]:
         observed = {s.timestep for s in tracks[agent["id"]].object_states}
-        assert PRESENT in observed and len(agent["history"]) <= 40
+        assert PRESENT in observed and len(agent["history"]) <= PRESENT + 1
         assert agent["type"] == tracks[agent["id"]].object_type.value
     assert body["lanes"] and all(len(lane["centerline"]) >= 2 for lane in body["lanes"])
 
