@@ -20,16 +20,17 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def running_server(artifacts: Path, log_path: Path, startup_s: float = 90.0):
+def running_server(artifacts: Path, log_path: Path, startup_s: float = 90.0, env: dict | None = None):
     """Serve ``artifacts`` until the block ends; yields the base URL. Output (the JSON log lines) goes to
-    ``log_path``, complete once the block has ended (the process is terminated and waited for)."""
+    ``log_path``, complete once the block has ended (the process is terminated and waited for). ``env`` adds
+    environment variables (an API key: the server is then up once it answers 401)."""
     import httpx
 
     port = free_port()
     with open(log_path, "w") as log:
         process = subprocess.Popen(
             [sys.executable, "-m", "serve", "--artifacts", str(artifacts), "--port", str(port)],
-            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=log, stderr=subprocess.STDOUT,
+            cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})}, stdout=log, stderr=subprocess.STDOUT,
         )
         url = f"http://127.0.0.1:{port}"
         try:
@@ -37,7 +38,7 @@ def running_server(artifacts: Path, log_path: Path, startup_s: float = 90.0):
             while True:
                 assert process.poll() is None, Path(log_path).read_text()[-2000:]
                 try:
-                    if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
+                    if httpx.get(f"{url}/healthz", timeout=1).status_code in (200, 401):
                         break
                 except httpx.TransportError:
                     pass

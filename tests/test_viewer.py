@@ -3,14 +3,9 @@ the page itself in a real headless Chromium against a real ``vrd serve`` process
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import shutil
-import socket
-import subprocess
-import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -20,6 +15,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from serve.app import create_app
+from server_process import running_server
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "serve" / "static" / "examples"
@@ -143,50 +139,6 @@ def test_av2_route_follows_an_ego_plan(client, real_scene):
 
 
 # --- the page in a real browser ----------------------------------------------------------------------------------
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@contextlib.contextmanager
-def served(artifacts: Path, env: dict | None = None):
-    """``vrd serve`` (its console script's module) on a free 127.0.0.1 port, with ``env`` added, until it answers.
-
-    It listens only once the app is built and warmed, so any HTTP answer (a 401 too, with a key) means it is up.
-    """
-    import httpx
-
-    port = _free_port()
-    log = tempfile.TemporaryFile()  # not a pipe: a full pipe would block the server's request log
-    process = subprocess.Popen(
-        [sys.executable, "-m", "vrd_lightning.cli", "serve", "--artifacts", str(artifacts), "--port", str(port),
-         "--log-level", "warning"],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})}, stdout=log, stderr=log,
-    )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            if process.poll() is not None:
-                log.seek(0)
-                raise AssertionError(log.read().decode()[-2000:])
-            with contextlib.suppress(httpx.TransportError):
-                httpx.get(f"{url}/healthz", timeout=1)
-                break
-            assert time.monotonic() < deadline, "the server did not come up within 60 s"
-            time.sleep(0.2)
-        yield url
-    finally:
-        process.terminate()
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-        log.close()
-
-
 def _poster(url: str):
     import httpx
 
@@ -255,7 +207,7 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
-    with served(export_artifacts) as url:
+    with running_server(export_artifacts, tmp_path / "server.log") as url:
         browser.get(url + "/")
         by_id = lambda name: browser.find_element(By.ID, name)  # noqa: E731
 
