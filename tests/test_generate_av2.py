@@ -1,4 +1,4 @@
-"""The synthetic AV2 generator: files load with av2's own readers, and the traffic has something to learn."""
+"""The AV2 generator on SUMO traffic: files load with av2's own readers, and the traffic has something to learn."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from datamodules.generate import TrafficConfig, intersection_network, random_network, simulate
 from datamodules.generate.av2_format import (
     NUM_STEPS,
     PRESENT_INDEX,
@@ -158,23 +157,3 @@ def test_parallel_workers_match_serial(dataset: Path, tmp_path: Path):
         assert a == (first[d.name] / f"scenario_{d.name}.parquet").read_bytes()
 
 
-def test_long_simulation_keeps_spawning_without_ego():
-    rng = np.random.default_rng(3)
-    network = intersection_network(rng, "4way")
-    config = TrafficConfig(with_ego=False, pedestrian_rate=0.3, cyclist_rate=0.1, turn_probability=0.6)
-    sim = simulate(network, rng, duration_s=120.0, rate_hz=25.0, config=config)
-    assert sim.ego_index is None and "AV" not in sim.track_ids
-    concurrent = sim.valid.sum(axis=0)
-    assert concurrent[-500:].mean() > 0.5 * concurrent[:500].mean()  # traffic does not die out
-    assert {"vehicle", "pedestrian", "cyclist"} <= set(sim.object_types)
-    assert sim.valid.shape[1] == 3000 and len(set(sim.track_ids)) == len(sim.track_ids)
-
-
-def test_simulation_is_deterministic():
-    def run(seed):
-        rng = np.random.default_rng(seed)
-        return simulate(random_network(rng, "T"), rng, duration_s=5.0)
-
-    a, b, c = run(1), run(1), run(2)
-    assert np.array_equal(a.positions, b.positions) and a.track_ids == b.track_ids
-    assert a.positions.shape != c.positions.shape or not np.array_equal(a.positions, c.positions)

@@ -1,14 +1,21 @@
-"""Write simulated traffic as an Argoverse 2 motion-forecasting dataset (same files, same layout, same schema).
+"""Write SUMO traffic as an Argoverse 2 motion-forecasting dataset (same files, same layout, same schema).
 
 Layout::
 
     out_dir/{train,val,test}/<scenario_id>/scenario_<scenario_id>.parquet
     out_dir/{train,val,test}/<scenario_id>/log_map_archive_<scenario_id>.json
 
-Each scenario is 11 s at 10 Hz (110 steps, the present at index 49), built as av2's ``ArgoverseScenario`` and written
-by :func:`serialize_scenario_parquet`, whose bytes equal av2's ``serialize_argoverse_scenario_parquet`` (a test
-checks) at a fraction of its cost; the map JSON loads with ``ArgoverseStaticMap.from_json``. As in the official
-release, the test split stops at the present: its tracks have no future, so only ``vrd predict`` runs on it.
+Scenarios come in runs: scenario ``i`` is scene ``i % SCENES_PER_RUN`` of SUMO run ``i // SCENES_PER_RUN``. A run
+simulates one network of the library (:mod:`datamodules.generate.networks`, the kind cycling with the run index, the
+geometry and demand drawn from ``(seed, run)``) and is cut into consecutive 11 s windows at 10 Hz (110 steps, the
+present at index 49), each giving ``AVS_PER_WINDOW`` scenes with a different vehicle as the AV. So scenario ``i``
+depends only on ``(seed, i)``. This writer adds what a real log has and a simulation lacks: a city frame, the AV's
+sensor range, tracker noise and track dropouts.
+
+Scenarios are av2 ``ArgoverseScenario`` objects written by :func:`serialize_scenario_parquet`, whose bytes equal av2's
+``serialize_argoverse_scenario_parquet`` (a test checks) at a fraction of its cost; the map JSON loads with
+``ArgoverseStaticMap.from_json``. As in the official release, the test split stops at the present: its tracks have no
+future, so only ``vrd predict`` runs on it.
 """
 
 from __future__ import annotations
@@ -26,8 +33,9 @@ from typing import Optional
 import numpy as np
 
 from datamodules.parallel import parallel_map
-from datamodules.generate.roads import RoadNetwork, random_network
-from datamodules.generate.traffic import Simulation, TrafficConfig, simulate
+from datamodules.generate.networks import NetworkKind
+from datamodules.generate.recording import AgentClass, Recording, RoadMap
+from datamodules.generate.simulation import SimulationRun, draw_network, run_sumo
 
 NUM_STEPS = 110
 PRESENT_INDEX = 49
@@ -39,7 +47,46 @@ CITIES = ("austin", "dearborn", "miami", "palo-alto", "pittsburgh", "washington-
 MIN_TRACK_STEPS = 10
 #: Fully observed movers closer than this to the AV at the present step are SCORED_TRACKs.
 SCORED_RADIUS_M = 50.0
-_DYNAMIC = {"vehicle", "pedestrian", "cyclist", "bus", "motorcyclist"}
+#: Tracks farther than this from the AV are not observed (AV2's tracker sees about this far).
+SENSOR_RANGE_M = 100.0
+#: Lanes, crossings and drivable areas within this distance of the AV's path are in the scenario's map.
+MAP_RADIUS_M = 150.0
+#: Longest lane segment written, metres (real AV2 segments are mostly 10-40 m long).
+LANE_SEGMENT_M = 25.0
+#: Scenes cut from one SUMO run, and how many of them share one 11 s window (each with its own AV).
+SCENES_PER_RUN = 16
+AVS_PER_WINDOW = 2
+#: Simulated time before the first window, so the network has filled with traffic.
+WARMUP_S = 40.0
+#: The network kind of run ``r`` is ``RUN_KINDS[r % len(RUN_KINDS)]``: every kind appears, urban ones most.
+RUN_KINDS = (
+    NetworkKind.FOUR_WAY_SIGNALISED,
+    NetworkKind.T_UNSIGNALISED,
+    NetworkKind.ARTERIAL,
+    NetworkKind.ROUNDABOUT,
+    NetworkKind.FOUR_WAY_UNSIGNALISED,
+    NetworkKind.HIGHWAY_RAMPS,
+    NetworkKind.T_SIGNALISED,
+    NetworkKind.MERGE,
+)
+#: Tracker noise (standard deviations): position (m), heading (rad), velocity (m/s); the AV's pose is exact.
+POSITION_NOISE_M = 0.05
+HEADING_NOISE_RAD = 0.01
+VELOCITY_NOISE_MPS = 0.08
+#: Chance that a track other than the AV's and the focal one loses a few consecutive detections.
+DROPOUT_PROBABILITY = 0.15
+DROPOUT_STEPS = (2, 10)
+#: SUMO classes -> AV2 ``ObjectType`` values.
+AV2_OBJECT_TYPES = {
+    AgentClass.CAR: "vehicle",
+    AgentClass.TRUCK: "vehicle",
+    AgentClass.BUS: "bus",
+    AgentClass.MOTORCYCLE: "motorcyclist",
+    AgentClass.BICYCLE: "cyclist",
+    AgentClass.PEDESTRIAN: "pedestrian",
+}
+_WINDOWS_PER_RUN = SCENES_PER_RUN // AVS_PER_WINDOW
+_WINDOW_S = NUM_STEPS / RATE_HZ
 #: AV2 timestamps are GPS nanoseconds around 3.16e17.
 _EPOCH_NS = 315_966_000_000_000_000
 
@@ -47,6 +94,10 @@ _EPOCH_NS = 315_966_000_000_000_000
 def scenario_seed(seed: int, index: int) -> np.random.SeedSequence:
     """The seed of scenario ``index``: independent of how many scenarios are generated or which worker runs it."""
     return np.random.SeedSequence([int(seed), int(index)])
+
+
+def _run_seed(seed: int, run: int, stream: int) -> np.random.SeedSequence:
+    return np.random.SeedSequence([int(seed), 0x5C3E, int(run), int(stream)])
 
 
 def assign_splits(num_scenarios: int, seed: int, split_fractions=(0.7, 0.15, 0.15)) -> list[str]:
@@ -66,12 +117,12 @@ def assign_splits(num_scenarios: int, seed: int, split_fractions=(0.7, 0.15, 0.1
 
 
 # --------------------------------------------------------------------------------------------------------------------
-# One scenario
+# One run
 # --------------------------------------------------------------------------------------------------------------------
 
 
 class _CityFrame:
-    """A rigid transform from the simulator's local frame into a city-like frame (kilometres from the origin)."""
+    """A rigid transform from SUMO's frame into a city-like frame (kilometres from the origin)."""
 
     def __init__(self, rng: np.random.Generator):
         self.angle = float(rng.uniform(-math.pi, math.pi))
@@ -91,67 +142,244 @@ class _CityFrame:
         return self.ground[0] + (xy_city - self.offset) @ self.ground[1]
 
 
-def _choose_focal(sim: Simulation, rng: np.random.Generator) -> Optional[int]:
-    """The most "interesting" fully observed non-AV vehicle: turning, changing speed, and near the AV."""
-    full = sim.valid.all(axis=1)
+def _xyz(points: np.ndarray, frame: _CityFrame) -> list[dict]:
+    city = frame.points(np.asarray(points, dtype=np.float64))
+    # Centimetres, like the real files; rounding in numpy keeps this cheap for thousands of points.
+    xyz = np.round(np.concatenate([city, frame.height(city)[:, None]], axis=1), 2).tolist()
+    return [{"x": x, "y": y, "z": z} for x, y, z in xyz]
+
+
+def _mark_types(road_map: RoadMap, lane) -> tuple[str, str]:
+    """AV2 paint of the lane's left and right boundary."""
+    if lane.is_intersection:
+        return "NONE", "NONE"
+    left = "DASHED_WHITE" if lane.left_neighbor else "DOUBLE_SOLID_YELLOW"
+    right = "DASHED_WHITE" if lane.right_neighbor else "SOLID_WHITE"
+    if not lane.left_neighbor:
+        # A road without an opposite direction (highway, ramp) has a solid white left edge.
+        start, end = lane.edge.split("_", 1) if "_" in lane.edge else (lane.edge, "")
+        if f"{end}_{start}_0" not in road_map.lanes:
+            left = "SOLID_WHITE"
+    return left, right
+
+
+@dataclasses.dataclass
+class _RunMap:
+    """A run's whole map in the city frame, ready to be cropped per scene."""
+
+    lanes: dict[int, dict]
+    lane_points: dict[int, np.ndarray]
+    crossings: dict[int, dict]
+    crossing_points: dict[int, np.ndarray]
+    areas: dict[int, dict]
+    area_points: dict[int, np.ndarray]
+
+
+def _pieces(points: np.ndarray, num: int) -> list[np.ndarray]:
+    """``points`` cut into ``num`` consecutive pieces of (about) equal point count, sharing their end points."""
+    cuts = np.linspace(0, len(points) - 1, num + 1).round().astype(int)
+    return [points[a : b + 1] for a, b in zip(cuts[:-1], cuts[1:])]
+
+
+def _num_pieces(lane) -> int:
+    length = float(np.linalg.norm(np.diff(lane.centerline, axis=0), axis=1).sum())
+    return max(1, min(len(lane.centerline) - 1, int(math.ceil(length / LANE_SEGMENT_M))))
+
+
+def _run_map(road_map: RoadMap, frame: _CityFrame, first_id: int) -> _RunMap:
+    """The run's map in AV2 terms. SUMO lanes are whole edges long; AV2 lane segments are short (av2 samples their
+    centerlines at a fixed number of points), so each lane is cut into pieces of at most ``LANE_SEGMENT_M``."""
+    names = sorted(road_map.lanes)
+    counts = {name: _num_pieces(road_map.lanes[name]) for name in names}
+    piece_ids, next_id = {}, first_id
+    for name in names:
+        piece_ids[name] = list(range(next_id, next_id + counts[name]))
+        next_id += counts[name]
+    lanes, lane_points = {}, {}
+    for name in names:
+        lane = road_map.lanes[name]
+        left_mark, right_mark = _mark_types(road_map, lane)
+        ids = piece_ids[name]
+        pieces = zip(_pieces(lane.centerline, len(ids)), _pieces(lane.left_boundary, len(ids)), _pieces(lane.right_boundary, len(ids)))
+
+        def neighbour(other: Optional[str], k: int) -> Optional[int]:
+            # Side by side only when the neighbour lane is cut the same way (lanes of one edge almost always are).
+            return piece_ids[other][k] if other and counts[other] == len(ids) else None
+
+        for k, (centre, left, right) in enumerate(pieces):
+            lane_id = ids[k]
+            lanes[lane_id] = {
+                "centerline": _xyz(centre, frame),
+                "id": lane_id,
+                "is_intersection": lane.is_intersection,
+                "lane_type": lane.kind,
+                "left_lane_boundary": _xyz(left, frame),
+                "left_lane_mark_type": left_mark,
+                "left_neighbor_id": neighbour(lane.left_neighbor, k),
+                "predecessors": [piece_ids[p][-1] for p in lane.predecessors] if k == 0 else [ids[k - 1]],
+                "right_lane_boundary": _xyz(right, frame),
+                "right_lane_mark_type": right_mark,
+                "right_neighbor_id": neighbour(lane.right_neighbor, k),
+                "successors": [piece_ids[n][0] for n in lane.successors] if k == len(ids) - 1 else [ids[k + 1]],
+            }
+            lane_points[lane_id] = frame.points(centre)
+    next_id += 1000
+    crossings, crossing_points = {}, {}
+    for k, crossing in enumerate(road_map.crossings):
+        edge1, edge2 = crossing.edges
+        crossings[next_id + k] = {"edge1": _xyz(edge1, frame), "edge2": _xyz(edge2, frame), "id": next_id + k}
+        crossing_points[next_id + k] = frame.points(crossing.centerline)
+    next_id += len(road_map.crossings) + 1000
+    areas, area_points = {}, {}
+    for k, polygon in enumerate([*road_map.junctions, *road_map.road_areas]):
+        areas[next_id + k] = {"area_boundary": _xyz(polygon, frame), "id": next_id + k}
+        area_points[next_id + k] = frame.points(polygon)
+    return _RunMap(lanes, lane_points, crossings, crossing_points, areas, area_points)
+
+
+def _near(points: dict[int, np.ndarray], path: np.ndarray, radius: float) -> list[int]:
+    """Ids whose polyline comes within ``radius`` of the (subsampled) ``path``."""
+    return [k for k, p in points.items() if (np.linalg.norm(p[:, None] - path[None], axis=2) < radius).any()]
+
+
+def _scene_map(run_map: _RunMap, av_path: np.ndarray) -> dict:
+    """The map JSON of one scene: what lies near the AV's path, with the lane graph cut to the kept lanes."""
+    path = av_path[::10]
+    kept = set(_near(run_map.lane_points, path, MAP_RADIUS_M))
+    lanes = {}
+    for lane_id in sorted(kept):
+        lane = run_map.lanes[lane_id]
+        lanes[str(lane_id)] = {
+            **lane,
+            "predecessors": [p for p in lane["predecessors"] if p in kept],
+            "successors": [s for s in lane["successors"] if s in kept],
+            "left_neighbor_id": lane["left_neighbor_id"] if lane["left_neighbor_id"] in kept else None,
+            "right_neighbor_id": lane["right_neighbor_id"] if lane["right_neighbor_id"] in kept else None,
+        }
+    crossings = {str(k): run_map.crossings[k] for k in sorted(_near(run_map.crossing_points, path, MAP_RADIUS_M))}
+    areas = {str(k): run_map.areas[k] for k in sorted(_near(run_map.area_points, path, MAP_RADIUS_M))}
+    return {"drivable_areas": areas, "lane_segments": lanes, "pedestrian_crossings": crossings}
+
+
+def _av_candidates(window: Recording, used: set[str], rng: np.random.Generator) -> list[int]:
+    """Cars seen over the whole window, not yet an AV in this run, moving ones first, each group in seeded order."""
+    full = window.valid.all(axis=1)
+    moving = window.speeds.mean(axis=1) > 2.0
     candidates = [
-        i for i in range(len(sim.track_ids)) if full[i] and i != sim.ego_index and sim.object_types[i] in ("vehicle", "bus")
+        i
+        for i in range(len(window.agent_ids))
+        if full[i] and window.agent_classes[i] == AgentClass.CAR and window.agent_ids[i] not in used
+    ]
+    candidates = [candidates[k] for k in rng.permutation(len(candidates))]
+    return [i for i in candidates if moving[i]] + [i for i in candidates if not moving[i]]
+
+
+def _choose_focal(window: Recording, visible: np.ndarray, av: int, rng: np.random.Generator) -> Optional[int]:
+    """The most "interesting" fully observed non-AV vehicle: turning, changing speed, and near the AV."""
+    candidates = [
+        i
+        for i in range(len(window.agent_ids))
+        if visible[i].all() and i != av and AV2_OBJECT_TYPES[window.agent_classes[i]] in ("vehicle", "bus")
     ]
     if not candidates:
         return None
     scores = []
     for i in candidates:
-        heading_change = abs(float(np.diff(np.unwrap(sim.headings[i].astype(np.float64))).sum()))
-        speed = np.linalg.norm(sim.velocities[i], axis=1)
-        distance = 0.0
-        if sim.ego_index is not None:
-            distance = float(np.linalg.norm(sim.positions[i, PRESENT_INDEX] - sim.positions[sim.ego_index, PRESENT_INDEX]))
+        heading_change = abs(float(np.diff(np.unwrap(window.headings[i])).sum()))
+        speed = window.speeds[i]
+        distance = float(np.linalg.norm(window.positions[i, PRESENT_INDEX] - window.positions[av, PRESENT_INDEX]))
         moving = 1.0 if speed.mean() > 1.0 else 0.0
         scores.append(heading_change + 0.3 * (speed.max() - speed.min()) + moving - distance / 60.0 + rng.uniform(0, 0.3))
     return candidates[int(np.argmax(scores))]
 
 
-def build_scenario(seed: int, index: int, config: Optional[TrafficConfig] = None):
-    """Simulate scenario ``index`` of the dataset seeded ``seed``.
+def _simulate_run(seed: int, run: int, num_windows: int) -> SimulationRun:
+    """SUMO run ``run`` of dataset ``seed``, simulated far enough for its first ``num_windows`` windows.
 
-    Returns
-    -------
-    scenario : av2.datasets.motion_forecasting.data_schema.ArgoverseScenario
-    map_json : dict
-        Ready for ``json.dump``, in the ``log_map_archive_*.json`` format.
+    The flows always last the whole run, so a run simulated for fewer windows is an exact prefix of a longer one.
     """
+    kind = RUN_KINDS[run % len(RUN_KINDS)]
+    spec = draw_network(kind, _run_seed(seed, run, 0))
+    full_s = WARMUP_S + _WINDOWS_PER_RUN * _WINDOW_S
+    end_s = WARMUP_S + num_windows * _WINDOW_S
+    return run_sumo(spec, _run_seed(seed, run, 1), end_s=end_s, step_s=1.0 / RATE_HZ, demand_end_s=full_s)
+
+
+def _run_scenes(seed: int, run: int, scene_indices: list[int]) -> dict[int, tuple]:
+    """Scenes ``scene_indices`` (within the run) as ``{scene: (ArgoverseScenario, map_json)}``."""
+    windows_needed = max(scene_indices) // AVS_PER_WINDOW + 1
+    sim = _simulate_run(seed, run, windows_needed)
+    rng = np.random.default_rng(_run_seed(seed, run, 2))
+    frame = _CityFrame(rng)
+    city_name = CITIES[int(rng.integers(len(CITIES)))]
+    map_id = int(rng.integers(10_000, 100_000))
+    run_start_ns = _EPOCH_NS + int(rng.integers(0, 30_000_000)) * 1_000_000_000
+    run_map = _run_map(sim.road_map, frame, first_id=int(rng.integers(10_000, 90_000)) * 1000)
+    # Track ids: the agent's number in the run (AV2 ids are numeric strings), the same in every scene of the run.
+    track_numbers = {agent_id: k + 1 for k, agent_id in enumerate(sim.recording.agent_ids)}
+    warmup_steps = int(round(WARMUP_S * RATE_HZ))
+    used: set[str] = set()
+    out = {}
+    # Every scene of the needed windows is drawn, in order, so a scene's AV does not depend on which scenes are asked.
+    for scene in range(windows_needed * AVS_PER_WINDOW):
+        window_index, slot = divmod(scene, AVS_PER_WINDOW)
+        first_step = warmup_steps + window_index * NUM_STEPS
+        window = sim.recording.window(first_step, NUM_STEPS)
+        scene_rng = np.random.default_rng(_run_seed(seed, run, 1000 + scene))
+        # The AV: the first candidate that has a fully observed vehicle around it to be the focal track.
+        for av in _av_candidates(window, used, scene_rng):
+            distance = np.linalg.norm(window.positions - window.positions[av][None], axis=2)
+            visible = window.valid & (distance <= SENSOR_RANGE_M)
+            focal = _choose_focal(window, visible, av, scene_rng)
+            if focal is not None:
+                break
+        else:
+            raise RuntimeError(
+                f"seed {seed} run {run} ({sim.kind.value}) window {window_index}: no car seen throughout with a "
+                "fully observed vehicle near it"
+            )
+        used.add(window.agent_ids[av])
+        if scene not in scene_indices:
+            continue
+        out[scene] = _scene(window, visible, av, focal, frame, run_map, scene_rng, first_step,
+                            dict(city_name=city_name, map_id=map_id, start_ns=run_start_ns, track_numbers=track_numbers))  # fmt: skip
+    return out
+
+
+def _scene(window: Recording, visible: np.ndarray, av: int, focal: int, frame: _CityFrame, run_map: _RunMap,
+           rng: np.random.Generator, first_step: int, meta: dict):  # fmt: skip
+    """One ArgoverseScenario plus its map JSON: city frame, tracker noise, dropouts and AV2 track categories."""
     from av2.datasets.motion_forecasting.data_schema import ArgoverseScenario, ObjectState, ObjectType, Track, TrackCategory
 
-    rng = np.random.default_rng(scenario_seed(seed, index))
-    scenario_id = str(uuid.UUID(bytes=rng.bytes(16), version=4))
-    config = config or TrafficConfig(with_ego=True)
-    for _attempt in range(10):
-        network = random_network(rng)
-        sim = simulate(network, rng, duration_s=NUM_STEPS / RATE_HZ, rate_hz=RATE_HZ, config=config)
-        focal = _choose_focal(sim, rng)
-        if focal is not None and sim.ego_index is not None:
-            break
-    else:  # pragma: no cover - every layout yields fully observed vehicles in practice
-        raise RuntimeError(f"scenario {index} of seed {seed}: no fully observed vehicle for the focal track")
-
-    frame = _CityFrame(rng)
-    positions = frame.points(sim.positions.astype(np.float64))
-    velocities = frame.vectors(sim.velocities.astype(np.float64))
-    headings = (sim.headings.astype(np.float64) + frame.angle + math.pi) % (2 * math.pi) - math.pi
-    ego_present = positions[sim.ego_index, PRESENT_INDEX]
+    num_agents = len(window.agent_ids)
+    visible = visible.copy()
+    for i in range(num_agents):
+        if i not in (av, focal) and rng.random() < DROPOUT_PROBABILITY:
+            steps = np.flatnonzero(visible[i])
+            if len(steps) > MIN_TRACK_STEPS:
+                gap = int(rng.integers(DROPOUT_STEPS[0], DROPOUT_STEPS[1] + 1))
+                start = int(rng.integers(steps[0], steps[-1] + 1))
+                visible[i, start : start + gap] = False
+    noisy = np.ones(num_agents)
+    noisy[av] = 0.0
+    positions = frame.points(window.positions) + noisy[:, None, None] * rng.normal(0.0, POSITION_NOISE_M, window.positions.shape)
+    velocities = frame.vectors(window.velocities) + noisy[:, None, None] * rng.normal(0.0, VELOCITY_NOISE_MPS, window.velocities.shape)
+    headings = window.headings + frame.angle + noisy[:, None] * rng.normal(0.0, HEADING_NOISE_RAD, window.headings.shape)
+    headings = (headings + math.pi) % (2 * math.pi) - math.pi
+    ego_present = positions[av, PRESENT_INDEX]
 
     tracks = []
-    for i, track_id in enumerate(sim.track_ids):
-        steps = np.flatnonzero(sim.valid[i])
+    for i in [av, *[j for j in range(num_agents) if j != av]]:
+        steps = np.flatnonzero(visible[i])
         if len(steps) < MIN_TRACK_STEPS:
             continue
-        object_type = sim.object_types[i]
+        object_type = AV2_OBJECT_TYPES[window.agent_classes[i]]
         full = len(steps) == NUM_STEPS
         if i == focal:
             category = TrackCategory.FOCAL_TRACK
-        elif i == sim.ego_index or not full:
+        elif i == av or not full:
             category = TrackCategory.UNSCORED_TRACK if full else TrackCategory.TRACK_FRAGMENT
-        elif object_type in _DYNAMIC and np.linalg.norm(positions[i, PRESENT_INDEX] - ego_present) < SCORED_RADIUS_M:
+        elif np.linalg.norm(positions[i, PRESENT_INDEX] - ego_present) < SCORED_RADIUS_M:
             category = TrackCategory.SCORED_TRACK
         else:
             category = TrackCategory.UNSCORED_TRACK
@@ -166,20 +394,35 @@ def build_scenario(seed: int, index: int, config: Optional[TrafficConfig] = None
             )
             for k, t in enumerate(steps.tolist())
         ]
+        track_id = "AV" if i == av else str(meta["track_numbers"][window.agent_ids[i]])
         tracks.append(Track(track_id=track_id, object_states=states, object_type=ObjectType(object_type), category=category))
 
-    start_ns = _EPOCH_NS + int(rng.integers(0, 30_000_000)) * 1_000_000_000 + int(rng.integers(0, 10)) * 10_000_000
+    start_ns = meta["start_ns"] + int(round(first_step * 1e9 / RATE_HZ))
     timestamps = start_ns + np.arange(NUM_STEPS, dtype=np.int64) * int(1e9 / RATE_HZ)
     scenario = ArgoverseScenario(
-        scenario_id=scenario_id,
+        scenario_id="",
         timestamps_ns=timestamps,
         tracks=tracks,
-        focal_track_id=sim.track_ids[focal],
-        city_name=CITIES[int(rng.integers(len(CITIES)))],
-        map_id=int(rng.integers(10_000, 100_000)),
+        focal_track_id=str(meta["track_numbers"][window.agent_ids[focal]]),
+        city_name=meta["city_name"],
+        map_id=meta["map_id"],
         slice_id=str(uuid.UUID(bytes=rng.bytes(16), version=4)),
     )
-    return scenario, map_to_json(network, frame)
+    return scenario, _scene_map(run_map, positions[av])
+
+
+def build_scenario(seed: int, index: int):
+    """Scenario ``index`` of the dataset seeded ``seed``.
+
+    Returns
+    -------
+    scenario : av2.datasets.motion_forecasting.data_schema.ArgoverseScenario
+    map_json : dict
+        Ready for ``json.dump``, in the ``log_map_archive_*.json`` format.
+    """
+    run, scene = divmod(int(index), SCENES_PER_RUN)
+    scenario, map_json = _run_scenes(seed, run, [scene])[scene]
+    return dataclasses.replace(scenario, scenario_id=_scenario_id(seed, index)), map_json
 
 
 def map_json_text(map_json: dict) -> str:
@@ -212,42 +455,6 @@ def map_json_text(map_json: dict) -> str:
     }
     text = json.dumps(skeleton, separators=(",", ":"))
     return re.sub(r'"@@(\d+)@@"', lambda m: pieces[int(m.group(1))], text)
-
-
-def _xyz(points: np.ndarray, frame: _CityFrame) -> list[dict]:
-    city = frame.points(points)
-    # Centimetres, like the real files; rounding in numpy keeps this cheap for thousands of points.
-    xyz = np.round(np.concatenate([city, frame.height(city)[:, None]], axis=1), 2).tolist()
-    return [{"x": x, "y": y, "z": z} for x, y, z in xyz]
-
-
-def map_to_json(network: RoadNetwork, frame: _CityFrame) -> dict:
-    """The network in the ``log_map_archive_*.json`` schema (keys as in real AV2 files, including ``centerline``)."""
-    lanes = {}
-    for lane in network.lanes.values():
-        lanes[str(lane.id)] = {
-            "centerline": _xyz(lane.centerline, frame),
-            "id": lane.id,
-            "is_intersection": lane.is_intersection,
-            "lane_type": lane.kind.value,
-            "left_lane_boundary": _xyz(lane.left_boundary, frame),
-            "left_lane_mark_type": lane.left_mark.value,
-            "left_neighbor_id": lane.left_neighbor,
-            "predecessors": list(lane.predecessors),
-            "right_lane_boundary": _xyz(lane.right_boundary, frame),
-            "right_lane_mark_type": lane.right_mark.value,
-            "right_neighbor_id": lane.right_neighbor,
-            "successors": list(lane.successors),
-        }
-    crossings = {
-        str(cw.id): {"edge1": _xyz(cw.edge1, frame), "edge2": _xyz(cw.edge2, frame), "id": cw.id} for cw in network.crosswalks
-    }
-    first_area_id = max(network.lanes) + 10_000
-    areas = {
-        str(first_area_id + k): {"area_boundary": _xyz(polygon, frame), "id": first_area_id + k}
-        for k, polygon in enumerate(network.drivable_areas)
-    }
-    return {"drivable_areas": areas, "lane_segments": lanes, "pedestrian_crossings": crossings}
 
 
 # --------------------------------------------------------------------------------------------------------------------
@@ -322,21 +529,14 @@ def without_future(scenario):
     return dataclasses.replace(scenario, tracks=tracks)
 
 
-def _write_one(task: tuple[str, int, int, str]) -> bool:
-    """Build and write one scenario; False when it was already complete on disk (resume)."""
-    out_dir, seed, index, split = task
-    out = Path(out_dir)
-    parquet_path, map_path = _paths(out, split, _scenario_id(seed, index))
-    if parquet_path.exists() and map_path.exists():
-        return False
-    scenario, map_json = build_scenario(seed, index)
-    if split == "test":
-        scenario = without_future(scenario)
+def _write_scenario(parquet_path: Path, map_path: Path, scenario, map_json: dict) -> None:
+    """Both files of one scenario, each under a temp name and then renamed: never a half-written scenario.
+
+    The map goes first and the parquet last, so "both exist" means the scenario is complete.
+    """
     parquet_path.parent.mkdir(parents=True, exist_ok=True)
     for stale in parquet_path.parent.glob("*.tmp*"):  # left by an interrupted run
         stale.unlink(missing_ok=True)
-    # Temp names in the same folder, then os.replace: a crash never leaves a half-written file under the real name.
-    # The map goes first and the parquet last, so "both exist" means the scenario is complete.
     suffix = f".tmp{os.getpid()}"
     tmp_map = map_path.with_name(map_path.name + suffix)
     tmp_map.write_text(map_json_text(map_json))
@@ -344,7 +544,31 @@ def _write_one(task: tuple[str, int, int, str]) -> bool:
     tmp_parquet = parquet_path.with_name(parquet_path.name + suffix)
     serialize_scenario_parquet(tmp_parquet, scenario)
     os.replace(tmp_parquet, parquet_path)
-    return True
+
+
+def _write_run(task: tuple[str, int, int, list[tuple[int, str]]]) -> int:
+    """Simulate one run and write its scenarios ``[(index, split), ...]``; returns how many were written.
+
+    Scenarios already complete on disk are skipped (resume); a run whose scenarios all exist is not simulated.
+    """
+    out_dir, seed, run, wanted = task
+    out = Path(out_dir)
+    todo = {}
+    for index, split in wanted:
+        scenario_id = _scenario_id(seed, index)
+        parquet_path, map_path = _paths(out, split, scenario_id)
+        if not (parquet_path.exists() and map_path.exists()):
+            todo[index - run * SCENES_PER_RUN] = (index, split, scenario_id, parquet_path, map_path)
+    if not todo:
+        return 0
+    scenes = _run_scenes(seed, run, sorted(todo))
+    for scene, (index, split, scenario_id, parquet_path, map_path) in sorted(todo.items()):
+        scenario, map_json = scenes[scene]
+        scenario = dataclasses.replace(scenario, scenario_id=scenario_id)
+        if split == "test":
+            scenario = without_future(scenario)
+        _write_scenario(parquet_path, map_path, scenario, map_json)
+    return len(todo)
 
 
 def generate_av2_dataset(
@@ -356,7 +580,7 @@ def generate_av2_dataset(
     num_workers: Optional[int] = None,
     progress: bool = True,
 ) -> dict:
-    """Generate ``num_scenarios`` simulated scenarios in the Argoverse 2 motion-forecasting layout.
+    """Generate ``num_scenarios`` SUMO scenarios in the Argoverse 2 motion-forecasting layout.
 
     Parameters
     ----------
@@ -366,7 +590,7 @@ def generate_av2_dataset(
         Scenario ``i`` depends only on ``(seed, i)``; the split assignment only on ``(seed, num_scenarios)``.
     split_fractions : (train, val, test)
     num_workers : int, optional
-        Processes; ``os.cpu_count()`` when None, 0 or 1 runs in this process.
+        Processes, one SUMO run at a time each; ``os.cpu_count()`` when None, 0 or 1 runs in this process.
     progress : bool
         Show a tqdm bar.
 
@@ -380,8 +604,14 @@ def generate_av2_dataset(
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     splits = assign_splits(num_scenarios, seed, split_fractions)
-    tasks = [(str(out), int(seed), i, splits[i]) for i in range(num_scenarios)]
-    written = sum(parallel_map(_write_one, tasks, num_workers=num_workers, desc="generate av2", progress=progress))
+    runs: dict[int, list[tuple[int, str]]] = {}
+    for index in range(num_scenarios):
+        runs.setdefault(index // SCENES_PER_RUN, []).append((index, splits[index]))
+    # One task per SUMO run: each simulates once and writes all its scenes.
+    tasks = [(str(out), int(seed), run, wanted) for run, wanted in sorted(runs.items())]
+    written = sum(
+        parallel_map(_write_run, tasks, num_workers=num_workers, desc="generate av2 (SUMO runs)", progress=progress, chunksize=1)
+    )
     return {
         "out_dir": str(out),
         "num_scenarios": num_scenarios,
