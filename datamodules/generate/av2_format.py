@@ -142,11 +142,24 @@ class _CityFrame:
         return self.ground[0] + (xy_city - self.offset) @ self.ground[1]
 
 
-def _xyz(points: np.ndarray, frame: _CityFrame) -> list[dict]:
+class _Points(list):
+    """A JSON point list that carries its own JSON text, so a run renders each polyline once for all its scenes."""
+
+    json: str
+
+
+def _point_list_text(points) -> str:
+    """``json.dumps`` of ``[{"x":..,"y":..,"z":..}, ...]`` without spaces (``%r`` of a float is what ``json`` writes)."""
+    return "[" + ",".join('{"x":%r,"y":%r,"z":%r}' % (p["x"], p["y"], p["z"]) for p in points) + "]"
+
+
+def _xyz(points: np.ndarray, frame: _CityFrame) -> _Points:
     city = frame.points(np.asarray(points, dtype=np.float64))
     # Centimetres, like the real files; rounding in numpy keeps this cheap for thousands of points.
     xyz = np.round(np.concatenate([city, frame.height(city)[:, None]], axis=1), 2).tolist()
-    return [{"x": x, "y": y, "z": z} for x, y, z in xyz]
+    out = _Points({"x": x, "y": y, "z": z} for x, y, z in xyz)
+    out.json = _point_list_text(out)
+    return out
 
 
 def _mark_types(road_map: RoadMap, lane) -> tuple[str, str]:
@@ -306,7 +319,7 @@ def _simulate_run(seed: int, run: int, num_windows: int) -> SimulationRun:
 
 
 def _run_scenes(seed: int, run: int, scene_indices: list[int]) -> dict[int, tuple]:
-    """Scenes ``scene_indices`` (within the run) as ``{scene: (ArgoverseScenario, map_json)}``."""
+    """Scenes ``scene_indices`` (within the run) as ``{scene: (ScenarioTable, map_json)}``."""
     windows_needed = max(scene_indices) // AVS_PER_WINDOW + 1
     sim = _simulate_run(seed, run, windows_needed)
     rng = np.random.default_rng(_run_seed(seed, run, 2))
@@ -348,8 +361,8 @@ def _run_scenes(seed: int, run: int, scene_indices: list[int]) -> dict[int, tupl
 
 def _scene(window: Recording, visible: np.ndarray, av: int, focal: int, frame: _CityFrame, run_map: _RunMap,
            rng: np.random.Generator, first_step: int, meta: dict):  # fmt: skip
-    """One ArgoverseScenario plus its map JSON: city frame, tracker noise, dropouts and AV2 track categories."""
-    from av2.datasets.motion_forecasting.data_schema import ArgoverseScenario, ObjectState, ObjectType, Track, TrackCategory
+    """One :class:`ScenarioTable` plus its map JSON: city frame, tracker noise, dropouts and AV2 track categories."""
+    from av2.datasets.motion_forecasting.data_schema import TrackCategory
 
     num_agents = len(window.agent_ids)
     visible = visible.copy()
@@ -368,12 +381,11 @@ def _scene(window: Recording, visible: np.ndarray, av: int, focal: int, frame: _
     headings = (headings + math.pi) % (2 * math.pi) - math.pi
     ego_present = positions[av, PRESENT_INDEX]
 
-    tracks = []
+    track_ids, object_types, categories, counts, rows = [], [], [], [], []
     for i in [av, *[j for j in range(num_agents) if j != av]]:
         steps = np.flatnonzero(visible[i])
         if len(steps) < MIN_TRACK_STEPS:
             continue
-        object_type = AV2_OBJECT_TYPES[window.agent_classes[i]]
         full = len(steps) == NUM_STEPS
         if i == focal:
             category = TrackCategory.FOCAL_TRACK
@@ -383,32 +395,28 @@ def _scene(window: Recording, visible: np.ndarray, av: int, focal: int, frame: _
             category = TrackCategory.SCORED_TRACK
         else:
             category = TrackCategory.UNSCORED_TRACK
-        xy, vel, yaw = positions[i, steps].tolist(), velocities[i, steps].tolist(), headings[i, steps].tolist()
-        states = [
-            ObjectState(
-                observed=bool(t <= PRESENT_INDEX),
-                timestep=int(t),
-                position=(xy[k][0], xy[k][1]),
-                heading=yaw[k],
-                velocity=(vel[k][0], vel[k][1]),
-            )
-            for k, t in enumerate(steps.tolist())
-        ]
-        track_id = "AV" if i == av else str(meta["track_numbers"][window.agent_ids[i]])
-        tracks.append(Track(track_id=track_id, object_states=states, object_type=ObjectType(object_type), category=category))
-
+        track_ids.append("AV" if i == av else str(meta["track_numbers"][window.agent_ids[i]]))
+        object_types.append(AV2_OBJECT_TYPES[window.agent_classes[i]])
+        categories.append(int(category.value))
+        counts.append(len(steps))
+        rows.append(
+            np.column_stack([steps <= PRESENT_INDEX, steps, positions[i, steps], headings[i, steps], velocities[i, steps]])
+        )
     start_ns = meta["start_ns"] + int(round(first_step * 1e9 / RATE_HZ))
-    timestamps = start_ns + np.arange(NUM_STEPS, dtype=np.int64) * int(1e9 / RATE_HZ)
-    scenario = ArgoverseScenario(
+    table = ScenarioTable(
         scenario_id="",
-        timestamps_ns=timestamps,
-        tracks=tracks,
+        timestamps_ns=start_ns + np.arange(NUM_STEPS, dtype=np.int64) * int(1e9 / RATE_HZ),
+        track_ids=track_ids,
+        object_types=object_types,
+        categories=categories,
+        counts=counts,
+        states=np.concatenate(rows).astype(np.float64),
         focal_track_id=str(meta["track_numbers"][window.agent_ids[focal]]),
         city_name=meta["city_name"],
         map_id=meta["map_id"],
         slice_id=str(uuid.UUID(bytes=rng.bytes(16), version=4)),
     )
-    return scenario, _scene_map(run_map, positions[av])
+    return table, _scene_map(run_map, positions[av])
 
 
 def build_scenario(seed: int, index: int):
@@ -421,8 +429,8 @@ def build_scenario(seed: int, index: int):
         Ready for ``json.dump``, in the ``log_map_archive_*.json`` format.
     """
     run, scene = divmod(int(index), SCENES_PER_RUN)
-    scenario, map_json = _run_scenes(seed, run, [scene])[scene]
-    return dataclasses.replace(scenario, scenario_id=_scenario_id(seed, index)), map_json
+    table, map_json = _run_scenes(seed, run, [scene])[scene]
+    return dataclasses.replace(table, scenario_id=_scenario_id(seed, index)).to_scenario(), map_json
 
 
 def map_json_text(map_json: dict) -> str:
@@ -434,7 +442,7 @@ def map_json_text(map_json: dict) -> str:
     pieces: list[str] = []
 
     def mark(points: list[dict]) -> str:
-        pieces.append("[" + ",".join('{"x":%r,"y":%r,"z":%r}' % (p["x"], p["y"], p["z"]) for p in points) + "]")
+        pieces.append(getattr(points, "json", None) or _point_list_text(points))
         return f"@@{len(pieces) - 1}@@"
 
     skeleton = {
@@ -462,8 +470,90 @@ def map_json_text(map_json: dict) -> str:
 # --------------------------------------------------------------------------------------------------------------------
 
 
+@dataclasses.dataclass
+class ScenarioTable:
+    """One scenario as the columns of its parquet file: what the writer builds, cheaper than av2's objects.
+
+    ``states`` holds one row per (track, step), tracks in order, columns ``observed, timestep, position_x,
+    position_y, heading, velocity_x, velocity_y`` (bools and steps are exact in float64); ``counts`` the rows per
+    track. :meth:`to_scenario` gives the equivalent av2 ``ArgoverseScenario``.
+    """
+
+    scenario_id: str
+    timestamps_ns: np.ndarray
+    track_ids: list[str]
+    object_types: list[str]
+    categories: list[int]
+    counts: list[int]
+    states: np.ndarray
+    focal_track_id: str
+    city_name: str
+    map_id: Optional[int] = None
+    slice_id: Optional[str] = None
+
+    @classmethod
+    def from_scenario(cls, scenario) -> "ScenarioTable":
+        states = np.array(
+            [
+                (s.observed, s.timestep, s.position[0], s.position[1], s.heading, s.velocity[0], s.velocity[1])
+                for track in scenario.tracks
+                for s in track.object_states
+            ],
+            dtype=np.float64,
+        ).reshape(-1, 7)
+        return cls(
+            scenario_id=scenario.scenario_id,
+            timestamps_ns=np.asarray(scenario.timestamps_ns),
+            track_ids=[t.track_id for t in scenario.tracks],
+            object_types=[t.object_type.value for t in scenario.tracks],
+            categories=[int(t.category.value) for t in scenario.tracks],
+            counts=[len(t.object_states) for t in scenario.tracks],
+            states=states,
+            focal_track_id=scenario.focal_track_id,
+            city_name=scenario.city_name,
+            map_id=scenario.map_id,
+            slice_id=scenario.slice_id,
+        )
+
+    def to_scenario(self):
+        """The av2 ``ArgoverseScenario`` with the same content."""
+        from av2.datasets.motion_forecasting.data_schema import ArgoverseScenario, ObjectState, ObjectType, Track, TrackCategory
+
+        tracks, start = [], 0
+        for track_id, object_type, category, count in zip(self.track_ids, self.object_types, self.categories, self.counts):
+            rows = self.states[start : start + count].tolist()
+            start += count
+            states = [ObjectState(bool(r[0]), int(r[1]), (r[2], r[3]), r[4], (r[5], r[6])) for r in rows]
+            tracks.append(Track(track_id, states, ObjectType(object_type), TrackCategory(category)))
+        return ArgoverseScenario(
+            scenario_id=self.scenario_id,
+            timestamps_ns=self.timestamps_ns,
+            tracks=tracks,
+            focal_track_id=self.focal_track_id,
+            city_name=self.city_name,
+            map_id=self.map_id,
+            slice_id=self.slice_id,
+        )
+
+    def without_future(self) -> "ScenarioTable":
+        """Cut at the present, as the official AV2 test split is: later states and emptied tracks go."""
+        keep = self.states[:, 1] <= PRESENT_INDEX
+        track_of_row = np.repeat(np.arange(len(self.counts)), self.counts)
+        counts = np.bincount(track_of_row[keep], minlength=len(self.counts))
+        kept = np.flatnonzero(counts > 0)
+        return dataclasses.replace(
+            self,
+            track_ids=[self.track_ids[k] for k in kept],
+            object_types=[self.object_types[k] for k in kept],
+            categories=[self.categories[k] for k in kept],
+            counts=counts[kept].tolist(),
+            states=self.states[keep],
+        )
+
+
 def serialize_scenario_parquet(save_path: Path, scenario) -> None:
-    """Write ``scenario`` exactly as av2's ``serialize_argoverse_scenario_parquet`` does, about 20 times faster.
+    """Write ``scenario`` (an ``ArgoverseScenario`` or a :class:`ScenarioTable`) exactly as av2's
+    ``serialize_argoverse_scenario_parquet`` does, about 20 times faster.
 
     av2 builds one small DataFrame per track and concatenates them, which costs ~200 ms per scenario with pandas'
     Arrow-backed strings; this builds the same columns (same order, dtypes and values) in one go. The tests check
@@ -471,40 +561,32 @@ def serialize_scenario_parquet(save_path: Path, scenario) -> None:
     """
     import pandas as pd
 
-    counts = [len(track.object_states) for track in scenario.tracks]
-    # One pass over the states into a float table (bools and step indices are exact in float64).
-    table = np.array(
-        [
-            (s.observed, s.timestep, s.position[0], s.position[1], s.heading, s.velocity[0], s.velocity[1])
-            for track in scenario.tracks
-            for s in track.object_states
-        ],
-        dtype=np.float64,
-    ).reshape(-1, 7)
+    table = scenario if isinstance(scenario, ScenarioTable) else ScenarioTable.from_scenario(scenario)
+    counts, states = table.counts, table.states
     columns = {
-        "observed": table[:, 0].astype(bool),
-        "track_id": np.repeat(np.array([track.track_id for track in scenario.tracks], dtype=object), counts),
-        "object_type": np.repeat(np.array([track.object_type.value for track in scenario.tracks], dtype=object), counts),
-        "object_category": np.repeat(np.array([track.category.value for track in scenario.tracks], dtype=np.int64), counts),
-        "timestep": table[:, 1].astype(np.int64),
-        "position_x": table[:, 2].copy(),
-        "position_y": table[:, 3].copy(),
-        "heading": table[:, 4].copy(),
-        "velocity_x": table[:, 5].copy(),
-        "velocity_y": table[:, 6].copy(),
+        "observed": states[:, 0].astype(bool),
+        "track_id": np.repeat(np.array(table.track_ids, dtype=object), counts),
+        "object_type": np.repeat(np.array(table.object_types, dtype=object), counts),
+        "object_category": np.repeat(np.array(table.categories, dtype=np.int64), counts),
+        "timestep": states[:, 1].astype(np.int64),
+        "position_x": states[:, 2].copy(),
+        "position_y": states[:, 3].copy(),
+        "heading": states[:, 4].copy(),
+        "velocity_x": states[:, 5].copy(),
+        "velocity_y": states[:, 6].copy(),
     }
     frame = pd.DataFrame({name: pd.Series(values) for name, values in columns.items()})
     # The scenario-level columns, assigned as scalars in av2's order so their dtypes match.
-    frame["scenario_id"] = scenario.scenario_id
-    frame["start_timestamp"] = scenario.timestamps_ns[0]
-    frame["end_timestamp"] = scenario.timestamps_ns[-1]
-    frame["num_timestamps"] = len(scenario.timestamps_ns)
-    frame["focal_track_id"] = scenario.focal_track_id
-    frame["city"] = scenario.city_name
-    if scenario.map_id is not None:
-        frame["map_id"] = scenario.map_id
-    if scenario.slice_id is not None:
-        frame["slice_id"] = scenario.slice_id
+    frame["scenario_id"] = table.scenario_id
+    frame["start_timestamp"] = table.timestamps_ns[0]
+    frame["end_timestamp"] = table.timestamps_ns[-1]
+    frame["num_timestamps"] = len(table.timestamps_ns)
+    frame["focal_track_id"] = table.focal_track_id
+    frame["city"] = table.city_name
+    if table.map_id is not None:
+        frame["map_id"] = table.map_id
+    if table.slice_id is not None:
+        frame["slice_id"] = table.slice_id
     frame.to_parquet(save_path)
 
 
@@ -517,16 +599,6 @@ def _scenario_id(seed: int, index: int) -> str:
 def _paths(out_dir: Path, split: str, scenario_id: str) -> tuple[Path, Path]:
     folder = out_dir / split / scenario_id
     return folder / f"scenario_{scenario_id}.parquet", folder / f"log_map_archive_{scenario_id}.json"
-
-
-def without_future(scenario):
-    """The scenario cut at the present, as the official AV2 test split is: later states and empty tracks go."""
-    tracks = []
-    for track in scenario.tracks:
-        states = [state for state in track.object_states if state.timestep <= PRESENT_INDEX]
-        if states:
-            tracks.append(dataclasses.replace(track, object_states=states))
-    return dataclasses.replace(scenario, tracks=tracks)
 
 
 def _write_scenario(parquet_path: Path, map_path: Path, scenario, map_json: dict) -> None:
@@ -566,7 +638,7 @@ def _write_run(task: tuple[str, int, int, list[tuple[int, str]]]) -> int:
         scenario, map_json = scenes[scene]
         scenario = dataclasses.replace(scenario, scenario_id=scenario_id)
         if split == "test":
-            scenario = without_future(scenario)
+            scenario = scenario.without_future()
         _write_scenario(parquet_path, map_path, scenario, map_json)
     return len(todo)
 

@@ -2,9 +2,11 @@
 
 ``out_dir/data/XX_{tracks,tracksMeta,recordingMeta}.csv`` at 25 Hz with every column, and one Lanelet2 OSM map per
 location under ``out_dir/maps/lanelets/<location folder>/``, whose node lat/lon are the inverse UTM-32N of
-(x + xUtmOrigin, y + yUtmOrigin) with the per-location constants of the real recordings. Traffic comes from the
-shared simulator (:mod:`datamodules.generate.traffic`) on a junction from :mod:`datamodules.generate.roads`, with more
-turning, pedestrians and cyclists than the AV2 generator, and no ego. Everything is deterministic in ``seed``.
+(x + xUtmOrigin, y + yUtmOrigin) with the per-location constants of the real recordings. Traffic is one SUMO run per
+recording at ``--step-length 0.04`` (25 Hz) on the location's unsignalised junction from the scenario library
+(:mod:`datamodules.generate.networks`), with more pedestrians and cyclists and less through traffic than the AV2
+generator, and no ego. The tracks are SUMO's exact states (a drone sees them sharply): no noise is added.
+Everything is deterministic in ``seed``.
 
 No real inD data is used or shipped: these files only share its layout.
 """
@@ -20,32 +22,41 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 import polars as pl
 
+from datamodules.generate.demand import DemandLevel
+from datamodules.generate.networks import NetworkKind, NetworkSpec
+from datamodules.generate.recording import AgentClass, Recording, RoadMap
+from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import local_to_latlon
 from datamodules.parallel import parallel_map
 
 FRAME_RATE = 25
+#: Simulated seconds before a recording starts, so the junction is already busy at frame 0.
+WARMUP_S = 30.0
 SPEED_LIMIT = 13.88889
 
 #: locationId -> (folder, xUtmOrigin, yUtmOrigin, orthoPxToMeter, junction kind) from real recordingMeta files
-#: (location 3 is never seen there, so it is not generated).
+#: (location 3 is never seen there, so it is not generated). inD's junctions have no traffic lights.
 LOCATIONS = {
-    4: ("04_aseag", 297631.31870, 5629917.34465, 0.0126999352667008, "4way"),
-    1: ("01_bendplatz", 293487.12240, 5629711.58163, 0.00814636091724916, "4way"),
-    2: ("02_frankenburg", 295620.95750, 5628102.04258, 0.00814636091724502, "T"),
+    4: ("04_aseag", 297631.31870, 5629917.34465, 0.0126999352667008, NetworkKind.FOUR_WAY_UNSIGNALISED),
+    1: ("01_bendplatz", 293487.12240, 5629711.58163, 0.00814636091724916, NetworkKind.FOUR_WAY_UNSIGNALISED),
+    2: ("02_frankenburg", 295620.95750, 5628102.04258, 0.00814636091724502, NetworkKind.T_UNSIGNALISED),
 }
 LOCATION_CYCLE = (4, 1, 2)
 
 #: The recording frame puts the junction here (inD frames have their origin at the image corner: x > 0, y < 0).
 JUNCTION_OFFSET = np.array([90.0, -70.0])
 
-#: AV2 object types of the simulator -> inD class.
-AV2_TO_IND_CLASS = {
-    "vehicle": "car",
-    "bus": "truck_bus",
-    "pedestrian": "pedestrian",
-    "cyclist": "bicycle",
-    "motorcyclist": "bicycle",
+#: SUMO classes -> inD class (inD has no motorcycle class: they count as two-wheelers).
+IND_CLASSES = {
+    AgentClass.CAR: "car",
+    AgentClass.TRUCK: "truck_bus",
+    AgentClass.BUS: "truck_bus",
+    AgentClass.PEDESTRIAN: "pedestrian",
+    AgentClass.BICYCLE: "bicycle",
+    AgentClass.MOTORCYCLE: "bicycle",
 }
+#: inD-like demand: an unsignalised junction with steady through traffic and many pedestrians and cyclists.
+IND_DEMAND = DemandLevel(vehicles_per_source=(0.06, 0.12), pedestrians=(0.3, 0.6))
 VRU_CLASSES = ("pedestrian", "bicycle")
 WEEKDAYS = ("monday", "tuesday", "wednesday", "thursday", "friday", "saturday", "sunday")
 
@@ -60,19 +71,32 @@ TRACKS_FLOAT_COLUMNS = (
 # --------------------------------------------------------------------------------------------------------------------
 
 
-def location_network(location_id: int, seed: int):
-    """The (shared) road network of one location: the same for every recording there."""
-    from datamodules.generate.roads import intersection_network
-
-    kind = LOCATIONS[location_id][4]
-    return intersection_network(np.random.default_rng([int(seed), 1000 + int(location_id)]), kind=kind)
+def location_network(location_id: int, seed: int) -> NetworkSpec:
+    """The road network of one location: the same for every recording there."""
+    return draw_network(LOCATIONS[location_id][4], [int(seed), 1000 + int(location_id)])
 
 
-def write_lanelet_osm(path: Path, network, x_utm_origin: float, y_utm_origin: float, offset=JUNCTION_OFFSET) -> dict:
-    """Write the network as a Lanelet2 OSM map; returns counts. Coordinates are the network's plus ``offset``.
+def location_road_map(location_id: int, seed: int) -> RoadMap:
+    """The location's map as SUMO builds it (netconvert only, no traffic)."""
+    import tempfile
+
+    from datamodules.generate.networks import build_network
+    from datamodules.generate.recording import read_road_map
+
+    with tempfile.TemporaryDirectory(prefix="vrd-sumo-") as tmp:
+        return read_road_map(build_network(location_network(location_id, seed), Path(tmp)))
+
+
+def location_offset(road_map: RoadMap) -> np.ndarray:
+    """What to add to SUMO coordinates to put the junction at :data:`JUNCTION_OFFSET`."""
+    return JUNCTION_OFFSET - road_map.junction_centres["c"]
+
+
+def write_lanelet_osm(path: Path, road_map: RoadMap, x_utm_origin: float, y_utm_origin: float, offset) -> dict:
+    """Write the map as a Lanelet2 OSM map; returns counts. Coordinates are the map's plus ``offset``.
 
     Each lane is a ``type=lanelet, subtype=road`` relation (``bicycle_lane`` for bike lanes) with its two bounds as
-    ways; each crosswalk a ``subtype=crosswalk`` lanelet whose left/right are its two edges.
+    ways; each SUMO crossing a ``subtype=crosswalk`` lanelet whose left/right are its two edges.
     """
     nodes: list[tuple[float, float]] = []
     ways: list[tuple[int, list[int], str, str]] = []
@@ -92,16 +116,14 @@ def write_lanelet_osm(path: Path, network, x_utm_origin: float, y_utm_origin: fl
         ways.append((way_id, refs, kind, subtype))
         return way_id
 
-    for lane_id in sorted(network.lanes):
-        lane = network.lanes[lane_id]
+    for lane_id in sorted(road_map.lanes):
+        lane = road_map.lanes[lane_id]
         left = add_way(lane.left_boundary, "line_thin", "dashed")
         right = add_way(lane.right_boundary, "line_thin", "solid")
-        subtype = "bicycle_lane" if str(getattr(lane.kind, "value", lane.kind)) == "BIKE" else "road"
-        relations.append((new_id(), left, right, subtype))
-    for cw in network.crosswalks:
-        left = add_way(cw.edge1, "zebra_marking", "")
-        right = add_way(cw.edge2, "zebra_marking", "")
-        relations.append((new_id(), left, right, "crosswalk"))
+        relations.append((new_id(), left, right, "bicycle_lane" if lane.kind == "BIKE" else "road"))
+    for crossing in road_map.crossings:
+        edge1, edge2 = crossing.edges
+        relations.append((new_id(), add_way(edge1, "zebra_marking", ""), add_way(edge2, "zebra_marking", ""), "crosswalk"))
 
     ids = np.array([n[0] for n in nodes], dtype=np.int64)
     xs = np.array([n[1] for n in nodes])
@@ -139,34 +161,6 @@ def write_lanelet_osm(path: Path, network, x_utm_origin: float, y_utm_origin: fl
 # --------------------------------------------------------------------------------------------------------------------
 
 
-def ind_traffic_config(**overrides):
-    """The simulator settings for inD-like junction traffic: more turning and more VRUs than AV2, no ego.
-
-    inD is filmed from a drone over one junction, so there is no ego and no sensor range, no parked objects (inD has
-    no static class), and many more pedestrians and cyclists.
-    """
-    from datamodules.generate.traffic import TrafficConfig
-
-    values = dict(
-        with_ego=False,
-        sensor_range_m=None,
-        num_static=(0, 0),
-        motorcyclist_fraction=0.0,  # inD has no motorcycle class
-        # An unsignalised junction clears about 0.3-0.6 vehicles/s: higher arrival rates build queues that grow
-        # without bound over a long recording, unlike inD's steady ~35 agents.
-        vehicle_rate_per_lane=0.04,
-        vehicle_spacing_m=60.0,
-        turn_probability=0.7,  # AV2 generator: 0.45
-        pedestrian_rate=0.3,  # AV2: 0.15
-        pedestrians_per_100m=2.0,
-        crossing_probability=0.85,
-        cyclist_rate=0.06,  # AV2: 0.05, and cyclists queue with the cars
-        initial_cyclists=3.0,
-    )
-    values.update(overrides)
-    return TrafficConfig(**values)
-
-
 def _contiguous_runs(valid_row: np.ndarray) -> list[tuple[int, int]]:
     """Inclusive (first, last) step ranges of the True runs."""
     v = np.r_[False, valid_row, False].astype(np.int8)
@@ -176,26 +170,19 @@ def _contiguous_runs(valid_row: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist()))
 
 
-def simulation_to_tables(sim, recording_id: int, offset=JUNCTION_OFFSET, min_frames: int = 2):
-    """The simulator's arrays (at 25 Hz) as the tracks and tracksMeta tables of one recording.
+def simulation_to_tables(sim: Recording, recording_id: int, offset, min_frames: int = 2):
+    """A 25 Hz :class:`Recording` as the tracks and tracksMeta tables of one recording (positions plus ``offset``).
 
-    An agent with gaps in ``valid`` becomes one track per contiguous run; agents of classes inD lacks are dropped.
+    An agent with gaps in ``valid`` becomes one track per contiguous run.
     """
-    positions = np.asarray(sim.positions, dtype=np.float64)
-    headings = np.asarray(sim.headings, dtype=np.float64)
-    velocities = np.asarray(sim.velocities, dtype=np.float64)
-    valid = np.asarray(sim.valid, dtype=bool)
-    types = [str(getattr(t, "value", t)).lower() for t in sim.object_types]
-    lengths = np.asarray(sim.length, dtype=np.float64)
-    widths = np.asarray(sim.width, dtype=np.float64)
+    positions, headings, velocities, valid = sim.positions, sim.headings, sim.velocities, sim.valid
+    lengths, widths = sim.lengths, sim.widths
     dt = 1.0 / FRAME_RATE
     cols: dict[str, list[np.ndarray]] = {c: [] for c in ("trackId", "frame", "trackLifetime", *TRACKS_FLOAT_COLUMNS)}
     meta_rows = []
     track_id = 0
     for agent in range(positions.shape[0]):
-        cls = AV2_TO_IND_CLASS.get(types[agent])
-        if cls is None:
-            continue
+        cls = IND_CLASSES[sim.agent_classes[agent]]
         for first, last in _contiguous_runs(valid[agent]):
             n = last - first + 1
             if n < min_frames:
@@ -250,17 +237,21 @@ def _write_csv(df: pl.DataFrame, path: Path, float_precision: int | None = None)
     os.replace(tmp, path)
 
 
-def write_recording(out_dir: Path, recording_id: int, location_id: int, seed: int, duration_s: float, config=None) -> dict:
-    """Simulate and write one recording's three CSVs; returns its summary."""
-    from datamodules.generate.traffic import simulate
-
+def write_recording(out_dir: Path, recording_id: int, location_id: int, seed: int, duration_s: float, level=None) -> dict:
+    """Simulate (one SUMO run) and write one recording's three CSVs; returns its summary."""
     folder, x0, y0, px_to_m, _ = LOCATIONS[location_id]
-    network = location_network(location_id, seed)
     rng = np.random.default_rng([int(seed), int(recording_id)])
-    config = config if config is not None else ind_traffic_config()
-    sim = simulate(network, rng, duration_s=duration_s, rate_hz=FRAME_RATE, config=config)
-    tracks, meta = simulation_to_tables(sim, recording_id)
-    num_frames = int(np.asarray(sim.valid).shape[1])
+    num_frames = int(round(duration_s * FRAME_RATE))
+    run = run_sumo(
+        location_network(location_id, seed),
+        [int(seed), int(recording_id), 1],
+        end_s=WARMUP_S + duration_s,
+        step_s=1.0 / FRAME_RATE,
+        level=level or IND_DEMAND,
+    )
+    # The recording starts once the junction is busy, as a real one does.
+    sim = run.recording.window(int(round(WARMUP_S * FRAME_RATE)), num_frames)
+    tracks, meta = simulation_to_tables(sim, recording_id, location_offset(run.road_map))
     classes = meta["class"].to_list()
     num_vrus = sum(c in VRU_CLASSES for c in classes)
     lat, lon = local_to_latlon(JUNCTION_OFFSET[0], JUNCTION_OFFSET[1], x0, y0)
@@ -311,7 +302,7 @@ def generate_ind_dataset(
     duration_s: float = 120.0,
     num_workers: int | None = None,
     progress: bool = True,
-    config=None,
+    level: DemandLevel | None = None,
 ) -> dict:
     """Write ``num_recordings`` inD-format recordings (ids 0..N-1, locations cycling 4, 1, 2) and their maps.
 
@@ -320,7 +311,7 @@ def generate_ind_dataset(
     out_dir : the dataset root (gets ``data/`` and ``maps/lanelets/``).
     duration_s : length of each recording (real ones are ~15-20 min; 120 s keeps tests fast).
     num_workers : processes for the recordings (default: CPU count); 0 or 1 runs in this process.
-    config : a :class:`datamodules.generate.traffic.TrafficConfig`; default :func:`ind_traffic_config`.
+    level : the demand (:class:`datamodules.generate.demand.DemandLevel`); default :data:`IND_DEMAND`.
 
     Returns
     -------
@@ -335,8 +326,9 @@ def generate_ind_dataset(
     for loc in sorted(set(locations)):
         folder, x0, y0, _, _ = LOCATIONS[loc]
         path = out / "maps" / "lanelets" / folder / f"{folder}.osm"
-        maps[folder] = write_lanelet_osm(path, location_network(loc, seed), x0, y0)
-    jobs = [(out, i, loc, seed, duration_s, config) for i, loc in enumerate(locations)]
+        road_map = location_road_map(loc, seed)
+        maps[folder] = write_lanelet_osm(path, road_map, x0, y0, location_offset(road_map))
+    jobs = [(out, i, loc, seed, duration_s, level) for i, loc in enumerate(locations)]
     recordings = list(
         parallel_map(_write_job, jobs, num_workers=num_workers, desc="inD recordings", progress=progress, chunksize=1)
     )
