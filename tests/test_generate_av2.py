@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 
 from datamodules.generate.av2_format import (
@@ -92,6 +90,15 @@ def test_maps_load_and_lane_graph_is_consistent(dataset: Path):
         assert nearby
         some_lane = next(iter(lane_ids))
         assert isinstance(static_map.get_lane_segment_successor_ids(some_lane), list)
+        assert any(lane.is_intersection for lane in static_map.vector_lane_segments.values())
+
+
+def test_several_object_types(dataset: Path):
+    types = set()
+    for folder in _scenario_dirs(dataset):
+        scenario, _ = _load(folder)
+        types |= {track.object_type.value for track in scenario.tracks}
+    assert {"vehicle", "pedestrian", "cyclist"} <= types
 
 
 def test_vehicles_drive_on_lanes(dataset: Path):
@@ -129,13 +136,10 @@ def test_determinism_and_resume(dataset: Path, tmp_path: Path):
     generate_av2_dataset(again, 2, SEED, num_workers=1, progress=False)
     first = {d.name: d for d in _scenario_dirs(dataset)}
     for d in _scenario_dirs(again):
-        # Scenario i depends only on (seed, i), not on how many are generated.
+        # Scenario i depends only on (seed, i), not on how many are generated: the files are byte-identical.
         assert d.name in first
-        a = pd.read_parquet(d / f"scenario_{d.name}.parquet")
-        b = pd.read_parquet(first[d.name] / f"scenario_{d.name}.parquet")
-        pd.testing.assert_frame_equal(a, b)
-        map_name = f"log_map_archive_{d.name}.json"
-        assert json.loads((d / map_name).read_text()) == json.loads((first[d.name] / map_name).read_text())
+        for name in (f"scenario_{d.name}.parquet", f"log_map_archive_{d.name}.json"):
+            assert (d / name).read_bytes() == (first[d.name] / name).read_bytes()
     other = build_scenario(SEED + 1, 0)[0]
     assert other.scenario_id not in first
     summary = generate_av2_dataset(again, 2, SEED, num_workers=1, progress=False)
