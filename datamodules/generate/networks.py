@@ -186,12 +186,17 @@ def _roundabout(rng: np.random.Generator) -> NetworkSpec:
     return spec
 
 
-def _highway(rng: np.random.Generator) -> NetworkSpec:
-    """A three-lane carriageway with an exit ramp, then an entry ramp (``--ramps.guess`` adds the extra lanes)."""
-    spec = NetworkSpec(NetworkKind.HIGHWAY_RAMPS, urban=False)
+def _random_axes(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A random unit direction and its left normal."""
     heading = rng.uniform(0, 2 * math.pi)
     u = np.array([math.cos(heading), math.sin(heading)])
-    n = np.array([-u[1], u[0]])
+    return u, np.array([-u[1], u[0]])
+
+
+def _highway(rng: np.random.Generator) -> NetworkSpec:
+    """A two- or three-lane carriageway with an exit ramp, then an entry ramp (``--ramps.guess`` adds the extra lanes)."""
+    spec = NetworkSpec(NetworkKind.HIGHWAY_RAMPS, urban=False)
+    u, n = _random_axes(rng)
     lengths = [rng.uniform(350, 450), rng.uniform(250, 350), rng.uniform(300, 400)]
     s = np.concatenate([[0.0], np.cumsum(lengths)]) - lengths[0]
     names = ["h0", "h1", "h2", "h3"]
@@ -220,9 +225,7 @@ def _highway(rng: np.random.Generator) -> NetworkSpec:
 def _merge(rng: np.random.Generator) -> NetworkSpec:
     """Two roads that become one: a two-lane road and a one-lane road join into two lanes (zipper merge)."""
     spec = NetworkSpec(NetworkKind.MERGE, urban=False)
-    heading = rng.uniform(0, 2 * math.pi)
-    u = np.array([math.cos(heading), math.sin(heading)])
-    n = np.array([-u[1], u[0]])
+    u, n = _random_axes(rng)
     spec.add_node("m", (0.0, 0.0), "zipper")
     a = -u * rng.uniform(250, 350)
     b = -u * rng.uniform(200, 300) - n * rng.uniform(40, 80)
