@@ -275,25 +275,30 @@ def _scene_map(run_map: _RunMap, av_path: np.ndarray) -> dict:
 
 
 def _av_candidates(window: Recording, used: set[str], rng: np.random.Generator) -> list[int]:
-    """Cars seen over the whole window, not yet an AV in this run, moving ones first, each group in seeded order."""
+    """Vehicles seen over the whole window, best first, each tier in seeded order.
+
+    Tiers: moving cars not yet an AV in this run, then standing ones, then cars that were an AV in an earlier window,
+    then trucks (a quiet window may have no fresh car).
+    """
     full = window.valid.all(axis=1)
     moving = window.speeds.mean(axis=1) > 2.0
-    candidates = [
-        i
-        for i in range(len(window.agent_ids))
-        if full[i] and window.agent_classes[i] == AgentClass.CAR and window.agent_ids[i] not in used
-    ]
-    candidates = [candidates[k] for k in rng.permutation(len(candidates))]
-    return [i for i in candidates if moving[i]] + [i for i in candidates if not moving[i]]
+    order = rng.permutation(len(window.agent_ids))
+
+    def tier(i: int) -> int:
+        agent_class, fresh = window.agent_classes[i], window.agent_ids[i] not in used
+        if agent_class == AgentClass.CAR:
+            return (0 if moving[i] else 1) if fresh else 2
+        return 3 if agent_class == AgentClass.TRUCK else 4  # the AV's track is an AV2 "vehicle"
+
+    candidates = [int(i) for i in order if full[i] and tier(int(i)) < 4]
+    return sorted(candidates, key=tier)  # stable: the seeded order holds within a tier
 
 
 def _choose_focal(window: Recording, visible: np.ndarray, av: int, rng: np.random.Generator) -> Optional[int]:
-    """The most "interesting" fully observed non-AV vehicle: turning, changing speed, and near the AV."""
-    candidates = [
-        i
-        for i in range(len(window.agent_ids))
-        if visible[i].all() and i != av and AV2_OBJECT_TYPES[window.agent_classes[i]] in ("vehicle", "bus")
-    ]
+    """The most "interesting" fully observed non-AV vehicle (else cyclist): turning, changing speed, near the AV."""
+    observed = [i for i in range(len(window.agent_ids)) if visible[i].all() and i != av]
+    candidates = [i for i in observed if AV2_OBJECT_TYPES[window.agent_classes[i]] in ("vehicle", "bus")]
+    candidates = candidates or [i for i in observed if AV2_OBJECT_TYPES[window.agent_classes[i]] in ("cyclist", "motorcyclist")]
     if not candidates:
         return None
     scores = []
@@ -348,8 +353,8 @@ def _run_scenes(seed: int, run: int, scene_indices: list[int]) -> dict[int, tupl
                 break
         else:
             raise RuntimeError(
-                f"seed {seed} run {run} ({sim.kind.value}) window {window_index}: no car seen throughout with a "
-                "fully observed vehicle near it"
+                f"seed {seed} run {run} ({sim.kind.value}) window {window_index}: no vehicle seen throughout with "
+                "another fully observed vehicle near it"
             )
         used.add(window.agent_ids[av])
         if scene not in scene_indices:
