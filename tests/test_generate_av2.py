@@ -1,15 +1,12 @@
-"""The synthetic AV2 generator: files load with av2's own readers, and the traffic has something to learn."""
+"""The AV2 generator on SUMO traffic: files load with av2's own readers, and the traffic has something to learn."""
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
-import pandas as pd
 import pytest
 
-from datamodules.generate import TrafficConfig, intersection_network, random_network, simulate
 from datamodules.generate.av2_format import (
     NUM_STEPS,
     PRESENT_INDEX,
@@ -93,6 +90,15 @@ def test_maps_load_and_lane_graph_is_consistent(dataset: Path):
         assert nearby
         some_lane = next(iter(lane_ids))
         assert isinstance(static_map.get_lane_segment_successor_ids(some_lane), list)
+        assert any(lane.is_intersection for lane in static_map.vector_lane_segments.values())
+
+
+def test_several_object_types(dataset: Path):
+    types = set()
+    for folder in _scenario_dirs(dataset):
+        scenario, _ = _load(folder)
+        types |= {track.object_type.value for track in scenario.tracks}
+    assert {"vehicle", "pedestrian", "cyclist"} <= types
 
 
 def test_vehicles_drive_on_lanes(dataset: Path):
@@ -130,13 +136,10 @@ def test_determinism_and_resume(dataset: Path, tmp_path: Path):
     generate_av2_dataset(again, 2, SEED, num_workers=1, progress=False)
     first = {d.name: d for d in _scenario_dirs(dataset)}
     for d in _scenario_dirs(again):
-        # Scenario i depends only on (seed, i), not on how many are generated.
+        # Scenario i depends only on (seed, i), not on how many are generated: the files are byte-identical.
         assert d.name in first
-        a = pd.read_parquet(d / f"scenario_{d.name}.parquet")
-        b = pd.read_parquet(first[d.name] / f"scenario_{d.name}.parquet")
-        pd.testing.assert_frame_equal(a, b)
-        map_name = f"log_map_archive_{d.name}.json"
-        assert json.loads((d / map_name).read_text()) == json.loads((first[d.name] / map_name).read_text())
+        for name in (f"scenario_{d.name}.parquet", f"log_map_archive_{d.name}.json"):
+            assert (d / name).read_bytes() == (first[d.name] / name).read_bytes()
     other = build_scenario(SEED + 1, 0)[0]
     assert other.scenario_id not in first
     summary = generate_av2_dataset(again, 2, SEED, num_workers=1, progress=False)
@@ -158,23 +161,3 @@ def test_parallel_workers_match_serial(dataset: Path, tmp_path: Path):
         assert a == (first[d.name] / f"scenario_{d.name}.parquet").read_bytes()
 
 
-def test_long_simulation_keeps_spawning_without_ego():
-    rng = np.random.default_rng(3)
-    network = intersection_network(rng, "4way")
-    config = TrafficConfig(with_ego=False, pedestrian_rate=0.3, cyclist_rate=0.1, turn_probability=0.6)
-    sim = simulate(network, rng, duration_s=120.0, rate_hz=25.0, config=config)
-    assert sim.ego_index is None and "AV" not in sim.track_ids
-    concurrent = sim.valid.sum(axis=0)
-    assert concurrent[-500:].mean() > 0.5 * concurrent[:500].mean()  # traffic does not die out
-    assert {"vehicle", "pedestrian", "cyclist"} <= set(sim.object_types)
-    assert sim.valid.shape[1] == 3000 and len(set(sim.track_ids)) == len(sim.track_ids)
-
-
-def test_simulation_is_deterministic():
-    def run(seed):
-        rng = np.random.default_rng(seed)
-        return simulate(random_network(rng, "T"), rng, duration_s=5.0)
-
-    a, b, c = run(1), run(1), run(2)
-    assert np.array_equal(a.positions, b.positions) and a.track_ids == b.track_ids
-    assert a.positions.shape != c.positions.shape or not np.array_equal(a.positions, c.positions)
