@@ -21,10 +21,14 @@ from vrd_lightning.model.dream_loop import DreamSchedule, first_action, pad_ego_
 
 MANIFEST_NAME = "manifest.json"
 GRAPHS = ("encoder", "rssm_step")
+#: Graphs a manifest may add: the fused dream (the whole horizon in one call; exports before it lack it).
+OPTIONAL_GRAPHS = ("dream",)
 #: What the manifest must state (besides ``graphs``) for the rollout to be well defined.
 REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "inputs", "graphs")
 #: The input contract's settings (``manifest["inputs"]``) that featurizing a request needs.
 REQUIRED_INPUTS = ("num_history_steps", "map_radius_m", "map_rule", "include_lane_boundaries", "max_polyline_points")
+#: ``Runtime(graph_optimization=...)`` names of onnxruntime's graph optimization levels.
+GRAPH_OPTIMIZATION = {"disable": "ORT_DISABLE_ALL", "basic": "ORT_ENABLE_BASIC", "extended": "ORT_ENABLE_EXTENDED", "all": "ORT_ENABLE_ALL"}
 _NP_DTYPES = {"float32": np.float32, "bool": np.bool_, "int64": np.int64}
 
 
@@ -62,8 +66,10 @@ def load_manifest(artifacts_dir: str | Path) -> dict:
         raise ArtifactError(f"{path}: inputs lacks {missing} (re-export with this version of `vrd export`)")
     if inputs["map_rule"] not in MAP_RULES:
         raise ArtifactError(f"{path}: unknown inputs.map_rule {inputs['map_rule']!r}; known: {sorted(MAP_RULES)}")
-    for graph in GRAPHS:
+    for graph in GRAPHS + OPTIONAL_GRAPHS:
         entry = manifest["graphs"].get(graph) if isinstance(manifest["graphs"], dict) else None
+        if entry is None and graph in OPTIONAL_GRAPHS:
+            continue
         if not isinstance(entry, dict) or not {"file", "sha256", "inputs", "outputs"} <= set(entry):
             raise ArtifactError(f"{path}: graphs.{graph} must give file, sha256, inputs and outputs")
     return manifest
@@ -107,6 +113,10 @@ class Runtime:
     intra_op_threads : onnxruntime's intra-op threads per ``run`` (0 = onnxruntime's default, all cores).
     verify : check each graph's sha256 against the manifest.
     allow_spinning : let idle intra-op threads spin (lower latency on an idle machine, wasted cores under load).
+    graph_optimization : onnxruntime's graph optimization level (:data:`GRAPH_OPTIMIZATION` names).
+    memory_arena : onnxruntime's CPU memory arena (reuses allocations across calls).
+    fused : dream with the fused graph (the whole horizon in one call) when the export has one (``None``), always
+        (``True``: an export without it is an error) or never (``False``: one step-graph call per model step).
 
     Raises
     ------
@@ -121,6 +131,9 @@ class Runtime:
         inter_op_threads: int = 1,
         verify: bool = True,
         allow_spinning: bool = False,
+        graph_optimization: str = "all",
+        memory_arena: bool = True,
+        fused: bool | None = None,
     ):
         import onnxruntime as ort
 
@@ -142,7 +155,10 @@ class Runtime:
         self.schedule = DreamSchedule(self.num_model_steps, self.substeps)
 
         options = ort.SessionOptions()
-        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if graph_optimization not in GRAPH_OPTIMIZATION:
+            raise ValueError(f"graph_optimization must be one of {sorted(GRAPH_OPTIMIZATION)}, got {graph_optimization!r}")
+        options.graph_optimization_level = getattr(ort.GraphOptimizationLevel, GRAPH_OPTIMIZATION[graph_optimization])
+        options.enable_cpu_mem_arena = bool(memory_arena)
         options.intra_op_num_threads = int(intra_op_threads)
         options.inter_op_num_threads = int(inter_op_threads)
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
@@ -150,7 +166,12 @@ class Runtime:
         # and spinning workers would steal the cores those requests need.
         options.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
         self.sessions = {}
-        for graph in GRAPHS:
+        present = [g for g in OPTIONAL_GRAPHS if g in manifest["graphs"]]
+        if fused and "dream" not in present:
+            raise ArtifactError(f"{self.artifacts_dir}: no fused dream graph in the manifest (re-export with `vrd export`)")
+        if fused is False:
+            present = [g for g in present if g != "dream"]
+        for graph in GRAPHS + tuple(present):
             entry = manifest["graphs"][graph]
             path = self.artifacts_dir / entry["file"]
             if not path.is_file():
@@ -176,6 +197,9 @@ class Runtime:
                     raise ArtifactError(f"{path}: graph {kind} {have} do not match the manifest's {want}")
             self.sessions[graph] = session
         self.step_output_names = [e["name"] for e in manifest["graphs"]["rssm_step"]["outputs"]]
+        self.fused = "dream" in self.sessions
+        self.dream_input_names = [e["name"] for e in manifest["graphs"]["dream"]["inputs"]] if self.fused else []
+        self.precision = str(manifest.get("precision", {}).get("name", "fp32"))
 
     # --- graphs -------------------------------------------------------------------------------------------------
     def encode(self, scene: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -203,8 +227,10 @@ class Runtime:
     ) -> np.ndarray:
         """:meth:`VRDModel.dream` over the step graph, for a batch whose row ``i`` dreams world ``worlds[i]``.
 
-        The loop is :func:`vrd_lightning.model.dream_loop.run_dream`, the one torch runs. Returns positions
-        (B, A, num_steps * S, 2).
+        The loop is :func:`vrd_lightning.model.dream_loop.run_dream`, the one torch runs: traced unrolled in the
+        fused graph (one call for the whole horizon, cut to ``num_steps``: ``remaining`` is against the full horizon,
+        so the first steps of the full dream are the shorter dream), or run here over the step graph. Returns
+        positions (B, A, num_steps * S, 2).
         """
         schedule = self.schedule
         steps = schedule.num_model_steps if num_steps is None else int(num_steps)
@@ -228,6 +254,10 @@ class Runtime:
             "ego_mask": ego_mask,
             "use_ego_plan": np.full(batch, ego_plan is not None, dtype=bool),
         }
+        if self.fused:
+            feeds = {name: np.ascontiguousarray(initial.get(name, plan)) for name in self.dream_input_names}
+            positions = self.sessions["dream"].run(["positions"], feeds)[0]
+            return positions[:, :, : steps * schedule.substeps]
         substates, _ = run_dream(self._step_kwargs, initial, plan, steps, schedule, _NUMPY_OPS)
         return np.concatenate([s[..., :2] for s in substates], axis=2)
 

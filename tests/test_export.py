@@ -12,7 +12,7 @@ import torch
 from datamodules.scene import pad_scenes
 from model_fixtures import straight_road_scene
 from serve.runtime import ArtifactError, Runtime, encoder_inputs
-from vrd_lightning.export import ENCODER_INPUTS, STEP_INPUTS, sha256_file
+from vrd_lightning.export import DREAM_INPUTS, ENCODER_INPUTS, STEP_INPUTS, sha256_file
 
 TOLERANCE_M = 1e-3
 
@@ -51,7 +51,7 @@ def test_checkpoint_loads_with_weights_only(export_checkpoint):
 
 def test_manifest_describes_the_graphs(export_artifacts, torch_model):
     files = sorted(p.name for p in export_artifacts.iterdir())
-    assert files == ["encoder.onnx", "manifest.json", "rssm_step.onnx"]  # no external data files
+    assert files == ["dream.onnx", "encoder.onnx", "manifest.json", "rssm_step.onnx"]  # no external data files
     manifest = json.loads((export_artifacts / "manifest.json").read_text())
     config = torch_model.config
     assert manifest["dt_s"] == config.model_dt_s and manifest["substeps"] == config.substeps
@@ -59,7 +59,8 @@ def test_manifest_describes_the_graphs(export_artifacts, torch_model):
     assert manifest["num_targets"] == config.num_targets and manifest["config"] == config.to_dict()
     assert manifest["agent_types"][0] == "vehicle" and "crosswalk" in manifest["polyline_types"]
     assert {"torch", "onnx", "vrd_lightning"} <= set(manifest["versions"])
-    for graph, names in (("encoder", ENCODER_INPUTS), ("rssm_step", STEP_INPUTS)):
+    assert manifest["precision"] == {"name": "fp32"}
+    for graph, names in (("encoder", ENCODER_INPUTS), ("rssm_step", STEP_INPUTS), ("dream", DREAM_INPUTS)):
         entry = manifest["graphs"][graph]
         assert entry["sha256"] == sha256_file(export_artifacts / entry["file"])
         assert [e["name"] for e in entry["inputs"]] == list(names)

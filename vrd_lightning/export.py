@@ -6,11 +6,16 @@ The serving process (:mod:`serve`) runs these graphs with onnxruntime and loops 
 Outputs in ``--out_dir``:
 
 * ``encoder.onnx`` -- :meth:`VRDModel.encode_scene`; batch, agents, polylines and points are dynamic.
-* ``rssm_step.onnx`` -- :meth:`VRDModel.dream_step`; batch and agents are dynamic.
+* ``rssm_step.onnx`` -- :meth:`VRDModel.dream_step`; batch and agents are dynamic (for streaming and custom loops).
+* ``dream.onnx`` -- :meth:`VRDModel.dream_from` over the model's whole horizon: the same
+  :func:`~vrd_lightning.model.dream_loop.run_dream` loop, traced unrolled, so one onnxruntime call dreams the whole
+  horizon for every row of the batch (the server batches the requested worlds as rows).
 * ``manifest.json`` -- input/output names and shapes (dynamic axes by name), the model's time step, substeps,
   horizon, number of targets, ``config.to_dict()``, versions and the sha256 of each graph, and ``inputs``: the input
   contract (:func:`input_contract`: history steps and stride, map radius and rule, lane boundaries, polyline points,
-  vocabularies, frame conventions), taken from the checkpoint's DataModule settings.
+  vocabularies, frame conventions), taken from the checkpoint's DataModule settings; and ``precision``: the
+  graphs' arithmetic (``--precision fp32|int8|bf16``, :mod:`vrd_lightning.precision`) with, for a reduced
+  precision, its metrics against fp32 on a generated validation split.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ import argparse
 import hashlib
 import json
 import os
+import shutil
 import tempfile
 import warnings
 from pathlib import Path
@@ -32,7 +38,9 @@ from datamodules.scene import ENCODER_INPUTS
 MANIFEST_NAME = "manifest.json"
 ENCODER_NAME = "encoder.onnx"
 STEP_NAME = "rssm_step.onnx"
-MANIFEST_FORMAT = 2
+DREAM_NAME = "dream.onnx"
+GRAPH_FILES = {"encoder": ENCODER_NAME, "rssm_step": STEP_NAME, "dream": DREAM_NAME}
+MANIFEST_FORMAT = 3
 STATE_WIDTH = 5
 OPSET = 17
 
@@ -41,6 +49,9 @@ STEP_INPUTS = ("h", "z", "state", "action", "target", "active", "ego_mask", "rem
 STEP_OUTPUTS = ("h", "z", "controls", "state", "substates", "action")
 #: ONNX value names must be unique within a graph, so the step graph's outputs get a ``_next`` suffix.
 STEP_OUTPUT_NAMES = tuple(f"{name}_next" for name in STEP_OUTPUTS)
+#: The fused dream: :meth:`VRDModel.dream_from`'s inputs (``ego_plan`` padded to the plan length) and positions.
+DREAM_INPUTS = ("h", "z", "state", "action", "target", "active", "ego_mask", "ego_plan", "use_ego_plan")
+DREAM_OUTPUTS = ("positions",)
 
 
 class _Graph(nn.Module):
@@ -63,6 +74,20 @@ def encoder_graph(model) -> _Graph:
 
 def step_graph(model) -> _Graph:
     return _Graph(model, "dream_step", STEP_OUTPUTS)
+
+
+def dream_graph(model) -> _Graph:
+    return _Graph(model, "dream_from", DREAM_OUTPUTS)
+
+
+def dream_example(config, step_inputs: tuple, seed: int = 0) -> tuple:
+    """The fused dream's inputs: the step's, less ``remaining``, with a whole padded plan for ``ego_plan``."""
+    g = torch.Generator().manual_seed(seed)
+    named = dict(zip(STEP_INPUTS, step_inputs))
+    batch = named["h"].shape[0]
+    plan_length = (config.num_model_steps + 1) * config.substeps
+    named["ego_plan"] = torch.cumsum(torch.rand(batch, plan_length, 2, generator=g), dim=1)
+    return tuple(named[name] for name in DREAM_INPUTS)
 
 
 def example_inputs(
@@ -147,6 +172,10 @@ def io_spec(config, num_history_steps: int) -> dict:
         "substates_next": ("float32", ["batch", "agents", s, 4]),
         "action_next": ("float32", ["batch", 2]),
     }
+    dream_inputs = {name: step_inputs[name] for name in DREAM_INPUTS if name != "ego_plan"}
+    dream_inputs["ego_plan"] = ("float32", ["batch", (config.num_model_steps + 1) * s, 2])
+    dream_inputs = {name: dream_inputs[name] for name in DREAM_INPUTS}
+    dream_outputs = {"positions": ("float32", ["batch", "agents", config.horizon_steps, 2])}
 
     def table(spec):
         return [{"name": k, "dtype": v[0], "shape": v[1]} for k, v in spec.items()]
@@ -154,6 +183,7 @@ def io_spec(config, num_history_steps: int) -> dict:
     return {
         "encoder": {"inputs": table(encoder_inputs), "outputs": table(encoder_outputs)},
         "rssm_step": {"inputs": table(step_inputs), "outputs": table(step_outputs)},
+        "dream": {"inputs": table(dream_inputs), "outputs": table(dream_outputs)},
     }
 
 
@@ -250,13 +280,27 @@ def checkpoint_input_contract(ckpt_path: str | Path, config) -> dict:
     return input_contract(load_datamodule(ckpt_path), config)
 
 
-def export_model(model, out_dir: str | Path, inputs: dict, check: bool = True) -> dict:
+def export_model(
+    model,
+    out_dir: str | Path,
+    inputs: dict,
+    check: bool = True,
+    precision: str = "fp32",
+    validation_scenarios: int | None = None,
+    enforce: bool = True,
+) -> dict:
     """Export ``model`` (a :class:`VRDModel`) into ``out_dir`` with its :func:`input_contract` ``inputs``; returns
-    the manifest (also written there)."""
-    import onnx
+    the manifest (also written there).
 
-    import vrd_lightning
+    ``precision`` other than fp32 converts the fp32 graphs (:mod:`vrd_lightning.precision`) and measures them
+    against fp32 on ``validation_scenarios`` generated scenarios; if a metric moves by more than 1 %, the export
+    raises :class:`~vrd_lightning.precision.PrecisionRejected` and writes nothing (``enforce=False``, for
+    benchmarks, writes it anyway with ``precision.offered`` false in the manifest).
+    """
+    from vrd_lightning.precision import VALIDATION_SCENARIOS, VALIDATION_SEED, Precision, PrecisionRejected
+    from vrd_lightning.precision import convert_graph, validate, validation_scenes
 
+    precision = Precision(precision)
     model = model.eval()
     config = model.config
     num_history_steps = inputs["num_history_steps"]
@@ -264,20 +308,54 @@ def export_model(model, out_dir: str | Path, inputs: dict, check: bool = True) -
     out.mkdir(parents=True, exist_ok=True)
     spec = io_spec(config, num_history_steps)
     encoder_inputs, step_inputs = example_inputs(config, num_history_steps)
-    with torch.no_grad():
-        # Write to temporary names first: a failed export never leaves a half-written artifact set behind.
-        tmp = Path(tempfile.mkdtemp(dir=out, prefix=".export."))
-        try:
-            _export_one(encoder_graph(model), encoder_inputs, spec["encoder"], tmp / ENCODER_NAME)
-            _export_one(step_graph(model), step_inputs, spec["rssm_step"], tmp / STEP_NAME)
+    graphs = {
+        "encoder": (encoder_graph(model), encoder_inputs),
+        "rssm_step": (step_graph(model), step_inputs),
+        "dream": (dream_graph(model), dream_example(config, step_inputs)),
+    }
+    # Write to temporary names first: a failed export never leaves a half-written artifact set behind.
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".export."))
+    try:
+        fp32_dir = tmp / "fp32"
+        fp32_dir.mkdir()
+        with torch.no_grad():
+            for name, (module, example) in graphs.items():
+                _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name])
             if check:
-                check_parity(model, tmp, num_history_steps)
-            for name in (ENCODER_NAME, STEP_NAME):
-                os.replace(tmp / name, out / name)
-        finally:
-            for leftover in tmp.iterdir():
-                leftover.unlink()
-            tmp.rmdir()
+                check_parity(model, fp32_dir, num_history_steps)
+        precision_entry = {"name": Precision.FP32.value}
+        _write_manifest(fp32_dir, config, inputs, spec, precision_entry)
+        final_dir = fp32_dir
+        if precision is not Precision.FP32:
+            final_dir = tmp / precision.value
+            final_dir.mkdir()
+            for name in graphs:
+                convert_graph(fp32_dir / GRAPH_FILES[name], final_dir / GRAPH_FILES[name], precision)
+            _write_manifest(final_dir, config, inputs, spec, {"name": precision.value})
+            scenes = validation_scenes(
+                inputs, config.horizon_steps, validation_scenarios or VALIDATION_SCENARIOS, VALIDATION_SEED
+            )
+            report = validate(fp32_dir, final_dir, scenes)
+            precision_entry = {"name": precision.value, "validation_seed": VALIDATION_SEED, **report}
+            if enforce and not report["offered"]:
+                raise PrecisionRejected(
+                    f"{precision.value} moves a validation metric by {100 * report['max_abs_relative_delta']:.2f} % "
+                    f"(at most {100 * report['tolerance']:g} % is offered): {report['relative_delta']}",
+                    report,
+                )
+        for name in graphs:
+            os.replace(final_dir / GRAPH_FILES[name], out / GRAPH_FILES[name])
+        manifest = _write_manifest(out, config, inputs, spec, precision_entry)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return manifest
+
+
+def _write_manifest(folder: Path, config, inputs: dict, spec: dict, precision: dict) -> dict:
+    """The manifest of the graphs in ``folder`` (their sha256 as they are there), written atomically."""
+    import onnx
+
+    import vrd_lightning
 
     manifest = {
         "format": MANIFEST_FORMAT,
@@ -286,11 +364,12 @@ def export_model(model, out_dir: str | Path, inputs: dict, check: bool = True) -
         "timestep_s": 0.1,
         "substeps": config.substeps,
         "num_model_steps": config.num_model_steps,
-        "observation_steps": num_history_steps,
+        "observation_steps": inputs["num_history_steps"],
         "horizon_s": config.horizon_s,
         "horizon_steps": config.horizon_steps,
         "num_targets": config.num_targets,
         "hidden_dim": config.hidden_dim,
+        "precision": precision,
         "inputs": inputs,
         "agent_types": inputs["agent_types"],
         "polyline_types": inputs["polyline_types"],
@@ -302,24 +381,24 @@ def export_model(model, out_dir: str | Path, inputs: dict, check: bool = True) -
             "opset": OPSET,
         },
         "graphs": {
-            "encoder": {"file": ENCODER_NAME, "sha256": sha256_file(out / ENCODER_NAME), **spec["encoder"]},
-            "rssm_step": {"file": STEP_NAME, "sha256": sha256_file(out / STEP_NAME), **spec["rssm_step"]},
+            name: {"file": file, "sha256": sha256_file(folder / file), **spec[name]} for name, file in GRAPH_FILES.items()
         },
     }
-    tmp_manifest = out / (MANIFEST_NAME + ".tmp")
+    tmp_manifest = folder / (MANIFEST_NAME + ".tmp")
     tmp_manifest.write_text(json.dumps(manifest, indent=2))
-    os.replace(tmp_manifest, out / MANIFEST_NAME)
+    os.replace(tmp_manifest, folder / MANIFEST_NAME)
     return manifest
 
 
 def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1e-4) -> None:
-    """Run both graphs with onnxruntime on inputs of other sizes than the export's; raise if they disagree."""
+    """Run every graph with onnxruntime on inputs of other sizes than the export's; raise if they disagree."""
     import onnxruntime as ort
 
     enc_in, step_in = example_inputs(model.config, num_history_steps, batch=3, agents=9, polylines=4, points=12, seed=1)
     checks = [
         (ENCODER_NAME, encoder_graph(model), enc_in, ENCODER_INPUTS, ENCODER_OUTPUTS),
         (STEP_NAME, step_graph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
+        (DREAM_NAME, dream_graph(model), dream_example(model.config, step_in, seed=1), DREAM_INPUTS, DREAM_OUTPUTS),
     ]
     for name, module, inputs, in_names, out_names in checks:
         session = ort.InferenceSession(str(artifacts / name), providers=["CPUExecutionProvider"])
@@ -333,10 +412,20 @@ def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1
 
 
 def main(argv: list[str] | None = None) -> None:
+    from vrd_lightning.precision import VALIDATION_SCENARIOS, Precision, PrecisionRejected
+
     parser = argparse.ArgumentParser(prog="vrd export", description="export a VRD checkpoint to ONNX for `vrd serve`")
     parser.add_argument("--ckpt_path", "--ckpt-path", required=True, help="Lightning checkpoint of a VRD model")
     parser.add_argument("--out_dir", "--out-dir", required=True, help="folder for encoder.onnx, rssm_step.onnx, manifest.json")
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-torch check after export")
+    parser.add_argument(
+        "--precision", choices=[p.value for p in Precision], default=Precision.FP32.value,
+        help="the graphs' arithmetic; int8 is offered only within 1%% of fp32 on a generated validation split",
+    )
+    parser.add_argument(
+        "--validation_scenarios", "--validation-scenarios", type=int, default=VALIDATION_SCENARIOS,
+        help="generated scenarios a reduced precision is measured on",
+    )
     opts = parser.parse_args(argv)
     if not Path(opts.ckpt_path).is_file():
         parser.error(f"checkpoint not found: {opts.ckpt_path}")
@@ -345,13 +434,20 @@ def main(argv: list[str] | None = None) -> None:
         inputs = checkpoint_input_contract(opts.ckpt_path, model.config)
     except ValueError as error:
         parser.error(f"{error}: the export needs the data settings the model was trained with")
-    manifest = export_model(model, opts.out_dir, inputs, check=not opts.no_check)
+    try:
+        manifest = export_model(
+            model, opts.out_dir, inputs, check=not opts.no_check, precision=opts.precision,
+            validation_scenarios=opts.validation_scenarios,
+        )
+    except PrecisionRejected as error:
+        parser.exit(2, f"vrd export: {error}\n")
     summary = {
         "out_dir": str(Path(opts.out_dir)),
         "files": {k: {"file": v["file"], "sha256": v["sha256"]} for k, v in manifest["graphs"].items()},
         "dt_s": manifest["dt_s"],
         "horizon_s": manifest["horizon_s"],
         "num_targets": manifest["num_targets"],
+        "precision": manifest["precision"],
     }
     print(json.dumps(summary, indent=2))
 

@@ -274,7 +274,6 @@ class VRDModel(nn.Module):
         ``controls`` (B, A, num_steps, 2) at the model step.
         """
         schedule = self.schedule
-        steps = schedule.num_model_steps if num_steps is None else int(num_steps)
         batch = encoded["z"].shape[0]
         if ego_plan is None:
             plan = encoded["z"].new_zeros(batch, schedule.plan_length, 2)
@@ -282,17 +281,38 @@ class VRDModel(nn.Module):
             plan = pad_ego_plan(ego_plan, schedule, _TORCH_OPS)
         use_plan = torch.full((batch,), ego_plan is not None, dtype=torch.bool, device=plan.device)
         ego_xy = select_rows(encoded["state"], ego_mask)[:, :2]
+        action = first_action(schedule, encoded["actions"][:, world], None if ego_plan is None else plan, ego_xy)
+        return self.dream_from(
+            encoded["h"], encoded["z"], encoded["state"], action, encoded["targets"][:, world], encoded["active"],
+            ego_mask, plan, use_plan, num_steps,
+        )
+
+    def dream_from(
+        self,
+        h: torch.Tensor,
+        z: torch.Tensor,
+        state: torch.Tensor,
+        action: torch.Tensor,
+        target: torch.Tensor,
+        active: torch.Tensor,
+        ego_mask: torch.Tensor,
+        ego_plan: torch.Tensor,
+        use_ego_plan: torch.Tensor,
+        num_steps: int | None = None,
+    ) -> dict[str, torch.Tensor]:
+        """:func:`run_dream` over :meth:`dream_step` from the first step's inputs; also the fused ONNX dream graph.
+
+        ``ego_plan`` is already padded (:func:`pad_ego_plan`, (B, plan_length, 2)) and ``action`` is the first
+        step's (:func:`first_action`); the other inputs are :meth:`dream_step`'s. Exported with the default
+        ``num_steps`` (the full horizon), the loop is unrolled into one graph that dreams the whole horizon.
+        """
+        schedule = self.schedule
+        steps = schedule.num_model_steps if num_steps is None else int(num_steps)
         initial = {
-            "h": encoded["h"],
-            "z": encoded["z"],
-            "state": encoded["state"],
-            "action": first_action(schedule, encoded["actions"][:, world], None if ego_plan is None else plan, ego_xy),
-            "target": encoded["targets"][:, world],
-            "active": encoded["active"],
-            "ego_mask": ego_mask,
-            "use_ego_plan": use_plan,
+            "h": h, "z": z, "state": state, "action": action, "target": target,
+            "active": active, "ego_mask": ego_mask, "use_ego_plan": use_ego_plan,
         }
-        substates, controls = run_dream(self.dream_step, initial, plan, steps, schedule, _TORCH_OPS)
+        substates, controls = run_dream(self.dream_step, initial, ego_plan, steps, schedule, _TORCH_OPS)
         substates_all = torch.cat(substates, dim=2)
         return {
             "positions": substates_all[..., :2],
