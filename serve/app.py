@@ -177,6 +177,9 @@ def _model_summary(runtime: Runtime) -> dict:
         "version": m.get("versions", {}).get("vrd_lightning"),
         "encoder_sha256": m["graphs"]["encoder"]["sha256"],
         "rssm_step_sha256": m["graphs"]["rssm_step"]["sha256"],
+        # The graphs' arithmetic, with a reduced precision's validation against fp32 (vrd export --precision).
+        "precision": m.get("precision", {"name": "fp32"}),
+        "fused_dream": runtime.fused,
     }
 
 

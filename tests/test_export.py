@@ -17,9 +17,10 @@ from vrd_lightning.export import DREAM_INPUTS, ENCODER_INPUTS, STEP_INPUTS, sha2
 TOLERANCE_M = 1e-3
 
 
-@pytest.fixture(scope="module")
-def runtime(export_artifacts):
-    return Runtime(export_artifacts)
+@pytest.fixture(scope="module", params=["fused", "step loop"])
+def runtime(export_artifacts, request):
+    """The served runtime both ways: one call of the fused dream graph, and the step graph in a Python loop."""
+    return Runtime(export_artifacts, fused=request.param == "fused")
 
 
 def torch_forecast(model, feeds, num_worlds, ego_plan=None):
@@ -114,13 +115,35 @@ def test_rollout_parity_on_the_real_av2_scenario(torch_model, runtime, real_av2_
     assert_parity(torch_model, runtime, feeds, num_worlds=6)
 
 
-def test_shorter_horizons_are_prefixes_of_the_full_dream(runtime):
+def test_shorter_horizons_are_prefixes_of_the_full_dream(export_artifacts):
+    # The fused graph always dreams the whole horizon and is cut; the step loop stops early. Both must give the
+    # first steps of the full dream, with and without a given ego plan.
+    fused, loop = Runtime(export_artifacts, fused=True), Runtime(export_artifacts, fused=False)
+    assert fused.fused and not loop.fused
     feeds = encoder_inputs(pad_scenes([straight_road_scene(num_agents=5, seed=1)]))
-    full = runtime.forecast(feeds, 2).trajectories
-    for steps in (1, 23, 30):
-        part = runtime.forecast(feeds, 2, horizon_steps=steps).trajectories
-        assert part.shape[3] == steps
-        np.testing.assert_allclose(part, full[:, :, :, :steps], atol=1e-5)
+    plan = np.stack([np.arange(1, 21) * 0.8, np.zeros(20)], axis=-1)[None].astype(np.float32)
+    for ego_plan in (None, plan):
+        full = loop.forecast(feeds, 2, ego_plan).trajectories
+        for steps in (1, 23, 30):
+            for runtime in (fused, loop):
+                part = runtime.forecast(feeds, 2, ego_plan, horizon_steps=steps).trajectories
+                assert part.shape[3] == steps
+                np.testing.assert_allclose(part, full[:, :, :, :steps], atol=1e-5)
+
+
+def test_fused_graph_hoists_loop_invariant_work(export_artifacts, torch_model, tmp_path):
+    from vrd_lightning.export import io_spec
+    from vrd_lightning.fused_graph import build_fused_dream
+
+    spec = io_spec(torch_model.config, 40)["dream"]
+    plain = tmp_path / "plain.onnx"
+    build_fused_dream(export_artifacts / "rssm_step.onnx", plain, torch_model.schedule, spec, hoist=False)
+    steps = torch_model.config.num_model_steps
+    step_nodes = len(onnx.load(str(export_artifacts / "rssm_step.onnx")).graph.node)
+    plain_nodes = len(onnx.load(str(plain)).graph.node)
+    hoisted_nodes = len(onnx.load(str(export_artifacts / "dream.onnx")).graph.node)
+    assert plain_nodes >= steps * step_nodes  # every step's copy, plus the plan slices and the output
+    assert hoisted_nodes < 0.8 * plain_nodes  # weights' and shapes' work done once, not per step
 
 
 def test_runtime_rejects_bad_artifacts(export_artifacts, tmp_path):

@@ -7,9 +7,9 @@ Outputs in ``--out_dir``:
 
 * ``encoder.onnx`` -- :meth:`VRDModel.encode_scene`; batch, agents, polylines and points are dynamic.
 * ``rssm_step.onnx`` -- :meth:`VRDModel.dream_step`; batch and agents are dynamic (for streaming and custom loops).
-* ``dream.onnx`` -- :meth:`VRDModel.dream_from` over the model's whole horizon: the same
-  :func:`~vrd_lightning.model.dream_loop.run_dream` loop, traced unrolled, so one onnxruntime call dreams the whole
-  horizon for every row of the batch (the server batches the requested worlds as rows).
+* ``dream.onnx`` -- :meth:`VRDModel.dream_from` over the model's whole horizon: the step graph unrolled by the
+  same :func:`~vrd_lightning.model.dream_loop.run_dream` loop (:mod:`vrd_lightning.fused_graph`), so one onnxruntime
+  call dreams the whole horizon for every row of the batch (the server batches the requested worlds as rows).
 * ``manifest.json`` -- input/output names and shapes (dynamic axes by name), the model's time step, substeps,
   horizon, number of targets, ``config.to_dict()``, versions and the sha256 of each graph, and ``inputs``: the input
   contract (:func:`input_contract`: history steps and stride, map radius and rule, lane boundaries, polyline points,
@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from datamodules.scene import ENCODER_INPUTS
+from vrd_lightning.fused_graph import build_fused_dream
 
 MANIFEST_NAME = "manifest.json"
 ENCODER_NAME = "encoder.onnx"
@@ -308,20 +309,18 @@ def export_model(
     out.mkdir(parents=True, exist_ok=True)
     spec = io_spec(config, num_history_steps)
     encoder_inputs, step_inputs = example_inputs(config, num_history_steps)
-    graphs = {
-        "encoder": (encoder_graph(model), encoder_inputs),
-        "rssm_step": (step_graph(model), step_inputs),
-        "dream": (dream_graph(model), dream_example(config, step_inputs)),
-    }
+    traced = {"encoder": (encoder_graph(model), encoder_inputs), "rssm_step": (step_graph(model), step_inputs)}
     # Write to temporary names first: a failed export never leaves a half-written artifact set behind.
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=".export."))
     try:
         fp32_dir = tmp / "fp32"
         fp32_dir.mkdir()
         with torch.no_grad():
-            for name, (module, example) in graphs.items():
+            for name, (module, example) in traced.items():
                 _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name])
-            if check:
+        build_fused_dream(fp32_dir / STEP_NAME, fp32_dir / DREAM_NAME, model.schedule, spec["dream"])
+        if check:
+            with torch.no_grad():
                 check_parity(model, fp32_dir, num_history_steps)
         precision_entry = {"name": Precision.FP32.value}
         _write_manifest(fp32_dir, config, inputs, spec, precision_entry)
@@ -329,8 +328,9 @@ def export_model(
         if precision is not Precision.FP32:
             final_dir = tmp / precision.value
             final_dir.mkdir()
-            for name in graphs:
+            for name in traced:
                 convert_graph(fp32_dir / GRAPH_FILES[name], final_dir / GRAPH_FILES[name], precision)
+            build_fused_dream(final_dir / STEP_NAME, final_dir / DREAM_NAME, model.schedule, spec["dream"])
             _write_manifest(final_dir, config, inputs, spec, {"name": precision.value})
             scenes = validation_scenes(
                 inputs, config.horizon_steps, validation_scenarios or VALIDATION_SCENARIOS, VALIDATION_SEED
@@ -343,8 +343,8 @@ def export_model(
                     f"(at most {100 * report['tolerance']:g} % is offered): {report['relative_delta']}",
                     report,
                 )
-        for name in graphs:
-            os.replace(final_dir / GRAPH_FILES[name], out / GRAPH_FILES[name])
+        for file in GRAPH_FILES.values():
+            os.replace(final_dir / file, out / file)
         manifest = _write_manifest(out, config, inputs, spec, precision_entry)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,182 @@
+"""The fused dream graph: the exported step graph, unrolled over the horizon by :func:`run_dream` itself.
+
+:func:`vrd_lightning.model.dream_loop.run_dream` is array-library free: it calls a ``step`` function and a few
+:class:`~vrd_lightning.model.dream_loop.ArrayOps`. Here the "arrays" are names in an ONNX graph under construction
+and ``step`` appends a copy of the step graph's nodes, so the loop that builds the fused graph is the very loop
+torch and the served step loop run (no second copy of what is dreamed). Building takes a second, where tracing
+:meth:`VRDModel.dream_from` unrolled through ``torch.onnx.export`` took minutes at dt 0.1 and made a graph that
+onnxruntime needed tens of seconds to load.
+
+Work that cannot change from one step to the next is done once (``hoist=True``): every node of the step graph whose
+inputs are all loop-invariant -- weights, constants, the inputs fixed over the dream (``target``, ``active``,
+``ego_mask``, ``use_ego_plan``) and the *shapes* of the carried inputs (their shapes never change) -- is emitted once
+and shared by all steps.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import onnx
+from onnx import TensorProto, helper, numpy_helper
+
+from vrd_lightning.model.dream_loop import CARRIED, FIXED, DreamSchedule, run_dream
+
+
+class _Builder:
+    """Nodes of the fused graph, with unique names."""
+
+    def __init__(self) -> None:
+        self.nodes: list[onnx.NodeProto] = []
+        self.initializers: list[onnx.TensorProto] = []
+        self._count = 0
+
+    def fresh(self, hint: str) -> str:
+        self._count += 1
+        return f"fused/{hint}_{self._count}"
+
+    def node(self, op: str, inputs: list[str], hint: str, **attrs) -> str:
+        out = self.fresh(hint)
+        self.nodes.append(helper.make_node(op, inputs, [out], name=out, **attrs))
+        return out
+
+    def constant(self, value, hint: str) -> str:
+        import numpy as np
+
+        name = self.fresh(hint)
+        self.initializers.append(numpy_helper.from_array(np.asarray(value), name))
+        return name
+
+
+class _Value:
+    """A tensor of the fused graph, as :func:`run_dream` sees one: indexable, with a name."""
+
+    def __init__(self, builder: _Builder, name: str):
+        self.builder = builder
+        self.name = name
+
+    def __getitem__(self, index) -> "_Value":
+        index = index if isinstance(index, tuple) else (index,)
+        starts, ends, axes = [], [], []
+        for axis, part in enumerate(index):
+            if not isinstance(part, slice) or part.step not in (None, 1):
+                raise TypeError(f"the fused graph supports plain slices only, got {part!r}")
+            if part.start is None and part.stop is None:
+                continue
+            starts.append(part.start or 0)
+            ends.append(part.stop if part.stop is not None else 2**62)
+            axes.append(axis)
+        b = self.builder
+        args = [self.name, b.constant(starts, "starts"), b.constant(ends, "ends"), b.constant(axes, "axes")]
+        return _Value(b, b.node("Slice", args, "slice"))
+
+
+class _OnnxOps:
+    """:class:`~vrd_lightning.model.dream_loop.ArrayOps` that append nodes (``full`` is all :func:`run_dream` uses)."""
+
+    def __init__(self, builder: _Builder, batch_shape: str):
+        self.builder = builder
+        self.batch_shape = batch_shape
+
+    def cat(self, arrays, axis):
+        return _Value(self.builder, self.builder.node("Concat", [a.name for a in arrays], "cat", axis=axis))
+
+    def repeat_last(self, plan, count):
+        raise NotImplementedError("the fused graph takes the ego plan already padded")
+
+    def full(self, batch_like, value):
+        # The batch size is the same for every step: one Shape node, made once, serves all of them.
+        tensor = helper.make_tensor("value", TensorProto.FLOAT, [1], [float(value)])
+        return _Value(self.builder, self.builder.node("ConstantOfShape", [self.batch_shape], "full", value=tensor))
+
+
+class _StepInliner:
+    """``step(**inputs)`` for :func:`run_dream`: appends one renamed copy of the step graph's nodes."""
+
+    def __init__(self, step: onnx.ModelProto, builder: _Builder, carried_shapes_from: dict[str, str], hoist: bool):
+        self.graph = step.graph
+        self.builder = builder
+        self.hoist = hoist
+        self.carried_shapes_from = carried_shapes_from
+        self.invariant: dict[str, str] = {init.name: init.name for init in self.graph.initializer}
+        self.calls = 0
+
+    def __call__(self, **inputs: _Value) -> dict[str, _Value]:
+        k, self.calls = self.calls, self.calls + 1
+        names: dict[str, str] = {name: value.name for name, value in inputs.items()}
+        names.update(self.invariant)
+        fixed = {inp for inp in FIXED}
+        invariant_here = set(self.invariant) | fixed if self.hoist else set(self.invariant)
+        for node in self.graph.node:
+            is_shape_of_carried = node.op_type == "Shape" and node.input[0] in CARRIED
+            hoistable = self.hoist and (
+                all(i in invariant_here or i == "" for i in node.input) or is_shape_of_carried
+            )
+            if hoistable and all(o in self.invariant for o in node.output):
+                continue  # emitted by an earlier step
+            prefix = "fused/inv/" if hoistable else f"fused/s{k}/"
+            new_inputs = []
+            for i in node.input:
+                if is_shape_of_carried and hoistable:
+                    new_inputs.append(self.carried_shapes_from[i])
+                else:
+                    new_inputs.append(names[i] if i else "")
+            new_outputs = [prefix + o for o in node.output]
+            copy = onnx.NodeProto()
+            copy.CopyFrom(node)
+            copy.name = prefix + (node.name or node.output[0])
+            del copy.input[:]
+            copy.input.extend(new_inputs)
+            del copy.output[:]
+            copy.output.extend(new_outputs)
+            self.builder.nodes.append(copy)
+            for old, new in zip(node.output, new_outputs):
+                names[old] = new
+                if hoistable:
+                    self.invariant[old] = new
+                    invariant_here.add(old)
+        return {
+            out.name.removesuffix("_next"): _Value(self.builder, names[out.name]) for out in self.graph.output
+        }
+
+
+def build_fused_dream(
+    step_path: str | Path,
+    out_path: str | Path,
+    schedule: DreamSchedule,
+    spec: dict,
+    hoist: bool = True,
+) -> None:
+    """Write the fused dream graph for ``schedule``'s whole horizon from the step graph at ``step_path``.
+
+    ``spec`` is :func:`vrd_lightning.export.io_spec`'s ``"dream"`` entry (input and output names, dtypes, shapes).
+    """
+    step = onnx.load(str(step_path))
+    builder = _Builder()
+    inputs = {e["name"]: _Value(builder, e["name"]) for e in spec["inputs"]}
+    batch_shape = builder.node("Shape", ["state"], "batch_shape", end=1)
+    carried_shapes = {name: name for name in CARRIED}  # Shape(initial carried input) == Shape(any step's)
+    inliner = _StepInliner(step, builder, carried_shapes, hoist)
+    initial = {name: inputs[name] for name in CARRIED + FIXED}
+    substates, _ = run_dream(
+        inliner, initial, inputs["ego_plan"], schedule.num_model_steps, schedule, _OnnxOps(builder, batch_shape)
+    )
+    all_substates = builder.node("Concat", [s.name for s in substates], "substates", axis=2)
+    positions = _Value(builder, all_substates)[:, :, :, 0:2]
+    builder.nodes.append(helper.make_node("Identity", [positions.name], ["positions"], name="positions"))
+
+    def value_info(entry):
+        dtype = {"float32": TensorProto.FLOAT, "bool": TensorProto.BOOL, "int64": TensorProto.INT64}[entry["dtype"]]
+        return helper.make_tensor_value_info(entry["name"], dtype, entry["shape"])
+
+    graph = helper.make_graph(
+        builder.nodes,
+        "vrd_fused_dream",
+        [value_info(e) for e in spec["inputs"]],
+        [value_info(e) for e in spec["outputs"]],
+        initializer=list(step.graph.initializer) + builder.initializers,
+    )
+    model = helper.make_model(graph, opset_imports=step.opset_import, producer_name="vrd_lightning.fused_graph")
+    model.ir_version = step.ir_version
+    onnx.checker.check_model(model)
+    onnx.save(model, str(out_path))
