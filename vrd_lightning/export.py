@@ -299,9 +299,10 @@ def export_model(
     benchmarks, writes it anyway with ``precision.offered`` false in the manifest).
     """
     from vrd_lightning.precision import VALIDATION_SCENARIOS, VALIDATION_SEED, Precision, PrecisionRejected
-    from vrd_lightning.precision import convert_graph, validate, validation_scenes
+    from vrd_lightning.precision import check_supported, convert_graph, validate, validation_scenes
 
     precision = Precision(precision)
+    check_supported(precision)
     model = model.eval()
     config = model.config
     num_history_steps = inputs["num_history_steps"]

@@ -57,20 +57,33 @@ def bf16_support() -> tuple[bool, str]:
     return True, f"onnxruntime {ort.__version__} CPUExecutionProvider runs a bfloat16 MatMul"
 
 
-def convert_graph(source: Path, dest: Path, precision: Precision) -> None:
-    """Write ``source`` (an fp32 graph) at ``precision`` to ``dest``."""
-    if precision is Precision.INT8:
-        from onnxruntime.quantization import QuantType, quantize_dynamic
-
-        quantize_dynamic(str(source), str(dest), per_channel=True, weight_type=QuantType.QInt8)
-        return
+def check_supported(precision: Precision) -> None:
+    """Raise :class:`PrecisionRejected` before any work if ``precision`` cannot be made here."""
     if precision is Precision.BF16:
         supported, answer = bf16_support()
-        # Even where a future onnxruntime runs bfloat16 MatMul, this project has no bf16 graph converter yet.
+        # Even where a later onnxruntime runs bfloat16 MatMul, this project has no bf16 graph converter yet.
         raise PrecisionRejected(
-            f"--precision bf16 is not offered: {answer}" + ("" if not supported else "; no bf16 converter is written")
+            f"--precision bf16 is not offered: {answer}" + ("; no bf16 graph converter is written" if supported else "")
         )
-    raise ValueError(f"nothing to convert for {precision.value}")
+
+
+def convert_graph(source: Path, dest: Path, precision: Precision) -> None:
+    """Write ``source`` (an fp32 graph) at ``precision`` to ``dest``."""
+    check_supported(precision)
+    if precision is not Precision.INT8:
+        raise ValueError(f"nothing to convert for {precision.value}")
+    import logging
+
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    # quantize_dynamic logs a pre-processing hint on the root logger for every graph; it does not apply here.
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        quantize_dynamic(str(source), str(dest), per_channel=True, weight_type=QuantType.QInt8)
+    finally:
+        root.setLevel(level)
 
 
 def validation_scenes(contract: dict, horizon_steps: int, num_scenarios: int, seed: int) -> list:
