@@ -1,10 +1,17 @@
-"""One full joint forecast (encoder + the whole dream): torch eager vs onnxruntime (the serving runtime), same run.
+"""The served runtime's full joint forecast (encode + dream to the horizon), as a matrix, in one run.
 
-    python benchmarks/bench_inference.py                      # random-init default VRD, 16/64/128 agents, 1 and 2 threads
-    python benchmarks/bench_inference.py --ckpt_path CKPT --repeats 200
+    python benchmarks/bench_inference.py                     # random-init paper-size models (hidden 128), ~5 min idle
+    python benchmarks/bench_inference.py --ckpt 0.1=runs/x/last.ckpt --ckpt 0.5=runs/y/last.ckpt
+    taskset -c 1 python benchmarks/bench_inference.py        # pin to one core on a shared machine
 
-Prints a table and writes ``benchmarks/results/bench_inference.json``. The scene: a straight multi-lane road with
-``agents`` cars and 128 map polylines of 20 points (a typical AV2 scene has 100-300 within 150 m).
+The matrix: model step dt {0.1, 0.5} x dream {step loop, fused} x precision {fp32, int8, bf16}, p50 and p99 at
+16, 64 and 128 agents, one thread, one world, 128 map polylines; plus torch eager (fp32) as the baseline, the
+accuracy deltas of each reduced-precision export against fp32 on its generated validation split (the export's
+own report, :mod:`vrd_lightning.precision`), and the session-option levers (graph optimization level, memory arena,
+spinning, loop-invariant hoisting in the fused graph), each alone against the default, at 64 agents and dt 0.1.
+bf16 rows say why they are empty (onnxruntime's CPU provider has no bf16 kernels).
+
+Prints a table and writes ``benchmarks/results/bench_inference.json``.
 """
 
 from __future__ import annotations
@@ -23,8 +30,15 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+DTS = (0.1, 0.5)
+PRECISIONS = ("fp32", "int8", "bf16")
+MODES = ("step loop", "fused")
+#: The issue's target: 64 agents, 6 s at dt 0.1, paper size, one thread, through the served runtime.
+TARGET = {"dt_s": 0.1, "agents": 64, "p50_ms": 25.0}
+
 
 def synthetic_scene(num_agents: int, num_polylines: int = 128, seed: int = 0):
+    """A straight multi-lane road with ``num_agents`` cars and ``num_polylines`` lane pieces of 20 points."""
     from datamodules.scene import make_scene
 
     rng = np.random.default_rng(seed)
@@ -36,7 +50,7 @@ def synthetic_scene(num_agents: int, num_polylines: int = 128, seed: int = 0):
         x0 = 0.0 if a == 0 else rng.uniform(-80, 80)
         y0 = 0.0 if a == 0 else 3.5 * rng.integers(-3, 4)
         states[a, :, 0], states[a, :, 1], states[a, :, 3] = x0 + speed * t, y0, speed
-    lanes = num_polylines // 8
+    lanes = max(1, num_polylines // 8)
     lines = [np.stack([np.linspace(-140, 140, 8 * 19 + 1), np.full(8 * 19 + 1, 3.5 * (k - lanes // 2))], -1) for k in range(lanes)]
     return make_scene(
         scenario_id=f"bench-{num_agents}", track_ids=[str(i) for i in range(num_agents)], states=states,
@@ -48,111 +62,172 @@ def synthetic_scene(num_agents: int, num_polylines: int = 128, seed: int = 0):
 
 def percentiles(samples_ms: list[float]) -> dict:
     a = np.asarray(samples_ms)
-    return {"p50_ms": round(float(np.percentile(a, 50)), 3), "p99_ms": round(float(np.percentile(a, 99)), 3),
-            "mean_ms": round(float(a.mean()), 3), "n": len(a)}
+    return {"p50_ms": round(float(np.percentile(a, 50)), 2), "p99_ms": round(float(np.percentile(a, 99)), 2), "n": len(a)}
 
 
-def time_it(fn, repeats: int, warmup: int) -> list[float]:
+def interleaved(fns: dict, repeats: int, warmup: int) -> dict:
+    """Time every function ``repeats`` times, round-robin, so that drifts in machine load hit all alike."""
     for _ in range(warmup):
-        fn()
-    samples = []
+        for fn in fns.values():
+            fn()
+    samples = {name: [] for name in fns}
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        samples.append((time.perf_counter() - t0) * 1e3)
-    return samples
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            samples[name].append((time.perf_counter() - t0) * 1e3)
+    return {name: percentiles(s) for name, s in samples.items()}
+
+
+def paper_model(dt: float):
+    """Random-init VRD at the paper's size (the defaults: hidden 128 is configs/av2.yaml's) with model step ``dt``."""
+    import torch
+
+    from vrd_lightning.model.world_model import VRDConfig, VRDModel
+
+    torch.manual_seed(0)
+    return VRDModel(VRDConfig(hidden_dim=128, model_dt_s=dt)).eval()
 
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ckpt_path", default=None, help="a VRD checkpoint (default: random-init VRD, default sizes)")
+    parser.add_argument("--ckpt", action="append", default=[], metavar="DT=PATH",
+                        help="a checkpoint for model step DT (default: random-init paper-size VRD)")
+    parser.add_argument("--dts", type=float, nargs="+", default=list(DTS))
     parser.add_argument("--agents", type=int, nargs="+", default=[16, 64, 128])
-    parser.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    parser.add_argument("--precisions", nargs="+", default=list(PRECISIONS), choices=PRECISIONS)
     parser.add_argument("--polylines", type=int, default=128)
-    parser.add_argument("--num_worlds", type=int, default=1)
-    parser.add_argument("--repeats", type=int, default=50)
-    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--validation_scenarios", type=int, default=24, help="generated scenarios for accuracy deltas")
+    parser.add_argument("--no_torch", action="store_true", help="skip the torch eager baseline")
+    parser.add_argument("--no_levers", action="store_true", help="skip the session-option levers")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_inference.json"))
     opts = parser.parse_args(argv)
 
     import onnxruntime as ort
     import torch
 
+    from datamodules.av2_datamodule import Av2DataModule
     from datamodules.scene import pad_scenes
     from serve.runtime import Runtime, encoder_inputs
-    from datamodules.av2_datamodule import Av2DataModule
-    from vrd_lightning.export import checkpoint_input_contract, export_model, input_contract, load_model
-    from vrd_lightning.model.world_model import VRDModel
+    from vrd_lightning.export import checkpoint_input_contract, export_model, input_contract, io_spec, load_model
+    from vrd_lightning.fused_graph import build_fused_dream
+    from vrd_lightning.precision import Precision, PrecisionRejected, check_supported
 
-    torch.manual_seed(0)
-    model = load_model(opts.ckpt_path) if opts.ckpt_path else VRDModel().eval()
-    # A random model has no training data: the AV2 DataModule's default settings stand in for them.
-    inputs = (
-        checkpoint_input_contract(opts.ckpt_path, model.config)
-        if opts.ckpt_path
-        else input_contract(Av2DataModule("unused"), model.config)
-    )
-    tmp = tempfile.mkdtemp(prefix="vrd-bench-")
-    export_model(model, tmp, inputs)
+    torch.set_num_threads(1)
+    checkpoints = dict(item.split("=", 1) for item in opts.ckpt)
+    started = time.perf_counter()
+    work = Path(tempfile.mkdtemp(prefix="vrd-bench-"))
+    scenes = {a: encoder_inputs(pad_scenes([synthetic_scene(a, opts.polylines)])) for a in opts.agents}
+    matrix, accuracy, models, levers = [], {}, {}, []
+    for dt in opts.dts:
+        ckpt = checkpoints.get(f"{dt:g}") or checkpoints.get(str(dt))
+        model = load_model(ckpt) if ckpt else paper_model(dt)
+        # A random model has no training data: the AV2 DataModule's default settings stand in for them.
+        contract = checkpoint_input_contract(ckpt, model.config) if ckpt else input_contract(Av2DataModule("unused"), model.config)
+        models[f"{dt:g}"] = {"checkpoint": ckpt or "random init", "config": model.config.to_dict(),
+                             "parameters": sum(p.numel() for p in model.parameters())}
+        runtimes = {}
+        for precision in opts.precisions:
+            try:
+                check_supported(Precision(precision))
+            except PrecisionRejected as error:
+                accuracy[f"{dt:g}/{precision}"] = {"offered": False, "unsupported": str(error)}
+                print(f"dt={dt:g} {precision}: {error}", flush=True)
+                continue
+            folder = work / f"dt{dt:g}-{precision}"
+            t0 = time.perf_counter()
+            manifest = export_model(model, folder, contract, precision=precision,
+                                    validation_scenarios=opts.validation_scenarios, enforce=False)
+            export_s = time.perf_counter() - t0
+            if precision != "fp32":
+                report = manifest["precision"]
+                accuracy[f"{dt:g}/{precision}"] = {k: report[k] for k in ("num_scenarios", "fp32", "reduced",
+                                                                            "relative_delta", "offered")}
+                print(f"dt={dt:g} {precision}: offered={report['offered']} relative deltas "
+                      + " ".join(f"{k} {100 * v:+.2f}%" for k, v in report["relative_delta"].items()), flush=True)
+            for mode in MODES:
+                t0 = time.perf_counter()
+                runtimes[(precision, mode)] = Runtime(folder, intra_op_threads=1, fused=mode == "fused")
+                print(f"dt={dt:g} {precision} {mode}: export {export_s:.1f} s, session load "
+                      f"{time.perf_counter() - t0:.1f} s", flush=True)
+        for agents, feeds in scenes.items():
+            fns = {key: (lambda r=r, f=feeds: r.forecast(f, 1)) for key, r in runtimes.items()}
+            if not opts.no_torch:
+                tfeeds = {k: torch.from_numpy(v) for k, v in feeds.items()}
 
-    results = []
-    for threads in opts.threads:
-        torch.set_num_threads(threads)
-        runtime = Runtime(tmp, intra_op_threads=threads)
-        for num_agents in opts.agents:
-            scene = synthetic_scene(num_agents, opts.polylines)
-            feeds = encoder_inputs(pad_scenes([scene]))
-            tfeeds = {k: torch.from_numpy(v) for k, v in feeds.items()}
+                def run_torch(tfeeds=tfeeds):
+                    with torch.inference_mode():
+                        model.forecast(tfeeds, 1)
 
-            def run_torch():
-                with torch.inference_mode():
-                    model.forecast(tfeeds, opts.num_worlds)
+                fns[("torch eager fp32", "step loop")] = run_torch
+            timed = interleaved(fns, opts.repeats, opts.warmup)
+            for (precision, mode), stats in timed.items():
+                row = {"dt_s": dt, "agents": agents, "mode": mode, "precision": precision, **stats}
+                matrix.append(row)
+                print(f"dt={dt:g} agents={agents:4d} {mode:9s} {precision:16s} p50 {stats['p50_ms']:8.2f} "
+                      f"p99 {stats['p99_ms']:8.2f} ms", flush=True)
+        if dt == TARGET["dt_s"] and not opts.no_levers and ("fp32", "fused") in runtimes:
+            levers = measure_levers(work / "dt0.1-fp32", model, scenes.get(TARGET["agents"]) or scenes[max(scenes)],
+                                    opts, Runtime, build_fused_dream, io_spec)
+        runtimes.clear()
 
-            def run_ort():
-                runtime.forecast(feeds, opts.num_worlds)
-
-            with torch.inference_mode():
-                expected = model.forecast(tfeeds, opts.num_worlds)[0].numpy()
-            error = float(np.abs(runtime.forecast(feeds, opts.num_worlds).trajectories - expected).max())
-            # Interleave the two so that machine load drifts hit both alike.
-            t_samples, o_samples = [], []
-            for _ in range(opts.warmup):
-                run_torch(), run_ort()
-            for _ in range(opts.repeats):
-                t_samples += time_it(run_torch, 1, 0)
-                o_samples += time_it(run_ort, 1, 0)
-            row = {
-                "threads": threads,
-                "agents": num_agents,
-                "polylines": scene.num_polylines,
-                "torch_eager": percentiles(t_samples),
-                "onnxruntime": percentiles(o_samples),
-                "max_abs_diff_m": error,
-            }
-            row["speedup_p50"] = round(row["torch_eager"]["p50_ms"] / row["onnxruntime"]["p50_ms"], 2)
-            results.append(row)
-            print(
-                f"threads={threads} agents={num_agents:4d} polylines={scene.num_polylines}  "
-                f"torch p50 {row['torch_eager']['p50_ms']:8.2f} p99 {row['torch_eager']['p99_ms']:8.2f} ms | "
-                f"ort p50 {row['onnxruntime']['p50_ms']:7.2f} p99 {row['onnxruntime']['p99_ms']:7.2f} ms | "
-                f"x{row['speedup_p50']:.2f}  |diff| {error:.1e} m",
-                flush=True,
-            )
+    target_rows = [r for r in matrix if r["dt_s"] == TARGET["dt_s"] and r["agents"] == TARGET["agents"]
+                   and r["precision"] in PRECISIONS]
+    best = min(target_rows, key=lambda r: r["p50_ms"]) if target_rows else None
     summary = {
-        "benchmark": "one full joint forecast (encode + dream to the model horizon), batch of one scene",
-        "model": {"config": model.config.to_dict(), "checkpoint": opts.ckpt_path,
-                  "parameters": sum(p.numel() for p in model.parameters())},
-        "num_worlds": opts.num_worlds,
+        "benchmark": "one full joint forecast through serve.runtime.Runtime (encode + dream to the 6 s horizon), "
+                     "one scene, one world, one thread",
+        "models": models,
+        "polylines": opts.polylines,
         "repeats": opts.repeats,
+        "matrix": matrix,
+        "accuracy": accuracy,
+        "levers": levers,
+        "target": {**TARGET, "best": best, "met": bool(best and best["p50_ms"] <= TARGET["p50_ms"])},
         "versions": {"torch": torch.__version__, "onnxruntime": ort.__version__, "python": platform.python_version()},
-        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "load_avg_1min": os.getloadavg()[0]},
-        "results": results,
+        "machine": {"cpu_count": os.cpu_count(), "platform": platform.platform(), "affinity": sorted(os.sched_getaffinity(0)),
+                    "load_avg_1min_at_end": os.getloadavg()[0]},
+        "seconds": round(time.perf_counter() - started, 1),
     }
     out = Path(opts.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=2))
-    print(f"written to {out}")
+    print(f"best at the target ({TARGET}): {best}; load average {os.getloadavg()[0]:.1f}; "
+          f"{summary['seconds']} s; written to {out}")
     return summary
+
+
+def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime, build_fused_dream, io_spec) -> list[dict]:
+    """Each session option alone against the default runtime (fused, fp32), and the fused graph without hoisting."""
+    import shutil
+
+    unhoisted = fp32_dir.parent / "dt0.1-fp32-unhoisted"
+    shutil.copytree(fp32_dir, unhoisted)
+    build_fused_dream(fp32_dir / "rssm_step.onnx", unhoisted / "dream.onnx", model.schedule,
+                      io_spec(model.config, 40)["dream"], hoist=False)
+    variants = {
+        "default (optimization all, arena on, no spinning, hoisted)": (fp32_dir, {}),
+        "graph_optimization=basic": (fp32_dir, {"graph_optimization": "basic"}),
+        "graph_optimization=disable": (fp32_dir, {"graph_optimization": "disable"}),
+        "memory_arena=off": (fp32_dir, {"memory_arena": False}),
+        "allow_spinning=on": (fp32_dir, {"allow_spinning": True}),
+        "fused graph without hoisting": (unhoisted, {}),
+    }
+    fns, loads = {}, {}
+    for name, (folder, kwargs) in variants.items():
+        t0 = time.perf_counter()
+        runtime = Runtime(folder, intra_op_threads=1, fused=True, verify=False, **kwargs)
+        loads[name] = round(time.perf_counter() - t0, 2)
+        fns[name] = lambda r=runtime: r.forecast(feeds, 1)
+    timed = interleaved(fns, opts.repeats, opts.warmup)
+    rows = []
+    for name, stats in timed.items():
+        rows.append({"lever": name, "session_load_s": loads[name], **stats})
+        print(f"lever {name:60s} p50 {stats['p50_ms']:8.2f} p99 {stats['p99_ms']:8.2f} ms  load {loads[name]:.1f} s",
+              flush=True)
+    return rows
 
 
 if __name__ == "__main__":
