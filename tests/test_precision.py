@@ -109,3 +109,15 @@ def test_bf16_is_refused_with_what_onnxruntime_said(export_checkpoint, tmp_path,
     err = capsys.readouterr().err
     assert "bf16 is not offered" in err and "MatMul" in err
     assert not (tmp_path / "bf16" / "manifest.json").exists()
+
+
+def test_the_server_reports_the_precision_and_its_validation(int8_artifacts):
+    from fastapi.testclient import TestClient
+
+    from serve.app import create_app
+
+    out, manifest, _ = int8_artifacts
+    with TestClient(create_app(out)) as client:
+        info = client.get("/v1/model").json()
+    assert info["precision"] == manifest["precision"] and info["precision"]["name"] == "int8"
+    assert set(info["precision"]["relative_delta"]) >= {"minADE1_3s", "actorMR1_6s"}

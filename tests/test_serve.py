@@ -65,6 +65,7 @@ def test_health_and_model_summary(client, export_artifacts):
     assert info["encoder_sha256"] == manifest["graphs"]["encoder"]["sha256"]
     assert info["dt_s"] == 0.5 and info["horizon_s"] == 6.0 and info["limits"]["max_agents"] == 256
     assert "vehicle" in info["agent_types"]
+    assert info["precision"] == {"name": "fp32"} and info["fused_dream"] is True
 
 
 @pytest.mark.parametrize("horizon_s, num_worlds", [(6.0, 1), (2.3, 3), (0.1, 6)])
