@@ -194,9 +194,41 @@ def main(argv=None) -> dict:
     out = Path(opts.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=2))
+    print(markdown(summary))
     print(f"best at the target ({TARGET}): {best}; load average {os.getloadavg()[0]:.1f}; "
           f"{summary['seconds']} s; written to {out}")
     return summary
+
+
+def markdown(summary: dict) -> str:
+    """The matrix, the accuracy deltas and the levers as README tables (``python -c`` can render a saved JSON)."""
+    agents = sorted({r["agents"] for r in summary["matrix"]})
+    lines = ["| dt | dream | precision | " + " | ".join(f"{a} agents p50 / p99 ms" for a in agents) + " |",
+             "|---|---|---|" + "---|" * len(agents)]
+    keys = sorted({(r["dt_s"], r["mode"], r["precision"]) for r in summary["matrix"]},
+                  key=lambda k: (k[0], k[2].startswith("torch"), k[2], k[1] != "step loop"))
+    for dt, mode, precision in keys:
+        cells = []
+        for a in agents:
+            row = next((r for r in summary["matrix"] if (r["dt_s"], r["mode"], r["precision"], r["agents"]) == (dt, mode, precision, a)), None)
+            cells.append(f"{row['p50_ms']:.1f} / {row['p99_ms']:.1f}" if row else "")
+        lines.append(f"| {dt:g} | {mode} | {precision} | " + " | ".join(cells) + " |")
+    for key, report in summary["accuracy"].items():
+        dt, precision = key.split("/")
+        if "unsupported" in report:
+            lines.append(f"| {dt} | both | {precision} | " + " | ".join(["not offered: no CPU kernels"] * len(agents)) + " |")
+    lines += ["", "| dt / precision | offered | " + " | ".join(
+        next((list(r["relative_delta"]) for r in summary["accuracy"].values() if "relative_delta" in r), [])) + " |"]
+    width = len(lines[-1].split("|")) - 4
+    lines.append("|---|---|" + "---|" * width)
+    for key, report in summary["accuracy"].items():
+        if "relative_delta" in report:
+            lines.append(f"| {key} | {'yes' if report['offered'] else 'no'} | "
+                         + " | ".join(f"{100 * v:+.2f} %" for v in report["relative_delta"].values()) + " |")
+    if summary["levers"]:
+        lines += ["", "| lever (64 agents, dt 0.1, fp32, fused) | p50 ms | p99 ms | session load s |", "|---|---|---|---|"]
+        lines += [f"| {r['lever']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['session_load_s']:.1f} |" for r in summary["levers"]]
+    return "\n".join(lines)
 
 
 def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime, build_fused_dream, io_spec) -> list[dict]:
