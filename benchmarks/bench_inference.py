@@ -245,12 +245,14 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime, build_fuse
         "graph_optimization=disable": (fp32_dir, {"graph_optimization": "disable"}),
         "memory_arena=off": (fp32_dir, {"memory_arena": False}),
         "allow_spinning=on": (fp32_dir, {"allow_spinning": True}),
+        # Meaningless under `taskset -c 1` (two threads on one core); on an idle machine it shows the second core.
+        "intra_op_threads=2": (fp32_dir, {"intra_op_threads": 2}),
         "fused graph without hoisting": (unhoisted, {}),
     }
     fns, loads = {}, {}
     for name, (folder, kwargs) in variants.items():
         t0 = time.perf_counter()
-        runtime = Runtime(folder, intra_op_threads=1, fused=True, verify=False, **kwargs)
+        runtime = Runtime(folder, **{"intra_op_threads": 1, "fused": True, "verify": False, **kwargs})
         loads[name] = round(time.perf_counter() - t0, 2)
         fns[name] = lambda r=runtime: r.forecast(feeds, 1)
     timed = interleaved(fns, opts.repeats, opts.warmup)
