@@ -17,7 +17,7 @@ TOOL_SUBCOMMANDS = {
     "generate": "write simulated traffic in the real Argoverse 2 (`generate av2`) or inD (`generate ind`) format",
     "demo": "generate data, train VRD, and compare it with constant velocity (README's first command)",
     "plot": "draw dreamed rollouts against the ground truth as PNGs",
-    "export": "export a checkpoint's encoder and RSSM step to ONNX",
+    "export": "export a checkpoint's encoder, RSSM step and fused dream to ONNX (--precision fp32|int8|bf16)",
     "serve": "serve exported ONNX graphs over HTTP with onnxruntime",
 }
 
