@@ -1,4 +1,4 @@
-"""``vrd export``: a checkpoint's encoder and RSSM step as two self-contained ONNX graphs plus a manifest.
+"""``vrd export``: a checkpoint's encoder, RSSM step and fused dream as self-contained ONNX graphs plus a manifest.
 
 The serving process (:mod:`serve`) runs these graphs with onnxruntime and loops over the step graph with the loop
 :meth:`VRDModel.dream` runs (:mod:`vrd_lightning.model.dream_loop`); it never imports torch.
