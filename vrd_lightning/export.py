@@ -1,7 +1,8 @@
 """``vrd export``: a checkpoint's encoder, RSSM step and fused dream as self-contained ONNX graphs plus a manifest.
 
-The serving process (:mod:`serve`) runs these graphs with onnxruntime and loops over the step graph with the loop
-:meth:`VRDModel.dream` runs (:mod:`vrd_lightning.model.dream_loop`); it never imports torch.
+The serving process (:mod:`serve`) runs these graphs with onnxruntime: the fused dream, or the step graph in the
+loop :meth:`VRDModel.dream` runs (:mod:`vrd_lightning.model.dream_loop`), which also built the fused graph; it never
+imports torch.
 
 Outputs in ``--out_dir``:
 
