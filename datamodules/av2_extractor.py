@@ -429,6 +429,9 @@ def extract_scenario(
     ego_xy = tracks.states[ego[0], PRESENT_INDEX, :2]
     try:
         lines = map_polylines(static_map, ego_xy, map_radius_m, include_lane_boundaries)
+        # The off-road rate's drivable area: av2's own drivable-area polygons (AV2 records no agent sizes, so the
+        # boxes take the class defaults).
+        drivable = [np.asarray(area.xyz[:, :2], dtype=np.float64) for area in static_map.get_scenario_vector_drivable_areas()]
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
         raise DataError(map_path, f"malformed map content: {type(error).__name__}: {error}") from error
 
@@ -450,6 +453,7 @@ def extract_scenario(
             map_radius_m=float("inf"),
             max_polyline_points=max_polyline_points,
             has_future=has_future,
+            drivable_polygons=drivable,
         )
     except ValueError as error:
         raise DataError(parquet_path, str(error)) from error

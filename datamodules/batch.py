@@ -40,6 +40,10 @@ class SceneBatch:
     has_future : (B,) bool -- the scene has ground truth (False on splits such as AV2 test).
     scenario_id : list[str] of length B
     track_ids : list[list[str]] -- per scene, the track id of each real agent row.
+    agent_size : (B, A, 2) float -- box length and width in metres (recorded, or the class defaults).
+    drivable_points : (B, Q, M, 2) float -- drivable-area polygons (rings) in the scene frame.
+    drivable_point_mask : (B, Q, M) bool
+    drivable_mask : (B, Q) bool -- real polygons; a scene without any has no drivable area to score against.
     """
 
     agent_history: torch.Tensor
@@ -59,6 +63,10 @@ class SceneBatch:
     has_future: torch.Tensor
     scenario_id: list[str]
     track_ids: list[list[str]]
+    agent_size: torch.Tensor
+    drivable_points: torch.Tensor
+    drivable_point_mask: torch.Tensor
+    drivable_mask: torch.Tensor
 
     @classmethod
     def collate(cls, scenes: list[SceneArrays]) -> "SceneBatch":

@@ -18,7 +18,7 @@ from datamodules.scene import SceneArrays
 log = logging.getLogger(__name__)
 
 #: Bump when the extractors change what they write, so that old caches are rebuilt.
-CACHE_FORMAT_VERSION = 1
+CACHE_FORMAT_VERSION = 2  # 2: agent sizes and drivable areas
 
 
 @dataclass(frozen=True)

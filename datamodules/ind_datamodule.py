@@ -1,147 +1,17 @@
 """The inD DataModule: real inD downloads (or generated recordings in the same format) as :class:`SceneBatch`.
 
-Layout: ``data_root/data/XX_{tracks,tracksMeta,recordingMeta}.csv`` and ``data_root/<maps_dir>/<location folder>/
-<map_file_pattern>``. Each (recording, split) is one cache :class:`Source`; the extractor is
-:func:`datamodules.ind_extractor.extract_recording` with the settings bound.
+Layout: ``data_root/data/XX_{tracks,tracksMeta,recordingMeta}.csv`` and ``data_root/maps/lanelets/<location folder>/
+*.osm``. The reader, segmenter and settings are the levelX family's (:class:`datamodules.levelx_datamodule.
+LevelXDataModule`); inD is its :data:`datamodules.levelx_formats.IND` format.
 """
 
 from __future__ import annotations
 
-import functools
-from pathlib import Path
-
-from datamodules.base import SPLITS, SceneDataModule
-from datamodules.cache import Extractor, Source
-from datamodules.errors import DataError
-from datamodules.ind_extractor import IndSettings, extract_recording, recording_splits
-from datamodules.ind_reader import DEFAULT_LOCATION_FOLDERS, recording_files
+from datamodules.levelx_datamodule import LevelXDataModule
+from datamodules.levelx_formats import IND
 
 
-class InDDataModule(SceneDataModule):
-    """inD, segmented into 11 s windows with split-safe time blocks.
+class InDDataModule(LevelXDataModule):
+    """inD, segmented into 11 s windows with split-safe time blocks (see :class:`LevelXDataModule`)."""
 
-    Parameters (beyond :class:`datamodules.base.SceneDataModule`'s)
-    ----------
-    window_s : window length (AV2's 11 s).
-    window_future_s : part of the window after the present step (6 s, so the present is at 4.9 s as in AV2); the
-        observation is the ``num_history_steps`` up to the present, the horizon ``horizon_s`` after it.
-    window_stride_s : time between the starts of consecutive windows.
-    split_mode : ``"time_blocks"`` (each recording cut into ``num_time_blocks`` blocks given to the splits by a
-        seeded permutation) or ``"recordings"`` (whole recordings to splits).
-    num_time_blocks, split_fractions, split_seed : the split assignment (80/10/10 of 10 blocks by default).
-    ego_selection : ``"nearest_center"`` (one scene per window, the vehicle present over the whole window nearest to
-        the intersection centre) or ``"each_vehicle"`` (one scene per such vehicle).
-    center_source : ``"map"`` (mean of the lanelet centerline points) or ``"tracks"`` (mean of track positions).
-    maps_dir : folder of the location folders, relative to ``data_root`` (or absolute).
-    location_folders : ``{locationId: folder or [folders, first existing wins]}``; default per IND_FORMAT.md.
-    map_file_pattern : glob of the map inside its folder.
-    map_backend : ``"auto"`` (lanelet2 when it imports, else XML), ``"lanelet2"`` or ``"xml"``.
-    use_map : load the maps (False: scenes without polylines).
-    recordings : keep only these recording ids (default all under ``data_root/data``).
-    """
-
-    cache_name = "ind"
-
-    def __init__(
-        self,
-        data_root: str,
-        *,
-        window_s: float = 11.0,
-        window_future_s: float = 6.0,
-        window_stride_s: float = 1.0,
-        split_mode: str = "time_blocks",
-        num_time_blocks: int = 10,
-        split_fractions: tuple[float, float, float] | list[float] = (0.8, 0.1, 0.1),
-        split_seed: int = 0,
-        ego_selection: str = "nearest_center",
-        center_source: str = "map",
-        maps_dir: str = "maps/lanelets",
-        location_folders: dict[int, str | list[str]] | None = None,
-        map_file_pattern: str = "*.osm",
-        map_backend: str = "auto",
-        use_map: bool = True,
-        recordings: list[int] | None = None,
-        test_split: str = "test",
-        **kwargs,
-    ):
-        super().__init__(data_root, test_split=test_split, **kwargs)
-        self.window_s = window_s
-        self.window_future_s = window_future_s
-        self.window_stride_s = window_stride_s
-        self.split_mode = split_mode
-        self.num_time_blocks = num_time_blocks
-        self.split_fractions = tuple(float(f) for f in split_fractions)
-        self.split_seed = split_seed
-        self.ego_selection = ego_selection
-        self.center_source = center_source
-        self.maps_dir = maps_dir
-        folders = DEFAULT_LOCATION_FOLDERS if location_folders is None else location_folders
-        self.location_folders = tuple(
-            sorted((int(k), (v,) if isinstance(v, str) else tuple(v)) for k, v in folders.items())
-        )
-        self.map_file_pattern = map_file_pattern
-        self.map_backend = map_backend
-        self.use_map = use_map
-        self.recordings = None if recordings is None else sorted(int(r) for r in recordings)
-        self.settings.validate()
-
-    @property
-    def settings(self) -> IndSettings:
-        maps = Path(self.maps_dir)
-        return IndSettings(
-            maps_dir=str(maps if maps.is_absolute() else self.data_root / maps),
-            num_history_steps=self.num_history_steps,
-            num_future_steps=self.num_future_steps,
-            map_radius_m=self.map_radius_m,
-            max_polyline_points=self.max_polyline_points,
-            window_s=self.window_s,
-            window_future_s=self.window_future_s,
-            window_stride_s=self.window_stride_s,
-            split_mode=self.split_mode,
-            num_time_blocks=self.num_time_blocks,
-            split_fractions=self.split_fractions,
-            split_seed=self.split_seed,
-            ego_selection=self.ego_selection,
-            center_source=self.center_source,
-            location_folders=self.location_folders,
-            map_file_pattern=self.map_file_pattern,
-            map_backend=self.map_backend,
-            use_map=self.use_map,
-        )
-
-    def extractor_settings(self) -> dict:
-        s = self.settings
-        return {
-            **super().extractor_settings(),
-            "window_s": s.window_s,
-            "window_future_s": s.window_future_s,
-            "window_stride_s": s.window_stride_s,
-            "split_mode": s.split_mode,
-            "num_time_blocks": s.num_time_blocks,
-            "split_fractions": list(s.split_fractions),
-            "split_seed": s.split_seed,
-            "ego_selection": s.ego_selection,
-            "center_source": s.center_source,
-            "location_folders": [[k, list(v)] for k, v in s.location_folders],
-            "map_file_pattern": s.map_file_pattern,
-            "map_backend": s.map_backend,
-            "use_map": s.use_map,
-            "maps_dir": s.maps_dir,
-        }
-
-    def extractor(self) -> Extractor:
-        return functools.partial(extract_recording, settings=self.settings)
-
-    def list_sources(self, split: str) -> list[Source]:
-        if split not in SPLITS:
-            raise ValueError(f"inD has splits {SPLITS}, got {split!r}")
-        data_dir = self.data_root / "data"
-        if not data_dir.is_dir():
-            raise DataError(data_dir, "not found (expected data_root/data/XX_tracks.csv, ...)")
-        files = recording_files(data_dir)
-        if self.recordings is not None:
-            files = [f for f in files if f.recording_id in self.recordings]
-        if self.split_mode == "recordings":
-            assignment = recording_splits([f.recording_id for f in files], self.split_fractions, self.split_seed)
-            files = [f for f in files if assignment[f.recording_id] == split]
-        return [Source(source_id=f"{f.tracks.name.split('_')[0]}-{split}", path=str(f.tracks), split=split) for f in files]
+    levelx = IND

@@ -1,4 +1,5 @@
-"""inD recordings to scenes: 25 Hz tracks resampled onto a 10 Hz grid and cut into split-safe windows.
+"""levelX (inD, rounD, exiD, highD) recordings to scenes: 25 Hz tracks resampled onto a 10 Hz grid and cut into
+split-safe windows. INTERACTION's full recordings (10 Hz) reuse the windowing (:mod:`datamodules.interaction`).
 
 Time grid: step ``k`` of a recording is at ``t = k / 10`` s, i.e. at frame ``k * frameRate / 10`` (2.5 at 25 Hz).
 A track is observed at step ``k`` when that frame lies within its first and last frame; its state there is linearly
@@ -26,7 +27,7 @@ import numpy as np
 
 from datamodules.cache import Source
 from datamodules.errors import DataError
-from datamodules.ind_map import LaneletMap, find_map_file, load_lanelet_map
+from datamodules.ind_map import LaneletMap, find_map_file, lane_marking_map, load_lanelet_map
 from datamodules.ind_reader import (
     DEFAULT_LOCATION_FOLDERS,
     check_against_meta,
@@ -35,6 +36,7 @@ from datamodules.ind_reader import (
     read_tracks_meta,
     track_bounds,
 )
+from datamodules.levelx_formats import levelx_format
 from datamodules.scene import SceneArrays, make_scene, wrap_angle
 from datamodules.vocabulary import DYNAMIC_AGENT_TYPES, AgentType
 
@@ -206,9 +208,14 @@ def count_windows(num_frames: int, frame_rate: float, block_labels: list[str], s
 
 @dataclass(frozen=True)
 class IndSettings:
-    """Everything the extractor needs; picklable, bound into :func:`extract_recording` by the DataModule."""
+    """Everything the extractor needs; picklable, bound into :func:`extract_recording` by the DataModule.
 
-    maps_dir: str
+    ``maps_dir`` is one folder or several (first existing wins); ``dataset`` names the
+    :class:`datamodules.levelx_formats.LevelXFormat` that reads the files.
+    """
+
+    maps_dir: str | tuple[str, ...]
+    dataset: str = "ind"
     num_history_steps: int = 40
     num_future_steps: int = 60
     map_radius_m: float = 150.0
@@ -270,19 +277,30 @@ class Recording:
     agent_type_per_track: np.ndarray  # in the order of track_bounds(tracks)
     lanelet_map: LaneletMap | None
     meta: object
+    dataset: str = "ind"
+    agent_size_per_track: np.ndarray | None = None  # (N, 2) length, width (0 where unknown)
+    ego_eligible_per_track: np.ndarray | None = None  # (N,) bool; default: vehicles and buses
+    track_names: list[str] | None = None  # default: the integer track ids
 
 
 def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
+    fmt = levelx_format(settings.dataset)
     tracks_path, meta_path, rec_path, prefix = recording_paths(tracks_path)
-    rec = read_recording_meta(rec_path)
-    tmeta = read_tracks_meta(meta_path)
-    tracks = read_tracks(tracks_path)
+    rec = read_recording_meta(rec_path, fmt)
+    tmeta = read_tracks_meta(meta_path, fmt)
+    tracks = read_tracks(tracks_path, fmt)
     rows = check_against_meta(tracks_path, tracks, meta_path, tmeta)
     lanelet_map = None
-    if settings.use_map:
+    if fmt.lane_markings:
+        # highD's map is in its recordingMeta; the road spans the tracks' x range (LEVELX_FORMAT.md).
+        lanelet_map = lane_marking_map(
+            rec.upper_lane_markings, rec.lower_lane_markings, float(tracks.x.min()), float(tracks.x.max())
+        )
+    elif settings.use_map:
         folders = {int(k): tuple(v) for k, v in settings.location_folders}
-        osm = find_map_file(Path(settings.maps_dir), rec.location_id, folders, settings.map_file_pattern)
-        lanelet_map = load_lanelet_map(osm, rec.x_utm_origin, rec.y_utm_origin, settings.map_backend)
+        dirs = [settings.maps_dir] if isinstance(settings.maps_dir, str) else list(settings.maps_dir)
+        osm = find_map_file([Path(d) for d in dirs], rec.location_id, folders, settings.map_file_pattern)
+        lanelet_map = load_lanelet_map(osm, rec.x_utm_origin, rec.y_utm_origin, settings.map_backend, fmt.utm_zone)
     return Recording(
         prefix=prefix,
         recording_id=rec.recording_id,
@@ -292,6 +310,9 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
         agent_type_per_track=tmeta.agent_type[rows],
         lanelet_map=lanelet_map,
         meta=rec,
+        dataset=fmt.name,
+        agent_size_per_track=np.stack([tmeta.length[rows], tmeta.width[rows]], axis=-1),
+        ego_eligible_per_track=np.isin(tmeta.class_name[rows], fmt.ego_classes),
     )
 
 
@@ -302,9 +323,9 @@ def frame_runs_for(recording: Recording, split: str, settings: IndSettings) -> l
     return split_frame_runs(recording.num_frames, labels, split)
 
 
-def scenario_name(prefix: str, present_step: int, suffix: str = "") -> str:
-    """``ind-<recording>-<present step on the 10 Hz grid, i.e. the present time in 0.1 s>[-<ego track id>]``."""
-    return f"ind-{prefix}-{present_step:06d}{suffix}"
+def scenario_name(prefix: str, present_step: int, suffix: str = "", dataset: str = "ind") -> str:
+    """``<dataset>-<recording>-<present step on the 10 Hz grid, i.e. the present time in 0.1 s>[-<ego track id>]``."""
+    return f"{dataset}-{prefix}-{present_step:06d}{suffix}"
 
 
 def parse_scenario_name(name: str) -> tuple[str, int, str | None]:
@@ -318,9 +339,14 @@ def window_scenes(recording: Recording, split: str, settings: IndSettings) -> li
     w = settings.windows
     polylines = recording.lanelet_map.polylines if recording.lanelet_map is not None else []
     polyline_types = recording.lanelet_map.types if recording.lanelet_map is not None else []
+    drivable = recording.lanelet_map.drivable if recording.lanelet_map is not None else []
     types_all = recording.agent_type_per_track
     dynamic = np.array([int(t) in {int(d) for d in DYNAMIC_AGENT_TYPES} for t in types_all])
-    is_ego_type = np.isin(types_all, EGO_TYPES)
+    is_ego_type = (
+        np.isin(types_all, EGO_TYPES) if recording.ego_eligible_per_track is None else recording.ego_eligible_per_track
+    )
+    sizes_all = recording.agent_size_per_track
+    names_all = recording.track_names
     scenes: list[SceneArrays] = []
     center = None
     if settings.center_source == "map" and recording.lanelet_map is not None and recording.lanelet_map.polylines:
@@ -363,12 +389,14 @@ def window_scenes(recording: Recording, split: str, settings: IndSettings) -> li
                 egos = [int(candidates[int(np.argmin(dist))])]
             else:
                 egos = [int(c) for c in candidates]
-            track_ids = [str(int(t)) for t in ids[rows]]
+            track_ids = (
+                [str(int(t)) for t in ids[rows]] if names_all is None else [names_all[int(r)] for r in rows]
+            )
             for ego in egos:
                 suffix = "" if settings.ego_selection == "nearest_center" else f"-{track_ids[ego]}"
                 scenes.append(
                     make_scene(
-                        scenario_id=scenario_name(recording.prefix, int(k_present), suffix),
+                        scenario_id=scenario_name(recording.prefix, int(k_present), suffix, recording.dataset),
                         track_ids=track_ids,
                         states=win,
                         valid=valid,
@@ -382,6 +410,8 @@ def window_scenes(recording: Recording, split: str, settings: IndSettings) -> li
                         polyline_types=polyline_types,
                         map_radius_m=settings.map_radius_m,
                         max_polyline_points=settings.max_polyline_points,
+                        agent_size=None if sizes_all is None else sizes_all[rows],
+                        drivable_polygons=drivable,
                     )
                 )
     return scenes

@@ -1,7 +1,9 @@
-"""inD Lanelet2 maps (OSM XML) as polylines in a recording's local frame.
+"""Lanelet2 maps (OSM XML) of the levelX datasets and INTERACTION as polylines in a recording's local frame.
 
-A map node at (lat, lon) goes to the tracks' frame by projecting to UTM zone 32N and subtracting the recording's
-(``xUtmOrigin``, ``yUtmOrigin``) (IND_FORMAT.md). Two back ends give the same result (they agree to micrometres):
+A map node at (lat, lon) goes to the tracks' frame by projecting to UTM and subtracting an origin. levelX: zone 32N
+minus the recording's (``xUtmOrigin``, ``yUtmOrigin``) (IND_FORMAT.md, LEVELX_FORMAT.md). INTERACTION: zone 31
+minus UTM31 of (0, 0) (INTERACTION_FORMAT.md): :func:`interaction_origin`. Two back ends give the same result
+(they agree to micrometres):
 
 - ``"lanelet2"``: ``lanelet2.io.load`` with a ``UtmProjector`` whose origin is the inverse-UTM of
   (``xUtmOrigin``, ``yUtmOrigin``), so that its local frame is the recording frame; centerlines are Lanelet2's.
@@ -11,7 +13,8 @@ A map node at (lat, lon) goes to the tracks' frame by projecting to UTM zone 32N
 ``"auto"`` uses Lanelet2 when it imports, else the XML parser.
 
 Output: each lanelet's centerline (LANE_CENTERLINE), each bound once (LANE_BOUNDARY, deduplicated by way id), and
-each crosswalk lanelet as its closed outline (CROSSWALK) instead of a centerline and bounds.
+each crosswalk lanelet as its closed outline (CROSSWALK) instead of a centerline and bounds. Every other lanelet's
+outline (left bound, then the right bound reversed) is a drivable-area polygon.
 """
 
 from __future__ import annotations
@@ -28,8 +31,12 @@ from datamodules.errors import DataError
 from datamodules.vocabulary import PolylineType
 
 UTM_ZONE = 32
-UTM_LETTER = "U"  # latitude band of Aachen (50.7 N); only the hemisphere matters for the projection
+UTM_LETTER = "N"  # only the hemisphere matters for the projection (and INTERACTION's nodes sit at latitude ~0)
+#: INTERACTION's maps: UTM zone 31 with the origin at (lat 0, lon 0) (INTERACTION_FORMAT.md, verified).
+INTERACTION_UTM_ZONE = 31
 CROSSWALK_SUBTYPES = ("crosswalk",)
+#: Lanelets that are no drivable area (INTERACTION and levelX tag sidewalks and crossings so).
+NOT_DRIVABLE_SUBTYPES = ("crosswalk", "walkway", "sidewalk", "stairs")
 
 
 @dataclass
@@ -40,6 +47,7 @@ class LaneletMap:
     types: list[int] = field(default_factory=list)  # PolylineType
     centerlines: list[np.ndarray] = field(default_factory=list)
     crosswalks: list[np.ndarray] = field(default_factory=list)
+    drivable: list[np.ndarray] = field(default_factory=list)  # closed outlines of the drivable lanelets
     path: str = ""
 
     def center(self) -> np.ndarray:
@@ -61,22 +69,30 @@ def lanelet2_available() -> bool:
     return True
 
 
-def local_to_latlon(x: np.ndarray, y: np.ndarray, x_utm_origin: float, y_utm_origin: float):
-    """Recording-frame metres to (lat, lon) degrees, by inverse UTM 32N of (x + xUtmOrigin, y + yUtmOrigin)."""
+def local_to_latlon(x: np.ndarray, y: np.ndarray, x_utm_origin: float, y_utm_origin: float, zone: int = UTM_ZONE):
+    """Recording-frame metres to (lat, lon) degrees, by inverse UTM (32N) of (x + xUtmOrigin, y + yUtmOrigin)."""
     return utm.to_latlon(
         np.asarray(x, dtype=np.float64) + x_utm_origin,
         np.asarray(y, dtype=np.float64) + y_utm_origin,
-        UTM_ZONE,
+        zone,
         northern=True,
         strict=False,
     )
 
 
-def latlon_to_local(lat: np.ndarray, lon: np.ndarray, x_utm_origin: float, y_utm_origin: float) -> np.ndarray:
-    """(lat, lon) degrees to the recording frame: UTM 32N minus (xUtmOrigin, yUtmOrigin). Returns (N, 2)."""
+def latlon_to_local(
+    lat: np.ndarray, lon: np.ndarray, x_utm_origin: float, y_utm_origin: float, zone: int = UTM_ZONE
+) -> np.ndarray:
+    """(lat, lon) degrees to the recording frame: UTM (32N) minus (xUtmOrigin, yUtmOrigin). Returns (N, 2)."""
     e, n, _, _ = utm.from_latlon(np.asarray(lat, dtype=np.float64), np.asarray(lon, dtype=np.float64),
-                                 force_zone_number=UTM_ZONE, force_zone_letter=UTM_LETTER)
+                                 force_zone_number=zone, force_zone_letter=UTM_LETTER)
     return np.stack([np.asarray(e) - x_utm_origin, np.asarray(n) - y_utm_origin], axis=-1)
+
+
+def interaction_origin() -> tuple[float, float]:
+    """INTERACTION's (x, y) UTM origin: UTM31 of (lat 0, lon 0), i.e. (166021.443..., 0)."""
+    e, n, _, _ = utm.from_latlon(0.0, 0.0, force_zone_number=INTERACTION_UTM_ZONE, force_zone_letter=UTM_LETTER)
+    return float(e), float(n)
 
 
 def _resample(line: np.ndarray, num: int) -> np.ndarray:
@@ -111,6 +127,8 @@ class _Builder:
             m.crosswalks.append(outline)
             return
         center = centerline_from_bounds(left, right) if center is None else center
+        if subtype not in NOT_DRIVABLE_SUBTYPES:
+            m.drivable.append(_outline(left, right))
         m.polylines.append(center)
         m.types.append(int(PolylineType.LANE_CENTERLINE))
         m.centerlines.append(center)
@@ -121,7 +139,7 @@ class _Builder:
                 m.types.append(int(PolylineType.LANE_BOUNDARY))
 
 
-def _load_xml(path: Path, x0: float, y0: float) -> LaneletMap:
+def _load_xml(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
     try:
         root = ET.parse(path).getroot()
     except (ET.ParseError, OSError) as error:
@@ -136,7 +154,7 @@ def _load_xml(path: Path, x0: float, y0: float) -> LaneletMap:
             raise DataError(path, f"node {node.attrib.get('id')!r} lacks a numeric id/lat/lon") from None
     if not ids:
         raise DataError(path, "no nodes")
-    xy = latlon_to_local(np.array(lats), np.array(lons), x0, y0)
+    xy = latlon_to_local(np.array(lats), np.array(lons), x0, y0, zone)
     node_index = {nid: i for i, nid in enumerate(ids)}
     ways: dict[int, np.ndarray] = {}
     for way in root.iter("way"):
@@ -166,15 +184,16 @@ def _load_xml(path: Path, x0: float, y0: float) -> LaneletMap:
     return builder.map
 
 
-def _load_lanelet2(path: Path, x0: float, y0: float) -> LaneletMap:
+def _load_lanelet2(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
     import lanelet2
     from lanelet2.io import Origin
     from lanelet2.projection import UtmProjector
 
-    lat0, lon0 = local_to_latlon(0.0, 0.0, x0, y0)
+    lat0, lon0 = local_to_latlon(0.0, 0.0, x0, y0, zone)
+    # Lanelet2's projector picks the zone of its origin, which is ``zone`` for every site these datasets have.
     projector = UtmProjector(Origin(float(lat0), float(lon0)))
     # The projector's local frame is UTM minus UTM(origin); UTM(origin) equals (x0, y0) up to the round trip.
-    e0, n0, _, _ = utm.from_latlon(float(lat0), float(lon0), force_zone_number=UTM_ZONE, force_zone_letter=UTM_LETTER)
+    e0, n0, _, _ = utm.from_latlon(float(lat0), float(lon0), force_zone_number=zone, force_zone_letter=UTM_LETTER)
     shift = np.array([e0 - x0, n0 - y0])
     try:
         lmap, errors = lanelet2.io.loadRobust(str(path), projector)
@@ -195,40 +214,87 @@ def _load_lanelet2(path: Path, x0: float, y0: float) -> LaneletMap:
 
 
 @functools.lru_cache(maxsize=16)
-def _load_cached(path: str, mtime: float, x0: float, y0: float, backend: str) -> LaneletMap:
+def _load_cached(path: str, mtime: float, x0: float, y0: float, backend: str, zone: int) -> LaneletMap:
     if backend == "auto":
         backend = "lanelet2" if lanelet2_available() else "xml"
     if backend == "lanelet2":
-        return _load_lanelet2(Path(path), x0, y0)
+        return _load_lanelet2(Path(path), x0, y0, zone)
     if backend == "xml":
-        return _load_xml(Path(path), x0, y0)
+        return _load_xml(Path(path), x0, y0, zone)
     raise ValueError(f"map backend must be 'auto', 'lanelet2' or 'xml', got {backend!r}")
 
 
-def load_lanelet_map(path: str | Path, x_utm_origin: float, y_utm_origin: float, backend: str = "auto") -> LaneletMap:
-    """Load an inD Lanelet2 map into the frame of a recording with the given UTM origin (memoised per process)."""
+def load_lanelet_map(
+    path: str | Path, x_utm_origin: float, y_utm_origin: float, backend: str = "auto", zone: int = UTM_ZONE
+) -> LaneletMap:
+    """Load a Lanelet2 map into the frame of a recording with the given UTM origin (memoised per process)."""
     path = Path(path)
     if not path.exists():
         raise DataError(path, "map file not found")
-    return _load_cached(str(path.resolve()), path.stat().st_mtime, float(x_utm_origin), float(y_utm_origin), backend)
+    return _load_cached(
+        str(path.resolve()), path.stat().st_mtime, float(x_utm_origin), float(y_utm_origin), backend, int(zone)
+    )
 
 
 def find_map_file(
-    maps_dir: Path,
+    maps_dir: Path | list[Path],
     location_id: int,
     location_folders: dict[int, tuple[str, ...] | list[str] | str],
     file_pattern: str = "*.osm",
 ) -> Path:
-    """The map of a location: the first existing folder of ``location_folders[location_id]``, its one match."""
-    candidates = location_folders.get(int(location_id))
-    if candidates is None:
-        raise DataError(maps_dir, f"no map folder is configured for locationId {location_id}")
+    """The map of a location, searched in each of ``maps_dir`` (first existing wins), in this order:
+
+    1. the first existing folder of ``location_folders[location_id]``, its first ``file_pattern`` match;
+    2. any folder named ``<N>_*`` or ``<NN>_*`` (rounD/exiD v2.1: ``maps/lanelet2/<N>_<name>/location<N>.osm``);
+    3. a file ``<N>_*.osm`` or ``location<N>.osm`` directly in the maps folder (exiD v2.0, rounD v1.0).
+    """
+    dirs = [Path(maps_dir)] if isinstance(maps_dir, (str, Path)) else [Path(d) for d in maps_dir]
+    existing = [d for d in dirs if d.is_dir()]
+    if not existing:
+        raise DataError(dirs[0] if dirs else Path("."), f"no maps folder (looked for {[str(d) for d in dirs]})")
+    candidates = location_folders.get(int(location_id), ())
     if isinstance(candidates, str):
         candidates = (candidates,)
-    for folder in candidates:
-        matches = sorted((maps_dir / folder).glob(file_pattern))
-        if matches:
-            return matches[0]
+    n = int(location_id)
+    for root in existing:
+        for folder in candidates:
+            matches = sorted((root / folder).glob(file_pattern))
+            if matches:
+                return matches[0]
+        for prefix in dict.fromkeys((f"{n}_", f"{n:02d}_")):
+            for folder in sorted(p for p in root.glob(f"{prefix}*") if p.is_dir()):
+                matches = sorted(folder.glob(file_pattern))
+                if matches:
+                    return matches[0]
+        for pattern in (f"{n}_*.osm", f"{n:02d}_*.osm", f"location{n}.osm"):
+            matches = sorted(p for p in root.glob(pattern) if p.is_file())
+            if matches:
+                return matches[0]
     raise DataError(
-        maps_dir, f"no map matching {file_pattern!r} in any of {list(candidates)} for locationId {location_id}"
+        existing[0], f"no map matching {file_pattern!r} for locationId {location_id} (looked in {list(candidates)}, "
+        f"'{n}_*' folders and files, and location{n}.osm)"
     )
+
+
+def lane_marking_map(upper: tuple[float, ...], lower: tuple[float, ...], x_min: float, x_max: float) -> LaneletMap:
+    """highD's map: straight lanes along x from the lane markings (y values in the file's downward frame).
+
+    Every marking is a LANE_BOUNDARY at y = -marking (the reader's y-up frame) over ``[x_min, x_max]``; between
+    consecutive markings of a carriageway runs a LANE_CENTERLINE, towards -x on the upper one (drivingDirection 1)
+    and +x on the lower one (LEVELX_FORMAT.md); each carriageway, first to last marking, is a drivable polygon.
+    """
+    lmap = LaneletMap(path="lane markings")
+    x = np.linspace(x_min, x_max, max(2, int(np.ceil((x_max - x_min) / 10.0)) + 1))
+    for markings, direction in ((upper, -1.0), (lower, 1.0)):
+        ys = -np.asarray(markings, dtype=np.float64)
+        xs = x if direction > 0 else x[::-1]
+        for y in ys:
+            lmap.polylines.append(np.stack([xs, np.full_like(xs, y)], axis=-1))
+            lmap.types.append(int(PolylineType.LANE_BOUNDARY))
+        for y0, y1 in zip(ys[:-1], ys[1:]):
+            center = np.stack([xs, np.full_like(xs, 0.5 * (y0 + y1))], axis=-1)
+            lmap.polylines.append(center)
+            lmap.types.append(int(PolylineType.LANE_CENTERLINE))
+            lmap.centerlines.append(center)
+        lmap.drivable.append(np.array([[x_min, ys[0]], [x_max, ys[0]], [x_max, ys[-1]], [x_min, ys[-1]]]))
+    return lmap

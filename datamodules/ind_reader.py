@@ -1,6 +1,11 @@
-"""Reading and validating the inD recording files (``XX_tracks.csv``, ``XX_tracksMeta.csv``, ``XX_recordingMeta.csv``).
+"""Reading and validating levelX recording files (``XX_tracks.csv``, ``XX_tracksMeta.csv``, ``XX_recordingMeta.csv``).
 
-The layout and the columns are those of the real download (``shared/data/IND_FORMAT.md``). The tracks are read with
+One reader for the levelX family, inD, rounD, exiD and highD: what differs between them (column names, classes,
+where the map lives, highD's corner positions and downward y) is data, a :class:`LevelXFormat` per dataset
+(:mod:`datamodules.levelx_formats`), and every function takes one (inD's by default).
+
+The layout and the columns are those of the real download (``shared/data/IND_FORMAT.md``, ``LEVELX_FORMAT.md``).
+The tracks are read with
 pyarrow's multi-threaded CSV reader, only the columns the loader needs; every problem is a
 :class:`datamodules.errors.DataError` that names the file and, where there is one, the data row (``row 1`` is the
 first line after the header, i.e. file line 2).
@@ -17,17 +22,12 @@ import pyarrow as pa
 import pyarrow.csv as pacsv
 
 from datamodules.errors import DataError
-from datamodules.vocabulary import AgentType
+from datamodules.levelx_formats import IND, LevelXFormat
 
 #: inD ``class`` values and the shared vocabulary they map to.
-CLASS_TO_AGENT_TYPE = {
-    "car": AgentType.VEHICLE,
-    "truck_bus": AgentType.BUS,
-    "pedestrian": AgentType.PEDESTRIAN,
-    "bicycle": AgentType.CYCLIST,
-}
+CLASS_TO_AGENT_TYPE = IND.class_map
 
-#: Every column of each file, in the order of the real files.
+#: Every column of each inD file, in the order of the real files (rounD's are the same; exiD appends columns).
 RECORDING_META_COLUMNS = (
     "recordingId", "locationId", "frameRate", "speedLimit", "weekday", "startTime", "duration", "numTracks",
     "numVehicles", "numVRUs", "latLocation", "lonLocation", "xUtmOrigin", "yUtmOrigin", "orthoPxToMeter",
@@ -41,20 +41,40 @@ TRACKS_COLUMNS = (
     "latAcceleration",
 )  # fmt: skip
 
-#: The columns the loader reads (and so requires); the others may be absent.
-REQUIRED_RECORDING_META = ("recordingId", "locationId", "frameRate", "xUtmOrigin", "yUtmOrigin")
-REQUIRED_TRACKS_META = ("trackId", "initialFrame", "finalFrame", "class")
-REQUIRED_TRACKS = ("trackId", "frame", "xCenter", "yCenter", "heading", "xVelocity", "yVelocity")
-_TRACK_FLOATS = ("xCenter", "yCenter", "heading", "xVelocity", "yVelocity")
+#: Optional recordingMeta values, parsed leniently (exiD's encoding of "no speed limit" is unverified).
+_OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit")
 
-#: Location folders under ``maps/lanelets`` per ``locationId``, first match wins (one release misspells
-#: ``construction``; which location-1 recordings use the construction map is not in the files, so it is a setting).
-DEFAULT_LOCATION_FOLDERS: dict[int, tuple[str, ...]] = {
-    1: ("01_bendplatz", "01_bendplatz_construction", "01_bendplatz_constuction"),
-    2: ("02_frankenburg",),
-    3: ("03_heckstrasse",),
-    4: ("04_aseag",),
-}
+#: Location folders under ``maps/lanelets`` per inD ``locationId``, first match wins.
+DEFAULT_LOCATION_FOLDERS: dict[int, tuple[str, ...]] = IND.folders
+
+
+def required_recording_meta(fmt: LevelXFormat) -> tuple[str, ...]:
+    cols = (fmt.recording_id_column, "locationId", "frameRate")
+    if fmt.utm_origin:
+        cols += ("xUtmOrigin", "yUtmOrigin")
+    if fmt.lane_markings:
+        cols += ("upperLaneMarkings", "lowerLaneMarkings")
+    return cols
+
+
+def required_tracks_meta(fmt: LevelXFormat) -> tuple[str, ...]:
+    return (fmt.track_id_column, "initialFrame", "finalFrame", "class")
+
+
+def required_tracks(fmt: LevelXFormat) -> tuple[str, ...]:
+    cols = (fmt.track_id_column, "frame", fmt.x_column, fmt.y_column)
+    if fmt.heading_column:
+        cols += (fmt.heading_column,)
+    cols += ("xVelocity", "yVelocity")
+    if fmt.corner_position:
+        cols += ("width", "height")
+    return cols
+
+
+#: The inD columns the loader reads (and so requires); the others may be absent.
+REQUIRED_RECORDING_META = required_recording_meta(IND)
+REQUIRED_TRACKS_META = required_tracks_meta(IND)
+REQUIRED_TRACKS = required_tracks(IND)
 
 _FILE_RE = re.compile(r"^(\d+)_tracks\.csv$")
 
@@ -91,13 +111,16 @@ class RecordingMeta:
     recording_id: int
     location_id: int
     frame_rate: float
-    x_utm_origin: float
-    y_utm_origin: float
+    x_utm_origin: float = 0.0
+    y_utm_origin: float = 0.0
     lat_location: float = float("nan")
     lon_location: float = float("nan")
     ortho_px_to_meter: float = float("nan")
     duration: float = float("nan")
     speed_limit: float = float("nan")
+    #: highD: lane-marking y values (metres, in the file's downward y), upper and lower carriageway.
+    upper_lane_markings: tuple[float, ...] = ()
+    lower_lane_markings: tuple[float, ...] = ()
 
 
 @dataclass
@@ -108,12 +131,12 @@ class TracksMeta:
     width: np.ndarray  # (N,) float64 (0 where absent)
     length: np.ndarray  # (N,) float64
     agent_type: np.ndarray  # (N,) int64 AgentType
-    class_name: np.ndarray  # (N,) str
+    class_name: np.ndarray  # (N,) str, lower case
 
 
 @dataclass
 class Tracks:
-    """Rows of ``XX_tracks.csv`` sorted by (trackId, frame), as float64/int64 columns."""
+    """Rows of ``XX_tracks.csv`` sorted by (track, frame), as float64/int64 columns, box centres in a y-up frame."""
 
     track_id: np.ndarray  # (R,) int64
     frame: np.ndarray  # (R,) int64
@@ -179,70 +202,87 @@ def _numeric(path: Path, table: pa.Table, name: str, dtype) -> np.ndarray:
     return values
 
 
-def read_recording_meta(path: str | Path) -> RecordingMeta:
-    """Read ``XX_recordingMeta.csv`` (one row). ``weekday`` and ``startTime`` are not parsed."""
+def _lenient_float(text: str) -> float:
+    try:
+        return float(text)
+    except ValueError:
+        return float("nan")
+
+
+def _markings(path: Path, name: str, text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in str(text).split(";") if v.strip())
+    except ValueError:
+        raise DataError(path, f"row 1 (line 2): {name} must be ';'-separated numbers, got {text!r}") from None
+    if len(values) < 2 or any(b <= a for a, b in zip(values, values[1:])):
+        raise DataError(path, f"row 1 (line 2): {name} must hold at least two increasing y values, got {text!r}")
+    return values
+
+
+def read_recording_meta(path: str | Path, fmt: LevelXFormat = IND) -> RecordingMeta:
+    """Read ``XX_recordingMeta.csv`` (one row). ``weekday`` and ``startTime`` are not parsed; the optional values
+    (speed limit, duration, ...) become NaN where they are not numbers."""
     path = Path(path)
     header = _header(path)
-    _check_columns(path, header, REQUIRED_RECORDING_META)
-    wanted = tuple(
-        c
-        for c in REQUIRED_RECORDING_META
-        + ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit")
-        if c in header
-    )
-    table = _read_csv(path, wanted, {c: pa.float64() for c in wanted})
+    required = required_recording_meta(fmt)
+    _check_columns(path, header, required)
+    markings = ("upperLaneMarkings", "lowerLaneMarkings") if fmt.lane_markings else ()
+    numeric = tuple(c for c in required if c not in markings)
+    optional = tuple(c for c in _OPTIONAL_RECORDING_META if c in header)
+    types = {c: pa.float64() for c in numeric}
+    types.update({c: pa.string() for c in optional + markings})
+    table = _read_csv(path, numeric + optional + markings, types)
     if table.num_rows != 1:
         raise DataError(path, f"expected exactly one data row, found {table.num_rows}")
-    value = {c: float(_numeric(path, table, c, np.float64)[0]) for c in REQUIRED_RECORDING_META}
-    extra = {}
-    for c in ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit"):
-        if c in table.column_names and table.column(c).null_count == 0:
-            extra[c] = float(table.column(c).to_numpy()[0])
+    value = {c: float(_numeric(path, table, c, np.float64)[0]) for c in numeric}
+    extra = {c: _lenient_float(table.column(c)[0].as_py() or "") for c in optional}
     if value["frameRate"] <= 0:
         raise DataError(path, f"row 1 (line 2): frameRate must be positive, got {value['frameRate']}")
+    lanes = {}
+    if fmt.lane_markings:
+        lanes = {
+            "upper_lane_markings": _markings(path, "upperLaneMarkings", table.column("upperLaneMarkings")[0].as_py()),
+            "lower_lane_markings": _markings(path, "lowerLaneMarkings", table.column("lowerLaneMarkings")[0].as_py()),
+        }
     return RecordingMeta(
-        recording_id=int(value["recordingId"]),
+        recording_id=int(value[fmt.recording_id_column]),
         location_id=int(value["locationId"]),
         frame_rate=value["frameRate"],
-        x_utm_origin=value["xUtmOrigin"],
-        y_utm_origin=value["yUtmOrigin"],
+        x_utm_origin=value.get("xUtmOrigin", 0.0),
+        y_utm_origin=value.get("yUtmOrigin", 0.0),
         lat_location=extra.get("latLocation", float("nan")),
         lon_location=extra.get("lonLocation", float("nan")),
         ortho_px_to_meter=extra.get("orthoPxToMeter", float("nan")),
         duration=extra.get("duration", float("nan")),
         speed_limit=extra.get("speedLimit", float("nan")),
+        **lanes,
     )
 
 
-def read_tracks_meta(path: str | Path) -> TracksMeta:
+def read_tracks_meta(path: str | Path, fmt: LevelXFormat = IND) -> TracksMeta:
     """Read ``XX_tracksMeta.csv``; an unknown ``class`` or inconsistent frames is a DataError naming the row."""
     path = Path(path)
     header = _header(path)
-    cols = REQUIRED_TRACKS_META + tuple(c for c in ("width", "length", "numFrames") if c in header)
-    table = _read_csv(
-        path,
-        cols,
-        {
-            "trackId": pa.int64(),
-            "initialFrame": pa.int64(),
-            "finalFrame": pa.int64(),
-            "numFrames": pa.int64(),
-            "width": pa.float64(),
-            "length": pa.float64(),
-            "class": pa.string(),
-        },
-    )
-    track_id = _numeric(path, table, "trackId", np.int64)
+    tid = fmt.track_id_column
+    size_cols = tuple(dict.fromkeys(c for c in (fmt.width_column, fmt.length_column) if c in header))
+    cols = required_tracks_meta(fmt) + size_cols + (("numFrames",) if "numFrames" in header else ())
+    types = {tid: pa.int64(), "initialFrame": pa.int64(), "finalFrame": pa.int64(), "numFrames": pa.int64(),
+             "class": pa.string()}  # fmt: skip
+    types.update({c: pa.float64() for c in size_cols})
+    table = _read_csv(path, cols, types)
+    track_id = _numeric(path, table, tid, np.int64)
     initial = _numeric(path, table, "initialFrame", np.int64)
     final = _numeric(path, table, "finalFrame", np.int64)
-    classes = np.asarray(table.column("class").to_pylist(), dtype=object)
+    classes = np.asarray([str(c).strip().lower() for c in table.column("class").to_pylist()], dtype=object)
+    class_map = fmt.class_map
     agent_type = np.empty(len(classes), dtype=np.int64)
     for row, name in enumerate(classes):
-        kind = CLASS_TO_AGENT_TYPE.get(str(name).strip())
+        kind = class_map.get(name)
         if kind is None:
+            note = f" ({fmt.class_note})" if fmt.class_note else ""
             raise DataError(
-                path, f"row {row + 1} (line {row + 2}): unknown class {name!r}; expected one of "
-                f"{sorted(CLASS_TO_AGENT_TYPE)}"
+                path, f"row {row + 1} (line {row + 2}): unknown class {table.column('class')[row].as_py()!r}; "
+                f"expected one of {sorted(class_map)}{note}"
             )
         agent_type[row] = int(kind)
     bad = final < initial
@@ -262,15 +302,19 @@ def read_tracks_meta(path: str | Path) -> TracksMeta:
     if (counts > 1).any():
         dup = uniq[counts > 1][0]
         row = int(np.argmax(track_id == dup))
-        raise DataError(path, f"row {row + 1} (line {row + 2}): duplicate trackId {dup}")
+        raise DataError(path, f"row {row + 1} (line {row + 2}): duplicate {tid} {dup}")
     zeros = np.zeros(len(track_id))
-    width = _numeric(path, table, "width", np.float64) if "width" in table.column_names else zeros
-    length = _numeric(path, table, "length", np.float64) if "length" in table.column_names else zeros
+    width = _numeric(path, table, fmt.width_column, np.float64) if fmt.width_column in size_cols else zeros
+    length = _numeric(path, table, fmt.length_column, np.float64) if fmt.length_column in size_cols else zeros
     return TracksMeta(track_id, initial, final, width, length, agent_type, classes.astype(str))
 
 
-def read_tracks(path: str | Path) -> Tracks:
-    """Read ``XX_tracks.csv`` (only :data:`REQUIRED_TRACKS`), sorted by (trackId, frame).
+def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
+    """Read ``XX_tracks.csv`` (only :func:`required_tracks`), sorted by (track, frame).
+
+    highD's rows are turned into the common convention here: the box centre ``(x + width/2, y + height/2)``, y and
+    vy negated (the file's y points down), and a heading (it has none) of ``atan2(vy, vx)``, or, below 0.5 m/s,
+    the direction of the track's mean x velocity.
 
     Raises
     ------
@@ -279,15 +323,18 @@ def read_tracks(path: str | Path) -> Tracks:
         the file and the data row (as it is in the file).
     """
     path = Path(path)
-    types = {c: pa.float64() for c in _TRACK_FLOATS}
-    types.update(trackId=pa.int64(), frame=pa.int64())
-    table = _read_csv(path, REQUIRED_TRACKS, types)
-    track_id = _numeric(path, table, "trackId", np.int64)
+    tid = fmt.track_id_column
+    float_cols = tuple(c for c in required_tracks(fmt) if c not in (tid, "frame"))
+    types = {c: pa.float64() for c in float_cols}
+    types.update({tid: pa.int64(), "frame": pa.int64()})
+    table = _read_csv(path, required_tracks(fmt), types)
+    track_id = _numeric(path, table, tid, np.int64)
     frame = _numeric(path, table, "frame", np.int64)
-    floats = {c: _numeric(path, table, c, np.float64) for c in _TRACK_FLOATS}
+    floats = {c: _numeric(path, table, c, np.float64) for c in float_cols}
     if track_id.size == 0:
         raise DataError(path, "no data rows")
-    # Real files are sorted by track then frame; sort only when they are not (keeping the file's row numbers).
+    # Real files are sorted by track then frame (highD by frame); sort only when they are not (keeping the file's
+    # row numbers).
     order = None
     same = track_id[1:] == track_id[:-1]
     if (track_id[1:] < track_id[:-1]).any() or (same & (frame[1:] < frame[:-1])).any():
@@ -306,15 +353,20 @@ def read_tracks(path: str | Path) -> Tracks:
         i = int(np.argmax(frame < 0))
         row = int(order[i]) if order is not None else i
         raise DataError(path, f"row {row + 1} (line {row + 2}): negative frame {frame[i]}")
-    return Tracks(
-        track_id=track_id,
-        frame=frame,
-        x=floats["xCenter"],
-        y=floats["yCenter"],
-        heading_deg=floats["heading"],
-        vx=floats["xVelocity"],
-        vy=floats["yVelocity"],
-    )
+    x, y = floats[fmt.x_column], floats[fmt.y_column]
+    vx, vy = floats["xVelocity"], floats["yVelocity"]
+    if fmt.corner_position:
+        x, y = x + 0.5 * floats["width"], y + 0.5 * floats["height"]
+    if fmt.y_down:
+        y, vy = -y, -vy
+    if fmt.heading_column:
+        heading = floats[fmt.heading_column]
+    else:
+        starts = np.flatnonzero(np.r_[True, track_id[1:] != track_id[:-1]])
+        mean_vx = np.add.reduceat(vx, starts) / np.diff(np.r_[starts, len(vx)])
+        along = np.where(np.repeat(mean_vx, np.diff(np.r_[starts, len(vx)])) < 0, 180.0, 0.0)
+        heading = np.where(np.hypot(vx, vy) >= 0.5, np.rad2deg(np.arctan2(vy, vx)), along)
+    return Tracks(track_id=track_id, frame=frame, x=x, y=y, heading_deg=heading, vx=vx, vy=vy)
 
 
 def track_bounds(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

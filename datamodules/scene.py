@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from datamodules.vocabulary import default_agent_sizes
+
 #: Columns of ``agent_history`` and ``agent_future``.
 STATE_FEATURES = ("x", "y", "heading", "vx", "vy")
 TIMESTEP_S = 0.1
@@ -43,6 +45,12 @@ class SceneArrays:
     origin : (2,) float64 -- the scene origin in the dataset frame.
     rotation : float -- the scene's x axis in the dataset frame, radians.
     has_future : bool -- False for splits without ground truth (AV2 test).
+    agent_size : (A, 2) float32 -- box length and width in metres: the dataset's where it records them, else the
+        class defaults of :data:`datamodules.vocabulary.DEFAULT_AGENT_SIZE` (filled in when omitted).
+    drivable_points : (Q, M, 2) float32 -- the drivable area as ``Q`` polygons (AV2 drivable areas, lanelet
+        outlines, highD carriageways) in the scene frame, each a ring of up to ``M`` points; (0, 1, 2) when the
+        dataset has no map.
+    drivable_point_mask : (Q, M) bool
     """
 
     scenario_id: str
@@ -60,6 +68,16 @@ class SceneArrays:
     origin: np.ndarray
     rotation: float
     has_future: bool = True
+    agent_size: np.ndarray | None = None
+    drivable_points: np.ndarray | None = None
+    drivable_point_mask: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.agent_size is None:
+            self.agent_size = default_agent_sizes(self.agent_type)
+        if self.drivable_points is None:
+            self.drivable_points = np.zeros((0, 1, 2), np.float32)
+            self.drivable_point_mask = np.zeros((0, 1), bool)
 
     @property
     def num_agents(self) -> int:
@@ -87,7 +105,7 @@ class SceneArrays:
     def load(cls, path: str | Path) -> "SceneArrays":
         """Read an ``.npz`` written by :meth:`save` (no pickle is ever loaded)."""
         with np.load(path, allow_pickle=False) as data:
-            values = {f.name: data[f.name] for f in dataclasses.fields(cls)}
+            values = {f.name: data[f.name] for f in dataclasses.fields(cls) if f.name in data.files}
         values["scenario_id"] = str(values["scenario_id"])
         values["ego_index"] = int(values["ego_index"])
         values["rotation"] = float(values["rotation"])
@@ -177,6 +195,8 @@ def make_scene(
     map_radius_m: float = 150.0,
     max_polyline_points: int = 20,
     has_future: bool = True,
+    agent_size: np.ndarray | None = None,
+    drivable_polygons: list[np.ndarray] | None = None,
 ) -> SceneArrays:
     """Build a :class:`SceneArrays` from tracks on the 10 Hz grid, all in the dataset frame.
 
@@ -189,6 +209,10 @@ def make_scene(
     num_future_steps : steps after the present that form the horizon (missing steps are masked).
     polylines : map polylines (N_i, 2) in the dataset frame; cropped to ``map_radius_m`` around the ego and split
         into pieces of at most ``max_polyline_points`` points.
+    agent_size : (A, 2) length, width in metres; rows that are not positive (inD's pedestrians record 0) and a
+        missing array take the class defaults.
+    drivable_polygons : rings (N_i, 2) in the dataset frame whose union is the drivable area; those whose bounding
+        box comes within ``map_radius_m`` of the ego are kept whole (a polygon cannot be cut like a polyline).
 
     Raises
     ------
@@ -221,6 +245,12 @@ def make_scene(
         polylines, polyline_types, origin, rotation, map_radius_m, max_polyline_points
     )
 
+    sizes = default_agent_sizes(agent_type)
+    if agent_size is not None:
+        given = np.asarray(agent_size, dtype=np.float32).reshape(-1, 2)
+        sizes = np.where((given > 0).all(axis=1, keepdims=True), given, sizes)
+    drivable_points, drivable_mask = _crop_polygons(drivable_polygons or [], origin, rotation, map_radius_m)
+
     return SceneArrays(
         scenario_id=str(scenario_id),
         track_ids=np.asarray(track_ids, dtype=str),
@@ -237,7 +267,29 @@ def make_scene(
         origin=origin,
         rotation=rotation,
         has_future=has_future,
+        agent_size=sizes,
+        drivable_points=drivable_points,
+        drivable_point_mask=drivable_mask,
     )
+
+
+def _crop_polygons(polygons: list[np.ndarray], origin: np.ndarray, rotation: float, radius_m: float):
+    """Polygons into the scene frame, those whose bounding box meets the disc of ``radius_m``, padded."""
+    kept = []
+    for ring in polygons:
+        ring = to_scene_frame(np.asarray(ring, dtype=np.float64).reshape(-1, 2), origin, rotation)
+        if len(ring) < 3:
+            continue
+        nearest = np.clip(0.0, ring.min(axis=0), ring.max(axis=0))  # the box's point nearest to the ego
+        if float(nearest @ nearest) <= radius_m**2:
+            kept.append(ring)
+    width = max([len(r) for r in kept], default=1)
+    points = np.zeros((len(kept), width, 2), np.float32)
+    mask = np.zeros((len(kept), width), bool)
+    for i, ring in enumerate(kept):
+        points[i, : len(ring)] = ring
+        mask[i, : len(ring)] = True
+    return points, mask
 
 
 def _crop_and_split_polylines(
@@ -302,13 +354,16 @@ PADDED_FIELDS = {
     "map_points": ("polylines", "points"),
     "map_point_mask": ("polylines", "points"),
     "map_type": ("polylines",),
+    "agent_size": ("agents",),
+    "drivable_points": ("drivable", "drivable_points"),
+    "drivable_point_mask": ("drivable", "drivable_points"),
 }
 
 
 def pad_scenes(scenes: list[SceneArrays], min_polylines: int = 1) -> dict[str, np.ndarray | list]:
     """Pad scenes to common sizes and stack them: the numpy form of :class:`datamodules.batch.SceneBatch`.
 
-    Adds ``agent_mask`` (B, A) and ``map_mask`` (B, P). At least ``min_polylines`` polyline slots exist even for
+    Adds ``agent_mask`` (B, A), ``map_mask`` (B, P) and ``drivable_mask`` (B, Q). At least ``min_polylines`` polyline slots exist even for
     map-less scenes, so that attention always has a key.
     """
     if not scenes:
@@ -316,7 +371,13 @@ def pad_scenes(scenes: list[SceneArrays], min_polylines: int = 1) -> dict[str, n
     num_agents = max(s.num_agents for s in scenes)
     num_polylines = max(max(s.num_polylines for s in scenes), min_polylines)
     num_points = max(s.map_points.shape[1] for s in scenes)
-    sizes = {"agents": num_agents, "polylines": num_polylines, "points": num_points}
+    sizes = {
+        "agents": num_agents,
+        "polylines": num_polylines,
+        "points": num_points,
+        "drivable": max(s.drivable_points.shape[0] for s in scenes),
+        "drivable_points": max(s.drivable_points.shape[1] for s in scenes),
+    }
     out: dict[str, np.ndarray | list] = {}
     for name, axes in PADDED_FIELDS.items():
         first = getattr(scenes[0], name)
@@ -328,9 +389,11 @@ def pad_scenes(scenes: list[SceneArrays], min_polylines: int = 1) -> dict[str, n
         out[name] = stacked
     out["agent_mask"] = np.zeros((len(scenes), num_agents), dtype=bool)
     out["map_mask"] = np.zeros((len(scenes), num_polylines), dtype=bool)
+    out["drivable_mask"] = np.zeros((len(scenes), sizes["drivable"]), dtype=bool)
     for b, scene in enumerate(scenes):
         out["agent_mask"][b, : scene.num_agents] = True
         out["map_mask"][b, : scene.num_polylines] = True
+        out["drivable_mask"][b, : scene.drivable_points.shape[0]] = True
     out["ego_index"] = np.array([s.ego_index for s in scenes], dtype=np.int64)
     out["origin"] = np.stack([np.asarray(s.origin, dtype=np.float64) for s in scenes])
     out["rotation"] = np.array([s.rotation for s in scenes], dtype=np.float64)

@@ -40,6 +40,26 @@ DYNAMIC_AGENT_TYPES = frozenset(
 )
 
 
+#: Box (length, width) in metres per class, for datasets (AV2) and agents (inD pedestrians) without a recorded size.
+#: Typical values, not measured: a mid-size car, a city bus, an adult walking, a bicycle, a motorcycle; the overlap
+#: rate uses them (vrd_lightning/metrics.py).
+DEFAULT_AGENT_SIZE: dict[AgentType, tuple[float, float]] = {
+    AgentType.VEHICLE: (4.5, 1.9),
+    AgentType.PEDESTRIAN: (0.6, 0.6),
+    AgentType.MOTORCYCLIST: (2.0, 0.8),
+    AgentType.CYCLIST: (1.8, 0.6),
+    AgentType.BUS: (12.0, 2.6),
+    AgentType.STATIC: (1.0, 1.0),
+    AgentType.BACKGROUND: (1.0, 1.0),
+    AgentType.CONSTRUCTION: (1.0, 1.0),
+    AgentType.RIDERLESS_BICYCLE: (1.8, 0.6),
+    AgentType.UNKNOWN: (1.0, 1.0),
+}
+
+#: Classes whose centre must stay on the drivable area (the off-road rate scores these).
+ROAD_VEHICLE_TYPES = frozenset({AgentType.VEHICLE, AgentType.BUS, AgentType.MOTORCYCLIST})
+
+
 class PolylineType(IntEnum):
     """Map polyline classes."""
 
@@ -54,6 +74,14 @@ def agent_type_names() -> list[str]:
 
 def polyline_type_names() -> list[str]:
     return [t.name.lower() for t in PolylineType]
+
+
+def default_agent_sizes(agent_type) -> "np.ndarray":
+    """(A, 2) float32 (length, width) of :data:`DEFAULT_AGENT_SIZE` for an (A,) array of :class:`AgentType`."""
+    import numpy as np
+
+    table = np.array([DEFAULT_AGENT_SIZE[t] for t in AgentType], dtype=np.float32)
+    return table[np.asarray(agent_type, dtype=np.int64)].reshape(-1, 2)
 
 
 NUM_AGENT_TYPES = len(AgentType)
