@@ -46,7 +46,10 @@ def test_constant_velocity_metrics_file(generated_av2_root, tmp_path):
     assert set(metrics) == {
         "minADE1_3s", "minFDE1_3s", "actorMR1_3s", "minADE1_6s", "minFDE1_6s", "actorMR1_6s",
         "num_scenarios", "num_scored_agents",
+        "overlapRate1_3s", "overlapRate1_6s", "offRoadRate1_3s", "offRoadRate1_6s",
     }
+    assert 0 <= metrics["overlapRate1_3s"] <= metrics["overlapRate1_6s"] <= 1
+    assert 0 <= metrics["offRoadRate1_3s"] <= metrics["offRoadRate1_6s"] <= 1
     assert metrics["num_scenarios"] > 0 and metrics["num_scored_agents"] >= metrics["num_scenarios"]
     assert 0 < metrics["minADE1_3s"] < metrics["minADE1_6s"] < metrics["minFDE1_6s"]
     assert 0 <= metrics["actorMR1_3s"] <= metrics["actorMR1_6s"] <= 1

@@ -9,7 +9,11 @@ import torch
 from torch import nn
 
 from datamodules.batch import SceneBatch
-from vrd_lightning.metrics import MultiWorldMetrics, horizon_label, scored_horizons
+from datamodules.vocabulary import ROAD_VEHICLE_TYPES
+from vrd_lightning.metrics import MultiWorldMetrics, OffRoadRate, OverlapRate, horizon_label, scored_horizons
+
+#: The consistency rates, scored on the most probable world (K = 1) at each reported horizon.
+RATE_METRICS = {"overlapRate": OverlapRate, "offRoadRate": OffRoadRate}
 
 
 @dataclass
@@ -53,53 +57,75 @@ class ForecastModule(pl.LightningModule):
         raise NotImplementedError
 
     # --- evaluation --------------------------------------------------------------------------------------------
-    def _stage_metrics(self, stage: str, num_future_steps: int) -> dict[str, MultiWorldMetrics]:
-        out = {}
-        for k in self.eval_num_worlds:
-            for steps in scored_horizons(num_future_steps):
-                key = f"{stage}_{k}_{steps}"
-                if key not in self.metrics:
-                    self.metrics[key] = MultiWorldMetrics(steps).to(self.device)
-                out[key] = self.metrics[key]
-        return out
+    def eval_group(self, dataloader_idx: int = 0) -> str:
+        """The name of an evaluation dataloader's dataset: ``""`` for one dataset; the dataset's name under a
+        :class:`datamodules.mixed.MixedDataModule` (its metrics are then prefixed with it)."""
+        trainer = getattr(self, "_trainer", None)
+        names = getattr(getattr(trainer, "datamodule", None), "eval_dataset_names", None)
+        return names[dataloader_idx] if names else ""
 
-    def _evaluate(self, batch: SceneBatch, stage: str) -> None:
+    def _metric(self, key: str, factory) -> torch.nn.Module:
+        if key not in self.metrics:
+            self.metrics[key] = factory().to(self.device)
+        return self.metrics[key]
+
+    def _evaluate(self, batch: SceneBatch, stage: str, dataloader_idx: int = 0) -> None:
         if not bool(batch.has_future.all()):
             raise ValueError(
                 f"scenes {[s for s, f in zip(batch.scenario_id, batch.has_future.tolist()) if not f][:3]} have no "
                 f"ground truth and cannot be scored; use `vrd predict` for them"
             )
+        group = self.eval_group(dataloader_idx)
         forecasts = {k: self.forecast(batch, num_worlds=k) for k in self.eval_num_worlds}
         truth = batch.agent_future[..., :2]
-        for key, metric in self._stage_metrics(stage, batch.num_future_steps).items():
-            k = int(key.split("_")[1])
-            metric.update(forecasts[k].trajectories, truth, batch.scored_mask)
+        # Metric keys: stage, dataset group, metric, worlds, steps, joined by "__" (ModuleDict keys cannot hold "/").
+        for k in self.eval_num_worlds:
+            for steps in scored_horizons(batch.num_future_steps):
+                metric = self._metric(f"{stage}__{group}__multi__{k}__{steps}", lambda: MultiWorldMetrics(steps))
+                metric.update(forecasts[k].trajectories, truth, batch.scored_mask)
+        world = forecasts[self.eval_num_worlds[0]].trajectories[:, 0]  # the most probable world
+        present = batch.agent_history[:, :, -1]
+        present_mask = batch.agent_history_mask[:, :, -1] & batch.agent_mask
+        vehicles = batch.scored_mask & torch.isin(
+            batch.agent_type, torch.tensor([int(t) for t in ROAD_VEHICLE_TYPES], device=batch.agent_type.device)
+        )
+        for steps in scored_horizons(batch.num_future_steps):
+            overlap = self._metric(f"{stage}__{group}__overlapRate__1__{steps}", lambda: OverlapRate(steps))
+            overlap.update(world, present, present_mask, batch.agent_size, batch.scored_mask)
+            offroad = self._metric(f"{stage}__{group}__offRoadRate__1__{steps}", lambda: OffRoadRate(steps))
+            offroad.update(world, vehicles, batch.drivable_points, batch.drivable_point_mask, batch.drivable_mask)
 
     def _log_metrics(self, stage: str) -> dict[str, float]:
+        """Compute, log and reset a stage's metrics; keys as ``minFDE1_6s``, ``<dataset>/minFDE1_6s`` per group."""
         results: dict[str, float] = {}
         for key, metric in self.metrics.items():
-            if not key.startswith(f"{stage}_") or not metric.update_called:
+            parts = key.split("__")
+            if len(parts) != 5 or parts[0] != stage or not metric.update_called:
                 continue
-            _, k, steps = key.split("_")
+            _, group, kind, k, steps = parts
+            prefix = f"{group}/" if group else ""
             values = metric.compute()
-            for name in ("minADE", "minFDE", "actorMR"):
-                results[metric_key(name, int(k), int(steps))] = float(values[name])
-            results["num_scenarios"] = int(values["num_scenarios"])
-            results["num_scored_agents"] = int(values["num_scored_agents"])
+            if kind == "multi":
+                for name in ("minADE", "minFDE", "actorMR"):
+                    results[prefix + metric_key(name, int(k), int(steps))] = float(values[name])
+                results[prefix + "num_scenarios"] = int(values["num_scenarios"])
+                results[prefix + "num_scored_agents"] = int(values["num_scored_agents"])
+            else:
+                results[prefix + metric_key(kind, int(k), int(steps))] = float(values)
             metric.reset()
         for name, value in results.items():
-            if not name.startswith("num_"):
+            if not name.split("/")[-1].startswith("num_") and value == value:  # NaN: a rate with nothing to rate
                 self.log(f"{stage}/{name}", value, prog_bar=name.startswith("minFDE1"), sync_dist=False)
         return results
 
-    def validation_step(self, batch: SceneBatch, batch_idx: int) -> None:
-        self._evaluate(batch, "val")
+    def validation_step(self, batch: SceneBatch, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._evaluate(batch, "val", dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
         self._log_metrics("val")
 
-    def test_step(self, batch: SceneBatch, batch_idx: int) -> None:
-        self._evaluate(batch, "test")
+    def test_step(self, batch: SceneBatch, batch_idx: int, dataloader_idx: int = 0) -> None:
+        self._evaluate(batch, "test", dataloader_idx)
 
     def on_test_epoch_end(self) -> None:
         self.test_results = self._log_metrics("test")

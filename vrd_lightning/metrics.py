@@ -1,7 +1,9 @@
-"""Argoverse 2 multi-world metrics (avgMinADE, avgMinFDE, actorMR) as torchmetrics, so DDP reduces them."""
+"""Forecasting metrics as torchmetrics, so DDP reduces them: Argoverse 2's multi-world avgMinADE, avgMinFDE and
+actorMR, and the joint-consistency overlap and off-road rates."""
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torchmetrics import Metric
 
@@ -85,3 +87,177 @@ def scored_horizons(num_future_steps: int) -> list[int]:
     """The horizons reported for a dataset horizon: 3 s always (when it fits), and the full horizon."""
     steps = [s for s in (30,) if s < num_future_steps]
     return steps + [num_future_steps]
+
+
+# --------------------------------------------------------------------------------------------------------------------
+# Joint-forecast consistency: overlap and off-road rates (Waymo's sim-agents checks, on one joint world)
+# --------------------------------------------------------------------------------------------------------------------
+
+
+def rollout_headings(trajectories: torch.Tensor, present_xy: torch.Tensor, present_heading: torch.Tensor,
+                     min_step_m: float = 0.05) -> torch.Tensor:  # fmt: skip
+    """Each step's heading of a forecast: the direction of its last displacement longer than ``min_step_m``.
+
+    A forecast gives positions only; a box needs a heading. Where an agent has not yet moved ``min_step_m`` in a
+    step (standing, or a pedestrian shuffling), the heading it last had is kept, starting from ``present_heading``.
+
+    Parameters
+    ----------
+    trajectories : (..., H, 2) positions after the present.
+    present_xy : (..., 2); present_heading : (...).
+
+    Returns
+    -------
+    (..., H) radians.
+    """
+    previous = torch.cat([present_xy[..., None, :], trajectories[..., :-1, :]], dim=-2)
+    step = trajectories - previous
+    moving = torch.linalg.norm(step, dim=-1) > min_step_m
+    angle = torch.atan2(step[..., 1], step[..., 0])
+    horizon = trajectories.shape[-2]
+    index = torch.where(moving, torch.arange(horizon, device=trajectories.device), -1)
+    last = torch.cummax(index, dim=-1).values  # the latest moving step so far, -1 if none
+    gathered = torch.gather(angle, -1, last.clamp(min=0))
+    return torch.where(last >= 0, gathered, present_heading[..., None].to(angle.dtype))
+
+
+def box_corners(center: torch.Tensor, heading: torch.Tensor, size: torch.Tensor) -> torch.Tensor:
+    """(..., 4, 2) corners of boxes with centres (..., 2), headings (...) and (length, width) sizes (..., 2)."""
+    half = size / 2
+    signs = torch.tensor([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]], device=center.device, dtype=center.dtype)
+    local = signs * half[..., None, :].to(center.dtype)  # (..., 4, 2)
+    cos, sin = torch.cos(heading)[..., None], torch.sin(heading)[..., None]
+    x = local[..., 0] * cos - local[..., 1] * sin
+    y = local[..., 0] * sin + local[..., 1] * cos
+    return torch.stack([x, y], dim=-1) + center[..., None, :]
+
+
+def boxes_overlap(corners_a: torch.Tensor, corners_b: torch.Tensor) -> torch.Tensor:
+    """Whether two sets of convex quadrilaterals (..., 4, 2) intersect (interiors), by the separating-axis test.
+
+    Two boxes are apart exactly when some edge normal of either separates their projections; touching edges count
+    as apart.
+    """
+    def axes(corners: torch.Tensor) -> torch.Tensor:
+        edges = torch.roll(corners, -1, dims=-2) - corners  # (..., 4, 2); two of them suffice for a rectangle
+        return torch.stack([-edges[..., :2, 1], edges[..., :2, 0]], dim=-1)  # (..., 2, 2)
+
+    corners_a, corners_b = torch.broadcast_tensors(corners_a, corners_b)
+    normals = torch.cat([axes(corners_a), axes(corners_b)], dim=-2)  # (..., 4, 2)
+    proj_a = torch.einsum("...kd,...cd->...kc", normals, corners_a)  # (..., 4 axes, 4 corners)
+    proj_b = torch.einsum("...kd,...cd->...kc", normals, corners_b)
+    separated = (proj_a.max(-1).values <= proj_b.min(-1).values) | (proj_b.max(-1).values <= proj_a.min(-1).values)
+    return ~separated.any(dim=-1)
+
+
+class OverlapRate(Metric):
+    """The share of scored agents whose forecast box overlaps another agent's forecast box at some step.
+
+    Every agent observed at the present step is forecast and has a box (its recorded length and width, or the class
+    defaults of :data:`datamodules.vocabulary.DEFAULT_AGENT_SIZE`) whose heading follows its forecast
+    (:func:`rollout_headings`). A scored agent counts once however many steps or agents it overlaps.
+
+    Parameters
+    ----------
+    num_steps : horizon prefix to check, in 10 Hz steps.
+    """
+
+    full_state_update = False
+
+    def __init__(self, num_steps: int):
+        super().__init__()
+        self.num_steps = num_steps
+        for name in ("num_overlapping", "num_agents"):
+            self.add_state(name, default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, trajectories: torch.Tensor, present: torch.Tensor, present_mask: torch.Tensor,
+               agent_size: torch.Tensor, scored_mask: torch.Tensor) -> None:  # fmt: skip
+        """Add a batch.
+
+        Parameters
+        ----------
+        trajectories : (B, A, H, 2) one joint world.
+        present : (B, A, 5) present states (x, y, heading, ...), in the trajectories' frame.
+        present_mask : (B, A) bool -- agents that are forecast (observed at the present).
+        agent_size : (B, A, 2) length, width.
+        scored_mask : (B, A) bool.
+        """
+        steps = self.num_steps
+        traj = trajectories[:, :, :steps].double()
+        heading = rollout_headings(traj, present[..., :2].double(), present[..., 2].double())
+        corners = box_corners(traj, heading, agent_size[:, :, None, :].double())  # (B, A, H, 4, 2)
+        num_agents = traj.shape[1]
+        any_overlap = torch.zeros(traj.shape[:2], dtype=torch.bool, device=traj.device)
+        # One agent against all others at a time: memory stays (B, A, H) instead of (B, A, A, H).
+        for a in range(num_agents):
+            candidates = scored_mask[:, a]
+            if not bool(candidates.any()):
+                continue
+            hits = boxes_overlap(corners[:, a : a + 1], corners)  # (B, A, H)
+            others = present_mask.clone()
+            others[:, a] = False
+            any_overlap[:, a] = (hits.any(-1) & others).any(-1) & candidates
+        self.num_overlapping += (any_overlap & scored_mask).sum()
+        self.num_agents += scored_mask.sum()
+
+    def compute(self) -> torch.Tensor:
+        """The rate; NaN when no agent was scored."""
+        return self.num_overlapping / self.num_agents if self.num_agents > 0 else torch.full_like(self.num_agents, torch.nan)
+
+
+def points_in_polygons(points: np.ndarray, polygons: np.ndarray, polygon_mask: np.ndarray,
+                       valid: np.ndarray) -> np.ndarray:  # fmt: skip
+    """Whether each point (N, 2) lies inside any valid ring of ``polygons`` (Q, M, 2) with point mask (Q, M)."""
+    from matplotlib.path import Path as MplPath
+
+    inside = np.zeros(len(points), dtype=bool)
+    for ring, mask, ok in zip(polygons, polygon_mask, valid):
+        if not ok or mask.sum() < 3:
+            continue
+        todo = ~inside
+        if not todo.any():
+            break
+        inside[todo] |= MplPath(ring[mask]).contains_points(points[todo])
+    return inside
+
+
+class OffRoadRate(Metric):
+    """The share of scored road vehicles whose forecast centre leaves the drivable area at some step.
+
+    The drivable area is the union of the scene's drivable polygons (AV2's drivable areas, the lanelet outlines of
+    the Lanelet2 datasets, highD's carriageways). Scenes without any polygon are left out. Road vehicles are
+    :data:`datamodules.vocabulary.ROAD_VEHICLE_TYPES`.
+    """
+
+    full_state_update = False
+
+    def __init__(self, num_steps: int):
+        super().__init__()
+        self.num_steps = num_steps
+        for name in ("num_offroad", "num_vehicles"):
+            self.add_state(name, default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
+
+    def update(self, trajectories: torch.Tensor, vehicle_mask: torch.Tensor, drivable_points: torch.Tensor,
+               drivable_point_mask: torch.Tensor, drivable_mask: torch.Tensor) -> None:  # fmt: skip
+        """Add a batch: trajectories (B, A, H, 2), vehicle_mask (B, A) bool (scored road vehicles), drivable
+        polygons (B, Q, M, 2) with masks (B, Q, M) and (B, Q), in the trajectories' frame."""
+        traj = trajectories[:, :, : self.num_steps].detach().double().cpu().numpy()
+        vehicles = vehicle_mask.cpu().numpy()
+        polygons = drivable_points.detach().double().cpu().numpy()
+        point_mask = drivable_point_mask.cpu().numpy()
+        polygon_mask = drivable_mask.cpu().numpy()
+        offroad = count = 0
+        for b in range(traj.shape[0]):
+            rows = np.flatnonzero(vehicles[b])
+            if len(rows) == 0 or not polygon_mask[b].any():
+                continue
+            points = traj[b, rows].reshape(-1, 2)
+            inside = points_in_polygons(points, polygons[b], point_mask[b], polygon_mask[b]).reshape(len(rows), -1)
+            offroad += int((~inside).any(axis=1).sum())
+            count += len(rows)
+        self.num_offroad += offroad
+        self.num_vehicles += count
+
+    def compute(self) -> torch.Tensor:
+        """The rate; NaN when no scored vehicle had a drivable area (e.g. a dataset read without its map)."""
+        return self.num_offroad / self.num_vehicles if self.num_vehicles > 0 else torch.full_like(self.num_vehicles, torch.nan)

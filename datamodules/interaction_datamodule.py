@@ -1,0 +1,164 @@
+"""The INTERACTION DataModule, for both layouts of a download (INTERACTION_FORMAT.md).
+
+- ``layout="recordings"``: ``data_root/recorded_trackfiles/<SCENARIO>/vehicle_tracks_NNN.csv`` (+ pedestrian files)
+  and ``data_root/maps/<SCENARIO>.osm``; each (file, split) is a cache :class:`Source`, cut into 11 s windows with
+  inD's split-safe time blocks.
+- ``layout="cases"``: ``data_root/{train,val,test_multi-agent}/<SCENARIO>_{train,val,obs}.csv`` and the same maps;
+  each file is a source, each case a scene with 1 s observed and a 3 s horizon (``configs/interaction_cases.yaml``).
+  The splits are the release's own; ``test`` has no ground truth (``vrd predict`` only).
+- ``layout="auto"`` (default) reads the layout from the folders: ``recorded_trackfiles/`` means recordings,
+  ``train/`` or ``val/`` cases.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+from datamodules.base import SPLITS, SceneDataModule
+from datamodules.cache import Extractor, Source
+from datamodules.errors import DataError
+from datamodules.ind_extractor import IndSettings, recording_splits
+from datamodules.interaction_extractor import InteractionSettings, extract
+from datamodules.interaction_reader import case_files, recording_files
+
+
+def detect_layout(root: Path) -> str:
+    if (root / "recorded_trackfiles").is_dir():
+        return "recordings"
+    if (root / "train").is_dir() or (root / "val").is_dir():
+        return "cases"
+    raise DataError(root, "neither recorded_trackfiles/ (full recordings) nor train/ or val/ (cases) is here")
+
+
+class InteractionDataModule(SceneDataModule):
+    """INTERACTION as :class:`SceneBatch` (see the module docstring for the layouts, and
+    :mod:`datamodules.interaction_extractor` for the ego and scoring rules).
+
+    Parameters (beyond :class:`datamodules.base.SceneDataModule`'s)
+    ----------
+    layout : ``"auto"``, ``"recordings"`` or ``"cases"``.
+    window_s, window_future_s, window_stride_s, split_mode, num_time_blocks, split_fractions, split_seed,
+    ego_selection, center_source : layout A's segmenter, as :class:`datamodules.levelx_datamodule.LevelXDataModule`.
+    num_observed_frames : layout B: observed frames per case (the challenge's 10, i.e. 1 s).
+    maps_dir : the maps folder, relative to ``data_root`` (or absolute).
+    map_backend, use_map : as inD's.
+    scenarios : keep only these scenarios (default all).
+    """
+
+    cache_name = "interaction"
+
+    def __init__(
+        self,
+        data_root: str,
+        *,
+        layout: str = "auto",
+        window_s: float = 11.0,
+        window_future_s: float = 6.0,
+        window_stride_s: float = 1.0,
+        split_mode: str = "time_blocks",
+        num_time_blocks: int = 10,
+        split_fractions: tuple[float, float, float] | list[float] = (0.8, 0.1, 0.1),
+        split_seed: int = 0,
+        ego_selection: str = "nearest_center",
+        center_source: str = "map",
+        num_observed_frames: int = 10,
+        maps_dir: str = "maps",
+        map_backend: str = "auto",
+        use_map: bool = True,
+        scenarios: list[str] | None = None,
+        test_split: str | None = None,
+        **kwargs,
+    ):
+        root = Path(data_root)
+        self.layout = detect_layout(root) if layout == "auto" else layout
+        # Cases have ground truth in train and val only; recordings in every split.
+        default_test = "val" if self.layout == "cases" else "test"
+        super().__init__(data_root, test_split=test_split or default_test, **kwargs)
+        self.window_s = window_s
+        self.window_future_s = window_future_s
+        self.window_stride_s = window_stride_s
+        self.split_mode = split_mode
+        self.num_time_blocks = num_time_blocks
+        self.split_fractions = tuple(float(f) for f in split_fractions)
+        self.split_seed = split_seed
+        self.ego_selection = ego_selection
+        self.center_source = center_source
+        self.num_observed_frames = num_observed_frames
+        self.maps_dir = maps_dir
+        self.map_backend = map_backend
+        self.use_map = use_map
+        self.scenarios = None if scenarios is None else sorted(scenarios)
+        self.settings.validate()
+
+    @property
+    def settings(self) -> InteractionSettings:
+        maps = Path(self.maps_dir)
+        segmenter = IndSettings(
+            maps_dir="",
+            dataset="interaction",
+            num_history_steps=self.num_history_steps,
+            num_future_steps=self.num_future_steps,
+            map_radius_m=self.map_radius_m,
+            max_polyline_points=self.max_polyline_points,
+            window_s=self.window_s,
+            window_future_s=self.window_future_s,
+            window_stride_s=self.window_stride_s,
+            split_mode=self.split_mode,
+            num_time_blocks=self.num_time_blocks,
+            split_fractions=self.split_fractions,
+            split_seed=self.split_seed,
+            ego_selection=self.ego_selection,
+            center_source=self.center_source,
+        )
+        return InteractionSettings(
+            layout=self.layout,
+            maps_dir=str(maps if maps.is_absolute() else self.data_root / maps),
+            segmenter=segmenter,
+            num_observed_frames=self.num_observed_frames,
+            use_map=self.use_map,
+            map_backend=self.map_backend,
+        )
+
+    def extractor_settings(self) -> dict:
+        s = self.settings
+        seg = s.segmenter
+        return {
+            **super().extractor_settings(),
+            "layout": s.layout,
+            "maps_dir": s.maps_dir,
+            "num_observed_frames": s.num_observed_frames,
+            "use_map": s.use_map,
+            "map_backend": s.map_backend,
+            "window_s": seg.window_s,
+            "window_future_s": seg.window_future_s,
+            "window_stride_s": seg.window_stride_s,
+            "split_mode": seg.split_mode,
+            "num_time_blocks": seg.num_time_blocks,
+            "split_fractions": list(seg.split_fractions),
+            "split_seed": seg.split_seed,
+            "ego_selection": seg.ego_selection,
+            "center_source": seg.center_source,
+        }
+
+    def extractor(self) -> Extractor:
+        return functools.partial(extract, settings=self.settings)
+
+    def _keep(self, scenario: str) -> bool:
+        return self.scenarios is None or scenario in self.scenarios or scenario.rsplit("_", 1)[0] in self.scenarios
+
+    def list_sources(self, split: str) -> list[Source]:
+        if split not in SPLITS:
+            raise ValueError(f"INTERACTION has splits {SPLITS}, got {split!r}")
+        if self.layout == "cases":
+            return [
+                Source(source_id=f"{name}-{split}", path=str(path), split=split)
+                for name, path in case_files(self.data_root, split)
+                if self._keep(name)
+            ]
+        files = [f for f in recording_files(self.data_root) if self._keep(f[0])]
+        if self.split_mode == "recordings":
+            index = {name: i for i, (name, _, _) in enumerate(files)}
+            assignment = recording_splits(list(index.values()), self.split_fractions, self.split_seed)
+            files = [f for f in files if assignment[index[f[0]]] == split]
+        return [Source(source_id=f"{name}-{split}", path=str(vehicle), split=split) for name, vehicle, _ in files]

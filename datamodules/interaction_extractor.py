@@ -1,0 +1,216 @@
+"""INTERACTION to scenes, in its two layouts.
+
+- ``recordings`` (layout A): each ``vehicle_tracks_NNN.csv`` (with its pedestrian file) is a recording at the
+  file's own rate (10 Hz), cut by inD's segmenter (:func:`datamodules.ind_extractor.window_scenes`): 11 s windows,
+  4 s observed, split-safe time blocks, the same ego rule (the car observed over the whole window nearest to the
+  map's centre).
+- ``cases`` (layout B): each case of a ``<SCENARIO>_{train,val,obs}.csv`` is one scene. Its first
+  ``num_observed_frames`` (10, 1 s) frames are observed and the present is the last of them; the model's longer
+  history is masked before them. The rest (30 frames, 3 s) is the future. Ego: the case's ``interesting_agent``
+  where the file has one (test files); otherwise the car observed at the present and over the whole horizon that is
+  nearest to the mean position of the case's agents at the present. Scored: ``track_to_predict`` where the file
+  has it, otherwise every pedestrian or car observed at the present and over the whole horizon.
+
+Maps: ``maps/<SCENARIO>.osm`` in UTM zone 31 about (lat 0, lon 0) (INTERACTION_FORMAT.md), i.e. already in the tracks'
+frame, with the lanelet outlines as the drivable area.
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from datamodules.cache import Source
+from datamodules.errors import DataError
+from datamodules.ind_extractor import IndSettings, Recording, window_scenes
+from datamodules.ind_map import INTERACTION_UTM_ZONE, LaneletMap, interaction_origin, load_lanelet_map
+from datamodules.ind_reader import Tracks
+from datamodules.interaction_reader import (
+    PEDESTRIAN_ID_BASE,
+    InteractionTracks,
+    find_interaction_map,
+    merge_tracks,
+    read_interaction_csv,
+)
+from datamodules.scene import SceneArrays, make_scene
+from datamodules.vocabulary import DYNAMIC_AGENT_TYPES
+
+LAYOUTS = ("recordings", "cases")
+
+
+@dataclass(frozen=True)
+class InteractionSettings:
+    """What the extractor needs: the layout, the map, and (layout A) inD's segmenter settings."""
+
+    layout: str
+    maps_dir: str
+    segmenter: IndSettings
+    num_observed_frames: int = 10
+    use_map: bool = True
+    map_backend: str = "auto"
+
+    def validate(self) -> None:
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
+        if self.layout == "recordings":
+            self.segmenter.validate()
+        elif self.num_observed_frames < 1:
+            raise ValueError(f"num_observed_frames must be positive, got {self.num_observed_frames}")
+
+
+def load_map(settings: InteractionSettings, scenario: str) -> LaneletMap | None:
+    if not settings.use_map:
+        return None
+    path = find_interaction_map(Path(settings.maps_dir), scenario)
+    x0, y0 = interaction_origin()
+    return load_lanelet_map(path, x0, y0, settings.map_backend, INTERACTION_UTM_ZONE)
+
+
+def recording_from_tracks(name: str, tracks: InteractionTracks, lanelet_map: LaneletMap | None) -> Recording:
+    """Layout A: one recording's tracks as the segmenter's :class:`Recording` (frames are the file's steps)."""
+    levelx = Tracks(
+        track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
+        vx=tracks.vx, vy=tracks.vy,
+    )  # fmt: skip
+    starts = np.flatnonzero(np.r_[True, tracks.track[1:] != tracks.track[:-1]])
+    return Recording(
+        prefix=name,
+        recording_id=zlib.crc32(name.encode()) & 0x7FFFFFFF,
+        frame_rate=tracks.frame_rate,
+        num_frames=int(tracks.step.max()) + 1,
+        tracks=levelx,
+        agent_type_per_track=tracks.agent_type[starts],
+        lanelet_map=lanelet_map,
+        meta=None,
+        dataset="interaction",
+        # The official reader takes a track's size from its first row.
+        agent_size_per_track=np.stack([tracks.length[starts], tracks.width[starts]], axis=-1),
+        ego_eligible_per_track=tracks.is_car[starts],
+        track_names=[str(n) for n in tracks.name[starts]],
+    )
+
+
+def extract_recording(source: Source, settings: InteractionSettings) -> list[SceneArrays]:
+    """Layout A: ``source.path`` is a ``vehicle_tracks_NNN.csv``; its pedestrian file is read beside it."""
+    vehicle = Path(source.path)
+    number = vehicle.stem.rsplit("_", 1)[-1]
+    parts = [read_interaction_csv(vehicle, "vehicle")]
+    pedestrian = vehicle.with_name(f"pedestrian_tracks_{number}.csv")
+    if pedestrian.exists():
+        parts.append(read_interaction_csv(pedestrian, "pedestrian", id_base=PEDESTRIAN_ID_BASE))
+    try:
+        tracks = merge_tracks(parts)
+    except ValueError as error:
+        raise DataError(pedestrian, str(error)) from None
+    recording = recording_from_tracks(f"{vehicle.parent.name}_{number}", tracks, load_map(settings, vehicle.parent.name))
+    try:
+        return window_scenes(recording, source.split, settings.segmenter)
+    except ValueError as error:
+        if isinstance(error, DataError):
+            raise
+        raise DataError(source.path, str(error)) from None
+
+
+def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_map, settings: InteractionSettings):
+    """Layout B: every case of one file as a scene (see the module docstring for the ego and scoring rules)."""
+    seg = settings.segmenter
+    history, future = seg.num_history_steps, seg.num_future_steps
+    observed = settings.num_observed_frames
+    polylines = lanelet_map.polylines if lanelet_map is not None else []
+    polyline_types = lanelet_map.types if lanelet_map is not None else []
+    drivable = lanelet_map.drivable if lanelet_map is not None else []
+    dynamic = np.isin(tracks.agent_type, [int(t) for t in DYNAMIC_AGENT_TYPES])
+    has_future_file = tracks.to_predict is None or tracks.interesting is None
+    case_starts = np.flatnonzero(np.r_[True, tracks.case[1:] != tracks.case[:-1]])
+    case_ends = np.r_[case_starts[1:], tracks.num_rows]
+    seen: set[int] = set()
+    scenes = []
+    for lo, hi in zip(case_starts, case_ends):
+        case_id = int(tracks.case[lo])
+        if case_id in seen:
+            raise DataError(path, f"row {lo + 1} (line {lo + 2}): case {case_id} comes back after another case")
+        seen.add(case_id)
+        rows = np.arange(lo, hi)
+        first_step = int(tracks.step[rows].min())
+        t_starts = rows[np.r_[True, tracks.track[rows][1:] != tracks.track[rows][:-1]]]
+        t_index = np.searchsorted(t_starts, rows, side="right") - 1
+        num_steps = observed + future
+        k = tracks.step[rows] - first_step
+        inside = k < num_steps
+        states = np.zeros((len(t_starts), num_steps, 5))
+        valid = np.zeros((len(t_starts), num_steps), bool)
+        r, kk, ti = rows[inside], k[inside], t_index[inside]
+        states[ti, kk] = np.stack([tracks.x[r], tracks.y[r], tracks.heading[r], tracks.vx[r], tracks.vy[r]], -1)
+        valid[ti, kk] = True
+        keep = valid[:, :observed].any(axis=1)
+        at_present = valid[:, observed - 1]
+        full_future = at_present & valid[:, observed:].all(axis=1)
+        if has_future_file:
+            scored = dynamic[t_starts] & full_future
+            ego_ok = tracks.is_car[t_starts] & full_future
+            candidates = np.flatnonzero(ego_ok & keep)
+            if len(candidates) == 0:
+                continue
+            centre = states[at_present, observed - 1, :2].mean(axis=0)
+            ego = int(candidates[np.argmin(np.linalg.norm(states[candidates, observed - 1, :2] - centre, axis=1))])
+        else:
+            scored = np.logical_or.reduceat(tracks.to_predict[lo:hi], t_starts - lo)
+            marked = np.flatnonzero(np.logical_or.reduceat(tracks.interesting[lo:hi], t_starts - lo))
+            if len(marked) != 1:
+                raise DataError(path, f"row {lo + 1} (line {lo + 2}): case {case_id} marks {len(marked)} "
+                                      f"interesting_agent tracks; exactly one is the ego")  # fmt: skip
+            ego = int(marked[0])
+            if not at_present[ego]:
+                raise DataError(path, f"row {lo + 1} (line {lo + 2}): case {case_id}'s interesting_agent is not "
+                                      f"observed at its last observed frame")  # fmt: skip
+        kept = np.flatnonzero(keep)
+        ego_row = int(np.searchsorted(kept, ego))
+        scenes.append(
+            make_scene(
+                scenario_id=f"interaction-{scenario}-case{case_id:06d}",
+                track_ids=[str(tracks.name[t]) for t in t_starts[kept]],
+                states=states[kept],
+                valid=valid[kept],
+                agent_type=tracks.agent_type[t_starts[kept]],
+                scored_mask=scored[kept],
+                ego_index=ego_row,
+                present_index=observed - 1,
+                num_history_steps=history,
+                num_future_steps=future,
+                polylines=polylines,
+                polyline_types=polyline_types,
+                map_radius_m=seg.map_radius_m,
+                max_polyline_points=seg.max_polyline_points,
+                has_future=has_future_file,
+                agent_size=np.stack([tracks.length[t_starts[kept]], tracks.width[t_starts[kept]]], -1),
+                drivable_polygons=drivable,
+            )
+        )
+    return scenes
+
+
+def extract_cases(source: Source, settings: InteractionSettings) -> list[SceneArrays]:
+    """Layout B: ``source.path`` is one case file; its scenario names the map."""
+    path = Path(source.path)
+    suffix = {"train": "_train", "val": "_val", "test": "_obs"}[source.split]
+    scenario = path.stem[: -len(suffix)] if path.stem.endswith(suffix) else path.stem
+    tracks = read_interaction_csv(path, "case")
+    if tracks.step_ms != 100:
+        raise DataError(path, f"cases must be at 10 Hz (100 ms, INTERACTION_FORMAT.md); this file steps {tracks.step_ms} ms")
+    lanelet_map = load_map(settings, scenario)
+    try:
+        return case_scenes(path, scenario, tracks, lanelet_map, settings)
+    except ValueError as error:
+        if isinstance(error, DataError):
+            raise
+        raise DataError(path, str(error)) from None
+
+
+def extract(source: Source, settings: InteractionSettings) -> list[SceneArrays]:
+    """The extractor the cache runs, for either layout."""
+    if settings.layout == "recordings":
+        return extract_recording(source, settings)
+    return extract_cases(source, settings)

@@ -1,0 +1,252 @@
+"""Reading and validating INTERACTION track CSVs (``shared/data/INTERACTION_FORMAT.md``), both layouts.
+
+- Layout A, full recordings: ``recorded_trackfiles/<SCENARIO>/vehicle_tracks_NNN.csv`` (+ the optional
+  ``pedestrian_tracks_NNN.csv``, which has no ``psi_rad``, ``length`` or ``width``).
+- Layout B, the challenge's cases: ``{train,val}/<SCENARIO>_{train,val}.csv`` and
+  ``test_multi-agent/<SCENARIO>_obs.csv``, with a ``case_id`` (written as a float) and, in test files,
+  ``track_to_predict`` and ``interesting_agent``.
+
+The frame rate is read from the files: the step is the timestamps' common difference (100 ms in every file the
+notes know of), and a timestamp off that grid is a :class:`DataError` naming the file and the row (``row 1`` is the
+first line after the header, file line 2). Columns are read with pyarrow's CSV reader, only those needed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+
+from datamodules.errors import DataError
+from datamodules.ind_reader import _check_columns, _header, _numeric, _read_csv
+from datamodules.vocabulary import AgentType
+
+#: INTERACTION ``agent_type`` values. ``pedestrian/bicycle`` does not say which; it is read as a pedestrian (as
+#: dronalize does). Other values are unverified (trajdata raises on them).
+CLASS_TO_AGENT_TYPE = {"car": AgentType.VEHICLE, "pedestrian/bicycle": AgentType.PEDESTRIAN}
+EGO_CLASSES = ("car",)
+VEHICLE_COLUMNS = (
+    "track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length", "width",
+)  # fmt: skip
+PEDESTRIAN_COLUMNS = VEHICLE_COLUMNS[:8]
+CASE_COLUMNS = ("case_id",) + VEHICLE_COLUMNS
+TEST_COLUMNS = ("track_to_predict", "interesting_agent")
+#: Integer ids given to the tracks of a pedestrian file (their ids are strings such as ``P1``), above any vehicle's.
+PEDESTRIAN_ID_BASE = 1_000_000
+
+
+@dataclass
+class InteractionTracks:
+    """Rows sorted by (case, track, step), the track's name as in the file, every track's class and size.
+
+    ``step`` is ``timestamp_ms / step_ms``; ``track`` an integer id unique in the file (pedestrians from
+    :data:`PEDESTRIAN_ID_BASE`); ``case`` 0 in layout A.
+    """
+
+    case: np.ndarray  # (R,) int64
+    track: np.ndarray  # (R,) int64
+    step: np.ndarray  # (R,) int64
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray  # radians
+    vx: np.ndarray
+    vy: np.ndarray
+    agent_type: np.ndarray  # (R,) int64 AgentType
+    is_car: np.ndarray  # (R,) bool
+    length: np.ndarray  # (R,) float64, 0 where the file has none
+    width: np.ndarray
+    name: np.ndarray  # (R,) str, the file's track_id
+    step_ms: int
+    to_predict: np.ndarray | None = None  # (R,) bool, test files
+    interesting: np.ndarray | None = None  # (R,) bool, test files
+
+    @property
+    def num_rows(self) -> int:
+        return int(self.step.shape[0])
+
+    @property
+    def frame_rate(self) -> float:
+        return 1000.0 / self.step_ms
+
+
+def _classes(path: Path, table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+    names = table.column("agent_type").to_numpy(zero_copy_only=False).astype(str)
+    names = np.char.lower(np.char.strip(names))
+    kinds = np.full(len(names), -1, dtype=np.int64)
+    for name, kind in CLASS_TO_AGENT_TYPE.items():
+        kinds[names == name] = int(kind)
+    if (kinds < 0).any():
+        row = int(np.argmax(kinds < 0))
+        raise DataError(
+            path, f"row {row + 1} (line {row + 2}): unknown agent_type {names[row]!r}; expected one of "
+            f"{sorted(CLASS_TO_AGENT_TYPE)} (INTERACTION_FORMAT.md knows only these; others are unverified)"
+        )
+    return kinds, names == "car"
+
+
+def _optional_floats(path: Path, table: pa.Table, name: str, required: np.ndarray) -> np.ndarray:
+    """A float column that may be empty where ``required`` is False (non-cars' psi_rad/length/width)."""
+    if name not in table.column_names:
+        if required.any():
+            raise DataError(path, f"header (line 1) lacks column {name!r}, which car rows need")
+        return np.full(len(required), np.nan)
+    column = table.column(name)
+    values = column.to_numpy(zero_copy_only=False).astype(np.float64)
+    bad = (~np.isfinite(values)) & required
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise DataError(path, f"row {row + 1} (line {row + 2}): missing or non-finite value in column {name!r}")
+    return values
+
+
+def _flag(path: Path, table: pa.Table, name: str) -> np.ndarray:
+    return _numeric(path, table, name, np.float64) != 0
+
+
+def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int = 0) -> InteractionTracks:
+    """Read one INTERACTION CSV: ``kind`` is ``vehicle`` or ``pedestrian`` (layout A) or ``case`` (layout B).
+
+    Raises
+    ------
+    DataError
+        Missing columns, unparsable values, NaNs, unknown classes, timestamps off the grid, duplicate or missing
+        steps inside a track, a track whose rows are not contiguous (the official reader's rule); the message names
+        the file and the data row.
+    """
+    path = Path(path)
+    header = _header(path)
+    base = {"vehicle": VEHICLE_COLUMNS, "pedestrian": PEDESTRIAN_COLUMNS, "case": CASE_COLUMNS}[kind]
+    required = tuple(c for c in base if c not in ("psi_rad", "length", "width"))
+    _check_columns(path, header, required)
+    optional = tuple(c for c in ("psi_rad", "length", "width") + TEST_COLUMNS if c in header)
+    types = {c: pa.float64() for c in ("x", "y", "vx", "vy", "psi_rad", "length", "width", "case_id") + TEST_COLUMNS}
+    types.update(frame_id=pa.int64(), timestamp_ms=pa.int64(), agent_type=pa.string(), track_id=pa.string())
+    table = _read_csv(path, required + optional, types)
+    if table.num_rows == 0:
+        raise DataError(path, "no data rows")
+    names = table.column("track_id").to_numpy(zero_copy_only=False).astype(str)
+    if pc.any(pc.equal(pc.utf8_length(table.column("track_id")), 0)).as_py():
+        row = int(np.argmax(np.char.str_len(names) == 0))
+        raise DataError(path, f"row {row + 1} (line {row + 2}): empty track_id")
+    agent_type, is_car = _classes(path, table)
+    timestamp = _numeric(path, table, "timestamp_ms", np.int64)
+    x, y = _numeric(path, table, "x", np.float64), _numeric(path, table, "y", np.float64)
+    vx, vy = _numeric(path, table, "vx", np.float64), _numeric(path, table, "vy", np.float64)
+    psi = _optional_floats(path, table, "psi_rad", is_car)
+    length = np.nan_to_num(_optional_floats(path, table, "length", is_car), nan=0.0)
+    width = np.nan_to_num(_optional_floats(path, table, "width", is_car), nan=0.0)
+    # Non-cars' yaw: the velocity's direction where the file gives none (as trajdata does).
+    heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
+
+    case = np.zeros(len(names), dtype=np.int64)
+    if kind == "case":
+        case_f = _numeric(path, table, "case_id", np.float64)
+        bad = case_f != np.round(case_f)
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise DataError(path, f"row {row + 1} (line {row + 2}): case_id {case_f[row]} is not a whole number")
+        case = case_f.astype(np.int64)
+    # One integer per (case, track) name, in order of first appearance; rows of a track must be contiguous.
+    key = np.char.add(np.char.add(case.astype(str), "|"), names)
+    change = np.r_[True, key[1:] != key[:-1]]
+    run_keys = key[change]
+    uniq, first = np.unique(run_keys, return_index=True)
+    if len(uniq) != len(run_keys):
+        dup = np.ones(len(run_keys), bool)
+        dup[first] = False
+        run = int(np.argmax(dup))
+        row = int(np.flatnonzero(change)[run])
+        raise DataError(
+            path, f"row {row + 1} (line {row + 2}): track {names[row]!r} comes back after another track "
+            f"(INTERACTION's rows of a track are contiguous)"
+        )
+    track = id_base + np.cumsum(change) - 1
+    if kind == "vehicle" and all(n.isdigit() for n in names[change][:100]):
+        try:
+            track = id_base + names.astype(np.int64)
+        except ValueError:
+            pass
+
+    step_ms = _step_ms(path, timestamp, change)
+    off = timestamp % step_ms != 0
+    if off.any():
+        row = int(np.argmax(off))
+        raise DataError(
+            path, f"row {row + 1} (line {row + 2}): timestamp_ms {timestamp[row]} is not a multiple of the "
+            f"{step_ms} ms step of this file"
+        )
+    step = timestamp // step_ms
+    same = ~change[1:]
+    diff = step[1:] - step[:-1]
+    bad = same & (diff != 1)
+    if bad.any():
+        i = int(np.argmax(bad)) + 1
+        what = "duplicate timestamp" if diff[i - 1] == 0 else f"gap in timestamps ({timestamp[i - 1]} -> {timestamp[i]})"
+        raise DataError(path, f"row {i + 1} (line {i + 2}): {what} in track {names[i]!r}")
+    out = InteractionTracks(
+        case=case, track=track, step=step, x=x, y=y, heading=heading, vx=vx, vy=vy, agent_type=agent_type,
+        is_car=is_car, length=length, width=width, name=names, step_ms=int(step_ms),
+        to_predict=_flag(path, table, "track_to_predict") if "track_to_predict" in table.column_names else None,
+        interesting=_flag(path, table, "interesting_agent") if "interesting_agent" in table.column_names else None,
+    )  # fmt: skip
+    return out
+
+
+def _step_ms(path: Path, timestamp: np.ndarray, new_track: np.ndarray) -> int:
+    """The file's time step: the smallest positive timestamp difference inside a track (100 ms in INTERACTION)."""
+    diff = timestamp[1:] - timestamp[:-1]
+    inside = diff[~new_track[1:]]
+    positive = inside[inside > 0]
+    if positive.size == 0:
+        return 100  # one row per track: nothing in the file says otherwise, and the notes give 100 ms
+    step = int(positive.min())
+    return step
+
+
+def merge_tracks(parts: list[InteractionTracks]) -> InteractionTracks:
+    """Concatenate the vehicle and pedestrian files of one recording (same step)."""
+    if len(parts) == 1:
+        return parts[0]
+    steps = {p.step_ms for p in parts}
+    if len(steps) != 1:
+        raise ValueError(f"the vehicle and pedestrian files of a recording have different steps {sorted(steps)} ms")
+    fields = ("case", "track", "step", "x", "y", "heading", "vx", "vy", "agent_type", "is_car", "length", "width",
+              "name")  # fmt: skip
+    merged = {f: np.concatenate([getattr(p, f) for p in parts]) for f in fields}
+    return InteractionTracks(**merged, step_ms=parts[0].step_ms)
+
+
+def recording_files(root: str | Path) -> list[tuple[str, Path, Path | None]]:
+    """Layout A: (``<SCENARIO>_<NNN>``, vehicle file, pedestrian file or None), sorted."""
+    base = Path(root) / "recorded_trackfiles"
+    out = []
+    for vehicle in sorted(base.glob("*/vehicle_tracks_*.csv")):
+        number = vehicle.stem.rsplit("_", 1)[-1]
+        pedestrian = vehicle.with_name(f"pedestrian_tracks_{number}.csv")
+        out.append((f"{vehicle.parent.name}_{number}", vehicle, pedestrian if pedestrian.exists() else None))
+    return out
+
+
+#: Layout B: split -> (folder, file suffix).
+CASE_FOLDERS = {"train": ("train", "_train.csv"), "val": ("val", "_val.csv"), "test": ("test_multi-agent", "_obs.csv")}
+
+
+def case_files(root: str | Path, split: str) -> list[tuple[str, Path]]:
+    """Layout B: (scenario, file) of a split, sorted."""
+    folder, suffix = CASE_FOLDERS[split]
+    return [(p.name[: -len(suffix)], p) for p in sorted((Path(root) / folder).glob(f"*{suffix}"))]
+
+
+def find_interaction_map(maps_dir: Path, scenario: str) -> Path:
+    """``maps/<SCENARIO>.osm``; for a split scenario such as ``DR_CHN_Merging_ZS0`` also ``..._ZS.osm`` (which
+    file the multi-agent release names so is unverified)."""
+    tried = [maps_dir / f"{scenario}.osm"]
+    if scenario[-1:].isdigit():
+        tried.append(maps_dir / f"{scenario.rstrip('0123456789')}.osm")
+    for path in tried:
+        if path.is_file():
+            return path
+    raise DataError(maps_dir, f"no map for scenario {scenario!r}: looked for {[p.name for p in tried]}")
