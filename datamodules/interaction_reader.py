@@ -81,7 +81,7 @@ def _classes(path: Path, table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     if (kinds < 0).any():
         row = int(np.argmax(kinds < 0))
         raise DataError(
-            path, f"row {row + 1} (line {row + 2}): unknown agent_type {names[row]!r}; expected one of "
+            path, f"row {row + 1} (line {row + 2}): unknown agent_type {str(names[row])!r}; expected one of "
             f"{sorted(CLASS_TO_AGENT_TYPE)} (INTERACTION_FORMAT.md knows only these; others are unverified)"
         )
     return kinds, names == "car"
@@ -160,7 +160,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         run = int(np.argmax(dup))
         row = int(np.flatnonzero(change)[run])
         raise DataError(
-            path, f"row {row + 1} (line {row + 2}): track {names[row]!r} comes back after another track "
+            path, f"row {row + 1} (line {row + 2}): track {str(names[row])!r} comes back after another track "
             f"(INTERACTION's rows of a track are contiguous)"
         )
     track = id_base + np.cumsum(change) - 1
@@ -185,7 +185,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     if bad.any():
         i = int(np.argmax(bad)) + 1
         what = "duplicate timestamp" if diff[i - 1] == 0 else f"gap in timestamps ({timestamp[i - 1]} -> {timestamp[i]})"
-        raise DataError(path, f"row {i + 1} (line {i + 2}): {what} in track {names[i]!r}")
+        raise DataError(path, f"row {i + 1} (line {i + 2}): {what} in track {str(names[i])!r}")
     out = InteractionTracks(
         case=case, track=track, step=step, x=x, y=y, heading=heading, vx=vx, vy=vy, agent_type=agent_type,
         is_car=is_car, length=length, width=width, name=names, step_ms=int(step_ms),
@@ -196,14 +196,14 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
 
 
 def _step_ms(path: Path, timestamp: np.ndarray, new_track: np.ndarray) -> int:
-    """The file's time step: the smallest positive timestamp difference inside a track (100 ms in INTERACTION)."""
+    """The file's time step: the most common timestamp difference inside a track (100 ms in INTERACTION)."""
     diff = timestamp[1:] - timestamp[:-1]
     inside = diff[~new_track[1:]]
     positive = inside[inside > 0]
     if positive.size == 0:
         return 100  # one row per track: nothing in the file says otherwise, and the notes give 100 ms
-    step = int(positive.min())
-    return step
+    values, counts = np.unique(positive, return_counts=True)
+    return int(values[np.argmax(counts)])
 
 
 def merge_tracks(parts: list[InteractionTracks]) -> InteractionTracks:

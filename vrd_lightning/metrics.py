@@ -183,6 +183,7 @@ class OverlapRate(Metric):
         scored_mask : (B, A) bool.
         """
         steps = self.num_steps
+        scored_mask = scored_mask & present_mask  # an agent without a forecast box is not rated
         traj = trajectories[:, :, :steps].double()
         heading = rollout_headings(traj, present[..., :2].double(), present[..., 2].double())
         corners = box_corners(traj, heading, agent_size[:, :, None, :].double())  # (B, A, H, 4, 2)

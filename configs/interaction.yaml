@@ -1,0 +1,36 @@
+# VRD on INTERACTION's full recordings (data_root/recorded_trackfiles/<SCENARIO>/vehicle_tracks_NNN.csv + maps/).
+# Each recording (10 Hz) is cut into 11 s windows (4 s observed, then the horizon) in split-safe time blocks.
+#   vrd fit  --config configs/interaction.yaml --data.data_root /path/to/INTERACTION
+#   vrd test --config configs/interaction.yaml --data.data_root /path/to/INTERACTION --model=ConstantVelocity --metrics_out cv.json
+seed_everything: 0
+trainer:
+  max_epochs: 40
+  accelerator: auto
+  devices: auto
+  gradient_clip_val: 5.0
+  default_root_dir: runs/interaction
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        monitor: val/minFDE1_6s
+        mode: min
+model:
+  class_path: vrd_lightning.module.VRD
+  init_args:
+    horizon_s: 6.0
+    model_dt_s: 0.5
+    sequence_length: 2
+    hidden_dim: 128
+    eval_num_worlds: [1, 6]
+data:
+  class_path: datamodules.interaction_datamodule.InteractionDataModule
+  init_args:
+    data_root: data/interaction
+    layout: recordings
+    horizon_s: 6.0
+    batch_size: 32
+    num_workers: 2
+    window_stride_s: 1.0
+    split_mode: time_blocks
+    test_split: test

@@ -1,0 +1,38 @@
+# VRD on rounD (roundabouts; a download unpacked to data_root/{data,maps}).
+# The recordings are resampled to 10 Hz and cut into 11 s windows (4 s observed, then the horizon), in time blocks
+# that never share a frame across splits. Frame rate, origin and location come from each recording's files.
+#   vrd fit  --config configs/round.yaml --data.data_root /path/to/round
+#   vrd test --config configs/round.yaml --data.data_root /path/to/round --ckpt_path last --metrics_out m.json
+#   vrd test --config configs/round.yaml --data.data_root /path/to/round --model=ConstantVelocity --metrics_out cv.json
+seed_everything: 0
+trainer:
+  max_epochs: 40
+  accelerator: auto
+  devices: auto
+  gradient_clip_val: 5.0
+  default_root_dir: runs/round
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        monitor: val/minFDE1_6s
+        mode: min
+model:
+  class_path: vrd_lightning.module.VRD
+  init_args:
+    horizon_s: 6.0
+    model_dt_s: 0.5
+    sequence_length: 2
+    hidden_dim: 128
+    eval_num_worlds: [1, 6]
+data:
+  class_path: datamodules.levelx_datamodule.RounDDataModule
+  init_args:
+    data_root: data/round
+    horizon_s: 6.0
+    batch_size: 32
+    num_workers: 2
+    window_stride_s: 1.0
+    split_mode: time_blocks
+    ego_selection: nearest_center
+    test_split: test
