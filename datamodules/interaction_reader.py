@@ -73,18 +73,19 @@ class InteractionTracks:
 
 
 def _classes(path: Path, table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
-    names = table.column("agent_type").to_numpy(zero_copy_only=False).astype(str)
-    names = np.char.lower(np.char.strip(names))
-    kinds = np.full(len(names), -1, dtype=np.int64)
-    for name, kind in CLASS_TO_AGENT_TYPE.items():
-        kinds[names == name] = int(kind)
+    """Per row: AgentType and whether it is a car; the class strings are matched once per distinct value."""
+    encoded = pc.dictionary_encode(pc.utf8_lower(pc.utf8_trim_whitespace(table.column("agent_type")))).combine_chunks()
+    values = encoded.dictionary.to_pylist()
+    codes = encoded.indices.to_numpy(zero_copy_only=False)
+    table_kinds = np.array([int(CLASS_TO_AGENT_TYPE.get(v, -1)) for v in values], dtype=np.int64)
+    kinds = table_kinds[codes]
     if (kinds < 0).any():
         row = int(np.argmax(kinds < 0))
         raise DataError(
-            path, f"row {row + 1} (line {row + 2}): unknown agent_type {str(names[row])!r}; expected one of "
+            path, f"row {row + 1} (line {row + 2}): unknown agent_type {values[codes[row]]!r}; expected one of "
             f"{sorted(CLASS_TO_AGENT_TYPE)} (INTERACTION_FORMAT.md knows only these; others are unverified)"
         )
-    return kinds, names == "car"
+    return kinds, np.array([v == "car" for v in values], dtype=bool)[codes]
 
 
 def _optional_floats(path: Path, table: pa.Table, name: str, required: np.ndarray) -> np.ndarray:
@@ -127,9 +128,12 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     table = _read_csv(path, required + optional, types)
     if table.num_rows == 0:
         raise DataError(path, "no data rows")
-    names = table.column("track_id").to_numpy(zero_copy_only=False).astype(str)
-    if pc.any(pc.equal(pc.utf8_length(table.column("track_id")), 0)).as_py():
-        row = int(np.argmax(np.char.str_len(names) == 0))
+    encoded = pc.dictionary_encode(table.column("track_id")).combine_chunks()
+    dictionary = np.asarray(encoded.dictionary.to_pylist(), dtype=object)
+    codes = encoded.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    empty = np.array([len(str(v).strip()) == 0 for v in dictionary], dtype=bool)[codes]
+    if empty.any():
+        row = int(np.argmax(empty))
         raise DataError(path, f"row {row + 1} (line {row + 2}): empty track_id")
     agent_type, is_car = _classes(path, table)
     timestamp = _numeric(path, table, "timestamp_ms", np.int64)
@@ -141,7 +145,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     # Non-cars' yaw: the velocity's direction where the file gives none (as trajdata does).
     heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
 
-    case = np.zeros(len(names), dtype=np.int64)
+    case = np.zeros(len(codes), dtype=np.int64)
     if kind == "case":
         case_f = _numeric(path, table, "case_id", np.float64)
         bad = case_f != np.round(case_f)
@@ -149,27 +153,27 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
             row = int(np.argmax(bad))
             raise DataError(path, f"row {row + 1} (line {row + 2}): case_id {case_f[row]} is not a whole number")
         case = case_f.astype(np.int64)
-    # One integer per (case, track) name, in order of first appearance; rows of a track must be contiguous.
-    key = np.char.add(np.char.add(case.astype(str), "|"), names)
+    # One integer per (case, track), in order of first appearance; rows of a track must be contiguous.
+    key = case * (len(dictionary) + 1) + codes
     change = np.r_[True, key[1:] != key[:-1]]
     run_keys = key[change]
     uniq, first = np.unique(run_keys, return_index=True)
     if len(uniq) != len(run_keys):
         dup = np.ones(len(run_keys), bool)
         dup[first] = False
-        run = int(np.argmax(dup))
-        row = int(np.flatnonzero(change)[run])
+        row = int(np.flatnonzero(change)[int(np.argmax(dup))])
         raise DataError(
-            path, f"row {row + 1} (line {row + 2}): track {str(names[row])!r} comes back after another track "
-            f"(INTERACTION's rows of a track are contiguous)"
+            path, f"row {row + 1} (line {row + 2}): track {str(dictionary[codes[row]])!r} comes back after another "
+            f"track (INTERACTION's rows of a track are contiguous)"
         )
     track = id_base + np.cumsum(change) - 1
-    if kind == "vehicle" and all(n.isdigit() for n in names[change][:100]):
+    if kind == "vehicle":
+        # Vehicle ids are integers unique in the file: keep them as the track's integer id.
         try:
-            track = id_base + names.astype(np.int64)
+            track = id_base + np.asarray(dictionary, dtype=np.int64)[codes]
         except ValueError:
             pass
-
+    names = dictionary.astype(str)[codes]
     step_ms = _step_ms(path, timestamp, change)
     off = timestamp % step_ms != 0
     if off.any():

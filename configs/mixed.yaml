@@ -1,0 +1,49 @@
+# VRD on a mixture: Argoverse 2 and inD (add rounD, exiD, highD or INTERACTION the same way). Training draws scenes
+# by `weights`; validation and test score each dataset on its own, with metrics prefixed by its name
+# (val/av2/minFDE1_6s, val/ind/minFDE1_6s; `--metrics_out` keys av2/minFDE1_6s, ...). Every dataset must share the
+# history and horizon (10 Hz, 4 s observed, 6 s here).
+#   vrd fit  --config configs/mixed.yaml
+#   vrd test --config configs/mixed.yaml --ckpt_path runs/mixed/lightning_logs/version_0/checkpoints/last.ckpt --metrics_out m.json
+seed_everything: 0
+trainer:
+  max_epochs: 40
+  accelerator: auto
+  devices: auto
+  gradient_clip_val: 5.0
+  default_root_dir: runs/mixed
+  callbacks:
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        save_last: true
+        monitor: val/av2/minFDE1_6s
+        mode: min
+model:
+  class_path: vrd_lightning.module.VRD
+  init_args:
+    horizon_s: 6.0
+    model_dt_s: 0.5
+    sequence_length: 2
+    hidden_dim: 128
+    eval_num_worlds: [1, 6]
+data:
+  class_path: datamodules.mixed.MixedDataModule
+  init_args:
+    batch_size: 32
+    num_workers: 2
+    weights:
+      av2: 0.7
+      ind: 0.3
+    datasets:
+      av2:
+        class_path: datamodules.av2_datamodule.Av2DataModule
+        init_args:
+          data_root: data/av2
+          horizon_s: 6.0
+          batch_size: 32
+      ind:
+        class_path: datamodules.ind_datamodule.InDDataModule
+        init_args:
+          data_root: data/ind
+          horizon_s: 6.0
+          batch_size: 32
+          test_split: test

@@ -1,0 +1,129 @@
+"""Training on a mixture of datasets, validating and testing each on its own.
+
+It works because every DataModule yields the same :class:`datamodules.batch.SceneBatch` at 10 Hz in the same
+ego-centred frame; the mixture only checks that their windows (history and horizon) agree.
+"""
+
+from __future__ import annotations
+
+import lightning.pytorch as pl
+import torch
+from torch.utils.data import ConcatDataset, DataLoader, WeightedRandomSampler
+
+from datamodules.base import CachedSceneDataset, SceneDataModule
+from datamodules.batch import SceneBatch
+from datamodules.cache import Extractor, Source
+
+
+class MixedDataModule(SceneDataModule):
+    """Several DataModules at once: training draws scenes by per-dataset weights; validation and test give one
+    dataloader per dataset, so that the metrics come out per dataset, prefixed with its name
+    (``val/ind/minFDE1_6s``, and ``ind/minFDE1_6s`` in ``--metrics_out``).
+
+    Parameters
+    ----------
+    datasets : ``{name: DataModule}``; in a config, each is a ``class_path``/``init_args`` entry.
+    weights : ``{name: weight}``: the share of training scenes drawn from each dataset (with replacement);
+        default equal shares. A weight of 0 trains without that dataset but still validates and tests it.
+    batch_size, num_workers : of the training loader (evaluation uses each dataset's own loader).
+    epoch_size : training scenes per epoch; default the total number of training scenes.
+    seed : of the training sampler.
+    """
+
+    def __init__(
+        self,
+        datasets: dict[str, SceneDataModule],
+        weights: dict[str, float] | None = None,
+        batch_size: int = 16,
+        num_workers: int = 0,
+        epoch_size: int | None = None,
+        seed: int = 0,
+    ):
+        # Not SceneDataModule.__init__: a mixture has no data_root or cache of its own. (``__class__`` is named so
+        # that Lightning's save_hyperparameters finds this frame's arguments, as it does after a zero-argument super.)
+        _ = __class__
+        pl.LightningDataModule.__init__(self)
+        if not datasets:
+            raise ValueError("a mixture needs at least one dataset")
+        self.children = dict(datasets)
+        weights = {name: 1.0 for name in self.children} if weights is None else dict(weights)
+        unknown = set(weights) - set(self.children)
+        if unknown:
+            raise ValueError(f"weights name datasets {sorted(unknown)} that the mixture does not have")
+        self.weights = {name: float(weights.get(name, 0.0)) for name in self.children}
+        if any(w < 0 for w in self.weights.values()) or sum(self.weights.values()) <= 0:
+            raise ValueError(f"weights must be non-negative with a positive sum, got {self.weights}")
+        windows = {name: (dm.num_history_steps, dm.num_future_steps) for name, dm in self.children.items()}
+        if len(set(windows.values())) > 1:
+            raise ValueError(f"the datasets of a mixture must share history and horizon steps, got {windows}")
+        self.num_history_steps, _ = next(iter(windows.values()))
+        self.horizon_s = next(iter(self.children.values())).horizon_s
+        self.batch_size = batch_size
+        self.num_workers = num_workers
+        self.epoch_size = epoch_size
+        self.seed = seed
+        self.num_skipped = {}
+        # Checkpoints carry every child's settings, so the data a model was trained on can be rebuilt. From the CLI,
+        # the saved arguments are the config (class_path/init_args per dataset); from Python, the DataModules
+        # themselves, which are replaced by their own saved arguments.
+        self.save_hyperparameters()
+        if any(isinstance(v, SceneDataModule) for v in self.hparams["datasets"].values()):
+            self.hparams["datasets"] = {
+                name: {"class_path": f"{type(dm).__module__}.{type(dm).__qualname__}", "init_args": dict(dm.hparams)}
+                for name, dm in self.children.items()
+            }
+
+    @property
+    def eval_dataset_names(self) -> list[str]:
+        """The dataset of each validation/test dataloader, in order (read by the model to prefix its metrics)."""
+        return list(self.children)
+
+    def list_sources(self, split: str) -> list[Source]:
+        raise NotImplementedError("a mixture lists no sources of its own; see its datasets")
+
+    def extractor(self) -> Extractor:
+        raise NotImplementedError("a mixture extracts nothing itself; see its datasets")
+
+    def _attach(self) -> None:
+        for child in self.children.values():
+            child.trainer = self.trainer
+
+    def setup(self, stage: str) -> None:
+        self._attach()
+        for child in self.children.values():
+            child.setup(stage)
+
+    def train_dataloader(self) -> DataLoader:
+        self._attach()
+        parts, item_weights = [], []
+        for name, child in self.children.items():
+            train = child.dataset(child.splits["fit"])
+            if child.max_train_agents:
+                train = CachedSceneDataset(train.files, child.max_train_agents)
+            parts.append(train)
+            item_weights.append(torch.full((len(train),), self.weights[name] / max(len(train), 1), dtype=torch.double))
+        weights = torch.cat(item_weights)
+        sampler = WeightedRandomSampler(
+            weights, num_samples=self.epoch_size or len(weights), replacement=True,
+            generator=torch.Generator().manual_seed(self.seed),
+        )  # fmt: skip
+        return DataLoader(
+            ConcatDataset(parts),
+            batch_size=self.batch_size,
+            sampler=sampler,
+            num_workers=self.num_workers,
+            collate_fn=SceneBatch.collate,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def val_dataloader(self) -> list[DataLoader]:
+        self._attach()
+        return [child.val_dataloader() for child in self.children.values()]
+
+    def test_dataloader(self) -> list[DataLoader]:
+        self._attach()
+        return [child.test_dataloader() for child in self.children.values()]
+
+    def predict_dataloader(self) -> list[DataLoader]:
+        self._attach()
+        return [child.predict_dataloader() for child in self.children.values()]

@@ -1,0 +1,78 @@
+"""``configs/mixed.yaml``: train on generated AV2 and inD at once, then validate and test each dataset separately."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from datamodules.mixed import MixedDataModule
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def tiny_mixed_config(tmp_path: Path, av2_root: Path, ind_root: Path) -> Path:
+    """configs/mixed.yaml with the generated roots, a small model and a few steps."""
+    config = yaml.safe_load((REPO / "configs" / "mixed.yaml").read_text())
+    config["trainer"].update(
+        max_epochs=1, limit_train_batches=3, limit_val_batches=1, limit_test_batches=2, default_root_dir=str(tmp_path / "runs"),
+        enable_progress_bar=False, logger=False, accelerator="cpu", devices=1,
+    )  # fmt: skip
+    config["trainer"]["callbacks"][0]["init_args"]["dirpath"] = str(tmp_path / "ckpt")
+    config["model"]["init_args"].update(hidden_dim=32, num_candidates=16, global_layers=1)
+    config["data"]["init_args"].update(batch_size=4, num_workers=0)
+    children = config["data"]["init_args"]["datasets"]
+    for name, root in (("av2", av2_root), ("ind", ind_root)):
+        children[name]["init_args"].update(
+            data_root=str(root), cache_dir=str(tmp_path / "cache" / name), batch_size=4, preprocess_workers=1,
+            max_scenes_per_split=8,
+        )  # fmt: skip
+    path = tmp_path / "mixed.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def test_mixed_fit_trains_and_tests_each_dataset(generated_av2_root, generated_ind_root, tmp_path):
+    from vrd_lightning.cli import main
+
+    config = tiny_mixed_config(tmp_path, generated_av2_root, generated_ind_root)
+    main(["fit", "--config", str(config)])
+    last = tmp_path / "ckpt" / "last.ckpt"
+    assert last.exists()
+    checkpoint = torch.load(last, weights_only=True, map_location="cpu")
+    assert checkpoint["global_step"] >= 3
+    # The checkpoint names both datasets' settings (so their inputs can be rebuilt).
+    children = checkpoint["datamodule_hyper_parameters"]["datasets"]
+    assert set(children) == {"av2", "ind"} and children["ind"]["init_args"]["data_root"] == str(generated_ind_root)
+    # Validation scored AV2 on its own: the checkpoint callback monitors val/av2/minFDE1_6s (and fails without it).
+    state = next(v for k, v in checkpoint["callbacks"].items() if k.startswith("ModelCheckpoint"))
+    assert state["monitor"] == "val/av2/minFDE1_6s" and state["best_model_score"] is not None
+    out = tmp_path / "m.json"
+    main(["test", "--config", str(config), "--ckpt_path", str(last), "--metrics_out", str(out)])
+    metrics = json.loads(out.read_text())
+    for name in ("av2", "ind"):
+        assert metrics[f"{name}/num_scenarios"] > 0 and metrics[f"{name}/minFDE1_6s"] > 0
+        assert {f"{name}/overlapRate1_6s", f"{name}/offRoadRate1_6s", f"{name}/avgMinFDE6_6s"} <= set(metrics)
+    assert not any("/" not in key for key in metrics)  # every metric belongs to one dataset
+
+
+def test_mixed_sampling_follows_the_weights(generated_av2_root, generated_ind_root, tmp_path):
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.ind_datamodule import InDDataModule
+
+    av2 = Av2DataModule(str(generated_av2_root), cache_dir=str(tmp_path / "a"), preprocess_workers=1)
+    ind = InDDataModule(str(generated_ind_root), cache_dir=str(tmp_path / "i"), preprocess_workers=1)
+    mixed = MixedDataModule({"av2": av2, "ind": ind}, weights={"av2": 0.25, "ind": 0.75}, epoch_size=4000)
+    mixed.trainer = None
+    loader = mixed.train_dataloader()
+    sizes = [len(d) for d in loader.dataset.datasets]
+    drawn = torch.tensor(list(iter(loader.sampler)))
+    share_ind = float((drawn >= sizes[0]).double().mean())
+    assert share_ind == pytest.approx(0.75, abs=0.03)  # 4000 draws: 3 sigma is about 0.02
+    with pytest.raises(ValueError, match="share history and horizon"):
+        MixedDataModule({"av2": av2, "ind": InDDataModule(str(generated_ind_root), horizon_s=3.0)})
+    with pytest.raises(ValueError, match="does not have"):
+        MixedDataModule({"av2": av2}, weights={"waymo": 1.0})
