@@ -9,16 +9,21 @@ from pathlib import Path
 
 import yaml
 
-TABLE_COLUMNS = ("minADE1_3s", "minFDE1_3s", "actorMR1_3s", "minADE1_6s", "minFDE1_6s", "actorMR1_6s")
+TABLE_COLUMNS = (
+    "minADE1_3s", "minFDE1_3s", "actorMR1_3s", "minADE1_6s", "minFDE1_6s", "actorMR1_6s", "overlapRate1_6s",
+    "offRoadRate1_6s",
+)  # fmt: skip
 
 
 def format_table(results: dict[str, dict[str, float]]) -> str:
-    """A fixed-width table: one row per model, the paper's K=1 metrics at 3 s and 6 s."""
+    """A fixed-width table: one row per model, the paper's K=1 metrics at 3 s and 6 s, and the overlap and off-road
+    rates at 6 s."""
     columns = [c for c in TABLE_COLUMNS if any(c in r for r in results.values())]
     width = max(len(name) for name in results) + 2
-    lines = ["model".ljust(width) + "".join(c.rjust(13) for c in columns)]
+    sizes = [max(13, len(c) + 2) for c in columns]
+    lines = ["model".ljust(width) + "".join(c.rjust(n) for c, n in zip(columns, sizes))]
     for name, metrics in results.items():
-        lines.append(name.ljust(width) + "".join(f"{metrics.get(c, float('nan')):13.3f}" for c in columns))
+        lines.append(name.ljust(width) + "".join(f"{metrics.get(c, float('nan')):{n}.3f}" for c, n in zip(columns, sizes)))
     return "\n".join(lines)
 
 
