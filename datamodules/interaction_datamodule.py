@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 
@@ -21,6 +22,7 @@ from datamodules.errors import DataError
 from datamodules.ind_extractor import IndSettings, recording_splits
 from datamodules.interaction_extractor import InteractionSettings, extract
 from datamodules.interaction_reader import case_files, recording_files
+from datamodules.levelx_datamodule import segmenter_values
 
 
 def detect_layout(root: Path) -> str:
@@ -94,23 +96,7 @@ class InteractionDataModule(SceneDataModule):
     @property
     def settings(self) -> InteractionSettings:
         maps = Path(self.maps_dir)
-        segmenter = IndSettings(
-            maps_dir="",
-            dataset="interaction",
-            num_history_steps=self.num_history_steps,
-            num_future_steps=self.num_future_steps,
-            map_radius_m=self.map_radius_m,
-            max_polyline_points=self.max_polyline_points,
-            window_s=self.window_s,
-            window_future_s=self.window_future_s,
-            window_stride_s=self.window_stride_s,
-            split_mode=self.split_mode,
-            num_time_blocks=self.num_time_blocks,
-            split_fractions=self.split_fractions,
-            split_seed=self.split_seed,
-            ego_selection=self.ego_selection,
-            center_source=self.center_source,
-        )
+        segmenter = IndSettings(maps_dir="", dataset="interaction", **segmenter_values(self))
         return InteractionSettings(
             layout=self.layout,
             maps_dir=str(maps if maps.is_absolute() else self.data_root / maps),
@@ -121,25 +107,7 @@ class InteractionDataModule(SceneDataModule):
         )
 
     def extractor_settings(self) -> dict:
-        s = self.settings
-        seg = s.segmenter
-        return {
-            **super().extractor_settings(),
-            "layout": s.layout,
-            "maps_dir": s.maps_dir,
-            "num_observed_frames": s.num_observed_frames,
-            "use_map": s.use_map,
-            "map_backend": s.map_backend,
-            "window_s": seg.window_s,
-            "window_future_s": seg.window_future_s,
-            "window_stride_s": seg.window_stride_s,
-            "split_mode": seg.split_mode,
-            "num_time_blocks": seg.num_time_blocks,
-            "split_fractions": list(seg.split_fractions),
-            "split_seed": seg.split_seed,
-            "ego_selection": seg.ego_selection,
-            "center_source": seg.center_source,
-        }
+        return {**super().extractor_settings(), **dataclasses.asdict(self.settings)}
 
     def extractor(self) -> Extractor:
         return functools.partial(extract, settings=self.settings)

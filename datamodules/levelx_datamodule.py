@@ -7,6 +7,7 @@ Layout: ``data_root/data/XX_{tracks,tracksMeta,recordingMeta}.csv`` and, except 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 
@@ -16,6 +17,19 @@ from datamodules.errors import DataError
 from datamodules.ind_extractor import IndSettings, extract_recording, recording_splits
 from datamodules.ind_reader import recording_files
 from datamodules.levelx_formats import EXID, HIGHD, IND, ROUND, LevelXFormat
+
+
+#: The segmenter's settings (fields of :class:`IndSettings`) that a DataModule of recordings holds as attributes.
+SEGMENTER_FIELDS = (
+    "num_history_steps", "num_future_steps", "map_radius_m", "max_polyline_points", "window_s", "window_future_s",
+    "window_stride_s", "split_mode", "num_time_blocks", "split_fractions", "split_seed", "ego_selection",
+    "center_source",
+)  # fmt: skip
+
+
+def segmenter_values(datamodule: SceneDataModule) -> dict:
+    """The :data:`SEGMENTER_FIELDS` of a DataModule, for :class:`IndSettings` (levelX and INTERACTION recordings)."""
+    return {name: getattr(datamodule, name) for name in SEGMENTER_FIELDS}
 
 
 class LevelXDataModule(SceneDataModule):
@@ -106,19 +120,7 @@ class LevelXDataModule(SceneDataModule):
         return IndSettings(
             maps_dir=tuple(str(p if p.is_absolute() else self.data_root / p) for p in map(Path, dirs)),
             dataset=self.levelx.name,
-            num_history_steps=self.num_history_steps,
-            num_future_steps=self.num_future_steps,
-            map_radius_m=self.map_radius_m,
-            max_polyline_points=self.max_polyline_points,
-            window_s=self.window_s,
-            window_future_s=self.window_future_s,
-            window_stride_s=self.window_stride_s,
-            split_mode=self.split_mode,
-            num_time_blocks=self.num_time_blocks,
-            split_fractions=self.split_fractions,
-            split_seed=self.split_seed,
-            ego_selection=self.ego_selection,
-            center_source=self.center_source,
+            **segmenter_values(self),
             location_folders=self.location_folders,
             map_file_pattern=self.map_file_pattern,
             map_backend=self.map_backend,
@@ -126,25 +128,7 @@ class LevelXDataModule(SceneDataModule):
         )
 
     def extractor_settings(self) -> dict:
-        s = self.settings
-        return {
-            **super().extractor_settings(),
-            "window_s": s.window_s,
-            "window_future_s": s.window_future_s,
-            "window_stride_s": s.window_stride_s,
-            "split_mode": s.split_mode,
-            "num_time_blocks": s.num_time_blocks,
-            "split_fractions": list(s.split_fractions),
-            "split_seed": s.split_seed,
-            "ego_selection": s.ego_selection,
-            "center_source": s.center_source,
-            "location_folders": [[k, list(v)] for k, v in s.location_folders],
-            "map_file_pattern": s.map_file_pattern,
-            "map_backend": s.map_backend,
-            "use_map": s.use_map,
-            "maps_dir": list(s.maps_dir),
-            "dataset": s.dataset,
-        }
+        return {**super().extractor_settings(), **dataclasses.asdict(self.settings)}
 
     def extractor(self) -> Extractor:
         return functools.partial(extract_recording, settings=self.settings)

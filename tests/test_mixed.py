@@ -19,10 +19,10 @@ def tiny_mixed_config(tmp_path: Path, av2_root: Path, ind_root: Path) -> Path:
     config = yaml.safe_load((REPO / "configs" / "mixed.yaml").read_text())
     config["trainer"].update(
         max_epochs=1, limit_train_batches=3, limit_val_batches=1, limit_test_batches=2, default_root_dir=str(tmp_path / "runs"),
-        enable_progress_bar=False, logger=False, accelerator="cpu", devices=1,
+        enable_progress_bar=False, logger=False, accelerator="cpu", devices=1, num_sanity_val_steps=0,
     )  # fmt: skip
     config["trainer"]["callbacks"][0]["init_args"]["dirpath"] = str(tmp_path / "ckpt")
-    config["model"]["init_args"].update(hidden_dim=32, num_candidates=16, global_layers=1)
+    config["model"]["init_args"].update(hidden_dim=32, num_candidates=16, global_layers=1, eval_num_worlds=[1])
     config["data"]["init_args"].update(batch_size=4, num_workers=0)
     children = config["data"]["init_args"]["datasets"]
     for name, root in (("av2", av2_root), ("ind", ind_root)):
@@ -55,7 +55,7 @@ def test_mixed_fit_trains_and_tests_each_dataset(generated_av2_root, generated_i
     metrics = json.loads(out.read_text())
     for name in ("av2", "ind"):
         assert metrics[f"{name}/num_scenarios"] > 0 and metrics[f"{name}/minFDE1_6s"] > 0
-        assert {f"{name}/overlapRate1_6s", f"{name}/offRoadRate1_6s", f"{name}/avgMinFDE6_6s"} <= set(metrics)
+        assert {f"{name}/overlapRate1_6s", f"{name}/offRoadRate1_6s", f"{name}/actorMR1_3s"} <= set(metrics)
     assert not any("/" not in key for key in metrics)  # every metric belongs to one dataset
 
 

@@ -187,18 +187,23 @@ class OverlapRate(Metric):
         traj = trajectories[:, :, :steps].double()
         heading = rollout_headings(traj, present[..., :2].double(), present[..., 2].double())
         corners = box_corners(traj, heading, agent_size[:, :, None, :].double())  # (B, A, H, 4, 2)
-        num_agents = traj.shape[1]
-        any_overlap = torch.zeros(traj.shape[:2], dtype=torch.bool, device=traj.device)
-        # One agent against all others at a time: memory stays (B, A, H) instead of (B, A, A, H).
-        for a in range(num_agents):
-            candidates = scored_mask[:, a]
-            if not bool(candidates.any()):
+        radius = 0.5 * torch.linalg.norm(agent_size.double(), dim=-1)  # (B, A): half the diagonal
+        num_overlapping = 0
+        # Per scene, only pairs whose bounding circles meet at a step go through the separating-axis test.
+        for b in range(traj.shape[0]):
+            rows = torch.nonzero(scored_mask[b]).flatten()
+            cols = torch.nonzero(present_mask[b]).flatten()
+            if len(rows) == 0 or len(cols) < 2:
                 continue
-            hits = boxes_overlap(corners[:, a : a + 1], corners)  # (B, A, H)
-            others = present_mask.clone()
-            others[:, a] = False
-            any_overlap[:, a] = (hits.any(-1) & others).any(-1) & candidates
-        self.num_overlapping += (any_overlap & scored_mask).sum()
+            distance = torch.linalg.norm(traj[b, rows][:, None] - traj[b, cols][None], dim=-1)  # (S, C, H)
+            close = distance < (radius[b, rows][:, None] + radius[b, cols][None, :])[..., None]
+            close &= (rows[:, None] != cols[None, :])[..., None]
+            i, j, h = torch.nonzero(close, as_tuple=True)
+            if len(i) == 0:
+                continue
+            hits = boxes_overlap(corners[b, rows[i], h], corners[b, cols[j], h])
+            num_overlapping += len(torch.unique(rows[i[hits]]))
+        self.num_overlapping += num_overlapping
         self.num_agents += scored_mask.sum()
 
     def compute(self) -> torch.Tensor:
