@@ -6,7 +6,7 @@
 #   vrd test --config configs/mixed.yaml --ckpt_path runs/mixed/lightning_logs/version_0/checkpoints/last.ckpt --metrics_out m.json
 seed_everything: 0
 trainer:
-  max_epochs: 40
+  max_epochs: 70  # the paper's main runs
   accelerator: auto
   devices: auto
   gradient_clip_val: 5.0
@@ -21,7 +21,7 @@ model:
   class_path: vrd_lightning.module.VRD
   init_args:
     horizon_s: 6.0
-    model_dt_s: 0.5
+    model_dt_s: 0.1  # T=2, dt=0.1 s: the paper's headline row
     sequence_length: 2
     hidden_dim: 128
     eval_num_worlds: [1, 6]
@@ -29,7 +29,6 @@ data:
   class_path: datamodules.mixed.MixedDataModule
   init_args:
     batch_size: 32
-    num_workers: 2
     weights:
       av2: 0.7
       ind: 0.3

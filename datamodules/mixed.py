@@ -25,7 +25,8 @@ class MixedDataModule(SceneDataModule):
     datasets : ``{name: DataModule}``; in a config, each is a ``class_path``/``init_args`` entry.
     weights : ``{name: weight}``: the share of training scenes drawn from each dataset (with replacement);
         default equal shares. A weight of 0 trains without that dataset but still validates and tests it.
-    batch_size, num_workers : of the training loader (evaluation uses each dataset's own loader).
+    batch_size, num_workers : of the training loader (evaluation uses each dataset's own loader); ``num_workers``
+        defaults to the CPU count's share, as every DataModule's.
     epoch_size : training scenes per epoch; default the total number of training scenes.
     seed : of the training sampler.
     """
@@ -35,7 +36,7 @@ class MixedDataModule(SceneDataModule):
         datasets: dict[str, SceneDataModule],
         weights: dict[str, float] | None = None,
         batch_size: int = 16,
-        num_workers: int = 0,
+        num_workers: int | None = None,
         epoch_size: int | None = None,
         seed: int = 0,
     ):
@@ -111,9 +112,10 @@ class MixedDataModule(SceneDataModule):
             ConcatDataset(parts),
             batch_size=self.batch_size,
             sampler=sampler,
-            num_workers=self.num_workers,
+            num_workers=(workers := self.loader_workers()),
             collate_fn=SceneBatch.collate,
-            persistent_workers=self.num_workers > 0,
+            pin_memory=self._pin_memory(),
+            persistent_workers=workers > 0,
         )
 
     def val_dataloader(self) -> list[DataLoader]:
