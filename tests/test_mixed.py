@@ -22,7 +22,7 @@ def tiny_mixed_config(tmp_path: Path, av2_root: Path, ind_root: Path) -> Path:
         enable_progress_bar=False, logger=False, accelerator="cpu", devices=1, num_sanity_val_steps=0,
     )  # fmt: skip
     config["trainer"]["callbacks"][0]["init_args"]["dirpath"] = str(tmp_path / "ckpt")
-    config["model"]["init_args"].update(hidden_dim=32, num_candidates=16, global_layers=1, eval_num_worlds=[1])
+    config["model"]["init_args"].update(hidden_dim=32, num_candidates=16, global_layers=1, eval_num_worlds=[1], model_dt_s=0.5)
     config["data"]["init_args"].update(batch_size=4, num_workers=0)
     children = config["data"]["init_args"]["datasets"]
     for name, root in (("av2", av2_root), ("ind", ind_root)):
