@@ -94,18 +94,20 @@ def test_highd_corners_downward_y_and_lane_markings(tmp_path):
     dm = HighDDataModule(str(root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
     scene = _scenes(dm)[0]
     _, _, step = scene.scenario_id.split("-")
-    frame = int(step) * 2.5 + 1 - 1  # grid step k is frame k * 25 / 10 (frames count from 1, the grid from 0)
+    frame = int(step) * 2.5  # grid step k is at frame k * 25 / 10 (highD's frames count from 1, the grid from 0)
     ego = int(scene.track_ids[scene.ego_index])
     rows = raw[(raw.id == ego) & (raw.frame.between(math.floor(frame), math.ceil(frame)))]
+    # The present lies on a frame or halfway between two: the mean of the two is the linear interpolation.
+    assert len(rows) == (1 if frame == int(frame) else 2)
     centre = np.array([(rows.x + rows.width / 2).mean(), -(rows.y + rows.height / 2).mean()])
     np.testing.assert_allclose(scene.origin, centre, atol=1e-6)
-    direction = meta.loc[ego, "drivingDirection"]
-    assert scene.rotation == pytest.approx(0.0 if direction == 2 else math.pi, abs=1e-9) or (
-        direction == 1 and scene.rotation == pytest.approx(-math.pi, abs=1e-9)
-    )
+    # No heading column: the velocity's direction, +x on the lower carriageway (2), -x on the upper one (1).
+    expected = 0.0 if meta.loc[ego, "drivingDirection"] == 2 else math.pi
+    assert abs(math.remainder(scene.rotation - expected, 2 * math.pi)) < 1e-9
     # Sizes: tracksMeta's width is the length along x, its height the width.
     np.testing.assert_allclose(scene.agent_size[scene.ego_index], [meta.loc[ego, "width"], meta.loc[ego, "height"]])
-    assert meta.loc[ego, "class"] == "Truck" or scene.agent_type[scene.ego_index] == AgentType.VEHICLE
+    expected_type = AgentType.BUS if meta.loc[ego, "class"] == "Truck" else AgentType.VEHICLE
+    assert scene.agent_type[scene.ego_index] == expected_type
     # Lanes: the markings as boundaries at y = -marking, centrelines halfway between neighbouring markings.
     points = to_dataset_frame(scene.map_points[scene.map_point_mask], scene.origin, scene.rotation)
     boundary_y = to_dataset_frame(scene.map_points, scene.origin, scene.rotation)[..., 1][
