@@ -1,4 +1,6 @@
-"""onnxruntime sessions for the exported graphs, and the numpy rollout that mirrors :meth:`VRDModel.dream`.
+"""onnxruntime sessions for the exported graphs, and the rollout over the step graph.
+
+The rollout is :func:`vrd_lightning.model.dream_loop.run_dream`, the very loop :meth:`VRDModel.dream` runs in torch.
 
 No torch here: the serving process needs numpy and onnxruntime only.
 """
@@ -7,19 +9,21 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from datamodules.scene import ENCODER_INPUTS
+from datamodules.scene import ENCODER_INPUTS, MAP_RULES
+from vrd_lightning.model.dream_loop import DreamSchedule, first_action, pad_ego_plan, run_dream
 
 MANIFEST_NAME = "manifest.json"
 GRAPHS = ("encoder", "rssm_step")
 #: What the manifest must state (besides ``graphs``) for the rollout to be well defined.
-REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "graphs")
+REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "inputs", "graphs")
+#: The input contract's settings (``manifest["inputs"]``) that featurizing a request needs.
+REQUIRED_INPUTS = ("num_history_steps", "map_radius_m", "map_rule", "include_lane_boundaries", "max_polyline_points")
 _NP_DTYPES = {"float32": np.float32, "bool": np.bool_, "int64": np.int64}
 
 
@@ -51,11 +55,39 @@ def load_manifest(artifacts_dir: str | Path) -> dict:
     missing = [k for k in REQUIRED_KEYS if k not in manifest]
     if missing:
         raise ArtifactError(f"{path}: missing key(s) {missing}")
+    inputs = manifest["inputs"]
+    missing = [k for k in REQUIRED_INPUTS if not isinstance(inputs, dict) or k not in inputs]
+    if missing:
+        raise ArtifactError(f"{path}: inputs lacks {missing} (re-export with this version of `vrd export`)")
+    if inputs["map_rule"] not in MAP_RULES:
+        raise ArtifactError(f"{path}: unknown inputs.map_rule {inputs['map_rule']!r}; known: {sorted(MAP_RULES)}")
     for graph in GRAPHS:
         entry = manifest["graphs"].get(graph) if isinstance(manifest["graphs"], dict) else None
         if not isinstance(entry, dict) or not {"file", "sha256", "inputs", "outputs"} <= set(entry):
             raise ArtifactError(f"{path}: graphs.{graph} must give file, sha256, inputs and outputs")
     return manifest
+
+
+@dataclass(frozen=True)
+class InputSettings:
+    """How raw tracks and maps become the encoder's inputs: the manifest's ``inputs`` (the training DataModule's)."""
+
+    num_history_steps: int
+    map_radius_m: float
+    map_rule: str
+    include_lane_boundaries: bool
+    max_polyline_points: int
+
+    @classmethod
+    def from_manifest(cls, manifest: dict) -> "InputSettings":
+        inputs = manifest["inputs"]
+        return cls(
+            num_history_steps=int(inputs["num_history_steps"]),
+            map_radius_m=float(inputs["map_radius_m"]),
+            map_rule=str(inputs["map_rule"]),
+            include_lane_boundaries=bool(inputs["include_lane_boundaries"]),
+            max_polyline_points=int(inputs["max_polyline_points"]),
+        )
 
 
 @dataclass
@@ -97,9 +129,16 @@ class Runtime:
         self.substeps = int(manifest["substeps"])
         self.num_model_steps = int(manifest["num_model_steps"])
         self.observation_steps = int(manifest["observation_steps"])
+        self.inputs = InputSettings.from_manifest(manifest)
+        if self.inputs.num_history_steps != self.observation_steps:
+            raise ArtifactError(
+                f"{self.artifacts_dir}: inputs.num_history_steps {self.inputs.num_history_steps} != "
+                f"observation_steps {self.observation_steps}"
+            )
         self.horizon_s = float(manifest["horizon_s"])
         self.horizon_steps = self.num_model_steps * self.substeps
         self.num_targets = int(manifest["num_targets"])
+        self.schedule = DreamSchedule(self.num_model_steps, self.substeps)
 
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
@@ -151,7 +190,7 @@ class Runtime:
     # --- the rollout ----------------------------------------------------------------------------------------------
     def num_steps_for(self, horizon_steps: int) -> int:
         """Model steps that cover ``horizon_steps`` 10 Hz steps (the next whole step when not a multiple)."""
-        return min(self.num_model_steps, max(1, math.ceil(horizon_steps / self.substeps)))
+        return self.schedule.num_steps_for(horizon_steps)
 
     def dream(
         self,
@@ -161,45 +200,38 @@ class Runtime:
         ego_plan: np.ndarray | None = None,
         num_steps: int | None = None,
     ) -> np.ndarray:
-        """:meth:`VRDModel.dream` in numpy for a batch whose row ``i`` dreams world ``worlds[i]``.
+        """:meth:`VRDModel.dream` over the step graph, for a batch whose row ``i`` dreams world ``worlds[i]``.
 
-        ``remaining`` is computed against the model's full horizon, so stopping after ``num_steps`` (< full) gives
-        exactly the first steps of the full dream. Returns positions (B, A, num_steps * S, 2).
+        The loop is :func:`vrd_lightning.model.dream_loop.run_dream`, the one torch runs. Returns positions
+        (B, A, num_steps * S, 2).
         """
-        s, n_full = self.substeps, self.num_model_steps
-        steps = n_full if num_steps is None else int(num_steps)
+        schedule = self.schedule
+        steps = schedule.num_model_steps if num_steps is None else int(num_steps)
         batch = encoded["z"].shape[0]
         rows = np.arange(batch)
-        ego_state = (encoded["state"] * ego_mask[..., None]).sum(axis=1)
-        plan_len = (n_full + 1) * s
         if ego_plan is None:
-            plan = np.zeros((batch, plan_len, 2), np.float32)
-            use_plan = np.zeros(batch, dtype=bool)
-            action = encoded["actions"][rows, worlds]
+            plan = np.zeros((batch, schedule.plan_length, 2), np.float32)
         else:
-            ego_plan = np.asarray(ego_plan, np.float32)[:, :plan_len]
-            last = np.repeat(ego_plan[:, -1:], plan_len - ego_plan.shape[1], axis=1)
-            plan = np.concatenate([ego_plan, last], axis=1)
-            use_plan = np.ones(batch, dtype=bool)
-            action = plan[:, s - 1] - ego_state[:, :2]
-        feeds = {
+            plan = pad_ego_plan(np.asarray(ego_plan, np.float32), schedule, _NUMPY_OPS)
+        ego_xy = (encoded["state"] * ego_mask[..., None]).sum(axis=1)[:, :2]
+        initial = {
             "h": encoded["h"],
             "z": encoded["z"],
             "state": encoded["state"],
-            "action": np.ascontiguousarray(action, np.float32),
+            "action": np.ascontiguousarray(
+                first_action(schedule, encoded["actions"][rows, worlds], None if ego_plan is None else plan, ego_xy),
+                np.float32,
+            ),
             "target": np.ascontiguousarray(encoded["targets"][rows, worlds], np.float32),
             "active": encoded["active"],
             "ego_mask": ego_mask,
-            "use_ego_plan": use_plan,
+            "use_ego_plan": np.full(batch, ego_plan is not None, dtype=bool),
         }
-        substates = []
-        for k in range(steps):
-            feeds["remaining"] = np.full(batch, (n_full - k - 1) / n_full, np.float32)
-            feeds["ego_plan"] = np.ascontiguousarray(plan[:, k * s : (k + 2) * s])
-            out = self.step(feeds)
-            feeds["h"], feeds["z"], feeds["state"], feeds["action"] = out["h"], out["z"], out["state"], out["action"]
-            substates.append(out["substates"][..., :2])
-        return np.concatenate(substates, axis=2)
+        substates, _ = run_dream(self._step_kwargs, initial, plan, steps, schedule, _NUMPY_OPS)
+        return np.concatenate([s[..., :2] for s in substates], axis=2)
+
+    def _step_kwargs(self, **feeds: np.ndarray) -> dict[str, np.ndarray]:
+        return self.step({name: np.ascontiguousarray(value) for name, value in feeds.items()})
 
     def forecast(
         self,
@@ -238,6 +270,25 @@ class Runtime:
             probabilities.astype(np.float32),
             {"encode": (t1 - t0) * 1e3, "dream": (t2 - t1) * 1e3},
         )
+
+
+class _NumpyOps:
+    """:class:`vrd_lightning.model.dream_loop.ArrayOps` in numpy."""
+
+    @staticmethod
+    def cat(arrays, axis):
+        return np.concatenate(arrays, axis=axis)
+
+    @staticmethod
+    def repeat_last(plan, count):
+        return np.repeat(plan[:, -1:], count, axis=1)
+
+    @staticmethod
+    def full(batch_like, value):
+        return np.full(batch_like.shape[0], value, np.float32)
+
+
+_NUMPY_OPS = _NumpyOps()
 
 
 def ego_mask_from_index(ego_index: np.ndarray, num_agents: int) -> np.ndarray:
