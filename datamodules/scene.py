@@ -147,9 +147,9 @@ def limit_agents(scene: SceneArrays, max_agents: int) -> SceneArrays:
     distance = np.linalg.norm(positions, axis=1)  # the ego sits at the scene origin
     priority = np.where(np.arange(scene.num_agents) == scene.ego_index, -2.0, np.where(scene.scored_mask, -1.0, 0.0))
     keep = np.sort(np.lexsort((distance, priority))[:max_agents])
-    rows = {name: getattr(scene, name)[keep] for name in ("track_ids", "agent_history", "agent_history_mask",
-                                                           "agent_future", "agent_future_mask", "agent_type",
-                                                           "scored_mask")}
+    # Every per-agent field, as the padding knows them, so a field added to the contract is never left uncut.
+    per_agent = ["track_ids", *(name for name, axes in PADDED_FIELDS.items() if axes[0] == "agents")]
+    rows = {name: getattr(scene, name)[keep] for name in per_agent}
     return dataclasses.replace(scene, ego_index=int(np.flatnonzero(keep == scene.ego_index)[0]), **rows)
 
 

@@ -450,3 +450,31 @@ def test_limit_eval_scenarios_is_a_fixed_subset(generated_av2_root: Path, tmp_pa
     assert len(dm.dataset("val").files) == len(val_ids)
     with pytest.raises(ValueError, match="limit_eval_scenarios"):
         Av2DataModule(str(generated_av2_root), limit_eval_scenarios=0)
+
+
+def test_training_agent_cap_cuts_every_per_agent_field(scene: SceneArrays, raw: pd.DataFrame):
+    """``max_train_agents``: the ego, then the scored agents, then the nearest; every per-agent array is cut alike."""
+    from datamodules.scene import limit_agents, pad_scenes
+
+    cap = 6
+    limited = limit_agents(scene, cap)
+    assert limited.num_agents == cap
+    for name in ("track_ids", "agent_history", "agent_history_mask", "agent_future", "agent_future_mask",
+                 "agent_type", "scored_mask", "agent_size"):
+        assert len(getattr(limited, name)) == cap, name
+    kept = set(limited.track_ids.tolist())
+    assert str(scene.track_ids[scene.ego_index]) == str(limited.track_ids[limited.ego_index]) == "AV"
+    assert set(scene.track_ids[scene.scored_mask].tolist()) <= kept
+    # The rest are the nearest to the ego at the present, computed here from the raw parquet.
+    present = raw[raw["timestep"] == PRESENT].set_index("track_id")
+    ego_xy = present.loc["AV", ["position_x", "position_y"]].to_numpy(float)
+    others = [t for t in scene.track_ids.tolist() if t in present.index and t != "AV" and t not in
+              set(scene.track_ids[scene.scored_mask].tolist())]
+    nearest = sorted(others, key=lambda t: np.linalg.norm(present.loc[t, ["position_x", "position_y"]].to_numpy(float)
+                                                          - ego_xy))
+    need = cap - 1 - int(scene.scored_mask.sum())
+    assert set(nearest[:need]) <= kept
+    # A capped scene pads beside a full one (as a training batch does).
+    batch = pad_scenes([limited, scene])
+    assert batch["agent_size"].shape[:2] == (2, scene.num_agents)
+    np.testing.assert_array_equal(batch["agent_size"][0, :cap], limited.agent_size)
