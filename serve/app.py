@@ -7,6 +7,7 @@ the server never starts half-working). For ``uvicorn serve.app:create_app --fact
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -21,19 +22,34 @@ from pathlib import Path
 import numpy as np
 from fastapi import FastAPI, File, Form, HTTPException, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
+from serve.admission import Reason, Rejected
+from serve.auth import ApiKeyMiddleware, load_api_key
+from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
     RequestError,
+    map_polylines,
     plan_to_scene,
     request_to_scene,
-    scene_feeds,
     trajectories_to_request_frame,
+    tracks_to_scene,
 )
+from serve.lifecycle import Lifecycle
+from serve.metrics import Metrics
 from serve.runtime import ArtifactError, Runtime, encoder_inputs
-from serve.schemas import ForecastRequest, ForecastResponse
+from serve.schemas import (
+    ErrorBody,
+    ForecastRequest,
+    ForecastResponse,
+    ObserveRequest,
+    SessionCreate,
+    SessionCreated,
+    ValidationErrorBody,
+)
+from serve.sessions import SessionNotFound, SessionStore
 
 ARTIFACTS_ENV = "VRD_ARTIFACTS"
 log = logging.getLogger("serve")
@@ -51,6 +67,19 @@ class Settings:
     intra_op_threads: int = 1
     inter_op_threads: int = 1
     warmup: bool = True
+    #: Dynamic batching and admission (see :mod:`serve.batching`); ``max_batch_size = 1`` turns batching off.
+    max_batch_size: int = 16
+    max_batch_wait_ms: float = 2.0
+    max_queue: int = 32
+    queue_timeout_ms: float = 500.0
+    #: Streaming sessions (see :mod:`serve.sessions`).
+    max_sessions: int = 256
+    session_ttl_s: float = 60.0
+    #: Graceful shutdown: how long admitted requests may take to finish.
+    drain_timeout_s: float = 30.0
+
+    def batch_settings(self) -> BatchSettings:
+        return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
 
     @classmethod
     def from_env(cls, environ=None) -> "Settings":
@@ -85,11 +114,13 @@ async def _send_json(send, status: int, payload: dict, headers: list | None = No
 
 
 class ServiceMiddleware:
-    """Pure ASGI: body size limit (Content-Length and the streamed size), request ids, one JSON log line each."""
+    """Pure ASGI: body size limit (Content-Length and the streamed size), request ids, one JSON log line each, and
+    the request metrics (by route template and status, in flight)."""
 
-    def __init__(self, app, max_body_bytes: int):
+    def __init__(self, app, max_body_bytes: int, metrics: Metrics | None = None):
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.metrics = metrics
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -100,6 +131,8 @@ class ServiceMiddleware:
         status = {"code": 500, "started": False}
         limit = self.max_body_bytes
         id_header = (b"x-request-id", request_id.encode())
+        if self.metrics is not None:
+            self.metrics.in_flight.inc()
 
         async def send_wrapper(message):
             if message["type"] == "http.response.start":
@@ -143,6 +176,10 @@ class ServiceMiddleware:
             }
             record.update(scope["state"].get("log", {}))
             log.info(json.dumps(record))
+            if self.metrics is not None:
+                self.metrics.in_flight.dec()
+                route = getattr(scope.get("route"), "path", "unmatched")
+                self.metrics.requests.labels(route, str(status["code"])).inc()
 
 
 class _JsonLineFormatter(logging.Formatter):
@@ -206,28 +243,29 @@ def _worlds(positions: np.ndarray, probabilities: np.ndarray, scene, rows: np.nd
     return worlds
 
 
-def _request_body_schema() -> dict:
-    """The OpenAPI request body of ``POST /v1/forecast`` (the route parses the raw body itself)."""
+def _request_body_schema(model_name: str) -> dict:
+    """The OpenAPI request body of a route that parses its raw body itself (see :func:`_add_request_schemas`)."""
     return {
         "requestBody": {
             "required": True,
-            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ForecastRequest"}}},
+            "content": {"application/json": {"schema": {"$ref": f"#/components/schemas/{model_name}"}}},
         }
     }
 
 
-def _add_request_schemas(app: FastAPI) -> None:
-    """Put :class:`ForecastRequest` and its parts into the OpenAPI components (see :func:`_request_body_schema`)."""
+def _add_request_schemas(app: FastAPI, *models) -> None:
+    """Put the request models and their parts into the OpenAPI components (see :func:`_request_body_schema`)."""
     base = app.openapi
 
     def openapi():
         if app.openapi_schema:
             return app.openapi_schema
         schema = base()
-        request = ForecastRequest.model_json_schema(ref_template="#/components/schemas/{model}")
         components = schema.setdefault("components", {}).setdefault("schemas", {})
-        components.update(request.pop("$defs", {}))
-        components["ForecastRequest"] = request
+        for model in models:
+            request = model.model_json_schema(ref_template="#/components/schemas/{model}")
+            components.update(request.pop("$defs", {}))
+            components[model.__name__] = request
         return schema
 
     app.openapi = openapi
@@ -252,12 +290,39 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, settings: Set
 
 
 # --- the app -------------------------------------------------------------------------------------------------------
-def create_app(artifacts_dir: str | Path | None = None, settings: Settings | None = None) -> FastAPI:
-    """Build the service; raises :class:`ArtifactError` at once when the artifacts cannot be served."""
+def _responses(*statuses: int) -> dict:
+    """OpenAPI ``responses`` for the error statuses a route can answer."""
+    described = {
+        400: "malformed request (bad Content-Length or multipart data)",
+        401: "missing or wrong API key (when the server has one)",
+        404: "unknown or expired session",
+        413: "request body over the size limit",
+        422: "invalid input; each problem names its field",
+        503: "not admitted now (queue full, queue timeout, shutting down, too many sessions); see Retry-After",
+    }
+    return {
+        code: {"model": ValidationErrorBody if code == 422 else ErrorBody, "description": described[code]}
+        for code in statuses
+    }
+
+
+#: What every non-probe route can answer besides its own statuses (the middleware's 400/413, the API key's 401).
+_COMMON = (400, 401, 413)
+
+
+def create_app(
+    artifacts_dir: str | Path | None = None, settings: Settings | None = None, api_key: str | None = None
+) -> FastAPI:
+    """Build the service; raises :class:`ArtifactError` at once when the artifacts cannot be served.
+
+    ``api_key``: required as ``Authorization: Bearer <key>`` on every route but ``/livez`` and ``/readyz``; by
+    default read from ``$VRD_API_KEY`` (none: no key is asked for).
+    """
     settings = settings or Settings.from_env()
     artifacts_dir = artifacts_dir or os.environ.get(ARTIFACTS_ENV)
     if not artifacts_dir:
         raise ArtifactError(f"no artifacts folder: pass artifacts_dir or set {ARTIFACTS_ENV}")
+    api_key = api_key if api_key is not None else load_api_key()
     configure_logging()
     runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads)
     if settings.warmup:
@@ -269,12 +334,34 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         except ImportError:
             pass
     summary = _model_summary(runtime)
+    lifecycle = Lifecycle()
+    sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.observation_steps)
+    batcher_ref: list[Batcher] = []
+    metrics = Metrics(queue_depth=lambda: batcher_ref[0].queue_depth if batcher_ref else 0, open_sessions=lambda: len(sessions))
+    batcher = Batcher(runtime, settings.batch_settings(), on_batch=metrics.observe_batch, on_reject=metrics.reject)
+    batcher_ref.append(batcher)
+    batcher.start()  # the only thread that runs the graphs from here on
 
-    app = FastAPI(title="VRD forecast service", version=str(summary["version"]))
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        lifecycle.ready = True
+        yield
+        lifecycle.begin_shutdown()
+        drained = await run_in_threadpool(batcher.close, settings.drain_timeout_s)
+        log.info(json.dumps({"event": "stopped", "drained": drained}))
+
+    app = FastAPI(title="VRD forecast service", version=str(summary["version"]), lifespan=lifespan)
     app.state.runtime = runtime
     app.state.settings = settings
-    app.add_middleware(ServiceMiddleware, max_body_bytes=settings.max_body_bytes)
-    log.info(json.dumps({"event": "startup", "artifacts": str(artifacts_dir), **summary, "settings": asdict(settings)}))
+    app.state.lifecycle = lifecycle
+    app.state.batcher = batcher
+    app.state.sessions = sessions
+    app.state.metrics = metrics
+    if api_key:
+        app.add_middleware(ApiKeyMiddleware, api_key=api_key)
+    app.add_middleware(ServiceMiddleware, max_body_bytes=settings.max_body_bytes, metrics=metrics)
+    log.info(json.dumps({"event": "startup", "artifacts": str(artifacts_dir), **summary, "settings": asdict(settings),
+                         "api_key": bool(api_key)}))
 
     @app.exception_handler(RequestError)
     async def _request_error(request: Request, error: RequestError):
@@ -285,11 +372,38 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
         errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in error.errors()]
         return JSONResponse(status_code=422, content={"detail": errors})
 
-    @app.get("/healthz")
-    def healthz():
+    @app.exception_handler(Rejected)
+    async def _rejected(request: Request, error: Rejected):
+        return error.response()
+
+    @app.exception_handler(SessionNotFound)
+    async def _no_session(request: Request, error: SessionNotFound):
+        return JSONResponse(status_code=404, content={"detail": error.message})
+
+    @app.get("/livez", responses=_responses(400, 413))
+    def livez():
+        """Liveness: 200 while the process runs."""
         return {"status": "ok"}
 
-    @app.get("/v1/model")
+    @app.get("/healthz", responses=_responses(*_COMMON))
+    def healthz():
+        """An alias of ``/livez``."""
+        return {"status": "ok"}
+
+    @app.get("/readyz", responses=_responses(400, 413, 503))
+    def readyz():
+        """Readiness: 503 until the graphs are loaded and warmed, and again once shutting down."""
+        if not lifecycle.serving:
+            reason = Reason.SHUTTING_DOWN if lifecycle.draining else Reason.NOT_READY
+            return Rejected(reason, f"not ready: {reason.value.replace('_', ' ')}").response()
+        return {"status": "ready"}
+
+    @app.get("/metrics", responses=_responses(*_COMMON), response_class=PlainTextResponse)
+    def prometheus_metrics():
+        """Prometheus text: requests, stage latencies, in flight, queue depth, rejections, batch sizes, sessions."""
+        return Response(metrics.render(), media_type=metrics.content_type)
+
+    @app.get("/v1/model", responses=_responses(*_COMMON))
     def model_info():
         m = runtime.manifest
         return {
@@ -308,37 +422,34 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
                 "max_num_worlds": min(6, runtime.num_targets),
                 "max_horizon_s": runtime.horizon_s,
                 "max_ego_plan_points": runtime.horizon_steps,
+                "max_sessions": settings.max_sessions,
+                "session_ttl_s": settings.session_ttl_s,
             },
         }
 
-    def run_forecast(request: Request, scene, horizon_s: float, num_worlds: int, ego_plan=None) -> tuple:
-        horizon_steps = int(round(horizon_s * 10))
-        feeds = scene_feeds(scene)
-        result = runtime.forecast(feeds, num_worlds, ego_plan, horizon_steps)
-        return result.trajectories[0], result.probabilities[0], result.timing_ms
+    async def run_forecast(scene, horizon_s: float, num_worlds: int, ego_plan, arrived: float):
+        """The batch worker's forecast of one scene; a 422 rather than a non-finite answer."""
+        job = ForecastJob(scene, num_worlds, int(round(horizon_s * 10)), None if ego_plan is None else ego_plan[0],
+                          arrived=arrived)
+        result = await batcher.run(job)
+        if not (np.isfinite(result.trajectories).all() and np.isfinite(result.probabilities).all()):
+            raise RequestError(("body",), "the model's forecast for this input is not finite; it is not served "
+                               "(check that positions and speeds are physical and in one metric frame)")
+        return result
 
-    @app.post("/v1/forecast", response_model=ForecastResponse, openapi_extra=_request_body_schema())
-    async def forecast(request: Request):
-        raw = await request.body()  # the size limit applies while this streams in
-        return await run_in_threadpool(forecast_sync, raw, request)
-
-    def forecast_sync(raw: bytes, request: Request):
-        t0 = time.perf_counter()
-        try:
-            # pydantic-core parses and validates in one pass: several times faster than json.loads + validation.
-            body = ForecastRequest.model_validate_json(raw)
-        except ValidationError as error:
-            raise RequestValidationError(
-                [{**e, "loc": ("body", *e.get("loc", ()))} for e in error.errors(include_url=False, include_context=False)]
-            ) from None
-        if len(body.agents) > settings.max_agents:
-            raise RequestError(("body", "agents"), f"{len(body.agents)} agents; at most {settings.max_agents} are served")
-        num_lines = len(body.lanes) + len(body.crosswalks)
+    def check_scene_options(body, num_agents: int, num_lines: int) -> None:
+        if num_agents > settings.max_agents:
+            raise RequestError(("body", "agents"), f"{num_agents} agents; at most {settings.max_agents} are served")
         if num_lines > settings.max_polylines:
             raise RequestError(("body", "lanes"), f"{num_lines} lanes and crosswalks; at most {settings.max_polylines}")
         _check_forecast_options(runtime, body.horizon_s, body.num_worlds, ("body",))
         if body.ego_plan is not None and len(body.ego_plan) > runtime.horizon_steps:
             raise RequestError(("body", "ego_plan"), f"at most {runtime.horizon_steps} points (the model's horizon at 10 Hz)")
+
+    def featurize_forecast(raw: bytes):
+        t0 = time.perf_counter()
+        body = _parse(ForecastRequest, raw)
+        check_scene_options(body, len(body.agents), len(body.lanes) + len(body.crosswalks))
         try:
             scene = request_to_scene(body, map_radius_m=settings.map_radius_m, max_polylines=settings.max_polylines)
         except ValueError as error:
@@ -346,84 +457,168 @@ def create_app(artifacts_dir: str | Path | None = None, settings: Settings | Non
                 raise
             raise RequestError(("body", "agents"), str(error)) from error
         plan = None if body.ego_plan is None else plan_to_scene(body.ego_plan, scene)
-        t1 = time.perf_counter()
-        positions, probabilities, timing = run_forecast(request, scene, body.horizon_s, body.num_worlds, plan)
-        t2 = time.perf_counter()
-        worlds = _worlds(positions, probabilities, scene, np.arange(scene.num_agents))
-        timing_ms = _timing_ms(t0, t1, t2, timing)
-        request.scope["state"]["log"] = {
-            "agents": scene.num_agents, "polylines": scene.num_polylines, "num_worlds": body.num_worlds,
-            "horizon_s": body.horizon_s, "ego_plan": plan is not None, "timing_ms": timing_ms,
+        return body, scene, plan, time.perf_counter() - t0
+
+    def forecast_response(request: Request, started: float, featurize_s: float, result, scene, rows, body_fields: dict,
+                          scored=None) -> JSONResponse:
+        worlds = _worlds(result.trajectories, result.probabilities, scene, rows, scored=scored)
+        timing_ms = {
+            "featurize": round(featurize_s * 1e3, 3),
+            **result.timing_ms,
+            "total": round((time.perf_counter() - started) * 1e3, 3),
         }
-        return JSONResponse(
-            {
-                "scenario_id": body.scenario_id,
-                "horizon_s": body.horizon_s,
-                "timestep_s": 0.1,
-                "worlds": worlds,
-                "model": summary,
-                "timing_ms": timing_ms,
-            }
+        metrics.observe_stage("featurize", featurize_s)
+        metrics.observe_stage("total", time.perf_counter() - started)
+        request.scope["state"]["log"] = {
+            "agents": scene.num_agents, "polylines": scene.num_polylines, "horizon_s": body_fields["horizon_s"],
+            "timing_ms": timing_ms,
+        }
+        return JSONResponse({**body_fields, "timestep_s": 0.1, "worlds": worlds, "model": summary, "timing_ms": timing_ms})
+
+    @app.post("/v1/forecast", response_model=ForecastResponse, openapi_extra=_request_body_schema("ForecastRequest"),
+              responses=_responses(*_COMMON, 422, 503))
+    async def forecast(request: Request):
+        started, arrived = time.perf_counter(), time.monotonic()
+        batcher.check_admission()  # a full queue answers at once, before the body is read and parsed
+        raw = await request.body()  # the size limit applies while this streams in
+        body, scene, plan, featurize_s = await run_in_threadpool(featurize_forecast, raw)
+        result = await run_forecast(scene, body.horizon_s, body.num_worlds, plan, arrived)
+        return await run_in_threadpool(
+            forecast_response, request, started, featurize_s, result, scene, np.arange(scene.num_agents),
+            {"scenario_id": body.scenario_id, "horizon_s": body.horizon_s},
         )
 
-    @app.post("/v1/forecast/av2", response_model=ForecastResponse)
-    def forecast_av2(
+    @app.post("/v1/forecast/av2", response_model=ForecastResponse, responses=_responses(*_COMMON, 422, 503))
+    async def forecast_av2(
         request: Request,
         scenario: UploadFile = File(..., description="the scenario parquet (scenario_<id>.parquet)"),
         map_file: UploadFile = File(..., alias="map", description="the map JSON (log_map_archive_<id>.json)"),
         horizon_s: float = Form(6.0),
         num_worlds: int = Form(1),
     ):
-        from datamodules.errors import DataError
-
-        t0 = time.perf_counter()
+        started, arrived = time.perf_counter(), time.monotonic()
+        batcher.check_admission()
         _check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
-        try:
-            scene = _scene_from_av2_upload(scenario.file.read(), map_file.file.read(), settings)
-        except DataError as error:
-            field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
-            raise RequestError(("body", field), error.problem) from error
-        except (ValueError, KeyError, TypeError, IndexError, AttributeError, OSError) as error:
-            raise RequestError(("body", "scenario"), f"{type(error).__name__}: {error}") from error
-        if scene.num_agents > settings.max_agents:
-            raise RequestError(("body", "scenario"), f"{scene.num_agents} tracks; at most {settings.max_agents}")
-        if scene.num_polylines > settings.max_polylines:
-            raise RequestError(("body", "map"), f"{scene.num_polylines} polylines; at most {settings.max_polylines}")
-        t1 = time.perf_counter()
-        positions, probabilities, timing = run_forecast(request, scene, horizon_s, num_worlds)
-        t2 = time.perf_counter()
+        parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
+        t0 = time.perf_counter()
+        scene = await run_in_threadpool(_av2_scene, parquet_bytes, map_bytes, settings)
+        featurize_s = time.perf_counter() - t0
+        result = await run_forecast(scene, horizon_s, num_worlds, None, arrived)
         present = np.flatnonzero(scene.agent_history_mask[:, -1])
-        worlds = _worlds(positions, probabilities, scene, present, scored=scene.scored_mask[present])
-        timing_ms = _timing_ms(t0, t1, t2, timing)
-        request.scope["state"]["log"] = {
-            "scenario_id": scene.scenario_id, "agents": scene.num_agents, "polylines": scene.num_polylines,
-            "num_worlds": num_worlds, "horizon_s": horizon_s, "timing_ms": timing_ms,
+        fields = {
+            "scenario_id": scene.scenario_id,
+            "horizon_s": round(horizon_s * 10) / 10,
+            "scored_track_ids": [str(t) for t in scene.track_ids[scene.scored_mask]],
         }
-        return JSONResponse(
-            {
-                "scenario_id": scene.scenario_id,
-                "horizon_s": round(horizon_s * 10) / 10,
-                "timestep_s": 0.1,
-                "scored_track_ids": [str(t) for t in scene.track_ids[scene.scored_mask]],
-                "worlds": worlds,
-                "model": summary,
-                "timing_ms": timing_ms,
-            }
+        return await run_in_threadpool(
+            forecast_response, request, started, featurize_s, result, scene, present, fields, scene.scored_mask[present]
         )
 
-    _add_request_schemas(app)
+    # --- streaming sessions ----------------------------------------------------------------------------------------
+    def prepare_session_map(raw: bytes):
+        body = _parse(SessionCreate, raw)
+        if body.av2_map is not None:
+            if body.lanes or body.crosswalks:
+                raise RequestError(("body", "av2_map"), "give either av2_map or lanes and crosswalks, not both")
+            return _av2_map_polylines(body.av2_map)
+        if len(body.lanes) + len(body.crosswalks) > settings.max_polylines:
+            raise RequestError(("body", "lanes"), f"more than {settings.max_polylines} lanes and crosswalks")
+        return map_polylines(body.lanes, body.crosswalks)
+
+    @app.post("/v1/sessions", status_code=201, response_model=SessionCreated,
+              openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))
+    async def create_session(request: Request):
+        """Open a session on a map (parsed and prepared once); frames then go to ``/v1/sessions/{id}/observe``."""
+        polylines, types = await run_in_threadpool(prepare_session_map, await request.body())
+        session = sessions.create(polylines, types)
+        return JSONResponse(
+            status_code=201,
+            content={"session_id": session.session_id, "expires_at": round(sessions.wall_expiry(session), 3)},
+        )
+
+    @app.post("/v1/sessions/{session_id}/observe", response_model=ForecastResponse,
+              responses=_responses(*_COMMON, 404, 422, 503))
+    async def observe(request: Request, session_id: str, frame: ObserveRequest):
+        """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
+        started, arrived = time.perf_counter(), time.monotonic()
+        session = sessions.get(session_id)
+        batcher.check_admission()
+        check_scene_options(frame, len(frame.agents), 0)
+
+        def featurize():
+            t0 = time.perf_counter()
+            window = session.observe(frame.agents)
+            scene = tracks_to_scene(
+                scenario_id=session_id, track_ids=window.track_ids, agent_types=window.agent_types,
+                states=window.states, valid=window.valid, ego_index=window.ego_index,
+                polylines=session.polylines, polyline_types=session.polyline_types,
+                map_radius_m=settings.map_radius_m, max_polylines=settings.max_polylines,
+            )
+            plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
+            return scene, plan, time.perf_counter() - t0
+
+        scene, plan, featurize_s = await run_in_threadpool(featurize)
+        result = await run_forecast(scene, frame.horizon_s, frame.num_worlds, plan, arrived)
+        return await run_in_threadpool(
+            forecast_response, request, started, featurize_s, result, scene, np.arange(scene.num_agents),
+            {"scenario_id": session_id, "horizon_s": frame.horizon_s},
+        )
+
+    @app.delete("/v1/sessions/{session_id}", status_code=204, responses=_responses(*_COMMON, 404))
+    def delete_session(session_id: str):
+        """End a session."""
+        sessions.delete(session_id)
+        return Response(status_code=204)
+
+    _add_request_schemas(app, ForecastRequest, SessionCreate)
+    lifecycle.ready = True  # loaded and warmed; the lifespan's shutdown clears it
     return app
 
 
-def _timing_ms(started: float, featurized: float, forecast: float, model_timing: dict) -> dict:
-    """A request's timings in milliseconds, from its ``time.perf_counter()`` marks and the runtime's own split."""
-    return {
-        "featurize": round((featurized - started) * 1e3, 3),
-        "encode": round(model_timing["encode"], 3),
-        "dream": round(model_timing["dream"], 3),
-        "model": round((forecast - featurized) * 1e3, 3),
-        "total": round((time.perf_counter() - started) * 1e3, 3),
-    }
+def _parse(model, raw: bytes):
+    """pydantic-core parses and validates in one pass: several times faster than json.loads + validation."""
+    try:
+        return model.model_validate_json(raw)
+    except ValidationError as error:
+        raise RequestValidationError(
+            [{**e, "loc": ("body", *e.get("loc", ()))} for e in error.errors(include_url=False, include_context=False)]
+        ) from None
+
+
+def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings):
+    """The AV2 upload's scene, with the limits; a 422 naming the part on bad input."""
+    from datamodules.errors import DataError
+
+    try:
+        scene = _scene_from_av2_upload(parquet_bytes, map_bytes, settings)
+    except DataError as error:
+        field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
+        raise RequestError(("body", field), error.problem) from error
+    except (ValueError, KeyError, TypeError, IndexError, AttributeError, OSError) as error:
+        raise RequestError(("body", "scenario"), f"{type(error).__name__}: {error}") from error
+    if scene.num_agents > settings.max_agents:
+        raise RequestError(("body", "scenario"), f"{scene.num_agents} tracks; at most {settings.max_agents}")
+    if scene.num_polylines > settings.max_polylines:
+        raise RequestError(("body", "map"), f"{scene.num_polylines} polylines; at most {settings.max_polylines}")
+    return scene
+
+
+def _av2_map_polylines(av2_map: dict):
+    """Every lane and crossing of an AV2 map JSON object, by the extractor's own reader (cropped per frame)."""
+    from datamodules.av2_extractor import load_static_map
+    from datamodules.av2_extractor import map_polylines as av2_map_polylines
+    from datamodules.errors import DataError
+
+    with tempfile.TemporaryDirectory(prefix="vrd-session-map-") as tmp:
+        path = Path(tmp) / "log_map_archive_session.json"
+        path.write_text(json.dumps(av2_map))
+        try:
+            lines = av2_map_polylines(load_static_map(path), np.zeros(2), float("inf"))
+        except DataError as error:
+            raise RequestError(("body", "av2_map"), error.problem) from error
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
+            raise RequestError(("body", "av2_map"), f"malformed AV2 map: {type(error).__name__}: {error}") from error
+    return lines.polylines, lines.types
 
 
 def _warmup(runtime: Runtime) -> None:

@@ -42,36 +42,68 @@ def request_to_scene(
         rows = np.asarray(agent.history[-num_history_steps:], dtype=np.float64)
         states[i, num_history_steps - len(rows) :] = rows
         valid[i, num_history_steps - len(rows) :] = True
-    ego_index = next(i for i, a in enumerate(agents) if a.is_ego)
+    polylines, types = map_polylines(request.lanes, request.crosswalks)
+    return tracks_to_scene(
+        scenario_id=request.scenario_id or "request",
+        track_ids=[a.id for a in agents],
+        agent_types=[a.type for a in agents],
+        states=states,
+        valid=valid,
+        ego_index=next(i for i, a in enumerate(agents) if a.is_ego),
+        polylines=polylines,
+        polyline_types=types,
+        map_radius_m=map_radius_m,
+        max_polylines=max_polylines,
+    )
 
+
+def map_polylines(lanes, crosswalks) -> tuple[list[np.ndarray], list[int]]:
+    """A request's lanes (centerline, then boundaries) and closed crosswalk rings, as polylines and their types."""
     polylines, types = [], []
-    for lane in request.lanes:
+    for lane in lanes:
         polylines.append(np.asarray(lane.centerline, dtype=np.float64))
         types.append(int(PolylineType.LANE_CENTERLINE))
         for boundary in (lane.left_boundary, lane.right_boundary):
             if boundary is not None:
                 polylines.append(np.asarray(boundary, dtype=np.float64))
                 types.append(int(PolylineType.LANE_BOUNDARY))
-    for crosswalk in request.crosswalks:
+    for crosswalk in crosswalks:
         ring = np.asarray(crosswalk.polygon, dtype=np.float64)
         if len(ring) > 2 and not np.array_equal(ring[0], ring[-1]):
             ring = np.concatenate([ring, ring[:1]])
         polylines.append(ring)
         types.append(int(PolylineType.CROSSWALK))
+    return polylines, types
 
+
+def tracks_to_scene(
+    *,
+    scenario_id: str,
+    track_ids: list[str],
+    agent_types: list[str],
+    states: np.ndarray,
+    valid: np.ndarray,
+    ego_index: int,
+    polylines: list[np.ndarray],
+    polyline_types: list[int],
+    map_radius_m: float = 150.0,
+    max_polylines: int = 1024,
+) -> SceneArrays:
+    """(A, T, 5) tracks whose last step is the present, and map polylines, to the scene the encoder reads."""
+    num_agents, num_history_steps = valid.shape
     scene = make_scene(
-        scenario_id=request.scenario_id or "request",
-        track_ids=[a.id for a in agents],
+        scenario_id=scenario_id,
+        track_ids=track_ids,
         states=states,
         valid=valid,
-        agent_type=np.array([int(AgentType.from_name(a.type)) for a in agents], dtype=np.int64),
+        agent_type=np.array([int(AgentType.from_name(t)) for t in agent_types], dtype=np.int64),
         scored_mask=np.ones(num_agents, dtype=bool),
         ego_index=ego_index,
         present_index=num_history_steps - 1,
         num_history_steps=num_history_steps,
         num_future_steps=0,
         polylines=polylines,
-        polyline_types=types,
+        polyline_types=polyline_types,
         map_radius_m=map_radius_m,
         max_polyline_points=MAX_POLYLINE_POINTS,
         has_future=False,

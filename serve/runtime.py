@@ -230,14 +230,19 @@ class Runtime:
         positions = self.dream(tiled, ego_mask, worlds, plan, self.num_steps_for(horizon_steps))
         t2 = time.perf_counter()
         positions = positions[:, :, :horizon_steps].reshape(batch, k, num_agents, horizon_steps, 2)
-        logits = encoded["world_log_prob"][:, :k].astype(np.float64)
-        probabilities = np.exp(logits - logits.max(axis=1, keepdims=True))
-        probabilities /= probabilities.sum(axis=1, keepdims=True)
         return Forecast(
             positions,
-            probabilities.astype(np.float32),
+            world_probabilities(encoded["world_log_prob"], k),
             {"encode": (t1 - t0) * 1e3, "dream": (t2 - t1) * 1e3},
         )
+
+
+def world_probabilities(world_log_prob: np.ndarray, num_worlds: int) -> np.ndarray:
+    """(B, M) world log-probabilities -> (B, K) float32 probabilities of the first ``num_worlds``, renormalised."""
+    logits = np.asarray(world_log_prob)[:, :num_worlds].astype(np.float64)
+    probabilities = np.exp(logits - logits.max(axis=1, keepdims=True))
+    probabilities /= probabilities.sum(axis=1, keepdims=True)
+    return probabilities.astype(np.float32)
 
 
 def ego_mask_from_index(ego_index: np.ndarray, num_agents: int) -> np.ndarray:

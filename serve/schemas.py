@@ -2,17 +2,42 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Optional
+from typing import Annotated, Any, Optional, Union
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 
 from datamodules.vocabulary import AgentType
 
 #: A finite float: NaN and +-inf are rejected with a 422 naming the field.
 Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+# Physical bounds: past them a request is a 422 naming the field, never a forecast that overflows.
+#: Any fixed metric frame: UTM-sized coordinates fit.
+MAX_COORDINATE_M = 1.0e7
+#: 360 km/h.
+MAX_SPEED_MPS = 100.0
+#: Headings in radians; wrap larger ones into [-2 pi, 2 pi].
+MAX_HEADING_RAD = 7.0
+#: History rows and ego-plan points farther than this from the ego's present position are refused.
+MAX_DISTANCE_FROM_EGO_M = 1000.0
+
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M, allow_inf_nan=False)]
+Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS, allow_inf_nan=False)]
+Heading = Annotated[float, Field(ge=-MAX_HEADING_RAD, le=MAX_HEADING_RAD, allow_inf_nan=False)]
 #: One 10 Hz history row: x, y, heading (rad), vx, vy, in the caller's metric frame.
-StateRow = tuple[Finite, Finite, Finite, Finite, Finite]
-Point = tuple[Finite, Finite]
+StateRow = tuple[Coordinate, Coordinate, Heading, Speed, Speed]
+Point = tuple[Coordinate, Coordinate]
+
+
+def check_near_ego(rows, ego_xy, what: str) -> None:
+    """ValueError naming the first of ``rows`` ([x, y, ...]) farther than :data:`MAX_DISTANCE_FROM_EGO_M`."""
+    for j, row in enumerate(rows):
+        distance = ((row[0] - ego_xy[0]) ** 2 + (row[1] - ego_xy[1]) ** 2) ** 0.5
+        if distance > MAX_DISTANCE_FROM_EGO_M:
+            raise ValueError(
+                f"{what}[{j}] is {distance:.4g} m from the ego's present position; at most "
+                f"{MAX_DISTANCE_FROM_EGO_M:g} m"
+            )
 
 
 class AgentIn(BaseModel):
@@ -46,6 +71,46 @@ class CrosswalkIn(BaseModel):
     polygon: list[Point] = Field(min_length=2, max_length=10_000)
 
 
+def _horizon_on_grid(value: float) -> float:
+    if not 0.1 - 1e-9 <= value <= 6.0 + 1e-9:
+        raise ValueError("horizon_s must be in [0.1, 6.0]")
+    if abs(value * 10 - round(value * 10)) > 1e-6:
+        raise ValueError("horizon_s must be a multiple of 0.1 s")
+    return round(value * 10) / 10
+
+
+#: Forecast options shared by ``POST /v1/forecast`` and a session's frame.
+Horizon = Annotated[Finite, AfterValidator(_horizon_on_grid)]
+NumWorlds = Annotated[int, Field(ge=1, le=6)]
+EgoPlan = Annotated[
+    Optional[list[Point]],
+    Field(default=None, min_length=1, description="the ego's future at 10 Hz after the present, same frame as agents"),
+]
+
+
+def check_agents(agents, rows_of, what: str):
+    """Exactly one ego, unique ids, and every row of ``rows_of(agent)`` near the ego's present; ValueError else."""
+    egos = [a.id for a in agents if a.is_ego]
+    if len(egos) != 1:
+        raise ValueError(f"exactly one agent must have is_ego=true, found {len(egos)}")
+    seen = set()
+    for agent in agents:
+        if agent.id in seen:
+            raise ValueError(f"duplicate agent id {agent.id!r}")
+        seen.add(agent.id)
+    ego_xy = rows_of(next(a for a in agents if a.is_ego))[-1]
+    for i, agent in enumerate(agents):
+        check_near_ego(rows_of(agent), ego_xy, f"agents[{i}].{what}")
+    return agents
+
+
+def check_plan(plan, info, rows_of):
+    agents = info.data.get("agents")
+    if plan is not None and agents:
+        check_near_ego(plan, rows_of(next(a for a in agents if a.is_ego))[-1], "ego_plan")
+    return plan
+
+
 class ForecastRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -53,33 +118,77 @@ class ForecastRequest(BaseModel):
     agents: list[AgentIn] = Field(min_length=1)
     lanes: list[LaneIn] = Field(default_factory=list)
     crosswalks: list[CrosswalkIn] = Field(default_factory=list)
-    horizon_s: Finite = 6.0
-    num_worlds: int = Field(default=1, ge=1, le=6)
-    ego_plan: Optional[list[Point]] = Field(
-        default=None, min_length=1, description="the ego's future at 10 Hz after the present, same frame as agents"
-    )
-
-    @field_validator("horizon_s")
-    @classmethod
-    def _horizon_on_grid(cls, value: float) -> float:
-        if not 0.1 - 1e-9 <= value <= 6.0 + 1e-9:
-            raise ValueError("horizon_s must be in [0.1, 6.0]")
-        if abs(value * 10 - round(value * 10)) > 1e-6:
-            raise ValueError("horizon_s must be a multiple of 0.1 s")
-        return round(value * 10) / 10
+    horizon_s: Horizon = 6.0
+    num_worlds: NumWorlds = 1
+    ego_plan: EgoPlan = None
 
     @field_validator("agents")
     @classmethod
-    def _one_ego_unique_ids(cls, agents: list[AgentIn]) -> list[AgentIn]:
-        egos = [a.id for a in agents if a.is_ego]
-        if len(egos) != 1:
-            raise ValueError(f"exactly one agent must have is_ego=true, found {len(egos)}")
-        seen = set()
-        for agent in agents:
-            if agent.id in seen:
-                raise ValueError(f"duplicate agent id {agent.id!r}")
-            seen.add(agent.id)
-        return agents
+    def _one_ego_unique_ids_near(cls, agents: list[AgentIn]) -> list[AgentIn]:
+        return check_agents(agents, lambda a: a.history, "history")
+
+    @field_validator("ego_plan")
+    @classmethod
+    def _plan_near_ego(cls, plan, info):
+        return check_plan(plan, info, lambda a: a.history)
+
+
+# --- streaming sessions ------------------------------------------------------------------------------------------
+class SessionCreate(BaseModel):
+    """A session's map: JSON lanes and crosswalks (as in ``POST /v1/forecast``), or an AV2 map JSON object."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    lanes: list[LaneIn] = Field(default_factory=list)
+    crosswalks: list[CrosswalkIn] = Field(default_factory=list)
+    av2_map: Optional[dict] = Field(
+        default=None, description="the content of an AV2 log_map_archive_<id>.json (instead of lanes and crosswalks)"
+    )
+
+
+class SessionCreated(BaseModel):
+    session_id: str
+    expires_at: float = Field(description="Unix time (s) at which the session expires unless a frame comes first")
+
+
+class FrameAgent(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    id: str = Field(min_length=1, max_length=128)
+    type: str = Field(default="vehicle", description="an AgentType name, e.g. vehicle, pedestrian, cyclist")
+    is_ego: bool = False
+    state: StateRow = Field(description="[x, y, heading, vx, vy] now, in the session's fixed metric frame")
+
+    _known_type = field_validator("type")(AgentIn._known_type.__func__)
+
+
+class ObserveRequest(BaseModel):
+    """One 10 Hz frame of a session; an agent left out is unobserved in this frame."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    agents: list[FrameAgent] = Field(min_length=1)
+    horizon_s: Horizon = 6.0
+    num_worlds: NumWorlds = 1
+    ego_plan: EgoPlan = None
+
+    @field_validator("agents")
+    @classmethod
+    def _one_ego_unique_ids_near(cls, agents: list[FrameAgent]) -> list[FrameAgent]:
+        return check_agents(agents, lambda a: [a.state], "state")
+
+    @field_validator("ego_plan")
+    @classmethod
+    def _plan_near_ego(cls, plan, info):
+        return check_plan(plan, info, lambda a: [a.state])
+
+
+# --- responses ---------------------------------------------------------------------------------------------------
+class ErrorBody(BaseModel):
+    """The body of a 400, 401, 404, 413 or 503; a 503 also says ``reason`` and carries ``Retry-After``."""
+
+    detail: Any
+    reason: Optional[str] = None
 
 
 class AgentTrajectory(BaseModel):
@@ -100,3 +209,15 @@ class ForecastResponse(BaseModel):
     worlds: list[World]
     model: dict
     timing_ms: dict
+
+
+class ValidationIssue(BaseModel):
+    loc: list[Union[str, int]]
+    msg: str
+    type: str
+
+
+class ValidationErrorBody(BaseModel):
+    """The body of a 422: each problem with the location of the field it concerns."""
+
+    detail: list[ValidationIssue]

@@ -1,0 +1,63 @@
+"""An optional API key: ``Authorization: Bearer <key>`` on every route but the probes, compared in constant time."""
+
+from __future__ import annotations
+
+import hmac
+import json
+import os
+from pathlib import Path
+
+API_KEY_ENV = "VRD_API_KEY"
+#: Routes a load balancer or orchestrator probes without credentials.
+OPEN_PATHS = frozenset({"/livez", "/readyz"})
+
+
+def load_api_key(api_key_file: str | Path | None = None, environ=None) -> str | None:
+    """The key from ``api_key_file`` (first line) or else ``$VRD_API_KEY``; None when neither is set.
+
+    Raises
+    ------
+    ValueError
+        If the file cannot be read or the key is empty.
+    """
+    environ = os.environ if environ is None else environ
+    if api_key_file:
+        try:
+            key = Path(api_key_file).read_text().strip()
+        except OSError as error:
+            raise ValueError(f"cannot read the API key file {api_key_file}: {error}") from error
+        if not key:
+            raise ValueError(f"the API key file {api_key_file} is empty")
+        return key
+    key = environ.get(API_KEY_ENV)
+    if key is not None and not key.strip():
+        raise ValueError(f"${API_KEY_ENV} is set but empty")
+    return key.strip() if key else None
+
+
+class ApiKeyMiddleware:
+    """Pure ASGI: a 401 with ``WWW-Authenticate: Bearer`` unless the request carries the key."""
+
+    def __init__(self, app, api_key: str):
+        self.app = app
+        self.expected = f"Bearer {api_key}".encode()
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or scope.get("path") in OPEN_PATHS:
+            return await self.app(scope, receive, send)
+        given = next((v for k, v in scope.get("headers") or [] if k == b"authorization"), b"")
+        if hmac.compare_digest(given, self.expected):
+            return await self.app(scope, receive, send)
+        body = json.dumps({"detail": "missing or wrong API key: send 'Authorization: Bearer <key>'"}).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 401,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                    (b"www-authenticate", b"Bearer"),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})

@@ -1,0 +1,216 @@
+"""Dynamic batching behind a bounded queue: one worker thread owns the onnxruntime sessions.
+
+Requests that arrive together are padded into one encoder batch (:func:`datamodules.scene.pad_scenes`, whose masks
+make the padding exact) and one dream batch, and split back per request. The worker is the only thread that runs
+the graphs, so a small machine never runs many onnxruntime calls at once; concurrent requests wait in a queue of
+at most ``max_queue`` instead, and one that cannot be admitted, or that waited past its ``queue_timeout_ms``
+before work began, is rejected with :class:`serve.admission.Rejected` (a 503). An admitted request is always
+finished: closing stops admission and lets the worker drain the queue.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import queue
+import threading
+import time
+from concurrent.futures import Future
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from datamodules.scene import SceneArrays, pad_scenes
+from serve.admission import Reason, Rejected
+from serve.runtime import Runtime, encoder_inputs, world_probabilities
+
+
+@dataclass
+class BatchSettings:
+    max_batch_size: int = 16
+    max_batch_wait_ms: float = 2.0
+    max_queue: int = 32
+    queue_timeout_ms: float = 500.0
+
+
+@dataclass
+class ForecastJob:
+    """One request's scene and options; ``ego_plan`` is (H, 2) in the scene frame."""
+
+    scene: SceneArrays
+    num_worlds: int
+    horizon_steps: int
+    ego_plan: np.ndarray | None = None
+    arrived: float = field(default_factory=time.monotonic)
+    deadline: float = float("inf")
+    future: Future = field(default_factory=Future)
+
+
+@dataclass
+class JobResult:
+    trajectories: np.ndarray  # (K, A, H, 2) scene frame
+    probabilities: np.ndarray  # (K,)
+    timing_ms: dict  # queue, encode, dream (of the batch this request was in), batch_size
+
+
+class Batcher:
+    """The worker thread, its queue, and the batching of :class:`ForecastJob` s.
+
+    Parameters
+    ----------
+    runtime : the graphs; only the worker thread calls them once :meth:`start` ran.
+    settings : batch size, batching window, queue bound and queue timeout.
+    on_batch : called by the worker with (batch size, stage seconds) after each batch (the metrics).
+    on_reject : called with the :class:`Reason` of every rejection.
+    """
+
+    def __init__(self, runtime: Runtime, settings: BatchSettings, on_batch=None, on_reject=None):
+        if settings.max_batch_size < 1 or settings.max_queue < 1:
+            raise ValueError("max_batch_size and max_queue must be at least 1")
+        self.runtime = runtime
+        self.settings = settings
+        self._queue: queue.Queue[ForecastJob] = queue.Queue(maxsize=settings.max_queue)
+        self._closing = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._on_batch = on_batch or (lambda size, stages: None)
+        self._on_reject = on_reject or (lambda reason: None)
+        self._batch_seconds = 0.05  # running mean of a batch's time, for Retry-After
+
+    # --- admission -------------------------------------------------------------------------------------------------
+    @property
+    def queue_depth(self) -> int:
+        return self._queue.qsize()
+
+    def _reject(self, reason: Reason, message: str) -> Rejected:
+        self._on_reject(reason)
+        waits = self.queue_depth / self.settings.max_batch_size + 1
+        return Rejected(reason, message, retry_after_s=waits * self._batch_seconds)
+
+    def check_admission(self) -> None:
+        """Raise :class:`Rejected` now if a request could not be queued (before its body is parsed)."""
+        if self._closing.is_set():
+            raise self._reject(Reason.SHUTTING_DOWN, "the server is shutting down")
+        if self._queue.full():
+            raise self._reject(Reason.QUEUE_FULL, f"the queue is full ({self.settings.max_queue} requests wait)")
+
+    def submit(self, job: ForecastJob) -> Future:
+        """Queue ``job``; its future gets a :class:`JobResult`, or :class:`Rejected` if it waits past its deadline."""
+        self.check_admission()
+        job.deadline = job.arrived + self.settings.queue_timeout_ms / 1e3
+        try:
+            self._queue.put_nowait(job)
+        except queue.Full:
+            raise self._reject(Reason.QUEUE_FULL, f"the queue is full ({self.settings.max_queue} requests wait)") from None
+        return job.future
+
+    async def run(self, job: ForecastJob) -> JobResult:
+        """:meth:`submit` and await the answer without holding a thread."""
+        return await asyncio.wrap_future(self.submit(job))
+
+    # --- the worker ------------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._work, name="vrd-batcher", daemon=True)
+            self._thread.start()
+
+    def close(self, timeout_s: float = 30.0) -> bool:
+        """Stop admitting; wait up to ``timeout_s`` for the queued requests to finish. True if all finished."""
+        self._closing.set()
+        if self._thread is None:
+            return self._queue.empty()
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def _work(self) -> None:
+        while True:
+            try:
+                first = self._queue.get(timeout=0.05)
+            except queue.Empty:
+                if self._closing.is_set():
+                    return
+                continue
+            jobs = self._gather(first)
+            if jobs:
+                self._serve(jobs)
+
+    def _gather(self, first: ForecastJob) -> list[ForecastJob]:
+        """The first job and what arrives within ``max_batch_wait_ms`` (up to ``max_batch_size``), expired dropped."""
+        jobs = [first]
+        window_ends = time.monotonic() + self.settings.max_batch_wait_ms / 1e3
+        while len(jobs) < self.settings.max_batch_size:
+            remaining = window_ends - time.monotonic()
+            try:
+                jobs.append(self._queue.get_nowait() if remaining <= 0 else self._queue.get(timeout=remaining))
+            except queue.Empty:
+                break
+        now = time.monotonic()
+        live = []
+        for job in jobs:
+            if now > job.deadline:
+                waited = (now - job.arrived) * 1e3
+                job.future.set_exception(
+                    self._reject(Reason.QUEUE_TIMEOUT, f"waited {waited:.0f} ms in the queue, past the timeout of "
+                                 f"{self.settings.queue_timeout_ms:g} ms, before work began")
+                )
+            elif job.future.set_running_or_notify_cancel():
+                live.append(job)
+        return live
+
+    def _serve(self, jobs: list[ForecastJob]) -> None:
+        started = time.monotonic()
+        try:
+            results, stages = forecast_batch(self.runtime, jobs)
+        except Exception as error:  # onnxruntime's own errors: every waiting request gets the error, none hangs
+            for job in jobs:
+                job.future.set_exception(error)
+            return
+        elapsed = time.monotonic() - started
+        self._batch_seconds = 0.8 * self._batch_seconds + 0.2 * elapsed
+        for job, result in zip(jobs, results):
+            result.timing_ms["queue"] = round((started - job.arrived) * 1e3, 3)
+            job.future.set_result(result)
+        self._on_batch(len(jobs), {**stages, "queue": [started - job.arrived for job in jobs]})
+
+
+def _plan_rows(plan: np.ndarray, length: int) -> np.ndarray:
+    """(H, 2) -> (length, 2), held at its last point: what :meth:`Runtime.dream` does to a shorter plan."""
+    plan = np.asarray(plan, np.float32)[:length]
+    return np.pad(plan, ((0, length - len(plan)), (0, 0)), mode="edge")
+
+
+def forecast_batch(runtime: Runtime, jobs: list[ForecastJob]) -> tuple[list[JobResult], dict]:
+    """Forecast several requests with one encoder call and one dream call per kind (planner's plan, given plan).
+
+    Row ``r`` of the dream batch dreams world ``worlds[r]`` of scene ``scene_of[r]``. Dreaming longer than a request
+    asked for is exact: the dream's first steps do not depend on how many follow (see :meth:`Runtime.dream`).
+    """
+    t0 = time.perf_counter()
+    feeds = encoder_inputs(pad_scenes([job.scene for job in jobs]))
+    encoded = runtime.encode(feeds)
+    t1 = time.perf_counter()
+    positions: list[np.ndarray | None] = [None] * len(jobs)
+    plan_len = (runtime.num_model_steps + 1) * runtime.substeps
+    for with_plan in (False, True):
+        members = [i for i, job in enumerate(jobs) if (job.ego_plan is not None) == with_plan]
+        if not members:
+            continue
+        scene_of = np.concatenate([np.full(jobs[i].num_worlds, i) for i in members])
+        worlds = np.concatenate([np.arange(jobs[i].num_worlds) for i in members])
+        plans = None
+        if with_plan:
+            plans = np.stack([_plan_rows(jobs[i].ego_plan, plan_len) for i in scene_of])
+        steps = max(runtime.num_steps_for(jobs[i].horizon_steps) for i in members)
+        rows = {name: value[scene_of] for name, value in encoded.items()}
+        dreamed = runtime.dream(rows, feeds["ego_mask"][scene_of], worlds, plans, steps)
+        start = 0
+        for i in members:
+            job = jobs[i]
+            block = dreamed[start : start + job.num_worlds, : job.scene.num_agents, : job.horizon_steps]
+            positions[i] = block
+            start += job.num_worlds
+    t2 = time.perf_counter()
+    stage_ms = {"encode": round((t1 - t0) * 1e3, 3), "dream": round((t2 - t1) * 1e3, 3), "batch_size": len(jobs)}
+    results = [
+        JobResult(positions[i], world_probabilities(encoded["world_log_prob"][i : i + 1], job.num_worlds)[0], dict(stage_ms))
+        for i, job in enumerate(jobs)
+    ]
+    return results, {"encode": t1 - t0, "dream": t2 - t1}

@@ -1,0 +1,52 @@
+"""The service's Prometheus metrics (prometheus-client), in one registry per app, served at ``GET /metrics``."""
+
+from __future__ import annotations
+
+from prometheus_client import CONTENT_TYPE_LATEST, CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+
+#: Stages of a forecast request, each a label of ``vrd_stage_seconds``.
+STAGES = ("queue", "featurize", "encode", "dream", "total")
+_LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+_BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
+
+
+class Metrics:
+    """Requests by route and status, stage latencies, in-flight requests, queue depth, rejections, batch sizes and
+    open sessions. ``queue_depth`` and ``open_sessions`` are callables read at scrape time."""
+
+    content_type = CONTENT_TYPE_LATEST
+
+    def __init__(self, queue_depth=lambda: 0, open_sessions=lambda: 0):
+        self.registry = registry = CollectorRegistry()
+        self.requests = Counter(
+            "vrd_requests", "HTTP requests by route template and status", ["route", "status"], registry=registry
+        )
+        self.stage_seconds = Histogram(
+            "vrd_stage_seconds", "forecast latency per stage", ["stage"], buckets=_LATENCY_BUCKETS, registry=registry
+        )
+        self.in_flight = Gauge("vrd_requests_in_flight", "HTTP requests being handled", registry=registry)
+        self.queue_depth = Gauge("vrd_queue_depth", "forecasts waiting for the batch worker", registry=registry)
+        self.queue_depth.set_function(queue_depth)
+        self.rejections = Counter("vrd_rejections", "requests answered 503, by reason", ["reason"], registry=registry)
+        self.batch_size = Histogram(
+            "vrd_batch_size", "requests per batch the worker ran", buckets=_BATCH_BUCKETS, registry=registry
+        )
+        self.sessions_open = Gauge("vrd_sessions_open", "streaming sessions open", registry=registry)
+        self.sessions_open.set_function(open_sessions)
+
+    def observe_batch(self, size: int, stages: dict) -> None:
+        self.batch_size.observe(size)
+        for seconds in stages.pop("queue", []):
+            self.stage_seconds.labels("queue").observe(seconds)
+        for stage, seconds in stages.items():  # the batch's encode and dream time is each member's
+            for _ in range(size):
+                self.stage_seconds.labels(stage).observe(seconds)
+
+    def observe_stage(self, stage: str, seconds: float) -> None:
+        self.stage_seconds.labels(stage).observe(seconds)
+
+    def reject(self, reason) -> None:
+        self.rejections.labels(getattr(reason, "value", str(reason))).inc()
+
+    def render(self) -> bytes:
+        return generate_latest(self.registry)

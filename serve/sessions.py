@@ -1,0 +1,137 @@
+"""Streaming sessions: a map prepared once, and each agent's rolling window of 10 Hz frames, in this replica.
+
+A car that asks at 10 Hz sends its map once (``POST /v1/sessions``) and then one frame per tick. Each frame is
+appended to the session's window of the last ``num_history_steps`` frames; the forecast is of the agents in the
+newest frame, each with its rows in the window (an agent left out of a frame is unobserved there, a masked row).
+The state lives in this process: a load balancer must route every request of a session to the same replica.
+"""
+
+from __future__ import annotations
+
+import secrets
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from serve.admission import Reason, Rejected
+
+
+class SessionNotFound(KeyError):
+    def __init__(self, session_id: str):
+        super().__init__(session_id)
+        self.session_id = session_id
+        self.message = f"session {session_id!r} is unknown or has expired"
+
+
+@dataclass
+class Window:
+    """The arrays of one frame's forecast: (A, T, 5) states whose last step is the newest frame, and masks."""
+
+    track_ids: list[str]
+    agent_types: list[str]
+    states: np.ndarray
+    valid: np.ndarray
+    ego_index: int
+
+
+@dataclass
+class Session:
+    session_id: str
+    polylines: list[np.ndarray]
+    polyline_types: list[int]
+    frames: deque
+    expires_at: float  # time.monotonic()
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def observe(self, agents) -> Window:
+        """Append one frame (``FrameAgent`` s) and return the window of the agents in it, oldest row first."""
+        with self.lock:
+            self.frames.append({a.id: (a.type, a.state) for a in agents})
+            frames = list(self.frames)
+        steps = self.frames.maxlen
+        offset = steps - len(frames)
+        states = np.zeros((len(agents), steps, 5), dtype=np.float64)
+        valid = np.zeros((len(agents), steps), dtype=bool)
+        for i, agent in enumerate(agents):
+            for t, frame in enumerate(frames):
+                seen = frame.get(agent.id)
+                if seen is not None:
+                    states[i, offset + t] = seen[1]
+                    valid[i, offset + t] = True
+        return Window(
+            track_ids=[a.id for a in agents],
+            agent_types=[a.type for a in agents],
+            states=states,
+            valid=valid,
+            ego_index=next(i for i, a in enumerate(agents) if a.is_ego),
+        )
+
+
+class SessionStore:
+    """At most ``max_sessions`` sessions, each dropped after ``ttl_s`` without a frame.
+
+    Parameters
+    ----------
+    num_history_steps : frames in a window (the model's observation steps).
+    clock : monotonic seconds (a parameter for tests).
+    """
+
+    def __init__(self, max_sessions: int, ttl_s: float, num_history_steps: int, clock=time.monotonic):
+        self.max_sessions = max_sessions
+        self.ttl_s = ttl_s
+        self.num_history_steps = num_history_steps
+        self.clock = clock
+        self._sessions: dict[str, Session] = {}
+        self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        with self._lock:
+            self._purge()
+            return len(self._sessions)
+
+    def _purge(self) -> None:
+        now = self.clock()
+        for key in [k for k, s in self._sessions.items() if s.expires_at <= now]:
+            del self._sessions[key]
+
+    def create(self, polylines: list[np.ndarray], polyline_types: list[int]) -> Session:
+        with self._lock:
+            self._purge()
+            if len(self._sessions) >= self.max_sessions:
+                raise Rejected(
+                    Reason.TOO_MANY_SESSIONS,
+                    f"{self.max_sessions} sessions are open, the most this replica holds; end one or retry later",
+                    retry_after_s=self.ttl_s,
+                )
+            session = Session(
+                session_id=secrets.token_urlsafe(16),
+                polylines=polylines,
+                polyline_types=polyline_types,
+                frames=deque(maxlen=self.num_history_steps),
+                expires_at=self.clock() + self.ttl_s,
+            )
+            self._sessions[session.session_id] = session
+            return session
+
+    def get(self, session_id: str) -> Session:
+        """The session, its idle timer restarted; :class:`SessionNotFound` if unknown or expired."""
+        with self._lock:
+            self._purge()
+            session = self._sessions.get(session_id)
+            if session is None:
+                raise SessionNotFound(session_id)
+            session.expires_at = self.clock() + self.ttl_s
+            return session
+
+    def delete(self, session_id: str) -> None:
+        with self._lock:
+            self._purge()
+            if self._sessions.pop(session_id, None) is None:
+                raise SessionNotFound(session_id)
+
+    def wall_expiry(self, session: Session) -> float:
+        """The session's expiry as Unix time."""
+        return time.time() + (session.expires_at - self.clock())
