@@ -3,15 +3,29 @@
 from __future__ import annotations
 
 import argparse
+import ipaddress
+import logging
 import os
 import sys
 
+LOCAL_HOSTS = ("localhost",)
+
+
+def is_loopback(host: str) -> bool:
+    if host in LOCAL_HOSTS:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
 
 def main(argv: list[str] | None = None) -> None:
-    from serve.app import ARTIFACTS_ENV, Settings, create_app
+    from serve.app import ARTIFACTS_ENV, Settings, configure_logging, create_app
+    from serve.auth import API_KEY_ENV, load_api_key
     from serve.runtime import ArtifactError
 
-    defaults = Settings()
+    defaults = Settings.from_env()
     parser = argparse.ArgumentParser(prog="vrd serve", description="serve `vrd export` artifacts over HTTP (onnxruntime, CPU)")
     parser.add_argument("--artifacts", default=os.environ.get(ARTIFACTS_ENV), help=f"export folder (default ${ARTIFACTS_ENV})")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: local only)")
@@ -21,34 +35,71 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-polylines", type=int, default=defaults.max_polylines)
     parser.add_argument("--max-body-bytes", type=int, default=defaults.max_body_bytes)
     parser.add_argument("--intra-op-threads", type=int, default=defaults.intra_op_threads,
-                        help="onnxruntime threads per forecast (requests run concurrently in a thread pool)")
+                        help="onnxruntime threads of the batch worker")
+    parser.add_argument("--max-batch-size", type=int, default=defaults.max_batch_size,
+                        help="requests per encoder/dream batch (1 turns batching off)")
+    parser.add_argument("--max-batch-wait-ms", type=float, default=defaults.max_batch_wait_ms,
+                        help="how long the worker waits for more requests to join a batch")
+    parser.add_argument("--max-queue", type=int, default=defaults.max_queue, help="requests that may wait; more get 503")
+    parser.add_argument("--queue-timeout-ms", type=float, default=defaults.queue_timeout_ms,
+                        help="a request still waiting after this gets 503")
+    parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
+    parser.add_argument("--session-ttl-s", type=float, default=defaults.session_ttl_s)
+    parser.add_argument("--drain-timeout-s", type=float, default=defaults.drain_timeout_s,
+                        help="on SIGTERM, how long admitted requests may take to finish")
+    parser.add_argument("--shutdown-delay-s", type=float, default=0.0,
+                        help="on SIGTERM, keep serving this long with /readyz failing, before draining")
+    parser.add_argument("--api-key-file", default=None, help=f"require this key as a Bearer token (or set ${API_KEY_ENV})")
     parser.add_argument("--log-level", default="info")
     opts = parser.parse_args(argv)
     if not opts.artifacts:
         parser.error(f"--artifacts is required (or set {ARTIFACTS_ENV})")
+    try:
+        api_key = load_api_key(opts.api_key_file)
+    except ValueError as error:
+        parser.error(str(error))
 
     import uvicorn
+
+    from serve.lifecycle import DrainingServer
 
     settings = Settings(
         max_agents=opts.max_agents,
         max_polylines=opts.max_polylines,
         max_body_bytes=opts.max_body_bytes,
         intra_op_threads=opts.intra_op_threads,
+        max_batch_size=opts.max_batch_size,
+        max_batch_wait_ms=opts.max_batch_wait_ms,
+        max_queue=opts.max_queue,
+        queue_timeout_ms=opts.queue_timeout_ms,
+        max_sessions=opts.max_sessions,
+        session_ttl_s=opts.session_ttl_s,
+        drain_timeout_s=opts.drain_timeout_s,
     )
+    configure_logging()
+    if not is_loopback(opts.host):
+        logging.getLogger("serve").warning(
+            f"binding to {opts.host}: the service is reachable from other machines"
+            + ("" if api_key else f" and asks for no API key (set ${API_KEY_ENV} or --api-key-file)")
+        )
     if opts.workers > 1:
-        # Each worker builds its own app from the environment.
+        # Each worker builds its own app from the environment (sessions live in one worker: route by session id).
         os.environ[ARTIFACTS_ENV] = str(opts.artifacts)
         for name, value in vars(settings).items():
             os.environ[f"VRD_{name.upper()}"] = str(value)
+        if api_key:
+            os.environ[API_KEY_ENV] = api_key
         uvicorn.run("serve.app:create_app", factory=True, host=opts.host, port=opts.port, workers=opts.workers,
-                    log_level=opts.log_level, access_log=False)
+                    log_level=opts.log_level, access_log=False, timeout_graceful_shutdown=int(opts.drain_timeout_s))
         return
     try:
-        app = create_app(opts.artifacts, settings)
+        app = create_app(opts.artifacts, settings, api_key=api_key or "")
     except ArtifactError as error:
         print(f"vrd serve: cannot start: {error}", file=sys.stderr)
         raise SystemExit(2) from None
-    uvicorn.run(app, host=opts.host, port=opts.port, log_level=opts.log_level, access_log=False)
+    config = uvicorn.Config(app, host=opts.host, port=opts.port, log_level=opts.log_level, access_log=False,
+                            timeout_graceful_shutdown=max(1, int(opts.drain_timeout_s)))
+    DrainingServer(config, app.state.lifecycle, opts.shutdown_delay_s).run()
 
 
 if __name__ == "__main__":

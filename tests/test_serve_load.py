@@ -1,0 +1,330 @@
+"""Serving under load: batching gives the same answers, admission answers 503 + Retry-After, probes, metrics, the API
+key, input bounds, non-finite forecasts, the documented statuses, and a graceful SIGTERM of a real uvicorn."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from prometheus_client.parser import text_string_to_metric_families
+
+from datamodules.scene import pad_scenes
+from model_fixtures import straight_road_scene
+from serve.admission import Reason, Rejected
+from serve.app import Settings, create_app
+from serve.auth import load_api_key
+from serve.batching import Batcher, BatchSettings, ForecastJob, forecast_batch
+from serve.runtime import Runtime, encoder_inputs
+from test_serve import REPO, free_port, make_request
+
+BATCH_TOLERANCE_M = 1e-4
+
+
+@pytest.fixture(scope="module")
+def runtime(export_artifacts):
+    return Runtime(export_artifacts)
+
+
+@pytest.fixture(scope="module")
+def client(export_artifacts):
+    with TestClient(create_app(export_artifacts, api_key="")) as c:
+        yield c
+
+
+def mixed_jobs():
+    """Scenes of different agent and polyline counts, worlds, horizons, with and without an ego plan."""
+    plan = np.stack([np.arange(1, 31) * 0.8, np.zeros(30)], axis=1)
+    return [
+        ForecastJob(straight_road_scene(5, 3, seed=0), 3, 60),
+        ForecastJob(straight_road_scene(9, 1, seed=1), 1, 23, plan),
+        ForecastJob(straight_road_scene(3, 2, seed=2), 6, 7),
+        ForecastJob(straight_road_scene(6, 3, seed=3), 2, 60, plan[:10]),
+    ]
+
+
+def alone(runtime, job):
+    """The same request through :meth:`Runtime.forecast`, a batch of one (the unbatched code path)."""
+    plan = None if job.ego_plan is None else job.ego_plan[None].astype(np.float32)
+    out = runtime.forecast(encoder_inputs(pad_scenes([job.scene])), job.num_worlds, plan, job.horizon_steps)
+    return out.trajectories[0], out.probabilities[0]
+
+
+def test_a_batched_answer_equals_the_request_served_alone(runtime):
+    jobs = mixed_jobs()
+    results, _ = forecast_batch(runtime, jobs)
+    for job, result in zip(jobs, results):
+        expected, expected_p = alone(runtime, job)
+        assert result.trajectories.shape == expected.shape
+        assert np.abs(result.trajectories - expected).max() <= BATCH_TOLERANCE_M
+        np.testing.assert_allclose(result.probabilities, expected_p, atol=1e-6)
+
+
+def test_the_worker_batches_concurrent_requests(runtime):
+    batches = []
+    batcher = Batcher(runtime, BatchSettings(max_batch_size=8, max_batch_wait_ms=300, max_queue=8,
+                                             queue_timeout_ms=10_000), on_batch=lambda size, stages: batches.append(size))
+    jobs = mixed_jobs()
+    futures = [batcher.submit(job) for job in jobs]  # queued before the worker starts: one batch
+    batcher.start()
+    results = [f.result(timeout=60) for f in futures]
+    assert batcher.close(10)
+    assert batches == [len(jobs)]
+    for job, result in zip(jobs, results):
+        assert result.timing_ms["batch_size"] == len(jobs) and result.timing_ms["queue"] >= 0
+        assert np.abs(result.trajectories - alone(runtime, job)[0]).max() <= BATCH_TOLERANCE_M
+
+
+class SlowRuntime:
+    """A runtime whose encoder waits for ``release``: the queue fills while the worker is busy."""
+
+    def __init__(self, runtime):
+        self.runtime = runtime
+        self.release = threading.Event()
+
+    def __getattr__(self, name):
+        return getattr(self.runtime, name)
+
+    def encode(self, feeds):
+        self.release.wait(30)
+        return self.runtime.encode(feeds)
+
+
+def test_admission_rejects_past_the_queue_and_its_timeout(runtime):
+    slow = SlowRuntime(runtime)
+    reasons = []
+    batcher = Batcher(slow, BatchSettings(max_batch_size=1, max_batch_wait_ms=0, max_queue=2, queue_timeout_ms=200),
+                      on_reject=reasons.append)
+    batcher.start()
+    busy = batcher.submit(mixed_jobs()[0])  # the worker takes it and blocks in encode
+    time.sleep(0.2)
+    waiting = [batcher.submit(job) for job in mixed_jobs()[:2]]
+    with pytest.raises(Rejected) as full:
+        batcher.submit(mixed_jobs()[2])
+    assert full.value.reason is Reason.QUEUE_FULL and full.value.retry_after_s > 0
+    time.sleep(0.3)  # the waiting ones pass their 200 ms before work begins
+    slow.release.set()
+    assert busy.result(30).trajectories.shape == (3, 5, 60, 2)  # admitted and begun: finished
+    for future in waiting:
+        with pytest.raises(Rejected) as late:
+            future.result(30)
+        assert late.value.reason is Reason.QUEUE_TIMEOUT and "before work began" in late.value.message
+    assert batcher.close(10)
+    with pytest.raises(Rejected) as closed:
+        batcher.submit(mixed_jobs()[0])
+    assert closed.value.reason is Reason.SHUTTING_DOWN
+    assert reasons == [Reason.QUEUE_FULL, Reason.QUEUE_TIMEOUT, Reason.QUEUE_TIMEOUT, Reason.SHUTTING_DOWN]
+
+
+def test_overload_over_http_is_200_or_503_with_retry_after(export_artifacts):
+    settings = Settings(max_batch_size=1, max_queue=1, queue_timeout_ms=5_000, warmup=False)
+    app = create_app(export_artifacts, settings, api_key="")
+    slow = SlowRuntime(app.state.runtime)
+    app.state.batcher.runtime = slow
+    body = make_request(num_agents=3, horizon_s=1.0)
+
+    async def load():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
+            tasks = [asyncio.create_task(http.post("/v1/forecast", json=body)) for _ in range(6)]
+            await asyncio.sleep(1.0)
+            slow.release.set()
+            responses = await asyncio.gather(*tasks)
+            scrape = (await http.get("/metrics")).text
+        return responses, scrape
+
+    responses, scrape = asyncio.run(load())
+    codes = sorted(r.status_code for r in responses)
+    assert set(codes) == {200, 503} and codes.count(200) == 2, codes  # one running, one queued
+    for r in responses:
+        if r.status_code == 503:
+            assert int(r.headers["retry-after"]) >= 1
+            assert r.json()["reason"] == "queue_full" and "queue is full" in r.json()["detail"]
+    rejected = sample(scrape, "vrd_rejections_total", reason="queue_full")
+    assert rejected == codes.count(503)
+    assert app.state.batcher.close(10)
+
+
+def sample(text: str, name: str, **labels) -> float:
+    for family in text_string_to_metric_families(text):
+        for s in family.samples:
+            if s.name == name and all(s.labels.get(k) == v for k, v in labels.items()):
+                return s.value
+    raise AssertionError(f"no sample {name}{labels} in the scrape")
+
+
+def test_probes_and_metrics(client):
+    assert client.get("/livez").json() == {"status": "ok"}
+    assert client.get("/healthz").json() == {"status": "ok"}
+    assert client.get("/readyz").status_code == 200
+    before = client.get("/metrics").text
+    n0 = sample(before, "vrd_requests_total", route="/v1/forecast", status="200") if "/v1/forecast\"" in before else 0
+    for _ in range(2):
+        assert client.post("/v1/forecast", json=make_request(num_agents=3)).status_code == 200
+    assert client.post("/v1/forecast", json={"agents": []}).status_code == 422
+    response = client.get("/metrics")
+    assert response.headers["content-type"].startswith("text/plain")
+    text = response.text
+    assert sample(text, "vrd_requests_total", route="/v1/forecast", status="200") == n0 + 2
+    assert sample(text, "vrd_requests_total", route="/v1/forecast", status="422") >= 1
+    for stage in ("queue", "featurize", "encode", "dream", "total"):
+        assert sample(text, "vrd_stage_seconds_count", stage=stage) >= 2
+    assert sample(text, "vrd_batch_size_count") >= 2
+    assert sample(text, "vrd_requests_in_flight") == 1  # this scrape
+    assert sample(text, "vrd_queue_depth") == 0 and sample(text, "vrd_sessions_open") >= 0
+
+    lifecycle = client.app.state.lifecycle
+    lifecycle.draining = True
+    try:
+        response = client.get("/readyz")
+        assert response.status_code == 503 and response.json()["reason"] == "shutting_down"
+        assert response.headers["retry-after"]
+        assert client.get("/livez").status_code == 200
+    finally:
+        lifecycle.draining = False
+
+
+def test_api_key(export_artifacts, tmp_path, monkeypatch):
+    with TestClient(create_app(export_artifacts, Settings(warmup=False), api_key="s3cret")) as keyed:
+        assert keyed.get("/livez").status_code == 200 and keyed.get("/readyz").status_code == 200
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret"}):
+            for method, path in (("get", "/healthz"), ("get", "/metrics"), ("get", "/v1/model"),
+                                 ("post", "/v1/forecast"), ("post", "/v1/sessions")):
+                response = getattr(keyed, method)(path, headers=headers)
+                assert response.status_code == 401, (path, headers)
+                assert response.headers["www-authenticate"] == "Bearer"
+        good = {"Authorization": "Bearer s3cret"}
+        assert keyed.get("/v1/model", headers=good).status_code == 200
+        assert keyed.post("/v1/forecast", json=make_request(num_agents=3), headers=good).status_code == 200
+    key_file = tmp_path / "key"
+    key_file.write_text("from-file\n")
+    assert load_api_key(key_file, environ={}) == "from-file"
+    assert load_api_key(None, environ={"VRD_API_KEY": "from-env"}) == "from-env"
+    assert load_api_key(None, environ={}) is None
+    with pytest.raises(ValueError, match="empty"):
+        load_api_key(None, environ={"VRD_API_KEY": " "})
+    monkeypatch.setenv("VRD_API_KEY", "env-key")
+    with TestClient(create_app(export_artifacts, Settings(warmup=False))) as from_env:
+        assert from_env.get("/v1/model").status_code == 401
+        assert from_env.get("/v1/model", headers={"Authorization": "Bearer env-key"}).status_code == 200
+
+
+def test_loopback_detection():
+    from serve.__main__ import is_loopback
+
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("10.1.2.3")
+
+
+def out_of_bounds():
+    def edit(fn):
+        body = make_request(num_agents=3)
+        fn(body)
+        return body
+
+    def row(body, value):
+        body["agents"][1]["history"][-1] = value
+
+    yield "huge x", edit(lambda b: row(b, [1.8e308, 0, 0, 0, 0])), "history"
+    yield "huge vx", edit(lambda b: row(b, [0, 0, 0, 1e239, 0])), "history"
+    yield "speed", edit(lambda b: row(b, [0, 0, 0, 150.0, 0])), "history"
+    yield "heading", edit(lambda b: row(b, [0, 0, 40.0, 0, 0])), "history"
+    yield "far from ego", edit(lambda b: row(b, [*np.add(b["agents"][0]["history"][-1][:2], 5000).tolist(), 0, 0, 0])), "agents"
+    yield "lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [-1e300, 0])), "centerline"
+    yield "plan far", edit(lambda b: b.update(ego_plan=[[9e6, 9e6]])), "ego_plan"
+
+
+@pytest.mark.parametrize("name, body, field", list(out_of_bounds()), ids=[b[0] for b in out_of_bounds()])
+def test_input_outside_physical_bounds_is_a_422_naming_the_field(client, name, body, field):
+    response = client.post("/v1/forecast", content=json.dumps(body), headers={"content-type": "application/json"})
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert any(field in ".".join(map(str, e["loc"])) for e in detail), detail
+
+
+def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
+    runtime = client.app.state.runtime
+    dream = runtime.dream
+
+    def overflowing(*args, **kwargs):
+        positions = dream(*args, **kwargs)
+        positions[:, 0, 5] = np.inf
+        return positions
+
+    monkeypatch.setattr(runtime, "dream", overflowing)
+    response = client.post("/v1/forecast", json=make_request(num_agents=3))
+    assert response.status_code == 422
+    assert "not finite" in response.json()["detail"][0]["msg"]
+
+
+def test_openapi_documents_every_status(client):
+    paths = client.get("/openapi.json").json()["paths"]
+    want = {
+        ("/v1/forecast", "post"): {"200", "400", "401", "413", "422", "503"},
+        ("/v1/forecast/av2", "post"): {"200", "400", "401", "413", "422", "503"},
+        ("/v1/sessions", "post"): {"201", "400", "401", "413", "422", "503"},
+        ("/v1/sessions/{session_id}/observe", "post"): {"200", "400", "401", "404", "413", "422", "503"},
+        ("/v1/sessions/{session_id}", "delete"): {"204", "400", "401", "404", "413"},
+        ("/readyz", "get"): {"200", "503"},
+        ("/v1/model", "get"): {"200", "401"},
+    }
+    for (path, method), statuses in want.items():
+        assert statuses <= set(paths[path][method]["responses"]), (path, method, paths[path][method]["responses"].keys())
+
+
+def test_sigterm_drains_admitted_requests_and_exits_0(export_artifacts):
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "serve", "--artifacts", str(export_artifacts), "--port", str(port),
+         "--shutdown-delay-s", "3", "--drain-timeout-s", "20"],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            assert process.poll() is None, process.stderr.read()[-2000:]
+            try:
+                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "the server did not come up within 60 s"
+            time.sleep(0.2)
+        body = make_request(num_agents=12, num_worlds=6)
+        codes = []
+
+        def post():
+            codes.append(httpx.post(f"{url}/v1/forecast", json=body, timeout=30).status_code)
+
+        threads = [threading.Thread(target=post) for _ in range(6)]
+        for t in threads:
+            t.start()
+        time.sleep(0.05)
+        process.send_signal(signal.SIGTERM)
+        time.sleep(0.3)
+        ready = httpx.get(f"{url}/readyz", timeout=5)
+        assert ready.status_code == 503 and ready.json()["reason"] == "shutting_down"
+        assert httpx.get(f"{url}/livez", timeout=5).status_code == 200
+        late = httpx.post(f"{url}/v1/forecast", json=body, timeout=30)  # still served until the delay ends
+        for t in threads:
+            t.join(60)
+        assert codes == [200] * 6 and late.status_code == 200
+        assert process.wait(timeout=40) == 0
+    finally:
+        if process.poll() is None:
+            process.kill()
+        _, stderr = process.communicate()
+    events = [json.loads(line).get("event") for line in stderr.splitlines() if line.startswith("{")]
+    assert "shutdown" in events and "stopped" in events
+    stopped = next(json.loads(line) for line in stderr.splitlines() if '"stopped"' in line)
+    assert stopped["drained"] is True
