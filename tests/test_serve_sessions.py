@@ -1,0 +1,155 @@
+"""Streaming sessions: a generated scenario replayed frame by frame equals stateless forecasts of the same window."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from datamodules.av2_extractor import PRESENT_INDEX, load_static_map, map_polylines, read_tracks, scenario_files
+from datamodules.vocabulary import AgentType
+from serve.app import Settings, create_app
+from serve.sessions import SessionNotFound, SessionStore
+
+SESSION_TOLERANCE_M = 1e-3
+WINDOW = 40
+
+
+@pytest.fixture(scope="module")
+def client(export_artifacts):
+    with TestClient(create_app(export_artifacts, Settings(max_sessions=3, warmup=False), api_key="")) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory):
+    """One generated AV2-format scenario (agents appear and leave) and its lanes as JSON."""
+    from datamodules.generate.av2_format import generate_av2_dataset
+
+    root = tmp_path_factory.mktemp("session_scenario")
+    generate_av2_dataset(root, 1, seed=7, num_workers=1, progress=False)
+    folder = next(p.parent for p in root.rglob("scenario_*.parquet"))
+    parquet, map_json = scenario_files(folder)
+    tracks = read_tracks(parquet)
+    lines = map_polylines(load_static_map(map_json), tracks.states[0, 0, :2], 1e9, include_lane_boundaries=True)
+    lanes = [
+        {"centerline": lines.polylines[i].tolist(), "left_boundary": lines.polylines[i + 1].tolist(),
+         "right_boundary": lines.polylines[i + 2].tolist()}
+        for i in range(0, 3 * len(lines.lane_ids), 3)
+    ]
+    return tracks, lanes
+
+
+def type_name(code: int) -> str:
+    return AgentType(int(code)).name.lower()
+
+
+def frame_agents(tracks, k: int) -> list[int]:
+    return [i for i in range(len(tracks.track_ids)) if tracks.valid[i, k]]
+
+
+def stateless_request(tracks, lanes, k: int) -> dict:
+    """The same 4 s window as a plain ``POST /v1/forecast``: each agent's rows in it, oldest first."""
+    agents = []
+    for i in frame_agents(tracks, k):
+        lo = max(0, k - WINDOW + 1)
+        rows = tracks.states[i, lo : k + 1][tracks.valid[i, lo : k + 1]]
+        agents.append({"id": str(tracks.track_ids[i]), "type": type_name(tracks.object_type[i]),
+                       "is_ego": tracks.track_ids[i] == "AV", "history": rows.tolist()})
+    return {"scenario_id": "stateless", "agents": agents, "lanes": lanes, "horizon_s": 3.0, "num_worlds": 2}
+
+
+def test_a_replayed_scenario_equals_stateless_forecasts(client, scenario):
+    tracks, lanes = scenario
+    created = client.post("/v1/sessions", json={"lanes": lanes})
+    assert created.status_code == 201, created.text
+    session_id = created.json()["session_id"]
+    arrivals = departures = 0
+    previous: set = set()
+    for k in range(0, 60):
+        present = frame_agents(tracks, k)
+        ids = {str(tracks.track_ids[i]) for i in present}
+        arrivals += len(ids - previous) if k else 0
+        departures += len(previous - ids)
+        previous = ids
+        frame = {
+            "agents": [{"id": str(tracks.track_ids[i]), "type": type_name(tracks.object_type[i]),
+                        "is_ego": tracks.track_ids[i] == "AV", "state": tracks.states[i, k].tolist()} for i in present],
+            "horizon_s": 3.0, "num_worlds": 2,
+        }
+        if k % 3 and k < 55:  # every frame is observed; compare a third of them to keep the test short
+            assert client.post(f"/v1/sessions/{session_id}/observe", json=frame).status_code == 200
+            continue
+        streamed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
+        stateless = client.post("/v1/forecast", json=stateless_request(tracks, lanes, k))
+        assert streamed.status_code == 200 and stateless.status_code == 200, (streamed.text, stateless.text)
+        got = np.array([[a["trajectory"] for a in w["agents"]] for w in streamed.json()["worlds"]])
+        want = np.array([[a["trajectory"] for a in w["agents"]] for w in stateless.json()["worlds"]])
+        assert [a["id"] for a in streamed.json()["worlds"][0]["agents"]] == [str(tracks.track_ids[i]) for i in present]
+        assert got.shape == want.shape == (2, len(present), 30, 2)
+        assert np.abs(got - want).max() <= SESSION_TOLERANCE_M, f"frame {k}: {np.abs(got - want).max():.2e} m"
+        np.testing.assert_allclose([w["probability"] for w in streamed.json()["worlds"]],
+                                   [w["probability"] for w in stateless.json()["worlds"]], atol=1e-5)
+    assert arrivals > 0 and departures > 0, "the replay should see agents appear and leave"
+    assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
+    gone = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
+    assert gone.status_code == 404 and session_id in gone.json()["detail"]
+
+
+def test_session_limits_and_errors(client):
+    assert client.post("/v1/sessions/nope/observe", json={"agents": [{"id": "a", "is_ego": True, "state": [0] * 5}]}
+                       ).status_code == 404
+    assert client.delete("/v1/sessions/nope").status_code == 404
+    opened = [client.post("/v1/sessions", json={}).json()["session_id"] for _ in range(3 - len(client.app.state.sessions))]
+    full = client.post("/v1/sessions", json={})
+    assert full.status_code == 503 and full.json()["reason"] == "too_many_sessions" and full.headers["retry-after"]
+    assert client.get("/metrics").text.count("vrd_sessions_open 3.0") == 1
+    for session_id in opened:
+        assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
+    session_id = client.post("/v1/sessions", json={}).json()["session_id"]
+    no_ego = client.post(f"/v1/sessions/{session_id}/observe", json={"agents": [{"id": "a", "state": [0] * 5}]})
+    assert no_ego.status_code == 422 and "is_ego" in no_ego.text
+    far = {"agents": [{"id": "a", "is_ego": True, "state": [0] * 5}, {"id": "b", "state": [5000, 0, 0, 0, 0]}]}
+    response = client.post(f"/v1/sessions/{session_id}/observe", json=far)
+    assert response.status_code == 422 and "agents[1].state" in response.text
+    bad_map = client.post("/v1/sessions", json={"av2_map": {"lane_segments": 3}})
+    assert bad_map.status_code == 422 and "av2_map" in bad_map.text
+    client.delete(f"/v1/sessions/{session_id}")
+
+
+def test_sessions_expire_after_their_idle_ttl():
+    now = [0.0]
+    store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, clock=lambda: now[0])
+    first = store.create([], [])
+    now[0] = 6.0
+    store.get(first.session_id)  # a frame restarts the idle timer
+    second = store.create([], [])
+    now[0] = 15.0
+    assert store.get(first.session_id) is first and len(store) == 2
+    now[0] = 16.5  # second idle for 10.5 s
+    with pytest.raises(SessionNotFound, match=second.session_id):
+        store.get(second.session_id)
+    assert len(store) == 1
+
+
+def test_a_frame_is_a_tenth_of_a_stateless_request_on_the_real_scene(client, real_av2_dir):
+    """The AV2 map JSON opens the session; a frame carries only the agents' present states."""
+    folder = next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir())
+    parquet, map_json = scenario_files(folder)
+    tracks = read_tracks(parquet)
+    created = client.post("/v1/sessions", content=json.dumps({"av2_map": json.loads(map_json.read_text())}),
+                          headers={"content-type": "application/json"})
+    assert created.status_code == 201, created.text
+    present = np.flatnonzero(tracks.valid[:, PRESENT_INDEX])
+    frame = {"agents": [{"id": str(tracks.track_ids[i]), "type": type_name(tracks.object_type[i]),
+                         "is_ego": tracks.track_ids[i] == "AV", "state": tracks.states[i, PRESENT_INDEX].tolist()}
+                        for i in present]}
+    frame_bytes = len(json.dumps(frame).encode())
+    stateless_bytes = parquet.stat().st_size + map_json.stat().st_size  # the body of POST /v1/forecast/av2
+    assert frame_bytes <= stateless_bytes / 10, (frame_bytes, stateless_bytes)
+    response = client.post(f"/v1/sessions/{created.json()['session_id']}/observe", json=frame)
+    assert response.status_code == 200, response.text
+    assert len(response.json()["worlds"][0]["agents"]) == len(present)
+    client.delete(f"/v1/sessions/{created.json()['session_id']}")
