@@ -1,16 +1,28 @@
 """Bounded HTTP load on a local ``vrd serve``: N concurrent clients for a fixed time, on 127.0.0.1 only.
 
-    python benchmarks/bench_http.py                         # exports a random-init VRD, 8 clients, 30 s, 64 agents
-    python benchmarks/bench_http.py --artifacts DIR --duration 10 --clients 4
+    python benchmarks/bench_http.py                                   # exports a random-init VRD, 8 clients, 30 s
+    python benchmarks/bench_http.py --artifacts DIR --duration 10 --compare-batching   # batched vs unbatched, 8 clients
+    python benchmarks/bench_http.py --artifacts DIR --clients 64 --duration 60        # the admission aims
+    python benchmarks/bench_http.py --artifacts DIR --no-batching                     # one server, batching off
 
-Reports req/s, client-side p50/p99, errors, the server's RSS at start and end, and the HTTP overhead (client
-latency minus the server's own featurize + model time, from each response's ``timing_ms``); prints and writes
-``benchmarks/results/bench_http.json``. The server is started here and always stopped at the end.
+Each phase reports req/s, client-side p50/p99 of the 200s, the statuses, 503s, the server's RSS (sampled every
+second), and the HTTP overhead (client latency minus the server's own ``timing_ms.total``).
+
+* ``--compare-batching``: the same load on a batched server and on one started with ``--max-batch-size 1``, one
+  after the other in this run, and the ratio of their req/s and p99.
+* ``--clients`` of 32 or more: a lone client first (its p50), then 8 clients, then the N clients, on one server;
+  reports the four admission aims: responses other than 200 and 503, the p99 of the 200s against 8x the lone p50,
+  the accepted (200) throughput against the 8-client figure, and the RSS drift over the N-client phase.
+
+Clients honour ``Retry-After`` (capped at 1 s), as a well-behaved caller would. The clients run in this process on
+the same cores as the server: on a small machine they compete with it. Prints and writes
+``benchmarks/results/bench_http.json``. Every server started here is stopped at the end.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import os
 import socket
@@ -55,20 +67,140 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+class Server:
+    """``python -m serve`` on 127.0.0.1 with extra flags; a context manager that always stops it."""
+
+    def __init__(self, artifacts: str, extra: list[str]):
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log_path = Path(tempfile.mkdtemp(prefix="vrd-bench-http-log-")) / "server.log"
+        self.args = [sys.executable, "-m", "serve", "--artifacts", str(artifacts), "--host", "127.0.0.1",
+                     "--port", str(self.port), "--log-level", "warning", *extra]
+
+    def __enter__(self):
+        import httpx
+
+        self.log_file = open(self.log_path, "w")
+        self.process = subprocess.Popen(self.args, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                                        stdout=self.log_file, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + 90
+        while True:
+            if self.process.poll() is not None:
+                raise SystemExit(f"the server exited: {self.log_path.read_text()[-2000:]}")
+            try:
+                if httpx.get(f"{self.url}/readyz", timeout=1).status_code == 200:
+                    return self
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                self.__exit__()
+                raise SystemExit("the server did not come up within 90 s")
+            time.sleep(0.2)
+
+    def __exit__(self, *exc):
+        self.process.terminate()
+        try:
+            self.process.wait(timeout=40)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            self.process.wait()
+        self.log_file.close()
+
+
+def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> dict:
+    """``clients`` threads posting ``body`` back to back for ``duration_s``; the phase's statistics."""
+    import httpx
+
+    url = f"{server.url}/v1/forecast"
+    headers = {"content-type": "application/json"}
+    latencies, server_ms, statuses, transport_errors = [], [], collections.Counter(), []
+    lock = threading.Lock()
+    stop_at = time.monotonic() + duration_s
+    rss = []
+
+    def client():
+        with httpx.Client(timeout=30) as session:
+            while time.monotonic() < stop_at:
+                t0 = time.perf_counter()
+                try:
+                    response = session.post(url, content=body, headers=headers)
+                    elapsed = (time.perf_counter() - t0) * 1e3
+                    total = response.json()["timing_ms"]["total"] if response.status_code == 200 else None
+                except (httpx.HTTPError, ValueError, KeyError) as error:
+                    with lock:
+                        transport_errors.append(repr(error))
+                    continue
+                with lock:
+                    statuses[response.status_code] += 1
+                    if total is not None:
+                        latencies.append(elapsed)
+                        server_ms.append(total)
+                if response.status_code == 503:
+                    time.sleep(min(1.0, float(response.headers.get("retry-after", 1))))
+
+    def sample_rss():
+        while time.monotonic() < stop_at:
+            rss.append((round(duration_s - (stop_at - time.monotonic()), 1), round(rss_mb(server.process.pid), 1)))
+            time.sleep(1.0)
+
+    started = time.monotonic()
+    threads = [threading.Thread(target=client) for _ in range(clients)] + [threading.Thread(target=sample_rss)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=duration_s + 60)
+    wall = time.monotonic() - started
+    lat = np.asarray(latencies) if latencies else np.full(1, np.nan)
+    overhead = lat - np.asarray(server_ms) if server_ms else lat
+    rss_values = [v for _, v in rss]
+    half = max(1, len(rss_values) // 2)
+    return {
+        "clients": clients,
+        "duration_s": round(wall, 2),
+        "statuses": {str(k): v for k, v in sorted(statuses.items())},
+        "transport_errors": len(transport_errors),
+        "transport_error_samples": transport_errors[:3],
+        "ok_per_s": round(statuses[200] / wall, 2),
+        "latency_ms_200": {"p50": round(float(np.percentile(lat, 50)), 2), "p99": round(float(np.percentile(lat, 99)), 2)},
+        "server_total_ms_p50": round(float(np.median(server_ms)), 2) if server_ms else None,
+        "http_overhead_ms_p50": round(float(np.percentile(overhead, 50)), 2),
+        "server_rss_mb": {
+            "start": rss_values[0] if rss_values else None,
+            "end": rss_values[-1] if rss_values else None,
+            "max": max(rss_values) if rss_values else None,
+            "mean_first_half": round(float(np.mean(rss_values[:half])), 1) if rss_values else None,
+            "mean_second_half": round(float(np.mean(rss_values[half:] or rss_values)), 1) if rss_values else None,
+            "samples": rss,
+        },
+    }
+
+
+def warm(server: Server, body: bytes) -> None:
+    import httpx
+
+    with httpx.Client(timeout=30) as client:
+        for _ in range(5):
+            client.post(f"{server.url}/v1/forecast", content=body, headers={"content-type": "application/json"}
+                        ).raise_for_status()
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--artifacts", default=None, help="a `vrd export` folder (default: export a random-init VRD)")
     parser.add_argument("--clients", type=int, default=8)
-    parser.add_argument("--duration", type=float, default=30.0, help="seconds of load (bounded)")
+    parser.add_argument("--duration", type=float, default=30.0, help="seconds of load per phase (bounded)")
     parser.add_argument("--agents", type=int, default=64)
     parser.add_argument("--num_worlds", type=int, default=1)
     parser.add_argument("--intra_op_threads", type=int, default=1)
+    parser.add_argument("--no-batching", action="store_true", help="serve with --max-batch-size 1")
+    parser.add_argument("--compare-batching", action="store_true",
+                        help="the same load on a batched and an unbatched server, in this run")
+    parser.add_argument("--lone-duration", type=float, default=5.0, help="seconds of the lone-client phase")
+    parser.add_argument("--server-args", default="", help="extra `vrd serve` flags, e.g. '--max-queue 16'")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_http.json"))
     opts = parser.parse_args(argv)
     if not 0 < opts.duration <= 600 or not 1 <= opts.clients <= 64:
         parser.error("--duration must be in (0, 600] s and --clients in 1..64")
-
-    import httpx
 
     artifacts = opts.artifacts
     if artifacts is None:
@@ -81,111 +213,65 @@ def main(argv=None) -> dict:
         artifacts = tempfile.mkdtemp(prefix="vrd-bench-http-")
         export_model(VRDModel().eval(), artifacts)
 
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    log_path = Path(tempfile.mkdtemp(prefix="vrd-bench-http-log-")) / "server.log"
-    log_file = open(log_path, "w")
-    server = subprocess.Popen(
-        [sys.executable, "-m", "serve", "--artifacts", str(artifacts), "--host", "127.0.0.1", "--port", str(port),
-         "--intra-op-threads", str(opts.intra_op_threads), "--log-level", "warning"],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=log_file, stderr=subprocess.STDOUT,
-    )
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            if server.poll() is not None:
-                raise SystemExit(f"the server exited: {log_path.read_text()[-2000:]}")
-            try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                raise SystemExit("the server did not come up within 60 s")
-            time.sleep(0.2)
-
-        body = json.dumps(request_body(opts.agents, num_worlds=opts.num_worlds)).encode()
-        headers = {"content-type": "application/json"}
-        with httpx.Client(timeout=30) as warm:
-            for _ in range(5):
-                warm.post(f"{url}/v1/forecast", content=body, headers=headers).raise_for_status()
-        rss_start = rss_mb(server.pid)
-
-        latencies, server_ms, model_ms, errors = [], [], [], []
-        lock = threading.Lock()
-        stop_at = time.monotonic() + opts.duration
-
-        def client():
-            with httpx.Client(timeout=30) as session:
-                while time.monotonic() < stop_at:
-                    t0 = time.perf_counter()
-                    try:
-                        response = session.post(f"{url}/v1/forecast", content=body, headers=headers)
-                        elapsed = (time.perf_counter() - t0) * 1e3
-                        ok = response.status_code == 200
-                        timing = response.json()["timing_ms"] if ok else None
-                    except (httpx.HTTPError, ValueError) as error:
-                        with lock:
-                            errors.append(repr(error))
-                        continue
-                    with lock:
-                        if ok:
-                            latencies.append(elapsed)
-                            server_ms.append(timing["total"])
-                            model_ms.append(timing["model"])
-                        else:
-                            errors.append(f"HTTP {response.status_code}")
-
-        started = time.monotonic()
-        threads = [threading.Thread(target=client) for _ in range(opts.clients)]
-        for t in threads:
-            t.start()
-        for t in threads:
-            t.join(timeout=opts.duration + 60)
-        wall = time.monotonic() - started
-        rss_end = rss_mb(server.pid)
-    finally:
-        server.terminate()
-        try:
-            server.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            server.wait()
-        log_file.close()
-
-    lat = np.asarray(latencies)
-    overhead = lat - np.asarray(server_ms)
+    body = json.dumps(request_body(opts.agents, num_worlds=opts.num_worlds)).encode()
+    common = ["--intra-op-threads", str(opts.intra_op_threads), *opts.server_args.split()]
+    unbatched = ["--max-batch-size", "1"]
     summary = {
         "benchmark": "POST /v1/forecast, one full joint forecast per request",
         "agents": opts.agents,
         "num_worlds": opts.num_worlds,
-        "clients": opts.clients,
-        "duration_s": round(wall, 2),
-        "requests": int(len(lat)),
-        "errors": len(errors),
-        "error_samples": errors[:5],
-        "req_per_s": round(len(lat) / wall, 2),
-        "latency_ms": {"p50": round(float(np.percentile(lat, 50)), 2), "p99": round(float(np.percentile(lat, 99)), 2)},
-        "server_handler_ms_p50": round(float(np.median(server_ms)), 2),
-        "model_ms_p50": round(float(np.median(model_ms)), 2),
-        "http_overhead_ms": {
-            "p50": round(float(np.percentile(overhead, 50)), 2),
-            "p99": round(float(np.percentile(overhead, 99)), 2),
-            "note": "client latency minus the handler's own time (validation, featurize, model, response build): "
-                    "network, JSON parsing/encoding in FastAPI, queueing behind other requests",
-        },
-        "server_rss_mb": {"start": round(rss_start, 1), "end": round(rss_end, 1)},
-        "intra_op_threads": opts.intra_op_threads,
-        "machine": {"cpu_count": os.cpu_count(), "load_avg_1min": os.getloadavg()[0]},
         "request_bytes": len(body),
+        "intra_op_threads": opts.intra_op_threads,
+        "server_args": common,
+        "machine": {"cpu_count": os.cpu_count(), "load_avg_1min_at_start": round(os.getloadavg()[0], 2)},
+        "phases": {},
     }
-    print(json.dumps(summary, indent=2))
+    phases = summary["phases"]
+
+    if opts.compare_batching:
+        for name, extra in (("batched", []), ("unbatched", unbatched)):
+            with Server(artifacts, common + extra) as server:
+                warm(server, body)
+                phases[name] = run_load(server, body, opts.clients, opts.duration)
+        b, u = phases["batched"], phases["unbatched"]
+        summary["batching"] = {
+            "req_per_s_ratio": round(b["ok_per_s"] / max(u["ok_per_s"], 1e-9), 3),
+            "p99_batched_ms": b["latency_ms_200"]["p99"],
+            "p99_unbatched_ms": u["latency_ms_200"]["p99"],
+            "aim": "ratio >= 1.5 and p99 no worse",
+        }
+    else:
+        with Server(artifacts, common + (unbatched if opts.no_batching else [])) as server:
+            warm(server, body)
+            if opts.clients >= 32:
+                phases["lone"] = run_load(server, body, 1, opts.lone_duration)
+                phases["8_clients"] = run_load(server, body, 8, opts.duration)
+            phases[f"{opts.clients}_clients"] = run_load(server, body, opts.clients, opts.duration)
+        if opts.clients >= 32:
+            lone, eight, many = phases["lone"], phases["8_clients"], phases[f"{opts.clients}_clients"]
+            other = sum(v for k, v in many["statuses"].items() if k not in ("200", "503")) + many["transport_errors"]
+            rss = many["server_rss_mb"]
+            summary["admission"] = {
+                "responses_other_than_200_503": other,
+                "p99_200_ms": many["latency_ms_200"]["p99"],
+                "lone_p50_ms": lone["latency_ms_200"]["p50"],
+                "p99_over_lone_p50": round(many["latency_ms_200"]["p99"] / lone["latency_ms_200"]["p50"], 2),
+                "accepted_per_s": many["ok_per_s"],
+                "accepted_per_s_8_clients": eight["ok_per_s"],
+                "rss_mb_first_half_mean": rss["mean_first_half"],
+                "rss_mb_second_half_mean": rss["mean_second_half"],
+                "rss_mb_start_end": [rss["start"], rss["end"]],
+                "aims": "0 other; p99/lone p50 <= 8; accepted >= 8-client figure; RSS flat",
+            }
+    summary["machine"]["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)
+    printable = json.loads(json.dumps(summary))
+    for phase in printable["phases"].values():
+        phase["server_rss_mb"].pop("samples")
+    print(json.dumps(printable, indent=2))
     out = Path(opts.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(summary, indent=2))
     print(f"written to {out}")
-    if errors:
-        raise SystemExit(f"{len(errors)} requests failed, e.g. {errors[:3]}")
     return summary
 
 

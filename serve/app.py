@@ -68,9 +68,9 @@ class Settings:
     inter_op_threads: int = 1
     warmup: bool = True
     #: Dynamic batching and admission (see :mod:`serve.batching`); ``max_batch_size = 1`` turns batching off.
-    max_batch_size: int = 16
+    max_batch_size: int = 8
     max_batch_wait_ms: float = 2.0
-    max_queue: int = 32
+    max_queue: int = 16
     queue_timeout_ms: float = 500.0
     #: Streaming sessions (see :mod:`serve.sessions`).
     max_sessions: int = 256

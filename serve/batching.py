@@ -26,9 +26,9 @@ from serve.runtime import Runtime, encoder_inputs, world_probabilities
 
 @dataclass
 class BatchSettings:
-    max_batch_size: int = 16
+    max_batch_size: int = 8
     max_batch_wait_ms: float = 2.0
-    max_queue: int = 32
+    max_queue: int = 16
     queue_timeout_ms: float = 500.0
 
 
@@ -40,7 +40,8 @@ class ForecastJob:
     num_worlds: int
     horizon_steps: int
     ego_plan: np.ndarray | None = None
-    arrived: float = field(default_factory=time.monotonic)
+    arrived: float = field(default_factory=time.monotonic)  # when the request arrived: its queue timeout counts
+    enqueued: float = 0.0  # from here (its body was read and featurized before it was queued)
     deadline: float = float("inf")
     future: Future = field(default_factory=Future)
 
@@ -95,6 +96,7 @@ class Batcher:
     def submit(self, job: ForecastJob) -> Future:
         """Queue ``job``; its future gets a :class:`JobResult`, or :class:`Rejected` if it waits past its deadline."""
         self.check_admission()
+        job.enqueued = time.monotonic()
         job.deadline = job.arrived + self.settings.queue_timeout_ms / 1e3
         try:
             self._queue.put_nowait(job)
@@ -166,9 +168,9 @@ class Batcher:
         elapsed = time.monotonic() - started
         self._batch_seconds = 0.8 * self._batch_seconds + 0.2 * elapsed
         for job, result in zip(jobs, results):
-            result.timing_ms["queue"] = round((started - job.arrived) * 1e3, 3)
+            result.timing_ms["queue"] = round((started - job.enqueued) * 1e3, 3)
             job.future.set_result(result)
-        self._on_batch(len(jobs), {**stages, "queue": [started - job.arrived for job in jobs]})
+        self._on_batch(len(jobs), {**stages, "queue": [started - job.enqueued for job in jobs]})
 
 
 def _plan_rows(plan: np.ndarray, length: int) -> np.ndarray:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Optional, Union
 
+import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 
 from datamodules.vocabulary import AgentType
@@ -31,13 +32,14 @@ Point = tuple[Coordinate, Coordinate]
 
 def check_near_ego(rows, ego_xy, what: str) -> None:
     """ValueError naming the first of ``rows`` ([x, y, ...]) farther than :data:`MAX_DISTANCE_FROM_EGO_M`."""
-    for j, row in enumerate(rows):
-        distance = ((row[0] - ego_xy[0]) ** 2 + (row[1] - ego_xy[1]) ** 2) ** 0.5
-        if distance > MAX_DISTANCE_FROM_EGO_M:
-            raise ValueError(
-                f"{what}[{j}] is {distance:.4g} m from the ego's present position; at most "
-                f"{MAX_DISTANCE_FROM_EGO_M:g} m"
-            )
+    xy = np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)[:, :2]
+    distance = np.hypot(xy[:, 0] - ego_xy[0], xy[:, 1] - ego_xy[1])
+    far = np.flatnonzero(distance > MAX_DISTANCE_FROM_EGO_M)
+    if len(far):
+        j = int(far[0])
+        raise ValueError(
+            f"{what}[{j}] is {distance[j]:.4g} m from the ego's present position; at most {MAX_DISTANCE_FROM_EGO_M:g} m"
+        )
 
 
 class AgentIn(BaseModel):
