@@ -68,10 +68,10 @@ class Settings:
     inter_op_threads: int = 1
     warmup: bool = True
     #: Dynamic batching and admission (see :mod:`serve.batching`); ``max_batch_size = 1`` turns batching off.
-    max_batch_size: int = 8
-    max_batch_wait_ms: float = 2.0
-    max_queue: int = 16
-    queue_timeout_ms: float = 500.0
+    max_batch_size: int = BatchSettings.max_batch_size
+    max_batch_wait_ms: float = BatchSettings.max_batch_wait_ms
+    max_queue: int = BatchSettings.max_queue
+    queue_timeout_ms: float = BatchSettings.queue_timeout_ms
     #: Streaming sessions (see :mod:`serve.sessions`).
     max_sessions: int = 256
     session_ttl_s: float = 60.0
