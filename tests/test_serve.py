@@ -277,27 +277,37 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_real_uvicorn_process(export_artifacts):
+def start_server(export_artifacts, *flags: str, probe: str = "/healthz"):
+    """``python -m serve`` on a free local port, once ``probe`` answers 200: (process, base url)."""
     import httpx
 
     port = free_port()
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
     process = subprocess.Popen(
-        [sys.executable, "-m", "serve", "--artifacts", str(export_artifacts), "--port", str(port)],
-        cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        [sys.executable, "-m", "serve", "--artifacts", str(export_artifacts), "--port", str(port), *flags],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
     )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 60
+    while True:
+        if process.poll() is not None:
+            raise AssertionError(process.stderr.read()[-2000:])
+        try:
+            if httpx.get(f"{url}{probe}", timeout=1).status_code == 200:
+                return process, url
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            process.kill()
+            raise AssertionError("the server did not come up within 60 s")
+        time.sleep(0.2)
+
+
+def test_real_uvicorn_process(export_artifacts):
+    import httpx
+
+    process, url = start_server(export_artifacts)
     try:
-        url = f"http://127.0.0.1:{port}"
-        deadline = time.monotonic() + 60
-        while True:
-            assert process.poll() is None, process.stderr.read()[-2000:]
-            try:
-                if httpx.get(f"{url}/healthz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not come up within 60 s"
-            time.sleep(0.2)
         response = httpx.post(f"{url}/v1/forecast", json=make_request(num_agents=4, num_worlds=2), timeout=30)
         assert response.status_code == 200
         assert len(response.json()["worlds"]) == 2

@@ -5,10 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import signal
-import subprocess
-import sys
 import threading
 import time
 
@@ -25,7 +22,7 @@ from serve.app import Settings, create_app
 from serve.auth import load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob, forecast_batch
 from serve.runtime import Runtime, encoder_inputs
-from test_serve import REPO, free_port, make_request
+from test_serve import make_request, start_server
 
 BATCH_TOLERANCE_M = 1e-4
 
@@ -282,24 +279,8 @@ def test_openapi_documents_every_status(client):
 
 
 def test_sigterm_drains_admitted_requests_and_exits_0(export_artifacts):
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "serve", "--artifacts", str(export_artifacts), "--port", str(port),
-         "--shutdown-delay-s", "3", "--drain-timeout-s", "20"],
-        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
+    process, url = start_server(export_artifacts, "--shutdown-delay-s", "3", "--drain-timeout-s", "20", probe="/readyz")
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            assert process.poll() is None, process.stderr.read()[-2000:]
-            try:
-                if httpx.get(f"{url}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "the server did not come up within 60 s"
-            time.sleep(0.2)
         body = make_request(num_agents=12, num_worlds=6)
         codes = []
 
