@@ -10,7 +10,8 @@ second), and the HTTP overhead (client latency minus the server's own ``timing_m
 
 * ``--compare-batching``: the same load on a batched server and on one started with ``--max-batch-size 1``, one
   after the other in this run, and the ratio of their req/s and p99.
-* ``--clients`` of 32 or more: a lone client first (its p50), then 8 clients, then the N clients, on one server;
+* ``--clients`` of 32 or more: a lone client (``--lone-duration``, its p50), then 8 clients
+  (``--baseline-duration``), then the N clients (``--duration``), on one server;
   reports the four admission aims: responses other than 200 and 503, the p99 of the 200s against 8x the lone p50,
   the accepted (200) throughput against the 8-client figure, and the RSS drift over the N-client phase.
 
@@ -196,6 +197,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--compare-batching", action="store_true",
                         help="the same load on a batched and an unbatched server, in this run")
     parser.add_argument("--lone-duration", type=float, default=5.0, help="seconds of the lone-client phase")
+    parser.add_argument("--baseline-duration", type=float, default=15.0, help="seconds of the 8-client phase")
     parser.add_argument("--server-args", default="", help="extra `vrd serve` flags, e.g. '--max-queue 16'")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_http.json"))
     opts = parser.parse_args(argv)
@@ -245,7 +247,7 @@ def main(argv=None) -> dict:
             warm(server, body)
             if opts.clients >= 32:
                 phases["lone"] = run_load(server, body, 1, opts.lone_duration)
-                phases["8_clients"] = run_load(server, body, 8, opts.duration)
+                phases["8_clients"] = run_load(server, body, 8, opts.baseline_duration)
             phases[f"{opts.clients}_clients"] = run_load(server, body, opts.clients, opts.duration)
         if opts.clients >= 32:
             lone, eight, many = phases["lone"], phases["8_clients"], phases[f"{opts.clients}_clients"]

@@ -427,15 +427,24 @@ def create_app(
             },
         }
 
-    async def run_forecast(scene, horizon_s: float, num_worlds: int, ego_plan, arrived: float):
+    async def run_forecast(scene, horizon_s: float, num_worlds: int, ego_plan, arrived: float, ticket):
         """The batch worker's forecast of one scene; a 422 rather than a non-finite answer."""
         job = ForecastJob(scene, num_worlds, int(round(horizon_s * 10)), None if ego_plan is None else ego_plan[0],
-                          arrived=arrived)
+                          arrived=arrived, ticket=ticket)
         result = await batcher.run(job)
         if not (np.isfinite(result.trajectories).all() and np.isfinite(result.probabilities).all()):
             raise RequestError(("body",), "the model's forecast for this input is not finite; it is not served "
                                "(check that positions and speeds are physical and in one metric frame)")
         return result
+
+    @contextlib.contextmanager
+    def admitted():
+        """A place in the queue for this request (503 now if none), given back however the request ends."""
+        ticket = batcher.admit()
+        try:
+            yield ticket
+        finally:
+            ticket.release()
 
     def check_scene_options(body, num_agents: int, num_lines: int) -> None:
         if num_agents > settings.max_agents:
@@ -479,10 +488,10 @@ def create_app(
               responses=_responses(*_COMMON, 422, 503))
     async def forecast(request: Request):
         started, arrived = time.perf_counter(), time.monotonic()
-        batcher.check_admission()  # a full queue answers at once, before the body is read and parsed
-        raw = await request.body()  # the size limit applies while this streams in
-        body, scene, plan, featurize_s = await run_in_threadpool(featurize_forecast, raw)
-        result = await run_forecast(scene, body.horizon_s, body.num_worlds, plan, arrived)
+        with admitted() as ticket:  # a full queue answers at once, before the body is read and parsed
+            raw = await request.body()  # the size limit applies while this streams in
+            body, scene, plan, featurize_s = await run_in_threadpool(featurize_forecast, raw)
+            result = await run_forecast(scene, body.horizon_s, body.num_worlds, plan, arrived, ticket)
         return await run_in_threadpool(
             forecast_response, request, started, featurize_s, result, scene, np.arange(scene.num_agents),
             {"scenario_id": body.scenario_id, "horizon_s": body.horizon_s},
@@ -497,13 +506,13 @@ def create_app(
         num_worlds: int = Form(1),
     ):
         started, arrived = time.perf_counter(), time.monotonic()
-        batcher.check_admission()
         _check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
-        parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
-        t0 = time.perf_counter()
-        scene = await run_in_threadpool(_av2_scene, parquet_bytes, map_bytes, settings)
-        featurize_s = time.perf_counter() - t0
-        result = await run_forecast(scene, horizon_s, num_worlds, None, arrived)
+        with admitted() as ticket:
+            parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
+            t0 = time.perf_counter()
+            scene = await run_in_threadpool(_av2_scene, parquet_bytes, map_bytes, settings)
+            featurize_s = time.perf_counter() - t0
+            result = await run_forecast(scene, horizon_s, num_worlds, None, arrived, ticket)
         present = np.flatnonzero(scene.agent_history_mask[:, -1])
         fields = {
             "scenario_id": scene.scenario_id,
@@ -542,7 +551,6 @@ def create_app(
         """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
         started, arrived = time.perf_counter(), time.monotonic()
         session = sessions.get(session_id)
-        batcher.check_admission()
         check_scene_options(frame, len(frame.agents), 0)
 
         def featurize():
@@ -557,8 +565,9 @@ def create_app(
             plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
             return scene, plan, time.perf_counter() - t0
 
-        scene, plan, featurize_s = await run_in_threadpool(featurize)
-        result = await run_forecast(scene, frame.horizon_s, frame.num_worlds, plan, arrived)
+        with admitted() as ticket:
+            scene, plan, featurize_s = await run_in_threadpool(featurize)
+            result = await run_forecast(scene, frame.horizon_s, frame.num_worlds, plan, arrived, ticket)
         return await run_in_threadpool(
             forecast_response, request, started, featurize_s, result, scene, np.arange(scene.num_agents),
             {"scenario_id": session_id, "horizon_s": frame.horizon_s},

@@ -2,10 +2,12 @@
 
 Requests that arrive together are padded into one encoder batch (:func:`datamodules.scene.pad_scenes`, whose masks
 make the padding exact) and one dream batch, and split back per request. The worker is the only thread that runs
-the graphs, so a small machine never runs many onnxruntime calls at once; concurrent requests wait in a queue of
-at most ``max_queue`` instead, and one that cannot be admitted, or that waited past its ``queue_timeout_ms``
-before work began, is rejected with :class:`serve.admission.Rejected` (a 503). An admitted request is always
-finished: closing stops admission and lets the worker drain the queue.
+the graphs, so a small machine never runs many onnxruntime calls at once. A request is admitted at the door, before
+its body is read: at most ``max_queue`` admitted requests wait (reading, featurizing or queued) for the worker, so
+every stage before the worker is bounded, not only the queue. One that cannot be admitted, or that waited past its
+``queue_timeout_ms`` (counted from its arrival) before work began, is rejected with
+:class:`serve.admission.Rejected` (a 503). An admitted request is always finished: closing stops admission and lets
+the worker drain the queue.
 """
 
 from __future__ import annotations
@@ -32,6 +34,20 @@ class BatchSettings:
     queue_timeout_ms: float = 500.0
 
 
+class Ticket:
+    """One admitted request's place among the ``max_queue``; released once when the worker takes it or it ends."""
+
+    def __init__(self, batcher: "Batcher"):
+        self._batcher = batcher
+        self._held = True
+
+    def release(self) -> None:
+        with self._batcher._lock:
+            if self._held:
+                self._held = False
+                self._batcher._admitted -= 1
+
+
 @dataclass
 class ForecastJob:
     """One request's scene and options; ``ego_plan`` is (H, 2) in the scene frame."""
@@ -44,6 +60,7 @@ class ForecastJob:
     enqueued: float = 0.0  # from here (its body was read and featurized before it was queued)
     deadline: float = float("inf")
     future: Future = field(default_factory=Future)
+    ticket: Ticket | None = None
 
 
 @dataclass
@@ -69,7 +86,9 @@ class Batcher:
             raise ValueError("max_batch_size and max_queue must be at least 1")
         self.runtime = runtime
         self.settings = settings
-        self._queue: queue.Queue[ForecastJob] = queue.Queue(maxsize=settings.max_queue)
+        self._queue: queue.Queue[ForecastJob] = queue.Queue()  # bounded by admission
+        self._lock = threading.Lock()
+        self._admitted = 0
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._on_batch = on_batch or (lambda size, stages: None)
@@ -79,29 +98,37 @@ class Batcher:
     # --- admission -------------------------------------------------------------------------------------------------
     @property
     def queue_depth(self) -> int:
-        return self._queue.qsize()
+        """Admitted requests the worker has not taken yet."""
+        return self._admitted
 
     def _reject(self, reason: Reason, message: str) -> Rejected:
         self._on_reject(reason)
         waits = self.queue_depth / self.settings.max_batch_size + 1
         return Rejected(reason, message, retry_after_s=waits * self._batch_seconds)
 
-    def check_admission(self) -> None:
-        """Raise :class:`Rejected` now if a request could not be queued (before its body is parsed)."""
-        if self._closing.is_set():
-            raise self._reject(Reason.SHUTTING_DOWN, "the server is shutting down")
-        if self._queue.full():
-            raise self._reject(Reason.QUEUE_FULL, f"the queue is full ({self.settings.max_queue} requests wait)")
+    def admit(self) -> Ticket:
+        """A place for one request, or :class:`Rejected` now (before its body is read and parsed)."""
+        with self._lock:
+            if self._closing.is_set():
+                reason, message = Reason.SHUTTING_DOWN, "the server is shutting down"
+            elif self._admitted >= self.settings.max_queue:
+                reason, message = Reason.QUEUE_FULL, f"the queue is full ({self.settings.max_queue} requests wait)"
+            else:
+                self._admitted += 1
+                return Ticket(self)
+        raise self._reject(reason, message)
 
     def submit(self, job: ForecastJob) -> Future:
-        """Queue ``job``; its future gets a :class:`JobResult`, or :class:`Rejected` if it waits past its deadline."""
-        self.check_admission()
+        """Queue ``job`` (admitting it first if it holds no ticket); its future gets a :class:`JobResult`, or
+        :class:`Rejected` if it waits past its deadline."""
+        if job.ticket is None:
+            job.ticket = self.admit()
+        elif self._closing.is_set():
+            job.ticket.release()
+            raise self._reject(Reason.SHUTTING_DOWN, "the server is shutting down")
         job.enqueued = time.monotonic()
         job.deadline = job.arrived + self.settings.queue_timeout_ms / 1e3
-        try:
-            self._queue.put_nowait(job)
-        except queue.Full:
-            raise self._reject(Reason.QUEUE_FULL, f"the queue is full ({self.settings.max_queue} requests wait)") from None
+        self._queue.put_nowait(job)
         return job.future
 
     async def run(self, job: ForecastJob) -> JobResult:
@@ -147,6 +174,7 @@ class Batcher:
         now = time.monotonic()
         live = []
         for job in jobs:
+            job.ticket.release()
             if now > job.deadline:
                 waited = (now - job.arrived) * 1e3
                 job.future.set_exception(

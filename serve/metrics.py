@@ -25,7 +25,7 @@ class Metrics:
             "vrd_stage_seconds", "forecast latency per stage", ["stage"], buckets=_LATENCY_BUCKETS, registry=registry
         )
         self.in_flight = Gauge("vrd_requests_in_flight", "HTTP requests being handled", registry=registry)
-        self.queue_depth = Gauge("vrd_queue_depth", "forecasts waiting for the batch worker", registry=registry)
+        self.queue_depth = Gauge("vrd_queue_depth", "admitted forecasts the batch worker has not taken yet", registry=registry)
         self.queue_depth.set_function(queue_depth)
         self.rejections = Counter("vrd_rejections", "requests answered 503, by reason", ["reason"], registry=registry)
         self.batch_size = Histogram(

@@ -123,7 +123,7 @@ def test_admission_rejects_past_the_queue_and_its_timeout(runtime):
 
 
 def test_overload_over_http_is_200_or_503_with_retry_after(export_artifacts):
-    settings = Settings(max_batch_size=1, max_queue=1, queue_timeout_ms=5_000, warmup=False)
+    settings = Settings(max_batch_size=1, max_queue=2, queue_timeout_ms=5_000, warmup=False)
     app = create_app(export_artifacts, settings, api_key="")
     slow = SlowRuntime(app.state.runtime)
     app.state.batcher.runtime = slow
@@ -141,7 +141,8 @@ def test_overload_over_http_is_200_or_503_with_retry_after(export_artifacts):
 
     responses, scrape = asyncio.run(load())
     codes = sorted(r.status_code for r in responses)
-    assert set(codes) == {200, 503} and codes.count(200) == 2, codes  # one running, one queued
+    # All six arrive before the worker takes any: two are admitted (and served), four are turned away at the door.
+    assert codes == [200] * 2 + [503] * 4, codes
     for r in responses:
         if r.status_code == 503:
             assert int(r.headers["retry-after"]) >= 1
