@@ -171,6 +171,7 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
             "max": max(rss_values) if rss_values else None,
             "mean_first_half": round(float(np.mean(rss_values[:half])), 1) if rss_values else None,
             "mean_second_half": round(float(np.mean(rss_values[half:] or rss_values)), 1) if rss_values else None,
+            "drift_second_half": round(rss_values[-1] - rss_values[half - 1], 1) if rss_values else None,
             "samples": rss,
         },
     }
@@ -263,6 +264,7 @@ def main(argv=None) -> dict:
                 "rss_mb_first_half_mean": rss["mean_first_half"],
                 "rss_mb_second_half_mean": rss["mean_second_half"],
                 "rss_mb_start_end": [rss["start"], rss["end"]],
+                "rss_mb_drift_second_half": rss["drift_second_half"],
                 "aims": "0 other; p99/lone p50 <= 8; accepted >= 8-client figure; RSS flat",
             }
     summary["machine"]["load_avg_1min_at_end"] = round(os.getloadavg()[0], 2)

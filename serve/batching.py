@@ -30,7 +30,7 @@ from serve.runtime import Runtime, encoder_inputs, world_probabilities
 class BatchSettings:
     max_batch_size: int = 8
     max_batch_wait_ms: float = 2.0
-    max_queue: int = 16
+    max_queue: int = 8
     queue_timeout_ms: float = 500.0
 
 
