@@ -144,6 +144,7 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
             rss.append((round(duration_s - (stop_at - time.monotonic()), 1), round(rss_mb(server.process.pid), 1)))
             time.sleep(1.0)
 
+    before = scrape(server)
     started = time.monotonic()
     threads = [threading.Thread(target=client) for _ in range(clients)] + [threading.Thread(target=sample_rss)]
     for t in threads:
@@ -151,6 +152,13 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
     for t in threads:
         t.join(timeout=duration_s + 60)
     wall = time.monotonic() - started
+    after = scrape(server)
+    batches = after["vrd_batch_size_count"] - before["vrd_batch_size_count"]
+    stage_ms = {
+        stage: round(1e3 * (after[f"vrd_stage_seconds_sum/{stage}"] - before[f"vrd_stage_seconds_sum/{stage}"])
+                     / max(after[f"vrd_stage_seconds_count/{stage}"] - before[f"vrd_stage_seconds_count/{stage}"], 1), 2)
+        for stage in ("queue", "featurize", "encode", "dream", "total")
+    }
     lat = np.asarray(latencies) if latencies else np.full(1, np.nan)
     overhead = lat - np.asarray(server_ms) if server_ms else lat
     rss_values = [v for _, v in rss]
@@ -164,6 +172,8 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
         "ok_per_s": round(statuses[200] / wall, 2),
         "latency_ms_200": {"p50": round(float(np.percentile(lat, 50)), 2), "p99": round(float(np.percentile(lat, 99)), 2)},
         "server_total_ms_p50": round(float(np.median(server_ms)), 2) if server_ms else None,
+        "mean_batch_size": round((after["vrd_batch_size_sum"] - before["vrd_batch_size_sum"]) / max(batches, 1), 2),
+        "server_stage_ms_mean": stage_ms,
         "http_overhead_ms_p50": round(float(np.percentile(overhead, 50)), 2),
         "server_rss_mb": {
             "start": rss_values[0] if rss_values else None,
@@ -175,6 +185,20 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
             "samples": rss,
         },
     }
+
+
+def scrape(server: Server) -> collections.defaultdict:
+    """The server's Prometheus counters, ``name`` or ``name/stage``."""
+    import httpx
+    from prometheus_client.parser import text_string_to_metric_families
+
+    values = collections.defaultdict(float)
+    for family in text_string_to_metric_families(httpx.get(f"{server.url}/metrics", timeout=30).text):
+        for sample in family.samples:
+            key = sample.name + (f"/{sample.labels['stage']}" if "stage" in sample.labels else "")
+            if "le" not in sample.labels:
+                values[key] = sample.value
+    return values
 
 
 def warm(server: Server, body: bytes) -> None:
