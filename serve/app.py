@@ -335,11 +335,12 @@ def create_app(
             pass
     summary = _model_summary(runtime)
     lifecycle = Lifecycle()
-    sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.observation_steps)
-    batcher_ref: list[Batcher] = []
-    metrics = Metrics(queue_depth=lambda: batcher_ref[0].queue_depth if batcher_ref else 0, open_sessions=lambda: len(sessions))
+    metrics = Metrics()
+    sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.observation_steps,
+                            on_reject=metrics.reject)
     batcher = Batcher(runtime, settings.batch_settings(), on_batch=metrics.observe_batch, on_reject=metrics.reject)
-    batcher_ref.append(batcher)
+    metrics.queue_depth.set_function(lambda: batcher.queue_depth)
+    metrics.sessions_open.set_function(lambda: len(sessions))
     batcher.start()  # the only thread that runs the graphs from here on
 
     @contextlib.asynccontextmanager

@@ -12,11 +12,11 @@ _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
 
 class Metrics:
     """Requests by route and status, stage latencies, in-flight requests, queue depth, rejections, batch sizes and
-    open sessions. ``queue_depth`` and ``open_sessions`` are callables read at scrape time."""
+    open sessions. ``queue_depth`` and ``sessions_open`` read their value at scrape time (``set_function``)."""
 
     content_type = CONTENT_TYPE_LATEST
 
-    def __init__(self, queue_depth=lambda: 0, open_sessions=lambda: 0):
+    def __init__(self):
         self.registry = registry = CollectorRegistry()
         self.requests = Counter(
             "vrd_requests", "HTTP requests by route template and status", ["route", "status"], registry=registry
@@ -26,13 +26,11 @@ class Metrics:
         )
         self.in_flight = Gauge("vrd_requests_in_flight", "HTTP requests being handled", registry=registry)
         self.queue_depth = Gauge("vrd_queue_depth", "admitted forecasts the batch worker has not taken yet", registry=registry)
-        self.queue_depth.set_function(queue_depth)
         self.rejections = Counter("vrd_rejections", "requests answered 503, by reason", ["reason"], registry=registry)
         self.batch_size = Histogram(
             "vrd_batch_size", "requests per batch the worker ran", buckets=_BATCH_BUCKETS, registry=registry
         )
         self.sessions_open = Gauge("vrd_sessions_open", "streaming sessions open", registry=registry)
-        self.sessions_open.set_function(open_sessions)
 
     def observe_batch(self, size: int, stages: dict) -> None:
         self.batch_size.observe(size)

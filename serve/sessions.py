@@ -77,9 +77,11 @@ class SessionStore:
     ----------
     num_history_steps : frames in a window (the model's observation steps).
     clock : monotonic seconds (a parameter for tests).
+    on_reject : called with the :class:`Reason` when a session is refused (the metrics).
     """
 
-    def __init__(self, max_sessions: int, ttl_s: float, num_history_steps: int, clock=time.monotonic):
+    def __init__(self, max_sessions: int, ttl_s: float, num_history_steps: int, clock=time.monotonic, on_reject=None):
+        self.on_reject = on_reject or (lambda reason: None)
         self.max_sessions = max_sessions
         self.ttl_s = ttl_s
         self.num_history_steps = num_history_steps
@@ -101,6 +103,7 @@ class SessionStore:
         with self._lock:
             self._purge()
             if len(self._sessions) >= self.max_sessions:
+                self.on_reject(Reason.TOO_MANY_SESSIONS)
                 raise Rejected(
                     Reason.TOO_MANY_SESSIONS,
                     f"{self.max_sessions} sessions are open, the most this replica holds; end one or retry later",

@@ -280,28 +280,30 @@ def test_openapi_documents_every_status(client):
 
 
 def test_sigterm_drains_admitted_requests_and_exits_0(export_artifacts):
-    process, url = start_server(export_artifacts, "--shutdown-delay-s", "3", "--drain-timeout-s", "20", probe="/readyz")
+    # The delay is long enough for a busy machine: readiness is checked at once, and the heavy requests sent then
+    # are still being served when (on a slow machine) uvicorn stops listening and drains.
+    process, url = start_server(export_artifacts, "--shutdown-delay-s", "4", "--drain-timeout-s", "30",
+                                  "--queue-timeout-ms", "60000", probe="/readyz")
     try:
-        body = make_request(num_agents=12, num_worlds=6)
+        body = make_request(num_agents=48, num_worlds=6)
         codes = []
 
         def post():
-            codes.append(httpx.post(f"{url}/v1/forecast", json=body, timeout=30).status_code)
+            codes.append(httpx.post(f"{url}/v1/forecast", json=body, timeout=60).status_code)
 
+        process.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 3
+        while (ready := httpx.get(f"{url}/readyz", timeout=5)).status_code == 200 and time.monotonic() < deadline:
+            time.sleep(0.05)  # the signal is handled between two ticks of the event loop
+        assert ready.status_code == 503 and ready.json()["reason"] == "shutting_down"
+        assert httpx.get(f"{url}/livez", timeout=5).status_code == 200
         threads = [threading.Thread(target=post) for _ in range(6)]
         for t in threads:
             t.start()
-        time.sleep(0.05)
-        process.send_signal(signal.SIGTERM)
-        time.sleep(0.3)
-        ready = httpx.get(f"{url}/readyz", timeout=5)
-        assert ready.status_code == 503 and ready.json()["reason"] == "shutting_down"
-        assert httpx.get(f"{url}/livez", timeout=5).status_code == 200
-        late = httpx.post(f"{url}/v1/forecast", json=body, timeout=30)  # still served until the delay ends
         for t in threads:
-            t.join(60)
-        assert codes == [200] * 6 and late.status_code == 200
-        assert process.wait(timeout=40) == 0
+            t.join(90)
+        assert codes == [200] * 6
+        assert process.wait(timeout=60) == 0
     finally:
         if process.poll() is None:
             process.kill()

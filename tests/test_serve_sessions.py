@@ -105,7 +105,8 @@ def test_session_limits_and_errors(client):
     opened = [client.post("/v1/sessions", json={}).json()["session_id"] for _ in range(3 - len(client.app.state.sessions))]
     full = client.post("/v1/sessions", json={})
     assert full.status_code == 503 and full.json()["reason"] == "too_many_sessions" and full.headers["retry-after"]
-    assert client.get("/metrics").text.count("vrd_sessions_open 3.0") == 1
+    scrape = client.get("/metrics").text
+    assert "vrd_sessions_open 3.0" in scrape and 'vrd_rejections_total{reason="too_many_sessions"} 1.0' in scrape
     for session_id in opened:
         assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
     session_id = client.post("/v1/sessions", json={}).json()["session_id"]
