@@ -165,6 +165,15 @@ def bad_requests():
     yield "plan nan", edit(lambda b: b.update(ego_plan=[[0, float("nan")]])), "ego_plan"
     yield "lane point width", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [1, 2, 3])), "centerline"
     yield "unknown field", edit(lambda b: b.update(extra=1)), "extra"
+    # Physical bounds (a fuzzer once overflowed the forecast with finite but huge numbers).
+    yield "huge x", edit(lambda b: row(b, [1.8e308, 0, 0, 0, 0])), "history"
+    yield "huge vx", edit(lambda b: row(b, [0, 0, 0, 1e239, 0])), "history"
+    yield "speed", edit(lambda b: row(b, [0, 0, 0, 150.0, 0])), "history"
+    yield "heading", edit(lambda b: row(b, [0, 0, 40.0, 0, 0])), "history"
+    far = lambda b: row(b, [*np.add(b["agents"][0]["history"][-1][:2], 5000).tolist(), 0, 0, 0])  # noqa: E731
+    yield "far from ego", edit(far), "agents"
+    yield "lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [-1e300, 0])), "centerline"
+    yield "plan far", edit(lambda b: b.update(ego_plan=[[9e6, 9e6]])), "ego_plan"
 
 
 @pytest.mark.parametrize("name, body, field", list(bad_requests()), ids=[b[0] for b in bad_requests()])

@@ -1,5 +1,6 @@
 """Serving under load: batching gives the same answers, admission answers 503 + Retry-After, probes, metrics, the API
-key, input bounds, non-finite forecasts, the documented statuses, and a graceful SIGTERM of a real uvicorn."""
+key, non-finite forecasts, the documented statuses, and a graceful SIGTERM of a real uvicorn (input bounds are in
+``test_serve.py``'s bad requests)."""
 
 from __future__ import annotations
 
@@ -221,32 +222,6 @@ def test_loopback_detection():
 
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("10.1.2.3")
-
-
-def out_of_bounds():
-    def edit(fn):
-        body = make_request(num_agents=3)
-        fn(body)
-        return body
-
-    def row(body, value):
-        body["agents"][1]["history"][-1] = value
-
-    yield "huge x", edit(lambda b: row(b, [1.8e308, 0, 0, 0, 0])), "history"
-    yield "huge vx", edit(lambda b: row(b, [0, 0, 0, 1e239, 0])), "history"
-    yield "speed", edit(lambda b: row(b, [0, 0, 0, 150.0, 0])), "history"
-    yield "heading", edit(lambda b: row(b, [0, 0, 40.0, 0, 0])), "history"
-    yield "far from ego", edit(lambda b: row(b, [*np.add(b["agents"][0]["history"][-1][:2], 5000).tolist(), 0, 0, 0])), "agents"
-    yield "lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [-1e300, 0])), "centerline"
-    yield "plan far", edit(lambda b: b.update(ego_plan=[[9e6, 9e6]])), "ego_plan"
-
-
-@pytest.mark.parametrize("name, body, field", list(out_of_bounds()), ids=[b[0] for b in out_of_bounds()])
-def test_input_outside_physical_bounds_is_a_422_naming_the_field(client, name, body, field):
-    response = client.post("/v1/forecast", content=json.dumps(body), headers={"content-type": "application/json"})
-    assert response.status_code == 422, response.text
-    detail = response.json()["detail"]
-    assert any(field in ".".join(map(str, e["loc"])) for e in detail), detail
 
 
 def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
