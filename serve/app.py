@@ -31,7 +31,6 @@ from serve.auth import ApiKeyMiddleware, load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
     RequestError,
-    map_polylines,
     plan_to_scene,
     request_to_scene,
     trajectories_to_request_frame,
@@ -39,7 +38,7 @@ from serve.featurize import (
 )
 from serve.lifecycle import Lifecycle
 from serve.metrics import Metrics
-from serve.runtime import ArtifactError, Runtime, encoder_inputs
+from serve.runtime import ArtifactError, InputSettings, Runtime, encoder_inputs
 from serve.schemas import (
     ErrorBody,
     ForecastRequest,
@@ -63,7 +62,6 @@ class Settings:
     max_agents: int = 256
     max_polylines: int = 1024
     max_body_bytes: int = 8 * 1024 * 1024
-    map_radius_m: float = 150.0
     intra_op_threads: int = 1
     inter_op_threads: int = 1
     warmup: bool = True
@@ -271,8 +269,9 @@ def _add_request_schemas(app: FastAPI, *models) -> None:
     app.openapi = openapi
 
 
-def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, settings: Settings):
-    """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario; DataError on bad input."""
+def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings):
+    """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario, with the manifest's input
+    settings (those of the DataModule the model was trained with); DataError on bad input."""
     from datamodules.av2_extractor import extract_scenario, read_tracks
     from datamodules.errors import DataError
 
@@ -286,7 +285,13 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, settings: Set
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
         (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes)
-        return extract_scenario(folder, num_history_steps=40, map_radius_m=settings.map_radius_m)
+        return extract_scenario(
+            folder,
+            num_history_steps=inputs.num_history_steps,
+            map_radius_m=inputs.map_radius_m,
+            max_polyline_points=inputs.max_polyline_points,
+            include_lane_boundaries=inputs.include_lane_boundaries,
+        )
 
 
 # --- the app -------------------------------------------------------------------------------------------------------
@@ -336,7 +341,7 @@ def create_app(
     summary = _model_summary(runtime)
     lifecycle = Lifecycle()
     metrics = Metrics()
-    sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.observation_steps,
+    sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.inputs.num_history_steps,
                             on_reject=metrics.reject)
     batcher = Batcher(runtime, settings.batch_settings(), on_batch=metrics.observe_batch, on_reject=metrics.reject)
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
@@ -412,6 +417,7 @@ def create_app(
             "timestep_s": 0.1,
             "substeps": runtime.substeps,
             "observation_steps": runtime.observation_steps,
+            "inputs": m.get("inputs"),
             "agent_types": m.get("agent_types"),
             "polyline_types": m.get("polyline_types"),
             "config": m.get("config"),
@@ -461,7 +467,7 @@ def create_app(
         body = _parse(ForecastRequest, raw)
         check_scene_options(body, len(body.agents), len(body.lanes) + len(body.crosswalks))
         try:
-            scene = request_to_scene(body, map_radius_m=settings.map_radius_m, max_polylines=settings.max_polylines)
+            scene = request_to_scene(body, runtime.inputs, max_polylines=settings.max_polylines)
         except ValueError as error:
             if isinstance(error, RequestError):
                 raise
@@ -493,9 +499,10 @@ def create_app(
             raw = await request.body()  # the size limit applies while this streams in
             body, scene, plan, featurize_s = await run_in_threadpool(featurize_forecast, raw)
             result = await run_forecast(scene, body.horizon_s, body.num_worlds, plan, arrived, ticket)
+        # The agents observed at the present: the ones the model forecasts (as on the AV2 route).
         return await run_in_threadpool(
-            forecast_response, request, started, featurize_s, result, scene, np.arange(scene.num_agents),
-            {"scenario_id": body.scenario_id, "horizon_s": body.horizon_s},
+            forecast_response, request, started, featurize_s, result, scene,
+            np.flatnonzero(scene.agent_history_mask[:, -1]), {"scenario_id": body.scenario_id, "horizon_s": body.horizon_s},
         )
 
     @app.post("/v1/forecast/av2", response_model=ForecastResponse, responses=_responses(*_COMMON, 422, 503))
@@ -511,7 +518,7 @@ def create_app(
         with admitted() as ticket:
             parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
             t0 = time.perf_counter()
-            scene = await run_in_threadpool(_av2_scene, parquet_bytes, map_bytes, settings)
+            scene = await run_in_threadpool(_av2_scene, parquet_bytes, map_bytes, settings, runtime.inputs)
             featurize_s = time.perf_counter() - t0
             result = await run_forecast(scene, horizon_s, num_worlds, None, arrived, ticket)
         present = np.flatnonzero(scene.agent_history_mask[:, -1])
@@ -530,17 +537,17 @@ def create_app(
         if body.av2_map is not None:
             if body.lanes or body.crosswalks:
                 raise RequestError(("body", "av2_map"), "give either av2_map or lanes and crosswalks, not both")
-            return _av2_map_polylines(body.av2_map)
+            body = _av2_session_map(body.av2_map)
         if len(body.lanes) + len(body.crosswalks) > settings.max_polylines:
             raise RequestError(("body", "lanes"), f"more than {settings.max_polylines} lanes and crosswalks")
-        return map_polylines(body.lanes, body.crosswalks)
+        return body
 
     @app.post("/v1/sessions", status_code=201, response_model=SessionCreated,
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))
     async def create_session(request: Request):
         """Open a session on a map (parsed and prepared once); frames then go to ``/v1/sessions/{id}/observe``."""
-        polylines, types = await run_in_threadpool(prepare_session_map, await request.body())
-        session = sessions.create(polylines, types)
+        session_map = await run_in_threadpool(prepare_session_map, await request.body())
+        session = sessions.create(session_map)
         return JSONResponse(
             status_code=201,
             content={"session_id": session.session_id, "expires_at": round(sessions.wall_expiry(session), 3)},
@@ -557,12 +564,8 @@ def create_app(
         def featurize():
             t0 = time.perf_counter()
             window = session.observe(frame.agents)
-            scene = tracks_to_scene(
-                scenario_id=session_id, track_ids=window.track_ids, agent_types=window.agent_types,
-                states=window.states, valid=window.valid, ego_index=window.ego_index,
-                polylines=session.polylines, polyline_types=session.polyline_types,
-                map_radius_m=settings.map_radius_m, max_polylines=settings.max_polylines,
-            )
+            scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
+                                    runtime.inputs, max_polylines=settings.max_polylines)
             plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
             return scene, plan, time.perf_counter() - t0
 
@@ -595,12 +598,12 @@ def _parse(model, raw: bytes):
         ) from None
 
 
-def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings):
+def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, inputs: InputSettings):
     """The AV2 upload's scene, with the limits; a 422 naming the part on bad input."""
     from datamodules.errors import DataError
 
     try:
-        scene = _scene_from_av2_upload(parquet_bytes, map_bytes, settings)
+        scene = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs)
     except DataError as error:
         field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
         raise RequestError(("body", field), error.problem) from error
@@ -613,37 +616,32 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings):
     return scene
 
 
-def _av2_map_polylines(av2_map: dict):
-    """Every lane and crossing of an AV2 map JSON object, by the extractor's own reader (cropped per frame)."""
-    from datamodules.av2_extractor import load_static_map
-    from datamodules.av2_extractor import map_polylines as av2_map_polylines
-    from datamodules.errors import DataError
+def _av2_session_map(av2_map: dict) -> SessionCreate:
+    """An AV2 map JSON object as a session's lanes (their boundaries) and crosswalks (their edges)."""
+    from serve.client import av2_map_lanes
 
-    with tempfile.TemporaryDirectory(prefix="vrd-session-map-") as tmp:
-        path = Path(tmp) / "log_map_archive_session.json"
-        path.write_text(json.dumps(av2_map))
-        try:
-            lines = av2_map_polylines(load_static_map(path), np.zeros(2), float("inf"))
-        except DataError as error:
-            raise RequestError(("body", "av2_map"), error.problem) from error
-        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
-            raise RequestError(("body", "av2_map"), f"malformed AV2 map: {type(error).__name__}: {error}") from error
-    return lines.polylines, lines.types
+    try:
+        lanes, crosswalks = av2_map_lanes(av2_map)
+        return SessionCreate.model_validate({"lanes": lanes, "crosswalks": crosswalks})
+    except (KeyError, TypeError, ValueError, AttributeError) as error:  # pydantic's ValidationError is a ValueError
+        raise RequestError(("body", "av2_map"), f"not an AV2 map: {type(error).__name__}: {error}") from error
 
 
 def _warmup(runtime: Runtime) -> None:
     """One tiny forecast at start-up: a graph that loads but cannot run fails here, not on the first request."""
     from datamodules.scene import make_scene, pad_scenes
 
-    t = np.arange(40) * 0.1
-    states = np.zeros((2, 40, 5))
+    steps = runtime.observation_steps
+    t = np.arange(steps) * 0.1
+    states = np.zeros((2, steps, 5))
     states[0, :, 0], states[0, :, 3] = 5 * t, 5.0
     states[1, :, 0], states[1, :, 1], states[1, :, 3] = 5 * t - 10, 3.5, 5.0
     line = np.stack([np.linspace(-50, 50, 30), np.zeros(30)], axis=1)
     scene = make_scene(
-        scenario_id="warmup", track_ids=["ego", "other"], states=states, valid=np.ones((2, 40), bool),
-        agent_type=np.zeros(2, np.int64), scored_mask=np.ones(2, bool), ego_index=0, present_index=39,
-        num_history_steps=40, num_future_steps=0, polylines=[line], polyline_types=[0], has_future=False,
+        scenario_id="warmup", track_ids=["ego", "other"], states=states, valid=np.ones((2, steps), bool),
+        agent_type=np.zeros(2, np.int64), scored_mask=np.ones(2, bool), ego_index=0, present_index=steps - 1,
+        num_history_steps=steps, num_future_steps=0, polylines=[line], polyline_types=[0], has_future=False,
+        max_polyline_points=runtime.inputs.max_polyline_points,
     )
     try:
         result = runtime.forecast(encoder_inputs(pad_scenes([scene])), 1)

@@ -23,7 +23,8 @@ import numpy as np
 
 from datamodules.scene import SceneArrays, pad_scenes
 from serve.admission import Reason, Rejected
-from serve.runtime import Runtime, encoder_inputs, world_probabilities
+from serve.runtime import _NUMPY_OPS, Runtime, encoder_inputs, world_probabilities
+from vrd_lightning.model.dream_loop import pad_ego_plan
 
 
 @dataclass
@@ -201,12 +202,6 @@ class Batcher:
         self._on_batch(len(jobs), {**stages, "queue": [started - job.enqueued for job in jobs]})
 
 
-def _plan_rows(plan: np.ndarray, length: int) -> np.ndarray:
-    """(H, 2) -> (length, 2), held at its last point: what :meth:`Runtime.dream` does to a shorter plan."""
-    plan = np.asarray(plan, np.float32)[:length]
-    return np.pad(plan, ((0, length - len(plan)), (0, 0)), mode="edge")
-
-
 def forecast_batch(runtime: Runtime, jobs: list[ForecastJob]) -> tuple[list[JobResult], dict]:
     """Forecast several requests with one encoder call and one dream call per kind (planner's plan, given plan).
 
@@ -218,7 +213,6 @@ def forecast_batch(runtime: Runtime, jobs: list[ForecastJob]) -> tuple[list[JobR
     encoded = runtime.encode(feeds)
     t1 = time.perf_counter()
     positions: list[np.ndarray | None] = [None] * len(jobs)
-    plan_len = (runtime.num_model_steps + 1) * runtime.substeps
     for with_plan in (False, True):
         members = [i for i, job in enumerate(jobs) if (job.ego_plan is not None) == with_plan]
         if not members:
@@ -227,7 +221,9 @@ def forecast_batch(runtime: Runtime, jobs: list[ForecastJob]) -> tuple[list[JobR
         worlds = np.concatenate([np.arange(jobs[i].num_worlds) for i in members])
         plans = None
         if with_plan:
-            plans = np.stack([_plan_rows(jobs[i].ego_plan, plan_len) for i in scene_of])
+            # Each plan padded as the dream pads it, so that plans of different lengths stack.
+            plans = np.stack([pad_ego_plan(np.asarray(jobs[i].ego_plan, np.float32)[None], runtime.schedule, _NUMPY_OPS)[0]
+                              for i in scene_of])
         steps = max(runtime.num_steps_for(jobs[i].horizon_steps) for i in members)
         rows = {name: value[scene_of] for name, value in encoded.items()}
         dreamed = runtime.dream(rows, feeds["ego_mask"][scene_of], worlds, plans, steps)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Any, Optional, Union
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from datamodules.vocabulary import AgentType
 
@@ -27,12 +27,16 @@ Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS, allow_inf_na
 Heading = Annotated[float, Field(ge=-MAX_HEADING_RAD, le=MAX_HEADING_RAD, allow_inf_nan=False)]
 #: One 10 Hz history row: x, y, heading (rad), vx, vy, in the caller's metric frame.
 StateRow = tuple[Coordinate, Coordinate, Heading, Speed, Speed]
-Point = tuple[Coordinate, Coordinate]
+#: A map point: x, y, and optionally z (AV2 maps give z; it enters the arc length of av2's centerline resampling).
+Point = tuple[Coordinate, Coordinate] | tuple[Coordinate, Coordinate, Coordinate]
+Point2 = tuple[Coordinate, Coordinate]
 
 
 def check_near_ego(rows, ego_xy, what: str) -> None:
     """ValueError naming the first of ``rows`` ([x, y, ...]) farther than :data:`MAX_DISTANCE_FROM_EGO_M`."""
-    xy = np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)[:, :2]
+    # Null rows (unobserved steps) are skipped; the index still names the row.
+    xy = np.array([row[:2] if row is not None else (ego_xy[0], ego_xy[1]) for row in rows], dtype=np.float64)
+    xy = xy.reshape(len(rows), 2)
     distance = np.hypot(xy[:, 0] - ego_xy[0], xy[:, 1] - ego_xy[1])
     far = np.flatnonzero(distance > MAX_DISTANCE_FROM_EGO_M)
     if len(far):
@@ -48,8 +52,10 @@ class AgentIn(BaseModel):
     id: str = Field(min_length=1, max_length=128)
     type: str = Field(default="vehicle", description="an AgentType name, e.g. vehicle, pedestrian, cyclist")
     is_ego: bool = False
-    history: list[StateRow] = Field(
-        min_length=1, description="10 Hz rows [x, y, heading, vx, vy], oldest first; the last row is the present"
+    history: list[Optional[StateRow]] = Field(
+        min_length=1,
+        description="10 Hz rows [x, y, heading, vx, vy], oldest first; the last row is the present; null where the "
+        "agent was not observed at that step",
     )
 
     @field_validator("type")
@@ -59,18 +65,47 @@ class AgentIn(BaseModel):
 
 
 class LaneIn(BaseModel):
+    """A lane: its centerline, its two boundaries, or both.
+
+    Given both boundaries, the lane is near the ego by the boundaries (AV2's rule), and a missing centerline is
+    computed from them as av2 does (both resampled at 10 points by 3D arc length, averaged).
+    """
+
     model_config = ConfigDict(extra="forbid")
 
     id: Optional[str] = None
-    centerline: list[Point] = Field(min_length=2, max_length=10_000)
-    left_boundary: Optional[list[Point]] = Field(default=None, min_length=2, max_length=10_000)
-    right_boundary: Optional[list[Point]] = Field(default=None, min_length=2, max_length=10_000)
+    centerline: Optional[list[Point]] = Field(default=None, min_length=2, max_length=10_000)
+    left_boundary: Optional[list[Point]] = Field(default=None, min_length=1, max_length=10_000)
+    right_boundary: Optional[list[Point]] = Field(default=None, min_length=1, max_length=10_000)
+
+    @model_validator(mode="after")
+    def _centerline_or_boundaries(self) -> "LaneIn":
+        if (self.left_boundary is None) != (self.right_boundary is None):
+            raise ValueError("give both left_boundary and right_boundary, or neither")
+        if self.centerline is None and self.left_boundary is None:
+            raise ValueError("a lane needs a centerline or both boundaries")
+        return self
 
 
 class CrosswalkIn(BaseModel):
+    """A crosswalk as AV2 gives it, two ``edges`` (edge1, edge2), or as a ``polygon``.
+
+    A polygon of n corners (closed or not) becomes the edges AV2 would give: its first n // 2 corners are edge1,
+    and the others, reversed, are edge2 (the inverse of av2's ``PedestrianCrossing.polygon``).
+    """
+
     model_config = ConfigDict(extra="forbid")
 
-    polygon: list[Point] = Field(min_length=2, max_length=10_000)
+    polygon: Optional[list[Point]] = Field(default=None, min_length=3, max_length=10_000)
+    edges: Optional[tuple[list[Point], list[Point]]] = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> "CrosswalkIn":
+        if (self.polygon is None) == (self.edges is None):
+            raise ValueError("give a crosswalk either as polygon or as edges, not both or neither")
+        if self.edges is not None and not all(1 <= len(edge) <= 10_000 for edge in self.edges):
+            raise ValueError("each edge needs 1 to 10000 points")
+        return self
 
 
 def _horizon_on_grid(value: float) -> float:
@@ -85,16 +120,18 @@ def _horizon_on_grid(value: float) -> float:
 Horizon = Annotated[Finite, AfterValidator(_horizon_on_grid)]
 NumWorlds = Annotated[int, Field(ge=1, le=6)]
 EgoPlan = Annotated[
-    Optional[list[Point]],
+    Optional[list[Point2]],
     Field(default=None, min_length=1, description="the ego's future at 10 Hz after the present, same frame as agents"),
 ]
 
 
 def check_agents(agents, rows_of, what: str):
     """Exactly one ego, unique ids, and every row of ``rows_of(agent)`` near the ego's present; ValueError else."""
-    egos = [a.id for a in agents if a.is_ego]
+    egos = [a for a in agents if a.is_ego]
     if len(egos) != 1:
         raise ValueError(f"exactly one agent must have is_ego=true, found {len(egos)}")
+    if rows_of(egos[0])[-1] is None:
+        raise ValueError(f"the ego {egos[0].id!r} must be observed at the present (its last history row)")
     seen = set()
     for agent in agents:
         if agent.id in seen:

@@ -40,8 +40,7 @@ class Window:
 @dataclass
 class Session:
     session_id: str
-    polylines: list[np.ndarray]
-    polyline_types: list[int]
+    map_source: object  # its ``lanes`` and ``crosswalks``, parsed once (serve.schemas.SessionCreate)
     frames: deque
     expires_at: float  # time.monotonic()
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -99,7 +98,7 @@ class SessionStore:
         for key in [k for k, s in self._sessions.items() if s.expires_at <= now]:
             del self._sessions[key]
 
-    def create(self, polylines: list[np.ndarray], polyline_types: list[int]) -> Session:
+    def create(self, map_source) -> Session:
         with self._lock:
             self._purge()
             if len(self._sessions) >= self.max_sessions:
@@ -111,8 +110,7 @@ class SessionStore:
                 )
             session = Session(
                 session_id=secrets.token_urlsafe(16),
-                polylines=polylines,
-                polyline_types=polyline_types,
+                map_source=map_source,
                 frames=deque(maxlen=self.num_history_steps),
                 expires_at=self.clock() + self.ttl_s,
             )

@@ -23,7 +23,8 @@ from serve.app import Settings, create_app
 from serve.auth import load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob, forecast_batch
 from serve.runtime import Runtime, encoder_inputs
-from test_serve import make_request, start_server
+from server_process import start_server
+from test_serve import make_request
 
 BATCH_TOLERANCE_M = 1e-4
 

@@ -123,10 +123,10 @@ def test_session_limits_and_errors(client):
 def test_sessions_expire_after_their_idle_ttl():
     now = [0.0]
     store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, clock=lambda: now[0])
-    first = store.create([], [])
+    first = store.create(None)
     now[0] = 6.0
     store.get(first.session_id)  # a frame restarts the idle timer
-    second = store.create([], [])
+    second = store.create(None)
     now[0] = 15.0
     assert store.get(first.session_id) is first and len(store) == 2
     now[0] = 16.5  # second idle for 10.5 s
