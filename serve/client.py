@@ -28,6 +28,23 @@ def _points(polyline: list[dict]) -> list[list[float]]:
     return [[float(p["x"]), float(p["y"]), float(p.get("z", 0.0))] for p in polyline]
 
 
+def av2_map_lanes(vector_map: dict) -> tuple[list[dict], list[dict]]:
+    """An AV2 map JSON object's lanes (their two boundaries) and crosswalks (their two edges), as request fields."""
+    lanes = [
+        {
+            "id": str(lane["id"]),
+            "left_boundary": _points(lane["left_lane_boundary"]),
+            "right_boundary": _points(lane["right_lane_boundary"]),
+        }
+        for lane in vector_map.get("lane_segments", {}).values()
+    ]
+    crosswalks = [
+        {"edges": [_points(crossing["edge1"]), _points(crossing["edge2"])]}
+        for crossing in vector_map.get("pedestrian_crossings", {}).values()
+    ]
+    return lanes, crosswalks
+
+
 def av2_request(scenario_dir: str | Path, horizon_s: float = 6.0, num_worlds: int = 1) -> dict:
     """The ``POST /v1/forecast`` body of an AV2 scenario folder (``scenario_<id>.parquet``, ``log_map_archive_<id>.json``).
 
@@ -67,19 +84,7 @@ def av2_request(scenario_dir: str | Path, horizon_s: float = 6.0, num_worlds: in
             {"id": str(track_id), "type": str(types[first]), "is_ego": track_id == EGO_TRACK_ID, "history": history}
         )
 
-    vector_map = json.loads(map_path.read_text())
-    lanes = [
-        {
-            "id": str(lane["id"]),
-            "left_boundary": _points(lane["left_lane_boundary"]),
-            "right_boundary": _points(lane["right_lane_boundary"]),
-        }
-        for lane in vector_map.get("lane_segments", {}).values()
-    ]
-    crosswalks = [
-        {"edges": [_points(crossing["edge1"]), _points(crossing["edge2"])]}
-        for crossing in vector_map.get("pedestrian_crossings", {}).values()
-    ]
+    lanes, crosswalks = av2_map_lanes(json.loads(map_path.read_text()))
     return {
         "scenario_id": str(table.column("scenario_id")[0].as_py()),
         "agents": agents,

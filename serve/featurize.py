@@ -44,7 +44,7 @@ def crosswalk_edges(crosswalk: CrosswalkIn) -> tuple[np.ndarray, np.ndarray]:
     return ring[:half], ring[half:][::-1]
 
 
-def _map_lines(request: ForecastRequest, center: np.ndarray, settings: InputSettings) -> tuple[list, list]:
+def _map_lines(request, center: np.ndarray, settings: InputSettings) -> tuple[list, list]:
     """The request's map polylines (dataset frame) and types, selected and ordered as the DataModule does."""
     crossings = [crosswalk_edges(c) for c in request.crosswalks]
     if settings.map_rule == MAP_RULE_AV2_NEARBY:
@@ -107,14 +107,25 @@ def request_to_scene(request: ForecastRequest, settings: InputSettings, *, max_p
             if row is not None:
                 states[i, offset + j] = row
                 valid[i, offset + j] = True
+    return tracks_to_scene(request.scenario_id or "request", request.agents, states, valid, request, settings,
+                           max_polylines=max_polylines)
+
+
+def tracks_to_scene(
+    scenario_id: str, agents, states: np.ndarray, valid: np.ndarray, map_source, settings: InputSettings, *,
+    max_polylines: int = 1024,
+) -> SceneArrays:
+    """(A, T, 5) tracks whose last step is the present (``agents``: their ids, types and ego flag) and the map of
+    ``map_source`` (its ``lanes`` and ``crosswalks``) to the scene; agents with no observed row are left out."""
     keep = np.flatnonzero(valid.any(axis=1))
-    agents = [request.agents[i] for i in keep]
+    agents = [agents[i] for i in keep]
+    steps = valid.shape[1]
     ego_index = next(i for i, a in enumerate(agents) if a.is_ego)
     center = states[keep[ego_index], -1, :2]
-    polylines, types = _map_lines(request, center, settings)
+    polylines, types = _map_lines(map_source, center, settings)
 
     scene = make_scene(
-        scenario_id=request.scenario_id or "request",
+        scenario_id=scenario_id,
         track_ids=[a.id for a in agents],
         states=states[keep],
         valid=valid[keep],
