@@ -52,3 +52,30 @@ def running_server(artifacts: Path, log_path: Path, startup_s: float = 90.0, env
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
+
+
+def start_server(artifacts: Path, *flags: str, probe: str = "/healthz", startup_s: float = 90.0):
+    """``python -m serve`` with extra ``flags`` once ``probe`` answers 200: (process, base URL), for tests that
+    signal the process themselves; stderr is piped (the JSON log lines)."""
+    import httpx
+
+    port = free_port()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "serve", "--artifacts", str(artifacts), "--port", str(port), *flags],
+        cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        text=True,
+    )
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + startup_s
+    while True:
+        if process.poll() is not None:
+            raise AssertionError(process.stderr.read()[-2000:])
+        try:
+            if httpx.get(f"{url}{probe}", timeout=1).status_code == 200:
+                return process, url
+        except httpx.TransportError:
+            pass
+        if time.monotonic() > deadline:
+            process.kill()
+            raise AssertionError(f"the server did not come up within {startup_s:g} s")
+        time.sleep(0.2)
