@@ -12,7 +12,7 @@ from vrd_lightning.forecasting import ConstantVelocity
 from vrd_lightning.module import VRD
 
 NUM_SCENES = 8
-STEPS = 300
+STEPS = 450
 
 
 class FixedScenes(pl.LightningDataModule):

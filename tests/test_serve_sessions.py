@@ -55,9 +55,12 @@ def stateless_request(tracks, lanes, k: int) -> dict:
     agents = []
     for i in frame_agents(tracks, k):
         lo = max(0, k - WINDOW + 1)
-        rows = tracks.states[i, lo : k + 1][tracks.valid[i, lo : k + 1]]
+        # A step the agent was not seen in is a null row (the generator's tracks have dropouts), so that each row
+        # keeps its time in the window.
+        rows = [state.tolist() if seen else None
+                for state, seen in zip(tracks.states[i, lo : k + 1], tracks.valid[i, lo : k + 1])]
         agents.append({"id": str(tracks.track_ids[i]), "type": type_name(tracks.object_type[i]),
-                       "is_ego": tracks.track_ids[i] == "AV", "history": rows.tolist()})
+                       "is_ego": tracks.track_ids[i] == "AV", "history": rows})
     return {"scenario_id": "stateless", "agents": agents, "lanes": lanes, "horizon_s": 3.0, "num_worlds": 2}
 
 

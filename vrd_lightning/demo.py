@@ -19,6 +19,12 @@ TABLE_COLUMNS = (
 )  # fmt: skip
 
 
+def lightning_duration(minutes: float) -> str:
+    """``minutes`` as Lightning's ``max_time`` string, DD:HH:MM:SS."""
+    total = round(minutes * 60)
+    return f"{total // 86400:02d}:{total // 3600 % 24:02d}:{total // 60 % 60:02d}:{total % 60:02d}"
+
+
 def format_table(results: dict[str, dict[str, float]]) -> str:
     """A fixed-width table: one row per model, the paper's K=1 metrics at 3 s and 6 s, and the overlap and off-road
     rates at 6 s."""
@@ -85,7 +91,7 @@ def main(argv: list[str]) -> None:
             [
                 "--model.init_args.schedule", "open_loop_only",
                 "--trainer.max_epochs", str(config["control_max_epochs"]),
-                "--trainer.max_time", f"00:00:{int(config['control_max_minutes'])}:{round(config['control_max_minutes'] % 1 * 60):02d}",
+                "--trainer.max_time", lightning_duration(config["control_max_minutes"]),
             ],
         ),
     }
