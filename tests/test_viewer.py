@@ -345,3 +345,35 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
         assert resources and all(name.startswith(url + "/") for name in resources), resources
         errors = [e["message"] for e in browser.get_log("browser") if e["level"] == "SEVERE"]
         assert all("status of 422" in message for message in errors), errors
+
+
+def test_viewer_asks_for_the_api_key_once(browser, export_artifacts, tmp_path):
+    """With a key on the server: the page loads without it, asks on the first 401, and then sends it as a bearer."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    key = "viewer-test-key-7f3a"
+    with running_server(export_artifacts, tmp_path / "server.log", env={"VRD_API_KEY": key}) as url:
+        example = json.loads((EXAMPLES / json.loads((EXAMPLES / "index.json").read_text())[0]["file"]).read_text())
+        assert _poster(url)("/v1/forecast", json=example).status_code == 401  # the server does want the key
+        browser.get(url + "/")
+        by_id = lambda name: browser.find_element(By.ID, name)  # noqa: E731
+        dialog_shown = lambda b: by_id("key-dialog").is_displayed()  # noqa: E731
+
+        by_id("example-submit").click()  # -> 401 -> the page asks
+        WebDriverWait(browser, 30).until(dialog_shown)
+        by_id("key-input").send_keys("a-wrong-key")
+        by_id("key-input").submit()
+        assert _wait_state(browser) == "error"
+        assert "HTTP 401" in by_id("error").text and "API key" in by_id("error").text, by_id("error").text
+
+        by_id("example-submit").click()  # a wrong key is forgotten: asked again
+        WebDriverWait(browser, 30).until(dialog_shown)
+        by_id("key-input").send_keys(key)
+        by_id("key-input").submit()
+        assert _wait_state(browser) == "ready", by_id("error").text
+        assert sorted(_listed_agents(browser)) == sorted(a["id"] for a in example["agents"])
+
+        browser.execute_script("document.body.dataset.state = 'reloading'")
+        by_id("example-submit").click()  # the key is kept: no second question
+        assert _wait_state(browser) == "ready" and not dialog_shown(browser)
