@@ -19,6 +19,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from results_file import save_results
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -62,8 +63,7 @@ def main(argv: list[str] | None = None) -> dict:
         "python": platform.python_version(),
     }
     print(json.dumps(result, indent=2))
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "generate.json").write_text(json.dumps(result, indent=2) + "\n")
+    save_results(result, RESULTS / "generate.json")
     return result
 
 

@@ -35,6 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -299,10 +300,7 @@ def main(argv=None) -> dict:
     for phase in printable["phases"].values():
         phase["server_rss_mb"].pop("samples")
     print(json.dumps(printable, indent=2))
-    out = Path(opts.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(summary, indent=2))
-    print(f"written to {out}")
+    print(f"written to {save_results(summary, opts.out)}")
     return summary
 
 

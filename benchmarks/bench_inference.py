@@ -17,7 +17,6 @@ Prints a table and writes ``benchmarks/results/bench_inference.json``.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -26,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -191,9 +191,7 @@ def main(argv=None) -> dict:
                     "load_avg_1min_at_end": os.getloadavg()[0]},
         "seconds": round(time.perf_counter() - started, 1),
     }
-    out = Path(opts.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(summary, indent=2))
+    out = save_results(summary, opts.out)
     print(markdown(summary))
     print(f"best at the target ({TARGET}): {best}; load average {os.getloadavg()[0]:.1f}; "
           f"{summary['seconds']} s; written to {out}")

@@ -18,6 +18,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "benchmarks" / "results"
@@ -107,9 +108,7 @@ def main() -> None:
     print(f"{'path':<34}{'minADE1_6s':>12}{'minFDE1_6s':>12}{'actorMR1_6s':>12}{'scored':>8}")
     for path, m in rows.items():
         print(f"{path:<34}{m['minADE1_6s']:12.4f}{m['minFDE1_6s']:12.4f}{m['actorMR1_6s']:12.4f}{m['num_scored_agents']:8d}")
-    out = Path(opts.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"ckpt_path": opts.ckpt_path, "scenarios": [f.name for f in folders], "paths": rows}, indent=2))
+    out = save_results({"ckpt_path": opts.ckpt_path, "scenarios": [f.name for f in folders], "paths": rows}, opts.out)
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from results_file import save_results
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -123,8 +124,7 @@ def main(argv: list[str] | None = None) -> dict:
     result = bench_ind(
         args.work_dir, duration_s=args.duration_s, repeats=args.repeats, preprocess_workers=args.preprocess_workers
     )
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "preprocess_ind.json").write_text(json.dumps(result, indent=2))
+    save_results(result, RESULTS / "preprocess_ind.json")
     print(json.dumps(result, indent=2))
     return result
 

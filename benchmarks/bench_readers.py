@@ -21,6 +21,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from results_file import save_results
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -186,8 +187,7 @@ def main() -> None:
     args = parser.parse_args()
     out = bench(Path(args.work_dir) if args.work_dir else None, args.duration_s, args.repeats)
     print(json.dumps(out, indent=2))
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "readers.json").write_text(json.dumps(out, indent=2))
+    save_results(out, RESULTS / "readers.json")
 
 
 if __name__ == "__main__":

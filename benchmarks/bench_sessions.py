@@ -20,6 +20,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
+from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -94,10 +95,7 @@ def main(argv=None) -> dict:
         "machine": {"cpu_count": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2)},
     }
     print(json.dumps(summary, indent=2))
-    out = Path(opts.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(summary, indent=2))
-    print(f"written to {out}")
+    print(f"written to {save_results(summary, opts.out)}")
     return summary
 
 

@@ -35,6 +35,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -323,10 +324,7 @@ def main(argv: list[str] | None = None) -> None:
         "note": "loadavg_1min_before is the 1-min load average when each run began (a shared machine is noisy)",
         "results": results,
     }
-    out = Path(opts.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(report, indent=2))
-    print(f"written to {out}")
+    print(f"written to {save_results(report, opts.out)}")
 
 
 if __name__ == "__main__":
