@@ -11,6 +11,7 @@ import torch
 from datamodules.batch import SceneBatch
 from datamodules.vocabulary import AgentType, PolylineType
 from model_fixtures import straight_batch, straight_road_scene
+from vrd_lightning.model.layers import PolylineSubgraph
 from vrd_lightning.model.kinematics import circle_radius, controls_from_states, integrate
 from vrd_lightning.model.rssm import modified_cosine_loss, transition_context
 from vrd_lightning.model.tnt import sample_target_candidates, to_local, to_scene
@@ -162,6 +163,64 @@ def test_dream_matches_manual_rollout(model):
             )[:, 0]
             action = to_scene(plan[:, :1], ego_now)[:, 0] - ego_now[:, :2]
     torch.testing.assert_close(rollout["positions"], torch.cat(positions, dim=2))
+
+
+def test_packed_subgraph_is_the_padded_one():
+    """The CPU form (valid vectors only, segment maxima) against the padded form: values and gradients."""
+    torch.manual_seed(0)
+    subgraph = PolylineSubgraph(5, 32, num_layers=3)
+    vectors = torch.randn(3, 4, 6, 5)
+    mask = torch.rand(3, 4, 6) > 0.4
+    mask[0, 1] = False  # an empty polyline gives out(0)
+    mask[1, 2] = True
+    vectors[1, 2, 3] = vectors[1, 2, 1]  # a tie inside a polyline
+    vectors = torch.where(mask[..., None], vectors, torch.full_like(vectors, 7.0))  # padding must not leak
+    weights = torch.randn(3, 4, 32)
+    results = []
+    for form in (subgraph._forward_padded, subgraph._forward_packed):
+        subgraph.zero_grad()
+        inputs = vectors.clone().requires_grad_()
+        out = form(inputs, mask)
+        (out * weights).sum().backward()
+        results.append((out.detach(), inputs.grad, {n: p.grad.clone() for n, p in subgraph.named_parameters()}))
+    (padded, padded_input_grad, padded_grads), (packed, packed_input_grad, packed_grads) = results
+    torch.testing.assert_close(packed, padded)
+    torch.testing.assert_close(packed[0, 1], subgraph.out.bias.detach())
+    # Within the tie amax splits the gradient and the packed form gives it to one row: the same sum, and the same
+    # parameter gradients (the inputs are data, so only those train anything).
+    for grads in (packed_input_grad, padded_input_grad):
+        grads[1, 2, 1] += grads[1, 2, 3]
+        grads[1, 2, 3] = 0
+    torch.testing.assert_close(packed_input_grad, padded_input_grad, atol=1e-5, rtol=1e-4)
+    for name, grad in padded_grads.items():
+        torch.testing.assert_close(packed_grads[name], grad, atol=1e-5, rtol=1e-4, msg=name)
+    assert torch.all(packed_input_grad[~mask] == 0)
+
+
+def test_dream_step_without_a_plan_and_the_planners_first_point(model):
+    """``may_use_ego_plan=False`` skips only unused work; ``plan_first_point`` is ``plan``'s first point."""
+    batch = straight_batch()
+    inputs = scene_inputs(batch)
+    with torch.no_grad():
+        encoded = model.encode_scene(**inputs)
+        b = batch.batch_size
+        s = model.config.substeps
+        step_inputs = dict(
+            h=encoded["h"], z=encoded["z"], state=encoded["state"], action=encoded["actions"][:, 0],
+            target=encoded["targets"][:, 0], active=encoded["active"], ego_mask=inputs["ego_mask"],
+            remaining=torch.full((b,), 0.5), ego_plan=torch.randn(b, 2 * s, 2),
+            use_ego_plan=torch.zeros(b, dtype=torch.bool),
+        )
+        full = model.dream_step(**step_inputs)
+        skipped = model.dream_step(**step_inputs, may_use_ego_plan=False)
+        for name, value in full.items():
+            torch.testing.assert_close(skipped[name], value, msg=name)
+        z_ego = encoded["z"][torch.arange(b), batch.ego_index]
+        targets = torch.randn(b, 3, 2) * 20
+        remaining = torch.rand(b)
+        torch.testing.assert_close(
+            model.planner.plan_first_point(z_ego, targets, remaining), model.planner.plan(z_ego, targets, remaining)[:, :, 0]
+        )
 
 
 def test_ego_plan_replaces_the_ego_dream(model):

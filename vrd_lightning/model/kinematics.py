@@ -53,15 +53,15 @@ def integrate(state: torch.Tensor, controls: torch.Tensor, num_substeps: int) ->
     dtype = torch.promote_types(torch.promote_types(state.dtype, controls.dtype), torch.float32)
     x, y, yaw, v = state.to(dtype).unbind(-1)
     a, w = controls.to(dtype).unbind(-1)
-    out = []
-    for _ in range(num_substeps):
-        v = v + a * BASE_STEP_S
-        yaw = yaw + w * BASE_STEP_S
-        x = x + v * torch.cos(yaw) * BASE_STEP_S
-        y = y + v * torch.sin(yaw) * BASE_STEP_S
-        out.append(torch.stack([x, y, yaw, v], dim=-1))
-    substates = torch.stack(out, dim=-2)
-    return substates, out[-1]
+    # All substeps at once (a few ops, not a Python loop of them): with the controls held, v and yaw grow linearly,
+    # and x, y are running sums of v cos(yaw) dt, v sin(yaw) dt over the substeps.
+    elapsed = torch.arange(1, num_substeps + 1, dtype=dtype, device=state.device) * BASE_STEP_S
+    speeds = v[..., None] + a[..., None] * elapsed
+    yaws = yaw[..., None] + w[..., None] * elapsed
+    xs = x[..., None] + torch.cumsum(speeds * torch.cos(yaws), dim=-1) * BASE_STEP_S
+    ys = y[..., None] + torch.cumsum(speeds * torch.sin(yaws), dim=-1) * BASE_STEP_S
+    substates = torch.stack([xs, ys, yaws, speeds], dim=-1)
+    return substates, substates[..., -1, :]
 
 
 def wrap_angle(angle: torch.Tensor) -> torch.Tensor:

@@ -50,12 +50,56 @@ class PolylineSubgraph(nn.Module):
 
     def forward(self, vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(..., N, F) vectors with (..., N) mask -> (..., hidden_dim) polyline features."""
+        if vectors.device.type == "cpu" and not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):
+            return self._forward_packed(vectors, mask)
+        return self._forward_padded(vectors, mask)
+
+    def _forward_padded(self, vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         x = vectors
         for layer in self.layers:
             encoded = layer(x)
             pooled = masked_max(encoded, mask, dim=-2)
             x = torch.cat([encoded, pooled.unsqueeze(-2).expand_as(encoded)], dim=-1)
         return self.out(masked_max(x, mask, dim=-2))
+
+    def _forward_packed(self, vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` on the valid vectors only (the same function), for CPUs.
+
+        Most of a padded batch is padding (about 3 in 4 map points in the demo's batches), and a CPU pays for every
+        row it computes, so the MLPs run on the valid rows and the max-pools are per-polyline segment maxima. The
+        packing has a data-dependent size (a host sync on a GPU, and not an export-friendly graph), so GPUs and ONNX
+        export run the padded form above.
+        """
+        *lead, num_vectors, features = vectors.shape
+        flat_mask = mask.reshape(-1)
+        rows = flat_mask.nonzero().squeeze(1)  # (V,) the valid vectors
+        polyline = rows // num_vectors  # (V,) which polyline each belongs to
+        num_polylines = flat_mask.numel() // num_vectors
+        x = vectors.reshape(-1, features).index_select(0, rows)
+        for i, layer in enumerate(self.layers):
+            encoded = layer(x)
+            pooled = segment_max(encoded, polyline, num_polylines)
+            if i + 1 < len(self.layers):
+                x = torch.cat([encoded, pooled.index_select(0, polyline)], dim=-1)
+        # The last [encoded, pooled] pools to [pooled, pooled]: its max over a polyline is known already.
+        return self.out(torch.cat([pooled, pooled], dim=-1)).reshape(*lead, -1)
+
+
+def segment_max(values: torch.Tensor, segment: torch.Tensor, num_segments: int) -> torch.Tensor:
+    """(V, D) rows -> (num_segments, D) the maximum over each segment's rows (``segment`` (V,)); empty ones give 0.
+
+    A gather of each maximum's row, so the backward pass is one scatter-add (``scatter_reduce``'s own backward
+    costs several times its forward); within a tie the gradient goes to one row, as ``torch.max``'s does.
+    """
+    num_rows, dim = values.shape
+    with torch.no_grad():
+        index = segment[:, None].expand(-1, dim)
+        peak = values.new_zeros(num_segments, dim).scatter_reduce(0, index, values, "amax", include_self=False)
+        rows = torch.arange(num_rows, device=values.device)[:, None].expand(-1, dim)
+        candidates = torch.where(values == peak.index_select(0, segment), rows, num_rows)
+        # Row num_rows (the zero row appended below) stands for an empty segment.
+        winner = torch.full_like(peak, num_rows, dtype=torch.long).scatter_reduce(0, index, candidates, "amin")
+    return torch.cat([values, values.new_zeros(1, dim)]).gather(0, winner)
 
 
 class AttentionBlock(nn.Module):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from datamodules.vocabulary import PolylineType
@@ -79,8 +80,24 @@ class TNTPlanner(nn.Module):
         ``remaining`` is the share of the horizon still to go: a replan from step k of the dream asks for the
         target to be reached in fewer steps. Point ``i`` is the position ``i + 1`` model steps ahead.
         """
+        out = self.trajectory(self._trajectory_inputs(z_ego, targets_local, remaining))
+        return out.reshape(z_ego.shape[0], targets_local.shape[1], self.num_plan_steps, 2) * POSITION_SCALE
+
+    def plan_first_point(self, z_ego: torch.Tensor, targets_local: torch.Tensor, remaining: torch.Tensor) -> torch.Tensor:
+        """``plan(...)[:, :, 0]`` (B, M, 2), the first point only: what a replan in the dream uses.
+
+        The trajectory MLP's last layer is evaluated for the first point's two outputs alone, instead of all S.
+        """
+        *hidden_layers, last = self.trajectory.net
+        hidden = self._trajectory_inputs(z_ego, targets_local, remaining)
+        for layer in hidden_layers:
+            hidden = layer(hidden)
+        return F.linear(hidden, last.weight[:2], last.bias[:2]) * POSITION_SCALE
+
+    @staticmethod
+    def _trajectory_inputs(z_ego: torch.Tensor, targets_local: torch.Tensor, remaining: torch.Tensor) -> torch.Tensor:
         m = targets_local.shape[1]
-        inputs = torch.cat(
+        return torch.cat(
             [
                 z_ego[:, None].expand(-1, m, -1),
                 targets_local / POSITION_SCALE,
@@ -88,7 +105,6 @@ class TNTPlanner(nn.Module):
             ],
             dim=-1,
         )
-        return self.trajectory(inputs).reshape(z_ego.shape[0], m, self.num_plan_steps, 2) * POSITION_SCALE
 
     def score_trajectories(self, z_ego: torch.Tensor, trajectories: torch.Tensor) -> torch.Tensor:
         """φ: log-softmax (B, M) over the trajectories."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import torch
@@ -151,6 +152,16 @@ class VRDModel(nn.Module):
         dict with ``z`` (B, A, D), ``h`` (B, A, D), ``state`` (B, A, 4), ``active`` (B, A) agents observed at the
         present, ``targets`` (B, M, 2), ``world_log_prob`` (B, M) and ``actions`` (B, M, 2), all in the scene frame.
         """
+        return self._encode_scene(
+            agent_history, agent_history_mask, agent_type, agent_mask, map_points, map_point_mask, map_type, map_mask,
+            ego_mask,
+        )[0]
+
+    def _encode_scene(
+        self, agent_history, agent_history_mask, agent_type, agent_mask, map_points, map_point_mask, map_type,
+        map_mask, ego_mask,
+    ) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
+        """:meth:`encode_scene`'s outputs, and the planner's work at the present (:meth:`plan_present`)."""
         history_mask = agent_history_mask & agent_mask[..., None]
         map_tokens = self.encoder.encode_map(map_points, map_point_mask, map_type)
         z, _ = self.encoder(agent_history, history_mask, agent_type, map_tokens, map_mask)
@@ -158,22 +169,12 @@ class VRDModel(nn.Module):
         state = states_from_features(agent_history[:, :, -1]) * active[..., None].to(agent_history.dtype)
         ego_state = select_rows(state, ego_mask)
         z_ego = select_rows(z, ego_mask)
-        candidates, candidate_mask = sample_target_candidates(
-            map_points, map_point_mask, map_type, map_mask, ego_state[:, :2],
-            self.config.num_candidates, self.config.candidate_stride, self.config.max_target_distance_m,
-        )
-        candidates_local = to_local(candidates, ego_state)
-        log_u, offsets = self.planner.score_targets(z_ego, candidates_local, candidate_mask)
-        _, top = torch.topk(log_u, self.config.num_targets, dim=1)
-        targets_local = torch.gather(candidates_local + offsets, 1, top[..., None].expand(-1, -1, 2))
-        remaining = torch.ones_like(ego_state[:, 0])
-        plans = self.planner.plan(z_ego, targets_local, remaining)
-        world_log_prob = self.planner.score_trajectories(z_ego, plans)
-        world_log_prob, order = torch.sort(world_log_prob, dim=1, descending=True)
-        targets_local = torch.gather(targets_local, 1, order[..., None].expand(-1, -1, 2))
-        first_steps = torch.gather(plans[:, :, 0], 1, order[..., None].expand(-1, -1, 2))
+        present = self.plan_present(map_points, map_point_mask, map_type, map_mask, z_ego, ego_state)
+        world_log_prob, order = torch.sort(present["log_phi"], dim=1, descending=True)
+        targets_local = torch.gather(present["targets_local"], 1, order[..., None].expand(-1, -1, 2))
+        first_steps = torch.gather(present["plans"][:, :, 0], 1, order[..., None].expand(-1, -1, 2))
         actions = to_scene(first_steps, ego_state) - ego_state[:, None, :2]
-        return {
+        encoded = {
             "z": z,
             "h": self.recurrent.initial_state(z),
             "state": state,
@@ -181,6 +182,35 @@ class VRDModel(nn.Module):
             "targets": to_scene(targets_local, ego_state),
             "world_log_prob": world_log_prob,
             "actions": actions,
+        }
+        return encoded, present
+
+    def plan_present(self, map_points, map_point_mask, map_type, map_mask, z_ego, ego_state) -> dict[str, torch.Tensor]:
+        """TNT at the present from the ego's latent ``z_ego`` (B, D) and state ``ego_state`` (B, 4).
+
+        Returns (ego frame, in the planner's candidate order) ``candidates_local`` (B, N, 2), ``candidate_mask``,
+        the target scores ``log_u`` (B, N) and ``offsets`` (B, N, 2), ``targets_local`` (B, M, 2) the top M
+        targets, ``plans`` (B, M, S, 2) towards them, and ``log_phi`` (B, M) the scorer's log-probabilities of the
+        plans. φ scores the plans as given (detached): its loss trains the scorer, not the plans.
+        """
+        cfg = self.config
+        candidates, candidate_mask = sample_target_candidates(
+            map_points, map_point_mask, map_type, map_mask, ego_state[:, :2],
+            cfg.num_candidates, cfg.candidate_stride, cfg.max_target_distance_m,
+        )
+        candidates_local = to_local(candidates, ego_state)
+        log_u, offsets = self.planner.score_targets(z_ego, candidates_local, candidate_mask)
+        _, top = torch.topk(log_u, cfg.num_targets, dim=1)
+        targets_local = torch.gather(candidates_local + offsets, 1, top[..., None].expand(-1, -1, 2))
+        plans = self.planner.plan(z_ego, targets_local, torch.ones_like(ego_state[:, 0]))
+        return {
+            "candidates_local": candidates_local,
+            "candidate_mask": candidate_mask,
+            "log_u": log_u,
+            "offsets": offsets,
+            "targets_local": targets_local,
+            "plans": plans,
+            "log_phi": self.planner.score_trajectories(z_ego, plans.detach()),
         }
 
     def dream_step(
@@ -195,6 +225,8 @@ class VRDModel(nn.Module):
         remaining: torch.Tensor,
         ego_plan: torch.Tensor,
         use_ego_plan: torch.Tensor,
+        *,
+        may_use_ego_plan: bool = True,
     ) -> dict[str, torch.Tensor]:
         """One closed-loop step: f, p, the kinematic head for every agent, integration, and the ego's replan.
 
@@ -206,6 +238,8 @@ class VRDModel(nn.Module):
         active : (B, A) agents in the dream; ego_mask (B, A) one-hot.
         ego_plan : (B, 2 S, 2) a given ego future at 10 Hz for this step and the next (S = substeps), used where
             ``use_ego_plan`` (B,) is True instead of the ego's dreamed motion and its planner.
+        may_use_ego_plan : False promises that ``use_ego_plan`` is all False (training, forecasts without a plan):
+            the plan's branch, whose value would be unused, is skipped. The outputs are the same either way.
 
         Returns
         -------
@@ -213,36 +247,40 @@ class VRDModel(nn.Module):
         (B, A, S, 4) at 10 Hz, and ``action`` (B, 2) for the next step.
         """
         substeps = self.config.substeps
-        ego_state = select_rows(state, ego_mask)
+        ego_weights = ego_mask.to(state.dtype)  # one conversion for the step's row selections
+        ego_state = select_rows(state, ego_weights)
         context = transition_context(state, ego_state, action)
         h_next = self.recurrent(h, z, context, active)
         z_next = self.predictor(h_next)
         controls = self.kinematic_head(z_next)
         substates, state_next = integrate(state, controls, substeps)
 
-        # A given ego future replaces the ego's own dream: its positions, and the heading and speed they imply.
-        previous = torch.cat([ego_state[:, None, :2], ego_plan[:, : substeps - 1]], dim=1)
-        plan_now = ego_plan[:, :substeps]
-        delta = plan_now - previous
-        plan_states = torch.cat(
-            [
-                plan_now,
-                torch.atan2(delta[..., 1], delta[..., 0])[..., None],
-                torch.linalg.norm(delta, dim=-1, keepdim=True) / BASE_STEP_S,
-            ],
-            dim=-1,
-        )
-        dreamed_ego = select_rows(substates, ego_mask)
-        ego_substates = torch.where(use_ego_plan[:, None, None], plan_states, dreamed_ego)
-        substates = replace_rows(substates, ego_mask, ego_substates)
-        state_next = substates[:, :, -1]
+        if may_use_ego_plan:
+            # A given ego future replaces the ego's own dream: its positions, and the heading and speed they imply.
+            previous = torch.cat([ego_state[:, None, :2], ego_plan[:, : substeps - 1]], dim=1)
+            plan_now = ego_plan[:, :substeps]
+            delta = plan_now - previous
+            plan_states = torch.cat(
+                [
+                    plan_now,
+                    torch.atan2(delta[..., 1], delta[..., 0])[..., None],
+                    torch.linalg.norm(delta, dim=-1, keepdim=True) / BASE_STEP_S,
+                ],
+                dim=-1,
+            )
+            dreamed_ego = select_rows(substates, ego_weights)
+            ego_substates = torch.where(use_ego_plan[:, None, None], plan_states, dreamed_ego)
+            substates = replace_rows(substates, ego_mask, ego_substates)
+            state_next = substates[:, :, -1]
 
-        ego_next = select_rows(state_next, ego_mask)
+        ego_next = select_rows(state_next, ego_weights)
         target_local = to_local(target[:, None], ego_next)
-        plan = self.planner.plan(select_rows(z_next, ego_mask), target_local, remaining)[:, 0]
-        planned_action = to_scene(plan[:, :1], ego_next)[:, 0] - ego_next[:, :2]
-        given_action = ego_plan[:, 2 * substeps - 1] - ego_next[:, :2]
-        next_action = torch.where(use_ego_plan[:, None], given_action, planned_action)
+        # Only the replan's first point becomes the action: the planner evaluates that point alone.
+        first_point = self.planner.plan_first_point(select_rows(z_next, ego_weights), target_local, remaining)
+        next_action = to_scene(first_point, ego_next)[:, 0] - ego_next[:, :2]
+        if may_use_ego_plan:
+            given_action = ego_plan[:, 2 * substeps - 1] - ego_next[:, :2]
+            next_action = torch.where(use_ego_plan[:, None], given_action, next_action)
         return {
             "h": h_next,
             "z": z_next,
@@ -285,7 +323,7 @@ class VRDModel(nn.Module):
         action = first_action(schedule, encoded["actions"][:, world], None if ego_plan is None else plan, ego_xy)
         return self.dream_from(
             encoded["h"], encoded["z"], encoded["state"], action, encoded["targets"][:, world], encoded["active"],
-            ego_mask, plan, use_plan, num_steps,
+            ego_mask, plan, use_plan, num_steps, may_use_ego_plan=ego_plan is not None,
         )
 
     def dream_from(
@@ -300,11 +338,12 @@ class VRDModel(nn.Module):
         ego_plan: torch.Tensor,
         use_ego_plan: torch.Tensor,
         num_steps: int | None = None,
+        may_use_ego_plan: bool = True,
     ) -> dict[str, torch.Tensor]:
         """:func:`run_dream` over :meth:`dream_step` from the first step's inputs; also the fused ONNX dream graph.
 
         ``ego_plan`` is already padded (:func:`pad_ego_plan`, (B, plan_length, 2)) and ``action`` is the first
-        step's (:func:`first_action`); the other inputs are :meth:`dream_step`'s. Exported with the default
+        step's (:func:`first_action`); the other inputs are :meth:`dream_step`'s (``may_use_ego_plan`` too). Exported with the default
         ``num_steps`` (the full horizon), the loop is unrolled into one graph that dreams the whole horizon.
         """
         schedule = self.schedule
@@ -313,7 +352,8 @@ class VRDModel(nn.Module):
             "h": h, "z": z, "state": state, "action": action, "target": target,
             "active": active, "ego_mask": ego_mask, "use_ego_plan": use_ego_plan,
         }
-        substates, controls = run_dream(self.dream_step, initial, ego_plan, steps, schedule, _TORCH_OPS)
+        step = functools.partial(self.dream_step, may_use_ego_plan=may_use_ego_plan)
+        substates, controls = run_dream(step, initial, ego_plan, steps, schedule, _TORCH_OPS)
         substates_all = torch.cat(substates, dim=2)
         return {
             "positions": substates_all[..., :2],
@@ -436,7 +476,12 @@ class VRDModel(nn.Module):
         return {**present, "trajectory": trajectory, "kinematic": kinematic, "world_model": world_model}
 
     def planner_losses(
-        self, batch, z_ego: torch.Tensor, ego_states: torch.Tensor, ego_valid: torch.Tensor
+        self,
+        batch,
+        z_ego: torch.Tensor,
+        ego_states: torch.Tensor,
+        ego_valid: torch.Tensor,
+        present: dict[str, torch.Tensor] | None = None,
     ) -> dict[str, torch.Tensor]:
         """TNT at the present from the ego's latent: target cross-entropy, offset, and the max-entropy scorer.
 
@@ -447,17 +492,17 @@ class VRDModel(nn.Module):
         ----------
         z_ego : (B, D) the ego's latent at the present.
         ego_states : (B, n + 1, 4) the ego's ground truth at the model steps from the present; ego_valid (B, n + 1).
+        present : :meth:`plan_present` from ``z_ego`` at the ego's present state, if already computed (the dream
+            phase's :meth:`encode_scene` did); scenes whose ego is unobserved at the present carry no weight here.
         """
         cfg = self.config
         has_end = ego_valid[:, -1] & ego_valid[:, 0]
-        candidates, candidate_mask = sample_target_candidates(
-            batch.map_points, batch.map_point_mask, batch.map_type, batch.map_mask, ego_states[:, 0, :2],
-            cfg.num_candidates, cfg.candidate_stride, cfg.max_target_distance_m,
-        )
         pose0 = ego_states[:, 0]
-        candidates_local = to_local(candidates, pose0)
+        if present is None:
+            present = self.plan_present(batch.map_points, batch.map_point_mask, batch.map_type, batch.map_mask, z_ego, pose0)
+        candidates_local, candidate_mask = present["candidates_local"], present["candidate_mask"]
+        log_u, offsets = present["log_u"], present["offsets"]
         end_local = to_local(ego_states[:, -1:, :2], pose0)[:, 0]
-        log_u, offsets = self.planner.score_targets(z_ego, candidates_local, candidate_mask)
         distance = torch.linalg.norm(candidates_local - end_local[:, None], dim=-1).masked_fill(~candidate_mask, 1e6)
         closest = distance.argmin(dim=1)
         has_target = has_end & candidate_mask.any(dim=1)
@@ -468,12 +513,11 @@ class VRDModel(nn.Module):
         picked_candidate = torch.gather(candidates_local, 1, closest[:, None, None].expand(-1, 1, 2))[:, 0]
         offset = masked_smooth_l1(picked_offset, end_local - picked_candidate, has_target)
 
-        _, top = torch.topk(log_u.detach(), cfg.num_targets, dim=1)
-        predicted_targets = torch.gather((candidates_local + offsets).detach(), 1, top[..., None].expand(-1, -1, 2))
-        plans = self.planner.plan(z_ego, predicted_targets, torch.ones_like(pose0[:, 0])).detach()
+        # The scorer learns which of the planner's own top-M plans is closest to the truth (plans as given).
+        plans = present["plans"].detach()
         truth_local = to_local(ego_states[:, 1:, :2], pose0)
         score_target = max_displacement_target(plans, truth_local, ego_valid[:, 1:], cfg.score_temperature_m)
-        log_phi = self.planner.score_trajectories(z_ego, plans)
+        log_phi = present["log_phi"]
         has_end_w = has_end.to(log_phi.dtype)
         score = -((score_target * log_phi).sum(-1) * has_end_w).sum() / has_end_w.sum().clamp(min=1)
         return {"target": target_ce, "offset": offset, "score": score}
@@ -487,7 +531,7 @@ class VRDModel(nn.Module):
         """
         cfg = self.config
         scene = scene_inputs(batch)
-        encoded = self.encode_scene(**scene)
+        encoded, present_plan = self._encode_scene(**scene)
         rollout = self.dream(encoded, scene["ego_mask"])
         covered = encoded["active"] & loss_agent_mask(batch, loss_agents)
         horizon = rollout["positions"].shape[2]
@@ -500,7 +544,8 @@ class VRDModel(nn.Module):
         ego_mask = scene["ego_mask"]
         ego_valid = select_rows(teacher["mask"].to(teacher["states"].dtype), ego_mask) > 0.5
         present = self.planner_losses(
-            batch, select_rows(encoded["z"], ego_mask), select_rows(teacher["states"], ego_mask), ego_valid
+            batch, select_rows(encoded["z"], ego_mask), select_rows(teacher["states"], ego_mask), ego_valid,
+            present_plan,
         )
         return {"dream_position": position, "dream_kinematic": controls, **present}
 
