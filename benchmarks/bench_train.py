@@ -5,7 +5,8 @@
     python benchmarks/bench_train.py --baseline_ref main              # also runs the code at REF, interleaved
     python benchmarks/bench_train.py --data_root /path/to/av2 --settings paper --precisions bf16
 
-Settings: ``demo`` is ``configs/demo.yaml``'s model and data sizes (dt 0.5 s, 32 agents a training scene);
+Settings: ``demo`` is the demo's model and data sizes (``configs/demo_fit.yaml``, which ``configs/demo.yaml`` trains
+with: dt 0.5 s, 32 agents a training scene);
 ``paper`` is what ``vrd fit --config configs/av2.yaml`` resolves to (hidden_dim 128, global_layers 2, dt 0.1 s,
 T = 2, every agent, lane boundaries, 150 m, batch 32). Each (code, setting, precision, phase) runs in its own subprocess, so the peak
 memory is that run's alone: ``warmup`` steps, then ``steps`` timed optimizer steps of one phase (AdamW, gradient
@@ -16,7 +17,8 @@ cache first, so preprocessing counts in neither time nor memory. ``bf16`` runs t
 
 Each step is split into ``data`` (waiting for the loader's next batch and the copy to the device), ``forward``
 (the phase's losses) and ``backward`` (backward, clipping and the optimizer step); on CUDA the device is synchronised
-between them. ``alternate`` is the default schedule's rate (one open-loop step, one dream step): the harmonic mean
+between them. ``compute_cpu_s`` is the process's CPU time of forward and backward (all its threads): on a shared
+machine it moves less with other jobs' load than the wall times do. ``alternate`` is the default schedule's rate (one open-loop step, one dream step): the harmonic mean
 of the two phases. From it the script prints the time of one Argoverse 2 epoch (199,908 training scenarios) and of
 the paper's 70 epochs on one device. ``--baseline_ref REF`` runs each measurement a second time with the code at
 the git ref ``REF`` (``git archive``), right after the current code's, for a before/after on the same machine.
@@ -61,6 +63,9 @@ def demo_setting() -> tuple[dict, str]:
     import yaml
 
     config = yaml.safe_load(path.read_text()) or {}
+    if config.get("fit_config"):  # configs/demo.yaml names the CLI config it trains with
+        path = REPO / config["fit_config"]
+        config = yaml.safe_load(path.read_text()) or {}
     # Either the LightningCLI layout (model: {class_path, init_args}) or the demo's flat one (model: {...}).
     model, data = (config.get(key) or {} for key in ("model", "data"))
     model, data = model.get("init_args", model), data.get("init_args", data)
@@ -136,12 +141,14 @@ def worker(opts) -> None:
 
     stream = batches()
     parts = {"data_s": [], "forward_s": [], "backward_s": []}
+    cpu_s = []  # this process's CPU time of forward + backward: less sensitive than wall time to other jobs
     for i in range(opts.warmup + opts.steps):
         if i == opts.warmup and cuda:
             torch.cuda.reset_peak_memory_stats(device)
         t0 = sync()
         batch = next(stream).to(device)
         t1 = sync()
+        c1 = time.process_time()
         with autocast:
             losses = losses_fn(batch)
             total = sum(module.loss_weights[name] * value for name, value in losses.items())
@@ -152,6 +159,7 @@ def worker(opts) -> None:
         optimizer.step()
         t3 = sync()
         if i >= opts.warmup:
+            cpu_s.append(time.process_time() - c1)
             for key, value in zip(parts, (t1 - t0, t2 - t1, t3 - t2)):
                 parts[key].append(value)
         if not torch.isfinite(total):
@@ -164,6 +172,7 @@ def worker(opts) -> None:
         "step_s_min": min(step_s),
         "step_s_max": max(step_s),
         **{key: sum(values) / len(values) for key, values in parts.items()},
+        "compute_cpu_s": sum(cpu_s) / len(cpu_s),
         "timed_steps": len(step_s),
         "final_loss": float(total.detach()),
         "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,  # KiB on Linux
@@ -291,7 +300,7 @@ def main(argv: list[str] | None = None) -> None:
                         print(f"{name:>6} {precision:>4} {phase:>9} {code:>8}: {measured['samples_per_s']:8.2f} "
                               f"scenes/s ({measured['step_s_mean']:.3f} s/step of {setting['batch_size']}: data "
                               f"{measured['data_s']:.3f}, forward {measured['forward_s']:.3f}, backward "
-                              f"{measured['backward_s']:.3f}), peak RSS {measured['peak_rss_mib']:.0f} MiB{gpu}, "
+                              f"{measured['backward_s']:.3f}; CPU {measured.get('compute_cpu_s', float('nan')):.3f}), peak RSS {measured['peak_rss_mib']:.0f} MiB{gpu}, "
                               f"load {measured['loadavg_1min_before']}", flush=True)
                 for code in codes:
                     summary = summarise(entry[code]["phases"])

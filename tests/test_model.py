@@ -218,9 +218,8 @@ def test_dream_step_without_a_plan_and_the_planners_first_point(model):
         z_ego = encoded["z"][torch.arange(b), batch.ego_index]
         targets = torch.randn(b, 3, 2) * 20
         remaining = torch.rand(b)
-        torch.testing.assert_close(
-            model.planner.plan_first_point(z_ego, targets, remaining), model.planner.plan(z_ego, targets, remaining)[:, :, 0]
-        )
+        first = model.planner.plan_first_point(z_ego, targets, remaining)
+        torch.testing.assert_close(first, model.planner.plan(z_ego, targets, remaining)[:, :, 0])
 
 
 def test_ego_plan_replaces_the_ego_dream(model):

@@ -83,7 +83,9 @@ class TNTPlanner(nn.Module):
         out = self.trajectory(self._trajectory_inputs(z_ego, targets_local, remaining))
         return out.reshape(z_ego.shape[0], targets_local.shape[1], self.num_plan_steps, 2) * POSITION_SCALE
 
-    def plan_first_point(self, z_ego: torch.Tensor, targets_local: torch.Tensor, remaining: torch.Tensor) -> torch.Tensor:
+    def plan_first_point(
+        self, z_ego: torch.Tensor, targets_local: torch.Tensor, remaining: torch.Tensor
+    ) -> torch.Tensor:
         """``plan(...)[:, :, 0]`` (B, M, 2), the first point only: what a replan in the dream uses.
 
         The trajectory MLP's last layer is evaluated for the first point's two outputs alone, instead of all S.

@@ -343,7 +343,8 @@ class VRDModel(nn.Module):
         """:func:`run_dream` over :meth:`dream_step` from the first step's inputs; also the fused ONNX dream graph.
 
         ``ego_plan`` is already padded (:func:`pad_ego_plan`, (B, plan_length, 2)) and ``action`` is the first
-        step's (:func:`first_action`); the other inputs are :meth:`dream_step`'s (``may_use_ego_plan`` too). Exported with the default
+        step's (:func:`first_action`); the other inputs are :meth:`dream_step`'s (``may_use_ego_plan`` too).
+        Exported with the default
         ``num_steps`` (the full horizon), the loop is unrolled into one graph that dreams the whole horizon.
         """
         schedule = self.schedule
@@ -499,7 +500,9 @@ class VRDModel(nn.Module):
         has_end = ego_valid[:, -1] & ego_valid[:, 0]
         pose0 = ego_states[:, 0]
         if present is None:
-            present = self.plan_present(batch.map_points, batch.map_point_mask, batch.map_type, batch.map_mask, z_ego, pose0)
+            present = self.plan_present(
+                batch.map_points, batch.map_point_mask, batch.map_type, batch.map_mask, z_ego, pose0
+            )
         candidates_local, candidate_mask = present["candidates_local"], present["candidate_mask"]
         log_u, offsets = present["log_u"], present["offsets"]
         end_local = to_local(ego_states[:, -1:, :2], pose0)[:, 0]
