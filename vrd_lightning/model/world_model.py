@@ -344,8 +344,8 @@ class VRDModel(nn.Module):
 
         ``ego_plan`` is already padded (:func:`pad_ego_plan`, (B, plan_length, 2)) and ``action`` is the first
         step's (:func:`first_action`); the other inputs are :meth:`dream_step`'s (``may_use_ego_plan`` too).
-        Exported with the default
-        ``num_steps`` (the full horizon), the loop is unrolled into one graph that dreams the whole horizon.
+        Exported with the default ``num_steps`` (the full horizon), the loop is unrolled into one graph that dreams
+        the whole horizon.
         """
         schedule = self.schedule
         steps = schedule.num_model_steps if num_steps is None else int(num_steps)
