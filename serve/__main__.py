@@ -43,6 +43,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-queue", type=int, default=defaults.max_queue, help="requests that may wait; more get 503")
     parser.add_argument("--queue-timeout-ms", type=float, default=defaults.queue_timeout_ms,
                         help="a request still waiting after this gets 503")
+    parser.add_argument("--featurize-threads", type=int, default=defaults.featurize_threads,
+                        help="threads that parse requests and build responses (Python, under the GIL)")
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
     parser.add_argument("--session-ttl-s", type=float, default=defaults.session_ttl_s)
     parser.add_argument("--drain-timeout-s", type=float, default=defaults.drain_timeout_s,
@@ -72,6 +74,7 @@ def main(argv: list[str] | None = None) -> None:
         max_batch_wait_ms=opts.max_batch_wait_ms,
         max_queue=opts.max_queue,
         queue_timeout_ms=opts.queue_timeout_ms,
+        featurize_threads=opts.featurize_threads,
         max_sessions=opts.max_sessions,
         session_ttl_s=opts.session_ttl_s,
         drain_timeout_s=opts.drain_timeout_s,

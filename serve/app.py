@@ -7,7 +7,9 @@ the server never starts half-working). For ``uvicorn serve.app:create_app --fact
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import functools
 import json
 import logging
 import os
@@ -16,11 +18,13 @@ import sys
 import tempfile
 import time
 import uuid
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
+import orjson
 from fastapi import FastAPI, File, Form, HTTPException, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
@@ -84,6 +88,9 @@ class Settings:
     session_ttl_s: float = 60.0
     #: Graceful shutdown: how long admitted requests may take to finish.
     drain_timeout_s: float = 30.0
+    #: Threads that parse requests and build responses. That work is Python under the GIL, so more threads only
+    #: interleave it: with one, requests are featurized in arrival order while the batch worker runs the graphs.
+    featurize_threads: int = 1
 
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
@@ -99,6 +106,13 @@ class Settings:
             kind = type(f.default)
             values[f.name] = raw.strip().lower() in ("1", "true", "yes") if kind is bool else kind(raw)
         return cls(**values)
+
+
+class FastJSONResponse(JSONResponse):
+    """JSON by orjson: a forecast's thousands of floats serialize in a fraction of the standard library's time."""
+
+    def render(self, content) -> bytes:
+        return orjson.dumps(content, option=orjson.OPT_SERIALIZE_NUMPY)
 
 
 # --- middleware ----------------------------------------------------------------------------------------------------
@@ -377,6 +391,13 @@ def create_app(
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
     metrics.sessions_open.set_function(lambda: len(sessions))
     batcher.start()  # the only thread that runs the graphs from here on
+    if settings.featurize_threads < 1:
+        raise ValueError("featurize_threads must be at least 1")
+    cpu_pool = ThreadPoolExecutor(settings.featurize_threads, thread_name_prefix="vrd-featurize")
+
+    async def on_cpu(function, *args):
+        """Run request parsing, featurizing or response building on the bounded pool, off the event loop."""
+        return await asyncio.get_running_loop().run_in_executor(cpu_pool, functools.partial(function, *args))
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -384,6 +405,7 @@ def create_app(
         yield
         lifecycle.begin_shutdown()
         drained = await run_in_threadpool(batcher.close, settings.drain_timeout_s)
+        cpu_pool.shutdown(wait=False)
         log.info(json.dumps({"event": "stopped", "drained": drained}))
 
     app = FastAPI(title="VRD forecast service", version=str(summary["version"]), lifespan=lifespan)
@@ -471,7 +493,11 @@ def create_app(
         }
 
     async def run_forecast(scene, horizon_s: float, num_worlds: int, ego_plan, arrived: float, ticket):
-        """The batch worker's forecast of one scene; a 422 rather than a non-finite answer."""
+        """The batch worker's forecast of one scene; a 422 rather than a non-finite answer.
+
+        ``arrived`` is the request's arrival moved on by its featurizing time: the queue timeout counts waiting,
+        not the work already done on the request.
+        """
         job = ForecastJob(scene, num_worlds, int(round(horizon_s * 10)), None if ego_plan is None else ego_plan[0],
                           arrived=arrived, ticket=ticket)
         result = await batcher.run(job)
@@ -497,7 +523,8 @@ def create_app(
         _check_forecast_options(runtime, body.horizon_s, body.num_worlds, ("body",))
         _check_ego_plan(runtime, body.ego_plan, ("body", "ego_plan"))
 
-    def featurize_forecast(raw: bytes):
+    def featurize_forecast(raw: bytes, arrived: float):
+        batcher.check_deadline(arrived)
         t0 = time.perf_counter()
         body = _parse(ForecastRequest, raw)
         check_scene_options(body, len(body.agents), len(body.lanes) + len(body.crosswalks))
@@ -524,7 +551,9 @@ def create_app(
             "agents": scene.num_agents, "polylines": scene.num_polylines, "horizon_s": body_fields["horizon_s"],
             "timing_ms": timing_ms,
         }
-        return JSONResponse({**body_fields, "timestep_s": 0.1, "worlds": worlds, "model": summary, "timing_ms": timing_ms})
+        return FastJSONResponse(
+            {**body_fields, "timestep_s": 0.1, "worlds": worlds, "model": summary, "timing_ms": timing_ms}
+        )
 
     @app.post("/v1/forecast", response_model=ForecastResponse, openapi_extra=_request_body_schema("ForecastRequest"),
               responses=_responses(*_COMMON, 422, 503))
@@ -532,10 +561,10 @@ def create_app(
         started, arrived = time.perf_counter(), time.monotonic()
         with admitted() as ticket:  # a full queue answers at once, before the body is read and parsed
             raw = await request.body()  # the size limit applies while this streams in
-            body, scene, plan, featurize_s = await run_in_threadpool(featurize_forecast, raw)
-            result = await run_forecast(scene, body.horizon_s, body.num_worlds, plan, arrived, ticket)
+            body, scene, plan, featurize_s = await on_cpu(featurize_forecast, raw, arrived)
+            result = await run_forecast(scene, body.horizon_s, body.num_worlds, plan, arrived + featurize_s, ticket)
         # The agents observed at the present: the ones the model forecasts (as on the AV2 route).
-        return await run_in_threadpool(
+        return await on_cpu(
             forecast_response, request, started, featurize_s, result, scene,
             np.flatnonzero(scene.agent_history_mask[:, -1]), {"scenario_id": body.scenario_id, "horizon_s": body.horizon_s},
         )
@@ -557,10 +586,10 @@ def create_app(
         with admitted() as ticket:
             parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
             t0 = time.perf_counter()
-            scene = await run_in_threadpool(_av2_scene, parquet_bytes, map_bytes, settings, runtime.inputs)
+            scene = await on_cpu(_av2_scene, parquet_bytes, map_bytes, settings, runtime.inputs)
             featurize_s = time.perf_counter() - t0
             plan = None if plan_points is None else plan_to_scene(plan_points, scene)
-            result = await run_forecast(scene, horizon_s, num_worlds, plan, arrived, ticket)
+            result = await run_forecast(scene, horizon_s, num_worlds, plan, arrived + featurize_s, ticket)
         present = np.flatnonzero(scene.agent_history_mask[:, -1])
         fields = {
             "scenario_id": scene.scenario_id,
@@ -568,7 +597,7 @@ def create_app(
             "scored_track_ids": [str(t) for t in scene.track_ids[scene.scored_mask]],
             **({"scene": scene_view(scene, present)} if include_scene else {}),
         }
-        return await run_in_threadpool(
+        return await on_cpu(
             forecast_response, request, started, featurize_s, result, scene, present, fields, scene.scored_mask[present]
         )
 
@@ -587,7 +616,7 @@ def create_app(
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))
     async def create_session(request: Request):
         """Open a session on a map (parsed and prepared once); frames then go to ``/v1/sessions/{id}/observe``."""
-        session_map = await run_in_threadpool(prepare_session_map, await request.body())
+        session_map = await on_cpu(prepare_session_map, await request.body())
         session = sessions.create(session_map)
         return JSONResponse(
             status_code=201,
@@ -603,6 +632,7 @@ def create_app(
         check_scene_options(frame, len(frame.agents), 0)
 
         def featurize():
+            batcher.check_deadline(arrived)
             t0 = time.perf_counter()
             window = session.observe(frame.agents)
             scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
@@ -611,9 +641,9 @@ def create_app(
             return scene, plan, time.perf_counter() - t0
 
         with admitted() as ticket:
-            scene, plan, featurize_s = await run_in_threadpool(featurize)
-            result = await run_forecast(scene, frame.horizon_s, frame.num_worlds, plan, arrived, ticket)
-        return await run_in_threadpool(
+            scene, plan, featurize_s = await on_cpu(featurize)
+            result = await run_forecast(scene, frame.horizon_s, frame.num_worlds, plan, arrived + featurize_s, ticket)
+        return await on_cpu(
             forecast_response, request, started, featurize_s, result, scene, np.arange(scene.num_agents),
             {"scenario_id": session_id, "horizon_s": frame.horizon_s},
         )

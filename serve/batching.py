@@ -5,7 +5,8 @@ make the padding exact) and one dream batch, and split back per request. The wor
 the graphs, so a small machine never runs many onnxruntime calls at once. A request is admitted at the door, before
 its body is read: at most ``max_queue`` admitted requests wait (reading, featurizing or queued) for the worker, so
 every stage before the worker is bounded, not only the queue. One that cannot be admitted, or that waited past its
-``queue_timeout_ms`` (counted from its arrival) before work began, is rejected with
+``queue_timeout_ms`` before work began (waiting for featurizing and then for the worker; the featurizing itself
+does not count), is rejected with
 :class:`serve.admission.Rejected` (a 503). An admitted request is always finished: closing stops admission and lets
 the worker drain the queue.
 """
@@ -57,7 +58,7 @@ class ForecastJob:
     num_worlds: int
     horizon_steps: int
     ego_plan: np.ndarray | None = None
-    arrived: float = field(default_factory=time.monotonic)  # when the request arrived: its queue timeout counts
+    arrived: float = field(default_factory=time.monotonic)  # arrival (plus featurizing time): the queue timeout counts from here
     enqueued: float = 0.0  # from here (its body was read and featurized before it was queued)
     deadline: float = float("inf")
     future: Future = field(default_factory=Future)
@@ -95,6 +96,7 @@ class Batcher:
         self._on_batch = on_batch or (lambda size, stages: None)
         self._on_reject = on_reject or (lambda reason: None)
         self._batch_seconds = 0.05  # running mean of a batch's time, for Retry-After
+        self._request_seconds = 0.0  # running mean of the worker's time per request, for the wait at the door
 
     # --- admission -------------------------------------------------------------------------------------------------
     @property
@@ -114,10 +116,26 @@ class Batcher:
                 reason, message = Reason.SHUTTING_DOWN, "the server is shutting down"
             elif self._admitted >= self.settings.max_queue:
                 reason, message = Reason.QUEUE_FULL, f"the queue is full ({self.settings.max_queue} requests wait)"
+            elif self._admitted * self._request_seconds * 1e3 > self.settings.queue_timeout_ms:
+                # It would time out in the queue: say so now, before its body is read, rather than after.
+                reason = Reason.QUEUE_TIMEOUT
+                message = (f"{self._admitted} requests wait, about {self._admitted * self._request_seconds * 1e3:.0f} "
+                           f"ms of work, more than the queue timeout of {self.settings.queue_timeout_ms:g} ms")
             else:
                 self._admitted += 1
                 return Ticket(self)
         raise self._reject(reason, message)
+
+    def check_deadline(self, arrived: float) -> None:
+        """Raise :class:`Rejected` if a request that arrived at ``arrived`` (monotonic) is already past its queue
+        timeout: checked before it is featurized, so no CPU goes to a request that would be turned away anyway."""
+        waited_s = time.monotonic() - arrived
+        if waited_s * 1e3 > self.settings.queue_timeout_ms:
+            raise self._reject(Reason.QUEUE_TIMEOUT, self._timeout_message(waited_s))
+
+    def _timeout_message(self, waited_s: float) -> str:
+        return (f"waited {waited_s * 1e3:.0f} ms, past the queue timeout of {self.settings.queue_timeout_ms:g} ms, "
+                "before work began")
 
     def submit(self, job: ForecastJob) -> Future:
         """Queue ``job`` (admitting it first if it holds no ticket); its future gets a :class:`JobResult`, or
@@ -177,11 +195,7 @@ class Batcher:
         for job in jobs:
             job.ticket.release()
             if now > job.deadline:
-                waited = (now - job.arrived) * 1e3
-                job.future.set_exception(
-                    self._reject(Reason.QUEUE_TIMEOUT, f"waited {waited:.0f} ms in the queue, past the timeout of "
-                                 f"{self.settings.queue_timeout_ms:g} ms, before work began")
-                )
+                job.future.set_exception(self._reject(Reason.QUEUE_TIMEOUT, self._timeout_message(now - job.arrived)))
             elif job.future.set_running_or_notify_cancel():
                 live.append(job)
         return live
@@ -196,6 +210,8 @@ class Batcher:
             return
         elapsed = time.monotonic() - started
         self._batch_seconds = 0.8 * self._batch_seconds + 0.2 * elapsed
+        per_request = elapsed / len(jobs)
+        self._request_seconds = per_request if not self._request_seconds else 0.8 * self._request_seconds + 0.2 * per_request
         for job, result in zip(jobs, results):
             result.timing_ms["queue"] = round((started - job.enqueued) * 1e3, 3)
             job.future.set_result(result)

@@ -28,6 +28,9 @@ class RequestError(ValueError):
 def _xyz(points) -> np.ndarray:
     """(N, 2 or 3) request points -> (N, 3) float64, z = 0 where not given."""
     out = np.zeros((len(points), 3))
+    if points and all(len(point) == len(points[0]) for point in points):
+        out[:, : len(points[0])] = points  # one conversion for the usual case, every point of one length
+        return out
     for i, point in enumerate(points):
         out[i, : len(point)] = point
     return out
@@ -103,6 +106,10 @@ def request_to_scene(request: ForecastRequest, settings: InputSettings, *, max_p
     for i, agent in enumerate(request.agents):
         rows = agent.history[-steps:]
         offset = steps - len(rows)
+        if rows and all(row is not None for row in rows):
+            states[i, offset:] = rows
+            valid[i, offset:] = True
+            continue
         for j, row in enumerate(rows):
             if row is not None:
                 states[i, offset + j] = row

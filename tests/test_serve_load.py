@@ -124,6 +124,44 @@ def test_admission_rejects_past_the_queue_and_its_timeout(runtime):
     assert reasons == [Reason.QUEUE_FULL, Reason.QUEUE_TIMEOUT, Reason.QUEUE_TIMEOUT, Reason.SHUTTING_DOWN]
 
 
+class TimedRuntime:
+    """A runtime whose encoder takes ``seconds``: the worker's measured time per request is known."""
+
+    def __init__(self, runtime, seconds):
+        self.runtime, self.seconds = runtime, seconds
+
+    def __getattr__(self, name):
+        return getattr(self.runtime, name)
+
+    def encode(self, feeds):
+        time.sleep(self.seconds)
+        return self.runtime.encode(feeds)
+
+
+def test_the_door_turns_away_a_request_that_would_wait_past_its_timeout(runtime):
+    """After batches of ~0.3 s each, 2 requests ahead mean ~0.6 s of wait: past a 0.5 s timeout, a 503 at admission."""
+    reasons = []
+    batcher = Batcher(TimedRuntime(runtime, 0.3), BatchSettings(max_batch_size=1, max_batch_wait_ms=0, max_queue=8,
+                                                                queue_timeout_ms=500), on_reject=reasons.append)
+    batcher.start()
+    for _ in range(4):  # the running mean of the worker's time per request: ~0.3 s
+        batcher.submit(mixed_jobs()[2]).result(30)
+    first, second = batcher.admit(), batcher.admit()  # 1 ahead: ~0.3 s; 2 ahead: ~0.6 s > 0.5 s
+    with pytest.raises(Rejected) as turned_away:
+        batcher.admit()
+    assert turned_away.value.reason is Reason.QUEUE_TIMEOUT and "more than the queue timeout" in turned_away.value.message
+    first.release()
+    second.release()
+    batcher.admit().release()  # an empty queue admits again at once
+    assert reasons == [Reason.QUEUE_TIMEOUT]
+    # A request already past its timeout before featurizing is turned away before any work on it.
+    with pytest.raises(Rejected) as late:
+        batcher.check_deadline(time.monotonic() - 0.6)
+    assert late.value.reason is Reason.QUEUE_TIMEOUT and "before work began" in late.value.message
+    batcher.check_deadline(time.monotonic())  # on time: no error
+    assert batcher.close(10)
+
+
 def test_overload_over_http_is_200_or_503_with_retry_after(export_artifacts):
     settings = Settings(max_batch_size=1, max_queue=2, queue_timeout_ms=5_000, warmup=False)
     app = create_app(export_artifacts, settings, api_key="")
