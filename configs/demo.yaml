@@ -8,6 +8,7 @@ seed: 0
 output_dir: runs/demo
 torch_threads: 2
 num_plots: 4
-# The control: the same config with schedule open_loop_only, on a smaller budget (it only has to show the drift).
-control_max_epochs: 12
-control_max_minutes: 3.5
+# The control: the same config with schedule open_loop_only, on a smaller budget (it only has to show the drift;
+# the demo prints each run's steps). The time goes to VRD.
+control_max_epochs: 6
+control_max_minutes: 1.5
