@@ -14,7 +14,7 @@ TRAINER_SUBCOMMANDS = {
     "predict": "forecast --data.predict_split; --predictions_out FILE writes an AV2 submission parquet (Lightning)",
 }
 TOOL_SUBCOMMANDS = {
-    "generate": "write simulated traffic in the real Argoverse 2 (`generate av2`) or inD (`generate ind`) format",
+    "generate": "write simulated traffic in a real dataset's format: av2, ind, round, exid, highd or interaction",
     "demo": "generate data, train VRD, and compare it with constant velocity (README's first command)",
     "plot": "draw dreamed rollouts against the ground truth as PNGs",
     "export": "export a checkpoint's encoder, RSSM step and fused dream to ONNX (--precision fp32|int8|bf16)",
@@ -87,6 +87,41 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
     )
 
 
+#: ``vrd generate NAME`` of the recording formats: (help, what the output folder gets).
+RECORDING_GENERATORS = {
+    "ind": ("inD recordings (tracks CSVs + Lanelet2 maps)", "data/ and maps/lanelets/"),
+    "round": ("rounD recordings on a roundabout (tracks CSVs + Lanelet2 maps)", "data/ and maps/lanelets/"),
+    "exid": ("exiD recordings on a highway with an exit and an entry (tracks CSVs with lane columns + Lanelet2 "
+             "maps)", "data/ and maps/lanelet2/"),
+    "highd": ("highD recordings on a straight highway (tracks CSVs, lane markings in recordingMeta)", "data/"),
+    "interaction": ("INTERACTION recordings and challenge cases on a roundabout, a junction and a merge (10 Hz)",
+                    "recorded_trackfiles/, train/, val/ and maps/"),
+}  # fmt: skip
+
+
+def recording_generator(name: str):
+    """The ``generate_*_dataset(out_dir, num_recordings, seed, **options)`` function of a recording format."""
+    if name == "highd":
+        from datamodules.generate.highd_format import generate_highd_dataset
+
+        return generate_highd_dataset
+    if name == "interaction":
+        from datamodules.generate.interaction_format import generate_interaction_dataset
+
+        return generate_interaction_dataset
+    import functools
+
+    from datamodules.generate.ind_format import IND_GENERATOR, generate_levelx_dataset
+
+    if name == "round":
+        from datamodules.generate.round_format import ROUND_GENERATOR as generator
+    elif name == "exid":
+        from datamodules.generate.exid_format import EXID_GENERATOR as generator
+    else:
+        generator = IND_GENERATOR
+    return functools.partial(generate_levelx_dataset, generator)
+
+
 def run_generate(args: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
     sub = parser.add_subparsers(dest="format", required=True)
@@ -95,22 +130,22 @@ def run_generate(args: list[str]) -> None:
     av2.add_argument("--num-scenarios", type=int, default=2000)
     av2.add_argument("--seed", type=int, default=0)
     av2.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
-    ind = sub.add_parser("ind", help="inD recordings (tracks CSVs + Lanelet2 maps)")
-    ind.add_argument("--out", required=True, help="output folder; data/ and maps/ are written inside")
-    ind.add_argument("--num-recordings", type=int, default=4)
-    ind.add_argument("--seed", type=int, default=0)
-    ind.add_argument("--duration-s", type=float, default=None, help="length of each recording")
-    ind.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
+    for name, (text, folders) in RECORDING_GENERATORS.items():
+        recordings = sub.add_parser(name, help=text)
+        recordings.add_argument("--out", required=True, help=f"output folder; {folders} are written inside")
+        recordings.add_argument("--num-recordings", type=int, default=4)
+        recordings.add_argument("--seed", type=int, default=0)
+        recordings.add_argument("--duration-s", type=float, default=None, help="length of each recording")
+        recordings.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     opts = parser.parse_args(args)
     if opts.format == "av2":
         from datamodules.generate.av2_format import generate_av2_dataset
 
         summary = generate_av2_dataset(opts.out, opts.num_scenarios, opts.seed, num_workers=opts.workers)
     else:
-        from datamodules.generate.ind_format import generate_ind_dataset
-
         extra = {} if opts.duration_s is None else {"duration_s": opts.duration_s}
-        summary = generate_ind_dataset(opts.out, opts.num_recordings, opts.seed, num_workers=opts.workers, **extra)
+        generate = recording_generator(opts.format)
+        summary = generate(opts.out, opts.num_recordings, opts.seed, num_workers=opts.workers, **extra)
     print(json.dumps(summary, indent=2, default=str))
 
 

@@ -1,4 +1,4 @@
-"""Generated recordings in the real inD format (IND_FORMAT.md), for tests, benchmarks and demos.
+"""Generated recordings in the real inD format (IND_FORMAT.md), and the levelX writer it shares with rounD and exiD.
 
 ``out_dir/data/XX_{tracks,tracksMeta,recordingMeta}.csv`` at 25 Hz with every column, and one Lanelet2 OSM map per
 location under ``out_dir/maps/lanelets/<location folder>/``, whose node lat/lon are the inverse UTM-32N of
@@ -9,6 +9,10 @@ generator, and no ego. The tracks are SUMO's exact states (a drone sees them sha
 Everything is deterministic in ``seed``.
 
 No real inD data is used or shipped: these files only share its layout.
+
+rounD and exiD share inD's files, so the writer here is theirs too: what differs (classes, locations, map folder and
+file name, exiD's extra columns) is a :class:`LevelXGenerator`, :data:`IND_GENERATOR` here and the others in
+:mod:`datamodules.generate.round_format` and :mod:`datamodules.generate.exid_format`.
 """
 
 from __future__ import annotations
@@ -16,7 +20,9 @@ from __future__ import annotations
 import json
 import os
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable, Optional
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
@@ -26,7 +32,8 @@ from datamodules.generate.demand import DemandLevel
 from datamodules.generate.networks import NetworkKind, NetworkSpec
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
 from datamodules.generate.simulation import draw_network, run_sumo
-from datamodules.ind_map import local_to_latlon
+from datamodules.ind_map import UTM_ZONE, local_to_latlon
+from datamodules.levelx_formats import IND, LevelXFormat
 from datamodules.parallel import parallel_map
 
 FRAME_RATE = 25
@@ -66,34 +73,117 @@ TRACKS_FLOAT_COLUMNS = (
 )  # fmt: skip
 
 
+@dataclass(frozen=True)
+class Site:
+    """One generated location: its recordingMeta constants and the kind of road network it gets."""
+
+    location_id: int
+    x_utm_origin: float
+    y_utm_origin: float
+    ortho_px_to_meter: float
+    kind: NetworkKind
+
+
+#: ``extra_columns(recording, agent_of_row, step_of_row, track_of_row, road_map, offset)``: columns after inD's 17.
+ExtraColumns = Callable[..., dict]
+
+
+@dataclass(frozen=True)
+class LevelXGenerator:
+    """What one levelX dataset's generated files differ in; the writer below is the same for all.
+
+    Attributes
+    ----------
+    fmt : the dataset's :class:`~datamodules.levelx_formats.LevelXFormat` (the readers' own): the map folder is
+        its first ``maps_dirs``, the location folder its first ``location_folders`` entry.
+    sites : the locations, in the order recordings cycle through them.
+    classes : ``(AgentClass, class written)`` pairs; ``vru_classes`` count as VRUs (size 0, ``numVRUs``).
+    demand : the traffic level; ``speed_limit`` in m/s (None: the network's fastest lane).
+    map_file : the map's file name in its location folder (``{folder}`` and ``{location_id}`` are filled in).
+    anchor_junction : the junction put at :data:`JUNCTION_OFFSET`; None places the whole network at x > 0,
+        y < 0 (the image's top-left corner is the origin, as in every levelX frame) with :data:`FRAME_MARGIN_M`.
+    recording_meta_extra : ``(column, value)`` after inD's 15 recordingMeta columns.
+    lanes : the simulation reports lanes (vehicle-only networks) and ``extra_columns`` writes columns from them.
+    """
+
+    fmt: LevelXFormat
+    sites: tuple[Site, ...]
+    classes: tuple[tuple[AgentClass, str], ...]
+    vru_classes: tuple[str, ...]
+    demand: DemandLevel
+    speed_limit: Optional[float]
+    map_file: str = "{folder}.osm"
+    anchor_junction: Optional[str] = "c"
+    recording_meta_extra: tuple[tuple[str, object], ...] = ()
+    lanes: bool = False
+    extra_columns: Optional[ExtraColumns] = None
+
+    @property
+    def class_of(self) -> dict[AgentClass, str]:
+        return dict(self.classes)
+
+    def site(self, location_id: int) -> Site:
+        return next(s for s in self.sites if s.location_id == location_id)
+
+    def map_path(self, out_dir: Path, location_id: int) -> Path:
+        folder = self.fmt.folders[location_id][0]
+        name = self.map_file.format(folder=folder, location_id=location_id)
+        return Path(out_dir) / self.fmt.maps_dirs[0] / folder / name
+
+
+#: With no anchor junction: the network's bounding box starts this far from the image corner.
+FRAME_MARGIN_M = 20.0
+
+
 # --------------------------------------------------------------------------------------------------------------------
 # Map
 # --------------------------------------------------------------------------------------------------------------------
 
 
-def location_network(location_id: int, seed: int) -> NetworkSpec:
+def location_network(site: Site, seed: int) -> NetworkSpec:
     """The road network of one location: the same for every recording there."""
-    return draw_network(LOCATIONS[location_id][4], [int(seed), 1000 + int(location_id)])
+    return draw_network(site.kind, [int(seed), 1000 + int(site.location_id)])
 
 
-def location_road_map(location_id: int, seed: int) -> RoadMap:
-    """The location's map as SUMO builds it (netconvert only, no traffic)."""
+def network_road_map(spec: NetworkSpec) -> RoadMap:
+    """A network's map as SUMO builds it (netconvert only, no traffic)."""
     import tempfile
 
     from datamodules.generate.networks import build_network
     from datamodules.generate.recording import read_road_map
 
     with tempfile.TemporaryDirectory(prefix="vrd-sumo-") as tmp:
-        return read_road_map(build_network(location_network(location_id, seed), Path(tmp)))
+        return read_road_map(build_network(spec, Path(tmp)))
 
 
-def location_offset(road_map: RoadMap) -> np.ndarray:
-    """What to add to SUMO coordinates to put the junction at :data:`JUNCTION_OFFSET`."""
-    return JUNCTION_OFFSET - road_map.junction_centres["c"]
+def map_bounds(road_map: RoadMap) -> tuple[np.ndarray, np.ndarray]:
+    """(min, max) corner of every lane boundary and crossing of the map."""
+    points = [lane.left_boundary for lane in road_map.lanes.values()]
+    points += [lane.right_boundary for lane in road_map.lanes.values()]
+    points += [edge for crossing in road_map.crossings for edge in crossing.edges]
+    stacked = np.concatenate(points)
+    return stacked.min(axis=0), stacked.max(axis=0)
 
 
-def write_lanelet_osm(path: Path, road_map: RoadMap, x_utm_origin: float, y_utm_origin: float, offset) -> dict:
-    """Write the map as a Lanelet2 OSM map; returns counts. Coordinates are the map's plus ``offset``.
+def site_centre(road_map: RoadMap, anchor_junction: str | None) -> np.ndarray:
+    """The anchor junction, or the mean of the real junctions' centres (SUMO frame)."""
+    if anchor_junction is not None:
+        return road_map.junction_centres[anchor_junction]
+    return np.mean(list(road_map.junction_centres.values()), axis=0)
+
+
+def frame_offset(road_map: RoadMap, anchor_junction: str | None = "c") -> np.ndarray:
+    """What to add to SUMO coordinates: the anchor junction to :data:`JUNCTION_OFFSET`, or, without one, the
+    network's bounding box to x >= margin, y <= -margin (levelX frames: origin at the image's top-left corner)."""
+    if anchor_junction is not None:
+        return JUNCTION_OFFSET - road_map.junction_centres[anchor_junction]
+    low, high = map_bounds(road_map)
+    return np.array([FRAME_MARGIN_M - low[0], -FRAME_MARGIN_M - high[1]])
+
+
+def osm_elements(road_map: RoadMap, offset) -> tuple[list, list, list, dict[str, int]]:
+    """The OSM nodes ``(id, x, y)``, ways, lanelet relations of the map (plus ``offset``), and each SUMO lane's
+    lanelet relation id. Ids are assigned in a fixed order, so the same map always gets the same ids.
 
     Each lane is a ``type=lanelet, subtype=road`` relation (``bicycle_lane`` for bike lanes) with its two bounds as
     ways; each SUMO crossing a ``subtype=crosswalk`` lanelet whose left/right are its two edges.
@@ -116,19 +206,29 @@ def write_lanelet_osm(path: Path, road_map: RoadMap, x_utm_origin: float, y_utm_
         ways.append((way_id, refs, kind, subtype))
         return way_id
 
+    lanelet_of_lane = {}
     for lane_id in sorted(road_map.lanes):
         lane = road_map.lanes[lane_id]
         left = add_way(lane.left_boundary, "line_thin", "dashed")
         right = add_way(lane.right_boundary, "line_thin", "solid")
-        relations.append((new_id(), left, right, "bicycle_lane" if lane.kind == "BIKE" else "road"))
+        lanelet_of_lane[lane_id] = new_id()
+        relations.append((lanelet_of_lane[lane_id], left, right, "bicycle_lane" if lane.kind == "BIKE" else "road"))
     for crossing in road_map.crossings:
         edge1, edge2 = crossing.edges
         relations.append((new_id(), add_way(edge1, "zebra_marking", ""), add_way(edge2, "zebra_marking", ""), "crosswalk"))
+    return nodes, ways, relations, lanelet_of_lane
 
+
+def write_lanelet_osm(
+    path: Path, road_map: RoadMap, x_utm_origin: float, y_utm_origin: float, offset, zone: int = UTM_ZONE
+) -> dict:
+    """Write the map (:func:`osm_elements`) as a Lanelet2 OSM map, node lat/lon the inverse UTM (``zone``) of the
+    coordinates plus (``x_utm_origin``, ``y_utm_origin``); returns counts."""
+    nodes, ways, relations, _ = osm_elements(road_map, offset)
     ids = np.array([n[0] for n in nodes], dtype=np.int64)
     xs = np.array([n[1] for n in nodes])
     ys = np.array([n[2] for n in nodes])
-    lat, lon = local_to_latlon(xs, ys, x_utm_origin, y_utm_origin)
+    lat, lon = local_to_latlon(xs, ys, x_utm_origin, y_utm_origin, zone)
     lines = ['<?xml version="1.0" encoding="UTF-8"?>', '<osm version="0.6" generator="vrd-lightning ind_format">']
     for nid, la, lo in zip(ids, lat, lon):
         lines.append(f'  <node id="{nid}" visible="true" version="1" lat="{la:.11f}" lon="{lo:.11f}"/>')
@@ -170,11 +270,22 @@ def _contiguous_runs(valid_row: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist()))
 
 
-def simulation_to_tables(sim: Recording, recording_id: int, offset, min_frames: int = 2):
-    """A 25 Hz :class:`Recording` as the tracks and tracksMeta tables of one recording (positions plus ``offset``).
+def simulation_to_tables(
+    sim: Recording,
+    recording_id: int,
+    offset,
+    min_frames: int = 2,
+    generator: "LevelXGenerator | None" = None,
+    road_map: RoadMap | None = None,
+):
+    """A 25 Hz :class:`Recording` as the tracks and tracksMeta tables of one recording (positions plus ``offset``),
+    with ``generator``'s classes and extra columns (default inD's).
 
     An agent with gaps in ``valid`` becomes one track per contiguous run.
     """
+    generator = generator or IND_GENERATOR
+    class_of, vru_classes = generator.class_of, generator.vru_classes
+    agent_rows, step_rows = [], []
     positions, headings, velocities, valid = sim.positions, sim.headings, sim.velocities, sim.valid
     lengths, widths = sim.lengths, sim.widths
     dt = 1.0 / FRAME_RATE
@@ -182,7 +293,7 @@ def simulation_to_tables(sim: Recording, recording_id: int, offset, min_frames: 
     meta_rows = []
     track_id = 0
     for agent in range(positions.shape[0]):
-        cls = IND_CLASSES[sim.agent_classes[agent]]
+        cls = class_of[sim.agent_classes[agent]]
         for first, last in _contiguous_runs(valid[agent]):
             n = last - first + 1
             if n < min_frames:
@@ -193,9 +304,11 @@ def simulation_to_tables(sim: Recording, recording_id: int, offset, min_frames: 
             h = headings[agent, first : last + 1]
             acc = np.gradient(v, dt, axis=0) if n > 1 else np.zeros_like(v)
             c, s = np.cos(h), np.sin(h)
-            vru = cls in VRU_CLASSES
+            vru = cls in vru_classes
             width = 0.0 if vru else float(widths[agent])
             length = 0.0 if vru else float(lengths[agent])
+            agent_rows.append(np.full(n, agent))
+            step_rows.append(frames)
             cols["trackId"].append(np.full(n, track_id))
             cols["frame"].append(frames)
             cols["trackLifetime"].append(frames - first)
@@ -216,12 +329,11 @@ def simulation_to_tables(sim: Recording, recording_id: int, offset, min_frames: 
             track_id += 1
     if not meta_rows:
         raise RuntimeError(f"recording {recording_id}: the simulation produced no track")
-    tracks = pl.DataFrame(
-        {
-            "recordingId": np.full(sum(len(a) for a in cols["frame"]), recording_id, dtype=np.int64),
-            **{k: np.concatenate(v) for k, v in cols.items()},
-        }
-    )
+    columns = {k: np.concatenate(v) for k, v in cols.items()}
+    if generator.extra_columns is not None:
+        agent_of_row, step_of_row = np.concatenate(agent_rows), np.concatenate(step_rows)
+        columns.update(generator.extra_columns(sim, agent_of_row, step_of_row, columns["trackId"], road_map, offset))
+    tracks = pl.DataFrame({"recordingId": np.full(len(columns["frame"]), recording_id, dtype=np.int64), **columns})
     meta_rows = [(*r[:5], round(r[5], 5), round(r[6], 5), r[7]) for r in meta_rows]
     meta = pl.DataFrame(
         meta_rows,
@@ -237,30 +349,43 @@ def _write_csv(df: pl.DataFrame, path: Path, float_precision: int | None = None)
     os.replace(tmp, path)
 
 
-def write_recording(out_dir: Path, recording_id: int, location_id: int, seed: int, duration_s: float, level=None) -> dict:
-    """Simulate (one SUMO run) and write one recording's three CSVs; returns its summary."""
-    folder, x0, y0, px_to_m, _ = LOCATIONS[location_id]
+def write_recording(
+    out_dir: Path, recording_id: int, location_id: int, seed: int, duration_s: float, level=None, generator=None
+) -> dict:
+    """Simulate (one SUMO run) and write one recording's three CSVs; returns its summary.
+
+    The tracks file is written last: a recording is only listed (``*_tracks.csv``) once all three files exist, and
+    each file appears whole (written aside, then renamed).
+    """
+    generator = generator or IND_GENERATOR
+    site = generator.site(location_id)
     rng = np.random.default_rng([int(seed), int(recording_id)])
     num_frames = int(round(duration_s * FRAME_RATE))
     run = run_sumo(
-        location_network(location_id, seed),
+        location_network(site, seed),
         [int(seed), int(recording_id), 1],
         end_s=WARMUP_S + duration_s,
         step_s=1.0 / FRAME_RATE,
-        level=level or IND_DEMAND,
+        level=level or generator.demand,
+        lanes=generator.lanes,
     )
     # The recording starts once the junction is busy, as a real one does.
     sim = run.recording.window(int(round(WARMUP_S * FRAME_RATE)), num_frames)
-    tracks, meta = simulation_to_tables(sim, recording_id, location_offset(run.road_map))
+    offset = frame_offset(run.road_map, generator.anchor_junction)
+    tracks, meta = simulation_to_tables(sim, recording_id, offset, generator=generator, road_map=run.road_map)
     classes = meta["class"].to_list()
-    num_vrus = sum(c in VRU_CLASSES for c in classes)
-    lat, lon = local_to_latlon(JUNCTION_OFFSET[0], JUNCTION_OFFSET[1], x0, y0)
+    num_vrus = sum(c in generator.vru_classes for c in classes)
+    centre = site_centre(run.road_map, generator.anchor_junction) + offset
+    lat, lon = local_to_latlon(centre[0], centre[1], site.x_utm_origin, site.y_utm_origin)
+    speed_limit = generator.speed_limit
+    if speed_limit is None:
+        speed_limit = max(lane.speed_limit for lane in run.road_map.lanes.values())
     rec = pl.DataFrame(
         {
             "recordingId": [recording_id],
             "locationId": [location_id],
             "frameRate": [FRAME_RATE],
-            "speedLimit": [SPEED_LIMIT],
+            "speedLimit": [round(float(speed_limit), 5)],
             "weekday": [WEEKDAYS[int(rng.integers(0, 5))]],
             "startTime": [int(rng.integers(7, 19))],
             "duration": [round(num_frames / FRAME_RATE, 2)],
@@ -269,9 +394,10 @@ def write_recording(out_dir: Path, recording_id: int, location_id: int, seed: in
             "numVRUs": [num_vrus],
             "latLocation": [float(lat)],
             "lonLocation": [float(lon)],
-            "xUtmOrigin": [x0],
-            "yUtmOrigin": [y0],
-            "orthoPxToMeter": [px_to_m],
+            "xUtmOrigin": [site.x_utm_origin],
+            "yUtmOrigin": [site.y_utm_origin],
+            "orthoPxToMeter": [site.ortho_px_to_meter],
+            **{name: [value] for name, value in generator.recording_meta_extra},
         }
     )
     data = out_dir / "data"
@@ -294,7 +420,14 @@ def _write_job(job: tuple) -> dict:
     return write_recording(*job)
 
 
-def generate_ind_dataset(
+def generate_ind_dataset(out_dir: str | Path, num_recordings: int, seed: int, **kwargs) -> dict:
+    """Write ``num_recordings`` inD-format recordings (ids 0..N-1, locations cycling 4, 1, 2) and their maps
+    (:func:`generate_levelx_dataset` with :data:`IND_GENERATOR`)."""
+    return generate_levelx_dataset(IND_GENERATOR, out_dir, num_recordings, seed, **kwargs)
+
+
+def generate_levelx_dataset(
+    generator: LevelXGenerator,
     out_dir: str | Path,
     num_recordings: int,
     seed: int,
@@ -304,14 +437,14 @@ def generate_ind_dataset(
     progress: bool = True,
     level: DemandLevel | None = None,
 ) -> dict:
-    """Write ``num_recordings`` inD-format recordings (ids 0..N-1, locations cycling 4, 1, 2) and their maps.
+    """Write ``num_recordings`` recordings of ``generator``'s dataset (ids 0..N-1, cycling its sites) and their maps.
 
     Parameters
     ----------
-    out_dir : the dataset root (gets ``data/`` and ``maps/lanelets/``).
+    out_dir : the dataset root (gets ``data/`` and the maps folder).
     duration_s : length of each recording (real ones are ~15-20 min; 120 s keeps tests fast).
     num_workers : processes for the recordings (default: CPU count); 0 or 1 runs in this process.
-    level : the demand (:class:`datamodules.generate.demand.DemandLevel`); default :data:`IND_DEMAND`.
+    level : the demand (:class:`datamodules.generate.demand.DemandLevel`); default the generator's.
 
     Returns
     -------
@@ -321,18 +454,22 @@ def generate_ind_dataset(
     """
     start = time.perf_counter()
     out = Path(out_dir)
-    locations = [LOCATION_CYCLE[i % len(LOCATION_CYCLE)] for i in range(num_recordings)]
+    sites = generator.sites
+    locations = [sites[i % len(sites)].location_id for i in range(num_recordings)]
     maps = {}
     for loc in sorted(set(locations)):
-        folder, x0, y0, _, _ = LOCATIONS[loc]
-        path = out / "maps" / "lanelets" / folder / f"{folder}.osm"
-        road_map = location_road_map(loc, seed)
-        maps[folder] = write_lanelet_osm(path, road_map, x0, y0, location_offset(road_map))
-    jobs = [(out, i, loc, seed, duration_s, level) for i, loc in enumerate(locations)]
+        site = generator.site(loc)
+        path = generator.map_path(out, loc)
+        road_map = network_road_map(location_network(site, seed))
+        offset = frame_offset(road_map, generator.anchor_junction)
+        maps[path.parent.name] = write_lanelet_osm(path, road_map, site.x_utm_origin, site.y_utm_origin, offset)
+    jobs = [(out, i, loc, seed, duration_s, level, generator) for i, loc in enumerate(locations)]
+    desc = f"{generator.fmt.title} recordings"
     recordings = list(
-        parallel_map(_write_job, jobs, num_workers=num_workers, desc="inD recordings", progress=progress, chunksize=1)
+        parallel_map(_write_job, jobs, num_workers=num_workers, desc=desc, progress=progress, chunksize=1)
     )
     summary = {
+        "dataset": generator.fmt.name,
         "out_dir": str(out),
         "seed": seed,
         "duration_s": duration_s,
@@ -344,3 +481,14 @@ def generate_ind_dataset(
     }
     (out / "generation.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+#: inD: its classes and locations (LOCATIONS), each junction at :data:`JUNCTION_OFFSET`.
+IND_GENERATOR = LevelXGenerator(
+    fmt=IND,
+    sites=tuple(Site(loc, *LOCATIONS[loc][1:]) for loc in LOCATION_CYCLE),
+    classes=tuple(IND_CLASSES.items()),
+    vru_classes=VRU_CLASSES,
+    demand=IND_DEMAND,
+    speed_limit=SPEED_LIMIT,
+)

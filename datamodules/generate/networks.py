@@ -34,6 +34,7 @@ class NetworkKind(str, Enum):
     ROUNDABOUT = "roundabout"
     HIGHWAY_RAMPS = "highway_exit_entry"
     MERGE = "merge"
+    STRAIGHT_HIGHWAY = "straight_highway"
 
 
 #: Kinds with sidewalks and crossings (pedestrians and cyclists are generated there only).
@@ -241,6 +242,34 @@ def _merge(rng: np.random.Generator) -> NetworkSpec:
     return spec
 
 
+#: Length of the straight highway, metres (longer than the ~420 m a highD drone sees, so traffic enters it moving).
+STRAIGHT_HIGHWAY_LENGTH_M = 800.0
+
+
+def _straight_highway(rng: np.random.Generator) -> NetworkSpec:
+    """Two separated carriageways along x (eastbound below, westbound above a median), 2 or 3 lanes each.
+
+    Axis-aligned on purpose: highD's frame is the image's, with the road along x. Each carriageway has a node in
+    the middle (x = 0), so that, as in every kind, some lanes are junction-internal.
+    """
+    spec = NetworkSpec(NetworkKind.STRAIGHT_HIGHWAY, urban=False)
+    half = STRAIGHT_HIGHWAY_LENGTH_M / 2
+    median = rng.uniform(1.0, 2.5)
+    lanes = int(rng.integers(2, 4))
+    speed = rng.uniform(30.0, 36.0)
+    # Edges spread their lanes to their right: eastbound lanes lie below y = -median, westbound above +median.
+    for prefix, y, xs in (("e", -median, (-half, 0.0, half)), ("w", median, (half, 0.0, -half))):
+        for k, x in enumerate(xs):
+            spec.add_node(f"{prefix}{k}", (x, y))
+        for k in range(2):
+            a, b = f"{prefix}{k}", f"{prefix}{k + 1}"
+            spec.add_edge(f"{a}_{b}", a, b, lanes, speed, np.array([[xs[k], y], [xs[k + 1], y]]))
+        spec.sources.append(f"{prefix}0_{prefix}1")
+        spec.sinks.append(f"{prefix}1_{prefix}2")
+        spec.pairs.append((f"{prefix}0_{prefix}1", f"{prefix}1_{prefix}2"))
+    return spec
+
+
 def network_spec(kind: NetworkKind, rng: np.random.Generator) -> NetworkSpec:
     """Draw one network of ``kind``."""
     kind = NetworkKind(kind)
@@ -254,6 +283,8 @@ def network_spec(kind: NetworkKind, rng: np.random.Generator) -> NetworkSpec:
         return _roundabout(rng)
     if kind == NetworkKind.HIGHWAY_RAMPS:
         return _highway(rng)
+    if kind == NetworkKind.STRAIGHT_HIGHWAY:
+        return _straight_highway(rng)
     return _merge(rng)
 
 

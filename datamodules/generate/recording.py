@@ -24,6 +24,8 @@ A writer for a new dataset (rounD, exiD, highD, INTERACTION, ...) needs nothing 
   - ``headings`` (N, T): radians, counter-clockwise from +x (SUMO's angle is degrees clockwise from north);
   - ``velocities`` (N, T, 2) and ``speeds`` (N, T); ``valid`` (N, T): the agent exists at that step (values are 0
     elsewhere). Each agent exists over one contiguous run of steps.
+  - ``lane_ids`` (N, T) SUMO lane ids (``""`` where invalid) and ``lane_positions`` (N, T): the front bumper's
+    distance along that lane, in metres; only for runs that asked SUMO for lanes (vehicle-only networks), else None.
 
   Everything in it is exact simulation output: sensor range, tracker noise and dropouts belong to the writers.
   :meth:`Recording.window` cuts a scene out of it.
@@ -109,6 +111,8 @@ class Recording:
     velocities: np.ndarray
     speeds: np.ndarray
     valid: np.ndarray
+    lane_ids: Optional[np.ndarray] = None
+    lane_positions: Optional[np.ndarray] = None
 
     @property
     def num_steps(self) -> int:
@@ -129,6 +133,8 @@ class Recording:
             velocities=self.velocities[keep, cut],
             speeds=self.speeds[keep, cut],
             valid=self.valid[keep, cut],
+            lane_ids=None if self.lane_ids is None else self.lane_ids[keep, cut],
+            lane_positions=None if self.lane_positions is None else self.lane_positions[keep, cut],
         )
 
 
@@ -265,6 +271,13 @@ def read_recording(fcd: dict[str, np.ndarray], step_s: float, vehicle_types: dic
     headings[agent, steps] = heading
     speeds[agent, steps] = fcd["speed"]
     valid[agent, steps] = True
+    lanes = {}
+    if "lane" in fcd and "pos" in fcd:
+        lane_ids = np.full((num_agents, num_steps), "", dtype=object)
+        lane_positions = np.zeros((num_agents, num_steps))
+        lane_ids[agent, steps] = fcd["lane"]
+        lane_positions[agent, steps] = fcd["pos"]
+        lanes = dict(lane_ids=lane_ids, lane_positions=lane_positions)
     return Recording(
         step_s=float(step_s),
         agent_ids=[str(ids[i]) for i in order],
@@ -276,4 +289,5 @@ def read_recording(fcd: dict[str, np.ndarray], step_s: float, vehicle_types: dic
         velocities=speeds[..., None] * np.stack([np.cos(headings), np.sin(headings)], axis=-1) * valid[..., None],
         speeds=speeds,
         valid=valid,
+        **lanes,
     )

@@ -37,8 +37,12 @@ def run_sumo(
     step_s: float,
     demand_end_s: float | None = None,
     level: demand.DemandLevel = demand.DemandLevel(),
+    lanes: bool = False,
 ) -> SimulationRun:
     """Simulate ``spec`` from 0 to ``end_s`` at ``step_s``.
+
+    ``lanes`` (vehicle-only networks): the recording also gets each vehicle's lane and position along it, and lane
+    changes take :data:`~datamodules.generate.sumo_engine.SMOOTH_LANE_CHANGE_S` (see :func:`sumo_engine.simulate`).
 
     ``demand_end_s`` (default ``end_s``) is when the flows stop; keeping it fixed while ``end_s`` varies makes a
     shorter run an exact prefix of a longer one, so a scene does not depend on how many scenes are cut from a run.
@@ -49,7 +53,9 @@ def run_sumo(
         folder = Path(tmp)
         net_file = networks.build_network(spec, folder)
         routes = demand.write_routes(spec, rng, folder / "demand.rou.xml", demand_end_s or end_s, level)
-        fcd_file = sumo_engine.simulate(net_file, routes, folder / "fcd.parquet", step_s=step_s, end_s=end_s, seed=sumo_seed)
+        fcd_file = sumo_engine.simulate(
+            net_file, routes, folder / "fcd.parquet", step_s=step_s, end_s=end_s, seed=sumo_seed, lanes=lanes
+        )
         road_map = read_road_map(net_file)
         fcd = sumo_engine.read_fcd(fcd_file)
     recording = read_recording(fcd, step_s, demand.type_table())

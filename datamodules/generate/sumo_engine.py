@@ -84,10 +84,23 @@ def netconvert(node_file: Path, edge_file: Path, out: Path, options: Sequence[st
 
 #: The FCD attributes read back; SUMO names columns ``vehicle_*`` or ``person_*`` after whichever comes first.
 FCD_ATTRIBUTES = ("x", "y", "angle", "type", "speed")
+#: Extra FCD attributes of vehicles: the lane each is on and the front bumper's distance along it, in metres
+#: (SUMO's parquet writer needs every attribute on every row, and persons have no lane: vehicle-only runs).
+LANE_ATTRIBUTES = ("lane", "pos")
+#: Seconds a lane change takes where a writer wants lanes changed smoothly (SUMO's default, 0, is a jump).
+SMOOTH_LANE_CHANGE_S = 3.0
 
 
-def simulate(net_file: Path, route_file: Path, out: Path, *, step_s: float, end_s: float, seed: int) -> Path:
-    """Run ``sumo`` and write its floating-car data (every vehicle and person at every step) as parquet ``out``."""
+def simulate(
+    net_file: Path, route_file: Path, out: Path, *, step_s: float, end_s: float, seed: int, lanes: bool = False
+) -> Path:
+    """Run ``sumo`` and write its floating-car data (every vehicle and person at every step) as parquet ``out``.
+
+    ``lanes``: also write :data:`LANE_ATTRIBUTES` (vehicle-only networks) and change lanes over
+    :data:`SMOOTH_LANE_CHANGE_S` instead of in one step.
+    """
+    attributes = FCD_ATTRIBUTES + (LANE_ATTRIBUTES if lanes else ())
+    lane_options = ["--lanechange.duration", repr(SMOOTH_LANE_CHANGE_S)] if lanes else []
     run_tool(
         "sumo",
         [
@@ -97,13 +110,14 @@ def simulate(net_file: Path, route_file: Path, out: Path, *, step_s: float, end_
             "--end", repr(float(end_s)),
             "--seed", int(seed),
             "--fcd-output", out,
-            "--fcd-output.attributes", ",".join(FCD_ATTRIBUTES),
+            "--fcd-output.attributes", ",".join(attributes),
             "--no-step-log", "true",
             "--no-warnings", "true",
             "--duration-log.disable", "true",
             # Teleporting a stuck vehicle would make it jump: it is removed instead (its track ends).
             "--time-to-teleport", "-1",
             "--collision.action", "remove",
+            *lane_options,
         ],
         cwd=out.parent,
     )  # fmt: skip
@@ -111,7 +125,8 @@ def simulate(net_file: Path, route_file: Path, out: Path, *, step_s: float, end_
 
 
 def read_fcd(path: Path) -> dict[str, np.ndarray]:
-    """The FCD parquet as arrays ``time, id, x, y, angle, type, speed`` (rows of empty time steps dropped).
+    """The FCD parquet as arrays ``time, id, x, y, angle, type, speed`` (rows of empty time steps dropped), and
+    ``lane``, ``pos`` where the run wrote them (:func:`simulate` with ``lanes``).
 
     The column prefix (``vehicle_`` or ``person_``) follows whichever kind SUMO met first, for both kinds alike, so
     columns are matched by their attribute name.
@@ -129,8 +144,11 @@ def read_fcd(path: Path) -> dict[str, np.ndarray]:
     ids = by_attribute["id"]
     keep = np.asarray(ids.is_valid())
     out = {"time": np.asarray(by_attribute["timestep_time"].to_numpy(zero_copy_only=False))[keep]}
-    for attribute in ("id", "type"):
-        out[attribute] = np.asarray(by_attribute[attribute].to_numpy(zero_copy_only=False), dtype=object)[keep]
-    for attribute in ("x", "y", "angle", "speed"):
+    for attribute in ("id", "type", "lane"):
+        if attribute in by_attribute:
+            out[attribute] = np.asarray(by_attribute[attribute].to_numpy(zero_copy_only=False), dtype=object)[keep]
+    for attribute in ("x", "y", "angle", "speed", "pos"):
+        if attribute not in by_attribute:
+            continue
         out[attribute] = np.asarray(by_attribute[attribute].to_numpy(zero_copy_only=False), dtype=np.float64)[keep]
     return out

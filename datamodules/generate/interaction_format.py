@@ -1,0 +1,199 @@
+"""Generated INTERACTION data (INTERACTION_FORMAT.md) in both layouts, on the roundabout, junction and merge of the
+scenario library, at 10 Hz.
+
+- Full recordings: ``out_dir/recorded_trackfiles/<SCENARIO>/vehicle_tracks_NNN.csv`` (NNN from 000 per scenario),
+  and ``pedestrian_tracks_NNN.csv`` where the recording has pedestrians or cyclists (the 8 columns up to ``vy``,
+  ids ``P1``, ``P2``..., agent_type ``pedestrian/bicycle``). Vehicles (SUMO's cars, trucks, buses and motorcycles)
+  are ``car``, ids from 1, frames from 1, ``timestamp_ms`` = 100 x frame_id, ``psi_rad`` counter-clockwise from +x.
+- Challenge cases: ``out_dir/{train,val}/<SCENARIO>_{train,val}.csv``: each recording cut into consecutive 4 s
+  cases (40 frames, frames and ids from 1 in each case, ``case_id`` written as a float), the first
+  :data:`TRAIN_SHARE` of each recording's cases in train, the rest in val (never overlapping in time).
+- Maps: ``out_dir/maps/<SCENARIO>.osm``, Lanelet2 with node lat/lon the inverse UTM zone 31 of (x + UTM31 easting
+  of (0, 0), y): the tracks' own frame, as INTERACTION's maps are. The site's centre is put at
+  :data:`SITE_CENTRE` so that every coordinate is positive (northern hemisphere, like the notes' test map).
+
+One SUMO run per recording (``--step-length 0.1``), after :data:`~datamodules.generate.ind_format.WARMUP_S` of
+warm-up; everything is deterministic in ``seed``. No real INTERACTION data is used: the files only share its layout.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+
+from datamodules.generate.demand import DemandLevel
+from datamodules.generate.ind_format import WARMUP_S, _write_csv, network_road_map, site_centre, write_lanelet_osm
+from datamodules.generate.networks import NetworkKind, NetworkSpec
+from datamodules.generate.recording import AgentClass, Recording
+from datamodules.generate.simulation import draw_network, run_sumo
+from datamodules.ind_map import INTERACTION_UTM_ZONE, interaction_origin
+from datamodules.interaction_reader import CASE_FOLDERS
+from datamodules.parallel import parallel_map
+
+STEP_MS = 100
+#: Scenario names (INTERACTION's) and the network each is generated on; recordings cycle through them.
+SCENARIOS = (
+    ("DR_USA_Roundabout_FT", NetworkKind.ROUNDABOUT),
+    ("DR_USA_Intersection_EP0", NetworkKind.FOUR_WAY_UNSIGNALISED),
+    ("DR_CHN_Merging_ZS", NetworkKind.MERGE),
+)
+SITE_CENTRE = np.array([1000.0, 1000.0])
+CASE_FRAMES = 40
+TRAIN_SHARE = 0.8
+VEHICLE_COLUMNS = ("track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy", "psi_rad", "length",
+                   "width")  # fmt: skip
+VRU_CLASSES = (AgentClass.PEDESTRIAN, AgentClass.BICYCLE)
+INTERACTION_DEMAND = DemandLevel(vehicles_per_source=(0.1, 0.2), pedestrians=(0.05, 0.15))
+
+
+def scenario_network(index: int, seed: int) -> NetworkSpec:
+    return draw_network(SCENARIOS[index][1], [int(seed), 3000 + int(index)])
+
+
+def _agent_rows(sim: Recording, offset: np.ndarray, agents: np.ndarray, first: int, last: int) -> dict:
+    """Rows of ``agents`` over steps ``first..last`` (inclusive) where valid, agent-major, as arrays."""
+    sub = sim.valid[agents, first : last + 1]
+    a, s = np.nonzero(sub)
+    agent, step = agents[a], s + first
+    return {
+        "agent": agent,
+        "step": step,
+        "x": sim.positions[agent, step, 0] + offset[0],
+        "y": sim.positions[agent, step, 1] + offset[1],
+        "vx": sim.velocities[agent, step, 0],
+        "vy": sim.velocities[agent, step, 1],
+        "psi_rad": np.angle(np.exp(1j * sim.headings[agent, step])),
+        "length": sim.lengths[agent],
+        "width": sim.widths[agent],
+    }
+
+
+def _table(rows: dict, names: np.ndarray, frame_of_step, agent_type: str, columns) -> pl.DataFrame:
+    frame = frame_of_step(rows["step"])
+    data = {"track_id": names, "frame_id": frame, "timestamp_ms": frame * STEP_MS, "agent_type": agent_type}
+    data.update({k: rows[k] for k in ("x", "y", "vx", "vy", "psi_rad", "length", "width")})
+    return pl.DataFrame({k: data[k] for k in columns}).with_columns(pl.col("agent_type").cast(pl.Utf8))
+
+
+def _ordinal_names(agent: np.ndarray) -> np.ndarray:
+    """1, 2, ... per distinct agent in order of appearance (rows are agent-major)."""
+    new = np.r_[True, agent[1:] != agent[:-1]] if agent.size else np.zeros(0, bool)
+    return np.cumsum(new)
+
+
+def write_recording(out_dir: Path, scenario_index: int, number: int, recording_index: int, seed: int,
+                    duration_s: float, level=None) -> dict:  # fmt: skip
+    """Simulate one recording of scenario ``scenario_index`` and write its track files and its cases."""
+    scenario = SCENARIOS[scenario_index][0]
+    num_steps = int(round(duration_s * 1000 / STEP_MS))
+    run = run_sumo(
+        scenario_network(scenario_index, seed), [int(seed), int(recording_index), 3],
+        end_s=WARMUP_S + duration_s, step_s=STEP_MS / 1000, level=level or INTERACTION_DEMAND,
+    )  # fmt: skip
+    sim = run.recording.window(int(round(WARMUP_S * 1000 / STEP_MS)), num_steps)
+    offset = SITE_CENTRE - site_centre(run.road_map, None)
+    is_vru = np.array([c in VRU_CLASSES for c in sim.agent_classes], dtype=bool)
+    vehicles, vrus = np.flatnonzero(~is_vru), np.flatnonzero(is_vru)
+    folder = Path(out_dir) / "recorded_trackfiles" / scenario
+    folder.mkdir(parents=True, exist_ok=True)
+    rows = _agent_rows(sim, offset, vehicles, 0, num_steps - 1)
+    vehicle_table = _table(rows, _ordinal_names(rows["agent"]), lambda s: s + 1, "car", VEHICLE_COLUMNS)
+    num_pedestrians = 0
+    if len(vrus):
+        ped = _agent_rows(sim, offset, vrus, 0, num_steps - 1)
+        names = np.array([f"P{k}" for k in _ordinal_names(ped["agent"])], dtype=object)
+        num_pedestrians = len(np.unique(ped["agent"]))
+        table = _table(ped, names, lambda s: s + 1, "pedestrian/bicycle", VEHICLE_COLUMNS[:8])
+        _write_csv(table, folder / f"pedestrian_tracks_{number:03d}.csv", float_precision=3)
+    # The vehicle file last: a recording is listed by its vehicle file.
+    _write_csv(vehicle_table, folder / f"vehicle_tracks_{number:03d}.csv", float_precision=3)
+    cases = _cases(sim, offset, is_vru, num_steps)
+    return {"scenario": scenario, "number": number, "num_steps": num_steps, "num_vehicles": len(np.unique(rows["agent"])),
+            "num_pedestrians": num_pedestrians, "num_rows": vehicle_table.height, "cases": cases}  # fmt: skip
+
+
+def _cases(sim: Recording, offset: np.ndarray, is_vru: np.ndarray, num_steps: int) -> dict[str, list[pl.DataFrame]]:
+    """The recording cut into consecutive 40-frame cases: ``{split: [case tables without case_id]}``."""
+    num_cases = num_steps // CASE_FRAMES
+    num_train = int(np.ceil(TRAIN_SHARE * num_cases)) if num_cases > 1 else num_cases
+    out: dict[str, list[pl.DataFrame]] = {"train": [], "val": []}
+    agents = np.arange(len(sim.agent_ids))
+    for k in range(num_cases):
+        first = k * CASE_FRAMES
+        rows = _agent_rows(sim, offset, agents, first, first + CASE_FRAMES - 1)
+        if not rows["agent"].size:
+            continue
+        vru = is_vru[rows["agent"]]
+        table = _table(rows, _ordinal_names(rows["agent"]), lambda s: s - first + 1, "car", VEHICLE_COLUMNS)
+        table = table.with_columns(agent_type=pl.Series(np.where(vru, "pedestrian/bicycle", "car")))
+        out["train" if k < num_train else "val"].append(table)
+    return out
+
+
+def _write_case_files(out: Path, scenario: str, tables: dict[str, list[pl.DataFrame]]) -> dict[str, int]:
+    counts = {}
+    for split, parts in tables.items():
+        if not parts:
+            continue
+        folder, suffix = CASE_FOLDERS[split]
+        numbered = [t.with_columns(case_id=pl.lit(float(i + 1))) for i, t in enumerate(parts)]
+        table = pl.concat(numbered).select(["case_id", *VEHICLE_COLUMNS])
+        (out / folder).mkdir(parents=True, exist_ok=True)
+        _write_csv(table, out / folder / f"{scenario}{suffix}", float_precision=3)
+        counts[split] = len(parts)
+    return counts
+
+
+def _write_job(job: tuple) -> dict:
+    return write_recording(*job)
+
+
+def generate_interaction_dataset(
+    out_dir: str | Path,
+    num_recordings: int,
+    seed: int,
+    *,
+    duration_s: float = 120.0,
+    num_workers: int | None = None,
+    progress: bool = True,
+    level: DemandLevel | None = None,
+) -> dict:
+    """Write ``num_recordings`` recordings (cycling :data:`SCENARIOS`), their cases and the scenarios' maps."""
+    start = time.perf_counter()
+    out = Path(out_dir)
+    x0, y0 = interaction_origin()
+    scenario_of = [i % len(SCENARIOS) for i in range(num_recordings)]
+    maps = {}
+    for index in sorted(set(scenario_of)):
+        road_map = network_road_map(scenario_network(index, seed))
+        offset = SITE_CENTRE - site_centre(road_map, None)
+        path = out / "maps" / f"{SCENARIOS[index][0]}.osm"
+        maps[SCENARIOS[index][0]] = write_lanelet_osm(path, road_map, x0, y0, offset, zone=INTERACTION_UTM_ZONE)
+    jobs = [
+        (out, index, scenario_of[:i].count(index), i, seed, duration_s, level) for i, index in enumerate(scenario_of)
+    ]
+    recordings = list(
+        parallel_map(_write_job, jobs, num_workers=num_workers, desc="INTERACTION", progress=progress, chunksize=1)
+    )
+    cases = {}
+    for index in sorted(set(scenario_of)):
+        scenario = SCENARIOS[index][0]
+        tables = {"train": [], "val": []}
+        for r in recordings:
+            if r["scenario"] == scenario:
+                for split in tables:
+                    tables[split] += r["cases"][split]
+        cases[scenario] = _write_case_files(out, scenario, tables)
+    for r in recordings:
+        del r["cases"]
+    summary = {
+        "dataset": "interaction", "out_dir": str(out), "seed": seed, "duration_s": duration_s,
+        "num_recordings": num_recordings, "num_rows": int(sum(r["num_rows"] for r in recordings)), "maps": maps,
+        "cases": cases, "recordings": recordings, "seconds": round(time.perf_counter() - start, 3),
+    }  # fmt: skip
+    (out / "generation.json").write_text(json.dumps(summary, indent=2))
+    return summary
