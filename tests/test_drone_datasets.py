@@ -40,8 +40,9 @@ CASES = {
 }
 
 
-def vrd_test(config: str, root: Path, tmp_path: Path) -> dict:
-    """``vrd test --config configs/<config> --model=ConstantVelocity --metrics_out m.json`` (in this process)."""
+def vrd_test(config: str, root: Path, tmp_path: Path, *extra: str) -> dict:
+    """``vrd test --config configs/<config> --model=ConstantVelocity --metrics_out m.json [extra]`` (in this
+    process)."""
     from vrd_lightning.cli import main
 
     out = tmp_path / "m.json"
@@ -49,7 +50,7 @@ def vrd_test(config: str, root: Path, tmp_path: Path) -> dict:
         "test", "--config", str(CONFIGS / config), "--model=ConstantVelocity", "--data.data_root", str(root),
         "--data.cache_dir", str(tmp_path / "cache"), "--data.num_workers", "0", "--data.preprocess_workers", "1",
         "--trainer.default_root_dir", str(tmp_path / "runs"), "--trainer.logger", "false",
-        "--trainer.enable_progress_bar", "false", "--metrics_out", str(out),
+        "--trainer.enable_progress_bar", "false", "--metrics_out", str(out), *extra,
     ])  # fmt: skip
     return json.loads(out.read_text())
 

@@ -141,6 +141,7 @@ EXID_GENERATOR = LevelXGenerator(
     speed_limit=None,
     map_file="location{location_id}.osm",
     anchor_junction=None,
+    body_on_path=True,
     recording_meta_extra=(("exportVersion", "2.1"),),
     lanes=True,
     extra_columns=exid_lane_columns,

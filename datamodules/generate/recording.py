@@ -291,3 +291,44 @@ def read_recording(fcd: dict[str, np.ndarray], step_s: float, vehicle_types: dic
         valid=valid,
         **lanes,
     )
+
+
+def body_on_path(recording: Recording) -> Recording:
+    """Each vehicle's box put on its own path: the rear where the front bumper was one length of path earlier.
+
+    SUMO reports the front bumper (exact, continuous along the lanes) with the angle of the lane segment it is on,
+    which is constant along a segment and jumps at the polyline's corners; a centre placed half a length behind the
+    front along that angle jumps too (decimetres on a roundabout). Here the heading is the direction from the rear
+    point to the front, and the centre their midpoint, as for a body whose both ends follow the path; before the
+    front has covered one length (a track's start), the missing part of the path is SUMO's first angle extended
+    backwards.
+
+    Speeds are the front's speed along its drawn path (the derivative of its arc length), not SUMO's ``speed``: SUMO
+    advances a vehicle by its lane's nominal length, which differs from the drawn shape's where netconvert cuts
+    lanes at junctions (up to ~20 % on a small roundabout's ring), so its speed is not how fast the box moves.
+    Velocities are that speed along the new heading. Persons are unchanged.
+    """
+    positions, headings = recording.positions.copy(), recording.headings.copy()
+    speeds = recording.speeds.copy()
+    for i, agent_class in enumerate(recording.agent_classes):
+        steps = np.flatnonzero(recording.valid[i])
+        if agent_class == AgentClass.PEDESTRIAN or len(steps) < 2:
+            continue
+        length = recording.lengths[i]
+        h0 = recording.headings[i, steps]
+        front = recording.positions[i, steps] + 0.5 * length * np.stack([np.cos(h0), np.sin(h0)], axis=1)
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(front, axis=0), axis=1))]
+        target = arc - length
+        rear = np.stack([np.interp(target, arc, front[:, 0]), np.interp(target, arc, front[:, 1])], axis=1)
+        before = target < 0
+        back = np.stack([np.cos(h0[0]), np.sin(h0[0])])
+        rear[before] = front[0] + target[before, None] * back
+        chord = front - rear
+        ok = np.linalg.norm(chord, axis=1) > 0.5 * length
+        heading = np.where(ok, np.arctan2(chord[:, 1], chord[:, 0]), h0)
+        headings[i, steps] = heading
+        positions[i, steps] = front - 0.5 * length * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        speeds[i, steps] = np.gradient(arc, recording.step_s)
+    direction = np.stack([np.cos(headings), np.sin(headings)], axis=-1)
+    velocities = speeds[..., None] * direction * recording.valid[..., None]
+    return replace(recording, positions=positions, headings=headings, speeds=speeds, velocities=velocities)

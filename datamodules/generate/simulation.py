@@ -15,6 +15,7 @@ import numpy as np
 from datamodules.generate import demand, networks, sumo_engine
 from datamodules.generate.networks import NetworkKind
 from datamodules.generate.recording import Recording, RoadMap, read_recording, read_road_map
+from datamodules.generate.recording import body_on_path as follow_path
 
 
 @dataclass
@@ -38,11 +39,15 @@ def run_sumo(
     demand_end_s: float | None = None,
     level: demand.DemandLevel = demand.DemandLevel(),
     lanes: bool = False,
+    body_on_path: bool = False,
 ) -> SimulationRun:
     """Simulate ``spec`` from 0 to ``end_s`` at ``step_s``.
 
     ``lanes`` (vehicle-only networks): the recording also gets each vehicle's lane and position along it, and lane
     changes take :data:`~datamodules.generate.sumo_engine.SMOOTH_LANE_CHANGE_S` (see :func:`sumo_engine.simulate`).
+
+    ``body_on_path``: vehicles' boxes follow their paths (:func:`recording.body_on_path`) instead of SUMO's
+    per-segment angle.
 
     ``demand_end_s`` (default ``end_s``) is when the flows stop; keeping it fixed while ``end_s`` varies makes a
     shorter run an exact prefix of a longer one, so a scene does not depend on how many scenes are cut from a run.
@@ -59,4 +64,6 @@ def run_sumo(
         road_map = read_road_map(net_file)
         fcd = sumo_engine.read_fcd(fcd_file)
     recording = read_recording(fcd, step_s, demand.type_table())
+    if body_on_path:
+        recording = follow_path(recording)
     return SimulationRun(spec.kind, road_map, recording)
