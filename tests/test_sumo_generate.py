@@ -137,7 +137,8 @@ def test_sumo_error_in_a_run_leaves_no_half_written_scenario(tmp_path, monkeypat
 def test_av2_map_of_every_kind_loads_with_av2(tmp_path):
     from av2.map.map_api import ArgoverseStaticMap
 
-    for k, kind in enumerate(NetworkKind):
+    # The kinds the AV2 generator draws (the straight highway is highD's only).
+    for k, kind in enumerate(dict.fromkeys(av2_format.RUN_KINDS)):
         with tempfile.TemporaryDirectory() as tmp:
             road_map = read_road_map(build_network(draw_network(kind, 11), Path(tmp)))
         frame = av2_format._CityFrame(np.random.default_rng(k))
