@@ -295,3 +295,12 @@ def test_a_failing_sumo_run_raises_and_leaves_no_recording(name, tmp_path, monke
         recording_generator(name)(out, 1, 0, duration_s=8.0, num_workers=1, progress=False)
     written = [p.name for p in out.rglob("*.csv")]
     assert written == [], written
+
+
+@pytest.mark.parametrize("flag, value", [("--num-recordings", "0"), ("--duration-s", "-5"), ("--num-recordings", "x")])
+def test_bad_generate_arguments_are_usage_errors_and_write_nothing(flag, value, tmp_path, capsys):
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as caught:
+        vrd_main(["generate", "highd", "--out", str(out), flag, value])
+    assert caught.value.code == 2 and flag in capsys.readouterr().err
+    assert not out.exists()

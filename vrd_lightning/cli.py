@@ -122,6 +122,21 @@ def recording_generator(name: str):
     return functools.partial(generate_levelx_dataset, generator)
 
 
+def _positive(kind):
+    """An argparse type: ``kind`` (int or float) above zero, else a usage error naming the value."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {kind.__name__}, got {text!r}") from None
+        if not value > 0:
+            raise argparse.ArgumentTypeError(f"must be positive, got {text!r}")
+        return value
+
+    return parse
+
+
 def run_generate(args: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
     sub = parser.add_subparsers(dest="format", required=True)
@@ -133,9 +148,9 @@ def run_generate(args: list[str]) -> None:
     for name, (text, folders) in RECORDING_GENERATORS.items():
         recordings = sub.add_parser(name, help=text)
         recordings.add_argument("--out", required=True, help=f"output folder; {folders} are written inside")
-        recordings.add_argument("--num-recordings", type=int, default=4)
+        recordings.add_argument("--num-recordings", type=_positive(int), default=4)
         recordings.add_argument("--seed", type=int, default=0)
-        recordings.add_argument("--duration-s", type=float, default=None, help="length of each recording")
+        recordings.add_argument("--duration-s", type=_positive(float), default=None, help="length of each recording")
         recordings.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     opts = parser.parse_args(args)
     if opts.format == "av2":
