@@ -216,6 +216,9 @@ def test_exid_lane_columns_name_the_lanelet_under_the_vehicle(generated):
         inside[rows] = PolygonPath(lanelets[int(lanelet_id)]).contains_points(front[rows], radius=0.3) | \
             PolygonPath(lanelets[int(lanelet_id)][::-1]).contains_points(front[rows], radius=0.3)  # fmt: skip
     assert inside.mean() > 0.99
+    # Positions along and across the lanelet stay on it (SUMO's nominal lane lengths are rescaled to the drawn ones).
+    assert (t.lonLaneletPos >= 0).all() and (t.lonLaneletPos <= t.laneletLength + 1e-3).all()
+    assert (t.latLaneCenterOffset.abs() <= t.laneWidth / 2 + 0.05).all()
     # The same-lane leader is on the same lanelet, further along it, and leadDHW is the gap to its rear bumper.
     rows = t.set_index(["frame", "trackId"])
     led = t[t.leadId >= 0]

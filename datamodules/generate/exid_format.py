@@ -7,7 +7,8 @@ map ``out_dir/maps/lanelet2/0_cologne_butzweiler/location0.osm`` (exiD v2.1's la
 ``lane``/``pos``, lane changes taking :data:`~datamodules.generate.sumo_engine.SMOOTH_LANE_CHANGE_S`):
 
 - ``laneletId`` is the map's lanelet of that SUMO lane, ``laneWidth`` / ``laneletLength`` its width and length;
-  ``lonLaneletPos`` the front bumper's distance along it (SUMO's ``pos``) and ``latLaneCenterOffset`` the front
+  ``lonLaneletPos`` the front bumper's distance along it (SUMO's ``pos``, scaled from the lane's nominal length
+  to its drawn one, which netconvert's cuts at junctions make differ) and ``latLaneCenterOffset`` the front
   bumper's signed distance left of its centerline; ``laneChange`` is 1 on the frame where SUMO moves the vehicle to
   another lane of the same road;
 - ``lead*`` / ``rear*`` / ``left*`` / ``right*`` are the neighbours on the same and the adjacent lanes of the same road
@@ -71,7 +72,9 @@ def exid_lane_columns(
     if sim.lane_ids is None:
         raise ValueError("exiD's lane columns need a run with lanes (run_sumo(..., lanes=True))")
     lane = sim.lane_ids[agent, step].astype(str)
-    pos = sim.lane_positions[agent, step]
+    drawn = {k: _arc_length(road_map.lanes[k].centerline)[-1] for k in np.unique(lane)}
+    scale = {k: drawn[k] / road_map.lanes[k].length if road_map.lanes[k].length > 0 else 1.0 for k in drawn}
+    pos = sim.lane_positions[agent, step] * np.array([scale[k] for k in lane])
     length = sim.lengths[agent]
     speed = sim.speeds[agent, step]
     centre = sim.positions[agent, step]
@@ -111,7 +114,7 @@ def exid_lane_columns(
         "laneletId": np.array([lanelet_of_lane[k] for k in lane], dtype=np.int64),
         "laneChange": changed.astype(np.int64),
         "lonLaneletPos": pos,
-        "laneletLength": np.array([_arc_length(road_map.lanes[k].centerline)[-1] for k in lane]),
+        "laneletLength": np.array([drawn[k] for k in lane]),
         "leadDHW": gap,
         "leadDV": dv,
         "leadTHW": thw,

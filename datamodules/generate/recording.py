@@ -9,7 +9,7 @@ A writer for a new dataset (rounD, exiD, highD, INTERACTION, ...) needs nothing 
     ``left_boundary``/``right_boundary`` (the centerline offset by half the width), ``successors``/``predecessors``
     (lane ids, from SUMO's connections, through the internal lanes), ``left_neighbor``/``right_neighbor`` (same
     edge, same direction), ``kind`` (``VEHICLE``, ``BIKE``, ``BUS``), ``speed_limit`` and ``edge`` / ``index``
-    (SUMO's edge id and lane index, 0 = rightmost).
+    (SUMO's edge id and lane index, 0 = rightmost), ``length`` (SUMO's nominal length, which its ``pos`` counts).
   - ``crossings``: pedestrian crossings, each a :class:`MapCrossing` with its ``centerline`` across the road,
     ``width`` and the two long ``edges`` (``edge1``, ``edge2``).
   - ``junctions``: junction outlines (closed polygons) and ``road_areas``: one outline per road (the union of its
@@ -69,6 +69,8 @@ class MapLane:
     predecessors: list[str] = field(default_factory=list)
     left_neighbor: Optional[str] = None
     right_neighbor: Optional[str] = None
+    #: SUMO's nominal length of the lane (what its ``pos`` counts), which can differ from the drawn centerline's.
+    length: float = 0.0
 
     @property
     def left_boundary(self) -> np.ndarray:
@@ -205,6 +207,7 @@ def read_road_map(net_file: Path) -> RoadMap:
                 speed_limit=float(lane.getSpeed()),
                 kind=_lane_kind(lane),
                 is_intersection=function == "internal",
+                length=float(lane.getLength()),
             )
         if function != "internal" and driven:
             # The road's outline: the left side of its leftmost lane and the right side of its rightmost.
