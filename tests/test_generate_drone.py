@@ -107,9 +107,9 @@ def test_velocities_and_headings_are_the_positions_derivatives(generated, name):
     fd = np.stack([x[2:] - x[:-2], y[2:] - y[:-2]], axis=1)[inner] / (2 * dt)
     v = t[[vxc, vyc]].to_numpy()[1:-1][inner]
     error = np.linalg.norm(fd - v, axis=1)
-    # The bulk of the rows agree to centimetres per second; a few percent do not, where SUMO moves a vehicle from
-    # one lane's drawn shape onto the next (its position jumps) or its front turns a polyline corner.
-    assert np.median(error) < 0.05 and np.mean(error < 1.0) > 0.95, np.percentile(error, [50, 90, 99])
+    # The bulk of the rows agree to centimetres per second; about 1 % do not, where a vehicle's front turns a sharp
+    # corner of SUMO's lane geometry (its box swings round faster than its centre moves sideways).
+    assert np.median(error) < 0.05 and np.mean(error < 1.0) > 0.98, np.percentile(error, [50, 90, 99])
     speed_error = np.abs(np.linalg.norm(fd, axis=1) - np.linalg.norm(v, axis=1))
     assert np.mean(speed_error < 0.3) > 0.95, np.percentile(speed_error, [50, 90, 99])
     if heading is not None:

@@ -112,7 +112,7 @@ def write_recording(out_dir: Path, index: int, location_id: int, seed: int, dura
     num_frames = int(round(duration_s * FRAME_RATE))
     run = run_sumo(
         spec, [int(seed), int(recording_id), 2], end_s=WARMUP_S + duration_s, step_s=1.0 / FRAME_RATE,
-        level=level or HIGHD_DEMAND, lanes=True, body_on_path=True,
+        level=level or HIGHD_DEMAND, lanes=True, drone_motion=True,
     )  # fmt: skip
     sim = run.recording.window(int(round(WARMUP_S * FRAME_RATE)), num_frames)
     upper, lower, top = lane_markings(run.road_map)

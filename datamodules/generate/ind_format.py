@@ -104,8 +104,8 @@ class LevelXGenerator:
         y < 0 (the image's top-left corner is the origin, as in every levelX frame) with :data:`FRAME_MARGIN_M`.
     recording_meta_extra : ``(column, value)`` after inD's 15 recordingMeta columns.
     lanes : the simulation reports lanes (vehicle-only networks) and ``extra_columns`` writes columns from them.
-    body_on_path : boxes follow the vehicles' paths (:func:`datamodules.generate.recording.body_on_path`), not
-        SUMO's per-segment angle (inD keeps the latter, which its measured demo figures were made on).
+    drone_motion : continuous motion (smooth lane changes, boxes on their paths: ``run_sumo(drone_motion=True)``);
+        inD keeps SUMO's raw motion, which the figures measured on it were made with.
     """
 
     fmt: LevelXFormat
@@ -119,7 +119,7 @@ class LevelXGenerator:
     recording_meta_extra: tuple[tuple[str, object], ...] = ()
     lanes: bool = False
     extra_columns: Optional[ExtraColumns] = None
-    body_on_path: bool = False
+    drone_motion: bool = False
 
     @property
     def class_of(self) -> dict[AgentClass, str]:
@@ -371,7 +371,7 @@ def write_recording(
         step_s=1.0 / FRAME_RATE,
         level=level or generator.demand,
         lanes=generator.lanes,
-        body_on_path=generator.body_on_path,
+        drone_motion=generator.drone_motion,
     )
     # The recording starts once the junction is busy, as a real one does.
     sim = run.recording.window(int(round(WARMUP_S * FRAME_RATE)), num_frames)

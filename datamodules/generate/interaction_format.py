@@ -93,7 +93,7 @@ def write_recording(out_dir: Path, scenario_index: int, number: int, recording_i
     run = run_sumo(
         scenario_network(scenario_index, seed), [int(seed), int(recording_index), 3],
         end_s=WARMUP_S + duration_s, step_s=STEP_MS / 1000, level=level or INTERACTION_DEMAND,
-        body_on_path=True,
+        drone_motion=True,
     )  # fmt: skip
     sim = run.recording.window(int(round(WARMUP_S * 1000 / STEP_MS)), num_steps)
     offset = SITE_CENTRE - site_centre(run.road_map, None)

@@ -35,5 +35,5 @@ ROUND_GENERATOR = LevelXGenerator(
     speed_limit=ROUND_SPEED_LIMIT,
     map_file="location{location_id}.osm",
     anchor_junction=None,
-    body_on_path=True,
+    drone_motion=True,
 )

@@ -14,8 +14,7 @@ import numpy as np
 
 from datamodules.generate import demand, networks, sumo_engine
 from datamodules.generate.networks import NetworkKind
-from datamodules.generate.recording import Recording, RoadMap, read_recording, read_road_map
-from datamodules.generate.recording import body_on_path as follow_path
+from datamodules.generate.recording import Recording, RoadMap, body_on_path, read_recording, read_road_map
 
 
 @dataclass
@@ -39,15 +38,15 @@ def run_sumo(
     demand_end_s: float | None = None,
     level: demand.DemandLevel = demand.DemandLevel(),
     lanes: bool = False,
-    body_on_path: bool = False,
+    drone_motion: bool = False,
 ) -> SimulationRun:
     """Simulate ``spec`` from 0 to ``end_s`` at ``step_s``.
 
-    ``lanes`` (vehicle-only networks): the recording also gets each vehicle's lane and position along it, and lane
-    changes take :data:`~datamodules.generate.sumo_engine.SMOOTH_LANE_CHANGE_S` (see :func:`sumo_engine.simulate`).
+    ``lanes`` (vehicle-only networks): the recording also gets each vehicle's lane and position along it.
 
-    ``body_on_path``: vehicles' boxes follow their paths (:func:`recording.body_on_path`) instead of SUMO's
-    per-segment angle.
+    ``drone_motion``: motion as a camera above the road records it, continuous: lane changes take
+    :data:`~datamodules.generate.sumo_engine.SMOOTH_LANE_CHANGE_S` instead of one step, and the vehicles' boxes
+    follow their paths (:func:`recording.body_on_path`) instead of SUMO's per-segment angle.
 
     ``demand_end_s`` (default ``end_s``) is when the flows stop; keeping it fixed while ``end_s`` varies makes a
     shorter run an exact prefix of a longer one, so a scene does not depend on how many scenes are cut from a run.
@@ -59,11 +58,12 @@ def run_sumo(
         net_file = networks.build_network(spec, folder)
         routes = demand.write_routes(spec, rng, folder / "demand.rou.xml", demand_end_s or end_s, level)
         fcd_file = sumo_engine.simulate(
-            net_file, routes, folder / "fcd.parquet", step_s=step_s, end_s=end_s, seed=sumo_seed, lanes=lanes
+            net_file, routes, folder / "fcd.parquet", step_s=step_s, end_s=end_s, seed=sumo_seed, lanes=lanes,
+            smooth_lane_changes=drone_motion,
         )
         road_map = read_road_map(net_file)
         fcd = sumo_engine.read_fcd(fcd_file)
     recording = read_recording(fcd, step_s, demand.type_table())
-    if body_on_path:
-        recording = follow_path(recording)
+    if drone_motion:
+        recording = body_on_path(recording)
     return SimulationRun(spec.kind, road_map, recording)

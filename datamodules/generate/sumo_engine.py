@@ -87,20 +87,29 @@ FCD_ATTRIBUTES = ("x", "y", "angle", "type", "speed")
 #: Extra FCD attributes of vehicles: the lane each is on and the front bumper's distance along it, in metres
 #: (SUMO's parquet writer needs every attribute on every row, and persons have no lane: vehicle-only runs).
 LANE_ATTRIBUTES = ("lane", "pos")
-#: Seconds a lane change takes where a writer wants lanes changed smoothly (SUMO's default, 0, is a jump).
+#: Seconds a lane change takes where a writer wants lanes changed smoothly (SUMO's default, 0, is a sideways jump
+#: of a lane width in one step).
 SMOOTH_LANE_CHANGE_S = 3.0
 
 
 def simulate(
-    net_file: Path, route_file: Path, out: Path, *, step_s: float, end_s: float, seed: int, lanes: bool = False
+    net_file: Path,
+    route_file: Path,
+    out: Path,
+    *,
+    step_s: float,
+    end_s: float,
+    seed: int,
+    lanes: bool = False,
+    smooth_lane_changes: bool = False,
 ) -> Path:
     """Run ``sumo`` and write its floating-car data (every vehicle and person at every step) as parquet ``out``.
 
-    ``lanes``: also write :data:`LANE_ATTRIBUTES` (vehicle-only networks) and change lanes over
-    :data:`SMOOTH_LANE_CHANGE_S` instead of in one step.
+    ``lanes``: also write :data:`LANE_ATTRIBUTES` (vehicle-only networks). ``smooth_lane_changes``: vehicles change
+    lanes over :data:`SMOOTH_LANE_CHANGE_S` instead of in one step.
     """
     attributes = FCD_ATTRIBUTES + (LANE_ATTRIBUTES if lanes else ())
-    lane_options = ["--lanechange.duration", repr(SMOOTH_LANE_CHANGE_S)] if lanes else []
+    lane_options = ["--lanechange.duration", repr(SMOOTH_LANE_CHANGE_S)] if smooth_lane_changes else []
     run_tool(
         "sumo",
         [
