@@ -18,7 +18,7 @@ from datamodules.scene import SceneArrays
 log = logging.getLogger(__name__)
 
 #: Bump when the extractors change what they write, so that old caches are rebuilt.
-CACHE_FORMAT_VERSION = 2  # 2: agent sizes and drivable areas
+CACHE_FORMAT_VERSION = 3  # 2: agent sizes and drivable areas; 3: drivable areas near every scored agent
 
 
 @dataclass(frozen=True)

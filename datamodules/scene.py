@@ -234,7 +234,8 @@ def make_scene(
     agent_size : (A, 2) length, width in metres; rows that are not positive (inD's pedestrians record 0) and a
         missing array take the class defaults.
     drivable_polygons : rings (N_i, 2) in the dataset frame whose union is the drivable area; those whose bounding
-        box comes within ``map_radius_m`` of the ego are kept whole (a polygon cannot be cut like a polyline).
+        box comes within ``map_radius_m`` of the ego or of a scored agent at the present are kept whole (a polygon
+        cannot be cut like a polyline).
 
     Raises
     ------
@@ -271,7 +272,12 @@ def make_scene(
     if agent_size is not None:
         given = np.asarray(agent_size, dtype=np.float32).reshape(-1, 2)
         sizes = np.where((given > 0).all(axis=1, keepdims=True), given, sizes)
-    drivable_points, drivable_mask = _crop_polygons(drivable_polygons or [], origin, rotation, map_radius_m)
+    # The drivable area near the ego and near every scored agent: the off-road rate needs it wherever a scored
+    # agent drives, and a site can be wider than the map radius (an agent 200 m away is not off-road for want of map).
+    present = num_history_steps - 1
+    scored_now = np.asarray(scored_mask, dtype=bool) & window_valid[:, present]
+    centres = np.concatenate([np.zeros((1, 2)), window[scored_now, present, :2]])
+    drivable_points, drivable_mask = _crop_polygons(drivable_polygons or [], origin, rotation, map_radius_m, centres)
 
     return SceneArrays(
         scenario_id=str(scenario_id),
@@ -295,15 +301,18 @@ def make_scene(
     )
 
 
-def _crop_polygons(polygons: list[np.ndarray], origin: np.ndarray, rotation: float, radius_m: float):
-    """Polygons into the scene frame, those whose bounding box meets the disc of ``radius_m``, padded."""
+def _crop_polygons(
+    polygons: list[np.ndarray], origin: np.ndarray, rotation: float, radius_m: float, centres: np.ndarray
+):
+    """Polygons into the scene frame, those whose bounding box meets a disc of ``radius_m`` about one of ``centres``
+    (K, 2) (scene frame), padded."""
     kept = []
     for ring in polygons:
         ring = to_scene_frame(np.asarray(ring, dtype=np.float64).reshape(-1, 2), origin, rotation)
         if len(ring) < 3:
             continue
-        nearest = np.clip(0.0, ring.min(axis=0), ring.max(axis=0))  # the box's point nearest to the ego
-        if float(nearest @ nearest) <= radius_m**2:
+        nearest = np.clip(centres, ring.min(axis=0), ring.max(axis=0))  # each box's point nearest to each centre
+        if float(((nearest - centres) ** 2).sum(axis=1).min()) <= radius_m**2:
             kept.append(ring)
     width = max([len(r) for r in kept], default=1)
     points = np.zeros((len(kept), width, 2), np.float32)

@@ -91,3 +91,33 @@ def test_off_road_rate_on_an_l_shaped_road():
     assert math.isnan(float(metric.compute()))
     metric.update(torch.from_numpy(traj)[None], vehicles, *road)
     assert float(metric.compute()) == pytest.approx(1 / 3)
+
+
+def test_a_scene_keeps_the_drivable_area_near_every_scored_agent():
+    """A site wider than the map radius: the road under a scored agent 300 m from the ego is kept, so the agent is
+    not off-road for want of map; the road under an unscored agent as far away is not needed and is left out."""
+    from datamodules.scene import make_scene
+
+    def square(cx, cy, half=10.0):
+        return np.array([[cx - half, cy - half], [cx + half, cy - half], [cx + half, cy + half], [cx - half, cy + half]])
+
+    steps = 5
+    states = np.zeros((3, steps, 5))
+    states[:, :, 3] = 1.0  # moving along +x in the dataset frame
+    states[1, :, 0] = 300.0  # scored, far
+    states[2, :, 1] = -300.0  # not scored, as far
+    scene = make_scene(
+        scenario_id="wide", track_ids=["ego", "far_scored", "far_unscored"], states=states,
+        valid=np.ones((3, steps), bool), agent_type=np.zeros(3, np.int64), scored_mask=np.array([True, True, False]),
+        ego_index=0, present_index=steps - 1, num_history_steps=steps, num_future_steps=0, polylines=[],
+        polyline_types=[], map_radius_m=150.0, has_future=False,
+        drivable_polygons=[square(0, 0), square(300, 0), square(0, -300)],
+    )
+    kept_centres = sorted(tuple(np.round(ring.mean(axis=0)).astype(int)) for ring in scene.drivable_points)
+    # The scene frame is centred on the ego, heading +x: the dataset's (300, 0) stays (300, 0).
+    assert kept_centres == [(0, 0), (300, 0)]
+    rate = OffRoadRate(1)
+    trajectories = torch.tensor([[[[0.0, 0.0]], [[300.0, 0.0]], [[0.0, -300.0]]]])
+    rate.update(trajectories, torch.tensor([[True, True, False]]), torch.from_numpy(scene.drivable_points)[None],
+                torch.from_numpy(scene.drivable_point_mask)[None], torch.ones(1, len(scene.drivable_points), dtype=torch.bool))
+    assert float(rate.compute()) == 0.0
