@@ -9,7 +9,7 @@ A writer for a new dataset (rounD, exiD, highD, INTERACTION, ...) needs nothing 
     ``left_boundary``/``right_boundary`` (the centerline offset by half the width), ``successors``/``predecessors``
     (lane ids, from SUMO's connections, through the internal lanes), ``left_neighbor``/``right_neighbor`` (same
     edge, same direction), ``kind`` (``VEHICLE``, ``BIKE``, ``BUS``), ``speed_limit`` and ``edge`` / ``index``
-    (SUMO's edge id and lane index, 0 = rightmost).
+    (SUMO's edge id and lane index, 0 = rightmost), ``length`` (SUMO's nominal length, which its ``pos`` counts).
   - ``crossings``: pedestrian crossings, each a :class:`MapCrossing` with its ``centerline`` across the road,
     ``width`` and the two long ``edges`` (``edge1``, ``edge2``).
   - ``junctions``: junction outlines (closed polygons) and ``road_areas``: one outline per road (the union of its
@@ -24,6 +24,8 @@ A writer for a new dataset (rounD, exiD, highD, INTERACTION, ...) needs nothing 
   - ``headings`` (N, T): radians, counter-clockwise from +x (SUMO's angle is degrees clockwise from north);
   - ``velocities`` (N, T, 2) and ``speeds`` (N, T); ``valid`` (N, T): the agent exists at that step (values are 0
     elsewhere). Each agent exists over one contiguous run of steps.
+  - ``lane_ids`` (N, T) SUMO lane ids (``""`` where invalid) and ``lane_positions`` (N, T): the front bumper's
+    distance along that lane, in metres; only for runs that asked SUMO for lanes (vehicle-only networks), else None.
 
   Everything in it is exact simulation output: sensor range, tracker noise and dropouts belong to the writers.
   :meth:`Recording.window` cuts a scene out of it.
@@ -67,6 +69,8 @@ class MapLane:
     predecessors: list[str] = field(default_factory=list)
     left_neighbor: Optional[str] = None
     right_neighbor: Optional[str] = None
+    #: SUMO's nominal length of the lane (what its ``pos`` counts), which can differ from the drawn centerline's.
+    length: float = 0.0
 
     @property
     def left_boundary(self) -> np.ndarray:
@@ -109,6 +113,8 @@ class Recording:
     velocities: np.ndarray
     speeds: np.ndarray
     valid: np.ndarray
+    lane_ids: Optional[np.ndarray] = None
+    lane_positions: Optional[np.ndarray] = None
 
     @property
     def num_steps(self) -> int:
@@ -129,6 +135,8 @@ class Recording:
             velocities=self.velocities[keep, cut],
             speeds=self.speeds[keep, cut],
             valid=self.valid[keep, cut],
+            lane_ids=None if self.lane_ids is None else self.lane_ids[keep, cut],
+            lane_positions=None if self.lane_positions is None else self.lane_positions[keep, cut],
         )
 
 
@@ -199,6 +207,7 @@ def read_road_map(net_file: Path) -> RoadMap:
                 speed_limit=float(lane.getSpeed()),
                 kind=_lane_kind(lane),
                 is_intersection=function == "internal",
+                length=float(lane.getLength()),
             )
         if function != "internal" and driven:
             # The road's outline: the left side of its leftmost lane and the right side of its rightmost.
@@ -265,6 +274,13 @@ def read_recording(fcd: dict[str, np.ndarray], step_s: float, vehicle_types: dic
     headings[agent, steps] = heading
     speeds[agent, steps] = fcd["speed"]
     valid[agent, steps] = True
+    lanes = {}
+    if "lane" in fcd and "pos" in fcd:
+        lane_ids = np.full((num_agents, num_steps), "", dtype=object)
+        lane_positions = np.zeros((num_agents, num_steps))
+        lane_ids[agent, steps] = fcd["lane"]
+        lane_positions[agent, steps] = fcd["pos"]
+        lanes = dict(lane_ids=lane_ids, lane_positions=lane_positions)
     return Recording(
         step_s=float(step_s),
         agent_ids=[str(ids[i]) for i in order],
@@ -276,4 +292,46 @@ def read_recording(fcd: dict[str, np.ndarray], step_s: float, vehicle_types: dic
         velocities=speeds[..., None] * np.stack([np.cos(headings), np.sin(headings)], axis=-1) * valid[..., None],
         speeds=speeds,
         valid=valid,
+        **lanes,
     )
+
+
+def body_on_path(recording: Recording) -> Recording:
+    """Each vehicle's box put on its own path: the rear where the front bumper was one length of path earlier.
+
+    SUMO reports the front bumper (exact, continuous along the lanes) with the angle of the lane segment it is on,
+    which is constant along a segment and jumps at the polyline's corners; a centre placed half a length behind the
+    front along that angle jumps too (decimetres on a roundabout). Here the heading is the direction from the rear
+    point to the front, and the centre their midpoint, as for a body whose both ends follow the path; before the
+    front has covered one length (a track's start), the missing part of the path is SUMO's first angle extended
+    backwards.
+
+    Speeds are the front's speed along its drawn path (the derivative of its arc length), not SUMO's ``speed``: SUMO
+    advances a vehicle by its lane's nominal length, which differs from the drawn shape's where netconvert cuts
+    lanes at junctions (up to ~20 % on a small roundabout's ring), so its speed is not how fast the box moves.
+    Velocities are that speed along the new heading. Persons are unchanged.
+    """
+    positions, headings = recording.positions.copy(), recording.headings.copy()
+    speeds = recording.speeds.copy()
+    for i, agent_class in enumerate(recording.agent_classes):
+        steps = np.flatnonzero(recording.valid[i])
+        if agent_class == AgentClass.PEDESTRIAN or len(steps) < 2:
+            continue
+        length = recording.lengths[i]
+        h0 = recording.headings[i, steps]
+        front = recording.positions[i, steps] + 0.5 * length * np.stack([np.cos(h0), np.sin(h0)], axis=1)
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(front, axis=0), axis=1))]
+        target = arc - length
+        rear = np.stack([np.interp(target, arc, front[:, 0]), np.interp(target, arc, front[:, 1])], axis=1)
+        before = target < 0
+        back = np.stack([np.cos(h0[0]), np.sin(h0[0])])
+        rear[before] = front[0] + target[before, None] * back
+        chord = front - rear
+        ok = np.linalg.norm(chord, axis=1) > 0.5 * length
+        heading = np.where(ok, np.arctan2(chord[:, 1], chord[:, 0]), h0)
+        headings[i, steps] = heading
+        positions[i, steps] = front - 0.5 * length * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        speeds[i, steps] = np.gradient(arc, recording.step_s)
+    direction = np.stack([np.cos(headings), np.sin(headings)], axis=-1)
+    velocities = speeds[..., None] * direction * recording.valid[..., None]
+    return replace(recording, positions=positions, headings=headings, speeds=speeds, velocities=velocities)
