@@ -154,14 +154,40 @@ def test_fused_graph_hoists_loop_invariant_work(export_artifacts, torch_model, t
     from vrd_lightning.fused_graph import build_fused_dream
 
     spec = io_spec(torch_model.config, 40)["dream"]
-    plain = tmp_path / "plain.onnx"
+    plain, no_shapes = tmp_path / "plain.onnx", tmp_path / "no_shapes.onnx"
     build_fused_dream(export_artifacts / "rssm_step.onnx", plain, torch_model.schedule, spec, hoist=False)
+    build_fused_dream(export_artifacts / "rssm_step.onnx", no_shapes, torch_model.schedule, spec, hoist_shapes=False)
     steps = torch_model.config.num_model_steps
-    step_nodes = len(onnx.load(str(export_artifacts / "rssm_step.onnx")).graph.node)
+    step = onnx.load(str(export_artifacts / "rssm_step.onnx")).graph
+    step_nodes = len(step.node)
+    assert [n.domain for n in step.node if n.op_type == "Attention"] == ["com.microsoft"]  # the fused attention
     plain_nodes = len(onnx.load(str(plain)).graph.node)
-    hoisted_nodes = len(onnx.load(str(export_artifacts / "dream.onnx")).graph.node)
-    assert plain_nodes >= steps * step_nodes  # every step's copy, plus the plan slices and the output
-    assert hoisted_nodes < 0.8 * plain_nodes  # weights' and shapes' work done once, not per step
+    no_shape_nodes = len(onnx.load(str(no_shapes)).graph.node)
+    hoisted = onnx.load(str(export_artifacts / "dream.onnx")).graph
+    # every step's copy (the last step's replan is dead: nothing reads its action), the plan slices, the output
+    assert plain_nodes >= (steps - 1) * step_nodes
+    assert no_shape_nodes < 0.8 * plain_nodes  # weights' work done once, not per step
+    step_shapes = sum(n.op_type == "Shape" for n in step.node)
+    assert step_shapes > 0 and sum(n.op_type == "Shape" for n in hoisted.node) <= step_shapes + 1  # one set, not one per step
+    assert len(hoisted.node) < no_shape_nodes
+    # no dead nodes: every node's output is read by another node or is the graph's output
+    read = {i for n in hoisted.node for i in n.input} | {o.name for o in hoisted.output}
+    assert all(any(o in read for o in n.output) for n in hoisted.node)
+
+
+def test_fused_graph_refuses_to_hoist_shapes_that_depend_on_values(export_artifacts, torch_model, tmp_path):
+    from onnx import helper
+
+    from vrd_lightning.export import io_spec
+    from vrd_lightning.fused_graph import build_fused_dream
+
+    step = onnx.load(str(export_artifacts / "rssm_step.onnx"))
+    step.graph.node.append(helper.make_node("NonZero", ["active"], ["nonzero_of_active"]))
+    path = tmp_path / "step_with_nonzero.onnx"
+    onnx.save(step, str(path))
+    spec = io_spec(torch_model.config, 40)["dream"]
+    with pytest.raises(ValueError, match="value-dependent shapes.*NonZero"):
+        build_fused_dream(path, tmp_path / "dream.onnx", torch_model.schedule, spec)
 
 
 def test_runtime_rejects_bad_artifacts(export_artifacts, tmp_path):

@@ -7,7 +7,9 @@ imports torch.
 Outputs in ``--out_dir``:
 
 * ``encoder.onnx`` -- :meth:`VRDModel.encode_scene`; batch, agents, polylines and points are dynamic.
-* ``rssm_step.onnx`` -- :meth:`VRDModel.dream_step`; batch and agents are dynamic (for streaming and custom loops).
+* ``rssm_step.onnx`` -- :meth:`VRDModel.dream_step`, traced from its export form
+  (:class:`~vrd_lightning.model.inference_step.InferenceStep`: the same function in fewer graph nodes) and checked
+  against ``dream_step`` itself; batch and agents are dynamic (for streaming and custom loops).
 * ``dream.onnx`` -- :meth:`VRDModel.dream_from` over the model's whole horizon: the step graph unrolled by the
   same :func:`~vrd_lightning.model.dream_loop.run_dream` loop (:mod:`vrd_lightning.fused_graph`), so one onnxruntime
   call dreams the whole horizon for every row of the batch (the server batches the requested worlds as rows).
@@ -75,6 +77,14 @@ def encoder_graph(model) -> _Graph:
 
 
 def step_graph(model) -> _Graph:
+    """The step as exported: :class:`~vrd_lightning.model.inference_step.InferenceStep` (``dream_step`` in fewer ops)."""
+    from vrd_lightning.model.inference_step import InferenceStep
+
+    return _Graph(InferenceStep(model), "forward", STEP_OUTPUTS)
+
+
+def reference_step_graph(model) -> _Graph:
+    """:meth:`VRDModel.dream_step` itself (the training path): what the exported step graph is checked against."""
     return _Graph(model, "dream_step", STEP_OUTPUTS)
 
 
@@ -218,7 +228,7 @@ def _atan2_symbolic(g, y, x):
     return g.op("Where", g.op("Less", x, zero), left_half, atan)
 
 
-def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path) -> None:
+def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path, custom_opsets: dict | None = None) -> None:
     input_names = [e["name"] for e in spec["inputs"]]
     output_names = [e["name"] for e in spec["outputs"]]
     dynamic = {**_dynamic_axes(spec["inputs"]), **_dynamic_axes(spec["outputs"])}
@@ -234,6 +244,7 @@ def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path) -> Non
                 output_names=output_names,
                 dynamic_axes=dynamic,
                 opset_version=OPSET,
+                custom_opsets=custom_opsets,
                 do_constant_folding=True,
                 dynamo=False,
             )
@@ -319,7 +330,9 @@ def export_model(
         fp32_dir.mkdir()
         with torch.no_grad():
             for name, (module, example) in traced.items():
-                _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name])
+                # The step uses onnxruntime's contrib ops (its fused attention, vrd_lightning.model.inference_step).
+                opsets = {"com.microsoft": 1} if name == "rssm_step" else None
+                _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name], opsets)
         build_fused_dream(fp32_dir / STEP_NAME, fp32_dir / DREAM_NAME, model.schedule, spec["dream"])
         if check:
             with torch.no_grad():
@@ -399,7 +412,7 @@ def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1
     enc_in, step_in = example_inputs(model.config, num_history_steps, batch=3, agents=9, polylines=4, points=12, seed=1)
     checks = [
         (ENCODER_NAME, encoder_graph(model), enc_in, ENCODER_INPUTS, ENCODER_OUTPUTS),
-        (STEP_NAME, step_graph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
+        (STEP_NAME, reference_step_graph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
         (DREAM_NAME, dream_graph(model), dream_example(model.config, step_in, seed=1), DREAM_INPUTS, DREAM_OUTPUTS),
     ]
     for name, module, inputs, in_names, out_names in checks:

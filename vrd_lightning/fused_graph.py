@@ -10,7 +10,10 @@ onnxruntime needed tens of seconds to load.
 Work that cannot change from one step to the next is done once (``hoist=True``): every node of the step graph whose
 inputs are all loop-invariant -- weights, constants, the inputs fixed over the dream (``target``, ``active``,
 ``ego_mask``, ``use_ego_plan``) and the *shapes* of the carried inputs (their shapes never change) -- is emitted once
-and shared by all steps.
+and shared by all steps. So is every ``Shape`` (``hoist_shapes=True``): a step's inputs have the same shapes in
+every step, so each of its tensors does too, and the shape arithmetic that torch's tracer emits around every
+reshape (``Shape``, ``Gather``, ``Unsqueeze``, ``Concat``: a third of the step graph's nodes) is computed once, from
+the first step's tensors. (A step graph with an op whose output shape depends on values is refused that.)
 """
 
 from __future__ import annotations
@@ -21,6 +24,9 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from vrd_lightning.model.dream_loop import CARRIED, FIXED, DreamSchedule, run_dream
+
+#: Ops whose output shape depends on input *values*: with one in the step graph, shapes may differ between steps.
+VALUE_DEPENDENT_SHAPES = frozenset({"NonZero", "Unique", "TopK", "Compress", "Loop", "If", "Scan", "Range", "Tile"})
 
 
 class _Builder:
@@ -93,10 +99,17 @@ class _OnnxOps:
 class _StepInliner:
     """``step(**inputs)`` for :func:`run_dream`: appends one renamed copy of the step graph's nodes."""
 
-    def __init__(self, step: onnx.ModelProto, builder: _Builder, carried_shapes_from: dict[str, str], hoist: bool):
+    def __init__(
+        self, step: onnx.ModelProto, builder: _Builder, carried_shapes_from: dict[str, str], hoist: bool,
+        hoist_shapes: bool = False,
+    ):
         self.graph = step.graph
         self.builder = builder
         self.hoist = hoist
+        dependent = sorted({n.op_type for n in step.graph.node} & VALUE_DEPENDENT_SHAPES)
+        if hoist_shapes and dependent:
+            raise ValueError(f"cannot hoist shapes: the step graph has ops with value-dependent shapes {dependent}")
+        self.hoist_shapes = hoist and hoist_shapes
         self.carried_shapes_from = carried_shapes_from
         self.invariant: dict[str, str] = {init.name: init.name for init in self.graph.initializer}
         self.calls = 0
@@ -109,8 +122,10 @@ class _StepInliner:
         invariant_here = set(self.invariant) | fixed if self.hoist else set(self.invariant)
         for node in self.graph.node:
             is_shape_of_carried = node.op_type == "Shape" and node.input[0] in CARRIED
+            # Any tensor's shape is the same in every step: the first step's Shape serves them all.
+            is_shape = self.hoist_shapes and node.op_type == "Shape"
             hoistable = self.hoist and (
-                all(i in invariant_here or i == "" for i in node.input) or is_shape_of_carried
+                all(i in invariant_here or i == "" for i in node.input) or is_shape_of_carried or is_shape
             )
             if hoistable and all(o in self.invariant for o in node.output):
                 continue  # emitted by an earlier step
@@ -140,12 +155,25 @@ class _StepInliner:
         }
 
 
+def _live_nodes(nodes: list[onnx.NodeProto], outputs: list[str]) -> list[onnx.NodeProto]:
+    """``nodes`` less those no graph output depends on (with shapes hoisted, a step's copy of a tensor that only fed
+    a ``Shape`` is dead: onnxruntime would still run it)."""
+    needed = set(outputs)
+    live = []
+    for node in reversed(nodes):
+        if any(o in needed for o in node.output):
+            live.append(node)
+            needed.update(i for i in node.input if i)
+    return live[::-1]
+
+
 def build_fused_dream(
     step_path: str | Path,
     out_path: str | Path,
     schedule: DreamSchedule,
     spec: dict,
     hoist: bool = True,
+    hoist_shapes: bool = True,
 ) -> None:
     """Write the fused dream graph for ``schedule``'s whole horizon from the step graph at ``step_path``.
 
@@ -156,7 +184,7 @@ def build_fused_dream(
     inputs = {e["name"]: _Value(builder, e["name"]) for e in spec["inputs"]}
     batch_shape = builder.node("Shape", ["state"], "batch_shape", end=1)
     carried_shapes = {name: name for name in CARRIED}  # Shape(initial carried input) == Shape(any step's)
-    inliner = _StepInliner(step, builder, carried_shapes, hoist)
+    inliner = _StepInliner(step, builder, carried_shapes, hoist, hoist_shapes)
     initial = {name: inputs[name] for name in CARRIED + FIXED}
     substates, _ = run_dream(
         inliner, initial, inputs["ego_plan"], schedule.num_model_steps, schedule, _OnnxOps(builder, batch_shape)
@@ -164,6 +192,8 @@ def build_fused_dream(
     all_substates = builder.node("Concat", [s.name for s in substates], "substates", axis=2)
     positions = _Value(builder, all_substates)[:, :, :, 0:2]
     builder.nodes.append(helper.make_node("Identity", [positions.name], ["positions"], name="positions"))
+
+    builder.nodes = _live_nodes(builder.nodes, [e["name"] for e in spec["outputs"]])
 
     def value_info(entry):
         dtype = {"float32": TensorProto.FLOAT, "bool": TensorProto.BOOL, "int64": TensorProto.INT64}[entry["dtype"]]

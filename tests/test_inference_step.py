@@ -1,0 +1,46 @@
+"""The exported step (:class:`InferenceStep`) against the training path's :meth:`VRDModel.dream_step`, in torch."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from vrd_lightning.export import STEP_OUTPUTS, example_inputs
+from vrd_lightning.model.inference_step import FusedSelfAttention, InferenceStep
+from vrd_lightning.model.layers import AttentionBlock
+from vrd_lightning.model.world_model import VRDConfig, VRDModel
+
+
+@pytest.mark.parametrize("dt", [0.1, 0.5])
+@pytest.mark.parametrize("interaction", ["attention", "none"])
+def test_inference_step_computes_dream_step(dt, interaction):
+    torch.manual_seed(0)
+    model = VRDModel(VRDConfig(hidden_dim=32, model_dt_s=dt, interaction=interaction)).eval()
+    _, inputs = example_inputs(model.config, 40, batch=4, agents=7, seed=3)
+    named = dict(zip(("h", "z", "state", "action", "target", "active", "ego_mask"), inputs))
+    named["active"][1, 2:4] = False  # agents out of the dream, and rows with and without a given plan
+    inputs = (*named.values(), *inputs[7:])
+    assert inputs[-1].tolist() == [True, False, True, False]
+    with torch.no_grad():
+        expected, got = model.dream_step(*inputs), InferenceStep(model)(*inputs)
+    assert set(got) == set(STEP_OUTPUTS)
+    for name in STEP_OUTPUTS:
+        assert got[name].shape == expected[name].shape, name
+        # The same per-element arithmetic; only the planner's cut last layer sums its products in another order.
+        tolerance = 1e-4 if name == "action" else 1e-6
+        torch.testing.assert_close(got[name], expected[name], atol=tolerance, rtol=0, msg=name)
+    # the next action follows the given plan where one is given, the replan elsewhere
+    plan_end = inputs[8][:, 2 * model.config.substeps - 1] - got["state"][:, 0, :2]
+    torch.testing.assert_close(got["action"][[0, 2]], plan_end[[0, 2]])
+
+
+def test_fused_attention_is_the_attention_block():
+    torch.manual_seed(1)
+    block = AttentionBlock(32, 4).eval()
+    x = torch.randn(3, 6, 32)
+    mask = torch.tensor([[True] * 6, [True, True, False, True, False, False], [False] * 6])
+    with torch.no_grad():
+        attended = FusedSelfAttention.apply(block.norm1(x), block.qkv.weight, block.qkv.bias, mask, block.num_heads)
+        x1 = x + block.proj(attended)
+        got = x1 + block.ff(block.norm2(x1))
+        torch.testing.assert_close(got, block(x, mask), atol=1e-6, rtol=0)
