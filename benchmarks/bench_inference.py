@@ -8,7 +8,9 @@ The matrix: model step dt {0.1, 0.5} x dream {step loop, fused} x precision {fp3
 16, 64 and 128 agents, one thread, one world, 128 map polylines; plus torch eager (fp32) as the baseline, the
 accuracy deltas of each reduced-precision export against fp32 on its generated validation split (the export's
 own report, :mod:`vrd_lightning.precision`), and the session-option levers (graph optimization level, memory arena,
-spinning, loop-invariant hoisting in the fused graph), each alone against the default, at 64 agents and dt 0.1.
+spinning) and the export levers (:data:`DESIGN`: the re-expressed step graph, the fused attention node, hoisting
+in the fused graph), each alone against the default, at 64 agents and dt 0.1. Every row also splits its p50 into
+encode and dream.
 bf16 rows say why they are empty (onnxruntime's CPU provider has no bf16 kernels).
 
 Prints a table and writes ``benchmarks/results/bench_inference.json``.
@@ -35,6 +37,16 @@ PRECISIONS = ("fp32", "int8", "bf16")
 MODES = ("step loop", "fused")
 #: The issue's target: 64 agents, 6 s at dt 0.1, paper size, one thread, through the served runtime.
 TARGET = {"dt_s": 0.1, "agents": 64, "p50_ms": 25.0}
+#: What the matrix's exports and runtimes have on (each is a lever of :func:`measure_levers`, measured alone).
+DESIGN = {
+    "step_graph": "vrd_lightning.model.inference_step.InferenceStep (dream_step re-expressed in fewer nodes)",
+    "fused_attention_node": True,
+    "replan_first_point_only": True,
+    "fused_graph_hoists_loop_invariants": True,
+    "fused_graph_hoists_shapes": True,
+    "fused_graph_drops_dead_nodes": True,
+    "session": {"graph_optimization": "all", "memory_arena": True, "allow_spinning": False, "intra_op_threads": 1},
+}
 
 
 def synthetic_scene(num_agents: int, num_polylines: int = 128, seed: int = 0):
@@ -66,17 +78,26 @@ def percentiles(samples_ms: list[float]) -> dict:
 
 
 def interleaved(fns: dict, repeats: int, warmup: int) -> dict:
-    """Time every function ``repeats`` times, round-robin, so that drifts in machine load hit all alike."""
+    """Time every function ``repeats`` times, round-robin, so that drifts in machine load hit all alike.
+
+    A function that returns a :class:`serve.runtime.Forecast` also gets the p50 of its encode and dream parts.
+    """
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     samples = {name: [] for name in fns}
+    parts = {name: {} for name in fns}
     for _ in range(repeats):
         for name, fn in fns.items():
             t0 = time.perf_counter()
-            fn()
+            out = fn()
             samples[name].append((time.perf_counter() - t0) * 1e3)
-    return {name: percentiles(s) for name, s in samples.items()}
+            for part, ms in getattr(out, "timing_ms", {}).items():
+                parts[name].setdefault(part, []).append(ms)
+    return {
+        name: {**percentiles(s), **{f"{part}_p50_ms": round(float(np.median(v)), 2) for part, v in parts[name].items()}}
+        for name, s in samples.items()
+    }
 
 
 def paper_model(dt: float):
@@ -111,8 +132,7 @@ def main(argv=None) -> dict:
     from datamodules.av2_datamodule import Av2DataModule
     from datamodules.scene import pad_scenes
     from serve.runtime import Runtime, encoder_inputs
-    from vrd_lightning.export import checkpoint_input_contract, export_model, input_contract, io_spec, load_model
-    from vrd_lightning.fused_graph import build_fused_dream
+    from vrd_lightning.export import checkpoint_input_contract, export_model, input_contract, load_model
     from vrd_lightning.precision import Precision, PrecisionRejected, check_supported
 
     torch.set_num_threads(1)
@@ -166,11 +186,12 @@ def main(argv=None) -> dict:
             for (precision, mode), stats in timed.items():
                 row = {"dt_s": dt, "agents": agents, "mode": mode, "precision": precision, **stats}
                 matrix.append(row)
+                split = f" (encode {stats['encode_p50_ms']:.1f}, dream {stats['dream_p50_ms']:.1f})" if "encode_p50_ms" in stats else ""
                 print(f"dt={dt:g} agents={agents:4d} {mode:9s} {precision:16s} p50 {stats['p50_ms']:8.2f} "
-                      f"p99 {stats['p99_ms']:8.2f} ms", flush=True)
+                      f"p99 {stats['p99_ms']:8.2f} ms{split}", flush=True)
         if dt == TARGET["dt_s"] and not opts.no_levers and ("fp32", "fused") in runtimes:
             levers = measure_levers(work / "dt0.1-fp32", model, scenes.get(TARGET["agents"]) or scenes[max(scenes)],
-                                    opts, Runtime, build_fused_dream, io_spec)
+                                    opts, Runtime)
         runtimes.clear()
 
     target_rows = [r for r in matrix if r["dt_s"] == TARGET["dt_s"] and r["agents"] == TARGET["agents"]
@@ -184,6 +205,7 @@ def main(argv=None) -> dict:
         "repeats": opts.repeats,
         "matrix": matrix,
         "accuracy": accuracy,
+        "design": DESIGN,
         "levers": levers,
         "target": {**TARGET, "best": best, "met": bool(best and best["p50_ms"] <= TARGET["p50_ms"])},
         "versions": {"torch": torch.__version__, "onnxruntime": ort.__version__, "python": platform.python_version()},
@@ -224,41 +246,77 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {key} | {'yes' if report['offered'] else 'no'} | "
                          + " | ".join(f"{100 * v:+.2f} %" for v in report["relative_delta"].values()) + " |")
     if summary["levers"]:
-        lines += ["", "| lever (64 agents, dt 0.1, fp32, fused) | p50 ms | p99 ms | session load s |", "|---|---|---|---|"]
-        lines += [f"| {r['lever']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['session_load_s']:.1f} |" for r in summary["levers"]]
+        lines += ["", "| lever (64 agents, dt 0.1, fp32, fused) | p50 ms | p99 ms | encode / dream p50 ms | dream nodes "
+                  "| session load s |", "|---|---|---|---|---|---|"]
+        lines += [f"| {r['lever']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['encode_p50_ms']:.1f} / "
+                  f"{r['dream_p50_ms']:.1f} | {r['dream_graph_nodes']} | {r['session_load_s']:.1f} |"
+                  for r in summary["levers"]]
     return "\n".join(lines)
 
 
-def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime, build_fused_dream, io_spec) -> list[dict]:
-    """Each session option alone against the default runtime (fused, fp32), and the fused graph without hoisting."""
+def _variant(fp32_dir: Path, name: str, model, step=None, **fused_options) -> Path:
+    """A copy of the fp32 export whose fused dream is rebuilt from the step graph ``step`` traces (default: the
+    export's own) with :func:`build_fused_dream`'s ``fused_options``."""
+    import json
     import shutil
 
-    unhoisted = fp32_dir.parent / "dt0.1-fp32-unhoisted"
-    shutil.copytree(fp32_dir, unhoisted)
-    build_fused_dream(fp32_dir / "rssm_step.onnx", unhoisted / "dream.onnx", model.schedule,
-                      io_spec(model.config, 40)["dream"], hoist=False)
+    import torch
+
+    from vrd_lightning.export import _export_one, example_inputs, io_spec
+    from vrd_lightning.fused_graph import build_fused_dream
+
+    folder = fp32_dir.parent / f"lever-{name}"
+    shutil.copytree(fp32_dir, folder)
+    num_history_steps = json.loads((fp32_dir / "manifest.json").read_text())["observation_steps"]
+    spec = io_spec(model.config, num_history_steps)
+    if step is not None:
+        _, step_inputs = example_inputs(model.config, num_history_steps)
+        with torch.no_grad():
+            _export_one(step, step_inputs, spec["rssm_step"], folder / "rssm_step.onnx", {"com.microsoft": 1})
+    build_fused_dream(folder / "rssm_step.onnx", folder / "dream.onnx", model.schedule, spec["dream"], **fused_options)
+    return folder
+
+
+def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[dict]:
+    """Each lever alone: the default runtime (fused, fp32, :data:`DESIGN`) and, per lever, the same with that one
+    lever off (an export lever: the fused graph rebuilt without it) or a session option changed.
+
+    The levers off: the step graph traced from ``dream_step`` itself (no :class:`InferenceStep`), the attention as
+    plain ops (no fused ``Attention`` node), no shape hoisting, no hoisting at all; session options.
+    """
+    from vrd_lightning.export import reference_step_graph, step_graph
+
     variants = {
-        "default (optimization all, arena on, no spinning, hoisted)": (fp32_dir, {}),
+        "default (all levers on: see design)": (fp32_dir, {}),
+        "step traced from dream_step (no InferenceStep)":
+            (_variant(fp32_dir, "dream-step", model, reference_step_graph(model)), {}),
+        "InferenceStep without the fused Attention node":
+            (_variant(fp32_dir, "no-attention-node", model, step_graph(model, fused_attention=False)), {}),
+        "fused graph without shape hoisting": (_variant(fp32_dir, "no-shape-hoist", model, hoist_shapes=False), {}),
+        "fused graph without any hoisting": (_variant(fp32_dir, "no-hoist", model, hoist=False), {}),
         "graph_optimization=basic": (fp32_dir, {"graph_optimization": "basic"}),
         "graph_optimization=disable": (fp32_dir, {"graph_optimization": "disable"}),
         "memory_arena=off": (fp32_dir, {"memory_arena": False}),
         "allow_spinning=on": (fp32_dir, {"allow_spinning": True}),
         # Meaningless under `taskset -c 1` (two threads on one core); on an idle machine it shows the second core.
         "intra_op_threads=2": (fp32_dir, {"intra_op_threads": 2}),
-        "fused graph without hoisting": (unhoisted, {}),
     }
-    fns, loads = {}, {}
+    import onnx
+
+    fns, loads, nodes = {}, {}, {}
     for name, (folder, kwargs) in variants.items():
         t0 = time.perf_counter()
         runtime = Runtime(folder, **{"intra_op_threads": 1, "fused": True, "verify": False, **kwargs})
         loads[name] = round(time.perf_counter() - t0, 2)
+        nodes[name] = len(onnx.load(str(folder / "dream.onnx")).graph.node)
         fns[name] = lambda r=runtime: r.forecast(feeds, 1)
     timed = interleaved(fns, opts.repeats, opts.warmup)
     rows = []
     for name, stats in timed.items():
-        rows.append({"lever": name, "session_load_s": loads[name], **stats})
-        print(f"lever {name:60s} p50 {stats['p50_ms']:8.2f} p99 {stats['p99_ms']:8.2f} ms  load {loads[name]:.1f} s",
-              flush=True)
+        rows.append({"lever": name, "session_load_s": loads[name], "dream_graph_nodes": nodes[name], **stats})
+        print(f"lever {name:50s} p50 {stats['p50_ms']:7.2f} p99 {stats['p99_ms']:7.2f} ms (encode "
+              f"{stats['encode_p50_ms']:.1f}, dream {stats['dream_p50_ms']:.1f})  load {loads[name]:.1f} s  "
+              f"{nodes[name]} nodes", flush=True)
     return rows
 
 

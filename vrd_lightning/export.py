@@ -76,11 +76,11 @@ def encoder_graph(model) -> _Graph:
     return _Graph(model, "encode_scene", ENCODER_OUTPUTS)
 
 
-def step_graph(model) -> _Graph:
+def step_graph(model, fused_attention: bool = True) -> _Graph:
     """The step as exported: :class:`~vrd_lightning.model.inference_step.InferenceStep` (``dream_step`` in fewer ops)."""
     from vrd_lightning.model.inference_step import InferenceStep
 
-    return _Graph(InferenceStep(model), "forward", STEP_OUTPUTS)
+    return _Graph(InferenceStep(model, fused_attention), "forward", STEP_OUTPUTS)
 
 
 def reference_step_graph(model) -> _Graph:

@@ -13,6 +13,7 @@ same parameters (it holds the model, not a copy), with these re-expressions:
 * the replan: only the first point of the planner's trajectory is read (the next action), so its last layer is cut
   to that point's two outputs (each output is its own dot product: the same value);
 * no ``float()`` casts (the export is fp32 throughout);
+* the per-agent layers on (B A, D) rows, so that each linear layer is one ``Gemm`` with its bias;
 * the cross-agent attention as onnxruntime's fused ``Attention`` node (:class:`FusedSelfAttention`).
 
 Every step is the same arithmetic per element as :meth:`VRDModel.dream_step` up to the order of a few float sums;
@@ -72,25 +73,37 @@ class FusedSelfAttention(torch.autograd.Function):
         return out
 
 
-def recurrent_step(recurrent, h, z, context, agent_mask):
-    """:meth:`vrd_lightning.model.rssm.RecurrentModel.forward` with the interaction's attention as one node."""
-    b, a, _ = h.shape
-    inputs = torch.cat([z, recurrent.context(context)], dim=-1)
-    h_next = recurrent.cell(inputs.reshape(b * a, -1), h.reshape(b * a, -1)).reshape(b, a, -1)
+def recurrent_step(recurrent, h, z, context, agent_mask, fused_attention: bool = True) -> torch.Tensor:
+    """:meth:`vrd_lightning.model.rssm.RecurrentModel.forward` as (B A, D) rows, the attention as one node.
+
+    Rows rather than (B, A, D): every linear layer is then one ``Gemm`` with its bias (onnxruntime fuses a
+    ``MatMul`` and its bias ``Add`` only for 2-D inputs).
+    """
+    b, a, d = h.shape
+    if not fused_attention:
+        return recurrent(h, z, context, agent_mask).reshape(b * a, d)
+    inputs = torch.cat([z.reshape(b * a, d), recurrent.context(context.reshape(b * a, -1))], dim=-1)
+    h_next = recurrent.cell(inputs, h.reshape(b * a, d))
     block = recurrent.interaction
     if block is None:
         return h_next
-    attended = FusedSelfAttention.apply(block.norm1(h_next), block.qkv.weight, block.qkv.bias, agent_mask, block.num_heads)
-    x = h_next + block.proj(attended)
+    normed = block.norm1(h_next).reshape(b, a, d)
+    attended = FusedSelfAttention.apply(normed, block.qkv.weight, block.qkv.bias, agent_mask, block.num_heads)
+    x = h_next + block.proj(attended.reshape(b * a, d))
     return x + block.ff(block.norm2(x))
 
 
 class InferenceStep(nn.Module):
-    """``forward`` is :meth:`VRDModel.dream_step` (same inputs, same outputs) for the ONNX export."""
+    """``forward`` is :meth:`VRDModel.dream_step` (same inputs, same outputs) for the ONNX export.
 
-    def __init__(self, model):
+    ``fused_attention=False`` keeps the attention as the block's own ops (``benchmarks/bench_inference.py`` measures
+    the fused node alone against it).
+    """
+
+    def __init__(self, model, fused_attention: bool = True):
         super().__init__()
         self.model = model
+        self.fused_attention = fused_attention
 
     def forward(
         self,
@@ -119,10 +132,11 @@ class InferenceStep(nn.Module):
         scale = pair.new_tensor([POSITION_SCALE, POSITION_SCALE, 1.0, 1.0])
         context = torch.cat([xy / POSITION_SCALE, cos, sin, state[..., 3:4] / SPEED_SCALE, rotated / scale], dim=-1)
 
-        h_next = recurrent_step(model.recurrent, h, z, context, active)
-        z_next = model.predictor(h_next)
+        rows = recurrent_step(model.recurrent, h, z, context, active, self.fused_attention)  # (B A, D)
+        z_rows = model.predictor(rows)
         head = model.kinematic_head
-        controls = torch.tanh(head.mlp(z_next) / head.scale) * head.scale
+        controls = (torch.tanh(head.mlp(z_rows) / head.scale) * head.scale).reshape(xy.shape)
+        h_next, z_next = rows.reshape(h.shape), z_rows.reshape(h.shape)
 
         # integrate: v += a dt, yaw += w dt, then x, y += v (cos, sin)(yaw) dt, per 0.1 s substep.
         position, yaw_speed = xy, state[..., 2:4]
