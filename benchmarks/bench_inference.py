@@ -45,6 +45,7 @@ DESIGN = {
     "fused_graph_hoists_loop_invariants": True,
     "fused_graph_hoists_shapes": True,
     "fused_graph_drops_dead_nodes": True,
+    "plan_free_dream_graph": True,
     "session": {"graph_optimization": "all", "memory_arena": True, "allow_spinning": False, "intra_op_threads": 1},
 }
 
@@ -273,8 +274,15 @@ def _variant(fp32_dir: Path, name: str, model, step=None, **fused_options) -> Pa
         _, step_inputs = example_inputs(model.config, num_history_steps)
         with torch.no_grad():
             _export_one(step, step_inputs, spec["rssm_step"], folder / "rssm_step.onnx", {"com.microsoft": 1})
-    build_fused_dream(folder / "rssm_step.onnx", folder / "dream.onnx", model.schedule, spec["dream"], **fused_options)
+    for graph, ego_plan in (("dream", True), ("dream_no_plan", False)):
+        build_fused_dream(folder / "rssm_step.onnx", folder / f"{graph}.onnx", model.schedule, spec[graph],
+                          ego_plan=ego_plan, **fused_options)
     return folder
+
+
+def runtime_graph(runtime) -> str:
+    """The fused graph ``runtime`` dreams a plan-free request with."""
+    return "dream_no_plan" if "dream_no_plan" in runtime.sessions else "dream"
 
 
 def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[dict]:
@@ -282,7 +290,8 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
     lever off (an export lever: the fused graph rebuilt without it) or a session option changed.
 
     The levers off: the step graph traced from ``dream_step`` itself (no :class:`InferenceStep`), the attention as
-    plain ops (no fused ``Attention`` node), no shape hoisting, no hoisting at all; session options.
+    plain ops (no fused ``Attention`` node), no shape hoisting, no hoisting at all, the dream with the plan's
+    arithmetic (``dream.onnx``) for a request without a plan; session options.
     """
     from vrd_lightning.export import reference_step_graph, step_graph
 
@@ -294,6 +303,7 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
             (_variant(fp32_dir, "no-attention-node", model, step_graph(model, fused_attention=False)), {}),
         "fused graph without shape hoisting": (_variant(fp32_dir, "no-shape-hoist", model, hoist_shapes=False), {}),
         "fused graph without any hoisting": (_variant(fp32_dir, "no-hoist", model, hoist=False), {}),
+        "no plan-free dream (dream.onnx, plan off)": (fp32_dir, {"plan_free": False}),
         "graph_optimization=basic": (fp32_dir, {"graph_optimization": "basic"}),
         "graph_optimization=disable": (fp32_dir, {"graph_optimization": "disable"}),
         "memory_arena=off": (fp32_dir, {"memory_arena": False}),
@@ -308,7 +318,7 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
         t0 = time.perf_counter()
         runtime = Runtime(folder, **{"intra_op_threads": 1, "fused": True, "verify": False, **kwargs})
         loads[name] = round(time.perf_counter() - t0, 2)
-        nodes[name] = len(onnx.load(str(folder / "dream.onnx")).graph.node)
+        nodes[name] = len(onnx.load(str(folder / f"{runtime_graph(runtime)}.onnx")).graph.node)
         fns[name] = lambda r=runtime: r.forecast(feeds, 1)
     timed = interleaved(fns, opts.repeats, opts.warmup)
     rows = []

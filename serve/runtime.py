@@ -20,8 +20,9 @@ from vrd_lightning.model.dream_loop import DreamSchedule, first_action, pad_ego_
 
 MANIFEST_NAME = "manifest.json"
 GRAPHS = ("encoder", "rssm_step")
-#: Graphs a manifest may add: the fused dream (the whole horizon in one call; exports before it lack it).
-OPTIONAL_GRAPHS = ("dream",)
+#: Graphs a manifest may add: the fused dream (the whole horizon in one call; exports before it lack it), and the
+#: fused dream without a given ego plan (its plan arithmetic dropped).
+OPTIONAL_GRAPHS = ("dream", "dream_no_plan")
 #: What the manifest must state (besides ``graphs``) for the rollout to be well defined.
 REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "inputs", "graphs")
 #: The input contract's settings (``manifest["inputs"]``) that featurizing a request needs.
@@ -116,6 +117,8 @@ class Runtime:
     memory_arena : onnxruntime's CPU memory arena (reuses allocations across calls).
     fused : dream with the fused graph (the whole horizon in one call) when the export has one (``None``), always
         (``True``: an export without it is an error) or never (``False``: one step-graph call per model step).
+    plan_free : dream without a given ego plan with ``dream_no_plan`` when the export has it (``False``: always with
+        ``dream``, whose plan inputs are then zeros and off).
 
     Raises
     ------
@@ -133,6 +136,7 @@ class Runtime:
         graph_optimization: str = "all",
         memory_arena: bool = True,
         fused: bool | None = None,
+        plan_free: bool = True,
     ):
         import onnxruntime as ort
 
@@ -168,8 +172,10 @@ class Runtime:
         present = [g for g in OPTIONAL_GRAPHS if g in manifest["graphs"]]
         if fused and "dream" not in present:
             raise ArtifactError(f"{self.artifacts_dir}: no fused dream graph in the manifest (re-export with `vrd export`)")
-        if fused is False:
-            present = [g for g in present if g != "dream"]
+        if fused is False or "dream" not in present:
+            present = []
+        elif not plan_free:
+            present = ["dream"]
         for graph in GRAPHS + tuple(present):
             entry = manifest["graphs"][graph]
             path = self.artifacts_dir / entry["file"]
@@ -197,7 +203,9 @@ class Runtime:
             self.sessions[graph] = session
         self.step_output_names = [e["name"] for e in manifest["graphs"]["rssm_step"]["outputs"]]
         self.fused = "dream" in self.sessions
-        self.dream_input_names = [e["name"] for e in manifest["graphs"]["dream"]["inputs"]] if self.fused else []
+        self.dream_input_names = {
+            graph: [e["name"] for e in manifest["graphs"][graph]["inputs"]] for graph in OPTIONAL_GRAPHS if graph in self.sessions
+        }
         self.precision = str(manifest.get("precision", {}).get("name", "fp32"))
 
     # --- graphs -------------------------------------------------------------------------------------------------
@@ -254,8 +262,9 @@ class Runtime:
             "use_ego_plan": np.full(batch, ego_plan is not None, dtype=bool),
         }
         if self.fused:
-            feeds = {name: np.ascontiguousarray(initial.get(name, plan)) for name in self.dream_input_names}
-            positions = self.sessions["dream"].run(["positions"], feeds)[0]
+            graph = "dream_no_plan" if ego_plan is None and "dream_no_plan" in self.sessions else "dream"
+            feeds = {name: np.ascontiguousarray(initial.get(name, plan)) for name in self.dream_input_names[graph]}
+            positions = self.sessions[graph].run(["positions"], feeds)[0]
             return positions[:, :, : steps * schedule.substeps]
         substates, _ = run_dream(self._step_kwargs, initial, plan, steps, schedule, _NUMPY_OPS)
         return np.concatenate([s[..., :2] for s in substates], axis=2)

@@ -12,7 +12,7 @@ import torch
 from datamodules.scene import pad_scenes
 from model_fixtures import straight_road_scene
 from serve.runtime import ArtifactError, Runtime, encoder_inputs
-from vrd_lightning.export import DREAM_INPUTS, ENCODER_INPUTS, STEP_INPUTS, sha256_file
+from vrd_lightning.export import DREAM_INPUTS, DREAM_NO_PLAN_INPUTS, ENCODER_INPUTS, STEP_INPUTS, sha256_file
 
 TOLERANCE_M = 1e-3
 
@@ -52,7 +52,8 @@ def test_checkpoint_loads_with_weights_only(export_checkpoint):
 
 def test_manifest_describes_the_graphs(export_artifacts, torch_model):
     files = sorted(p.name for p in export_artifacts.iterdir())
-    assert files == ["dream.onnx", "encoder.onnx", "manifest.json", "rssm_step.onnx"]  # no external data files
+    # no external data files
+    assert files == ["dream.onnx", "dream_no_plan.onnx", "encoder.onnx", "manifest.json", "rssm_step.onnx"]
     manifest = json.loads((export_artifacts / "manifest.json").read_text())
     config = torch_model.config
     assert manifest["dt_s"] == config.model_dt_s and manifest["substeps"] == config.substeps
@@ -61,7 +62,9 @@ def test_manifest_describes_the_graphs(export_artifacts, torch_model):
     assert manifest["agent_types"][0] == "vehicle" and "crosswalk" in manifest["polyline_types"]
     assert {"torch", "onnx", "vrd_lightning"} <= set(manifest["versions"])
     assert manifest["precision"] == {"name": "fp32"}
-    for graph, names in (("encoder", ENCODER_INPUTS), ("rssm_step", STEP_INPUTS), ("dream", DREAM_INPUTS)):
+    graphs = (("encoder", ENCODER_INPUTS), ("rssm_step", STEP_INPUTS), ("dream", DREAM_INPUTS),
+              ("dream_no_plan", DREAM_NO_PLAN_INPUTS))
+    for graph, names in graphs:
         entry = manifest["graphs"][graph]
         assert entry["sha256"] == sha256_file(export_artifacts / entry["file"])
         assert [e["name"] for e in entry["inputs"]] == list(names)
@@ -173,6 +176,34 @@ def test_fused_graph_hoists_loop_invariant_work(export_artifacts, torch_model, t
     # no dead nodes: every node's output is read by another node or is the graph's output
     read = {i for n in hoisted.node for i in n.input} | {o.name for o in hoisted.output}
     assert all(any(o in read for o in n.output) for n in hoisted.node)
+
+
+def test_the_plan_free_dream_is_the_dream_without_a_plan(export_artifacts):
+    plan_free, with_plan = Runtime(export_artifacts), Runtime(export_artifacts, plan_free=False)
+    assert set(plan_free.sessions) >= {"dream", "dream_no_plan"} and "dream_no_plan" not in with_plan.sessions
+    feeds = encoder_inputs(pad_scenes([straight_road_scene(num_agents=6, seed=9), straight_road_scene(num_agents=3, seed=4)]))
+    np.testing.assert_allclose(plan_free.forecast(feeds, 3).trajectories, with_plan.forecast(feeds, 3).trajectories,
+                               atol=1e-5)
+    nodes = {g: len(onnx.load(str(export_artifacts / f"{g}.onnx")).graph.node) for g in ("dream", "dream_no_plan")}
+    assert nodes["dream_no_plan"] < 0.9 * nodes["dream"]  # the plan's arithmetic is gone
+    inputs = [i.name for i in onnx.load(str(export_artifacts / "dream_no_plan.onnx")).graph.input]
+    assert inputs == list(DREAM_NO_PLAN_INPUTS) and "ego_plan" not in inputs
+
+
+def test_the_plan_free_dream_refuses_a_step_that_reads_the_flag_otherwise(export_artifacts, torch_model, tmp_path):
+    from onnx import helper
+
+    from vrd_lightning.export import io_spec
+    from vrd_lightning.fused_graph import build_fused_dream
+
+    step = onnx.load(str(export_artifacts / "rssm_step.onnx"))
+    step.graph.node.append(helper.make_node("Not", ["use_ego_plan"], ["not_use_ego_plan"]))
+    step.graph.output.append(helper.make_tensor_value_info("not_use_ego_plan", onnx.TensorProto.BOOL, ["batch"]))
+    path = tmp_path / "step_reading_the_flag.onnx"
+    onnx.save(step, str(path))
+    spec = io_spec(torch_model.config, 40)["dream_no_plan"]
+    with pytest.raises(ValueError, match="Not node .* reads use_ego_plan"):
+        build_fused_dream(path, tmp_path / "dream.onnx", torch_model.schedule, spec, ego_plan=False)
 
 
 def test_fused_graph_refuses_to_hoist_shapes_that_depend_on_values(export_artifacts, torch_model, tmp_path):

@@ -13,6 +13,9 @@ Outputs in ``--out_dir``:
 * ``dream.onnx`` -- :meth:`VRDModel.dream_from` over the model's whole horizon: the step graph unrolled by the
   same :func:`~vrd_lightning.model.dream_loop.run_dream` loop (:mod:`vrd_lightning.fused_graph`), so one onnxruntime
   call dreams the whole horizon for every row of the batch (the server batches the requested worlds as rows).
+* ``dream_no_plan.onnx`` -- the same without a given ego plan (``use_ego_plan`` all False, so every ``Where`` on it
+  takes the dreamed side and the plan's arithmetic is dropped: a fifth fewer nodes per step); the runtime dreams
+  with it whenever a request has no plan.
 * ``manifest.json`` -- input/output names and shapes (dynamic axes by name), the model's time step, substeps,
   horizon, number of targets, ``config.to_dict()``, versions and the sha256 of each graph, and ``inputs``: the input
   contract (:func:`input_contract`: history steps and stride, map radius and rule, lane boundaries, polyline points,
@@ -43,7 +46,8 @@ MANIFEST_NAME = "manifest.json"
 ENCODER_NAME = "encoder.onnx"
 STEP_NAME = "rssm_step.onnx"
 DREAM_NAME = "dream.onnx"
-GRAPH_FILES = {"encoder": ENCODER_NAME, "rssm_step": STEP_NAME, "dream": DREAM_NAME}
+DREAM_NO_PLAN_NAME = "dream_no_plan.onnx"
+GRAPH_FILES = {"encoder": ENCODER_NAME, "rssm_step": STEP_NAME, "dream": DREAM_NAME, "dream_no_plan": DREAM_NO_PLAN_NAME}
 MANIFEST_FORMAT = 3
 STATE_WIDTH = 5
 OPSET = 17
@@ -56,6 +60,8 @@ STEP_OUTPUT_NAMES = tuple(f"{name}_next" for name in STEP_OUTPUTS)
 #: The fused dream: :meth:`VRDModel.dream_from`'s inputs (``ego_plan`` padded to the plan length) and positions.
 DREAM_INPUTS = ("h", "z", "state", "action", "target", "active", "ego_mask", "ego_plan", "use_ego_plan")
 DREAM_OUTPUTS = ("positions",)
+#: The fused dream without a given ego plan (``use_ego_plan`` all False): the plan's inputs and arithmetic dropped.
+DREAM_NO_PLAN_INPUTS = tuple(name for name in DREAM_INPUTS if name not in ("ego_plan", "use_ego_plan"))
 
 
 class _Graph(nn.Module):
@@ -90,6 +96,20 @@ def reference_step_graph(model) -> _Graph:
 
 def dream_graph(model) -> _Graph:
     return _Graph(model, "dream_from", DREAM_OUTPUTS)
+
+
+class _NoPlanDream(nn.Module):
+    """:meth:`VRDModel.dream_from` without a given plan: the reference of ``dream_no_plan.onnx``."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, h, z, state, action, target, active, ego_mask):
+        batch = h.shape[0]
+        plan = h.new_zeros(batch, self.model.schedule.plan_length, 2)
+        no_plan = torch.zeros(batch, dtype=torch.bool)
+        return (self.model.dream_from(h, z, state, action, target, active, ego_mask, plan, no_plan)["positions"],)
 
 
 def dream_example(config, step_inputs: tuple, seed: int = 0) -> tuple:
@@ -196,6 +216,10 @@ def io_spec(config, num_history_steps: int) -> dict:
         "encoder": {"inputs": table(encoder_inputs), "outputs": table(encoder_outputs)},
         "rssm_step": {"inputs": table(step_inputs), "outputs": table(step_outputs)},
         "dream": {"inputs": table(dream_inputs), "outputs": table(dream_outputs)},
+        "dream_no_plan": {
+            "inputs": table({name: dream_inputs[name] for name in DREAM_NO_PLAN_INPUTS}),
+            "outputs": table(dream_outputs),
+        },
     }
 
 
@@ -333,7 +357,7 @@ def export_model(
                 # The step uses onnxruntime's contrib ops (its fused attention, vrd_lightning.model.inference_step).
                 opsets = {"com.microsoft": 1} if name == "rssm_step" else None
                 _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name], opsets)
-        build_fused_dream(fp32_dir / STEP_NAME, fp32_dir / DREAM_NAME, model.schedule, spec["dream"])
+        build_fused_dreams(fp32_dir, model.schedule, spec)
         if check:
             with torch.no_grad():
                 check_parity(model, fp32_dir, num_history_steps)
@@ -345,7 +369,7 @@ def export_model(
             final_dir.mkdir()
             for name in traced:
                 convert_graph(fp32_dir / GRAPH_FILES[name], final_dir / GRAPH_FILES[name], precision)
-            build_fused_dream(final_dir / STEP_NAME, final_dir / DREAM_NAME, model.schedule, spec["dream"])
+            build_fused_dreams(final_dir, model.schedule, spec)
             _write_manifest(final_dir, config, inputs, spec, {"name": precision.value})
             scenes = validation_scenes(
                 inputs, config.horizon_steps, validation_scenarios or VALIDATION_SCENARIOS, VALIDATION_SEED
@@ -364,6 +388,12 @@ def export_model(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return manifest
+
+
+def build_fused_dreams(folder: Path, schedule, spec: dict) -> None:
+    """Both fused dreams from the step graph in ``folder``: with a given ego plan, and without one."""
+    build_fused_dream(folder / STEP_NAME, folder / DREAM_NAME, schedule, spec["dream"])
+    build_fused_dream(folder / STEP_NAME, folder / DREAM_NO_PLAN_NAME, schedule, spec["dream_no_plan"], ego_plan=False)
 
 
 def _write_manifest(folder: Path, config, inputs: dict, spec: dict, precision: dict) -> dict:
@@ -415,6 +445,11 @@ def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1
         (STEP_NAME, reference_step_graph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
         (DREAM_NAME, dream_graph(model), dream_example(model.config, step_in, seed=1), DREAM_INPUTS, DREAM_OUTPUTS),
     ]
+    # Without a plan: dream_from with use_ego_plan all False (its plan input is then never read).
+    no_plan = dict(zip(DREAM_INPUTS, dream_example(model.config, step_in, seed=1)))
+    no_plan["use_ego_plan"] = torch.zeros_like(no_plan["use_ego_plan"])
+    checks.append((DREAM_NO_PLAN_NAME, _NoPlanDream(model), tuple(no_plan[n] for n in DREAM_NO_PLAN_INPUTS),
+                   DREAM_NO_PLAN_INPUTS, DREAM_OUTPUTS))
     for name, module, inputs, in_names, out_names in checks:
         session = ort.InferenceSession(str(artifacts / name), providers=["CPUExecutionProvider"])
         expected = module(*inputs)

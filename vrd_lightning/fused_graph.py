@@ -167,6 +167,33 @@ def _live_nodes(nodes: list[onnx.NodeProto], outputs: list[str]) -> list[onnx.No
     return live[::-1]
 
 
+#: Ops that only move or reshape values: all-False in, all-False out (for :func:`_without_ego_plan`).
+_VALUE_PRESERVING = frozenset({"Identity", "Unsqueeze", "Squeeze", "Reshape", "Expand", "Flatten"})
+
+
+def _without_ego_plan(nodes: list[onnx.NodeProto], use_ego_plan: str) -> list[onnx.NodeProto]:
+    """``nodes`` with ``use_ego_plan`` known to be all False: every ``Where`` it selects with takes its "else"
+    input, so the given-plan arithmetic is left unread (and dropped by :func:`_live_nodes`).
+
+    Raises ``ValueError`` if any other node reads the flag: the graph would still need it.
+    """
+    false, alias, kept = {use_ego_plan}, {}, []
+    for node in nodes:
+        inputs = [alias.get(i, i) for i in node.input]
+        if inputs and inputs[0] in false and node.op_type in _VALUE_PRESERVING:
+            false.add(node.output[0])
+            continue
+        if node.op_type == "Where" and inputs[0] in false:
+            alias[node.output[0]] = inputs[2]
+            continue
+        if any(i in false for i in inputs):
+            raise ValueError(f"cannot dream without an ego plan: {node.op_type} node {node.name!r} reads use_ego_plan")
+        del node.input[:]
+        node.input.extend(inputs)
+        kept.append(node)
+    return kept
+
+
 def build_fused_dream(
     step_path: str | Path,
     out_path: str | Path,
@@ -174,14 +201,18 @@ def build_fused_dream(
     spec: dict,
     hoist: bool = True,
     hoist_shapes: bool = True,
+    ego_plan: bool = True,
 ) -> None:
     """Write the fused dream graph for ``schedule``'s whole horizon from the step graph at ``step_path``.
 
     ``spec`` is :func:`vrd_lightning.export.io_spec`'s ``"dream"`` entry (input and output names, dtypes, shapes).
+    ``ego_plan=False`` writes the dream without a given ego plan (``spec`` is then ``"dream_no_plan"``'s, without the
+    ``ego_plan`` and ``use_ego_plan`` inputs): the same function with ``use_ego_plan`` all False, less the nodes that
+    only the plan needs.
     """
     step = onnx.load(str(step_path))
     builder = _Builder()
-    inputs = {e["name"]: _Value(builder, e["name"]) for e in spec["inputs"]}
+    inputs = {name: _Value(builder, name) for name in CARRIED + FIXED + ("ego_plan",)}
     batch_shape = builder.node("Shape", ["state"], "batch_shape", end=1)
     carried_shapes = {name: name for name in CARRIED}  # Shape(initial carried input) == Shape(any step's)
     inliner = _StepInliner(step, builder, carried_shapes, hoist, hoist_shapes)
@@ -193,7 +224,14 @@ def build_fused_dream(
     positions = _Value(builder, all_substates)[:, :, :, 0:2]
     builder.nodes.append(helper.make_node("Identity", [positions.name], ["positions"], name="positions"))
 
+    if not ego_plan:
+        builder.nodes = _without_ego_plan(builder.nodes, "use_ego_plan")
     builder.nodes = _live_nodes(builder.nodes, [e["name"] for e in spec["outputs"]])
+    read = {i for node in builder.nodes for i in node.input}
+    missing = [e["name"] for e in spec["inputs"] if e["name"] not in read]
+    unexpected = sorted(read & set(inputs) - {e["name"] for e in spec["inputs"]})
+    if missing or unexpected:
+        raise ValueError(f"the fused graph's inputs do not match its spec: unread {missing}, undeclared {unexpected}")
 
     def value_info(entry):
         dtype = {"float32": TensorProto.FLOAT, "bool": TensorProto.BOOL, "int64": TensorProto.INT64}[entry["dtype"]]
@@ -204,7 +242,8 @@ def build_fused_dream(
         "vrd_fused_dream",
         [value_info(e) for e in spec["inputs"]],
         [value_info(e) for e in spec["outputs"]],
-        initializer=list(step.graph.initializer) + builder.initializers,
+        # only what the remaining nodes read (the plan's slices go with the plan in ``ego_plan=False``)
+        initializer=[t for t in list(step.graph.initializer) + builder.initializers if t.name in read],
     )
     model = helper.make_model(graph, opset_imports=step.opset_import, producer_name="vrd_lightning.fused_graph")
     model.ir_version = step.ir_version

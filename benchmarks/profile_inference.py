@@ -1,0 +1,160 @@
+"""Where a served forecast's time goes: encode against dream, and onnxruntime's profile of each graph by op type.
+
+    taskset -c 1 python benchmarks/profile_inference.py                 # dt 0.1, 64 agents, fp32, ~1 min idle
+    taskset -c 1 python benchmarks/profile_inference.py --precision int8 --agents 16 64
+
+For each precision and agent count: the p50 of encode and of the fused dream through :class:`serve.runtime.Runtime`
+(profiling off), the nodes each graph runs after onnxruntime's optimizations, and, from a second session with
+``enable_profiling``, the kernel time per op type (per call, and per node of the type). The profiler adds a few
+microseconds to every node, so its kernel times are larger than the unprofiled p50s; read them as shares.
+With ``--dream_step`` the fused dream is also built from the step traced from ``VRDModel.dream_step`` itself (the
+design before :class:`vrd_lightning.model.inference_step.InferenceStep`), profiled beside it.
+
+Prints tables and writes ``benchmarks/results/profile_inference.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from results_file import save_results
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def optimized_nodes(path: Path) -> dict[str, int]:
+    """Node count per op type of the graph as onnxruntime runs it (after its graph optimizations)."""
+    import onnx
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as tmp:
+        options = ort.SessionOptions()
+        options.optimized_model_filepath = str(Path(tmp) / "optimized.onnx")
+        options.log_severity_level = 3
+        ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        graph = onnx.load(options.optimized_model_filepath).graph
+    return dict(collections.Counter(node.op_type for node in graph.node).most_common())
+
+
+def profile_graph(path: Path, feeds: dict, calls: int) -> dict:
+    """Kernel time per op type (ms per call) from onnxruntime's profiler, over ``calls`` calls after one warm-up."""
+    import onnxruntime as ort
+
+    with tempfile.TemporaryDirectory() as tmp:
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.inter_op_num_threads = 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
+        options.log_severity_level = 3
+        options.enable_profiling = True
+        options.profile_file_prefix = str(Path(tmp) / "profile")
+        session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        session.run(None, feeds)  # warm-up: its events are dropped below
+        for _ in range(calls):
+            session.run(None, feeds)
+        events = json.loads(Path(session.end_profiling()).read_text())
+    runs = [e["dur"] for e in events if e.get("name") == "model_run"][1:]  # the first is the warm-up
+    kernels = [e for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")]
+    kernels = kernels[len(kernels) // (calls + 1):]  # drop the warm-up call's
+    time_us, count = collections.defaultdict(float), collections.Counter()
+    for event in kernels:
+        time_us[event["args"]["op_name"]] += event["dur"] / calls
+        count[event["args"]["op_name"]] += 1
+    ops = [
+        {"op": op, "ms_per_call": round(us / 1e3, 3), "nodes": count[op] // calls,
+         "us_per_node": round(us / (count[op] / calls), 2)}
+        for op, us in sorted(time_us.items(), key=lambda item: -item[1])
+    ]
+    return {"profiled_run_ms": round(float(np.median(runs)) / 1e3, 2),
+            "kernel_ms": round(sum(time_us.values()) / 1e3, 2), "ops": ops}
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dt", type=float, default=0.1)
+    parser.add_argument("--agents", type=int, nargs="+", default=[64])
+    parser.add_argument("--precision", nargs="+", default=["fp32"], choices=["fp32", "int8"])
+    parser.add_argument("--polylines", type=int, default=128)
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--calls", type=int, default=5, help="profiled calls per graph")
+    parser.add_argument("--dream_step", action="store_true", help="also profile the dream built from dream_step")
+    parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "profile_inference.json"))
+    opts = parser.parse_args(argv)
+
+    import torch
+    from bench_inference import _variant, paper_model, synthetic_scene
+
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.scene import pad_scenes
+    from serve.runtime import Runtime, encoder_inputs
+    from vrd_lightning.export import export_model, input_contract, reference_step_graph
+
+    torch.set_num_threads(1)
+    started = time.perf_counter()
+    work = Path(tempfile.mkdtemp(prefix="vrd-profile-"))
+    model = paper_model(opts.dt)
+    contract = input_contract(Av2DataModule("unused"), model.config)
+    folders = {}
+    for precision in opts.precision:
+        folders[precision] = work / precision
+        export_model(model, folders[precision], contract, precision=precision, validation_scenarios=2, enforce=False)
+    if opts.dream_step:
+        folders["fp32, step from dream_step"] = _variant(folders.get("fp32") or folders[opts.precision[0]],
+                                                         "dream-step", model, reference_step_graph(model))
+    results = []
+    for name, folder in folders.items():
+        runtime = Runtime(folder, intra_op_threads=1, fused=True)
+        graph_nodes = {graph: optimized_nodes(folder / f"{graph}.onnx") for graph in ("encoder", "dream")}
+        for agents in opts.agents:
+            feeds = encoder_inputs(pad_scenes([synthetic_scene(agents, opts.polylines)]))
+            captured = {}
+            session = runtime.sessions["dream"]
+
+            class Capture:  # the dream graph's feeds, exactly as the runtime makes them
+                def run(self, names, dream_feeds):
+                    captured.update(dream_feeds)
+                    return session.run(names, dream_feeds)
+
+            runtime.sessions["dream"] = Capture()
+            runtime.forecast(feeds, 1)
+            runtime.sessions["dream"] = session
+            parts = {"total": [], "encode": [], "dream": []}
+            for k in range(opts.repeats + 2):
+                t0 = time.perf_counter()
+                forecast = runtime.forecast(feeds, 1)
+                if k >= 2:
+                    parts["total"].append((time.perf_counter() - t0) * 1e3)
+                    parts["encode"].append(forecast.timing_ms["encode"])
+                    parts["dream"].append(forecast.timing_ms["dream"])
+            row = {"graphs": name, "agents": agents,
+                   **{f"{part}_p50_ms": round(float(np.median(v)), 2) for part, v in parts.items()},
+                   "nodes": {graph: sum(c.values()) for graph, c in graph_nodes.items()},
+                   "encoder": profile_graph(folder / "encoder.onnx", {n: feeds[n] for n in feeds}, opts.calls),
+                   "dream": profile_graph(folder / "dream.onnx", captured, opts.calls)}
+            results.append(row)
+            print(f"\n{name}, {agents} agents: total p50 {row['total_p50_ms']:.1f} ms = encode {row['encode_p50_ms']:.1f}"
+                  f" + dream {row['dream_p50_ms']:.1f}; nodes run: encoder {row['nodes']['encoder']}, dream "
+                  f"{row['nodes']['dream']}", flush=True)
+            for graph in ("encoder", "dream"):
+                prof = row[graph]
+                print(f"  {graph}: profiled run {prof['profiled_run_ms']:.1f} ms, kernels {prof['kernel_ms']:.1f} ms")
+                for op in prof["ops"][:12]:
+                    print(f"    {op['op']:26s} {op['ms_per_call']:7.2f} ms  {op['nodes']:6d} nodes  "
+                          f"{op['us_per_node']:7.1f} us/node")
+    summary = {"dt_s": opts.dt, "polylines": opts.polylines, "repeats": opts.repeats, "results": results,
+               "seconds": round(time.perf_counter() - started, 1)}
+    out = save_results(summary, opts.out)
+    print(f"\n{summary['seconds']} s; written to {out}")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
