@@ -191,8 +191,10 @@ def main(argv=None) -> dict:
                 print(f"dt={dt:g} agents={agents:4d} {mode:9s} {precision:16s} p50 {stats['p50_ms']:8.2f} "
                       f"p99 {stats['p99_ms']:8.2f} ms{split}", flush=True)
         if dt == TARGET["dt_s"] and not opts.no_levers and ("fp32", "fused") in runtimes:
-            levers = measure_levers(work / "dt0.1-fp32", model, scenes.get(TARGET["agents"]) or scenes[max(scenes)],
-                                    opts, Runtime)
+            lever_feeds = scenes.get(TARGET["agents"]) or scenes[max(scenes)]
+            levers = measure_levers(work / "dt0.1-fp32", model, lever_feeds, opts, Runtime)
+            if ("int8", "fused") in runtimes:
+                levers += measure_int8_levers(work / "dt0.1-int8", model, lever_feeds, opts, Runtime)
         runtimes.clear()
 
     target_rows = [r for r in matrix if r["dt_s"] == TARGET["dt_s"] and r["agents"] == TARGET["agents"]
@@ -247,7 +249,7 @@ def markdown(summary: dict) -> str:
             lines.append(f"| {key} | {'yes' if report['offered'] else 'no'} | "
                          + " | ".join(f"{100 * v:+.2f} %" for v in report["relative_delta"].values()) + " |")
     if summary["levers"]:
-        lines += ["", "| lever (64 agents, dt 0.1, fp32, fused) | p50 ms | p99 ms | encode / dream p50 ms | dream nodes "
+        lines += ["", "| lever (64 agents, dt 0.1, fused, fp32 unless it says int8) | p50 ms | p99 ms | encode / dream p50 ms | dream nodes "
                   "| session load s |", "|---|---|---|---|---|---|"]
         lines += [f"| {r['lever']} | {r['p50_ms']:.1f} | {r['p99_ms']:.1f} | {r['encode_p50_ms']:.1f} / "
                   f"{r['dream_p50_ms']:.1f} | {r['dream_graph_nodes']} | {r['session_load_s']:.1f} |"
@@ -311,6 +313,12 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
         # Meaningless under `taskset -c 1` (two threads on one core); on an idle machine it shows the second core.
         "intra_op_threads=2": (fp32_dir, {"intra_op_threads": 2}),
     }
+    return time_variants(variants, feeds, opts, Runtime)
+
+
+def time_variants(variants: dict, feeds: dict, opts, Runtime) -> list[dict]:
+    """``{name: (artifacts folder, Runtime options)}``: session load time, nodes of the fused graph a plan-free
+    forecast runs, and interleaved p50/p99 (with encode and dream) of one forecast, per variant."""
     import onnx
 
     fns, loads, nodes = {}, {}, {}
@@ -328,6 +336,25 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
               f"{stats['encode_p50_ms']:.1f}, dream {stats['dream_p50_ms']:.1f})  load {loads[name]:.1f} s  "
               f"{nodes[name]} nodes", flush=True)
     return rows
+
+
+def measure_int8_levers(int8_dir: Path, model, feeds: dict, opts, Runtime) -> list[dict]:
+    """The int8 export (dynamic quantization, per-channel weights) against the same with one scale per weight."""
+    import shutil
+
+    from vrd_lightning.export import build_fused_dreams, io_spec
+    from vrd_lightning.precision import Precision, convert_graph
+
+    per_tensor = int8_dir.parent / "lever-int8-per-tensor"
+    per_tensor.mkdir()
+    fp32_dir = int8_dir.parent / "dt0.1-fp32"
+    shutil.copy(int8_dir / "manifest.json", per_tensor / "manifest.json")
+    for graph in ("encoder", "rssm_step"):
+        convert_graph(fp32_dir / f"{graph}.onnx", per_tensor / f"{graph}.onnx", Precision.INT8, per_channel=False)
+    build_fused_dreams(per_tensor, model.schedule, io_spec(model.config, 40))
+    variants = {"int8 default (dynamic, per-channel weights)": (int8_dir, {}),
+                "int8 per-tensor weights": (per_tensor, {})}
+    return time_variants(variants, feeds, opts, Runtime)
 
 
 if __name__ == "__main__":

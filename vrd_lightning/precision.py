@@ -67,8 +67,9 @@ def check_supported(precision: Precision) -> None:
         )
 
 
-def convert_graph(source: Path, dest: Path, precision: Precision) -> None:
-    """Write ``source`` (an fp32 graph) at ``precision`` to ``dest``."""
+def convert_graph(source: Path, dest: Path, precision: Precision, per_channel: bool = True) -> None:
+    """Write ``source`` (an fp32 graph) at ``precision`` to ``dest`` (int8: weights per output channel, or one scale
+    per weight with ``per_channel=False``, which ``benchmarks/bench_inference.py`` measures against it)."""
     check_supported(precision)
     if precision is not Precision.INT8:
         raise ValueError(f"nothing to convert for {precision.value}")
@@ -81,7 +82,7 @@ def convert_graph(source: Path, dest: Path, precision: Precision) -> None:
     level = root.level
     root.setLevel(logging.ERROR)
     try:
-        quantize_dynamic(str(source), str(dest), per_channel=True, weight_type=QuantType.QInt8)
+        quantize_dynamic(str(source), str(dest), per_channel=per_channel, weight_type=QuantType.QInt8)
     finally:
         root.setLevel(level)
 
