@@ -46,6 +46,7 @@ DESIGN = {
     "fused_graph_hoists_shapes": True,
     "fused_graph_drops_dead_nodes": True,
     "plan_free_dream_graph": True,
+    "encoder_masked_max_as_product": True,
     "session": {"graph_optimization": "all", "memory_arena": True, "allow_spinning": False, "intra_op_threads": 1},
 }
 
@@ -282,6 +283,25 @@ def _variant(fp32_dir: Path, name: str, model, step=None, **fused_options) -> Pa
     return folder
 
 
+def _encoder_as_traced(fp32_dir: Path, model) -> Path:
+    """A copy of the fp32 export with the encoder as traced, without :func:`vrd_lightning.export.rewrite_encoder`."""
+    import json
+    import shutil
+
+    import torch
+
+    from vrd_lightning.export import _export_one, encoder_graph, example_inputs, io_spec
+
+    folder = fp32_dir.parent / "lever-encoder-as-traced"
+    shutil.copytree(fp32_dir, folder)
+    num_history_steps = json.loads((fp32_dir / "manifest.json").read_text())["observation_steps"]
+    encoder_inputs, _ = example_inputs(model.config, num_history_steps)
+    with torch.no_grad():
+        _export_one(encoder_graph(model), encoder_inputs, io_spec(model.config, num_history_steps)["encoder"],
+                    folder / "encoder.onnx")
+    return folder
+
+
 def runtime_graph(runtime) -> str:
     """The fused graph ``runtime`` dreams a plan-free request with."""
     return "dream_no_plan" if "dream_no_plan" in runtime.sessions else "dream"
@@ -293,7 +313,8 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
 
     The levers off: the step graph traced from ``dream_step`` itself (no :class:`InferenceStep`), the attention as
     plain ops (no fused ``Attention`` node), no shape hoisting, no hoisting at all, the dream with the plan's
-    arithmetic (``dream.onnx``) for a request without a plan; session options.
+    arithmetic (``dream.onnx``) for a request without a plan, the encoder as traced (its masked max-pools as
+    ``Where``); session options.
     """
     from vrd_lightning.export import reference_step_graph, step_graph
 
@@ -306,6 +327,7 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
         "fused graph without shape hoisting": (_variant(fp32_dir, "no-shape-hoist", model, hoist_shapes=False), {}),
         "fused graph without any hoisting": (_variant(fp32_dir, "no-hoist", model, hoist=False), {}),
         "no plan-free dream (dream.onnx, plan off)": (fp32_dir, {"plan_free": False}),
+        "encoder as traced (masked max-pools as Where)": (_encoder_as_traced(fp32_dir, model), {}),
         "graph_optimization=basic": (fp32_dir, {"graph_optimization": "basic"}),
         "graph_optimization=disable": (fp32_dir, {"graph_optimization": "disable"}),
         "memory_arena=off": (fp32_dir, {"memory_arena": False}),

@@ -90,7 +90,7 @@ def main(argv=None) -> dict:
     opts = parser.parse_args(argv)
 
     import torch
-    from bench_inference import _variant, paper_model, synthetic_scene
+    from bench_inference import _variant, paper_model, runtime_graph, synthetic_scene
 
     from datamodules.av2_datamodule import Av2DataModule
     from datamodules.scene import pad_scenes
@@ -111,21 +111,22 @@ def main(argv=None) -> dict:
                                                          "dream-step", model, reference_step_graph(model))
     results = []
     for name, folder in folders.items():
-        runtime = Runtime(folder, intra_op_threads=1, fused=True)
-        graph_nodes = {graph: optimized_nodes(folder / f"{graph}.onnx") for graph in ("encoder", "dream")}
+        runtime = Runtime(folder, intra_op_threads=1, fused=True, verify=False)
+        dream = runtime_graph(runtime)  # the fused graph a plan-free forecast runs
+        graph_nodes = {"encoder": optimized_nodes(folder / "encoder.onnx"), "dream": optimized_nodes(folder / f"{dream}.onnx")}
         for agents in opts.agents:
             feeds = encoder_inputs(pad_scenes([synthetic_scene(agents, opts.polylines)]))
             captured = {}
-            session = runtime.sessions["dream"]
+            session = runtime.sessions[dream]
 
             class Capture:  # the dream graph's feeds, exactly as the runtime makes them
                 def run(self, names, dream_feeds):
                     captured.update(dream_feeds)
                     return session.run(names, dream_feeds)
 
-            runtime.sessions["dream"] = Capture()
+            runtime.sessions[dream] = Capture()
             runtime.forecast(feeds, 1)
-            runtime.sessions["dream"] = session
+            runtime.sessions[dream] = session
             parts = {"total": [], "encode": [], "dream": []}
             for k in range(opts.repeats + 2):
                 t0 = time.perf_counter()
@@ -138,9 +139,9 @@ def main(argv=None) -> dict:
                    **{f"{part}_p50_ms": round(float(np.median(v)), 2) for part, v in parts.items()},
                    "nodes": {graph: sum(c.values()) for graph, c in graph_nodes.items()},
                    "encoder": profile_graph(folder / "encoder.onnx", {n: feeds[n] for n in feeds}, opts.calls),
-                   "dream": profile_graph(folder / "dream.onnx", captured, opts.calls)}
+                   "dream_graph": dream, "dream": profile_graph(folder / f"{dream}.onnx", captured, opts.calls)}
             results.append(row)
-            print(f"\n{name}, {agents} agents: total p50 {row['total_p50_ms']:.1f} ms = encode {row['encode_p50_ms']:.1f}"
+            print(f"\n{name} ({dream}.onnx), {agents} agents: total p50 {row['total_p50_ms']:.1f} ms = encode {row['encode_p50_ms']:.1f}"
                   f" + dream {row['dream_p50_ms']:.1f}; nodes run: encoder {row['nodes']['encoder']}, dream "
                   f"{row['nodes']['dream']}", flush=True)
             for graph in ("encoder", "dream"):

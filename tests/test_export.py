@@ -79,6 +79,9 @@ def test_manifest_describes_the_graphs(export_artifacts, torch_model):
     dims = {v.name: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim] for v in encoder.graph.input}
     assert dims["map_points"][:3] == ["batch", "polylines", "points"]
     assert dims["agent_history"] == ["batch", "agents", 40, 5]
+    # every masked max-pool of both polyline subgraphs is a product (vrd_lightning.onnx_rewrites)
+    pools = 2 * (config.subgraph_layers + 1)
+    assert sum(n.name.endswith("/as_product") for n in encoder.graph.node) == pools
 
 
 def test_rollout_parity_on_generated_scenes_of_other_sizes(torch_model, runtime):

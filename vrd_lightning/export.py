@@ -357,6 +357,7 @@ def export_model(
                 # The step uses onnxruntime's contrib ops (its fused attention, vrd_lightning.model.inference_step).
                 opsets = {"com.microsoft": 1} if name == "rssm_step" else None
                 _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name], opsets)
+            rewrite_encoder(fp32_dir / ENCODER_NAME)
         build_fused_dreams(fp32_dir, model.schedule, spec)
         if check:
             with torch.no_grad():
@@ -388,6 +389,20 @@ def export_model(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return manifest
+
+
+def rewrite_encoder(path: Path) -> int:
+    """The encoder's masked max-pools as products (:func:`vrd_lightning.onnx_rewrites.masked_max_as_product`)."""
+    import onnx
+
+    from vrd_lightning.model.layers import NEG_LARGE
+    from vrd_lightning.onnx_rewrites import masked_max_as_product
+
+    graph = onnx.load(str(path))
+    count = masked_max_as_product(graph, NEG_LARGE)
+    onnx.checker.check_model(graph)
+    onnx.save(graph, str(path))
+    return count
 
 
 def build_fused_dreams(folder: Path, schedule, spec: dict) -> None:

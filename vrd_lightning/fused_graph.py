@@ -24,6 +24,7 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from vrd_lightning.model.dream_loop import CARRIED, FIXED, DreamSchedule, run_dream
+from vrd_lightning.onnx_rewrites import live_nodes
 
 #: Ops whose output shape depends on input *values*: with one in the step graph, shapes may differ between steps.
 VALUE_DEPENDENT_SHAPES = frozenset({"NonZero", "Unique", "TopK", "Compress", "Loop", "If", "Scan", "Range", "Tile"})
@@ -155,25 +156,13 @@ class _StepInliner:
         }
 
 
-def _live_nodes(nodes: list[onnx.NodeProto], outputs: list[str]) -> list[onnx.NodeProto]:
-    """``nodes`` less those no graph output depends on (with shapes hoisted, a step's copy of a tensor that only fed
-    a ``Shape`` is dead: onnxruntime would still run it)."""
-    needed = set(outputs)
-    live = []
-    for node in reversed(nodes):
-        if any(o in needed for o in node.output):
-            live.append(node)
-            needed.update(i for i in node.input if i)
-    return live[::-1]
-
-
 #: Ops that only move or reshape values: all-False in, all-False out (for :func:`_without_ego_plan`).
 _VALUE_PRESERVING = frozenset({"Identity", "Unsqueeze", "Squeeze", "Reshape", "Expand", "Flatten"})
 
 
 def _without_ego_plan(nodes: list[onnx.NodeProto], use_ego_plan: str) -> list[onnx.NodeProto]:
     """``nodes`` with ``use_ego_plan`` known to be all False: every ``Where`` it selects with takes its "else"
-    input, so the given-plan arithmetic is left unread (and dropped by :func:`_live_nodes`).
+    input, so the given-plan arithmetic is left unread (and dropped by :func:`live_nodes`).
 
     Raises ``ValueError`` if any other node reads the flag: the graph would still need it.
     """
@@ -226,7 +215,8 @@ def build_fused_dream(
 
     if not ego_plan:
         builder.nodes = _without_ego_plan(builder.nodes, "use_ego_plan")
-    builder.nodes = _live_nodes(builder.nodes, [e["name"] for e in spec["outputs"]])
+    # with shapes hoisted, a step's copy of a tensor that only fed a Shape is dead (so is the last replan)
+    builder.nodes = live_nodes(builder.nodes, [e["name"] for e in spec["outputs"]])
     read = {i for node in builder.nodes for i in node.input}
     missing = [e["name"] for e in spec["inputs"] if e["name"] not in read]
     unexpected = sorted(read & set(inputs) - {e["name"] for e in spec["inputs"]})
