@@ -361,21 +361,25 @@ def time_variants(variants: dict, feeds: dict, opts, Runtime) -> list[dict]:
 
 
 def measure_int8_levers(int8_dir: Path, model, feeds: dict, opts, Runtime) -> list[dict]:
-    """The int8 export (dynamic quantization, per-channel weights) against the same with one scale per weight."""
+    """The int8 export against the same with the other weight granularity (per tensor against per channel)."""
+    import json
     import shutil
 
     from vrd_lightning.export import build_fused_dreams, io_spec
     from vrd_lightning.precision import Precision, convert_graph
 
-    per_tensor = int8_dir.parent / "lever-int8-per-tensor"
-    per_tensor.mkdir()
+    weights = json.loads((int8_dir / "manifest.json").read_text())["precision"].get("weights", "per_tensor")
+    other = "per_channel" if weights == "per_tensor" else "per_tensor"
+    variant = int8_dir.parent / f"lever-int8-{other}"
+    variant.mkdir()
     fp32_dir = int8_dir.parent / "dt0.1-fp32"
-    shutil.copy(int8_dir / "manifest.json", per_tensor / "manifest.json")
+    shutil.copy(int8_dir / "manifest.json", variant / "manifest.json")
     for graph in ("encoder", "rssm_step"):
-        convert_graph(fp32_dir / f"{graph}.onnx", per_tensor / f"{graph}.onnx", Precision.INT8, per_channel=False)
-    build_fused_dreams(per_tensor, model.schedule, io_spec(model.config, 40))
-    variants = {"int8 default (dynamic, per-channel weights)": (int8_dir, {}),
-                "int8 per-tensor weights": (per_tensor, {})}
+        convert_graph(fp32_dir / f"{graph}.onnx", variant / f"{graph}.onnx", Precision.INT8,
+                      per_channel=other == "per_channel")
+    build_fused_dreams(variant, model.schedule, io_spec(model.config, 40))
+    variants = {f"int8 default (dynamic, {weights} weights)": (int8_dir, {}),
+                f"int8 {other} weights (accuracy not measured here)": (variant, {})}
     return time_variants(variants, feeds, opts, Runtime)
 
 

@@ -45,6 +45,13 @@ def test_int8_export_is_quantized_and_reports_its_validation(int8_artifacts, tor
     for graph in ("encoder", "rssm_step", "dream"):
         ops = {n.op_type for n in onnx.load(str(out / manifest["graphs"][graph]["file"])).graph.node}
         assert "DynamicQuantizeLinear" in ops or "DynamicQuantizeMatMul" in ops or "MatMulInteger" in ops, graph
+    # one weight scale per tensor first; per output channel only if that missed the gate
+    tried = report["tried"]
+    assert tried[0]["weights"] == "per_tensor" and report["weights"] in ("per_tensor", "per_channel")
+    assert len(tried) == (1 if tried[0]["offered"] else 2)
+    step = onnx.load(str(out / manifest["graphs"]["rssm_step"]["file"])).graph
+    scales = [onnx.numpy_helper.to_array(t) for t in step.initializer if t.name.endswith("_scale")]
+    assert scales and all((s.size > 1) == (report["weights"] == "per_channel") for s in scales)
     names = {f"{m}1_{h}" for m in ("minADE", "minFDE", "actorMR") for h in ("3s", "6s")}
     assert set(report["relative_delta"]) == names
     assert report["offered"] == (report["max_abs_relative_delta"] <= 0.01)
@@ -95,6 +102,7 @@ def test_a_precision_over_the_gate_is_refused_and_writes_nothing(export_checkpoi
     with pytest.raises(PrecisionRejected, match="moves a validation metric") as error:
         export_model(torch_model, out, inputs, check=False, precision="int8", validation_scenarios=2)
     assert not error.value.report["offered"]
+    assert "weights tried: per_tensor, per_channel" in str(error.value)  # both granularities, neither offered
     assert list(out.iterdir()) == []
 
 

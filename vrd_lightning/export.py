@@ -330,12 +330,13 @@ def export_model(
     the manifest (also written there).
 
     ``precision`` other than fp32 converts the fp32 graphs (:mod:`vrd_lightning.precision`) and measures them
-    against fp32 on ``validation_scenarios`` generated scenarios; if a metric moves by more than 1 %, the export
+    against fp32 on ``validation_scenarios`` generated scenarios, int8 with one weight scale per tensor first and
+    per output channel only if that misses the gate; if a metric moves by more than 1 % with both, the export
     raises :class:`~vrd_lightning.precision.PrecisionRejected` and writes nothing (``enforce=False``, for
-    benchmarks, writes it anyway with ``precision.offered`` false in the manifest).
+    benchmarks, writes the closer one anyway with ``precision.offered`` false in the manifest).
     """
     from vrd_lightning.precision import VALIDATION_SCENARIOS, VALIDATION_SEED, Precision, PrecisionRejected
-    from vrd_lightning.precision import check_supported, convert_graph, validate, validation_scenes
+    from vrd_lightning.precision import INT8_WEIGHTS, check_supported, convert_graph, validate, validation_scenes
 
     precision = Precision(precision)
     check_supported(precision)
@@ -366,21 +367,34 @@ def export_model(
         _write_manifest(fp32_dir, config, inputs, spec, precision_entry)
         final_dir = fp32_dir
         if precision is not Precision.FP32:
-            final_dir = tmp / precision.value
-            final_dir.mkdir()
-            for name in traced:
-                convert_graph(fp32_dir / GRAPH_FILES[name], final_dir / GRAPH_FILES[name], precision)
-            build_fused_dreams(final_dir, model.schedule, spec)
-            _write_manifest(final_dir, config, inputs, spec, {"name": precision.value})
             scenes = validation_scenes(
                 inputs, config.horizon_steps, validation_scenarios or VALIDATION_SCENARIOS, VALIDATION_SEED
             )
-            report = validate(fp32_dir, final_dir, scenes)
-            precision_entry = {"name": precision.value, "validation_seed": VALIDATION_SEED, **report}
+            # The faster weight granularity first (one scale per weight); per channel only if that misses the gate.
+            tried = []
+            for weights in INT8_WEIGHTS:
+                candidate = tmp / f"{precision.value}-{weights}"
+                candidate.mkdir()
+                for name in traced:
+                    convert_graph(fp32_dir / GRAPH_FILES[name], candidate / GRAPH_FILES[name], precision,
+                                  per_channel=weights == "per_channel")
+                build_fused_dreams(candidate, model.schedule, spec)
+                _write_manifest(candidate, config, inputs, spec, {"name": precision.value, "weights": weights})
+                report = validate(fp32_dir, candidate, scenes)
+                tried.append((weights, candidate, report))
+                if report["offered"]:
+                    break
+            weights, final_dir, report = min(tried, key=lambda t: (not t[2]["offered"], t[2]["max_abs_relative_delta"]))
+            precision_entry = {
+                "name": precision.value, "weights": weights, "validation_seed": VALIDATION_SEED, **report,
+                "tried": [{"weights": w, "max_abs_relative_delta": r["max_abs_relative_delta"], "offered": r["offered"]}
+                          for w, _, r in tried],
+            }
             if enforce and not report["offered"]:
                 raise PrecisionRejected(
                     f"{precision.value} moves a validation metric by {100 * report['max_abs_relative_delta']:.2f} % "
-                    f"(at most {100 * report['tolerance']:g} % is offered): {report['relative_delta']}",
+                    f"(at most {100 * report['tolerance']:g} % is offered; weights tried: "
+                    f"{', '.join(w for w, _, _ in tried)}): {report['relative_delta']}",
                     report,
                 )
         for file in GRAPH_FILES.values():

@@ -1,8 +1,10 @@
 """Reduced-precision exports (``vrd export --precision``): make the graphs, and measure what they cost in accuracy.
 
 * ``fp32`` -- the graphs as traced; the default, and the one with 1e-3 m parity to torch.
-* ``int8`` -- onnxruntime's dynamic quantization (``quantize_dynamic``, per-channel int8 weights, activations
-  quantized per call), on every graph.
+* ``int8`` -- onnxruntime's dynamic quantization (``quantize_dynamic``: int8 weights, activations quantized per
+  call), on every graph. Weights get one scale per tensor, which onnxruntime runs about a tenth faster
+  (``benchmarks/bench_inference.py``'s int8 lever); the export falls back to one scale per output channel
+  (:data:`INT8_WEIGHTS`) only if that misses the accuracy gate, and records which in the manifest.
 * ``bf16`` -- refused: onnxruntime's CPU execution provider has no bfloat16 kernels for MatMul, Gemm or Add
   (:func:`bf16_support` asks the installed onnxruntime, so the refusal names what it answered).
 
@@ -24,6 +26,10 @@ MAX_RELATIVE_DELTA = 0.01
 #: Generated validation scenarios a reduced-precision export is measured on, and their seed.
 VALIDATION_SCENARIOS = 48
 VALIDATION_SEED = 20_261_214
+
+
+#: int8 weight granularities in the order the export tries them: the faster first.
+INT8_WEIGHTS = ("per_tensor", "per_channel")
 
 
 class Precision(str, Enum):
@@ -67,9 +73,9 @@ def check_supported(precision: Precision) -> None:
         )
 
 
-def convert_graph(source: Path, dest: Path, precision: Precision, per_channel: bool = True) -> None:
-    """Write ``source`` (an fp32 graph) at ``precision`` to ``dest`` (int8: weights per output channel, or one scale
-    per weight with ``per_channel=False``, which ``benchmarks/bench_inference.py`` measures against it)."""
+def convert_graph(source: Path, dest: Path, precision: Precision, per_channel: bool = False) -> None:
+    """Write ``source`` (an fp32 graph) at ``precision`` to ``dest`` (int8: one scale per weight tensor, or per
+    output channel with ``per_channel=True``)."""
     check_supported(precision)
     if precision is not Precision.INT8:
         raise ValueError(f"nothing to convert for {precision.value}")
