@@ -3,6 +3,7 @@
     taskset -c 1 python benchmarks/profile_inference.py                 # dt 0.1, 64 agents, fp32, ~1 min idle
     taskset -c 1 python benchmarks/profile_inference.py --precision int8 --agents 16 64
 
+Also the floor of the dream's arithmetic: its matrix products alone (:func:`matmul_floor`), fp32 and int8.
 For each precision and agent count: the p50 of encode and of the fused dream through :class:`serve.runtime.Runtime`
 (profiling off), the nodes each graph runs after onnxruntime's optimizations, and, from a second session with
 ``enable_profiling``, the kernel time per op type (per call, and per node of the type). The profiler adds a few
@@ -75,6 +76,55 @@ def profile_graph(path: Path, feeds: dict, calls: int) -> dict:
     ]
     return {"profiled_run_ms": round(float(np.median(runs)) / 1e3, 2),
             "kernel_ms": round(sum(time_us.values()) / 1e3, 2), "ops": ops}
+
+
+def matmul_floor(model, agents: int, repeats: int) -> dict:
+    """The dream's matrix products alone: every per-agent linear layer of the step (and the ego's planner) as one
+    ``MatMul`` each, times the model steps, on random activations, in fp32 and dynamically quantized int8."""
+    import onnx
+    import onnxruntime as ort
+    import torch
+    from onnx import TensorProto, helper, numpy_helper
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    layers = []  # (rows, in, out) of every linear layer one step runs
+    for name, module in model.named_modules():
+        per_agent = name.split(".")[0] in ("recurrent", "predictor", "kinematic_head") and name != "recurrent.initial"
+        if isinstance(module, torch.nn.Linear) and per_agent:
+            layers.append((agents, module.in_features, module.out_features))
+        elif isinstance(module, torch.nn.Linear) and name.startswith("planner.trajectory"):
+            layers.append((1, module.in_features, module.out_features))
+    cell = model.recurrent.cell
+    layers += [(agents, cell.input_size, 3 * cell.hidden_size), (agents, cell.hidden_size, 3 * cell.hidden_size)]
+    rng = np.random.default_rng(0)
+    nodes, inputs, weights = [], [], []
+    for i, (rows, k, n) in enumerate(layers):
+        inputs.append(helper.make_tensor_value_info(f"x{i}", TensorProto.FLOAT, [rows, k]))
+        weights.append(numpy_helper.from_array((rng.standard_normal((k, n)) / np.sqrt(k)).astype(np.float32), f"w{i}"))
+        nodes += [helper.make_node("MatMul", [f"x{i}", f"w{i}"], [f"y{i}_{s}"]) for s in range(model.config.num_model_steps)]
+    outputs = [helper.make_tensor_value_info(n.output[0], TensorProto.FLOAT, None) for n in nodes]
+    graph = helper.make_model(helper.make_graph(nodes, "matmuls", inputs, outputs, weights),
+                              opset_imports=[helper.make_opsetid("", 17)])
+    feeds = {f"x{i}": rng.standard_normal((rows, k)).astype(np.float32) for i, (rows, k, _) in enumerate(layers)}
+    macs = model.config.num_model_steps * sum(rows * k * n for rows, k, n in layers)
+    out = {"gmac": round(macs / 1e9, 3)}
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32, int8 = Path(tmp) / "fp32.onnx", Path(tmp) / "int8.onnx"
+        onnx.save(graph, str(fp32))
+        quantize_dynamic(str(fp32), str(int8), weight_type=QuantType.QInt8)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = 1
+        options.log_severity_level = 3
+        for name, path in (("fp32", fp32), ("int8", int8)):
+            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            session.run(None, feeds)
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                session.run(None, feeds)
+                times.append((time.perf_counter() - t0) * 1e3)
+            out[f"{name}_p50_ms"] = round(float(np.median(times)), 2)
+    return out
 
 
 def main(argv=None) -> dict:
@@ -150,7 +200,13 @@ def main(argv=None) -> dict:
                 for op in prof["ops"][:12]:
                     print(f"    {op['op']:26s} {op['ms_per_call']:7.2f} ms  {op['nodes']:6d} nodes  "
                           f"{op['us_per_node']:7.1f} us/node")
+    floors = {}
+    for agents in opts.agents:
+        floors[agents] = matmul_floor(model, agents, opts.repeats)
+        print(f"the dream's matrix products alone, {agents} agents: {floors[agents]['gmac']} GMAC, fp32 "
+              f"{floors[agents]['fp32_p50_ms']} ms, int8 {floors[agents]['int8_p50_ms']} ms", flush=True)
     summary = {"dt_s": opts.dt, "polylines": opts.polylines, "repeats": opts.repeats, "results": results,
+               "matmul_floor": floors,
                "seconds": round(time.perf_counter() - started, 1)}
     out = save_results(summary, opts.out)
     print(f"\n{summary['seconds']} s; written to {out}")
