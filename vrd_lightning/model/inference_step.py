@@ -118,7 +118,7 @@ class InferenceStep(nn.Module):
         ego_plan: torch.Tensor,
         use_ego_plan: torch.Tensor,
     ) -> dict[str, torch.Tensor]:
-        from vrd_lightning.model.world_model import replace_rows, select_rows
+        from vrd_lightning.model.world_model import given_plan_states, replace_rows, select_rows
 
         model = self.model
         substeps = model.config.substeps
@@ -150,18 +150,7 @@ class InferenceStep(nn.Module):
         substates = out[0][..., None, :] if substeps == 1 else torch.stack(out, dim=-2)
 
         # A given ego future replaces the ego's own dream (as in VRDModel.dream_step).
-        plan_now = ego_plan[:, :substeps]
-        start = ego_state[:, None, :2]
-        previous = start if substeps == 1 else torch.cat([start, ego_plan[:, : substeps - 1]], dim=1)
-        delta = plan_now - previous
-        plan_states = torch.cat(
-            [
-                plan_now,
-                torch.atan2(delta[..., 1], delta[..., 0])[..., None],
-                torch.linalg.norm(delta, dim=-1, keepdim=True) / BASE_STEP_S,
-            ],
-            dim=-1,
-        )
+        plan_states = given_plan_states(ego_state[:, :2], ego_plan, substeps)
         ego_substates = torch.where(use_ego_plan[:, None, None], plan_states, select_rows(substates, ego_mask))
         substates = replace_rows(substates, ego_mask, ego_substates)
         ego_next = ego_substates[:, -1]

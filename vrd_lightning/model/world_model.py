@@ -116,6 +116,23 @@ def replace_rows(values: torch.Tensor, one_hot: torch.Tensor, new_rows: torch.Te
     return torch.where(mask, new_rows[:, None].expand_as(values), values)
 
 
+def given_plan_states(ego_xy: torch.Tensor, ego_plan: torch.Tensor, substeps: int) -> torch.Tensor:
+    """(B, S, 4) ego states of a step that follows a given plan: its first S points (of ``ego_plan`` (B, >= S, 2)),
+    with the heading and speed of each point's move from the one before (``ego_xy`` (B, 2) before the first)."""
+    plan_now = ego_plan[:, :substeps]
+    start = ego_xy[:, None]
+    previous = start if substeps == 1 else torch.cat([start, ego_plan[:, : substeps - 1]], dim=1)
+    delta = plan_now - previous
+    return torch.cat(
+        [
+            plan_now,
+            torch.atan2(delta[..., 1], delta[..., 0])[..., None],
+            torch.linalg.norm(delta, dim=-1, keepdim=True) / BASE_STEP_S,
+        ],
+        dim=-1,
+    )
+
+
 class VRDModel(nn.Module):
     """The whole of VRD as a plain module: :meth:`encode_scene` and :meth:`dream_step` are also the ONNX graphs."""
 
@@ -221,17 +238,7 @@ class VRDModel(nn.Module):
         substates, state_next = integrate(state, controls, substeps)
 
         # A given ego future replaces the ego's own dream: its positions, and the heading and speed they imply.
-        previous = torch.cat([ego_state[:, None, :2], ego_plan[:, : substeps - 1]], dim=1)
-        plan_now = ego_plan[:, :substeps]
-        delta = plan_now - previous
-        plan_states = torch.cat(
-            [
-                plan_now,
-                torch.atan2(delta[..., 1], delta[..., 0])[..., None],
-                torch.linalg.norm(delta, dim=-1, keepdim=True) / BASE_STEP_S,
-            ],
-            dim=-1,
-        )
+        plan_states = given_plan_states(ego_state[:, :2], ego_plan, substeps)
         dreamed_ego = select_rows(substates, ego_mask)
         ego_substates = torch.where(use_ego_plan[:, None, None], plan_states, dreamed_ego)
         substates = replace_rows(substates, ego_mask, ego_substates)
