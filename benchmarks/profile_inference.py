@@ -117,11 +117,19 @@ def matmul_floor(model, agents: int, repeats: int) -> dict:
         options.log_severity_level = 3
         for name, path in (("fp32", fp32), ("int8", int8)):
             session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-            session.run(None, feeds)
+            # Outputs written into buffers bound once: the products are timed, not copying them out to numpy.
+            binding = session.io_binding()
+            for key, value in feeds.items():
+                binding.bind_cpu_input(key, value)
+            buffers = [np.empty((layers[i][0], layers[i][2]), np.float32) for i in range(len(layers))
+                       for _ in range(model.config.num_model_steps)]
+            for node, buffer in zip(nodes, buffers):
+                binding.bind_output(node.output[0], "cpu", 0, np.float32, list(buffer.shape), buffer.ctypes.data)
+            session.run_with_iobinding(binding)
             times = []
             for _ in range(repeats):
                 t0 = time.perf_counter()
-                session.run(None, feeds)
+                session.run_with_iobinding(binding)
                 times.append((time.perf_counter() - t0) * 1e3)
             out[f"{name}_p50_ms"] = round(float(np.median(times)), 2)
     return out
