@@ -14,7 +14,7 @@ Outputs in ``--out_dir``:
   same :func:`~vrd_lightning.model.dream_loop.run_dream` loop (:mod:`vrd_lightning.fused_graph`), so one onnxruntime
   call dreams the whole horizon for every row of the batch (the server batches the requested worlds as rows).
 * ``dream_no_plan.onnx`` -- the same without a given ego plan (``use_ego_plan`` all False, so every ``Where`` on it
-  takes the dreamed side and the plan's arithmetic is dropped: a fifth fewer nodes per step); the runtime dreams
+  takes the dreamed side and the plan's arithmetic is dropped: about a sixth fewer nodes per step); the runtime dreams
   with it whenever a request has no plan.
 * ``manifest.json`` -- input/output names and shapes (dynamic axes by name), the model's time step, substeps,
   horizon, number of targets, ``config.to_dict()``, versions and the sha256 of each graph, and ``inputs``: the input

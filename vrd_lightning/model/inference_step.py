@@ -1,8 +1,8 @@
 """The dream step as it is exported: :meth:`VRDModel.dream_step`'s function, written in fewer, larger graph ops.
 
-onnxruntime pays about a microsecond and a half per node on one core whatever the node does, and the unrolled dt 0.1
+onnxruntime pays one to two microseconds per node on one core whatever the node does, and the unrolled dt 0.1
 dream runs 60 copies of the step, so the step's glue (angle unpacking, rotations, the integrator, the ego's replan)
-cost more than its matrix products. This module computes exactly what :meth:`VRDModel.dream_step` computes, from the
+cost more than its matrix products. This module computes what :meth:`VRDModel.dream_step` computes, from the
 same parameters (it holds the model, not a copy), with these re-expressions:
 
 * both rotations of :func:`~vrd_lightning.model.rssm.transition_context` as one multiply-add over the pair
@@ -11,7 +11,7 @@ same parameters (it holds the model, not a copy), with these re-expressions:
 * the ego's state after the step taken from the ego's substates (the row :func:`replace_rows` writes), not gathered
   back out of all agents;
 * the replan: only the first point of the planner's trajectory is read (the next action), so its last layer is cut
-  to that point's two outputs (each output is its own dot product: the same value);
+  to that point's two outputs (each output is its own dot product: the same value, up to the order of the sum);
 * no ``float()`` casts (the export is fp32 throughout);
 * the per-agent layers on (B A, D) rows, so that each linear layer is one ``Gemm`` with its bias;
 * the cross-agent attention as onnxruntime's fused ``Attention`` node (:class:`FusedSelfAttention`).
