@@ -7,10 +7,15 @@ imports torch.
 Outputs in ``--out_dir``:
 
 * ``encoder.onnx`` -- :meth:`VRDModel.encode_scene`; batch, agents, polylines and points are dynamic.
-* ``rssm_step.onnx`` -- :meth:`VRDModel.dream_step`; batch and agents are dynamic (for streaming and custom loops).
+* ``rssm_step.onnx`` -- :meth:`VRDModel.dream_step`, traced from its export form
+  (:class:`~vrd_lightning.model.inference_step.InferenceStep`: the same function in fewer graph nodes) and checked
+  against ``dream_step`` itself; batch and agents are dynamic (for streaming and custom loops).
 * ``dream.onnx`` -- :meth:`VRDModel.dream_from` over the model's whole horizon: the step graph unrolled by the
   same :func:`~vrd_lightning.model.dream_loop.run_dream` loop (:mod:`vrd_lightning.fused_graph`), so one onnxruntime
   call dreams the whole horizon for every row of the batch (the server batches the requested worlds as rows).
+* ``dream_no_plan.onnx`` -- the same without a given ego plan (``use_ego_plan`` all False, so every ``Where`` on it
+  takes the dreamed side and the plan's arithmetic is dropped: about a sixth fewer nodes per step); the runtime dreams
+  with it whenever a request has no plan.
 * ``manifest.json`` -- input/output names and shapes (dynamic axes by name), the model's time step, substeps,
   horizon, number of targets, ``config.to_dict()``, versions and the sha256 of each graph, and ``inputs``: the input
   contract (:func:`input_contract`: history steps and stride, map radius and rule, lane boundaries, polyline points,
@@ -41,7 +46,8 @@ MANIFEST_NAME = "manifest.json"
 ENCODER_NAME = "encoder.onnx"
 STEP_NAME = "rssm_step.onnx"
 DREAM_NAME = "dream.onnx"
-GRAPH_FILES = {"encoder": ENCODER_NAME, "rssm_step": STEP_NAME, "dream": DREAM_NAME}
+DREAM_NO_PLAN_NAME = "dream_no_plan.onnx"
+GRAPH_FILES = {"encoder": ENCODER_NAME, "rssm_step": STEP_NAME, "dream": DREAM_NAME, "dream_no_plan": DREAM_NO_PLAN_NAME}
 MANIFEST_FORMAT = 3
 STATE_WIDTH = 5
 OPSET = 17
@@ -54,6 +60,8 @@ STEP_OUTPUT_NAMES = tuple(f"{name}_next" for name in STEP_OUTPUTS)
 #: The fused dream: :meth:`VRDModel.dream_from`'s inputs (``ego_plan`` padded to the plan length) and positions.
 DREAM_INPUTS = ("h", "z", "state", "action", "target", "active", "ego_mask", "ego_plan", "use_ego_plan")
 DREAM_OUTPUTS = ("positions",)
+#: The fused dream without a given ego plan (``use_ego_plan`` all False): the plan's inputs and arithmetic dropped.
+DREAM_NO_PLAN_INPUTS = tuple(name for name in DREAM_INPUTS if name not in ("ego_plan", "use_ego_plan"))
 
 
 class _Graph(nn.Module):
@@ -74,12 +82,34 @@ def encoder_graph(model) -> _Graph:
     return _Graph(model, "encode_scene", ENCODER_OUTPUTS)
 
 
-def step_graph(model) -> _Graph:
+def step_graph(model, fused_attention: bool = True) -> _Graph:
+    """The step as exported: :class:`~vrd_lightning.model.inference_step.InferenceStep` (``dream_step`` in fewer ops)."""
+    from vrd_lightning.model.inference_step import InferenceStep
+
+    return _Graph(InferenceStep(model, fused_attention), "forward", STEP_OUTPUTS)
+
+
+def reference_step_graph(model) -> _Graph:
+    """:meth:`VRDModel.dream_step` itself (the training path): what the exported step graph is checked against."""
     return _Graph(model, "dream_step", STEP_OUTPUTS)
 
 
 def dream_graph(model) -> _Graph:
     return _Graph(model, "dream_from", DREAM_OUTPUTS)
+
+
+class _NoPlanDream(nn.Module):
+    """:meth:`VRDModel.dream_from` without a given plan: the reference of ``dream_no_plan.onnx``."""
+
+    def __init__(self, model):
+        super().__init__()
+        self.model = model
+
+    def forward(self, h, z, state, action, target, active, ego_mask):
+        batch = h.shape[0]
+        plan = h.new_zeros(batch, self.model.schedule.plan_length, 2)
+        no_plan = torch.zeros(batch, dtype=torch.bool)
+        return (self.model.dream_from(h, z, state, action, target, active, ego_mask, plan, no_plan)["positions"],)
 
 
 def dream_example(config, step_inputs: tuple, seed: int = 0) -> tuple:
@@ -186,6 +216,10 @@ def io_spec(config, num_history_steps: int) -> dict:
         "encoder": {"inputs": table(encoder_inputs), "outputs": table(encoder_outputs)},
         "rssm_step": {"inputs": table(step_inputs), "outputs": table(step_outputs)},
         "dream": {"inputs": table(dream_inputs), "outputs": table(dream_outputs)},
+        "dream_no_plan": {
+            "inputs": table({name: dream_inputs[name] for name in DREAM_NO_PLAN_INPUTS}),
+            "outputs": table(dream_outputs),
+        },
     }
 
 
@@ -218,7 +252,7 @@ def _atan2_symbolic(g, y, x):
     return g.op("Where", g.op("Less", x, zero), left_half, atan)
 
 
-def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path) -> None:
+def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path, custom_opsets: dict | None = None) -> None:
     input_names = [e["name"] for e in spec["inputs"]]
     output_names = [e["name"] for e in spec["outputs"]]
     dynamic = {**_dynamic_axes(spec["inputs"]), **_dynamic_axes(spec["outputs"])}
@@ -234,6 +268,7 @@ def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path) -> Non
                 output_names=output_names,
                 dynamic_axes=dynamic,
                 opset_version=OPSET,
+                custom_opsets=custom_opsets,
                 do_constant_folding=True,
                 dynamo=False,
             )
@@ -295,12 +330,13 @@ def export_model(
     the manifest (also written there).
 
     ``precision`` other than fp32 converts the fp32 graphs (:mod:`vrd_lightning.precision`) and measures them
-    against fp32 on ``validation_scenarios`` generated scenarios; if a metric moves by more than 1 %, the export
+    against fp32 on ``validation_scenarios`` generated scenarios, int8 with one weight scale per tensor first and
+    per output channel only if that misses the gate; if a metric moves by more than 1 % with both, the export
     raises :class:`~vrd_lightning.precision.PrecisionRejected` and writes nothing (``enforce=False``, for
-    benchmarks, writes it anyway with ``precision.offered`` false in the manifest).
+    benchmarks, writes the closer one anyway with ``precision.offered`` false in the manifest).
     """
     from vrd_lightning.precision import VALIDATION_SCENARIOS, VALIDATION_SEED, Precision, PrecisionRejected
-    from vrd_lightning.precision import check_supported, convert_graph, validate, validation_scenes
+    from vrd_lightning.precision import INT8_WEIGHTS, check_supported, convert_graph, validate, validation_scenes
 
     precision = Precision(precision)
     check_supported(precision)
@@ -319,8 +355,11 @@ def export_model(
         fp32_dir.mkdir()
         with torch.no_grad():
             for name, (module, example) in traced.items():
-                _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name])
-        build_fused_dream(fp32_dir / STEP_NAME, fp32_dir / DREAM_NAME, model.schedule, spec["dream"])
+                # The step uses onnxruntime's contrib ops (its fused attention, vrd_lightning.model.inference_step).
+                opsets = {"com.microsoft": 1} if name == "rssm_step" else None
+                _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name], opsets)
+            rewrite_encoder(fp32_dir / ENCODER_NAME)
+        build_fused_dreams(fp32_dir, model.schedule, spec)
         if check:
             with torch.no_grad():
                 check_parity(model, fp32_dir, num_history_steps)
@@ -328,21 +367,34 @@ def export_model(
         _write_manifest(fp32_dir, config, inputs, spec, precision_entry)
         final_dir = fp32_dir
         if precision is not Precision.FP32:
-            final_dir = tmp / precision.value
-            final_dir.mkdir()
-            for name in traced:
-                convert_graph(fp32_dir / GRAPH_FILES[name], final_dir / GRAPH_FILES[name], precision)
-            build_fused_dream(final_dir / STEP_NAME, final_dir / DREAM_NAME, model.schedule, spec["dream"])
-            _write_manifest(final_dir, config, inputs, spec, {"name": precision.value})
             scenes = validation_scenes(
                 inputs, config.horizon_steps, validation_scenarios or VALIDATION_SCENARIOS, VALIDATION_SEED
             )
-            report = validate(fp32_dir, final_dir, scenes)
-            precision_entry = {"name": precision.value, "validation_seed": VALIDATION_SEED, **report}
+            # The faster weight granularity first (one scale per weight); per channel only if that misses the gate.
+            tried = []
+            for weights in INT8_WEIGHTS:
+                candidate = tmp / f"{precision.value}-{weights}"
+                candidate.mkdir()
+                for name in traced:
+                    convert_graph(fp32_dir / GRAPH_FILES[name], candidate / GRAPH_FILES[name], precision,
+                                  per_channel=weights == "per_channel")
+                build_fused_dreams(candidate, model.schedule, spec)
+                _write_manifest(candidate, config, inputs, spec, {"name": precision.value, "weights": weights})
+                report = validate(fp32_dir, candidate, scenes)
+                tried.append((weights, candidate, report))
+                if report["offered"]:
+                    break
+            weights, final_dir, report = min(tried, key=lambda t: (not t[2]["offered"], t[2]["max_abs_relative_delta"]))
+            precision_entry = {
+                "name": precision.value, "weights": weights, "validation_seed": VALIDATION_SEED, **report,
+                "tried": [{"weights": w, "max_abs_relative_delta": r["max_abs_relative_delta"], "offered": r["offered"]}
+                          for w, _, r in tried],
+            }
             if enforce and not report["offered"]:
                 raise PrecisionRejected(
                     f"{precision.value} moves a validation metric by {100 * report['max_abs_relative_delta']:.2f} % "
-                    f"(at most {100 * report['tolerance']:g} % is offered): {report['relative_delta']}",
+                    f"(at most {100 * report['tolerance']:g} % is offered; weights tried: "
+                    f"{', '.join(w for w, _, _ in tried)}): {report['relative_delta']}",
                     report,
                 )
         for file in GRAPH_FILES.values():
@@ -351,6 +403,26 @@ def export_model(
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return manifest
+
+
+def rewrite_encoder(path: Path) -> int:
+    """The encoder's masked max-pools as products (:func:`vrd_lightning.onnx_rewrites.masked_max_as_product`)."""
+    import onnx
+
+    from vrd_lightning.model.layers import NEG_LARGE
+    from vrd_lightning.onnx_rewrites import masked_max_as_product
+
+    graph = onnx.load(str(path))
+    count = masked_max_as_product(graph, NEG_LARGE)
+    onnx.checker.check_model(graph)
+    onnx.save(graph, str(path))
+    return count
+
+
+def build_fused_dreams(folder: Path, schedule, spec: dict) -> None:
+    """Both fused dreams from the step graph in ``folder``: with a given ego plan, and without one."""
+    build_fused_dream(folder / STEP_NAME, folder / DREAM_NAME, schedule, spec["dream"])
+    build_fused_dream(folder / STEP_NAME, folder / DREAM_NO_PLAN_NAME, schedule, spec["dream_no_plan"], ego_plan=False)
 
 
 def _write_manifest(folder: Path, config, inputs: dict, spec: dict, precision: dict) -> dict:
@@ -399,9 +471,14 @@ def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1
     enc_in, step_in = example_inputs(model.config, num_history_steps, batch=3, agents=9, polylines=4, points=12, seed=1)
     checks = [
         (ENCODER_NAME, encoder_graph(model), enc_in, ENCODER_INPUTS, ENCODER_OUTPUTS),
-        (STEP_NAME, step_graph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
+        (STEP_NAME, reference_step_graph(model), step_in, STEP_INPUTS, STEP_OUTPUTS),
         (DREAM_NAME, dream_graph(model), dream_example(model.config, step_in, seed=1), DREAM_INPUTS, DREAM_OUTPUTS),
     ]
+    # Without a plan: dream_from with use_ego_plan all False (its plan input is then never read).
+    no_plan = dict(zip(DREAM_INPUTS, dream_example(model.config, step_in, seed=1)))
+    no_plan["use_ego_plan"] = torch.zeros_like(no_plan["use_ego_plan"])
+    checks.append((DREAM_NO_PLAN_NAME, _NoPlanDream(model), tuple(no_plan[n] for n in DREAM_NO_PLAN_INPUTS),
+                   DREAM_NO_PLAN_INPUTS, DREAM_OUTPUTS))
     for name, module, inputs, in_names, out_names in checks:
         session = ort.InferenceSession(str(artifacts / name), providers=["CPUExecutionProvider"])
         expected = module(*inputs)

@@ -10,7 +10,10 @@ onnxruntime needed tens of seconds to load.
 Work that cannot change from one step to the next is done once (``hoist=True``): every node of the step graph whose
 inputs are all loop-invariant -- weights, constants, the inputs fixed over the dream (``target``, ``active``,
 ``ego_mask``, ``use_ego_plan``) and the *shapes* of the carried inputs (their shapes never change) -- is emitted once
-and shared by all steps.
+and shared by all steps. So is every ``Shape`` (``hoist_shapes=True``): a step's inputs have the same shapes in
+every step, so each of its tensors does too, and the shape arithmetic that torch's tracer emits around every
+reshape (``Shape``, ``Gather``, ``Unsqueeze``, ``Concat``: a third of the step graph's nodes) is computed once, from
+the first step's tensors. (A step graph with an op whose output shape depends on values is refused that.)
 """
 
 from __future__ import annotations
@@ -21,6 +24,10 @@ import onnx
 from onnx import TensorProto, helper, numpy_helper
 
 from vrd_lightning.model.dream_loop import CARRIED, FIXED, DreamSchedule, run_dream
+from vrd_lightning.onnx_rewrites import live_nodes
+
+#: Ops whose output shape depends on input *values*: with one in the step graph, shapes may differ between steps.
+VALUE_DEPENDENT_SHAPES = frozenset({"NonZero", "Unique", "TopK", "Compress", "Loop", "If", "Scan", "Range", "Tile"})
 
 
 class _Builder:
@@ -93,10 +100,17 @@ class _OnnxOps:
 class _StepInliner:
     """``step(**inputs)`` for :func:`run_dream`: appends one renamed copy of the step graph's nodes."""
 
-    def __init__(self, step: onnx.ModelProto, builder: _Builder, carried_shapes_from: dict[str, str], hoist: bool):
+    def __init__(
+        self, step: onnx.ModelProto, builder: _Builder, carried_shapes_from: dict[str, str], hoist: bool,
+        hoist_shapes: bool = False,
+    ):
         self.graph = step.graph
         self.builder = builder
         self.hoist = hoist
+        dependent = sorted({n.op_type for n in step.graph.node} & VALUE_DEPENDENT_SHAPES)
+        if hoist_shapes and dependent:
+            raise ValueError(f"cannot hoist shapes: the step graph has ops with value-dependent shapes {dependent}")
+        self.hoist_shapes = hoist and hoist_shapes
         self.carried_shapes_from = carried_shapes_from
         self.invariant: dict[str, str] = {init.name: init.name for init in self.graph.initializer}
         self.calls = 0
@@ -109,8 +123,10 @@ class _StepInliner:
         invariant_here = set(self.invariant) | fixed if self.hoist else set(self.invariant)
         for node in self.graph.node:
             is_shape_of_carried = node.op_type == "Shape" and node.input[0] in CARRIED
+            # Any tensor's shape is the same in every step: the first step's Shape serves them all.
+            is_shape = self.hoist_shapes and node.op_type == "Shape"
             hoistable = self.hoist and (
-                all(i in invariant_here or i == "" for i in node.input) or is_shape_of_carried
+                all(i in invariant_here or i == "" for i in node.input) or is_shape_of_carried or is_shape
             )
             if hoistable and all(o in self.invariant for o in node.output):
                 continue  # emitted by an earlier step
@@ -140,23 +156,55 @@ class _StepInliner:
         }
 
 
+#: Ops that only move or reshape values: all-False in, all-False out (for :func:`_without_ego_plan`).
+_VALUE_PRESERVING = frozenset({"Identity", "Unsqueeze", "Squeeze", "Reshape", "Expand", "Flatten"})
+
+
+def _without_ego_plan(nodes: list[onnx.NodeProto], use_ego_plan: str) -> list[onnx.NodeProto]:
+    """``nodes`` with ``use_ego_plan`` known to be all False: every ``Where`` it selects with takes its "else"
+    input, so the given-plan arithmetic is left unread (and dropped by :func:`live_nodes`).
+
+    Raises ``ValueError`` if any other node reads the flag: the graph would still need it.
+    """
+    false, alias, kept = {use_ego_plan}, {}, []
+    for node in nodes:
+        inputs = [alias.get(i, i) for i in node.input]
+        if inputs and inputs[0] in false and node.op_type in _VALUE_PRESERVING:
+            false.add(node.output[0])
+            continue
+        if node.op_type == "Where" and inputs[0] in false:
+            alias[node.output[0]] = inputs[2]
+            continue
+        if any(i in false for i in inputs):
+            raise ValueError(f"cannot dream without an ego plan: {node.op_type} node {node.name!r} reads use_ego_plan")
+        del node.input[:]
+        node.input.extend(inputs)
+        kept.append(node)
+    return kept
+
+
 def build_fused_dream(
     step_path: str | Path,
     out_path: str | Path,
     schedule: DreamSchedule,
     spec: dict,
     hoist: bool = True,
+    hoist_shapes: bool = True,
+    ego_plan: bool = True,
 ) -> None:
     """Write the fused dream graph for ``schedule``'s whole horizon from the step graph at ``step_path``.
 
     ``spec`` is :func:`vrd_lightning.export.io_spec`'s ``"dream"`` entry (input and output names, dtypes, shapes).
+    ``ego_plan=False`` writes the dream without a given ego plan (``spec`` is then ``"dream_no_plan"``'s, without the
+    ``ego_plan`` and ``use_ego_plan`` inputs): the same function with ``use_ego_plan`` all False, less the nodes that
+    only the plan needs.
     """
     step = onnx.load(str(step_path))
     builder = _Builder()
-    inputs = {e["name"]: _Value(builder, e["name"]) for e in spec["inputs"]}
+    inputs = {name: _Value(builder, name) for name in CARRIED + FIXED + ("ego_plan",)}
     batch_shape = builder.node("Shape", ["state"], "batch_shape", end=1)
     carried_shapes = {name: name for name in CARRIED}  # Shape(initial carried input) == Shape(any step's)
-    inliner = _StepInliner(step, builder, carried_shapes, hoist)
+    inliner = _StepInliner(step, builder, carried_shapes, hoist, hoist_shapes)
     initial = {name: inputs[name] for name in CARRIED + FIXED}
     substates, _ = run_dream(
         inliner, initial, inputs["ego_plan"], schedule.num_model_steps, schedule, _OnnxOps(builder, batch_shape)
@@ -164,6 +212,16 @@ def build_fused_dream(
     all_substates = builder.node("Concat", [s.name for s in substates], "substates", axis=2)
     positions = _Value(builder, all_substates)[:, :, :, 0:2]
     builder.nodes.append(helper.make_node("Identity", [positions.name], ["positions"], name="positions"))
+
+    if not ego_plan:
+        builder.nodes = _without_ego_plan(builder.nodes, "use_ego_plan")
+    # with shapes hoisted, a step's copy of a tensor that only fed a Shape is dead (so is the last replan)
+    builder.nodes = live_nodes(builder.nodes, [e["name"] for e in spec["outputs"]])
+    read = {i for node in builder.nodes for i in node.input}
+    missing = [e["name"] for e in spec["inputs"] if e["name"] not in read]
+    unexpected = sorted(read & set(inputs) - {e["name"] for e in spec["inputs"]})
+    if missing or unexpected:
+        raise ValueError(f"the fused graph's inputs do not match its spec: unread {missing}, undeclared {unexpected}")
 
     def value_info(entry):
         dtype = {"float32": TensorProto.FLOAT, "bool": TensorProto.BOOL, "int64": TensorProto.INT64}[entry["dtype"]]
@@ -174,7 +232,8 @@ def build_fused_dream(
         "vrd_fused_dream",
         [value_info(e) for e in spec["inputs"]],
         [value_info(e) for e in spec["outputs"]],
-        initializer=list(step.graph.initializer) + builder.initializers,
+        # only what the remaining nodes read (the plan's slices go with the plan in ``ego_plan=False``)
+        initializer=[t for t in list(step.graph.initializer) + builder.initializers if t.name in read],
     )
     model = helper.make_model(graph, opset_imports=step.opset_import, producer_name="vrd_lightning.fused_graph")
     model.ir_version = step.ir_version
