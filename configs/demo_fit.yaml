@@ -4,10 +4,10 @@
 #   vrd test --ckpt_path runs/demo/vrd/checkpoints/last.ckpt --metrics_out m.json
 seed_everything: 0
 trainer:
-  # 2,120 steps at batch 16 (40 epochs of the 840 generated training scenes).
-  max_epochs: 40
+  # 2,438 steps at batch 16 (46 epochs of the 840 generated training scenes).
+  max_epochs: 46
   # A safety net on a slow machine; the epochs above let the one-cycle learning-rate schedule run its course.
-  max_time: "00:00:08:00"
+  max_time: "00:00:09:00"
   gradient_clip_val: 5.0
   num_sanity_val_steps: 0
   limit_val_batches: 0
