@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import hashlib
 import logging
 import os
@@ -271,3 +273,24 @@ class SceneDataModule(pl.LightningDataModule):
 
     def predict_dataloader(self) -> DataLoader:
         return self._loader(self.dataset(self.splits["predict"]), False, self.eval_batch_size)
+
+
+class SettingsSceneDataModule(SceneDataModule):
+    """A dataset whose extraction is one module-level function of one settings dataclass.
+
+    A subclass sets ``extract_function`` (called as ``extract_function(source, settings=...)``) and defines the
+    ``settings`` property; the settings key the cache and are bound into the picklable extractor.
+    """
+
+    extract_function = None
+
+    @property
+    @abstractmethod
+    def settings(self):
+        """The frozen dataclass of everything the extraction reads."""
+
+    def extractor_settings(self) -> dict:
+        return {**super().extractor_settings(), **dataclasses.asdict(self.settings)}
+
+    def extractor(self) -> Extractor:
+        return functools.partial(type(self).extract_function, settings=self.settings)

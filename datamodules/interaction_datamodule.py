@@ -12,12 +12,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 from pathlib import Path
 
-from datamodules.base import SPLITS, SceneDataModule
-from datamodules.cache import Extractor, Source
+from datamodules.base import SPLITS, SettingsSceneDataModule
+from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.ind_extractor import IndSettings, recording_splits
 from datamodules.interaction_extractor import InteractionSettings, extract
@@ -33,7 +31,7 @@ def detect_layout(root: Path) -> str:
     raise DataError(root, "neither recorded_trackfiles/ (full recordings) nor train/ or val/ (cases) is here")
 
 
-class InteractionDataModule(SceneDataModule):
+class InteractionDataModule(SettingsSceneDataModule):
     """INTERACTION as :class:`SceneBatch` (see the module docstring for the layouts, and
     :mod:`datamodules.interaction_extractor` for the ego and scoring rules).
 
@@ -47,6 +45,8 @@ class InteractionDataModule(SceneDataModule):
     map_backend, use_map : as inD's.
     scenarios : keep only these scenarios (default all).
     """
+
+    extract_function = staticmethod(extract)
 
     cache_name = "interaction"
 
@@ -106,11 +106,6 @@ class InteractionDataModule(SceneDataModule):
             map_backend=self.map_backend,
         )
 
-    def extractor_settings(self) -> dict:
-        return {**super().extractor_settings(), **dataclasses.asdict(self.settings)}
-
-    def extractor(self) -> Extractor:
-        return functools.partial(extract, settings=self.settings)
 
     def _keep(self, scenario: str) -> bool:
         return self.scenarios is None or scenario in self.scenarios or scenario.rsplit("_", 1)[0] in self.scenarios

@@ -7,12 +7,10 @@ Layout: ``data_root/data/XX_{tracks,tracksMeta,recordingMeta}.csv`` and, except 
 
 from __future__ import annotations
 
-import dataclasses
-import functools
 from pathlib import Path
 
-from datamodules.base import SPLITS, SceneDataModule
-from datamodules.cache import Extractor, Source
+from datamodules.base import SPLITS, SettingsSceneDataModule
+from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.ind_extractor import IndSettings, extract_recording, recording_splits
 from datamodules.ind_reader import recording_files
@@ -32,7 +30,7 @@ def segmenter_values(datamodule: SceneDataModule) -> dict:
     return {name: getattr(datamodule, name) for name in SEGMENTER_FIELDS}
 
 
-class LevelXDataModule(SceneDataModule):
+class LevelXDataModule(SettingsSceneDataModule):
     """A levelX dataset (its :attr:`levelx` format), segmented into 11 s windows with split-safe time blocks.
 
     The files carry what reading them needs: the frame rate, the UTM origin and the location come from each
@@ -63,6 +61,8 @@ class LevelXDataModule(SceneDataModule):
     use_map : load the maps (False: scenes without polylines).
     recordings : keep only these recording ids (default all under ``data_root/data``).
     """
+
+    extract_function = staticmethod(extract_recording)
 
     #: The dataset's file conventions; subclasses set it.
     levelx: LevelXFormat = IND
@@ -127,11 +127,6 @@ class LevelXDataModule(SceneDataModule):
             use_map=self.use_map,
         )
 
-    def extractor_settings(self) -> dict:
-        return {**super().extractor_settings(), **dataclasses.asdict(self.settings)}
-
-    def extractor(self) -> Extractor:
-        return functools.partial(extract_recording, settings=self.settings)
 
     def list_sources(self, split: str) -> list[Source]:
         if split not in SPLITS:
