@@ -537,6 +537,12 @@ def create_app(
         plan = None if body.ego_plan is None else plan_to_scene(body.ego_plan, scene)
         return body, scene, plan, time.perf_counter() - t0
 
+    def featurize_av2(parquet_bytes: bytes, map_bytes: bytes, arrived: float):
+        # As the JSON route: late requests are turned away before work, and only the featurizing itself is timed.
+        batcher.check_deadline(arrived)
+        t0 = time.perf_counter()
+        return _av2_scene(parquet_bytes, map_bytes, settings, runtime.inputs), time.perf_counter() - t0
+
     def forecast_response(request: Request, started: float, featurize_s: float, result, scene, rows, body_fields: dict,
                           scored=None) -> JSONResponse:
         worlds = _worlds(result.trajectories, result.probabilities, scene, rows, scored=scored)
@@ -585,9 +591,7 @@ def create_app(
         _check_ego_plan(runtime, plan_points, ("body", "ego_plan"))
         with admitted() as ticket:
             parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
-            t0 = time.perf_counter()
-            scene = await on_cpu(_av2_scene, parquet_bytes, map_bytes, settings, runtime.inputs)
-            featurize_s = time.perf_counter() - t0
+            scene, featurize_s = await on_cpu(featurize_av2, parquet_bytes, map_bytes, arrived)
             plan = None if plan_points is None else plan_to_scene(plan_points, scene)
             result = await run_forecast(scene, horizon_s, num_worlds, plan, arrived + featurize_s, ticket)
         present = np.flatnonzero(scene.agent_history_mask[:, -1])
