@@ -5,7 +5,8 @@
     python benchmarks/bench_http.py --artifacts DIR --clients 64 --duration 60        # the admission aims
     python benchmarks/bench_http.py --artifacts DIR --no-batching                     # one server, batching off
 
-Each phase reports req/s, client-side p50/p99 of the 200s, the statuses, 503s, the server's RSS (sampled every
+Each phase reports req/s, client-side p50/p99 of the 200s, the statuses, 503s, the RSS of the server and its
+featurizing processes (sampled every
 second), and the HTTP overhead (client latency minus the server's own ``timing_ms.total``).
 
 * ``--compare-batching``: the same load on a batched server and on one started with ``--max-batch-size 1``, one
@@ -35,17 +36,26 @@ import time
 from pathlib import Path
 
 import numpy as np
+import orjson
 from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+from serve.metrics import STAGES  # noqa: E402  (after the path: the repo is not installed here necessarily)
 
 
 def rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
-    return float("nan")
+    """Resident memory of ``pid`` and of its child processes (the server's featurizing processes), in MB."""
+    total = 0.0
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                total += int(line.split()[1]) / 1024
+        children = {int(c) for task in Path(f"/proc/{pid}/task").iterdir()
+                    for c in (task / "children").read_text().split()}
+    except (FileNotFoundError, ProcessLookupError):
+        return float("nan")
+    return total + sum(rss_mb(child) for child in children)
 
 
 def request_body(num_agents: int, num_lanes: int = 12, num_worlds: int = 1) -> dict:
@@ -127,8 +137,9 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
                 try:
                     response = session.post(url, content=body, headers=headers)
                     elapsed = (time.perf_counter() - t0) * 1e3
-                    total = response.json()["timing_ms"]["total"] if response.status_code == 200 else None
-                except (httpx.HTTPError, ValueError, KeyError) as error:
+                    # orjson: the client shares the cores with the server, so it spends as little as it can.
+                    total = orjson.loads(response.content)["timing_ms"]["total"] if response.status_code == 200 else None
+                except (httpx.HTTPError, ValueError, KeyError, orjson.JSONDecodeError) as error:
                     with lock:
                         transport_errors.append(repr(error))
                     continue
@@ -158,7 +169,7 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
     stage_ms = {
         stage: round(1e3 * (after[f"vrd_stage_seconds_sum/{stage}"] - before[f"vrd_stage_seconds_sum/{stage}"])
                      / max(after[f"vrd_stage_seconds_count/{stage}"] - before[f"vrd_stage_seconds_count/{stage}"], 1), 2)
-        for stage in ("queue", "featurize", "encode", "dream", "total")
+        for stage in STAGES
     }
     lat = np.asarray(latencies) if latencies else np.full(1, np.nan)
     overhead = lat - np.asarray(server_ms) if server_ms else lat
@@ -173,6 +184,7 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
         "ok_per_s": round(statuses[200] / wall, 2),
         "latency_ms_200": {"p50": round(float(np.percentile(lat, 50)), 2), "p99": round(float(np.percentile(lat, 99)), 2)},
         "server_total_ms_p50": round(float(np.median(server_ms)), 2) if server_ms else None,
+        "server_total_ms_p99": round(float(np.percentile(server_ms, 99)), 2) if server_ms else None,
         "mean_batch_size": round((after["vrd_batch_size_sum"] - before["vrd_batch_size_sum"]) / max(batches, 1), 2),
         "server_stage_ms_mean": stage_ms,
         "http_overhead_ms_p50": round(float(np.percentile(overhead, 50)), 2),

@@ -44,7 +44,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--queue-timeout-ms", type=float, default=defaults.queue_timeout_ms,
                         help="a request still waiting after this gets 503")
     parser.add_argument("--featurize-threads", type=int, default=defaults.featurize_threads,
-                        help="threads that parse requests and build responses (Python, under the GIL)")
+                        help="threads that featurize AV2 uploads and session frames (Python, under the GIL)")
+    parser.add_argument("--featurize-processes", type=int, default=defaults.featurize_processes,
+                        help="processes that parse and featurize POST /v1/forecast bodies off the server's GIL "
+                             "(0: on the featurize thread)")
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
     parser.add_argument("--session-ttl-s", type=float, default=defaults.session_ttl_s)
     parser.add_argument("--drain-timeout-s", type=float, default=defaults.drain_timeout_s,
@@ -75,6 +78,7 @@ def main(argv: list[str] | None = None) -> None:
         max_queue=opts.max_queue,
         queue_timeout_ms=opts.queue_timeout_ms,
         featurize_threads=opts.featurize_threads,
+        featurize_processes=opts.featurize_processes,
         max_sessions=opts.max_sessions,
         session_ttl_s=opts.session_ttl_s,
         drain_timeout_s=opts.drain_timeout_s,

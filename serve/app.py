@@ -42,6 +42,15 @@ from serve.featurize import (
     trajectories_to_request_frame,
     tracks_to_scene,
 )
+from serve.featurize_pool import (
+    FeaturizePool,
+    Refused,
+    RequestLimits,
+    body_errors,
+    check_ego_plan,
+    check_forecast_options,
+    check_scene_options,
+)
 from serve.lifecycle import Lifecycle
 from serve.metrics import Metrics
 from serve.runtime import ArtifactError, InputSettings, Runtime, encoder_inputs
@@ -88,9 +97,12 @@ class Settings:
     session_ttl_s: float = 60.0
     #: Graceful shutdown: how long admitted requests may take to finish.
     drain_timeout_s: float = 30.0
-    #: Threads that parse requests and build responses. That work is Python under the GIL, so more threads only
+    #: Threads that featurize AV2 uploads and session frames. That work is Python under the GIL, so more threads only
     #: interleave it: with one, requests are featurized in arrival order while the batch worker runs the graphs.
     featurize_threads: int = 1
+    #: Processes that parse and featurize ``POST /v1/forecast`` bodies, off the server's GIL (0: on the thread
+    #: above). One is right on a small machine: it takes a core of its own while the graphs run on the other.
+    featurize_processes: int = 1
 
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
@@ -242,20 +254,6 @@ def _model_summary(runtime: Runtime) -> dict:
     }
 
 
-def _check_forecast_options(runtime: Runtime, horizon_s: float, num_worlds: int, loc_prefix: tuple) -> None:
-    if not 0.1 - 1e-9 <= horizon_s <= runtime.horizon_s + 1e-9 or abs(horizon_s * 10 - round(horizon_s * 10)) > 1e-6:
-        raise RequestError(
-            (*loc_prefix, "horizon_s"), f"must be a multiple of 0.1 s in [0.1, {runtime.horizon_s:g}] (the model's horizon)"
-        )
-    if not 1 <= num_worlds <= min(6, runtime.num_targets):
-        raise RequestError((*loc_prefix, "num_worlds"), f"must be in 1..{min(6, runtime.num_targets)}")
-
-
-def _check_ego_plan(runtime: Runtime, ego_plan, loc: tuple) -> None:
-    if ego_plan is not None and len(ego_plan) > runtime.horizon_steps:
-        raise RequestError(loc, f"at most {runtime.horizon_steps} points (the model's horizon at 10 Hz)")
-
-
 def _ego_plan_field(raw: str | None) -> list | None:
     """The AV2 route's ``ego_plan`` form field (JSON text) validated as the JSON route's field; 422 naming it."""
     if raw is None or not raw.strip():
@@ -277,7 +275,7 @@ def _worlds(positions: np.ndarray, probabilities: np.ndarray, scene, rows: np.nd
     for k in range(xy.shape[0]):
         agents = []
         for j, agent_id in enumerate(ids):
-            entry = {"id": agent_id, "trajectory": xy[k, j].tolist()}
+            entry = {"id": agent_id, "trajectory": xy[k, j]}  # (H, 2) float64: orjson writes the array itself
             if scored is not None:
                 entry["scored"] = bool(scored[j])
             agents.append(entry)
@@ -394,10 +392,27 @@ def create_app(
     if settings.featurize_threads < 1:
         raise ValueError("featurize_threads must be at least 1")
     cpu_pool = ThreadPoolExecutor(settings.featurize_threads, thread_name_prefix="vrd-featurize")
+    limits = RequestLimits.of(runtime, settings)
+    featurizer = FeaturizePool(settings.featurize_processes, limits, cpu_pool)
+
+    def refusal(refused: Refused) -> Exception:
+        """The exception a request refused by the featurizer is answered with."""
+        if refused.kind == "invalid":
+            return RequestValidationError(refused.errors)
+        if refused.kind == "late":
+            return batcher.late(refused.waited_s)
+        return RequestError(refused.loc, refused.message)
 
     async def on_cpu(function, *args):
-        """Run request parsing, featurizing or response building on the bounded pool, off the event loop."""
-        return await asyncio.get_running_loop().run_in_executor(cpu_pool, functools.partial(function, *args))
+        """Run request parsing or featurizing on the bounded pool, off the event loop; the wait for the pool is the
+        ``featurize_wait`` stage."""
+        submitted = time.perf_counter()
+
+        def timed():
+            metrics.observe_stage("featurize_wait", time.perf_counter() - submitted)
+            return function(*args)
+
+        return await asyncio.get_running_loop().run_in_executor(cpu_pool, timed)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -405,6 +420,7 @@ def create_app(
         yield
         lifecycle.begin_shutdown()
         drained = await run_in_threadpool(batcher.close, settings.drain_timeout_s)
+        featurizer.close()
         cpu_pool.shutdown(wait=False)
         log.info(json.dumps({"event": "stopped", "drained": drained}))
 
@@ -413,6 +429,7 @@ def create_app(
     app.state.settings = settings
     app.state.lifecycle = lifecycle
     app.state.batcher = batcher
+    app.state.featurizer = featurizer
     app.state.sessions = sessions
     app.state.metrics = metrics
     if api_key:
@@ -515,28 +532,6 @@ def create_app(
         finally:
             ticket.release()
 
-    def check_scene_options(body, num_agents: int, num_lines: int) -> None:
-        if num_agents > settings.max_agents:
-            raise RequestError(("body", "agents"), f"{num_agents} agents; at most {settings.max_agents} are served")
-        if num_lines > settings.max_polylines:
-            raise RequestError(("body", "lanes"), f"{num_lines} lanes and crosswalks; at most {settings.max_polylines}")
-        _check_forecast_options(runtime, body.horizon_s, body.num_worlds, ("body",))
-        _check_ego_plan(runtime, body.ego_plan, ("body", "ego_plan"))
-
-    def featurize_forecast(raw: bytes, arrived: float):
-        batcher.check_deadline(arrived)
-        t0 = time.perf_counter()
-        body = _parse(ForecastRequest, raw)
-        check_scene_options(body, len(body.agents), len(body.lanes) + len(body.crosswalks))
-        try:
-            scene = request_to_scene(body, runtime.inputs, max_polylines=settings.max_polylines)
-        except ValueError as error:
-            if isinstance(error, RequestError):
-                raise
-            raise RequestError(("body", "agents"), str(error)) from error
-        plan = None if body.ego_plan is None else plan_to_scene(body.ego_plan, scene)
-        return body, scene, plan, time.perf_counter() - t0
-
     def featurize_av2(parquet_bytes: bytes, map_bytes: bytes, arrived: float):
         # As the JSON route: late requests are turned away before work, and only the featurizing itself is timed.
         batcher.check_deadline(arrived)
@@ -566,12 +561,21 @@ def create_app(
     async def forecast(request: Request):
         started, arrived = time.perf_counter(), time.monotonic()
         with admitted() as ticket:  # a full queue answers at once, before the body is read and parsed
+            reading = time.perf_counter()
             raw = await request.body()  # the size limit applies while this streams in
-            body, scene, plan, featurize_s = await on_cpu(featurize_forecast, raw, arrived)
-            result = await run_forecast(scene, body.horizon_s, body.num_worlds, plan, arrived + featurize_s, ticket)
+            submitted = time.monotonic()
+            metrics.observe_stage("read", time.perf_counter() - reading)
+            body = await featurizer.featurize(raw, arrived)
+            if isinstance(body, Refused):
+                raise refusal(body)
+            metrics.observe_stage("featurize_wait", body.started - submitted)
+            featurize_s, scene = body.featurize_s, body.scene
+            result = await run_forecast(scene, body.horizon_s, body.num_worlds, body.plan, arrived + featurize_s,
+                                        ticket)
         # The agents observed at the present: the ones the model forecasts (as on the AV2 route).
-        return await on_cpu(
-            forecast_response, request, started, featurize_s, result, scene,
+        # Built here, not behind the featurizing thread's queue: it is short, and the answer is ready.
+        return forecast_response(
+            request, started, featurize_s, result, scene,
             np.flatnonzero(scene.agent_history_mask[:, -1]), {"scenario_id": body.scenario_id, "horizon_s": body.horizon_s},
         )
 
@@ -586,9 +590,9 @@ def create_app(
         include_scene: bool = Form(False, description="add `scene`: the histories, types and map that were read"),
     ):
         started, arrived = time.perf_counter(), time.monotonic()
-        _check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
+        check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
         plan_points = _ego_plan_field(ego_plan)
-        _check_ego_plan(runtime, plan_points, ("body", "ego_plan"))
+        check_ego_plan(runtime, plan_points, ("body", "ego_plan"))
         with admitted() as ticket:
             parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
             scene, featurize_s = await on_cpu(featurize_av2, parquet_bytes, map_bytes, arrived)
@@ -601,8 +605,9 @@ def create_app(
             "scored_track_ids": [str(t) for t in scene.track_ids[scene.scored_mask]],
             **({"scene": scene_view(scene, present)} if include_scene else {}),
         }
-        return await on_cpu(
-            forecast_response, request, started, featurize_s, result, scene, present, fields, scene.scored_mask[present]
+        # Built here, not behind the featurizing thread's queue: it is short, and the answer is ready.
+        return forecast_response(
+            request, started, featurize_s, result, scene, present, fields, scene.scored_mask[present]
         )
 
     # --- streaming sessions ----------------------------------------------------------------------------------------
@@ -633,7 +638,7 @@ def create_app(
         """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
         started, arrived = time.perf_counter(), time.monotonic()
         session = sessions.get(session_id)
-        check_scene_options(frame, len(frame.agents), 0)
+        check_scene_options(limits, frame, len(frame.agents), 0)
 
         def featurize():
             batcher.check_deadline(arrived)
@@ -647,8 +652,9 @@ def create_app(
         with admitted() as ticket:
             scene, plan, featurize_s = await on_cpu(featurize)
             result = await run_forecast(scene, frame.horizon_s, frame.num_worlds, plan, arrived + featurize_s, ticket)
-        return await on_cpu(
-            forecast_response, request, started, featurize_s, result, scene, np.arange(scene.num_agents),
+        # Built here, not behind the featurizing thread's queue: it is short, and the answer is ready.
+        return forecast_response(
+            request, started, featurize_s, result, scene, np.arange(scene.num_agents),
             {"scenario_id": session_id, "horizon_s": frame.horizon_s},
         )
 
@@ -668,9 +674,7 @@ def _parse(model, raw: bytes):
     try:
         return model.model_validate_json(raw)
     except ValidationError as error:
-        raise RequestValidationError(
-            [{**e, "loc": ("body", *e.get("loc", ()))} for e in error.errors(include_url=False, include_context=False)]
-        ) from None
+        raise RequestValidationError(body_errors(error)) from None
 
 
 def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, inputs: InputSettings):

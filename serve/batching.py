@@ -131,7 +131,11 @@ class Batcher:
         timeout: checked before it is featurized, so no CPU goes to a request that would be turned away anyway."""
         waited_s = time.monotonic() - arrived
         if waited_s * 1e3 > self.settings.queue_timeout_ms:
-            raise self._reject(Reason.QUEUE_TIMEOUT, self._timeout_message(waited_s))
+            raise self.late(waited_s)
+
+    def late(self, waited_s: float) -> Rejected:
+        """The rejection of a request that waited ``waited_s`` before work began, past its queue timeout."""
+        return self._reject(Reason.QUEUE_TIMEOUT, self._timeout_message(waited_s))
 
     def _timeout_message(self, waited_s: float) -> str:
         return (f"waited {waited_s * 1e3:.0f} ms, past the queue timeout of {self.settings.queue_timeout_ms:g} ms, "
@@ -185,6 +189,10 @@ class Batcher:
         jobs = [first]
         window_ends = time.monotonic() + self.settings.max_batch_wait_ms / 1e3
         while len(jobs) < self.settings.max_batch_size:
+            if self._admitted <= len(jobs):
+                # No other request is admitted (queued, or still being read or featurized): none can join this
+                # batch, so waiting out the window would only delay this one (a lone caller pays no window).
+                break
             remaining = window_ends - time.monotonic()
             try:
                 jobs.append(self._queue.get_nowait() if remaining <= 0 else self._queue.get(timeout=remaining))

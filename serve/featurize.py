@@ -28,11 +28,13 @@ class RequestError(ValueError):
 def _xyz(points) -> np.ndarray:
     """(N, 2 or 3) request points -> (N, 3) float64, z = 0 where not given."""
     out = np.zeros((len(points), 3))
-    if points and all(len(point) == len(points[0]) for point in points):
-        out[:, : len(points[0])] = points  # one conversion for the usual case, every point of one length
+    try:
+        given = np.asarray(points, dtype=np.float64)  # one conversion for the usual case, every point of one length
+    except ValueError:  # points of 2 and of 3 mixed
+        for i, point in enumerate(points):
+            out[i, : len(point)] = point
         return out
-    for i, point in enumerate(points):
-        out[i, : len(point)] = point
+    out[:, : given.shape[1]] = given
     return out
 
 
@@ -65,11 +67,15 @@ def _map_lines(request, center: np.ndarray, settings: InputSettings) -> tuple[li
         # Lanes by centerline, with or without boundaries: near by their boundaries where given (AV2's rule), else
         # by their centerline; then the crossings, as the extractor orders them.
         computed = dict(zip(with_bounds, lane_centerlines([bounds[i] for i in with_bounds])))
+        centerlines = [_xyz(lane.centerline)[:, :2] if lane.centerline is not None else computed[i]
+                       for i, lane in enumerate(request.lanes)]
+        tested = [list(bounds[i]) if i in bounds else [centerlines[i]] for i in range(len(request.lanes))]
+        # One test of every lane's lines (av2's rule is per line; a lane is near if any of its lines is).
+        near = np.split(nearby_lines([line for lines in tested for line in lines], center, settings.map_radius_m),
+                        np.cumsum([len(lines) for lines in tested])[:-1])
         polylines, types = [], []
-        for i, lane in enumerate(request.lanes):
-            centerline = _xyz(lane.centerline)[:, :2] if lane.centerline is not None else computed[i]
-            tested = list(bounds[i]) if i in bounds else [centerline]
-            if not nearby_lines(tested, center, settings.map_radius_m).any():
+        for i, centerline in enumerate(centerlines):
+            if not near[i].any():
                 continue
             polylines.append(centerline)
             types.append(int(PolylineType.LANE_CENTERLINE))
@@ -103,8 +109,15 @@ def request_to_scene(request: ForecastRequest, settings: InputSettings, *, max_p
     steps = settings.num_history_steps
     states = np.zeros((len(request.agents), steps, 5), dtype=np.float64)
     valid = np.zeros((len(request.agents), steps), dtype=bool)
-    for i, agent in enumerate(request.agents):
-        rows = agent.history[-steps:]
+    windows = [agent.history[-steps:] for agent in request.agents]
+    if all(len(rows) == steps for rows in windows):
+        try:  # the usual request, every agent observed at every step of a full window: one conversion
+            states[:] = windows
+            valid[:] = True
+            windows = []
+        except (TypeError, ValueError):  # a null row: row by row below
+            pass
+    for i, rows in enumerate(windows):
         offset = steps - len(rows)
         if rows and all(row is not None for row in rows):
             states[i, offset:] = rows

@@ -28,22 +28,33 @@ Heading = Annotated[float, Field(ge=-MAX_HEADING_RAD, le=MAX_HEADING_RAD, allow_
 #: One 10 Hz history row: x, y, heading (rad), vx, vy, in the caller's metric frame.
 StateRow = tuple[Coordinate, Coordinate, Heading, Speed, Speed]
 #: A map point: x, y, and optionally z (AV2 maps give z; it enters the arc length of av2's centerline resampling).
-Point = tuple[Coordinate, Coordinate] | tuple[Coordinate, Coordinate, Coordinate]
+#: One list of 2 or 3 rather than a union of two tuples: a union validates each point twice, and maps are thousands.
+Point = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
 Point2 = tuple[Coordinate, Coordinate]
 
 
-def check_near_ego(rows, ego_xy, what: str) -> None:
-    """ValueError naming the first of ``rows`` ([x, y, ...]) farther than :data:`MAX_DISTANCE_FROM_EGO_M`."""
-    # Null rows (unobserved steps) are skipped; the index still names the row.
-    xy = np.array([row[:2] if row is not None else (ego_xy[0], ego_xy[1]) for row in rows], dtype=np.float64)
-    xy = xy.reshape(len(rows), 2)
-    distance = np.hypot(xy[:, 0] - ego_xy[0], xy[:, 1] - ego_xy[1])
-    far = np.flatnonzero(distance > MAX_DISTANCE_FROM_EGO_M)
-    if len(far):
-        j = int(far[0])
-        raise ValueError(
-            f"{what}[{j}] is {distance[j]:.4g} m from the ego's present position; at most {MAX_DISTANCE_FROM_EGO_M:g} m"
-        )
+def check_near_ego(row_lists, ego_xy, names) -> None:
+    """ValueError naming the first row of ``row_lists`` (lists of [x, y, ...] rows, ``None`` where unobserved)
+    farther than :data:`MAX_DISTANCE_FROM_EGO_M` from ``ego_xy``; ``names[i]`` names list ``i`` (e.g.
+    ``agents[3].history``). All rows are tested in one array: a request holds thousands."""
+    lengths = [len(rows) for rows in row_lists]
+    flat = [row for rows in row_lists for row in rows]
+    observed = [row is not None for row in flat]
+    if not any(observed):
+        return
+    xy = np.array([row[:2] for row in flat if row is not None], dtype=np.float64).reshape(-1, 2)
+    far = np.flatnonzero(np.hypot(xy[:, 0] - ego_xy[0], xy[:, 1] - ego_xy[1]) > MAX_DISTANCE_FROM_EGO_M)
+    if not len(far):
+        return
+    # Back from the observed rows to (list, row): null rows keep their place in the index.
+    position = int(np.flatnonzero(observed)[far[0]])
+    starts = np.cumsum([0, *lengths])
+    i = int(np.searchsorted(starts, position, side="right") - 1)
+    distance = float(np.hypot(xy[far[0], 0] - ego_xy[0], xy[far[0], 1] - ego_xy[1]))
+    raise ValueError(
+        f"{names[i]}[{position - starts[i]}] is {distance:.4g} m from the ego's present position; "
+        f"at most {MAX_DISTANCE_FROM_EGO_M:g} m"
+    )
 
 
 class AgentIn(BaseModel):
@@ -137,16 +148,15 @@ def check_agents(agents, rows_of, what: str):
         if agent.id in seen:
             raise ValueError(f"duplicate agent id {agent.id!r}")
         seen.add(agent.id)
-    ego_xy = rows_of(next(a for a in agents if a.is_ego))[-1]
-    for i, agent in enumerate(agents):
-        check_near_ego(rows_of(agent), ego_xy, f"agents[{i}].{what}")
+    ego_xy = rows_of(egos[0])[-1]
+    check_near_ego([rows_of(agent) for agent in agents], ego_xy, [f"agents[{i}].{what}" for i in range(len(agents))])
     return agents
 
 
 def check_plan(plan, info, rows_of):
     agents = info.data.get("agents")
     if plan is not None and agents:
-        check_near_ego(plan, rows_of(next(a for a in agents if a.is_ego))[-1], "ego_plan")
+        check_near_ego([plan], rows_of(next(a for a in agents if a.is_ego))[-1], ["ego_plan"])
     return plan
 
 

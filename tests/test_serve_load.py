@@ -83,6 +83,18 @@ def test_the_worker_batches_concurrent_requests(runtime):
         assert np.abs(result.trajectories - alone(runtime, job)[0]).max() <= BATCH_TOLERANCE_M
 
 
+def test_a_lone_request_does_not_wait_out_the_batching_window(runtime):
+    # With no other request admitted, none can join the batch: the worker starts at once, not after the window.
+    batcher = Batcher(runtime, BatchSettings(max_batch_size=8, max_batch_wait_ms=5_000, max_queue=8,
+                                             queue_timeout_ms=60_000))
+    batcher.start()
+    job = mixed_jobs()[0]
+    result = batcher.submit(job).result(timeout=60)
+    assert batcher.close(10)
+    assert result.timing_ms["batch_size"] == 1 and result.timing_ms["queue"] < 1_000
+    assert np.abs(result.trajectories - alone(runtime, job)[0]).max() <= BATCH_TOLERANCE_M
+
+
 class SlowRuntime:
     """A runtime whose encoder waits for ``release``: the queue fills while the worker is busy."""
 

@@ -1,0 +1,187 @@
+"""Parsing and featurizing JSON forecast requests in processes of their own.
+
+That work is Python. In the server's process it shares one GIL with the event loop and the batch worker's glue, and
+under load it slows several-fold there (a 64-agent request: about 9 ms alone, 25 to 30 ms among 64 clients on two
+cores). A spawned process runs it on another core instead: the request's bytes go in, the scene's arrays come out.
+
+What crosses the process boundary is plain data: :class:`Featurized`, or :class:`Refused` saying why a request was
+not featurized. Exceptions are not sent across, since not every exception pickles, and one that does not would hide
+the request's real error. With ``processes=0`` the same function runs on the caller's thread pool instead.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import multiprocessing
+import threading
+import time
+from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import ValidationError
+
+from datamodules.scene import SceneArrays
+from serve.featurize import RequestError, plan_to_scene, request_to_scene
+from serve.runtime import InputSettings
+from serve.schemas import ForecastRequest
+
+log = logging.getLogger("serve")
+
+
+@dataclass(frozen=True)
+class RequestLimits:
+    """What a request is checked against: the served model's inputs and horizon, and the server's limits."""
+
+    inputs: InputSettings
+    horizon_s: float  # the model's horizon
+    horizon_steps: int  # at 10 Hz
+    num_targets: int  # worlds the model can dream
+    max_agents: int
+    max_polylines: int
+    queue_timeout_ms: float
+
+    @classmethod
+    def of(cls, runtime, settings) -> "RequestLimits":
+        return cls(runtime.inputs, runtime.horizon_s, runtime.horizon_steps, runtime.num_targets,
+                   settings.max_agents, settings.max_polylines, settings.queue_timeout_ms)
+
+
+@dataclass
+class Featurized:
+    scenario_id: str | None
+    horizon_s: float
+    num_worlds: int
+    scene: SceneArrays
+    plan: np.ndarray | None  # (1, H, 2) scene frame
+    started: float  # time.monotonic() when featurizing began (system-wide on Linux: it compares across processes)
+    featurize_s: float
+
+
+@dataclass
+class Refused:
+    """A request not featurized: ``invalid`` (pydantic's errors, a 422), ``request`` (a 422 at ``loc``) or ``late``
+    (past its queue timeout before work began, a 503)."""
+
+    kind: str
+    errors: list | None = None
+    loc: tuple = ()
+    message: str = ""
+    waited_s: float = 0.0
+
+
+def body_errors(error: ValidationError) -> list[dict]:
+    """pydantic's errors of a request body, located under ``body`` as FastAPI locates them."""
+    return [{**e, "loc": ("body", *e.get("loc", ()))} for e in error.errors(include_url=False, include_context=False)]
+
+
+def check_forecast_options(limits, horizon_s: float, num_worlds: int, loc_prefix: tuple) -> None:
+    """The options a model can serve (``limits``: anything with ``horizon_s`` and ``num_targets``, e.g. the runtime)."""
+    if not 0.1 - 1e-9 <= horizon_s <= limits.horizon_s + 1e-9 or abs(horizon_s * 10 - round(horizon_s * 10)) > 1e-6:
+        raise RequestError(
+            (*loc_prefix, "horizon_s"), f"must be a multiple of 0.1 s in [0.1, {limits.horizon_s:g}] (the model's horizon)"
+        )
+    if not 1 <= num_worlds <= min(6, limits.num_targets):
+        raise RequestError((*loc_prefix, "num_worlds"), f"must be in 1..{min(6, limits.num_targets)}")
+
+
+def check_ego_plan(limits, ego_plan, loc: tuple) -> None:
+    if ego_plan is not None and len(ego_plan) > limits.horizon_steps:
+        raise RequestError(loc, f"at most {limits.horizon_steps} points (the model's horizon at 10 Hz)")
+
+
+def check_scene_options(limits: RequestLimits, body, num_agents: int, num_lines: int) -> None:
+    """A forecast request or a session's frame against the server's limits and the model's options."""
+    if num_agents > limits.max_agents:
+        raise RequestError(("body", "agents"), f"{num_agents} agents; at most {limits.max_agents} are served")
+    if num_lines > limits.max_polylines:
+        raise RequestError(("body", "lanes"), f"{num_lines} lanes and crosswalks; at most {limits.max_polylines}")
+    check_forecast_options(limits, body.horizon_s, body.num_worlds, ("body",))
+    check_ego_plan(limits, body.ego_plan, ("body", "ego_plan"))
+
+
+def featurize_forecast(raw: bytes, arrived: float, limits: RequestLimits) -> Featurized | Refused:
+    """A ``POST /v1/forecast`` body to its scene; never raises for bad input. ``arrived``: ``time.monotonic()`` of
+    the request's arrival; a request already past its queue timeout is refused before any work is spent on it."""
+    started = time.monotonic()
+    if (started - arrived) * 1e3 > limits.queue_timeout_ms:
+        return Refused("late", waited_s=started - arrived)
+    t0 = time.perf_counter()
+    try:
+        body = ForecastRequest.model_validate_json(raw)
+    except ValidationError as error:
+        return Refused("invalid", errors=body_errors(error))
+    try:
+        check_scene_options(limits, body, len(body.agents), len(body.lanes) + len(body.crosswalks))
+        scene = request_to_scene(body, limits.inputs, max_polylines=limits.max_polylines)
+        plan = None if body.ego_plan is None else plan_to_scene(body.ego_plan, scene)
+    except RequestError as error:
+        return Refused("request", loc=error.loc, message=error.message)
+    except ValueError as error:  # the tracks as a whole (e.g. no observed agent): named as the agents' problem
+        return Refused("request", loc=("body", "agents"), message=str(error))
+    return Featurized(body.scenario_id, body.horizon_s, body.num_worlds, scene, plan, started,
+                      time.perf_counter() - t0)
+
+
+def _warm_process() -> int:
+    """Imports a featurizing process needs (the AV2 map rule's too), before its first request."""
+    import datamodules.av2_extractor  # noqa: F401
+
+    return multiprocessing.current_process().pid
+
+
+class FeaturizePool:
+    """``processes`` spawned featurizing processes, or the ``fallback`` executor when ``processes`` is 0.
+
+    The server's threads and onnxruntime sessions are never forked: processes are spawned. If a process dies (killed,
+    out of memory), the pool is replaced, and the request that found it broken is featurized on ``fallback``: no
+    admitted request is lost with it.
+    """
+
+    def __init__(self, processes: int, limits: RequestLimits, fallback: Executor):
+        if processes < 0:
+            raise ValueError("featurize_processes must be 0 or more")
+        self.processes = processes
+        self.limits = limits
+        self._fallback = fallback
+        self._pool = self._start() if processes else None
+
+    def _start(self) -> ProcessPoolExecutor:
+        pool = ProcessPoolExecutor(self.processes, mp_context=multiprocessing.get_context("spawn"))
+        # Each process is started and warmed now, so the first requests do not pay for it (readiness waits).
+        for future in [pool.submit(_warm_process) for _ in range(self.processes)]:
+            future.result(timeout=300)
+        return pool
+
+    @property
+    def pids(self) -> list[int]:
+        return [] if self._pool is None else sorted(self._pool._processes)  # noqa: SLF001 (for RSS and tests)
+
+    async def featurize(self, raw: bytes, arrived: float) -> Featurized | Refused:
+        loop = asyncio.get_running_loop()
+        pool = self._pool
+        if pool is not None:
+            try:
+                return await loop.run_in_executor(pool, featurize_forecast, raw, arrived, self.limits)
+            except BrokenProcessPool:
+                if self._pool is pool:
+                    log.error("a featurizing process died: starting a new one; meanwhile requests are featurized "
+                              "in the server's process")
+                    self._pool = None
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    threading.Thread(target=self._restart, name="vrd-featurize-restart", daemon=True).start()
+        # This request is not made to wait for the new process: it is featurized here, now.
+        return await loop.run_in_executor(self._fallback, featurize_forecast, raw, arrived, self.limits)
+
+    def _restart(self) -> None:
+        try:
+            self._pool = self._start()
+        except Exception:  # noqa: BLE001  (the server goes on featurizing in its own process)
+            log.exception("could not start a featurizing process; featurizing in the server's process")
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=False)
+            self._pool = None
