@@ -44,18 +44,39 @@ sys.path.insert(0, str(REPO))
 from serve.metrics import STAGES  # noqa: E402  (after the path: the repo is not installed here necessarily)
 
 
-def rss_mb(pid: int) -> float:
-    """Resident memory of ``pid`` and of its child processes (the server's featurizing processes), in MB."""
-    total = 0.0
+def process_tree(pid: int) -> list[int]:
+    """``pid`` and its descendants (the server's featurizing processes)."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                total += int(line.split()[1]) / 1024
-        children = {int(c) for task in Path(f"/proc/{pid}/task").iterdir()
-                    for c in (task / "children").read_text().split()}
+        children = [int(c) for task in Path(f"/proc/{pid}/task").iterdir() for c in (task / "children").read_text().split()]
     except (FileNotFoundError, ProcessLookupError):
-        return float("nan")
-    return total + sum(rss_mb(child) for child in children)
+        return []
+    return [pid] + [p for child in children for p in process_tree(child)]
+
+
+def cpu_seconds(pid: int) -> float:
+    """User and system CPU time of ``pid`` and its descendants so far (live ones: sample before and after)."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for p in process_tree(pid):
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick  # utime, stime
+    return total
+
+
+def rss_mb(pid: int) -> float:
+    """Resident memory of ``pid`` and its descendants (the server's featurizing processes), in MB."""
+    total = 0.0
+    for p in process_tree(pid):
+        try:
+            for line in Path(f"/proc/{p}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1]) / 1024
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+    return total if total else float("nan")
 
 
 def request_body(num_agents: int, num_lanes: int = 12, num_worlds: int = 1) -> dict:
@@ -157,6 +178,7 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
             time.sleep(1.0)
 
     before = scrape(server)
+    server_cpu_before, client_cpu_before = cpu_seconds(server.process.pid), time.process_time()
     started = time.monotonic()
     threads = [threading.Thread(target=client) for _ in range(clients)] + [threading.Thread(target=sample_rss)]
     for t in threads:
@@ -164,6 +186,7 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
     for t in threads:
         t.join(timeout=duration_s + 60)
     wall = time.monotonic() - started
+    server_cpu, client_cpu = cpu_seconds(server.process.pid) - server_cpu_before, time.process_time() - client_cpu_before
     after = scrape(server)
     batches = after["vrd_batch_size_count"] - before["vrd_batch_size_count"]
     stage_ms = {
@@ -188,6 +211,13 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
         "mean_batch_size": round((after["vrd_batch_size_sum"] - before["vrd_batch_size_sum"]) / max(batches, 1), 2),
         "server_stage_ms_mean": stage_ms,
         "http_overhead_ms_p50": round(float(np.percentile(overhead, 50)), 2),
+        # CPU per answered request (503s' cost included): with the clients on the same cores, the cores / (server +
+        # client CPU per request) is the most requests per second this machine can answer, batched or not.
+        "cpu_ms_per_200": {
+            "server": round(1e3 * server_cpu / max(statuses[200], 1), 2),
+            "clients": round(1e3 * client_cpu / max(statuses[200], 1), 2),
+            "ceiling_req_per_s": round((os.cpu_count() or 1) * statuses[200] / max(server_cpu + client_cpu, 1e-9), 1),
+        },
         "server_rss_mb": {
             "start": rss_values[0] if rss_values else None,
             "end": rss_values[-1] if rss_values else None,
