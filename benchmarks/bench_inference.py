@@ -276,7 +276,7 @@ def _variant(fp32_dir: Path, name: str, model, step=None, **fused_options) -> Pa
     if step is not None:
         _, step_inputs = example_inputs(model.config, num_history_steps)
         with torch.no_grad():
-            _export_one(step, step_inputs, spec["rssm_step"], folder / "rssm_step.onnx", {"com.microsoft": 1})
+            _export_one(step, step_inputs, spec["rssm_step"], folder / "rssm_step.onnx")
     for graph, ego_plan in (("dream", True), ("dream_no_plan", False)):
         build_fused_dream(folder / "rssm_step.onnx", folder / f"{graph}.onnx", model.schedule, spec[graph],
                           ego_plan=ego_plan, **fused_options)

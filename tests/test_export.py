@@ -79,8 +79,9 @@ def test_manifest_describes_the_graphs(export_artifacts, torch_model):
     dims = {v.name: [d.dim_param or d.dim_value for d in v.type.tensor_type.shape.dim] for v in encoder.graph.input}
     assert dims["map_points"][:3] == ["batch", "polylines", "points"]
     assert dims["agent_history"] == ["batch", "agents", 40, 5]
-    # every masked max-pool of both polyline subgraphs is a product (vrd_lightning.onnx_rewrites)
-    pools = 2 * (config.subgraph_layers + 1)
+    # every masked max-pool of both polyline subgraphs is a product (vrd_lightning.onnx_rewrites): one per layer,
+    # the final pool being the last layer's own (PolylineSubgraph._forward_split)
+    pools = 2 * config.subgraph_layers
     assert sum(n.name.endswith("/as_product") for n in encoder.graph.node) == pools
 
 
@@ -172,7 +173,10 @@ def test_fused_graph_hoists_loop_invariant_work(export_artifacts, torch_model, t
     hoisted = onnx.load(str(export_artifacts / "dream.onnx")).graph
     # every step's copy (the last step's replan is dead: nothing reads its action), the plan slices, the output
     assert plain_nodes >= (steps - 1) * step_nodes
-    assert no_shape_nodes < 0.8 * plain_nodes  # weights' work done once, not per step
+    # the fixed inputs' work (masks, the target) done once, not per step (the weights' own work is folded into
+    # constants at export already: vrd_lightning.onnx_rewrites.fold_constants)
+    assert no_shape_nodes < 0.9 * plain_nodes
+    assert not any(n.op_type == "MatMul" and n.input[0] in {i.name for i in step.initializer} for n in step.node)
     step_shapes = sum(n.op_type == "Shape" for n in step.node)
     assert step_shapes > 0 and sum(n.op_type == "Shape" for n in hoisted.node) <= step_shapes + 1  # one set, not one per step
     assert len(hoisted.node) < no_shape_nodes

@@ -197,6 +197,28 @@ def test_packed_subgraph_is_the_padded_one():
     assert torch.all(packed_input_grad[~mask] == 0)
 
 
+def test_split_subgraph_is_the_padded_one():
+    """The exported form (each layer's linear split into a per-point and a per-polyline half) against the padded
+    form, which concatenates and repeats: the same values, empty polylines and padding included."""
+    torch.manual_seed(0)
+    subgraph = PolylineSubgraph(5, 32, num_layers=3)
+    vectors = torch.randn(3, 4, 6, 5)
+    mask = torch.rand(3, 4, 6) > 0.4
+    mask[0, 1] = False
+    mask[2, 3] = True
+    vectors = torch.where(mask[..., None], vectors, torch.full_like(vectors, 7.0))
+    with torch.no_grad():
+        padded, split = subgraph._forward_padded(vectors, mask), subgraph._forward_split(vectors, mask)
+    torch.testing.assert_close(split, padded, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(split[0, 1], subgraph.out.bias)
+    # a change in the per-polyline half of a layer's weights must show (the split reads both halves)
+    with torch.no_grad():
+        subgraph.layers[1][0].weight[:, 16:] += torch.randn(16, 16)  # (not a constant: LayerNorm removes a shift)
+        assert not torch.allclose(subgraph._forward_split(vectors, mask), split, atol=1e-3)
+        torch.testing.assert_close(subgraph._forward_split(vectors, mask), subgraph._forward_padded(vectors, mask),
+                                   atol=1e-6, rtol=1e-5)
+
+
 def test_dream_step_without_a_plan_and_the_planners_first_point(model):
     """``may_use_ego_plan=False`` skips only unused work; ``plan_first_point`` is ``plan``'s first point."""
     batch = straight_batch()

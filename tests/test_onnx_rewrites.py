@@ -10,7 +10,7 @@ import torch
 from onnx import TensorProto, helper
 
 from vrd_lightning.model.layers import NEG_LARGE, masked_max
-from vrd_lightning.onnx_rewrites import masked_max_as_product
+from vrd_lightning.onnx_rewrites import fold_constants, masked_max_as_product
 
 
 class _Pool(torch.nn.Module):
@@ -77,3 +77,29 @@ def test_other_fills_are_left_alone(fill):
     ]
     model = helper.make_model(helper.make_graph(nodes, "g", [x, mask], [out]), opset_imports=[helper.make_opsetid("", 17)])
     assert masked_max_as_product(model, NEG_LARGE) == 0
+
+
+def test_constant_folding_evaluates_products_of_weights_once_with_the_same_values():
+    """A product of two initializers feeding a Gemm (what the merged GRU weight is) becomes one initializer; the
+    graph's values stay those of the unfolded graph, run by onnxruntime."""
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(6, 5)).astype(np.float32), rng.normal(size=(5, 4)).astype(np.float32)
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, ["n", 4])
+    out = helper.make_tensor_value_info("out", TensorProto.FLOAT, ["n", 6])
+    nodes = [
+        helper.make_node("MatMul", ["a", "b"], ["ab"]),
+        helper.make_node("Transpose", ["ab"], ["ab_t"], perm=[1, 0]),
+        helper.make_node("Relu", ["x"], ["r"]),
+        helper.make_node("Gemm", ["r", "ab_t"], ["out"]),
+    ]
+    inits = [onnx.numpy_helper.from_array(a, "a"), onnx.numpy_helper.from_array(b, "b")]
+    model = helper.make_model(helper.make_graph(nodes, "g", [x], [out], inits), opset_imports=[helper.make_opsetid("", 17)])
+    feeds = {"x": rng.normal(size=(3, 4)).astype(np.float32)}
+    before = _run(model, feeds)
+    assert fold_constants(model) == 2
+    onnx.checker.check_model(model)
+    assert [n.op_type for n in model.graph.node] == ["Relu", "Gemm"]
+    assert [i.name for i in model.graph.initializer] == ["ab_t"]  # a and b are read by nothing any more
+    np.testing.assert_allclose(_run(model, feeds), before, rtol=1e-6)
+    np.testing.assert_allclose(_run(model, feeds), np.maximum(feeds["x"], 0) @ (a @ b).T, rtol=1e-5)
+    assert fold_constants(model) == 0  # nothing left that reads only constants

@@ -252,6 +252,11 @@ def _atan2_symbolic(g, y, x):
     return g.op("Where", g.op("Less", x, zero), left_half, atan)
 
 
+#: onnxruntime's contrib ops, which the encoder and the step use (their fused attention nodes,
+#: :func:`vrd_lightning.model.inference_step.attention_block_rows`).
+CONTRIB_OPSETS = {"com.microsoft": 1}
+
+
 def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path, custom_opsets: dict | None = None) -> None:
     input_names = [e["name"] for e in spec["inputs"]]
     output_names = [e["name"] for e in spec["outputs"]]
@@ -268,7 +273,7 @@ def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path, custom
                 output_names=output_names,
                 dynamic_axes=dynamic,
                 opset_version=OPSET,
-                custom_opsets=custom_opsets,
+                custom_opsets=CONTRIB_OPSETS if custom_opsets is None else custom_opsets,
                 do_constant_folding=True,
                 dynamo=False,
             )
@@ -276,7 +281,11 @@ def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path, custom
             torch.onnx.unregister_custom_op_symbolic("aten::atan2", OPSET)
     import onnx
 
+    from vrd_lightning.onnx_rewrites import fold_constants
+
     graph = onnx.load(str(path))
+    if fold_constants(graph):
+        onnx.save(graph, str(path))
     onnx.checker.check_model(graph)
 
 
@@ -355,9 +364,7 @@ def export_model(
         fp32_dir.mkdir()
         with torch.no_grad():
             for name, (module, example) in traced.items():
-                # The step uses onnxruntime's contrib ops (its fused attention, vrd_lightning.model.inference_step).
-                opsets = {"com.microsoft": 1} if name == "rssm_step" else None
-                _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name], opsets)
+                _export_one(module, example, spec[name], fp32_dir / GRAPH_FILES[name])
             rewrite_encoder(fp32_dir / ENCODER_NAME)
         build_fused_dreams(fp32_dir, model.schedule, spec)
         if check:

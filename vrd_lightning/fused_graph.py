@@ -161,8 +161,9 @@ _VALUE_PRESERVING = frozenset({"Identity", "Unsqueeze", "Squeeze", "Reshape", "E
 
 
 def _without_ego_plan(nodes: list[onnx.NodeProto], use_ego_plan: str) -> list[onnx.NodeProto]:
-    """``nodes`` with ``use_ego_plan`` known to be all False: every ``Where`` it selects with takes its "else"
-    input, so the given-plan arithmetic is left unread (and dropped by :func:`live_nodes`).
+    """``nodes`` with ``use_ego_plan`` known to be all False: every ``Where`` it selects with (directly, reshaped,
+    or through an ``And``) takes its "else" input, so the given-plan arithmetic is left unread (and dropped by
+    :func:`live_nodes`).
 
     Raises ``ValueError`` if any other node reads the flag: the graph would still need it.
     """
@@ -174,6 +175,9 @@ def _without_ego_plan(nodes: list[onnx.NodeProto], use_ego_plan: str) -> list[on
             continue
         if node.op_type == "Where" and inputs[0] in false:
             alias[node.output[0]] = inputs[2]
+            continue
+        if node.op_type == "And" and any(i in false for i in inputs):
+            false.add(node.output[0])  # False and anything is False
             continue
         if any(i in false for i in inputs):
             raise ValueError(f"cannot dream without an ego plan: {node.op_type} node {node.name!r} reads use_ego_plan")

@@ -108,3 +108,44 @@ def live_nodes(nodes: list[onnx.NodeProto], outputs: list[str]) -> list[onnx.Nod
             live.append(node)
             needed.update(i for i in node.input if i)
     return live[::-1]
+
+
+def fold_constants(model: onnx.ModelProto) -> int:
+    """Evaluate, once, every standard-domain node whose inputs are all initializers (or ``Constant`` nodes), and
+    make its outputs initializers; returns how many nodes it folded.
+
+    torch's exporter folds slices and transposes of parameters but not products of them (the step's merged GRU
+    weight, :func:`vrd_lightning.model.inference_step.merged_gru_weights`). onnxruntime would fold those at session
+    load, but its int8 quantizer only quantizes a ``MatMul`` or ``Gemm`` whose weight is an initializer.
+    The values are onnx's reference evaluation (numpy) of the same ops.
+    """
+    from onnx.reference import ReferenceEvaluator
+
+    graph = model.graph
+    constants = {init.name: numpy_helper.to_array(init) for init in graph.initializer}
+    kept, folded = [], 0
+    for node in graph.node:
+        inputs = [i for i in node.input if i]
+        foldable = node.domain in ("", "ai.onnx") and (inputs or node.op_type == "Constant") and all(
+            i in constants for i in inputs
+        )
+        if not foldable:
+            kept.append(node)
+            continue
+        single = helper.make_graph(
+            [node], "fold", [helper.make_tensor_value_info(i, TensorProto.UNDEFINED, None) for i in inputs],
+            [helper.make_tensor_value_info(o, TensorProto.UNDEFINED, None) for o in node.output],
+        )
+        single_model = helper.make_model(single, opset_imports=model.opset_import)
+        values = ReferenceEvaluator(single_model).run(None, {i: constants[i] for i in inputs})
+        for name, value in zip(node.output, values):
+            constants[name] = value
+            graph.initializer.append(numpy_helper.from_array(value, name))
+        folded += 1
+    del graph.node[:]
+    graph.node.extend(kept)
+    read = {i for n in graph.node for i in n.input} | {o.name for o in graph.output}
+    unread = [init for init in graph.initializer if init.name not in read]
+    for init in unread:
+        graph.initializer.remove(init)
+    return folded

@@ -73,37 +73,98 @@ class FusedSelfAttention(torch.autograd.Function):
         return out
 
 
-def recurrent_step(recurrent, h, z, context, agent_mask, fused_attention: bool = True) -> torch.Tensor:
+def merged_gru_weights(recurrent) -> tuple[torch.Tensor, torch.Tensor]:
+    """The GRU cell's two products and the context MLP's last layer as one linear layer over ``[z, c, h]``
+    (``c`` the context MLP's last hidden activations), with outputs ``[r, u, n_x, n_h]``: the reset and update
+    gates' pre-activations (both halves summed), and the candidate's input and hidden parts (kept apart, as the
+    reset gate multiplies only the hidden one). The same linear map as :class:`torch.nn.GRUCell` after the context
+    layer, up to the order of the sums."""
+    cell, last = recurrent.cell, recurrent.context.net[-1]
+    # Python ints, not traced shapes: the export folds the whole weight into one constant
+    d, latent = cell.hidden_size, cell.input_size - last.out_features
+    w_ih, w_hh, b_ih, b_hh = cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh
+    w_z, w_c = w_ih[:, :latent], w_ih[:, latent:] @ last.weight  # the context's last layer folded in
+    b_x = b_ih + w_ih[:, latent:] @ last.bias
+    zeros = w_hh.new_zeros(d, w_z.shape[1] + w_c.shape[1])
+    weight = torch.cat([
+        torch.cat([w_z[: 2 * d], w_c[: 2 * d], w_hh[: 2 * d]], dim=1),
+        torch.cat([w_z[2 * d :], w_c[2 * d :], w_hh.new_zeros(d, d)], dim=1),
+        torch.cat([zeros, w_hh[2 * d :]], dim=1),
+    ])
+    bias = torch.cat([b_x[: 2 * d] + b_hh[: 2 * d], b_x[2 * d :], b_hh[2 * d :]])
+    return weight, bias
+
+
+def context_hidden(recurrent, context_rows, context_scale=None) -> torch.Tensor:
+    """The context MLP's last hidden activations; ``context_scale`` (F,) multiplies the context's features first,
+    folded into the first layer's weight columns (``x_i s_i w_i`` as ``x_i (s_i w_i)``)."""
+    net = recurrent.context.net
+    if context_scale is None:
+        return net[:-1](context_rows)
+    return net[1:-1](F.linear(context_rows, net[0].weight * context_scale, net[0].bias))
+
+
+def merged_gru(recurrent, z_rows, context_rows, h_rows, context_scale=None) -> torch.Tensor:
+    """:class:`torch.nn.GRUCell` on ``[z, context MLP(context)]`` and ``h`` with one linear layer
+    (:func:`merged_gru_weights`): ``h' = n + u (h - n)``, ``n = tanh(n_x + r n_h)``."""
+    hidden = context_hidden(recurrent, context_rows, context_scale)
+    weight, bias = merged_gru_weights(recurrent)
+    d = recurrent.cell.hidden_size
+    gates, n_x, n_h = F.linear(torch.cat([z_rows, hidden, h_rows], dim=-1), weight, bias).split([2 * d, d, d], -1)
+    reset, update = torch.sigmoid(gates).split([d, d], -1)
+    n = torch.tanh(n_x + reset * n_h)
+    return n + update * (h_rows - n)
+
+
+def recurrent_step(
+    recurrent, h, z, context, agent_mask, fused_attention: bool = True, merge_gru: bool = True, context_scale=None
+):
     """:meth:`vrd_lightning.model.rssm.RecurrentModel.forward` as (B A, D) rows, the attention as one node.
 
     Rows rather than (B, A, D): every linear layer is then one ``Gemm`` with its bias (onnxruntime fuses a
-    ``MatMul`` and its bias ``Add`` only for 2-D inputs).
+    ``MatMul`` and its bias ``Add`` only for 2-D inputs). ``merge_gru``: the cell as :func:`merged_gru`.
+    ``context_scale``: see :func:`context_hidden`.
     """
     b, a, d = h.shape
     if not fused_attention:
         return recurrent(h, z, context, agent_mask).reshape(b * a, d)
-    inputs = torch.cat([z.reshape(b * a, d), recurrent.context(context.reshape(b * a, -1))], dim=-1)
-    h_next = recurrent.cell(inputs, h.reshape(b * a, d))
+    context_rows = context.reshape(b * a, -1)
+    if merge_gru:
+        h_next = merged_gru(recurrent, z.reshape(b * a, d), context_rows, h.reshape(b * a, d), context_scale)
+    else:
+        hidden = context_hidden(recurrent, context_rows, context_scale)
+        inputs = torch.cat([z.reshape(b * a, d), recurrent.context.net[-1](hidden)], dim=-1)
+        h_next = recurrent.cell(inputs, h.reshape(b * a, d))
     block = recurrent.interaction
     if block is None:
         return h_next
-    normed = block.norm1(h_next).reshape(b, a, d)
-    attended = FusedSelfAttention.apply(normed, block.qkv.weight, block.qkv.bias, agent_mask, block.num_heads)
-    x = h_next + block.proj(attended.reshape(b * a, d))
+    return attention_block_rows(block, h_next, agent_mask)
+
+
+def attention_block_rows(block, rows: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+    """:class:`~vrd_lightning.model.layers.AttentionBlock` on (B N, D) rows with a (B, N) key mask, the attention
+    as one :class:`FusedSelfAttention` node and every linear layer one ``Gemm`` with its bias."""
+    b, n = key_mask.shape
+    normed = block.norm1(rows).reshape(b, n, -1)
+    attended = FusedSelfAttention.apply(normed, block.qkv.weight, block.qkv.bias, key_mask, block.num_heads)
+    x = rows + block.proj(attended.reshape(b * n, -1))
     return x + block.ff(block.norm2(x))
 
 
 class InferenceStep(nn.Module):
     """``forward`` is :meth:`VRDModel.dream_step` (same inputs, same outputs) for the ONNX export.
 
-    ``fused_attention=False`` keeps the attention as the block's own ops (``benchmarks/bench_inference.py`` measures
-    the fused node alone against it).
+    ``fused_attention=False`` keeps the attention as the block's own ops, ``merge_gru=False`` the GRU cell as
+    torch exports it after the context MLP, ``fold=False`` the feature scales, the controls' swap and the replan's
+    round trip through the scene frame as separate ops (``benchmarks/bench_inference.py`` measures each alone).
     """
 
-    def __init__(self, model, fused_attention: bool = True):
+    def __init__(self, model, fused_attention: bool = True, merge_gru: bool = True, fold: bool = True):
         super().__init__()
         self.model = model
         self.fused_attention = fused_attention
+        self.merge_gru = merge_gru
+        self.fold = fold
 
     def forward(
         self,
@@ -118,7 +179,7 @@ class InferenceStep(nn.Module):
         ego_plan: torch.Tensor,
         use_ego_plan: torch.Tensor,
     ) -> dict[str, torch.Tensor]:
-        from vrd_lightning.model.world_model import given_plan_states, replace_rows, select_rows
+        from vrd_lightning.model.world_model import given_plan_states, select_rows
 
         model = self.model
         substeps = model.config.substeps
@@ -129,18 +190,35 @@ class InferenceStep(nn.Module):
         cos, sin = torch.cos(state[..., 2:3]), torch.sin(state[..., 2:3])
         pair = torch.cat([ego_state[:, None, :2] - xy, action[:, None, :].expand_as(xy)], dim=-1)
         rotated = _rotate(pair, cos, sin * pair.new_tensor([1.0, -1.0, 1.0, -1.0]), _SWAP_PAIR)
-        scale = pair.new_tensor([POSITION_SCALE, POSITION_SCALE, 1.0, 1.0])
-        context = torch.cat([xy / POSITION_SCALE, cos, sin, state[..., 3:4] / SPEED_SCALE, rotated / scale], dim=-1)
+        if self.fold:
+            # the scales multiply the context layer's weight columns instead (one Gemm, no divisions)
+            context = torch.cat([xy, cos, sin, state[..., 3:4], rotated], dim=-1)
+            p, v = 1.0 / POSITION_SCALE, 1.0 / SPEED_SCALE
+            context_scale = context.new_tensor([p, p, 1.0, 1.0, v, p, p, 1.0, 1.0])
+        else:
+            scale = pair.new_tensor([POSITION_SCALE, POSITION_SCALE, 1.0, 1.0])
+            context = torch.cat([xy / POSITION_SCALE, cos, sin, state[..., 3:4] / SPEED_SCALE, rotated / scale], dim=-1)
+            context_scale = None
 
-        rows = recurrent_step(model.recurrent, h, z, context, active, self.fused_attention)  # (B A, D)
+        rows = recurrent_step(
+            model.recurrent, h, z, context, active, self.fused_attention, self.merge_gru, context_scale
+        )  # (B A, D)
         z_rows = model.predictor(rows)
         head = model.kinematic_head
-        controls = (torch.tanh(head.mlp(z_rows) / head.scale) * head.scale).reshape(xy.shape)
+        if self.fold:
+            # (w, a) in the integrator's order straight from the head's last layer, its 1 / scale folded in:
+            # tanh(x / s) s dt as tanh((W / s) h + b / s) (s dt).
+            last, scale = head.mlp.net[-1], head.scale[_SWAP]
+            unit = torch.tanh(F.linear(head.mlp.net[:-1](z_rows), last.weight[_SWAP] / scale[:, None], last.bias[_SWAP] / scale))
+            rates = (unit * (scale * BASE_STEP_S)).reshape(xy.shape)
+            controls = (unit * scale)[..., _SWAP].reshape(xy.shape)
+        else:
+            controls = (torch.tanh(head.mlp(z_rows) / head.scale) * head.scale).reshape(xy.shape)
+            rates = controls[..., _SWAP] * BASE_STEP_S  # (w dt, a dt) against (yaw, v)
         h_next, z_next = rows.reshape(h.shape), z_rows.reshape(h.shape)
 
         # integrate: v += a dt, yaw += w dt, then x, y += v (cos, sin)(yaw) dt, per 0.1 s substep.
         position, yaw_speed = xy, state[..., 2:4]
-        rates = controls[..., _SWAP] * BASE_STEP_S  # (w dt, a dt) against (yaw, v)
         out = []
         for _ in range(substeps):
             yaw_speed = yaw_speed + rates
@@ -149,23 +227,34 @@ class InferenceStep(nn.Module):
             out.append(torch.cat([position, yaw_speed], dim=-1))
         substates = out[0][..., None, :] if substeps == 1 else torch.stack(out, dim=-2)
 
-        # A given ego future replaces the ego's own dream (as in VRDModel.dream_step).
+        # A given ego future replaces the ego's own dream (as in VRDModel.dream_step): only the ego's row of a
+        # row with a plan is written, so without a plan (the fused no-plan dream) nothing is.
         plan_states = given_plan_states(ego_state[:, :2], ego_plan, substeps)
-        ego_substates = torch.where(use_ego_plan[:, None, None], plan_states, select_rows(substates, ego_mask))
-        substates = replace_rows(substates, ego_mask, ego_substates)
-        ego_next = ego_substates[:, -1]
+        planned_rows = (use_ego_plan[:, None] & ego_mask)[:, :, None, None]
+        substates = torch.where(planned_rows, plan_states[:, None], substates)
+        ego_next = select_rows(substates[:, :, -1], ego_mask)
 
         # The replan toward the original target; only its first point (the next action) is read.
         ego_xy = ego_next[:, :2]
         ego_cos, ego_sin = torch.cos(ego_next[:, 2:3]), torch.sin(ego_next[:, 2:3])
         to_local_sign = ego_xy.new_tensor([1.0, -1.0])
         target_local = _rotate(target - ego_xy, ego_cos, ego_sin * to_local_sign, _SWAP)
-        inputs = torch.cat([select_rows(z_next, ego_mask), target_local / POSITION_SCALE, remaining[:, None]], dim=-1)
         trajectory = model.planner.trajectory.net
         last = trajectory[-1]
-        first_point = F.linear(trajectory[:-1](inputs), last.weight[:2], last.bias[:2]) * POSITION_SCALE
-        planned = _rotate(first_point, ego_cos, ego_sin * -to_local_sign, _SWAP) + ego_xy
-        planned_action = planned - ego_xy
+        if self.fold:
+            # 1 / P into the first layer's target columns and P into the last layer; the action is the first point
+            # rotated back (to_scene's "+ ego_xy" then "- ego_xy" cancel).
+            inputs = torch.cat([select_rows(z_next, ego_mask), target_local, remaining[:, None]], dim=-1)
+            first = trajectory[0]
+            columns = inputs.new_tensor([1.0] * (first.in_features - 3) + [1.0 / POSITION_SCALE] * 2 + [1.0])
+            hidden = trajectory[1:-1](F.linear(inputs, first.weight * columns, first.bias))
+            first_point = F.linear(hidden, last.weight[:2] * POSITION_SCALE, last.bias[:2] * POSITION_SCALE)
+            planned_action = _rotate(first_point, ego_cos, ego_sin * -to_local_sign, _SWAP)
+        else:
+            inputs = torch.cat([select_rows(z_next, ego_mask), target_local / POSITION_SCALE, remaining[:, None]], dim=-1)
+            first_point = F.linear(trajectory[:-1](inputs), last.weight[:2], last.bias[:2]) * POSITION_SCALE
+            planned = _rotate(first_point, ego_cos, ego_sin * -to_local_sign, _SWAP) + ego_xy
+            planned_action = planned - ego_xy
         given_action = ego_plan[:, 2 * substeps - 1] - ego_xy
         return {
             "h": h_next,

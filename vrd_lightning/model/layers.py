@@ -50,7 +50,9 @@ class PolylineSubgraph(nn.Module):
 
     def forward(self, vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(..., N, F) vectors with (..., N) mask -> (..., hidden_dim) polyline features."""
-        if vectors.device.type == "cpu" and not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export()):
+        if torch.onnx.is_in_onnx_export():
+            return self._forward_split(vectors, mask)
+        if vectors.device.type == "cpu" and not torch.jit.is_tracing():
             return self._forward_packed(vectors, mask)
         return self._forward_padded(vectors, mask)
 
@@ -61,6 +63,30 @@ class PolylineSubgraph(nn.Module):
             pooled = masked_max(encoded, mask, dim=-2)
             x = torch.cat([encoded, pooled.unsqueeze(-2).expand_as(encoded)], dim=-1)
         return self.out(masked_max(x, mask, dim=-2))
+
+    def _forward_split(self, vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """:meth:`_forward_padded` (the same function) as the ONNX export traces it, with each layer's linear split.
+
+        A layer after the first reads ``[encoded, pooled]``, the pooled half repeated over the polyline's points, so
+        its linear is ``encoded W_e + (pooled W_p + b)``: the pooled half is multiplied once per polyline, not once
+        per point, and neither the concatenation nor the repeat is made. The last max-pool of
+        ``[encoded, pooled]`` is ``[pooled, pooled]`` (as in :meth:`_forward_packed`): a polyline's maximum of its
+        own maximum, and 0 and 0 for an empty polyline. The same values up to the order of the linear's sums.
+        """
+        half = self.layers[0][0].out_features  # a Python int: the weights' slices fold into constants
+        x, per_polyline = vectors, None
+        for i, layer in enumerate(self.layers):
+            linear, rest = layer[0], layer[1:]
+            if per_polyline is None:
+                encoded = rest(linear(x))
+            else:
+                encoded = rest(torch.nn.functional.linear(x, linear.weight[:, :half]) + per_polyline)
+            pooled = masked_max(encoded, mask, dim=-2)
+            if i + 1 < len(self.layers):
+                following = self.layers[i + 1][0]
+                per_polyline = torch.nn.functional.linear(pooled, following.weight[:, half:], following.bias)[..., None, :]
+            x = encoded
+        return self.out(torch.cat([pooled, pooled], dim=-1))
 
     def _forward_packed(self, vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """:meth:`forward` on the valid vectors only (the same function), for CPUs.

@@ -140,8 +140,18 @@ class VectorNetEncoder(nn.Module):
         agent_tokens = agent_tokens + self.agent_type_embedding(agent_type) + self.pose_embedding(pose_features(pose))
         tokens = torch.cat([agent_tokens, map_tokens], dim=1)
         key_mask = torch.cat([observed, map_mask], dim=1)
-        for block in self.global_graph:
-            tokens = block(tokens, key_mask)
+        if torch.onnx.is_in_onnx_export():
+            # The exported graph: each block's attention as one fused node, its linear layers on (B N, D) rows.
+            from vrd_lightning.model.inference_step import attention_block_rows
+
+            b, n, d = tokens.shape
+            rows = tokens.reshape(b * n, d)
+            for block in self.global_graph:
+                rows = attention_block_rows(block, rows, key_mask)
+            tokens = rows.reshape(b, n, d)
+        else:
+            for block in self.global_graph:
+                tokens = block(tokens, key_mask)
         tokens = self.out_norm(tokens)
         num_agents = agent_history.shape[1]
         return tokens[:, :num_agents], tokens[:, num_agents:]
