@@ -41,12 +41,17 @@ TARGET = {"dt_s": 0.1, "agents": 64, "p50_ms": 25.0}
 DESIGN = {
     "step_graph": "vrd_lightning.model.inference_step.InferenceStep (dream_step re-expressed in fewer nodes)",
     "fused_attention_node": True,
+    "step_merged_gru": True,
+    "step_folded_scales": True,
     "replan_first_point_only": True,
+    "constants_folded_at_export": True,
     "fused_graph_hoists_loop_invariants": True,
     "fused_graph_hoists_shapes": True,
     "fused_graph_drops_dead_nodes": True,
     "plan_free_dream_graph": True,
     "encoder_masked_max_as_product": True,
+    "encoder_split_subgraph_layers": True,
+    "encoder_fused_attention": True,
     "session": {"graph_optimization": "all", "memory_arena": True, "allow_spinning": False, "intra_op_threads": 1},
 }
 
@@ -283,22 +288,33 @@ def _variant(fp32_dir: Path, name: str, model, step=None, **fused_options) -> Pa
     return folder
 
 
-def _encoder_as_traced(fp32_dir: Path, model) -> Path:
-    """A copy of the fp32 export with the encoder as traced, without :func:`vrd_lightning.export.rewrite_encoder`."""
+def _encoder_variant(fp32_dir: Path, model, name: str, rewrite: bool = True, split: bool = True,
+                     fused_attention: bool = True) -> Path:
+    """A copy of the fp32 export with the encoder traced with one lever off: without
+    :func:`vrd_lightning.export.rewrite_encoder` (``rewrite``), with the polyline subgraphs' padded form instead of
+    the split one (``split``), or the global graph's attention as the blocks' own ops (``fused_attention``)."""
     import json
     import shutil
 
     import torch
 
-    from vrd_lightning.export import _export_one, encoder_graph, example_inputs, io_spec
+    from vrd_lightning.export import _export_one, encoder_graph, example_inputs, io_spec, rewrite_encoder
+    from vrd_lightning.model.layers import PolylineSubgraph
+    from vrd_lightning.model.vectornet import VectorNetEncoder
 
-    folder = fp32_dir.parent / "lever-encoder-as-traced"
+    folder = fp32_dir.parent / f"lever-encoder-{name}"
     shutil.copytree(fp32_dir, folder)
     num_history_steps = json.loads((fp32_dir / "manifest.json").read_text())["observation_steps"]
     encoder_inputs, _ = example_inputs(model.config, num_history_steps)
-    with torch.no_grad():
-        _export_one(encoder_graph(model), encoder_inputs, io_spec(model.config, num_history_steps)["encoder"],
-                    folder / "encoder.onnx")
+    PolylineSubgraph.export_split, VectorNetEncoder.export_fused_attention = split, fused_attention
+    try:
+        with torch.no_grad():
+            _export_one(encoder_graph(model), encoder_inputs, io_spec(model.config, num_history_steps)["encoder"],
+                        folder / "encoder.onnx")
+    finally:
+        PolylineSubgraph.export_split, VectorNetEncoder.export_fused_attention = True, True
+    if rewrite:
+        rewrite_encoder(folder / "encoder.onnx")
     return folder
 
 
@@ -312,9 +328,10 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
     lever off (an export lever: the fused graph rebuilt without it) or a session option changed.
 
     The levers off: the step graph traced from ``dream_step`` itself (no :class:`InferenceStep`), the attention as
-    plain ops (no fused ``Attention`` node), no shape hoisting, no hoisting at all, the dream with the plan's
-    arithmetic (``dream.onnx``) for a request without a plan, the encoder as traced (its masked max-pools as
-    ``Where``); session options.
+    plain ops (no fused ``Attention`` node), the GRU cell as torch exports it (no merged Gemm), the feature scales
+    as divisions (no folding), no shape hoisting, no hoisting at all, the dream with the plan's arithmetic
+    (``dream.onnx``) for a request without a plan, the encoder without its max-pool rewrite, without its split
+    subgraph layers, or without its fused attention nodes; session options.
     """
     from vrd_lightning.export import reference_step_graph, step_graph
 
@@ -324,10 +341,19 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
             (_variant(fp32_dir, "dream-step", model, reference_step_graph(model)), {}),
         "InferenceStep without the fused Attention node":
             (_variant(fp32_dir, "no-attention-node", model, step_graph(model, fused_attention=False)), {}),
+        "InferenceStep without the merged GRU Gemm":
+            (_variant(fp32_dir, "no-merged-gru", model, step_graph(model, merge_gru=False)), {}),
+        "InferenceStep without folded scales":
+            (_variant(fp32_dir, "no-fold", model, step_graph(model, fold=False)), {}),
         "fused graph without shape hoisting": (_variant(fp32_dir, "no-shape-hoist", model, hoist_shapes=False), {}),
         "fused graph without any hoisting": (_variant(fp32_dir, "no-hoist", model, hoist=False), {}),
         "no plan-free dream (dream.onnx, plan off)": (fp32_dir, {"plan_free": False}),
-        "encoder as traced (masked max-pools as Where)": (_encoder_as_traced(fp32_dir, model), {}),
+        "encoder without the max-pool rewrite (masked max-pools as Where)":
+            (_encoder_variant(fp32_dir, model, "no-rewrite", rewrite=False), {}),
+        "encoder without split subgraph layers (concatenate and repeat)":
+            (_encoder_variant(fp32_dir, model, "no-split", split=False), {}),
+        "encoder without fused attention nodes": (_encoder_variant(fp32_dir, model, "no-attention-node",
+                                                                  fused_attention=False), {}),
         "graph_optimization=basic": (fp32_dir, {"graph_optimization": "basic"}),
         "graph_optimization=disable": (fp32_dir, {"graph_optimization": "disable"}),
         "memory_arena=off": (fp32_dir, {"memory_arena": False}),
@@ -361,7 +387,8 @@ def time_variants(variants: dict, feeds: dict, opts, Runtime) -> list[dict]:
 
 
 def measure_int8_levers(int8_dir: Path, model, feeds: dict, opts, Runtime) -> list[dict]:
-    """The int8 export against the same with the other weight granularity (per tensor against per channel)."""
+    """The int8 export against the same with the other weight granularity (per tensor against per channel), and
+    with the merged GRU or the split encoder layers off."""
     import json
     import shutil
 
@@ -380,6 +407,20 @@ def measure_int8_levers(int8_dir: Path, model, feeds: dict, opts, Runtime) -> li
     build_fused_dreams(variant, model.schedule, io_spec(model.config, 40))
     variants = {f"int8 default (dynamic, {weights} weights)": (int8_dir, {}),
                 f"int8 {other} weights (accuracy not measured here)": (variant, {})}
+    # the export levers that target int8 most, each off, converted like the default (measure_levers made the fp32)
+    for name, lever in (("without the merged GRU Gemm", "lever-no-merged-gru"),
+                        ("encoder without split subgraph layers", "lever-encoder-no-split")):
+        source = int8_dir.parent / lever
+        if not source.is_dir():
+            continue
+        folder = int8_dir.parent / f"{lever}-int8"
+        folder.mkdir()
+        shutil.copy(int8_dir / "manifest.json", folder / "manifest.json")
+        for graph in ("encoder", "rssm_step"):
+            convert_graph(source / f"{graph}.onnx", folder / f"{graph}.onnx", Precision.INT8,
+                          per_channel=weights == "per_channel")
+        build_fused_dreams(folder, model.schedule, io_spec(model.config, 40))
+        variants[f"int8 {name} (accuracy not measured here)"] = (folder, {})
     return time_variants(variants, feeds, opts, Runtime)
 
 

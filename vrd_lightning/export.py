@@ -82,11 +82,12 @@ def encoder_graph(model) -> _Graph:
     return _Graph(model, "encode_scene", ENCODER_OUTPUTS)
 
 
-def step_graph(model, fused_attention: bool = True) -> _Graph:
-    """The step as exported: :class:`~vrd_lightning.model.inference_step.InferenceStep` (``dream_step`` in fewer ops)."""
+def step_graph(model, **options) -> _Graph:
+    """The step as exported: :class:`~vrd_lightning.model.inference_step.InferenceStep` (``dream_step`` in fewer ops;
+    ``options`` turn its levers off, for ``benchmarks/bench_inference.py``)."""
     from vrd_lightning.model.inference_step import InferenceStep
 
-    return _Graph(InferenceStep(model, fused_attention), "forward", STEP_OUTPUTS)
+    return _Graph(InferenceStep(model, **options), "forward", STEP_OUTPUTS)
 
 
 def reference_step_graph(model) -> _Graph:

@@ -14,9 +14,13 @@ same parameters (it holds the model, not a copy), with these re-expressions:
   to that point's two outputs (each output is its own dot product: the same value, up to the order of the sum);
 * no ``float()`` casts (the export is fp32 throughout);
 * the per-agent layers on (B A, D) rows, so that each linear layer is one ``Gemm`` with its bias;
-* the cross-agent attention as onnxruntime's fused ``Attention`` node (:class:`FusedSelfAttention`).
+* the cross-agent attention as onnxruntime's fused ``Attention`` node (:class:`FusedSelfAttention`);
+* the GRU cell and the context MLP's last layer as one ``Gemm`` over ``[z, c, h]`` (:func:`merged_gru`);
+* constant scales folded into the weights they multiply (the context's feature scales, the controls' bound and
+  order, the planner's position scale), and the replan's action without ``to_scene``'s ``+ ego_xy - ego_xy``;
+* a given plan writes the ego's row only where ``use_ego_plan``, so the plan-free fused dream has no row replace.
 
-Every step is the same arithmetic per element as :meth:`VRDModel.dream_step` up to the order of a few float sums;
+Every step is the same function as :meth:`VRDModel.dream_step` up to the order of float sums and products;
 ``tests/test_inference_step.py`` checks the two against each other in torch, and the export's parity tests check the
 ONNX graphs against :meth:`VRDModel.dream_step` (never against this module).
 """

@@ -37,6 +37,9 @@ def masked_max(x: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:
 class PolylineSubgraph(nn.Module):
     """VectorNet's polyline subgraph: per-vector MLP, max-pool, concatenation, repeated; then a final max-pool."""
 
+    #: The ONNX export traces :meth:`_forward_split` (False: the padded form, for ``bench_inference.py``'s lever).
+    export_split = True
+
     def __init__(self, in_dim: int, hidden_dim: int, num_layers: int = 3):
         super().__init__()
         self.layers = nn.ModuleList()
@@ -50,7 +53,7 @@ class PolylineSubgraph(nn.Module):
 
     def forward(self, vectors: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """(..., N, F) vectors with (..., N) mask -> (..., hidden_dim) polyline features."""
-        if torch.onnx.is_in_onnx_export():
+        if torch.onnx.is_in_onnx_export() and self.export_split:
             return self._forward_split(vectors, mask)
         if vectors.device.type == "cpu" and not torch.jit.is_tracing():
             return self._forward_packed(vectors, mask)

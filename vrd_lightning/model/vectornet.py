@@ -94,6 +94,10 @@ class VectorNetEncoder(nn.Module):
     embedding: the same manoeuvre anywhere in the scene gives the same shape feature.
     """
 
+    #: The ONNX export traces the global graph with fused attention nodes (False: the blocks' own ops, for
+    #: ``bench_inference.py``'s lever).
+    export_fused_attention = True
+
     def __init__(
         self,
         hidden_dim: int = 64,
@@ -140,7 +144,7 @@ class VectorNetEncoder(nn.Module):
         agent_tokens = agent_tokens + self.agent_type_embedding(agent_type) + self.pose_embedding(pose_features(pose))
         tokens = torch.cat([agent_tokens, map_tokens], dim=1)
         key_mask = torch.cat([observed, map_mask], dim=1)
-        if torch.onnx.is_in_onnx_export():
+        if torch.onnx.is_in_onnx_export() and self.export_fused_attention:
             # The exported graph: each block's attention as one fused node, its linear layers on (B N, D) rows.
             from vrd_lightning.model.inference_step import attention_block_rows
 
