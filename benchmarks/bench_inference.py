@@ -3,6 +3,7 @@
     python benchmarks/bench_inference.py                     # random-init paper-size models (hidden 128), ~5 min idle
     python benchmarks/bench_inference.py --ckpt 0.1=runs/x/last.ckpt --ckpt 0.5=runs/y/last.ckpt
     taskset -c 1 python benchmarks/bench_inference.py        # pin to one core on a shared machine
+    python benchmarks/bench_inference.py --baseline_ref main # also the graphs main exports, at dt 0.1 (before/after)
 
 The matrix: model step dt {0.1, 0.5} x dream {step loop, fused} x precision {fp32, int8, bf16}, p50 and p99 at
 16, 64 and 128 agents, one thread, one world, 128 map polylines; plus torch eager (fp32) as the baseline, the
@@ -107,6 +108,31 @@ def interleaved(fns: dict, repeats: int, warmup: int) -> dict:
     }
 
 
+def export_at_ref(ref: str, out: Path, dt: float, precision: str) -> Path:
+    """``paper_model(dt)`` exported at ``precision`` by the code at git ref ``ref`` (its own ``paper_model`` and
+    ``export_model``, in a subprocess), into ``out``; the accuracy gate is not enforced (a before/after timing)."""
+    import subprocess
+
+    from bench_train import export_ref
+
+    code = out.parent / f"code-{out.name}"
+    export_ref(ref, code)
+    script = (
+        "import sys; sys.path.insert(0, 'benchmarks');"
+        "from bench_inference import paper_model;"
+        "from datamodules.av2_datamodule import Av2DataModule;"
+        "from vrd_lightning.export import export_model, input_contract;"
+        f"m = paper_model({dt!r});"
+        f"export_model(m, {str(out)!r}, input_contract(Av2DataModule('unused'), m.config), precision={precision!r},"
+        " validation_scenarios=2, enforce=False)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    done = subprocess.run([sys.executable, "-c", script], cwd=code, env=env, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"export at {ref} failed:\n{done.stderr[-4000:]}")
+    return out
+
+
 def paper_model(dt: float):
     """Random-init VRD at the paper's size (the defaults: hidden 128 is configs/av2.yaml's) with model step ``dt``."""
     import torch
@@ -130,6 +156,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--validation_scenarios", type=int, default=24, help="generated scenarios for accuracy deltas")
     parser.add_argument("--no_torch", action="store_true", help="skip the torch eager baseline")
     parser.add_argument("--no_levers", action="store_true", help="skip the session-option levers")
+    parser.add_argument("--baseline_ref", default=None,
+                        help="also export the models with the code at this git ref and time its graphs at the "
+                             "target's dt in the same run, interleaved (before/after)")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_inference.json"))
     opts = parser.parse_args(argv)
 
@@ -179,6 +208,10 @@ def main(argv=None) -> dict:
                 runtimes[(precision, mode)] = Runtime(folder, intra_op_threads=1, fused=mode == "fused")
                 print(f"dt={dt:g} {precision} {mode}: export {export_s:.1f} s, session load "
                       f"{time.perf_counter() - t0:.1f} s", flush=True)
+            if opts.baseline_ref and dt == TARGET["dt_s"] and not ckpt:
+                before = export_at_ref(opts.baseline_ref, work / f"ref-dt{dt:g}-{precision}", dt, precision)
+                runtimes[(f"{precision} at {opts.baseline_ref}", "fused")] = Runtime(before, intra_op_threads=1,
+                                                                                     fused=True)
         for agents, feeds in scenes.items():
             fns = {key: (lambda r=r, f=feeds: r.forecast(f, 1)) for key, r in runtimes.items()}
             if not opts.no_torch:

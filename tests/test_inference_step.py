@@ -50,7 +50,7 @@ def test_fused_attention_is_the_attention_block():
 
 
 def test_merged_gru_is_the_gru_cell_after_the_context_layer():
-    """One linear layer over [z, c, h] against torch's GRUCell on [z, context(c)] and h, gates and all."""
+    """The context's last layer folded into the input product, against torch's GRUCell on [z, context(c)] and h."""
     from vrd_lightning.model.inference_step import merged_gru, merged_gru_weights
     from vrd_lightning.model.rssm import RecurrentModel
 
@@ -61,8 +61,9 @@ def test_merged_gru_is_the_gru_cell_after_the_context_layer():
         expected = recurrent.cell(torch.cat([z, recurrent.context(context)], -1), h)
         torch.testing.assert_close(merged_gru(recurrent, z, context, h), expected, atol=1e-6, rtol=0)
         weight, bias = merged_gru_weights(recurrent)
-        assert weight.shape == (4 * 24, 16 + 24 + 24) and bias.shape == (4 * 24,)
-        # the candidate's input and hidden parts stay apart: the reset gate multiplies only the hidden one
-        assert torch.all(weight[2 * 24 : 3 * 24, 16 + 24 :] == 0) and torch.all(weight[3 * 24 :, : 16 + 24] == 0)
+        assert weight.shape == (3 * 24, 16 + 24) and bias.shape == (3 * 24,)  # no larger than the cell's own
         recurrent.cell.weight_hh[2 * 24 :] += 0.3  # a change in W_hn must change the output through r * n_h
         assert not torch.allclose(merged_gru(recurrent, z, context, h), expected, atol=1e-3)
+        recurrent.context.net[-1].weight += 0.3  # and one in the folded context layer
+        moved = recurrent.cell(torch.cat([z, recurrent.context(context)], -1), h)
+        torch.testing.assert_close(merged_gru(recurrent, z, context, h), moved, atol=1e-6, rtol=0)

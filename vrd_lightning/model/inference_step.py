@@ -15,7 +15,7 @@ same parameters (it holds the model, not a copy), with these re-expressions:
 * no ``float()`` casts (the export is fp32 throughout);
 * the per-agent layers on (B A, D) rows, so that each linear layer is one ``Gemm`` with its bias;
 * the cross-agent attention as onnxruntime's fused ``Attention`` node (:class:`FusedSelfAttention`);
-* the GRU cell and the context MLP's last layer as one ``Gemm`` over ``[z, c, h]`` (:func:`merged_gru`);
+* the context MLP's last layer folded into the GRU cell's input product (:func:`merged_gru`);
 * constant scales folded into the weights they multiply (the context's feature scales, the controls' bound and
   order, the planner's position scale), and the replan's action without ``to_scene``'s ``+ ego_xy - ego_xy``;
 * a given plan writes the ego's row only where ``use_ego_plan``, so the plan-free fused dream has no row replace.
@@ -78,25 +78,16 @@ class FusedSelfAttention(torch.autograd.Function):
 
 
 def merged_gru_weights(recurrent) -> tuple[torch.Tensor, torch.Tensor]:
-    """The GRU cell's two products and the context MLP's last layer as one linear layer over ``[z, c, h]``
-    (``c`` the context MLP's last hidden activations), with outputs ``[r, u, n_x, n_h]``: the reset and update
-    gates' pre-activations (both halves summed), and the candidate's input and hidden parts (kept apart, as the
-    reset gate multiplies only the hidden one). The same linear map as :class:`torch.nn.GRUCell` after the context
-    layer, up to the order of the sums."""
+    """The GRU cell's input product with the context MLP's last layer folded in: one linear layer over
+    ``[z, c]`` (``c`` the context MLP's last hidden activations) instead of two. ``W_c (W_3 c + b_3) + b`` is
+    ``(W_c W_3) c + (W_c b_3 + b)``: the same linear map, up to the order of the sums, and no larger than the
+    cell's own input product."""
     cell, last = recurrent.cell, recurrent.context.net[-1]
-    # Python ints, not traced shapes: the export folds the whole weight into one constant
-    d, latent = cell.hidden_size, cell.input_size - last.out_features
-    w_ih, w_hh, b_ih, b_hh = cell.weight_ih, cell.weight_hh, cell.bias_ih, cell.bias_hh
-    w_z, w_c = w_ih[:, :latent], w_ih[:, latent:] @ last.weight  # the context's last layer folded in
-    b_x = b_ih + w_ih[:, latent:] @ last.bias
-    zeros = w_hh.new_zeros(d, w_z.shape[1] + w_c.shape[1])
-    weight = torch.cat([
-        torch.cat([w_z[: 2 * d], w_c[: 2 * d], w_hh[: 2 * d]], dim=1),
-        torch.cat([w_z[2 * d :], w_c[2 * d :], w_hh.new_zeros(d, d)], dim=1),
-        torch.cat([zeros, w_hh[2 * d :]], dim=1),
-    ])
-    bias = torch.cat([b_x[: 2 * d] + b_hh[: 2 * d], b_x[2 * d :], b_hh[2 * d :]])
-    return weight, bias
+    # Python ints, not traced shapes: the export folds the weight into one constant
+    latent = cell.input_size - last.out_features
+    w_ih = cell.weight_ih
+    weight = torch.cat([w_ih[:, :latent], w_ih[:, latent:] @ last.weight], dim=1)
+    return weight, cell.bias_ih + w_ih[:, latent:] @ last.bias
 
 
 def context_hidden(recurrent, context_rows, context_scale=None) -> torch.Tensor:
@@ -109,13 +100,16 @@ def context_hidden(recurrent, context_rows, context_scale=None) -> torch.Tensor:
 
 
 def merged_gru(recurrent, z_rows, context_rows, h_rows, context_scale=None) -> torch.Tensor:
-    """:class:`torch.nn.GRUCell` on ``[z, context MLP(context)]`` and ``h`` with one linear layer
-    (:func:`merged_gru_weights`): ``h' = n + u (h - n)``, ``n = tanh(n_x + r n_h)``."""
+    """:class:`torch.nn.GRUCell` on ``[z, context MLP(context)]`` and ``h``, the context's last layer folded into
+    the input product (:func:`merged_gru_weights`), both gates' sums as one ``Add`` and one ``Sigmoid``:
+    ``h' = n + u (h - n)``, ``n = tanh(n_x + r n_h)``."""
     hidden = context_hidden(recurrent, context_rows, context_scale)
     weight, bias = merged_gru_weights(recurrent)
-    d = recurrent.cell.hidden_size
-    gates, n_x, n_h = F.linear(torch.cat([z_rows, hidden, h_rows], dim=-1), weight, bias).split([2 * d, d, d], -1)
-    reset, update = torch.sigmoid(gates).split([d, d], -1)
+    cell = recurrent.cell
+    d = cell.hidden_size
+    x_gates, n_x = F.linear(torch.cat([z_rows, hidden], dim=-1), weight, bias).split([2 * d, d], -1)
+    h_gates, n_h = F.linear(h_rows, cell.weight_hh, cell.bias_hh).split([2 * d, d], -1)
+    reset, update = torch.sigmoid(x_gates + h_gates).split([d, d], -1)
     n = torch.tanh(n_x + reset * n_h)
     return n + update * (h_rows - n)
 
