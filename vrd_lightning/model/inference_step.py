@@ -125,7 +125,8 @@ def recurrent_step(
     """
     b, a, d = h.shape
     if not fused_attention:
-        return recurrent(h, z, context, agent_mask).reshape(b * a, d)
+        scaled = context if context_scale is None else context * context_scale
+        return recurrent(h, z, scaled, agent_mask).reshape(b * a, d)
     context_rows = context.reshape(b * a, -1)
     if merge_gru:
         h_next = merged_gru(recurrent, z.reshape(b * a, d), context_rows, h.reshape(b * a, d), context_scale)
