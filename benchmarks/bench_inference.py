@@ -3,6 +3,7 @@
     python benchmarks/bench_inference.py                     # random-init paper-size models (hidden 128), ~5 min idle
     python benchmarks/bench_inference.py --ckpt 0.1=runs/x/last.ckpt --ckpt 0.5=runs/y/last.ckpt
     taskset -c 1 python benchmarks/bench_inference.py        # pin to one core on a shared machine
+    python benchmarks/bench_inference.py --baseline_ref main # also the graphs main exports, at dt 0.1 (before/after)
 
 The matrix: model step dt {0.1, 0.5} x dream {step loop, fused} x precision {fp32, int8, bf16}, p50 and p99 at
 16, 64 and 128 agents, one thread, one world, 128 map polylines; plus torch eager (fp32) as the baseline, the
@@ -41,12 +42,17 @@ TARGET = {"dt_s": 0.1, "agents": 64, "p50_ms": 25.0}
 DESIGN = {
     "step_graph": "vrd_lightning.model.inference_step.InferenceStep (dream_step re-expressed in fewer nodes)",
     "fused_attention_node": True,
+    "step_merged_gru": True,
+    "step_folded_scales": True,
     "replan_first_point_only": True,
+    "constants_folded_at_export": True,
     "fused_graph_hoists_loop_invariants": True,
     "fused_graph_hoists_shapes": True,
     "fused_graph_drops_dead_nodes": True,
     "plan_free_dream_graph": True,
     "encoder_masked_max_as_product": True,
+    "encoder_split_subgraph_layers": True,
+    "encoder_fused_attention": True,
     "session": {"graph_optimization": "all", "memory_arena": True, "allow_spinning": False, "intra_op_threads": 1},
 }
 
@@ -102,6 +108,31 @@ def interleaved(fns: dict, repeats: int, warmup: int) -> dict:
     }
 
 
+def export_at_ref(ref: str, out: Path, dt: float, precision: str) -> Path:
+    """``paper_model(dt)`` exported at ``precision`` by the code at git ref ``ref`` (its own ``paper_model`` and
+    ``export_model``, in a subprocess), into ``out``; the accuracy gate is not enforced (a before/after timing)."""
+    import subprocess
+
+    from bench_train import export_ref
+
+    code = out.parent / f"code-{out.name}"
+    export_ref(ref, code)
+    script = (
+        "import sys; sys.path.insert(0, 'benchmarks');"
+        "from bench_inference import paper_model;"
+        "from datamodules.av2_datamodule import Av2DataModule;"
+        "from vrd_lightning.export import export_model, input_contract;"
+        f"m = paper_model({dt!r});"
+        f"export_model(m, {str(out)!r}, input_contract(Av2DataModule('unused'), m.config), precision={precision!r},"
+        " validation_scenarios=2, enforce=False)"
+    )
+    env = {**os.environ, "PYTHONPATH": str(code)}
+    done = subprocess.run([sys.executable, "-c", script], cwd=code, env=env, capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"export at {ref} failed:\n{done.stderr[-4000:]}")
+    return out
+
+
 def paper_model(dt: float):
     """Random-init VRD at the paper's size (the defaults: hidden 128 is configs/av2.yaml's) with model step ``dt``."""
     import torch
@@ -125,6 +156,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--validation_scenarios", type=int, default=24, help="generated scenarios for accuracy deltas")
     parser.add_argument("--no_torch", action="store_true", help="skip the torch eager baseline")
     parser.add_argument("--no_levers", action="store_true", help="skip the session-option levers")
+    parser.add_argument("--baseline_ref", default=None,
+                        help="also export the models with the code at this git ref and time its graphs at the "
+                             "target's dt in the same run, interleaved (before/after)")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_inference.json"))
     opts = parser.parse_args(argv)
 
@@ -174,6 +208,10 @@ def main(argv=None) -> dict:
                 runtimes[(precision, mode)] = Runtime(folder, intra_op_threads=1, fused=mode == "fused")
                 print(f"dt={dt:g} {precision} {mode}: export {export_s:.1f} s, session load "
                       f"{time.perf_counter() - t0:.1f} s", flush=True)
+            if opts.baseline_ref and dt == TARGET["dt_s"] and not ckpt:
+                before = export_at_ref(opts.baseline_ref, work / f"ref-dt{dt:g}-{precision}", dt, precision)
+                runtimes[(f"{precision} at {opts.baseline_ref}", "fused")] = Runtime(before, intra_op_threads=1,
+                                                                                     fused=True)
         for agents, feeds in scenes.items():
             fns = {key: (lambda r=r, f=feeds: r.forecast(f, 1)) for key, r in runtimes.items()}
             if not opts.no_torch:
@@ -276,29 +314,40 @@ def _variant(fp32_dir: Path, name: str, model, step=None, **fused_options) -> Pa
     if step is not None:
         _, step_inputs = example_inputs(model.config, num_history_steps)
         with torch.no_grad():
-            _export_one(step, step_inputs, spec["rssm_step"], folder / "rssm_step.onnx", {"com.microsoft": 1})
+            _export_one(step, step_inputs, spec["rssm_step"], folder / "rssm_step.onnx")
     for graph, ego_plan in (("dream", True), ("dream_no_plan", False)):
         build_fused_dream(folder / "rssm_step.onnx", folder / f"{graph}.onnx", model.schedule, spec[graph],
                           ego_plan=ego_plan, **fused_options)
     return folder
 
 
-def _encoder_as_traced(fp32_dir: Path, model) -> Path:
-    """A copy of the fp32 export with the encoder as traced, without :func:`vrd_lightning.export.rewrite_encoder`."""
+def _encoder_variant(fp32_dir: Path, model, name: str, rewrite: bool = True, split: bool = True,
+                     fused_attention: bool = True) -> Path:
+    """A copy of the fp32 export with the encoder traced with one lever off: without
+    :func:`vrd_lightning.export.rewrite_encoder` (``rewrite``), with the polyline subgraphs' padded form instead of
+    the split one (``split``), or the global graph's attention as the blocks' own ops (``fused_attention``)."""
     import json
     import shutil
 
     import torch
 
-    from vrd_lightning.export import _export_one, encoder_graph, example_inputs, io_spec
+    from vrd_lightning.export import _export_one, encoder_graph, example_inputs, io_spec, rewrite_encoder
+    from vrd_lightning.model.layers import PolylineSubgraph
+    from vrd_lightning.model.vectornet import VectorNetEncoder
 
-    folder = fp32_dir.parent / "lever-encoder-as-traced"
+    folder = fp32_dir.parent / f"lever-encoder-{name}"
     shutil.copytree(fp32_dir, folder)
     num_history_steps = json.loads((fp32_dir / "manifest.json").read_text())["observation_steps"]
     encoder_inputs, _ = example_inputs(model.config, num_history_steps)
-    with torch.no_grad():
-        _export_one(encoder_graph(model), encoder_inputs, io_spec(model.config, num_history_steps)["encoder"],
-                    folder / "encoder.onnx")
+    PolylineSubgraph.export_split, VectorNetEncoder.export_fused_attention = split, fused_attention
+    try:
+        with torch.no_grad():
+            _export_one(encoder_graph(model), encoder_inputs, io_spec(model.config, num_history_steps)["encoder"],
+                        folder / "encoder.onnx")
+    finally:
+        PolylineSubgraph.export_split, VectorNetEncoder.export_fused_attention = True, True
+    if rewrite:
+        rewrite_encoder(folder / "encoder.onnx")
     return folder
 
 
@@ -312,9 +361,10 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
     lever off (an export lever: the fused graph rebuilt without it) or a session option changed.
 
     The levers off: the step graph traced from ``dream_step`` itself (no :class:`InferenceStep`), the attention as
-    plain ops (no fused ``Attention`` node), no shape hoisting, no hoisting at all, the dream with the plan's
-    arithmetic (``dream.onnx``) for a request without a plan, the encoder as traced (its masked max-pools as
-    ``Where``); session options.
+    plain ops (no fused ``Attention`` node), the GRU cell as torch exports it (no merged Gemm), the feature scales
+    as divisions (no folding), no shape hoisting, no hoisting at all, the dream with the plan's arithmetic
+    (``dream.onnx``) for a request without a plan, the encoder without its max-pool rewrite, without its split
+    subgraph layers, or without its fused attention nodes; session options.
     """
     from vrd_lightning.export import reference_step_graph, step_graph
 
@@ -324,10 +374,19 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
             (_variant(fp32_dir, "dream-step", model, reference_step_graph(model)), {}),
         "InferenceStep without the fused Attention node":
             (_variant(fp32_dir, "no-attention-node", model, step_graph(model, fused_attention=False)), {}),
+        "InferenceStep without the merged GRU Gemm":
+            (_variant(fp32_dir, "no-merged-gru", model, step_graph(model, merge_gru=False)), {}),
+        "InferenceStep without folded scales":
+            (_variant(fp32_dir, "no-fold", model, step_graph(model, fold=False)), {}),
         "fused graph without shape hoisting": (_variant(fp32_dir, "no-shape-hoist", model, hoist_shapes=False), {}),
         "fused graph without any hoisting": (_variant(fp32_dir, "no-hoist", model, hoist=False), {}),
         "no plan-free dream (dream.onnx, plan off)": (fp32_dir, {"plan_free": False}),
-        "encoder as traced (masked max-pools as Where)": (_encoder_as_traced(fp32_dir, model), {}),
+        "encoder without the max-pool rewrite (masked max-pools as Where)":
+            (_encoder_variant(fp32_dir, model, "no-rewrite", rewrite=False), {}),
+        "encoder without split subgraph layers (concatenate and repeat)":
+            (_encoder_variant(fp32_dir, model, "no-split", split=False), {}),
+        "encoder without fused attention nodes": (_encoder_variant(fp32_dir, model, "no-attention-node",
+                                                                  fused_attention=False), {}),
         "graph_optimization=basic": (fp32_dir, {"graph_optimization": "basic"}),
         "graph_optimization=disable": (fp32_dir, {"graph_optimization": "disable"}),
         "memory_arena=off": (fp32_dir, {"memory_arena": False}),
@@ -361,7 +420,8 @@ def time_variants(variants: dict, feeds: dict, opts, Runtime) -> list[dict]:
 
 
 def measure_int8_levers(int8_dir: Path, model, feeds: dict, opts, Runtime) -> list[dict]:
-    """The int8 export against the same with the other weight granularity (per tensor against per channel)."""
+    """The int8 export against the same with the other weight granularity (per tensor against per channel), and
+    with the merged GRU or the split encoder layers off."""
     import json
     import shutil
 
@@ -380,6 +440,20 @@ def measure_int8_levers(int8_dir: Path, model, feeds: dict, opts, Runtime) -> li
     build_fused_dreams(variant, model.schedule, io_spec(model.config, 40))
     variants = {f"int8 default (dynamic, {weights} weights)": (int8_dir, {}),
                 f"int8 {other} weights (accuracy not measured here)": (variant, {})}
+    # the export levers that target int8 most, each off, converted like the default (measure_levers made the fp32)
+    for name, lever in (("without the merged GRU Gemm", "lever-no-merged-gru"),
+                        ("encoder without split subgraph layers", "lever-encoder-no-split")):
+        source = int8_dir.parent / lever
+        if not source.is_dir():
+            continue
+        folder = int8_dir.parent / f"{lever}-int8"
+        folder.mkdir()
+        shutil.copy(int8_dir / "manifest.json", folder / "manifest.json")
+        for graph in ("encoder", "rssm_step"):
+            convert_graph(source / f"{graph}.onnx", folder / f"{graph}.onnx", Precision.INT8,
+                          per_channel=weights == "per_channel")
+        build_fused_dreams(folder, model.schedule, io_spec(model.config, 40))
+        variants[f"int8 {name} (accuracy not measured here)"] = (folder, {})
     return time_variants(variants, feeds, opts, Runtime)
 
 
