@@ -36,6 +36,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-body-bytes", type=int, default=defaults.max_body_bytes)
     parser.add_argument("--intra-op-threads", type=int, default=defaults.intra_op_threads,
                         help="onnxruntime threads of the batch worker")
+    parser.add_argument("--allow-spinning", action="store_true", default=defaults.allow_spinning,
+                        help="let idle intra-op threads spin (with --intra-op-threads above 1)")
     parser.add_argument("--max-batch-size", type=int, default=defaults.max_batch_size,
                         help="requests per encoder/dream batch (1 turns batching off)")
     parser.add_argument("--max-batch-wait-ms", type=float, default=defaults.max_batch_wait_ms,
@@ -73,6 +75,7 @@ def main(argv: list[str] | None = None) -> None:
         max_polylines=opts.max_polylines,
         max_body_bytes=opts.max_body_bytes,
         intra_op_threads=opts.intra_op_threads,
+        allow_spinning=opts.allow_spinning,
         max_batch_size=opts.max_batch_size,
         max_batch_wait_ms=opts.max_batch_wait_ms,
         max_queue=opts.max_queue,

@@ -86,6 +86,9 @@ class Settings:
     max_body_bytes: int = 8 * 1024 * 1024
     intra_op_threads: int = 1
     inter_op_threads: int = 1
+    #: Let idle intra-op threads spin between nodes (with more than one thread): less wake-up time per node, at
+    #: the cost of a busy core (see :class:`serve.runtime.Runtime`).
+    allow_spinning: bool = False
     warmup: bool = True
     #: Dynamic batching and admission (see :mod:`serve.batching`); ``max_batch_size = 1`` turns batching off.
     max_batch_size: int = BatchSettings.max_batch_size
@@ -371,7 +374,8 @@ def create_app(
         raise ArtifactError(f"no artifacts folder: pass artifacts_dir or set {ARTIFACTS_ENV}")
     api_key = api_key if api_key is not None else load_api_key()
     configure_logging()
-    runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads)
+    runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads,
+                      allow_spinning=settings.allow_spinning)
     if settings.warmup:
         _warmup(runtime)
         try:  # the AV2 route's readers, imported now rather than on its first request (~2 s)

@@ -165,8 +165,8 @@ class Runtime:
         options.intra_op_num_threads = int(intra_op_threads)
         options.inter_op_num_threads = int(inter_op_threads)
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        # Idle intra-op threads sleep instead of spinning: requests run concurrently in the server's thread pool,
-        # and spinning workers would steal the cores those requests need.
+        # Idle intra-op threads sleep instead of spinning unless asked: a spinning thread holds a core that the
+        # server's featurizing process and event loop need.
         options.add_session_config_entry("session.intra_op.allow_spinning", "1" if allow_spinning else "0")
         self.sessions = {}
         present = [g for g in OPTIONAL_GRAPHS if g in manifest["graphs"]]

@@ -268,6 +268,19 @@ def test_api_key(export_artifacts, tmp_path, monkeypatch):
         assert from_env.get("/v1/model", headers={"Authorization": "Bearer env-key"}).status_code == 200
 
 
+def test_spinning_is_a_setting_that_reaches_the_sessions(export_artifacts, monkeypatch):
+    for given, expected in ((None, "0"), ("true", "1")):
+        if given is not None:
+            monkeypatch.setenv("VRD_ALLOW_SPINNING", given)
+        app = create_app(export_artifacts, Settings.from_env(), api_key="")
+        try:
+            for session in app.state.runtime.sessions.values():
+                assert session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == expected
+        finally:
+            app.state.featurizer.close()
+            app.state.batcher.close(5)
+
+
 def test_loopback_detection():
     from serve.__main__ import is_loopback
 
