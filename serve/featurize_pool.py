@@ -1,8 +1,9 @@
 """Parsing and featurizing JSON forecast requests in processes of their own.
 
 That work is Python. In the server's process it shares one GIL with the event loop and the batch worker's glue, and
-under load it slows several-fold there (a 64-agent request: about 9 ms alone, 25 to 30 ms among 64 clients on two
-cores). A spawned process runs it on another core instead: the request's bytes go in, the scene's arrays come out.
+under load it slows several-fold there (a 64-agent request: 9 ms alone, 31 ms among 64 clients on two cores in
+one measurement). A spawned process runs it on another core instead: the request's bytes go in, the scene's arrays
+come out.
 
 What crosses the process boundary is plain data: :class:`Featurized`, or :class:`Refused` saying why a request was
 not featurized. Exceptions are not sent across, since not every exception pickles, and one that does not would hide
