@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import functools
 import json
 import logging
 import os
@@ -38,7 +37,6 @@ from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
     RequestError,
     plan_to_scene,
-    request_to_scene,
     trajectories_to_request_frame,
     tracks_to_scene,
 )

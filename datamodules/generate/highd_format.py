@@ -26,7 +26,6 @@ speedLimit (m/s), month, weekDay and startTime follow the notes' example rows; t
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -34,7 +33,7 @@ import numpy as np
 import polars as pl
 
 from datamodules.generate.demand import DemandLevel
-from datamodules.generate.ind_format import FRAME_RATE, WARMUP_S, _write_csv
+from datamodules.generate.ind_format import FRAME_RATE, WARMUP_S, _write_csv, write_generation_summary
 from datamodules.generate.lane_neighbours import lane_neighbours
 from datamodules.generate.networks import NetworkKind, NetworkSpec
 from datamodules.generate.recording import AgentClass, RoadMap
@@ -244,10 +243,4 @@ def generate_highd_dataset(
     recordings = list(
         parallel_map(_write_job, jobs, num_workers=num_workers, desc="highD recordings", progress=progress, chunksize=1)
     )
-    summary = {
-        "dataset": "highd", "out_dir": str(out), "seed": seed, "duration_s": duration_s,
-        "num_recordings": num_recordings, "num_rows": int(sum(r["num_rows"] for r in recordings)),
-        "recordings": recordings, "seconds": round(time.perf_counter() - start, 3),
-    }  # fmt: skip
-    (out / "generation.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    return write_generation_summary(out, "highd", seed, duration_s, recordings, start)

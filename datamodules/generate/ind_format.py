@@ -472,18 +472,28 @@ def generate_levelx_dataset(
     recordings = list(
         parallel_map(_write_job, jobs, num_workers=num_workers, desc=desc, progress=progress, chunksize=1)
     )
+    return write_generation_summary(out, generator.fmt.name, seed, duration_s, recordings, start, maps=maps)
+
+
+def write_generation_summary(
+    out: Path, dataset: str, seed: int, duration_s: float, recordings: list[dict], started: float, **extra
+) -> dict:
+    """A generated dataset's summary (its settings, rows, ``extra`` such as its maps, each recording's summary and
+    the seconds since ``started``, a ``time.perf_counter()``), written atomically to ``out/generation.json``."""
     summary = {
-        "dataset": generator.fmt.name,
+        "dataset": dataset,
         "out_dir": str(out),
         "seed": seed,
         "duration_s": duration_s,
-        "num_recordings": num_recordings,
+        "num_recordings": len(recordings),
         "num_rows": int(sum(r["num_rows"] for r in recordings)),
-        "maps": maps,
+        **extra,
         "recordings": recordings,
-        "seconds": round(time.perf_counter() - start, 3),
+        "seconds": round(time.perf_counter() - started, 3),
     }
-    (out / "generation.json").write_text(json.dumps(summary, indent=2))
+    tmp = out / ".generation.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2))
+    os.replace(tmp, out / "generation.json")
     return summary
 
 

@@ -18,7 +18,6 @@ warm-up; everything is deterministic in ``seed``. No real INTERACTION data is us
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -26,7 +25,14 @@ import numpy as np
 import polars as pl
 
 from datamodules.generate.demand import DemandLevel
-from datamodules.generate.ind_format import WARMUP_S, _write_csv, network_road_map, site_centre, write_lanelet_osm
+from datamodules.generate.ind_format import (
+    WARMUP_S,
+    _write_csv,
+    network_road_map,
+    site_centre,
+    write_generation_summary,
+    write_lanelet_osm,
+)
 from datamodules.generate.networks import NetworkKind, NetworkSpec
 from datamodules.generate.recording import AgentClass, Recording
 from datamodules.generate.simulation import draw_network, run_sumo
@@ -191,10 +197,4 @@ def generate_interaction_dataset(
         cases[scenario] = _write_case_files(out, scenario, tables)
     for r in recordings:
         del r["cases"]
-    summary = {
-        "dataset": "interaction", "out_dir": str(out), "seed": seed, "duration_s": duration_s,
-        "num_recordings": num_recordings, "num_rows": int(sum(r["num_rows"] for r in recordings)), "maps": maps,
-        "cases": cases, "recordings": recordings, "seconds": round(time.perf_counter() - start, 3),
-    }  # fmt: skip
-    (out / "generation.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    return write_generation_summary(out, "interaction", seed, duration_s, recordings, start, maps=maps, cases=cases)
