@@ -142,9 +142,8 @@ class Server:
 
 def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> dict:
     """``clients`` threads posting ``body`` back to back for ``duration_s``; the phase's statistics."""
-    import httpx
+    import http.client
 
-    url = f"{server.url}/v1/forecast"
     headers = {"content-type": "application/json"}
     latencies, server_ms, statuses, transport_errors = [], [], collections.Counter(), []
     lock = threading.Lock()
@@ -152,25 +151,30 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
     rss = []
 
     def client():
-        with httpx.Client(timeout=30) as session:
-            while time.monotonic() < stop_at:
-                t0 = time.perf_counter()
-                try:
-                    response = session.post(url, content=body, headers=headers)
-                    elapsed = (time.perf_counter() - t0) * 1e3
-                    # orjson: the client shares the cores with the server, so it spends as little as it can.
-                    total = orjson.loads(response.content)["timing_ms"]["total"] if response.status_code == 200 else None
-                except (httpx.HTTPError, ValueError, KeyError, orjson.JSONDecodeError) as error:
-                    with lock:
-                        transport_errors.append(repr(error))
-                    continue
+        # The standard library's keep-alive connection, not httpx: the clients share the cores with the server, and
+        # with 8 client threads http.client spends about a third of httpx's CPU per request; the server gets the rest.
+        connection = http.client.HTTPConnection("127.0.0.1", server.port, timeout=30)
+        while time.monotonic() < stop_at:
+            t0 = time.perf_counter()
+            try:
+                connection.request("POST", "/v1/forecast", body=body, headers=headers)
+                response = connection.getresponse()
+                content = response.read()
+                elapsed = (time.perf_counter() - t0) * 1e3
+                total = orjson.loads(content)["timing_ms"]["total"] if response.status == 200 else None
+            except (http.client.HTTPException, OSError, ValueError, KeyError, orjson.JSONDecodeError) as error:
                 with lock:
-                    statuses[response.status_code] += 1
-                    if total is not None:
-                        latencies.append(elapsed)
-                        server_ms.append(total)
-                if response.status_code == 503:
-                    time.sleep(min(1.0, float(response.headers.get("retry-after", 1))))
+                    transport_errors.append(repr(error))
+                connection.close()  # the next request reconnects
+                continue
+            with lock:
+                statuses[response.status] += 1
+                if total is not None:
+                    latencies.append(elapsed)
+                    server_ms.append(total)
+            if response.status == 503:
+                time.sleep(min(1.0, float(response.getheader("retry-after", "1"))))
+        connection.close()
 
     def sample_rss():
         while time.monotonic() < stop_at:

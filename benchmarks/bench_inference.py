@@ -2,7 +2,7 @@
 
     python benchmarks/bench_inference.py                     # random-init paper-size models (hidden 128), ~5 min idle
     python benchmarks/bench_inference.py --ckpt 0.1=runs/x/last.ckpt --ckpt 0.5=runs/y/last.ckpt
-    taskset -c 1 python benchmarks/bench_inference.py        # pin to one core on a shared machine
+    python benchmarks/bench_inference.py --core 1            # pin to one core (after onnxruntime loads)
     python benchmarks/bench_inference.py --baseline_ref main # also the graphs main exports, at dt 0.1 (before/after)
 
 The matrix: model step dt {0.1, 0.5} x dream {step loop, fused} x precision {fp32, int8, bf16}, p50 and p99 at
@@ -159,8 +159,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--baseline_ref", default=None,
                         help="also export the models with the code at this git ref and time its graphs at the "
                              "target's dt in the same run, interleaved (before/after)")
+    parser.add_argument("--core", type=int, default=None,
+                        help="run on this core only, pinned after onnxruntime loads (not taskset: see pinning.py)")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_inference.json"))
     opts = parser.parse_args(argv)
+    if opts.core is not None:
+        from pinning import pin_to_core
+
+        pin_to_core(opts.core)
 
     import onnxruntime as ort
     import torch
@@ -391,7 +397,7 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
         "graph_optimization=disable": (fp32_dir, {"graph_optimization": "disable"}),
         "memory_arena=off": (fp32_dir, {"memory_arena": False}),
         "allow_spinning=on": (fp32_dir, {"allow_spinning": True}),
-        # Meaningless under `taskset -c 1` (two threads on one core); on an idle machine it shows the second core.
+        # Meaningless when pinned to one core (two threads on it); unpinned on an idle machine it shows the second core.
         "intra_op_threads=2": (fp32_dir, {"intra_op_threads": 2}),
     }
     return time_variants(variants, feeds, opts, Runtime)

@@ -1,7 +1,7 @@
 """Where a served forecast's time goes: encode against dream, and onnxruntime's profile of each graph by op type.
 
-    taskset -c 1 python benchmarks/profile_inference.py                 # dt 0.1, 64 agents, fp32, ~1 min idle
-    taskset -c 1 python benchmarks/profile_inference.py --precision int8 --agents 16 64
+    python benchmarks/profile_inference.py --core 1                 # dt 0.1, 64 agents, fp32, ~1 min idle
+    python benchmarks/profile_inference.py --core 1 --precision int8 --agents 16 64
 
 Also the floor of the dream's arithmetic: its matrix products alone (:func:`matmul_floor`), fp32 and int8.
 For each precision and agent count: the p50 of encode and of the fused dream through :class:`serve.runtime.Runtime`
@@ -144,8 +144,14 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--calls", type=int, default=5, help="profiled calls per graph")
     parser.add_argument("--dream_step", action="store_true", help="also profile the dream built from dream_step")
+    parser.add_argument("--core", type=int, default=None,
+                        help="run on this core only, pinned after onnxruntime loads (not taskset: see pinning.py)")
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "profile_inference.json"))
     opts = parser.parse_args(argv)
+    if opts.core is not None:
+        from pinning import pin_to_core
+
+        pin_to_core(opts.core)
 
     import torch
     from bench_inference import _variant, paper_model, runtime_graph, synthetic_scene
