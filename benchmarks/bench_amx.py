@@ -5,15 +5,17 @@
 
 onnxruntime picks its int8 matrix kernels once, when it loads, and takes AMX only after a check that moves a thread
 between two CPUs (``benchmarks/pinning.py``). A process that may run on one CPU only (``taskset -c 1``, or a
-container with one exclusive core) fails the check and keeps the AVX-512 VNNI kernels. So this runs two kinds of fresh process, alternately:
+container with one exclusive core) fails the check and keeps the AVX-512 VNNI kernels. So this runs two kinds of
+fresh process, alternately:
 
 * ``pinned before load``: pinned to one core before onnxruntime is imported, as ``taskset -c 1`` does;
 * ``pinned after load``: pinned to the same core right after onnxruntime loads (:func:`pinning.pin_to_core`),
   so that the check could pass.
 
-Each reports the rate of a large int8 matrix product (``MatMulInteger``, 2048 x 1024 x 1024, where AMX, if used,
-is several times VNNI) and the p50 of a 64-agent, 6 s forecast through :class:`serve.runtime.Runtime` on one
-thread. Prints a table and writes ``benchmarks/results/bench_amx.json``.
+Each reports the rate of a large int8 matrix product (``MatMulInteger``, 2048 x 1024 x 1024, which AMX ran at about
+twice VNNI's rate on this project's machine) and the p50 of the int8 forecast through :class:`serve.runtime.Runtime`
+on one thread, at 16, 64 and 128 agents and one or four scenes per call. Prints a table and writes
+``benchmarks/results/bench_amx.json``.
 """
 
 from __future__ import annotations
