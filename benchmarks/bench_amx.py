@@ -1,6 +1,6 @@
 """Whether onnxruntime runs its AMX int8 kernels here, and what they change for the served int8 forecast.
 
-    python benchmarks/bench_amx.py                       # exports a random-init paper-size int8 VRD, ~2 min idle
+    python benchmarks/bench_amx.py                       # exports a random-init paper-size int8 VRD, under 2 min idle
     python benchmarks/bench_amx.py --artifacts DIR       # an int8 `vrd export`
 
 onnxruntime picks its int8 matrix kernels once, when it loads, and takes AMX only after a check that moves a thread
@@ -76,7 +76,7 @@ def child(mode: str, artifacts: str, core: int, agents: list[int], batches: list
     """One measurement in this process: pin to ``core`` before or after onnxruntime loads."""
     if mode == MODES[0]:
         os.sched_setaffinity(0, {core})
-    from bench_inference import synthetic_scene
+    from bench_inference import interleaved, synthetic_scene
     from pinning import pin_to_core
 
     from datamodules.scene import pad_scenes
@@ -89,14 +89,8 @@ def child(mode: str, artifacts: str, core: int, agents: list[int], batches: list
     for num_agents in agents:
         for batch in batches:
             feeds = encoder_inputs(pad_scenes([synthetic_scene(num_agents, seed=i) for i in range(batch)]))
-            for _ in range(3):
-                runtime.forecast(feeds, 1)
-            times = []
-            for _ in range(repeats):
-                t0 = time.perf_counter()
-                runtime.forecast(feeds, 1)
-                times.append((time.perf_counter() - t0) * 1e3)
-            forecasts[f"{num_agents} agents x {batch}"] = round(float(np.median(times)), 2)
+            timed = interleaved({"forecast": lambda: runtime.forecast(feeds, 1)}, repeats, warmup=3)["forecast"]
+            forecasts[f"{num_agents} agents x {batch}"] = timed["p50_ms"]
     return {"mode": mode, "affinity": sorted(os.sched_getaffinity(0)), "precision": runtime.precision,
             "matmul_integer_gmac_per_s": round(matmul_rate(), 1), "forecast_p50_ms": forecasts}
 

@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pinning import add_core_option, apply_core_option
 from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
@@ -159,14 +160,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--baseline_ref", default=None,
                         help="also export the models with the code at this git ref and time its graphs at the "
                              "target's dt in the same run, interleaved (before/after)")
-    parser.add_argument("--core", type=int, default=None,
-                        help="run on this core only, pinned after onnxruntime loads (not taskset: see pinning.py)")
+    add_core_option(parser)
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "bench_inference.json"))
     opts = parser.parse_args(argv)
-    if opts.core is not None:
-        from pinning import pin_to_core
-
-        pin_to_core(opts.core)
+    apply_core_option(opts)
 
     import onnxruntime as ort
     import torch

@@ -8,6 +8,7 @@ them (``benchmarks/bench_amx.py`` measures both).
 
 from __future__ import annotations
 
+import argparse
 import os
 
 
@@ -16,3 +17,15 @@ def pin_to_core(core: int) -> None:
     import onnxruntime  # noqa: F401  (loaded before the pinning: see the module's docstring)
 
     os.sched_setaffinity(0, {core})
+
+
+def add_core_option(parser: argparse.ArgumentParser) -> None:
+    """``--core N``: the benchmark runs on core N only, pinned by :func:`pin_to_core` (see :func:`apply_core_option`)."""
+    parser.add_argument("--core", type=int, default=None,
+                        help="run on this core only, pinned after onnxruntime loads (not taskset: see pinning.py)")
+
+
+def apply_core_option(opts: argparse.Namespace) -> None:
+    """Pin as ``--core`` asks, before the benchmark loads anything else."""
+    if opts.core is not None:
+        pin_to_core(opts.core)

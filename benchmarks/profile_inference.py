@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from pinning import add_core_option, apply_core_option
 from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
@@ -144,14 +145,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--calls", type=int, default=5, help="profiled calls per graph")
     parser.add_argument("--dream_step", action="store_true", help="also profile the dream built from dream_step")
-    parser.add_argument("--core", type=int, default=None,
-                        help="run on this core only, pinned after onnxruntime loads (not taskset: see pinning.py)")
+    add_core_option(parser)
     parser.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "profile_inference.json"))
     opts = parser.parse_args(argv)
-    if opts.core is not None:
-        from pinning import pin_to_core
-
-        pin_to_core(opts.core)
+    apply_core_option(opts)
 
     import torch
     from bench_inference import _variant, paper_model, runtime_graph, synthetic_scene
