@@ -10,7 +10,9 @@ featurizing processes (sampled every
 second), and the HTTP overhead (client latency minus the server's own ``timing_ms.total``).
 
 * ``--compare-batching``: the same load on a batched server and on one started with ``--max-batch-size 1``, one
-  after the other in this run, and the ratio of their req/s and p99.
+  after the other in this run, and the ratio of their req/s and p99; with the most that ratio could be here
+  (``ratio_ceiling``: the batched server's CPU ceiling over the unbatched server's req/s) and the graphs' time per
+  scene in each.
 * ``--clients`` of 32 or more: a lone client (``--lone-duration``, its p50), then 8 clients
   (``--baseline-duration``), then the N clients (``--duration``), on one server;
   reports the four admission aims: responses other than 200 and 503, the p99 of the 200s against 8x the lone p50,
@@ -234,6 +236,29 @@ def run_load(server: Server, body: bytes, clients: int, duration_s: float) -> di
     }
 
 
+def graphs_ms_per_scene(phase: dict) -> float:
+    """The encoder's and the dream's mean time per served scene in a phase (a batch's time shared by its scenes)."""
+    stages = phase["server_stage_ms_mean"]
+    return round((stages["encode"] + stages["dream"]) / max(phase["mean_batch_size"], 1.0), 2)
+
+
+def batching_bound(batched: dict, unbatched: dict) -> dict:
+    """What batching could give at most on this machine, from the two phases' own figures.
+
+    The batched server can answer no more than its CPU ceiling (the cores over the server's and the clients' CPU per
+    answer, batching's savings included), so the ceiling over the unbatched server's measured req/s bounds the
+    ratio from above. Batching saves only what a batch costs less per scene than a lone request: the graphs'
+    times per scene say how much that was.
+    """
+    ceiling = batched["cpu_ms_per_200"]["ceiling_req_per_s"]
+    return {
+        "ratio_ceiling": round(ceiling / max(unbatched["ok_per_s"], 1e-9), 3),
+        "graphs_ms_per_scene": {"batched": graphs_ms_per_scene(batched), "unbatched": graphs_ms_per_scene(unbatched)},
+        "cpu_ms_per_200": {name: round(phase["cpu_ms_per_200"]["server"] + phase["cpu_ms_per_200"]["clients"], 2)
+                           for name, phase in (("batched", batched), ("unbatched", unbatched))},
+    }
+
+
 def scrape(server: Server) -> collections.defaultdict:
     """The server's Prometheus counters, ``name`` or ``name/stage``."""
     import httpx
@@ -316,6 +341,7 @@ def main(argv=None) -> dict:
             "p99_batched_ms": b["latency_ms_200"]["p99"],
             "p99_unbatched_ms": u["latency_ms_200"]["p99"],
             "aim": "ratio >= 1.5 and p99 no worse",
+            **batching_bound(b, u),
         }
     else:
         with Server(artifacts, common + (unbatched if opts.no_batching else [])) as server:
