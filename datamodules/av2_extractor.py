@@ -329,15 +329,16 @@ def nearby_lines(lines: list[np.ndarray], center: np.ndarray, radius_m: float) -
     point lies within ``radius_m`` of ``center`` by the L-infinity norm (a line of one point is tested as it is)."""
     if not lines:
         return np.zeros(0, dtype=bool)
-    padded, lengths = _pad([np.asarray(line, dtype=np.float64) for line in lines])
+    # The test is in 2D: z is dropped first, so that lines with and without z can be tested together.
+    padded, lengths = _pad([np.asarray(line, dtype=np.float64)[:, :2] for line in lines])
     center = np.asarray(center, dtype=np.float64).reshape(-1)[:2]
     regular = lengths >= 2
     near = np.zeros(len(lines), dtype=bool)
     if regular.any():
-        resampled = _interp_arc_padded(padded[regular, :, :2], lengths[regular], NEARBY_INTERP_POINTS)
+        resampled = _interp_arc_padded(padded[regular], lengths[regular], NEARBY_INTERP_POINTS)
         near[regular] = (np.abs(resampled - center).max(axis=-1).min(axis=-1)) < radius_m
     for i in np.flatnonzero(~regular):
-        near[i] = np.abs(padded[i, 0, :2] - center).max() < radius_m
+        near[i] = np.abs(padded[i, 0] - center).max() < radius_m
     return near
 
 

@@ -211,6 +211,26 @@ def test_crosswalk_polygon_is_its_av2_edges():
         CrosswalkIn(polygon=crossing.polygon.tolist(), edges=(edge1.tolist(), edge2.tolist()))
 
 
+def test_lanes_by_centerline_and_by_boundaries_mix(client):
+    """One request may give some lanes by centerline and others by boundaries ([x, y] or [x, y, z] points): its map is
+    the centerline lanes' followed by the boundary lanes' as the extractor's own function gives them."""
+    from serve.featurize import request_to_scene
+    from serve.schemas import ForecastRequest
+
+    inputs = client.app.state.runtime.inputs
+    body = make_request(num_agents=3)
+    by_centerline = {**body, "crosswalks": []}
+    edges = [to_world([[x, y] for x in range(-50, 51, 10)]).tolist() for y in (5.25, 8.75)]
+    by_boundaries = {**body, "lanes": [{"left_boundary": [[*p, 1.0] for p in edges[0]], "right_boundary": edges[1]}]}
+    mixed = {**body, "lanes": body["lanes"] + by_boundaries["lanes"]}
+    response = client.post("/v1/forecast", json=mixed)
+    assert response.status_code == 200, response.text
+    scenes = [request_to_scene(ForecastRequest.model_validate(b), inputs) for b in (mixed, by_centerline, by_boundaries)]
+    for name in ("map_points", "map_point_mask", "map_type"):
+        np.testing.assert_array_equal(getattr(scenes[0], name),
+                                      np.concatenate([getattr(scenes[1], name), getattr(scenes[2], name)]), err_msg=name)
+
+
 def test_client_request_featurizes_like_the_extractor(export_artifacts, av2_scenes):
     """serve.client.av2_request through the JSON featurizer gives the AV2 extractor's scene, array for array."""
     from datamodules.av2_extractor import extract_scenario
