@@ -698,14 +698,42 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
 
 
 def _av2_session_map(av2_map: dict) -> SessionCreate:
-    """An AV2 map JSON object as a session's lanes (their boundaries) and crosswalks (their edges)."""
+    """An AV2 map JSON object as a session's lanes (their boundaries) and crosswalks (their edges); a 422 locating
+    each bad value in the AV2 map (e.g. ``av2_map.lane_segments.<id>.left_lane_boundary.3.x``)."""
     from serve.client import av2_map_lanes
 
     try:
         lanes, crosswalks = av2_map_lanes(av2_map)
-        return SessionCreate.model_validate({"lanes": lanes, "crosswalks": crosswalks})
-    except (KeyError, TypeError, ValueError, AttributeError) as error:  # pydantic's ValidationError is a ValueError
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
         raise RequestError(("body", "av2_map"), f"not an AV2 map: {type(error).__name__}: {error}") from error
+    try:
+        return SessionCreate.model_validate({"lanes": lanes, "crosswalks": crosswalks})
+    except ValidationError as error:
+        raise RequestValidationError(
+            [{**e, "loc": ("body", "av2_map", *_av2_map_loc(e["loc"], av2_map))} for e in body_errors(error)]
+        ) from None
+
+
+#: A session map's field -> the AV2 map JSON's name for it (see :func:`serve.client.av2_map_lanes`).
+_AV2_MAP_NAMES = {"lanes": "lane_segments", "crosswalks": "pedestrian_crossings",
+                  "left_boundary": "left_lane_boundary", "right_boundary": "right_lane_boundary"}
+
+
+def _av2_map_loc(loc: tuple, av2_map: dict) -> tuple:
+    """The location of a validation error of :func:`serve.client.av2_map_lanes`'s fields (``body``, ``lanes``, 3,
+    ``left_boundary``, 7, 0) in the AV2 map it came from (``lane_segments``, <the 4th lane's key>,
+    ``left_lane_boundary``, 7, ``x``)."""
+    if len(loc) < 3:
+        return tuple(loc[1:])
+    _, section, index, *rest = loc
+    out = [_AV2_MAP_NAMES[section], list(av2_map[_AV2_MAP_NAMES[section]])[index]]
+    if rest[:1] == ["edges"] and len(rest) > 1:  # (edge1, edge2) is the tuple ``edges``
+        rest = [f"edge{rest[1] + 1}", *rest[2:]]
+    if rest:
+        out.append(_AV2_MAP_NAMES.get(rest[0], rest[0]))
+    out += rest[1:2]  # the point
+    out += ["xyz"[c] for c in rest[2:3] if isinstance(c, int)]  # its coordinate
+    return tuple(out)
 
 
 def _warmup(runtime: Runtime) -> None:

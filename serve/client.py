@@ -29,14 +29,15 @@ def _points(polyline: list[dict]) -> list[list[float]]:
 
 
 def av2_map_lanes(vector_map: dict) -> tuple[list[dict], list[dict]]:
-    """An AV2 map JSON object's lanes (their two boundaries) and crosswalks (their two edges), as request fields."""
+    """An AV2 map JSON object's lanes (their two boundaries) and crosswalks (their two edges), as request fields, in
+    the map's order. As av2's ``ArgoverseStaticMap.from_json``, a map without ``lane_segments`` is a KeyError."""
     lanes = [
         {
             "id": str(lane["id"]),
             "left_boundary": _points(lane["left_lane_boundary"]),
             "right_boundary": _points(lane["right_lane_boundary"]),
         }
-        for lane in vector_map.get("lane_segments", {}).values()
+        for lane in vector_map["lane_segments"].values()
     ]
     crosswalks = [
         {"edges": [_points(crossing["edge1"]), _points(crossing["edge2"])]}

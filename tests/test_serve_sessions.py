@@ -123,6 +123,22 @@ def test_session_limits_and_errors(client):
     client.delete(f"/v1/sessions/{session_id}")
 
 
+@pytest.mark.parametrize("av2_map, loc", [
+    ({}, ["body", "av2_map"]),  # no lane_segments: not an AV2 map (av2's from_json requires them too)
+    ({"drivable_areas": {}}, ["body", "av2_map"]),
+    ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": [{"x": 0, "y": 0}, {"x": 1, "y": 1e300}],
+                              "right_lane_boundary": [{"x": 0, "y": 3}]}}},
+     ["body", "av2_map", "lane_segments", "7", "left_lane_boundary", 1, "y"]),
+    ({"lane_segments": {}, "pedestrian_crossings": {"9": {"id": 9, "edge1": [{"x": 0, "y": 0}],
+                                                          "edge2": [{"x": 0, "y": 0}, {"x": 1, "y": 0, "z": 2e7}]}}},
+     ["body", "av2_map", "pedestrian_crossings", "9", "edge2", 1, "z"]),
+])
+def test_a_bad_av2_map_is_a_422_located_in_the_map(client, av2_map, loc):
+    response = client.post("/v1/sessions", json={"av2_map": av2_map})
+    assert response.status_code == 422, response.text
+    assert [e["loc"] for e in response.json()["detail"]] == [loc]
+
+
 def test_sessions_expire_after_their_idle_ttl():
     now = [0.0]
     store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, clock=lambda: now[0])
