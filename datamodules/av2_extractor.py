@@ -146,7 +146,7 @@ def read_tracks(parquet_path: str | Path) -> Av2Tracks:
         bad_cols = [c for c, ok in zip(STATE_COLUMNS, np.isfinite(values[row])) if not ok]
         raise DataError(
             path,
-            f"non-finite {bad_cols} for track {track_ids[track_index[row]]!r} at timestep {timestep[row]}",
+            f"non-finite {bad_cols} for track {str(track_ids[track_index[row]])!r} at timestep {timestep[row]}",
         )
     if timestep.min() < 0 or timestep.max() >= NUM_STEPS:
         raise DataError(path, f"timesteps span [{timestep.min()}, {timestep.max()}], outside [0, {NUM_STEPS})")
@@ -158,7 +158,7 @@ def read_tracks(parquet_path: str | Path) -> Av2Tracks:
     if int(valid_flat.sum()) != len(flat):
         counts = np.bincount(flat, minlength=num_tracks * NUM_STEPS)
         dup = int(np.argmax(counts > 1))
-        raise DataError(path, f"duplicate rows for track {track_ids[dup // NUM_STEPS]!r} at timestep {dup % NUM_STEPS}")
+        raise DataError(path, f"duplicate rows for track {str(track_ids[dup // NUM_STEPS])!r} at timestep {dup % NUM_STEPS}")
     states = np.zeros((num_tracks * NUM_STEPS, 5))
     states[flat] = values
 

@@ -54,6 +54,7 @@ from serve.metrics import Metrics
 from serve.runtime import ArtifactError, InputSettings, Runtime, encoder_inputs
 from serve.scene_view import scene_view
 from serve.schemas import (
+    MAX_COORDINATE_M,
     ErrorBody,
     ForecastRequest,
     ForecastResponse,
@@ -61,6 +62,7 @@ from serve.schemas import (
     SessionCreate,
     SessionCreated,
     ValidationErrorBody,
+    first_unphysical_row,
 )
 from serve.sessions import SessionNotFound, SessionStore
 
@@ -314,27 +316,47 @@ def _add_request_schemas(app: FastAPI, *models) -> None:
 
 def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings):
     """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario, with the manifest's input
-    settings (those of the DataModule the model was trained with); DataError on bad input."""
+    settings (those of the DataModule the model was trained with): the scene and the parquet's tracks; DataError on
+    bad input."""
     from datamodules.av2_extractor import extract_scenario, read_tracks
     from datamodules.errors import DataError
 
     with tempfile.TemporaryDirectory(prefix="vrd-av2-") as tmp:
         staging = Path(tmp) / "upload.parquet"
         staging.write_bytes(parquet_bytes)
-        scenario_id = read_tracks(staging).scenario_id
+        tracks = read_tracks(staging)
+        scenario_id = tracks.scenario_id
         if not _SAFE_ID.match(scenario_id) or scenario_id in (".", ".."):
             raise DataError("scenario", f"scenario_id {scenario_id!r} is not a plain identifier")
         folder = Path(tmp) / scenario_id
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
         (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes)
-        return extract_scenario(
+        scene = extract_scenario(
             folder,
             num_history_steps=inputs.num_history_steps,
             map_radius_m=inputs.map_radius_m,
             max_polyline_points=inputs.max_polyline_points,
             include_lane_boundaries=inputs.include_lane_boundaries,
         )
+    return scene, tracks
+
+
+def _check_av2_bounds(tracks, scene) -> None:
+    """The JSON route's physical bounds on an AV2 upload: every observed row of the parquet (the history rows that
+    :func:`serve.client.av2_request` would send), and the scene's map points; a 422 naming the track and timestep."""
+    from datamodules.av2_extractor import EGO_TRACK_ID, PRESENT_INDEX, STATE_COLUMNS
+    from datamodules.scene import to_dataset_frame
+
+    ego = int(np.flatnonzero(tracks.track_ids == EGO_TRACK_ID)[0])  # extract_scenario has checked it is there
+    track, step = np.nonzero(tracks.valid[:, : PRESENT_INDEX + 1])
+    found = first_unphysical_row(tracks.states[track, step], tracks.states[ego, PRESENT_INDEX, :2], STATE_COLUMNS)
+    if found is not None:
+        i, problem = found
+        raise RequestError(("body", "scenario"), f"track {str(tracks.track_ids[track[i]])!r} at timestep {step[i]}: {problem}")
+    points = to_dataset_frame(scene.map_points[scene.map_point_mask].astype(np.float64), scene.origin, scene.rotation)
+    if not (np.abs(points) <= MAX_COORDINATE_M).all():  # False for NaN too
+        raise RequestError(("body", "map"), f"a map point near the ego is not finite or outside +-{MAX_COORDINATE_M:g} m")
 
 
 # --- the app -------------------------------------------------------------------------------------------------------
@@ -684,12 +706,13 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
     from datamodules.errors import DataError
 
     try:
-        scene = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs)
+        scene, tracks = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs)
     except DataError as error:
         field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
         raise RequestError(("body", field), error.problem) from error
     except (ValueError, KeyError, TypeError, IndexError, AttributeError, OSError) as error:
         raise RequestError(("body", "scenario"), f"{type(error).__name__}: {error}") from error
+    _check_av2_bounds(tracks, scene)
     if scene.num_agents > settings.max_agents:
         raise RequestError(("body", "scenario"), f"{scene.num_agents} tracks; at most {settings.max_agents}")
     if scene.num_polylines > settings.max_polylines:

@@ -33,6 +33,24 @@ Point = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
 Point2 = tuple[Coordinate, Coordinate]
 
 
+def first_unphysical_row(rows: np.ndarray, ego_xy, columns=("x", "y", "heading", "vx", "vy")) -> tuple[int, str] | None:
+    """The first of (N, 5) state rows outside the bounds above (each column's, then the distance from ``ego_xy``)
+    and what is wrong with it, named by ``columns``; None when every row is within. For states that do not come
+    through the JSON fields (an AV2 upload's parquet)."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+    limits = np.array([MAX_COORDINATE_M, MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS, MAX_SPEED_MPS])
+    within = np.abs(rows) <= limits  # False for NaN too
+    distance = np.hypot(rows[:, 0] - ego_xy[0], rows[:, 1] - ego_xy[1])
+    bad = np.flatnonzero(~within.all(axis=1) | ~(distance <= MAX_DISTANCE_FROM_EGO_M))
+    if not len(bad):
+        return None
+    i = int(bad[0])
+    if within[i].all():
+        return i, f"{distance[i]:.4g} m from the ego's present position; at most {MAX_DISTANCE_FROM_EGO_M:g} m"
+    c = int(np.argmin(within[i]))
+    return i, f"{columns[c]} is {rows[i, c]:.6g}; the bound is +-{limits[c]:g}"
+
+
 def check_near_ego(row_lists, ego_xy, names) -> None:
     """ValueError naming the first row of ``row_lists`` (lists of [x, y, ...] rows, ``None`` where unobserved)
     farther than :data:`MAX_DISTANCE_FROM_EGO_M` from ``ego_xy``; ``names[i]`` names list ``i`` (e.g.

@@ -385,6 +385,46 @@ def test_av2_upload_on_the_real_scenario(client, real_av2_dir):
     assert client.post("/v1/forecast/av2", files={"map": files["map"]}).status_code == 422
 
 
+def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
+    """The JSON route's bounds hold for a parquet's observed rows and the map near the ego: a 422 naming the track
+    and the timestep (once served, with a car at x = 1e12 m: a forecast of garbage)."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from datamodules.av2_extractor import scenario_files
+
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    table = pq.read_table(parquet)
+    row = next(i for i, (track, step) in enumerate(zip(table["track_id"].to_pylist(), table["timestep"].to_pylist()))
+               if track != "AV" and step == 7)
+    track = table["track_id"][row].as_py()
+    ego = [i for i, t in enumerate(table["track_id"].to_pylist()) if t == "AV"]
+    ego_x = table["position_x"][ego[49]].as_py()
+
+    def with_value(column: str, value: float) -> bytes:
+        values = table[column].to_numpy().copy()
+        values[row] = value
+        out = io.BytesIO()
+        pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(values)), out)
+        return out.getvalue()
+
+    for column, value, says in (("position_x", 1e12, "position_x is 1e+12; the bound is +-1e+07"),
+                                ("velocity_y", -150.0, "velocity_y is -150; the bound is +-100"),
+                                ("position_x", ego_x + 5000.0, "m from the ego's present position; at most 1000 m")):
+        response = client.post("/v1/forecast/av2", files={"scenario": with_value(column, value), "map": map_json.read_bytes()})
+        assert response.status_code == 422, response.text[:300]
+        [issue] = response.json()["detail"]
+        assert issue["loc"] == ["body", "scenario"] and issue["msg"].startswith(f"track '{track}' at timestep 7: ")
+        assert says in issue["msg"]
+    vector_map = json.loads(map_json.read_text())
+    for lane in vector_map["lane_segments"].values():  # every lane's left boundary far out: the near ones too
+        lane["left_lane_boundary"] = [{"x": 1e308, "y": 0.0, "z": 0.0}] * 3
+    response = client.post("/v1/forecast/av2", files={"scenario": parquet.read_bytes(), "map": json.dumps(vector_map)})
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "map"], response.text[:300]
+
+
 def test_start_up_fails_clearly_on_bad_artifacts(export_artifacts, tmp_path):
     with pytest.raises(ArtifactError, match="does not exist"):
         create_app(tmp_path / "missing")
