@@ -62,6 +62,7 @@ from serve.schemas import (
     SessionCreate,
     SessionCreated,
     ValidationErrorBody,
+    check_near_ego,
     first_unphysical_row,
 )
 from serve.sessions import SessionNotFound, SessionStore
@@ -620,6 +621,11 @@ def create_app(
         with admitted() as ticket:
             parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
             scene, featurize_s = await on_cpu(featurize_av2, parquet_bytes, map_bytes, arrived)
+            if plan_points is not None:
+                try:  # the JSON route's validator: the plan near the ego's present (the scene's origin)
+                    check_near_ego([plan_points], scene.origin, ["ego_plan"])
+                except ValueError as error:
+                    raise RequestError(("body", "ego_plan"), str(error)) from None
             plan = None if plan_points is None else plan_to_scene(plan_points, scene)
             result = await run_forecast(scene, horizon_s, num_worlds, plan, arrived + featurize_s, ticket)
         present = np.flatnonzero(scene.agent_history_mask[:, -1])

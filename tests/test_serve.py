@@ -386,7 +386,7 @@ def test_av2_upload_on_the_real_scenario(client, real_av2_dir):
 
 
 def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
-    """The JSON route's bounds hold for a parquet's observed rows and the map near the ego: a 422 naming the track
+    """The JSON route's bounds hold for a parquet's observed rows, the map near the ego and the ego_plan: a 422 naming the track
     and the timestep (once served, with a car at x = 1e12 m: a forecast of garbage)."""
     import io
 
@@ -418,6 +418,12 @@ def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
         [issue] = response.json()["detail"]
         assert issue["loc"] == ["body", "scenario"] and issue["msg"].startswith(f"track '{track}' at timestep 7: ")
         assert says in issue["msg"]
+    far_plan = json.dumps([[ego_x + 5000.0, table["position_y"][ego[49]].as_py()]])
+    response = client.post("/v1/forecast/av2", files={"scenario": parquet.read_bytes(), "map": map_json.read_bytes()},
+                           data={"ego_plan": far_plan})
+    assert response.status_code == 422, response.text[:300]
+    assert response.json()["detail"] == [{"loc": ["body", "ego_plan"], "type": "value_error", "msg":
+                                          "ego_plan[0] is 5000 m from the ego's present position; at most 1000 m"}]
     vector_map = json.loads(map_json.read_text())
     for lane in vector_map["lane_segments"].values():  # every lane's left boundary far out: the near ones too
         lane["left_lane_boundary"] = [{"x": 1e308, "y": 0.0, "z": 0.0}] * 3
