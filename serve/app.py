@@ -354,10 +354,11 @@ def _check_av2_bounds(tracks, scene) -> None:
     found = first_unphysical_row(tracks.states[track, step], tracks.states[ego, PRESENT_INDEX, :2], STATE_COLUMNS)
     if found is not None:
         i, problem = found
-        raise RequestError(("body", "scenario"), f"track {str(tracks.track_ids[track[i]])!r} at timestep {step[i]}: {problem}")
+        where = f"track {str(tracks.track_ids[track[i]])!r} at timestep {step[i]}"
+        raise RequestError(("body", "scenario"), f"{where}: {problem}")
     points = to_dataset_frame(scene.map_points[scene.map_point_mask].astype(np.float64), scene.origin, scene.rotation)
     if not (np.abs(points) <= MAX_COORDINATE_M).all():  # False for NaN too
-        raise RequestError(("body", "map"), f"a map point near the ego is not finite or outside +-{MAX_COORDINATE_M:g} m")
+        raise RequestError(("body", "map"), f"a map point near the ego is not finite or beyond +-{MAX_COORDINATE_M:g} m")
 
 
 # --- the app -------------------------------------------------------------------------------------------------------

@@ -386,8 +386,8 @@ def test_av2_upload_on_the_real_scenario(client, real_av2_dir):
 
 
 def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
-    """The JSON route's bounds hold for a parquet's observed rows, the map near the ego and the ego_plan: a 422 naming the track
-    and the timestep (once served, with a car at x = 1e12 m: a forecast of garbage)."""
+    """The JSON route's bounds hold for a parquet's observed rows, the map near the ego and the ego_plan: a 422 naming
+    the track and the timestep (once served, with a car at x = 1e12 m: a forecast of garbage)."""
     import io
 
     import pyarrow as pa
@@ -413,7 +413,8 @@ def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
     for column, value, says in (("position_x", 1e12, "position_x is 1e+12; the bound is +-1e+07"),
                                 ("velocity_y", -150.0, "velocity_y is -150; the bound is +-100"),
                                 ("position_x", ego_x + 5000.0, "m from the ego's present position; at most 1000 m")):
-        response = client.post("/v1/forecast/av2", files={"scenario": with_value(column, value), "map": map_json.read_bytes()})
+        files = {"scenario": with_value(column, value), "map": map_json.read_bytes()}
+        response = client.post("/v1/forecast/av2", files=files)
         assert response.status_code == 422, response.text[:300]
         [issue] = response.json()["detail"]
         assert issue["loc"] == ["body", "scenario"] and issue["msg"].startswith(f"track '{track}' at timestep 7: ")
