@@ -588,7 +588,12 @@ def create_app(
         started, arrived = time.perf_counter(), time.monotonic()
         with admitted() as ticket:  # a full queue answers at once, before the body is read and parsed
             reading = time.perf_counter()
-            raw = await request.body()  # the size limit applies while this streams in
+            # The size limit applies while this streams in, and so does the queue timeout: a body still arriving
+            # then would be turned away anyway, and a client that sends it slowly must not hold its place.
+            try:
+                raw = await asyncio.wait_for(request.body(), settings.queue_timeout_ms / 1e3 - (time.monotonic() - arrived))
+            except asyncio.TimeoutError:
+                raise batcher.late(time.monotonic() - arrived) from None
             submitted = time.monotonic()
             metrics.observe_stage("read", time.perf_counter() - reading)
             body = await featurizer.featurize(raw, arrived)

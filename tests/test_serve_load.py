@@ -174,6 +174,51 @@ def test_the_door_turns_away_a_request_that_would_wait_past_its_timeout(runtime)
     assert batcher.close(10)
 
 
+def test_a_body_sent_slowly_does_not_hold_its_place_in_the_queue(export_artifacts):
+    """A client that sends the headers and a few bytes, then stalls, gets 503 queue_timeout once the queue timeout has
+    passed, and its place is given back (once, eight such connections held the whole queue: every other request got
+    503 queue_full for as long as they stayed open). Driven at the ASGI level: a test client sends whole bodies."""
+    settings = Settings(warmup=False, featurize_processes=0, max_queue=1, queue_timeout_ms=300)
+    app = create_app(export_artifacts, settings, api_key="")
+    body = json.dumps(make_request(num_agents=2)).encode()
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+             "path": "/v1/forecast", "raw_path": b"/v1/forecast", "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
+             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
+
+    def client_sending(first: bytes, rest_comes: bool):
+        sent = []
+
+        async def receive():
+            sent.append(1)
+            if len(sent) == 1:
+                return {"type": "http.request", "body": first, "more_body": not rest_comes}
+            await asyncio.Event().wait()  # a stalled client: the rest of its body never comes
+
+        return receive
+
+    async def post(receive):
+        messages = []
+
+        async def send(message):
+            messages.append(message)
+
+        started = time.monotonic()
+        await asyncio.wait_for(app(scope, receive, send), 10)
+        status = next(m["status"] for m in messages if m["type"] == "http.response.start")
+        return status, json.loads(b"".join(m.get("body", b"") for m in messages)), time.monotonic() - started
+
+    async def scenario():
+        stalled = await post(client_sending(body[:10], rest_comes=False))
+        honest = await post(client_sending(body, rest_comes=True))  # max_queue=1: only if the place was given back
+        return stalled, honest
+
+    with TestClient(app):  # the app's lifespan
+        (status, out, seconds), (honest_status, _, _) = asyncio.run(scenario())
+    assert status == 503 and out["reason"] == "queue_timeout" and seconds < 3, (status, out, seconds)
+    assert honest_status == 200
+
+
 def test_overload_over_http_is_200_or_503_with_retry_after(export_artifacts):
     settings = Settings(max_batch_size=1, max_queue=2, queue_timeout_ms=5_000, warmup=False)
     app = create_app(export_artifacts, settings, api_key="")
