@@ -272,6 +272,20 @@ def _interp_arc_padded(points: np.ndarray, lengths: np.ndarray, num: int) -> np.
     return anchors + (points[rows, tbins] - anchors) * s[..., None]
 
 
+def _interp_arc_lines(lines: list[np.ndarray], num: int) -> np.ndarray:
+    """:func:`_interp_arc_padded` of ``lines`` (N_i, D) of any lengths >= 2: (K, num, D). Padded in groups of
+    lengths within a factor of two, so that time and memory go with the points given rather than with the number of
+    lines times the longest (one boundary of 10,000 points among 2,000 short ones once took 40 s and 2 GB)."""
+    lengths = np.array([len(line) for line in lines], dtype=np.int64)
+    out = np.empty((len(lines), num, lines[0].shape[1]))
+    group = np.ceil(np.log2(lengths)).astype(np.int64)  # lengths in (2^(g-1), 2^g]
+    for g in np.unique(group):
+        members = np.flatnonzero(group == g)
+        padded, padded_lengths = _pad([lines[i] for i in members])
+        out[members] = _interp_arc_padded(padded, padded_lengths, num)
+    return out
+
+
 def _pad(lines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     lengths = np.array([len(line) for line in lines], dtype=np.int64)
     dim = lines[0].shape[1]
@@ -330,15 +344,15 @@ def nearby_lines(lines: list[np.ndarray], center: np.ndarray, radius_m: float) -
     if not lines:
         return np.zeros(0, dtype=bool)
     # The test is in 2D: z is dropped first, so that lines with and without z can be tested together.
-    padded, lengths = _pad([np.asarray(line, dtype=np.float64)[:, :2] for line in lines])
+    lines = [np.asarray(line, dtype=np.float64)[:, :2] for line in lines]
     center = np.asarray(center, dtype=np.float64).reshape(-1)[:2]
-    regular = lengths >= 2
+    regular = np.array([len(line) >= 2 for line in lines])
     near = np.zeros(len(lines), dtype=bool)
     if regular.any():
-        resampled = _interp_arc_padded(padded[regular], lengths[regular], NEARBY_INTERP_POINTS)
+        resampled = _interp_arc_lines([lines[i] for i in np.flatnonzero(regular)], NEARBY_INTERP_POINTS)
         near[regular] = (np.abs(resampled - center).max(axis=-1).min(axis=-1)) < radius_m
     for i in np.flatnonzero(~regular):
-        near[i] = np.abs(padded[i, 0] - center).max() < radius_m
+        near[i] = np.abs(lines[i][0] - center).max() < radius_m
     return near
 
 
@@ -350,8 +364,8 @@ def lane_centerlines(boundaries: list[tuple[np.ndarray, np.ndarray]]) -> list[np
     out: list[np.ndarray | None] = [None] * len(boundaries)
     regular = [i for i, (left, right) in enumerate(boundaries) if len(left) >= 2 and len(right) >= 2]
     if regular:
-        padded, lengths = _pad([np.asarray(boundaries[i][side], np.float64) for side in (0, 1) for i in regular])
-        resampled = _interp_arc_padded(padded, lengths, CENTERLINE_POINTS)
+        sides = [np.asarray(boundaries[i][side], np.float64) for side in (0, 1) for i in regular]
+        resampled = _interp_arc_lines(sides, CENTERLINE_POINTS)
         mid = (resampled[: len(regular)] + resampled[len(regular) :]) / 2.0
         for j, i in enumerate(regular):
             out[i] = mid[j, :, :2]

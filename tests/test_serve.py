@@ -231,6 +231,35 @@ def test_lanes_by_centerline_and_by_boundaries_mix(client):
                                       np.concatenate([getattr(scenes[1], name), getattr(scenes[2], name)]), err_msg=name)
 
 
+def test_resampling_a_map_costs_its_points_not_lines_times_the_longest(monkeypatch):
+    """One line of 10,000 points among 300 short ones: av2's rule and centerlines (by av2's interp_arc) on each, with
+    padded arrays of at most twice the points given. Padded all to the longest, a 274 KB request of 2,048
+    boundaries once took 40 s and 2 GB to featurize."""
+    from av2.geometry.interpolate import interp_arc
+
+    from datamodules import av2_extractor
+
+    rng = np.random.default_rng(0)
+    lines = [np.cumsum(rng.normal(size=(n, 3)), axis=0) for n in [10_000] + [2, 3, 5, 17, 64, 65] * 50]
+    padded_cells = []
+    padded = av2_extractor._interp_arc_padded
+
+    def recording(points, lengths, num):
+        padded_cells.append(points.shape[0] * points.shape[1])
+        return padded(points, lengths, num)
+
+    monkeypatch.setattr(av2_extractor, "_interp_arc_padded", recording)
+    center, radius = np.array([1.0, -2.0]), 4.0
+    near = av2_extractor.nearby_lines(lines, center, radius)
+    expected = [np.abs(interp_arc(50, line[:, :2]) - center).max(axis=1).min() < radius for line in lines]
+    np.testing.assert_array_equal(near, expected)
+    assert 0 < near.sum() < len(lines)
+    pairs = list(zip(lines[::2], lines[1::2]))
+    for (left, right), got in zip(pairs, av2_extractor.lane_centerlines(pairs)):
+        np.testing.assert_allclose(got, ((interp_arc(10, left) + interp_arc(10, right)) / 2)[:, :2], atol=1e-9)
+    assert sum(padded_cells) <= 2 * 2 * sum(len(line) for line in lines)  # two calls, each within 2x
+
+
 def test_client_request_featurizes_like_the_extractor(export_artifacts, av2_scenes):
     """serve.client.av2_request through the JSON featurizer gives the AV2 extractor's scene, array for array."""
     from datamodules.av2_extractor import extract_scenario
