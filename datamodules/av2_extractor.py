@@ -433,8 +433,14 @@ def extract_scenario(
     map_radius_m: float = 150.0,
     max_polyline_points: int = 20,
     include_lane_boundaries: bool = True,
+    include_drivable_area: bool = True,
 ) -> SceneArrays:
     """One AV2 scenario folder to its scene (see the module docstring for the rules).
+
+    Parameters
+    ----------
+    include_drivable_area : the off-road metric's drivable-area polygons. The encoder does not read them, and the
+        server leaves them out: padded to the longest ring, a map of many small rings and one long one costs GBs.
 
     Raises
     ------
@@ -477,7 +483,8 @@ def extract_scenario(
         lines = map_polylines(static_map, ego_xy, map_radius_m, include_lane_boundaries)
         # The off-road rate's drivable area: av2's own drivable-area polygons (AV2 records no agent sizes, so the
         # boxes take the class defaults).
-        drivable = [np.asarray(area.xyz[:, :2], dtype=np.float64) for area in static_map.get_scenario_vector_drivable_areas()]
+        areas = static_map.get_scenario_vector_drivable_areas() if include_drivable_area else []
+        drivable = [np.asarray(area.xyz[:, :2], dtype=np.float64) for area in areas]
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
         raise DataError(map_path, f"malformed map content: {type(error).__name__}: {error}") from error
 

@@ -339,6 +339,7 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
             map_radius_m=inputs.map_radius_m,
             max_polyline_points=inputs.max_polyline_points,
             include_lane_boundaries=inputs.include_lane_boundaries,
+            include_drivable_area=False,  # for the off-road metric only; padded, it can cost GBs (see the docstring)
         )
     return scene, tracks
 

@@ -461,6 +461,25 @@ def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
     assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "map"], response.text[:300]
 
 
+def test_av2_upload_does_not_pad_the_drivable_area(client, real_av2_dir):
+    """The drivable area is the off-road metric's, which the server does not compute: an upload's scene leaves it out.
+    Padded to the longest ring, 2,000 triangles and one ring of 20,000 points near the ego (a 1.6 MB map) once cost
+    9 s and 0.7 GB, and an 8 MB map could take tens of GB."""
+    from serve.app import _scene_from_av2_upload
+
+    from datamodules.av2_extractor import scenario_files
+
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    vector_map = json.loads(map_json.read_text())
+    near_ego = (-432.5, 1344.0)  # the AV at the present
+    ring = [{"x": near_ego[0] + 10 * math.cos(a), "y": near_ego[1] + 10 * math.sin(a), "z": 0.0}
+            for a in np.linspace(0, 6, 2000)]
+    triangle = [{"x": near_ego[0] + dx, "y": near_ego[1] + dy, "z": 0.0} for dx, dy in ((0, 0), (1, 0), (0, 1))]
+    vector_map["drivable_areas"] = {str(i): {"id": i, "area_boundary": ring if i == 0 else triangle} for i in range(201)}
+    scene, _ = _scene_from_av2_upload(parquet.read_bytes(), json.dumps(vector_map).encode(), client.app.state.runtime.inputs)
+    assert scene.drivable_points.shape[0] == 0 and scene.num_polylines > 0
+
+
 def test_start_up_fails_clearly_on_bad_artifacts(export_artifacts, tmp_path):
     with pytest.raises(ArtifactError, match="does not exist"):
         create_app(tmp_path / "missing")
