@@ -35,6 +35,7 @@ from serve.admission import Reason, Rejected
 from serve.auth import ApiKeyMiddleware, load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
+    MapArrays,
     RequestError,
     plan_to_scene,
     trajectories_to_request_frame,
@@ -656,7 +657,7 @@ def create_app(
             body = _av2_session_map(body.av2_map)
         if len(body.lanes) + len(body.crosswalks) > settings.max_polylines:
             raise RequestError(("body", "lanes"), f"more than {settings.max_polylines} lanes and crosswalks")
-        return body
+        return MapArrays.of(body)
 
     @app.post("/v1/sessions", status_code=201, response_model=SessionCreated,
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))

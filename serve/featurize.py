@@ -8,6 +8,8 @@ history steps, map radius and rule, lane boundaries, polyline points. Tracks go 
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from datamodules.scene import MAP_RULE_AV2_NEARBY, SceneArrays, make_scene, pad_scenes, to_dataset_frame, to_scene_frame
@@ -47,6 +49,44 @@ def crosswalk_edges(crosswalk: CrosswalkIn) -> tuple[np.ndarray, np.ndarray]:
         ring = ring[:-1]
     half = len(ring) // 2
     return ring[:half], ring[half:][::-1]
+
+
+@dataclass(frozen=True)
+class LaneArrays:
+    """A lane's lines as (N, 3) float64 arrays (``None`` where not given), as :class:`serve.schemas.LaneIn`."""
+
+    centerline: np.ndarray | None
+    left_boundary: np.ndarray | None
+    right_boundary: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class CrosswalkEdges:
+    """A crosswalk's two edges as (N, 3) float64 arrays, as :class:`serve.schemas.CrosswalkIn` gives them."""
+
+    edges: tuple[np.ndarray, np.ndarray]
+    polygon: None = None
+
+
+@dataclass(frozen=True)
+class MapArrays:
+    """A map's ``lanes`` and ``crosswalks`` as arrays: what a session keeps. The parsed JSON (Python floats) takes
+    about five times the memory (39 MB for a map of 7.4 MB, times the sessions open), and would be converted again
+    for every frame."""
+
+    lanes: list[LaneArrays]
+    crosswalks: list[CrosswalkEdges]
+
+    @classmethod
+    def of(cls, body) -> "MapArrays":
+        """``body``: anything with the ``lanes`` and ``crosswalks`` of a request (e.g. :class:`SessionCreate`)."""
+
+        def arrays(points):
+            return None if points is None else _xyz(points)
+
+        lanes = [LaneArrays(arrays(lane.centerline), arrays(lane.left_boundary), arrays(lane.right_boundary))
+                 for lane in body.lanes]
+        return cls(lanes, [CrosswalkEdges(crosswalk_edges(c)) for c in body.crosswalks])
 
 
 def _map_lines(request, center: np.ndarray, settings: InputSettings) -> tuple[list, list]:

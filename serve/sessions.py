@@ -40,7 +40,7 @@ class Window:
 @dataclass
 class Session:
     session_id: str
-    map_source: object  # its ``lanes`` and ``crosswalks``, parsed once (serve.schemas.SessionCreate)
+    map_source: object  # its ``lanes`` and ``crosswalks``, parsed once (serve.featurize.MapArrays)
     frames: deque
     expires_at: float  # time.monotonic()
     lock: threading.Lock = field(default_factory=threading.Lock)

@@ -139,6 +139,21 @@ def test_a_bad_av2_map_is_a_422_located_in_the_map(client, av2_map, loc):
     assert [e["loc"] for e in response.json()["detail"]] == [loc]
 
 
+def test_a_session_keeps_its_map_as_arrays(client):
+    """A session holds its map's points as float64 arrays, 24 bytes a point: the parsed JSON took about five times
+    that (39 MB for a 7.4 MB map), in each of up to max_sessions sessions."""
+    line = [[0.5 * i, 0.25 * i] for i in range(1000)]
+    body = {"lanes": [{"centerline": line}, {"left_boundary": line, "right_boundary": [[*p, 1.0] for p in line]}],
+            "crosswalks": [{"polygon": line[:6]}]}
+    session_id = client.post("/v1/sessions", json=body).json()["session_id"]
+    kept = client.app.state.sessions.get(session_id).map_source
+    arrays = [kept.lanes[0].centerline, kept.lanes[1].left_boundary, kept.lanes[1].right_boundary, *kept.crosswalks[0].edges]
+    assert all(isinstance(a, np.ndarray) and a.dtype == np.float64 for a in arrays)
+    assert sum(a.nbytes for a in arrays) == 24 * (3 * 1000 + 6)
+    np.testing.assert_array_equal(kept.lanes[1].right_boundary, [[*p, 1.0] for p in line])
+    assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
+
+
 def test_sessions_expire_after_their_idle_ttl():
     now = [0.0]
     store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, clock=lambda: now[0])
