@@ -682,6 +682,7 @@ def create_app(
             batcher.check_deadline(arrived)
             t0 = time.perf_counter()
             window = session.observe(frame.agents)
+            _check_window_near_ego(window)
             scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
                                     runtime.inputs, max_polylines=settings.max_polylines)
             plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
@@ -732,6 +733,19 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
     if scene.num_polylines > settings.max_polylines:
         raise RequestError(("body", "map"), f"{scene.num_polylines} polylines; at most {settings.max_polylines}")
     return scene
+
+
+def _check_window_near_ego(window) -> None:
+    """A session's window held to the bound on a request's history rows (near the ego's present): a 422 naming the
+    agent and the frame, as ``POST /v1/forecast`` of the same window would answer. The frame is already recorded, so
+    after a jump of the ego (a reset frame), frames are refused until the rows before it have left the window."""
+    agent, step = np.nonzero(window.valid)
+    found = first_unphysical_row(window.states[agent, step], window.states[window.ego_index, -1, :2])
+    if found is not None:
+        i, problem = found
+        frames_ago = window.valid.shape[1] - 1 - int(step[i])
+        raise RequestError(("body", "agents", int(agent[i]), "state"),
+                           f"{window.track_ids[agent[i]]!r} {frames_ago} frames ago: {problem}")
 
 
 def _av2_session_map(av2_map: dict) -> SessionCreate:

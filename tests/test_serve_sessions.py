@@ -154,6 +154,26 @@ def test_a_session_keeps_its_map_as_arrays(client):
     assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
 
 
+def test_a_window_is_held_to_the_bound_on_history_rows(client):
+    """After a jump of the ego by 2 km, the window holds rows 2 km from its present: a 422 naming the agent, as the
+    stateless route answers for that window, until they have left it (once, forecast and served)."""
+    session_id = client.post("/v1/sessions", json={}).json()["session_id"]
+
+    def frame(x):
+        agents = [{"id": "AV", "is_ego": True, "state": [x, 0, 0, 8, 0]}, {"id": "b", "state": [x - 5, 0, 0, 8, 0]}]
+        return {"agents": agents, "horizon_s": 0.5}
+
+    assert [client.post(f"/v1/sessions/{session_id}/observe", json=frame(x)).status_code for x in (0.0, 0.8)] == [200, 200]
+    jumped = client.post(f"/v1/sessions/{session_id}/observe", json=frame(2000.0))
+    assert jumped.status_code == 422 and jumped.json()["detail"] == [{
+        "loc": ["body", "agents", 0, "state"], "type": "value_error",
+        "msg": "'AV' 2 frames ago: 2000 m from the ego's present position; at most 1000 m"}]
+    answers = [client.post(f"/v1/sessions/{session_id}/observe", json=frame(2000.0 + 0.8 * k)).status_code
+               for k in range(1, WINDOW + 1)]
+    assert answers == [422] * (WINDOW - 2) + [200, 200]  # until both frames before the jump have left the window
+    client.delete(f"/v1/sessions/{session_id}")
+
+
 def test_sessions_expire_after_their_idle_ttl():
     now = [0.0]
     store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, clock=lambda: now[0])
