@@ -9,8 +9,9 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 
 from datamodules.vocabulary import AgentType
 
-#: A finite float: NaN and +-inf are rejected with a 422 naming the field.
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: A finite float: NaN and +-inf are rejected with a 422 naming the field. Strict: a JSON number only (an integer
+#: too), not ``true`` or ``"3"``, which pydantic's lax mode would take for 1.0 and 3.0.
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 
 # Physical bounds: past them a request is a 422 naming the field, never a forecast that overflows.
 #: Any fixed metric frame: UTM-sized coordinates fit.
@@ -22,9 +23,9 @@ MAX_HEADING_RAD = 7.0
 #: History rows and ego-plan points farther than this from the ego's present position are refused.
 MAX_DISTANCE_FROM_EGO_M = 1000.0
 
-Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M, allow_inf_nan=False)]
-Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS, allow_inf_nan=False)]
-Heading = Annotated[float, Field(ge=-MAX_HEADING_RAD, le=MAX_HEADING_RAD, allow_inf_nan=False)]
+Coordinate = Annotated[Finite, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
+Speed = Annotated[Finite, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
+Heading = Annotated[Finite, Field(ge=-MAX_HEADING_RAD, le=MAX_HEADING_RAD)]
 #: One 10 Hz history row: x, y, heading (rad), vx, vy, in the caller's metric frame.
 StateRow = tuple[Coordinate, Coordinate, Heading, Speed, Speed]
 #: A map point: x, y, and optionally z (AV2 maps give z; it enters the arc length of av2's centerline resampling).

@@ -337,6 +337,11 @@ def bad_requests():
     yield "far from ego", edit(far), "agents"
     yield "lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [-1e300, 0])), "centerline"
     yield "plan far", edit(lambda b: b.update(ego_plan=[[9e6, 9e6]])), "ego_plan"
+    # Numbers are JSON numbers: pydantic's lax mode once took true for 1.0 and "3" for 3.0.
+    yield "bool coordinate", edit(lambda b: row(b, [True, False, 0, 0, 0])), "history"
+    yield "string number", edit(lambda b: row(b, ["3", 0, 0, 0, 0])), "history"
+    yield "bool lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [False, False])), "centerline"
+    yield "string horizon", edit(lambda b: b.update(horizon_s="3")), "horizon_s"
 
 
 @pytest.mark.parametrize("name, body, field", list(bad_requests()), ids=[b[0] for b in bad_requests()])
