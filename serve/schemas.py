@@ -148,7 +148,7 @@ def _horizon_on_grid(value: float) -> float:
 
 #: Forecast options shared by ``POST /v1/forecast`` and a session's frame.
 Horizon = Annotated[Finite, AfterValidator(_horizon_on_grid)]
-NumWorlds = Annotated[int, Field(ge=1, le=6)]
+NumWorlds = Annotated[int, Field(ge=1, le=6, strict=True)]
 EgoPlan = Annotated[
     Optional[list[Point2]],
     Field(default=None, min_length=1, description="the ego's future at 10 Hz after the present, same frame as agents"),

@@ -342,6 +342,7 @@ def bad_requests():
     yield "string number", edit(lambda b: row(b, ["3", 0, 0, 0, 0])), "history"
     yield "bool lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [False, False])), "centerline"
     yield "string horizon", edit(lambda b: b.update(horizon_s="3")), "horizon_s"
+    yield "bool worlds", edit(lambda b: b.update(num_worlds=True)), "num_worlds"
 
 
 @pytest.mark.parametrize("name, body, field", list(bad_requests()), ids=[b[0] for b in bad_requests()])
