@@ -671,10 +671,13 @@ def create_app(
         )
 
     @app.post("/v1/sessions/{session_id}/observe", response_model=ForecastResponse,
-              responses=_responses(*_COMMON, 404, 422, 503))
-    async def observe(request: Request, session_id: str, frame: ObserveRequest):
+              openapi_extra=_request_body_schema("ObserveRequest"), responses=_responses(*_COMMON, 404, 422, 503))
+    async def observe(request: Request, session_id: str):
         """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
         started, arrived = time.perf_counter(), time.monotonic()
+        # Parsed as the other JSON routes parse: a body that is not JSON (not UTF-8, nested too deep) is a 422
+        # saying why, where FastAPI's own body parsing answered 400 "There was an error parsing the body".
+        frame = _parse(ObserveRequest, await request.body())
         session = sessions.get(session_id)
         check_scene_options(limits, frame, len(frame.agents), 0)
 
@@ -703,7 +706,7 @@ def create_app(
         sessions.delete(session_id)
         return Response(status_code=204)
 
-    _add_request_schemas(app, ForecastRequest, SessionCreate)
+    _add_request_schemas(app, ForecastRequest, SessionCreate, ObserveRequest)
     lifecycle.ready = True  # loaded and warmed; the lifespan's shutdown clears it
     return app
 

@@ -139,6 +139,18 @@ def test_a_bad_av2_map_is_a_422_located_in_the_map(client, av2_map, loc):
     assert [e["loc"] for e in response.json()["detail"]] == [loc]
 
 
+@pytest.mark.parametrize("raw", [b"\x1f\x8b\x08\x00 gzip", b"[" * 5000, b"{"], ids=["not utf-8", "too deep", "cut"])
+def test_a_frame_that_is_not_json_is_a_422_saying_so(client, raw):
+    """As on the other JSON routes (FastAPI's own body parsing once answered 400 "There was an error parsing the
+    body" to the first two)."""
+    session_id = client.post("/v1/sessions", json={}).json()["session_id"]
+    response = client.post(f"/v1/sessions/{session_id}/observe", content=raw, headers={"content-type": "application/json"})
+    assert response.status_code == 422, response.text
+    [issue] = response.json()["detail"]
+    assert issue["loc"] == ["body"] and issue["type"] == "json_invalid" and issue["msg"].startswith("Invalid JSON: ")
+    client.delete(f"/v1/sessions/{session_id}")
+
+
 def test_a_session_keeps_its_map_as_arrays(client):
     """A session holds its map's points as float64 arrays, 24 bytes a point: the parsed JSON took about five times
     that (39 MB for a 7.4 MB map), in each of up to max_sessions sessions."""
