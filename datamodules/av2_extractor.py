@@ -95,14 +95,17 @@ class Av2Tracks:
     category: np.ndarray  # (N,) int64 TrackCategory value
 
 
-def read_tracks(parquet_path: str | Path) -> Av2Tracks:
+def read_tracks(parquet_path: str | Path, max_rows: int | None = None) -> Av2Tracks:
     """Read a scenario parquet into a track grid, validating it.
+
+    ``max_rows``: refuse a file of more rows, before reading them (its footer says how many). The grid takes 110
+    steps per track, so a small compressed file of many short tracks can ask for GBs (the server bounds uploads).
 
     Raises
     ------
     DataError
-        Missing or unreadable (truncated, corrupt) file, missing columns, no rows, non-finite states, steps
-        outside ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
+        Missing or unreadable (truncated, corrupt) file, missing columns, no rows, more than ``max_rows`` rows,
+        non-finite states, steps outside ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
     """
     import pyarrow as pa
     import pyarrow.compute as pc
@@ -117,6 +120,8 @@ def read_tracks(parquet_path: str | Path) -> Av2Tracks:
         missing = [c for c in REQUIRED_COLUMNS if c not in names]
         if missing:
             raise DataError(path, f"missing column(s) {missing}; this is not an AV2 scenario parquet")
+        if max_rows is not None and parquet.metadata.num_rows > max_rows:
+            raise DataError(path, f"{parquet.metadata.num_rows} rows; at most {max_rows} are read")
         table = parquet.read(columns=list(REQUIRED_COLUMNS), use_threads=False)
     except DataError:
         raise

@@ -316,17 +316,17 @@ def _add_request_schemas(app: FastAPI, *models) -> None:
     app.openapi = openapi
 
 
-def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings):
+def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings, max_agents: int = 256):
     """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario, with the manifest's input
     settings (those of the DataModule the model was trained with): the scene and the parquet's tracks; DataError on
-    bad input."""
-    from datamodules.av2_extractor import extract_scenario, read_tracks
+    bad input. A parquet of more rows than ``max_agents`` full tracks is refused before it is read."""
+    from datamodules.av2_extractor import NUM_STEPS, extract_scenario, read_tracks
     from datamodules.errors import DataError
 
     with tempfile.TemporaryDirectory(prefix="vrd-av2-") as tmp:
         staging = Path(tmp) / "upload.parquet"
         staging.write_bytes(parquet_bytes)
-        tracks = read_tracks(staging)
+        tracks = read_tracks(staging, max_rows=max_agents * NUM_STEPS)
         scenario_id = tracks.scenario_id
         if not _SAFE_ID.match(scenario_id) or scenario_id in (".", ".."):
             raise DataError("scenario", f"scenario_id {scenario_id!r} is not a plain identifier")
@@ -724,7 +724,7 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
     from datamodules.errors import DataError
 
     try:
-        scene, tracks = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs)
+        scene, tracks = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs, settings.max_agents)
     except DataError as error:
         field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
         raise RequestError(("body", field), error.problem) from error

@@ -467,6 +467,30 @@ def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
     assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "map"], response.text[:300]
 
 
+def test_av2_upload_of_more_rows_than_max_agents_tracks_is_refused_unread(client, real_av2_dir):
+    """The track grid takes 110 steps a track: 100,000 one-row tracks before the window (a 0.28 MB parquet) once
+    took 9.9 s and 1.3 GB, and were served. A file of more rows than max_agents full tracks is refused by its footer."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from datamodules.av2_extractor import NUM_STEPS, scenario_files
+
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    table = pq.read_table(parquet)
+    ego = table.filter(pa.compute.equal(table["track_id"], "AV"))
+    limit = client.app.state.settings.max_agents * NUM_STEPS
+    extra = ego.slice(0, 1).take(np.zeros(limit, dtype=np.int64))  # step 0: before the window, so never an agent
+    extra = extra.set_column(extra.column_names.index("track_id"), "track_id", pa.array([f"t{i}" for i in range(limit)]))
+    out = io.BytesIO()
+    pq.write_table(pa.concat_tables([ego, extra]), out)
+    response = client.post("/v1/forecast/av2", files={"scenario": out.getvalue(), "map": map_json.read_bytes()})
+    assert response.status_code == 422, response.text[:300]
+    assert response.json()["detail"] == [{"loc": ["body", "scenario"], "type": "value_error",
+                                          "msg": f"{limit + ego.num_rows} rows; at most {limit} are read"}]
+
+
 def test_av2_upload_does_not_pad_the_drivable_area(client, real_av2_dir):
     """The drivable area is the off-road metric's, which the server does not compute: an upload's scene leaves it out.
     Padded to the longest ring, 2,000 triangles and one ring of 20,000 points near the ego (a 1.6 MB map) once cost
