@@ -462,7 +462,7 @@ def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
                                           "ego_plan[0] is 5000 m from the ego's present position; at most 1000 m"}]
     vector_map = json.loads(map_json.read_text())
     for lane in vector_map["lane_segments"].values():  # every lane's left boundary far out: the near ones too
-        lane["left_lane_boundary"] = [{"x": 1e308, "y": 0.0, "z": 0.0}] * 3
+        lane["left_lane_boundary"] = [{"x": 1e30, "y": 0.0, "z": 0.0}] * 3
     response = client.post("/v1/forecast/av2", files={"scenario": parquet.read_bytes(), "map": json.dumps(vector_map)})
     assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "map"], response.text[:300]
 
