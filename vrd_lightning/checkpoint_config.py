@@ -20,6 +20,52 @@ import yaml
 MODEL_INPUT_DATA_SETTINGS = ("num_history_steps", "map_radius_m", "include_lane_boundaries", "max_polyline_points")
 #: Model settings that change what the encoder reads from those inputs.
 MODEL_INPUT_MODEL_SETTINGS = ("history_stride",)
+#: ``--ckpt_path`` values that Lightning resolves itself (no file of that name is expected).
+LIGHTNING_CKPT_ALIASES = ("last", "best", "hpc", "registry")
+
+
+class CheckpointError(ValueError):
+    """A ``--ckpt_path`` that is not a readable checkpoint; the message names the file and what is wrong."""
+
+
+def read_checkpoint(ckpt_path: str | Path) -> dict:
+    """The checkpoint dict at ``ckpt_path``, read with ``weights_only=True`` (a pickle holding code is refused, never
+    unpickled).
+
+    Raises
+    ------
+    CheckpointError
+        If the path is missing or a folder, or the file is empty, truncated, not a torch checkpoint, or holds no
+        ``state_dict``.
+    """
+    import pickle
+
+    import torch
+
+    path = Path(ckpt_path)
+    if path.is_dir():
+        raise CheckpointError(f"checkpoint {path} is a directory, not a checkpoint file")
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path} does not exist")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
+    try:
+        with warnings.catch_warnings():  # torch warns about the pickle protocol of files it then refuses
+            warnings.simplefilter("ignore", UserWarning)
+            checkpoint = torch.load(str(path), weights_only=True, map_location="cpu")
+    except pickle.UnpicklingError as error:
+        # torch's message ends in advice to retry with weights_only=False; keep only its reason.
+        reasons = [line.strip() for line in str(error).splitlines() if line.strip().startswith("Unsupported")]
+        raise CheckpointError(
+            f"checkpoint {path} holds objects that weights_only=True refuses (a plain pickle, or a checkpoint of "
+            f"another program), so it was not unpickled" + (f": {reasons[0]}" if reasons else "")
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError) as error:
+        reason = str(error).split(". ")[0] or type(error).__name__
+        raise CheckpointError(f"checkpoint {path} is truncated or not a torch checkpoint: {reason}") from None
+    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
+        raise CheckpointError(f"checkpoint {path} is not a Lightning checkpoint: it holds no state_dict")
+    return checkpoint
 
 
 def _option_value(args: list[str], name: str) -> str | None:
@@ -44,9 +90,7 @@ def _section(hparams: dict | None) -> dict | None:
 
 def load_checkpoint_sections(ckpt_path: str | Path) -> dict:
     """``{"model": ..., "data": ...}`` config sections of a checkpoint (those it can describe), read weights-only."""
-    import torch
-
-    checkpoint = torch.load(str(ckpt_path), weights_only=True, map_location="cpu")
+    checkpoint = read_checkpoint(ckpt_path)
     sections = {
         "model": _section(checkpoint.get("hyper_parameters")),
         "data": _section(checkpoint.get("datamodule_hyper_parameters")),
@@ -57,12 +101,22 @@ def load_checkpoint_sections(ckpt_path: str | Path) -> dict:
 def with_checkpoint_config(args: list[str]) -> tuple[list[str], dict]:
     """``[subcommand, *options]`` with the checkpoint's config inserted; also returns the sections used.
 
-    Arguments without ``--ckpt_path`` naming an existing file (``--ckpt_path last`` included) come back unchanged.
+    Arguments without ``--ckpt_path``, or with one of Lightning's own values (``--ckpt_path last``) or a URL, come
+    back unchanged; any other path must be a readable checkpoint (:func:`read_checkpoint`).
     """
     ckpt_path = _option_value(args, "--ckpt_path")
-    if not ckpt_path or not Path(ckpt_path).is_file():
+    if not ckpt_path or ckpt_path in LIGHTNING_CKPT_ALIASES or "://" in ckpt_path:
         return args, {}
     sections = load_checkpoint_sections(ckpt_path)
+    given = {token.split("=", 1)[0] for token in args}
+    if "model" not in sections and not given & {"--model", "--config", "-c"}:
+        raise CheckpointError(
+            f"checkpoint {ckpt_path} does not name its model class (not written by `vrd fit`): give --model or --config"
+        )
+    if "data" not in sections and not given & {"--data", "--config", "-c"}:
+        raise CheckpointError(
+            f"checkpoint {ckpt_path} holds no DataModule settings (not written by `vrd fit`): give --data or --config"
+        )
     if not sections:
         return args, {}
     subcommand, rest = args[0], args[1:]
@@ -98,17 +152,22 @@ def warn_on_changed_inputs(sections: dict, model_init: dict, data_init: dict) ->
 
 def load_model_module(ckpt_path: str | Path):
     """The checkpoint's LightningModule (its own class, from ``_class_path``), read with ``weights_only=True``."""
-    import torch
     from lightning.pytorch.cli import instantiate_module
 
-    checkpoint = torch.load(str(ckpt_path), weights_only=True, map_location="cpu")
+    checkpoint = read_checkpoint(ckpt_path)
     section = _section(checkpoint.get("hyper_parameters"))
     if section is None:
-        raise ValueError(f"{ckpt_path}: the checkpoint does not name its model class (not written by `vrd fit`)")
+        raise CheckpointError(f"{ckpt_path}: the checkpoint does not name its model class (not written by `vrd fit`)")
     from vrd_lightning.forecasting import ForecastModule
 
-    module = instantiate_module(ForecastModule, {"_class_path": section["class_path"], **section["init_args"]})
-    module.load_state_dict(checkpoint["state_dict"])
+    try:
+        module = instantiate_module(ForecastModule, {"_class_path": section["class_path"], **section["init_args"]})
+        module.load_state_dict(checkpoint["state_dict"])
+    except (ImportError, TypeError, ValueError, RuntimeError) as error:
+        raise CheckpointError(
+            f"{ckpt_path}: its {section['class_path']} cannot be rebuilt from its settings and weights (a checkpoint "
+            f"of another version?): {error}"[:800]
+        ) from None
     return module.eval()
 
 
@@ -119,7 +178,7 @@ def load_datamodule(ckpt_path: str | Path, **overrides):
 
     sections = load_checkpoint_sections(ckpt_path)
     if "data" not in sections:
-        raise ValueError(f"{ckpt_path}: the checkpoint holds no DataModule settings (not written by `vrd fit`)")
+        raise CheckpointError(f"{ckpt_path}: the checkpoint holds no DataModule settings (not written by `vrd fit`)")
     init_args = {**sections["data"]["init_args"], **overrides}
     warn_on_changed_inputs(sections, {}, init_args)
     return instantiate_module(pl.LightningDataModule, {"_class_path": sections["data"]["class_path"], **init_args})

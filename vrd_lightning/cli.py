@@ -171,7 +171,13 @@ def main(argv: list[str] | None = None) -> None:
         return
     command, rest = args[0], args[1:]
     if command in TRAINER_SUBCOMMANDS:
-        run_lightning_cli(args)
+        from vrd_lightning.checkpoint_config import CheckpointError
+
+        try:
+            run_lightning_cli(args)
+        except CheckpointError as error:
+            print(f"vrd {command}: error: {error}", file=sys.stderr)
+            raise SystemExit(2) from None
     elif command == "generate":
         run_generate(rest)
     elif command == "demo":

@@ -292,9 +292,12 @@ def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path, custom
 
 def load_model(ckpt_path: str | Path):
     """The :class:`VRDModel` of a Lightning checkpoint, read with ``weights_only=True`` (no pickled code runs)."""
+    from vrd_lightning.checkpoint_config import CheckpointError, load_model_module
     from vrd_lightning.module import VRD
 
-    module = VRD.load_from_checkpoint(str(ckpt_path), map_location="cpu", weights_only=True)
+    module = load_model_module(ckpt_path)
+    if not isinstance(module, VRD):
+        raise CheckpointError(f"{ckpt_path} is a {type(module).__name__} checkpoint; only VRD checkpoints export")
     return module.model.eval()
 
 
@@ -514,9 +517,12 @@ def main(argv: list[str] | None = None) -> None:
         help="generated scenarios a reduced precision is measured on",
     )
     opts = parser.parse_args(argv)
-    if not Path(opts.ckpt_path).is_file():
-        parser.error(f"checkpoint not found: {opts.ckpt_path}")
-    model = load_model(opts.ckpt_path)
+    from vrd_lightning.checkpoint_config import CheckpointError
+
+    try:
+        model = load_model(opts.ckpt_path)
+    except CheckpointError as error:
+        parser.error(str(error))
     try:
         inputs = checkpoint_input_contract(opts.ckpt_path, model.config)
     except ValueError as error:
