@@ -36,16 +36,23 @@ def settings_key(settings: dict) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 
-def write_json_atomic(path: Path, payload: object) -> None:
+def write_atomic(path: str | Path, write: Callable[[Path], object]) -> None:
+    """``write(tmp)`` to a temp file beside ``path``, then rename it over ``path``: a kill mid-write leaves the old
+    file (or none) and a hidden ``.NAME.*.tmp``, never a half-written ``path``."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(payload, handle)
+        write(Path(tmp))
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def write_json_atomic(path: Path, payload: object, indent: int | None = None) -> None:
+    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(payload, indent=indent)))
 
 
 Extractor = Callable[[Source], list[SceneArrays]]

@@ -71,10 +71,10 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         def after_test(self) -> None:
             out = self.config["test"]["metrics_out"]
             if out and self.trainer.is_global_zero:
-                path = Path(out)
-                path.parent.mkdir(parents=True, exist_ok=True)
-                path.write_text(json.dumps(self.model.test_results, indent=2))
-                print(f"metrics written to {path}")
+                from datamodules.cache import write_json_atomic
+
+                write_json_atomic(Path(out), self.model.test_results, indent=2)
+                print(f"metrics written to {out}")
 
     VRDCLI(
         ForecastModule,

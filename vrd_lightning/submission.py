@@ -52,6 +52,8 @@ class SubmissionWriter(BasePredictionWriter):
         path = self.output_path
         if trainer.world_size > 1:
             path = path.with_name(f"{path.stem}.rank{trainer.global_rank}{path.suffix}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        build_submission(predictions).to_parquet(path)
+        from datamodules.cache import write_atomic
+
+        # Atomic: a predict killed mid-write never leaves a truncated parquet where the submission goes.
+        write_atomic(path, build_submission(predictions).to_parquet)
         print(f"submission written to {path}")

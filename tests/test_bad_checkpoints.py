@@ -1,0 +1,109 @@
+"""`--ckpt_path` files that are not readable checkpoints, and outputs that a killed run must not leave half-written."""
+
+from __future__ import annotations
+
+import os
+import pickle
+
+import pytest
+import torch
+
+from vrd_lightning.cli import main as vrd_main
+from vrd_lightning.export import main as export_main
+
+
+class _RunsCode:
+    """A pickle that, if unpickled, creates the file it names (what `weights_only=True` must refuse)."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.system, (f"touch {self.marker}",))
+
+
+@pytest.fixture
+def bad_checkpoints(export_checkpoint, tmp_path):
+    """name -> (path, the words the error must say)."""
+    good = export_checkpoint.read_bytes()
+    files = {
+        "missing": (tmp_path / "missing.ckpt", "does not exist"),
+        "directory": (tmp_path / "folder.ckpt", "is a directory"),
+        "empty": (tmp_path / "empty.ckpt", "is empty"),
+        "truncated": (tmp_path / "truncated.ckpt", "is truncated or not a torch checkpoint"),
+        "pickle": (tmp_path / "pickle.ckpt", "was not unpickled"),
+        "no state_dict": (tmp_path / "tensors.ckpt", "holds no state_dict"),
+        "no model class": (tmp_path / "plain.ckpt", "does not name its model class"),
+    }
+    files["directory"][0].mkdir()
+    files["empty"][0].write_bytes(b"")
+    files["truncated"][0].write_bytes(good[: len(good) // 2])
+    files["pickle"][0].write_bytes(pickle.dumps(_RunsCode(tmp_path / "unpickled")))
+    torch.save({"weights": torch.zeros(2)}, files["no state_dict"][0])
+    torch.save({"state_dict": {"w": torch.zeros(2)}}, files["no model class"][0])
+    return files
+
+
+CASES = ["missing", "directory", "empty", "truncated", "pickle", "no state_dict", "no model class"]
+
+
+@pytest.mark.parametrize("subcommand", ["test", "predict", "validate"])
+@pytest.mark.parametrize("case", CASES)
+def test_trainer_subcommands_name_the_bad_checkpoint(subcommand, case, bad_checkpoints, tmp_path, capsys):
+    path, words = bad_checkpoints[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([subcommand, "--ckpt_path", str(path), "--data.num_workers", "0"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"vrd {subcommand}: error: " in err and str(path) in err and words in err
+    assert "Traceback" not in err and "weights_only` set to `False`" not in err
+    assert not (tmp_path / "unpickled").exists()
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_export_names_the_bad_checkpoint(case, bad_checkpoints, tmp_path, capsys):
+    path, words = bad_checkpoints[case]
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(path), "--out_dir", str(tmp_path / "out"), "--no-check"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and words in err
+    assert not (tmp_path / "unpickled").exists() and not (tmp_path / "out").exists()
+
+
+def test_export_refuses_a_checkpoint_of_another_model(tmp_path, capsys):
+    path = tmp_path / "cv.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)
+    with pytest.raises(SystemExit):
+        export_main(["--ckpt_path", str(path), "--out_dir", str(tmp_path / "out")])
+    assert "is a ConstantVelocity checkpoint; only VRD checkpoints export" in capsys.readouterr().err
+
+
+def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys):
+    path = tmp_path / "cv.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)
+    with pytest.raises(SystemExit):
+        vrd_main(["test", "--ckpt_path", str(path)])
+    assert "holds no DataModule settings (not written by `vrd fit`): give --data or --config" in capsys.readouterr().err
+
+
+class _HalfWriter:
+    """A submission whose writing dies halfway (as a kill would leave it)."""
+
+    def to_parquet(self, path):
+        with open(path, "wb") as handle:
+            handle.write(b"PAR1 half")
+        raise KeyboardInterrupt
+
+
+def test_a_predict_interrupted_mid_write_keeps_the_previous_submission(monkeypatch, tmp_path):
+    from vrd_lightning import submission
+
+    out = tmp_path / "submission.parquet"
+    out.write_bytes(b"previous")
+    monkeypatch.setattr(submission, "build_submission", lambda predictions: _HalfWriter())
+    trainer = type("Trainer", (), {"world_size": 1, "global_rank": 0})()
+    with pytest.raises(KeyboardInterrupt):
+        submission.SubmissionWriter(out).write_on_epoch_end(trainer, None, [], [])
+    assert out.read_bytes() == b"previous"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["submission.parquet"]
