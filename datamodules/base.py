@@ -17,6 +17,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, SceneCache, Source
+from datamodules.errors import NoSourcesError
 from datamodules.scene import MAP_RULE_EUCLIDEAN, SceneArrays, limit_agents
 
 log = logging.getLogger(__name__)
@@ -166,7 +167,10 @@ class SceneDataModule(pl.LightningDataModule):
         if self.max_scenes_per_split is not None:
             sources = sources[: self.max_scenes_per_split]
         if not sources:
-            raise FileNotFoundError(f"no scenarios found for split {split!r} under {self.data_root}")
+            raise NoSourcesError(
+                self.data_root,
+                f"no scenarios found for split {split!r} (is --data.data_root a {type(self).__name__} dataset?)",
+            )
         cache = self.cache
         files = cache.build(
             split, sources, self.extractor(), num_workers=self.preprocess_workers, skip_bad=self.skip_bad

@@ -17,3 +17,7 @@ class DataError(ValueError):
     def __reduce__(self):
         # Exception's default rebuilds from ``self.args`` (the one message), which this __init__ does not take.
         return (type(self), (self.path, self.problem), self.__dict__)
+
+
+class NoSourcesError(DataError, FileNotFoundError):
+    """A split with nothing to read under the data root (an empty folder, or one of another dataset's layout)."""

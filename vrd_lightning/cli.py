@@ -171,11 +171,12 @@ def main(argv: list[str] | None = None) -> None:
         return
     command, rest = args[0], args[1:]
     if command in TRAINER_SUBCOMMANDS:
+        from datamodules.errors import DataError
         from vrd_lightning.checkpoint_config import CheckpointError
 
         try:
             run_lightning_cli(args)
-        except CheckpointError as error:
+        except (CheckpointError, DataError) as error:  # bad input: its message names the file and the problem
             print(f"vrd {command}: error: {error}", file=sys.stderr)
             raise SystemExit(2) from None
     elif command == "generate":
