@@ -78,7 +78,7 @@ def test_export_refuses_a_checkpoint_of_another_model(tmp_path, capsys):
     torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)
     with pytest.raises(SystemExit):
         export_main(["--ckpt_path", str(path), "--out_dir", str(tmp_path / "out")])
-    assert "is a ConstantVelocity checkpoint; only VRD checkpoints export" in capsys.readouterr().err
+    assert "is a ConstantVelocity checkpoint; a VRD checkpoint is needed" in capsys.readouterr().err
 
 
 def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys):

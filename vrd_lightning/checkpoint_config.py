@@ -171,6 +171,16 @@ def load_model_module(ckpt_path: str | Path):
     return module.eval()
 
 
+def load_vrd_module(ckpt_path: str | Path):
+    """:func:`load_model_module` of a checkpoint that must hold a :class:`~vrd_lightning.module.VRD`."""
+    from vrd_lightning.module import VRD
+
+    module = load_model_module(ckpt_path)
+    if not isinstance(module, VRD):
+        raise CheckpointError(f"{ckpt_path} is a {type(module).__name__} checkpoint; a VRD checkpoint is needed")
+    return module
+
+
 def load_datamodule(ckpt_path: str | Path, **overrides):
     """The checkpoint's DataModule with its stored settings, ``overrides`` replacing some (warned as in the CLI)."""
     import lightning.pytorch as pl

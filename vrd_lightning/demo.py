@@ -75,7 +75,7 @@ def main(argv: list[str]) -> None:
     import torch
 
     from datamodules.generate.av2_format import generate_av2_dataset
-    from vrd_lightning.checkpoint_config import load_datamodule, load_model_module
+    from vrd_lightning.checkpoint_config import load_datamodule, load_model_module, read_checkpoint
     from vrd_lightning.plotting import plot_rollouts
 
     torch.set_num_threads(config.get("torch_threads", 2))
@@ -99,7 +99,7 @@ def main(argv: list[str]) -> None:
     for name, (folder, overrides) in variants.items():
         started = time.monotonic()
         checkpoints[name] = fit(fit_config, folder, overrides)
-        step = torch.load(checkpoints[name], map_location="cpu", weights_only=True)["global_step"]
+        step = read_checkpoint(checkpoints[name])["global_step"]
         print(f"[demo] {name}: {step} steps trained; this run took {time.monotonic() - started:.0f} s")
         results[name] = test(folder / "metrics.json", folder, "--ckpt_path", str(checkpoints[name]))
     cv_dir = out_dir / "constant_velocity"

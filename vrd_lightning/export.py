@@ -292,13 +292,9 @@ def _export_one(module: nn.Module, inputs: tuple, spec: dict, path: Path, custom
 
 def load_model(ckpt_path: str | Path):
     """The :class:`VRDModel` of a Lightning checkpoint, read with ``weights_only=True`` (no pickled code runs)."""
-    from vrd_lightning.checkpoint_config import CheckpointError, load_model_module
-    from vrd_lightning.module import VRD
+    from vrd_lightning.checkpoint_config import load_vrd_module
 
-    module = load_model_module(ckpt_path)
-    if not isinstance(module, VRD):
-        raise CheckpointError(f"{ckpt_path} is a {type(module).__name__} checkpoint; only VRD checkpoints export")
-    return module.model.eval()
+    return load_vrd_module(ckpt_path).model.eval()
 
 
 def input_contract(datamodule, config) -> dict:

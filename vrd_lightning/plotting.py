@@ -115,11 +115,12 @@ def main(argv: list[str]) -> None:
     parser.add_argument("--num_scenes", type=int, default=4)
     parser.add_argument("--out_dir", default="plots")
     opts = parser.parse_args(argv)
-    from vrd_lightning.module import VRD
+    from vrd_lightning.checkpoint_config import CheckpointError, load_checkpoint_sections, load_datamodule, load_vrd_module
 
-    from vrd_lightning.checkpoint_config import load_checkpoint_sections, load_datamodule
-
-    model = VRD.load_from_checkpoint(opts.ckpt_path, map_location="cpu", weights_only=True)
+    try:
+        model = load_vrd_module(opts.ckpt_path)
+    except CheckpointError as error:
+        parser.error(str(error))
     if "data" in load_checkpoint_sections(opts.ckpt_path):
         # The DataModule the model was trained with, and its settings (map radius, boundaries...).
         datamodule = load_datamodule(opts.ckpt_path, data_root=opts.data_root, horizon_s=model.config.horizon_s)
