@@ -123,3 +123,13 @@ def test_a_data_root_without_the_dataset_is_a_clear_error(data, tmp_path, capsys
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert err.strip().splitlines()[-1].startswith(f"vrd test: error: {tmp_path / 'empty'}")
+
+
+def test_a_checkpoint_not_written_by_lightning_is_refused_before_the_trainer_reads_it(tmp_path, capsys):
+    path = tmp_path / "torch_only.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"},
+                "datamodule_hyper_parameters": {"_class_path": "datamodules.av2_datamodule.Av2DataModule",
+                                                "data_root": str(tmp_path)}}, path)
+    with pytest.raises(SystemExit):
+        vrd_main(["test", "--ckpt_path", str(path)])
+    assert "was not written by Lightning (it has no pytorch-lightning_version)" in capsys.readouterr().err

@@ -46,7 +46,7 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
     if path.is_dir():
         raise CheckpointError(f"checkpoint {path} is a directory, not a checkpoint file")
     if not path.is_file():
-        raise CheckpointError(f"checkpoint {path} does not exist")
+        raise CheckpointError(f"checkpoint not found: {path} does not exist")
     if path.stat().st_size == 0:
         raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
     try:
@@ -90,7 +90,11 @@ def _section(hparams: dict | None) -> dict | None:
 
 def load_checkpoint_sections(ckpt_path: str | Path) -> dict:
     """``{"model": ..., "data": ...}`` config sections of a checkpoint (those it can describe), read weights-only."""
-    checkpoint = read_checkpoint(ckpt_path)
+    return checkpoint_sections(read_checkpoint(ckpt_path))
+
+
+def checkpoint_sections(checkpoint: dict) -> dict:
+    """``{"model": ..., "data": ...}`` config sections of a checkpoint dict (those it can describe)."""
     sections = {
         "model": _section(checkpoint.get("hyper_parameters")),
         "data": _section(checkpoint.get("datamodule_hyper_parameters")),
@@ -107,8 +111,10 @@ def with_checkpoint_config(args: list[str]) -> tuple[list[str], dict]:
     ckpt_path = _option_value(args, "--ckpt_path")
     if not ckpt_path or ckpt_path in LIGHTNING_CKPT_ALIASES or "://" in ckpt_path:
         return args, {}
-    sections = load_checkpoint_sections(ckpt_path)
-    given = {token.split("=", 1)[0] for token in args}
+    checkpoint = read_checkpoint(ckpt_path)
+    sections = checkpoint_sections(checkpoint)
+    # Options that name a class (or a config file that may): --model X, --model=X, --model.class_path X ...
+    given = {token.split("=", 1)[0].removesuffix(".class_path") for token in args}
     if "model" not in sections and not given & {"--model", "--config", "-c"}:
         raise CheckpointError(
             f"checkpoint {ckpt_path} does not name its model class (not written by `vrd fit`): give --model or --config"
@@ -117,6 +123,9 @@ def with_checkpoint_config(args: list[str]) -> tuple[list[str], dict]:
         raise CheckpointError(
             f"checkpoint {ckpt_path} holds no DataModule settings (not written by `vrd fit`): give --data or --config"
         )
+    if "pytorch-lightning_version" not in checkpoint:
+        # The Trainer restores from it too, and needs what Lightning writes (its version, loops, optimizers).
+        raise CheckpointError(f"checkpoint {ckpt_path} was not written by Lightning (it has no pytorch-lightning_version)")
     if not sections:
         return args, {}
     subcommand, rest = args[0], args[1:]
