@@ -58,12 +58,21 @@ def write_json_atomic(path: Path, payload: object, indent: int | None = None) ->
 Extractor = Callable[[Source], list[SceneArrays]]
 
 
+def source_fingerprint(path: str | Path) -> list[list]:
+    """``[name, size, mtime_ns]`` of a source's file, or of each visible file of its folder: a source rewritten in
+    place (a dataset regenerated into the same folder) no longer matches its cached scenes."""
+    path = Path(path)
+    files = sorted(p for p in path.iterdir() if p.is_file() and not p.name.startswith(".")) if path.is_dir() else [path]
+    return [[p.name, *(lambda st: (st.st_size, st.st_mtime_ns))(p.stat())] for p in files if p.exists()]
+
+
 def _process_source(extract: Extractor, source: Source, split_dir: Path, skip_bad: bool) -> dict:
     """Extract one source and write its scenes, then its completion marker, each atomically.
 
     Without ``skip_bad`` a :class:`DataError` propagates (it pickles, so it reaches the parent from a worker);
     with it, the marker records the file and the problem, and the source yields no scenes.
     """
+    fingerprint = source_fingerprint(source.path)  # before reading: a change during extraction is caught next run
     try:
         scenes = extract(source)
     except DataError as error:
@@ -81,7 +90,7 @@ def _process_source(extract: Extractor, source: Source, split_dir: Path, skip_ba
             scene.save(split_dir / name)
             names.append(name)
         record = {"scenes": names, "error": None}
-    write_json_atomic(split_dir / "_done" / f"{source.source_id}.json", record)
+    write_json_atomic(split_dir / "_done" / f"{source.source_id}.json", {**record, "source": fingerprint})
     return record
 
 
@@ -146,7 +155,10 @@ class SceneCache:
         marker = split_dir / "_done" / f"{source.source_id}.json"
         if not marker.exists():
             return False
-        return skip_bad or not json.loads(marker.read_text())["error"]
+        record = json.loads(marker.read_text())
+        if record.get("source") != source_fingerprint(source.path):
+            return False  # the source changed since it was cached
+        return skip_bad or not record["error"]
 
     def skipped_report(self, split: str) -> Path:
         """The JSON file listing the sources of ``split`` skipped as bad, with their reasons."""

@@ -1,8 +1,10 @@
-"""`--ckpt_path` files that are not readable checkpoints, and outputs that a killed run must not leave half-written."""
+"""Bad `--ckpt_path` files and data roots on the command line, and outputs and caches that a killed or repeated
+run must not leave half-written or serve stale."""
 
 from __future__ import annotations
 
 import os
+from pathlib import Path
 import pickle
 
 import pytest
@@ -133,3 +135,29 @@ def test_a_checkpoint_not_written_by_lightning_is_refused_before_the_trainer_rea
     with pytest.raises(SystemExit):
         vrd_main(["test", "--ckpt_path", str(path)])
     assert "was not written by Lightning (it has no pytorch-lightning_version)" in capsys.readouterr().err
+
+
+def test_a_source_rewritten_in_place_is_extracted_again(tmp_path):
+    """A dataset regenerated into the same folder (same source ids, new content) must not be served stale scenes."""
+    import numpy as np
+
+    from datamodules.cache import SceneCache, Source
+    from tests.model_fixtures import straight_road_scene
+
+    source_file = tmp_path / "data" / "00_tracks.csv"
+    source_file.parent.mkdir()
+    source_file.write_text("old\n")
+    calls = []
+
+    def extract(source):
+        calls.append(Path(source.path).read_text())
+        return [straight_road_scene(seed=len(calls))]
+
+    cache = SceneCache(tmp_path / "cache", "scenes", {"k": 1})
+    source = [Source("00-val", str(source_file), "val")]
+    first = [f.read_bytes() for f in cache.build("val", source, extract, num_workers=0)]
+    cache.build("val", source, extract, num_workers=0)
+    assert calls == ["old\n"]  # unchanged: read from the cache
+    source_file.write_text("new content\n")
+    second = [f.read_bytes() for f in cache.build("val", source, extract, num_workers=0)]
+    assert calls == ["old\n", "new content\n"] and second != first
