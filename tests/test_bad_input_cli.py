@@ -139,7 +139,6 @@ def test_a_checkpoint_not_written_by_lightning_is_refused_before_the_trainer_rea
 
 def test_a_source_rewritten_in_place_is_extracted_again(tmp_path):
     """A dataset regenerated into the same folder (same source ids, new content) must not be served stale scenes."""
-
     from datamodules.cache import SceneCache, Source
     from tests.model_fixtures import straight_road_scene
 
