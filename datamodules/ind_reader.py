@@ -13,6 +13,7 @@ first line after the header, i.e. file line 2).
 
 from __future__ import annotations
 
+import csv
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -153,20 +154,31 @@ class Tracks:
 
 
 def _header(path: Path) -> list[str]:
+    """The column names of line 1, parsed as CSV (quotes allowed), stripped, a UTF-8 byte-order mark dropped."""
     try:
-        with open(path, "r", newline="") as handle:
-            line = handle.readline()
+        with open(path, "rb") as handle:
+            raw = handle.readline()
     except OSError as error:
         raise DataError(path, f"cannot read: {error}") from None
+    try:
+        line = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as error:
+        raise DataError(path, f"header (line 1) is not UTF-8 text (byte {error.start}: {raw[error.start:error.start + 1]!r})") from None
     if not line.strip():
         raise DataError(path, "empty file (no header row)")
-    return [c.strip() for c in line.rstrip("\r\n").split(",")]
+    return [c.strip() for c in next(csv.reader([line.rstrip("\r\n")]))]
 
 
 def _check_columns(path: Path, header: list[str], required: tuple[str, ...]) -> None:
     missing = [c for c in required if c not in header]
     if missing:
         raise DataError(path, f"header (line 1) is missing column(s) {missing}; found {header}")
+
+
+def _read_options(header: list[str], use_threads: bool = True) -> pacsv.ReadOptions:
+    # pyarrow is given the header as _header read it, so that a name padded with spaces or behind a byte-order mark
+    # is the same column for both.
+    return pacsv.ReadOptions(column_names=header, skip_rows=1, use_threads=use_threads)
 
 
 def _read_csv(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType]) -> pa.Table:
@@ -178,11 +190,39 @@ def _read_csv(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType
         strings_can_be_null=False,
     )
     try:
-        return pacsv.read_csv(path, convert_options=convert)
+        return pacsv.read_csv(path, read_options=_read_options(header), convert_options=convert)
     except (pa.ArrowInvalid, pa.ArrowTypeError) as error:
         # pyarrow names the column but not the row: find it (only on this failure path) and name it.
-        located = _locate_bad_value(path, columns, types)
+        located = _locate_bad_row(path, header) or _locate_bad_value(path, header, columns, types)
         raise DataError(path, located or f"unreadable value: {error}") from None
+
+
+def _locate_bad_row(path: Path, header: list[str]) -> str | None:
+    """The file line and field count of the first row with another number of fields than the header (a truncated
+    file's last line, a stray delimiter)."""
+    bad: list = []
+
+    def record(row) -> str:
+        bad.append(row)
+        return "skip"
+
+    parse = pacsv.ParseOptions(invalid_row_handler=record)
+    as_bytes = pacsv.ConvertOptions(column_types={name: pa.binary() for name in header})
+    try:
+        # One thread: only then does pyarrow know the rows' numbers.
+        read = _read_options(header, use_threads=False)
+        pacsv.read_csv(path, read_options=read, parse_options=parse, convert_options=as_bytes)
+    except (pa.ArrowInvalid, pa.ArrowTypeError):
+        pass
+    if not bad:
+        return None
+    row = bad[0]
+    # pyarrow counts the rows it read, skipped header line included: its number is the file line.
+    where = f"line {row.number}" if row.number is not None and row.number >= 1 else "a line"
+    return (
+        f"{where}: {row.actual_columns} fields where the header has {row.expected_columns} (truncated file?): "
+        f"{row.text[:80]!r}"
+    )
 
 
 def _first_failing_cast(values: pa.Array, dtype: pa.DataType) -> int | None:
@@ -210,23 +250,30 @@ def _first_failing_cast(values: pa.Array, dtype: pa.DataType) -> int | None:
     return low
 
 
-def _locate_bad_value(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType]) -> str | None:
-    """The row, line, column and value of the first value of ``path`` that pyarrow cannot convert."""
-    as_text = pacsv.ConvertOptions(
-        include_columns=list(columns), column_types={name: pa.string() for name in columns}, strings_can_be_null=True
+def _locate_bad_value(
+    path: Path, header: list[str], columns: tuple[str, ...], types: dict[str, pa.DataType]
+) -> str | None:
+    """The row, line, column and value of the first value of ``path`` that pyarrow cannot convert (text that is
+    not UTF-8 included)."""
+    as_bytes = pacsv.ConvertOptions(
+        include_columns=list(columns), column_types={name: pa.binary() for name in columns}, strings_can_be_null=True
     )
     try:
-        table = pacsv.read_csv(path, convert_options=as_text)
+        table = pacsv.read_csv(path, read_options=_read_options(header), convert_options=as_bytes)
     except (pa.ArrowInvalid, pa.ArrowTypeError):
         return None
     for name in columns:
+        values = table.column(name).combine_chunks()
+        row = _first_failing_cast(values, pa.string())
+        if row is not None:
+            return f"row {row + 1} (line {row + 2}): value {values[row].as_py()!r} in column {name!r} is not UTF-8 text"
         if name not in types:
             continue
-        values = table.column(name).combine_chunks()
-        row = _first_failing_cast(values, types[name])
+        text = values.cast(pa.string())
+        row = _first_failing_cast(text, types[name])
         if row is not None:
             return (
-                f"row {row + 1} (line {row + 2}): unreadable value {values[row].as_py()!r} in column {name!r} "
+                f"row {row + 1} (line {row + 2}): unreadable value {text[row].as_py()!r} in column {name!r} "
                 f"(expected {types[name]})"
             )
     return None

@@ -323,6 +323,10 @@ def _crop_polygons(
     return points, mask
 
 
+def _no_polylines(max_points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return np.zeros((0, max_points, 2), np.float32), np.zeros((0, max_points), bool), np.zeros(0, np.int64)
+
+
 def _crop_and_split_polylines(
     polylines: list[np.ndarray],
     polyline_types: list[int],
@@ -337,7 +341,7 @@ def _crop_and_split_polylines(
     lengths = np.array([len(line) for line in lines], dtype=np.int64)
     keep_nonempty = lengths > 0
     if not keep_nonempty.any():
-        return np.zeros((0, max_points, 2), np.float32), np.zeros((0, max_points), bool), np.zeros(0, np.int64)
+        return _no_polylines(max_points)
     lines = [line for line, ok in zip(lines, keep_nonempty) if ok]
     kinds = np.asarray(polyline_types, dtype=np.int64)[keep_nonempty]
     lengths = lengths[keep_nonempty]
@@ -345,6 +349,8 @@ def _crop_and_split_polylines(
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
     nearest_sq = np.minimum.reduceat(np.einsum("ij,ij->i", points, points), starts)
     kept = nearest_sq <= radius_m**2
+    if not kept.any():  # no line near the ego (a small radius, a sparse map): a scene without map, not an error
+        return _no_polylines(max_points)
     starts, lengths, kinds = starts[kept], lengths[kept], kinds[kept]
     # A line of n points becomes ceil((n - 1) / (L - 1)) pieces of at most L points sharing their end points.
     step = max_points - 1

@@ -1,0 +1,125 @@
+"""Damaged and unusual dataset files: each is read as the clean file is, or fails with a DataError that names the
+file and where (row, line, column); none crashes with another exception or loses a recording.
+
+The fixtures are the hand-made recordings of :mod:`tests.drone_files` (pandas, not the project's writers), damaged
+here the way real downloads and hand edits damage them.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import drone_files as files
+from datamodules.errors import DataError
+from datamodules.ind_reader import read_recording_meta, read_tracks, read_tracks_meta
+from datamodules.levelx_formats import ROUND
+
+
+@pytest.fixture(scope="module")
+def levelx_root(tmp_path_factory) -> Path:
+    """A clean rounD recording 00 of 60 s (never edited: tests copy it)."""
+    return files.write_levelx(tmp_path_factory.mktemp("round") / "round", "round", duration_s=60.0)
+
+
+@pytest.fixture()
+def copy_root(levelx_root, tmp_path) -> Path:
+    root = tmp_path / "round"
+    shutil.copytree(levelx_root, root)
+    return root
+
+
+def _data(root: Path, name: str) -> Path:
+    return root / "data" / name
+
+
+# --- scenes far from every map line --------------------------------------------------------------------------------
+
+
+def test_scene_without_a_map_line_in_its_radius():
+    from datamodules.scene import make_scene
+
+    far = [np.array([[1000.0, 0.0], [1001.0, 0.0]]), np.array([[0.0, 900.0], [0.0, 950.0], [0.0, 990.0]])]
+    scene = make_scene(
+        scenario_id="far", track_ids=["a"], states=np.zeros((1, 3, 5)), valid=np.ones((1, 3), bool),
+        agent_type=np.zeros(1, np.int64), scored_mask=np.ones(1, bool), ego_index=0, present_index=1,
+        num_history_steps=2, num_future_steps=1, polylines=far, polyline_types=[1, 1], map_radius_m=100.0,
+        max_polyline_points=4,
+    )  # fmt: skip
+    assert scene.map_points.shape == (0, 4, 2) and scene.map_point_mask.shape == (0, 4) and scene.map_type.shape == (0,)
+
+
+def test_small_map_radius_keeps_the_recording(copy_root, tmp_path):
+    """A radius that leaves some egos without map lines used to fail the whole recording (numpy broadcast error)."""
+    from datamodules.levelx_datamodule import RounDDataModule
+
+    dm = RounDDataModule(str(copy_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, map_radius_m=5.0)
+    scenes = dm.scene_files("train")
+    assert scenes and dm.num_skipped == {"train": 0}
+
+
+# --- CSV headers and bytes -----------------------------------------------------------------------------------------
+
+
+def _rewrite_bytes(path: Path, edit) -> Path:
+    path.write_bytes(edit(path.read_bytes()))
+    return path
+
+
+def _quote_header(data: bytes) -> bytes:
+    head, rest = data.split(b"\n", 1)
+    return b",".join(b'"' + c + b'"' for c in head.split(b",")) + b"\n" + rest
+
+
+HEADER_VARIANTS = {
+    "byte-order mark": lambda data: b"\xef\xbb\xbf" + data,
+    "CRLF line ends": lambda data: data.replace(b"\n", b"\r\n"),
+    "spaces after commas in the header": lambda data: data.replace(b",", b", ", data.index(b"\n")),
+    "quoted header": _quote_header,
+}
+
+
+@pytest.mark.parametrize("variant", sorted(HEADER_VARIANTS))
+def test_header_variants_read_as_the_clean_file(levelx_root, copy_root, variant):
+    clean = (
+        read_recording_meta(_data(levelx_root, "00_recordingMeta.csv"), ROUND),
+        read_tracks_meta(_data(levelx_root, "00_tracksMeta.csv"), ROUND),
+        read_tracks(_data(levelx_root, "00_tracks.csv"), ROUND),
+    )
+    for name in ("00_recordingMeta.csv", "00_tracksMeta.csv", "00_tracks.csv"):
+        _rewrite_bytes(_data(copy_root, name), HEADER_VARIANTS[variant])
+    meta = read_recording_meta(_data(copy_root, "00_recordingMeta.csv"), ROUND)
+    tmeta = read_tracks_meta(_data(copy_root, "00_tracksMeta.csv"), ROUND)
+    tracks = read_tracks(_data(copy_root, "00_tracks.csv"), ROUND)
+    assert meta == clean[0]
+    assert list(tmeta.class_name) == list(clean[1].class_name)
+    np.testing.assert_array_equal(tmeta.track_id, clean[1].track_id)
+    for field in ("track_id", "frame", "x", "y", "heading_deg", "vx", "vy"):
+        np.testing.assert_array_equal(getattr(tracks, field), getattr(clean[2], field))
+
+
+def test_non_utf8_bytes_name_the_file_row_and_column(copy_root):
+    meta = _rewrite_bytes(_data(copy_root, "00_tracksMeta.csv"), lambda d: d.replace(b"pedestrian", b"pedestri\xe4n"))
+    with pytest.raises(DataError) as info:
+        read_tracks_meta(meta, ROUND)
+    # The pedestrian is the 4th track: data row 4, file line 5.
+    assert info.value.path == str(meta)
+    assert info.value.problem == "row 4 (line 5): value b'pedestri\\xe4n' in column 'class' is not UTF-8 text"
+    tracks = _rewrite_bytes(_data(copy_root, "00_tracks.csv"), lambda d: d.replace(b"trackLifetime", b"trackL\xe4fetime"))
+    with pytest.raises(DataError, match=r"header \(line 1\) is not UTF-8 text") as info:
+        read_tracks(tracks, ROUND)
+    assert info.value.path == str(tracks)
+
+
+def test_truncated_tracks_name_the_cut_line(copy_root):
+    path = _data(copy_root, "00_tracks.csv")
+    lines = path.read_bytes().split(b"\n")
+    cut = 1000  # 0-based: file line 1001 loses its end, and the file ends there
+    path.write_bytes(b"\n".join(lines[:cut]) + b"\n" + lines[cut][:30])
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith(f"line {cut + 1}: ") and "fields where the header has 17" in info.value.problem
