@@ -27,7 +27,14 @@ import numpy as np
 
 from datamodules.cache import Source
 from datamodules.errors import DataError
-from datamodules.ind_map import LaneletMap, find_map_file, lane_marking_map, load_lanelet_map
+from datamodules.ind_map import (
+    LaneletMap,
+    distance_to_map,
+    find_map_file,
+    lane_marking_map,
+    load_lanelet_map,
+    utm_origin_problem,
+)
 from datamodules.ind_reader import (
     DEFAULT_LOCATION_FOLDERS,
     check_against_meta,
@@ -300,7 +307,20 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
         folders = {int(k): tuple(v) for k, v in settings.location_folders}
         dirs = [settings.maps_dir] if isinstance(settings.maps_dir, str) else list(settings.maps_dir)
         osm = find_map_file([Path(d) for d in dirs], rec.location_id, folders, settings.map_file_pattern)
+        problem = utm_origin_problem(rec.x_utm_origin, rec.y_utm_origin, fmt.utm_zone)
+        if problem:
+            raise DataError(
+                rec_path, f"row 1 (line 2): xUtmOrigin, yUtmOrigin ({rec.x_utm_origin}, {rec.y_utm_origin}) is no "
+                f"position in UTM zone {fmt.utm_zone}N ({problem}), so the map cannot be placed"
+            )
         lanelet_map = load_lanelet_map(osm, rec.x_utm_origin, rec.y_utm_origin, settings.map_backend, fmt.utm_zone)
+        gap = distance_to_map(lanelet_map, tracks.x, tracks.y)
+        if gap > settings.map_radius_m:
+            # No scene could see a line of it: the map is not this recording's, or its UTM origin is wrong.
+            raise DataError(
+                osm, f"lies {gap:.0f} m from every position in {tracks_path.name}: it is not the map of locationId "
+                f"{rec.location_id}, or xUtmOrigin/yUtmOrigin in {rec_path.name} are wrong"
+            )
     return Recording(
         prefix=prefix,
         recording_id=rec.recording_id,

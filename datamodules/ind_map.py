@@ -80,6 +80,25 @@ def local_to_latlon(x: np.ndarray, y: np.ndarray, x_utm_origin: float, y_utm_ori
     )
 
 
+def utm_origin_problem(x_utm_origin: float, y_utm_origin: float, zone: int = UTM_ZONE) -> str | None:
+    """Why (``xUtmOrigin``, ``yUtmOrigin``) is no position in UTM zone ``zone`` N (utm's range check), or None."""
+    try:
+        utm.to_latlon(float(x_utm_origin), float(y_utm_origin), zone, northern=True, strict=True)
+    except utm.error.OutOfRangeError as error:
+        return str(error)
+    return None
+
+
+def distance_to_map(lmap: LaneletMap, x: np.ndarray, y: np.ndarray) -> float:
+    """The gap in metres between the bounding boxes of the map's polylines and of the points (x, y); 0 if they meet."""
+    if not lmap.polylines:
+        return 0.0
+    points = np.concatenate(lmap.polylines)
+    low = np.maximum(points.min(axis=0), [np.min(x), np.min(y)])
+    high = np.minimum(points.max(axis=0), [np.max(x), np.max(y)])
+    return float(np.hypot(*np.maximum(low - high, 0.0)))
+
+
 def latlon_to_local(
     lat: np.ndarray, lon: np.ndarray, x_utm_origin: float, y_utm_origin: float, zone: int = UTM_ZONE
 ) -> np.ndarray:

@@ -332,6 +332,9 @@ def read_recording_meta(path: str | Path, fmt: LevelXFormat = IND) -> RecordingM
         raise DataError(path, f"expected exactly one data row, found {table.num_rows}")
     value = {c: float(_numeric(path, table, c, np.float64)[0]) for c in numeric}
     extra = {c: _lenient_float(table.column(c)[0].as_py() or "") for c in optional}
+    for name in (fmt.recording_id_column, "locationId"):
+        if value[name] != round(value[name]):
+            raise DataError(path, f"row 1 (line 2): {name} must be a whole number, got {value[name]}")
     if value["frameRate"] <= 0:
         raise DataError(path, f"row 1 (line 2): frameRate must be positive, got {value['frameRate']}")
     lanes = {}

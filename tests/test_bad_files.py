@@ -123,3 +123,58 @@ def test_truncated_tracks_name_the_cut_line(copy_root):
         read_tracks(path, ROUND)
     assert info.value.path == str(path)
     assert info.value.problem.startswith(f"line {cut + 1}: ") and "fields where the header has 17" in info.value.problem
+
+
+# --- recordingMeta values that cannot place the map ----------------------------------------------------------------
+
+
+def _set_meta(root: Path, **values) -> Path:
+    import pandas as pd
+
+    path = _data(root, "00_recordingMeta.csv")
+    pd.read_csv(path).assign(**values).to_csv(path, index=False)
+    return path
+
+
+def _load(root: Path, backend: str = "auto"):
+    from datamodules.ind_extractor import IndSettings, load_recording
+
+    settings = IndSettings(maps_dir=str(root / "maps" / "lanelets"), dataset="round", map_backend=backend)
+    return load_recording(_data(root, "00_tracks.csv"), settings)
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+def test_utm_origin_off_the_zone_names_recording_meta(copy_root, backend):
+    """lanelet2's projector used to raise a RuntimeError (latitude out of range); the XML path gave a map-less run."""
+    from datamodules.ind_map import lanelet2_available
+
+    if backend == "lanelet2" and not lanelet2_available():
+        pytest.skip("lanelet2 is not installed")
+    path = _set_meta(copy_root, xUtmOrigin=1e9)
+    with pytest.raises(DataError) as info:
+        _load(copy_root, backend)
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith("row 1 (line 2): xUtmOrigin, yUtmOrigin (1000000000.0, 5641501.341) is no "
+                                         "position in UTM zone 32N (easting out of range")  # fmt: skip
+
+
+def test_map_of_another_place_names_the_map_and_the_origin(copy_root):
+    """An origin 5 km off (or another site's map): no scene could see a map line, and the run went on without one."""
+    _set_meta(copy_root, xUtmOrigin=files.X_UTM_ORIGIN + 5000.0)
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(copy_root / files.LEVELX_SITES["round"][2])
+    # The lanelet spans x in [-50, 450] and the tracks x in [0, 220]; the map moves 5 km to -x: 4550 m apart.
+    assert info.value.problem == (
+        "lies 4550 m from every position in 00_tracks.csv: it is not the map of locationId 0, or "
+        "xUtmOrigin/yUtmOrigin in 00_recordingMeta.csv are wrong"
+    )
+
+
+@pytest.mark.parametrize("column", ["recordingId", "locationId"])
+def test_fractional_ids_are_refused(copy_root, column):
+    path = _set_meta(copy_root, **{column: 0.7})
+    with pytest.raises(DataError) as info:
+        read_recording_meta(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row 1 (line 2): {column} must be a whole number, got 0.7"
