@@ -20,6 +20,7 @@ outline (left bound, then the right bound reversed) is a drivable-area polygon.
 from __future__ import annotations
 
 import functools
+import logging
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,8 @@ import utm
 
 from datamodules.errors import DataError
 from datamodules.vocabulary import PolylineType
+
+log = logging.getLogger(__name__)
 
 UTM_ZONE = 32
 UTM_LETTER = "N"  # only the hemisphere matters for the projection (and INTERACTION's nodes sit at latitude ~0)
@@ -173,34 +176,64 @@ def _load_xml(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
             raise DataError(path, f"node {node.attrib.get('id')!r} lacks a numeric id/lat/lon") from None
     if not ids:
         raise DataError(path, "no nodes")
-    xy = latlon_to_local(np.array(lats), np.array(lons), x0, y0, zone)
+    try:
+        xy = latlon_to_local(np.array(lats), np.array(lons), x0, y0, zone)
+    except utm.error.OutOfRangeError as error:
+        raise DataError(path, f"node {ids[_first_off_utm(lats, lons, zone)]}: {error}") from None
     node_index = {nid: i for i, nid in enumerate(ids)}
     ways: dict[int, np.ndarray] = {}
     for way in root.iter("way"):
-        refs = [int(nd.attrib["ref"]) for nd in way.iter("nd")]
         try:
-            ways[int(way.attrib["id"])] = xy[[node_index[r] for r in refs]]
+            way_id = int(way.attrib["id"])
+            refs = [int(nd.attrib["ref"]) for nd in way.iter("nd")]
+        except (KeyError, ValueError):
+            raise DataError(path, f"way {way.attrib.get('id')!r} lacks a numeric id or a node ref") from None
+        try:
+            ways[way_id] = xy[[node_index[r] for r in refs]].reshape(-1, 2)
         except KeyError as error:
-            raise DataError(path, f"way {way.attrib.get('id')} refers to a missing node {error}") from None
+            raise DataError(path, f"way {way_id} refers to a missing node {error}") from None
     builder = _Builder(str(path))
     for rel in root.iter("relation"):
         tags = {t.attrib.get("k"): t.attrib.get("v") for t in rel.iter("tag")}
         if tags.get("type") != "lanelet":
             continue
-        members = {m.attrib.get("role"): int(m.attrib["ref"]) for m in rel.iter("member") if m.attrib.get("type") == "way"}
+        rel_id = rel.attrib.get("id")
+        try:
+            members = {m.attrib.get("role"): int(m.attrib["ref"]) for m in rel.iter("member") if m.attrib.get("type") == "way"}
+        except (KeyError, ValueError):
+            raise DataError(path, f"lanelet relation {rel_id} has a way member without a numeric ref") from None
         if "left" not in members or "right" not in members:
-            raise DataError(path, f"lanelet relation {rel.attrib.get('id')} lacks a left or right way member")
+            raise DataError(path, f"lanelet relation {rel_id} lacks a left or right way member")
         try:
             left, right = ways[members["left"]], ways[members["right"]]
         except KeyError as error:
-            raise DataError(path, f"lanelet relation {rel.attrib.get('id')} refers to a missing way {error}") from None
+            raise DataError(path, f"lanelet relation {rel_id} refers to a missing way {error}") from None
+        for role, bound in (("left", left), ("right", right)):
+            if len(bound) == 0:
+                raise DataError(path, f"lanelet relation {rel_id}: its {role} way {members[role]} has no nodes")
         # Lanelet2 inverts a bound whose direction opposes the other: align both with the left bound's direction.
         if np.linalg.norm(left[0] - right[0]) + np.linalg.norm(left[-1] - right[-1]) > np.linalg.norm(
             left[0] - right[-1]
         ) + np.linalg.norm(left[-1] - right[0]):
             right = right[::-1]
         builder.add(tags.get("subtype", "road"), members["left"], left, members["right"], right)
-    return builder.map
+    return _with_lanelets(path, builder.map)
+
+
+def _first_off_utm(lats: list[float], lons: list[float], zone: int) -> int:
+    """Index of the first node that utm cannot project (only called once it has refused the whole array)."""
+    for i, (lat, lon) in enumerate(zip(lats, lons)):
+        try:
+            utm.from_latlon(lat, lon, force_zone_number=zone, force_zone_letter=UTM_LETTER)
+        except utm.error.OutOfRangeError:
+            return i
+    return 0
+
+
+def _with_lanelets(path: Path, lmap: LaneletMap) -> LaneletMap:
+    if not lmap.polylines:
+        raise DataError(path, "holds no lanelet (no relation tagged type=lanelet with a left and a right way)")
+    return lmap
 
 
 def _load_lanelet2(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
@@ -226,10 +259,17 @@ def _load_lanelet2(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
 
     builder = _Builder(str(path))
     for ll in sorted(lmap.laneletLayer, key=lambda ll: ll.id):
+        # loadRobust keeps a lanelet whose way it could not read, with that bound empty; the XML back end refuses it.
+        for role, bound in (("left", ll.leftBound), ("right", ll.rightBound)):
+            if len(bound) == 0:
+                raise DataError(path, f"lanelet {ll.id}: its {role} bound has no points; lanelet2: {errors[:4]}")
         subtype = ll.attributes["subtype"] if "subtype" in ll.attributes else "road"
         center = None if subtype in CROSSWALK_SUBTYPES else arr(ll.centerline)
         builder.add(subtype, ll.leftBound.id, arr(ll.leftBound), ll.rightBound.id, arr(ll.rightBound), center)
-    return builder.map
+    if errors:
+        # What it could not read is no lanelet this loader uses (a regulatory element, a stray way): say so, go on.
+        log.warning("%s: lanelet2 reported problems while loading: %s", path, errors[:4])
+    return _with_lanelets(path, builder.map)
 
 
 @functools.lru_cache(maxsize=16)

@@ -7,6 +7,7 @@ here the way real downloads and hand edits damage them.
 
 from __future__ import annotations
 
+import re
 import shutil
 from pathlib import Path
 
@@ -178,3 +179,58 @@ def test_fractional_ids_are_refused(copy_root, column):
         read_recording_meta(path, ROUND)
     assert info.value.path == str(path)
     assert info.value.problem == f"row 1 (line 2): {column} must be a whole number, got 0.7"
+
+
+# --- Lanelet2 maps -------------------------------------------------------------------------------------------------
+
+MAP_DAMAGE = {
+    # name: (old text, new text, the problem for the XML back end, for lanelet2)
+    "a lanelet without its left way": (
+        '<member type="way" ref="1001" role="left"/>', "",
+        "lanelet relation 2001 lacks a left or right way member", "lanelet 2001: its left bound has no points",
+    ),
+    "a way member that is not a number": (
+        'ref="1002" role="right"', 'ref="x" role="right"',
+        "lanelet relation 2001 has a way member without a numeric ref", "lanelet 2001: its right bound has no points",
+    ),
+    "a node ref without its attribute": (
+        '<nd ref="3"/>', "<nd/>", "way '1001' lacks a numeric id or a node ref", "lanelet 2001: its left bound has no points",
+    ),
+    "no lanelet relation": (
+        '<tag k="type" v="lanelet"/>', "",
+        "holds no lanelet (no relation tagged type=lanelet with a left and a right way)",
+        "holds no lanelet (no relation tagged type=lanelet with a left and a right way)",
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+@pytest.mark.parametrize("damage", sorted(MAP_DAMAGE))
+def test_damaged_map_names_the_map_and_the_element(copy_root, damage, backend):
+    """These used to crash: KeyError/ValueError in the XML parser, a numpy broadcast error on lanelet2's empty
+    bounds; a map without lanelets gave scenes without a map."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        pytest.skip("lanelet2 is not installed")
+    old, new, xml_problem, lanelet2_problem = MAP_DAMAGE[damage]
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith(xml_problem if backend == "xml" else lanelet2_problem)
+
+
+def test_node_off_the_utm_zone_names_the_node(copy_root):
+    from datamodules.ind_map import load_lanelet_map
+
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    text, count = re.subn(r'(<node id="5" [^>]*lat=")[^"]*"', r'\g<1>95.0"', path.read_text())
+    assert count == 1
+    path.write_text(text)
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, "xml")
+    assert info.value.path == str(path) and info.value.problem.startswith("node 5: latitude out of range")
