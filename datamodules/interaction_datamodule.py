@@ -18,7 +18,7 @@ from datamodules.base import SPLITS, SettingsSceneDataModule
 from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.ind_extractor import IndSettings, recording_splits
-from datamodules.interaction_extractor import InteractionSettings, extract
+from datamodules.interaction_extractor import EXTRACTOR_VERSION, InteractionSettings, extract
 from datamodules.interaction_reader import case_files, recording_files
 from datamodules.levelx_datamodule import segmenter_values
 
@@ -106,6 +106,9 @@ class InteractionDataModule(SettingsSceneDataModule):
             map_backend=self.map_backend,
         )
 
+
+    def extractor_settings(self) -> dict:
+        return {**super().extractor_settings(), "interaction_extractor_version": EXTRACTOR_VERSION}
 
     def _keep(self, scenario: str) -> bool:
         return self.scenarios is None or scenario in self.scenarios or scenario.rsplit("_", 1)[0] in self.scenarios

@@ -17,6 +17,7 @@ frame, with the lanelet outlines as the drivable area.
 
 from __future__ import annotations
 
+import logging
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,7 +39,11 @@ from datamodules.interaction_reader import (
 from datamodules.scene import SceneArrays, make_scene
 from datamodules.vocabulary import DYNAMIC_AGENT_TYPES
 
+log = logging.getLogger(__name__)
+
 LAYOUTS = ("recordings", "cases")
+#: Bump when this module changes what it extracts (it keys the cache). 2: recordings' steps count from their start.
+EXTRACTOR_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -71,8 +76,11 @@ def load_map(settings: InteractionSettings, scenario: str) -> LaneletMap | None:
 
 def recording_from_tracks(name: str, tracks: InteractionTracks, lanelet_map: LaneletMap | None) -> Recording:
     """Layout A: one recording's tracks as the segmenter's :class:`Recording` (frames are the file's steps)."""
+    # The segmenter's frames count from the recording's start: timestamp_ms is only said to be 100 x frame_id in the
+    # official test file (INTERACTION_FORMAT.md: unverified for real files), and steps below 0 or far above it would
+    # drop rows from the time blocks or make them astronomically long.
     levelx = Tracks(
-        track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
+        track_id=tracks.track, frame=tracks.step - tracks.step.min(), x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
         vx=tracks.vx, vy=tracks.vy,
     )  # fmt: skip
     starts = np.flatnonzero(np.r_[True, tracks.track[1:] != tracks.track[:-1]])
@@ -80,7 +88,7 @@ def recording_from_tracks(name: str, tracks: InteractionTracks, lanelet_map: Lan
         prefix=name,
         recording_id=zlib.crc32(name.encode()) & 0x7FFFFFFF,
         frame_rate=tracks.frame_rate,
-        num_frames=int(tracks.step.max()) + 1,
+        num_frames=int(tracks.step.max() - tracks.step.min()) + 1,
         tracks=levelx,
         agent_type_per_track=tracks.agent_type[starts],
         lanelet_map=lanelet_map,
@@ -128,6 +136,7 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
     case_ends = np.r_[case_starts[1:], tracks.num_rows]
     seen: set[int] = set()
     scenes = []
+    too_short = 0
     for lo, hi in zip(case_starts, case_ends):
         case_id = int(tracks.case[lo])
         if case_id in seen:
@@ -139,6 +148,9 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
         t_index = np.searchsorted(t_starts, rows, side="right") - 1
         num_steps = observed + future
         k = tracks.step[rows] - first_step
+        if has_future_file and int(k.max()) + 1 < num_steps:
+            too_short += 1  # no agent can have the whole horizon: the case yields no scene
+            continue
         inside = k < num_steps
         states = np.zeros((len(t_starts), num_steps, 5))
         valid = np.zeros((len(t_starts), num_steps), bool)
@@ -189,6 +201,13 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
                 drivable_polygons=drivable,
             )
         )
+    if too_short:
+        what = (f"{too_short} of {len(case_starts)} cases span fewer than num_observed_frames + the horizon "
+                f"({observed} + {future} frames), so none of their agents can be scored")  # fmt: skip
+        if too_short == len(case_starts):
+            # Not one scene: a horizon longer than the release's cases (40 frames: 10 observed, 30 to predict).
+            raise DataError(path, f"{what}; INTERACTION's cases hold 40 frames, a 3 s horizon after 1 s observed")
+        log.warning("%s: %s; they are left out", path, what)
     return scenes
 
 

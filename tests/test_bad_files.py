@@ -234,3 +234,55 @@ def test_node_off_the_utm_zone_names_the_node(copy_root):
     with pytest.raises(DataError) as info:
         load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, "xml")
     assert info.value.path == str(path) and info.value.problem.startswith("node 5: latitude out of range")
+
+
+# --- INTERACTION ---------------------------------------------------------------------------------------------------
+
+
+def _interaction_scenes(root: Path, cache: Path, split: str = "train", **kwargs):
+    from datamodules.interaction_datamodule import InteractionDataModule
+    from datamodules.scene import SceneArrays
+
+    dm = InteractionDataModule(str(root), cache_dir=str(cache), preprocess_workers=1, **kwargs)
+    return [SceneArrays.load(f) for f in dm.scene_files(split)]
+
+
+def test_interaction_timestamps_need_not_start_at_zero(tmp_path):
+    """The notes leave timestamp_ms = 100 x frame_id unverified for real files. A recording whose clock starts
+    50 s before zero lost every row before zero (and the time blocks were cut from the wrong span)."""
+    import pandas as pd
+
+    clean = files.write_interaction_recording(tmp_path / "clean", duration_s=60.0)
+    shifted = tmp_path / "shifted"
+    shutil.copytree(clean, shifted)
+    for path in (shifted / "recorded_trackfiles" / files.SCENARIO).glob("*_tracks_000.csv"):
+        table = pd.read_csv(path)
+        table.assign(timestamp_ms=table.timestamp_ms - 50_000).to_csv(path, index=False)
+    expected = _interaction_scenes(clean, tmp_path / "c1")
+    got = _interaction_scenes(shifted, tmp_path / "c2")
+    assert expected and [s.scenario_id for s in got] == [s.scenario_id for s in expected]
+    for a, b in zip(got, expected):
+        np.testing.assert_array_equal(a.agent_history, b.agent_history)
+        np.testing.assert_array_equal(a.agent_future_mask, b.agent_future_mask)
+
+
+def test_interaction_cases_shorter_than_the_horizon(tmp_path, caplog):
+    """With the default 6 s horizon every 40-frame case was dropped without a word, and fit only said the split
+    yields no scenes; a single short case was dropped silently too."""
+    import logging
+
+    import pandas as pd
+
+    root = files.write_interaction_cases(tmp_path / "cases")
+    path = root / "train" / f"{files.SCENARIO}_train.csv"
+    with pytest.raises(DataError) as info:
+        _interaction_scenes(root, tmp_path / "c1", horizon_s=6.0)
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith("6 of 6 cases span fewer than num_observed_frames + the horizon (10 + 60 "
+                                         "frames), so none of their agents can be scored")  # fmt: skip
+    table = pd.read_csv(path)
+    table[(table.case_id != 2.0) | (table.frame_id <= 5)].to_csv(path, index=False)
+    with caplog.at_level(logging.WARNING, logger="datamodules.interaction_extractor"):
+        scenes = _interaction_scenes(root, tmp_path / "c2", horizon_s=3.0)
+    assert sorted(s.scenario_id[-2:] for s in scenes) == ["01", "03", "04", "05", "06"]
+    assert f"{path}: 1 of 6 cases span fewer than num_observed_frames + the horizon (10 + 30 frames)" in caplog.text
