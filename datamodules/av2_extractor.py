@@ -125,21 +125,32 @@ def read_tracks(parquet_path: str | Path) -> Av2Tracks:
     if table.num_rows == 0:
         raise DataError(path, "empty scene: the parquet has no track rows")
 
+    for name in REQUIRED_COLUMNS:
+        column = table.column(name)
+        if column.null_count:
+            row = int(np.argmax(column.is_null().to_numpy(zero_copy_only=False)))
+            raise DataError(path, f"row {row}: null {name} ({column.null_count} null value(s) in that column)")
+    timestep_type = table.schema.field("timestep").type
+    if not (pa.types.is_integer(timestep_type) or pa.types.is_floating(timestep_type)):
+        raise DataError(path, f"column 'timestep' holds {timestep_type}, not integers")
     try:
         ids = table.column("track_id").combine_chunks().dictionary_encode()
         track_index = ids.indices.to_numpy(zero_copy_only=False).astype(np.int64)
         track_ids = np.asarray(ids.dictionary.to_pylist(), dtype=str)
-        timestep = table.column("timestep").to_numpy().astype(np.int64)
+        timestep_values = table.column("timestep").to_numpy()
+        timestep = timestep_values.astype(np.int64)
         values = np.stack([table.column(c).to_numpy().astype(np.float64) for c in STATE_COLUMNS], axis=-1)
         scenario_values = pc.unique(table.column("scenario_id")).to_pylist()
         type_names = table.column("object_type").to_numpy(zero_copy_only=False)
         category_values = table.column("object_category").to_numpy()
     except (pa.ArrowException, TypeError, ValueError) as error:
         raise DataError(path, f"unexpected column types: {error}") from error
+    fractional = timestep != timestep_values
+    if fractional.any():
+        row = int(np.argmax(fractional))
+        raise DataError(path, f"row {row}: timestep {timestep_values[row]} is not a whole number")
     if len(scenario_values) != 1:
         raise DataError(path, f"expected one scenario_id, found {scenario_values[:5]}")
-    if pc.sum(pc.is_null(table.column("track_id"))).as_py():
-        raise DataError(path, "null track_id")
 
     if not np.isfinite(values).all():
         row = int(np.argwhere(~np.isfinite(values).all(axis=-1))[0, 0])

@@ -222,6 +222,18 @@ def _no_av(table: pa.Table) -> pa.Table:
     return table.filter(pc.not_equal(table.column("track_id"), "AV"))
 
 
+def _null_category(table: pa.Table) -> pa.Table:
+    values = table.column("object_category").to_pylist()
+    values[7] = None
+    return _set_column(table, "object_category", values)
+
+
+def _fractional_timestep(table: pa.Table) -> pa.Table:
+    values = table.column("timestep").to_numpy().astype(np.float64)
+    values[3] += 0.5
+    return table.set_column(table.column_names.index("timestep"), "timestep", pa.array(values))
+
+
 BAD_CASES = {
     "truncated": (None, "cannot read the parquet"),
     "missing_map": (None, "map JSON"),
@@ -230,6 +242,12 @@ BAD_CASES = {
     "nan_positions": (_nan_position, "non-finite ['position_x']"),
     "empty": (lambda t: t.slice(0, 0), "empty scene"),
     "no_av": (_no_av, "no ego track"),
+    # A null category read as a garbage integer (no agent scored); a timestep of 3.5 was truncated to 3.
+    "null_category": (_null_category, "row 7: null object_category (1 null value(s) in that column)"),
+    "fractional_timestep": (_fractional_timestep, "row 3: timestep 3.5 is not a whole number"),
+    "string_timestep": (lambda t: t.set_column(t.column_names.index("timestep"), "timestep",
+                                               pc.cast(t.column("timestep"), pa.string())),
+                        "column 'timestep' holds string, not integers"),
 }
 
 
