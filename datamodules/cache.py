@@ -5,15 +5,13 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 from datamodules.errors import DataError
 from datamodules.parallel import parallel_map
-from datamodules.scene import SceneArrays
+from datamodules.scene import SceneArrays, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -37,15 +35,7 @@ def settings_key(settings: dict) -> str:
 
 
 def write_json_atomic(path: Path, payload: object) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(payload, handle)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, lambda handle: handle.write(json.dumps(payload).encode()))
 
 
 Extractor = Callable[[Source], list[SceneArrays]]
@@ -76,6 +66,27 @@ def _process_source(extract: Extractor, source: Source, split_dir: Path, skip_ba
         record = {"scenes": names, "error": None}
     write_json_atomic(split_dir / "_done" / f"{source.source_id}.json", record)
     return record
+
+
+def _read_marker(marker: Path) -> dict | None:
+    """A completion marker's record, or None (with a warning) when it is not one: a crash can leave an empty or
+    garbled file where the rename reached the disk before the data."""
+    try:
+        record = json.loads(marker.read_bytes())
+        if isinstance(record, dict) and isinstance(record.get("scenes"), list) and "error" in record:
+            return record
+        problem = "not a marker record"
+    except (OSError, ValueError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        problem = str(error)
+    log.warning("ignoring the unreadable cache marker %s (%s); its source is extracted again", marker, problem)
+    return None
+
+
+def _nonempty(path: Path) -> bool:
+    try:
+        return path.stat().st_size > 0
+    except OSError:
+        return False
 
 
 def _process_job(job: tuple) -> dict:
@@ -139,7 +150,16 @@ class SceneCache:
         marker = split_dir / "_done" / f"{source.source_id}.json"
         if not marker.exists():
             return False
-        return skip_bad or not json.loads(marker.read_text())["error"]
+        record = _read_marker(marker)
+        if record is None:
+            return False
+        missing = [name for name in record["scenes"] if not _nonempty(split_dir / name)]
+        if missing:
+            # Deleted by hand, or emptied by a crash before the data reached the disk: extract the source again.
+            log.warning("%s lists %d scene file(s) that are missing or empty (first: %s); extracting %s again",
+                        marker, len(missing), missing[0], source.path)
+            return False
+        return skip_bad or not record["error"]
 
     def skipped_report(self, split: str) -> Path:
         """The JSON file listing the sources of ``split`` skipped as bad, with their reasons."""
@@ -149,7 +169,10 @@ class SceneCache:
         split_dir = self.split_dir(split)
         files, failures = [], []
         for source in sources:
-            record = json.loads((split_dir / "_done" / f"{source.source_id}.json").read_text())
+            marker = split_dir / "_done" / f"{source.source_id}.json"
+            record = _read_marker(marker)
+            if record is None:
+                raise DataError(marker, "cache marker missing or unreadable after the build; delete it to redo the source")
             if record["error"]:
                 if not skip_bad:
                     raise DataError(record.get("path", source.path), record.get("problem", record["error"]))

@@ -9,11 +9,13 @@ from __future__ import annotations
 import dataclasses
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from datamodules.errors import DataError
 from datamodules.vocabulary import default_agent_sizes
 
 #: Columns of ``agent_history`` and ``agent_future``.
@@ -111,28 +113,50 @@ class SceneArrays:
 
     def save(self, path: str | Path) -> None:
         """Write an ``.npz`` atomically: a temporary file in the same folder, then a rename."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         fields = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                np.savez(handle, **fields)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(path, lambda handle: np.savez(handle, **fields))
 
     @classmethod
     def load(cls, path: str | Path) -> "SceneArrays":
-        """Read an ``.npz`` written by :meth:`save` (no pickle is ever loaded)."""
-        with np.load(path, allow_pickle=False) as data:
-            values = {f.name: data[f.name] for f in dataclasses.fields(cls) if f.name in data.files}
+        """Read an ``.npz`` written by :meth:`save` (no pickle is ever loaded).
+
+        Raises
+        ------
+        DataError
+            The file is missing, truncated or not such an ``.npz``.
+        """
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                values = {f.name: data[f.name] for f in dataclasses.fields(cls) if f.name in data.files}
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as error:
+            raise DataError(path, f"unreadable scene file ({type(error).__name__}: {error}); delete it and its cache "
+                                  f"marker under _done/ to extract it again") from None  # fmt: skip
+        if "scenario_id" not in values:
+            raise DataError(path, "not a scene file (no scenario_id)")
         values["scenario_id"] = str(values["scenario_id"])
         values["ego_index"] = int(values["ego_index"])
         values["rotation"] = float(values["rotation"])
         values["has_future"] = bool(values["has_future"])
         return cls(**values)
+
+
+def write_atomic(path: Path, write) -> None:
+    """Write a file so that a reader finds the old one or the whole new one: ``write(handle)`` fills a temporary file
+    in the same folder, which is then renamed over ``path``.
+
+    There is no fsync (one per scene would slow preprocessing a lot), so a power loss can still leave a renamed file
+    empty; the cache's readers treat an empty or unreadable file as not written (:class:`datamodules.cache.SceneCache`).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            write(handle)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def limit_agents(scene: SceneArrays, max_agents: int) -> SceneArrays:

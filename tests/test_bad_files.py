@@ -286,3 +286,53 @@ def test_interaction_cases_shorter_than_the_horizon(tmp_path, caplog):
         scenes = _interaction_scenes(root, tmp_path / "c2", horizon_s=3.0)
     assert sorted(s.scenario_id[-2:] for s in scenes) == ["01", "03", "04", "05", "06"]
     assert f"{path}: 1 of 6 cases span fewer than num_observed_frames + the horizon (10 + 30 frames)" in caplog.text
+
+
+# --- the preprocessing cache ---------------------------------------------------------------------------------------
+
+def _marker(split_dir: Path) -> Path:
+    return next((split_dir / "_done").glob("*.json"))
+
+
+CACHE_DAMAGE = {
+    # damage: (what it does to the split's folder and first scene, the warning the next run logs)
+    # A crash after the rename reached the disk but before the data did leaves an empty file.
+    "empty marker": (lambda split_dir, scene: _marker(split_dir).write_bytes(b""), "ignoring the unreadable cache marker"),
+    "garbled marker": (lambda split_dir, scene: _marker(split_dir).write_text('{"scenes": ['),
+                       "ignoring the unreadable cache marker"),
+    "scene deleted": (lambda split_dir, scene: scene.unlink(), "lists 1 scene file(s) that are missing or empty"),
+    "empty scene": (lambda split_dir, scene: scene.write_bytes(b""), "lists 1 scene file(s) that are missing or empty"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("damage", sorted(CACHE_DAMAGE))
+def test_damaged_cache_is_rebuilt_not_trusted(copy_root, tmp_path, damage, caplog):
+    """Each of these used to crash the next run (JSONDecodeError) or the first epoch (FileNotFoundError, EOFError)."""
+    import logging
+
+    from datamodules.levelx_datamodule import RounDDataModule
+    from datamodules.scene import SceneArrays
+
+    def build():
+        dm = RounDDataModule(str(copy_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
+        return dm.cache.split_dir("train"), dm.scene_files("train")
+
+    split_dir, first = build()
+    expected = [SceneArrays.load(f).agent_history for f in first]
+    edit, warning = CACHE_DAMAGE[damage]
+    edit(split_dir, first[0])
+    with caplog.at_level(logging.WARNING, logger="datamodules.cache"):
+        _, again = build()
+    assert again == first and warning in caplog.text
+    for path, history in zip(again, expected):
+        np.testing.assert_array_equal(SceneArrays.load(path).agent_history, history)
+
+
+def test_truncated_scene_file_names_itself(tmp_path):
+    from datamodules.scene import SceneArrays
+
+    path = tmp_path / "scene.npz"
+    path.write_bytes(b"PK\x03\x04 half of a zip")
+    with pytest.raises(DataError) as info:
+        SceneArrays.load(path)
+    assert info.value.path == str(path) and info.value.problem.startswith("unreadable scene file (BadZipFile")
