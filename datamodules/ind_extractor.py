@@ -38,6 +38,7 @@ from datamodules.ind_map import (
 from datamodules.ind_reader import (
     DEFAULT_LOCATION_FOLDERS,
     check_against_meta,
+    check_recording_files,
     read_recording_meta,
     read_tracks,
     read_tracks_meta,
@@ -293,6 +294,7 @@ class Recording:
 def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
     fmt = levelx_format(settings.dataset)
     tracks_path, meta_path, rec_path, prefix = recording_paths(tracks_path)
+    check_recording_files(tracks_path, (meta_path, rec_path))
     rec = read_recording_meta(rec_path, fmt)
     tmeta = read_tracks_meta(meta_path, fmt)
     tracks = read_tracks(tracks_path, fmt)

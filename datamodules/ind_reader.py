@@ -90,7 +90,11 @@ class RecordingFiles:
 
 
 def recording_files(data_dir: str | Path) -> list[RecordingFiles]:
-    """The recordings under ``data_root/data``, sorted by id; a recording with a missing file is a DataError."""
+    """The recordings under ``data_root/data``, sorted by id (each named by its ``XX_tracks.csv``).
+
+    A recording that lacks one of its other files is still listed: reading it raises the DataError
+    (:func:`check_recording_files`), so that ``skip_bad`` skips that recording alone.
+    """
     data_dir = Path(data_dir)
     out = []
     for path in sorted(data_dir.glob("*_tracks.csv")):
@@ -98,14 +102,19 @@ def recording_files(data_dir: str | Path) -> list[RecordingFiles]:
         if not match:
             continue
         prefix = match.group(1)
-        files = RecordingFiles(
-            int(prefix), path, data_dir / f"{prefix}_tracksMeta.csv", data_dir / f"{prefix}_recordingMeta.csv"
+        out.append(
+            RecordingFiles(
+                int(prefix), path, data_dir / f"{prefix}_tracksMeta.csv", data_dir / f"{prefix}_recordingMeta.csv"
+            )
         )
-        for other in (files.tracks_meta, files.recording_meta):
-            if not other.exists():
-                raise DataError(other, f"missing (recording {prefix} has {path.name} but not this file)")
-        out.append(files)
     return sorted(out, key=lambda f: f.recording_id)
+
+
+def check_recording_files(tracks: Path, others: tuple[Path, ...]) -> None:
+    """A DataError for the first of ``others`` (the tracks file's metadata files) that does not exist."""
+    for other in others:
+        if not other.exists():
+            raise DataError(other, f"missing (recording {tracks.name.split('_')[0]} has {tracks.name} but not this file)")
 
 
 @dataclass

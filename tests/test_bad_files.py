@@ -336,3 +336,24 @@ def test_truncated_scene_file_names_itself(tmp_path):
     with pytest.raises(DataError) as info:
         SceneArrays.load(path)
     assert info.value.path == str(path) and info.value.problem.startswith("unreadable scene file (BadZipFile")
+
+
+def test_recording_without_its_tracks_meta_is_skipped_alone(copy_root, tmp_path):
+    """The listing used to raise for it, before skip_bad could apply: one recording's missing file stopped them all."""
+    import json
+
+    from datamodules.levelx_datamodule import RounDDataModule
+
+    for name in ("tracks", "tracksMeta", "recordingMeta"):
+        shutil.copy(_data(copy_root, f"00_{name}.csv"), _data(copy_root, f"01_{name}.csv"))
+    missing = _data(copy_root, "01_tracksMeta.csv")
+    missing.unlink()
+    settings = dict(cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
+    with pytest.raises(DataError) as info:
+        RounDDataModule(str(copy_root), **settings).scene_files("train")
+    assert info.value.path == str(missing) and info.value.problem == "missing (recording 01 has 01_tracks.csv but not this file)"
+    lenient = RounDDataModule(str(copy_root), skip_bad=True, **settings)
+    files_ = lenient.scene_files("train")
+    assert files_ and all(f.name.startswith("round-00-") for f in files_) and lenient.num_skipped == {"train": 1}
+    report = json.loads(lenient.cache.skipped_report("train").read_text())
+    assert report["skipped"] == [{"source_id": "01-train", "path": str(missing), "problem": info.value.problem}]
