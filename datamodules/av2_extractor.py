@@ -95,14 +95,17 @@ class Av2Tracks:
     category: np.ndarray  # (N,) int64 TrackCategory value
 
 
-def read_tracks(parquet_path: str | Path) -> Av2Tracks:
+def read_tracks(parquet_path: str | Path, max_rows: int | None = None) -> Av2Tracks:
     """Read a scenario parquet into a track grid, validating it.
+
+    ``max_rows``: refuse a file of more rows, before reading them (its footer says how many). The grid takes 110
+    steps per track, so a small compressed file of many short tracks can ask for GBs (the server bounds uploads).
 
     Raises
     ------
     DataError
-        Missing or unreadable (truncated, corrupt) file, missing columns, no rows, non-finite states, steps
-        outside ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
+        Missing or unreadable (truncated, corrupt) file, missing columns, no rows, more than ``max_rows`` rows,
+        non-finite states, steps outside ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
     """
     import pyarrow as pa
     import pyarrow.compute as pc
@@ -117,6 +120,8 @@ def read_tracks(parquet_path: str | Path) -> Av2Tracks:
         missing = [c for c in REQUIRED_COLUMNS if c not in names]
         if missing:
             raise DataError(path, f"missing column(s) {missing}; this is not an AV2 scenario parquet")
+        if max_rows is not None and parquet.metadata.num_rows > max_rows:
+            raise DataError(path, f"{parquet.metadata.num_rows} rows; at most {max_rows} are read")
         table = parquet.read(columns=list(REQUIRED_COLUMNS), use_threads=False)
     except DataError:
         raise
@@ -157,7 +162,7 @@ def read_tracks(parquet_path: str | Path) -> Av2Tracks:
         bad_cols = [c for c, ok in zip(STATE_COLUMNS, np.isfinite(values[row])) if not ok]
         raise DataError(
             path,
-            f"non-finite {bad_cols} for track {track_ids[track_index[row]]!r} at timestep {timestep[row]}",
+            f"non-finite {bad_cols} for track {str(track_ids[track_index[row]])!r} at timestep {timestep[row]}",
         )
     if timestep.min() < 0 or timestep.max() >= NUM_STEPS:
         raise DataError(path, f"timesteps span [{timestep.min()}, {timestep.max()}], outside [0, {NUM_STEPS})")
@@ -169,7 +174,7 @@ def read_tracks(parquet_path: str | Path) -> Av2Tracks:
     if int(valid_flat.sum()) != len(flat):
         counts = np.bincount(flat, minlength=num_tracks * NUM_STEPS)
         dup = int(np.argmax(counts > 1))
-        raise DataError(path, f"duplicate rows for track {track_ids[dup // NUM_STEPS]!r} at timestep {dup % NUM_STEPS}")
+        raise DataError(path, f"duplicate rows for track {str(track_ids[dup // NUM_STEPS])!r} at timestep {dup % NUM_STEPS}")
     states = np.zeros((num_tracks * NUM_STEPS, 5))
     states[flat] = values
 
@@ -283,6 +288,20 @@ def _interp_arc_padded(points: np.ndarray, lengths: np.ndarray, num: int) -> np.
     return anchors + (points[rows, tbins] - anchors) * s[..., None]
 
 
+def _interp_arc_lines(lines: list[np.ndarray], num: int) -> np.ndarray:
+    """:func:`_interp_arc_padded` of ``lines`` (N_i, D) of any lengths >= 2: (K, num, D). Padded in groups of
+    lengths within a factor of two, so that time and memory go with the points given rather than with the number of
+    lines times the longest (one boundary of 10,000 points among 2,000 short ones once took 40 s and 2 GB)."""
+    lengths = np.array([len(line) for line in lines], dtype=np.int64)
+    out = np.empty((len(lines), num, lines[0].shape[1]))
+    group = np.ceil(np.log2(lengths)).astype(np.int64)  # lengths in (2^(g-1), 2^g]
+    for g in np.unique(group):
+        members = np.flatnonzero(group == g)
+        padded, padded_lengths = _pad([lines[i] for i in members])
+        out[members] = _interp_arc_padded(padded, padded_lengths, num)
+    return out
+
+
 def _pad(lines: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
     lengths = np.array([len(line) for line in lines], dtype=np.int64)
     dim = lines[0].shape[1]
@@ -340,15 +359,16 @@ def nearby_lines(lines: list[np.ndarray], center: np.ndarray, radius_m: float) -
     point lies within ``radius_m`` of ``center`` by the L-infinity norm (a line of one point is tested as it is)."""
     if not lines:
         return np.zeros(0, dtype=bool)
-    padded, lengths = _pad([np.asarray(line, dtype=np.float64) for line in lines])
+    # The test is in 2D: z is dropped first, so that lines with and without z can be tested together.
+    lines = [np.asarray(line, dtype=np.float64)[:, :2] for line in lines]
     center = np.asarray(center, dtype=np.float64).reshape(-1)[:2]
-    regular = lengths >= 2
+    regular = np.array([len(line) >= 2 for line in lines])
     near = np.zeros(len(lines), dtype=bool)
     if regular.any():
-        resampled = _interp_arc_padded(padded[regular, :, :2], lengths[regular], NEARBY_INTERP_POINTS)
+        resampled = _interp_arc_lines([lines[i] for i in np.flatnonzero(regular)], NEARBY_INTERP_POINTS)
         near[regular] = (np.abs(resampled - center).max(axis=-1).min(axis=-1)) < radius_m
     for i in np.flatnonzero(~regular):
-        near[i] = np.abs(padded[i, 0, :2] - center).max() < radius_m
+        near[i] = np.abs(lines[i][0] - center).max() < radius_m
     return near
 
 
@@ -360,8 +380,8 @@ def lane_centerlines(boundaries: list[tuple[np.ndarray, np.ndarray]]) -> list[np
     out: list[np.ndarray | None] = [None] * len(boundaries)
     regular = [i for i, (left, right) in enumerate(boundaries) if len(left) >= 2 and len(right) >= 2]
     if regular:
-        padded, lengths = _pad([np.asarray(boundaries[i][side], np.float64) for side in (0, 1) for i in regular])
-        resampled = _interp_arc_padded(padded, lengths, CENTERLINE_POINTS)
+        sides = [np.asarray(boundaries[i][side], np.float64) for side in (0, 1) for i in regular]
+        resampled = _interp_arc_lines(sides, CENTERLINE_POINTS)
         mid = (resampled[: len(regular)] + resampled[len(regular) :]) / 2.0
         for j, i in enumerate(regular):
             out[i] = mid[j, :, :2]
@@ -429,8 +449,14 @@ def extract_scenario(
     map_radius_m: float = 150.0,
     max_polyline_points: int = 20,
     include_lane_boundaries: bool = True,
+    include_drivable_area: bool = True,
 ) -> SceneArrays:
     """One AV2 scenario folder to its scene (see the module docstring for the rules).
+
+    Parameters
+    ----------
+    include_drivable_area : the off-road metric's drivable-area polygons. The encoder does not read them, and the
+        server leaves them out: padded to the longest ring, a map of many small rings and one long one costs GBs.
 
     Raises
     ------
@@ -473,7 +499,8 @@ def extract_scenario(
         lines = map_polylines(static_map, ego_xy, map_radius_m, include_lane_boundaries)
         # The off-road rate's drivable area: av2's own drivable-area polygons (AV2 records no agent sizes, so the
         # boxes take the class defaults).
-        drivable = [np.asarray(area.xyz[:, :2], dtype=np.float64) for area in static_map.get_scenario_vector_drivable_areas()]
+        areas = static_map.get_scenario_vector_drivable_areas() if include_drivable_area else []
+        drivable = [np.asarray(area.xyz[:, :2], dtype=np.float64) for area in areas]
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
         raise DataError(map_path, f"malformed map content: {type(error).__name__}: {error}") from error
 

@@ -35,6 +35,7 @@ from serve.admission import Reason, Rejected
 from serve.auth import ApiKeyMiddleware, load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
+    MapArrays,
     RequestError,
     plan_to_scene,
     trajectories_to_request_frame,
@@ -54,6 +55,7 @@ from serve.metrics import Metrics
 from serve.runtime import ArtifactError, InputSettings, Runtime, encoder_inputs
 from serve.scene_view import scene_view
 from serve.schemas import (
+    MAX_COORDINATE_M,
     ErrorBody,
     ForecastRequest,
     ForecastResponse,
@@ -61,6 +63,8 @@ from serve.schemas import (
     SessionCreate,
     SessionCreated,
     ValidationErrorBody,
+    check_near_ego,
+    first_unphysical_row,
 )
 from serve.sessions import SessionNotFound, SessionStore
 
@@ -312,29 +316,51 @@ def _add_request_schemas(app: FastAPI, *models) -> None:
     app.openapi = openapi
 
 
-def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings):
+def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings, max_agents: int = 256):
     """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario, with the manifest's input
-    settings (those of the DataModule the model was trained with); DataError on bad input."""
-    from datamodules.av2_extractor import extract_scenario, read_tracks
+    settings (those of the DataModule the model was trained with): the scene and the parquet's tracks; DataError on
+    bad input. A parquet of more rows than ``max_agents`` full tracks is refused before it is read."""
+    from datamodules.av2_extractor import NUM_STEPS, extract_scenario, read_tracks
     from datamodules.errors import DataError
 
     with tempfile.TemporaryDirectory(prefix="vrd-av2-") as tmp:
         staging = Path(tmp) / "upload.parquet"
         staging.write_bytes(parquet_bytes)
-        scenario_id = read_tracks(staging).scenario_id
+        tracks = read_tracks(staging, max_rows=max_agents * NUM_STEPS)
+        scenario_id = tracks.scenario_id
         if not _SAFE_ID.match(scenario_id) or scenario_id in (".", ".."):
             raise DataError("scenario", f"scenario_id {scenario_id!r} is not a plain identifier")
         folder = Path(tmp) / scenario_id
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
         (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes)
-        return extract_scenario(
+        scene = extract_scenario(
             folder,
             num_history_steps=inputs.num_history_steps,
             map_radius_m=inputs.map_radius_m,
             max_polyline_points=inputs.max_polyline_points,
             include_lane_boundaries=inputs.include_lane_boundaries,
+            include_drivable_area=False,  # for the off-road metric only; padded, it can cost GBs (see the docstring)
         )
+    return scene, tracks
+
+
+def _check_av2_bounds(tracks, scene) -> None:
+    """The JSON route's physical bounds on an AV2 upload: every observed row of the parquet (the history rows that
+    :func:`serve.client.av2_request` would send), and the scene's map points; a 422 naming the track and timestep."""
+    from datamodules.av2_extractor import EGO_TRACK_ID, PRESENT_INDEX, STATE_COLUMNS
+    from datamodules.scene import to_dataset_frame
+
+    ego = int(np.flatnonzero(tracks.track_ids == EGO_TRACK_ID)[0])  # extract_scenario has checked it is there
+    track, step = np.nonzero(tracks.valid[:, : PRESENT_INDEX + 1])
+    found = first_unphysical_row(tracks.states[track, step], tracks.states[ego, PRESENT_INDEX, :2], STATE_COLUMNS)
+    if found is not None:
+        i, problem = found
+        where = f"track {str(tracks.track_ids[track[i]])!r} at timestep {step[i]}"
+        raise RequestError(("body", "scenario"), f"{where}: {problem}")
+    points = to_dataset_frame(scene.map_points[scene.map_point_mask].astype(np.float64), scene.origin, scene.rotation)
+    if not (np.abs(points) <= MAX_COORDINATE_M).all():  # False for NaN too
+        raise RequestError(("body", "map"), f"a map point near the ego is not finite or beyond +-{MAX_COORDINATE_M:g} m")
 
 
 # --- the app -------------------------------------------------------------------------------------------------------
@@ -564,7 +590,12 @@ def create_app(
         started, arrived = time.perf_counter(), time.monotonic()
         with admitted() as ticket:  # a full queue answers at once, before the body is read and parsed
             reading = time.perf_counter()
-            raw = await request.body()  # the size limit applies while this streams in
+            # The size limit applies while this streams in, and so does the queue timeout: a body still arriving
+            # then would be turned away anyway, and a client that sends it slowly must not hold its place.
+            try:
+                raw = await asyncio.wait_for(request.body(), settings.queue_timeout_ms / 1e3 - (time.monotonic() - arrived))
+            except asyncio.TimeoutError:
+                raise batcher.late(time.monotonic() - arrived) from None
             submitted = time.monotonic()
             metrics.observe_stage("read", time.perf_counter() - reading)
             body = await featurizer.featurize(raw, arrived)
@@ -598,6 +629,11 @@ def create_app(
         with admitted() as ticket:
             parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
             scene, featurize_s = await on_cpu(featurize_av2, parquet_bytes, map_bytes, arrived)
+            if plan_points is not None:
+                try:  # the JSON route's validator: the plan near the ego's present (the scene's origin)
+                    check_near_ego([plan_points], scene.origin, ["ego_plan"])
+                except ValueError as error:
+                    raise RequestError(("body", "ego_plan"), str(error)) from None
             plan = None if plan_points is None else plan_to_scene(plan_points, scene)
             result = await run_forecast(scene, horizon_s, num_worlds, plan, arrived + featurize_s, ticket)
         present = np.flatnonzero(scene.agent_history_mask[:, -1])
@@ -621,7 +657,7 @@ def create_app(
             body = _av2_session_map(body.av2_map)
         if len(body.lanes) + len(body.crosswalks) > settings.max_polylines:
             raise RequestError(("body", "lanes"), f"more than {settings.max_polylines} lanes and crosswalks")
-        return body
+        return MapArrays.of(body)
 
     @app.post("/v1/sessions", status_code=201, response_model=SessionCreated,
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))
@@ -635,10 +671,13 @@ def create_app(
         )
 
     @app.post("/v1/sessions/{session_id}/observe", response_model=ForecastResponse,
-              responses=_responses(*_COMMON, 404, 422, 503))
-    async def observe(request: Request, session_id: str, frame: ObserveRequest):
+              openapi_extra=_request_body_schema("ObserveRequest"), responses=_responses(*_COMMON, 404, 422, 503))
+    async def observe(request: Request, session_id: str):
         """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
         started, arrived = time.perf_counter(), time.monotonic()
+        # Parsed as the other JSON routes parse: a body that is not JSON (not UTF-8, nested too deep) is a 422
+        # saying why, where FastAPI's own body parsing answered 400 "There was an error parsing the body".
+        frame = _parse(ObserveRequest, await request.body())
         session = sessions.get(session_id)
         check_scene_options(limits, frame, len(frame.agents), 0)
 
@@ -646,6 +685,7 @@ def create_app(
             batcher.check_deadline(arrived)
             t0 = time.perf_counter()
             window = session.observe(frame.agents)
+            _check_window_near_ego(window)
             scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
                                     runtime.inputs, max_polylines=settings.max_polylines)
             plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
@@ -666,7 +706,7 @@ def create_app(
         sessions.delete(session_id)
         return Response(status_code=204)
 
-    _add_request_schemas(app, ForecastRequest, SessionCreate)
+    _add_request_schemas(app, ForecastRequest, SessionCreate, ObserveRequest)
     lifecycle.ready = True  # loaded and warmed; the lifespan's shutdown clears it
     return app
 
@@ -684,12 +724,13 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
     from datamodules.errors import DataError
 
     try:
-        scene = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs)
+        scene, tracks = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs, settings.max_agents)
     except DataError as error:
         field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
         raise RequestError(("body", field), error.problem) from error
     except (ValueError, KeyError, TypeError, IndexError, AttributeError, OSError) as error:
         raise RequestError(("body", "scenario"), f"{type(error).__name__}: {error}") from error
+    _check_av2_bounds(tracks, scene)
     if scene.num_agents > settings.max_agents:
         raise RequestError(("body", "scenario"), f"{scene.num_agents} tracks; at most {settings.max_agents}")
     if scene.num_polylines > settings.max_polylines:
@@ -697,15 +738,56 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
     return scene
 
 
+def _check_window_near_ego(window) -> None:
+    """A session's window held to the bound on a request's history rows (near the ego's present): a 422 naming the
+    agent and the frame, as ``POST /v1/forecast`` of the same window would answer. The frame is already recorded, so
+    after a jump of the ego (a reset frame), frames are refused until the rows before it have left the window."""
+    agent, step = np.nonzero(window.valid)
+    found = first_unphysical_row(window.states[agent, step], window.states[window.ego_index, -1, :2])
+    if found is not None:
+        i, problem = found
+        frames_ago = window.valid.shape[1] - 1 - int(step[i])
+        raise RequestError(("body", "agents", int(agent[i]), "state"),
+                           f"{window.track_ids[agent[i]]!r} {frames_ago} frames ago: {problem}")
+
+
 def _av2_session_map(av2_map: dict) -> SessionCreate:
-    """An AV2 map JSON object as a session's lanes (their boundaries) and crosswalks (their edges)."""
+    """An AV2 map JSON object as a session's lanes (their boundaries) and crosswalks (their edges); a 422 locating
+    each bad value in the AV2 map (e.g. ``av2_map.lane_segments.<id>.left_lane_boundary.3.x``)."""
     from serve.client import av2_map_lanes
 
     try:
         lanes, crosswalks = av2_map_lanes(av2_map)
-        return SessionCreate.model_validate({"lanes": lanes, "crosswalks": crosswalks})
-    except (KeyError, TypeError, ValueError, AttributeError) as error:  # pydantic's ValidationError is a ValueError
+    except (KeyError, TypeError, ValueError, AttributeError) as error:
         raise RequestError(("body", "av2_map"), f"not an AV2 map: {type(error).__name__}: {error}") from error
+    try:
+        return SessionCreate.model_validate({"lanes": lanes, "crosswalks": crosswalks})
+    except ValidationError as error:
+        raise RequestValidationError(
+            [{**e, "loc": ("body", "av2_map", *_av2_map_loc(e["loc"], av2_map))} for e in body_errors(error)]
+        ) from None
+
+
+#: A session map's field -> the AV2 map JSON's name for it (see :func:`serve.client.av2_map_lanes`).
+_AV2_MAP_NAMES = {"lanes": "lane_segments", "crosswalks": "pedestrian_crossings",
+                  "left_boundary": "left_lane_boundary", "right_boundary": "right_lane_boundary"}
+
+
+def _av2_map_loc(loc: tuple, av2_map: dict) -> tuple:
+    """The location of a validation error of :func:`serve.client.av2_map_lanes`'s fields (``body``, ``lanes``, 3,
+    ``left_boundary``, 7, 0) in the AV2 map it came from (``lane_segments``, <the 4th lane's key>,
+    ``left_lane_boundary``, 7, ``x``)."""
+    if len(loc) < 3:
+        return tuple(loc[1:])
+    _, section, index, *rest = loc
+    out = [_AV2_MAP_NAMES[section], list(av2_map[_AV2_MAP_NAMES[section]])[index]]
+    if rest[:1] == ["edges"] and len(rest) > 1:  # (edge1, edge2) is the tuple ``edges``
+        rest = [f"edge{rest[1] + 1}", *rest[2:]]
+    if rest:
+        out.append(_AV2_MAP_NAMES.get(rest[0], rest[0]))
+    out += rest[1:2]  # the point
+    out += ["xyz"[c] for c in rest[2:3] if isinstance(c, int)]  # its coordinate
+    return tuple(out)
 
 
 def _warmup(runtime: Runtime) -> None:

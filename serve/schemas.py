@@ -9,8 +9,9 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validat
 
 from datamodules.vocabulary import AgentType
 
-#: A finite float: NaN and +-inf are rejected with a 422 naming the field.
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+#: A finite float: NaN and +-inf are rejected with a 422 naming the field. Strict: a JSON number only (an integer
+#: too), not ``true`` or ``"3"``, which pydantic's lax mode would take for 1.0 and 3.0.
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 
 # Physical bounds: past them a request is a 422 naming the field, never a forecast that overflows.
 #: Any fixed metric frame: UTM-sized coordinates fit.
@@ -22,15 +23,33 @@ MAX_HEADING_RAD = 7.0
 #: History rows and ego-plan points farther than this from the ego's present position are refused.
 MAX_DISTANCE_FROM_EGO_M = 1000.0
 
-Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M, allow_inf_nan=False)]
-Speed = Annotated[float, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS, allow_inf_nan=False)]
-Heading = Annotated[float, Field(ge=-MAX_HEADING_RAD, le=MAX_HEADING_RAD, allow_inf_nan=False)]
+Coordinate = Annotated[Finite, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
+Speed = Annotated[Finite, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
+Heading = Annotated[Finite, Field(ge=-MAX_HEADING_RAD, le=MAX_HEADING_RAD)]
 #: One 10 Hz history row: x, y, heading (rad), vx, vy, in the caller's metric frame.
 StateRow = tuple[Coordinate, Coordinate, Heading, Speed, Speed]
 #: A map point: x, y, and optionally z (AV2 maps give z; it enters the arc length of av2's centerline resampling).
 #: One list of 2 or 3 rather than a union of two tuples: a union validates each point twice, and maps are thousands.
 Point = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
 Point2 = tuple[Coordinate, Coordinate]
+
+
+def first_unphysical_row(rows: np.ndarray, ego_xy, columns=("x", "y", "heading", "vx", "vy")) -> tuple[int, str] | None:
+    """The first of (N, 5) state rows outside the bounds above (each column's, then the distance from ``ego_xy``)
+    and what is wrong with it, named by ``columns``; None when every row is within. For states that do not come
+    through the JSON fields (an AV2 upload's parquet)."""
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 5)
+    limits = np.array([MAX_COORDINATE_M, MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS, MAX_SPEED_MPS])
+    within = np.abs(rows) <= limits  # False for NaN too
+    distance = np.hypot(rows[:, 0] - ego_xy[0], rows[:, 1] - ego_xy[1])
+    bad = np.flatnonzero(~within.all(axis=1) | ~(distance <= MAX_DISTANCE_FROM_EGO_M))
+    if not len(bad):
+        return None
+    i = int(bad[0])
+    if within[i].all():
+        return i, f"{distance[i]:.4g} m from the ego's present position; at most {MAX_DISTANCE_FROM_EGO_M:g} m"
+    c = int(np.argmin(within[i]))
+    return i, f"{columns[c]} is {rows[i, c]:.6g}; the bound is +-{limits[c]:g}"
 
 
 def check_near_ego(row_lists, ego_xy, names) -> None:
@@ -129,7 +148,7 @@ def _horizon_on_grid(value: float) -> float:
 
 #: Forecast options shared by ``POST /v1/forecast`` and a session's frame.
 Horizon = Annotated[Finite, AfterValidator(_horizon_on_grid)]
-NumWorlds = Annotated[int, Field(ge=1, le=6)]
+NumWorlds = Annotated[int, Field(ge=1, le=6, strict=True)]
 EgoPlan = Annotated[
     Optional[list[Point2]],
     Field(default=None, min_length=1, description="the ego's future at 10 Hz after the present, same frame as agents"),

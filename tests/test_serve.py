@@ -211,6 +211,55 @@ def test_crosswalk_polygon_is_its_av2_edges():
         CrosswalkIn(polygon=crossing.polygon.tolist(), edges=(edge1.tolist(), edge2.tolist()))
 
 
+def test_lanes_by_centerline_and_by_boundaries_mix(client):
+    """One request may give some lanes by centerline and others by boundaries ([x, y] or [x, y, z] points): its map is
+    the centerline lanes' followed by the boundary lanes' as the extractor's own function gives them."""
+    from serve.featurize import request_to_scene
+    from serve.schemas import ForecastRequest
+
+    inputs = client.app.state.runtime.inputs
+    body = make_request(num_agents=3)
+    by_centerline = {**body, "crosswalks": []}
+    edges = [to_world([[x, y] for x in range(-50, 51, 10)]).tolist() for y in (5.25, 8.75)]
+    by_boundaries = {**body, "lanes": [{"left_boundary": [[*p, 1.0] for p in edges[0]], "right_boundary": edges[1]}]}
+    mixed = {**body, "lanes": body["lanes"] + by_boundaries["lanes"]}
+    response = client.post("/v1/forecast", json=mixed)
+    assert response.status_code == 200, response.text
+    scenes = [request_to_scene(ForecastRequest.model_validate(b), inputs) for b in (mixed, by_centerline, by_boundaries)]
+    for name in ("map_points", "map_point_mask", "map_type"):
+        np.testing.assert_array_equal(getattr(scenes[0], name),
+                                      np.concatenate([getattr(scenes[1], name), getattr(scenes[2], name)]), err_msg=name)
+
+
+def test_resampling_a_map_costs_its_points_not_lines_times_the_longest(monkeypatch):
+    """One line of 10,000 points among 300 short ones: av2's rule and centerlines (by av2's interp_arc) on each, with
+    padded arrays of at most twice the points given. Padded all to the longest, a 274 KB request of 2,048
+    boundaries once took 40 s and 2 GB to featurize."""
+    from av2.geometry.interpolate import interp_arc
+
+    from datamodules import av2_extractor
+
+    rng = np.random.default_rng(0)
+    lines = [np.cumsum(rng.normal(size=(n, 3)), axis=0) for n in [10_000] + [2, 3, 5, 17, 64, 65] * 50]
+    padded_cells = []
+    padded = av2_extractor._interp_arc_padded
+
+    def recording(points, lengths, num):
+        padded_cells.append(points.shape[0] * points.shape[1])
+        return padded(points, lengths, num)
+
+    monkeypatch.setattr(av2_extractor, "_interp_arc_padded", recording)
+    center, radius = np.array([1.0, -2.0]), 4.0
+    near = av2_extractor.nearby_lines(lines, center, radius)
+    expected = [np.abs(interp_arc(50, line[:, :2]) - center).max(axis=1).min() < radius for line in lines]
+    np.testing.assert_array_equal(near, expected)
+    assert 0 < near.sum() < len(lines)
+    pairs = list(zip(lines[::2], lines[1::2]))
+    for (left, right), got in zip(pairs, av2_extractor.lane_centerlines(pairs)):
+        np.testing.assert_allclose(got, ((interp_arc(10, left) + interp_arc(10, right)) / 2)[:, :2], atol=1e-9)
+    assert sum(padded_cells) <= 2 * 2 * sum(len(line) for line in lines)  # two calls, each within 2x
+
+
 def test_client_request_featurizes_like_the_extractor(export_artifacts, av2_scenes):
     """serve.client.av2_request through the JSON featurizer gives the AV2 extractor's scene, array for array."""
     from datamodules.av2_extractor import extract_scenario
@@ -288,6 +337,12 @@ def bad_requests():
     yield "far from ego", edit(far), "agents"
     yield "lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [-1e300, 0])), "centerline"
     yield "plan far", edit(lambda b: b.update(ego_plan=[[9e6, 9e6]])), "ego_plan"
+    # Numbers are JSON numbers: pydantic's lax mode once took true for 1.0 and "3" for 3.0.
+    yield "bool coordinate", edit(lambda b: row(b, [True, False, 0, 0, 0])), "history"
+    yield "string number", edit(lambda b: row(b, ["3", 0, 0, 0, 0])), "history"
+    yield "bool lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [False, False])), "centerline"
+    yield "string horizon", edit(lambda b: b.update(horizon_s="3")), "horizon_s"
+    yield "bool worlds", edit(lambda b: b.update(num_worlds=True)), "num_worlds"
 
 
 @pytest.mark.parametrize("name, body, field", list(bad_requests()), ids=[b[0] for b in bad_requests()])
@@ -363,6 +418,96 @@ def test_av2_upload_on_the_real_scenario(client, real_av2_dir):
         assert response.status_code == 422, response.text
         assert field in json.dumps(response.json()["detail"])
     assert client.post("/v1/forecast/av2", files={"map": files["map"]}).status_code == 422
+
+
+def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
+    """The JSON route's bounds hold for a parquet's observed rows, the map near the ego and the ego_plan: a 422 naming
+    the track and the timestep (once served, with a car at x = 1e12 m: a forecast of garbage)."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from datamodules.av2_extractor import scenario_files
+
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    table = pq.read_table(parquet)
+    row = next(i for i, (track, step) in enumerate(zip(table["track_id"].to_pylist(), table["timestep"].to_pylist()))
+               if track != "AV" and step == 7)
+    track = table["track_id"][row].as_py()
+    ego = [i for i, t in enumerate(table["track_id"].to_pylist()) if t == "AV"]
+    ego_x = table["position_x"][ego[49]].as_py()
+
+    def with_value(column: str, value: float) -> bytes:
+        values = table[column].to_numpy().copy()
+        values[row] = value
+        out = io.BytesIO()
+        pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(values)), out)
+        return out.getvalue()
+
+    for column, value, says in (("position_x", 1e12, "position_x is 1e+12; the bound is +-1e+07"),
+                                ("velocity_y", -150.0, "velocity_y is -150; the bound is +-100"),
+                                ("position_x", ego_x + 5000.0, "m from the ego's present position; at most 1000 m")):
+        files = {"scenario": with_value(column, value), "map": map_json.read_bytes()}
+        response = client.post("/v1/forecast/av2", files=files)
+        assert response.status_code == 422, response.text[:300]
+        [issue] = response.json()["detail"]
+        assert issue["loc"] == ["body", "scenario"] and issue["msg"].startswith(f"track '{track}' at timestep 7: ")
+        assert says in issue["msg"]
+    far_plan = json.dumps([[ego_x + 5000.0, table["position_y"][ego[49]].as_py()]])
+    response = client.post("/v1/forecast/av2", files={"scenario": parquet.read_bytes(), "map": map_json.read_bytes()},
+                           data={"ego_plan": far_plan})
+    assert response.status_code == 422, response.text[:300]
+    assert response.json()["detail"] == [{"loc": ["body", "ego_plan"], "type": "value_error", "msg":
+                                          "ego_plan[0] is 5000 m from the ego's present position; at most 1000 m"}]
+    vector_map = json.loads(map_json.read_text())
+    for lane in vector_map["lane_segments"].values():  # every lane's left boundary far out: the near ones too
+        lane["left_lane_boundary"] = [{"x": 1e30, "y": 0.0, "z": 0.0}] * 3
+    response = client.post("/v1/forecast/av2", files={"scenario": parquet.read_bytes(), "map": json.dumps(vector_map)})
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "map"], response.text[:300]
+
+
+def test_av2_upload_of_more_rows_than_max_agents_tracks_is_refused_unread(client, real_av2_dir):
+    """The track grid takes 110 steps a track: 100,000 one-row tracks before the window (a 0.28 MB parquet) once
+    took 9.9 s and 1.3 GB, and were served. A file of more rows than max_agents full tracks is refused by its footer."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from datamodules.av2_extractor import NUM_STEPS, scenario_files
+
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    table = pq.read_table(parquet)
+    ego = table.filter(pa.compute.equal(table["track_id"], "AV"))
+    limit = client.app.state.settings.max_agents * NUM_STEPS
+    extra = ego.slice(0, 1).take(np.zeros(limit, dtype=np.int64))  # step 0: before the window, so never an agent
+    extra = extra.set_column(extra.column_names.index("track_id"), "track_id", pa.array([f"t{i}" for i in range(limit)]))
+    out = io.BytesIO()
+    pq.write_table(pa.concat_tables([ego, extra]), out)
+    response = client.post("/v1/forecast/av2", files={"scenario": out.getvalue(), "map": map_json.read_bytes()})
+    assert response.status_code == 422, response.text[:300]
+    assert response.json()["detail"] == [{"loc": ["body", "scenario"], "type": "value_error",
+                                          "msg": f"{limit + ego.num_rows} rows; at most {limit} are read"}]
+
+
+def test_av2_upload_does_not_pad_the_drivable_area(client, real_av2_dir):
+    """The drivable area is the off-road metric's, which the server does not compute: an upload's scene leaves it out.
+    Padded to the longest ring, 2,000 triangles and one ring of 20,000 points near the ego (a 1.6 MB map) once cost
+    9 s and 0.7 GB, and an 8 MB map could take tens of GB."""
+    from serve.app import _scene_from_av2_upload
+
+    from datamodules.av2_extractor import scenario_files
+
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    vector_map = json.loads(map_json.read_text())
+    near_ego = (-432.5, 1344.0)  # the AV at the present
+    ring = [{"x": near_ego[0] + 10 * math.cos(a), "y": near_ego[1] + 10 * math.sin(a), "z": 0.0}
+            for a in np.linspace(0, 6, 2000)]
+    triangle = [{"x": near_ego[0] + dx, "y": near_ego[1] + dy, "z": 0.0} for dx, dy in ((0, 0), (1, 0), (0, 1))]
+    vector_map["drivable_areas"] = {str(i): {"id": i, "area_boundary": ring if i == 0 else triangle} for i in range(201)}
+    scene, _ = _scene_from_av2_upload(parquet.read_bytes(), json.dumps(vector_map).encode(), client.app.state.runtime.inputs)
+    assert scene.drivable_points.shape[0] == 0 and scene.num_polylines > 0
 
 
 def test_start_up_fails_clearly_on_bad_artifacts(export_artifacts, tmp_path):

@@ -123,6 +123,69 @@ def test_session_limits_and_errors(client):
     client.delete(f"/v1/sessions/{session_id}")
 
 
+@pytest.mark.parametrize("av2_map, loc", [
+    ({}, ["body", "av2_map"]),  # no lane_segments: not an AV2 map (av2's from_json requires them too)
+    ({"drivable_areas": {}}, ["body", "av2_map"]),
+    ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": [{"x": 0, "y": 0}, {"x": 1, "y": 1e300}],
+                              "right_lane_boundary": [{"x": 0, "y": 3}]}}},
+     ["body", "av2_map", "lane_segments", "7", "left_lane_boundary", 1, "y"]),
+    ({"lane_segments": {}, "pedestrian_crossings": {"9": {"id": 9, "edge1": [{"x": 0, "y": 0}],
+                                                          "edge2": [{"x": 0, "y": 0}, {"x": 1, "y": 0, "z": 2e7}]}}},
+     ["body", "av2_map", "pedestrian_crossings", "9", "edge2", 1, "z"]),
+])
+def test_a_bad_av2_map_is_a_422_located_in_the_map(client, av2_map, loc):
+    response = client.post("/v1/sessions", json={"av2_map": av2_map})
+    assert response.status_code == 422, response.text
+    assert [e["loc"] for e in response.json()["detail"]] == [loc]
+
+
+@pytest.mark.parametrize("raw", [b"\x1f\x8b\x08\x00 gzip", b"[" * 5000, b"{"], ids=["not utf-8", "too deep", "cut"])
+def test_a_frame_that_is_not_json_is_a_422_saying_so(client, raw):
+    """As on the other JSON routes (FastAPI's own body parsing once answered 400 "There was an error parsing the
+    body" to the first two)."""
+    session_id = client.post("/v1/sessions", json={}).json()["session_id"]
+    response = client.post(f"/v1/sessions/{session_id}/observe", content=raw, headers={"content-type": "application/json"})
+    assert response.status_code == 422, response.text
+    [issue] = response.json()["detail"]
+    assert issue["loc"] == ["body"] and issue["type"] == "json_invalid" and issue["msg"].startswith("Invalid JSON: ")
+    client.delete(f"/v1/sessions/{session_id}")
+
+
+def test_a_session_keeps_its_map_as_arrays(client):
+    """A session holds its map's points as float64 arrays, 24 bytes a point: the parsed JSON took about five times
+    that (39 MB for a 7.4 MB map), in each of up to max_sessions sessions."""
+    line = [[0.5 * i, 0.25 * i] for i in range(1000)]
+    body = {"lanes": [{"centerline": line}, {"left_boundary": line, "right_boundary": [[*p, 1.0] for p in line]}],
+            "crosswalks": [{"polygon": line[:6]}]}
+    session_id = client.post("/v1/sessions", json=body).json()["session_id"]
+    kept = client.app.state.sessions.get(session_id).map_source
+    arrays = [kept.lanes[0].centerline, kept.lanes[1].left_boundary, kept.lanes[1].right_boundary, *kept.crosswalks[0].edges]
+    assert all(isinstance(a, np.ndarray) and a.dtype == np.float64 for a in arrays)
+    assert sum(a.nbytes for a in arrays) == 24 * (3 * 1000 + 6)
+    np.testing.assert_array_equal(kept.lanes[1].right_boundary, [[*p, 1.0] for p in line])
+    assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
+
+
+def test_a_window_is_held_to_the_bound_on_history_rows(client):
+    """After a jump of the ego by 2 km, the window holds rows 2 km from its present: a 422 naming the agent, as the
+    stateless route answers for that window, until they have left it (once, forecast and served)."""
+    session_id = client.post("/v1/sessions", json={}).json()["session_id"]
+
+    def frame(x):
+        agents = [{"id": "AV", "is_ego": True, "state": [x, 0, 0, 8, 0]}, {"id": "b", "state": [x - 5, 0, 0, 8, 0]}]
+        return {"agents": agents, "horizon_s": 0.5}
+
+    assert [client.post(f"/v1/sessions/{session_id}/observe", json=frame(x)).status_code for x in (0.0, 0.8)] == [200, 200]
+    jumped = client.post(f"/v1/sessions/{session_id}/observe", json=frame(2000.0))
+    assert jumped.status_code == 422 and jumped.json()["detail"] == [{
+        "loc": ["body", "agents", 0, "state"], "type": "value_error",
+        "msg": "'AV' 2 frames ago: 2000 m from the ego's present position; at most 1000 m"}]
+    answers = [client.post(f"/v1/sessions/{session_id}/observe", json=frame(2000.0 + 0.8 * k)).status_code
+               for k in range(1, WINDOW + 1)]
+    assert answers == [422] * (WINDOW - 2) + [200, 200]  # until both frames before the jump have left the window
+    client.delete(f"/v1/sessions/{session_id}")
+
+
 def test_sessions_expire_after_their_idle_ttl():
     now = [0.0]
     store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, clock=lambda: now[0])
