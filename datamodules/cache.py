@@ -5,15 +5,13 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 from datamodules.errors import DataError
 from datamodules.parallel import parallel_map
-from datamodules.scene import SceneArrays
+from datamodules.scene import SceneArrays, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -36,23 +34,10 @@ def settings_key(settings: dict) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 
-def write_atomic(path: str | Path, write: Callable[[Path], object]) -> None:
-    """``write(tmp)`` to a temp file beside ``path``, then rename it over ``path``: a kill mid-write leaves the old
-    file (or none) and a hidden ``.NAME.*.tmp``, never a half-written ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_json_atomic(path: Path, payload: object, indent: int | None = None) -> None:
-    write_atomic(path, lambda tmp: tmp.write_text(json.dumps(payload, indent=indent)))
+    write_atomic(path, lambda handle: handle.write(json.dumps(payload, indent=indent).encode()))
 
 
 Extractor = Callable[[Source], list[SceneArrays]]
@@ -92,6 +77,27 @@ def _process_source(extract: Extractor, source: Source, split_dir: Path, skip_ba
         record = {"scenes": names, "error": None}
     write_json_atomic(split_dir / "_done" / f"{source.source_id}.json", {**record, "source": fingerprint})
     return record
+
+
+def _read_marker(marker: Path) -> dict | None:
+    """A completion marker's record, or None (with a warning) when it is not one: a crash can leave an empty or
+    garbled file where the rename reached the disk before the data."""
+    try:
+        record = json.loads(marker.read_bytes())
+        if isinstance(record, dict) and isinstance(record.get("scenes"), list) and "error" in record:
+            return record
+        problem = "not a marker record"
+    except (OSError, ValueError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        problem = str(error)
+    log.warning("ignoring the unreadable cache marker %s (%s); its source is extracted again", marker, problem)
+    return None
+
+
+def _nonempty(path: Path) -> bool:
+    try:
+        return path.stat().st_size > 0
+    except OSError:
+        return False
 
 
 def _process_job(job: tuple) -> dict:
@@ -155,9 +161,17 @@ class SceneCache:
         marker = split_dir / "_done" / f"{source.source_id}.json"
         if not marker.exists():
             return False
-        record = json.loads(marker.read_text())
+        record = _read_marker(marker)
+        if record is None:
+            return False
         if record.get("source") != source_fingerprint(source.path):
             return False  # the source changed since it was cached
+        missing = [name for name in record["scenes"] if not _nonempty(split_dir / name)]
+        if missing:
+            # Deleted by hand, or emptied by a crash before the data reached the disk: extract the source again.
+            log.warning("%s lists %d scene file(s) that are missing or empty (first: %s); extracting %s again",
+                        marker, len(missing), missing[0], source.path)
+            return False
         return skip_bad or not record["error"]
 
     def skipped_report(self, split: str) -> Path:
@@ -168,7 +182,10 @@ class SceneCache:
         split_dir = self.split_dir(split)
         files, failures = [], []
         for source in sources:
-            record = json.loads((split_dir / "_done" / f"{source.source_id}.json").read_text())
+            marker = split_dir / "_done" / f"{source.source_id}.json"
+            record = _read_marker(marker)
+            if record is None:
+                raise DataError(marker, "cache marker missing or unreadable after the build; delete it to redo the source")
             if record["error"]:
                 if not skip_bad:
                     raise DataError(record.get("path", source.path), record.get("problem", record["error"]))

@@ -9,11 +9,13 @@ from __future__ import annotations
 import dataclasses
 import os
 import tempfile
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from datamodules.errors import DataError
 from datamodules.vocabulary import default_agent_sizes
 
 #: Columns of ``agent_history`` and ``agent_future``.
@@ -111,28 +113,50 @@ class SceneArrays:
 
     def save(self, path: str | Path) -> None:
         """Write an ``.npz`` atomically: a temporary file in the same folder, then a rename."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         fields = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "wb") as handle:
-                np.savez(handle, **fields)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        write_atomic(path, lambda handle: np.savez(handle, **fields))
 
     @classmethod
     def load(cls, path: str | Path) -> "SceneArrays":
-        """Read an ``.npz`` written by :meth:`save` (no pickle is ever loaded)."""
-        with np.load(path, allow_pickle=False) as data:
-            values = {f.name: data[f.name] for f in dataclasses.fields(cls) if f.name in data.files}
+        """Read an ``.npz`` written by :meth:`save` (no pickle is ever loaded).
+
+        Raises
+        ------
+        DataError
+            The file is missing, truncated or not such an ``.npz``.
+        """
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                values = {f.name: data[f.name] for f in dataclasses.fields(cls) if f.name in data.files}
+        except (OSError, EOFError, ValueError, zipfile.BadZipFile) as error:
+            raise DataError(path, f"unreadable scene file ({type(error).__name__}: {error}); delete it and its cache "
+                                  f"marker under _done/ to extract it again") from None  # fmt: skip
+        if "scenario_id" not in values:
+            raise DataError(path, "not a scene file (no scenario_id)")
         values["scenario_id"] = str(values["scenario_id"])
         values["ego_index"] = int(values["ego_index"])
         values["rotation"] = float(values["rotation"])
         values["has_future"] = bool(values["has_future"])
         return cls(**values)
+
+
+def write_atomic(path: Path, write) -> None:
+    """Write a file so that a reader finds the old one or the whole new one: ``write(handle)`` fills a temporary file
+    in the same folder, which is then renamed over ``path``.
+
+    There is no fsync (one per scene would slow preprocessing a lot), so a power loss can still leave a renamed file
+    empty; the cache's readers treat an empty or unreadable file as not written (:class:`datamodules.cache.SceneCache`).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            write(handle)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
 
 
 def limit_agents(scene: SceneArrays, max_agents: int) -> SceneArrays:
@@ -323,6 +347,10 @@ def _crop_polygons(
     return points, mask
 
 
+def _no_polylines(max_points: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return np.zeros((0, max_points, 2), np.float32), np.zeros((0, max_points), bool), np.zeros(0, np.int64)
+
+
 def _crop_and_split_polylines(
     polylines: list[np.ndarray],
     polyline_types: list[int],
@@ -337,7 +365,7 @@ def _crop_and_split_polylines(
     lengths = np.array([len(line) for line in lines], dtype=np.int64)
     keep_nonempty = lengths > 0
     if not keep_nonempty.any():
-        return np.zeros((0, max_points, 2), np.float32), np.zeros((0, max_points), bool), np.zeros(0, np.int64)
+        return _no_polylines(max_points)
     lines = [line for line, ok in zip(lines, keep_nonempty) if ok]
     kinds = np.asarray(polyline_types, dtype=np.int64)[keep_nonempty]
     lengths = lengths[keep_nonempty]
@@ -345,6 +373,8 @@ def _crop_and_split_polylines(
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
     nearest_sq = np.minimum.reduceat(np.einsum("ij,ij->i", points, points), starts)
     kept = nearest_sq <= radius_m**2
+    if not kept.any():  # no line near the ego (a small radius, a sparse map): a scene without map, not an error
+        return _no_polylines(max_points)
     starts, lengths, kinds = starts[kept], lengths[kept], kinds[kept]
     # A line of n points becomes ceil((n - 1) / (L - 1)) pieces of at most L points sharing their end points.
     step = max_points - 1

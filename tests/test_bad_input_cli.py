@@ -94,9 +94,8 @@ def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys
 class _HalfWriter:
     """A submission whose writing dies halfway (as a kill would leave it)."""
 
-    def to_parquet(self, path):
-        with open(path, "wb") as handle:
-            handle.write(b"PAR1 half")
+    def to_parquet(self, handle):
+        handle.write(b"PAR1 half")
         raise KeyboardInterrupt
 
 

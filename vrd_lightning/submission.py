@@ -52,7 +52,7 @@ class SubmissionWriter(BasePredictionWriter):
         path = self.output_path
         if trainer.world_size > 1:
             path = path.with_name(f"{path.stem}.rank{trainer.global_rank}{path.suffix}")
-        from datamodules.cache import write_atomic
+        from datamodules.scene import write_atomic
 
         # Atomic: a predict killed mid-write never leaves a truncated parquet where the submission goes.
         write_atomic(path, build_submission(predictions).to_parquet)

@@ -1,0 +1,359 @@
+"""Damaged and unusual dataset files: each is read as the clean file is, or fails with a DataError that names the
+file and where (row, line, column); none crashes with another exception or loses a recording.
+
+The fixtures are the hand-made recordings of :mod:`tests.drone_files` (pandas, not the project's writers), damaged
+here the way real downloads and hand edits damage them.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import drone_files as files
+from datamodules.errors import DataError
+from datamodules.ind_reader import read_recording_meta, read_tracks, read_tracks_meta
+from datamodules.levelx_formats import ROUND
+
+
+@pytest.fixture(scope="module")
+def levelx_root(tmp_path_factory) -> Path:
+    """A clean rounD recording 00 of 60 s (never edited: tests copy it)."""
+    return files.write_levelx(tmp_path_factory.mktemp("round") / "round", "round", duration_s=60.0)
+
+
+@pytest.fixture()
+def copy_root(levelx_root, tmp_path) -> Path:
+    root = tmp_path / "round"
+    shutil.copytree(levelx_root, root)
+    return root
+
+
+def _data(root: Path, name: str) -> Path:
+    return root / "data" / name
+
+
+# --- scenes far from every map line --------------------------------------------------------------------------------
+
+
+def test_scene_without_a_map_line_in_its_radius():
+    from datamodules.scene import make_scene
+
+    far = [np.array([[1000.0, 0.0], [1001.0, 0.0]]), np.array([[0.0, 900.0], [0.0, 950.0], [0.0, 990.0]])]
+    scene = make_scene(
+        scenario_id="far", track_ids=["a"], states=np.zeros((1, 3, 5)), valid=np.ones((1, 3), bool),
+        agent_type=np.zeros(1, np.int64), scored_mask=np.ones(1, bool), ego_index=0, present_index=1,
+        num_history_steps=2, num_future_steps=1, polylines=far, polyline_types=[1, 1], map_radius_m=100.0,
+        max_polyline_points=4,
+    )  # fmt: skip
+    assert scene.map_points.shape == (0, 4, 2) and scene.map_point_mask.shape == (0, 4) and scene.map_type.shape == (0,)
+
+
+def test_small_map_radius_keeps_the_recording(copy_root, tmp_path):
+    """A radius that leaves some egos without map lines used to fail the whole recording (numpy broadcast error)."""
+    from datamodules.levelx_datamodule import RounDDataModule
+
+    dm = RounDDataModule(str(copy_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, map_radius_m=5.0)
+    scenes = dm.scene_files("train")
+    assert scenes and dm.num_skipped == {"train": 0}
+
+
+# --- CSV headers and bytes -----------------------------------------------------------------------------------------
+
+
+def _rewrite_bytes(path: Path, edit) -> Path:
+    path.write_bytes(edit(path.read_bytes()))
+    return path
+
+
+def _quote_header(data: bytes) -> bytes:
+    head, rest = data.split(b"\n", 1)
+    return b",".join(b'"' + c + b'"' for c in head.split(b",")) + b"\n" + rest
+
+
+HEADER_VARIANTS = {
+    "byte-order mark": lambda data: b"\xef\xbb\xbf" + data,
+    "CRLF line ends": lambda data: data.replace(b"\n", b"\r\n"),
+    "spaces after commas in the header": lambda data: data.replace(b",", b", ", data.index(b"\n")),
+    "quoted header": _quote_header,
+}
+
+
+@pytest.mark.parametrize("variant", sorted(HEADER_VARIANTS))
+def test_header_variants_read_as_the_clean_file(levelx_root, copy_root, variant):
+    clean = (
+        read_recording_meta(_data(levelx_root, "00_recordingMeta.csv"), ROUND),
+        read_tracks_meta(_data(levelx_root, "00_tracksMeta.csv"), ROUND),
+        read_tracks(_data(levelx_root, "00_tracks.csv"), ROUND),
+    )
+    for name in ("00_recordingMeta.csv", "00_tracksMeta.csv", "00_tracks.csv"):
+        _rewrite_bytes(_data(copy_root, name), HEADER_VARIANTS[variant])
+    meta = read_recording_meta(_data(copy_root, "00_recordingMeta.csv"), ROUND)
+    tmeta = read_tracks_meta(_data(copy_root, "00_tracksMeta.csv"), ROUND)
+    tracks = read_tracks(_data(copy_root, "00_tracks.csv"), ROUND)
+    assert meta == clean[0]
+    assert list(tmeta.class_name) == list(clean[1].class_name)
+    np.testing.assert_array_equal(tmeta.track_id, clean[1].track_id)
+    for field in ("track_id", "frame", "x", "y", "heading_deg", "vx", "vy"):
+        np.testing.assert_array_equal(getattr(tracks, field), getattr(clean[2], field))
+
+
+def test_non_utf8_bytes_name_the_file_row_and_column(copy_root):
+    meta = _rewrite_bytes(_data(copy_root, "00_tracksMeta.csv"), lambda d: d.replace(b"pedestrian", b"pedestri\xe4n"))
+    with pytest.raises(DataError) as info:
+        read_tracks_meta(meta, ROUND)
+    # The pedestrian is the 4th track: data row 4, file line 5.
+    assert info.value.path == str(meta)
+    assert info.value.problem == "row 4 (line 5): value b'pedestri\\xe4n' in column 'class' is not UTF-8 text"
+    tracks = _rewrite_bytes(_data(copy_root, "00_tracks.csv"), lambda d: d.replace(b"trackLifetime", b"trackL\xe4fetime"))
+    with pytest.raises(DataError, match=r"header \(line 1\) is not UTF-8 text") as info:
+        read_tracks(tracks, ROUND)
+    assert info.value.path == str(tracks)
+
+
+def test_truncated_tracks_name_the_cut_line(copy_root):
+    path = _data(copy_root, "00_tracks.csv")
+    lines = path.read_bytes().split(b"\n")
+    cut = 1000  # 0-based: file line 1001 loses its end, and the file ends there
+    path.write_bytes(b"\n".join(lines[:cut]) + b"\n" + lines[cut][:30])
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith(f"line {cut + 1}: ") and "fields where the header has 17" in info.value.problem
+
+
+# --- recordingMeta values that cannot place the map ----------------------------------------------------------------
+
+
+def _set_meta(root: Path, **values) -> Path:
+    import pandas as pd
+
+    path = _data(root, "00_recordingMeta.csv")
+    pd.read_csv(path).assign(**values).to_csv(path, index=False)
+    return path
+
+
+def _load(root: Path, backend: str = "auto"):
+    from datamodules.ind_extractor import IndSettings, load_recording
+
+    settings = IndSettings(maps_dir=str(root / "maps" / "lanelets"), dataset="round", map_backend=backend)
+    return load_recording(_data(root, "00_tracks.csv"), settings)
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+def test_utm_origin_off_the_zone_names_recording_meta(copy_root, backend):
+    """lanelet2's projector used to raise a RuntimeError (latitude out of range); the XML path gave a map-less run."""
+    from datamodules.ind_map import lanelet2_available
+
+    if backend == "lanelet2" and not lanelet2_available():
+        pytest.skip("lanelet2 is not installed")
+    path = _set_meta(copy_root, xUtmOrigin=1e9)
+    with pytest.raises(DataError) as info:
+        _load(copy_root, backend)
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith("row 1 (line 2): xUtmOrigin, yUtmOrigin (1000000000.0, 5641501.341) is no "
+                                         "position in UTM zone 32N (easting out of range")  # fmt: skip
+
+
+def test_map_of_another_place_names_the_map_and_the_origin(copy_root):
+    """An origin 5 km off (or another site's map): no scene could see a map line, and the run went on without one."""
+    _set_meta(copy_root, xUtmOrigin=files.X_UTM_ORIGIN + 5000.0)
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(copy_root / files.LEVELX_SITES["round"][2])
+    # The lanelet spans x in [-50, 450] and the tracks x in [0, 220]; the map moves 5 km to -x: 4550 m apart.
+    assert info.value.problem == (
+        "lies 4550 m from every position in 00_tracks.csv: it is not the map of locationId 0, or "
+        "xUtmOrigin/yUtmOrigin in 00_recordingMeta.csv are wrong"
+    )
+
+
+@pytest.mark.parametrize("column", ["recordingId", "locationId"])
+def test_fractional_ids_are_refused(copy_root, column):
+    path = _set_meta(copy_root, **{column: 0.7})
+    with pytest.raises(DataError) as info:
+        read_recording_meta(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row 1 (line 2): {column} must be a whole number, got 0.7"
+
+
+# --- Lanelet2 maps -------------------------------------------------------------------------------------------------
+
+MAP_DAMAGE = {
+    # name: (old text, new text, the problem for the XML back end, for lanelet2)
+    "a lanelet without its left way": (
+        '<member type="way" ref="1001" role="left"/>', "",
+        "lanelet relation 2001 lacks a left or right way member", "lanelet 2001: its left bound has no points",
+    ),
+    "a way member that is not a number": (
+        'ref="1002" role="right"', 'ref="x" role="right"',
+        "lanelet relation 2001 has a way member without a numeric ref", "lanelet 2001: its right bound has no points",
+    ),
+    "a node ref without its attribute": (
+        '<nd ref="3"/>', "<nd/>", "way '1001' lacks a numeric id or a node ref", "lanelet 2001: its left bound has no points",
+    ),
+    "no lanelet relation": (
+        '<tag k="type" v="lanelet"/>', "",
+        "holds no lanelet (no relation tagged type=lanelet with a left and a right way)",
+        "holds no lanelet (no relation tagged type=lanelet with a left and a right way)",
+    ),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+@pytest.mark.parametrize("damage", sorted(MAP_DAMAGE))
+def test_damaged_map_names_the_map_and_the_element(copy_root, damage, backend):
+    """These used to crash: KeyError/ValueError in the XML parser, a numpy broadcast error on lanelet2's empty
+    bounds; a map without lanelets gave scenes without a map."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        pytest.skip("lanelet2 is not installed")
+    old, new, xml_problem, lanelet2_problem = MAP_DAMAGE[damage]
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith(xml_problem if backend == "xml" else lanelet2_problem)
+
+
+def test_node_off_the_utm_zone_names_the_node(copy_root):
+    from datamodules.ind_map import load_lanelet_map
+
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    text, count = re.subn(r'(<node id="5" [^>]*lat=")[^"]*"', r'\g<1>95.0"', path.read_text())
+    assert count == 1
+    path.write_text(text)
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, "xml")
+    assert info.value.path == str(path) and info.value.problem.startswith("node 5: latitude out of range")
+
+
+# --- INTERACTION ---------------------------------------------------------------------------------------------------
+
+
+def _interaction_scenes(root: Path, cache: Path, split: str = "train", **kwargs):
+    from datamodules.interaction_datamodule import InteractionDataModule
+    from datamodules.scene import SceneArrays
+
+    dm = InteractionDataModule(str(root), cache_dir=str(cache), preprocess_workers=1, **kwargs)
+    return [SceneArrays.load(f) for f in dm.scene_files(split)]
+
+
+def test_interaction_timestamps_need_not_start_at_zero(tmp_path):
+    """The notes leave timestamp_ms = 100 x frame_id unverified for real files. A recording whose clock starts
+    50 s before zero lost every row before zero (and the time blocks were cut from the wrong span)."""
+    import pandas as pd
+
+    clean = files.write_interaction_recording(tmp_path / "clean", duration_s=60.0)
+    shifted = tmp_path / "shifted"
+    shutil.copytree(clean, shifted)
+    for path in (shifted / "recorded_trackfiles" / files.SCENARIO).glob("*_tracks_000.csv"):
+        table = pd.read_csv(path)
+        table.assign(timestamp_ms=table.timestamp_ms - 50_000).to_csv(path, index=False)
+    expected = _interaction_scenes(clean, tmp_path / "c1")
+    got = _interaction_scenes(shifted, tmp_path / "c2")
+    assert expected and [s.scenario_id for s in got] == [s.scenario_id for s in expected]
+    for a, b in zip(got, expected):
+        np.testing.assert_array_equal(a.agent_history, b.agent_history)
+        np.testing.assert_array_equal(a.agent_future_mask, b.agent_future_mask)
+
+
+def test_interaction_cases_shorter_than_the_horizon(tmp_path, caplog):
+    """With the default 6 s horizon every 40-frame case was dropped without a word, and fit only said the split
+    yields no scenes; a single short case was dropped silently too."""
+    import logging
+
+    import pandas as pd
+
+    root = files.write_interaction_cases(tmp_path / "cases")
+    path = root / "train" / f"{files.SCENARIO}_train.csv"
+    with pytest.raises(DataError) as info:
+        _interaction_scenes(root, tmp_path / "c1", horizon_s=6.0)
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith("6 of 6 cases span fewer than num_observed_frames + the horizon (10 + 60 "
+                                         "frames), so none of their agents can be scored")  # fmt: skip
+    table = pd.read_csv(path)
+    table[(table.case_id != 2.0) | (table.frame_id <= 5)].to_csv(path, index=False)
+    with caplog.at_level(logging.WARNING, logger="datamodules.interaction_extractor"):
+        scenes = _interaction_scenes(root, tmp_path / "c2", horizon_s=3.0)
+    assert sorted(s.scenario_id[-2:] for s in scenes) == ["01", "03", "04", "05", "06"]
+    assert f"{path}: 1 of 6 cases span fewer than num_observed_frames + the horizon (10 + 30 frames)" in caplog.text
+
+
+# --- the preprocessing cache ---------------------------------------------------------------------------------------
+
+def _marker(split_dir: Path) -> Path:
+    return next((split_dir / "_done").glob("*.json"))
+
+
+CACHE_DAMAGE = {
+    # damage: (what it does to the split's folder and first scene, the warning the next run logs)
+    # A crash after the rename reached the disk but before the data did leaves an empty file.
+    "empty marker": (lambda split_dir, scene: _marker(split_dir).write_bytes(b""), "ignoring the unreadable cache marker"),
+    "garbled marker": (lambda split_dir, scene: _marker(split_dir).write_text('{"scenes": ['),
+                       "ignoring the unreadable cache marker"),
+    "scene deleted": (lambda split_dir, scene: scene.unlink(), "lists 1 scene file(s) that are missing or empty"),
+    "empty scene": (lambda split_dir, scene: scene.write_bytes(b""), "lists 1 scene file(s) that are missing or empty"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("damage", sorted(CACHE_DAMAGE))
+def test_damaged_cache_is_rebuilt_not_trusted(copy_root, tmp_path, damage, caplog):
+    """Each of these used to crash the next run (JSONDecodeError) or the first epoch (FileNotFoundError, EOFError)."""
+    import logging
+
+    from datamodules.levelx_datamodule import RounDDataModule
+    from datamodules.scene import SceneArrays
+
+    def build():
+        dm = RounDDataModule(str(copy_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
+        return dm.cache.split_dir("train"), dm.scene_files("train")
+
+    split_dir, first = build()
+    expected = [SceneArrays.load(f).agent_history for f in first]
+    edit, warning = CACHE_DAMAGE[damage]
+    edit(split_dir, first[0])
+    with caplog.at_level(logging.WARNING, logger="datamodules.cache"):
+        _, again = build()
+    assert again == first and warning in caplog.text
+    for path, history in zip(again, expected):
+        np.testing.assert_array_equal(SceneArrays.load(path).agent_history, history)
+
+
+def test_truncated_scene_file_names_itself(tmp_path):
+    from datamodules.scene import SceneArrays
+
+    path = tmp_path / "scene.npz"
+    path.write_bytes(b"PK\x03\x04 half of a zip")
+    with pytest.raises(DataError) as info:
+        SceneArrays.load(path)
+    assert info.value.path == str(path) and info.value.problem.startswith("unreadable scene file (BadZipFile")
+
+
+def test_recording_without_its_tracks_meta_is_skipped_alone(copy_root, tmp_path):
+    """The listing used to raise for it, before skip_bad could apply: one recording's missing file stopped them all."""
+    import json
+
+    from datamodules.levelx_datamodule import RounDDataModule
+
+    for name in ("tracks", "tracksMeta", "recordingMeta"):
+        shutil.copy(_data(copy_root, f"00_{name}.csv"), _data(copy_root, f"01_{name}.csv"))
+    missing = _data(copy_root, "01_tracksMeta.csv")
+    missing.unlink()
+    settings = dict(cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
+    with pytest.raises(DataError) as info:
+        RounDDataModule(str(copy_root), **settings).scene_files("train")
+    assert info.value.path == str(missing) and info.value.problem == "missing (recording 01 has 01_tracks.csv but not this file)"
+    lenient = RounDDataModule(str(copy_root), skip_bad=True, **settings)
+    files_ = lenient.scene_files("train")
+    assert files_ and all(f.name.startswith("round-00-") for f in files_) and lenient.num_skipped == {"train": 1}
+    report = json.loads(lenient.cache.skipped_report("train").read_text())
+    assert report["skipped"] == [{"source_id": "01-train", "path": str(missing), "problem": info.value.problem}]
