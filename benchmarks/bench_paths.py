@@ -109,6 +109,7 @@ def main() -> None:
     for path, m in rows.items():
         print(f"{path:<34}{m['minADE1_6s']:12.4f}{m['minFDE1_6s']:12.4f}{m['actorMR1_6s']:12.4f}{m['num_scored_agents']:8d}")
     out = save_results({"ckpt_path": opts.ckpt_path, "scenarios": [f.name for f in folders], "paths": rows}, opts.out)
+    print(f"written to {out}")
 
 
 if __name__ == "__main__":

@@ -34,8 +34,6 @@ def settings_key(settings: dict) -> str:
     return hashlib.sha256(payload.encode()).hexdigest()[:12]
 
 
-
-
 def write_json_atomic(path: Path, payload: object, indent: int | None = None) -> None:
     write_atomic(path, lambda handle: handle.write(json.dumps(payload, indent=indent).encode()))
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from datamodules.base import SPLITS, SettingsSceneDataModule
+from datamodules.base import SPLITS, SceneDataModule, SettingsSceneDataModule
 from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.ind_extractor import IndSettings, extract_recording, recording_splits

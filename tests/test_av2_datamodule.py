@@ -409,10 +409,10 @@ def test_datamodule_end_to_end(tmp_path: Path, scenario_dir: Path, raw: pd.DataF
     batch = next(iter(dm.train_dataloader()))
     assert isinstance(batch, SceneBatch) and batch.batch_size == 2
     b, a = batch.agent_mask.shape
-    p, l = batch.map_mask.shape[1], batch.map_points.shape[2]
+    p, points = batch.map_mask.shape[1], batch.map_points.shape[2]
     assert batch.agent_history.shape == (b, a, 40, 5) and batch.agent_future.shape == (b, a, 30, 5)
     assert batch.agent_history_mask.shape == (b, a, 40) and batch.agent_future_mask.shape == (b, a, 30)
-    assert batch.map_points.shape == (b, p, l, 2) and l == 20 and batch.map_type.shape == (b, p)
+    assert batch.map_points.shape == (b, p, points, 2) and points == 20 and batch.map_type.shape == (b, p)
     assert batch.agent_type.dtype == torch.long and batch.scored_mask.dtype == torch.bool
     assert batch.has_future.all() and len(batch.track_ids[0]) == int(batch.agent_mask[0].sum())
     assert batch.ego_mask().sum() == b

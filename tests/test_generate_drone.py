@@ -158,7 +158,7 @@ def test_highd_boxes_sit_on_the_lane_markings_and_neighbours_agree(generated):
     assert (np.diff(upper) > 0).all() and (np.diff(lower) > 0).all() and upper[-1] < lower[0]
     assert (t.frame.diff().fillna(0) >= 0).all()  # sorted by frame, as highD's files
     # The box centre (corner + half the extent, y down) of a vehicle that is not changing lanes is on a lane centre.
-    cx, cy = t.x + t.width / 2, t.y + t.height / 2
+    cy = t.y + t.height / 2
     centres = np.r_[(upper[:-1] + upper[1:]) / 2, (lower[:-1] + lower[1:]) / 2]
     ids = np.r_[2 + np.arange(len(upper) - 1), 2 + len(upper) + np.arange(len(lower) - 1)]
     steady = t.yVelocity.abs() < 1e-3
