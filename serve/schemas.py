@@ -81,7 +81,7 @@ class AgentIn(BaseModel):
 
     id: str = Field(min_length=1, max_length=128)
     type: str = Field(default="vehicle", description="an AgentType name, e.g. vehicle, pedestrian, cyclist")
-    is_ego: bool = False
+    is_ego: bool = Field(default=False, strict=True)  # JSON true or false: pydantic's lax mode took "yes" and 1
     history: list[Optional[StateRow]] = Field(
         min_length=1,
         description="10 Hz rows [x, y, heading, vx, vy], oldest first; the last row is the present; null where the "
@@ -224,7 +224,7 @@ class FrameAgent(BaseModel):
 
     id: str = Field(min_length=1, max_length=128)
     type: str = Field(default="vehicle", description="an AgentType name, e.g. vehicle, pedestrian, cyclist")
-    is_ego: bool = False
+    is_ego: bool = Field(default=False, strict=True)  # JSON true or false: pydantic's lax mode took "yes" and 1
     state: StateRow = Field(description="[x, y, heading, vx, vy] now, in the session's fixed metric frame")
 
     _known_type = field_validator("type")(AgentIn._known_type.__func__)

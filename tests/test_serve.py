@@ -343,6 +343,8 @@ def bad_requests():
     yield "bool lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [False, False])), "centerline"
     yield "string horizon", edit(lambda b: b.update(horizon_s="3")), "horizon_s"
     yield "bool worlds", edit(lambda b: b.update(num_worlds=True)), "num_worlds"
+    yield "string is_ego", edit(lambda b: b["agents"][0].update(is_ego="yes")), "is_ego"
+    yield "number is_ego", edit(lambda b: b["agents"][0].update(is_ego=1)), "is_ego"
 
 
 @pytest.mark.parametrize("name, body, field", list(bad_requests()), ids=[b[0] for b in bad_requests()])
