@@ -243,12 +243,12 @@ def graphs_ms_per_scene(phase: dict) -> float:
 
 
 def batching_bound(batched: dict, unbatched: dict) -> dict:
-    """What batching could give at most on this machine, from the two phases' own figures.
+    """What batching could give at most in this run, from the two phases' own figures.
 
-    The batched server can answer no more than its CPU ceiling (the cores over the server's and the clients' CPU per
-    answer, batching's savings included), so the ceiling over the unbatched server's measured req/s bounds the
-    ratio from above. Batching saves only what a batch costs less per scene than a lone request: the graphs'
-    times per scene say how much that was.
+    At the CPU per answer it used in the run (batching's savings at the batch sizes it reached included), the batched
+    server can answer no more than its CPU ceiling (the cores over the server's and the clients' CPU per answer), so
+    the ceiling over the unbatched server's measured req/s bounds the ratio that run could reach. Batching saves only
+    what a batch costs less per scene than a lone request: the graphs' times per scene say how much that was.
     """
     ceiling = batched["cpu_ms_per_200"]["ceiling_req_per_s"]
     return {

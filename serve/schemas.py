@@ -26,6 +26,8 @@ MAX_DISTANCE_FROM_EGO_M = 1000.0
 Coordinate = Annotated[Finite, Field(ge=-MAX_COORDINATE_M, le=MAX_COORDINATE_M)]
 Speed = Annotated[Finite, Field(ge=-MAX_SPEED_MPS, le=MAX_SPEED_MPS)]
 Heading = Annotated[Finite, Field(ge=-MAX_HEADING_RAD, le=MAX_HEADING_RAD)]
+#: Whether an agent is the ego: JSON ``true`` or ``false`` only (pydantic's lax mode took ``"yes"`` and ``1``).
+EgoFlag = Annotated[bool, Field(strict=True)]
 #: One 10 Hz history row: x, y, heading (rad), vx, vy, in the caller's metric frame.
 StateRow = tuple[Coordinate, Coordinate, Heading, Speed, Speed]
 #: A map point: x, y, and optionally z (AV2 maps give z; it enters the arc length of av2's centerline resampling).
@@ -81,7 +83,7 @@ class AgentIn(BaseModel):
 
     id: str = Field(min_length=1, max_length=128)
     type: str = Field(default="vehicle", description="an AgentType name, e.g. vehicle, pedestrian, cyclist")
-    is_ego: bool = Field(default=False, strict=True)  # JSON true or false: pydantic's lax mode took "yes" and 1
+    is_ego: EgoFlag = False
     history: list[Optional[StateRow]] = Field(
         min_length=1,
         description="10 Hz rows [x, y, heading, vx, vy], oldest first; the last row is the present; null where the "
@@ -224,7 +226,7 @@ class FrameAgent(BaseModel):
 
     id: str = Field(min_length=1, max_length=128)
     type: str = Field(default="vehicle", description="an AgentType name, e.g. vehicle, pedestrian, cyclist")
-    is_ego: bool = Field(default=False, strict=True)  # JSON true or false: pydantic's lax mode took "yes" and 1
+    is_ego: EgoFlag = False
     state: StateRow = Field(description="[x, y, heading, vx, vy] now, in the session's fixed metric frame")
 
     _known_type = field_validator("type")(AgentIn._known_type.__func__)

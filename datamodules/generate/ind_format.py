@@ -18,7 +18,6 @@ file name, exiD's extra columns) is a :class:`LevelXGenerator`, :data:`IND_GENER
 from __future__ import annotations
 
 import json
-import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import UTM_ZONE, local_to_latlon
 from datamodules.levelx_formats import IND, LevelXFormat
 from datamodules.parallel import parallel_map
+from datamodules.scene import write_atomic
 
 FRAME_RATE = 25
 #: Simulated seconds before a recording starts, so the junction is already busy at frame 0.
@@ -252,10 +252,8 @@ def write_lanelet_osm(
         lines.append('    <tag k="one_way" v="yes"/>')
         lines.append("  </relation>")
     lines.append("</osm>")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text("\n".join(lines) + "\n")
-    os.replace(tmp, path)
+    text = ("\n".join(lines) + "\n").encode()
+    write_atomic(path, lambda handle: handle.write(text))
     return {"nodes": len(nodes), "ways": len(ways), "lanelets": len(relations)}
 
 
@@ -347,9 +345,7 @@ def simulation_to_tables(
 
 
 def _write_csv(df: pl.DataFrame, path: Path, float_precision: int | None = None) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    df.write_csv(tmp, float_precision=float_precision)
-    os.replace(tmp, path)
+    write_atomic(path, lambda handle: df.write_csv(handle, float_precision=float_precision))
 
 
 def write_recording(
@@ -491,9 +487,7 @@ def write_generation_summary(
         "recordings": recordings,
         "seconds": round(time.perf_counter() - started, 3),
     }
-    tmp = out / ".generation.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2))
-    os.replace(tmp, out / "generation.json")
+    write_atomic(out / "generation.json", lambda handle: handle.write(json.dumps(summary, indent=2).encode()))
     return summary
 
 
