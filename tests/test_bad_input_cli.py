@@ -158,3 +158,29 @@ def test_a_source_rewritten_in_place_is_extracted_again(tmp_path):
     source_file.write_text("new content\n")
     second = [f.read_bytes() for f in cache.build("val", source, extract, num_workers=0)]
     assert calls == ["old\n", "new content\n"] and second != first
+
+
+@pytest.mark.parametrize("case", ["empty", "truncated", "pickle"])
+def test_fit_resuming_from_a_corrupt_last_checkpoint_names_it(case, bad_checkpoints, tmp_path, capsys):
+    """`--ckpt_path last` resolves to the run's last.ckpt: a corrupt one is a clear error before the Trainer reads it,
+    naming the file and the way out (delete it to start afresh, or resume from another checkpoint)."""
+    source, words = bad_checkpoints[case]
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    last = folder / "last.ckpt"
+    last.write_bytes(source.read_bytes())
+    (folder / "epoch=0-step=2.ckpt").write_bytes(b"")
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "fit", "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
+            "--data.data_root", str(tmp_path / "unused"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), "--ckpt_path", "last",
+        ])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith(f"vrd fit: error: checkpoint {last} ") and words in line
+    assert f"--ckpt_path last picked it (the newest last checkpoint in {folder})" in line
+    assert "delete it and run again to start afresh" in line and f"{folder} also holds epoch=0-step=2.ckpt" in line
+    assert "Traceback" not in err and "weights_only` set to `False`" not in err
+    assert not (tmp_path / "unpickled").exists()

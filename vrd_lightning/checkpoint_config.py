@@ -68,6 +68,43 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
     return checkpoint
 
 
+def check_resolved_checkpoint(trainer, subcommand: str, ckpt_path: str | None) -> None:
+    """Read the checkpoint that Lightning resolves ``--ckpt_path last`` to before the Trainer loads it, so that a
+    corrupt one is a :class:`CheckpointError` (naming the file, and what to do) instead of torch's traceback.
+
+    Lightning's own resolution is used (the newest ``last*.ckpt`` of the run's ``ModelCheckpoint`` folders), so the
+    file checked is the one the Trainer would load; when there is none, nothing is checked (Lightning starts afresh).
+
+    Raises
+    ------
+    CheckpointError
+        If the resolved file is not a readable checkpoint (:func:`read_checkpoint`).
+    """
+    if ckpt_path != "last":
+        return
+    from lightning.pytorch.trainer.states import TrainerFn
+
+    functions = {"fit": TrainerFn.FITTING, "validate": TrainerFn.VALIDATING, "test": TrainerFn.TESTING,
+                 "predict": TrainerFn.PREDICTING}  # fmt: skip
+    with warnings.catch_warnings():  # Lightning warns when there is no last checkpoint; it warns again when it runs
+        warnings.simplefilter("ignore")
+        resolved = trainer._checkpoint_connector._parse_ckpt_path(
+            functions[subcommand], "last", model_provided=True, model_connected=False
+        )
+    if resolved is None:
+        return
+    try:
+        read_checkpoint(resolved)
+    except CheckpointError as error:
+        folder = Path(resolved).parent
+        others = sorted(p.name for p in folder.glob("*.ckpt") if p != Path(resolved))
+        raise CheckpointError(
+            f"{error}; --ckpt_path last picked it (the newest last checkpoint in {folder}): delete it and run again "
+            f"to start afresh, or resume from another checkpoint with --ckpt_path FILE"
+            + (f" ({folder} also holds {', '.join(others)})" if others else "")
+        ) from None
+
+
 def _option_value(args: list[str], name: str) -> str | None:
     """The value of ``--name V`` or ``--name=V`` in ``args`` (the last one given), else None."""
     value = None

@@ -33,7 +33,11 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
     """Lightning's CLI on ``[subcommand, *options]`` (default ``sys.argv[1:]``), reading ``--ckpt_path``'s settings."""
     from lightning.pytorch.cli import LightningCLI
 
-    from vrd_lightning.checkpoint_config import warn_on_changed_inputs, with_checkpoint_config
+    from vrd_lightning.checkpoint_config import (
+        check_resolved_checkpoint,
+        warn_on_changed_inputs,
+        with_checkpoint_config,
+    )
 
     import datamodules.registry  # noqa: F401  (makes every DataModule selectable by class name)
     import vrd_lightning.registry  # noqa: F401  (likewise every model)
@@ -52,6 +56,11 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 warn_on_changed_inputs(
                     checkpoint_sections, *(init[k].as_dict() if init[k] is not None else {} for k in ("model", "data"))
                 )
+
+        def _run_subcommand(self, subcommand: str) -> None:
+            # A corrupt last.ckpt behind --ckpt_path last: a CheckpointError here, not torch's traceback in the Trainer.
+            check_resolved_checkpoint(self.trainer, subcommand, self.config_init[subcommand].get("ckpt_path"))
+            super()._run_subcommand(subcommand)
 
         def add_arguments_to_parser(self, parser) -> None:
             parser.add_argument("--metrics_out", type=str | None, default=None, help="test: write metrics JSON here")
@@ -164,6 +173,19 @@ def run_generate(args: list[str]) -> None:
     print(json.dumps(summary, indent=2, default=str))
 
 
+def exit_on_bad_input(command: str, run, args: list[str]) -> None:
+    """``run(args)``; a :class:`CheckpointError` or :class:`DataError` (bad input, whose message names the file and
+    the problem) becomes one line on stderr and exit status 2 instead of a traceback."""
+    from datamodules.errors import DataError
+    from vrd_lightning.checkpoint_config import CheckpointError
+
+    try:
+        run(args)
+    except (CheckpointError, DataError) as error:
+        print(f"vrd {command}: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def main(argv: list[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help", "help"):
@@ -171,20 +193,14 @@ def main(argv: list[str] | None = None) -> None:
         return
     command, rest = args[0], args[1:]
     if command in TRAINER_SUBCOMMANDS:
-        from datamodules.errors import DataError
-        from vrd_lightning.checkpoint_config import CheckpointError
-
-        try:
-            run_lightning_cli(args)
-        except (CheckpointError, DataError) as error:  # bad input: its message names the file and the problem
-            print(f"vrd {command}: error: {error}", file=sys.stderr)
-            raise SystemExit(2) from None
+        exit_on_bad_input(command, run_lightning_cli, args)
     elif command == "generate":
         run_generate(rest)
     elif command == "demo":
         from vrd_lightning.demo import main as demo_main
 
-        demo_main(rest)
+        # The demo runs `vrd fit --ckpt_path last` and `vrd test`: their bad input (a corrupt last.ckpt) is as clear.
+        exit_on_bad_input(command, demo_main, rest)
     elif command == "plot":
         from vrd_lightning.plotting import main as plot_main
 
