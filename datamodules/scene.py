@@ -141,11 +141,12 @@ class SceneArrays:
 
 
 def write_atomic(path: Path, write) -> None:
-    """Write a file so that a reader finds the old one or the whole new one: ``write(handle)`` fills a temporary file
-    in the same folder, which is then renamed over ``path``.
+    """Write a file so that a reader finds the old one or the whole new one, even after a crash or a power loss:
+    ``write(handle)`` fills a temporary file in the same folder, which is flushed to disk (fsync), renamed over
+    ``path``, and then the folder is flushed too, so the rename itself survives (:func:`fsync_directory`).
 
-    There is no fsync (one per scene would slow preprocessing a lot), so a power loss can still leave a renamed file
-    empty; the cache's readers treat an empty or unreadable file as not written (:class:`datamodules.cache.SceneCache`).
+    Every atomic writer of the project goes through here (scenes, cache markers, metrics, submissions, generated
+    data, the export's manifest). The two fsyncs cost about 2 ms a file on a local SSD.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -153,10 +154,31 @@ def write_atomic(path: Path, write) -> None:
     try:
         with os.fdopen(fd, "wb") as handle:
             write(handle)
+            handle.flush()
+            # Without it the rename can reach the disk before the data: after a power loss, an empty file at path.
+            os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    fsync_directory(path.parent)
+
+
+def fsync_file(path: str | Path) -> None:
+    """Flush a file that another library wrote (``onnx.save``) to disk, before it is renamed into place."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def fsync_directory(folder: str | Path) -> None:
+    """Flush a folder's entries (renames, new and removed names) to disk; POSIX only (a no-op elsewhere, where a
+    folder cannot be opened)."""
+    if os.name != "posix":
+        return
+    fsync_file(folder)
 
 
 def limit_agents(scene: SceneArrays, max_agents: int) -> SceneArrays:

@@ -184,3 +184,30 @@ def test_fit_resuming_from_a_corrupt_last_checkpoint_names_it(case, bad_checkpoi
     assert "delete it and run again to start afresh" in line and f"{folder} also holds epoch=0-step=2.ckpt" in line
     assert "Traceback" not in err and "weights_only` set to `False`" not in err
     assert not (tmp_path / "unpickled").exists()
+
+
+def test_write_atomic_flushes_the_data_before_the_rename_and_the_folder_after(monkeypatch, tmp_path):
+    """Without the fsyncs a power loss can leave the renamed file empty: the data must be on disk (fsync of the full
+    temp file) before the rename, and the rename itself (fsync of the folder) after it."""
+    from datamodules.scene import write_atomic
+
+    events = []
+    real_fsync, real_replace = os.fsync, os.replace
+
+    def fsync(fd):
+        events.append(("fsync", os.fstat(fd).st_ino, os.fstat(fd).st_size))
+        real_fsync(fd)
+
+    def replace(source, destination):
+        events.append(("replace", Path(destination).name))
+        real_replace(source, destination)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "replace", replace)
+    data = b"x" * 100_000  # more than the file object's buffer holds
+    target = tmp_path / "out" / "scene.npz"
+    write_atomic(target, lambda handle: handle.write(data))
+    folder = target.parent.stat()
+    assert events == [("fsync", target.stat().st_ino, len(data)), ("replace", "scene.npz"),
+                      ("fsync", folder.st_ino, folder.st_size)]
+    assert target.read_bytes() == data and sorted(p.name for p in target.parent.iterdir()) == ["scene.npz"]

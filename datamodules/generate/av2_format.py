@@ -23,7 +23,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import re
 import time
 import uuid
@@ -36,6 +35,7 @@ from datamodules.parallel import parallel_map
 from datamodules.generate.networks import NetworkKind
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
 from datamodules.generate.simulation import SimulationRun, draw_network, run_sumo
+from datamodules.scene import write_atomic
 
 NUM_STEPS = 110
 PRESENT_INDEX = 49
@@ -556,9 +556,9 @@ class ScenarioTable:
         )
 
 
-def serialize_scenario_parquet(save_path: Path, scenario) -> None:
-    """Write ``scenario`` (an ``ArgoverseScenario`` or a :class:`ScenarioTable`) exactly as av2's
-    ``serialize_argoverse_scenario_parquet`` does, about 20 times faster.
+def serialize_scenario_parquet(save_path, scenario) -> None:
+    """Write ``scenario`` (an ``ArgoverseScenario`` or a :class:`ScenarioTable`) to ``save_path`` (a path or a binary
+    file) exactly as av2's ``serialize_argoverse_scenario_parquet`` does, about 20 times faster.
 
     av2 builds one small DataFrame per track and concatenates them, which costs ~200 ms per scenario with pandas'
     Arrow-backed strings; this builds the same columns (same order, dtypes and values) in one go. The tests check
@@ -607,20 +607,16 @@ def _paths(out_dir: Path, split: str, scenario_id: str) -> tuple[Path, Path]:
 
 
 def _write_scenario(parquet_path: Path, map_path: Path, scenario, map_json: dict) -> None:
-    """Both files of one scenario, each under a temp name and then renamed: never a half-written scenario.
+    """Both files of one scenario, each written atomically (:func:`datamodules.scene.write_atomic`): never a
+    half-written scenario.
 
     The map goes first and the parquet last, so "both exist" means the scenario is complete.
     """
     parquet_path.parent.mkdir(parents=True, exist_ok=True)
-    for stale in parquet_path.parent.glob("*.tmp*"):  # left by an interrupted run
+    for stale in parquet_path.parent.glob("*.tmp*"):  # left by a killed run
         stale.unlink(missing_ok=True)
-    suffix = f".tmp{os.getpid()}"
-    tmp_map = map_path.with_name(map_path.name + suffix)
-    tmp_map.write_text(map_json_text(map_json))
-    os.replace(tmp_map, map_path)
-    tmp_parquet = parquet_path.with_name(parquet_path.name + suffix)
-    serialize_scenario_parquet(tmp_parquet, scenario)
-    os.replace(tmp_parquet, parquet_path)
+    write_atomic(map_path, lambda handle: handle.write(map_json_text(map_json).encode()))
+    write_atomic(parquet_path, lambda handle: serialize_scenario_parquet(handle, scenario))
 
 
 def _write_run(task: tuple[str, int, int, list[tuple[int, str]]]) -> int:
