@@ -211,3 +211,64 @@ def test_write_atomic_flushes_the_data_before_the_rename_and_the_folder_after(mo
     assert events == [("fsync", target.stat().st_ino, len(data)), ("replace", "scene.npz"),
                       ("fsync", folder.st_ino, folder.st_size)]
     assert target.read_bytes() == data and sorted(p.name for p in target.parent.iterdir()) == ["scene.npz"]
+
+
+EXPORT_FILES = ["dream.onnx", "dream_no_plan.onnx", "encoder.onnx", "manifest.json", "rssm_step.onnx"]
+
+
+def test_an_export_removes_what_a_killed_export_left(export_checkpoint, tmp_path):
+    """A SIGKILLed export leaves its temporary folder (no `finally` runs); the next export into the folder removes it."""
+    from serve.runtime import Runtime
+
+    out = tmp_path / "out"
+    stale = out / ".export.killed" / "fp32"
+    stale.mkdir(parents=True)
+    (stale / "encoder.onnx").write_bytes(b"half a graph")
+    export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(out), "--no-check"])
+    assert sorted(p.name for p in out.iterdir()) == EXPORT_FILES
+    Runtime(out)  # every graph matches the manifest's sha256
+
+
+def test_an_export_interrupted_while_installing_never_looks_complete(export_checkpoint, export_artifacts, monkeypatch,
+                                                                     tmp_path):
+    """Interrupted after some new graphs replaced the old ones, the folder holds no manifest: never old and new
+    graphs under a manifest that looks complete (a later export completes it, as above)."""
+    import shutil
+
+    from serve.runtime import ArtifactError, Runtime
+
+    out = tmp_path / "out"
+    shutil.copytree(export_artifacts, out)  # a previous, complete export
+    real_replace, installed = os.replace, []
+
+    def replace(source, destination):
+        if Path(destination).parent == out and Path(destination).suffix == ".onnx":
+            if installed:
+                raise KeyboardInterrupt  # as a Ctrl-C after the first graph is in place
+            installed.append(Path(destination).name)
+        real_replace(source, destination)
+
+    monkeypatch.setattr(os, "replace", replace)
+    with pytest.raises(KeyboardInterrupt):
+        export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(out), "--no-check"])
+    assert installed == ["encoder.onnx"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(set(EXPORT_FILES) - {"manifest.json"})
+    with pytest.raises(ArtifactError, match="manifest.json is missing"):
+        Runtime(out)
+
+
+def test_a_second_export_into_a_folder_being_exported_into_is_refused(export_checkpoint, tmp_path, capsys):
+    import fcntl
+
+    out = tmp_path / "out"
+    out.mkdir()
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # what a running export holds
+        with pytest.raises(SystemExit) as exit_info:
+            export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(out), "--no-check"])
+    finally:
+        os.close(fd)
+    assert exit_info.value.code == 2
+    assert f"vrd export: another vrd export is writing into {out}: wait for it, or export elsewhere" in capsys.readouterr().err
+    assert list(out.iterdir()) == []

@@ -27,6 +27,7 @@ Outputs in ``--out_dir``:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import os
@@ -39,7 +40,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from datamodules.scene import ENCODER_INPUTS
+from datamodules.scene import ENCODER_INPUTS, write_atomic
 from vrd_lightning.fused_graph import build_fused_dream
 
 MANIFEST_NAME = "manifest.json"
@@ -49,6 +50,8 @@ DREAM_NAME = "dream.onnx"
 DREAM_NO_PLAN_NAME = "dream_no_plan.onnx"
 GRAPH_FILES = {"encoder": ENCODER_NAME, "rssm_step": STEP_NAME, "dream": DREAM_NAME, "dream_no_plan": DREAM_NO_PLAN_NAME}
 MANIFEST_FORMAT = 3
+#: The temporary folders an export builds its artifacts in, inside ``--out_dir``.
+EXPORT_TMP_PREFIX = ".export."
 STATE_WIDTH = 5
 OPSET = 17
 
@@ -357,9 +360,9 @@ def export_model(
     spec = io_spec(config, num_history_steps)
     encoder_inputs, step_inputs = example_inputs(config, num_history_steps)
     traced = {"encoder": (encoder_graph(model), encoder_inputs), "rssm_step": (step_graph(model), step_inputs)}
-    # Write to temporary names first: a failed export never leaves a half-written artifact set behind.
-    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".export."))
-    try:
+    # Build the whole set (graphs and manifest) in a temporary folder first, then install it (_install_artifacts):
+    # a failed or killed export never leaves a half-written set that looks complete.
+    with export_workspace(out) as tmp:
         fp32_dir = tmp / "fp32"
         fp32_dir.mkdir()
         with torch.no_grad():
@@ -404,12 +407,64 @@ def export_model(
                     f"{', '.join(w for w, _, _ in tried)}): {report['relative_delta']}",
                     report,
                 )
-        for file in GRAPH_FILES.values():
-            os.replace(final_dir / file, out / file)
-        manifest = _write_manifest(out, config, inputs, spec, precision_entry)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        manifest = _write_manifest(final_dir, config, inputs, spec, precision_entry)
+        _install_artifacts(final_dir, out)
     return manifest
+
+
+class ExportBusy(RuntimeError):
+    """Another ``vrd export`` is writing into the same folder."""
+
+
+@contextlib.contextmanager
+def export_workspace(out: Path):
+    """A temporary folder inside ``out`` to build an export in (removed at the end), while holding an exclusive lock
+    on ``out``; what a killed export left there (its temporary folders) is removed first.
+
+    The lock (``flock`` on the folder itself, POSIX) is released by the system when its process ends, even by
+    SIGKILL, so a temporary folder found while holding it belongs to no running export and is removed safely.
+
+    Raises
+    ------
+    ExportBusy
+        If another export holds the lock.
+    """
+    import fcntl
+
+    fd = os.open(out, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ExportBusy(f"another vrd export is writing into {out}: wait for it, or export elsewhere") from None
+        for stale in out.glob(EXPORT_TMP_PREFIX + "*"):
+            shutil.rmtree(stale, ignore_errors=True)
+        tmp = Path(tempfile.mkdtemp(dir=out, prefix=EXPORT_TMP_PREFIX))
+        try:
+            yield tmp
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _install_artifacts(source: Path, out: Path) -> None:
+    """Move a complete artifact set (graphs and manifest) from ``source`` into ``out``, the manifest last.
+
+    The old manifest goes first, so from then until the new one lands ``out`` holds no manifest (which every reader
+    refuses: :class:`serve.runtime.Runtime`) rather than a mix of old and new graphs under an old manifest. Each step
+    is flushed to disk, so a power loss leaves one of those states too.
+    """
+    from datamodules.scene import fsync_directory, fsync_file
+
+    (out / MANIFEST_NAME).unlink(missing_ok=True)
+    fsync_directory(out)
+    for file in GRAPH_FILES.values():
+        fsync_file(source / file)
+        os.replace(source / file, out / file)
+    fsync_directory(out)  # every graph is in place before the manifest that names them
+    os.replace(source / MANIFEST_NAME, out / MANIFEST_NAME)
+    fsync_directory(out)
 
 
 def rewrite_encoder(path: Path) -> int:
@@ -465,9 +520,7 @@ def _write_manifest(folder: Path, config, inputs: dict, spec: dict, precision: d
             name: {"file": file, "sha256": sha256_file(folder / file), **spec[name]} for name, file in GRAPH_FILES.items()
         },
     }
-    tmp_manifest = folder / (MANIFEST_NAME + ".tmp")
-    tmp_manifest.write_text(json.dumps(manifest, indent=2))
-    os.replace(tmp_manifest, folder / MANIFEST_NAME)
+    write_atomic(folder / MANIFEST_NAME, lambda handle: handle.write(json.dumps(manifest, indent=2).encode()))
     return manifest
 
 
@@ -528,7 +581,7 @@ def main(argv: list[str] | None = None) -> None:
             model, opts.out_dir, inputs, check=not opts.no_check, precision=opts.precision,
             validation_scenarios=opts.validation_scenarios,
         )
-    except PrecisionRejected as error:
+    except (PrecisionRejected, ExportBusy) as error:
         parser.exit(2, f"vrd export: {error}\n")
     summary = {
         "out_dir": str(Path(opts.out_dir)),
