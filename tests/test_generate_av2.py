@@ -161,3 +161,45 @@ def test_parallel_workers_match_serial(dataset: Path, tmp_path: Path):
         assert a == (first[d.name] / f"scenario_{d.name}.parquet").read_bytes()
 
 
+
+
+def test_the_folder_records_what_generated_it(dataset: Path):
+    import json
+
+    marker = json.loads((dataset / "generator.json").read_text())
+    assert marker == {"generator": "av2", "num_scenarios": NUM_SCENARIOS, "seed": SEED,
+                      "split_fractions": [0.7, 0.15, 0.15]}  # fmt: skip
+
+
+@pytest.mark.parametrize("num_scenarios, seed, difference", [
+    (NUM_SCENARIOS, SEED + 1, f"seed {SEED} there, {SEED + 1} now"),
+    # Same seed, more scenarios: the split of a scenario depends on the count, so some would land in two splits.
+    (2 * NUM_SCENARIOS, SEED, f"num_scenarios {NUM_SCENARIOS} there, {2 * NUM_SCENARIOS} now"),
+])  # fmt: skip
+def test_generating_into_a_folder_of_other_settings_is_refused(dataset: Path, num_scenarios, seed, difference, capsys):
+    from vrd_lightning.cli import main as vrd_main
+
+    before = sorted(p.relative_to(dataset) for p in dataset.rglob("*"))
+    with pytest.raises(SystemExit) as caught:
+        vrd_main(["generate", "av2", "--out", str(dataset), "--num-scenarios", str(num_scenarios), "--seed", str(seed),
+                  "--workers", "1"])  # fmt: skip
+    assert caught.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith(f"vrd generate: error: {dataset}: holds data generated with other settings ({difference}; ")
+    assert (f'there {{"generator": "av2", "num_scenarios": {NUM_SCENARIOS}, "seed": {SEED}, "split_fractions": '
+            f'[0.7, 0.15, 0.15]}}, now {{"generator": "av2", "num_scenarios": {num_scenarios}, "seed": {seed}, ') in line
+    assert line.endswith(f"generate into another folder (--out), or delete {dataset} to generate it anew")
+    assert sorted(p.relative_to(dataset) for p in dataset.rglob("*")) == before  # nothing written
+
+
+def test_an_unreadable_generator_marker_is_a_clear_error(tmp_path: Path, capsys):
+    from vrd_lightning.cli import main as vrd_main
+
+    (tmp_path / "generator.json").write_text("{not json")
+    with pytest.raises(SystemExit) as caught:
+        vrd_main(["generate", "av2", "--out", str(tmp_path), "--num-scenarios", "2", "--workers", "1"])
+    assert caught.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith(f"vrd generate: error: {tmp_path / 'generator.json'}: unreadable generator settings (")
+    assert line.endswith(f"generate into another folder, or delete {tmp_path} to generate it anew")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["generator.json"]

@@ -307,3 +307,28 @@ def test_bad_generate_arguments_are_usage_errors_and_write_nothing(flag, value, 
         vrd_main(["generate", "highd", "--out", str(out), flag, value])
     assert caught.value.code == 2 and flag in capsys.readouterr().err
     assert not out.exists()
+
+
+@pytest.mark.parametrize("name", ["round", "exid", "highd", "interaction"])
+def test_generating_into_a_folder_of_another_seed_is_refused(generated, name, capsys):
+    root = generated(name)
+    before = _files(root)
+    with pytest.raises(SystemExit) as caught:
+        vrd_main(["generate", name, "--out", str(root), "--num-recordings", "1", "--seed", "1",
+                  "--duration-s", str(DURATION_S), "--workers", "1"])  # fmt: skip
+    assert caught.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith(f"vrd generate: error: {root}: holds data generated with other settings (seed 0 there, "
+                           f"1 now; there ")  # fmt: skip
+    assert f'"generator": "{name}", "num_recordings": 1, "seed": 0, "duration_s": {DURATION_S}' in line
+    assert line.endswith(f"generate into another folder (--out), or delete {root} to generate it anew")
+    assert _files(root) == before
+
+
+def test_generating_again_with_the_same_settings_rewrites_the_same_files(tmp_path):
+    generate = recording_generator("highd")
+    options = dict(duration_s=8.0, num_workers=1, progress=False)
+    generate(tmp_path, 1, 3, **options)
+    first = _files(tmp_path)
+    generate(tmp_path, 1, 3, **options)
+    assert _files(tmp_path) == first and "generator.json" in first

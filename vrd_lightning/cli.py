@@ -195,7 +195,7 @@ def main(argv: list[str] | None = None) -> None:
     if command in TRAINER_SUBCOMMANDS:
         exit_on_bad_input(command, run_lightning_cli, args)
     elif command == "generate":
-        run_generate(rest)
+        exit_on_bad_input(command, run_generate, rest)  # a folder generated with other settings, say
     elif command == "demo":
         from vrd_lightning.demo import main as demo_main
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from datamodules.parallel import parallel_map
 from datamodules.generate.networks import NetworkKind
+from datamodules.generate.provenance import generating_into
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
 from datamodules.generate.simulation import SimulationRun, draw_network, run_sumo
 from datamodules.scene import write_atomic
@@ -672,19 +673,27 @@ def generate_av2_dataset(
     dict
         ``out_dir``, ``num_scenarios``, ``written``, ``skipped`` (already complete), ``splits`` (count per split),
         ``seconds``.
+
+    Raises
+    ------
+    DataError
+        If ``out_dir`` was generated with other settings (:func:`~datamodules.generate.provenance.claim_folder`).
     """
     started = time.perf_counter()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     splits = assign_splits(num_scenarios, seed, split_fractions)
     runs: dict[int, list[tuple[int, str]]] = {}
     for index in range(num_scenarios):
         runs.setdefault(index // SCENES_PER_RUN, []).append((index, splits[index]))
     # One task per SUMO run: each simulates once and writes all its scenes.
     tasks = [(str(out), int(seed), run, wanted) for run, wanted in sorted(runs.items())]
-    written = sum(
-        parallel_map(_write_run, tasks, num_workers=num_workers, desc="generate av2 (SUMO runs)", progress=progress, chunksize=1)
-    )
+    # The split of every scenario depends on the count too: another count would put scenarios in two splits.
+    settings = {"generator": "av2", "num_scenarios": num_scenarios, "seed": seed,
+                "split_fractions": list(split_fractions)}  # fmt: skip
+    with generating_into(out, settings):
+        written = sum(
+            parallel_map(_write_run, tasks, num_workers=num_workers, desc="generate av2 (SUMO runs)", progress=progress, chunksize=1)
+        )
     return {
         "out_dir": str(out),
         "num_scenarios": num_scenarios,

@@ -33,9 +33,16 @@ import numpy as np
 import polars as pl
 
 from datamodules.generate.demand import DemandLevel
-from datamodules.generate.ind_format import FRAME_RATE, WARMUP_S, _write_csv, write_generation_summary
+from datamodules.generate.ind_format import (
+    FRAME_RATE,
+    WARMUP_S,
+    _write_csv,
+    recording_settings,
+    write_generation_summary,
+)
 from datamodules.generate.lane_neighbours import lane_neighbours
 from datamodules.generate.networks import NetworkKind, NetworkSpec
+from datamodules.generate.provenance import generating_into
 from datamodules.generate.recording import AgentClass, RoadMap
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.parallel import parallel_map
@@ -236,11 +243,13 @@ def generate_highd_dataset(
     level: DemandLevel | None = None,
 ) -> dict:
     """Write ``num_recordings`` highD recordings (``01``..; locations cycling 1-6); returns (and writes to
-    ``out_dir/generation.json``) a summary."""
+    ``out_dir/generation.json``) a summary. A folder generated with other settings is refused with a ``DataError``
+    (:func:`~datamodules.generate.provenance.claim_folder`)."""
     start = time.perf_counter()
     out = Path(out_dir)
-    jobs = [(out, i, LOCATION_IDS[i % len(LOCATION_IDS)], seed, duration_s, level) for i in range(num_recordings)]
-    recordings = list(
-        parallel_map(_write_job, jobs, num_workers=num_workers, desc="highD recordings", progress=progress, chunksize=1)
-    )
-    return write_generation_summary(out, "highd", seed, duration_s, recordings, start)
+    with generating_into(out, recording_settings("highd", num_recordings, seed, duration_s, level)):
+        jobs = [(out, i, LOCATION_IDS[i % len(LOCATION_IDS)], seed, duration_s, level) for i in range(num_recordings)]
+        recordings = list(
+            parallel_map(_write_job, jobs, num_workers=num_workers, desc="highD recordings", progress=progress, chunksize=1)
+        )
+        return write_generation_summary(out, "highd", seed, duration_s, recordings, start)

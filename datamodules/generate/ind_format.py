@@ -29,6 +29,7 @@ import polars as pl
 
 from datamodules.generate.demand import DemandLevel
 from datamodules.generate.networks import NetworkKind, NetworkSpec
+from datamodules.generate.provenance import demand_setting, generating_into
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import UTM_ZONE, local_to_latlon
@@ -451,24 +452,37 @@ def generate_levelx_dataset(
     dict
         ``out_dir``, ``seed``, ``duration_s``, ``num_recordings``, ``num_rows``, ``seconds``, ``maps`` and per
         recording summaries (also written to ``out_dir/generation.json``).
+
+    Raises
+    ------
+    DataError
+        If ``out_dir`` was generated with other settings (:func:`~datamodules.generate.provenance.claim_folder`).
     """
     start = time.perf_counter()
     out = Path(out_dir)
-    sites = generator.sites
-    locations = [sites[i % len(sites)].location_id for i in range(num_recordings)]
-    maps = {}
-    for loc in sorted(set(locations)):
-        site = generator.site(loc)
-        path = generator.map_path(out, loc)
-        road_map = network_road_map(location_network(site, seed))
-        offset = frame_offset(road_map, generator.anchor_junction)
-        maps[path.parent.name] = write_lanelet_osm(path, road_map, site.x_utm_origin, site.y_utm_origin, offset)
-    jobs = [(out, i, loc, seed, duration_s, level, generator) for i, loc in enumerate(locations)]
-    desc = f"{generator.fmt.title} recordings"
-    recordings = list(
-        parallel_map(_write_job, jobs, num_workers=num_workers, desc=desc, progress=progress, chunksize=1)
-    )
-    return write_generation_summary(out, generator.fmt.name, seed, duration_s, recordings, start, maps=maps)
+    with generating_into(out, recording_settings(generator.fmt.name, num_recordings, seed, duration_s, level)):
+        sites = generator.sites
+        locations = [sites[i % len(sites)].location_id for i in range(num_recordings)]
+        maps = {}
+        for loc in sorted(set(locations)):
+            site = generator.site(loc)
+            path = generator.map_path(out, loc)
+            road_map = network_road_map(location_network(site, seed))
+            offset = frame_offset(road_map, generator.anchor_junction)
+            maps[path.parent.name] = write_lanelet_osm(path, road_map, site.x_utm_origin, site.y_utm_origin, offset)
+        jobs = [(out, i, loc, seed, duration_s, level, generator) for i, loc in enumerate(locations)]
+        desc = f"{generator.fmt.title} recordings"
+        recordings = list(
+            parallel_map(_write_job, jobs, num_workers=num_workers, desc=desc, progress=progress, chunksize=1)
+        )
+        return write_generation_summary(out, generator.fmt.name, seed, duration_s, recordings, start, maps=maps)
+
+
+def recording_settings(dataset: str, num_recordings: int, seed: int, duration_s: float, level) -> dict:
+    """The settings of a recording generator's run, as :func:`~datamodules.generate.provenance.claim_folder` records
+    them (every argument that changes what is written)."""
+    return {"generator": dataset, "num_recordings": num_recordings, "seed": seed, "duration_s": duration_s,
+            "level": demand_setting(level)}  # fmt: skip
 
 
 def write_generation_summary(

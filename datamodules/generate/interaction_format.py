@@ -29,11 +29,13 @@ from datamodules.generate.ind_format import (
     WARMUP_S,
     _write_csv,
     network_road_map,
+    recording_settings,
     site_centre,
     write_generation_summary,
     write_lanelet_osm,
 )
 from datamodules.generate.networks import NetworkKind, NetworkSpec
+from datamodules.generate.provenance import generating_into
 from datamodules.generate.recording import AgentClass, Recording
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import INTERACTION_UTM_ZONE, interaction_origin
@@ -169,32 +171,35 @@ def generate_interaction_dataset(
     progress: bool = True,
     level: DemandLevel | None = None,
 ) -> dict:
-    """Write ``num_recordings`` recordings (cycling :data:`SCENARIOS`), their cases and the scenarios' maps."""
+    """Write ``num_recordings`` recordings (cycling :data:`SCENARIOS`), their cases and the scenarios' maps; a folder
+    generated with other settings is refused with a ``DataError``
+    (:func:`~datamodules.generate.provenance.claim_folder`)."""
     start = time.perf_counter()
     out = Path(out_dir)
-    x0, y0 = interaction_origin()
-    scenario_of = [i % len(SCENARIOS) for i in range(num_recordings)]
-    maps = {}
-    for index in sorted(set(scenario_of)):
-        road_map = network_road_map(scenario_network(index, seed))
-        offset = SITE_CENTRE - site_centre(road_map, None)
-        path = out / "maps" / f"{SCENARIOS[index][0]}.osm"
-        maps[SCENARIOS[index][0]] = write_lanelet_osm(path, road_map, x0, y0, offset, zone=INTERACTION_UTM_ZONE)
-    jobs = [
-        (out, index, scenario_of[:i].count(index), i, seed, duration_s, level) for i, index in enumerate(scenario_of)
-    ]
-    recordings = list(
-        parallel_map(_write_job, jobs, num_workers=num_workers, desc="INTERACTION", progress=progress, chunksize=1)
-    )
-    cases = {}
-    for index in sorted(set(scenario_of)):
-        scenario = SCENARIOS[index][0]
-        tables = {"train": [], "val": []}
+    with generating_into(out, recording_settings("interaction", num_recordings, seed, duration_s, level)):
+        x0, y0 = interaction_origin()
+        scenario_of = [i % len(SCENARIOS) for i in range(num_recordings)]
+        maps = {}
+        for index in sorted(set(scenario_of)):
+            road_map = network_road_map(scenario_network(index, seed))
+            offset = SITE_CENTRE - site_centre(road_map, None)
+            path = out / "maps" / f"{SCENARIOS[index][0]}.osm"
+            maps[SCENARIOS[index][0]] = write_lanelet_osm(path, road_map, x0, y0, offset, zone=INTERACTION_UTM_ZONE)
+        jobs = [
+            (out, index, scenario_of[:i].count(index), i, seed, duration_s, level) for i, index in enumerate(scenario_of)
+        ]
+        recordings = list(
+            parallel_map(_write_job, jobs, num_workers=num_workers, desc="INTERACTION", progress=progress, chunksize=1)
+        )
+        cases = {}
+        for index in sorted(set(scenario_of)):
+            scenario = SCENARIOS[index][0]
+            tables = {"train": [], "val": []}
+            for r in recordings:
+                if r["scenario"] == scenario:
+                    for split in tables:
+                        tables[split] += r["cases"][split]
+            cases[scenario] = _write_case_files(out, scenario, tables)
         for r in recordings:
-            if r["scenario"] == scenario:
-                for split in tables:
-                    tables[split] += r["cases"][split]
-        cases[scenario] = _write_case_files(out, scenario, tables)
-    for r in recordings:
-        del r["cases"]
-    return write_generation_summary(out, "interaction", seed, duration_s, recordings, start, maps=maps, cases=cases)
+            del r["cases"]
+        return write_generation_summary(out, "interaction", seed, duration_s, recordings, start, maps=maps, cases=cases)

@@ -1,0 +1,94 @@
+"""What generated a folder: the generator's settings, recorded in ``generator.json`` before any data is written, so
+that a later run with other settings (another seed, count, length or demand) never adds its data to the folder.
+
+Every generator runs inside :func:`generating_into`. A run with the same settings goes on (the AV2 generator then skips
+the scenarios already complete, the recording generators write the same files again); a run with other settings
+stops with a :class:`~datamodules.errors.DataError` naming the folder and both settings, before it writes anything.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+from pathlib import Path
+
+from datamodules.errors import DataError
+from datamodules.scene import write_atomic
+
+#: The marker file in a generated folder's root.
+GENERATOR_FILE = "generator.json"
+
+
+def demand_setting(level) -> dict | str:
+    """A :class:`~datamodules.generate.demand.DemandLevel` as a marker value (``"default"`` for None)."""
+    return "default" if level is None else dataclasses.asdict(level)
+
+
+@contextlib.contextmanager
+def generating_into(out: str | Path, settings: dict):
+    """Generate into ``out`` (:func:`claim_folder`); a run that fails before writing any data takes its new marker
+    back, so that a failed run into a new folder leaves nothing behind.
+
+    Raises
+    ------
+    DataError
+        As :func:`claim_folder`, before anything is written.
+    """
+    out = Path(out)
+    created = claim_folder(out, settings)
+    try:
+        yield
+    except BaseException:
+        if created and all(p.is_dir() or p.name == GENERATOR_FILE for p in out.rglob("*")):
+            (out / GENERATOR_FILE).unlink(missing_ok=True)
+        raise
+
+
+def claim_folder(out: str | Path, settings: dict) -> bool:
+    """Record ``settings`` (JSON values, ``generator`` among them) in ``out/generator.json``, or check that a folder
+    already holding one was generated with the same settings.
+
+    A folder without the marker (empty, or written before markers existed) is claimed. The marker is written
+    atomically, before any data, so a killed run leaves its settings behind too.
+
+    Returns
+    -------
+    bool
+        Whether the marker was written now (False: it was there, with the same settings).
+
+    Raises
+    ------
+    DataError
+        If ``out`` was generated with other settings (the message names both and the remedy), or its marker is
+        unreadable.
+    """
+    out = Path(out)
+    wanted = json.loads(json.dumps(settings))  # tuples as lists, as they come back from the file
+    path = out / GENERATOR_FILE
+    if path.is_file():
+        try:
+            recorded = json.loads(path.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as error:
+            raise DataError(path, f"unreadable generator settings ({error}): it says what generated {out}; "
+                                  f"generate into another folder, or delete {out} to generate it anew") from None
+        if recorded != wanted:
+            raise DataError(out, f"holds data generated with other settings ({_differences(recorded, wanted)}; "
+                                 f"there {_settings(recorded)}, now {_settings(wanted)}): adding to it would mix two "
+                                 f"datasets; generate into another folder (--out), or delete {out} to generate it "
+                                 f"anew")  # fmt: skip
+        return False
+    out.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, lambda handle: handle.write(json.dumps(wanted, indent=2).encode()))
+    return True
+
+
+def _differences(recorded, wanted: dict) -> str:
+    if not isinstance(recorded, dict):
+        return f"{GENERATOR_FILE} holds no settings"
+    keys = [k for k in {**recorded, **wanted} if recorded.get(k) != wanted.get(k)]
+    return ", ".join(f"{k} {json.dumps(recorded.get(k))} there, {json.dumps(wanted.get(k))} now" for k in keys)
+
+
+def _settings(settings) -> str:
+    return json.dumps(settings, separators=(", ", ": "))
