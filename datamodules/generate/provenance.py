@@ -1,9 +1,9 @@
 """What generated a folder: the generator's settings, recorded in ``generator.json`` before any data is written, so
 that a later run with other settings (another seed, count, length or demand) never adds its data to the folder.
 
-Every generator runs inside :func:`generating_into`. A run with the same settings goes on (the AV2 generator then skips
-the scenarios already complete, the recording generators write the same files again); a run with other settings
-stops with a :class:`~datamodules.errors.DataError` naming the folder and both settings, before it writes anything.
+Every generator runs inside :func:`generating_into`. A run with the same settings goes on (the AV2 generator then
+skips the scenarios already complete, the recording generators write the same files again); a run with other
+settings stops with a :class:`~datamodules.errors.DataError` naming the folder and both settings, before it writes anything.
 """
 
 from __future__ import annotations
