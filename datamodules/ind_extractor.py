@@ -1,7 +1,9 @@
 """levelX (inD, rounD, exiD, highD) recordings to scenes: 25 Hz tracks resampled onto a 10 Hz grid and cut into
 split-safe windows. INTERACTION's full recordings (10 Hz) reuse the windowing (:mod:`datamodules.interaction`).
 
-Time grid: step ``k`` of a recording is at ``t = k / 10`` s, i.e. at frame ``k * frameRate / 10`` (2.5 at 25 Hz).
+Time grid: step ``k`` of a recording is at ``t = k / 10`` s, i.e. at frame ``k * frameRate / 10`` (2.5 at 25 Hz),
+frames renumbered to start where the format's notes start them (0; highD 1), whatever number the file starts at
+(:func:`from_first_frame`).
 A track is observed at step ``k`` when that frame lies within its first and last frame; its state there is linearly
 interpolated between the two neighbouring frames (position and velocity) and on the circle (heading). No frame is
 dropped: every raw row contributes to the interpolation.
@@ -19,6 +21,7 @@ Consecutive windows start ``window_stride_s`` apart.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +40,7 @@ from datamodules.ind_map import (
 )
 from datamodules.ind_reader import (
     DEFAULT_LOCATION_FOLDERS,
+    Tracks,
     check_against_meta,
     check_recording_files,
     read_recording_meta,
@@ -49,6 +53,9 @@ from datamodules.scene import SceneArrays, make_scene, wrap_angle
 from datamodules.vocabulary import DYNAMIC_AGENT_TYPES, AgentType
 
 GRID_HZ = 10.0
+#: Bump when this module changes what it extracts from a levelX recording (it keys the cache). 2: frames count from
+#: the recording's first frame, whatever number the file gives it.
+EXTRACTOR_VERSION = 2
 SPLIT_NAMES = ("train", "val", "test")
 EGO_TYPES = (int(AgentType.VEHICLE), int(AgentType.BUS))
 
@@ -280,7 +287,7 @@ class Recording:
     prefix: str
     recording_id: int
     frame_rate: float
-    num_frames: int  # frames 0 .. num_frames - 1 (the last frame of any track, plus one)
+    num_frames: int  # frames 0 .. num_frames - 1 (the last frame of any track, plus one), counted from first_frame
     tracks: object
     agent_type_per_track: np.ndarray  # in the order of track_bounds(tracks)
     lanelet_map: LaneletMap | None
@@ -289,6 +296,19 @@ class Recording:
     agent_size_per_track: np.ndarray | None = None  # (N, 2) length, width (0 where unknown)
     ego_eligible_per_track: np.ndarray | None = None  # (N,) bool; default: vehicles and buses
     track_names: list[str] | None = None  # default: the integer track ids
+    first_frame: int = 0  # the file's number of the recording's earliest frame (renumbered by from_first_frame)
+
+
+def from_first_frame(tracks: Tracks, first_frame: int = 0) -> tuple[Tracks, int]:
+    """``tracks`` renumbered so that the earliest frame is ``first_frame``, and that frame's number in the file.
+
+    Time blocks, the 10 Hz grid and scenario names count from a recording's start. Counted from the file's numbers
+    instead, a recording whose frames start at 100000 was cut into other blocks and windows than the same recording
+    numbered from 0, and looped over every empty window before its first frame. ``first_frame`` is where the format
+    starts (highD at 1), so that a file numbered as its notes say is read as it always was.
+    """
+    first = int(tracks.frame.min())
+    return dataclasses.replace(tracks, frame=tracks.frame - first + first_frame), first
 
 
 def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
@@ -299,6 +319,7 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
     tmeta = read_tracks_meta(meta_path, fmt)
     tracks = read_tracks(tracks_path, fmt)
     rows = check_against_meta(tracks_path, tracks, meta_path, tmeta)
+    tracks, first_frame = from_first_frame(tracks, fmt.first_frame)
     lanelet_map = None
     if fmt.lane_markings:
         # highD's map is in its recordingMeta; the road spans the tracks' x range (LEVELX_FORMAT.md).
@@ -329,6 +350,7 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
         frame_rate=rec.frame_rate,
         num_frames=int(tracks.frame.max()) + 1,
         tracks=tracks,
+        first_frame=first_frame,
         agent_type_per_track=tmeta.agent_type[rows],
         lanelet_map=lanelet_map,
         meta=rec,

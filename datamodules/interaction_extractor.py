@@ -26,7 +26,7 @@ import numpy as np
 
 from datamodules.cache import Source
 from datamodules.errors import DataError
-from datamodules.ind_extractor import IndSettings, Recording, window_scenes
+from datamodules.ind_extractor import IndSettings, Recording, from_first_frame, window_scenes
 from datamodules.ind_map import INTERACTION_UTM_ZONE, LaneletMap, interaction_origin, load_lanelet_map
 from datamodules.ind_reader import Tracks
 from datamodules.interaction_reader import (
@@ -79,17 +79,18 @@ def recording_from_tracks(name: str, tracks: InteractionTracks, lanelet_map: Lan
     # The segmenter's frames count from the recording's start: timestamp_ms is only said to be 100 x frame_id in the
     # official test file (INTERACTION_FORMAT.md: unverified for real files), and steps below 0 or far above it would
     # drop rows from the time blocks or make them astronomically long.
-    levelx = Tracks(
-        track_id=tracks.track, frame=tracks.step - tracks.step.min(), x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
+    levelx, first_step = from_first_frame(Tracks(
+        track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
         vx=tracks.vx, vy=tracks.vy,
-    )  # fmt: skip
+    ))  # fmt: skip
     starts = np.flatnonzero(np.r_[True, tracks.track[1:] != tracks.track[:-1]])
     return Recording(
         prefix=name,
         recording_id=zlib.crc32(name.encode()) & 0x7FFFFFFF,
         frame_rate=tracks.frame_rate,
-        num_frames=int(tracks.step.max() - tracks.step.min()) + 1,
+        num_frames=int(levelx.frame.max()) + 1,
         tracks=levelx,
+        first_frame=first_step,
         agent_type_per_track=tracks.agent_type[starts],
         lanelet_map=lanelet_map,
         meta=None,

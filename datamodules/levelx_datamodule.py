@@ -12,7 +12,7 @@ from pathlib import Path
 from datamodules.base import SPLITS, SceneDataModule, SettingsSceneDataModule
 from datamodules.cache import Source
 from datamodules.errors import DataError
-from datamodules.ind_extractor import IndSettings, extract_recording, recording_splits
+from datamodules.ind_extractor import EXTRACTOR_VERSION, IndSettings, extract_recording, recording_splits
 from datamodules.ind_reader import recording_files
 from datamodules.levelx_formats import EXID, HIGHD, IND, ROUND, LevelXFormat
 
@@ -127,6 +127,8 @@ class LevelXDataModule(SettingsSceneDataModule):
             use_map=self.use_map,
         )
 
+    def extractor_settings(self) -> dict:
+        return {**super().extractor_settings(), "levelx_extractor_version": EXTRACTOR_VERSION}
 
     def list_sources(self, split: str) -> list[Source]:
         if split not in SPLITS:

@@ -34,6 +34,8 @@ class LevelXFormat:
     location_folders : ``(locationId, (folder, ...))``; the first folder that holds a map wins. A location not listed
         is searched for as ``<locationId>_*`` / ``<locationId:02d>_*`` folders and ``location<N>.osm`` files.
     lane_markings : the map is recordingMeta's ``upperLaneMarkings``/``lowerLaneMarkings`` (highD).
+    first_frame : the number of a recording's first frame in the format's notes (0; highD 1). A file whose frames
+        start elsewhere (a recording cut from a longer flight) is renumbered to start there.
     """
 
     name: str
@@ -56,6 +58,7 @@ class LevelXFormat:
     location_folders: tuple[tuple[int, tuple[str, ...]], ...] = ()
     map_file_pattern: str = "*.osm"
     lane_markings: bool = False
+    first_frame: int = 0
 
     @property
     def class_map(self) -> dict[str, AgentType]:
@@ -153,6 +156,7 @@ HIGHD = LevelXFormat(
     utm_origin=False,
     maps_dirs=(),
     lane_markings=True,
+    first_frame=1,
 )
 
 FORMATS: dict[str, LevelXFormat] = {f.name: f for f in (IND, ROUND, EXID, HIGHD)}

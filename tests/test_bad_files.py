@@ -126,6 +126,49 @@ def test_truncated_tracks_name_the_cut_line(copy_root):
     assert info.value.problem.startswith(f"line {cut + 1}: ") and "fields where the header has 17" in info.value.problem
 
 
+# --- frames that do not start at 0 ---------------------------------------------------------------------------------
+
+
+def _shift_frames(root: Path, prefix: str, offset: int) -> None:
+    """Add ``offset`` to every frame of recording ``prefix`` (tracks and tracksMeta), as a recording cut from a longer
+    flight would number them."""
+    import pandas as pd
+
+    tracks, meta = _data(root, f"{prefix}_tracks.csv"), _data(root, f"{prefix}_tracksMeta.csv")
+    table = pd.read_csv(tracks)
+    table.assign(frame=table.frame + offset).to_csv(tracks, index=False)
+    table = pd.read_csv(meta)
+    table.assign(initialFrame=table.initialFrame + offset, finalFrame=table.finalFrame + offset).to_csv(meta, index=False)
+
+
+def _levelx_scenes(root: Path, dataset: str, prefix: str) -> list:
+    from datamodules.ind_extractor import IndSettings, load_recording, window_scenes
+
+    maps = str(root / "maps" / "lanelets")
+    settings = IndSettings(maps_dir=maps, dataset=dataset, window_stride_s=2.0)
+    recording = load_recording(_data(root, f"{prefix}_tracks.csv"), settings)
+    return [scene for split in ("train", "val", "test") for scene in window_scenes(recording, split, settings)]
+
+
+@pytest.mark.parametrize("dataset", ["round", "highd"])
+def test_levelx_frames_need_not_start_at_zero(levelx_root, tmp_path, dataset):
+    """The time blocks and the grid were counted from frame 0: frames from 100000 put the whole recording in the
+    last block (other scenes, other splits), after a loop over thousands of empty windows."""
+    if dataset == "round":
+        clean, prefix = levelx_root, "00"
+    else:  # highD's frames count from 1 (LEVELX_FORMAT.md)
+        clean, prefix = files.write_highd(tmp_path / "highd", duration_s=60.0), "01"
+    shifted = tmp_path / "shifted"
+    shutil.copytree(clean, shifted)
+    _shift_frames(shifted, prefix, 100_000)
+    expected = _levelx_scenes(clean, dataset, prefix)
+    got = _levelx_scenes(shifted, dataset, prefix)
+    assert expected and [s.scenario_id for s in got] == [s.scenario_id for s in expected]
+    for a, b in zip(got, expected):
+        for field in ("agent_history", "agent_history_mask", "agent_future", "agent_future_mask", "origin"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+
+
 # --- recordingMeta values that cannot place the map ----------------------------------------------------------------
 
 
