@@ -57,6 +57,10 @@ GRID_HZ = 10.0
 #: the recording's first frame, whatever number the file gives it.
 EXTRACTOR_VERSION = 2
 SPLIT_NAMES = ("train", "val", "test")
+#: The longest a recording can last. A drone flies well under an hour on one battery (levelX's recordings last about
+#: 20 min: rounD 06 is 1249.6 s, LEVELX_FORMAT.md); a day bounds camera recordings too, and keeps the segmenter's
+#: grid under a million steps, where a corrupt frame or timestamp would make it billions (gigabytes of windows).
+MAX_RECORDING_S = 24 * 3600.0
 EGO_TYPES = (int(AgentType.VEHICLE), int(AgentType.BUS))
 
 
@@ -299,6 +303,26 @@ class Recording:
     first_frame: int = 0  # the file's number of the recording's earliest frame (renumbered by from_first_frame)
 
 
+def implausible_span(times_s: np.ndarray) -> tuple[int, float] | None:
+    """When a recording's row times (seconds) span more than :data:`MAX_RECORDING_S`: the row whose time lies
+    farthest from the rows' median (the corrupt one, where all but a few rows agree) and the span; else None."""
+    lo, hi = int(np.argmin(times_s)), int(np.argmax(times_s))
+    span = float(times_s[hi] - times_s[lo])
+    if span <= MAX_RECORDING_S:
+        return None
+    median = float(np.median(times_s))
+    return (hi if times_s[hi] - median >= median - times_s[lo] else lo), span
+
+
+def span_problem(row: int, track: str, column: str, value, span_s: float) -> str:
+    """The message of a DataError for the row that :func:`implausible_span` found (``track`` as it is to be shown)."""
+    return (
+        f"row {row + 1} (line {row + 2}): track {track} at {column} {value}: the recording would span "
+        f"{span_s / 3600:.4g} h, more than the {MAX_RECORDING_S / 3600:g} h a recording can last; the value is "
+        f"corrupt (correct or delete the row)"
+    )
+
+
 def from_first_frame(tracks: Tracks, first_frame: int = 0) -> tuple[Tracks, int]:
     """``tracks`` renumbered so that the earliest frame is ``first_frame``, and that frame's number in the file.
 
@@ -319,6 +343,11 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
     tmeta = read_tracks_meta(meta_path, fmt)
     tracks = read_tracks(tracks_path, fmt)
     rows = check_against_meta(tracks_path, tracks, meta_path, tmeta)
+    found = implausible_span(tracks.frame / rec.frame_rate)
+    if found is not None:
+        i, span = found
+        row = tracks.file_row(i)
+        raise DataError(tracks_path, span_problem(row, str(tracks.track_id[i]), "frame", tracks.frame[i], span))
     tracks, first_frame = from_first_frame(tracks, fmt.first_frame)
     lanelet_map = None
     if fmt.lane_markings:

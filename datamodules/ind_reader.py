@@ -156,10 +156,17 @@ class Tracks:
     heading_deg: np.ndarray
     vx: np.ndarray
     vy: np.ndarray
+    #: (R,) int64: each row's data row in the file (0-based) where the reader sorted them (highD's files are sorted by
+    #: frame); None when row i is the file's row i.
+    file_rows: np.ndarray | None = None
 
     @property
     def num_rows(self) -> int:
         return int(self.frame.shape[0])
+
+    def file_row(self, i: int) -> int:
+        """The file's data row (0-based) of row ``i``."""
+        return int(i if self.file_rows is None else self.file_rows[i])
 
 
 def _header(path: Path) -> list[str]:
@@ -474,7 +481,7 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
         mean_vx = np.add.reduceat(vx, starts) / np.diff(np.r_[starts, len(vx)])
         along = np.where(np.repeat(mean_vx, np.diff(np.r_[starts, len(vx)])) < 0, 180.0, 0.0)
         heading = np.where(np.hypot(vx, vy) >= 0.5, np.rad2deg(np.arctan2(vy, vx)), along)
-    return Tracks(track_id=track_id, frame=frame, x=x, y=y, heading_deg=heading, vx=vx, vy=vy)
+    return Tracks(track_id=track_id, frame=frame, x=x, y=y, heading_deg=heading, vx=vx, vy=vy, file_rows=order)
 
 
 def track_bounds(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -26,7 +26,14 @@ import numpy as np
 
 from datamodules.cache import Source
 from datamodules.errors import DataError
-from datamodules.ind_extractor import IndSettings, Recording, from_first_frame, window_scenes
+from datamodules.ind_extractor import (
+    IndSettings,
+    Recording,
+    from_first_frame,
+    implausible_span,
+    span_problem,
+    window_scenes,
+)
 from datamodules.ind_map import INTERACTION_UTM_ZONE, LaneletMap, interaction_origin, load_lanelet_map
 from datamodules.ind_reader import Tracks
 from datamodules.interaction_reader import (
@@ -102,6 +109,21 @@ def recording_from_tracks(name: str, tracks: InteractionTracks, lanelet_map: Lan
     )
 
 
+def check_span(paths: list[Path], parts: list[InteractionTracks]) -> None:
+    """A DataError naming the file, track and row of a timestamp that would stretch the recording (its files
+    together) past :data:`~datamodules.ind_extractor.MAX_RECORDING_S` (a row at 1e12 ms, say)."""
+    found = implausible_span(np.concatenate([p.step * (p.step_ms / 1000.0) for p in parts]))
+    if found is None:
+        return
+    i, span = found
+    for path, part in zip(paths, parts):
+        if i < part.num_rows:
+            break
+        i -= part.num_rows
+    # The reader keeps the file's row order: row i of a part is data row i of its file.
+    raise DataError(path, span_problem(i, repr(str(part.name[i])), "timestamp_ms", part.step[i] * part.step_ms, span))
+
+
 def extract_recording(source: Source, settings: InteractionSettings) -> list[SceneArrays]:
     """Layout A: ``source.path`` is a ``vehicle_tracks_NNN.csv``; its pedestrian file is read beside it."""
     vehicle = Path(source.path)
@@ -110,6 +132,8 @@ def extract_recording(source: Source, settings: InteractionSettings) -> list[Sce
     pedestrian = vehicle.with_name(f"pedestrian_tracks_{number}.csv")
     if pedestrian.exists():
         parts.append(read_interaction_csv(pedestrian, "pedestrian", id_base=PEDESTRIAN_ID_BASE))
+    paths = [vehicle, pedestrian][: len(parts)]
+    check_span(paths, parts)
     try:
         tracks = merge_tracks(parts)
     except ValueError as error:

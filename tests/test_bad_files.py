@@ -169,6 +169,44 @@ def test_levelx_frames_need_not_start_at_zero(levelx_root, tmp_path, dataset):
             np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
 
 
+@pytest.mark.parametrize("dataset", ["round", "highd"])
+def test_levelx_frame_a_month_late_is_refused(levelx_root, tmp_path, dataset):
+    """One track's frames a month after the others' (tracks and tracksMeta agree) made time blocks of days and
+    hours of empty windows. highD's file is sorted by frame: the row named is the file's, not the sorted one."""
+    import pandas as pd
+
+    from datamodules.ind_extractor import MAX_RECORDING_S
+
+    if dataset == "round":
+        root, prefix, tid = tmp_path / "round", "00", "trackId"
+        shutil.copytree(levelx_root, root)
+    else:
+        root, prefix, tid = files.write_highd(tmp_path / "highd", duration_s=30.0), "01", "id"
+    late = 30 * 24 * 3600 * 25  # frames at 25 Hz
+    tracks, meta = _data(root, f"{prefix}_tracks.csv"), _data(root, f"{prefix}_tracksMeta.csv")
+    table = pd.read_csv(tracks)
+    moved = table[tid] == (3 if dataset == "round" else 1)
+    table.loc[moved, "frame"] += late
+    table.to_csv(tracks, index=False)
+    table_meta = pd.read_csv(meta)
+    first = table_meta[tid] == (3 if dataset == "round" else 1)
+    table_meta.loc[first, ["initialFrame", "finalFrame"]] += late
+    table_meta.to_csv(meta, index=False)
+    row = int(np.flatnonzero(table.frame == table.frame.max())[0])  # the latest frame: farthest from the median
+    span_h = (table.frame.max() - table.frame.min()) / 25 / 3600
+    settings = dict(maps_dir=str(root / "maps" / "lanelets"), dataset=dataset)
+    from datamodules.ind_extractor import IndSettings, load_recording
+
+    with pytest.raises(DataError) as info:
+        load_recording(tracks, IndSettings(**settings))
+    assert info.value.path == str(tracks)
+    assert info.value.problem == (
+        f"row {row + 1} (line {row + 2}): track {table[tid][row]} at frame {table.frame.max()}: the recording would "
+        f"span {span_h:.4g} h, more than the {MAX_RECORDING_S / 3600:g} h a recording can last; the value is corrupt "
+        f"(correct or delete the row)"
+    )
+
+
 # --- recordingMeta values that cannot place the map ----------------------------------------------------------------
 
 
@@ -307,6 +345,45 @@ def test_interaction_timestamps_need_not_start_at_zero(tmp_path):
     for a, b in zip(got, expected):
         np.testing.assert_array_equal(a.agent_history, b.agent_history)
         np.testing.assert_array_equal(a.agent_future_mask, b.agent_future_mask)
+
+
+def test_interaction_absurd_timestamp_is_refused_not_allocated(tmp_path):
+    """One row at timestamp 1e12 ms (a track of its own, so no gap inside a track) made the segmenter's time blocks
+    a billion steps long: arrays of gigabytes for the window starts. A recording spans at most a day."""
+    import pandas as pd
+
+    from datamodules.ind_extractor import MAX_RECORDING_S
+
+    root = files.write_interaction_recording(tmp_path / "absurd", duration_s=60.0)
+    folder = root / "recorded_trackfiles" / files.SCENARIO
+    vehicle, pedestrian = folder / "vehicle_tracks_000.csv", folder / "pedestrian_tracks_000.csv"
+    clean = {path: path.read_bytes() for path in (vehicle, pedestrian)}
+    table = pd.read_csv(vehicle)
+    stray = table.iloc[[0]].assign(track_id=99, frame_id=10**10, timestamp_ms=10**12)
+    pd.concat([table, stray]).to_csv(vehicle, index=False)
+    with pytest.raises(DataError) as info:
+        _interaction_scenes(root, tmp_path / "c1")
+    rows = len(table)  # the stray row is data row rows + 1
+    span_h = (10**12 - 100) / 3.6e6
+    assert info.value.path == str(vehicle)
+    assert info.value.problem == (
+        f"row {rows + 1} (line {rows + 2}): track '99' at timestamp_ms 1000000000000: the recording would span "
+        f"{span_h:.4g} h, more than the {MAX_RECORDING_S / 3600:g} h a recording can last; the value is corrupt "
+        f"(correct or delete the row)"
+    )
+    # Each file alone within a day, but the pedestrian file 30 days after the vehicles: its last row is named.
+    vehicle.write_bytes(clean[vehicle])
+    table = pd.read_csv(pedestrian)
+    late = 30 * 24 * 3_600_000
+    table.assign(timestamp_ms=table.timestamp_ms + late).to_csv(pedestrian, index=False)
+    with pytest.raises(DataError) as info:
+        _interaction_scenes(root, tmp_path / "c2")
+    last = int(table.timestamp_ms.max()) + late
+    assert info.value.path == str(pedestrian)
+    assert info.value.problem.startswith(
+        f"row {len(table)} (line {len(table) + 1}): track 'P1' at timestamp_ms {last}: the recording would span "
+        f"{(last - 100) / 3.6e6:.4g} h"
+    )
 
 
 def test_interaction_cases_shorter_than_the_horizon(tmp_path, caplog):
