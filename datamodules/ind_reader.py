@@ -46,6 +46,12 @@ TRACKS_COLUMNS = (
 #: Optional recordingMeta values, parsed leniently (exiD's encoding of "no speed limit" is unverified).
 _OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit")
 
+#: The frame rates a recording's ``frameRate`` may have (Hz). Every levelX recording is at 25 Hz (IND_FORMAT.md,
+#: LEVELX_FORMAT.md); the bounds are those of cameras filming traffic: below 1 fps a car moves tens of metres between
+#: frames (nothing to interpolate on the 10 Hz grid), and no drone camera films faster than 240 fps. A value outside
+#: them is corrupt: 1e9 made every recording a few grid steps long, so it yielded no scene and said nothing.
+FRAME_RATE_RANGE_HZ = (1.0, 240.0)
+
 #: Location folders under ``maps/lanelets`` per inD ``locationId``, first match wins.
 DEFAULT_LOCATION_FOLDERS: dict[int, tuple[str, ...]] = IND.folders
 
@@ -351,8 +357,12 @@ def read_recording_meta(path: str | Path, fmt: LevelXFormat = IND) -> RecordingM
     for name in (fmt.recording_id_column, "locationId"):
         if value[name] != round(value[name]):
             raise DataError(path, f"row 1 (line 2): {name} must be a whole number, got {value[name]}")
-    if value["frameRate"] <= 0:
-        raise DataError(path, f"row 1 (line 2): frameRate must be positive, got {value['frameRate']}")
+    low, high = FRAME_RATE_RANGE_HZ
+    if not low <= value["frameRate"] <= high:
+        raise DataError(
+            path, f"row 1 (line 2): frameRate {value['frameRate']} is not a camera's frame rate in [{low:g}, "
+            f"{high:g}] Hz (levelX records at 25 Hz)"
+        )
     lanes = {}
     if fmt.lane_markings:
         lanes = {

@@ -262,6 +262,29 @@ def test_fractional_ids_are_refused(copy_root, column):
     assert info.value.problem == f"row 1 (line 2): {column} must be a whole number, got 0.7"
 
 
+@pytest.mark.parametrize("value", [0.0, -25.0, 0.5, 241.0, 1e9, float("inf"), float("nan")])
+def test_frame_rate_out_of_range_names_the_field(copy_root, value):
+    """frameRate 1e9 was read: every recording became a few grid steps long and yielded no scene, without a word;
+    0.5 fps stretched 2 s between frames into interpolated states; 0 and below were refused in other words."""
+    path = _set_meta(copy_root, frameRate=value)
+    with pytest.raises(DataError) as info:
+        read_recording_meta(path, ROUND)
+    assert info.value.path == str(path)
+    if np.isnan(value):  # pandas writes NaN as an empty field
+        assert info.value.problem == "row 1 (line 2): missing or NaN value in column 'frameRate'"
+    elif np.isinf(value):
+        assert info.value.problem == "row 1 (line 2): non-finite value in column 'frameRate'"
+    else:
+        assert info.value.problem == (
+            f"row 1 (line 2): frameRate {value} is not a camera's frame rate in [1, 240] Hz (levelX records at 25 Hz)"
+        )
+
+
+@pytest.mark.parametrize("value", [1.0, 25.0, 29.97, 240.0])
+def test_frame_rate_in_range_is_read(copy_root, value):
+    assert read_recording_meta(_set_meta(copy_root, frameRate=value), ROUND).frame_rate == value
+
+
 # --- Lanelet2 maps -------------------------------------------------------------------------------------------------
 
 MAP_DAMAGE = {
