@@ -212,11 +212,39 @@ def _read_csv(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType
         strings_can_be_null=False,
     )
     try:
-        return pacsv.read_csv(path, read_options=_read_options(header), convert_options=convert)
+        table = pacsv.read_csv(path, read_options=_read_options(header), convert_options=convert)
     except (pa.ArrowInvalid, pa.ArrowTypeError) as error:
         # pyarrow names the column but not the row: find it (only on this failure path) and name it.
         located = _locate_bad_row(path, header) or _locate_bad_value(path, header, columns, types)
         raise DataError(path, located or f"unreadable value: {error}") from None
+    _check_ends_with_newline(path, table.num_rows)
+    return table
+
+
+def _check_ends_with_newline(path: Path, num_rows: int) -> None:
+    """A DataError when ``path`` does not end with a line break: its last line may be cut inside a number.
+
+    A partial download cut inside the last value has every field and parses, with a wrong value (0.0101 for
+    0.01016015136165888). The real files end with a newline (rounD's recordingMeta, INTERACTION's test tracks), so
+    the file is refused rather than its last row dropped: only the user can tell a cut file from one saved without
+    its final newline, and a dropped row would then be data lost.
+    """
+    with open(path, "rb") as handle:
+        handle.seek(0, 2)
+        size = handle.tell()
+        handle.seek(max(0, size - 4096))
+        tail = handle.read()
+        if tail.endswith((b"\n", b"\r")):
+            return
+        handle.seek(0)
+        # Only on this failure path: count the lines to name the last one.
+        line = 1 + sum(chunk.count(b"\n") for chunk in iter(lambda: handle.read(1 << 20), b""))
+    text = tail[tail.rfind(b"\n") + 1 :][-60:].decode("utf-8", "replace")
+    where = f"row {num_rows} (line {line})" if num_rows else f"line {line} (the header)"
+    raise DataError(
+        path, f"{where}: the file ends inside this line, without a newline, so its last value may be cut short (a "
+        f"partial download?): {text!r}; download the file again, or, if it is complete, end it with a newline"
+    )
 
 
 def _locate_bad_row(path: Path, header: list[str]) -> str | None:

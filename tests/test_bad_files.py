@@ -126,6 +126,43 @@ def test_truncated_tracks_name_the_cut_line(copy_root):
     assert info.value.problem.startswith(f"line {cut + 1}: ") and "fields where the header has 17" in info.value.problem
 
 
+@pytest.mark.parametrize("name", ["00_tracks.csv", "00_recordingMeta.csv"])
+def test_last_line_cut_inside_a_number_is_refused(copy_root, name):
+    """A partial download whose last line ends inside its last number (0.0101 of 0.01016015136165888) has the right
+    number of fields and was read silently with the wrong value."""
+    path = _data(copy_root, name)
+    data = path.read_bytes()
+    assert data.endswith(b"\n")
+    cut = data[:-1][: data[:-1].rindex(b",") + 5]  # the last field keeps its first 4 characters
+    path.write_bytes(cut)
+    lines = cut.split(b"\n")
+    reader = read_tracks if name == "00_tracks.csv" else read_recording_meta
+    with pytest.raises(DataError) as info:
+        reader(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"row {len(lines) - 1} (line {len(lines)}): the file ends inside this line, without a newline, so its last "
+        f"value may be cut short (a partial download?): {lines[-1][-60:].decode()!r}; download the file again, or, "
+        f"if it is complete, end it with a newline"
+    )
+    path.write_bytes(cut + b"\n")  # a complete last line reads
+    reader(path, ROUND)
+
+
+def test_interaction_last_line_cut_is_refused(tmp_path):
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    data = path.read_bytes()
+    path.write_bytes(data[:-3])  # "...,1.9" loses its last digit and the newline
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    rows = data.count(b"\n") - 1
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith(f"row {rows} (line {rows + 1}): the file ends inside this line")
+
+
 # --- frames that do not start at 0 ---------------------------------------------------------------------------------
 
 
