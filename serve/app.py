@@ -355,7 +355,7 @@ def _check_av2_bounds(tracks, scene) -> None:
     track, step = np.nonzero(tracks.valid[:, : PRESENT_INDEX + 1])
     found = first_unphysical_row(tracks.states[track, step], tracks.states[ego, PRESENT_INDEX, :2], STATE_COLUMNS)
     if found is not None:
-        i, problem = found
+        i, problem = found.row, found.problem
         where = f"track {str(tracks.track_ids[track[i]])!r} at timestep {step[i]}"
         raise RequestError(("body", "scenario"), f"{where}: {problem}")
     points = to_dataset_frame(scene.map_points[scene.map_point_mask].astype(np.float64), scene.origin, scene.rotation)
@@ -745,7 +745,7 @@ def _check_window_near_ego(window) -> None:
     agent, step = np.nonzero(window.valid)
     found = first_unphysical_row(window.states[agent, step], window.states[window.ego_index, -1, :2])
     if found is not None:
-        i, problem = found
+        i, problem = found.row, found.problem
         frames_ago = window.valid.shape[1] - 1 - int(step[i])
         raise RequestError(("body", "agents", int(agent[i]), "state"),
                            f"{window.track_ids[agent[i]]!r} {frames_ago} frames ago: {problem}")

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Optional, Union
+from typing import Annotated, Any, NamedTuple, Optional, Union
 
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -36,12 +36,30 @@ Point = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
 Point2 = tuple[Coordinate, Coordinate]
 
 
-def first_unphysical_row(rows: np.ndarray, ego_xy, columns=("x", "y", "heading", "vx", "vy")) -> tuple[int, str] | None:
-    """The first of (N, 5) state rows outside the bounds above (each column's, then the distance from ``ego_xy``)
-    and what is wrong with it, named by ``columns``; None when every row is within. For states that do not come
-    through the JSON fields (an AV2 upload's parquet)."""
-    rows = np.asarray(rows, dtype=np.float64).reshape(-1, 5)
-    limits = np.array([MAX_COORDINATE_M, MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS, MAX_SPEED_MPS])
+#: The columns of a state row and the bound on each (a plan point has the first two).
+ROW_COLUMNS = ("x", "y", "heading", "vx", "vy")
+ROW_BOUNDS = (MAX_COORDINATE_M, MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS, MAX_SPEED_MPS)
+
+
+class Unphysical(NamedTuple):
+    """A row that :func:`first_unphysical_row` refuses: its index, what is wrong, and whether it is within every
+    bound but too far from the ego (the problem then reads after "is": ``5000 m from the ego's ...``)."""
+
+    row: int
+    problem: str
+    far: bool
+
+
+def first_unphysical_row(rows, ego_xy, columns=ROW_COLUMNS) -> Unphysical | None:
+    """The one definition of a physically plausible row: the first of the (N, C) rows ``rows`` outside the bounds
+    above (each column's, C = ``len(columns)``, the first C of :data:`ROW_BOUNDS`), then farther than
+    :data:`MAX_DISTANCE_FROM_EGO_M` from ``ego_xy``; NaN is outside every bound. None when every row is plausible.
+
+    ``columns`` names the columns in the problem: the JSON fields' ``x``..``vy``, an AV2 parquet's
+    ``position_x``..``velocity_y``."""
+    columns = tuple(columns)
+    rows = np.asarray(rows, dtype=np.float64).reshape(-1, len(columns))
+    limits = np.asarray(ROW_BOUNDS[: len(columns)])
     within = np.abs(rows) <= limits  # False for NaN too
     distance = np.hypot(rows[:, 0] - ego_xy[0], rows[:, 1] - ego_xy[1])
     bad = np.flatnonzero(~within.all(axis=1) | ~(distance <= MAX_DISTANCE_FROM_EGO_M))
@@ -49,33 +67,32 @@ def first_unphysical_row(rows: np.ndarray, ego_xy, columns=("x", "y", "heading",
         return None
     i = int(bad[0])
     if within[i].all():
-        return i, f"{distance[i]:.4g} m from the ego's present position; at most {MAX_DISTANCE_FROM_EGO_M:g} m"
+        far = f"{distance[i]:.4g} m from the ego's present position; at most {MAX_DISTANCE_FROM_EGO_M:g} m"
+        return Unphysical(i, far, True)
     c = int(np.argmin(within[i]))
-    return i, f"{columns[c]} is {rows[i, c]:.6g}; the bound is +-{limits[c]:g}"
+    return Unphysical(i, f"{columns[c]} is {rows[i, c]:.6g}; the bound is +-{limits[c]:g}", False)
 
 
 def check_near_ego(row_lists, ego_xy, names) -> None:
-    """ValueError naming the first row of ``row_lists`` (lists of [x, y, ...] rows, ``None`` where unobserved)
-    farther than :data:`MAX_DISTANCE_FROM_EGO_M` from ``ego_xy``; ``names[i]`` names list ``i`` (e.g.
+    """ValueError naming the first row of ``row_lists`` (lists of [x, y, ...] rows of one width, ``None`` where
+    unobserved) that :func:`first_unphysical_row` refuses; ``names[i]`` names list ``i`` (e.g.
     ``agents[3].history``). All rows are tested in one array: a request holds thousands."""
     lengths = [len(rows) for rows in row_lists]
     flat = [row for rows in row_lists for row in rows]
     observed = [row is not None for row in flat]
     if not any(observed):
         return
-    xy = np.array([row[:2] for row in flat if row is not None], dtype=np.float64).reshape(-1, 2)
-    far = np.flatnonzero(np.hypot(xy[:, 0] - ego_xy[0], xy[:, 1] - ego_xy[1]) > MAX_DISTANCE_FROM_EGO_M)
-    if not len(far):
+    width = len(next(row for row in flat if row is not None))
+    rows = np.array([row for row in flat if row is not None], dtype=np.float64).reshape(-1, width)
+    found = first_unphysical_row(rows, ego_xy, ROW_COLUMNS[:width])
+    if found is None:
         return
     # Back from the observed rows to (list, row): null rows keep their place in the index.
-    position = int(np.flatnonzero(observed)[far[0]])
+    position = int(np.flatnonzero(observed)[found.row])
     starts = np.cumsum([0, *lengths])
     i = int(np.searchsorted(starts, position, side="right") - 1)
-    distance = float(np.hypot(xy[far[0], 0] - ego_xy[0], xy[far[0], 1] - ego_xy[1]))
-    raise ValueError(
-        f"{names[i]}[{position - starts[i]}] is {distance:.4g} m from the ego's present position; "
-        f"at most {MAX_DISTANCE_FROM_EGO_M:g} m"
-    )
+    where = f"{names[i]}[{position - starts[i]}]"
+    raise ValueError(f"{where} is {found.problem}" if found.far else f"{where}: {found.problem}")
 
 
 class AgentIn(BaseModel):

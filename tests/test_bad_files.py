@@ -175,7 +175,8 @@ def _shift_frames(root: Path, prefix: str, offset: int) -> None:
     table = pd.read_csv(tracks)
     table.assign(frame=table.frame + offset).to_csv(tracks, index=False)
     table = pd.read_csv(meta)
-    table.assign(initialFrame=table.initialFrame + offset, finalFrame=table.finalFrame + offset).to_csv(meta, index=False)
+    shifted = table.assign(initialFrame=table.initialFrame + offset, finalFrame=table.finalFrame + offset)
+    shifted.to_csv(meta, index=False)
 
 
 def _levelx_scenes(root: Path, dataset: str, prefix: str) -> list:

@@ -347,6 +347,45 @@ def bad_requests():
     yield "number is_ego", edit(lambda b: b["agents"][0].update(is_ego=1)), "is_ego"
 
 
+PLAUSIBILITY_CASES = {
+    # name: (row, what check_near_ego says of it as agents[1].history[2], and first_unphysical_row's problem)
+    "near": ([100.0, -50.0, 3.0, 20.0, -20.0], None),
+    "far": ([5100.0, -50.0, 0.0, 0.0, 0.0], " is 5000 m from the ego's present position; at most 1000 m"),
+    "nan x": ([float("nan"), -50.0, 0.0, 0.0, 0.0], ": x is nan; the bound is +-1e+07"),
+    "heading": ([100.0, -50.0, 40.0, 0.0, 0.0], ": heading is 40; the bound is +-7"),
+    "speed": ([100.0, -50.0, 0.0, 150.0, 0.0], ": vx is 150; the bound is +-100"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(PLAUSIBILITY_CASES))
+def test_one_plausibility_rule_for_json_rows_and_arrays(name):
+    """Two definitions of a plausible row: check_near_ego (the JSON routes' validators, the AV2 route's plan) tested
+    the distance alone, so a NaN row or a 40 rad heading near the ego passed it, while first_unphysical_row (the AV2
+    parquet and the sessions' windows) refused them."""
+    from serve.schemas import check_near_ego, first_unphysical_row
+
+    ego = (100.0, -50.0)
+    row, says = PLAUSIBILITY_CASES[name]
+    lists = [[[100.0, -50.0, 0.0, 1.0, 0.0]], [None, [101.0, -50.0, 0.0, 1.0, 0.0], row]]
+    names = ["agents[0].history", "agents[1].history"]
+    found = first_unphysical_row(np.array([r for rows in lists for r in rows if r is not None]), ego)
+    if says is None:
+        check_near_ego(lists, ego, names)
+        assert found is None
+        return
+    with pytest.raises(ValueError) as info:
+        check_near_ego(lists, ego, names)
+    assert str(info.value) == f"agents[1].history[2]{says}"
+    assert found.row == 2 and found.problem == says.lstrip(" :").removeprefix("is ")
+    # A plan's points are x, y: the same rule on the first two columns.
+    with pytest.raises(ValueError) as info:
+        check_near_ego([[[100.0, -50.0], [5100.0, -50.0]]], ego, ["ego_plan"])
+    assert str(info.value) == "ego_plan[1] is 5000 m from the ego's present position; at most 1000 m"
+    with pytest.raises(ValueError) as info:
+        check_near_ego([[[100.0, float("nan")]]], ego, ["ego_plan"])
+    assert str(info.value) == "ego_plan[0]: y is nan; the bound is +-1e+07"
+
+
 @pytest.mark.parametrize("name, body, field", list(bad_requests()), ids=[b[0] for b in bad_requests()])
 def test_bad_input_is_a_422_naming_the_field(client, name, body, field):
     # json.dumps writes NaN / Infinity tokens, which Python's JSON parser (and so FastAPI) accepts.
