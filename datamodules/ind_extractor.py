@@ -291,7 +291,7 @@ class Recording:
     prefix: str
     recording_id: int
     frame_rate: float
-    num_frames: int  # frames 0 .. num_frames - 1 (the last frame of any track, plus one), counted from first_frame
+    num_frames: int  # renumbered frames 0 .. num_frames - 1 (the last frame of any track, plus one)
     tracks: object
     agent_type_per_track: np.ndarray  # in the order of track_bounds(tracks)
     lanelet_map: LaneletMap | None
