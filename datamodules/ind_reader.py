@@ -46,6 +46,12 @@ TRACKS_COLUMNS = (
 #: Optional recordingMeta values, parsed leniently (exiD's encoding of "no speed limit" is unverified).
 _OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit")
 
+#: The frame rates a recording's ``frameRate`` may have (Hz). Every levelX recording is at 25 Hz (IND_FORMAT.md,
+#: LEVELX_FORMAT.md); the bounds are those of cameras filming traffic: below 1 fps a car moves tens of metres between
+#: frames (nothing to interpolate on the 10 Hz grid), and no drone camera films faster than 240 fps. A value outside
+#: them is corrupt: 1e9 made every recording a few grid steps long, so it yielded no scene and said nothing.
+FRAME_RATE_RANGE_HZ = (1.0, 240.0)
+
 #: Location folders under ``maps/lanelets`` per inD ``locationId``, first match wins.
 DEFAULT_LOCATION_FOLDERS: dict[int, tuple[str, ...]] = IND.folders
 
@@ -156,10 +162,17 @@ class Tracks:
     heading_deg: np.ndarray
     vx: np.ndarray
     vy: np.ndarray
+    #: (R,) int64: each row's data row in the file (0-based) where the reader sorted them (highD's files are sorted by
+    #: frame); None when row i is the file's row i.
+    file_rows: np.ndarray | None = None
 
     @property
     def num_rows(self) -> int:
         return int(self.frame.shape[0])
+
+    def file_row(self, i: int) -> int:
+        """The file's data row (0-based) of row ``i``."""
+        return int(i if self.file_rows is None else self.file_rows[i])
 
 
 def _header(path: Path) -> list[str]:
@@ -199,11 +212,39 @@ def _read_csv(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType
         strings_can_be_null=False,
     )
     try:
-        return pacsv.read_csv(path, read_options=_read_options(header), convert_options=convert)
+        table = pacsv.read_csv(path, read_options=_read_options(header), convert_options=convert)
     except (pa.ArrowInvalid, pa.ArrowTypeError) as error:
         # pyarrow names the column but not the row: find it (only on this failure path) and name it.
         located = _locate_bad_row(path, header) or _locate_bad_value(path, header, columns, types)
         raise DataError(path, located or f"unreadable value: {error}") from None
+    _check_ends_with_newline(path, table.num_rows)
+    return table
+
+
+def _check_ends_with_newline(path: Path, num_rows: int) -> None:
+    """A DataError when ``path`` does not end with a line break: its last line may be cut inside a number.
+
+    A partial download cut inside the last value has every field and parses, with a wrong value (0.0101 for
+    0.01016015136165888). The real files end with a newline (rounD's recordingMeta, INTERACTION's test tracks), so
+    the file is refused rather than its last row dropped: only the user can tell a cut file from one saved without
+    its final newline, and a dropped row would then be data lost.
+    """
+    with open(path, "rb") as handle:
+        handle.seek(0, 2)
+        size = handle.tell()
+        handle.seek(max(0, size - 4096))
+        tail = handle.read()
+        if tail.endswith((b"\n", b"\r")):
+            return
+        handle.seek(0)
+        # Only on this failure path: count the lines to name the last one.
+        line = 1 + sum(chunk.count(b"\n") for chunk in iter(lambda: handle.read(1 << 20), b""))
+    text = tail[tail.rfind(b"\n") + 1 :][-60:].decode("utf-8", "replace")
+    where = f"row {num_rows} (line {line})" if num_rows else f"line {line} (the header)"
+    raise DataError(
+        path, f"{where}: the file ends inside this line, without a newline, so its last value may be cut short (a "
+        f"partial download?): {text!r}; download the file again, or, if it is complete, end it with a newline"
+    )
 
 
 def _locate_bad_row(path: Path, header: list[str]) -> str | None:
@@ -344,8 +385,12 @@ def read_recording_meta(path: str | Path, fmt: LevelXFormat = IND) -> RecordingM
     for name in (fmt.recording_id_column, "locationId"):
         if value[name] != round(value[name]):
             raise DataError(path, f"row 1 (line 2): {name} must be a whole number, got {value[name]}")
-    if value["frameRate"] <= 0:
-        raise DataError(path, f"row 1 (line 2): frameRate must be positive, got {value['frameRate']}")
+    low, high = FRAME_RATE_RANGE_HZ
+    if not low <= value["frameRate"] <= high:
+        raise DataError(
+            path, f"row 1 (line 2): frameRate {value['frameRate']} is not a camera's frame rate in [{low:g}, "
+            f"{high:g}] Hz (levelX records at 25 Hz)"
+        )
     lanes = {}
     if fmt.lane_markings:
         lanes = {
@@ -474,7 +519,7 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
         mean_vx = np.add.reduceat(vx, starts) / np.diff(np.r_[starts, len(vx)])
         along = np.where(np.repeat(mean_vx, np.diff(np.r_[starts, len(vx)])) < 0, 180.0, 0.0)
         heading = np.where(np.hypot(vx, vy) >= 0.5, np.rad2deg(np.arctan2(vy, vx)), along)
-    return Tracks(track_id=track_id, frame=frame, x=x, y=y, heading_deg=heading, vx=vx, vy=vy)
+    return Tracks(track_id=track_id, frame=frame, x=x, y=y, heading_deg=heading, vx=vx, vy=vy, file_rows=order)
 
 
 def track_bounds(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -26,7 +26,14 @@ import numpy as np
 
 from datamodules.cache import Source
 from datamodules.errors import DataError
-from datamodules.ind_extractor import IndSettings, Recording, window_scenes
+from datamodules.ind_extractor import (
+    IndSettings,
+    Recording,
+    from_first_frame,
+    implausible_span,
+    span_problem,
+    window_scenes,
+)
 from datamodules.ind_map import INTERACTION_UTM_ZONE, LaneletMap, interaction_origin, load_lanelet_map
 from datamodules.ind_reader import Tracks
 from datamodules.interaction_reader import (
@@ -79,17 +86,18 @@ def recording_from_tracks(name: str, tracks: InteractionTracks, lanelet_map: Lan
     # The segmenter's frames count from the recording's start: timestamp_ms is only said to be 100 x frame_id in the
     # official test file (INTERACTION_FORMAT.md: unverified for real files), and steps below 0 or far above it would
     # drop rows from the time blocks or make them astronomically long.
-    levelx = Tracks(
-        track_id=tracks.track, frame=tracks.step - tracks.step.min(), x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
+    levelx, first_step = from_first_frame(Tracks(
+        track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
         vx=tracks.vx, vy=tracks.vy,
-    )  # fmt: skip
+    ))  # fmt: skip
     starts = np.flatnonzero(np.r_[True, tracks.track[1:] != tracks.track[:-1]])
     return Recording(
         prefix=name,
         recording_id=zlib.crc32(name.encode()) & 0x7FFFFFFF,
         frame_rate=tracks.frame_rate,
-        num_frames=int(tracks.step.max() - tracks.step.min()) + 1,
+        num_frames=int(levelx.frame.max()) + 1,
         tracks=levelx,
+        first_frame=first_step,
         agent_type_per_track=tracks.agent_type[starts],
         lanelet_map=lanelet_map,
         meta=None,
@@ -101,6 +109,21 @@ def recording_from_tracks(name: str, tracks: InteractionTracks, lanelet_map: Lan
     )
 
 
+def check_span(paths: list[Path], parts: list[InteractionTracks]) -> None:
+    """A DataError naming the file, track and row of a timestamp that would stretch the recording (its files
+    together) past :data:`~datamodules.ind_extractor.MAX_RECORDING_S` (a row at 1e12 ms, say)."""
+    found = implausible_span(np.concatenate([p.step * (p.step_ms / 1000.0) for p in parts]))
+    if found is None:
+        return
+    i, span = found
+    for path, part in zip(paths, parts):
+        if i < part.num_rows:
+            break
+        i -= part.num_rows
+    # The reader keeps the file's row order: row i of a part is data row i of its file.
+    raise DataError(path, span_problem(i, repr(str(part.name[i])), "timestamp_ms", part.step[i] * part.step_ms, span))
+
+
 def extract_recording(source: Source, settings: InteractionSettings) -> list[SceneArrays]:
     """Layout A: ``source.path`` is a ``vehicle_tracks_NNN.csv``; its pedestrian file is read beside it."""
     vehicle = Path(source.path)
@@ -109,6 +132,8 @@ def extract_recording(source: Source, settings: InteractionSettings) -> list[Sce
     pedestrian = vehicle.with_name(f"pedestrian_tracks_{number}.csv")
     if pedestrian.exists():
         parts.append(read_interaction_csv(pedestrian, "pedestrian", id_base=PEDESTRIAN_ID_BASE))
+    paths = [vehicle, pedestrian][: len(parts)]
+    check_span(paths, parts)
     try:
         tracks = merge_tracks(parts)
     except ValueError as error:

@@ -126,6 +126,125 @@ def test_truncated_tracks_name_the_cut_line(copy_root):
     assert info.value.problem.startswith(f"line {cut + 1}: ") and "fields where the header has 17" in info.value.problem
 
 
+@pytest.mark.parametrize("name", ["00_tracks.csv", "00_recordingMeta.csv"])
+def test_last_line_cut_inside_a_number_is_refused(copy_root, name):
+    """A partial download whose last line ends inside its last number (0.0101 of 0.01016015136165888) has the right
+    number of fields and was read silently with the wrong value."""
+    path = _data(copy_root, name)
+    data = path.read_bytes()
+    assert data.endswith(b"\n")
+    cut = data[:-1][: data[:-1].rindex(b",") + 5]  # the last field keeps its first 4 characters
+    path.write_bytes(cut)
+    lines = cut.split(b"\n")
+    reader = read_tracks if name == "00_tracks.csv" else read_recording_meta
+    with pytest.raises(DataError) as info:
+        reader(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"row {len(lines) - 1} (line {len(lines)}): the file ends inside this line, without a newline, so its last "
+        f"value may be cut short (a partial download?): {lines[-1][-60:].decode()!r}; download the file again, or, "
+        f"if it is complete, end it with a newline"
+    )
+    path.write_bytes(cut + b"\n")  # a complete last line reads
+    reader(path, ROUND)
+
+
+def test_interaction_last_line_cut_is_refused(tmp_path):
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    data = path.read_bytes()
+    path.write_bytes(data[:-3])  # "...,1.9" loses its last digit and the newline
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    rows = data.count(b"\n") - 1
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith(f"row {rows} (line {rows + 1}): the file ends inside this line")
+
+
+# --- frames that do not start at 0 ---------------------------------------------------------------------------------
+
+
+def _shift_frames(root: Path, prefix: str, offset: int) -> None:
+    """Add ``offset`` to every frame of recording ``prefix`` (tracks and tracksMeta), as a recording cut from a longer
+    flight would number them."""
+    import pandas as pd
+
+    tracks, meta = _data(root, f"{prefix}_tracks.csv"), _data(root, f"{prefix}_tracksMeta.csv")
+    table = pd.read_csv(tracks)
+    table.assign(frame=table.frame + offset).to_csv(tracks, index=False)
+    table = pd.read_csv(meta)
+    shifted = table.assign(initialFrame=table.initialFrame + offset, finalFrame=table.finalFrame + offset)
+    shifted.to_csv(meta, index=False)
+
+
+def _levelx_scenes(root: Path, dataset: str, prefix: str) -> list:
+    from datamodules.ind_extractor import IndSettings, load_recording, window_scenes
+
+    maps = str(root / "maps" / "lanelets")
+    settings = IndSettings(maps_dir=maps, dataset=dataset, window_stride_s=2.0)
+    recording = load_recording(_data(root, f"{prefix}_tracks.csv"), settings)
+    return [scene for split in ("train", "val", "test") for scene in window_scenes(recording, split, settings)]
+
+
+@pytest.mark.parametrize("dataset", ["round", "highd"])
+def test_levelx_frames_need_not_start_at_zero(levelx_root, tmp_path, dataset):
+    """The time blocks and the grid were counted from frame 0: frames from 100000 put the whole recording in the
+    last block (other scenes, other splits), after a loop over thousands of empty windows."""
+    if dataset == "round":
+        clean, prefix = levelx_root, "00"
+    else:  # highD's frames count from 1 (LEVELX_FORMAT.md)
+        clean, prefix = files.write_highd(tmp_path / "highd", duration_s=60.0), "01"
+    shifted = tmp_path / "shifted"
+    shutil.copytree(clean, shifted)
+    _shift_frames(shifted, prefix, 100_000)
+    expected = _levelx_scenes(clean, dataset, prefix)
+    got = _levelx_scenes(shifted, dataset, prefix)
+    assert expected and [s.scenario_id for s in got] == [s.scenario_id for s in expected]
+    for a, b in zip(got, expected):
+        for field in ("agent_history", "agent_history_mask", "agent_future", "agent_future_mask", "origin"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+
+
+@pytest.mark.parametrize("dataset", ["round", "highd"])
+def test_levelx_frame_a_month_late_is_refused(levelx_root, tmp_path, dataset):
+    """One track's frames a month after the others' (tracks and tracksMeta agree) made time blocks of days and
+    hours of empty windows. highD's file is sorted by frame: the row named is the file's, not the sorted one."""
+    import pandas as pd
+
+    from datamodules.ind_extractor import MAX_RECORDING_S
+
+    if dataset == "round":
+        root, prefix, tid = tmp_path / "round", "00", "trackId"
+        shutil.copytree(levelx_root, root)
+    else:
+        root, prefix, tid = files.write_highd(tmp_path / "highd", duration_s=30.0), "01", "id"
+    late = 30 * 24 * 3600 * 25  # frames at 25 Hz
+    tracks, meta = _data(root, f"{prefix}_tracks.csv"), _data(root, f"{prefix}_tracksMeta.csv")
+    table = pd.read_csv(tracks)
+    moved = table[tid] == (3 if dataset == "round" else 1)
+    table.loc[moved, "frame"] += late
+    table.to_csv(tracks, index=False)
+    table_meta = pd.read_csv(meta)
+    first = table_meta[tid] == (3 if dataset == "round" else 1)
+    table_meta.loc[first, ["initialFrame", "finalFrame"]] += late
+    table_meta.to_csv(meta, index=False)
+    row = int(np.flatnonzero(table.frame == table.frame.max())[0])  # the latest frame: farthest from the median
+    span_h = (table.frame.max() - table.frame.min()) / 25 / 3600
+    settings = dict(maps_dir=str(root / "maps" / "lanelets"), dataset=dataset)
+    from datamodules.ind_extractor import IndSettings, load_recording
+
+    with pytest.raises(DataError) as info:
+        load_recording(tracks, IndSettings(**settings))
+    assert info.value.path == str(tracks)
+    assert info.value.problem == (
+        f"row {row + 1} (line {row + 2}): track {table[tid][row]} at frame {table.frame.max()}: the recording would "
+        f"span {span_h:.4g} h, more than the {MAX_RECORDING_S / 3600:g} h a recording can last; the value is corrupt "
+        f"(correct or delete the row)"
+    )
+
+
 # --- recordingMeta values that cannot place the map ----------------------------------------------------------------
 
 
@@ -179,6 +298,29 @@ def test_fractional_ids_are_refused(copy_root, column):
         read_recording_meta(path, ROUND)
     assert info.value.path == str(path)
     assert info.value.problem == f"row 1 (line 2): {column} must be a whole number, got 0.7"
+
+
+@pytest.mark.parametrize("value", [0.0, -25.0, 0.5, 241.0, 1e9, float("inf"), float("nan")])
+def test_frame_rate_out_of_range_names_the_field(copy_root, value):
+    """frameRate 1e9 was read: every recording became a few grid steps long and yielded no scene, without a word;
+    0.5 fps stretched 2 s between frames into interpolated states; 0 and below were refused in other words."""
+    path = _set_meta(copy_root, frameRate=value)
+    with pytest.raises(DataError) as info:
+        read_recording_meta(path, ROUND)
+    assert info.value.path == str(path)
+    if np.isnan(value):  # pandas writes NaN as an empty field
+        assert info.value.problem == "row 1 (line 2): missing or NaN value in column 'frameRate'"
+    elif np.isinf(value):
+        assert info.value.problem == "row 1 (line 2): non-finite value in column 'frameRate'"
+    else:
+        assert info.value.problem == (
+            f"row 1 (line 2): frameRate {value} is not a camera's frame rate in [1, 240] Hz (levelX records at 25 Hz)"
+        )
+
+
+@pytest.mark.parametrize("value", [1.0, 25.0, 29.97, 240.0])
+def test_frame_rate_in_range_is_read(copy_root, value):
+    assert read_recording_meta(_set_meta(copy_root, frameRate=value), ROUND).frame_rate == value
 
 
 # --- Lanelet2 maps -------------------------------------------------------------------------------------------------
@@ -264,6 +406,45 @@ def test_interaction_timestamps_need_not_start_at_zero(tmp_path):
     for a, b in zip(got, expected):
         np.testing.assert_array_equal(a.agent_history, b.agent_history)
         np.testing.assert_array_equal(a.agent_future_mask, b.agent_future_mask)
+
+
+def test_interaction_absurd_timestamp_is_refused_not_allocated(tmp_path):
+    """One row at timestamp 1e12 ms (a track of its own, so no gap inside a track) made the segmenter's time blocks
+    a billion steps long: arrays of gigabytes for the window starts. A recording spans at most a day."""
+    import pandas as pd
+
+    from datamodules.ind_extractor import MAX_RECORDING_S
+
+    root = files.write_interaction_recording(tmp_path / "absurd", duration_s=60.0)
+    folder = root / "recorded_trackfiles" / files.SCENARIO
+    vehicle, pedestrian = folder / "vehicle_tracks_000.csv", folder / "pedestrian_tracks_000.csv"
+    clean = {path: path.read_bytes() for path in (vehicle, pedestrian)}
+    table = pd.read_csv(vehicle)
+    stray = table.iloc[[0]].assign(track_id=99, frame_id=10**10, timestamp_ms=10**12)
+    pd.concat([table, stray]).to_csv(vehicle, index=False)
+    with pytest.raises(DataError) as info:
+        _interaction_scenes(root, tmp_path / "c1")
+    rows = len(table)  # the stray row is data row rows + 1
+    span_h = (10**12 - 100) / 3.6e6
+    assert info.value.path == str(vehicle)
+    assert info.value.problem == (
+        f"row {rows + 1} (line {rows + 2}): track '99' at timestamp_ms 1000000000000: the recording would span "
+        f"{span_h:.4g} h, more than the {MAX_RECORDING_S / 3600:g} h a recording can last; the value is corrupt "
+        f"(correct or delete the row)"
+    )
+    # Each file alone within a day, but the pedestrian file 30 days after the vehicles: its last row is named.
+    vehicle.write_bytes(clean[vehicle])
+    table = pd.read_csv(pedestrian)
+    late = 30 * 24 * 3_600_000
+    table.assign(timestamp_ms=table.timestamp_ms + late).to_csv(pedestrian, index=False)
+    with pytest.raises(DataError) as info:
+        _interaction_scenes(root, tmp_path / "c2")
+    last = int(table.timestamp_ms.max()) + late
+    assert info.value.path == str(pedestrian)
+    assert info.value.problem.startswith(
+        f"row {len(table)} (line {len(table) + 1}): track 'P1' at timestamp_ms {last}: the recording would span "
+        f"{(last - 100) / 3.6e6:.4g} h"
+    )
 
 
 def test_interaction_cases_shorter_than_the_horizon(tmp_path, caplog):
