@@ -3,17 +3,15 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 
 def save_results(data: dict, path: str | Path) -> Path:
-    """Write ``data`` as indented JSON to ``path`` (a temp file renamed into place, so no half-written file)."""
+    """Write ``data`` as indented JSON to ``path`` through the project's one atomic writer (no half-written file)."""
+    from datamodules.scene import write_atomic  # the project is installed (or on sys.path) when a benchmark saves
+
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(json.dumps(data, indent=2) + "\n")
-    os.replace(partial, path)
+    write_atomic(path, lambda handle: handle.write((json.dumps(data, indent=2) + "\n").encode()))
     return path
