@@ -27,6 +27,7 @@ import orjson
 from fastapi import FastAPI, File, Form, HTTPException, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
@@ -152,8 +153,9 @@ async def _send_json(send, status: int, payload: dict, headers: list | None = No
 
 
 class ServiceMiddleware:
-    """Pure ASGI: body size limit (Content-Length and the streamed size), request ids, one JSON log line each, and
-    the request metrics (by route template and status, in flight)."""
+    """Pure ASGI: body size limit (Content-Length and the streamed size), request ids, the arrival time (``arrived``,
+    monotonic: the queue timeout counts from it), one JSON log line each, and the request metrics (by route template
+    and status, in flight)."""
 
     def __init__(self, app, max_body_bytes: int, metrics: Metrics | None = None):
         self.app = app
@@ -165,7 +167,7 @@ class ServiceMiddleware:
             return await self.app(scope, receive, send)
         started = time.perf_counter()
         request_id = uuid.uuid4().hex[:16]
-        scope.setdefault("state", {})["request_id"] = request_id
+        scope.setdefault("state", {}).update(request_id=request_id, arrived=time.monotonic())
         status = {"code": 500, "started": False}
         limit = self.max_body_bytes
         id_header = (b"x-request-id", request_id.encode())
@@ -239,6 +241,34 @@ def configure_logging(level: int = logging.INFO) -> None:
 
 
 # --- helpers -------------------------------------------------------------------------------------------------------
+async def read_body(request: Request) -> bytes:
+    """The request's body (Starlette keeps it on the request), read for at most what is left of the queue timeout
+    since the request arrived, else :class:`Rejected` (503 ``queue_timeout``). A body still arriving then would be
+    turned away anyway, and a client that sends it slowly must not hold its connection or its place in the queue."""
+    arrived, settings = request.state.arrived, request.app.state.settings
+    try:
+        return await asyncio.wait_for(request.body(), settings.queue_timeout_ms / 1e3 - (time.monotonic() - arrived))
+    except asyncio.TimeoutError:
+        raise request.app.state.batcher.late(time.monotonic() - arrived) from None
+
+
+class BodyReadFirstRoute(APIRoute):
+    """A route whose body FastAPI parses (the AV2 route's form) reads it first with :func:`read_body`, so that it
+    has the bound of the routes that read their raw body themselves; FastAPI then parses the body kept on the
+    request."""
+
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+        if self.body_field is None:  # no body, or one the route reads itself with read_body
+            return handler
+
+        async def read_then_handle(request: Request):
+            await read_body(request)
+            return await handler(request)
+
+        return read_then_handle
+
+
 def _error(loc: tuple, message: str, status: int = 422) -> JSONResponse:
     return JSONResponse(status_code=status, content={"detail": [{"loc": list(loc), "msg": message, "type": "value_error"}]})
 
@@ -453,6 +483,7 @@ def create_app(
         log.info(json.dumps({"event": "stopped", "drained": drained}))
 
     app = FastAPI(title="VRD forecast service", version=str(summary["version"]), lifespan=lifespan)
+    app.router.route_class = BodyReadFirstRoute
     app.state.runtime = runtime
     app.state.settings = settings
     app.state.lifecycle = lifecycle
@@ -587,15 +618,10 @@ def create_app(
     @app.post("/v1/forecast", response_model=ForecastResponse, openapi_extra=_request_body_schema("ForecastRequest"),
               responses=_responses(*_COMMON, 422, 503))
     async def forecast(request: Request):
-        started, arrived = time.perf_counter(), time.monotonic()
+        started, arrived = time.perf_counter(), request.state.arrived
         with admitted() as ticket:  # a full queue answers at once, before the body is read and parsed
             reading = time.perf_counter()
-            # The size limit applies while this streams in, and so does the queue timeout: a body still arriving
-            # then would be turned away anyway, and a client that sends it slowly must not hold its place.
-            try:
-                raw = await asyncio.wait_for(request.body(), settings.queue_timeout_ms / 1e3 - (time.monotonic() - arrived))
-            except asyncio.TimeoutError:
-                raise batcher.late(time.monotonic() - arrived) from None
+            raw = await read_body(request)  # the size limit applies while it streams in, and so does the queue timeout
             submitted = time.monotonic()
             metrics.observe_stage("read", time.perf_counter() - reading)
             body = await featurizer.featurize(raw, arrived)
@@ -622,7 +648,8 @@ def create_app(
         ego_plan: str | None = Form(None, description="JSON [[x, y], ...]: the ego's future at 10 Hz, city frame"),
         include_scene: bool = Form(False, description="add `scene`: the histories, types and map that were read"),
     ):
-        started, arrived = time.perf_counter(), time.monotonic()
+        # The form is already read (BodyReadFirstRoute), within the queue timeout since the request arrived.
+        started, arrived = time.perf_counter(), request.state.arrived
         check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
         plan_points = _ego_plan_field(ego_plan)
         check_ego_plan(runtime, plan_points, ("body", "ego_plan"))
@@ -663,7 +690,7 @@ def create_app(
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))
     async def create_session(request: Request):
         """Open a session on a map (parsed and prepared once); frames then go to ``/v1/sessions/{id}/observe``."""
-        session_map = await on_cpu(prepare_session_map, await request.body())
+        session_map = await on_cpu(prepare_session_map, await read_body(request))
         session = sessions.create(session_map)
         return JSONResponse(
             status_code=201,
@@ -674,10 +701,10 @@ def create_app(
               openapi_extra=_request_body_schema("ObserveRequest"), responses=_responses(*_COMMON, 404, 422, 503))
     async def observe(request: Request, session_id: str):
         """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
-        started, arrived = time.perf_counter(), time.monotonic()
+        started, arrived = time.perf_counter(), request.state.arrived
         # Parsed as the other JSON routes parse: a body that is not JSON (not UTF-8, nested too deep) is a 422
         # saying why, where FastAPI's own body parsing answered 400 "There was an error parsing the body".
-        frame = _parse(ObserveRequest, await request.body())
+        frame = _parse(ObserveRequest, await read_body(request))
         session = sessions.get(session_id)
         check_scene_options(limits, frame, len(frame.agents), 0)
 

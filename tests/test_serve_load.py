@@ -174,49 +174,74 @@ def test_the_door_turns_away_a_request_that_would_wait_past_its_timeout(runtime)
     assert batcher.close(10)
 
 
+def asgi_post(app, path: str, content_type: bytes, body: bytes, stall_after: int | None = None):
+    """POST ``body`` to ``path`` at the ASGI level (a test client sends whole bodies): (status, JSON body, seconds).
+    With ``stall_after``, the client sends the headers (the whole body's Content-Length) and that many bytes, then
+    stalls: the rest never comes."""
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+             "path": path, "raw_path": path.encode(), "query_string": b"", "root_path": "",
+             "headers": [(b"content-type", content_type), (b"content-length", str(len(body)).encode())],
+             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
+    sent, messages = [], []
+
+    async def receive():
+        sent.append(1)
+        if len(sent) == 1:
+            first = body if stall_after is None else body[:stall_after]
+            return {"type": "http.request", "body": first, "more_body": stall_after is not None}
+        await asyncio.Event().wait()  # a stalled client, or one whose whole body was read: nothing more comes
+
+    async def send(message):
+        messages.append(message)
+
+    async def post():
+        started = time.monotonic()
+        await asyncio.wait_for(app(scope, receive, send), 5)
+        return time.monotonic() - started
+
+    seconds = asyncio.run(post())
+    status = next(m["status"] for m in messages if m["type"] == "http.response.start")
+    return status, json.loads(b"".join(m.get("body", b"") for m in messages)), seconds
+
+
 def test_a_body_sent_slowly_does_not_hold_its_place_in_the_queue(export_artifacts):
     """A client that sends the headers and a few bytes, then stalls, gets 503 queue_timeout once the queue timeout has
     passed, and its place is given back (once, eight such connections held the whole queue: every other request got
-    503 queue_full for as long as they stayed open). Driven at the ASGI level: a test client sends whole bodies."""
+    503 queue_full for as long as they stayed open)."""
     settings = Settings(warmup=False, featurize_processes=0, max_queue=1, queue_timeout_ms=300)
     app = create_app(export_artifacts, settings, api_key="")
     body = json.dumps(make_request(num_agents=2)).encode()
-    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
-             "path": "/v1/forecast", "raw_path": b"/v1/forecast", "query_string": b"", "root_path": "",
-             "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())],
-             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
-
-    def client_sending(first: bytes, rest_comes: bool):
-        sent = []
-
-        async def receive():
-            sent.append(1)
-            if len(sent) == 1:
-                return {"type": "http.request", "body": first, "more_body": not rest_comes}
-            await asyncio.Event().wait()  # a stalled client: the rest of its body never comes
-
-        return receive
-
-    async def post(receive):
-        messages = []
-
-        async def send(message):
-            messages.append(message)
-
-        started = time.monotonic()
-        await asyncio.wait_for(app(scope, receive, send), 10)
-        status = next(m["status"] for m in messages if m["type"] == "http.response.start")
-        return status, json.loads(b"".join(m.get("body", b"") for m in messages)), time.monotonic() - started
-
-    async def scenario():
-        stalled = await post(client_sending(body[:10], rest_comes=False))
-        honest = await post(client_sending(body, rest_comes=True))  # max_queue=1: only if the place was given back
-        return stalled, honest
-
     with TestClient(app):  # the app's lifespan
-        (status, out, seconds), (honest_status, _, _) = asyncio.run(scenario())
+        status, out, seconds = asgi_post(app, "/v1/forecast", b"application/json", body, stall_after=10)
+        # max_queue=1: the honest request is served only if the stalled one gave its place back
+        honest_status, _, _ = asgi_post(app, "/v1/forecast", b"application/json", body)
     assert status == 503 and out["reason"] == "queue_timeout" and seconds < 3, (status, out, seconds)
     assert honest_status == 200
+
+
+_MULTIPART = b"multipart/form-data; boundary=b0undary"
+_UPLOAD = (b'--b0undary\r\nContent-Disposition: form-data; name="scenario"; filename="scenario_x.parquet"\r\n\r\n'
+           + b"PAR1" * 25_000)
+
+
+@pytest.mark.parametrize("path, content_type, body", [
+    ("/v1/forecast/av2", _MULTIPART, _UPLOAD),
+    ("/v1/sessions", b"application/json", json.dumps({"lanes": [{"centerline": [[0, 0], [1, 0]] * 5000}]}).encode()),
+    ("/v1/sessions/{id}/observe", b"application/json",
+     json.dumps({"agents": [{"id": "AV", "is_ego": True, "state": [0, 0, 0, 0, 0]}] * 100}).encode()),
+], ids=["av2", "sessions", "observe"])
+def test_every_route_stops_reading_a_slow_body_at_the_queue_timeout(export_artifacts, path, content_type, body):
+    """POST /v1/forecast's bound, on every route that reads a body: a stalled sender gets 503 queue_timeout after the
+    queue timeout (these once waited for the rest of the body for as long as the client kept the connection)."""
+    settings = Settings(warmup=False, featurize_processes=0, queue_timeout_ms=300)
+    app = create_app(export_artifacts, settings, api_key="")
+    with TestClient(app) as client:
+        path = path.replace("{id}", client.post("/v1/sessions", json={}).json()["session_id"])
+        status, out, seconds = asgi_post(app, path, content_type, body, stall_after=100)
+        scrape = client.get("/metrics").text
+    assert status == 503 and out["reason"] == "queue_timeout" and "before work began" in out["detail"], (status, out)
+    assert 0.3 <= seconds < 3, seconds
+    assert sample(scrape, "vrd_rejections_total", reason="queue_timeout") == 1
 
 
 def test_overload_over_http_is_200_or_503_with_retry_after(export_artifacts):
