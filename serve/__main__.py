@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="processes that parse and featurize POST /v1/forecast bodies off the server's GIL "
                              "(0: on the featurize thread)")
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
+    parser.add_argument("--max-session-bytes", type=int, default=defaults.max_session_bytes,
+                        help="bytes the open sessions' maps may hold together (as arrays); past it, 503")
     parser.add_argument("--session-ttl-s", type=float, default=defaults.session_ttl_s)
     parser.add_argument("--drain-timeout-s", type=float, default=defaults.drain_timeout_s,
                         help="on SIGTERM, how long admitted requests may take to finish")
@@ -83,6 +85,7 @@ def main(argv: list[str] | None = None) -> None:
         featurize_threads=opts.featurize_threads,
         featurize_processes=opts.featurize_processes,
         max_sessions=opts.max_sessions,
+        max_session_bytes=opts.max_session_bytes,
         session_ttl_s=opts.session_ttl_s,
         drain_timeout_s=opts.drain_timeout_s,
     )

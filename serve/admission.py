@@ -16,6 +16,7 @@ class Reason(str, enum.Enum):
     SHUTTING_DOWN = "shutting_down"
     NOT_READY = "not_ready"
     TOO_MANY_SESSIONS = "too_many_sessions"
+    SESSION_MEMORY_FULL = "session_memory_full"
 
 
 class Rejected(Exception):

@@ -98,8 +98,12 @@ class Settings:
     max_batch_wait_ms: float = BatchSettings.max_batch_wait_ms
     max_queue: int = BatchSettings.max_queue
     queue_timeout_ms: float = BatchSettings.queue_timeout_ms
-    #: Streaming sessions (see :mod:`serve.sessions`).
+    #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays may hold
+    #: together, and the idle time before one expires. A real AV2 map's arrays are a fifth of its JSON (19 KB of
+    #: 100 KB), but a body of short numbers (``[0,0],``: 6 bytes a point, 24 as float64 x, y, z) is a quarter of
+    #: them: an 8 MB body (the limit) can hold 32 MB, so the default fits 16 of those or thousands of real maps.
     max_sessions: int = 256
+    max_session_bytes: int = 512 * 1024 * 1024
     session_ttl_s: float = 60.0
     #: Graceful shutdown: how long admitted requests may take to finish.
     drain_timeout_s: float = 30.0
@@ -442,10 +446,11 @@ def create_app(
     lifecycle = Lifecycle()
     metrics = Metrics()
     sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.inputs.num_history_steps,
-                            on_reject=metrics.reject)
+                            on_reject=metrics.reject, max_bytes=settings.max_session_bytes)
     batcher = Batcher(runtime, settings.batch_settings(), on_batch=metrics.observe_batch, on_reject=metrics.reject)
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
     metrics.sessions_open.set_function(lambda: len(sessions))
+    metrics.session_bytes.set_function(lambda: sessions.nbytes)
     batcher.start()  # the only thread that runs the graphs from here on
     if settings.featurize_threads < 1:
         raise ValueError("featurize_threads must be at least 1")
@@ -564,6 +569,7 @@ def create_app(
                 "max_horizon_s": runtime.horizon_s,
                 "max_ego_plan_points": runtime.horizon_steps,
                 "max_sessions": settings.max_sessions,
+                "max_session_bytes": settings.max_session_bytes,
                 "session_ttl_s": settings.session_ttl_s,
             },
         }
@@ -678,13 +684,18 @@ def create_app(
     # --- streaming sessions ----------------------------------------------------------------------------------------
     def prepare_session_map(raw: bytes):
         body = _parse(SessionCreate, raw)
+        map_field = ("body", "lanes")
         if body.av2_map is not None:
             if body.lanes or body.crosswalks:
                 raise RequestError(("body", "av2_map"), "give either av2_map or lanes and crosswalks, not both")
-            body = _av2_session_map(body.av2_map)
+            body, map_field = _av2_session_map(body.av2_map), ("body", "av2_map")
         if len(body.lanes) + len(body.crosswalks) > settings.max_polylines:
-            raise RequestError(("body", "lanes"), f"more than {settings.max_polylines} lanes and crosswalks")
-        return MapArrays.of(body)
+            raise RequestError(map_field, f"more than {settings.max_polylines} lanes and crosswalks")
+        session_map = MapArrays.of(body)
+        if session_map.nbytes > settings.max_session_bytes:  # it would never fit, however many sessions end: not a 503
+            raise RequestError(map_field, f"the map takes {session_map.nbytes} bytes as arrays, more than the "
+                                          f"{settings.max_session_bytes} bytes all sessions may hold")
+        return session_map
 
     @app.post("/v1/sessions", status_code=201, response_model=SessionCreated,
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))

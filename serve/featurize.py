@@ -88,6 +88,13 @@ class MapArrays:
                  for lane in body.lanes]
         return cls(lanes, [CrosswalkEdges(crosswalk_edges(c)) for c in body.crosswalks])
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the map's arrays (numpy's ``nbytes``): what a session's map holds."""
+        lines = [line for lane in self.lanes for line in (lane.centerline, lane.left_boundary, lane.right_boundary)]
+        lines += [edge for crosswalk in self.crosswalks for edge in crosswalk.edges]
+        return sum(line.nbytes for line in lines if line is not None)
+
 
 def _map_lines(request, center: np.ndarray, settings: InputSettings) -> tuple[list, list]:
     """The request's map polylines (dataset frame) and types, selected and ordered as the DataModule does."""

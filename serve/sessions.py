@@ -42,6 +42,7 @@ class Session:
     session_id: str
     map_source: object  # its ``lanes`` and ``crosswalks``, parsed once (serve.featurize.MapArrays)
     frames: deque
+    nbytes: int  # of the map's arrays: what the store's budget counts
     expires_at: float  # time.monotonic()
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -70,18 +71,23 @@ class Session:
 
 
 class SessionStore:
-    """At most ``max_sessions`` sessions, each dropped after ``ttl_s`` without a frame.
+    """At most ``max_sessions`` sessions whose maps hold at most ``max_bytes`` together, each dropped after ``ttl_s``
+    without a frame.
 
     Parameters
     ----------
     num_history_steps : frames in a window (the model's observation steps).
     clock : monotonic seconds (a parameter for tests).
     on_reject : called with the :class:`Reason` when a session is refused (the metrics).
+    max_bytes : the budget of the open sessions' maps, by their arrays' ``nbytes`` (``MapArrays.nbytes``). A map is
+        most of a session: its window is at most ``num_history_steps`` frames of the server's ``max_agents``.
     """
 
-    def __init__(self, max_sessions: int, ttl_s: float, num_history_steps: int, clock=time.monotonic, on_reject=None):
+    def __init__(self, max_sessions: int, ttl_s: float, num_history_steps: int, clock=time.monotonic, on_reject=None,
+                 max_bytes: float = float("inf")):
         self.on_reject = on_reject or (lambda reason: None)
         self.max_sessions = max_sessions
+        self.max_bytes = max_bytes
         self.ttl_s = ttl_s
         self.num_history_steps = num_history_steps
         self.clock = clock
@@ -98,24 +104,44 @@ class SessionStore:
         for key in [k for k, s in self._sessions.items() if s.expires_at <= now]:
             del self._sessions[key]
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes the open sessions' maps hold."""
+        with self._lock:
+            self._purge()
+            return self._nbytes()
+
+    def _nbytes(self) -> int:
+        return sum(s.nbytes for s in self._sessions.values())
+
     def create(self, map_source) -> Session:
+        """A new session on ``map_source`` (a :class:`serve.featurize.MapArrays`; None: no map), or
+        :class:`Rejected` when ``max_sessions`` are open or its map would pass ``max_bytes``."""
+        nbytes = 0 if map_source is None else map_source.nbytes
         with self._lock:
             self._purge()
             if len(self._sessions) >= self.max_sessions:
-                self.on_reject(Reason.TOO_MANY_SESSIONS)
-                raise Rejected(
-                    Reason.TOO_MANY_SESSIONS,
-                    f"{self.max_sessions} sessions are open, the most this replica holds; end one or retry later",
-                    retry_after_s=self.ttl_s,
-                )
+                self._reject(Reason.TOO_MANY_SESSIONS,
+                             f"{self.max_sessions} sessions are open, the most this replica holds; end one or retry later")
+            used = self._nbytes()
+            if used + nbytes > self.max_bytes:
+                self._reject(Reason.SESSION_MEMORY_FULL,
+                             f"the open sessions' maps hold {used} bytes; this map's {nbytes} more would pass the "
+                             f"budget of {self.max_bytes} bytes; end a session or retry later")
             session = Session(
                 session_id=secrets.token_urlsafe(16),
                 map_source=map_source,
                 frames=deque(maxlen=self.num_history_steps),
+                nbytes=nbytes,
                 expires_at=self.clock() + self.ttl_s,
             )
             self._sessions[session.session_id] = session
             return session
+
+    def _reject(self, reason: Reason, message: str) -> None:
+        # Open sessions end within their idle TTL: by then there is room again, unless the client keeps them all.
+        self.on_reject(reason)
+        raise Rejected(reason, message, retry_after_s=self.ttl_s)
 
     def get(self, session_id: str) -> Session:
         """The session, its idle timer restarted; :class:`SessionNotFound` if unknown or expired."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -164,6 +165,39 @@ def test_a_session_keeps_its_map_as_arrays(client):
     assert sum(a.nbytes for a in arrays) == 24 * (3 * 1000 + 6)
     np.testing.assert_array_equal(kept.lanes[1].right_boundary, [[*p, 1.0] for p in line])
     assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
+
+
+def test_sessions_have_a_memory_budget(export_artifacts):
+    """Past the budget of the open sessions' map bytes (numpy nbytes: 24 a point of 3 float64), opening one more gets
+    503 session_memory_full with Retry-After, until one ends; a map over the whole budget is a 422 naming it. The
+    count bound alone once let a few sessions of huge maps take unbounded memory."""
+    points = 1000
+    one_map = {"lanes": [{"centerline": [[0.5 * i, 0.0] for i in range(points)]}]}
+    budget = int(2.5 * 24 * points)  # two such maps fit, a third does not
+    settings = Settings(max_sessions=10, max_session_bytes=budget, warmup=False, featurize_processes=0)
+    with TestClient(create_app(export_artifacts, settings, api_key="")) as small:
+        opened = [small.post("/v1/sessions", json=one_map) for _ in range(2)]
+        assert [r.status_code for r in opened] == [201, 201]
+        full = small.post("/v1/sessions", json=one_map)
+        assert full.status_code == 503 and int(full.headers["retry-after"]) == math.ceil(settings.session_ttl_s)
+        assert full.json() == {"reason": "session_memory_full", "detail": (
+            f"the open sessions' maps hold {2 * 24 * points} bytes; this map's {24 * points} more would pass the "
+            f"budget of {budget} bytes; end a session or retry later")}
+        assert small.post("/v1/sessions", json={}).status_code == 201  # a session without a map still fits
+        assert 'vrd_rejections_total{reason="session_memory_full"} 1.0' in small.get("/metrics").text
+        assert small.delete(f"/v1/sessions/{opened[0].json()['session_id']}").status_code == 204
+        assert small.post("/v1/sessions", json=one_map).status_code == 201
+        huge = {"lanes": [{"centerline": [[0.5 * i, 0.0] for i in range(3 * points)]}]}
+        too_big = small.post("/v1/sessions", json=huge)
+        assert too_big.status_code == 422 and too_big.json()["detail"] == [{
+            "loc": ["body", "lanes"], "type": "value_error",
+            "msg": f"the map takes {3 * 24 * points} bytes as arrays, more than the {budget} bytes all sessions may hold"}]
+        boundary = [{"x": 0.5 * i, "y": 0.0, "z": 0.0} for i in range(2 * points)]
+        av2_map = {"lane_segments": {"7": {"id": 7, "left_lane_boundary": boundary, "right_lane_boundary": boundary}}}
+        too_big = small.post("/v1/sessions", json={"av2_map": av2_map})
+        assert too_big.status_code == 422 and too_big.json()["detail"][0]["loc"] == ["body", "av2_map"], too_big.text
+        assert too_big.json()["detail"][0]["msg"].startswith(f"the map takes {2 * 2 * 24 * points} bytes as arrays")
+        assert small.get("/v1/model").json()["limits"]["max_session_bytes"] == budget
 
 
 def test_a_window_is_held_to_the_bound_on_history_rows(client):
