@@ -38,6 +38,7 @@ from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
     MapArrays,
     RequestError,
+    as_request_error,
     plan_to_scene,
     trajectories_to_request_frame,
     tracks_to_scene,
@@ -724,9 +725,13 @@ def create_app(
             t0 = time.perf_counter()
             window = session.observe(frame.agents)
             _check_window_near_ego(window)
-            scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
-                                    runtime.inputs, max_polylines=settings.max_polylines)
-            plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
+            try:
+                scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
+                                        runtime.inputs, max_polylines=settings.max_polylines,
+                                        map_loc=("path", "session_id"))  # the map is the session's
+                plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
+            except ValueError as error:  # a RequestError names its field; any other is not blamed on one
+                raise as_request_error(error, "the frame") from error
             return scene, plan, time.perf_counter() - t0
 
         with admitted() as ticket:
@@ -767,7 +772,8 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
         field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
         raise RequestError(("body", field), error.problem) from error
     except (ValueError, KeyError, TypeError, IndexError, AttributeError, OSError) as error:
-        raise RequestError(("body", "scenario"), f"{type(error).__name__}: {error}") from error
+        # Not a DataError, so neither the parquet nor the map is named: the upload as a whole, saying what failed.
+        raise RequestError(("body",), f"cannot read the upload: {type(error).__name__}: {error}") from error
     _check_av2_bounds(tracks, scene)
     if scene.num_agents > settings.max_agents:
         raise RequestError(("body", "scenario"), f"{scene.num_agents} tracks; at most {settings.max_agents}")

@@ -27,6 +27,15 @@ class RequestError(ValueError):
         super().__init__(f"{'.'.join(map(str, loc))}: {message}")
 
 
+def as_request_error(error: ValueError, what: str) -> RequestError:
+    """``error``, raised while featurizing ``what`` (e.g. "the request"), as a 422: a :class:`RequestError` as it is;
+    any other ValueError, which no check located, at the body as a whole and saying what failed, rather than at a
+    field that may be fine."""
+    if isinstance(error, RequestError):
+        return error
+    return RequestError(("body",), f"cannot featurize {what}: {error}")
+
+
 def _xyz(points) -> np.ndarray:
     """(N, 2 or 3) request points -> (N, 3) float64, z = 0 where not given."""
     out = np.zeros((len(points), 3))
@@ -180,16 +189,20 @@ def request_to_scene(request: ForecastRequest, settings: InputSettings, *, max_p
 
 def tracks_to_scene(
     scenario_id: str, agents, states: np.ndarray, valid: np.ndarray, map_source, settings: InputSettings, *,
-    max_polylines: int = 1024,
+    max_polylines: int = 1024, map_loc: tuple = ("body",),
 ) -> SceneArrays:
     """(A, T, 5) tracks whose last step is the present (``agents``: their ids, types and ego flag) and the map of
-    ``map_source`` (its ``lanes`` and ``crosswalks``) to the scene; agents with no observed row are left out."""
+    ``map_source`` (its ``lanes`` and ``crosswalks``) to the scene; agents with no observed row are left out.
+    ``map_loc`` locates the map in the request (the body, or a session's id) for a 422 about the map."""
     keep = np.flatnonzero(valid.any(axis=1))
     agents = [agents[i] for i in keep]
     steps = valid.shape[1]
     ego_index = next(i for i, a in enumerate(agents) if a.is_ego)
     center = states[keep[ego_index], -1, :2]
-    polylines, types = _map_lines(map_source, center, settings)
+    try:
+        polylines, types = _map_lines(map_source, center, settings)
+    except ValueError as error:  # the map's lines go through as a whole: which lane or crosswalk is not known here
+        raise RequestError(map_loc, f"the map's lanes and crosswalks cannot be featurized: {error}") from error
 
     scene = make_scene(
         scenario_id=scenario_id,
@@ -211,7 +224,7 @@ def tracks_to_scene(
     )
     if scene.num_polylines > max_polylines:
         raise RequestError(
-            ("body", "lanes"),
+            map_loc,
             f"the map gives {scene.num_polylines} polylines of at most {settings.max_polyline_points} points within "
             f"{settings.map_radius_m:g} m of the ego; at most {max_polylines} are served",
         )

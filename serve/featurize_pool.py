@@ -25,7 +25,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from datamodules.scene import SceneArrays
-from serve.featurize import RequestError, plan_to_scene, request_to_scene
+from serve.featurize import RequestError, as_request_error, plan_to_scene, request_to_scene
 from serve.runtime import InputSettings
 from serve.schemas import ForecastRequest
 
@@ -118,10 +118,9 @@ def featurize_forecast(raw: bytes, arrived: float, limits: RequestLimits) -> Fea
         check_scene_options(limits, body, len(body.agents), len(body.lanes) + len(body.crosswalks))
         scene = request_to_scene(body, limits.inputs, max_polylines=limits.max_polylines)
         plan = None if body.ego_plan is None else plan_to_scene(body.ego_plan, scene)
-    except RequestError as error:
-        return Refused("request", loc=error.loc, message=error.message)
-    except ValueError as error:  # the tracks as a whole (e.g. no observed agent): named as the agents' problem
-        return Refused("request", loc=("body", "agents"), message=str(error))
+    except ValueError as error:  # a RequestError names its field; any other is not blamed on one
+        located = as_request_error(error, "the request")
+        return Refused("request", loc=located.loc, message=located.message)
     return Featurized(body.scenario_id, body.horizon_s, body.num_worlds, scene, plan, started,
                       time.perf_counter() - t0)
 

@@ -361,6 +361,50 @@ def test_malformed_json_is_a_422(client):
     assert response.status_code == 422
 
 
+def test_a_map_that_cannot_be_featurized_blames_the_map_not_the_agents(export_artifacts, monkeypatch):
+    """A ValueError while featurizing the map (here a crosswalk's edges, as a map the schema let through might give)
+    is a 422 saying the map's lanes and crosswalks could not be featurized, located at the map's source: the body of
+    POST /v1/forecast, the session of a frame. It was once a 422 at body.agents (the agents were fine), and on the
+    observe route a 500."""
+    import serve.featurize
+
+    def degenerate(crosswalk):
+        raise ValueError("edge1 has no length")
+
+    settings = Settings(warmup=False, featurize_processes=0)
+    with TestClient(create_app(export_artifacts, settings, api_key="")) as local:
+        session_id = local.post("/v1/sessions", json={"crosswalks": make_request()["crosswalks"]}).json()["session_id"]
+        monkeypatch.setattr(serve.featurize, "crosswalk_edges", degenerate)
+        forecast = local.post("/v1/forecast", json=make_request(num_agents=3))
+        frame = {"agents": [{"id": "AV", "is_ego": True, "state": [0, 0, 0, 8, 0]}]}
+        observed = local.post(f"/v1/sessions/{session_id}/observe", json=frame)
+    said = "the map's lanes and crosswalks cannot be featurized: edge1 has no length"
+    assert forecast.status_code == 422 and forecast.json()["detail"] == [
+        {"loc": ["body"], "type": "value_error", "msg": said}], forecast.text
+    assert observed.status_code == 422 and observed.json()["detail"] == [
+        {"loc": ["path", "session_id"], "type": "value_error", "msg": said}], observed.text
+
+
+def test_an_unlocated_failure_of_an_av2_upload_blames_neither_file(export_artifacts, tmp_path, monkeypatch):
+    """An error that the extractor does not wrap as a DataError (which names the parquet or the map) is a 422 at the
+    upload as a whole, saying what failed; it was once located at body.scenario, whichever file caused it."""
+    from datamodules import av2_extractor
+    from datamodules.generate.av2_format import generate_av2_dataset
+
+    generate_av2_dataset(tmp_path, 1, seed=7, num_workers=1, progress=False)
+    parquet, map_json = av2_extractor.scenario_files(next(p.parent for p in tmp_path.rglob("scenario_*.parquet")))
+
+    def failing(*args, **kwargs):
+        raise IndexError("index 3 is out of bounds for axis 0 with size 3")
+
+    monkeypatch.setattr(av2_extractor, "extract_scenario", failing)
+    with TestClient(create_app(export_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as local:
+        response = local.post("/v1/forecast/av2", files={"scenario": parquet.read_bytes(), "map": map_json.read_bytes()})
+    assert response.status_code == 422 and response.json()["detail"] == [{
+        "loc": ["body"], "type": "value_error",
+        "msg": "cannot read the upload: IndexError: index 3 is out of bounds for axis 0 with size 3"}], response.text
+
+
 def test_limits(export_artifacts):
     settings = Settings(max_agents=4, max_polylines=8, max_body_bytes=200_000, warmup=False)
     with TestClient(create_app(export_artifacts, settings)) as small:
