@@ -334,7 +334,8 @@ def _request_body_schema(model_name: str) -> dict:
 
 
 def _add_request_schemas(app: FastAPI, *models) -> None:
-    """Put the request models and their parts into the OpenAPI components (see :func:`_request_body_schema`)."""
+    """Put the request models (and the error bodies of :func:`_responses`) and their parts into the OpenAPI components
+    (see :func:`_request_body_schema`)."""
     base = app.openapi
 
     def openapi():
@@ -400,18 +401,23 @@ def _check_av2_bounds(tracks, scene) -> None:
 
 # --- the app -------------------------------------------------------------------------------------------------------
 def _responses(*statuses: int) -> dict:
-    """OpenAPI ``responses`` for the error statuses a route can answer."""
+    """OpenAPI ``responses`` for the error statuses a route can answer, and the router's 405, which every path
+    answers to a method it does not serve. Every error is JSON, also on a route whose answer is not (``/metrics``):
+    the bodies are named here rather than as FastAPI's ``model``, which takes the route's media type (the models are
+    in the components by :func:`_add_request_schemas`)."""
     described = {
         400: "malformed request (bad Content-Length or multipart data)",
         401: "missing or wrong API key (when the server has one)",
         404: "unknown or expired session",
+        405: "this path does not serve that method; the Allow header lists those it does",
         413: "request body over the size limit",
         422: "invalid input; each problem names its field",
         503: "not admitted now (queue full, queue timeout, shutting down, too many sessions); see Retry-After",
     }
     return {
-        code: {"model": ValidationErrorBody if code == 422 else ErrorBody, "description": described[code]}
-        for code in statuses
+        code: {"description": described[code], "content": {"application/json": {"schema": {
+            "$ref": f"#/components/schemas/{(ValidationErrorBody if code == 422 else ErrorBody).__name__}"}}}}
+        for code in sorted({*statuses, 405})
     }
 
 
@@ -749,7 +755,7 @@ def create_app(
         sessions.delete(session_id)
         return Response(status_code=204)
 
-    _add_request_schemas(app, ForecastRequest, SessionCreate, ObserveRequest)
+    _add_request_schemas(app, ForecastRequest, SessionCreate, ObserveRequest, ErrorBody, ValidationErrorBody)
     lifecycle.ready = True  # loaded and warmed; the lifespan's shutdown clears it
     return app
 

@@ -376,16 +376,33 @@ def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
 def test_openapi_documents_every_status(client):
     paths = client.get("/openapi.json").json()["paths"]
     want = {
-        ("/v1/forecast", "post"): {"200", "400", "401", "413", "422", "503"},
-        ("/v1/forecast/av2", "post"): {"200", "400", "401", "413", "422", "503"},
-        ("/v1/sessions", "post"): {"201", "400", "401", "413", "422", "503"},
-        ("/v1/sessions/{session_id}/observe", "post"): {"200", "400", "401", "404", "413", "422", "503"},
-        ("/v1/sessions/{session_id}", "delete"): {"204", "400", "401", "404", "413"},
-        ("/readyz", "get"): {"200", "503"},
-        ("/v1/model", "get"): {"200", "401"},
+        ("/v1/forecast", "post"): {"200", "400", "401", "405", "413", "422", "503"},
+        ("/v1/forecast/av2", "post"): {"200", "400", "401", "405", "413", "422", "503"},
+        ("/v1/sessions", "post"): {"201", "400", "401", "405", "413", "422", "503"},
+        ("/v1/sessions/{session_id}/observe", "post"): {"200", "400", "401", "404", "405", "413", "422", "503"},
+        ("/v1/sessions/{session_id}", "delete"): {"204", "400", "401", "404", "405", "413"},
+        ("/readyz", "get"): {"200", "405", "503"},
+        ("/livez", "get"): {"200", "405"},
+        ("/v1/model", "get"): {"200", "401", "405"},
     }
     for (path, method), statuses in want.items():
         assert statuses <= set(paths[path][method]["responses"]), (path, method, paths[path][method]["responses"].keys())
+
+
+def test_every_path_answers_a_method_it_does_not_serve_with_the_documented_405(client):
+    """The router answers 405 on every path of the schema for the other methods, as every operation documents (it
+    once documented none), with the body of the other errors and an Allow header of the methods the path serves."""
+    schema = client.get("/openapi.json").json()
+    for path, operations in schema["paths"].items():
+        url = path.replace("{session_id}", "some-session")
+        served = {method.upper() for method in operations}
+        for method in {"GET", "POST", "PUT", "PATCH", "DELETE"} - served:
+            response = client.request(method, url)
+            assert response.status_code == 405 and response.json() == {"detail": "Method Not Allowed"}, (method, path)
+            assert set(response.headers["allow"].split(", ")) == served, (method, path, response.headers["allow"])
+        for method, operation in operations.items():
+            assert operation["responses"]["405"]["content"]["application/json"]["schema"] == {
+                "$ref": "#/components/schemas/ErrorBody"}, (method, path)
 
 
 def test_sigterm_drains_admitted_requests_and_exits_0(export_artifacts):
