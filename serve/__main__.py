@@ -58,6 +58,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="on SIGTERM, how long admitted requests may take to finish")
     parser.add_argument("--shutdown-delay-s", type=float, default=0.0,
                         help="on SIGTERM, keep serving this long with /readyz failing, before draining")
+    parser.add_argument("--docs", action="store_true", default=defaults.docs,
+                        help="serve the interactive API docs at /docs and /redoc (their pages load scripts from a CDN)")
     parser.add_argument("--api-key-file", default=None, help=f"require this key as a Bearer token (or set ${API_KEY_ENV})")
     parser.add_argument("--log-level", default="info")
     opts = parser.parse_args(argv)
@@ -88,6 +90,7 @@ def main(argv: list[str] | None = None) -> None:
         max_session_bytes=opts.max_session_bytes,
         session_ttl_s=opts.session_ttl_s,
         drain_timeout_s=opts.drain_timeout_s,
+        docs=opts.docs,
     )
     configure_logging()
     if not is_loopback(opts.host):

@@ -114,6 +114,9 @@ class Settings:
     #: Processes that parse and featurize ``POST /v1/forecast`` bodies, off the server's GIL (0: on the thread
     #: above). One is right on a small machine: it takes a core of its own while the graphs run on the other.
     featurize_processes: int = 1
+    #: Serve the interactive API docs (``/docs``, Swagger UI; ``/redoc``). Off by default: their pages load scripts
+    #: from a CDN, which a deployment without internet cannot reach. ``/openapi.json`` is always served.
+    docs: bool = False
 
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
@@ -494,7 +497,8 @@ def create_app(
         cpu_pool.shutdown(wait=False)
         log.info(json.dumps({"event": "stopped", "drained": drained}))
 
-    app = FastAPI(title="VRD forecast service", version=str(summary["version"]), lifespan=lifespan)
+    app = FastAPI(title="VRD forecast service", version=str(summary["version"]), lifespan=lifespan,
+                  docs_url="/docs" if settings.docs else None, redoc_url="/redoc" if settings.docs else None)
     app.router.route_class = BodyReadFirstRoute
     app.state.runtime = runtime
     app.state.settings = settings

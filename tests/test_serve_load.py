@@ -389,6 +389,20 @@ def test_openapi_documents_every_status(client):
         assert statuses <= set(paths[path][method]["responses"]), (path, method, paths[path][method]["responses"].keys())
 
 
+def test_interactive_docs_are_opt_in_and_the_schema_is_always_served(client, export_artifacts):
+    """Swagger UI and ReDoc load their scripts from a CDN, which a deployment without internet cannot reach: they are
+    served only with ``docs`` on (``vrd serve --docs``); ``/openapi.json`` always is. They were once always on."""
+    assert [client.get(path).status_code for path in ("/docs", "/redoc")] == [404, 404]
+    assert client.get("/openapi.json").json()["info"]["title"] == "VRD forecast service"
+    with TestClient(create_app(export_artifacts, Settings(warmup=False, featurize_processes=0, docs=True),
+                               api_key="")) as with_docs:
+        swagger, redoc = with_docs.get("/docs"), with_docs.get("/redoc")
+        assert swagger.status_code == 200 and "swagger-ui" in swagger.text and "/openapi.json" in swagger.text
+        assert redoc.status_code == 200 and "redoc" in redoc.text
+        assert with_docs.get("/openapi.json").status_code == 200
+    assert Settings.from_env({"VRD_DOCS": "true"}).docs and not Settings.from_env({}).docs
+
+
 def test_every_path_answers_a_method_it_does_not_serve_with_the_documented_405(client):
     """The router answers 405 on every path of the schema for the other methods, as every operation documents (it
     once documented none), with the body of the other errors and an Allow header of the methods the path serves."""
