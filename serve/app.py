@@ -415,7 +415,8 @@ def _responses(*statuses: int) -> dict:
         405: "this path does not serve that method; the Allow header lists those it does",
         413: "request body over the size limit",
         422: "invalid input; each problem names its field",
-        503: "not admitted now (queue full, queue timeout, shutting down, too many sessions); see Retry-After",
+        503: "not admitted now (queue full, queue timeout, shutting down, too many sessions, session memory full); "
+             "see Retry-After",
     }
     return {
         code: {"description": described[code], "content": {"application/json": {"schema": {
