@@ -51,11 +51,15 @@ def main(argv: list[str] | None = None) -> None:
                         help="processes that parse and featurize POST /v1/forecast bodies off the server's GIL "
                              "(0: on the featurize thread)")
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
+    parser.add_argument("--max-session-bytes", type=int, default=defaults.max_session_bytes,
+                        help="bytes the open sessions' maps may hold together (as arrays); past it, 503")
     parser.add_argument("--session-ttl-s", type=float, default=defaults.session_ttl_s)
     parser.add_argument("--drain-timeout-s", type=float, default=defaults.drain_timeout_s,
                         help="on SIGTERM, how long admitted requests may take to finish")
     parser.add_argument("--shutdown-delay-s", type=float, default=0.0,
                         help="on SIGTERM, keep serving this long with /readyz failing, before draining")
+    parser.add_argument("--docs", action="store_true", default=defaults.docs,
+                        help="serve the interactive API docs at /docs and /redoc (their pages load scripts from a CDN)")
     parser.add_argument("--api-key-file", default=None, help=f"require this key as a Bearer token (or set ${API_KEY_ENV})")
     parser.add_argument("--log-level", default="info")
     opts = parser.parse_args(argv)
@@ -83,8 +87,10 @@ def main(argv: list[str] | None = None) -> None:
         featurize_threads=opts.featurize_threads,
         featurize_processes=opts.featurize_processes,
         max_sessions=opts.max_sessions,
+        max_session_bytes=opts.max_session_bytes,
         session_ttl_s=opts.session_ttl_s,
         drain_timeout_s=opts.drain_timeout_s,
+        docs=opts.docs,
     )
     configure_logging()
     if not is_loopback(opts.host):

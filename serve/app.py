@@ -27,6 +27,7 @@ import orjson
 from fastapi import FastAPI, File, Form, HTTPException, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.routing import APIRoute
 from fastapi.staticfiles import StaticFiles
 from pydantic import TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
@@ -37,6 +38,7 @@ from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
     MapArrays,
     RequestError,
+    as_request_error,
     plan_to_scene,
     trajectories_to_request_frame,
     tracks_to_scene,
@@ -97,8 +99,12 @@ class Settings:
     max_batch_wait_ms: float = BatchSettings.max_batch_wait_ms
     max_queue: int = BatchSettings.max_queue
     queue_timeout_ms: float = BatchSettings.queue_timeout_ms
-    #: Streaming sessions (see :mod:`serve.sessions`).
+    #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays may hold
+    #: together, and the idle time before one expires. A real AV2 map's arrays are a fifth of its JSON (19 KB of
+    #: 100 KB), but a body of short numbers (``[0,0],``: 6 bytes a point, 24 as float64 x, y, z) is a quarter of
+    #: them: an 8 MB body (the limit) can hold 32 MB, so the default fits 16 of those or thousands of real maps.
     max_sessions: int = 256
+    max_session_bytes: int = 512 * 1024 * 1024
     session_ttl_s: float = 60.0
     #: Graceful shutdown: how long admitted requests may take to finish.
     drain_timeout_s: float = 30.0
@@ -108,6 +114,9 @@ class Settings:
     #: Processes that parse and featurize ``POST /v1/forecast`` bodies, off the server's GIL (0: on the thread
     #: above). One is right on a small machine: it takes a core of its own while the graphs run on the other.
     featurize_processes: int = 1
+    #: Serve the interactive API docs (``/docs``, Swagger UI; ``/redoc``). Off by default: their pages load scripts
+    #: from a CDN, which a deployment without internet cannot reach. ``/openapi.json`` is always served.
+    docs: bool = False
 
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
@@ -152,8 +161,9 @@ async def _send_json(send, status: int, payload: dict, headers: list | None = No
 
 
 class ServiceMiddleware:
-    """Pure ASGI: body size limit (Content-Length and the streamed size), request ids, one JSON log line each, and
-    the request metrics (by route template and status, in flight)."""
+    """Pure ASGI: body size limit (Content-Length and the streamed size), request ids, the arrival time (``arrived``,
+    monotonic: the queue timeout counts from it), one JSON log line each, and the request metrics (by route template
+    and status, in flight)."""
 
     def __init__(self, app, max_body_bytes: int, metrics: Metrics | None = None):
         self.app = app
@@ -165,7 +175,7 @@ class ServiceMiddleware:
             return await self.app(scope, receive, send)
         started = time.perf_counter()
         request_id = uuid.uuid4().hex[:16]
-        scope.setdefault("state", {})["request_id"] = request_id
+        scope.setdefault("state", {}).update(request_id=request_id, arrived=time.monotonic())
         status = {"code": 500, "started": False}
         limit = self.max_body_bytes
         id_header = (b"x-request-id", request_id.encode())
@@ -239,6 +249,34 @@ def configure_logging(level: int = logging.INFO) -> None:
 
 
 # --- helpers -------------------------------------------------------------------------------------------------------
+async def read_body(request: Request) -> bytes:
+    """The request's body (Starlette keeps it on the request), read for at most what is left of the queue timeout
+    since the request arrived, else :class:`Rejected` (503 ``queue_timeout``). A body still arriving then would be
+    turned away anyway, and a client that sends it slowly must not hold its connection or its place in the queue."""
+    arrived, settings = request.state.arrived, request.app.state.settings
+    try:
+        return await asyncio.wait_for(request.body(), settings.queue_timeout_ms / 1e3 - (time.monotonic() - arrived))
+    except asyncio.TimeoutError:
+        raise request.app.state.batcher.late(time.monotonic() - arrived) from None
+
+
+class BodyReadFirstRoute(APIRoute):
+    """A route whose body FastAPI parses (the AV2 route's form) reads it first with :func:`read_body`, so that it
+    has the bound of the routes that read their raw body themselves; FastAPI then parses the body kept on the
+    request."""
+
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+        if self.body_field is None:  # no body, or one the route reads itself with read_body
+            return handler
+
+        async def read_then_handle(request: Request):
+            await read_body(request)
+            return await handler(request)
+
+        return read_then_handle
+
+
 def _error(loc: tuple, message: str, status: int = 422) -> JSONResponse:
     return JSONResponse(status_code=status, content={"detail": [{"loc": list(loc), "msg": message, "type": "value_error"}]})
 
@@ -299,7 +337,8 @@ def _request_body_schema(model_name: str) -> dict:
 
 
 def _add_request_schemas(app: FastAPI, *models) -> None:
-    """Put the request models and their parts into the OpenAPI components (see :func:`_request_body_schema`)."""
+    """Put the request models (and the error bodies of :func:`_responses`) and their parts into the OpenAPI components
+    (see :func:`_request_body_schema`)."""
     base = app.openapi
 
     def openapi():
@@ -365,18 +404,24 @@ def _check_av2_bounds(tracks, scene) -> None:
 
 # --- the app -------------------------------------------------------------------------------------------------------
 def _responses(*statuses: int) -> dict:
-    """OpenAPI ``responses`` for the error statuses a route can answer."""
+    """OpenAPI ``responses`` for the error statuses a route can answer, and the router's 405, which every path
+    answers to a method it does not serve. Every error is JSON, also on a route whose answer is not (``/metrics``):
+    the bodies are named here rather than as FastAPI's ``model``, which takes the route's media type (the models are
+    in the components by :func:`_add_request_schemas`)."""
     described = {
         400: "malformed request (bad Content-Length or multipart data)",
         401: "missing or wrong API key (when the server has one)",
         404: "unknown or expired session",
+        405: "this path does not serve that method; the Allow header lists those it does",
         413: "request body over the size limit",
         422: "invalid input; each problem names its field",
-        503: "not admitted now (queue full, queue timeout, shutting down, too many sessions); see Retry-After",
+        503: "not admitted now (queue full, queue timeout, shutting down, too many sessions, session memory full); "
+             "see Retry-After",
     }
     return {
-        code: {"model": ValidationErrorBody if code == 422 else ErrorBody, "description": described[code]}
-        for code in statuses
+        code: {"description": described[code], "content": {"application/json": {"schema": {
+            "$ref": f"#/components/schemas/{(ValidationErrorBody if code == 422 else ErrorBody).__name__}"}}}}
+        for code in sorted({*statuses, 405})
     }
 
 
@@ -412,10 +457,11 @@ def create_app(
     lifecycle = Lifecycle()
     metrics = Metrics()
     sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.inputs.num_history_steps,
-                            on_reject=metrics.reject)
+                            on_reject=metrics.reject, max_bytes=settings.max_session_bytes)
     batcher = Batcher(runtime, settings.batch_settings(), on_batch=metrics.observe_batch, on_reject=metrics.reject)
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
     metrics.sessions_open.set_function(lambda: len(sessions))
+    metrics.session_bytes.set_function(lambda: sessions.nbytes)
     batcher.start()  # the only thread that runs the graphs from here on
     if settings.featurize_threads < 1:
         raise ValueError("featurize_threads must be at least 1")
@@ -452,7 +498,9 @@ def create_app(
         cpu_pool.shutdown(wait=False)
         log.info(json.dumps({"event": "stopped", "drained": drained}))
 
-    app = FastAPI(title="VRD forecast service", version=str(summary["version"]), lifespan=lifespan)
+    app = FastAPI(title="VRD forecast service", version=str(summary["version"]), lifespan=lifespan,
+                  docs_url="/docs" if settings.docs else None, redoc_url="/redoc" if settings.docs else None)
+    app.router.route_class = BodyReadFirstRoute
     app.state.runtime = runtime
     app.state.settings = settings
     app.state.lifecycle = lifecycle
@@ -533,6 +581,7 @@ def create_app(
                 "max_horizon_s": runtime.horizon_s,
                 "max_ego_plan_points": runtime.horizon_steps,
                 "max_sessions": settings.max_sessions,
+                "max_session_bytes": settings.max_session_bytes,
                 "session_ttl_s": settings.session_ttl_s,
             },
         }
@@ -587,15 +636,10 @@ def create_app(
     @app.post("/v1/forecast", response_model=ForecastResponse, openapi_extra=_request_body_schema("ForecastRequest"),
               responses=_responses(*_COMMON, 422, 503))
     async def forecast(request: Request):
-        started, arrived = time.perf_counter(), time.monotonic()
+        started, arrived = time.perf_counter(), request.state.arrived
         with admitted() as ticket:  # a full queue answers at once, before the body is read and parsed
             reading = time.perf_counter()
-            # The size limit applies while this streams in, and so does the queue timeout: a body still arriving
-            # then would be turned away anyway, and a client that sends it slowly must not hold its place.
-            try:
-                raw = await asyncio.wait_for(request.body(), settings.queue_timeout_ms / 1e3 - (time.monotonic() - arrived))
-            except asyncio.TimeoutError:
-                raise batcher.late(time.monotonic() - arrived) from None
+            raw = await read_body(request)  # the size limit applies while it streams in, and so does the queue timeout
             submitted = time.monotonic()
             metrics.observe_stage("read", time.perf_counter() - reading)
             body = await featurizer.featurize(raw, arrived)
@@ -622,7 +666,8 @@ def create_app(
         ego_plan: str | None = Form(None, description="JSON [[x, y], ...]: the ego's future at 10 Hz, city frame"),
         include_scene: bool = Form(False, description="add `scene`: the histories, types and map that were read"),
     ):
-        started, arrived = time.perf_counter(), time.monotonic()
+        # The form is already read (BodyReadFirstRoute), within the queue timeout since the request arrived.
+        started, arrived = time.perf_counter(), request.state.arrived
         check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
         plan_points = _ego_plan_field(ego_plan)
         check_ego_plan(runtime, plan_points, ("body", "ego_plan"))
@@ -651,19 +696,24 @@ def create_app(
     # --- streaming sessions ----------------------------------------------------------------------------------------
     def prepare_session_map(raw: bytes):
         body = _parse(SessionCreate, raw)
+        map_field = ("body", "lanes")
         if body.av2_map is not None:
             if body.lanes or body.crosswalks:
                 raise RequestError(("body", "av2_map"), "give either av2_map or lanes and crosswalks, not both")
-            body = _av2_session_map(body.av2_map)
+            body, map_field = _av2_session_map(body.av2_map), ("body", "av2_map")
         if len(body.lanes) + len(body.crosswalks) > settings.max_polylines:
-            raise RequestError(("body", "lanes"), f"more than {settings.max_polylines} lanes and crosswalks")
-        return MapArrays.of(body)
+            raise RequestError(map_field, f"more than {settings.max_polylines} lanes and crosswalks")
+        session_map = MapArrays.of(body)
+        if session_map.nbytes > settings.max_session_bytes:  # it would never fit, however many sessions end: not a 503
+            raise RequestError(map_field, f"the map takes {session_map.nbytes} bytes as arrays, more than the "
+                                          f"{settings.max_session_bytes} bytes all sessions may hold")
+        return session_map
 
     @app.post("/v1/sessions", status_code=201, response_model=SessionCreated,
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))
     async def create_session(request: Request):
         """Open a session on a map (parsed and prepared once); frames then go to ``/v1/sessions/{id}/observe``."""
-        session_map = await on_cpu(prepare_session_map, await request.body())
+        session_map = await on_cpu(prepare_session_map, await read_body(request))
         session = sessions.create(session_map)
         return JSONResponse(
             status_code=201,
@@ -674,10 +724,10 @@ def create_app(
               openapi_extra=_request_body_schema("ObserveRequest"), responses=_responses(*_COMMON, 404, 422, 503))
     async def observe(request: Request, session_id: str):
         """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
-        started, arrived = time.perf_counter(), time.monotonic()
+        started, arrived = time.perf_counter(), request.state.arrived
         # Parsed as the other JSON routes parse: a body that is not JSON (not UTF-8, nested too deep) is a 422
         # saying why, where FastAPI's own body parsing answered 400 "There was an error parsing the body".
-        frame = _parse(ObserveRequest, await request.body())
+        frame = _parse(ObserveRequest, await read_body(request))
         session = sessions.get(session_id)
         check_scene_options(limits, frame, len(frame.agents), 0)
 
@@ -686,9 +736,13 @@ def create_app(
             t0 = time.perf_counter()
             window = session.observe(frame.agents)
             _check_window_near_ego(window)
-            scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
-                                    runtime.inputs, max_polylines=settings.max_polylines)
-            plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
+            try:
+                scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
+                                        runtime.inputs, max_polylines=settings.max_polylines,
+                                        map_loc=("path", "session_id"))  # the map is the session's
+                plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
+            except ValueError as error:  # a RequestError names its field; any other is not blamed on one
+                raise as_request_error(error, "the frame") from error
             return scene, plan, time.perf_counter() - t0
 
         with admitted() as ticket:
@@ -706,7 +760,7 @@ def create_app(
         sessions.delete(session_id)
         return Response(status_code=204)
 
-    _add_request_schemas(app, ForecastRequest, SessionCreate, ObserveRequest)
+    _add_request_schemas(app, ForecastRequest, SessionCreate, ObserveRequest, ErrorBody, ValidationErrorBody)
     lifecycle.ready = True  # loaded and warmed; the lifespan's shutdown clears it
     return app
 
@@ -729,7 +783,8 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
         field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
         raise RequestError(("body", field), error.problem) from error
     except (ValueError, KeyError, TypeError, IndexError, AttributeError, OSError) as error:
-        raise RequestError(("body", "scenario"), f"{type(error).__name__}: {error}") from error
+        # Not a DataError, so neither the parquet nor the map is named: the upload as a whole, saying what failed.
+        raise RequestError(("body",), f"cannot read the upload: {type(error).__name__}: {error}") from error
     _check_av2_bounds(tracks, scene)
     if scene.num_agents > settings.max_agents:
         raise RequestError(("body", "scenario"), f"{scene.num_agents} tracks; at most {settings.max_agents}")
