@@ -42,6 +42,7 @@ from datamodules.ind_reader import (
     DEFAULT_LOCATION_FOLDERS,
     Tracks,
     check_against_meta,
+    check_frame_rate,
     check_recording_files,
     read_recording_meta,
     read_tracks,
@@ -343,6 +344,8 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
     tmeta = read_tracks_meta(meta_path, fmt)
     tracks = read_tracks(tracks_path, fmt)
     rows = check_against_meta(tracks_path, tracks, meta_path, tmeta)
+    # Before the span: a wrong frameRate would make it name a row as corrupt.
+    check_frame_rate(rec_path, rec, tracks_path, tracks)
     found = implausible_span(tracks.frame / rec.frame_rate)
     if found is not None:
         i, span = found

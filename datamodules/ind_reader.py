@@ -52,6 +52,21 @@ _OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "dur
 #: them is corrupt: 1e9 made every recording a few grid steps long, so it yielded no scene and said nothing.
 FRAME_RATE_RANGE_HZ = (1.0, 240.0)
 
+#: How far (a factor either way) the frame rate that a recording's tracks imply may lie from its ``frameRate``. The
+#: tracks' own rate is exact on clean data (generated recordings: to 0.3 %, with 1 cm of white position noise too), but
+#: a tracker's velocities are smoothed and at a track's ends extrapolated: lxd-io's highD sample (the first frames of
+#: two tracks) moves 10 % less than its velocities say. 1.25 keeps a margin over that and still refuses the wrong rates
+#: that matter (a factor 2 or 10: 12.5, 50, 2.5 Hz for 25); 30 Hz for 25 passes, a 20 % error of every time.
+FRAME_RATE_TOLERANCE = 1.25
+#: Slower steps (m/s) carry no rate: a standing vehicle's step is its position noise, not its velocity.
+MIN_RATE_SPEED_MPS = 1.0
+#: Fewer moving steps than this (about two seconds of one agent) are too few to tell a rate: the check is skipped.
+MIN_RATE_STEPS = 50
+#: The most steps the frame-rate check looks at (every k-th of a recording's).
+MAX_RATE_STEPS = 100_000
+#: Seconds a recording's tracks may outlast its ``duration`` (which end of a frame it counts is not in the notes).
+DURATION_SLACK_S = 1.0
+
 #: Location folders under ``maps/lanelets`` per inD ``locationId``, first match wins.
 DEFAULT_LOCATION_FOLDERS: dict[int, tuple[str, ...]] = IND.folders
 
@@ -548,3 +563,62 @@ def check_against_meta(tracks_path: Path, tracks: Tracks, meta_path: Path, meta:
             )
         rows[k] = row
     return rows
+
+
+def frame_rate_from_motion(tracks: Tracks) -> float | None:
+    """The frame rate (Hz) at which the velocity columns, integrated over a frame, cover the positions' steps.
+
+    For each step between consecutive frames of a track (:func:`read_tracks` has checked that they are consecutive)
+    at a mean speed of at least :data:`MIN_RATE_SPEED_MPS`, the frame's duration is the distance moved over the mean
+    speed; the rate is one over their median (robust to a tracker's jumps and to the smoothing at a track's ends).
+    Speeds and distances, not signed velocities: which way each format's velocity columns point is partly inferred
+    (highD's y, LEVELX_FORMAT.md), how fast they say the agent moves is not. The steps are every k-th of the file's,
+    at most :data:`MAX_RATE_STEPS` (a median of that many is exact to far below the tolerance), so that the check
+    costs about 15 ms on a file of a million rows (1-2 % of reading it). None where fewer than :data:`MIN_RATE_STEPS`
+    steps move (velocity columns all zero, a recording of standing agents).
+    """
+    stride = max(1, (tracks.num_rows - 1) // MAX_RATE_STEPS)
+    before = np.arange(0, tracks.num_rows - 1, stride)
+    after = before + 1
+    mean_vx = 0.5 * (tracks.vx[before] + tracks.vx[after])
+    mean_vy = 0.5 * (tracks.vy[before] + tracks.vy[after])
+    speed_sq = mean_vx * mean_vx + mean_vy * mean_vy
+    moving = (tracks.track_id[before] == tracks.track_id[after]) & (speed_sq >= MIN_RATE_SPEED_MPS**2)
+    if np.count_nonzero(moving) < MIN_RATE_STEPS:
+        return None
+    before, after = before[moving], after[moving]
+    dx, dy = tracks.x[after] - tracks.x[before], tracks.y[after] - tracks.y[before]
+    # Squares keep the median's order: its square root is the median of distance / speed.
+    seconds_per_frame = float(np.sqrt(np.median((dx * dx + dy * dy) / speed_sq[moving])))
+    return 1.0 / seconds_per_frame if seconds_per_frame > 0 else None
+
+
+def check_frame_rate(meta_path: Path, meta: RecordingMeta, tracks_path: Path, tracks: Tracks) -> None:
+    """A DataError (naming ``meta_path`` and ``frameRate``) when the tracks contradict the recording's frame rate.
+
+    A wrong ``frameRate`` in [1, 240] Hz (2.5 or 50 for 25) is read as any other and makes every speed, time and
+    horizon wrong by its factor. The tracks carry their own rate (:func:`frame_rate_from_motion`); where their
+    velocities are all zero, ``duration`` bounds it from below: tracks cannot last longer than the recording (fewer
+    frames than ``duration`` holds is a recording whose last seconds are empty, so a rate too high passes there).
+    Without either, nothing is checked.
+    """
+    stated = meta.frame_rate
+    fix = "set frameRate to the rate the recording was filmed at (levelX records at 25 Hz)"
+    implied = frame_rate_from_motion(tracks)
+    if implied is not None:
+        if not 1.0 / FRAME_RATE_TOLERANCE <= stated / implied <= FRAME_RATE_TOLERANCE:
+            raise DataError(
+                meta_path, f"row 1 (line 2): frameRate {stated:g} Hz disagrees with {tracks_path.name}, whose "
+                f"positions move between frames as far as its xVelocity, yVelocity say at {implied:.3g} Hz; {fix} "
+                f"(or, if it is right, the velocity columns are not the positions' speed in m/s)"
+            )
+        return
+    if not meta.duration > 0:
+        return
+    frames = int(tracks.frame.max() - tracks.frame.min()) + 1
+    if frames / stated > meta.duration * FRAME_RATE_TOLERANCE + DURATION_SLACK_S:
+        raise DataError(
+            meta_path, f"row 1 (line 2): frameRate {stated:g} Hz disagrees with duration {meta.duration:g} s: "
+            f"{tracks_path.name} spans {frames} frames, {frames / stated:.4g} s at {stated:g} Hz, so the rate is at "
+            f"least {frames / meta.duration:.3g} Hz; {fix}"
+        )

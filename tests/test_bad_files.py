@@ -323,6 +323,141 @@ def test_frame_rate_in_range_is_read(copy_root, value):
     assert read_recording_meta(_set_meta(copy_root, frameRate=value), ROUND).frame_rate == value
 
 
+# --- a frameRate that the tracks contradict -------------------------------------------------------------------------
+
+#: The project's generators write every levelX format at 25 Hz (their FRAME_RATE, as the real data).
+GENERATED_HZ = 25.0
+#: (recording prefix, position columns) of each generated format.
+GENERATED = {"ind": ("00", "xCenter", "yCenter"), "round": ("00", "xCenter", "yCenter"),
+             "exid": ("00", "xCenter", "yCenter"), "highd": ("01", "x", "y")}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def generated_drone(tmp_path_factory):
+    """``vrd generate <name>`` (one 10 s recording, seed 0) once per name, on first use; tests copy it."""
+    from vrd_lightning.cli import recording_generator
+
+    roots: dict[str, Path] = {}
+
+    def get(name: str) -> Path:
+        if name not in roots:
+            roots[name] = tmp_path_factory.mktemp(f"generated_{name}") / name
+            recording_generator(name)(roots[name], 1, 0, duration_s=10.0, num_workers=1, progress=False)
+        return roots[name]
+
+    return get
+
+
+def _copy_generated(generated_drone, tmp_path: Path, name: str) -> Path:
+    root = tmp_path / name
+    shutil.copytree(generated_drone(name), root)
+    return root
+
+
+def _load_generated(root: Path, name: str):
+    from datamodules.ind_extractor import IndSettings, load_recording
+    from datamodules.levelx_formats import levelx_format
+
+    maps = tuple(str(root / d) for d in levelx_format(name).maps_dirs)
+    settings = IndSettings(maps_dir=maps or str(root), dataset=name)
+    return load_recording(_data(root, f"{GENERATED[name][0]}_tracks.csv"), settings)
+
+
+def _edit_csv(path: Path, edit) -> None:
+    import pandas as pd
+
+    table = pd.read_csv(path, keep_default_na=False)
+    edit(table)
+    table.to_csv(path, index=False)
+
+
+def _set_frame_rate(root: Path, name: str, rate: float) -> Path:
+    path = _data(root, f"{GENERATED[name][0]}_recordingMeta.csv")
+    _edit_csv(path, lambda table: table.__setitem__("frameRate", rate))
+    return path
+
+
+def _add_position_noise(root: Path, name: str, sigma_m: float) -> None:
+    """White noise on every position: harsher than a drone tracker's sub-centimetre noise, which is smoothed."""
+    prefix, x, y = GENERATED[name]
+    rng = np.random.default_rng(0)
+
+    def noisy(table):
+        for column in (x, y):
+            table[column] = table[column] + rng.normal(0.0, sigma_m, len(table))
+
+    _edit_csv(_data(root, f"{prefix}_tracks.csv"), noisy)
+
+
+def _motion_problem(stated: float, tracks_name: str) -> str:
+    return (
+        f"row 1 (line 2): frameRate {stated:g} Hz disagrees with {tracks_name}, whose positions move between frames "
+        f"as far as its xVelocity, yVelocity say at {GENERATED_HZ:g} Hz; set frameRate to the rate the recording was "
+        f"filmed at (levelX records at 25 Hz) (or, if it is right, the velocity columns are not the positions' speed "
+        f"in m/s)"
+    )
+
+
+@pytest.mark.parametrize("stated", [2.5, 12.5, 50.0])
+def test_wrong_frame_rate_is_refused(generated_drone, tmp_path, stated):
+    """A frameRate in [1, 240] Hz but not the recording's (50 where it was filmed at 25) was read silently: every
+    speed, time and horizon came out wrong by its factor."""
+    root = _copy_generated(generated_drone, tmp_path, "round")
+    path = _set_frame_rate(root, "round", stated)
+    with pytest.raises(DataError) as info:
+        _load_generated(root, "round")
+    assert info.value.path == str(path)
+    assert info.value.problem == _motion_problem(stated, "00_tracks.csv")
+
+
+@pytest.mark.parametrize("name", sorted(GENERATED))
+def test_generated_recording_at_its_frame_rate_is_read(generated_drone, tmp_path, name):
+    """Every generated levelX format (highD's corners and downward y included) passes, its rate rewritten as is."""
+    root = _copy_generated(generated_drone, tmp_path, name)
+    _set_frame_rate(root, name, GENERATED_HZ)
+    recording = _load_generated(root, name)
+    assert recording.frame_rate == GENERATED_HZ and recording.tracks.num_rows > 0
+
+
+@pytest.mark.parametrize("name", ["ind", "highd"])
+def test_position_noise_does_not_trip_the_frame_rate_check(generated_drone, tmp_path, name):
+    """1 cm of white noise on every position (inD's pedestrians and standing vehicles included): the right rate is
+    read, a wrong one still refused."""
+    root = _copy_generated(generated_drone, tmp_path, name)
+    _add_position_noise(root, name, 0.01)
+    assert _load_generated(root, name).frame_rate == GENERATED_HZ
+    path = _set_frame_rate(root, name, 50.0)
+    with pytest.raises(DataError) as info:
+        _load_generated(root, name)
+    assert info.value.path == str(path)
+    assert info.value.problem == _motion_problem(50.0, f"{GENERATED[name][0]}_tracks.csv")
+
+
+def test_frame_rate_without_velocities_falls_back_to_duration(generated_drone, tmp_path):
+    """Velocity columns all zero: no rate from the motion. A rate too high cannot be told from empty last seconds
+    and is read; one too low makes the tracks outlast the recording's duration and is refused."""
+    import pandas as pd
+
+    root = _copy_generated(generated_drone, tmp_path, "round")
+    tracks = _data(root, "00_tracks.csv")
+    _edit_csv(tracks, lambda table: table.update(table[["xVelocity", "yVelocity"]] * 0.0))
+    assert _load_generated(root, "round").frame_rate == GENERATED_HZ
+    _set_frame_rate(root, "round", 50.0)
+    assert _load_generated(root, "round").frame_rate == 50.0
+    path = _set_frame_rate(root, "round", 2.5)
+    with pytest.raises(DataError) as info:
+        _load_generated(root, "round")
+    frame = pd.read_csv(tracks).frame
+    frames = int(frame.max() - frame.min()) + 1
+    duration = float(pd.read_csv(path).duration[0])
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"row 1 (line 2): frameRate 2.5 Hz disagrees with duration {duration:g} s: 00_tracks.csv spans {frames} "
+        f"frames, {frames / 2.5:.4g} s at 2.5 Hz, so the rate is at least {frames / duration:.3g} Hz; set frameRate to "
+        f"the rate the recording was filmed at (levelX records at 25 Hz)"
+    )
+
+
 # --- Lanelet2 maps -------------------------------------------------------------------------------------------------
 
 MAP_DAMAGE = {
