@@ -433,6 +433,20 @@ def test_position_noise_does_not_trip_the_frame_rate_check(generated_drone, tmp_
     assert info.value.problem == _motion_problem(50.0, f"{GENERATED[name][0]}_tracks.csv")
 
 
+def test_track_ends_off_their_positions_do_not_trip_the_frame_rate_check(generated_drone, tmp_path):
+    """A tracker's velocities at a track's first and last frames are extrapolated: here the first and last second of
+    every track say half the speed its positions move at. The recording is still read at its rate."""
+    root = _copy_generated(generated_drone, tmp_path, "round")
+
+    def slow_ends(table):
+        lifetime = table.groupby("trackId").frame.transform(lambda f: np.minimum(f - f.min(), f.max() - f))
+        ends = lifetime < GENERATED_HZ
+        table.loc[ends, ["xVelocity", "yVelocity"]] *= 0.5
+
+    _edit_csv(_data(root, "00_tracks.csv"), slow_ends)
+    assert _load_generated(root, "round").frame_rate == GENERATED_HZ
+
+
 def test_frame_rate_without_velocities_falls_back_to_duration(generated_drone, tmp_path):
     """Velocity columns all zero: no rate from the motion. A rate too high cannot be told from empty last seconds
     and is read; one too low makes the tracks outlast the recording's duration and is refused."""
