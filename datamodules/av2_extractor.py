@@ -67,6 +67,14 @@ REQUIRED_COLUMNS = (
     "scenario_id",
 )
 STATE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+#: The string columns. They are read dictionary-encoded, as AV2 writes them, so that a value repeated on every row
+#: is decoded once (a 20,000-character object_type on 28,000 rows, a 0.09 MB file, once took 1.5 GB to read).
+STRING_COLUMNS = ("track_id", "object_type", "scenario_id")
+#: The longest track_id, object_type or scenario_id read (AV2's longest is a 36-character UUID scenario id).
+MAX_STRING_CHARS = 128
+#: With ``max_rows``: the uncompressed bytes a row of the columns read may take, by the footer (a real AV2 parquet
+#: takes about 120). A compressed column of long distinct strings is refused before it is decompressed.
+MAX_BYTES_PER_ROW = 512
 
 #: AV2 ``ObjectType`` value -> :class:`AgentType`.
 _AGENT_TYPE_BY_NAME = {t.name.lower(): int(t) for t in AgentType}
@@ -95,17 +103,22 @@ class Av2Tracks:
     category: np.ndarray  # (N,) int64 TrackCategory value
 
 
-def read_tracks(parquet_path: str | Path, max_rows: int | None = None) -> Av2Tracks:
+def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_tracks: int | None = None) -> Av2Tracks:
     """Read a scenario parquet into a track grid, validating it.
 
-    ``max_rows``: refuse a file of more rows, before reading them (its footer says how many). The grid takes 110
-    steps per track, so a small compressed file of many short tracks can ask for GBs (the server bounds uploads).
+    Parameters
+    ----------
+    max_rows : refuse a file of more rows, or of more than ``MAX_BYTES_PER_ROW`` uncompressed bytes a row in the
+        columns read, before reading them (its footer says both). The grid takes 110 steps per track, so a small
+        compressed file of many short tracks can ask for GBs (the server bounds uploads).
+    max_tracks : refuse a file of more distinct tracks, before the grid is built.
 
     Raises
     ------
     DataError
-        Missing or unreadable (truncated, corrupt) file, missing columns, no rows, more than ``max_rows`` rows,
-        non-finite states, steps outside ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
+        Missing or unreadable (truncated, corrupt) file, missing columns, no rows, more than ``max_rows`` rows or
+        ``max_tracks`` tracks, strings longer than ``MAX_STRING_CHARS``, non-finite states, steps outside
+        ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
     """
     import pyarrow as pa
     import pyarrow.compute as pc
@@ -122,6 +135,10 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None) -> Av2Tra
             raise DataError(path, f"missing column(s) {missing}; this is not an AV2 scenario parquet")
         if max_rows is not None and parquet.metadata.num_rows > max_rows:
             raise DataError(path, f"{parquet.metadata.num_rows} rows; at most {max_rows} are read")
+        if max_rows is not None:
+            _check_uncompressed_size(path, parquet.metadata, max_rows * MAX_BYTES_PER_ROW)
+        # Opened again (a footer parse), now that the columns are known to be there: read_dictionary needs them.
+        parquet = pq.ParquetFile(path, read_dictionary=list(STRING_COLUMNS))
         table = parquet.read(columns=list(REQUIRED_COLUMNS), use_threads=False)
     except DataError:
         raise
@@ -135,11 +152,21 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None) -> Av2Tra
         if column.null_count:
             row = int(np.argmax(column.is_null().to_numpy(zero_copy_only=False)))
             raise DataError(path, f"row {row}: null {name} ({column.null_count} null value(s) in that column)")
+    strings = [name for name in STRING_COLUMNS if _is_string_like(table.schema.field(name).type)]
+    for name in strings:  # checked on the dictionaries, then decoded: at most MAX_STRING_CHARS a row
+        _check_string_lengths(path, name, table.column(name))
+        column = table.column(name)
+        table = table.set_column(table.column_names.index(name), name, column.cast(column.type.value_type))
     timestep_type = table.schema.field("timestep").type
     if not (pa.types.is_integer(timestep_type) or pa.types.is_floating(timestep_type)):
         raise DataError(path, f"column 'timestep' holds {timestep_type}, not integers")
     try:
         ids = table.column("track_id").combine_chunks().dictionary_encode()
+    except (pa.ArrowException, TypeError, ValueError) as error:
+        raise DataError(path, f"unexpected column types: {error}") from error
+    if max_tracks is not None and len(ids.dictionary) > max_tracks:
+        raise DataError(path, f"{len(ids.dictionary)} distinct track_id values; at most {max_tracks} are read")
+    try:
         track_index = ids.indices.to_numpy(zero_copy_only=False).astype(np.int64)
         track_ids = np.asarray(ids.dictionary.to_pylist(), dtype=str)
         timestep_values = table.column("timestep").to_numpy()
@@ -195,6 +222,57 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None) -> Av2Tra
         object_type=object_type,
         category=category,
     )
+
+
+def _is_string_like(arrow_type) -> bool:
+    """A dictionary of strings or bytes: what parquet's ``read_dictionary`` makes of a string or binary column."""
+    import pyarrow as pa
+
+    if not pa.types.is_dictionary(arrow_type):
+        return False
+    arrow_type = arrow_type.value_type
+    return any(check(arrow_type) for check in (pa.types.is_string, pa.types.is_large_string, pa.types.is_binary,
+                                               pa.types.is_large_binary))
+
+
+def _check_uncompressed_size(path: Path, metadata, max_bytes: int) -> None:
+    """Refuse a parquet whose columns read would take more than ``max_bytes`` uncompressed, by its footer."""
+    names = [metadata.schema.column(i).path for i in range(metadata.num_columns)]
+    size = sum(
+        metadata.row_group(g).column(i).total_uncompressed_size
+        for g in range(metadata.num_row_groups)
+        for i, name in enumerate(names)
+        if name in REQUIRED_COLUMNS
+    )
+    if size > max_bytes:
+        raise DataError(path, f"the columns read take {size} bytes uncompressed; at most {max_bytes} "
+                              f"({MAX_BYTES_PER_ROW} a row)")
+
+
+def _check_string_lengths(path: Path, name: str, column) -> None:
+    """Refuse a value of the dictionary-encoded ``column`` longer than ``MAX_STRING_CHARS``, naming its first row.
+    Only the dictionaries are measured, so a long value repeated on every row costs its length once."""
+    import pyarrow.compute as pc
+
+    offset = 0
+    for chunk in column.chunks:
+        values = chunk.dictionary
+        measure = pc.utf8_length if _is_text(values.type) else pc.binary_length
+        lengths = measure(values).to_numpy(zero_copy_only=False)
+        too_long = np.flatnonzero(lengths > MAX_STRING_CHARS)
+        if len(too_long):
+            rows = np.flatnonzero(np.isin(chunk.indices.to_numpy(zero_copy_only=False), too_long))
+            if len(rows):  # a dictionary may hold a value that no row uses
+                length = int(lengths[chunk.indices[int(rows[0])].as_py()])
+                raise DataError(path, f"row {offset + int(rows[0])}: {name} of {length} characters; "
+                                      f"at most {MAX_STRING_CHARS}")
+        offset += len(chunk)
+
+
+def _is_text(arrow_type) -> bool:
+    import pyarrow as pa
+
+    return pa.types.is_string(arrow_type) or pa.types.is_large_string(arrow_type)
 
 
 # --- map ---------------------------------------------------------------------------------------------------------
@@ -441,6 +519,12 @@ def nearby_map_polylines(
 
 
 # --- the scene ---------------------------------------------------------------------------------------------------
+def observed_in_window(valid: np.ndarray, num_history_steps: int) -> np.ndarray:
+    """(N,) bool: the tracks of a ``(N, 110)`` validity grid with a row in the observation window
+    ``[49 - num_history_steps + 1, 49]``: the scene's agents."""
+    return valid[:, PRESENT_INDEX - num_history_steps + 1 : PRESENT_INDEX + 1].any(axis=1)
+
+
 def extract_scenario(
     scenario_dir: str | Path,
     *,
@@ -450,11 +534,14 @@ def extract_scenario(
     max_polyline_points: int = 20,
     include_lane_boundaries: bool = True,
     include_drivable_area: bool = True,
+    tracks: Av2Tracks | None = None,
 ) -> SceneArrays:
     """One AV2 scenario folder to its scene (see the module docstring for the rules).
 
     Parameters
     ----------
+    tracks : the folder's parquet already read by :func:`read_tracks` (the server reads an upload once, with its
+        bounds); None reads it here.
     include_drivable_area : the off-road metric's drivable-area polygons. The encoder does not read them, and the
         server leaves them out: padded to the longest ring, a map of many small rings and one long one costs GBs.
 
@@ -471,7 +558,8 @@ def extract_scenario(
     parquet_path, map_path = scenario_files(scenario_dir)
     if not map_path.is_file():  # before the parquet read: a cheap check first
         raise DataError(map_path, "map JSON (log_map_archive_<id>.json) not found")
-    tracks = read_tracks(parquet_path)
+    if tracks is None:
+        tracks = read_tracks(parquet_path)
     if tracks.scenario_id != scenario_dir.name:
         raise DataError(
             parquet_path, f"scenario_id {tracks.scenario_id!r} does not match its folder {scenario_dir.name!r}"
@@ -483,9 +571,7 @@ def extract_scenario(
     if not tracks.valid[ego[0], PRESENT_INDEX]:
         raise DataError(parquet_path, f"the ego track {EGO_TRACK_ID!r} is not observed at the present step {PRESENT_INDEX}")
 
-    start = PRESENT_INDEX - num_history_steps + 1
-    keep = tracks.valid[:, start : PRESENT_INDEX + 1].any(axis=1)
-    keep_idx = np.flatnonzero(keep)
+    keep_idx = np.flatnonzero(observed_in_window(tracks.valid, num_history_steps))
     ego_index = int(np.searchsorted(keep_idx, ego[0]))
     valid = tracks.valid[keep_idx]
     has_future = bool(tracks.valid[:, PRESENT_INDEX + 1 :].any())

@@ -73,6 +73,9 @@ from serve.sessions import SessionNotFound, SessionStore
 ARTIFACTS_ENV = "VRD_ARTIFACTS"
 log = logging.getLogger("serve")
 _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
+#: An AV2 upload's distinct tracks, per agent allowed (``max_agents``). Tracks outside the observation window are
+#: not agents but take a 110-step row of the track grid each; a real scenario has tens of tracks.
+MAX_TRACKS_PER_AGENT = 4
 #: The browser viewer (``GET /``): static files only, and a policy that keeps the page on this host.
 STATIC_DIR = Path(__file__).resolve().parent / "static"
 VIEWER_HEADERS = {"Content-Security-Policy": "default-src 'self'; img-src 'self' data:; base-uri 'none'; form-action 'none'"}
@@ -358,14 +361,19 @@ def _add_request_schemas(app: FastAPI, *models) -> None:
 def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings, max_agents: int = 256):
     """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario, with the manifest's input
     settings (those of the DataModule the model was trained with): the scene and the parquet's tracks; DataError on
-    bad input. A parquet of more rows than ``max_agents`` full tracks is refused before it is read."""
-    from datamodules.av2_extractor import NUM_STEPS, extract_scenario, read_tracks
+    bad input. A parquet of more rows than ``max_agents`` full tracks is refused before it is read, one of more than
+    ``MAX_TRACKS_PER_AGENT * max_agents`` tracks before its grid is built, and one of more than ``max_agents`` agents
+    before its scene is built: the worst upload within the bounds costs what ``max_agents`` whole tracks cost."""
+    from datamodules.av2_extractor import NUM_STEPS, extract_scenario, observed_in_window, read_tracks
     from datamodules.errors import DataError
 
     with tempfile.TemporaryDirectory(prefix="vrd-av2-") as tmp:
         staging = Path(tmp) / "upload.parquet"
         staging.write_bytes(parquet_bytes)
-        tracks = read_tracks(staging, max_rows=max_agents * NUM_STEPS)
+        tracks = read_tracks(staging, max_rows=max_agents * NUM_STEPS, max_tracks=MAX_TRACKS_PER_AGENT * max_agents)
+        num_agents = int(observed_in_window(tracks.valid, inputs.num_history_steps).sum())
+        if num_agents > max_agents:  # the limit _av2_scene holds the scene to, before the scene is built
+            raise DataError("scenario", f"{num_agents} tracks; at most {max_agents}")
         scenario_id = tracks.scenario_id
         if not _SAFE_ID.match(scenario_id) or scenario_id in (".", ".."):
             raise DataError("scenario", f"scenario_id {scenario_id!r} is not a plain identifier")
@@ -380,6 +388,7 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
             max_polyline_points=inputs.max_polyline_points,
             include_lane_boundaries=inputs.include_lane_boundaries,
             include_drivable_area=False,  # for the off-road metric only; padded, it can cost GBs (see the docstring)
+            tracks=tracks,  # read above, with the bounds; not a second time
         )
     return scene, tracks
 

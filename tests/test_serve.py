@@ -576,6 +576,96 @@ def test_av2_upload_of_more_rows_than_max_agents_tracks_is_refused_unread(client
                                           "msg": f"{limit + ego.num_rows} rows; at most {limit} are read"}]
 
 
+def _ego_and_copies(parquet, count: int, **columns):
+    """The real scenario's ego track and ``count`` copies of its first row, with ``columns`` (name -> values) set."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(parquet)
+    ego = table.filter(pa.compute.equal(table["track_id"], "AV"))
+    extra = ego.slice(0, 1).take(np.zeros(count, dtype=np.int64))
+    for name, values in columns.items():
+        extra = extra.set_column(extra.column_names.index(name), name, pa.array(values, extra.schema.field(name).type))
+    return pa.concat_tables([ego, extra])
+
+
+def _parquet_bytes(table, **options) -> bytes:
+    import io
+
+    import pyarrow.parquet as pq
+
+    out = io.BytesIO()
+    pq.write_table(table, out, **options)
+    return out.getvalue()
+
+
+def test_av2_upload_within_the_row_bound_is_refused_before_its_cost(client, real_av2_dir):
+    """A parquet under the row bound (max_agents whole tracks) could still cost GBs: 28,000 distinct ids of 20,000
+    characters (a 0.18 MB zstd file) took 19 s and 7.4 GB and were served; one object_type of 20,000 characters on
+    28,000 rows (0.09 MB) took 5 s and 1.5 GB; 28,000 one-row tracks before the window took 1 s and 0.3 GB, and were
+    served. Each is now refused, naming the limit, from the footer or the dictionaries, before the grid is built."""
+    from serve.app import MAX_TRACKS_PER_AGENT
+
+    from datamodules.av2_extractor import MAX_BYTES_PER_ROW, MAX_STRING_CHARS, NUM_STEPS, scenario_files
+
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    max_agents = client.app.state.settings.max_agents
+    ego_rows = _ego_and_copies(parquet, 0).num_rows
+    count = max_agents * NUM_STEPS - ego_rows  # at the row bound, so the old check let it through
+    many_tracks = _ego_and_copies(parquet, count, track_id=[f"t{i}" for i in range(count)])
+    # A few rows suffice for the refusal (the old cost grew with the rows; the test need not hold 0.5 GB of them).
+    long_type = _ego_and_copies(parquet, 100, track_id=[f"t{i}" for i in range(100)], object_type=["v" * 20000] * 100)
+    long_ids = [f"{i:0600d}" for i in range(count)]  # distinct: plain-encoded, 600 bytes a row uncompressed
+    cases = (
+        (_parquet_bytes(many_tracks),
+         f"{count + 1} distinct track_id values; at most {MAX_TRACKS_PER_AGENT * max_agents} are read"),
+        (_parquet_bytes(long_type, compression="zstd"),
+         f"row {ego_rows}: object_type of 20000 characters; at most {MAX_STRING_CHARS}"),
+        (_parquet_bytes(_ego_and_copies(parquet, count, track_id=long_ids), compression="zstd"), None),
+    )
+    for body, says in cases:
+        response = client.post("/v1/forecast/av2", files={"scenario": body, "map": map_json.read_bytes()})
+        assert response.status_code == 422, response.text[:300]
+        [issue] = response.json()["detail"]
+        assert issue["loc"] == ["body", "scenario"], issue
+        if says is None:  # the footer's uncompressed size: over 600 bytes a row in track_id alone
+            limit = max_agents * NUM_STEPS * MAX_BYTES_PER_ROW
+            assert issue["msg"].startswith("the columns read take "), issue
+            assert issue["msg"].endswith(f"bytes uncompressed; at most {limit} ({MAX_BYTES_PER_ROW} a row)"), issue
+            assert int(issue["msg"].split()[4]) > count * 600
+        else:
+            assert issue["msg"] == says, issue
+
+
+def test_av2_upload_of_too_many_agents_is_refused_before_its_scene(client, real_av2_dir, monkeypatch):
+    """More agents than max_agents (tracks in the observation window) was refused only after the scene was built for
+    all of them (28,000 one-row tracks at the present: 3.3 s and 0.7 GB), and the parquet was read twice. Now it is
+    refused after the one read of the tracks, with the same answer, and a served upload reads its parquet once."""
+    from datamodules import av2_extractor
+
+    parquet, map_json = av2_extractor.scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    reads, scenes = [], []
+    read_tracks, make_scene = av2_extractor.read_tracks, av2_extractor.make_scene
+    monkeypatch.setattr(av2_extractor, "read_tracks", lambda *a, **k: reads.append(a) or read_tracks(*a, **k))
+    monkeypatch.setattr(av2_extractor, "make_scene", lambda **k: scenes.append(len(k["track_ids"])) or make_scene(**k))
+    max_agents = client.app.state.settings.max_agents
+    count = 4 * max_agents - 1  # under the bound on distinct tracks; one row each, at the present
+    table = _ego_and_copies(parquet, count, track_id=[f"t{i}" for i in range(count)],
+                            timestep=[av2_extractor.PRESENT_INDEX] * count)
+    response = client.post("/v1/forecast/av2", files={"scenario": _parquet_bytes(table), "map": map_json.read_bytes()})
+    assert response.status_code == 422, response.text[:300]
+    assert response.json()["detail"] == [{"loc": ["body", "scenario"], "type": "value_error",
+                                          "msg": f"{count + 1} tracks; at most {max_agents}"}]
+    assert len(reads) == 1 and scenes == []
+
+    reads.clear()
+    response = client.post("/v1/forecast/av2", files={"scenario": parquet.read_bytes(), "map": map_json.read_bytes()})
+    assert response.status_code == 200, response.text[:300]
+    tracks = read_tracks(parquet)
+    agents = av2_extractor.observed_in_window(tracks.valid, client.app.state.runtime.inputs.num_history_steps)
+    assert len(reads) == 1 and scenes == [int(agents.sum())]
+
+
 def test_av2_upload_does_not_pad_the_drivable_area(client, real_av2_dir):
     """The drivable area is the off-road metric's, which the server does not compute: an upload's scene leaves it out.
     Padded to the longest ring, 2,000 triangles and one ring of 20,000 points near the ego (a 1.6 MB map) once cost
