@@ -25,6 +25,33 @@ def lightning_duration(minutes: float) -> str:
     return f"{total // 86400:02d}:{total // 3600 % 24:02d}:{total // 60 % 60:02d}:{total % 60:02d}"
 
 
+def duration_seconds(duration: str) -> float:
+    """Lightning's ``max_time`` string DD:HH:MM:SS (the inverse of :func:`lightning_duration`) in seconds."""
+    days, hours, minutes, seconds = (float(part) for part in duration.split(":"))
+    return ((days * 24 + hours) * 60 + minutes) * 60 + seconds
+
+
+def time_limit_note(name: str, checkpoint: dict, max_time: str | None) -> str | None:
+    """What to say when the run behind ``checkpoint`` was stopped by its ``max_time`` (Lightning's ``Timer`` state,
+    its training seconds over all resumed runs, reached the limit), else None.
+
+    The demo's budgets are epochs; the time limit is a safety net that an idle 2-core machine does not reach. A run
+    it stops has trained fewer steps, so its metrics are not README's.
+    """
+    elapsed = checkpoint.get("callbacks", {}).get("Timer", {}).get("time_elapsed", {}).get("train")
+    if max_time is None or elapsed is None or elapsed < duration_seconds(max_time) - 1.0:
+        return None
+    return (f"[demo] {name} stopped at its time limit (max_time {max_time}) before its last epoch: this machine ran "
+            f"slower than the idle 2 cores README's table comes from (other jobs beside it, or slower cores), so "
+            f"its metrics above are not README's; run the demo on an idle machine, or raise max_time in its config")
+
+
+def comparison(value: float, reference: float) -> str:
+    """``value`` against ``reference`` as a relative change: "30% below", "36% above"."""
+    change = value / reference - 1
+    return f"{abs(change):.0%} {'below' if change < 0 else 'above'}"
+
+
 def format_table(results: dict[str, dict[str, float]]) -> str:
     """A fixed-width table: one row per model, the paper's K=1 metrics at 3 s and 6 s, and the overlap and off-road
     rates at 6 s."""
@@ -95,12 +122,16 @@ def main(argv: list[str]) -> None:
             ],
         ),
     }
-    results, checkpoints = {}, {}
+    max_times = {"VRD": _fit_config(fit_config).get("trainer", {}).get("max_time"),
+                 "VRD open-loop only": lightning_duration(config["control_max_minutes"])}
+    results, checkpoints, notes = {}, {}, []
     for name, (folder, overrides) in variants.items():
         started = time.monotonic()
         checkpoints[name] = fit(fit_config, folder, overrides)
-        step = read_checkpoint(checkpoints[name])["global_step"]
-        print(f"[demo] {name}: {step} steps trained; this run took {time.monotonic() - started:.0f} s")
+        checkpoint = read_checkpoint(checkpoints[name])
+        print(f"[demo] {name}: {checkpoint['global_step']} steps trained; this run took "
+              f"{time.monotonic() - started:.0f} s")
+        notes.append(time_limit_note(name, checkpoint, max_times[name]))
         results[name] = test(folder / "metrics.json", folder, "--ckpt_path", str(checkpoints[name]))
     cv_dir = out_dir / "constant_velocity"
     results["constant velocity"] = test(
@@ -116,8 +147,10 @@ def main(argv: list[str]) -> None:
     print(format_table(results))
     print(f"[demo] VRD here steps its dream by dt = {model.config.model_dt_s:g} s, for speed on a CPU; "
           f"the paper's setup (configs/av2.yaml) uses T = 2, dt = 0.1 s")
-    gain = 1 - results["VRD"]["minFDE1_6s"] / results["constant velocity"]["minFDE1_6s"]
-    print(f"\n[demo] VRD's minFDE1 at 6 s is {gain:.0%} below constant velocity's")
+    versus = comparison(results["VRD"]["minFDE1_6s"], results["constant velocity"]["minFDE1_6s"])
+    print(f"\n[demo] VRD's minFDE1 at 6 s is {versus} constant velocity's")
+    for note in filter(None, notes):
+        print(note)
     for name, path in checkpoints.items():
         print(f"[demo] {name} checkpoint: {path}")
     print(f"[demo] plots: {out_dir / 'plots'} ({len(plots)} PNGs); results: {out_dir / 'results.json'}")

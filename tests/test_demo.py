@@ -1,0 +1,38 @@
+"""The demo's own reporting: the time-limit note (from Lightning's real Timer state) and the comparison phrase."""
+
+import pytest
+from lightning.pytorch.callbacks import Timer
+
+from vrd_lightning.demo import comparison, duration_seconds, lightning_duration, time_limit_note
+
+
+@pytest.mark.parametrize("minutes", [0.5, 1.5, 9, 61, 60 * 25 + 1])
+def test_durations_round_trip(minutes):
+    assert duration_seconds(lightning_duration(minutes)) == pytest.approx(minutes * 60)
+    assert duration_seconds("01:02:03:04") == ((1 * 24 + 2) * 60 + 3) * 60 + 4
+
+
+def _checkpoint_after(train_seconds: float, max_time: str) -> dict:
+    """A checkpoint's callback states as Lightning writes them: the Timer's own state after ``train_seconds``."""
+    timer = Timer(duration=max_time)
+    timer.load_state_dict({"time_elapsed": {"train": train_seconds}})
+    return {"callbacks": {timer.state_key: timer.state_dict()}}
+
+
+def test_a_run_stopped_by_its_time_limit_is_said():
+    # 540.76 s of training is what the 9 min safety net left in a run that it stopped (282 of 2,438 steps)
+    note = time_limit_note("VRD", _checkpoint_after(540.76, "00:00:09:00"), "00:00:09:00")
+    assert note is not None and "VRD stopped at its time limit (max_time 00:00:09:00)" in note
+    assert "not README's" in note
+
+
+def test_a_run_within_its_time_limit_says_nothing():
+    assert time_limit_note("VRD", _checkpoint_after(475.0, "00:00:09:00"), "00:00:09:00") is None
+    assert time_limit_note("VRD", {"callbacks": {}}, "00:00:09:00") is None  # no Timer: no max_time was set
+    assert time_limit_note("VRD", _checkpoint_after(600.0, "00:00:09:00"), None) is None
+
+
+def test_comparison_says_which_way():
+    assert comparison(5.556, 7.907) == "30% below"
+    # a worse VRD read "-36% below" before: the sign decides the word
+    assert comparison(10.725, 7.907) == "36% above"
