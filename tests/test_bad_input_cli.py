@@ -272,3 +272,103 @@ def test_a_second_export_into_a_folder_being_exported_into_is_refused(export_che
     assert exit_info.value.code == 2
     assert f"vrd export: another vrd export is writing into {out}: wait for it, or export elsewhere" in capsys.readouterr().err
     assert list(out.iterdir()) == []
+
+
+def _trainer_command(subcommand, tmp_path, *options):
+    """``vrd SUBCOMMAND`` of a small VRD whose checkpoints are in ``tmp_path/run/checkpoints`` (its data root is
+    empty: a run that gets past the checkpoint checks stops at the data)."""
+    return [
+        subcommand, "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
+        "--data.data_root", str(tmp_path / "unused"), "--data.num_workers", "0", "--trainer.logger", "false",
+        "--trainer.default_root_dir", str(tmp_path / "run"), *options,
+    ]
+
+
+def _error_line(command, capsys):
+    """The one-line error of ``vrd COMMAND`` (exit status 2, not an exception), the last thing it wrote to stderr
+    (in-process runs share logging handlers, so stderr may hold their noise before it)."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(command)
+    assert exit_info.value.code == 2
+    return capsys.readouterr().err.strip().splitlines()[-1]
+
+
+@pytest.mark.parametrize("subcommand", ["test", "validate", "predict", "fit"])
+def test_best_in_a_new_process_says_what_to_pass_instead(subcommand, tmp_path, capsys):
+    """Lightning's "best" is a ModelCheckpoint's best of this process: a new `vrd` process has none (was
+    Lightning's ValueError traceback)."""
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    (folder / "epoch=3-step=8.ckpt").write_bytes(b"")
+    line = _error_line(_trainer_command(subcommand, tmp_path, "--ckpt_path", "best"), capsys)
+    assert line.startswith(f"vrd {subcommand}: error: --ckpt_path best is the best checkpoint of a fit that ran ")
+    assert f"`vrd {subcommand}` is a new process, which has none" in line
+    assert "give the checkpoint file with --ckpt_path FILE, or --ckpt_path last" in line
+    assert line.endswith(f"({folder} holds epoch=3-step=8.ckpt)")
+
+
+@pytest.mark.parametrize("subcommand", ["test", "validate", "predict"])
+def test_last_without_a_last_checkpoint_refuses_to_score_an_untrained_model(subcommand, tmp_path, capsys):
+    """Lightning warns and goes on with the untrained weights; the user asked for a checkpoint."""
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    (folder / "epoch=0-step=2.ckpt").write_bytes(b"")
+    line = _error_line(_trainer_command(subcommand, tmp_path, "--ckpt_path", "last"), capsys)
+    assert line.startswith(f"vrd {subcommand}: error: --ckpt_path last found no last checkpoint (last*.ckpt) in "
+                           f"{folder}, so `vrd {subcommand}` would run the untrained model")
+    assert line.endswith(f"({folder} holds epoch=0-step=2.ckpt)")
+
+
+def test_fit_with_last_and_no_checkpoint_still_starts_afresh(tmp_path, capsys):
+    """The documented first run of a resumable command (the demo's): past the checkpoint check, on to the data."""
+    line = _error_line(_trainer_command("fit", tmp_path, "--ckpt_path", "last"), capsys)
+    assert line.startswith(f"vrd fit: error: {tmp_path / 'unused'}: no scenarios found for split 'train'")
+
+
+def test_a_readable_last_checkpoint_passes_the_check(export_checkpoint, tmp_path, capsys):
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    (folder / "last.ckpt").write_bytes(export_checkpoint.read_bytes())
+    line = _error_line(_trainer_command("test", tmp_path, "--ckpt_path", "last"), capsys)
+    assert line.startswith(f"vrd test: error: {tmp_path / 'unused'}: no scenarios found for split 'val'")
+
+
+@pytest.mark.parametrize(("value", "words"), [
+    ("", "--ckpt_path is empty: give a checkpoint file, or last"),
+    ("hpc", '--ckpt_path hpc: Lightning cannot resolve it (`.test(ckpt_path="hpc")` is set but no HPC checkpoint '
+            'was found): give a checkpoint file, or last'),
+])
+def test_a_ckpt_path_lightning_cannot_resolve_is_one_line(value, words, tmp_path, capsys):
+    assert _error_line(_trainer_command("test", tmp_path, "--ckpt_path", value), capsys) == f"vrd test: error: {words}"
+
+
+def test_a_missing_checkpoint_named_in_a_config_file_is_named(tmp_path, capsys):
+    """A ``ckpt_path`` from ``--config`` (not the command line) is checked too, before the Trainer reads it."""
+    config = tmp_path / "test.yaml"
+    config.write_text(f"ckpt_path: {tmp_path / 'gone.ckpt'}\n")
+    line = _error_line(_trainer_command("test", tmp_path, "--config", str(config)), capsys)
+    assert line == f"vrd test: error: checkpoint not found: {tmp_path / 'gone.ckpt'} does not exist"
+
+
+@pytest.mark.parametrize("alias", ["last", "best"])
+def test_export_says_that_only_the_trainer_subcommands_resolve_last_and_best(alias, monkeypatch, tmp_path, capsys):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", alias, "--out_dir", str(tmp_path / "out")])
+    assert exit_info.value.code == 2
+    assert (f"checkpoint not found: {alias} does not exist (--ckpt_path {alias} is resolved only by vrd fit, "
+            f"validate, test and predict: give the checkpoint file") in capsys.readouterr().err
+
+
+def test_test_on_a_corrupt_last_checkpoint_asks_for_another(bad_checkpoints, tmp_path, capsys):
+    """Outside fit, deleting the corrupt last.ckpt does not help (there is nothing to start afresh): the way out is
+    another checkpoint."""
+    source, words = bad_checkpoints["truncated"]
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    (folder / "last.ckpt").write_bytes(source.read_bytes())
+    (folder / "epoch=0-step=2.ckpt").write_bytes(b"")
+    line = _error_line(_trainer_command("test", tmp_path, "--ckpt_path", "last"), capsys)
+    assert line.startswith(f"vrd test: error: checkpoint {folder / 'last.ckpt'} {words}")
+    assert line.endswith(f"--ckpt_path last picked it (the newest last checkpoint in {folder}): give another "
+                         f"checkpoint with --ckpt_path FILE ({folder} also holds epoch=0-step=2.ckpt)")

@@ -46,7 +46,12 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
     if path.is_dir():
         raise CheckpointError(f"checkpoint {path} is a directory, not a checkpoint file")
     if not path.is_file():
-        raise CheckpointError(f"checkpoint not found: {path} does not exist")
+        alias = str(ckpt_path) in LIGHTNING_CKPT_ALIASES
+        raise CheckpointError(
+            f"checkpoint not found: {path} does not exist"
+            + (f" (--ckpt_path {path} is resolved only by vrd fit, validate, test and predict: give the checkpoint "
+               f"file, such as RUN/checkpoints/last.ckpt)" if alias else "")
+        )
     if path.stat().st_size == 0:
         raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
     try:
@@ -69,40 +74,106 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
 
 
 def check_resolved_checkpoint(trainer, subcommand: str, ckpt_path: str | None) -> None:
-    """Read the checkpoint that Lightning resolves ``--ckpt_path last`` to before the Trainer loads it, so that a
-    corrupt one is a :class:`CheckpointError` (naming the file, and what to do) instead of torch's traceback.
+    """Resolve ``--ckpt_path`` as the Trainer will, and check the file it names before the Trainer loads it, so that
+    a value the Trainer cannot use is a :class:`CheckpointError` (naming the path, and what to do) instead of
+    Lightning's or torch's traceback.
 
-    Lightning's own resolution is used (the newest ``last*.ckpt`` of the run's ``ModelCheckpoint`` folders), so the
-    file checked is the one the Trainer would load; when there is none, nothing is checked (Lightning starts afresh).
+    Lightning's own resolution is used (``last``: the newest ``last*.ckpt`` of the run's ``ModelCheckpoint``
+    folders), so the file checked is the one the Trainer would load. ``fit --ckpt_path last`` with no last checkpoint
+    starts afresh (a resumable command's first run); ``validate``, ``test`` and ``predict`` would run the untrained
+    model instead, so for them that is an error. A URL is left to the Trainer.
 
     Raises
     ------
     CheckpointError
-        If the resolved file is not a readable checkpoint (:func:`read_checkpoint`).
+        If the value is empty, or ``best`` (a fresh process has no best checkpoint), or Lightning cannot resolve it,
+        or ``last`` finds no checkpoint outside ``fit``, or the file is not a readable checkpoint
+        (:func:`read_checkpoint`).
     """
-    if ckpt_path != "last":
+    if ckpt_path is None or "://" in str(ckpt_path):
         return
+    if str(ckpt_path) == "":
+        raise CheckpointError("--ckpt_path is empty: give a checkpoint file, or last")
+    resolved = _resolve_ckpt_path(trainer, subcommand, ckpt_path)
+    if resolved is None:
+        if subcommand == "fit":
+            return
+        folders = ", ".join(str(folder) for folder in _checkpoint_folders(trainer)) or "no ModelCheckpoint folder"
+        raise CheckpointError(
+            f"--ckpt_path last found no last checkpoint (last*.ckpt) in {folders}, so `vrd {subcommand}` would run the "
+            f"untrained model: give the checkpoint file with --ckpt_path FILE, or the fit run's "
+            f"--trainer.default_root_dir" + _listing(trainer)
+        )
+    if "://" in str(resolved):
+        return
+    if resolved == ckpt_path and ckpt_path in LIGHTNING_CKPT_ALIASES:  # "registry", without the litmodels package
+        raise CheckpointError(f"--ckpt_path {ckpt_path}: Lightning cannot resolve it here: give a checkpoint file")
+    try:
+        read_checkpoint(resolved)
+    except CheckpointError as error:
+        if ckpt_path != "last":
+            raise
+        folder = Path(resolved).parent
+        others = _checkpoint_files(folder, exclude=Path(resolved))
+        way_out = (
+            "delete it and run again to start afresh, or resume from another checkpoint with --ckpt_path FILE"
+            if subcommand == "fit"
+            else "give another checkpoint with --ckpt_path FILE"
+        )
+        raise CheckpointError(
+            f"{error}; --ckpt_path last picked it (the newest last checkpoint in {folder}): {way_out}"
+            + (f" ({folder} also holds {', '.join(others)})" if others else "")
+        ) from None
+
+
+def _resolve_ckpt_path(trainer, subcommand: str, ckpt_path: str) -> str | None:
+    """The file Lightning's Trainer resolves ``ckpt_path`` to (None: ``last`` found none), or a CheckpointError
+    saying why it cannot (Lightning's ValueError would be a traceback)."""
     from lightning.pytorch.trainer.states import TrainerFn
 
     functions = {"fit": TrainerFn.FITTING, "validate": TrainerFn.VALIDATING, "test": TrainerFn.TESTING,
                  "predict": TrainerFn.PREDICTING}  # fmt: skip
-    with warnings.catch_warnings():  # Lightning warns when there is no last checkpoint; it warns again when it runs
-        warnings.simplefilter("ignore")
-        resolved = trainer._checkpoint_connector._parse_ckpt_path(
-            functions[subcommand], "last", model_provided=True, model_connected=False
-        )
-    if resolved is None:
-        return
     try:
-        read_checkpoint(resolved)
-    except CheckpointError as error:
-        folder = Path(resolved).parent
-        others = sorted(p.name for p in folder.glob("*.ckpt") if p != Path(resolved))
+        with warnings.catch_warnings():  # Lightning warns when there is no last checkpoint; it warns again when it runs
+            warnings.simplefilter("ignore")
+            return trainer._checkpoint_connector._parse_ckpt_path(
+                functions[subcommand], ckpt_path, model_provided=True, model_connected=False
+            )
+    except ValueError as error:
+        if ckpt_path == "best":
+            # Lightning's "best" is the best_model_path of a ModelCheckpoint that ran in this process: every vrd
+            # command is a new process, so it never has one.
+            raise CheckpointError(
+                f"--ckpt_path best is the best checkpoint of a fit that ran earlier in the same process, and `vrd "
+                f"{subcommand}` is a new process, which has none: give the checkpoint file with --ckpt_path FILE, or "
+                f"--ckpt_path last" + _listing(trainer)
+            ) from None
+        reason = str(error).split(". ")[0]  # the rest is advice for Trainer.fit's caller, not the command line's
         raise CheckpointError(
-            f"{error}; --ckpt_path last picked it (the newest last checkpoint in {folder}): delete it and run again "
-            f"to start afresh, or resume from another checkpoint with --ckpt_path FILE"
-            + (f" ({folder} also holds {', '.join(others)})" if others else "")
+            f"--ckpt_path {ckpt_path}: Lightning cannot resolve it ({reason}): give a checkpoint file, or last"
         ) from None
+
+
+def _checkpoint_folders(trainer) -> list[Path]:
+    """The folders the Trainer's ModelCheckpoints write to (and ``last`` is looked up in)."""
+    from lightning.pytorch.callbacks import ModelCheckpoint
+
+    return [
+        Path(callback._ModelCheckpoint__resolve_ckpt_dir(trainer))  # Lightning's own choice of folder
+        for callback in trainer.checkpoint_callbacks
+        if isinstance(callback, ModelCheckpoint)
+    ]
+
+
+def _checkpoint_files(folder: Path, exclude: Path | None = None) -> list[str]:
+    """The names of the ``*.ckpt`` files in ``folder`` (but ``exclude``), sorted."""
+    return sorted(p.name for p in folder.glob("*.ckpt") if p != exclude)
+
+
+def _listing(trainer) -> str:
+    """`` (FOLDER holds A, B)`` for each ModelCheckpoint folder that holds checkpoints: files a user can pass."""
+    held = [(folder, _checkpoint_files(folder)) for folder in _checkpoint_folders(trainer)]
+    return "".join(f" ({folder} holds {', '.join(names)})" for folder, names in held if names)
 
 
 def _option_value(args: list[str], name: str) -> str | None:

@@ -58,7 +58,8 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 )
 
         def _run_subcommand(self, subcommand: str) -> None:
-            # A corrupt last.ckpt behind --ckpt_path last: a CheckpointError here, not torch's traceback in the Trainer.
+            # A --ckpt_path the Trainer cannot use (best in a new process, a missing or corrupt last.ckpt ...): a
+            # CheckpointError here, not Lightning's or torch's traceback in the Trainer.
             check_resolved_checkpoint(self.trainer, subcommand, self.config_init[subcommand].get("ckpt_path"))
             super()._run_subcommand(subcommand)
 
