@@ -360,6 +360,25 @@ def test_export_says_that_only_the_trainer_subcommands_resolve_last_and_best(ali
             f"validate, test and predict: give the checkpoint file") in capsys.readouterr().err
 
 
+def test_checking_a_checkpoint_maps_its_tensors_instead_of_reading_them(export_checkpoint, monkeypatch, tmp_path):
+    """A zip checkpoint's weights are memory-mapped (the Trainer reads them after the check, once); a legacy torch
+    file, which cannot be mapped, is still read, weights-only."""
+    from vrd_lightning.checkpoint_config import read_checkpoint
+
+    legacy = tmp_path / "legacy.ckpt"
+    torch.save({"state_dict": {"w": torch.arange(3.0)}}, legacy, _use_new_zipfile_serialization=False)
+    real_load, calls = torch.load, []
+
+    def load(*args, **kwargs):
+        calls.append((Path(args[0]).name, kwargs.get("mmap"), kwargs.get("weights_only")))
+        return real_load(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", load)
+    assert read_checkpoint(export_checkpoint)["pytorch-lightning_version"]
+    assert torch.equal(read_checkpoint(legacy)["state_dict"]["w"], torch.arange(3.0))
+    assert calls == [(export_checkpoint.name, True, True), ("legacy.ckpt", False, True)]
+
+
 def test_test_on_a_corrupt_last_checkpoint_asks_for_another(bad_checkpoints, tmp_path, capsys):
     """Outside fit, deleting the corrupt last.ckpt does not help (there is nothing to start afresh): the way out is
     another checkpoint."""

@@ -32,6 +32,10 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
     """The checkpoint dict at ``ckpt_path``, read with ``weights_only=True`` (a pickle holding code is refused, never
     unpickled).
 
+    A zip checkpoint (what ``torch.save`` and Lightning write) is memory-mapped: its pickle is read and checked, its
+    tensors are read from the file only when used, so checking a checkpoint that the Trainer then loads costs no
+    second read of its weights. Copy the tensors (``load_state_dict`` does) before the file may change.
+
     Raises
     ------
     CheckpointError
@@ -57,7 +61,7 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
     try:
         with warnings.catch_warnings():  # torch warns about the pickle protocol of files it then refuses
             warnings.simplefilter("ignore", UserWarning)
-            checkpoint = torch.load(str(path), weights_only=True, map_location="cpu")
+            checkpoint = torch.load(str(path), weights_only=True, map_location="cpu", mmap=_is_zip(path))
     except pickle.UnpicklingError as error:
         # torch's message ends in advice to retry with weights_only=False; keep only its reason.
         reasons = [line.strip() for line in str(error).splitlines() if line.strip().startswith("Unsupported")]
@@ -71,6 +75,13 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
         raise CheckpointError(f"checkpoint {path} is not a Lightning checkpoint: it holds no state_dict")
     return checkpoint
+
+
+def _is_zip(path: Path) -> bool:
+    """Whether ``path`` starts as a zip file does: torch can memory-map only those (not a legacy torch file, nor a
+    plain pickle, which are read whole)."""
+    with path.open("rb") as handle:
+        return handle.read(4) == b"PK\x03\x04"
 
 
 def check_resolved_checkpoint(trainer, subcommand: str, ckpt_path: str | None) -> None:
