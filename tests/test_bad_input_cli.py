@@ -182,7 +182,9 @@ def test_fit_resuming_from_a_corrupt_last_checkpoint_names_it(case, bad_checkpoi
     assert line.startswith(f"vrd fit: error: checkpoint {last} ") and words in line
     assert f"--ckpt_path last picked it (the newest last checkpoint in {folder})" in line
     assert "delete it and run again to start afresh" in line and f"{folder} also holds epoch=0-step=2.ckpt" in line
-    assert "Traceback" not in err and "weights_only` set to `False`" not in err
+    # Exit 2 with that last line is the CheckpointError path; torch's own refusal would have said this. (Not "no
+    # Traceback": a logging handler of an earlier in-process test can print a "--- Logging error ---" traceback.)
+    assert "weights_only` set to `False`" not in err
     assert not (tmp_path / "unpickled").exists()
 
 
