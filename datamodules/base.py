@@ -17,7 +17,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, SceneCache, Source
-from datamodules.errors import NoSourcesError
+from datamodules.errors import NoSourcesError, SettingsError
 from datamodules.scene import MAP_RULE_EUCLIDEAN, SceneArrays, limit_agents
 
 log = logging.getLogger(__name__)
@@ -44,6 +44,19 @@ def eval_subset(files: list[Path], limit: int | None) -> list[Path]:
         return list(files)
     keep = set(sorted(files, key=lambda f: hashlib.sha256(f.stem.encode()).hexdigest())[:limit])
     return [f for f in files if f in keep]
+
+
+def check_at_least_one(**settings: int | None) -> None:
+    """Refuse a count setting (``batch_size=0``) below 1; None (unset) passes.
+
+    Raises
+    ------
+    SettingsError
+        Naming the first such setting and its value.
+    """
+    for name, value in settings.items():
+        if value is not None and value < 1:
+            raise SettingsError(f"--data.{name} must be at least 1, got {value}")
 
 
 class CachedSceneDataset(Dataset):
@@ -113,6 +126,8 @@ class SceneDataModule(pl.LightningDataModule):
         self.save_hyperparameters()
         if round(horizon_s * 10) != horizon_s * 10 or horizon_s <= 0:
             raise ValueError(f"horizon_s must be a positive multiple of 0.1 s, got {horizon_s}")
+        check_at_least_one(batch_size=batch_size, eval_batch_size=eval_batch_size, num_history_steps=num_history_steps,
+                           max_scenes_per_split=max_scenes_per_split, max_train_agents=max_train_agents)
         self.data_root = Path(data_root)
         self.cache_dir = Path(cache_dir) if cache_dir else self.data_root / ".vrd_cache"
         self.batch_size = batch_size
@@ -167,16 +182,32 @@ class SceneDataModule(pl.LightningDataModule):
         if self.max_scenes_per_split is not None:
             sources = sources[: self.max_scenes_per_split]
         if not sources:
-            raise NoSourcesError(
-                self.data_root,
-                f"no scenarios found for split {split!r} (is --data.data_root a {type(self).__name__} dataset?)",
-            )
+            raise self.no_sources_error(split)
         cache = self.cache
         files = cache.build(
             split, sources, self.extractor(), num_workers=self.preprocess_workers, skip_bad=self.skip_bad
         )
         self.num_skipped[split] = cache.num_skipped
         return files
+
+    def check_split_exists(self, split: str) -> None:
+        """Raise :class:`NoSourcesError` (naming the setting) when ``split`` has no sources, reading nothing else."""
+        if not self.list_sources(split):
+            raise self.no_sources_error(split)
+
+    def no_sources_error(self, split: str) -> NoSourcesError:
+        """The error for a split with nothing to read, naming the folder and the setting that chose the split."""
+        return NoSourcesError(
+            self.data_root,
+            f"no scenarios found for split {split!r} ({self.split_settings(split)}; is --data.data_root a "
+            f"{type(self).__name__} dataset?)",
+        )
+
+    def split_settings(self, split: str) -> str:
+        """The settings that name ``split``, for messages: ``"--data.test_split is 'val'"``."""
+        settings = {"fit": "train_split", "validate": "val_split", "test": "test_split", "predict": "predict_split"}
+        names = [f"--data.{settings[stage]}" for stage, name in self.splits.items() if name == split]
+        return f"{' and '.join(names) or 'split'} is {split!r}"
 
     def dataset(self, split: str, evaluation: bool = False) -> CachedSceneDataset:
         """The scenes of ``split``; for ``evaluation`` (validate, test), limited by ``limit_eval_scenarios``."""
@@ -199,6 +230,9 @@ class SceneDataModule(pl.LightningDataModule):
 
     def setup(self, stage: str) -> None:
         if stage == "fit":
+            # Both splits must exist before the training split is preprocessed (minutes on a full download).
+            for split in (self.splits["fit"], self.splits["validate"]):
+                self.check_split_exists(split)
             self.dataset(self.splits["fit"])
             self.dataset(self.splits["validate"], evaluation=True)
         elif stage in ("validate", "test"):

@@ -21,3 +21,8 @@ class DataError(ValueError):
 
 class NoSourcesError(DataError, FileNotFoundError):
     """A split with nothing to read under the data root (an empty folder, or one of another dataset's layout)."""
+
+
+class SettingsError(ValueError):
+    """A setting (on the command line or in a config) that breaks a constraint, or contradicts another setting or
+    the data; the message names the setting, its value and the constraint."""

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from datamodules.base import SPLITS, SettingsSceneDataModule
 from datamodules.cache import Source
-from datamodules.errors import DataError
+from datamodules.errors import DataError, SettingsError
 from datamodules.ind_extractor import IndSettings, recording_splits
 from datamodules.interaction_extractor import EXTRACTOR_VERSION, InteractionSettings, extract
 from datamodules.interaction_reader import case_files, recording_files
@@ -115,7 +115,7 @@ class InteractionDataModule(SettingsSceneDataModule):
 
     def list_sources(self, split: str) -> list[Source]:
         if split not in SPLITS:
-            raise ValueError(f"INTERACTION has splits {SPLITS}, got {split!r}")
+            raise SettingsError(f"{self.split_settings(split)}, but INTERACTION has splits {SPLITS}")
         if self.layout == "cases":
             return [
                 Source(source_id=f"{name}-{split}", path=str(path), split=split)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from datamodules.base import SPLITS, SceneDataModule, SettingsSceneDataModule
 from datamodules.cache import Source
-from datamodules.errors import DataError
+from datamodules.errors import DataError, SettingsError
 from datamodules.ind_extractor import EXTRACTOR_VERSION, IndSettings, extract_recording, recording_splits
 from datamodules.ind_reader import recording_files
 from datamodules.levelx_formats import EXID, HIGHD, IND, ROUND, LevelXFormat
@@ -132,7 +132,7 @@ class LevelXDataModule(SettingsSceneDataModule):
 
     def list_sources(self, split: str) -> list[Source]:
         if split not in SPLITS:
-            raise ValueError(f"{self.levelx.title} has splits {SPLITS}, got {split!r}")
+            raise SettingsError(f"{self.split_settings(split)}, but {self.levelx.title} has splits {SPLITS}")
         data_dir = self.data_root / "data"
         if not data_dir.is_dir():
             raise DataError(data_dir, "not found (expected data_root/data/XX_tracks.csv, ...)")

@@ -272,3 +272,86 @@ def test_a_second_export_into_a_folder_being_exported_into_is_refused(export_che
     assert exit_info.value.code == 2
     assert f"vrd export: another vrd export is writing into {out}: wait for it, or export elsewhere" in capsys.readouterr().err
     assert list(out.iterdir()) == []
+
+
+# --- settings that contradict each other or the data: one line naming the setting, exit 2, before any data is read --
+CONTRADICTORY_SETTINGS = {
+    "AV2 horizon beyond its 6 s future": (
+        ["fit", "--data.horizon_s", "7.0"], "--data Av2DataModule: horizon_s is at most 6 s for AV2, got 7.0"),
+    "model and data horizons differ in fit": (
+        ["fit", "--model.horizon_s", "3.0"], "--model.horizon_s is 3 but --data.horizon_s is 6: `vrd fit` needs them equal"),
+    "data horizon beyond the model's in test": (
+        ["test", "--model.horizon_s", "3.0"],
+        "--data.horizon_s is 6 but the model (--model.horizon_s) forecasts 3 s: the data's horizon must be at most the "
+        "model's"),
+    "model step not a multiple of 0.1 s": (
+        ["fit", "--model.model_dt_s", "0.15"], "--model VRD: model_dt_s must be a multiple of 0.1 s, got 0.15"),
+    "model step that does not divide the horizon": (
+        ["fit", "--model.model_dt_s", "0.4", "--model.horizon_s", "3.0", "--data.horizon_s", "3.0"],
+        "--model VRD: horizon_s 3.0 is not a whole number of model steps of 0.4"),
+    "sequence length 0": (
+        ["fit", "--model.sequence_length", "0"], "--model VRD: sequence_length must be at least 1 model step, got 0"),
+    "batch size 0": (["fit", "--data.batch_size", "0"], "--data.batch_size must be at least 1, got 0"),
+    "eval batch size 0": (["test", "--data.eval_batch_size", "0"], "--data.eval_batch_size must be at least 1, got 0"),
+    "a submission of 3 s forecasts": (
+        ["predict", "--model.horizon_s", "3.0", "--data.horizon_s", "3.0", "--predictions_out", "out.parquet"],
+        "--data.horizon_s is 3, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts (60 steps): "
+        "set --data.horizon_s 6.0"),
+}
+
+
+@pytest.mark.parametrize("case", CONTRADICTORY_SETTINGS)
+def test_contradictory_settings_are_one_line_naming_the_setting(case, tmp_path, capsys):
+    """Refused while the classes are built: the data root does not exist, so reading any data would fail otherwise."""
+    (subcommand, *flags), message = CONTRADICTORY_SETTINGS[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            subcommand, "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
+            "--data.data_root", str(tmp_path / "absent"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), *flags,
+        ])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1] == f"vrd {subcommand}: error: {message}"
+    # (In-process runs share logging handlers, so stderr may hold a logging error of an earlier test: no "Traceback"
+    # check here; the subprocess tests of test_cli.py see the whole stderr.)
+    assert "Does not validate against any of the Union subtypes" not in err
+
+
+def test_a_validation_split_that_does_not_exist_is_refused_before_the_training_split_is_preprocessed(
+    generated_av2_root, tmp_path, capsys
+):
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "fit", "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
+            "--data.data_root", str(generated_av2_root), "--data.val_split", "valid", "--data.num_workers", "0",
+            "--data.cache_dir", str(tmp_path / "cache"), "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), "--trainer.fast_dev_run", "1",
+        ])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line == (
+        f"vrd fit: error: {generated_av2_root}: no scenarios found for split 'valid' (--data.val_split is 'valid'; "
+        f"is --data.data_root a Av2DataModule dataset?)"
+    )
+    assert not list(tmp_path.glob("cache/**/*.npz"))  # the training split was not preprocessed first
+
+
+@pytest.mark.parametrize("data", ["InDDataModule", "InteractionDataModule"])
+def test_a_split_name_the_dataset_does_not_have_names_the_setting(data, generated_ind_root, tmp_path, capsys):
+    from datamodules.generate.interaction_format import generate_interaction_dataset
+
+    root = generated_ind_root
+    if data == "InteractionDataModule":
+        root = tmp_path / "interaction"
+        generate_interaction_dataset(root, 1, seed=0, num_workers=1, progress=False)
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "test", "--model=ConstantVelocity", f"--data={data}", "--data.data_root", str(root),
+            "--data.test_split", "testing", "--data.num_workers", "0", "--data.cache_dir", str(tmp_path / "cache"),
+            "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path / "run"),
+        ])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    title = "inD" if data == "InDDataModule" else "INTERACTION"
+    assert line == f"vrd test: error: --data.test_split is 'testing', but {title} has splits ('train', 'val', 'test')"

@@ -42,11 +42,27 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
     import datamodules.registry  # noqa: F401  (makes every DataModule selectable by class name)
     import vrd_lightning.registry  # noqa: F401  (likewise every model)
     from datamodules.base import SceneDataModule
-    from vrd_lightning.forecasting import ForecastModule
+    from vrd_lightning.forecasting import ForecastModule, check_model_fits_data
 
     args, checkpoint_sections = with_checkpoint_config(list(sys.argv[1:] if args is None else args))
 
     class VRDCLI(LightningCLI):
+        def instantiate_classes(self) -> None:
+            try:
+                super().instantiate_classes()
+            except ValueError as error:
+                settings_error = settings_error_of(error)
+                if settings_error is None:
+                    raise
+                raise settings_error from None
+            # Settings that contradict each other: refused before any data is read or any step runs.
+            subcommand = self.config["subcommand"]
+            check_model_fits_data(self.model, self.datamodule, subcommand)
+            if subcommand == "predict" and self.config["predict"]["predictions_out"]:
+                from vrd_lightning.submission import check_submission_horizon
+
+                check_submission_horizon(self.datamodule)
+
         def _parse_ckpt_path(self) -> None:
             # The checkpoint's model and DataModule are already in the arguments (with_checkpoint_config), below
             # the command line's flags; Lightning's version would put the model's above them.
@@ -174,16 +190,46 @@ def run_generate(args: list[str]) -> None:
 
 
 def exit_on_bad_input(command: str, run, args: list[str]) -> None:
-    """``run(args)``; a :class:`CheckpointError` or :class:`DataError` (bad input, whose message names the file and
-    the problem) becomes one line on stderr and exit status 2 instead of a traceback."""
-    from datamodules.errors import DataError
+    """``run(args)``; a :class:`CheckpointError`, :class:`DataError` or :class:`SettingsError` (bad input, whose
+    message names the file or setting and the problem) becomes one line on stderr and exit status 2 instead of a
+    traceback."""
+    from datamodules.errors import DataError, SettingsError
     from vrd_lightning.checkpoint_config import CheckpointError
 
     try:
         run(args)
-    except (CheckpointError, DataError) as error:
+    except (CheckpointError, DataError, SettingsError) as error:
         print(f"vrd {command}: error: {error}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+def settings_error_of(error: ValueError):
+    """The :class:`SettingsError` for a ``ValueError`` that jsonargparse raised while building the model or the
+    DataModule, or None when the error did not come from their ``__init__``.
+
+    jsonargparse wraps what a class's ``__init__`` raises (``horizon_s is at most 6 s for AV2``) in a screenful
+    listing every type the option allows; the original is its cause. The section (``model`` or ``data``) is read
+    from the traceback: the outermost ``__init__`` of a LightningModule or LightningDataModule.
+    """
+    import lightning.pytorch as pl
+
+    from datamodules.errors import SettingsError
+
+    cause = error.__cause__
+    while cause is not None and not isinstance(cause, ValueError):
+        cause = cause.__cause__
+    if cause is None:
+        return None
+    if isinstance(cause, SettingsError):
+        return cause
+    frame = cause.__traceback__
+    while frame is not None:
+        owner = frame.tb_frame.f_locals.get("self") if frame.tb_frame.f_code.co_name == "__init__" else None
+        for section, base in (("model", pl.LightningModule), ("data", pl.LightningDataModule)):
+            if isinstance(owner, base):
+                return SettingsError(f"--{section} {type(owner).__name__}: {cause}")
+        frame = frame.tb_next
+    return None
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -37,6 +37,35 @@ def metric_key(name: str, num_worlds: int, num_steps: int) -> str:
     return f"{name}{num_worlds}_{horizon_label(num_steps)}"
 
 
+def check_model_fits_data(model, datamodule, subcommand: str) -> None:
+    """Refuse a model whose horizon the data contradicts, before any data is read.
+
+    ``fit`` needs the two horizons equal (the training losses cover the model's horizon, and validation forecasts
+    the data's); ``validate``, ``test`` and ``predict`` need the data's horizon at most the model's (a 6 s model is
+    scored on its first 3 s).
+
+    Raises
+    ------
+    SettingsError
+        Naming both settings and their values.
+    """
+    from datamodules.errors import SettingsError
+
+    model_s, data_s = model.horizon_s, getattr(datamodule, "horizon_s", None)
+    if model_s is None or data_s is None:
+        return  # a model that forecasts any horizon (constant velocity), or a DataModule of its own kind
+    model_steps, data_steps = round(model_s * 10), round(data_s * 10)
+    if subcommand == "fit" and model_steps != data_steps:
+        raise SettingsError(
+            f"--model.horizon_s is {model_s:g} but --data.horizon_s is {data_s:g}: `vrd fit` needs them equal"
+        )
+    if data_steps > model_steps:
+        raise SettingsError(
+            f"--data.horizon_s is {data_s:g} but the model (--model.horizon_s) forecasts {model_s:g} s: the data's "
+            f"horizon must be at most the model's"
+        )
+
+
 class ForecastModule(pl.LightningModule):
     """Base of every forecaster: subclasses implement :meth:`forecast`; this class scores and predicts.
 
@@ -52,6 +81,9 @@ class ForecastModule(pl.LightningModule):
         self.test_results: dict[str, float] = {}
         #: Worlds per scene that ``predict`` writes (``vrd predict --predict_num_worlds``).
         self.predict_num_worlds = 1
+
+    #: The horizon the model forecasts, in seconds; None for a model that forecasts any horizon the data asks for.
+    horizon_s: float | None = None
 
     def forecast(self, batch: SceneBatch, num_worlds: int = 1) -> Forecast:
         raise NotImplementedError

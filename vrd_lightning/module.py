@@ -106,6 +106,10 @@ class VRD(ForecastModule):
             "dream_kinematic": weight_dream_kinematic,
         }
 
+    @property
+    def horizon_s(self) -> float:
+        return self.config.horizon_s
+
     def phase(self, step: int | None = None, epoch: int | None = None) -> str:
         """Which phase an optimizer step belongs to; a function of the step and epoch, so resuming restores it."""
         step = self.global_step if step is None else step

@@ -10,6 +10,25 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 AV2_PREDICTION_STEPS = 60
 
 
+def check_submission_horizon(datamodule) -> None:
+    """Refuse ``--predictions_out`` with a horizon other than Argoverse 2's 6 s before ``predict`` runs (instead of
+    after it has forecast the whole split).
+
+    Raises
+    ------
+    SettingsError
+        Naming ``--data.horizon_s`` and its value.
+    """
+    from datamodules.errors import SettingsError
+
+    horizon_s = getattr(datamodule, "horizon_s", None)
+    if horizon_s is not None and round(horizon_s * 10) != AV2_PREDICTION_STEPS:
+        raise SettingsError(
+            f"--data.horizon_s is {horizon_s:g}, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts "
+            f"({AV2_PREDICTION_STEPS} steps): set --data.horizon_s 6.0"
+        )
+
+
 def build_submission(predictions: list[dict]):
     """Turn ``predict_step`` outputs into an ``av2`` ``ChallengeSubmission`` of the scored tracks.
 

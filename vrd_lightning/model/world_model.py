@@ -67,6 +67,8 @@ class VRDConfig:
             raise ValueError(f"model_dt_s must be a multiple of {BASE_STEP_S} s, got {self.model_dt_s}")
         if abs(self.horizon_s / self.model_dt_s - round(self.horizon_s / self.model_dt_s)) > 1e-6:
             raise ValueError(f"horizon_s {self.horizon_s} is not a whole number of model steps of {self.model_dt_s}")
+        if self.sequence_length < 1:
+            raise ValueError(f"sequence_length must be at least 1 model step, got {self.sequence_length}")
         if self.sequence_length * self.substeps > self.horizon_steps:
             raise ValueError("sequence_length model steps must fit within the horizon")
 
