@@ -138,3 +138,62 @@ def test_constant_velocity_on_generated_scenes_matches_av2(generated_av2_root, t
 
     datamodule = Av2DataModule(str(generated_av2_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
     constant_velocity_against_av2(datamodule, "val")
+
+
+def test_no_scored_agent_is_nan_not_a_perfect_zero():
+    metric = MultiWorldMetrics(30)
+    metric.update(torch.ones(2, 1, 3, 30, 2), torch.zeros(2, 3, 30, 2), torch.zeros(2, 3, dtype=torch.bool))
+    values = metric.compute()
+    assert all(np.isnan(float(values[name])) for name in ("minADE", "minFDE", "actorMR"))
+    assert int(values["num_scenarios"]) == 0 and int(values["num_scored_agents"]) == 0
+
+
+def test_agents_without_truth_at_a_scored_step_are_not_scored():
+    """Scene 1's agents all lose their track at the last step (truth zeros there): scored against those zeros they
+    would add their distance to the origin. Only the agents with truth at every step count, as av2 scores them."""
+    rng = np.random.default_rng(2)
+    truth = 10 + rng.normal(size=(3, 4, 30, 2)).cumsum(axis=2)
+    forecasts = truth[:, None] + rng.normal(size=(3, 2, 4, 30, 2))
+    scored = np.ones((3, 4), bool)
+    truth_mask = np.ones((3, 4, 30), bool)
+    truth_mask[1, :, -1] = False  # every agent of scene 1 is invalid at the last future step
+    truth_mask[2, 0, 10] = False  # and one agent of scene 2 midway
+    truth[~truth_mask] = 0.0
+    metric = MultiWorldMetrics(30)
+    metric.update(*map(torch.from_numpy, (forecasts, truth, scored, truth_mask)))
+    values = metric.compute()
+    ref = av2_reference(forecasts, truth, scored & truth_mask.all(-1), 30)
+    assert float(values["minADE"]) == pytest.approx(ref["minADE"], rel=1e-9)
+    assert float(values["minFDE"]) == pytest.approx(ref["minFDE"], rel=1e-9)
+    assert float(values["actorMR"]) == pytest.approx(ref["actorMR"], rel=1e-12)
+    assert int(values["num_scenarios"]) == 2 and int(values["num_scored_agents"]) == ref["agents"] == 7
+
+
+def test_a_diverged_world_is_never_the_best_and_a_diverged_scene_is_infinite():
+    rng = np.random.default_rng(3)
+    truth = rng.normal(size=(3, 4, 30, 2)).cumsum(axis=2)
+    forecasts = truth[:, None] + rng.normal(scale=3.0, size=(3, 3, 4, 30, 2))
+    scored = np.ones((3, 4), bool)
+    forecasts[1, 2, 0, 5] = np.nan  # scene 1: world 2 diverged for one agent
+    forecasts[2, 0, 3, 7] = np.inf  # scene 2: world 0 blew up
+    metric = MultiWorldMetrics(30)
+    metric.update(*map(torch.from_numpy, (forecasts, truth, scored)))
+    values = metric.compute()
+    # av2 on each scene's finite worlds only.
+    finite_worlds = {0: [0, 1, 2], 1: [0, 1], 2: [1, 2]}
+    refs = [av2_reference(forecasts[b : b + 1, ks], truth[b : b + 1], scored[b : b + 1], 30)
+            for b, ks in finite_worlds.items()]  # fmt: skip
+    assert float(values["minADE"]) == pytest.approx(np.mean([r["minADE"] for r in refs]), rel=1e-9)
+    assert float(values["minFDE"]) == pytest.approx(np.mean([r["minFDE"] for r in refs]), rel=1e-9)
+    assert float(values["actorMR"]) == pytest.approx(np.mean([r["actorMR"] for r in refs]), rel=1e-12)
+    assert int(values["num_nonfinite_agents"]) == 0
+
+    # A scene whose every world diverged: minADE and minFDE are inf, not NaN and not a finite number; its agents miss.
+    forecasts[0, :, 1, 3] = np.nan
+    metric = MultiWorldMetrics(30)
+    metric.update(*map(torch.from_numpy, (forecasts, truth, scored)))
+    values = metric.compute()
+    assert float(values["minADE"]) == float(values["minFDE"]) == np.inf
+    misses = sum(r["actorMR"] * r["agents"] for r in refs[1:]) + 4  # every scored agent of scene 0 misses
+    assert float(values["actorMR"]) == pytest.approx(misses / 12, rel=1e-12)
+    assert int(values["num_nonfinite_agents"]) == 1 and int(values["num_scenarios"]) == 3

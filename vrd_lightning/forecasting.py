@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import lightning.pytorch as pl
@@ -114,7 +115,7 @@ class ForecastModule(pl.LightningModule):
         for k in self.eval_num_worlds:
             for steps in scored_horizons(batch.num_future_steps):
                 metric = self._metric(f"{stage}__{group}__multi__{k}__{steps}", lambda: MultiWorldMetrics(steps))
-                metric.update(forecasts[k].trajectories, truth, batch.scored_mask)
+                metric.update(forecasts[k].trajectories, truth, batch.scored_mask, batch.agent_future_mask)
         world = forecasts[self.eval_num_worlds[0]].trajectories[:, 0]  # the most probable world
         present = batch.agent_history[:, :, -1]
         present_mask = batch.agent_history_mask[:, :, -1] & batch.agent_mask
@@ -142,6 +143,11 @@ class ForecastModule(pl.LightningModule):
                     results[prefix + metric_key(name, int(k), int(steps))] = float(values[name])
                 results[prefix + "num_scenarios"] = int(values["num_scenarios"])
                 results[prefix + "num_scored_agents"] = int(values["num_scored_agents"])
+                if values["num_nonfinite_agents"] > 0:  # a diverged model: say why minADE is inf
+                    key = prefix + f"num_nonfinite_agents{k}_{horizon_label(int(steps))}"
+                    results[key] = int(values["num_nonfinite_agents"])
+                    warnings.warn(f"{stage}: {results[key]} scored agents have NaN or infinite forecasts in their "
+                                  f"best of {k} world(s) at {horizon_label(int(steps))}", UserWarning, stacklevel=2)
             else:
                 results[prefix + metric_key(kind, int(k), int(steps))] = float(values)
             metric.reset()

@@ -16,7 +16,18 @@ class MultiWorldMetrics(Metric):
     averaged over scenes; ``actorMR`` pools the scored agents of all scenes and counts those whose final error in
     the best world exceeds ``miss_threshold_m``. With ``K = 1`` these are the paper's minADE1, minFDE1, actorMR1.
 
-    Scenes without a scored agent are left out of every average.
+    Edge cases, so that no average is a number that does not mean what it says:
+
+    - An agent is scored only where ``scored_mask`` is set *and* (when ``truth_mask`` is given) it has ground truth
+      at every scored step: an error against the zeros of a missing step would be a distance to the scene origin.
+      A scene left without a scored agent (every agent invalid at the last step, or none scored) is left out of
+      every average and of ``num_scenarios``.
+    - With no scored agent at all, ``minADE``, ``minFDE`` and ``actorMR`` are NaN (nothing was measured), not 0.
+    - A NaN or infinite forecast (a diverged model) has an infinite error. A world holding one for a scored agent
+      at any scored step is never a scene's best world while another world is finite; a scene with no finite
+      world has infinite ``minADE`` and ``minFDE`` (so the averages are ``inf``: the model diverged, which no
+      finite number would say) and all its scored agents are misses. ``num_nonfinite_agents`` counts the scored
+      agents with a non-finite forecast in their scene's best world.
 
     Parameters
     ----------
@@ -25,55 +36,72 @@ class MultiWorldMetrics(Metric):
     """
 
     full_state_update = False
+    STATES = ("sum_ade", "sum_fde", "num_scenes", "num_misses", "num_agents", "num_nonfinite_agents")
 
     def __init__(self, num_steps: int, miss_threshold_m: float = 2.0):
         super().__init__()
         self.num_steps = num_steps
         self.miss_threshold_m = miss_threshold_m
-        for name in ("sum_ade", "sum_fde", "num_scenes", "num_misses", "num_agents"):
+        for name in self.STATES:
             self.add_state(name, default=torch.tensor(0.0, dtype=torch.float64), dist_reduce_fx="sum")
 
-    def update(self, forecasts: torch.Tensor, ground_truth: torch.Tensor, scored_mask: torch.Tensor) -> None:
+    def update(self, forecasts: torch.Tensor, ground_truth: torch.Tensor, scored_mask: torch.Tensor,
+               truth_mask: torch.Tensor | None = None) -> None:  # fmt: skip
         """Add a batch.
 
         Parameters
         ----------
         forecasts : (B, K, A, H, 2) joint worlds, in any frame shared with the ground truth.
         ground_truth : (B, A, H, 2)
-        scored_mask : (B, A) bool; scored agents must have ground truth at every scored step.
+        scored_mask : (B, A) bool -- the agents to score.
+        truth_mask : (B, A, H) bool, optional -- steps with ground truth; a scored agent without it at every scored
+            step is not scored.
         """
         if forecasts.dim() != 5 or forecasts.shape[-1] != 2:
             raise ValueError(f"forecasts must be (B, K, A, H, 2), got {tuple(forecasts.shape)}")
         steps = self.num_steps
         if forecasts.shape[3] < steps or ground_truth.shape[2] < steps:
             raise ValueError(f"need {steps} steps, got forecasts {forecasts.shape[3]}, truth {ground_truth.shape[2]}")
+        if truth_mask is not None:
+            scored_mask = scored_mask & truth_mask[:, :, :steps].all(dim=-1)
         errors = torch.linalg.norm(
             forecasts[:, :, :, :steps].double() - ground_truth[:, None, :, :steps].double(), dim=-1
         )  # (B, K, A, steps)
-        scored = scored_mask[:, None, :].to(errors.dtype)
+        # NaN (a diverged model) compares as neither larger nor smaller: as an infinite error it ranks and misses.
+        errors = torch.nan_to_num(errors, nan=torch.inf)
+        scored = scored_mask[:, None, :]
         num_scored = scored_mask.sum(-1).to(errors.dtype)  # (B,)
         has_scored = num_scored > 0
         denominator = num_scored.clamp(min=1)[:, None]
-        world_ade = (errors.mean(-1) * scored).sum(-1) / denominator  # (B, K)
+        # where(), not a product with the mask: inf * 0 would be NaN for the agents that are not scored.
+        world_ade = torch.where(scored, errors.mean(-1), 0.0).sum(-1) / denominator  # (B, K)
         final = errors[..., -1]  # (B, K, A)
-        world_fde = (final * scored).sum(-1) / denominator
-        best = world_fde.argmin(dim=1)  # (B,)
+        world_fde = torch.where(scored, final, 0.0).sum(-1) / denominator
+        # A world with a non-finite step for a scored agent (its final step may still be finite) ranks last.
+        finite_world = ~(torch.isinf(errors) & scored[..., None]).flatten(2).any(-1)  # (B, K)
+        best = torch.where(finite_world, world_fde, torch.inf).argmin(dim=1)  # (B,)
         rows = torch.arange(best.shape[0], device=best.device)
-        self.sum_ade += world_ade[rows, best][has_scored].sum()
-        self.sum_fde += world_fde[rows, best][has_scored].sum()
+        best_finite = finite_world[rows, best]  # (B,): False where every world diverged
+        self.sum_ade += torch.where(best_finite, world_ade[rows, best], torch.inf)[has_scored].sum()
+        self.sum_fde += torch.where(best_finite, world_fde[rows, best], torch.inf)[has_scored].sum()
         self.num_scenes += has_scored.sum()
         best_final = final[rows, best]  # (B, A)
-        self.num_misses += ((best_final > self.miss_threshold_m) & scored_mask).sum()
+        missed = (best_final > self.miss_threshold_m) | ~best_finite[:, None]
+        self.num_misses += (missed & scored_mask).sum()
         self.num_agents += scored_mask.sum()
+        best_errors = errors[rows, best]  # (B, A, steps)
+        self.num_nonfinite_agents += (torch.isinf(best_errors).any(-1) & scored_mask).sum()
 
     def compute(self) -> dict[str, torch.Tensor]:
-        scenes = self.num_scenes.clamp(min=1)
+        """``minADE``, ``minFDE``, ``actorMR`` (NaN when no agent was scored) and the counts."""
+        nan = torch.full_like(self.num_scenes, torch.nan)
         return {
-            "minADE": self.sum_ade / scenes,
-            "minFDE": self.sum_fde / scenes,
-            "actorMR": self.num_misses / self.num_agents.clamp(min=1),
+            "minADE": self.sum_ade / self.num_scenes if self.num_scenes > 0 else nan,
+            "minFDE": self.sum_fde / self.num_scenes if self.num_scenes > 0 else nan,
+            "actorMR": self.num_misses / self.num_agents if self.num_agents > 0 else nan,
             "num_scenarios": self.num_scenes,
             "num_scored_agents": self.num_agents,
+            "num_nonfinite_agents": self.num_nonfinite_agents,
         }
 
 
