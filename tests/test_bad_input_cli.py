@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 import pickle
 
+import numpy as np
 import pytest
 import torch
 
@@ -355,3 +356,36 @@ def test_a_split_name_the_dataset_does_not_have_names_the_setting(data, generate
     line = capsys.readouterr().err.strip().splitlines()[-1]
     title = "inD" if data == "InDDataModule" else "INTERACTION"
     assert line == f"vrd test: error: --data.test_split is 'testing', but {title} has splits ('train', 'val', 'test')"
+
+
+@pytest.mark.parametrize("probabilities", [[0.3, 0.1, 0.2, 0.1, 0.2, 0.1], [0.5, 0.5, 0.0, 0.0, 0.0, 0.0], [1 / 6] * 6])
+def test_submission_worlds_stay_joint_through_av2s_reader(probabilities, tmp_path):
+    """Read back by av2's own ChallengeSubmission.from_parquet (which sorts rows by probability), world k of every
+    track is still the same joint world, also when probabilities tie; probabilities sum to 1, most probable first."""
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    from vrd_lightning.submission import build_submission
+
+    num_scenes, num_worlds, num_agents = 2, 6, 25
+    trajectories = torch.zeros(num_scenes, num_worlds, num_agents, 60, 2, dtype=torch.float64)
+    trajectories[..., 0] = torch.arange(num_worlds, dtype=torch.float64)[:, None, None]  # x = the world's index
+    trajectories[..., 1] = torch.arange(num_agents, dtype=torch.float64)[:, None]  # y = the agent's row
+    scored = torch.ones(num_scenes, num_agents, dtype=torch.bool)
+    scored[1, 3] = False
+    output = {
+        "scenario_id": ["s0", "s1"], "track_ids": [[f"t{a}" for a in range(num_agents)]] * num_scenes,
+        "scored_mask": scored, "trajectories": trajectories,
+        "probabilities": torch.tensor([probabilities] * num_scenes, dtype=torch.float64),
+    }
+    path = tmp_path / "submission.parquet"
+    build_submission([output]).to_parquet(path)
+    submission = ChallengeSubmission.from_parquet(path)
+    expected_order = np.argsort(-np.asarray(probabilities), kind="stable")
+    for scenario_id, (read_probabilities, tracks) in submission.predictions.items():
+        assert read_probabilities == pytest.approx(np.asarray(probabilities)[expected_order], abs=1e-8)
+        assert read_probabilities.sum() == pytest.approx(1.0, abs=1e-12)
+        assert len(tracks) == (num_agents if scenario_id == "s0" else num_agents - 1)
+        for track_id, worlds in tracks.items():
+            assert worlds.shape == (num_worlds, 60, 2)
+            assert (worlds[:, :, 0] == expected_order[:, None]).all(), track_id  # the same world for every track
+            assert (worlds[:, :, 1] == int(track_id[1:])).all()

@@ -50,14 +50,34 @@ def build_submission(predictions: list[dict]):
         probabilities = output["probabilities"].numpy()
         for b, scenario_id in enumerate(output["scenario_id"]):
             scored = output["scored_mask"][b].numpy()
+            order, world_probabilities = distinct_descending(probabilities[b])
             tracks = {
-                track_id: trajectories[b, :, a].astype(np.float64)
+                track_id: trajectories[b, order, a].astype(np.float64)
                 for a, track_id in enumerate(output["track_ids"][b])
                 if scored[a]
             }
-            world_probabilities = probabilities[b] / probabilities[b].sum()
             scenarios[scenario_id] = (world_probabilities, tracks)
     return ChallengeSubmission(scenarios)
+
+
+#: The step by which :func:`distinct_descending` separates tied probabilities (far below any that matters).
+TIE_BREAK = 1e-9
+
+
+def distinct_descending(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The worlds' order (most probable first, ties in their given order) and their probabilities in that order,
+    normalized to sum 1 and strictly decreasing.
+
+    av2's ``ChallengeSubmission.from_parquet`` (what the challenge's evaluation reads) sorts the rows by probability
+    with an unstable sort and stacks each track's worlds in that order, so worlds of equal probability (softmax
+    scores that underflow to 0, a model in reduced precision) come back paired differently for each track: world k
+    of one track with world j of another, which breaks the joint worlds. Adding ``TIE_BREAK`` times the number of
+    worlds after each one makes every probability distinct without reordering them.
+    """
+    probabilities = np.asarray(probabilities, dtype=np.float64)
+    order = np.argsort(-probabilities, kind="stable")
+    ranked = probabilities[order] + TIE_BREAK * np.arange(len(order) - 1, -1, -1)
+    return order, ranked / ranked.sum()
 
 
 class SubmissionWriter(BasePredictionWriter):
