@@ -389,3 +389,25 @@ def test_submission_worlds_stay_joint_through_av2s_reader(probabilities, tmp_pat
             assert worlds.shape == (num_worlds, 60, 2)
             assert (worlds[:, :, 0] == expected_order[:, None]).all(), track_id  # the same world for every track
             assert (worlds[:, :, 1] == int(track_id[1:])).all()
+
+
+def test_model_flags_the_checkpoints_weights_do_not_fit_are_refused_before_data_is_read(export_checkpoint, tmp_path,
+                                                                                        capsys):
+    """`--ckpt_path` with a `--model.hidden_dim` other than the checkpoint's: one line naming the setting, both
+    values and a weight that does not fit, instead of torch's size-mismatch screen after the data is preprocessed."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "test", "--ckpt_path", str(export_checkpoint), "--model.hidden_dim", "16",
+            "--data.data_root", str(tmp_path / "absent"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"),
+        ])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    weights = torch.load(export_checkpoint, weights_only=True)["state_dict"]
+    name = "model.encoder.agent_subgraph.layers.0.0.weight"
+    assert line == (
+        f"vrd test: error: checkpoint {export_checkpoint}: its weights do not fit the model of these settings "
+        f"(--model.hidden_dim is 16 here but 32 in the checkpoint): {name} {tuple(weights[name].shape)} in the "
+        f"checkpoint, ({weights[name].shape[0] // 2}, {weights[name].shape[1]}) here; drop those flags to use the "
+        f"checkpoint's"
+    )

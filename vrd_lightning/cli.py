@@ -35,6 +35,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
 
     from vrd_lightning.checkpoint_config import (
         check_resolved_checkpoint,
+        check_weights_fit,
         warn_on_changed_inputs,
         with_checkpoint_config,
     )
@@ -58,6 +59,12 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             # Settings that contradict each other: refused before any data is read or any step runs.
             subcommand = self.config["subcommand"]
             check_model_fits_data(self.model, self.datamodule, subcommand)
+            if checkpoint_sections:
+                model_init = self.config[subcommand]["model"].get("init_args")
+                check_weights_fit(
+                    self.config[subcommand]["ckpt_path"], checkpoint_sections, self.model,
+                    model_init.as_dict() if model_init is not None else {},
+                )
             if subcommand == "predict" and self.config["predict"]["predictions_out"]:
                 from vrd_lightning.submission import check_submission_horizon
 
