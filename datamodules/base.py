@@ -207,7 +207,7 @@ class SceneDataModule(pl.LightningDataModule):
         """The settings that name ``split``, for messages: ``"--data.test_split is 'val'"``."""
         settings = {"fit": "train_split", "validate": "val_split", "test": "test_split", "predict": "predict_split"}
         names = [f"--data.{settings[stage]}" for stage, name in self.splits.items() if name == split]
-        return f"{' and '.join(names) or 'split'} is {split!r}"
+        return f"{' and '.join(names) or 'split'} {'are' if len(names) > 1 else 'is'} {split!r}"
 
     def dataset(self, split: str, evaluation: bool = False) -> CachedSceneDataset:
         """The scenes of ``split``; for ``evaluation`` (validate, test), limited by ``limit_eval_scenarios``."""

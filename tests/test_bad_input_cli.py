@@ -411,3 +411,18 @@ def test_model_flags_the_checkpoints_weights_do_not_fit_are_refused_before_data_
         f"checkpoint, ({weights[name].shape[0] // 2}, {weights[name].shape[1]}) here; drop those flags to use the "
         f"checkpoint's"
     )
+
+
+def test_a_data_root_of_another_dataset_names_the_split_settings(generated_ind_root, tmp_path, capsys):
+    """Av2DataModule on an inD folder: the line names the folder, the split and the settings that chose it."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "test", "--model=ConstantVelocity", "--data=Av2DataModule", "--data.data_root", str(generated_ind_root),
+            "--data.num_workers", "0", "--data.cache_dir", str(tmp_path / "cache"), "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"),
+        ])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd test: error: {generated_ind_root}: no scenarios found for split 'val' (--data.val_split and "
+        f"--data.test_split are 'val'; is --data.data_root a Av2DataModule dataset?)"
+    )
