@@ -294,6 +294,15 @@ CONTRADICTORY_SETTINGS = {
         ["fit", "--model.sequence_length", "0"], "--model VRD: sequence_length must be at least 1 model step, got 0"),
     "batch size 0": (["fit", "--data.batch_size", "0"], "--data.batch_size must be at least 1, got 0"),
     "eval batch size 0": (["test", "--data.eval_batch_size", "0"], "--data.eval_batch_size must be at least 1, got 0"),
+    "more evaluation worlds than targets": (
+        ["validate", "--model.eval_num_worlds", "[1, 7]"],
+        "--model VRD: eval_num_worlds must be in 1..num_targets (6), got [1, 7]"),
+    "more predicted worlds than targets": (
+        ["predict", "--predict_num_worlds", "7"],
+        "--predict_num_worlds is 7, but must be 1 to 6 (the model's --model.num_targets)"),
+    "no predicted world": (
+        ["predict", "--predict_num_worlds", "0"],
+        "--predict_num_worlds is 0, but must be 1 to 6 (the model's --model.num_targets)"),
     "a submission of 3 s forecasts": (
         ["predict", "--model.horizon_s", "3.0", "--data.horizon_s", "3.0", "--predictions_out", "out.parquet"],
         "--data.horizon_s is 3, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts (60 steps): "

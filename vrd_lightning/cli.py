@@ -43,7 +43,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
     import datamodules.registry  # noqa: F401  (makes every DataModule selectable by class name)
     import vrd_lightning.registry  # noqa: F401  (likewise every model)
     from datamodules.base import SceneDataModule
-    from vrd_lightning.forecasting import ForecastModule, check_model_fits_data
+    from vrd_lightning.forecasting import ForecastModule, check_model_fits_data, check_predict_num_worlds
 
     args, checkpoint_sections = with_checkpoint_config(list(sys.argv[1:] if args is None else args))
 
@@ -65,6 +65,8 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                     self.config[subcommand]["ckpt_path"], checkpoint_sections, self.model,
                     model_init.as_dict() if model_init is not None else {},
                 )
+            if subcommand == "predict":
+                check_predict_num_worlds(self.model, self.config["predict"]["predict_num_worlds"])
             if subcommand == "predict" and self.config["predict"]["predictions_out"]:
                 from vrd_lightning.submission import check_submission_horizon
 

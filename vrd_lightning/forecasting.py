@@ -67,6 +67,22 @@ def check_model_fits_data(model, datamodule, subcommand: str) -> None:
         )
 
 
+def check_predict_num_worlds(model, num_worlds: int) -> None:
+    """Refuse ``--predict_num_worlds`` outside 1 to the model's :attr:`ForecastModule.max_num_worlds`.
+
+    Raises
+    ------
+    SettingsError
+        Naming the setting, its value and the range.
+    """
+    from datamodules.errors import SettingsError
+
+    most = model.max_num_worlds
+    if num_worlds < 1 or (most is not None and num_worlds > most):
+        bound = f"1 to {most} (the model's --model.num_targets)" if most is not None else "at least 1"
+        raise SettingsError(f"--predict_num_worlds is {num_worlds}, but must be {bound}")
+
+
 class ForecastModule(pl.LightningModule):
     """Base of every forecaster: subclasses implement :meth:`forecast`; this class scores and predicts.
 
@@ -85,6 +101,8 @@ class ForecastModule(pl.LightningModule):
 
     #: The horizon the model forecasts, in seconds; None for a model that forecasts any horizon the data asks for.
     horizon_s: float | None = None
+    #: The most worlds a forecast can have; None for any number.
+    max_num_worlds: int | None = None
 
     def forecast(self, batch: SceneBatch, num_worlds: int = 1) -> Forecast:
         raise NotImplementedError

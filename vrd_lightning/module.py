@@ -71,6 +71,8 @@ class VRD(ForecastModule):
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         if alternate_every_n_steps < 1:
             raise ValueError("alternate_every_n_steps must be at least 1")
+        if not eval_num_worlds or not all(1 <= k <= num_targets for k in eval_num_worlds):
+            raise ValueError(f"eval_num_worlds must be in 1..num_targets ({num_targets}), got {list(eval_num_worlds)}")
         if loss_agents not in LOSS_AGENTS:
             raise ValueError(f"loss_agents must be one of {LOSS_AGENTS}, got {loss_agents!r}")
         self.save_hyperparameters()
@@ -109,6 +111,10 @@ class VRD(ForecastModule):
     @property
     def horizon_s(self) -> float:
         return self.config.horizon_s
+
+    @property
+    def max_num_worlds(self) -> int:
+        return self.config.num_targets
 
     def phase(self, step: int | None = None, epoch: int | None = None) -> str:
         """Which phase an optimizer step belongs to; a function of the step and epoch, so resuming restores it."""
