@@ -128,6 +128,8 @@ class SceneDataModule(pl.LightningDataModule):
             raise ValueError(f"horizon_s must be a positive multiple of 0.1 s, got {horizon_s}")
         check_at_least_one(batch_size=batch_size, eval_batch_size=eval_batch_size, num_history_steps=num_history_steps,
                            max_scenes_per_split=max_scenes_per_split, max_train_agents=max_train_agents)
+        if num_workers is not None and num_workers < 0:
+            raise SettingsError(f"--data.num_workers must be at least 0 (0 loads in the training process), got {num_workers}")
         self.data_root = Path(data_root)
         self.cache_dir = Path(cache_dir) if cache_dir else self.data_root / ".vrd_cache"
         self.batch_size = batch_size

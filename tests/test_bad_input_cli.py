@@ -293,6 +293,9 @@ CONTRADICTORY_SETTINGS = {
     "sequence length 0": (
         ["fit", "--model.sequence_length", "0"], "--model VRD: sequence_length must be at least 1 model step, got 0"),
     "batch size 0": (["fit", "--data.batch_size", "0"], "--data.batch_size must be at least 1, got 0"),
+    "negative loader workers": (
+        ["fit", "--data.num_workers", "-1"],
+        "--data.num_workers must be at least 0 (0 loads in the training process), got -1"),
     "eval batch size 0": (["test", "--data.eval_batch_size", "0"], "--data.eval_batch_size must be at least 1, got 0"),
     "more evaluation worlds than targets": (
         ["validate", "--model.eval_num_worlds", "[1, 7]"],
