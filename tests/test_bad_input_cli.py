@@ -438,3 +438,19 @@ def test_a_data_root_of_another_dataset_names_the_split_settings(generated_ind_r
         f"vrd test: error: {generated_ind_root}: no scenarios found for split 'val' (--data.val_split and "
         f"--data.test_split are 'val'; is --data.data_root a Av2DataModule dataset?)"
     )
+
+
+def test_a_submission_of_nan_forecasts_is_refused_naming_the_scenario_and_track():
+    """av2's ChallengeSubmission takes NaN trajectories; the writer refuses them (a track that is not scored may
+    hold anything: it is not written)."""
+    from vrd_lightning.submission import build_submission
+
+    trajectories = torch.zeros(1, 2, 3, 60, 2, dtype=torch.float64)
+    trajectories[0, 1, 2, 30, 0] = float("nan")
+    output = {"scenario_id": ["s0"], "track_ids": [["a", "b", "c"]], "trajectories": trajectories.clone(),
+              "scored_mask": torch.tensor([[True, True, False]]), "probabilities": torch.tensor([[0.6, 0.4]])}
+    assert sorted(build_submission([output]).predictions["s0"][1]) == ["a", "b"]
+    output["scored_mask"] = torch.tensor([[True, True, True]])
+    with pytest.raises(ValueError, match=r"^scenario s0: the forecasts of 1 scored track\(s\), first c, hold NaN or "
+                                         r"infinite positions \(a diverged model\?\); no submission written$"):
+        build_submission([output])

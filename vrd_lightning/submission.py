@@ -35,7 +35,9 @@ def build_submission(predictions: list[dict]):
     Raises
     ------
     ValueError
-        If the forecasts are not 6 s long (60 steps), which the Argoverse 2 challenge requires.
+        If the forecasts are not 6 s long (60 steps), which the Argoverse 2 challenge requires, or if a scored
+        track's forecast or a scene's probabilities are NaN or infinite (a diverged model): av2's class accepts NaN
+        trajectories, and a submission of them would be scored as if they were forecasts.
     """
     from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 
@@ -50,6 +52,7 @@ def build_submission(predictions: list[dict]):
         probabilities = output["probabilities"].numpy()
         for b, scenario_id in enumerate(output["scenario_id"]):
             scored = output["scored_mask"][b].numpy()
+            check_finite(scenario_id, output["track_ids"][b], trajectories[b], probabilities[b], scored)
             order, world_probabilities = distinct_descending(probabilities[b])
             tracks = {
                 track_id: trajectories[b, order, a].astype(np.float64)
@@ -58,6 +61,19 @@ def build_submission(predictions: list[dict]):
             }
             scenarios[scenario_id] = (world_probabilities, tracks)
     return ChallengeSubmission(scenarios)
+
+
+def check_finite(scenario_id: str, track_ids: list[str], trajectories: np.ndarray, probabilities: np.ndarray,
+                 scored: np.ndarray) -> None:  # fmt: skip
+    """Raise ``ValueError`` naming the scenario and the first scored track whose forecast (K, A, H, 2) is not finite,
+    or the scenario whose world probabilities are not."""
+    if not np.isfinite(probabilities).all():
+        raise ValueError(f"scenario {scenario_id}: the world probabilities {probabilities.tolist()} are not all "
+                         f"finite (a diverged model?); no submission written")  # fmt: skip
+    bad = [a for a in np.flatnonzero(scored) if not np.isfinite(trajectories[:, a]).all()]
+    if bad:
+        raise ValueError(f"scenario {scenario_id}: the forecasts of {len(bad)} scored track(s), first {track_ids[bad[0]]}, "
+                         f"hold NaN or infinite positions (a diverged model?); no submission written")  # fmt: skip
 
 
 #: The step by which :func:`distinct_descending` separates tied probabilities (far below any that matters).
