@@ -21,7 +21,8 @@ class VRD(ForecastModule):
     history_stride : VectorNet reads every n-th observed step (1 = all 40 at 10 Hz).
     model_dt_s : RSSM step (0.1, 0.2 or 0.5 s; 0.1 is the paper's best, Table I); sequence_length : T teacher
         steps (2 or 4).
-    horizon_s : dream horizon (3 or 6 s); must match the data's ``horizon_s``.
+    horizon_s : dream horizon (3 or 6 s); ``fit`` needs the data's ``horizon_s`` equal, evaluation at most this
+        (:func:`vrd_lightning.forecasting.check_model_fits_data`, which the CLI runs before reading data).
     num_candidates, num_targets : TNT's N and M.
     interaction : ``"attention"`` (agents attend to each other in the transition) or ``"none"``.
     schedule : ``"alternate"`` open-loop and dream phases, or ``"open_loop_only"`` (the paper's control).
@@ -29,7 +30,7 @@ class VRD(ForecastModule):
     loss_agents : ``"dynamic"`` (the paper's "all dynamic objects") or ``"all"`` kept tracks, STATIC and
         BACKGROUND included: the agents the kinematic reconstruction and the dream losses cover.
     weight_* : loss weights.
-    eval_num_worlds : K values scored in validation/test, e.g. ``[1, 6]``.
+    eval_num_worlds : K values scored in validation/test, e.g. ``[1, 6]``; each in 1..``num_targets``.
     compile : wrap the world model's training objectives in ``torch.compile`` (CUDA runs; off in CPU tests).
     """
 
