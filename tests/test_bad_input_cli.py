@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 import pickle
 
+import numpy as np
 import pytest
 import torch
 
@@ -393,3 +394,184 @@ def test_test_on_a_corrupt_last_checkpoint_asks_for_another(bad_checkpoints, tmp
     assert line.startswith(f"vrd test: error: checkpoint {folder / 'last.ckpt'} {words}")
     assert line.endswith(f"--ckpt_path last picked it (the newest last checkpoint in {folder}): give another "
                          f"checkpoint with --ckpt_path FILE ({folder} also holds epoch=0-step=2.ckpt)")
+
+
+# --- settings that contradict each other or the data: one line naming the setting, exit 2, before any data is read --
+CONTRADICTORY_SETTINGS = {
+    "AV2 horizon beyond its 6 s future": (
+        ["fit", "--data.horizon_s", "7.0"], "--data Av2DataModule: horizon_s is at most 6 s for AV2, got 7.0"),
+    "model and data horizons differ in fit": (
+        ["fit", "--model.horizon_s", "3.0"], "--model.horizon_s is 3 but --data.horizon_s is 6: `vrd fit` needs them equal"),
+    "data horizon beyond the model's in test": (
+        ["test", "--model.horizon_s", "3.0"],
+        "--data.horizon_s is 6 but the model (--model.horizon_s) forecasts 3 s: the data's horizon must be at most the "
+        "model's"),
+    "model step not a multiple of 0.1 s": (
+        ["fit", "--model.model_dt_s", "0.15"], "--model VRD: model_dt_s must be a multiple of 0.1 s, got 0.15"),
+    "model step that does not divide the horizon": (
+        ["fit", "--model.model_dt_s", "0.4", "--model.horizon_s", "3.0", "--data.horizon_s", "3.0"],
+        "--model VRD: horizon_s 3.0 is not a whole number of model steps of 0.4"),
+    "sequence length 0": (
+        ["fit", "--model.sequence_length", "0"], "--model VRD: sequence_length must be at least 1 model step, got 0"),
+    "batch size 0": (["fit", "--data.batch_size", "0"], "--data.batch_size must be at least 1, got 0"),
+    "negative loader workers": (
+        ["fit", "--data.num_workers", "-1"],
+        "--data.num_workers must be at least 0 (0 loads in the training process), got -1"),
+    "eval batch size 0": (["test", "--data.eval_batch_size", "0"], "--data.eval_batch_size must be at least 1, got 0"),
+    "more evaluation worlds than targets": (
+        ["validate", "--model.eval_num_worlds", "[1, 7]"],
+        "--model VRD: eval_num_worlds must be in 1..num_targets (6), got [1, 7]"),
+    "more predicted worlds than targets": (
+        ["predict", "--predict_num_worlds", "7"],
+        "--predict_num_worlds is 7, but must be 1 to 6 (the model's --model.num_targets)"),
+    "no predicted world": (
+        ["predict", "--predict_num_worlds", "0"],
+        "--predict_num_worlds is 0, but must be 1 to 6 (the model's --model.num_targets)"),
+    "a submission of 3 s forecasts": (
+        ["predict", "--model.horizon_s", "3.0", "--data.horizon_s", "3.0", "--predictions_out", "out.parquet"],
+        "--data.horizon_s is 3, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts (60 steps): "
+        "set --data.horizon_s 6.0"),
+}
+
+
+@pytest.mark.parametrize("case", CONTRADICTORY_SETTINGS)
+def test_contradictory_settings_are_one_line_naming_the_setting(case, tmp_path, capsys):
+    """Refused while the classes are built: the data root does not exist, so reading any data would fail otherwise."""
+    (subcommand, *flags), message = CONTRADICTORY_SETTINGS[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            subcommand, "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
+            "--data.data_root", str(tmp_path / "absent"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), *flags,
+        ])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1] == f"vrd {subcommand}: error: {message}"
+    # (In-process runs share logging handlers, so stderr may hold a logging error of an earlier test: no "Traceback"
+    # check here; the subprocess tests of test_cli.py see the whole stderr.)
+    assert "Does not validate against any of the Union subtypes" not in err
+
+
+def test_a_validation_split_that_does_not_exist_is_refused_before_the_training_split_is_preprocessed(
+    generated_av2_root, tmp_path, capsys
+):
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "fit", "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
+            "--data.data_root", str(generated_av2_root), "--data.val_split", "valid", "--data.num_workers", "0",
+            "--data.cache_dir", str(tmp_path / "cache"), "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), "--trainer.fast_dev_run", "1",
+        ])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line == (
+        f"vrd fit: error: {generated_av2_root}: no scenarios found for split 'valid' (--data.val_split is 'valid'; "
+        f"is --data.data_root a Av2DataModule dataset?)"
+    )
+    assert not list(tmp_path.glob("cache/**/*.npz"))  # the training split was not preprocessed first
+
+
+@pytest.mark.parametrize("data", ["InDDataModule", "InteractionDataModule"])
+def test_a_split_name_the_dataset_does_not_have_names_the_setting(data, generated_ind_root, tmp_path, capsys):
+    from datamodules.generate.interaction_format import generate_interaction_dataset
+
+    root = generated_ind_root
+    if data == "InteractionDataModule":
+        root = tmp_path / "interaction"
+        generate_interaction_dataset(root, 1, seed=0, num_workers=1, progress=False)
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "test", "--model=ConstantVelocity", f"--data={data}", "--data.data_root", str(root),
+            "--data.test_split", "testing", "--data.num_workers", "0", "--data.cache_dir", str(tmp_path / "cache"),
+            "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path / "run"),
+        ])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    title = "inD" if data == "InDDataModule" else "INTERACTION"
+    assert line == f"vrd test: error: --data.test_split is 'testing', but {title} has splits ('train', 'val', 'test')"
+
+
+@pytest.mark.parametrize("probabilities", [[0.3, 0.1, 0.2, 0.1, 0.2, 0.1], [0.5, 0.5, 0.0, 0.0, 0.0, 0.0], [1 / 6] * 6])
+def test_submission_worlds_stay_joint_through_av2s_reader(probabilities, tmp_path):
+    """Read back by av2's own ChallengeSubmission.from_parquet (which sorts rows by probability), world k of every
+    track is still the same joint world, also when probabilities tie; probabilities sum to 1, most probable first."""
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    from vrd_lightning.submission import build_submission
+
+    num_scenes, num_worlds, num_agents = 2, 6, 25
+    trajectories = torch.zeros(num_scenes, num_worlds, num_agents, 60, 2, dtype=torch.float64)
+    trajectories[..., 0] = torch.arange(num_worlds, dtype=torch.float64)[:, None, None]  # x = the world's index
+    trajectories[..., 1] = torch.arange(num_agents, dtype=torch.float64)[:, None]  # y = the agent's row
+    scored = torch.ones(num_scenes, num_agents, dtype=torch.bool)
+    scored[1, 3] = False
+    output = {
+        "scenario_id": ["s0", "s1"], "track_ids": [[f"t{a}" for a in range(num_agents)]] * num_scenes,
+        "scored_mask": scored, "trajectories": trajectories,
+        "probabilities": torch.tensor([probabilities] * num_scenes, dtype=torch.float64),
+    }
+    path = tmp_path / "submission.parquet"
+    build_submission([output]).to_parquet(path)
+    submission = ChallengeSubmission.from_parquet(path)
+    expected_order = np.argsort(-np.asarray(probabilities), kind="stable")
+    for scenario_id, (read_probabilities, tracks) in submission.predictions.items():
+        assert read_probabilities == pytest.approx(np.asarray(probabilities)[expected_order], abs=1e-8)
+        assert read_probabilities.sum() == pytest.approx(1.0, abs=1e-12)
+        assert len(tracks) == (num_agents if scenario_id == "s0" else num_agents - 1)
+        for track_id, worlds in tracks.items():
+            assert worlds.shape == (num_worlds, 60, 2)
+            assert (worlds[:, :, 0] == expected_order[:, None]).all(), track_id  # the same world for every track
+            assert (worlds[:, :, 1] == int(track_id[1:])).all()
+
+
+def test_model_flags_the_checkpoints_weights_do_not_fit_are_refused_before_data_is_read(export_checkpoint, tmp_path,
+                                                                                        capsys):
+    """`--ckpt_path` with a `--model.hidden_dim` other than the checkpoint's: one line naming the setting, both
+    values and a weight that does not fit, instead of torch's size-mismatch screen after the data is preprocessed."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "test", "--ckpt_path", str(export_checkpoint), "--model.hidden_dim", "16",
+            "--data.data_root", str(tmp_path / "absent"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"),
+        ])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    weights = torch.load(export_checkpoint, weights_only=True)["state_dict"]
+    name = "model.encoder.agent_subgraph.layers.0.0.weight"
+    assert line == (
+        f"vrd test: error: checkpoint {export_checkpoint}: its weights do not fit the model of these settings "
+        f"(--model.hidden_dim is 16 here but 32 in the checkpoint): {name} {tuple(weights[name].shape)} in the "
+        f"checkpoint, ({weights[name].shape[0] // 2}, {weights[name].shape[1]}) here; drop those flags to use the "
+        f"checkpoint's"
+    )
+
+
+def test_a_data_root_of_another_dataset_names_the_split_settings(generated_ind_root, tmp_path, capsys):
+    """Av2DataModule on an inD folder: the line names the folder, the split and the settings that chose it."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "test", "--model=ConstantVelocity", "--data=Av2DataModule", "--data.data_root", str(generated_ind_root),
+            "--data.num_workers", "0", "--data.cache_dir", str(tmp_path / "cache"), "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"),
+        ])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd test: error: {generated_ind_root}: no scenarios found for split 'val' (--data.val_split and "
+        f"--data.test_split are 'val'; is --data.data_root a Av2DataModule dataset?)"
+    )
+
+
+def test_a_submission_of_nan_forecasts_is_refused_naming_the_scenario_and_track():
+    """av2's ChallengeSubmission takes NaN trajectories; the writer refuses them (a track that is not scored may
+    hold anything: it is not written)."""
+    from vrd_lightning.submission import build_submission
+
+    trajectories = torch.zeros(1, 2, 3, 60, 2, dtype=torch.float64)
+    trajectories[0, 1, 2, 30, 0] = float("nan")
+    output = {"scenario_id": ["s0"], "track_ids": [["a", "b", "c"]], "trajectories": trajectories.clone(),
+              "scored_mask": torch.tensor([[True, True, False]]), "probabilities": torch.tensor([[0.6, 0.4]])}
+    assert sorted(build_submission([output]).predictions["s0"][1]) == ["a", "b"]
+    output["scored_mask"] = torch.tensor([[True, True, True]])
+    with pytest.raises(ValueError, match=r"^scenario s0: the forecasts of 1 scored track\(s\), first c, hold NaN or "
+                                         r"infinite positions \(a diverged model\?\); no submission written$"):
+        build_submission([output])

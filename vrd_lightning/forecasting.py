@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import lightning.pytorch as pl
@@ -37,6 +38,51 @@ def metric_key(name: str, num_worlds: int, num_steps: int) -> str:
     return f"{name}{num_worlds}_{horizon_label(num_steps)}"
 
 
+def check_model_fits_data(model, datamodule, subcommand: str) -> None:
+    """Refuse a model whose horizon the data contradicts, before any data is read.
+
+    ``fit`` needs the two horizons equal (the training losses cover the model's horizon, and validation forecasts
+    the data's); ``validate``, ``test`` and ``predict`` need the data's horizon at most the model's (a 6 s model is
+    scored on its first 3 s).
+
+    Raises
+    ------
+    SettingsError
+        Naming both settings and their values.
+    """
+    from datamodules.errors import SettingsError
+
+    model_s, data_s = model.horizon_s, getattr(datamodule, "horizon_s", None)
+    if model_s is None or data_s is None:
+        return  # a model that forecasts any horizon (constant velocity), or a DataModule of its own kind
+    model_steps, data_steps = round(model_s * 10), round(data_s * 10)
+    if subcommand == "fit" and model_steps != data_steps:
+        raise SettingsError(
+            f"--model.horizon_s is {model_s:g} but --data.horizon_s is {data_s:g}: `vrd fit` needs them equal"
+        )
+    if data_steps > model_steps:
+        raise SettingsError(
+            f"--data.horizon_s is {data_s:g} but the model (--model.horizon_s) forecasts {model_s:g} s: the data's "
+            f"horizon must be at most the model's"
+        )
+
+
+def check_predict_num_worlds(model, num_worlds: int) -> None:
+    """Refuse ``--predict_num_worlds`` outside 1 to the model's :attr:`ForecastModule.max_num_worlds`.
+
+    Raises
+    ------
+    SettingsError
+        Naming the setting, its value and the range.
+    """
+    from datamodules.errors import SettingsError
+
+    most = model.max_num_worlds
+    if num_worlds < 1 or (most is not None and num_worlds > most):
+        bound = f"1 to {most} (the model's --model.num_targets)" if most is not None else "at least 1"
+        raise SettingsError(f"--predict_num_worlds is {num_worlds}, but must be {bound}")
+
+
 class ForecastModule(pl.LightningModule):
     """Base of every forecaster: subclasses implement :meth:`forecast`; this class scores and predicts.
 
@@ -52,6 +98,11 @@ class ForecastModule(pl.LightningModule):
         self.test_results: dict[str, float] = {}
         #: Worlds per scene that ``predict`` writes (``vrd predict --predict_num_worlds``).
         self.predict_num_worlds = 1
+
+    #: The horizon the model forecasts, in seconds; None for a model that forecasts any horizon the data asks for.
+    horizon_s: float | None = None
+    #: The most worlds a forecast can have; None for any number.
+    max_num_worlds: int | None = None
 
     def forecast(self, batch: SceneBatch, num_worlds: int = 1) -> Forecast:
         raise NotImplementedError
@@ -82,7 +133,7 @@ class ForecastModule(pl.LightningModule):
         for k in self.eval_num_worlds:
             for steps in scored_horizons(batch.num_future_steps):
                 metric = self._metric(f"{stage}__{group}__multi__{k}__{steps}", lambda: MultiWorldMetrics(steps))
-                metric.update(forecasts[k].trajectories, truth, batch.scored_mask)
+                metric.update(forecasts[k].trajectories, truth, batch.scored_mask, batch.agent_future_mask)
         world = forecasts[self.eval_num_worlds[0]].trajectories[:, 0]  # the most probable world
         present = batch.agent_history[:, :, -1]
         present_mask = batch.agent_history_mask[:, :, -1] & batch.agent_mask
@@ -110,6 +161,11 @@ class ForecastModule(pl.LightningModule):
                     results[prefix + metric_key(name, int(k), int(steps))] = float(values[name])
                 results[prefix + "num_scenarios"] = int(values["num_scenarios"])
                 results[prefix + "num_scored_agents"] = int(values["num_scored_agents"])
+                if values["num_nonfinite_agents"] > 0:  # a diverged model: say why minADE is inf
+                    key = prefix + f"num_nonfinite_agents{k}_{horizon_label(int(steps))}"
+                    results[key] = int(values["num_nonfinite_agents"])
+                    warnings.warn(f"{stage}: {results[key]} scored agents have NaN or infinite forecasts in their "
+                                  f"best of {k} world(s) at {horizon_label(int(steps))}", UserWarning, stacklevel=2)
             else:
                 results[prefix + metric_key(kind, int(k), int(steps))] = float(values)
             metric.reset()

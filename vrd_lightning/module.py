@@ -21,7 +21,8 @@ class VRD(ForecastModule):
     history_stride : VectorNet reads every n-th observed step (1 = all 40 at 10 Hz).
     model_dt_s : RSSM step (0.1, 0.2 or 0.5 s; 0.1 is the paper's best, Table I); sequence_length : T teacher
         steps (2 or 4).
-    horizon_s : dream horizon (3 or 6 s); must match the data's ``horizon_s``.
+    horizon_s : dream horizon (3 or 6 s); ``fit`` needs the data's ``horizon_s`` equal, evaluation at most this
+        (:func:`vrd_lightning.forecasting.check_model_fits_data`, which the CLI runs before reading data).
     num_candidates, num_targets : TNT's N and M.
     interaction : ``"attention"`` (agents attend to each other in the transition) or ``"none"``.
     schedule : ``"alternate"`` open-loop and dream phases, or ``"open_loop_only"`` (the paper's control).
@@ -29,7 +30,7 @@ class VRD(ForecastModule):
     loss_agents : ``"dynamic"`` (the paper's "all dynamic objects") or ``"all"`` kept tracks, STATIC and
         BACKGROUND included: the agents the kinematic reconstruction and the dream losses cover.
     weight_* : loss weights.
-    eval_num_worlds : K values scored in validation/test, e.g. ``[1, 6]``.
+    eval_num_worlds : K values scored in validation/test, e.g. ``[1, 6]``; each in 1..``num_targets``.
     compile : wrap the world model's training objectives in ``torch.compile`` (CUDA runs; off in CPU tests).
     """
 
@@ -71,6 +72,8 @@ class VRD(ForecastModule):
             raise ValueError(f"schedule must be one of {SCHEDULES}, got {schedule!r}")
         if alternate_every_n_steps < 1:
             raise ValueError("alternate_every_n_steps must be at least 1")
+        if not eval_num_worlds or not all(1 <= k <= num_targets for k in eval_num_worlds):
+            raise ValueError(f"eval_num_worlds must be in 1..num_targets ({num_targets}), got {list(eval_num_worlds)}")
         if loss_agents not in LOSS_AGENTS:
             raise ValueError(f"loss_agents must be one of {LOSS_AGENTS}, got {loss_agents!r}")
         self.save_hyperparameters()
@@ -105,6 +108,14 @@ class VRD(ForecastModule):
             "dream_position": weight_dream_position,
             "dream_kinematic": weight_dream_kinematic,
         }
+
+    @property
+    def horizon_s(self) -> float:
+        return self.config.horizon_s
+
+    @property
+    def max_num_worlds(self) -> int:
+        return self.config.num_targets
 
     def phase(self, step: int | None = None, epoch: int | None = None) -> str:
         """Which phase an optimizer step belongs to; a function of the step and epoch, so resuming restores it."""

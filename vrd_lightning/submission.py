@@ -10,13 +10,34 @@ from lightning.pytorch.callbacks import BasePredictionWriter
 AV2_PREDICTION_STEPS = 60
 
 
+def check_submission_horizon(datamodule) -> None:
+    """Refuse ``--predictions_out`` with a horizon other than Argoverse 2's 6 s before ``predict`` runs (instead of
+    after it has forecast the whole split).
+
+    Raises
+    ------
+    SettingsError
+        Naming ``--data.horizon_s`` and its value.
+    """
+    from datamodules.errors import SettingsError
+
+    horizon_s = getattr(datamodule, "horizon_s", None)
+    if horizon_s is not None and round(horizon_s * 10) != AV2_PREDICTION_STEPS:
+        raise SettingsError(
+            f"--data.horizon_s is {horizon_s:g}, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts "
+            f"({AV2_PREDICTION_STEPS} steps): set --data.horizon_s 6.0"
+        )
+
+
 def build_submission(predictions: list[dict]):
     """Turn ``predict_step`` outputs into an ``av2`` ``ChallengeSubmission`` of the scored tracks.
 
     Raises
     ------
     ValueError
-        If the forecasts are not 6 s long (60 steps), which the Argoverse 2 challenge requires.
+        If the forecasts are not 6 s long (60 steps), which the Argoverse 2 challenge requires, or if a scored
+        track's forecast or a scene's probabilities are NaN or infinite (a diverged model): av2's class accepts NaN
+        trajectories, and a submission of them would be scored as if they were forecasts.
     """
     from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
 
@@ -31,14 +52,48 @@ def build_submission(predictions: list[dict]):
         probabilities = output["probabilities"].numpy()
         for b, scenario_id in enumerate(output["scenario_id"]):
             scored = output["scored_mask"][b].numpy()
+            check_finite(scenario_id, output["track_ids"][b], trajectories[b], probabilities[b], scored)
+            order, world_probabilities = distinct_descending(probabilities[b])
             tracks = {
-                track_id: trajectories[b, :, a].astype(np.float64)
+                track_id: trajectories[b, order, a].astype(np.float64)
                 for a, track_id in enumerate(output["track_ids"][b])
                 if scored[a]
             }
-            world_probabilities = probabilities[b] / probabilities[b].sum()
             scenarios[scenario_id] = (world_probabilities, tracks)
     return ChallengeSubmission(scenarios)
+
+
+def check_finite(scenario_id: str, track_ids: list[str], trajectories: np.ndarray, probabilities: np.ndarray,
+                 scored: np.ndarray) -> None:  # fmt: skip
+    """Raise ``ValueError`` naming the scenario and the first scored track whose forecast (K, A, H, 2) is not finite,
+    or the scenario whose world probabilities are not."""
+    if not np.isfinite(probabilities).all():
+        raise ValueError(f"scenario {scenario_id}: the world probabilities {probabilities.tolist()} are not all "
+                         f"finite (a diverged model?); no submission written")  # fmt: skip
+    bad = [a for a in np.flatnonzero(scored) if not np.isfinite(trajectories[:, a]).all()]
+    if bad:
+        raise ValueError(f"scenario {scenario_id}: the forecasts of {len(bad)} scored track(s), first {track_ids[bad[0]]}, "
+                         f"hold NaN or infinite positions (a diverged model?); no submission written")  # fmt: skip
+
+
+#: The step by which :func:`distinct_descending` separates tied probabilities (far below any that matters).
+TIE_BREAK = 1e-9
+
+
+def distinct_descending(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The worlds' order (most probable first, ties in their given order) and their probabilities in that order,
+    normalized to sum 1 and strictly decreasing.
+
+    av2's ``ChallengeSubmission.from_parquet`` (what the challenge's evaluation reads) sorts the rows by probability
+    with an unstable sort and stacks each track's worlds in that order, so worlds of equal probability (softmax
+    scores that underflow to 0, a model in reduced precision) come back paired differently for each track: world k
+    of one track with world j of another, which breaks the joint worlds. Adding ``TIE_BREAK`` times the number of
+    worlds after each one makes every probability distinct without reordering them.
+    """
+    probabilities = np.asarray(probabilities, dtype=np.float64)
+    order = np.argsort(-probabilities, kind="stable")
+    ranked = probabilities[order] + TIE_BREAK * np.arange(len(order) - 1, -1, -1)
+    return order, ranked / ranked.sum()
 
 
 class SubmissionWriter(BasePredictionWriter):
