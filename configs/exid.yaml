@@ -12,11 +12,20 @@ trainer:
   gradient_clip_val: 5.0
   default_root_dir: runs/exid
   callbacks:
+    # The best model by validation minFDE1 at 6 s...
     - class_path: lightning.pytorch.callbacks.ModelCheckpoint
       init_args:
-        save_last: true
+        filename: "best-{epoch}-{step}"
         monitor: val/minFDE1_6s
         mode: min
+    # ...and the latest every epoch as last.ckpt, for --ckpt_path last after a kill (Lightning writes last.ckpt
+    # only after a top-k save, so it must not hang on the monitored value improving).
+    - class_path: lightning.pytorch.callbacks.ModelCheckpoint
+      init_args:
+        filename: "latest-{epoch}-{step}"
+        save_top_k: 1
+        save_last: true
+        every_n_epochs: 1
 model:
   class_path: vrd_lightning.module.VRD
   init_args:

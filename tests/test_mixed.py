@@ -21,7 +21,8 @@ def tiny_mixed_config(tmp_path: Path, av2_root: Path, ind_root: Path) -> Path:
         max_epochs=1, limit_train_batches=3, limit_val_batches=1, limit_test_batches=2, default_root_dir=str(tmp_path / "runs"),
         enable_progress_bar=False, logger=False, accelerator="cpu", devices=1, num_sanity_val_steps=0,
     )  # fmt: skip
-    config["trainer"]["callbacks"][0]["init_args"]["dirpath"] = str(tmp_path / "ckpt")
+    for callback in config["trainer"]["callbacks"]:  # the best and the latest checkpoints
+        callback["init_args"]["dirpath"] = str(tmp_path / "ckpt")
     config["model"]["init_args"].update(hidden_dim=32, num_candidates=16, global_layers=1, eval_num_worlds=[1], model_dt_s=0.5)
     config["data"]["init_args"].update(batch_size=4, num_workers=0)
     children = config["data"]["init_args"]["datasets"]
@@ -48,7 +49,7 @@ def test_mixed_fit_trains_and_tests_each_dataset(generated_av2_root, generated_i
     children = checkpoint["datamodule_hyper_parameters"]["datasets"]
     assert set(children) == {"av2", "ind"} and children["ind"]["init_args"]["data_root"] == str(generated_ind_root)
     # Validation scored AV2 on its own: the checkpoint callback monitors val/av2/minFDE1_6s (and fails without it).
-    state = next(v for k, v in checkpoint["callbacks"].items() if k.startswith("ModelCheckpoint"))
+    state = next(v for k, v in checkpoint["callbacks"].items() if k.startswith("ModelCheckpoint") and v["monitor"])
     assert state["monitor"] == "val/av2/minFDE1_6s" and state["best_model_score"] is not None
     out = tmp_path / "m.json"
     main(["test", "--config", str(config), "--ckpt_path", str(last), "--metrics_out", str(out)])

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
@@ -227,3 +228,52 @@ def test_demo_config_resumes_from_its_first_epoch_checkpoint(generated_av2_root,
     (optimizer,) = final["optimizer_states"]
     # One optimizer over the whole run: its step count is the run's, not the second half's.
     assert max(int(s["step"]) for s in optimizer["state"].values()) == epochs * steps_per_epoch
+
+
+#: Every shipped training config, and the overlays as README uses them (on configs/av2.yaml).
+SHIPPED_CONFIGS = [
+    *(str(path.relative_to(REPO)) for path in sorted((REPO / "configs").glob("*.yaml")) if path.name != "demo.yaml"),
+    *(str(path.relative_to(REPO)) for path in sorted((REPO / "configs" / "ablation").glob("*.yaml"))),
+]
+
+
+def resolved_callbacks(config: str) -> list[dict]:
+    """The trainer callbacks ``vrd fit --config <config>`` runs; an overlay (a config without a model class) is read
+    on ``configs/av2.yaml``, as README uses it. jsonargparse replaces a list given again, so an overlay's callbacks
+    replace the base's (``vrd fit --config configs/av2.yaml --config configs/horizon_3s.yaml --print_config``)."""
+    import yaml
+
+    loaded = yaml.safe_load((REPO / config).read_text())
+    if "class_path" in loaded.get("model", {}):
+        return loaded["trainer"]["callbacks"]
+    base = yaml.safe_load((REPO / "configs" / "av2.yaml").read_text())["trainer"]["callbacks"]
+    return loaded.get("trainer", {}).get("callbacks", base)
+
+
+@pytest.mark.parametrize("config", SHIPPED_CONFIGS)
+def test_every_shipped_config_writes_last_ckpt_every_epoch(config, tmp_path):
+    """README: every shipped config writes last.ckpt at least once per epoch, so --ckpt_path last after a kill loses
+    at most an epoch. Lightning writes last.ckpt only after a top-k save: rounD's, exiD's, highD's, INTERACTION's, the
+    mixed config's and the 3 s overlay's one monitored checkpoint wrote it only when validation improved. Here the
+    config's checkpoints run on a model whose monitored metrics get worse every epoch."""
+    import lightning
+    from lightning.pytorch.demos.boring_classes import BoringModel
+
+    specs = [c for c in resolved_callbacks(config) if c["class_path"].endswith("ModelCheckpoint")]
+    monitors = {c["init_args"]["monitor"] for c in specs if c["init_args"].get("monitor")}
+
+    class Worsening(BoringModel):
+        def validation_step(self, batch, batch_idx):
+            for name in monitors:  # mode min: each epoch is worse than the last
+                self.log(name, float(self.current_epoch))
+            return super().validation_step(batch, batch_idx)
+
+    checkpoints = tmp_path / "checkpoints"
+    trainer = lightning.Trainer(
+        max_epochs=3, limit_train_batches=1, limit_val_batches=1, num_sanity_val_steps=0, logger=False,
+        enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path,
+        callbacks=[lightning.pytorch.callbacks.ModelCheckpoint(**{**c["init_args"], "dirpath": checkpoints})
+                   for c in specs],
+    )  # fmt: skip
+    trainer.fit(Worsening())
+    assert torch.load(checkpoints / "last.ckpt", weights_only=True)["epoch"] == 2, config
