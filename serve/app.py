@@ -443,7 +443,8 @@ def create_app(
 ) -> FastAPI:
     """Build the service; raises :class:`ArtifactError` at once when the artifacts cannot be served.
 
-    ``api_key``: required as ``Authorization: Bearer <key>`` on every route but ``/livez`` and ``/readyz``; by
+    ``api_key``: required as ``Authorization: Bearer <key>`` on every route but ``/livez``, ``/readyz`` and the
+    viewer's page and files (:data:`serve.auth.OPEN_PATHS`); by
     default read from ``$VRD_API_KEY`` (none: no key is asked for).
     """
     settings = settings or Settings.from_env()

@@ -316,6 +316,8 @@ def test_probes_and_metrics(client):
 def test_api_key(export_artifacts, tmp_path, monkeypatch):
     with TestClient(create_app(export_artifacts, Settings(warmup=False), api_key="s3cret")) as keyed:
         assert keyed.get("/livez").status_code == 200 and keyed.get("/readyz").status_code == 200
+        # The viewer's page and files hold no data, and the page must load before it can ask for the key.
+        assert keyed.get("/").status_code == 200 and keyed.get("/static/viewer.js").status_code == 200
         for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret"}):
             for method, path in (("get", "/healthz"), ("get", "/metrics"), ("get", "/v1/model"),
                                  ("post", "/v1/forecast"), ("post", "/v1/sessions")):
