@@ -1,4 +1,7 @@
-"""The demo's own reporting: the time-limit note (from Lightning's real Timer state) and the comparison phrase."""
+"""The demo's own reporting (the time-limit note, from Lightning's real Timer state, and the comparison phrase) and
+its data step."""
+
+import shutil
 
 import pytest
 from lightning.pytorch.callbacks import Timer
@@ -36,3 +39,30 @@ def test_comparison_says_which_way():
     assert comparison(5.556, 7.907) == "30% below"
     # a worse VRD read "-36% below" before: the sign decides the word
     assert comparison(10.725, 7.907) == "36% above"
+
+
+def test_a_demo_killed_while_generating_finishes_the_data(tmp_path, capsys):
+    """A kill during generation leaves some scenarios unwritten (each is written atomically). The demo generated
+    only when the folder had no train split, so a rerun trained on the part written before the kill."""
+    from datamodules.generate.av2_format import generate_av2_dataset
+    from vrd_lightning.demo import ensure_data
+
+    root = tmp_path / "demo_av2"
+    ensure_data(root, 16, 0)
+    scenarios = sorted(p for p in root.glob("*/*") if p.is_dir())
+    assert len(scenarios) == 16
+    lost = scenarios[3]
+    expected = {p.name: p.read_bytes() for p in lost.iterdir()}
+    shutil.rmtree(lost)  # what the kill left unwritten
+    ensure_data(root, 16, 0)
+    assert {p.name: p.read_bytes() for p in lost.iterdir()} == expected
+    # The same settings as `vrd generate av2`, so the folder stays the generator's own.
+    assert generate_av2_dataset(root, 16, 0, progress=False)["skipped"] == 16
+
+
+def test_the_demo_uses_a_folder_it_did_not_generate_as_it_is(tmp_path):
+    from vrd_lightning.demo import ensure_data
+
+    (tmp_path / "train" / "some_scenario").mkdir(parents=True)  # a real download: no generator.json
+    ensure_data(tmp_path, 16, 0)
+    assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == ["train", "train/some_scenario"]

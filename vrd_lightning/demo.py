@@ -91,6 +91,28 @@ def test(out: Path, root_dir: Path, *source: str) -> dict:
     return json.loads(out.read_text())
 
 
+def ensure_data(data_root: Path, num_scenarios: int, seed: int) -> None:
+    """Generate the demo's scenarios into ``data_root``, or finish what a killed demo left there.
+
+    The generator skips the scenarios already complete and refuses a folder generated with other settings
+    (``generator.json``), so a rerun after a kill during generation trains on the whole split, not on the part
+    written before the kill. A folder holding a ``train`` split but no ``generator.json`` (not written by ``vrd
+    generate``, such as a real download) is used as it is.
+
+    Raises
+    ------
+    DataError
+        If ``data_root`` was generated with other settings.
+    """
+    from datamodules.generate.av2_format import generate_av2_dataset
+    from datamodules.generate.provenance import GENERATOR_FILE
+
+    if (data_root / "train").is_dir() and not (data_root / GENERATOR_FILE).is_file():
+        return
+    print(f"[demo] data: {num_scenarios} scenarios in {data_root} (generating those not complete)")
+    generate_av2_dataset(data_root, num_scenarios, seed)
+
+
 def main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="vrd demo", description="the VRD demo on generated Argoverse 2 data")
     parser.add_argument("--config", default="configs/demo.yaml")
@@ -101,15 +123,12 @@ def main(argv: list[str]) -> None:
 
     import torch
 
-    from datamodules.generate.av2_format import generate_av2_dataset
     from vrd_lightning.checkpoint_config import load_datamodule, load_model_module, read_checkpoint
     from vrd_lightning.plotting import plot_rollouts
 
     torch.set_num_threads(config.get("torch_threads", 2))
     out_dir = Path(config["output_dir"])
-    if not (data_root / "train").is_dir():
-        print(f"[demo] generating {config['num_scenarios']} scenarios into {data_root}")
-        generate_av2_dataset(data_root, config["num_scenarios"], config["seed"])
+    ensure_data(data_root, config["num_scenarios"], config["seed"])
 
     variants = {
         "VRD": (out_dir / "vrd", []),
