@@ -360,6 +360,36 @@ def test_loopback_detection():
     assert not is_loopback("0.0.0.0") and not is_loopback("10.1.2.3")
 
 
+def test_serve_binds_locally_by_default_and_warns_when_bound_elsewhere(monkeypatch, tmp_path):
+    """README: the server binds to 127.0.0.1 by default and warns at start-up when bound elsewhere."""
+    import logging
+
+    import serve.app
+    from serve.__main__ import main
+    from serve.runtime import ArtifactError
+
+    def stop(*args, **kwargs):  # after the warning, before anything loads
+        raise ArtifactError("stopped by the test")
+
+    monkeypatch.setattr(serve.app, "create_app", stop)
+    monkeypatch.delenv("VRD_API_KEY", raising=False)
+    records: list[logging.LogRecord] = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logging.getLogger("serve").addHandler(handler)
+    try:
+        for host in ((), ("--host", "0.0.0.0")):
+            with pytest.raises(SystemExit) as stopped:
+                main(["--artifacts", str(tmp_path), *host])
+            assert stopped.value.code == 2
+    finally:
+        logging.getLogger("serve").removeHandler(handler)
+    assert [r.getMessage() for r in records if r.levelno == logging.WARNING] == [
+        "binding to 0.0.0.0: the service is reachable from other machines and asks for no API key "
+        "(set $VRD_API_KEY or --api-key-file)"
+    ]
+
+
 def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
     runtime = client.app.state.runtime
     dream = runtime.dream
