@@ -254,3 +254,27 @@ def test_a_frame_is_a_tenth_of_a_stateless_request_on_the_real_scene(client, rea
     assert response.status_code == 200, response.text
     assert len(response.json()["worlds"][0]["agents"]) == len(present)
     client.delete(f"/v1/sessions/{created.json()['session_id']}")
+
+
+def test_readmes_curl_examples_are_answered(client):
+    """README's curl bodies (the stateless forecast, then a session opened on a lane and one frame) as it sends them:
+    each is answered 200 or 201 with the worlds and agents it asks for, and the session ends with a 204."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    commands = re.split(r"(?=curl -s localhost:8000)", readme)[1:]  # each curl command up to the next one
+    calls = [(re.match(r"curl -s localhost:8000(/\S+)", c)[1], body[1])
+             for c in commands if (body := re.search(r"-d '(\{.*?\})'", c, re.S))]
+    assert [path for path, _ in calls] == ["/v1/forecast", "/v1/sessions", "/v1/sessions/$S/observe"]
+    forecast = client.post("/v1/forecast", json=json.loads(calls[0][1]))
+    assert forecast.status_code == 200, forecast.text
+    worlds = forecast.json()["worlds"]
+    assert len(worlds) == 2 and [len(a["trajectory"]) for a in worlds[0]["agents"]] == [30, 30]  # 3 s at 10 Hz
+    opened = client.post("/v1/sessions", json=json.loads(calls[1][1]))
+    assert opened.status_code == 201, opened.text
+    session = opened.json()["session_id"]
+    frame = client.post(f"/v1/sessions/{session}/observe", json=json.loads(calls[2][1]))
+    assert frame.status_code == 200, frame.text
+    assert [a["id"] for a in frame.json()["worlds"][1]["agents"]] == ["AV", "car1"]
+    assert client.delete(f"/v1/sessions/{session}").status_code == 204
