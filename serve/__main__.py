@@ -65,6 +65,10 @@ def main(argv: list[str] | None = None) -> None:
     opts = parser.parse_args(argv)
     if not opts.artifacts:
         parser.error(f"--artifacts is required (or set {ARTIFACTS_ENV})")
+    if opts.workers > 1 and opts.shutdown_delay_s > 0:
+        # uvicorn's own supervisor runs the workers: SIGTERM stops them at once, with no delay and no failing /readyz.
+        parser.error("--shutdown-delay-s works with one worker only (--workers 1): uvicorn's worker processes stop "
+                     "accepting at SIGTERM; run one worker per replica behind the load balancer")
     try:
         api_key = load_api_key(opts.api_key_file)
     except ValueError as error:

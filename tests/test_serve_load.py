@@ -390,6 +390,16 @@ def test_serve_binds_locally_by_default_and_warns_when_bound_elsewhere(monkeypat
     ]
 
 
+def test_a_shutdown_delay_with_several_workers_is_refused(tmp_path, capsys):
+    """uvicorn's supervisor stops its workers at SIGTERM at once: --shutdown-delay-s was silently ignored there."""
+    from serve.__main__ import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(["--artifacts", str(tmp_path), "--workers", "2", "--shutdown-delay-s", "5"])
+    assert stopped.value.code == 2
+    assert "--shutdown-delay-s works with one worker only (--workers 1)" in capsys.readouterr().err
+
+
 def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
     runtime = client.app.state.runtime
     dream = runtime.dream
