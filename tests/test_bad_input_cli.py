@@ -127,6 +127,28 @@ def test_a_data_root_without_the_dataset_is_a_clear_error(data, tmp_path, capsys
     assert err.strip().splitlines()[-1].startswith(f"vrd test: error: {tmp_path / 'empty'}")
 
 
+@pytest.mark.parametrize("case", CASES)
+def test_plot_names_the_bad_checkpoint(case, bad_checkpoints, tmp_path, capsys):
+    path, words = bad_checkpoints[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["plot", "--ckpt_path", str(path), "--data_root", str(tmp_path), "--out_dir", str(tmp_path / "plots")])
+    assert exit_info.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert str(path) in last and words in last
+    assert not (tmp_path / "unpickled").exists() and not (tmp_path / "plots").exists()
+
+
+def test_plot_of_a_data_root_without_scenarios_is_a_clear_error(export_checkpoint, tmp_path, capsys):
+    """`vrd plot` on an empty folder was a NoSourcesError traceback."""
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(tmp_path / "empty"),
+                  "--out_dir", str(tmp_path / "plots")])  # fmt: skip
+    assert exit_info.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith(f"vrd plot: error: {tmp_path / 'empty'}: no scenarios found for split 'val'")
+
+
 def test_a_checkpoint_not_written_by_lightning_is_refused_before_the_trainer_reads_it(tmp_path, capsys):
     path = tmp_path / "torch_only.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"},

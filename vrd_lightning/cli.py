@@ -260,7 +260,7 @@ def main(argv: list[str] | None = None) -> None:
     elif command == "plot":
         from vrd_lightning.plotting import main as plot_main
 
-        plot_main(rest)
+        exit_on_bad_input(command, plot_main, rest)  # a --data_root without scenarios, say
     elif command == "export":
         from vrd_lightning.export import main as export_main
 
