@@ -343,6 +343,8 @@ def bad_requests():
     yield "bool lane point", edit(lambda b: b["lanes"][0]["centerline"].__setitem__(0, [False, False])), "centerline"
     yield "string horizon", edit(lambda b: b.update(horizon_s="3")), "horizon_s"
     yield "bool worlds", edit(lambda b: b.update(num_worlds=True)), "num_worlds"
+    yield "numeric is_ego", edit(lambda b: b["agents"][1].update(is_ego=1)), "is_ego"
+    yield "string is_ego", edit(lambda b: b["agents"][1].update(is_ego="true")), "is_ego"
     yield "string is_ego", edit(lambda b: b["agents"][0].update(is_ego="yes")), "is_ego"
     yield "number is_ego", edit(lambda b: b["agents"][0].update(is_ego=1)), "is_ego"
 
