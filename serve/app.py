@@ -740,11 +740,14 @@ def create_app(
         frame = _parse(ObserveRequest, await read_body(request))
         session = sessions.get(session_id)
         check_scene_options(limits, frame, len(frame.agents), 0)
+        # Recorded before admission, so that a frame answered 503 still counts: the window's rows are 10 Hz ticks,
+        # and the car sends the next frame, not this one again. Building its window waits for admission.
+        frames = session.record(frame.agents)
 
         def featurize():
             batcher.check_deadline(arrived)
             t0 = time.perf_counter()
-            window = session.observe(frame.agents)
+            window = session.window(frame.agents, frames)
             _check_window_near_ego(window)
             try:
                 scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,

@@ -48,9 +48,17 @@ class Session:
 
     def observe(self, agents) -> Window:
         """Append one frame (``FrameAgent`` s) and return the window of the agents in it, oldest row first."""
+        return self.window(agents, self.record(agents))
+
+    def record(self, agents) -> list[dict]:
+        """Append one frame (``FrameAgent`` s); returns the frames as of it, oldest first (for :meth:`window`: a
+        frame recorded after this one by a concurrent request is not in this frame's window)."""
         with self.lock:
             self.frames.append({a.id: (a.type, a.state) for a in agents})
-            frames = list(self.frames)
+            return list(self.frames)
+
+    def window(self, agents, frames: list[dict]) -> Window:
+        """The window of ``agents`` (those of the newest of ``frames``, as :meth:`record` returned them)."""
         steps = self.frames.maxlen
         offset = steps - len(frames)
         states = np.zeros((len(agents), steps, 5), dtype=np.float64)

@@ -124,6 +124,35 @@ def test_session_limits_and_errors(client):
     client.delete(f"/v1/sessions/{session_id}")
 
 
+def test_a_frame_answered_503_still_counts(client, monkeypatch):
+    """README: the frame is recorded before the forecast is queued, so a frame answered 503 still counts (the car
+    sends the next one, not this one again). A frame turned away at the door (queue full) was not recorded, so the
+    next frame's window lost a 10 Hz tick: its rows no longer lined up with the frames sent."""
+    from serve.admission import Reason, Rejected
+
+    session_id = client.post("/v1/sessions", json={}).json()["session_id"]
+
+    def frame(x: float) -> dict:
+        return {"agents": [{"id": "AV", "is_ego": True, "state": [x, 0.0, 0.0, 8.0, 0.0]}]}
+
+    try:
+        assert client.post(f"/v1/sessions/{session_id}/observe", json=frame(0.0)).status_code == 200
+        batcher = client.app.state.batcher
+
+        def full():
+            raise Rejected(Reason.QUEUE_FULL, "the queue is full")
+
+        with monkeypatch.context() as patch:
+            patch.setattr(batcher, "admit", full)
+            turned_away = client.post(f"/v1/sessions/{session_id}/observe", json=frame(0.8))
+        assert turned_away.status_code == 503 and turned_away.json()["reason"] == "queue_full"
+        assert client.post(f"/v1/sessions/{session_id}/observe", json=frame(1.6)).status_code == 200
+        frames = client.app.state.sessions.get(session_id).frames
+        assert [f["AV"][1][0] for f in frames] == [0.0, 0.8, 1.6]
+    finally:
+        client.delete(f"/v1/sessions/{session_id}")
+
+
 @pytest.mark.parametrize("av2_map, loc", [
     ({}, ["body", "av2_map"]),  # no lane_segments: not an AV2 map (av2's from_json requires them too)
     ({"drivable_areas": {}}, ["body", "av2_map"]),
