@@ -25,7 +25,11 @@ def main(argv: list[str] | None = None) -> None:
     from serve.auth import API_KEY_ENV, load_api_key
     from serve.runtime import ArtifactError
 
-    defaults = Settings.from_env()
+    try:
+        defaults = Settings.from_env()
+    except ValueError as error:  # a VRD_<NAME> of the wrong kind: one line, not a traceback
+        print(f"vrd serve: error: {error}", file=sys.stderr)
+        raise SystemExit(2) from None
     parser = argparse.ArgumentParser(prog="vrd serve", description="serve `vrd export` artifacts over HTTP (onnxruntime, CPU)")
     parser.add_argument("--artifacts", default=os.environ.get(ARTIFACTS_ENV), help=f"export folder (default ${ARTIFACTS_ENV})")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: local only)")

@@ -84,6 +84,10 @@ _EGO_PLAN_FIELD = ForecastRequest.model_fields["ego_plan"]
 _EGO_PLAN = TypeAdapter(Annotated[_EGO_PLAN_FIELD.annotation, _EGO_PLAN_FIELD])
 
 
+#: How a boolean ``VRD_<NAME>`` may be spelled (any case).
+_TRUE_WORDS, _FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+
+
 @dataclass
 class Settings:
     """Limits and runtime options; each can be set by an environment variable ``VRD_<NAME upper-cased>``."""
@@ -126,14 +130,28 @@ class Settings:
 
     @classmethod
     def from_env(cls, environ=None) -> "Settings":
+        """The defaults, with each ``VRD_<NAME>`` that is set.
+
+        Raises
+        ------
+        ValueError
+            If a variable's value is not of its setting's kind, naming the variable and the value.
+        """
         environ = os.environ if environ is None else environ
         values = {}
         for f in fields(cls):
-            raw = environ.get(f"VRD_{f.name.upper()}")
+            name = f"VRD_{f.name.upper()}"
+            raw = environ.get(name)
             if raw is None:
                 continue
             kind = type(f.default)
-            values[f.name] = raw.strip().lower() in ("1", "true", "yes") if kind is bool else kind(raw)
+            word = raw.strip().lower()
+            if kind is bool and word not in _TRUE_WORDS + _FALSE_WORDS:
+                raise ValueError(f"${name} is {raw!r}: not a boolean ({', '.join(_TRUE_WORDS + _FALSE_WORDS)})")
+            try:
+                values[f.name] = word in _TRUE_WORDS if kind is bool else kind(raw)
+            except ValueError:
+                raise ValueError(f"${name} is {raw!r}: not {'an integer' if kind is int else 'a number'}") from None
         return cls(**values)
 
 

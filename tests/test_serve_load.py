@@ -400,6 +400,21 @@ def test_a_shutdown_delay_with_several_workers_is_refused(tmp_path, capsys):
     assert "--shutdown-delay-s works with one worker only (--workers 1)" in capsys.readouterr().err
 
 
+def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, capsys):
+    """VRD_MAX_AGENTS=lots was int()'s traceback at start-up, and VRD_DOCS=maybe read as off."""
+    from serve.__main__ import main
+
+    with pytest.raises(ValueError, match=r"^\$VRD_DOCS is 'maybe': not a boolean \(1, true, yes, on, 0, false, no, off\)$"):
+        Settings.from_env({"VRD_DOCS": "maybe"})
+    assert Settings.from_env({"VRD_DOCS": "On", "VRD_ALLOW_SPINNING": "0", "VRD_QUEUE_TIMEOUT_MS": "250"}) == Settings(
+        docs=True, allow_spinning=False, queue_timeout_ms=250.0)
+    monkeypatch.setenv("VRD_MAX_AGENTS", "lots")
+    with pytest.raises(SystemExit) as stopped:
+        main(["--artifacts", "unused"])
+    assert stopped.value.code == 2
+    assert capsys.readouterr().err.strip() == "vrd serve: error: $VRD_MAX_AGENTS is 'lots': not an integer"
+
+
 def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
     runtime = client.app.state.runtime
     dream = runtime.dream
