@@ -6,8 +6,9 @@ seed_everything: 0
 trainer:
   # 2,438 steps at batch 16 (46 epochs of the 840 generated training scenes).
   max_epochs: 46
-  # A safety net on a slow machine; the epochs above let the one-cycle learning-rate schedule run its course.
-  max_time: "00:00:09:00"
+  # A safety net on a slow machine; the epochs above let the one-cycle learning-rate schedule run its course. (9 min
+  # was too tight: on a slower day of the same idle machine VRD reached 2,400 of its 2,438 steps in 9 min.)
+  max_time: "00:00:15:00"
   gradient_clip_val: 5.0
   num_sanity_val_steps: 0
   limit_val_batches: 0
