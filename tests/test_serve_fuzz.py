@@ -20,7 +20,10 @@ CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
 
 @pytest.fixture(scope="module")
 def api(export_artifacts):
-    app = create_app(export_artifacts, Settings(warmup=False, max_agents=32, max_polylines=64), api_key="")
+    # One request at a time: a queue timeout here would be the machine's hiccup, not admission control, which
+    # tests/test_serve_load.py covers (a 500 ms default once turned a 518 ms wait in a full suite run into a 503).
+    app_settings = Settings(warmup=False, max_agents=32, max_polylines=64, queue_timeout_ms=60_000)
+    app = create_app(export_artifacts, app_settings, api_key="")
     return schemathesis.openapi.from_asgi("/openapi.json", app)
 
 
