@@ -112,9 +112,14 @@ class SceneArrays:
         return int(self.map_points.shape[0])
 
     def save(self, path: str | Path) -> None:
-        """Write an ``.npz`` atomically: a temporary file in the same folder, then a rename."""
+        """Write an ``.npz`` atomically: a temporary file in the same folder, then a rename.
+
+        Not fsynced: a scene file is the cache's, one per scene on preprocessing's hot path (the fsyncs would add
+        about 2 ms to each), and rebuildable; the cache extracts again a scene file a power loss left empty or
+        missing (:class:`datamodules.cache.SceneCache`).
+        """
         fields = {f.name: np.asarray(getattr(self, f.name)) for f in dataclasses.fields(self)}
-        write_atomic(path, lambda handle: np.savez(handle, **fields))
+        write_atomic(path, lambda handle: np.savez(handle, **fields), durable=False)
 
     @classmethod
     def load(cls, path: str | Path) -> "SceneArrays":
@@ -140,13 +145,15 @@ class SceneArrays:
         return cls(**values)
 
 
-def write_atomic(path: Path, write) -> None:
+def write_atomic(path: Path, write, durable: bool = True) -> None:
     """Write a file so that a reader finds the old one or the whole new one, even after a crash or a power loss:
     ``write(handle)`` fills a temporary file in the same folder, which is flushed to disk (fsync), renamed over
     ``path``, and then the folder is flushed too, so the rename itself survives (:func:`fsync_directory`).
 
     Every atomic writer of the project goes through here (scenes, cache markers, metrics, submissions, generated
-    data, the export's manifest). The two fsyncs cost about 2 ms a file on a local SSD.
+    data, the export's manifest). The two fsyncs cost about 2 ms a file on a local SSD; ``durable=False`` skips them
+    for a file that can be rebuilt and whose reader treats an empty one as unwritten (the cache's scene files): it is
+    still atomic against a crash of the process, not against a power loss.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -154,14 +161,16 @@ def write_atomic(path: Path, write) -> None:
     try:
         with os.fdopen(fd, "wb") as handle:
             write(handle)
-            handle.flush()
-            # Without it the rename can reach the disk before the data: after a power loss, an empty file at path.
-            os.fsync(handle.fileno())
+            if durable:
+                handle.flush()
+                # Without it the rename can reach the disk before the data: after a power loss, an empty file at path.
+                os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    fsync_directory(path.parent)
+    if durable:
+        fsync_directory(path.parent)
 
 
 def fsync_file(path: str | Path) -> None:

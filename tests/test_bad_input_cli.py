@@ -597,3 +597,19 @@ def test_a_submission_of_nan_forecasts_is_refused_naming_the_scenario_and_track(
     with pytest.raises(ValueError, match=r"^scenario s0: the forecasts of 1 scored track\(s\), first c, hold NaN or "
                                          r"infinite positions \(a diverged model\?\); no submission written$"):
         build_submission([output])
+
+
+def test_the_caches_scene_files_are_atomic_but_not_fsynced(monkeypatch, tmp_path):
+    """A scene file is rebuildable and on preprocessing's hot path: renamed into place whole, without the fsyncs
+    that every other atomic write makes (the cache extracts an empty or missing one again)."""
+    import datamodules.scene as scene_module
+    from tests.model_fixtures import straight_road_scene
+
+    fsyncs = []
+    monkeypatch.setattr(scene_module.os, "fsync", lambda fd: fsyncs.append(fd))
+    scene = straight_road_scene(seed=0)
+    scene.save(tmp_path / "s.npz")
+    assert fsyncs == [] and not list(tmp_path.glob(".*.tmp"))
+    assert type(scene).load(tmp_path / "s.npz").scenario_id == scene.scenario_id
+    scene_module.write_atomic(tmp_path / "m.json", lambda handle: handle.write(b"{}"))
+    assert len(fsyncs) == 2  # the file, then its folder
