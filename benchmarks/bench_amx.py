@@ -30,20 +30,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-from results_file import save_results
+from results_file import cpu_description, save_results
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 MODES = ("pinned before load", "pinned after load")
-
-
-def cpu_flags() -> list[str]:
-    """The CPU's AMX and VNNI flags, as the kernel lists them."""
-    try:
-        flags = next(line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")).split()
-    except (FileNotFoundError, StopIteration):
-        return []
-    return sorted(f for f in set(flags) if f.startswith("amx") or "vnni" in f)
 
 
 def matmul_rate(repeats: int = 10) -> float:
@@ -138,13 +129,13 @@ def main(argv=None) -> dict:
             row = rows[-1]
             print(f"{mode:20s} core {core}: MatMulInteger {row['matmul_integer_gmac_per_s']:7.1f} GMAC/s; {row['precision']} "
                   "forecast p50: " + ", ".join(f"{k} {v:.2f} ms" for k, v in row["forecast_p50_ms"].items()), flush=True)
-    summary = {"cpu_flags": cpu_flags(), "artifacts": str(artifacts), "core": core, "agents": opts.agents,
+    summary = {"cpu": cpu_description(), "artifacts": str(artifacts), "core": core, "agents": opts.agents,
                "batch": opts.batch, "rows": rows,
                "p50_ms_by_mode": {m: {k: [r["forecast_p50_ms"][k] for r in rows if r["mode"] == m] for k in rows[0]["forecast_p50_ms"]}
                                   for m in MODES},
                "gmac_per_s_by_mode": {m: [r["matmul_integer_gmac_per_s"] for r in rows if r["mode"] == m] for m in MODES}}
     out = save_results(summary, opts.out)
-    print(f"CPU flags: {' '.join(summary['cpu_flags']) or 'none'}; written to {out}")
+    print(f"CPU: {summary['cpu']['model']}, flags {' '.join(summary['cpu']['flags']) or 'none'}; written to {out}")
     return summary
 
 

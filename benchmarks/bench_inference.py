@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 from pinning import add_core_option, apply_core_option
-from results_file import save_results
+from results_file import cpu_description, save_results
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -260,7 +260,7 @@ def main(argv=None) -> dict:
     }
     out = save_results(summary, opts.out)
     print(markdown(summary))
-    print(f"best at the target ({TARGET}): {best}; load average {os.getloadavg()[0]:.1f}; "
+    print(f"best at the target ({TARGET}): {best}; CPU {cpu_description()}; load average {os.getloadavg()[0]:.1f}; "
           f"{summary['seconds']} s; written to {out}")
     return summary
 
@@ -422,9 +422,67 @@ def time_variants(variants: dict, feeds: dict, opts, Runtime) -> list[dict]:
     return rows
 
 
+def _static_int8_variant(int8_dir: Path, fp32_dir: Path, model, feeds: dict, Runtime) -> Path:
+    """A copy of the int8 export whose step graph (and so its fused dreams) is statically quantized instead:
+    onnxruntime's ``quantize_static`` in QDQ form, every MatMul and Gemm with int8 weights and uint8 activations
+    whose ranges are calibrated (min-max) on the fp32 step graph's inputs over a whole dream of ``feeds`` and of
+    two more synthetic scenes. The encoder stays the dynamic int8 one, so that only the dream's arithmetic changes.
+
+    Not offered by ``vrd export``: it is a lever measured here (QOperator form, which would fuse each product with its
+    quantization, fails in onnxruntime 1.32's quantizer on Gemm nodes).
+    """
+    import logging
+    import shutil
+
+    from onnxruntime.quantization import CalibrationDataReader, CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    from datamodules.scene import pad_scenes
+    from serve.runtime import encoder_inputs
+    from vrd_lightning.export import build_fused_dreams, io_spec
+
+    folder = int8_dir.parent / "lever-int8-static"
+    shutil.copytree(int8_dir, folder)
+    step_feeds = []
+    runtime = Runtime(fp32_dir, intra_op_threads=1, fused=False, verify=False)
+    step_session = runtime.sessions["rssm_step"]
+
+    class Recorder:  # the fp32 step session, keeping each step's inputs for calibration
+        def run(self, names, step_inputs):
+            step_feeds.append({name: value.copy() for name, value in step_inputs.items()})
+            return step_session.run(names, step_inputs)
+
+    runtime.sessions["rssm_step"] = Recorder()
+    for scene in (feeds, *(encoder_inputs(pad_scenes([synthetic_scene(agents, 128, seed)]))
+                           for agents, seed in ((16, 1), (128, 2)))):
+        runtime.forecast(scene, 1)
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.remaining = iter(step_feeds)
+
+        def get_next(self):
+            return next(self.remaining, None)
+
+    root = logging.getLogger()  # quantize_static logs a pre-processing hint on the root logger
+    level = root.level
+    root.setLevel(logging.ERROR)
+    try:
+        quantize_static(str(fp32_dir / "rssm_step.onnx"), str(folder / "rssm_step.onnx"), Reader(),
+                        quant_format=QuantFormat.QDQ, op_types_to_quantize=["MatMul", "Gemm"],
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
+                        calibrate_method=CalibrationMethod.MinMax,
+                        # int32 biases need a valid input scale, which the attention's projection input lacks
+                        extra_options={"QuantizeBias": False})
+    finally:
+        root.setLevel(level)
+    build_fused_dreams(folder, model.schedule, io_spec(model.config, 40))
+    return folder
+
+
 def measure_int8_levers(int8_dir: Path, model, feeds: dict, opts, Runtime) -> list[dict]:
-    """The int8 export against the same with the other weight granularity (per tensor against per channel), and
-    with the merged GRU or the split encoder layers off."""
+    """The int8 export against the same with the other weight granularity (per tensor against per channel), with
+    statically quantized activations in the step (:func:`_static_int8_variant`), and with the merged GRU or the
+    split encoder layers off."""
     import json
     import shutil
 
@@ -442,7 +500,9 @@ def measure_int8_levers(int8_dir: Path, model, feeds: dict, opts, Runtime) -> li
                       per_channel=other == "per_channel")
     build_fused_dreams(variant, model.schedule, io_spec(model.config, 40))
     variants = {f"int8 default (dynamic, {weights} weights)": (int8_dir, {}),
-                f"int8 {other} weights (accuracy not measured here)": (variant, {})}
+                f"int8 {other} weights (accuracy not measured here)": (variant, {}),
+                "int8 static (QDQ step graph, calibrated activations; accuracy not measured here)":
+                    (_static_int8_variant(int8_dir, fp32_dir, model, feeds, Runtime), {})}
     # the export levers that target int8 most, each off, converted like the default (measure_levers made the fp32)
     for name, lever in (("without the merged GRU Gemm", "lever-no-merged-gru"),
                         ("encoder without split subgraph layers", "lever-encoder-no-split")):
