@@ -20,8 +20,14 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def cannot_start(error: Exception) -> None:
+    """Stop ``vrd serve`` with one line saying why (exit status 2), not a traceback."""
+    print(f"vrd serve: cannot start: {error}", file=sys.stderr)
+    raise SystemExit(2) from None
+
+
 def main(argv: list[str] | None = None) -> None:
-    from serve.app import ARTIFACTS_ENV, Settings, configure_logging, create_app
+    from serve.app import ARTIFACTS_ENV, Settings, configure_logging, create_app, load_runtime
     from serve.auth import API_KEY_ENV, load_api_key
     from serve.runtime import ArtifactError
 
@@ -107,6 +113,12 @@ def main(argv: list[str] | None = None) -> None:
             + ("" if api_key else f" and asks for no API key (set ${API_KEY_ENV} or --api-key-file)")
         )
     if opts.workers > 1:
+        # Checked here once, as one worker checks them: a worker that cannot load them prints a traceback, and
+        # uvicorn's supervisor starts it again, for ever.
+        try:
+            load_runtime(opts.artifacts, settings)
+        except ArtifactError as error:
+            cannot_start(error)
         # Each worker builds its own app from the environment (sessions live in one worker: route by session id).
         os.environ[ARTIFACTS_ENV] = str(opts.artifacts)
         for name, value in vars(settings).items():
@@ -119,8 +131,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         app = create_app(opts.artifacts, settings, api_key=api_key or "")
     except ArtifactError as error:
-        print(f"vrd serve: cannot start: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
+        cannot_start(error)
     config = uvicorn.Config(app, host=opts.host, port=opts.port, log_level=opts.log_level, access_log=False,
                             timeout_graceful_shutdown=max(1, int(opts.drain_timeout_s)))
     DrainingServer(config, app.state.lifecycle, opts.shutdown_delay_s).run()

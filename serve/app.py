@@ -456,6 +456,22 @@ def _responses(*statuses: int) -> dict:
 _COMMON = (400, 401, 413)
 
 
+def load_runtime(artifacts_dir: str | Path, settings: Settings) -> Runtime:
+    """The artifacts' graphs in onnxruntime, checked (manifest, files, sha256, inputs and outputs) and, with
+    ``settings.warmup``, run once on a tiny scene.
+
+    Raises
+    ------
+    ArtifactError
+        If the artifacts cannot be served (see :class:`serve.runtime.Runtime` and :func:`_warmup`).
+    """
+    runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads,
+                      allow_spinning=settings.allow_spinning)
+    if settings.warmup:
+        _warmup(runtime)
+    return runtime
+
+
 def create_app(
     artifacts_dir: str | Path | None = None, settings: Settings | None = None, api_key: str | None = None
 ) -> FastAPI:
@@ -471,10 +487,8 @@ def create_app(
         raise ArtifactError(f"no artifacts folder: pass artifacts_dir or set {ARTIFACTS_ENV}")
     api_key = api_key if api_key is not None else load_api_key()
     configure_logging()
-    runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads,
-                      allow_spinning=settings.allow_spinning)
+    runtime = load_runtime(artifacts_dir, settings)
     if settings.warmup:
-        _warmup(runtime)
         try:  # the AV2 route's readers, imported now rather than on its first request (~2 s)
             import av2.map.map_api  # noqa: F401
 

@@ -739,3 +739,43 @@ def test_serve_refuses_to_start_without_artifacts(tmp_path):
         cwd=REPO, capture_output=True, text=True, timeout=60,
     )
     assert result.returncode == 2 and "cannot start" in result.stderr
+
+
+def _missing_manifest(folder: Path) -> None:
+    (folder / "manifest.json").unlink()
+
+
+def _corrupt_graph(folder: Path) -> None:
+    """Garbage in the encoder's file, with the manifest's sha256 of the garbage: onnxruntime must refuse it."""
+    import hashlib
+
+    garbage = b"not an onnx graph" * 64
+    (folder / "encoder.onnx").write_bytes(garbage)
+    manifest = json.loads((folder / "manifest.json").read_text())
+    manifest["graphs"]["encoder"]["sha256"] = hashlib.sha256(garbage).hexdigest()
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _sha_mismatch(folder: Path) -> None:
+    with open(folder / "rssm_step.onnx", "r+b") as handle:
+        handle.seek(100)
+        handle.write(b"\x00" * 64)
+
+
+@pytest.mark.parametrize("spoil", [_missing_manifest, _corrupt_graph, _sha_mismatch],
+                         ids=["missing manifest", "corrupt graph", "sha256 mismatch"])
+def test_serve_with_workers_refuses_bad_artifacts_in_one_line(spoil, export_artifacts, tmp_path):
+    """``--workers 2`` checks the artifacts once, before uvicorn starts its workers: the one line and exit status 2
+    of one worker, where each worker printed a traceback and uvicorn started it again, for ever."""
+    from serve.runtime import Runtime
+
+    folder = tmp_path / "artifacts"
+    shutil.copytree(export_artifacts, folder)
+    spoil(folder)
+    with pytest.raises(ArtifactError) as expected:
+        Runtime(folder)
+    result = subprocess.run(
+        [sys.executable, "-m", "serve", "--artifacts", str(folder), "--workers", "2", "--port", "1"],
+        cwd=REPO, capture_output=True, text=True, timeout=30,
+    )
+    assert (result.returncode, result.stderr) == (2, f"vrd serve: cannot start: {expected.value}\n")
