@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> None:
                              "(0: on the featurize thread)")
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
     parser.add_argument("--max-session-bytes", type=int, default=defaults.max_session_bytes,
-                        help="bytes the open sessions' maps may hold together (as arrays); past it, 503")
+                        help="bytes the open sessions' maps, and their windows at their most, may hold together "
+                             "(as arrays); past it, 503")
     parser.add_argument("--session-ttl-s", type=float, default=defaults.session_ttl_s)
     parser.add_argument("--drain-timeout-s", type=float, default=defaults.drain_timeout_s,
                         help="on SIGTERM, how long admitted requests may take to finish")

@@ -106,10 +106,12 @@ class Settings:
     max_batch_wait_ms: float = BatchSettings.max_batch_wait_ms
     max_queue: int = BatchSettings.max_queue
     queue_timeout_ms: float = BatchSettings.queue_timeout_ms
-    #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays may hold
-    #: together, and the idle time before one expires. A real AV2 map's arrays are a fifth of its JSON (19 KB of
-    #: 100 KB), but a body of short numbers (``[0,0],``: 6 bytes a point, 24 as float64 x, y, z) is a quarter of
-    #: them: an 8 MB body (the limit) can hold 32 MB, so the default fits 16 of those or thousands of real maps.
+    #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays and their
+    #: windows at their most may hold together, and the idle time before one expires. A window at its most is 40
+    #: frames of ``max_agents`` agents, 56 bytes each: 573,440 bytes at 256 agents, 140 MiB for 256 sessions. A real
+    #: AV2 map's arrays are a fifth of its JSON (19 KB of 100 KB), but a body of short numbers (``[0,0],``: 6 bytes a
+    #: point, 24 as float64 x, y, z) is a quarter of them: an 8 MiB body (the limit) can hold 32 MiB, so the
+    #: default fits 15 of those with their windows, or 256 sessions (``max_sessions``) of real maps.
     max_sessions: int = 256
     max_session_bytes: int = 512 * 1024 * 1024
     session_ttl_s: float = 60.0
@@ -499,7 +501,7 @@ def create_app(
     lifecycle = Lifecycle()
     metrics = Metrics()
     sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.inputs.num_history_steps,
-                            on_reject=metrics.reject, max_bytes=settings.max_session_bytes)
+                            settings.max_agents, on_reject=metrics.reject, max_bytes=settings.max_session_bytes)
     batcher = Batcher(runtime, settings.batch_settings(), on_batch=metrics.observe_batch, on_reject=metrics.reject)
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
     metrics.sessions_open.set_function(lambda: len(sessions))
@@ -746,8 +748,10 @@ def create_app(
         if len(body.lanes) + len(body.crosswalks) > settings.max_polylines:
             raise RequestError(map_field, f"more than {settings.max_polylines} lanes and crosswalks")
         session_map = MapArrays.of(body)
-        if session_map.nbytes > settings.max_session_bytes:  # it would never fit, however many sessions end: not a 503
-            raise RequestError(map_field, f"the map takes {session_map.nbytes} bytes as arrays, more than the "
+        # It would never fit, however many sessions end: not a 503.
+        if session_map.nbytes + sessions.window_bytes > settings.max_session_bytes:
+            raise RequestError(map_field, f"the map takes {session_map.nbytes} bytes as arrays, and the session's "
+                                          f"window up to {sessions.window_bytes}: more than the "
                                           f"{settings.max_session_bytes} bytes all sessions may hold")
         return session_map
 

@@ -8,6 +8,7 @@ The state lives in this process: a load balancer must route every request of a s
 
 from __future__ import annotations
 
+import hashlib
 import secrets
 import threading
 import time
@@ -17,6 +18,38 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from serve.admission import Reason, Rejected
+
+
+#: Bytes of an agent id's digest, by which a window matches an agent's rows across frames: a fixed size, whatever
+#: the id's length (up to 128 characters). Two ids share a digest with a chance of about 2**-128.
+ID_DIGEST_BYTES = 16
+#: Bytes of one agent's row in a session's window: its state (x, y, heading, vx, vy as float64) and its id's digest.
+WINDOW_ROW_BYTES = 5 * 8 + ID_DIGEST_BYTES
+
+
+def window_bytes(num_history_steps: int, max_agents: int) -> int:
+    """The most bytes a session's window of frames holds as arrays: ``num_history_steps`` frames of ``max_agents``
+    agents (the agents-per-frame bound), :data:`WINDOW_ROW_BYTES` each."""
+    return num_history_steps * max_agents * WINDOW_ROW_BYTES
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One frame as a session keeps it: each agent's id digest (``S16``) and state (``(A, 5)`` float64)."""
+
+    keys: np.ndarray
+    states: np.ndarray
+
+    @classmethod
+    def of(cls, agents) -> "Frame":
+        """The frame of ``agents`` (``FrameAgent`` s, unique ids)."""
+        keys = [hashlib.blake2b(a.id.encode(), digest_size=ID_DIGEST_BYTES).digest() for a in agents]
+        return cls(np.array(keys, dtype=f"S{ID_DIGEST_BYTES}"),
+                   np.array([a.state for a in agents], dtype=np.float64).reshape(len(agents), 5))
+
+    @property
+    def nbytes(self) -> int:
+        return self.keys.nbytes + self.states.nbytes
 
 
 class SessionNotFound(KeyError):
@@ -41,8 +74,8 @@ class Window:
 class Session:
     session_id: str
     map_source: object  # its ``lanes`` and ``crosswalks``, parsed once (serve.featurize.MapArrays)
-    frames: deque
-    nbytes: int  # of the map's arrays: what the store's budget counts
+    frames: deque  # of Frame
+    nbytes: int  # of the map's arrays and the most its window holds: what the store's budget counts
     expires_at: float  # time.monotonic()
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -50,25 +83,30 @@ class Session:
         """Append one frame (``FrameAgent`` s) and return the window of the agents in it, oldest row first."""
         return self.window(agents, self.record(agents))
 
-    def record(self, agents) -> list[dict]:
+    def record(self, agents) -> list[Frame]:
         """Append one frame (``FrameAgent`` s); returns the frames as of it, oldest first (for :meth:`window`: a
         frame recorded after this one by a concurrent request is not in this frame's window)."""
+        frame = Frame.of(agents)
         with self.lock:
-            self.frames.append({a.id: (a.type, a.state) for a in agents})
+            self.frames.append(frame)
             return list(self.frames)
 
-    def window(self, agents, frames: list[dict]) -> Window:
-        """The window of ``agents`` (those of the newest of ``frames``, as :meth:`record` returned them)."""
+    def window(self, agents, frames: list[Frame]) -> Window:
+        """The window of ``agents`` (those of the newest of ``frames``, in its order, as :meth:`record` returned
+        them)."""
         steps = self.frames.maxlen
         offset = steps - len(frames)
         states = np.zeros((len(agents), steps, 5), dtype=np.float64)
         valid = np.zeros((len(agents), steps), dtype=bool)
-        for i, agent in enumerate(agents):
-            for t, frame in enumerate(frames):
-                seen = frame.get(agent.id)
-                if seen is not None:
-                    states[i, offset + t] = seen[1]
-                    valid[i, offset + t] = True
+        order = np.argsort(frames[-1].keys)
+        newest = frames[-1].keys[order]
+        for t, frame in enumerate(frames):
+            # Each row of the frame found among the newest frame's agents (sorted by digest).
+            at = np.minimum(np.searchsorted(newest, frame.keys), len(newest) - 1)
+            seen = newest[at] == frame.keys
+            rows = order[at[seen]]
+            states[rows, offset + t] = frame.states[seen]
+            valid[rows, offset + t] = True
         return Window(
             track_ids=[a.id for a in agents],
             agent_types=[a.type for a in agents],
@@ -79,25 +117,27 @@ class Session:
 
 
 class SessionStore:
-    """At most ``max_sessions`` sessions whose maps hold at most ``max_bytes`` together, each dropped after ``ttl_s``
+    """At most ``max_sessions`` sessions that hold at most ``max_bytes`` together, each dropped after ``ttl_s``
     without a frame.
 
     Parameters
     ----------
     num_history_steps : frames in a window (the model's observation steps).
+    max_agents : the most agents a frame may have (the server's ``max_agents``).
     clock : monotonic seconds (a parameter for tests).
     on_reject : called with the :class:`Reason` when a session is refused (the metrics).
-    max_bytes : the budget of the open sessions' maps, by their arrays' ``nbytes`` (``MapArrays.nbytes``). A map is
-        most of a session: its window is at most ``num_history_steps`` frames of the server's ``max_agents``.
+    max_bytes : the budget of the open sessions, by their arrays' ``nbytes``: each session's map
+        (``MapArrays.nbytes``) and the most its window can hold (:func:`window_bytes`), counted from its opening.
     """
 
-    def __init__(self, max_sessions: int, ttl_s: float, num_history_steps: int, clock=time.monotonic, on_reject=None,
-                 max_bytes: float = float("inf")):
+    def __init__(self, max_sessions: int, ttl_s: float, num_history_steps: int, max_agents: int,
+                 clock=time.monotonic, on_reject=None, max_bytes: float = float("inf")):
         self.on_reject = on_reject or (lambda reason: None)
         self.max_sessions = max_sessions
         self.max_bytes = max_bytes
         self.ttl_s = ttl_s
         self.num_history_steps = num_history_steps
+        self.window_bytes = window_bytes(num_history_steps, max_agents)
         self.clock = clock
         self._sessions: dict[str, Session] = {}
         self._lock = threading.Lock()
@@ -114,7 +154,7 @@ class SessionStore:
 
     @property
     def nbytes(self) -> int:
-        """Bytes the open sessions' maps hold."""
+        """Bytes the open sessions hold (their maps) or may hold (their windows, each at its most)."""
         with self._lock:
             self._purge()
             return self._nbytes()
@@ -124,8 +164,9 @@ class SessionStore:
 
     def create(self, map_source) -> Session:
         """A new session on ``map_source`` (a :class:`serve.featurize.MapArrays`; None: no map), or
-        :class:`Rejected` when ``max_sessions`` are open or its map would pass ``max_bytes``."""
-        nbytes = 0 if map_source is None else map_source.nbytes
+        :class:`Rejected` when ``max_sessions`` are open or its map and window would pass ``max_bytes``."""
+        map_bytes = 0 if map_source is None else map_source.nbytes
+        nbytes = map_bytes + self.window_bytes  # the window at its most: a frame is never refused for memory
         with self._lock:
             self._purge()
             if len(self._sessions) >= self.max_sessions:
@@ -134,7 +175,8 @@ class SessionStore:
             used = self._nbytes()
             if used + nbytes > self.max_bytes:
                 self._reject(Reason.SESSION_MEMORY_FULL,
-                             f"the open sessions' maps hold {used} bytes; this map's {nbytes} more would pass the "
+                             f"the open sessions hold {used} bytes (their maps and windows); this session's {nbytes} "
+                             f"more (its map's {map_bytes} and its window's {self.window_bytes}) would pass the "
                              f"budget of {self.max_bytes} bytes; end a session or retry later")
             session = Session(
                 session_id=secrets.token_urlsafe(16),

@@ -148,7 +148,7 @@ def test_a_frame_answered_503_still_counts(client, monkeypatch):
         assert turned_away.status_code == 503 and turned_away.json()["reason"] == "queue_full"
         assert client.post(f"/v1/sessions/{session_id}/observe", json=frame(1.6)).status_code == 200
         frames = client.app.state.sessions.get(session_id).frames
-        assert [f["AV"][1][0] for f in frames] == [0.0, 0.8, 1.6]
+        assert [f.states[0, 0] for f in frames] == [0.0, 0.8, 1.6]
     finally:
         client.delete(f"/v1/sessions/{session_id}")
 
@@ -197,36 +197,63 @@ def test_a_session_keeps_its_map_as_arrays(client):
 
 
 def test_sessions_have_a_memory_budget(export_artifacts):
-    """Past the budget of the open sessions' map bytes (numpy nbytes: 24 a point of 3 float64), opening one more gets
-    503 session_memory_full with Retry-After, until one ends; a map over the whole budget is a 422 naming it. The
-    count bound alone once let a few sessions of huge maps take unbounded memory."""
-    points = 1000
+    """Past the budget of the open sessions' bytes (numpy nbytes: their maps, 24 a point of 3 float64, and their
+    windows at their most, 56 a row of 40 frames of max_agents agents), opening one more gets 503
+    session_memory_full with Retry-After, until one ends; a map over the whole budget is a 422 naming it. The count
+    bound alone once let a few sessions of huge maps take unbounded memory."""
+    points, max_agents = 1000, 8
+    map_bytes, window = 24 * points, WINDOW * max_agents * (5 * 8 + 16)
     one_map = {"lanes": [{"centerline": [[0.5 * i, 0.0] for i in range(points)]}]}
-    budget = int(2.5 * 24 * points)  # two such maps fit, a third does not
-    settings = Settings(max_sessions=10, max_session_bytes=budget, warmup=False, featurize_processes=0)
+    budget = int(2.5 * (map_bytes + window))  # two such sessions fit, a third does not
+    settings = Settings(max_sessions=10, max_agents=max_agents, max_session_bytes=budget, warmup=False,
+                        featurize_processes=0)
     with TestClient(create_app(export_artifacts, settings, api_key="")) as small:
         opened = [small.post("/v1/sessions", json=one_map) for _ in range(2)]
         assert [r.status_code for r in opened] == [201, 201]
         full = small.post("/v1/sessions", json=one_map)
         assert full.status_code == 503 and int(full.headers["retry-after"]) == math.ceil(settings.session_ttl_s)
         assert full.json() == {"reason": "session_memory_full", "detail": (
-            f"the open sessions' maps hold {2 * 24 * points} bytes; this map's {24 * points} more would pass the "
-            f"budget of {budget} bytes; end a session or retry later")}
+            f"the open sessions hold {2 * (map_bytes + window)} bytes (their maps and windows); this session's "
+            f"{map_bytes + window} more (its map's {map_bytes} and its window's {window}) would pass the budget of "
+            f"{budget} bytes; end a session or retry later")}
         assert small.post("/v1/sessions", json={}).status_code == 201  # a session without a map still fits
         assert 'vrd_rejections_total{reason="session_memory_full"} 1.0' in small.get("/metrics").text
         assert small.delete(f"/v1/sessions/{opened[0].json()['session_id']}").status_code == 204
         assert small.post("/v1/sessions", json=one_map).status_code == 201
-        huge = {"lanes": [{"centerline": [[0.5 * i, 0.0] for i in range(3 * points)]}]}
+        huge = {"lanes": [{"centerline": [[0.5 * i, 0.0] for i in range(5 * points)]}]}
         too_big = small.post("/v1/sessions", json=huge)
         assert too_big.status_code == 422 and too_big.json()["detail"] == [{
             "loc": ["body", "lanes"], "type": "value_error",
-            "msg": f"the map takes {3 * 24 * points} bytes as arrays, more than the {budget} bytes all sessions may hold"}]
+            "msg": f"the map takes {5 * map_bytes} bytes as arrays, and the session's window up to {window}: more "
+                   f"than the {budget} bytes all sessions may hold"}]
         boundary = [{"x": 0.5 * i, "y": 0.0, "z": 0.0} for i in range(2 * points)]
         av2_map = {"lane_segments": {"7": {"id": 7, "left_lane_boundary": boundary, "right_lane_boundary": boundary}}}
         too_big = small.post("/v1/sessions", json={"av2_map": av2_map})
         assert too_big.status_code == 422 and too_big.json()["detail"][0]["loc"] == ["body", "av2_map"], too_big.text
-        assert too_big.json()["detail"][0]["msg"].startswith(f"the map takes {2 * 2 * 24 * points} bytes as arrays")
+        assert too_big.json()["detail"][0]["msg"].startswith(f"the map takes {2 * 2 * map_bytes} bytes as arrays")
         assert small.get("/v1/model").json()["limits"]["max_session_bytes"] == budget
+
+
+def test_the_budget_counts_each_sessions_window_at_its_most(export_artifacts):
+    """Sessions without a map still hold their windows: 40 frames of up to max_agents agents, 56 bytes a row (5
+    float64 and a 16-byte id digest). The budget counts that from the opening, and a full window holds exactly it;
+    once, only the maps were counted, so max_sessions sessions of many agents could pass the budget."""
+    from serve.schemas import FrameAgent
+
+    max_agents = 16
+    window = WINDOW * max_agents * 56
+    settings = Settings(max_sessions=10, max_agents=max_agents, max_session_bytes=2 * window, warmup=False,
+                        featurize_processes=0)
+    with TestClient(create_app(export_artifacts, settings, api_key="")) as small:
+        opened = [small.post("/v1/sessions", json={}) for _ in range(3)]
+        assert [r.status_code for r in opened] == [201, 201, 503]
+        assert opened[2].json()["detail"].startswith(f"the open sessions hold {2 * window} bytes")
+        assert small.get("/metrics").text.count(f"vrd_session_bytes {float(2 * window)}") == 1
+        session = small.app.state.sessions.get(opened[0].json()["session_id"])
+        for k in range(WINDOW + 5):  # a full window of the most agents, ids of the longest length
+            session.record([FrameAgent(id=f"{i:0>128}", is_ego=i == 0, state=[0.1 * k, i, 0, 1, 0])
+                            for i in range(max_agents)])
+        assert len(session.frames) == WINDOW and sum(f.nbytes for f in session.frames) == window
 
 
 def test_a_window_is_held_to_the_bound_on_history_rows(client):
@@ -251,7 +278,7 @@ def test_a_window_is_held_to_the_bound_on_history_rows(client):
 
 def test_sessions_expire_after_their_idle_ttl():
     now = [0.0]
-    store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, clock=lambda: now[0])
+    store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, max_agents=8, clock=lambda: now[0])
     first = store.create(None)
     now[0] = 6.0
     store.get(first.session_id)  # a frame restarts the idle timer
