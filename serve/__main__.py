@@ -27,7 +27,7 @@ def cannot_start(error: Exception) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from serve.app import ARTIFACTS_ENV, Settings, configure_logging, create_app, load_runtime
+    from serve.app import ARTIFACTS_ENV, Settings, SettingError, configure_logging, create_app, load_runtime
     from serve.auth import API_KEY_ENV, load_api_key
     from serve.runtime import ArtifactError
 
@@ -76,6 +76,12 @@ def main(argv: list[str] | None = None) -> None:
     opts = parser.parse_args(argv)
     if not opts.artifacts:
         parser.error(f"--artifacts is required (or set {ARTIFACTS_ENV})")
+    if not 0 <= opts.port <= 65535:
+        parser.error(f"--port is {opts.port}; it must be 0 to 65535")
+    if opts.workers < 1:
+        parser.error(f"--workers is {opts.workers}; it must be at least 1")
+    if not 0 <= opts.shutdown_delay_s < float("inf"):
+        parser.error(f"--shutdown-delay-s is {opts.shutdown_delay_s}; it must be a finite number at least 0")
     if opts.workers > 1 and opts.shutdown_delay_s > 0:
         # uvicorn's own supervisor runs the workers: SIGTERM stops them at once, with no delay and no failing /readyz.
         parser.error("--shutdown-delay-s works with one worker only (--workers 1): uvicorn's worker processes stop "
@@ -89,24 +95,30 @@ def main(argv: list[str] | None = None) -> None:
 
     from serve.lifecycle import DrainingServer
 
-    settings = Settings(
-        max_agents=opts.max_agents,
-        max_polylines=opts.max_polylines,
-        max_body_bytes=opts.max_body_bytes,
-        intra_op_threads=opts.intra_op_threads,
-        allow_spinning=opts.allow_spinning,
-        max_batch_size=opts.max_batch_size,
-        max_batch_wait_ms=opts.max_batch_wait_ms,
-        max_queue=opts.max_queue,
-        queue_timeout_ms=opts.queue_timeout_ms,
-        featurize_threads=opts.featurize_threads,
-        featurize_processes=opts.featurize_processes,
-        max_sessions=opts.max_sessions,
-        max_session_bytes=opts.max_session_bytes,
-        session_ttl_s=opts.session_ttl_s,
-        drain_timeout_s=opts.drain_timeout_s,
-        docs=opts.docs,
-    )
+    def bad_flag(error: SettingError) -> None:
+        parser.error(f"--{error.name.replace('_', '-')} is {error.value!r}; it must be {error.constraint}")
+
+    try:
+        settings = Settings(
+            max_agents=opts.max_agents,
+            max_polylines=opts.max_polylines,
+            max_body_bytes=opts.max_body_bytes,
+            intra_op_threads=opts.intra_op_threads,
+            allow_spinning=opts.allow_spinning,
+            max_batch_size=opts.max_batch_size,
+            max_batch_wait_ms=opts.max_batch_wait_ms,
+            max_queue=opts.max_queue,
+            queue_timeout_ms=opts.queue_timeout_ms,
+            featurize_threads=opts.featurize_threads,
+            featurize_processes=opts.featurize_processes,
+            max_sessions=opts.max_sessions,
+            max_session_bytes=opts.max_session_bytes,
+            session_ttl_s=opts.session_ttl_s,
+            drain_timeout_s=opts.drain_timeout_s,
+            docs=opts.docs,
+        )
+    except SettingError as error:
+        bad_flag(error)
     configure_logging()
     if not is_loopback(opts.host):
         logging.getLogger("serve").warning(
@@ -120,6 +132,8 @@ def main(argv: list[str] | None = None) -> None:
             load_runtime(opts.artifacts, settings)
         except ArtifactError as error:
             cannot_start(error)
+        except SettingError as error:
+            bad_flag(error)
         # Each worker builds its own app from the environment (sessions live in one worker: route by session id).
         os.environ[ARTIFACTS_ENV] = str(opts.artifacts)
         for name, value in vars(settings).items():
@@ -133,6 +147,8 @@ def main(argv: list[str] | None = None) -> None:
         app = create_app(opts.artifacts, settings, api_key=api_key or "")
     except ArtifactError as error:
         cannot_start(error)
+    except SettingError as error:
+        bad_flag(error)
     config = uvicorn.Config(app, host=opts.host, port=opts.port, log_level=opts.log_level, access_log=False,
                             timeout_graceful_shutdown=max(1, int(opts.drain_timeout_s)))
     DrainingServer(config, app.state.lifecycle, opts.shutdown_delay_s).run()

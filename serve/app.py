@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import re
 import sys
@@ -68,7 +69,7 @@ from serve.schemas import (
     check_near_ego,
     first_unphysical_row,
 )
-from serve.sessions import SessionNotFound, SessionStore
+from serve.sessions import WINDOW_ROW_BYTES, SessionNotFound, SessionStore, window_bytes
 
 ARTIFACTS_ENV = "VRD_ARTIFACTS"
 log = logging.getLogger("serve")
@@ -86,6 +87,24 @@ _EGO_PLAN = TypeAdapter(Annotated[_EGO_PLAN_FIELD.annotation, _EGO_PLAN_FIELD])
 
 #: How a boolean ``VRD_<NAME>`` may be spelled (any case).
 _TRUE_WORDS, _FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+#: Each numeric setting's lower bound and whether the bound itself is allowed (the others are booleans). Past them
+#: the server would start and then refuse or fail every request (a queue timeout of 0 answers every request 503; a
+#: session TTL of 0 expires every session at once), or it would fail half-built (no featurizing thread).
+_LOWER_BOUNDS = {
+    "max_agents": (1, True), "max_polylines": (0, True), "max_body_bytes": (1, True),
+    "intra_op_threads": (0, True), "inter_op_threads": (0, True),  # 0: onnxruntime's default, all cores
+    "max_batch_size": (1, True), "max_batch_wait_ms": (0, True), "max_queue": (1, True), "queue_timeout_ms": (0, False),
+    "max_sessions": (1, True), "max_session_bytes": (0, True), "session_ttl_s": (0, False),
+    "drain_timeout_s": (0, True), "featurize_threads": (1, True), "featurize_processes": (0, True),
+}
+
+
+class SettingError(ValueError):
+    """A setting outside its bounds: its ``name``, ``value`` and the ``constraint`` it breaks."""
+
+    def __init__(self, name: str, value, constraint: str):
+        super().__init__(f"{name} is {value!r}; it must be {constraint}")
+        self.name, self.value, self.constraint = name, value, constraint
 
 
 @dataclass
@@ -127,6 +146,15 @@ class Settings:
     #: from a CDN, which a deployment without internet cannot reach. ``/openapi.json`` is always served.
     docs: bool = False
 
+    def __post_init__(self):
+        kinds = {f.name: type(f.default) for f in fields(self)}
+        for name, (low, inclusive) in _LOWER_BOUNDS.items():
+            value = getattr(self, name)
+            finite = not isinstance(value, float) or math.isfinite(value)
+            if not (finite and (value >= low if inclusive else value > low)):  # NaN fails both comparisons
+                kind = "a finite number " if kinds[name] is float else ""
+                raise SettingError(name, value, f"{kind}{'at least' if inclusive else 'above'} {low}")
+
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
 
@@ -137,7 +165,8 @@ class Settings:
         Raises
         ------
         ValueError
-            If a variable's value is not of its setting's kind, naming the variable and the value.
+            If a variable's value is not of its setting's kind or outside its bounds, naming the variable and the
+            value.
         """
         environ = os.environ if environ is None else environ
         values = {}
@@ -154,7 +183,11 @@ class Settings:
                 values[f.name] = word in _TRUE_WORDS if kind is bool else kind(raw)
             except ValueError:
                 raise ValueError(f"${name} is {raw!r}: not {'an integer' if kind is int else 'a number'}") from None
-        return cls(**values)
+        try:
+            return cls(**values)
+        except SettingError as error:
+            raise ValueError(f"$VRD_{error.name.upper()} is {environ[f'VRD_{error.name.upper()}']!r}; it must be "
+                             f"{error.constraint}") from None
 
 
 class FastJSONResponse(JSONResponse):
@@ -466,9 +499,17 @@ def load_runtime(artifacts_dir: str | Path, settings: Settings) -> Runtime:
     ------
     ArtifactError
         If the artifacts cannot be served (see :class:`serve.runtime.Runtime` and :func:`_warmup`).
+    SettingError
+        If ``max_session_bytes`` cannot hold one session's window for these artifacts' history steps.
     """
     runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads,
                       allow_spinning=settings.allow_spinning)
+    steps = runtime.inputs.num_history_steps
+    window = window_bytes(steps, settings.max_agents)
+    if settings.max_session_bytes < window:  # no session could ever open
+        raise SettingError("max_session_bytes", settings.max_session_bytes,
+                           f"at least one session's window at its most ({steps} frames of max_agents "
+                           f"{settings.max_agents}, {WINDOW_ROW_BYTES} bytes each: {window})")
     if settings.warmup:
         _warmup(runtime)
     return runtime
@@ -507,8 +548,6 @@ def create_app(
     metrics.sessions_open.set_function(lambda: len(sessions))
     metrics.session_bytes.set_function(lambda: sessions.nbytes)
     batcher.start()  # the only thread that runs the graphs from here on
-    if settings.featurize_threads < 1:
-        raise ValueError("featurize_threads must be at least 1")
     cpu_pool = ThreadPoolExecutor(settings.featurize_threads, thread_name_prefix="vrd-featurize")
     limits = RequestLimits.of(runtime, settings)
     featurizer = FeaturizePool(settings.featurize_processes, limits, cpu_pool)

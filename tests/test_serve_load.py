@@ -415,6 +415,49 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
     assert capsys.readouterr().err.strip() == "vrd serve: error: $VRD_MAX_AGENTS is 'lots': not an integer"
 
 
+@pytest.mark.parametrize("flags, line", [
+    (["--max-batch-size", "0"], "--max-batch-size is 0; it must be at least 1"),
+    (["--featurize-threads", "0"], "--featurize-threads is 0; it must be at least 1"),
+    (["--featurize-processes", "-1"], "--featurize-processes is -1; it must be at least 0"),
+    (["--queue-timeout-ms", "0"], "--queue-timeout-ms is 0.0; it must be a finite number above 0"),
+    (["--session-ttl-s", "inf"], "--session-ttl-s is inf; it must be a finite number above 0"),
+    (["--max-batch-wait-ms", "nan"], "--max-batch-wait-ms is nan; it must be a finite number at least 0"),
+    (["--max-agents", "0"], "--max-agents is 0; it must be at least 1"),
+    (["--workers", "0"], "--workers is 0; it must be at least 1"),
+    (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
+], ids=lambda v: v[0] if isinstance(v, list) else "")
+def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tmp_path, capsys):
+    """Once a traceback (a batch size or featurizing threads of 0: the server failed half-built), or a server that
+    started and answered every request 503 (a queue timeout of 0), 404 (a session TTL of 0) or 500 (an infinite TTL
+    in Retry-After). Checked before anything loads."""
+    from serve.__main__ import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(["--artifacts", str(tmp_path / "unread"), *flags])
+    assert stopped.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == f"vrd serve: error: {line}"
+
+
+def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
+    with pytest.raises(ValueError, match=r"^\$VRD_MAX_QUEUE is '0'; it must be at least 1$"):
+        Settings.from_env({"VRD_MAX_QUEUE": "0"})
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_session_budget_under_one_window_is_refused_at_start_up(workers, export_artifacts, capsys):
+    """No session could ever open: each was a 422 blaming its map, however small."""
+    from serve.__main__ import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(["--artifacts", str(export_artifacts), "--workers", workers, "--max-agents", "10",
+              "--max-session-bytes", "1000"])
+    assert stopped.value.code == 2
+    window = 40 * 10 * (5 * 8 + 16)
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"vrd serve: error: --max-session-bytes is 1000; it must be at least one session's window at its most "
+        f"(40 frames of max_agents 10, 56 bytes each: {window})")
+
+
 def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
     runtime = client.app.state.runtime
     dream = runtime.dream
