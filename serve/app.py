@@ -777,7 +777,8 @@ def create_app(
         )
 
     # --- streaming sessions ----------------------------------------------------------------------------------------
-    def prepare_session_map(raw: bytes):
+    def prepare_session_map(raw: bytes, arrived: float):
+        batcher.check_deadline(arrived)  # as every route: no work on a request that waited past its timeout
         body = _parse(SessionCreate, raw)
         map_field = ("body", "lanes")
         if body.av2_map is not None:
@@ -798,7 +799,11 @@ def create_app(
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))
     async def create_session(request: Request):
         """Open a session on a map (parsed and prepared once); frames then go to ``/v1/sessions/{id}/observe``."""
-        session_map = await on_cpu(prepare_session_map, await read_body(request))
+        # A place in the queue, as a forecast takes: parsing a map takes the featurizing thread, and requests
+        # waiting for it beyond the queue's bound are turned away with a 503 rather than left to wait without end.
+        with admitted():
+            raw = await read_body(request)
+            session_map = await on_cpu(prepare_session_map, raw, request.state.arrived)
         session = sessions.create(session_map)
         return JSONResponse(
             status_code=201,

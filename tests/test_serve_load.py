@@ -274,6 +274,41 @@ def test_overload_over_http_is_200_or_503_with_retry_after(export_artifacts):
     assert app.state.batcher.close(10)
 
 
+def test_opening_sessions_past_the_queue_is_503_with_retry_after(export_artifacts, monkeypatch):
+    """Opening a session takes a place in the queue like a forecast: its map is parsed on the featurizing thread.
+    Once, a flood of session maps waited for that thread without bound, each holding its body, and never got a 503."""
+    import serve.app
+
+    settings = Settings(max_queue=2, queue_timeout_ms=5_000, warmup=False, featurize_processes=0)
+    app = create_app(export_artifacts, settings, api_key="")
+    release, prepare = threading.Event(), serve.app.MapArrays.of
+
+    class HeldMap(serve.app.MapArrays):
+        @classmethod
+        def of(cls, body):
+            release.wait(10)
+            return prepare(body)
+
+    monkeypatch.setattr(serve.app, "MapArrays", HeldMap)
+
+    async def flood():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
+            tasks = [asyncio.create_task(http.post("/v1/sessions", json={})) for _ in range(6)]
+            await asyncio.sleep(0.5)
+            release.set()
+            return await asyncio.gather(*tasks)
+
+    responses = asyncio.run(flood())
+    # All six arrive while the first map is being prepared: two are admitted (and opened), four are turned away.
+    assert sorted(r.status_code for r in responses) == [201] * 2 + [503] * 4
+    for r in responses:
+        if r.status_code == 503:
+            assert int(r.headers["retry-after"]) >= 1 and r.json()["reason"] == "queue_full", r.text
+    assert app.state.batcher.queue_depth == 0 and len(app.state.sessions) == 2  # the places were given back
+    assert app.state.batcher.close(10)
+
+
 def sample(text: str, name: str, **labels) -> float:
     for family in text_string_to_metric_families(text):
         for s in family.samples:
