@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import ipaddress
 import logging
 import os
@@ -98,8 +99,9 @@ def main(argv: list[str] | None = None) -> None:
     def bad_flag(error: SettingError) -> None:
         parser.error(f"--{error.name.replace('_', '-')} is {error.value!r}; it must be {error.constraint}")
 
-    try:
-        settings = Settings(
+    try:  # the flags over the environment's settings: those without a flag (VRD_INTER_OP_THREADS, VRD_WARMUP) too
+        settings = dataclasses.replace(
+            defaults,
             max_agents=opts.max_agents,
             max_polylines=opts.max_polylines,
             max_body_bytes=opts.max_body_bytes,

@@ -473,6 +473,29 @@ def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tm
     assert capsys.readouterr().err.splitlines()[-1] == f"vrd serve: error: {line}"
 
 
+def test_vrd_serve_keeps_the_environments_settings_that_have_no_flag(monkeypatch, tmp_path):
+    """VRD_INTER_OP_THREADS and VRD_WARMUP (no flag of their own) were dropped by ``vrd serve``: it built its settings
+    from the flags alone, and with ``--workers N`` wrote the defaults over them for the workers."""
+    import serve.app
+    from serve.__main__ import main
+    from serve.runtime import ArtifactError
+
+    given = []
+
+    def stop(artifacts_dir, settings, api_key=None):
+        given.append(settings)
+        raise ArtifactError("stopped by the test")
+
+    monkeypatch.setattr(serve.app, "create_app", stop)
+    monkeypatch.setenv("VRD_INTER_OP_THREADS", "3")
+    monkeypatch.setenv("VRD_WARMUP", "off")
+    monkeypatch.setenv("VRD_MAX_AGENTS", "12")
+    with pytest.raises(SystemExit):
+        main(["--artifacts", str(tmp_path), "--max-queue", "5"])
+    [settings] = given
+    assert (settings.inter_op_threads, settings.warmup, settings.max_agents, settings.max_queue) == (3, False, 12, 5)
+
+
 def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
     with pytest.raises(ValueError, match=r"^\$VRD_MAX_QUEUE is '0'; it must be at least 1$"):
         Settings.from_env({"VRD_MAX_QUEUE": "0"})
