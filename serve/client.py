@@ -25,7 +25,9 @@ STATE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_
 
 
 def _points(polyline: list[dict]) -> list[list[float]]:
-    return [[float(p["x"]), float(p["y"]), float(p.get("z", 0.0))] for p in polyline]
+    # The values as the JSON gives them, not float()'s: the request's validation then refuses a string or a boolean
+    # where a number goes (float() read "3" as 3.0 and true as 1.0), naming the point.
+    return [[p["x"], p["y"], p.get("z", 0.0)] for p in polyline]
 
 
 def av2_map_lanes(vector_map: dict) -> tuple[list[dict], list[dict]]:

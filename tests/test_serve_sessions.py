@@ -162,6 +162,12 @@ def test_a_frame_answered_503_still_counts(client, monkeypatch):
     ({"lane_segments": {}, "pedestrian_crossings": {"9": {"id": 9, "edge1": [{"x": 0, "y": 0}],
                                                           "edge2": [{"x": 0, "y": 0}, {"x": 1, "y": 0, "z": 2e7}]}}},
      ["body", "av2_map", "pedestrian_crossings", "9", "edge2", 1, "z"]),
+    ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": [{"x": "3", "y": 0}],
+                              "right_lane_boundary": [{"x": 0, "y": 3}]}}},
+     ["body", "av2_map", "lane_segments", "7", "left_lane_boundary", 0, "x"]),  # once read as 3.0
+    ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": [{"x": 0, "y": 0}],
+                              "right_lane_boundary": [{"x": 0, "y": 3, "z": True}]}}},
+     ["body", "av2_map", "lane_segments", "7", "right_lane_boundary", 0, "z"]),  # once read as 1.0
 ])
 def test_a_bad_av2_map_is_a_422_located_in_the_map(client, av2_map, loc):
     response = client.post("/v1/sessions", json={"av2_map": av2_map})
