@@ -25,9 +25,11 @@ def load_api_key(api_key_file: str | Path | None = None, environ=None) -> str | 
     environ = os.environ if environ is None else environ
     if api_key_file:
         try:
-            key = Path(api_key_file).read_text().strip()
-        except OSError as error:
+            lines = Path(api_key_file).read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError) as error:
             raise ValueError(f"cannot read the API key file {api_key_file}: {error}") from error
+        # The first line: a key with the lines after it could never match, since a header holds no newline.
+        key = lines[0].strip() if lines else ""
         if not key:
             raise ValueError(f"the API key file {api_key_file} is empty")
         return key

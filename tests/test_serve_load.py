@@ -369,6 +369,11 @@ def test_api_key(export_artifacts, tmp_path, monkeypatch):
     assert load_api_key(None, environ={}) is None
     with pytest.raises(ValueError, match="empty"):
         load_api_key(None, environ={"VRD_API_KEY": " "})
+    key_file.write_text("first-line\nsecond line\n")  # once the whole file: a key no header could carry
+    assert load_api_key(key_file, environ={}) == "first-line"
+    key_file.write_bytes(b"\xff\xfekey")  # once UnicodeDecodeError's message alone, naming no file
+    with pytest.raises(ValueError, match=f"^cannot read the API key file {key_file}: 'utf-8' codec can't decode"):
+        load_api_key(key_file, environ={})
     monkeypatch.setenv("VRD_API_KEY", "env-key")
     with TestClient(create_app(export_artifacts, Settings(warmup=False))) as from_env:
         assert from_env.get("/v1/model").status_code == 401
