@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import ipaddress
 import logging
+import math
 import os
 import sys
 
@@ -121,6 +122,8 @@ def main(argv: list[str] | None = None) -> None:
         )
     except SettingError as error:
         bad_flag(error)
+    # uvicorn's wait for in-flight requests at shutdown, whole seconds: 0 would cancel them at once.
+    graceful_s = max(1, math.ceil(settings.drain_timeout_s))
     configure_logging()
     if not is_loopback(opts.host):
         logging.getLogger("serve").warning(
@@ -143,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
         if api_key:
             os.environ[API_KEY_ENV] = api_key
         uvicorn.run("serve.app:create_app", factory=True, host=opts.host, port=opts.port, workers=opts.workers,
-                    log_level=opts.log_level, access_log=False, timeout_graceful_shutdown=int(opts.drain_timeout_s))
+                    log_level=opts.log_level, access_log=False, timeout_graceful_shutdown=graceful_s)
         return
     try:
         app = create_app(opts.artifacts, settings, api_key=api_key or "")
@@ -152,7 +155,7 @@ def main(argv: list[str] | None = None) -> None:
     except SettingError as error:
         bad_flag(error)
     config = uvicorn.Config(app, host=opts.host, port=opts.port, log_level=opts.log_level, access_log=False,
-                            timeout_graceful_shutdown=max(1, int(opts.drain_timeout_s)))
+                            timeout_graceful_shutdown=graceful_s)
     DrainingServer(config, app.state.lifecycle, opts.shutdown_delay_s).run()
 
 

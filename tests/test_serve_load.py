@@ -501,6 +501,41 @@ def test_vrd_serve_keeps_the_environments_settings_that_have_no_flag(monkeypatch
     assert (settings.inter_op_threads, settings.warmup, settings.max_agents, settings.max_queue) == (3, False, 12, 5)
 
 
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_the_drain_timeout_reaches_uvicorn_rounded_up(workers, monkeypatch, tmp_path):
+    """uvicorn cancels the requests still running after ``timeout_graceful_shutdown`` (whole seconds). With
+    ``--workers N`` it was int(--drain-timeout-s): 0.5 s gave 0, which cancelled admitted requests at SIGTERM at once."""
+    import os
+
+    import uvicorn
+
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    given = {}
+
+    class App:
+        class state:
+            lifecycle = None
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            given["timeout_graceful_shutdown"] = config.timeout_graceful_shutdown
+
+        def run(self):
+            pass
+
+    monkeypatch.setattr(os, "environ", dict(os.environ))  # the workers' settings go to the environment
+    monkeypatch.setattr(serve.app, "load_runtime", lambda *args: None)
+    monkeypatch.setattr(serve.app, "create_app", lambda *args, **kwargs: App())
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    monkeypatch.setattr(uvicorn, "run", lambda *args, **kwargs: given.update(kwargs))
+    for drain, expected in (("0.5", 1), ("2.5", 3), ("0", 1)):
+        main(["--artifacts", str(tmp_path), "--workers", workers, "--drain-timeout-s", drain])
+        assert given["timeout_graceful_shutdown"] == expected, drain
+
+
 def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
     with pytest.raises(ValueError, match=r"^\$VRD_MAX_QUEUE is '0'; it must be at least 1$"):
         Settings.from_env({"VRD_MAX_QUEUE": "0"})
