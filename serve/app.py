@@ -59,6 +59,7 @@ from serve.runtime import ArtifactError, InputSettings, Runtime, encoder_inputs
 from serve.scene_view import scene_view
 from serve.schemas import (
     MAX_COORDINATE_M,
+    Av2ForecastResponse,
     ErrorBody,
     ForecastRequest,
     ForecastResponse,
@@ -739,7 +740,7 @@ def create_app(
             np.flatnonzero(scene.agent_history_mask[:, -1]), {"scenario_id": body.scenario_id, "horizon_s": body.horizon_s},
         )
 
-    @app.post("/v1/forecast/av2", response_model=ForecastResponse, responses=_responses(*_COMMON, 422, 503))
+    @app.post("/v1/forecast/av2", response_model=Av2ForecastResponse, responses=_responses(*_COMMON, 422, 503))
     async def forecast_av2(
         request: Request,
         scenario: UploadFile = File(..., description="the scenario parquet (scenario_<id>.parquet)"),

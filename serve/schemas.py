@@ -298,6 +298,34 @@ class ForecastResponse(BaseModel):
     timing_ms: dict
 
 
+class SceneAgent(BaseModel):
+    id: str
+    type: str = Field(description="an AgentType name in lower case")
+    is_ego: bool
+    scored: bool
+    history: list[tuple[float, float]] = Field(description="the observed rows' [x, y], oldest first, city frame")
+
+
+class ScenePolyline(BaseModel):
+    type: str = Field(description="a PolylineType name in lower case")
+    points: list[tuple[float, float]]
+
+
+class SceneView(BaseModel):
+    """What ``POST /v1/forecast/av2`` read from the upload (``include_scene``): see :func:`serve.scene_view.scene_view`."""
+
+    agents: list[SceneAgent]
+    map: list[ScenePolyline]
+
+
+class Av2ForecastResponse(ForecastResponse):
+    """The answer of ``POST /v1/forecast/av2``: a forecast, AV2's scored tracks and, on request, what was read."""
+
+    scored_track_ids: list[str] = Field(description="the parquet's scored and focal tracks")
+    scene: Optional[SceneView] = Field(default=None, description="with include_scene=true: the histories, types and "
+                                                                 "map that were read")
+
+
 class ValidationIssue(BaseModel):
     loc: list[Union[str, int]]
     msg: str

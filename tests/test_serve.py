@@ -484,6 +484,15 @@ def test_av2_upload_on_the_real_scenario(client, real_av2_dir):
     response = client.post("/v1/forecast/av2", files=files, data={"num_worlds": "2", "horizon_s": "6.0"})
     assert response.status_code == 200, response.text
     out = response.json()
+    with_scene = client.post("/v1/forecast/av2", files=files, data={"horizon_s": "0.5", "include_scene": "true"}).json()
+    # Every field the answer holds is in the schema the OpenAPI document gives (once scored_track_ids and scene were not).
+    schema = client.get("/openapi.json").json()
+    answer = schema["paths"]["/v1/forecast/av2"]["post"]["responses"]["200"]["content"]["application/json"]["schema"]
+    documented = schema["components"]["schemas"][answer["$ref"].rsplit("/", 1)[1]]["properties"]
+    assert set(out) | set(with_scene) <= set(documented) and {"scored_track_ids", "scene"} <= set(with_scene)
+    scene = schema["components"]["schemas"]["SceneView"]["properties"]
+    assert set(with_scene["scene"]) <= set(scene)
+    assert set(with_scene["scene"]["agents"][0]) <= set(schema["components"]["schemas"]["SceneAgent"]["properties"])
     tracks = read_tracks(parquet)
     present = set(tracks.track_ids[tracks.valid[:, PRESENT_INDEX]].tolist())
     scored = set(tracks.track_ids[np.isin(tracks.category, (2, 3)) & tracks.valid[:, PRESENT_INDEX]].tolist())
