@@ -811,14 +811,20 @@ def create_app(
             content={"session_id": session.session_id, "expires_at": round(sessions.wall_expiry(session), 3)},
         )
 
+    def parse_frame(raw: bytes, arrived: float) -> ObserveRequest:
+        """A frame's body, parsed on the featurizing thread: on the event loop, an 8 MB body (tens of thousands of
+        agents, refused only once parsed) held every other request and probe for about a second. Parsed as the other
+        JSON routes parse: a body that is not JSON (not UTF-8, nested too deep) is a 422 saying why, where FastAPI's
+        own body parsing answered 400 "There was an error parsing the body"."""
+        batcher.check_deadline(arrived)  # it waited past its timeout for the thread: not parsed, so not recorded
+        return _parse(ObserveRequest, raw)
+
     @app.post("/v1/sessions/{session_id}/observe", response_model=ForecastResponse,
               openapi_extra=_request_body_schema("ObserveRequest"), responses=_responses(*_COMMON, 404, 422, 503))
     async def observe(request: Request, session_id: str):
         """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
         started, arrived = time.perf_counter(), request.state.arrived
-        # Parsed as the other JSON routes parse: a body that is not JSON (not UTF-8, nested too deep) is a 422
-        # saying why, where FastAPI's own body parsing answered 400 "There was an error parsing the body".
-        frame = _parse(ObserveRequest, await read_body(request))
+        frame = await on_cpu(parse_frame, await read_body(request), arrived)
         session = sessions.get(session_id)
         check_scene_options(limits, frame, len(frame.agents), 0)
         # Recorded before admission, so that a frame answered 503 still counts: the window's rows are 10 Hz ticks,

@@ -175,6 +175,30 @@ def test_a_bad_av2_map_is_a_422_located_in_the_map(client, av2_map, loc):
     assert [e["loc"] for e in response.json()["detail"]] == [loc]
 
 
+def test_a_frame_is_parsed_off_the_event_loop(client, monkeypatch):
+    """A frame's body is parsed on the featurizing thread: on the event loop, an 8 MB frame of tens of thousands of
+    agents (refused only once parsed) held every other request and probe for about a second."""
+    import threading
+
+    import serve.app
+    from serve.schemas import ObserveRequest
+
+    parse, threads = serve.app._parse, []
+
+    def recording(model, raw):
+        if model is ObserveRequest:
+            threads.append(threading.current_thread().name)
+        return parse(model, raw)
+
+    monkeypatch.setattr(serve.app, "_parse", recording)
+    session_id = client.post("/v1/sessions", json={}).json()["session_id"]
+    frame = {"agents": [{"id": "AV", "is_ego": True, "state": [0, 0, 0, 8, 0]}], "horizon_s": 0.5}
+    assert client.post(f"/v1/sessions/{session_id}/observe", json=frame).status_code == 200
+    assert client.post(f"/v1/sessions/{session_id}/observe", content=b"{").status_code == 422
+    assert len(threads) == 2 and all(name.startswith("vrd-featurize") for name in threads), threads
+    client.delete(f"/v1/sessions/{session_id}")
+
+
 @pytest.mark.parametrize("raw", [b"\x1f\x8b\x08\x00 gzip", b"[" * 5000, b"{"], ids=["not utf-8", "too deep", "cut"])
 def test_a_frame_that_is_not_json_is_a_422_saying_so(client, raw):
     """As on the other JSON routes (FastAPI's own body parsing once answered 400 "There was an error parsing the
