@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import ipaddress
 import logging
+import math
 import os
 import sys
 
@@ -20,8 +22,14 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def cannot_start(error: Exception) -> None:
+    """Stop ``vrd serve`` with one line saying why (exit status 2), not a traceback."""
+    print(f"vrd serve: cannot start: {error}", file=sys.stderr)
+    raise SystemExit(2) from None
+
+
 def main(argv: list[str] | None = None) -> None:
-    from serve.app import ARTIFACTS_ENV, Settings, configure_logging, create_app
+    from serve.app import ARTIFACTS_ENV, Settings, SettingError, configure_logging, create_app, load_runtime
     from serve.auth import API_KEY_ENV, load_api_key
     from serve.runtime import ArtifactError
 
@@ -56,7 +64,8 @@ def main(argv: list[str] | None = None) -> None:
                              "(0: on the featurize thread)")
     parser.add_argument("--max-sessions", type=int, default=defaults.max_sessions)
     parser.add_argument("--max-session-bytes", type=int, default=defaults.max_session_bytes,
-                        help="bytes the open sessions' maps may hold together (as arrays); past it, 503")
+                        help="bytes the open sessions' maps, and their windows at their most, may hold together "
+                             "(as arrays); past it, 503")
     parser.add_argument("--session-ttl-s", type=float, default=defaults.session_ttl_s)
     parser.add_argument("--drain-timeout-s", type=float, default=defaults.drain_timeout_s,
                         help="on SIGTERM, how long admitted requests may take to finish")
@@ -69,6 +78,12 @@ def main(argv: list[str] | None = None) -> None:
     opts = parser.parse_args(argv)
     if not opts.artifacts:
         parser.error(f"--artifacts is required (or set {ARTIFACTS_ENV})")
+    if not 0 <= opts.port <= 65535:
+        parser.error(f"--port is {opts.port}; it must be 0 to 65535")
+    if opts.workers < 1:
+        parser.error(f"--workers is {opts.workers}; it must be at least 1")
+    if not 0 <= opts.shutdown_delay_s < float("inf"):
+        parser.error(f"--shutdown-delay-s is {opts.shutdown_delay_s}; it must be a finite number at least 0")
     if opts.workers > 1 and opts.shutdown_delay_s > 0:
         # uvicorn's own supervisor runs the workers: SIGTERM stops them at once, with no delay and no failing /readyz.
         parser.error("--shutdown-delay-s works with one worker only (--workers 1): uvicorn's worker processes stop "
@@ -82,24 +97,33 @@ def main(argv: list[str] | None = None) -> None:
 
     from serve.lifecycle import DrainingServer
 
-    settings = Settings(
-        max_agents=opts.max_agents,
-        max_polylines=opts.max_polylines,
-        max_body_bytes=opts.max_body_bytes,
-        intra_op_threads=opts.intra_op_threads,
-        allow_spinning=opts.allow_spinning,
-        max_batch_size=opts.max_batch_size,
-        max_batch_wait_ms=opts.max_batch_wait_ms,
-        max_queue=opts.max_queue,
-        queue_timeout_ms=opts.queue_timeout_ms,
-        featurize_threads=opts.featurize_threads,
-        featurize_processes=opts.featurize_processes,
-        max_sessions=opts.max_sessions,
-        max_session_bytes=opts.max_session_bytes,
-        session_ttl_s=opts.session_ttl_s,
-        drain_timeout_s=opts.drain_timeout_s,
-        docs=opts.docs,
-    )
+    def bad_flag(error: SettingError) -> None:
+        parser.error(f"--{error.name.replace('_', '-')} is {error.value!r}; it must be {error.constraint}")
+
+    try:  # the flags over the environment's settings: those without a flag (VRD_INTER_OP_THREADS, VRD_WARMUP) too
+        settings = dataclasses.replace(
+            defaults,
+            max_agents=opts.max_agents,
+            max_polylines=opts.max_polylines,
+            max_body_bytes=opts.max_body_bytes,
+            intra_op_threads=opts.intra_op_threads,
+            allow_spinning=opts.allow_spinning,
+            max_batch_size=opts.max_batch_size,
+            max_batch_wait_ms=opts.max_batch_wait_ms,
+            max_queue=opts.max_queue,
+            queue_timeout_ms=opts.queue_timeout_ms,
+            featurize_threads=opts.featurize_threads,
+            featurize_processes=opts.featurize_processes,
+            max_sessions=opts.max_sessions,
+            max_session_bytes=opts.max_session_bytes,
+            session_ttl_s=opts.session_ttl_s,
+            drain_timeout_s=opts.drain_timeout_s,
+            docs=opts.docs,
+        )
+    except SettingError as error:
+        bad_flag(error)
+    # uvicorn's wait for in-flight requests at shutdown, whole seconds: 0 would cancel them at once.
+    graceful_s = max(1, math.ceil(settings.drain_timeout_s))
     configure_logging()
     if not is_loopback(opts.host):
         logging.getLogger("serve").warning(
@@ -107,6 +131,14 @@ def main(argv: list[str] | None = None) -> None:
             + ("" if api_key else f" and asks for no API key (set ${API_KEY_ENV} or --api-key-file)")
         )
     if opts.workers > 1:
+        # Checked here once, as one worker checks them: a worker that cannot load them prints a traceback, and
+        # uvicorn's supervisor starts it again, for ever.
+        try:
+            load_runtime(opts.artifacts, settings)
+        except ArtifactError as error:
+            cannot_start(error)
+        except SettingError as error:
+            bad_flag(error)
         # Each worker builds its own app from the environment (sessions live in one worker: route by session id).
         os.environ[ARTIFACTS_ENV] = str(opts.artifacts)
         for name, value in vars(settings).items():
@@ -114,15 +146,16 @@ def main(argv: list[str] | None = None) -> None:
         if api_key:
             os.environ[API_KEY_ENV] = api_key
         uvicorn.run("serve.app:create_app", factory=True, host=opts.host, port=opts.port, workers=opts.workers,
-                    log_level=opts.log_level, access_log=False, timeout_graceful_shutdown=int(opts.drain_timeout_s))
+                    log_level=opts.log_level, access_log=False, timeout_graceful_shutdown=graceful_s)
         return
     try:
         app = create_app(opts.artifacts, settings, api_key=api_key or "")
     except ArtifactError as error:
-        print(f"vrd serve: cannot start: {error}", file=sys.stderr)
-        raise SystemExit(2) from None
+        cannot_start(error)
+    except SettingError as error:
+        bad_flag(error)
     config = uvicorn.Config(app, host=opts.host, port=opts.port, log_level=opts.log_level, access_log=False,
-                            timeout_graceful_shutdown=max(1, int(opts.drain_timeout_s)))
+                            timeout_graceful_shutdown=graceful_s)
     DrainingServer(config, app.state.lifecycle, opts.shutdown_delay_s).run()
 
 

@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import re
 import sys
@@ -58,6 +59,7 @@ from serve.runtime import ArtifactError, InputSettings, Runtime, encoder_inputs
 from serve.scene_view import scene_view
 from serve.schemas import (
     MAX_COORDINATE_M,
+    Av2ForecastResponse,
     ErrorBody,
     ForecastRequest,
     ForecastResponse,
@@ -68,7 +70,7 @@ from serve.schemas import (
     check_near_ego,
     first_unphysical_row,
 )
-from serve.sessions import SessionNotFound, SessionStore
+from serve.sessions import WINDOW_ROW_BYTES, SessionNotFound, SessionStore, window_bytes
 
 ARTIFACTS_ENV = "VRD_ARTIFACTS"
 log = logging.getLogger("serve")
@@ -86,6 +88,24 @@ _EGO_PLAN = TypeAdapter(Annotated[_EGO_PLAN_FIELD.annotation, _EGO_PLAN_FIELD])
 
 #: How a boolean ``VRD_<NAME>`` may be spelled (any case).
 _TRUE_WORDS, _FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
+#: Each numeric setting's lower bound and whether the bound itself is allowed (the others are booleans). Past them
+#: the server would start and then refuse or fail every request (a queue timeout of 0 answers every request 503; a
+#: session TTL of 0 expires every session at once), or it would fail half-built (no featurizing thread).
+_LOWER_BOUNDS = {
+    "max_agents": (1, True), "max_polylines": (0, True), "max_body_bytes": (1, True),
+    "intra_op_threads": (0, True), "inter_op_threads": (0, True),  # 0: onnxruntime's default, all cores
+    "max_batch_size": (1, True), "max_batch_wait_ms": (0, True), "max_queue": (1, True), "queue_timeout_ms": (0, False),
+    "max_sessions": (1, True), "max_session_bytes": (0, True), "session_ttl_s": (0, False),
+    "drain_timeout_s": (0, True), "featurize_threads": (1, True), "featurize_processes": (0, True),
+}
+
+
+class SettingError(ValueError):
+    """A setting outside its bounds: its ``name``, ``value`` and the ``constraint`` it breaks."""
+
+    def __init__(self, name: str, value, constraint: str):
+        super().__init__(f"{name} is {value!r}; it must be {constraint}")
+        self.name, self.value, self.constraint = name, value, constraint
 
 
 @dataclass
@@ -106,10 +126,12 @@ class Settings:
     max_batch_wait_ms: float = BatchSettings.max_batch_wait_ms
     max_queue: int = BatchSettings.max_queue
     queue_timeout_ms: float = BatchSettings.queue_timeout_ms
-    #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays may hold
-    #: together, and the idle time before one expires. A real AV2 map's arrays are a fifth of its JSON (19 KB of
-    #: 100 KB), but a body of short numbers (``[0,0],``: 6 bytes a point, 24 as float64 x, y, z) is a quarter of
-    #: them: an 8 MB body (the limit) can hold 32 MB, so the default fits 16 of those or thousands of real maps.
+    #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays and their
+    #: windows at their most may hold together, and the idle time before one expires. A window at its most is 40
+    #: frames of ``max_agents`` agents, 56 bytes each: 573,440 bytes at 256 agents, 140 MiB for 256 sessions. A real
+    #: AV2 map's arrays are a fifth of its JSON (19 KB of 100 KB), but a body of short numbers (``[0,0],``: 6 bytes a
+    #: point, 24 as float64 x, y, z) is a quarter of them: an 8 MiB body (the limit) can hold 32 MiB, so the
+    #: default fits 15 of those with their windows, or 256 sessions (``max_sessions``) of real maps.
     max_sessions: int = 256
     max_session_bytes: int = 512 * 1024 * 1024
     session_ttl_s: float = 60.0
@@ -125,6 +147,15 @@ class Settings:
     #: from a CDN, which a deployment without internet cannot reach. ``/openapi.json`` is always served.
     docs: bool = False
 
+    def __post_init__(self):
+        kinds = {f.name: type(f.default) for f in fields(self)}
+        for name, (low, inclusive) in _LOWER_BOUNDS.items():
+            value = getattr(self, name)
+            finite = not isinstance(value, float) or math.isfinite(value)
+            if not (finite and (value >= low if inclusive else value > low)):  # NaN fails both comparisons
+                kind = "a finite number " if kinds[name] is float else ""
+                raise SettingError(name, value, f"{kind}{'at least' if inclusive else 'above'} {low}")
+
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
 
@@ -135,7 +166,8 @@ class Settings:
         Raises
         ------
         ValueError
-            If a variable's value is not of its setting's kind, naming the variable and the value.
+            If a variable's value is not of its setting's kind or outside its bounds, naming the variable and the
+            value.
         """
         environ = os.environ if environ is None else environ
         values = {}
@@ -152,7 +184,11 @@ class Settings:
                 values[f.name] = word in _TRUE_WORDS if kind is bool else kind(raw)
             except ValueError:
                 raise ValueError(f"${name} is {raw!r}: not {'an integer' if kind is int else 'a number'}") from None
-        return cls(**values)
+        try:
+            return cls(**values)
+        except SettingError as error:
+            raise ValueError(f"$VRD_{error.name.upper()} is {environ[f'VRD_{error.name.upper()}']!r}; it must be "
+                             f"{error.constraint}") from None
 
 
 class FastJSONResponse(JSONResponse):
@@ -456,6 +492,30 @@ def _responses(*statuses: int) -> dict:
 _COMMON = (400, 401, 413)
 
 
+def load_runtime(artifacts_dir: str | Path, settings: Settings) -> Runtime:
+    """The artifacts' graphs in onnxruntime, checked (manifest, files, sha256, inputs and outputs) and, with
+    ``settings.warmup``, run once on a tiny scene.
+
+    Raises
+    ------
+    ArtifactError
+        If the artifacts cannot be served (see :class:`serve.runtime.Runtime` and :func:`_warmup`).
+    SettingError
+        If ``max_session_bytes`` cannot hold one session's window for these artifacts' history steps.
+    """
+    runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads,
+                      allow_spinning=settings.allow_spinning)
+    steps = runtime.inputs.num_history_steps
+    window = window_bytes(steps, settings.max_agents)
+    if settings.max_session_bytes < window:  # no session could ever open
+        raise SettingError("max_session_bytes", settings.max_session_bytes,
+                           f"at least one session's window at its most ({steps} frames of max_agents "
+                           f"{settings.max_agents}, {WINDOW_ROW_BYTES} bytes each: {window})")
+    if settings.warmup:
+        _warmup(runtime)
+    return runtime
+
+
 def create_app(
     artifacts_dir: str | Path | None = None, settings: Settings | None = None, api_key: str | None = None
 ) -> FastAPI:
@@ -471,10 +531,8 @@ def create_app(
         raise ArtifactError(f"no artifacts folder: pass artifacts_dir or set {ARTIFACTS_ENV}")
     api_key = api_key if api_key is not None else load_api_key()
     configure_logging()
-    runtime = Runtime(artifacts_dir, settings.intra_op_threads, settings.inter_op_threads,
-                      allow_spinning=settings.allow_spinning)
+    runtime = load_runtime(artifacts_dir, settings)
     if settings.warmup:
-        _warmup(runtime)
         try:  # the AV2 route's readers, imported now rather than on its first request (~2 s)
             import av2.map.map_api  # noqa: F401
 
@@ -485,14 +543,12 @@ def create_app(
     lifecycle = Lifecycle()
     metrics = Metrics()
     sessions = SessionStore(settings.max_sessions, settings.session_ttl_s, runtime.inputs.num_history_steps,
-                            on_reject=metrics.reject, max_bytes=settings.max_session_bytes)
+                            settings.max_agents, on_reject=metrics.reject, max_bytes=settings.max_session_bytes)
     batcher = Batcher(runtime, settings.batch_settings(), on_batch=metrics.observe_batch, on_reject=metrics.reject)
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
     metrics.sessions_open.set_function(lambda: len(sessions))
     metrics.session_bytes.set_function(lambda: sessions.nbytes)
     batcher.start()  # the only thread that runs the graphs from here on
-    if settings.featurize_threads < 1:
-        raise ValueError("featurize_threads must be at least 1")
     cpu_pool = ThreadPoolExecutor(settings.featurize_threads, thread_name_prefix="vrd-featurize")
     limits = RequestLimits.of(runtime, settings)
     featurizer = FeaturizePool(settings.featurize_processes, limits, cpu_pool)
@@ -684,7 +740,7 @@ def create_app(
             np.flatnonzero(scene.agent_history_mask[:, -1]), {"scenario_id": body.scenario_id, "horizon_s": body.horizon_s},
         )
 
-    @app.post("/v1/forecast/av2", response_model=ForecastResponse, responses=_responses(*_COMMON, 422, 503))
+    @app.post("/v1/forecast/av2", response_model=Av2ForecastResponse, responses=_responses(*_COMMON, 422, 503))
     async def forecast_av2(
         request: Request,
         scenario: UploadFile = File(..., description="the scenario parquet (scenario_<id>.parquet)"),
@@ -722,7 +778,8 @@ def create_app(
         )
 
     # --- streaming sessions ----------------------------------------------------------------------------------------
-    def prepare_session_map(raw: bytes):
+    def prepare_session_map(raw: bytes, arrived: float):
+        batcher.check_deadline(arrived)  # as every route: no work on a request that waited past its timeout
         body = _parse(SessionCreate, raw)
         map_field = ("body", "lanes")
         if body.av2_map is not None:
@@ -732,8 +789,10 @@ def create_app(
         if len(body.lanes) + len(body.crosswalks) > settings.max_polylines:
             raise RequestError(map_field, f"more than {settings.max_polylines} lanes and crosswalks")
         session_map = MapArrays.of(body)
-        if session_map.nbytes > settings.max_session_bytes:  # it would never fit, however many sessions end: not a 503
-            raise RequestError(map_field, f"the map takes {session_map.nbytes} bytes as arrays, more than the "
+        # It would never fit, however many sessions end: not a 503.
+        if session_map.nbytes + sessions.window_bytes > settings.max_session_bytes:
+            raise RequestError(map_field, f"the map takes {session_map.nbytes} bytes as arrays, and the session's "
+                                          f"window up to {sessions.window_bytes}: more than the "
                                           f"{settings.max_session_bytes} bytes all sessions may hold")
         return session_map
 
@@ -741,21 +800,31 @@ def create_app(
               openapi_extra=_request_body_schema("SessionCreate"), responses=_responses(*_COMMON, 422, 503))
     async def create_session(request: Request):
         """Open a session on a map (parsed and prepared once); frames then go to ``/v1/sessions/{id}/observe``."""
-        session_map = await on_cpu(prepare_session_map, await read_body(request))
+        # A place in the queue, as a forecast takes: parsing a map takes the featurizing thread, and requests
+        # waiting for it beyond the queue's bound are turned away with a 503 rather than left to wait without end.
+        with admitted():
+            raw = await read_body(request)
+            session_map = await on_cpu(prepare_session_map, raw, request.state.arrived)
         session = sessions.create(session_map)
         return JSONResponse(
             status_code=201,
             content={"session_id": session.session_id, "expires_at": round(sessions.wall_expiry(session), 3)},
         )
 
+    def parse_frame(raw: bytes, arrived: float) -> ObserveRequest:
+        """A frame's body, parsed on the featurizing thread: on the event loop, an 8 MB body (tens of thousands of
+        agents, refused only once parsed) held every other request and probe for about a second. Parsed as the other
+        JSON routes parse: a body that is not JSON (not UTF-8, nested too deep) is a 422 saying why, where FastAPI's
+        own body parsing answered 400 "There was an error parsing the body"."""
+        batcher.check_deadline(arrived)  # it waited past its timeout for the thread: not parsed, so not recorded
+        return _parse(ObserveRequest, raw)
+
     @app.post("/v1/sessions/{session_id}/observe", response_model=ForecastResponse,
               openapi_extra=_request_body_schema("ObserveRequest"), responses=_responses(*_COMMON, 404, 422, 503))
     async def observe(request: Request, session_id: str):
         """Append one 10 Hz frame to the session's 4 s window and forecast the agents in it."""
         started, arrived = time.perf_counter(), request.state.arrived
-        # Parsed as the other JSON routes parse: a body that is not JSON (not UTF-8, nested too deep) is a 422
-        # saying why, where FastAPI's own body parsing answered 400 "There was an error parsing the body".
-        frame = _parse(ObserveRequest, await read_body(request))
+        frame = await on_cpu(parse_frame, await read_body(request), arrived)
         session = sessions.get(session_id)
         check_scene_options(limits, frame, len(frame.agents), 0)
         # Recorded before admission, so that a frame answered 503 still counts: the window's rows are 10 Hz ticks,

@@ -274,6 +274,41 @@ def test_overload_over_http_is_200_or_503_with_retry_after(export_artifacts):
     assert app.state.batcher.close(10)
 
 
+def test_opening_sessions_past_the_queue_is_503_with_retry_after(export_artifacts, monkeypatch):
+    """Opening a session takes a place in the queue like a forecast: its map is parsed on the featurizing thread.
+    Once, a flood of session maps waited for that thread without bound, each holding its body, and never got a 503."""
+    import serve.app
+
+    settings = Settings(max_queue=2, queue_timeout_ms=5_000, warmup=False, featurize_processes=0)
+    app = create_app(export_artifacts, settings, api_key="")
+    release, prepare = threading.Event(), serve.app.MapArrays.of
+
+    class HeldMap(serve.app.MapArrays):
+        @classmethod
+        def of(cls, body):
+            release.wait(10)
+            return prepare(body)
+
+    monkeypatch.setattr(serve.app, "MapArrays", HeldMap)
+
+    async def flood():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
+            tasks = [asyncio.create_task(http.post("/v1/sessions", json={})) for _ in range(6)]
+            await asyncio.sleep(0.5)
+            release.set()
+            return await asyncio.gather(*tasks)
+
+    responses = asyncio.run(flood())
+    # All six arrive while the first map is being prepared: two are admitted (and opened), four are turned away.
+    assert sorted(r.status_code for r in responses) == [201] * 2 + [503] * 4
+    for r in responses:
+        if r.status_code == 503:
+            assert int(r.headers["retry-after"]) >= 1 and r.json()["reason"] == "queue_full", r.text
+    assert app.state.batcher.queue_depth == 0 and len(app.state.sessions) == 2  # the places were given back
+    assert app.state.batcher.close(10)
+
+
 def sample(text: str, name: str, **labels) -> float:
     for family in text_string_to_metric_families(text):
         for s in family.samples:
@@ -334,6 +369,11 @@ def test_api_key(export_artifacts, tmp_path, monkeypatch):
     assert load_api_key(None, environ={}) is None
     with pytest.raises(ValueError, match="empty"):
         load_api_key(None, environ={"VRD_API_KEY": " "})
+    key_file.write_text("first-line\nsecond line\n")  # once the whole file: a key no header could carry
+    assert load_api_key(key_file, environ={}) == "first-line"
+    key_file.write_bytes(b"\xff\xfekey")  # once UnicodeDecodeError's message alone, naming no file
+    with pytest.raises(ValueError, match=f"^cannot read the API key file {key_file}: 'utf-8' codec can't decode"):
+        load_api_key(key_file, environ={})
     monkeypatch.setenv("VRD_API_KEY", "env-key")
     with TestClient(create_app(export_artifacts, Settings(warmup=False))) as from_env:
         assert from_env.get("/v1/model").status_code == 401
@@ -413,6 +453,107 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
         main(["--artifacts", "unused"])
     assert stopped.value.code == 2
     assert capsys.readouterr().err.strip() == "vrd serve: error: $VRD_MAX_AGENTS is 'lots': not an integer"
+
+
+@pytest.mark.parametrize("flags, line", [
+    (["--max-batch-size", "0"], "--max-batch-size is 0; it must be at least 1"),
+    (["--featurize-threads", "0"], "--featurize-threads is 0; it must be at least 1"),
+    (["--featurize-processes", "-1"], "--featurize-processes is -1; it must be at least 0"),
+    (["--queue-timeout-ms", "0"], "--queue-timeout-ms is 0.0; it must be a finite number above 0"),
+    (["--session-ttl-s", "inf"], "--session-ttl-s is inf; it must be a finite number above 0"),
+    (["--max-batch-wait-ms", "nan"], "--max-batch-wait-ms is nan; it must be a finite number at least 0"),
+    (["--max-agents", "0"], "--max-agents is 0; it must be at least 1"),
+    (["--workers", "0"], "--workers is 0; it must be at least 1"),
+    (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
+], ids=lambda v: v[0] if isinstance(v, list) else "")
+def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tmp_path, capsys):
+    """Once a traceback (a batch size or featurizing threads of 0: the server failed half-built), or a server that
+    started and answered every request 503 (a queue timeout of 0), 404 (a session TTL of 0) or 500 (an infinite TTL
+    in Retry-After). Checked before anything loads."""
+    from serve.__main__ import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(["--artifacts", str(tmp_path / "unread"), *flags])
+    assert stopped.value.code == 2
+    assert capsys.readouterr().err.splitlines()[-1] == f"vrd serve: error: {line}"
+
+
+def test_vrd_serve_keeps_the_environments_settings_that_have_no_flag(monkeypatch, tmp_path):
+    """VRD_INTER_OP_THREADS and VRD_WARMUP (no flag of their own) were dropped by ``vrd serve``: it built its settings
+    from the flags alone, and with ``--workers N`` wrote the defaults over them for the workers."""
+    import serve.app
+    from serve.__main__ import main
+    from serve.runtime import ArtifactError
+
+    given = []
+
+    def stop(artifacts_dir, settings, api_key=None):
+        given.append(settings)
+        raise ArtifactError("stopped by the test")
+
+    monkeypatch.setattr(serve.app, "create_app", stop)
+    monkeypatch.setenv("VRD_INTER_OP_THREADS", "3")
+    monkeypatch.setenv("VRD_WARMUP", "off")
+    monkeypatch.setenv("VRD_MAX_AGENTS", "12")
+    with pytest.raises(SystemExit):
+        main(["--artifacts", str(tmp_path), "--max-queue", "5"])
+    [settings] = given
+    assert (settings.inter_op_threads, settings.warmup, settings.max_agents, settings.max_queue) == (3, False, 12, 5)
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_the_drain_timeout_reaches_uvicorn_rounded_up(workers, monkeypatch, tmp_path):
+    """uvicorn cancels the requests still running after ``timeout_graceful_shutdown`` (whole seconds). With
+    ``--workers N`` it was int(--drain-timeout-s): 0.5 s gave 0, which cancelled admitted requests at SIGTERM at once."""
+    import os
+
+    import uvicorn
+
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    given = {}
+
+    class App:
+        class state:
+            lifecycle = None
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            given["timeout_graceful_shutdown"] = config.timeout_graceful_shutdown
+
+        def run(self):
+            pass
+
+    monkeypatch.setattr(os, "environ", dict(os.environ))  # the workers' settings go to the environment
+    monkeypatch.setattr(serve.app, "load_runtime", lambda *args: None)
+    monkeypatch.setattr(serve.app, "create_app", lambda *args, **kwargs: App())
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    monkeypatch.setattr(uvicorn, "run", lambda *args, **kwargs: given.update(kwargs))
+    for drain, expected in (("0.5", 1), ("2.5", 3), ("0", 1)):
+        main(["--artifacts", str(tmp_path), "--workers", workers, "--drain-timeout-s", drain])
+        assert given["timeout_graceful_shutdown"] == expected, drain
+
+
+def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
+    with pytest.raises(ValueError, match=r"^\$VRD_MAX_QUEUE is '0'; it must be at least 1$"):
+        Settings.from_env({"VRD_MAX_QUEUE": "0"})
+
+
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_a_session_budget_under_one_window_is_refused_at_start_up(workers, export_artifacts, capsys):
+    """No session could ever open: each was a 422 blaming its map, however small."""
+    from serve.__main__ import main
+
+    with pytest.raises(SystemExit) as stopped:
+        main(["--artifacts", str(export_artifacts), "--workers", workers, "--max-agents", "10",
+              "--max-session-bytes", "1000"])
+    assert stopped.value.code == 2
+    window = 40 * 10 * (5 * 8 + 16)
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"vrd serve: error: --max-session-bytes is 1000; it must be at least one session's window at its most "
+        f"(40 frames of max_agents 10, 56 bytes each: {window})")
 
 
 def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
