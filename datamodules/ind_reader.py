@@ -17,6 +17,7 @@ import csv
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pyarrow as pa
@@ -52,19 +53,30 @@ _OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "dur
 #: them is corrupt: 1e9 made every recording a few grid steps long, so it yielded no scene and said nothing.
 FRAME_RATE_RANGE_HZ = (1.0, 240.0)
 
-#: How far (a factor either way) the frame rate that a recording's tracks imply may lie from its ``frameRate``. The
-#: tracks' own rate is exact on clean data (generated recordings: to 0.3 %, with 1 cm of white position noise too), but
-#: a tracker's velocities are smoothed and at a track's ends extrapolated: lxd-io's highD sample (the first frames of
-#: two tracks) moves 10 % less than its velocities say. 1.25 keeps a margin over that and still refuses the wrong rates
-#: that matter (a factor 2 or 10: 12.5, 50, 2.5 Hz for 25); 30 Hz for 25 passes, a 20 % error of every time.
-FRAME_RATE_TOLERANCE = 1.25
-#: Slower steps (m/s) carry no rate: a standing vehicle's step is its position noise, not its velocity.
+#: How far (a fraction either way) the frame rate that a recording's tracks imply may lie from its ``frameRate``
+#: however many tracks move: the tracks' own rate (:func:`frame_rate_from_motion`) is within 0.6 % of the true one on
+#: every generated recording (inD, rounD, exiD, highD; seeds 0-2, 10 s and 60 s; 3 cm of white position noise too),
+#: and a tracker's velocities are smoothed (lxd-io's highD sample, the first frames of two tracks, moves 10 % less than
+#: its velocities say, but a median over a recording is mostly mid-track).
+FRAME_RATE_MARGIN = 0.05
+#: How far one track's own rate may lie from the recording's: single tracks of the generated recordings imply 0.86 to
+#: 1.18 times the true rate (curving, braking, a track's ends). The tolerance is ``1 + FRAME_RATE_MARGIN +
+#: TRACK_RATE_SPREAD / sqrt(moving tracks)``: a factor 1.25 on one track (a factor 2 or 10 is still refused), 1.15 on
+#: four, 1.10 on sixteen, so 30 Hz for 25 (a factor 1.2, every time 20 % off) is refused wherever two tracks move.
+TRACK_RATE_SPREAD = 0.2
+#: Frames over which a track's displacement is compared with its speed (0.2 s at 25 Hz): over one frame a slow
+#: pedestrian's step is a few centimetres, and position noise lengthens it (3 cm of white noise made the one-frame
+#: estimate 18 % slow on a generated inD recording, mostly pedestrians); over five the noise is a fifth as large next
+#: to the step (0.6 % there) and a turn bends nothing (chord = arc to 0.1 %).
+RATE_BASELINE_FRAMES = 5
+#: Slower baselines (m/s) carry no rate: a standing vehicle's motion is its position noise, not its velocity.
 MIN_RATE_SPEED_MPS = 1.0
-#: Fewer moving steps than this (about two seconds of one agent) are too few to tell a rate: the check is skipped.
+#: Fewer moving baselines than this (about two seconds of one agent) are too few to tell a rate: the check is skipped.
 MIN_RATE_STEPS = 50
-#: The most steps the frame-rate check looks at (every k-th of a recording's).
+#: The most baselines the frame-rate check looks at (every k-th of a recording's).
 MAX_RATE_STEPS = 100_000
-#: Seconds a recording's tracks may outlast its ``duration`` (which end of a frame it counts is not in the notes).
+#: Seconds a recording's tracks may outlast its ``duration`` (which end of a frame it counts is not in the notes); a
+#: ``frameRate`` too low makes them outlast it by its factor (25 for 30 Hz: a 120 s recording spans 144 s).
 DURATION_SLACK_S = 1.0
 
 #: Location folders under ``maps/lanelets`` per inD ``locationId``, first match wins.
@@ -565,32 +577,51 @@ def check_against_meta(tracks_path: Path, tracks: Tracks, meta_path: Path, meta:
     return rows
 
 
-def frame_rate_from_motion(tracks: Tracks) -> float | None:
-    """The frame rate (Hz) at which the velocity columns, integrated over a frame, cover the positions' steps.
+class MotionRate(NamedTuple):
+    """The frame rate a recording's tracks imply, and how many tracks it was measured on."""
 
-    For each step between consecutive frames of a track (:func:`read_tracks` has checked that they are consecutive)
-    at a mean speed of at least :data:`MIN_RATE_SPEED_MPS`, the frame's duration is the distance moved over the mean
-    speed; the rate is one over their median (robust to a tracker's jumps and to the smoothing at a track's ends).
-    Speeds and distances, not signed velocities: which way each format's velocity columns point is partly inferred
-    (highD's y, LEVELX_FORMAT.md), how fast they say the agent moves is not. The steps are every k-th of the file's,
-    at most :data:`MAX_RATE_STEPS` (a median of that many is exact to far below the tolerance), so that the check
-    costs about 15 ms on a file of a million rows (1-2 % of reading it). None where fewer than :data:`MIN_RATE_STEPS`
-    steps move (velocity columns all zero, a recording of standing agents).
+    rate_hz: float
+    num_tracks: int
+
+    @property
+    def tolerance(self) -> float:
+        """The factor either way by which ``frameRate`` may differ: narrower the more tracks agree (see
+        :data:`TRACK_RATE_SPREAD`)."""
+        return 1.0 + FRAME_RATE_MARGIN + TRACK_RATE_SPREAD / np.sqrt(self.num_tracks)
+
+
+def frame_rate_from_motion(tracks: Tracks) -> MotionRate | None:
+    """The frame rate at which the velocity columns, integrated over :data:`RATE_BASELINE_FRAMES` frames, cover the
+    positions' displacement over them.
+
+    For each baseline of consecutive frames of one track (:func:`read_tracks` has checked that a track's frames are
+    consecutive) at a mean speed of at least :data:`MIN_RATE_SPEED_MPS`, a frame's duration is the distance moved
+    over the distance the speeds integrate to per frame; the rate is one over their median (robust to a tracker's
+    jumps and to the smoothing at a track's ends). Speeds and distances, not signed velocities: which way each
+    format's velocity columns point is partly inferred (highD's y, LEVELX_FORMAT.md), how fast they say the agent
+    moves is not. The baselines start at every k-th row, at most :data:`MAX_RATE_STEPS` of them (a median of that
+    many is exact to far below the tolerance), so that the check costs a few tens of ms on a file of a million rows.
+    None where fewer than :data:`MIN_RATE_STEPS` baselines move (velocity columns all zero, standing agents).
     """
-    stride = max(1, (tracks.num_rows - 1) // MAX_RATE_STEPS)
-    before = np.arange(0, tracks.num_rows - 1, stride)
-    after = before + 1
-    mean_vx = 0.5 * (tracks.vx[before] + tracks.vx[after])
-    mean_vy = 0.5 * (tracks.vy[before] + tracks.vy[after])
-    speed_sq = mean_vx * mean_vx + mean_vy * mean_vy
-    moving = (tracks.track_id[before] == tracks.track_id[after]) & (speed_sq >= MIN_RATE_SPEED_MPS**2)
+    k = RATE_BASELINE_FRAMES
+    if tracks.num_rows <= k:
+        return None
+    stride = max(1, (tracks.num_rows - k) // MAX_RATE_STEPS)
+    first = np.arange(0, tracks.num_rows - k, stride)
+    last = first + k
+    # Each step's mean speed (m/s), summed over the k steps: the distance they cover is this times a frame's duration.
+    rows = first[:, None] + np.arange(k + 1)
+    vx, vy = tracks.vx[rows], tracks.vy[rows]
+    speed_frames = np.hypot(0.5 * (vx[:, :-1] + vx[:, 1:]), 0.5 * (vy[:, :-1] + vy[:, 1:])).sum(axis=1)
+    moving = (tracks.track_id[first] == tracks.track_id[last]) & (speed_frames >= k * MIN_RATE_SPEED_MPS)
     if np.count_nonzero(moving) < MIN_RATE_STEPS:
         return None
-    before, after = before[moving], after[moving]
-    dx, dy = tracks.x[after] - tracks.x[before], tracks.y[after] - tracks.y[before]
-    # Squares keep the median's order: its square root is the median of distance / speed.
-    seconds_per_frame = float(np.sqrt(np.median((dx * dx + dy * dy) / speed_sq[moving])))
-    return 1.0 / seconds_per_frame if seconds_per_frame > 0 else None
+    first, last = first[moving], last[moving]
+    distance = np.hypot(tracks.x[last] - tracks.x[first], tracks.y[last] - tracks.y[first])
+    seconds_per_frame = float(np.median(distance / speed_frames[moving]))
+    if not seconds_per_frame > 0:
+        return None
+    return MotionRate(1.0 / seconds_per_frame, len(np.unique(tracks.track_id[first])))
 
 
 def check_frame_rate(meta_path: Path, meta: RecordingMeta, tracks_path: Path, tracks: Tracks) -> None:
@@ -606,17 +637,19 @@ def check_frame_rate(meta_path: Path, meta: RecordingMeta, tracks_path: Path, tr
     fix = "set frameRate to the rate the recording was filmed at (levelX records at 25 Hz)"
     implied = frame_rate_from_motion(tracks)
     if implied is not None:
-        if not 1.0 / FRAME_RATE_TOLERANCE <= stated / implied <= FRAME_RATE_TOLERANCE:
+        tolerance = implied.tolerance
+        if not 1.0 / tolerance <= stated / implied.rate_hz <= tolerance:
             raise DataError(
                 meta_path, f"row 1 (line 2): frameRate {stated:g} Hz disagrees with {tracks_path.name}, whose "
-                f"positions move between frames as far as its xVelocity, yVelocity say at {implied:.3g} Hz; {fix} "
+                f"positions move between frames as far as its xVelocity, yVelocity say at {implied.rate_hz:.3g} Hz "
+                f"(measured on {implied.num_tracks} moving tracks, which allow a factor {tolerance:.3g}); {fix} "
                 f"(or, if it is right, the velocity columns are not the positions' speed in m/s)"
             )
         return
     if not meta.duration > 0:
         return
     frames = int(tracks.frame.max() - tracks.frame.min()) + 1
-    if frames / stated > meta.duration * FRAME_RATE_TOLERANCE + DURATION_SLACK_S:
+    if frames / stated > meta.duration + DURATION_SLACK_S:
         raise DataError(
             meta_path, f"row 1 (line 2): frameRate {stated:g} Hz disagrees with duration {meta.duration:g} s: "
             f"{tracks_path.name} spans {frames} frames, {frames / stated:.4g} s at {stated:g} Hz, so the rate is at "

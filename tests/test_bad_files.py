@@ -389,25 +389,71 @@ def _add_position_noise(root: Path, name: str, sigma_m: float) -> None:
     _edit_csv(_data(root, f"{prefix}_tracks.csv"), noisy)
 
 
-def _motion_problem(stated: float, tracks_name: str) -> str:
-    return (
-        f"row 1 (line 2): frameRate {stated:g} Hz disagrees with {tracks_name}, whose positions move between frames "
-        f"as far as its xVelocity, yVelocity say at {GENERATED_HZ:g} Hz; set frameRate to the rate the recording was "
-        f"filmed at (levelX records at 25 Hz) (or, if it is right, the velocity columns are not the positions' speed "
-        f"in m/s)"
+def _assert_motion_problem(error: DataError, path: Path, stated: float, true_hz: float, max_tracks: int) -> None:
+    """``error`` names ``path``, the stated rate, the rate the tracks imply (``true_hz`` to 1 %), and the tolerance
+    that the number of moving tracks it names allows (1.05 + 0.2 / sqrt(tracks), at most all of the file's)."""
+    from datamodules.ind_reader import FRAME_RATE_MARGIN, TRACK_RATE_SPREAD
+
+    assert error.path == str(path)
+    match = re.fullmatch(
+        rf"row 1 \(line 2\): frameRate {stated:g} Hz disagrees with {re.escape(Path(path).name[:2])}_tracks\.csv, "
+        r"whose positions move between frames as far as its xVelocity, yVelocity say at (\S+) Hz \(measured on "
+        r"(\d+) moving tracks, which allow a factor (\S+)\); set frameRate to the rate the recording was filmed at "
+        r"\(levelX records at 25 Hz\) \(or, if it is right, the velocity columns are not the positions' speed in "
+        r"m/s\)",
+        error.problem,
     )
+    assert match, error.problem
+    implied, tracks, tolerance = float(match[1]), int(match[2]), float(match[3])
+    assert implied == pytest.approx(true_hz, rel=0.01)
+    assert 1 <= tracks <= max_tracks
+    assert match[3] == f"{1.0 + FRAME_RATE_MARGIN + TRACK_RATE_SPREAD / np.sqrt(tracks):.3g}"
+    assert not 1.0 / tolerance <= stated / implied <= tolerance
 
 
-@pytest.mark.parametrize("stated", [2.5, 12.5, 50.0])
+def _num_tracks(root: Path, name: str) -> int:
+    import pandas as pd
+
+    return len(pd.read_csv(_data(root, f"{GENERATED[name][0]}_tracksMeta.csv")))
+
+
+@pytest.mark.parametrize("stated", [2.5, 12.5, 20.0, 30.0, 50.0])
 def test_wrong_frame_rate_is_refused(generated_drone, tmp_path, stated):
     """A frameRate in [1, 240] Hz but not the recording's (50 where it was filmed at 25) was read silently: every
-    speed, time and horizon came out wrong by its factor."""
+    speed, time and horizon came out wrong by its factor. 30 (or 20) for 25, 20 % off, passed the factor 1.25 that
+    the check allowed however many tracks agreed."""
     root = _copy_generated(generated_drone, tmp_path, "round")
     path = _set_frame_rate(root, "round", stated)
     with pytest.raises(DataError) as info:
         _load_generated(root, "round")
+    _assert_motion_problem(info.value, path, stated, GENERATED_HZ, _num_tracks(root, "round"))
+
+
+def test_recording_filmed_at_30_hz_stated_25_is_refused(tmp_path):
+    """Tracks sampled at 30 Hz (positions and velocities consistent at 30) whose recordingMeta says 25: the motion
+    implies 30 Hz, a factor 1.2 that used to pass."""
+    root = files.write_levelx(tmp_path / "round", "round", duration_s=20.0, frame_rate=30.0)
+    assert _load(root).frame_rate == 30.0
+    path = _set_meta(root, frameRate=25.0)
+    with pytest.raises(DataError) as info:
+        _load(root)
+    _assert_motion_problem(info.value, path, 25.0, 30.0, 4)
+
+
+def test_recording_filmed_at_30_hz_stated_25_without_velocities_is_refused(tmp_path):
+    """Velocity columns all zero, so only ``duration`` tells: 20 s at 30 Hz is 600 frames, 24 s at a stated 25 Hz,
+    which the factor 1.25 allowed the tracks to outlast the recording by."""
+    root = files.write_levelx(tmp_path / "round", "round", duration_s=20.0, frame_rate=30.0)
+    _edit_csv(_data(root, "00_tracks.csv"), lambda table: table.update(table[["xVelocity", "yVelocity"]] * 0.0))
+    assert _load(root).frame_rate == 30.0
+    path = _set_meta(root, frameRate=25.0)
+    with pytest.raises(DataError) as info:
+        _load(root)
     assert info.value.path == str(path)
-    assert info.value.problem == _motion_problem(stated, "00_tracks.csv")
+    assert info.value.problem == (
+        "row 1 (line 2): frameRate 25 Hz disagrees with duration 20 s: 00_tracks.csv spans 600 frames, 24 s at 25 Hz, "
+        "so the rate is at least 30 Hz; set frameRate to the rate the recording was filmed at (levelX records at 25 Hz)"
+    )
 
 
 @pytest.mark.parametrize("name", sorted(GENERATED))
@@ -426,11 +472,11 @@ def test_position_noise_does_not_trip_the_frame_rate_check(generated_drone, tmp_
     root = _copy_generated(generated_drone, tmp_path, name)
     _add_position_noise(root, name, 0.01)
     assert _load_generated(root, name).frame_rate == GENERATED_HZ
-    path = _set_frame_rate(root, name, 50.0)
-    with pytest.raises(DataError) as info:
-        _load_generated(root, name)
-    assert info.value.path == str(path)
-    assert info.value.problem == _motion_problem(50.0, f"{GENERATED[name][0]}_tracks.csv")
+    for stated in (30.0, 50.0):
+        path = _set_frame_rate(root, name, stated)
+        with pytest.raises(DataError) as info:
+            _load_generated(root, name)
+        _assert_motion_problem(info.value, path, stated, GENERATED_HZ, _num_tracks(root, name))
 
 
 def test_track_ends_off_their_positions_do_not_trip_the_frame_rate_check(generated_drone, tmp_path):
