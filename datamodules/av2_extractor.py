@@ -72,9 +72,13 @@ STATE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_
 STRING_COLUMNS = ("track_id", "object_type", "scenario_id")
 #: The longest track_id, object_type or scenario_id read (AV2's longest is a 36-character UUID scenario id).
 MAX_STRING_CHARS = 128
-#: With ``max_rows``: the uncompressed bytes a row of the columns read may take, by the footer (a real AV2 parquet
-#: takes about 120). A compressed column of long distinct strings is refused before it is decompressed.
+#: The uncompressed bytes a row of the columns read may take, by the page headers (a real AV2 parquet takes about
+#: 120). A compressed column of long distinct strings is refused before it is decompressed.
 MAX_BYTES_PER_ROW = 512
+#: The most rows read where the caller sets no ``max_rows``: 10,000 whole tracks, far above any AV2 scenario's (the
+#: real one here has 58 tracks in 2,434 rows). pyarrow allocates a row group's declared rows before reading it, so a
+#: 0.1 MB file that declares 4e9 rows asked for 8.6 GB a column.
+MAX_SCENARIO_ROWS = NUM_STEPS * 10_000
 
 #: AV2 ``ObjectType`` value -> :class:`AgentType`.
 _AGENT_TYPE_BY_NAME = {t.name.lower(): int(t) for t in AgentType}
@@ -108,9 +112,10 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
 
     Parameters
     ----------
-    max_rows : refuse a file of more rows, or of more than ``MAX_BYTES_PER_ROW`` uncompressed bytes a row in the
-        columns read, before reading them (its footer says both). The grid takes 110 steps per track, so a small
-        compressed file of many short tracks can ask for GBs (the server bounds uploads).
+    max_rows : refuse a file of more rows (in all or in a row group, by its footer), or of more than
+        ``MAX_BYTES_PER_ROW`` uncompressed bytes a row in the columns read (by its page headers, which pyarrow holds
+        the pages to), before reading them. The grid takes 110 steps per track, so a small compressed file of many
+        short tracks can ask for GBs (the server bounds uploads). None: ``MAX_SCENARIO_ROWS``.
     max_tracks : refuse a file of more distinct tracks, before the grid is built.
 
     Raises
@@ -133,10 +138,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
         missing = [c for c in REQUIRED_COLUMNS if c not in names]
         if missing:
             raise DataError(path, f"missing column(s) {missing}; this is not an AV2 scenario parquet")
-        if max_rows is not None and parquet.metadata.num_rows > max_rows:
-            raise DataError(path, f"{parquet.metadata.num_rows} rows; at most {max_rows} are read")
-        if max_rows is not None:
-            _check_uncompressed_size(path, parquet.metadata, max_rows * MAX_BYTES_PER_ROW)
+        _check_declared_sizes(path, parquet.metadata, MAX_SCENARIO_ROWS if max_rows is None else max_rows)
         # Opened again (a footer parse), now that the columns are known to be there: read_dictionary needs them.
         parquet = pq.ParquetFile(path, read_dictionary=list(STRING_COLUMNS))
         table = parquet.read(columns=list(REQUIRED_COLUMNS), use_threads=False)
@@ -235,18 +237,53 @@ def _is_string_like(arrow_type) -> bool:
                                                pa.types.is_large_binary))
 
 
-def _check_uncompressed_size(path: Path, metadata, max_bytes: int) -> None:
-    """Refuse a parquet whose columns read would take more than ``max_bytes`` uncompressed, by its footer."""
-    names = [metadata.schema.column(i).path for i in range(metadata.num_columns)]
-    size = sum(
-        metadata.row_group(g).column(i).total_uncompressed_size
-        for g in range(metadata.num_row_groups)
-        for i, name in enumerate(names)
-        if name in REQUIRED_COLUMNS
-    )
+def _check_declared_sizes(path: Path, metadata, max_rows: int) -> None:
+    """Refuse a parquet that declares more than ``max_rows`` rows (in all or in any row group, whose rows pyarrow
+    allocates up front), row groups that do not add up to the file's rows, or pages of the columns read that
+    decompress to more than ``MAX_BYTES_PER_ROW`` bytes a row: every size that pyarrow would allocate by, before it
+    does. The footer's ``total_uncompressed_size`` is not one of them (pyarrow never checks it), so the page headers
+    are read instead."""
+    if metadata.num_rows > max_rows:
+        raise DataError(path, f"{metadata.num_rows} rows; at most {max_rows} are read")
+    group_rows = [metadata.row_group(g).num_rows for g in range(metadata.num_row_groups)]
+    for g, rows in enumerate(group_rows):
+        if not 0 <= rows <= max_rows:
+            raise DataError(path, f"row group {g} declares {rows} rows; at most {max_rows} are read")
+    if sum(group_rows) != metadata.num_rows:
+        raise DataError(path, f"the row groups declare {sum(group_rows)} rows but the footer's num_rows is "
+                              f"{metadata.num_rows} (truncated or corrupt?)")
+    size = _pages_uncompressed_size(path, metadata)
+    max_bytes = max_rows * MAX_BYTES_PER_ROW
     if size > max_bytes:
         raise DataError(path, f"the columns read take {size} bytes uncompressed; at most {max_bytes} "
                               f"({MAX_BYTES_PER_ROW} a row)")
+
+
+def _pages_uncompressed_size(path: Path, metadata) -> int:
+    """The bytes the pages of the columns read decompress to, by their headers."""
+    from datamodules.parquet_pages import MalformedPage, chunk_pages
+
+    names = [metadata.schema.column(i).path for i in range(metadata.num_columns)]
+    data = path.read_bytes()  # a scenario's parquet is small, and its size is already the file's
+    size = 0
+    for g in range(metadata.num_row_groups):
+        group = metadata.row_group(g)
+        if group.num_rows == 0:  # pyarrow reads no page of it (writers leave its data_page_offset 0)
+            continue
+        for i, name in enumerate(names):
+            if name not in REQUIRED_COLUMNS:
+                continue
+            chunk = group.column(i)
+            # Where pyarrow starts the chunk: its dictionary page, where the footer places one before the data.
+            start = chunk.data_page_offset
+            if chunk.has_dictionary_page and 0 < chunk.dictionary_page_offset < start:
+                start = chunk.dictionary_page_offset
+            try:
+                size += chunk_pages(data, start, chunk.total_compressed_size).uncompressed_bytes
+            except MalformedPage as error:
+                raise DataError(path, f"cannot read the parquet (truncated or corrupt?): row group {g}, column "
+                                      f"{name}: {error}") from error
+    return size
 
 
 def _check_string_lengths(path: Path, name: str, column) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import pickle
+import re
 from pathlib import Path
 
 import numpy as np
@@ -275,6 +276,106 @@ def test_bad_input_raises_data_error(tmp_path: Path, scenario_dir: Path, case: s
         extract_scenario(folder)
     assert str(named) in str(info.value) and info.value.path == str(named)
     assert BAD_CASES[case][1] in str(info.value)
+
+
+# --- parquet footers that declare more than the file holds ------------------------------------------------------
+def _scenario_parquet(path: Path, num_tracks: int, id_chars: int = 0, steps: int = 110, **options) -> Path:
+    """A parquet of the columns read_tracks needs: the ego ``AV`` and ``num_tracks - 1`` others over the first
+    ``steps`` steps (ids padded to ``id_chars`` characters)."""
+    import pyarrow.parquet as pq
+
+    ids = ["AV"] + [f"{t:0{id_chars}d}" for t in range(1, num_tracks)]
+    rows = num_tracks * steps
+    t = np.tile(np.arange(steps), num_tracks)
+    table = pa.table({
+        "track_id": np.repeat(ids, steps), "object_type": ["vehicle"] * rows, "object_category": np.full(rows, 2),
+        "timestep": t, "position_x": t * 1.0, "position_y": np.zeros(rows), "heading": np.zeros(rows),
+        "velocity_x": np.full(rows, 10.0), "velocity_y": np.zeros(rows), "scenario_id": ["s"] * rows,
+    })  # fmt: skip
+    pq.write_table(table, path, **options)
+    return path
+
+
+def _column_paths(path: Path, field: int) -> list[tuple]:
+    """The footer paths of ``field`` (a ColumnMetaData field id) of every column chunk of row group 0."""
+    import pyarrow.parquet as pq
+
+    return [(4, 0, 1, c, 3, field) for c in range(pq.ParquetFile(path).metadata.num_columns)]
+
+
+@pytest.mark.parametrize("max_rows", [None, 7040])
+def test_row_group_declaring_huge_rows_is_refused_unread(tmp_path: Path, max_rows):
+    """A 0.02 MB parquet whose footer says its row group holds 1e8 rows (the file's own num_rows left alone) was
+    read: pyarrow allocated 0.8 GB a column for them (4e9 rows asked for 8.6 GB) before finding 2,200 values; the
+    server's row bound read only the file's num_rows. It is now refused before the read, naming the declared rows."""
+    from parquet_footer import set_footer_int
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 20)
+    path.write_bytes(set_footer_int(path.read_bytes(), (4, 0, 3), 10**8))
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path, max_rows=max_rows)
+    limit = av2_extractor.MAX_SCENARIO_ROWS if max_rows is None else max_rows
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row group 0 declares 100000000 rows; at most {limit} are read"
+
+
+def test_row_groups_that_do_not_add_up_to_the_file_are_refused(tmp_path: Path):
+    from parquet_footer import set_footer_int
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 20)
+    path.write_bytes(set_footer_int(path.read_bytes(), (4, 0, 3), 20 * 110 + 1))
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        "the row groups declare 2201 rows but the footer's num_rows is 2200 (truncated or corrupt?)"
+    )
+
+
+def test_footer_understating_the_uncompressed_size_is_refused_by_the_page_headers(tmp_path: Path):
+    """The row bound's byte limit read the footer's total_uncompressed_size, which pyarrow never checks: a footer
+    that says 1 byte a column let 600-character ids (zstd: a few kB) be decompressed in full before anything refused
+    them. The limit now reads the page headers, the sizes pyarrow decompresses to, so the lie changes nothing."""
+    import pyarrow.parquet as pq
+    from parquet_footer import set_footer_int
+
+    rows = 220
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", rows, id_chars=600, steps=1, compression="zstd")
+    limit = rows * av2_extractor.MAX_BYTES_PER_ROW
+    group = pq.ParquetFile(path).metadata.row_group(0)
+    honest = sum(group.column(c).total_uncompressed_size for c in range(group.num_columns))  # headers included
+    data = path.read_bytes()
+    for field in _column_paths(path, 6):
+        data = set_footer_int(data, field, 1)
+    path.write_bytes(data)
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path, max_rows=rows)
+    assert info.value.path == str(path)
+    match = re.fullmatch(
+        rf"the columns read take (\d+) bytes uncompressed; at most {limit} \({av2_extractor.MAX_BYTES_PER_ROW} a row\)",
+        info.value.problem,
+    )
+    assert match, info.value.problem
+    assert (rows - 1) * 600 < int(match[1]) < honest
+
+
+@pytest.mark.parametrize("shift", [1, 2, 3, 5, 8])
+def test_page_offsets_into_the_middle_of_a_page_are_a_data_error(tmp_path: Path, shift: int):
+    """Every column chunk's first page offset moved into its page: what is read there as page headers is garbage,
+    refused as corrupt or too large, never another exception."""
+    import pyarrow.parquet as pq
+    from parquet_footer import set_footer_int
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 3)
+    metadata = pq.ParquetFile(path).metadata.row_group(0)
+    data = path.read_bytes()
+    for c, (data_page, dictionary_page) in enumerate(zip(_column_paths(path, 9), _column_paths(path, 11))):
+        data = set_footer_int(data, data_page, metadata.column(c).data_page_offset + shift)
+        data = set_footer_int(data, dictionary_page, metadata.column(c).dictionary_page_offset + shift)
+    path.write_bytes(data)
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert info.value.path == str(path)
 
 
 def test_data_error_pickles_with_its_fields():
