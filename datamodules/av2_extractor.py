@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
 from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.scene import SceneArrays, make_scene
@@ -67,6 +68,9 @@ REQUIRED_COLUMNS = (
     "scenario_id",
 )
 STATE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+#: The state columns' physical bounds (:mod:`datamodules.bounds`; the heading is wrapped, not bounded).
+STATE_BOUNDS = {"position_x": MAX_COORDINATE_M, "position_y": MAX_COORDINATE_M, "velocity_x": MAX_SPEED_MPS,
+                "velocity_y": MAX_SPEED_MPS}
 #: The string columns. They are read dictionary-encoded, as AV2 writes them, so that a value repeated on every row
 #: is decoded once (a 20,000-character object_type on 28,000 rows, a 0.09 MB file, once took 1.5 GB to read).
 STRING_COLUMNS = ("track_id", "object_type", "scenario_id")
@@ -193,6 +197,10 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
             path,
             f"non-finite {bad_cols} for track {str(track_ids[track_index[row]])!r} at timestep {timestep[row]}",
         )
+    found = first_out_of_bounds({c: (values[:, STATE_COLUMNS.index(c)], b) for c, b in STATE_BOUNDS.items()})
+    if found is not None:
+        track = str(track_ids[track_index[found.row]])
+        raise DataError(path, f"track {track!r} at timestep {timestep[found.row]}: {found.problem}")
     if timestep.min() < 0 or timestep.max() >= NUM_STEPS:
         raise DataError(path, f"timesteps span [{timestep.min()}, {timestep.max()}], outside [0, {NUM_STEPS})")
 

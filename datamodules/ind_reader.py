@@ -24,6 +24,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
+from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
 from datamodules.errors import DataError
 from datamodules.levelx_formats import IND, LevelXFormat
 
@@ -489,6 +490,17 @@ def read_tracks_meta(path: str | Path, fmt: LevelXFormat = IND) -> TracksMeta:
     return TracksMeta(track_id, initial, final, width, length, agent_type, classes.astype(str))
 
 
+def _check_bounds(path: Path, floats: dict[str, np.ndarray], fmt: LevelXFormat) -> None:
+    """A DataError naming the first row (in the file's order) whose position, size (highD's corner offsets) or
+    velocity is past :mod:`datamodules.bounds`: finite but corrupt (1e308 m), it would be ``inf`` in every scene
+    that saw it."""
+    bounds = {fmt.x_column: MAX_COORDINATE_M, fmt.y_column: MAX_COORDINATE_M, "xVelocity": MAX_SPEED_MPS,
+              "yVelocity": MAX_SPEED_MPS, "width": MAX_COORDINATE_M, "height": MAX_COORDINATE_M}  # fmt: skip
+    found = first_out_of_bounds({c: (floats[c], bound) for c, bound in bounds.items() if c in floats})
+    if found is not None:
+        raise DataError(path, f"row {found.row + 1} (line {found.row + 2}): {found.problem}")
+
+
 def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
     """Read ``XX_tracks.csv`` (only :func:`required_tracks`), sorted by (track, frame).
 
@@ -513,6 +525,7 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
     floats = {c: _numeric(path, table, c, np.float64) for c in float_cols}
     if track_id.size == 0:
         raise DataError(path, "no data rows")
+    _check_bounds(path, floats, fmt)
     # Real files are sorted by track then frame (highD by frame); sort only when they are not (keeping the file's
     # row numbers).
     order = None

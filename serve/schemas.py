@@ -7,19 +7,15 @@ from typing import Annotated, Any, NamedTuple, Optional, Union
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from datamodules.bounds import MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS
 from datamodules.vocabulary import AgentType
 
 #: A finite float: NaN and +-inf are rejected with a 422 naming the field. Strict: a JSON number only (an integer
 #: too), not ``true`` or ``"3"``, which pydantic's lax mode would take for 1.0 and 3.0.
 Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 
-# Physical bounds: past them a request is a 422 naming the field, never a forecast that overflows.
-#: Any fixed metric frame: UTM-sized coordinates fit.
-MAX_COORDINATE_M = 1.0e7
-#: 360 km/h.
-MAX_SPEED_MPS = 100.0
-#: Headings in radians; wrap larger ones into [-2 pi, 2 pi].
-MAX_HEADING_RAD = 7.0
+# Physical bounds (datamodules.bounds, which the dataset readers hold files to): past them a request is a 422 naming
+# the field, never a forecast that overflows.
 #: History rows and ego-plan points farther than this from the ego's present position are refused.
 MAX_DISTANCE_FROM_EGO_M = 1000.0
 

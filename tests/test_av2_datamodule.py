@@ -378,6 +378,23 @@ def test_page_offsets_into_the_middle_of_a_page_are_a_data_error(tmp_path: Path,
     assert info.value.path == str(path)
 
 
+@pytest.mark.parametrize(("column", "value", "bound"), [("position_y", 1e308, 1e7), ("velocity_x", -1e4, 100.0)])
+def test_av2_value_past_the_physical_bounds_names_track_and_timestep(tmp_path: Path, column, value, bound):
+    """A finite but corrupt state (1e308 m) was read and became inf in the scene's float32 arrays."""
+    import pyarrow.parquet as pq
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 3)
+    table = pq.read_table(path)
+    values = table[column].to_numpy().copy()
+    row = 110 + 7  # track "1", timestep 7
+    values[row] = value
+    pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(values)), path)
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"track '1' at timestep 7: {column} is {value:.6g}; the bound is +-{bound:g}"
+
+
 def test_data_error_pickles_with_its_fields():
     error = DataError("some/scenario.parquet", "cannot read the parquet")
     copy = pickle.loads(pickle.dumps(error))

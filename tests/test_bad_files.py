@@ -163,6 +163,48 @@ def test_interaction_last_line_cut_is_refused(tmp_path):
     assert info.value.problem.startswith(f"row {rows} (line {rows + 1}): the file ends inside this line")
 
 
+# --- values past the physical bounds -------------------------------------------------------------------------------
+
+#: (column, value, bound) of a levelX tracks file: finite, but corrupt.
+PAST_THE_BOUNDS = [("xCenter", 1e308, 1e7), ("yCenter", -1e30, 1e7), ("xVelocity", 1e308, 100.0),
+                   ("yVelocity", -250.0, 100.0)]  # fmt: skip
+
+
+@pytest.mark.parametrize(("column", "value", "bound"), PAST_THE_BOUNDS)
+def test_levelx_value_past_the_physical_bounds_names_the_row(copy_root, column, value, bound):
+    """xCenter = 1e308 m in one row (finite, so every check passed) put inf in the float32 arrays of every scene that
+    saw the row, and the cache kept them: the training loss then went NaN. Now the row is refused."""
+    import pandas as pd
+
+    path = _data(copy_root, "00_tracks.csv")
+    table = pd.read_csv(path)
+    row = len(table) // 2
+    table.loc[row, column] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is {value:.6g}; the bound is +-{bound:g}"
+
+
+@pytest.mark.parametrize(("column", "value", "bound"), [("x", 1e308, 1e7), ("vy", -1e5, 100.0)])
+def test_interaction_value_past_the_physical_bounds_names_the_row(tmp_path, column, value, bound):
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    row = len(table) - 3
+    table.loc[row, column] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is {value:.6g}; the bound is +-{bound:g}"
+
+
 # --- frames that do not start at 0 ---------------------------------------------------------------------------------
 
 

@@ -1,0 +1,47 @@
+"""Physical bounds on an agent's state: the one definition, for the dataset readers and the forecast service.
+
+A position or speed past them is corrupt, not a fast or far agent: read on, it becomes ``inf`` in a scene's float32
+arrays (1e308 m in one row of a track put ``inf`` in every scene that saw the row) or a forecast that overflows. The
+readers do not bound headings: a file's angle may be unwrapped (a track that circles), and the scene wraps it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+#: Any fixed metric frame: UTM-sized coordinates fit.
+MAX_COORDINATE_M = 1.0e7
+#: 360 km/h.
+MAX_SPEED_MPS = 100.0
+#: Headings in radians; wrap larger ones into [-2 pi, 2 pi].
+MAX_HEADING_RAD = 7.0
+
+
+class OutOfBounds(NamedTuple):
+    """The first value past its bound: its row, column, value and the bound."""
+
+    row: int
+    column: str
+    value: float
+    bound: float
+
+    @property
+    def problem(self) -> str:
+        """What is wrong, as the service says it: ``vx is 1e+308; the bound is +-100``."""
+        return f"{self.column} is {self.value:.6g}; the bound is +-{self.bound:g}"
+
+
+def first_out_of_bounds(columns: dict[str, tuple[np.ndarray, float]]) -> OutOfBounds | None:
+    """The first row at which a column (name -> (values, bound)) holds a value whose magnitude exceeds its bound;
+    at one row, the first such column. NaN is left to the readers' own checks (some columns may be empty where a
+    file has no value). None when every value is within its bound."""
+    found = None
+    for name, (values, bound) in columns.items():
+        bad = np.abs(np.asarray(values, dtype=np.float64)) > bound
+        if bad.any():
+            row = int(np.argmax(bad))
+            if found is None or row < found.row:
+                found = OutOfBounds(row, name, float(values[row]), float(bound))
+    return found
