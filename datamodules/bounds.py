@@ -1,6 +1,6 @@
 """Physical bounds on an agent's state: the one definition, for the dataset readers and the forecast service.
 
-A position or speed past them is corrupt, not a fast or far agent: read on, it becomes ``inf`` in a scene's float32
+A position, speed or size past them is corrupt, not a fast or far agent: read on, it becomes ``inf`` in a scene's float32
 arrays (1e308 m in one row of a track put ``inf`` in every scene that saw the row) or a forecast that overflows. The
 readers do not bound headings: a file's angle may be unwrapped (a track that circles), and the scene wraps it.
 """
@@ -17,6 +17,8 @@ MAX_COORDINATE_M = 1.0e7
 MAX_SPEED_MPS = 100.0
 #: Headings in radians; wrap larger ones into [-2 pi, 2 pi].
 MAX_HEADING_RAD = 7.0
+#: An agent's box length or width: four times a 25 m articulated truck.
+MAX_AGENT_SIZE_M = 100.0
 
 
 class OutOfBounds(NamedTuple):

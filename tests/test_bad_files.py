@@ -187,7 +187,22 @@ def test_levelx_value_past_the_physical_bounds_names_the_row(copy_root, column, 
     assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is {value:.6g}; the bound is +-{bound:g}"
 
 
-@pytest.mark.parametrize(("column", "value", "bound"), [("x", 1e308, 1e7), ("vy", -1e5, 100.0)])
+@pytest.mark.parametrize(("column", "value"), [("width", 1e308), ("length", 500.0)])
+def test_levelx_size_past_the_physical_bounds_names_the_row(copy_root, column, value):
+    """A width of 1e308 m in tracksMeta was inf in the agent_size of every scene."""
+    import pandas as pd
+
+    path = _data(copy_root, "00_tracksMeta.csv")
+    table = pd.read_csv(path)
+    table.loc[2, column] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row 3 (line 4): {column} is {value:.6g}; the bound is +-100"
+
+
+@pytest.mark.parametrize(("column", "value", "bound"), [("x", 1e308, 1e7), ("vy", -1e5, 100.0), ("length", 1e308, 100.0)])
 def test_interaction_value_past_the_physical_bounds_names_the_row(tmp_path, column, value, bound):
     import pandas as pd
 
