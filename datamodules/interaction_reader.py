@@ -35,6 +35,8 @@ VEHICLE_COLUMNS = (
 PEDESTRIAN_COLUMNS = VEHICLE_COLUMNS[:8]
 CASE_COLUMNS = ("case_id",) + VEHICLE_COLUMNS
 TEST_COLUMNS = ("track_to_predict", "interesting_agent")
+#: The largest ``case_id`` magnitude read (2**31 - 1): real files number their cases in the thousands.
+MAX_CASE_ID = 2**31 - 1
 #: Integer ids given to the tracks of a pedestrian file (their ids are strings such as ``P1``), above any vehicle's.
 PEDESTRIAN_ID_BASE = 1_000_000
 
@@ -158,6 +160,15 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         if bad.any():
             row = int(np.argmax(bad))
             raise DataError(path, f"row {row + 1} (line {row + 2}): case_id {case_f[row]} is not a whole number")
+        # A whole float past int64 (1e308) became -9223372036854775808 and named its scenes so; the bound also keeps
+        # the (case, track) key below from overflowing.
+        bad = np.abs(case_f) > MAX_CASE_ID
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise DataError(
+                path, f"row {row + 1} (line {row + 2}): case_id {case_f[row]:g} is beyond +-{MAX_CASE_ID} (the "
+                f"challenge numbers its cases from 1)"
+            )
         case = case_f.astype(np.int64)
     # One integer per (case, track), in order of first appearance; rows of a track must be contiguous.
     key = case * (len(dictionary) + 1) + codes

@@ -220,6 +220,30 @@ def test_interaction_value_past_the_physical_bounds_names_the_row(tmp_path, colu
     assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is {value:.6g}; the bound is +-{bound:g}"
 
 
+@pytest.mark.parametrize("value", [1e308, 2.0**31])
+def test_interaction_case_id_past_int64_names_the_row(tmp_path, value):
+    """case_id 1e308 (a whole number, as the challenge writes case ids as floats) was cast to -9223372036854775808
+    and named its scenes so."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = tmp_path / "cases.csv"
+    table = pd.read_csv(root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv")
+    table.insert(0, "case_id", 1.0)
+    table.loc[len(table) // 2 :, "case_id"] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path, "case")
+    row = len(table) // 2
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"row {row + 1} (line {row + 2}): case_id {value:g} is beyond +-2147483647 (the challenge numbers its cases "
+        f"from 1)"
+    )
+
+
 # --- frames that do not start at 0 ---------------------------------------------------------------------------------
 
 
