@@ -225,6 +225,18 @@ def _check_columns(path: Path, header: list[str], required: tuple[str, ...]) -> 
         raise DataError(path, f"header (line 1) is missing column(s) {missing}; found {header}")
 
 
+def _check_unique_columns(path: Path, header: list[str], columns: tuple[str, ...]) -> None:
+    """A DataError for a column to be read that the header names twice: pyarrow silently read the first, whichever
+    of them holds the data."""
+    for name in columns:
+        fields = [i + 1 for i, c in enumerate(header) if c == name]
+        if len(fields) > 1:
+            raise DataError(
+                path, f"header (line 1) names column {name!r} {len(fields)} times (fields {fields}), so which holds "
+                f"its values is ambiguous; rename or remove the others"
+            )
+
+
 def _read_options(header: list[str], use_threads: bool = True) -> pacsv.ReadOptions:
     # pyarrow is given the header as _header read it, so that a name padded with spaces or behind a byte-order mark
     # is the same column for both.
@@ -234,6 +246,7 @@ def _read_options(header: list[str], use_threads: bool = True) -> pacsv.ReadOpti
 def _read_csv(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType]) -> pa.Table:
     header = _header(path)
     _check_columns(path, header, columns)
+    _check_unique_columns(path, header, columns)
     convert = pacsv.ConvertOptions(
         include_columns=list(columns),
         column_types={k: v for k, v in types.items() if k in columns},

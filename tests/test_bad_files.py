@@ -163,6 +163,21 @@ def test_interaction_last_line_cut_is_refused(tmp_path):
     assert info.value.problem.startswith(f"row {rows} (line {rows + 1}): the file ends inside this line")
 
 
+def test_a_column_named_twice_is_refused(copy_root):
+    """tracksMeta with a second ``class`` column (all pedestrians) was read from the first, without a word."""
+    path = _data(copy_root, "00_tracksMeta.csv")
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    path.write_text("\n".join([lines[0] + ",class"] + [line + ",pedestrian" for line in lines[1:]]) + "\n")
+    with pytest.raises(DataError) as info:
+        read_tracks_meta(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"header (line 1) names column 'class' 2 times (fields {[header.index('class') + 1, len(header) + 1]}), so "
+        f"which holds its values is ambiguous; rename or remove the others"
+    )
+
+
 # --- values past the physical bounds -------------------------------------------------------------------------------
 
 #: (column, value, bound) of a levelX tracks file: finite, but corrupt.
