@@ -372,14 +372,41 @@ def load_static_map(map_path: str | Path, fast: bool = True):
             import orjson
 
             try:
-                return _static_map_from_json_bytes(path, path.read_bytes())
+                static_map = _static_map_from_json_bytes(path, path.read_bytes())
             except orjson.JSONDecodeError as error:
                 raise json.JSONDecodeError(str(error), "", 0) from error
-        return ArgoverseStaticMap.from_json(path)
+        else:
+            static_map = ArgoverseStaticMap.from_json(path)
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as error:
         raise DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}") from error
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
         raise DataError(path, f"not an AV2 map JSON: {type(error).__name__}: {error}") from error
+    problem = _map_point_out_of_bounds(static_map)
+    if problem:
+        raise DataError(path, problem)
+    return static_map
+
+
+def _map_point_out_of_bounds(static_map) -> str | None:
+    """The first map point (lane boundary, crossing edge, drivable area) with a coordinate that is not finite or is
+    past :data:`~datamodules.bounds.MAX_COORDINATE_M`, said as ``lane segment 7 left_lane_boundary point 3: y is
+    1e+308; ...``; None when all are within. Such a point was ``inf`` in the scene's float32 map or drivable area."""
+    elements = []
+    for lane in static_map.vector_lane_segments.values():
+        for side in ("left_lane_boundary", "right_lane_boundary"):
+            elements.append((f"lane segment {lane.id} {side}", _xyz(getattr(lane, side))))
+    for crossing in static_map.vector_pedestrian_crossings.values():
+        for edge in ("edge1", "edge2"):
+            elements.append((f"pedestrian crossing {crossing.id} {edge}", _xyz(getattr(crossing, edge))))
+    for area in static_map.vector_drivable_areas.values():
+        elements.append((f"drivable area {area.id} area_boundary", np.asarray(area.xyz, dtype=np.float64)))
+    for name, xyz in elements:
+        within = np.abs(xyz) <= MAX_COORDINATE_M  # False for NaN (json's parser reads NaN) too
+        if not within.all():
+            point, axis = (int(i) for i in np.argwhere(~within)[0])
+            return (f"{name} point {point}: {'xyz'[axis]} is {xyz[point, axis]:.6g}; the bound is "
+                    f"+-{MAX_COORDINATE_M:g}")
+    return None
 
 
 def _interp_arc_padded(points: np.ndarray, lengths: np.ndarray, num: int) -> np.ndarray:

@@ -395,6 +395,50 @@ def test_av2_value_past_the_physical_bounds_names_track_and_timestep(tmp_path: P
     assert info.value.problem == f"track '1' at timestep 7: {column} is {value:.6g}; the bound is +-{bound:g}"
 
 
+def _map_json(path: Path, edit=None) -> Path:
+    """A one-lane AV2 map JSON (with a drivable area and a crossing), ``edit`` applied to its dict."""
+    def points(xs, y):
+        return [{"x": float(x), "y": float(y), "z": 0.0} for x in xs]
+
+    lane = {"id": 7, "is_intersection": False, "lane_type": "VEHICLE", "left_lane_boundary": points(range(5), 2.0),
+            "right_lane_boundary": points(range(5), -2.0), "left_lane_mark_type": "NONE",
+            "right_lane_mark_type": "NONE", "successors": [], "predecessors": [], "right_neighbor_id": None,
+            "left_neighbor_id": None}  # fmt: skip
+    vector_map = {
+        "lane_segments": {"7": lane},
+        "drivable_areas": {"3": {"id": 3, "area_boundary": points([-1, 5, 5, -1], 3.0)}},
+        "pedestrian_crossings": {"9": {"id": 9, "edge1": points([1, 2], 4.0), "edge2": points([1, 2], 6.0)}},
+    }
+    if edit is not None:
+        edit(vector_map)
+    path.write_text(json.dumps(vector_map))
+    return path
+
+
+MAP_DAMAGE = {
+    "lane y 1e308": (lambda m: m["lane_segments"]["7"]["left_lane_boundary"][3].update(y=1e308),
+                     "lane segment 7 left_lane_boundary point 3: y is 1e+308; the bound is +-1e+07"),
+    "crossing x -1e30": (lambda m: m["pedestrian_crossings"]["9"]["edge2"][1].update(x=-1e30),
+                         "pedestrian crossing 9 edge2 point 1: x is -1e+30; the bound is +-1e+07"),
+    "drivable area z 1e20": (lambda m: m["drivable_areas"]["3"]["area_boundary"][2].update(z=1e20),
+                             "drivable area 3 area_boundary point 2: z is 1e+20; the bound is +-1e+07"),
+}
+
+
+@pytest.mark.parametrize("fast", [True, False])
+@pytest.mark.parametrize("case", sorted(MAP_DAMAGE))
+def test_map_point_past_the_bounds_names_the_element(tmp_path: Path, case: str, fast: bool):
+    """A lane point at y = 1e308 (finite JSON) was read: the lane became inf in the scene's float32 map points (a
+    drivable-area point, in its drivable points). The map is now refused, naming the element and the point."""
+    edit, problem = MAP_DAMAGE[case]
+    assert load_static_map(_map_json(tmp_path / "log_map_archive_s.json"), fast=fast).vector_lane_segments
+    path = _map_json(tmp_path / "log_map_archive_s.json", edit)
+    with pytest.raises(DataError) as info:
+        load_static_map(path, fast=fast)
+    assert info.value.path == str(path)
+    assert info.value.problem == problem
+
+
 def test_data_error_pickles_with_its_fields():
     error = DataError("some/scenario.parquet", "cannot read the parquet")
     copy = pickle.loads(pickle.dumps(error))
