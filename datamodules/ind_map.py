@@ -161,11 +161,16 @@ class _Builder:
                 m.types.append(int(PolylineType.LANE_BOUNDARY))
 
 
-def _load_xml(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
+def _parse_osm(path: Path) -> ET.Element:
     try:
-        root = ET.parse(path).getroot()
+        return ET.parse(path).getroot()
     except (ET.ParseError, OSError) as error:
         raise DataError(path, f"not a readable OSM XML file: {error}") from None
+
+
+def _projected_nodes(path: Path, root: ET.Element, x0: float, y0: float, zone: int) -> tuple[list[int], np.ndarray]:
+    """Every node's id and its (x, y) in the recording's frame; a DataError for the first without a numeric id,
+    lat and lon, or off the UTM zone (``lat="nan"`` included)."""
     ids, lats, lons = [], [], []
     for node in root.iter("node"):
         try:
@@ -180,6 +185,12 @@ def _load_xml(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
         xy = latlon_to_local(np.array(lats), np.array(lons), x0, y0, zone)
     except utm.error.OutOfRangeError as error:
         raise DataError(path, f"node {ids[_first_off_utm(lats, lons, zone)]}: {error}") from None
+    return ids, xy
+
+
+def _load_xml(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
+    root = _parse_osm(path)
+    ids, xy = _projected_nodes(path, root, x0, y0, zone)
     node_index = {nid: i for i, nid in enumerate(ids)}
     ways: dict[int, np.ndarray] = {}
     for way in root.iter("way"):
@@ -247,6 +258,9 @@ def _load_lanelet2(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
     # The projector's local frame is UTM minus UTM(origin); UTM(origin) equals (x0, y0) up to the round trip.
     e0, n0, _, _ = utm.from_latlon(float(lat0), float(lon0), force_zone_number=zone, force_zone_letter=UTM_LETTER)
     shift = np.array([e0 - x0, n0 - y0])
+    # lanelet2 reads a node it cannot project (lat="nan") as a warning and keeps its lanelets with a bound point
+    # elsewhere (77 m off in a generated rounD map): the nodes are held to the XML back end's rules first.
+    _projected_nodes(path, _parse_osm(path), x0, y0, zone)
     try:
         lmap, errors = lanelet2.io.loadRobust(str(path), projector)
     except Exception as error:  # lanelet2 raises its own exception types

@@ -657,15 +657,21 @@ def test_damaged_map_names_the_map_and_the_element(copy_root, damage, backend):
     assert info.value.problem.startswith(xml_problem if backend == "xml" else lanelet2_problem)
 
 
-def test_node_off_the_utm_zone_names_the_node(copy_root):
-    from datamodules.ind_map import load_lanelet_map
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+@pytest.mark.parametrize("lat", ["95.0", "nan"])
+def test_node_off_the_utm_zone_names_the_node(copy_root, backend, lat):
+    """lanelet2 took a node at lat="nan" for a warning in the log and kept its lanelet with that bound point 77 m
+    elsewhere (the XML back end refused the file); both back ends now refuse it, naming the node."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
 
+    if backend == "lanelet2" and not lanelet2_available():
+        pytest.skip("lanelet2 is not installed")
     path = copy_root / files.LEVELX_SITES["round"][2]
-    text, count = re.subn(r'(<node id="5" [^>]*lat=")[^"]*"', r'\g<1>95.0"', path.read_text())
+    text, count = re.subn(r'(<node id="5" [^>]*lat=")[^"]*"', rf'\g<1>{lat}"', path.read_text())
     assert count == 1
     path.write_text(text)
     with pytest.raises(DataError) as info:
-        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, "xml")
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
     assert info.value.path == str(path) and info.value.problem.startswith("node 5: latitude out of range")
 
 
