@@ -138,10 +138,20 @@ class SceneArrays:
                                   f"marker under _done/ to extract it again") from None  # fmt: skip
         if "scenario_id" not in values:
             raise DataError(path, "not a scene file (no scenario_id)")
-        values["scenario_id"] = str(values["scenario_id"])
-        values["ego_index"] = int(values["ego_index"])
-        values["rotation"] = float(values["rotation"])
-        values["has_future"] = bool(values["has_future"])
+        # An .npz with a scenario_id but not this version's fields (another tool's, an older cache's) used to fail
+        # with a KeyError or a TypeError from the constructor.
+        missing = [f.name for f in dataclasses.fields(cls) if f.name not in values and f.default is dataclasses.MISSING]
+        redo = "delete it and its cache marker under _done/ to extract it again"
+        if missing:
+            raise DataError(path, f"not a scene file of this version: it lacks {missing}; {redo}")
+        try:
+            values["scenario_id"] = str(values["scenario_id"].item())
+            values["ego_index"] = int(values["ego_index"].item())
+            values["rotation"] = float(values["rotation"].item())
+            if "has_future" in values:
+                values["has_future"] = bool(values["has_future"].item())
+        except (TypeError, ValueError) as error:
+            raise DataError(path, f"not a scene file: a scalar field holds an array ({error}); {redo}") from None
         return cls(**values)
 
 

@@ -816,6 +816,30 @@ def test_truncated_scene_file_names_itself(tmp_path):
     assert info.value.path == str(path) and info.value.problem.startswith("unreadable scene file (BadZipFile")
 
 
+def test_scene_file_of_other_fields_names_itself(tmp_path):
+    """An .npz with a scenario_id but not the scene's fields (another tool's, an older cache's) crashed with a
+    KeyError, or a TypeError from the constructor; one whose ego_index is an array, with a TypeError."""
+    import dataclasses
+
+    from datamodules.scene import SceneArrays
+
+    fields = [f.name for f in dataclasses.fields(SceneArrays) if f.default is dataclasses.MISSING]
+    path = tmp_path / "scene.npz"
+    np.savez(path, scenario_id="x", ego_index=0)
+    with pytest.raises(DataError) as info:
+        SceneArrays.load(path)
+    missing = [name for name in fields if name not in ("scenario_id", "ego_index")]
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"not a scene file of this version: it lacks {missing}; delete it and its cache marker under _done/ to "
+        f"extract it again"
+    )
+    np.savez(path, **{name: np.zeros(2) for name in fields})
+    with pytest.raises(DataError) as info:
+        SceneArrays.load(path)
+    assert info.value.path == str(path) and info.value.problem.startswith("not a scene file: a scalar field holds")
+
+
 def test_recording_without_its_tracks_meta_is_skipped_alone(copy_root, tmp_path):
     """The listing used to raise for it, before skip_bad could apply: one recording's missing file stopped them all."""
     import json
