@@ -47,6 +47,7 @@ MAX_FUTURE_STEPS = NUM_STEPS - PRESENT_INDEX - 1
 EGO_TRACK_ID = "AV"
 #: ``object_category`` values (``av2.datasets.motion_forecasting.data_schema.TrackCategory``).
 SCORED_CATEGORIES = (2, 3)  # SCORED_TRACK, FOCAL_TRACK
+TRACK_CATEGORIES = (0, 1, 2, 3)  # TRACK_FRAGMENT, UNSCORED_TRACK, SCORED_TRACK, FOCAL_TRACK
 #: av2's resampling for its nearby query (``WPT_INFINITY_NORM_INTERP_NUM``) and centerlines
 #: (``NUM_CENTERLINE_INTERP_PTS``).
 NEARBY_INTERP_POINTS = 50
@@ -187,6 +188,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     if fractional.any():
         row = int(np.argmax(fractional))
         raise DataError(path, f"row {row}: timestep {timestep_values[row]} is not a whole number")
+    _check_categories(path, category_values)
     if len(scenario_values) != 1:
         raise DataError(path, f"expected one scenario_id, found {scenario_values[:5]}")
 
@@ -232,6 +234,19 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
         object_type=object_type,
         category=category,
     )
+
+
+def _check_categories(path: Path, values: np.ndarray) -> None:
+    """A DataError naming the first row whose ``object_category`` is not a TrackCategory value (0-3). A category of
+    7 was read as unscored and 2.5 as scored, silently; text ("SCORED") crashed the per-track lookup."""
+    if values.dtype.kind not in "iuf":
+        raise DataError(path, f"column 'object_category' holds {values.dtype} values, not AV2's TrackCategory "
+                              f"integers {TRACK_CATEGORIES}")
+    bad = ~np.isin(values, TRACK_CATEGORIES)
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise DataError(path, f"row {row}: object_category {values[row]} is not a TrackCategory value "
+                              f"{TRACK_CATEGORIES}")
 
 
 def _is_string_like(arrow_type) -> bool:

@@ -439,6 +439,30 @@ def test_map_point_past_the_bounds_names_the_element(tmp_path: Path, case: str, 
     assert info.value.problem == problem
 
 
+@pytest.mark.parametrize("value", [7, 2.5, -1, "SCORED"])
+def test_object_category_outside_track_category_names_the_row(tmp_path: Path, value):
+    """object_category 7 was read as an unscored track and 2.5 as a scored one, without a word; text crashed with
+    a ValueError from numpy."""
+    import pyarrow.parquet as pq
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 3)
+    table = pq.read_table(path)
+    values = table["object_category"].to_pylist()
+    row = 110 + 7
+    values = [str(v) for v in values] if isinstance(value, str) else [float(v) for v in values]
+    values[row] = value
+    pq.write_table(table.set_column(table.column_names.index("object_category"), "object_category", pa.array(values)),
+                   path)
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert info.value.path == str(path)
+    if isinstance(value, str):
+        expected = "column 'object_category' holds object values, not AV2's TrackCategory integers (0, 1, 2, 3)"
+    else:
+        expected = f"row {row}: object_category {float(value)} is not a TrackCategory value (0, 1, 2, 3)"
+    assert info.value.problem == expected
+
+
 def test_data_error_pickles_with_its_fields():
     error = DataError("some/scenario.parquet", "cannot read the parquet")
     copy = pickle.loads(pickle.dumps(error))
