@@ -185,11 +185,16 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         )
     track = id_base + np.cumsum(change) - 1
     if kind == "vehicle":
-        # Vehicle ids are integers unique in the file: keep them as the track's integer id.
+        # Vehicle ids are integers unique in the file: keep them as the track's integer id, where they stay unique as
+        # integers ("1" and "01" do not) and below the pedestrians' ids (a vehicle 1000000 and pedestrian P1 became
+        # one track when the recording's files were merged); else number the tracks as above.
         try:
-            track = id_base + np.asarray(dictionary, dtype=np.int64)[codes]
+            as_int = np.asarray(dictionary, dtype=np.int64)
         except ValueError:
-            pass
+            as_int = None
+        below_pedestrians = as_int is not None and ((as_int >= 0) & (as_int < PEDESTRIAN_ID_BASE)).all()
+        if below_pedestrians and len(np.unique(as_int)) == len(as_int):
+            track = id_base + as_int[codes]
     names = dictionary.astype(str)[codes]
     step_ms = _step_ms(path, timestamp, change)
     off = timestamp % step_ms != 0

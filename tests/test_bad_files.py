@@ -259,6 +259,32 @@ def test_interaction_case_id_past_int64_names_the_row(tmp_path, value):
     )
 
 
+@pytest.mark.parametrize("new_ids", [{1: "1000000"}, {1: "01", 2: "1"}])
+def test_interaction_vehicle_ids_never_merge_two_tracks(tmp_path, new_ids):
+    """A vehicle with id 1000000 got the integer id of the pedestrian file's first track, and "01" that of "1": the
+    merged recording held one track fewer than the files. Every track keeps its own id (and its name)."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import PEDESTRIAN_ID_BASE, merge_tracks, read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    folder = root / "recorded_trackfiles" / files.SCENARIO
+    vehicle, pedestrian = folder / "vehicle_tracks_000.csv", folder / "pedestrian_tracks_000.csv"
+    assert pedestrian.exists()
+    table = pd.read_csv(vehicle, dtype={"track_id": str})
+    old_ids = sorted(set(table.track_id), key=int)
+    for k, name in new_ids.items():
+        table.loc[table.track_id == old_ids[k - 1], "track_id"] = name
+    table.to_csv(vehicle, index=False)
+    names = list(dict.fromkeys(table.track_id))  # first appearance
+    walkers = pd.read_csv(pedestrian, dtype={"track_id": str}).track_id.nunique()
+    merged = merge_tracks([read_interaction_csv(vehicle, "vehicle"),
+                           read_interaction_csv(pedestrian, "pedestrian", id_base=PEDESTRIAN_ID_BASE)])
+    assert len(np.unique(merged.track)) == len(names) + walkers
+    starts = np.flatnonzero(np.r_[True, merged.track[1:] != merged.track[:-1]])
+    assert [str(n) for n in merged.name[starts][: len(names)]] == names
+
+
 # --- frames that do not start at 0 ---------------------------------------------------------------------------------
 
 
