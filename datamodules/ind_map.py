@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import logging
+import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -260,7 +261,8 @@ def _load_lanelet2(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
     shift = np.array([e0 - x0, n0 - y0])
     # lanelet2 reads a node it cannot project (lat="nan") as a warning and keeps its lanelets with a bound point
     # elsewhere (77 m off in a generated rounD map): the nodes are held to the XML back end's rules first.
-    _projected_nodes(path, _parse_osm(path), x0, y0, zone)
+    root = _parse_osm(path)
+    _projected_nodes(path, root, x0, y0, zone)
     try:
         lmap, errors = lanelet2.io.loadRobust(str(path), projector)
     except Exception as error:  # lanelet2 raises its own exception types
@@ -280,10 +282,31 @@ def _load_lanelet2(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
         subtype = ll.attributes["subtype"] if "subtype" in ll.attributes else "road"
         center = None if subtype in CROSSWALK_SUBTYPES else arr(ll.centerline)
         builder.add(subtype, ll.leftBound.id, arr(ll.leftBound), ll.rightBound.id, arr(ll.rightBound), center)
+    # lanelet2's own projection refuses nodes that utm accepts (lon 1.5 in zone 32): a lanelet that uses one is kept
+    # with its bound bent elsewhere, so a failed primitive that a lanelet uses is refused like the XML back end's.
+    used = _lanelet_primitive_ids(root)
+    for error in errors:
+        hit = [int(i) for i in re.findall(r"Error parsing primitive (-?\d+)", error) if int(i) in used]
+        if hit:
+            raise DataError(path, f"lanelet2 cannot read primitive {hit[0]}, which a lanelet uses: {error.strip()}")
     if errors:
         # What it could not read is no lanelet this loader uses (a regulatory element, a stray way): say so, go on.
         log.warning("%s: lanelet2 reported problems while loading: %s", path, errors[:4])
     return _with_lanelets(path, builder.map)
+
+
+def _lanelet_primitive_ids(root: ET.Element) -> set[int]:
+    """The ids of the map's lanelet relations, of the ways they name and of those ways' nodes (OSM ids: a node, a
+    way and a relation may share one, so the set can only say that a lanelet may use a primitive of that id)."""
+    lanelets = [rel for rel in root.iter("relation")
+                if any(t.attrib.get("k") == "type" and t.attrib.get("v") == "lanelet" for t in rel.iter("tag"))]
+    used = {rel.attrib.get("id") for rel in lanelets}
+    way_ids = {m.attrib.get("ref") for rel in lanelets for m in rel.iter("member") if m.attrib.get("type") == "way"}
+    used |= way_ids
+    for way in root.iter("way"):
+        if way.attrib.get("id") in way_ids:
+            used |= {nd.attrib.get("ref") for nd in way.iter("nd")}
+    return {int(i) for i in used if i is not None and i.lstrip("-").isdigit()}
 
 
 @functools.lru_cache(maxsize=16)

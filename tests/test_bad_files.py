@@ -701,6 +701,25 @@ def test_node_off_the_utm_zone_names_the_node(copy_root, backend, lat):
     assert info.value.path == str(path) and info.value.problem.startswith("node 5: latitude out of range")
 
 
+def test_node_lanelet2_cannot_project_names_the_node(copy_root):
+    """A node at lon 1.5 (utm projects it into zone 32; lanelet2 finds it out of the zone's range) was a warning in
+    the log, and lanelet2 kept its lanelet with that bound point elsewhere. A lanelet's primitive that lanelet2
+    cannot read is now refused."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if not lanelet2_available():
+        pytest.skip("lanelet2 is not installed")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    text, count = re.subn(r'(<node id="5" [^>]*lon=")[^"]*"', r'\g<1>1.5"', path.read_text())
+    assert count == 1
+    path.write_text(text)
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, "lanelet2")
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith("lanelet2 cannot read primitive 5, which a lanelet uses: - Error parsing "
+                                         "primitive 5: ")
+
+
 # --- INTERACTION ---------------------------------------------------------------------------------------------------
 
 
