@@ -259,7 +259,34 @@ def _read_csv(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType
         located = _locate_bad_row(path, header) or _locate_bad_value(path, header, columns, types)
         raise DataError(path, located or f"unreadable value: {error}") from None
     _check_ends_with_newline(path, table.num_rows)
+    _check_quotes_end_on_their_line(path, table.num_rows)
     return table
+
+
+def _check_quotes_end_on_their_line(path: Path, num_rows: int) -> None:
+    """A DataError when a quote joined lines: pyarrow reads a quoted value across line breaks, so one stray ``"``
+    (a hand edit, a cut line) swallowed the rows after it into one value in a file of more than one 1 MB block: 8,226
+    of a generated rounD file's 19,993 rows, fourteen whole tracks, were gone without a word. A file without a quote
+    in its data lines costs a scan for the character (0.02-0.05 s against 1.5 s to read a 150 MB tracks file)."""
+    with open(path, "rb") as handle:
+        handle.readline()  # the header may be quoted: _header parses it on its own
+        if not any(b'"' in chunk for chunk in iter(lambda: handle.read(1 << 22), b"")):
+            return
+        handle.seek(0)
+        handle.readline()
+        first_quote, lines = None, 0
+        for number, line in enumerate(handle, start=2):
+            if line in (b"\n", b"\r\n"):  # pyarrow skips empty lines
+                continue
+            lines += 1
+            if first_quote is None and b'"' in line:
+                first_quote = number
+    if lines != num_rows:
+        raise DataError(
+            path, f"line {first_quote}: a '\"' here (or after) opens a quoted value that runs past the end of its "
+            f"line, so {lines - num_rows} of the file's {lines} data lines were read into it and lost; remove the "
+            f"stray quote"
+        )
 
 
 def _check_ends_with_newline(path: Path, num_rows: int) -> None:

@@ -178,6 +178,39 @@ def test_a_column_named_twice_is_refused(copy_root):
     )
 
 
+@pytest.mark.parametrize("reader", ["tracks", "interaction"])
+def test_stray_quote_that_swallows_lines_is_refused(tmp_path, reader):
+    """One '"' before a value: pyarrow read a quoted value across the line breaks after it, and in a file of more
+    than one 1 MB block the swallowed rows (8,226 of a generated rounD file's 19,993, fourteen whole tracks) were lost
+    without a word (in a smaller file pyarrow counts the fields and says so). INTERACTION's reader, which has no
+    tracksMeta to compare with, read this file; levelX's found a gap in frames, or not, by where the swallow ended."""
+    from datamodules.interaction_reader import read_interaction_csv
+
+    if reader == "tracks":
+        root = files.write_levelx(tmp_path / "round", "round", duration_s=120.0)
+        path, read = _data(root, "00_tracks.csv"), lambda p: read_tracks(p, ROUND)
+    else:
+        root = files.write_interaction_recording(tmp_path / "i", duration_s=720.0)
+        path, read = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv", read_interaction_csv
+    assert path.stat().st_size > 1.5e6
+    lines = path.read_bytes().split(b"\n")
+    line = len(lines) // 3
+    cells = lines[line].split(b",")
+    cells[4] = b'"' + cells[4]  # a position column in both layouts
+    lines[line] = b",".join(cells)
+    path.write_bytes(b"\n".join(lines))
+    with pytest.raises(DataError) as info:
+        read(path)
+    data_lines = len(lines) - 2  # the header, and the empty string after the last newline
+    match = re.fullmatch(
+        rf"line {line + 1}: a '\"' here \(or after\) opens a quoted value that runs past the end of its line, so "
+        rf"(\d+) of the file's {data_lines} data lines were read into it and lost; remove the stray quote",
+        info.value.problem,
+    )
+    assert info.value.path == str(path) and match, info.value.problem
+    assert 0 < int(match[1]) < data_lines
+
+
 # --- values past the physical bounds -------------------------------------------------------------------------------
 
 #: (column, value, bound) of a levelX tracks file: finite, but corrupt.
