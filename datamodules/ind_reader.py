@@ -631,6 +631,16 @@ def check_against_meta(tracks_path: Path, tracks: Tracks, meta_path: Path, meta:
                 f"{meta.final_frame[row]} but {tracks_path.name} has frames {first[k]}..{last[k]}",
             )
         rows[k] = row
+    # A tracks file cut at a line break between two tracks (a partial download ending on a newline) lost the tracks
+    # after it without a word: every track of tracksMeta must have rows.
+    absent = np.flatnonzero(~np.isin(meta.track_id, ids))
+    if len(absent):
+        row = int(absent[0])
+        raise DataError(
+            tracks_path, f"has no rows of track {meta.track_id[row]} ({len(absent)} of the {len(meta.track_id)} "
+            f"tracks of {meta_path.name} are missing, the first at its row {row + 1} (line {row + 2})): a cut or "
+            f"incomplete file?"
+        )
     return rows
 
 

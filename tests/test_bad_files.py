@@ -211,6 +211,23 @@ def test_stray_quote_that_swallows_lines_is_refused(tmp_path, reader):
     assert 0 < int(match[1]) < data_lines
 
 
+def test_tracks_file_cut_between_two_tracks_is_refused(copy_root):
+    """A tracks file cut at the line break before its last track (a partial download ending on a newline) passed
+    every check and lost that track."""
+    path = _data(copy_root, "00_tracks.csv")
+    lines = path.read_bytes().split(b"\n")[:-1]
+    last = lines[-1].split(b",")[1]  # trackId
+    kept = [line for line in lines if line.split(b",")[1] != last]
+    path.write_bytes(b"\n".join(kept) + b"\n")
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"has no rows of track {int(last)} (1 of the 4 tracks of 00_tracksMeta.csv are missing, the first at its row "
+        f"{int(last) + 1} (line {int(last) + 2})): a cut or incomplete file?"
+    )
+
+
 # --- values past the physical bounds -------------------------------------------------------------------------------
 
 #: (column, value, bound) of a levelX tracks file: finite, but corrupt.
