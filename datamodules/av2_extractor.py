@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
 from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.scene import SceneArrays, make_scene
@@ -46,6 +47,7 @@ MAX_FUTURE_STEPS = NUM_STEPS - PRESENT_INDEX - 1
 EGO_TRACK_ID = "AV"
 #: ``object_category`` values (``av2.datasets.motion_forecasting.data_schema.TrackCategory``).
 SCORED_CATEGORIES = (2, 3)  # SCORED_TRACK, FOCAL_TRACK
+TRACK_CATEGORIES = (0, 1, 2, 3)  # TRACK_FRAGMENT, UNSCORED_TRACK, SCORED_TRACK, FOCAL_TRACK
 #: av2's resampling for its nearby query (``WPT_INFINITY_NORM_INTERP_NUM``) and centerlines
 #: (``NUM_CENTERLINE_INTERP_PTS``).
 NEARBY_INTERP_POINTS = 50
@@ -67,14 +69,21 @@ REQUIRED_COLUMNS = (
     "scenario_id",
 )
 STATE_COLUMNS = ("position_x", "position_y", "heading", "velocity_x", "velocity_y")
+#: The state columns' physical bounds (:mod:`datamodules.bounds`; the heading is wrapped, not bounded).
+STATE_BOUNDS = {"position_x": MAX_COORDINATE_M, "position_y": MAX_COORDINATE_M, "velocity_x": MAX_SPEED_MPS,
+                "velocity_y": MAX_SPEED_MPS}
 #: The string columns. They are read dictionary-encoded, as AV2 writes them, so that a value repeated on every row
 #: is decoded once (a 20,000-character object_type on 28,000 rows, a 0.09 MB file, once took 1.5 GB to read).
 STRING_COLUMNS = ("track_id", "object_type", "scenario_id")
 #: The longest track_id, object_type or scenario_id read (AV2's longest is a 36-character UUID scenario id).
 MAX_STRING_CHARS = 128
-#: With ``max_rows``: the uncompressed bytes a row of the columns read may take, by the footer (a real AV2 parquet
-#: takes about 120). A compressed column of long distinct strings is refused before it is decompressed.
+#: The uncompressed bytes a row of the columns read may take, by the page headers (a real AV2 parquet takes about
+#: 120). A compressed column of long distinct strings is refused before it is decompressed.
 MAX_BYTES_PER_ROW = 512
+#: The most rows read where the caller sets no ``max_rows``: 10,000 whole tracks, far above any AV2 scenario's (the
+#: real one here has 58 tracks in 2,434 rows). pyarrow allocates a row group's declared rows before reading it, so a
+#: 0.1 MB file that declares 4e9 rows asked for 8.6 GB a column.
+MAX_SCENARIO_ROWS = NUM_STEPS * 10_000
 
 #: AV2 ``ObjectType`` value -> :class:`AgentType`.
 _AGENT_TYPE_BY_NAME = {t.name.lower(): int(t) for t in AgentType}
@@ -108,9 +117,10 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
 
     Parameters
     ----------
-    max_rows : refuse a file of more rows, or of more than ``MAX_BYTES_PER_ROW`` uncompressed bytes a row in the
-        columns read, before reading them (its footer says both). The grid takes 110 steps per track, so a small
-        compressed file of many short tracks can ask for GBs (the server bounds uploads).
+    max_rows : refuse a file of more rows (in all or in a row group, by its footer), or of more than
+        ``MAX_BYTES_PER_ROW`` uncompressed bytes a row in the columns read (by its page headers, which pyarrow holds
+        the pages to), before reading them. The grid takes 110 steps per track, so a small compressed file of many
+        short tracks can ask for GBs (the server bounds uploads). None: ``MAX_SCENARIO_ROWS``.
     max_tracks : refuse a file of more distinct tracks, before the grid is built.
 
     Raises
@@ -133,10 +143,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
         missing = [c for c in REQUIRED_COLUMNS if c not in names]
         if missing:
             raise DataError(path, f"missing column(s) {missing}; this is not an AV2 scenario parquet")
-        if max_rows is not None and parquet.metadata.num_rows > max_rows:
-            raise DataError(path, f"{parquet.metadata.num_rows} rows; at most {max_rows} are read")
-        if max_rows is not None:
-            _check_uncompressed_size(path, parquet.metadata, max_rows * MAX_BYTES_PER_ROW)
+        _check_declared_sizes(path, parquet.metadata, MAX_SCENARIO_ROWS if max_rows is None else max_rows)
         # Opened again (a footer parse), now that the columns are known to be there: read_dictionary needs them.
         parquet = pq.ParquetFile(path, read_dictionary=list(STRING_COLUMNS))
         table = parquet.read(columns=list(REQUIRED_COLUMNS), use_threads=False)
@@ -181,6 +188,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     if fractional.any():
         row = int(np.argmax(fractional))
         raise DataError(path, f"row {row}: timestep {timestep_values[row]} is not a whole number")
+    _check_categories(path, category_values)
     if len(scenario_values) != 1:
         raise DataError(path, f"expected one scenario_id, found {scenario_values[:5]}")
 
@@ -191,6 +199,10 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
             path,
             f"non-finite {bad_cols} for track {str(track_ids[track_index[row]])!r} at timestep {timestep[row]}",
         )
+    found = first_out_of_bounds({c: (values[:, STATE_COLUMNS.index(c)], b) for c, b in STATE_BOUNDS.items()})
+    if found is not None:
+        track = str(track_ids[track_index[found.row]])
+        raise DataError(path, f"track {track!r} at timestep {timestep[found.row]}: {found.problem}")
     if timestep.min() < 0 or timestep.max() >= NUM_STEPS:
         raise DataError(path, f"timesteps span [{timestep.min()}, {timestep.max()}], outside [0, {NUM_STEPS})")
 
@@ -224,6 +236,19 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     )
 
 
+def _check_categories(path: Path, values: np.ndarray) -> None:
+    """A DataError naming the first row whose ``object_category`` is not a TrackCategory value (0-3). A category of
+    7 was read as unscored and 2.5 as scored, silently; text ("SCORED") crashed the per-track lookup."""
+    if values.dtype.kind not in "iuf":
+        raise DataError(path, f"column 'object_category' holds {values.dtype} values, not AV2's TrackCategory "
+                              f"integers {TRACK_CATEGORIES}")
+    bad = ~np.isin(values, TRACK_CATEGORIES)
+    if bad.any():
+        row = int(np.argmax(bad))
+        raise DataError(path, f"row {row}: object_category {values[row]} is not a TrackCategory value "
+                              f"{TRACK_CATEGORIES}")
+
+
 def _is_string_like(arrow_type) -> bool:
     """A dictionary of strings or bytes: what parquet's ``read_dictionary`` makes of a string or binary column."""
     import pyarrow as pa
@@ -235,18 +260,53 @@ def _is_string_like(arrow_type) -> bool:
                                                pa.types.is_large_binary))
 
 
-def _check_uncompressed_size(path: Path, metadata, max_bytes: int) -> None:
-    """Refuse a parquet whose columns read would take more than ``max_bytes`` uncompressed, by its footer."""
-    names = [metadata.schema.column(i).path for i in range(metadata.num_columns)]
-    size = sum(
-        metadata.row_group(g).column(i).total_uncompressed_size
-        for g in range(metadata.num_row_groups)
-        for i, name in enumerate(names)
-        if name in REQUIRED_COLUMNS
-    )
+def _check_declared_sizes(path: Path, metadata, max_rows: int) -> None:
+    """Refuse a parquet that declares more than ``max_rows`` rows (in all or in any row group, whose rows pyarrow
+    allocates up front), row groups that do not add up to the file's rows, or pages of the columns read that
+    decompress to more than ``MAX_BYTES_PER_ROW`` bytes a row: every size that pyarrow would allocate by, before it
+    does. The footer's ``total_uncompressed_size`` is not one of them (pyarrow never checks it), so the page headers
+    are read instead."""
+    if metadata.num_rows > max_rows:
+        raise DataError(path, f"{metadata.num_rows} rows; at most {max_rows} are read")
+    group_rows = [metadata.row_group(g).num_rows for g in range(metadata.num_row_groups)]
+    for g, rows in enumerate(group_rows):
+        if not 0 <= rows <= max_rows:
+            raise DataError(path, f"row group {g} declares {rows} rows; at most {max_rows} are read")
+    if sum(group_rows) != metadata.num_rows:
+        raise DataError(path, f"the row groups declare {sum(group_rows)} rows but the footer's num_rows is "
+                              f"{metadata.num_rows} (truncated or corrupt?)")
+    size = _pages_uncompressed_size(path, metadata)
+    max_bytes = max_rows * MAX_BYTES_PER_ROW
     if size > max_bytes:
         raise DataError(path, f"the columns read take {size} bytes uncompressed; at most {max_bytes} "
                               f"({MAX_BYTES_PER_ROW} a row)")
+
+
+def _pages_uncompressed_size(path: Path, metadata) -> int:
+    """The bytes the pages of the columns read decompress to, by their headers."""
+    from datamodules.parquet_pages import MalformedPage, chunk_pages
+
+    names = [metadata.schema.column(i).path for i in range(metadata.num_columns)]
+    data = path.read_bytes()  # a scenario's parquet is small, and its size is already the file's
+    size = 0
+    for g in range(metadata.num_row_groups):
+        group = metadata.row_group(g)
+        if group.num_rows == 0:  # pyarrow reads no page of it (writers leave its data_page_offset 0)
+            continue
+        for i, name in enumerate(names):
+            if name not in REQUIRED_COLUMNS:
+                continue
+            chunk = group.column(i)
+            # Where pyarrow starts the chunk: its dictionary page, where the footer places one before the data.
+            start = chunk.data_page_offset
+            if chunk.has_dictionary_page and 0 < chunk.dictionary_page_offset < start:
+                start = chunk.dictionary_page_offset
+            try:
+                size += chunk_pages(data, start, chunk.total_compressed_size).uncompressed_bytes
+            except MalformedPage as error:
+                raise DataError(path, f"cannot read the parquet (truncated or corrupt?): row group {g}, column "
+                                      f"{name}: {error}") from error
+    return size
 
 
 def _check_string_lengths(path: Path, name: str, column) -> None:
@@ -327,14 +387,41 @@ def load_static_map(map_path: str | Path, fast: bool = True):
             import orjson
 
             try:
-                return _static_map_from_json_bytes(path, path.read_bytes())
+                static_map = _static_map_from_json_bytes(path, path.read_bytes())
             except orjson.JSONDecodeError as error:
                 raise json.JSONDecodeError(str(error), "", 0) from error
-        return ArgoverseStaticMap.from_json(path)
+        else:
+            static_map = ArgoverseStaticMap.from_json(path)
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as error:
         raise DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}") from error
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
         raise DataError(path, f"not an AV2 map JSON: {type(error).__name__}: {error}") from error
+    problem = _map_point_out_of_bounds(static_map)
+    if problem:
+        raise DataError(path, problem)
+    return static_map
+
+
+def _map_point_out_of_bounds(static_map) -> str | None:
+    """The first map point (lane boundary, crossing edge, drivable area) with a coordinate that is not finite or is
+    past :data:`~datamodules.bounds.MAX_COORDINATE_M`, said as ``lane segment 7 left_lane_boundary point 3: y is
+    1e+308; ...``; None when all are within. Such a point was ``inf`` in the scene's float32 map or drivable area."""
+    elements = []
+    for lane in static_map.vector_lane_segments.values():
+        for side in ("left_lane_boundary", "right_lane_boundary"):
+            elements.append((f"lane segment {lane.id} {side}", _xyz(getattr(lane, side))))
+    for crossing in static_map.vector_pedestrian_crossings.values():
+        for edge in ("edge1", "edge2"):
+            elements.append((f"pedestrian crossing {crossing.id} {edge}", _xyz(getattr(crossing, edge))))
+    for area in static_map.vector_drivable_areas.values():
+        elements.append((f"drivable area {area.id} area_boundary", np.asarray(area.xyz, dtype=np.float64)))
+    for name, xyz in elements:
+        within = np.abs(xyz) <= MAX_COORDINATE_M  # False for NaN (json's parser reads NaN) too
+        if not within.all():
+            point, axis = (int(i) for i in np.argwhere(~within)[0])
+            return (f"{name} point {point}: {'xyz'[axis]} is {xyz[point, axis]:.6g}; the bound is "
+                    f"+-{MAX_COORDINATE_M:g}")
+    return None
 
 
 def _interp_arc_padded(points: np.ndarray, lengths: np.ndarray, num: int) -> np.ndarray:

@@ -20,6 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
+from datamodules.bounds import MAX_AGENT_SIZE_M, MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
 from datamodules.errors import DataError
 from datamodules.ind_reader import _check_columns, _header, _numeric, _read_csv
 from datamodules.vocabulary import AgentType
@@ -34,6 +35,8 @@ VEHICLE_COLUMNS = (
 PEDESTRIAN_COLUMNS = VEHICLE_COLUMNS[:8]
 CASE_COLUMNS = ("case_id",) + VEHICLE_COLUMNS
 TEST_COLUMNS = ("track_to_predict", "interesting_agent")
+#: The largest ``case_id`` magnitude read (2**31 - 1): real files number their cases in the thousands.
+MAX_CASE_ID = 2**31 - 1
 #: Integer ids given to the tracks of a pedestrian file (their ids are strings such as ``P1``), above any vehicle's.
 PEDESTRIAN_ID_BASE = 1_000_000
 
@@ -142,6 +145,11 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     psi = _optional_floats(path, table, "psi_rad", is_car)
     length = np.nan_to_num(_optional_floats(path, table, "length", is_car), nan=0.0)
     width = np.nan_to_num(_optional_floats(path, table, "width", is_car), nan=0.0)
+    found = first_out_of_bounds({"x": (x, MAX_COORDINATE_M), "y": (y, MAX_COORDINATE_M), "vx": (vx, MAX_SPEED_MPS),
+                                 "vy": (vy, MAX_SPEED_MPS), "length": (length, MAX_AGENT_SIZE_M),
+                                 "width": (width, MAX_AGENT_SIZE_M)})  # fmt: skip
+    if found is not None:
+        raise DataError(path, f"row {found.row + 1} (line {found.row + 2}): {found.problem}")
     # Non-cars' yaw: the velocity's direction where the file gives none (as trajdata does).
     heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
 
@@ -152,6 +160,15 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         if bad.any():
             row = int(np.argmax(bad))
             raise DataError(path, f"row {row + 1} (line {row + 2}): case_id {case_f[row]} is not a whole number")
+        # A whole float past int64 (1e308) became -9223372036854775808 and named its scenes so; the bound also keeps
+        # the (case, track) key below from overflowing.
+        bad = np.abs(case_f) > MAX_CASE_ID
+        if bad.any():
+            row = int(np.argmax(bad))
+            raise DataError(
+                path, f"row {row + 1} (line {row + 2}): case_id {case_f[row]:g} is beyond +-{MAX_CASE_ID} (the "
+                f"challenge numbers its cases from 1)"
+            )
         case = case_f.astype(np.int64)
     # One integer per (case, track), in order of first appearance; rows of a track must be contiguous.
     key = case * (len(dictionary) + 1) + codes
@@ -168,11 +185,16 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         )
     track = id_base + np.cumsum(change) - 1
     if kind == "vehicle":
-        # Vehicle ids are integers unique in the file: keep them as the track's integer id.
+        # Vehicle ids are integers unique in the file: keep them as the track's integer id, where they stay unique as
+        # integers ("1" and "01" do not) and below the pedestrians' ids (a vehicle 1000000 and pedestrian P1 became
+        # one track when the recording's files were merged); else number the tracks as above.
         try:
-            track = id_base + np.asarray(dictionary, dtype=np.int64)[codes]
+            as_int = np.asarray(dictionary, dtype=np.int64)
         except ValueError:
-            pass
+            as_int = None
+        below_pedestrians = as_int is not None and ((as_int >= 0) & (as_int < PEDESTRIAN_ID_BASE)).all()
+        if below_pedestrians and len(np.unique(as_int)) == len(as_int):
+            track = id_base + as_int[codes]
     names = dictionary.astype(str)[codes]
     step_ms = _step_ms(path, timestamp, change)
     off = timestamp % step_ms != 0

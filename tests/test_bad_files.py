@@ -163,6 +163,178 @@ def test_interaction_last_line_cut_is_refused(tmp_path):
     assert info.value.problem.startswith(f"row {rows} (line {rows + 1}): the file ends inside this line")
 
 
+def test_a_column_named_twice_is_refused(copy_root):
+    """tracksMeta with a second ``class`` column (all pedestrians) was read from the first, without a word."""
+    path = _data(copy_root, "00_tracksMeta.csv")
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    path.write_text("\n".join([lines[0] + ",class"] + [line + ",pedestrian" for line in lines[1:]]) + "\n")
+    with pytest.raises(DataError) as info:
+        read_tracks_meta(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"header (line 1) names column 'class' 2 times (fields {[header.index('class') + 1, len(header) + 1]}), so "
+        f"which holds its values is ambiguous; rename or remove the others"
+    )
+
+
+@pytest.mark.parametrize("reader", ["tracks", "interaction"])
+def test_stray_quote_that_swallows_lines_is_refused(tmp_path, reader):
+    """One '"' before a value: pyarrow read a quoted value across the line breaks after it, and in a file of more
+    than one 1 MB block the swallowed rows (8,226 of a generated rounD file's 19,993, fourteen whole tracks) were lost
+    without a word (in a smaller file pyarrow counts the fields and says so). INTERACTION's reader, which has no
+    tracksMeta to compare with, read this file; levelX's found a gap in frames, or not, by where the swallow ended."""
+    from datamodules.interaction_reader import read_interaction_csv
+
+    if reader == "tracks":
+        root = files.write_levelx(tmp_path / "round", "round", duration_s=120.0)
+        path, read = _data(root, "00_tracks.csv"), lambda p: read_tracks(p, ROUND)
+    else:
+        root = files.write_interaction_recording(tmp_path / "i", duration_s=720.0)
+        path, read = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv", read_interaction_csv
+    assert path.stat().st_size > 1.5e6
+    lines = path.read_bytes().split(b"\n")
+    line = len(lines) // 3
+    cells = lines[line].split(b",")
+    cells[4] = b'"' + cells[4]  # a position column in both layouts
+    lines[line] = b",".join(cells)
+    path.write_bytes(b"\n".join(lines))
+    with pytest.raises(DataError) as info:
+        read(path)
+    data_lines = len(lines) - 2  # the header, and the empty string after the last newline
+    match = re.fullmatch(
+        rf"line {line + 1}: a '\"' here \(or after\) opens a quoted value that runs past the end of its line, so "
+        rf"(\d+) of the file's {data_lines} data lines were read into it and lost; remove the stray quote",
+        info.value.problem,
+    )
+    assert info.value.path == str(path) and match, info.value.problem
+    assert 0 < int(match[1]) < data_lines
+
+
+def test_tracks_file_cut_between_two_tracks_is_refused(copy_root):
+    """A tracks file cut at the line break before its last track (a partial download ending on a newline) passed
+    every check and lost that track."""
+    path = _data(copy_root, "00_tracks.csv")
+    lines = path.read_bytes().split(b"\n")[:-1]
+    last = lines[-1].split(b",")[1]  # trackId
+    kept = [line for line in lines if line.split(b",")[1] != last]
+    path.write_bytes(b"\n".join(kept) + b"\n")
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"has no rows of track {int(last)} (1 of the 4 tracks of 00_tracksMeta.csv are missing, the first at its row "
+        f"{int(last) + 1} (line {int(last) + 2})): a cut or incomplete file?"
+    )
+
+
+# --- values past the physical bounds -------------------------------------------------------------------------------
+
+#: (column, value, bound) of a levelX tracks file: finite, but corrupt.
+PAST_THE_BOUNDS = [("xCenter", 1e308, 1e7), ("yCenter", -1e30, 1e7), ("xVelocity", 1e308, 100.0),
+                   ("yVelocity", -250.0, 100.0)]  # fmt: skip
+
+
+@pytest.mark.parametrize(("column", "value", "bound"), PAST_THE_BOUNDS)
+def test_levelx_value_past_the_physical_bounds_names_the_row(copy_root, column, value, bound):
+    """xCenter = 1e308 m in one row (finite, so every check passed) put inf in the float32 arrays of every scene that
+    saw the row, and the cache kept them: the training loss then went NaN. Now the row is refused."""
+    import pandas as pd
+
+    path = _data(copy_root, "00_tracks.csv")
+    table = pd.read_csv(path)
+    row = len(table) // 2
+    table.loc[row, column] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is {value:.6g}; the bound is +-{bound:g}"
+
+
+@pytest.mark.parametrize(("column", "value"), [("width", 1e308), ("length", 500.0)])
+def test_levelx_size_past_the_physical_bounds_names_the_row(copy_root, column, value):
+    """A width of 1e308 m in tracksMeta was inf in the agent_size of every scene."""
+    import pandas as pd
+
+    path = _data(copy_root, "00_tracksMeta.csv")
+    table = pd.read_csv(path)
+    table.loc[2, column] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row 3 (line 4): {column} is {value:.6g}; the bound is +-100"
+
+
+@pytest.mark.parametrize(("column", "value", "bound"), [("x", 1e308, 1e7), ("vy", -1e5, 100.0), ("length", 1e308, 100.0)])
+def test_interaction_value_past_the_physical_bounds_names_the_row(tmp_path, column, value, bound):
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    row = len(table) - 3
+    table.loc[row, column] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is {value:.6g}; the bound is +-{bound:g}"
+
+
+@pytest.mark.parametrize("value", [1e308, 2.0**31])
+def test_interaction_case_id_past_int64_names_the_row(tmp_path, value):
+    """case_id 1e308 (a whole number, as the challenge writes case ids as floats) was cast to -9223372036854775808
+    and named its scenes so."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = tmp_path / "cases.csv"
+    table = pd.read_csv(root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv")
+    table.insert(0, "case_id", 1.0)
+    table.loc[len(table) // 2 :, "case_id"] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path, "case")
+    row = len(table) // 2
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"row {row + 1} (line {row + 2}): case_id {value:g} is beyond +-2147483647 (the challenge numbers its cases "
+        f"from 1)"
+    )
+
+
+@pytest.mark.parametrize("new_ids", [{1: "1000000"}, {1: "01", 2: "1"}])
+def test_interaction_vehicle_ids_never_merge_two_tracks(tmp_path, new_ids):
+    """A vehicle with id 1000000 got the integer id of the pedestrian file's first track, and "01" that of "1": the
+    merged recording held one track fewer than the files. Every track keeps its own id (and its name)."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import PEDESTRIAN_ID_BASE, merge_tracks, read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    folder = root / "recorded_trackfiles" / files.SCENARIO
+    vehicle, pedestrian = folder / "vehicle_tracks_000.csv", folder / "pedestrian_tracks_000.csv"
+    assert pedestrian.exists()
+    table = pd.read_csv(vehicle, dtype={"track_id": str})
+    old_ids = sorted(set(table.track_id), key=int)
+    for k, name in new_ids.items():
+        table.loc[table.track_id == old_ids[k - 1], "track_id"] = name
+    table.to_csv(vehicle, index=False)
+    names = list(dict.fromkeys(table.track_id))  # first appearance
+    walkers = pd.read_csv(pedestrian, dtype={"track_id": str}).track_id.nunique()
+    merged = merge_tracks([read_interaction_csv(vehicle, "vehicle"),
+                           read_interaction_csv(pedestrian, "pedestrian", id_base=PEDESTRIAN_ID_BASE)])
+    assert len(np.unique(merged.track)) == len(names) + walkers
+    starts = np.flatnonzero(np.r_[True, merged.track[1:] != merged.track[:-1]])
+    assert [str(n) for n in merged.name[starts][: len(names)]] == names
+
+
 # --- frames that do not start at 0 ---------------------------------------------------------------------------------
 
 
@@ -389,25 +561,71 @@ def _add_position_noise(root: Path, name: str, sigma_m: float) -> None:
     _edit_csv(_data(root, f"{prefix}_tracks.csv"), noisy)
 
 
-def _motion_problem(stated: float, tracks_name: str) -> str:
-    return (
-        f"row 1 (line 2): frameRate {stated:g} Hz disagrees with {tracks_name}, whose positions move between frames "
-        f"as far as its xVelocity, yVelocity say at {GENERATED_HZ:g} Hz; set frameRate to the rate the recording was "
-        f"filmed at (levelX records at 25 Hz) (or, if it is right, the velocity columns are not the positions' speed "
-        f"in m/s)"
+def _assert_motion_problem(error: DataError, path: Path, stated: float, true_hz: float, max_tracks: int) -> None:
+    """``error`` names ``path``, the stated rate, the rate the tracks imply (``true_hz`` to 1 %), and the tolerance
+    that the number of moving tracks it names allows (1.05 + 0.2 / sqrt(tracks), at most all of the file's)."""
+    from datamodules.ind_reader import FRAME_RATE_MARGIN, TRACK_RATE_SPREAD
+
+    assert error.path == str(path)
+    match = re.fullmatch(
+        rf"row 1 \(line 2\): frameRate {stated:g} Hz disagrees with {re.escape(Path(path).name[:2])}_tracks\.csv, "
+        r"whose positions move between frames as far as its xVelocity, yVelocity say at (\S+) Hz \(measured on "
+        r"(\d+) moving tracks, which allow a factor (\S+)\); set frameRate to the rate the recording was filmed at "
+        r"\(levelX records at 25 Hz\) \(or, if it is right, the velocity columns are not the positions' speed in "
+        r"m/s\)",
+        error.problem,
     )
+    assert match, error.problem
+    implied, tracks, tolerance = float(match[1]), int(match[2]), float(match[3])
+    assert implied == pytest.approx(true_hz, rel=0.01)
+    assert 1 <= tracks <= max_tracks
+    assert match[3] == f"{1.0 + FRAME_RATE_MARGIN + TRACK_RATE_SPREAD / np.sqrt(tracks):.3g}"
+    assert not 1.0 / tolerance <= stated / implied <= tolerance
 
 
-@pytest.mark.parametrize("stated", [2.5, 12.5, 50.0])
+def _num_tracks(root: Path, name: str) -> int:
+    import pandas as pd
+
+    return len(pd.read_csv(_data(root, f"{GENERATED[name][0]}_tracksMeta.csv")))
+
+
+@pytest.mark.parametrize("stated", [2.5, 12.5, 20.0, 30.0, 50.0])
 def test_wrong_frame_rate_is_refused(generated_drone, tmp_path, stated):
     """A frameRate in [1, 240] Hz but not the recording's (50 where it was filmed at 25) was read silently: every
-    speed, time and horizon came out wrong by its factor."""
+    speed, time and horizon came out wrong by its factor. 30 (or 20) for 25, 20 % off, passed the factor 1.25 that
+    the check allowed however many tracks agreed."""
     root = _copy_generated(generated_drone, tmp_path, "round")
     path = _set_frame_rate(root, "round", stated)
     with pytest.raises(DataError) as info:
         _load_generated(root, "round")
+    _assert_motion_problem(info.value, path, stated, GENERATED_HZ, _num_tracks(root, "round"))
+
+
+def test_recording_filmed_at_30_hz_stated_25_is_refused(tmp_path):
+    """Tracks sampled at 30 Hz (positions and velocities consistent at 30) whose recordingMeta says 25: the motion
+    implies 30 Hz, a factor 1.2 that used to pass."""
+    root = files.write_levelx(tmp_path / "round", "round", duration_s=20.0, frame_rate=30.0)
+    assert _load(root).frame_rate == 30.0
+    path = _set_meta(root, frameRate=25.0)
+    with pytest.raises(DataError) as info:
+        _load(root)
+    _assert_motion_problem(info.value, path, 25.0, 30.0, 4)
+
+
+def test_recording_filmed_at_30_hz_stated_25_without_velocities_is_refused(tmp_path):
+    """Velocity columns all zero, so only ``duration`` tells: 20 s at 30 Hz is 600 frames, 24 s at a stated 25 Hz,
+    which the factor 1.25 allowed the tracks to outlast the recording by."""
+    root = files.write_levelx(tmp_path / "round", "round", duration_s=20.0, frame_rate=30.0)
+    _edit_csv(_data(root, "00_tracks.csv"), lambda table: table.update(table[["xVelocity", "yVelocity"]] * 0.0))
+    assert _load(root).frame_rate == 30.0
+    path = _set_meta(root, frameRate=25.0)
+    with pytest.raises(DataError) as info:
+        _load(root)
     assert info.value.path == str(path)
-    assert info.value.problem == _motion_problem(stated, "00_tracks.csv")
+    assert info.value.problem == (
+        "row 1 (line 2): frameRate 25 Hz disagrees with duration 20 s: 00_tracks.csv spans 600 frames, 24 s at 25 Hz, "
+        "so the rate is at least 30 Hz; set frameRate to the rate the recording was filmed at (levelX records at 25 Hz)"
+    )
 
 
 @pytest.mark.parametrize("name", sorted(GENERATED))
@@ -426,11 +644,11 @@ def test_position_noise_does_not_trip_the_frame_rate_check(generated_drone, tmp_
     root = _copy_generated(generated_drone, tmp_path, name)
     _add_position_noise(root, name, 0.01)
     assert _load_generated(root, name).frame_rate == GENERATED_HZ
-    path = _set_frame_rate(root, name, 50.0)
-    with pytest.raises(DataError) as info:
-        _load_generated(root, name)
-    assert info.value.path == str(path)
-    assert info.value.problem == _motion_problem(50.0, f"{GENERATED[name][0]}_tracks.csv")
+    for stated in (30.0, 50.0):
+        path = _set_frame_rate(root, name, stated)
+        with pytest.raises(DataError) as info:
+            _load_generated(root, name)
+        _assert_motion_problem(info.value, path, stated, GENERATED_HZ, _num_tracks(root, name))
 
 
 def test_track_ends_off_their_positions_do_not_trip_the_frame_rate_check(generated_drone, tmp_path):
@@ -515,16 +733,41 @@ def test_damaged_map_names_the_map_and_the_element(copy_root, damage, backend):
     assert info.value.problem.startswith(xml_problem if backend == "xml" else lanelet2_problem)
 
 
-def test_node_off_the_utm_zone_names_the_node(copy_root):
-    from datamodules.ind_map import load_lanelet_map
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+@pytest.mark.parametrize("lat", ["95.0", "nan"])
+def test_node_off_the_utm_zone_names_the_node(copy_root, backend, lat):
+    """lanelet2 took a node at lat="nan" for a warning in the log and kept its lanelet with that bound point 77 m
+    elsewhere (the XML back end refused the file); both back ends now refuse it, naming the node."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
 
+    if backend == "lanelet2" and not lanelet2_available():
+        pytest.skip("lanelet2 is not installed")
     path = copy_root / files.LEVELX_SITES["round"][2]
-    text, count = re.subn(r'(<node id="5" [^>]*lat=")[^"]*"', r'\g<1>95.0"', path.read_text())
+    text, count = re.subn(r'(<node id="5" [^>]*lat=")[^"]*"', rf'\g<1>{lat}"', path.read_text())
     assert count == 1
     path.write_text(text)
     with pytest.raises(DataError) as info:
-        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, "xml")
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
     assert info.value.path == str(path) and info.value.problem.startswith("node 5: latitude out of range")
+
+
+def test_node_lanelet2_cannot_project_names_the_node(copy_root):
+    """A node at lon 1.5 (utm projects it into zone 32; lanelet2 finds it out of the zone's range) was a warning in
+    the log, and lanelet2 kept its lanelet with that bound point elsewhere. A lanelet's primitive that lanelet2
+    cannot read is now refused."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if not lanelet2_available():
+        pytest.skip("lanelet2 is not installed")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    text, count = re.subn(r'(<node id="5" [^>]*lon=")[^"]*"', r'\g<1>1.5"', path.read_text())
+    assert count == 1
+    path.write_text(text)
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, "lanelet2")
+    assert info.value.path == str(path)
+    assert info.value.problem.startswith("lanelet2 cannot read primitive 5, which a lanelet uses: - Error parsing "
+                                         "primitive 5: ")
 
 
 # --- INTERACTION ---------------------------------------------------------------------------------------------------
@@ -666,6 +909,30 @@ def test_truncated_scene_file_names_itself(tmp_path):
     with pytest.raises(DataError) as info:
         SceneArrays.load(path)
     assert info.value.path == str(path) and info.value.problem.startswith("unreadable scene file (BadZipFile")
+
+
+def test_scene_file_of_other_fields_names_itself(tmp_path):
+    """An .npz with a scenario_id but not the scene's fields (another tool's, an older cache's) crashed with a
+    KeyError, or a TypeError from the constructor; one whose ego_index is an array, with a TypeError."""
+    import dataclasses
+
+    from datamodules.scene import SceneArrays
+
+    fields = [f.name for f in dataclasses.fields(SceneArrays) if f.default is dataclasses.MISSING]
+    path = tmp_path / "scene.npz"
+    np.savez(path, scenario_id="x", ego_index=0)
+    with pytest.raises(DataError) as info:
+        SceneArrays.load(path)
+    missing = [name for name in fields if name not in ("scenario_id", "ego_index")]
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"not a scene file of this version: it lacks {missing}; delete it and its cache marker under _done/ to "
+        f"extract it again"
+    )
+    np.savez(path, **{name: np.zeros(2) for name in fields})
+    with pytest.raises(DataError) as info:
+        SceneArrays.load(path)
+    assert info.value.path == str(path) and info.value.problem.startswith("not a scene file: a scalar field holds")
 
 
 def test_recording_without_its_tracks_meta_is_skipped_alone(copy_root, tmp_path):
