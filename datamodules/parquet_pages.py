@@ -6,6 +6,10 @@ page must then fill). The footer's ``total_uncompressed_size`` of a column chunk
 checks, so a file can say there that it is small while its pages decompress to gigabytes. The page headers are the
 sizes pyarrow holds a file to; this module reads them (Thrift compact protocol, the parquet format's encoding) so
 that a reader can refuse a file before its pages are decompressed.
+
+Why here and not a library: pyarrow exposes no page header, and fastparquet's Thrift reader (``cencoding``, the one
+library that reads them) does not bounds-check its reads (``NumpyIO.read_byte``), which is unsafe on the hostile
+files this module exists to refuse. Every read below is checked against the chunk's end.
 """
 
 from __future__ import annotations
