@@ -613,3 +613,66 @@ def test_the_caches_scene_files_are_atomic_but_not_fsynced(monkeypatch, tmp_path
     assert type(scene).load(tmp_path / "s.npz").scenario_id == scene.scenario_id
     scene_module.write_atomic(tmp_path / "m.json", lambda handle: handle.write(b"{}"))
     assert len(fsyncs) == 2  # the file, then its folder
+
+
+@pytest.fixture
+def remote_checkpoints(bad_checkpoints, export_checkpoint):
+    """name -> (a memory:// URL: fsspec's in-process file system stands for s3:// or https://, the words the error
+    must say); "good" is :func:`export_checkpoint`."""
+    import fsspec
+
+    memory = fsspec.filesystem("memory")
+    files = {"good": (export_checkpoint, "")} | {case: bad_checkpoints[case] for case in ("truncated", "pickle")}
+    urls = {}
+    for case, (path, words) in files.items():
+        url = f"memory://bucket/{case.replace(' ', '_')}/{path.name}"
+        memory.pipe(url, path.read_bytes())
+        urls[case] = (url, words)
+    urls["missing"] = ("memory://bucket/absent/x.ckpt", "does not exist")
+    yield urls
+    memory.rm("memory://bucket", recursive=True)
+
+
+@pytest.mark.parametrize("case", ["missing", "truncated", "pickle"])
+def test_a_bad_remote_checkpoint_is_one_line_naming_the_url(case, remote_checkpoints, tmp_path, capsys):
+    """A URL went unchecked to the Trainer (which unpickles an https:// checkpoint with weights_only=False), after
+    preprocessing, and failed with a traceback; now it is downloaded and checked as a file is, before any data."""
+    url, words = remote_checkpoints[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["test", "--ckpt_path", url, "--data.data_root", str(tmp_path / "absent"), "--data.num_workers", "0"])
+    assert exit_info.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("vrd test: error: ") and url in last and words in last
+    assert not (tmp_path / "unpickled").exists()
+
+
+def test_a_remote_checkpoint_without_its_fsspec_backend_names_the_url(tmp_path, capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("s3fs") is not None:
+        pytest.skip("s3fs is installed: s3:// would reach the network")
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["test", "--ckpt_path", "s3://nope/x.ckpt", "--data.data_root", str(tmp_path / "absent")])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "vrd test: error: checkpoint s3://nope/x.ckpt cannot be downloaded: Install s3fs to access S3"
+    )
+
+
+def test_a_remote_checkpoint_describes_its_model_and_the_trainer_loads_the_checked_copy(remote_checkpoints,
+                                                                                        export_checkpoint, tmp_path):
+    """The URL's checkpoint gives the config as a file's does, and the Trainer is handed the local copy that
+    weights_only=True read, not the URL."""
+    import yaml
+    from lightning.pytorch import Trainer
+
+    from vrd_lightning.checkpoint_config import check_resolved_checkpoint, with_checkpoint_config
+
+    url, _ = remote_checkpoints["good"]
+    args, sections = with_checkpoint_config(["test", "--ckpt_path", url])
+    saved = torch.load(export_checkpoint, weights_only=True)
+    assert sections["model"]["init_args"]["hidden_dim"] == saved["hyper_parameters"]["hidden_dim"] == 32
+    assert yaml.safe_load(args[args.index("--config") + 1]) == sections
+    trainer = Trainer(logger=False, default_root_dir=tmp_path, enable_progress_bar=False)
+    local = Path(check_resolved_checkpoint(trainer, "test", url))
+    assert "://" not in str(local) and local.read_bytes() == export_checkpoint.read_bytes()

@@ -6,13 +6,17 @@ A checkpoint written through the CLI (``vrd fit``, and ``vrd demo``, which runs 
 user's ``--config`` files and before every other flag. So the checkpoint's settings override a generic config file,
 and a flag given on the command line overrides the checkpoint (``--data.data_root``, ``--data.test_split`` ...).
 Lightning's own ``_parse_ckpt_path`` (model only, and overriding the command line) is replaced by this.
+
+A ``--ckpt_path`` URL (``s3://``, ``https://``, any fsspec protocol) is downloaded once to a local temporary file
+(:func:`local_checkpoint_copy`) that every check and the Trainer then read like any other checkpoint file.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 import warnings
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import yaml
 
@@ -28,9 +32,59 @@ class CheckpointError(ValueError):
     """A ``--ckpt_path`` that is not a readable checkpoint; the message names the file and what is wrong."""
 
 
+def is_url(ckpt_path: str | Path | None) -> bool:
+    """Whether ``ckpt_path`` is a URL (``s3://bucket/x.ckpt``, ``https://...``) rather than a local path."""
+    return ckpt_path is not None and "://" in str(ckpt_path)
+
+
+#: URL -> its local copy, so that the checks and the Trainer of one command download a checkpoint once.
+_LOCAL_COPIES: dict[str, Path] = {}
+
+
+def local_checkpoint_copy(url: str) -> Path:
+    """A local copy of the checkpoint at ``url``, downloaded through Lightning's fsspec file systems (the ones its
+    Trainer would read the URL with) into a temporary folder removed when the process exits.
+
+    The copy is what gets read: Lightning would load an ``http(s)`` checkpoint with ``weights_only=False``
+    (unpickling whatever the server sends), and it would skip the checks that a local file gets.
+
+    Raises
+    ------
+    CheckpointError
+        Naming the URL and why it cannot be read (no file there, no fsspec backend for its protocol, a network
+        error ...).
+    """
+    if url in _LOCAL_COPIES:
+        return _LOCAL_COPIES[url]
+    import atexit
+    import shutil
+    import tempfile
+    from urllib.parse import urlsplit
+
+    from lightning.fabric.utilities.cloud_io import get_filesystem
+
+    folder = Path(tempfile.mkdtemp(prefix="vrd-ckpt-"))
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    local = folder / (PurePosixPath(urlsplit(url).path).name or "checkpoint.ckpt")
+    try:
+        with get_filesystem(url).open(url, "rb") as source, local.open("wb") as target:
+            shutil.copyfileobj(source, target, 1 << 20)
+    except FileNotFoundError:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise CheckpointError(f"checkpoint not found: {url} does not exist") from None
+    except Exception as error:  # each fsspec backend (s3fs, aiohttp, gcsfs ...) raises errors of its own
+        shutil.rmtree(folder, ignore_errors=True)
+        reason = str(error).split(". ")[0] or type(error).__name__
+        raise CheckpointError(f"checkpoint {url} cannot be downloaded: {reason}") from None
+    _LOCAL_COPIES[url] = local
+    # Lightning's "Restoring states from" line names the copy: this says what it is a copy of.
+    print(f"vrd: checkpoint {url} downloaded to {local} (removed when the command ends)", file=sys.stderr)
+    return local
+
+
 def read_checkpoint(ckpt_path: str | Path) -> dict:
-    """The checkpoint dict at ``ckpt_path``, read with ``weights_only=True`` (a pickle holding code is refused, never
-    unpickled).
+    """The checkpoint dict at ``ckpt_path`` (a file, or a URL read from its :func:`local_checkpoint_copy`), read with
+    ``weights_only=True`` (a pickle holding code is refused, never unpickled).
 
     A zip checkpoint (what ``torch.save`` and Lightning write) is memory-mapped: its pickle is read and checked, its
     tensors are read from the file only when used, so checking a checkpoint that the Trainer then loads costs no
@@ -40,24 +94,30 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
     ------
     CheckpointError
         If the path is missing or a folder, or the file is empty, truncated, not a torch checkpoint, or holds no
-        ``state_dict``.
+        ``state_dict``, or a URL cannot be downloaded; the message names ``ckpt_path`` as given.
     """
+    if is_url(ckpt_path):
+        return _read_checkpoint_file(local_checkpoint_copy(str(ckpt_path)), shown=str(ckpt_path))
+    return _read_checkpoint_file(Path(ckpt_path), shown=Path(ckpt_path))
+
+
+def _read_checkpoint_file(path: Path, shown: str | Path) -> dict:
+    """:func:`read_checkpoint` of the local file ``path``; the messages name it ``shown``."""
     import pickle
 
     import torch
 
-    path = Path(ckpt_path)
     if path.is_dir():
-        raise CheckpointError(f"checkpoint {path} is a directory, not a checkpoint file")
+        raise CheckpointError(f"checkpoint {shown} is a directory, not a checkpoint file")
     if not path.is_file():
-        alias = str(ckpt_path) in LIGHTNING_CKPT_ALIASES
+        alias = str(shown) in LIGHTNING_CKPT_ALIASES
         raise CheckpointError(
-            f"checkpoint not found: {path} does not exist"
-            + (f" (--ckpt_path {path} is resolved only by vrd fit, validate, test and predict: give the checkpoint "
+            f"checkpoint not found: {shown} does not exist"
+            + (f" (--ckpt_path {shown} is resolved only by vrd fit, validate, test and predict: give the checkpoint "
                f"file, such as RUN/checkpoints/last.ckpt)" if alias else "")
         )
     if path.stat().st_size == 0:
-        raise CheckpointError(f"checkpoint {path} is empty (0 bytes)")
+        raise CheckpointError(f"checkpoint {shown} is empty (0 bytes)")
     try:
         with warnings.catch_warnings():  # torch warns about the pickle protocol of files it then refuses
             warnings.simplefilter("ignore", UserWarning)
@@ -66,14 +126,14 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
         # torch's message ends in advice to retry with weights_only=False; keep only its reason.
         reasons = [line.strip() for line in str(error).splitlines() if line.strip().startswith("Unsupported")]
         raise CheckpointError(
-            f"checkpoint {path} holds objects that weights_only=True refuses (a plain pickle, or a checkpoint of "
+            f"checkpoint {shown} holds objects that weights_only=True refuses (a plain pickle, or a checkpoint of "
             f"another program), so it was not unpickled" + (f": {reasons[0]}" if reasons else "")
         ) from None
     except (RuntimeError, EOFError, OSError, ValueError) as error:
         reason = str(error).split(". ")[0] or type(error).__name__
-        raise CheckpointError(f"checkpoint {path} is truncated or not a torch checkpoint: {reason}") from None
+        raise CheckpointError(f"checkpoint {shown} is truncated or not a torch checkpoint: {reason}") from None
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
-        raise CheckpointError(f"checkpoint {path} is not a Lightning checkpoint: it holds no state_dict")
+        raise CheckpointError(f"checkpoint {shown} is not a Lightning checkpoint: it holds no state_dict")
     return checkpoint
 
 
@@ -84,39 +144,41 @@ def _is_zip(path: Path) -> bool:
         return handle.read(4) == b"PK\x03\x04"
 
 
-def check_resolved_checkpoint(trainer, subcommand: str, ckpt_path: str | None) -> None:
+def check_resolved_checkpoint(trainer, subcommand: str, ckpt_path: str | None) -> str | None:
     """Resolve ``--ckpt_path`` as the Trainer will, and check the file it names before the Trainer loads it, so that
     a value the Trainer cannot use is a :class:`CheckpointError` (naming the path, and what to do) instead of
-    Lightning's or torch's traceback.
+    Lightning's or torch's traceback. Returns the ``ckpt_path`` to give the Trainer: ``ckpt_path`` itself, but the
+    checked :func:`local_checkpoint_copy` where it resolves to a URL.
 
     Lightning's own resolution is used (``last``: the newest ``last*.ckpt`` of the run's ``ModelCheckpoint``
     folders), so the file checked is the one the Trainer would load. ``fit --ckpt_path last`` with no last checkpoint
     starts afresh (a resumable command's first run); ``validate``, ``test`` and ``predict`` would run the untrained
-    model instead, so for them that is an error. A URL is left to the Trainer.
+    model instead, so for them that is an error.
 
     Raises
     ------
     CheckpointError
         If the value is empty, or ``best`` (a fresh process has no best checkpoint), or Lightning cannot resolve it,
         or ``last`` finds no checkpoint outside ``fit``, or the file is not a readable checkpoint
-        (:func:`read_checkpoint`).
+        (:func:`read_checkpoint`, which downloads a URL).
     """
-    if ckpt_path is None or "://" in str(ckpt_path):
-        return
+    if ckpt_path is None:
+        return None
     if str(ckpt_path) == "":
         raise CheckpointError("--ckpt_path is empty: give a checkpoint file, or last")
     resolved = _resolve_ckpt_path(trainer, subcommand, ckpt_path)
     if resolved is None:
         if subcommand == "fit":
-            return
+            return ckpt_path
         folders = ", ".join(str(folder) for folder in _checkpoint_folders(trainer)) or "no ModelCheckpoint folder"
         raise CheckpointError(
             f"--ckpt_path last found no last checkpoint (last*.ckpt) in {folders}, so `vrd {subcommand}` would run the "
             f"untrained model: give the checkpoint file with --ckpt_path FILE, or the fit run's "
             f"--trainer.default_root_dir" + _listing(trainer)
         )
-    if "://" in str(resolved):
-        return
+    if is_url(resolved):  # a URL, or `last` in a --trainer.default_root_dir URL
+        read_checkpoint(resolved)
+        return str(local_checkpoint_copy(str(resolved)))
     if resolved == ckpt_path and ckpt_path in LIGHTNING_CKPT_ALIASES:  # "registry", without the litmodels package
         raise CheckpointError(f"--ckpt_path {ckpt_path}: Lightning cannot resolve it here: give a checkpoint file")
     try:
@@ -135,6 +197,7 @@ def check_resolved_checkpoint(trainer, subcommand: str, ckpt_path: str | None) -
             f"{error}; --ckpt_path last picked it (the newest last checkpoint in {folder}): {way_out}"
             + (f" ({folder} also holds {', '.join(others)})" if others else "")
         ) from None
+    return ckpt_path
 
 
 def _resolve_ckpt_path(trainer, subcommand: str, ckpt_path: str) -> str | None:
@@ -224,11 +287,11 @@ def checkpoint_sections(checkpoint: dict) -> dict:
 def with_checkpoint_config(args: list[str]) -> tuple[list[str], dict]:
     """``[subcommand, *options]`` with the checkpoint's config inserted; also returns the sections used.
 
-    Arguments without ``--ckpt_path``, or with one of Lightning's own values (``--ckpt_path last``) or a URL, come
-    back unchanged; any other path must be a readable checkpoint (:func:`read_checkpoint`).
+    Arguments without ``--ckpt_path``, or with one of Lightning's own values (``--ckpt_path last``), come back
+    unchanged; any other path or URL must be a readable checkpoint (:func:`read_checkpoint`).
     """
     ckpt_path = _option_value(args, "--ckpt_path")
-    if not ckpt_path or ckpt_path in LIGHTNING_CKPT_ALIASES or "://" in ckpt_path:
+    if not ckpt_path or ckpt_path in LIGHTNING_CKPT_ALIASES:
         return args, {}
     checkpoint = read_checkpoint(ckpt_path)
     sections = checkpoint_sections(checkpoint)

@@ -84,8 +84,11 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
 
         def _run_subcommand(self, subcommand: str) -> None:
             # A --ckpt_path the Trainer cannot use (best in a new process, a missing or corrupt last.ckpt ...): a
-            # CheckpointError here, not Lightning's or torch's traceback in the Trainer.
-            check_resolved_checkpoint(self.trainer, subcommand, self.config_init[subcommand].get("ckpt_path"))
+            # CheckpointError here, not Lightning's or torch's traceback in the Trainer. A URL's checked local copy
+            # is what the Trainer loads (Lightning would unpickle an https checkpoint with weights_only=False).
+            config = self.config_init[subcommand]
+            if config.get("ckpt_path") is not None:
+                config["ckpt_path"] = check_resolved_checkpoint(self.trainer, subcommand, config["ckpt_path"])
             super()._run_subcommand(subcommand)
 
         def add_arguments_to_parser(self, parser) -> None:
