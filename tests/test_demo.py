@@ -41,6 +41,19 @@ def test_comparison_says_which_way():
     assert comparison(10.725, 7.907) == "36% above"
 
 
+def test_the_table_shows_a_null_metric_as_not_available():
+    """The demo reads `vrd test`'s metrics files, where a NaN or infinite metric is null: the table said nothing
+    for such a model before (a TypeError formatting None)."""
+    from vrd_lightning.demo import format_table
+
+    table = format_table({"VRD": {"minFDE1_6s": None, "actorMR1_6s": 0.25}, "CV": {"minFDE1_6s": 1.5}})
+    assert table.splitlines() == [
+        "model" + "minFDE1_6s".rjust(13) + "actorMR1_6s".rjust(13),
+        "VRD  " + "n/a".rjust(13) + "0.250".rjust(13),
+        "CV   " + "1.500".rjust(13) + "nan".rjust(13),
+    ]
+
+
 def test_a_demo_killed_while_generating_finishes_the_data(tmp_path, capsys):
     """A kill during generation leaves some scenarios unwritten (each is written atomically). The demo generated
     only when the folder had no train split, so a rerun trained on the part written before the kill."""

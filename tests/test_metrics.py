@@ -197,3 +197,39 @@ def test_a_diverged_world_is_never_the_best_and_a_diverged_scene_is_infinite():
     misses = sum(r["actorMR"] * r["agents"] for r in refs[1:]) + 4  # every scored agent of scene 0 misses
     assert float(values["actorMR"]) == pytest.approx(misses / 12, rel=1e-12)
     assert int(values["num_nonfinite_agents"]) == 1 and int(values["num_scenarios"]) == 3
+
+
+def test_metrics_out_is_strict_json_with_null_for_nan_and_infinite_metrics(monkeypatch, tmp_path, capsys):
+    """`vrd test --metrics_out` wrote the bare tokens NaN and Infinity (not JSON: strict parsers reject the file) for
+    a split with no scored agent, or a diverged model; such a metric is now null, and the printed line says why."""
+    import json
+
+    from vrd_lightning.cli import write_metrics
+
+    module = ConstantVelocity()
+    monkeypatch.setattr(module, "log", lambda *args, **kwargs: None)  # no Trainer to log to here
+    nothing_scored = MultiWorldMetrics(30)  # 3 s: no agent scored
+    nothing_scored.update(torch.ones(1, 1, 2, 30, 2), torch.zeros(1, 2, 30, 2), torch.zeros(1, 2, dtype=torch.bool))
+    diverged = MultiWorldMetrics(60)  # 6 s: agent 0 forecast NaN, agent 1 exactly right
+    forecasts = torch.zeros(1, 1, 2, 60, 2)
+    forecasts[0, 0, 0, 10] = torch.nan
+    diverged.update(forecasts, torch.zeros(1, 2, 60, 2), torch.ones(1, 2, dtype=torch.bool))
+    module.metrics["test____multi__1__30"] = nothing_scored
+    module.metrics["test____multi__1__60"] = diverged
+    with pytest.warns(UserWarning, match="1 scored agents have NaN or infinite forecasts"):
+        results = module._log_metrics("test")
+    path = tmp_path / "m.json"
+    write_metrics(path, results)
+
+    def refuse(token):
+        raise AssertionError(f"{token} is not JSON")
+
+    written = json.loads(path.read_text(), parse_constant=refuse)
+    assert written == {
+        "minADE1_3s": None, "minFDE1_3s": None, "actorMR1_3s": None, "num_scenarios": 1, "num_scored_agents": 2,
+        "minADE1_6s": None, "minFDE1_6s": None, "actorMR1_6s": 1.0, "num_nonfinite_agents1_6s": 1,
+    }
+    assert capsys.readouterr().out.strip().splitlines()[-1] == (
+        f"metrics written to {path} (null there: minADE1_3s, minFDE1_3s, actorMR1_3s are NaN (nothing to score); "
+        f"minADE1_6s, minFDE1_6s are infinite (a diverged model))"
+    )

@@ -109,10 +109,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         def after_test(self) -> None:
             out = self.config["test"]["metrics_out"]
             if out and self.trainer.is_global_zero:
-                from datamodules.cache import write_json_atomic
-
-                write_json_atomic(Path(out), self.model.test_results, indent=2)
-                print(f"metrics written to {out}")
+                write_metrics(Path(out), self.model.test_results)
 
     VRDCLI(
         ForecastModule,
@@ -123,6 +120,17 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         save_config_kwargs={"overwrite": True},
         auto_configure_optimizers=False,
     )
+
+
+def write_metrics(path: Path, results: dict[str, float | int]) -> None:
+    """Write ``vrd test``'s ``results`` to ``path`` as JSON (atomically), a metric that is not a finite number as
+    ``null`` (:func:`~vrd_lightning.metrics.metrics_for_json`), and print where, naming those metrics and why."""
+    from datamodules.cache import write_json_atomic
+    from vrd_lightning.metrics import describe_nonfinite, metrics_for_json
+
+    write_json_atomic(path, metrics_for_json(results), indent=2)
+    nonfinite = describe_nonfinite(results)
+    print(f"metrics written to {path}" + (f" (null there: {nonfinite})" if nonfinite else ""))
 
 
 #: ``vrd generate NAME`` of the recording formats: (help, what the output folder gets).

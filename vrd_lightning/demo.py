@@ -60,8 +60,13 @@ def format_table(results: dict[str, dict[str, float]]) -> str:
     sizes = [max(13, len(c) + 2) for c in columns]
     lines = ["model".ljust(width) + "".join(c.rjust(n) for c, n in zip(columns, sizes))]
     for name, metrics in results.items():
-        lines.append(name.ljust(width) + "".join(f"{metrics.get(c, float('nan')):{n}.3f}" for c, n in zip(columns, sizes)))
+        lines.append(name.ljust(width) + "".join(_cell(metrics.get(c, float("nan")), n) for c, n in zip(columns, sizes)))
     return "\n".join(lines)
+
+
+def _cell(value: float | None, size: int) -> str:
+    """A table cell; ``null`` in a metrics file (a NaN or infinite metric, see ``vrd test --metrics_out``) is n/a."""
+    return "n/a".rjust(size) if value is None else f"{value:{size}.3f}"
 
 
 def _fit_config(path: str | Path) -> dict:
@@ -166,8 +171,9 @@ def main(argv: list[str]) -> None:
     print(format_table(results))
     print(f"[demo] VRD here steps its dream by dt = {model.config.model_dt_s:g} s, for speed on a CPU; "
           f"the paper's setup (configs/av2.yaml) uses T = 2, dt = 0.1 s")
-    versus = comparison(results["VRD"]["minFDE1_6s"], results["constant velocity"]["minFDE1_6s"])
-    print(f"\n[demo] VRD's minFDE1 at 6 s is {versus} constant velocity's")
+    vrd_fde, cv_fde = results["VRD"]["minFDE1_6s"], results["constant velocity"]["minFDE1_6s"]
+    if None not in (vrd_fde, cv_fde):  # null: NaN or infinite (vrd test's line above says which)
+        print(f"\n[demo] VRD's minFDE1 at 6 s is {comparison(vrd_fde, cv_fde)} constant velocity's")
     for note in filter(None, notes):
         print(note)
     for name, path in checkpoints.items():

@@ -3,6 +3,8 @@ actorMR, and the joint-consistency overlap and off-road rates."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torchmetrics import Metric
@@ -103,6 +105,30 @@ class MultiWorldMetrics(Metric):
             "num_scored_agents": self.num_agents,
             "num_nonfinite_agents": self.num_nonfinite_agents,
         }
+
+
+def metrics_for_json(results: dict[str, float | int | None]) -> dict[str, float | int | None]:
+    """``results`` with each value that is not a finite number as None (JSON's ``null``).
+
+    ``json.dumps`` writes NaN and infinity as the bare tokens ``NaN`` and ``Infinity``, which are not JSON: strict
+    parsers (``jq``, JavaScript's ``JSON.parse``, Go, Rust) reject the whole file. A null metric is NaN (nothing to
+    score: no scored agent, or no drivable area) or infinite (a diverged model, whose agents
+    ``num_nonfinite_agents*`` counts); :func:`describe_nonfinite` says which.
+    """
+    return {key: value if value is None or math.isfinite(value) else None for key, value in results.items()}
+
+
+def describe_nonfinite(results: dict[str, float | int | None]) -> str:
+    """The metrics of ``results`` that are NaN or infinite, and what that means, for a person to read
+    (``"offRoadRate1_3s, offRoadRate1_6s are NaN (nothing to score)"``); ``""`` when all are finite."""
+    groups = {"NaN (nothing to score)": [], "infinite (a diverged model)": []}
+    for key, value in results.items():
+        if value is not None and math.isnan(value):
+            groups["NaN (nothing to score)"].append(key)
+        elif value is not None and math.isinf(value):
+            groups["infinite (a diverged model)"].append(key)
+    return "; ".join(f"{', '.join(keys)} {'is' if len(keys) == 1 else 'are'} {what}"
+                     for what, keys in groups.items() if keys)  # fmt: skip
 
 
 def horizon_label(num_steps: int) -> str:
