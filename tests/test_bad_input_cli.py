@@ -676,3 +676,18 @@ def test_a_remote_checkpoint_describes_its_model_and_the_trainer_loads_the_check
     trainer = Trainer(logger=False, default_root_dir=tmp_path, enable_progress_bar=False)
     local = Path(check_resolved_checkpoint(trainer, "test", url))
     assert "://" not in str(local) and local.read_bytes() == export_checkpoint.read_bytes()
+
+
+def test_validate_writes_its_metrics_out(generated_av2_root, tmp_path):
+    """`vrd validate --metrics_out` wrote nothing (only test wrote the file); it writes the validation split's
+    metrics, the same as `vrd test` of that split."""
+    import json
+
+    common = ["--model=ConstantVelocity", "--data=Av2DataModule", "--data.data_root", str(generated_av2_root),
+              "--data.num_workers", "0", "--data.cache_dir", str(tmp_path / "cache"), "--trainer.logger", "false",
+              "--trainer.enable_progress_bar", "false", "--trainer.default_root_dir", str(tmp_path / "run")]  # fmt: skip
+    vrd_main(["validate", *common, "--metrics_out", str(tmp_path / "val.json")])
+    vrd_main(["test", *common, "--data.test_split", "val", "--metrics_out", str(tmp_path / "test.json")])
+    validation = json.loads((tmp_path / "val.json").read_text())
+    assert validation == json.loads((tmp_path / "test.json").read_text())
+    assert validation["num_scenarios"] == len([p for p in (generated_av2_root / "val").iterdir() if p.is_dir()])

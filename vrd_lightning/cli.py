@@ -9,7 +9,7 @@ from pathlib import Path
 
 TRAINER_SUBCOMMANDS = {
     "fit": "train a model (Lightning)",
-    "validate": "score a model on the validation split (Lightning)",
+    "validate": "score a model on --data.val_split; --metrics_out FILE writes the metrics as JSON (Lightning)",
     "test": "score a model on --data.test_split; --metrics_out FILE writes the metrics as JSON (Lightning)",
     "predict": "forecast --data.predict_split; --predictions_out FILE writes an AV2 submission parquet (Lightning)",
 }
@@ -92,7 +92,9 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             super()._run_subcommand(subcommand)
 
         def add_arguments_to_parser(self, parser) -> None:
-            parser.add_argument("--metrics_out", type=str | None, default=None, help="test: write metrics JSON here")
+            parser.add_argument(
+                "--metrics_out", type=str | None, default=None, help="test, validate: write metrics JSON here"
+            )
             parser.add_argument(
                 "--predictions_out", type=str | None, default=None, help="predict: write an AV2 submission parquet"
             )
@@ -110,6 +112,11 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             out = self.config["test"]["metrics_out"]
             if out and self.trainer.is_global_zero:
                 write_metrics(Path(out), self.model.test_results)
+
+        def after_validate(self) -> None:
+            out = self.config["validate"]["metrics_out"]
+            if out and self.trainer.is_global_zero:
+                write_metrics(Path(out), self.model.validation_results)
 
     VRDCLI(
         ForecastModule,

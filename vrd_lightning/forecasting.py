@@ -96,6 +96,8 @@ class ForecastModule(pl.LightningModule):
         self.eval_num_worlds = tuple(int(k) for k in eval_num_worlds)
         self.metrics = nn.ModuleDict()
         self.test_results: dict[str, float] = {}
+        #: The metrics of the last validation epoch (``vrd validate --metrics_out`` writes them).
+        self.validation_results: dict[str, float] = {}
         #: Worlds per scene that ``predict`` writes (``vrd predict --predict_num_worlds``).
         self.predict_num_worlds = 1
 
@@ -178,7 +180,7 @@ class ForecastModule(pl.LightningModule):
         self._evaluate(batch, "val", dataloader_idx)
 
     def on_validation_epoch_end(self) -> None:
-        self._log_metrics("val")
+        self.validation_results = self._log_metrics("val")
 
     def test_step(self, batch: SceneBatch, batch_idx: int, dataloader_idx: int = 0) -> None:
         self._evaluate(batch, "test", dataloader_idx)
