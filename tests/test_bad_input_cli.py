@@ -678,6 +678,49 @@ def test_a_remote_checkpoint_describes_its_model_and_the_trainer_loads_the_check
     assert "://" not in str(local) and local.read_bytes() == export_checkpoint.read_bytes()
 
 
+def _output_cases(tmp_path: Path) -> dict:
+    """name -> (subcommand and flags, the error line's message)."""
+    folder = tmp_path / "out"
+    folder.mkdir()
+    a_file = tmp_path / "m.json"
+    a_file.write_text("{}")
+    return {
+        "metrics into a folder": (["test", "--metrics_out", str(folder)],
+                                  f"--metrics_out {folder} is a directory: the file cannot be written there"),
+        "metrics under a file": (["test", "--metrics_out", str(a_file / "x.json")],
+                                 f"--metrics_out {a_file / 'x.json'} is under {a_file}, which is a file: the file "
+                                 f"cannot be written there"),
+        "empty metrics path": (["test", "--metrics_out="], "--metrics_out is empty: give a file"),
+        "submission into a folder": (["predict", "--predictions_out", str(folder)],
+                                     f"--predictions_out {folder} is a directory: the file cannot be written there"),
+        "metrics of fit": (["fit", "--metrics_out", str(a_file)],
+                           "--metrics_out is written by vrd validate and test only; vrd fit would ignore it"),
+        "submission of test": (["test", "--predictions_out", "s.parquet"],
+                               "--predictions_out is written by vrd predict only; vrd test would ignore it"),
+        "predicted worlds of test": (["test", "--predict_num_worlds", "6"],
+                                     "--predict_num_worlds is used by vrd predict only; vrd test scores "
+                                     "--model.init_args.eval_num_worlds"),
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("case", ["metrics into a folder", "metrics under a file", "empty metrics path",
+                                  "submission into a folder", "metrics of fit", "submission of test",
+                                  "predicted worlds of test"])  # fmt: skip
+def test_an_output_option_that_cannot_be_written_or_would_be_ignored_is_refused_first(case, tmp_path, capsys):
+    """A --metrics_out folder was an IsADirectoryError traceback after the whole test run, its results lost; an
+    output option of another subcommand was ignored without a word. Both are refused before any data is read (the
+    data root does not exist)."""
+    (subcommand, *flags), message = _output_cases(tmp_path)[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            subcommand, "--model=ConstantVelocity", "--data=Av2DataModule", "--data.data_root", str(tmp_path / "absent"),
+            "--data.num_workers", "0", "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path / "run"),
+            *flags,
+        ])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd {subcommand}: error: {message}"
+
+
 def test_validate_writes_its_metrics_out(generated_av2_root, tmp_path):
     """`vrd validate --metrics_out` wrote nothing (only test wrote the file); it writes the validation split's
     metrics, the same as `vrd test` of that split."""

@@ -58,6 +58,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 raise settings_error from None
             # Settings that contradict each other: refused before any data is read or any step runs.
             subcommand = self.config["subcommand"]
+            check_output_options(subcommand, self.config[subcommand])
             check_model_fits_data(self.model, self.datamodule, subcommand)
             if checkpoint_sections:
                 model_init = self.config[subcommand]["model"].get("init_args")
@@ -127,6 +128,59 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         save_config_kwargs={"overwrite": True},
         auto_configure_optimizers=False,
     )
+
+
+#: The output options of the trainer subcommands, and the subcommands that write them.
+OUTPUT_OPTIONS = {"metrics_out": ("validate", "test"), "predictions_out": ("predict",)}
+
+
+def check_output_options(subcommand: str, config) -> None:
+    """Refuse, before any data is read, an output option that ``subcommand`` would ignore (no file, and no word of
+    it) and an output path that cannot be written: found only when the file is written, after the whole run, it
+    would lose the run's results.
+
+    Raises
+    ------
+    SettingsError
+        Naming the option, its value and the problem.
+    """
+    from datamodules.errors import SettingsError
+
+    for option, writers in OUTPUT_OPTIONS.items():
+        value = config.get(option)
+        if value is None:
+            continue
+        if subcommand not in writers:
+            raise SettingsError(
+                f"--{option} is written by vrd {' and '.join(writers)} only; vrd {subcommand} would ignore it"
+            )
+        if not value:
+            raise SettingsError(f"--{option} is empty: give a file")
+        problem = output_path_problem(Path(value))
+        if problem:
+            raise SettingsError(f"--{option} {value} {problem}: the file cannot be written there")
+    if subcommand != "predict" and config.get("predict_num_worlds", 1) != 1:
+        raise SettingsError(
+            f"--predict_num_worlds is used by vrd predict only; vrd {subcommand} scores "
+            f"--model.init_args.eval_num_worlds"
+        )
+
+
+def output_path_problem(path: Path) -> str | None:
+    """Why a file cannot be written at ``path``, as the end of a sentence naming it (``"is a directory"``), or None;
+    the missing parent folders are made when it is written."""
+    import os
+
+    if path.is_dir():
+        return "is a directory"
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"is under {parent}, which is a file"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"is in {parent}, a folder this user cannot write in"
+    return None
 
 
 def write_metrics(path: Path, results: dict[str, float | int]) -> None:
