@@ -734,3 +734,29 @@ def test_validate_writes_its_metrics_out(generated_av2_root, tmp_path):
     validation = json.loads((tmp_path / "val.json").read_text())
     assert validation == json.loads((tmp_path / "test.json").read_text())
     assert validation["num_scenarios"] == len([p for p in (generated_av2_root / "val").iterdir() if p.is_dir()])
+
+
+def test_logging_callbacks_are_left_out_of_a_fit_without_logger(tmp_path):
+    """`vrd fit --config configs/av2.yaml --trainer.logger false` preprocessed the data and then died with Lightning's
+    MisconfigurationException traceback (its LearningRateMonitor needs a logger); the callbacks that only log are
+    left out, with a warning, and every other callback is kept."""
+    from types import SimpleNamespace
+
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+    from lightning.pytorch.callbacks import DeviceStatsMonitor, LearningRateMonitor, ModelCheckpoint
+
+    from vrd_lightning.cli import drop_logging_callbacks_without_logger
+
+    checkpoint = ModelCheckpoint(dirpath=tmp_path)
+    # The two Trainer attributes involved (a real Trainer costs seconds to build).
+    trainer = SimpleNamespace(loggers=[], callbacks=[LearningRateMonitor(), checkpoint, DeviceStatsMonitor()])
+    with pytest.raises(MisconfigurationException, match="has no logger"):
+        LearningRateMonitor().on_train_start(trainer)  # what training start did
+    with pytest.warns(UserWarning, match=r"^--trainer.logger is false: the DeviceStatsMonitor, LearningRateMonitor "
+                                         r"callback only logs, so it is left out$"):
+        drop_logging_callbacks_without_logger(trainer)
+    assert not [c for c in trainer.callbacks if isinstance(c, (LearningRateMonitor, DeviceStatsMonitor))]
+    assert checkpoint in trainer.callbacks
+    logged = SimpleNamespace(loggers=[object()], callbacks=[LearningRateMonitor()])
+    drop_logging_callbacks_without_logger(logged)  # a Trainer with a logger keeps it
+    assert any(isinstance(c, LearningRateMonitor) for c in logged.callbacks)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 TRAINER_SUBCOMMANDS = {
@@ -58,6 +59,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 raise settings_error from None
             # Settings that contradict each other: refused before any data is read or any step runs.
             subcommand = self.config["subcommand"]
+            drop_logging_callbacks_without_logger(self.trainer)
             check_output_options(subcommand, self.config[subcommand])
             check_model_fits_data(self.model, self.datamodule, subcommand)
             if checkpoint_sections:
@@ -128,6 +130,25 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         save_config_kwargs={"overwrite": True},
         auto_configure_optimizers=False,
     )
+
+
+def drop_logging_callbacks_without_logger(trainer) -> None:
+    """Remove, with a warning, the callbacks that only log (``LearningRateMonitor``, ``DeviceStatsMonitor``) from a
+    Trainer without a logger (``--trainer.logger false`` on a config that has them, as ``configs/av2.yaml``).
+
+    Lightning raises a MisconfigurationException for them when training starts, after the data is preprocessed;
+    with no logger they have nothing to do, which is what ``--trainer.logger false`` asks for.
+    """
+    from lightning.pytorch.callbacks import DeviceStatsMonitor, LearningRateMonitor
+
+    if trainer.loggers:
+        return
+    dropped = [c for c in trainer.callbacks if isinstance(c, (LearningRateMonitor, DeviceStatsMonitor))]
+    if dropped:
+        trainer.callbacks = [c for c in trainer.callbacks if c not in dropped]
+        names = ", ".join(sorted({type(c).__name__ for c in dropped}))
+        warnings.warn(f"--trainer.logger is false: the {names} callback only logs, so it is left out", UserWarning,
+                      stacklevel=2)
 
 
 #: The output options of the trainer subcommands, and the subcommands that write them.
