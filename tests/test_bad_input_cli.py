@@ -760,3 +760,13 @@ def test_logging_callbacks_are_left_out_of_a_fit_without_logger(tmp_path):
     logged = SimpleNamespace(loggers=[object()], callbacks=[LearningRateMonitor()])
     drop_logging_callbacks_without_logger(logged)  # a Trainer with a logger keeps it
     assert any(isinstance(c, LearningRateMonitor) for c in logged.callbacks)
+
+
+def test_a_command_line_run_does_not_warn_against_its_own_arguments(monkeypatch, tmp_path, recwarn):
+    """Every `vrd fit|validate|test|predict` from a shell printed Lightning's "To prevent mistakes it is not
+    recommended to provide both args and command line arguments" (vrd passes the command line on as args)."""
+    argv = ["test", "--model=ConstantVelocity", "--data.data_root", str(tmp_path / "absent"), "--trainer.logger", "false"]
+    monkeypatch.setattr("sys.argv", ["vrd", *argv])
+    with pytest.raises(SystemExit):
+        vrd_main()  # as the console script runs it: the arguments from sys.argv
+    assert not [w for w in recwarn if "args parameter is intended" in str(w.message)]

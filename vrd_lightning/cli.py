@@ -75,6 +75,13 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
 
                 check_submission_horizon(self.datamodule)
 
+        def parse_arguments(self, parser, args) -> None:
+            # `args` is always given (the command line with the checkpoint's config inserted, or the demo's list):
+            # Lightning's warning against args beside a command line would print on every `vrd` command.
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+                super().parse_arguments(parser, args)
+
         def _parse_ckpt_path(self) -> None:
             # The checkpoint's model and DataModule are already in the arguments (with_checkpoint_config), below
             # the command line's flags; Lightning's version would put the model's above them.
