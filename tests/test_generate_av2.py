@@ -203,3 +203,27 @@ def test_an_unreadable_generator_marker_is_a_clear_error(tmp_path: Path, capsys)
     assert line.startswith(f"vrd generate: error: {tmp_path / 'generator.json'}: unreadable generator settings (")
     assert line.endswith(f"generate into another folder, or delete {tmp_path} to generate it anew")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["generator.json"]
+
+
+@pytest.mark.parametrize("case", ["no scenarios", "negative scenarios", "out is a file", "out under a file"])
+def test_bad_generate_av2_arguments_are_usage_errors_naming_the_argument(case, tmp_path: Path, capsys):
+    """`--num-scenarios -3` was a numpy ValueError traceback and `--num-scenarios 0` wrote an empty dataset
+    (exit 0); an `--out` that is a file (or under one) was a FileExistsError traceback."""
+    from vrd_lightning.cli import main as vrd_main
+
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine")
+    flags, message = {
+        "no scenarios": (["--out", str(tmp_path / "d"), "--num-scenarios", "0"],
+                         "argument --num-scenarios: must be positive, got '0'"),
+        "negative scenarios": (["--out", str(tmp_path / "d"), "--num-scenarios", "-3"],
+                               "argument --num-scenarios: must be positive, got '-3'"),
+        "out is a file": (["--out", str(a_file)], f"argument --out: {a_file} is a file, not a folder"),
+        "out under a file": (["--out", str(a_file / "d")], f"argument --out: {a_file / 'd'} is under {a_file}, which "
+                                                           f"is a file"),
+    }[case]  # fmt: skip
+    with pytest.raises(SystemExit) as caught:
+        vrd_main(["generate", "av2", *flags, "--workers", "1"])
+    assert caught.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd generate av2: error: {message}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"] and a_file.read_text() == "mine"
