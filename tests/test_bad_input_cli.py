@@ -770,3 +770,21 @@ def test_a_command_line_run_does_not_warn_against_its_own_arguments(monkeypatch,
     with pytest.raises(SystemExit):
         vrd_main()  # as the console script runs it: the arguments from sys.argv
     assert not [w for w in recwarn if "args parameter is intended" in str(w.message)]
+
+
+@pytest.mark.parametrize("case", ["no scenes", "negative scenes", "out_dir is a file"])
+def test_bad_plot_arguments_are_usage_errors_naming_the_argument(case, export_checkpoint, tmp_path, capsys):
+    """`vrd plot --num_scenes 0` was a "cannot batch an empty list of scenes" traceback after loading the model and
+    the data, and an --out_dir that is a file a FileExistsError traceback."""
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine")
+    flags, message = {
+        "no scenes": (["--num_scenes", "0"], "argument --num_scenes: must be positive, got '0'"),
+        "negative scenes": (["--num_scenes", "-2"], "argument --num_scenes: must be positive, got '-2'"),
+        "out_dir is a file": (["--out_dir", str(a_file)], f"argument --out_dir: {a_file} is a file, not a folder"),
+    }[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(tmp_path), *flags])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd plot: error: {message}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"] and a_file.read_text() == "mine"

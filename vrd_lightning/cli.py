@@ -257,7 +257,7 @@ def recording_generator(name: str):
     return functools.partial(generate_levelx_dataset, generator)
 
 
-def _positive(kind):
+def positive(kind):
     """An argparse type: ``kind`` (int or float) above zero, else a usage error naming the value."""
 
     def parse(text: str):
@@ -272,7 +272,7 @@ def _positive(kind):
     return parse
 
 
-def _output_folder(text: str) -> str:
+def output_folder(text: str) -> str:
     """An argparse type: a folder to write into (made if missing), else a usage error naming the path and why not
     (a file there, or a file where a parent folder would be), instead of a traceback once generation starts."""
     path = Path(text)
@@ -288,18 +288,18 @@ def run_generate(args: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
     sub = parser.add_subparsers(dest="format", required=True)
     av2 = sub.add_parser("av2", help="Argoverse 2 motion-forecasting scenarios (parquet + map JSON)")
-    av2.add_argument("--out", required=True, type=_output_folder, help="output folder; train/val/test are written inside")
-    av2.add_argument("--num-scenarios", type=_positive(int), default=2000)
+    av2.add_argument("--out", required=True, type=output_folder, help="output folder; train/val/test are written inside")
+    av2.add_argument("--num-scenarios", type=positive(int), default=2000)
     av2.add_argument("--seed", type=int, default=0)
     av2.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     for name, (text, folders) in RECORDING_GENERATORS.items():
         recordings = sub.add_parser(name, help=text)
         recordings.add_argument(
-            "--out", required=True, type=_output_folder, help=f"output folder; {folders} are written inside"
+            "--out", required=True, type=output_folder, help=f"output folder; {folders} are written inside"
         )
-        recordings.add_argument("--num-recordings", type=_positive(int), default=4)
+        recordings.add_argument("--num-recordings", type=positive(int), default=4)
         recordings.add_argument("--seed", type=int, default=0)
-        recordings.add_argument("--duration-s", type=_positive(float), default=None, help="length of each recording")
+        recordings.add_argument("--duration-s", type=positive(float), default=None, help="length of each recording")
         recordings.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     opts = parser.parse_args(args)
     if opts.format == "av2":

@@ -107,13 +107,15 @@ def plot_rollouts(model, datamodule, split: str, num_scenes: int, out_dir: str |
 
 
 def main(argv: list[str]) -> None:
+    from vrd_lightning.cli import output_folder, positive
+
     parser = argparse.ArgumentParser(prog="vrd plot", description="draw dreamed rollouts against the ground truth")
     parser.add_argument("--ckpt_path", required=True, help="a VRD checkpoint")
     parser.add_argument("--data_root", required=True, help="dataset folder (Argoverse 2 or inD layout)")
     parser.add_argument("--dataset", choices=("av2", "ind"), default="av2", help="for checkpoints without DataModule settings")
     parser.add_argument("--split", default="val")
-    parser.add_argument("--num_scenes", type=int, default=4)
-    parser.add_argument("--out_dir", default="plots")
+    parser.add_argument("--num_scenes", type=positive(int), default=4)
+    parser.add_argument("--out_dir", type=output_folder, default="plots")
     opts = parser.parse_args(argv)
     from vrd_lightning.checkpoint_config import CheckpointError, load_checkpoint_sections, load_datamodule, load_vrd_module
 
