@@ -79,3 +79,36 @@ def test_the_demo_uses_a_folder_it_did_not_generate_as_it_is(tmp_path):
     (tmp_path / "train" / "some_scenario").mkdir(parents=True)  # a real download: no generator.json
     ensure_data(tmp_path, 16, 0)
     assert sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*")) == ["train", "train/some_scenario"]
+
+
+DEMO_SETTINGS = "num_scenarios: 8\nseed: 0\noutput_dir: out\nnum_plots: 1\ncontrol_max_epochs: 1\ncontrol_max_minutes: 1\n"
+
+
+@pytest.mark.parametrize("case", ["missing", "not YAML", "lacking settings", "fit config without data root"])
+def test_a_bad_demo_config_is_one_line_naming_the_file(case, tmp_path, capsys):
+    """A missing or broken `vrd demo --config` (or the fit config it names) was a FileNotFoundError, YAML or
+    KeyError traceback; now one line naming the file and what is wrong, exit 2, before any data is generated."""
+    from vrd_lightning.cli import main as vrd_main
+
+    config, fit = tmp_path / "demo.yaml", tmp_path / "fit.yaml"
+    fit.write_text("trainer:\n  max_epochs: 1\n")
+    if case == "not YAML":
+        config.write_text("fit_config: [fit.yaml\n")
+    elif case == "lacking settings":
+        config.write_text(f"fit_config: {fit}\nseed: 0\n")
+    elif case == "fit config without data root":
+        config.write_text(f"fit_config: {fit}\n{DEMO_SETTINGS}")
+    message = {
+        "missing": f"--config {config} does not exist",
+        "not YAML": f"--config {config} is not valid YAML: expected ',' or ']', but got '<stream end>' at line 2, "
+                    f"column 1",
+        "lacking settings": f"--config {config} lacks num_scenarios, output_dir, num_plots, control_max_epochs, "
+                            f"control_max_minutes (configs/demo.yaml has every setting)",
+        "fit config without data root": f"fit_config {fit} (of {config}) sets no data.init_args.data_root: the demo "
+                                        f"generates its data there",
+    }[case]  # fmt: skip
+    with pytest.raises(SystemExit) as caught:
+        vrd_main(["demo", "--config", str(config)])
+    assert caught.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd demo: error: {message}"
+    assert not (tmp_path / "out").exists()

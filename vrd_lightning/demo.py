@@ -69,8 +69,59 @@ def _cell(value: float | None, size: int) -> str:
     return "n/a".rjust(size) if value is None else f"{value:{size}.3f}"
 
 
-def _fit_config(path: str | Path) -> dict:
-    return yaml.safe_load(Path(path).read_text())
+#: The settings a demo config (``configs/demo.yaml``) must have; ``torch_threads`` is optional.
+DEMO_CONFIG_KEYS = ("fit_config", "num_scenarios", "seed", "output_dir", "num_plots", "control_max_epochs",
+                    "control_max_minutes")  # fmt: skip
+
+
+def read_settings_file(path: str | Path, name: str) -> dict:
+    """The YAML mapping in ``path``, which the messages call ``name`` (``--config configs/demo.yaml``).
+
+    Raises
+    ------
+    SettingsError
+        If the file does not exist, is not YAML, or holds no mapping of settings.
+    """
+    from datamodules.errors import SettingsError
+
+    path = Path(path)
+    if not path.is_file():
+        raise SettingsError(f"{name} does not exist" if not path.exists() else f"{name} is not a file")
+    try:
+        settings = yaml.safe_load(path.read_text())
+    except (yaml.YAMLError, UnicodeDecodeError) as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        reason = getattr(error, "problem", None) or " ".join(str(error).split())
+        raise SettingsError(f"{name} is not valid YAML: {reason}{where}") from None
+    if not isinstance(settings, dict):
+        raise SettingsError(f"{name} holds no settings (a YAML mapping of names to values)")
+    return settings
+
+
+def load_demo_config(path: str | Path) -> tuple[dict, dict]:
+    """The demo config at ``path`` and the ``vrd fit`` config it names (``fit_config``).
+
+    Raises
+    ------
+    SettingsError
+        Naming the file and the problem: missing, not YAML, lacking a setting of :data:`DEMO_CONFIG_KEYS`, or a
+        ``fit_config`` without ``data.init_args.data_root`` (where the demo generates its data).
+    """
+    from datamodules.errors import SettingsError
+
+    config = read_settings_file(path, f"--config {path}")
+    missing = [key for key in DEMO_CONFIG_KEYS if key not in config]
+    if missing:
+        raise SettingsError(f"--config {path} lacks {', '.join(missing)} (configs/demo.yaml has every setting)")
+    fit_config = read_settings_file(config["fit_config"], f"fit_config {config['fit_config']} (of {path})")
+    data = fit_config.get("data")
+    if not isinstance(data, dict) or not isinstance(data.get("init_args"), dict) or "data_root" not in data["init_args"]:
+        raise SettingsError(
+            f"fit_config {config['fit_config']} (of {path}) sets no data.init_args.data_root: the demo generates its "
+            f"data there"
+        )
+    return config, fit_config
 
 
 def fit(fit_config: str, root_dir: Path, overrides: list[str]) -> Path:
@@ -122,9 +173,9 @@ def main(argv: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="vrd demo", description="the VRD demo on generated Argoverse 2 data")
     parser.add_argument("--config", default="configs/demo.yaml")
     opts = parser.parse_args(argv)
-    config = yaml.safe_load(Path(opts.config).read_text())
+    config, fit_settings = load_demo_config(opts.config)
     fit_config = config["fit_config"]
-    data_root = Path(_fit_config(fit_config)["data"]["init_args"]["data_root"])
+    data_root = Path(fit_settings["data"]["init_args"]["data_root"])
 
     import torch
 
@@ -146,7 +197,7 @@ def main(argv: list[str]) -> None:
             ],
         ),
     }
-    max_times = {"VRD": _fit_config(fit_config).get("trainer", {}).get("max_time"),
+    max_times = {"VRD": (fit_settings.get("trainer") or {}).get("max_time"),
                  "VRD open-loop only": lightning_duration(config["control_max_minutes"])}
     results, checkpoints, notes = {}, {}, []
     for name, (folder, overrides) in variants.items():
