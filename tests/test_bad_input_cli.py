@@ -788,3 +788,22 @@ def test_bad_plot_arguments_are_usage_errors_naming_the_argument(case, export_ch
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd plot: error: {message}"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"] and a_file.read_text() == "mine"
+
+
+def test_a_model_class_the_checkpoints_weights_do_not_fit_is_refused_before_data_is_read(export_checkpoint, tmp_path,
+                                                                                         capsys):
+    """`--ckpt_path VRD.ckpt --model=ConstantVelocity` preprocessed the data and then died with torch's
+    "Unexpected key(s) in state_dict" screen of every weight name; one line names both classes and a weight."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "test", "--ckpt_path", str(export_checkpoint), "--model=ConstantVelocity",
+            "--data.data_root", str(tmp_path / "absent"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"),
+        ])
+    assert exit_info.value.code == 2
+    first_weight = sorted(torch.load(export_checkpoint, weights_only=True)["state_dict"])[0]
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd test: error: checkpoint {export_checkpoint}: its weights do not fit the model of these settings "
+        f"(--model is 'ConstantVelocity' here but 'vrd_lightning.module.VRD' in the checkpoint): {first_weight} is in "
+        f"only one of them; drop those flags to use the checkpoint's"
+    )

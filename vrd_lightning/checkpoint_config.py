@@ -342,19 +342,24 @@ def warn_on_changed_inputs(sections: dict, model_init: dict, data_init: dict) ->
 
 
 def check_weights_fit(ckpt_path: str | Path, sections: dict, model, model_init: dict) -> None:
-    """Refuse model settings that differ from the checkpoint's where its weights no longer fit (``--model.hidden_dim``
-    given with ``--ckpt_path``), before any data is read: the Trainer would load them only after preprocessing.
+    """Refuse a model class or model settings other than the checkpoint's where its weights no longer fit
+    (``--model=ConstantVelocity`` or ``--model.hidden_dim`` given with ``--ckpt_path``), before any data is read: the
+    Trainer would load them only after preprocessing, and fail with torch's screenful of weight names.
 
-    The checkpoint is read again only when some model setting differs from its own.
+    The checkpoint is read again only when the model's class or some model setting differs from its own.
 
     Raises
     ------
     CheckpointError
-        Naming the checkpoint, the settings that differ (here and in the checkpoint) and a weight that does not fit.
+        Naming the checkpoint, the class or settings that differ (here and in the checkpoint) and a weight that does
+        not fit.
     """
     saved = sections.get("model", {}).get("init_args", {})
-    changed = {name: (model_init[name], value) for name, value in saved.items()
+    saved_class = sections.get("model", {}).get("class_path")
+    changed = {f"--model.{name}": (model_init[name], value) for name, value in saved.items()
                if name in model_init and model_init[name] != value}  # fmt: skip
+    if saved_class not in (None, f"{type(model).__module__}.{type(model).__qualname__}"):
+        changed = {"--model": (type(model).__name__, saved_class), **changed}
     if not changed:
         return
     weights = read_checkpoint(ckpt_path)["state_dict"]
@@ -363,8 +368,8 @@ def check_weights_fit(ckpt_path: str | Path, sections: dict, model, model_init: 
                for name, value in expected.items() if name in weights and weights[name].shape != value.shape]  # fmt: skip
     missing = sorted(set(expected) - set(weights)) + sorted(set(weights) - set(expected))
     if misfits or missing:
-        settings = ", ".join(f"--model.{name} is {here!r} here but {there!r} in the checkpoint"
-                             for name, (here, there) in changed.items())  # fmt: skip
+        settings = ", ".join(f"{flag} is {here!r} here but {there!r} in the checkpoint"
+                             for flag, (here, there) in changed.items())  # fmt: skip
         detail = misfits[0] if misfits else f"{missing[0]} is in only one of them"
         raise CheckpointError(
             f"checkpoint {ckpt_path}: its weights do not fit the model of these settings ({settings}): {detail}; "
