@@ -354,7 +354,9 @@ def test_a_readable_last_checkpoint_passes_the_check(export_checkpoint, tmp_path
     folder = tmp_path / "run" / "checkpoints"
     folder.mkdir(parents=True)
     (folder / "last.ckpt").write_bytes(export_checkpoint.read_bytes())
-    line = _error_line(_trainer_command("test", tmp_path, "--ckpt_path", "last"), capsys)
+    # The checkpoint's own model settings: the file `last` resolves to is checked against the model's weights too.
+    fitting = ("--model.hidden_dim", "32", "--model.model_dt_s", "0.5")
+    line = _error_line(_trainer_command("test", tmp_path, *fitting, "--ckpt_path", "last"), capsys)
     assert line.startswith(f"vrd test: error: {tmp_path / 'unused'}: no scenarios found for split 'val'")
 
 
@@ -806,4 +808,29 @@ def test_a_model_class_the_checkpoints_weights_do_not_fit_is_refused_before_data
         f"vrd test: error: checkpoint {export_checkpoint}: its weights do not fit the model of these settings "
         f"(--model is 'ConstantVelocity' here but 'vrd_lightning.module.VRD' in the checkpoint): {first_weight} is in "
         f"only one of them; drop those flags to use the checkpoint's"
+    )
+
+
+def test_resuming_last_with_model_flags_its_weights_do_not_fit_is_refused_before_data_is_read(export_checkpoint,
+                                                                                              tmp_path, capsys):
+    """`vrd fit --ckpt_path last --model.hidden_dim 16` on a run of hidden_dim 32 preprocessed the data and then died
+    with torch's size-mismatch screen: `last` is resolved by Lightning, so the check of a named checkpoint never saw
+    it. The file `last` resolves to is checked the same way: one line naming it, both values and a weight."""
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    last = folder / "last.ckpt"
+    last.write_bytes(export_checkpoint.read_bytes())
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "fit", "--model=VRD", "--model.hidden_dim", "16", "--model.model_dt_s", "0.5", "--data=Av2DataModule",
+            "--data.data_root", str(tmp_path / "unused"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), "--ckpt_path", "last",
+        ])
+    assert exit_info.value.code == 2
+    weights = torch.load(export_checkpoint, weights_only=True)["state_dict"]
+    name = "model.encoder.agent_subgraph.layers.0.0.weight"
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd fit: error: checkpoint {last}: its weights do not fit the model of these settings (--model.hidden_dim "
+        f"is 16 here but 32 in the checkpoint): {name} {tuple(weights[name].shape)} in the checkpoint, "
+        f"({weights[name].shape[0] // 2}, {weights[name].shape[1]}) here; drop those flags to use the checkpoint's"
     )

@@ -147,8 +147,8 @@ def _is_zip(path: Path) -> bool:
 def check_resolved_checkpoint(trainer, subcommand: str, ckpt_path: str | None) -> str | None:
     """Resolve ``--ckpt_path`` as the Trainer will, and check the file it names before the Trainer loads it, so that
     a value the Trainer cannot use is a :class:`CheckpointError` (naming the path, and what to do) instead of
-    Lightning's or torch's traceback. Returns the ``ckpt_path`` to give the Trainer: ``ckpt_path`` itself, but the
-    checked :func:`local_checkpoint_copy` where it resolves to a URL.
+    Lightning's or torch's traceback. Returns the ``ckpt_path`` to give the Trainer: the file checked (what ``last``
+    resolved to; the :func:`local_checkpoint_copy` of a URL), or ``last`` itself where ``fit`` starts afresh.
 
     Lightning's own resolution is used (``last``: the newest ``last*.ckpt`` of the run's ``ModelCheckpoint``
     folders), so the file checked is the one the Trainer would load. ``fit --ckpt_path last`` with no last checkpoint
@@ -197,7 +197,7 @@ def check_resolved_checkpoint(trainer, subcommand: str, ckpt_path: str | None) -
             f"{error}; --ckpt_path last picked it (the newest last checkpoint in {folder}): {way_out}"
             + (f" ({folder} also holds {', '.join(others)})" if others else "")
         ) from None
-    return ckpt_path
+    return str(resolved)
 
 
 def _resolve_ckpt_path(trainer, subcommand: str, ckpt_path: str) -> str | None:

@@ -35,8 +35,10 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
     from lightning.pytorch.cli import LightningCLI
 
     from vrd_lightning.checkpoint_config import (
+        LIGHTNING_CKPT_ALIASES,
         check_resolved_checkpoint,
         check_weights_fit,
+        load_checkpoint_sections,
         warn_on_changed_inputs,
         with_checkpoint_config,
     )
@@ -63,10 +65,8 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             check_output_options(subcommand, self.config[subcommand])
             check_model_fits_data(self.model, self.datamodule, subcommand)
             if checkpoint_sections:
-                model_init = self.config[subcommand]["model"].get("init_args")
                 check_weights_fit(
-                    self.config[subcommand]["ckpt_path"], checkpoint_sections, self.model,
-                    model_init.as_dict() if model_init is not None else {},
+                    self.config[subcommand]["ckpt_path"], checkpoint_sections, self.model, self._model_init(subcommand)
                 )
             if subcommand == "predict":
                 check_predict_num_worlds(self.model, self.config["predict"]["predict_num_worlds"])
@@ -74,6 +74,10 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 from vrd_lightning.submission import check_submission_horizon
 
                 check_submission_horizon(self.datamodule)
+
+        def _model_init(self, subcommand: str) -> dict:
+            init = self.config[subcommand]["model"].get("init_args")
+            return init.as_dict() if init is not None else {}
 
         def parse_arguments(self, parser, args) -> None:
             # `args` is always given (the command line with the checkpoint's config inserted, or the demo's list):
@@ -99,6 +103,12 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             config = self.config_init[subcommand]
             if config.get("ckpt_path") is not None:
                 config["ckpt_path"] = check_resolved_checkpoint(self.trainer, subcommand, config["ckpt_path"])
+                if not checkpoint_sections and config["ckpt_path"] not in LIGHTNING_CKPT_ALIASES:
+                    # The file `last` resolved to (or a ckpt_path of a --config file), which with_checkpoint_config
+                    # did not see: model flags its weights no longer fit are one line here, not torch's screen
+                    # after preprocessing.
+                    check_weights_fit(config["ckpt_path"], load_checkpoint_sections(config["ckpt_path"]), self.model,
+                                      self._model_init(subcommand))  # fmt: skip
             super()._run_subcommand(subcommand)
 
         def add_arguments_to_parser(self, parser) -> None:
