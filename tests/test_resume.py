@@ -277,3 +277,42 @@ def test_every_shipped_config_writes_last_ckpt_every_epoch(config, tmp_path):
     )  # fmt: skip
     trainer.fit(Worsening())
     assert torch.load(checkpoints / "last.ckpt", weights_only=True)["epoch"] == 2, config
+
+
+def test_resuming_with_a_longer_budget_stretches_the_lr_schedule(tmp_path):
+    """`vrd fit --ckpt_path last` with a raised --trainer.max_steps (or max_epochs) died at the old total with
+    OneCycleLR's "Tried to step N times. The specified number of total steps is M": the checkpoint's scheduler
+    kept the old run's total. Resumed, it carries on from the step reached on the new budget's schedule, the LR
+    equal to a fresh run of that budget at the same step."""
+    from types import SimpleNamespace
+
+    from lightning.pytorch.trainer.states import TrainerFn
+
+    from vrd_lightning.module import VRD
+
+    module = VRD(hidden_dim=16, model_dt_s=0.5)
+
+    def budget(total_steps: int) -> None:  # the two Trainer attributes read (a real fit costs seconds)
+        module._trainer = SimpleNamespace(estimated_stepping_batches=total_steps, state=SimpleNamespace(fn=TrainerFn.FITTING))
+
+    def run(total_steps: int, steps: int, state: dict | None = None):
+        budget(total_steps)
+        optimizers = module.configure_optimizers()
+        optimizer, scheduler = optimizers["optimizer"], optimizers["lr_scheduler"]["scheduler"]
+        if state is not None:
+            scheduler.load_state_dict(state)
+        for _ in range(steps):
+            optimizer.step()
+            scheduler.step()
+        return scheduler
+
+    first = run(total_steps=40, steps=30)  # the killed run's schedule, 30 of its 40 steps done
+    checkpoint = {"lr_schedulers": [first.state_dict()]}
+    budget(100)
+    module.on_load_checkpoint(checkpoint)
+    resumed = run(total_steps=100, steps=60, state=checkpoint["lr_schedulers"][0])  # 90 in all: past the old 40
+    fresh = run(total_steps=100, steps=90)
+    assert resumed.last_epoch == fresh.last_epoch == 90
+    assert resumed.get_last_lr() == pytest.approx(fresh.get_last_lr(), rel=1e-12)
+    with pytest.raises(ValueError, match="Tried to step 41 times. The specified number of total steps is 40"):
+        run(total_steps=40, steps=11, state=first.state_dict())  # the checkpoint as it was: what the resume hit

@@ -157,6 +157,21 @@ class VRD(ForecastModule):
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["vrd_phase"] = {"phase": self.phase(), "global_step": self.global_step}
 
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        """Stretch the checkpoint's one-cycle LR schedule to this fit's budget where that is longer (``--ckpt_path
+        last`` with a raised ``--trainer.max_epochs`` or ``max_steps``): OneCycleLR refuses to step past the total it
+        was built with, so the resumed run died there. The step reached and the learning rates are the checkpoint's;
+        the schedule's length and phases are this budget's (what a fresh run of it would follow)."""
+        from lightning.pytorch.trainer.states import TrainerFn
+
+        states = checkpoint.get("lr_schedulers") or []
+        if not states or self._trainer is None or self.trainer.state.fn != TrainerFn.FITTING:
+            return
+        fresh = self.configure_optimizers()["lr_scheduler"]["scheduler"].state_dict()
+        for state in states:
+            if "_schedule_phases" in state and state.get("total_steps", 0) < fresh["total_steps"]:
+                state.update(total_steps=fresh["total_steps"], _schedule_phases=fresh["_schedule_phases"])
+
     def configure_optimizers(self):
         optimizer = torch.optim.AdamW(
             self.parameters(), lr=self.hparams.learning_rate, weight_decay=self.hparams.weight_decay
