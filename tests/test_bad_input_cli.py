@@ -834,3 +834,27 @@ def test_resuming_last_with_model_flags_its_weights_do_not_fit_is_refused_before
         f"is 16 here but 32 in the checkpoint): {name} {tuple(weights[name].shape)} in the checkpoint, "
         f"({weights[name].shape[0] // 2}, {weights[name].shape[1]}) here; drop those flags to use the checkpoint's"
     )
+
+
+@pytest.mark.parametrize("case", ["unknown model setting", "model class gone", "unknown data setting"])
+def test_a_checkpoint_of_another_version_is_one_line_naming_it(case, export_checkpoint, tmp_path, capsys):
+    """A checkpoint whose class cannot be imported or whose settings the class no longer takes was jsonargparse's
+    usage text and a screen of every type the option allows, with the whole settings dict, never naming the file."""
+    checkpoint = torch.load(export_checkpoint, weights_only=True)
+    if case == "unknown model setting":
+        checkpoint["hyper_parameters"]["retired_setting"] = 1
+        message = ("its model settings retired_setting are not settings of vrd_lightning.module.VRD in this version "
+                   "(a checkpoint of another version?)")
+    elif case == "model class gone":
+        checkpoint["hyper_parameters"]["_class_path"] = "vrd_lightning.retired.VRD"
+        message = "its model class vrd_lightning.retired.VRD cannot be imported (a checkpoint of another version?)"
+    else:
+        checkpoint["datamodule_hyper_parameters"]["old_radius"] = 50.0
+        message = ("its data settings old_radius are not settings of datamodules.av2_datamodule.Av2DataModule in "
+                   "this version (a checkpoint of another version?)")
+    path = tmp_path / "old.ckpt"
+    torch.save(checkpoint, path)
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["test", "--ckpt_path", str(path), "--data.data_root", str(tmp_path / "absent")])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd test: error: checkpoint {path}: {message}"

@@ -310,6 +310,7 @@ def with_checkpoint_config(args: list[str]) -> tuple[list[str], dict]:
         raise CheckpointError(f"checkpoint {ckpt_path} was not written by Lightning (it has no pytorch-lightning_version)")
     if not sections:
         return args, {}
+    check_sections_fit_this_version(ckpt_path, sections)
     subcommand, rest = args[0], args[1:]
     configs, others, i = [], [], 0
     while i < len(rest):
@@ -322,6 +323,53 @@ def with_checkpoint_config(args: list[str]) -> tuple[list[str], dict]:
         i += 1
     inserted = ["--config", yaml.safe_dump(sections, sort_keys=False)]
     return [subcommand, *configs, *inserted, *others], sections
+
+
+def check_sections_fit_this_version(ckpt_path: str | Path, sections: dict) -> None:
+    """Refuse a checkpoint whose model or DataModule class cannot be imported, or whose settings that class no
+    longer takes (a checkpoint of another version of the code): jsonargparse would print its usage and a screen
+    listing every type the option allows, with the whole settings dict, instead of naming the checkpoint.
+
+    Raises
+    ------
+    CheckpointError
+        Naming the checkpoint, the section, the class and the settings it does not take.
+    """
+    import importlib
+
+    for key, section in sections.items():
+        class_path = section["class_path"]
+        module_name, _, class_name = class_path.rpartition(".")
+        try:
+            cls = getattr(importlib.import_module(module_name), class_name)
+        except (ImportError, AttributeError, ValueError):
+            raise CheckpointError(
+                f"checkpoint {ckpt_path}: its {key} class {class_path} cannot be imported (a checkpoint of another "
+                f"version?)"
+            ) from None
+        accepted = _init_settings(cls)
+        unknown = sorted(set(section["init_args"]) - accepted) if accepted is not None else []
+        if unknown:
+            raise CheckpointError(
+                f"checkpoint {ckpt_path}: its {key} settings {', '.join(unknown)} are not settings of {class_path} in "
+                f"this version (a checkpoint of another version?)"
+            )
+
+
+def _init_settings(cls) -> set[str] | None:
+    """The keyword settings ``cls(...)`` takes, following ``**kwargs`` up to the base classes' ``__init__`` as
+    jsonargparse does (``Av2DataModule`` passes the base DataModule's through); None where any name is taken."""
+    import inspect
+
+    names: set[str] = set()
+    for base in cls.__mro__:
+        if "__init__" not in vars(base) or base is object:
+            continue
+        parameters = inspect.signature(base.__init__).parameters.values()
+        names |= {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+        if not any(p.kind is p.VAR_KEYWORD for p in parameters):
+            return names
+    return None
 
 
 def warn_on_changed_inputs(sections: dict, model_init: dict, data_init: dict) -> list[str]:
