@@ -354,7 +354,9 @@ def test_a_readable_last_checkpoint_passes_the_check(export_checkpoint, tmp_path
     folder = tmp_path / "run" / "checkpoints"
     folder.mkdir(parents=True)
     (folder / "last.ckpt").write_bytes(export_checkpoint.read_bytes())
-    line = _error_line(_trainer_command("test", tmp_path, "--ckpt_path", "last"), capsys)
+    # The checkpoint's own model settings: the file `last` resolves to is checked against the model's weights too.
+    fitting = ("--model.hidden_dim", "32", "--model.model_dt_s", "0.5")
+    line = _error_line(_trainer_command("test", tmp_path, *fitting, "--ckpt_path", "last"), capsys)
     assert line.startswith(f"vrd test: error: {tmp_path / 'unused'}: no scenarios found for split 'val'")
 
 
@@ -613,3 +615,246 @@ def test_the_caches_scene_files_are_atomic_but_not_fsynced(monkeypatch, tmp_path
     assert type(scene).load(tmp_path / "s.npz").scenario_id == scene.scenario_id
     scene_module.write_atomic(tmp_path / "m.json", lambda handle: handle.write(b"{}"))
     assert len(fsyncs) == 2  # the file, then its folder
+
+
+@pytest.fixture
+def remote_checkpoints(bad_checkpoints, export_checkpoint):
+    """name -> (a memory:// URL: fsspec's in-process file system stands for s3:// or https://, the words the error
+    must say); "good" is :func:`export_checkpoint`."""
+    import fsspec
+
+    memory = fsspec.filesystem("memory")
+    files = {"good": (export_checkpoint, "")} | {case: bad_checkpoints[case] for case in ("truncated", "pickle")}
+    urls = {}
+    for case, (path, words) in files.items():
+        url = f"memory://bucket/{case.replace(' ', '_')}/{path.name}"
+        memory.pipe(url, path.read_bytes())
+        urls[case] = (url, words)
+    urls["missing"] = ("memory://bucket/absent/x.ckpt", "does not exist")
+    yield urls
+    memory.rm("memory://bucket", recursive=True)
+
+
+@pytest.mark.parametrize("case", ["missing", "truncated", "pickle"])
+def test_a_bad_remote_checkpoint_is_one_line_naming_the_url(case, remote_checkpoints, tmp_path, capsys):
+    """A URL went unchecked to the Trainer (which unpickles an https:// checkpoint with weights_only=False), after
+    preprocessing, and failed with a traceback; now it is downloaded and checked as a file is, before any data."""
+    url, words = remote_checkpoints[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["test", "--ckpt_path", url, "--data.data_root", str(tmp_path / "absent"), "--data.num_workers", "0"])
+    assert exit_info.value.code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("vrd test: error: ") and url in last and words in last
+    assert not (tmp_path / "unpickled").exists()
+
+
+def test_a_remote_checkpoint_without_its_fsspec_backend_names_the_url(tmp_path, capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("s3fs") is not None:
+        pytest.skip("s3fs is installed: s3:// would reach the network")
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["test", "--ckpt_path", "s3://nope/x.ckpt", "--data.data_root", str(tmp_path / "absent")])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "vrd test: error: checkpoint s3://nope/x.ckpt cannot be downloaded: Install s3fs to access S3"
+    )
+
+
+def test_a_remote_checkpoint_describes_its_model_and_the_trainer_loads_the_checked_copy(remote_checkpoints,
+                                                                                        export_checkpoint, tmp_path):
+    """The URL's checkpoint gives the config as a file's does, and the Trainer is handed the local copy that
+    weights_only=True read, not the URL."""
+    import yaml
+    from lightning.pytorch import Trainer
+
+    from vrd_lightning.checkpoint_config import check_resolved_checkpoint, with_checkpoint_config
+
+    url, _ = remote_checkpoints["good"]
+    args, sections = with_checkpoint_config(["test", "--ckpt_path", url])
+    saved = torch.load(export_checkpoint, weights_only=True)
+    assert sections["model"]["init_args"]["hidden_dim"] == saved["hyper_parameters"]["hidden_dim"] == 32
+    assert yaml.safe_load(args[args.index("--config") + 1]) == sections
+    trainer = Trainer(logger=False, default_root_dir=tmp_path, enable_progress_bar=False)
+    local = Path(check_resolved_checkpoint(trainer, "test", url))
+    assert "://" not in str(local) and local.read_bytes() == export_checkpoint.read_bytes()
+
+
+def _output_cases(tmp_path: Path) -> dict:
+    """name -> (subcommand and flags, the error line's message)."""
+    folder = tmp_path / "out"
+    folder.mkdir()
+    a_file = tmp_path / "m.json"
+    a_file.write_text("{}")
+    return {
+        "metrics into a folder": (["test", "--metrics_out", str(folder)],
+                                  f"--metrics_out {folder} is a directory: the file cannot be written there"),
+        "metrics under a file": (["test", "--metrics_out", str(a_file / "x.json")],
+                                 f"--metrics_out {a_file / 'x.json'} is under {a_file}, which is a file: the file "
+                                 f"cannot be written there"),
+        "empty metrics path": (["test", "--metrics_out="], "--metrics_out is empty: give a file"),
+        "submission into a folder": (["predict", "--predictions_out", str(folder)],
+                                     f"--predictions_out {folder} is a directory: the file cannot be written there"),
+        "metrics of fit": (["fit", "--metrics_out", str(a_file)],
+                           "--metrics_out is written by vrd validate and test only; vrd fit would ignore it"),
+        "submission of test": (["test", "--predictions_out", "s.parquet"],
+                               "--predictions_out is written by vrd predict only; vrd test would ignore it"),
+        "predicted worlds of test": (["test", "--predict_num_worlds", "6"],
+                                     "--predict_num_worlds is used by vrd predict only; vrd test scores "
+                                     "--model.init_args.eval_num_worlds"),
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize("case", ["metrics into a folder", "metrics under a file", "empty metrics path",
+                                  "submission into a folder", "metrics of fit", "submission of test",
+                                  "predicted worlds of test"])  # fmt: skip
+def test_an_output_option_that_cannot_be_written_or_would_be_ignored_is_refused_first(case, tmp_path, capsys):
+    """A --metrics_out folder was an IsADirectoryError traceback after the whole test run, its results lost; an
+    output option of another subcommand was ignored without a word. Both are refused before any data is read (the
+    data root does not exist)."""
+    (subcommand, *flags), message = _output_cases(tmp_path)[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            subcommand, "--model=ConstantVelocity", "--data=Av2DataModule", "--data.data_root", str(tmp_path / "absent"),
+            "--data.num_workers", "0", "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path / "run"),
+            *flags,
+        ])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd {subcommand}: error: {message}"
+
+
+def test_validate_writes_its_metrics_out(generated_av2_root, tmp_path):
+    """`vrd validate --metrics_out` wrote nothing (only test wrote the file); it writes the validation split's
+    metrics, the same as `vrd test` of that split."""
+    import json
+
+    common = ["--model=ConstantVelocity", "--data=Av2DataModule", "--data.data_root", str(generated_av2_root),
+              "--data.num_workers", "0", "--data.cache_dir", str(tmp_path / "cache"), "--trainer.logger", "false",
+              "--trainer.enable_progress_bar", "false", "--trainer.default_root_dir", str(tmp_path / "run")]  # fmt: skip
+    vrd_main(["validate", *common, "--metrics_out", str(tmp_path / "val.json")])
+    vrd_main(["test", *common, "--data.test_split", "val", "--metrics_out", str(tmp_path / "test.json")])
+    validation = json.loads((tmp_path / "val.json").read_text())
+    assert validation == json.loads((tmp_path / "test.json").read_text())
+    assert validation["num_scenarios"] == len([p for p in (generated_av2_root / "val").iterdir() if p.is_dir()])
+
+
+def test_logging_callbacks_are_left_out_of_a_fit_without_logger(tmp_path):
+    """`vrd fit --config configs/av2.yaml --trainer.logger false` preprocessed the data and then died with Lightning's
+    MisconfigurationException traceback (its LearningRateMonitor needs a logger); the callbacks that only log are
+    left out, with a warning, and every other callback is kept."""
+    from types import SimpleNamespace
+
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+    from lightning.pytorch.callbacks import DeviceStatsMonitor, LearningRateMonitor, ModelCheckpoint
+
+    from vrd_lightning.cli import drop_logging_callbacks_without_logger
+
+    checkpoint = ModelCheckpoint(dirpath=tmp_path)
+    # The two Trainer attributes involved (a real Trainer costs seconds to build).
+    trainer = SimpleNamespace(loggers=[], callbacks=[LearningRateMonitor(), checkpoint, DeviceStatsMonitor()])
+    with pytest.raises(MisconfigurationException, match="has no logger"):
+        LearningRateMonitor().on_train_start(trainer)  # what training start did
+    with pytest.warns(UserWarning, match=r"^--trainer.logger is false: the DeviceStatsMonitor, LearningRateMonitor "
+                                         r"callback only logs, so it is left out$"):
+        drop_logging_callbacks_without_logger(trainer)
+    assert not [c for c in trainer.callbacks if isinstance(c, (LearningRateMonitor, DeviceStatsMonitor))]
+    assert checkpoint in trainer.callbacks
+    logged = SimpleNamespace(loggers=[object()], callbacks=[LearningRateMonitor()])
+    drop_logging_callbacks_without_logger(logged)  # a Trainer with a logger keeps it
+    assert any(isinstance(c, LearningRateMonitor) for c in logged.callbacks)
+
+
+def test_a_command_line_run_does_not_warn_against_its_own_arguments(monkeypatch, tmp_path, recwarn):
+    """Every `vrd fit|validate|test|predict` from a shell printed Lightning's "To prevent mistakes it is not
+    recommended to provide both args and command line arguments" (vrd passes the command line on as args)."""
+    argv = ["test", "--model=ConstantVelocity", "--data.data_root", str(tmp_path / "absent"), "--trainer.logger", "false"]
+    monkeypatch.setattr("sys.argv", ["vrd", *argv])
+    with pytest.raises(SystemExit):
+        vrd_main()  # as the console script runs it: the arguments from sys.argv
+    assert not [w for w in recwarn if "args parameter is intended" in str(w.message)]
+
+
+@pytest.mark.parametrize("case", ["no scenes", "negative scenes", "out_dir is a file"])
+def test_bad_plot_arguments_are_usage_errors_naming_the_argument(case, export_checkpoint, tmp_path, capsys):
+    """`vrd plot --num_scenes 0` was a "cannot batch an empty list of scenes" traceback after loading the model and
+    the data, and an --out_dir that is a file a FileExistsError traceback."""
+    a_file = tmp_path / "notes.txt"
+    a_file.write_text("mine")
+    flags, message = {
+        "no scenes": (["--num_scenes", "0"], "argument --num_scenes: must be positive, got '0'"),
+        "negative scenes": (["--num_scenes", "-2"], "argument --num_scenes: must be positive, got '-2'"),
+        "out_dir is a file": (["--out_dir", str(a_file)], f"argument --out_dir: {a_file} is a file, not a folder"),
+    }[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(tmp_path), *flags])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd plot: error: {message}"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"] and a_file.read_text() == "mine"
+
+
+def test_a_model_class_the_checkpoints_weights_do_not_fit_is_refused_before_data_is_read(export_checkpoint, tmp_path,
+                                                                                         capsys):
+    """`--ckpt_path VRD.ckpt --model=ConstantVelocity` preprocessed the data and then died with torch's
+    "Unexpected key(s) in state_dict" screen of every weight name; one line names both classes and a weight."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "test", "--ckpt_path", str(export_checkpoint), "--model=ConstantVelocity",
+            "--data.data_root", str(tmp_path / "absent"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"),
+        ])
+    assert exit_info.value.code == 2
+    first_weight = sorted(torch.load(export_checkpoint, weights_only=True)["state_dict"])[0]
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd test: error: checkpoint {export_checkpoint}: its weights do not fit the model of these settings "
+        f"(--model is 'ConstantVelocity' here but 'vrd_lightning.module.VRD' in the checkpoint): {first_weight} is in "
+        f"only one of them; drop those flags to use the checkpoint's"
+    )
+
+
+def test_resuming_last_with_model_flags_its_weights_do_not_fit_is_refused_before_data_is_read(export_checkpoint,
+                                                                                              tmp_path, capsys):
+    """`vrd fit --ckpt_path last --model.hidden_dim 16` on a run of hidden_dim 32 preprocessed the data and then died
+    with torch's size-mismatch screen: `last` is resolved by Lightning, so the check of a named checkpoint never saw
+    it. The file `last` resolves to is checked the same way: one line naming it, both values and a weight."""
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    last = folder / "last.ckpt"
+    last.write_bytes(export_checkpoint.read_bytes())
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "fit", "--model=VRD", "--model.hidden_dim", "16", "--model.model_dt_s", "0.5", "--data=Av2DataModule",
+            "--data.data_root", str(tmp_path / "unused"), "--data.num_workers", "0", "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), "--ckpt_path", "last",
+        ])
+    assert exit_info.value.code == 2
+    weights = torch.load(export_checkpoint, weights_only=True)["state_dict"]
+    name = "model.encoder.agent_subgraph.layers.0.0.weight"
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd fit: error: checkpoint {last}: its weights do not fit the model of these settings (--model.hidden_dim "
+        f"is 16 here but 32 in the checkpoint): {name} {tuple(weights[name].shape)} in the checkpoint, "
+        f"({weights[name].shape[0] // 2}, {weights[name].shape[1]}) here; drop those flags to use the checkpoint's"
+    )
+
+
+@pytest.mark.parametrize("case", ["unknown model setting", "model class gone", "unknown data setting"])
+def test_a_checkpoint_of_another_version_is_one_line_naming_it(case, export_checkpoint, tmp_path, capsys):
+    """A checkpoint whose class cannot be imported or whose settings the class no longer takes was jsonargparse's
+    usage text and a screen of every type the option allows, with the whole settings dict, never naming the file."""
+    checkpoint = torch.load(export_checkpoint, weights_only=True)
+    if case == "unknown model setting":
+        checkpoint["hyper_parameters"]["retired_setting"] = 1
+        message = ("its model settings retired_setting are not settings of vrd_lightning.module.VRD in this version "
+                   "(a checkpoint of another version?)")
+    elif case == "model class gone":
+        checkpoint["hyper_parameters"]["_class_path"] = "vrd_lightning.retired.VRD"
+        message = "its model class vrd_lightning.retired.VRD cannot be imported (a checkpoint of another version?)"
+    else:
+        checkpoint["datamodule_hyper_parameters"]["old_radius"] = 50.0
+        message = ("its data settings old_radius are not settings of datamodules.av2_datamodule.Av2DataModule in "
+                   "this version (a checkpoint of another version?)")
+    path = tmp_path / "old.ckpt"
+    torch.save(checkpoint, path)
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["test", "--ckpt_path", str(path), "--data.data_root", str(tmp_path / "absent")])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd test: error: checkpoint {path}: {message}"

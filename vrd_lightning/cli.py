@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import warnings
 from pathlib import Path
 
 TRAINER_SUBCOMMANDS = {
     "fit": "train a model (Lightning)",
-    "validate": "score a model on the validation split (Lightning)",
+    "validate": "score a model on --data.val_split; --metrics_out FILE writes the metrics as JSON (Lightning)",
     "test": "score a model on --data.test_split; --metrics_out FILE writes the metrics as JSON (Lightning)",
     "predict": "forecast --data.predict_split; --predictions_out FILE writes an AV2 submission parquet (Lightning)",
 }
@@ -34,8 +35,10 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
     from lightning.pytorch.cli import LightningCLI
 
     from vrd_lightning.checkpoint_config import (
+        LIGHTNING_CKPT_ALIASES,
         check_resolved_checkpoint,
         check_weights_fit,
+        load_checkpoint_sections,
         warn_on_changed_inputs,
         with_checkpoint_config,
     )
@@ -58,12 +61,12 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 raise settings_error from None
             # Settings that contradict each other: refused before any data is read or any step runs.
             subcommand = self.config["subcommand"]
+            drop_logging_callbacks_without_logger(self.trainer)
+            check_output_options(subcommand, self.config[subcommand])
             check_model_fits_data(self.model, self.datamodule, subcommand)
             if checkpoint_sections:
-                model_init = self.config[subcommand]["model"].get("init_args")
                 check_weights_fit(
-                    self.config[subcommand]["ckpt_path"], checkpoint_sections, self.model,
-                    model_init.as_dict() if model_init is not None else {},
+                    self.config[subcommand]["ckpt_path"], checkpoint_sections, self.model, self._model_init(subcommand)
                 )
             if subcommand == "predict":
                 check_predict_num_worlds(self.model, self.config["predict"]["predict_num_worlds"])
@@ -71,6 +74,17 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 from vrd_lightning.submission import check_submission_horizon
 
                 check_submission_horizon(self.datamodule)
+
+        def _model_init(self, subcommand: str) -> dict:
+            init = self.config[subcommand]["model"].get("init_args")
+            return init.as_dict() if init is not None else {}
+
+        def parse_arguments(self, parser, args) -> None:
+            # `args` is always given (the command line with the checkpoint's config inserted, or the demo's list):
+            # Lightning's warning against args beside a command line would print on every `vrd` command.
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
+                super().parse_arguments(parser, args)
 
         def _parse_ckpt_path(self) -> None:
             # The checkpoint's model and DataModule are already in the arguments (with_checkpoint_config), below
@@ -84,12 +98,23 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
 
         def _run_subcommand(self, subcommand: str) -> None:
             # A --ckpt_path the Trainer cannot use (best in a new process, a missing or corrupt last.ckpt ...): a
-            # CheckpointError here, not Lightning's or torch's traceback in the Trainer.
-            check_resolved_checkpoint(self.trainer, subcommand, self.config_init[subcommand].get("ckpt_path"))
+            # CheckpointError here, not Lightning's or torch's traceback in the Trainer. A URL's checked local copy
+            # is what the Trainer loads (Lightning would unpickle an https checkpoint with weights_only=False).
+            config = self.config_init[subcommand]
+            if config.get("ckpt_path") is not None:
+                config["ckpt_path"] = check_resolved_checkpoint(self.trainer, subcommand, config["ckpt_path"])
+                if not checkpoint_sections and config["ckpt_path"] not in LIGHTNING_CKPT_ALIASES:
+                    # The file `last` resolved to (or a ckpt_path of a --config file), which with_checkpoint_config
+                    # did not see: model flags its weights no longer fit are one line here, not torch's screen
+                    # after preprocessing.
+                    check_weights_fit(config["ckpt_path"], load_checkpoint_sections(config["ckpt_path"]), self.model,
+                                      self._model_init(subcommand))  # fmt: skip
             super()._run_subcommand(subcommand)
 
         def add_arguments_to_parser(self, parser) -> None:
-            parser.add_argument("--metrics_out", type=str | None, default=None, help="test: write metrics JSON here")
+            parser.add_argument(
+                "--metrics_out", type=str | None, default=None, help="test, validate: write metrics JSON here"
+            )
             parser.add_argument(
                 "--predictions_out", type=str | None, default=None, help="predict: write an AV2 submission parquet"
             )
@@ -106,10 +131,12 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         def after_test(self) -> None:
             out = self.config["test"]["metrics_out"]
             if out and self.trainer.is_global_zero:
-                from datamodules.cache import write_json_atomic
+                write_metrics(Path(out), self.model.test_results)
 
-                write_json_atomic(Path(out), self.model.test_results, indent=2)
-                print(f"metrics written to {out}")
+        def after_validate(self) -> None:
+            out = self.config["validate"]["metrics_out"]
+            if out and self.trainer.is_global_zero:
+                write_metrics(Path(out), self.model.validation_results)
 
     VRDCLI(
         ForecastModule,
@@ -120,6 +147,89 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         save_config_kwargs={"overwrite": True},
         auto_configure_optimizers=False,
     )
+
+
+def drop_logging_callbacks_without_logger(trainer) -> None:
+    """Remove, with a warning, the callbacks that only log (``LearningRateMonitor``, ``DeviceStatsMonitor``) from a
+    Trainer without a logger (``--trainer.logger false`` on a config that has them, as ``configs/av2.yaml``).
+
+    Lightning raises a MisconfigurationException for them when training starts, after the data is preprocessed;
+    with no logger they have nothing to do, which is what ``--trainer.logger false`` asks for.
+    """
+    from lightning.pytorch.callbacks import DeviceStatsMonitor, LearningRateMonitor
+
+    if trainer.loggers:
+        return
+    dropped = [c for c in trainer.callbacks if isinstance(c, (LearningRateMonitor, DeviceStatsMonitor))]
+    if dropped:
+        trainer.callbacks = [c for c in trainer.callbacks if c not in dropped]
+        names = ", ".join(sorted({type(c).__name__ for c in dropped}))
+        warnings.warn(f"--trainer.logger is false: the {names} callback only logs, so it is left out", UserWarning,
+                      stacklevel=2)
+
+
+#: The output options of the trainer subcommands, and the subcommands that write them.
+OUTPUT_OPTIONS = {"metrics_out": ("validate", "test"), "predictions_out": ("predict",)}
+
+
+def check_output_options(subcommand: str, config) -> None:
+    """Refuse, before any data is read, an output option that ``subcommand`` would ignore (no file, and no word of
+    it) and an output path that cannot be written: found only when the file is written, after the whole run, it
+    would lose the run's results.
+
+    Raises
+    ------
+    SettingsError
+        Naming the option, its value and the problem.
+    """
+    from datamodules.errors import SettingsError
+
+    for option, writers in OUTPUT_OPTIONS.items():
+        value = config.get(option)
+        if value is None:
+            continue
+        if subcommand not in writers:
+            raise SettingsError(
+                f"--{option} is written by vrd {' and '.join(writers)} only; vrd {subcommand} would ignore it"
+            )
+        if not value:
+            raise SettingsError(f"--{option} is empty: give a file")
+        problem = output_path_problem(Path(value))
+        if problem:
+            raise SettingsError(f"--{option} {value} {problem}: the file cannot be written there")
+    if subcommand != "predict" and config.get("predict_num_worlds", 1) != 1:
+        raise SettingsError(
+            f"--predict_num_worlds is used by vrd predict only; vrd {subcommand} scores "
+            f"--model.init_args.eval_num_worlds"
+        )
+
+
+def output_path_problem(path: Path) -> str | None:
+    """Why a file cannot be written at ``path``, as the end of a sentence naming it (``"is a directory"``), or None;
+    the missing parent folders are made when it is written."""
+    import os
+
+    if path.is_dir():
+        return "is a directory"
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        return f"is under {parent}, which is a file"
+    if not os.access(parent, os.W_OK | os.X_OK):
+        return f"is in {parent}, a folder this user cannot write in"
+    return None
+
+
+def write_metrics(path: Path, results: dict[str, float | int]) -> None:
+    """Write ``vrd test``'s ``results`` to ``path`` as JSON (atomically), a metric that is not a finite number as
+    ``null`` (:func:`~vrd_lightning.metrics.metrics_for_json`), and print where, naming those metrics and why."""
+    from datamodules.cache import write_json_atomic
+    from vrd_lightning.metrics import describe_nonfinite, metrics_for_json
+
+    write_json_atomic(path, metrics_for_json(results), indent=2)
+    nonfinite = describe_nonfinite(results)
+    print(f"metrics written to {path}" + (f" (null there: {nonfinite})" if nonfinite else ""))
 
 
 #: ``vrd generate NAME`` of the recording formats: (help, what the output folder gets).
@@ -157,7 +267,7 @@ def recording_generator(name: str):
     return functools.partial(generate_levelx_dataset, generator)
 
 
-def _positive(kind):
+def positive(kind):
     """An argparse type: ``kind`` (int or float) above zero, else a usage error naming the value."""
 
     def parse(text: str):
@@ -172,20 +282,34 @@ def _positive(kind):
     return parse
 
 
+def output_folder(text: str) -> str:
+    """An argparse type: a folder to write into (made if missing), else a usage error naming the path and why not
+    (a file there, or a file where a parent folder would be), instead of a traceback once generation starts."""
+    path = Path(text)
+    if path.is_dir():
+        return text
+    problem = "is a file, not a folder" if path.exists() else output_path_problem(path)
+    if problem:
+        raise argparse.ArgumentTypeError(f"{text} {problem}")
+    return text
+
+
 def run_generate(args: list[str]) -> None:
     parser = argparse.ArgumentParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
     sub = parser.add_subparsers(dest="format", required=True)
     av2 = sub.add_parser("av2", help="Argoverse 2 motion-forecasting scenarios (parquet + map JSON)")
-    av2.add_argument("--out", required=True, help="output folder; train/val/test are written inside")
-    av2.add_argument("--num-scenarios", type=int, default=2000)
+    av2.add_argument("--out", required=True, type=output_folder, help="output folder; train/val/test are written inside")
+    av2.add_argument("--num-scenarios", type=positive(int), default=2000)
     av2.add_argument("--seed", type=int, default=0)
     av2.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     for name, (text, folders) in RECORDING_GENERATORS.items():
         recordings = sub.add_parser(name, help=text)
-        recordings.add_argument("--out", required=True, help=f"output folder; {folders} are written inside")
-        recordings.add_argument("--num-recordings", type=_positive(int), default=4)
+        recordings.add_argument(
+            "--out", required=True, type=output_folder, help=f"output folder; {folders} are written inside"
+        )
+        recordings.add_argument("--num-recordings", type=positive(int), default=4)
         recordings.add_argument("--seed", type=int, default=0)
-        recordings.add_argument("--duration-s", type=_positive(float), default=None, help="length of each recording")
+        recordings.add_argument("--duration-s", type=positive(float), default=None, help="length of each recording")
         recordings.add_argument("--workers", type=int, default=None, help="processes (default: all cores)")
     opts = parser.parse_args(args)
     if opts.format == "av2":
