@@ -179,6 +179,7 @@ def main(argv: list[str]) -> None:
 
     import torch
 
+    from datamodules.cache import write_json_atomic
     from vrd_lightning.checkpoint_config import load_datamodule, load_model_module, read_checkpoint
     from vrd_lightning.plotting import plot_rollouts
 
@@ -217,7 +218,7 @@ def main(argv: list[str]) -> None:
     datamodule = load_datamodule(checkpoints["VRD"])
     split = datamodule.splits["test"]
     plots = plot_rollouts(model, datamodule, split, config["num_plots"], out_dir / "plots")
-    (out_dir / "results.json").write_text(json.dumps(results, indent=2))
+    write_json_atomic(out_dir / "results.json", results, indent=2)  # a kill mid-write leaves the old file
     print(f"\n[demo] test split '{split}' ({results['VRD'].get('num_scenarios', 0)} scenarios)")
     print(format_table(results))
     print(f"[demo] VRD here steps its dream by dt = {model.config.model_dt_s:g} s, for speed on a CPU; "
