@@ -693,11 +693,17 @@ def create_app(
         finally:
             ticket.release()
 
-    def featurize_av2(parquet_bytes: bytes, map_bytes: bytes, arrived: float):
+    def featurize_av2(parquet_bytes: bytes, map_bytes: bytes, ego_plan: str | None, arrived: float):
+        """The AV2 route's files and ``ego_plan`` field to its scene and plan points, on the featurizing thread: the
+        plan field (up to 8 MB of JSON points) parsed on the event loop held every other request and probe for about
+        half a second. The plan is parsed first, so a bad one costs no featurizing."""
         # As the JSON route: late requests are turned away before work, and only the featurizing itself is timed.
         batcher.check_deadline(arrived)
         t0 = time.perf_counter()
-        return _av2_scene(parquet_bytes, map_bytes, settings, runtime.inputs), time.perf_counter() - t0
+        plan_points = _ego_plan_field(ego_plan)
+        check_ego_plan(runtime, plan_points, ("body", "ego_plan"))
+        scene = _av2_scene(parquet_bytes, map_bytes, settings, runtime.inputs)
+        return scene, plan_points, time.perf_counter() - t0
 
     def forecast_response(request: Request, started: float, featurize_s: float, result, scene, rows, body_fields: dict,
                           scored=None) -> JSONResponse:
@@ -753,11 +759,9 @@ def create_app(
         # The form is already read (BodyReadFirstRoute), within the queue timeout since the request arrived.
         started, arrived = time.perf_counter(), request.state.arrived
         check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
-        plan_points = _ego_plan_field(ego_plan)
-        check_ego_plan(runtime, plan_points, ("body", "ego_plan"))
         with admitted() as ticket:
             parquet_bytes, map_bytes = await scenario.read(), await map_file.read()
-            scene, featurize_s = await on_cpu(featurize_av2, parquet_bytes, map_bytes, arrived)
+            scene, plan_points, featurize_s = await on_cpu(featurize_av2, parquet_bytes, map_bytes, ego_plan, arrived)
             if plan_points is not None:
                 try:  # the JSON route's validator: the plan near the ego's present (the scene's origin)
                     check_near_ego([plan_points], scene.origin, ["ego_plan"])

@@ -516,6 +516,35 @@ def test_av2_upload_on_the_real_scenario(client, real_av2_dir):
     assert client.post("/v1/forecast/av2", files={"map": files["map"]}).status_code == 422
 
 
+def test_av2_ego_plan_is_parsed_off_the_event_loop(client, real_av2_dir, monkeypatch):
+    """The AV2 route's ``ego_plan`` form field (up to 8 MB of JSON points) is parsed on the featurizing thread, once
+    admitted: on the event loop it held every other request and probe for about half a second. A bad plan is still
+    a 422 naming the field."""
+    import threading
+
+    import serve.app
+    from datamodules.av2_extractor import PRESENT_INDEX, read_tracks, scenario_files
+
+    parse, threads = serve.app._ego_plan_field, []
+
+    def recording(raw):
+        threads.append(threading.current_thread().name)
+        return parse(raw)
+
+    monkeypatch.setattr(serve.app, "_ego_plan_field", recording)
+    folder = next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir())
+    parquet, map_json = scenario_files(folder)
+    tracks = read_tracks(parquet)
+    ego = tracks.states[list(tracks.track_ids).index("AV"), PRESENT_INDEX, :2]
+    files = {"scenario": parquet.read_bytes(), "map": map_json.read_bytes()}
+    plan = json.dumps([[float(ego[0]) + i, float(ego[1])] for i in range(1, 6)])
+    response = client.post("/v1/forecast/av2", files=files, data={"horizon_s": "0.5", "ego_plan": plan})
+    assert response.status_code == 200, response.text
+    response = client.post("/v1/forecast/av2", files=files, data={"ego_plan": "[[0, 0], [1]"})
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "ego_plan"], response.text
+    assert len(threads) == 2 and all(name.startswith("vrd-featurize") for name in threads), threads
+
+
 def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
     """The JSON route's bounds hold for a parquet's observed rows, the map near the ego and the ego_plan: a 422 naming
     the track and the timestep (once served, with a car at x = 1e12 m: a forecast of garbage)."""
