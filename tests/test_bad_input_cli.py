@@ -84,6 +84,32 @@ def test_export_refuses_a_checkpoint_of_another_model(tmp_path, capsys):
     assert "is a ConstantVelocity checkpoint; a VRD checkpoint is needed" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("section, edit, words", [
+    ("datamodule_hyper_parameters", {"_class_path": "datamodules.ind_datamodule.IndDataModule"},
+     "its DataModule datamodules.ind_datamodule.IndDataModule cannot be rebuilt from its settings: module "
+     "'datamodules.ind_datamodule' has no attribute 'IndDataModule'"),
+    ("datamodule_hyper_parameters", {"_class_path": "datamodules.gone.GoneDataModule"},
+     "No module named 'datamodules.gone'"),
+    ("hyper_parameters", {"hidden_dim": "wide"}, "hidden_dim: Expected a <class 'int'>. Got value: wide"),
+], ids=["misspelt datamodule class", "missing datamodule module", "model setting of a wrong type"])
+def test_export_of_a_checkpoint_whose_classes_cannot_be_rebuilt_is_one_line(export_checkpoint, tmp_path, capsys,
+                                                                             section, edit, words):
+    """A checkpoint whose DataModule class path is wrong, or whose model setting has a wrong type, is one line and
+    exit 2 naming the file and the reason: jsonargparse's argparse.ArgumentError (pages of nested union alternatives)
+    went out as a traceback."""
+    checkpoint = torch.load(export_checkpoint, weights_only=True)
+    checkpoint[section] = {**checkpoint[section], **edit}
+    path = tmp_path / "edited.ckpt"
+    torch.save(checkpoint, path)
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(path), "--out_dir", str(tmp_path / "out"), "--no-check"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith(f"vrd export: error: {path}: its ") and words in line, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys):
     path = tmp_path / "cv.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)

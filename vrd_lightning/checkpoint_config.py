@@ -10,7 +10,9 @@ Lightning's own ``_parse_ckpt_path`` (model only, and overriding the command lin
 
 from __future__ import annotations
 
+import argparse
 import json
+import re
 import warnings
 from pathlib import Path
 
@@ -322,12 +324,36 @@ def load_model_module(ckpt_path: str | Path):
     try:
         module = instantiate_module(ForecastModule, {"_class_path": section["class_path"], **section["init_args"]})
         module.load_state_dict(checkpoint["state_dict"])
-    except (ImportError, TypeError, ValueError, RuntimeError) as error:
+    except _REBUILD_ERRORS as error:
         raise CheckpointError(
             f"{ckpt_path}: its {section['class_path']} cannot be rebuilt from its settings and weights (a checkpoint "
-            f"of another version?): {error}"[:800]
+            f"of another version?): {_rebuild_reason(error)}"
         ) from None
     return module.eval()
+
+
+#: What rebuilding a checkpoint's class from its settings raises for a bad one: jsonargparse wraps a wrong class path
+#: or a setting of the wrong type in ``argparse.ArgumentError``, which is none of the others.
+_REBUILD_ERRORS = (ImportError, TypeError, ValueError, RuntimeError, argparse.ArgumentError)
+
+
+def _rebuild_reason(error: BaseException, limit: int = 400) -> str:
+    """One line saying why a checkpoint's class could not be rebuilt: the innermost error of the chain (jsonargparse
+    nests the reason under pages of its union alternatives), with the setting it names, on one line."""
+    keys = []
+    while True:
+        keys += re.findall(r'Parser key "([^"]+)"', str(error).split("\n", 1)[0])
+        inner = error.__cause__ or error.__context__
+        if inner is None:
+            break
+        error = inner
+    lines = [line.strip(" \t-") for line in str(error).splitlines() if line.strip(" \t-")] or [type(error).__name__]
+    # load_state_dict's "Error(s) in loading state_dict for VRD:" says nothing without the first error under it.
+    reason = " ".join(lines[:2]) if lines[0].endswith(":") and len(lines) > 1 else lines[0]
+    setting = next((key for key in reversed(keys) if key not in ("module", "data", "model")), None)
+    if setting and setting not in reason:
+        reason = f"{setting}: {reason}"
+    return reason if len(reason) <= limit else reason[: limit - 3] + "..."
 
 
 def load_vrd_module(ckpt_path: str | Path):
@@ -350,4 +376,10 @@ def load_datamodule(ckpt_path: str | Path, **overrides):
         raise CheckpointError(f"{ckpt_path}: the checkpoint holds no DataModule settings (not written by `vrd fit`)")
     init_args = {**sections["data"]["init_args"], **overrides}
     warn_on_changed_inputs(sections, {}, init_args)
-    return instantiate_module(pl.LightningDataModule, {"_class_path": sections["data"]["class_path"], **init_args})
+    try:
+        return instantiate_module(pl.LightningDataModule, {"_class_path": sections["data"]["class_path"], **init_args})
+    except _REBUILD_ERRORS as error:
+        raise CheckpointError(
+            f"{ckpt_path}: its DataModule {sections['data']['class_path']} cannot be rebuilt from its settings: "
+            f"{_rebuild_reason(error)}"
+        ) from None
