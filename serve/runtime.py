@@ -64,15 +64,105 @@ def load_manifest(artifacts_dir: str | Path) -> dict:
     missing = [k for k in REQUIRED_INPUTS if not isinstance(inputs, dict) or k not in inputs]
     if missing:
         raise ArtifactError(f"{path}: inputs lacks {missing} (re-export with this version of `vrd export`)")
-    if inputs["map_rule"] not in MAP_RULES:
+    if not isinstance(inputs["map_rule"], str) or inputs["map_rule"] not in MAP_RULES:
         raise ArtifactError(f"{path}: unknown inputs.map_rule {inputs['map_rule']!r}; known: {sorted(MAP_RULES)}")
+    _check_settings(path, manifest)
     for graph in GRAPHS + OPTIONAL_GRAPHS:
         entry = manifest["graphs"].get(graph) if isinstance(manifest["graphs"], dict) else None
         if entry is None and graph in OPTIONAL_GRAPHS:
             continue
         if not isinstance(entry, dict) or not {"file", "sha256", "inputs", "outputs"} <= set(entry):
             raise ArtifactError(f"{path}: graphs.{graph} must give file, sha256, inputs and outputs")
+        _check_graph_entry(path, graph, entry)
+    targets = next((e["shape"] for e in manifest["graphs"]["encoder"]["outputs"] if e["name"] == "targets"), None)
+    if targets is not None and len(targets) == 3 and targets[1] != manifest["num_targets"]:
+        raise ArtifactError(f"{path}: num_targets {manifest['num_targets']} does not match the encoder's targets "
+                            f"output {targets} (graphs.encoder.outputs)")
     return manifest
+
+
+#: The manifest's whole numbers that must be at least 1 (``inputs.`` ones are in its input contract).
+POSITIVE_INTEGERS = ("substeps", "num_model_steps", "observation_steps", "num_targets", "inputs.num_history_steps",
+                     "inputs.max_polyline_points")
+#: The manifest's numbers that must be finite and above 0.
+POSITIVE_NUMBERS = ("dt_s", "horizon_s", "inputs.map_radius_m")
+#: The 10 Hz grid every export's substeps and horizon are counted on (``manifest["timestep_s"]``).
+TIMESTEP_S = 0.1
+
+
+def _field(manifest: dict, key: str):
+    section, _, name = key.rpartition(".")
+    return (manifest[section] if section else manifest)[name]
+
+
+def _check_settings(path: Path, manifest: dict) -> None:
+    """The rollout's settings as ``vrd export`` writes them: whole numbers of at least 1, finite times above 0 that
+    agree with each other on the 10 Hz grid. A hand-edited manifest (``num_model_steps`` 1e9, a negative ``dt_s``, a
+    string) is refused here, naming the field, instead of a traceback or a service that dreams a horizon its graphs
+    were not built for."""
+    for key in POSITIVE_INTEGERS:
+        value = _field(manifest, key)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ArtifactError(f"{path}: {key} must be a whole number of at least 1, got {value!r}")
+    for key in POSITIVE_NUMBERS:
+        value = _field(manifest, key)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
+            raise ArtifactError(f"{path}: {key} must be a finite number above 0, got {value!r}")
+    if not isinstance(manifest["inputs"]["include_lane_boundaries"], bool):
+        raise ArtifactError(f"{path}: inputs.include_lane_boundaries must be true or false, "
+                            f"got {manifest['inputs']['include_lane_boundaries']!r}")
+    if not isinstance(manifest.get("precision", {}), dict):
+        raise ArtifactError(f"{path}: precision must be an object, got {manifest['precision']!r}")
+    substeps, steps = manifest["substeps"], manifest["num_model_steps"]
+    for key, expected in (("dt_s", substeps * TIMESTEP_S), ("horizon_s", steps * substeps * TIMESTEP_S)):
+        if abs(manifest[key] - expected) > 1e-6:
+            raise ArtifactError(f"{path}: {key} {manifest[key]!r} does not match substeps {substeps} and "
+                                f"num_model_steps {steps} on the {TIMESTEP_S} s grid (expected {expected:g})")
+
+
+def _check_graph_entry(path: Path, graph: str, entry: dict) -> None:
+    """A graph's entry as ``vrd export`` writes it: a file name inside the folder, a sha256, and its inputs and
+    outputs as lists of ``{name, dtype, shape}``."""
+    file = entry["file"]
+    if not isinstance(file, str) or not file or Path(file).name != file:
+        raise ArtifactError(f"{path}: graphs.{graph}.file must be a file name in the artifacts folder, got {file!r}")
+    if not isinstance(entry["sha256"], str):
+        raise ArtifactError(f"{path}: graphs.{graph}.sha256 must be a hex string, got {entry['sha256']!r}")
+    for kind in ("inputs", "outputs"):
+        values = entry[kind]
+        for i, value in enumerate(values if isinstance(values, list) else [None]):
+            if not (isinstance(value, dict) and isinstance(value.get("name"), str)
+                    and isinstance(value.get("dtype"), str) and isinstance(value.get("shape"), list)):
+                raise ArtifactError(f"{path}: graphs.{graph}.{kind}[{i}] must give name, dtype and shape, "
+                                    f"got {value!r}")
+
+
+def _graph_dims(manifest: dict) -> list[tuple[str, str, int, int]]:
+    """``(graph, input, axis, size)`` that the manifest's settings fix in the graphs' inputs: the history the
+    encoder reads, the plan window of one step, and the whole plan of the fused dream."""
+    substeps, steps = manifest["substeps"], manifest["num_model_steps"]
+    return [
+        ("encoder", "agent_history", 2, manifest["observation_steps"]),
+        ("rssm_step", "ego_plan", 1, 2 * substeps),
+        ("dream", "ego_plan", 1, (steps + 1) * substeps),
+    ]
+
+
+def check_graph_inputs(path: Path, graph: str, entry: dict, manifest: dict, session) -> None:
+    """The graph's inputs as onnxruntime reads them against the manifest: each fixed size the manifest declares,
+    and the sizes its settings imply (:func:`_graph_dims`), so settings edited apart from the graphs are refused."""
+    actual = {a.name: a.shape for a in session.get_inputs()}
+    for declared in entry["inputs"]:
+        shape = actual[declared["name"]]
+        fixed = [(i, d, s) for i, (d, s) in enumerate(zip(declared["shape"], shape)) if isinstance(s, int)]
+        if len(declared["shape"]) != len(shape) or any(d != s for _, d, s in fixed):
+            raise ArtifactError(f"{path}: graph input {declared['name']} has shape {shape}, the manifest's "
+                                f"graphs.{graph} says {declared['shape']}")
+    for name, input_name, axis, size in _graph_dims(manifest):
+        shape = actual.get(input_name) if name == graph else None
+        if shape is not None and len(shape) > axis and isinstance(shape[axis], int) and shape[axis] != size:
+            raise ArtifactError(f"{path}: graph input {input_name} has {shape[axis]} on axis {axis}, where the "
+                                f"manifest's settings (substeps, num_model_steps, observation_steps) give {size}")
 
 
 @dataclass(frozen=True)
@@ -200,6 +290,7 @@ class Runtime:
                 have = [a.name for a in actual]
                 if want != have:
                     raise ArtifactError(f"{path}: graph {kind} {have} do not match the manifest's {want}")
+            check_graph_inputs(path, graph, entry, manifest, session)
             self.sessions[graph] = session
         self.step_output_names = [e["name"] for e in manifest["graphs"]["rssm_step"]["outputs"]]
         self.fused = "dream" in self.sessions

@@ -254,6 +254,76 @@ def test_runtime_rejects_bad_artifacts(export_artifacts, tmp_path):
         Runtime(copy)
 
 
+def _edit(**fields):
+    """A manifest edit: ``key=value`` at the top level, ``inputs__key`` in the input contract."""
+    def edit(manifest):
+        for key, value in fields.items():
+            section, _, name = key.rpartition("__")
+            (manifest[section] if section else manifest)[name] = value
+    return edit
+
+
+@pytest.mark.parametrize("edit, message", [
+    (_edit(num_model_steps=1e9), "num_model_steps must be a whole number of at least 1, got 1000000000.0"),
+    (_edit(num_model_steps="12"), "num_model_steps must be a whole number of at least 1, got '12'"),
+    (_edit(substeps=0), "substeps must be a whole number of at least 1, got 0"),
+    (_edit(dt_s=-0.5), "dt_s must be a finite number above 0, got -0.5"),
+    (_edit(dt_s=0.3), "dt_s 0.3 does not match substeps 5 and num_model_steps 12 on the 0.1 s grid (expected 0.5)"),
+    (_edit(num_model_steps=7), "horizon_s 6.0 does not match substeps 5 and num_model_steps 7 on the 0.1 s grid "
+                               "(expected 3.5)"),
+    (_edit(num_targets=99), "num_targets 99 does not match the encoder's targets output ['batch', 6, 2]"),
+    (_edit(inputs__map_radius_m="far"), "inputs.map_radius_m must be a finite number above 0, got 'far'"),
+    (_edit(inputs__include_lane_boundaries="false"), "inputs.include_lane_boundaries must be true or false, got 'false'"),
+    (_edit(inputs__map_rule=["x"]), "unknown inputs.map_rule ['x']"),
+    (_edit(precision="int8"), "precision must be an object, got 'int8'"),
+], ids=["steps 1e9", "steps a string", "substeps 0", "dt negative", "dt off the grid", "steps without horizon",
+        "targets", "radius a string", "lane boundaries a string", "map rule a list", "precision a string"])
+def test_runtime_refuses_a_hand_edited_manifest_naming_the_field(export_artifacts, tmp_path, edit, message):
+    """A hand-edited manifest is an ArtifactError naming the field: absurd settings were served (num_model_steps
+    1e9, a negative dt_s, a horizon the graphs were not built for) and wrong types were tracebacks."""
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(export_artifacts, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    edit(manifest)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ArtifactError) as refused:
+        Runtime(copy)
+    assert str(refused.value).startswith(f"{copy / 'manifest.json'}: {message}"), refused.value
+
+
+def test_runtime_refuses_settings_edited_apart_from_the_graphs(export_artifacts, tmp_path):
+    """Settings that agree with each other but not with the graphs they describe (a 3.5 s horizon of 7 steps, an
+    encoder that reads 10 history rows) are refused against the graphs' own input shapes, naming the graph file; so
+    is a graph entry whose file, sha256 or inputs are not what `vrd export` writes (each was a traceback)."""
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(export_artifacts, copy)
+    original = json.loads((copy / "manifest.json").read_text())
+    cases = [
+        (_edit(num_model_steps=7, horizon_s=3.5), f"{copy / 'dream.onnx'}: graph input ego_plan has 65 on axis 1, "
+                                                  f"where the manifest's settings"),
+        (_edit(observation_steps=10, inputs__num_history_steps=10),
+         f"{copy / 'encoder.onnx'}: graph input agent_history has 40 on axis 2"),
+        (lambda m: m["graphs"]["encoder"].update(file=None),
+         f"{copy / 'manifest.json'}: graphs.encoder.file must be a file name in the artifacts folder, got None"),
+        (lambda m: m["graphs"]["encoder"].update(file="../copy/encoder.onnx"), "graphs.encoder.file must be a file name"),
+        (lambda m: m["graphs"]["rssm_step"].update(inputs="h"), "graphs.rssm_step.inputs[0] must give name, dtype"),
+        (lambda m: m["graphs"]["encoder"]["inputs"][0].update(shape=["batch", "agents", 40, 7]),
+         f"{copy / 'encoder.onnx'}: graph input agent_history has shape ['batch', 'agents', 40, 5], the manifest's "
+         f"graphs.encoder says ['batch', 'agents', 40, 7]"),
+    ]
+    for edit, message in cases:
+        manifest = json.loads(json.dumps(original))
+        edit(manifest)
+        (copy / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(ArtifactError) as refused:
+            Runtime(copy)
+        assert message in str(refused.value), refused.value
+
+
 def test_export_cli_rejects_a_missing_checkpoint(tmp_path, capsys):
     from vrd_lightning.export import main
 
