@@ -110,6 +110,20 @@ def test_export_of_a_checkpoint_whose_classes_cannot_be_rebuilt_is_one_line(expo
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("where, reason", [("file", "a file of that name is there"),
+                                           ("file/sub", "Not a directory")], ids=["a file", "under a file"])
+def test_export_into_an_out_dir_that_cannot_be_a_folder_is_one_line(export_checkpoint, tmp_path, capsys, where,
+                                                                     reason):
+    """An --out_dir that is a file, or under one, is one line and exit 2 naming it (it was mkdir's traceback)."""
+    (tmp_path / "file").write_text("not a folder")
+    out = tmp_path / where
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(out), "--no-check"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == f"vrd export: --out_dir {out} cannot be made a folder: {reason}\n"
+    assert (tmp_path / "file").read_text() == "not a folder"
+
+
 def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys):
     path = tmp_path / "cv.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)

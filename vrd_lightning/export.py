@@ -576,6 +576,11 @@ def main(argv: list[str] | None = None) -> None:
         inputs = checkpoint_input_contract(opts.ckpt_path, model.config)
     except ValueError as error:
         parser.error(f"{error}: the export needs the data settings the model was trained with")
+    try:  # here, not inside the export: a folder that cannot be made is one line, not a traceback
+        Path(opts.out_dir).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        reason = "a file of that name is there" if isinstance(error, FileExistsError) else error.strerror
+        parser.exit(2, f"vrd export: --out_dir {opts.out_dir} cannot be made a folder: {reason}\n")
     try:
         manifest = export_model(
             model, opts.out_dir, inputs, check=not opts.no_check, precision=opts.precision,
