@@ -124,6 +124,19 @@ def test_export_into_an_out_dir_that_cannot_be_a_folder_is_one_line(export_check
     assert (tmp_path / "file").read_text() == "not a folder"
 
 
+@pytest.mark.parametrize("count", ["0", "-3"])
+def test_export_refuses_validation_scenarios_below_one(export_checkpoint, tmp_path, capsys, count):
+    """--validation_scenarios 0 was taken as not given (48 generated scenarios measured a reduced precision, which
+    the command line never asked for), and a negative count was accepted; both are a usage error, before any work."""
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(tmp_path / "out"), "--no-check",
+                     "--validation_scenarios", count])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd export: error: argument --validation_scenarios/--validation-scenarios: must be positive, got '{count}'")
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys):
     path = tmp_path / "cv.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)
