@@ -412,6 +412,10 @@ def _add_request_schemas(app: FastAPI, *models) -> None:
     app.openapi = openapi
 
 
+#: An AV2 map of nothing: what the AV2 extractor reads for a model trained without maps.
+_NO_AV2_MAP = json.dumps({"lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {}}).encode()
+
+
 def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings, max_agents: int = 256):
     """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario, with the manifest's input
     settings (those of the DataModule the model was trained with): the scene and the parquet's tracks; DataError on
@@ -434,7 +438,8 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
         folder = Path(tmp) / scenario_id
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
-        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes)
+        # A model trained without maps (use_map false) had scenes without polylines: the extractor gets no map.
+        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes if inputs.use_map else _NO_AV2_MAP)
         scene = extract_scenario(
             folder,
             num_history_steps=inputs.num_history_steps,

@@ -106,7 +106,10 @@ class MapArrays:
 
 
 def _map_lines(request, center: np.ndarray, settings: InputSettings) -> tuple[list, list]:
-    """The request's map polylines (dataset frame) and types, selected and ordered as the DataModule does."""
+    """The request's map polylines (dataset frame) and types, selected and ordered as the DataModule does (none
+    for a model trained without maps, as its DataModule's scenes had none)."""
+    if not settings.use_map:
+        return [], []
     crossings = [crosswalk_edges(c) for c in request.crosswalks]
     if settings.map_rule == MAP_RULE_AV2_NEARBY:
         from datamodules.av2_extractor import lane_centerlines, nearby_lines, nearby_map_polylines

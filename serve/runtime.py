@@ -26,7 +26,8 @@ OPTIONAL_GRAPHS = ("dream", "dream_no_plan")
 #: What the manifest must state (besides ``graphs``) for the rollout to be well defined.
 REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "inputs", "graphs")
 #: The input contract's settings (``manifest["inputs"]``) that featurizing a request needs.
-REQUIRED_INPUTS = ("num_history_steps", "map_radius_m", "map_rule", "include_lane_boundaries", "max_polyline_points")
+REQUIRED_INPUTS = ("num_history_steps", "map_radius_m", "map_rule", "include_lane_boundaries", "max_polyline_points",
+                   "use_map")
 #: ``Runtime(graph_optimization=...)`` names of onnxruntime's graph optimization levels.
 GRAPH_OPTIMIZATION = {"disable": "ORT_DISABLE_ALL", "basic": "ORT_ENABLE_BASIC", "extended": "ORT_ENABLE_EXTENDED", "all": "ORT_ENABLE_ALL"}
 _NP_DTYPES = {"float32": np.float32, "bool": np.bool_, "int64": np.int64}
@@ -108,9 +109,9 @@ def _check_settings(path: Path, manifest: dict) -> None:
         value = _field(manifest, key)
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0 < value < float("inf"):
             raise ArtifactError(f"{path}: {key} must be a finite number above 0, got {value!r}")
-    if not isinstance(manifest["inputs"]["include_lane_boundaries"], bool):
-        raise ArtifactError(f"{path}: inputs.include_lane_boundaries must be true or false, "
-                            f"got {manifest['inputs']['include_lane_boundaries']!r}")
+    for key in ("include_lane_boundaries", "use_map"):
+        if not isinstance(manifest["inputs"][key], bool):
+            raise ArtifactError(f"{path}: inputs.{key} must be true or false, got {manifest['inputs'][key]!r}")
     if not isinstance(manifest.get("precision", {}), dict):
         raise ArtifactError(f"{path}: precision must be an object, got {manifest['precision']!r}")
     substeps, steps = manifest["substeps"], manifest["num_model_steps"]
@@ -174,6 +175,8 @@ class InputSettings:
     map_rule: str
     include_lane_boundaries: bool
     max_polyline_points: int
+    #: False: the model was trained on scenes without map polylines, so a request's map is not part of its input.
+    use_map: bool = True
 
     @classmethod
     def from_manifest(cls, manifest: dict) -> "InputSettings":
@@ -184,6 +187,7 @@ class InputSettings:
             map_rule=str(inputs["map_rule"]),
             include_lane_boundaries=bool(inputs["include_lane_boundaries"]),
             max_polyline_points=int(inputs["max_polyline_points"]),
+            use_map=bool(inputs["use_map"]),
         )
 
 

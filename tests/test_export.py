@@ -324,6 +324,31 @@ def test_runtime_refuses_settings_edited_apart_from_the_graphs(export_artifacts,
         assert message in str(refused.value), refused.value
 
 
+def test_the_manifest_says_whether_the_model_was_trained_with_maps(export_checkpoint, export_artifacts, tmp_path):
+    """The input contract carries the DataModule's use_map (levelX and INTERACTION can train without maps; AV2 always
+    has them), and the runtime needs it: without it a server could only guess that a model reads a map."""
+    import shutil
+
+    from vrd_lightning.export import checkpoint_input_contract, load_model
+
+    checkpoint = torch.load(export_checkpoint, weights_only=True)
+    checkpoint["datamodule_hyper_parameters"] = {"_class_path": "datamodules.ind_datamodule.InDDataModule",
+                                                 "data_root": str(tmp_path), "use_map": False}
+    no_maps = tmp_path / "ind-no-maps.ckpt"
+    torch.save(checkpoint, no_maps)
+    config = load_model(export_checkpoint).config
+    assert checkpoint_input_contract(no_maps, config)["use_map"] is False
+    assert json.loads((export_artifacts / "manifest.json").read_text())["inputs"]["use_map"] is True
+    assert Runtime(export_artifacts).inputs.use_map is True
+    copy = tmp_path / "copy"
+    shutil.copytree(export_artifacts, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    del manifest["inputs"]["use_map"]
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ArtifactError, match=r"inputs lacks \['use_map'\] \(re-export"):
+        Runtime(copy)
+
+
 def test_export_cli_rejects_a_missing_checkpoint(tmp_path, capsys):
     from vrd_lightning.export import main
 

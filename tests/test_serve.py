@@ -280,6 +280,26 @@ def test_client_request_featurizes_like_the_extractor(export_artifacts, av2_scen
                 np.testing.assert_allclose(getattr(got, name), getattr(want, name), atol=1e-4, err_msg=name)
 
 
+def test_a_model_trained_without_maps_gets_no_map(real_av2_dir):
+    """A manifest's inputs.use_map false (a levelX or INTERACTION model trained on scenes without polylines): the
+    request's lanes and crosswalks, and an AV2 upload's map, are not featurized into its input, as its DataModule's
+    scenes had none (the map was featurized whatever the model was trained on)."""
+    from datamodules.av2_extractor import scenario_files
+    from serve.app import _scene_from_av2_upload
+    from serve.featurize import request_to_scene
+    from serve.runtime import InputSettings
+    from serve.schemas import ForecastRequest
+
+    request = ForecastRequest.model_validate(make_request())
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    for use_map in (True, False):
+        settings = InputSettings(40, 150.0, "av2_nearby_linf", True, 20, use_map=use_map)
+        scene = request_to_scene(request, settings)
+        upload, _ = _scene_from_av2_upload(parquet.read_bytes(), map_json.read_bytes(), settings)
+        assert (scene.num_polylines > 0, upload.num_polylines > 0) == (use_map, use_map)
+        assert scene.num_agents == len(request.agents) and upload.num_agents > 0
+
+
 def test_ego_plan_conditions_the_follower(client):
     """Brake vs go: the ego's given future changes the forecast of the car right behind it.
 

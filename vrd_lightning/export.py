@@ -315,6 +315,8 @@ def input_contract(datamodule, config) -> dict:
         "map_rule_text": MAP_RULES[datamodule.map_rule],
         # Datasets without the switch (inD) always keep their lane boundaries.
         "include_lane_boundaries": bool(getattr(datamodule, "include_lane_boundaries", True)),
+        # levelX and INTERACTION can train on scenes without polylines (use_map false); AV2 always has its map.
+        "use_map": bool(getattr(datamodule, "use_map", True)),
         "max_polyline_points": int(datamodule.max_polyline_points),
         "agent_types": agent_type_names(),
         "polyline_types": polyline_type_names(),
