@@ -19,6 +19,8 @@ from datamodules.scene import ENCODER_INPUTS, MAP_RULES
 from vrd_lightning.model.dream_loop import DreamSchedule, first_action, pad_ego_plan, run_dream
 
 MANIFEST_NAME = "manifest.json"
+#: The manifest format ``vrd export`` writes, and the newest this runtime reads.
+MANIFEST_FORMAT = 3
 GRAPHS = ("encoder", "rssm_step")
 #: Graphs a manifest may add: the fused dream (the whole horizon in one call; exports before it lack it), and the
 #: fused dream without a given ego plan (its plan arithmetic dropped).
@@ -67,6 +69,10 @@ def load_manifest(artifacts_dir: str | Path) -> dict:
         raise ArtifactError(f"{path}: inputs lacks {missing} (re-export with this version of `vrd export`)")
     if not isinstance(inputs["map_rule"], str) or inputs["map_rule"] not in MAP_RULES:
         raise ArtifactError(f"{path}: unknown inputs.map_rule {inputs['map_rule']!r}; known: {sorted(MAP_RULES)}")
+    fmt = manifest.get("format")
+    if isinstance(fmt, bool) or not isinstance(fmt, int) or fmt > MANIFEST_FORMAT:
+        raise ArtifactError(f"{path}: format {fmt!r} is not one this runtime reads (at most {MANIFEST_FORMAT}; a "
+                            f"newer `vrd export` wrote it, or it was edited)")
     _check_settings(path, manifest)
     for graph in GRAPHS + OPTIONAL_GRAPHS:
         entry = manifest["graphs"].get(graph) if isinstance(manifest["graphs"], dict) else None

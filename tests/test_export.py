@@ -276,8 +276,11 @@ def _edit(**fields):
     (_edit(inputs__include_lane_boundaries="false"), "inputs.include_lane_boundaries must be true or false, got 'false'"),
     (_edit(inputs__map_rule=["x"]), "unknown inputs.map_rule ['x']"),
     (_edit(precision="int8"), "precision must be an object, got 'int8'"),
+    (_edit(format=4), "format 4 is not one this runtime reads (at most 3; a newer `vrd export` wrote it"),
+    (_edit(format="3"), "format '3' is not one this runtime reads"),
 ], ids=["steps 1e9", "steps a string", "substeps 0", "dt negative", "dt off the grid", "steps without horizon",
-        "targets", "radius a string", "lane boundaries a string", "map rule a list", "precision a string"])
+        "targets", "radius a string", "lane boundaries a string", "map rule a list", "precision a string",
+        "format newer", "format a string"])
 def test_runtime_refuses_a_hand_edited_manifest_naming_the_field(export_artifacts, tmp_path, edit, message):
     """A hand-edited manifest is an ArtifactError naming the field: absurd settings were served (num_model_steps
     1e9, a negative dt_s, a horizon the graphs were not built for) and wrong types were tracebacks."""

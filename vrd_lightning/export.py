@@ -41,6 +41,8 @@ import torch
 from torch import nn
 
 from datamodules.scene import ENCODER_INPUTS, write_atomic
+# The format the runtime reads, defined there (the serving side imports no torch, so not the other way).
+from serve.runtime import MANIFEST_FORMAT
 from vrd_lightning.fused_graph import build_fused_dream
 
 MANIFEST_NAME = "manifest.json"
@@ -49,7 +51,6 @@ STEP_NAME = "rssm_step.onnx"
 DREAM_NAME = "dream.onnx"
 DREAM_NO_PLAN_NAME = "dream_no_plan.onnx"
 GRAPH_FILES = {"encoder": ENCODER_NAME, "rssm_step": STEP_NAME, "dream": DREAM_NAME, "dream_no_plan": DREAM_NO_PLAN_NAME}
-MANIFEST_FORMAT = 3
 #: The temporary folders an export builds its artifacts in, inside ``--out_dir``.
 EXPORT_TMP_PREFIX = ".export."
 STATE_WIDTH = 5
