@@ -52,6 +52,9 @@ NEARBY_INTERP_POINTS = 50
 CENTERLINE_POINTS = 10
 #: Bump when this module changes what it extracts (it keys the cache).
 EXTRACTOR_VERSION = 1
+#: An AV2 map JSON of nothing: what the extractor is given for a model trained on scenes without map polylines
+#: (an export's ``inputs.use_map`` false), so that its scenes have none.
+EMPTY_MAP_JSON = b'{"lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {}}'
 
 #: The parquet columns this reader needs (a subset of what av2's serializer writes).
 REQUIRED_COLUMNS = (

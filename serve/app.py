@@ -412,17 +412,13 @@ def _add_request_schemas(app: FastAPI, *models) -> None:
     app.openapi = openapi
 
 
-#: An AV2 map of nothing: what the AV2 extractor reads for a model trained without maps.
-_NO_AV2_MAP = json.dumps({"lane_segments": {}, "pedestrian_crossings": {}, "drivable_areas": {}}).encode()
-
-
 def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: InputSettings, max_agents: int = 256):
     """Run the AV2 extractor (datamodules.av2_extractor) on an uploaded scenario, with the manifest's input
     settings (those of the DataModule the model was trained with): the scene and the parquet's tracks; DataError on
     bad input. A parquet of more rows than ``max_agents`` full tracks is refused before it is read, one of more than
     ``MAX_TRACKS_PER_AGENT * max_agents`` tracks before its grid is built, and one of more than ``max_agents`` agents
     before its scene is built: the worst upload within the bounds costs what ``max_agents`` whole tracks cost."""
-    from datamodules.av2_extractor import NUM_STEPS, extract_scenario, observed_in_window, read_tracks
+    from datamodules.av2_extractor import EMPTY_MAP_JSON, NUM_STEPS, extract_scenario, observed_in_window, read_tracks
     from datamodules.errors import DataError
 
     with tempfile.TemporaryDirectory(prefix="vrd-av2-") as tmp:
@@ -439,7 +435,7 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
         # A model trained without maps (use_map false) had scenes without polylines: the extractor gets no map.
-        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes if inputs.use_map else _NO_AV2_MAP)
+        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes if inputs.use_map else EMPTY_MAP_JSON)
         scene = extract_scenario(
             folder,
             num_history_steps=inputs.num_history_steps,

@@ -129,3 +129,15 @@ def test_the_server_reports_the_precision_and_its_validation(int8_artifacts):
         info = client.get("/v1/model").json()
     assert info["precision"] == manifest["precision"] and info["precision"]["name"] == "int8"
     assert set(info["precision"]["relative_delta"]) >= {"minADE1_3s", "actorMR1_6s"}
+
+
+def test_a_model_trained_without_maps_is_validated_on_scenes_without_them(export_checkpoint, torch_model):
+    """A reduced precision of a model trained without map polylines (inputs.use_map false) is measured on generated
+    scenes without them, as it was trained and is served: they were featurized with the generated map."""
+    inputs = checkpoint_input_contract(export_checkpoint, torch_model.config)
+    with_map = precision_module.validation_scenes(inputs, 60, 1, seed=5)
+    without = precision_module.validation_scenes({**inputs, "use_map": False}, 60, 1, seed=5)
+    assert [s.num_polylines > 0 for s in with_map] == [True]
+    assert [s.num_polylines for s in without] == [0]
+    for a, b in zip(with_map, without):  # the same scenarios, only the map left out
+        np.testing.assert_array_equal(a.agent_history, b.agent_history)

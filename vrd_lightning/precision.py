@@ -94,13 +94,17 @@ def convert_graph(source: Path, dest: Path, precision: Precision, per_channel: b
 
 
 def validation_scenes(contract: dict, horizon_steps: int, num_scenarios: int, seed: int) -> list:
-    """A generated Argoverse 2 validation split, featurized with the export's input contract."""
-    from datamodules.av2_extractor import extract_scenario
+    """A generated Argoverse 2 validation split, featurized with the export's input contract (without map polylines
+    for a model trained without them, ``use_map`` false: the inputs it was trained on and will be served)."""
+    from datamodules.av2_extractor import EMPTY_MAP_JSON, extract_scenario, scenario_files
     from datamodules.generate.av2_format import generate_av2_dataset
 
     with tempfile.TemporaryDirectory(prefix="vrd-precision-") as root:
         generate_av2_dataset(root, num_scenarios, seed, split_fractions=(0, 1, 0), num_workers=1, progress=False)
         folders = sorted(p for p in Path(root).glob("*/*") if p.is_dir())
+        if not contract["use_map"]:
+            for folder in folders:
+                scenario_files(folder)[1].write_bytes(EMPTY_MAP_JSON)
         return [
             extract_scenario(
                 folder,
