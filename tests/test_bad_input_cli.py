@@ -666,3 +666,15 @@ def test_the_caches_scene_files_are_atomic_but_not_fsynced(monkeypatch, tmp_path
     assert type(scene).load(tmp_path / "s.npz").scenario_id == scene.scenario_id
     scene_module.write_atomic(tmp_path / "m.json", lambda handle: handle.write(b"{}"))
     assert len(fsyncs) == 2  # the file, then its folder
+
+
+def test_overriding_use_map_warns_that_the_model_sees_other_inputs():
+    """use_map changes the encoder's inputs (scenes with or without map polylines) as the other input settings do, so
+    overriding a checkpoint's is warned about, naming it (it was not: a model trained without maps was scored with
+    them, silently)."""
+    from vrd_lightning.checkpoint_config import warn_on_changed_inputs
+
+    sections = {"data": {"class_path": "datamodules.ind_datamodule.InDDataModule", "init_args": {"use_map": False}}}
+    with pytest.warns(UserWarning, match=r"data\.use_map is True here but False in the checkpoint: the model was "
+                                         r"trained on other inputs"):
+        assert warn_on_changed_inputs(sections, {}, {"use_map": True}) == ["data.use_map"]

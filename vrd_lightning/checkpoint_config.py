@@ -19,7 +19,8 @@ from pathlib import Path
 import yaml
 
 #: DataModule settings that change the encoder's inputs (overriding one prints a warning).
-MODEL_INPUT_DATA_SETTINGS = ("num_history_steps", "map_radius_m", "include_lane_boundaries", "max_polyline_points")
+MODEL_INPUT_DATA_SETTINGS = ("num_history_steps", "map_radius_m", "include_lane_boundaries", "max_polyline_points",
+                             "use_map")
 #: Model settings that change what the encoder reads from those inputs.
 MODEL_INPUT_MODEL_SETTINGS = ("history_stride",)
 #: ``--ckpt_path`` values that Lightning resolves itself (no file of that name is expected).
