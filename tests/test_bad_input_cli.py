@@ -84,6 +84,59 @@ def test_export_refuses_a_checkpoint_of_another_model(tmp_path, capsys):
     assert "is a ConstantVelocity checkpoint; a VRD checkpoint is needed" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("section, edit, words", [
+    ("datamodule_hyper_parameters", {"_class_path": "datamodules.ind_datamodule.IndDataModule"},
+     "its DataModule datamodules.ind_datamodule.IndDataModule cannot be rebuilt from its settings: module "
+     "'datamodules.ind_datamodule' has no attribute 'IndDataModule'"),
+    ("datamodule_hyper_parameters", {"_class_path": "datamodules.gone.GoneDataModule"},
+     "No module named 'datamodules.gone'"),
+    ("hyper_parameters", {"hidden_dim": "wide"}, "hidden_dim: Expected a <class 'int'>. Got value: wide"),
+], ids=["misspelt datamodule class", "missing datamodule module", "model setting of a wrong type"])
+def test_export_of_a_checkpoint_whose_classes_cannot_be_rebuilt_is_one_line(export_checkpoint, tmp_path, capsys,
+                                                                             section, edit, words):
+    """A checkpoint whose DataModule class path is wrong, or whose model setting has a wrong type, is one line and
+    exit 2 naming the file and the reason: jsonargparse's argparse.ArgumentError (pages of nested union alternatives)
+    went out as a traceback."""
+    checkpoint = torch.load(export_checkpoint, weights_only=True)
+    checkpoint[section] = {**checkpoint[section], **edit}
+    path = tmp_path / "edited.ckpt"
+    torch.save(checkpoint, path)
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(path), "--out_dir", str(tmp_path / "out"), "--no-check"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    line = err.strip().splitlines()[-1]
+    assert line.startswith(f"vrd export: error: {path}: its ") and words in line, err
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("where, reason", [("file", "a file of that name is there"),
+                                           ("file/sub", "Not a directory")], ids=["a file", "under a file"])
+def test_export_into_an_out_dir_that_cannot_be_a_folder_is_one_line(export_checkpoint, tmp_path, capsys, where,
+                                                                     reason):
+    """An --out_dir that is a file, or under one, is one line and exit 2 naming it (it was mkdir's traceback)."""
+    (tmp_path / "file").write_text("not a folder")
+    out = tmp_path / where
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(out), "--no-check"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == f"vrd export: --out_dir {out} cannot be made a folder: {reason}\n"
+    assert (tmp_path / "file").read_text() == "not a folder"
+
+
+@pytest.mark.parametrize("count", ["0", "-3"])
+def test_export_refuses_validation_scenarios_below_one(export_checkpoint, tmp_path, capsys, count):
+    """--validation_scenarios 0 was taken as not given (48 generated scenarios measured a reduced precision, which
+    the command line never asked for), and a negative count was accepted; both are a usage error, before any work."""
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(tmp_path / "out"), "--no-check",
+                     "--validation_scenarios", count])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd export: error: argument --validation_scenarios/--validation-scenarios: must be positive, got '{count}'")
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys):
     path = tmp_path / "cv.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)
@@ -858,3 +911,15 @@ def test_a_checkpoint_of_another_version_is_one_line_naming_it(case, export_chec
         vrd_main(["test", "--ckpt_path", str(path), "--data.data_root", str(tmp_path / "absent")])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd test: error: checkpoint {path}: {message}"
+
+
+def test_overriding_use_map_warns_that_the_model_sees_other_inputs():
+    """use_map changes the encoder's inputs (scenes with or without map polylines) as the other input settings do, so
+    overriding a checkpoint's is warned about, naming it (it was not: a model trained without maps was scored with
+    them, silently)."""
+    from vrd_lightning.checkpoint_config import warn_on_changed_inputs
+
+    sections = {"data": {"class_path": "datamodules.ind_datamodule.InDDataModule", "init_args": {"use_map": False}}}
+    with pytest.warns(UserWarning, match=r"data\.use_map is True here but False in the checkpoint: the model was "
+                                         r"trained on other inputs"):
+        assert warn_on_changed_inputs(sections, {}, {"use_map": True}) == ["data.use_map"]

@@ -280,6 +280,26 @@ def test_client_request_featurizes_like_the_extractor(export_artifacts, av2_scen
                 np.testing.assert_allclose(getattr(got, name), getattr(want, name), atol=1e-4, err_msg=name)
 
 
+def test_a_model_trained_without_maps_gets_no_map(real_av2_dir):
+    """A manifest's inputs.use_map false (a levelX or INTERACTION model trained on scenes without polylines): the
+    request's lanes and crosswalks, and an AV2 upload's map, are not featurized into its input, as its DataModule's
+    scenes had none (the map was featurized whatever the model was trained on)."""
+    from datamodules.av2_extractor import scenario_files
+    from serve.app import _scene_from_av2_upload
+    from serve.featurize import request_to_scene
+    from serve.runtime import InputSettings
+    from serve.schemas import ForecastRequest
+
+    request = ForecastRequest.model_validate(make_request())
+    parquet, map_json = scenario_files(next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir()))
+    for use_map in (True, False):
+        settings = InputSettings(40, 150.0, "av2_nearby_linf", True, 20, use_map=use_map)
+        scene = request_to_scene(request, settings)
+        upload, _ = _scene_from_av2_upload(parquet.read_bytes(), map_json.read_bytes(), settings)
+        assert (scene.num_polylines > 0, upload.num_polylines > 0) == (use_map, use_map)
+        assert scene.num_agents == len(request.agents) and upload.num_agents > 0
+
+
 def test_ego_plan_conditions_the_follower(client):
     """Brake vs go: the ego's given future changes the forecast of the car right behind it.
 
@@ -514,6 +534,35 @@ def test_av2_upload_on_the_real_scenario(client, real_av2_dir):
         assert response.status_code == 422, response.text
         assert field in json.dumps(response.json()["detail"])
     assert client.post("/v1/forecast/av2", files={"map": files["map"]}).status_code == 422
+
+
+def test_av2_ego_plan_is_parsed_off_the_event_loop(client, real_av2_dir, monkeypatch):
+    """The AV2 route's ``ego_plan`` form field (up to 8 MB of JSON points) is parsed on the featurizing thread, once
+    admitted: on the event loop it held every other request and probe for about half a second. A bad plan is still
+    a 422 naming the field."""
+    import threading
+
+    import serve.app
+    from datamodules.av2_extractor import PRESENT_INDEX, read_tracks, scenario_files
+
+    parse, threads = serve.app._ego_plan_field, []
+
+    def recording(raw):
+        threads.append(threading.current_thread().name)
+        return parse(raw)
+
+    monkeypatch.setattr(serve.app, "_ego_plan_field", recording)
+    folder = next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir())
+    parquet, map_json = scenario_files(folder)
+    tracks = read_tracks(parquet)
+    ego = tracks.states[list(tracks.track_ids).index("AV"), PRESENT_INDEX, :2]
+    files = {"scenario": parquet.read_bytes(), "map": map_json.read_bytes()}
+    plan = json.dumps([[float(ego[0]) + i, float(ego[1])] for i in range(1, 6)])
+    response = client.post("/v1/forecast/av2", files=files, data={"horizon_s": "0.5", "ego_plan": plan})
+    assert response.status_code == 200, response.text
+    response = client.post("/v1/forecast/av2", files=files, data={"ego_plan": "[[0, 0], [1]"})
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "ego_plan"], response.text
+    assert len(threads) == 2 and all(name.startswith("vrd-featurize") for name in threads), threads
 
 
 def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):

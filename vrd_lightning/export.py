@@ -41,6 +41,8 @@ import torch
 from torch import nn
 
 from datamodules.scene import ENCODER_INPUTS, write_atomic
+# The format the runtime reads, defined there (the serving side imports no torch, so not the other way).
+from serve.runtime import MANIFEST_FORMAT
 from vrd_lightning.fused_graph import build_fused_dream
 
 MANIFEST_NAME = "manifest.json"
@@ -49,7 +51,6 @@ STEP_NAME = "rssm_step.onnx"
 DREAM_NAME = "dream.onnx"
 DREAM_NO_PLAN_NAME = "dream_no_plan.onnx"
 GRAPH_FILES = {"encoder": ENCODER_NAME, "rssm_step": STEP_NAME, "dream": DREAM_NAME, "dream_no_plan": DREAM_NO_PLAN_NAME}
-MANIFEST_FORMAT = 3
 #: The temporary folders an export builds its artifacts in, inside ``--out_dir``.
 EXPORT_TMP_PREFIX = ".export."
 STATE_WIDTH = 5
@@ -315,6 +316,8 @@ def input_contract(datamodule, config) -> dict:
         "map_rule_text": MAP_RULES[datamodule.map_rule],
         # Datasets without the switch (inD) always keep their lane boundaries.
         "include_lane_boundaries": bool(getattr(datamodule, "include_lane_boundaries", True)),
+        # levelX and INTERACTION can train on scenes without polylines (use_map false); AV2 always has its map.
+        "use_map": bool(getattr(datamodule, "use_map", True)),
         "max_polyline_points": int(datamodule.max_polyline_points),
         "agent_types": agent_type_names(),
         "polyline_types": polyline_type_names(),
@@ -551,6 +554,7 @@ def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1
 
 
 def main(argv: list[str] | None = None) -> None:
+    from vrd_lightning.cli import _positive
     from vrd_lightning.precision import VALIDATION_SCENARIOS, Precision, PrecisionRejected
 
     parser = argparse.ArgumentParser(prog="vrd export", description="export a VRD checkpoint to ONNX for `vrd serve`")
@@ -562,7 +566,8 @@ def main(argv: list[str] | None = None) -> None:
         help="the graphs' arithmetic; int8 is offered only within 1%% of fp32 on a generated validation split",
     )
     parser.add_argument(
-        "--validation_scenarios", "--validation-scenarios", type=int, default=VALIDATION_SCENARIOS,
+        # At least 1: 0 was read as "not given" (the default's 48 scenarios), a negative count failed deep inside.
+        "--validation_scenarios", "--validation-scenarios", type=_positive(int), default=VALIDATION_SCENARIOS,
         help="generated scenarios a reduced precision is measured on",
     )
     opts = parser.parse_args(argv)
@@ -576,6 +581,11 @@ def main(argv: list[str] | None = None) -> None:
         inputs = checkpoint_input_contract(opts.ckpt_path, model.config)
     except ValueError as error:
         parser.error(f"{error}: the export needs the data settings the model was trained with")
+    try:  # here, not inside the export: a folder that cannot be made is one line, not a traceback
+        Path(opts.out_dir).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        reason = "a file of that name is there" if isinstance(error, FileExistsError) else error.strerror
+        parser.exit(2, f"vrd export: --out_dir {opts.out_dir} cannot be made a folder: {reason}\n")
     try:
         manifest = export_model(
             model, opts.out_dir, inputs, check=not opts.no_check, precision=opts.precision,
