@@ -554,7 +554,7 @@ def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1
 
 
 def main(argv: list[str] | None = None) -> None:
-    from vrd_lightning.cli import _positive
+    from vrd_lightning.cli import positive
     from vrd_lightning.precision import VALIDATION_SCENARIOS, Precision, PrecisionRejected
 
     parser = argparse.ArgumentParser(prog="vrd export", description="export a VRD checkpoint to ONNX for `vrd serve`")
@@ -567,7 +567,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         # At least 1: 0 was read as "not given" (the default's 48 scenarios), a negative count failed deep inside.
-        "--validation_scenarios", "--validation-scenarios", type=_positive(int), default=VALIDATION_SCENARIOS,
+        "--validation_scenarios", "--validation-scenarios", type=positive(int), default=VALIDATION_SCENARIOS,
         help="generated scenarios a reduced precision is measured on",
     )
     opts = parser.parse_args(argv)
