@@ -42,6 +42,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         warn_on_changed_inputs,
         with_checkpoint_config,
     )
+    from vrd_lightning.checkpoint_io import use_atomic_checkpoint_io
 
     import datamodules.registry  # noqa: F401  (makes every DataModule selectable by class name)
     import vrd_lightning.registry  # noqa: F401  (likewise every model)
@@ -61,6 +62,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 raise settings_error from None
             # Settings that contradict each other: refused before any data is read or any step runs.
             subcommand = self.config["subcommand"]
+            use_atomic_checkpoint_io(self.trainer)  # no truncated last.ckpt after a kill mid-save
             drop_logging_callbacks_without_logger(self.trainer)
             check_output_options(subcommand, self.config[subcommand])
             check_model_fits_data(self.model, self.datamodule, subcommand)

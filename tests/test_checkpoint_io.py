@@ -1,0 +1,102 @@
+"""Checkpoint saves of every `vrd` trainer command (vrd_lightning.checkpoint_io): a save that fails or is killed
+midway leaves the previous last.ckpt whole and loadable, and a finished one is flushed to disk (file and folder)."""
+
+from __future__ import annotations
+
+import errno
+import os
+import pickle
+
+import pytest
+import torch
+
+
+def vrd_trainer(tmp_path):
+    """A Trainer with the checkpoint IO that `vrd fit/validate/test/predict` give theirs (cli.run_lightning_cli)."""
+    import lightning
+
+    from vrd_lightning.checkpoint_io import use_atomic_checkpoint_io
+
+    trainer = lightning.Trainer(accelerator="cpu", logger=False, enable_checkpointing=False, default_root_dir=tmp_path)
+    use_atomic_checkpoint_io(trainer)
+    return trainer
+
+
+class FailsWhenPickled:
+    """Stands for a kill inside torch.save: its pickling raises after part of the checkpoint is serialized."""
+
+    def __reduce__(self):
+        raise KeyboardInterrupt("killed while the checkpoint is serialized")
+
+
+def tmpfs_tmp_and_a_full_disk(monkeypatch):
+    """The system temp folder on another filesystem (a tmpfs /tmp: a rename from it fails with EXDEV, so a move
+    copies), and the checkpoint's disk full half-way through that copy."""
+    real_sendfile = os.sendfile
+
+    def rename_across_devices(src, dst, *args, **kwargs):
+        raise OSError(errno.EXDEV, "Invalid cross-device link", str(src))
+
+    def sendfile_until_full(out_fd, in_fd, offset, count):
+        if os.fstat(out_fd).st_size > 0:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_sendfile(out_fd, in_fd, offset, os.fstat(in_fd).st_size // 2)
+
+    monkeypatch.setattr(os, "rename", rename_across_devices)
+    monkeypatch.setattr(os, "sendfile", sendfile_until_full)
+
+
+@pytest.mark.parametrize("fault", ["killed_while_serialized", "disk_full_while_moved_into_place"])
+def test_a_save_failing_midway_leaves_the_previous_last_ckpt_whole(tmp_path, monkeypatch, fault):
+    trainer = vrd_trainer(tmp_path)
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    previous = {"global_step": 3, "weights": torch.arange(1000.0)}
+    trainer.strategy.checkpoint_io.save_checkpoint(previous, last)
+
+    new = {"global_step": 4, "weights": torch.arange(1000.0) + 1, "extra": torch.zeros(200_000)}
+    if fault == "killed_while_serialized":
+        new["callbacks"] = {"late": FailsWhenPickled()}
+    else:
+        tmpfs_tmp_and_a_full_disk(monkeypatch)
+    try:
+        trainer.strategy.checkpoint_io.save_checkpoint(new, last)
+    except (KeyboardInterrupt, OSError, pickle.PicklingError):
+        pass  # the save failed (a save that did not reach the fault, as write_atomic's, must have written it whole)
+
+    loaded = torch.load(last, weights_only=True)  # a truncated file: "failed finding central directory"
+    expected = previous if loaded["global_step"] == 3 else new  # the old checkpoint or the whole new one
+    assert loaded.keys() == expected.keys()
+    assert torch.equal(loaded["weights"], expected["weights"])
+    assert sorted(p.name for p in last.parent.iterdir()) == ["last.ckpt"]  # no temporary file left beside it
+
+
+def test_a_saved_checkpoint_and_its_folder_are_flushed_to_disk(tmp_path, monkeypatch):
+    """A power loss right after a save keeps it: the file's bytes and the folder's entry reach the disk (fsync)
+    before the save returns; without them the renamed file can be empty after a reboot."""
+    trainer = vrd_trainer(tmp_path)
+    last = tmp_path / "checkpoints" / "last.ckpt"
+    flushed, real_fsync = [], os.fsync
+
+    def recording_fsync(fd):
+        flushed.append(os.path.realpath(f"/proc/self/fd/{fd}"))
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    trainer.strategy.checkpoint_io.save_checkpoint({"global_step": 1, "weights": torch.ones(10)}, last)
+    assert torch.load(last, weights_only=True)["global_step"] == 1
+    folder = os.path.realpath(last.parent)
+    assert folder in flushed
+    assert any(os.path.dirname(path) == folder and path != folder for path in flushed)  # the file (then renamed)
+
+
+def test_a_remote_path_keeps_lightnings_own_save(tmp_path, monkeypatch):
+    """An fsspec URL (s3://, memory://) is not a local file: Lightning's save writes it."""
+    import fsspec
+
+    import vrd_lightning.checkpoint_io
+
+    monkeypatch.setattr(vrd_lightning.checkpoint_io, "write_atomic", lambda *a, **k: pytest.fail("write_atomic on a URL"))
+    trainer = vrd_trainer(tmp_path)
+    trainer.strategy.checkpoint_io.save_checkpoint({"global_step": 2}, "memory://run/last.ckpt")
+    with fsspec.open("memory://run/last.ckpt", "rb") as handle:
+        assert torch.load(handle, weights_only=True) == {"global_step": 2}
