@@ -121,3 +121,32 @@ def test_a_scene_keeps_the_drivable_area_near_every_scored_agent():
     rate.update(trajectories, torch.tensor([[True, True, False]]), torch.from_numpy(scene.drivable_points)[None],
                 torch.from_numpy(scene.drivable_point_mask)[None], torch.ones(1, len(scene.drivable_points), dtype=torch.bool))
     assert float(rate.compute()) == 0.0
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_a_non_finite_forecast_fails_both_checks(bad):
+    """A diverged forecast (NaN or inf at one step) is never rated as passing: it overlaps (its NaN distances
+    compared as never close, so a diverged model scored a perfect 0 %) and is off-road, as it is a miss in
+    MultiWorldMetrics. A step past the checked horizon does not count."""
+    # Overlap: A and B head-on as above (apart for the first 25 steps), C alone 10 m aside, bad at step 10.
+    traj = np.stack([straight(0, 0, 1, 0), straight(9, 0, -1, 0), straight(0, 10, 0, 0)])[None]
+    traj[0, 2, 9] = bad
+    present = torch.tensor([[present_state(0, 0, 0.0), present_state(9, 0, math.pi), present_state(0, 10, 0.3)]])
+    size = torch.tensor([[[4.0, 2.0], [4.0, 2.0], [4.5, 1.9]]])
+    everyone = torch.ones(1, 3, dtype=torch.bool)
+    for steps, expected in ((20, 1 / 3), (9, 0.0), (30, 1.0)):  # C only; none (step 10 not checked); all three
+        overlap = OverlapRate(steps)
+        overlap.update(torch.from_numpy(traj), present, everyone, size, everyone)
+        assert float(overlap.compute()) == pytest.approx(expected), steps
+    alone = OverlapRate(20)  # a scene of one agent: nothing to overlap, still a failed forecast
+    alone.update(torch.from_numpy(traj[:, 2:]), present[:, 2:], everyone[:, 2:], size[:, 2:], everyone[:, 2:])
+    assert float(alone.compute()) == 1.0
+
+    # Off-road on the L-shaped road above: A and C inside for 3 s; B inside for its first 19 steps, bad at step 10.
+    road = _polygons(np.array([[0, -2], [10, -2], [10, 2], [0, 2]]), np.array([[8, -2], [10, -2], [10, 20], [8, 20]]))
+    traj = np.stack([straight(1, 0, 1, 0), straight(1, 0, 0, 1.05), straight(9, 0, 0, 5)])
+    traj[1, 9] = bad
+    for steps, expected in ((19, 1 / 3), (9, 0.0)):
+        offroad = OffRoadRate(steps)
+        offroad.update(torch.from_numpy(traj)[None], torch.ones(1, 3, dtype=torch.bool), *road)
+        assert float(offroad.compute()) == pytest.approx(expected), steps

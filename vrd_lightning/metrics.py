@@ -211,6 +211,10 @@ class OverlapRate(Metric):
     defaults of :data:`datamodules.vocabulary.DEFAULT_AGENT_SIZE`) whose heading follows its forecast
     (:func:`rollout_headings`). A scored agent counts once however many steps or agents it overlaps.
 
+    A scored agent whose forecast is NaN or infinite at some checked step (a diverged model) counts as overlapping:
+    its box is nowhere, so it is rated as failing the check, never as passing it (as :class:`MultiWorldMetrics`
+    rates it a miss, and :class:`OffRoadRate` off-road). Its box overlaps no other agent's.
+
     Parameters
     ----------
     num_steps : horizon prefix to check, in 10 Hz steps.
@@ -242,7 +246,8 @@ class OverlapRate(Metric):
         heading = rollout_headings(traj, present[..., :2].double(), present[..., 2].double())
         corners = box_corners(traj, heading, agent_size[:, :, None, :].double())  # (B, A, H, 4, 2)
         radius = 0.5 * torch.linalg.norm(agent_size.double(), dim=-1)  # (B, A): half the diagonal
-        num_overlapping = 0
+        # A non-finite forecast fails the check; otherwise NaN distances would compare as never close, a 0 % rate.
+        overlapping = ~torch.isfinite(traj).all(dim=-1).all(dim=-1) & scored_mask  # (B, A)
         # Per scene, only pairs whose bounding circles meet at a step go through the separating-axis test.
         for b in range(traj.shape[0]):
             rows = torch.nonzero(scored_mask[b]).flatten()
@@ -256,8 +261,8 @@ class OverlapRate(Metric):
             if len(i) == 0:
                 continue
             hits = boxes_overlap(corners[b, rows[i], h], corners[b, cols[j], h])
-            num_overlapping += len(torch.unique(rows[i[hits]]))
-        self.num_overlapping += num_overlapping
+            overlapping[b, rows[i[hits]]] = True
+        self.num_overlapping += overlapping.sum()
         self.num_agents += scored_mask.sum()
 
     def compute(self) -> torch.Tensor:
@@ -287,6 +292,9 @@ class OffRoadRate(Metric):
     The drivable area is the union of the scene's drivable polygons (AV2's drivable areas, the lanelet outlines of
     the Lanelet2 datasets, highD's carriageways). Scenes without any polygon are left out. Road vehicles are
     :data:`datamodules.vocabulary.ROAD_VEHICLE_TYPES`.
+
+    A scored vehicle whose forecast is NaN or infinite at some checked step (a diverged model) counts as off-road,
+    never as on it, as :class:`OverlapRate` counts it overlapping and :class:`MultiWorldMetrics` a miss.
     """
 
     full_state_update = False
@@ -313,7 +321,9 @@ class OffRoadRate(Metric):
                 continue
             points = traj[b, rows].reshape(-1, 2)
             inside = points_in_polygons(points, polygons[b], point_mask[b], polygon_mask[b]).reshape(len(rows), -1)
-            offroad += int((~inside).any(axis=1).sum())
+            # Said here, not left to matplotlib's point test (which rates a NaN point as outside today).
+            finite = np.isfinite(traj[b, rows]).all(axis=(1, 2))
+            offroad += int(((~inside).any(axis=1) | ~finite).sum())
             count += len(rows)
         self.num_offroad += offroad
         self.num_vehicles += count
