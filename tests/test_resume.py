@@ -4,6 +4,7 @@ the optimizer and LR-scheduler state and the dream/open-loop phase carry on from
 from __future__ import annotations
 
 import csv
+import math
 import os
 import shutil
 import signal
@@ -316,3 +317,61 @@ def test_resuming_with_a_longer_budget_stretches_the_lr_schedule(tmp_path):
     assert resumed.get_last_lr() == pytest.approx(fresh.get_last_lr(), rel=1e-12)
     with pytest.raises(ValueError, match="Tried to step 41 times. The specified number of total steps is 40"):
         run(total_steps=40, steps=11, state=first.state_dict())  # the checkpoint as it was: what the resume hit
+
+
+def test_a_validation_without_scored_agents_warns_and_still_checkpoints(generated_av2_root, tmp_path):
+    """A validation split with no scored agent (every scored track unscored, say) has NaN metrics: nothing was
+    measured. Left unlogged, the shipped configs' ModelCheckpoint(monitor=val/minFDE1_6s) stopped the fit with
+    Lightning's MisconfigurationException ("could not find the monitored key") after the first validation. Logged
+    as NaN with a warning, the fit goes on; the epoch ranks as infinitely bad, and both checkpoints are written."""
+    import dataclasses
+
+    import lightning
+    import numpy as np
+    from torch.utils.data import DataLoader
+
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.batch import SceneBatch
+    from vrd_lightning.forecasting import ConstantVelocity
+
+    class TrainedConstantVelocity(ConstantVelocity):
+        """A forecaster that trains in milliseconds (VRD's steps take seconds on CPU); the metrics are the base's."""
+
+        def __init__(self):
+            super().__init__()
+            self.offset = torch.nn.Parameter(torch.zeros(()))
+
+        def training_step(self, batch, batch_idx):
+            return (self.offset - 1.0) ** 2
+
+        def configure_optimizers(self):
+            return torch.optim.SGD(self.parameters(), lr=0.1)
+
+    datamodule = Av2DataModule(str(generated_av2_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1,
+                               include_lane_boundaries=False, map_radius_m=30.0)  # fmt: skip
+    train = [datamodule.dataset("val")[i] for i in range(2)]  # the smallest split: the fastest to preprocess
+    unscored = [dataclasses.replace(scene, scored_mask=np.zeros_like(scene.scored_mask)) for scene in train]
+
+    class NoScoredValidation(lightning.LightningDataModule):
+        def train_dataloader(self):
+            return DataLoader(train, batch_size=2, collate_fn=SceneBatch.collate)
+
+        def val_dataloader(self):
+            return DataLoader(unscored, batch_size=2, collate_fn=SceneBatch.collate)
+
+    specs = [c for c in resolved_callbacks("configs/av2.yaml") if c["class_path"].endswith("ModelCheckpoint")]
+    assert {c["init_args"].get("monitor") for c in specs} == {"val/minFDE1_6s", None}
+    checkpoints = tmp_path / "checkpoints"
+    trainer = lightning.Trainer(
+        max_epochs=2, limit_train_batches=1, num_sanity_val_steps=0, logger=False, enable_progress_bar=False,
+        enable_model_summary=False, default_root_dir=tmp_path, accelerator="cpu",
+        callbacks=[lightning.pytorch.callbacks.ModelCheckpoint(**{**c["init_args"], "dirpath": checkpoints})
+                   for c in specs],
+    )  # fmt: skip
+    model = TrainedConstantVelocity()
+    with pytest.warns(UserWarning, match=r"val: no scored agent.*minFDE1_6s.*NaN"):
+        trainer.fit(model, NoScoredValidation())
+    assert trainer.current_epoch == 2  # both epochs ran
+    assert math.isnan(model.validation_results["minFDE1_6s"]) and model.validation_results["num_scored_agents"] == 0
+    assert torch.load(checkpoints / "last.ckpt", weights_only=True)["epoch"] == 1
+    assert sorted(p.stem.split("-")[0] for p in checkpoints.glob("*.ckpt")) == ["best", "last", "latest"]

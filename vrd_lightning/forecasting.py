@@ -83,6 +83,23 @@ def check_predict_num_worlds(model, num_worlds: int) -> None:
         raise SettingsError(f"--predict_num_worlds is {num_worlds}, but must be {bound}")
 
 
+def warn_on_nothing_scored(stage: str, results: dict[str, float]) -> None:
+    """Warn, naming them, that the error metrics of an evaluation without a scored agent are NaN.
+
+    A validation split whose scenes have no scored agent (none scored, or none with ground truth at every scored
+    step) measures nothing: its ``minADE``, ``minFDE`` and ``actorMR`` are NaN, and a checkpoint monitoring one of
+    them ranks that epoch below every measured one.
+    """
+    for count_key, count in results.items():
+        group, _, name = count_key.rpartition("/")  # group: "" for one dataset, else the dataset's name
+        if name != "num_scored_agents" or count > 0:
+            continue
+        nan_keys = [key for key, value in results.items() if key.rpartition("/")[0] == group and value != value]
+        where = f" of {group}" if group else ""
+        warnings.warn(f"{stage}: no scored agent in the scenes{where}, so {', '.join(nan_keys)} are NaN (nothing to "
+                      f"score); a checkpoint monitoring one ranks this epoch last", UserWarning, stacklevel=3)
+
+
 class ForecastModule(pl.LightningModule):
     """Base of every forecaster: subclasses implement :meth:`forecast`; this class scores and predicts.
 
@@ -171,8 +188,11 @@ class ForecastModule(pl.LightningModule):
             else:
                 results[prefix + metric_key(kind, int(k), int(steps))] = float(values)
             metric.reset()
+        warn_on_nothing_scored(stage, results)
         for name, value in results.items():
-            if not name.split("/")[-1].startswith("num_") and value == value:  # NaN: a rate with nothing to rate
+            # NaN too (nothing to score): a ModelCheckpoint or EarlyStopping monitoring a metric raises when it is
+            # missing; a NaN ranks below every measured value in ModelCheckpoint.
+            if not name.split("/")[-1].startswith("num_"):
                 self.log(f"{stage}/{name}", value, prog_bar=name.startswith("minFDE1"), sync_dist=False)
         return results
 
