@@ -100,3 +100,19 @@ def test_a_remote_path_keeps_lightnings_own_save(tmp_path, monkeypatch):
     trainer.strategy.checkpoint_io.save_checkpoint({"global_step": 2}, "memory://run/last.ckpt")
     with fsspec.open("memory://run/last.ckpt", "rb") as handle:
         assert torch.load(handle, weights_only=True) == {"global_step": 2}
+
+
+@pytest.mark.parametrize("subcommand", ["fit", "validate", "test", "predict"])
+def test_every_vrd_trainer_command_saves_through_write_atomic(subcommand, tmp_path, monkeypatch):
+    """The Trainer that `vrd fit|validate|test|predict` builds saves with AtomicCheckpointIO (checked on the built
+    Trainer; the command itself is not run)."""
+    from lightning.pytorch.cli import LightningCLI
+
+    from vrd_lightning.checkpoint_io import AtomicCheckpointIO
+    from vrd_lightning.cli import run_lightning_cli
+
+    built = {}
+    monkeypatch.setattr(LightningCLI, "_run_subcommand", lambda cli, name: built.setdefault("trainer", cli.trainer))
+    run_lightning_cli([subcommand, "--model=ConstantVelocity", "--data=Av2DataModule", "--data.data_root",
+                       str(tmp_path), "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path)])
+    assert type(built["trainer"].strategy.checkpoint_io) is AtomicCheckpointIO
