@@ -858,3 +858,17 @@ def test_a_checkpoint_of_another_version_is_one_line_naming_it(case, export_chec
         vrd_main(["test", "--ckpt_path", str(path), "--data.data_root", str(tmp_path / "absent")])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd test: error: checkpoint {path}: {message}"
+
+
+def test_an_endless_vrd_fit_is_refused_before_the_data_is_read(tmp_path, capsys):
+    """`vrd fit --trainer.max_epochs -1` with no max_steps (Lightning's endless training) gave VRD's one-cycle LR
+    schedule an infinite total: OverflowError ("cannot convert float infinity to integer") after preprocessing."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "fit", "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
+            "--data.data_root", str(tmp_path / "unread"), "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), "--trainer.max_epochs", "-1",
+        ])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("vrd fit: error: --trainer.max_epochs is -1 (endless) and --trainer.max_steps is not set")

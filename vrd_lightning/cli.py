@@ -48,6 +48,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
     import vrd_lightning.registry  # noqa: F401  (likewise every model)
     from datamodules.base import SceneDataModule
     from vrd_lightning.forecasting import ForecastModule, check_model_fits_data, check_predict_num_worlds
+    from vrd_lightning.module import check_step_budget
 
     args, checkpoint_sections = with_checkpoint_config(list(sys.argv[1:] if args is None else args))
 
@@ -66,6 +67,8 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             drop_logging_callbacks_without_logger(self.trainer)
             check_output_options(subcommand, self.config[subcommand])
             check_model_fits_data(self.model, self.datamodule, subcommand)
+            if subcommand == "fit":
+                check_step_budget(self.model, self.trainer)
             if checkpoint_sections:
                 check_weights_fit(
                     self.config[subcommand]["ckpt_path"], checkpoint_sections, self.model, self._model_init(subcommand)

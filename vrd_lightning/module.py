@@ -12,6 +12,25 @@ SCHEDULES = ("alternate", "open_loop_only")
 OPEN_LOOP, DREAM = "open_loop", "dream"
 
 
+def check_step_budget(model, trainer) -> None:
+    """Refuse, before any data is read, a ``fit`` of VRD without a step budget (``--trainer.max_epochs -1`` and no
+    ``--trainer.max_steps``, Lightning's endless training): its one-cycle LR schedule is built over the fit's total
+    steps, and an endless fit has none (``int(inf)`` raised an OverflowError once the data was preprocessed).
+
+    Raises
+    ------
+    SettingsError
+        Naming both settings.
+    """
+    from datamodules.errors import SettingsError
+
+    if isinstance(model, VRD) and trainer.max_epochs == -1 and trainer.max_steps == -1:
+        raise SettingsError(
+            "--trainer.max_epochs is -1 (endless) and --trainer.max_steps is not set: VRD's one-cycle learning-rate "
+            "schedule needs a number of steps; give one of them (--trainer.max_time can still end the fit earlier)"
+        )
+
+
 class VRD(ForecastModule):
     """Vectorized Representation Dreamer.
 
