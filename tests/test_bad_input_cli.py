@@ -923,3 +923,17 @@ def test_overriding_use_map_warns_that_the_model_sees_other_inputs():
     with pytest.warns(UserWarning, match=r"data\.use_map is True here but False in the checkpoint: the model was "
                                          r"trained on other inputs"):
         assert warn_on_changed_inputs(sections, {}, {"use_map": True}) == ["data.use_map"]
+
+
+def test_an_endless_vrd_fit_is_refused_before_the_data_is_read(tmp_path, capsys):
+    """`vrd fit --trainer.max_epochs -1` with no max_steps (Lightning's endless training) gave VRD's one-cycle LR
+    schedule an infinite total: OverflowError ("cannot convert float infinity to integer") after preprocessing."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([
+            "fit", "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
+            "--data.data_root", str(tmp_path / "unread"), "--trainer.logger", "false",
+            "--trainer.default_root_dir", str(tmp_path / "run"), "--trainer.max_epochs", "-1",
+        ])
+    assert exit_info.value.code == 2
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line.startswith("vrd fit: error: --trainer.max_epochs is -1 (endless) and --trainer.max_steps is not set")

@@ -42,11 +42,13 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         warn_on_changed_inputs,
         with_checkpoint_config,
     )
+    from vrd_lightning.checkpoint_io import use_atomic_checkpoint_io
 
     import datamodules.registry  # noqa: F401  (makes every DataModule selectable by class name)
     import vrd_lightning.registry  # noqa: F401  (likewise every model)
     from datamodules.base import SceneDataModule
     from vrd_lightning.forecasting import ForecastModule, check_model_fits_data, check_predict_num_worlds
+    from vrd_lightning.module import check_step_budget
 
     args, checkpoint_sections = with_checkpoint_config(list(sys.argv[1:] if args is None else args))
 
@@ -61,9 +63,12 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 raise settings_error from None
             # Settings that contradict each other: refused before any data is read or any step runs.
             subcommand = self.config["subcommand"]
+            use_atomic_checkpoint_io(self.trainer)  # no truncated last.ckpt after a kill mid-save
             drop_logging_callbacks_without_logger(self.trainer)
             check_output_options(subcommand, self.config[subcommand])
             check_model_fits_data(self.model, self.datamodule, subcommand)
+            if subcommand == "fit":
+                check_step_budget(self.model, self.trainer)
             if checkpoint_sections:
                 check_weights_fit(
                     self.config[subcommand]["ckpt_path"], checkpoint_sections, self.model, self._model_init(subcommand)
