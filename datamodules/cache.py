@@ -21,11 +21,16 @@ CACHE_FORMAT_VERSION = 3  # 2: agent sizes and drivable areas; 3: drivable areas
 
 @dataclass(frozen=True)
 class Source:
-    """One unit of raw input (an AV2 scenario folder, an inD recording's split part) that yields scenes."""
+    """One unit of raw input (an AV2 scenario folder, an inD recording's split part) that yields scenes.
+
+    ``inputs`` are the further files its extraction reads beside ``path`` (a recording's metadata files), absent
+    ones included: a change to any of them, or one appearing, re-extracts the source (:func:`inputs_fingerprint`).
+    """
 
     source_id: str
     path: str
     split: str
+    inputs: tuple[str, ...] = ()
 
 
 def settings_key(settings: dict) -> str:
@@ -49,13 +54,18 @@ def source_fingerprint(path: str | Path) -> list[list]:
     return [[p.name, *(lambda st: (st.st_size, st.st_mtime_ns))(p.stat())] for p in files if p.exists()]
 
 
+def inputs_fingerprint(source: Source) -> list[list]:
+    """:func:`source_fingerprint` of the source's path and of each of its :attr:`Source.inputs` that exists."""
+    return [entry for path in (source.path, *source.inputs) for entry in source_fingerprint(path)]
+
+
 def _process_source(extract: Extractor, source: Source, split_dir: Path, skip_bad: bool) -> dict:
     """Extract one source and write its scenes, then its completion marker, each atomically.
 
     Without ``skip_bad`` a :class:`DataError` propagates (it pickles, so it reaches the parent from a worker);
     with it, the marker records the file and the problem, and the source yields no scenes.
     """
-    fingerprint = source_fingerprint(source.path)  # before reading: a change during extraction is caught next run
+    fingerprint = inputs_fingerprint(source)  # before reading: a change during extraction is caught next run
     try:
         scenes = extract(source)
     except DataError as error:
@@ -162,7 +172,7 @@ class SceneCache:
         record = _read_marker(marker)
         if record is None:
             return False
-        if record.get("source") != source_fingerprint(source.path):
+        if record.get("source") != inputs_fingerprint(source):
             return False  # the source changed since it was cached
         missing = [name for name in record["scenes"] if not _nonempty(split_dir / name)]
         if missing:

@@ -19,7 +19,7 @@ from datamodules.cache import Source
 from datamodules.errors import DataError, SettingsError
 from datamodules.ind_extractor import IndSettings, recording_splits
 from datamodules.interaction_extractor import EXTRACTOR_VERSION, InteractionSettings, extract
-from datamodules.interaction_reader import case_files, recording_files
+from datamodules.interaction_reader import case_files, map_candidates, pedestrian_file, recording_files
 from datamodules.levelx_datamodule import segmenter_values
 
 
@@ -118,7 +118,7 @@ class InteractionDataModule(SettingsSceneDataModule):
             raise SettingsError(f"{self.split_settings(split)}, but INTERACTION has splits {SPLITS}")
         if self.layout == "cases":
             return [
-                Source(source_id=f"{name}-{split}", path=str(path), split=split)
+                Source(source_id=f"{name}-{split}", path=str(path), split=split, inputs=self._map_inputs(name))
                 for name, path in case_files(self.data_root, split)
                 if self._keep(name)
             ]
@@ -127,4 +127,15 @@ class InteractionDataModule(SettingsSceneDataModule):
             index = {name: i for i, (name, _, _) in enumerate(files)}
             assignment = recording_splits(list(index.values()), self.split_fractions, self.split_seed)
             files = [f for f in files if assignment[index[f[0]]] == split]
-        return [Source(source_id=f"{name}-{split}", path=str(vehicle), split=split) for name, vehicle, _ in files]
+        return [
+            Source(
+                source_id=f"{name}-{split}", path=str(vehicle), split=split,
+                inputs=(str(pedestrian_file(vehicle)), *self._map_inputs(vehicle.parent.name)),
+            )
+            for name, vehicle, _ in files
+        ]
+
+    def _map_inputs(self, scenario: str) -> tuple[str, ...]:
+        """The files besides the tracks that a scenario's extraction may read (:attr:`Source.inputs`): its map
+        candidates, present or not, so that a map added or fixed later re-extracts the scenario's sources."""
+        return tuple(str(p) for p in map_candidates(Path(self.settings.maps_dir), scenario)) if self.use_map else ()

@@ -41,6 +41,7 @@ from datamodules.interaction_reader import (
     InteractionTracks,
     find_interaction_map,
     merge_tracks,
+    pedestrian_file,
     read_interaction_csv,
 )
 from datamodules.scene import SceneArrays, make_scene
@@ -129,7 +130,7 @@ def extract_recording(source: Source, settings: InteractionSettings) -> list[Sce
     vehicle = Path(source.path)
     number = vehicle.stem.rsplit("_", 1)[-1]
     parts = [read_interaction_csv(vehicle, "vehicle")]
-    pedestrian = vehicle.with_name(f"pedestrian_tracks_{number}.csv")
+    pedestrian = pedestrian_file(vehicle)
     if pedestrian.exists():
         parts.append(read_interaction_csv(pedestrian, "pedestrian", id_base=PEDESTRIAN_ID_BASE))
     paths = [vehicle, pedestrian][: len(parts)]

@@ -245,13 +245,18 @@ def merge_tracks(parts: list[InteractionTracks]) -> InteractionTracks:
     return InteractionTracks(**merged, step_ms=parts[0].step_ms)
 
 
+def pedestrian_file(vehicle: Path) -> Path:
+    """Layout A: the pedestrian file beside a recording's ``vehicle_tracks_NNN.csv`` (which may not exist)."""
+    return vehicle.with_name(f"pedestrian_tracks_{vehicle.stem.rsplit('_', 1)[-1]}.csv")
+
+
 def recording_files(root: str | Path) -> list[tuple[str, Path, Path | None]]:
     """Layout A: (``<SCENARIO>_<NNN>``, vehicle file, pedestrian file or None), sorted."""
     base = Path(root) / "recorded_trackfiles"
     out = []
     for vehicle in sorted(base.glob("*/vehicle_tracks_*.csv")):
         number = vehicle.stem.rsplit("_", 1)[-1]
-        pedestrian = vehicle.with_name(f"pedestrian_tracks_{number}.csv")
+        pedestrian = pedestrian_file(vehicle)
         out.append((f"{vehicle.parent.name}_{number}", vehicle, pedestrian if pedestrian.exists() else None))
     return out
 
@@ -266,12 +271,18 @@ def case_files(root: str | Path, split: str) -> list[tuple[str, Path]]:
     return [(p.name[: -len(suffix)], p) for p in sorted((Path(root) / folder).glob(f"*{suffix}"))]
 
 
-def find_interaction_map(maps_dir: Path, scenario: str) -> Path:
-    """``maps/<SCENARIO>.osm``; for a split scenario such as ``DR_CHN_Merging_ZS0`` also ``..._ZS.osm`` (which
-    file the multi-agent release names so is unverified)."""
+def map_candidates(maps_dir: Path, scenario: str) -> list[Path]:
+    """The map files a scenario may use, first existing wins: ``maps/<SCENARIO>.osm``; for a split scenario such as
+    ``DR_CHN_Merging_ZS0`` also ``..._ZS.osm`` (which file the multi-agent release names so is unverified)."""
     tried = [maps_dir / f"{scenario}.osm"]
     if scenario[-1:].isdigit():
         tried.append(maps_dir / f"{scenario.rstrip('0123456789')}.osm")
+    return tried
+
+
+def find_interaction_map(maps_dir: Path, scenario: str) -> Path:
+    """The first of :func:`map_candidates` that exists."""
+    tried = map_candidates(maps_dir, scenario)
     for path in tried:
         if path.is_file():
             return path

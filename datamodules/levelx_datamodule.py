@@ -143,7 +143,11 @@ class LevelXDataModule(SettingsSceneDataModule):
             assignment = recording_splits([f.recording_id for f in files], self.split_fractions, self.split_seed)
             files = [f for f in files if assignment[f.recording_id] == split]
         return [
-            Source(source_id=f"{f.tracks.name.split('_')[0]}-{split}", path=str(f.tracks), split=split) for f in files
+            Source(
+                source_id=f"{f.tracks.name.split('_')[0]}-{split}", path=str(f.tracks), split=split,
+                inputs=(str(f.tracks_meta), str(f.recording_meta)),  # a fixed metadata file re-extracts the recording
+            )
+            for f in files
         ]
 
 

@@ -234,3 +234,32 @@ def test_levelx_bad_files_name_the_file_and_row(tmp_path):
     shutil.rmtree(bare / "maps")
     with pytest.raises(DataError, match="no maps folder"):
         RounDDataModule(str(bare), cache_dir=str(tmp_path / "cache2"), preprocess_workers=1).setup("fit")
+
+
+def test_a_fixed_metadata_file_or_an_added_pedestrian_file_re_extracts_its_recording(tmp_path):
+    """The cache fingerprints every file a recording's extraction reads, not only its tracks file: a recordingMeta
+    fixed after a ``skip_bad`` run skipped the recording, or a pedestrian file added beside a vehicle file, must be
+    read on the next run (they were served the cached skip and the vehicles-only scenes)."""
+    from datamodules.interaction_datamodule import InteractionDataModule
+    from datamodules.levelx_datamodule import RounDDataModule
+
+    root = files.write_levelx(tmp_path / "round", "round")
+    rec = root / "data" / "00_recordingMeta.csv"
+    good = rec.read_text()
+    _rewrite(rec, lambda lines: lines.__setitem__(1, lines[1].replace(",25.0,", ",10.0,", 1)))
+    dm = RounDDataModule(str(root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, skip_bad=True,
+                        use_map=False)
+    assert dm.scene_files("val") == [] and dm.num_skipped["val"] == 1
+    rec.write_text(good)
+    assert len(dm.scene_files("val")) > 0 and dm.num_skipped["val"] == 0
+
+    inter = files.write_interaction_recording(tmp_path / "interaction")
+    pedestrian = next((inter / "recorded_trackfiles").rglob("pedestrian_tracks_000.csv"))
+    kept = pedestrian.read_bytes()
+    pedestrian.unlink()
+    dm = InteractionDataModule(str(inter), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, use_map=False)
+    types = {int(t) for s in _scenes(dm, "val") for t in s.agent_type}
+    assert int(AgentType.PEDESTRIAN) not in types
+    pedestrian.write_bytes(kept)
+    types = {int(t) for s in _scenes(dm, "val") for t in s.agent_type}
+    assert int(AgentType.PEDESTRIAN) in types
