@@ -15,6 +15,23 @@ from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, Source
 
 
+class EpochSeededSampler(WeightedRandomSampler):
+    """Weighted draws with replacement whose epoch ``e`` is seeded by ``seed + e`` (Lightning calls
+    :meth:`set_epoch` before each training epoch, through its DDP wrapper too).
+
+    A run resumed at epoch ``e`` draws the scenes the uninterrupted run drew in that epoch; one generator seeded
+    once per loader would start a resumed run over at epoch 0's draws.
+    """
+
+    def __init__(self, weights: torch.Tensor, num_samples: int, seed: int):
+        super().__init__(weights, num_samples=num_samples, replacement=True, generator=torch.Generator())
+        self.seed = seed
+        self.set_epoch(0)
+
+    def set_epoch(self, epoch: int) -> None:
+        self.generator.manual_seed(self.seed + epoch)
+
+
 class MixedDataModule(SceneDataModule):
     """Several DataModules at once: training draws scenes by per-dataset weights; validation and test give one
     dataloader per dataset, so that the metrics come out per dataset, prefixed with its name
@@ -28,7 +45,7 @@ class MixedDataModule(SceneDataModule):
     batch_size, num_workers : of the training loader (evaluation uses each dataset's own loader); ``num_workers``
         defaults to the CPU count's share, as every DataModule's.
     epoch_size : training scenes per epoch; default the total number of training scenes.
-    seed : of the training sampler.
+    seed : of the training sampler; epoch ``e`` draws with ``seed + e``, so a resumed run draws as the uninterrupted one.
     """
 
     def __init__(
@@ -104,10 +121,7 @@ class MixedDataModule(SceneDataModule):
             parts.append(train)
             item_weights.append(torch.full((len(train),), self.weights[name] / max(len(train), 1), dtype=torch.double))
         weights = torch.cat(item_weights)
-        sampler = WeightedRandomSampler(
-            weights, num_samples=self.epoch_size or len(weights), replacement=True,
-            generator=torch.Generator().manual_seed(self.seed),
-        )  # fmt: skip
+        sampler = EpochSeededSampler(weights, num_samples=self.epoch_size or len(weights), seed=self.seed)
         return DataLoader(
             ConcatDataset(parts),
             batch_size=self.batch_size,
