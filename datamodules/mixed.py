@@ -45,7 +45,8 @@ class MixedDataModule(SceneDataModule):
     batch_size, num_workers : of the training loader (evaluation uses each dataset's own loader); ``num_workers``
         defaults to the CPU count's share, as every DataModule's.
     epoch_size : training scenes per epoch; default the total number of training scenes.
-    seed : of the training sampler; epoch ``e`` draws with ``seed + e``, so a resumed run draws as the uninterrupted one.
+    seed : of the training sampler; epoch ``e`` draws with ``seed + e``, so a resumed run draws as the
+        uninterrupted one.
     """
 
     def __init__(
