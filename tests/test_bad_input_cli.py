@@ -937,3 +937,36 @@ def test_an_endless_vrd_fit_is_refused_before_the_data_is_read(tmp_path, capsys)
     assert exit_info.value.code == 2
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert line.startswith("vrd fit: error: --trainer.max_epochs is -1 (endless) and --trainer.max_steps is not set")
+
+
+def test_resuming_last_with_other_settings_warns_naming_each_before_data_is_read(generated_av2_root, tmp_path, capsys):
+    """`vrd fit --ckpt_path last` resumes with the command line's settings (`last` brings none of its own, unlike a
+    checkpoint file), and nothing said where they differ from the checkpoint's: a resume with another --data.* or
+    --model.* value silently trained another setup. One warning names each differing setting with both values (the
+    worker counts, which do not change the run, are left out), before any data is read."""
+    run = tmp_path / "run"
+    common = ["--model=VRD", "--model.hidden_dim", "16", "--model.global_layers", "1", "--model.model_dt_s", "0.5",
+              "--data=Av2DataModule", "--data.cache_dir", str(tmp_path / "cache"), "--data.max_scenes_per_split", "1",
+              "--trainer.logger", "false", "--trainer.default_root_dir", str(run), "--trainer.accelerator", "cpu",
+              "--trainer.enable_progress_bar", "false", "--trainer.num_sanity_val_steps", "0",
+              "--trainer.limit_val_batches", "0", "--trainer.callbacks+=ModelCheckpoint",
+              "--trainer.callbacks.save_last=true"]  # fmt: skip
+    vrd_main(["fit", *common, "--data.data_root", str(generated_av2_root), "--data.batch_size", "2",
+              "--data.num_workers", "0", "--data.preprocess_workers", "1", "--trainer.max_steps", "1"])  # fmt: skip
+    last = run / "checkpoints" / "last.ckpt"
+    saved = torch.load(last, weights_only=True)
+    model, data = saved["hyper_parameters"], saved["datamodule_hyper_parameters"]
+    unread = tmp_path / "moved"  # a data_root with no data: the resume stops where it would first read some
+    with pytest.warns(UserWarning) as warned, pytest.raises(SystemExit) as exit_info:
+        vrd_main(["fit", *common, "--data.data_root", str(unread), "--data.batch_size", "1", "--data.num_workers", "1",
+                  "--data.preprocess_workers", "2", "--model.learning_rate", str(model["learning_rate"] / 2),
+                  "--trainer.max_steps", "2", "--ckpt_path", "last"])  # fmt: skip
+    assert exit_info.value.code == 2
+    assert str(unread) in capsys.readouterr().err.strip().splitlines()[-1]  # the data error: no data was read before
+    resumed = [str(w.message) for w in warned if "--ckpt_path last resumes" in str(w.message)]
+    assert resumed == [
+        f"--ckpt_path last resumes {last} with this command line's settings, not the checkpoint's: data.data_root is "
+        f"{str(unread)!r} here but {data['data_root']!r} in the checkpoint, data.batch_size is 1 here but "
+        f"{data['batch_size']!r} in the checkpoint, model.learning_rate is {model['learning_rate'] / 2!r} here but "
+        f"{model['learning_rate']!r} in the checkpoint; give the checkpoint's values to resume the same run"
+    ]

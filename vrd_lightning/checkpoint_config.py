@@ -27,6 +27,9 @@ MODEL_INPUT_DATA_SETTINGS = ("num_history_steps", "map_radius_m", "include_lane_
                              "use_map")
 #: Model settings that change what the encoder reads from those inputs.
 MODEL_INPUT_MODEL_SETTINGS = ("history_stride",)
+#: DataModule settings that do not change the run (how many processes load or preprocess the same scenes): a resume
+#: that changes them trains the same setup, so they are not warned about.
+WORKER_DATA_SETTINGS = ("num_workers", "preprocess_workers")
 #: ``--ckpt_path`` values that Lightning resolves itself (no file of that name is expected).
 LIGHTNING_CKPT_ALIASES = ("last", "best", "hpc", "registry")
 
@@ -375,21 +378,52 @@ def _init_settings(cls) -> set[str] | None:
     return None
 
 
-def warn_on_changed_inputs(sections: dict, model_init: dict, data_init: dict) -> list[str]:
-    """Warn for every setting that differs from the checkpoint's and changes what the model sees."""
-    changed = []
-    for key, names, final in (("data", MODEL_INPUT_DATA_SETTINGS, data_init), ("model", MODEL_INPUT_MODEL_SETTINGS, model_init)):
+def warn_on_changed_inputs(sections: dict, model_init: dict, data_init: dict,
+                           resumed: str | Path | None = None) -> list[str]:
+    """Warn for every setting that differs from the checkpoint's and changes what the model sees.
+
+    Parameters
+    ----------
+    sections : the checkpoint's ``{"model": ..., "data": ...}`` sections (:func:`checkpoint_sections`).
+    model_init, data_init : the model's and the DataModule's settings the command will run with.
+    resumed : the checkpoint ``fit --ckpt_path last`` resolved to. Its settings are not put into the arguments (only a
+        named checkpoint's are), so the run trains with the command line's: then every model and DataModule setting
+        that differs, but the worker counts (:data:`WORKER_DATA_SETTINGS`), is named in one warning, with both values.
+
+    Returns
+    -------
+    list of str
+        The settings warned about, as ``data.NAME`` and ``model.NAME``.
+    """
+    changed = {}
+    for key, final in (("data", data_init), ("model", model_init)):
         saved = sections.get(key, {}).get("init_args", {})
+        if resumed is None:
+            names = MODEL_INPUT_DATA_SETTINGS if key == "data" else MODEL_INPUT_MODEL_SETTINGS
+        else:
+            names = [name for name in saved if not (key == "data" and name in WORKER_DATA_SETTINGS)]
         for name in names:
-            if name in saved and name in final and final[name] != saved[name]:
-                changed.append(f"{key}.{name}")
-                warnings.warn(
-                    f"{key}.{name} is {final[name]!r} here but {saved[name]!r} in the checkpoint: the model was "
-                    f"trained on other inputs than it will see now",
-                    UserWarning,
-                    stacklevel=2,
-                )
-    return changed
+            # The saved settings went through JSON (tuples are lists): the command line's are compared the same way.
+            if name in saved and name in final and json.loads(json.dumps(final[name], default=list)) != saved[name]:
+                changed[f"{key}.{name}"] = (final[name], saved[name])
+    if resumed is None:
+        for name, (here, there) in changed.items():
+            warnings.warn(
+                f"{name} is {here!r} here but {there!r} in the checkpoint: the model was trained on other inputs than "
+                f"it will see now",
+                UserWarning,
+                stacklevel=2,
+            )
+    elif changed:
+        differences = ", ".join(f"{name} is {here!r} here but {there!r} in the checkpoint"
+                                for name, (here, there) in changed.items())  # fmt: skip
+        warnings.warn(
+            f"--ckpt_path last resumes {resumed} with this command line's settings, not the checkpoint's: "
+            f"{differences}; give the checkpoint's values to resume the same run",
+            UserWarning,
+            stacklevel=2,
+        )
+    return list(changed)
 
 
 def check_weights_fit(ckpt_path: str | Path, sections: dict, model, model_init: dict) -> None:

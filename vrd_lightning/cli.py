@@ -84,6 +84,10 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             init = self.config[subcommand]["model"].get("init_args")
             return init.as_dict() if init is not None else {}
 
+        def _data_init(self, subcommand: str) -> dict:
+            init = self.config[subcommand]["data"].get("init_args")
+            return init.as_dict() if init is not None else {}
+
         def parse_arguments(self, parser, args) -> None:
             # `args` is always given (the command line with the checkpoint's config inserted, or the demo's list):
             # Lightning's warning against args beside a command line would print on every `vrd` command.
@@ -112,8 +116,11 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                     # The file `last` resolved to (or a ckpt_path of a --config file), which with_checkpoint_config
                     # did not see: model flags its weights no longer fit are one line here, not torch's screen
                     # after preprocessing.
-                    check_weights_fit(config["ckpt_path"], load_checkpoint_sections(config["ckpt_path"]), self.model,
-                                      self._model_init(subcommand))  # fmt: skip
+                    sections = load_checkpoint_sections(config["ckpt_path"])
+                    check_weights_fit(config["ckpt_path"], sections, self.model, self._model_init(subcommand))
+                    if subcommand == "fit":  # it trains with the command line's settings: say where they differ
+                        warn_on_changed_inputs(sections, self._model_init(subcommand), self._data_init(subcommand),
+                                               resumed=config["ckpt_path"])  # fmt: skip
             super()._run_subcommand(subcommand)
 
         def add_arguments_to_parser(self, parser) -> None:
