@@ -99,6 +99,9 @@ class SceneDataModule(pl.LightningDataModule):
     cache_name = "scenes"
     #: Which map polylines a scene keeps (:data:`datamodules.scene.MAP_RULES`); the export records it.
     map_rule = MAP_RULE_EUCLIDEAN
+    #: Settings whose value the DataModule works out when built (from the data folder, say): the checkpoint records
+    #: the value found, so that `vrd export` rebuilds the DataModule without the data.
+    resolved_settings: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -124,6 +127,7 @@ class SceneDataModule(pl.LightningDataModule):
         super().__init__()
         # Stored in checkpoints, so `vrd plot` and `vrd export` can rebuild the data exactly as it was trained on.
         self.save_hyperparameters()
+        self.hparams.update(self.resolved_hparams())
         if round(horizon_s * 10) != horizon_s * 10 or horizon_s <= 0:
             raise ValueError(f"horizon_s must be a positive multiple of 0.1 s, got {horizon_s}")
         check_at_least_one(batch_size=batch_size, eval_batch_size=eval_batch_size, num_history_steps=num_history_steps,
@@ -156,6 +160,11 @@ class SceneDataModule(pl.LightningDataModule):
         return int(round(self.horizon_s * 10))
 
     # --- what a dataset implements -------------------------------------------------------------------------
+    def resolved_hparams(self) -> dict:
+        """``{setting: value}`` of the :attr:`resolved_settings` as this DataModule resolved them (set before
+        ``SceneDataModule.__init__`` runs), which replace the values given (such as ``"auto"``) in checkpoints."""
+        return {name: getattr(self, name) for name in self.resolved_settings}
+
     @abstractmethod
     def list_sources(self, split: str) -> list[Source]:
         """The raw sources of a split, in a deterministic order."""

@@ -7,7 +7,7 @@
   each file is a source, each case a scene with 1 s observed and a 3 s horizon (``configs/interaction_cases.yaml``).
   The splits are the release's own; ``test`` has no ground truth (``vrd predict`` only).
 - ``layout="auto"`` (default) reads the layout from the folders: ``recorded_trackfiles/`` means recordings,
-  ``train/`` or ``val/`` cases.
+  ``train/`` or ``val/`` cases; the checkpoint records the layout found, so ``vrd export`` needs no data folder.
 """
 
 from __future__ import annotations
@@ -49,6 +49,8 @@ class InteractionDataModule(SettingsSceneDataModule):
     extract_function = staticmethod(extract)
 
     cache_name = "interaction"
+    # The layout found for "auto": a checkpoint is rebuilt (by `vrd export`) where the data folder may not be.
+    resolved_settings = ("layout",)
 
     def __init__(
         self,

@@ -52,6 +52,24 @@ def export_checkpoint(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture
+def datamodule_checkpoint(export_checkpoint, tmp_path):
+    """``save(datamodule)``: :func:`export_checkpoint` with ``datamodule``'s settings, written as ``vrd fit`` writes
+    them (Lightning saves ``dict(datamodule.hparams)``, to which the CLI adds the ``_class_path``), without a fit."""
+    import torch
+
+    def save(datamodule) -> Path:
+        checkpoint = torch.load(export_checkpoint, weights_only=True)
+        cls = type(datamodule)
+        checkpoint["datamodule_hyper_parameters"] = {"_class_path": f"{cls.__module__}.{cls.__qualname__}",
+                                                     **dict(datamodule.hparams)}  # fmt: skip
+        path = tmp_path / f"{cls.__name__}.ckpt"
+        torch.save(checkpoint, path)
+        return path
+
+    return save
+
+
 @pytest.fixture(scope="module")
 def torch_model(export_checkpoint):
     """:func:`export_checkpoint` loaded in torch: the reference the ONNX graphs and the service must match."""

@@ -263,3 +263,21 @@ def test_a_fixed_metadata_file_or_an_added_pedestrian_file_re_extracts_its_recor
     pedestrian.write_bytes(kept)
     types = {int(t) for s in _scenes(dm, "val") for t in s.agent_type}
     assert int(AgentType.PEDESTRIAN) in types
+
+
+def test_an_interaction_checkpoint_of_layout_auto_exports_without_its_data(datamodule_checkpoint, tmp_path):
+    import shutil
+
+    from datamodules.interaction_datamodule import InteractionDataModule
+    from vrd_lightning.checkpoint_config import load_datamodule
+    from vrd_lightning.export import main as export_main
+
+    root = files.write_interaction_cases(tmp_path / "cases")
+    checkpoint = datamodule_checkpoint(InteractionDataModule(str(root), use_map=False))  # layout "auto": cases
+    shutil.rmtree(root)  # exported elsewhere: the data folder is not there
+    rebuilt = load_datamodule(checkpoint)
+    assert rebuilt.layout == "cases" and rebuilt.splits["test"] == "val"  # the cases' default test split
+    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(tmp_path / "out"), "--no-check"])
+    inputs = json.loads((tmp_path / "out" / "manifest.json").read_text())["inputs"]
+    assert inputs["datamodule"] == "datamodules.interaction_datamodule.InteractionDataModule"
+    assert inputs["use_map"] is False
