@@ -1,7 +1,9 @@
 # VRD on a mixture: Argoverse 2 and inD (add rounD, exiD, highD or INTERACTION the same way). Training draws scenes
 # by `weights`; validation and test score each dataset on its own, with metrics prefixed by its name
 # (val/av2/minFDE1_6s, val/ind/minFDE1_6s; `--metrics_out` keys av2/minFDE1_6s, ...). Every dataset must share the
-# history and horizon (10 Hz, 4 s observed, 6 s here).
+# history and horizon (10 Hz, 4 s observed, 6 s here) and the encoder's input settings (map_radius_m,
+# max_polyline_points, include_lane_boundaries, use_map); `vrd export` records those, with the map rule of the dataset
+# of largest weight.
 #   vrd fit  --config configs/mixed.yaml
 #   vrd test --config configs/mixed.yaml --ckpt_path runs/mixed/lightning_logs/version_0/checkpoints/last.ckpt --metrics_out m.json
 seed_everything: 0

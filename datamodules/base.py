@@ -74,6 +74,11 @@ class CachedSceneDataset(Dataset):
         return scene if self.max_agents is None else limit_agents(scene, self.max_agents)
 
 
+#: The settings (besides the history window) that shape the encoder's inputs, each with the value of a DataModule
+#: that has no such switch (inD always keeps its lane boundaries; AV2 always has its map); the export records them.
+INPUT_SETTINGS = {"map_radius_m": None, "max_polyline_points": None, "include_lane_boundaries": True, "use_map": True}
+
+
 class SceneDataModule(pl.LightningDataModule):
     """Base of every dataset: a subclass lists its raw sources and extracts scenes; this class does the rest.
 

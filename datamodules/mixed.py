@@ -1,7 +1,8 @@
 """Training on a mixture of datasets, validating and testing each on its own.
 
 It works because every DataModule yields the same :class:`datamodules.batch.SceneBatch` at 10 Hz in the same
-ego-centred frame; the mixture only checks that their windows (history and horizon) agree.
+ego-centred frame; the mixture checks that their windows (history and horizon) and the settings that shape the
+encoder's inputs (:data:`datamodules.base.INPUT_SETTINGS`) agree: the model is trained on one input contract.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ import lightning.pytorch as pl
 import torch
 from torch.utils.data import ConcatDataset, DataLoader, WeightedRandomSampler
 
-from datamodules.base import CachedSceneDataset, SceneDataModule
+from datamodules.base import INPUT_SETTINGS, CachedSceneDataset, SceneDataModule
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, Source
 
@@ -42,6 +43,7 @@ class MixedDataModule(SceneDataModule):
     datasets : ``{name: DataModule}``; in a config, each is a ``class_path``/``init_args`` entry.
     weights : ``{name: weight}``: the share of training scenes drawn from each dataset (with replacement);
         default equal shares. A weight of 0 trains without that dataset but still validates and tests it.
+        The dataset of largest weight gives the mixture its ``map_rule`` (what ``vrd export`` records).
     batch_size, num_workers : of the training loader (evaluation uses each dataset's own loader); ``num_workers``
         defaults to the CPU count's share, as every DataModule's.
     epoch_size : training scenes per epoch; default the total number of training scenes.
@@ -77,6 +79,9 @@ class MixedDataModule(SceneDataModule):
             raise ValueError(f"the datasets of a mixture must share history and horizon steps, got {windows}")
         self.num_history_steps, _ = next(iter(windows.values()))
         self.horizon_s = next(iter(self.children.values())).horizon_s
+        for name, value in self._shared_input_settings().items():
+            setattr(self, name, value)
+        self.map_rule = self._primary_dataset().map_rule
         self.batch_size = batch_size
         self.num_workers = num_workers
         self.epoch_size = epoch_size
@@ -84,13 +89,40 @@ class MixedDataModule(SceneDataModule):
         self.num_skipped = {}
         # Checkpoints carry every child's settings, so the data a model was trained on can be rebuilt. From the CLI,
         # the saved arguments are the config (class_path/init_args per dataset); from Python, the DataModules
-        # themselves, which are replaced by their own saved arguments.
+        # themselves, which are replaced by their own saved arguments. Either way with the settings each child
+        # resolved when built (INTERACTION's layout "auto" becomes the layout found).
         self.save_hyperparameters()
         if any(isinstance(v, SceneDataModule) for v in self.hparams["datasets"].values()):
             self.hparams["datasets"] = {
                 name: {"class_path": f"{type(dm).__module__}.{type(dm).__qualname__}", "init_args": dict(dm.hparams)}
                 for name, dm in self.children.items()
             }
+        for name, dm in self.children.items():
+            self.hparams["datasets"][name].setdefault("init_args", {}).update(dm.resolved_hparams())
+
+    def _shared_input_settings(self) -> dict:
+        """The settings that shape the encoder's inputs (:data:`INPUT_SETTINGS`), which every dataset must share:
+        the model is trained on one input contract, which its export records and its server applies.
+
+        Raises
+        ------
+        ValueError
+            Naming each setting the datasets disagree on, with every dataset's value.
+        """
+        values = {
+            setting: {name: getattr(dm, setting, default) for name, dm in self.children.items()}
+            for setting, default in INPUT_SETTINGS.items()
+        }
+        differing = {setting: by_dataset for setting, by_dataset in values.items() if len(set(by_dataset.values())) > 1}
+        if differing:
+            detail = "; ".join(f"{setting} {by_dataset}" for setting, by_dataset in differing.items())
+            raise ValueError(f"the datasets of a mixture must share the model's input settings, got {detail}")
+        return {setting: next(iter(by_dataset.values())) for setting, by_dataset in values.items()}
+
+    def _primary_dataset(self) -> SceneDataModule:
+        """The dataset with the largest training weight (the first such): its map rule is the export's, since the
+        rule follows each dataset's map format (AV2's lanes, the drone datasets' lanelets) and a server applies one."""
+        return self.children[max(self.weights, key=self.weights.get)]
 
     @property
     def eval_dataset_names(self) -> list[str]:

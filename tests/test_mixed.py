@@ -104,3 +104,32 @@ def test_a_resumed_mixture_draws_the_epoch_it_resumes_at(generated_av2_root, tmp
     expected = torch.multinomial(torch.full((len(run.dataset),), 1.0 / len(run.dataset), dtype=torch.double), 64,
                                  replacement=True, generator=torch.Generator().manual_seed(5 + 1))
     assert epoch1 == expected.tolist()
+
+
+def test_a_mixed_checkpoint_exports_the_input_settings_its_datasets_share(datamodule_checkpoint, tmp_path):
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.scene import MAP_RULE_EUCLIDEAN
+    from vrd_lightning.export import main as export_main
+
+    shared = dict(map_radius_m=80.0, max_polyline_points=12)
+    av2 = Av2DataModule(str(tmp_path / "av2"), include_lane_boundaries=True, **shared)
+    ind = InDDataModule(str(tmp_path / "ind"), **shared)
+    # Built from Python, as the CLI builds it; the export then reads only the checkpoint (no data folders exist).
+    checkpoint = datamodule_checkpoint(MixedDataModule({"av2": av2, "ind": ind}, weights={"av2": 0.3, "ind": 0.7}))
+    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(tmp_path / "out"), "--no-check"])
+    inputs = json.loads((tmp_path / "out" / "manifest.json").read_text())["inputs"]
+    assert inputs["datamodule"] == "datamodules.mixed.MixedDataModule"
+    assert (inputs["map_radius_m"], inputs["max_polyline_points"], inputs["num_history_steps"]) == (80.0, 12, 40)
+    assert inputs["include_lane_boundaries"] is True and inputs["use_map"] is True
+    assert inputs["map_rule"] == MAP_RULE_EUCLIDEAN  # inD's: the dataset with the larger weight
+
+
+def test_a_mixture_refuses_datasets_whose_input_settings_differ(tmp_path):
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.ind_datamodule import InDDataModule
+
+    av2 = Av2DataModule(str(tmp_path / "av2"), map_radius_m=150.0)
+    ind = InDDataModule(str(tmp_path / "ind"), map_radius_m=80.0)
+    with pytest.raises(ValueError, match=r"share the model's input settings, got map_radius_m \{'av2': 150.0, 'ind': 80.0\}$"):
+        MixedDataModule({"av2": av2, "ind": ind})

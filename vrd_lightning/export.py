@@ -304,6 +304,7 @@ def load_model(ckpt_path: str | Path):
 def input_contract(datamodule, config) -> dict:
     """Everything that turns raw tracks and maps into the encoder's inputs, from the DataModule the model was
     trained with (its settings) and the model's config: the manifest's ``inputs``, which the server applies."""
+    from datamodules.base import INPUT_SETTINGS as switch
     from datamodules.scene import FRAME_CONVENTIONS, MAP_RULES
     from datamodules.vocabulary import agent_type_names, polyline_type_names
 
@@ -315,9 +316,9 @@ def input_contract(datamodule, config) -> dict:
         "map_rule": datamodule.map_rule,
         "map_rule_text": MAP_RULES[datamodule.map_rule],
         # Datasets without the switch (inD) always keep their lane boundaries.
-        "include_lane_boundaries": bool(getattr(datamodule, "include_lane_boundaries", True)),
+        "include_lane_boundaries": bool(getattr(datamodule, "include_lane_boundaries", switch["include_lane_boundaries"])),
         # levelX and INTERACTION can train on scenes without polylines (use_map false); AV2 always has its map.
-        "use_map": bool(getattr(datamodule, "use_map", True)),
+        "use_map": bool(getattr(datamodule, "use_map", switch["use_map"])),
         "max_polyline_points": int(datamodule.max_polyline_points),
         "agent_types": agent_type_names(),
         "polyline_types": polyline_type_names(),
