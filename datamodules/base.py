@@ -74,6 +74,11 @@ class CachedSceneDataset(Dataset):
         return scene if self.max_agents is None else limit_agents(scene, self.max_agents)
 
 
+#: The settings (besides the history window) that shape the encoder's inputs, each with the value of a DataModule
+#: that has no such switch (inD always keeps its lane boundaries; AV2 always has its map); the export records them.
+INPUT_SETTINGS = {"map_radius_m": None, "max_polyline_points": None, "include_lane_boundaries": True, "use_map": True}
+
+
 class SceneDataModule(pl.LightningDataModule):
     """Base of every dataset: a subclass lists its raw sources and extracts scenes; this class does the rest.
 
@@ -99,6 +104,9 @@ class SceneDataModule(pl.LightningDataModule):
     cache_name = "scenes"
     #: Which map polylines a scene keeps (:data:`datamodules.scene.MAP_RULES`); the export records it.
     map_rule = MAP_RULE_EUCLIDEAN
+    #: Settings whose value the DataModule works out when built (from the data folder, say): the checkpoint records
+    #: the value found, so that `vrd export` rebuilds the DataModule without the data.
+    resolved_settings: tuple[str, ...] = ()
 
     def __init__(
         self,
@@ -124,6 +132,7 @@ class SceneDataModule(pl.LightningDataModule):
         super().__init__()
         # Stored in checkpoints, so `vrd plot` and `vrd export` can rebuild the data exactly as it was trained on.
         self.save_hyperparameters()
+        self.hparams.update(self.resolved_hparams())
         if round(horizon_s * 10) != horizon_s * 10 or horizon_s <= 0:
             raise ValueError(f"horizon_s must be a positive multiple of 0.1 s, got {horizon_s}")
         check_at_least_one(batch_size=batch_size, eval_batch_size=eval_batch_size, num_history_steps=num_history_steps,
@@ -156,6 +165,11 @@ class SceneDataModule(pl.LightningDataModule):
         return int(round(self.horizon_s * 10))
 
     # --- what a dataset implements -------------------------------------------------------------------------
+    def resolved_hparams(self) -> dict:
+        """``{setting: value}`` of the :attr:`resolved_settings` as this DataModule resolved them (set before
+        ``SceneDataModule.__init__`` runs), which replace the values given (such as ``"auto"``) in checkpoints."""
+        return {name: getattr(self, name) for name in self.resolved_settings}
+
     @abstractmethod
     def list_sources(self, split: str) -> list[Source]:
         """The raw sources of a split, in a deterministic order."""
