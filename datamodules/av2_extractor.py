@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
+from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, OutOfBounds, first_out_of_bounds
 from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.scene import SceneArrays, make_scene
@@ -422,8 +422,8 @@ def _map_point_out_of_bounds(static_map) -> str | None:
         within = np.abs(xyz) <= MAX_COORDINATE_M  # False for NaN (json's parser reads NaN) too
         if not within.all():
             point, axis = (int(i) for i in np.argwhere(~within)[0])
-            return (f"{name} point {point}: {'xyz'[axis]} is {xyz[point, axis]:.6g}; the bound is "
-                    f"+-{MAX_COORDINATE_M:g}")
+            found = OutOfBounds(point, "xyz"[axis], float(xyz[point, axis]), MAX_COORDINATE_M)
+            return f"{name} point {point}: {found.problem}"
     return None
 
 

@@ -7,7 +7,7 @@ from typing import Annotated, Any, NamedTuple, Optional, Union
 import numpy as np
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from datamodules.bounds import MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS
+from datamodules.bounds import MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS, OutOfBounds
 from datamodules.vocabulary import AgentType
 
 #: A finite float: NaN and +-inf are rejected with a 422 naming the field. Strict: a JSON number only (an integer
@@ -66,7 +66,7 @@ def first_unphysical_row(rows, ego_xy, columns=ROW_COLUMNS) -> Unphysical | None
         far = f"{distance[i]:.4g} m from the ego's present position; at most {MAX_DISTANCE_FROM_EGO_M:g} m"
         return Unphysical(i, far, True)
     c = int(np.argmin(within[i]))
-    return Unphysical(i, f"{columns[c]} is {rows[i, c]:.6g}; the bound is +-{limits[c]:g}", False)
+    return Unphysical(i, OutOfBounds(i, columns[c], float(rows[i, c]), float(limits[c])).problem, False)
 
 
 def check_near_ego(row_lists, ego_xy, names) -> None:
