@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 
-def optimized_nodes(path: Path) -> dict[str, int]:
+def optimized_nodes(path: Path, disabled_optimizers: list[str] | None = None) -> dict[str, int]:
     """Node count per op type of the graph as onnxruntime runs it (after its graph optimizations)."""
     import onnx
     import onnxruntime as ort
@@ -41,9 +41,16 @@ def optimized_nodes(path: Path) -> dict[str, int]:
         options = ort.SessionOptions()
         options.optimized_model_filepath = str(Path(tmp) / "optimized.onnx")
         options.log_severity_level = 3
-        ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"],
+                             disabled_optimizers=disabled_optimizers or [])
         graph = onnx.load(options.optimized_model_filepath).graph
     return dict(collections.Counter(node.op_type for node in graph.node).most_common())
+
+
+def products_run(path: Path, disabled_optimizers: list[str]) -> int:
+    """The matrix-product nodes onnxruntime runs of the graph at ``path``."""
+    ran = optimized_nodes(path, disabled_optimizers)
+    return sum(ran.get(op, 0) for op in ("MatMul", "MatMulInteger", "DynamicQuantizeMatMul"))
 
 
 def profile_graph(path: Path, feeds: dict, calls: int) -> dict:
@@ -117,13 +124,18 @@ def matmul_floor(model, agents: int, repeats: int) -> dict:
         options.intra_op_num_threads = 1
         options.log_severity_level = 3
         for name, path in (("fp32", fp32), ("int8", int8)):
-            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+            # Without common subexpression elimination: the copies of a product read the same input, and onnxruntime
+            # would run them as one (the int8 floor read 60 times too low with it).
+            session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"],
+                                           disabled_optimizers=["CommonSubexpressionElimination"])
             # Outputs written into buffers bound once: the products are timed, not copying them out to numpy.
             binding = session.io_binding()
             for key, value in feeds.items():
                 binding.bind_cpu_input(key, value)
-            buffers = [np.empty((layers[i][0], layers[i][2]), np.float32) for i in range(len(layers))
-                       for _ in range(model.config.num_model_steps)]
+            # One buffer per layer, which its copies all write: as the dream's arena reuses its buffers, the
+            # products write to memory in the cache, not 960 distinct outputs (tens of MB) to RAM.
+            layer_buffers = [np.empty((rows, n), np.float32) for rows, _, n in layers]
+            buffers = [layer_buffers[i] for i in range(len(layers)) for _ in range(model.config.num_model_steps)]
             for node, buffer in zip(nodes, buffers):
                 binding.bind_output(node.output[0], "cpu", 0, np.float32, list(buffer.shape), buffer.ctypes.data)
             session.run_with_iobinding(binding)
@@ -133,6 +145,9 @@ def matmul_floor(model, agents: int, repeats: int) -> dict:
                 session.run_with_iobinding(binding)
                 times.append((time.perf_counter() - t0) * 1e3)
             out[f"{name}_p50_ms"] = round(float(np.median(times)), 2)
+            out[f"{name}_products_run"] = products_run(path, ["CommonSubexpressionElimination"])
+    if min(out["fp32_products_run"], out["int8_products_run"]) != len(nodes):
+        raise RuntimeError(f"onnxruntime merged the floor's products ({out}); the floor would be too low")
     return out
 
 
