@@ -497,7 +497,8 @@ def _ego_plan_field(raw: str | None) -> list | None:
 
     Parsed on the event loop, before the request is queued, so it is held to :data:`MAX_EGO_PLAN_CHARS` first: an
     8 MB field once held every other request and probe for about half a second."""
-    if raw is None or not raw.strip():
+    raw = without_bom(raw or "")  # JSON text, read as a JSON body is
+    if not raw.strip():
         return None
     if len(raw) > MAX_EGO_PLAN_CHARS:
         raise RequestError(("body", "ego_plan"), f"{len(raw)} characters; at most {MAX_EGO_PLAN_CHARS} (a plan of "
@@ -593,7 +594,9 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
         # A model trained without maps (use_map false) had scenes without polylines: the extractor gets no map.
-        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes if inputs.use_map else EMPTY_MAP_JSON)
+        # The map's JSON as a JSON body is read: after a byte-order mark too (the extractor's parser refuses one).
+        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(without_bom(map_bytes) if inputs.use_map
+                                                                      else EMPTY_MAP_JSON)
         scene = extract_scenario(
             folder,
             num_history_steps=inputs.num_history_steps,

@@ -470,6 +470,34 @@ def test_a_json_body_after_a_utf8_bom_is_read_on_every_json_route(export_artifac
         assert twice.status_code == 422 and twice.json()["detail"][0]["type"] == "json_invalid"
 
 
+def test_the_av2_routes_json_text_after_a_utf8_bom_is_read_as_without_it(export_artifacts, tmp_path):
+    """The AV2 route's map file and its ``ego_plan`` field are JSON text, read as a JSON body is: after one UTF-8
+    byte-order mark, as without it (both were a 422 "Invalid JSON" while the JSON route accepted the mark); two marks
+    stay a 422 naming the part."""
+    from datamodules import av2_extractor
+    from datamodules.generate.av2_format import generate_av2_dataset
+
+    generate_av2_dataset(tmp_path, 1, seed=7, num_workers=1, progress=False)
+    parquet, map_json = av2_extractor.scenario_files(next(p.parent for p in tmp_path.rglob("scenario_*.parquet")))
+    tracks = av2_extractor.read_tracks(parquet)
+    ego = tracks.states[list(tracks.track_ids).index(av2_extractor.EGO_TRACK_ID), av2_extractor.PRESENT_INDEX, :2]
+    plan = json.dumps([[float(ego[0]) + i, float(ego[1])] for i in range(1, 11)])
+    bom, parquet_bytes, map_bytes = b"\xef\xbb\xbf", parquet.read_bytes(), map_json.read_bytes()
+    with TestClient(create_app(export_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as local:
+        def post(map_body: bytes, ego_plan: str):
+            return local.post("/v1/forecast/av2", files={"scenario": parquet_bytes, "map": map_body},
+                              data={"horizon_s": "1.0", "ego_plan": ego_plan})
+
+        plain = post(map_bytes, plan)
+        marked = post(bom + map_bytes, "\ufeff" + plan)
+        assert plain.status_code == 200 and marked.status_code == 200, marked.text
+        assert marked.json()["worlds"] == plain.json()["worlds"]
+        twice_map = post(bom + bom + map_bytes, plan)
+        twice_plan = post(map_bytes, "\ufeff\ufeff" + plan)
+    assert twice_map.status_code == 422 and twice_map.json()["detail"][0]["loc"] == ["body", "map"], twice_map.text
+    assert twice_plan.status_code == 422 and twice_plan.json()["detail"][0]["loc"] == ["body", "ego_plan"]
+
+
 def test_a_map_that_cannot_be_featurized_blames_the_map_not_the_agents(export_artifacts, monkeypatch):
     """A ValueError while featurizing the map (here a crosswalk's edges, as a map the schema let through might give)
     is a 422 saying the map's lanes and crosswalks could not be featurized, located at the map's source: the body of
