@@ -59,6 +59,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="a request still waiting after this gets 503")
     parser.add_argument("--max-uploads", type=int, default=defaults.max_uploads,
                         help="requests that may be sending their bodies at once (held until queued); more get 503")
+    parser.add_argument("--max-body-bytes-in-flight", type=int, default=defaults.max_body_bytes_in_flight,
+                        help="bytes the bodies of all requests in flight may hold together (at least "
+                             "--max-body-bytes); past it, 503")
     parser.add_argument("--body-timeout-s", type=float, default=defaults.body_timeout_s,
                         help="a request whose whole body has not arrived after this gets 408")
     parser.add_argument("--featurize-threads", type=int, default=defaults.featurize_threads,
@@ -118,6 +121,7 @@ def main(argv: list[str] | None = None) -> None:
             queue_timeout_ms=opts.queue_timeout_ms,
             max_uploads=opts.max_uploads,
             body_timeout_s=opts.body_timeout_s,
+            max_body_bytes_in_flight=opts.max_body_bytes_in_flight,
             featurize_threads=opts.featurize_threads,
             featurize_processes=opts.featurize_processes,
             max_sessions=opts.max_sessions,

@@ -19,6 +19,7 @@ class Reason(str, enum.Enum):
     TOO_MANY_SESSIONS = "too_many_sessions"
     SESSION_MEMORY_FULL = "session_memory_full"
     TOO_MANY_UPLOADS = "too_many_uploads"
+    UPLOAD_MEMORY_FULL = "upload_memory_full"
 
 
 class Rejected(Exception):
@@ -87,3 +88,65 @@ class Gate:
                 return Pass(self._lock, self._give_back)
         self._on_reject(self.reason)
         raise Rejected(self.reason, self.message)
+
+
+class ByteBudget:
+    """At most ``limit`` bytes held at once by all holders together (the bodies of the requests in flight): a charge
+    that would pass it is :class:`Rejected` with ``reason`` (a 503) at once, never made to wait.
+
+    Parameters
+    ----------
+    limit : the most bytes held.
+    reason : the rejection's reason.
+    on_reject : called with ``reason`` on each rejection (the metrics).
+    """
+
+    def __init__(self, limit: int, reason: Reason, on_reject=None):
+        if limit < 1:
+            raise ValueError("a byte budget's limit must be at least 1")
+        self.limit, self.reason = limit, Reason(reason)
+        self._on_reject = on_reject or (lambda reason: None)
+        self._lock = threading.Lock()
+        self.nbytes = 0
+
+    def account(self) -> "Account":
+        """A new holder's account, holding nothing yet."""
+        return Account(self)
+
+    def _charge(self, nbytes: int) -> None:
+        with self._lock:
+            if self.nbytes + nbytes <= self.limit:
+                self.nbytes += nbytes
+                return
+            held = self.nbytes
+        self._on_reject(self.reason)
+        raise Rejected(self.reason, f"the request bodies in flight hold {held} bytes; this one's {nbytes} more would "
+                                    f"pass the server's budget of {self.limit} bytes for them", close=True)
+
+    def _give_back(self, nbytes: int) -> None:
+        with self._lock:
+            self.nbytes -= nbytes
+
+
+class Account:
+    """One holder's bytes in a :class:`ByteBudget`: grown as its body arrives, given back once by :meth:`release`."""
+
+    def __init__(self, budget: ByteBudget):
+        self._budget, self.held = budget, 0
+
+    def grow_to(self, nbytes: int) -> None:
+        """Hold at least ``nbytes`` in all (a request's declared or received body size so far).
+
+        Raises
+        ------
+        Rejected
+            If the budget cannot hold the growth (the connection is closed: the rest of the body may be on its way).
+        """
+        if nbytes > self.held:
+            self._budget._charge(nbytes - self.held)
+            self.held = nbytes
+
+    def release(self) -> None:
+        held, self.held = self.held, 0
+        if held:
+            self._budget._give_back(held)

@@ -35,7 +35,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
-from serve.admission import Gate, Reason, Rejected
+from serve.admission import ByteBudget, Gate, Reason, Rejected
 from serve.auth import ApiKeyMiddleware, load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
@@ -107,7 +107,7 @@ _LOWER_BOUNDS = {
     "max_batch_size": (1, True), "max_batch_wait_ms": (0, True), "max_queue": (1, True), "queue_timeout_ms": (0, False),
     "max_sessions": (1, True), "max_session_bytes": (0, True), "session_ttl_s": (0, False),
     "drain_timeout_s": (0, True), "featurize_threads": (1, True), "featurize_processes": (0, True),
-    "max_uploads": (1, True), "body_timeout_s": (0, False),
+    "max_uploads": (1, True), "body_timeout_s": (0, False), "max_body_bytes_in_flight": (1, True),
 }
 
 
@@ -141,9 +141,13 @@ class Settings:
     #: queued, at once (more get 503 ``too_many_uploads``), and each body must arrive within ``body_timeout_s`` of
     #: the request (else 408). The queue timeout counts from the body's arrival: a slow link costs its own time, not
     #: a place in the queue, and a client that never finishes its body holds an upload place for this long at most.
-    #: The bodies held before the queue take at most ``max_uploads`` x ``max_body_bytes`` (256 MiB by default).
+    #: The bodies held before the queue take at most ``max_uploads`` x ``max_body_bytes`` (256 MiB by default), and
+    #: the queue and the batch hold theirs too (a request's body is held until it is answered): so the bodies of all
+    #: requests in flight are also held to ``max_body_bytes_in_flight`` together (by each one's Content-Length, or a
+    #: chunked one's bytes so far; past it, 503 ``upload_memory_full``). It is at least ``max_body_bytes``.
     max_uploads: int = 32
     body_timeout_s: float = 10.0
+    max_body_bytes_in_flight: int = 64 * 1024 * 1024
     #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays and their
     #: windows at their most may hold together, and the idle time before one expires. A window at its most is 40
     #: frames of ``max_agents`` agents, 56 bytes each: 573,440 bytes at 256 agents, 140 MiB for 256 sessions. A real
@@ -173,6 +177,9 @@ class Settings:
             if not (finite and (value >= low if inclusive else value > low)):  # NaN fails both comparisons
                 kind = "a finite number " if kinds[name] is float else ""
                 raise SettingError(name, value, f"{kind}{'at least' if inclusive else 'above'} {low}")
+        if self.max_body_bytes_in_flight < self.max_body_bytes:  # a body of the size limit would never be read
+            raise SettingError("max_body_bytes_in_flight", self.max_body_bytes_in_flight,
+                               f"at least max_body_bytes ({self.max_body_bytes}): a body of the size limit must fit")
 
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
@@ -205,8 +212,9 @@ class Settings:
         try:
             return cls(**values)
         except SettingError as error:
-            raise ValueError(f"$VRD_{error.name.upper()} is {environ[f'VRD_{error.name.upper()}']!r}; it must be "
-                             f"{error.constraint}") from None
+            name = f"VRD_{error.name.upper()}"
+            value = repr(environ[name]) if name in environ else f"unset (its default, {error.value!r})"
+            raise ValueError(f"${name} is {value}; it must be {error.constraint}") from None
 
 
 class FastJSONResponse(JSONResponse):
@@ -258,14 +266,23 @@ async def _send_json(send, status: int, payload: dict, headers: list | None = No
 
 
 class BodyLimitMiddleware:
-    """Pure ASGI: the body size limit, by Content-Length (a 413, or a 400 for a bad one) and by the streamed size.
+    """Pure ASGI: the body size limit, by Content-Length (a 413, or a 400 for a bad one) and by the streamed size,
+    and the ``budget`` of bytes that the bodies of all requests in flight may hold together.
+
+    A request's body is charged to the budget once the app starts reading it (a route that answers from its path
+    alone, or a request without a body, costs nothing): its Content-Length at once, or a chunked body as it streams
+    in; past the budget, a 503 ``upload_memory_full`` before the rest is read. Its bytes are given back once the
+    request has been answered: the body is held until then (queued, featurized, a form's files read from it), so
+    the per-upload bounds alone (``max_uploads`` bodies of ``max_body_bytes`` before the queue, and those queued
+    and in a batch) let the bodies reach hundreds of MB.
 
     Inside the API key's middleware: a client without the key gets its 401 before any of its body is read or
     its Content-Length judged (a 9 MB body from anyone once got a 413, the server's limit told to a stranger)."""
 
-    def __init__(self, app, max_body_bytes: int):
+    def __init__(self, app, max_body_bytes: int, budget: ByteBudget | None = None):
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.budget = budget
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -277,14 +294,20 @@ class BodyLimitMiddleware:
             detail = f"request body exceeds the limit of {limit} bytes" if code == 413 else "bad Content-Length"
             return await _send_json(send, code, {"detail": detail})
         received, started = 0, False
+        declared = int(length) if length is not None else 0
+        account = self.budget.account() if self.budget is not None else None
 
         async def limited_receive():
             nonlocal received
+            if account is not None:
+                account.grow_to(declared)  # the whole declared body, before any of it is read
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
                     raise _BodyTooLarge(limit)
+                if account is not None:
+                    account.grow_to(received)  # a chunked body, as it streams in
             return message
 
         async def send_watched(message):
@@ -298,6 +321,13 @@ class BodyLimitMiddleware:
             if started:
                 raise
             await _send_json(send, 413, {"detail": error.detail})
+        except Rejected as error:  # the budget's, where no handler of the app answered it
+            if started:
+                raise
+            await error.response()(scope, receive, send)
+        finally:
+            if account is not None:
+                account.release()
 
 
 class ServiceMiddleware:
@@ -642,8 +672,8 @@ def _responses(*statuses: int) -> dict:
         413: "request body over the size limit",
         415: "a compressed body (Content-Encoding other than identity); send it uncompressed",
         422: "invalid input; each problem names its field",
-        503: "not admitted now (too many uploads, queue full, queue timeout, shutting down, too many sessions, "
-             "session memory full); "
+        503: "not admitted now (too many uploads, upload memory full, queue full, queue timeout, shutting down, "
+             "too many sessions, session memory full); "
              "see Retry-After",
     }
     return {
@@ -716,6 +746,8 @@ def create_app(
     uploads = Gate(settings.max_uploads, Reason.TOO_MANY_UPLOADS,
                    f"{settings.max_uploads} requests are sending their bodies, the most this server receives at once",
                    on_reject=metrics.reject)
+    body_budget = ByteBudget(settings.max_body_bytes_in_flight, Reason.UPLOAD_MEMORY_FULL, on_reject=metrics.reject)
+    metrics.body_bytes.set_function(lambda: body_budget.nbytes)
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
     metrics.sessions_open.set_function(lambda: len(sessions))
     metrics.session_bytes.set_function(lambda: sessions.nbytes)
@@ -773,7 +805,8 @@ def create_app(
     app.state.metrics = metrics
     # The last added is the outermost: ids and logs, then the API key, then the body's limit (no body is read,
     # nor its length judged, for a client without the key).
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.state.body_budget = body_budget
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, budget=body_budget)
     if api_key:
         app.add_middleware(ApiKeyMiddleware, api_key=api_key)
     app.add_middleware(ServiceMiddleware, metrics=metrics,

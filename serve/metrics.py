@@ -14,8 +14,9 @@ _BATCH_BUCKETS = (1, 2, 4, 8, 16, 32, 64)
 
 class Metrics:
     """Requests by route and status, stage latencies, in-flight requests, queue depth, rejections, batch sizes and
-    open sessions and their bytes (maps, and windows at their most). ``queue_depth``, ``sessions_open`` and
-    ``session_bytes`` read their value at scrape time (``set_function``)."""
+    open sessions and their bytes (maps, and windows at their most), and the bytes of the bodies in flight.
+    ``queue_depth``, ``sessions_open``, ``session_bytes`` and ``body_bytes`` read their value at scrape time
+    (``set_function``)."""
 
     content_type = CONTENT_TYPE_LATEST
 
@@ -34,6 +35,8 @@ class Metrics:
             "vrd_batch_size", "requests per batch the worker ran", buckets=_BATCH_BUCKETS, registry=registry
         )
         self.sessions_open = Gauge("vrd_sessions_open", "streaming sessions open", registry=registry)
+        self.body_bytes = Gauge("vrd_body_bytes_in_flight", "bytes the bodies of the requests in flight hold "
+                                "(by Content-Length once read, or a chunked body's bytes so far)", registry=registry)
         self.session_bytes = Gauge("vrd_session_bytes", "bytes the open sessions' maps hold, and their windows at their most", registry=registry)
 
     def observe_batch(self, size: int, stages: dict) -> None:

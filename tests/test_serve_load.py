@@ -249,6 +249,74 @@ def test_a_stalled_body_holds_an_upload_place_for_the_body_timeout_and_no_place_
     assert app.state.batcher.queue_depth == 0 and len(app.state.uploads) == 0
 
 
+def test_the_bodies_in_flight_are_held_to_a_byte_budget(export_artifacts):
+    """The bodies of all requests in flight hold at most ``max_body_bytes_in_flight`` bytes together: a request whose
+    Content-Length (or a chunked body's first bytes) would pass it gets 503 ``upload_memory_full`` with Retry-After
+    and ``Connection: close`` at once, counted by reason; its bytes are given back once a request ends. Before, the
+    per-upload bounds let 32 uploads of 8 MiB and the queue's bodies (about 384 MiB) be held at once. A request
+    that never reads its body (a frame to an unknown session, answered from its path) costs nothing."""
+    budget, declared = 300_000, 150_000
+    settings = Settings(warmup=False, featurize_processes=0, max_body_bytes=200_000,
+                        max_body_bytes_in_flight=budget, body_timeout_s=0.5)
+    app = create_app(export_artifacts, settings, api_key="")
+    body = json.dumps(make_request(num_agents=2, horizon_s=1.0)).encode()
+    json_type = {"content-type": "application/json"}
+
+    async def stalled():
+        yield body[:10]
+        await asyncio.Event().wait()  # the rest never comes
+
+    async def chunked():
+        yield body[:1000]
+        yield body[1000:]
+
+    async def run():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test", timeout=10) as http:
+            declaring = {**json_type, "content-length": str(declared)}
+            holders = [asyncio.create_task(http.post("/v1/forecast", content=stalled(), headers=declaring))
+                       for _ in range(2)]
+            await asyncio.sleep(0.1)
+            held = app.state.body_budget.nbytes
+            over = await http.post("/v1/forecast", content=body, headers=json_type)
+            over_chunked = await http.post("/v1/forecast", content=chunked(), headers=json_type)
+            from_path = await http.post("/v1/sessions/unknown/observe", content=stalled(), headers=declaring)
+            timed_out = await asyncio.gather(*holders)
+            after = await http.post("/v1/forecast", content=body, headers=json_type)
+            scrape = (await http.get("/metrics")).text
+        return held, over, over_chunked, from_path, timed_out, after, scrape
+
+    with TestClient(app):  # the app's lifespan
+        held, over, over_chunked, from_path, timed_out, after, scrape = asyncio.run(run())
+    assert held == 2 * declared  # each stalled body's whole Content-Length, not the 10 bytes that came
+    assert over.status_code == 503 and over.json() == {
+        "reason": "upload_memory_full", "detail": f"the request bodies in flight hold {held} bytes; this one's "
+                                                  f"{len(body)} more would pass the server's budget of {budget} bytes "
+                                                  "for them"}, over.text
+    assert over.headers["retry-after"] == "1" and over.headers["connection"] == "close"
+    assert over_chunked.status_code == 503 and "this one's 1000 more" in over_chunked.json()["detail"]
+    assert from_path.status_code == 404, from_path.text
+    assert [r.status_code for r in timed_out] == [408, 408]
+    assert after.status_code == 200, after.text  # the stalled bodies' bytes were given back
+    assert sample(scrape, "vrd_rejections_total", reason="upload_memory_full") == 2
+    assert sample(scrape, "vrd_body_bytes_in_flight") == 0 and app.state.body_budget.nbytes == 0
+
+
+def test_the_body_budget_must_hold_one_body_of_the_size_limit():
+    """A budget under the body size limit would refuse every body of the limit's size: refused when set, by the
+    flag, the variable or its default under a larger ``VRD_MAX_BODY_BYTES``."""
+    from serve.app import SettingError
+
+    with pytest.raises(SettingError, match=r"^max_body_bytes_in_flight is 999; it must be at least max_body_bytes "
+                                           r"\(1000\): a body of the size limit must fit$"):
+        Settings(max_body_bytes=1000, max_body_bytes_in_flight=999)
+    assert Settings(max_body_bytes=1000, max_body_bytes_in_flight=1000).max_body_bytes_in_flight == 1000
+    default = Settings().max_body_bytes_in_flight
+    with pytest.raises(ValueError, match=rf"^\$VRD_MAX_BODY_BYTES_IN_FLIGHT is unset \(its default, {default}\); it "
+                                         rf"must be at least max_body_bytes \({default + 1}\)"):
+        Settings.from_env({"VRD_MAX_BODY_BYTES": str(default + 1)})
+
+
 _MULTIPART = b"multipart/form-data; boundary=b0undary"
 _UPLOAD = (b'--b0undary\r\nContent-Disposition: form-data; name="scenario"; filename="scenario_x.parquet"\r\n\r\n'
            + b"PAR1" * 25_000)
@@ -663,6 +731,8 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
     (["--max-agents", "0"], "--max-agents is 0; it must be at least 1"),
     (["--max-uploads", "0"], "--max-uploads is 0; it must be at least 1"),
     (["--body-timeout-s", "0"], "--body-timeout-s is 0.0; it must be a finite number above 0"),
+    (["--max-body-bytes", "2000", "--max-body-bytes-in-flight", "1000"],
+     "--max-body-bytes-in-flight is 1000; it must be at least max_body_bytes (2000): a body of the size limit must fit"),
     (["--workers", "0"], "--workers is 0; it must be at least 1"),
     (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
 ], ids=lambda v: v[0] if isinstance(v, list) else "")
