@@ -29,7 +29,7 @@ def cannot_start(error: Exception) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from serve.app import ARTIFACTS_ENV, Settings, SettingError, configure_logging, create_app, load_runtime
+    from serve.app import ARTIFACTS_ENV, Settings, SettingError, configure_logging, create_app
     from serve.auth import API_KEY_ENV, load_api_key
     from serve.runtime import ArtifactError
 
@@ -42,7 +42,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--artifacts", default=os.environ.get(ARTIFACTS_ENV), help=f"export folder (default ${ARTIFACTS_ENV})")
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: local only)")
     parser.add_argument("--port", type=int, default=8000)
-    parser.add_argument("--workers", type=int, default=1, help="uvicorn worker processes")
+    parser.add_argument("--workers", type=int, default=1,
+                        help="processes that serve (1 only: run one vrd serve per port behind the load balancer)")
     parser.add_argument("--max-agents", type=int, default=defaults.max_agents)
     parser.add_argument("--max-polylines", type=int, default=defaults.max_polylines)
     parser.add_argument("--max-body-bytes", type=int, default=defaults.max_body_bytes)
@@ -87,14 +88,15 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--artifacts is required (or set {ARTIFACTS_ENV})")
     if not 0 <= opts.port <= 65535:
         parser.error(f"--port is {opts.port}; it must be 0 to 65535")
-    if opts.workers < 1:
-        parser.error(f"--workers is {opts.workers}; it must be at least 1")
+    if opts.workers != 1:
+        # uvicorn's workers share one port, and the kernel hands each connection to any of them, while each holds
+        # its own sessions, metrics and admission bounds: a session's frames got 404 from the other worker, a scrape
+        # of /metrics one worker's counts, and uvicorn's supervisor neither delayed nor cut short a stalled upload at
+        # SIGTERM (DrainingServer's shutdown). One process per port, as many as the machine holds, has none of that.
+        parser.error(f"--workers is {opts.workers}; it must be 1: a worker's sessions, metrics and limits are its own "
+                     "and uvicorn's workers share one port, so run one vrd serve per port behind the load balancer")
     if not 0 <= opts.shutdown_delay_s < float("inf"):
         parser.error(f"--shutdown-delay-s is {opts.shutdown_delay_s}; it must be a finite number at least 0")
-    if opts.workers > 1 and opts.shutdown_delay_s > 0:
-        # uvicorn's own supervisor runs the workers: SIGTERM stops them at once, with no delay and no failing /readyz.
-        parser.error("--shutdown-delay-s works with one worker only (--workers 1): uvicorn's worker processes stop "
-                     "accepting at SIGTERM; run one worker per replica behind the load balancer")
     try:
         api_key = load_api_key(opts.api_key_file)
     except ValueError as error:
@@ -140,24 +142,6 @@ def main(argv: list[str] | None = None) -> None:
             f"binding to {opts.host}: the service is reachable from other machines"
             + ("" if api_key else f" and asks for no API key (set ${API_KEY_ENV} or --api-key-file)")
         )
-    if opts.workers > 1:
-        # Checked here once, as one worker checks them: a worker that cannot load them prints a traceback, and
-        # uvicorn's supervisor starts it again, for ever.
-        try:
-            load_runtime(opts.artifacts, settings)
-        except ArtifactError as error:
-            cannot_start(error)
-        except SettingError as error:
-            bad_flag(error)
-        # Each worker builds its own app from the environment (sessions live in one worker: route by session id).
-        os.environ[ARTIFACTS_ENV] = str(opts.artifacts)
-        for name, value in vars(settings).items():
-            os.environ[f"VRD_{name.upper()}"] = str(value)
-        if api_key:
-            os.environ[API_KEY_ENV] = api_key
-        uvicorn.run("serve.app:create_app", factory=True, host=opts.host, port=opts.port, workers=opts.workers,
-                    log_level=opts.log_level, access_log=False, timeout_graceful_shutdown=graceful_s)
-        return
     try:
         app = create_app(opts.artifacts, settings, api_key=api_key or "")
     except ArtifactError as error:

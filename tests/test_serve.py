@@ -925,9 +925,10 @@ def _sha_mismatch(folder: Path) -> None:
 
 @pytest.mark.parametrize("spoil", [_missing_manifest, _corrupt_graph, _sha_mismatch],
                          ids=["missing manifest", "corrupt graph", "sha256 mismatch"])
-def test_serve_with_workers_refuses_bad_artifacts_in_one_line(spoil, export_artifacts, tmp_path):
-    """``--workers 2`` checks the artifacts once, before uvicorn starts its workers: the one line and exit status 2
-    of one worker, where each worker printed a traceback and uvicorn started it again, for ever."""
+def test_serve_refuses_bad_artifacts_in_one_line(spoil, export_artifacts, tmp_path):
+    """Artifacts that cannot be served stop ``vrd serve`` with one line and exit status 2, before it binds its port
+    (with ``--workers 2``, since refused, each worker once printed a traceback and uvicorn started it again, for
+    ever)."""
     from serve.runtime import Runtime
 
     folder = tmp_path / "artifacts"
@@ -936,7 +937,7 @@ def test_serve_with_workers_refuses_bad_artifacts_in_one_line(spoil, export_arti
     with pytest.raises(ArtifactError) as expected:
         Runtime(folder)
     result = subprocess.run(
-        [sys.executable, "-m", "serve", "--artifacts", str(folder), "--workers", "2", "--port", "1"],
+        [sys.executable, "-m", "serve", "--artifacts", str(folder), "--port", "1"],
         cwd=REPO, capture_output=True, text=True, timeout=30,
     )
     assert (result.returncode, result.stderr) == (2, f"vrd serve: cannot start: {expected.value}\n")

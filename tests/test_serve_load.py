@@ -696,14 +696,20 @@ def test_serve_binds_locally_by_default_and_warns_when_bound_elsewhere(monkeypat
     ]
 
 
-def test_a_shutdown_delay_with_several_workers_is_refused(tmp_path, capsys):
-    """uvicorn's supervisor stops its workers at SIGTERM at once: --shutdown-delay-s was silently ignored there."""
+@pytest.mark.parametrize("workers", ["2", "0"])
+def test_several_workers_are_refused_in_one_line(workers, tmp_path, capsys):
+    """uvicorn's workers share one port and each holds its own sessions, metrics and limits: with ``--workers 2`` a
+    session's frames got 404 from the other worker (1 of 6 frames in a run), each scrape of /metrics gave one
+    worker's counts, and at SIGTERM a stalled upload held the exit for the whole body timeout (10 s, then a 408)
+    where one worker answers it 503 at once. Refused before anything loads, saying what to do instead."""
     from serve.__main__ import main
 
     with pytest.raises(SystemExit) as stopped:
-        main(["--artifacts", str(tmp_path), "--workers", "2", "--shutdown-delay-s", "5"])
+        main(["--artifacts", str(tmp_path / "unread"), "--workers", workers])
     assert stopped.value.code == 2
-    assert "--shutdown-delay-s works with one worker only (--workers 1)" in capsys.readouterr().err
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"vrd serve: error: --workers is {workers}; it must be 1: a worker's sessions, metrics and limits are its own "
+        "and uvicorn's workers share one port, so run one vrd serve per port behind the load balancer")
 
 
 def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, capsys):
@@ -733,7 +739,6 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
     (["--body-timeout-s", "0"], "--body-timeout-s is 0.0; it must be a finite number above 0"),
     (["--max-body-bytes", "2000", "--max-body-bytes-in-flight", "1000"],
      "--max-body-bytes-in-flight is 1000; it must be at least max_body_bytes (2000): a body of the size limit must fit"),
-    (["--workers", "0"], "--workers is 0; it must be at least 1"),
     (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
 ], ids=lambda v: v[0] if isinstance(v, list) else "")
 def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tmp_path, capsys):
@@ -771,14 +776,9 @@ def test_vrd_serve_keeps_the_environments_settings_that_have_no_flag(monkeypatch
     assert (settings.inter_op_threads, settings.warmup, settings.max_agents, settings.max_queue) == (3, False, 12, 5)
 
 
-@pytest.mark.parametrize("workers", ["1", "2"])
-def test_the_drain_timeout_reaches_uvicorn_rounded_up(workers, monkeypatch, tmp_path):
+def test_the_drain_timeout_reaches_uvicorn_rounded_up(monkeypatch, tmp_path):
     """uvicorn cancels the requests still running after ``timeout_graceful_shutdown`` (whole seconds). With
     ``--workers N`` it was int(--drain-timeout-s): 0.5 s gave 0, which cancelled admitted requests at SIGTERM at once."""
-    import os
-
-    import uvicorn
-
     import serve.app
     import serve.lifecycle
     from serve.__main__ import main
@@ -796,13 +796,10 @@ def test_the_drain_timeout_reaches_uvicorn_rounded_up(workers, monkeypatch, tmp_
         def run(self):
             pass
 
-    monkeypatch.setattr(os, "environ", dict(os.environ))  # the workers' settings go to the environment
-    monkeypatch.setattr(serve.app, "load_runtime", lambda *args: None)
     monkeypatch.setattr(serve.app, "create_app", lambda *args, **kwargs: App())
     monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
-    monkeypatch.setattr(uvicorn, "run", lambda *args, **kwargs: given.update(kwargs))
     for drain, expected in (("0.5", 1), ("2.5", 3), ("0", 1)):
-        main(["--artifacts", str(tmp_path), "--workers", workers, "--drain-timeout-s", drain])
+        main(["--artifacts", str(tmp_path), "--drain-timeout-s", drain])
         assert given["timeout_graceful_shutdown"] == expected, drain
 
 
@@ -811,13 +808,12 @@ def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
         Settings.from_env({"VRD_MAX_QUEUE": "0"})
 
 
-@pytest.mark.parametrize("workers", ["1", "2"])
-def test_a_session_budget_under_one_window_is_refused_at_start_up(workers, export_artifacts, capsys):
+def test_a_session_budget_under_one_window_is_refused_at_start_up(export_artifacts, capsys):
     """No session could ever open: each was a 422 blaming its map, however small."""
     from serve.__main__ import main
 
     with pytest.raises(SystemExit) as stopped:
-        main(["--artifacts", str(export_artifacts), "--workers", workers, "--max-agents", "10",
+        main(["--artifacts", str(export_artifacts), "--max-agents", "10",
               "--max-session-bytes", "1000"])
     assert stopped.value.code == 2
     window = 40 * 10 * (5 * 8 + 16)
