@@ -1141,10 +1141,12 @@ def _check_window_near_ego(window) -> None:
 def _av2_session_map(av2_map: dict) -> SessionCreate:
     """An AV2 map JSON object as a session's lanes (their boundaries) and crosswalks (their edges); a 422 locating
     each bad value in the AV2 map (e.g. ``av2_map.lane_segments.<id>.left_lane_boundary.3.x``)."""
-    from serve.client import av2_map_lanes
+    from serve.client import MapEntryError, av2_map_lanes
 
     try:
         lanes, crosswalks = av2_map_lanes(av2_map)
+    except MapEntryError as error:
+        raise RequestError(("body", "av2_map", *error.loc), f"not an AV2 map entry: {error.problem}") from error
     except (KeyError, TypeError, ValueError, AttributeError) as error:
         raise RequestError(("body", "av2_map"), f"not an AV2 map: {type(error).__name__}: {error}") from error
     try:

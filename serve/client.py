@@ -30,21 +30,48 @@ def _points(polyline: list[dict]) -> list[list[float]]:
     return [[p["x"], p["y"], p.get("z", 0.0)] for p in polyline]
 
 
+class MapEntryError(ValueError):
+    """An entry of an AV2 map JSON that is not as AV2 writes it: ``loc`` (its section and key) and ``problem``."""
+
+    def __init__(self, loc: tuple, problem: str):
+        super().__init__(f"{'.'.join(map(str, loc))}: {problem}")
+        self.loc, self.problem = loc, problem
+
+
+def _lane(lane: dict) -> dict:
+    return {"id": str(lane["id"]), "left_boundary": _points(lane["left_lane_boundary"]),
+            "right_boundary": _points(lane["right_lane_boundary"])}
+
+
+def _crossing(crossing: dict) -> dict:
+    return {"edges": [_points(crossing["edge1"]), _points(crossing["edge2"])]}
+
+
+def _entry(section: str, key, convert, entry):
+    """``convert(entry)``, or a :class:`MapEntryError` at the entry (a missing field was a bare KeyError: 'id')."""
+    try:
+        return convert(entry)
+    except KeyError as error:
+        raise MapEntryError((section, key), f"no field {error.args[0]!r}") from error
+    except (TypeError, AttributeError) as error:
+        raise MapEntryError((section, key), f"{type(error).__name__}: {error}") from error
+
+
 def av2_map_lanes(vector_map: dict) -> tuple[list[dict], list[dict]]:
     """An AV2 map JSON object's lanes (their two boundaries) and crosswalks (their two edges), as request fields, in
-    the map's order. As av2's ``ArgoverseStaticMap.from_json``, a map without ``lane_segments`` is a KeyError."""
-    lanes = [
-        {
-            "id": str(lane["id"]),
-            "left_boundary": _points(lane["left_lane_boundary"]),
-            "right_boundary": _points(lane["right_lane_boundary"]),
-        }
-        for lane in vector_map["lane_segments"].values()
-    ]
-    crosswalks = [
-        {"edges": [_points(crossing["edge1"]), _points(crossing["edge2"])]}
-        for crossing in vector_map.get("pedestrian_crossings", {}).values()
-    ]
+    the map's order.
+
+    Raises
+    ------
+    KeyError
+        Without ``lane_segments`` (as av2's ``ArgoverseStaticMap.from_json``).
+    MapEntryError
+        For a lane segment or crossing without a field it needs, or whose points are not objects of ``x``, ``y``
+        (and ``z``), naming its section and key.
+    """
+    lanes = [_entry("lane_segments", key, _lane, lane) for key, lane in vector_map["lane_segments"].items()]
+    crosswalks = [_entry("pedestrian_crossings", key, _crossing, crossing)
+                  for key, crossing in vector_map.get("pedestrian_crossings", {}).items()]
     return lanes, crosswalks
 
 

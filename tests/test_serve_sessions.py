@@ -175,6 +175,23 @@ def test_a_bad_av2_map_is_a_422_located_in_the_map(client, av2_map, loc):
     assert [e["loc"] for e in response.json()["detail"]] == [loc]
 
 
+@pytest.mark.parametrize("av2_map, loc, msg", [
+    ({"lane_segments": {"7": {"left_lane_boundary": [], "right_lane_boundary": []}}},
+     ["body", "av2_map", "lane_segments", "7"], "not an AV2 map entry: no field 'id'"),
+    ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": 5, "right_lane_boundary": []}}},
+     ["body", "av2_map", "lane_segments", "7"], "not an AV2 map entry: TypeError: 'int' object is not iterable"),
+    ({"lane_segments": {}, "pedestrian_crossings": {"9": {"edge1": [{"x": 1, "y": 2}], "edge2": "x"}}},
+     ["body", "av2_map", "pedestrian_crossings", "9"],
+     "not an AV2 map entry: TypeError: string indices must be integers, not 'str'"),
+])
+def test_an_av2_map_entry_without_its_fields_is_a_422_naming_the_entry(client, av2_map, loc, msg):
+    """A lane segment without its ``id``, or a crossing whose edge is not a list of points, is a 422 at that entry of
+    the map; it was "not an AV2 map: KeyError: 'id'" at ``body.av2_map``, naming no lane among thousands."""
+    response = client.post("/v1/sessions", json={"av2_map": av2_map})
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"] == [{"loc": loc, "msg": msg, "type": "value_error"}]
+
+
 def test_a_frame_is_parsed_off_the_event_loop(client, monkeypatch):
     """A frame's body is parsed on the featurizing thread: on the event loop, an 8 MB frame of tens of thousands of
     agents (refused only once parsed) held every other request and probe for about a second."""
