@@ -347,19 +347,28 @@ class ServiceMiddleware:
         started = time.perf_counter()
         request_id = uuid.uuid4().hex[:16]
         scope.setdefault("state", {}).update(request_id=request_id, arrived=time.monotonic())
-        status = {"code": 500}
+        status = {"code": 500, "started": False}
         id_header = (b"x-request-id", request_id.encode())
         if self.metrics is not None:
             self.metrics.in_flight.inc()
 
         async def send_wrapper(message):
             if message["type"] == "http.response.start":
-                status["code"] = message["status"]
+                status["code"], status["started"] = message["status"], True
                 message = {**message, "headers": [*message.get("headers", []), id_header]}
             await send(message)
 
         try:
             await self.app(scope, receive, send_wrapper)
+        except Exception as error:
+            # A fault of the server's: a JSON 500 with the request's id, as every other error (Starlette's own was
+            # text/plain without X-Request-ID, so the client had nothing to quote), and what failed in the request's
+            # log line. Raised on, so that uvicorn logs the traceback.
+            scope["state"].setdefault("log", {})["error"] = f"{type(error).__name__}: {error}"[:1000]
+            if not status["started"]:
+                await _send_json(send_wrapper, 500, {"detail": f"internal server error (request {request_id}: the "
+                                                               "server's log has what failed)"})
+            raise
         finally:
             record = {
                 "event": "request",

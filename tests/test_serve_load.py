@@ -519,6 +519,37 @@ def test_probes_and_metrics(client):
         lifecycle.draining = False
 
 
+def test_a_fault_of_the_server_is_a_json_500_with_the_request_id(export_artifacts, monkeypatch):
+    """An unexpected exception (a bug) is answered with a JSON 500 whose detail and ``X-Request-ID`` give the
+    request's id, and the request's log line says what failed: it was Starlette's text/plain "Internal Server
+    Error" without the id, so the client had nothing to quote to find the traceback."""
+    import logging
+
+    app = create_app(export_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")
+    lines = []
+    handler = logging.Handler()
+    handler.emit = lambda record: lines.append(record.getMessage())
+    logging.getLogger("serve").addHandler(handler)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug")
+
+    try:
+        with TestClient(app, raise_server_exceptions=False) as local:
+            monkeypatch.setattr(app.state.sessions, "create", broken)
+            response = local.post("/v1/sessions", json={"lanes": [{"centerline": [[0, 0], [1, 0]]}]})
+            scrape = local.get("/metrics").text
+    finally:
+        logging.getLogger("serve").removeHandler(handler)
+    request_id = response.headers["x-request-id"]
+    assert response.status_code == 500 and response.headers["content-type"] == "application/json"
+    assert response.json() == {"detail": f"internal server error (request {request_id}: the server's log has what "
+                                         "failed)"}
+    record = next(json.loads(line) for line in lines if request_id in line)
+    assert (record["status"], record["error"]) == (500, "RuntimeError: a bug")
+    assert sample(scrape, "vrd_requests_total", route="/v1/sessions", status="500") == 1
+
+
 def test_requests_answered_before_routing_are_counted_under_their_route(export_artifacts):
     """``vrd_requests_total`` counts each request under its route template, also those the middleware answers before
     routing (a 413 by Content-Length, a bad Content-Length's 400, the API key's 401); they were all ``unmatched``,
