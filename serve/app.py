@@ -871,7 +871,8 @@ def create_app(
 
     @app.get("/metrics", responses=_responses(*_COMMON), response_class=PlainTextResponse)
     def prometheus_metrics():
-        """Prometheus text: requests, stage latencies, in flight, queue depth, rejections, batch sizes, sessions."""
+        """Prometheus text: requests, stage latencies, in flight, the bytes of their bodies, queue depth, rejections,
+        batch sizes, sessions."""
         return Response(metrics.render(), media_type=metrics.content_type)
 
     @app.get("/v1/model", responses=_responses(*_COMMON))
