@@ -347,6 +347,10 @@ class ServiceMiddleware:
         started = time.perf_counter()
         request_id = uuid.uuid4().hex[:16]
         scope.setdefault("state", {}).update(request_id=request_id, arrived=time.monotonic())
+        # The request as it came, for its route's label: routing a mount (the viewer's /static) moves the scope's
+        # root_path past the mount's prefix, and matched against that scope, /static/viewer.js was "unmatched" and
+        # /static/ was counted as the viewer's page, "/".
+        arrival = dict(scope)
         status = {"code": 500, "started": False}
         id_header = (b"x-request-id", request_id.encode())
         if self.metrics is not None:
@@ -385,7 +389,7 @@ class ServiceMiddleware:
             log.info(json.dumps(record))
             if self.metrics is not None:
                 self.metrics.in_flight.dec()
-                route = getattr(scope.get("route") or _route_of(scope, self.routes), "path", "unmatched")
+                route = getattr(scope.get("route") or _route_of(arrival, self.routes), "path", "unmatched")
                 self.metrics.requests.labels(route, str(status["code"])).inc()
 
 

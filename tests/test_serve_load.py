@@ -553,7 +553,8 @@ def test_a_fault_of_the_server_is_a_json_500_with_the_request_id(export_artifact
 def test_requests_answered_before_routing_are_counted_under_their_route(export_artifacts):
     """``vrd_requests_total`` counts each request under its route template, also those the middleware answers before
     routing (a 413 by Content-Length, a bad Content-Length's 400, the API key's 401); they were all ``unmatched``,
-    so a dashboard could not tell which route was refused. A path no route serves stays ``unmatched``."""
+    so a dashboard could not tell which route was refused. A path no route serves stays ``unmatched``, and the
+    viewer's files count under their mount, ``/static``."""
     app = create_app(export_artifacts, Settings(warmup=False, featurize_processes=0, max_body_bytes=1000),
                      api_key="k")
     key = {"Authorization": "Bearer k"}
@@ -565,13 +566,17 @@ def test_requests_answered_before_routing_are_counted_under_their_route(export_a
             client.get("/v1/model"),  # 401
             client.get("/v1/model"),  # 401
             client.get("/no/such/path", headers=key),  # 404
+            client.get("/static/viewer.js"),  # the viewer's files: once "unmatched"
+            client.get("/static/no-such-file.js"),  # 404
+            client.get("/static/", follow_redirects=False),  # 404: once counted as the viewer's page, "/"
         ]
         scrape = client.get("/metrics", headers=key).text
-    assert [r.status_code for r in sent] == [413, 413, 400, 401, 401, 404]
+    assert [r.status_code for r in sent] == [413, 413, 400, 401, 401, 404, 200, 404, 404]
     counted = {(s.labels["route"], s.labels["status"]): s.value for family in text_string_to_metric_families(scrape)
                for s in family.samples if s.name == "vrd_requests_total"}
     assert counted == {("/v1/forecast", "413"): 1, ("/v1/sessions/{session_id}/observe", "413"): 1,
-                       ("/v1/forecast", "400"): 1, ("/v1/model", "401"): 2, ("unmatched", "404"): 1}
+                       ("/v1/forecast", "400"): 1, ("/v1/model", "401"): 2, ("unmatched", "404"): 1,
+                       ("/static", "200"): 1, ("/static", "404"): 2}
     app.state.batcher.close(5)
 
 
