@@ -61,8 +61,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--max-uploads", type=int, default=defaults.max_uploads,
                         help="requests that may be sending their bodies at once (held until queued); more get 503")
     parser.add_argument("--max-body-bytes-in-flight", type=int, default=defaults.max_body_bytes_in_flight,
-                        help="bytes the bodies of all requests in flight may hold together (at least "
-                             "--max-body-bytes); past it, 503")
+                        help="bytes the bodies of all requests in flight may hold together (0: 64 MiB, or "
+                             "--max-body-bytes if larger; else at least --max-body-bytes); past it, 503")
     parser.add_argument("--body-timeout-s", type=float, default=defaults.body_timeout_s,
                         help="a request whose whole body has not arrived after this gets 408")
     parser.add_argument("--featurize-threads", type=int, default=defaults.featurize_threads,

@@ -96,6 +96,9 @@ MAX_FORM_FIELD_BYTES = 1024 * 1024
 _FORM_TYPES = ("multipart/form-data", "application/x-www-form-urlencoded")
 
 
+#: The bodies of all requests in flight, at most, by default (bytes): 8 bodies of the 8 MiB limit, or about 300 of a
+#: 64-agent request (199 KB).
+DEFAULT_BODY_BYTES_IN_FLIGHT = 64 * 1024 * 1024
 #: How a boolean ``VRD_<NAME>`` may be spelled (any case).
 _TRUE_WORDS, _FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 #: Each numeric setting's lower bound and whether the bound itself is allowed (the others are booleans). Past them
@@ -107,7 +110,7 @@ _LOWER_BOUNDS = {
     "max_batch_size": (1, True), "max_batch_wait_ms": (0, True), "max_queue": (1, True), "queue_timeout_ms": (0, False),
     "max_sessions": (1, True), "max_session_bytes": (0, True), "session_ttl_s": (0, False),
     "drain_timeout_s": (0, True), "featurize_threads": (1, True), "featurize_processes": (0, True),
-    "max_uploads": (1, True), "body_timeout_s": (0, False), "max_body_bytes_in_flight": (1, True),
+    "max_uploads": (1, True), "body_timeout_s": (0, False), "max_body_bytes_in_flight": (0, True),
 }
 
 
@@ -144,10 +147,11 @@ class Settings:
     #: The bodies held before the queue take at most ``max_uploads`` x ``max_body_bytes`` (256 MiB by default), and
     #: the queue and the batch hold theirs too (a request's body is held until it is answered): so the bodies of all
     #: requests in flight are also held to ``max_body_bytes_in_flight`` together (by each one's Content-Length, or a
-    #: chunked one's bytes so far; past it, 503 ``upload_memory_full``). It is at least ``max_body_bytes``.
+    #: chunked one's bytes so far; past it, 503 ``upload_memory_full``): 0 is :data:`DEFAULT_BODY_BYTES_IN_FLIGHT`,
+    #: or ``max_body_bytes`` if larger (see :attr:`body_bytes_budget`); any other value is at least ``max_body_bytes``.
     max_uploads: int = 32
     body_timeout_s: float = 10.0
-    max_body_bytes_in_flight: int = 64 * 1024 * 1024
+    max_body_bytes_in_flight: int = 0
     #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays and their
     #: windows at their most may hold together, and the idle time before one expires. A window at its most is 40
     #: frames of ``max_agents`` agents, 56 bytes each: 573,440 bytes at 256 agents, 140 MiB for 256 sessions. A real
@@ -177,9 +181,17 @@ class Settings:
             if not (finite and (value >= low if inclusive else value > low)):  # NaN fails both comparisons
                 kind = "a finite number " if kinds[name] is float else ""
                 raise SettingError(name, value, f"{kind}{'at least' if inclusive else 'above'} {low}")
-        if self.max_body_bytes_in_flight < self.max_body_bytes:  # a body of the size limit would never be read
+        if 0 < self.max_body_bytes_in_flight < self.max_body_bytes:  # a body of the size limit would never be read
             raise SettingError("max_body_bytes_in_flight", self.max_body_bytes_in_flight,
-                               f"at least max_body_bytes ({self.max_body_bytes}): a body of the size limit must fit")
+                               f"0 (the default budget) or at least max_body_bytes ({self.max_body_bytes}): a body of "
+                               "the size limit must fit")
+
+    @property
+    def body_bytes_budget(self) -> int:
+        """The bytes the bodies of all requests in flight may hold together (``max_body_bytes_in_flight``; for 0,
+        :data:`DEFAULT_BODY_BYTES_IN_FLIGHT` or ``max_body_bytes`` if larger, so that raising the body limit alone
+        never leaves a budget below it)."""
+        return self.max_body_bytes_in_flight or max(DEFAULT_BODY_BYTES_IN_FLIGHT, self.max_body_bytes)
 
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
@@ -212,9 +224,8 @@ class Settings:
         try:
             return cls(**values)
         except SettingError as error:
-            name = f"VRD_{error.name.upper()}"
-            value = repr(environ[name]) if name in environ else f"unset (its default, {error.value!r})"
-            raise ValueError(f"${name} is {value}; it must be {error.constraint}") from None
+            raise ValueError(f"$VRD_{error.name.upper()} is {environ[f'VRD_{error.name.upper()}']!r}; it must be "
+                             f"{error.constraint}") from None
 
 
 class FastJSONResponse(JSONResponse):
@@ -759,7 +770,7 @@ def create_app(
     uploads = Gate(settings.max_uploads, Reason.TOO_MANY_UPLOADS,
                    f"{settings.max_uploads} requests are sending their bodies, the most this server receives at once",
                    on_reject=metrics.reject)
-    body_budget = ByteBudget(settings.max_body_bytes_in_flight, Reason.UPLOAD_MEMORY_FULL, on_reject=metrics.reject)
+    body_budget = ByteBudget(settings.body_bytes_budget, Reason.UPLOAD_MEMORY_FULL, on_reject=metrics.reject)
     metrics.body_bytes.set_function(lambda: body_budget.nbytes)
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
     metrics.sessions_open.set_function(lambda: len(sessions))

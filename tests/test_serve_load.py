@@ -303,18 +303,18 @@ def test_the_bodies_in_flight_are_held_to_a_byte_budget(export_artifacts):
 
 
 def test_the_body_budget_must_hold_one_body_of_the_size_limit():
-    """A budget under the body size limit would refuse every body of the limit's size: refused when set, by the
-    flag, the variable or its default under a larger ``VRD_MAX_BODY_BYTES``."""
+    """A budget under the body size limit would refuse every body of the limit's size: refused when set. The default
+    (0) is 64 MiB, or the body limit if larger, so that raising ``--max-body-bytes`` alone never refuses to start."""
     from serve.app import SettingError
 
-    with pytest.raises(SettingError, match=r"^max_body_bytes_in_flight is 999; it must be at least max_body_bytes "
-                                           r"\(1000\): a body of the size limit must fit$"):
+    with pytest.raises(SettingError, match=r"^max_body_bytes_in_flight is 999; it must be 0 \(the default budget\) "
+                                           r"or at least max_body_bytes \(1000\): a body of the size limit must fit$"):
         Settings(max_body_bytes=1000, max_body_bytes_in_flight=999)
-    assert Settings(max_body_bytes=1000, max_body_bytes_in_flight=1000).max_body_bytes_in_flight == 1000
-    default = Settings().max_body_bytes_in_flight
-    with pytest.raises(ValueError, match=rf"^\$VRD_MAX_BODY_BYTES_IN_FLIGHT is unset \(its default, {default}\); it "
-                                         rf"must be at least max_body_bytes \({default + 1}\)"):
-        Settings.from_env({"VRD_MAX_BODY_BYTES": str(default + 1)})
+    assert Settings(max_body_bytes=1000, max_body_bytes_in_flight=1000).body_bytes_budget == 1000
+    assert Settings().body_bytes_budget == 64 * 2**20
+    assert Settings.from_env({"VRD_MAX_BODY_BYTES": str(100 * 2**20)}).body_bytes_budget == 100 * 2**20
+    with pytest.raises(ValueError, match=r"^\$VRD_MAX_BODY_BYTES_IN_FLIGHT is '10'; it must be 0 \(the default"):
+        Settings.from_env({"VRD_MAX_BODY_BYTES_IN_FLIGHT": "10"})
 
 
 _MULTIPART = b"multipart/form-data; boundary=b0undary"
@@ -774,7 +774,8 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
     (["--max-uploads", "0"], "--max-uploads is 0; it must be at least 1"),
     (["--body-timeout-s", "0"], "--body-timeout-s is 0.0; it must be a finite number above 0"),
     (["--max-body-bytes", "2000", "--max-body-bytes-in-flight", "1000"],
-     "--max-body-bytes-in-flight is 1000; it must be at least max_body_bytes (2000): a body of the size limit must fit"),
+     "--max-body-bytes-in-flight is 1000; it must be 0 (the default budget) or at least max_body_bytes (2000): a "
+     "body of the size limit must fit"),
     (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
 ], ids=lambda v: v[0] if isinstance(v, list) else "")
 def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tmp_path, capsys):
