@@ -79,6 +79,9 @@ def main(argv: list[str] | None = None) -> None:
                         help="on SIGTERM, how long admitted requests may take to finish")
     parser.add_argument("--shutdown-delay-s", type=float, default=0.0,
                         help="on SIGTERM, keep serving this long with /readyz failing, before draining")
+    parser.add_argument("--keep-alive-s", type=float, default=5.0,
+                        help="how long an idle keep-alive connection is kept open (uvicorn's 5 s by default); "
+                             "behind a load balancer, set it above the balancer's idle timeout")
     parser.add_argument("--docs", action="store_true", default=defaults.docs,
                         help="serve the interactive API docs at /docs and /redoc (their pages load scripts from a CDN)")
     parser.add_argument("--api-key-file", default=None, help=f"require this key as a Bearer token (or set ${API_KEY_ENV})")
@@ -97,6 +100,8 @@ def main(argv: list[str] | None = None) -> None:
                      "and uvicorn's workers share one port, so run one vrd serve per port behind the load balancer")
     if not 0 <= opts.shutdown_delay_s < float("inf"):
         parser.error(f"--shutdown-delay-s is {opts.shutdown_delay_s}; it must be a finite number at least 0")
+    if not 0 < opts.keep_alive_s < float("inf"):
+        parser.error(f"--keep-alive-s is {opts.keep_alive_s}; it must be a finite number above 0")
     try:
         api_key = load_api_key(opts.api_key_file)
     except ValueError as error:
@@ -148,8 +153,10 @@ def main(argv: list[str] | None = None) -> None:
         cannot_start(error)
     except SettingError as error:
         bad_flag(error)
+    # A balancer that keeps an idle connection longer than the server sends its next request on a connection the
+    # server is closing, and answers that request 502: uvicorn's 5 s is under every common balancer's idle timeout.
     config = uvicorn.Config(app, host=opts.host, port=opts.port, log_level=opts.log_level, access_log=False,
-                            timeout_graceful_shutdown=graceful_s)
+                            timeout_graceful_shutdown=graceful_s, timeout_keep_alive=opts.keep_alive_s)
     DrainingServer(config, app.state.lifecycle, opts.shutdown_delay_s).run()
 
 

@@ -777,6 +777,7 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
      "--max-body-bytes-in-flight is 1000; it must be 0 (the default budget) or at least max_body_bytes (2000): a "
      "body of the size limit must fit"),
     (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
+    (["--keep-alive-s", "0"], "--keep-alive-s is 0.0; it must be a finite number above 0"),
 ], ids=lambda v: v[0] if isinstance(v, list) else "")
 def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tmp_path, capsys):
     """Once a traceback (a batch size or featurizing threads of 0: the server failed half-built), or a server that
@@ -838,6 +839,34 @@ def test_the_drain_timeout_reaches_uvicorn_rounded_up(monkeypatch, tmp_path):
     for drain, expected in (("0.5", 1), ("2.5", 3), ("0", 1)):
         main(["--artifacts", str(tmp_path), "--drain-timeout-s", drain])
         assert given["timeout_graceful_shutdown"] == expected, drain
+
+
+def test_the_keep_alive_timeout_reaches_uvicorn(monkeypatch, tmp_path):
+    """Behind a load balancer, the server's idle keep-alive must outlast the balancer's (60 s on AWS's ALB), or the
+    balancer sends a request on a connection the server is closing and answers it 502: uvicorn's fixed 5 s could not
+    be raised. The default stays uvicorn's."""
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    given = []
+
+    class App:
+        class state:
+            lifecycle = None
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            given.append(config.timeout_keep_alive)
+
+        def run(self):
+            pass
+
+    monkeypatch.setattr(serve.app, "create_app", lambda *args, **kwargs: App())
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    main(["--artifacts", str(tmp_path), "--keep-alive-s", "75"])
+    main(["--artifacts", str(tmp_path)])
+    assert given == [75.0, 5.0]
 
 
 def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
