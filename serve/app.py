@@ -35,7 +35,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
-from serve.admission import Gate, Reason, Rejected
+from serve.admission import ByteBudget, Gate, Reason, Rejected
 from serve.auth import ApiKeyMiddleware, load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
@@ -96,6 +96,9 @@ MAX_FORM_FIELD_BYTES = 1024 * 1024
 _FORM_TYPES = ("multipart/form-data", "application/x-www-form-urlencoded")
 
 
+#: The bodies of all requests in flight, at most, by default (bytes): 8 bodies of the 8 MiB limit, or about 300 of a
+#: 64-agent request (199 KB).
+DEFAULT_BODY_BYTES_IN_FLIGHT = 64 * 1024 * 1024
 #: How a boolean ``VRD_<NAME>`` may be spelled (any case).
 _TRUE_WORDS, _FALSE_WORDS = ("1", "true", "yes", "on"), ("0", "false", "no", "off")
 #: Each numeric setting's lower bound and whether the bound itself is allowed (the others are booleans). Past them
@@ -107,7 +110,7 @@ _LOWER_BOUNDS = {
     "max_batch_size": (1, True), "max_batch_wait_ms": (0, True), "max_queue": (1, True), "queue_timeout_ms": (0, False),
     "max_sessions": (1, True), "max_session_bytes": (0, True), "session_ttl_s": (0, False),
     "drain_timeout_s": (0, True), "featurize_threads": (1, True), "featurize_processes": (0, True),
-    "max_uploads": (1, True), "body_timeout_s": (0, False),
+    "max_uploads": (1, True), "body_timeout_s": (0, False), "max_body_bytes_in_flight": (0, True),
 }
 
 
@@ -141,9 +144,14 @@ class Settings:
     #: queued, at once (more get 503 ``too_many_uploads``), and each body must arrive within ``body_timeout_s`` of
     #: the request (else 408). The queue timeout counts from the body's arrival: a slow link costs its own time, not
     #: a place in the queue, and a client that never finishes its body holds an upload place for this long at most.
-    #: The bodies held before the queue take at most ``max_uploads`` x ``max_body_bytes`` (256 MiB by default).
+    #: The bodies held before the queue take at most ``max_uploads`` x ``max_body_bytes`` (256 MiB by default), and
+    #: the queue and the batch hold theirs too (a request's body is held until it is answered): so the bodies of all
+    #: requests in flight are also held to ``max_body_bytes_in_flight`` together (by each one's Content-Length, or a
+    #: chunked one's bytes so far; past it, 503 ``upload_memory_full``): 0 is :data:`DEFAULT_BODY_BYTES_IN_FLIGHT`,
+    #: or ``max_body_bytes`` if larger (see :attr:`body_bytes_budget`); any other value is at least ``max_body_bytes``.
     max_uploads: int = 32
     body_timeout_s: float = 10.0
+    max_body_bytes_in_flight: int = 0
     #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays and their
     #: windows at their most may hold together, and the idle time before one expires. A window at its most is 40
     #: frames of ``max_agents`` agents, 56 bytes each: 573,440 bytes at 256 agents, 140 MiB for 256 sessions. A real
@@ -173,6 +181,17 @@ class Settings:
             if not (finite and (value >= low if inclusive else value > low)):  # NaN fails both comparisons
                 kind = "a finite number " if kinds[name] is float else ""
                 raise SettingError(name, value, f"{kind}{'at least' if inclusive else 'above'} {low}")
+        if 0 < self.max_body_bytes_in_flight < self.max_body_bytes:  # a body of the size limit would never be read
+            raise SettingError("max_body_bytes_in_flight", self.max_body_bytes_in_flight,
+                               f"0 (the default budget) or at least max_body_bytes ({self.max_body_bytes}): a body of "
+                               "the size limit must fit")
+
+    @property
+    def body_bytes_budget(self) -> int:
+        """The bytes the bodies of all requests in flight may hold together (``max_body_bytes_in_flight``; for 0,
+        :data:`DEFAULT_BODY_BYTES_IN_FLIGHT` or ``max_body_bytes`` if larger, so that raising the body limit alone
+        never leaves a budget below it)."""
+        return self.max_body_bytes_in_flight or max(DEFAULT_BODY_BYTES_IN_FLIGHT, self.max_body_bytes)
 
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
@@ -258,14 +277,23 @@ async def _send_json(send, status: int, payload: dict, headers: list | None = No
 
 
 class BodyLimitMiddleware:
-    """Pure ASGI: the body size limit, by Content-Length (a 413, or a 400 for a bad one) and by the streamed size.
+    """Pure ASGI: the body size limit, by Content-Length (a 413, or a 400 for a bad one) and by the streamed size,
+    and the ``budget`` of bytes that the bodies of all requests in flight may hold together.
+
+    A request's body is charged to the budget once the app starts reading it (a route that answers from its path
+    alone, or a request without a body, costs nothing): its Content-Length at once, or a chunked body as it streams
+    in; past the budget, a 503 ``upload_memory_full`` before the rest is read. Its bytes are given back once the
+    request has been answered: the body is held until then (queued, featurized, a form's files read from it), so
+    the per-upload bounds alone (``max_uploads`` bodies of ``max_body_bytes`` before the queue, and those queued
+    and in a batch) let the bodies reach hundreds of MB.
 
     Inside the API key's middleware: a client without the key gets its 401 before any of its body is read or
     its Content-Length judged (a 9 MB body from anyone once got a 413, the server's limit told to a stranger)."""
 
-    def __init__(self, app, max_body_bytes: int):
+    def __init__(self, app, max_body_bytes: int, budget: ByteBudget | None = None):
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.budget = budget
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
@@ -277,14 +305,20 @@ class BodyLimitMiddleware:
             detail = f"request body exceeds the limit of {limit} bytes" if code == 413 else "bad Content-Length"
             return await _send_json(send, code, {"detail": detail})
         received, started = 0, False
+        declared = int(length) if length is not None else 0
+        account = self.budget.account() if self.budget is not None else None
 
         async def limited_receive():
             nonlocal received
+            if account is not None:
+                account.grow_to(declared)  # the whole declared body, before any of it is read
             message = await receive()
             if message["type"] == "http.request":
                 received += len(message.get("body", b""))
                 if received > limit:
                     raise _BodyTooLarge(limit)
+                if account is not None:
+                    account.grow_to(received)  # a chunked body, as it streams in
             return message
 
         async def send_watched(message):
@@ -298,6 +332,13 @@ class BodyLimitMiddleware:
             if started:
                 raise
             await _send_json(send, 413, {"detail": error.detail})
+        except Rejected as error:  # the budget's, where no handler of the app answered it
+            if started:
+                raise
+            await error.response()(scope, receive, send)
+        finally:
+            if account is not None:
+                account.release()
 
 
 class ServiceMiddleware:
@@ -317,19 +358,32 @@ class ServiceMiddleware:
         started = time.perf_counter()
         request_id = uuid.uuid4().hex[:16]
         scope.setdefault("state", {}).update(request_id=request_id, arrived=time.monotonic())
-        status = {"code": 500}
+        # The request as it came, for its route's label: routing a mount (the viewer's /static) moves the scope's
+        # root_path past the mount's prefix, and matched against that scope, /static/viewer.js was "unmatched" and
+        # /static/ was counted as the viewer's page, "/".
+        arrival = dict(scope)
+        status = {"code": 500, "started": False}
         id_header = (b"x-request-id", request_id.encode())
         if self.metrics is not None:
             self.metrics.in_flight.inc()
 
         async def send_wrapper(message):
             if message["type"] == "http.response.start":
-                status["code"] = message["status"]
+                status["code"], status["started"] = message["status"], True
                 message = {**message, "headers": [*message.get("headers", []), id_header]}
             await send(message)
 
         try:
             await self.app(scope, receive, send_wrapper)
+        except Exception as error:
+            # A fault of the server's: a JSON 500 with the request's id, as every other error (Starlette's own was
+            # text/plain without X-Request-ID, so the client had nothing to quote), and what failed in the request's
+            # log line. Raised on, so that uvicorn logs the traceback.
+            scope["state"].setdefault("log", {})["error"] = f"{type(error).__name__}: {error}"[:1000]
+            if not status["started"]:
+                await _send_json(send_wrapper, 500, {"detail": f"internal server error (request {request_id}: the "
+                                                               "server's log has what failed)"})
+            raise
         finally:
             record = {
                 "event": "request",
@@ -346,7 +400,7 @@ class ServiceMiddleware:
             log.info(json.dumps(record))
             if self.metrics is not None:
                 self.metrics.in_flight.dec()
-                route = getattr(scope.get("route") or _route_of(scope, self.routes), "path", "unmatched")
+                route = getattr(scope.get("route") or _route_of(arrival, self.routes), "path", "unmatched")
                 self.metrics.requests.labels(route, str(status["code"])).inc()
 
 
@@ -497,7 +551,8 @@ def _ego_plan_field(raw: str | None) -> list | None:
 
     Parsed on the event loop, before the request is queued, so it is held to :data:`MAX_EGO_PLAN_CHARS` first: an
     8 MB field once held every other request and probe for about half a second."""
-    if raw is None or not raw.strip():
+    raw = without_bom(raw or "")  # JSON text, read as a JSON body is
+    if not raw.strip():
         return None
     if len(raw) > MAX_EGO_PLAN_CHARS:
         raise RequestError(("body", "ego_plan"), f"{len(raw)} characters; at most {MAX_EGO_PLAN_CHARS} (a plan of "
@@ -593,7 +648,9 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
         # A model trained without maps (use_map false) had scenes without polylines: the extractor gets no map.
-        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes if inputs.use_map else EMPTY_MAP_JSON)
+        # The map's JSON as a JSON body is read: after a byte-order mark too (the extractor's parser refuses one).
+        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(without_bom(map_bytes) if inputs.use_map
+                                                                      else EMPTY_MAP_JSON)
         scene = extract_scenario(
             folder,
             num_history_steps=inputs.num_history_steps,
@@ -639,8 +696,8 @@ def _responses(*statuses: int) -> dict:
         413: "request body over the size limit",
         415: "a compressed body (Content-Encoding other than identity); send it uncompressed",
         422: "invalid input; each problem names its field",
-        503: "not admitted now (too many uploads, queue full, queue timeout, shutting down, too many sessions, "
-             "session memory full); "
+        503: "not admitted now (too many uploads, upload memory full, queue full, queue timeout, shutting down, "
+             "too many sessions, session memory full); "
              "see Retry-After",
     }
     return {
@@ -713,6 +770,8 @@ def create_app(
     uploads = Gate(settings.max_uploads, Reason.TOO_MANY_UPLOADS,
                    f"{settings.max_uploads} requests are sending their bodies, the most this server receives at once",
                    on_reject=metrics.reject)
+    body_budget = ByteBudget(settings.body_bytes_budget, Reason.UPLOAD_MEMORY_FULL, on_reject=metrics.reject)
+    metrics.body_bytes.set_function(lambda: body_budget.nbytes)
     metrics.queue_depth.set_function(lambda: batcher.queue_depth)
     metrics.sessions_open.set_function(lambda: len(sessions))
     metrics.session_bytes.set_function(lambda: sessions.nbytes)
@@ -770,7 +829,8 @@ def create_app(
     app.state.metrics = metrics
     # The last added is the outermost: ids and logs, then the API key, then the body's limit (no body is read,
     # nor its length judged, for a client without the key).
-    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes)
+    app.state.body_budget = body_budget
+    app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, budget=body_budget)
     if api_key:
         app.add_middleware(ApiKeyMiddleware, api_key=api_key)
     app.add_middleware(ServiceMiddleware, metrics=metrics,
@@ -826,7 +886,8 @@ def create_app(
 
     @app.get("/metrics", responses=_responses(*_COMMON), response_class=PlainTextResponse)
     def prometheus_metrics():
-        """Prometheus text: requests, stage latencies, in flight, queue depth, rejections, batch sizes, sessions."""
+        """Prometheus text: requests, stage latencies, in flight, the bytes of their bodies, queue depth, rejections,
+        batch sizes, sessions."""
         return Response(metrics.render(), media_type=metrics.content_type)
 
     @app.get("/v1/model", responses=_responses(*_COMMON))
@@ -1105,10 +1166,12 @@ def _check_window_near_ego(window) -> None:
 def _av2_session_map(av2_map: dict) -> SessionCreate:
     """An AV2 map JSON object as a session's lanes (their boundaries) and crosswalks (their edges); a 422 locating
     each bad value in the AV2 map (e.g. ``av2_map.lane_segments.<id>.left_lane_boundary.3.x``)."""
-    from serve.client import av2_map_lanes
+    from serve.client import MapEntryError, av2_map_lanes
 
     try:
         lanes, crosswalks = av2_map_lanes(av2_map)
+    except MapEntryError as error:
+        raise RequestError(("body", "av2_map", *error.loc), f"not an AV2 map entry: {error.problem}") from error
     except (KeyError, TypeError, ValueError, AttributeError) as error:
         raise RequestError(("body", "av2_map"), f"not an AV2 map: {type(error).__name__}: {error}") from error
     try:

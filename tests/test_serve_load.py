@@ -249,6 +249,74 @@ def test_a_stalled_body_holds_an_upload_place_for_the_body_timeout_and_no_place_
     assert app.state.batcher.queue_depth == 0 and len(app.state.uploads) == 0
 
 
+def test_the_bodies_in_flight_are_held_to_a_byte_budget(export_artifacts):
+    """The bodies of all requests in flight hold at most ``max_body_bytes_in_flight`` bytes together: a request whose
+    Content-Length (or a chunked body's first bytes) would pass it gets 503 ``upload_memory_full`` with Retry-After
+    and ``Connection: close`` at once, counted by reason; its bytes are given back once a request ends. Before, the
+    per-upload bounds let 32 uploads of 8 MiB and the queue's bodies (about 384 MiB) be held at once. A request
+    that never reads its body (a frame to an unknown session, answered from its path) costs nothing."""
+    budget, declared = 300_000, 150_000
+    settings = Settings(warmup=False, featurize_processes=0, max_body_bytes=200_000,
+                        max_body_bytes_in_flight=budget, body_timeout_s=0.5)
+    app = create_app(export_artifacts, settings, api_key="")
+    body = json.dumps(make_request(num_agents=2, horizon_s=1.0)).encode()
+    json_type = {"content-type": "application/json"}
+
+    async def stalled():
+        yield body[:10]
+        await asyncio.Event().wait()  # the rest never comes
+
+    async def chunked():
+        yield body[:1000]
+        yield body[1000:]
+
+    async def run():
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test", timeout=10) as http:
+            declaring = {**json_type, "content-length": str(declared)}
+            holders = [asyncio.create_task(http.post("/v1/forecast", content=stalled(), headers=declaring))
+                       for _ in range(2)]
+            await asyncio.sleep(0.1)
+            held = app.state.body_budget.nbytes
+            over = await http.post("/v1/forecast", content=body, headers=json_type)
+            over_chunked = await http.post("/v1/forecast", content=chunked(), headers=json_type)
+            from_path = await http.post("/v1/sessions/unknown/observe", content=stalled(), headers=declaring)
+            timed_out = await asyncio.gather(*holders)
+            after = await http.post("/v1/forecast", content=body, headers=json_type)
+            scrape = (await http.get("/metrics")).text
+        return held, over, over_chunked, from_path, timed_out, after, scrape
+
+    with TestClient(app):  # the app's lifespan
+        held, over, over_chunked, from_path, timed_out, after, scrape = asyncio.run(run())
+    assert held == 2 * declared  # each stalled body's whole Content-Length, not the 10 bytes that came
+    assert over.status_code == 503 and over.json() == {
+        "reason": "upload_memory_full", "detail": f"the request bodies in flight hold {held} bytes; this one's "
+                                                  f"{len(body)} more would pass the server's budget of {budget} bytes "
+                                                  "for them"}, over.text
+    assert over.headers["retry-after"] == "1" and over.headers["connection"] == "close"
+    assert over_chunked.status_code == 503 and "this one's 1000 more" in over_chunked.json()["detail"]
+    assert from_path.status_code == 404, from_path.text
+    assert [r.status_code for r in timed_out] == [408, 408]
+    assert after.status_code == 200, after.text  # the stalled bodies' bytes were given back
+    assert sample(scrape, "vrd_rejections_total", reason="upload_memory_full") == 2
+    assert sample(scrape, "vrd_body_bytes_in_flight") == 0 and app.state.body_budget.nbytes == 0
+
+
+def test_the_body_budget_must_hold_one_body_of_the_size_limit():
+    """A budget under the body size limit would refuse every body of the limit's size: refused when set. The default
+    (0) is 64 MiB, or the body limit if larger, so that raising ``--max-body-bytes`` alone never refuses to start."""
+    from serve.app import SettingError
+
+    with pytest.raises(SettingError, match=r"^max_body_bytes_in_flight is 999; it must be 0 \(the default budget\) "
+                                           r"or at least max_body_bytes \(1000\): a body of the size limit must fit$"):
+        Settings(max_body_bytes=1000, max_body_bytes_in_flight=999)
+    assert Settings(max_body_bytes=1000, max_body_bytes_in_flight=1000).body_bytes_budget == 1000
+    assert Settings().body_bytes_budget == 64 * 2**20
+    assert Settings.from_env({"VRD_MAX_BODY_BYTES": str(100 * 2**20)}).body_bytes_budget == 100 * 2**20
+    with pytest.raises(ValueError, match=r"^\$VRD_MAX_BODY_BYTES_IN_FLIGHT is '10'; it must be 0 \(the default"):
+        Settings.from_env({"VRD_MAX_BODY_BYTES_IN_FLIGHT": "10"})
+
+
 _MULTIPART = b"multipart/form-data; boundary=b0undary"
 _UPLOAD = (b'--b0undary\r\nContent-Disposition: form-data; name="scenario"; filename="scenario_x.parquet"\r\n\r\n'
            + b"PAR1" * 25_000)
@@ -451,10 +519,42 @@ def test_probes_and_metrics(client):
         lifecycle.draining = False
 
 
+def test_a_fault_of_the_server_is_a_json_500_with_the_request_id(export_artifacts, monkeypatch):
+    """An unexpected exception (a bug) is answered with a JSON 500 whose detail and ``X-Request-ID`` give the
+    request's id, and the request's log line says what failed: it was Starlette's text/plain "Internal Server
+    Error" without the id, so the client had nothing to quote to find the traceback."""
+    import logging
+
+    app = create_app(export_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")
+    lines = []
+    handler = logging.Handler()
+    handler.emit = lambda record: lines.append(record.getMessage())
+    logging.getLogger("serve").addHandler(handler)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("a bug")
+
+    try:
+        with TestClient(app, raise_server_exceptions=False) as local:
+            monkeypatch.setattr(app.state.sessions, "create", broken)
+            response = local.post("/v1/sessions", json={"lanes": [{"centerline": [[0, 0], [1, 0]]}]})
+            scrape = local.get("/metrics").text
+    finally:
+        logging.getLogger("serve").removeHandler(handler)
+    request_id = response.headers["x-request-id"]
+    assert response.status_code == 500 and response.headers["content-type"] == "application/json"
+    assert response.json() == {"detail": f"internal server error (request {request_id}: the server's log has what "
+                                         "failed)"}
+    record = next(json.loads(line) for line in lines if request_id in line)
+    assert (record["status"], record["error"]) == (500, "RuntimeError: a bug")
+    assert sample(scrape, "vrd_requests_total", route="/v1/sessions", status="500") == 1
+
+
 def test_requests_answered_before_routing_are_counted_under_their_route(export_artifacts):
     """``vrd_requests_total`` counts each request under its route template, also those the middleware answers before
     routing (a 413 by Content-Length, a bad Content-Length's 400, the API key's 401); they were all ``unmatched``,
-    so a dashboard could not tell which route was refused. A path no route serves stays ``unmatched``."""
+    so a dashboard could not tell which route was refused. A path no route serves stays ``unmatched``, and the
+    viewer's files count under their mount, ``/static``."""
     app = create_app(export_artifacts, Settings(warmup=False, featurize_processes=0, max_body_bytes=1000),
                      api_key="k")
     key = {"Authorization": "Bearer k"}
@@ -466,13 +566,17 @@ def test_requests_answered_before_routing_are_counted_under_their_route(export_a
             client.get("/v1/model"),  # 401
             client.get("/v1/model"),  # 401
             client.get("/no/such/path", headers=key),  # 404
+            client.get("/static/viewer.js"),  # the viewer's files: once "unmatched"
+            client.get("/static/no-such-file.js"),  # 404
+            client.get("/static/", follow_redirects=False),  # 404: once counted as the viewer's page, "/"
         ]
         scrape = client.get("/metrics", headers=key).text
-    assert [r.status_code for r in sent] == [413, 413, 400, 401, 401, 404]
+    assert [r.status_code for r in sent] == [413, 413, 400, 401, 401, 404, 200, 404, 404]
     counted = {(s.labels["route"], s.labels["status"]): s.value for family in text_string_to_metric_families(scrape)
                for s in family.samples if s.name == "vrd_requests_total"}
     assert counted == {("/v1/forecast", "413"): 1, ("/v1/sessions/{session_id}/observe", "413"): 1,
-                       ("/v1/forecast", "400"): 1, ("/v1/model", "401"): 2, ("unmatched", "404"): 1}
+                       ("/v1/forecast", "400"): 1, ("/v1/model", "401"): 2, ("unmatched", "404"): 1,
+                       ("/static", "200"): 1, ("/static", "404"): 2}
     app.state.batcher.close(5)
 
 
@@ -628,14 +732,20 @@ def test_serve_binds_locally_by_default_and_warns_when_bound_elsewhere(monkeypat
     ]
 
 
-def test_a_shutdown_delay_with_several_workers_is_refused(tmp_path, capsys):
-    """uvicorn's supervisor stops its workers at SIGTERM at once: --shutdown-delay-s was silently ignored there."""
+@pytest.mark.parametrize("workers", ["2", "0"])
+def test_several_workers_are_refused_in_one_line(workers, tmp_path, capsys):
+    """uvicorn's workers share one port and each holds its own sessions, metrics and limits: with ``--workers 2`` a
+    session's frames got 404 from the other worker (1 of 6 frames in a run), each scrape of /metrics gave one
+    worker's counts, and at SIGTERM a stalled upload held the exit for the whole body timeout (10 s, then a 408)
+    where one worker answers it 503 at once. Refused before anything loads, saying what to do instead."""
     from serve.__main__ import main
 
     with pytest.raises(SystemExit) as stopped:
-        main(["--artifacts", str(tmp_path), "--workers", "2", "--shutdown-delay-s", "5"])
+        main(["--artifacts", str(tmp_path / "unread"), "--workers", workers])
     assert stopped.value.code == 2
-    assert "--shutdown-delay-s works with one worker only (--workers 1)" in capsys.readouterr().err
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"vrd serve: error: --workers is {workers}; it must be 1: a worker's sessions, metrics and limits are its own "
+        "and uvicorn's workers share one port, so run one vrd serve per port behind the load balancer")
 
 
 def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, capsys):
@@ -663,8 +773,11 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
     (["--max-agents", "0"], "--max-agents is 0; it must be at least 1"),
     (["--max-uploads", "0"], "--max-uploads is 0; it must be at least 1"),
     (["--body-timeout-s", "0"], "--body-timeout-s is 0.0; it must be a finite number above 0"),
-    (["--workers", "0"], "--workers is 0; it must be at least 1"),
+    (["--max-body-bytes", "2000", "--max-body-bytes-in-flight", "1000"],
+     "--max-body-bytes-in-flight is 1000; it must be 0 (the default budget) or at least max_body_bytes (2000): a "
+     "body of the size limit must fit"),
     (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
+    (["--keep-alive-s", "0"], "--keep-alive-s is 0.0; it must be a finite number above 0"),
 ], ids=lambda v: v[0] if isinstance(v, list) else "")
 def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tmp_path, capsys):
     """Once a traceback (a batch size or featurizing threads of 0: the server failed half-built), or a server that
@@ -701,14 +814,9 @@ def test_vrd_serve_keeps_the_environments_settings_that_have_no_flag(monkeypatch
     assert (settings.inter_op_threads, settings.warmup, settings.max_agents, settings.max_queue) == (3, False, 12, 5)
 
 
-@pytest.mark.parametrize("workers", ["1", "2"])
-def test_the_drain_timeout_reaches_uvicorn_rounded_up(workers, monkeypatch, tmp_path):
+def test_the_drain_timeout_reaches_uvicorn_rounded_up(monkeypatch, tmp_path):
     """uvicorn cancels the requests still running after ``timeout_graceful_shutdown`` (whole seconds). With
     ``--workers N`` it was int(--drain-timeout-s): 0.5 s gave 0, which cancelled admitted requests at SIGTERM at once."""
-    import os
-
-    import uvicorn
-
     import serve.app
     import serve.lifecycle
     from serve.__main__ import main
@@ -726,14 +834,39 @@ def test_the_drain_timeout_reaches_uvicorn_rounded_up(workers, monkeypatch, tmp_
         def run(self):
             pass
 
-    monkeypatch.setattr(os, "environ", dict(os.environ))  # the workers' settings go to the environment
-    monkeypatch.setattr(serve.app, "load_runtime", lambda *args: None)
     monkeypatch.setattr(serve.app, "create_app", lambda *args, **kwargs: App())
     monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
-    monkeypatch.setattr(uvicorn, "run", lambda *args, **kwargs: given.update(kwargs))
     for drain, expected in (("0.5", 1), ("2.5", 3), ("0", 1)):
-        main(["--artifacts", str(tmp_path), "--workers", workers, "--drain-timeout-s", drain])
+        main(["--artifacts", str(tmp_path), "--drain-timeout-s", drain])
         assert given["timeout_graceful_shutdown"] == expected, drain
+
+
+def test_the_keep_alive_timeout_reaches_uvicorn(monkeypatch, tmp_path):
+    """Behind a load balancer, the server's idle keep-alive must outlast the balancer's (60 s on AWS's ALB), or the
+    balancer sends a request on a connection the server is closing and answers it 502: uvicorn's fixed 5 s could not
+    be raised. The default stays uvicorn's."""
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    given = []
+
+    class App:
+        class state:
+            lifecycle = None
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            given.append(config.timeout_keep_alive)
+
+        def run(self):
+            pass
+
+    monkeypatch.setattr(serve.app, "create_app", lambda *args, **kwargs: App())
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    main(["--artifacts", str(tmp_path), "--keep-alive-s", "75"])
+    main(["--artifacts", str(tmp_path)])
+    assert given == [75.0, 5.0]
 
 
 def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
@@ -741,13 +874,12 @@ def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
         Settings.from_env({"VRD_MAX_QUEUE": "0"})
 
 
-@pytest.mark.parametrize("workers", ["1", "2"])
-def test_a_session_budget_under_one_window_is_refused_at_start_up(workers, export_artifacts, capsys):
+def test_a_session_budget_under_one_window_is_refused_at_start_up(export_artifacts, capsys):
     """No session could ever open: each was a 422 blaming its map, however small."""
     from serve.__main__ import main
 
     with pytest.raises(SystemExit) as stopped:
-        main(["--artifacts", str(export_artifacts), "--workers", workers, "--max-agents", "10",
+        main(["--artifacts", str(export_artifacts), "--max-agents", "10",
               "--max-session-bytes", "1000"])
     assert stopped.value.code == 2
     window = 40 * 10 * (5 * 8 + 16)
