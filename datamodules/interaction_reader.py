@@ -118,7 +118,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     DataError
         Missing columns, unparsable values, NaNs, unknown classes, timestamps off the grid, duplicate or missing
         steps inside a track, a track whose rows are not contiguous (the official reader's rule); the message names
-        the file and the data row.
+        the file and the data row. A pedestrian file of its header alone is no error: it is read as no tracks.
     """
     path = Path(path)
     header = _header(path)
@@ -130,6 +130,10 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     types.update(frame_id=pa.int64(), timestamp_ms=pa.int64(), agent_type=pa.string(), track_id=pa.string())
     table = _read_csv(path, required + optional, types)
     if table.num_rows == 0:
+        if kind == "pedestrian":
+            # A recording in which nobody walked: its pedestrian file is its header alone (the file is optional, and
+            # a tool that writes one per recording writes it so); refused, the recording's vehicles were lost.
+            return _no_tracks()
         raise DataError(path, "no data rows")
     encoded = pc.dictionary_encode(table.column("track_id")).combine_chunks()
     dictionary = np.asarray(encoded.dictionary.to_pylist(), dtype=object)
@@ -221,6 +225,15 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     return out
 
 
+def _no_tracks() -> InteractionTracks:
+    """A file of no rows; its step is the notes' 100 ms, which :func:`merge_tracks` ignores (it has no rows)."""
+    floats, ints = np.zeros(0), np.zeros(0, dtype=np.int64)
+    return InteractionTracks(
+        case=ints, track=ints, step=ints, x=floats, y=floats, heading=floats, vx=floats, vy=floats, agent_type=ints,
+        is_car=np.zeros(0, dtype=bool), length=floats, width=floats, name=np.zeros(0, dtype=str), step_ms=100,
+    )  # fmt: skip
+
+
 def _step_ms(path: Path, timestamp: np.ndarray, new_track: np.ndarray) -> int:
     """The file's time step: the most common timestamp difference inside a track (100 ms in INTERACTION)."""
     diff = timestamp[1:] - timestamp[:-1]
@@ -233,7 +246,9 @@ def _step_ms(path: Path, timestamp: np.ndarray, new_track: np.ndarray) -> int:
 
 
 def merge_tracks(parts: list[InteractionTracks]) -> InteractionTracks:
-    """Concatenate the vehicle and pedestrian files of one recording (same step)."""
+    """Concatenate the vehicle and pedestrian files of one recording (same step); a file of no rows (a pedestrian
+    file of its header alone) has no step to agree with and is left out."""
+    parts = [p for p in parts if p.num_rows] or parts[:1]
     if len(parts) == 1:
         return parts[0]
     steps = {p.step_ms for p in parts}

@@ -1122,6 +1122,22 @@ def test_interaction_pedestrians_without_their_vehicle_file_are_not_left_out_sil
     assert scenes and all(f"{files.SCENARIO}_000" in s.scenario_id for s in scenes)
 
 
+def test_interaction_pedestrian_file_of_its_header_alone_is_a_recording_without_pedestrians(tmp_path):
+    """A pedestrian file that holds only its header (a recording in which nobody walked) was refused as "no data
+    rows": the recording is read as the same recording without a pedestrian file."""
+    without = files.write_interaction_recording(tmp_path / "without", duration_s=60.0)
+    (without / "recorded_trackfiles" / files.SCENARIO / "pedestrian_tracks_000.csv").unlink()
+    header_only = files.write_interaction_recording(tmp_path / "header_only", duration_s=60.0)
+    pedestrian = header_only / "recorded_trackfiles" / files.SCENARIO / "pedestrian_tracks_000.csv"
+    pedestrian.write_text(pedestrian.read_text().splitlines()[0] + "\n")
+    expected = _interaction_scenes(without, tmp_path / "c1")
+    got = _interaction_scenes(header_only, tmp_path / "c2")
+    assert expected and [s.scenario_id for s in got] == [s.scenario_id for s in expected]
+    for a, b in zip(got, expected):
+        assert list(a.track_ids) == list(b.track_ids) and not any(str(t).startswith("P") for t in a.track_ids)
+        np.testing.assert_array_equal(a.agent_history, b.agent_history)
+
+
 def test_interaction_timestamps_need_not_start_at_zero(tmp_path):
     """The notes leave timestamp_ms = 100 x frame_id unverified for real files. A recording whose clock starts
     50 s before zero lost every row before zero (and the time blocks were cut from the wrong span)."""
