@@ -345,7 +345,7 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
     tmeta = read_tracks_meta(meta_path, fmt)
     tracks = read_tracks(tracks_path, fmt)
     rows = check_against_meta(tracks_path, tracks, meta_path, tmeta)
-    check_track_count(rec_path, rec, meta_path, tmeta)
+    check_track_count(rec_path, rec, meta_path, tmeta, fmt)
     # Before the span: a wrong frameRate would make it name a row as corrupt.
     check_frame_rate(rec_path, rec, tracks_path, tracks)
     found = implausible_span(tracks.frame / rec.frame_rate)

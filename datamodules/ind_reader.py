@@ -46,8 +46,9 @@ TRACKS_COLUMNS = (
     "latAcceleration",
 )  # fmt: skip
 
-#: Optional recordingMeta values, parsed leniently (exiD's encoding of "no speed limit" is unverified).
-_OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit", "numTracks")
+#: Optional recordingMeta values, parsed leniently (exiD's encoding of "no speed limit" is unverified); the format's
+#: :attr:`~datamodules.levelx_formats.LevelXFormat.track_count_column` is read with them.
+_OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit")
 
 #: The frame rates a recording's ``frameRate`` may have (Hz). Every levelX recording is at 25 Hz (IND_FORMAT.md,
 #: LEVELX_FORMAT.md); the bounds are those of cameras filming traffic: below 1 fps a car moves tens of metres between
@@ -244,7 +245,7 @@ class RecordingMeta:
     ortho_px_to_meter: float = float("nan")
     duration: float = float("nan")
     speed_limit: float = float("nan")
-    #: ``numTracks`` (inD, rounD, exiD; highD has none): NaN where absent or not a number.
+    #: The format's track count (``numTracks``; highD's ``numVehicles``): NaN where absent or not a number.
     num_tracks: float = float("nan")
     #: highD: lane-marking y values (metres, in the file's downward y), upper and lower carriageway.
     upper_lane_markings: tuple[float, ...] = ()
@@ -566,7 +567,7 @@ def read_recording_meta(path: str | Path, fmt: LevelXFormat = IND) -> RecordingM
     _check_columns(path, header, required)
     markings = ("upperLaneMarkings", "lowerLaneMarkings") if fmt.lane_markings else ()
     numeric = tuple(c for c in required if c not in markings)
-    optional = tuple(c for c in _OPTIONAL_RECORDING_META if c in header)
+    optional = tuple(c for c in _OPTIONAL_RECORDING_META + (fmt.track_count_column,) if c in header)
     types = {c: pa.float64() for c in numeric}
     types.update({c: pa.string() for c in optional + markings})
     table = _read_csv(path, numeric + optional + markings, types)
@@ -601,7 +602,7 @@ def read_recording_meta(path: str | Path, fmt: LevelXFormat = IND) -> RecordingM
         ortho_px_to_meter=extra.get("orthoPxToMeter", float("nan")),
         duration=extra.get("duration", float("nan")),
         speed_limit=extra.get("speedLimit", float("nan")),
-        num_tracks=extra.get("numTracks", float("nan")),
+        num_tracks=extra.get(fmt.track_count_column, float("nan")),
         **lanes,
     )
 
@@ -806,12 +807,15 @@ def check_against_meta(tracks_path: Path, tracks: Tracks, meta_path: Path, meta:
     return rows
 
 
-def check_track_count(rec_path: Path, rec: RecordingMeta, meta_path: Path, meta: TracksMeta) -> None:
-    """A DataError naming ``meta_path`` where its number of tracks is not recordingMeta's ``numTracks``.
+def check_track_count(
+    rec_path: Path, rec: RecordingMeta, meta_path: Path, meta: TracksMeta, fmt: LevelXFormat = IND
+) -> None:
+    """A DataError naming ``meta_path`` where its number of tracks is not recordingMeta's track count
+    (``fmt.track_count_column``: ``numTracks``, highD's ``numVehicles``).
 
     A download cut at the same track in both the tracks file and tracksMeta (two partial files) passes
-    :func:`check_against_meta`, and lost those tracks without a word; ``numTracks`` is the one count written apart
-    from them. Nothing is checked where the file has no whole ``numTracks`` (highD; uniD's columns are unverified).
+    :func:`check_against_meta`, and lost those tracks without a word; the track count is the one count written apart
+    from them. Nothing is checked where the file has no whole number there (uniD's columns are unverified).
     """
     expected = rec.num_tracks
     if not np.isfinite(expected) or expected != round(expected):
@@ -819,9 +823,9 @@ def check_track_count(rec_path: Path, rec: RecordingMeta, meta_path: Path, meta:
     found = len(np.unique(meta.track_id))
     if found != int(expected):
         raise DataError(
-            meta_path, f"has {found} tracks, but {rec_path.name} says numTracks {int(expected)}: a cut or incomplete "
-            f"download (tracks and tracksMeta cut at the same track), or files of another recording? Download the "
-            f"recording again"
+            meta_path, f"has {found} tracks, but {rec_path.name} says {fmt.track_count_column} {int(expected)}: a "
+            f"cut or incomplete download (tracks and tracksMeta cut at the same track), or files of another "
+            f"recording? Download the recording again"
         )
 
 

@@ -36,6 +36,9 @@ class LevelXFormat:
     lane_markings : the map is recordingMeta's ``upperLaneMarkings``/``lowerLaneMarkings`` (highD).
     first_frame : the number of a recording's first frame in the format's notes (0; highD 1). A file whose frames
         start elsewhere (a recording cut from a longer flight) is renumbered to start there.
+    track_count_column : the recordingMeta column that counts the recording's tracks, checked against tracksMeta:
+        ``numTracks``; highD has none and counts them in ``numVehicles`` (its tracks are all Car or Truck; inD's
+        ``numVehicles`` leaves out the VRUs, so it is no track count there).
     """
 
     name: str
@@ -59,6 +62,7 @@ class LevelXFormat:
     map_file_pattern: str = "*.osm"
     lane_markings: bool = False
     first_frame: int = 0
+    track_count_column: str = "numTracks"
 
     @property
     def class_map(self) -> dict[str, AgentType]:
@@ -157,6 +161,7 @@ HIGHD = LevelXFormat(
     maps_dirs=(),
     lane_markings=True,
     first_frame=1,
+    track_count_column="numVehicles",
 )
 
 FORMATS: dict[str, LevelXFormat] = {f.name: f for f in (IND, ROUND, EXID, HIGHD)}

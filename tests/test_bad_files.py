@@ -294,6 +294,29 @@ def test_tracks_and_tracks_meta_cut_at_the_same_track_are_refused(copy_root):
     )
 
 
+def test_highd_tracks_and_tracks_meta_cut_at_the_same_track_are_refused(tmp_path):
+    """highD's recordingMeta has no numTracks: it counts its tracks (every one a Car or a Truck) in numVehicles,
+    which was not read, so both files cut before the same track were read without a word."""
+    import pandas as pd
+
+    from datamodules.ind_extractor import IndSettings, load_recording
+
+    root = files.write_highd(tmp_path / "highd", duration_s=30.0)
+    meta_path = _data(root, "01_tracksMeta.csv")
+    expected = int(pd.read_csv(_data(root, "01_recordingMeta.csv")).numVehicles[0])
+    assert expected == len(pd.read_csv(meta_path))
+    last = int(pd.read_csv(meta_path).id.max())
+    for name in ("01_tracks.csv", "01_tracksMeta.csv"):
+        table = pd.read_csv(_data(root, name))
+        table[table.id != last].to_csv(_data(root, name), index=False)
+    with pytest.raises(DataError) as info:
+        load_recording(_data(root, "01_tracks.csv"), IndSettings(maps_dir=str(root), dataset="highd"))
+    assert info.value.path == str(meta_path)
+    assert info.value.problem.startswith(
+        f"has {expected - 1} tracks, but 01_recordingMeta.csv says numVehicles {expected}: a cut or incomplete download"
+    )
+
+
 @pytest.mark.parametrize("value", [None, "", "n/a"])
 def test_recording_without_a_track_count_is_read(copy_root, value):
     """numTracks is absent from highD and unverified for uniD: a file without a number there is read as before."""
