@@ -83,19 +83,23 @@ MAX_RATE_STEPS = 100_000
 DURATION_SLACK_S = 1.0
 
 #: Rows at least this fast (m/s) have a direction of travel that their heading follows (forwards, or backwards when
-#: reversing): the heading-unit check (:func:`_check_heading_in_degrees`) looks at them alone, as a standing
-#: agent's velocity is its position noise.
+#: reversing): the heading-unit check (:func:`heading_unit`) looks at them alone, as a standing agent's velocity is
+#: its position noise.
 HEADING_CHECK_SPEED_MPS = 2.0
-#: Fewer such rows than this (two seconds of one agent at 25 Hz) tell no unit: the check is skipped.
-HEADING_CHECK_MIN_ROWS = 50
-#: A moving row's heading agrees with its velocity where they are at most this far apart (degrees).
+#: A row tells the unit only where its value read as degrees and read as radians point at least this far apart
+#: (degrees): below it, either reading is the other to within a tracker's heading noise. Traffic along +x is such a
+#: case for most rows (0.02 rad is 0.02 deg or 1.1 deg), but not for all: -0.07 rad (a car 4 deg to the right of +x)
+#: is -0.07 deg or -4 deg, and written as 6.21 rad (a 0..2 pi column) it is 6.2 deg.
+HEADING_READINGS_DIFFER_DEG = 2.0
+#: A reading agrees with a moving row's direction of travel where they are at most this far apart (degrees); a row
+#: that neither reading agrees with (a car reversing) says nothing about the unit.
 HEADING_AGREES_DEG = 20.0
-#: A heading column is taken to hold radians only where every value lies within +-2 pi, the values read as radians
-#: agree with the velocity on at least half the moving rows, and on this fraction of them more than read as degrees.
-#: Degrees of real tracks agree on nearly every moving row (a reversing agent does not, but is a minority), and
-#: within +-2 pi degrees (traffic all along +x) a row that agrees read as radians (57 times the value) agrees read as
-#: degrees too; a radian column read as degrees agrees only on the rows heading near +x.
-HEADING_RADIANS_MARGIN = 0.1
+#: Fewer telling rows than this (0.4 s of one agent at 25 Hz) cannot tell the unit.
+HEADING_MIN_VOTES = 10
+#: The share of the telling rows on which one reading must be the nearer to the direction of travel for it to win:
+#: on a closed-form scene it is every row; the rest is left to rows whose heading is off their velocity (sideslip, a
+#: tracker's smoothing) by more than the two readings differ.
+HEADING_MAJORITY = 0.8
 
 #: Location folders under ``maps/lanelets`` per inD ``locationId``, first match wins.
 DEFAULT_LOCATION_FOLDERS: dict[int, tuple[str, ...]] = IND.folders
@@ -687,8 +691,9 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
     Raises
     ------
     DataError
-        Missing columns, unparsable values, NaNs, duplicate frames or a gap in a track's frames; the message names
-        the file and the data row (as it is in the file).
+        Missing columns, unparsable values, NaNs, duplicate frames or a gap in a track's frames, a heading column
+        in radians or of a unit the tracks cannot tell (:func:`heading_unit`); the message names the file and the
+        data row (as it is in the file).
     """
     path = Path(path)
     tid = fmt.track_id_column
@@ -735,7 +740,7 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
         y, vy = -y, -vy
     if fmt.heading_column:
         heading = floats[fmt.heading_column]
-        _check_heading_in_degrees(path, fmt.heading_column, heading, vx, vy)
+        _check_heading_in_degrees(path, fmt.heading_column, heading, vx, vy, order)
     else:
         starts = np.flatnonzero(np.r_[True, track_id[1:] != track_id[:-1]])
         mean_vx = np.add.reduceat(vx, starts) / np.diff(np.r_[starts, len(vx)])
@@ -749,24 +754,103 @@ def _angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs((a - b + 180.0) % 360.0 - 180.0)
 
 
-def _check_heading_in_degrees(path: Path, column: str, heading: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> None:
-    """A DataError where ``column`` holds radians, not the format's degrees (a third-party re-export): read as
-    degrees, every agent pointed within 6.3 deg of +x, without a word. See :data:`HEADING_RADIANS_MARGIN`; a
-    recording with too few moving rows, or one whose agents all drive near +x (where both units agree), is read."""
-    moving = np.hypot(vx, vy) >= HEADING_CHECK_SPEED_MPS
-    num_moving = int(moving.sum())
-    if num_moving < HEADING_CHECK_MIN_ROWS or np.abs(heading).max() > 2.0 * np.pi + 1e-6:
+class HeadingUnit(NamedTuple):
+    """What a heading column's values and the velocity say about its unit (:func:`heading_unit`).
+
+    ``unit`` is ``degrees``, ``radians`` or ``ambiguous``; ``telling`` the rows (indices into the arrays given) that
+    are fast, whose two readings differ by :data:`HEADING_READINGS_DIFFER_DEG` and agree with the direction of
+    travel in at least one of them; ``radians_nearer`` which of them are nearer it read as radians; ``differing``
+    the rows, fast or not, whose two readings differ (the first one is the example an error names).
+    """
+
+    unit: str
+    telling: np.ndarray
+    radians_nearer: np.ndarray
+    differing: np.ndarray
+
+
+def heading_unit(heading: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> HeadingUnit:
+    """Which unit a ``heading`` column (counter-clockwise from +x) is in: read both ways, which reading points along
+    the velocity on the rows where the choice matters.
+
+    Degrees where a value lies beyond +-2 pi (no radian does), or where every row's two readings point within
+    :data:`HEADING_READINGS_DIFFER_DEG` of each other (the unit changes nothing there: all values near 0). Otherwise
+    each row faster than :data:`HEADING_CHECK_SPEED_MPS` on which the readings differ, and one of them agrees with
+    the direction of travel (:data:`HEADING_AGREES_DEG`), votes for the nearer; a unit wins with
+    :data:`HEADING_MAJORITY` of at least :data:`HEADING_MIN_VOTES` votes, and anything else is ``ambiguous``.
+    Counting rows, not comparing shares of rows within 20 degrees, is what tells a scene whose every vehicle drives
+    along +x: both readings agree within 20 degrees there, and only which is nearer tells them apart.
+    """
+    no_rows = np.zeros(0, dtype=np.int64)
+    if heading.size == 0 or np.abs(heading).max() > 2.0 * np.pi + 1e-6:
+        return HeadingUnit("degrees", no_rows, np.zeros(0, dtype=bool), no_rows)
+    as_radians = np.rad2deg(heading)
+    differ = _angle_between_deg(heading, as_radians) >= HEADING_READINGS_DIFFER_DEG
+    differing = np.flatnonzero(differ)
+    if not differing.size:
+        return HeadingUnit("degrees", no_rows, np.zeros(0, dtype=bool), differing)
+    direction = np.rad2deg(np.arctan2(vy, vx))
+    off_degrees = _angle_between_deg(heading, direction)
+    off_radians = _angle_between_deg(as_radians, direction)
+    fast = np.hypot(vx, vy) >= HEADING_CHECK_SPEED_MPS
+    telling = np.flatnonzero(differ & fast & (np.minimum(off_degrees, off_radians) <= HEADING_AGREES_DEG))
+    radians_nearer = off_radians[telling] < off_degrees[telling]
+    unit = "ambiguous"
+    if telling.size >= HEADING_MIN_VOTES:
+        share = float(radians_nearer.mean())
+        unit = "radians" if share >= HEADING_MAJORITY else "degrees" if share <= 1.0 - HEADING_MAJORITY else unit
+    return HeadingUnit(unit, telling, radians_nearer, differing)
+
+
+def _check_heading_in_degrees(
+    path: Path, column: str, heading: np.ndarray, vx: np.ndarray, vy: np.ndarray, order: np.ndarray | None = None
+) -> None:
+    """A DataError where ``column`` holds radians, not the format's degrees (a third-party re-export: read as
+    degrees, every agent pointed within 6.3 deg of +x, without a word), or where the tracks cannot tell which
+    (:func:`heading_unit`); it names an example row as it is in the file (``order``: the file row of each row)."""
+    found = heading_unit(heading, vx, vy)
+    if found.unit == "degrees":
         return
-    direction = np.rad2deg(np.arctan2(vy[moving], vx[moving]))
-    as_degrees = float(np.mean(_angle_between_deg(heading[moving], direction) <= HEADING_AGREES_DEG))
-    as_radians = float(np.mean(_angle_between_deg(np.rad2deg(heading[moving]), direction) <= HEADING_AGREES_DEG))
-    if as_radians >= 0.5 and as_radians - as_degrees >= HEADING_RADIANS_MARGIN:
-        raise DataError(
-            path, f"column {column!r} holds radians, not degrees: every value is within +-2 pi, and of the "
-            f"{num_moving} rows faster than {HEADING_CHECK_SPEED_MPS:g} m/s {as_degrees:.0%} point within "
-            f"{HEADING_AGREES_DEG:g} deg of the velocity's direction read as degrees, {as_radians:.0%} read as "
-            f"radians; convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+
+    def where(i: int) -> str:
+        row = int(i if order is None else order[i])
+        direction, speed = np.rad2deg(np.arctan2(vy[i], vx[i])), np.hypot(vx[i], vy[i])
+        motion = (
+            f"its velocity points to {direction:.1f} deg at {speed:.3g} m/s" if speed >= HEADING_CHECK_SPEED_MPS
+            else f"it moves at {speed:.3g} m/s, too slow to tell a direction of travel"
+        )  # fmt: skip
+        return (
+            f"row {row + 1} (line {row + 2}): {column} {heading[i]:g} is {heading[i]:g} deg read as degrees, "
+            f"{np.rad2deg(heading[i]):.1f} deg read as radians, and {motion}"
         )
+
+    fix = "convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+    votes, radians = int(found.telling.size), int(found.radians_nearer.sum())
+    intro = (
+        f"every value is within +-2 pi, and on {found.differing.size} rows the values read as degrees and as radians "
+        f"point {HEADING_READINGS_DIFFER_DEG:g} deg or more apart"
+    )
+    if found.unit == "radians":
+        example = int(found.telling[np.argmax(found.radians_nearer)])
+        raise DataError(
+            path, f"column {column!r} holds radians, not degrees: {intro}, and of the {votes} of them faster than "
+            f"{HEADING_CHECK_SPEED_MPS:g} m/s, {radians} point nearer their velocity's direction read as radians "
+            f"({where(example)}); {fix}"
+        )
+    if votes < HEADING_MIN_VOTES:
+        why = (
+            f"only {votes} of them move faster than {HEADING_CHECK_SPEED_MPS:g} m/s within "
+            f"{HEADING_AGREES_DEG:g} deg of either reading ({HEADING_MIN_VOTES} are needed)"
+        )
+    else:
+        why = (
+            f"of the {votes} of them faster than {HEADING_CHECK_SPEED_MPS:g} m/s, {radians} point nearer their "
+            f"velocity's direction read as radians and {votes - radians} read as degrees"
+        )
+    raise DataError(
+        path, f"column {column!r} may hold degrees or radians, and the tracks do not tell which: {intro} "
+        f"({where(int(found.differing[0]))}), but {why}; {fix}"
+    )
 
 
 def track_bounds(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

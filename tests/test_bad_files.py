@@ -328,6 +328,10 @@ def test_recording_without_a_track_count_is_read(copy_root, value):
     assert len(_load(copy_root).agent_type_per_track) == 4
 
 
+def _angle_deg(a, b):
+    return np.abs((np.asarray(a) - np.asarray(b) + 180.0) % 360.0 - 180.0)
+
+
 @pytest.mark.parametrize("wrap", ["0..2pi", "-pi..pi"])
 def test_heading_in_radians_is_refused(copy_root, wrap):
     """A third-party re-export with ``heading`` in radians was read as degrees: every agent pointed within 6.3 deg
@@ -337,18 +341,137 @@ def test_heading_in_radians_is_refused(copy_root, wrap):
     path = _data(copy_root, "00_tracks.csv")
     table = pd.read_csv(path)
     degrees = table.heading if wrap == "0..2pi" else (table.heading + 180.0) % 360.0 - 180.0
-    table.assign(heading=np.deg2rad(degrees)).to_csv(path, index=False)
-    moving = np.hypot(table.xVelocity, table.yVelocity) >= 2.0
-    direction = np.rad2deg(np.arctan2(table.yVelocity[moving], table.xVelocity[moving]))
-    off = np.abs((np.deg2rad(degrees[moving]) - direction + 180.0) % 360.0 - 180.0)  # the radians read as degrees
+    value = np.deg2rad(degrees.to_numpy())
+    table.assign(heading=value).to_csv(path, index=False)
+    vx, vy = table.xVelocity.to_numpy(), table.yVelocity.to_numpy()
+    differ = _angle_deg(value, degrees) >= 2.0  # the value read as degrees against the true heading
+    telling = differ & (np.hypot(vx, vy) >= 2.0)  # the truth is the direction of travel on every moving row here
+    first = int(np.argmax(telling))
     with pytest.raises(DataError) as info:
         read_tracks(path, ROUND)
     assert info.value.path == str(path)
     assert info.value.problem == (
-        f"column 'heading' holds radians, not degrees: every value is within +-2 pi, and of the {int(moving.sum())} "
-        f"rows faster than 2 m/s {np.mean(off <= 20.0):.0%} point within 20 deg of the velocity's direction read as "
-        f"degrees, 100% read as radians; convert the column to degrees (counter-clockwise from +x), as in the levelX "
-        f"download"
+        f"column 'heading' holds radians, not degrees: every value is within +-2 pi, and on {int(differ.sum())} rows "
+        f"the values read as degrees and as radians point 2 deg or more apart, and of the {int(telling.sum())} of "
+        f"them faster than 2 m/s, {int(telling.sum())} point nearer their velocity's direction read as radians "
+        f"(row {first + 1} (line {first + 2}): heading {value[first]:g} is {value[first]:g} deg read as degrees, "
+        f"{degrees[first]:.1f} deg read as radians, and its velocity points to "
+        f"{np.rad2deg(np.arctan2(vy[first], vx[first])):.1f} deg at {np.hypot(vx[first], vy[first]):.3g} m/s); "
+        f"convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+    )
+
+
+#: The closed-form scene: every car drives straight at 10 m/s, 4 s at 25 Hz, a few degrees off +x (degrees).
+ALONG_X_HEADINGS = (-4.0, -1.5, 1.5, 4.0)
+ALONG_X_FRAMES, ALONG_X_SPEED = 100, 10.0
+
+
+def _along_x_tracks(tmp_path: Path, written: list, speed: float = ALONG_X_SPEED) -> Path:
+    """rounD's ``00_tracks.csv`` of cars driving straight at ``ALONG_X_HEADINGS`` (deg), the heading column of car k
+    holding ``written[k]``; every column of the real files."""
+    import pandas as pd
+
+    from datamodules.ind_reader import TRACKS_COLUMNS
+
+    t = np.arange(ALONG_X_FRAMES) / 25.0
+    parts = []
+    for tid, (theta, value) in enumerate(zip(ALONG_X_HEADINGS, written)):
+        c, s = np.cos(np.deg2rad(theta)), np.sin(np.deg2rad(theta))
+        part = pd.DataFrame({name: 0.0 for name in TRACKS_COLUMNS}, index=range(ALONG_X_FRAMES))
+        part = part.assign(recordingId=0, trackId=tid, frame=np.arange(ALONG_X_FRAMES), xCenter=10.0 + speed * c * t,
+                           yCenter=-50.0 - 5.0 * tid + speed * s * t, heading=value, width=1.9, length=4.6,
+                           xVelocity=speed * c, yVelocity=speed * s, lonVelocity=speed)  # fmt: skip
+        parts.append(part)
+    path = tmp_path / "data" / "00_tracks.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pd.concat(parts)[list(TRACKS_COLUMNS)].to_csv(path, index=False)
+    return path
+
+
+def _readings_differ_deg(theta_deg: float, wrap: str) -> float:
+    """How far apart theta's radians, written with ``wrap``, point read as degrees and as radians (closed form):
+    |theta| (1 - pi / 180), and 2 pi more for a negative theta written in 0..2 pi."""
+    return abs(theta_deg) * (1.0 - np.pi / 180.0) + (2.0 * np.pi if wrap == "0..2pi" and theta_deg < 0 else 0.0)
+
+
+def _as_radians(theta_deg: float, wrap: str) -> float:
+    value = np.deg2rad(theta_deg)
+    return value % (2.0 * np.pi) if wrap == "0..2pi" else value
+
+
+@pytest.mark.parametrize("wrap", ["0..2pi", "-pi..pi"])
+def test_heading_in_radians_of_traffic_along_x_is_refused(tmp_path, wrap):
+    """Every car driving along +x: read as degrees, a radian column points within 20 deg of the velocity as well as
+    read as radians, so the old rule (the share of rows within 20 deg) read it as degrees, each car up to 10 deg off
+    (-4 deg written as 6.21 rad was read as 6.21 deg). Which reading is nearer tells them apart."""
+    path = _along_x_tracks(tmp_path, [_as_radians(theta, wrap) for theta in ALONG_X_HEADINGS])
+    telling = [theta for theta in ALONG_X_HEADINGS if _readings_differ_deg(theta, wrap) >= 2.0]
+    rows = ALONG_X_FRAMES * len(telling)
+    assert rows == ALONG_X_FRAMES * (3 if wrap == "0..2pi" else 2)
+    value = _as_radians(ALONG_X_HEADINGS[0], wrap)
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'heading' holds radians, not degrees: every value is within +-2 pi, and on {rows} rows the values "
+        f"read as degrees and as radians point 2 deg or more apart, and of the {rows} of them faster than 2 m/s, "
+        f"{rows} point nearer their velocity's direction read as radians (row 1 (line 2): heading {value:g} is "
+        f"{value:g} deg read as degrees, {np.rad2deg(value):.1f} deg read as radians, and its velocity points to "
+        f"-4.0 deg at 10 m/s); convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+    )
+
+
+def test_heading_in_degrees_of_traffic_along_x_is_read(tmp_path):
+    """Degrees written in (-180, 180]: every value of traffic along +x is within +-2 pi, as radians are, and it is
+    read as it is (read as radians, 4 deg would point 229 deg off the velocity)."""
+    path = _along_x_tracks(tmp_path, list(ALONG_X_HEADINGS))
+    np.testing.assert_array_equal(read_tracks(path, ROUND).heading_deg, np.repeat(ALONG_X_HEADINGS, ALONG_X_FRAMES))
+
+
+def test_heading_whose_unit_changes_nothing_is_read(tmp_path):
+    """Radians of cars within 1 deg of +x: read as degrees they point less than 2 deg from the truth, within a
+    tracker's heading noise, so the unit cannot be told and does not matter: the file is read as it is."""
+    headings = [-1.0, -0.5, 0.5, 1.0]
+    path = _along_x_tracks(tmp_path, list(np.deg2rad(headings)))
+    tracks = read_tracks(path, ROUND)
+    np.testing.assert_array_equal(tracks.heading_deg, np.repeat(np.deg2rad(headings), ALONG_X_FRAMES))
+    assert _angle_deg(tracks.heading_deg, np.repeat(headings, ALONG_X_FRAMES)).max() < 2.0
+
+
+def test_heading_of_standing_agents_in_either_unit_is_refused_as_ambiguous(tmp_path):
+    """Values within +-2 pi whose readings differ, on agents that do not move: the velocity cannot tell the unit,
+    and degrees were read without a word."""
+    value = np.deg2rad(ALONG_X_HEADINGS[0])
+    path = _along_x_tracks(tmp_path, list(np.deg2rad(ALONG_X_HEADINGS)), speed=0.0)
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'heading' may hold degrees or radians, and the tracks do not tell which: every value is within "
+        f"+-2 pi, and on 200 rows the values read as degrees and as radians point 2 deg or more apart (row 1 (line "
+        f"2): heading {value:g} is {value:g} deg read as degrees, -4.0 deg read as radians, and it moves at 0 m/s, too "
+        f"slow to tell a direction of travel), but only 0 of them move faster than 2 m/s within 20 deg of either reading (10 are "
+        f"needed); convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+    )
+
+
+def test_heading_of_mixed_units_is_refused_as_ambiguous(tmp_path):
+    """Two cars written in radians and two in degrees (two re-exports joined): half the moving rows point along the
+    velocity read as radians, half read as degrees; the file was read as degrees without a word."""
+    written = [np.deg2rad(ALONG_X_HEADINGS[0]), ALONG_X_HEADINGS[1], ALONG_X_HEADINGS[2],
+               np.deg2rad(ALONG_X_HEADINGS[3])]  # fmt: skip
+    # -4 and 4 deg as radians differ by 3.9 deg read both ways; -1.5 and 1.5 as degrees by 84.4 deg.
+    assert _angle_deg(np.rad2deg(1.5), 1.5) >= 2.0 and _readings_differ_deg(4.0, "-pi..pi") >= 2.0
+    path = _along_x_tracks(tmp_path, written)
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.problem == (
+        f"column 'heading' may hold degrees or radians, and the tracks do not tell which: every value is within "
+        f"+-2 pi, and on 400 rows the values read as degrees and as radians point 2 deg or more apart (row 1 (line "
+        f"2): heading {written[0]:g} is {written[0]:g} deg read as degrees, -4.0 deg read as radians, and its "
+        f"velocity points to -4.0 deg at 10 m/s), but of the 400 of them faster than 2 m/s, 200 point nearer their "
+        f"velocity's direction read as radians and 200 read as degrees; convert the column to degrees "
+        f"(counter-clockwise from +x), as in the levelX download"
     )
 
 
