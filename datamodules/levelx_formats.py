@@ -83,6 +83,8 @@ IND = LevelXFormat(
         ("bicycle", AgentType.CYCLIST),
     ),
     ego_classes=("car", "truck_bus"),
+    # v1.0 has lanelets/ at the root, as rounD v1.0 (LEVELX_FORMAT.md); later releases maps/lanelets/<folder>/.
+    maps_dirs=("maps/lanelets", "lanelets"),
     # One release misspells "construction"; which location-1 recordings use the construction map is not in the
     # files, so the folder order is a setting of the DataModule.
     location_folders=(

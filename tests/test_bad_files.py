@@ -1527,6 +1527,26 @@ def test_map_added_where_the_search_looks_first_is_read(copy_root, tmp_path):
     _assert_same_scenes(_map_points(copy_root, tmp_path / "cache"), _map_points(copy_root, tmp_path / "fresh"))
 
 
+def test_ind_v1_0_map_at_the_root_is_found(tmp_path):
+    """inD v1.0 keeps its maps in ``lanelets/`` at the root, as rounD v1.0 does (LEVELX_FORMAT.md), but inD looked
+    in ``maps/lanelets`` alone: a v1.0 download was refused with "no maps folder"."""
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.ind_extractor import load_recording
+
+    def polylines(root: Path) -> list[np.ndarray]:
+        settings = InDDataModule(str(root), cache_dir=str(tmp_path / "cache")).settings  # the default maps_dir
+        return load_recording(_data(root, "00_tracks.csv"), settings).lanelet_map.polylines
+
+    v11 = files.write_levelx(tmp_path / "v1.1", "ind", duration_s=10.0)
+    v10 = tmp_path / "v1.0"
+    shutil.copytree(v11, v10)
+    (v10 / "maps" / "lanelets").rename(v10 / "lanelets")
+    (v10 / "maps").rmdir()
+    expected = polylines(v11)
+    assert expected
+    _assert_same_scenes(polylines(v10), expected)
+
+
 def test_truncated_scene_file_names_itself(tmp_path):
     from datamodules.scene import SceneArrays
 
