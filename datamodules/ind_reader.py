@@ -757,10 +757,11 @@ def _angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 class HeadingUnit(NamedTuple):
     """What a heading column's values and the velocity say about its unit (:func:`heading_unit`).
 
-    ``unit`` is ``degrees``, ``radians`` or ``ambiguous``; ``telling`` the rows (indices into the arrays given) that
-    are fast, whose two readings differ by :data:`HEADING_READINGS_DIFFER_DEG` and agree with the direction of
-    travel in at least one of them; ``radians_nearer`` which of them are nearer it read as radians; ``differing``
-    the rows, fast or not, whose two readings differ (the first one is the example an error names).
+    ``unit`` is ``degrees``, ``radians``, ``either`` (the two readings agree on every row: the unit changes nothing)
+    or ``ambiguous``; ``telling`` the rows (indices into the arrays given) that are fast, whose two readings differ
+    by :data:`HEADING_READINGS_DIFFER_DEG` and agree with the direction of travel in at least one of them;
+    ``radians_nearer`` which of them are nearer it read as radians; ``differing`` the rows, fast or not, whose two
+    readings differ (the first one is the example an error names).
     """
 
     unit: str
@@ -768,27 +769,28 @@ class HeadingUnit(NamedTuple):
     radians_nearer: np.ndarray
     differing: np.ndarray
 
+    @property
+    def degrees_nearer(self) -> int:
+        return int(self.telling.size - self.radians_nearer.sum())
+
 
 def heading_unit(heading: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> HeadingUnit:
-    """Which unit a ``heading`` column (counter-clockwise from +x) is in: read both ways, which reading points along
-    the velocity on the rows where the choice matters.
+    """Which unit a heading column (counter-clockwise from +x) is in: read both ways, which reading points along the
+    velocity on the rows where the choice matters.
 
-    Degrees where a value lies beyond +-2 pi (no radian does), or where every row's two readings point within
-    :data:`HEADING_READINGS_DIFFER_DEG` of each other (the unit changes nothing there: all values near 0). Otherwise
-    each row faster than :data:`HEADING_CHECK_SPEED_MPS` on which the readings differ, and one of them agrees with
-    the direction of travel (:data:`HEADING_AGREES_DEG`), votes for the nearer; a unit wins with
-    :data:`HEADING_MAJORITY` of at least :data:`HEADING_MIN_VOTES` votes, and anything else is ``ambiguous``.
-    Counting rows, not comparing shares of rows within 20 degrees, is what tells a scene whose every vehicle drives
-    along +x: both readings agree within 20 degrees there, and only which is nearer tells them apart.
+    ``either`` where every row's two readings point within :data:`HEADING_READINGS_DIFFER_DEG` of each other (all
+    values near 0). Otherwise each row faster than :data:`HEADING_CHECK_SPEED_MPS` on which the readings differ,
+    and one of them agrees with the direction of travel (:data:`HEADING_AGREES_DEG`), votes for the nearer; a unit
+    wins with :data:`HEADING_MAJORITY` of at least :data:`HEADING_MIN_VOTES` votes, and anything else is
+    ``ambiguous``. Counting rows, not comparing shares of rows within 20 degrees, is what tells a scene whose every
+    vehicle drives along +x: both readings agree within 20 degrees there, and only which is nearer tells them apart.
+    Angles are compared on the circle, so unwrapped radians (a yaw counted on past 2 pi) are told as radians.
     """
-    no_rows = np.zeros(0, dtype=np.int64)
-    if heading.size == 0 or np.abs(heading).max() > 2.0 * np.pi + 1e-6:
-        return HeadingUnit("degrees", no_rows, np.zeros(0, dtype=bool), no_rows)
     as_radians = np.rad2deg(heading)
     differ = _angle_between_deg(heading, as_radians) >= HEADING_READINGS_DIFFER_DEG
     differing = np.flatnonzero(differ)
     if not differing.size:
-        return HeadingUnit("degrees", no_rows, np.zeros(0, dtype=bool), differing)
+        return HeadingUnit("either", differing, np.zeros(0, dtype=bool), differing)
     direction = np.rad2deg(np.arctan2(vy, vx))
     off_degrees = _angle_between_deg(heading, direction)
     off_radians = _angle_between_deg(as_radians, direction)
@@ -802,54 +804,73 @@ def heading_unit(heading: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> Heading
     return HeadingUnit(unit, telling, radians_nearer, differing)
 
 
+def heading_example(column: str, heading: float, vx: float, vy: float, row: int) -> str:
+    """Where an error about a heading column's unit points: the file's data ``row`` (0-based), its value read both
+    ways and its direction of travel."""
+    direction, speed = np.rad2deg(np.arctan2(vy, vx)), np.hypot(vx, vy)
+    motion = (
+        f"its velocity points to {direction:.1f} deg at {speed:.3g} m/s" if speed >= HEADING_CHECK_SPEED_MPS
+        else f"it moves at {speed:.3g} m/s, too slow to tell a direction of travel"
+    )  # fmt: skip
+    return (
+        f"row {row + 1} (line {row + 2}): {column} {heading:g} is {heading:g} deg read as degrees, "
+        f"{np.rad2deg(heading):.1f} deg read as radians, and {motion}"
+    )
+
+
+def heading_votes(found: HeadingUnit, nearer: str) -> str:
+    """How the rows voted (:func:`heading_unit`), for an error: ``nearer`` is the unit named."""
+    count = int(found.radians_nearer.sum()) if nearer == "radians" else found.degrees_nearer
+    return (
+        f"on {found.differing.size} rows the values read as degrees and as radians point "
+        f"{HEADING_READINGS_DIFFER_DEG:g} deg or more apart, and of the {found.telling.size} of them faster than "
+        f"{HEADING_CHECK_SPEED_MPS:g} m/s, {count} point nearer their velocity's direction read as {nearer}"
+    )
+
+
+def heading_undecided(found: HeadingUnit) -> str:
+    """Why an ``ambiguous`` :func:`heading_unit` told no unit, for an error."""
+    votes = int(found.telling.size)
+    if votes < HEADING_MIN_VOTES:
+        return (
+            f"only {votes} of them move faster than {HEADING_CHECK_SPEED_MPS:g} m/s within "
+            f"{HEADING_AGREES_DEG:g} deg of either reading ({HEADING_MIN_VOTES} are needed)"
+        )
+    return (
+        f"of the {votes} of them faster than {HEADING_CHECK_SPEED_MPS:g} m/s, {int(found.radians_nearer.sum())} "
+        f"point nearer their velocity's direction read as radians and {found.degrees_nearer} read as degrees"
+    )
+
+
 def _check_heading_in_degrees(
     path: Path, column: str, heading: np.ndarray, vx: np.ndarray, vy: np.ndarray, order: np.ndarray | None = None
 ) -> None:
     """A DataError where ``column`` holds radians, not the format's degrees (a third-party re-export: read as
     degrees, every agent pointed within 6.3 deg of +x, without a word), or where the tracks cannot tell which
-    (:func:`heading_unit`); it names an example row as it is in the file (``order``: the file row of each row)."""
+    (:func:`heading_unit`); it names an example row as it is in the file (``order``: the file row of each row).
+    A value beyond +-2 pi is degrees (the levelX files count them in [0, 360)): nothing more is checked."""
+    if heading.size == 0 or np.abs(heading).max() > 2.0 * np.pi + 1e-6:
+        return
     found = heading_unit(heading, vx, vy)
-    if found.unit == "degrees":
+    if found.unit in ("degrees", "either"):
         return
 
     def where(i: int) -> str:
         row = int(i if order is None else order[i])
-        direction, speed = np.rad2deg(np.arctan2(vy[i], vx[i])), np.hypot(vx[i], vy[i])
-        motion = (
-            f"its velocity points to {direction:.1f} deg at {speed:.3g} m/s" if speed >= HEADING_CHECK_SPEED_MPS
-            else f"it moves at {speed:.3g} m/s, too slow to tell a direction of travel"
-        )  # fmt: skip
-        return (
-            f"row {row + 1} (line {row + 2}): {column} {heading[i]:g} is {heading[i]:g} deg read as degrees, "
-            f"{np.rad2deg(heading[i]):.1f} deg read as radians, and {motion}"
-        )
+        return heading_example(column, float(heading[i]), float(vx[i]), float(vy[i]), row)
 
     fix = "convert the column to degrees (counter-clockwise from +x), as in the levelX download"
-    votes, radians = int(found.telling.size), int(found.radians_nearer.sum())
-    intro = (
-        f"every value is within +-2 pi, and on {found.differing.size} rows the values read as degrees and as radians "
-        f"point {HEADING_READINGS_DIFFER_DEG:g} deg or more apart"
-    )
     if found.unit == "radians":
         example = int(found.telling[np.argmax(found.radians_nearer)])
         raise DataError(
-            path, f"column {column!r} holds radians, not degrees: {intro}, and of the {votes} of them faster than "
-            f"{HEADING_CHECK_SPEED_MPS:g} m/s, {radians} point nearer their velocity's direction read as radians "
-            f"({where(example)}); {fix}"
-        )
-    if votes < HEADING_MIN_VOTES:
-        why = (
-            f"only {votes} of them move faster than {HEADING_CHECK_SPEED_MPS:g} m/s within "
-            f"{HEADING_AGREES_DEG:g} deg of either reading ({HEADING_MIN_VOTES} are needed)"
-        )
-    else:
-        why = (
-            f"of the {votes} of them faster than {HEADING_CHECK_SPEED_MPS:g} m/s, {radians} point nearer their "
-            f"velocity's direction read as radians and {votes - radians} read as degrees"
+            path, f"column {column!r} holds radians, not degrees: every value is within +-2 pi, and "
+            f"{heading_votes(found, 'radians')} ({where(example)}); {fix}"
         )
     raise DataError(
-        path, f"column {column!r} may hold degrees or radians, and the tracks do not tell which: {intro} "
-        f"({where(int(found.differing[0]))}), but {why}; {fix}"
+        path, f"column {column!r} may hold degrees or radians, and the tracks do not tell which: every value is "
+        f"within +-2 pi, and on {found.differing.size} rows the values read as degrees and as radians point "
+        f"{HEADING_READINGS_DIFFER_DEG:g} deg or more apart ({where(int(found.differing[0]))}), but "
+        f"{heading_undecided(found)}; {fix}"
     )
 
 

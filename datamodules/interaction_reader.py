@@ -22,7 +22,17 @@ import pyarrow.compute as pc
 
 from datamodules.bounds import MAX_AGENT_SIZE_M, MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
 from datamodules.errors import DataError
-from datamodules.ind_reader import _check_columns, _header, _numeric, _read_csv
+from datamodules.ind_reader import (
+    HEADING_READINGS_DIFFER_DEG,
+    _check_columns,
+    _header,
+    _numeric,
+    _read_csv,
+    heading_example,
+    heading_undecided,
+    heading_unit,
+    heading_votes,
+)
 from datamodules.vocabulary import AgentType
 
 #: INTERACTION ``agent_type`` values. ``pedestrian/bicycle`` does not say which; it is read as a pedestrian (as
@@ -106,6 +116,36 @@ def _optional_floats(path: Path, table: pa.Table, name: str, required: np.ndarra
     return values
 
 
+def _check_psi_in_radians(path: Path, psi: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> None:
+    """A DataError where ``psi_rad`` holds degrees (a re-export): read as radians, a car at 90 deg pointed 116.6 deg
+    off (90 rad) without a word. The unit is told as levelX's heading is (:func:`~datamodules.ind_reader.heading_unit`,
+    on the rows that have a yaw); a value beyond +-2 pi is no proof, as a yaw may be counted on past 2 pi (the
+    notes give psi_rad's unit, not its range), but one that the tracks cannot tell as radians is refused."""
+    rows = np.flatnonzero(np.isfinite(psi))
+    if not rows.size:
+        return
+    found = heading_unit(psi[rows], vx[rows], vy[rows])
+    beyond = rows[np.abs(psi[rows]) > 2.0 * np.pi + 1e-6]
+
+    def where(row: int) -> str:
+        return heading_example("psi_rad", float(psi[row]), float(vx[row]), float(vy[row]), int(row))
+
+    fix = "convert the column to radians (counter-clockwise from +x), INTERACTION's unit of psi_rad"
+    if found.unit == "degrees":
+        example = int(rows[found.telling[np.argmin(found.radians_nearer)]])
+        raise DataError(
+            path, f"column 'psi_rad' holds degrees, not radians: {heading_votes(found, 'degrees')} "
+            f"({where(example)}); {fix}"
+        )
+    if found.unit == "ambiguous" and beyond.size:
+        raise DataError(
+            path, f"column 'psi_rad' may hold degrees: {beyond.size} values lie beyond +-2 pi "
+            f"({where(int(beyond[0]))}), and the tracks do not tell the unit: on {found.differing.size} rows the "
+            f"values read as degrees and as radians point {HEADING_READINGS_DIFFER_DEG:g} deg or more apart, but "
+            f"{heading_undecided(found)}; {fix}"
+        )
+
+
 def _flag(path: Path, table: pa.Table, name: str) -> np.ndarray:
     return _numeric(path, table, name, np.float64) != 0
 
@@ -154,6 +194,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
                                  "width": (width, MAX_AGENT_SIZE_M)})  # fmt: skip
     if found is not None:
         raise DataError(path, f"row {found.row + 1} (line {found.row + 2}): {found.problem}")
+    _check_psi_in_radians(path, psi, vx, vy)
     # Non-cars' yaw: the velocity's direction where the file gives none (as trajdata does).
     heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
 

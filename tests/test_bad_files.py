@@ -1284,6 +1284,39 @@ def test_interaction_pedestrian_file_of_its_header_alone_is_a_recording_without_
         np.testing.assert_array_equal(a.agent_history, b.agent_history)
 
 
+def test_interaction_psi_in_degrees_is_refused(tmp_path):
+    """A re-export with psi_rad in degrees was read as radians: a car at 90 deg pointed 90 rad (116.6 deg) off,
+    without a word. The hand-made file's yaw is counted on past 2 pi (unwrapped, up to 48 rad): radians beyond
+    +-2 pi are read as they are."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    assert table.psi_rad.abs().max() > 2.0 * np.pi
+    np.testing.assert_array_equal(read_interaction_csv(path).heading, table.psi_rad)
+    value = np.rad2deg(table.psi_rad.to_numpy())
+    table.assign(psi_rad=value).to_csv(path, index=False)
+    vx, vy = table.vx.to_numpy(), table.vy.to_numpy()
+    differ = _angle_deg(value, np.rad2deg(value)) >= 2.0
+    telling = differ & (np.hypot(vx, vy) >= 2.0)  # every moving row's psi is its direction of travel here
+    first = int(np.argmax(telling))
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'psi_rad' holds degrees, not radians: on {int(differ.sum())} rows the values read as degrees and as "
+        f"radians point 2 deg or more apart, and of the {int(telling.sum())} of them faster than 2 m/s, "
+        f"{int(telling.sum())} point nearer their velocity's direction read as degrees (row {first + 1} (line "
+        f"{first + 2}): psi_rad {value[first]:g} is {value[first]:g} deg read as degrees, "
+        f"{np.rad2deg(value[first]):.1f} deg read as radians, and its velocity points to "
+        f"{np.rad2deg(np.arctan2(vy[first], vx[first])):.1f} deg at {np.hypot(vx[first], vy[first]):.3g} m/s); "
+        f"convert the column to radians (counter-clockwise from +x), INTERACTION's unit of psi_rad"
+    )
+
+
 def test_interaction_timestamps_need_not_start_at_zero(tmp_path):
     """The notes leave timestamp_ms = 100 x frame_id unverified for real files. A recording whose clock starts
     50 s before zero lost every row before zero (and the time blocks were cut from the wrong span)."""
