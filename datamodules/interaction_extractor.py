@@ -244,7 +244,7 @@ def extract_cases(source: Source, settings: InteractionSettings) -> list[SceneAr
     path = Path(source.path)
     suffix = {"train": "_train", "val": "_val", "test": "_obs"}[source.split]
     scenario = path.stem[: -len(suffix)] if path.stem.endswith(suffix) else path.stem
-    tracks = read_interaction_csv(path, "case")
+    tracks = read_interaction_csv(path, "test" if source.split == "test" else "case")
     if tracks.step_ms != 100:
         raise DataError(path, f"cases must be at 10 Hz (100 ms, INTERACTION_FORMAT.md); this file steps {tracks.step_ms} ms")
     lanelet_map = load_map(settings, scenario)

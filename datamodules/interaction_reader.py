@@ -151,7 +151,9 @@ def _flag(path: Path, table: pa.Table, name: str) -> np.ndarray:
 
 
 def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int = 0) -> InteractionTracks:
-    """Read one INTERACTION CSV: ``kind`` is ``vehicle`` or ``pedestrian`` (layout A) or ``case`` (layout B).
+    """Read one INTERACTION CSV: ``kind`` is ``vehicle`` or ``pedestrian`` (layout A), ``case`` (layout B) or
+    ``test`` (layout B's test files, which must have ``track_to_predict`` and ``interesting_agent``: their cases
+    hold the observed frames alone, so the ego and the scored agents can come from nowhere else).
 
     Raises
     ------
@@ -162,10 +164,11 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     """
     path = Path(path)
     header = _header(path)
-    base = {"vehicle": VEHICLE_COLUMNS, "pedestrian": PEDESTRIAN_COLUMNS, "case": CASE_COLUMNS}[kind]
+    base = {"vehicle": VEHICLE_COLUMNS, "pedestrian": PEDESTRIAN_COLUMNS, "case": CASE_COLUMNS,
+            "test": CASE_COLUMNS + TEST_COLUMNS}[kind]  # fmt: skip
     required = tuple(c for c in base if c not in ("psi_rad", "length", "width"))
     _check_columns(path, header, required)
-    optional = tuple(c for c in ("psi_rad", "length", "width") + TEST_COLUMNS if c in header)
+    optional = tuple(c for c in ("psi_rad", "length", "width") + TEST_COLUMNS if c in header and c not in required)
     types = {c: pa.float64() for c in ("x", "y", "vx", "vy", "psi_rad", "length", "width", "case_id") + TEST_COLUMNS}
     types.update(frame_id=pa.int64(), timestamp_ms=pa.int64(), agent_type=pa.string(), track_id=pa.string())
     table = _read_csv(path, required + optional, types)
@@ -199,7 +202,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
 
     case = np.zeros(len(codes), dtype=np.int64)
-    if kind == "case":
+    if kind in ("case", "test"):
         case_f = _numeric(path, table, "case_id", np.float64)
         bad = case_f != np.round(case_f)
         if bad.any():

@@ -1397,6 +1397,22 @@ def test_interaction_cases_shorter_than_the_horizon(tmp_path, caplog):
     assert f"{path}: 1 of 6 cases span fewer than num_observed_frames + the horizon (10 + 30 frames)" in caplog.text
 
 
+@pytest.mark.parametrize("dropped", [["interesting_agent"], ["track_to_predict", "interesting_agent"]])
+def test_interaction_test_file_without_its_test_columns_names_them(tmp_path, dropped):
+    """A test file (10 observed frames) without track_to_predict or interesting_agent was read as a train file: its
+    cases were refused as "shorter than the horizon", which named neither the file's missing column nor the fix."""
+    import pandas as pd
+
+    root = files.write_interaction_cases(tmp_path / "cases", num_cases=2)
+    path = root / "test_multi-agent" / f"{files.SCENARIO}_obs.csv"
+    table = pd.read_csv(path).drop(columns=dropped)
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        _interaction_scenes(root, tmp_path / "c", split="test")
+    assert info.value.path == str(path)
+    assert info.value.problem == f"header (line 1) is missing column(s) {dropped}; found {list(table.columns)}"
+
+
 # --- the preprocessing cache ---------------------------------------------------------------------------------------
 
 def _marker(split_dir: Path) -> Path:
