@@ -488,7 +488,9 @@ def find_map_file(
     dirs = _as_dirs(maps_dir)
     existing = [d for d in dirs if d.is_dir()]
     if not existing:
-        raise DataError(dirs[0] if dirs else Path("."), f"no maps folder (looked for {[str(d) for d in dirs]})")
+        raise DataError(
+            dirs[0] if dirs else Path("."), f"no maps folder (looked for {[str(d) for d in dirs]}){_no_map_hint(dirs)}"
+        )
     for folder, found in _map_search(existing, location_id, location_folders, file_pattern):
         if found is not None:
             if folder not in existing:  # a location's folder; a maps folder holds every location's files
@@ -499,8 +501,20 @@ def find_map_file(
     n = int(location_id)
     raise DataError(
         existing[0], f"no map matching {file_pattern!r} for locationId {location_id} (looked in {list(candidates)}, "
-        f"'{n}_*' folders and files, and location{n}.osm)"
+        f"'{n}_*' folders and files, and location{n}.osm){_no_map_hint(dirs)}"
     )
+
+
+def _no_map_hint(dirs: list[Path]) -> str:
+    """What to do about a map not found, for its error: a download whose maps are OpenDRIVE alone (exiD v1.0-1.2's
+    ``maps/opendrive``; LEVELX_FORMAT.md) has none this reader reads, and a site may have no Lanelet2 map at all
+    (rounD's 2_thiergarten is unverified), so say so and how to read the recordings without one."""
+    opendrive = sorted({d.parent / "opendrive" for d in dirs if (d.parent / "opendrive").is_dir()})
+    note = (
+        f"; {opendrive[0]} holds OpenDRIVE maps, which are not read (exiD v1.x has no Lanelet2 map: a v2.x download "
+        f"has them)" if opendrive else ""
+    )
+    return f"{note}; or set use_map to false to read the recordings without a map"
 
 
 def map_search_paths(

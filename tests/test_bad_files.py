@@ -1596,6 +1596,30 @@ def test_ind_v1_0_map_at_the_root_is_found(tmp_path):
     _assert_same_scenes(polylines(v10), expected)
 
 
+def test_exid_download_of_opendrive_maps_alone_says_so(tmp_path):
+    """exiD v1.0-1.2 have OpenDRIVE maps alone (``maps/opendrive``, LEVELX_FORMAT.md): the error said "no maps
+    folder", as if the download had lost its maps, and named neither the cause nor how to read it without them."""
+    from datamodules.ind_extractor import IndSettings, load_recording
+    from datamodules.levelx_formats import EXID
+
+    root = files.write_levelx(tmp_path / "exid", "exid", duration_s=10.0)
+    shutil.rmtree(root / "maps" / "lanelet2")
+    (root / "maps" / "opendrive" / "0_cologne_butzweiler").mkdir(parents=True)
+    (root / "maps" / "opendrive" / "0_cologne_butzweiler" / "cologne_butzweiler.xodr").write_text("<OpenDRIVE/>\n")
+    dirs = [root / d for d in EXID.maps_dirs]
+    settings = IndSettings(maps_dir=tuple(str(d) for d in dirs), dataset="exid")
+    with pytest.raises(DataError) as info:
+        load_recording(_data(root, "00_tracks.csv"), settings)
+    assert info.value.path == str(dirs[0])
+    assert info.value.problem == (
+        f"no maps folder (looked for {[str(d) for d in dirs]}); {root / 'maps' / 'opendrive'} holds OpenDRIVE maps, "
+        f"which are not read (exiD v1.x has no Lanelet2 map: a v2.x download has them); or set use_map to false to "
+        f"read the recordings without a map"
+    )
+    settings = IndSettings(maps_dir=tuple(str(d) for d in dirs), dataset="exid", use_map=False)
+    assert load_recording(_data(root, "00_tracks.csv"), settings).lanelet_map is None
+
+
 def test_truncated_scene_file_names_itself(tmp_path):
     from datamodules.scene import SceneArrays
 
