@@ -24,10 +24,12 @@ from datamodules.bounds import MAX_AGENT_SIZE_M, MAX_COORDINATE_M, MAX_SPEED_MPS
 from datamodules.errors import DataError
 from datamodules.ind_reader import (
     HEADING_READINGS_DIFFER_DEG,
+    Tracks,
     _check_columns,
     _header,
     _numeric,
     _read_csv,
+    frame_rate_from_motion,
     heading_example,
     heading_undecided,
     heading_unit,
@@ -266,7 +268,29 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         to_predict=_flag(path, table, "track_to_predict") if "track_to_predict" in table.column_names else None,
         interesting=_flag(path, table, "interesting_agent") if "interesting_agent" in table.column_names else None,
     )  # fmt: skip
+    _check_step_against_motion(path, out)
     return out
+
+
+def _check_step_against_motion(path: Path, tracks: InteractionTracks) -> None:
+    """A DataError where the timestamps' step contradicts the tracks' motion (levelX's frame-rate check,
+    :func:`~datamodules.ind_reader.frame_rate_from_motion`): the step is read from the file (INTERACTION records at
+    100 ms), and one that is wrong (timestamps written at 40 ms for 10 Hz rows, say) made every speed, time and
+    horizon wrong by its factor, without a word. Nothing is checked where too few rows move."""
+    implied = frame_rate_from_motion(Tracks(
+        track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=tracks.heading, vx=tracks.vx,
+        vy=tracks.vy,
+    ))  # fmt: skip
+    if implied is None:
+        return
+    stated, tolerance = tracks.frame_rate, implied.tolerance
+    if not 1.0 / tolerance <= stated / implied.rate_hz <= tolerance:
+        raise DataError(
+            path, f"column 'timestamp_ms': its step of {tracks.step_ms} ms ({stated:g} Hz) disagrees with the "
+            f"positions, which move between rows as far as vx, vy say at {implied.rate_hz:.3g} Hz (measured on "
+            f"{implied.num_tracks} moving tracks, which allow a factor {tolerance:.3g}); INTERACTION records at "
+            f"10 Hz (100 ms): correct timestamp_ms, or, if it is right, vx and vy are not the positions' speed in m/s"
+        )
 
 
 def _no_tracks() -> InteractionTracks:

@@ -1317,6 +1317,33 @@ def test_interaction_psi_in_degrees_is_refused(tmp_path):
     )
 
 
+def test_interaction_step_that_the_motion_contradicts_is_refused(tmp_path):
+    """The step is read from the timestamps: rows at 10 Hz stamped every 40 ms were read as 25 Hz, every speed and
+    horizon 2.5 times off, without a word. The tracks' own rate (closed form): over 5 steps of 0.1 s a car on a
+    circle covers the chord 2 R sin(w 0.25 s) while its speeds sum to 5 v, i.e. sin(0.1) s a step; the straight
+    car is exact, and the median is the circles' (two tracks of three)."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    assert read_interaction_csv(path).step_ms == 100
+    table = pd.read_csv(path)
+    table.assign(timestamp_ms=table.frame_id * 40).to_csv(path, index=False)
+    w = files.SPEED_MPS / files.RADIUS_M
+    rate = 5 * files.SPEED_MPS / (2.0 * files.RADIUS_M * np.sin(w * 0.25))  # 1 / sin(0.1)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'timestamp_ms': its step of 40 ms (25 Hz) disagrees with the positions, which move between rows as "
+        f"far as vx, vy say at {rate:.3g} Hz (measured on 3 moving tracks, which allow a factor "
+        f"{1.05 + 0.2 / np.sqrt(3):.3g}); INTERACTION records at 10 Hz (100 ms): correct timestamp_ms, or, if it is "
+        f"right, vx and vy are not the positions' speed in m/s"
+    )
+
+
 def test_interaction_timestamps_need_not_start_at_zero(tmp_path):
     """The notes leave timestamp_ms = 100 x frame_id unverified for real files. A recording whose clock starts
     50 s before zero lost every row before zero (and the time blocks were cut from the wrong span)."""
