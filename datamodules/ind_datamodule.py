@@ -1,8 +1,8 @@
 """The inD DataModule: real inD downloads (or generated recordings in the same format) as :class:`SceneBatch`.
 
 Layout: ``data_root/data/XX_{tracks,tracksMeta,recordingMeta}.csv`` and ``data_root/maps/lanelets/<location folder>/
-*.osm`` (v1.0: ``data_root/lanelets/``). The reader, segmenter and settings are the levelX family's (:class:`datamodules.levelx_datamodule.
-LevelXDataModule`); inD is its :data:`datamodules.levelx_formats.IND` format.
+*.osm`` (v1.0: ``data_root/lanelets/``). The reader, segmenter and settings are the levelX family's
+(:class:`datamodules.levelx_datamodule.LevelXDataModule`); inD is its :data:`datamodules.levelx_formats.IND` format.
 """
 
 from __future__ import annotations

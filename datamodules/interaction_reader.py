@@ -119,8 +119,8 @@ def _optional_floats(path: Path, table: pa.Table, name: str, required: np.ndarra
 
 
 def _check_psi_in_radians(path: Path, psi: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> None:
-    """A DataError where ``psi_rad`` holds degrees (a re-export): read as radians, a car at 90 deg pointed 116.6 deg
-    off (90 rad) without a word. The unit is told as levelX's heading is (:func:`~datamodules.ind_reader.heading_unit`,
+    """A DataError where ``psi_rad`` holds degrees (a re-export): read as radians, a car heading 90 deg pointed to
+    116.6 deg (90 rad) without a word. The unit is told as levelX's heading is (:func:`~datamodules.ind_reader.heading_unit`,
     on the rows that have a yaw); a value beyond +-2 pi is no proof, as a yaw may be counted on past 2 pi (the
     notes give psi_rad's unit, not its range), but one that the tracks cannot tell as radians is refused."""
     rows = np.flatnonzero(np.isfinite(psi))
@@ -177,7 +177,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     if table.num_rows == 0:
         if kind == "pedestrian":
             # A recording in which nobody walked: its pedestrian file is its header alone (the file is optional, and
-            # a tool that writes one per recording writes it so); refused, the recording's vehicles were lost.
+            # a tool that writes one per recording writes it so). Refusing it lost the recording's vehicles.
             return _no_tracks()
         raise DataError(path, "no data rows")
     encoded = pc.dictionary_encode(table.column("track_id")).combine_chunks()
@@ -278,8 +278,8 @@ def _check_step_against_motion(path: Path, tracks: InteractionTracks) -> None:
     100 ms), and one that is wrong (timestamps written at 40 ms for 10 Hz rows, say) made every speed, time and
     horizon wrong by its factor, without a word. Nothing is checked where too few rows move."""
     implied = frame_rate_from_motion(Tracks(
-        track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=tracks.heading, vx=tracks.vx,
-        vy=tracks.vy,
+        track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
+        vx=tracks.vx, vy=tracks.vy,
     ))  # fmt: skip
     if implied is None:
         return

@@ -1285,7 +1285,7 @@ def test_interaction_pedestrian_file_of_its_header_alone_is_a_recording_without_
 
 
 def test_interaction_psi_in_degrees_is_refused(tmp_path):
-    """A re-export with psi_rad in degrees was read as radians: a car at 90 deg pointed 90 rad (116.6 deg) off,
+    """A re-export with psi_rad in degrees was read as radians: a car heading 90 deg pointed to 90 rad (116.6 deg),
     without a word. The hand-made file's yaw is counted on past 2 pi (unwrapped, up to 48 rad): radians beyond
     +-2 pi are read as they are."""
     import pandas as pd
