@@ -45,6 +45,7 @@ from datamodules.ind_reader import (
     check_frame_rate,
     check_recording_files,
     check_track_count,
+    check_velocity_signs,
     read_recording_meta,
     read_tracks,
     read_tracks_meta,
@@ -348,6 +349,7 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
     check_track_count(rec_path, rec, meta_path, tmeta, fmt)
     # Before the span: a wrong frameRate would make it name a row as corrupt.
     check_frame_rate(rec_path, rec, tracks_path, tracks)
+    check_velocity_signs(tracks_path, tracks, rec.frame_rate, fmt)
     found = implausible_span(tracks.frame / rec.frame_rate)
     if found is not None:
         i, span = found

@@ -961,16 +961,13 @@ def frame_rate_from_motion(tracks: Tracks) -> MotionRate | None:
     None where fewer than :data:`MIN_RATE_STEPS` baselines move (velocity columns all zero, standing agents).
     """
     k = RATE_BASELINE_FRAMES
-    if tracks.num_rows <= k:
+    baselines = _baselines(tracks)
+    if baselines is None:
         return None
-    stride = max(1, (tracks.num_rows - k) // MAX_RATE_STEPS)
-    first = np.arange(0, tracks.num_rows - k, stride)
-    last = first + k
+    first, last, step_vx, step_vy = baselines
     # Each step's mean speed (m/s), summed over the k steps: the distance they cover is this times a frame's duration.
-    rows = first[:, None] + np.arange(k + 1)
-    vx, vy = tracks.vx[rows], tracks.vy[rows]
-    speed_frames = np.hypot(0.5 * (vx[:, :-1] + vx[:, 1:]), 0.5 * (vy[:, :-1] + vy[:, 1:])).sum(axis=1)
-    moving = (tracks.track_id[first] == tracks.track_id[last]) & (speed_frames >= k * MIN_RATE_SPEED_MPS)
+    speed_frames = np.hypot(step_vx, step_vy).sum(axis=1)
+    moving = speed_frames >= k * MIN_RATE_SPEED_MPS
     if np.count_nonzero(moving) < MIN_RATE_STEPS:
         return None
     first, last = first[moving], last[moving]
@@ -979,6 +976,101 @@ def frame_rate_from_motion(tracks: Tracks) -> MotionRate | None:
     if not seconds_per_frame > 0:
         return None
     return MotionRate(1.0 / seconds_per_frame, len(np.unique(tracks.track_id[first])))
+
+
+def _baselines(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The motion checks' baselines: every k-th run of :data:`RATE_BASELINE_FRAMES` consecutive frames of one track
+    (at most :data:`MAX_RATE_STEPS` of them), as their first and last rows and each of their steps' mean velocity
+    ``(B, k)`` (m/s, x and y); None where the tracks have too few rows."""
+    k = RATE_BASELINE_FRAMES
+    if tracks.num_rows <= k:
+        return None
+    stride = max(1, (tracks.num_rows - k) // MAX_RATE_STEPS)
+    first = np.arange(0, tracks.num_rows - k, stride)
+    first = first[tracks.track_id[first] == tracks.track_id[first + k]]
+    rows = first[:, None] + np.arange(k + 1)
+    vx, vy = tracks.vx[rows], tracks.vy[rows]
+    return first, first + k, 0.5 * (vx[:, :-1] + vx[:, 1:]), 0.5 * (vy[:, :-1] + vy[:, 1:])
+
+
+class VelocitySign(NamedTuple):
+    """A velocity column that points against its positions' motion (:func:`velocity_against_motion`)."""
+
+    axis: int  # 0 for x, 1 for y
+    opposite: int  # telling baselines on which the positions and the velocity move in opposite directions
+    telling: int
+    row: int  # an example baseline's first row (index into the tracks)
+    last_row: int
+    moved_m: float  # the positions' displacement along the axis over it
+    integrated_m: float  # the velocity's, integrated at the stated frame rate
+
+
+#: A baseline tells the sign of a velocity column where its positions and its velocity, integrated over it, move at
+#: least this far along the axis (m): well above a tracker's position noise (a few cm), and a lane change's 0.2 m in
+#: 0.2 s still counts.
+SIGN_CHECK_MIN_M = 0.1
+
+
+def velocity_against_motion(tracks: Tracks, frame_rate: float) -> VelocitySign | None:
+    """The first axis whose velocity column points against the positions' motion on most of the baselines that
+    tell (:data:`SIGN_CHECK_MIN_M`; at least :data:`MIN_RATE_STEPS` of them), or None.
+
+    The frame-rate check compares speeds, not signed velocities, so a column of the wrong sign passed it: a
+    re-export that flipped an axis (y up against y down), or a format fact that is only inferred (that highD's
+    yVelocity is in the file's downward frame, LEVELX_FORMAT.md) made every heading and forecast point backwards
+    along that axis, without a word. On real tracks the signs agree on nearly every telling baseline, and flipped
+    they disagree on nearly every one: most is the boundary.
+    """
+    baselines = _baselines(tracks)
+    if baselines is None:
+        return None
+    first, last, step_vx, step_vy = baselines
+    for axis, (position, steps) in enumerate(((tracks.x, step_vx), (tracks.y, step_vy))):
+        moved = position[last] - position[first]
+        integrated = steps.sum(axis=1) / frame_rate
+        telling = np.flatnonzero((np.abs(moved) >= SIGN_CHECK_MIN_M) & (np.abs(integrated) >= SIGN_CHECK_MIN_M))
+        if telling.size < MIN_RATE_STEPS:
+            continue
+        against = telling[np.sign(moved[telling]) != np.sign(integrated[telling])]
+        if 2 * against.size > telling.size:
+            b = int(against[0])
+            return VelocitySign(axis, int(against.size), int(telling.size), int(first[b]), int(last[b]),
+                                float(moved[b]), float(integrated[b]))  # fmt: skip
+    return None
+
+
+def velocity_sign_problem(found: VelocitySign, column: str, where: str) -> str:
+    """The message of a DataError for :func:`velocity_against_motion`'s finding; ``where`` names its example (the
+    file's row and the track)."""
+    axis = "xy"[found.axis]
+    return (
+        f"column {column!r} points against the positions' motion: on {found.opposite} of the "
+        f"{found.telling} stretches of {RATE_BASELINE_FRAMES} frames over which both move {SIGN_CHECK_MIN_M:g} m or "
+        f"more along {axis}, they move in opposite directions ({where} moves {found.moved_m:+.3g} m along {axis} "
+        f"over {RATE_BASELINE_FRAMES} frames, and {column} integrates to {found.integrated_m:+.3g} m)"
+    )
+
+
+def check_velocity_signs(tracks_path: Path, tracks: Tracks, frame_rate: float, fmt: LevelXFormat = IND) -> None:
+    """A DataError naming the tracks file, the velocity column and a row where the column points against the
+    positions' motion (:func:`velocity_against_motion`)."""
+    found = velocity_against_motion(tracks, frame_rate)
+    if found is None:
+        return
+    column = ("xVelocity", "yVelocity")[found.axis]
+    row = tracks.file_row(found.row)
+    where = f"row {row + 1} (line {row + 2}): track {tracks.track_id[found.row]}"
+    note = ""
+    if fmt.y_down and found.axis == 1:
+        # Said in the file's frame, whose values the user sees (the reader's y is the file's negated).
+        found = found._replace(moved_m=-found.moved_m, integrated_m=-found.integrated_m)
+        note = (
+            f" ({fmt.title}'s y points down and the reader negates y and yVelocity together: LEVELX_FORMAT.md infers "
+            f"that yVelocity is in the file's downward frame too, and this file's is not?)"
+        )
+    raise DataError(
+        tracks_path, f"{velocity_sign_problem(found, column, where)}{note}; correct the sign of {column}"
+    )
 
 
 def check_frame_rate(meta_path: Path, meta: RecordingMeta, tracks_path: Path, tracks: Tracks) -> None:

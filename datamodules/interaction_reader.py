@@ -34,6 +34,8 @@ from datamodules.ind_reader import (
     heading_undecided,
     heading_unit,
     heading_votes,
+    velocity_against_motion,
+    velocity_sign_problem,
 )
 from datamodules.vocabulary import AgentType
 
@@ -199,7 +201,6 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
                                  "width": (width, MAX_AGENT_SIZE_M)})  # fmt: skip
     if found is not None:
         raise DataError(path, f"row {found.row + 1} (line {found.row + 2}): {found.problem}")
-    _check_psi_in_radians(path, psi, vx, vy)
     # Non-cars' yaw: the velocity's direction where the file gives none (as trajdata does).
     heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
 
@@ -268,19 +269,35 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         to_predict=_flag(path, table, "track_to_predict") if "track_to_predict" in table.column_names else None,
         interesting=_flag(path, table, "interesting_agent") if "interesting_agent" in table.column_names else None,
     )  # fmt: skip
-    _check_step_against_motion(path, out)
+    _check_motion(path, out)
+    # After the velocity's sign: the yaw's unit is told by the velocity's direction.
+    _check_psi_in_radians(path, psi, vx, vy)
     return out
 
 
-def _check_step_against_motion(path: Path, tracks: InteractionTracks) -> None:
-    """A DataError where the timestamps' step contradicts the tracks' motion (levelX's frame-rate check,
-    :func:`~datamodules.ind_reader.frame_rate_from_motion`): the step is read from the file (INTERACTION records at
-    100 ms), and one that is wrong (timestamps written at 40 ms for 10 Hz rows, say) made every speed, time and
-    horizon wrong by its factor, without a word. Nothing is checked where too few rows move."""
-    implied = frame_rate_from_motion(Tracks(
+def _check_motion(path: Path, tracks: InteractionTracks) -> None:
+    """levelX's motion checks on the file's rows (a track's rows are contiguous and its steps consecutive, as the
+    checks need): the step (:func:`_check_step_against_motion`), then the velocity columns' signs
+    (:func:`~datamodules.ind_reader.velocity_against_motion`)."""
+    levelx = Tracks(
         track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
         vx=tracks.vx, vy=tracks.vy,
-    ))  # fmt: skip
+    )  # fmt: skip
+    _check_step_against_motion(path, tracks, levelx)
+    found = velocity_against_motion(levelx, tracks.frame_rate)
+    if found is not None:
+        column = ("vx", "vy")[found.axis]
+        where = f"row {found.row + 1} (line {found.row + 2}): track {str(tracks.name[found.row])!r}"
+        raise DataError(path, f"{velocity_sign_problem(found, column, where)}; correct the sign of {column}")
+
+
+def _check_step_against_motion(path: Path, tracks: InteractionTracks, levelx: Tracks) -> None:
+    """A DataError where the timestamps' step contradicts the tracks' motion (levelX's frame-rate check,
+    :func:`~datamodules.ind_reader.frame_rate_from_motion`, on ``levelx``, the same rows): the step is read from the
+    file (INTERACTION records at 100 ms), and one that is wrong (timestamps written at 40 ms for 10 Hz rows, say)
+    made every speed, time and horizon wrong by its factor, without a word. Nothing is checked where too few rows
+    move."""
+    implied = frame_rate_from_motion(levelx)
     if implied is None:
         return
     stated, tolerance = tracks.frame_rate, implied.tolerance

@@ -490,6 +490,86 @@ def test_heading_of_reversing_and_standing_agents_is_read_as_degrees(copy_root):
     np.testing.assert_allclose(np.sort(read_tracks(path, ROUND).heading_deg), np.sort(table.heading.to_numpy()))
 
 
+def _telling_baselines(table, track: str, position: str, velocity: str, rate: float) -> tuple[int, int]:
+    """(baselines of 5 frames of one track on which the positions and the trapezoid-integrated velocity both move
+    0.1 m or more along the axis, how many of them in opposite directions), counted with pandas per track."""
+    telling = opposite = 0
+    for _, rows in table.groupby(track, sort=False):
+        pos, vel = rows[position].to_numpy(), rows[velocity].to_numpy()
+        moved = pos[5:] - pos[:-5]
+        steps = 0.5 * (vel[1:] + vel[:-1])
+        integrated = np.convolve(steps, np.ones(5), mode="valid") / rate
+        tells = (np.abs(moved) >= 0.1) & (np.abs(integrated) >= 0.1)
+        telling += int(tells.sum())
+        opposite += int((tells & (np.sign(moved) != np.sign(integrated))).sum())
+    return telling, opposite
+
+
+def test_velocity_of_the_wrong_sign_is_refused(copy_root):
+    """The frame-rate check compares speeds: a yVelocity of the wrong sign (a re-export that flipped y) passed every
+    check, and every heading and forecast pointed backwards along y. The first circle car (phase 0) starts moving
+    along +y: over its first 5 frames it moves R sin(5 w / 25) m, and the flipped column integrates (trapezoids)
+    to minus that, nearly."""
+    import pandas as pd
+
+    path = _data(copy_root, "00_tracks.csv")
+    table = pd.read_csv(path)
+    table = table.assign(yVelocity=-table.yVelocity)
+    table.to_csv(path, index=False)
+    telling, opposite = _telling_baselines(table, "trackId", "yCenter", "yVelocity", 25.0)
+    assert opposite == telling > 50
+    w = files.SPEED_MPS / files.RADIUS_M
+    moved = files.RADIUS_M * np.sin(w * 5 / 25.0)
+    t = np.arange(6) / 25.0
+    integrated = -np.sum(0.5 * (np.cos(w * t[1:]) + np.cos(w * t[:-1]))) * files.SPEED_MPS / 25.0
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'yVelocity' points against the positions' motion: on {opposite} of the {telling} stretches of 5 "
+        f"frames over which both move 0.1 m or more along y, they move in opposite directions (row 1 (line 2): "
+        f"track 0 moves {moved:+.3g} m along y over 5 frames, and yVelocity integrates to {integrated:+.3g} m); "
+        f"correct the sign of yVelocity"
+    )
+
+
+def test_highd_y_velocity_is_in_the_files_downward_frame(tmp_path):
+    """highD's y points down; that its yVelocity does too is inferred (LEVELX_FORMAT.md). A car drifting down the
+    image (y growing) with a positive yVelocity is read; with a negative one the error says which inference the
+    file breaks."""
+    import pandas as pd
+
+    from datamodules.ind_extractor import IndSettings, load_recording
+
+    root = files.write_highd(tmp_path / "highd", duration_s=20.0)
+    path = _data(root, "01_tracks.csv")
+    table = pd.read_csv(path)
+    drifting = table.id == 1
+    frames = table.frame[drifting] - table.frame[drifting].min()
+    table.loc[drifting, "y"] += 0.875 * frames / 25.0  # a lane change: 3.5 m in 4 s
+    table.loc[drifting, "yVelocity"] = 0.875
+    table.to_csv(path, index=False)
+    settings = IndSettings(maps_dir=str(root), dataset="highd")
+    recording = load_recording(path, settings)
+    assert np.all(recording.tracks.vy[recording.tracks.track_id == 1] == -0.875)  # y up: drifting down
+    table = table.assign(yVelocity=-table.yVelocity)
+    table.to_csv(path, index=False)
+    telling, opposite = _telling_baselines(table.sort_values(["id", "frame"]), "id", "y", "yVelocity", 25.0)
+    first = int(np.flatnonzero(drifting)[0])  # the file is sorted by frame: track 1's first row
+    with pytest.raises(DataError) as info:
+        load_recording(path, settings)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'yVelocity' points against the positions' motion: on {opposite} of the {telling} stretches of 5 "
+        f"frames over which both move 0.1 m or more along y, they move in opposite directions (row {first + 1} "
+        f"(line {first + 2}): track 1 moves {0.875 * 5 / 25:+.3g} m along y over 5 frames, and yVelocity integrates "
+        f"to {-0.875 * 5 / 25:+.3g} m) (highD's y points down and the reader negates y and yVelocity together: "
+        f"LEVELX_FORMAT.md infers that yVelocity is in the file's downward frame too, and this file's is not?); "
+        f"correct the sign of yVelocity"
+    )
+    assert opposite == telling >= 50
+
+
 # --- values past the physical bounds -------------------------------------------------------------------------------
 
 #: (column, value, bound) of a levelX tracks file: finite, but corrupt.
@@ -1341,6 +1421,36 @@ def test_interaction_step_that_the_motion_contradicts_is_refused(tmp_path):
         f"far as vx, vy say at {rate:.3g} Hz (measured on 3 moving tracks, which allow a factor "
         f"{1.05 + 0.2 / np.sqrt(3):.3g}); INTERACTION records at 10 Hz (100 ms): correct timestamp_ms, or, if it is "
         f"right, vx and vy are not the positions' speed in m/s"
+    )
+
+
+def test_interaction_velocity_of_the_wrong_sign_is_refused(tmp_path):
+    """vx of the wrong sign passed every check (speeds agree), and every non-car's heading, which is the velocity's
+    direction, pointed backwards along x. Car 1 (phase 0) starts at the circle's +x point: over 5 steps (0.5 s) it
+    moves R (cos 5w/10 - 1) along x, and the flipped vx integrates (trapezoids) to minus that, nearly."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    table = table.assign(vx=-table.vx)
+    table.to_csv(path, index=False)
+    telling, opposite = _telling_baselines(table, "track_id", "x", "vx", 10.0)
+    assert opposite == telling > 50
+    w = files.SPEED_MPS / files.RADIUS_M
+    t = np.arange(6) / 10.0
+    moved = files.RADIUS_M * (np.cos(w * 0.5) - 1.0)
+    integrated = np.sum(0.5 * (np.sin(w * t[1:]) + np.sin(w * t[:-1]))) * files.SPEED_MPS / 10.0
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'vx' points against the positions' motion: on {opposite} of the {telling} stretches of 5 frames "
+        f"over which both move 0.1 m or more along x, they move in opposite directions (row 1 (line 2): track '1' "
+        f"moves {moved:+.3g} m along x over 5 frames, and vx integrates to {integrated:+.3g} m); correct the sign "
+        f"of vx"
     )
 
 
