@@ -46,8 +46,9 @@ TRACKS_COLUMNS = (
     "latAcceleration",
 )  # fmt: skip
 
-#: Optional recordingMeta values, parsed leniently (exiD's encoding of "no speed limit" is unverified).
-_OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit", "numTracks")
+#: Optional recordingMeta values, parsed leniently (exiD's encoding of "no speed limit" is unverified); the format's
+#: :attr:`~datamodules.levelx_formats.LevelXFormat.track_count_column` is read with them.
+_OPTIONAL_RECORDING_META = ("latLocation", "lonLocation", "orthoPxToMeter", "duration", "speedLimit")
 
 #: The frame rates a recording's ``frameRate`` may have (Hz). Every levelX recording is at 25 Hz (IND_FORMAT.md,
 #: LEVELX_FORMAT.md); the bounds are those of cameras filming traffic: below 1 fps a car moves tens of metres between
@@ -82,19 +83,23 @@ MAX_RATE_STEPS = 100_000
 DURATION_SLACK_S = 1.0
 
 #: Rows at least this fast (m/s) have a direction of travel that their heading follows (forwards, or backwards when
-#: reversing): the heading-unit check (:func:`_check_heading_in_degrees`) looks at them alone, as a standing
-#: agent's velocity is its position noise.
+#: reversing): the heading-unit check (:func:`heading_unit`) looks at them alone, as a standing agent's velocity is
+#: its position noise.
 HEADING_CHECK_SPEED_MPS = 2.0
-#: Fewer such rows than this (two seconds of one agent at 25 Hz) tell no unit: the check is skipped.
-HEADING_CHECK_MIN_ROWS = 50
-#: A moving row's heading agrees with its velocity where they are at most this far apart (degrees).
+#: A row tells the unit only where its value read as degrees and read as radians point at least this far apart
+#: (degrees): below it, either reading is the other to within a tracker's heading noise. Traffic along +x is such a
+#: case for most rows (0.02 rad is 0.02 deg or 1.1 deg), but not for all: -0.07 rad (a car 4 deg to the right of +x)
+#: is -0.07 deg or -4 deg, and written as 6.21 rad (a 0..2 pi column) it is 6.2 deg.
+HEADING_READINGS_DIFFER_DEG = 2.0
+#: A reading agrees with a moving row's direction of travel where they are at most this far apart (degrees); a row
+#: that neither reading agrees with (a car reversing) says nothing about the unit.
 HEADING_AGREES_DEG = 20.0
-#: A heading column is taken to hold radians only where every value lies within +-2 pi, the values read as radians
-#: agree with the velocity on at least half the moving rows, and on this fraction of them more than read as degrees.
-#: Degrees of real tracks agree on nearly every moving row (a reversing agent does not, but is a minority), and
-#: within +-2 pi degrees (traffic all along +x) a row that agrees read as radians (57 times the value) agrees read as
-#: degrees too; a radian column read as degrees agrees only on the rows heading near +x.
-HEADING_RADIANS_MARGIN = 0.1
+#: Fewer telling rows than this (0.4 s of one agent at 25 Hz) cannot tell the unit.
+HEADING_MIN_VOTES = 10
+#: The share of the telling rows on which one reading must be the nearer to the direction of travel for it to win:
+#: on a closed-form scene it is every row; the rest is left to rows whose heading is off their velocity (sideslip, a
+#: tracker's smoothing) by more than the two readings differ.
+HEADING_MAJORITY = 0.8
 
 #: Location folders under ``maps/lanelets`` per inD ``locationId``, first match wins.
 DEFAULT_LOCATION_FOLDERS: dict[int, tuple[str, ...]] = IND.folders
@@ -244,7 +249,7 @@ class RecordingMeta:
     ortho_px_to_meter: float = float("nan")
     duration: float = float("nan")
     speed_limit: float = float("nan")
-    #: ``numTracks`` (inD, rounD, exiD; highD has none): NaN where absent or not a number.
+    #: The format's track count (``numTracks``; highD's ``numVehicles``): NaN where absent or not a number.
     num_tracks: float = float("nan")
     #: highD: lane-marking y values (metres, in the file's downward y), upper and lower carriageway.
     upper_lane_markings: tuple[float, ...] = ()
@@ -566,7 +571,7 @@ def read_recording_meta(path: str | Path, fmt: LevelXFormat = IND) -> RecordingM
     _check_columns(path, header, required)
     markings = ("upperLaneMarkings", "lowerLaneMarkings") if fmt.lane_markings else ()
     numeric = tuple(c for c in required if c not in markings)
-    optional = tuple(c for c in _OPTIONAL_RECORDING_META if c in header)
+    optional = tuple(c for c in _OPTIONAL_RECORDING_META + (fmt.track_count_column,) if c in header)
     types = {c: pa.float64() for c in numeric}
     types.update({c: pa.string() for c in optional + markings})
     table = _read_csv(path, numeric + optional + markings, types)
@@ -601,7 +606,7 @@ def read_recording_meta(path: str | Path, fmt: LevelXFormat = IND) -> RecordingM
         ortho_px_to_meter=extra.get("orthoPxToMeter", float("nan")),
         duration=extra.get("duration", float("nan")),
         speed_limit=extra.get("speedLimit", float("nan")),
-        num_tracks=extra.get("numTracks", float("nan")),
+        num_tracks=extra.get(fmt.track_count_column, float("nan")),
         **lanes,
     )
 
@@ -686,8 +691,9 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
     Raises
     ------
     DataError
-        Missing columns, unparsable values, NaNs, duplicate frames or a gap in a track's frames; the message names
-        the file and the data row (as it is in the file).
+        Missing columns, unparsable values, NaNs, duplicate frames or a gap in a track's frames, a heading column
+        in radians or of a unit the tracks cannot tell (:func:`heading_unit`); the message names the file and the
+        data row (as it is in the file).
     """
     path = Path(path)
     tid = fmt.track_id_column
@@ -734,7 +740,7 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
         y, vy = -y, -vy
     if fmt.heading_column:
         heading = floats[fmt.heading_column]
-        _check_heading_in_degrees(path, fmt.heading_column, heading, vx, vy)
+        _check_heading_in_degrees(path, fmt.heading_column, heading, vx, vy, order)
     else:
         starts = np.flatnonzero(np.r_[True, track_id[1:] != track_id[:-1]])
         mean_vx = np.add.reduceat(vx, starts) / np.diff(np.r_[starts, len(vx)])
@@ -748,24 +754,124 @@ def _angle_between_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.abs((a - b + 180.0) % 360.0 - 180.0)
 
 
-def _check_heading_in_degrees(path: Path, column: str, heading: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> None:
-    """A DataError where ``column`` holds radians, not the format's degrees (a third-party re-export): read as
-    degrees, every agent pointed within 6.3 deg of +x, without a word. See :data:`HEADING_RADIANS_MARGIN`; a
-    recording with too few moving rows, or one whose agents all drive near +x (where both units agree), is read."""
-    moving = np.hypot(vx, vy) >= HEADING_CHECK_SPEED_MPS
-    num_moving = int(moving.sum())
-    if num_moving < HEADING_CHECK_MIN_ROWS or np.abs(heading).max() > 2.0 * np.pi + 1e-6:
-        return
-    direction = np.rad2deg(np.arctan2(vy[moving], vx[moving]))
-    as_degrees = float(np.mean(_angle_between_deg(heading[moving], direction) <= HEADING_AGREES_DEG))
-    as_radians = float(np.mean(_angle_between_deg(np.rad2deg(heading[moving]), direction) <= HEADING_AGREES_DEG))
-    if as_radians >= 0.5 and as_radians - as_degrees >= HEADING_RADIANS_MARGIN:
-        raise DataError(
-            path, f"column {column!r} holds radians, not degrees: every value is within +-2 pi, and of the "
-            f"{num_moving} rows faster than {HEADING_CHECK_SPEED_MPS:g} m/s {as_degrees:.0%} point within "
-            f"{HEADING_AGREES_DEG:g} deg of the velocity's direction read as degrees, {as_radians:.0%} read as "
-            f"radians; convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+class HeadingUnit(NamedTuple):
+    """What a heading column's values and the velocity say about its unit (:func:`heading_unit`).
+
+    ``unit`` is ``degrees``, ``radians``, ``either`` (the two readings agree on every row: the unit changes nothing)
+    or ``ambiguous``; ``telling`` the rows (indices into the arrays given) that are fast, whose two readings differ
+    by :data:`HEADING_READINGS_DIFFER_DEG` and agree with the direction of travel in at least one of them;
+    ``radians_nearer`` which of them are nearer it read as radians; ``differing`` the rows, fast or not, whose two
+    readings differ (the first one is the example an error names).
+    """
+
+    unit: str
+    telling: np.ndarray
+    radians_nearer: np.ndarray
+    differing: np.ndarray
+
+    @property
+    def degrees_nearer(self) -> int:
+        return int(self.telling.size - self.radians_nearer.sum())
+
+
+def heading_unit(heading: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> HeadingUnit:
+    """Which unit a heading column (counter-clockwise from +x) is in: read both ways, which reading points along the
+    velocity on the rows where the choice matters.
+
+    ``either`` where every row's two readings point within :data:`HEADING_READINGS_DIFFER_DEG` of each other (all
+    values near 0). Otherwise each row faster than :data:`HEADING_CHECK_SPEED_MPS` on which the readings differ,
+    and one of them agrees with the direction of travel (:data:`HEADING_AGREES_DEG`), votes for the nearer; a unit
+    wins with :data:`HEADING_MAJORITY` of at least :data:`HEADING_MIN_VOTES` votes, and anything else is
+    ``ambiguous``. Counting rows, not comparing shares of rows within 20 degrees, is what tells a scene whose every
+    vehicle drives along +x: both readings agree within 20 degrees there, and only which is nearer tells them apart.
+    Angles are compared on the circle, so unwrapped radians (a yaw counted on past 2 pi) are told as radians.
+    """
+    as_radians = np.rad2deg(heading)
+    differ = _angle_between_deg(heading, as_radians) >= HEADING_READINGS_DIFFER_DEG
+    differing = np.flatnonzero(differ)
+    if not differing.size:
+        return HeadingUnit("either", differing, np.zeros(0, dtype=bool), differing)
+    direction = np.rad2deg(np.arctan2(vy, vx))
+    off_degrees = _angle_between_deg(heading, direction)
+    off_radians = _angle_between_deg(as_radians, direction)
+    fast = np.hypot(vx, vy) >= HEADING_CHECK_SPEED_MPS
+    telling = np.flatnonzero(differ & fast & (np.minimum(off_degrees, off_radians) <= HEADING_AGREES_DEG))
+    radians_nearer = off_radians[telling] < off_degrees[telling]
+    unit = "ambiguous"
+    if telling.size >= HEADING_MIN_VOTES:
+        share = float(radians_nearer.mean())
+        unit = "radians" if share >= HEADING_MAJORITY else "degrees" if share <= 1.0 - HEADING_MAJORITY else unit
+    return HeadingUnit(unit, telling, radians_nearer, differing)
+
+
+def heading_example(column: str, heading: float, vx: float, vy: float, row: int) -> str:
+    """Where an error about a heading column's unit points: the file's data ``row`` (0-based), its value read both
+    ways and its direction of travel."""
+    direction, speed = np.rad2deg(np.arctan2(vy, vx)), np.hypot(vx, vy)
+    motion = (
+        f"its velocity points to {direction:.1f} deg at {speed:.3g} m/s" if speed >= HEADING_CHECK_SPEED_MPS
+        else f"it moves at {speed:.3g} m/s, too slow to tell a direction of travel"
+    )  # fmt: skip
+    return (
+        f"row {row + 1} (line {row + 2}): {column} {heading:g} is {heading:g} deg read as degrees, "
+        f"{np.rad2deg(heading):.1f} deg read as radians, and {motion}"
+    )
+
+
+def heading_votes(found: HeadingUnit, nearer: str) -> str:
+    """How the rows voted (:func:`heading_unit`), for an error: ``nearer`` is the unit named."""
+    count = int(found.radians_nearer.sum()) if nearer == "radians" else found.degrees_nearer
+    return (
+        f"on {found.differing.size} rows the values read as degrees and as radians point "
+        f"{HEADING_READINGS_DIFFER_DEG:g} deg or more apart, and of the {found.telling.size} of them faster than "
+        f"{HEADING_CHECK_SPEED_MPS:g} m/s, {count} point nearer their velocity's direction read as {nearer}"
+    )
+
+
+def heading_undecided(found: HeadingUnit) -> str:
+    """Why an ``ambiguous`` :func:`heading_unit` told no unit, for an error."""
+    votes = int(found.telling.size)
+    if votes < HEADING_MIN_VOTES:
+        return (
+            f"only {votes} of them move faster than {HEADING_CHECK_SPEED_MPS:g} m/s within "
+            f"{HEADING_AGREES_DEG:g} deg of either reading ({HEADING_MIN_VOTES} are needed)"
         )
+    return (
+        f"of the {votes} of them faster than {HEADING_CHECK_SPEED_MPS:g} m/s, {int(found.radians_nearer.sum())} "
+        f"point nearer their velocity's direction read as radians and {found.degrees_nearer} read as degrees"
+    )
+
+
+def _check_heading_in_degrees(
+    path: Path, column: str, heading: np.ndarray, vx: np.ndarray, vy: np.ndarray, order: np.ndarray | None = None
+) -> None:
+    """A DataError where ``column`` holds radians, not the format's degrees (a third-party re-export: read as
+    degrees, every agent pointed within 6.3 deg of +x, without a word), or where the tracks cannot tell which
+    (:func:`heading_unit`); it names an example row as it is in the file (``order``: the file row of each row).
+    A value beyond +-2 pi is degrees (the levelX files count them in [0, 360)): nothing more is checked."""
+    if heading.size == 0 or np.abs(heading).max() > 2.0 * np.pi + 1e-6:
+        return
+    found = heading_unit(heading, vx, vy)
+    if found.unit in ("degrees", "either"):
+        return
+
+    def where(i: int) -> str:
+        row = int(i if order is None else order[i])
+        return heading_example(column, float(heading[i]), float(vx[i]), float(vy[i]), row)
+
+    fix = "convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+    if found.unit == "radians":
+        example = int(found.telling[np.argmax(found.radians_nearer)])
+        raise DataError(
+            path, f"column {column!r} holds radians, not degrees: every value is within +-2 pi, and "
+            f"{heading_votes(found, 'radians')} ({where(example)}); {fix}"
+        )
+    raise DataError(
+        path, f"column {column!r} may hold degrees or radians, and the tracks do not tell which: every value is "
+        f"within +-2 pi, and on {found.differing.size} rows the values read as degrees and as radians point "
+        f"{HEADING_READINGS_DIFFER_DEG:g} deg or more apart ({where(int(found.differing[0]))}), but "
+        f"{heading_undecided(found)}; {fix}"
+    )
 
 
 def track_bounds(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -806,12 +912,15 @@ def check_against_meta(tracks_path: Path, tracks: Tracks, meta_path: Path, meta:
     return rows
 
 
-def check_track_count(rec_path: Path, rec: RecordingMeta, meta_path: Path, meta: TracksMeta) -> None:
-    """A DataError naming ``meta_path`` where its number of tracks is not recordingMeta's ``numTracks``.
+def check_track_count(
+    rec_path: Path, rec: RecordingMeta, meta_path: Path, meta: TracksMeta, fmt: LevelXFormat = IND
+) -> None:
+    """A DataError naming ``meta_path`` where its number of tracks is not recordingMeta's track count
+    (``fmt.track_count_column``: ``numTracks``, highD's ``numVehicles``).
 
     A download cut at the same track in both the tracks file and tracksMeta (two partial files) passes
-    :func:`check_against_meta`, and lost those tracks without a word; ``numTracks`` is the one count written apart
-    from them. Nothing is checked where the file has no whole ``numTracks`` (highD; uniD's columns are unverified).
+    :func:`check_against_meta`, and lost those tracks without a word; the track count is the one count written apart
+    from them. Nothing is checked where the file has no whole number there (uniD's columns are unverified).
     """
     expected = rec.num_tracks
     if not np.isfinite(expected) or expected != round(expected):
@@ -819,9 +928,9 @@ def check_track_count(rec_path: Path, rec: RecordingMeta, meta_path: Path, meta:
     found = len(np.unique(meta.track_id))
     if found != int(expected):
         raise DataError(
-            meta_path, f"has {found} tracks, but {rec_path.name} says numTracks {int(expected)}: a cut or incomplete "
-            f"download (tracks and tracksMeta cut at the same track), or files of another recording? Download the "
-            f"recording again"
+            meta_path, f"has {found} tracks, but {rec_path.name} says {fmt.track_count_column} {int(expected)}: a "
+            f"cut or incomplete download (tracks and tracksMeta cut at the same track), or files of another "
+            f"recording? Download the recording again"
         )
 
 
@@ -852,16 +961,13 @@ def frame_rate_from_motion(tracks: Tracks) -> MotionRate | None:
     None where fewer than :data:`MIN_RATE_STEPS` baselines move (velocity columns all zero, standing agents).
     """
     k = RATE_BASELINE_FRAMES
-    if tracks.num_rows <= k:
+    baselines = _baselines(tracks)
+    if baselines is None:
         return None
-    stride = max(1, (tracks.num_rows - k) // MAX_RATE_STEPS)
-    first = np.arange(0, tracks.num_rows - k, stride)
-    last = first + k
+    first, last, step_vx, step_vy = baselines
     # Each step's mean speed (m/s), summed over the k steps: the distance they cover is this times a frame's duration.
-    rows = first[:, None] + np.arange(k + 1)
-    vx, vy = tracks.vx[rows], tracks.vy[rows]
-    speed_frames = np.hypot(0.5 * (vx[:, :-1] + vx[:, 1:]), 0.5 * (vy[:, :-1] + vy[:, 1:])).sum(axis=1)
-    moving = (tracks.track_id[first] == tracks.track_id[last]) & (speed_frames >= k * MIN_RATE_SPEED_MPS)
+    speed_frames = np.hypot(step_vx, step_vy).sum(axis=1)
+    moving = speed_frames >= k * MIN_RATE_SPEED_MPS
     if np.count_nonzero(moving) < MIN_RATE_STEPS:
         return None
     first, last = first[moving], last[moving]
@@ -870,6 +976,101 @@ def frame_rate_from_motion(tracks: Tracks) -> MotionRate | None:
     if not seconds_per_frame > 0:
         return None
     return MotionRate(1.0 / seconds_per_frame, len(np.unique(tracks.track_id[first])))
+
+
+def _baselines(tracks: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The motion checks' baselines: every k-th run of :data:`RATE_BASELINE_FRAMES` consecutive frames of one track
+    (at most :data:`MAX_RATE_STEPS` of them), as their first and last rows and each of their steps' mean velocity
+    ``(B, k)`` (m/s, x and y); None where the tracks have too few rows."""
+    k = RATE_BASELINE_FRAMES
+    if tracks.num_rows <= k:
+        return None
+    stride = max(1, (tracks.num_rows - k) // MAX_RATE_STEPS)
+    first = np.arange(0, tracks.num_rows - k, stride)
+    first = first[tracks.track_id[first] == tracks.track_id[first + k]]
+    rows = first[:, None] + np.arange(k + 1)
+    vx, vy = tracks.vx[rows], tracks.vy[rows]
+    return first, first + k, 0.5 * (vx[:, :-1] + vx[:, 1:]), 0.5 * (vy[:, :-1] + vy[:, 1:])
+
+
+class VelocitySign(NamedTuple):
+    """A velocity column that points against its positions' motion (:func:`velocity_against_motion`)."""
+
+    axis: int  # 0 for x, 1 for y
+    opposite: int  # telling baselines on which the positions and the velocity move in opposite directions
+    telling: int
+    row: int  # an example baseline's first row (index into the tracks)
+    last_row: int
+    moved_m: float  # the positions' displacement along the axis over it
+    integrated_m: float  # the velocity's, integrated at the stated frame rate
+
+
+#: A baseline tells the sign of a velocity column where its positions and its velocity, integrated over it, move at
+#: least this far along the axis (m): well above a tracker's position noise (a few cm), and a lane change's 0.2 m in
+#: 0.2 s still counts.
+SIGN_CHECK_MIN_M = 0.1
+
+
+def velocity_against_motion(tracks: Tracks, frame_rate: float) -> VelocitySign | None:
+    """The first axis whose velocity column points against the positions' motion on most of the baselines that
+    tell (:data:`SIGN_CHECK_MIN_M`; at least :data:`MIN_RATE_STEPS` of them), or None.
+
+    The frame-rate check compares speeds, not signed velocities, so a column of the wrong sign passed it: a
+    re-export that flipped an axis (y up against y down), or a format fact that is only inferred (that highD's
+    yVelocity is in the file's downward frame, LEVELX_FORMAT.md) made every heading and forecast point backwards
+    along that axis, without a word. On real tracks the signs agree on nearly every telling baseline, and flipped
+    they disagree on nearly every one: most is the boundary.
+    """
+    baselines = _baselines(tracks)
+    if baselines is None:
+        return None
+    first, last, step_vx, step_vy = baselines
+    for axis, (position, steps) in enumerate(((tracks.x, step_vx), (tracks.y, step_vy))):
+        moved = position[last] - position[first]
+        integrated = steps.sum(axis=1) / frame_rate
+        telling = np.flatnonzero((np.abs(moved) >= SIGN_CHECK_MIN_M) & (np.abs(integrated) >= SIGN_CHECK_MIN_M))
+        if telling.size < MIN_RATE_STEPS:
+            continue
+        against = telling[np.sign(moved[telling]) != np.sign(integrated[telling])]
+        if 2 * against.size > telling.size:
+            b = int(against[0])
+            return VelocitySign(axis, int(against.size), int(telling.size), int(first[b]), int(last[b]),
+                                float(moved[b]), float(integrated[b]))  # fmt: skip
+    return None
+
+
+def velocity_sign_problem(found: VelocitySign, column: str, where: str) -> str:
+    """The message of a DataError for :func:`velocity_against_motion`'s finding; ``where`` names its example (the
+    file's row and the track)."""
+    axis = "xy"[found.axis]
+    return (
+        f"column {column!r} points against the positions' motion: on {found.opposite} of the "
+        f"{found.telling} stretches of {RATE_BASELINE_FRAMES} frames over which both move {SIGN_CHECK_MIN_M:g} m or "
+        f"more along {axis}, they move in opposite directions ({where} moves {found.moved_m:+.3g} m along {axis} "
+        f"over {RATE_BASELINE_FRAMES} frames, and {column} integrates to {found.integrated_m:+.3g} m)"
+    )
+
+
+def check_velocity_signs(tracks_path: Path, tracks: Tracks, frame_rate: float, fmt: LevelXFormat = IND) -> None:
+    """A DataError naming the tracks file, the velocity column and a row where the column points against the
+    positions' motion (:func:`velocity_against_motion`)."""
+    found = velocity_against_motion(tracks, frame_rate)
+    if found is None:
+        return
+    column = ("xVelocity", "yVelocity")[found.axis]
+    row = tracks.file_row(found.row)
+    where = f"row {row + 1} (line {row + 2}): track {tracks.track_id[found.row]}"
+    note = ""
+    if fmt.y_down and found.axis == 1:
+        # Said in the file's frame, whose values the user sees (the reader's y is the file's negated).
+        found = found._replace(moved_m=-found.moved_m, integrated_m=-found.integrated_m)
+        note = (
+            f" ({fmt.title}'s y points down and the reader negates y and yVelocity together: LEVELX_FORMAT.md infers "
+            f"that yVelocity is in the file's downward frame too, and this file's is not?)"
+        )
+    raise DataError(
+        tracks_path, f"{velocity_sign_problem(found, column, where)}{note}; correct the sign of {column}"
+    )
 
 
 def check_frame_rate(meta_path: Path, meta: RecordingMeta, tracks_path: Path, tracks: Tracks) -> None:
