@@ -254,6 +254,34 @@ def test_a_data_root_without_the_dataset_is_a_clear_error(data, tmp_path, capsys
     assert err.strip().splitlines()[-1].startswith(f"vrd test: error: {tmp_path / 'empty'}")
 
 
+def test_plot_of_a_mixture_names_its_datasets_and_plots_flags(datamodule_checkpoint, tmp_path, capsys):
+    """`vrd plot` of a mixture's checkpoint put --data_root into the mixture (which has none): "cannot be rebuilt:
+    unexpected keyword argument 'data_root'", whatever was asked. The dataset to plot is chosen with --dataset (the
+    message names the mixture's datasets), and its errors name plot's own flags, not --data.* ones."""
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.mixed import MixedDataModule
+
+    checkpoint = datamodule_checkpoint(MixedDataModule({"av2": Av2DataModule("a"), "ind": InDDataModule("b")}))
+    (tmp_path / "empty").mkdir()
+    plot = ["plot", "--ckpt_path", str(checkpoint), "--data_root", str(tmp_path / "empty"), "--out_dir",
+            str(tmp_path / "plots")]  # fmt: skip
+    expected = {
+        (): f"--dataset is not given, but {checkpoint} was trained on a mixture of the datasets 'av2', 'ind': choose "
+            f"the one to plot with --dataset NAME, its folder with --data_root",
+        ("--dataset", "round"): f"--dataset is 'round', but {checkpoint} was trained on a mixture of the datasets "
+                                f"'av2', 'ind': choose the one to plot with --dataset NAME, its folder with --data_root",
+        ("--dataset", "av2"): f"{tmp_path / 'empty'}: no scenarios found for split 'val' (--split is 'val'; is "
+                              f"--data_root an Av2DataModule dataset?)",
+    }
+    for flags, message in expected.items():
+        with pytest.raises(SystemExit) as exit_info:
+            vrd_main([*plot, *flags])
+        assert exit_info.value.code == 2
+        assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd plot: error: {message}"
+    assert not (tmp_path / "plots").exists()
+
+
 @pytest.mark.parametrize("case", CASES)
 def test_plot_names_the_bad_checkpoint(case, bad_checkpoints, tmp_path, capsys):
     path, words = bad_checkpoints[case]

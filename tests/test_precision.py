@@ -128,8 +128,10 @@ def test_validation_scenes_come_from_the_checkpoints_dataset_and_input_settings(
     ind = InDDataModule("unused", num_history_steps=20, max_polyline_points=7)
     scenes, report = validation_data(ind, 6.0, 2, seed=5)
     assert report == {"datamodule": "datamodules.ind_datamodule.InDDataModule", "generated_format": "ind",
-                      "num_scenes": 2, "num_scenes_requested": 2, "seed": 5}
+                      "num_scenes": 2, "num_scenes_requested": 2, "seed": 5, "sources": {"00-val": 1, "01-val": 1}}
     assert [s.scenario_id.split("-")[0] for s in scenes] == ["ind", "ind"]
+    # Drawn across recordings (ind-RR-FFFFFF), not one recording's overlapping windows; the report says which.
+    assert sorted(s.scenario_id.split("-")[1] for s in scenes) == ["00", "01"]
     assert {s.agent_history.shape[1] for s in scenes} == {20} and {s.agent_future.shape[1] for s in scenes} == {60}
     assert all(0 < s.num_polylines and s.map_points.shape[1] == 7 for s in scenes)
     without_map, _ = validation_data(InDDataModule("unused", num_history_steps=20, use_map=False), 6.0, 2, seed=5)
@@ -155,10 +157,60 @@ def test_interaction_cases_and_mixtures_are_validated_on_their_own_data():
     scenes, report = validation_data(mixed, 6.0, 3, seed=5)
     assert {name: part["num_scenes"] for name, part in report["datasets"].items()} == {"ind": 2, "round": 1}
     assert [s.scenario_id.split("-")[0] for s in scenes] == ["ind", "ind", "round"]
+    parts = precision_module.scenes_by_dataset(scenes, report)
+    assert {name: [s.scenario_id.split("-")[0] for s in part] for name, part in parts.items()} == {
+        "ind": ["ind", "ind"], "round": ["round"]}
     assert report["num_scenes"] == 3 and report["datamodule"] == "datamodules.mixed.MixedDataModule"
     _, report = validation_data(mixed, 6.0, 1, seed=5)  # fewer scenes than datasets: still one of each
     assert {name: part["num_scenes"] for name, part in report["datasets"].items()} == {"ind": 1, "round": 1}
     assert (report["num_scenes"], report["num_scenes_requested"]) == (2, 1)
+
+
+def test_draw_across_sources_takes_each_source_in_turn_in_a_seeded_order():
+    draw = precision_module.draw_across_sources
+    sources = {"a": ["a0", "a1", "a2"], "b": ["b0"], "c": ["c0", "c1"]}
+    drawn = draw(sources, 5, seed=1)
+    assert [x[0] for x in drawn] == ["a", "b", "c", "a", "c"]  # one from each before a second from any
+    assert {"b0", "c0", "c1"} <= set(drawn) and len(set(drawn)) == 5 and draw(sources, 5, seed=1) == drawn
+    assert draw(sources, 10, seed=1) == drawn + [x for x in sources["a"] if x not in drawn]
+    orders = {tuple(draw({"a": [f"a{i}" for i in range(6)]}, 6, seed)) for seed in range(5)}
+    assert len(orders) > 1  # the order within a recording depends on the seed
+
+
+def test_a_mixture_is_gated_on_each_dataset_not_on_pooled_metrics(monkeypatch):
+    """int8 making inD 3 % worse and rounD 3 % better pooled to 0 % and was offered; each dataset is gated (and
+    reported, ``ind/minADE1_3s``), so it is refused."""
+    from types import SimpleNamespace
+
+    import serve.runtime
+
+    monkeypatch.setattr(serve.runtime, "Runtime", lambda folder, intra_op_threads: SimpleNamespace(folder=folder))
+    error = {("fp32", "ind"): 1.0, ("fp32", "round"): 1.0, ("int8", "ind"): 1.03, ("int8", "round"): 0.97}
+
+    def metrics(runtime, scenes):  # the mean of per-scene errors, as the real metrics are
+        values = [error[runtime.folder, s.scenario_id.split("-")[0]] for s in scenes]
+        return {"minADE1_3s": sum(values) / len(values), "num_scored_agents_3s": len(values)}
+
+    monkeypatch.setattr(precision_module, "validation_metrics", metrics)
+    scenes = [SimpleNamespace(scenario_id=f"{name}-{i}") for name in ("ind", "round") for i in range(2)]
+    data = {"datasets": {"ind": {"num_scenes": 2}, "round": {"num_scenes": 2}}}
+    report = precision_module.validate("fp32", "int8", scenes, data)
+    assert not report["offered"] and report["max_abs_relative_delta"] == pytest.approx(0.03)
+    assert report["relative_delta"] == pytest.approx({"ind/minADE1_3s": 0.03, "round/minADE1_3s": -0.03})
+    assert report["fp32"] == {"ind/minADE1_3s": 1.0, "ind/num_scored_agents_3s": 2, "round/minADE1_3s": 1.0,
+                              "round/num_scored_agents_3s": 2}
+    assert report["datasets"] == {name: {"num_scenarios": 2, "max_abs_relative_delta": pytest.approx(0.03),
+                                         "offered": False} for name in ("ind", "round")}
+    assert report["num_scenarios"] == 4
+    error["int8", "round"] = 1.005  # within the gate on both
+    report = precision_module.validate("fp32", "int8", scenes, data)
+    assert not report["offered"] and report["datasets"]["round"]["offered"]
+    assert not report["datasets"]["ind"]["offered"]
+    error["int8", "ind"] = 0.995
+    assert precision_module.validate("fp32", "int8", scenes, data)["offered"]
+    # one dataset: its metrics under their own names, as before
+    single = precision_module.validate("fp32", "int8", scenes[:2])
+    assert single["relative_delta"] == pytest.approx({"minADE1_3s": -0.005}) and "datasets" not in single
 
 
 def test_data_no_generator_writes_is_refused_not_replaced_by_av2(torch_model, tmp_path):

@@ -538,14 +538,28 @@ def load_vrd_module(ckpt_path: str | Path):
     return module
 
 
-def load_datamodule(ckpt_path: str | Path, **overrides):
-    """The checkpoint's DataModule with its stored settings, ``overrides`` replacing some (warned as in the CLI)."""
+def load_datamodule(ckpt_path: str | Path, dataset: str | None = None, **overrides):
+    """The checkpoint's DataModule with its stored settings, ``overrides`` replacing some (warned as in the CLI); with
+    ``dataset``, the DataModule of that dataset of a mixture's (:func:`mixture_datasets`), ``overrides`` applied to it.
+
+    Raises
+    ------
+    CheckpointError
+        If the checkpoint holds no DataModule settings, ``dataset`` is not one of its mixture's, or the DataModule
+        cannot be rebuilt.
+    """
     import lightning.pytorch as pl
     from lightning.pytorch.cli import instantiate_module
 
     sections = load_checkpoint_sections(ckpt_path)
     if "data" not in sections:
         raise CheckpointError(f"{ckpt_path}: the checkpoint holds no DataModule settings (not written by `vrd fit`)")
+    if dataset is not None:
+        names = mixture_datasets(sections)
+        if dataset not in names:
+            raise CheckpointError(f"{ckpt_path}: its DataModule {sections['data']['class_path']} has no dataset "
+                                  f"{dataset!r} (its datasets: {', '.join(map(repr, names)) or 'none'})")  # fmt: skip
+        sections = {**sections, "data": sections["data"]["init_args"]["datasets"][dataset]}
     init_args = {**sections["data"]["init_args"], **overrides}
     warn_on_changed_inputs(sections, {}, init_args)
     try:
@@ -555,3 +569,10 @@ def load_datamodule(ckpt_path: str | Path, **overrides):
             f"{ckpt_path}: its DataModule {sections['data']['class_path']} cannot be rebuilt from its settings: "
             f"{_rebuild_reason(error)}"
         ) from None
+
+
+def mixture_datasets(sections: dict) -> list[str]:
+    """The names of the datasets of a checkpoint's mixture (``MixedDataModule``), in order; empty for a single
+    DataModule or none (``sections`` as :func:`checkpoint_sections` gives them)."""
+    datasets = sections.get("data", {}).get("init_args", {}).get("datasets")
+    return list(datasets) if isinstance(datasets, dict) else []

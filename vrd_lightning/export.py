@@ -407,7 +407,7 @@ def export_model(
                                   per_channel=weights == "per_channel")
                 build_fused_dreams(candidate, model.schedule, spec)
                 _write_manifest(candidate, config, inputs, spec, {"name": precision.value, "weights": weights})
-                report = {**validate(fp32_dir, candidate, scenes), "validation_data": data_report}
+                report = {**validate(fp32_dir, candidate, scenes, data_report), "validation_data": data_report}
                 tried.append((weights, candidate, report))
                 if report["offered"]:
                     break

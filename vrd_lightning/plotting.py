@@ -112,35 +112,72 @@ def plot_rollouts(model, datamodule, split: str, num_scenes: int, out_dir: str |
     ]
 
 
+#: The DataModules ``--dataset`` chooses for a checkpoint without DataModule settings.
+DEFAULT_DATASETS = {"av2": "datamodules.av2_datamodule.Av2DataModule", "ind": "datamodules.ind_datamodule.InDDataModule"}
+
+
 def main(argv: list[str]) -> None:
     from vrd_lightning.cli import output_folder, positive
 
     parser = argparse.ArgumentParser(prog="vrd plot", description="draw dreamed rollouts against the ground truth")
     parser.add_argument("--ckpt_path", required=True, help="a VRD checkpoint")
-    parser.add_argument("--data_root", required=True, help="dataset folder (Argoverse 2 or inD layout)")
-    parser.add_argument("--dataset", choices=("av2", "ind"), default="av2", help="for checkpoints without DataModule settings")
+    parser.add_argument("--data_root", required=True, help="dataset folder (of --dataset's format)")
+    parser.add_argument(
+        "--dataset", default=None,
+        help="which dataset of a mixture's checkpoint to plot (--data_root is its folder); for a checkpoint without "
+             "DataModule settings, its format: av2 (default) or ind",
+    )
     parser.add_argument("--split", default="val")
     parser.add_argument("--num_scenes", type=positive(int), default=4)
     parser.add_argument("--out_dir", type=output_folder, default="plots")
     opts = parser.parse_args(argv)
-    from vrd_lightning.checkpoint_config import CheckpointError, load_checkpoint_sections, load_datamodule, load_vrd_module
+    from vrd_lightning.checkpoint_config import CheckpointError, load_vrd_module
 
     try:
         model = load_vrd_module(opts.ckpt_path)
     except CheckpointError as error:
         parser.error(str(error))
-    if "data" in load_checkpoint_sections(opts.ckpt_path):
-        # The DataModule the model was trained with, and its settings (map radius, boundaries...).
-        datamodule = load_datamodule(opts.ckpt_path, data_root=opts.data_root, horizon_s=model.config.horizon_s)
-    elif opts.dataset == "av2":
-        from datamodules.av2_datamodule import Av2DataModule
-
-        datamodule = Av2DataModule(data_root=opts.data_root, horizon_s=model.config.horizon_s)
-    else:
-        from datamodules.ind_datamodule import InDDataModule
-
-        datamodule = InDDataModule(data_root=opts.data_root, horizon_s=model.config.horizon_s)
-    # Its errors (no scenarios for the split...) name this command's flags, not the LightningCLI's --data.* ones.
+    datamodule = plot_datamodule(opts.ckpt_path, opts.dataset, opts.data_root, model.config.horizon_s)
+    # Its errors (no scenarios for the split...) name this command's flags, not the LightningCLI's --data.* ones
+    # (which a mixture's datasets do not even have: their settings are under --data.datasets).
     datamodule.data_root_flag, datamodule.split_flag = "--data_root", "--split"
     for path in plot_rollouts(model, datamodule, opts.split, opts.num_scenes, opts.out_dir):
         print(path)
+
+
+def plot_datamodule(ckpt_path: str, dataset: str | None, data_root: str, horizon_s: float):
+    """The DataModule ``vrd plot`` reads ``data_root`` with: the checkpoint's own (the one it was trained with, and
+    its settings: map radius, boundaries...), for a mixture that of its dataset ``dataset``; for a checkpoint
+    without DataModule settings, :data:`DEFAULT_DATASETS`'s ``dataset`` (default av2) with its defaults.
+
+    Raises
+    ------
+    SettingsError
+        Naming ``--dataset`` and the names it may take: missing for a mixture of several datasets, or not one of them.
+    """
+    from lightning.pytorch.cli import instantiate_module
+    import lightning.pytorch as pl
+
+    from datamodules.errors import SettingsError
+    from vrd_lightning.checkpoint_config import load_checkpoint_sections, load_datamodule, mixture_datasets
+
+    sections = load_checkpoint_sections(ckpt_path)
+    if "data" not in sections:
+        name = dataset or "av2"
+        if name not in DEFAULT_DATASETS:
+            raise SettingsError(f"--dataset is {name!r}, but {ckpt_path} holds no DataModule settings: give "
+                                f"{' or '.join(DEFAULT_DATASETS)}")  # fmt: skip
+        return instantiate_module(pl.LightningDataModule, {"_class_path": DEFAULT_DATASETS[name],
+                                                           "data_root": data_root, "horizon_s": horizon_s})
+    names = mixture_datasets(sections)
+    if not names:
+        return load_datamodule(ckpt_path, data_root=data_root, horizon_s=horizon_s)
+    if dataset is None and len(names) == 1:
+        dataset = names[0]
+    if dataset not in names:
+        given = "not given" if dataset is None else f"{dataset!r}"
+        raise SettingsError(
+            f"--dataset is {given}, but {ckpt_path} was trained on a mixture of the datasets "
+            f"{', '.join(map(repr, names))}: choose the one to plot with --dataset NAME, its folder with --data_root"
+        )
+    return load_datamodule(ckpt_path, dataset=dataset, data_root=data_root, horizon_s=horizon_s)

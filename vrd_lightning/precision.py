@@ -9,7 +9,8 @@
   (:func:`bf16_support` asks the installed onnxruntime, so the refusal names what it answered).
 
 A reduced precision is offered only if every metric (minADE1, minFDE1, actorMR1 at 3 s and at the horizon) on a
-generated validation split of the checkpoint's own dataset (:func:`validation_data`) is within
+generated validation split of the checkpoint's own dataset (:func:`validation_data`; each dataset of a mixture on
+its own) is within
 :data:`MAX_RELATIVE_DELTA` of the fp32 graphs' (:func:`validate`): the export refuses otherwise, and where that
 dataset cannot be generated (see :func:`vrd_lightning.export.export_model`).
 """
@@ -27,6 +28,8 @@ MAX_RELATIVE_DELTA = 0.01
 #: Generated validation scenes a reduced-precision export is measured on, and their seed.
 VALIDATION_SCENARIOS = 48
 VALIDATION_SEED = 20_261_214
+#: The most generated recordings a recording format's validation scenes are drawn from (:func:`generate_for`).
+VALIDATION_RECORDINGS = 4
 
 
 #: int8 weight granularities in the order the export tries them: the faster first.
@@ -112,14 +115,17 @@ def validation_data(datamodule, horizon_s: float, num_scenes: int, seed: int) ->
     of ``datamodule``'s format (:attr:`~datamodules.base.SceneDataModule.generated_format`) and featurized by that
     DataModule's own extractor with the checkpoint's input settings (history, map radius and rule, lane boundaries,
     polyline points, ``use_map``), over ``horizon_s``; a mixture's are shared equally among its datasets (at
-    least one each).
+    least one each). A recording format's scenes are drawn across :func:`validation_recordings` recordings
+    (:func:`draw_across_sources`, seeded by ``seed``), not taken from one recording's overlapping windows.
 
     Returns
     -------
     scenes : list of :class:`~datamodules.scene.SceneArrays`
+        A mixture's dataset after dataset, in its order (:func:`scenes_by_dataset` splits them).
     report : dict
-        ``datamodule`` (class path), ``generated_format``, ``num_scenes`` (and ``num_scenes_requested``), and for a
-        mixture ``datasets``: the same per dataset.
+        ``datamodule`` (class path), ``generated_format``, ``num_scenes`` (and ``num_scenes_requested``), ``seed``,
+        for a recording format ``sources`` (the scenes drawn from each recording, or INTERACTION case file, by
+        source id), and for a mixture ``datasets``: the same per dataset.
 
     Raises
     ------
@@ -168,7 +174,7 @@ def _generated_scenes(datamodule, horizon_s: float, num_scenes: int, seed: int) 
         generated = validation_datamodule(datamodule, root, horizon_s)
         generate_for(generated, Path(root), num_scenes, seed)
         try:
-            scenes = _extract(generated, num_scenes)
+            scenes, sources = _extract(generated, num_scenes, seed)
         except ValueError as error:  # a DataError: the settings ask for more than the generated files hold
             raise ValidationDataUnavailable(
                 f"{what} cannot featurize generated {fmt} validation data over the model's {horizon_s:g} s horizon: "
@@ -181,20 +187,26 @@ def _generated_scenes(datamodule, horizon_s: float, num_scenes: int, seed: int) 
         )
     report = {"datamodule": what, "generated_format": fmt, "num_scenes": len(scenes),
               "num_scenes_requested": num_scenes, "seed": seed}  # fmt: skip
+    if fmt != "av2":  # an AV2 scenario is its own source; a recording's windows are not independent
+        report["sources"] = sources
     return scenes, report
 
 
-def _extract(generated, num_scenes: int) -> list:
-    """The first ``num_scenes`` scenes with ground truth that ``generated``'s own extractor makes of its sources."""
-    scenes = []
+def _extract(generated, num_scenes: int, seed: int) -> tuple[list, dict[str, int]]:
+    """``num_scenes`` scenes with ground truth that ``generated``'s own extractor makes of its sources, drawn across
+    them (:func:`draw_across_sources`), and how many each source gave (by source id)."""
+    by_source = {}
     # Every generated scene is unseen in training; the validation split first (AV2 and levelX put all there, the
     # generated INTERACTION cases a fifth).
     for split in ("val", "train"):
         for source in generated.list_sources(split):
-            scenes += [scene for scene in generated.extractor()(source) if scene.has_future]
-            if len(scenes) >= num_scenes:
-                return scenes[:num_scenes]
-    return scenes
+            by_source[source.source_id] = [scene for scene in generated.extractor()(source) if scene.has_future]
+        if sum(len(scenes) for scenes in by_source.values()) >= num_scenes:
+            break
+    scenes = draw_across_sources(by_source, num_scenes, seed)
+    drawn = {id(scene) for scene in scenes}
+    counts = {source: sum(id(scene) in drawn for scene in part) for source, part in by_source.items()}
+    return scenes, {source: count for source, count in counts.items() if count}
 
 
 def generated_formats() -> list[str]:
@@ -233,7 +245,8 @@ def validation_datamodule(datamodule, data_root: str | Path, horizon_s: float):
 
 def generate_for(datamodule, root: Path, num_scenes: int, seed: int) -> None:
     """Write data of ``datamodule``'s :attr:`generated_format` into ``root``: ``num_scenes`` AV2 scenarios, all in
-    ``val``, or one recording long enough for about ``num_scenes`` scenes with the DataModule's windows or cases."""
+    ``val``, or :func:`validation_recordings` recordings, each long enough for its share of about ``num_scenes``
+    scenes with the DataModule's windows or cases."""
     fmt = datamodule.generated_format
     if fmt == "av2":
         from datamodules.generate.av2_format import generate_av2_dataset
@@ -248,8 +261,29 @@ def generate_for(datamodule, root: Path, num_scenes: int, seed: int) -> None:
         window_s, between_s = CASE_FRAMES / 10, CASE_FRAMES / 10
     else:
         window_s, between_s = datamodule.window_s, datamodule.window_stride_s
-    duration_s = window_s + RECORDING_MARGIN * num_scenes * between_s
-    recording_generator(fmt)(root, 1, seed, duration_s=duration_s, num_workers=1, progress=False)
+    num_recordings = validation_recordings(num_scenes)
+    per_recording = -(-num_scenes // num_recordings)
+    duration_s = window_s + RECORDING_MARGIN * per_recording * between_s
+    recording_generator(fmt)(root, num_recordings, seed, duration_s=duration_s, num_workers=1, progress=False)
+
+
+def validation_recordings(num_scenes: int) -> int:
+    """How many recordings the validation scenes of a recording format are drawn from: up to
+    :data:`VALIDATION_RECORDINGS`, and no more than scenes (one recording's overlapping windows are correlated, so
+    they are spread over several)."""
+    return max(1, min(num_scenes, VALIDATION_RECORDINGS))
+
+
+def draw_across_sources(scenes_by_source: dict[str, list], num_scenes: int, seed: int) -> list:
+    """``num_scenes`` scenes taken in turn from each source (in ``scenes_by_source``'s order), each source's in a
+    seeded random order: deterministic, and spread over every source rather than the first one's consecutive
+    (overlapping) windows."""
+    rng = np.random.default_rng([int(seed), 2])
+    queues = [[scenes[i] for i in rng.permutation(len(scenes))] for scenes in scenes_by_source.values()]
+    drawn = []
+    for turn in range(max((len(q) for q in queues), default=0)):
+        drawn += [queue[turn] for queue in queues if turn < len(queue)]
+    return drawn[:num_scenes]
 
 
 def validation_metrics(runtime, scenes: list, batch_size: int = 8) -> dict[str, float]:
@@ -285,7 +319,7 @@ def compare(fp32: dict[str, float], reduced: dict[str, float]) -> dict:
     """
     deltas = {}
     for name, base in fp32.items():
-        if name.startswith("num_"):
+        if name.rsplit("/", 1)[-1].startswith("num_"):  # a count (``ind/num_scored_agents_3s`` of a mixture)
             continue
         change = reduced[name] - base
         deltas[name] = 0.0 if change == 0 else (float("inf") if base == 0 else change / abs(base))
@@ -300,10 +334,39 @@ def compare(fp32: dict[str, float], reduced: dict[str, float]) -> dict:
     }
 
 
-def validate(fp32_dir: Path, reduced_dir: Path, scenes: list, threads: int = 1) -> dict:
-    """:func:`compare` of the fp32 export in ``fp32_dir`` and the reduced one in ``reduced_dir`` on ``scenes``."""
+def scenes_by_dataset(scenes: list, report: dict) -> dict[str, list]:
+    """:func:`validation_data`'s ``scenes`` per dataset of a mixture (its ``report["datasets"]``, in the order they
+    were drawn), or ``{"": scenes}`` for one dataset."""
+    if "datasets" not in report:
+        return {"": scenes}
+    parts, start = {}, 0
+    for name, part in report["datasets"].items():
+        parts[name] = scenes[start : start + part["num_scenes"]]
+        start += part["num_scenes"]
+    return parts
+
+
+def validate(fp32_dir: Path, reduced_dir: Path, scenes: list, data_report: dict | None = None, threads: int = 1) -> dict:
+    """:func:`compare` of the fp32 export in ``fp32_dir`` and the reduced one in ``reduced_dir`` on ``scenes``.
+
+    With a mixture's ``data_report`` (:func:`validation_data`'s), every dataset is measured on its own scenes and
+    each of its metrics gated: pooled, a dataset made worse could hide behind one made better. The metrics are
+    then named ``dataset/metric`` (as in ``--metrics_out``), and ``datasets`` gives each dataset's
+    ``num_scenarios``, ``max_abs_relative_delta`` and ``offered``.
+    """
     from serve.runtime import Runtime
 
-    fp32 = validation_metrics(Runtime(fp32_dir, intra_op_threads=threads), scenes)
-    reduced = validation_metrics(Runtime(reduced_dir, intra_op_threads=threads), scenes)
-    return {"num_scenarios": len(scenes), **compare(fp32, reduced)}
+    runtimes = [Runtime(folder, intra_op_threads=threads) for folder in (fp32_dir, reduced_dir)]
+    parts = scenes_by_dataset(scenes, data_report or {})
+    measured = {name: [validation_metrics(runtime, part) for runtime in runtimes] for name, part in parts.items()}
+    if "" in measured:
+        return {"num_scenarios": len(scenes), **compare(*measured[""])}
+    fp32, reduced = ({f"{name}/{metric}": value for name, pair in measured.items() for metric, value in pair[i].items()}
+                     for i in (0, 1))  # fmt: skip
+    report = {"num_scenarios": len(scenes), **compare(fp32, reduced)}
+    report["datasets"] = {}
+    for name, (base, low) in measured.items():
+        part = compare(base, low)
+        report["datasets"][name] = {"num_scenarios": len(parts[name]),
+                                    **{key: part[key] for key in ("max_abs_relative_delta", "offered")}}
+    return report
