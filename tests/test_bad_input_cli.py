@@ -3,9 +3,11 @@ run must not leave half-written or serve stale."""
 
 from __future__ import annotations
 
+import builtins
 import os
 from pathlib import Path
 import pickle
+import threading
 import warnings
 
 import numpy as np
@@ -176,39 +178,114 @@ class _WholeWriter:
         handle.write(b"new")
 
 
-def _predict_into(monkeypatch, out, world_size: int) -> None:
-    """Every process of a ``world_size`` predict writing its submission for ``--predictions_out out``."""
+def _scene_output(scenario_id: str, value: float = 1.0) -> dict:
+    """``predict_step``'s output for one scene of two worlds: track ``a`` scored (at x = y = ``value``), ``b`` not."""
+    return {"scenario_id": [scenario_id], "track_ids": [["a", "b"]], "scored_mask": torch.tensor([[True, False]]),
+            "trajectories": torch.full((1, 2, 2, 60, 2), value, dtype=torch.float64),
+            "probabilities": torch.tensor([[0.7, 0.3]], dtype=torch.float64)}
+
+
+class _Ranks:
+    """The processes of a DDP predict, as threads: each collective the writer runs meets at a barrier."""
+
+    def __init__(self, world_size: int):
+        self.world_size = world_size
+        self.barrier = threading.Barrier(world_size, timeout=20)
+        self.slots = [None] * world_size
+
+    def collect(self, rank: int, value) -> list:
+        self.slots[rank] = value
+        self.barrier.wait()
+        values = list(self.slots)
+        self.barrier.wait()  # every rank has read them before the next collective fills the slots
+        return values
+
+    def trainer(self, rank: int):
+        ranks = self
+
+        class Strategy:
+            def reduce_boolean_decision(self, decision: bool, all: bool = True) -> bool:
+                decisions = ranks.collect(rank, bool(decision))
+                return builtins.all(decisions) if all else any(decisions)
+
+        return type("Trainer", (), {"world_size": self.world_size, "global_rank": rank, "strategy": Strategy(),
+                                    "ranks": self})()
+
+
+def _ddp_predict(monkeypatch, out: Path, outputs_by_rank: list[list[dict]]) -> list[BaseException | None]:
+    """A DDP predict to ``--predictions_out out`` whose rank r forecast ``outputs_by_rank[r]``: each rank's writer in
+    a thread; returns what each raised."""
     from vrd_lightning import submission
 
-    monkeypatch.setattr(submission, "build_submission", lambda predictions: _WholeWriter())
-    for rank in range(world_size):
-        trainer = type("Trainer", (), {"world_size": world_size, "global_rank": rank})()
-        submission.SubmissionWriter(out).write_on_epoch_end(trainer, None, [], [])
+    def gather(trainer, payload):
+        values = trainer.ranks.collect(trainer.global_rank, payload)
+        return values if trainer.global_rank == 0 else None
+
+    monkeypatch.setattr(submission, "gather_to_rank_zero", gather, raising=False)
+    ranks = _Ranks(len(outputs_by_rank))
+    raised = [None] * ranks.world_size
+
+    def run(rank):
+        try:
+            submission.SubmissionWriter(out).write_on_epoch_end(ranks.trainer(rank), None, outputs_by_rank[rank], [])
+        except BaseException as error:  # noqa: BLE001 (what the rank raised is the result)
+            raised[rank] = error
+
+    threads = [threading.Thread(target=run, args=(rank,)) for rank in range(ranks.world_size)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=30)
+    return raised
 
 
 def test_a_predict_removes_the_rank_files_of_an_earlier_ddp_predict_to_the_same_output(monkeypatch, tmp_path):
-    """A one-device predict after a DDP one left out.rank0.parquet and out.rank1.parquet beside the new out.parquet,
-    to be taken for part of it; they go, and files of other names (another output's rank files, near names) stay."""
+    """The per-process parts an earlier DDP predict left (out.rank0.parquet ...) would be taken for part of the new
+    out.parquet; they go, and files of other names (another output's rank files, near names) stay."""
     out = tmp_path / "out.parquet"
-    _predict_into(monkeypatch, out, world_size=2)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.rank0.parquet", "out.rank1.parquet"]
     kept = ["other.rank0.parquet", "out.rank0.parquet.bak", "out.rankx.parquet", "out.rank1.csv", "xout.rank0.parquet"]
-    for name in kept:
-        (tmp_path / name).write_bytes(b"unrelated")
-    _predict_into(monkeypatch, out, world_size=1)
+    for name in [*kept, "out.rank0.parquet", "out.rank1.parquet", "out.rank12.parquet"]:
+        (tmp_path / name).write_bytes(b"earlier")
+    from vrd_lightning import submission
+
+    monkeypatch.setattr(submission, "build_submission", lambda predictions: _WholeWriter())
+    trainer = type("Trainer", (), {"world_size": 1, "global_rank": 0})()
+    submission.SubmissionWriter(out).write_on_epoch_end(trainer, None, [], [])
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "out.parquet"])
     assert out.read_bytes() == b"new"
 
 
-def test_a_ddp_predict_removes_an_earlier_runs_output_it_does_not_replace(monkeypatch, tmp_path):
-    """A 2-process predict after a one-device one and a 3-process one: the stale out.parquet and out.rank2.parquet
-    would read as part of its submission; only its own rank files stay."""
+def test_a_ddp_predict_writes_one_submission_of_every_ranks_scenes(monkeypatch, tmp_path):
+    """Each DDP rank wrote its own out.rankN.parquet (left behind where another rank failed); now rank 0 writes one
+    out.parquet holding every rank's scenes, and no per-rank file is left, an earlier run's included."""
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
     out = tmp_path / "out.parquet"
-    _predict_into(monkeypatch, out, world_size=1)
-    _predict_into(monkeypatch, out, world_size=3)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"out.rank{rank}.parquet" for rank in range(3)]
-    _predict_into(monkeypatch, out, world_size=2)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.rank0.parquet", "out.rank1.parquet"]
+    for name in ("out.parquet", "out.rank0.parquet", "out.rank2.parquet"):
+        (tmp_path / name).write_bytes(b"earlier")
+    raised = _ddp_predict(monkeypatch, out, [[_scene_output("s0", 1.0)], [_scene_output("s1", 2.0),
+                                                                            _scene_output("s2", 3.0)]])
+    assert raised == [None, None]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.parquet"]
+    predictions = ChallengeSubmission.from_parquet(out).predictions
+    assert sorted(predictions) == ["s0", "s1", "s2"]
+    for scenario_id, value in (("s0", 1.0), ("s1", 2.0), ("s2", 3.0)):
+        _, tracks = predictions[scenario_id]
+        assert list(tracks) == ["a"] and (tracks["a"] == value).all()
+
+
+def test_a_ddp_predict_with_a_failed_rank_leaves_no_part_and_keeps_the_previous_submission(monkeypatch, tmp_path):
+    """Rank 0 built and wrote its part, rank 1's forecasts were NaN: out.rank0.parquet was left behind (and the
+    previous out.parquet removed as an earlier run's). Now nothing is written: the previous submission stays, rank 1
+    says why, rank 0 that another process failed."""
+    out = tmp_path / "out.parquet"
+    out.write_bytes(b"previous")
+    raised = _ddp_predict(monkeypatch, out, [[_scene_output("s0")], [_scene_output("s1", float("nan"))]])
+    assert str(raised[1]) == (f"--predictions_out {out}: scenario s1: the forecasts of 1 scored track(s), first a, "
+                              f"hold NaN or infinite positions (a diverged model?); no submission written")
+    assert str(raised[0]) == (f"--predictions_out {out}: another process of this predict could not build its part "
+                              f"of the submission (its error says why); no submission written")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.parquet"] and out.read_bytes() == b"previous"
 
 
 def test_a_predict_of_non_finite_forecasts_is_one_line_keeping_the_previous_submission(export_checkpoint,

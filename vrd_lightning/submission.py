@@ -98,63 +98,90 @@ def distinct_descending(probabilities: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 class SubmissionWriter(BasePredictionWriter):
-    """At the end of ``predict``, writes every scene's worlds to ``output_path`` (one file per rank in DDP)."""
+    """At the end of ``predict``, writes every scene's worlds to ``output_path``: one file, also under DDP, where
+    rank 0 writes the parts every process sends it (:func:`gather_to_rank_zero`) once all of them are built.
+
+    No process writes a file of its own: a part written by each rank was left behind wherever some rank failed, and
+    read as (part of) the submission beside an earlier run's parts.
+    """
 
     def __init__(self, output_path: str | Path):
         super().__init__(write_interval="epoch")
         self.output_path = Path(output_path)
 
     def write_on_epoch_end(self, trainer, pl_module, predictions, batch_indices) -> None:
-        path = self.output_path
-        if trainer.world_size > 1:
-            path = rank_file(path, trainer.global_rank)
         from datamodules.errors import SettingsError
         from datamodules.scene import remove_stale_temp_files, write_atomic
 
+        path = self.output_path
         try:
-            submission = build_submission(predictions)
-        except ValueError as error:  # forecasts no submission may hold: one line naming the option, not a traceback
-            raise SettingsError(f"--predictions_out {path}: {error}") from None
+            submission, error = build_submission(predictions), None
+        except ValueError as problem:  # forecasts no submission may hold: one line naming the option, not a traceback
+            submission, error = None, SettingsError(f"--predictions_out {path}: {problem}")
+        if trainer.world_size > 1:
+            submission = gathered_submission(trainer, submission, error, path)
+            if submission is None:
+                return  # not rank 0: its part is written there
+        elif error is not None:
+            raise error
         # Atomic: a predict killed mid-write never leaves a truncated parquet where the submission goes; the temp
-        # files such kills left here (every rank's, on its own host) go first.
+        # files such kills left here go first.
         remove_stale_temp_files(path.parent)
         write_atomic(path, submission.to_parquet)
         print(f"submission written to {path}")
-        if trainer.global_rank == 0:
-            # Only now that the new submission is whole: a failed predict keeps the earlier one complete.
-            for stale in earlier_run_files(self.output_path, trainer.world_size):
-                stale.unlink(missing_ok=True)
-                print(f"removed {stale}: an earlier predict's output, not part of this submission")
+        # Only now that the new submission is whole: a failed predict keeps the earlier one complete.
+        for stale in earlier_run_files(path):
+            stale.unlink(missing_ok=True)
+            print(f"removed {stale}: an earlier predict's output, not part of this submission")
 
 
-def rank_file(path: Path, rank: int) -> Path:
-    """The file that process ``rank`` of a DDP predict writes for ``--predictions_out path``:
-    ``out.rank1.parquet`` for ``out.parquet``."""
-    return path.with_name(f"{path.stem}.rank{rank}{path.suffix}")
+def gathered_submission(trainer, submission, error, path: Path):
+    """Under DDP: every process's ``submission`` (or the ``error`` that kept it from being built) decided on
+    together; the whole submission on rank 0, None on the others.
 
-
-def earlier_run_files(path: Path, world_size: int) -> list[Path]:
-    """The files an earlier predict to ``--predictions_out path`` left that a predict of ``world_size`` processes
-    does not replace, and which a reader would take for part of its submission.
-
-    Parameters
-    ----------
-    path : the ``--predictions_out`` file.
-    world_size : the processes of this predict: one writes ``path``, several write their :func:`rank_file`.
-
-    Returns
-    -------
-    list of Path
-        On one process, every rank file of ``path``; on several, ``path`` itself and the rank files of ranks this
-        run does not have. Files of any other name are never listed.
+    Raises
+    ------
+    SettingsError
+        On the process whose part could not be built, its ``error``; on every other one, that another could not,
+        naming ``--predictions_out`` (nothing is written, the file there is kept).
     """
-    rank_name = re.compile(rf"{re.escape(path.stem)}\.rank(?P<rank>0|[1-9][0-9]*){re.escape(path.suffix)}")
-    stale = []
-    if path.parent.is_dir():
-        for entry in path.parent.iterdir():
-            match = rank_name.fullmatch(entry.name)
-            if match and entry.is_file() and (world_size == 1 or int(match["rank"]) >= world_size):
-                stale.append(entry)
-    if world_size > 1 and path.is_file():
-        stale.append(path)
-    return sorted(stale)
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    from datamodules.errors import SettingsError
+
+    # Every process takes part in both collectives whatever happened to it: one skipping them would hang the others.
+    all_built = trainer.strategy.reduce_boolean_decision(error is None, all=True)
+    if error is not None:
+        raise error
+    if not all_built:
+        raise SettingsError(
+            f"--predictions_out {path}: another process of this predict could not build its part of the submission "
+            f"(its error says why); no submission written"
+        )
+    parts = gather_to_rank_zero(trainer, submission.predictions)
+    if trainer.global_rank != 0:
+        return None
+    merged = {}
+    for part in parts:  # each scene is on one rank only (the evaluation sampler does not pad)
+        merged.update(part)
+    return ChallengeSubmission(merged)
+
+
+def gather_to_rank_zero(trainer, payload) -> list | None:
+    """Every process's ``payload`` (picklable), by rank, on rank 0; None on the others (``gather_object`` over the
+    default process group, which the Trainer's DDP strategy set up)."""
+    import torch.distributed as dist
+
+    gathered = [None] * trainer.world_size if trainer.global_rank == 0 else None
+    dist.gather_object(payload, gathered, dst=0)
+    return gathered
+
+
+def earlier_run_files(path: Path) -> list[Path]:
+    """The files an earlier predict to ``--predictions_out path`` left that a reader would take for part of the
+    submission: the per-process parts (``out.rank1.parquet`` for ``out.parquet``, of any rank) that DDP predicts wrote
+    before the parts were gathered into ``path``. Files of any other name are never listed."""
+    rank_name = re.compile(rf"{re.escape(path.stem)}\.rank(?:0|[1-9][0-9]*){re.escape(path.suffix)}")
+    if not path.parent.is_dir():
+        return []
+    return sorted(entry for entry in path.parent.iterdir() if rank_name.fullmatch(entry.name) and entry.is_file())
