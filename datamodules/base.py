@@ -154,7 +154,10 @@ class SceneDataModule(pl.LightningDataModule):
     #: the value found, so that `vrd export` rebuilds the DataModule without the data.
     resolved_settings: tuple[str, ...] = ()
     #: The flags that messages name: the LightningCLI's ``--data.*``. A command with flags of its own sets them on
-    #: the instance (`vrd plot`: ``--data_root``, and ``--split`` for every split), so its errors name its flags.
+    #: the instance (`vrd plot`: ``--data_root``, and ``--split`` for every split), so its errors name its flags; a
+    #: mixture gives each of its datasets the prefix of that dataset's own flags
+    #: (``--data.datasets.NAME.init_args.``: a mixture has no ``--data.data_root``).
+    data_flag_prefix = "--data."
     data_root_flag = "--data.data_root"
     split_flag: str | None = None
 
@@ -277,7 +280,7 @@ class SceneDataModule(pl.LightningDataModule):
         if self.split_flag is not None:
             return f"{self.split_flag} is {split!r}"
         settings = {"fit": "train_split", "validate": "val_split", "test": "test_split", "predict": "predict_split"}
-        names = [f"--data.{settings[stage]}" for stage, name in self.splits.items() if name == split]
+        names = [f"{self.data_flag_prefix}{settings[stage]}" for stage, name in self.splits.items() if name == split]
         return f"{' and '.join(names) or 'split'} {'are' if len(names) > 1 else 'is'} {split!r}"
 
     def dataset(self, split: str, evaluation: bool = False) -> CachedSceneDataset:
@@ -312,7 +315,7 @@ class SceneDataModule(pl.LightningDataModule):
             if len(dataset) and not SceneArrays.load(dataset.files[0]).has_future:
                 raise ValueError(
                     f"split {split!r} has no ground-truth future, so it cannot be scored by `{stage}`; "
-                    f"choose a split with ground truth (e.g. --data.test_split val) or use `vrd predict`"
+                    f"choose a split with ground truth (e.g. {self.data_flag_prefix}test_split val) or use `vrd predict`"
                 )
         elif stage == "predict":
             self.dataset(self.splits["predict"])

@@ -91,6 +91,10 @@ class MixedDataModule(SceneDataModule):
             }
         for name, dm in self.children.items():
             self.hparams["datasets"][name].setdefault("init_args", {}).update(dm.resolved_hparams())
+        for name, dm in self.children.items():
+            # Its errors (a split without scenarios...) name the flags that set it within the mixture.
+            dm.data_flag_prefix = f"--data.datasets.{name}.init_args."
+            dm.data_root_flag = f"{dm.data_flag_prefix}data_root"
 
     def _shared_input_settings(self) -> dict:
         """The settings that shape the encoder's inputs (:data:`INPUT_SETTINGS`), which every dataset must share:

@@ -143,3 +143,24 @@ def test_a_mixture_refuses_datasets_whose_input_settings_differ(tmp_path):
     cases = InteractionDataModule(str(tmp_path / "cases"), layout="cases", map_radius_m=80.0)
     with pytest.raises(ValueError, match=r"got observed_history_steps \{'cases': 10, 'ind': 40\}$"):
         MixedDataModule({"cases": cases, "ind": ind})
+
+
+def test_a_mixtures_dataset_names_the_flags_that_set_it_within_the_mixture(tmp_path):
+    """A split without scenarios in one of a mixture's datasets named --data.val_split and --data.data_root, which a
+    mixture does not have; it names that dataset's own flags (--data.datasets.av2.init_args.val_split ...)."""
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.errors import NoSourcesError
+    from datamodules.ind_datamodule import InDDataModule
+
+    (tmp_path / "av2").mkdir()
+    mixed = MixedDataModule({"av2": Av2DataModule(str(tmp_path / "av2"), val_split="bogus"),
+                             "ind": InDDataModule(str(tmp_path / "ind"), val_split="val", test_split="val")})
+    with pytest.raises(NoSourcesError) as error:
+        mixed.children["av2"].check_split_exists("bogus")
+    prefix = "--data.datasets.av2.init_args."
+    assert str(error.value) == (f"{tmp_path / 'av2'}: no scenarios found for split 'bogus' ({prefix}val_split is "
+                                f"'bogus'; is {prefix}data_root an Av2DataModule dataset?)")
+    assert mixed.children["ind"].split_settings("val") == (
+        "--data.datasets.ind.init_args.val_split and --data.datasets.ind.init_args.test_split are 'val'")
+    # On its own, a DataModule's flags are the LightningCLI's --data.* ones.
+    assert Av2DataModule(str(tmp_path / "av2")).split_settings("val") == "--data.val_split and --data.test_split are 'val'"
