@@ -383,7 +383,28 @@ class SceneDataModule(pl.LightningDataModule):
         return self._loader(self.dataset(self.splits["test"], evaluation=True), False, self.eval_batch_size)
 
     def predict_dataloader(self) -> DataLoader:
-        return self._loader(self.dataset(self.splits["predict"]), False, self.eval_batch_size)
+        dataset = self.dataset(self.splits["predict"])
+        self.check_every_process_predicts(dataset)
+        return self._loader(dataset, False, self.eval_batch_size)
+
+    def check_every_process_predicts(self, dataset: Dataset) -> None:
+        """Refuse a DDP predict of fewer scenes than processes: Lightning's predict sampler gives each scene to one
+        process and fails with a bare ``AssertionError`` (a traceback on every rank) when one would get none.
+
+        Raises
+        ------
+        SettingsError
+            Naming the split, its number of scenes and the processes.
+        """
+        trainer = getattr(self, "trainer", None)
+        kwargs = trainer.distributed_sampler_kwargs if trainer is not None else None
+        processes = kwargs.get("num_replicas", 1) if kwargs else 1
+        if processes > len(dataset) and trainer._accelerator_connector.use_distributed_sampler:
+            raise SettingsError(
+                f"{self.split_settings(self.splits['predict'])}, a split of {len(dataset)} scene(s), but the predict "
+                f"runs {processes} processes and each needs at least one: run it on at most {len(dataset)} "
+                f"device(s) (--trainer.devices)"
+            )
 
 
 class SettingsSceneDataModule(SceneDataModule):

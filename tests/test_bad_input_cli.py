@@ -1378,3 +1378,25 @@ def test_resuming_last_with_other_settings_warns_naming_each_before_data_is_read
         f"{data['batch_size']!r} in the checkpoint, model.learning_rate is {model['learning_rate'] / 2!r} here but "
         f"{model['learning_rate']!r} in the checkpoint; give the checkpoint's values to resume the same run"
     ]
+
+
+def test_a_ddp_predict_of_fewer_scenes_than_processes_is_one_line(tmp_path):
+    """`vrd predict --trainer.devices 2` of a one-scene split died in Lightning's predict sampler with a bare
+    AssertionError traceback on a rank; it is refused naming the split, its scenes and the processes."""
+    from types import SimpleNamespace
+
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.errors import SettingsError
+
+    datamodule = Av2DataModule(str(tmp_path), predict_split="val", test_split="test", num_workers=0)
+    datamodule.dataset = lambda split, evaluation=False: ["one scene"]
+    datamodule.trainer = SimpleNamespace(distributed_sampler_kwargs={"num_replicas": 2, "rank": 1},
+                                         _accelerator_connector=SimpleNamespace(use_distributed_sampler=True),
+                                         strategy=SimpleNamespace(root_device=torch.device("cpu")))
+    with pytest.raises(SettingsError) as error:
+        datamodule.predict_dataloader()
+    assert str(error.value) == ("--data.val_split and --data.predict_split are 'val', a split of 1 scene(s), but the "
+                                "predict runs 2 processes and each needs at least one: run it on at most 1 device(s) "
+                                "(--trainer.devices)")
+    datamodule.dataset = lambda split, evaluation=False: ["one scene", "another"]
+    assert len(datamodule.predict_dataloader().sampler) == 1  # each process its own scene
