@@ -38,6 +38,37 @@ def test_compare_is_relative_to_fp32_and_gates_at_one_percent():
     assert compare(fp32, {**fp32, "actorMR1_6s": 0.01})["relative_delta"]["actorMR1_6s"] == float("inf")
 
 
+def test_a_non_finite_metric_is_an_infinite_change_not_a_pass():
+    """A metric NaN on one side gave a NaN change, which max() skipped when it did not come first: int8 was offered
+    with a metric it had lost. Any non-finite value that is not the same on both sides is an infinite change."""
+    nan, inf = float("nan"), float("inf")
+    fp32 = {"minADE1_3s": 1.0, "minFDE1_3s": 2.0}
+    for broken in (nan, inf):
+        report = compare(fp32, {"minADE1_3s": 1.0, "minFDE1_3s": broken})
+        assert report["relative_delta"] == {"minADE1_3s": 0.0, "minFDE1_3s": inf} and not report["offered"]
+    assert compare({"minFDE1_3s": inf}, {"minFDE1_3s": inf})["offered"]  # the same diverged scene on both sides
+    assert compare({"minFDE1_3s": inf, "minADE1_3s": 1.0}, {"minFDE1_3s": 3.0, "minADE1_3s": 1.0})["relative_delta"][
+        "minFDE1_3s"] == inf
+
+
+def test_validation_scenes_without_a_scored_agent_are_refused_not_gated_on_nan(monkeypatch):
+    """No scored agent at a horizon made its metrics NaN on both sides, and the gate's verdict on them arbitrary; the
+    export is refused naming the dataset and the horizon."""
+    from types import SimpleNamespace
+
+    import serve.runtime
+
+    monkeypatch.setattr(serve.runtime, "Runtime", lambda folder, intra_op_threads: SimpleNamespace(folder=folder))
+    monkeypatch.setattr(precision_module, "validation_metrics", lambda runtime, scenes: {
+        "minADE1_3s": 1.0, "num_scored_agents_3s": 4, "minADE1_6s": float("nan"), "num_scored_agents_6s": 0})
+    scenes = [SimpleNamespace(scenario_id=f"{name}-0") for name in ("ind", "round")]
+    data = {"datasets": {"ind": {"num_scenes": 1}, "round": {"num_scenes": 1}}}
+    with pytest.raises(ValidationDataUnavailable, match=r"^the 1 validation scene\(s\) of 'ind' have no scored agent "
+                                                        r"at 6s, so a reduced precision cannot be validated there: "
+                                                        r"give more --validation_scenarios$"):
+        precision_module.validate("fp32", "int8", scenes, data)
+
+
 def test_int8_export_is_quantized_and_reports_its_validation(int8_artifacts, torch_model, export_checkpoint):
     out, manifest, inputs = int8_artifacts
     on_disk = json.loads((out / "manifest.json").read_text())

@@ -315,14 +315,21 @@ def validation_metrics(runtime, scenes: list, batch_size: int = 8) -> dict[str, 
 def compare(fp32: dict[str, float], reduced: dict[str, float]) -> dict:
     """Relative change of every metric, and whether all stay within :data:`MAX_RELATIVE_DELTA`.
 
-    A metric that is 0 in fp32 must stay exactly 0 (any change is an unbounded relative change).
+    A metric that is 0 in fp32 must stay exactly 0 (any change is an unbounded relative change), and one that is
+    not finite on either side (a diverged forecast's infinite error, NaN) must be the same on both: otherwise the
+    change is infinite (as NaN it would compare as neither larger nor smaller than the tolerance, and slip through).
     """
     deltas = {}
     for name, base in fp32.items():
         if name.rsplit("/", 1)[-1].startswith("num_"):  # a count (``ind/num_scored_agents_3s`` of a mixture)
             continue
-        change = reduced[name] - base
-        deltas[name] = 0.0 if change == 0 else (float("inf") if base == 0 else change / abs(base))
+        value = reduced[name]
+        if value == base:
+            deltas[name] = 0.0
+        elif base == 0 or not (np.isfinite(base) and np.isfinite(value)):
+            deltas[name] = float("inf")
+        else:
+            deltas[name] = (value - base) / abs(base)
     worst = max(abs(d) for d in deltas.values())
     return {
         "fp32": fp32,
@@ -359,6 +366,15 @@ def validate(fp32_dir: Path, reduced_dir: Path, scenes: list, data_report: dict 
     runtimes = [Runtime(folder, intra_op_threads=threads) for folder in (fp32_dir, reduced_dir)]
     parts = scenes_by_dataset(scenes, data_report or {})
     measured = {name: [validation_metrics(runtime, part) for runtime in runtimes] for name, part in parts.items()}
+    for name, (base, _) in measured.items():
+        unscored = [key.removeprefix("num_scored_agents_") for key, count in base.items()
+                    if key.startswith("num_scored_agents_") and count == 0]  # fmt: skip
+        if unscored:  # its metrics are NaN there on both sides: nothing would be measured
+            what = f"the {len(parts[name])} validation scene(s)" + (f" of {name!r}" if name else "")
+            raise ValidationDataUnavailable(
+                f"{what} have no scored agent at {' and '.join(unscored)}, so a reduced precision cannot be validated "
+                f"there: give more --validation_scenarios", {"offered": False, "unscored_horizons": unscored},
+            )
     if "" in measured:
         return {"num_scenarios": len(scenes), **compare(*measured[""])}
     fp32, reduced = ({f"{name}/{metric}": value for name, pair in measured.items() for metric, value in pair[i].items()}
