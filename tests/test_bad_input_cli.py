@@ -255,6 +255,20 @@ def test_a_predict_removes_the_rank_files_of_an_earlier_ddp_predict_to_the_same_
     assert out.read_bytes() == b"new"
 
 
+def test_a_predict_of_several_dataloaders_writes_every_scene(tmp_path):
+    """A mixture predicts one dataloader per dataset, and Lightning hands the writer one list of outputs per
+    dataloader: build_submission took each list for an output (a TypeError traceback after the whole predict)."""
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    from vrd_lightning.submission import SubmissionWriter
+
+    out = tmp_path / "out.parquet"
+    trainer = type("Trainer", (), {"world_size": 1, "global_rank": 0})()
+    SubmissionWriter(out).write_on_epoch_end(trainer, None, [[_scene_output("s0")], [_scene_output("s1"),
+                                                                                     _scene_output("s2")]], [])
+    assert sorted(ChallengeSubmission.from_parquet(out).predictions) == ["s0", "s1", "s2"]
+
+
 def test_a_ddp_predict_writes_one_submission_of_every_ranks_scenes(monkeypatch, tmp_path):
     """Each DDP rank wrote its own out.rankN.parquet (left behind where another rank failed); now rank 0 writes one
     out.parquet holding every rank's scenes, and no per-rank file is left, an earlier run's included."""

@@ -114,6 +114,9 @@ class SubmissionWriter(BasePredictionWriter):
         from datamodules.scene import remove_stale_temp_files, write_atomic
 
         path = self.output_path
+        if predictions and isinstance(predictions[0], list):
+            # One list per dataloader where there are several (a mixture's datasets): every scene goes in.
+            predictions = [output for part in predictions for output in part]
         try:
             submission, error = build_submission(predictions), None
         except ValueError as problem:  # forecasts no submission may hold: one line naming the option, not a traceback
