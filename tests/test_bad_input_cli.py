@@ -866,6 +866,31 @@ def test_a_plot_of_a_diverged_dream_is_drawn_and_says_so(tmp_path, monkeypatch):
     assert titles == [f"{batch.scenario_id[0]}\nthe dream is not finite (a diverged model?)"]
 
 
+def test_a_plot_measures_only_agents_with_ground_truth(tmp_path, monkeypatch):
+    """`vrd plot --split test` (AV2's test split has no futures) titled each scene with errors against the zero
+    padding where the truth would be (minADE1 30.85 m). The title errors count only scored agents with ground truth
+    at every step, as the metrics do, and say so where none has any."""
+    from matplotlib.axes import Axes
+
+    from tests.model_fixtures import straight_batch
+    from vrd_lightning.plotting import plot_scene, scene_errors
+
+    titles, set_title = [], Axes.set_title
+    monkeypatch.setattr(Axes, "set_title", lambda axes, text, **kw: (titles.append(text), set_title(axes, text, **kw))[1])
+    batch = straight_batch()
+    forecast = batch.agent_future[..., :60, :2].clone()
+    forecast[:, :, :, 0] += 1.0  # 1 m off the truth at every step
+    batch.agent_future_mask[0] = False
+    plot_scene(batch, 0, forecast, tmp_path / "no_truth.png")
+    assert titles == [f"{batch.scenario_id[0]}\nno scored agent has ground truth here: nothing to measure"]
+    truth = np.zeros((2, 3, 2))
+    dream = truth + [[[1.0, 0.0]]]
+    mask = np.array([[True, True, True], [True, True, False]])
+    assert scene_errors(dream, truth, np.array([True, True]), mask) == (1.0, 1.0)
+    dream[1] = 40.0  # the agent without truth at its last step is not measured
+    assert scene_errors(dream, truth, np.array([True, True]), mask) == (1.0, 1.0)
+
+
 def test_a_plot_killed_while_written_keeps_the_previous_png(tmp_path, monkeypatch):
     """savefig wrote the PNG in place: a kill (or a full disk) mid-write left a truncated picture where the last
     one was. It is written beside it and renamed over it."""

@@ -23,8 +23,13 @@ MAP_STYLE = {
 }
 
 
-def scene_errors(forecast: np.ndarray, truth: np.ndarray, scored: np.ndarray) -> tuple[float, float]:
-    """Scene minADE1 and minFDE1 over its scored agents: forecast (A, H, 2), truth (A, H, 2), scored (A,)."""
+def scene_errors(forecast: np.ndarray, truth: np.ndarray, scored: np.ndarray,
+                 truth_mask: np.ndarray | None = None) -> tuple[float, float]:  # fmt: skip
+    """Scene minADE1 and minFDE1 over its scored agents: forecast (A, H, 2), truth (A, H, 2), scored (A,); with
+    ``truth_mask`` (A, H), only those with ground truth at every step, as the metrics score them (the others' truth
+    is padding: a split without futures would be measured against zeros). NaN where no agent is left."""
+    if truth_mask is not None:
+        scored = scored & truth_mask.all(axis=-1)
     if not scored.any():
         return float("nan"), float("nan")
     errors = np.linalg.norm(forecast[scored] - truth[scored], axis=-1)
@@ -44,7 +49,7 @@ def plot_scene(batch: SceneBatch, index: int, forecast: torch.Tensor, path: str 
     scored = batch.scored_mask[index].numpy()
     ego = int(batch.ego_index[index])
     dream = forecast[index].detach().cpu().numpy()
-    ade, fde = scene_errors(dream, future, scored)
+    ade, fde = scene_errors(dream, future, scored, future_mask)
 
     fig, ax = plt.subplots(figsize=(8, 8), dpi=110)
     points, point_mask = batch.map_points[index].numpy(), batch.map_point_mask[index].numpy()
@@ -84,8 +89,12 @@ def plot_scene(batch: SceneBatch, index: int, forecast: torch.Tensor, path: str 
     ax.scatter([], [], c="#f0a030", s=8, label="dream (colour = time)")
     ax.plot([], [], marker="o", mfc="none", mec="black", ls="", label="scored agent")
     ax.legend(loc="upper left", fontsize=8)
-    errors = (f"minADE1 {ade:.2f} m   minFDE1 {fde:.2f} m" if np.isfinite(dream[active]).all()
-              else "the dream is not finite (a diverged model?)")  # fmt: skip
+    if not np.isfinite(dream[active]).all():
+        errors = "the dream is not finite (a diverged model?)"
+    elif np.isnan(ade):
+        errors = "no scored agent has ground truth here: nothing to measure"
+    else:
+        errors = f"minADE1 {ade:.2f} m   minFDE1 {fde:.2f} m"
     ax.set_title(f"{title}{batch.scenario_id[index]}\n{errors}", fontsize=10)
     ax.set_xlabel("x (m, ego frame)")
     ax.set_ylabel("y (m, ego frame)")
