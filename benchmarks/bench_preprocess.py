@@ -26,6 +26,8 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from results_file import save_results  # noqa: E402
+
 DEFAULT_REAL_AV2 = REPO.parent / "shared" / "data" / "av2"
 RESULTS = REPO / "benchmarks" / "results" / "bench_preprocess.json"
 
@@ -216,11 +218,8 @@ def main(argv: list[str] | None = None) -> dict:
             ind = {"error": f"{type(error).__name__}: {error}"}
         if ind is not None:
             results["ind"] = ind
-    text = json.dumps(results, indent=2)
-    print(text)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text + "\n")
+    print(json.dumps(results, indent=2))
+    save_results(results, args.out)  # the one writer: atomic, and it names the CPU, as every benchmark's JSON does
     return results
 
 

@@ -33,3 +33,17 @@ def test_every_saved_result_names_its_cpu(tmp_path):
     assert saved["p50_ms"] == 1.5 and saved["cpu"] == cpu_description()
     kept = json.loads(save_results({"cpu": {"model": "given"}}, tmp_path / "k.json").read_text())
     assert kept["cpu"] == {"model": "given"}
+
+
+def test_bench_preprocess_saves_its_json_with_the_cpu(tmp_path, monkeypatch, capsys):
+    """README: each benchmark saves its JSON with the CPU that ran it; bench_preprocess.py wrote its own file, with
+    no ``cpu`` entry (and not atomically). Its measurement is replaced by a fixed figure: only the saving is tested."""
+    import bench_preprocess
+
+    measured = {"ms_per_scenario": 12.5}
+    monkeypatch.setattr(bench_preprocess, "bench_av2", lambda *args: measured)
+    out = tmp_path / "results" / "bench_preprocess.json"
+    bench_preprocess.main(["--skip-ind", "--out", str(out)])
+    saved = json.loads(out.read_text())
+    assert saved["av2"] == measured and saved["cpu"] == cpu_description()
+    assert json.loads(capsys.readouterr().out)["av2"] == measured
