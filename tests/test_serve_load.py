@@ -1012,3 +1012,88 @@ def test_a_real_uvicorn_serves_a_slow_upload_and_closes_a_stalled_one(export_art
     assert timed_out.startswith(b"HTTP/1.1 408"), timed_out[:300]
     assert b'"reason":"body_timeout"' in timed_out and b"connection: close" in timed_out.lower()
     assert 1.0 <= seconds < 5, seconds  # answered at the body timeout, and the connection closed after it
+
+
+def readme_serve_table() -> list[tuple[list[str], list[str], list[str]]]:
+    """README's ``vrd serve`` flag table: each row's flags, environment variables and defaults, in order."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    header = "| `vrd serve` flag | environment | default | |"
+    lines = readme[readme.index(header):].splitlines()[2:]
+    rows = []
+    for line in lines:
+        if not line.startswith("| `--"):
+            break
+        flags, environ, default = (cell.strip() for cell in line.split("|")[1:4])
+        names = [name.strip("`") for name in flags.split(", ")]
+        variables = [name.strip("`") for name in environ.split(", ")] if environ else []
+        rows.append((names, variables, [value.split(" (")[0] for value in default.split(", ")]))
+    return rows
+
+
+def served_options(monkeypatch, tmp_path, argv, environ=None) -> dict:
+    """What ``vrd serve ARGV`` starts with under ENVIRON alone (no other ``VRD_*``): its settings, its API key and
+    its shutdown delay, taken where the app and the server are built (nothing loads)."""
+    import os
+
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    given = {}
+
+    class App:
+        class state:
+            lifecycle = None
+
+    def build_app(artifacts, settings, api_key=None):
+        given.update(settings=settings, api_key=api_key)
+        return App()
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            given["shutdown_delay_s"] = shutdown_delay_s
+
+        def run(self):
+            pass
+
+    clean = {name: value for name, value in os.environ.items() if not name.startswith("VRD_")}
+    monkeypatch.setattr(os, "environ", {**clean, **(environ or {})})
+    monkeypatch.setattr(serve.app, "create_app", build_app)
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    main(["--artifacts", str(tmp_path), *argv])
+    return given
+
+
+def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch, tmp_path):
+    """README's ``vrd serve`` table, row by row: the default is what ``vrd serve`` starts with, and the flag and the
+    variable (where the row has one) each set the same option."""
+    key_file = tmp_path / "key"
+    key_file.write_text("secret\n")
+    defaults = served_options(monkeypatch, tmp_path, [])
+    rows = readme_serve_table()
+    assert len(rows) == 16
+    for flags, variables, documented in rows:
+        for position, flag in enumerate(flags):
+            name = flag[2:].replace("-", "_")
+            if name == "api_key_file":
+                assert documented[position] == "none" and not defaults["api_key"]
+                assert served_options(monkeypatch, tmp_path, [flag, str(key_file)])["api_key"] == "secret"
+                assert served_options(monkeypatch, tmp_path, [], {variables[position]: "secret"})["api_key"] == "secret"
+                continue
+
+            def option(given, name=name):
+                return given[name] if name == "shutdown_delay_s" else getattr(given["settings"], name)
+
+            default = option(defaults)
+            if documented[position] in ("off", "on"):
+                assert default is (documented[position] == "on"), flag
+                argv, word, expected = [flag], "on", True
+            else:
+                assert default == float(documented[position]), flag
+                raw = str(type(default)(default + 1))
+                argv, word, expected = [flag, raw], raw, default + 1
+            assert option(served_options(monkeypatch, tmp_path, argv)) == expected, flag
+            if variables:
+                assert option(served_options(monkeypatch, tmp_path, [], {variables[position]: word})) == expected, flag
