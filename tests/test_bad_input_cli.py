@@ -1273,3 +1273,24 @@ def test_resuming_last_with_other_settings_warns_naming_each_before_data_is_read
         f"{data['batch_size']!r} in the checkpoint, model.learning_rate is {model['learning_rate'] / 2!r} here but "
         f"{model['learning_rate']!r} in the checkpoint; give the checkpoint's values to resume the same run"
     ]
+
+
+def test_export_defaults_to_fp32_and_measures_a_reduced_precision_on_48_scenarios(export_checkpoint, tmp_path,
+                                                                                  monkeypatch):
+    """README: ``vrd export --precision fp32|int8|bf16`` (fp32 is the default) measures a reduced precision on
+    ``--validation_scenarios`` generated scenarios, default 48. Only what the command line hands the export is
+    checked (the export itself is ``tests/test_export.py``'s and ``tests/test_precision.py``'s)."""
+    import vrd_lightning.export
+
+    given = []
+
+    def export_model(model, out_dir, inputs, **options):
+        given.append(options)
+        return {"graphs": {}, "dt_s": 0.5, "horizon_s": 6.0, "num_targets": 6, "precision": {"name": "fp32"}}
+
+    monkeypatch.setattr(vrd_lightning.export, "export_model", export_model)
+    out = str(tmp_path / "out")
+    export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", out])
+    export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", out, "--precision", "int8"])
+    assert [(o["precision"], o["validation_scenarios"], o["check"]) for o in given] == [("fp32", 48, True),
+                                                                                        ("int8", 48, True)]

@@ -1097,3 +1097,17 @@ def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch
             assert option(served_options(monkeypatch, tmp_path, argv)) == expected, flag
             if variables:
                 assert option(served_options(monkeypatch, tmp_path, [], {variables[position]: word})) == expected, flag
+
+
+@pytest.mark.parametrize("flag, variable, documented", [
+    ("--max-agents", "VRD_MAX_AGENTS", 256),  # "More than 256 agents or 1024 map polylines gets a 422"
+    ("--max-polylines", "VRD_MAX_POLYLINES", 1024),
+    ("--max-body-bytes", "VRD_MAX_BODY_BYTES", 8 * 2**20),  # "A body over 8 MB gets a 413" (MiB: 8,388,608)
+    ("--intra-op-threads", "VRD_INTRA_OP_THREADS", 1),
+])
+def test_readme_limits_default_and_are_set_by_flag_or_variable(flag, variable, documented, monkeypatch, tmp_path):
+    """README's "Errors and limits": the limits' defaults, set with ``vrd serve --max-agents/...`` or ``VRD_*``."""
+    name = flag[2:].replace("-", "_")
+    assert getattr(served_options(monkeypatch, tmp_path, [])["settings"], name) == documented
+    assert getattr(served_options(monkeypatch, tmp_path, [flag, "7"])["settings"], name) == 7
+    assert getattr(served_options(monkeypatch, tmp_path, [], {variable: "7"})["settings"], name) == 7
