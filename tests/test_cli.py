@@ -191,3 +191,49 @@ def test_a_checkpoint_describes_its_model_and_data(generated_av2_root, tmp_path)
     num_val = sum(1 for p in (generated_av2_root / "val").iterdir() if p.is_dir())
     assert radius_80["num_scenarios"] == radius_60["num_scenarios"] == min(num_val, 4)  # one batch of at most 4
     assert radius_80["minFDE1_6s"] != radius_60["minFDE1_6s"]  # the map the model saw did change
+
+
+def shipped_config(name: str) -> dict:
+    import yaml
+
+    return yaml.safe_load((CONFIGS / name).read_text())
+
+
+def model_args(config: dict) -> dict:
+    return config["model"]["init_args"]
+
+
+def test_readme_configs_are_what_it_says():
+    """README's "Configs" bullet and the demo's budgets: the paper's setup in configs/av2.yaml and configs/ind.yaml,
+    the six ablation overlays, the 3 s horizons, the mixture's datasets and the demo's two configs."""
+    for name in ("av2.yaml", "ind.yaml"):  # T = 2, dt = 0.1 s, 70 epochs
+        config = shipped_config(name)
+        assert (model_args(config)["sequence_length"], model_args(config)["model_dt_s"]) == (2, 0.1), name
+        assert config["trainer"]["max_epochs"] == 70, name
+    # README's `vrd test --ckpt_path runs/av2/lightning_logs/version_0/checkpoints/last.ckpt`: Lightning's default
+    # logger writes under <default_root_dir>/lightning_logs/version_N
+    assert shipped_config("av2.yaml")["trainer"]["default_root_dir"] == "runs/av2"
+    assert "logger" not in shipped_config("av2.yaml")["trainer"]
+    ablations = sorted(path.name for path in (CONFIGS / "ablation").glob("*.yaml"))
+    assert ablations == [f"T{t}_dt{dt}.yaml" for t in (2, 4) for dt in ("0.1", "0.2", "0.5")]
+    for name in ablations:  # 30 epochs, validated on a fixed subset of 7,500 scenes
+        overlay = shipped_config(f"ablation/{name}")
+        steps, dt = name[1:-len(".yaml")].split("_dt")
+        assert (model_args(overlay)["sequence_length"], model_args(overlay)["model_dt_s"]) == (int(steps), float(dt))
+        assert overlay["trainer"]["max_epochs"] == 30 and overlay["data"]["init_args"]["limit_eval_scenarios"] == 7500
+    for name in ("interaction_cases.yaml", "horizon_3s.yaml"):  # the 3 s horizon, in the model and in the data
+        config = shipped_config(name)
+        assert model_args(config)["horizon_s"] == config["data"]["init_args"]["horizon_s"] == 3.0, name
+    assert model_args(shipped_config("open_loop_only.yaml"))["schedule"] == "open_loop_only"
+    mixture = shipped_config("mixed.yaml")["data"]["init_args"]["datasets"]
+    assert sorted(d["class_path"] for d in mixture.values()) == [
+        "datamodules.av2_datamodule.Av2DataModule", "datamodules.ind_datamodule.InDDataModule"]
+    demo, demo_fit = shipped_config("demo.yaml"), shipped_config("demo_fit.yaml")
+    assert (demo["fit_config"], demo["num_scenarios"], demo["torch_threads"]) == ("configs/demo_fit.yaml", 1200, 2)
+    assert (demo["control_max_epochs"], demo["control_max_minutes"]) == (6, 1.5)  # the control: 6 epochs, 1.5 min
+    assert demo_fit["data"]["init_args"]["data_root"] == "data/demo_av2"
+    assert (demo_fit["trainer"]["max_epochs"], model_args(demo_fit)["model_dt_s"]) == (46, 0.5)
+    assert demo_fit["trainer"]["max_time"] == "00:00:15:00"  # 15 min for VRD
+    # README's `vrd export --ckpt_path runs/demo/vrd/checkpoints/last.ckpt`: with no logger, Lightning's checkpoints
+    # go to <default_root_dir>/checkpoints
+    assert (demo_fit["trainer"]["default_root_dir"], demo_fit["trainer"]["logger"]) == ("runs/demo/vrd", False)
