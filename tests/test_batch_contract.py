@@ -131,3 +131,26 @@ def test_a_third_party_datamodule_plugs_in(tmp_path):
     pl.Trainer(logger=False, enable_progress_bar=False).test(baseline, TinyDataModule())
     assert baseline.test_results["minFDE1_6s"] == pytest.approx(0.0, abs=1e-4)
     assert baseline.test_results["num_scenarios"] == 6
+
+
+@pytest.mark.filterwarnings("ignore:This DataLoader will create")  # no worker starts: the loader is only built
+@pytest.mark.parametrize("cores, processes, workers", [
+    (2, 1, 1), (16, 1, 8), (64, 1, 8), (32, 4, 7), (8, 2, 3), (1, 1, 0), (4, 8, 0),
+])
+def test_loaders_default_to_the_cores_per_process_less_one_at_most_8(cores, processes, workers, monkeypatch):
+    """README: loaders keep their workers, pin memory only on CUDA, and default ``--data.num_workers`` to the cores
+    per process less one (at most 8)."""
+    from types import SimpleNamespace
+
+    import datamodules.base
+    from datamodules.av2_datamodule import Av2DataModule
+
+    monkeypatch.setattr(datamodules.base.os, "cpu_count", lambda: cores)
+    datamodule = Av2DataModule("unused")
+    datamodule.trainer = SimpleNamespace(num_devices=processes, distributed_sampler_kwargs=None,
+                                         strategy=SimpleNamespace(root_device=torch.device("cpu")))
+    loader = datamodule._loader(list(range(4)), shuffle=False, batch_size=2)
+    assert (loader.num_workers, loader.persistent_workers, loader.pin_memory) == (workers, workers > 0, False)
+    given = Av2DataModule("unused", num_workers=3)
+    given.trainer = datamodule.trainer
+    assert given._loader(list(range(4)), shuffle=False, batch_size=2).num_workers == 3
