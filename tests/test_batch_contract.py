@@ -154,3 +154,22 @@ def test_loaders_default_to_the_cores_per_process_less_one_at_most_8(cores, proc
     given = Av2DataModule("unused", num_workers=3)
     given.trainer = datamodule.trainer
     assert given._loader(list(range(4)), shuffle=False, batch_size=2).num_workers == 3
+
+
+def test_the_default_test_split_is_the_first_with_ground_truth():
+    """README: ``--data.test_split`` is ``val`` by default on AV2 and INTERACTION's challenge cases (their test
+    splits have no ground truth) and ``test`` on the segmented datasets, every split of which has it."""
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.interaction_datamodule import InteractionDataModule
+    from datamodules.levelx_datamodule import ExiDDataModule, HighDDataModule, RounDDataModule
+
+    defaults = {
+        "AV2": Av2DataModule("unused"),
+        "INTERACTION's cases": InteractionDataModule("unused", layout="cases"),
+        **{d.__name__: d("unused") for d in (InDDataModule, RounDDataModule, ExiDDataModule, HighDDataModule)},
+        "INTERACTION's recordings": InteractionDataModule("unused", layout="recordings"),
+    }
+    assert {name: d.splits["test"] for name, d in defaults.items()} == {
+        "AV2": "val", "INTERACTION's cases": "val", "InDDataModule": "test", "RounDDataModule": "test",
+        "ExiDDataModule": "test", "HighDDataModule": "test", "INTERACTION's recordings": "test"}
