@@ -19,6 +19,8 @@ EXAMPLES_DIR = Path(__file__).resolve().parent / "static" / "examples"
 MAP_RADIUS_M = 60.0
 #: Every step AV2 observes; the service keeps as many of the last ones as its model reads.
 MAX_HISTORY_ROWS = PRESENT_INDEX + 1
+#: The scenarios of the generator's dataset 0 that ``serve/static/examples/`` ships (``--indices``' default).
+SHIPPED_INDICES = (1, 2, 7)
 
 
 def _xy(points: list[dict]) -> list[list[float]]:
@@ -99,7 +101,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m serve.examples", description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=EXAMPLES_DIR)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--indices", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--indices", type=int, nargs="+", default=list(SHIPPED_INDICES))
     opts = parser.parse_args(argv)
     for entry in write_examples(opts.out, opts.seed, opts.indices):
         print(entry["title"])

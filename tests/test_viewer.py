@@ -93,6 +93,20 @@ def test_examples_come_from_the_generator():
     assert body["lanes"] and all(len(lane["centerline"]) >= 2 for lane in body["lanes"])
 
 
+def test_the_shipped_examples_are_what_python_m_serve_examples_writes(tmp_path, capsys):
+    """README: the examples under ``serve/static/examples/`` are "rewritten by ``python -m serve.examples``". They
+    had been written by the simulator before SUMO (the same scenario ids, other agents and lanes), and the command's
+    default scenes (0, 1, 2) were not the shipped ones (1, 2, 7): running it changed the viewer's menu."""
+    from serve.examples import main
+
+    main(["--out", str(tmp_path)])
+    written = sorted(path.name for path in tmp_path.iterdir())
+    assert written == sorted(path.name for path in EXAMPLES.iterdir())
+    for name in written:
+        assert (tmp_path / name).read_bytes() == (EXAMPLES / name).read_bytes(), name
+    assert len(capsys.readouterr().out.splitlines()) == len(written) - 1  # a title per scene (not index.json)
+
+
 def test_av2_route_returns_the_scene_it_read(client, real_scene):
     out = av2_post(client.post, real_scene, include_scene="true").json()
     frame = pd.read_parquet(real_scene[0])
