@@ -665,6 +665,13 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
     (["--body-timeout-s", "0"], "--body-timeout-s is 0.0; it must be a finite number above 0"),
     (["--workers", "0"], "--workers is 0; it must be at least 1"),
     (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
+    # the rest of README's list: counts below 1, a negative thread count, a negative or non-finite time
+    (["--max-queue", "0"], "--max-queue is 0; it must be at least 1"),
+    (["--max-sessions", "0"], "--max-sessions is 0; it must be at least 1"),
+    (["--max-body-bytes", "0"], "--max-body-bytes is 0; it must be at least 1"),
+    (["--intra-op-threads", "-1"], "--intra-op-threads is -1; it must be at least 0"),
+    (["--drain-timeout-s", "-1"], "--drain-timeout-s is -1.0; it must be a finite number at least 0"),
+    (["--shutdown-delay-s", "inf"], "--shutdown-delay-s is inf; it must be a finite number at least 0"),
 ], ids=lambda v: v[0] if isinstance(v, list) else "")
 def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tmp_path, capsys):
     """Once a traceback (a batch size or featurizing threads of 0: the server failed half-built), or a server that
