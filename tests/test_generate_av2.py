@@ -107,6 +107,26 @@ def test_several_object_types(dataset: Path):
     assert {"vehicle", "pedestrian", "cyclist"} <= types
 
 
+def test_every_track_is_within_the_sensor_range_of_its_own_av(dataset: Path):
+    """README: each scene has its own AV, and the writer keeps what a 100 m sensor range sees (tracker noise, a
+    0.05 m standard deviation, may carry a point a few centimetres past it). Read back with av2's loader."""
+    import pandas as pd
+
+    av_paths = []
+    for folder in _scenario_dirs(dataset):
+        frame = pd.read_parquet(next(folder.glob("scenario_*.parquet")))
+        av = frame[frame.track_id == "AV"].set_index("timestep")[["position_x", "position_y"]]
+        assert len(av) == NUM_STEPS  # the AV is seen at every step
+        others = frame[frame.track_id != "AV"].merge(av, left_on="timestep", right_index=True, suffixes=("", "_av"))
+        distance = np.hypot(others.position_x - others.position_x_av, others.position_y - others.position_y_av)
+        assert len(others) and distance.max() <= 100.0 + 0.5, folder.name
+        av_paths.append(av.to_numpy())
+    # no two scenes share an AV over the same steps (the scenes of one window each take another vehicle)
+    for i in range(len(av_paths)):
+        for j in range(i):
+            assert not np.allclose(av_paths[i] - av_paths[i][0], av_paths[j] - av_paths[j][0], atol=0.01), (i, j)
+
+
 def test_vehicles_drive_on_lanes(dataset: Path):
     distances = []
     for folder in _scenario_dirs(dataset)[:3]:
