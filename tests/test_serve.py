@@ -1033,3 +1033,21 @@ def test_av2_upload_reads_only_the_history_the_model_observed(export_artifacts, 
         assert [a["id"] for a in got["agents"]] == [a["id"] for a in want["agents"]]
         np.testing.assert_allclose([a["trajectory"] for a in got["agents"]],
                                    [a["trajectory"] for a in want["agents"]], atol=1e-3)
+
+
+def test_the_enforced_limits_are_readmes_numbers():
+    """README's "Errors and limits" and the data readers' bounds, as numbers: the tests above and
+    ``tests/test_av2_datamodule.py`` check each limit where the code draws it, by its constant; this holds the
+    constants to the figures README gives."""
+    import serve.app
+    from datamodules import av2_extractor, bounds
+    from serve.schemas import MAX_DISTANCE_FROM_EGO_M
+
+    assert (bounds.MAX_COORDINATE_M, bounds.MAX_SPEED_MPS, bounds.MAX_HEADING_RAD, bounds.MAX_AGENT_SIZE_M) == (
+        1e7, 100.0, 7.0, 100.0)  # +-1e7 m, +-100 m/s, +-7 rad, a box length or width of 100 m
+    assert MAX_DISTANCE_FROM_EGO_M == 1000.0  # every history row and ego_plan point within 1,000 m of the ego
+    assert Settings().max_agents * av2_extractor.NUM_STEPS == 256 * 110  # 256 whole tracks of 110 rows
+    assert av2_extractor.MAX_BYTES_PER_ROW == 512 and av2_extractor.MAX_STRING_CHARS == 128
+    assert Settings().max_agents * serve.app.MAX_TRACKS_PER_AGENT == 1024  # 1,024 distinct tracks, 4 per agent
+    assert av2_extractor.MAX_SCENARIO_ROWS == 10_000 * 110  # dataset files: 10,000 whole tracks
+    assert serve.app.MAX_FORM_FIELD_BYTES == 1_048_576 and serve.app.MAX_EGO_PLAN_CHARS == 64 * 1024
