@@ -156,6 +156,26 @@ def test_shorter_horizons_are_prefixes_of_the_full_dream(export_artifacts):
                 np.testing.assert_allclose(part, full[:, :, :, :steps], atol=1e-5)
 
 
+def test_the_runtime_dreams_with_the_fused_graph_by_default_and_steps_without_one(export_artifacts, tmp_path):
+    """README: by default the service runs the dream as the fused graph; an export without ``dream.onnx`` (one made
+    before it existed: its manifest lists no fused graph) runs the loop over the step graph, with the same answer."""
+    import shutil
+
+    default = Runtime(export_artifacts)
+    assert default.fused and set(default.sessions) == {"encoder", "rssm_step", "dream", "dream_no_plan"}
+    older = tmp_path / "older"
+    shutil.copytree(export_artifacts, older)
+    manifest = json.loads((older / "manifest.json").read_text())
+    for graph in ("dream", "dream_no_plan"):
+        (older / manifest["graphs"].pop(graph)["file"]).unlink()
+    (older / "manifest.json").write_text(json.dumps(manifest))
+    stepped = Runtime(older)
+    assert not stepped.fused and set(stepped.sessions) == {"encoder", "rssm_step"}
+    feeds = encoder_inputs(pad_scenes([straight_road_scene(num_agents=4, seed=2)]))
+    np.testing.assert_allclose(stepped.forecast(feeds, 2).trajectories, default.forecast(feeds, 2).trajectories,
+                               atol=1e-5)
+
+
 def test_fused_graph_hoists_loop_invariant_work(export_artifacts, torch_model, tmp_path):
     from vrd_lightning.export import io_spec
     from vrd_lightning.fused_graph import build_fused_dream
