@@ -215,6 +215,16 @@ def test_the_plan_free_dream_is_the_dream_without_a_plan(export_artifacts):
     assert nodes["dream_no_plan"] < 0.9 * nodes["dream"]  # the plan's arithmetic is gone
     inputs = [i.name for i in onnx.load(str(export_artifacts / "dream_no_plan.onnx")).graph.input]
     assert inputs == list(DREAM_NO_PLAN_INPUTS) and "ego_plan" not in inputs
+    # README: the runtime uses it for every request without ego_plan (and dream.onnx for one with a plan)
+    ran = []
+    for graph in ("dream", "dream_no_plan"):
+        session = plan_free.sessions[graph]
+        plan_free.sessions[graph] = type("Recorded", (), {
+            "run": lambda self, *args, graph=graph, session=session: ran.append(graph) or session.run(*args)})()
+    plan = np.stack([np.arange(1, 61) * 0.5, np.zeros(60)], axis=-1)[None].repeat(2, axis=0).astype(np.float32)
+    plan_free.forecast(feeds, 2)
+    plan_free.forecast(feeds, 2, plan)
+    assert ran == ["dream_no_plan", "dream"]
 
 
 def test_the_plan_free_dream_refuses_a_step_that_reads_the_flag_otherwise(export_artifacts, torch_model, tmp_path):
