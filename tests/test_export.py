@@ -62,6 +62,16 @@ def test_manifest_describes_the_graphs(export_artifacts, torch_model):
     assert manifest["agent_types"][0] == "vehicle" and "crosswalk" in manifest["polyline_types"]
     assert {"torch", "onnx", "vrd_lightning"} <= set(manifest["versions"])
     assert manifest["precision"] == {"name": "fp32"}
+    # README: the input contract from the checkpoint's DataModule settings (an AV2 checkpoint: av2's L-infinity rule)
+    inputs = manifest["inputs"]
+    assert {"num_history_steps", "observed_history_steps", "history_stride", "map_radius_m", "map_rule",
+            "include_lane_boundaries", "use_map", "max_polyline_points", "agent_types", "polyline_types",
+            "frame"} <= set(inputs)
+    assert inputs["datamodule"] == "datamodules.av2_datamodule.Av2DataModule" and inputs["map_rule"] == "av2_nearby_linf"
+    assert (inputs["num_history_steps"], inputs["observed_history_steps"], inputs["use_map"]) == (40, 40, True)
+    assert inputs["agent_types"] == ["vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
+                                     "construction", "riderless_bicycle", "unknown"]  # AV2's ObjectType values
+    assert inputs["frame"]["scene_origin"] == "the ego's position at the present step"
     graphs = (("encoder", ENCODER_INPUTS), ("rssm_step", STEP_INPUTS), ("dream", DREAM_INPUTS),
               ("dream_no_plan", DREAM_NO_PLAN_INPUTS))
     for graph, names in graphs:
