@@ -237,3 +237,19 @@ def test_readme_configs_are_what_it_says():
     # README's `vrd export --ckpt_path runs/demo/vrd/checkpoints/last.ckpt`: with no logger, Lightning's checkpoints
     # go to <default_root_dir>/checkpoints
     assert (demo_fit["trainer"]["default_root_dir"], demo_fit["trainer"]["logger"]) == ("runs/demo/vrd", False)
+
+
+def test_the_demos_split_and_step_count_are_readmes():
+    """README: the demo's 1,200 scenarios give a ``val`` split of 180 scenarios, and VRD's 46 epochs are 2,438 steps
+    (the control's 6 epochs, 318): 840 training scenes in batches of 16 are 53 steps an epoch."""
+    import math
+    from collections import Counter
+
+    from datamodules.generate.av2_format import assign_splits
+
+    demo, demo_fit = shipped_config("demo.yaml"), shipped_config("demo_fit.yaml")
+    splits = Counter(assign_splits(demo["num_scenarios"], demo["seed"]))
+    assert splits == {"train": 840, "val": 180, "test": 180}
+    steps_per_epoch = math.ceil(splits["train"] / demo_fit["data"]["init_args"]["batch_size"])
+    assert demo_fit["trainer"]["max_epochs"] * steps_per_epoch == 2438
+    assert demo["control_max_epochs"] * steps_per_epoch == 318
