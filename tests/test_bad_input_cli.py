@@ -265,6 +265,22 @@ def test_plot_names_the_bad_checkpoint(case, bad_checkpoints, tmp_path, capsys):
     assert not (tmp_path / "unpickled").exists() and not (tmp_path / "plots").exists()
 
 
+def test_readmes_plot_command_writes_one_png_per_scene(export_checkpoint, generated_av2_root, tmp_path, capsys):
+    """README's ``vrd plot --ckpt_path CKPT --data_root data/av2_gen --num_scenes 4 --out_dir plots``: one PNG a
+    scene of the ``val`` split (the default), its paths printed (only failures were tested)."""
+    import shutil
+
+    data_root = tmp_path / "av2_gen"
+    shutil.copytree(generated_av2_root / "val", data_root / "val")  # its cache is written beside the data
+    num_scenes = min(2, len(list((data_root / "val").iterdir())))
+    vrd_main(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(data_root),
+              "--num_scenes", str(num_scenes), "--out_dir", str(tmp_path / "plots")])
+    printed = capsys.readouterr().out.split()
+    written = sorted(str(path) for path in (tmp_path / "plots").iterdir())
+    assert len(written) == num_scenes == 2 and sorted(printed) == written
+    assert all(Path(path).read_bytes().startswith(b"\x89PNG") for path in written)
+
+
 def test_plot_of_a_data_root_without_scenarios_is_a_clear_error(export_checkpoint, tmp_path, capsys):
     """`vrd plot` on an empty folder was a NoSourcesError traceback."""
     (tmp_path / "empty").mkdir()
