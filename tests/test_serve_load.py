@@ -1039,7 +1039,7 @@ def readme_serve_table() -> list[tuple[list[str], list[str], list[str]]]:
     return rows
 
 
-def served_options(monkeypatch, tmp_path, argv, environ=None) -> dict:
+def served_options(monkeypatch, tmp_path, argv, environ=None, artifacts_flag=True) -> dict:
     """What ``vrd serve ARGV`` starts with under ENVIRON alone (no other ``VRD_*``): its settings, its API key and
     its shutdown delay, taken where the app and the server are built (nothing loads)."""
     import os
@@ -1055,7 +1055,7 @@ def served_options(monkeypatch, tmp_path, argv, environ=None) -> dict:
             lifecycle = None
 
     def build_app(artifacts, settings, api_key=None):
-        given.update(settings=settings, api_key=api_key)
+        given.update(artifacts=artifacts, settings=settings, api_key=api_key)
         return App()
 
     class Server:
@@ -1069,7 +1069,7 @@ def served_options(monkeypatch, tmp_path, argv, environ=None) -> dict:
     monkeypatch.setattr(os, "environ", {**clean, **(environ or {})})
     monkeypatch.setattr(serve.app, "create_app", build_app)
     monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
-    main(["--artifacts", str(tmp_path), *argv])
+    main([*(["--artifacts", str(tmp_path)] if artifacts_flag else []), *argv])
     return given
 
 
@@ -1118,3 +1118,26 @@ def test_readme_limits_default_and_are_set_by_flag_or_variable(flag, variable, d
     assert getattr(served_options(monkeypatch, tmp_path, [])["settings"], name) == documented
     assert getattr(served_options(monkeypatch, tmp_path, [flag, "7"])["settings"], name) == 7
     assert getattr(served_options(monkeypatch, tmp_path, [], {variable: "7"})["settings"], name) == 7
+
+
+def test_the_artifacts_folder_can_come_from_vrd_artifacts(export_artifacts, monkeypatch, tmp_path, capsys):
+    """README's second way to serve, ``VRD_ARTIFACTS=artifacts/ uvicorn serve.app:create_app --factory``: the
+    factory, called with no argument, serves the folder the variable names; ``vrd serve`` takes it for a missing
+    ``--artifacts`` too. Without either, each says what to give."""
+    from serve.runtime import ArtifactError
+
+    monkeypatch.setenv("VRD_ARTIFACTS", str(export_artifacts))
+    with TestClient(create_app(settings=Settings(warmup=False, featurize_processes=0), api_key="")) as factory:
+        served = factory.get("/v1/model").json()["encoder_sha256"]
+    manifest = json.loads((export_artifacts / "manifest.json").read_text())
+    assert served == manifest["graphs"]["encoder"]["sha256"]
+    monkeypatch.delenv("VRD_ARTIFACTS")
+    with pytest.raises(ArtifactError, match="^no artifacts folder: pass artifacts_dir or set VRD_ARTIFACTS$"):
+        create_app(settings=Settings(warmup=False, featurize_processes=0), api_key="")
+    given = served_options(monkeypatch, tmp_path, [], {"VRD_ARTIFACTS": "from/the/variable"}, artifacts_flag=False)
+    assert given["artifacts"] == "from/the/variable"
+    with pytest.raises(SystemExit) as stopped:
+        served_options(monkeypatch, tmp_path, [], artifacts_flag=False)
+    assert stopped.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "vrd serve: error: --artifacts is required (or set VRD_ARTIFACTS)")
