@@ -1079,6 +1079,8 @@ def test_validate_writes_its_metrics_out(generated_av2_root, tmp_path):
     validation = json.loads((tmp_path / "val.json").read_text())
     assert validation == json.loads((tmp_path / "test.json").read_text())
     assert validation["num_scenarios"] == len([p for p in (generated_av2_root / "val").iterdir() if p.is_dir()])
+    # README: validate, test and predict save their configs as config_validate.yaml and so on; fit's is config.yaml
+    assert sorted(p.name for p in (tmp_path / "run").glob("*.yaml")) == ["config_test.yaml", "config_validate.yaml"]
 
 
 def test_logging_callbacks_are_left_out_of_a_fit_without_logger(tmp_path):
