@@ -253,3 +253,100 @@ def test_the_demos_split_and_step_count_are_readmes():
     steps_per_epoch = math.ceil(splits["train"] / demo_fit["data"]["init_args"]["batch_size"])
     assert demo_fit["trainer"]["max_epochs"] * steps_per_epoch == 2438
     assert demo["control_max_epochs"] * steps_per_epoch == 318
+
+
+def readme_command_lines() -> list[str]:
+    """Every command README gives to run: the commands of its bash blocks, and its inline ``vrd generate ... --out``,
+    ``vrd demo --config``, ``python benchmarks/...`` and ``python -m serve.examples`` spans (README's optional flags
+    in brackets taken as given, its placeholders N and S as numbers). Spans that only name a command or a flag in
+    prose (``vrd test --model=ConstantVelocity``, ``vrd export --precision fp32|int8|bf16``) are not commands."""
+    import re
+
+    readme = (REPO / "README.md").read_text()
+    lines = []
+    for block in re.findall(r"```bash\n(.*?)```", readme, re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            for command in line.split("  #")[0].split("&&"):
+                if command.strip().startswith(("vrd ", "python ", "VRD_")):
+                    lines.append(command.strip())
+    spans = re.findall(r"`(?:/usr/bin/time -v )?((?:vrd generate \w+ --out|vrd demo --|python benchmarks/|python -m serve)"
+                       r"[^`]*)`", readme)
+    lines += [s.replace("[", "").replace("]", "") for s in spans if "..." not in s]
+    return sorted({re.sub(r"\b[NS]\b", lambda m: {"N": "2", "S": "0"}[m.group()], line) for line in lines})
+
+
+class Parsed(BaseException):
+    """Raised once a command's argparse parser has read its arguments: the command parses, and nothing runs."""
+
+
+#: README's checkpoints in its commands; a real one stands in for them, since `vrd` reads a checkpoint's settings
+#: before it parses the rest.
+README_CHECKPOINTS = ("CKPT", "runs/av2/lightning_logs/version_0/checkpoints/last.ckpt")
+
+
+@pytest.mark.parametrize("line", readme_command_lines())
+def test_every_command_line_in_readme_parses(line, export_checkpoint, monkeypatch, tmp_path, capsys):
+    """README's commands parse: each flag exists and takes the value given, and each config file named exists. The
+    Lightning subcommands (``vrd fit|validate|test|predict``) parse with ``--print_config``, which runs nothing."""
+    import argparse
+    import importlib
+    import runpy
+    import shlex
+
+    words = shlex.split(line)
+    for word in words:
+        if word.endswith(".yaml"):
+            assert (REPO / word).is_file(), f"{line}: {word} does not exist"
+    if words[0].startswith("VRD_ARTIFACTS="):  # VRD_ARTIFACTS=DIR uvicorn serve.app:create_app --factory ...
+        module, _, factory = words[words.index("uvicorn") + 1].partition(":")
+        assert callable(getattr(importlib.import_module(module), factory)) and "--factory" in words
+        return
+    if words[:3] == ["python", "-m", "pytest"]:
+        assert (REPO / words[-1]).is_dir()
+        return
+    if words[0] == "vrd" and words[1] in ("fit", "validate", "test", "predict"):
+        monkeypatch.chdir(REPO)  # its config paths are the repository's; --print_config writes nothing
+        from vrd_lightning.cli import main
+
+        with pytest.raises(SystemExit) as printed:
+            main([str(export_checkpoint) if w in README_CHECKPOINTS else w for w in words[1:]] + ["--print_config"])
+        assert printed.value.code == 0, capsys.readouterr().err[-2000:]
+        return
+    original = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        raise Parsed(original(self, args, namespace))
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    for word in words:  # config files are read after parsing, from the repository's root (README's cwd)
+        if word.endswith(".yaml"):
+            words[words.index(word)] = str(REPO / word)
+    monkeypatch.chdir(tmp_path)  # relative output folders are judged (not written) here, not in the repository
+    with pytest.raises(Parsed):
+        if words[0] == "vrd":
+            from vrd_lightning.cli import main
+
+            main(words[1:])
+        elif words[:2] == ["python", "-m"]:
+            monkeypatch.setattr(sys, "argv", [words[2], *words[3:]])
+            runpy.run_module(words[2], run_name="__main__")
+        else:
+            assert words[0] == "python" and (REPO / words[1]).is_file(), line
+            monkeypatch.setattr(sys, "argv", words[1:])
+            runpy.run_path(str(REPO / words[1]), run_name="__main__")
+
+
+def test_every_config_file_readme_names_exists():
+    """The config files README names anywhere (``configs/ablation/T{2,4}_dt{0.1,0.2,0.5}.yaml`` expanded)."""
+    import itertools
+    import re
+
+    readme = (REPO / "README.md").read_text()
+    named = set()
+    for path in re.findall(r"configs/[\w/.{},-]+?\.yaml", readme):
+        parts = re.split(r"\{([^}]*)\}", path)
+        choices = [[part] if i % 2 == 0 else part.split(",") for i, part in enumerate(parts)]
+        named |= {"".join(pick) for pick in itertools.product(*choices)}
+    assert len(named) >= 18 and "configs/ablation/T4_dt0.5.yaml" in named
+    assert [path for path in sorted(named) if not (REPO / path).is_file()] == []
