@@ -272,6 +272,14 @@ def readme_command_lines() -> list[str]:
     spans = re.findall(r"`(?:/usr/bin/time -v )?((?:vrd generate \w+ --out|vrd demo --|python benchmarks/|python -m serve)"
                        r"[^`]*)`", readme)
     lines += [s.replace("[", "").replace("]", "") for s in spans if "..." not in s]
+    # the flags of bench_http.py's runs in its two tables, each row's first cell ("the same run, `--max-batch-size
+    # 1`": the flag of the unbatched `vrd serve` that --compare-batching starts)
+    for header in ("| run (defaults unless given) |", "| extra flags |"):
+        rows = readme[readme.index(header):].split("\n\n")[0].splitlines()[2:]
+        for row in rows:
+            first = row.split("|")[1]
+            command = "vrd serve --artifacts DIR" if first.strip().startswith("the same run") else "python benchmarks/bench_http.py"
+            lines += [f"{command} {flags}" for flags in re.findall(r"`(--[^`]*)`", first)]
     return sorted({re.sub(r"\b[NS]\b", lambda m: {"N": "2", "S": "0"}[m.group()], line) for line in lines})
 
 
@@ -319,6 +327,11 @@ def test_every_command_line_in_readme_parses(line, export_checkpoint, monkeypatc
 
     monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
     monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    if "--server-args" in words:  # bench_http.py passes them to `vrd serve`
+        from serve.__main__ import main as serve_main
+
+        with pytest.raises(Parsed):
+            serve_main(["--artifacts", "DIR", *shlex.split(words[words.index("--server-args") + 1])])
     for word in words:  # config files are read after parsing, from the repository's root (README's cwd)
         if word.endswith(".yaml"):
             words[words.index(word)] = str(REPO / word)
