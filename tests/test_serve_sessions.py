@@ -226,6 +226,24 @@ def test_a_session_keeps_its_map_as_arrays(client):
     assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
 
 
+def test_a_real_av2_maps_arrays_are_a_fifth_of_its_json(real_av2_dir):
+    """README: "A real AV2 map's arrays are about a fifth of its JSON (19 KB of 100 KB)": a session opened with the
+    real scenario's ``av2_map`` keeps its lanes' two boundaries and its crossings' two edges, 24 bytes a point."""
+    from serve.app import _av2_session_map
+    from serve.featurize import MapArrays
+
+    folder = next(path for path in sorted(real_av2_dir.iterdir()) if path.is_dir())
+    _, map_path = scenario_files(folder)
+    av2_map = json.loads(map_path.read_text())
+    points = sum(len(lane[side]) for lane in av2_map["lane_segments"].values()
+                 for side in ("left_lane_boundary", "right_lane_boundary"))
+    points += sum(len(crossing[edge]) for crossing in av2_map["pedestrian_crossings"].values()
+                  for edge in ("edge1", "edge2"))
+    kept = MapArrays.of(_av2_session_map(av2_map)).nbytes
+    assert kept == 24 * points
+    assert 0.15 < kept / map_path.stat().st_size < 0.25 and round(kept / 1000) == 19  # 19 KB of 100 KB
+
+
 def test_sessions_have_a_memory_budget(export_artifacts):
     """Past the budget of the open sessions' bytes (numpy nbytes: their maps, 24 a point of 3 float64, and their
     windows at their most, 56 a row of 40 frames of max_agents agents), opening one more gets 503
