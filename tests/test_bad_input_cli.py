@@ -384,6 +384,22 @@ def test_plot_names_the_bad_checkpoint(case, bad_checkpoints, tmp_path, capsys):
     assert not (tmp_path / "unpickled").exists() and not (tmp_path / "plots").exists()
 
 
+def test_readmes_plot_command_writes_one_png_per_scene(export_checkpoint, generated_av2_root, tmp_path, capsys):
+    """README's ``vrd plot --ckpt_path CKPT --data_root data/av2_gen --num_scenes 4 --out_dir plots``: one PNG a
+    scene of the ``val`` split (the default), its paths printed (only failures were tested)."""
+    import shutil
+
+    data_root = tmp_path / "av2_gen"
+    shutil.copytree(generated_av2_root / "val", data_root / "val")  # its cache is written beside the data
+    num_scenes = min(2, len(list((data_root / "val").iterdir())))
+    vrd_main(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(data_root),
+              "--num_scenes", str(num_scenes), "--out_dir", str(tmp_path / "plots")])
+    printed = capsys.readouterr().out.split()
+    written = sorted(str(path) for path in (tmp_path / "plots").iterdir())
+    assert len(written) == num_scenes == 2 and sorted(printed) == written
+    assert all(Path(path).read_bytes().startswith(b"\x89PNG") for path in written)
+
+
 def test_plot_of_a_data_root_without_scenarios_is_a_clear_error(export_checkpoint, tmp_path, capsys):
     """`vrd plot` on an empty folder was a NoSourcesError traceback."""
     (tmp_path / "empty").mkdir()
@@ -1207,6 +1223,8 @@ def test_validate_writes_its_metrics_out(generated_av2_root, tmp_path):
     validation = json.loads((tmp_path / "val.json").read_text())
     assert validation == json.loads((tmp_path / "test.json").read_text())
     assert validation["num_scenarios"] == len([p for p in (generated_av2_root / "val").iterdir() if p.is_dir()])
+    # README: validate, test and predict save their configs as config_validate.yaml and so on; fit's is config.yaml
+    assert sorted(p.name for p in (tmp_path / "run").glob("*.yaml")) == ["config_test.yaml", "config_validate.yaml"]
 
 
 def test_logging_callbacks_are_left_out_of_a_fit_without_logger(tmp_path):
@@ -1439,3 +1457,24 @@ def test_a_ddp_predict_of_fewer_scenes_than_processes_is_one_line(tmp_path):
                                 "(--trainer.devices)")
     datamodule.dataset = lambda split, evaluation=False: ["one scene", "another"]
     assert len(datamodule.predict_dataloader().sampler) == 1  # each process its own scene
+
+
+def test_export_defaults_to_fp32_and_measures_a_reduced_precision_on_48_scenarios(export_checkpoint, tmp_path,
+                                                                                  monkeypatch):
+    """README: ``vrd export --precision fp32|int8|bf16`` (fp32 is the default) measures a reduced precision on
+    ``--validation_scenarios`` generated scenarios, default 48. Only what the command line hands the export is
+    checked (the export itself is ``tests/test_export.py``'s and ``tests/test_precision.py``'s)."""
+    import vrd_lightning.export
+
+    given = []
+
+    def export_model(model, out_dir, inputs, **options):
+        given.append(options)
+        return {"graphs": {}, "dt_s": 0.5, "horizon_s": 6.0, "num_targets": 6, "precision": {"name": "fp32"}}
+
+    monkeypatch.setattr(vrd_lightning.export, "export_model", export_model)
+    out = str(tmp_path / "out")
+    export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", out])
+    export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", out, "--precision", "int8"])
+    assert [(o["precision"], o["validation_scenarios"], o["check"]) for o in given] == [("fp32", 48, True),
+                                                                                        ("int8", 48, True)]
