@@ -146,7 +146,7 @@ class Settings:
     body_timeout_s: float = 10.0
     #: Streaming sessions (see :mod:`serve.sessions`): how many may be open, the bytes their maps' arrays and their
     #: windows at their most may hold together, and the idle time before one expires. A window at its most is 40
-    #: frames of ``max_agents`` agents, 56 bytes each: 573,440 bytes at 256 agents, 140 MiB for 256 sessions. A real
+    #: frames of ``max_agents`` agents, 57 bytes each: 583,680 bytes at 256 agents, 143 MiB for 256 sessions. A real
     #: AV2 map's arrays are a fifth of its JSON (19 KB of 100 KB), but a body of short numbers (``[0,0],``: 6 bytes a
     #: point, 24 as float64 x, y, z) is a quarter of them: an 8 MiB body (the limit) can hold 32 MiB, so the
     #: default fits 15 of those with their windows, or 256 sessions (``max_sessions``) of real maps.
@@ -1030,10 +1030,11 @@ def create_app(
         def featurize():
             batcher.check_deadline(received)
             t0 = time.perf_counter()
-            window = session.window(frame.agents, frames)
-            _check_window_near_ego(window)
+            window = session.window(frame.agents, frames, session.max_agents)
+            _check_window_near_ego(window, len(frame.agents))
             try:
-                scene = tracks_to_scene(session_id, frame.agents, window.states, window.valid, session.map_source,
+                # The agents of the window that are absent from this frame are context, as in a stateless request.
+                scene = tracks_to_scene(session_id, window.agents, window.states, window.valid, session.map_source,
                                         runtime.inputs, max_polylines=settings.max_polylines,
                                         map_loc=("path", "session_id"))  # the map is the session's
                 plan = None if frame.ego_plan is None else plan_to_scene(frame.ego_plan, scene)
@@ -1045,8 +1046,9 @@ def create_app(
             scene, plan, featurize_s = await on_cpu(request, featurize)
             result = await run_forecast(scene, frame.horizon_s, frame.num_worlds, plan, received + featurize_s, ticket)
         # Built here, not behind the featurizing thread's queue: it is short, and the answer is ready.
+        # The frame's agents are the scene's first (every one is observed at the present, so none is left out).
         return forecast_response(
-            request, started, featurize_s, result, scene, np.arange(scene.num_agents),
+            request, started, featurize_s, result, scene, np.arange(len(frame.agents)),
             {"scenario_id": session_id, "horizon_s": frame.horizon_s},
         )
 
@@ -1089,17 +1091,22 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
     return scene
 
 
-def _check_window_near_ego(window) -> None:
+def _check_window_near_ego(window, num_frame_agents: int) -> None:
     """A session's window held to the bound on a request's history rows (near the ego's present): a 422 naming the
     agent and the frame, as ``POST /v1/forecast`` of the same window would answer. The frame is already recorded, so
-    after a jump of the ego (a reset frame), frames are refused until the rows before it have left the window."""
+    after a jump of the ego (a reset frame), frames are refused until the rows before it have left the window. An
+    agent of the window absent from this frame (its first ``num_frame_agents`` agents are the frame's) is named by its
+    id's digest, at the session."""
     agent, step = np.nonzero(window.valid)
     found = first_unphysical_row(window.states[agent, step], window.states[window.ego_index, -1, :2])
     if found is not None:
         i, problem = found.row, found.problem
         frames_ago = window.valid.shape[1] - 1 - int(step[i])
-        raise RequestError(("body", "agents", int(agent[i]), "state"),
-                           f"{window.track_ids[agent[i]]!r} {frames_ago} frames ago: {problem}")
+        if agent[i] < num_frame_agents:
+            raise RequestError(("body", "agents", int(agent[i]), "state"),
+                               f"{window.track_ids[agent[i]]!r} {frames_ago} frames ago: {problem}")
+        raise RequestError(("path", "session_id"), f"an agent absent from this frame (id digest "
+                                                   f"{window.track_ids[agent[i]]}) {frames_ago} frames ago: {problem}")
 
 
 def _av2_session_map(av2_map: dict) -> SessionCreate:

@@ -750,10 +750,10 @@ def test_a_session_budget_under_one_window_is_refused_at_start_up(workers, expor
         main(["--artifacts", str(export_artifacts), "--workers", workers, "--max-agents", "10",
               "--max-session-bytes", "1000"])
     assert stopped.value.code == 2
-    window = 40 * 10 * (5 * 8 + 16)
+    window = 40 * 10 * (5 * 8 + 16 + 1)
     assert capsys.readouterr().err.splitlines()[-1] == (
         f"vrd serve: error: --max-session-bytes is 1000; it must be at least one session's window at its most "
-        f"(40 frames of max_agents 10, 56 bytes each: {window})")
+        f"(40 frames of max_agents 10, 57 bytes each: {window})")
 
 
 def test_a_non_finite_forecast_is_never_served(client, monkeypatch):

@@ -51,10 +51,19 @@ def frame_agents(tracks, k: int) -> list[int]:
     return [i for i in range(len(tracks.track_ids)) if tracks.valid[i, k]]
 
 
+def window_agents(tracks, k: int) -> list[int]:
+    """The agents with a row in the 4 s window ending at frame ``k``: those of frame ``k`` first (the stateless
+    route's answer lists only those observed at the present; the others are context, as in the DataModules)."""
+    lo = max(0, k - WINDOW + 1)
+    present = frame_agents(tracks, k)
+    return present + [i for i in range(len(tracks.track_ids)) if tracks.valid[i, lo : k + 1].any() and i not in present]
+
+
 def stateless_request(tracks, lanes, k: int) -> dict:
-    """The same 4 s window as a plain ``POST /v1/forecast``: each agent's rows in it, oldest first."""
+    """The same 4 s window as a plain ``POST /v1/forecast``: each agent's rows in it, oldest first, for every agent
+    seen in it (one that left before frame ``k`` is context for the others, as a DataModule's scene has it)."""
     agents = []
-    for i in frame_agents(tracks, k):
+    for i in window_agents(tracks, k):
         lo = max(0, k - WINDOW + 1)
         # A step the agent was not seen in is a null row (the generator's tracks have dropouts), so that each row
         # keeps its time in the window.
@@ -70,7 +79,7 @@ def test_a_replayed_scenario_equals_stateless_forecasts(client, scenario):
     created = client.post("/v1/sessions", json={"lanes": lanes})
     assert created.status_code == 201, created.text
     session_id = created.json()["session_id"]
-    arrivals = departures = 0
+    arrivals = departures = context = 0
     previous: set = set()
     for k in range(0, 60):
         present = frame_agents(tracks, k)
@@ -88,6 +97,7 @@ def test_a_replayed_scenario_equals_stateless_forecasts(client, scenario):
             continue
         streamed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
         stateless = client.post("/v1/forecast", json=stateless_request(tracks, lanes, k))
+        context += len(window_agents(tracks, k)) - len(present)
         assert streamed.status_code == 200 and stateless.status_code == 200, (streamed.text, stateless.text)
         got = np.array([[a["trajectory"] for a in w["agents"]] for w in streamed.json()["worlds"]])
         want = np.array([[a["trajectory"] for a in w["agents"]] for w in stateless.json()["worlds"]])
@@ -97,6 +107,7 @@ def test_a_replayed_scenario_equals_stateless_forecasts(client, scenario):
         np.testing.assert_allclose([w["probability"] for w in streamed.json()["worlds"]],
                                    [w["probability"] for w in stateless.json()["worlds"]], atol=1e-5)
     assert arrivals > 0 and departures > 0, "the replay should see agents appear and leave"
+    assert context > 0, "some compared frame should have agents seen in its window but not in it"
     assert client.delete(f"/v1/sessions/{session_id}").status_code == 204
     gone = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
     assert gone.status_code == 404 and session_id in gone.json()["detail"]
@@ -228,11 +239,11 @@ def test_a_session_keeps_its_map_as_arrays(client):
 
 def test_sessions_have_a_memory_budget(export_artifacts):
     """Past the budget of the open sessions' bytes (numpy nbytes: their maps, 24 a point of 3 float64, and their
-    windows at their most, 56 a row of 40 frames of max_agents agents), opening one more gets 503
+    windows at their most, 57 a row of 40 frames of max_agents agents), opening one more gets 503
     session_memory_full with Retry-After, until one ends; a map over the whole budget is a 422 naming it. The count
     bound alone once let a few sessions of huge maps take unbounded memory."""
     points, max_agents = 1000, 8
-    map_bytes, window = 24 * points, WINDOW * max_agents * (5 * 8 + 16)
+    map_bytes, window = 24 * points, WINDOW * max_agents * (5 * 8 + 16 + 1)
     one_map = {"lanes": [{"centerline": [[0.5 * i, 0.0] for i in range(points)]}]}
     budget = int(2.5 * (map_bytes + window))  # two such sessions fit, a third does not
     settings = Settings(max_sessions=10, max_agents=max_agents, max_session_bytes=budget, warmup=False,
@@ -265,13 +276,13 @@ def test_sessions_have_a_memory_budget(export_artifacts):
 
 
 def test_the_budget_counts_each_sessions_window_at_its_most(export_artifacts):
-    """Sessions without a map still hold their windows: 40 frames of up to max_agents agents, 56 bytes a row (5
-    float64 and a 16-byte id digest). The budget counts that from the opening, and a full window holds exactly it;
+    """Sessions without a map still hold their windows: 40 frames of up to max_agents agents, 57 bytes a row (5
+    float64, a 16-byte id digest and a one-byte type code). The budget counts that from the opening, and a full window holds exactly it;
     once, only the maps were counted, so max_sessions sessions of many agents could pass the budget."""
     from serve.schemas import FrameAgent
 
     max_agents = 16
-    window = WINDOW * max_agents * 56
+    window = WINDOW * max_agents * 57
     settings = Settings(max_sessions=10, max_agents=max_agents, max_session_bytes=2 * window, warmup=False,
                         featurize_processes=0)
     with TestClient(create_app(export_artifacts, settings, api_key="")) as small:
