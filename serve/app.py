@@ -936,7 +936,7 @@ def create_app(
         request: Request,
         scenario: UploadFile = File(..., description="the scenario parquet (scenario_<id>.parquet)"),
         map_file: UploadFile = File(..., alias="map", description="the map JSON (log_map_archive_<id>.json)"),
-        horizon_s: float = Form(6.0),
+        horizon_s: float | None = Form(None, description="seconds forecast (default: the model's horizon)"),
         num_worlds: int = Form(1),
         ego_plan: str | None = Form(None, description="JSON [[x, y], ...]: the ego's future at 10 Hz, city frame"),
         include_scene: bool = Form(False, description="add `scene`: the histories, types and map that were read"),
@@ -946,6 +946,7 @@ def create_app(
         # The form is already read (BodyReadFirstRoute), within the body timeout. Its own fields are checked before
         # the queue: a 422 that no retry can cure, not a 503 that asks for one. Its files only by featurizing.
         started, received = time.perf_counter(), request.state.received
+        horizon_s = runtime.horizon_s if horizon_s is None else horizon_s
         check_forecast_options(runtime, horizon_s, num_worlds, ("body",))
         plan_points = _ego_plan_field(ego_plan)
         check_ego_plan(runtime, plan_points, ("body", "ego_plan"))

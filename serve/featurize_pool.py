@@ -88,6 +88,13 @@ def body_errors(error: ValidationError) -> list[dict]:
     return [{**e, "loc": ("body", *e.get("loc", ()))} for e in error.errors(include_url=False, include_context=False)]
 
 
+def resolve_horizon(limits, body) -> None:
+    """Set ``body.horizon_s`` (a request's or a frame's) to the model's horizon where the client gave none: the
+    default is the served model's, never a constant (a default of 6 s refused every such request to a 3 s model)."""
+    if body.horizon_s is None:
+        body.horizon_s = limits.horizon_s
+
+
 def check_forecast_options(limits, horizon_s: float, num_worlds: int, loc_prefix: tuple) -> None:
     """The options a model can serve (``limits``: anything with ``horizon_s`` and ``num_targets``, e.g. the runtime)."""
     if not 0.1 - 1e-9 <= horizon_s <= limits.horizon_s + 1e-9 or abs(horizon_s * 10 - round(horizon_s * 10)) > 1e-6:
@@ -109,6 +116,7 @@ def check_scene_options(limits: RequestLimits, body, num_agents: int, num_lines:
         raise RequestError(("body", "agents"), f"{num_agents} agents; at most {limits.max_agents} are served")
     if num_lines > limits.max_polylines:
         raise RequestError(("body", "lanes"), f"{num_lines} lanes and crosswalks; at most {limits.max_polylines}")
+    resolve_horizon(limits, body)
     check_forecast_options(limits, body.horizon_s, body.num_worlds, ("body",))
     check_ego_plan(limits, body.ego_plan, ("body", "ego_plan"))
 

@@ -154,15 +154,22 @@ class CrosswalkIn(BaseModel):
 
 
 def _horizon_on_grid(value: float) -> float:
-    if not 0.1 - 1e-9 <= value <= 6.0 + 1e-9:
-        raise ValueError("horizon_s must be in [0.1, 6.0]")
+    # The upper bound is the served model's horizon (serve.featurize_pool.check_forecast_options), not a constant:
+    # a model trained over 3 s or 8 s is served over its own.
+    if not value >= 0.1 - 1e-9:
+        raise ValueError("horizon_s must be at least 0.1")
     if abs(value * 10 - round(value * 10)) > 1e-6:
         raise ValueError("horizon_s must be a multiple of 0.1 s")
     return round(value * 10) / 10
 
 
 #: Forecast options shared by ``POST /v1/forecast`` and a session's frame.
-Horizon = Annotated[Finite, AfterValidator(_horizon_on_grid)]
+#: ``horizon_s`` None (not given): the served model's horizon (:func:`serve.featurize_pool.resolve_horizon`).
+Horizon = Annotated[
+    Optional[Annotated[Finite, AfterValidator(_horizon_on_grid)]],
+    Field(default=None, description="seconds forecast, a multiple of 0.1 up to the model's horizon (default: the "
+                                    "model's horizon)"),
+]
 NumWorlds = Annotated[int, Field(ge=1, le=6, strict=True)]
 EgoPlan = Annotated[
     Optional[list[Point2]],
@@ -201,7 +208,7 @@ class ForecastRequest(BaseModel):
     agents: list[AgentIn] = Field(min_length=1)
     lanes: list[LaneIn] = Field(default_factory=list)
     crosswalks: list[CrosswalkIn] = Field(default_factory=list)
-    horizon_s: Horizon = 6.0
+    horizon_s: Horizon = None
     num_worlds: NumWorlds = 1
     ego_plan: EgoPlan = None
 
@@ -251,7 +258,7 @@ class ObserveRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     agents: list[FrameAgent] = Field(min_length=1)
-    horizon_s: Horizon = 6.0
+    horizon_s: Horizon = None
     num_worlds: NumWorlds = 1
     ego_plan: EgoPlan = None
 

@@ -1,0 +1,191 @@
+"""One checkpoint of non-default settings, one forecast: `vrd predict`'s path (the checkpoint's own DataModule and
+model), the ONNX export in onnxruntime, ``POST /v1/forecast``, ``POST /v1/forecast/av2`` and a streaming session
+replayed frame by frame all agree to 1e-3 m.
+
+The checkpoint differs from every default the input pipeline has: a 2 s history read every 3rd step, a 40 m map
+radius, 7-point polylines, no lane boundaries, dt 0.1 s, a 3 s horizon and 4 worlds. A consumer that took any of
+those from a default instead of the checkpoint or its manifest would featurize other inputs, and miss by metres.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+TOLERANCE_M = 1e-3
+#: The checkpoint's settings, each unlike its default.
+MODEL_SETTINGS = {"hidden_dim": 16, "model_dt_s": 0.1, "horizon_s": 3.0, "history_stride": 3, "num_targets": 4,
+                  "num_candidates": 32}
+DATA_SETTINGS = {"num_history_steps": 20, "map_radius_m": 40.0, "max_polyline_points": 7,
+                 "include_lane_boundaries": False, "horizon_s": 3.0}
+NUM_WORLDS = 4
+HORIZON_STEPS = 30
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A random-init VRD of :data:`MODEL_SETTINGS`, saved as `vrd fit` saves it with an AV2 DataModule of
+    :data:`DATA_SETTINGS`."""
+    import lightning
+
+    from vrd_lightning.module import VRD
+
+    torch.manual_seed(0)
+    module = VRD(**MODEL_SETTINGS)
+    path = tmp_path_factory.mktemp("parity_ckpt") / "vrd.ckpt"
+    torch.save({
+        "state_dict": module.state_dict(),
+        "hyper_parameters": {"_class_path": "vrd_lightning.module.VRD", **dict(module.hparams)},
+        "datamodule_hyper_parameters": {"_class_path": "datamodules.av2_datamodule.Av2DataModule",
+                                        "data_root": "unused", **DATA_SETTINGS},
+        "pytorch-lightning_version": lightning.__version__,
+    }, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def client(checkpoint, tmp_path_factory):
+    from serve.app import Settings, create_app
+    from vrd_lightning.export import main as export_main
+
+    artifacts = tmp_path_factory.mktemp("parity_artifacts")
+    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(artifacts), "--no-check"])
+    with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def scenario(checkpoint, generated_av2_root, tmp_path_factory):
+    """A generated AV2 scenario whose window has an agent absent at the present (tracks with gaps, agents that come
+    and go), and `vrd predict`'s reference for it: the checkpoint's DataModule with its stored settings, one batch,
+    ``VRD.predict_step``."""
+    from datamodules.batch import SceneBatch
+    from vrd_lightning.checkpoint_config import load_datamodule, load_vrd_module
+
+    root = tmp_path_factory.mktemp("parity_data")
+    (root / "val").symlink_to(generated_av2_root / "val")
+    datamodule = load_datamodule(checkpoint, data_root=str(root), cache_dir=str(root / "cache"), preprocess_workers=1)
+    dataset = datamodule.dataset("val")
+    # The case the sessions missed: an agent in the window the model reads but not at its present.
+    scene = next(s for s in (dataset[i] for i in range(len(dataset))) if not s.agent_history_mask[:, -1].all())
+    batch = SceneBatch.collate([scene])
+    module = load_vrd_module(checkpoint)
+    module.predict_num_worlds = NUM_WORLDS
+    with torch.no_grad():
+        predicted = module.predict_step(batch, 0)
+    present = batch.agent_history_mask[0, :, -1].numpy()
+    tracks = {track: predicted["trajectories"][0, :, i].numpy()
+              for i, track in enumerate(batch.track_ids[0]) if present[i]}  # fmt: skip
+    return generated_av2_root / "val" / scene.scenario_id, batch, module.model, (tracks, predicted["probabilities"][0].numpy())
+
+
+def served(response) -> tuple[dict, np.ndarray]:
+    """An answer's trajectories by track id ({id: (K, H, 2)}) and world probabilities."""
+    assert response.status_code == 200, response.text[:1000]
+    worlds = response.json()["worlds"]
+    ids = [a["id"] for a in worlds[0]["agents"]]
+    tracks = {i: np.array([w["agents"][j]["trajectory"] for w in worlds]) for j, i in enumerate(ids)}
+    return tracks, np.array([w["probability"] for w in worlds])
+
+
+def assert_same_forecast(route: str, got, want) -> None:
+    (got_tracks, got_p), (want_tracks, want_p) = got, want
+    assert sorted(got_tracks) == sorted(want_tracks), route
+    for track, expected in want_tracks.items():
+        assert got_tracks[track].shape == expected.shape == (NUM_WORLDS, HORIZON_STEPS, 2), (route, track)
+        error = np.abs(got_tracks[track] - expected).max()
+        assert error <= TOLERANCE_M, f"{route} {track}: {error:.2e} m from the reference"
+    np.testing.assert_allclose(got_p, want_p, atol=1e-4, err_msg=route)
+
+
+def av2_files(folder) -> dict:
+    return {"scenario": (folder / f"scenario_{folder.name}.parquet").read_bytes(),
+            "map": (folder / f"log_map_archive_{folder.name}.json").read_bytes()}
+
+
+def replay_session(client, folder, body: dict, **last_frame) -> object:
+    """A session on the scenario's AV2 map fed its 50 observed frames (an agent without a row at a step is left out
+    of that frame); the answer to the last one, which carries ``last_frame``'s options."""
+    created = client.post("/v1/sessions", json={"av2_map": json.loads((folder / f"log_map_archive_{folder.name}.json").read_text())})
+    assert created.status_code == 201, created.text
+    session = created.json()["session_id"]
+    steps = len(body["agents"][0]["history"])
+    for k in range(steps):
+        agents = [{"id": a["id"], "type": a["type"], "is_ego": a["is_ego"], "state": a["history"][k]}
+                  for a in body["agents"] if a["history"][k] is not None]
+        options = last_frame if k == steps - 1 else {}
+        answer = client.post(f"/v1/sessions/{session}/observe", json={"agents": agents, "num_worlds": NUM_WORLDS,
+                                                                      "horizon_s": 3.0, **options})
+        assert answer.status_code == 200, answer.text[:1000]
+    client.delete(f"/v1/sessions/{session}")
+    return answer
+
+
+def test_every_route_gives_vrd_predicts_forecast(client, checkpoint, scenario):
+    """`vrd predict`'s forecast of the scenario = the JSON route, the AV2 upload and a session replayed to its
+    present. The session once forecast without the agents seen in its window but absent from the newest frame
+    (context in every other path): 1e-2 to 1e-1 m off `vrd predict` wherever a track had left or had a gap."""
+    from serve.client import av2_request
+
+    folder, batch, _, want = scenario
+    manifest = client.get("/v1/model").json()
+    assert manifest["horizon_s"] == 3.0 and manifest["dt_s"] == 0.1
+    body = av2_request(folder, horizon_s=3.0, num_worlds=NUM_WORLDS)
+    assert_same_forecast("json", served(client.post("/v1/forecast", json=body)), want)
+    upload = client.post("/v1/forecast/av2", files=av2_files(folder), data={"num_worlds": str(NUM_WORLDS), "horizon_s": "3"})
+    assert_same_forecast("av2", served(upload), want)
+    assert_same_forecast("session", served(replay_session(client, folder, body)), want)
+
+
+def test_every_route_follows_an_ego_plan_as_the_model_does(client, scenario):
+    """A given ego plan, through each route, against ``VRDModel.forecast`` with that plan on the DataModule's scene."""
+    from serve.client import av2_request
+    from vrd_lightning.model.world_model import scene_inputs
+
+    folder, batch, model, _ = scenario
+    ego_now = batch.agent_history[0, batch.ego_index[0], -1, :2]
+    plan_scene = torch.stack([ego_now[0] + 0.5 * torch.arange(1, 21), ego_now[1] + 0.02 * torch.arange(1, 21)], -1)
+    plan_city = batch.to_dataset_frame(plan_scene[None, None])[0, 0].numpy()
+    with torch.no_grad():
+        trajectories, probabilities = model.forecast(scene_inputs(batch), NUM_WORLDS, plan_scene[None])
+    expected = batch.to_dataset_frame(trajectories)[0].numpy()
+    present = batch.agent_history_mask[0, :, -1].numpy()
+    want = ({t: expected[:, i] for i, t in enumerate(batch.track_ids[0]) if present[i]}, probabilities[0].numpy())
+    body = {**av2_request(folder, horizon_s=3.0, num_worlds=NUM_WORLDS), "ego_plan": plan_city.tolist()}
+    assert_same_forecast("json", served(client.post("/v1/forecast", json=body)), want)
+    upload = client.post("/v1/forecast/av2", files=av2_files(folder),
+                         data={"num_worlds": str(NUM_WORLDS), "horizon_s": "3", "ego_plan": json.dumps(plan_city.tolist())})
+    assert_same_forecast("av2", served(upload), want)
+    session = replay_session(client, folder, body, ego_plan=plan_city.tolist())
+    assert_same_forecast("session", served(session), want)
+
+
+def test_a_request_without_horizon_gets_the_models_horizon(client, scenario):
+    """No ``horizon_s``: the served model's horizon (3 s here) on every route. The default was a fixed 6 s, which a
+    3 s model refused with a 422 on every request that left it out."""
+    from serve.client import av2_request
+
+    folder, _, _, want = scenario
+    body = av2_request(folder, num_worlds=NUM_WORLDS)
+    del body["horizon_s"]
+    answer = client.post("/v1/forecast", json=body)
+    assert answer.status_code == 200 and answer.json()["horizon_s"] == 3.0, answer.text[:500]
+    assert_same_forecast("json", served(answer), want)
+    upload = client.post("/v1/forecast/av2", files=av2_files(folder), data={"num_worlds": str(NUM_WORLDS)})
+    assert upload.status_code == 200 and upload.json()["horizon_s"] == 3.0, upload.text[:500]
+    assert_same_forecast("av2", served(upload), want)
+    created = client.post("/v1/sessions", json={}).json()["session_id"]
+    frame = [{"id": a["id"], "type": a["type"], "is_ego": a["is_ego"], "state": a["history"][-1]}
+             for a in body["agents"] if a["history"][-1] is not None]
+    observed = client.post(f"/v1/sessions/{created}/observe", json={"agents": frame})
+    assert observed.status_code == 200 and observed.json()["horizon_s"] == 3.0, observed.text[:500]
+    assert len(observed.json()["worlds"][0]["agents"][0]["trajectory"]) == HORIZON_STEPS
+    # Beyond the model's horizon is still refused, naming the model's bound (not a fixed 6 s).
+    refused = client.post("/v1/forecast", json={**body, "horizon_s": 3.1})
+    assert refused.status_code == 422
+    assert refused.json()["detail"][0]["loc"] == ["body", "horizon_s"]
+    assert "[0.1, 3]" in refused.json()["detail"][0]["msg"]
