@@ -141,7 +141,8 @@ def centerline_from_bounds(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     return 0.5 * (_resample(left, num) + _resample(right, num))
 
 
-def _outline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+def lanelet_outline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """The closed outline of a lanelet of bounds ``left`` and ``right``: a crosswalk's one polyline, a drivable area."""
     return np.concatenate([left, right[::-1], left[:1]])
 
 
@@ -153,14 +154,14 @@ class _Builder:
     def add(self, subtype: str, left_id: int, left: np.ndarray, right_id: int, right: np.ndarray, center=None):
         m = self.map
         if subtype in CROSSWALK_SUBTYPES:
-            outline = _outline(left, right)
+            outline = lanelet_outline(left, right)
             m.polylines.append(outline)
             m.types.append(int(PolylineType.CROSSWALK))
             m.crosswalks.append(outline)
             return
         center = centerline_from_bounds(left, right) if center is None else center
         if subtype not in NOT_DRIVABLE_SUBTYPES:
-            m.drivable.append(_outline(left, right))
+            m.drivable.append(lanelet_outline(left, right))
         m.polylines.append(center)
         m.types.append(int(PolylineType.LANE_CENTERLINE))
         m.centerlines.append(center)

@@ -151,18 +151,31 @@ def _map_lines(request, center: np.ndarray, settings: InputSettings) -> tuple[li
                 types += [int(PolylineType.LANE_BOUNDARY)] * 2
         crossing_lines = nearby_map_polylines([], crossings, center, settings.map_radius_m)
         return polylines + crossing_lines.polylines, types + crossing_lines.types
-    # The Euclidean rule: every line goes to make_scene, which keeps those with a point within the radius.
-    polylines, types = [], []
-    for lane in request.lanes:
-        if lane.centerline is not None:
-            polylines.append(_xyz(lane.centerline)[:, :2])
-            types.append(int(PolylineType.LANE_CENTERLINE))
-        if settings.include_lane_boundaries and lane.left_boundary is not None:
-            polylines += [_xyz(lane.left_boundary)[:, :2], _xyz(lane.right_boundary)[:, :2]]
-            types += [int(PolylineType.LANE_BOUNDARY)] * 2
-    for edges in crossings:
-        polylines += [edge[:, :2] for edge in edges]
-        types += [int(PolylineType.CROSSWALK)] * 2
+    return _lanelet_lines(request.lanes, crossings, settings.include_lane_boundaries)
+
+
+def _lanelet_lines(lanes, crossings: list, include_lane_boundaries: bool) -> tuple[list, list]:
+    """The Euclidean rule's map lines as the datasets that follow it build them from their Lanelet2 maps
+    (``datamodules.ind_map``: levelX, INTERACTION): each lane's centerline (where not given, the mean of its two
+    boundaries resampled, ``centerline_from_bounds``), then each boundary not already given by another lane (a way
+    two lanelets share is one line there), and each crosswalk as one closed outline (``lanelet_outline`` of its
+    edges). Every line goes to make_scene, which keeps those with a point within the radius."""
+    from datamodules.ind_map import centerline_from_bounds, lanelet_outline
+
+    polylines, types, seen = [], [], set()
+    for lane in lanes:
+        bounds = None if lane.left_boundary is None else (_xyz(lane.left_boundary)[:, :2], _xyz(lane.right_boundary)[:, :2])
+        polylines.append(_xyz(lane.centerline)[:, :2] if lane.centerline is not None else centerline_from_bounds(*bounds))
+        types.append(int(PolylineType.LANE_CENTERLINE))
+        for bound in bounds if include_lane_boundaries and bounds is not None else ():
+            if bound.tobytes() in seen:  # given by an earlier lane, either way round
+                continue
+            seen.update((bound.tobytes(), bound[::-1].tobytes()))
+            polylines.append(bound)
+            types.append(int(PolylineType.LANE_BOUNDARY))
+    for edge1, edge2 in crossings:
+        polylines.append(lanelet_outline(edge1[:, :2], edge2[:, :2]))
+        types.append(int(PolylineType.CROSSWALK))
     return polylines, types
 
 

@@ -113,7 +113,8 @@ class LaneIn(BaseModel):
     """A lane: its centerline, its two boundaries, or both.
 
     Given both boundaries, the lane is near the ego by the boundaries (AV2's rule), and a missing centerline is
-    computed from them as av2 does (both resampled at 10 points by 3D arc length, averaged).
+    computed from them as av2 does (both resampled at 10 points by 3D arc length, averaged); for a model of the
+    Euclidean rule, as the lanelet datasets do (``datamodules.ind_map.centerline_from_bounds``).
     """
 
     model_config = ConfigDict(extra="forbid")

@@ -189,3 +189,55 @@ def test_a_request_without_horizon_gets_the_models_horizon(client, scenario):
     assert refused.status_code == 422
     assert refused.json()["detail"][0]["loc"] == ["body", "horizon_s"]
     assert "[0.1, 3]" in refused.json()["detail"][0]["msg"]
+
+
+def test_a_lanelet_models_map_is_featurized_as_its_dataset_builds_it(torch_model):
+    """A model of the Euclidean map rule (levelX, INTERACTION) gets its map from a request as its DataModule built it
+    from the Lanelet2 map (``datamodules.ind_map``): a lane's centerline from its two boundaries where not given, a
+    boundary two lanes share once, a crosswalk as one closed outline. Before, a lane given by its boundaries had no
+    centerline, a shared boundary came twice, and a crosswalk came as two open edges (AV2's form), so the same
+    scene got another map than in training and another forecast."""
+    from datamodules.ind_map import _Builder
+    from datamodules.scene import make_scene, pad_scenes
+    from serve.featurize import request_to_scene
+    from serve.runtime import InputSettings, encoder_inputs
+    from serve.schemas import ForecastRequest
+
+    x = np.linspace(-60.0, 60.0, 13)
+    lines = [np.stack([x, np.full_like(x, y)], -1) for y in (-1.75, 1.75, 5.25)]
+    crossing = (np.array([[20.0, -2.0], [20.0, 7.0]]), np.array([[24.0, -2.0], [24.0, 7.0]]))
+    builder = _Builder("hand-made.osm")  # what the lanelet datasets run on each lanelet of the map
+    builder.add("road", 1, lines[1], 2, lines[0])
+    builder.add("road", 3, lines[2], 1, lines[1])  # shares way 1 with the first lane
+    builder.add("crosswalk", 4, crossing[0], 5, crossing[1])
+    t = (np.arange(40) - 39) * 0.1
+    states = np.zeros((2, 40, 5))
+    states[0, :, 0], states[0, :, 3] = 8.0 * t, 8.0
+    states[1, :, 0], states[1, :, 1], states[1, :, 3] = 6.0 * t - 12.0, 3.5, 6.0
+    settings = InputSettings(40, 150.0, "euclidean_any_point", True, 20)
+    trained = make_scene(  # as datamodules.ind_extractor.window_scenes builds a scene
+        scenario_id="lanelets", track_ids=["ego", "car"], states=states, valid=np.ones((2, 40), bool),
+        agent_type=np.zeros(2, np.int64), scored_mask=np.ones(2, bool), ego_index=0, present_index=39,
+        num_history_steps=40, num_future_steps=0, polylines=builder.map.polylines, polyline_types=builder.map.types,
+        map_radius_m=settings.map_radius_m, max_polyline_points=settings.max_polyline_points, has_future=False,
+    )
+    request = ForecastRequest.model_validate({
+        "agents": [{"id": "ego", "is_ego": True, "history": states[0].tolist()}, {"id": "car", "history": states[1].tolist()}],
+        "lanes": [{"left_boundary": lines[1].tolist(), "right_boundary": lines[0].tolist()},
+                  {"left_boundary": lines[2].tolist(), "right_boundary": lines[1].tolist()}],
+        "crosswalks": [{"edges": [crossing[0].tolist(), crossing[1].tolist()]}],
+    })
+    served = request_to_scene(request, settings)
+
+    def lines_of(scene):  # the map's polylines with their types, in a fixed order
+        return sorted((int(kind), points[mask].round(9).tobytes())
+                      for points, mask, kind in zip(scene.map_points, scene.map_point_mask, scene.map_type))
+
+    assert served.num_polylines == trained.num_polylines == 2 + 3 + 1
+    assert lines_of(served) == lines_of(trained)
+    forecasts = []
+    for scene in (trained, served):
+        with torch.no_grad():
+            feeds = {k: torch.from_numpy(v) for k, v in encoder_inputs(pad_scenes([scene])).items()}
+            forecasts.append(torch_model.forecast(feeds, 2)[0].numpy())
+    assert np.abs(forecasts[0] - forecasts[1]).max() <= TOLERANCE_M
