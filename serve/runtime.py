@@ -29,7 +29,7 @@ OPTIONAL_GRAPHS = ("dream", "dream_no_plan")
 REQUIRED_KEYS = ("dt_s", "substeps", "num_model_steps", "observation_steps", "horizon_s", "num_targets", "inputs", "graphs")
 #: The input contract's settings (``manifest["inputs"]``) that featurizing a request needs.
 REQUIRED_INPUTS = ("num_history_steps", "observed_history_steps", "map_radius_m", "map_rule", "include_lane_boundaries",
-                   "max_polyline_points", "use_map")
+                   "max_polyline_points", "use_map", "agent_types", "polyline_types")
 #: ``Runtime(graph_optimization=...)`` names of onnxruntime's graph optimization levels.
 GRAPH_OPTIMIZATION = {"disable": "ORT_DISABLE_ALL", "basic": "ORT_ENABLE_BASIC", "extended": "ORT_ENABLE_EXTENDED", "all": "ORT_ENABLE_ALL"}
 _NP_DTYPES = {"float32": np.float32, "bool": np.bool_, "int64": np.int64}
@@ -69,6 +69,7 @@ def load_manifest(artifacts_dir: str | Path) -> dict:
         raise ArtifactError(f"{path}: inputs lacks {missing} (re-export with this version of `vrd export`)")
     if not isinstance(inputs["map_rule"], str) or inputs["map_rule"] not in MAP_RULES:
         raise ArtifactError(f"{path}: unknown inputs.map_rule {inputs['map_rule']!r}; known: {sorted(MAP_RULES)}")
+    _check_vocabularies(path, inputs)
     fmt = manifest.get("format")
     if isinstance(fmt, bool) or not isinstance(fmt, int) or fmt > MANIFEST_FORMAT:
         raise ArtifactError(f"{path}: format {fmt!r} is not one this runtime reads (at most {MANIFEST_FORMAT}; a "
@@ -86,6 +87,19 @@ def load_manifest(artifacts_dir: str | Path) -> dict:
         raise ArtifactError(f"{path}: num_targets {manifest['num_targets']} does not match the encoder's targets "
                             f"output {targets} (graphs.encoder.outputs)")
     return manifest
+
+
+def _check_vocabularies(path: Path, inputs: dict) -> None:
+    """The type vocabularies the graphs were trained with (``inputs.agent_types``, ``inputs.polyline_types``, by
+    index) against this version's, by which requests are featurized (:mod:`datamodules.vocabulary`): an export of a
+    version whose vocabularies differ would get every type's index of this one, read as another type."""
+    from datamodules.vocabulary import agent_type_names, polyline_type_names
+
+    for key, ours in (("agent_types", agent_type_names()), ("polyline_types", polyline_type_names())):
+        if inputs[key] != ours:
+            raise ArtifactError(f"{path}: inputs.{key} {inputs[key]!r} is not this version's vocabulary {ours!r} (the "
+                                f"graphs read types by index: serve them with the version that exported them, or "
+                                f"re-export)")
 
 
 #: The manifest's whole numbers that must be at least 1 (``inputs.`` ones are in its input contract).

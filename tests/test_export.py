@@ -296,6 +296,31 @@ def test_runtime_refuses_a_hand_edited_manifest_naming_the_field(export_artifact
     assert str(refused.value).startswith(f"{copy / 'manifest.json'}: {message}"), refused.value
 
 
+@pytest.mark.parametrize("key, edit", [
+    ("agent_types", lambda names: names[::-1]),
+    ("polyline_types", lambda names: names[:-1]),
+], ids=["agent types reordered", "a polyline type fewer"])
+def test_runtime_refuses_an_export_of_other_type_vocabularies(export_artifacts, tmp_path, key, edit):
+    """The graphs read agent and polyline types by index, and the service featurizes with this version's
+    vocabularies: a manifest of other vocabularies (another version's export) is refused, naming both, where its
+    types were served under this version's indices without a word."""
+    import shutil
+
+    from datamodules.vocabulary import agent_type_names, polyline_type_names
+
+    ours = {"agent_types": agent_type_names(), "polyline_types": polyline_type_names()}[key]
+    copy = tmp_path / "copy"
+    shutil.copytree(export_artifacts, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    assert manifest["inputs"][key] == ours
+    manifest["inputs"][key] = edit(ours)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ArtifactError) as refused:
+        Runtime(copy)
+    assert str(refused.value).startswith(
+        f"{copy / 'manifest.json'}: inputs.{key} {edit(ours)!r} is not this version's vocabulary {ours!r}")
+
+
 def test_runtime_refuses_settings_edited_apart_from_the_graphs(export_artifacts, tmp_path):
     """Settings that agree with each other but not with the graphs they describe (a 3.5 s horizon of 7 steps, an
     encoder that reads 10 history rows) are refused against the graphs' own input shapes, naming the graph file; so
