@@ -48,8 +48,9 @@ def av2_map_lanes(vector_map: dict) -> tuple[list[dict], list[dict]]:
     return lanes, crosswalks
 
 
-def av2_request(scenario_dir: str | Path, horizon_s: float = 6.0, num_worlds: int = 1) -> dict:
+def av2_request(scenario_dir: str | Path, horizon_s: float | None = None, num_worlds: int = 1) -> dict:
     """The ``POST /v1/forecast`` body of an AV2 scenario folder (``scenario_<id>.parquet``, ``log_map_archive_<id>.json``).
+    ``horizon_s`` None leaves the field out: the server forecasts the served model's horizon.
 
     Raises
     ------
@@ -88,11 +89,11 @@ def av2_request(scenario_dir: str | Path, horizon_s: float = 6.0, num_worlds: in
         )
 
     lanes, crosswalks = av2_map_lanes(json.loads(map_path.read_text()))
-    return {
+    body = {
         "scenario_id": str(table.column("scenario_id")[0].as_py()),
         "agents": agents,
         "lanes": lanes,
         "crosswalks": crosswalks,
-        "horizon_s": horizon_s,
         "num_worlds": num_worlds,
     }
+    return body if horizon_s is None else {**body, "horizon_s": horizon_s}

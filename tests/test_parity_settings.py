@@ -171,7 +171,7 @@ def test_a_request_without_horizon_gets_the_models_horizon(client, scenario):
 
     folder, _, _, want = scenario
     body = av2_request(folder, num_worlds=NUM_WORLDS)
-    del body["horizon_s"]
+    assert "horizon_s" not in body  # the client's default too: it had a fixed 6 s
     answer = client.post("/v1/forecast", json=body)
     assert answer.status_code == 200 and answer.json()["horizon_s"] == 3.0, answer.text[:500]
     assert_same_forecast("json", served(answer), want)
