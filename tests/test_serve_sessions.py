@@ -332,6 +332,33 @@ def test_sessions_expire_after_their_idle_ttl():
     assert len(store) == 1
 
 
+def test_a_window_keeps_the_agents_absent_from_its_newest_frame_as_context():
+    """The window of a frame holds, after the frame's agents, every agent seen in it but not in that frame (the most
+    recently seen first, with the type of that sighting and its rows), at most max_agents in all: the context a
+    stateless request of the same window, and a DataModule's scene, have."""
+    import hashlib
+
+    from serve.schemas import FrameAgent
+
+    store = SessionStore(max_sessions=1, ttl_s=10.0, num_history_steps=4, max_agents=3)
+    session = store.create(None)
+
+    def frame(*agents):
+        return [FrameAgent(id=i, type=kind, is_ego=i == "ego", state=[x, 0.0, 0.0, 1.0, 0.0]) for i, kind, x in agents]
+
+    session.observe(frame(("ego", "vehicle", 0.0), ("a", "cyclist", 5.0), ("b", "vehicle", 9.0)))
+    session.observe(frame(("ego", "vehicle", 0.1), ("c", "pedestrian", 3.0)))
+    window = session.observe(frame(("ego", "vehicle", 0.2)))
+    digest = {i: hashlib.blake2b(i.encode(), digest_size=16).hexdigest() for i in "abc"}
+    # c was seen last (one frame ago); a and b two frames ago, a first in its frame; the cap of 3 drops b.
+    assert window.track_ids == ["ego", digest["c"], digest["a"]]
+    assert [a.type for a in window.agents] == ["vehicle", "pedestrian", "cyclist"]
+    assert window.ego_index == 0 and not any(a.is_ego for a in window.agents[1:])
+    np.testing.assert_array_equal(window.valid, [[False, True, True, True], [False, False, True, False],
+                                                 [False, True, False, False]])
+    np.testing.assert_array_equal(window.states[:, :, 0], [[0, 0, 0.1, 0.2], [0, 0, 3, 0], [0, 5, 0, 0]])
+
+
 def test_a_frame_is_a_tenth_of_a_stateless_request_on_the_real_scene(client, real_av2_dir):
     """The AV2 map JSON opens the session; a frame carries only the agents' present states."""
     folder = next(p for p in sorted(real_av2_dir.iterdir()) if p.is_dir())
