@@ -76,7 +76,8 @@ def example_body(seed: int, index: int, map_radius_m: float = MAP_RADIUS_M) -> d
         "agents": agents,
         "lanes": lanes,
         "crosswalks": crosswalks,
-        "horizon_s": 6.0,
+        # No horizon_s: the served model's horizon, whatever it was trained over (a fixed 6 s was a 422 from a
+        # 3 s model for every example of the viewer).
         "num_worlds": 3,
     }
 

@@ -191,6 +191,21 @@ def test_a_request_without_horizon_gets_the_models_horizon(client, scenario):
     assert "[0.1, 3]" in refused.json()["detail"][0]["msg"]
 
 
+def test_the_viewers_examples_are_served_by_a_model_of_another_horizon(client):
+    """The viewer's shipped example bodies leave ``horizon_s`` to the served model: each had a fixed 6 s, which a
+    3 s model answered with a 422, so its viewer could show none."""
+    from pathlib import Path
+
+    examples = Path(__file__).resolve().parents[1] / "serve" / "static" / "examples"
+    entries = json.loads((examples / "index.json").read_text())
+    assert entries
+    for entry in entries:
+        body = json.loads((examples / entry["file"]).read_text())
+        assert "horizon_s" not in body, entry["file"]
+        answer = client.post("/v1/forecast", json=body)
+        assert answer.status_code == 200 and answer.json()["horizon_s"] == 3.0, answer.text[:500]
+
+
 def test_a_lanelet_models_map_is_featurized_as_its_dataset_builds_it(torch_model):
     """A model of the Euclidean map rule (levelX, INTERACTION) gets its map from a request as its DataModule built it
     from the Lanelet2 map (``datamodules.ind_map``): a lane's centerline from its two boundaries where not given, a
