@@ -82,6 +82,17 @@ def lanelet2_available() -> bool:
     return True
 
 
+def resolve_map_backend(backend: str) -> str:
+    """The map back end ``backend`` names on this machine: ``"auto"`` is lanelet2 where it imports, else XML.
+
+    The two build other centerlines (Lanelet2's own, or the mean of the resampled bounds: other points, so other
+    polyline pieces), so a DataModule records the back end it resolved, not ``"auto"``: a checkpoint then reads its
+    maps as in training on a machine that would resolve ``"auto"`` otherwise."""
+    if backend == "auto":
+        return "lanelet2" if lanelet2_available() else "xml"
+    return backend
+
+
 def local_to_latlon(x: np.ndarray, y: np.ndarray, x_utm_origin: float, y_utm_origin: float, zone: int = UTM_ZONE):
     """Recording-frame metres to (lat, lon) degrees, by inverse UTM (32N) of (x + xUtmOrigin, y + yUtmOrigin)."""
     return utm.to_latlon(
@@ -408,8 +419,7 @@ def _lanelet_primitive_ids(root: ET.Element) -> set[int]:
 def _load_cached(path: str, version: tuple, x0: float, y0: float, backend: str, zone: int) -> LaneletMap:
     """The map at ``path``; ``version`` is its size and mtime (:func:`datamodules.cache.source_fingerprint`), so that
     a map replaced in place is read again, as the preprocessing cache would."""
-    if backend == "auto":
-        backend = "lanelet2" if lanelet2_available() else "xml"
+    backend = resolve_map_backend(backend)
     if backend == "lanelet2":
         return _load_lanelet2(Path(path), x0, y0, zone)
     if backend == "xml":

@@ -19,6 +19,7 @@ from datamodules.cache import Source
 from datamodules.errors import DataError, SettingsError
 from datamodules.ind_extractor import IndSettings, recording_splits
 from datamodules.interaction_extractor import EXTRACTOR_VERSION, InteractionSettings, extract
+from datamodules.ind_map import resolve_map_backend
 from datamodules.interaction_reader import case_files, map_candidates, pedestrian_file, recording_files
 from datamodules.levelx_datamodule import segmenter_values
 
@@ -51,7 +52,8 @@ class InteractionDataModule(SettingsSceneDataModule):
     cache_name = "interaction"
     generated_format = "interaction"
     # The layout found for "auto": a checkpoint is rebuilt (by `vrd export`) where the data folder may not be.
-    resolved_settings = ("layout",)
+    #: ``map_backend`` as resolved here, as inD's (:func:`datamodules.ind_map.resolve_map_backend`).
+    resolved_settings = ("layout", "map_backend")
 
     def __init__(
         self,
@@ -77,6 +79,7 @@ class InteractionDataModule(SettingsSceneDataModule):
     ):
         root = Path(data_root)
         self.layout = detect_layout(root) if layout == "auto" else layout
+        self.map_backend = resolve_map_backend(map_backend)
         # Cases have ground truth in train and val only; recordings in every split.
         default_test = "val" if self.layout == "cases" else "test"
         super().__init__(data_root, test_split=test_split or default_test, **kwargs)
@@ -93,7 +96,6 @@ class InteractionDataModule(SettingsSceneDataModule):
         if self.layout == "cases":  # a case observes its first frames only: older history steps are always masked
             self.observed_history_steps = min(num_observed_frames, self.num_history_steps)
         self.maps_dir = maps_dir
-        self.map_backend = map_backend
         self.use_map = use_map
         self.scenarios = None if scenarios is None else sorted(scenarios)
         self.settings.validate()

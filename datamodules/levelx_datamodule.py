@@ -13,7 +13,7 @@ from datamodules.base import SPLITS, SceneDataModule, SettingsSceneDataModule
 from datamodules.cache import Source
 from datamodules.errors import DataError, SettingsError
 from datamodules.ind_extractor import EXTRACTOR_VERSION, IndSettings, extract_recording, recording_splits
-from datamodules.ind_map import map_search_paths
+from datamodules.ind_map import map_search_paths, resolve_map_backend
 from datamodules.ind_reader import RecordingFiles, read_recording_meta, recording_files
 from datamodules.levelx_formats import EXID, HIGHD, IND, ROUND, LevelXFormat
 
@@ -64,6 +64,9 @@ class LevelXDataModule(SettingsSceneDataModule):
     """
 
     extract_function = staticmethod(extract_recording)
+    #: The map back end as resolved here ("auto": lanelet2 or XML, which build other centerlines), so a checkpoint
+    #: reads its maps with the back end it was trained with (:func:`datamodules.ind_map.resolve_map_backend`).
+    resolved_settings = ("map_backend",)
 
     #: The dataset's file conventions; subclasses set it.
     levelx: LevelXFormat = IND
@@ -90,6 +93,8 @@ class LevelXDataModule(SettingsSceneDataModule):
         test_split: str = "test",
         **kwargs,
     ):
+        # Resolved before the base records the settings (resolved_settings): "auto" is this machine's back end.
+        self.map_backend = resolve_map_backend(map_backend)
         super().__init__(data_root, test_split=test_split, **kwargs)
         self.window_s = window_s
         self.window_future_s = window_future_s
@@ -106,7 +111,6 @@ class LevelXDataModule(SettingsSceneDataModule):
             sorted((int(k), (v,) if isinstance(v, str) else tuple(v)) for k, v in folders.items())
         )
         self.map_file_pattern = map_file_pattern
-        self.map_backend = map_backend
         self.use_map = use_map
         self.recordings = None if recordings is None else sorted(int(r) for r in recordings)
         self.settings.validate()

@@ -331,3 +331,24 @@ def test_an_ind_checkpoint_is_served_as_vrd_predict_forecasts(generated_ind_root
                 error = np.abs(got_tracks[track] - expected).max()
                 assert error <= TOLERANCE_M, f"scene {index} {track}: {error:.2e} m from vrd predict"
             np.testing.assert_allclose(got_p, want[1], atol=1e-4)
+
+
+def test_a_lanelet_checkpoint_records_the_map_back_end_it_resolved(generated_ind_root, datamodule_checkpoint, monkeypatch):
+    """``map_backend: auto`` is recorded as the back end it resolved to where the model was trained: lanelet2 and
+    the XML reader build other centerlines (other points, so other polyline pieces: ``tests/test_ind.py``), and a
+    checkpoint that stored "auto" was scored or exported, on a machine that resolves it otherwise, on other maps."""
+    import datamodules.ind_map as ind_map
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.interaction_datamodule import InteractionDataModule
+    from vrd_lightning.checkpoint_config import load_datamodule
+
+    monkeypatch.setattr(ind_map, "lanelet2_available", lambda: False)  # trained where lanelet2 does not import
+    trained = InDDataModule(str(generated_ind_root))
+    assert trained.map_backend == trained.hparams["map_backend"] == trained.settings.map_backend == "xml"
+    checkpoint = datamodule_checkpoint(trained)
+    monkeypatch.setattr(ind_map, "lanelet2_available", lambda: True)  # scored, exported or served where it does
+    assert InDDataModule(str(generated_ind_root)).map_backend == "lanelet2"
+    rebuilt = load_datamodule(checkpoint)
+    assert rebuilt.map_backend == rebuilt.settings.map_backend == "xml"
+    assert InDDataModule(str(generated_ind_root), map_backend="xml").hparams["map_backend"] == "xml"  # as given
+    assert "map_backend" in InteractionDataModule.resolved_settings
