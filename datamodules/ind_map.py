@@ -82,6 +82,17 @@ def lanelet2_available() -> bool:
     return True
 
 
+def resolve_map_backend(backend: str) -> str:
+    """The map back end ``backend`` names on this machine: ``"auto"`` is lanelet2 where it imports, else XML.
+
+    The two build other centerlines (Lanelet2's own, or the mean of the resampled bounds: other points, so other
+    polyline pieces), so a DataModule records the back end it resolved, not ``"auto"``: a checkpoint then reads its
+    maps as in training on a machine that would resolve ``"auto"`` otherwise."""
+    if backend == "auto":
+        return "lanelet2" if lanelet2_available() else "xml"
+    return backend
+
+
 def local_to_latlon(x: np.ndarray, y: np.ndarray, x_utm_origin: float, y_utm_origin: float, zone: int = UTM_ZONE):
     """Recording-frame metres to (lat, lon) degrees, by inverse UTM (32N) of (x + xUtmOrigin, y + yUtmOrigin)."""
     return utm.to_latlon(
@@ -141,7 +152,8 @@ def centerline_from_bounds(left: np.ndarray, right: np.ndarray) -> np.ndarray:
     return 0.5 * (_resample(left, num) + _resample(right, num))
 
 
-def _outline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+def lanelet_outline(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """The closed outline of a lanelet of bounds ``left`` and ``right``: a crosswalk's one polyline, a drivable area."""
     return np.concatenate([left, right[::-1], left[:1]])
 
 
@@ -153,14 +165,14 @@ class _Builder:
     def add(self, subtype: str, left_id: int, left: np.ndarray, right_id: int, right: np.ndarray, center=None):
         m = self.map
         if subtype in CROSSWALK_SUBTYPES:
-            outline = _outline(left, right)
+            outline = lanelet_outline(left, right)
             m.polylines.append(outline)
             m.types.append(int(PolylineType.CROSSWALK))
             m.crosswalks.append(outline)
             return
         center = centerline_from_bounds(left, right) if center is None else center
         if subtype not in NOT_DRIVABLE_SUBTYPES:
-            m.drivable.append(_outline(left, right))
+            m.drivable.append(lanelet_outline(left, right))
         m.polylines.append(center)
         m.types.append(int(PolylineType.LANE_CENTERLINE))
         m.centerlines.append(center)
@@ -407,8 +419,7 @@ def _lanelet_primitive_ids(root: ET.Element) -> set[int]:
 def _load_cached(path: str, version: tuple, x0: float, y0: float, backend: str, zone: int) -> LaneletMap:
     """The map at ``path``; ``version`` is its size and mtime (:func:`datamodules.cache.source_fingerprint`), so that
     a map replaced in place is read again, as the preprocessing cache would."""
-    if backend == "auto":
-        backend = "lanelet2" if lanelet2_available() else "xml"
+    backend = resolve_map_backend(backend)
     if backend == "lanelet2":
         return _load_lanelet2(Path(path), x0, y0, zone)
     if backend == "xml":

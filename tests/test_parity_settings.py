@@ -1,0 +1,354 @@
+"""One checkpoint of non-default settings, one forecast: `vrd predict`'s path (the checkpoint's own DataModule and
+model), the ONNX export in onnxruntime, ``POST /v1/forecast``, ``POST /v1/forecast/av2`` and a streaming session
+replayed frame by frame all agree to 1e-3 m.
+
+The checkpoint differs from every default the input pipeline has: a 2 s history read every 3rd step, a 40 m map
+radius, 7-point polylines, no lane boundaries, dt 0.1 s, a 3 s horizon and 4 worlds. A consumer that took any of
+those from a default instead of the checkpoint or its manifest would featurize other inputs, and miss by metres.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from fastapi.testclient import TestClient
+
+TOLERANCE_M = 1e-3
+#: The checkpoint's settings, each unlike its default.
+MODEL_SETTINGS = {"hidden_dim": 16, "model_dt_s": 0.1, "horizon_s": 3.0, "history_stride": 3, "num_targets": 4,
+                  "num_candidates": 32}
+DATA_SETTINGS = {"num_history_steps": 20, "map_radius_m": 40.0, "max_polyline_points": 7,
+                 "include_lane_boundaries": False, "horizon_s": 3.0}
+NUM_WORLDS = 4
+HORIZON_STEPS = 30
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    """A random-init VRD of :data:`MODEL_SETTINGS`, saved as `vrd fit` saves it with an AV2 DataModule of
+    :data:`DATA_SETTINGS`."""
+    import lightning
+
+    from vrd_lightning.module import VRD
+
+    torch.manual_seed(0)
+    module = VRD(**MODEL_SETTINGS)
+    path = tmp_path_factory.mktemp("parity_ckpt") / "vrd.ckpt"
+    torch.save({
+        "state_dict": module.state_dict(),
+        "hyper_parameters": {"_class_path": "vrd_lightning.module.VRD", **dict(module.hparams)},
+        "datamodule_hyper_parameters": {"_class_path": "datamodules.av2_datamodule.Av2DataModule",
+                                        "data_root": "unused", **DATA_SETTINGS},
+        "pytorch-lightning_version": lightning.__version__,
+    }, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def client(checkpoint, tmp_path_factory):
+    from serve.app import Settings, create_app
+    from vrd_lightning.export import main as export_main
+
+    artifacts = tmp_path_factory.mktemp("parity_artifacts")
+    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(artifacts), "--no-check"])
+    with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def scenario(checkpoint, generated_av2_root, tmp_path_factory):
+    """A generated AV2 scenario whose window has an agent absent at the present (tracks with gaps, agents that come
+    and go), and `vrd predict`'s reference for it: the checkpoint's DataModule with its stored settings, one batch,
+    ``VRD.predict_step``."""
+    from datamodules.batch import SceneBatch
+    from vrd_lightning.checkpoint_config import load_datamodule, load_vrd_module
+
+    root = tmp_path_factory.mktemp("parity_data")
+    (root / "val").symlink_to(generated_av2_root / "val")
+    datamodule = load_datamodule(checkpoint, data_root=str(root), cache_dir=str(root / "cache"), preprocess_workers=1)
+    dataset = datamodule.dataset("val")
+    # The case the sessions missed: an agent in the window the model reads but not at its present.
+    scene = next(s for s in (dataset[i] for i in range(len(dataset))) if not s.agent_history_mask[:, -1].all())
+    batch = SceneBatch.collate([scene])
+    module = load_vrd_module(checkpoint)
+    module.predict_num_worlds = NUM_WORLDS
+    with torch.no_grad():
+        predicted = module.predict_step(batch, 0)
+    present = batch.agent_history_mask[0, :, -1].numpy()
+    tracks = {track: predicted["trajectories"][0, :, i].numpy()
+              for i, track in enumerate(batch.track_ids[0]) if present[i]}  # fmt: skip
+    return generated_av2_root / "val" / scene.scenario_id, batch, module.model, (tracks, predicted["probabilities"][0].numpy())
+
+
+def served(response) -> tuple[dict, np.ndarray]:
+    """An answer's trajectories by track id ({id: (K, H, 2)}) and world probabilities."""
+    assert response.status_code == 200, response.text[:1000]
+    worlds = response.json()["worlds"]
+    ids = [a["id"] for a in worlds[0]["agents"]]
+    tracks = {i: np.array([w["agents"][j]["trajectory"] for w in worlds]) for j, i in enumerate(ids)}
+    return tracks, np.array([w["probability"] for w in worlds])
+
+
+def assert_same_forecast(route: str, got, want) -> None:
+    (got_tracks, got_p), (want_tracks, want_p) = got, want
+    assert sorted(got_tracks) == sorted(want_tracks), route
+    for track, expected in want_tracks.items():
+        assert got_tracks[track].shape == expected.shape == (NUM_WORLDS, HORIZON_STEPS, 2), (route, track)
+        error = np.abs(got_tracks[track] - expected).max()
+        assert error <= TOLERANCE_M, f"{route} {track}: {error:.2e} m from the reference"
+    np.testing.assert_allclose(got_p, want_p, atol=1e-4, err_msg=route)
+
+
+def av2_files(folder) -> dict:
+    return {"scenario": (folder / f"scenario_{folder.name}.parquet").read_bytes(),
+            "map": (folder / f"log_map_archive_{folder.name}.json").read_bytes()}
+
+
+def replay_session(client, folder, body: dict, **last_frame) -> object:
+    """A session on the scenario's AV2 map fed its 50 observed frames (an agent without a row at a step is left out
+    of that frame); the answer to the last one, which carries ``last_frame``'s options."""
+    created = client.post("/v1/sessions", json={"av2_map": json.loads((folder / f"log_map_archive_{folder.name}.json").read_text())})
+    assert created.status_code == 201, created.text
+    session = created.json()["session_id"]
+    steps = len(body["agents"][0]["history"])
+    for k in range(steps):
+        agents = [{"id": a["id"], "type": a["type"], "is_ego": a["is_ego"], "state": a["history"][k]}
+                  for a in body["agents"] if a["history"][k] is not None]
+        options = last_frame if k == steps - 1 else {}
+        answer = client.post(f"/v1/sessions/{session}/observe", json={"agents": agents, "num_worlds": NUM_WORLDS,
+                                                                      "horizon_s": 3.0, **options})
+        assert answer.status_code == 200, answer.text[:1000]
+    client.delete(f"/v1/sessions/{session}")
+    return answer
+
+
+def test_every_route_gives_vrd_predicts_forecast(client, checkpoint, scenario):
+    """`vrd predict`'s forecast of the scenario = the JSON route, the AV2 upload and a session replayed to its
+    present. The session once forecast without the agents seen in its window but absent from the newest frame
+    (context in every other path): 1e-2 to 1e-1 m off `vrd predict` wherever a track had left or had a gap."""
+    from serve.client import av2_request
+
+    folder, batch, _, want = scenario
+    manifest = client.get("/v1/model").json()
+    assert manifest["horizon_s"] == 3.0 and manifest["dt_s"] == 0.1
+    body = av2_request(folder, horizon_s=3.0, num_worlds=NUM_WORLDS)
+    assert_same_forecast("json", served(client.post("/v1/forecast", json=body)), want)
+    upload = client.post("/v1/forecast/av2", files=av2_files(folder), data={"num_worlds": str(NUM_WORLDS), "horizon_s": "3"})
+    assert_same_forecast("av2", served(upload), want)
+    assert_same_forecast("session", served(replay_session(client, folder, body)), want)
+
+
+def test_every_route_follows_an_ego_plan_as_the_model_does(client, scenario):
+    """A given ego plan, through each route, against ``VRDModel.forecast`` with that plan on the DataModule's scene."""
+    from serve.client import av2_request
+    from vrd_lightning.model.world_model import scene_inputs
+
+    folder, batch, model, _ = scenario
+    ego_now = batch.agent_history[0, batch.ego_index[0], -1, :2]
+    plan_scene = torch.stack([ego_now[0] + 0.5 * torch.arange(1, 21), ego_now[1] + 0.02 * torch.arange(1, 21)], -1)
+    plan_city = batch.to_dataset_frame(plan_scene[None, None])[0, 0].numpy()
+    with torch.no_grad():
+        trajectories, probabilities = model.forecast(scene_inputs(batch), NUM_WORLDS, plan_scene[None])
+    expected = batch.to_dataset_frame(trajectories)[0].numpy()
+    present = batch.agent_history_mask[0, :, -1].numpy()
+    want = ({t: expected[:, i] for i, t in enumerate(batch.track_ids[0]) if present[i]}, probabilities[0].numpy())
+    body = {**av2_request(folder, horizon_s=3.0, num_worlds=NUM_WORLDS), "ego_plan": plan_city.tolist()}
+    assert_same_forecast("json", served(client.post("/v1/forecast", json=body)), want)
+    upload = client.post("/v1/forecast/av2", files=av2_files(folder),
+                         data={"num_worlds": str(NUM_WORLDS), "horizon_s": "3", "ego_plan": json.dumps(plan_city.tolist())})
+    assert_same_forecast("av2", served(upload), want)
+    session = replay_session(client, folder, body, ego_plan=plan_city.tolist())
+    assert_same_forecast("session", served(session), want)
+
+
+def test_a_request_without_horizon_gets_the_models_horizon(client, scenario):
+    """No ``horizon_s``: the served model's horizon (3 s here) on every route. The default was a fixed 6 s, which a
+    3 s model refused with a 422 on every request that left it out."""
+    from serve.client import av2_request
+
+    folder, _, _, want = scenario
+    body = av2_request(folder, num_worlds=NUM_WORLDS)
+    assert "horizon_s" not in body  # the client's default too: it had a fixed 6 s
+    answer = client.post("/v1/forecast", json=body)
+    assert answer.status_code == 200 and answer.json()["horizon_s"] == 3.0, answer.text[:500]
+    assert_same_forecast("json", served(answer), want)
+    upload = client.post("/v1/forecast/av2", files=av2_files(folder), data={"num_worlds": str(NUM_WORLDS)})
+    assert upload.status_code == 200 and upload.json()["horizon_s"] == 3.0, upload.text[:500]
+    assert_same_forecast("av2", served(upload), want)
+    created = client.post("/v1/sessions", json={}).json()["session_id"]
+    frame = [{"id": a["id"], "type": a["type"], "is_ego": a["is_ego"], "state": a["history"][-1]}
+             for a in body["agents"] if a["history"][-1] is not None]
+    observed = client.post(f"/v1/sessions/{created}/observe", json={"agents": frame})
+    assert observed.status_code == 200 and observed.json()["horizon_s"] == 3.0, observed.text[:500]
+    assert len(observed.json()["worlds"][0]["agents"][0]["trajectory"]) == HORIZON_STEPS
+    # Beyond the model's horizon is still refused, naming the model's bound (not a fixed 6 s).
+    refused = client.post("/v1/forecast", json={**body, "horizon_s": 3.1})
+    assert refused.status_code == 422
+    assert refused.json()["detail"][0]["loc"] == ["body", "horizon_s"]
+    assert "[0.1, 3]" in refused.json()["detail"][0]["msg"]
+
+
+def test_the_viewers_examples_are_served_by_a_model_of_another_horizon(client):
+    """The viewer's shipped example bodies leave ``horizon_s`` to the served model: each had a fixed 6 s, which a
+    3 s model answered with a 422, so its viewer could show none."""
+    from pathlib import Path
+
+    examples = Path(__file__).resolve().parents[1] / "serve" / "static" / "examples"
+    entries = json.loads((examples / "index.json").read_text())
+    assert entries
+    for entry in entries:
+        body = json.loads((examples / entry["file"]).read_text())
+        assert "horizon_s" not in body, entry["file"]
+        answer = client.post("/v1/forecast", json=body)
+        assert answer.status_code == 200 and answer.json()["horizon_s"] == 3.0, answer.text[:500]
+
+
+def test_a_lanelet_models_map_is_featurized_as_its_dataset_builds_it(torch_model):
+    """A model of the Euclidean map rule (levelX, INTERACTION) gets its map from a request as its DataModule built it
+    from the Lanelet2 map (``datamodules.ind_map``): a lane's centerline from its two boundaries where not given, a
+    boundary two lanes share once, a crosswalk as one closed outline. Before, a lane given by its boundaries had no
+    centerline, a shared boundary came twice, and a crosswalk came as two open edges (AV2's form), so the same
+    scene got another map than in training and another forecast."""
+    from datamodules.ind_map import _Builder
+    from datamodules.scene import make_scene, pad_scenes
+    from serve.featurize import request_to_scene
+    from serve.runtime import InputSettings, encoder_inputs
+    from serve.schemas import ForecastRequest
+
+    x = np.linspace(-60.0, 60.0, 13)
+    lines = [np.stack([x, np.full_like(x, y)], -1) for y in (-1.75, 1.75, 5.25)]
+    crossing = (np.array([[20.0, -2.0], [20.0, 7.0]]), np.array([[24.0, -2.0], [24.0, 7.0]]))
+    builder = _Builder("hand-made.osm")  # what the lanelet datasets run on each lanelet of the map
+    builder.add("road", 1, lines[1], 2, lines[0])
+    builder.add("road", 3, lines[2], 1, lines[1])  # shares way 1 with the first lane
+    builder.add("crosswalk", 4, crossing[0], 5, crossing[1])
+    t = (np.arange(40) - 39) * 0.1
+    states = np.zeros((2, 40, 5))
+    states[0, :, 0], states[0, :, 3] = 8.0 * t, 8.0
+    states[1, :, 0], states[1, :, 1], states[1, :, 3] = 6.0 * t - 12.0, 3.5, 6.0
+    settings = InputSettings(40, 150.0, "euclidean_any_point", True, 20)
+    trained = make_scene(  # as datamodules.ind_extractor.window_scenes builds a scene
+        scenario_id="lanelets", track_ids=["ego", "car"], states=states, valid=np.ones((2, 40), bool),
+        agent_type=np.zeros(2, np.int64), scored_mask=np.ones(2, bool), ego_index=0, present_index=39,
+        num_history_steps=40, num_future_steps=0, polylines=builder.map.polylines, polyline_types=builder.map.types,
+        map_radius_m=settings.map_radius_m, max_polyline_points=settings.max_polyline_points, has_future=False,
+    )
+    request = ForecastRequest.model_validate({
+        "agents": [{"id": "ego", "is_ego": True, "history": states[0].tolist()}, {"id": "car", "history": states[1].tolist()}],
+        "lanes": [{"left_boundary": lines[1].tolist(), "right_boundary": lines[0].tolist()},
+                  {"left_boundary": lines[2].tolist(), "right_boundary": lines[1].tolist()}],
+        "crosswalks": [{"edges": [crossing[0].tolist(), crossing[1].tolist()]}],
+    })
+    served = request_to_scene(request, settings)
+
+    def lines_of(scene):  # the map's polylines with their types, in a fixed order
+        return sorted((int(kind), points[mask].round(9).tobytes())
+                      for points, mask, kind in zip(scene.map_points, scene.map_point_mask, scene.map_type))
+
+    assert served.num_polylines == trained.num_polylines == 2 + 3 + 1
+    assert lines_of(served) == lines_of(trained)
+    forecasts = []
+    for scene in (trained, served):
+        with torch.no_grad():
+            feeds = {k: torch.from_numpy(v) for k, v in encoder_inputs(pad_scenes([scene])).items()}
+            forecasts.append(torch_model.forecast(feeds, 2)[0].numpy())
+    assert np.abs(forecasts[0] - forecasts[1]).max() <= TOLERANCE_M
+
+
+def test_an_ind_checkpoint_is_served_as_vrd_predict_forecasts(generated_ind_root, tmp_path, monkeypatch):
+    """A checkpoint of another dataset than AV2 (inD: the Euclidean map rule, Lanelet2 maps): `vrd predict`'s path
+    and ``POST /v1/forecast`` of the same scenes (the recording's tracks at 10 Hz, the map's lanelets by their
+    bounds and centerlines, its crosswalks by their edges) agree to 1e-3 m. Before the map was featurized as the
+    lanelet datasets build it, they were 1e-2 to 3e-1 m apart (this random-init model; a generated recording)."""
+    import lightning
+
+    import datamodules.ind_map as ind_map
+    from datamodules.batch import SceneBatch
+    from datamodules.vocabulary import AgentType
+    from serve.app import Settings, create_app
+    from vrd_lightning.checkpoint_config import load_datamodule, load_vrd_module
+    from vrd_lightning.export import main as export_main
+    from vrd_lightning.module import VRD
+
+    lanelets = []  # each lanelet of the map as the DataModule reads it: what a client of the map would send
+    add = ind_map._Builder.add
+
+    def recording_add(builder, subtype, left_id, left, right_id, right, center=None):
+        lanelets.append((subtype, left, right, center))
+        return add(builder, subtype, left_id, left, right_id, right, center)
+
+    monkeypatch.setattr(ind_map._Builder, "add", recording_add)
+    ind_map._load_cached.cache_clear()  # read the map again, through the recorder
+    torch.manual_seed(0)
+    module = VRD(hidden_dim=16, model_dt_s=0.5, num_candidates=32)
+    checkpoint = tmp_path / "ind.ckpt"
+    torch.save({"state_dict": module.state_dict(),
+                "hyper_parameters": {"_class_path": "vrd_lightning.module.VRD", **dict(module.hparams)},
+                "datamodule_hyper_parameters": {"_class_path": "datamodules.ind_datamodule.InDDataModule",
+                                                "data_root": str(generated_ind_root)},
+                "pytorch-lightning_version": lightning.__version__}, checkpoint)
+    datamodule = load_datamodule(checkpoint, cache_dir=str(tmp_path / "cache"), preprocess_workers=0)
+    dataset = datamodule.dataset("val")
+    assert len(dataset) >= 2 and lanelets
+    crossing = ind_map.CROSSWALK_SUBTYPES
+    lanes = [{"left_boundary": left.tolist(), "right_boundary": right.tolist(),
+              **({} if center is None else {"centerline": center.tolist()})}
+             for subtype, left, right, center in lanelets if subtype not in crossing]
+    crosswalks = [{"edges": [left.tolist(), right.tolist()]} for subtype, left, right, _ in lanelets if subtype in crossing]
+    assert crosswalks, "the generated inD map should have a crosswalk"
+    artifacts = tmp_path / "artifacts"
+    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(artifacts), "--no-check"])
+    assert json.loads((artifacts / "manifest.json").read_text())["inputs"]["map_rule"] == "euclidean_any_point"
+    module = load_vrd_module(checkpoint)
+    module.predict_num_worlds = 3
+    with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as client:
+        for index in range(2):
+            batch = SceneBatch.collate([dataset[index]])
+            with torch.no_grad():
+                predicted = module.predict_step(batch, 0)
+            scene = dataset[index]
+            present = scene.agent_history_mask[:, -1]
+            want = ({t: predicted["trajectories"][0, :, j].numpy() for j, t in enumerate(scene.track_ids) if present[j]},
+                    predicted["probabilities"][0].numpy())
+            # The scene's history back in the recording's frame: positions, headings and velocities.
+            history = scene.agent_history.astype(np.float64)
+            positions = batch.to_dataset_frame(torch.from_numpy(history[None, :, :, :2]))[0].numpy()
+            cos, sin = np.cos(scene.rotation), np.sin(scene.rotation)
+            velocity = np.stack([cos * history[..., 3] - sin * history[..., 4], sin * history[..., 3] + cos * history[..., 4]], -1)
+            agents = [{"id": str(track), "type": AgentType(int(scene.agent_type[j])).name.lower(),
+                       "is_ego": j == scene.ego_index,
+                       "history": [[*positions[j, k], history[j, k, 2] + scene.rotation, *velocity[j, k]]
+                                   if scene.agent_history_mask[j, k] else None for k in range(history.shape[1])]}
+                      for j, track in enumerate(scene.track_ids)]  # fmt: skip
+            answer = client.post("/v1/forecast", json={"agents": agents, "lanes": lanes, "crosswalks": crosswalks,
+                                                       "num_worlds": 3})
+            got_tracks, got_p = served(answer)
+            assert sorted(got_tracks) == sorted(want[0])
+            for track, expected in want[0].items():
+                error = np.abs(got_tracks[track] - expected).max()
+                assert error <= TOLERANCE_M, f"scene {index} {track}: {error:.2e} m from vrd predict"
+            np.testing.assert_allclose(got_p, want[1], atol=1e-4)
+
+
+def test_a_lanelet_checkpoint_records_the_map_back_end_it_resolved(generated_ind_root, datamodule_checkpoint, monkeypatch):
+    """``map_backend: auto`` is recorded as the back end it resolved to where the model was trained: lanelet2 and
+    the XML reader build other centerlines (other points, so other polyline pieces: ``tests/test_ind.py``), and a
+    checkpoint that stored "auto" was scored or exported, on a machine that resolves it otherwise, on other maps."""
+    import datamodules.ind_map as ind_map
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.interaction_datamodule import InteractionDataModule
+    from vrd_lightning.checkpoint_config import load_datamodule
+
+    monkeypatch.setattr(ind_map, "lanelet2_available", lambda: False)  # trained where lanelet2 does not import
+    trained = InDDataModule(str(generated_ind_root))
+    assert trained.map_backend == trained.hparams["map_backend"] == trained.settings.map_backend == "xml"
+    checkpoint = datamodule_checkpoint(trained)
+    monkeypatch.setattr(ind_map, "lanelet2_available", lambda: True)  # scored, exported or served where it does
+    assert InDDataModule(str(generated_ind_root)).map_backend == "lanelet2"
+    rebuilt = load_datamodule(checkpoint)
+    assert rebuilt.map_backend == rebuilt.settings.map_backend == "xml"
+    assert InDDataModule(str(generated_ind_root), map_backend="xml").hparams["map_backend"] == "xml"  # as given
+    assert "map_backend" in InteractionDataModule.resolved_settings
