@@ -1356,8 +1356,17 @@ def test_interaction_pedestrian_file_of_its_header_alone_is_a_recording_without_
     header_only = files.write_interaction_recording(tmp_path / "header_only", duration_s=60.0)
     pedestrian = header_only / "recorded_trackfiles" / files.SCENARIO / "pedestrian_tracks_000.csv"
     pedestrian.write_text(pedestrian.read_text().splitlines()[0] + "\n")
-    expected = _interaction_scenes(without, tmp_path / "c1")
-    got = _interaction_scenes(header_only, tmp_path / "c2")
+    from datamodules.cache import Source
+    from datamodules.ind_extractor import IndSettings
+    from datamodules.interaction_extractor import InteractionSettings, extract_recording
+
+    def scenes(root: Path) -> list:
+        segmenter = IndSettings(maps_dir="", dataset="interaction")
+        settings = InteractionSettings(layout="recordings", maps_dir=str(root / "maps"), segmenter=segmenter)
+        vehicle = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+        return extract_recording(Source("000-train", str(vehicle), "train"), settings)
+
+    expected, got = scenes(without), scenes(header_only)
     assert expected and [s.scenario_id for s in got] == [s.scenario_id for s in expected]
     for a, b in zip(got, expected):
         assert list(a.track_ids) == list(b.track_ids) and not any(str(t).startswith("P") for t in a.track_ids)
