@@ -120,12 +120,15 @@ def _optional_floats(path: Path, table: pa.Table, name: str, required: np.ndarra
     return values
 
 
-def _check_psi_in_radians(path: Path, psi: np.ndarray, vx: np.ndarray, vy: np.ndarray) -> None:
+def _check_psi_in_radians(path: Path, psi: np.ndarray, vx: np.ndarray, vy: np.ndarray, is_car: np.ndarray) -> None:
     """A DataError where ``psi_rad`` holds degrees (a re-export): read as radians, a car heading 90 deg pointed to
-    116.6 deg (90 rad) without a word. The unit is told as levelX's heading is (:func:`~datamodules.ind_reader.heading_unit`,
-    on the rows that have a yaw); a value beyond +-2 pi is no proof, as a yaw may be counted on past 2 pi (the
-    notes give psi_rad's unit, not its range), but one that the tracks cannot tell as radians is refused."""
-    rows = np.flatnonzero(np.isfinite(psi))
+    116.6 deg (90 rad) without a word.
+
+    The unit is told as levelX's heading is (:func:`~datamodules.ind_reader.heading_unit`), on the cars' rows alone:
+    whether the others' psi_rad is filled, and with what, is unverified (trajdata replaces it). A value beyond +-2 pi
+    is no proof, as a yaw may be counted on past 2 pi (the notes give psi_rad's unit, not its range), but one that
+    the tracks cannot tell as radians is refused."""
+    rows = np.flatnonzero(np.isfinite(psi) & is_car)
     if not rows.size:
         return
     found = heading_unit(psi[rows], vx[rows], vy[rows])
@@ -142,9 +145,12 @@ def _check_psi_in_radians(path: Path, psi: np.ndarray, vx: np.ndarray, vy: np.nd
             f"({where(example)}); {fix}"
         )
     if found.unit == "ambiguous" and beyond.size:
+        # The example: a row that points along its velocity read as degrees, where one does.
+        degrees_nearer = rows[found.telling[~found.radians_nearer]]
+        example = int(degrees_nearer[0]) if degrees_nearer.size else int(beyond[0])
         raise DataError(
             path, f"column 'psi_rad' may hold degrees: {beyond.size} values lie beyond +-2 pi "
-            f"({where(int(beyond[0]))}), and the tracks do not tell the unit: on {found.differing.size} rows the "
+            f"({where(example)}), and the tracks do not tell the unit: on {found.differing.size} rows the "
             f"values read as degrees and as radians point {HEADING_READINGS_DIFFER_DEG:g} deg or more apart, but "
             f"{heading_undecided(found)}; {fix}"
         )
@@ -271,7 +277,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     )  # fmt: skip
     _check_motion(path, out)
     # After the velocity's sign: the yaw's unit is told by the velocity's direction.
-    _check_psi_in_radians(path, psi, vx, vy)
+    _check_psi_in_radians(path, psi, vx, vy, is_car)
     return out
 
 

@@ -1406,6 +1406,60 @@ def test_interaction_psi_in_degrees_is_refused(tmp_path):
     )
 
 
+def test_interaction_psi_of_mixed_units_beyond_2pi_is_refused(tmp_path):
+    """One car's psi_rad in radians and another's in degrees (two exports joined): values beyond +-2 pi that the
+    tracks cannot tell as radians; the example is the first row that points along its velocity read as degrees."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    in_degrees = (table.track_id == 2).to_numpy()
+    table.loc[in_degrees, "psi_rad"] = np.rad2deg(table.psi_rad[in_degrees])
+    table.to_csv(path, index=False)
+    psi, vx, vy = table.psi_rad.to_numpy(), table.vx.to_numpy(), table.vy.to_numpy()
+    direction = np.rad2deg(np.arctan2(vy, vx))
+    # The truth: car 2's values are degrees, the others' radians; each points exactly along its velocity.
+    assert _angle_deg(np.where(in_degrees, psi, np.rad2deg(psi)), direction).max() < 1e-6
+    telling = (_angle_deg(psi, np.rad2deg(psi)) >= 2.0) & (np.hypot(vx, vy) >= 2.0)
+    differing = int((_angle_deg(psi, np.rad2deg(psi)) >= 2.0).sum())
+    radians, degrees = int((telling & ~in_degrees).sum()), int((telling & in_degrees).sum())
+    assert 0.2 < radians / (radians + degrees) < 0.8
+    r = int(np.argmax(telling & in_degrees))
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'psi_rad' may hold degrees: {int((np.abs(psi) > 2.0 * np.pi).sum())} values lie beyond +-2 pi "
+        f"(row {r + 1} (line {r + 2}): psi_rad {psi[r]:g} is {psi[r]:g} deg read as degrees, "
+        f"{np.rad2deg(psi[r]):.1f} deg read as radians, and its velocity points to {direction[r]:.1f} deg at 8 m/s), "
+        f"and the tracks do not tell the unit: on {differing} rows the values read as degrees and as radians point "
+        f"2 deg or more apart, but of the {radians + degrees} of them faster than 2 m/s, {radians} point nearer their "
+        f"velocity's direction read as radians and {degrees} read as degrees; convert the column to radians "
+        f"(counter-clockwise from +x), INTERACTION's unit of psi_rad"
+    )
+
+
+def test_interaction_psi_of_non_cars_does_not_tell_the_unit(tmp_path):
+    """Whether a non-car's psi_rad is filled, and with what, is unverified (trajdata replaces it): a cyclist whose
+    psi_rad is its heading in degrees outvoted the cars' radians to a tie, and the file was refused."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    cyclist = table.track_id == 2
+    table.loc[cyclist, "agent_type"] = "pedestrian/bicycle"
+    table.loc[cyclist, "psi_rad"] = np.rad2deg(table.psi_rad[cyclist])
+    table.to_csv(path, index=False)
+    tracks = read_interaction_csv(path)
+    np.testing.assert_array_equal(tracks.heading, table.psi_rad)  # read as the file has it
+
+
 def test_interaction_step_that_the_motion_contradicts_is_refused(tmp_path):
     """The step is read from the timestamps: rows at 10 Hz stamped every 40 ms were read as 25 Hz, every speed and
     horizon 2.5 times off, without a word. The tracks' own rate (closed form): over 5 steps of 0.1 s a car on a
