@@ -16,7 +16,7 @@ from vrd_lightning.model.layers import PolylineSubgraph
 from vrd_lightning.model.kinematics import circle_radius, controls_from_states, integrate
 from vrd_lightning.model.rssm import modified_cosine_loss, transition_context
 from vrd_lightning.model.tnt import sample_target_candidates, to_local, to_scene
-from vrd_lightning.model.world_model import VRDConfig, VRDModel, loss_agent_mask, scene_inputs
+from vrd_lightning.model.world_model import VRDConfig, VRDModel, loss_agent_mask, scene_inputs, select_rows
 from vrd_lightning.module import VRD
 
 # dt 0.5 s keeps the dream at 12 steps: these tests are not about the step size.
@@ -101,6 +101,44 @@ def test_world_model_loss_trains_only_f_and_p():
     grads = {name: p.grad for name, p in vrd.named_parameters()}
     touched = {name.split(".")[0] for name, g in grads.items() if g is not None and g.abs().sum() > 0}
     assert touched == {"recurrent", "predictor"}
+
+
+def test_the_stop_gradient_cuts_g_from_the_world_model_loss_only():
+    """g (the encoder) is shaped by every loss but the cosine one: the stop-gradient sits there and nowhere else."""
+    torch.manual_seed(0)
+    vrd = VRDModel(VRDConfig(**SMALL))
+    batch = straight_batch()
+    encoder = list(vrd.encoder.parameters())
+    reaches_encoder = {}
+    for objective in (vrd.open_loop_losses, vrd.dream_losses):
+        for name, loss in objective(batch).items():
+            grads = torch.autograd.grad(loss, encoder, retain_graph=True, allow_unused=True)
+            reaches_encoder[name] = any(g is not None and g.abs().sum() > 0 for g in grads)
+    assert reaches_encoder.pop("world_model") is False
+    assert all(reaches_encoder.values()), reaches_encoder
+
+
+def test_the_dream_backpropagates_through_every_step(model):
+    """BPTT: the last model step's outputs depend, through the chain of GRU steps, on h_0 and z_0 of the present,
+    and the last 10 Hz position on the first step's controls (through the integrated states)."""
+    batch = straight_batch()
+    inputs = scene_inputs(batch)
+    encoded = dict(model.encode_scene(**inputs))
+    h0 = encoded["h"].detach().requires_grad_(True)
+    z0 = encoded["z"].detach().requires_grad_(True)
+    encoded.update(h=h0, z=z0)
+    rollout = model.dream(encoded, inputs["ego_mask"])
+    active = encoded["active"]
+    last_controls = rollout["controls"][:, :, -1][active].abs().sum()
+    grad_h0, grad_z0 = torch.autograd.grad(last_controls, [h0, z0], retain_graph=True)
+    assert grad_h0[active].abs().sum() > 0 and grad_z0[active].abs().sum() > 0
+    # The last position moves with the first step's controls: the kinematic model carries them to the horizon.
+    first_step_h = model.recurrent(h0, z0, transition_context(
+        encoded["state"], select_rows(encoded["state"], inputs["ego_mask"]), encoded["actions"][:, 0]), active)
+    first_controls = model.kinematic_head(model.predictor(first_step_h))
+    torch.testing.assert_close(first_controls, rollout["controls"][:, :, 0])
+    (grad_last_position,) = torch.autograd.grad(rollout["positions"][:, :, -1][active].sum(), [h0])
+    assert grad_last_position[active].abs().sum() > 0
 
 
 def test_target_candidates_on_known_map():
@@ -257,6 +295,19 @@ def test_ego_plan_replaces_the_ego_dream(model):
         trajectories, _ = model.forecast(inputs, num_worlds=1, ego_plan=plan)
     ego = trajectories[torch.arange(batch.batch_size), 0, batch.ego_index]
     torch.testing.assert_close(ego, plan)
+
+
+def test_phases_alternate_in_blocks_of_optimizer_steps_after_the_warmup():
+    """docs/paper_mapping.md's schedule: open loop through the warmup epochs; then blocks of
+    ``alternate_every_n_steps`` optimizer steps, open loop on even blocks (global step // n even), dream on odd."""
+    vrd = VRD(alternate_every_n_steps=3, open_loop_warmup_epochs=2, **SMALL)
+    for epoch in (0, 1):
+        assert {vrd.phase(step, epoch) for step in range(12)} == {"open_loop"}
+    assert [vrd.phase(step, 2) for step in range(12)] == ["open_loop"] * 3 + ["dream"] * 3 + ["open_loop"] * 3 + [
+        "dream"
+    ] * 3
+    control = VRD(schedule="open_loop_only", **SMALL)
+    assert {control.phase(step, epoch) for step in range(8) for epoch in range(3)} == {"open_loop"}
 
 
 def test_lightning_module_rejects_bad_settings():
