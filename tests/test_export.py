@@ -392,6 +392,18 @@ def test_the_manifest_says_whether_the_model_was_trained_with_maps(export_checkp
         Runtime(copy)
 
 
+def test_export_help_names_every_file_the_export_writes(export_artifacts, capsys):
+    """``vrd export --help`` named encoder.onnx, rssm_step.onnx and manifest.json, not the fused dreams it writes."""
+    import re
+
+    from vrd_lightning.export import main
+
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    named = set(re.findall(r"[\w]+\.(?:onnx|json)", " ".join(capsys.readouterr().out.split())))
+    assert named == {path.name for path in export_artifacts.iterdir()}
+
+
 def test_export_cli_rejects_a_missing_checkpoint(tmp_path, capsys):
     from vrd_lightning.export import main
 

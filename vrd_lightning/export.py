@@ -574,7 +574,7 @@ def main(argv: list[str] | None = None) -> None:
 
     parser = argparse.ArgumentParser(prog="vrd export", description="export a VRD checkpoint to ONNX for `vrd serve`")
     parser.add_argument("--ckpt_path", "--ckpt-path", required=True, help="Lightning checkpoint of a VRD model")
-    parser.add_argument("--out_dir", "--out-dir", required=True, help="folder for encoder.onnx, rssm_step.onnx, manifest.json")
+    parser.add_argument("--out_dir", "--out-dir", required=True, help="folder for encoder.onnx, rssm_step.onnx, dream.onnx, dream_no_plan.onnx and manifest.json")
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-torch check after export")
     parser.add_argument(
         "--precision", choices=[p.value for p in Precision], default=Precision.FP32.value,
