@@ -148,6 +148,31 @@ def test_levelx_metadata_agrees_with_the_tracks(generated):
     assert not (generated("highd") / "maps").exists()
 
 
+def test_highd_lane_changes_take_3_s(generated):
+    """README: on the drone formats a lane change takes 3 s instead of one step (SUMO's ``--lanechange.duration``,
+    :data:`sumo_engine.SMOOTH_LANE_CHANGE_S`). On highD's straight carriageways a change is the run of frames in
+    which the box's y moves, around the frame its ``laneId`` changes: a whole lane's width in 3 s (3.2 s of
+    frames here, with the finite difference's spread), where a one-step change would move it within a few frames."""
+    t = pd.read_csv(generated("highd") / "data" / "01_tracks.csv")
+    frame_s = FRAME_S["highd"]
+    durations = []
+    for _, track in t.groupby("id"):
+        y = track.y.to_numpy()
+        moving = np.abs(np.gradient(y, frame_s)) > 0.05
+        for change in np.flatnonzero(np.diff(track.laneId.to_numpy()) != 0):
+            first, last = change, change
+            while first > 0 and moving[first - 1]:
+                first -= 1
+            while last < len(y) - 1 and moving[last + 1]:
+                last += 1
+            if 0 < first and last < len(y) - 1 and abs(y[last] - y[first]) > 3.0:  # whole, within the recording
+                durations.append((last - first + 1) * frame_s)
+    assert durations, "no whole lane change in the generated recording"
+    assert all(sumo_engine.SMOOTH_LANE_CHANGE_S - 0.1 <= d <= sumo_engine.SMOOTH_LANE_CHANGE_S + 0.3
+               for d in durations), durations
+    assert sumo_engine.SMOOTH_LANE_CHANGE_S == 3.0
+
+
 def test_highd_boxes_sit_on_the_lane_markings_and_neighbours_agree(generated):
     data = generated("highd") / "data"
     t = pd.read_csv(data / "01_tracks.csv")
