@@ -109,10 +109,10 @@ def test_several_object_types(dataset: Path):
 
 def test_every_track_is_within_the_sensor_range_of_its_own_av(dataset: Path):
     """README: each scene has its own AV, and the writer keeps what a 100 m sensor range sees (tracker noise, a
-    0.05 m standard deviation, may carry a point a few centimetres past it). Read back with av2's loader."""
+    0.05 m standard deviation, may carry a point a few centimetres past it), with track dropouts."""
     import pandas as pd
 
-    av_paths = []
+    av_paths, dropouts = [], 0
     for folder in _scenario_dirs(dataset):
         frame = pd.read_parquet(next(folder.glob("scenario_*.parquet")))
         av = frame[frame.track_id == "AV"].set_index("timestep")[["position_x", "position_y"]]
@@ -121,6 +121,12 @@ def test_every_track_is_within_the_sensor_range_of_its_own_av(dataset: Path):
         distance = np.hypot(others.position_x - others.position_x_av, others.position_y - others.position_y_av)
         assert len(others) and distance.max() <= 100.0 + 0.5, folder.name
         av_paths.append(av.to_numpy())
+        # track dropouts: a track unseen for some steps while well inside the range on both sides of its gap
+        others = others.assign(distance=distance).sort_values(["track_id", "timestep"])
+        for _, track in others.groupby("track_id"):
+            gap = np.flatnonzero(np.diff(track.timestep.to_numpy()) > 1)
+            dropouts += int(any(track.distance.iloc[i] < 90.0 and track.distance.iloc[i + 1] < 90.0 for i in gap))
+    assert dropouts > 0
     # no two scenes share an AV over the same steps (the scenes of one window each take another vehicle)
     for i in range(len(av_paths)):
         for j in range(i):
