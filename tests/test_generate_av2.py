@@ -99,6 +99,21 @@ def test_maps_load_and_lane_graph_is_consistent(dataset: Path):
         assert any(lane.is_intersection for lane in static_map.vector_lane_segments.values())
 
 
+def test_lanes_are_cut_into_av2_sized_segments(dataset: Path):
+    """README: the writer cuts SUMO's lanes (whole edges, hundreds of metres on the highway networks) into
+    AV2-sized segments, at most ``LANE_SEGMENT_M`` (25 m) of centerline each, about as long as one another."""
+    from datamodules.generate.av2_format import LANE_SEGMENT_M
+
+    lengths = []
+    for folder in _scenario_dirs(dataset):
+        _, static_map = _load(folder)
+        for lane in static_map.vector_lane_segments.values():
+            centerline = static_map.get_lane_segment_centerline(lane.id)[:, :2]
+            lengths.append(np.linalg.norm(np.diff(centerline, axis=0), axis=1).sum())
+    assert LANE_SEGMENT_M == 25.0 and max(lengths) <= LANE_SEGMENT_M + 1.0  # av2's resampled centerline: a bit off
+    assert np.median(lengths) > 0.5 * LANE_SEGMENT_M
+
+
 def test_several_object_types(dataset: Path):
     types = set()
     for folder in _scenario_dirs(dataset):
