@@ -93,6 +93,24 @@ def test_examples_come_from_the_generator():
     assert body["lanes"] and all(len(lane["centerline"]) >= 2 for lane in body["lanes"])
 
 
+def assert_same_json(written, shipped, where: str) -> None:
+    """``written`` equals ``shipped``: the same keys, lengths, strings and booleans; numbers within a rounding step
+    (the files keep centimetres and centiradians)."""
+    if isinstance(shipped, dict):
+        assert isinstance(written, dict) and sorted(written) == sorted(shipped), where
+        for key in shipped:
+            assert_same_json(written[key], shipped[key], f"{where}.{key}")
+    elif isinstance(shipped, list):
+        assert isinstance(written, list) and len(written) == len(shipped), where
+        for i, (a, b) in enumerate(zip(written, shipped)):
+            assert_same_json(a, b, f"{where}[{i}]")
+    elif isinstance(shipped, float) or (isinstance(shipped, int) and not isinstance(shipped, bool)):
+        assert isinstance(written, (int, float)) and not isinstance(written, bool), where
+        assert abs(written - shipped) <= 0.011, (where, written, shipped)
+    else:
+        assert written == shipped, where
+
+
 def test_the_shipped_examples_are_what_python_m_serve_examples_writes(tmp_path, capsys):
     """README: the examples under ``serve/static/examples/`` are "rewritten by ``python -m serve.examples``". They
     had been written by the simulator before SUMO (the same scenario ids, other agents and lanes), and the command's
@@ -103,7 +121,9 @@ def test_the_shipped_examples_are_what_python_m_serve_examples_writes(tmp_path, 
     written = sorted(path.name for path in tmp_path.iterdir())
     assert written == sorted(path.name for path in EXAMPLES.iterdir())
     for name in written:
-        assert (tmp_path / name).read_bytes() == (EXAMPLES / name).read_bytes(), name
+        # Equal values, not bytes: SUMO on another CPU may put a coordinate on the other side of a centimetre's
+        # rounding, which changes no scene. Ids, types, lengths and keys must be the same exactly.
+        assert_same_json(json.loads((tmp_path / name).read_text()), json.loads((EXAMPLES / name).read_text()), name)
     assert len(capsys.readouterr().out.splitlines()) == len(written) - 1  # a title per scene (not index.json)
 
 
