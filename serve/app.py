@@ -514,16 +514,21 @@ class BodyReadFirstRoute(APIRoute):
 async def _read_form(request: Request) -> None:
     """Parse a form body (kept on the request, where FastAPI then finds it) with each field that is not a file held
     to :data:`MAX_FORM_FIELD_BYTES`; a 422 naming the field and the limit. Starlette's own part limit answered a
-    bare 400 "Part exceeded maximum size of 1024KB." naming no field; the body's limit bounds a part here."""
+    bare 400 "Part exceeded maximum size of 1024KB." naming no field; the body's limit bounds a part here. A field
+    given more than once is a 422 naming it: FastAPI took the last one, so of two maps one was silently dropped."""
     if not request.headers.get("content-type", "").lower().startswith(_FORM_TYPES):
         return
     form = await request.form(max_part_size=request.app.state.settings.max_body_bytes)
+    names = [name for name, _ in form.multi_items()]
     for name, value in form.multi_items():
         size = len(value.encode()) if isinstance(value, str) else 0  # a file's size is its route's to bound
         if size > MAX_FORM_FIELD_BYTES:
             await form.close()
             raise RequestError(("body", name), f"{size} bytes; a form field that is not a file is at most "
                                                f"{MAX_FORM_FIELD_BYTES} bytes")
+        if names.count(name) > 1:
+            await form.close()
+            raise RequestError(("body", name), f"given {names.count(name)} times; give each field once")
 
 
 def _error(loc: tuple, message: str, status: int = 422) -> JSONResponse:

@@ -636,6 +636,18 @@ def test_an_av2_form_field_over_its_limit_is_a_422_naming_it(client):
     assert "422" in route["responses"]
 
 
+def test_an_av2_form_field_given_twice_is_a_422_naming_it(client):
+    """Two ``map`` files (or two ``horizon_s`` fields) in one upload: FastAPI took the last and dropped the other
+    without a word; it is a 422 naming the field."""
+    twice_map = client.post("/v1/forecast/av2", files=[("scenario", b"x"), ("map", b"{}"), ("map", b"[]")])
+    twice_field = client.post("/v1/forecast/av2", files={"scenario": b"x", "map": b"{}"},
+                              data={"horizon_s": ["1.0", "2.0"]})
+    assert twice_map.status_code == 422 and twice_map.json()["detail"] == [
+        {"loc": ["body", "map"], "msg": "given 2 times; give each field once", "type": "value_error"}], twice_map.text
+    assert twice_field.status_code == 422 and twice_field.json()["detail"][0]["loc"] == ["body", "horizon_s"]
+    assert twice_field.json()["detail"][0]["msg"] == "given 2 times; give each field once"
+
+
 def test_av2_ego_plan_is_parsed_only_within_its_bound(client, real_av2_dir, monkeypatch):
     """The AV2 route's ``ego_plan`` form field is parsed on the event loop before the request is queued (so that a
     bad plan is a 422 however full the queue is), and only within its bound of 64 KiB: an 8 MB plan parsed there once
