@@ -29,6 +29,8 @@ def cannot_start(error: Exception) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
+    from uvicorn.config import LOG_LEVELS  # --log-level's words, as uvicorn takes them (trace: its level 5)
+
     from serve.app import ARTIFACTS_ENV, Settings, SettingError, configure_logging, create_app
     from serve.auth import API_KEY_ENV, load_api_key
     from serve.runtime import ArtifactError
@@ -85,7 +87,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--docs", action="store_true", default=defaults.docs,
                         help="serve the interactive API docs at /docs and /redoc (their pages load scripts from a CDN)")
     parser.add_argument("--api-key-file", default=None, help=f"require this key as a Bearer token (or set ${API_KEY_ENV})")
-    parser.add_argument("--log-level", default="info")
+    parser.add_argument("--log-level", default="info", choices=sorted(LOG_LEVELS, key=LOG_LEVELS.get),
+                        help="of uvicorn's log and the service's JSON lines (one a request at info)")
     opts = parser.parse_args(argv)
     if not opts.artifacts:
         parser.error(f"--artifacts is required (or set {ARTIFACTS_ENV})")
@@ -141,7 +144,7 @@ def main(argv: list[str] | None = None) -> None:
         bad_flag(error)
     # uvicorn's wait for in-flight requests at shutdown, whole seconds: 0 would cancel them at once.
     graceful_s = max(1, math.ceil(settings.drain_timeout_s))
-    configure_logging()
+    configure_logging(LOG_LEVELS[opts.log_level])
     if not is_loopback(opts.host):
         logging.getLogger("serve").warning(
             f"binding to {opts.host}: the service is reachable from other machines"

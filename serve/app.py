@@ -417,13 +417,16 @@ class _JsonLineFormatter(logging.Formatter):
         return json.dumps({"ts": round(record.created, 3), "level": record.levelname, "message": message})
 
 
-def configure_logging(level: int = logging.INFO) -> None:
+def configure_logging(level: int | None = None) -> None:
+    """The service's JSON log lines on stderr, at ``level``; None keeps a level set before (``vrd serve
+    --log-level``, which :func:`create_app` once reset to INFO), else INFO."""
     if not any(getattr(h, "_vrd_serve", False) for h in log.handlers):
         handler = logging.StreamHandler(sys.stderr)
         handler.setFormatter(_JsonLineFormatter())
         handler._vrd_serve = True  # type: ignore[attr-defined]
         log.addHandler(handler)
-    log.setLevel(level)
+    if level is not None or log.level == logging.NOTSET:
+        log.setLevel(logging.INFO if level is None else level)
     log.propagate = False
 
 

@@ -869,6 +869,38 @@ def test_the_keep_alive_timeout_reaches_uvicorn(monkeypatch, tmp_path):
     assert given == [75.0, 5.0]
 
 
+def test_the_log_level_reaches_the_services_log_lines(export_artifacts, monkeypatch, capsys):
+    """``--log-level warning`` quieted uvicorn only: create_app set the service's logger back to INFO, one line per
+    request. An unknown level was uvicorn's KeyError traceback once the model had loaded; now argparse's one line."""
+    import logging
+
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            self.app = config.app
+
+        def run(self):
+            self.app.state.batcher.close(5)  # served nothing
+
+    logger = logging.getLogger("serve")
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    monkeypatch.setenv("VRD_WARMUP", "off")
+    monkeypatch.setenv("VRD_FEATURIZE_PROCESSES", "0")
+    try:
+        main(["--artifacts", str(export_artifacts), "--log-level", "warning"])  # create_app runs: the real one
+        assert logger.level == logging.WARNING
+        main(["--artifacts", str(export_artifacts)])
+        assert logger.level == logging.INFO
+    finally:
+        logger.setLevel(logging.INFO)
+    with pytest.raises(SystemExit) as stopped:
+        main(["--artifacts", str(export_artifacts), "--log-level", "bogus"])
+    assert stopped.value.code == 2
+    assert "vrd serve: error: argument --log-level: invalid choice: 'bogus'" in capsys.readouterr().err.splitlines()[-1]
+
+
 def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
     with pytest.raises(ValueError, match=r"^\$VRD_MAX_QUEUE is '0'; it must be at least 1$"):
         Settings.from_env({"VRD_MAX_QUEUE": "0"})
