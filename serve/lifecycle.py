@@ -74,6 +74,10 @@ class DrainingServer(uvicorn.Server):
             self.should_exit = True
 
         if self.shutdown_delay_s > 0:
-            threading.Timer(self.shutdown_delay_s, stop).start()
+            # A daemon: a server that stops otherwise within the delay (a SIGINT) exits then, rather than its process
+            # waiting out the rest of the delay for the timer.
+            timer = threading.Timer(self.shutdown_delay_s, stop)
+            timer.daemon = True
+            timer.start()
         else:
             stop()

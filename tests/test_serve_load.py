@@ -1017,6 +1017,27 @@ def test_sigterm_drains_admitted_requests_and_exits_0(export_artifacts):
     assert stopped["drained"] is True
 
 
+def test_a_process_stopped_within_the_shutdown_delay_exits_at_once():
+    """SIGTERM's delay is a timer: once a thread the interpreter waited for, so a server stopped otherwise within the
+    delay (a SIGINT) left its process running out the rest of it (30 s here)."""
+    import os
+    import subprocess
+    import sys
+
+    from server_process import REPO
+
+    code = ("import signal, uvicorn\n"
+            "from serve.lifecycle import DrainingServer, Lifecycle\n"
+            "server = DrainingServer(uvicorn.Config(None), Lifecycle(), shutdown_delay_s=30)\n"
+            "server.handle_exit(signal.SIGTERM, None)\n"
+            "assert not server.should_exit  # still serving, with /readyz failing, for the delay\n")
+    started = time.monotonic()
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert time.monotonic() - started < 10  # the imports, not the 30 s delay
+
+
 def test_sigterm_does_not_wait_for_a_stalled_upload_and_logs_the_sessions_dropped(export_artifacts, monkeypatch):
     """On SIGTERM a body still on its way is not waited for: its request gets a 503 ``shutting_down`` (connection
     closed) at once, and the process exits well within the body timeout (a stalled upload once held the shutdown
