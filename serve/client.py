@@ -114,7 +114,8 @@ def av2_request(scenario_dir: str | Path, horizon_s: float = 6.0, num_worlds: in
             {"id": str(track_id), "type": str(types[first]), "is_ego": track_id == EGO_TRACK_ID, "history": history}
         )
 
-    lanes, crosswalks = av2_map_lanes(json.loads(map_path.read_text()))
+    # UTF-8 (JSON's encoding, RFC 8259; not the locale's), after a byte-order mark too, as the server reads the map.
+    lanes, crosswalks = av2_map_lanes(json.loads(map_path.read_text(encoding="utf-8-sig")))
     return {
         "scenario_id": str(table.column("scenario_id")[0].as_py()),
         "agents": agents,

@@ -473,7 +473,7 @@ def test_a_json_body_after_a_utf8_bom_is_read_on_every_json_route(export_artifac
 def test_the_av2_routes_json_text_after_a_utf8_bom_is_read_as_without_it(export_artifacts, tmp_path):
     """The AV2 route's map file and its ``ego_plan`` field are JSON text, read as a JSON body is: after one UTF-8
     byte-order mark, as without it (both were a 422 "Invalid JSON" while the JSON route accepted the mark); two marks
-    stay a 422 naming the part."""
+    stay a 422 naming the part. ``serve.client.av2_request`` reads such a map file too."""
     from datamodules import av2_extractor
     from datamodules.generate.av2_format import generate_av2_dataset
 
@@ -496,6 +496,12 @@ def test_the_av2_routes_json_text_after_a_utf8_bom_is_read_as_without_it(export_
         twice_plan = post(map_bytes, "\ufeff\ufeff" + plan)
     assert twice_map.status_code == 422 and twice_map.json()["detail"][0]["loc"] == ["body", "map"], twice_map.text
     assert twice_plan.status_code == 422 and twice_plan.json()["detail"][0]["loc"] == ["body", "ego_plan"]
+    # The client's body of the folder reads the map as the server does (it was json's "Unexpected UTF-8 BOM").
+    from serve.client import av2_request
+
+    plain_body = av2_request(parquet.parent)
+    map_json.write_bytes(bom + map_bytes)
+    assert av2_request(parquet.parent) == plain_body
 
 
 def test_a_map_that_cannot_be_featurized_blames_the_map_not_the_agents(export_artifacts, monkeypatch):
