@@ -22,7 +22,21 @@ import pyarrow.compute as pc
 
 from datamodules.bounds import MAX_AGENT_SIZE_M, MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
 from datamodules.errors import DataError
-from datamodules.ind_reader import _check_columns, _header, _numeric, _read_csv
+from datamodules.ind_reader import (
+    HEADING_READINGS_DIFFER_DEG,
+    Tracks,
+    _check_columns,
+    _header,
+    _numeric,
+    _read_csv,
+    frame_rate_from_motion,
+    heading_example,
+    heading_undecided,
+    heading_unit,
+    heading_votes,
+    velocity_against_motion,
+    velocity_sign_problem,
+)
 from datamodules.vocabulary import AgentType
 
 #: INTERACTION ``agent_type`` values. ``pedestrian/bicycle`` does not say which; it is read as a pedestrian (as
@@ -106,30 +120,73 @@ def _optional_floats(path: Path, table: pa.Table, name: str, required: np.ndarra
     return values
 
 
+def _check_psi_in_radians(path: Path, psi: np.ndarray, vx: np.ndarray, vy: np.ndarray, is_car: np.ndarray) -> None:
+    """A DataError where ``psi_rad`` holds degrees (a re-export): read as radians, a car heading 90 deg pointed to
+    116.6 deg (90 rad) without a word.
+
+    The unit is told as levelX's heading is (:func:`~datamodules.ind_reader.heading_unit`), on the cars' rows alone:
+    whether the others' psi_rad is filled, and with what, is unverified (trajdata replaces it). A value beyond +-2 pi
+    is no proof, as a yaw may be counted on past 2 pi (the notes give psi_rad's unit, not its range), but one that
+    the tracks cannot tell as radians is refused."""
+    rows = np.flatnonzero(np.isfinite(psi) & is_car)
+    if not rows.size:
+        return
+    found = heading_unit(psi[rows], vx[rows], vy[rows])
+    beyond = rows[np.abs(psi[rows]) > 2.0 * np.pi + 1e-6]
+
+    def where(row: int) -> str:
+        return heading_example("psi_rad", float(psi[row]), float(vx[row]), float(vy[row]), int(row))
+
+    fix = "convert the column to radians (counter-clockwise from +x), INTERACTION's unit of psi_rad"
+    if found.unit == "degrees":
+        example = int(rows[found.telling[np.argmin(found.radians_nearer)]])
+        raise DataError(
+            path, f"column 'psi_rad' holds degrees, not radians: {heading_votes(found, 'degrees')} "
+            f"({where(example)}); {fix}"
+        )
+    if found.unit == "ambiguous" and beyond.size:
+        # The example: a row that points along its velocity read as degrees, where one does.
+        degrees_nearer = rows[found.telling[~found.radians_nearer]]
+        example = int(degrees_nearer[0]) if degrees_nearer.size else int(beyond[0])
+        raise DataError(
+            path, f"column 'psi_rad' may hold degrees: {beyond.size} values lie beyond +-2 pi "
+            f"({where(example)}), and the tracks do not tell the unit: on {found.differing.size} rows the "
+            f"values read as degrees and as radians point {HEADING_READINGS_DIFFER_DEG:g} deg or more apart, but "
+            f"{heading_undecided(found)}; {fix}"
+        )
+
+
 def _flag(path: Path, table: pa.Table, name: str) -> np.ndarray:
     return _numeric(path, table, name, np.float64) != 0
 
 
 def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int = 0) -> InteractionTracks:
-    """Read one INTERACTION CSV: ``kind`` is ``vehicle`` or ``pedestrian`` (layout A) or ``case`` (layout B).
+    """Read one INTERACTION CSV: ``kind`` is ``vehicle`` or ``pedestrian`` (layout A), ``case`` (layout B) or
+    ``test`` (layout B's test files, which must have ``track_to_predict`` and ``interesting_agent``: their cases
+    hold the observed frames alone, so the ego and the scored agents can come from nowhere else).
 
     Raises
     ------
     DataError
         Missing columns, unparsable values, NaNs, unknown classes, timestamps off the grid, duplicate or missing
         steps inside a track, a track whose rows are not contiguous (the official reader's rule); the message names
-        the file and the data row.
+        the file and the data row. A pedestrian file of its header alone is no error: it is read as no tracks.
     """
     path = Path(path)
     header = _header(path)
-    base = {"vehicle": VEHICLE_COLUMNS, "pedestrian": PEDESTRIAN_COLUMNS, "case": CASE_COLUMNS}[kind]
+    base = {"vehicle": VEHICLE_COLUMNS, "pedestrian": PEDESTRIAN_COLUMNS, "case": CASE_COLUMNS,
+            "test": CASE_COLUMNS + TEST_COLUMNS}[kind]  # fmt: skip
     required = tuple(c for c in base if c not in ("psi_rad", "length", "width"))
     _check_columns(path, header, required)
-    optional = tuple(c for c in ("psi_rad", "length", "width") + TEST_COLUMNS if c in header)
+    optional = tuple(c for c in ("psi_rad", "length", "width") + TEST_COLUMNS if c in header and c not in required)
     types = {c: pa.float64() for c in ("x", "y", "vx", "vy", "psi_rad", "length", "width", "case_id") + TEST_COLUMNS}
     types.update(frame_id=pa.int64(), timestamp_ms=pa.int64(), agent_type=pa.string(), track_id=pa.string())
     table = _read_csv(path, required + optional, types)
     if table.num_rows == 0:
+        if kind == "pedestrian":
+            # A recording in which nobody walked: its pedestrian file is its header alone (the file is optional, and
+            # a tool that writes one per recording writes it so). Refusing it lost the recording's vehicles.
+            return _no_tracks()
         raise DataError(path, "no data rows")
     encoded = pc.dictionary_encode(table.column("track_id")).combine_chunks()
     dictionary = np.asarray(encoded.dictionary.to_pylist(), dtype=object)
@@ -154,7 +211,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
 
     case = np.zeros(len(codes), dtype=np.int64)
-    if kind == "case":
+    if kind in ("case", "test"):
         case_f = _numeric(path, table, "case_id", np.float64)
         bad = case_f != np.round(case_f)
         if bad.any():
@@ -218,7 +275,54 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         to_predict=_flag(path, table, "track_to_predict") if "track_to_predict" in table.column_names else None,
         interesting=_flag(path, table, "interesting_agent") if "interesting_agent" in table.column_names else None,
     )  # fmt: skip
+    _check_motion(path, out)
+    # After the velocity's sign: the yaw's unit is told by the velocity's direction.
+    _check_psi_in_radians(path, psi, vx, vy, is_car)
     return out
+
+
+def _check_motion(path: Path, tracks: InteractionTracks) -> None:
+    """levelX's motion checks on the file's rows (a track's rows are contiguous and its steps consecutive, as the
+    checks need): the step (:func:`_check_step_against_motion`), then the velocity columns' signs
+    (:func:`~datamodules.ind_reader.velocity_against_motion`)."""
+    levelx = Tracks(
+        track_id=tracks.track, frame=tracks.step, x=tracks.x, y=tracks.y, heading_deg=np.rad2deg(tracks.heading),
+        vx=tracks.vx, vy=tracks.vy,
+    )  # fmt: skip
+    _check_step_against_motion(path, tracks, levelx)
+    found = velocity_against_motion(levelx, tracks.frame_rate)
+    if found is not None:
+        column = ("vx", "vy")[found.axis]
+        where = f"row {found.row + 1} (line {found.row + 2}): track {str(tracks.name[found.row])!r}"
+        raise DataError(path, f"{velocity_sign_problem(found, column, where)}; correct the sign of {column}")
+
+
+def _check_step_against_motion(path: Path, tracks: InteractionTracks, levelx: Tracks) -> None:
+    """A DataError where the timestamps' step contradicts the tracks' motion (levelX's frame-rate check,
+    :func:`~datamodules.ind_reader.frame_rate_from_motion`, on ``levelx``, the same rows): the step is read from the
+    file (INTERACTION records at 100 ms), and one that is wrong (timestamps written at 40 ms for 10 Hz rows, say)
+    made every speed, time and horizon wrong by its factor, without a word. Nothing is checked where too few rows
+    move."""
+    implied = frame_rate_from_motion(levelx)
+    if implied is None:
+        return
+    stated, tolerance = tracks.frame_rate, implied.tolerance
+    if not 1.0 / tolerance <= stated / implied.rate_hz <= tolerance:
+        raise DataError(
+            path, f"column 'timestamp_ms': its step of {tracks.step_ms} ms ({stated:g} Hz) disagrees with the "
+            f"positions, which move between rows as far as vx, vy say at {implied.rate_hz:.3g} Hz (measured on "
+            f"{implied.num_tracks} moving tracks, which allow a factor {tolerance:.3g}); INTERACTION records at "
+            f"10 Hz (100 ms): correct timestamp_ms, or, if it is right, vx and vy are not the positions' speed in m/s"
+        )
+
+
+def _no_tracks() -> InteractionTracks:
+    """A file of no rows; its step is the notes' 100 ms, which :func:`merge_tracks` ignores (it has no rows)."""
+    floats, ints = np.zeros(0), np.zeros(0, dtype=np.int64)
+    return InteractionTracks(
+        case=ints, track=ints, step=ints, x=floats, y=floats, heading=floats, vx=floats, vy=floats, agent_type=ints,
+        is_car=np.zeros(0, dtype=bool), length=floats, width=floats, name=np.zeros(0, dtype=str), step_ms=100,
+    )  # fmt: skip
 
 
 def _step_ms(path: Path, timestamp: np.ndarray, new_track: np.ndarray) -> int:
@@ -233,7 +337,9 @@ def _step_ms(path: Path, timestamp: np.ndarray, new_track: np.ndarray) -> int:
 
 
 def merge_tracks(parts: list[InteractionTracks]) -> InteractionTracks:
-    """Concatenate the vehicle and pedestrian files of one recording (same step)."""
+    """Concatenate the vehicle and pedestrian files of one recording (same step); a file of no rows (a pedestrian
+    file of its header alone) has no step to agree with and is left out."""
+    parts = [p for p in parts if p.num_rows] or parts[:1]
     if len(parts) == 1:
         return parts[0]
     steps = {p.step_ms for p in parts}

@@ -294,6 +294,29 @@ def test_tracks_and_tracks_meta_cut_at_the_same_track_are_refused(copy_root):
     )
 
 
+def test_highd_tracks_and_tracks_meta_cut_at_the_same_track_are_refused(tmp_path):
+    """highD's recordingMeta has no numTracks: it counts its tracks (every one a Car or a Truck) in numVehicles,
+    which was not read, so both files cut before the same track were read without a word."""
+    import pandas as pd
+
+    from datamodules.ind_extractor import IndSettings, load_recording
+
+    root = files.write_highd(tmp_path / "highd", duration_s=30.0)
+    meta_path = _data(root, "01_tracksMeta.csv")
+    expected = int(pd.read_csv(_data(root, "01_recordingMeta.csv")).numVehicles[0])
+    assert expected == len(pd.read_csv(meta_path))
+    last = int(pd.read_csv(meta_path).id.max())
+    for name in ("01_tracks.csv", "01_tracksMeta.csv"):
+        table = pd.read_csv(_data(root, name))
+        table[table.id != last].to_csv(_data(root, name), index=False)
+    with pytest.raises(DataError) as info:
+        load_recording(_data(root, "01_tracks.csv"), IndSettings(maps_dir=str(root), dataset="highd"))
+    assert info.value.path == str(meta_path)
+    assert info.value.problem.startswith(
+        f"has {expected - 1} tracks, but 01_recordingMeta.csv says numVehicles {expected}: a cut or incomplete download"
+    )
+
+
 @pytest.mark.parametrize("value", [None, "", "n/a"])
 def test_recording_without_a_track_count_is_read(copy_root, value):
     """numTracks is absent from highD and unverified for uniD: a file without a number there is read as before."""
@@ -305,6 +328,10 @@ def test_recording_without_a_track_count_is_read(copy_root, value):
     assert len(_load(copy_root).agent_type_per_track) == 4
 
 
+def _angle_deg(a, b):
+    return np.abs((np.asarray(a) - np.asarray(b) + 180.0) % 360.0 - 180.0)
+
+
 @pytest.mark.parametrize("wrap", ["0..2pi", "-pi..pi"])
 def test_heading_in_radians_is_refused(copy_root, wrap):
     """A third-party re-export with ``heading`` in radians was read as degrees: every agent pointed within 6.3 deg
@@ -314,18 +341,137 @@ def test_heading_in_radians_is_refused(copy_root, wrap):
     path = _data(copy_root, "00_tracks.csv")
     table = pd.read_csv(path)
     degrees = table.heading if wrap == "0..2pi" else (table.heading + 180.0) % 360.0 - 180.0
-    table.assign(heading=np.deg2rad(degrees)).to_csv(path, index=False)
-    moving = np.hypot(table.xVelocity, table.yVelocity) >= 2.0
-    direction = np.rad2deg(np.arctan2(table.yVelocity[moving], table.xVelocity[moving]))
-    off = np.abs((np.deg2rad(degrees[moving]) - direction + 180.0) % 360.0 - 180.0)  # the radians read as degrees
+    value = np.deg2rad(degrees.to_numpy())
+    table.assign(heading=value).to_csv(path, index=False)
+    vx, vy = table.xVelocity.to_numpy(), table.yVelocity.to_numpy()
+    differ = _angle_deg(value, degrees) >= 2.0  # the value read as degrees against the true heading
+    telling = differ & (np.hypot(vx, vy) >= 2.0)  # the truth is the direction of travel on every moving row here
+    first = int(np.argmax(telling))
     with pytest.raises(DataError) as info:
         read_tracks(path, ROUND)
     assert info.value.path == str(path)
     assert info.value.problem == (
-        f"column 'heading' holds radians, not degrees: every value is within +-2 pi, and of the {int(moving.sum())} "
-        f"rows faster than 2 m/s {np.mean(off <= 20.0):.0%} point within 20 deg of the velocity's direction read as "
-        f"degrees, 100% read as radians; convert the column to degrees (counter-clockwise from +x), as in the levelX "
-        f"download"
+        f"column 'heading' holds radians, not degrees: every value is within +-2 pi, and on {int(differ.sum())} rows "
+        f"the values read as degrees and as radians point 2 deg or more apart, and of the {int(telling.sum())} of "
+        f"them faster than 2 m/s, {int(telling.sum())} point nearer their velocity's direction read as radians "
+        f"(row {first + 1} (line {first + 2}): heading {value[first]:g} is {value[first]:g} deg read as degrees, "
+        f"{degrees[first]:.1f} deg read as radians, and its velocity points to "
+        f"{np.rad2deg(np.arctan2(vy[first], vx[first])):.1f} deg at {np.hypot(vx[first], vy[first]):.3g} m/s); "
+        f"convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+    )
+
+
+#: The closed-form scene: every car drives straight at 10 m/s, 4 s at 25 Hz, a few degrees off +x (degrees).
+ALONG_X_HEADINGS = (-4.0, -1.5, 1.5, 4.0)
+ALONG_X_FRAMES, ALONG_X_SPEED = 100, 10.0
+
+
+def _along_x_tracks(tmp_path: Path, written: list, speed: float = ALONG_X_SPEED) -> Path:
+    """rounD's ``00_tracks.csv`` of cars driving straight at ``ALONG_X_HEADINGS`` (deg), the heading column of car k
+    holding ``written[k]``; every column of the real files."""
+    import pandas as pd
+
+    from datamodules.ind_reader import TRACKS_COLUMNS
+
+    t = np.arange(ALONG_X_FRAMES) / 25.0
+    parts = []
+    for tid, (theta, value) in enumerate(zip(ALONG_X_HEADINGS, written)):
+        c, s = np.cos(np.deg2rad(theta)), np.sin(np.deg2rad(theta))
+        part = pd.DataFrame({name: 0.0 for name in TRACKS_COLUMNS}, index=range(ALONG_X_FRAMES))
+        part = part.assign(recordingId=0, trackId=tid, frame=np.arange(ALONG_X_FRAMES), xCenter=10.0 + speed * c * t,
+                           yCenter=-50.0 - 5.0 * tid + speed * s * t, heading=value, width=1.9, length=4.6,
+                           xVelocity=speed * c, yVelocity=speed * s, lonVelocity=speed)  # fmt: skip
+        parts.append(part)
+    path = tmp_path / "data" / "00_tracks.csv"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pd.concat(parts)[list(TRACKS_COLUMNS)].to_csv(path, index=False)
+    return path
+
+
+def _readings_differ_deg(theta_deg: float, wrap: str) -> float:
+    """How far apart theta's radians, written with ``wrap``, point read as degrees and as radians (closed form):
+    |theta| (1 - pi / 180), and 2 pi more for a negative theta written in 0..2 pi."""
+    return abs(theta_deg) * (1.0 - np.pi / 180.0) + (2.0 * np.pi if wrap == "0..2pi" and theta_deg < 0 else 0.0)
+
+
+def _as_radians(theta_deg: float, wrap: str) -> float:
+    value = np.deg2rad(theta_deg)
+    return value % (2.0 * np.pi) if wrap == "0..2pi" else value
+
+
+@pytest.mark.parametrize("wrap", ["0..2pi", "-pi..pi"])
+def test_heading_in_radians_of_traffic_along_x_is_refused(tmp_path, wrap):
+    """Every car driving along +x: read as degrees, a radian column points within 20 deg of the velocity as well as
+    read as radians, so the old rule (the share of rows within 20 deg) read it as degrees, each car up to 10 deg off
+    (-4 deg written as 6.21 rad was read as 6.21 deg). Which reading is nearer tells them apart."""
+    path = _along_x_tracks(tmp_path, [_as_radians(theta, wrap) for theta in ALONG_X_HEADINGS])
+    telling = [theta for theta in ALONG_X_HEADINGS if _readings_differ_deg(theta, wrap) >= 2.0]
+    rows = ALONG_X_FRAMES * len(telling)
+    assert rows == ALONG_X_FRAMES * (3 if wrap == "0..2pi" else 2)
+    value = _as_radians(ALONG_X_HEADINGS[0], wrap)
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'heading' holds radians, not degrees: every value is within +-2 pi, and on {rows} rows the values "
+        f"read as degrees and as radians point 2 deg or more apart, and of the {rows} of them faster than 2 m/s, "
+        f"{rows} point nearer their velocity's direction read as radians (row 1 (line 2): heading {value:g} is "
+        f"{value:g} deg read as degrees, {np.rad2deg(value):.1f} deg read as radians, and its velocity points to "
+        f"-4.0 deg at 10 m/s); convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+    )
+
+
+def test_heading_in_degrees_of_traffic_along_x_is_read(tmp_path):
+    """Degrees written in (-180, 180]: every value of traffic along +x is within +-2 pi, as radians are, and it is
+    read as it is (read as radians, 4 deg would point 229 deg off the velocity)."""
+    path = _along_x_tracks(tmp_path, list(ALONG_X_HEADINGS))
+    np.testing.assert_array_equal(read_tracks(path, ROUND).heading_deg, np.repeat(ALONG_X_HEADINGS, ALONG_X_FRAMES))
+
+
+def test_heading_whose_unit_changes_nothing_is_read(tmp_path):
+    """Radians of cars within 1 deg of +x: read as degrees they point less than 2 deg from the truth, within a
+    tracker's heading noise, so the unit cannot be told and does not matter: the file is read as it is."""
+    headings = [-1.0, -0.5, 0.5, 1.0]
+    path = _along_x_tracks(tmp_path, list(np.deg2rad(headings)))
+    tracks = read_tracks(path, ROUND)
+    np.testing.assert_array_equal(tracks.heading_deg, np.repeat(np.deg2rad(headings), ALONG_X_FRAMES))
+    assert _angle_deg(tracks.heading_deg, np.repeat(headings, ALONG_X_FRAMES)).max() < 2.0
+
+
+def test_heading_of_standing_agents_in_either_unit_is_refused_as_ambiguous(tmp_path):
+    """Values within +-2 pi whose readings differ, on agents that do not move: the velocity cannot tell the unit,
+    and degrees were read without a word."""
+    value = np.deg2rad(ALONG_X_HEADINGS[0])
+    path = _along_x_tracks(tmp_path, list(np.deg2rad(ALONG_X_HEADINGS)), speed=0.0)
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'heading' may hold degrees or radians, and the tracks do not tell which: every value is within "
+        f"+-2 pi, and on 200 rows the values read as degrees and as radians point 2 deg or more apart (row 1 (line "
+        f"2): heading {value:g} is {value:g} deg read as degrees, -4.0 deg read as radians, and it moves at 0 m/s, too "
+        f"slow to tell a direction of travel), but only 0 of them move faster than 2 m/s within 20 deg of either reading (10 are "
+        f"needed); convert the column to degrees (counter-clockwise from +x), as in the levelX download"
+    )
+
+
+def test_heading_of_mixed_units_is_refused_as_ambiguous(tmp_path):
+    """Two cars written in radians and two in degrees (two re-exports joined): half the moving rows point along the
+    velocity read as radians, half read as degrees; the file was read as degrees without a word."""
+    written = [np.deg2rad(ALONG_X_HEADINGS[0]), ALONG_X_HEADINGS[1], ALONG_X_HEADINGS[2],
+               np.deg2rad(ALONG_X_HEADINGS[3])]  # fmt: skip
+    # -4 and 4 deg as radians differ by 3.9 deg read both ways; -1.5 and 1.5 as degrees by 84.4 deg.
+    assert _angle_deg(np.rad2deg(1.5), 1.5) >= 2.0 and _readings_differ_deg(4.0, "-pi..pi") >= 2.0
+    path = _along_x_tracks(tmp_path, written)
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.problem == (
+        f"column 'heading' may hold degrees or radians, and the tracks do not tell which: every value is within "
+        f"+-2 pi, and on 400 rows the values read as degrees and as radians point 2 deg or more apart (row 1 (line "
+        f"2): heading {written[0]:g} is {written[0]:g} deg read as degrees, -4.0 deg read as radians, and its "
+        f"velocity points to -4.0 deg at 10 m/s), but of the 400 of them faster than 2 m/s, 200 point nearer their "
+        f"velocity's direction read as radians and 200 read as degrees; convert the column to degrees "
+        f"(counter-clockwise from +x), as in the levelX download"
     )
 
 
@@ -342,6 +488,86 @@ def test_heading_of_reversing_and_standing_agents_is_read_as_degrees(copy_root):
     table.loc[standing, "heading"] = np.linspace(0.0, 5.0, int(standing.sum()))
     table.to_csv(path, index=False)
     np.testing.assert_allclose(np.sort(read_tracks(path, ROUND).heading_deg), np.sort(table.heading.to_numpy()))
+
+
+def _telling_baselines(table, track: str, position: str, velocity: str, rate: float) -> tuple[int, int]:
+    """(baselines of 5 frames of one track on which the positions and the trapezoid-integrated velocity both move
+    0.1 m or more along the axis, how many of them in opposite directions), counted with pandas per track."""
+    telling = opposite = 0
+    for _, rows in table.groupby(track, sort=False):
+        pos, vel = rows[position].to_numpy(), rows[velocity].to_numpy()
+        moved = pos[5:] - pos[:-5]
+        steps = 0.5 * (vel[1:] + vel[:-1])
+        integrated = np.convolve(steps, np.ones(5), mode="valid") / rate
+        tells = (np.abs(moved) >= 0.1) & (np.abs(integrated) >= 0.1)
+        telling += int(tells.sum())
+        opposite += int((tells & (np.sign(moved) != np.sign(integrated))).sum())
+    return telling, opposite
+
+
+def test_velocity_of_the_wrong_sign_is_refused(copy_root):
+    """The frame-rate check compares speeds: a yVelocity of the wrong sign (a re-export that flipped y) passed every
+    check, and every heading and forecast pointed backwards along y. The first circle car (phase 0) starts moving
+    along +y: over its first 5 frames it moves R sin(5 w / 25) m, and the flipped column integrates (trapezoids)
+    to minus that, nearly."""
+    import pandas as pd
+
+    path = _data(copy_root, "00_tracks.csv")
+    table = pd.read_csv(path)
+    table = table.assign(yVelocity=-table.yVelocity)
+    table.to_csv(path, index=False)
+    telling, opposite = _telling_baselines(table, "trackId", "yCenter", "yVelocity", 25.0)
+    assert opposite == telling > 50
+    w = files.SPEED_MPS / files.RADIUS_M
+    moved = files.RADIUS_M * np.sin(w * 5 / 25.0)
+    t = np.arange(6) / 25.0
+    integrated = -np.sum(0.5 * (np.cos(w * t[1:]) + np.cos(w * t[:-1]))) * files.SPEED_MPS / 25.0
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'yVelocity' points against the positions' motion: on {opposite} of the {telling} stretches of 5 "
+        f"frames over which both move 0.1 m or more along y, they move in opposite directions (row 1 (line 2): "
+        f"track 0 moves {moved:+.3g} m along y over 5 frames, and yVelocity integrates to {integrated:+.3g} m); "
+        f"correct the sign of yVelocity"
+    )
+
+
+def test_highd_y_velocity_is_in_the_files_downward_frame(tmp_path):
+    """highD's y points down; that its yVelocity does too is inferred (LEVELX_FORMAT.md). A car drifting down the
+    image (y growing) with a positive yVelocity is read; with a negative one the error says which inference the
+    file breaks."""
+    import pandas as pd
+
+    from datamodules.ind_extractor import IndSettings, load_recording
+
+    root = files.write_highd(tmp_path / "highd", duration_s=20.0)
+    path = _data(root, "01_tracks.csv")
+    table = pd.read_csv(path)
+    drifting = table.id == 1
+    frames = table.frame[drifting] - table.frame[drifting].min()
+    table.loc[drifting, "y"] += 0.875 * frames / 25.0  # a lane change: 3.5 m in 4 s
+    table.loc[drifting, "yVelocity"] = 0.875
+    table.to_csv(path, index=False)
+    settings = IndSettings(maps_dir=str(root), dataset="highd")
+    recording = load_recording(path, settings)
+    assert np.all(recording.tracks.vy[recording.tracks.track_id == 1] == -0.875)  # y up: drifting down
+    table = table.assign(yVelocity=-table.yVelocity)
+    table.to_csv(path, index=False)
+    telling, opposite = _telling_baselines(table.sort_values(["id", "frame"]), "id", "y", "yVelocity", 25.0)
+    first = int(np.flatnonzero(drifting)[0])  # the file is sorted by frame: track 1's first row
+    with pytest.raises(DataError) as info:
+        load_recording(path, settings)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'yVelocity' points against the positions' motion: on {opposite} of the {telling} stretches of 5 "
+        f"frames over which both move 0.1 m or more along y, they move in opposite directions (row {first + 1} "
+        f"(line {first + 2}): track 1 moves {0.875 * 5 / 25:+.3g} m along y over 5 frames, and yVelocity integrates "
+        f"to {-0.875 * 5 / 25:+.3g} m) (highD's y points down and the reader negates y and yVelocity together: "
+        f"LEVELX_FORMAT.md infers that yVelocity is in the file's downward frame too, and this file's is not?); "
+        f"correct the sign of yVelocity"
+    )
+    assert opposite == telling >= 50
 
 
 # --- values past the physical bounds -------------------------------------------------------------------------------
@@ -1122,6 +1348,175 @@ def test_interaction_pedestrians_without_their_vehicle_file_are_not_left_out_sil
     assert scenes and all(f"{files.SCENARIO}_000" in s.scenario_id for s in scenes)
 
 
+def test_interaction_pedestrian_file_of_its_header_alone_is_a_recording_without_pedestrians(tmp_path):
+    """A pedestrian file that holds only its header (a recording in which nobody walked) was refused as "no data
+    rows": the recording is read as the same recording without a pedestrian file."""
+    without = files.write_interaction_recording(tmp_path / "without", duration_s=60.0)
+    (without / "recorded_trackfiles" / files.SCENARIO / "pedestrian_tracks_000.csv").unlink()
+    header_only = files.write_interaction_recording(tmp_path / "header_only", duration_s=60.0)
+    pedestrian = header_only / "recorded_trackfiles" / files.SCENARIO / "pedestrian_tracks_000.csv"
+    pedestrian.write_text(pedestrian.read_text().splitlines()[0] + "\n")
+    from datamodules.cache import Source
+    from datamodules.ind_extractor import IndSettings
+    from datamodules.interaction_extractor import InteractionSettings, extract_recording
+
+    def scenes(root: Path) -> list:
+        segmenter = IndSettings(maps_dir="", dataset="interaction")
+        settings = InteractionSettings(layout="recordings", maps_dir=str(root / "maps"), segmenter=segmenter)
+        vehicle = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+        return extract_recording(Source("000-train", str(vehicle), "train"), settings)
+
+    expected, got = scenes(without), scenes(header_only)
+    assert expected and [s.scenario_id for s in got] == [s.scenario_id for s in expected]
+    for a, b in zip(got, expected):
+        assert list(a.track_ids) == list(b.track_ids) and not any(str(t).startswith("P") for t in a.track_ids)
+        np.testing.assert_array_equal(a.agent_history, b.agent_history)
+
+
+def test_interaction_psi_in_degrees_is_refused(tmp_path):
+    """A re-export with psi_rad in degrees was read as radians: a car heading 90 deg pointed to 90 rad (116.6 deg),
+    without a word. The hand-made file's yaw is counted on past 2 pi (unwrapped, up to 48 rad): radians beyond
+    +-2 pi are read as they are."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    assert table.psi_rad.abs().max() > 2.0 * np.pi
+    np.testing.assert_array_equal(read_interaction_csv(path).heading, table.psi_rad)
+    value = np.rad2deg(table.psi_rad.to_numpy())
+    table.assign(psi_rad=value).to_csv(path, index=False)
+    vx, vy = table.vx.to_numpy(), table.vy.to_numpy()
+    differ = _angle_deg(value, np.rad2deg(value)) >= 2.0
+    telling = differ & (np.hypot(vx, vy) >= 2.0)  # every moving row's psi is its direction of travel here
+    first = int(np.argmax(telling))
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'psi_rad' holds degrees, not radians: on {int(differ.sum())} rows the values read as degrees and as "
+        f"radians point 2 deg or more apart, and of the {int(telling.sum())} of them faster than 2 m/s, "
+        f"{int(telling.sum())} point nearer their velocity's direction read as degrees (row {first + 1} (line "
+        f"{first + 2}): psi_rad {value[first]:g} is {value[first]:g} deg read as degrees, "
+        f"{np.rad2deg(value[first]):.1f} deg read as radians, and its velocity points to "
+        f"{np.rad2deg(np.arctan2(vy[first], vx[first])):.1f} deg at {np.hypot(vx[first], vy[first]):.3g} m/s); "
+        f"convert the column to radians (counter-clockwise from +x), INTERACTION's unit of psi_rad"
+    )
+
+
+def test_interaction_psi_of_mixed_units_beyond_2pi_is_refused(tmp_path):
+    """One car's psi_rad in radians and another's in degrees (two exports joined): values beyond +-2 pi that the
+    tracks cannot tell as radians; the example is the first row that points along its velocity read as degrees."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    in_degrees = (table.track_id == 2).to_numpy()
+    table.loc[in_degrees, "psi_rad"] = np.rad2deg(table.psi_rad[in_degrees])
+    table.to_csv(path, index=False)
+    psi, vx, vy = table.psi_rad.to_numpy(), table.vx.to_numpy(), table.vy.to_numpy()
+    direction = np.rad2deg(np.arctan2(vy, vx))
+    # The truth: car 2's values are degrees, the others' radians; each points exactly along its velocity.
+    assert _angle_deg(np.where(in_degrees, psi, np.rad2deg(psi)), direction).max() < 1e-6
+    telling = (_angle_deg(psi, np.rad2deg(psi)) >= 2.0) & (np.hypot(vx, vy) >= 2.0)
+    differing = int((_angle_deg(psi, np.rad2deg(psi)) >= 2.0).sum())
+    radians, degrees = int((telling & ~in_degrees).sum()), int((telling & in_degrees).sum())
+    assert 0.2 < radians / (radians + degrees) < 0.8
+    r = int(np.argmax(telling & in_degrees))
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'psi_rad' may hold degrees: {int((np.abs(psi) > 2.0 * np.pi).sum())} values lie beyond +-2 pi "
+        f"(row {r + 1} (line {r + 2}): psi_rad {psi[r]:g} is {psi[r]:g} deg read as degrees, "
+        f"{np.rad2deg(psi[r]):.1f} deg read as radians, and its velocity points to {direction[r]:.1f} deg at 8 m/s), "
+        f"and the tracks do not tell the unit: on {differing} rows the values read as degrees and as radians point "
+        f"2 deg or more apart, but of the {radians + degrees} of them faster than 2 m/s, {radians} point nearer their "
+        f"velocity's direction read as radians and {degrees} read as degrees; convert the column to radians "
+        f"(counter-clockwise from +x), INTERACTION's unit of psi_rad"
+    )
+
+
+def test_interaction_psi_of_non_cars_does_not_tell_the_unit(tmp_path):
+    """Whether a non-car's psi_rad is filled, and with what, is unverified (trajdata replaces it): a cyclist whose
+    psi_rad is its heading in degrees outvoted the cars' radians to a tie, and the file was refused."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    cyclist = table.track_id == 2
+    table.loc[cyclist, "agent_type"] = "pedestrian/bicycle"
+    table.loc[cyclist, "psi_rad"] = np.rad2deg(table.psi_rad[cyclist])
+    table.to_csv(path, index=False)
+    tracks = read_interaction_csv(path)
+    np.testing.assert_array_equal(tracks.heading, table.psi_rad)  # read as the file has it
+
+
+def test_interaction_step_that_the_motion_contradicts_is_refused(tmp_path):
+    """The step is read from the timestamps: rows at 10 Hz stamped every 40 ms were read as 25 Hz, every speed and
+    horizon 2.5 times off, without a word. The tracks' own rate (closed form): over 5 steps of 0.1 s a car on a
+    circle covers the chord 2 R sin(w 0.25 s) while its speeds sum to 5 v, i.e. sin(0.1) s a step; the straight
+    car is exact, and the median is the circles' (two tracks of three)."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    assert read_interaction_csv(path).step_ms == 100
+    table = pd.read_csv(path)
+    table.assign(timestamp_ms=table.frame_id * 40).to_csv(path, index=False)
+    w = files.SPEED_MPS / files.RADIUS_M
+    rate = 5 * files.SPEED_MPS / (2.0 * files.RADIUS_M * np.sin(w * 0.25))  # 1 / sin(0.1)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'timestamp_ms': its step of 40 ms (25 Hz) disagrees with the positions, which move between rows as "
+        f"far as vx, vy say at {rate:.3g} Hz (measured on 3 moving tracks, which allow a factor "
+        f"{1.05 + 0.2 / np.sqrt(3):.3g}); INTERACTION records at 10 Hz (100 ms): correct timestamp_ms, or, if it is "
+        f"right, vx and vy are not the positions' speed in m/s"
+    )
+
+
+def test_interaction_velocity_of_the_wrong_sign_is_refused(tmp_path):
+    """vx of the wrong sign passed every check (speeds agree), and every non-car's heading, which is the velocity's
+    direction, pointed backwards along x. Car 1 (phase 0) starts at the circle's +x point: over 5 steps (0.5 s) it
+    moves R (cos 5w/10 - 1) along x, and the flipped vx integrates (trapezoids) to minus that, nearly."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=60.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    table = table.assign(vx=-table.vx)
+    table.to_csv(path, index=False)
+    telling, opposite = _telling_baselines(table, "track_id", "x", "vx", 10.0)
+    assert opposite == telling > 50
+    w = files.SPEED_MPS / files.RADIUS_M
+    t = np.arange(6) / 10.0
+    moved = files.RADIUS_M * (np.cos(w * 0.5) - 1.0)
+    integrated = np.sum(0.5 * (np.sin(w * t[1:]) + np.sin(w * t[:-1]))) * files.SPEED_MPS / 10.0
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"column 'vx' points against the positions' motion: on {opposite} of the {telling} stretches of 5 frames "
+        f"over which both move 0.1 m or more along x, they move in opposite directions (row 1 (line 2): track '1' "
+        f"moves {moved:+.3g} m along x over 5 frames, and vx integrates to {integrated:+.3g} m); correct the sign "
+        f"of vx"
+    )
+
+
 def test_interaction_timestamps_need_not_start_at_zero(tmp_path):
     """The notes leave timestamp_ms = 100 x frame_id unverified for real files. A recording whose clock starts
     50 s before zero lost every row before zero (and the time blocks were cut from the wrong span)."""
@@ -1200,6 +1595,22 @@ def test_interaction_cases_shorter_than_the_horizon(tmp_path, caplog):
         scenes = _interaction_scenes(root, tmp_path / "c2", horizon_s=3.0)
     assert sorted(s.scenario_id[-2:] for s in scenes) == ["01", "03", "04", "05", "06"]
     assert f"{path}: 1 of 6 cases span fewer than num_observed_frames + the horizon (10 + 30 frames)" in caplog.text
+
+
+@pytest.mark.parametrize("dropped", [["interesting_agent"], ["track_to_predict", "interesting_agent"]])
+def test_interaction_test_file_without_its_test_columns_names_them(tmp_path, dropped):
+    """A test file (10 observed frames) without track_to_predict or interesting_agent was read as a train file: its
+    cases were refused as "shorter than the horizon", which named neither the file's missing column nor the fix."""
+    import pandas as pd
+
+    root = files.write_interaction_cases(tmp_path / "cases", num_cases=2)
+    path = root / "test_multi-agent" / f"{files.SCENARIO}_obs.csv"
+    table = pd.read_csv(path).drop(columns=dropped)
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        _interaction_scenes(root, tmp_path / "c", split="test")
+    assert info.value.path == str(path)
+    assert info.value.problem == f"header (line 1) is missing column(s) {dropped}; found {list(table.columns)}"
 
 
 # --- the preprocessing cache ---------------------------------------------------------------------------------------
@@ -1363,6 +1774,50 @@ def test_map_added_where_the_search_looks_first_is_read(copy_root, tmp_path):
     _map_points(copy_root, tmp_path / "cache")
     files.write_osm(v11, 32, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, EDITED_ROAD)
     _assert_same_scenes(_map_points(copy_root, tmp_path / "cache"), _map_points(copy_root, tmp_path / "fresh"))
+
+
+def test_ind_v1_0_map_at_the_root_is_found(tmp_path):
+    """inD v1.0 keeps its maps in ``lanelets/`` at the root, as rounD v1.0 does (LEVELX_FORMAT.md), but inD looked
+    in ``maps/lanelets`` alone: a v1.0 download was refused with "no maps folder"."""
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.ind_extractor import load_recording
+
+    def polylines(root: Path) -> list[np.ndarray]:
+        settings = InDDataModule(str(root), cache_dir=str(tmp_path / "cache")).settings  # the default maps_dir
+        return load_recording(_data(root, "00_tracks.csv"), settings).lanelet_map.polylines
+
+    v11 = files.write_levelx(tmp_path / "v1.1", "ind", duration_s=10.0)
+    v10 = tmp_path / "v1.0"
+    shutil.copytree(v11, v10)
+    (v10 / "maps" / "lanelets").rename(v10 / "lanelets")
+    (v10 / "maps").rmdir()
+    expected = polylines(v11)
+    assert expected
+    _assert_same_scenes(polylines(v10), expected)
+
+
+def test_exid_download_of_opendrive_maps_alone_says_so(tmp_path):
+    """exiD v1.0-1.2 have OpenDRIVE maps alone (``maps/opendrive``, LEVELX_FORMAT.md): the error said "no maps
+    folder", as if the download had lost its maps, and named neither the cause nor how to read it without them."""
+    from datamodules.ind_extractor import IndSettings, load_recording
+    from datamodules.levelx_formats import EXID
+
+    root = files.write_levelx(tmp_path / "exid", "exid", duration_s=10.0)
+    shutil.rmtree(root / "maps" / "lanelet2")
+    (root / "maps" / "opendrive" / "0_cologne_butzweiler").mkdir(parents=True)
+    (root / "maps" / "opendrive" / "0_cologne_butzweiler" / "cologne_butzweiler.xodr").write_text("<OpenDRIVE/>\n")
+    dirs = [root / d for d in EXID.maps_dirs]
+    settings = IndSettings(maps_dir=tuple(str(d) for d in dirs), dataset="exid")
+    with pytest.raises(DataError) as info:
+        load_recording(_data(root, "00_tracks.csv"), settings)
+    assert info.value.path == str(dirs[0])
+    assert info.value.problem == (
+        f"no maps folder (looked for {[str(d) for d in dirs]}); {root / 'maps' / 'opendrive'} holds OpenDRIVE maps, "
+        f"which are not read (exiD v1.x has no Lanelet2 map: a v2.x download has them); or set use_map to false to "
+        f"read the recordings without a map"
+    )
+    settings = IndSettings(maps_dir=tuple(str(d) for d in dirs), dataset="exid", use_map=False)
+    assert load_recording(_data(root, "00_tracks.csv"), settings).lanelet_map is None
 
 
 def test_truncated_scene_file_names_itself(tmp_path):

@@ -3,9 +3,11 @@ run must not leave half-written or serve stale."""
 
 from __future__ import annotations
 
+import builtins
 import os
 from pathlib import Path
 import pickle
+import threading
 import warnings
 
 import numpy as np
@@ -176,39 +178,128 @@ class _WholeWriter:
         handle.write(b"new")
 
 
-def _predict_into(monkeypatch, out, world_size: int) -> None:
-    """Every process of a ``world_size`` predict writing its submission for ``--predictions_out out``."""
+def _scene_output(scenario_id: str, value: float = 1.0) -> dict:
+    """``predict_step``'s output for one scene of two worlds: track ``a`` scored (at x = y = ``value``), ``b`` not."""
+    return {"scenario_id": [scenario_id], "track_ids": [["a", "b"]], "scored_mask": torch.tensor([[True, False]]),
+            "trajectories": torch.full((1, 2, 2, 60, 2), value, dtype=torch.float64),
+            "probabilities": torch.tensor([[0.7, 0.3]], dtype=torch.float64)}
+
+
+class _Ranks:
+    """The processes of a DDP predict, as threads: each collective the writer runs meets at a barrier."""
+
+    def __init__(self, world_size: int):
+        self.world_size = world_size
+        self.barrier = threading.Barrier(world_size, timeout=20)
+        self.slots = [None] * world_size
+
+    def collect(self, rank: int, value) -> list:
+        self.slots[rank] = value
+        self.barrier.wait()
+        values = list(self.slots)
+        self.barrier.wait()  # every rank has read them before the next collective fills the slots
+        return values
+
+    def trainer(self, rank: int):
+        ranks = self
+
+        class Strategy:
+            def reduce_boolean_decision(self, decision: bool, all: bool = True) -> bool:
+                decisions = ranks.collect(rank, bool(decision))
+                return builtins.all(decisions) if all else any(decisions)
+
+        return type("Trainer", (), {"world_size": self.world_size, "global_rank": rank, "strategy": Strategy(),
+                                    "ranks": self})()
+
+
+def _ddp_predict(monkeypatch, out: Path, outputs_by_rank: list[list[dict]]) -> list[BaseException | None]:
+    """A DDP predict to ``--predictions_out out`` whose rank r forecast ``outputs_by_rank[r]``: each rank's writer in
+    a thread; returns what each raised."""
     from vrd_lightning import submission
 
-    monkeypatch.setattr(submission, "build_submission", lambda predictions: _WholeWriter())
-    for rank in range(world_size):
-        trainer = type("Trainer", (), {"world_size": world_size, "global_rank": rank})()
-        submission.SubmissionWriter(out).write_on_epoch_end(trainer, None, [], [])
+    def gather(trainer, payload):
+        values = trainer.ranks.collect(trainer.global_rank, payload)
+        return values if trainer.global_rank == 0 else None
+
+    monkeypatch.setattr(submission, "gather_to_rank_zero", gather, raising=False)
+    ranks = _Ranks(len(outputs_by_rank))
+    raised = [None] * ranks.world_size
+
+    def run(rank):
+        try:
+            submission.SubmissionWriter(out).write_on_epoch_end(ranks.trainer(rank), None, outputs_by_rank[rank], [])
+        except BaseException as error:  # noqa: BLE001 (what the rank raised is the result)
+            raised[rank] = error
+
+    threads = [threading.Thread(target=run, args=(rank,)) for rank in range(ranks.world_size)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=30)
+    return raised
 
 
 def test_a_predict_removes_the_rank_files_of_an_earlier_ddp_predict_to_the_same_output(monkeypatch, tmp_path):
-    """A one-device predict after a DDP one left out.rank0.parquet and out.rank1.parquet beside the new out.parquet,
-    to be taken for part of it; they go, and files of other names (another output's rank files, near names) stay."""
+    """The per-process parts an earlier DDP predict left (out.rank0.parquet ...) would be taken for part of the new
+    out.parquet; they go, and files of other names (another output's rank files, near names) stay."""
     out = tmp_path / "out.parquet"
-    _predict_into(monkeypatch, out, world_size=2)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.rank0.parquet", "out.rank1.parquet"]
     kept = ["other.rank0.parquet", "out.rank0.parquet.bak", "out.rankx.parquet", "out.rank1.csv", "xout.rank0.parquet"]
-    for name in kept:
-        (tmp_path / name).write_bytes(b"unrelated")
-    _predict_into(monkeypatch, out, world_size=1)
+    for name in [*kept, "out.rank0.parquet", "out.rank1.parquet", "out.rank12.parquet"]:
+        (tmp_path / name).write_bytes(b"earlier")
+    from vrd_lightning import submission
+
+    monkeypatch.setattr(submission, "build_submission", lambda predictions: _WholeWriter())
+    trainer = type("Trainer", (), {"world_size": 1, "global_rank": 0})()
+    submission.SubmissionWriter(out).write_on_epoch_end(trainer, None, [], [])
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([*kept, "out.parquet"])
     assert out.read_bytes() == b"new"
 
 
-def test_a_ddp_predict_removes_an_earlier_runs_output_it_does_not_replace(monkeypatch, tmp_path):
-    """A 2-process predict after a one-device one and a 3-process one: the stale out.parquet and out.rank2.parquet
-    would read as part of its submission; only its own rank files stay."""
+def test_a_predict_of_several_dataloaders_writes_every_scene(tmp_path):
+    """A mixture predicts one dataloader per dataset, and Lightning hands the writer one list of outputs per
+    dataloader: build_submission took each list for an output (a TypeError traceback after the whole predict)."""
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    from vrd_lightning.submission import SubmissionWriter
+
     out = tmp_path / "out.parquet"
-    _predict_into(monkeypatch, out, world_size=1)
-    _predict_into(monkeypatch, out, world_size=3)
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"out.rank{rank}.parquet" for rank in range(3)]
-    _predict_into(monkeypatch, out, world_size=2)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.rank0.parquet", "out.rank1.parquet"]
+    trainer = type("Trainer", (), {"world_size": 1, "global_rank": 0})()
+    SubmissionWriter(out).write_on_epoch_end(trainer, None, [[_scene_output("s0")], [_scene_output("s1"),
+                                                                                     _scene_output("s2")]], [])
+    assert sorted(ChallengeSubmission.from_parquet(out).predictions) == ["s0", "s1", "s2"]
+
+
+def test_a_ddp_predict_writes_one_submission_of_every_ranks_scenes(monkeypatch, tmp_path):
+    """Each DDP rank wrote its own out.rankN.parquet (left behind where another rank failed); now rank 0 writes one
+    out.parquet holding every rank's scenes, and no per-rank file is left, an earlier run's included."""
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    out = tmp_path / "out.parquet"
+    for name in ("out.parquet", "out.rank0.parquet", "out.rank2.parquet"):
+        (tmp_path / name).write_bytes(b"earlier")
+    raised = _ddp_predict(monkeypatch, out, [[_scene_output("s0", 1.0)], [_scene_output("s1", 2.0),
+                                                                            _scene_output("s2", 3.0)]])
+    assert raised == [None, None]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.parquet"]
+    predictions = ChallengeSubmission.from_parquet(out).predictions
+    assert sorted(predictions) == ["s0", "s1", "s2"]
+    for scenario_id, value in (("s0", 1.0), ("s1", 2.0), ("s2", 3.0)):
+        _, tracks = predictions[scenario_id]
+        assert list(tracks) == ["a"] and (tracks["a"] == value).all()
+
+
+def test_a_ddp_predict_with_a_failed_rank_leaves_no_part_and_keeps_the_previous_submission(monkeypatch, tmp_path):
+    """Rank 0 built and wrote its part, rank 1's forecasts were NaN: out.rank0.parquet was left behind (and the
+    previous out.parquet removed as an earlier run's). Now nothing is written: the previous submission stays, rank 1
+    says why, rank 0 that another process failed."""
+    out = tmp_path / "out.parquet"
+    out.write_bytes(b"previous")
+    raised = _ddp_predict(monkeypatch, out, [[_scene_output("s0")], [_scene_output("s1", float("nan"))]])
+    assert str(raised[1]) == (f"--predictions_out {out}: scenario s1: the forecasts of 1 scored track(s), first a, "
+                              f"hold NaN or infinite positions (a diverged model?); no submission written")
+    assert str(raised[0]) == (f"--predictions_out {out}: another process of this predict could not build its part "
+                              f"of the submission (its error says why); no submission written")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.parquet"] and out.read_bytes() == b"previous"
 
 
 def test_a_predict_of_non_finite_forecasts_is_one_line_keeping_the_previous_submission(export_checkpoint,
@@ -254,6 +345,34 @@ def test_a_data_root_without_the_dataset_is_a_clear_error(data, tmp_path, capsys
     assert err.strip().splitlines()[-1].startswith(f"vrd test: error: {tmp_path / 'empty'}")
 
 
+def test_plot_of_a_mixture_names_its_datasets_and_plots_flags(datamodule_checkpoint, tmp_path, capsys):
+    """`vrd plot` of a mixture's checkpoint put --data_root into the mixture (which has none): "cannot be rebuilt:
+    unexpected keyword argument 'data_root'", whatever was asked. The dataset to plot is chosen with --dataset (the
+    message names the mixture's datasets), and its errors name plot's own flags, not --data.* ones."""
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.mixed import MixedDataModule
+
+    checkpoint = datamodule_checkpoint(MixedDataModule({"av2": Av2DataModule("a"), "ind": InDDataModule("b")}))
+    (tmp_path / "empty").mkdir()
+    plot = ["plot", "--ckpt_path", str(checkpoint), "--data_root", str(tmp_path / "empty"), "--out_dir",
+            str(tmp_path / "plots")]  # fmt: skip
+    expected = {
+        (): f"--dataset is not given, but {checkpoint} was trained on a mixture of the datasets 'av2', 'ind': choose "
+            f"the one to plot with --dataset NAME, its folder with --data_root",
+        ("--dataset", "round"): f"--dataset is 'round', but {checkpoint} was trained on a mixture of the datasets "
+                                f"'av2', 'ind': choose the one to plot with --dataset NAME, its folder with --data_root",
+        ("--dataset", "av2"): f"{tmp_path / 'empty'}: no scenarios found for split 'val' (--split is 'val'; is "
+                              f"--data_root an Av2DataModule dataset?)",
+    }
+    for flags, message in expected.items():
+        with pytest.raises(SystemExit) as exit_info:
+            vrd_main([*plot, *flags])
+        assert exit_info.value.code == 2
+        assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd plot: error: {message}"
+    assert not (tmp_path / "plots").exists()
+
+
 @pytest.mark.parametrize("case", CASES)
 def test_plot_names_the_bad_checkpoint(case, bad_checkpoints, tmp_path, capsys):
     path, words = bad_checkpoints[case]
@@ -263,6 +382,22 @@ def test_plot_names_the_bad_checkpoint(case, bad_checkpoints, tmp_path, capsys):
     last = capsys.readouterr().err.strip().splitlines()[-1]
     assert str(path) in last and words in last
     assert not (tmp_path / "unpickled").exists() and not (tmp_path / "plots").exists()
+
+
+def test_readmes_plot_command_writes_one_png_per_scene(export_checkpoint, generated_av2_root, tmp_path, capsys):
+    """README's ``vrd plot --ckpt_path CKPT --data_root data/av2_gen --num_scenes 4 --out_dir plots``: one PNG a
+    scene of the ``val`` split (the default), its paths printed (only failures were tested)."""
+    import shutil
+
+    data_root = tmp_path / "av2_gen"
+    shutil.copytree(generated_av2_root / "val", data_root / "val")  # its cache is written beside the data
+    num_scenes = min(2, len(list((data_root / "val").iterdir())))
+    vrd_main(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(data_root),
+              "--num_scenes", str(num_scenes), "--out_dir", str(tmp_path / "plots")])
+    printed = capsys.readouterr().out.split()
+    written = sorted(str(path) for path in (tmp_path / "plots").iterdir())
+    assert len(written) == num_scenes == 2 and sorted(printed) == written
+    assert all(Path(path).read_bytes().startswith(b"\x89PNG") for path in written)
 
 
 def test_plot_of_a_data_root_without_scenarios_is_a_clear_error(export_checkpoint, tmp_path, capsys):
@@ -747,6 +882,31 @@ def test_a_plot_of_a_diverged_dream_is_drawn_and_says_so(tmp_path, monkeypatch):
     assert titles == [f"{batch.scenario_id[0]}\nthe dream is not finite (a diverged model?)"]
 
 
+def test_a_plot_measures_only_agents_with_ground_truth(tmp_path, monkeypatch):
+    """`vrd plot --split test` (AV2's test split has no futures) titled each scene with errors against the zero
+    padding where the truth would be (minADE1 30.85 m). The title errors count only scored agents with ground truth
+    at every step, as the metrics do, and say so where none has any."""
+    from matplotlib.axes import Axes
+
+    from tests.model_fixtures import straight_batch
+    from vrd_lightning.plotting import plot_scene, scene_errors
+
+    titles, set_title = [], Axes.set_title
+    monkeypatch.setattr(Axes, "set_title", lambda axes, text, **kw: (titles.append(text), set_title(axes, text, **kw))[1])
+    batch = straight_batch()
+    forecast = batch.agent_future[..., :60, :2].clone()
+    forecast[:, :, :, 0] += 1.0  # 1 m off the truth at every step
+    batch.agent_future_mask[0] = False
+    plot_scene(batch, 0, forecast, tmp_path / "no_truth.png")
+    assert titles == [f"{batch.scenario_id[0]}\nno scored agent has ground truth here: nothing to measure"]
+    truth = np.zeros((2, 3, 2))
+    dream = truth + [[[1.0, 0.0]]]
+    mask = np.array([[True, True, True], [True, True, False]])
+    assert scene_errors(dream, truth, np.array([True, True]), mask) == (1.0, 1.0)
+    dream[1] = 40.0  # the agent without truth at its last step is not measured
+    assert scene_errors(dream, truth, np.array([True, True]), mask) == (1.0, 1.0)
+
+
 def test_a_plot_killed_while_written_keeps_the_previous_png(tmp_path, monkeypatch):
     """savefig wrote the PNG in place: a kill (or a full disk) mid-write left a truncated picture where the last
     one was. It is written beside it and renamed over it."""
@@ -1063,6 +1223,8 @@ def test_validate_writes_its_metrics_out(generated_av2_root, tmp_path):
     validation = json.loads((tmp_path / "val.json").read_text())
     assert validation == json.loads((tmp_path / "test.json").read_text())
     assert validation["num_scenarios"] == len([p for p in (generated_av2_root / "val").iterdir() if p.is_dir()])
+    # README: validate, test and predict save their configs as config_validate.yaml and so on; fit's is config.yaml
+    assert sorted(p.name for p in (tmp_path / "run").glob("*.yaml")) == ["config_test.yaml", "config_validate.yaml"]
 
 
 def test_logging_callbacks_are_left_out_of_a_fit_without_logger(tmp_path):
@@ -1273,3 +1435,46 @@ def test_resuming_last_with_other_settings_warns_naming_each_before_data_is_read
         f"{data['batch_size']!r} in the checkpoint, model.learning_rate is {model['learning_rate'] / 2!r} here but "
         f"{model['learning_rate']!r} in the checkpoint; give the checkpoint's values to resume the same run"
     ]
+
+
+def test_a_ddp_predict_of_fewer_scenes_than_processes_is_one_line(tmp_path):
+    """`vrd predict --trainer.devices 2` of a one-scene split died in Lightning's predict sampler with a bare
+    AssertionError traceback on a rank; it is refused naming the split, its scenes and the processes."""
+    from types import SimpleNamespace
+
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.errors import SettingsError
+
+    datamodule = Av2DataModule(str(tmp_path), predict_split="val", test_split="test", num_workers=0)
+    datamodule.dataset = lambda split, evaluation=False: ["one scene"]
+    datamodule.trainer = SimpleNamespace(distributed_sampler_kwargs={"num_replicas": 2, "rank": 1},
+                                         _accelerator_connector=SimpleNamespace(use_distributed_sampler=True),
+                                         strategy=SimpleNamespace(root_device=torch.device("cpu")))
+    with pytest.raises(SettingsError) as error:
+        datamodule.predict_dataloader()
+    assert str(error.value) == ("--data.val_split and --data.predict_split are 'val', a split of 1 scene(s), but the "
+                                "predict runs 2 processes and each needs at least one: run it on at most 1 device(s) "
+                                "(--trainer.devices)")
+    datamodule.dataset = lambda split, evaluation=False: ["one scene", "another"]
+    assert len(datamodule.predict_dataloader().sampler) == 1  # each process its own scene
+
+
+def test_export_defaults_to_fp32_and_measures_a_reduced_precision_on_48_scenarios(export_checkpoint, tmp_path,
+                                                                                  monkeypatch):
+    """README: ``vrd export --precision fp32|int8|bf16`` (fp32 is the default) measures a reduced precision on
+    ``--validation_scenarios`` generated scenarios, default 48. Only what the command line hands the export is
+    checked (the export itself is ``tests/test_export.py``'s and ``tests/test_precision.py``'s)."""
+    import vrd_lightning.export
+
+    given = []
+
+    def export_model(model, out_dir, inputs, **options):
+        given.append(options)
+        return {"graphs": {}, "dt_s": 0.5, "horizon_s": 6.0, "num_targets": 6, "precision": {"name": "fp32"}}
+
+    monkeypatch.setattr(vrd_lightning.export, "export_model", export_model)
+    out = str(tmp_path / "out")
+    export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", out])
+    export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", out, "--precision", "int8"])
+    assert [(o["precision"], o["validation_scenarios"], o["check"]) for o in given] == [("fp32", 48, True),
+                                                                                        ("int8", 48, True)]

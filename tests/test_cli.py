@@ -191,3 +191,175 @@ def test_a_checkpoint_describes_its_model_and_data(generated_av2_root, tmp_path)
     num_val = sum(1 for p in (generated_av2_root / "val").iterdir() if p.is_dir())
     assert radius_80["num_scenarios"] == radius_60["num_scenarios"] == min(num_val, 4)  # one batch of at most 4
     assert radius_80["minFDE1_6s"] != radius_60["minFDE1_6s"]  # the map the model saw did change
+
+
+def shipped_config(name: str) -> dict:
+    import yaml
+
+    return yaml.safe_load((CONFIGS / name).read_text())
+
+
+def model_args(config: dict) -> dict:
+    return config["model"]["init_args"]
+
+
+def test_readme_configs_are_what_it_says():
+    """README's "Configs" bullet and the demo's budgets: the paper's setup in configs/av2.yaml and configs/ind.yaml,
+    the six ablation overlays, the 3 s horizons, the mixture's datasets and the demo's two configs."""
+    for name in ("av2.yaml", "ind.yaml"):  # T = 2, dt = 0.1 s, 70 epochs
+        config = shipped_config(name)
+        assert (model_args(config)["sequence_length"], model_args(config)["model_dt_s"]) == (2, 0.1), name
+        assert config["trainer"]["max_epochs"] == 70, name
+    # README's `vrd test --ckpt_path runs/av2/lightning_logs/version_0/checkpoints/last.ckpt`: Lightning's default
+    # logger writes under <default_root_dir>/lightning_logs/version_N
+    assert shipped_config("av2.yaml")["trainer"]["default_root_dir"] == "runs/av2"
+    assert "logger" not in shipped_config("av2.yaml")["trainer"]
+    ablations = sorted(path.name for path in (CONFIGS / "ablation").glob("*.yaml"))
+    assert ablations == [f"T{t}_dt{dt}.yaml" for t in (2, 4) for dt in ("0.1", "0.2", "0.5")]
+    for name in ablations:  # 30 epochs, validated on a fixed subset of 7,500 scenes
+        overlay = shipped_config(f"ablation/{name}")
+        steps, dt = name[1:-len(".yaml")].split("_dt")
+        assert (model_args(overlay)["sequence_length"], model_args(overlay)["model_dt_s"]) == (int(steps), float(dt))
+        assert overlay["trainer"]["max_epochs"] == 30 and overlay["data"]["init_args"]["limit_eval_scenarios"] == 7500
+    for name in ("interaction_cases.yaml", "horizon_3s.yaml"):  # the 3 s horizon, in the model and in the data
+        config = shipped_config(name)
+        assert model_args(config)["horizon_s"] == config["data"]["init_args"]["horizon_s"] == 3.0, name
+    assert model_args(shipped_config("open_loop_only.yaml"))["schedule"] == "open_loop_only"
+    mixture = shipped_config("mixed.yaml")["data"]["init_args"]["datasets"]
+    assert sorted(d["class_path"] for d in mixture.values()) == [
+        "datamodules.av2_datamodule.Av2DataModule", "datamodules.ind_datamodule.InDDataModule"]
+    demo, demo_fit = shipped_config("demo.yaml"), shipped_config("demo_fit.yaml")
+    assert (demo["fit_config"], demo["num_scenarios"], demo["torch_threads"]) == ("configs/demo_fit.yaml", 1200, 2)
+    assert (demo["control_max_epochs"], demo["control_max_minutes"]) == (6, 1.5)  # the control: 6 epochs, 1.5 min
+    assert demo_fit["data"]["init_args"]["data_root"] == "data/demo_av2"
+    assert (demo_fit["trainer"]["max_epochs"], model_args(demo_fit)["model_dt_s"]) == (46, 0.5)
+    assert demo_fit["trainer"]["max_time"] == "00:00:15:00"  # 15 min for VRD
+    # README's `vrd export --ckpt_path runs/demo/vrd/checkpoints/last.ckpt`: with no logger, Lightning's checkpoints
+    # go to <default_root_dir>/checkpoints
+    assert (demo_fit["trainer"]["default_root_dir"], demo_fit["trainer"]["logger"]) == ("runs/demo/vrd", False)
+
+
+def test_the_demos_split_and_step_count_are_readmes():
+    """README: the demo's 1,200 scenarios give a ``val`` split of 180 scenarios, and VRD's 46 epochs are 2,438 steps
+    (the control's 6 epochs, 318): 840 training scenes in batches of 16 are 53 steps an epoch."""
+    import math
+    from collections import Counter
+
+    from datamodules.generate.av2_format import assign_splits
+
+    demo, demo_fit = shipped_config("demo.yaml"), shipped_config("demo_fit.yaml")
+    splits = Counter(assign_splits(demo["num_scenarios"], demo["seed"]))
+    assert splits == {"train": 840, "val": 180, "test": 180}
+    steps_per_epoch = math.ceil(splits["train"] / demo_fit["data"]["init_args"]["batch_size"])
+    assert demo_fit["trainer"]["max_epochs"] * steps_per_epoch == 2438
+    assert demo["control_max_epochs"] * steps_per_epoch == 318
+
+
+def readme_command_lines() -> list[str]:
+    """Every command README gives to run: the commands of its bash blocks, and its inline ``vrd generate ... --out``,
+    ``vrd demo --config``, ``python benchmarks/...`` and ``python -m serve.examples`` spans (README's optional flags
+    in brackets taken as given, its placeholders N and S as numbers). Spans that only name a command or a flag in
+    prose (``vrd test --model=ConstantVelocity``, ``vrd export --precision fp32|int8|bf16``) are not commands."""
+    import re
+
+    readme = (REPO / "README.md").read_text()
+    lines = []
+    for block in re.findall(r"```bash\n(.*?)```", readme, re.S):
+        for line in block.replace("\\\n", " ").splitlines():
+            for command in line.split("  #")[0].split("&&"):
+                if command.strip().startswith(("vrd ", "python ", "VRD_")):
+                    lines.append(command.strip())
+    spans = re.findall(r"`(?:/usr/bin/time -v )?((?:vrd generate \w+ --out|vrd demo --|python benchmarks/|python -m serve)"
+                       r"[^`]*)`", readme)
+    lines += [s.replace("[", "").replace("]", "") for s in spans if "..." not in s]
+    # the flags of bench_http.py's runs in its two tables, each row's first cell ("the same run, `--max-batch-size
+    # 1`": the flag of the unbatched `vrd serve` that --compare-batching starts)
+    for header in ("| run (defaults unless given) |", "| extra flags |"):
+        rows = readme[readme.index(header):].split("\n\n")[0].splitlines()[2:]
+        for row in rows:
+            first = row.split("|")[1]
+            command = "vrd serve --artifacts DIR" if first.strip().startswith("the same run") else "python benchmarks/bench_http.py"
+            lines += [f"{command} {flags}" for flags in re.findall(r"`(--[^`]*)`", first)]
+    return sorted({re.sub(r"\b[NS]\b", lambda m: {"N": "2", "S": "0"}[m.group()], line) for line in lines})
+
+
+class Parsed(BaseException):
+    """Raised once a command's argparse parser has read its arguments: the command parses, and nothing runs."""
+
+
+#: README's checkpoints in its commands; a real one stands in for them, since `vrd` reads a checkpoint's settings
+#: before it parses the rest.
+README_CHECKPOINTS = ("CKPT", "runs/av2/lightning_logs/version_0/checkpoints/last.ckpt")
+
+
+@pytest.mark.parametrize("line", readme_command_lines())
+def test_every_command_line_in_readme_parses(line, export_checkpoint, monkeypatch, tmp_path, capsys):
+    """README's commands parse: each flag exists and takes the value given, and each config file named exists. The
+    Lightning subcommands (``vrd fit|validate|test|predict``) parse with ``--print_config``, which runs nothing."""
+    import argparse
+    import importlib
+    import runpy
+    import shlex
+
+    words = shlex.split(line)
+    for word in words:
+        if word.endswith(".yaml"):
+            assert (REPO / word).is_file(), f"{line}: {word} does not exist"
+    if words[0].startswith("VRD_ARTIFACTS="):  # VRD_ARTIFACTS=DIR uvicorn serve.app:create_app --factory ...
+        module, _, factory = words[words.index("uvicorn") + 1].partition(":")
+        assert callable(getattr(importlib.import_module(module), factory)) and "--factory" in words
+        return
+    if words[:3] == ["python", "-m", "pytest"]:
+        assert (REPO / words[-1]).is_dir()
+        return
+    if words[0] == "vrd" and words[1] in ("fit", "validate", "test", "predict"):
+        monkeypatch.chdir(REPO)  # its config paths are the repository's; --print_config writes nothing
+        from vrd_lightning.cli import main
+
+        with pytest.raises(SystemExit) as printed:
+            main([str(export_checkpoint) if w in README_CHECKPOINTS else w for w in words[1:]] + ["--print_config"])
+        assert printed.value.code == 0, capsys.readouterr().err[-2000:]
+        return
+    original = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        raise Parsed(original(self, args, namespace))
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
+    monkeypatch.syspath_prepend(str(REPO / "benchmarks"))
+    if "--server-args" in words:  # bench_http.py passes them to `vrd serve`
+        from serve.__main__ import main as serve_main
+
+        with pytest.raises(Parsed):
+            serve_main(["--artifacts", "DIR", *shlex.split(words[words.index("--server-args") + 1])])
+    for word in words:  # config files are read after parsing, from the repository's root (README's cwd)
+        if word.endswith(".yaml"):
+            words[words.index(word)] = str(REPO / word)
+    monkeypatch.chdir(tmp_path)  # relative output folders are judged (not written) here, not in the repository
+    with pytest.raises(Parsed):
+        if words[0] == "vrd":
+            from vrd_lightning.cli import main
+
+            main(words[1:])
+        elif words[:2] == ["python", "-m"]:
+            monkeypatch.setattr(sys, "argv", [words[2], *words[3:]])
+            runpy.run_module(words[2], run_name="__main__")
+        else:
+            assert words[0] == "python" and (REPO / words[1]).is_file(), line
+            monkeypatch.setattr(sys, "argv", words[1:])
+            runpy.run_path(str(REPO / words[1]), run_name="__main__")
+
+
+def test_every_config_file_readme_names_exists():
+    """The config files README names anywhere (``configs/ablation/T{2,4}_dt{0.1,0.2,0.5}.yaml`` expanded)."""
+    import itertools
+    import re
+
+    readme = (REPO / "README.md").read_text()
+    named = set()
+    for path in re.findall(r"configs/[\w/.{},-]+?\.yaml", readme):
+        parts = re.split(r"\{([^}]*)\}", path)
+        choices = [[part] if i % 2 == 0 else part.split(",") for i, part in enumerate(parts)]
+        named |= {"".join(pick) for pick in itertools.product(*choices)}
+    assert len(named) >= 18 and "configs/ablation/T4_dt0.5.yaml" in named
+    assert [path for path in sorted(named) if not (REPO / path).is_file()] == []

@@ -62,6 +62,16 @@ def test_manifest_describes_the_graphs(export_artifacts, torch_model):
     assert manifest["agent_types"][0] == "vehicle" and "crosswalk" in manifest["polyline_types"]
     assert {"torch", "onnx", "vrd_lightning"} <= set(manifest["versions"])
     assert manifest["precision"] == {"name": "fp32"}
+    # README: the input contract from the checkpoint's DataModule settings (an AV2 checkpoint: av2's L-infinity rule)
+    inputs = manifest["inputs"]
+    assert {"num_history_steps", "observed_history_steps", "history_stride", "map_radius_m", "map_rule",
+            "include_lane_boundaries", "use_map", "max_polyline_points", "agent_types", "polyline_types",
+            "frame"} <= set(inputs)
+    assert inputs["datamodule"] == "datamodules.av2_datamodule.Av2DataModule" and inputs["map_rule"] == "av2_nearby_linf"
+    assert (inputs["num_history_steps"], inputs["observed_history_steps"], inputs["use_map"]) == (40, 40, True)
+    assert inputs["agent_types"] == ["vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
+                                     "construction", "riderless_bicycle", "unknown"]  # AV2's ObjectType values
+    assert inputs["frame"]["scene_origin"] == "the ego's position at the present step"
     graphs = (("encoder", ENCODER_INPUTS), ("rssm_step", STEP_INPUTS), ("dream", DREAM_INPUTS),
               ("dream_no_plan", DREAM_NO_PLAN_INPUTS))
     for graph, names in graphs:
@@ -156,6 +166,26 @@ def test_shorter_horizons_are_prefixes_of_the_full_dream(export_artifacts):
                 np.testing.assert_allclose(part, full[:, :, :, :steps], atol=1e-5)
 
 
+def test_the_runtime_dreams_with_the_fused_graph_by_default_and_steps_without_one(export_artifacts, tmp_path):
+    """README: by default the service runs the dream as the fused graph; an export without ``dream.onnx`` (one made
+    before it existed: its manifest lists no fused graph) runs the loop over the step graph, with the same answer."""
+    import shutil
+
+    default = Runtime(export_artifacts)
+    assert default.fused and set(default.sessions) == {"encoder", "rssm_step", "dream", "dream_no_plan"}
+    older = tmp_path / "older"
+    shutil.copytree(export_artifacts, older)
+    manifest = json.loads((older / "manifest.json").read_text())
+    for graph in ("dream", "dream_no_plan"):
+        (older / manifest["graphs"].pop(graph)["file"]).unlink()
+    (older / "manifest.json").write_text(json.dumps(manifest))
+    stepped = Runtime(older)
+    assert not stepped.fused and set(stepped.sessions) == {"encoder", "rssm_step"}
+    feeds = encoder_inputs(pad_scenes([straight_road_scene(num_agents=4, seed=2)]))
+    np.testing.assert_allclose(stepped.forecast(feeds, 2).trajectories, default.forecast(feeds, 2).trajectories,
+                               atol=1e-5)
+
+
 def test_fused_graph_hoists_loop_invariant_work(export_artifacts, torch_model, tmp_path):
     from vrd_lightning.export import io_spec
     from vrd_lightning.fused_graph import build_fused_dream
@@ -195,6 +225,16 @@ def test_the_plan_free_dream_is_the_dream_without_a_plan(export_artifacts):
     assert nodes["dream_no_plan"] < 0.9 * nodes["dream"]  # the plan's arithmetic is gone
     inputs = [i.name for i in onnx.load(str(export_artifacts / "dream_no_plan.onnx")).graph.input]
     assert inputs == list(DREAM_NO_PLAN_INPUTS) and "ego_plan" not in inputs
+    # README: the runtime uses it for every request without ego_plan (and dream.onnx for one with a plan)
+    ran = []
+    for graph in ("dream", "dream_no_plan"):
+        session = plan_free.sessions[graph]
+        plan_free.sessions[graph] = type("Recorded", (), {
+            "run": lambda self, *args, graph=graph, session=session: ran.append(graph) or session.run(*args)})()
+    plan = np.stack([np.arange(1, 61) * 0.5, np.zeros(60)], axis=-1)[None].repeat(2, axis=0).astype(np.float32)
+    plan_free.forecast(feeds, 2)
+    plan_free.forecast(feeds, 2, plan)
+    assert ran == ["dream_no_plan", "dream"]
 
 
 def test_the_plan_free_dream_refuses_a_step_that_reads_the_flag_otherwise(export_artifacts, torch_model, tmp_path):
@@ -294,6 +334,31 @@ def test_runtime_refuses_a_hand_edited_manifest_naming_the_field(export_artifact
     with pytest.raises(ArtifactError) as refused:
         Runtime(copy)
     assert str(refused.value).startswith(f"{copy / 'manifest.json'}: {message}"), refused.value
+
+
+@pytest.mark.parametrize("key, edit", [
+    ("agent_types", lambda names: names[::-1]),
+    ("polyline_types", lambda names: names[:-1]),
+], ids=["agent types reordered", "a polyline type fewer"])
+def test_runtime_refuses_an_export_of_other_type_vocabularies(export_artifacts, tmp_path, key, edit):
+    """The graphs read agent and polyline types by index, and the service featurizes with this version's
+    vocabularies: a manifest of other vocabularies (another version's export) is refused, naming both, where its
+    types were served under this version's indices without a word."""
+    import shutil
+
+    from datamodules.vocabulary import agent_type_names, polyline_type_names
+
+    ours = {"agent_types": agent_type_names(), "polyline_types": polyline_type_names()}[key]
+    copy = tmp_path / "copy"
+    shutil.copytree(export_artifacts, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    assert manifest["inputs"][key] == ours
+    manifest["inputs"][key] = edit(ours)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ArtifactError) as refused:
+        Runtime(copy)
+    assert str(refused.value).startswith(
+        f"{copy / 'manifest.json'}: inputs.{key} {edit(ours)!r} is not this version's vocabulary {ours!r}")
 
 
 def test_runtime_refuses_settings_edited_apart_from_the_graphs(export_artifacts, tmp_path):

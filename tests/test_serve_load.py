@@ -778,6 +778,13 @@ def test_a_setting_of_the_wrong_kind_in_the_environment_is_named(monkeypatch, ca
      "body of the size limit must fit"),
     (["--port", "70000"], "--port is 70000; it must be 0 to 65535"),
     (["--keep-alive-s", "0"], "--keep-alive-s is 0.0; it must be a finite number above 0"),
+    # the rest of README's list: counts below 1, a negative thread count, a negative or non-finite time
+    (["--max-queue", "0"], "--max-queue is 0; it must be at least 1"),
+    (["--max-sessions", "0"], "--max-sessions is 0; it must be at least 1"),
+    (["--max-body-bytes", "0"], "--max-body-bytes is 0; it must be at least 1"),
+    (["--intra-op-threads", "-1"], "--intra-op-threads is -1; it must be at least 0"),
+    (["--drain-timeout-s", "-1"], "--drain-timeout-s is -1.0; it must be a finite number at least 0"),
+    (["--shutdown-delay-s", "inf"], "--shutdown-delay-s is inf; it must be a finite number at least 0"),
 ], ids=lambda v: v[0] if isinstance(v, list) else "")
 def test_a_setting_out_of_its_bounds_is_one_line_naming_the_flag(flags, line, tmp_path, capsys):
     """Once a traceback (a batch size or featurizing threads of 0: the server failed half-built), or a server that
@@ -914,10 +921,10 @@ def test_a_session_budget_under_one_window_is_refused_at_start_up(export_artifac
         main(["--artifacts", str(export_artifacts), "--max-agents", "10",
               "--max-session-bytes", "1000"])
     assert stopped.value.code == 2
-    window = 40 * 10 * (5 * 8 + 16)
+    window = 40 * 10 * (5 * 8 + 16 + 1)
     assert capsys.readouterr().err.splitlines()[-1] == (
         f"vrd serve: error: --max-session-bytes is 1000; it must be at least one session's window at its most "
-        f"(40 frames of max_agents 10, 56 bytes each: {window})")
+        f"(40 frames of max_agents 10, 57 bytes each: {window})")
 
 
 def test_a_non_finite_forecast_is_never_served(client, monkeypatch):
@@ -1197,3 +1204,125 @@ def test_a_real_uvicorn_serves_a_slow_upload_and_closes_a_stalled_one(export_art
     assert timed_out.startswith(b"HTTP/1.1 408"), timed_out[:300]
     assert b'"reason":"body_timeout"' in timed_out and b"connection: close" in timed_out.lower()
     assert 1.0 <= seconds < 5, seconds  # answered at the body timeout, and the connection closed after it
+
+
+def readme_serve_table() -> list[tuple[list[str], list[str], list[str]]]:
+    """README's ``vrd serve`` flag table: each row's flags, environment variables and defaults, in order."""
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    header = "| `vrd serve` flag | environment | default | |"
+    lines = readme[readme.index(header):].splitlines()[2:]
+    rows = []
+    for line in lines:
+        if not line.startswith("| `--"):
+            break
+        flags, environ, default = (cell.strip() for cell in line.split("|")[1:4])
+        names = [name.strip("`") for name in flags.split(", ")]
+        variables = [name.strip("`") for name in environ.split(", ")] if environ else []
+        rows.append((names, variables, [value.split(" (")[0] for value in default.split(", ")]))
+    return rows
+
+
+def served_options(monkeypatch, tmp_path, argv, environ=None, artifacts_flag=True) -> dict:
+    """What ``vrd serve ARGV`` starts with under ENVIRON alone (no other ``VRD_*``): its settings, its API key and
+    its shutdown delay, taken where the app and the server are built (nothing loads)."""
+    import os
+
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    given = {}
+
+    class App:
+        class state:
+            lifecycle = None
+
+    def build_app(artifacts, settings, api_key=None):
+        given.update(artifacts=artifacts, settings=settings, api_key=api_key)
+        return App()
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            given["shutdown_delay_s"] = shutdown_delay_s
+
+        def run(self):
+            pass
+
+    clean = {name: value for name, value in os.environ.items() if not name.startswith("VRD_")}
+    monkeypatch.setattr(os, "environ", {**clean, **(environ or {})})
+    monkeypatch.setattr(serve.app, "create_app", build_app)
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    main([*(["--artifacts", str(tmp_path)] if artifacts_flag else []), *argv])
+    return given
+
+
+def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch, tmp_path):
+    """README's ``vrd serve`` table, row by row: the default is what ``vrd serve`` starts with, and the flag and the
+    variable (where the row has one) each set the same option."""
+    key_file = tmp_path / "key"
+    key_file.write_text("secret\n")
+    defaults = served_options(monkeypatch, tmp_path, [])
+    rows = readme_serve_table()
+    assert len(rows) == 16
+    for flags, variables, documented in rows:
+        for position, flag in enumerate(flags):
+            name = flag[2:].replace("-", "_")
+            if name == "api_key_file":
+                assert documented[position] == "none" and not defaults["api_key"]
+                assert served_options(monkeypatch, tmp_path, [flag, str(key_file)])["api_key"] == "secret"
+                assert served_options(monkeypatch, tmp_path, [], {variables[position]: "secret"})["api_key"] == "secret"
+                continue
+
+            def option(given, name=name):
+                return given[name] if name == "shutdown_delay_s" else getattr(given["settings"], name)
+
+            default = option(defaults)
+            if documented[position] in ("off", "on"):
+                assert default is (documented[position] == "on"), flag
+                argv, word, expected = [flag], "on", True
+            else:
+                assert default == float(documented[position]), flag
+                raw = str(type(default)(default + 1))
+                argv, word, expected = [flag, raw], raw, default + 1
+            assert option(served_options(monkeypatch, tmp_path, argv)) == expected, flag
+            if variables:
+                assert option(served_options(monkeypatch, tmp_path, [], {variables[position]: word})) == expected, flag
+
+
+@pytest.mark.parametrize("flag, variable, documented", [
+    ("--max-agents", "VRD_MAX_AGENTS", 256),  # "More than 256 agents or 1024 map polylines gets a 422"
+    ("--max-polylines", "VRD_MAX_POLYLINES", 1024),
+    ("--max-body-bytes", "VRD_MAX_BODY_BYTES", 8 * 2**20),  # "A body over 8 MB gets a 413" (MiB: 8,388,608)
+    ("--intra-op-threads", "VRD_INTRA_OP_THREADS", 1),
+])
+def test_readme_limits_default_and_are_set_by_flag_or_variable(flag, variable, documented, monkeypatch, tmp_path):
+    """README's "Errors and limits": the limits' defaults, set with ``vrd serve --max-agents/...`` or ``VRD_*``."""
+    name = flag[2:].replace("-", "_")
+    assert getattr(served_options(monkeypatch, tmp_path, [])["settings"], name) == documented
+    assert getattr(served_options(monkeypatch, tmp_path, [flag, "7"])["settings"], name) == 7
+    assert getattr(served_options(monkeypatch, tmp_path, [], {variable: "7"})["settings"], name) == 7
+
+
+def test_the_artifacts_folder_can_come_from_vrd_artifacts(export_artifacts, monkeypatch, tmp_path, capsys):
+    """README's second way to serve, ``VRD_ARTIFACTS=artifacts/ uvicorn serve.app:create_app --factory``: the
+    factory, called with no argument, serves the folder the variable names; ``vrd serve`` takes it for a missing
+    ``--artifacts`` too. Without either, each says what to give."""
+    from serve.runtime import ArtifactError
+
+    monkeypatch.setenv("VRD_ARTIFACTS", str(export_artifacts))
+    with TestClient(create_app(settings=Settings(warmup=False, featurize_processes=0), api_key="")) as factory:
+        served = factory.get("/v1/model").json()["encoder_sha256"]
+    manifest = json.loads((export_artifacts / "manifest.json").read_text())
+    assert served == manifest["graphs"]["encoder"]["sha256"]
+    monkeypatch.delenv("VRD_ARTIFACTS")
+    with pytest.raises(ArtifactError, match="^no artifacts folder: pass artifacts_dir or set VRD_ARTIFACTS$"):
+        create_app(settings=Settings(warmup=False, featurize_processes=0), api_key="")
+    given = served_options(monkeypatch, tmp_path, [], {"VRD_ARTIFACTS": "from/the/variable"}, artifacts_flag=False)
+    assert given["artifacts"] == "from/the/variable"
+    with pytest.raises(SystemExit) as stopped:
+        served_options(monkeypatch, tmp_path, [], artifacts_flag=False)
+    assert stopped.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "vrd serve: error: --artifacts is required (or set VRD_ARTIFACTS)")
