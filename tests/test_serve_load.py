@@ -1245,7 +1245,7 @@ def served_options(monkeypatch, tmp_path, argv, environ=None, artifacts_flag=Tru
 
     class Server:
         def __init__(self, config, lifecycle, shutdown_delay_s):
-            given["shutdown_delay_s"] = shutdown_delay_s
+            given.update(shutdown_delay_s=shutdown_delay_s, keep_alive_s=config.timeout_keep_alive)
 
         def run(self):
             pass
@@ -1265,7 +1265,9 @@ def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch
     key_file.write_text("secret\n")
     defaults = served_options(monkeypatch, tmp_path, [])
     rows = readme_serve_table()
-    assert len(rows) == 16
+    assert len(rows) == 18
+    #: A value other than the default plus 1, where that is out of bounds (a body budget of 1 byte).
+    raised_to = {"max_body_bytes_in_flight": 2**30}
     for flags, variables, documented in rows:
         for position, flag in enumerate(flags):
             name = flag[2:].replace("-", "_")
@@ -1276,7 +1278,7 @@ def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch
                 continue
 
             def option(given, name=name):
-                return given[name] if name == "shutdown_delay_s" else getattr(given["settings"], name)
+                return given[name] if name in ("shutdown_delay_s", "keep_alive_s") else getattr(given["settings"], name)
 
             default = option(defaults)
             if documented[position] in ("off", "on"):
@@ -1284,8 +1286,9 @@ def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch
                 argv, word, expected = [flag], "on", True
             else:
                 assert default == float(documented[position]), flag
-                raw = str(type(default)(default + 1))
-                argv, word, expected = [flag, raw], raw, default + 1
+                other = raised_to.get(name, default + 1)
+                raw = str(type(default)(other))
+                argv, word, expected = [flag, raw], raw, other
             assert option(served_options(monkeypatch, tmp_path, argv)) == expected, flag
             if variables:
                 assert option(served_options(monkeypatch, tmp_path, [], {variables[position]: word})) == expected, flag
