@@ -417,13 +417,16 @@ class _JsonLineFormatter(logging.Formatter):
         return json.dumps({"ts": round(record.created, 3), "level": record.levelname, "message": message})
 
 
-def configure_logging(level: int = logging.INFO) -> None:
+def configure_logging(level: int | None = None) -> None:
+    """The service's JSON log lines on stderr, at ``level``; None keeps a level set before (``vrd serve
+    --log-level``, which :func:`create_app` once reset to INFO), else INFO."""
     if not any(getattr(h, "_vrd_serve", False) for h in log.handlers):
         handler = logging.StreamHandler(sys.stderr)
         handler.setFormatter(_JsonLineFormatter())
         handler._vrd_serve = True  # type: ignore[attr-defined]
         log.addHandler(handler)
-    log.setLevel(level)
+    if level is not None or log.level == logging.NOTSET:
+        log.setLevel(logging.INFO if level is None else level)
     log.propagate = False
 
 
@@ -514,16 +517,21 @@ class BodyReadFirstRoute(APIRoute):
 async def _read_form(request: Request) -> None:
     """Parse a form body (kept on the request, where FastAPI then finds it) with each field that is not a file held
     to :data:`MAX_FORM_FIELD_BYTES`; a 422 naming the field and the limit. Starlette's own part limit answered a
-    bare 400 "Part exceeded maximum size of 1024KB." naming no field; the body's limit bounds a part here."""
+    bare 400 "Part exceeded maximum size of 1024KB." naming no field; the body's limit bounds a part here. A field
+    given more than once is a 422 naming it: FastAPI took the last one, so of two maps one was silently dropped."""
     if not request.headers.get("content-type", "").lower().startswith(_FORM_TYPES):
         return
     form = await request.form(max_part_size=request.app.state.settings.max_body_bytes)
+    names = [name for name, _ in form.multi_items()]
     for name, value in form.multi_items():
         size = len(value.encode()) if isinstance(value, str) else 0  # a file's size is its route's to bound
         if size > MAX_FORM_FIELD_BYTES:
             await form.close()
             raise RequestError(("body", name), f"{size} bytes; a form field that is not a file is at most "
                                                f"{MAX_FORM_FIELD_BYTES} bytes")
+        if names.count(name) > 1:
+            await form.close()
+            raise RequestError(("body", name), f"given {names.count(name)} times; give each field once")
 
 
 def _error(loc: tuple, message: str, status: int = 422) -> JSONResponse:

@@ -473,7 +473,7 @@ def test_a_json_body_after_a_utf8_bom_is_read_on_every_json_route(export_artifac
 def test_the_av2_routes_json_text_after_a_utf8_bom_is_read_as_without_it(export_artifacts, tmp_path):
     """The AV2 route's map file and its ``ego_plan`` field are JSON text, read as a JSON body is: after one UTF-8
     byte-order mark, as without it (both were a 422 "Invalid JSON" while the JSON route accepted the mark); two marks
-    stay a 422 naming the part."""
+    stay a 422 naming the part. ``serve.client.av2_request`` reads such a map file too."""
     from datamodules import av2_extractor
     from datamodules.generate.av2_format import generate_av2_dataset
 
@@ -496,6 +496,12 @@ def test_the_av2_routes_json_text_after_a_utf8_bom_is_read_as_without_it(export_
         twice_plan = post(map_bytes, "\ufeff\ufeff" + plan)
     assert twice_map.status_code == 422 and twice_map.json()["detail"][0]["loc"] == ["body", "map"], twice_map.text
     assert twice_plan.status_code == 422 and twice_plan.json()["detail"][0]["loc"] == ["body", "ego_plan"]
+    # The client's body of the folder reads the map as the server does (it was json's "Unexpected UTF-8 BOM").
+    from serve.client import av2_request
+
+    plain_body = av2_request(parquet.parent)
+    map_json.write_bytes(bom + map_bytes)
+    assert av2_request(parquet.parent) == plain_body
 
 
 def test_a_map_that_cannot_be_featurized_blames_the_map_not_the_agents(export_artifacts, monkeypatch):
@@ -634,6 +640,18 @@ def test_an_av2_form_field_over_its_limit_is_a_422_naming_it(client):
     route = client.get("/openapi.json").json()["paths"]["/v1/forecast/av2"]["post"]
     assert f"at most {MAX_FORM_FIELD_BYTES} bytes (a 422 naming the field)" in " ".join(route["description"].split())
     assert "422" in route["responses"]
+
+
+def test_an_av2_form_field_given_twice_is_a_422_naming_it(client):
+    """Two ``map`` files (or two ``horizon_s`` fields) in one upload: FastAPI took the last and dropped the other
+    without a word; it is a 422 naming the field."""
+    twice_map = client.post("/v1/forecast/av2", files=[("scenario", b"x"), ("map", b"{}"), ("map", b"[]")])
+    twice_field = client.post("/v1/forecast/av2", files={"scenario": b"x", "map": b"{}"},
+                              data={"horizon_s": ["1.0", "2.0"]})
+    assert twice_map.status_code == 422 and twice_map.json()["detail"] == [
+        {"loc": ["body", "map"], "msg": "given 2 times; give each field once", "type": "value_error"}], twice_map.text
+    assert twice_field.status_code == 422 and twice_field.json()["detail"][0]["loc"] == ["body", "horizon_s"]
+    assert twice_field.json()["detail"][0]["msg"] == "given 2 times; give each field once"
 
 
 def test_av2_ego_plan_is_parsed_only_within_its_bound(client, real_av2_dir, monkeypatch):

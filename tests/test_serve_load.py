@@ -876,6 +876,38 @@ def test_the_keep_alive_timeout_reaches_uvicorn(monkeypatch, tmp_path):
     assert given == [75.0, 5.0]
 
 
+def test_the_log_level_reaches_the_services_log_lines(export_artifacts, monkeypatch, capsys):
+    """``--log-level warning`` quieted uvicorn only: create_app set the service's logger back to INFO, one line per
+    request. An unknown level was uvicorn's KeyError traceback once the model had loaded; now argparse's one line."""
+    import logging
+
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            self.app = config.app
+
+        def run(self):
+            self.app.state.batcher.close(5)  # served nothing
+
+    logger = logging.getLogger("serve")
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    monkeypatch.setenv("VRD_WARMUP", "off")
+    monkeypatch.setenv("VRD_FEATURIZE_PROCESSES", "0")
+    try:
+        main(["--artifacts", str(export_artifacts), "--log-level", "warning"])  # create_app runs: the real one
+        assert logger.level == logging.WARNING
+        main(["--artifacts", str(export_artifacts)])
+        assert logger.level == logging.INFO
+    finally:
+        logger.setLevel(logging.INFO)
+    with pytest.raises(SystemExit) as stopped:
+        main(["--artifacts", str(export_artifacts), "--log-level", "bogus"])
+    assert stopped.value.code == 2
+    assert "vrd serve: error: argument --log-level: invalid choice: 'bogus'" in capsys.readouterr().err.splitlines()[-1]
+
+
 def test_a_setting_out_of_its_bounds_in_the_environment_is_named():
     with pytest.raises(ValueError, match=r"^\$VRD_MAX_QUEUE is '0'; it must be at least 1$"):
         Settings.from_env({"VRD_MAX_QUEUE": "0"})
@@ -990,6 +1022,27 @@ def test_sigterm_drains_admitted_requests_and_exits_0(export_artifacts):
     assert "shutdown" in events and "stopped" in events
     stopped = next(json.loads(line) for line in stderr.splitlines() if '"stopped"' in line)
     assert stopped["drained"] is True
+
+
+def test_a_process_stopped_within_the_shutdown_delay_exits_at_once():
+    """SIGTERM's delay is a timer: once a thread the interpreter waited for, so a server stopped otherwise within the
+    delay (a SIGINT) left its process running out the rest of it (30 s here)."""
+    import os
+    import subprocess
+    import sys
+
+    from server_process import REPO
+
+    code = ("import signal, uvicorn\n"
+            "from serve.lifecycle import DrainingServer, Lifecycle\n"
+            "server = DrainingServer(uvicorn.Config(None), Lifecycle(), shutdown_delay_s=30)\n"
+            "server.handle_exit(signal.SIGTERM, None)\n"
+            "assert not server.should_exit  # still serving, with /readyz failing, for the delay\n")
+    started = time.monotonic()
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)},
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 0, result.stderr
+    assert time.monotonic() - started < 10  # the imports, not the 30 s delay
 
 
 def test_sigterm_does_not_wait_for_a_stalled_upload_and_logs_the_sessions_dropped(export_artifacts, monkeypatch):
@@ -1192,7 +1245,7 @@ def served_options(monkeypatch, tmp_path, argv, environ=None, artifacts_flag=Tru
 
     class Server:
         def __init__(self, config, lifecycle, shutdown_delay_s):
-            given["shutdown_delay_s"] = shutdown_delay_s
+            given.update(shutdown_delay_s=shutdown_delay_s, keep_alive_s=config.timeout_keep_alive)
 
         def run(self):
             pass
@@ -1212,7 +1265,9 @@ def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch
     key_file.write_text("secret\n")
     defaults = served_options(monkeypatch, tmp_path, [])
     rows = readme_serve_table()
-    assert len(rows) == 16
+    assert len(rows) == 18
+    #: A value other than the default plus 1, where that is out of bounds (a body budget of 1 byte).
+    raised_to = {"max_body_bytes_in_flight": 2**30}
     for flags, variables, documented in rows:
         for position, flag in enumerate(flags):
             name = flag[2:].replace("-", "_")
@@ -1223,7 +1278,7 @@ def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch
                 continue
 
             def option(given, name=name):
-                return given[name] if name == "shutdown_delay_s" else getattr(given["settings"], name)
+                return given[name] if name in ("shutdown_delay_s", "keep_alive_s") else getattr(given["settings"], name)
 
             default = option(defaults)
             if documented[position] in ("off", "on"):
@@ -1231,8 +1286,9 @@ def test_readme_serve_table_gives_each_flag_its_variable_and_default(monkeypatch
                 argv, word, expected = [flag], "on", True
             else:
                 assert default == float(documented[position]), flag
-                raw = str(type(default)(default + 1))
-                argv, word, expected = [flag, raw], raw, default + 1
+                other = raised_to.get(name, default + 1)
+                raw = str(type(default)(other))
+                argv, word, expected = [flag, raw], raw, other
             assert option(served_options(monkeypatch, tmp_path, argv)) == expected, flag
             if variables:
                 assert option(served_options(monkeypatch, tmp_path, [], {variables[position]: word})) == expected, flag
