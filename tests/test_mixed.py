@@ -164,3 +164,25 @@ def test_a_mixtures_dataset_names_the_flags_that_set_it_within_the_mixture(tmp_p
         "--data.datasets.ind.init_args.val_split and --data.datasets.ind.init_args.test_split are 'val'")
     # On its own, a DataModule's flags are the LightningCLI's --data.* ones.
     assert Av2DataModule(str(tmp_path / "av2")).split_settings("val") == "--data.val_split and --data.test_split are 'val'"
+
+
+def test_an_input_setting_changed_in_a_mixtures_dataset_is_warned_about():
+    """`vrd validate --ckpt_path MIXED --data.datasets.ind.init_args.map_radius_m 50` scored the weights on other
+    inputs than they were trained on without a word (the mixture has no map_radius_m of its own to compare)."""
+    from vrd_lightning.checkpoint_config import warn_on_changed_inputs
+
+    def mixture(radius_ind: float, workers: int | None = None) -> dict:
+        return {"batch_size": 4, "datasets": {
+            "av2": {"class_path": "A", "init_args": {"data_root": "a", "map_radius_m": 150.0}},
+            "ind": {"class_path": "I", "init_args": {"data_root": "i", "map_radius_m": radius_ind,
+                                                     "num_workers": workers}}}}
+
+    sections = {"data": {"class_path": "datamodules.mixed.MixedDataModule", "init_args": mixture(150.0)}}
+    with pytest.warns(UserWarning, match=r"^data\.datasets\.ind\.map_radius_m is 50\.0 here but 150\.0 in the "
+                                         r"checkpoint: the model was trained on other inputs than it will see now$"):
+        assert warn_on_changed_inputs(sections, {}, mixture(50.0)) == ["data.datasets.ind.map_radius_m"]
+    # Resuming with the command line's settings: each dataset's differences are named, its worker counts are not.
+    with pytest.warns(UserWarning, match=r"data\.datasets\.ind\.map_radius_m is 50\.0 here but 150\.0 in the "
+                                         r"checkpoint; give"):
+        assert warn_on_changed_inputs(sections, {}, mixture(50.0, workers=3), resumed="last.ckpt") == [
+            "data.datasets.ind.map_radius_m"]

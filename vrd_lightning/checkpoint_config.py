@@ -400,14 +400,17 @@ def warn_on_changed_inputs(sections: dict, model_init: dict, data_init: dict,
     changed = {}
     for key, final in (("data", data_init), ("model", model_init)):
         saved = sections.get(key, {}).get("init_args", {})
-        if resumed is None:
-            names = MODEL_INPUT_DATA_SETTINGS if key == "data" else MODEL_INPUT_MODEL_SETTINGS
-        else:
-            names = [name for name in saved if not (key == "data" and name in WORKER_DATA_SETTINGS)]
-        for name in names:
-            # The saved settings went through JSON (tuples are lists): the command line's are compared the same way.
-            if name in saved and name in final and json.loads(json.dumps(final[name], default=list)) != saved[name]:
-                changed[f"{key}.{name}"] = (final[name], saved[name])
+        for prefix, saved_part, final_part in _setting_groups(key, saved, final):
+            if resumed is None:
+                names = MODEL_INPUT_DATA_SETTINGS if key == "data" else MODEL_INPUT_MODEL_SETTINGS
+            else:
+                names = [name for name in saved_part if not (key == "data" and name in WORKER_DATA_SETTINGS)]
+            for name in names:
+                # The saved settings went through JSON (tuples are lists): the command line's are compared the same
+                # way.
+                if (name in saved_part and name in final_part
+                        and json.loads(json.dumps(final_part[name], default=list)) != saved_part[name]):
+                    changed[f"{prefix}{name}"] = (final_part[name], saved_part[name])
     if resumed is None:
         for name, (here, there) in changed.items():
             warnings.warn(
@@ -427,6 +430,22 @@ def warn_on_changed_inputs(sections: dict, model_init: dict, data_init: dict,
             stacklevel=2,
         )
     return list(changed)
+
+
+def _setting_groups(key: str, saved: dict, final: dict) -> list[tuple[str, dict, dict]]:
+    """``(name prefix, saved settings, final settings)`` of a section: the section itself, and for a mixture's
+    DataModule each of its datasets (``data.datasets.ind.``), whose settings are what its model sees; the mixture's
+    own ``datasets`` entry is compared through them, not as one value."""
+    saved_children, final_children = saved.get("datasets"), final.get("datasets")
+    if key != "data" or not isinstance(saved_children, dict) or not isinstance(final_children, dict):
+        return [(f"{key}.", saved, final)]
+    groups = [(f"{key}.", {k: v for k, v in saved.items() if k != "datasets"}, final)]
+    for name in saved_children.keys() & final_children.keys():
+        saved_child, final_child = saved_children[name], final_children[name]
+        if isinstance(saved_child, dict) and isinstance(final_child, dict):
+            groups.append((f"{key}.datasets.{name}.", saved_child.get("init_args") or {},
+                           final_child.get("init_args") or {}))  # fmt: skip
+    return groups[:1] + sorted(groups[1:], key=lambda group: group[0])
 
 
 def warn_if_untrained(subcommand: str, ckpt_path: str | None, model) -> bool:
