@@ -274,6 +274,10 @@ class SceneDataModule(pl.LightningDataModule):
             f"{with_article(type(self).__name__)} dataset?)",
         )
 
+    def setting_flag(self, name: str) -> str:
+        """The flag that sets ``name`` (``"--data.horizon_s"``), for messages; a mixture names its datasets' flags."""
+        return f"{self.data_flag_prefix}{name}"
+
     def split_settings(self, split: str) -> str:
         """The settings that name ``split``, for messages: ``"--data.test_split is 'val'"`` (``"--split is 'val'"``
         where a command names the split with one flag of its own, :attr:`split_flag`)."""

@@ -120,6 +120,12 @@ class MixedDataModule(SceneDataModule):
         rule follows each dataset's map format (AV2's lanes, the drone datasets' lanelets) and a server applies one."""
         return self.children[max(self.weights, key=self.weights.get)]
 
+    def setting_flag(self, name: str) -> str:
+        """The flags that set ``name`` in every dataset (``"--data.datasets.av2.init_args.horizon_s and
+        --data.datasets.ind.init_args.horizon_s"``): a setting the datasets share, such as the horizon, is not the
+        mixture's own."""
+        return " and ".join(child.setting_flag(name) for child in self.children.values())
+
     @property
     def eval_dataset_names(self) -> list[str]:
         """The dataset of each validation/test dataloader, in order (read by the model to prefix its metrics)."""

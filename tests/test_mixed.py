@@ -186,3 +186,28 @@ def test_an_input_setting_changed_in_a_mixtures_dataset_is_warned_about():
                                          r"checkpoint; give"):
         assert warn_on_changed_inputs(sections, {}, mixture(50.0, workers=3), resumed="last.ckpt") == [
             "data.datasets.ind.map_radius_m"]
+
+
+def test_a_mixtures_horizon_errors_name_its_datasets_flags(tmp_path):
+    """`vrd fit --config configs/mixed.yaml --model.horizon_s 3` said to set --data.horizon_s, which a mixture
+    does not have (jsonargparse refuses it); the messages name each dataset's horizon flag."""
+    from types import SimpleNamespace
+
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.errors import SettingsError
+    from datamodules.ind_datamodule import InDDataModule
+    from vrd_lightning.forecasting import check_model_fits_data
+    from vrd_lightning.submission import check_submission_horizon
+
+    mixed = MixedDataModule({"av2": Av2DataModule(str(tmp_path), horizon_s=3.0),
+                             "ind": InDDataModule(str(tmp_path), horizon_s=3.0)})
+    flags = "--data.datasets.av2.init_args.horizon_s and --data.datasets.ind.init_args.horizon_s"
+    with pytest.raises(SettingsError) as error:
+        check_model_fits_data(SimpleNamespace(horizon_s=6.0), mixed, "fit")
+    assert str(error.value) == f"--model.horizon_s is 6 but {flags} is 3: `vrd fit` needs them equal"
+    with pytest.raises(SettingsError) as error:
+        check_submission_horizon(mixed)
+    assert str(error.value) == (f"{flags} is 3, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts "
+                                f"(60 steps): set {flags} 6.0")
+    with pytest.raises(SettingsError, match=r"^--model\.horizon_s is 6 but --data\.horizon_s is 3"):  # one: its own
+        check_model_fits_data(SimpleNamespace(horizon_s=6.0), Av2DataModule(str(tmp_path), horizon_s=3.0), "fit")

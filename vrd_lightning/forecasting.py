@@ -56,15 +56,23 @@ def check_model_fits_data(model, datamodule, subcommand: str) -> None:
     if model_s is None or data_s is None:
         return  # a model that forecasts any horizon (constant velocity), or a DataModule of its own kind
     model_steps, data_steps = round(model_s * 10), round(data_s * 10)
+    data_flag = horizon_flag(datamodule)
     if subcommand == "fit" and model_steps != data_steps:
         raise SettingsError(
-            f"--model.horizon_s is {model_s:g} but --data.horizon_s is {data_s:g}: `vrd fit` needs them equal"
+            f"--model.horizon_s is {model_s:g} but {data_flag} is {data_s:g}: `vrd fit` needs them equal"
         )
     if data_steps > model_steps:
         raise SettingsError(
-            f"--data.horizon_s is {data_s:g} but the model (--model.horizon_s) forecasts {model_s:g} s: the data's "
+            f"{data_flag} is {data_s:g} but the model (--model.horizon_s) forecasts {model_s:g} s: the data's "
             f"horizon must be at most the model's"
         )
+
+
+def horizon_flag(datamodule) -> str:
+    """The flag(s) that set ``datamodule``'s horizon, for messages: ``--data.horizon_s``, or a mixture's datasets'
+    (:meth:`~datamodules.base.SceneDataModule.setting_flag`)."""
+    setting_flag = getattr(datamodule, "setting_flag", None)
+    return setting_flag("horizon_s") if setting_flag is not None else "--data.horizon_s"
 
 
 def check_predict_num_worlds(model, num_worlds: int) -> None:

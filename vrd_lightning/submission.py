@@ -21,12 +21,14 @@ def check_submission_horizon(datamodule) -> None:
         Naming ``--data.horizon_s`` and its value.
     """
     from datamodules.errors import SettingsError
+    from vrd_lightning.forecasting import horizon_flag
 
     horizon_s = getattr(datamodule, "horizon_s", None)
     if horizon_s is not None and round(horizon_s * 10) != AV2_PREDICTION_STEPS:
+        flag = horizon_flag(datamodule)
         raise SettingsError(
-            f"--data.horizon_s is {horizon_s:g}, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts "
-            f"({AV2_PREDICTION_STEPS} steps): set --data.horizon_s 6.0"
+            f"{flag} is {horizon_s:g}, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts "
+            f"({AV2_PREDICTION_STEPS} steps): set {flag} 6.0"
         )
 
 
