@@ -141,6 +141,19 @@ def test_export_refuses_validation_scenarios_below_one(export_checkpoint, tmp_pa
     assert not (tmp_path / "out").exists()
 
 
+def test_export_refuses_validation_scenarios_of_an_fp32_export(export_checkpoint, tmp_path, capsys):
+    """`vrd export --validation_scenarios 100` (fp32, the default precision) ignored the count without a word, as if
+    the export had been validated; it is a usage error naming both options, before any work."""
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(tmp_path / "out"), "--no-check",
+                     "--validation_scenarios", "100"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "vrd export: error: --validation_scenarios measures a reduced precision; --precision fp32 is not measured "
+        "(give --precision int8)")
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys):
     path = tmp_path / "cv.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)

@@ -582,10 +582,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument(
         # At least 1: 0 was read as "not given" (the default's 48 scenarios), a negative count failed deep inside.
-        "--validation_scenarios", "--validation-scenarios", type=positive(int), default=VALIDATION_SCENARIOS,
-        help="generated scenarios a reduced precision is measured on",
+        "--validation_scenarios", "--validation-scenarios", type=positive(int), default=None,
+        help=f"generated scenarios a reduced precision is measured on (default {VALIDATION_SCENARIOS})",
     )
     opts = parser.parse_args(argv)
+    if opts.validation_scenarios is not None and opts.precision == Precision.FP32.value:
+        # fp32 is not measured: the count would be ignored without a word, as if an fp32 export had been validated.
+        parser.error(f"--validation_scenarios measures a reduced precision; --precision {opts.precision} is not "
+                     f"measured (give --precision int8)")
     from vrd_lightning.checkpoint_config import CheckpointError, load_datamodule
 
     try:
@@ -605,7 +609,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         manifest = export_model(
             model, opts.out_dir, inputs, check=not opts.no_check, precision=opts.precision,
-            validation_scenarios=opts.validation_scenarios, datamodule=datamodule,
+            validation_scenarios=opts.validation_scenarios or VALIDATION_SCENARIOS, datamodule=datamodule,
         )
     except (PrecisionRejected, ExportBusy) as error:
         parser.exit(2, f"vrd export: {error}\n")
