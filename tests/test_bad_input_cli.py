@@ -315,6 +315,19 @@ def test_a_ddp_predict_with_a_failed_rank_leaves_no_part_and_keeps_the_previous_
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.parquet"] and out.read_bytes() == b"previous"
 
 
+def test_a_ddp_rank_failing_otherwise_still_joins_the_decision(monkeypatch, tmp_path):
+    """A rank whose part fails with something else than a refused forecast (a KeyError from a malformed output) must
+    still take part in the collective, or every other rank waits on it until the process group times out; it raises
+    its own error, the others that it failed."""
+    out = tmp_path / "out.parquet"
+    broken = _scene_output("s1")
+    del broken["track_ids"]
+    raised = _ddp_predict(monkeypatch, out, [[_scene_output("s0")], [broken]])
+    assert isinstance(raised[1], KeyError) and raised[1].args == ("track_ids",)
+    assert "another process of this predict could not build its part" in str(raised[0])
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_predict_of_non_finite_forecasts_is_one_line_keeping_the_previous_submission(export_checkpoint,
                                                                                        generated_av2_root, tmp_path,
                                                                                        capsys):

@@ -123,6 +123,11 @@ class SubmissionWriter(BasePredictionWriter):
             submission, error = build_submission(predictions), None
         except ValueError as problem:  # forecasts no submission may hold: one line naming the option, not a traceback
             submission, error = None, SettingsError(f"--predictions_out {path}: {problem}")
+        except Exception as problem:
+            if trainer.world_size == 1:
+                raise
+            # Raised once this rank has joined the decision: raised now, it would leave the others waiting on it.
+            submission, error = None, problem
         if trainer.world_size > 1:
             submission = gathered_submission(trainer, submission, error, path)
             if submission is None:
