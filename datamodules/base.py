@@ -314,12 +314,14 @@ class SceneDataModule(pl.LightningDataModule):
             self.dataset(self.splits["fit"])
             self.dataset(self.splits["validate"], evaluation=True)
         elif stage in ("validate", "test"):
+            command = getattr(stage, "value", stage)  # Lightning passes a TrainerFn, whose str() is its enum name
             split = self.splits[stage]
             dataset = self.dataset(split, evaluation=True)
             if len(dataset) and not SceneArrays.load(dataset.files[0]).has_future:
-                raise ValueError(
-                    f"split {split!r} has no ground-truth future, so it cannot be scored by `{stage}`; "
-                    f"choose a split with ground truth (e.g. {self.data_flag_prefix}test_split val) or use `vrd predict`"
+                setting = self.setting_flag("val_split" if command == "validate" else "test_split")
+                raise SettingsError(
+                    f"{self.split_settings(split)}, a split without ground-truth futures, so `vrd {command}` cannot "
+                    f"score it: choose a split with ground truth (e.g. {setting} val) or use `vrd predict`"
                 )
         elif stage == "predict":
             self.dataset(self.splits["predict"])

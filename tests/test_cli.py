@@ -80,8 +80,12 @@ def test_test_refuses_a_split_without_ground_truth(generated_av2_root, tmp_path)
         "--data.data_root", str(generated_av2_root), "--data.test_split", "test", "--data.num_workers", "0",
         "--data.cache_dir", str(tmp_path / "cache"),
     )
-    assert result.returncode != 0
-    assert "has no ground-truth future" in result.stderr
+    # One line naming the settings and the command (it was a ValueError traceback saying `TrainerFn.TESTING`).
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert result.stderr.strip().splitlines()[-1] == (
+        "vrd test: error: --data.test_split and --data.predict_split are 'test', a split without ground-truth "
+        "futures, so `vrd test` cannot score it: choose a split with ground truth (e.g. --data.test_split val) or use "
+        "`vrd predict`")
 
 
 @pytest.mark.parametrize("dataset", ["av2", "ind"])
