@@ -17,7 +17,7 @@ from torch.utils.data import DataLoader, Dataset, RandomSampler, Sampler
 
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, SceneCache, Source
-from datamodules.errors import NoSourcesError, SettingsError
+from datamodules.errors import DataError, NoSourcesError, SettingsError
 from datamodules.scene import MAP_RULE_EUCLIDEAN, SceneArrays, limit_agents
 
 log = logging.getLogger(__name__)
@@ -293,9 +293,11 @@ class SceneDataModule(pl.LightningDataModule):
         if key not in self.datasets:
             files = self.scene_files(split)
             if not files:
-                raise ValueError(
-                    f"split {split!r} under {self.data_root} yields no scenes with these settings "
-                    f"(skipped as bad: {self.num_skipped.get(split, 0)})"
+                # A DataError (one line from the command, not a traceback): a window longer than the recordings, say.
+                raise DataError(
+                    self.data_root,
+                    f"split {split!r} yields no scenes with these settings ({self.split_settings(split)}; skipped as "
+                    f"bad: {self.num_skipped.get(split, 0)})",
                 )
             if key[1]:
                 files = eval_subset(files, self.limit_eval_scenarios)

@@ -1465,3 +1465,17 @@ def test_a_ddp_predict_of_fewer_scenes_than_processes_is_one_line(tmp_path):
                                 "(--trainer.devices)")
     datamodule.dataset = lambda split, evaluation=False: ["one scene", "another"]
     assert len(datamodule.predict_dataloader().sampler) == 1  # each process its own scene
+
+
+def test_a_split_that_yields_no_scenes_is_a_data_error_naming_the_folder_and_split(tmp_path):
+    """Sources that yield no scene with the settings (windows longer than the recordings) raised a bare ValueError:
+    a traceback from every command. It is a DataError (one line, exit 2) naming the folder and the split settings."""
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.errors import DataError
+
+    datamodule = Av2DataModule(str(tmp_path))
+    datamodule.scene_files = lambda split: []
+    with pytest.raises(DataError) as error:
+        datamodule.dataset("val")
+    assert str(error.value) == (f"{tmp_path}: split 'val' yields no scenes with these settings (--data.val_split and "
+                                f"--data.test_split are 'val'; skipped as bad: 0)")
