@@ -28,7 +28,7 @@ from datamodules.av2_extractor import (
 )
 from datamodules.batch import SceneBatch
 from datamodules.cache import Source
-from datamodules.errors import DataError
+from datamodules.errors import DataError, SettingsError
 from datamodules.scene import SceneArrays, states_to_dataset_frame, to_dataset_frame
 from datamodules.vocabulary import AgentType, PolylineType
 
@@ -613,7 +613,8 @@ def test_datamodule_end_to_end(tmp_path: Path, scenario_dir: Path, raw: pd.DataF
     assert next(iter(dm.test_dataloader())).has_future.all()
 
     no_future = Av2DataModule(str(root), preprocess_workers=1, test_split="test")
-    with pytest.raises(ValueError, match="no ground-truth future"):
+    with pytest.raises(SettingsError, match=r"^--data\.test_split and --data\.predict_split are 'test', a split "
+                                            r"without ground-truth futures, so `vrd test` cannot score it"):
         no_future.setup("test")
     no_future.setup("predict")
     batch = next(iter(no_future.predict_dataloader()))
