@@ -399,6 +399,20 @@ def test_plot_of_a_mixture_names_its_datasets_and_plots_flags(datamodule_checkpo
     assert not (tmp_path / "plots").exists()
 
 
+def test_plot_refuses_a_dataset_its_checkpoint_would_ignore(export_checkpoint, tmp_path, capsys):
+    """`vrd plot --dataset ind` of a checkpoint trained with one (AV2) DataModule read --data_root as AV2 anyway,
+    the flag ignored without a word; it is refused, naming the checkpoint's DataModule."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(tmp_path), "--dataset", "ind",
+                  "--out_dir", str(tmp_path / "plots")])  # fmt: skip
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd plot: error: --dataset is 'ind', but {export_checkpoint} was trained with one DataModule "
+        f"(datamodules.av2_datamodule.Av2DataModule), which reads --data_root: --dataset chooses a mixture's "
+        f"dataset, or the format of a checkpoint without DataModule settings")
+    assert not (tmp_path / "plots").exists()
+
+
 @pytest.mark.parametrize("case", CASES)
 def test_plot_names_the_bad_checkpoint(case, bad_checkpoints, tmp_path, capsys):
     path, words = bad_checkpoints[case]

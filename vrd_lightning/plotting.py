@@ -162,7 +162,8 @@ def plot_datamodule(ckpt_path: str, dataset: str | None, data_root: str, horizon
     Raises
     ------
     SettingsError
-        Naming ``--dataset`` and the names it may take: missing for a mixture of several datasets, or not one of them.
+        Naming ``--dataset`` and the names it may take: missing for a mixture of several datasets, or not one of them;
+        given for a checkpoint of one DataModule, which it would not choose.
     """
     from lightning.pytorch.cli import instantiate_module
     import lightning.pytorch as pl
@@ -180,6 +181,12 @@ def plot_datamodule(ckpt_path: str, dataset: str | None, data_root: str, horizon
                                                            "data_root": data_root, "horizon_s": horizon_s})
     names = mixture_datasets(sections)
     if not names:
+        if dataset is not None:  # it would be ignored: the checkpoint's own DataModule reads --data_root
+            raise SettingsError(
+                f"--dataset is {dataset!r}, but {ckpt_path} was trained with one DataModule "
+                f"({sections['data']['class_path']}), which reads --data_root: --dataset chooses a mixture's dataset, "
+                f"or the format of a checkpoint without DataModule settings"
+            )
         return load_datamodule(ckpt_path, data_root=data_root, horizon_s=horizon_s)
     if dataset is None and len(names) == 1:
         dataset = names[0]
