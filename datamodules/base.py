@@ -17,7 +17,7 @@ from torch.utils.data import DataLoader, Dataset, RandomSampler, Sampler
 
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, SceneCache, Source
-from datamodules.errors import NoSourcesError, SettingsError
+from datamodules.errors import DataError, NoSourcesError, SettingsError
 from datamodules.scene import MAP_RULE_EUCLIDEAN, SceneArrays, limit_agents
 
 log = logging.getLogger(__name__)
@@ -274,6 +274,10 @@ class SceneDataModule(pl.LightningDataModule):
             f"{with_article(type(self).__name__)} dataset?)",
         )
 
+    def setting_flag(self, name: str) -> str:
+        """The flag that sets ``name`` (``"--data.horizon_s"``), for messages; a mixture names its datasets' flags."""
+        return f"{self.data_flag_prefix}{name}"
+
     def split_settings(self, split: str) -> str:
         """The settings that name ``split``, for messages: ``"--data.test_split is 'val'"`` (``"--split is 'val'"``
         where a command names the split with one flag of its own, :attr:`split_flag`)."""
@@ -289,9 +293,11 @@ class SceneDataModule(pl.LightningDataModule):
         if key not in self.datasets:
             files = self.scene_files(split)
             if not files:
-                raise ValueError(
-                    f"split {split!r} under {self.data_root} yields no scenes with these settings "
-                    f"(skipped as bad: {self.num_skipped.get(split, 0)})"
+                # A DataError (one line from the command, not a traceback): a window longer than the recordings, say.
+                raise DataError(
+                    self.data_root,
+                    f"split {split!r} yields no scenes with these settings ({self.split_settings(split)}; skipped as "
+                    f"bad: {self.num_skipped.get(split, 0)})",
                 )
             if key[1]:
                 files = eval_subset(files, self.limit_eval_scenarios)
@@ -310,12 +316,14 @@ class SceneDataModule(pl.LightningDataModule):
             self.dataset(self.splits["fit"])
             self.dataset(self.splits["validate"], evaluation=True)
         elif stage in ("validate", "test"):
+            command = getattr(stage, "value", stage)  # Lightning passes a TrainerFn, whose str() is its enum name
             split = self.splits[stage]
             dataset = self.dataset(split, evaluation=True)
             if len(dataset) and not SceneArrays.load(dataset.files[0]).has_future:
-                raise ValueError(
-                    f"split {split!r} has no ground-truth future, so it cannot be scored by `{stage}`; "
-                    f"choose a split with ground truth (e.g. {self.data_flag_prefix}test_split val) or use `vrd predict`"
+                setting = self.setting_flag("val_split" if command == "validate" else "test_split")
+                raise SettingsError(
+                    f"{self.split_settings(split)}, a split without ground-truth futures, so `vrd {command}` cannot "
+                    f"score it: choose a split with ground truth (e.g. {setting} val) or use `vrd predict`"
                 )
         elif stage == "predict":
             self.dataset(self.splits["predict"])

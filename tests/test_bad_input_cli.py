@@ -141,6 +141,19 @@ def test_export_refuses_validation_scenarios_below_one(export_checkpoint, tmp_pa
     assert not (tmp_path / "out").exists()
 
 
+def test_export_refuses_validation_scenarios_of_an_fp32_export(export_checkpoint, tmp_path, capsys):
+    """`vrd export --validation_scenarios 100` (fp32, the default precision) ignored the count without a word, as if
+    the export had been validated; it is a usage error naming both options, before any work."""
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(tmp_path / "out"), "--no-check",
+                     "--validation_scenarios", "100"])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "vrd export: error: --validation_scenarios measures a reduced precision; --precision fp32 is not measured "
+        "(give --precision int8)")
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_checkpoint_without_datamodule_settings_asks_for_data(tmp_path, capsys):
     path = tmp_path / "cv.ckpt"
     torch.save({"state_dict": {}, "hyper_parameters": {"_class_path": "vrd_lightning.forecasting.ConstantVelocity"}}, path)
@@ -302,6 +315,19 @@ def test_a_ddp_predict_with_a_failed_rank_leaves_no_part_and_keeps_the_previous_
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.parquet"] and out.read_bytes() == b"previous"
 
 
+def test_a_ddp_rank_failing_otherwise_still_joins_the_decision(monkeypatch, tmp_path):
+    """A rank whose part fails with something else than a refused forecast (a KeyError from a malformed output) must
+    still take part in the collective, or every other rank waits on it until the process group times out; it raises
+    its own error, the others that it failed."""
+    out = tmp_path / "out.parquet"
+    broken = _scene_output("s1")
+    del broken["track_ids"]
+    raised = _ddp_predict(monkeypatch, out, [[_scene_output("s0")], [broken]])
+    assert isinstance(raised[1], KeyError) and raised[1].args == ("track_ids",)
+    assert "another process of this predict could not build its part" in str(raised[0])
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_a_predict_of_non_finite_forecasts_is_one_line_keeping_the_previous_submission(export_checkpoint,
                                                                                        generated_av2_root, tmp_path,
                                                                                        capsys):
@@ -370,6 +396,20 @@ def test_plot_of_a_mixture_names_its_datasets_and_plots_flags(datamodule_checkpo
             vrd_main([*plot, *flags])
         assert exit_info.value.code == 2
         assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd plot: error: {message}"
+    assert not (tmp_path / "plots").exists()
+
+
+def test_plot_refuses_a_dataset_its_checkpoint_would_ignore(export_checkpoint, tmp_path, capsys):
+    """`vrd plot --dataset ind` of a checkpoint trained with one (AV2) DataModule read --data_root as AV2 anyway,
+    the flag ignored without a word; it is refused, naming the checkpoint's DataModule."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(tmp_path), "--dataset", "ind",
+                  "--out_dir", str(tmp_path / "plots")])  # fmt: skip
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        f"vrd plot: error: --dataset is 'ind', but {export_checkpoint} was trained with one DataModule "
+        f"(datamodules.av2_datamodule.Av2DataModule), which reads --data_root: --dataset chooses a mixture's "
+        f"dataset, or the format of a checkpoint without DataModule settings")
     assert not (tmp_path / "plots").exists()
 
 
@@ -1478,3 +1518,17 @@ def test_export_defaults_to_fp32_and_measures_a_reduced_precision_on_48_scenario
     export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", out, "--precision", "int8"])
     assert [(o["precision"], o["validation_scenarios"], o["check"]) for o in given] == [("fp32", 48, True),
                                                                                         ("int8", 48, True)]
+
+
+def test_a_split_that_yields_no_scenes_is_a_data_error_naming_the_folder_and_split(tmp_path):
+    """Sources that yield no scene with the settings (windows longer than the recordings) raised a bare ValueError:
+    a traceback from every command. It is a DataError (one line, exit 2) naming the folder and the split settings."""
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.errors import DataError
+
+    datamodule = Av2DataModule(str(tmp_path))
+    datamodule.scene_files = lambda split: []
+    with pytest.raises(DataError) as error:
+        datamodule.dataset("val")
+    assert str(error.value) == (f"{tmp_path}: split 'val' yields no scenes with these settings (--data.val_split and "
+                                f"--data.test_split are 'val'; skipped as bad: 0)")

@@ -21,12 +21,14 @@ def check_submission_horizon(datamodule) -> None:
         Naming ``--data.horizon_s`` and its value.
     """
     from datamodules.errors import SettingsError
+    from vrd_lightning.forecasting import horizon_flag
 
     horizon_s = getattr(datamodule, "horizon_s", None)
     if horizon_s is not None and round(horizon_s * 10) != AV2_PREDICTION_STEPS:
+        flag = horizon_flag(datamodule)
         raise SettingsError(
-            f"--data.horizon_s is {horizon_s:g}, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts "
-            f"({AV2_PREDICTION_STEPS} steps): set --data.horizon_s 6.0"
+            f"{flag} is {horizon_s:g}, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts "
+            f"({AV2_PREDICTION_STEPS} steps): set {flag} 6.0"
         )
 
 
@@ -121,6 +123,11 @@ class SubmissionWriter(BasePredictionWriter):
             submission, error = build_submission(predictions), None
         except ValueError as problem:  # forecasts no submission may hold: one line naming the option, not a traceback
             submission, error = None, SettingsError(f"--predictions_out {path}: {problem}")
+        except Exception as problem:
+            if trainer.world_size == 1:
+                raise
+            # Raised once this rank has joined the decision: raised now, it would leave the others waiting on it.
+            submission, error = None, problem
         if trainer.world_size > 1:
             submission = gathered_submission(trainer, submission, error, path)
             if submission is None:
