@@ -96,7 +96,7 @@ def assert_same_forecast(route: str, got, want) -> None:
     (got_tracks, got_p), (want_tracks, want_p) = got, want
     assert sorted(got_tracks) == sorted(want_tracks), route
     for track, expected in want_tracks.items():
-        assert got_tracks[track].shape == expected.shape == (NUM_WORLDS, HORIZON_STEPS, 2), (route, track)
+        assert got_tracks[track].shape == expected.shape == (len(want_p), HORIZON_STEPS, 2), (route, track)
         error = np.abs(got_tracks[track] - expected).max()
         assert error <= TOLERANCE_M, f"{route} {track}: {error:.2e} m from the reference"
     np.testing.assert_allclose(got_p, want_p, atol=1e-4, err_msg=route)
@@ -109,7 +109,8 @@ def av2_files(folder) -> dict:
 
 def replay_session(client, folder, body: dict, **last_frame) -> object:
     """A session on the scenario's AV2 map fed its 50 observed frames (an agent without a row at a step is left out
-    of that frame); the answer to the last one, which carries ``last_frame``'s options."""
+    of that frame), each asking for ``body``'s worlds; the answer to the last one, which carries ``last_frame``'s
+    options."""
     created = client.post("/v1/sessions", json={"av2_map": json.loads((folder / f"log_map_archive_{folder.name}.json").read_text())})
     assert created.status_code == 201, created.text
     session = created.json()["session_id"]
@@ -118,7 +119,7 @@ def replay_session(client, folder, body: dict, **last_frame) -> object:
         agents = [{"id": a["id"], "type": a["type"], "is_ego": a["is_ego"], "state": a["history"][k]}
                   for a in body["agents"] if a["history"][k] is not None]
         options = last_frame if k == steps - 1 else {}
-        answer = client.post(f"/v1/sessions/{session}/observe", json={"agents": agents, "num_worlds": NUM_WORLDS,
+        answer = client.post(f"/v1/sessions/{session}/observe", json={"agents": agents, "num_worlds": body["num_worlds"],
                                                                       "horizon_s": 3.0, **options})
         assert answer.status_code == 200, answer.text[:1000]
     client.delete(f"/v1/sessions/{session}")
@@ -147,18 +148,19 @@ def test_every_route_follows_an_ego_plan_as_the_model_does(client, scenario):
     from vrd_lightning.model.world_model import scene_inputs
 
     folder, batch, model, _ = scenario
+    PLAN_WORLDS = 2  # noqa: N806  (fewer than the other tests: the torch reference dreams each world in turn)
     ego_now = batch.agent_history[0, batch.ego_index[0], -1, :2]
     plan_scene = torch.stack([ego_now[0] + 0.5 * torch.arange(1, 21), ego_now[1] + 0.02 * torch.arange(1, 21)], -1)
     plan_city = batch.to_dataset_frame(plan_scene[None, None])[0, 0].numpy()
     with torch.no_grad():
-        trajectories, probabilities = model.forecast(scene_inputs(batch), NUM_WORLDS, plan_scene[None])
+        trajectories, probabilities = model.forecast(scene_inputs(batch), PLAN_WORLDS, plan_scene[None])
     expected = batch.to_dataset_frame(trajectories)[0].numpy()
     present = batch.agent_history_mask[0, :, -1].numpy()
     want = ({t: expected[:, i] for i, t in enumerate(batch.track_ids[0]) if present[i]}, probabilities[0].numpy())
-    body = {**av2_request(folder, horizon_s=3.0, num_worlds=NUM_WORLDS), "ego_plan": plan_city.tolist()}
+    body = {**av2_request(folder, horizon_s=3.0, num_worlds=PLAN_WORLDS), "ego_plan": plan_city.tolist()}
     assert_same_forecast("json", served(client.post("/v1/forecast", json=body)), want)
     upload = client.post("/v1/forecast/av2", files=av2_files(folder),
-                         data={"num_worlds": str(NUM_WORLDS), "horizon_s": "3", "ego_plan": json.dumps(plan_city.tolist())})
+                         data={"num_worlds": str(PLAN_WORLDS), "horizon_s": "3", "ego_plan": json.dumps(plan_city.tolist())})
     assert_same_forecast("av2", served(upload), want)
     session = replay_session(client, folder, body, ego_plan=plan_city.tolist())
     assert_same_forecast("session", served(session), want)
@@ -292,7 +294,7 @@ def test_an_ind_checkpoint_is_served_as_vrd_predict_forecasts(generated_ind_root
                 "pytorch-lightning_version": lightning.__version__}, checkpoint)
     datamodule = load_datamodule(checkpoint, cache_dir=str(tmp_path / "cache"), preprocess_workers=0)
     dataset = datamodule.dataset("val")
-    assert len(dataset) >= 2 and lanelets
+    assert len(dataset) >= 1 and lanelets
     crossing = ind_map.CROSSWALK_SUBTYPES
     lanes = [{"left_boundary": left.tolist(), "right_boundary": right.tolist(),
               **({} if center is None else {"centerline": center.tolist()})}
@@ -305,7 +307,7 @@ def test_an_ind_checkpoint_is_served_as_vrd_predict_forecasts(generated_ind_root
     module = load_vrd_module(checkpoint)
     module.predict_num_worlds = 3
     with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as client:
-        for index in range(2):
+        for index in range(1):  # one scene: each costs a second of featurizing its recording's map
             batch = SceneBatch.collate([dataset[index]])
             with torch.no_grad():
                 predicted = module.predict_step(batch, 0)
