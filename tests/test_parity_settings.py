@@ -48,12 +48,19 @@ def checkpoint(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def client(checkpoint, tmp_path_factory):
-    from serve.app import Settings, create_app
+def artifacts(checkpoint, tmp_path_factory):
+    """`vrd export` of :func:`checkpoint`."""
     from vrd_lightning.export import main as export_main
 
-    artifacts = tmp_path_factory.mktemp("parity_artifacts")
-    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(artifacts), "--no-check"])
+    out = tmp_path_factory.mktemp("parity_artifacts")
+    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(out), "--no-check"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def client(artifacts):
+    from serve.app import Settings, create_app
+
     with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as c:
         yield c
 
@@ -164,6 +171,28 @@ def test_every_route_follows_an_ego_plan_as_the_model_does(client, scenario):
     assert_same_forecast("av2", served(upload), want)
     session = replay_session(client, folder, body, ego_plan=plan_city.tolist())
     assert_same_forecast("session", served(session), want)
+
+
+def test_both_onnx_rollouts_follow_torch_at_one_substep(artifacts, scenario):
+    """dt 0.1 s (one substep, 30 model steps): the fused dream and the step graph in the numpy loop, with and without
+    a plan, against ``VRDModel.forecast`` on the DataModule's scene (the export's own check is of a dt 0.5 s model)."""
+    from serve.runtime import Runtime
+    from vrd_lightning.model.world_model import scene_inputs
+
+    _, batch, model, _ = scenario
+    inputs = scene_inputs(batch)
+    feeds = {name: value.numpy() for name, value in inputs.items()}
+    ego_now = batch.agent_history[0, batch.ego_index[0], -1, :2]
+    plan = torch.stack([ego_now[0] + 0.4 * torch.arange(1, 16), torch.full((15,), float(ego_now[1]))], -1)[None]
+    present = feeds["agent_mask"][:, None, :, None, None]
+    runtimes = {fused: Runtime(artifacts, fused=fused) for fused in (True, False)}
+    for ego_plan in (None, plan):
+        with torch.no_grad():
+            expected, _ = model.forecast(inputs, 2, ego_plan)
+        for fused, runtime in runtimes.items():
+            got = runtime.forecast(feeds, 2, None if ego_plan is None else ego_plan.numpy())
+            error = np.abs(np.where(present, got.trajectories - expected.numpy(), 0.0)).max()
+            assert got.trajectories.shape[3] == HORIZON_STEPS and error <= TOLERANCE_M, (fused, ego_plan is None, error)
 
 
 def test_a_request_without_horizon_gets_the_models_horizon(client, scenario):
