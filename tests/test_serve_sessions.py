@@ -317,6 +317,24 @@ def test_a_window_is_held_to_the_bound_on_history_rows(client):
     client.delete(f"/v1/sessions/{session_id}")
 
 
+def test_a_context_agent_far_from_the_ego_is_a_422_at_the_session(client):
+    """A row of an agent absent from this frame (context) held to the same bound: the 422 names it by its id's
+    digest (a session keeps no ids) and the frames ago, at the session, since no field of this frame holds it."""
+    import hashlib
+
+    session_id = client.post("/v1/sessions", json={}).json()["session_id"]
+    url = f"/v1/sessions/{session_id}/observe"
+    ego = {"id": "AV", "is_ego": True, "state": [0.0, 0, 0, 8, 0]}
+    assert client.post(url, json={"agents": [ego, {"id": "far", "state": [900.0, 0, 0, 0, 0]}]}).status_code == 200
+    moved = client.post(url, json={"agents": [{**ego, "state": [-200.0, 0, 0, 8, 0]}], "horizon_s": 0.5})
+    digest = hashlib.blake2b(b"far", digest_size=16).hexdigest()
+    assert moved.status_code == 422 and moved.json()["detail"] == [{
+        "loc": ["path", "session_id"], "type": "value_error",
+        "msg": f"an agent absent from this frame (id digest {digest}) 1 frames ago: 1100 m from the ego's present "
+               f"position; at most 1000 m"}]
+    client.delete(f"/v1/sessions/{session_id}")
+
+
 def test_sessions_expire_after_their_idle_ttl():
     now = [0.0]
     store = SessionStore(max_sessions=2, ttl_s=10.0, num_history_steps=WINDOW, max_agents=8, clock=lambda: now[0])
