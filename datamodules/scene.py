@@ -449,7 +449,7 @@ def make_scene(
     window_valid[:, src_lo - start : src_hi - start] = valid[:, src_lo:src_hi]
     window = np.where(window_valid[..., None], states_to_scene_frame(window, origin, rotation), 0.0)
 
-    map_points, map_point_mask, map_type = _crop_and_split_polylines(
+    map_points, map_point_mask, map_type = crop_and_split_polylines(
         polylines, polyline_types, origin, rotation, map_radius_m, max_polyline_points
     )
 
@@ -519,7 +519,7 @@ def polyline_pieces(lengths: np.ndarray, max_points: int) -> np.ndarray:
     return np.where(lengths <= max_points, 1, -(-(lengths - 1) // (max_points - 1)))
 
 
-def _crop_and_split_polylines(
+def crop_and_split_polylines(
     polylines: list[np.ndarray],
     polyline_types: list[int],
     origin: np.ndarray,

@@ -42,6 +42,7 @@ from serve.featurize import (
     MapArrays,
     RequestError,
     as_request_error,
+    map_lines,
     plan_to_scene,
     trajectories_to_request_frame,
     tracks_to_scene,
@@ -577,6 +578,7 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
     before its scene is built: the worst upload within the bounds costs what ``max_agents`` whole tracks cost."""
     from datamodules.av2_extractor import EMPTY_MAP_JSON, NUM_STEPS, extract_scenario, observed_in_window, read_tracks
     from datamodules.errors import DataError
+    from datamodules.scene import MAP_RULE_AV2_NEARBY
 
     with tempfile.TemporaryDirectory(prefix="vrd-av2-") as tmp:
         staging = Path(tmp) / "upload.parquet"
@@ -592,8 +594,11 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
         folder = Path(tmp) / scenario_id
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
-        # A model trained without maps (use_map false) had scenes without polylines: the extractor gets no map.
-        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes if inputs.use_map else EMPTY_MAP_JSON)
+        # A model trained without maps (use_map false) had scenes without polylines: the extractor gets no map. One
+        # of another map rule than AV2's gets the map as POST /v1/forecast featurizes it (_with_request_map).
+        av2_rule = inputs.map_rule == MAP_RULE_AV2_NEARBY
+        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes if inputs.use_map and av2_rule
+                                                                     else EMPTY_MAP_JSON)
         scene = extract_scenario(
             folder,
             num_history_steps=inputs.num_history_steps,
@@ -603,7 +608,30 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
             include_drivable_area=False,  # for the off-road metric only; padded, it can cost GBs (see the docstring)
             tracks=observed,  # read above, with the bounds; not a second time
         )
+    if inputs.use_map and not av2_rule:
+        scene = _with_request_map(scene, map_bytes, inputs)
     return scene, tracks
+
+
+def _with_request_map(scene, map_bytes: bytes, inputs: InputSettings):
+    """``scene`` with the uploaded AV2 map featurized as ``POST /v1/forecast`` featurizes it for a model of another
+    map rule than AV2's (:func:`serve.featurize.map_lines`, on the lanes by their boundaries and the crossings by
+    their edges, as :func:`serve.client.av2_request` sends them): both routes give one scenario one answer, by the
+    manifest's rule (the upload featurized every model's map by AV2's). DataError naming the map on bad input."""
+    from datamodules.errors import DataError
+    from datamodules.scene import crop_and_split_polylines
+    from serve.client import av2_map_lanes
+
+    try:
+        lanes, crosswalks = av2_map_lanes(json.loads(map_bytes))
+        source = MapArrays.of(SessionCreate.model_validate({"lanes": lanes, "crosswalks": crosswalks}))
+    except (ValueError, KeyError, TypeError, AttributeError) as error:  # a ValidationError is a ValueError
+        reason = str(error).splitlines()[0]
+        raise DataError("map", f"not an AV2 map: {type(error).__name__}: {reason}") from None
+    polylines, types = map_lines(source, scene.origin, inputs)
+    points, mask, kinds = crop_and_split_polylines(polylines, types, scene.origin, scene.rotation, inputs.map_radius_m,
+                                                   inputs.max_polyline_points)
+    return replace(scene, map_points=points, map_point_mask=mask, map_type=kinds)
 
 
 def _check_av2_bounds(tracks, scene) -> None:

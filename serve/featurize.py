@@ -113,7 +113,7 @@ class MapArrays:
         return sum(line.nbytes for line in lines if line is not None)
 
 
-def _map_lines(request, center: np.ndarray, settings: InputSettings) -> tuple[list, list]:
+def map_lines(request, center: np.ndarray, settings: InputSettings) -> tuple[list, list]:
     """The request's map polylines (dataset frame) and types, selected and ordered as the DataModule does (none
     for a model trained without maps, as its DataModule's scenes had none)."""
     if not settings.use_map:
@@ -226,7 +226,7 @@ def tracks_to_scene(
     ego_index = next(i for i, a in enumerate(agents) if a.is_ego)
     center = states[keep[ego_index], -1, :2]
     try:
-        polylines, types = _map_lines(map_source, center, settings)
+        polylines, types = map_lines(map_source, center, settings)
     except ValueError as error:  # the map's lines go through as a whole: which lane or crosswalk is not known here
         raise RequestError(map_loc, f"the map's lanes and crosswalks cannot be featurized: {error}") from error
     if settings.map_rule == MAP_RULE_AV2_NEARBY:

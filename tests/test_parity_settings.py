@@ -383,3 +383,30 @@ def test_a_lanelet_checkpoint_records_the_map_back_end_it_resolved(generated_ind
     assert rebuilt.map_backend == rebuilt.settings.map_backend == "xml"
     assert InDDataModule(str(generated_ind_root), map_backend="xml").hparams["map_backend"] == "xml"  # as given
     assert "map_backend" in InteractionDataModule.resolved_settings
+
+
+def test_the_av2_upload_follows_the_manifests_map_rule(export_artifacts, generated_av2_root, tmp_path):
+    """A model of the Euclidean rule (levelX, INTERACTION; here the test export with that rule in its manifest)
+    gets the same answer for one AV2 scenario from the upload and from ``POST /v1/forecast`` of
+    ``serve.client.av2_request``: the upload featurized every model's map by AV2's rule, the JSON route by the
+    manifest's."""
+    import shutil
+
+    from serve.app import Settings, create_app
+    from serve.client import av2_request
+
+    artifacts = tmp_path / "euclidean"
+    shutil.copytree(export_artifacts, artifacts)
+    manifest = json.loads((artifacts / "manifest.json").read_text())
+    manifest["inputs"]["map_rule"] = "euclidean_any_point"
+    (artifacts / "manifest.json").write_text(json.dumps(manifest))
+    folder = next(p for p in sorted((generated_av2_root / "val").iterdir()) if p.is_dir())
+    with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as client:
+        want = served(client.post("/v1/forecast", json=av2_request(folder, num_worlds=2)))
+        upload = client.post("/v1/forecast/av2", files=av2_files(folder), data={"num_worlds": "2", "include_scene": "true"})
+        got = served(upload)
+        assert upload.json()["scene"]["map"], "the upload's scene should have a map"
+    assert sorted(got[0]) == sorted(want[0])
+    for track, expected in want[0].items():
+        assert np.abs(got[0][track] - expected).max() <= TOLERANCE_M, track
+    np.testing.assert_allclose(got[1], want[1], atol=1e-4)
