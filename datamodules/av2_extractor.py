@@ -342,27 +342,152 @@ def _is_text(arrow_type) -> bool:
 
 
 # --- map ---------------------------------------------------------------------------------------------------------
-def _static_map_from_json_bytes(path: Path, data: bytes):
-    """The body of :meth:`ArgoverseStaticMap.from_json` (av2 0.3.x), with orjson as the JSON parser.
+class MapContentError(DataError):
+    """A map JSON entry that is not as AV2 writes it: ``loc`` is its place in the JSON (section, entry key, field,
+    point, coordinate), ``detail`` what is wrong there; the message says both after the file."""
 
-    Every object is built by av2's own constructors (``LaneSegment.from_dict`` ...), exactly as ``from_json`` does;
-    only the parse of the file differs (orjson: ~8x faster than ``json``, half of ``from_json``'s time).
+    def __init__(self, path: object, loc: tuple, detail: str):
+        self.loc, self.detail = tuple(loc), detail
+        super().__init__(path, f"{'.'.join(map(str, self.loc))}: {detail}" if self.loc else detail)
+
+    def __reduce__(self):
+        return (type(self), (self.path, self.loc, self.detail), self.__dict__)
+
+
+#: A map JSON's sections (in av2's ``from_json``) -> their entries' point lists and the fewest points each needs.
+#: A lane boundary or crossing edge of one point is read (av2's pivot arc); an empty one failed deep in the nearby
+#: test with an IndexError. A drivable area is a polygon: at least 3 points.
+MAP_SECTION_LINES = {
+    "lane_segments": {"left_lane_boundary": 1, "right_lane_boundary": 1},
+    "pedestrian_crossings": {"edge1": 1, "edge2": 1},
+    "drivable_areas": {"area_boundary": 3},
+}
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
+def _point_problem(point, axes: tuple[str, ...]) -> tuple[tuple, str] | None:
+    """Where (the axis, or nothing) and what is wrong with a map point: an object of finite numbers ``axes``."""
+    if not isinstance(point, dict):
+        return (), f"is {_json_kind(point)}, not a point object"
+    for axis in ("x", "y", "z"):
+        if axis not in point:
+            if axis in axes:
+                return (), f"has no {axis!r}"
+            continue  # a session's z may be left out, but is a number where given
+        value = point[axis]
+        if not _is_number(value):
+            return (axis,), f"is {value!r}, not a number"
+        if not np.isfinite(value):
+            return (axis,), f"is {value!r}, not a finite number"
+    return None
+
+
+def _json_kind(value) -> str:
+    """What JSON calls ``value``'s type (the message is read by whoever wrote the JSON, not by a Python reader)."""
+    kinds = {dict: "an object", list: "a list", str: "a string", bool: "a boolean", type(None): "null"}
+    return next((name for kind, name in kinds.items() if isinstance(value, kind)), "a number")
+
+
+def _line_problem(line, fewest: int, axes: tuple[str, ...]) -> tuple[tuple, str] | None:
+    if not isinstance(line, list):
+        return (), f"is {_json_kind(line)}, not a list of points"
+    if len(line) < fewest:
+        return (), ("has no points" if not line else f"has {len(line)} point(s); at least {fewest} are needed")
+    for index, point in enumerate(line):
+        found = _point_problem(point, axes)
+        if found is not None:
+            return (index, *found[0]), found[1]
+    return None
+
+
+def map_json_problem(vector_data, as_av2_reads: bool = True) -> tuple[tuple, str] | None:
+    """The first place in a parsed AV2 map JSON that is not as AV2 writes it, and what is wrong there (None when
+    none): ``(("lane_segments", "7", "left_lane_boundary", 0, "x"), "is 'a', not a number")``.
+
+    Parameters
+    ----------
+    as_av2_reads : the map as av2's ``ArgoverseStaticMap.from_json`` reads it: ``drivable_areas`` required, points
+        of ``x``, ``y`` and ``z``, integer ids. False: only what a session's map takes (its lanes' boundaries and
+        its crossings' edges, whose points' ``z`` may be left out).
     """
-    import orjson
+    if not isinstance(vector_data, dict):
+        return (), f"the map is {_json_kind(vector_data)}, not an object of lane_segments, pedestrian_crossings ..."
+    axes = ("x", "y", "z") if as_av2_reads else ("x", "y")
+    for section, lines in MAP_SECTION_LINES.items():
+        required = section == "lane_segments" or (as_av2_reads and section == "drivable_areas")
+        if section not in vector_data:
+            if required:
+                return (section,), "is missing"
+            continue
+        if not as_av2_reads and section == "drivable_areas":
+            continue  # a session does not read them
+        entries = vector_data[section]
+        if not isinstance(entries, dict):
+            return (section,), f"is {_json_kind(entries)}, not an object of entries by id"
+        seen_ids: dict = {}
+        for key, entry in entries.items():
+            found = _entry_problem(entry, lines, axes, as_av2_reads)
+            if found is not None:
+                return (section, key, *found[0]), found[1]
+            if entry["id"] in seen_ids:  # av2 keys its objects by id: one of the two was silently dropped
+                return (section, key, "id"), f"{entry['id']!r} is also the id of entry {seen_ids[entry['id']]!r}"
+            seen_ids[entry["id"]] = key
+    return None
+
+
+def _entry_problem(entry, lines: dict, axes: tuple[str, ...], as_av2_reads: bool) -> tuple[tuple, str] | None:
+    if not isinstance(entry, dict):
+        return (), f"is {_json_kind(entry)}, not an object"
+    if "id" not in entry:
+        return (), "has no 'id'"
+    entry_id = entry["id"]
+    if as_av2_reads and not (isinstance(entry_id, int) and not isinstance(entry_id, bool)):
+        return ("id",), f"is {entry_id!r}, not an integer"
+    if not as_av2_reads and not isinstance(entry_id, (int, str)):
+        return ("id",), f"is {_json_kind(entry_id)}, not an integer or a string"
+    for name, fewest in lines.items():
+        if name not in entry:
+            return (), f"has no {name!r}"
+        found = _line_problem(entry[name], fewest, axes)
+        if found is not None:
+            return (name, *found[0]), found[1]
+    return None
+
+
+def _av2_object(path: Path, section: str, key, build, entry):
+    """``build(entry)`` (an av2 ``from_dict``), a :class:`MapContentError` at the entry when av2 refuses a field
+    the geometry check does not read (a missing ``lane_type``, an unknown ``LaneMarkType`` ...)."""
+    try:
+        return build(entry)
+    except KeyError as error:
+        raise MapContentError(path, (section, key), f"has no {error.args[0]!r}") from error
+    except ValueError as error:  # av2's enums: "'FOO' is not a valid LaneType"
+        raise MapContentError(path, (section, key), str(error)) from error
+
+
+def _static_map_from_json_data(path: Path, vector_data: dict):
+    """The body of :meth:`ArgoverseStaticMap.from_json` (av2 0.3.x) on the JSON already parsed (by orjson: ~8x
+    faster than ``json``, half of ``from_json``'s time) and checked by :func:`map_json_problem`.
+
+    Every object is built by av2's own constructors (``LaneSegment.from_dict`` ...), exactly as ``from_json`` does.
+    """
     from av2.map.drivable_area import DrivableArea
     from av2.map.lane_segment import LaneSegment
     from av2.map.map_api import ArgoverseStaticMap
     from av2.map.pedestrian_crossing import PedestrianCrossing
 
-    vector_data = orjson.loads(data)
+    def build(section, cls):
+        entries = vector_data.get(section, {}).items()
+        return {entry["id"]: _av2_object(path, section, key, cls.from_dict, entry) for key, entry in entries}
+
     return ArgoverseStaticMap(
         log_id=path.stem.split("log_map_archive_")[1],
-        vector_drivable_areas={da["id"]: DrivableArea.from_dict(da) for da in vector_data["drivable_areas"].values()},
-        vector_lane_segments={ls["id"]: LaneSegment.from_dict(ls) for ls in vector_data["lane_segments"].values()},
-        vector_pedestrian_crossings={
-            pc["id"]: PedestrianCrossing.from_dict(pc)
-            for pc in vector_data.get("pedestrian_crossings", {}).values()
-        },
+        vector_drivable_areas=build("drivable_areas", DrivableArea),
+        vector_lane_segments=build("lane_segments", LaneSegment),
+        vector_pedestrian_crossings=build("pedestrian_crossings", PedestrianCrossing),
         raster_drivable_area_layer=None,
         raster_roi_layer=None,
         raster_ground_height_layer=None,
@@ -377,11 +502,30 @@ except ImportError:  # pragma: no cover - orjson is optional
     HAVE_ORJSON = False
 
 
+def _parse_map_json(path: Path, data: bytes, fast: bool):
+    """The map JSON's content; a DataError naming the position of a syntax error once (orjson's error is a
+    ``json.JSONDecodeError`` already: wrapped in another, its text said a second, wrong position)."""
+    try:
+        if fast and HAVE_ORJSON:
+            import orjson
+
+            return orjson.loads(data)
+        return json.loads(data.decode("utf-8"))
+    except json.JSONDecodeError as error:
+        hint = ""
+        if data[error.pos : error.pos + 9].lstrip(b"-").startswith((b"NaN", b"Infinity")):
+            hint = " (NaN and Infinity are not JSON numbers)"
+        raise DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}{hint}") from error
+    except UnicodeDecodeError as error:
+        raise DataError(path, f"cannot read the map JSON: not UTF-8 text at byte {error.start}") from error
+
+
 def load_static_map(map_path: str | Path, fast: bool = True):
-    """The scenario's ``ArgoverseStaticMap``, with failures as :class:`DataError`.
+    """The scenario's ``ArgoverseStaticMap``, with failures as :class:`DataError` (a :class:`MapContentError`
+    naming the entry, field and point of content that is not as AV2 writes it).
 
     ``fast`` (and orjson installed): av2's ``from_json`` construction with a faster JSON parser (same objects);
-    otherwise :meth:`ArgoverseStaticMap.from_json` itself.
+    otherwise :meth:`ArgoverseStaticMap.from_json` itself (on content that passed the same checks).
     """
     from av2.map.map_api import ArgoverseStaticMap
 
@@ -389,19 +533,17 @@ def load_static_map(map_path: str | Path, fast: bool = True):
     if not path.is_file():
         raise DataError(path, "map JSON (log_map_archive_<id>.json) not found")
     try:
-        if fast and HAVE_ORJSON:
-            import orjson
-
-            try:
-                static_map = _static_map_from_json_bytes(path, path.read_bytes())
-            except orjson.JSONDecodeError as error:
-                raise json.JSONDecodeError(str(error), "", 0) from error
-        else:
-            static_map = ArgoverseStaticMap.from_json(path)
-    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}") from error
-    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
-        raise DataError(path, f"not an AV2 map JSON: {type(error).__name__}: {error}") from error
+        data = path.read_bytes()
+    except OSError as error:
+        raise DataError(path, f"cannot read the map JSON: {error.strerror or error}") from error
+    vector_data = _parse_map_json(path, data, fast)
+    found = map_json_problem(vector_data)
+    if found is not None:
+        raise MapContentError(path, *found)
+    if fast and HAVE_ORJSON:
+        static_map = _static_map_from_json_data(path, vector_data)
+    else:
+        static_map = ArgoverseStaticMap.from_json(path)
     problem = _map_point_out_of_bounds(static_map)
     if problem:
         raise DataError(path, problem)
@@ -696,7 +838,9 @@ def extract_scenario(
         areas = static_map.get_scenario_vector_drivable_areas() if include_drivable_area else []
         drivable = [np.asarray(area.xyz[:, :2], dtype=np.float64) for area in areas]
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as error:
-        raise DataError(map_path, f"malformed map content: {type(error).__name__}: {error}") from error
+        # map_json_problem has checked what these read: an error here is ours, not the map's; said without the
+        # exception's name (a client reads it), and the traceback is chained for the server's log.
+        raise DataError(map_path, f"malformed map content: {error}") from error
 
     try:
         return make_scene(

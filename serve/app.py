@@ -1143,10 +1143,13 @@ def _parse(model, raw: bytes):
 
 def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, inputs: InputSettings):
     """The AV2 upload's scene, with the limits; a 422 naming the part on bad input."""
+    from datamodules.av2_extractor import MapContentError
     from datamodules.errors import DataError
 
     try:
         scene, tracks = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs, settings.max_agents)
+    except MapContentError as error:  # located in the map: its section, entry key, field, point and coordinate
+        raise RequestError(("body", "map", *error.loc), error.detail) from error
     except DataError as error:
         field = "map" if "log_map_archive" in error.path or "map" in error.problem.lower() else "scenario"
         raise RequestError(("body", field), error.problem) from error
@@ -1182,8 +1185,12 @@ def _check_window_near_ego(window, num_frame_agents: int) -> None:
 def _av2_session_map(av2_map: dict) -> SessionCreate:
     """An AV2 map JSON object as a session's lanes (their boundaries) and crosswalks (their edges); a 422 locating
     each bad value in the AV2 map (e.g. ``av2_map.lane_segments.<id>.left_lane_boundary.3.x``)."""
+    from datamodules.av2_extractor import map_json_problem
     from serve.client import MapEntryError, av2_map_lanes
 
+    found = map_json_problem(av2_map, as_av2_reads=False)  # the upload route's checks, of what a session reads
+    if found is not None:
+        raise RequestError(("body", "av2_map", *found[0]), found[1])
     try:
         lanes, crosswalks = av2_map_lanes(av2_map)
     except MapEntryError as error:

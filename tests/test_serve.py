@@ -528,6 +528,111 @@ def test_a_map_that_cannot_be_featurized_blames_the_map_not_the_agents(export_ar
         {"loc": ["path", "session_id"], "type": "value_error", "msg": said}], observed.text
 
 
+@pytest.fixture(scope="module")
+def av2_upload(export_artifacts, tmp_path_factory):
+    """A server on the featurizing thread, and a generated AV2 scenario's parquet bytes and map JSON (parsed)."""
+    from datamodules import av2_extractor
+    from datamodules.generate.av2_format import generate_av2_dataset
+
+    root = tmp_path_factory.mktemp("av2_upload")
+    generate_av2_dataset(root, 1, seed=7, num_workers=1, progress=False)
+    parquet, map_json = av2_extractor.scenario_files(next(p.parent for p in root.rglob("scenario_*.parquet")))
+    with TestClient(create_app(export_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as local:
+        yield local, parquet.read_bytes(), json.loads(map_json.read_text())
+
+
+def _first(section: dict) -> str:
+    return next(iter(section))
+
+
+def _set_point(vector_map, section, field, value, axis="x"):
+    vector_map[section][_first(vector_map[section])][field][0][axis] = value
+
+
+def _set_field(vector_map, section, field, value, entry=0):
+    vector_map[section][list(vector_map[section])[entry]][field] = value
+
+
+def _second_lane_takes_the_first_lanes_id(vector_map):
+    first, second = list(vector_map["lane_segments"].values())[:2]
+    second["id"] = first["id"]
+
+
+#: (edit of the map, its place in the map, the message); the place names the first entry's key or the second's.
+BAD_AV2_MAPS = {
+    # Once "cannot read the upload: ValueError: could not convert string to float: 'a'" at body.
+    "string_x": (lambda m: _set_point(m, "lane_segments", "left_lane_boundary", "a"),
+                 ("lane_segments", 0, "left_lane_boundary", 0, "x"), "is 'a', not a number"),
+    "boolean_z": (lambda m: _set_point(m, "pedestrian_crossings", "edge2", True, "z"),
+                  ("pedestrian_crossings", 0, "edge2", 0, "z"), "is True, not a number"),
+    "no_z": (lambda m: m["lane_segments"][_first(m["lane_segments"])]["right_lane_boundary"][0].pop("z"),
+             ("lane_segments", 0, "right_lane_boundary", 0), "has no 'z'"),
+    # Once "malformed map content: IndexError: index 0 is out of bounds for axis 0 with size 0".
+    "empty_boundary": (lambda m: _set_field(m, "lane_segments", "left_lane_boundary", []),
+                       ("lane_segments", 0, "left_lane_boundary"), "has no points"),
+    "empty_edge": (lambda m: _set_field(m, "pedestrian_crossings", "edge1", []),
+                   ("pedestrian_crossings", 0, "edge1"), "has no points"),
+    "null_boundary": (lambda m: _set_field(m, "lane_segments", "right_lane_boundary", None),
+                      ("lane_segments", 0, "right_lane_boundary"), "is null, not a list of points"),
+    "two_point_area": (lambda m: _set_field(m, "drivable_areas", "area_boundary",
+                                            m["drivable_areas"][_first(m["drivable_areas"])]["area_boundary"][:2]),
+                       ("drivable_areas", 0, "area_boundary"), "has 2 point(s); at least 3 are needed"),
+    "no_lane_type": (lambda m: m["lane_segments"][_first(m["lane_segments"])].pop("lane_type"),
+                     ("lane_segments", 0), "has no 'lane_type'"),
+    "unknown_lane_type": (lambda m: _set_field(m, "lane_segments", "lane_type", "HOVERCRAFT"),
+                          ("lane_segments", 0), "'HOVERCRAFT' is not a valid LaneType"),
+    "string_id": (lambda m: _set_field(m, "lane_segments", "id", "abc"),
+                  ("lane_segments", 0, "id"), "is 'abc', not an integer"),
+    # av2 keys the lanes by id: one of the two was silently dropped.
+    "duplicate_id": (_second_lane_takes_the_first_lanes_id, ("lane_segments", 1, "id"), None),
+    "lanes_as_a_list": (lambda m: m.__setitem__("lane_segments", list(m["lane_segments"].values())),
+                        ("lane_segments",), "is a list, not an object of entries by id"),
+    "null_crossings": (lambda m: m.__setitem__("pedestrian_crossings", None),
+                       ("pedestrian_crossings",), "is null, not an object of entries by id"),
+    "no_drivable_areas": (lambda m: m.pop("drivable_areas"), ("drivable_areas",), "is missing"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_AV2_MAPS))
+def test_a_bad_av2_map_upload_is_a_422_located_in_the_map(av2_upload, case):
+    """Each malformed map entry of ``POST /v1/forecast/av2`` is a 422 at ``body.map`` and its place in the map JSON
+    (section, entry key, field, point, coordinate), said without a Python exception's name."""
+    import copy
+
+    client, parquet_bytes, vector_map = av2_upload
+    edit, place, msg = BAD_AV2_MAPS[case]
+    bad = copy.deepcopy(vector_map)
+    edit(bad)
+    section, *rest = place
+    keys = list(vector_map[section])
+    loc = ["body", "map", section, *([keys[rest[0]], *rest[1:]] if rest else [])]
+    if msg is None:  # the duplicate: the second lane repeats the first's id
+        msg = f"{vector_map[section][keys[0]]['id']!r} is also the id of entry {keys[0]!r}"
+    response = client.post("/v1/forecast/av2", files={"scenario": parquet_bytes, "map": json.dumps(bad).encode()})
+    assert response.status_code == 422, response.text
+    assert response.json()["detail"] == [{"loc": loc, "msg": msg, "type": "value_error"}]
+
+
+def test_an_av2_map_json_syntax_error_states_its_position_once(av2_upload):
+    """orjson's error already is a json.JSONDecodeError: wrapped in another, its text said ``(char 48803): line 1
+    column 1 (char 0)``, a second, wrong position. A NaN (which Python's json writes) is said to be no JSON."""
+    client, parquet_bytes, vector_map = av2_upload
+    text = json.dumps(vector_map)
+    cut = len(text) // 2
+    nan_text = text.replace('"x": ', '"x": NaN, "_": ', 1)
+    nan_at = nan_text.index("NaN")
+    expected = {
+        text[:cut]: f"unexpected end of data: line 1 column {cut + 1} (char {cut})",
+        nan_text: f"unexpected character, expected a JSON value: line 1 column {nan_at + 1} (char {nan_at}) "
+                  f"(NaN and Infinity are not JSON numbers)",
+    }
+    for body, said in expected.items():
+        response = client.post("/v1/forecast/av2", files={"scenario": parquet_bytes, "map": body.encode()})
+        assert response.status_code == 422 and response.json()["detail"] == [{
+            "loc": ["body", "map"], "type": "value_error",
+            "msg": f"cannot read the map JSON (truncated or corrupt?): {said}"}], response.text
+
+
 def test_an_unlocated_failure_of_an_av2_upload_blames_neither_file(export_artifacts, tmp_path, monkeypatch):
     """An error that the extractor does not wrap as a DataError (which names the parquet or the map) is a 422 at the
     upload as a whole, saying what failed; it was once located at body.scenario, whichever file caused it."""

@@ -165,8 +165,8 @@ def test_a_frame_answered_503_still_counts(client, monkeypatch):
 
 
 @pytest.mark.parametrize("av2_map, loc", [
-    ({}, ["body", "av2_map"]),  # no lane_segments: not an AV2 map (av2's from_json requires them too)
-    ({"drivable_areas": {}}, ["body", "av2_map"]),
+    ({}, ["body", "av2_map", "lane_segments"]),  # no lane_segments: not an AV2 map (av2's from_json requires them)
+    ({"drivable_areas": {}}, ["body", "av2_map", "lane_segments"]),
     ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": [{"x": 0, "y": 0}, {"x": 1, "y": 1e300}],
                               "right_lane_boundary": [{"x": 0, "y": 3}]}}},
      ["body", "av2_map", "lane_segments", "7", "left_lane_boundary", 1, "y"]),
@@ -188,16 +188,28 @@ def test_a_bad_av2_map_is_a_422_located_in_the_map(client, av2_map, loc):
 
 @pytest.mark.parametrize("av2_map, loc, msg", [
     ({"lane_segments": {"7": {"left_lane_boundary": [], "right_lane_boundary": []}}},
-     ["body", "av2_map", "lane_segments", "7"], "not an AV2 map entry: no field 'id'"),
+     ["body", "av2_map", "lane_segments", "7"], "has no 'id'"),
     ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": 5, "right_lane_boundary": []}}},
-     ["body", "av2_map", "lane_segments", "7"], "not an AV2 map entry: TypeError: 'int' object is not iterable"),
-    ({"lane_segments": {}, "pedestrian_crossings": {"9": {"edge1": [{"x": 1, "y": 2}], "edge2": "x"}}},
-     ["body", "av2_map", "pedestrian_crossings", "9"],
-     "not an AV2 map entry: TypeError: string indices must be integers, not 'str'"),
+     ["body", "av2_map", "lane_segments", "7", "left_lane_boundary"], "is a number, not a list of points"),
+    ({"lane_segments": {}, "pedestrian_crossings": {"9": {"id": 9, "edge1": [{"x": 1, "y": 2}], "edge2": "x"}}},
+     ["body", "av2_map", "pedestrian_crossings", "9", "edge2"], "is a string, not a list of points"),
+    # Once "not an AV2 map: AttributeError: 'NoneType' object has no attribute 'items'" at body.av2_map.
+    ({"lane_segments": {}, "pedestrian_crossings": None},
+     ["body", "av2_map", "pedestrian_crossings"], "is null, not an object of entries by id"),
+    ({"lane_segments": [{"id": 7}]}, ["body", "av2_map", "lane_segments"], "is a list, not an object of entries by id"),
+    # Once a validation error "List should have at least 1 item" without saying which boundary of the lane.
+    ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": [{"x": 0, "y": 0}], "right_lane_boundary": []}}},
+     ["body", "av2_map", "lane_segments", "7", "right_lane_boundary"], "has no points"),
+    ({"lane_segments": {"7": {"id": 7, "left_lane_boundary": [{"x": 0, "y": 0}], "right_lane_boundary": [[0, 1]]}}},
+     ["body", "av2_map", "lane_segments", "7", "right_lane_boundary", 0], "is a list, not a point object"),
+    ({"lane_segments": {k: {"id": 7, "left_lane_boundary": [{"x": 0, "y": 0}], "right_lane_boundary": [{"x": 0, "y": 1}]}
+                        for k in ("7", "8")}},
+     ["body", "av2_map", "lane_segments", "8", "id"], "7 is also the id of entry '7'"),
 ])
 def test_an_av2_map_entry_without_its_fields_is_a_422_naming_the_entry(client, av2_map, loc, msg):
     """A lane segment without its ``id``, or a crossing whose edge is not a list of points, is a 422 at that entry of
-    the map; it was "not an AV2 map: KeyError: 'id'" at ``body.av2_map``, naming no lane among thousands."""
+    the map (its field and point where one is wrong), said without a Python exception's name; it was "not an AV2 map:
+    KeyError: 'id'" at ``body.av2_map``, naming no lane among thousands."""
     response = client.post("/v1/sessions", json={"av2_map": av2_map})
     assert response.status_code == 422, response.text
     assert response.json()["detail"] == [{"loc": loc, "msg": msg, "type": "value_error"}]
