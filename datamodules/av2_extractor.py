@@ -173,6 +173,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     timestep_type = table.schema.field("timestep").type
     if not (pa.types.is_integer(timestep_type) or pa.types.is_floating(timestep_type)):
         raise DataError(path, f"column 'timestep' holds {timestep_type}, not integers")
+    _check_number_columns(path, table.schema)
     try:
         ids = table.column("track_id").combine_chunks().dictionary_encode()
     except (pa.ArrowException, TypeError, ValueError) as error:
@@ -240,6 +241,19 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
         object_type=object_type,
         category=category,
     )
+
+
+def _check_number_columns(path: Path, schema) -> None:
+    """A DataError naming the first state column whose arrow type is not a number (``object_category`` has its own
+    check, :func:`_check_categories`; ``timestep`` too): numpy's
+    cast read a string column's "3.5" as 3.5 and a boolean's True as 1.0, silently, and a list or struct column
+    failed as "unexpected column types: setting an array element with a sequence", naming no column."""
+    import pyarrow as pa
+
+    for name in STATE_COLUMNS:
+        arrow_type = schema.field(name).type
+        if not (pa.types.is_integer(arrow_type) or pa.types.is_floating(arrow_type) or pa.types.is_decimal(arrow_type)):
+            raise DataError(path, f"column {name!r} holds {arrow_type}, not numbers")
 
 
 def _check_categories(path: Path, values: np.ndarray) -> None:

@@ -633,6 +633,29 @@ def test_an_av2_map_json_syntax_error_states_its_position_once(av2_upload):
             "msg": f"cannot read the map JSON (truncated or corrupt?): {said}"}], response.text
 
 
+@pytest.mark.parametrize("column, values, arrow_type", [
+    ("position_x", lambda x: [f"{v}" for v in x], "string"),  # "3.5" was read as 3.5, silently
+    ("heading", lambda x: [v > 0 for v in x], "bool"),  # True was read as 1.0
+    ("velocity_y", lambda x: [[v] for v in x], "list<element: double>"),  # once "unexpected column types: setting ..."
+])
+def test_an_av2_parquet_state_column_of_no_numbers_is_a_422_naming_it(av2_upload, column, values, arrow_type):
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    client, parquet_bytes, vector_map = av2_upload
+    table = pq.read_table(io.BytesIO(parquet_bytes))
+    table = table.set_column(table.column_names.index(column), column, pa.array(values(table[column].to_pylist())))
+    buffer = io.BytesIO()
+    pq.write_table(table, buffer)
+    files = {"scenario": buffer.getvalue(), "map": json.dumps(vector_map).encode()}
+    response = client.post("/v1/forecast/av2", files=files)
+    assert response.status_code == 422 and response.json()["detail"] == [{
+        "loc": ["body", "scenario"], "type": "value_error",
+        "msg": f"column {column!r} holds {arrow_type}, not numbers"}], response.text
+
+
 def test_an_unlocated_failure_of_an_av2_upload_blames_neither_file(export_artifacts, tmp_path, monkeypatch):
     """An error that the extractor does not wrap as a DataError (which names the parquet or the map) is a 422 at the
     upload as a whole, saying what failed; it was once located at body.scenario, whichever file caused it."""
