@@ -557,7 +557,11 @@ def load_static_map(map_path: str | Path, fast: bool = True):
     if fast and HAVE_ORJSON:
         static_map = _static_map_from_json_data(path, vector_data)
     else:
-        static_map = ArgoverseStaticMap.from_json(path)
+        try:
+            static_map = ArgoverseStaticMap.from_json(path)
+        except (KeyError, ValueError) as error:  # a field av2 reads that map_json_problem does not (lane_type ...)
+            _static_map_from_json_data(path, vector_data)  # the same constructors, entry by entry: names the entry
+            raise DataError(path, f"not an AV2 map JSON: {error}") from error
     problem = _map_point_out_of_bounds(static_map)
     if problem:
         raise DataError(path, problem)

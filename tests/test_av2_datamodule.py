@@ -712,3 +712,45 @@ def test_a_resumed_fit_shuffles_the_epoch_it_resumes_at(generated_av2_root: Path
     assert epoch_draws(run, 0) == epoch0  # a function of the seed and the epoch only
     num_scenes = len(run.dataset)
     assert epoch1 == torch.randperm(num_scenes, generator=torch.Generator().manual_seed(3 + 1)).tolist()
+
+
+MAP_CONTENT = {
+    # Once "malformed map content: IndexError: index 0 is out of bounds for axis 0 with size 0" (in the extractor).
+    "empty boundary": (lambda m: m["lane_segments"]["7"].update(right_lane_boundary=[]),
+                       ("lane_segments", "7", "right_lane_boundary"), "has no points"),
+    "string x": (lambda m: m["lane_segments"]["7"]["left_lane_boundary"][2].update(x="a"),
+                 ("lane_segments", "7", "left_lane_boundary", 2, "x"), "is 'a', not a number"),
+    # Python's json reads NaN (orjson refuses it as no JSON).
+    "nan y": (lambda m: m["pedestrian_crossings"]["9"]["edge1"][1].update(y=float("nan")),
+              ("pedestrian_crossings", "9", "edge1", 1, "y"), "is nan, not a finite number"),
+    "no lane_type": (lambda m: m["lane_segments"]["7"].pop("lane_type"), ("lane_segments", "7"), "has no 'lane_type'"),
+    "unknown mark type": (lambda m: m["lane_segments"]["7"].update(left_lane_mark_type="GLITTER"),
+                          ("lane_segments", "7"), "'GLITTER' is not a valid LaneMarkType"),
+    "two-point area": (lambda m: m["drivable_areas"]["3"].update(area_boundary=m["drivable_areas"]["3"]["area_boundary"][:2]),
+                       ("drivable_areas", "3", "area_boundary"), "has 2 point(s); at least 3 are needed"),
+    "duplicate id": (lambda m: m["pedestrian_crossings"].update({"10": {**m["pedestrian_crossings"]["9"]}}),
+                     ("pedestrian_crossings", "10", "id"), "9 is also the id of entry '9'"),
+}
+
+
+@pytest.mark.parametrize("fast", [True, False])
+@pytest.mark.parametrize("case", sorted(MAP_CONTENT))
+def test_malformed_map_content_names_the_entry_field_and_point(tmp_path: Path, case: str, fast: bool):
+    """Map content that is not as AV2 writes it is a MapContentError located in the JSON (section, entry key,
+    field, point, coordinate), with either parser, said without a Python exception's name."""
+    edit, loc, detail = MAP_CONTENT[case]
+    path = _map_json(tmp_path / "log_map_archive_s.json", edit)
+    if fast and case == "nan y" and av2_extractor.HAVE_ORJSON:  # orjson refuses it as text, at its position
+        with pytest.raises(DataError) as info:
+            load_static_map(path, fast=fast)
+        at = path.read_text().index("NaN")
+        assert info.value.problem == (f"cannot read the map JSON (truncated or corrupt?): unexpected character, "
+                                      f"expected a JSON value: line 1 column {at + 1} (char {at}) "
+                                      f"(NaN and Infinity are not JSON numbers)")
+        return
+    with pytest.raises(av2_extractor.MapContentError) as info:
+        load_static_map(path, fast=fast)
+    assert (info.value.path, info.value.loc, info.value.detail) == (str(path), loc, detail)
+    assert info.value.problem == f"{'.'.join(map(str, loc))}: {detail}"
+    copy = pickle.loads(pickle.dumps(info.value))  # it crosses the preprocessing pool's processes
+    assert (type(copy), copy.loc, copy.detail, str(copy)) == (type(info.value), loc, detail, str(info.value))
