@@ -382,8 +382,9 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-def _point_problem(point, axes: tuple[str, ...]) -> tuple[tuple, str] | None:
-    """Where (the axis, or nothing) and what is wrong with a map point: an object of finite numbers ``axes``."""
+def _point_problem(point, axes: tuple[str, ...], bound: float | None) -> tuple[tuple, str] | None:
+    """Where (the axis, or nothing) and what is wrong with a map point: an object of finite numbers ``axes``, of
+    magnitude at most ``bound`` where one is given (past it, a point was ``inf`` in the scene's float32 map)."""
     if not isinstance(point, dict):
         return (), f"is {_json_kind(point)}, not a point object"
     for axis in ("x", "y", "z"):
@@ -396,6 +397,8 @@ def _point_problem(point, axes: tuple[str, ...]) -> tuple[tuple, str] | None:
             return (axis,), f"is {value!r}, not a number"
         if not np.isfinite(value):
             return (axis,), f"is {value!r}, not a finite number"
+        if bound is not None and abs(value) > bound:
+            return (axis,), OutOfBounds(0, axis, float(value), bound).problem
     return None
 
 
@@ -405,13 +408,13 @@ def _json_kind(value) -> str:
     return next((name for kind, name in kinds.items() if isinstance(value, kind)), "a number")
 
 
-def _line_problem(line, fewest: int, axes: tuple[str, ...]) -> tuple[tuple, str] | None:
+def _line_problem(line, fewest: int, axes: tuple[str, ...], bound: float | None) -> tuple[tuple, str] | None:
     if not isinstance(line, list):
         return (), f"is {_json_kind(line)}, not a list of points"
     if len(line) < fewest:
         return (), ("has no points" if not line else f"has {len(line)} point(s); at least {fewest} are needed")
     for index, point in enumerate(line):
-        found = _point_problem(point, axes)
+        found = _point_problem(point, axes, bound)
         if found is not None:
             return (index, *found[0]), found[1]
     return None
@@ -424,8 +427,9 @@ def map_json_problem(vector_data, as_av2_reads: bool = True) -> tuple[tuple, str
     Parameters
     ----------
     as_av2_reads : the map as av2's ``ArgoverseStaticMap.from_json`` reads it: ``drivable_areas`` required, points
-        of ``x``, ``y`` and ``z``, integer ids. False: only what a session's map takes (its lanes' boundaries and
-        its crossings' edges, whose points' ``z`` may be left out).
+        of ``x``, ``y`` and ``z`` within :data:`~datamodules.bounds.MAX_COORDINATE_M`, integer ids. False: only what
+        a session's map takes (its lanes' boundaries and its crossings' edges, whose points' ``z`` may be left out;
+        the bounds are the request model's).
     """
     if not isinstance(vector_data, dict):
         return (), f"the map is {_json_kind(vector_data)}, not an object of lane_segments, pedestrian_crossings ..."
@@ -465,7 +469,7 @@ def _entry_problem(entry, lines: dict, axes: tuple[str, ...], as_av2_reads: bool
     for name, fewest in lines.items():
         if name not in entry:
             return (), f"has no {name!r}"
-        found = _line_problem(entry[name], fewest, axes)
+        found = _line_problem(entry[name], fewest, axes, MAX_COORDINATE_M if as_av2_reads else None)
         if found is not None:
             return (name, *found[0]), found[1]
     return None
@@ -562,32 +566,7 @@ def load_static_map(map_path: str | Path, fast: bool = True):
         except (KeyError, ValueError) as error:  # a field av2 reads that map_json_problem does not (lane_type ...)
             _static_map_from_json_data(path, vector_data)  # the same constructors, entry by entry: names the entry
             raise DataError(path, f"not an AV2 map JSON: {error}") from error
-    problem = _map_point_out_of_bounds(static_map)
-    if problem:
-        raise DataError(path, problem)
     return static_map
-
-
-def _map_point_out_of_bounds(static_map) -> str | None:
-    """The first map point (lane boundary, crossing edge, drivable area) with a coordinate that is not finite or is
-    past :data:`~datamodules.bounds.MAX_COORDINATE_M`, said as ``lane segment 7 left_lane_boundary point 3: y is
-    1e+308; ...``; None when all are within. Such a point was ``inf`` in the scene's float32 map or drivable area."""
-    elements = []
-    for lane in static_map.vector_lane_segments.values():
-        for side in ("left_lane_boundary", "right_lane_boundary"):
-            elements.append((f"lane segment {lane.id} {side}", _xyz(getattr(lane, side))))
-    for crossing in static_map.vector_pedestrian_crossings.values():
-        for edge in ("edge1", "edge2"):
-            elements.append((f"pedestrian crossing {crossing.id} {edge}", _xyz(getattr(crossing, edge))))
-    for area in static_map.vector_drivable_areas.values():
-        elements.append((f"drivable area {area.id} area_boundary", np.asarray(area.xyz, dtype=np.float64)))
-    for name, xyz in elements:
-        within = np.abs(xyz) <= MAX_COORDINATE_M  # False for NaN (json's parser reads NaN) too
-        if not within.all():
-            point, axis = (int(i) for i in np.argwhere(~within)[0])
-            found = OutOfBounds(point, "xyz"[axis], float(xyz[point, axis]), MAX_COORDINATE_M)
-            return f"{name} point {point}: {found.problem}"
-    return None
 
 
 def _interp_arc_padded(points: np.ndarray, lengths: np.ndarray, num: int) -> np.ndarray:

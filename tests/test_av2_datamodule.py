@@ -422,11 +422,11 @@ def _map_json(path: Path, edit=None) -> Path:
 
 MAP_DAMAGE = {
     "lane y 1e308": (lambda m: m["lane_segments"]["7"]["left_lane_boundary"][3].update(y=1e308),
-                     "lane segment 7 left_lane_boundary point 3: y is 1e+308; the bound is +-1e+07"),
+                     "lane_segments.7.left_lane_boundary.3.y: y is 1e+308; the bound is +-1e+07"),
     "crossing x -1e30": (lambda m: m["pedestrian_crossings"]["9"]["edge2"][1].update(x=-1e30),
-                         "pedestrian crossing 9 edge2 point 1: x is -1e+30; the bound is +-1e+07"),
+                         "pedestrian_crossings.9.edge2.1.x: x is -1e+30; the bound is +-1e+07"),
     "drivable area z 1e20": (lambda m: m["drivable_areas"]["3"]["area_boundary"][2].update(z=1e20),
-                             "drivable area 3 area_boundary point 2: z is 1e+20; the bound is +-1e+07"),
+                             "drivable_areas.3.area_boundary.2.z: z is 1e+20; the bound is +-1e+07"),
 }
 
 

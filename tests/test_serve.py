@@ -563,6 +563,9 @@ BAD_AV2_MAPS = {
     # Once "cannot read the upload: ValueError: could not convert string to float: 'a'" at body.
     "string_x": (lambda m: _set_point(m, "lane_segments", "left_lane_boundary", "a"),
                  ("lane_segments", 0, "left_lane_boundary", 0, "x"), "is 'a', not a number"),
+    # Once located only at body.map (the point named in words).
+    "far_y": (lambda m: _set_point(m, "lane_segments", "right_lane_boundary", 1e300, "y"),
+              ("lane_segments", 0, "right_lane_boundary", 0, "y"), "y is 1e+300; the bound is +-1e+07"),
     "boolean_z": (lambda m: _set_point(m, "pedestrian_crossings", "edge2", True, "z"),
                   ("pedestrian_crossings", 0, "edge2", 0, "z"), "is True, not a number"),
     "no_z": (lambda m: m["lane_segments"][_first(m["lane_segments"])]["right_lane_boundary"][0].pop("z"),
@@ -858,7 +861,10 @@ def test_av2_upload_is_held_to_the_physical_bounds(client, real_av2_dir):
     for lane in vector_map["lane_segments"].values():  # every lane's left boundary far out: the near ones too
         lane["left_lane_boundary"] = [{"x": 1e30, "y": 0.0, "z": 0.0}] * 3
     response = client.post("/v1/forecast/av2", files={"scenario": parquet.read_bytes(), "map": json.dumps(vector_map)})
-    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "map"], response.text[:300]
+    first = next(iter(vector_map["lane_segments"]))  # the map's first point past the bound, located in the map
+    assert response.status_code == 422 and response.json()["detail"] == [{
+        "loc": ["body", "map", "lane_segments", first, "left_lane_boundary", 0, "x"], "type": "value_error",
+        "msg": "x is 1e+30; the bound is +-1e+07"}], response.text[:300]
 
 
 def test_av2_upload_of_more_rows_than_max_agents_tracks_is_refused_unread(client, real_av2_dir):
