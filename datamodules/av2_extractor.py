@@ -29,6 +29,7 @@ The layout is AV2's own: ``<split>/<scenario_id>/scenario_<scenario_id>.parquet`
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -395,7 +396,7 @@ def _point_problem(point, axes: tuple[str, ...], bound: float | None) -> tuple[t
         value = point[axis]
         if not _is_number(value):
             return (axis,), f"is {value!r}, not a number"
-        if not np.isfinite(value):
+        if not math.isfinite(value):
             return (axis,), f"is {value!r}, not a finite number"
         if bound is not None and abs(value) > bound:
             return (axis,), OutOfBounds(0, axis, float(value), bound).problem
