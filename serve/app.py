@@ -682,12 +682,20 @@ def _with_request_map(scene, map_bytes: bytes, inputs: InputSettings):
     map rule than AV2's (:func:`serve.featurize.map_lines`, on the lanes by their boundaries and the crossings by
     their edges, as :func:`serve.client.av2_request` sends them): both routes give one scenario one answer, by the
     manifest's rule (the upload featurized every model's map by AV2's). DataError naming the map on bad input."""
+    from datamodules.av2_extractor import MapContentError, map_json_problem
     from datamodules.errors import DataError
     from datamodules.scene import crop_and_split_polylines
     from serve.client import av2_map_lanes
 
     try:
-        lanes, crosswalks = av2_map_lanes(json.loads(map_bytes))
+        vector_data = orjson.loads(without_bom(map_bytes))
+    except orjson.JSONDecodeError as error:
+        raise DataError("map", f"not JSON: {error}") from None
+    found = map_json_problem(vector_data, as_av2_reads=False)  # what the AV2 rule's path locates, located here too
+    if found is not None:
+        raise MapContentError("map", *found)
+    try:
+        lanes, crosswalks = av2_map_lanes(vector_data)
         source = MapArrays.of(SessionCreate.model_validate({"lanes": lanes, "crosswalks": crosswalks}))
     except (ValueError, KeyError, TypeError, AttributeError) as error:  # a ValidationError is a ValueError
         reason = str(error).splitlines()[0]

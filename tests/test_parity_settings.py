@@ -410,3 +410,34 @@ def test_the_av2_upload_follows_the_manifests_map_rule(export_artifacts, generat
     for track, expected in want[0].items():
         assert np.abs(got[0][track] - expected).max() <= TOLERANCE_M, track
     np.testing.assert_allclose(got[1], want[1], atol=1e-4)
+
+
+def test_the_av2_upload_of_a_euclidean_models_map_reads_a_bom_and_locates_bad_content(export_artifacts,
+                                                                                      generated_av2_root, tmp_path):
+    """The upload's map for a model of another rule than AV2's is checked as the AV2 rule's path checks it: a
+    coordinate that is not a number was "not an AV2 map: ..." at ``body.map``, not located in the map. A map file
+    after a UTF-8 byte-order mark is read as without it, as on the AV2 rule's path."""
+    import shutil
+
+    from serve.app import Settings, create_app
+
+    artifacts = tmp_path / "euclidean"
+    shutil.copytree(export_artifacts, artifacts)
+    manifest = json.loads((artifacts / "manifest.json").read_text())
+    manifest["inputs"]["map_rule"] = "euclidean_any_point"
+    (artifacts / "manifest.json").write_text(json.dumps(manifest))
+    folder = next(p for p in sorted((generated_av2_root / "val").iterdir()) if p.is_dir())
+    files = av2_files(folder)
+    vector_data = json.loads(files["map"])
+    key = next(iter(vector_data["lane_segments"]))
+    vector_data["lane_segments"][key]["left_lane_boundary"][0]["x"] = "a"
+    with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as client:
+        want = served(client.post("/v1/forecast/av2", files=files))
+        got = served(client.post("/v1/forecast/av2", files={**files, "map": b"\xef\xbb\xbf" + files["map"]}))
+        bad = client.post("/v1/forecast/av2", files={**files, "map": json.dumps(vector_data).encode()})
+    assert sorted(got[0]) == sorted(want[0])
+    for track, expected in want[0].items():
+        np.testing.assert_array_equal(got[0][track], expected, err_msg=track)  # the same map, so the same answer
+    assert bad.status_code == 422, bad.text
+    assert bad.json()["detail"][0]["loc"] == ["body", "map", "lane_segments", key, "left_lane_boundary", 0, "x"]
+    assert bad.json()["detail"][0]["msg"] == "is 'a', not a number"
