@@ -946,6 +946,10 @@ class MotionRate(NamedTuple):
         :data:`TRACK_RATE_SPREAD`)."""
         return 1.0 + FRAME_RATE_MARGIN + TRACK_RATE_SPREAD / np.sqrt(self.num_tracks)
 
+    def disagrees_with(self, stated_hz: float) -> bool:
+        """Whether a stated frame rate is more than :attr:`tolerance` either way from this one."""
+        return not 1.0 / self.tolerance <= stated_hz / self.rate_hz <= self.tolerance
+
 
 def frame_rate_from_motion(tracks: Tracks) -> MotionRate | None:
     """The frame rate at which the velocity columns, integrated over :data:`RATE_BASELINE_FRAMES` frames, cover the
@@ -1087,7 +1091,7 @@ def check_frame_rate(meta_path: Path, meta: RecordingMeta, tracks_path: Path, tr
     implied = frame_rate_from_motion(tracks)
     if implied is not None:
         tolerance = implied.tolerance
-        if not 1.0 / tolerance <= stated / implied.rate_hz <= tolerance:
+        if implied.disagrees_with(stated):
             raise DataError(
                 meta_path, f"row 1 (line 2): frameRate {stated:g} Hz disagrees with {tracks_path.name}, whose "
                 f"positions move between frames as far as its xVelocity, yVelocity say at {implied.rate_hz:.3g} Hz "

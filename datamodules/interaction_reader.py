@@ -307,7 +307,7 @@ def _check_step_against_motion(path: Path, tracks: InteractionTracks, levelx: Tr
     if implied is None:
         return
     stated, tolerance = tracks.frame_rate, implied.tolerance
-    if not 1.0 / tolerance <= stated / implied.rate_hz <= tolerance:
+    if implied.disagrees_with(stated):
         raise DataError(
             path, f"column 'timestamp_ms': its step of {tracks.step_ms} ms ({stated:g} Hz) disagrees with the "
             f"positions, which move between rows as far as vx, vy say at {implied.rate_hz:.3g} Hz (measured on "

@@ -385,21 +385,27 @@ def test_a_lanelet_checkpoint_records_the_map_back_end_it_resolved(generated_ind
     assert "map_backend" in InteractionDataModule.resolved_settings
 
 
-def test_the_av2_upload_follows_the_manifests_map_rule(export_artifacts, generated_av2_root, tmp_path):
-    """A model of the Euclidean rule (levelX, INTERACTION; here the test export with that rule in its manifest)
-    gets the same answer for one AV2 scenario from the upload and from ``POST /v1/forecast`` of
-    ``serve.client.av2_request``: the upload featurized every model's map by AV2's rule, the JSON route by the
-    manifest's."""
+def euclidean_artifacts(export_artifacts, tmp_path):
+    """A copy of the test export whose manifest has the Euclidean map rule (levelX's and INTERACTION's)."""
     import shutil
-
-    from serve.app import Settings, create_app
-    from serve.client import av2_request
 
     artifacts = tmp_path / "euclidean"
     shutil.copytree(export_artifacts, artifacts)
     manifest = json.loads((artifacts / "manifest.json").read_text())
     manifest["inputs"]["map_rule"] = "euclidean_any_point"
     (artifacts / "manifest.json").write_text(json.dumps(manifest))
+    return artifacts
+
+
+def test_the_av2_upload_follows_the_manifests_map_rule(export_artifacts, generated_av2_root, tmp_path):
+    """A model of the Euclidean rule (levelX, INTERACTION; here the test export with that rule in its manifest)
+    gets the same answer for one AV2 scenario from the upload and from ``POST /v1/forecast`` of
+    ``serve.client.av2_request``: the upload featurized every model's map by AV2's rule, the JSON route by the
+    manifest's."""
+    from serve.app import Settings, create_app
+    from serve.client import av2_request
+
+    artifacts = euclidean_artifacts(export_artifacts, tmp_path)
     folder = next(p for p in sorted((generated_av2_root / "val").iterdir()) if p.is_dir())
     with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as client:
         want = served(client.post("/v1/forecast", json=av2_request(folder, num_worlds=2)))
@@ -417,15 +423,9 @@ def test_the_av2_upload_of_a_euclidean_models_map_reads_a_bom_and_locates_bad_co
     """The upload's map for a model of another rule than AV2's is checked as the AV2 rule's path checks it: a
     coordinate that is not a number was "not an AV2 map: ..." at ``body.map``, not located in the map. A map file
     after a UTF-8 byte-order mark is read as without it, as on the AV2 rule's path."""
-    import shutil
-
     from serve.app import Settings, create_app
 
-    artifacts = tmp_path / "euclidean"
-    shutil.copytree(export_artifacts, artifacts)
-    manifest = json.loads((artifacts / "manifest.json").read_text())
-    manifest["inputs"]["map_rule"] = "euclidean_any_point"
-    (artifacts / "manifest.json").write_text(json.dumps(manifest))
+    artifacts = euclidean_artifacts(export_artifacts, tmp_path)
     folder = next(p for p in sorted((generated_av2_root / "val").iterdir()) if p.is_dir())
     files = av2_files(folder)
     vector_data = json.loads(files["map"])

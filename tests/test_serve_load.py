@@ -204,6 +204,12 @@ def asgi_post(app, path: str, content_type: bytes, body: bytes, stall_after: int
     return status, json.loads(b"".join(m.get("body", b"") for m in messages)), seconds
 
 
+async def stalled(body: bytes):
+    """A request body that sends the first 10 bytes of ``body`` and then nothing more."""
+    yield body[:10]
+    await asyncio.Event().wait()  # the rest never comes
+
+
 def test_a_stalled_body_holds_an_upload_place_for_the_body_timeout_and_no_place_in_the_queue(export_artifacts):
     """A client that sends a few bytes and stalls gets a 408 (``Connection: close``) once the body timeout has
     passed, and gives its upload place back; meanwhile it holds no place in the queue (``max_queue`` 1 serves an
@@ -214,18 +220,14 @@ def test_a_stalled_body_holds_an_upload_place_for_the_body_timeout_and_no_place_
     body = json.dumps(make_request(num_agents=2, horizon_s=1.0)).encode()
     json_type = {"content-type": "application/json"}
 
-    async def stalled():
-        yield body[:10]
-        await asyncio.Event().wait()  # the rest never comes
-
     async def run():
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://test", timeout=10) as http:
             started = time.monotonic()
-            first = asyncio.create_task(http.post("/v1/forecast", content=stalled(), headers=json_type))
+            first = asyncio.create_task(http.post("/v1/forecast", content=stalled(body), headers=json_type))
             await asyncio.sleep(0.05)
             beside = await http.post("/v1/forecast", content=body, headers=json_type)
-            second = asyncio.create_task(http.post("/v1/forecast", content=stalled(), headers=json_type))
+            second = asyncio.create_task(http.post("/v1/forecast", content=stalled(body), headers=json_type))
             await asyncio.sleep(0.05)
             turned_away = await http.post("/v1/forecast", content=body, headers=json_type)
             timed_out = await asyncio.gather(first, second)
@@ -262,10 +264,6 @@ def test_the_bodies_in_flight_are_held_to_a_byte_budget(export_artifacts):
     body = json.dumps(make_request(num_agents=2, horizon_s=1.0)).encode()
     json_type = {"content-type": "application/json"}
 
-    async def stalled():
-        yield body[:10]
-        await asyncio.Event().wait()  # the rest never comes
-
     async def chunked():
         yield body[:1000]
         yield body[1000:]
@@ -274,13 +272,13 @@ def test_the_bodies_in_flight_are_held_to_a_byte_budget(export_artifacts):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://test", timeout=10) as http:
             declaring = {**json_type, "content-length": str(declared)}
-            holders = [asyncio.create_task(http.post("/v1/forecast", content=stalled(), headers=declaring))
+            holders = [asyncio.create_task(http.post("/v1/forecast", content=stalled(body), headers=declaring))
                        for _ in range(2)]
             await asyncio.sleep(0.1)
             held = app.state.body_budget.nbytes
             over = await http.post("/v1/forecast", content=body, headers=json_type)
             over_chunked = await http.post("/v1/forecast", content=chunked(), headers=json_type)
-            from_path = await http.post("/v1/sessions/unknown/observe", content=stalled(), headers=declaring)
+            from_path = await http.post("/v1/sessions/unknown/observe", content=stalled(body), headers=declaring)
             timed_out = await asyncio.gather(*holders)
             after = await http.post("/v1/forecast", content=body, headers=json_type)
             scrape = (await http.get("/metrics")).text
