@@ -259,14 +259,19 @@ def test_the_demos_split_and_step_count_are_readmes():
     assert demo["control_max_epochs"] * steps_per_epoch == 318
 
 
+def user_docs_text() -> str:
+    """README and the pages under ``docs/`` it links to, one after the other: what a user reads."""
+    return "\n\n".join(path.read_text() for path in [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))])
+
+
 def readme_command_lines() -> list[str]:
-    """Every command README gives to run: the commands of its bash blocks, and its inline ``vrd generate ... --out``,
-    ``vrd demo --config``, ``python benchmarks/...`` and ``python -m serve.examples`` spans (README's optional flags
-    in brackets taken as given, its placeholders N and S as numbers). Spans that only name a command or a flag in
+    """Every command README and the pages of ``docs/`` give to run: their bash blocks' commands, and their inline
+    ``vrd generate ... --out``, ``vrd demo --config``, ``python benchmarks/...`` and ``python -m serve.examples`` spans
+    (optional flags in brackets taken as given, the placeholders N and S as numbers). Spans that only name a command or a flag in
     prose (``vrd test --model=ConstantVelocity``, ``vrd export --precision fp32|int8|bf16``) are not commands."""
     import re
 
-    readme = (REPO / "README.md").read_text()
+    readme = user_docs_text()
     lines = []
     for block in re.findall(r"```bash\n(.*?)```", readme, re.S):
         for line in block.replace("\\\n", " ").splitlines():
@@ -359,7 +364,7 @@ def test_every_config_file_readme_names_exists():
     import itertools
     import re
 
-    readme = (REPO / "README.md").read_text()
+    readme = user_docs_text()
     named = set()
     for path in re.findall(r"configs/[\w/.{},-]+?\.yaml", readme):
         parts = re.split(r"\{([^}]*)\}", path)
