@@ -509,3 +509,61 @@ def test_training_losses_ignore_what_unobserved_and_padded_slots_hold():
             first, second = objective(noisy(batch)), objective(noisy(batch))
             for name, value in first.items():
                 torch.testing.assert_close(second[name], value, atol=1e-5, rtol=1e-5, msg=name)
+
+
+def ego_future_with_gaps(scenes, fill: float) -> SceneBatch:
+    """The scenes with scene 0's ego unobserved at model steps 1 and 3 of its future, those rows set to ``fill``."""
+    batch = SceneBatch.collate(scenes)
+    substeps = VRDConfig(**SMALL).substeps
+    missing = [substeps - 1, 3 * substeps - 1]
+    batch.agent_future_mask[0, 0, missing] = False
+    batch.agent_future[0, 0, missing] = fill
+    return batch
+
+
+def test_open_loop_losses_count_only_the_steps_where_the_ego_is_observed():
+    """An ego unobserved at teacher steps (its rows NaN, or anything) supervises nothing there: the losses do not
+    depend on what those rows hold; the trajectory loss is the mean, over the teacher starts that supervise
+    something, of the smooth-L1 mean over the observed steps (a hand loop); and a scene whose ego action is
+    unknown leaves the world-model loss (it equals the other scene's alone)."""
+    torch.manual_seed(0)
+    vrd = VRDModel(VRDConfig(**SMALL))
+    cfg = vrd.config
+    scenes = [straight_road_scene(6, 3, seed=0), straight_road_scene(4, 2, seed=1)]
+    with torch.no_grad():
+        by_fill = [vrd.open_loop_losses(ego_future_with_gaps(scenes, fill)) for fill in (0.0, 1e3, math.nan)]
+        alone = vrd.open_loop_losses(SceneBatch.collate(scenes[1:]))
+        single = ego_future_with_gaps(scenes[:1], math.nan)
+        losses = vrd.open_loop_losses(single)
+    for name in by_fill[0]:
+        assert all(torch.isfinite(losses[name]) for losses in by_fill), name
+        for other in by_fill[1:]:
+            torch.testing.assert_close(other[name], by_fill[0][name], atol=1e-6, rtol=1e-6, msg=name)
+    torch.testing.assert_close(by_fill[0]["world_model"], alone["world_model"], atol=1e-5, rtol=1e-5)
+
+    # The hand loop over the one scene: plans from each teacher start j where the ego is observed, scored on the
+    # observed steps after it, in the ego's frame at j.
+    s, n, obs = cfg.substeps, cfg.num_model_steps, single.num_history_steps
+    full_mask = torch.cat([single.agent_history_mask, single.agent_future_mask], dim=2)
+    full = torch.where(full_mask[..., None], torch.cat([single.agent_history, single.agent_future], dim=2), 0.0)
+    ego = full[0, 0, obs - 1 :: s].numpy()  # (n + 1, 5) the ego at the model steps
+    observed = full_mask[0, 0, obs - 1 :: s].numpy()
+    speed = np.hypot(ego[:, 3], ego[:, 4])
+    yaw = np.where(speed > 1.0, np.arctan2(ego[:, 4], ego[:, 3]), ego[:, 2])
+    with torch.no_grad():
+        map_tokens = vrd.encoder.encode_map(single.map_points, single.map_point_mask, single.map_type)
+    per_start = []
+    for j in range(cfg.sequence_length + 1):
+        if not observed[j]:
+            continue
+        rotation = np.array([[np.cos(yaw[j]), np.sin(yaw[j])], [-np.sin(yaw[j]), np.cos(yaw[j])]])
+        local = (ego[:, :2] - ego[j, :2]) @ rotation.T
+        with torch.no_grad():
+            z = vrd.encoder(full[:, :, j * s : j * s + obs], full_mask[:, :, j * s : j * s + obs], single.agent_type,
+                            map_tokens, single.map_mask)[0][:, 0]  # fmt: skip
+            plan = vrd.planner.plan(z, torch.from_numpy(local[None, -1:]).float(), torch.tensor([(n - j) / n]))
+        plan = plan[0, 0].numpy()
+        steps = [k for k in range(j + 1, n + 1) if observed[k]]
+        per_start.append(np.mean([smooth_l1(plan[k - j - 1] - local[k]) for k in steps]))
+    assert len(per_start) == 2  # start 1 is unobserved: it supervises nothing, and is no 0 in the mean
+    assert losses["trajectory"].item() == pytest.approx(np.mean(per_start), rel=1e-5)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 import torch.nn.functional as F
@@ -421,6 +421,7 @@ class VRDModel(nn.Module):
         tracks. The world-model loss covers every agent: each one's latent is part of the dreamed world.
         """
         cfg = self.config
+        batch = ground_truth_only(batch)
         covered = loss_agent_mask(batch, loss_agents)
         s, seq_len = cfg.substeps, cfg.sequence_length
         ego_mask = batch.ego_mask()
@@ -450,25 +451,31 @@ class VRDModel(nn.Module):
                 continue
             pair = states_from_features(full[:, :, [before, now]])
             target, mask = controls_from_states(pair, full_mask[:, :, [before, now]], cfg.model_dt_s)
-            recon_losses.append(masked_smooth_l1(self.kinematic_head(z), target[:, :, 0], mask[:, :, 0] & covered))
-        kinematic = torch.stack(recon_losses).mean()
+            pairs = mask[:, :, 0] & covered
+            recon_losses.append((masked_smooth_l1(self.kinematic_head(z), target[:, :, 0], pairs), pairs))
+        kinematic = mean_over_supervised(recon_losses)
 
         # World model: h follows the teacher latents and actions; p must predict the next teacher latent.
         states, mask = teacher["states"], teacher["mask"]
-        ego_positions = select_rows(states[..., :2], ego_mask)  # (B, n + 1, 2)
-        h = self.recurrent.initial_state(latents[0].detach())
-        world = []
-        for j in range(1, seq_len + 1):
-            prev_state = states[:, :, j - 1] * mask[:, :, j - 1, None]
-            action = ego_positions[:, j] - ego_positions[:, j - 1]
-            context = transition_context(prev_state, select_rows(prev_state, ego_mask), action)
-            h = self.recurrent(h, latents[j - 1].detach(), context, mask[:, :, j - 1])
-            world.append(modified_cosine_loss(self.predictor(h), latents[j], mask[:, :, j] & mask[:, :, j - 1]))
-        world_model = torch.stack(world).mean()
-
-        # TNT on the ego: targets and the scorer at the present, trajectories from every teacher start.
         ego_valid = select_rows(mask.to(states.dtype), ego_mask) > 0.5  # (B, n + 1)
         ego_states = select_rows(states, ego_mask)
+        h = self.recurrent.initial_state(latents[0].detach())
+        world = []
+        # The ego's action (and where every agent sees the ego) is known only while the ego is observed at both
+        # ends of each step so far: a transition fed a made-up action, or an h that went through one, teaches p
+        # nothing true, so such a scene's steps leave the world-model loss from there on.
+        action_known = torch.ones_like(ego_valid[:, 0])
+        for j in range(1, seq_len + 1):
+            action_known = action_known & ego_valid[:, j - 1] & ego_valid[:, j]
+            prev_state = states[:, :, j - 1] * mask[:, :, j - 1, None]
+            action = (ego_states[:, j, :2] - ego_states[:, j - 1, :2]) * action_known[:, None]
+            context = transition_context(prev_state, select_rows(prev_state, ego_mask), action)
+            h = self.recurrent(h, latents[j - 1].detach(), context, mask[:, :, j - 1])
+            pairs = mask[:, :, j] & mask[:, :, j - 1] & action_known[:, None]
+            world.append((modified_cosine_loss(self.predictor(h), latents[j], pairs), pairs))
+        world_model = mean_over_supervised(world)
+
+        # TNT on the ego: targets and the scorer at the present, trajectories from every teacher start.
         has_end = ego_valid[:, -1] & ego_valid[:, 0]
         present = self.planner_losses(batch, select_rows(latents[0], ego_mask), ego_states, ego_valid)
 
@@ -480,8 +487,8 @@ class VRDModel(nn.Module):
             remaining = torch.full_like(pose[:, 0], (cfg.num_model_steps - j) / cfg.num_model_steps)
             plan = self.planner.plan(select_rows(latents[j], ego_mask), goal, remaining)[:, 0, : future_local.shape[1]]
             step_mask = ego_valid[:, j + 1 :] & ego_valid[:, j : j + 1] & has_end[:, None]
-            trajectory_losses.append(masked_smooth_l1(plan, future_local, step_mask))
-        trajectory = torch.stack(trajectory_losses).mean()
+            trajectory_losses.append((masked_smooth_l1(plan, future_local, step_mask), step_mask))
+        trajectory = mean_over_supervised(trajectory_losses)
 
         return {**present, "trajectory": trajectory, "kinematic": kinematic, "world_model": world_model}
 
@@ -542,6 +549,7 @@ class VRDModel(nn.Module):
         ``loss_agents`` covers (see :meth:`open_loop_losses`), backpropagated through every step of the dream.
         """
         cfg = self.config
+        batch = ground_truth_only(batch)
         scene = scene_inputs(batch)
         encoded, present_plan = self._encode_scene(**scene)
         rollout = self.dream(encoded, scene["ego_mask"])
@@ -585,6 +593,33 @@ def masked_smooth_l1(prediction: torch.Tensor, target: torch.Tensor, mask: torch
     loss = F.smooth_l1_loss(prediction.float(), target.float(), reduction="none").sum(-1)
     weights = mask.to(loss.dtype)
     return (loss * weights).sum() / weights.sum().clamp(min=1.0)
+
+
+def mean_over_supervised(terms: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """The mean of per-step losses over the steps that supervise something.
+
+    ``terms`` holds each step's masked mean and its mask. A step without one valid pair (the ego unobserved at a
+    teacher start, say) has a loss of 0 that means "nothing measured": counted, it would pull the mean towards 0.
+    """
+    losses = torch.stack([loss for loss, _ in terms])
+    supervised = torch.stack([mask.any() for _, mask in terms]).to(losses.dtype)
+    return (losses * supervised).sum() / supervised.sum().clamp(min=1.0)
+
+
+def ground_truth_only(batch):
+    """``batch`` with zeros in every history and future slot that no mask marks as observed (padded agents too).
+
+    The batch contract promises zeros there, but a dataset plugged in by hand may leave NaN (or anything):
+    a loss that weights such a slot by 0 still reads it, and NaN * 0 is NaN, in the loss and in its gradient.
+    """
+    real = batch.agent_mask[..., None]
+    history = batch.agent_history_mask & real
+    future = batch.agent_future_mask & real
+    return replace(
+        batch,
+        agent_history=torch.where(history[..., None], batch.agent_history, torch.zeros_like(batch.agent_history)),
+        agent_future=torch.where(future[..., None], batch.agent_future, torch.zeros_like(batch.agent_future)),
+    )
 
 
 def scene_inputs(batch) -> dict[str, torch.Tensor]:
