@@ -375,3 +375,65 @@ def test_a_validation_without_scored_agents_warns_and_still_checkpoints(generate
     assert math.isnan(model.validation_results["minFDE1_6s"]) and model.validation_results["num_scored_agents"] == 0
     assert torch.load(checkpoints / "last.ckpt", weights_only=True)["epoch"] == 1
     assert sorted(p.stem.split("-")[0] for p in checkpoints.glob("*.ckpt")) == ["best", "last", "latest"]
+
+
+
+def test_resuming_from_the_epoch_end_checkpoint_reproduces_the_next_step_loss(tmp_path):
+    """What the shipped configs do (a ``max_epochs`` budget, last.ckpt every epoch): a fit stopped after epoch 0 and
+    resumed from its last.ckpt takes the next step on the batch, and with the weights, of the uninterrupted fit: the
+    same loss."""
+    import lightning as L
+    from lightning.pytorch.callbacks import Callback, ModelCheckpoint
+    from torch.utils.data import DataLoader
+
+    from datamodules.base import EpochSeededShuffle
+    from datamodules.batch import SceneBatch
+    from model_fixtures import straight_road_scene
+    from vrd_lightning.module import VRD
+
+    scenes = [straight_road_scene(3, 2, seed=seed, horizon=30) for seed in range(4)]
+
+    class Scenes(L.LightningDataModule):
+        def train_dataloader(self):
+            return DataLoader(scenes, batch_size=2, sampler=EpochSeededShuffle(scenes, 0), collate_fn=SceneBatch.collate)
+
+    class Record(Callback):
+        """Each step's loss and scenes; stops after epoch ``stop_epoch`` or after step ``stop_step`` (0-based)."""
+
+        def __init__(self, stop_epoch=None, stop_step=None):
+            self.losses, self.stop_epoch, self.stop_step = {}, stop_epoch, stop_step
+
+        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+            self.losses[trainer.global_step - 1] = (float(outputs["loss"]), tuple(batch.scenario_id))
+            trainer.should_stop = trainer.global_step - 1 == self.stop_step
+
+        def on_train_epoch_end(self, trainer, pl_module):
+            trainer.should_stop = trainer.should_stop or trainer.current_epoch == self.stop_epoch
+
+    def fit(tag, ckpt_path=None, **stop):
+        L.seed_everything(0)
+        record = Record(**stop)
+        checkpoints = ModelCheckpoint(dirpath=tmp_path / tag, save_last=True, every_n_epochs=1)
+        trainer = L.Trainer(
+            accelerator="cpu", devices=1, max_epochs=2, logger=False, enable_progress_bar=False,
+            enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0, callbacks=[record, checkpoints],
+            default_root_dir=tmp_path,
+        )
+        model = VRD(hidden_dim=16, global_layers=1, num_heads=2, history_stride=4, model_dt_s=1.0, horizon_s=3.0,
+                    num_candidates=16, num_targets=2)  # fmt: skip
+        trainer.fit(model, Scenes(), ckpt_path=ckpt_path)
+        return record.losses
+
+    # One thread: the model is tiny, and on a busy 2-core machine more threads only contend (10x slower steps).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        whole = fit("whole", stop_step=2)  # epoch 0 is steps 0 and 1 (an open-loop and a dream step)
+        first = fit("first", stop_epoch=0)
+        resumed = fit("resumed", ckpt_path=str(tmp_path / "first" / "last.ckpt"), stop_step=2)
+    finally:
+        torch.set_num_threads(threads)
+    assert sorted(whole) == [0, 1, 2] and sorted(first) == [0, 1] and sorted(resumed) == [2]
+    assert whole[2][1] != whole[0][1]  # epoch 1 draws another order: a resume replaying epoch 0's would show
+    assert resumed[2][1] == whole[2][1]  # the batch the uninterrupted fit took next
+    assert resumed[2][0] == pytest.approx(whole[2][0], rel=1e-6, abs=1e-6)
