@@ -950,7 +950,7 @@ def create_app(
                 "max_agents": settings.max_agents,
                 "max_polylines": settings.max_polylines,
                 "max_body_bytes": settings.max_body_bytes,
-                "max_num_worlds": min(6, runtime.num_targets),
+                "max_num_worlds": runtime.num_targets,
                 "max_horizon_s": runtime.horizon_s,
                 "max_ego_plan_points": runtime.horizon_steps,
                 "max_sessions": settings.max_sessions,

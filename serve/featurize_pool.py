@@ -113,8 +113,9 @@ def check_forecast_options(limits, horizon_s: float, num_worlds: int, loc_prefix
         raise RequestError(
             (*loc_prefix, "horizon_s"), f"must be a multiple of 0.1 s in [0.1, {limits.horizon_s:g}] (the model's horizon)"
         )
-    if not 1 <= num_worlds <= min(6, limits.num_targets):
-        raise RequestError((*loc_prefix, "num_worlds"), f"must be in 1..{min(6, limits.num_targets)}")
+    if not 1 <= num_worlds <= limits.num_targets:
+        raise RequestError((*loc_prefix, "num_worlds"), f"is {num_worlds}; it must be 1 to {limits.num_targets} (the "
+                                                        "worlds the served model dreams: its num_targets)")
 
 
 def check_ego_plan(limits, ego_plan, loc: tuple) -> None:

@@ -171,7 +171,10 @@ Horizon = Annotated[
     Field(default=None, description="seconds forecast, a multiple of 0.1 up to the model's horizon (default: the "
                                     "model's horizon)"),
 ]
-NumWorlds = Annotated[int, Field(ge=1, le=6, strict=True)]
+#: The upper bound is the served model's worlds, its ``num_targets`` (serve.featurize_pool.check_forecast_options), not
+#: a constant: a model of 8 targets dreams 8 worlds (a bound of 6 here refused them).
+NumWorlds = Annotated[int, Field(ge=1, strict=True,
+                                 description="worlds dreamed, 1 up to the model's (/v1/model limits.max_num_worlds)")]
 EgoPlan = Annotated[
     Optional[list[Point2]],
     Field(default=None, min_length=1, description="the ego's future at 10 Hz after the present, same frame as agents"),

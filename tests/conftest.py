@@ -97,6 +97,29 @@ def export_artifacts(export_checkpoint, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def eight_world_artifacts(tmp_path_factory) -> Path:
+    """``vrd export`` of a tiny random-init VRD of 8 targets (hidden_dim 16, dt 0.5 s): a model that dreams more
+    worlds than the default 6, once per session (about 3 s)."""
+    import lightning
+    import torch
+
+    from vrd_lightning.export import main as export_main
+    from vrd_lightning.module import VRD
+
+    torch.manual_seed(0)
+    module = VRD(hidden_dim=16, model_dt_s=0.5, num_targets=8, num_candidates=32)
+    folder = tmp_path_factory.mktemp("eight_worlds")
+    checkpoint = folder / "vrd-8-worlds.ckpt"
+    torch.save({"state_dict": module.state_dict(),
+                "hyper_parameters": {"_class_path": "vrd_lightning.module.VRD", **dict(module.hparams)},
+                "datamodule_hyper_parameters": {"_class_path": "datamodules.av2_datamodule.Av2DataModule",
+                                                "data_root": "unused"},
+                "pytorch-lightning_version": lightning.__version__}, checkpoint)
+    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(folder / "artifacts"), "--no-check"])
+    return folder / "artifacts"
+
+
 # --- generated datasets, shared by the CLI, metric and training tests -----------------------------------------------
 @pytest.fixture(scope="session")
 def generated_av2_root(tmp_path_factory) -> Path:

@@ -443,6 +443,32 @@ def test_bad_input_is_a_422_naming_the_field(client, name, body, field):
     assert any(field in loc for loc in locations), locations
 
 
+def test_num_worlds_is_bounded_by_the_served_models_worlds(eight_world_artifacts):
+    """``num_worlds``' bound is the served model's ``num_targets``, as ``horizon_s``'s is its horizon: the schema's
+    bound of 6 refused a model of 8 targets its 7th and 8th worlds on every route, and /v1/model said 6."""
+    most = json.loads((eight_world_artifacts / "manifest.json").read_text())["num_targets"]
+    assert most == 8
+    said = f"is {most + 1}; it must be 1 to {most} (the worlds the served model dreams: its num_targets)"
+    refused = [{"loc": ["body", "num_worlds"], "msg": said, "type": "value_error"}]
+    with TestClient(create_app(eight_world_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as local:
+        assert local.get("/v1/model").json()["limits"]["max_num_worlds"] == most
+        out = local.post("/v1/forecast", json=make_request(num_agents=3, num_worlds=most))
+        assert out.status_code == 200, out.text
+        assert len(out.json()["worlds"]) == most
+        assert abs(sum(w["probability"] for w in out.json()["worlds"]) - 1) < 1e-5
+        over = local.post("/v1/forecast", json=make_request(num_agents=3, num_worlds=most + 1))
+        assert over.status_code == 422 and over.json()["detail"] == refused, over.text
+        session_id = local.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+        frame = {"agents": [{"id": "AV", "is_ego": True, "state": [0.0, 0.0, 0.0, 8.0, 0.0]}], "horizon_s": 1.0}
+        observed = local.post(f"/v1/sessions/{session_id}/observe", json={**frame, "num_worlds": most})
+        assert observed.status_code == 200 and len(observed.json()["worlds"]) == most, observed.text
+        observed = local.post(f"/v1/sessions/{session_id}/observe", json={**frame, "num_worlds": most + 1})
+        assert observed.status_code == 422 and observed.json()["detail"] == refused, observed.text
+        # The AV2 route's form field is checked before its files are read: these need not be a scenario.
+        upload = local.post("/v1/forecast/av2", files={"scenario": b"x", "map": b"{}"}, data={"num_worlds": str(most + 1)})
+        assert upload.status_code == 422 and upload.json()["detail"] == refused, upload.text
+
+
 def test_malformed_json_is_a_422(client):
     response = client.post("/v1/forecast", content=b"{not json", headers={"content-type": "application/json"})
     assert response.status_code == 422

@@ -380,6 +380,34 @@ def test_viewer_in_a_real_browser(browser, export_artifacts, real_scene, tmp_pat
         assert all("status of 422" in message for message in errors), errors
 
 
+def _worlds_menu(browser) -> list[str]:
+    return browser.execute_script("return [...document.getElementById('num-worlds').options].map(o => o.value)")
+
+
+def test_viewer_offers_the_served_models_worlds(browser, eight_world_artifacts, tmp_path):
+    """The worlds menu is 1 to /v1/model's ``limits.max_num_worlds`` (it offered 1 to 6 whatever the model dreams),
+    3 chosen at first, and a forecast of its most has that many worlds."""
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.select import Select
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    env = {"VRD_WARMUP": "0", "VRD_FEATURIZE_PROCESSES": "0"}
+    with running_server(eight_world_artifacts, tmp_path / "server.log", env=env) as url:
+        import httpx
+
+        most = httpx.get(url + "/v1/model", timeout=30).json()["limits"]["max_num_worlds"]
+        assert most == 8
+        browser.get(url + "/")
+        WebDriverWait(browser, 30).until(lambda b: len(_worlds_menu(b)) > 1)
+        assert _worlds_menu(browser) == [str(k) for k in range(1, most + 1)]
+        menu = Select(browser.find_element(By.ID, "num-worlds"))
+        assert menu.first_selected_option.text == "3"
+        menu.select_by_visible_text(str(most))
+        browser.find_element(By.ID, "example-submit").click()
+        assert _wait_state(browser) == "ready", browser.find_element(By.ID, "error").text
+        assert browser.execute_script("return window.vrdViewer.state.base.worlds.length") == most
+
+
 def test_viewer_asks_for_the_api_key_once(browser, export_artifacts, tmp_path):
     """With a key on the server: the page loads without it, asks on the first 401, and then sends it as a bearer."""
     from selenium.webdriver.common.by import By
@@ -406,6 +434,8 @@ def test_viewer_asks_for_the_api_key_once(browser, export_artifacts, tmp_path):
         by_id("key-input").submit()
         assert _wait_state(browser) == "ready", by_id("error").text
         assert sorted(_listed_agents(browser)) == sorted(a["id"] for a in example["agents"])
+        # The model's worlds, asked for once the key is known (before it, /v1/model answered 401).
+        WebDriverWait(browser, 30).until(lambda b: _worlds_menu(b) == [str(k) for k in range(1, 7)])
 
         browser.execute_script("document.body.dataset.state = 'reloading'")
         by_id("example-submit").click()  # the key is kept: no second question

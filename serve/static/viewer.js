@@ -125,12 +125,11 @@
     });
   }
 
+  const authorization = () => (state.apiKey ? { Authorization: `Bearer ${state.apiKey}` } : {});
+
   /** POST with the bearer key once one is known; on a 401, ask for the key once and retry. */
   async function post(url, makeBody, headers = {}) {
-    const send = () => fetch(url, {
-      method: "POST", body: makeBody(),
-      headers: { ...headers, ...(state.apiKey ? { Authorization: `Bearer ${state.apiKey}` } : {}) },
-    });
+    const send = () => fetch(url, { method: "POST", body: makeBody(), headers: { ...headers, ...authorization() } });
     let response = await send();
     if (response.status === 401) {
       const key = await askKey();
@@ -138,14 +137,34 @@
         state.apiKey = key;
         response = await send();
         if (response.status === 401) state.apiKey = null; // a wrong key is asked for again next time
-        else sessionStorage.setItem("vrd-api-key", key);
+        else {
+          sessionStorage.setItem("vrd-api-key", key);
+          worldsMenu = loadWorldsMenu(); // the model's worlds, which the page could not ask for without the key
+        }
       }
     }
     if (!response.ok) throw new Error(await errorMessage(response));
     return response.json();
   }
 
-  function requestForecast(src, plan) {
+  /** The worlds menu: 1 to the served model's most (GET /v1/model's limits.max_num_worlds, its num_targets), the
+   * choice kept where the model has it (else 3, or the most). Without the key (a 401) the menu keeps 1 world until
+   * a forecast has the key; the page asks for it only then. */
+  async function loadWorldsMenu() {
+    let most;
+    try {
+      const response = await fetch("/v1/model", { headers: authorization() });
+      if (!response.ok) return;
+      most = (await response.json()).limits.max_num_worlds;
+    } catch (_) { return; } // the forecast's own request then says what is wrong
+    const menu = $("num-worlds"), chosen = Math.min(menu.dataset.loaded ? Number(menu.value) : 3, most);
+    menu.replaceChildren(...Array.from({ length: most }, (_, i) => new Option(String(i + 1), String(i + 1), false, i + 1 === chosen)));
+    menu.dataset.loaded = "true";
+  }
+  let worldsMenu = null; // the pending loadWorldsMenu(), which a forecast waits for (start() begins it)
+
+  async function requestForecast(src, plan) {
+    await worldsMenu;
     const numWorlds = Number($("num-worlds").value);
     if (src.kind === "av2") {
       return post("/v1/forecast/av2", () => {
@@ -652,6 +671,7 @@
     canvas.addEventListener("pointerleave", () => { if (!gesture) { $("tooltip").hidden = true; state.hover = null; draw(); } });
     canvas.addEventListener("wheel", onWheel, { passive: false });
     new ResizeObserver(resize).observe(canvas);
+    worldsMenu = loadWorldsMenu();
     loadExamples();
   }
 
