@@ -194,6 +194,11 @@ class Settings:
         never leaves a budget below it)."""
         return self.max_body_bytes_in_flight or max(DEFAULT_BODY_BYTES_IN_FLIGHT, self.max_body_bytes)
 
+    def effective(self) -> dict:
+        """The settings as the server applies them (its start-up log line): ``max_body_bytes_in_flight`` is the budget
+        the bodies are held to (:attr:`body_bytes_budget`), not the 0 that stands for the default (the log said 0)."""
+        return {**asdict(self), "max_body_bytes_in_flight": self.body_bytes_budget}
+
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
 
@@ -878,7 +883,7 @@ def create_app(
         app.add_middleware(ApiKeyMiddleware, api_key=api_key)
     app.add_middleware(ServiceMiddleware, metrics=metrics,
                        routes=app.router.routes)  # the list the routes below are added to
-    log.info(json.dumps({"event": "startup", "artifacts": str(artifacts_dir), **summary, "settings": asdict(settings),
+    log.info(json.dumps({"event": "startup", "artifacts": str(artifacts_dir), **summary, "settings": settings.effective(),
                          "api_key": bool(api_key)}))
 
     @app.exception_handler(RequestError)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import signal
 import threading
 import time
@@ -313,6 +314,35 @@ def test_the_body_budget_must_hold_one_body_of_the_size_limit():
     assert Settings.from_env({"VRD_MAX_BODY_BYTES": str(100 * 2**20)}).body_bytes_budget == 100 * 2**20
     with pytest.raises(ValueError, match=r"^\$VRD_MAX_BODY_BYTES_IN_FLIGHT is '10'; it must be 0 \(the default"):
         Settings.from_env({"VRD_MAX_BODY_BYTES_IN_FLIGHT": "10"})
+
+
+class _Lines(logging.Handler):
+    """The service's log lines, parsed."""
+
+    def __init__(self):
+        super().__init__()
+        self.events = []
+
+    def emit(self, record):
+        self.events.append(json.loads(record.getMessage()))
+
+
+@pytest.mark.parametrize("given, budget", [(0, 64 * 2**20), (9 * 2**20, 9 * 2**20)], ids=["default", "set"])
+def test_the_startup_line_logs_the_settings_in_effect(export_artifacts, given, budget):
+    """The start-up line's ``max_body_bytes_in_flight`` is the budget the bodies are held to: with the default (0)
+    it said 0, a budget of nothing, while the server held them to 64 MiB."""
+    lines, serve_log = _Lines(), logging.getLogger("serve")
+    serve_log.addHandler(lines)
+    try:
+        app = create_app(export_artifacts, Settings(warmup=False, featurize_processes=0, max_body_bytes_in_flight=given),
+                         api_key="")
+    finally:
+        serve_log.removeHandler(lines)
+    startup = next(e for e in lines.events if e.get("event") == "startup")
+    assert startup["settings"]["max_body_bytes_in_flight"] == budget == app.state.body_budget.limit
+    assert startup["settings"]["max_body_bytes"] == 8 * 2**20 and startup["settings"]["featurize_processes"] == 0
+    with TestClient(app):  # its lifespan's shutdown stops the batch worker
+        pass
 
 
 _MULTIPART = b"multipart/form-data; boundary=b0undary"
