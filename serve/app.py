@@ -55,6 +55,8 @@ from serve.featurize_pool import (
     check_ego_plan,
     check_forecast_options,
     check_scene_options,
+    check_unique_keys,
+    repeated_key_error,
     without_bom,
 )
 from serve.lifecycle import Lifecycle
@@ -1175,10 +1177,13 @@ def create_app(
 
 def _parse(model, raw: bytes):
     """pydantic-core parses and validates in one pass: several times faster than json.loads + validation."""
+    raw = without_bom(raw)
     try:
-        return model.model_validate_json(without_bom(raw))
+        body = model.model_validate_json(raw)
     except ValidationError as error:
         raise RequestValidationError(body_errors(error)) from None
+    check_unique_keys(raw, body)  # a repeated key's other values were dropped by the parse
+    return body
 
 
 def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, inputs: InputSettings):
@@ -1186,6 +1191,10 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
     from datamodules.av2_extractor import MapContentError
     from datamodules.errors import DataError
 
+    if inputs.use_map:  # (a model without maps reads none) every parser of the map keeps a repeated key's last value
+        repeated = repeated_key_error(without_bom(map_bytes), ("body", "map"))
+        if repeated is not None:
+            raise repeated
     try:
         scene, tracks = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs, settings.max_agents)
     except MapContentError as error:  # located in the map: its section, entry key, field, point and coordinate

@@ -13,8 +13,10 @@ the request's real error. With ``processes=0`` the same function runs on the cal
 from __future__ import annotations
 
 import asyncio
+import json
 import logging
 import multiprocessing
+import re
 import threading
 import time
 from concurrent.futures import Executor, ProcessPoolExecutor
@@ -22,7 +24,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 
 from datamodules.scene import SceneArrays
 from serve.featurize import RequestError, as_request_error, plan_to_scene, request_to_scene
@@ -100,6 +102,114 @@ def body_errors(error: ValidationError) -> list[dict]:
     return [{**e, "loc": ("body", *e.get("loc", ()))} for e in error.errors(include_url=False, include_context=False)]
 
 
+#: A JSON string, and the colon after it when it is an object's key (in valid JSON, a quote outside a string always
+#: opens one, so the strings are found left to right exactly).
+_JSON_STRING = re.compile(rb'"[^"\\]*(?:\\.[^"\\]*)*"[ \t\r\n]*(:?)')
+
+
+class _RepeatedKey(Exception):
+    def __init__(self, pairs: list):
+        super().__init__()
+        self.pairs = pairs
+
+
+def _unique_object(pairs: list) -> dict:
+    """json's ``object_pairs_hook``: the object, unless it gives a key twice."""
+    value = dict(pairs)
+    if len(value) < len(pairs):
+        raise _RepeatedKey(pairs)
+    return value
+
+
+class _Pairs(list):
+    """An object's (key, value) pairs as the JSON text gives them, repeated keys too."""
+
+
+def _first_repeat(value, path: tuple) -> tuple[tuple, str, int] | None:
+    """The first object under ``value`` (parsed with :class:`_Pairs`) that gives a key twice: its path, the key and
+    how many times it is given; the object's own keys before those of the values inside it."""
+    if isinstance(value, _Pairs):
+        keys = [key for key, _ in value]
+        repeated = next((key for key in keys if keys.count(key) > 1), None)
+        if repeated is not None:
+            return path, repeated, keys.count(repeated)
+        children = [(key, item) for key, item in value]
+    elif isinstance(value, list):
+        children = list(enumerate(value))
+    else:
+        return None
+    for key, item in children:
+        found = _first_repeat(item, (*path, key))
+        if found is not None:
+            return found
+    return None
+
+
+def first_repeated_key(raw: bytes | str) -> tuple[tuple, str, int] | None:
+    """Where JSON text ``raw`` gives one object a key twice (e.g. two AV2 lane segments under one id): the path of
+    that object (keys and list indices), the key and how many times it is given; None when no object does, or when
+    ``raw`` is not JSON (its parser then says why). Every JSON parser the server uses keeps the last value of a
+    repeated key, so the others would be dropped silently (a whole lane, or a whole ``lane_segments`` section).
+
+    Examples
+    --------
+    >>> first_repeated_key(b'{"lane_segments": {"7": {"id": 7}, "7": {"id": 8}}}')
+    (('lane_segments',), '7', 2)
+    """
+    try:
+        json.loads(raw, object_pairs_hook=_unique_object)
+        return None
+    except _RepeatedKey:
+        pass
+    except (ValueError, RecursionError):  # not JSON (a UnicodeDecodeError too), or nested too deep for json
+        return None
+    return _first_repeat(json.loads(raw, object_pairs_hook=_Pairs), ())
+
+
+def repeated_key_error(raw: bytes | str, loc: tuple) -> RequestError | None:
+    """:func:`first_repeated_key` of ``raw`` as a 422 located under ``loc`` (e.g. ``body.map.lane_segments.7``),
+    naming the key; None when no key is repeated."""
+    found = first_repeated_key(raw)
+    if found is None:
+        return None
+    path, key, count = found
+    return RequestError((*loc, *path, key), f"the key {key!r} is given {count} times in one object; give each key "
+                                            "once (a JSON parser keeps only the last, dropping the others)")
+
+
+def _kept_keys(value) -> int:
+    """The object keys a parse kept in ``value`` (a validated body: its models' given fields, and any JSON object in
+    it), at most: a list is looked into where its first item is a model or an object (not a list of points: a count
+    short of the kept keys only costs the second parse, which finds no repeated key)."""
+    if isinstance(value, BaseModel):
+        given = value.model_fields_set
+        return len(given) + sum(_kept_keys(getattr(value, name)) for name in given)
+    if isinstance(value, dict):
+        return len(value) + sum(_kept_keys(item) for item in value.values())
+    if isinstance(value, list) and value and isinstance(value[0], (BaseModel, dict)):
+        return sum(_kept_keys(item) for item in value)
+    return 0
+
+
+def check_unique_keys(raw: bytes | str, parsed: BaseModel, loc: tuple = ("body",)) -> None:
+    """A body whose JSON gives an object a key twice is a 422 naming the key and where (pydantic's parser kept the
+    last value and dropped the others silently). Cheap where no key is repeated: the text's keys are counted (a
+    scan for strings, well under a millisecond for a 0.6 MB request) against those the parse kept; only a
+    difference parses the text again to find the key.
+
+    Raises
+    ------
+    RequestError
+        If an object of ``raw`` gives a key more than once.
+    """
+    raw = raw.encode() if isinstance(raw, str) else raw
+    if _JSON_STRING.findall(raw).count(b":") <= _kept_keys(parsed):
+        return
+    error = repeated_key_error(raw, loc)
+    if error is not None:
+        raise error
+
+
 def resolve_horizon(limits, body) -> None:
     """Set ``body.horizon_s`` (a request's or a frame's) to the model's horizon where the client gave none: the
     default is the served model's, never a constant (a default of 6 s refused every such request to a 3 s model)."""
@@ -147,6 +257,7 @@ def featurize_forecast(raw: bytes, received: float, limits: RequestLimits) -> Fe
     except ValidationError as error:
         return Refused("invalid", errors=body_errors(error))
     try:
+        check_unique_keys(without_bom(raw), body)
         check_scene_options(limits, body, len(body.agents), len(body.lanes) + len(body.crosswalks))
         scene = request_to_scene(body, limits.inputs, max_polylines=limits.max_polylines)
         plan = None if body.ego_plan is None else plan_to_scene(body.ego_plan, scene)

@@ -642,6 +642,52 @@ def test_a_bad_av2_map_upload_is_a_422_located_in_the_map(av2_upload, case):
     assert response.json()["detail"] == [{"loc": loc, "msg": msg, "type": "value_error"}]
 
 
+def _repeat_message(key: str, count: int = 2) -> str:
+    return f"the key {key!r} is given {count} times in one object; give each key once (a JSON parser keeps only the " \
+           "last, dropping the others)"
+
+
+def test_a_repeated_json_key_is_a_422_naming_it_and_where(av2_upload):
+    """An object that gives a key twice (two AV2 lane segments under one key, a point's ``x`` twice, ``agents``
+    twice) is a 422 naming the key and where it is: every JSON parser of the server kept the last value and dropped
+    the others silently (a whole lane, or every agent of the first list), and answered 200."""
+    client, parquet_bytes, vector_map = av2_upload
+    first, second = list(vector_map["lane_segments"])[:2]
+    text = json.dumps(vector_map)
+    assert text.count(f'"{second}": {{') == 1
+    same_lane_key = text.replace(f'"{second}": {{', f'"{first}": {{')
+    point = vector_map["lane_segments"][first]["left_lane_boundary"][0]
+    x_twice = text.replace(json.dumps(point)[:-1], json.dumps(point)[:-1] + f', "x": {point["x"] + 1}', 1)
+    assert x_twice != text
+    for map_text, place in ((same_lane_key, ["lane_segments", first]),
+                            (x_twice, ["lane_segments", first, "left_lane_boundary", 0, "x"])):
+        response = client.post("/v1/forecast/av2", files={"scenario": parquet_bytes, "map": map_text.encode()})
+        assert response.status_code == 422 and response.json()["detail"] == [{
+            "loc": ["body", "map", *place], "msg": _repeat_message(place[-1]), "type": "value_error"}], response.text
+        session = client.post("/v1/sessions", content=b'{"av2_map": ' + map_text.encode() + b"}",
+                              headers={"content-type": "application/json"})
+        assert session.status_code == 422 and session.json()["detail"] == [{
+            "loc": ["body", "av2_map", *place], "msg": _repeat_message(place[-1]), "type": "value_error"}], session.text
+
+    body = json.dumps(make_request(num_agents=3))
+    agents_twice = body.replace('{"scenario_id"', '{"agents": [], "scenario_id"', 1)
+    type_thrice = body.replace('"type": "vehicle"', '"type": "bus", "type": "cyclist", "type": "vehicle"', 1)
+    escaped = body.replace('"lanes"', '"lanes": [], "\\u006canes"', 1)  # one key, spelt two ways
+    for text, loc, count in ((agents_twice, ["body", "agents"], 2), (type_thrice, ["body", "agents", 0, "type"], 3),
+                             (escaped, ["body", "lanes"], 2)):
+        response = client.post("/v1/forecast", content=text, headers={"content-type": "application/json"})
+        assert response.status_code == 422 and response.json()["detail"] == [{
+            "loc": loc, "msg": _repeat_message(loc[-1], count), "type": "value_error"}], response.text
+    session_id = client.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+    frame = '{"agents": [{"id": "AV", "is_ego": true, "state": [0, 0, 0, 1, 0], "state": [0, 0, 0, 8, 0]}]}'
+    response = client.post(f"/v1/sessions/{session_id}/observe", content=frame, headers={"content-type": "application/json"})
+    assert response.status_code == 422 and response.json()["detail"] == [{
+        "loc": ["body", "agents", 0, "state"], "msg": _repeat_message("state"), "type": "value_error"}], response.text
+    # Strings that hold quotes and colons are not keys: no repeat is seen where there is none.
+    tricky = client.post("/v1/forecast", json=make_request(num_agents=3, scenario_id='a": "b\\": {"c'))
+    assert tricky.status_code == 200, tricky.text
+
+
 def test_an_av2_map_json_syntax_error_states_its_position_once(av2_upload):
     """orjson's error already is a json.JSONDecodeError: wrapped in another, its text said ``(char 48803): line 1
     column 1 (char 0)``, a second, wrong position. A NaN (which Python's json writes) is said to be no JSON."""
