@@ -159,11 +159,15 @@ def first_repeated_key(raw: bytes | str) -> tuple[tuple, str, int] | None:
     try:
         json.loads(raw, object_pairs_hook=_unique_object)
         return None
-    except _RepeatedKey:
-        pass
+    except _RepeatedKey as repeat:
+        keys = [key for key, _ in repeat.pairs]
+        key = next(key for key in keys if keys.count(key) > 1)
     except (ValueError, RecursionError):  # not JSON (a UnicodeDecodeError too), or nested too deep for json
         return None
-    return _first_repeat(json.loads(raw, object_pairs_hook=_Pairs), ())
+    try:
+        return _first_repeat(json.loads(raw, object_pairs_hook=_Pairs), ())
+    except RecursionError:  # nested deeper than the walk can go: the key, not where it is (path None)
+        return None, key, keys.count(key)
 
 
 def repeated_key_error(raw: bytes | str, loc: tuple) -> RequestError | None:
@@ -173,8 +177,10 @@ def repeated_key_error(raw: bytes | str, loc: tuple) -> RequestError | None:
     if found is None:
         return None
     path, key, count = found
-    return RequestError((*loc, *path, key), f"the key {key!r} is given {count} times in one object; give each key "
-                                            "once (a JSON parser keeps only the last, dropping the others)")
+    once = "give each key once (a JSON parser keeps only the last, dropping the others)"
+    if path is None:  # nested too deep to walk: the key, at the text as a whole
+        return RequestError(loc, f"the key {key!r} is given {count} times in one object, nested too deep to locate; {once}")
+    return RequestError((*loc, *path, key), f"the key {key!r} is given {count} times in one object; {once}")
 
 
 def _kept_keys(value) -> int:

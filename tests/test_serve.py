@@ -688,6 +688,23 @@ def test_a_repeated_json_key_is_a_422_naming_it_and_where(av2_upload):
     assert tricky.status_code == 200, tricky.text
 
 
+def test_first_repeated_key_locates_the_first_repeat_and_never_raises():
+    """Its path is keys and list indices in document order, an object's own keys first; text that is not JSON, or
+    nested too deep for json, has no repeat it could name (its parser says why), and a repeat nested too deep to
+    walk is named without a place rather than raising RecursionError (a 500)."""
+    from serve.featurize_pool import first_repeated_key
+
+    assert first_repeated_key(b'{"a": {"b": 1, "b": 2}, "c": [{}, {"d": 1, "d": 2, "d": 3}]}') == (("a",), "b", 2)
+    assert first_repeated_key(b'[1, {"x": [{"y": 1, "y": 1}]}]') == ((1, "x", 0), "y", 2)
+    assert first_repeated_key('{"k": 1, "\\u006b": 2}') == ((), "k", 2)  # one key, spelt two ways
+    assert first_repeated_key(b'{"a": "\\"a\\": 1", "b": {"a": 1}}') is None
+    for not_json in (b"{bad", b'{"a": 1, "a": ', b"\xff", b"[" * 100_000 + b"]" * 100_000):
+        assert first_repeated_key(not_json) is None
+    deep = b"[" * 950 + b'{"a": 1, "a": 2}' + b"]" * 950
+    found = first_repeated_key(deep)
+    assert found[1:] == ("a", 2) and found[0] in (None, (0,) * 950)
+
+
 def test_an_av2_map_json_syntax_error_states_its_position_once(av2_upload):
     """orjson's error already is a json.JSONDecodeError: wrapped in another, its text said ``(char 48803): line 1
     column 1 (char 0)``, a second, wrong position. A NaN (which Python's json writes) is said to be no JSON."""
