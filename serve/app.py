@@ -513,24 +513,31 @@ class BodyReadFirstRoute(APIRoute):
         handler = super().get_route_handler()
         if self.body_field is None:  # no body, or one the route reads itself with read_body
             return handler
+        names = tuple(param.alias for param in self.dependant.body_params)
 
         async def read_then_handle(request: Request):
             await read_body(request)
-            await _read_form(request)
+            await _read_form(request, names)
             return await handler(request)
 
         return read_then_handle
 
 
-async def _read_form(request: Request) -> None:
+async def _read_form(request: Request, fields: tuple[str, ...]) -> None:
     """Parse a form body (kept on the request, where FastAPI then finds it) with each field that is not a file held
     to :data:`MAX_FORM_FIELD_BYTES`; a 422 naming the field and the limit. Starlette's own part limit answered a
     bare 400 "Part exceeded maximum size of 1024KB." naming no field; the body's limit bounds a part here. A field
-    given more than once is a 422 naming it: FastAPI took the last one, so of two maps one was silently dropped."""
+    given more than once is a 422 naming it: FastAPI took the last one, so of two maps one was silently dropped. A
+    field not among the route's ``fields`` is a 422 naming it, as an unknown field of a JSON body is: FastAPI
+    ignored it, so a misspelt ``num_world`` or ``ego-plan`` was answered as if it had not been sent."""
     if not request.headers.get("content-type", "").lower().startswith(_FORM_TYPES):
         return
     form = await request.form(max_part_size=request.app.state.settings.max_body_bytes)
     names = [name for name, _ in form.multi_items()]
+    unknown = next((name for name in names if name not in fields), None)
+    if unknown is not None:
+        await form.close()
+        raise RequestError(("body", unknown), f"not a field of this route; its fields are {', '.join(fields)}")
     for name, value in form.multi_items():
         size = len(value.encode()) if isinstance(value, str) else 0  # a file's size is its route's to bound
         if size > MAX_FORM_FIELD_BYTES:

@@ -874,6 +874,20 @@ def test_an_av2_form_field_given_twice_is_a_422_naming_it(client):
     assert twice_field.json()["detail"][0]["msg"] == "given 2 times; give each field once"
 
 
+def test_an_av2_form_field_the_route_does_not_take_is_a_422_naming_it(client):
+    """A misspelt form field (``num_world``, ``ego-plan``) or an extra file was ignored, so the client got one world
+    or the planner's own answer without a word; as an unknown field of a JSON body, it is a 422 naming it and the
+    route's fields."""
+    fields = "scenario, map, horizon_s, num_worlds, ego_plan, include_scene"
+    files = {"scenario": b"x", "map": b"{}"}
+    for data, extra_files, name in (({"num_world": "6"}, {}, "num_world"), ({"ego-plan": "[[0, 0]]"}, {}, "ego-plan"),
+                                    ({}, {"maps": b"{}"}, "maps")):
+        response = client.post("/v1/forecast/av2", files={**files, **extra_files}, data=data)
+        assert response.status_code == 422 and response.json()["detail"] == [{
+            "loc": ["body", name], "msg": f"not a field of this route; its fields are {fields}",
+            "type": "value_error"}], response.text
+
+
 def test_av2_ego_plan_is_parsed_only_within_its_bound(client, real_av2_dir, monkeypatch):
     """The AV2 route's ``ego_plan`` form field is parsed on the event loop before the request is queued (so that a
     bad plan is a 422 however full the queue is), and only within its bound of 64 KiB: an 8 MB plan parsed there once
