@@ -179,7 +179,8 @@ def repeated_key_error(raw: bytes | str, loc: tuple) -> RequestError | None:
     path, key, count = found
     once = "give each key once (a JSON parser keeps only the last, dropping the others)"
     if path is None:  # nested too deep to walk: the key, at the text as a whole
-        return RequestError(loc, f"the key {key!r} is given {count} times in one object, nested too deep to locate; {once}")
+        return RequestError(loc, f"the key {key!r} is given {count} times in one object, nested too deep to "
+                                 f"locate; {once}")
     return RequestError((*loc, *path, key), f"the key {key!r} is given {count} times in one object; {once}")
 
 

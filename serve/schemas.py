@@ -183,17 +183,19 @@ EgoPlan = Annotated[
 
 def check_agents(agents, rows_of, what: str):
     """Exactly one ego, unique ids, and every row of ``rows_of(agent)`` near the ego's present; ValueError else."""
-    egos = [a for a in agents if a.is_ego]
-    if len(egos) != 1:
-        raise ValueError(f"exactly one agent must have is_ego=true, found {len(egos)}")
-    if rows_of(egos[0])[-1] is None:
-        raise ValueError(f"the ego {egos[0].id!r} must be observed at the present (its last history row)")
-    seen = set()
-    for agent in agents:
-        if agent.id in seen:
-            raise ValueError(f"duplicate agent id {agent.id!r}")
-        seen.add(agent.id)
-    ego_xy = rows_of(egos[0])[-1]
+    egos = [i for i, a in enumerate(agents) if a.is_ego]
+    if len(egos) != 1:  # which ones: in a list of hundreds, "found 2" alone left the client to search
+        which = f" ({', '.join(f'agents[{i}]' for i in egos[:5])}{', ...' if len(egos) > 5 else ''})" if egos else ""
+        raise ValueError(f"exactly one agent must have is_ego=true, found {len(egos)}{which}")
+    ego = agents[egos[0]]
+    if rows_of(ego)[-1] is None:
+        raise ValueError(f"the ego {ego.id!r} must be observed at the present (its last history row)")
+    first_with: dict = {}
+    for i, agent in enumerate(agents):
+        if agent.id in first_with:
+            raise ValueError(f"duplicate agent id {agent.id!r}: agents[{i}] and agents[{first_with[agent.id]}]")
+        first_with[agent.id] = i
+    ego_xy = rows_of(ego)[-1]
     check_near_ego([rows_of(agent) for agent in agents], ego_xy, [f"agents[{i}].{what}" for i in range(len(agents))])
     return agents
 

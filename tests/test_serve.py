@@ -395,6 +395,27 @@ def bad_requests():
     yield "number is_ego", edit(lambda b: b["agents"][0].update(is_ego=1)), "is_ego"
 
 
+def test_two_egos_or_a_repeated_id_is_named_by_the_agents_indices(client):
+    """Two egos or two agents of one id in a list of hundreds: the 422 says which (it said "found 2" or the id alone),
+    on a forecast and on a session's frame alike."""
+    body = make_request(num_agents=4)
+    body["agents"][2]["is_ego"] = True
+    two_egos = client.post("/v1/forecast", json=body)
+    body = make_request(num_agents=4)
+    body["agents"][3]["id"] = body["agents"][1]["id"]
+    same_id = client.post("/v1/forecast", json=body)
+    for response, said in ((two_egos, "exactly one agent must have is_ego=true, found 2 (agents[0], agents[2])"),
+                           (same_id, "duplicate agent id 'follower': agents[3] and agents[1]")):
+        assert response.status_code == 422 and response.json()["detail"] == [
+            {"loc": ["body", "agents"], "msg": f"Value error, {said}", "type": "value_error"}], response.text
+    session_id = client.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+    frame = {"agents": [{"id": "AV", "is_ego": True, "state": [0, 0, 0, 8, 0]},
+                        {"id": "AV", "state": [5, 0, 0, 8, 0]}]}
+    observed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
+    assert observed.status_code == 422 and observed.json()["detail"][0]["msg"] == \
+        "Value error, duplicate agent id 'AV': agents[1] and agents[0]", observed.text
+
+
 PLAUSIBILITY_CASES = {
     # name: (row, what check_near_ego says of it as agents[1].history[2], and first_unphysical_row's problem)
     "near": ([100.0, -50.0, 3.0, 20.0, -20.0], None),
