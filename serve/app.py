@@ -55,6 +55,8 @@ from serve.featurize_pool import (
     check_ego_plan,
     check_forecast_options,
     check_scene_options,
+    check_unique_keys,
+    repeated_key_error,
     without_bom,
 )
 from serve.lifecycle import Lifecycle
@@ -193,6 +195,11 @@ class Settings:
         :data:`DEFAULT_BODY_BYTES_IN_FLIGHT` or ``max_body_bytes`` if larger, so that raising the body limit alone
         never leaves a budget below it)."""
         return self.max_body_bytes_in_flight or max(DEFAULT_BODY_BYTES_IN_FLIGHT, self.max_body_bytes)
+
+    def effective(self) -> dict:
+        """The settings as the server applies them (its start-up log line): ``max_body_bytes_in_flight`` is the budget
+        the bodies are held to (:attr:`body_bytes_budget`), not the 0 that stands for the default (the log said 0)."""
+        return {**asdict(self), "max_body_bytes_in_flight": self.body_bytes_budget}
 
     def batch_settings(self) -> BatchSettings:
         return BatchSettings(self.max_batch_size, self.max_batch_wait_ms, self.max_queue, self.queue_timeout_ms)
@@ -506,24 +513,31 @@ class BodyReadFirstRoute(APIRoute):
         handler = super().get_route_handler()
         if self.body_field is None:  # no body, or one the route reads itself with read_body
             return handler
+        names = tuple(param.alias for param in self.dependant.body_params)
 
         async def read_then_handle(request: Request):
             await read_body(request)
-            await _read_form(request)
+            await _read_form(request, names)
             return await handler(request)
 
         return read_then_handle
 
 
-async def _read_form(request: Request) -> None:
+async def _read_form(request: Request, fields: tuple[str, ...]) -> None:
     """Parse a form body (kept on the request, where FastAPI then finds it) with each field that is not a file held
     to :data:`MAX_FORM_FIELD_BYTES`; a 422 naming the field and the limit. Starlette's own part limit answered a
     bare 400 "Part exceeded maximum size of 1024KB." naming no field; the body's limit bounds a part here. A field
-    given more than once is a 422 naming it: FastAPI took the last one, so of two maps one was silently dropped."""
+    given more than once is a 422 naming it: FastAPI took the last one, so of two maps one was silently dropped. A
+    field not among the route's ``fields`` is a 422 naming it, as an unknown field of a JSON body is: FastAPI
+    ignored it, so a misspelt ``num_world`` or ``ego-plan`` was answered as if it had not been sent."""
     if not request.headers.get("content-type", "").lower().startswith(_FORM_TYPES):
         return
     form = await request.form(max_part_size=request.app.state.settings.max_body_bytes)
     names = [name for name, _ in form.multi_items()]
+    unknown = next((name for name in names if name not in fields), None)
+    if unknown is not None:
+        await form.close()
+        raise RequestError(("body", unknown), f"not a field of this route; its fields are {', '.join(fields)}")
     for name, value in form.multi_items():
         size = len(value.encode()) if isinstance(value, str) else 0  # a file's size is its route's to bound
         if size > MAX_FORM_FIELD_BYTES:
@@ -878,7 +892,7 @@ def create_app(
         app.add_middleware(ApiKeyMiddleware, api_key=api_key)
     app.add_middleware(ServiceMiddleware, metrics=metrics,
                        routes=app.router.routes)  # the list the routes below are added to
-    log.info(json.dumps({"event": "startup", "artifacts": str(artifacts_dir), **summary, "settings": asdict(settings),
+    log.info(json.dumps({"event": "startup", "artifacts": str(artifacts_dir), **summary, "settings": settings.effective(),
                          "api_key": bool(api_key)}))
 
     @app.exception_handler(RequestError)
@@ -950,7 +964,7 @@ def create_app(
                 "max_agents": settings.max_agents,
                 "max_polylines": settings.max_polylines,
                 "max_body_bytes": settings.max_body_bytes,
-                "max_num_worlds": min(6, runtime.num_targets),
+                "max_num_worlds": runtime.num_targets,
                 "max_horizon_s": runtime.horizon_s,
                 "max_ego_plan_points": runtime.horizon_steps,
                 "max_sessions": settings.max_sessions,
@@ -1170,10 +1184,13 @@ def create_app(
 
 def _parse(model, raw: bytes):
     """pydantic-core parses and validates in one pass: several times faster than json.loads + validation."""
+    raw = without_bom(raw)
     try:
-        return model.model_validate_json(without_bom(raw))
+        body = model.model_validate_json(raw)
     except ValidationError as error:
         raise RequestValidationError(body_errors(error)) from None
+    check_unique_keys(raw, body)  # a repeated key's other values were dropped by the parse
+    return body
 
 
 def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, inputs: InputSettings):
@@ -1181,6 +1198,10 @@ def _av2_scene(parquet_bytes: bytes, map_bytes: bytes, settings: Settings, input
     from datamodules.av2_extractor import MapContentError
     from datamodules.errors import DataError
 
+    if inputs.use_map:  # (a model without maps reads none) every parser of the map keeps a repeated key's last value
+        repeated = repeated_key_error(without_bom(map_bytes), ("body", "map"))
+        if repeated is not None:
+            raise repeated
     try:
         scene, tracks = _scene_from_av2_upload(parquet_bytes, map_bytes, inputs, settings.max_agents)
     except MapContentError as error:  # located in the map: its section, entry key, field, point and coordinate

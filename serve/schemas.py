@@ -171,7 +171,10 @@ Horizon = Annotated[
     Field(default=None, description="seconds forecast, a multiple of 0.1 up to the model's horizon (default: the "
                                     "model's horizon)"),
 ]
-NumWorlds = Annotated[int, Field(ge=1, le=6, strict=True)]
+#: The upper bound is the served model's worlds, its ``num_targets`` (serve.featurize_pool.check_forecast_options), not
+#: a constant: a model of 8 targets dreams 8 worlds (a bound of 6 here refused them).
+NumWorlds = Annotated[int, Field(ge=1, strict=True,
+                                 description="worlds dreamed, 1 up to the model's (/v1/model limits.max_num_worlds)")]
 EgoPlan = Annotated[
     Optional[list[Point2]],
     Field(default=None, min_length=1, description="the ego's future at 10 Hz after the present, same frame as agents"),
@@ -180,17 +183,19 @@ EgoPlan = Annotated[
 
 def check_agents(agents, rows_of, what: str):
     """Exactly one ego, unique ids, and every row of ``rows_of(agent)`` near the ego's present; ValueError else."""
-    egos = [a for a in agents if a.is_ego]
-    if len(egos) != 1:
-        raise ValueError(f"exactly one agent must have is_ego=true, found {len(egos)}")
-    if rows_of(egos[0])[-1] is None:
-        raise ValueError(f"the ego {egos[0].id!r} must be observed at the present (its last history row)")
-    seen = set()
-    for agent in agents:
-        if agent.id in seen:
-            raise ValueError(f"duplicate agent id {agent.id!r}")
-        seen.add(agent.id)
-    ego_xy = rows_of(egos[0])[-1]
+    egos = [i for i, a in enumerate(agents) if a.is_ego]
+    if len(egos) != 1:  # which ones: in a list of hundreds, "found 2" alone left the client to search
+        which = f" ({', '.join(f'agents[{i}]' for i in egos[:5])}{', ...' if len(egos) > 5 else ''})" if egos else ""
+        raise ValueError(f"exactly one agent must have is_ego=true, found {len(egos)}{which}")
+    ego = agents[egos[0]]
+    if rows_of(ego)[-1] is None:
+        raise ValueError(f"the ego {ego.id!r} must be observed at the present (its last history row)")
+    first_with: dict = {}
+    for i, agent in enumerate(agents):
+        if agent.id in first_with:
+            raise ValueError(f"duplicate agent id {agent.id!r}: agents[{i}] and agents[{first_with[agent.id]}]")
+        first_with[agent.id] = i
+    ego_xy = rows_of(ego)[-1]
     check_near_ego([rows_of(agent) for agent in agents], ego_xy, [f"agents[{i}].{what}" for i in range(len(agents))])
     return agents
 

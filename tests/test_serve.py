@@ -395,6 +395,27 @@ def bad_requests():
     yield "number is_ego", edit(lambda b: b["agents"][0].update(is_ego=1)), "is_ego"
 
 
+def test_two_egos_or_a_repeated_id_is_named_by_the_agents_indices(client):
+    """Two egos or two agents of one id in a list of hundreds: the 422 says which (it said "found 2" or the id alone),
+    on a forecast and on a session's frame alike."""
+    body = make_request(num_agents=4)
+    body["agents"][2]["is_ego"] = True
+    two_egos = client.post("/v1/forecast", json=body)
+    body = make_request(num_agents=4)
+    body["agents"][3]["id"] = body["agents"][1]["id"]
+    same_id = client.post("/v1/forecast", json=body)
+    for response, said in ((two_egos, "exactly one agent must have is_ego=true, found 2 (agents[0], agents[2])"),
+                           (same_id, "duplicate agent id 'follower': agents[3] and agents[1]")):
+        assert response.status_code == 422 and response.json()["detail"] == [
+            {"loc": ["body", "agents"], "msg": f"Value error, {said}", "type": "value_error"}], response.text
+    session_id = client.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+    frame = {"agents": [{"id": "AV", "is_ego": True, "state": [0, 0, 0, 8, 0]},
+                        {"id": "AV", "state": [5, 0, 0, 8, 0]}]}
+    observed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
+    assert observed.status_code == 422 and observed.json()["detail"][0]["msg"] == \
+        "Value error, duplicate agent id 'AV': agents[1] and agents[0]", observed.text
+
+
 PLAUSIBILITY_CASES = {
     # name: (row, what check_near_ego says of it as agents[1].history[2], and first_unphysical_row's problem)
     "near": ([100.0, -50.0, 3.0, 20.0, -20.0], None),
@@ -441,6 +462,32 @@ def test_bad_input_is_a_422_naming_the_field(client, name, body, field):
     assert response.status_code == 422, response.text
     locations = [".".join(map(str, e["loc"])) for e in response.json()["detail"]]
     assert any(field in loc for loc in locations), locations
+
+
+def test_num_worlds_is_bounded_by_the_served_models_worlds(eight_world_artifacts):
+    """``num_worlds``' bound is the served model's ``num_targets``, as ``horizon_s``'s is its horizon: the schema's
+    bound of 6 refused a model of 8 targets its 7th and 8th worlds on every route, and /v1/model said 6."""
+    most = json.loads((eight_world_artifacts / "manifest.json").read_text())["num_targets"]
+    assert most == 8
+    said = f"is {most + 1}; it must be 1 to {most} (the worlds the served model dreams: its num_targets)"
+    refused = [{"loc": ["body", "num_worlds"], "msg": said, "type": "value_error"}]
+    with TestClient(create_app(eight_world_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as local:
+        assert local.get("/v1/model").json()["limits"]["max_num_worlds"] == most
+        out = local.post("/v1/forecast", json=make_request(num_agents=3, num_worlds=most))
+        assert out.status_code == 200, out.text
+        assert len(out.json()["worlds"]) == most
+        assert abs(sum(w["probability"] for w in out.json()["worlds"]) - 1) < 1e-5
+        over = local.post("/v1/forecast", json=make_request(num_agents=3, num_worlds=most + 1))
+        assert over.status_code == 422 and over.json()["detail"] == refused, over.text
+        session_id = local.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+        frame = {"agents": [{"id": "AV", "is_ego": True, "state": [0.0, 0.0, 0.0, 8.0, 0.0]}], "horizon_s": 1.0}
+        observed = local.post(f"/v1/sessions/{session_id}/observe", json={**frame, "num_worlds": most})
+        assert observed.status_code == 200 and len(observed.json()["worlds"]) == most, observed.text
+        observed = local.post(f"/v1/sessions/{session_id}/observe", json={**frame, "num_worlds": most + 1})
+        assert observed.status_code == 422 and observed.json()["detail"] == refused, observed.text
+        # The AV2 route's form field is checked before its files are read: these need not be a scenario.
+        upload = local.post("/v1/forecast/av2", files={"scenario": b"x", "map": b"{}"}, data={"num_worlds": str(most + 1)})
+        assert upload.status_code == 422 and upload.json()["detail"] == refused, upload.text
 
 
 def test_malformed_json_is_a_422(client):
@@ -616,6 +663,69 @@ def test_a_bad_av2_map_upload_is_a_422_located_in_the_map(av2_upload, case):
     assert response.json()["detail"] == [{"loc": loc, "msg": msg, "type": "value_error"}]
 
 
+def _repeat_message(key: str, count: int = 2) -> str:
+    return f"the key {key!r} is given {count} times in one object; give each key once (a JSON parser keeps only the " \
+           "last, dropping the others)"
+
+
+def test_a_repeated_json_key_is_a_422_naming_it_and_where(av2_upload):
+    """An object that gives a key twice (two AV2 lane segments under one key, a point's ``x`` twice, ``agents``
+    twice) is a 422 naming the key and where it is: every JSON parser of the server kept the last value and dropped
+    the others silently (a whole lane, or every agent of the first list), and answered 200."""
+    client, parquet_bytes, vector_map = av2_upload
+    first, second = list(vector_map["lane_segments"])[:2]
+    text = json.dumps(vector_map)
+    assert text.count(f'"{second}": {{') == 1
+    same_lane_key = text.replace(f'"{second}": {{', f'"{first}": {{')
+    point = vector_map["lane_segments"][first]["left_lane_boundary"][0]
+    x_twice = text.replace(json.dumps(point)[:-1], json.dumps(point)[:-1] + f', "x": {point["x"] + 1}', 1)
+    assert x_twice != text
+    for map_text, place in ((same_lane_key, ["lane_segments", first]),
+                            (x_twice, ["lane_segments", first, "left_lane_boundary", 0, "x"])):
+        response = client.post("/v1/forecast/av2", files={"scenario": parquet_bytes, "map": map_text.encode()})
+        assert response.status_code == 422 and response.json()["detail"] == [{
+            "loc": ["body", "map", *place], "msg": _repeat_message(place[-1]), "type": "value_error"}], response.text
+        session = client.post("/v1/sessions", content=b'{"av2_map": ' + map_text.encode() + b"}",
+                              headers={"content-type": "application/json"})
+        assert session.status_code == 422 and session.json()["detail"] == [{
+            "loc": ["body", "av2_map", *place], "msg": _repeat_message(place[-1]), "type": "value_error"}], session.text
+
+    body = json.dumps(make_request(num_agents=3))
+    agents_twice = body.replace('{"scenario_id"', '{"agents": [], "scenario_id"', 1)
+    type_thrice = body.replace('"type": "vehicle"', '"type": "bus", "type": "cyclist", "type": "vehicle"', 1)
+    escaped = body.replace('"lanes"', '"lanes": [], "\\u006canes"', 1)  # one key, spelt two ways
+    for text, loc, count in ((agents_twice, ["body", "agents"], 2), (type_thrice, ["body", "agents", 0, "type"], 3),
+                             (escaped, ["body", "lanes"], 2)):
+        response = client.post("/v1/forecast", content=text, headers={"content-type": "application/json"})
+        assert response.status_code == 422 and response.json()["detail"] == [{
+            "loc": loc, "msg": _repeat_message(loc[-1], count), "type": "value_error"}], response.text
+    session_id = client.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+    frame = '{"agents": [{"id": "AV", "is_ego": true, "state": [0, 0, 0, 1, 0], "state": [0, 0, 0, 8, 0]}]}'
+    response = client.post(f"/v1/sessions/{session_id}/observe", content=frame, headers={"content-type": "application/json"})
+    assert response.status_code == 422 and response.json()["detail"] == [{
+        "loc": ["body", "agents", 0, "state"], "msg": _repeat_message("state"), "type": "value_error"}], response.text
+    # Strings that hold quotes and colons are not keys: no repeat is seen where there is none.
+    tricky = client.post("/v1/forecast", json=make_request(num_agents=3, scenario_id='a": "b\\": {"c'))
+    assert tricky.status_code == 200, tricky.text
+
+
+def test_first_repeated_key_locates_the_first_repeat_and_never_raises():
+    """Its path is keys and list indices in document order, an object's own keys first; text that is not JSON, or
+    nested too deep for json, has no repeat it could name (its parser says why), and a repeat nested too deep to
+    walk is named without a place rather than raising RecursionError (a 500)."""
+    from serve.featurize_pool import first_repeated_key
+
+    assert first_repeated_key(b'{"a": {"b": 1, "b": 2}, "c": [{}, {"d": 1, "d": 2, "d": 3}]}') == (("a",), "b", 2)
+    assert first_repeated_key(b'[1, {"x": [{"y": 1, "y": 1}]}]') == ((1, "x", 0), "y", 2)
+    assert first_repeated_key('{"k": 1, "\\u006b": 2}') == ((), "k", 2)  # one key, spelt two ways
+    assert first_repeated_key(b'{"a": "\\"a\\": 1", "b": {"a": 1}}') is None
+    for not_json in (b"{bad", b'{"a": 1, "a": ', b"\xff", b"[" * 100_000 + b"]" * 100_000):
+        assert first_repeated_key(not_json) is None
+    deep = b"[" * 950 + b'{"a": 1, "a": 2}' + b"]" * 950
+    found = first_repeated_key(deep)
+    assert found[1:] == ("a", 2) and found[0] in (None, (0,) * 950)
+
+
 def test_an_av2_map_json_syntax_error_states_its_position_once(av2_upload):
     """orjson's error already is a json.JSONDecodeError: wrapped in another, its text said ``(char 48803): line 1
     column 1 (char 0)``, a second, wrong position. A NaN (which Python's json writes) is said to be no JSON."""
@@ -783,6 +893,20 @@ def test_an_av2_form_field_given_twice_is_a_422_naming_it(client):
         {"loc": ["body", "map"], "msg": "given 2 times; give each field once", "type": "value_error"}], twice_map.text
     assert twice_field.status_code == 422 and twice_field.json()["detail"][0]["loc"] == ["body", "horizon_s"]
     assert twice_field.json()["detail"][0]["msg"] == "given 2 times; give each field once"
+
+
+def test_an_av2_form_field_the_route_does_not_take_is_a_422_naming_it(client):
+    """A misspelt form field (``num_world``, ``ego-plan``) or an extra file was ignored, so the client got one world
+    or the planner's own answer without a word; as an unknown field of a JSON body, it is a 422 naming it and the
+    route's fields."""
+    fields = "scenario, map, horizon_s, num_worlds, ego_plan, include_scene"
+    files = {"scenario": b"x", "map": b"{}"}
+    for data, extra_files, name in (({"num_world": "6"}, {}, "num_world"), ({"ego-plan": "[[0, 0]]"}, {}, "ego-plan"),
+                                    ({}, {"maps": b"{}"}, "maps")):
+        response = client.post("/v1/forecast/av2", files={**files, **extra_files}, data=data)
+        assert response.status_code == 422 and response.json()["detail"] == [{
+            "loc": ["body", name], "msg": f"not a field of this route; its fields are {fields}",
+            "type": "value_error"}], response.text
 
 
 def test_av2_ego_plan_is_parsed_only_within_its_bound(client, real_av2_dir, monkeypatch):
