@@ -47,3 +47,27 @@ def first_out_of_bounds(columns: dict[str, tuple[np.ndarray, float]]) -> OutOfBo
             if found is None or row < found.row:
                 found = OutOfBounds(row, name, float(values[row]), float(bound))
     return found
+
+
+def first_size_problem(sizes: dict[str, np.ndarray]) -> str | None:
+    """Where and why the first bad agent size (column name -> values, in file order) is bad, as the readers' DataError
+    says it (``row 3 (line 4): width is -2; a size is not negative``), or None when every size is good.
+
+    A size is an extent along an axis: one past :data:`MAX_AGENT_SIZE_M` is corrupt, and so is a negative one, which
+    passes the magnitude bound (|-2| <= 100) and was read on as the agent's size (a box of length -4 m in its
+    scenes) or, for highD's corner positions, moved the box's centre the wrong way. Zero stays valid: levelX writes
+    0.0 for pedestrians and bicycles.
+    """
+    candidates = []
+    found = first_out_of_bounds({name: (values, MAX_AGENT_SIZE_M) for name, values in sizes.items()})
+    if found is not None:
+        candidates.append((found.row, found.problem))
+    for name, values in sizes.items():
+        negative = np.asarray(values, dtype=np.float64) < 0
+        if negative.any():
+            row = int(np.argmax(negative))
+            candidates.append((row, f"{name} is {float(values[row]):.6g}; a size is not negative"))
+    if not candidates:
+        return None
+    row, problem = min(candidates, key=lambda candidate: candidate[0])
+    return f"row {row + 1} (line {row + 2}): {problem}"

@@ -25,7 +25,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.csv as pacsv
 
-from datamodules.bounds import MAX_AGENT_SIZE_M, MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
+from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds, first_size_problem
 from datamodules.errors import DataError
 from datamodules.levelx_formats import IND, LevelXFormat
 
@@ -663,22 +663,25 @@ def read_tracks_meta(path: str | Path, fmt: LevelXFormat = IND) -> TracksMeta:
     zeros = np.zeros(len(track_id))
     width = _numeric(path, table, fmt.width_column, np.float64) if fmt.width_column in size_cols else zeros
     length = _numeric(path, table, fmt.length_column, np.float64) if fmt.length_column in size_cols else zeros
-    sizes = {fmt.width_column: (width, MAX_AGENT_SIZE_M), fmt.length_column: (length, MAX_AGENT_SIZE_M)}
-    found = first_out_of_bounds(sizes)
-    if found is not None:  # a finite but corrupt size (1e308 m) was inf in every scene's agent_size
-        raise DataError(path, f"row {found.row + 1} (line {found.row + 2}): {found.problem}")
+    # A finite but corrupt size (1e308 m) was inf in every scene's agent_size; a negative one was read on as it is.
+    problem = first_size_problem({fmt.width_column: width, fmt.length_column: length})
+    if problem is not None:
+        raise DataError(path, problem)
     return TracksMeta(track_id, initial, final, width, length, agent_type, classes.astype(str))
 
 
 def _check_bounds(path: Path, floats: dict[str, np.ndarray], fmt: LevelXFormat) -> None:
-    """A DataError naming the first row (in the file's order) whose position, size (highD's corner offsets) or
-    velocity is past :mod:`datamodules.bounds`: finite but corrupt (1e308 m), it would be ``inf`` in every scene
-    that saw it."""
+    """A DataError naming the first row (in the file's order) whose position or velocity is past
+    :mod:`datamodules.bounds` (finite but corrupt, 1e308 m, it would be ``inf`` in every scene that saw it), else
+    the first whose size (highD's corner offsets) is (:func:`~datamodules.bounds.first_size_problem`)."""
     bounds = {fmt.x_column: MAX_COORDINATE_M, fmt.y_column: MAX_COORDINATE_M, "xVelocity": MAX_SPEED_MPS,
-              "yVelocity": MAX_SPEED_MPS, "width": MAX_AGENT_SIZE_M, "height": MAX_AGENT_SIZE_M}  # fmt: skip
+              "yVelocity": MAX_SPEED_MPS}  # fmt: skip
     found = first_out_of_bounds({c: (floats[c], bound) for c, bound in bounds.items() if c in floats})
     if found is not None:
         raise DataError(path, f"row {found.row + 1} (line {found.row + 2}): {found.problem}")
+    problem = first_size_problem({c: floats[c] for c in ("width", "height") if c in floats})
+    if problem is not None:
+        raise DataError(path, problem)
 
 
 def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:

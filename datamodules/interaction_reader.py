@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from datamodules.bounds import MAX_AGENT_SIZE_M, MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
+from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds, first_size_problem
 from datamodules.errors import DataError
 from datamodules.ind_reader import (
     HEADING_READINGS_DIFFER_DEG,
@@ -203,10 +203,12 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     length = np.nan_to_num(_optional_floats(path, table, "length", is_car), nan=0.0)
     width = np.nan_to_num(_optional_floats(path, table, "width", is_car), nan=0.0)
     found = first_out_of_bounds({"x": (x, MAX_COORDINATE_M), "y": (y, MAX_COORDINATE_M), "vx": (vx, MAX_SPEED_MPS),
-                                 "vy": (vy, MAX_SPEED_MPS), "length": (length, MAX_AGENT_SIZE_M),
-                                 "width": (width, MAX_AGENT_SIZE_M)})  # fmt: skip
+                                 "vy": (vy, MAX_SPEED_MPS)})  # fmt: skip
     if found is not None:
         raise DataError(path, f"row {found.row + 1} (line {found.row + 2}): {found.problem}")
+    problem = first_size_problem({"length": length, "width": width})
+    if problem is not None:
+        raise DataError(path, problem)
     # Non-cars' yaw: the velocity's direction where the file gives none (as trajdata does).
     heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
 

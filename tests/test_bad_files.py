@@ -609,6 +609,59 @@ def test_levelx_size_past_the_physical_bounds_names_the_row(copy_root, column, v
     assert info.value.problem == f"row 3 (line 4): {column} is {value:.6g}; the bound is +-100"
 
 
+@pytest.mark.parametrize("column", ["width", "length"])
+def test_levelx_negative_size_names_the_row(copy_root, column):
+    """A negative width in tracksMeta passed the magnitude bound (|-2| <= 100) and was each scene's agent size."""
+    import pandas as pd
+
+    path = _data(copy_root, "00_tracksMeta.csv")
+    table = pd.read_csv(path)
+    table.loc[2, column] = -2.0
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row 3 (line 4): {column} is -2; a size is not negative"
+
+
+@pytest.mark.parametrize("column", ["width", "height"])
+def test_highd_negative_corner_offset_names_the_row(tmp_path, column):
+    """highD's box centre is (x + width/2, y + height/2): a negative width or height moved it the wrong way, read on
+    without a word."""
+    import pandas as pd
+
+    from datamodules.levelx_formats import HIGHD
+
+    root = files.write_highd(tmp_path / "highd", duration_s=10.0)
+    path = _data(root, "01_tracks.csv")
+    table = pd.read_csv(path)
+    row = len(table) // 2
+    table.loc[row, column] = -4.5
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_tracks(path, HIGHD)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is -4.5; a size is not negative"
+
+
+@pytest.mark.parametrize("column", ["length", "width"])
+def test_interaction_negative_size_names_the_row(tmp_path, column):
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    row = len(table) - 3
+    table.loc[row, column] = -1.9
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is -1.9; a size is not negative"
+
+
 @pytest.mark.parametrize(("column", "value", "bound"), [("x", 1e308, 1e7), ("vy", -1e5, 100.0), ("length", 1e308, 100.0)])
 def test_interaction_value_past_the_physical_bounds_names_the_row(tmp_path, column, value, bound):
     import pandas as pd
