@@ -71,18 +71,20 @@ def _process_source(extract: Extractor, source: Source, split_dir: Path, skip_ba
     except DataError as error:
         if not skip_bad:
             raise
-        record = {"scenes": [], "error": str(error), "path": error.path, "problem": error.problem}
+        record = {"scenes": [], "sizes": [], "error": str(error), "path": error.path, "problem": error.problem}
     except Exception as error:
         # A bug, not bad data: stop either way, but say which source it was working on.
         error.add_note(f"while preprocessing source {source.source_id!r} ({source.path})")
         raise
     else:
-        names = []
+        names, sizes = [], []
         for scene in scenes:
             name = f"{scene.scenario_id}.npz"
             scene.save(split_dir / name)
             names.append(name)
-        record = {"scenes": names, "error": None}
+            sizes.append((split_dir / name).stat().st_size)
+        # The sizes tell a scene file a crash cut short (scene files are not fsynced) from the one written.
+        record = {"scenes": names, "sizes": sizes, "error": None}
     write_json_atomic(split_dir / "_done" / f"{source.source_id}.json", {**record, "source": fingerprint})
     return record
 
@@ -101,11 +103,22 @@ def _read_marker(marker: Path) -> dict | None:
     return None
 
 
-def _nonempty(path: Path) -> bool:
+def _intact(path: Path, written_size: int | None) -> bool:
+    """Whether a cached scene file is there, not empty and, where its marker records it, of the size written."""
     try:
-        return path.stat().st_size > 0
+        size = path.stat().st_size
     except OSError:
         return False
+    return size > 0 and (written_size is None or size == written_size)
+
+
+def _written_sizes(record: dict) -> list:
+    """The size of each of a marker's scene files as written, or None for each where the marker has none (one of
+    an older cache)."""
+    sizes = record.get("sizes")
+    if isinstance(sizes, list) and len(sizes) == len(record["scenes"]):
+        return sizes
+    return [None] * len(record["scenes"])
 
 
 def _process_job(job: tuple) -> dict:
@@ -174,11 +187,12 @@ class SceneCache:
             return False
         if record.get("source") != inputs_fingerprint(source):
             return False  # the source changed since it was cached
-        missing = [name for name in record["scenes"] if not _nonempty(split_dir / name)]
-        if missing:
-            # Deleted by hand, or emptied by a crash before the data reached the disk: extract the source again.
-            log.warning("%s lists %d scene file(s) that are missing or empty (first: %s); extracting %s again",
-                        marker, len(missing), missing[0], source.path)
+        damaged = [name for name, size in zip(record["scenes"], _written_sizes(record))
+                   if not _intact(split_dir / name, size)]  # fmt: skip
+        if damaged:
+            # Deleted by hand, or emptied or cut short by a crash before the data reached the disk: extract again.
+            log.warning("%s lists %d scene file(s) that are missing, empty or not of the size written (first: %s); "
+                        "extracting %s again", marker, len(damaged), damaged[0], source.path)
             return False
         return skip_bad or not record["error"]
 

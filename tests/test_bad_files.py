@@ -1678,8 +1678,12 @@ CACHE_DAMAGE = {
     "empty marker": (lambda split_dir, scene: _marker(split_dir).write_bytes(b""), "ignoring the unreadable cache marker"),
     "garbled marker": (lambda split_dir, scene: _marker(split_dir).write_text('{"scenes": ['),
                        "ignoring the unreadable cache marker"),
-    "scene deleted": (lambda split_dir, scene: scene.unlink(), "lists 1 scene file(s) that are missing or empty"),
-    "empty scene": (lambda split_dir, scene: scene.write_bytes(b""), "lists 1 scene file(s) that are missing or empty"),
+    "scene deleted": (lambda split_dir, scene: scene.unlink(), "lists 1 scene file(s) that are missing, empty or"),
+    "empty scene": (lambda split_dir, scene: scene.write_bytes(b""), "lists 1 scene file(s) that are missing, empty or"),
+    # Half of a scene file (a power loss mid-write: scene files are not fsynced) was trusted, as it was not empty,
+    # and the first epoch failed on it ("unreadable scene file (BadZipFile ...)").
+    "scene cut short": (lambda split_dir, scene: scene.write_bytes(scene.read_bytes()[: scene.stat().st_size // 2]),
+                        "lists 1 scene file(s) that are missing, empty or not of the size written"),
 }  # fmt: skip
 
 
