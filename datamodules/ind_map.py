@@ -274,18 +274,7 @@ def _implausible_node(xy: np.ndarray, x0: float, y0: float, zone: int) -> tuple[
 def _load_xml(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
     root = _parse_osm(path)
     ids, xy = _projected_nodes(path, root, x0, y0, zone)
-    node_index = {nid: i for i, nid in enumerate(ids)}
-    ways: dict[int, np.ndarray] = {}
-    for way in root.iter("way"):
-        try:
-            way_id = int(way.attrib["id"])
-            refs = [int(nd.attrib["ref"]) for nd in way.iter("nd")]
-        except (KeyError, ValueError):
-            raise DataError(path, f"way {way.attrib.get('id')!r} lacks a numeric id or a node ref") from None
-        try:
-            ways[way_id] = xy[[node_index[r] for r in refs]].reshape(-1, 2)
-        except KeyError as error:
-            raise DataError(path, f"way {way_id} refers to a missing node {error}") from None
+    ways = _lanelet_ways(path, root, xy, {nid: i for i, nid in enumerate(ids)})
     builder = _Builder(str(path))
     for rel in root.iter("relation"):
         tags = {t.attrib.get("k"): t.attrib.get("v") for t in rel.iter("tag")}
@@ -307,6 +296,47 @@ def _load_xml(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
             right = right[::-1]
         builder.add(tags.get("subtype", "road"), members["left"], left, members["right"], right)
     return _with_lanelets(path, builder.map)
+
+
+def _way_points(path: Path, way: ET.Element, xy: np.ndarray, node_index: dict[int, int]) -> tuple[int, np.ndarray]:
+    """A way's id and its nodes' projected points; a DataError naming the way if it cannot be read."""
+    try:
+        way_id = int(way.attrib["id"])
+        refs = [int(nd.attrib["ref"]) for nd in way.iter("nd")]
+    except (KeyError, ValueError):
+        raise DataError(path, f"way {way.attrib.get('id')!r} lacks a numeric id or a node ref") from None
+    try:
+        return way_id, xy[[node_index[r] for r in refs]].reshape(-1, 2)
+    except KeyError as error:
+        raise DataError(path, f"way {way_id} refers to a missing node {error}") from None
+
+
+def _lanelet_ways(path: Path, root: ET.Element, xy: np.ndarray, node_index: dict[int, int]) -> dict[int, np.ndarray]:
+    """The points of every way that a lanelet relation names as a member: a DataError for one that cannot be read.
+
+    A way that no lanelet uses (a traffic sign's, a stray one) and cannot be read is left out with a warning, as
+    lanelet2 does (:func:`_load_lanelet2`): refused here, one download was read on a machine with lanelet2 and
+    refused on one without it (``map_backend="auto"``).
+    """
+    used = {m.attrib.get("ref") for rel in _lanelet_relations(root) for m in rel.iter("member")
+            if m.attrib.get("type") == "way"}  # fmt: skip
+    used_ids = {int(ref) for ref in used if ref is not None and ref.lstrip("-").isdigit()}
+    ways: dict[int, np.ndarray] = {}
+    unread: list[str] = []
+    for way in root.iter("way"):
+        try:
+            way_id, points = _way_points(path, way, xy, node_index)
+        except DataError as error:
+            way_id = way.attrib.get("id", "")
+            if way_id.lstrip("-").isdigit() and int(way_id) in used_ids:
+                raise
+            unread.append(error.problem)
+            continue
+        ways[way_id] = points
+    if unread:
+        log.warning("%s: %d way(s) that no lanelet uses cannot be read and are left out: %s", path, len(unread),
+                    unread[:4])
+    return ways
 
 
 def _lanelet_relations(root: ET.Element) -> list[ET.Element]:

@@ -1220,6 +1220,37 @@ MAP_DAMAGE = {
 }  # fmt: skip
 
 
+#: Ways that no lanelet uses (a traffic sign's), damaged: their node refs.
+STRAY_WAYS = {
+    "a node that is missing": '<nd ref="1"/><nd ref="9999"/>',
+    "a node ref that is not a number": '<nd ref="1"/><nd ref="x"/>',
+}
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+@pytest.mark.parametrize("damage", sorted(STRAY_WAYS))
+def test_damaged_way_no_lanelet_uses_is_left_out_by_either_back_end(copy_root, damage, backend, caplog):
+    """lanelet2 reads a map whose traffic-sign way refers to a missing node (it warns, as the way is no lanelet's),
+    but the XML back end (``auto`` without lanelet2) refused the whole map for it: the same download read on one
+    machine and not on another. Both now read the lanelets as from the clean map and warn naming the way."""
+    import logging
+
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        skip_or_fail_in_ci("lanelet2 is not installed (or its binary wheel does not load)")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    clean = load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    stray = f'<way id="3001" visible="true" version="1">{STRAY_WAYS[damage]}<tag k="type" v="traffic_sign"/></way>'
+    path.write_text(path.read_text().replace('  <relation id="2001"', stray + '\n  <relation id="2001"', 1))
+    with caplog.at_level(logging.WARNING, logger="datamodules.ind_map"):
+        damaged = load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    assert damaged.types == clean.types
+    for line, clean_line in zip(damaged.polylines, clean.polylines, strict=True):
+        np.testing.assert_array_equal(line, clean_line)
+    assert str(path) in caplog.text and "3001" in caplog.text
+
+
 @pytest.mark.parametrize("backend", ["xml", "lanelet2"])
 @pytest.mark.parametrize("damage", sorted(MAP_DAMAGE))
 def test_damaged_map_names_the_map_and_the_element(copy_root, damage, backend):
