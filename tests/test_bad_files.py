@@ -1220,6 +1220,25 @@ MAP_DAMAGE = {
 }  # fmt: skip
 
 
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+def test_lanelet_bound_of_one_node_is_refused(copy_root, backend):
+    """A left way cut to its first node was read by both back ends as a lanelet fanning out from that point."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        skip_or_fail_in_ci("lanelet2 is not installed (or its binary wheel does not load)")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    # Way 1001 (the left bound) refers to nodes 1..11: keep node 1 alone.
+    lines = [line for line in path.read_text().splitlines() if line.strip() not in {f'<nd ref="{i}"/>' for i in range(2, 12)}]
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        "lanelet relation 2001: its left way 1001 has 1 node; a lanelet's bound is a line of at least 2 nodes"
+    )
+
+
 #: Ways that no lanelet uses (a traffic sign's), damaged: their node refs.
 STRAY_WAYS = {
     "a node that is missing": '<nd ref="1"/><nd ref="9999"/>',
