@@ -553,10 +553,25 @@ def _lenient_float(text: str) -> float:
 
 
 def _markings(path: Path, name: str, text: str) -> tuple[float, ...]:
+    """highD's ``;``-separated lane-marking y values (a trailing ``;`` is allowed).
+
+    NaN, inf or a value past :data:`~datamodules.bounds.MAX_COORDINATE_M` passed the increasing check (NaN compares
+    False) and became a lane line at NaN or inf in every scene; an empty value between two (``8.51;;16.43``) was
+    skipped, merging two lanes without a word.
+    """
+    items = str(text).split(";")
+    while len(items) > 1 and not items[-1].strip():
+        items.pop()
+    if not all(item.strip() for item in items):
+        raise DataError(path, f"row 1 (line 2): {name} has an empty value between its ';'s, got {text!r}")
     try:
-        values = tuple(float(v) for v in str(text).split(";") if v.strip())
+        values = tuple(float(v) for v in items)
     except ValueError:
         raise DataError(path, f"row 1 (line 2): {name} must be ';'-separated numbers, got {text!r}") from None
+    if not all(abs(v) <= MAX_COORDINATE_M for v in values):  # False for NaN too
+        raise DataError(
+            path, f"row 1 (line 2): {name} must be finite y values within +-{MAX_COORDINATE_M:g} m, got {text!r}"
+        )
     if len(values) < 2 or any(b <= a for a, b in zip(values, values[1:])):
         raise DataError(path, f"row 1 (line 2): {name} must hold at least two increasing y values, got {text!r}")
     return values

@@ -644,6 +644,43 @@ def test_highd_negative_corner_offset_names_the_row(tmp_path, column):
     assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is -4.5; a size is not negative"
 
 
+@pytest.mark.parametrize(("value", "what"), [
+    ("nan;12.59;16.43", "must be finite y values within +-1e+07 m"),
+    ("8.51;inf", "must be finite y values within +-1e+07 m"),
+    ("8.51;1e300", "must be finite y values within +-1e+07 m"),
+    ("8.51;;16.43", "has an empty value between its ';'s"),
+])  # fmt: skip
+def test_highd_lane_marking_that_is_no_finite_line_names_the_field(tmp_path, value, what):
+    """NaN passed the increasing check (it compares False) and inf or 1e300 passed it too: each became a lane line
+    at NaN or inf in every scene. An empty value between two was skipped, merging two lanes."""
+    import pandas as pd
+
+    from datamodules.levelx_formats import HIGHD
+
+    root = files.write_highd(tmp_path / "highd", duration_s=10.0)
+    path = _data(root, "01_recordingMeta.csv")
+    table = pd.read_csv(path)
+    table["upperLaneMarkings"] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_recording_meta(path, HIGHD)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row 1 (line 2): upperLaneMarkings {what}, got {value!r}"
+
+
+def test_highd_lane_markings_with_a_trailing_separator_are_read(tmp_path):
+    import pandas as pd
+
+    from datamodules.levelx_formats import HIGHD
+
+    root = files.write_highd(tmp_path / "highd", duration_s=10.0)
+    path = _data(root, "01_recordingMeta.csv")
+    table = pd.read_csv(path)
+    table["upperLaneMarkings"] = "8.51;12.59;16.43;"
+    table.to_csv(path, index=False)
+    assert read_recording_meta(path, HIGHD).upper_lane_markings == files.HIGHD_UPPER
+
+
 @pytest.mark.parametrize("column", ["length", "width"])
 def test_interaction_negative_size_names_the_row(tmp_path, column):
     import pandas as pd
