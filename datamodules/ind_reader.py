@@ -295,29 +295,54 @@ class Tracks:
 _LINE_BREAK = re.compile(rb"\r\n|\r|\n")
 
 
-def _first_line(handle) -> bytes:
-    """Line 1 of a binary file open at its start, with its line break (none if the file is that one line); the
-    file is left at the start of line 2. ``readline`` knows only ``\n``: it read a file of ``\r`` breaks whole."""
-    data = b""
+#: The most bytes read looking for the header's line break: a levelX or INTERACTION header is under 1 KB, and a file
+#: without a break in its first MiB (zero-filled by a copy that never finished, binary, compressed) is no CSV file.
+MAX_HEADER_BYTES = 1 << 20
+#: pyarrow's CSV block (its ``ReadOptions.block_size`` default): a row longer than it cannot be read.
+CSV_BLOCK_BYTES = 1 << 20
+
+
+def _first_line(handle, limit: int | None = None) -> bytes:
+    """Line 1 of a binary file open at its start, with its line break (none if the file is that one line, or if
+    none comes in the first ``limit`` bytes: then at least that many are returned); the file is left at the start
+    of line 2. ``readline`` knows only ``\n``: it read a file of ``\r`` breaks whole."""
+    data = bytearray()
     while True:
         chunk = handle.read(1 << 16)
+        # Search the new bytes alone (and a "\r" that ended the last read): searching from the start each time was
+        # quadratic, 40 s for a 20 MB file without a break.
+        start = max(0, len(data) - 1)
         data += chunk
-        match = _LINE_BREAK.search(data)
+        match = _LINE_BREAK.search(data, start)
         # A "\r" that ends what was read may be the first half of "\r\n": read on to see.
         if match and (match.end() < len(data) or data.endswith(b"\n") or not chunk):
             handle.seek(match.end())
-            return data[: match.end()]
-        if not chunk:
-            return data
+            return bytes(data[: match.end()])
+        if not chunk or (limit is not None and len(data) >= limit):
+            return bytes(data)
+
+
+def clipped(text: str, limit: int = 80) -> str:
+    """``repr`` of ``text``, cut to its first ``limit`` characters and followed by its length where it is longer: an
+    error quotes a damaged file's value, which may be megabytes long."""
+    if len(text) <= limit:
+        return repr(text)
+    return f"{text[:limit]!r}... ({len(text)} characters)"
 
 
 def _header(path: Path) -> list[str]:
     """The column names of line 1, parsed as CSV (quotes allowed), stripped, a UTF-8 byte-order mark dropped."""
     try:
         with open(path, "rb") as handle:
-            raw = _first_line(handle)
+            raw = _first_line(handle, MAX_HEADER_BYTES)
     except OSError as error:
         raise DataError(path, f"cannot read: {error}") from None
+    if len(raw) >= MAX_HEADER_BYTES and not raw.endswith((b"\n", b"\r")):
+        raise DataError(
+            path, f"line 1 (the header) has no line break in its first {MAX_HEADER_BYTES} bytes (it begins "
+            f"{raw[:8].decode('latin-1')!r}): no CSV file of this dataset (zero-filled, binary or compressed?); "
+            f"download the file again"
+        )
     try:
         line = raw.decode("utf-8-sig")
     except UnicodeDecodeError as error:
@@ -328,7 +353,10 @@ def _header(path: Path) -> list[str]:
         # The file is one line without a break: a download cut inside its header, whose last name may be cut short
         # (pyarrow said "Could not skip initial 1 rows", or the names after the cut were missing columns).
         _check_ends_with_newline(path, 0)
-    return [c.strip() for c in next(csv.reader([line.rstrip("\r\n")]))]
+    try:
+        return [c.strip() for c in next(csv.reader([line.rstrip("\r\n")]))]
+    except csv.Error as error:  # a name of more than 128 KiB (a zero-filled or binary start)
+        raise DataError(path, f"header (line 1) is not a CSV line ({error}) (it begins {line[:8]!r})") from None
 
 
 def _check_columns(path: Path, header: list[str], required: tuple[str, ...]) -> None:
@@ -368,7 +396,11 @@ def _read_csv(path: Path, columns: tuple[str, ...], types: dict[str, pa.DataType
         table = pacsv.read_csv(path, read_options=_read_options(header), convert_options=convert)
     except (pa.ArrowInvalid, pa.ArrowTypeError) as error:
         # pyarrow names the column but not the row: find it (only on this failure path) and name it.
-        located = _locate_bad_row(path, header) or _locate_bad_value(path, header, columns, types)
+        located = (
+            _locate_overlong_line(path)
+            or _locate_bad_row(path, header)
+            or _locate_bad_value(path, header, columns, types)
+        )
         raise DataError(path, located or f"unreadable value: {error}") from None
     _check_ends_with_newline(path, table.num_rows)
     _check_quotes_end_on_their_line(path, table.num_rows)
@@ -440,6 +472,30 @@ def _count_line_breaks(handle) -> int:
     return count
 
 
+def _locate_overlong_line(path: Path) -> str | None:
+    """The first line longer than pyarrow's block (:data:`CSV_BLOCK_BYTES`), which it cannot read ("straddling object
+    straddles two block boundaries", without a row): a zero-filled region of a copy that never finished."""
+    line, length, begins = 1, 0, b""
+    with open(path, "rb") as handle:
+        for chunk in iter(lambda: handle.read(1 << 20), b""):
+            start = 0
+            while True:
+                # A "\r\n" cut between two chunks counts as two breaks: at worst the line is named one too late.
+                match = _LINE_BREAK.search(chunk, start)
+                end = match.start() if match else len(chunk)
+                begins = begins or chunk[start : start + 8]
+                length += end - start
+                if length > CSV_BLOCK_BYTES:
+                    return (
+                        f"line {line} is longer than {CSV_BLOCK_BYTES} bytes (it begins {begins.decode('latin-1')!r}): "
+                        f"no row of this dataset is (a zero-filled or corrupt region?); download the file again"
+                    )
+                if match is None:
+                    break
+                line, length, begins, start = line + 1, 0, b"", match.end()
+    return None
+
+
 def _locate_bad_row(path: Path, header: list[str]) -> str | None:
     """The file line and field count of the first row with another number of fields than the header (a truncated
     file's last line, a stray delimiter)."""
@@ -509,7 +565,9 @@ def _locate_bad_value(
         values = table.column(name).combine_chunks()
         row = _first_failing_cast(values, pa.string())
         if row is not None:
-            return f"row {row + 1} (line {row + 2}): value {values[row].as_py()!r} in column {name!r} is not UTF-8 text"
+            value = values[row].as_py()
+            quoted = repr(value) if len(value) <= 80 else f"{value[:80]!r}... ({len(value)} bytes)"
+            return f"row {row + 1} (line {row + 2}): value {quoted} in column {name!r} is not UTF-8 text"
         if name not in types:
             continue
         text = values.cast(pa.string())
@@ -522,7 +580,10 @@ def _locate_bad_value(
                     f"row {row + 1} (line {row + 2}): the header again ({name!r} in column {name!r}): two files were "
                     f"joined into one; split them, or remove this line if they are one recording's"
                 )
-            return f"row {row + 1} (line {row + 2}): unreadable value {value!r} in column {name!r} (expected {types[name]})"
+            return (
+                f"row {row + 1} (line {row + 2}): unreadable value {clipped(value)} in column {name!r} (expected "
+                f"{types[name]})"
+            )
     return None
 
 
@@ -563,17 +624,21 @@ def _markings(path: Path, name: str, text: str) -> tuple[float, ...]:
     while len(items) > 1 and not items[-1].strip():
         items.pop()
     if not all(item.strip() for item in items):
-        raise DataError(path, f"row 1 (line 2): {name} has an empty value between its ';'s, got {text!r}")
+        raise DataError(path, f"row 1 (line 2): {name} has an empty value between its ';'s, got {clipped(str(text))}")
     try:
         values = tuple(float(v) for v in items)
     except ValueError:
-        raise DataError(path, f"row 1 (line 2): {name} must be ';'-separated numbers, got {text!r}") from None
+        problem = f"row 1 (line 2): {name} must be ';'-separated numbers, got {clipped(str(text))}"
+        raise DataError(path, problem) from None
     if not all(abs(v) <= MAX_COORDINATE_M for v in values):  # False for NaN too
         raise DataError(
-            path, f"row 1 (line 2): {name} must be finite y values within +-{MAX_COORDINATE_M:g} m, got {text!r}"
+            path, f"row 1 (line 2): {name} must be finite y values within +-{MAX_COORDINATE_M:g} m, got "
+            f"{clipped(str(text))}"
         )
     if len(values) < 2 or any(b <= a for a, b in zip(values, values[1:])):
-        raise DataError(path, f"row 1 (line 2): {name} must hold at least two increasing y values, got {text!r}")
+        raise DataError(
+            path, f"row 1 (line 2): {name} must hold at least two increasing y values, got {clipped(str(text))}"
+        )
     return values
 
 
@@ -653,7 +718,7 @@ def read_tracks_meta(path: str | Path, fmt: LevelXFormat = IND) -> TracksMeta:
         if kind is None:
             note = f" ({fmt.class_note})" if fmt.class_note else ""
             raise DataError(
-                path, f"row {row + 1} (line {row + 2}): unknown class {table.column('class')[row].as_py()!r}; "
+                path, f"row {row + 1} (line {row + 2}): unknown class {clipped(table.column('class')[row].as_py())}; "
                 f"expected one of {sorted(class_map)}{note}"
             )
         agent_type[row] = int(kind)

@@ -29,6 +29,7 @@ from datamodules.ind_reader import (
     _header,
     _numeric,
     _read_csv,
+    clipped,
     frame_rate_from_motion,
     heading_example,
     heading_undecided,
@@ -99,7 +100,7 @@ def _classes(path: Path, table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     if (kinds < 0).any():
         row = int(np.argmax(kinds < 0))
         raise DataError(
-            path, f"row {row + 1} (line {row + 2}): unknown agent_type {values[codes[row]]!r}; expected one of "
+            path, f"row {row + 1} (line {row + 2}): unknown agent_type {clipped(values[codes[row]])}; expected one of "
             f"{sorted(CLASS_TO_AGENT_TYPE)} (INTERACTION_FORMAT.md knows only these; others are unverified)"
         )
     return kinds, np.array([v == "car" for v in values], dtype=bool)[codes]

@@ -187,6 +187,64 @@ def test_interaction_last_line_cut_is_refused(tmp_path):
     assert info.value.problem.startswith(f"row {rows} (line {rows + 1}): the file ends inside this line")
 
 
+# A copy interrupted on its way to a disk, or a preallocated download that never finished, leaves runs of NUL bytes
+# with no line break in them.
+ZEROED = {
+    # where: (how the file is damaged, the problem, or its start when the rest names a length)
+    "the whole file": (lambda data: b"\x00" * (8 << 20),
+                       "line 1 (the header) has no line break in its first 1048576 bytes (it begins "
+                       "'\\x00\\x00\\x00\\x00\\x00\\x00\\x00\\x00'): no CSV file of this dataset (zero-filled, "
+                       "binary or compressed?); download the file again"),
+    # csv.Error "field larger than field limit (131072)" escaped as a traceback.
+    "its first 200 KB": (lambda data: b"\x00" * 200_000 + data,
+                         "header (line 1) is not a CSV line (field larger than field limit (131072)) (it begins "
+                         "'\\x00\\x00\\x00\\x00\\x00\\x00\\x00\\x00')"),
+    # pyarrow's "straddling object straddles two block boundaries (try to increase block size?)", without a row.
+    "2 MB after line 3": (lambda data: b"\n".join(data.split(b"\n", 3)[:3]) + b"\n" + b"\x00" * (2 << 20)
+                          + data.split(b"\n", 3)[3],
+                          "line 4 is longer than 1048576 bytes (it begins '\\x00\\x00\\x00\\x00\\x00\\x00\\x00\\x00'): "
+                          "no row of this dataset is (a zero-filled or corrupt region?); download the file again"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("where", sorted(ZEROED))
+def test_zero_filled_region_is_refused_in_one_line(copy_root, where):
+    """Besides the two crashes noted above, a tracks file of NULs alone was read in quadratic time looking for its
+    header's end (40 s for 20 MB: half an hour for a real 150 MB file) before it was refused."""
+    import time
+
+    damage, problem = ZEROED[where]
+    path = _data(copy_root, "00_tracks.csv")
+    path.write_bytes(damage(path.read_bytes()))
+    started = time.perf_counter()
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert time.perf_counter() - started < 2.0
+    assert info.value.path == str(path)
+    assert info.value.problem == problem
+
+
+def test_values_quoted_in_an_error_are_cut_short(copy_root):
+    """The value an error quotes is at most 80 characters and its length: a class of 500,000 characters (a damaged
+    file) was a message of half a megabyte."""
+    path = _data(copy_root, "00_tracksMeta.csv")
+    path.write_bytes(path.read_bytes().replace(b"pedestrian", b"p" * 500_000))
+    with pytest.raises(DataError) as info:
+        read_tracks_meta(path, ROUND)
+    assert info.value.problem.startswith(f"row 4 (line 5): unknown class {'p' * 80!r}... (500000 characters); ")
+    tracks = _data(copy_root, "00_tracks.csv")
+    data = tracks.read_bytes()
+    head, first, rest = data.split(b"\n", 2)
+    fields = first.split(b",")
+    fields[4] = b"9" * 80 + b"x" * 1000  # xCenter
+    tracks.write_bytes(head + b"\n" + b",".join(fields) + b"\n" + rest)
+    with pytest.raises(DataError) as info:
+        read_tracks(tracks, ROUND)
+    assert info.value.problem == (
+        f"row 1 (line 2): unreadable value {'9' * 80!r}... (1080 characters) in column 'xCenter' (expected double)"
+    )
+
+
 @pytest.mark.parametrize("name", ["00_tracks.csv", "00_tracksMeta.csv"])
 def test_two_files_joined_name_the_second_header(copy_root, name):
     """``cat`` of two CSV files keeps the second header as a data line: it was "unreadable value 'trackId' in column
