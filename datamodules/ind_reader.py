@@ -362,7 +362,8 @@ def _header(path: Path) -> list[str]:
 def _check_columns(path: Path, header: list[str], required: tuple[str, ...]) -> None:
     missing = [c for c in required if c not in header]
     if missing:
-        raise DataError(path, f"header (line 1) is missing column(s) {missing}; found {header}")
+        found = "[" + ", ".join(clipped(name) for name in header) + "]"  # a damaged header's names may be long
+        raise DataError(path, f"header (line 1) is missing column(s) {missing}; found {found}")
 
 
 def _check_unique_columns(path: Path, header: list[str], columns: tuple[str, ...]) -> None:

@@ -232,6 +232,12 @@ def test_values_quoted_in_an_error_are_cut_short(copy_root):
     with pytest.raises(DataError) as info:
         read_tracks_meta(path, ROUND)
     assert info.value.problem.startswith(f"row 4 (line 5): unknown class {'p' * 80!r}... (500000 characters); ")
+    meta = _data(copy_root, "00_recordingMeta.csv")
+    meta.write_bytes(b"\x00" * 100_000 + meta.read_bytes())  # the first name, recordingId, is lost in the NULs
+    with pytest.raises(DataError) as info:
+        read_recording_meta(meta, ROUND)
+    assert info.value.problem.startswith(f"header (line 1) is missing column(s) ['recordingId']; found "
+                                         f"[{chr(0) * 80!r}... (100011 characters), 'locationId', ")
     tracks = _data(copy_root, "00_tracks.csv")
     data = tracks.read_bytes()
     head, first, rest = data.split(b"\n", 2)
