@@ -94,7 +94,9 @@ def _read_marker(marker: Path) -> dict | None:
     garbled file where the rename reached the disk before the data."""
     try:
         record = json.loads(marker.read_bytes())
-        if isinstance(record, dict) and isinstance(record.get("scenes"), list) and "error" in record:
+        scenes = record.get("scenes") if isinstance(record, dict) else None
+        # Each scene a file name: a name of another type (a garbled marker that is still JSON) was a TypeError.
+        if isinstance(scenes, list) and all(isinstance(name, str) for name in scenes) and "error" in record:
             return record
         problem = "not a marker record"
     except (OSError, ValueError) as error:  # JSONDecodeError and UnicodeDecodeError are ValueErrors

@@ -1823,12 +1823,22 @@ def _marker(split_dir: Path) -> Path:
     return next((split_dir / "_done").glob("*.json"))
 
 
+def _edit_marker(split_dir: Path, **fields) -> None:
+    import json
+
+    marker = _marker(split_dir)
+    marker.write_text(json.dumps({**json.loads(marker.read_text()), **fields}))
+
+
 CACHE_DAMAGE = {
     # damage: (what it does to the split's folder and first scene, the warning the next run logs)
     # A crash after the rename reached the disk but before the data did leaves an empty file.
     "empty marker": (lambda split_dir, scene: _marker(split_dir).write_bytes(b""), "ignoring the unreadable cache marker"),
     "garbled marker": (lambda split_dir, scene: _marker(split_dir).write_text('{"scenes": ['),
                        "ignoring the unreadable cache marker"),
+    # JSON, but not a marker's fields: a TypeError (a path joined with an int) stopped the next run.
+    "marker of other values": (lambda split_dir, scene: _edit_marker(split_dir, scenes=[7]),
+                               "ignoring the unreadable cache marker"),
     "scene deleted": (lambda split_dir, scene: scene.unlink(), "lists 1 scene file(s) that are missing, empty or"),
     "empty scene": (lambda split_dir, scene: scene.write_bytes(b""), "lists 1 scene file(s) that are missing, empty or"),
     # Half of a scene file (a power loss mid-write: scene files are not fsynced) was trusted, as it was not empty,
