@@ -123,6 +123,7 @@ class InteractionDataModule(SettingsSceneDataModule):
     def list_sources(self, split: str) -> list[Source]:
         if split not in SPLITS:
             raise SettingsError(f"{self.split_settings(split)}, but INTERACTION has splits {SPLITS}")
+        self._check_scenarios_exist()
         if self.layout == "cases":
             return [
                 Source(source_id=f"{name}-{split}", path=str(path), split=split, inputs=self._map_inputs(name))
@@ -141,6 +142,26 @@ class InteractionDataModule(SettingsSceneDataModule):
             )
             for name, vehicle, _ in files
         ]
+
+    def _check_scenarios_exist(self) -> None:
+        """A SettingsError for ``scenarios`` naming one that no file of the layout (in any split) belongs to: it was
+        left out without a word (a misspelt name), or, named alone, the split had "no scenarios"."""
+        if self.scenarios is None:
+            return
+        if self.layout == "cases":
+            names = {name for split in SPLITS for name, _ in case_files(self.data_root, split)}
+            held = names
+        else:
+            recordings = recording_files(self.data_root)
+            names = {name for name, _, _ in recordings}
+            held = {vehicle.parent.name for _, vehicle, _ in recordings}
+        missing = [s for s in self.scenarios if not any(n == s or n.rsplit("_", 1)[0] == s for n in names)]
+        if missing:
+            raise SettingsError(
+                f"{self.setting_flag('scenarios')} is {self.scenarios}, but {self.data_root} holds no "
+                f"{'scenario' if len(missing) == 1 else 'scenarios'} {', '.join(map(repr, missing))} (it holds "
+                f"scenarios {sorted(held)})"
+            )
 
     def _map_inputs(self, scenario: str) -> tuple[str, ...]:
         """The files besides the tracks that a scenario's extraction may read (:attr:`Source.inputs`): its map

@@ -147,6 +147,7 @@ class LevelXDataModule(SettingsSceneDataModule):
             raise DataError(data_dir, "not found (expected data_root/data/XX_tracks.csv, ...)")
         files = recording_files(data_dir)
         if self.recordings is not None:
+            self._check_recordings_exist(data_dir, [f.recording_id for f in files])
             files = [f for f in files if f.recording_id in self.recordings]
         if self.split_mode == "recordings":
             assignment = recording_splits([f.recording_id for f in files], self.split_fractions, self.split_seed)
@@ -160,6 +161,17 @@ class LevelXDataModule(SettingsSceneDataModule):
             )
             for f in files
         ]
+
+    def _check_recordings_exist(self, data_dir: Path, held: list[int]) -> None:
+        """A SettingsError for ``recordings`` naming one that ``data_dir`` does not hold: it was left out without a
+        word (the others were read), or, named alone, the split had "no scenarios", as if of another dataset."""
+        missing = sorted(set(self.recordings) - set(held))
+        if missing:
+            raise SettingsError(
+                f"{self.setting_flag('recordings')} is {self.recordings}, but {data_dir} holds no "
+                f"{'recording' if len(missing) == 1 else 'recordings'} {', '.join(map(str, missing))} (it holds "
+                f"recordings {sorted(set(held))})"
+            )
 
     def _map_inputs(self, files: RecordingFiles, settings: IndSettings) -> tuple[str, ...]:
         """The map folders and the map a recording's extraction may read (:func:`datamodules.ind_map.map_search_paths`

@@ -1817,6 +1817,45 @@ def test_interaction_test_file_without_its_test_columns_names_them(tmp_path, dro
     assert info.value.problem == f"header (line 1) is missing column(s) {dropped}; found {list(table.columns)}"
 
 
+def test_recordings_setting_naming_a_recording_that_is_absent_is_refused(copy_root, tmp_path):
+    """``recordings: [0, 5]`` on a download without recording 05 trained on recording 00 alone, without a word; and
+    ``[5]`` alone said that no scenarios were found, as if the folder held another dataset."""
+    from datamodules.errors import SettingsError
+    from datamodules.levelx_datamodule import RounDDataModule
+
+    for wanted in ([0, 5], [5]):
+        dm = RounDDataModule(str(copy_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, recordings=wanted)
+        with pytest.raises(SettingsError) as info:
+            dm.list_sources("train")
+        assert str(info.value) == (
+            f"--data.recordings is {wanted}, but {copy_root / 'data'} holds no recording 5 (it holds recordings [0])"
+        )
+
+
+def test_scenarios_setting_naming_a_scenario_that_is_absent_is_refused(tmp_path):
+    from datamodules.errors import SettingsError
+    from datamodules.interaction_datamodule import InteractionDataModule
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=30.0)
+    wanted = [files.SCENARIO, "DR_USA_Roundabout_XX"]
+    dm = InteractionDataModule(str(root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, scenarios=wanted)
+    with pytest.raises(SettingsError) as info:
+        dm.list_sources("train")
+    assert str(info.value) == (
+        f"--data.scenarios is {sorted(wanted)}, but {root} holds no scenario 'DR_USA_Roundabout_XX' (it holds "
+        f"scenarios ['{files.SCENARIO}'])"
+    )
+    cases = files.write_interaction_cases(tmp_path / "c", num_cases=2)
+    dm = InteractionDataModule(str(cases), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, scenarios=wanted,
+                               horizon_s=3.0)  # fmt: skip
+    with pytest.raises(SettingsError) as info:
+        dm.list_sources("train")
+    assert str(info.value) == (
+        f"--data.scenarios is {sorted(wanted)}, but {cases} holds no scenario 'DR_USA_Roundabout_XX' (it holds "
+        f"scenarios ['{files.SCENARIO}'])"
+    )
+
+
 # --- the preprocessing cache ---------------------------------------------------------------------------------------
 
 def _marker(split_dir: Path) -> Path:
