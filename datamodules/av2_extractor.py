@@ -157,7 +157,9 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     except DataError:
         raise
     except (OSError, pa.ArrowException, ValueError) as error:
-        raise DataError(path, f"cannot read the parquet (truncated or corrupt?): {error}") from error
+        # pyarrow's text may span lines ("...: Invalid data\n"): the error is one line.
+        reason = " ".join(str(error).split())
+        raise DataError(path, f"cannot read the parquet (truncated or corrupt?): {reason}") from error
     if table.num_rows == 0:
         raise DataError(path, "empty scene: the parquet has no track rows")
 

@@ -283,6 +283,25 @@ def test_bad_input_raises_data_error(tmp_path: Path, scenario_dir: Path, case: s
     assert BAD_CASES[case][1] in str(info.value)
 
 
+def test_parquet_whose_footer_is_zeroed_is_one_line(tmp_path: Path, scenario_dir: Path):
+    """pyarrow's "Couldn't deserialize thrift: TProtocolException: Invalid data\\n" ended the error with a line
+    break (a blank line after ``vrd fit: error: ...``)."""
+    import struct
+
+    folder = write_scenario_copy(scenario_dir, tmp_path / "val", "zeroed-footer")
+    parquet_path, _ = scenario_files(folder)
+    data = bytearray(parquet_path.read_bytes())
+    footer = len(data) - 8 - struct.unpack("<I", data[-8:-4])[0]  # the footer's length precedes the closing PAR1
+    data[footer : footer + 16] = bytes(16)
+    parquet_path.write_bytes(bytes(data))
+    with pytest.raises(DataError) as info:
+        extract_scenario(folder)
+    assert info.value.path == str(parquet_path)
+    assert info.value.problem == (
+        "cannot read the parquet (truncated or corrupt?): Couldn't deserialize thrift: TProtocolException: Invalid data"
+    )
+
+
 # --- parquet footers that declare more than the file holds ------------------------------------------------------
 def _scenario_parquet(path: Path, num_tracks: int, id_chars: int = 0, steps: int = 110, **options) -> Path:
     """A parquet of the columns read_tracks needs: the ego ``AV`` and ``num_tracks - 1`` others over the first
