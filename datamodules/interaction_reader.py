@@ -20,7 +20,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from datamodules.bounds import MAX_AGENT_SIZE_M, MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds
+from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bounds, first_size_problem
 from datamodules.errors import DataError
 from datamodules.ind_reader import (
     HEADING_READINGS_DIFFER_DEG,
@@ -29,6 +29,7 @@ from datamodules.ind_reader import (
     _header,
     _numeric,
     _read_csv,
+    clipped,
     frame_rate_from_motion,
     heading_example,
     heading_undecided,
@@ -99,7 +100,7 @@ def _classes(path: Path, table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
     if (kinds < 0).any():
         row = int(np.argmax(kinds < 0))
         raise DataError(
-            path, f"row {row + 1} (line {row + 2}): unknown agent_type {values[codes[row]]!r}; expected one of "
+            path, f"row {row + 1} (line {row + 2}): unknown agent_type {clipped(values[codes[row]])}; expected one of "
             f"{sorted(CLASS_TO_AGENT_TYPE)} (INTERACTION_FORMAT.md knows only these; others are unverified)"
         )
     return kinds, np.array([v == "car" for v in values], dtype=bool)[codes]
@@ -203,10 +204,12 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     length = np.nan_to_num(_optional_floats(path, table, "length", is_car), nan=0.0)
     width = np.nan_to_num(_optional_floats(path, table, "width", is_car), nan=0.0)
     found = first_out_of_bounds({"x": (x, MAX_COORDINATE_M), "y": (y, MAX_COORDINATE_M), "vx": (vx, MAX_SPEED_MPS),
-                                 "vy": (vy, MAX_SPEED_MPS), "length": (length, MAX_AGENT_SIZE_M),
-                                 "width": (width, MAX_AGENT_SIZE_M)})  # fmt: skip
+                                 "vy": (vy, MAX_SPEED_MPS)})  # fmt: skip
     if found is not None:
         raise DataError(path, f"row {found.row + 1} (line {found.row + 2}): {found.problem}")
+    problem = first_size_problem({"length": length, "width": width})
+    if problem is not None:
+        raise DataError(path, problem)
     # Non-cars' yaw: the velocity's direction where the file gives none (as trajdata does).
     heading = np.where(np.isfinite(psi), psi, np.arctan2(vy, vx))
 

@@ -187,6 +187,70 @@ def test_interaction_last_line_cut_is_refused(tmp_path):
     assert info.value.problem.startswith(f"row {rows} (line {rows + 1}): the file ends inside this line")
 
 
+# A copy interrupted on its way to a disk, or a preallocated download that never finished, leaves runs of NUL bytes
+# with no line break in them.
+ZEROED = {
+    # where: (how the file is damaged, the problem, or its start when the rest names a length)
+    "the whole file": (lambda data: b"\x00" * (8 << 20),
+                       "line 1 (the header) has no line break in its first 1048576 bytes (it begins "
+                       "'\\x00\\x00\\x00\\x00\\x00\\x00\\x00\\x00'): no CSV file of this dataset (zero-filled, "
+                       "binary or compressed?); download the file again"),
+    # csv.Error "field larger than field limit (131072)" escaped as a traceback.
+    "its first 200 KB": (lambda data: b"\x00" * 200_000 + data,
+                         "header (line 1) is not a CSV line (field larger than field limit (131072)) (it begins "
+                         "'\\x00\\x00\\x00\\x00\\x00\\x00\\x00\\x00')"),
+    # pyarrow's "straddling object straddles two block boundaries (try to increase block size?)", without a row.
+    "2 MB after line 3": (lambda data: b"\n".join(data.split(b"\n", 3)[:3]) + b"\n" + b"\x00" * (2 << 20)
+                          + data.split(b"\n", 3)[3],
+                          "line 4 is longer than 1048576 bytes (it begins '\\x00\\x00\\x00\\x00\\x00\\x00\\x00\\x00'): "
+                          "no row of this dataset is (a zero-filled or corrupt region?); download the file again"),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize("where", sorted(ZEROED))
+def test_zero_filled_region_is_refused_in_one_line(copy_root, where):
+    """Besides the two crashes noted above, a tracks file of NULs alone was read in quadratic time looking for its
+    header's end (40 s for 20 MB: half an hour for a real 150 MB file) before it was refused."""
+    import time
+
+    damage, problem = ZEROED[where]
+    path = _data(copy_root, "00_tracks.csv")
+    path.write_bytes(damage(path.read_bytes()))
+    started = time.perf_counter()
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert time.perf_counter() - started < 2.0
+    assert info.value.path == str(path)
+    assert info.value.problem == problem
+
+
+def test_values_quoted_in_an_error_are_cut_short(copy_root):
+    """The value an error quotes is at most 80 characters and its length: a class of 500,000 characters (a damaged
+    file) was a message of half a megabyte."""
+    path = _data(copy_root, "00_tracksMeta.csv")
+    path.write_bytes(path.read_bytes().replace(b"pedestrian", b"p" * 500_000))
+    with pytest.raises(DataError) as info:
+        read_tracks_meta(path, ROUND)
+    assert info.value.problem.startswith(f"row 4 (line 5): unknown class {'p' * 80!r}... (500000 characters); ")
+    meta = _data(copy_root, "00_recordingMeta.csv")
+    meta.write_bytes(b"\x00" * 100_000 + meta.read_bytes())  # the first name, recordingId, is lost in the NULs
+    with pytest.raises(DataError) as info:
+        read_recording_meta(meta, ROUND)
+    assert info.value.problem.startswith(f"header (line 1) is missing column(s) ['recordingId']; found "
+                                         f"[{chr(0) * 80!r}... (100011 characters), 'locationId', ")
+    tracks = _data(copy_root, "00_tracks.csv")
+    data = tracks.read_bytes()
+    head, first, rest = data.split(b"\n", 2)
+    fields = first.split(b",")
+    fields[4] = b"9" * 80 + b"x" * 1000  # xCenter
+    tracks.write_bytes(head + b"\n" + b",".join(fields) + b"\n" + rest)
+    with pytest.raises(DataError) as info:
+        read_tracks(tracks, ROUND)
+    assert info.value.problem == (
+        f"row 1 (line 2): unreadable value {'9' * 80!r}... (1080 characters) in column 'xCenter' (expected double)"
+    )
+
+
 @pytest.mark.parametrize("name", ["00_tracks.csv", "00_tracksMeta.csv"])
 def test_two_files_joined_name_the_second_header(copy_root, name):
     """``cat`` of two CSV files keeps the second header as a data line: it was "unreadable value 'trackId' in column
@@ -607,6 +671,96 @@ def test_levelx_size_past_the_physical_bounds_names_the_row(copy_root, column, v
         _load(copy_root)
     assert info.value.path == str(path)
     assert info.value.problem == f"row 3 (line 4): {column} is {value:.6g}; the bound is +-100"
+
+
+@pytest.mark.parametrize("column", ["width", "length"])
+def test_levelx_negative_size_names_the_row(copy_root, column):
+    """A negative width in tracksMeta passed the magnitude bound (|-2| <= 100) and was each scene's agent size."""
+    import pandas as pd
+
+    path = _data(copy_root, "00_tracksMeta.csv")
+    table = pd.read_csv(path)
+    table.loc[2, column] = -2.0
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        _load(copy_root)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row 3 (line 4): {column} is -2; a size is not negative"
+
+
+@pytest.mark.parametrize("column", ["width", "height"])
+def test_highd_negative_corner_offset_names_the_row(tmp_path, column):
+    """highD's box centre is (x + width/2, y + height/2): a negative width or height moved it the wrong way, read on
+    without a word."""
+    import pandas as pd
+
+    from datamodules.levelx_formats import HIGHD
+
+    root = files.write_highd(tmp_path / "highd", duration_s=10.0)
+    path = _data(root, "01_tracks.csv")
+    table = pd.read_csv(path)
+    row = len(table) // 2
+    table.loc[row, column] = -4.5
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_tracks(path, HIGHD)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is -4.5; a size is not negative"
+
+
+@pytest.mark.parametrize(("value", "what"), [
+    ("nan;12.59;16.43", "must be finite y values within +-1e+07 m"),
+    ("8.51;inf", "must be finite y values within +-1e+07 m"),
+    ("8.51;1e300", "must be finite y values within +-1e+07 m"),
+    ("8.51;;16.43", "has an empty value between its ';'s"),
+])  # fmt: skip
+def test_highd_lane_marking_that_is_no_finite_line_names_the_field(tmp_path, value, what):
+    """NaN passed the increasing check (it compares False) and inf or 1e300 passed it too: each became a lane line
+    at NaN or inf in every scene. An empty value between two was skipped, merging two lanes."""
+    import pandas as pd
+
+    from datamodules.levelx_formats import HIGHD
+
+    root = files.write_highd(tmp_path / "highd", duration_s=10.0)
+    path = _data(root, "01_recordingMeta.csv")
+    table = pd.read_csv(path)
+    table["upperLaneMarkings"] = value
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_recording_meta(path, HIGHD)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row 1 (line 2): upperLaneMarkings {what}, got {value!r}"
+
+
+def test_highd_lane_markings_with_a_trailing_separator_are_read(tmp_path):
+    import pandas as pd
+
+    from datamodules.levelx_formats import HIGHD
+
+    root = files.write_highd(tmp_path / "highd", duration_s=10.0)
+    path = _data(root, "01_recordingMeta.csv")
+    table = pd.read_csv(path)
+    table["upperLaneMarkings"] = "8.51;12.59;16.43;"
+    table.to_csv(path, index=False)
+    assert read_recording_meta(path, HIGHD).upper_lane_markings == files.HIGHD_UPPER
+
+
+@pytest.mark.parametrize("column", ["length", "width"])
+def test_interaction_negative_size_names_the_row(tmp_path, column):
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path)
+    row = len(table) - 3
+    table.loc[row, column] = -1.9
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is -1.9; a size is not negative"
 
 
 @pytest.mark.parametrize(("column", "value", "bound"), [("x", 1e308, 1e7), ("vy", -1e5, 100.0), ("length", 1e308, 100.0)])
@@ -1168,6 +1322,56 @@ MAP_DAMAGE = {
 
 
 @pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+def test_lanelet_bound_of_one_node_is_refused(copy_root, backend):
+    """A left way cut to its first node was read by both back ends as a lanelet fanning out from that point."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        skip_or_fail_in_ci("lanelet2 is not installed (or its binary wheel does not load)")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    # Way 1001 (the left bound) refers to nodes 1..11: keep node 1 alone.
+    lines = [line for line in path.read_text().splitlines() if line.strip() not in {f'<nd ref="{i}"/>' for i in range(2, 12)}]
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        "lanelet relation 2001: its left way 1001 has 1 node; a lanelet's bound is a line of at least 2 nodes"
+    )
+
+
+#: Ways that no lanelet uses (a traffic sign's), damaged: their node refs.
+STRAY_WAYS = {
+    "a node that is missing": '<nd ref="1"/><nd ref="9999"/>',
+    "a node ref that is not a number": '<nd ref="1"/><nd ref="x"/>',
+}
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+@pytest.mark.parametrize("damage", sorted(STRAY_WAYS))
+def test_damaged_way_no_lanelet_uses_is_left_out_by_either_back_end(copy_root, damage, backend, caplog):
+    """lanelet2 reads a map whose traffic-sign way refers to a missing node (it warns, as the way is no lanelet's),
+    but the XML back end (``auto`` without lanelet2) refused the whole map for it: the same download read on one
+    machine and not on another. Both now read the lanelets as from the clean map and warn naming the way."""
+    import logging
+
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        skip_or_fail_in_ci("lanelet2 is not installed (or its binary wheel does not load)")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    clean = load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    stray = f'<way id="3001" visible="true" version="1">{STRAY_WAYS[damage]}<tag k="type" v="traffic_sign"/></way>'
+    path.write_text(path.read_text().replace('  <relation id="2001"', stray + '\n  <relation id="2001"', 1))
+    with caplog.at_level(logging.WARNING, logger="datamodules.ind_map"):
+        damaged = load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    assert damaged.types == clean.types
+    for line, clean_line in zip(damaged.polylines, clean.polylines, strict=True):
+        np.testing.assert_array_equal(line, clean_line)
+    assert str(path) in caplog.text and "3001" in caplog.text
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
 @pytest.mark.parametrize("damage", sorted(MAP_DAMAGE))
 def test_damaged_map_names_the_map_and_the_element(copy_root, damage, backend):
     """These used to crash: KeyError/ValueError in the XML parser, a numpy broadcast error on lanelet2's empty
@@ -1613,10 +1817,56 @@ def test_interaction_test_file_without_its_test_columns_names_them(tmp_path, dro
     assert info.value.problem == f"header (line 1) is missing column(s) {dropped}; found {list(table.columns)}"
 
 
+def test_recordings_setting_naming_a_recording_that_is_absent_is_refused(copy_root, tmp_path):
+    """``recordings: [0, 5]`` on a download without recording 05 trained on recording 00 alone, without a word; and
+    ``[5]`` alone said that no scenarios were found, as if the folder held another dataset."""
+    from datamodules.errors import SettingsError
+    from datamodules.levelx_datamodule import RounDDataModule
+
+    for wanted in ([0, 5], [5]):
+        dm = RounDDataModule(str(copy_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, recordings=wanted)
+        with pytest.raises(SettingsError) as info:
+            dm.list_sources("train")
+        assert str(info.value) == (
+            f"--data.recordings is {wanted}, but {copy_root / 'data'} holds no recording 5 (it holds recordings [0])"
+        )
+
+
+def test_scenarios_setting_naming_a_scenario_that_is_absent_is_refused(tmp_path):
+    from datamodules.errors import SettingsError
+    from datamodules.interaction_datamodule import InteractionDataModule
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=30.0)
+    wanted = [files.SCENARIO, "DR_USA_Roundabout_XX"]
+    dm = InteractionDataModule(str(root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, scenarios=wanted)
+    with pytest.raises(SettingsError) as info:
+        dm.list_sources("train")
+    assert str(info.value) == (
+        f"--data.scenarios is {sorted(wanted)}, but {root} holds no scenario 'DR_USA_Roundabout_XX' (it holds "
+        f"scenarios ['{files.SCENARIO}'])"
+    )
+    cases = files.write_interaction_cases(tmp_path / "c", num_cases=2)
+    dm = InteractionDataModule(str(cases), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, scenarios=wanted,
+                               horizon_s=3.0)  # fmt: skip
+    with pytest.raises(SettingsError) as info:
+        dm.list_sources("train")
+    assert str(info.value) == (
+        f"--data.scenarios is {sorted(wanted)}, but {cases} holds no scenario 'DR_USA_Roundabout_XX' (it holds "
+        f"scenarios ['{files.SCENARIO}'])"
+    )
+
+
 # --- the preprocessing cache ---------------------------------------------------------------------------------------
 
 def _marker(split_dir: Path) -> Path:
     return next((split_dir / "_done").glob("*.json"))
+
+
+def _edit_marker(split_dir: Path, **fields) -> None:
+    import json
+
+    marker = _marker(split_dir)
+    marker.write_text(json.dumps({**json.loads(marker.read_text()), **fields}))
 
 
 CACHE_DAMAGE = {
@@ -1625,8 +1875,15 @@ CACHE_DAMAGE = {
     "empty marker": (lambda split_dir, scene: _marker(split_dir).write_bytes(b""), "ignoring the unreadable cache marker"),
     "garbled marker": (lambda split_dir, scene: _marker(split_dir).write_text('{"scenes": ['),
                        "ignoring the unreadable cache marker"),
-    "scene deleted": (lambda split_dir, scene: scene.unlink(), "lists 1 scene file(s) that are missing or empty"),
-    "empty scene": (lambda split_dir, scene: scene.write_bytes(b""), "lists 1 scene file(s) that are missing or empty"),
+    # JSON, but not a marker's fields: a TypeError (a path joined with an int) stopped the next run.
+    "marker of other values": (lambda split_dir, scene: _edit_marker(split_dir, scenes=[7]),
+                               "ignoring the unreadable cache marker"),
+    "scene deleted": (lambda split_dir, scene: scene.unlink(), "lists 1 scene file(s) that are missing, empty or"),
+    "empty scene": (lambda split_dir, scene: scene.write_bytes(b""), "lists 1 scene file(s) that are missing, empty or"),
+    # Half of a scene file (a power loss mid-write: scene files are not fsynced) was trusted, as it was not empty,
+    # and the first epoch failed on it ("unreadable scene file (BadZipFile ...)").
+    "scene cut short": (lambda split_dir, scene: scene.write_bytes(scene.read_bytes()[: scene.stat().st_size // 2]),
+                        "lists 1 scene file(s) that are missing, empty or not of the size written"),
 }  # fmt: skip
 
 
