@@ -17,6 +17,9 @@ import torch
 from vrd_lightning.cli import main as vrd_main
 from vrd_lightning.export import main as export_main
 
+#: The shipped configs.
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
 
 class _RunsCode:
     """A pickle that, if unpickled, creates the file it names (what `weights_only=True` must refuse)."""
@@ -643,6 +646,50 @@ def _error_line(command, capsys):
     return capsys.readouterr().err.strip().splitlines()[-1]
 
 
+#: A flag or value jsonargparse refuses on `vrd predict --config configs/mixed.yaml` (a mixture of AV2 and inD), and
+#: the line that names it.
+REFUSED_FLAGS = {
+    "unknown top-level flag": (["--bogus", "3"], "unrecognized arguments: --bogus 3 (`vrd predict --help` lists the "
+                                                 "options)"),
+    "unknown mixture setting": (["--data.bogus", "3"], "--data.bogus: MixedDataModule has no setting 'bogus' "
+                                                       "(`vrd predict --data.help MixedDataModule` lists its settings)"),
+    "unknown setting of a mixture's dataset": (
+        ["--data.datasets.ind.init_args.bogus", "3"],
+        "--data.datasets.ind.init_args.bogus: InDDataModule has no setting 'bogus' (`vrd predict --data.help "
+        "InDDataModule` lists its settings)"),
+    "unknown model setting": (["--model.init_args.bogus", "1"], "--model.init_args.bogus: VRD has no setting 'bogus' "
+                                                                "(`vrd predict --model.help VRD` lists its settings)"),
+    "unknown model class": (["--model=Nope"], "--model: no class 'Nope': give a class name or its import path "
+                                              "(module.Class)"),
+    "a value of the wrong type": (["--data.weights.ind", "x"], "--data.weights.ind: Expected a <class 'float'>. Got "
+                                                               "value: x"),
+    "a trainer value of the wrong type": (["--trainer.max_epochs", "x"],
+                                          "--trainer.max_epochs: Expected a <class 'int'>, got x"),
+}
+
+
+@pytest.mark.parametrize("case", REFUSED_FLAGS)
+def test_a_refused_flag_of_a_mixture_config_is_one_line_naming_it(case, capsys):
+    """`vrd predict --config configs/mixed.yaml --bogus 3` printed Lightning's usage of every Trainer flag (50 lines)
+    and, for a setting of the mixture or of one of its datasets, a screen of every type the option allows; now one
+    line naming the flag as given and why, exit 2, and `--help` still prints the options."""
+    flags, message = REFUSED_FLAGS[case]
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["predict", "--config", str(CONFIGS / "mixed.yaml"), *flags])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.strip().splitlines()[-1] == f"vrd predict: error: {message}"
+    assert "usage:" not in err and "Does not validate" not in err
+
+
+def test_help_of_a_mixture_config_still_lists_the_options(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main(["predict", "--config", str(CONFIGS / "mixed.yaml"), "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "--predictions_out" in out and "--predictions_format" in out and "--trainer.max_epochs" in out
+
+
 @pytest.mark.parametrize("subcommand", ["test", "validate", "predict", "fit"])
 def test_best_in_a_new_process_says_what_to_pass_instead(subcommand, tmp_path, capsys):
     """Lightning's "best" is a ModelCheckpoint's best of this process: a new `vrd` process has none (was
@@ -838,9 +885,18 @@ CONTRADICTORY_SETTINGS = {
         ["predict", "--predict_num_worlds", "0"],
         "--predict_num_worlds is 0, but must be 1 to 6 (the model's --model.num_targets)"),
     "a submission of 3 s forecasts": (
-        ["predict", "--model.horizon_s", "3.0", "--data.horizon_s", "3.0", "--predictions_out", "out.parquet"],
-        "--data.horizon_s is 3, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts (60 steps): "
-        "set --data.horizon_s 6.0"),
+        ["predict", "--model.horizon_s", "3.0", "--data.horizon_s", "3.0", "--predictions_out", "out.parquet",
+         "--predictions_format", "av2"],
+        "--data.horizon_s is 3, but an Argoverse 2 submission (--predictions_format av2) needs 6 s forecasts (60 "
+        "steps): set --data.horizon_s 6.0, or write the forecast table (--predictions_format parquet or jsonl)"),
+    "a submission of inD forecasts": (
+        ["predict", "--data=InDDataModule", "--predictions_out", "out.parquet", "--predictions_format", "av2"],
+        "--data is InDDataModule, but an Argoverse 2 submission (--predictions_format av2) holds Argoverse 2 scenes "
+        "only: write the forecast table (--predictions_format parquet or jsonl)"),
+    "a forecast file of no format": (
+        ["predict", "--data=InDDataModule", "--predictions_out", "out.csv"],
+        "--predictions_out out.csv: its suffix .csv names no format: end it with .parquet or .jsonl, or give "
+        "--predictions_format (av2, parquet, jsonl)"),
 }
 
 

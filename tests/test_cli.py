@@ -367,3 +367,125 @@ def test_every_config_file_readme_names_exists():
         named |= {"".join(pick) for pick in itertools.product(*choices)}
     assert len(named) >= 18 and "configs/ablation/T4_dt0.5.yaml" in named
     assert [path for path in sorted(named) if not (REPO / path).is_file()] == []
+
+
+# --- vrd predict --predictions_out: the file against the forecasts computed in-process ---------------------------
+def _predict_in_process(checkpoint: Path, tmp_path: Path, *flags: str) -> None:
+    """`vrd predict --ckpt_path checkpoint` in this process, 3 worlds, no logger or progress bar."""
+    from vrd_lightning.cli import main as vrd_main
+
+    vrd_main(["predict", "--ckpt_path", str(checkpoint), "--data.cache_dir", str(tmp_path / "cache"),
+              "--data.num_workers", "0", "--data.preprocess_workers", "1", "--trainer.logger", "false",
+              "--trainer.enable_progress_bar", "false", "--trainer.default_root_dir", str(tmp_path / "run"),
+              "--predict_num_worlds", "3", *flags])  # fmt: skip
+
+
+def _reference_forecasts(checkpoint: Path, tmp_path: Path, num_scenes: int) -> dict:
+    """``{scenario_id: (track_ids, scored, trajectories (K, A, H, 2), probabilities (K,))}`` of the first
+    ``num_scenes`` scenes of the checkpoint's predict split: its DataModule and model rebuilt from the checkpoint,
+    ``predict_step`` on each scene alone (no Trainer, no writer), worlds most probable first."""
+    import torch
+
+    from datamodules.batch import SceneBatch
+    from vrd_lightning.checkpoint_config import load_datamodule, load_vrd_module
+
+    # The scenes vrd predict cached (the same settings): the reference reads them without extracting them again.
+    datamodule = load_datamodule(checkpoint, cache_dir=str(tmp_path / "cache"), preprocess_workers=1)
+    dataset = datamodule.dataset(datamodule.splits["predict"], evaluation=True)
+    module = load_vrd_module(checkpoint).eval()
+    module.predict_num_worlds = 3
+    out = {}
+    for index in range(min(num_scenes, len(dataset))):
+        batch = SceneBatch.collate([dataset[index]])
+        with torch.no_grad():
+            predicted = module.predict_step(batch, 0)
+        order = np.argsort(-predicted["probabilities"][0].numpy(), kind="stable")
+        tracks = list(batch.track_ids[0])
+        out[batch.scenario_id[0]] = (tracks, batch.scored_mask[0, : len(tracks)].numpy(),
+                                     predicted["trajectories"][0, order, : len(tracks)].numpy(),
+                                     predicted["probabilities"][0, order].numpy())  # fmt: skip
+    return out
+
+
+def _small_checkpoint(path: Path, data: dict, **model) -> Path:
+    """A random-init VRD (hidden_dim 16, dt 0.5 s, ``model`` settings) saved as `vrd fit` saves it with ``data``."""
+    import lightning
+    import torch
+
+    from vrd_lightning.module import VRD
+
+    torch.manual_seed(0)
+    module = VRD(hidden_dim=16, model_dt_s=0.5, **model)
+    torch.save({"state_dict": module.state_dict(),
+                "hyper_parameters": {"_class_path": "vrd_lightning.module.VRD", **dict(module.hparams)},
+                "datamodule_hyper_parameters": data,
+                "pytorch-lightning_version": lightning.__version__}, path)  # fmt: skip
+    return path
+
+
+def _read_forecast_file(path: Path) -> tuple[dict, list[dict]]:
+    """(description, rows) of a forecast table, read with pyarrow or json alone (not the project's reader)."""
+    import json
+
+    if path.suffix == ".jsonl":
+        lines = path.read_text().splitlines()
+        return json.loads(lines[0])["vrd_forecasts"], [json.loads(line) for line in lines[1:]]
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    return json.loads(table.schema.metadata[b"vrd_forecasts"]), table.to_pylist()
+
+
+@pytest.mark.parametrize("suffix", [".jsonl", ".parquet"])
+def test_predict_writes_a_3s_ind_models_forecasts_as_a_self_describing_table(suffix, generated_ind_root, tmp_path):
+    """An inD model of a 3 s horizon had no file it could write (--predictions_out was the AV2 submission only:
+    "needs 6 s forecasts"). Its forecasts are a table of one row per scene, track, world and step, with the
+    checkpoint's horizon and step; each row is what the checkpoint's model forecasts for that scene in-process."""
+    data = {"_class_path": "datamodules.ind_datamodule.InDDataModule", "data_root": str(generated_ind_root),
+            "horizon_s": 3.0, "window_stride_s": 8.0, "eval_batch_size": 2}
+    checkpoint = _small_checkpoint(tmp_path / "ind.ckpt", data, horizon_s=3.0)
+    out = tmp_path / f"forecasts{suffix}"
+    _predict_in_process(checkpoint, tmp_path, "--trainer.limit_predict_batches", "1", "--predictions_out", str(out))
+    description, rows = _read_forecast_file(out)
+    assert {key: description[key] for key in ("horizon_s", "model_horizon_s", "model_dt_s", "num_worlds", "step_s",
+                                              "frame", "data", "ckpt_path")} == {
+        "horizon_s": 3.0, "model_horizon_s": 3.0, "model_dt_s": 0.5, "num_worlds": 3, "step_s": 0.1,
+        "frame": "dataset", "data": "datamodules.ind_datamodule.InDDataModule", "ckpt_path": str(checkpoint)}
+    reference = _reference_forecasts(checkpoint, tmp_path, num_scenes=2)  # one predict batch: eval_batch_size 2
+    assert sorted({row["scenario_id"] for row in rows}) == sorted(reference)
+    expected_rows = sum(len(tracks) * 3 * 30 for tracks, *_ in reference.values())
+    assert len(rows) == expected_rows
+    for row in rows:
+        tracks, scored, trajectories, probabilities = reference[row["scenario_id"]]
+        agent, world, step = tracks.index(row["track_id"]), row["world"], row["step"]
+        assert row["scored"] == bool(scored[agent])
+        assert row["time_s"] == pytest.approx(step * 0.1, abs=1e-9)
+        assert row["probability"] == pytest.approx(probabilities[world], abs=1e-6)
+        np.testing.assert_allclose([row["x"], row["y"]], trajectories[world, agent, step - 1], atol=1e-4)
+
+
+def test_predict_writes_an_av2_6s_models_submission_of_its_forecasts(export_checkpoint, generated_av2_root, tmp_path):
+    """AV2 6 s forecasts still make the Argoverse 2 submission (read back by av2's own loader): each scored
+    track's worlds, most probable first, are what the checkpoint's model forecasts in-process."""
+    from av2.datasets.motion_forecasting.eval.submission import ChallengeSubmission
+
+    out = tmp_path / "submission.parquet"
+    _predict_in_process(export_checkpoint, tmp_path, "--data.data_root", str(generated_av2_root),
+                        "--predictions_out", str(out))
+    submission = ChallengeSubmission.from_parquet(out).predictions
+    datamodule_root = generated_av2_root / "test"
+    num_scenes = sum(1 for p in datamodule_root.iterdir() if p.is_dir())
+    import torch
+
+    checkpoint = tmp_path / "av2.ckpt"  # the same checkpoint, pointing at the generated data for the reference
+    saved = torch.load(export_checkpoint, weights_only=True)
+    saved["datamodule_hyper_parameters"]["data_root"] = str(generated_av2_root)
+    torch.save(saved, checkpoint)
+    reference = _reference_forecasts(checkpoint, tmp_path, num_scenes)
+    assert sorted(submission) == sorted(reference) and len(reference) == num_scenes
+    for scenario_id, (probabilities, tracks) in submission.items():
+        track_ids, scored, trajectories, want_probabilities = reference[scenario_id]
+        assert sorted(tracks) == sorted(t for t, s in zip(track_ids, scored) if s)
+        np.testing.assert_allclose(probabilities, want_probabilities / want_probabilities.sum(), atol=1e-6)
+        for track_id, worlds in tracks.items():
+            np.testing.assert_allclose(worlds, trajectories[:, track_ids.index(track_id)], atol=1e-4)

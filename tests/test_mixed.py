@@ -197,7 +197,7 @@ def test_a_mixtures_horizon_errors_name_its_datasets_flags(tmp_path):
     from datamodules.errors import SettingsError
     from datamodules.ind_datamodule import InDDataModule
     from vrd_lightning.forecasting import check_model_fits_data
-    from vrd_lightning.submission import check_submission_horizon
+    from vrd_lightning.submission import check_av2_submission
 
     mixed = MixedDataModule({"av2": Av2DataModule(str(tmp_path), horizon_s=3.0),
                              "ind": InDDataModule(str(tmp_path), horizon_s=3.0)})
@@ -205,9 +205,10 @@ def test_a_mixtures_horizon_errors_name_its_datasets_flags(tmp_path):
     with pytest.raises(SettingsError) as error:
         check_model_fits_data(SimpleNamespace(horizon_s=6.0), mixed, "fit")
     assert str(error.value) == f"--model.horizon_s is 6 but {flags} is 3: `vrd fit` needs them equal"
-    with pytest.raises(SettingsError) as error:
-        check_submission_horizon(mixed)
-    assert str(error.value) == (f"{flags} is 3, but an Argoverse 2 submission (--predictions_out) needs 6 s forecasts "
-                                f"(60 steps): set {flags} 6.0")
+    with pytest.raises(SettingsError) as error:  # a mixture's scenes are no AV2 submission, whatever the horizon
+        check_av2_submission(mixed)
+    assert str(error.value) == ("--data is MixedDataModule, but an Argoverse 2 submission (--predictions_format av2) "
+                                "holds Argoverse 2 scenes only: write the forecast table (--predictions_format parquet "
+                                "or jsonl)")
     with pytest.raises(SettingsError, match=r"^--model\.horizon_s is 6 but --data\.horizon_s is 3"):  # one: its own
         check_model_fits_data(SimpleNamespace(horizon_s=6.0), Av2DataModule(str(tmp_path), horizon_s=3.0), "fit")

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import warnings
 from pathlib import Path
+from typing import Literal
 
 TRAINER_SUBCOMMANDS = {
     "fit": "train a model (Lightning)",
     "validate": "score a model on --data.val_split; --metrics_out FILE writes the metrics as JSON (Lightning)",
     "test": "score a model on --data.test_split; --metrics_out FILE writes the metrics as JSON (Lightning)",
-    "predict": "forecast --data.predict_split; --predictions_out FILE writes an AV2 submission parquet (Lightning)",
+    "predict": "forecast --data.predict_split; --predictions_out FILE writes them: an AV2 submission parquet, or a "
+               "forecast table (.parquet or .jsonl) (Lightning)",
 }
 TOOL_SUBCOMMANDS = {
     "generate": "write simulated traffic in a real dataset's format: av2, ind, round, exid, highd or interaction",
@@ -84,9 +87,12 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             if subcommand == "predict":
                 check_predict_num_worlds(self.model, self.config["predict"]["predict_num_worlds"])
             if subcommand == "predict" and self.config["predict"]["predictions_out"]:
-                from vrd_lightning.submission import check_submission_horizon
+                from vrd_lightning.submission import predictions_format
 
-                check_submission_horizon(self.datamodule)
+                config = self.config["predict"]
+                self.predictions_format = predictions_format(
+                    config["predictions_out"], config["predictions_format"], self.datamodule
+                )
 
         def _model_init(self, subcommand: str) -> dict:
             init = self.config[subcommand]["model"].get("init_args")
@@ -99,9 +105,16 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         def parse_arguments(self, parser, args) -> None:
             # `args` is always given (the command line with the checkpoint's config inserted, or the demo's list):
             # Lightning's warning against args beside a command line would print on every `vrd` command.
+            # A flag or value jsonargparse refuses: one line naming it (parse_error_line), not its usage of every
+            # Trainer flag and a screen of the types the option allows. --help and --print_config still print.
+            for each in (parser, *self._subcommand_parsers.values()):
+                each.exit_on_error = False
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message="LightningCLI's args parameter is intended")
-                super().parse_arguments(parser, args)
+                try:
+                    super().parse_arguments(parser, args)
+                except argparse.ArgumentError as error:
+                    raise SettingsError(parse_error_line(args[0] if args else "", str(error), args)) from None
 
         def _parse_ckpt_path(self) -> None:
             # The checkpoint's model and DataModule are already in the arguments (with_checkpoint_config), below
@@ -142,7 +155,14 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 "--metrics_out", type=str | None, default=None, help="test, validate: write metrics JSON here"
             )
             parser.add_argument(
-                "--predictions_out", type=str | None, default=None, help="predict: write an AV2 submission parquet"
+                "--predictions_out", type=str | None, default=None,
+                help="predict: write the forecasts here: an AV2 submission for a .parquet of AV2 6 s forecasts, else "
+                     "the forecast table, in the container its suffix names (.parquet or .jsonl)",
+            )
+            parser.add_argument(
+                "--predictions_format", type=Literal["av2", "parquet", "jsonl"] | None, default=None,
+                help="predict: the format of --predictions_out, instead of its suffix's: av2 (the Argoverse 2 "
+                     "challenge's submission), or the forecast table as parquet or jsonl",
             )
             parser.add_argument("--predict_num_worlds", type=int, default=1, help="predict: 1 or 6 worlds")
 
@@ -150,9 +170,12 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             self.model.predict_num_worlds = self.config["predict"]["predict_num_worlds"]
             out = self.config["predict"]["predictions_out"]
             if out:
-                from vrd_lightning.submission import SubmissionWriter
+                from vrd_lightning.submission import SubmissionWriter, forecast_description
 
-                self.trainer.callbacks.append(SubmissionWriter(out))
+                num_worlds = self.config["predict"]["predict_num_worlds"]
+                ckpt_path = self.config["predict"].get("ckpt_path")
+                description = forecast_description(self.model, self.datamodule, num_worlds, ckpt_path)
+                self.trainer.callbacks.append(SubmissionWriter(out, self.predictions_format, description))
             check_predictions_are_written(self.trainer)
 
         def after_test(self) -> None:
@@ -232,6 +255,11 @@ def check_output_options(subcommand: str, config) -> None:
         problem = output_path_problem(Path(value))
         if problem:
             raise SettingsError(f"--{option} {value} {problem}: the file cannot be written there")
+    if config.get("predictions_format") is not None and not config.get("predictions_out"):
+        raise SettingsError(
+            f"--predictions_format is the format of --predictions_out, which vrd {subcommand} is not given"
+            + ("" if subcommand == "predict" else " (vrd predict writes it)")
+        )
     if subcommand != "predict" and config.get("predict_num_worlds", 1) != 1:
         raise SettingsError(
             f"--predict_num_worlds is used by vrd predict only; vrd {subcommand} scores "
@@ -474,6 +502,75 @@ def settings_error_of(error: ValueError):
                 return SettingsError(f"--{section} {type(owner).__name__}: {cause}")
         frame = frame.tb_next
     return None
+
+
+#: A jsonargparse error's line that gives the value of a nested flag: ``Given value: NestedArg(key='a.b', ...)``.
+_NESTED_KEY = re.compile(r"Given value: NestedArg\(key='([^']*)'")
+
+
+def parse_error_line(subcommand: str, message: str, args: list[str]) -> str:
+    """One line for what jsonargparse refused on ``vrd SUBCOMMAND``'s command line (``message``, its error):
+    the flag as the command line spelled it (``--data.datasets.ind.bogus``), and the innermost reason, a setting
+    the class does not have named with the class, instead of a screen listing every type the option allows.
+
+    ``args`` is the command line, to find the flag's spelling (``--data.init_args.x`` or ``--data.x``).
+    """
+    lines = [line for line in message.splitlines() if line.strip()]
+    hint = f" (`vrd {subcommand} --help` lists the options)"
+    first = lines[0] if lines else message
+    if len(lines) <= 1:
+        top = re.fullmatch(r'Parser key "([^"]+)": (.*)', first)
+        if top:  # a --config file that does not exist, a value of the wrong type ...
+            return f"--{top.group(1)}: {top.group(2)}"
+        unknown = first.startswith("unrecognized arguments") or "does not accept option" in first
+        return first + (hint if unknown else "")
+    top = re.fullmatch(r'Parser key "([^"]+)":', first)
+    key = top.group(1) if top else ""
+    nested = [m.group(1) for m in map(_NESTED_KEY.search, lines) if m]
+    flag = flag_as_given(f"{key}.{nested[-1]}" if nested else key, args)
+    reason, class_path = innermost_reason(lines)
+    accepted = re.fullmatch(r"Option '([^']+)' is not accepted", reason)
+    if accepted and class_path:
+        name = class_path.rpartition(".")[2]
+        return (f"{flag}: {name} has no setting {accepted.group(1)!r} (`vrd {subcommand} --{key}.help {name}` lists "
+                f"its settings)")
+    dotted = re.fullmatch(r"Expected a dot import path string: (.*)", reason)
+    if dotted:
+        return f"{flag}: no class {dotted.group(1)!r}: give a class name or its import path (module.Class)"
+    given = [m.group(1) for m in (re.match(r"\s*Given value: (.*)", line) for line in lines) if m]
+    if given and "Got value" not in reason and not given[-1].startswith("NestedArg("):
+        reason = f"{reason}, got {given[-1]}"
+    return f"{flag}: {reason}" if flag != "--" else first
+
+
+def innermost_reason(lines: list[str]) -> tuple[str, str | None]:
+    """The deepest line of the first alternative of a jsonargparse error (``Option 'x' is not accepted``), and the
+    class path of the innermost ``Problem with given class_path`` above it (None where there is none)."""
+    skipped = ("Does not validate", "Subtypes:", "Errors:", "Given value", "Parser key", "Problem with given")
+    reason, depth, class_path = lines[0].strip(), -1, None
+    for line in lines[1:]:
+        text = line.strip().removeprefix("- ")
+        indent = len(line) - len(line.lstrip())
+        problem = re.match(r"Problem with given class_path '([^']+)'", text)
+        if problem and indent > depth:
+            class_path = problem.group(1)
+        if text.startswith(skipped) or "<class 'NoneType'>" in text:
+            continue
+        if indent > depth:
+            reason, depth = text, indent
+    return reason, class_path
+
+
+def flag_as_given(key: str, args: list[str]) -> str:
+    """``--KEY`` as the command line spells it: ``--data.init_args.x`` for the key ``data.x`` where it was given
+    so; ``--KEY`` where no flag names it (a key of a --config file)."""
+    for token in args:
+        if not token.startswith("--"):
+            continue
+        name = token[2:].split("=", 1)[0]
+        if name.replace(".init_args.", ".") == key:
+            return f"--{name}"
+    return f"--{key}"
 
 
 def main(argv: list[str] | None = None) -> None:
