@@ -682,6 +682,16 @@ def test_a_refused_flag_of_a_mixture_config_is_one_line_naming_it(case, capsys):
     assert "usage:" not in err and "Does not validate" not in err
 
 
+def test_a_config_file_that_is_not_yaml_is_one_line_naming_it(tmp_path, capsys):
+    """A second --config whose YAML does not parse was the usage of every Trainer flag and "Problems parsing config:
+    while parsing a flow sequence", naming neither the file nor the line; now one line naming both."""
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("model: [unclosed\n")
+    line = _error_line(["test", "--config", str(CONFIGS / "mixed.yaml"), "--config", str(broken)], capsys)
+    assert line == f"vrd test: error: --config {broken} is not valid YAML: expected ',' or ']', but got '<stream end>' " \
+                   f"at line 2, column 1"
+
+
 def test_help_of_a_mixture_config_still_lists_the_options(capsys):
     with pytest.raises(SystemExit) as exit_info:
         vrd_main(["predict", "--config", str(CONFIGS / "mixed.yaml"), "--help"])

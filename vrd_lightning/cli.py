@@ -518,6 +518,8 @@ def parse_error_line(subcommand: str, message: str, args: list[str]) -> str:
     lines = [line for line in message.splitlines() if line.strip()]
     hint = f" (`vrd {subcommand} --help` lists the options)"
     first = lines[0] if lines else message
+    if first.startswith("Problems parsing config"):  # a --config file (or value) that is not YAML
+        return unparsable_config(args) or "--config: " + " ".join(line.strip() for line in lines)
     if len(lines) <= 1:
         top = re.fullmatch(r'Parser key "([^"]+)": (.*)', first)
         if top:  # a --config file that does not exist, a value of the wrong type ...
@@ -541,6 +543,22 @@ def parse_error_line(subcommand: str, message: str, args: list[str]) -> str:
     if given and "Got value" not in reason and not given[-1].startswith("NestedArg("):
         reason = f"{reason}, got {given[-1]}"
     return f"{flag}: {reason}" if flag != "--" else first
+
+
+def unparsable_config(args: list[str]) -> str | None:
+    """Why the first ``--config FILE`` of ``args`` that is not YAML is not (naming it, and the line and column), or
+    None where each parses (:func:`vrd_lightning.demo.read_settings_file`, which reads the demo's config)."""
+    from datamodules.errors import SettingsError
+    from vrd_lightning.demo import read_settings_file
+
+    for option, value in zip(args, args[1:]):
+        if option in ("--config", "-c") and Path(value).is_file():
+            try:
+                read_settings_file(value, f"{option} {value}")
+            except SettingsError as error:
+                if "is not valid YAML" in str(error):
+                    return str(error)
+    return None
 
 
 def innermost_reason(lines: list[str]) -> tuple[str, str | None]:
