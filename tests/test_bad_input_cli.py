@@ -1222,12 +1222,19 @@ def _output_cases(tmp_path: Path) -> dict:
         "predicted worlds of test": (["test", "--predict_num_worlds", "6"],
                                      "--predict_num_worlds is used by vrd predict only; vrd test scores "
                                      "--model.init_args.eval_num_worlds"),
+        "prediction format of test": (["test", "--predictions_format", "jsonl"],
+                                      "--predictions_format is the format of --predictions_out, which vrd test is not "
+                                      "given (vrd predict writes it)"),
+        "prediction format without a file": (["predict", "--predictions_format", "parquet"],
+                                             "--predictions_format is the format of --predictions_out, which vrd "
+                                             "predict is not given"),
     }  # fmt: skip
 
 
 @pytest.mark.parametrize("case", ["metrics into a folder", "metrics under a file", "empty metrics path",
                                   "submission into a folder", "metrics of fit", "submission of test",
-                                  "predicted worlds of test"])  # fmt: skip
+                                  "predicted worlds of test", "prediction format of test",
+                                  "prediction format without a file"])  # fmt: skip
 def test_an_output_option_that_cannot_be_written_or_would_be_ignored_is_refused_first(case, tmp_path, capsys):
     """A --metrics_out folder was an IsADirectoryError traceback after the whole test run, its results lost; an
     output option of another subcommand was ignored without a word. Both are refused before any data is read (the
