@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import hashlib
+import itertools
 import logging
 import os
 from abc import abstractmethod
@@ -89,8 +90,11 @@ class EpochSeeded:
 
     seed: int
     generator: torch.Generator
+    #: The epoch last set (``DistributedSampler`` names it the same): :class:`ResumableTrainLoader` reads it.
+    epoch: int = 0
 
     def set_epoch(self, epoch: int) -> None:
+        self.epoch = epoch
         self.generator.manual_seed(self.seed + epoch)
 
 
@@ -105,6 +109,89 @@ class EpochSeededShuffle(EpochSeeded, RandomSampler):
         super().__init__(data_source, generator=torch.Generator())
         self.seed = seed
         self.set_epoch(0)
+
+
+class SkipFirstBatches:
+    """A loader's batches of indices, less the first :attr:`skip` of each index iterator made while it is set.
+
+    Skipped as indices, so no scene of a skipped batch is read: resuming half an epoch in costs no loading.
+    """
+
+    def __init__(self, batches):
+        self.batches = batches
+        self.skip = 0
+
+    def __iter__(self):
+        return itertools.islice(iter(self.batches), self.skip, None)
+
+    def __len__(self) -> int:
+        # The epoch's full length: Lightning counts the resumed epoch's batches from the number already done.
+        return len(self.batches)
+
+
+class ResumableTrainLoader(DataLoader):
+    """The training loader, resumable mid-epoch: a fit resumed from a checkpoint saved part-way through an epoch (a
+    ``ModelCheckpoint(every_n_train_steps=N)``) goes on with the batch the uninterrupted fit would have taken next,
+    where a plain ``DataLoader`` starts the epoch over (Lightning warns "your dataloader is not resumable").
+
+    Lightning saves :meth:`state_dict` (the epoch and the batches given in it) in every checkpoint and loads it back
+    on ``--ckpt_path`` before the resumed epoch starts; that epoch, drawn by its sampler as the uninterrupted one was
+    (:class:`EpochSeeded`, or Lightning's ``DistributedSampler`` under DDP), then skips the batches already trained.
+    Under DDP every rank loads rank 0's state: all ranks give the same number of batches per epoch, and each skips
+    them in its own share. Batches are counted, not optimizer steps, so gradient accumulation resumes alike.
+
+    ``resume_state``: a state to load at once (a constructor argument, so that it is kept when Lightning rebuilds
+    the loader with its distributed sampler). :class:`SceneDataModule` keeps the state in its own checkpoint section
+    too and hands it over (:meth:`SceneDataModule.load_state_dict`): Lightning's own hand-over misses a loader built
+    before it restores the checkpoint's loops, which a ``configure_optimizers`` reading
+    ``trainer.estimated_stepping_batches`` (VRD's one-cycle schedule) does.
+    """
+
+    _epoch: int | None = None
+    _batches_given = 0
+    _skipping: SkipFirstBatches | None = None
+
+    def __init__(self, dataset: Dataset, *args, resume_state: dict | None = None, **kwargs):
+        super().__init__(dataset, *args, **kwargs)
+        self.resume_state = resume_state
+        self._state_to_load = resume_state
+
+    @property
+    def _index_sampler(self):
+        # Where torch's iterators take each batch's indices from (a persistent workers' iterator keeps this object).
+        if self._skipping is None:
+            self._skipping = SkipFirstBatches(super()._index_sampler)
+        return self._skipping
+
+    def state_dict(self) -> dict:
+        """``{"epoch": e, "batches": n}``: ``n`` batches of epoch ``e`` given so far (its sampler's epoch)."""
+        epoch = self._epoch if self._epoch is not None else getattr(self.sampler, "epoch", 0)
+        return {"epoch": epoch, "batches": self._batches_given}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Resume epoch ``state_dict["epoch"]`` after its first ``state_dict["batches"]`` batches, if that is the
+        next epoch drawn (a checkpoint saved at an epoch's end resumes at the next epoch, from its first batch)."""
+        self._state_to_load = dict(state_dict)
+
+    def __iter__(self):
+        return self._epoch_batches()
+
+    def _epoch_batches(self):
+        """The epoch's batches, drawn from the first ``next`` on: Lightning makes a resumed run's first iterator
+        before it sets the sampler's epoch, and torch's worker iterator draws indices as soon as it is made, so drawn
+        at once (with workers) a resumed epoch came out in epoch 0's order."""
+        epoch = getattr(self.sampler, "epoch", None)
+        resume, self._state_to_load = self._state_to_load, None
+        skip = int(resume.get("batches", 0)) if resume is not None and resume.get("epoch") == epoch else 0
+        self._epoch, self._batches_given = epoch, skip
+        self._index_sampler.skip = skip
+        try:
+            batches = super().__iter__()  # makes (or resets) the iterator, which takes its index iterator now
+        finally:
+            self._index_sampler.skip = 0
+        for batch in batches:
+            self._batches_given += 1
+            yield batch
 
 
 def training_seed() -> int:
@@ -366,17 +453,35 @@ class SceneDataModule(pl.LightningDataModule):
             return False
         return trainer.strategy.root_device.type == "cuda" and torch.cuda.is_available()
 
-    def _loader(self, dataset: Dataset, shuffle: bool, batch_size: int) -> DataLoader:
+    def state_dict(self) -> dict:
+        """The training loader's state (:class:`ResumableTrainLoader`), which Lightning saves in checkpoints."""
+        trainer = getattr(self, "trainer", None)
+        loader = trainer.train_dataloader if trainer is not None else None
+        return {"train_loader": loader.state_dict()} if isinstance(loader, ResumableTrainLoader) else {}
+
+    def load_state_dict(self, state_dict: dict) -> None:
+        """Hand the checkpoint's training loader state to the training loader: to the one built already (VRD builds
+        it when it restores its LR schedule, before Lightning restores the DataModule), else to the next
+        :meth:`train_dataloader`."""
+        state = state_dict.get("train_loader")
+        trainer = getattr(self, "trainer", None)
+        loader = trainer.train_dataloader if trainer is not None else None
+        if state is not None and isinstance(loader, ResumableTrainLoader):
+            loader.load_state_dict(state)
+        else:
+            self._train_loader_state = state
+
+    def _loader(self, dataset: Dataset, shuffle: bool, batch_size: int, sampler: Sampler | None = None) -> DataLoader:
+        """A loader of ``dataset``: for training (``shuffle``), a :class:`ResumableTrainLoader` drawing with
+        ``sampler`` (default :class:`EpochSeededShuffle`); for evaluation, a ``DataLoader`` in order."""
         workers = self.loader_workers()
-        return DataLoader(
-            dataset,
-            batch_size=batch_size,
-            sampler=EpochSeededShuffle(dataset, training_seed()) if shuffle else self._eval_sampler(dataset),
-            num_workers=workers,
-            collate_fn=SceneBatch.collate,
-            pin_memory=self._pin_memory(),
-            persistent_workers=workers > 0,
-        )
+        settings = dict(batch_size=batch_size, num_workers=workers, collate_fn=SceneBatch.collate,
+                        pin_memory=self._pin_memory(), persistent_workers=workers > 0)  # fmt: skip
+        if not shuffle:
+            return DataLoader(dataset, sampler=self._eval_sampler(dataset), **settings)
+        sampler = EpochSeededShuffle(dataset, training_seed()) if sampler is None else sampler
+        resume_state, self._train_loader_state = getattr(self, "_train_loader_state", None), None
+        return ResumableTrainLoader(dataset, sampler=sampler, resume_state=resume_state, **settings)
 
     def train_dataloader(self) -> DataLoader:
         train = self.dataset(self.splits["fit"])

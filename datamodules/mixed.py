@@ -12,7 +12,6 @@ import torch
 from torch.utils.data import ConcatDataset, DataLoader, WeightedRandomSampler
 
 from datamodules.base import INPUT_SETTINGS, CachedSceneDataset, EpochSeeded, SceneDataModule
-from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, Source
 
 
@@ -157,15 +156,7 @@ class MixedDataModule(SceneDataModule):
             item_weights.append(torch.full((len(train),), self.weights[name] / max(len(train), 1), dtype=torch.double))
         weights = torch.cat(item_weights)
         sampler = EpochSeededSampler(weights, num_samples=self.epoch_size or len(weights), seed=self.seed)
-        return DataLoader(
-            ConcatDataset(parts),
-            batch_size=self.batch_size,
-            sampler=sampler,
-            num_workers=(workers := self.loader_workers()),
-            collate_fn=SceneBatch.collate,
-            pin_memory=self._pin_memory(),
-            persistent_workers=workers > 0,
-        )
+        return self._loader(ConcatDataset(parts), True, self.batch_size, sampler=sampler)
 
     def val_dataloader(self) -> list[DataLoader]:
         self._attach()

@@ -13,7 +13,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.compute as pc
 import pytest
-from epoch_draws import epoch_draws
+from epoch_draws import batches_of, epoch_draws, resumed_batches
 import torch
 
 from datamodules import av2_extractor
@@ -714,6 +714,39 @@ def test_a_resumed_fit_shuffles_the_epoch_it_resumes_at(generated_av2_root: Path
     num_scenes = len(run.dataset)
     assert epoch1 == torch.randperm(num_scenes, generator=torch.Generator().manual_seed(3 + 1)).tolist()
 
+
+
+def test_a_resumed_training_loader_goes_on_with_the_next_batch_of_its_epoch(generated_av2_root, tmp_path, monkeypatch):
+    """`vrd fit --ckpt_path last` from a checkpoint saved mid-epoch (``ModelCheckpoint(every_n_train_steps=N)``):
+    Lightning loads the training loader's saved state, makes the epoch's iterator, then sets the sampler's epoch. The
+    loader goes on with the batch the uninterrupted fit took next, where a plain DataLoader started the epoch over;
+    a checkpoint of an epoch's end resumes at the next epoch's first batch. With a worker process too, which draws
+    its indices as soon as its iterator is made: before, a resumed fit with workers drew epoch 0's order."""
+    from lightning.fabric.utilities.data import _set_sampler_epoch
+
+    monkeypatch.setenv("PL_GLOBAL_SEED", "3")  # what seed_everything(3) sets
+
+    def loader(workers: int):
+        dm = Av2DataModule(str(generated_av2_root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1,
+                           num_workers=workers, batch_size=4)  # fmt: skip
+        dm.setup("fit")
+        return dm.train_dataloader()
+
+    reference = loader(0)
+    order = torch.randperm(len(reference.dataset), generator=torch.Generator().manual_seed(3 + 1)).tolist()
+    epoch1 = batches_of([reference.dataset[i].scenario_id for i in order], 4)
+    assert len(epoch1) > 3
+    assert resumed_batches(loader(1), None, 1) == epoch1  # no saved state: the whole epoch, epoch 1's
+    assert resumed_batches(loader(1), {"epoch": 1, "batches": 2}, 1) == epoch1[2:]
+    assert resumed_batches(loader(0), {"epoch": 1, "batches": 2}, 1) == epoch1[2:]
+    assert resumed_batches(loader(0), {"epoch": 0, "batches": len(epoch1)}, 1) == epoch1  # at epoch 0's end
+    # The state saved counts the batches given in the epoch, those skipped on a resume included.
+    _set_sampler_epoch(reference, 1)
+    batches = iter(reference)
+    next(batches), next(batches)
+    assert reference.state_dict() == {"epoch": 1, "batches": 2}
+    assert resumed_batches(reference, reference.state_dict(), 1) == epoch1[2:]
+    assert reference.state_dict() == {"epoch": 1, "batches": len(epoch1)}
 
 MAP_CONTENT = {
     # Once "malformed map content: IndexError: index 0 is out of bounds for axis 0 with size 0" (in the extractor).

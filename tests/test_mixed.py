@@ -6,7 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
-from epoch_draws import epoch_draws
+from epoch_draws import batches_of, epoch_draws, resumed_batches
 import torch
 import yaml
 
@@ -108,6 +108,22 @@ def test_a_resumed_mixture_draws_the_epoch_it_resumes_at(generated_av2_root, tmp
     expected = torch.multinomial(torch.full((len(run.dataset),), 1.0 / len(run.dataset), dtype=torch.double), 64,
                                  replacement=True, generator=torch.Generator().manual_seed(5 + 1))
     assert epoch1 == expected.tolist()
+
+
+def test_a_mixture_resumed_mid_epoch_goes_on_with_the_next_batch(generated_av2_root, tmp_path):
+    """A mixture's training loader is resumable as every DataModule's: Lightning loads its saved state (3 batches
+    of epoch 1 given) and the resumed epoch goes on with its draw's fourth batch, not its first."""
+    from datamodules.av2_datamodule import Av2DataModule
+
+    def loader():
+        av2 = Av2DataModule(str(generated_av2_root), cache_dir=str(tmp_path / "a"), preprocess_workers=1)
+        mixed = MixedDataModule({"av2": av2}, batch_size=4, epoch_size=20, seed=5, num_workers=0)
+        mixed.trainer = None
+        return mixed.train_dataloader()
+
+    run = loader()
+    epoch1 = batches_of([run.dataset[i].scenario_id for i in epoch_draws(run, 1)], 4)
+    assert resumed_batches(loader(), {"epoch": 1, "batches": 3}, 1) == epoch1[3:]
 
 
 def test_a_mixed_checkpoint_exports_the_input_settings_its_datasets_share(datamodule_checkpoint, tmp_path):

@@ -3,6 +3,7 @@ the optimizer and LR-scheduler state and the dream/open-loop phase carry on from
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
@@ -13,6 +14,8 @@ import sys
 import time
 from pathlib import Path
 
+import lightning as L
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint
 import pytest
 import torch
 
@@ -377,63 +380,166 @@ def test_a_validation_without_scored_agents_warns_and_still_checkpoints(generate
     assert sorted(p.stem.split("-")[0] for p in checkpoints.glob("*.ckpt")) == ["best", "last", "latest"]
 
 
+class Record(Callback):
+    """Each step's loss and scenes; stops after epoch ``stop_epoch`` or after step ``stop_step`` (0-based)."""
 
-def test_resuming_from_the_epoch_end_checkpoint_reproduces_the_next_step_loss(tmp_path):
-    """What the shipped configs do (a ``max_epochs`` budget, last.ckpt every epoch): a fit stopped after epoch 0 and
-    resumed from its last.ckpt takes the next step on the batch, and with the weights, of the uninterrupted fit: the
-    same loss."""
-    import lightning as L
-    from lightning.pytorch.callbacks import Callback, ModelCheckpoint
-    from torch.utils.data import DataLoader
+    def __init__(self, stop_epoch=None, stop_step=None):
+        self.losses, self.stop_epoch, self.stop_step = {}, stop_epoch, stop_step
 
-    from datamodules.base import EpochSeededShuffle
-    from datamodules.batch import SceneBatch
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        self.losses[trainer.global_step - 1] = (float(outputs["loss"]), tuple(batch.scenario_id))
+        trainer.should_stop = trainer.global_step - 1 == self.stop_step
+
+    def on_train_epoch_end(self, trainer, pl_module):
+        trainer.should_stop = trainer.should_stop or trainer.current_epoch == self.stop_epoch
+
+
+def tiny_scenes(count: int) -> list:
     from model_fixtures import straight_road_scene
-    from vrd_lightning.module import VRD
 
-    scenes = [straight_road_scene(3, 2, seed=seed, horizon=30) for seed in range(4)]
+    return [straight_road_scene(3, 2, seed=seed, horizon=30) for seed in range(count)]
 
-    class Scenes(L.LightningDataModule):
-        def train_dataloader(self):
-            return DataLoader(scenes, batch_size=2, sampler=EpochSeededShuffle(scenes, 0), collate_fn=SceneBatch.collate)
 
-    class Record(Callback):
-        """Each step's loss and scenes; stops after epoch ``stop_epoch`` or after step ``stop_step`` (0-based)."""
+def tiny_scenes_datamodule(count: int, num_workers: int = 0):
+    """A :class:`~datamodules.base.SceneDataModule` of ``count`` tiny scenes in memory (no files, no cache): its
+    training loader and checkpoint state are every DataModule's."""
+    from datamodules.base import SceneDataModule
 
-        def __init__(self, stop_epoch=None, stop_step=None):
-            self.losses, self.stop_epoch, self.stop_step = {}, stop_epoch, stop_step
+    class TinyScenes(SceneDataModule):
+        def list_sources(self, split):
+            raise NotImplementedError("in memory")
 
-        def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
-            self.losses[trainer.global_step - 1] = (float(outputs["loss"]), tuple(batch.scenario_id))
-            trainer.should_stop = trainer.global_step - 1 == self.stop_step
+        def extractor(self):
+            raise NotImplementedError("in memory")
 
-        def on_train_epoch_end(self, trainer, pl_module):
-            trainer.should_stop = trainer.should_stop or trainer.current_epoch == self.stop_epoch
+        def setup(self, stage):
+            pass
 
-    def fit(tag, ckpt_path=None, **stop):
-        L.seed_everything(0)
-        record = Record(**stop)
-        checkpoints = ModelCheckpoint(dirpath=tmp_path / tag, save_last=True, every_n_epochs=1)
-        trainer = L.Trainer(
-            accelerator="cpu", devices=1, max_epochs=2, logger=False, enable_progress_bar=False,
-            enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0, callbacks=[record, checkpoints],
-            default_root_dir=tmp_path,
-        )
-        model = VRD(hidden_dim=16, global_layers=1, num_heads=2, history_stride=4, model_dt_s=1.0, horizon_s=3.0,
-                    num_candidates=16, num_targets=2)  # fmt: skip
-        trainer.fit(model, Scenes(), ckpt_path=ckpt_path)
-        return record.losses
+        def dataset(self, split, evaluation=False):
+            return self.scenes
 
-    # One thread: the model is tiny, and on a busy 2-core machine more threads only contend (10x slower steps).
+    datamodule = TinyScenes("unused", batch_size=2, num_workers=num_workers)
+    datamodule.scenes = tiny_scenes(count)
+    return datamodule
+
+
+@contextlib.contextmanager
+def one_thread():
+    """One thread: the models are tiny, and on a busy 2-core machine more threads only contend (10x slower steps)."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        whole = fit("whole", stop_step=2)  # epoch 0 is steps 0 and 1 (an open-loop and a dream step)
-        first = fit("first", stop_epoch=0)
-        resumed = fit("resumed", ckpt_path=str(tmp_path / "first" / "last.ckpt"), stop_step=2)
+        yield
     finally:
         torch.set_num_threads(threads)
-    assert sorted(whole) == [0, 1, 2] and sorted(first) == [0, 1] and sorted(resumed) == [2]
-    assert whole[2][1] != whole[0][1]  # epoch 1 draws another order: a resume replaying epoch 0's would show
-    assert resumed[2][1] == whole[2][1]  # the batch the uninterrupted fit took next
+
+
+def fit_tiny_vrd(root: Path, tag: str, ckpt_path=None, checkpoint: dict | None = None, **stop) -> dict:
+    """A tiny VRD fit of two epochs on 4 scenes, 2 steps each (an open-loop and a dream step), with last.ckpt in
+    ``root / tag`` (``checkpoint``: when, default every epoch); ``stop`` as :class:`Record`'s. Returns step ->
+    (loss, scenario ids)."""
+    from vrd_lightning.module import VRD
+
+    L.seed_everything(0)
+    record = Record(**stop)
+    checkpoints = ModelCheckpoint(dirpath=root / tag, save_last=True, **(checkpoint or {"every_n_epochs": 1}))
+    trainer = L.Trainer(
+        accelerator="cpu", devices=1, max_epochs=2, logger=False, enable_progress_bar=False,
+        enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0, callbacks=[record, checkpoints],
+        default_root_dir=root,
+    )  # fmt: skip
+    model = VRD(hidden_dim=16, global_layers=1, num_heads=2, history_stride=4, model_dt_s=1.0, horizon_s=3.0,
+                num_candidates=16, num_targets=2)  # fmt: skip
+    with one_thread():
+        trainer.fit(model, tiny_scenes_datamodule(4), ckpt_path=ckpt_path)
+    return record.losses
+
+
+@pytest.fixture(scope="module")
+def uninterrupted_tiny_fit(tmp_path_factory) -> dict:
+    """:func:`fit_tiny_vrd`'s first three steps, uninterrupted."""
+    whole = fit_tiny_vrd(tmp_path_factory.mktemp("uninterrupted"), "whole", stop_step=2)
+    assert sorted(whole) == [0, 1, 2]
+    assert len({whole[step][1] for step in whole}) == 3  # each step its own scenes: a replayed batch would show
+    return whole
+
+
+def test_resuming_from_the_epoch_end_checkpoint_reproduces_the_next_step_loss(uninterrupted_tiny_fit, tmp_path):
+    """What the shipped configs do (a ``max_epochs`` budget, last.ckpt every epoch): a fit stopped after epoch 0 and
+    resumed from its last.ckpt takes the next step on the batch, and with the weights, of the uninterrupted fit: the
+    same loss."""
+    whole = uninterrupted_tiny_fit
+    first = fit_tiny_vrd(tmp_path, "first", stop_epoch=0)
+    resumed = fit_tiny_vrd(tmp_path, "resumed", ckpt_path=str(tmp_path / "first" / "last.ckpt"), stop_step=2)
+    assert sorted(first) == [0, 1] and sorted(resumed) == [2]
+    assert resumed[2][1] == whole[2][1]  # the batch the uninterrupted fit took next (epoch 1's first)
     assert resumed[2][0] == pytest.approx(whole[2][0], rel=1e-6, abs=1e-6)
+
+
+def test_resuming_from_a_step_checkpoint_mid_epoch_reproduces_the_next_step_loss(uninterrupted_tiny_fit, tmp_path):
+    """README: a killed fit resumes with the order of the training scenes. A fit that writes last.ckpt every step
+    (``ModelCheckpoint(every_n_train_steps=1)``), stopped after step 0 (half-way through epoch 0) and resumed, takes
+    step 1 on the uninterrupted fit's batch with its weights: the same loss. Before, Lightning restarted the epoch's
+    data from its first batch (the loader was not resumable): step 1 trained on step 0's scenes again."""
+    whole = uninterrupted_tiny_fit
+    every_step = {"every_n_train_steps": 1}
+    first = fit_tiny_vrd(tmp_path, "first", checkpoint=every_step, stop_step=0)
+    saved = torch.load(tmp_path / "first" / "last.ckpt", weights_only=True)
+    assert (saved["epoch"], saved["global_step"]) == (0, 1)  # mid-epoch: epoch 0 has 2 steps
+    resumed = fit_tiny_vrd(tmp_path, "resumed", ckpt_path=str(tmp_path / "first" / "last.ckpt"), checkpoint=every_step,
+                           stop_step=1)  # fmt: skip
+    assert sorted(first) == [0] and sorted(resumed) == [1]
+    assert resumed[1][1] == whole[1][1]  # the batch the uninterrupted fit took next (epoch 0's second)
+    assert resumed[1][0] == pytest.approx(whole[1][0], rel=1e-6, abs=1e-6)
+
+
+class SceneOrder(L.LightningModule):
+    """Records each batch's epoch, index and scenes; its loss is a parameter's square (a step takes microseconds)."""
+
+    def __init__(self):
+        super().__init__()
+        self.weight = torch.nn.Parameter(torch.ones(()))
+        self.batches = []
+
+    def training_step(self, batch, batch_idx):
+        self.batches.append((self.current_epoch, batch_idx, tuple(batch.scenario_id)))
+        return self.weight**2
+
+    def configure_optimizers(self):
+        return torch.optim.SGD(self.parameters(), lr=0.1)
+
+
+class StopAtStep(Callback):
+    def __init__(self, step):
+        self.step = step
+
+    def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
+        trainer.should_stop = trainer.global_step == self.step
+
+
+def test_a_mid_epoch_resume_with_gradient_accumulation_and_a_worker_goes_on_with_the_next_batch(tmp_path):
+    """Two epochs of 4 batches, accumulated by 2 (2 optimizer steps an epoch), loaded by a worker process: stopped
+    after step 3 (epoch 1's first 2 batches) and resumed from its step checkpoint, the fit trains on epoch 1's last 2
+    batches, those of the uninterrupted fit. Before, it replayed epoch 0's first 2 batches: the loader restarted the
+    epoch, and its worker drew its indices before Lightning set the resumed epoch."""
+
+    def fit(tag, ckpt_path=None, stop_step=None) -> SceneOrder:
+        L.seed_everything(0)
+        trainer = L.Trainer(
+            accelerator="cpu", devices=1, max_epochs=2, accumulate_grad_batches=2, logger=False,
+            enable_progress_bar=False, enable_model_summary=False, default_root_dir=tmp_path,
+            callbacks=[StopAtStep(stop_step), ModelCheckpoint(dirpath=tmp_path / tag, save_last=True,
+                                                              every_n_train_steps=1)],
+        )  # fmt: skip
+        model = SceneOrder()
+        with one_thread():
+            trainer.fit(model, tiny_scenes_datamodule(8, num_workers=1), ckpt_path=ckpt_path)
+        return model
+
+    whole = fit("whole")
+    assert [(epoch, index) for epoch, index, _ in whole.batches] == [(e, i) for e in range(2) for i in range(4)]
+    first = fit("first", stop_step=3)
+    resumed = fit("resumed", ckpt_path=str(tmp_path / "first" / "last.ckpt"))
+    assert first.batches == whole.batches[:6]
+    assert resumed.batches == whole.batches[6:]
+    assert float(resumed.weight) == pytest.approx(float(whole.weight), rel=1e-6)  # 4 steps in all, as uninterrupted
