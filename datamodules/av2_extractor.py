@@ -92,10 +92,6 @@ MAX_BYTES_PER_ROW = 512
 #: 0.1 MB file that declares 4e9 rows asked for 8.6 GB a column.
 MAX_SCENARIO_ROWS = NUM_STEPS * 10_000
 
-#: AV2 ``ObjectType`` value -> :class:`AgentType`.
-_AGENT_TYPE_BY_NAME = {t.name.lower(): int(t) for t in AgentType}
-
-
 def scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:
     """The parquet and map JSON of a scenario folder, by AV2's naming."""
     scenario_dir = Path(scenario_dir)
@@ -230,10 +226,12 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     # Per-track attributes from each track's first row.
     first_row = np.full(num_tracks, len(flat), dtype=np.int64)
     np.minimum.at(first_row, track_index, np.arange(len(flat)))
-    try:
-        object_type = np.array([_AGENT_TYPE_BY_NAME[str(type_names[r])] for r in first_row], dtype=np.int64)
-    except KeyError as error:
-        raise DataError(path, f"unknown object_type {error.args[0]!r}; expected one of {sorted(_AGENT_TYPE_BY_NAME)}")
+    object_type = np.empty(num_tracks, dtype=np.int64)
+    for track, row in enumerate(first_row):  # AV2's names exactly, by the one rule a JSON request's types follow
+        try:
+            object_type[track] = AgentType.from_name(str(type_names[row]))
+        except ValueError as error:
+            raise DataError(path, f"row {int(row)} (track {str(track_ids[track])!r}): object_type: {error}") from None
     category = np.asarray(category_values[first_row], dtype=np.int64)
 
     return Av2Tracks(

@@ -25,17 +25,22 @@ class AgentType(IntEnum):
 
     @classmethod
     def from_name(cls, name: str) -> "AgentType":
-        """Parse a lower-case name such as ``"vehicle"`` (Argoverse 2's ``ObjectType`` value).
+        """Parse a name exactly as Argoverse 2's ``ObjectType`` value spells it, e.g. ``"vehicle"``.
+
+        The one rule for every AV2 name, in a parquet and in a JSON request alike: lower case, nothing around it.
+        ``" BUS\n"`` was read as a bus in a request while the parquet reader refused it; a name that is not AV2's is
+        a mistake upstream, better named than guessed at. Other datasets map their own classes through their own
+        tables (``datamodules.levelx_formats``, ``datamodules.interaction_reader``).
 
         Raises
         ------
         ValueError
             If the name is not in the vocabulary; the message lists the valid names.
         """
-        try:
-            return cls[name.strip().upper()]
-        except KeyError:
-            raise ValueError(f"unknown agent type {name!r}; expected one of {agent_type_names()}") from None
+        found = _AGENT_TYPE_BY_NAME.get(name) if isinstance(name, str) else None
+        if found is None:
+            raise ValueError(f"unknown agent type {name!r}; expected one of {agent_type_names()}")
+        return found
 
 
 #: Classes that move on their own; static and background objects are kept as context only.
@@ -70,6 +75,10 @@ class PolylineType(IntEnum):
     LANE_CENTERLINE = 0
     LANE_BOUNDARY = 1
     CROSSWALK = 2
+
+
+#: AV2 ``ObjectType`` value (the lower-case name) -> :class:`AgentType`: :meth:`AgentType.from_name`'s table.
+_AGENT_TYPE_BY_NAME = {t.name.lower(): t for t in AgentType}
 
 
 def agent_type_names() -> list[str]:

@@ -106,7 +106,8 @@ class AgentIn(BaseModel):
     @field_validator("type")
     @classmethod
     def _known_type(cls, value: str) -> str:
-        return AgentType.from_name(value).name.lower()  # ValueError (-> 422) lists the valid names
+        AgentType.from_name(value)  # AV2's name exactly; a ValueError (-> 422) lists the valid names
+        return value
 
 
 class LaneIn(BaseModel):

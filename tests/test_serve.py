@@ -191,6 +191,51 @@ def test_every_av2_object_type_is_accepted(client):
     assert client.post("/v1/forecast", json=body).status_code == 200
 
 
+AGENT_TYPE_NAMES = ["vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
+                    "construction", "riderless_bicycle", "unknown"]
+
+
+@pytest.mark.parametrize("name", [" BUS\n", "Vehicle", "PEDESTRIAN", "bus "])
+def test_an_agent_type_is_avs_exact_name_on_every_route(av2_upload, name):
+    """One rule for an agent's type: AV2's lower-case name, exactly. A JSON request's " BUS\n" was read as a bus
+    (case and spaces ignored) while the AV2 parquet reader refused any name but AV2's; now each route gives a 422
+    naming the field and the valid names."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    client, parquet_bytes, vector_map = av2_upload
+    said = f"unknown agent type {name!r}; expected one of {AGENT_TYPE_NAMES}"
+    body = make_request(num_agents=3)
+    body["agents"][1]["type"] = name
+    forecast = client.post("/v1/forecast", json=body)
+    assert forecast.status_code == 422 and forecast.json()["detail"] == [
+        {"loc": ["body", "agents", 1, "type"], "msg": f"Value error, {said}", "type": "value_error"}], forecast.text
+    session_id = client.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+    frame = {"agents": [{"id": "AV", "is_ego": True, "state": [0, 0, 0, 8, 0]},
+                        {"id": "other", "type": name, "state": [5, 0, 0, 8, 0]}]}
+    observed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
+    assert observed.status_code == 422 and observed.json()["detail"] == [
+        {"loc": ["body", "agents", 1, "type"], "msg": f"Value error, {said}", "type": "value_error"}], observed.text
+    table = pq.read_table(io.BytesIO(parquet_bytes))
+    types = table["object_type"].to_pylist()
+    first = int(np.flatnonzero(np.array(table["track_id"].to_pylist()) != "AV")[0])
+    types[first] = name
+    table = table.set_column(table.column_names.index("object_type"), "object_type", pa.array(types))
+    buffer = io.BytesIO()
+    pq.write_table(table, buffer)
+    uploaded = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
+                                                      "map": json.dumps(vector_map).encode()})
+    track = table["track_id"][first].as_py()
+    assert uploaded.status_code == 422 and uploaded.json()["detail"] == [{
+        "loc": ["body", "scenario"], "type": "value_error",
+        "msg": f"row {first} (track {track!r}): object_type: {said}"}], uploaded.text
+    # The names themselves, on each route, are what they were.
+    body["agents"][1]["type"] = name.strip().lower()
+    assert client.post("/v1/forecast", json=body).status_code == 200
+
+
 def test_crosswalk_polygon_is_its_av2_edges():
     """The documented conversion inverts av2's own PedestrianCrossing.polygon."""
     from av2.map.map_primitives import Polyline
