@@ -256,6 +256,33 @@ def test_crosswalk_polygon_is_its_av2_edges():
         CrosswalkIn(polygon=crossing.polygon.tolist(), edges=(edge1.tolist(), edge2.tolist()))
 
 
+@pytest.mark.parametrize("rule", ["av2_nearby_linf", "euclidean_any_point"])
+def test_a_line_of_coinciding_points_is_featurized_as_the_datamodules_do(rule):
+    """A lane or crosswalk whose points all coincide is accepted, as the DataModules accept it (the AV2 extractor's
+    resampling maps a zero-length line to its one point where av2's own ``interp_arc`` gives NaN; ``ind_map``
+    repeats the point): every map point is finite, at the line's point, or for a lane of two such boundaries at
+    their midpoint, and none is dropped."""
+    from serve.featurize import request_to_scene
+    from serve.runtime import InputSettings
+    from serve.schemas import ForecastRequest
+
+    ego = {"id": "AV", "is_ego": True, "history": [[0.0, 0.0, 0.0, 1.0, 0.0]]}
+    point, left, right = [3.0, 4.0], [1.0, 1.0, 0.5], [2.0, 3.0, 0.5]
+    request = ForecastRequest(agents=[ego], lanes=[{"centerline": [point, point]},
+                                                   {"left_boundary": [left] * 3, "right_boundary": [right] * 2}],
+                              crosswalks=[{"polygon": [point] * 4}])
+    scene = request_to_scene(request, InputSettings(10, 50.0, rule, True, 20))
+    # Each line's one point (the scene's frame is the ego's, at the origin facing +x: the request's frame).
+    got = [np.unique(scene.map_points[i][scene.map_point_mask[i]], axis=0).tolist() for i in range(scene.num_polylines)]
+    middle = [(a + b) / 2 for a, b in zip(left[:2], right[:2])]
+    if rule == "av2_nearby_linf":  # a crosswalk's two edges (AV2's), each a line
+        want, kinds = [[point], [middle], [left[:2]], [right[:2]], [point], [point]], [0, 0, 1, 1, 2, 2]
+    else:  # a crosswalk's one closed outline (Lanelet2's)
+        want, kinds = [[point], [middle], [left[:2]], [right[:2]], [point]], [0, 0, 1, 1, 2]
+    assert np.isfinite(scene.map_points).all()
+    assert got == want and scene.map_type.tolist() == kinds
+
+
 def test_lanes_by_centerline_and_by_boundaries_mix(client):
     """One request may give some lanes by centerline and others by boundaries ([x, y] or [x, y, z] points): its map is
     the centerline lanes' followed by the boundary lanes' as the extractor's own function gives them."""
