@@ -32,6 +32,19 @@ Point = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
 Point2 = tuple[Coordinate, Coordinate]
 
 
+def _no_nul(value: str) -> str:
+    # The scene keeps ids in a numpy string array, which drops trailing NULs: "car\x00" was answered as "car", and
+    # "car" and "car\x00", two agents to the request, as two agents of one id.
+    if "\x00" in value:
+        raise ValueError(f"{value!r} holds a NUL character (\\u0000), which an agent id cannot hold")
+    return value
+
+
+#: An agent's id: 1 to 128 characters, none of them NUL.
+AgentId = Annotated[str, Field(min_length=1, max_length=128, description="1 to 128 characters, no NUL (\\u0000)"),
+                    AfterValidator(_no_nul)]
+
+
 #: The columns of a state row and the bound on each (a plan point has the first two).
 ROW_COLUMNS = ("x", "y", "heading", "vx", "vy")
 ROW_BOUNDS = (MAX_COORDINATE_M, MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS, MAX_SPEED_MPS)
@@ -94,7 +107,7 @@ def check_near_ego(row_lists, ego_xy, names) -> None:
 class AgentIn(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    id: str = Field(min_length=1, max_length=128)
+    id: AgentId
     type: str = Field(default="vehicle", description="an AgentType name, e.g. vehicle, pedestrian, cyclist")
     is_ego: EgoFlag = False
     history: list[Optional[StateRow]] = Field(
@@ -251,7 +264,7 @@ class SessionCreated(BaseModel):
 class FrameAgent(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    id: str = Field(min_length=1, max_length=128)
+    id: AgentId
     type: str = Field(default="vehicle", description="an AgentType name, e.g. vehicle, pedestrian, cyclist")
     is_ego: EgoFlag = False
     state: StateRow = Field(description="[x, y, heading, vx, vy] now, in the session's fixed metric frame")

@@ -488,6 +488,24 @@ def test_two_egos_or_a_repeated_id_is_named_by_the_agents_indices(client):
         "Value error, duplicate agent id 'AV': agents[1] and agents[0]", observed.text
 
 
+def test_an_agent_id_holding_a_nul_is_a_422_naming_it(client):
+    """The scene keeps ids in a numpy string array, which drops trailing NULs: an agent "car\\x00" was answered as
+    "car", and "car" and "car\\x00" (two agents to the request) as two answers of one id, on a forecast and a
+    session's frame alike."""
+    said = "Value error, 'car\\x00' holds a NUL character (\\u0000), which an agent id cannot hold"
+    body = make_request(num_agents=3)
+    body["agents"][2]["id"] = "car\x00"
+    forecast = client.post("/v1/forecast", json=body)
+    assert forecast.status_code == 422 and forecast.json()["detail"] == [
+        {"loc": ["body", "agents", 2, "id"], "msg": said, "type": "value_error"}], forecast.text
+    session_id = client.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+    frame = {"agents": [{"id": "car", "is_ego": True, "state": [0, 0, 0, 8, 0]},
+                        {"id": "car\x00", "state": [5, 0, 0, 8, 0]}]}
+    observed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
+    assert observed.status_code == 422 and observed.json()["detail"] == [
+        {"loc": ["body", "agents", 1, "id"], "msg": said, "type": "value_error"}], observed.text
+
+
 PLAUSIBILITY_CASES = {
     # name: (row, what check_near_ego says of it as agents[1].history[2], and first_unphysical_row's problem)
     "near": ([100.0, -50.0, 3.0, 20.0, -20.0], None),
