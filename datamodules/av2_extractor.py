@@ -190,6 +190,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
         category_values = table.column("object_category").to_numpy()
     except (pa.ArrowException, TypeError, ValueError) as error:
         raise DataError(path, f"unexpected column types: {error}") from error
+    _check_track_ids(path, ids.dictionary.to_pylist(), track_index)
     fractional = timestep != timestep_values
     if fractional.any():
         row = int(np.argmax(fractional))
@@ -255,6 +256,16 @@ def _check_number_columns(path: Path, schema) -> None:
         arrow_type = schema.field(name).type
         if not (pa.types.is_integer(arrow_type) or pa.types.is_floating(arrow_type) or pa.types.is_decimal(arrow_type)):
             raise DataError(path, f"column {name!r} holds {arrow_type}, not numbers")
+
+
+def _check_track_ids(path: Path, names: list, track_index: np.ndarray) -> None:
+    """A DataError naming the first row whose ``track_id`` holds a NUL character. The ids are kept in a numpy string
+    array, which drops trailing NULs: a track "AV\\x00" was read as a second ego "AV", silently."""
+    held = [i for i, name in enumerate(names) if "\x00" in str(name)]
+    if held:
+        row = int(np.flatnonzero(np.isin(track_index, held))[0])
+        raise DataError(path, f"row {row}: track_id {names[int(track_index[row])]!r} holds a NUL character "
+                              f"(\\u0000), which a track id cannot hold")
 
 
 def _check_categories(path: Path, values: np.ndarray) -> None:

@@ -506,6 +506,30 @@ def test_an_agent_id_holding_a_nul_is_a_422_naming_it(client):
         {"loc": ["body", "agents", 1, "id"], "msg": said, "type": "value_error"}], observed.text
 
 
+def test_an_av2_track_id_holding_a_nul_is_a_422_naming_its_row(av2_upload):
+    """The AV2 reader keeps track ids in a numpy string array, which drops trailing NULs: a track "AV\\x00" was read
+    as a second ego "AV" (answered, and scored, as "AV")."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    client, parquet_bytes, vector_map = av2_upload
+    table = pq.read_table(io.BytesIO(parquet_bytes))
+    ids = table["track_id"].to_pylist()
+    other = next(i for i in ids if i != "AV")
+    table = table.set_column(table.column_names.index("track_id"), "track_id",
+                             pa.array(["AV\x00" if i == other else i for i in ids]))
+    buffer = io.BytesIO()
+    pq.write_table(table, buffer)
+    response = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
+                                                      "map": json.dumps(vector_map).encode()})
+    assert response.status_code == 422 and response.json()["detail"] == [{
+        "loc": ["body", "scenario"], "type": "value_error",
+        "msg": f"row {ids.index(other)}: track_id 'AV\\x00' holds a NUL character (\\u0000), which a track id "
+               f"cannot hold"}], response.text
+
+
 PLAUSIBILITY_CASES = {
     # name: (row, what check_near_ego says of it as agents[1].history[2], and first_unphysical_row's problem)
     "near": ([100.0, -50.0, 3.0, 20.0, -20.0], None),
