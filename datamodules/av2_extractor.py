@@ -39,7 +39,7 @@ from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, OutOfBounds, fir
 from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.scene import SceneArrays, make_scene
-from datamodules.vocabulary import AgentType, PolylineType
+from datamodules.vocabulary import AgentType, PolylineType, agent_type_names
 
 #: AV2 scenarios: 11 s at 10 Hz, the present is the last of the first 50 steps.
 NUM_STEPS = 110
@@ -227,12 +227,8 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     # Per-track attributes from each track's first row.
     first_row = np.full(num_tracks, len(flat), dtype=np.int64)
     np.minimum.at(first_row, track_index, np.arange(len(flat)))
-    object_type = np.empty(num_tracks, dtype=np.int64)
-    for track, row in enumerate(first_row):  # AV2's names exactly, by the one rule a JSON request's types follow
-        try:
-            object_type[track] = AgentType.from_name(str(type_names[row]))
-        except ValueError as error:
-            raise DataError(path, f"row {int(row)} (track {str(track_ids[track])!r}): object_type: {error}") from None
+    _check_object_types(path, table.column("object_type"), type_names, track_ids[track_index])
+    object_type = np.array([int(AgentType.from_name(str(type_names[r]))) for r in first_row], dtype=np.int64)
     category = np.asarray(category_values[first_row], dtype=np.int64)
 
     return Av2Tracks(
@@ -256,6 +252,25 @@ def _check_number_columns(path: Path, schema) -> None:
         arrow_type = schema.field(name).type
         if not (pa.types.is_integer(arrow_type) or pa.types.is_floating(arrow_type) or pa.types.is_decimal(arrow_type)):
             raise DataError(path, f"column {name!r} holds {arrow_type}, not numbers")
+
+
+def _check_object_types(path: Path, column, type_names: np.ndarray, row_track_ids: np.ndarray) -> None:
+    """A DataError naming the first row whose ``object_type`` (``column``, decoded: ``type_names``) is not AV2's name
+    of an :class:`AgentType`, by the one rule a JSON request's types follow (:meth:`AgentType.from_name`): every
+    row, though a track's type is read from its first (a later row's was never looked at)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if _is_text(column.type):  # compared by arrow, exactly (numpy's strings would drop a trailing NUL)
+        known = pc.is_in(column, value_set=pa.array(agent_type_names())).to_numpy(zero_copy_only=False)
+    else:
+        known = np.zeros(len(column), dtype=bool)
+    if not known.all():
+        row = int(np.argmin(known))
+        try:
+            AgentType.from_name(type_names[row] if isinstance(type_names[row], str) else str(type_names[row]))
+        except ValueError as error:
+            raise DataError(path, f"row {row} (track {str(row_track_ids[row])!r}): object_type: {error}") from None
 
 
 def _check_track_ids(path: Path, names: list, track_index: np.ndarray) -> None:

@@ -218,19 +218,21 @@ def test_an_agent_type_is_avs_exact_name_on_every_route(av2_upload, name):
     observed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
     assert observed.status_code == 422 and observed.json()["detail"] == [
         {"loc": ["body", "agents", 1, "type"], "msg": f"Value error, {said}", "type": "value_error"}], observed.text
+    # In a parquet: at a track's first row (its type's) and at a later one (which was never looked at).
     table = pq.read_table(io.BytesIO(parquet_bytes))
-    types = table["object_type"].to_pylist()
-    first = int(np.flatnonzero(np.array(table["track_id"].to_pylist()) != "AV")[0])
-    types[first] = name
-    table = table.set_column(table.column_names.index("object_type"), "object_type", pa.array(types))
-    buffer = io.BytesIO()
-    pq.write_table(table, buffer)
-    uploaded = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
-                                                      "map": json.dumps(vector_map).encode()})
-    track = table["track_id"][first].as_py()
-    assert uploaded.status_code == 422 and uploaded.json()["detail"] == [{
-        "loc": ["body", "scenario"], "type": "value_error",
-        "msg": f"row {first} (track {track!r}): object_type: {said}"}], uploaded.text
+    track_ids = np.array(table["track_id"].to_pylist())
+    rows = np.flatnonzero(track_ids == track_ids[track_ids != "AV"][0])
+    for row in (int(rows[0]), int(rows[-1])):
+        types = table["object_type"].to_pylist()
+        types[row] = name
+        edited = table.set_column(table.column_names.index("object_type"), "object_type", pa.array(types))
+        buffer = io.BytesIO()
+        pq.write_table(edited, buffer)
+        uploaded = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
+                                                          "map": json.dumps(vector_map).encode()})
+        assert uploaded.status_code == 422 and uploaded.json()["detail"] == [{
+            "loc": ["body", "scenario"], "type": "value_error",
+            "msg": f"row {row} (track {str(track_ids[row])!r}): object_type: {said}"}], uploaded.text
     # The names themselves, on each route, are what they were.
     body["agents"][1]["type"] = name.strip().lower()
     assert client.post("/v1/forecast", json=body).status_code == 200
