@@ -39,7 +39,7 @@ from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, OutOfBounds, fir
 from datamodules.cache import Source
 from datamodules.errors import DataError
 from datamodules.scene import SceneArrays, make_scene
-from datamodules.vocabulary import AgentType, PolylineType
+from datamodules.vocabulary import AgentType, PolylineType, agent_type_names
 
 #: AV2 scenarios: 11 s at 10 Hz, the present is the last of the first 50 steps.
 NUM_STEPS = 110
@@ -91,10 +91,6 @@ MAX_BYTES_PER_ROW = 512
 #: real one here has 58 tracks in 2,434 rows). pyarrow allocates a row group's declared rows before reading it, so a
 #: 0.1 MB file that declares 4e9 rows asked for 8.6 GB a column.
 MAX_SCENARIO_ROWS = NUM_STEPS * 10_000
-
-#: AV2 ``ObjectType`` value -> :class:`AgentType`.
-_AGENT_TYPE_BY_NAME = {t.name.lower(): int(t) for t in AgentType}
-
 
 def scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:
     """The parquet and map JSON of a scenario folder, by AV2's naming."""
@@ -194,6 +190,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
         category_values = table.column("object_category").to_numpy()
     except (pa.ArrowException, TypeError, ValueError) as error:
         raise DataError(path, f"unexpected column types: {error}") from error
+    _check_track_ids(path, ids.dictionary.to_pylist(), track_index)
     fractional = timestep != timestep_values
     if fractional.any():
         row = int(np.argmax(fractional))
@@ -230,10 +227,8 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     # Per-track attributes from each track's first row.
     first_row = np.full(num_tracks, len(flat), dtype=np.int64)
     np.minimum.at(first_row, track_index, np.arange(len(flat)))
-    try:
-        object_type = np.array([_AGENT_TYPE_BY_NAME[str(type_names[r])] for r in first_row], dtype=np.int64)
-    except KeyError as error:
-        raise DataError(path, f"unknown object_type {error.args[0]!r}; expected one of {sorted(_AGENT_TYPE_BY_NAME)}")
+    _check_object_types(path, table.column("object_type"), type_names, track_ids[track_index])
+    object_type = np.array([int(AgentType.from_name(str(type_names[r]))) for r in first_row], dtype=np.int64)
     category = np.asarray(category_values[first_row], dtype=np.int64)
 
     return Av2Tracks(
@@ -257,6 +252,35 @@ def _check_number_columns(path: Path, schema) -> None:
         arrow_type = schema.field(name).type
         if not (pa.types.is_integer(arrow_type) or pa.types.is_floating(arrow_type) or pa.types.is_decimal(arrow_type)):
             raise DataError(path, f"column {name!r} holds {arrow_type}, not numbers")
+
+
+def _check_object_types(path: Path, column, type_names: np.ndarray, row_track_ids: np.ndarray) -> None:
+    """A DataError naming the first row whose ``object_type`` (``column``, decoded: ``type_names``) is not AV2's name
+    of an :class:`AgentType`, by the one rule a JSON request's types follow (:meth:`AgentType.from_name`): every
+    row, though a track's type is read from its first (a later row's was never looked at)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    if _is_text(column.type):  # compared by arrow, exactly (numpy's strings would drop a trailing NUL)
+        known = pc.is_in(column, value_set=pa.array(agent_type_names())).to_numpy(zero_copy_only=False)
+    else:
+        known = np.zeros(len(column), dtype=bool)
+    if not known.all():
+        row = int(np.argmin(known))
+        try:
+            AgentType.from_name(type_names[row] if isinstance(type_names[row], str) else str(type_names[row]))
+        except ValueError as error:
+            raise DataError(path, f"row {row} (track {str(row_track_ids[row])!r}): object_type: {error}") from None
+
+
+def _check_track_ids(path: Path, names: list, track_index: np.ndarray) -> None:
+    """A DataError naming the first row whose ``track_id`` holds a NUL character. The ids are kept in a numpy string
+    array, which drops trailing NULs: a track "AV\\x00" was read as a second ego "AV", silently."""
+    held = [i for i, name in enumerate(names) if "\x00" in str(name)]
+    if held:
+        row = int(np.flatnonzero(np.isin(track_index, held))[0])
+        raise DataError(path, f"row {row}: track_id {names[int(track_index[row])]!r} holds a NUL character "
+                              f"(\\u0000), which a track id cannot hold")
 
 
 def _check_categories(path: Path, values: np.ndarray) -> None:

@@ -191,6 +191,53 @@ def test_every_av2_object_type_is_accepted(client):
     assert client.post("/v1/forecast", json=body).status_code == 200
 
 
+AGENT_TYPE_NAMES = ["vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
+                    "construction", "riderless_bicycle", "unknown"]
+
+
+@pytest.mark.parametrize("name", [" BUS\n", "Vehicle", "PEDESTRIAN", "bus "])
+def test_an_agent_type_is_avs_exact_name_on_every_route(av2_upload, name):
+    """One rule for an agent's type: AV2's lower-case name, exactly. A JSON request's " BUS\n" was read as a bus
+    (case and spaces ignored) while the AV2 parquet reader refused any name but AV2's; now each route gives a 422
+    naming the field and the valid names."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    client, parquet_bytes, vector_map = av2_upload
+    said = f"unknown agent type {name!r}; expected one of {AGENT_TYPE_NAMES}"
+    body = make_request(num_agents=3)
+    body["agents"][1]["type"] = name
+    forecast = client.post("/v1/forecast", json=body)
+    assert forecast.status_code == 422 and forecast.json()["detail"] == [
+        {"loc": ["body", "agents", 1, "type"], "msg": f"Value error, {said}", "type": "value_error"}], forecast.text
+    session_id = client.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+    frame = {"agents": [{"id": "AV", "is_ego": True, "state": [0, 0, 0, 8, 0]},
+                        {"id": "other", "type": name, "state": [5, 0, 0, 8, 0]}]}
+    observed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
+    assert observed.status_code == 422 and observed.json()["detail"] == [
+        {"loc": ["body", "agents", 1, "type"], "msg": f"Value error, {said}", "type": "value_error"}], observed.text
+    # In a parquet: at a track's first row (its type's) and at a later one (which was never looked at).
+    table = pq.read_table(io.BytesIO(parquet_bytes))
+    track_ids = np.array(table["track_id"].to_pylist())
+    rows = np.flatnonzero(track_ids == track_ids[track_ids != "AV"][0])
+    for row in (int(rows[0]), int(rows[-1])):
+        types = table["object_type"].to_pylist()
+        types[row] = name
+        edited = table.set_column(table.column_names.index("object_type"), "object_type", pa.array(types))
+        buffer = io.BytesIO()
+        pq.write_table(edited, buffer)
+        uploaded = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
+                                                          "map": json.dumps(vector_map).encode()})
+        assert uploaded.status_code == 422 and uploaded.json()["detail"] == [{
+            "loc": ["body", "scenario"], "type": "value_error",
+            "msg": f"row {row} (track {str(track_ids[row])!r}): object_type: {said}"}], uploaded.text
+    # The names themselves, on each route, are what they were.
+    body["agents"][1]["type"] = name.strip().lower()
+    assert client.post("/v1/forecast", json=body).status_code == 200
+
+
 def test_crosswalk_polygon_is_its_av2_edges():
     """The documented conversion inverts av2's own PedestrianCrossing.polygon."""
     from av2.map.map_primitives import Polyline
@@ -209,6 +256,33 @@ def test_crosswalk_polygon_is_its_av2_edges():
         np.testing.assert_allclose(got[1], edge2)
     with pytest.raises(ValueError, match="either as polygon or as edges"):
         CrosswalkIn(polygon=crossing.polygon.tolist(), edges=(edge1.tolist(), edge2.tolist()))
+
+
+@pytest.mark.parametrize("rule", ["av2_nearby_linf", "euclidean_any_point"])
+def test_a_line_of_coinciding_points_is_featurized_as_the_datamodules_do(rule):
+    """A lane or crosswalk whose points all coincide is accepted, as the DataModules accept it (the AV2 extractor's
+    resampling maps a zero-length line to its one point where av2's own ``interp_arc`` gives NaN; ``ind_map``
+    repeats the point): every map point is finite, at the line's point, or for a lane of two such boundaries at
+    their midpoint, and none is dropped."""
+    from serve.featurize import request_to_scene
+    from serve.runtime import InputSettings
+    from serve.schemas import ForecastRequest
+
+    ego = {"id": "AV", "is_ego": True, "history": [[0.0, 0.0, 0.0, 1.0, 0.0]]}
+    point, left, right = [3.0, 4.0], [1.0, 1.0, 0.5], [2.0, 3.0, 0.5]
+    request = ForecastRequest(agents=[ego], lanes=[{"centerline": [point, point]},
+                                                   {"left_boundary": [left] * 3, "right_boundary": [right] * 2}],
+                              crosswalks=[{"polygon": [point] * 4}])
+    scene = request_to_scene(request, InputSettings(10, 50.0, rule, True, 20))
+    # Each line's one point (the scene's frame is the ego's, at the origin facing +x: the request's frame).
+    got = [np.unique(scene.map_points[i][scene.map_point_mask[i]], axis=0).tolist() for i in range(scene.num_polylines)]
+    middle = [(a + b) / 2 for a, b in zip(left[:2], right[:2])]
+    if rule == "av2_nearby_linf":  # a crosswalk's two edges (AV2's), each a line
+        want, kinds = [[point], [middle], [left[:2]], [right[:2]], [point], [point]], [0, 0, 1, 1, 2, 2]
+    else:  # a crosswalk's one closed outline (Lanelet2's)
+        want, kinds = [[point], [middle], [left[:2]], [right[:2]], [point]], [0, 0, 1, 1, 2]
+    assert np.isfinite(scene.map_points).all()
+    assert got == want and scene.map_type.tolist() == kinds
 
 
 def test_lanes_by_centerline_and_by_boundaries_mix(client):
@@ -414,6 +488,48 @@ def test_two_egos_or_a_repeated_id_is_named_by_the_agents_indices(client):
     observed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
     assert observed.status_code == 422 and observed.json()["detail"][0]["msg"] == \
         "Value error, duplicate agent id 'AV': agents[1] and agents[0]", observed.text
+
+
+def test_an_agent_id_holding_a_nul_is_a_422_naming_it(client):
+    """The scene keeps ids in a numpy string array, which drops trailing NULs: an agent "car\\x00" was answered as
+    "car", and "car" and "car\\x00" (two agents to the request) as two answers of one id, on a forecast and a
+    session's frame alike."""
+    said = "Value error, 'car\\x00' holds a NUL character (\\u0000), which an agent id cannot hold"
+    body = make_request(num_agents=3)
+    body["agents"][2]["id"] = "car\x00"
+    forecast = client.post("/v1/forecast", json=body)
+    assert forecast.status_code == 422 and forecast.json()["detail"] == [
+        {"loc": ["body", "agents", 2, "id"], "msg": said, "type": "value_error"}], forecast.text
+    session_id = client.post("/v1/sessions", json={"lanes": [{"centerline": [[-50, 0], [50, 0]]}]}).json()["session_id"]
+    frame = {"agents": [{"id": "car", "is_ego": True, "state": [0, 0, 0, 8, 0]},
+                        {"id": "car\x00", "state": [5, 0, 0, 8, 0]}]}
+    observed = client.post(f"/v1/sessions/{session_id}/observe", json=frame)
+    assert observed.status_code == 422 and observed.json()["detail"] == [
+        {"loc": ["body", "agents", 1, "id"], "msg": said, "type": "value_error"}], observed.text
+
+
+def test_an_av2_track_id_holding_a_nul_is_a_422_naming_its_row(av2_upload):
+    """The AV2 reader keeps track ids in a numpy string array, which drops trailing NULs: a track "AV\\x00" was read
+    as a second ego "AV" (answered, and scored, as "AV")."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    client, parquet_bytes, vector_map = av2_upload
+    table = pq.read_table(io.BytesIO(parquet_bytes))
+    ids = table["track_id"].to_pylist()
+    other = next(i for i in ids if i != "AV")
+    table = table.set_column(table.column_names.index("track_id"), "track_id",
+                             pa.array(["AV\x00" if i == other else i for i in ids]))
+    buffer = io.BytesIO()
+    pq.write_table(table, buffer)
+    response = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
+                                                      "map": json.dumps(vector_map).encode()})
+    assert response.status_code == 422 and response.json()["detail"] == [{
+        "loc": ["body", "scenario"], "type": "value_error",
+        "msg": f"row {ids.index(other)}: track_id 'AV\\x00' holds a NUL character (\\u0000), which a track id "
+               f"cannot hold"}], response.text
 
 
 PLAUSIBILITY_CASES = {
