@@ -121,6 +121,29 @@ def eight_world_artifacts(tmp_path_factory) -> Path:
 
 
 # --- generated datasets, shared by the CLI, metric and training tests -----------------------------------------------
+#: The length of :func:`generated_drone_root`'s recordings.
+GENERATED_DRONE_DURATION_S = 40.0
+
+
+@pytest.fixture(scope="session")
+def generated_drone_root(tmp_path_factory):
+    """``get(name)``: ``vrd generate <name> --out DIR --num-recordings 1 --seed 0`` (rounD, exiD, highD or
+    INTERACTION, :data:`GENERATED_DRONE_DURATION_S` long), written once per session on first use; read only."""
+    from vrd_lightning.cli import main as vrd_main
+
+    roots: dict[str, Path] = {}
+
+    def get(name: str) -> Path:
+        if name not in roots:
+            root = tmp_path_factory.mktemp(name)
+            vrd_main(["generate", name, "--out", str(root), "--num-recordings", "1", "--seed", "0",
+                      "--duration-s", str(GENERATED_DRONE_DURATION_S), "--workers", "1"])  # fmt: skip
+            roots[name] = root
+        return roots[name]
+
+    return get
+
+
 @pytest.fixture(scope="session")
 def generated_av2_root(tmp_path_factory) -> Path:
     """A small generated Argoverse 2 dataset (train/val/test), written once per session."""

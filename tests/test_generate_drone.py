@@ -19,13 +19,14 @@ import pytest
 from matplotlib.path import Path as PolygonPath
 from pyproj import Transformer
 
+from conftest import GENERATED_DRONE_DURATION_S
 from datamodules.generate import sumo_engine
 from test_drone_datasets import vrd_test
 from vrd_lightning.cli import main as vrd_main
 from vrd_lightning.cli import recording_generator
 
-#: Short recordings cut into 3 time blocks, so that each split has an 11 s window.
-DURATION_S = 40.0
+#: Short recordings (conftest's generated_drone_root) cut into 3 time blocks, so that each split has an 11 s window.
+DURATION_S = GENERATED_DRONE_DURATION_S
 TEST_ARGS = ("--data.num_time_blocks", "3")
 #: The keys of ``vrd test --metrics_out`` on AV2 (tests/test_cli.py), with the overlap and off-road rates.
 AV2_KEYS = {
@@ -41,19 +42,9 @@ FRAME_S = {"round": 0.04, "exid": 0.04, "highd": 0.04, "interaction": 0.1}
 
 
 @pytest.fixture(scope="module")
-def generated(tmp_path_factory):
-    """``vrd generate <name> --out DIR --num-recordings 1 --seed 0`` once per name, on first use."""
-    roots: dict[str, Path] = {}
-
-    def get(name: str) -> Path:
-        if name not in roots:
-            root = tmp_path_factory.mktemp(name)
-            vrd_main(["generate", name, "--out", str(root), "--num-recordings", "1", "--seed", "0",
-                      "--duration-s", str(DURATION_S), "--workers", "1"])  # fmt: skip
-            roots[name] = root
-        return roots[name]
-
-    return get
+def generated(generated_drone_root):
+    """conftest's recordings (shared with ``tests/test_parity_datasets.py``): ``vrd generate`` once per name."""
+    return generated_drone_root
 
 
 # --- the acceptance run ------------------------------------------------------------------------------------------

@@ -99,11 +99,12 @@ def served(response) -> tuple[dict, np.ndarray]:
     return tracks, np.array([w["probability"] for w in worlds])
 
 
-def assert_same_forecast(route: str, got, want) -> None:
+def assert_same_forecast(route: str, got, want, horizon_steps: int = HORIZON_STEPS) -> None:
+    """Two answers ({track: (K, H, 2)}, (K,)) of the same tracks, H = ``horizon_steps``, within 1e-3 m."""
     (got_tracks, got_p), (want_tracks, want_p) = got, want
     assert sorted(got_tracks) == sorted(want_tracks), route
     for track, expected in want_tracks.items():
-        assert got_tracks[track].shape == expected.shape == (len(want_p), HORIZON_STEPS, 2), (route, track)
+        assert got_tracks[track].shape == expected.shape == (len(want_p), horizon_steps, 2), (route, track)
         error = np.abs(got_tracks[track] - expected).max()
         assert error <= TOLERANCE_M, f"{route} {track}: {error:.2e} m from the reference"
     np.testing.assert_allclose(got_p, want_p, atol=1e-4, err_msg=route)
@@ -287,81 +288,6 @@ def test_a_lanelet_models_map_is_featurized_as_its_dataset_builds_it(torch_model
             feeds = {k: torch.from_numpy(v) for k, v in encoder_inputs(pad_scenes([scene])).items()}
             forecasts.append(torch_model.forecast(feeds, 2)[0].numpy())
     assert np.abs(forecasts[0] - forecasts[1]).max() <= TOLERANCE_M
-
-
-def test_an_ind_checkpoint_is_served_as_vrd_predict_forecasts(generated_ind_root, tmp_path, monkeypatch):
-    """A checkpoint of another dataset than AV2 (inD: the Euclidean map rule, Lanelet2 maps): `vrd predict`'s path
-    and ``POST /v1/forecast`` of the same scenes (the recording's tracks at 10 Hz, the map's lanelets by their
-    bounds and centerlines, its crosswalks by their edges) agree to 1e-3 m. Before the map was featurized as the
-    lanelet datasets build it, they were 1e-2 to 3e-1 m apart (this random-init model; a generated recording)."""
-    import lightning
-
-    import datamodules.ind_map as ind_map
-    from datamodules.batch import SceneBatch
-    from datamodules.vocabulary import AgentType
-    from serve.app import Settings, create_app
-    from vrd_lightning.checkpoint_config import load_datamodule, load_vrd_module
-    from vrd_lightning.export import main as export_main
-    from vrd_lightning.module import VRD
-
-    lanelets = []  # each lanelet of the map as the DataModule reads it: what a client of the map would send
-    add = ind_map._Builder.add
-
-    def recording_add(builder, subtype, left_id, left, right_id, right, center=None):
-        lanelets.append((subtype, left, right, center))
-        return add(builder, subtype, left_id, left, right_id, right, center)
-
-    monkeypatch.setattr(ind_map._Builder, "add", recording_add)
-    ind_map._load_cached.cache_clear()  # read the map again, through the recorder
-    torch.manual_seed(0)
-    module = VRD(hidden_dim=16, model_dt_s=0.5, num_candidates=32)
-    checkpoint = tmp_path / "ind.ckpt"
-    torch.save({"state_dict": module.state_dict(),
-                "hyper_parameters": {"_class_path": "vrd_lightning.module.VRD", **dict(module.hparams)},
-                "datamodule_hyper_parameters": {"_class_path": "datamodules.ind_datamodule.InDDataModule",
-                                                "data_root": str(generated_ind_root)},
-                "pytorch-lightning_version": lightning.__version__}, checkpoint)
-    datamodule = load_datamodule(checkpoint, cache_dir=str(tmp_path / "cache"), preprocess_workers=0)
-    dataset = datamodule.dataset("val")
-    assert len(dataset) >= 1 and lanelets
-    crossing = ind_map.CROSSWALK_SUBTYPES
-    lanes = [{"left_boundary": left.tolist(), "right_boundary": right.tolist(),
-              **({} if center is None else {"centerline": center.tolist()})}
-             for subtype, left, right, center in lanelets if subtype not in crossing]
-    crosswalks = [{"edges": [left.tolist(), right.tolist()]} for subtype, left, right, _ in lanelets if subtype in crossing]
-    assert crosswalks, "the generated inD map should have a crosswalk"
-    artifacts = tmp_path / "artifacts"
-    export_main(["--ckpt_path", str(checkpoint), "--out_dir", str(artifacts), "--no-check"])
-    assert json.loads((artifacts / "manifest.json").read_text())["inputs"]["map_rule"] == "euclidean_any_point"
-    module = load_vrd_module(checkpoint)
-    module.predict_num_worlds = 3
-    with TestClient(create_app(artifacts, Settings(warmup=False, featurize_processes=0), api_key="")) as client:
-        for index in range(1):  # one scene: each costs a second of featurizing its recording's map
-            batch = SceneBatch.collate([dataset[index]])
-            with torch.no_grad():
-                predicted = module.predict_step(batch, 0)
-            scene = dataset[index]
-            present = scene.agent_history_mask[:, -1]
-            want = ({t: predicted["trajectories"][0, :, j].numpy() for j, t in enumerate(scene.track_ids) if present[j]},
-                    predicted["probabilities"][0].numpy())
-            # The scene's history back in the recording's frame: positions, headings and velocities.
-            history = scene.agent_history.astype(np.float64)
-            positions = batch.to_dataset_frame(torch.from_numpy(history[None, :, :, :2]))[0].numpy()
-            cos, sin = np.cos(scene.rotation), np.sin(scene.rotation)
-            velocity = np.stack([cos * history[..., 3] - sin * history[..., 4], sin * history[..., 3] + cos * history[..., 4]], -1)
-            agents = [{"id": str(track), "type": AgentType(int(scene.agent_type[j])).name.lower(),
-                       "is_ego": j == scene.ego_index,
-                       "history": [[*positions[j, k], history[j, k, 2] + scene.rotation, *velocity[j, k]]
-                                   if scene.agent_history_mask[j, k] else None for k in range(history.shape[1])]}
-                      for j, track in enumerate(scene.track_ids)]  # fmt: skip
-            answer = client.post("/v1/forecast", json={"agents": agents, "lanes": lanes, "crosswalks": crosswalks,
-                                                       "num_worlds": 3})
-            got_tracks, got_p = served(answer)
-            assert sorted(got_tracks) == sorted(want[0])
-            for track, expected in want[0].items():
-                error = np.abs(got_tracks[track] - expected).max()
-                assert error <= TOLERANCE_M, f"scene {index} {track}: {error:.2e} m from vrd predict"
-            np.testing.assert_allclose(got_p, want[1], atol=1e-4)
 
 
 def test_a_lanelet_checkpoint_records_the_map_back_end_it_resolved(generated_ind_root, datamodule_checkpoint, monkeypatch):
