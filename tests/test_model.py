@@ -162,6 +162,41 @@ def test_target_candidates_on_known_map():
     assert sorted(strided[0, strided_mask[0], 0].tolist()) == [0.0, 20.0]
 
 
+def test_tied_target_candidates_are_taken_by_index_in_torch_and_onnx():
+    """Centerline points at equal distances from the ego (straight parallel lanes of one width either side of it,
+    as on highD) are taken nearest first and, among equals, by their index, as ONNX's TopK takes them (the export):
+    torch.topk took other ones of a tied pair as the last candidates, and `vrd predict` and the export forecast
+    0.2 m apart (``tests/test_parity_datasets.py``)."""
+    import io
+
+    import onnxruntime as ort
+
+    x = torch.arange(-60.0, 61.0, 1.0)
+    lanes = torch.stack([torch.stack([x, torch.full_like(x, y)], -1) for y in (-3.5, 0.0, 3.5)])  # (3, 121, 2)
+    points = lanes.reshape(1, 3 * 11, 11, 2)  # pieces of 11 points, the lanes one after another
+    point_mask = torch.ones(points.shape[:3], dtype=torch.bool)
+    kinds = torch.full((1, points.shape[1]), int(PolylineType.LANE_CENTERLINE))
+    origin = torch.tensor([[0.0, 0.0]])
+
+    def candidates(points, origin):
+        return sample_target_candidates(points, point_mask, kinds, torch.ones_like(point_mask[..., 0]), origin,
+                                        num_candidates=32, stride=1, max_distance=100.0)[0]
+
+    flat = points.reshape(-1, 2).numpy()
+    distance = np.linalg.norm(flat - origin.numpy(), axis=-1).astype(np.float32)
+    expected = flat[np.lexsort((np.arange(len(flat)), distance))[:32]]  # by distance, then by index
+    np.testing.assert_array_equal(candidates(points, origin)[0].numpy(), expected)
+
+    class Candidates(torch.nn.Module):
+        def forward(self, points, origin):
+            return candidates(points, origin)
+
+    graph = io.BytesIO()
+    torch.onnx.export(Candidates(), (points, origin), graph, opset_version=17, dynamo=False)
+    (served,) = ort.InferenceSession(graph.getvalue()).run(None, {"points": points.numpy(), "origin": origin.numpy()})
+    np.testing.assert_array_equal(served[0], expected)
+
+
 def test_shapes_and_padding_do_not_leak(model):
     scenes = [straight_road_scene(5, 3, seed=0), straight_road_scene(3, 2, seed=1)]
     batch = SceneBatch.collate(scenes)

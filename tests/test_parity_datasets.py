@@ -182,18 +182,15 @@ def assert_served_as_predicted(checkpoint, scene, map_body: dict, tmp_path, hori
     return json.loads((artifacts / "manifest.json").read_text())["inputs"]
 
 
-#: highD's lanes are straight and of one width: centerline points of the two lanes beside the ego's tie in
-#: distance, and which of a tied pair becomes the 32nd target candidate decides the targets. torch.topk (`vrd
-#: predict`) breaks such ties in no fixed order, ONNX's TopK (the export) by the lower index: 0.2 m apart.
-TIED_CANDIDATES = pytest.mark.xfail(strict=True, reason="torch.topk breaks tied target candidates otherwise than ONNX")
-
-
-@pytest.mark.parametrize("case", [pytest.param(c, marks=TIED_CANDIDATES) if c == "highd" else c for c in sorted(CASES)])
+@pytest.mark.parametrize("case", sorted(CASES))
 def test_each_datasets_checkpoint_is_served_as_its_model_forecasts(case, generated_drone_root, request, tmp_path,
                                                                    monkeypatch):
     """inD, rounD, exiD, highD (lanes from its lane markings, the y-down image frame read y up), INTERACTION's
     recordings and its challenge cases (1 s observed: the served model reads a window's last 10 steps only).
-    Before the map was featurized as the lanelet datasets build it, inD's were 1e-2 to 3e-1 m apart."""
+    Before the map was featurized as the lanelet datasets build it, inD's were 1e-2 to 3e-1 m apart. highD's were
+    0.2 m apart before the target candidates broke ties by index (``tnt.smallest_first``): its straight lanes of one
+    width put centerline points of the lanes either side of the ego at equal distances, and torch.topk (`vrd
+    predict`) and ONNX's TopK (the export) took other ones of a tied pair as the last candidate."""
     from vrd_lightning.checkpoint_config import load_datamodule
 
     data, class_path, settings, horizon_s = CASES[case]

@@ -46,9 +46,37 @@ def sample_target_candidates(
     pad_points = origin[:, None, :].expand(-1, num_candidates, -1)
     cost = torch.cat([cost, torch.full_like(cost[:, :1], FAR).expand(-1, num_candidates)], dim=1)
     points = torch.cat([points, pad_points], dim=1)
-    neg_cost, index = torch.topk(-cost, num_candidates, dim=1)
+    index = smallest_first(cost, num_candidates)
     candidates = torch.gather(points, 1, index[..., None].expand(-1, -1, 2))
-    return candidates, -neg_cost < FAR / 2
+    return candidates, torch.gather(cost, 1, index) < FAR / 2
+
+
+def smallest_first(cost: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, k) indices of each row's ``k`` smallest costs, smallest first, equal costs by their index.
+
+    ``torch.topk`` leaves the order of equal values unspecified (on a CPU it is not by index), while ONNX's TopK
+    puts the lower index first. On straight lanes of one width (highD) the lanes either side of the ego give
+    centerline points at equal distances, and which of a tied pair became the last candidate differed between `vrd
+    predict` and the export by 0.2 m in the forecast (``tests/test_parity_datasets.py``). Here no op is left to
+    order ties: the k-th cost (a value, whatever the order of ties), the costs below it and the first of those equal
+    to it by index, ordered by (cost, index) by counting; torch and onnxruntime give the same indices.
+    """
+    kth = torch.topk(cost, k, dim=1, largest=False).values[:, -1:]
+    tied = cost == kth
+    room = k - (cost < kth).sum(dim=1, keepdim=True)
+    chosen = (cost < kth) | (tied & (torch.cumsum(tied.to(torch.int64), dim=1) <= room))
+    # Exactly k chosen per row; in index order (distinct keys, so no ties for topk to order; float32 whatever the
+    # cost's dtype, which holds every index of a row below 2^24 exactly).
+    position = torch.arange(cost.shape[1], 0, -1, device=cost.device, dtype=torch.float32)
+    by_index = torch.topk(torch.where(chosen, position, torch.zeros_like(position)), k, dim=1).indices
+    chosen_cost = torch.gather(cost, 1, by_index)
+    # Each one's rank in (cost, index) order: the chosen before it in that order (distinct ranks).
+    earlier = torch.arange(k, device=cost.device)
+    before = (chosen_cost[:, None, :] < chosen_cost[:, :, None]) | (
+        (chosen_cost[:, None, :] == chosen_cost[:, :, None]) & (earlier[None, None, :] < earlier[None, :, None])
+    )
+    rank = before.sum(dim=-1).to(torch.float32)
+    return torch.gather(by_index, 1, torch.topk(-rank, k, dim=1).indices)
 
 
 class TNTPlanner(nn.Module):
