@@ -201,6 +201,7 @@ def test_each_datasets_checkpoint_is_served_as_its_model_forecasts(case, generat
     datamodule = load_datamodule(checkpoint, cache_dir=str(tmp_path / "cache"), preprocess_workers=0)
     scene = first_scene(datamodule)
     assert recorder.lanes, "the reader built no lanes"
+    assert recorder.crosswalks or case != "ind", "the generated inD map should have a crosswalk"
     inputs = assert_served_as_predicted(checkpoint, scene, recorder.body, tmp_path, horizon_s)
     assert inputs["observed_history_steps"] == (10 if case == "interaction_cases" else inputs["num_history_steps"])
 
