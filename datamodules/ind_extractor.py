@@ -338,6 +338,31 @@ def from_first_frame(tracks: Tracks, first_frame: int = 0) -> tuple[Tracks, int]
     return dataclasses.replace(tracks, frame=tracks.frame - first + first_frame), first
 
 
+def check_map_reaches_tracks(
+    map_path: Path, lanelet_map: LaneletMap, tracks_name: str, x: np.ndarray, y: np.ndarray, radius_m: float,
+    causes: str,
+) -> None:
+    """A DataError naming the map and the gap when it lies farther than ``radius_m`` from every track position.
+
+    No scene could see a line of such a map (another site's, a wrong origin, nodes all at one point): the run went
+    on with map-less scenes without a word.
+
+    Parameters
+    ----------
+    map_path : the map file, which the error names.
+    lanelet_map : the map as read, in the tracks' frame.
+    tracks_name : the file (or files) the positions come from, for the message.
+    x, y : the track positions, in the map's frame.
+    radius_m : the scenes' map radius.
+    causes : what is likely wrong, ending the message.
+    """
+    if len(x) == 0:
+        return  # no positions to place it against (a recording without tracks is refused elsewhere)
+    gap = distance_to_map(lanelet_map, x, y)
+    if gap > radius_m:
+        raise DataError(map_path, f"lies {gap:.0f} m from every position in {tracks_name}: {causes}")
+
+
 def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
     fmt = levelx_format(settings.dataset)
     tracks_path, meta_path, rec_path, prefix = recording_paths(tracks_path)
@@ -373,13 +398,10 @@ def load_recording(tracks_path: str | Path, settings: IndSettings) -> Recording:
                 f"position in UTM zone {fmt.utm_zone}N ({problem}), so the map cannot be placed"
             )
         lanelet_map = load_lanelet_map(osm, rec.x_utm_origin, rec.y_utm_origin, settings.map_backend, fmt.utm_zone)
-        gap = distance_to_map(lanelet_map, tracks.x, tracks.y)
-        if gap > settings.map_radius_m:
-            # No scene could see a line of it: the map is not this recording's, or its UTM origin is wrong.
-            raise DataError(
-                osm, f"lies {gap:.0f} m from every position in {tracks_path.name}: it is not the map of locationId "
-                f"{rec.location_id}, or xUtmOrigin/yUtmOrigin in {rec_path.name} are wrong"
-            )
+        check_map_reaches_tracks(
+            osm, lanelet_map, tracks_path.name, tracks.x, tracks.y, settings.map_radius_m,
+            f"it is not the map of locationId {rec.location_id}, or xUtmOrigin/yUtmOrigin in {rec_path.name} are wrong",
+        )
     return Recording(
         prefix=prefix,
         recording_id=rec.recording_id,

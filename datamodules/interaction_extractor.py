@@ -29,6 +29,7 @@ from datamodules.errors import DataError
 from datamodules.ind_extractor import (
     IndSettings,
     Recording,
+    check_map_reaches_tracks,
     from_first_frame,
     implausible_span,
     span_problem,
@@ -74,12 +75,24 @@ class InteractionSettings:
             raise ValueError(f"num_observed_frames must be positive, got {self.num_observed_frames}")
 
 
-def load_map(settings: InteractionSettings, scenario: str) -> LaneletMap | None:
+def load_map(
+    settings: InteractionSettings, scenario: str, tracks_name: str, tracks: InteractionTracks
+) -> LaneletMap | None:
+    """The scenario's map in the tracks' frame (None without ``use_map``); a DataError where it lies beyond the map
+    radius from every position of ``tracks`` (levelX's check): a map of another scenario, or one whose nodes are not
+    WGS84 about (lat 0, lon 0), e.g. all at one point or at lat/lon 0 with the positions in ``local_x``/``local_y``
+    tags, read without a word and gave scenes without a map line."""
     if not settings.use_map:
         return None
     path = find_interaction_map(Path(settings.maps_dir), scenario)
     x0, y0 = interaction_origin()
-    return load_lanelet_map(path, x0, y0, settings.map_backend, INTERACTION_UTM_ZONE)
+    lanelet_map = load_lanelet_map(path, x0, y0, settings.map_backend, INTERACTION_UTM_ZONE)
+    check_map_reaches_tracks(
+        path, lanelet_map, tracks_name, tracks.x, tracks.y, settings.segmenter.map_radius_m,
+        f"it is not the map of scenario {scenario}, or its nodes' lat/lon are not UTM zone {INTERACTION_UTM_ZONE}N "
+        f"positions about (lat 0, lon 0) as INTERACTION's are",
+    )
+    return lanelet_map
 
 
 def recording_from_tracks(name: str, tracks: InteractionTracks, lanelet_map: LaneletMap | None) -> Recording:
@@ -141,7 +154,9 @@ def extract_recording(source: Source, settings: InteractionSettings) -> list[Sce
         tracks = merge_tracks(parts)
     except ValueError as error:
         raise DataError(pedestrian, str(error)) from None
-    recording = recording_from_tracks(f"{vehicle.parent.name}_{number}", tracks, load_map(settings, vehicle.parent.name))
+    names = " and ".join(p.name for p in paths)
+    lanelet_map = load_map(settings, vehicle.parent.name, names, tracks)
+    recording = recording_from_tracks(f"{vehicle.parent.name}_{number}", tracks, lanelet_map)
     try:
         return window_scenes(recording, source.split, settings.segmenter)
     except ValueError as error:
@@ -247,7 +262,7 @@ def extract_cases(source: Source, settings: InteractionSettings) -> list[SceneAr
     tracks = read_interaction_csv(path, "test" if source.split == "test" else "case")
     if tracks.step_ms != 100:
         raise DataError(path, f"cases must be at 10 Hz (100 ms, INTERACTION_FORMAT.md); this file steps {tracks.step_ms} ms")
-    lanelet_map = load_map(settings, scenario)
+    lanelet_map = load_map(settings, scenario, path.name, tracks)
     try:
         return case_scenes(path, scenario, tracks, lanelet_map, settings)
     except ValueError as error:

@@ -2155,3 +2155,61 @@ def test_recording_without_its_tracks_meta_is_skipped_alone(copy_root, tmp_path)
     assert files_ and all(f.name.startswith("round-00-") for f in files_) and lenient.num_skipped == {"train": 1}
     report = json.loads(lenient.cache.skipped_report("train").read_text())
     assert report["skipped"] == [{"source_id": "01-train", "path": str(missing), "problem": info.value.problem}]
+
+
+def _nodes_at_latlon_zero_with_local_tags(osm: Path) -> None:
+    """Every node moved to lat/lon 0 with its position in ``local_x``/``local_y`` tags (the ``.osm_xy`` shape)."""
+    import xml.etree.ElementTree as ET
+
+    tree = ET.parse(osm)
+    for node in tree.getroot().iter("node"):
+        node.set("lat", "0.0")
+        node.set("lon", "0.0")
+        ET.SubElement(node, "tag", k="local_x", v="1000.0")
+        ET.SubElement(node, "tag", k="local_y", v="1000.0")
+    tree.write(osm)
+
+
+def _shift_tracks(csv: Path, dx: float, dy: float) -> tuple[float, float, float, float]:
+    """Move a track file's positions by (dx, dy), as real INTERACTION files lie about (1000, 1000); its new box."""
+    import pandas as pd
+
+    table = pd.read_csv(csv)
+    table["x"] += dx
+    table["y"] += dy
+    table.to_csv(csv, index=False)
+    return table.x.min(), table.x.max(), table.y.min(), table.y.max()
+
+
+@pytest.mark.parametrize("layout", ["recordings", "cases"])
+def test_interaction_map_far_from_every_track_names_the_map_and_the_gap(tmp_path, layout):
+    """A map whose nodes all lie at lat/lon 0 (local_x/local_y tags hold the positions) was read as a lanelet at one
+    point, a kilometre from the tracks: every scene had no map line, without a word. levelX refused this already."""
+    from datamodules.cache import Source
+    from datamodules.ind_extractor import IndSettings
+    from datamodules.interaction_extractor import InteractionSettings, extract
+
+    if layout == "recordings":
+        root = files.write_interaction_recording(tmp_path / "i", duration_s=20.0)
+        folder = root / "recorded_trackfiles" / files.SCENARIO
+        csvs = [folder / "vehicle_tracks_000.csv", folder / "pedestrian_tracks_000.csv"]
+        named = "vehicle_tracks_000.csv and pedestrian_tracks_000.csv"
+    else:
+        root = files.write_interaction_cases(tmp_path / "i", num_cases=2)
+        csvs = [root / "train" / f"{files.SCENARIO}_train.csv"]
+        named = csvs[0].name
+    boxes = np.array([_shift_tracks(csv, 1000.0, 1000.0) for csv in csvs])
+    osm = root / "maps" / f"{files.SCENARIO}.osm"
+    _nodes_at_latlon_zero_with_local_tags(osm)
+    settings = InteractionSettings(layout=layout, maps_dir=str(root / "maps"), map_backend="xml",
+                                   segmenter=IndSettings(maps_dir="", dataset="interaction"))  # fmt: skip
+    with pytest.raises(DataError) as info:
+        extract(Source("s-train", str(csvs[0]), "train"), settings)
+    # The map is the point (0, 0) of the tracks' frame; the gap is its distance to the tracks' bounding box.
+    x_min, y_min = boxes[:, 0].min(), boxes[:, 2].min()
+    assert info.value.path == str(osm)
+    assert info.value.problem == (
+        f"lies {np.hypot(x_min, y_min):.0f} m from every position in {named}: it is not the map of scenario "
+        f"{files.SCENARIO}, or its nodes' lat/lon are not UTM zone 31N positions about (lat 0, lon 0) as "
+        f"INTERACTION's are"
+    )
