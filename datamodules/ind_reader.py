@@ -607,6 +607,43 @@ def _numeric(path: Path, table: pa.Table, name: str, dtype) -> np.ndarray:
     return values
 
 
+#: The largest whole number a float64 holds exactly, with all those below it: past it, ``2**53 + 1`` reads as
+#: ``2**53``, so which integer the file meant is unknown.
+MAX_EXACT_WHOLE = 2**53
+
+
+def whole_numbers(path: Path, table: pa.Table, name: str) -> np.ndarray:
+    """A column of integers (an id, a frame) read as float64, as int64.
+
+    A whole-number float (``0.0``, as pandas writes an integer column that held a NaN) is its integer: it was
+    refused as "unreadable value '0.0' ... (expected int64)". A fraction, or a value past :data:`MAX_EXACT_WHOLE`,
+    is a DataError naming the row and column.
+
+    Parameters
+    ----------
+    path : the file, for errors.
+    table : the file's columns; ``name`` read as float64.
+    name : the column.
+
+    Returns
+    -------
+    (R,) int64 values.
+    """
+    values = _numeric(path, table, name, np.float64)
+    fraction = values != np.round(values)
+    if fraction.any():
+        row = int(np.argmax(fraction))
+        raise DataError(path, f"row {row + 1} (line {row + 2}): {name} must be a whole number, got {float(values[row])!r}")
+    huge = np.abs(values) > MAX_EXACT_WHOLE
+    if huge.any():
+        row = int(np.argmax(huge))
+        raise DataError(
+            path, f"row {row + 1} (line {row + 2}): {name} {float(values[row]):g} is beyond +-2**53, past which the "
+            f"file's number is not read exactly"
+        )
+    return values.astype(np.int64)
+
+
 def _lenient_float(text: str) -> float:
     try:
         return float(text)
@@ -701,16 +738,17 @@ def read_tracks_meta(path: str | Path, fmt: LevelXFormat = IND) -> TracksMeta:
     cols = required_tracks_meta(fmt) + size_cols + (("numFrames",) if "numFrames" in header else ())
     recording_column = recording_id_column(fmt, "tracksMeta")
     cols = _with_recording_id(header, cols, recording_column)
-    types = {tid: pa.int64(), "initialFrame": pa.int64(), "finalFrame": pa.int64(), "numFrames": pa.int64(),
+    # Integers read as floats, so that a whole-number float (0.0) is its integer (whole_numbers).
+    types = {tid: pa.float64(), "initialFrame": pa.float64(), "finalFrame": pa.float64(), "numFrames": pa.float64(),
              "class": pa.string()}  # fmt: skip
     types.update({c: pa.float64() for c in size_cols})
     if recording_column:
         types[recording_column] = pa.float64()  # a float: only compared with the file name's id
     table = _read_csv(path, cols, types)
     _check_recording_id(path, table, recording_column)
-    track_id = _numeric(path, table, tid, np.int64)
-    initial = _numeric(path, table, "initialFrame", np.int64)
-    final = _numeric(path, table, "finalFrame", np.int64)
+    track_id = whole_numbers(path, table, tid)
+    initial = whole_numbers(path, table, "initialFrame")
+    final = whole_numbers(path, table, "finalFrame")
     classes = np.asarray([str(c).strip().lower() for c in table.column("class").to_pylist()], dtype=object)
     class_map = fmt.class_map
     agent_type = np.empty(len(classes), dtype=np.int64)
@@ -728,7 +766,7 @@ def read_tracks_meta(path: str | Path, fmt: LevelXFormat = IND) -> TracksMeta:
         row = int(np.argmax(bad))
         raise DataError(path, f"row {row + 1} (line {row + 2}): finalFrame {final[row]} < initialFrame {initial[row]}")
     if "numFrames" in table.column_names:
-        num = _numeric(path, table, "numFrames", np.int64)
+        num = whole_numbers(path, table, "numFrames")
         bad = num != final - initial + 1
         if bad.any():
             row = int(np.argmax(bad))
@@ -783,15 +821,15 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
     tid = fmt.track_id_column
     float_cols = tuple(c for c in required_tracks(fmt) if c not in (tid, "frame"))
     types = {c: pa.float64() for c in float_cols}
-    types.update({tid: pa.int64(), "frame": pa.int64()})
+    types.update({tid: pa.float64(), "frame": pa.float64()})  # integers: whole_numbers
     recording_column = recording_id_column(fmt, "tracks")
     columns = _with_recording_id(_header(path), required_tracks(fmt), recording_column)
     if recording_column:
         types[recording_column] = pa.float64()  # a float: only compared with the file name's id
     table = _read_csv(path, columns, types)
     _check_recording_id(path, table, recording_column)
-    track_id = _numeric(path, table, tid, np.int64)
-    frame = _numeric(path, table, "frame", np.int64)
+    track_id = whole_numbers(path, table, tid)
+    frame = whole_numbers(path, table, "frame")
     floats = {c: _numeric(path, table, c, np.float64) for c in float_cols}
     if track_id.size == 0:
         raise DataError(path, "no data rows")

@@ -37,6 +37,7 @@ from datamodules.ind_reader import (
     heading_votes,
     velocity_against_motion,
     velocity_sign_problem,
+    whole_numbers,
 )
 from datamodules.vocabulary import AgentType
 
@@ -181,7 +182,8 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     _check_columns(path, header, required)
     optional = tuple(c for c in ("psi_rad", "length", "width") + TEST_COLUMNS if c in header and c not in required)
     types = {c: pa.float64() for c in ("x", "y", "vx", "vy", "psi_rad", "length", "width", "case_id") + TEST_COLUMNS}
-    types.update(frame_id=pa.int64(), timestamp_ms=pa.int64(), agent_type=pa.string(), track_id=pa.string())
+    # Integers read as floats, so that a whole-number float (100.0) is its integer (whole_numbers).
+    types.update(frame_id=pa.float64(), timestamp_ms=pa.float64(), agent_type=pa.string(), track_id=pa.string())
     table = _read_csv(path, required + optional, types)
     if table.num_rows == 0:
         if kind == "pedestrian":
@@ -197,7 +199,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         row = int(np.argmax(empty))
         raise DataError(path, f"row {row + 1} (line {row + 2}): empty track_id")
     agent_type, is_car = _classes(path, table)
-    timestamp = _numeric(path, table, "timestamp_ms", np.int64)
+    timestamp = whole_numbers(path, table, "timestamp_ms")
     x, y = _numeric(path, table, "x", np.float64), _numeric(path, table, "y", np.float64)
     vx, vy = _numeric(path, table, "vx", np.float64), _numeric(path, table, "vy", np.float64)
     psi = _optional_floats(path, table, "psi_rad", is_car)

@@ -2213,3 +2213,63 @@ def test_interaction_map_far_from_every_track_names_the_map_and_the_gap(tmp_path
         f"{files.SCENARIO}, or its nodes' lat/lon are not UTM zone 31N positions about (lat 0, lon 0) as "
         f"INTERACTION's are"
     )
+
+
+@pytest.mark.parametrize("name", ["00_tracks.csv", "00_tracksMeta.csv"])
+def test_whole_number_float_ids_read_as_their_integers(copy_root, name):
+    """``trackId`` and frames written as ``0.0`` (pandas writes an integer column that held a NaN so) were refused
+    as "unreadable value '0.0' in column 'trackId' (expected int64)"; they are the same integers."""
+    import pandas as pd
+
+    path = _data(copy_root, name)
+    reader = read_tracks if name == "00_tracks.csv" else read_tracks_meta
+    expected = reader(path, ROUND)
+    table = pd.read_csv(path)
+    integer_columns = [c for c in table.columns if table[c].dtype.kind == "i" and c != "recordingId"]
+    assert "trackId" in integer_columns
+    table[integer_columns] = table[integer_columns].astype(float)
+    table.to_csv(path, index=False)
+    assert "0.0," in path.read_text().splitlines()[1]
+    got = reader(path, ROUND)
+    for field in ("track_id", "frame", "initial_frame", "final_frame"):
+        if hasattr(expected, field):
+            assert getattr(got, field).dtype == np.int64
+            np.testing.assert_array_equal(getattr(got, field), getattr(expected, field))
+
+
+@pytest.mark.parametrize("name", ["00_tracks.csv", "00_tracksMeta.csv"])
+def test_fractional_track_id_names_the_row_and_column(copy_root, name):
+    import pandas as pd
+
+    path = _data(copy_root, name)
+    reader = read_tracks if name == "00_tracks.csv" else read_tracks_meta
+    table = pd.read_csv(path)
+    table["trackId"] = table["trackId"].astype(float)
+    table.loc[3, "trackId"] = 0.5
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        reader(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == "row 4 (line 5): trackId must be a whole number, got 0.5"
+
+
+def test_interaction_whole_number_float_timestamps_read_as_their_integers(tmp_path):
+    """timestamp_ms and frame_id written as ``100.0`` were refused as "(expected int64)"."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    expected = read_interaction_csv(path)
+    table = pd.read_csv(path)
+    table[["frame_id", "timestamp_ms"]] = table[["frame_id", "timestamp_ms"]].astype(float)
+    table.to_csv(path, index=False)
+    got = read_interaction_csv(path)
+    np.testing.assert_array_equal(got.step, expected.step)
+    assert got.step_ms == expected.step_ms == 100
+    table.loc[5, "timestamp_ms"] = 600.5
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.problem == "row 6 (line 7): timestamp_ms must be a whole number, got 600.5"
