@@ -17,10 +17,11 @@ from datamodules.av2_extractor import (
 )
 from datamodules.base import SceneDataModule
 from datamodules.cache import Source
+from datamodules.nested_root import NestedRootHint
 from datamodules.scene import MAP_RULE_AV2_NEARBY
 
 
-class Av2DataModule(SceneDataModule):
+class Av2DataModule(NestedRootHint, SceneDataModule):
     """Argoverse 2 Motion Forecasting scenarios as :class:`~datamodules.batch.SceneBatch` batches.
 
     Parameters
@@ -57,6 +58,9 @@ class Av2DataModule(SceneDataModule):
             for entry in sorted(split_dir.iterdir(), key=lambda p: p.name)
             if entry.is_dir() and not entry.name.startswith(".")
         ]
+
+    def layout_folders(self, split: str) -> tuple[str, ...]:
+        return (split,)  # <data_root>/<split>/<scenario_id>/
 
     def extractor(self) -> Av2Extractor:
         return Av2Extractor(

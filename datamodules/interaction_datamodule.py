@@ -20,19 +20,25 @@ from datamodules.errors import DataError, SettingsError
 from datamodules.ind_extractor import IndSettings, recording_splits
 from datamodules.interaction_extractor import EXTRACTOR_VERSION, InteractionSettings, extract
 from datamodules.ind_map import resolve_map_backend
-from datamodules.interaction_reader import case_files, map_candidates, pedestrian_file, recording_files
+from datamodules.interaction_reader import CASE_FOLDERS, case_files, map_candidates, pedestrian_file, recording_files
 from datamodules.levelx_datamodule import segmenter_values
+from datamodules.nested_root import NestedRootHint, holds_layout, nested_root_hint
+
+#: The folders of each layout under the data root (layout A's, layout B's that detect_layout reads).
+LAYOUT_FOLDERS = {"recordings": ("recorded_trackfiles",), "cases": ("train", "val")}
 
 
 def detect_layout(root: Path) -> str:
-    if (root / "recorded_trackfiles").is_dir():
-        return "recordings"
-    if (root / "train").is_dir() or (root / "val").is_dir():
-        return "cases"
-    raise DataError(root, "neither recorded_trackfiles/ (full recordings) nor train/ or val/ (cases) is here")
+    for layout, folders in LAYOUT_FOLDERS.items():  # recordings first
+        if holds_layout(root, folders):
+            return layout
+    raise DataError(
+        root, "neither recorded_trackfiles/ (full recordings) nor train/ or val/ (cases) is here"
+        + nested_root_hint(root, LAYOUT_FOLDERS["recordings"] + LAYOUT_FOLDERS["cases"])
+    )
 
 
-class InteractionDataModule(SettingsSceneDataModule):
+class InteractionDataModule(NestedRootHint, SettingsSceneDataModule):
     """INTERACTION as :class:`SceneBatch` (see the module docstring for the layouts, and
     :mod:`datamodules.interaction_extractor` for the ego and scoring rules).
 
@@ -116,6 +122,11 @@ class InteractionDataModule(SettingsSceneDataModule):
 
     def extractor_settings(self) -> dict:
         return {**super().extractor_settings(), "interaction_extractor_version": EXTRACTOR_VERSION}
+
+    def layout_folders(self, split: str) -> tuple[str, ...]:
+        if self.layout == "cases":
+            return (CASE_FOLDERS[split][0],) if split in CASE_FOLDERS else LAYOUT_FOLDERS["cases"]
+        return LAYOUT_FOLDERS["recordings"]
 
     def _keep(self, scenario: str) -> bool:
         return self.scenarios is None or scenario in self.scenarios or scenario.rsplit("_", 1)[0] in self.scenarios

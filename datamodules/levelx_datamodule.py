@@ -16,6 +16,7 @@ from datamodules.ind_extractor import EXTRACTOR_VERSION, IndSettings, extract_re
 from datamodules.ind_map import map_search_paths, resolve_map_backend
 from datamodules.ind_reader import RecordingFiles, read_recording_meta, recording_files
 from datamodules.levelx_formats import EXID, HIGHD, IND, ROUND, LevelXFormat
+from datamodules.nested_root import NestedRootHint
 
 
 #: The segmenter's settings (fields of :class:`IndSettings`) that a DataModule of recordings holds as attributes.
@@ -31,7 +32,7 @@ def segmenter_values(datamodule: SceneDataModule) -> dict:
     return {name: getattr(datamodule, name) for name in SEGMENTER_FIELDS}
 
 
-class LevelXDataModule(SettingsSceneDataModule):
+class LevelXDataModule(NestedRootHint, SettingsSceneDataModule):
     """A levelX dataset (its :attr:`levelx` format), segmented into 11 s windows with split-safe time blocks.
 
     The files carry what reading them needs: the frame rate, the UTM origin and the location come from each
@@ -144,7 +145,8 @@ class LevelXDataModule(SettingsSceneDataModule):
             raise SettingsError(f"{self.split_settings(split)}, but {self.levelx.title} has splits {SPLITS}")
         data_dir = self.data_root / "data"
         if not data_dir.is_dir():
-            raise DataError(data_dir, "not found (expected data_root/data/XX_tracks.csv, ...)")
+            error = DataError(data_dir, "not found (expected data_root/data/XX_tracks.csv, ...)")
+            raise self.with_nested_root_hint(error, split)
         files = recording_files(data_dir)
         if self.recordings is not None:
             self._check_recordings_exist(data_dir, [f.recording_id for f in files])
@@ -161,6 +163,9 @@ class LevelXDataModule(SettingsSceneDataModule):
             )
             for f in files
         ]
+
+    def layout_folders(self, split: str) -> tuple[str, ...]:
+        return ("data",)  # data_root/data/XX_tracks.csv
 
     def _check_recordings_exist(self, data_dir: Path, held: list[int]) -> None:
         """A SettingsError for ``recordings`` naming one that ``data_dir`` does not hold: it was left out without a

@@ -774,3 +774,22 @@ def test_malformed_map_content_names_the_entry_field_and_point(tmp_path: Path, c
     assert info.value.problem == f"{'.'.join(map(str, loc))}: {detail}"
     copy = pickle.loads(pickle.dumps(info.value))  # it crosses the preprocessing pool's processes
     assert (type(copy), copy.loc, copy.detail, str(copy)) == (type(info.value), loc, detail, str(info.value))
+
+
+def test_a_data_root_one_folder_above_the_dataset_names_the_nested_root(tmp_path):
+    """data_root DIR for DIR/av2/train/<id>/ (an unzip's folder): "no scenarios found" did not say where they were."""
+    root = tmp_path / "DIR"
+    (root / "av2" / "train" / "0000").mkdir(parents=True)
+    (root / "maps_only").mkdir()
+
+    def problem() -> str:
+        with pytest.raises(DataError) as info:
+            Av2DataModule(str(root), cache_dir=str(tmp_path / "cache")).check_split_exists("train")
+        return info.value.problem
+
+    assert problem() == (
+        "no scenarios found for split 'train' (--data.train_split is 'train'; is --data.data_root an Av2DataModule "
+        f"dataset?); did you mean data_root {root / 'av2'} (it holds train/)?"
+    )
+    (root / "av2_copy" / "train").mkdir(parents=True)  # two candidates: which is meant is unknown
+    assert "did you mean" not in problem()

@@ -2273,3 +2273,39 @@ def test_interaction_whole_number_float_timestamps_read_as_their_integers(tmp_pa
     with pytest.raises(DataError) as info:
         read_interaction_csv(path)
     assert info.value.problem == "row 6 (line 7): timestamp_ms must be a whole number, got 600.5"
+
+
+_NESTED_LAYOUTS = {
+    # DataModule, the folder a download unzips to, the layout's folder in it, what is called with the root
+    "ind": ("datamodules.ind_datamodule.InDDataModule", "inD-dataset-v1.0", "data", {}),
+    "interaction_auto": ("datamodules.interaction_datamodule.InteractionDataModule", "INTERACTION-Dataset-DR-v1_1",
+                         "recorded_trackfiles", {}),
+    "interaction_cases": ("datamodules.interaction_datamodule.InteractionDataModule", "INTERACTION-Dataset-DR-v1_1",
+                          "train", {"layout": "cases"}),
+}  # fmt: skip (AV2's: test_av2_datamodule, which imports av2 at collection)
+
+
+def _no_sources_message(tmp_path: Path, case: str, root: Path) -> str:
+    import importlib
+
+    class_path, _, _, kwargs = _NESTED_LAYOUTS[case]
+    module, name = class_path.rsplit(".", 1)
+    with pytest.raises(DataError) as info:
+        dm = getattr(importlib.import_module(module), name)(str(root), cache_dir=str(tmp_path / "cache"), **kwargs)
+        dm.check_split_exists("train")
+    return info.value.problem
+
+
+@pytest.mark.parametrize("case", sorted(_NESTED_LAYOUTS))
+def test_a_data_root_one_folder_above_the_dataset_names_the_nested_root(tmp_path, case):
+    """data_root DIR for DIR/inD-dataset-v1.0/data/... (a common unzip shape): the error was right, but did not say
+    where the dataset was."""
+    _, unzipped, layout_folder, _ = _NESTED_LAYOUTS[case]
+    root = tmp_path / "DIR"
+    (root / unzipped / layout_folder).mkdir(parents=True)
+    (root / "notes").mkdir()  # a folder of something else is no candidate
+    problem = _no_sources_message(tmp_path, case, root)
+    assert problem.endswith(f"; did you mean data_root {root / unzipped} (it holds {layout_folder}/)?")
+    # Two candidates: which is meant is not known, so the error says nothing more than before.
+    (root / "copy" / layout_folder).mkdir(parents=True)
+    assert "did you mean" not in _no_sources_message(tmp_path, case, root)
