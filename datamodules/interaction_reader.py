@@ -371,9 +371,13 @@ def recording_files(root: str | Path) -> list[tuple[str, Path, Path | None]]:
 
     A recording with a pedestrian file but no vehicle file is listed too (its vehicle file named, absent), so that
     reading it says what is missing: listed by their vehicle files alone, such recordings were left out silently.
+    A hidden folder is no scenario: the official scripts' repository, whose folders the data is copied into,
+    holds ``recorded_trackfiles/.TestScenarioForScripts/`` (a 100 m toy road), which pathlib's glob matches.
     """
     base = Path(root) / "recorded_trackfiles"
-    vehicles = set(base.glob("*/vehicle_tracks_*.csv")) | {vehicle_file(p) for p in base.glob("*/pedestrian_tracks_*.csv")}
+    files = [*base.glob("*/vehicle_tracks_*.csv"), *base.glob("*/pedestrian_tracks_*.csv")]
+    files = [p for p in files if not p.parent.name.startswith(".")]
+    vehicles = {p if p.name.startswith("vehicle_") else vehicle_file(p) for p in files}
     out = []
     for vehicle in sorted(vehicles):
         number = vehicle.stem.rsplit("_", 1)[-1]

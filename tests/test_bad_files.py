@@ -2309,3 +2309,21 @@ def test_a_data_root_one_folder_above_the_dataset_names_the_nested_root(tmp_path
     # Two candidates: which is meant is not known, so the error says nothing more than before.
     (root / "copy" / layout_folder).mkdir(parents=True)
     assert "did you mean" not in _no_sources_message(tmp_path, case, root)
+
+
+def test_interaction_hidden_scenario_folder_is_no_recording(tmp_path):
+    """The official scripts' repository, whose folders the data is copied into, holds
+    ``recorded_trackfiles/.TestScenarioForScripts/vehicle_tracks_000.csv`` (a toy road, with its map
+    ``maps/.TestScenarioForScripts.osm``): pathlib's glob matched it, so it was read as a recording and trained on."""
+    from datamodules.interaction_reader import recording_files
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=5.0)
+    real = root / "recorded_trackfiles" / files.SCENARIO
+    toy = root / "recorded_trackfiles" / ".TestScenarioForScripts"
+    shutil.copytree(real, toy)
+    shutil.copy(root / "maps" / f"{files.SCENARIO}.osm", root / "maps" / ".TestScenarioForScripts.osm")
+    assert recording_files(root) == [
+        (f"{files.SCENARIO}_000", real / "vehicle_tracks_000.csv", real / "pedestrian_tracks_000.csv")
+    ]
+    (toy / "vehicle_tracks_000.csv").unlink()  # a pedestrian file alone in it is no recording either
+    assert [name for name, _, _ in recording_files(root)] == [f"{files.SCENARIO}_000"]
