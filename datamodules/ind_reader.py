@@ -363,7 +363,19 @@ def _check_columns(path: Path, header: list[str], required: tuple[str, ...]) -> 
     missing = [c for c in required if c not in header]
     if missing:
         found = "[" + ", ".join(clipped(name) for name in header) + "]"  # a damaged header's names may be long
-        raise DataError(path, f"header (line 1) is missing column(s) {missing}; found {found}")
+        hint = _separator_hint(header, missing)
+        raise DataError(path, f"header (line 1) is missing column(s) {missing}; found {found}{hint}")
+
+
+def _separator_hint(header: list[str], missing: list[str]) -> str:
+    """Why the columns are missing where the header is one field that another separator splits into them: a file
+    saved by a spreadsheet in a locale whose list separator is ';' (German Excel), or tab-separated."""
+    if len(header) != 1:
+        return ""
+    for separator, name in ((";", "';'"), ("\t", "tab")):
+        if set(missing) <= {field.strip() for field in header[0].split(separator)}:
+            return f" (one field: the file is {name}-separated, as a spreadsheet may save it; the readers need ',')"
+    return ""
 
 
 def _check_unique_columns(path: Path, header: list[str], columns: tuple[str, ...]) -> None:

@@ -2327,3 +2327,17 @@ def test_interaction_hidden_scenario_folder_is_no_recording(tmp_path):
     ]
     (toy / "vehicle_tracks_000.csv").unlink()  # a pedestrian file alone in it is no recording either
     assert [name for name, _, _ in recording_files(root)] == [f"{files.SCENARIO}_000"]
+
+
+@pytest.mark.parametrize(("separator", "name"), [(";", "';'"), ("\t", "tab")])
+def test_a_file_of_another_separator_says_so(copy_root, separator, name):
+    """A tracks file saved by a spreadsheet in German locale (';'-separated) was "missing column(s)" listing every
+    column, with the whole header as one found name, and no word of why."""
+    path = _data(copy_root, "00_tracks.csv")
+    path.write_text(path.read_text().replace(",", separator))
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.problem.startswith("header (line 1) is missing column(s) ['trackId', ")
+    assert info.value.problem.endswith(
+        f" (one field: the file is {name}-separated, as a spreadsheet may save it; the readers need ',')"
+    )
