@@ -289,7 +289,7 @@ def _load_xml(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
         for role, bound in (("left", left), ("right", right)):
             if len(bound) == 0:
                 raise DataError(path, f"lanelet relation {rel_id}: its {role} way {members[role]} has no nodes")
-            _check_bound_is_a_line(path, rel_id, role, members[role], len(bound))
+            _check_bound_is_a_line(path, rel_id, role, members[role], bound)
         # Lanelet2 inverts a bound whose direction opposes the other: align both with the left bound's direction.
         if np.linalg.norm(left[0] - right[0]) + np.linalg.norm(left[-1] - right[-1]) > np.linalg.norm(
             left[0] - right[-1]
@@ -340,13 +340,19 @@ def _lanelet_ways(path: Path, root: ET.Element, xy: np.ndarray, node_index: dict
     return ways
 
 
-def _check_bound_is_a_line(path: Path, lanelet_id: object, role: str, way_id: int, num_points: int) -> None:
-    """A DataError for a lanelet bound of one node (the others deleted from its way): both back ends built a lanelet
+def _check_bound_is_a_line(path: Path, lanelet_id: object, role: str, way_id: int, bound: np.ndarray) -> None:
+    """A DataError for a lanelet bound of one node (the others deleted from its way), or of nodes all at one point
+    (their lat/lon cut to a few decimals, or all 0 with the positions in other tags): both back ends built a lanelet
     fanning out from that point to the other bound, a centerline and a drivable area of no real road."""
-    if num_points == 1:
+    if len(bound) == 1:
         raise DataError(
             path, f"lanelet relation {lanelet_id}: its {role} way {way_id} has 1 node; a lanelet's bound is a line of "
             f"at least 2 nodes"
+        )
+    if np.all(bound == bound[0]):
+        raise DataError(
+            path, f"lanelet relation {lanelet_id}: its {role} way {way_id}'s {len(bound)} nodes all lie at one point "
+            f"({bound[0, 0]:.2f}, {bound[0, 1]:.2f}) m; a lanelet's bound is a line"
         )
 
 
@@ -427,7 +433,7 @@ def _load_lanelet2(path: Path, x0: float, y0: float, zone: int) -> LaneletMap:
         for role, bound in (("left", ll.leftBound), ("right", ll.rightBound)):
             if len(bound) == 0:
                 raise DataError(path, f"lanelet {ll.id}: its {role} bound has no points; lanelet2: {errors[:4]}")
-            _check_bound_is_a_line(path, ll.id, role, bound.id, len(bound))
+            _check_bound_is_a_line(path, ll.id, role, bound.id, arr(bound))
         subtype = ll.attributes["subtype"] if "subtype" in ll.attributes else "road"
         center = None if subtype in CROSSWALK_SUBTYPES else arr(ll.centerline)
         builder.add(subtype, ll.leftBound.id, arr(ll.leftBound), ll.rightBound.id, arr(ll.rightBound), center)

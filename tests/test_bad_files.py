@@ -2157,19 +2157,6 @@ def test_recording_without_its_tracks_meta_is_skipped_alone(copy_root, tmp_path)
     assert report["skipped"] == [{"source_id": "01-train", "path": str(missing), "problem": info.value.problem}]
 
 
-def _nodes_at_latlon_zero_with_local_tags(osm: Path) -> None:
-    """Every node moved to lat/lon 0 with its position in ``local_x``/``local_y`` tags (the ``.osm_xy`` shape)."""
-    import xml.etree.ElementTree as ET
-
-    tree = ET.parse(osm)
-    for node in tree.getroot().iter("node"):
-        node.set("lat", "0.0")
-        node.set("lon", "0.0")
-        ET.SubElement(node, "tag", k="local_x", v="1000.0")
-        ET.SubElement(node, "tag", k="local_y", v="1000.0")
-    tree.write(osm)
-
-
 def _shift_tracks(csv: Path, dx: float, dy: float) -> tuple[float, float, float, float]:
     """Move a track file's positions by (dx, dy), as real INTERACTION files lie about (1000, 1000); its new box."""
     import pandas as pd
@@ -2183,8 +2170,8 @@ def _shift_tracks(csv: Path, dx: float, dy: float) -> tuple[float, float, float,
 
 @pytest.mark.parametrize("layout", ["recordings", "cases"])
 def test_interaction_map_far_from_every_track_names_the_map_and_the_gap(tmp_path, layout):
-    """A map whose nodes all lie at lat/lon 0 (local_x/local_y tags hold the positions) was read as a lanelet at one
-    point, a kilometre from the tracks: every scene had no map line, without a word. levelX refused this already."""
+    """A map a kilometre from every track (another scenario's, or nodes not WGS84 about (0, 0)) was read without a
+    word, and every scene had no map line. levelX refused this already."""
     from datamodules.cache import Source
     from datamodules.ind_extractor import IndSettings
     from datamodules.interaction_extractor import InteractionSettings, extract
@@ -2200,16 +2187,15 @@ def test_interaction_map_far_from_every_track_names_the_map_and_the_gap(tmp_path
         named = csvs[0].name
     boxes = np.array([_shift_tracks(csv, 1000.0, 1000.0) for csv in csvs])
     osm = root / "maps" / f"{files.SCENARIO}.osm"
-    _nodes_at_latlon_zero_with_local_tags(osm)
     settings = InteractionSettings(layout=layout, maps_dir=str(root / "maps"), map_backend="xml",
                                    segmenter=IndSettings(maps_dir="", dataset="interaction"))  # fmt: skip
     with pytest.raises(DataError) as info:
         extract(Source("s-train", str(csvs[0]), "train"), settings)
-    # The map is the point (0, 0) of the tracks' frame; the gap is its distance to the tracks' bounding box.
-    x_min, y_min = boxes[:, 0].min(), boxes[:, 2].min()
+    # The map stays where it was drawn (files.ROAD: its top right corner at (450, 50)); the tracks moved up and right.
+    gap = np.hypot(boxes[:, 0].min() - files.ROAD["x1"], boxes[:, 2].min() - files.ROAD["y_left"])
     assert info.value.path == str(osm)
     assert info.value.problem == (
-        f"lies {np.hypot(x_min, y_min):.0f} m from every position in {named}: it is not the map of scenario "
+        f"lies {gap:.0f} m from every position in {named}: it is not the map of scenario "
         f"{files.SCENARIO}, or its nodes' lat/lon are not UTM zone 31N positions about (lat 0, lon 0) as "
         f"INTERACTION's are"
     )
@@ -2340,4 +2326,34 @@ def test_a_file_of_another_separator_says_so(copy_root, separator, name):
     assert info.value.problem.startswith("header (line 1) is missing column(s) ['trackId', ")
     assert info.value.problem.endswith(
         f" (one field: the file is {name}-separated, as a spreadsheet may save it; the readers need ',')"
+    )
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+def test_lanelet_bound_of_nodes_at_one_point_is_refused(copy_root, backend):
+    """A left way whose 11 nodes share one lat/lon (rounded to few decimals, or all 0 beside local_x/local_y tags)
+    was read as a lanelet fanning out from that point, as a bound of one node was."""
+    import re as regex
+
+    from pyproj import Transformer
+
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        skip_or_fail_in_ci("lanelet2 is not installed (or its binary wheel does not load)")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    text = path.read_text()
+    first = regex.search(r'<node id="1" [^>]*lat="([^"]+)" lon="([^"]+)"', text)
+    lat, lon = first.group(1), first.group(2)
+    for node in range(2, 12):  # way 1001, the left bound, is nodes 1..11
+        text = regex.sub(rf'(<node id="{node}" [^>]*)lat="[^"]+" lon="[^"]+"', rf'\1lat="{lat}" lon="{lon}"', text)
+    path.write_text(text)
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    # The point, in the recording's frame, computed with pyproj (the map was written at x0 = -50, y_left = 50).
+    e, n = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True).transform(float(lon), float(lat))
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"lanelet relation 2001: its left way 1001's 11 nodes all lie at one point ({e - files.X_UTM_ORIGIN:.2f}, "
+        f"{n - files.Y_UTM_ORIGIN:.2f}) m; a lanelet's bound is a line"
     )
