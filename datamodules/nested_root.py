@@ -1,6 +1,7 @@
 """The hint for a ``data_root`` one folder above the dataset: ``DIR`` where the download unzipped to
 ``DIR/inD-dataset-v1.0/data/...``, ``DIR/INTERACTION-Dataset-DR-v1_1/recorded_trackfiles/...`` or
-``DIR/av2/train/...``. The "nothing found" errors were right but did not say where the dataset was."""
+``DIR/av2/train/...``; or one folder inside it (``DIR/data``, ``DIR/train``). The "nothing found" errors were right
+but did not say where the dataset was."""
 
 from __future__ import annotations
 
@@ -37,14 +38,25 @@ def nested_root(root: Path, layout_folders: tuple[str, ...]) -> Path | None:
     return found[0] if len(found) == 1 else None
 
 
+def enclosing_root(root: Path, layout_folders: tuple[str, ...]) -> Path | None:
+    """``root``'s parent where ``root`` is one of the layout's folders of it (``DIR/data`` given for ``DIR``, AV2's
+    ``DIR/train`` or INTERACTION's ``DIR/recorded_trackfiles``), else None."""
+    inside = root.name in layout_folders and not holds_layout(root, layout_folders)
+    return root.parent if inside and holds_layout(root.parent, layout_folders) else None
+
+
 def nested_root_hint(root: Path, layout_folders: tuple[str, ...]) -> str:
-    """``"; did you mean data_root DIR/child (it holds data/)?"`` for :func:`nested_root`, else ``""``.
+    """``"; did you mean data_root DIR/child (it holds data/)?"`` for :func:`nested_root`, or ``"; did you mean
+    data_root DIR (data_root is its data/ folder)?"`` for :func:`enclosing_root`, else ``""``.
 
     Parameters
     ----------
     root : the ``data_root`` given.
     layout_folders : the sub-folders a dataset root has (any one of them), e.g. ``("data",)`` for levelX.
     """
+    parent = enclosing_root(root, layout_folders)
+    if parent is not None:
+        return f"; did you mean data_root {parent} (data_root is its {root.name}/ folder)?"
     nested = nested_root(root, layout_folders)
     if nested is None:
         return ""

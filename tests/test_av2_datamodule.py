@@ -793,3 +793,5 @@ def test_a_data_root_one_folder_above_the_dataset_names_the_nested_root(tmp_path
     )
     (root / "av2_copy" / "train").mkdir(parents=True)  # two candidates: which is meant is unknown
     assert "did you mean" not in problem()
+    root = root / "av2" / "train"  # one folder too deep
+    assert problem().endswith(f"; did you mean data_root {root.parent} (data_root is its train/ folder)?")

@@ -2295,6 +2295,11 @@ def test_a_data_root_one_folder_above_the_dataset_names_the_nested_root(tmp_path
     # Two candidates: which is meant is not known, so the error says nothing more than before.
     (root / "copy" / layout_folder).mkdir(parents=True)
     assert "did you mean" not in _no_sources_message(tmp_path, case, root)
+    # One folder too deep: data_root is the layout's folder itself.
+    inside = root / unzipped / layout_folder
+    assert _no_sources_message(tmp_path, case, inside).endswith(
+        f"; did you mean data_root {root / unzipped} (data_root is its {layout_folder}/ folder)?"
+    )
 
 
 def test_interaction_hidden_scenario_folder_is_no_recording(tmp_path):
