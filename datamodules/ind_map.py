@@ -184,13 +184,23 @@ class _Builder:
 
 
 def _parse_osm(path: Path) -> ET.Element:
-    """The map's root element, once every node, way and relation is known to have an id of its own."""
+    """The map's root element without deleted elements (:func:`_drop_deleted`), once every node, way and relation
+    is known to have an id of its own."""
     try:
         root = ET.parse(path).getroot()
     except (ET.ParseError, OSError) as error:
         raise DataError(path, f"not a readable OSM XML file: {error}") from None
+    _drop_deleted(root)
     _check_unique_ids(path, root)
     return root
+
+
+def _drop_deleted(root: ET.Element) -> None:
+    """Remove the nodes, ways and relations marked ``action="delete"``, as lanelet2's OSM parser skips them: JOSM
+    saves a map edited locally with what was deleted kept so marked, and the XML back end read a deleted lanelet as
+    a road (and refused a map for a deleted node that it could not read), so the two back ends read two maps."""
+    for element in [e for e in root if e.tag in ("node", "way", "relation") and e.attrib.get("action") == "delete"]:
+        root.remove(element)
 
 
 def _check_unique_ids(path: Path, root: ET.Element) -> None:

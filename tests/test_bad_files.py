@@ -2362,3 +2362,29 @@ def test_lanelet_bound_of_nodes_at_one_point_is_refused(copy_root, backend):
         f"lanelet relation 2001: its left way 1001's 11 nodes all lie at one point ({e - files.X_UTM_ORIGIN:.2f}, "
         f"{n - files.Y_UTM_ORIGIN:.2f}) m; a lanelet's bound is a line"
     )
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+def test_map_elements_deleted_in_josm_are_not_read(copy_root, backend):
+    """A map edited in JOSM keeps what was deleted, marked action="delete", as lanelet2's parser skips: the XML back
+    end read a deleted lanelet as a road of the map, and both back ends refused the map for a deleted node without a
+    numeric lat (lanelet2 itself reads it)."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        skip_or_fail_in_ci("lanelet2 is not installed (or its binary wheel does not load)")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    expected = load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    deleted_node = '  <node id="5001" action="delete" visible="true" version="1" lat="nan" lon="0.0"/>\n'
+    deleted_lanelet = (
+        '  <relation id="2002" action="delete" visible="true" version="1">\n'
+        '    <member type="way" ref="1002" role="left"/>\n    <member type="way" ref="1001" role="right"/>\n'
+        '    <tag k="type" v="lanelet"/>\n    <tag k="subtype" v="road"/>\n  </relation>\n'
+    )
+    for name, deleted in (("lanelet", deleted_lanelet), ("both", deleted_node + deleted_lanelet)):
+        edited = copy_root / f"edited_{name}.osm"
+        edited.write_text(path.read_text().replace("</osm>", deleted + "</osm>"))
+        got = load_lanelet_map(edited, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+        assert got.types == expected.types and len(got.centerlines) == len(expected.centerlines) == 1
+        for a, b in zip(got.polylines, expected.polylines):
+            np.testing.assert_array_equal(a, b)
