@@ -47,13 +47,18 @@ def enclosing_root(root: Path, layout_folders: tuple[str, ...]) -> Path | None:
 
 def nested_root_hint(root: Path, layout_folders: tuple[str, ...]) -> str:
     """``"; did you mean data_root DIR/child (it holds data/)?"`` for :func:`nested_root`, or ``"; did you mean
-    data_root DIR (data_root is its data/ folder)?"`` for :func:`enclosing_root`, else ``""``.
+    data_root DIR (data_root is its data/ folder)?"`` for :func:`enclosing_root`, the home folder for a ``~`` that
+    no shell expanded, else ``""``.
 
     Parameters
     ----------
     root : the ``data_root`` given.
     layout_folders : the sub-folders a dataset root has (any one of them), e.g. ``("data",)`` for levelX.
     """
+    home = root.expanduser()
+    if home != root and not root.exists() and home.exists():
+        # A config file's path is not expanded by a shell: "~/data" is a folder named "~".
+        return f"; data_root starts with '~', which is not expanded: did you mean {home}?"
     parent = enclosing_root(root, layout_folders)
     if parent is not None:
         return f"; did you mean data_root {parent} (data_root is its {root.name}/ folder)?"

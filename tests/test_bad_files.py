@@ -2388,3 +2388,17 @@ def test_map_elements_deleted_in_josm_are_not_read(copy_root, backend):
         assert got.types == expected.types and len(got.centerlines) == len(expected.centerlines) == 1
         for a, b in zip(got.polylines, expected.polylines):
             np.testing.assert_array_equal(a, b)
+
+
+def test_a_data_root_of_an_unexpanded_tilde_says_so(tmp_path, monkeypatch):
+    """``data_root: ~/datasets/ind`` in a config file (no shell expands it) was "not found" with no word of why."""
+    from datamodules.ind_datamodule import InDDataModule
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    (tmp_path / "datasets" / "ind" / "data").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)  # where no folder named "~" is
+    with pytest.raises(DataError) as info:
+        InDDataModule("~/datasets/ind", cache_dir=str(tmp_path / "cache")).check_split_exists("train")
+    assert info.value.problem.endswith(
+        f"; data_root starts with '~', which is not expanded: did you mean {tmp_path / 'datasets' / 'ind'}?"
+    )
