@@ -1,7 +1,7 @@
 """The hint for a ``data_root`` one folder above the dataset: ``DIR`` where the download unzipped to
 ``DIR/inD-dataset-v1.0/data/...``, ``DIR/INTERACTION-Dataset-DR-v1_1/recorded_trackfiles/...`` or
-``DIR/av2/train/...``; or one folder inside it (``DIR/data``, ``DIR/train``). The "nothing found" errors were right
-but did not say where the dataset was."""
+``DIR/av2/train/...``; or one folder inside it (``DIR/data``, ``DIR/train``); or ``~/...`` from a config file, which
+no shell expanded. The "nothing found" errors were right but did not say where the dataset was."""
 
 from __future__ import annotations
 
