@@ -2155,3 +2155,250 @@ def test_recording_without_its_tracks_meta_is_skipped_alone(copy_root, tmp_path)
     assert files_ and all(f.name.startswith("round-00-") for f in files_) and lenient.num_skipped == {"train": 1}
     report = json.loads(lenient.cache.skipped_report("train").read_text())
     assert report["skipped"] == [{"source_id": "01-train", "path": str(missing), "problem": info.value.problem}]
+
+
+def _shift_tracks(csv: Path, dx: float, dy: float) -> tuple[float, float, float, float]:
+    """Move a track file's positions by (dx, dy), as real INTERACTION files lie about (1000, 1000); its new box."""
+    import pandas as pd
+
+    table = pd.read_csv(csv)
+    table["x"] += dx
+    table["y"] += dy
+    table.to_csv(csv, index=False)
+    return table.x.min(), table.x.max(), table.y.min(), table.y.max()
+
+
+@pytest.mark.parametrize("layout", ["recordings", "cases"])
+def test_interaction_map_far_from_every_track_names_the_map_and_the_gap(tmp_path, layout):
+    """A map a kilometre from every track (another scenario's, or nodes not WGS84 about (0, 0)) was read without a
+    word, and every scene had no map line. levelX refused this already."""
+    from datamodules.cache import Source
+    from datamodules.ind_extractor import IndSettings
+    from datamodules.interaction_extractor import InteractionSettings, extract
+
+    if layout == "recordings":
+        root = files.write_interaction_recording(tmp_path / "i", duration_s=20.0)
+        folder = root / "recorded_trackfiles" / files.SCENARIO
+        csvs = [folder / "vehicle_tracks_000.csv", folder / "pedestrian_tracks_000.csv"]
+        named = "vehicle_tracks_000.csv and pedestrian_tracks_000.csv"
+    else:
+        root = files.write_interaction_cases(tmp_path / "i", num_cases=2)
+        csvs = [root / "train" / f"{files.SCENARIO}_train.csv"]
+        named = csvs[0].name
+    boxes = np.array([_shift_tracks(csv, 1000.0, 1000.0) for csv in csvs])
+    osm = root / "maps" / f"{files.SCENARIO}.osm"
+    settings = InteractionSettings(layout=layout, maps_dir=str(root / "maps"), map_backend="xml",
+                                   segmenter=IndSettings(maps_dir="", dataset="interaction"))  # fmt: skip
+    with pytest.raises(DataError) as info:
+        extract(Source("s-train", str(csvs[0]), "train"), settings)
+    # The map stays where it was drawn (files.ROAD: its top right corner at (450, 50)); the tracks moved up and right.
+    gap = np.hypot(boxes[:, 0].min() - files.ROAD["x1"], boxes[:, 2].min() - files.ROAD["y_left"])
+    assert info.value.path == str(osm)
+    assert info.value.problem == (
+        f"lies {gap:.0f} m from every position in {named}: it is not the map of scenario "
+        f"{files.SCENARIO}, or its nodes' lat/lon are not UTM zone 31N positions about (lat 0, lon 0) as "
+        f"INTERACTION's are"
+    )
+
+
+@pytest.mark.parametrize("name", ["00_tracks.csv", "00_tracksMeta.csv"])
+def test_whole_number_float_ids_read_as_their_integers(copy_root, name):
+    """``trackId`` and frames written as ``0.0`` (pandas writes an integer column that held a NaN so) were refused
+    as "unreadable value '0.0' in column 'trackId' (expected int64)"; they are the same integers."""
+    import pandas as pd
+
+    path = _data(copy_root, name)
+    reader = read_tracks if name == "00_tracks.csv" else read_tracks_meta
+    expected = reader(path, ROUND)
+    table = pd.read_csv(path)
+    integer_columns = [c for c in table.columns if table[c].dtype.kind == "i" and c != "recordingId"]
+    assert "trackId" in integer_columns
+    table[integer_columns] = table[integer_columns].astype(float)
+    table.to_csv(path, index=False)
+    assert "0.0," in path.read_text().splitlines()[1]
+    got = reader(path, ROUND)
+    for field in ("track_id", "frame", "initial_frame", "final_frame"):
+        if hasattr(expected, field):
+            assert getattr(got, field).dtype == np.int64
+            np.testing.assert_array_equal(getattr(got, field), getattr(expected, field))
+
+
+@pytest.mark.parametrize("name", ["00_tracks.csv", "00_tracksMeta.csv"])
+def test_fractional_track_id_names_the_row_and_column(copy_root, name):
+    import pandas as pd
+
+    path = _data(copy_root, name)
+    reader = read_tracks if name == "00_tracks.csv" else read_tracks_meta
+    table = pd.read_csv(path)
+    table["trackId"] = table["trackId"].astype(float)
+    table.loc[3, "trackId"] = 0.5
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        reader(path, ROUND)
+    assert info.value.path == str(path)
+    assert info.value.problem == "row 4 (line 5): trackId must be a whole number, got 0.5"
+
+
+def test_interaction_whole_number_float_timestamps_read_as_their_integers(tmp_path):
+    """timestamp_ms and frame_id written as ``100.0`` were refused as "(expected int64)"."""
+    import pandas as pd
+
+    from datamodules.interaction_reader import read_interaction_csv
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=10.0)
+    path = root / "recorded_trackfiles" / files.SCENARIO / "vehicle_tracks_000.csv"
+    expected = read_interaction_csv(path)
+    table = pd.read_csv(path)
+    table[["frame_id", "timestamp_ms"]] = table[["frame_id", "timestamp_ms"]].astype(float)
+    table.to_csv(path, index=False)
+    got = read_interaction_csv(path)
+    np.testing.assert_array_equal(got.step, expected.step)
+    assert got.step_ms == expected.step_ms == 100
+    table.loc[5, "timestamp_ms"] = 600.5
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path)
+    assert info.value.problem == "row 6 (line 7): timestamp_ms must be a whole number, got 600.5"
+
+
+_NESTED_LAYOUTS = {
+    # DataModule, the folder a download unzips to, the layout's folder in it, what is called with the root
+    "ind": ("datamodules.ind_datamodule.InDDataModule", "inD-dataset-v1.0", "data", {}),
+    "interaction_auto": ("datamodules.interaction_datamodule.InteractionDataModule", "INTERACTION-Dataset-DR-v1_1",
+                         "recorded_trackfiles", {}),
+    "interaction_cases": ("datamodules.interaction_datamodule.InteractionDataModule", "INTERACTION-Dataset-DR-v1_1",
+                          "train", {"layout": "cases"}),
+}  # fmt: skip (AV2's: test_av2_datamodule, which imports av2 at collection)
+
+
+def _no_sources_message(tmp_path: Path, case: str, root: Path) -> str:
+    import importlib
+
+    class_path, _, _, kwargs = _NESTED_LAYOUTS[case]
+    module, name = class_path.rsplit(".", 1)
+    with pytest.raises(DataError) as info:
+        dm = getattr(importlib.import_module(module), name)(str(root), cache_dir=str(tmp_path / "cache"), **kwargs)
+        dm.check_split_exists("train")
+    return info.value.problem
+
+
+@pytest.mark.parametrize("case", sorted(_NESTED_LAYOUTS))
+def test_a_data_root_one_folder_above_the_dataset_names_the_nested_root(tmp_path, case):
+    """data_root DIR for DIR/inD-dataset-v1.0/data/... (a common unzip shape): the error was right, but did not say
+    where the dataset was."""
+    _, unzipped, layout_folder, _ = _NESTED_LAYOUTS[case]
+    root = tmp_path / "DIR"
+    (root / unzipped / layout_folder).mkdir(parents=True)
+    (root / "notes").mkdir()  # a folder of something else is no candidate
+    problem = _no_sources_message(tmp_path, case, root)
+    assert problem.endswith(f"; did you mean data_root {root / unzipped} (it holds {layout_folder}/)?")
+    # Two candidates: which is meant is not known, so the error says nothing more than before.
+    (root / "copy" / layout_folder).mkdir(parents=True)
+    assert "did you mean" not in _no_sources_message(tmp_path, case, root)
+    # One folder too deep: data_root is the layout's folder itself.
+    inside = root / unzipped / layout_folder
+    assert _no_sources_message(tmp_path, case, inside).endswith(
+        f"; did you mean data_root {root / unzipped} (data_root is its {layout_folder}/ folder)?"
+    )
+
+
+def test_interaction_hidden_scenario_folder_is_no_recording(tmp_path):
+    """The official scripts' repository, whose folders the data is copied into, holds
+    ``recorded_trackfiles/.TestScenarioForScripts/vehicle_tracks_000.csv`` (a toy road, with its map
+    ``maps/.TestScenarioForScripts.osm``): pathlib's glob matched it, so it was read as a recording and trained on."""
+    from datamodules.interaction_reader import recording_files
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=5.0)
+    real = root / "recorded_trackfiles" / files.SCENARIO
+    toy = root / "recorded_trackfiles" / ".TestScenarioForScripts"
+    shutil.copytree(real, toy)
+    shutil.copy(root / "maps" / f"{files.SCENARIO}.osm", root / "maps" / ".TestScenarioForScripts.osm")
+    assert recording_files(root) == [
+        (f"{files.SCENARIO}_000", real / "vehicle_tracks_000.csv", real / "pedestrian_tracks_000.csv")
+    ]
+    (toy / "vehicle_tracks_000.csv").unlink()  # a pedestrian file alone in it is no recording either
+    assert [name for name, _, _ in recording_files(root)] == [f"{files.SCENARIO}_000"]
+
+
+@pytest.mark.parametrize(("separator", "name"), [(";", "';'"), ("\t", "tab")])
+def test_a_file_of_another_separator_says_so(copy_root, separator, name):
+    """A tracks file saved by a spreadsheet in German locale (';'-separated) was "missing column(s)" listing every
+    column, with the whole header as one found name, and no word of why."""
+    path = _data(copy_root, "00_tracks.csv")
+    path.write_text(path.read_text().replace(",", separator))
+    with pytest.raises(DataError) as info:
+        read_tracks(path, ROUND)
+    assert info.value.problem.startswith("header (line 1) is missing column(s) ['trackId', ")
+    assert info.value.problem.endswith(
+        f" (one field: the file is {name}-separated, as a spreadsheet may save it; the readers need ',')"
+    )
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+def test_lanelet_bound_of_nodes_at_one_point_is_refused(copy_root, backend):
+    """A left way whose 11 nodes share one lat/lon (rounded to few decimals, or all 0 beside local_x/local_y tags)
+    was read as a lanelet fanning out from that point, as a bound of one node was."""
+    import re as regex
+
+    from pyproj import Transformer
+
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        skip_or_fail_in_ci("lanelet2 is not installed (or its binary wheel does not load)")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    text = path.read_text()
+    first = regex.search(r'<node id="1" [^>]*lat="([^"]+)" lon="([^"]+)"', text)
+    lat, lon = first.group(1), first.group(2)
+    for node in range(2, 12):  # way 1001, the left bound, is nodes 1..11
+        text = regex.sub(rf'(<node id="{node}" [^>]*)lat="[^"]+" lon="[^"]+"', rf'\1lat="{lat}" lon="{lon}"', text)
+    path.write_text(text)
+    with pytest.raises(DataError) as info:
+        load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    # The point, in the recording's frame, computed with pyproj (the map was written at x0 = -50, y_left = 50).
+    e, n = Transformer.from_crs("EPSG:4326", "EPSG:32632", always_xy=True).transform(float(lon), float(lat))
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"lanelet relation 2001: its left way 1001's 11 nodes all lie at one point ({e - files.X_UTM_ORIGIN:.2f}, "
+        f"{n - files.Y_UTM_ORIGIN:.2f}) m; a lanelet's bound is a line"
+    )
+
+
+@pytest.mark.parametrize("backend", ["xml", "lanelet2"])
+def test_map_elements_deleted_in_josm_are_not_read(copy_root, backend):
+    """A map edited in JOSM keeps what was deleted, marked action="delete", as lanelet2's parser skips: the XML back
+    end read a deleted lanelet as a road of the map, and both back ends refused the map for a deleted node without a
+    numeric lat (lanelet2 itself reads it)."""
+    from datamodules.ind_map import lanelet2_available, load_lanelet_map
+
+    if backend == "lanelet2" and not lanelet2_available():
+        skip_or_fail_in_ci("lanelet2 is not installed (or its binary wheel does not load)")
+    path = copy_root / files.LEVELX_SITES["round"][2]
+    expected = load_lanelet_map(path, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+    deleted_node = '  <node id="5001" action="delete" visible="true" version="1" lat="nan" lon="0.0"/>\n'
+    deleted_lanelet = (
+        '  <relation id="2002" action="delete" visible="true" version="1">\n'
+        '    <member type="way" ref="1002" role="left"/>\n    <member type="way" ref="1001" role="right"/>\n'
+        '    <tag k="type" v="lanelet"/>\n    <tag k="subtype" v="road"/>\n  </relation>\n'
+    )
+    for name, deleted in (("lanelet", deleted_lanelet), ("both", deleted_node + deleted_lanelet)):
+        edited = copy_root / f"edited_{name}.osm"
+        edited.write_text(path.read_text().replace("</osm>", deleted + "</osm>"))
+        got = load_lanelet_map(edited, files.X_UTM_ORIGIN, files.Y_UTM_ORIGIN, backend)
+        assert got.types == expected.types and len(got.centerlines) == len(expected.centerlines) == 1
+        for a, b in zip(got.polylines, expected.polylines):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_a_data_root_of_an_unexpanded_tilde_says_so(tmp_path, monkeypatch):
+    """``data_root: ~/datasets/ind`` in a config file (no shell expands it) was "not found" with no word of why."""
+    from datamodules.ind_datamodule import InDDataModule
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    (tmp_path / "datasets" / "ind" / "data").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)  # where no folder named "~" is
+    with pytest.raises(DataError) as info:
+        InDDataModule("~/datasets/ind", cache_dir=str(tmp_path / "cache")).check_split_exists("train")
+    assert info.value.problem.endswith(
+        f"; data_root starts with '~', which is not expanded: did you mean {tmp_path / 'datasets' / 'ind'}?"
+    )
