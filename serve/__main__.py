@@ -57,7 +57,7 @@ def main(argv: list[str] | None = None) -> None:
                         help="requests per encoder/dream batch (1 turns batching off)")
     parser.add_argument("--max-batch-wait-ms", type=float, default=defaults.max_batch_wait_ms,
                         help="how long the worker waits for more requests to join a batch")
-    parser.add_argument("--max-queue", type=int, default=defaults.max_queue, help="requests that may wait; more get 503")
+    parser.add_argument("--max-queue", type=int, default=defaults.max_queue, help="requests in flight (featurizing, queued or being run); more get 503")
     parser.add_argument("--queue-timeout-ms", type=float, default=defaults.queue_timeout_ms,
                         help="a request still waiting after this gets 503")
     parser.add_argument("--max-uploads", type=int, default=defaults.max_uploads,

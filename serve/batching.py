@@ -4,8 +4,9 @@ Requests that arrive together are padded into one encoder batch (:func:`datamodu
 make the padding exact) and one dream batch, and split back per request. The worker is the only thread that runs
 the graphs, so a small machine never runs many onnxruntime calls at once. A request is admitted once its body has
 arrived (the server bounds the bodies on their way in apart, see ``serve.app.read_body``): at most ``max_queue``
-admitted requests wait (featurizing or queued) for the worker, so every stage before the worker is bounded, not only
-the queue. One that cannot be admitted, or that waited past its ``queue_timeout_ms`` before work began (counted from
+admitted requests are in flight (featurizing, queued, or in the batch the worker runs) until each is answered, as Ray
+Serve's ``max_ongoing_requests`` counts them, so every stage is bounded, not only the queue, and the requests in the
+batch being run count against the bound too (they are part of the wait of the next one). One that cannot be admitted, or that waited past its ``queue_timeout_ms`` before work began (counted from
 its body's arrival: waiting for featurizing and then for the worker; the featurizing itself does not count), is
 rejected with
 :class:`serve.admission.Rejected` (a 503). An admitted request is always finished: closing stops admission and lets
@@ -49,7 +50,7 @@ class ForecastJob:
     enqueued: float = 0.0  # from here (its body was read and featurized before it was queued)
     deadline: float = float("inf")
     future: Future = field(default_factory=Future)
-    ticket: Pass | None = None  # its place among the max_queue admitted: released when the worker takes it or it ends
+    ticket: Pass | None = None  # its place among the max_queue in flight: released once it is answered or it ends
 
 
 @dataclass
@@ -78,6 +79,7 @@ class Batcher:
         self._queue: queue.Queue[ForecastJob] = queue.Queue()  # bounded by admission
         self._lock = threading.Lock()
         self._admitted = 0
+        self._running = 0  # of the admitted, those in the batch the worker runs now
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._on_batch = on_batch or (lambda size, stages: None)
@@ -88,7 +90,12 @@ class Batcher:
     # --- admission -------------------------------------------------------------------------------------------------
     @property
     def queue_depth(self) -> int:
-        """Admitted requests the worker has not taken yet."""
+        """Admitted requests the worker has not taken yet (featurizing or queued)."""
+        return self._admitted - self._running
+
+    @property
+    def in_flight(self) -> int:
+        """Admitted requests not answered yet: what ``max_queue`` bounds."""
         return self._admitted
 
     def _reject(self, reason: Reason, message: str) -> Rejected:
@@ -105,7 +112,9 @@ class Batcher:
             if self._closing.is_set():
                 reason, message = Reason.SHUTTING_DOWN, "the server is shutting down"
             elif self._admitted >= self.settings.max_queue:
-                reason, message = Reason.QUEUE_FULL, f"the queue is full ({self.settings.max_queue} requests wait)"
+                reason = Reason.QUEUE_FULL
+                message = (f"the queue is full ({self.settings.max_queue} requests in flight: featurizing, queued or "
+                           "being run)")
             elif self._admitted * self._request_seconds * 1e3 > self.settings.queue_timeout_ms:
                 # It would time out in the queue: say so now, before it is featurized, rather than after.
                 reason = Reason.QUEUE_TIMEOUT
@@ -192,18 +201,23 @@ class Batcher:
         now = time.monotonic()
         live = []
         for job in jobs:
-            job.ticket.release()
             if now > job.deadline:
+                job.ticket.release()
                 job.future.set_exception(self._reject(Reason.QUEUE_TIMEOUT, self._timeout_message(now - job.arrived)))
             elif job.future.set_running_or_notify_cancel():
                 live.append(job)
+            else:  # cancelled while it waited
+                job.ticket.release()
         return live
 
     def _serve(self, jobs: list[ForecastJob]) -> None:
         started = time.monotonic()
+        with self._lock:
+            self._running = len(jobs)
         try:
             results, stages = forecast_batch(self.runtime, jobs)
         except Exception as error:  # onnxruntime's own errors: every waiting request gets the error, none hangs
+            self._answered(jobs)
             for job in jobs:
                 job.future.set_exception(error)
             return
@@ -211,10 +225,19 @@ class Batcher:
         self._batch_seconds = 0.8 * self._batch_seconds + 0.2 * elapsed
         per_request = elapsed / len(jobs)
         self._request_seconds = per_request if not self._request_seconds else 0.8 * self._request_seconds + 0.2 * per_request
+        self._answered(jobs)
         for job, result in zip(jobs, results):
             result.timing_ms["queue"] = round((started - job.enqueued) * 1e3, 3)
             job.future.set_result(result)
         self._on_batch(len(jobs), {**stages, "queue": [started - job.enqueued for job in jobs]})
+
+    def _answered(self, jobs: list[ForecastJob]) -> None:
+        """``jobs``' places given back, before their answers are set: a caller answered may send its next request
+        at once, and finds its place free."""
+        with self._lock:
+            self._running = 0
+        for job in jobs:
+            job.ticket.release()
 
 
 def forecast_batch(runtime: Runtime, jobs: list[ForecastJob]) -> tuple[list[JobResult], dict]:

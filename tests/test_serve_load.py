@@ -112,17 +112,23 @@ class SlowRuntime:
 
 
 def test_admission_rejects_past_the_queue_and_its_timeout(runtime):
+    """``max_queue`` bounds the requests in flight, the one the worker runs included (as Ray Serve's
+    ``max_ongoing_requests``): with 3, one running and two waiting fill it. Once, the running one's place was given
+    back when the worker took it, so a 64-client load kept the bound's requests waiting besides the batch being run."""
     slow = SlowRuntime(runtime)
     reasons = []
-    batcher = Batcher(slow, BatchSettings(max_batch_size=1, max_batch_wait_ms=0, max_queue=2, queue_timeout_ms=200),
+    batcher = Batcher(slow, BatchSettings(max_batch_size=1, max_batch_wait_ms=0, max_queue=3, queue_timeout_ms=200),
                       on_reject=reasons.append)
     batcher.start()
     busy = batcher.submit(mixed_jobs()[0])  # the worker takes it and blocks in encode
     time.sleep(0.2)
+    assert (batcher.in_flight, batcher.queue_depth) == (1, 0)  # running: in flight, not queued
     waiting = [batcher.submit(job) for job in mixed_jobs()[:2]]
+    assert (batcher.in_flight, batcher.queue_depth) == (3, 2)
     with pytest.raises(Rejected) as full:
         batcher.submit(mixed_jobs()[2])
     assert full.value.reason is Reason.QUEUE_FULL and full.value.retry_after_s > 0
+    assert "3 requests in flight" in full.value.message
     time.sleep(0.3)  # the waiting ones pass their 200 ms before work begins
     slow.release.set()
     assert busy.result(30).trajectories.shape == (3, 5, 60, 2)  # admitted and begun: finished
@@ -130,6 +136,7 @@ def test_admission_rejects_past_the_queue_and_its_timeout(runtime):
         with pytest.raises(Rejected) as late:
             future.result(30)
         assert late.value.reason is Reason.QUEUE_TIMEOUT and "before work began" in late.value.message
+    assert (batcher.in_flight, batcher.queue_depth) == (0, 0)  # every place given back, answered or refused
     assert batcher.close(10)
     with pytest.raises(Rejected) as closed:
         batcher.submit(mixed_jobs()[0])
