@@ -38,6 +38,7 @@ import numpy as np
 from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, OutOfBounds, first_out_of_bounds
 from datamodules.cache import Source
 from datamodules.errors import DataError
+from datamodules.json_text import without_bom
 from datamodules.scene import SceneArrays, make_scene
 from datamodules.vocabulary import AgentType, PolylineType, agent_type_names
 
@@ -581,7 +582,9 @@ def load_static_map(map_path: str | Path, fast: bool = True):
         data = path.read_bytes()
     except OSError as error:
         raise DataError(path, f"cannot read the map JSON: {error.strerror or error}") from error
-    vector_data = _parse_map_json(path, data, fast)
+    # A leading byte-order mark is ignored (RFC 8259 8.1), as av2's from_json (json.load of bytes) and the server's
+    # upload ignore it: the fast parser and json.loads of decoded text refused it.
+    vector_data = _parse_map_json(path, without_bom(data), fast)
     found = map_json_problem(vector_data)
     if found is not None:
         raise MapContentError(path, *found)

@@ -35,6 +35,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
+from datamodules.json_text import without_bom
 from serve.admission import ByteBudget, Gate, Reason, Rejected
 from serve.auth import ApiKeyMiddleware, load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob
@@ -57,7 +58,6 @@ from serve.featurize_pool import (
     check_scene_options,
     check_unique_keys,
     repeated_key_error,
-    without_bom,
 )
 from serve.lifecycle import Lifecycle
 from serve.metrics import Metrics
@@ -672,10 +672,10 @@ def _scene_from_av2_upload(parquet_bytes: bytes, map_bytes: bytes, inputs: Input
         folder.mkdir()
         staging.rename(folder / f"scenario_{scenario_id}.parquet")
         # A model trained without maps (use_map false) had scenes without polylines: the extractor gets no map. One
-        # of another map rule than AV2's gets the map as POST /v1/forecast featurizes it (_with_request_map). The
-        # map's JSON is read after a byte-order mark too, as a JSON body is (the extractor's parser refuses one).
+        # of another map rule than AV2's gets the map as POST /v1/forecast featurizes it (_with_request_map). A
+        # byte-order mark before the map's JSON is ignored by the extractor, as by a JSON body's parser (without_bom).
         av2_rule = inputs.map_rule == MAP_RULE_AV2_NEARBY
-        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(without_bom(map_bytes) if inputs.use_map and av2_rule
+        (folder / f"log_map_archive_{scenario_id}.json").write_bytes(map_bytes if inputs.use_map and av2_rule
                                                                      else EMPTY_MAP_JSON)
         scene = extract_scenario(
             folder,

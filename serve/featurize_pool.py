@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import BaseModel, ValidationError
 
+from datamodules.json_text import without_bom
 from datamodules.scene import SceneArrays
 from serve.featurize import RequestError, as_request_error, plan_to_scene, request_to_scene
 from serve.runtime import InputSettings
@@ -73,28 +74,6 @@ class Refused:
     loc: tuple = ()
     message: str = ""
     waited_s: float = 0.0
-
-
-#: UTF-8's byte-order mark, which some Windows tools write before JSON text.
-UTF8_BOM = b"\xef\xbb\xbf"
-
-
-def without_bom(raw: bytes | str) -> bytes | str:
-    """JSON text from a request without one leading UTF-8 byte-order mark: RFC 8259 (8.1) lets a parser ignore one,
-    and the server does wherever it reads JSON from a request (a JSON body, the AV2 route's map file and its
-    ``ego_plan`` field); pydantic's and orjson's parsers answered 422 "Invalid JSON" for it, naming no cause.
-
-    Parameters
-    ----------
-    raw : the text as received (bytes), or as decoded (str: the mark is then U+FEFF).
-
-    Returns
-    -------
-    bytes | str
-        ``raw`` without the mark, of the same type; any second mark is kept (and is then invalid JSON).
-    """
-    mark = UTF8_BOM if isinstance(raw, bytes) else UTF8_BOM.decode()
-    return raw[len(mark):] if raw.startswith(mark) else raw
 
 
 def body_errors(error: ValidationError) -> list[dict]:

@@ -29,6 +29,7 @@ from datamodules.av2_extractor import (
 from datamodules.batch import SceneBatch
 from datamodules.cache import Source
 from datamodules.errors import DataError, SettingsError
+from datamodules.json_text import UTF8_BOM, without_bom
 from datamodules.scene import SceneArrays, states_to_dataset_frame, to_dataset_frame
 from datamodules.vocabulary import AgentType, PolylineType
 
@@ -281,6 +282,51 @@ def test_bad_input_raises_data_error(tmp_path: Path, scenario_dir: Path, case: s
         extract_scenario(folder)
     assert str(named) in str(info.value) and info.value.path == str(named)
     assert BAD_CASES[case][1] in str(info.value)
+
+
+def _assert_same_scene(got: SceneArrays, want: SceneArrays) -> None:
+    """Every field of two scenes equal, exactly."""
+    import dataclasses
+
+    for scene_field in dataclasses.fields(want):
+        a, b = getattr(got, scene_field.name), getattr(want, scene_field.name)
+        if isinstance(b, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=scene_field.name)
+        elif isinstance(b, list):
+            assert len(a) == len(b), scene_field.name
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(x, y, err_msg=scene_field.name)
+        else:
+            assert a == b, scene_field.name
+
+
+def test_a_map_json_after_a_byte_order_mark_reads_as_without(tmp_path: Path, scenario_dir: Path, scene: SceneArrays):
+    """A map saved by a Windows tool that writes a UTF-8 byte-order mark was refused ("cannot read the map JSON
+    ...: unexpected character"), though av2's own from_json and the server's upload ignore the mark (RFC 8259
+    8.1): the folder is now read to the scene of the map without it."""
+    folder = write_scenario_copy(scenario_dir, tmp_path / "val")
+    _, map_path = scenario_files(folder)
+    map_path.write_bytes(UTF8_BOM + map_path.read_bytes())
+    _assert_same_scene(extract_scenario(folder), scene)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_byte_order_mark_is_ignored_by_both_map_parsers(tmp_path: Path, fast: bool):
+    """Either parser (orjson, or av2's from_json after json's checks) reads a map after a mark as without it; a
+    second mark is no JSON, as the server has it (serve's without_bom is this one)."""
+    import serve.featurize_pool
+
+    assert serve.featurize_pool.without_bom is without_bom
+    path = _map_json(tmp_path / "log_map_archive_s.json")
+    want = load_static_map(path, fast=fast)
+    path.write_bytes(UTF8_BOM + path.read_bytes())
+    got = load_static_map(path, fast=fast)
+    assert got.vector_lane_segments.keys() == want.vector_lane_segments.keys() == {7}
+    np.testing.assert_array_equal(got.vector_lane_segments[7].left_lane_boundary.xyz,
+                                  want.vector_lane_segments[7].left_lane_boundary.xyz)
+    path.write_bytes(UTF8_BOM + path.read_bytes())
+    with pytest.raises(DataError, match="cannot read the map JSON"):
+        load_static_map(path, fast=fast)
 
 
 def test_parquet_whose_footer_is_zeroed_is_one_line(tmp_path: Path, scenario_dir: Path):

@@ -252,6 +252,19 @@ def test_an_unreadable_generator_marker_is_a_clear_error(tmp_path: Path, capsys)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["generator.json"]
 
 
+def test_a_generator_marker_after_a_byte_order_mark_is_read(tmp_path: Path):
+    """A generator.json saved again by an editor that writes a UTF-8 byte-order mark (Notepad) was "unreadable
+    generator settings (Unexpected UTF-8 BOM ...)"; it is read as without the mark (RFC 8259 8.1), as a map is."""
+    from datamodules.generate.provenance import GENERATOR_FILE, claim_folder
+    from datamodules.json_text import UTF8_BOM
+
+    settings = {"generator": "av2", "num_scenarios": 2, "seed": 0}
+    assert claim_folder(tmp_path, settings)
+    marker = tmp_path / GENERATOR_FILE
+    marker.write_bytes(UTF8_BOM + marker.read_bytes())
+    assert claim_folder(tmp_path, settings) is False  # the same settings: the folder is this dataset's
+
+
 @pytest.mark.parametrize("case", ["no scenarios", "negative scenarios", "out is a file", "out under a file"])
 def test_bad_generate_av2_arguments_are_usage_errors_naming_the_argument(case, tmp_path: Path, capsys):
     """`--num-scenarios -3` was a numpy ValueError traceback and `--num-scenarios 0` wrote an empty dataset

@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 from datamodules.errors import DataError
+from datamodules.json_text import without_bom
 from datamodules.scene import write_atomic
 
 #: The marker file in a generated folder's root.
@@ -68,7 +69,7 @@ def claim_folder(out: str | Path, settings: dict) -> bool:
     path = out / GENERATOR_FILE
     if path.is_file():
         try:
-            recorded = json.loads(path.read_text())
+            recorded = json.loads(without_bom(path.read_bytes()))  # bytes: JSON is UTF-8 whatever the locale
         except (OSError, UnicodeDecodeError, ValueError) as error:
             raise DataError(path, f"unreadable generator settings ({error}): it says what generated {out}; "
                                   f"generate into another folder, or delete {out} to generate it anew") from None
