@@ -131,7 +131,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     ------
     DataError
         Missing or unreadable (truncated, corrupt) file, missing columns, no rows, more than ``max_rows`` rows or
-        ``max_tracks`` tracks, strings longer than ``MAX_STRING_CHARS``, non-finite states, steps outside
+        ``max_tracks`` tracks, strings longer than ``MAX_STRING_CHARS`` or holding a NUL, non-finite states, steps outside
         ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
     """
     import pyarrow as pa
@@ -166,8 +166,9 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
             row = int(np.argmax(column.is_null().to_numpy(zero_copy_only=False)))
             raise DataError(path, f"row {row}: null {name} ({column.null_count} null value(s) in that column)")
     strings = [name for name in STRING_COLUMNS if _is_string_like(table.schema.field(name).type)]
-    for name in strings:  # checked on the dictionaries, then decoded: at most MAX_STRING_CHARS a row
+    for name in strings:  # checked on the dictionaries, then decoded: at most MAX_STRING_CHARS a row, no NUL
         _check_string_lengths(path, name, table.column(name))
+        _check_no_nul(path, name, table.column(name))
         column = table.column(name)
         table = table.set_column(table.column_names.index(name), name, column.cast(column.type.value_type))
     timestep_type = table.schema.field("timestep").type
@@ -191,7 +192,6 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
         category_values = table.column("object_category").to_numpy()
     except (pa.ArrowException, TypeError, ValueError) as error:
         raise DataError(path, f"unexpected column types: {error}") from error
-    _check_track_ids(path, ids.dictionary.to_pylist(), track_index)
     fractional = timestep != timestep_values
     if fractional.any():
         row = int(np.argmax(fractional))
@@ -274,16 +274,6 @@ def _check_object_types(path: Path, column, type_names: np.ndarray, row_track_id
             raise DataError(path, f"row {row} (track {str(row_track_ids[row])!r}): object_type: {error}") from None
 
 
-def _check_track_ids(path: Path, names: list, track_index: np.ndarray) -> None:
-    """A DataError naming the first row whose ``track_id`` holds a NUL character. The ids are kept in a numpy string
-    array, which drops trailing NULs: a track "AV\\x00" was read as a second ego "AV", silently."""
-    held = [i for i, name in enumerate(names) if "\x00" in str(name)]
-    if held:
-        row = int(np.flatnonzero(np.isin(track_index, held))[0])
-        raise DataError(path, f"row {row}: track_id {names[int(track_index[row])]!r} holds a NUL character "
-                              f"(\\u0000), which a track id cannot hold")
-
-
 def _check_categories(path: Path, values: np.ndarray) -> None:
     """A DataError naming the first row whose ``object_category`` is not a TrackCategory value (0-3). A category of
     7 was read as unscored and 2.5 as scored, silently; text ("SCORED") crashed the per-track lookup."""
@@ -357,24 +347,53 @@ def _pages_uncompressed_size(path: Path, metadata) -> int:
     return size
 
 
-def _check_string_lengths(path: Path, name: str, column) -> None:
-    """Refuse a value of the dictionary-encoded ``column`` longer than ``MAX_STRING_CHARS``, naming its first row.
-    Only the dictionaries are measured, so a long value repeated on every row costs its length once."""
-    import pyarrow.compute as pc
-
+def _first_flagged_row(column, flags_of) -> tuple[int, object] | None:
+    """The first row of the dictionary-encoded ``column`` (no nulls) whose value ``flags_of`` flags, and that value
+    (the dictionary's scalar), or None. ``flags_of(dictionary)`` is a (K,) bool array over a chunk's dictionary:
+    only the dictionaries are looked at, so a value repeated on every row costs its length once."""
     offset = 0
     for chunk in column.chunks:
-        values = chunk.dictionary
-        measure = pc.utf8_length if _is_text(values.type) else pc.binary_length
-        lengths = measure(values).to_numpy(zero_copy_only=False)
-        too_long = np.flatnonzero(lengths > MAX_STRING_CHARS)
-        if len(too_long):
-            rows = np.flatnonzero(np.isin(chunk.indices.to_numpy(zero_copy_only=False), too_long))
+        flagged = np.flatnonzero(flags_of(chunk.dictionary))
+        if len(flagged):
+            rows = np.flatnonzero(np.isin(chunk.indices.to_numpy(zero_copy_only=False), flagged))
             if len(rows):  # a dictionary may hold a value that no row uses
-                length = int(lengths[chunk.indices[int(rows[0])].as_py()])
-                raise DataError(path, f"row {offset + int(rows[0])}: {name} of {length} characters; "
-                                      f"at most {MAX_STRING_CHARS}")
+                row = int(rows[0])
+                return offset + row, chunk.dictionary[chunk.indices[row].as_py()]
         offset += len(chunk)
+    return None
+
+
+def _check_string_lengths(path: Path, name: str, column) -> None:
+    """Refuse a value of the dictionary-encoded ``column`` longer than ``MAX_STRING_CHARS``, naming its first row."""
+    import pyarrow.compute as pc
+
+    def measure(values):
+        length_of = pc.utf8_length if _is_text(values.type) else pc.binary_length
+        return length_of(values).to_numpy(zero_copy_only=False)
+
+    found = _first_flagged_row(column, lambda values: measure(values) > MAX_STRING_CHARS)
+    if found is not None:
+        row, value = found
+        length = len(value.as_py())  # characters of a string, bytes of a binary value: as measured
+        raise DataError(path, f"row {row}: {name} of {length} characters; at most {MAX_STRING_CHARS}")
+
+
+def _check_no_nul(path: Path, name: str, column) -> None:
+    """Refuse a value of the dictionary-encoded string ``column`` (track_id, object_type, scenario_id) that holds a
+    NUL character, naming its first row and the value. The values are kept in numpy string arrays (the scene's and
+    the cache's), which drop trailing NULs: a track "AV\\x00" was read as a second ego "AV", silently, and two ids
+    "7" and "7\\x00" became one."""
+    import pyarrow.compute as pc
+
+    found = _first_flagged_row(
+        column, lambda values: pc.match_substring(values, "\x00").to_numpy(zero_copy_only=False)
+    )
+    if found is not None:
+        row, value = found
+        label = name.replace("_", " ")
+        article = "an" if label[0] in "aeiou" else "a"
+        raise DataError(path, f"row {row}: {name} {value.as_py()!r} holds a NUL character (\\u0000), which "
+                              f"{article} {label} cannot hold")
 
 
 def _is_text(arrow_type) -> bool:

@@ -509,6 +509,33 @@ def test_map_point_past_the_bounds_names_the_element(tmp_path: Path, case: str, 
     assert info.value.problem == problem
 
 
+@pytest.mark.parametrize(("column", "value", "label"), [
+    ("track_id", "AV\x00", "a track id"),  # trailing: dropped by numpy, a second ego "AV"
+    ("track_id", "1\x002", "a track id"),  # embedded
+    ("object_type", "vehicle\x00", "an object type"),
+    ("scenario_id", "s\x00", "a scenario id"),  # the scene's id, and its cache file's name
+])  # fmt: skip
+def test_a_nul_in_a_string_column_names_the_column_and_row(tmp_path: Path, column, value, label):
+    """The reader keeps track_id, object_type and scenario_id in numpy string arrays, which drop trailing NULs: a
+    scenario_id "s\\x00" was read as "s" into the scene, and only "AV\\x00" among the track ids was refused. Every
+    string column is held to one check, naming the column, the first row holding the NUL and its value."""
+    import pyarrow.parquet as pq
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 3)
+    table = pq.read_table(path)
+    values = table[column].to_pylist()
+    row = 0 if column == "scenario_id" else 110 + 7
+    # A track's id from row 117 on, the scenario's id on every row (a second id was refused as such).
+    rows = {"track_id": range(row, 2 * 110), "object_type": [row], "scenario_id": range(len(values))}[column]
+    for r in rows:
+        values[r] = value
+    pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(values)), path)
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row}: {column} {value!r} holds a NUL character (\\u0000), which {label} cannot hold"
+
+
 @pytest.mark.parametrize("value", [7, 2.5, -1, "SCORED"])
 def test_object_category_outside_track_category_names_the_row(tmp_path: Path, value):
     """object_category 7 was read as an unscored track and 2.5 as a scored one, without a word; text crashed with
