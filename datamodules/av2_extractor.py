@@ -103,6 +103,21 @@ def scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:
     )
 
 
+def _named_by_another_id(path: Path) -> str:
+    """What to add to "``path`` not found" where its folder holds a file of the same kind named by another id (a
+    renamed folder, or files copied from another scenario): AV2 names both of a scenario's files by its folder's id,
+    so such a file is not read. Empty where there is none."""
+    prefix = "scenario_" if path.name.startswith("scenario_") else "log_map_archive_"
+    try:
+        others = sorted(p.name for p in path.parent.glob(f"{prefix}*{path.suffix}") if p.is_file())
+    except OSError:
+        return ""
+    if not others:
+        return ""
+    listed = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+    return f"; the folder holds {listed}: AV2 names a scenario's files by its folder's id, {path.parent.name!r}"
+
+
 # --- tracks ------------------------------------------------------------------------------------------------------
 @dataclass
 class Av2Tracks:
@@ -140,7 +155,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
 
     path = Path(parquet_path)
     if not path.is_file():
-        raise DataError(path, "scenario parquet not found")
+        raise DataError(path, f"scenario parquet not found{_named_by_another_id(path)}")
     try:
         parquet = pq.ParquetFile(path)
         names = set(parquet.schema_arrow.names)
@@ -211,8 +226,11 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     if found is not None:
         track = str(track_ids[track_index[found.row]])
         raise DataError(path, f"track {track!r} at timestep {timestep[found.row]}: {found.problem}")
-    if timestep.min() < 0 or timestep.max() >= NUM_STEPS:
-        raise DataError(path, f"timesteps span [{timestep.min()}, {timestep.max()}], outside [0, {NUM_STEPS})")
+    outside = (timestep < 0) | (timestep >= NUM_STEPS)
+    if outside.any():  # the first row, as the other checks name it (the span named neither row nor track)
+        row = int(np.argmax(outside))
+        raise DataError(path, f"row {row} (track {str(track_ids[track_index[row]])!r}): timestep {timestep[row]} is "
+                              f"outside [0, {NUM_STEPS}) (AV2's 11 s at 10 Hz)")
 
     num_tracks = len(track_ids)
     flat = track_index * NUM_STEPS + timestep
@@ -221,7 +239,9 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     if int(valid_flat.sum()) != len(flat):
         counts = np.bincount(flat, minlength=num_tracks * NUM_STEPS)
         dup = int(np.argmax(counts > 1))
-        raise DataError(path, f"duplicate rows for track {str(track_ids[dup // NUM_STEPS])!r} at timestep {dup % NUM_STEPS}")
+        first, second = np.flatnonzero(flat == dup)[:2]
+        raise DataError(path, f"duplicate rows for track {str(track_ids[dup // NUM_STEPS])!r} at timestep "
+                              f"{dup % NUM_STEPS} (rows {first} and {second})")
     states = np.zeros((num_tracks * NUM_STEPS, 5))
     states[flat] = values
 
@@ -596,7 +616,7 @@ def load_static_map(map_path: str | Path, fast: bool = True):
 
     path = Path(map_path)
     if not path.is_file():
-        raise DataError(path, "map JSON (log_map_archive_<id>.json) not found")
+        raise DataError(path, f"map JSON (log_map_archive_<id>.json) not found{_named_by_another_id(path)}")
     try:
         data = path.read_bytes()
     except OSError as error:
@@ -853,7 +873,7 @@ def extract_scenario(
     scenario_dir = Path(scenario_dir)
     parquet_path, map_path = scenario_files(scenario_dir)
     if not map_path.is_file():  # before the parquet read: a cheap check first
-        raise DataError(map_path, "map JSON (log_map_archive_<id>.json) not found")
+        raise DataError(map_path, f"map JSON (log_map_archive_<id>.json) not found{_named_by_another_id(map_path)}")
     if tracks is None:
         tracks = read_tracks(parquet_path)
     if tracks.scenario_id != scenario_dir.name:

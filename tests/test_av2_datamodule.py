@@ -329,6 +329,90 @@ def test_a_byte_order_mark_is_ignored_by_both_map_parsers(tmp_path: Path, fast: 
         load_static_map(path, fast=fast)
 
 
+@pytest.mark.parametrize("kind", ["map", "parquet"])
+def test_a_file_named_by_another_id_than_its_folder_is_named(tmp_path: Path, scenario_dir: Path, kind: str):
+    """A folder renamed, or files copied from another scenario: the file AV2's naming asks for was "not found",
+    without a word of the file of another id beside it."""
+    folder = write_scenario_copy(scenario_dir, tmp_path / "val", "renamed")
+    parquet_path, map_path = scenario_files(folder)
+    wanted = map_path if kind == "map" else parquet_path
+    other = wanted.with_name(wanted.name.replace("renamed", SCENARIO_ID))
+    wanted.rename(other)
+    with pytest.raises(DataError) as info:
+        extract_scenario(folder)
+    said = "map JSON (log_map_archive_<id>.json) not found" if kind == "map" else "scenario parquet not found"
+    assert info.value.path == str(wanted)
+    assert info.value.problem == f"{said}; the folder holds {other.name}: AV2 names a scenario's files by its folder's id, 'renamed'"
+
+
+def _synthetic_tracks(tmp_path: Path, edit) -> Path:
+    """:func:`_scenario_parquet` of 3 tracks ("AV", "1", "2", 110 rows each, in step order), ``edit`` applied."""
+    import pyarrow.parquet as pq
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 3)
+    pq.write_table(edit(pq.read_table(path)), path)
+    return path
+
+
+@pytest.mark.parametrize("step", [110, -1, 1000])
+def test_a_timestep_outside_the_scenario_names_its_row_and_track(tmp_path: Path, step: int):
+    """A step past AV2's 110 was "timesteps span [0, 110], outside [0, 110)", naming no row or track."""
+    def edit(table):
+        steps = table["timestep"].to_numpy().copy()
+        steps[110 + 7] = step
+        return _set_column(table, "timestep", steps)
+
+    path = _synthetic_tracks(tmp_path, edit)
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert (info.value.path, info.value.problem) == (
+        str(path), f"row 117 (track '1'): timestep {step} is outside [0, 110) (AV2's 11 s at 10 Hz)")
+
+
+def test_duplicate_rows_name_both_rows(tmp_path: Path):
+    """Two rows of one track and step: av2's loader keeps both states; the reader refuses them, naming both rows."""
+    path = _synthetic_tracks(tmp_path, lambda table: pa.concat_tables([table, table.slice(110 + 7, 1)]))
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert info.value.problem == "duplicate rows for track '1' at timestep 7 (rows 117 and 330)"
+
+
+def _dangling_lane_ids(folder: Path) -> None:
+    """Every lane segment's successors, predecessors and neighbours made ids that no lane of the map has."""
+    _, map_path = scenario_files(folder)
+    vector_map = json.loads(map_path.read_text())
+    for lane in vector_map["lane_segments"].values():
+        lane.update(successors=[10**12], predecessors=[10**12 + 1], left_neighbor_id=10**12 + 2,
+                    right_neighbor_id=10**12 + 3)
+    map_path.write_text(json.dumps(vector_map))
+
+
+READ_AS_WITHOUT = {
+    # AV2 writes a track's rows in step order; the steps, not the order, place them (av2 keeps them as listed).
+    "rows in reverse order": lambda table: table.take(np.arange(table.num_rows)[::-1].copy()),
+    # ``observed`` says whether a step is in the first 5 s: a row is the step's validity, whatever that column says.
+    "observed all False": lambda table: _set_column(table, "observed", [False] * table.num_rows),
+}
+
+
+@pytest.mark.parametrize("case", [*sorted(READ_AS_WITHOUT), "dangling lane ids"])
+def test_what_av2_reads_as_given_is_read_as_without(tmp_path: Path, scenario_dir: Path, scene: SceneArrays, case):
+    """What AV2's format allows is read to the scene of the clean folder (tracks compared by id): rows out of step
+    order, an ``observed`` column that contradicts the steps, and lane successors, predecessors and neighbours that
+    name no lane of the map (av2's ArgoverseStaticMap keeps such ids as given; the scene reads no lane graph)."""
+    folder = write_scenario_copy(scenario_dir, tmp_path / "val", edit=READ_AS_WITHOUT.get(case))
+    if case == "dangling lane ids":
+        _dangling_lane_ids(folder)
+    got = extract_scenario(folder)
+    order, want_order = np.argsort(got.track_ids), np.argsort(scene.track_ids)
+    assert got.track_ids[got.ego_index] == scene.track_ids[scene.ego_index] == "AV"
+    for name in ("track_ids", "agent_history", "agent_history_mask", "agent_future", "agent_future_mask",
+                 "agent_type", "scored_mask"):
+        np.testing.assert_array_equal(getattr(got, name)[order], getattr(scene, name)[want_order], err_msg=name)
+    for name in ("map_points", "map_point_mask", "map_type", "drivable_points", "origin"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(scene, name), err_msg=name)
+
+
 def test_parquet_whose_footer_is_zeroed_is_one_line(tmp_path: Path, scenario_dir: Path):
     """pyarrow's "Couldn't deserialize thrift: TProtocolException: Invalid data\\n" ended the error with a line
     break (a blank line after ``vrd fit: error: ...``)."""
