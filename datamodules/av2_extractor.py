@@ -38,7 +38,7 @@ import numpy as np
 from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, OutOfBounds, first_out_of_bounds
 from datamodules.cache import Source
 from datamodules.errors import DataError
-from datamodules.json_text import without_bom
+from datamodules.json_text import utf16_or_32, without_bom
 from datamodules.scene import SceneArrays, make_scene
 from datamodules.vocabulary import AgentType, PolylineType, agent_type_names
 
@@ -596,13 +596,27 @@ def _parse_map_json(path: Path, data: bytes, fast: bool):
 
             return orjson.loads(data)
         return json.loads(data.decode("utf-8"))
-    except json.JSONDecodeError as error:
-        hint = ""
-        if data[error.pos : error.pos + 9].lstrip(b"-").startswith((b"NaN", b"Infinity")):
-            hint = " (NaN and Infinity are not JSON numbers)"
-        raise DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}{hint}") from error
-    except UnicodeDecodeError as error:
-        raise DataError(path, f"cannot read the map JSON: not UTF-8 text at byte {error.start}") from error
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise _map_text_error(path, data, error) from error
+
+
+def _map_text_error(path: Path, data: bytes, error: ValueError) -> DataError:
+    """What is wrong with map text that a parser refused: a UTF-16 or UTF-32 file, which av2's ``json.load`` reads
+    but JSON (RFC 8259 8.1) and the server's JSON text do not (it was "truncated or corrupt?" with orjson and "not
+    UTF-8 text at byte 0" with json), bytes that are not UTF-8 (the first named, with either parser), or a syntax
+    error at its position."""
+    encoding = utf16_or_32(data)
+    if encoding is not None:
+        return DataError(path, f"cannot read the map JSON: it is {encoding.upper()} text, and JSON is UTF-8 "
+                               f"(RFC 8259 8.1): save it as UTF-8")
+    try:  # orjson says "str is not valid UTF-8 ... (char 0)" wherever the byte is: json's decode names it
+        data.decode("utf-8")
+    except UnicodeDecodeError as bad:
+        return DataError(path, f"cannot read the map JSON: not UTF-8 text at byte {bad.start}")
+    hint = ""
+    if data[error.pos : error.pos + 9].lstrip(b"-").startswith((b"NaN", b"Infinity")):
+        hint = " (NaN and Infinity are not JSON numbers)"
+    return DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}{hint}")
 
 
 def load_static_map(map_path: str | Path, fast: bool = True):

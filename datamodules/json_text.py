@@ -29,3 +29,18 @@ def without_bom(raw: bytes | str) -> bytes | str:
     """
     mark = UTF8_BOM if isinstance(raw, bytes) else UTF8_BOM.decode()
     return raw[len(mark):] if raw.startswith(mark) else raw
+
+
+def utf16_or_32(raw: bytes) -> str | None:
+    """The UTF-16 or UTF-32 encoding that ``raw`` is JSON text in (``json.detect_encoding``'s name, as av2's
+    ``json.load`` detects it), or None: UTF-8, or no JSON text at all (a zero-filled file is not called UTF-32).
+    Windows PowerShell 5's ``Out-File`` and ``>`` write UTF-16; JSON is UTF-8 (RFC 8259 8.1), so a reader can
+    say so instead of "truncated or corrupt?"."""
+    import json
+
+    encoding = json.detect_encoding(raw[:4])
+    if encoding in ("utf-8", "utf-8-sig"):
+        return None
+    # The first characters in that encoding open an object or an array (64 bytes: whole UTF-16 and UTF-32 units).
+    text = raw[:64].decode(encoding, errors="replace")
+    return encoding if text.lstrip("\ufeff \t\r\n").startswith(("{", "[")) else None

@@ -413,6 +413,36 @@ def test_what_av2_reads_as_given_is_read_as_without(tmp_path: Path, scenario_dir
         np.testing.assert_array_equal(getattr(got, name), getattr(scene, name), err_msg=name)
 
 
+@pytest.mark.parametrize("fast", [True, False])
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-16-le", "utf-32"])
+def test_a_map_json_in_utf16_or_utf32_says_so(tmp_path: Path, encoding: str, fast: bool):
+    """Windows PowerShell 5's Out-File writes UTF-16: the map was "truncated or corrupt?" with one parser and "not
+    UTF-8 text at byte 0" with the other. av2's json.load would read it, but JSON is UTF-8 (RFC 8259 8.1), as the
+    server's JSON text is: one message names the encoding."""
+    path = _map_json(tmp_path / "log_map_archive_s.json")
+    path.write_bytes(path.read_text().encode(encoding))
+    with pytest.raises(DataError) as info:
+        load_static_map(path, fast=fast)
+    assert info.value.problem == (f"cannot read the map JSON: it is {encoding.upper()} text, and JSON is UTF-8 "
+                                  f"(RFC 8259 8.1): save it as UTF-8")
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_map_byte_that_is_not_utf8_is_named_by_either_parser(tmp_path: Path, fast: bool):
+    """orjson said "str is not valid UTF-8: surrogates not allowed: line 1 column 1 (char 0)" wherever the byte was
+    (after "truncated or corrupt?"); json named it."""
+    path = _map_json(tmp_path / "log_map_archive_s.json")
+    data = path.read_bytes()
+    at = data.index(b'"VEHICLE"') + 4
+    path.write_bytes(data[:at] + b"\xe4" + data[at + 1 :])  # 'VEH\xe4CLE': Latin-1, not UTF-8
+    with pytest.raises(DataError) as info:
+        load_static_map(path, fast=fast)
+    assert info.value.problem == f"cannot read the map JSON: not UTF-8 text at byte {at}"
+    path.write_bytes(bytes(1000))  # zero-filled (a preallocated download) is no UTF-32 text
+    with pytest.raises(DataError, match=r"cannot read the map JSON \(truncated or corrupt\?\): "):
+        load_static_map(path, fast=fast)
+
+
 def test_parquet_whose_footer_is_zeroed_is_one_line(tmp_path: Path, scenario_dir: Path):
     """pyarrow's "Couldn't deserialize thrift: TProtocolException: Invalid data\\n" ended the error with a line
     break (a blank line after ``vrd fit: error: ...``)."""
