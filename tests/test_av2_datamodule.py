@@ -252,6 +252,10 @@ BAD_CASES = {
     # A null category read as a garbage integer (no agent scored); a timestep of 3.5 was truncated to 3.
     "null_category": (_null_category, "row 7: null object_category (1 null value(s) in that column)"),
     "fractional_timestep": (_fractional_timestep, "row 3: timestep 3.5 is not a whole number"),
+    # A parquet copied into another scenario's folder (the check had no test).
+    "scenario_id_of_another_folder": (lambda t: _set_column(t, "scenario_id", [SCENARIO_ID] * t.num_rows),
+                                      f"scenario_id {SCENARIO_ID!r} does not match its folder "
+                                      f"'bad-scenario_id_of_another_folder'"),
     "string_timestep": (lambda t: t.set_column(t.column_names.index("timestep"), "timestep",
                                                pc.cast(t.column("timestep"), pa.string())),
                         "column 'timestep' holds string, not integers"),
