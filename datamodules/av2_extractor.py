@@ -38,6 +38,7 @@ import numpy as np
 from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, OutOfBounds, first_out_of_bounds
 from datamodules.cache import Source
 from datamodules.errors import DataError
+from datamodules.json_text import utf16_or_32, without_bom
 from datamodules.scene import SceneArrays, make_scene
 from datamodules.vocabulary import AgentType, PolylineType, agent_type_names
 
@@ -102,6 +103,21 @@ def scenario_files(scenario_dir: str | Path) -> tuple[Path, Path]:
     )
 
 
+def _named_by_another_id(path: Path) -> str:
+    """What to add to "``path`` not found" where its folder holds a file of the same kind named by another id (a
+    renamed folder, or files copied from another scenario): AV2 names both of a scenario's files by its folder's id,
+    so such a file is not read. Empty where there is none."""
+    prefix = "scenario_" if path.name.startswith("scenario_") else "log_map_archive_"
+    try:
+        others = sorted(p.name for p in path.parent.glob(f"{prefix}*{path.suffix}") if p.is_file())
+    except OSError:
+        return ""
+    if not others:
+        return ""
+    listed = ", ".join(others[:3]) + (f" and {len(others) - 3} more" if len(others) > 3 else "")
+    return f"; the folder holds {listed}: AV2 names a scenario's files by its folder's id, {path.parent.name!r}"
+
+
 # --- tracks ------------------------------------------------------------------------------------------------------
 @dataclass
 class Av2Tracks:
@@ -130,7 +146,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     ------
     DataError
         Missing or unreadable (truncated, corrupt) file, missing columns, no rows, more than ``max_rows`` rows or
-        ``max_tracks`` tracks, strings longer than ``MAX_STRING_CHARS``, non-finite states, steps outside
+        ``max_tracks`` tracks, strings longer than ``MAX_STRING_CHARS`` or holding a NUL, non-finite states, steps outside
         ``[0, 110)``, duplicated (track, step) rows, or unknown object types.
     """
     import pyarrow as pa
@@ -139,7 +155,7 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
 
     path = Path(parquet_path)
     if not path.is_file():
-        raise DataError(path, "scenario parquet not found")
+        raise DataError(path, f"scenario parquet not found{_named_by_another_id(path)}")
     try:
         parquet = pq.ParquetFile(path)
         names = set(parquet.schema_arrow.names)
@@ -165,8 +181,9 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
             row = int(np.argmax(column.is_null().to_numpy(zero_copy_only=False)))
             raise DataError(path, f"row {row}: null {name} ({column.null_count} null value(s) in that column)")
     strings = [name for name in STRING_COLUMNS if _is_string_like(table.schema.field(name).type)]
-    for name in strings:  # checked on the dictionaries, then decoded: at most MAX_STRING_CHARS a row
+    for name in strings:  # checked on the dictionaries, then decoded: at most MAX_STRING_CHARS a row, no NUL
         _check_string_lengths(path, name, table.column(name))
+        _check_no_nul(path, name, table.column(name))
         column = table.column(name)
         table = table.set_column(table.column_names.index(name), name, column.cast(column.type.value_type))
     timestep_type = table.schema.field("timestep").type
@@ -190,7 +207,6 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
         category_values = table.column("object_category").to_numpy()
     except (pa.ArrowException, TypeError, ValueError) as error:
         raise DataError(path, f"unexpected column types: {error}") from error
-    _check_track_ids(path, ids.dictionary.to_pylist(), track_index)
     fractional = timestep != timestep_values
     if fractional.any():
         row = int(np.argmax(fractional))
@@ -210,8 +226,11 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     if found is not None:
         track = str(track_ids[track_index[found.row]])
         raise DataError(path, f"track {track!r} at timestep {timestep[found.row]}: {found.problem}")
-    if timestep.min() < 0 or timestep.max() >= NUM_STEPS:
-        raise DataError(path, f"timesteps span [{timestep.min()}, {timestep.max()}], outside [0, {NUM_STEPS})")
+    outside = (timestep < 0) | (timestep >= NUM_STEPS)
+    if outside.any():  # the first row, as the other checks name it (the span named neither row nor track)
+        row = int(np.argmax(outside))
+        raise DataError(path, f"row {row} (track {str(track_ids[track_index[row]])!r}): timestep {timestep[row]} is "
+                              f"outside [0, {NUM_STEPS}) (AV2's 11 s at 10 Hz)")
 
     num_tracks = len(track_ids)
     flat = track_index * NUM_STEPS + timestep
@@ -220,7 +239,9 @@ def read_tracks(parquet_path: str | Path, max_rows: int | None = None, max_track
     if int(valid_flat.sum()) != len(flat):
         counts = np.bincount(flat, minlength=num_tracks * NUM_STEPS)
         dup = int(np.argmax(counts > 1))
-        raise DataError(path, f"duplicate rows for track {str(track_ids[dup // NUM_STEPS])!r} at timestep {dup % NUM_STEPS}")
+        first, second = np.flatnonzero(flat == dup)[:2]
+        raise DataError(path, f"duplicate rows for track {str(track_ids[dup // NUM_STEPS])!r} at timestep "
+                              f"{dup % NUM_STEPS} (rows {first} and {second})")
     states = np.zeros((num_tracks * NUM_STEPS, 5))
     states[flat] = values
 
@@ -271,16 +292,6 @@ def _check_object_types(path: Path, column, type_names: np.ndarray, row_track_id
             AgentType.from_name(type_names[row] if isinstance(type_names[row], str) else str(type_names[row]))
         except ValueError as error:
             raise DataError(path, f"row {row} (track {str(row_track_ids[row])!r}): object_type: {error}") from None
-
-
-def _check_track_ids(path: Path, names: list, track_index: np.ndarray) -> None:
-    """A DataError naming the first row whose ``track_id`` holds a NUL character. The ids are kept in a numpy string
-    array, which drops trailing NULs: a track "AV\\x00" was read as a second ego "AV", silently."""
-    held = [i for i, name in enumerate(names) if "\x00" in str(name)]
-    if held:
-        row = int(np.flatnonzero(np.isin(track_index, held))[0])
-        raise DataError(path, f"row {row}: track_id {names[int(track_index[row])]!r} holds a NUL character "
-                              f"(\\u0000), which a track id cannot hold")
 
 
 def _check_categories(path: Path, values: np.ndarray) -> None:
@@ -356,24 +367,53 @@ def _pages_uncompressed_size(path: Path, metadata) -> int:
     return size
 
 
-def _check_string_lengths(path: Path, name: str, column) -> None:
-    """Refuse a value of the dictionary-encoded ``column`` longer than ``MAX_STRING_CHARS``, naming its first row.
-    Only the dictionaries are measured, so a long value repeated on every row costs its length once."""
-    import pyarrow.compute as pc
-
+def _first_flagged_row(column, flags_of) -> tuple[int, object] | None:
+    """The first row of the dictionary-encoded ``column`` (no nulls) whose value ``flags_of`` flags, and that value
+    (the dictionary's scalar), or None. ``flags_of(dictionary)`` is a (K,) bool array over a chunk's dictionary:
+    only the dictionaries are looked at, so a value repeated on every row costs its length once."""
     offset = 0
     for chunk in column.chunks:
-        values = chunk.dictionary
-        measure = pc.utf8_length if _is_text(values.type) else pc.binary_length
-        lengths = measure(values).to_numpy(zero_copy_only=False)
-        too_long = np.flatnonzero(lengths > MAX_STRING_CHARS)
-        if len(too_long):
-            rows = np.flatnonzero(np.isin(chunk.indices.to_numpy(zero_copy_only=False), too_long))
+        flagged = np.flatnonzero(flags_of(chunk.dictionary))
+        if len(flagged):
+            rows = np.flatnonzero(np.isin(chunk.indices.to_numpy(zero_copy_only=False), flagged))
             if len(rows):  # a dictionary may hold a value that no row uses
-                length = int(lengths[chunk.indices[int(rows[0])].as_py()])
-                raise DataError(path, f"row {offset + int(rows[0])}: {name} of {length} characters; "
-                                      f"at most {MAX_STRING_CHARS}")
+                row = int(rows[0])
+                return offset + row, chunk.dictionary[chunk.indices[row].as_py()]
         offset += len(chunk)
+    return None
+
+
+def _check_string_lengths(path: Path, name: str, column) -> None:
+    """Refuse a value of the dictionary-encoded ``column`` longer than ``MAX_STRING_CHARS``, naming its first row."""
+    import pyarrow.compute as pc
+
+    def measure(values):
+        length_of = pc.utf8_length if _is_text(values.type) else pc.binary_length
+        return length_of(values).to_numpy(zero_copy_only=False)
+
+    found = _first_flagged_row(column, lambda values: measure(values) > MAX_STRING_CHARS)
+    if found is not None:
+        row, value = found
+        length = len(value.as_py())  # characters of a string, bytes of a binary value: as measured
+        raise DataError(path, f"row {row}: {name} of {length} characters; at most {MAX_STRING_CHARS}")
+
+
+def _check_no_nul(path: Path, name: str, column) -> None:
+    """Refuse a value of the dictionary-encoded string ``column`` (track_id, object_type, scenario_id) that holds a
+    NUL character, naming its first row and the value. The values are kept in numpy string arrays (the scene's and
+    the cache's), which drop trailing NULs: a track "AV\\x00" was read as a second ego "AV", silently, and two ids
+    "7" and "7\\x00" became one."""
+    import pyarrow.compute as pc
+
+    found = _first_flagged_row(
+        column, lambda values: pc.match_substring(values, "\x00").to_numpy(zero_copy_only=False)
+    )
+    if found is not None:
+        row, value = found
+        label = name.replace("_", " ")
+        article = "an" if label[0] in "aeiou" else "a"
+        raise DataError(path, f"row {row}: {name} {value.as_py()!r} holds a NUL character (\\u0000), which "
+                              f"{article} {label} cannot hold")
 
 
 def _is_text(arrow_type) -> bool:
@@ -556,13 +596,27 @@ def _parse_map_json(path: Path, data: bytes, fast: bool):
 
             return orjson.loads(data)
         return json.loads(data.decode("utf-8"))
-    except json.JSONDecodeError as error:
-        hint = ""
-        if data[error.pos : error.pos + 9].lstrip(b"-").startswith((b"NaN", b"Infinity")):
-            hint = " (NaN and Infinity are not JSON numbers)"
-        raise DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}{hint}") from error
-    except UnicodeDecodeError as error:
-        raise DataError(path, f"cannot read the map JSON: not UTF-8 text at byte {error.start}") from error
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise _map_text_error(path, data, error) from error
+
+
+def _map_text_error(path: Path, data: bytes, error: ValueError) -> DataError:
+    """What is wrong with map text that a parser refused: a UTF-16 or UTF-32 file, which av2's ``json.load`` reads
+    but JSON (RFC 8259 8.1) and the server's JSON text do not (it was "truncated or corrupt?" with orjson and "not
+    UTF-8 text at byte 0" with json), bytes that are not UTF-8 (the first named, with either parser), or a syntax
+    error at its position."""
+    encoding = utf16_or_32(data)
+    if encoding is not None:
+        return DataError(path, f"cannot read the map JSON: it is {encoding.upper()} text, and JSON is UTF-8 "
+                               f"(RFC 8259 8.1): save it as UTF-8")
+    try:  # orjson says "str is not valid UTF-8 ... (char 0)" wherever the byte is: json's decode names it
+        data.decode("utf-8")
+    except UnicodeDecodeError as bad:
+        return DataError(path, f"cannot read the map JSON: not UTF-8 text at byte {bad.start}")
+    hint = ""
+    if data[error.pos : error.pos + 9].lstrip(b"-").startswith((b"NaN", b"Infinity")):
+        hint = " (NaN and Infinity are not JSON numbers)"
+    return DataError(path, f"cannot read the map JSON (truncated or corrupt?): {error}{hint}")
 
 
 def load_static_map(map_path: str | Path, fast: bool = True):
@@ -576,12 +630,14 @@ def load_static_map(map_path: str | Path, fast: bool = True):
 
     path = Path(map_path)
     if not path.is_file():
-        raise DataError(path, "map JSON (log_map_archive_<id>.json) not found")
+        raise DataError(path, f"map JSON (log_map_archive_<id>.json) not found{_named_by_another_id(path)}")
     try:
         data = path.read_bytes()
     except OSError as error:
         raise DataError(path, f"cannot read the map JSON: {error.strerror or error}") from error
-    vector_data = _parse_map_json(path, data, fast)
+    # A leading byte-order mark is ignored (RFC 8259 8.1), as av2's from_json (json.load of bytes) and the server's
+    # upload ignore it: the fast parser and json.loads of decoded text refused it.
+    vector_data = _parse_map_json(path, without_bom(data), fast)
     found = map_json_problem(vector_data)
     if found is not None:
         raise MapContentError(path, *found)
@@ -831,7 +887,7 @@ def extract_scenario(
     scenario_dir = Path(scenario_dir)
     parquet_path, map_path = scenario_files(scenario_dir)
     if not map_path.is_file():  # before the parquet read: a cheap check first
-        raise DataError(map_path, "map JSON (log_map_archive_<id>.json) not found")
+        raise DataError(map_path, f"map JSON (log_map_archive_<id>.json) not found{_named_by_another_id(map_path)}")
     if tracks is None:
         tracks = read_tracks(parquet_path)
     if tracks.scenario_id != scenario_dir.name:

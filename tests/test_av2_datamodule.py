@@ -29,6 +29,7 @@ from datamodules.av2_extractor import (
 from datamodules.batch import SceneBatch
 from datamodules.cache import Source
 from datamodules.errors import DataError, SettingsError
+from datamodules.json_text import UTF8_BOM, without_bom
 from datamodules.scene import SceneArrays, states_to_dataset_frame, to_dataset_frame
 from datamodules.vocabulary import AgentType, PolylineType
 
@@ -251,6 +252,10 @@ BAD_CASES = {
     # A null category read as a garbage integer (no agent scored); a timestep of 3.5 was truncated to 3.
     "null_category": (_null_category, "row 7: null object_category (1 null value(s) in that column)"),
     "fractional_timestep": (_fractional_timestep, "row 3: timestep 3.5 is not a whole number"),
+    # A parquet copied into another scenario's folder (the check had no test).
+    "scenario_id_of_another_folder": (lambda t: _set_column(t, "scenario_id", [SCENARIO_ID] * t.num_rows),
+                                      f"scenario_id {SCENARIO_ID!r} does not match its folder "
+                                      f"'bad-scenario_id_of_another_folder'"),
     "string_timestep": (lambda t: t.set_column(t.column_names.index("timestep"), "timestep",
                                                pc.cast(t.column("timestep"), pa.string())),
                         "column 'timestep' holds string, not integers"),
@@ -281,6 +286,165 @@ def test_bad_input_raises_data_error(tmp_path: Path, scenario_dir: Path, case: s
         extract_scenario(folder)
     assert str(named) in str(info.value) and info.value.path == str(named)
     assert BAD_CASES[case][1] in str(info.value)
+
+
+def _assert_same_scene(got: SceneArrays, want: SceneArrays) -> None:
+    """Every field of two scenes equal, exactly."""
+    import dataclasses
+
+    for scene_field in dataclasses.fields(want):
+        a, b = getattr(got, scene_field.name), getattr(want, scene_field.name)
+        if isinstance(b, np.ndarray):
+            np.testing.assert_array_equal(a, b, err_msg=scene_field.name)
+        elif isinstance(b, list):
+            assert len(a) == len(b), scene_field.name
+            for x, y in zip(a, b):
+                np.testing.assert_array_equal(x, y, err_msg=scene_field.name)
+        else:
+            assert a == b, scene_field.name
+
+
+def test_a_map_json_after_a_byte_order_mark_reads_as_without(tmp_path: Path, scenario_dir: Path, scene: SceneArrays):
+    """A map saved by a Windows tool that writes a UTF-8 byte-order mark was refused ("cannot read the map JSON
+    ...: unexpected character"), though av2's own from_json and the server's upload ignore the mark (RFC 8259
+    8.1): the folder is now read to the scene of the map without it."""
+    folder = write_scenario_copy(scenario_dir, tmp_path / "val")
+    _, map_path = scenario_files(folder)
+    map_path.write_bytes(UTF8_BOM + map_path.read_bytes())
+    _assert_same_scene(extract_scenario(folder), scene)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_byte_order_mark_is_ignored_by_both_map_parsers(tmp_path: Path, fast: bool):
+    """Either parser (orjson, or av2's from_json after json's checks) reads a map after a mark as without it; a
+    second mark is no JSON, as the server has it (serve's without_bom is this one)."""
+    import serve.featurize_pool
+
+    assert serve.featurize_pool.without_bom is without_bom
+    path = _map_json(tmp_path / "log_map_archive_s.json")
+    want = load_static_map(path, fast=fast)
+    path.write_bytes(UTF8_BOM + path.read_bytes())
+    got = load_static_map(path, fast=fast)
+    assert got.vector_lane_segments.keys() == want.vector_lane_segments.keys() == {7}
+    np.testing.assert_array_equal(got.vector_lane_segments[7].left_lane_boundary.xyz,
+                                  want.vector_lane_segments[7].left_lane_boundary.xyz)
+    path.write_bytes(UTF8_BOM + path.read_bytes())
+    with pytest.raises(DataError, match="cannot read the map JSON"):
+        load_static_map(path, fast=fast)
+
+
+@pytest.mark.parametrize("kind", ["map", "parquet"])
+def test_a_file_named_by_another_id_than_its_folder_is_named(tmp_path: Path, scenario_dir: Path, kind: str):
+    """A folder renamed, or files copied from another scenario: the file AV2's naming asks for was "not found",
+    without a word of the file of another id beside it."""
+    folder = write_scenario_copy(scenario_dir, tmp_path / "val", "renamed")
+    parquet_path, map_path = scenario_files(folder)
+    wanted = map_path if kind == "map" else parquet_path
+    other = wanted.with_name(wanted.name.replace("renamed", SCENARIO_ID))
+    wanted.rename(other)
+    with pytest.raises(DataError) as info:
+        extract_scenario(folder)
+    said = "map JSON (log_map_archive_<id>.json) not found" if kind == "map" else "scenario parquet not found"
+    assert info.value.path == str(wanted)
+    assert info.value.problem == f"{said}; the folder holds {other.name}: AV2 names a scenario's files by its folder's id, 'renamed'"
+
+
+def _synthetic_tracks(tmp_path: Path, edit) -> Path:
+    """:func:`_scenario_parquet` of 3 tracks ("AV", "1", "2", 110 rows each, in step order), ``edit`` applied."""
+    import pyarrow.parquet as pq
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 3)
+    pq.write_table(edit(pq.read_table(path)), path)
+    return path
+
+
+@pytest.mark.parametrize("step", [110, -1, 1000])
+def test_a_timestep_outside_the_scenario_names_its_row_and_track(tmp_path: Path, step: int):
+    """A step past AV2's 110 was "timesteps span [0, 110], outside [0, 110)", naming no row or track."""
+    def edit(table):
+        steps = table["timestep"].to_numpy().copy()
+        steps[110 + 7] = step
+        return _set_column(table, "timestep", steps)
+
+    path = _synthetic_tracks(tmp_path, edit)
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert (info.value.path, info.value.problem) == (
+        str(path), f"row 117 (track '1'): timestep {step} is outside [0, 110) (AV2's 11 s at 10 Hz)")
+
+
+def test_duplicate_rows_name_both_rows(tmp_path: Path):
+    """Two rows of one track and step: av2's loader keeps both states; the reader refuses them, naming both rows."""
+    path = _synthetic_tracks(tmp_path, lambda table: pa.concat_tables([table, table.slice(110 + 7, 1)]))
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert info.value.problem == "duplicate rows for track '1' at timestep 7 (rows 117 and 330)"
+
+
+def _dangling_lane_ids(folder: Path) -> None:
+    """Every lane segment's successors, predecessors and neighbours made ids that no lane of the map has."""
+    _, map_path = scenario_files(folder)
+    vector_map = json.loads(map_path.read_text())
+    for lane in vector_map["lane_segments"].values():
+        lane.update(successors=[10**12], predecessors=[10**12 + 1], left_neighbor_id=10**12 + 2,
+                    right_neighbor_id=10**12 + 3)
+    map_path.write_text(json.dumps(vector_map))
+
+
+READ_AS_WITHOUT = {
+    # AV2 writes a track's rows in step order; the steps, not the order, place them (av2 keeps them as listed).
+    "rows in reverse order": lambda table: table.take(np.arange(table.num_rows)[::-1].copy()),
+    # ``observed`` says whether a step is in the first 5 s: a row is the step's validity, whatever that column says.
+    "observed all False": lambda table: _set_column(table, "observed", [False] * table.num_rows),
+}
+
+
+@pytest.mark.parametrize("case", [*sorted(READ_AS_WITHOUT), "dangling lane ids"])
+def test_what_av2_reads_as_given_is_read_as_without(tmp_path: Path, scenario_dir: Path, scene: SceneArrays, case):
+    """What AV2's format allows is read to the scene of the clean folder (tracks compared by id): rows out of step
+    order, an ``observed`` column that contradicts the steps, and lane successors, predecessors and neighbours that
+    name no lane of the map (av2's ArgoverseStaticMap keeps such ids as given; the scene reads no lane graph)."""
+    folder = write_scenario_copy(scenario_dir, tmp_path / "val", edit=READ_AS_WITHOUT.get(case))
+    if case == "dangling lane ids":
+        _dangling_lane_ids(folder)
+    got = extract_scenario(folder)
+    order, want_order = np.argsort(got.track_ids), np.argsort(scene.track_ids)
+    assert got.track_ids[got.ego_index] == scene.track_ids[scene.ego_index] == "AV"
+    for name in ("track_ids", "agent_history", "agent_history_mask", "agent_future", "agent_future_mask",
+                 "agent_type", "scored_mask"):
+        np.testing.assert_array_equal(getattr(got, name)[order], getattr(scene, name)[want_order], err_msg=name)
+    for name in ("map_points", "map_point_mask", "map_type", "drivable_points", "origin"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(scene, name), err_msg=name)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-16-le", "utf-32"])
+def test_a_map_json_in_utf16_or_utf32_says_so(tmp_path: Path, encoding: str, fast: bool):
+    """Windows PowerShell 5's Out-File writes UTF-16: the map was "truncated or corrupt?" with one parser and "not
+    UTF-8 text at byte 0" with the other. av2's json.load would read it, but JSON is UTF-8 (RFC 8259 8.1), as the
+    server's JSON text is: one message names the encoding."""
+    path = _map_json(tmp_path / "log_map_archive_s.json")
+    path.write_bytes(path.read_text().encode(encoding))
+    with pytest.raises(DataError) as info:
+        load_static_map(path, fast=fast)
+    assert info.value.problem == (f"cannot read the map JSON: it is {encoding.upper()} text, and JSON is UTF-8 "
+                                  f"(RFC 8259 8.1): save it as UTF-8")
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_a_map_byte_that_is_not_utf8_is_named_by_either_parser(tmp_path: Path, fast: bool):
+    """orjson said "str is not valid UTF-8: surrogates not allowed: line 1 column 1 (char 0)" wherever the byte was
+    (after "truncated or corrupt?"); json named it."""
+    path = _map_json(tmp_path / "log_map_archive_s.json")
+    data = path.read_bytes()
+    at = data.index(b'"VEHICLE"') + 4
+    path.write_bytes(data[:at] + b"\xe4" + data[at + 1 :])  # 'VEH\xe4CLE': Latin-1, not UTF-8
+    with pytest.raises(DataError) as info:
+        load_static_map(path, fast=fast)
+    assert info.value.problem == f"cannot read the map JSON: not UTF-8 text at byte {at}"
+    path.write_bytes(bytes(1000))  # zero-filled (a preallocated download) is no UTF-32 text
+    with pytest.raises(DataError, match=r"cannot read the map JSON \(truncated or corrupt\?\): "):
+        load_static_map(path, fast=fast)
 
 
 def test_parquet_whose_footer_is_zeroed_is_one_line(tmp_path: Path, scenario_dir: Path):
@@ -461,6 +625,33 @@ def test_map_point_past_the_bounds_names_the_element(tmp_path: Path, case: str, 
         load_static_map(path, fast=fast)
     assert info.value.path == str(path)
     assert info.value.problem == problem
+
+
+@pytest.mark.parametrize(("column", "value", "label"), [
+    ("track_id", "AV\x00", "a track id"),  # trailing: dropped by numpy, a second ego "AV"
+    ("track_id", "1\x002", "a track id"),  # embedded
+    ("object_type", "vehicle\x00", "an object type"),
+    ("scenario_id", "s\x00", "a scenario id"),  # the scene's id, and its cache file's name
+])  # fmt: skip
+def test_a_nul_in_a_string_column_names_the_column_and_row(tmp_path: Path, column, value, label):
+    """The reader keeps track_id, object_type and scenario_id in numpy string arrays, which drop trailing NULs: a
+    scenario_id "s\\x00" was read as "s" into the scene, and only "AV\\x00" among the track ids was refused. Every
+    string column is held to one check, naming the column, the first row holding the NUL and its value."""
+    import pyarrow.parquet as pq
+
+    path = _scenario_parquet(tmp_path / "scenario_s.parquet", 3)
+    table = pq.read_table(path)
+    values = table[column].to_pylist()
+    row = 0 if column == "scenario_id" else 110 + 7
+    # A track's id from row 117 on, the scenario's id on every row (a second id was refused as such).
+    rows = {"track_id": range(row, 2 * 110), "object_type": [row], "scenario_id": range(len(values))}[column]
+    for r in rows:
+        values[r] = value
+    pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(values)), path)
+    with pytest.raises(DataError) as info:
+        av2_extractor.read_tracks(path)
+    assert info.value.path == str(path)
+    assert info.value.problem == f"row {row}: {column} {value!r} holds a NUL character (\\u0000), which {label} cannot hold"
 
 
 @pytest.mark.parametrize("value", [7, 2.5, -1, "SCORED"])
