@@ -39,7 +39,8 @@ def bad_checkpoints(export_checkpoint, tmp_path):
         "missing": (tmp_path / "missing.ckpt", "does not exist"),
         "directory": (tmp_path / "folder.ckpt", "is a directory"),
         "empty": (tmp_path / "empty.ckpt", "is empty"),
-        "truncated": (tmp_path / "truncated.ckpt", "is truncated or not a torch checkpoint"),
+        "truncated": (tmp_path / "truncated.ckpt", "is truncated: it starts as a zip archive (what torch.save writes) "
+                                                   "but its end is missing"),
         "pickle": (tmp_path / "pickle.ckpt", "was not unpickled"),
         "no state_dict": (tmp_path / "tensors.ckpt", "holds no state_dict"),
         "no model class": (tmp_path / "plain.ckpt", "does not name its model class"),
@@ -54,6 +55,43 @@ def bad_checkpoints(export_checkpoint, tmp_path):
 
 
 CASES = ["missing", "directory", "empty", "truncated", "pickle", "no state_dict", "no model class"]
+
+
+def test_a_corrupt_checkpoint_says_what_is_wrong_with_the_file_not_torchs_os_error(export_checkpoint, tmp_path):
+    """A zip checkpoint missing its last bytes ended "is truncated or not a torch checkpoint: [Errno 22] Invalid
+    argument" (torch's memory-map of it); a text file was a KeyError traceback. Each says what the file is."""
+    import io
+    import zipfile
+
+    from vrd_lightning.checkpoint_config import CheckpointError, read_checkpoint
+
+    good = export_checkpoint.read_bytes()
+    legacy = io.BytesIO()
+    torch.save({"state_dict": {"w": torch.zeros(1000)}}, legacy, _use_new_zipfile_serialization=False)
+    other_zip = io.BytesIO()
+    with zipfile.ZipFile(other_zip, "w") as archive:
+        archive.writestr("notes.txt", "not a checkpoint")
+    entry_offset = good.index(b"data.pkl") + len(b"data.pkl")  # the first entry's data, after its local header
+    damaged = bytearray(good)
+    damaged[entry_offset + 64] ^= 0xFF
+    first_entry = zipfile.ZipFile(export_checkpoint).namelist()[0]
+    cases = {
+        "tail cut": (good[:-10], "is truncated: it starts as a zip archive (what torch.save writes) but its end is "
+                                 "missing"),
+        "text": (b"hello world " * 10, "is not a torch checkpoint: it is neither a zip archive (what torch.save "
+                                        "writes) nor a pickle"),
+        "other zip": (other_zip.getvalue(), "is a zip archive but not a torch checkpoint (it holds no data.pkl)"),
+        "legacy cut": (legacy.getvalue()[:-500], "is truncated or damaged: a legacy torch file whose data ends early "
+                                                  "or is garbled"),
+        "flipped byte": (bytes(damaged), f"is a damaged zip archive: its entry {first_entry} fails its checksum"),
+    }
+    assert first_entry.endswith("/data.pkl")
+    for name, (data, problem) in cases.items():
+        path = tmp_path / f"{name.replace(' ', '_')}.ckpt"
+        path.write_bytes(data)
+        with pytest.raises(CheckpointError) as error:
+            read_checkpoint(path)
+        assert str(error.value) == f"checkpoint {path} {problem}", name
 
 
 @pytest.mark.parametrize("subcommand", ["test", "predict", "validate"])

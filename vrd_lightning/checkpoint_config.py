@@ -100,8 +100,8 @@ def read_checkpoint(ckpt_path: str | Path) -> dict:
     Raises
     ------
     CheckpointError
-        If the path is missing or a folder, or the file is empty, truncated, not a torch checkpoint, or holds no
-        ``state_dict``, or a URL cannot be downloaded; the message names ``ckpt_path`` as given.
+        If the path is missing or a folder, or the file is empty, truncated, damaged, not a torch checkpoint, or
+        holds no ``state_dict``, or a URL cannot be downloaded; the message names ``ckpt_path`` as given.
     """
     if is_url(ckpt_path):
         return _read_checkpoint_file(local_checkpoint_copy(str(ckpt_path)), shown=str(ckpt_path))
@@ -125,23 +125,81 @@ def _read_checkpoint_file(path: Path, shown: str | Path) -> dict:
         )
     if path.stat().st_size == 0:
         raise CheckpointError(f"checkpoint {shown} is empty (0 bytes)")
+    container = _container_problem(path)
+    if container:
+        raise CheckpointError(f"checkpoint {shown} {container}")
     try:
         with warnings.catch_warnings():  # torch warns about the pickle protocol of files it then refuses
             warnings.simplefilter("ignore", UserWarning)
             checkpoint = torch.load(str(path), weights_only=True, map_location="cpu", mmap=_is_zip(path))
     except pickle.UnpicklingError as error:
+        damaged = _damaged_entry(path)  # torch checks no checksum: a flipped byte reads as an unknown opcode
+        if damaged:
+            raise CheckpointError(f"checkpoint {shown} {damaged}") from None
         # torch's message ends in advice to retry with weights_only=False; keep only its reason.
         reasons = [line.strip() for line in str(error).splitlines() if line.strip().startswith("Unsupported")]
         raise CheckpointError(
             f"checkpoint {shown} holds objects that weights_only=True refuses (a plain pickle, or a checkpoint of "
             f"another program), so it was not unpickled" + (f": {reasons[0]}" if reasons else "")
         ) from None
-    except (RuntimeError, EOFError, OSError, ValueError) as error:
-        reason = str(error).split(". ")[0] or type(error).__name__
-        raise CheckpointError(f"checkpoint {shown} is truncated or not a torch checkpoint: {reason}") from None
+    except (RuntimeError, EOFError, OSError, ValueError, KeyError, IndexError) as error:
+        # torch's own words ("[Errno 22] Invalid argument", "PytorchStreamReader failed ...") do not say what is wrong
+        # with the file: the container was checked above, so what is left is damage inside it.
+        raise CheckpointError(f"checkpoint {shown} {_damage(path, error)}") from None
     if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("state_dict"), dict):
         raise CheckpointError(f"checkpoint {shown} is not a Lightning checkpoint: it holds no state_dict")
     return checkpoint
+
+
+#: The first byte of a pickle of protocol 2 or later: a legacy (pre-zip) torch file and a plain pickle start so.
+PICKLE_START = b"\x80"
+
+
+def _container_problem(path: Path) -> str | None:
+    """What is wrong with ``path``'s container, read without torch (whose errors name none of these; some of its
+    readers fail with a bare ``KeyError`` on a text file), or None where it is a whole zip archive holding a
+    ``data.pkl`` (what ``torch.save`` writes) or starts as a pickle (a legacy torch file, read by torch)."""
+    import zipfile
+
+    if _is_zip(path):
+        if not zipfile.is_zipfile(path):
+            return "is truncated: it starts as a zip archive (what torch.save writes) but its end is missing"
+        try:
+            with zipfile.ZipFile(path) as archive:
+                names = archive.namelist()
+        except (zipfile.BadZipFile, OSError) as error:
+            return f"is a damaged zip archive ({error})"
+        if not any(name == "data.pkl" or name.endswith("/data.pkl") for name in names):
+            return "is a zip archive but not a torch checkpoint (it holds no data.pkl)"
+        return None
+    with path.open("rb") as handle:
+        start = handle.read(1)
+    if start != PICKLE_START:
+        return "is not a torch checkpoint: it is neither a zip archive (what torch.save writes) nor a pickle"
+    return None
+
+
+def _damage(path: Path, error: Exception) -> str:
+    """What is wrong inside a checkpoint whose container :func:`_container_problem` passed but torch cannot read
+    (``error``): an entry of its zip archive that fails its checksum, or a legacy torch file that ends early."""
+    if not _is_zip(path):
+        return "is truncated or damaged: a legacy torch file whose data ends early or is garbled"
+    return _damaged_entry(path) or f"is not a checkpoint torch can read ({type(error).__name__})"
+
+
+def _damaged_entry(path: Path) -> str | None:
+    """``"is a damaged zip archive: ..."`` naming the first entry of the zip ``path`` whose data fails its checksum
+    (reading every entry: only on an error path), or None where none does or ``path`` is not a zip archive."""
+    import zipfile
+
+    if not _is_zip(path):
+        return None
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as damaged:
+        return f"is a damaged zip archive: {damaged}"
+    return None if bad is None else f"is a damaged zip archive: its entry {bad} fails its checksum"
 
 
 def _is_zip(path: Path) -> bool:
