@@ -16,6 +16,7 @@ import torch
 
 from vrd_lightning.cli import main as vrd_main
 from vrd_lightning.export import main as export_main
+from vrd_lightning.precision import Precision
 
 #: The shipped configs.
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -1430,6 +1431,28 @@ def test_bad_plot_arguments_are_usage_errors_naming_the_argument(case, export_ch
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == f"vrd plot: error: {message}"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"] and a_file.read_text() == "mine"
+
+
+@pytest.mark.parametrize("command, flags, message", [
+    ("plot", ["--num_scenes", "0"], "argument --num_scenes: must be positive, got '0'"),
+    ("plot", [], "the following arguments are required: --ckpt_path, --data_root (`vrd plot --help` lists the "
+                 "options)"),
+    ("export", ["--ckpt_path", "x.ckpt", "--out_dir", "out", "--bogus"],
+     "unrecognized arguments: --bogus (`vrd export --help` lists the options)"),
+    ("export", ["--ckpt_path", "x.ckpt", "--out_dir", "out", "--precision", "fp8"],
+     "argument --precision: invalid choice: 'fp8' (choose from " + ", ".join(repr(p.value) for p in Precision) + ")"),
+], ids=["plot bad value", "plot missing", "export unknown", "export bad choice"])
+def test_plot_and_export_usage_errors_are_one_line_without_argparses_usage(command, flags, message, capsys):
+    """`vrd plot` and `vrd export` printed argparse's usage (2-3 lines) above their error line; the Lightning
+    subcommands print the one line. Exit status 2; --help still prints the usage."""
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([command, *flags])
+    assert exit_info.value.code == 2
+    assert capsys.readouterr().err == f"vrd {command}: error: {message}\n"
+    with pytest.raises(SystemExit) as exit_info:
+        vrd_main([command, "--help"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.startswith(f"usage: vrd {command} [-h] --ckpt_path CKPT_PATH")
 
 
 def test_a_model_class_the_checkpoints_weights_do_not_fit_is_refused_before_data_is_read(export_checkpoint, tmp_path,

@@ -405,6 +405,17 @@ def recording_generator(name: str):
     return functools.partial(generate_levelx_dataset, generator)
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """An ``argparse.ArgumentParser`` whose usage errors are one line, ``PROG: error: MESSAGE`` and exit status 2,
+    as the Lightning subcommands' are (:func:`parse_error_line`): argparse put its usage above the line, two or
+    three lines that said nothing of what was wrong. ``--help`` prints the usage as before."""
+
+    def error(self, message: str):
+        unknown = message.startswith(("unrecognized arguments", "the following arguments are required"))
+        hint = f" (`{self.prog} --help` lists the options)" if unknown else ""
+        self.exit(2, f"{self.prog}: error: {message}{hint}\n")
+
+
 def positive(kind):
     """An argparse type: ``kind`` (int or float) above zero, else a usage error naming the value."""
 

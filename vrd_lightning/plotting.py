@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import matplotlib
@@ -126,9 +125,9 @@ DEFAULT_DATASETS = {"av2": "datamodules.av2_datamodule.Av2DataModule", "ind": "d
 
 
 def main(argv: list[str]) -> None:
-    from vrd_lightning.cli import output_folder, positive
+    from vrd_lightning.cli import OneLineErrorParser, output_folder, positive
 
-    parser = argparse.ArgumentParser(prog="vrd plot", description="draw dreamed rollouts against the ground truth")
+    parser = OneLineErrorParser(prog="vrd plot", description="draw dreamed rollouts against the ground truth")
     parser.add_argument("--ckpt_path", required=True, help="a VRD checkpoint")
     parser.add_argument("--data_root", required=True, help="dataset folder (of --dataset's format)")
     parser.add_argument(
