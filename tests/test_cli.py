@@ -469,6 +469,28 @@ def test_predict_writes_a_3s_ind_models_forecasts_as_a_self_describing_table(suf
         np.testing.assert_allclose([row["x"], row["y"]], trajectories[world, agent, step - 1], atol=1e-4)
 
 
+def test_a_forecast_table_names_the_checkpoint_file_last_resolved_to(generated_av2_root, tmp_path):
+    """`vrd predict --ckpt_path last --predictions_out x.parquet` recorded ``ckpt_path: last`` in the table, which
+    says nothing of which weights made it once the run has saved another last.ckpt; it records the file read."""
+    import lightning
+    import torch
+
+    from vrd_lightning.cli import main as vrd_main
+
+    folder = tmp_path / "run" / "checkpoints"
+    folder.mkdir(parents=True)
+    checkpoint = folder / "last.ckpt"  # a ConstantVelocity's (it has no weights): no model to build or run
+    torch.save({"state_dict": {}, "pytorch-lightning_version": lightning.__version__}, checkpoint)
+    out = tmp_path / "forecasts.jsonl"
+    vrd_main(["predict", "--model=ConstantVelocity", "--data=Av2DataModule", "--data.data_root", str(generated_av2_root),
+              "--data.max_scenes_per_split", "1", "--data.cache_dir", str(tmp_path / "cache"), "--data.num_workers", "0",
+              "--data.preprocess_workers", "1", "--trainer.logger", "false", "--trainer.enable_progress_bar", "false",
+              "--trainer.default_root_dir", str(tmp_path / "run"), "--ckpt_path", "last",
+              "--predictions_out", str(out)])  # fmt: skip
+    description, _ = _read_forecast_file(out)
+    assert description["ckpt_path"] == str(checkpoint)
+
+
 def test_predict_writes_an_av2_6s_models_submission_of_its_forecasts(export_checkpoint, generated_av2_root, tmp_path):
     """AV2 6 s forecasts still make the Argoverse 2 submission (read back by av2's own loader): each scored
     track's worlds, most probable first, are what the checkpoint's model forecasts in-process."""

@@ -41,6 +41,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         LIGHTNING_CKPT_ALIASES,
         check_resolved_checkpoint,
         check_weights_fit,
+        is_url,
         load_checkpoint_sections,
         warn_if_untrained,
         warn_on_changed_inputs,
@@ -134,6 +135,8 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             if config.get("ckpt_path") is not None:
                 given = str(config["ckpt_path"])
                 config["ckpt_path"] = check_resolved_checkpoint(self.trainer, subcommand, config["ckpt_path"])
+                # What the forecast table records: the file `last` resolved to; a URL, not its temporary copy.
+                self.checkpoint_read = given if is_url(given) else config["ckpt_path"]
                 check_outputs_spare_the_checkpoint(config, config["ckpt_path"])
                 if not checkpoint_sections and config["ckpt_path"] not in LIGHTNING_CKPT_ALIASES:
                     # The file `last` resolved to (or a ckpt_path of a --config file), which with_checkpoint_config
@@ -173,7 +176,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 from vrd_lightning.submission import SubmissionWriter, forecast_description
 
                 num_worlds = self.config["predict"]["predict_num_worlds"]
-                ckpt_path = self.config["predict"].get("ckpt_path")
+                ckpt_path = getattr(self, "checkpoint_read", None)  # None: no --ckpt_path (an untrained model)
                 description = forecast_description(self.model, self.datamodule, num_worlds, ckpt_path)
                 self.trainer.callbacks.append(SubmissionWriter(out, self.predictions_format, description))
             check_predictions_are_written(self.trainer)
