@@ -19,6 +19,7 @@ from torch.utils.data import DataLoader, Dataset, RandomSampler, Sampler
 from datamodules.batch import SceneBatch
 from datamodules.cache import Extractor, SceneCache, Source
 from datamodules.errors import DataError, NoSourcesError, SettingsError
+from datamodules.nested_root import missing_root_problem
 from datamodules.scene import MAP_RULE_EUCLIDEAN, SceneArrays, limit_agents
 
 log = logging.getLogger(__name__)
@@ -279,8 +280,9 @@ class SceneDataModule(pl.LightningDataModule):
                            max_scenes_per_split=max_scenes_per_split, max_train_agents=max_train_agents)
         if num_workers is not None and num_workers < 0:
             raise SettingsError(f"--data.num_workers must be at least 0 (0 loads in the training process), got {num_workers}")
-        self.data_root = Path(data_root)
-        self.cache_dir = Path(cache_dir) if cache_dir else self.data_root / ".vrd_cache"
+        # "~/datasets/av2" of a config file reached here unexpanded (no shell reads it) and named a folder "~".
+        self.data_root = Path(data_root).expanduser()
+        self.cache_dir = Path(cache_dir).expanduser() if cache_dir else self.data_root / ".vrd_cache"
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size
         self.num_workers = num_workers
@@ -336,6 +338,7 @@ class SceneDataModule(pl.LightningDataModule):
 
     def scene_files(self, split: str) -> list[Path]:
         """Preprocess a split (cached, parallel, resumable) and return its scene files."""
+        self.check_data_root()
         sources = self.list_sources(split)
         if self.max_scenes_per_split is not None:
             sources = sources[: self.max_scenes_per_split]
@@ -350,8 +353,16 @@ class SceneDataModule(pl.LightningDataModule):
 
     def check_split_exists(self, split: str) -> None:
         """Raise :class:`NoSourcesError` (naming the setting) when ``split`` has no sources, reading nothing else."""
+        self.check_data_root()
         if not self.list_sources(split):
             raise self.no_sources_error(split)
+
+    def check_data_root(self) -> None:
+        """Raise :class:`NoSourcesError` naming ``data_root`` and its flag where it is no folder (a typo, an unmounted
+        disk): every split of it would have "no scenarios found", as if it held another dataset."""
+        problem = missing_root_problem(self.data_root, self.data_root_flag)
+        if problem:
+            raise NoSourcesError(self.data_root, problem)
 
     def no_sources_error(self, split: str) -> NoSourcesError:
         """The error for a split with nothing to read, naming the folder and the setting that chose the split."""

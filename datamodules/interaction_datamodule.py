@@ -16,25 +16,36 @@ from pathlib import Path
 
 from datamodules.base import SPLITS, SettingsSceneDataModule
 from datamodules.cache import Source
-from datamodules.errors import DataError, SettingsError
+from datamodules.errors import DataError, NoSourcesError, SettingsError
 from datamodules.ind_extractor import IndSettings, recording_splits
 from datamodules.interaction_extractor import EXTRACTOR_VERSION, InteractionSettings, extract
 from datamodules.ind_map import resolve_map_backend
 from datamodules.interaction_reader import CASE_FOLDERS, case_files, map_candidates, pedestrian_file, recording_files
 from datamodules.levelx_datamodule import segmenter_values
-from datamodules.nested_root import NestedRootHint, holds_layout, nested_root_hint
+from datamodules.nested_root import (
+    NestedRootHint,
+    holds_layout,
+    missing_root_problem,
+    nested_root_hint,
+    other_dataset_hint,
+)
 
 #: The folders of each layout under the data root (layout A's, layout B's that detect_layout reads).
 LAYOUT_FOLDERS = {"recordings": ("recorded_trackfiles",), "cases": ("train", "val")}
 
 
-def detect_layout(root: Path) -> str:
+def detect_layout(root: Path, root_flag: str) -> str:
+    """The layout ``root`` holds, or a DataError naming ``root`` and (for a root that is no folder) ``root_flag``."""
+    problem = missing_root_problem(root, root_flag)
+    if problem:
+        raise NoSourcesError(root, problem)
     for layout, folders in LAYOUT_FOLDERS.items():  # recordings first
         if holds_layout(root, folders):
             return layout
     raise DataError(
         root, "neither recorded_trackfiles/ (full recordings) nor train/ or val/ (cases) is here"
-        + nested_root_hint(root, LAYOUT_FOLDERS["recordings"] + LAYOUT_FOLDERS["cases"])
+        + (nested_root_hint(root, LAYOUT_FOLDERS["recordings"] + LAYOUT_FOLDERS["cases"])
+           or other_dataset_hint(root, InteractionDataModule.generated_format, "--data is InteractionDataModule"))
     )
 
 
@@ -83,8 +94,8 @@ class InteractionDataModule(NestedRootHint, SettingsSceneDataModule):
         test_split: str | None = None,
         **kwargs,
     ):
-        root = Path(data_root)
-        self.layout = detect_layout(root) if layout == "auto" else layout
+        root = Path(data_root).expanduser()
+        self.layout = detect_layout(root, self.data_root_flag) if layout == "auto" else layout
         self.map_backend = resolve_map_backend(map_backend)
         # Cases have ground truth in train and val only; recordings in every split.
         default_test = "val" if self.layout == "cases" else "test"

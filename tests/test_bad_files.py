@@ -2390,8 +2390,9 @@ def test_map_elements_deleted_in_josm_are_not_read(copy_root, backend):
             np.testing.assert_array_equal(a, b)
 
 
-def test_a_data_root_of_an_unexpanded_tilde_says_so(tmp_path, monkeypatch):
-    """``data_root: ~/datasets/ind`` in a config file (no shell expands it) was "not found" with no word of why."""
+def test_a_data_root_of_a_tilde_is_the_home_folder(tmp_path, monkeypatch):
+    """``data_root: ~/datasets/ind`` in a config file (no shell expands it) was "not found" with no word of why; it
+    is the home folder's, as in a shell (the hint that said so is gone with the cause)."""
     from datamodules.ind_datamodule import InDDataModule
 
     monkeypatch.setenv("HOME", str(tmp_path))
@@ -2399,6 +2400,5 @@ def test_a_data_root_of_an_unexpanded_tilde_says_so(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # where no folder named "~" is
     with pytest.raises(DataError) as info:
         InDDataModule("~/datasets/ind", cache_dir=str(tmp_path / "cache")).check_split_exists("train")
-    assert info.value.problem.endswith(
-        f"; data_root starts with '~', which is not expanded: did you mean {tmp_path / 'datasets' / 'ind'}?"
-    )
+    assert info.value.path == str(tmp_path / "datasets" / "ind")
+    assert info.value.problem.startswith("no scenarios found for split 'train'")

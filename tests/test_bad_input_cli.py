@@ -664,6 +664,7 @@ def test_a_second_export_into_a_folder_being_exported_into_is_refused(export_che
 def _trainer_command(subcommand, tmp_path, *options):
     """``vrd SUBCOMMAND`` of a small VRD whose checkpoints are in ``tmp_path/run/checkpoints`` (its data root is
     empty: a run that gets past the checkpoint checks stops at the data)."""
+    (tmp_path / "unused").mkdir(exist_ok=True)
     return [
         subcommand, "--model=VRD", "--model.hidden_dim", "16", "--data=Av2DataModule",
         "--data.data_root", str(tmp_path / "unused"), "--data.num_workers", "0", "--trainer.logger", "false",
@@ -1140,8 +1141,107 @@ def test_a_data_root_of_another_dataset_names_the_split_settings(generated_ind_r
     assert exit_info.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         f"vrd test: error: {generated_ind_root}: no scenarios found for split 'val' (--data.val_split and "
-        f"--data.test_split are 'val'; is --data.data_root an Av2DataModule dataset?)"
+        f"--data.test_split are 'val'; is --data.data_root an Av2DataModule dataset?); it looks like a levelX (inD, "
+        f"rounD, exiD or highD) dataset, but --data is Av2DataModule"
     )
+
+
+@pytest.mark.parametrize("data", ["Av2DataModule", "InDDataModule", "RounDDataModule", "InteractionDataModule"])
+@pytest.mark.parametrize("root", ["absent", "a file"])
+def test_a_data_root_that_is_no_folder_says_so_naming_it(data, root, tmp_path, capsys):
+    """A --data.data_root that does not exist said "no scenarios found for split 'val' (...; is --data.data_root an
+    Av2DataModule dataset?)" (inD: "data_root/data: not found"), as if it held another dataset; every DataModule says
+    the folder is not there (or is a file), naming it."""
+    path = tmp_path / root.replace(" ", "_")
+    if root == "a file":
+        path.write_text("not a dataset")
+    line = _error_line(["test", "--model=ConstantVelocity", f"--data={data}", "--data.data_root", str(path),
+                        "--data.num_workers", "0", "--trainer.logger", "false",
+                        "--trainer.default_root_dir", str(tmp_path / "run")], capsys)  # fmt: skip
+    problem = "is a file, not a folder" if root == "a file" else "does not exist"
+    # INTERACTION finds its layout when it is built: jsonargparse's error names the class.
+    prefix = "--data InteractionDataModule: " if data == "InteractionDataModule" else ""
+    assert line == f"vrd test: error: {prefix}{path}: the --data.data_root folder {problem}"
+
+
+def test_a_mixtures_and_plots_data_root_that_does_not_exist_names_their_flags(export_checkpoint, tmp_path, capsys):
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.errors import NoSourcesError
+    from datamodules.ind_datamodule import InDDataModule
+    from datamodules.mixed import MixedDataModule
+
+    mixed = MixedDataModule({"av2": Av2DataModule(str(tmp_path / "gone")), "ind": InDDataModule(str(tmp_path))})
+    with pytest.raises(NoSourcesError) as error:
+        mixed.children["av2"].check_split_exists("val")
+    assert str(error.value) == f"{tmp_path / 'gone'}: the --data.datasets.av2.init_args.data_root folder does not exist"
+    line = _error_line(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(tmp_path / "gone"),
+                        "--out_dir", str(tmp_path / "plots")], capsys)  # fmt: skip
+    assert line == f"vrd plot: error: {tmp_path / 'gone'}: the --data_root folder does not exist"
+    assert not (tmp_path / "plots").exists()
+
+
+def test_a_leading_tilde_of_a_config_files_data_root_is_the_home_folder(tmp_path, monkeypatch, capsys):
+    """``data_root: ~/datasets/av2`` in a YAML config reached the DataModule unexpanded (no shell reads a config):
+    a folder named "~" that is not there. It is the home folder, as in a shell (the cache beside it too)."""
+    monkeypatch.setenv("HOME", str(tmp_path))
+    (tmp_path / "datasets" / "av2").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path / "datasets")  # where no folder named "~" is
+    config = tmp_path / "test.yaml"
+    config.write_text("data:\n  class_path: Av2DataModule\n  init_args:\n    data_root: ~/datasets/av2\n"
+                      "    cache_dir: ~/cache\n")
+    line = _error_line(["test", "--model=ConstantVelocity", "--config", str(config), "--data.num_workers", "0",
+                        "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path / "run")], capsys)
+    root = tmp_path / "datasets" / "av2"
+    assert line == (f"vrd test: error: {root}: no scenarios found for split 'val' (--data.val_split and "
+                    f"--data.test_split are 'val'; is --data.data_root an Av2DataModule dataset?)")
+    from datamodules.ind_datamodule import InDDataModule
+
+    datamodule = InDDataModule("~/datasets/ind", cache_dir="~/cache")
+    assert (datamodule.data_root, datamodule.cache_dir) == (tmp_path / "datasets" / "ind", tmp_path / "cache")
+
+
+def test_plot_and_export_expand_a_leading_tilde_of_their_paths(export_checkpoint, tmp_path, monkeypatch, capsys):
+    """`vrd plot --data_root=~/data` (no shell expands a ~ after =) read a folder named "~"; --ckpt_path and
+    --out_dir likewise, of plot and of export: each is the home folder's."""
+    import shutil
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    monkeypatch.chdir(tmp_path / "..")
+    shutil.copy(export_checkpoint, tmp_path / "model.ckpt")
+    (tmp_path / "data").mkdir()
+    line = _error_line(["plot", "--ckpt_path=~/model.ckpt", "--data_root=~/data", "--out_dir=~/plots"], capsys)
+    assert line == (f"vrd plot: error: {tmp_path / 'data'}: no scenarios found for split 'val' (--split is 'val'; "
+                    f"is --data_root an Av2DataModule dataset?)")
+    (tmp_path / "afile").write_text("x")
+    line = _error_line(["export", "--ckpt_path=~/model.ckpt", "--out_dir=~/afile", "--no-check"], capsys)
+    assert line == f"vrd export: --out_dir {tmp_path / 'afile'} cannot be made a folder: a file of that name is there"
+
+
+def test_a_checkpoint_run_on_another_datasets_folder_says_which_it_looks_like(datamodule_checkpoint,
+                                                                              generated_av2_root, export_checkpoint,
+                                                                              generated_ind_root, tmp_path, capsys):
+    """An inD checkpoint run on an AV2 folder said only "av2/data: not found (expected data_root/data/XX_tracks.csv,
+    ...)"; an AV2 one on an inD folder "no scenarios found". Each adds the dataset the folder looks like and the
+    checkpoint's DataModule; INTERACTION's recordings are told too."""
+    from datamodules.ind_datamodule import InDDataModule
+
+    ind_checkpoint = datamodule_checkpoint(InDDataModule(str(generated_ind_root)))
+    line = _error_line(["test", "--ckpt_path", str(ind_checkpoint), "--data.data_root", str(generated_av2_root),
+                        "--data.num_workers", "0", "--trainer.logger", "false",
+                        "--trainer.default_root_dir", str(tmp_path / "run")], capsys)  # fmt: skip
+    assert line == (f"vrd test: error: {generated_av2_root / 'data'}: not found (expected data_root/data/XX_tracks.csv, "
+                    f"...); it looks like an Argoverse 2 dataset, but the checkpoint's DataModule is InDDataModule")
+    line = _error_line(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(generated_ind_root),
+                        "--out_dir", str(tmp_path / "plots")], capsys)  # fmt: skip
+    assert line == (f"vrd plot: error: {generated_ind_root}: no scenarios found for split 'val' (--split is 'val'; is "
+                    f"--data_root an Av2DataModule dataset?); it looks like a levelX (inD, rounD, exiD or highD) "
+                    f"dataset, but the checkpoint's DataModule is Av2DataModule")
+    interaction = tmp_path / "interaction"
+    (interaction / "recorded_trackfiles" / "DR_USA_Roundabout_FT").mkdir(parents=True)
+    line = _error_line(["plot", "--ckpt_path", str(export_checkpoint), "--data_root", str(interaction),
+                        "--out_dir", str(tmp_path / "plots")], capsys)  # fmt: skip
+    assert line.endswith("; it looks like an INTERACTION dataset, but the checkpoint's DataModule is Av2DataModule")
+    assert not (tmp_path / "plots").exists()
 
 
 def test_a_submission_of_nan_forecasts_is_refused_naming_the_scenario_and_track():

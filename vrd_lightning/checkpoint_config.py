@@ -335,6 +335,19 @@ def _section(hparams: dict | None) -> dict | None:
     return {"class_path": hparams["_class_path"], "init_args": json.loads(json.dumps(init_args, default=list))}
 
 
+#: How a DataModule rebuilt from a checkpoint's settings names itself in messages (``datamodule_origin``).
+CHECKPOINT_DATAMODULE = "the checkpoint's DataModule"
+
+
+def mark_checkpoint_datamodule(datamodule, sections: dict) -> None:
+    """Have ``datamodule``'s messages call it the checkpoint's DataModule where it is of the class ``sections``
+    (:func:`checkpoint_sections`) names: "it looks like an Argoverse 2 dataset, but the checkpoint's DataModule is
+    InDDataModule" says which class read the folder and where that came from."""
+    cls = type(datamodule)
+    if sections.get("data", {}).get("class_path") == f"{cls.__module__}.{cls.__qualname__}":
+        datamodule.datamodule_origin = CHECKPOINT_DATAMODULE
+
+
 def load_checkpoint_sections(ckpt_path: str | Path) -> dict:
     """``{"model": ..., "data": ...}`` config sections of a checkpoint (those it can describe), read weights-only."""
     return checkpoint_sections(read_checkpoint(ckpt_path))

@@ -43,6 +43,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         check_weights_fit,
         is_url,
         load_checkpoint_sections,
+        mark_checkpoint_datamodule,
         warn_if_untrained,
         warn_on_changed_inputs,
         with_checkpoint_config,
@@ -71,6 +72,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 raise settings_error from None
             except MisconfigurationException as error:  # Lightning refusing --trainer.* settings (devices 0 ...)
                 raise SettingsError(f"--trainer: {error}") from None
+            mark_checkpoint_datamodule(self.datamodule, checkpoint_sections)
             # Settings that contradict each other: refused before any data is read or any step runs.
             subcommand = self.config["subcommand"]
             use_atomic_checkpoint_io(self.trainer)  # no truncated last.ckpt after a kill mid-save
@@ -434,9 +436,19 @@ def positive(kind):
     return parse
 
 
+def expanded_path(text: str) -> str:
+    """An argparse type: a local path with a leading ``~`` expanded (``--data_root=~/data`` reaches the program
+    unexpanded: a shell expands no ``~`` after ``=``); a URL as given."""
+    from vrd_lightning.checkpoint_config import is_url
+
+    return text if is_url(text) else str(Path(text).expanduser())
+
+
 def output_folder(text: str) -> str:
-    """An argparse type: a folder to write into (made if missing), else a usage error naming the path and why not
-    (a file there, or a file where a parent folder would be), instead of a traceback once generation starts."""
+    """An argparse type: a folder to write into (made if missing, a leading ``~`` expanded: :func:`expanded_path`),
+    else a usage error naming the path and why not (a file there, or a file where a parent folder would be), instead
+    of a traceback once generation starts."""
+    text = expanded_path(text)
     path = Path(text)
     if path.is_dir():
         return text

@@ -568,12 +568,13 @@ def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1
 
 
 def main(argv: list[str] | None = None) -> None:
-    from vrd_lightning.cli import OneLineErrorParser, positive
+    from vrd_lightning.cli import OneLineErrorParser, expanded_path, positive
     from vrd_lightning.precision import VALIDATION_SCENARIOS, Precision, PrecisionRejected
 
     parser = OneLineErrorParser(prog="vrd export", description="export a VRD checkpoint to ONNX for `vrd serve`")
-    parser.add_argument("--ckpt_path", "--ckpt-path", required=True, help="Lightning checkpoint of a VRD model")
-    parser.add_argument("--out_dir", "--out-dir", required=True, help="folder for encoder.onnx, rssm_step.onnx, dream.onnx, dream_no_plan.onnx and manifest.json")
+    parser.add_argument("--ckpt_path", "--ckpt-path", type=expanded_path, required=True,
+                        help="Lightning checkpoint of a VRD model")
+    parser.add_argument("--out_dir", "--out-dir", type=expanded_path, required=True, help="folder for encoder.onnx, rssm_step.onnx, dream.onnx, dream_no_plan.onnx and manifest.json")
     parser.add_argument("--no-check", action="store_true", help="skip the onnxruntime-vs-torch check after export")
     parser.add_argument(
         "--precision", choices=[p.value for p in Precision], default=Precision.FP32.value,

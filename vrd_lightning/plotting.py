@@ -125,11 +125,11 @@ DEFAULT_DATASETS = {"av2": "datamodules.av2_datamodule.Av2DataModule", "ind": "d
 
 
 def main(argv: list[str]) -> None:
-    from vrd_lightning.cli import OneLineErrorParser, output_folder, positive
+    from vrd_lightning.cli import OneLineErrorParser, expanded_path, output_folder, positive
 
     parser = OneLineErrorParser(prog="vrd plot", description="draw dreamed rollouts against the ground truth")
-    parser.add_argument("--ckpt_path", required=True, help="a VRD checkpoint")
-    parser.add_argument("--data_root", required=True, help="dataset folder (of --dataset's format)")
+    parser.add_argument("--ckpt_path", type=expanded_path, required=True, help="a VRD checkpoint")
+    parser.add_argument("--data_root", type=expanded_path, required=True, help="dataset folder (of --dataset's format)")
     parser.add_argument(
         "--dataset", default=None,
         help="which dataset of a mixture's checkpoint to plot (--data_root is its folder); for a checkpoint without "
@@ -168,7 +168,12 @@ def plot_datamodule(ckpt_path: str, dataset: str | None, data_root: str, horizon
     import lightning.pytorch as pl
 
     from datamodules.errors import SettingsError
-    from vrd_lightning.checkpoint_config import load_checkpoint_sections, load_datamodule, mixture_datasets
+    from vrd_lightning.checkpoint_config import (
+        CHECKPOINT_DATAMODULE,
+        load_checkpoint_sections,
+        load_datamodule,
+        mixture_datasets,
+    )
 
     sections = load_checkpoint_sections(ckpt_path)
     if "data" not in sections:
@@ -176,8 +181,10 @@ def plot_datamodule(ckpt_path: str, dataset: str | None, data_root: str, horizon
         if name not in DEFAULT_DATASETS:
             raise SettingsError(f"--dataset is {name!r}, but {ckpt_path} holds no DataModule settings: give "
                                 f"{' or '.join(DEFAULT_DATASETS)}")  # fmt: skip
-        return instantiate_module(pl.LightningDataModule, {"_class_path": DEFAULT_DATASETS[name],
-                                                           "data_root": data_root, "horizon_s": horizon_s})
+        datamodule = instantiate_module(pl.LightningDataModule, {"_class_path": DEFAULT_DATASETS[name],
+                                                                 "data_root": data_root, "horizon_s": horizon_s})
+        datamodule.datamodule_origin = f"--dataset {name}'s DataModule"
+        return datamodule
     names = mixture_datasets(sections)
     if not names:
         if dataset is not None:  # it would be ignored: the checkpoint's own DataModule reads --data_root
@@ -186,7 +193,9 @@ def plot_datamodule(ckpt_path: str, dataset: str | None, data_root: str, horizon
                 f"({sections['data']['class_path']}), which reads --data_root: --dataset chooses a mixture's dataset, "
                 f"or the format of a checkpoint without DataModule settings"
             )
-        return load_datamodule(ckpt_path, data_root=data_root, horizon_s=horizon_s)
+        datamodule = load_datamodule(ckpt_path, data_root=data_root, horizon_s=horizon_s)
+        datamodule.datamodule_origin = CHECKPOINT_DATAMODULE
+        return datamodule
     if dataset is None and len(names) == 1:
         dataset = names[0]
     if dataset not in names:
@@ -195,4 +204,6 @@ def plot_datamodule(ckpt_path: str, dataset: str | None, data_root: str, horizon
             f"--dataset is {given}, but {ckpt_path} was trained on a mixture of the datasets "
             f"{', '.join(map(repr, names))}: choose the one to plot with --dataset NAME, its folder with --data_root"
         )
-    return load_datamodule(ckpt_path, dataset=dataset, data_root=data_root, horizon_s=horizon_s)
+    datamodule = load_datamodule(ckpt_path, dataset=dataset, data_root=data_root, horizon_s=horizon_s)
+    datamodule.datamodule_origin = f"the DataModule of the checkpoint's dataset {dataset!r}"
+    return datamodule
