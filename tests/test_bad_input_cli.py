@@ -1541,18 +1541,19 @@ def test_bad_plot_arguments_are_usage_errors_naming_the_argument(case, export_ch
      "unrecognized arguments: --bogus (`vrd export --help` lists the options)"),
     ("export", ["--ckpt_path", "x.ckpt", "--out_dir", "out", "--precision", "fp8"],
      "argument --precision: invalid choice: 'fp8' (choose from " + ", ".join(repr(p.value) for p in Precision) + ")"),
-], ids=["plot bad value", "plot missing", "export unknown", "export bad choice"])
+    ("generate av2", ["--out", "out", "--num-scenarios", "0"], "argument --num-scenarios: must be positive, got '0'"),
+], ids=["plot bad value", "plot missing", "export unknown", "export bad choice", "generate bad value"])
 def test_plot_and_export_usage_errors_are_one_line_without_argparses_usage(command, flags, message, capsys):
-    """`vrd plot` and `vrd export` printed argparse's usage (2-3 lines) above their error line; the Lightning
-    subcommands print the one line. Exit status 2; --help still prints the usage."""
+    """`vrd plot`, `vrd export` and `vrd generate` printed argparse's usage (2-3 lines) above their error line; the
+    Lightning subcommands print the one line. Exit status 2; --help still prints the usage."""
     with pytest.raises(SystemExit) as exit_info:
-        vrd_main([command, *flags])
+        vrd_main([*command.split(), *flags])
     assert exit_info.value.code == 2
     assert capsys.readouterr().err == f"vrd {command}: error: {message}\n"
     with pytest.raises(SystemExit) as exit_info:
-        vrd_main([command, "--help"])
+        vrd_main([*command.split(), "--help"])
     assert exit_info.value.code == 0
-    assert capsys.readouterr().out.startswith(f"usage: vrd {command} [-h] --ckpt_path CKPT_PATH")
+    assert capsys.readouterr().out.startswith(f"usage: vrd {command} [-h] ")
 
 
 def test_a_model_class_the_checkpoints_weights_do_not_fit_is_refused_before_data_is_read(export_checkpoint, tmp_path,

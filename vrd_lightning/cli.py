@@ -459,7 +459,7 @@ def output_folder(text: str) -> str:
 
 
 def run_generate(args: list[str]) -> None:
-    parser = argparse.ArgumentParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
+    parser = OneLineErrorParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
     sub = parser.add_subparsers(dest="format", required=True)
     av2 = sub.add_parser("av2", help="Argoverse 2 motion-forecasting scenarios (parquet + map JSON)")
     av2.add_argument("--out", required=True, type=output_folder, help="output folder; train/val/test are written inside")
