@@ -41,7 +41,9 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
         LIGHTNING_CKPT_ALIASES,
         check_resolved_checkpoint,
         check_weights_fit,
+        is_url,
         load_checkpoint_sections,
+        mark_checkpoint_datamodule,
         warn_if_untrained,
         warn_on_changed_inputs,
         with_checkpoint_config,
@@ -70,6 +72,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 raise settings_error from None
             except MisconfigurationException as error:  # Lightning refusing --trainer.* settings (devices 0 ...)
                 raise SettingsError(f"--trainer: {error}") from None
+            mark_checkpoint_datamodule(self.datamodule, checkpoint_sections)
             # Settings that contradict each other: refused before any data is read or any step runs.
             subcommand = self.config["subcommand"]
             use_atomic_checkpoint_io(self.trainer)  # no truncated last.ckpt after a kill mid-save
@@ -134,6 +137,8 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
             if config.get("ckpt_path") is not None:
                 given = str(config["ckpt_path"])
                 config["ckpt_path"] = check_resolved_checkpoint(self.trainer, subcommand, config["ckpt_path"])
+                # What the forecast table records: the file `last` resolved to; a URL, not its temporary copy.
+                self.checkpoint_read = given if is_url(given) else config["ckpt_path"]
                 check_outputs_spare_the_checkpoint(config, config["ckpt_path"])
                 if not checkpoint_sections and config["ckpt_path"] not in LIGHTNING_CKPT_ALIASES:
                     # The file `last` resolved to (or a ckpt_path of a --config file), which with_checkpoint_config
@@ -173,7 +178,7 @@ def run_lightning_cli(args: list[str] | None = None) -> None:
                 from vrd_lightning.submission import SubmissionWriter, forecast_description
 
                 num_worlds = self.config["predict"]["predict_num_worlds"]
-                ckpt_path = self.config["predict"].get("ckpt_path")
+                ckpt_path = getattr(self, "checkpoint_read", None)  # None: no --ckpt_path (an untrained model)
                 description = forecast_description(self.model, self.datamodule, num_worlds, ckpt_path)
                 self.trainer.callbacks.append(SubmissionWriter(out, self.predictions_format, description))
             check_predictions_are_written(self.trainer)
@@ -405,6 +410,17 @@ def recording_generator(name: str):
     return functools.partial(generate_levelx_dataset, generator)
 
 
+class OneLineErrorParser(argparse.ArgumentParser):
+    """An ``argparse.ArgumentParser`` whose usage errors are one line, ``PROG: error: MESSAGE`` and exit status 2,
+    as the Lightning subcommands' are (:func:`parse_error_line`): argparse put its usage above the line, two or
+    three lines that said nothing of what was wrong. ``--help`` prints the usage as before."""
+
+    def error(self, message: str):
+        unknown = message.startswith(("unrecognized arguments", "the following arguments are required"))
+        hint = f" (`{self.prog} --help` lists the options)" if unknown else ""
+        self.exit(2, f"{self.prog}: error: {message}{hint}\n")
+
+
 def positive(kind):
     """An argparse type: ``kind`` (int or float) above zero, else a usage error naming the value."""
 
@@ -420,9 +436,19 @@ def positive(kind):
     return parse
 
 
+def expanded_path(text: str) -> str:
+    """An argparse type: a local path with a leading ``~`` expanded (``--data_root=~/data`` reaches the program
+    unexpanded: a shell expands no ``~`` after ``=``); a URL as given."""
+    from vrd_lightning.checkpoint_config import is_url
+
+    return text if is_url(text) else str(Path(text).expanduser())
+
+
 def output_folder(text: str) -> str:
-    """An argparse type: a folder to write into (made if missing), else a usage error naming the path and why not
-    (a file there, or a file where a parent folder would be), instead of a traceback once generation starts."""
+    """An argparse type: a folder to write into (made if missing, a leading ``~`` expanded: :func:`expanded_path`),
+    else a usage error naming the path and why not (a file there, or a file where a parent folder would be), instead
+    of a traceback once generation starts."""
+    text = expanded_path(text)
     path = Path(text)
     if path.is_dir():
         return text
@@ -433,7 +459,7 @@ def output_folder(text: str) -> str:
 
 
 def run_generate(args: list[str]) -> None:
-    parser = argparse.ArgumentParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
+    parser = OneLineErrorParser(prog="vrd generate", description=TOOL_SUBCOMMANDS["generate"])
     sub = parser.add_subparsers(dest="format", required=True)
     av2 = sub.add_parser("av2", help="Argoverse 2 motion-forecasting scenarios (parquet + map JSON)")
     av2.add_argument("--out", required=True, type=output_folder, help="output folder; train/val/test are written inside")
