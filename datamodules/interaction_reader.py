@@ -217,21 +217,16 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
 
     case = np.zeros(len(codes), dtype=np.int64)
     if kind in ("case", "test"):
-        case_f = _numeric(path, table, "case_id", np.float64)
-        bad = case_f != np.round(case_f)
-        if bad.any():
-            row = int(np.argmax(bad))
-            raise DataError(path, f"row {row + 1} (line {row + 2}): case_id {case_f[row]} is not a whole number")
+        case = whole_numbers(path, table, "case_id")
         # A whole float past int64 (1e308) became -9223372036854775808 and named its scenes so; the bound also keeps
         # the (case, track) key below from overflowing.
-        bad = np.abs(case_f) > MAX_CASE_ID
+        bad = np.abs(case) > MAX_CASE_ID
         if bad.any():
             row = int(np.argmax(bad))
             raise DataError(
-                path, f"row {row + 1} (line {row + 2}): case_id {case_f[row]:g} is beyond +-{MAX_CASE_ID} (the "
+                path, f"row {row + 1} (line {row + 2}): case_id {float(case[row]):g} is beyond +-{MAX_CASE_ID} (the "
                 f"challenge numbers its cases from 1)"
             )
-        case = case_f.astype(np.int64)
     # One integer per (case, track), in order of first appearance; rows of a track must be contiguous.
     key = case * (len(dictionary) + 1) + codes
     change = np.r_[True, key[1:] != key[:-1]]

@@ -576,7 +576,7 @@ def test_av2_value_past_the_physical_bounds_names_track_and_timestep(tmp_path: P
     values = table[column].to_numpy().copy()
     row = 110 + 7  # track "1", timestep 7
     values[row] = value
-    pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(values)), path)
+    pq.write_table(_set_column(table, column, values), path)
     with pytest.raises(DataError) as info:
         av2_extractor.read_tracks(path)
     assert info.value.path == str(path)
@@ -647,7 +647,7 @@ def test_a_nul_in_a_string_column_names_the_column_and_row(tmp_path: Path, colum
     rows = {"track_id": range(row, 2 * 110), "object_type": [row], "scenario_id": range(len(values))}[column]
     for r in rows:
         values[r] = value
-    pq.write_table(table.set_column(table.column_names.index(column), column, pa.array(values)), path)
+    pq.write_table(_set_column(table, column, values), path)
     with pytest.raises(DataError) as info:
         av2_extractor.read_tracks(path)
     assert info.value.path == str(path)

@@ -658,9 +658,15 @@ def test_levelx_value_past_the_physical_bounds_names_the_row(copy_root, column, 
     assert info.value.problem == f"row {row + 1} (line {row + 2}): {column} is {value:.6g}; the bound is +-{bound:g}"
 
 
-@pytest.mark.parametrize(("column", "value"), [("width", 1e308), ("length", 500.0)])
-def test_levelx_size_past_the_physical_bounds_names_the_row(copy_root, column, value):
-    """A width of 1e308 m in tracksMeta was inf in the agent_size of every scene."""
+@pytest.mark.parametrize(("column", "value", "problem"), [
+    ("width", 1e308, "width is 1e+308; the bound is +-100"),
+    ("length", 500.0, "length is 500; the bound is +-100"),
+    ("width", -2.0, "width is -2; a size is not negative"),
+    ("length", -2.0, "length is -2; a size is not negative"),
+])  # fmt: skip
+def test_levelx_size_out_of_bounds_names_the_row(copy_root, column, value, problem):
+    """A width of 1e308 m in tracksMeta was inf in the agent_size of every scene, and a negative one passed the
+    magnitude bound (|-2| <= 100) and was each scene's agent size."""
     import pandas as pd
 
     path = _data(copy_root, "00_tracksMeta.csv")
@@ -670,22 +676,7 @@ def test_levelx_size_past_the_physical_bounds_names_the_row(copy_root, column, v
     with pytest.raises(DataError) as info:
         _load(copy_root)
     assert info.value.path == str(path)
-    assert info.value.problem == f"row 3 (line 4): {column} is {value:.6g}; the bound is +-100"
-
-
-@pytest.mark.parametrize("column", ["width", "length"])
-def test_levelx_negative_size_names_the_row(copy_root, column):
-    """A negative width in tracksMeta passed the magnitude bound (|-2| <= 100) and was each scene's agent size."""
-    import pandas as pd
-
-    path = _data(copy_root, "00_tracksMeta.csv")
-    table = pd.read_csv(path)
-    table.loc[2, column] = -2.0
-    table.to_csv(path, index=False)
-    with pytest.raises(DataError) as info:
-        _load(copy_root)
-    assert info.value.path == str(path)
-    assert info.value.problem == f"row 3 (line 4): {column} is -2; a size is not negative"
+    assert info.value.problem == f"row 3 (line 4): {problem}"
 
 
 @pytest.mark.parametrize("column", ["width", "height"])
@@ -799,10 +790,10 @@ def test_interaction_case_id_past_int64_names_the_row(tmp_path, value):
         read_interaction_csv(path, "case")
     row = len(table) // 2
     assert info.value.path == str(path)
-    assert info.value.problem == (
-        f"row {row + 1} (line {row + 2}): case_id {value:g} is beyond +-2147483647 (the challenge numbers its cases "
-        f"from 1)"
-    )
+    # Past 2**53 a float holds no exact integer (the whole-number rule of every integer column says so first).
+    bound = ("+-2**53, past which the file's number is not read exactly" if value > 2.0**53 else
+             "+-2147483647 (the challenge numbers its cases from 1)")
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): case_id {value:g} is beyond {bound}"
 
 
 @pytest.mark.parametrize("new_ids", [{1: "1000000"}, {1: "01", 2: "1"}])
