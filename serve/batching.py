@@ -6,9 +6,9 @@ the graphs, so a small machine never runs many onnxruntime calls at once. A requ
 arrived (the server bounds the bodies on their way in apart, see ``serve.app.read_body``): at most ``max_queue``
 admitted requests are in flight (featurizing, queued, or in the batch the worker runs) until each is answered, as Ray
 Serve's ``max_ongoing_requests`` counts them, so every stage is bounded, not only the queue, and the requests in the
-batch being run count against the bound too (they are part of the wait of the next one). One that cannot be admitted, or that waited past its ``queue_timeout_ms`` before work began (counted from
-its body's arrival: waiting for featurizing and then for the worker; the featurizing itself does not count), is
-rejected with
+batch being run count against the bound too (they are part of the wait of the next one). One that cannot be
+admitted, or that waited past its ``queue_timeout_ms`` before work began (counted from its body's arrival: waiting
+for featurizing and then for the worker; the featurizing itself does not count), is rejected with
 :class:`serve.admission.Rejected` (a 503). An admitted request is always finished: closing stops admission and lets
 the worker drain the queue.
 """
