@@ -862,6 +862,30 @@ def test_an_av2_map_json_syntax_error_states_its_position_once(av2_upload):
             "msg": f"cannot read the map JSON (truncated or corrupt?): {said}"}], response.text
 
 
+def test_an_av2_upload_is_observed_once_in_every_stage(av2_upload):
+    """docs/serving.md: ``vrd_stage_seconds`` holds one observation per stage for each forecast answered, on every
+    forecast route (``tests/test_serve_load.py`` counts ``/v1/forecast`` and session frames): the AV2 upload once
+    counted no ``read``. Counted by what this test adds, since the fixture's server is shared."""
+    from prometheus_client.parser import text_string_to_metric_families
+
+    client, parquet_bytes, vector_map = av2_upload
+    stages = ("read", "featurize_wait", "featurize", "queue", "encode", "dream", "total")
+
+    def counts() -> dict:
+        scrape = client.get("/metrics").text
+        found = {s.labels["stage"]: s.value for family in text_string_to_metric_families(scrape)
+                 for s in family.samples if s.name == "vrd_stage_seconds_count"}
+        return {stage: found.get(stage, 0.0) for stage in stages}
+
+    before = counts()
+    files = {"scenario": parquet_bytes, "map": json.dumps(vector_map).encode()}
+    answered = [client.post("/v1/forecast/av2", files=files, data={"horizon_s": "0.5"}) for _ in range(2)]
+    refused = client.post("/v1/forecast/av2", files=files, data={"num_worlds": "0"})  # no forecast: in no stage
+    assert [r.status_code for r in answered] == [200, 200] and refused.status_code == 422, refused.text
+    after = counts()
+    assert {stage: after[stage] - before[stage] for stage in stages} == dict.fromkeys(stages, 2.0)
+
+
 @pytest.mark.parametrize("column, values, arrow_type", [
     ("position_x", lambda x: [f"{v}" for v in x], "string"),  # "3.5" was read as 3.5, silently
     ("heading", lambda x: [v > 0 for v in x], "bool"),  # True was read as 1.0
