@@ -114,9 +114,12 @@ def test_a_replayed_scenario_equals_stateless_forecasts(client, scenario):
 
 
 def test_session_limits_and_errors(client):
-    assert client.post("/v1/sessions/nope/observe", json={"agents": [{"id": "a", "is_ego": True, "state": [0] * 5}]}
-                       ).status_code == 404
-    assert client.delete("/v1/sessions/nope").status_code == 404
+    # README: an unknown or expired id is a 404 naming it, on a frame and on DELETE alike
+    unknown = {"detail": "session 'nope' is unknown or has expired"}
+    observed = client.post("/v1/sessions/nope/observe", json={"agents": [{"id": "a", "is_ego": True, "state": [0] * 5}]})
+    assert observed.status_code == 404 and observed.json() == unknown, observed.text
+    deleted = client.delete("/v1/sessions/nope")
+    assert deleted.status_code == 404 and deleted.json() == unknown, deleted.text
     opened = [client.post("/v1/sessions", json={}).json()["session_id"] for _ in range(3 - len(client.app.state.sessions))]
     full = client.post("/v1/sessions", json={})
     assert full.status_code == 503 and full.json()["reason"] == "too_many_sessions" and full.headers["retry-after"]
