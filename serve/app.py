@@ -935,7 +935,7 @@ def create_app(
 
     @app.get("/readyz", responses=_responses(400, 413, 503))
     def readyz():
-        """Readiness: 503 until the graphs are loaded and warmed, and again once shutting down."""
+        """Readiness: 200 once the graphs are loaded and warmed (the port opens only then), 503 once shutting down."""
         if not lifecycle.serving:
             reason = Reason.SHUTTING_DOWN if lifecycle.draining else Reason.NOT_READY
             return Rejected(reason, f"not ready: {reason.value.replace('_', ' ')}").response()
@@ -1178,7 +1178,7 @@ def create_app(
         return Response(status_code=204)
 
     _add_request_schemas(app, ForecastRequest, SessionCreate, ObserveRequest, ErrorBody, ValidationErrorBody)
-    lifecycle.ready = True  # loaded and warmed; the lifespan's shutdown clears it
+    lifecycle.ready = True  # loaded and warmed; from the lifespan's shutdown on, draining fails readiness
     return app
 
 

@@ -1364,3 +1364,39 @@ def test_the_artifacts_folder_can_come_from_vrd_artifacts(export_artifacts, monk
     assert stopped.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         "vrd serve: error: --artifacts is required (or set VRD_ARTIFACTS)")
+
+
+def test_the_port_opens_only_once_the_graphs_are_loaded_and_warmed(export_artifacts, monkeypatch, tmp_path):
+    """README: ``/readyz`` fails until the graphs are loaded and warmed. It can never answer then (its 503
+    ``not_ready`` was documented but unreachable): ``create_app`` loads and warms the graphs before it returns a ready
+    app, and ``vrd serve`` (as uvicorn's ``--factory``) builds the app before the server that opens the port, so a
+    probe before then is refused its connection."""
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    events = []
+    monkeypatch.setattr(serve.app, "_warmup", lambda runtime: events.append("warmed"))  # the forecast itself: seconds
+    app = create_app(export_artifacts, Settings(featurize_processes=0), api_key="")
+    try:
+        assert events == ["warmed"] and app.state.lifecycle.serving  # ready as it is returned, warmed before
+    finally:
+        app.state.featurizer.close()
+        app.state.batcher.close(5)
+
+    class App:
+        class state:
+            lifecycle = None
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            events.append("server built")
+
+        def run(self):
+            events.append("port opened")
+
+    monkeypatch.setattr(serve.app, "create_app", lambda *args, **kwargs: (events.append("app built"), App())[1])
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    events.clear()
+    main(["--artifacts", str(tmp_path)])
+    assert events == ["app built", "server built", "port opened"]
