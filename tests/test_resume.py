@@ -543,3 +543,40 @@ def test_a_mid_epoch_resume_with_gradient_accumulation_and_a_worker_goes_on_with
     assert first.batches == whole.batches[:6]
     assert resumed.batches == whole.batches[6:]
     assert float(resumed.weight) == pytest.approx(float(whole.weight), rel=1e-6)  # 4 steps in all, as uninterrupted
+
+
+def test_a_max_steps_resume_from_an_epoch_end_checkpoint_is_lightnings_known_limitation(tmp_path):
+    """docs/cli.md's known limitation (Lightning issue #19403), as it stands: under a ``--trainer.max_steps`` budget,
+    a fit resumed from a checkpoint written at an epoch's end first takes one more step counted in that epoch, on the
+    next epoch's first batch, then goes on with the order of the epoch after that (the rest of the next epoch's
+    scenes skipped, each later epoch numbered one less than the order it draws); the step count and the budget are
+    right. Should Lightning fix it, this fails, and the page's paragraph goes."""
+
+    class StopAfterEpoch(Callback):
+        def __init__(self, epoch):
+            self.epoch = epoch
+
+        def on_train_epoch_end(self, trainer, pl_module):
+            trainer.should_stop = trainer.current_epoch == self.epoch
+
+    def fit(tag, max_steps, ckpt_path=None, stop_epoch=None):
+        L.seed_everything(0)
+        trainer = L.Trainer(
+            accelerator="cpu", devices=1, max_steps=max_steps, max_epochs=-1, logger=False, enable_progress_bar=False,
+            enable_model_summary=False, num_sanity_val_steps=0, limit_val_batches=0, default_root_dir=tmp_path,
+            callbacks=[StopAfterEpoch(stop_epoch), ModelCheckpoint(dirpath=tmp_path / tag, save_last=True, every_n_epochs=1)],
+        )  # fmt: skip
+        model = SceneOrder()
+        with one_thread():
+            trainer.fit(model, tiny_scenes_datamodule(4), ckpt_path=ckpt_path)
+        return model.batches, trainer.global_step
+
+    whole, _ = fit("whole", max_steps=8)  # 4 epochs of 2 batches
+    scenes = {(epoch, index): ids for epoch, index, ids in whole}
+    first, first_steps = fit("first", max_steps=6, stop_epoch=0)
+    resumed, steps = fit("resumed", max_steps=6, ckpt_path=str(tmp_path / "first" / "last.ckpt"))
+    assert first == whole[:2] and first_steps == 2
+    assert resumed == [(0, 2, scenes[1, 0]),  # one more step counted in epoch 0, on epoch 1's first batch
+                       (1, 0, scenes[2, 0]), (1, 1, scenes[2, 1]),  # epoch 2's order, numbered 1
+                       (2, 0, scenes[3, 0])]  # fmt: skip
+    assert steps == 6  # the budget: 2 steps before, 4 after
