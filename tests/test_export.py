@@ -486,3 +486,25 @@ def test_interaction_cases_record_and_serve_the_one_second_they_observe(export_a
         (copy / "manifest.json").write_text(json.dumps(edited))
         with pytest.raises(ArtifactError, match=message):
             Runtime(copy)
+
+
+def test_the_exports_parity_check_refuses_a_graph_that_differs_from_torch(torch_model, export_artifacts, tmp_path):
+    """docs/serving.md: after writing, the export checks onnxruntime against torch on inputs of other sizes, 1e-4 per
+    graph. An encoder one of whose weights moved by 1e-2 (as a wrong rewrite would move it) is refused, naming the
+    graph and the output that differs. Nothing checked that the check ever refuses."""
+    import shutil
+
+    from vrd_lightning.export import ENCODER_NAME, check_parity
+
+    steps = json.loads((export_artifacts / "manifest.json").read_text())["inputs"]["num_history_steps"]
+    moved = tmp_path / "moved"  # the shipped graphs passed the check already: export_artifacts ran it
+    shutil.copytree(export_artifacts, moved)
+    graph = onnx.load(str(moved / ENCODER_NAME))
+    # Noise, not a constant shift, which a LayerNorm after the layer would take out.
+    weight = next(w for w in graph.graph.initializer if w.name.endswith("global_graph.0.ff.0.weight"))
+    values = onnx.numpy_helper.to_array(weight)
+    values = values + np.random.default_rng(0).normal(0, 1e-2, values.shape).astype(np.float32)
+    weight.CopyFrom(onnx.numpy_helper.from_array(values, weight.name))
+    onnx.save(graph, str(moved / ENCODER_NAME))
+    with torch.no_grad(), pytest.raises(RuntimeError, match=rf"^{ENCODER_NAME}: output '\w+' differs from torch \(\d"):
+        check_parity(torch_model, moved, steps)
