@@ -265,6 +265,22 @@ def test_a_fixed_metadata_file_or_an_added_pedestrian_file_re_extracts_its_recor
     assert int(AgentType.PEDESTRIAN) in types
 
 
+def test_an_interaction_map_added_later_re_extracts_its_recording(tmp_path):
+    """docs/data.md: an INTERACTION file is cached with its map, and one added later counts as a change: a recording
+    skipped for want of its map is read once the map is there, not served the cached skip."""
+    from datamodules.interaction_datamodule import InteractionDataModule
+
+    inter = files.write_interaction_recording(tmp_path / "interaction")
+    osm = inter / "maps" / f"{files.SCENARIO}.osm"
+    kept = osm.read_bytes()
+    osm.unlink()
+    dm = InteractionDataModule(str(inter), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, skip_bad=True)
+    assert dm.scene_files("val") == [] and dm.num_skipped["val"] == 1
+    osm.write_bytes(kept)
+    scenes = _scenes(dm, "val")
+    assert dm.num_skipped["val"] == 0 and scenes and all(s.num_polylines > 0 for s in scenes)
+
+
 def test_an_interaction_checkpoint_of_layout_auto_exports_without_its_data(datamodule_checkpoint, tmp_path):
     import shutil
 
