@@ -374,6 +374,21 @@ def test_every_config_file_readme_names_exists():
     assert [path for path in sorted(named) if not (REPO / path).is_file()] == []
 
 
+def test_every_file_of_the_repository_readme_names_exists():
+    """README and docs/ point to code, tests and scripts by path (the model table's modules, "tests/test_x.py shows
+    it", the benchmarks): each is a file or folder of the repository, so a file moved or renamed is found here. A path
+    spelt as a pattern (``av2_*.py``, ``T{2,4}_...``) is left to the test above, and ``benchmarks/results/``, which
+    the scripts write, is not in the repository."""
+    import re
+
+    named = {match.group(1) for match in re.finditer(
+        r"(?<![\w/.])((?:vrd_lightning|datamodules|serve|benchmarks|tests|configs|docs|\.ci)/[\w/.-]*\w)(?![\w{*])",
+        user_docs_text())}
+    named = {path for path in named if not path.startswith("benchmarks/results")}
+    assert len(named) >= 60 and {"vrd_lightning/model/rssm.py", "tests/test_resume.py", ".ci/run"} <= named
+    assert [path for path in sorted(named) if not (REPO / path).exists()] == []
+
+
 # --- vrd predict --predictions_out: the file against the forecasts computed in-process ---------------------------
 def _predict_in_process(checkpoint: Path, tmp_path: Path, *flags: str) -> None:
     """`vrd predict --ckpt_path checkpoint` in this process, 3 worlds, no logger or progress bar."""
