@@ -387,6 +387,10 @@ def test_every_file_of_the_repository_readme_names_exists():
     named = {path for path in named if not path.startswith("benchmarks/results")}
     assert len(named) >= 60 and {"vrd_lightning/model/rssm.py", "tests/test_resume.py", ".ci/run"} <= named
     assert [path for path in sorted(named) if not (REPO / path).exists()] == []
+    # and the tests they cite by name (`test_sigterm_drains_admitted_requests_and_exits_0` runs a real uvicorn)
+    tests = "\n".join(path.read_text() for path in (REPO / "tests").glob("test_*.py"))
+    cited = set(re.findall(r"`(test_\w+)`", user_docs_text()))
+    assert cited and [name for name in sorted(cited) if f"def {name}(" not in tests] == []
 
 
 # --- vrd predict --predictions_out: the file against the forecasts computed in-process ---------------------------
