@@ -460,6 +460,31 @@ def _read_forecast_file(path: Path) -> tuple[dict, list[dict]]:
     return json.loads(table.schema.metadata[b"vrd_forecasts"]), table.to_pylist()
 
 
+@pytest.mark.parametrize("data, path, asked, written", [
+    ("av2", "out.parquet", None, "av2"),
+    ("av2", "out.csv", None, "av2"),  # AV2 6 s forecasts: the submission whatever the suffix ...
+    ("av2", "out", None, "av2"),
+    ("av2", "out.jsonl", None, "jsonl"),  # ... but .jsonl
+    ("av2", "out.parquet", "parquet", "parquet"),  # any model's with --predictions_format parquet|jsonl
+    ("av2", "out.parquet", "jsonl", "jsonl"),
+    ("av2 3 s", "out.parquet", None, "parquet"),  # another horizon: the table, in the suffix's container
+    ("av2 3 s", "out.jsonl", None, "jsonl"),
+    ("ind", "out.parquet", None, "parquet"),
+    ("ind", "out.JSONL", None, "jsonl"),
+])  # fmt: skip
+def test_the_predictions_format_is_docs_rule(data, path, asked, written):
+    """docs/cli.md: ``--predictions_out`` of AV2 6 s forecasts is the Argoverse 2 submission whatever the suffix, but
+    ``.jsonl``; the forecasts of any other model, or any model's with ``--predictions_format parquet|jsonl``, are a
+    forecast table in the container the suffix names (another suffix: one line, ``tests/test_bad_input_cli.py``)."""
+    from datamodules.av2_datamodule import Av2DataModule
+    from datamodules.ind_datamodule import InDDataModule
+    from vrd_lightning.submission import predictions_format
+
+    datamodule = {"av2": lambda: Av2DataModule("unused"), "av2 3 s": lambda: Av2DataModule("unused", horizon_s=3.0),
+                  "ind": lambda: InDDataModule("unused")}[data]()
+    assert predictions_format(path, asked, datamodule) == written
+
+
 @pytest.mark.parametrize("suffix", [".jsonl", ".parquet"])
 def test_predict_writes_a_3s_ind_models_forecasts_as_a_self_describing_table(suffix, generated_ind_root, tmp_path):
     """An inD model of a 3 s horizon had no file it could write (--predictions_out was the AV2 submission only:
