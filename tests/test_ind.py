@@ -179,6 +179,25 @@ def test_scored_and_ego(recording0, scenes0):
         assert (scene.scored_mask == full).all()
 
 
+def test_the_ego_is_the_vehicle_observed_over_the_whole_window_nearest_the_sites_centre(ind_root, recording0):
+    """docs/data.md: the ego of a window is the car, van, truck or bus observed over the whole 11 s window that is
+    nearest to the site's centre (the mean of the map's centerline points) at the present. With a 5 s history the
+    scene holds the whole window, so the rule is checked on the scene alone; ``test_scored_and_ego`` checked the type
+    and the observation, not which candidate wins."""
+    settings, recording = recording0
+    whole_window = settings_for(ind_root, num_history_steps=settings.windows.present_offset + 1)
+    centre = recording.lanelet_map.center()
+    contested = 0
+    for split in ("train", "val", "test"):
+        for scene in window_scenes(recording, split, whole_window)[:40]:
+            observed = scene.agent_history_mask.all(axis=1) & scene.agent_future_mask.all(axis=1)
+            candidates = np.flatnonzero(observed & np.isin(scene.agent_type, [AgentType.VEHICLE, AgentType.BUS]))
+            present = states_to_dataset_frame(scene.agent_history[candidates, -1], scene.origin, scene.rotation)
+            distance = np.linalg.norm(present[:, :2] - centre, axis=1)
+            assert scene.ego_index == candidates[np.argmin(distance)], scene.scenario_id
+            contested += len(candidates) > 1 and scene.ego_index != candidates[0]
+    assert contested > 0  # the nearest was not merely the first candidate
+
 # --- map ------------------------------------------------------------------------------------------------------------
 
 
