@@ -532,6 +532,31 @@ def test_an_av2_track_id_holding_a_nul_is_a_422_naming_its_row(av2_upload):
                f"cannot hold"}], response.text
 
 
+
+@pytest.mark.parametrize("column, label", [("object_type", "an object type"), ("scenario_id", "a scenario id")])
+def test_an_av2_object_type_or_scenario_id_holding_a_nul_is_a_422_naming_its_row(av2_upload, column, label):
+    """docs/serving.md: an AV2 parquet's ``object_type`` or ``scenario_id`` holding a NUL is a 422 naming its row,
+    as its ``track_id`` is (above): the reader's one check, shown on the route too."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    client, parquet_bytes, vector_map = av2_upload
+    table = pq.read_table(io.BytesIO(parquet_bytes))
+    values = table[column].to_pylist()
+    row = 3
+    held = values[row] + "\x00"
+    table = table.set_column(table.column_names.index(column), column,
+                             pa.array([held if i == row else v for i, v in enumerate(values)]))
+    buffer = io.BytesIO()
+    pq.write_table(table, buffer)
+    response = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
+                                                      "map": json.dumps(vector_map).encode()})
+    assert response.status_code == 422 and response.json()["detail"] == [{
+        "loc": ["body", "scenario"], "type": "value_error",
+        "msg": f"row {row}: {column} {held!r} holds a NUL character (\\u0000), which {label} cannot hold"}], response.text
+
 PLAUSIBILITY_CASES = {
     # name: (row, what check_near_ego says of it as agents[1].history[2], and first_unphysical_row's problem)
     "near": ([100.0, -50.0, 3.0, 20.0, -20.0], None),
