@@ -642,7 +642,7 @@ def test_api_key(export_artifacts, tmp_path, monkeypatch):
         assert keyed.get("/").status_code == 200 and keyed.get("/static/viewer.js").status_code == 200
         for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret"}):
             for method, path in (("get", "/healthz"), ("get", "/metrics"), ("get", "/v1/model"),
-                                 ("post", "/v1/forecast"), ("post", "/v1/sessions")):
+                                 ("get", "/openapi.json"), ("post", "/v1/forecast"), ("post", "/v1/sessions")):
                 response = getattr(keyed, method)(path, headers=headers)
                 assert response.status_code == 401, (path, headers)
                 assert response.headers["www-authenticate"] == "Bearer"
