@@ -718,13 +718,18 @@ def test_the_api_keys_scheme_is_case_insensitive(export_artifacts):
 
 
 def test_spinning_is_a_setting_that_reaches_the_sessions(export_artifacts, monkeypatch):
-    for given, expected in ((None, "0"), ("true", "1")):
+    """``--allow-spinning`` and ``--intra-op-threads`` (README's table: the worker's onnxruntime threads) reach every
+    graph's session options."""
+    for given, expected, threads in ((None, "0", None), ("true", "1", "2")):
         if given is not None:
             monkeypatch.setenv("VRD_ALLOW_SPINNING", given)
+            monkeypatch.setenv("VRD_INTRA_OP_THREADS", threads)
         app = create_app(export_artifacts, Settings.from_env(), api_key="")
         try:
             for session in app.state.runtime.sessions.values():
-                assert session.get_session_options().get_session_config_entry("session.intra_op.allow_spinning") == expected
+                options = session.get_session_options()
+                assert options.get_session_config_entry("session.intra_op.allow_spinning") == expected
+                assert options.intra_op_num_threads == int(threads or 1)  # 1 by default
         finally:
             app.state.featurizer.close()
             app.state.batcher.close(5)
