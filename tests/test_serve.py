@@ -1521,3 +1521,6 @@ def test_the_enforced_limits_are_readmes_numbers():
     assert Settings().max_agents * serve.app.MAX_TRACKS_PER_AGENT == 1024  # 1,024 distinct tracks, 4 per agent
     assert av2_extractor.MAX_SCENARIO_ROWS == 10_000 * 110  # dataset files: 10,000 whole tracks
     assert serve.app.MAX_FORM_FIELD_BYTES == 1_048_576 and serve.app.MAX_EGO_PLAN_CHARS == 64 * 1024
+    # README's table: a body of the size limit (8 MiB) takes 6.7 s at 10 Mbit/s, within the 10 s body timeout
+    seconds = Settings().max_body_bytes * 8 / 10e6
+    assert Settings().max_body_bytes == 8 * 2**20 and round(seconds, 1) == 6.7 < Settings().body_timeout_s == 10
