@@ -323,6 +323,22 @@ def test_the_body_budget_must_hold_one_body_of_the_size_limit():
         Settings.from_env({"VRD_MAX_BODY_BYTES_IN_FLIGHT": "10"})
 
 
+def test_readmes_body_budget_figures(monkeypatch):
+    """README's table: the default budget holds 8 bodies of the 8 MiB limit, or about 340 of a 64-agent request's
+    199 KB (``benchmarks/bench_http.py``'s request, as the load runs send it)."""
+    import sys
+    from pathlib import Path
+
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    monkeypatch.delitem(sys.modules, "bench_http", raising=False)
+    from bench_http import request_body
+
+    request = len(json.dumps(request_body(64)).encode())
+    budget = Settings().body_bytes_budget
+    assert round(request / 1000) == 199 and budget // Settings().max_body_bytes == 8
+    assert round(budget / request, -1) == 340
+
+
 class _Lines(logging.Handler):
     """The service's log lines, parsed."""
 
