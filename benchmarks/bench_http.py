@@ -282,6 +282,22 @@ def warm(server: Server, body: bytes) -> None:
                         ).raise_for_status()
 
 
+def export_random_model() -> str:
+    """A random-init VRD (seed 0) exported to a new temporary folder, for a run given no ``--artifacts``."""
+    import torch
+
+    from datamodules.av2_datamodule import Av2DataModule
+    from vrd_lightning.export import export_model, input_contract
+    from vrd_lightning.model.world_model import VRDModel
+
+    torch.manual_seed(0)
+    artifacts = tempfile.mkdtemp(prefix="vrd-bench-http-")
+    model = VRDModel().eval()
+    # A random model has no training data: the AV2 DataModule's default settings stand in for them.
+    export_model(model, artifacts, input_contract(Av2DataModule("unused"), model.config))
+    return artifacts
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--artifacts", default=None, help="a `vrd export` folder (default: export a random-init VRD)")
@@ -301,20 +317,7 @@ def main(argv=None) -> dict:
     if not 0 < opts.duration <= 600 or not 1 <= opts.clients <= 64:
         parser.error("--duration must be in (0, 600] s and --clients in 1..64")
 
-    artifacts = opts.artifacts
-    if artifacts is None:
-        import torch
-
-        from datamodules.av2_datamodule import Av2DataModule
-        from vrd_lightning.export import export_model, input_contract
-        from vrd_lightning.model.world_model import VRDModel
-
-        torch.manual_seed(0)
-        artifacts = tempfile.mkdtemp(prefix="vrd-bench-http-")
-        model = VRDModel().eval()
-        # A random model has no training data: the AV2 DataModule's default settings stand in for them.
-        export_model(model, artifacts, input_contract(Av2DataModule("unused"), model.config))
-
+    artifacts = opts.artifacts if opts.artifacts is not None else export_random_model()
     body = json.dumps(request_body(opts.agents, num_worlds=opts.num_worlds)).encode()
     common = ["--intra-op-threads", str(opts.intra_op_threads), *opts.server_args.split()]
     unbatched = ["--max-batch-size", "1"]

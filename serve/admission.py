@@ -150,3 +150,36 @@ class Account:
         held, self.held = self.held, 0
         if held:
             self._budget._give_back(held)
+
+
+class ArrivalAdmission:
+    """Pure ASGI: a request to one of ``paths`` (POST) that arrives while the service would turn it away
+    (``check``, e.g. :meth:`serve.batching.Batcher.check_admissible`, raises :class:`Rejected`) gets its 503 at
+    once, before its body is read or any route runs; the server discards the body as it arrives, and the
+    connection stays open.
+
+    Under overload most requests are these: each one read its body (a forecast's is some 200 KB) and went through
+    the routing only to be told the same, which took CPU from the requests being served. A request that passes is
+    admitted, or not, once its body is here, as before: the queue's bound holds requests with their bodies, not
+    slow uploads. ``paths`` are the routes that check nothing of a request before the queue but its headers (their
+    401, 413 and 415 still come first) and record nothing when they refuse it.
+    """
+
+    def __init__(self, app, check, paths: frozenset[str]):
+        self.app, self.check, self.paths = app, check, paths
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] == "http" and scope["method"] == "POST" and scope["path"] in self.paths:
+            coding = dict(scope.get("headers") or []).get(b"content-encoding", b"").decode("latin-1")
+            try:
+                if is_identity_coding(coding):  # a compressed body's 415 comes first: no retry cures it
+                    self.check()
+            except Rejected as error:
+                return await error.response()(scope, receive, send)
+        return await self.app(scope, receive, send)
+
+
+def is_identity_coding(content_encoding: str) -> bool:
+    """Whether a ``Content-Encoding`` header's value sends the body as it is (none, or ``identity``): any other is
+    refused with a 415 before the body is read, and before a full queue's 503, which a retry would not cure."""
+    return content_encoding.strip().lower() in ("", "identity")

@@ -36,7 +36,7 @@ from starlette.requests import ClientDisconnect
 from starlette.routing import Match
 
 from datamodules.json_text import without_bom
-from serve.admission import ByteBudget, Gate, Reason, Rejected
+from serve.admission import ArrivalAdmission, ByteBudget, Gate, Reason, Rejected, is_identity_coding
 from serve.auth import ApiKeyMiddleware, load_api_key
 from serve.batching import Batcher, BatchSettings, ForecastJob
 from serve.featurize import (
@@ -86,6 +86,12 @@ _SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$")
 MAX_TRACKS_PER_AGENT = 4
 #: The browser viewer (``GET /``): static files only, and a policy that keeps the page on this host.
 STATIC_DIR = Path(__file__).resolve().parent / "static"
+#: The routes whose every check of the request but its headers' comes after the queue (the body is parsed when
+#: featurized) and that record nothing when refused: a request to one of them that arrives while the queue is full
+#: gets its 503 before its body is read (:class:`serve.admission.ArrivalAdmission`). The AV2 route checks its form's
+#: fields before the queue (a 422 that no retry cures comes first), and a session's frame is recorded even when it
+#: is refused, so those two read their bodies first.
+ARRIVAL_ADMISSION_ROUTES = frozenset({"/v1/forecast", "/v1/sessions"})
 VIEWER_HEADERS = {"Content-Security-Policy": "default-src 'self'; img-src 'self' data:; base-uri 'none'; form-action 'none'"}
 #: ``ego_plan`` exactly as the JSON route declares it, for the AV2 route's form field.
 _EGO_PLAN_FIELD = ForecastRequest.model_fields["ego_plan"]
@@ -498,9 +504,9 @@ def _check_content_encoding(request: Request) -> None:
     """A compressed body is refused with a 415 naming its coding (with ``Accept-Encoding: identity``, as RFC 9110
     asks), before it is read: parsed as it came, a gzip body was a 422 "Invalid JSON ... at line 1 column 1" that
     sent its client looking for a fault in its JSON."""
-    coding = request.headers.get("content-encoding", "identity").strip().lower()
-    if coding not in ("", "identity"):
-        raise HTTPException(415, f"Content-Encoding {coding!r} is not accepted: send the body uncompressed",
+    coding = request.headers.get("content-encoding", "")
+    if not is_identity_coding(coding):
+        raise HTTPException(415, f"Content-Encoding {coding.strip().lower()!r} is not accepted: send the body uncompressed",
                             headers={"Accept-Encoding": "identity"})
 
 
@@ -887,6 +893,8 @@ def create_app(
     # The last added is the outermost: ids and logs, then the API key, then the body's limit (no body is read,
     # nor its length judged, for a client without the key).
     app.state.body_budget = body_budget
+    # The innermost: a request the queue would turn away now is told so before its body is read.
+    app.add_middleware(ArrivalAdmission, check=batcher.check_admissible, paths=ARRIVAL_ADMISSION_ROUTES)
     app.add_middleware(BodyLimitMiddleware, max_body_bytes=settings.max_body_bytes, budget=body_budget)
     if api_key:
         app.add_middleware(ApiKeyMiddleware, api_key=api_key)

@@ -106,24 +106,37 @@ class Batcher:
     def _release_admitted(self) -> None:
         self._admitted -= 1
 
+    def _refusal(self) -> tuple[Reason, str] | None:
+        """Why a request would be turned away now (the caller holds ``_lock``), or None."""
+        if self._closing.is_set():
+            return Reason.SHUTTING_DOWN, "the server is shutting down"
+        if self._admitted >= self.settings.max_queue:
+            return Reason.QUEUE_FULL, (f"the queue is full ({self.settings.max_queue} requests in flight: featurizing, "
+                                       "queued or being run)")
+        if self._admitted * self._request_seconds * 1e3 > self.settings.queue_timeout_ms:
+            # It would time out in the queue: say so now, before it is featurized, rather than after.
+            return Reason.QUEUE_TIMEOUT, (f"{self._admitted} requests wait, about "
+                                          f"{self._admitted * self._request_seconds * 1e3:.0f} ms of work, more than "
+                                          f"the queue timeout of {self.settings.queue_timeout_ms:g} ms")
+        return None
+
     def admit(self) -> Pass:
         """A place for one request, or :class:`Rejected` now (before it is parsed and featurized)."""
         with self._lock:
-            if self._closing.is_set():
-                reason, message = Reason.SHUTTING_DOWN, "the server is shutting down"
-            elif self._admitted >= self.settings.max_queue:
-                reason = Reason.QUEUE_FULL
-                message = (f"the queue is full ({self.settings.max_queue} requests in flight: featurizing, queued or "
-                           "being run)")
-            elif self._admitted * self._request_seconds * 1e3 > self.settings.queue_timeout_ms:
-                # It would time out in the queue: say so now, before it is featurized, rather than after.
-                reason = Reason.QUEUE_TIMEOUT
-                message = (f"{self._admitted} requests wait, about {self._admitted * self._request_seconds * 1e3:.0f} "
-                           f"ms of work, more than the queue timeout of {self.settings.queue_timeout_ms:g} ms")
-            else:
+            refusal = self._refusal()
+            if refusal is None:
                 self._admitted += 1
                 return Pass(self._lock, self._release_admitted)
-        raise self._reject(reason, message)
+        raise self._reject(*refusal)
+
+    def check_admissible(self) -> None:
+        """Raise the :class:`Rejected` that :meth:`admit` would raise now, without taking a place: a request that
+        arrives while the queue is full is turned away before its body is read (:class:`serve.admission.
+        ArrivalAdmission`); one that passes is admitted, or not, once its body is here."""
+        with self._lock:
+            refusal = self._refusal()
+        if refusal is not None:
+            raise self._reject(*refusal)
 
     def check_deadline(self, since: float) -> None:
         """Raise :class:`Rejected` if a request waiting since ``since`` (monotonic: its body's arrival) is already

@@ -1364,3 +1364,112 @@ def test_the_artifacts_folder_can_come_from_vrd_artifacts(export_artifacts, monk
     assert stopped.value.code == 2
     assert capsys.readouterr().err.strip().splitlines()[-1] == (
         "vrd serve: error: --artifacts is required (or set VRD_ARTIFACTS)")
+
+
+def test_a_request_arriving_at_a_full_queue_is_turned_away_before_its_body_is_read():
+    """``ArrivalAdmission``: a POST to a listed route, while ``check`` refuses, is answered 503 with ``Retry-After``
+    and the refusal's reason without one ``receive`` (its body is never read) and without the app; a compressed
+    body, another route or method, or a check that passes go on to the app."""
+    from serve.admission import ArrivalAdmission
+
+    refusing = {"on": True}
+
+    def check():
+        if refusing["on"]:
+            raise Rejected(Reason.QUEUE_FULL, "the queue is full", retry_after_s=2.5)
+
+    reached = []
+
+    async def app(scope, receive, send):
+        reached.append(scope["path"])
+        await send({"type": "http.response.start", "status": 200, "headers": []})
+        await send({"type": "http.response.body", "body": b""})
+
+    async def receive():
+        raise AssertionError("the body was read")
+
+    def call(path, method="POST", headers=()):
+        sent = []
+
+        async def send(message):
+            sent.append(message)
+
+        scope = {"type": "http", "method": method, "path": path, "headers": list(headers)}
+        asyncio.run(ArrivalAdmission(app, check, frozenset({"/v1/forecast"}))(scope, receive, send))
+        start = next(m for m in sent if m["type"] == "http.response.start")
+        body = b"".join(m.get("body", b"") for m in sent if m["type"] == "http.response.body")
+        return start["status"], dict(start["headers"]), body
+
+    status, headers, body = call("/v1/forecast")
+    assert status == 503 and headers[b"retry-after"] == b"3"  # whole seconds, rounded up
+    assert json.loads(body) == {"detail": "the queue is full", "reason": "queue_full"}
+    assert reached == []
+    for path, method, headers in (("/v1/forecast", "POST", [(b"content-encoding", b"gzip")]),
+                                  ("/v1/forecast/av2", "POST", []), ("/v1/forecast", "GET", [])):
+        assert call(path, method, headers)[0] == 200
+    assert reached == ["/v1/forecast", "/v1/forecast/av2", "/v1/forecast"]
+    assert call("/v1/forecast", headers=[(b"content-encoding", b" Identity ")])[0] == 503  # identity is no coding
+    refusing["on"] = False
+    assert call("/v1/forecast")[0] == 200
+
+
+def test_a_full_queue_answers_at_arrival_and_keeps_the_connection_for_the_next_request(export_artifacts):
+    """Over real HTTP (uvicorn's parser, one raw keep-alive socket): with every queue place held, a forecast's whole
+    body is sent and the 503 ``queue_full`` comes without the body being read; the server drops the unread body,
+    so the same connection's next request, once a place is free, is served 200 (the body was not taken for a
+    request of its own). The rejection is counted under its reason, and a gzip body still gets its 415."""
+    import socket
+
+    import uvicorn
+
+    from server_process import free_port
+
+    settings = Settings(warmup=False, featurize_processes=0, max_queue=2)
+    app = create_app(export_artifacts, settings, api_key="")
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    body = json.dumps(make_request(num_agents=2, horizon_s=1.0)).encode() + b" " * 300_000  # past a socket read
+    head = (f"POST /v1/forecast HTTP/1.1\r\nHost: test\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n").encode()
+
+    def response(sock) -> bytes:  # one response: its head, then Content-Length bytes
+        data = b""
+        while b"\r\n\r\n" not in data:
+            data += sock.recv(65536)
+        head_bytes, rest = data.split(b"\r\n\r\n", 1)
+        length = int(next(line.split(b":")[1] for line in head_bytes.lower().split(b"\r\n")
+                          if line.startswith(b"content-length")))
+        while len(rest) < length:
+            rest += sock.recv(65536)
+        return head_bytes + b"\r\n\r\n" + rest[:length]
+
+    held = [app.state.batcher.admit() for _ in range(settings.max_queue)]
+    try:
+        deadline = time.monotonic() + 30
+        while not server.started:
+            assert time.monotonic() < deadline and thread.is_alive(), "uvicorn did not start"
+            time.sleep(0.05)
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            sock.settimeout(20)
+            sock.sendall(head + b"\r\n" + body)
+            full = response(sock)
+            sock.sendall(head + b"Content-Encoding: gzip\r\n\r\n" + body)
+            compressed = response(sock)
+            for place in held:
+                place.release()
+            sock.sendall(head + b"\r\n" + body)
+            served = response(sock)
+        metrics = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
+    finally:
+        for place in held:
+            place.release()
+        server.should_exit = True
+        thread.join(10)
+        app.state.batcher.close(5)
+    assert full.startswith(b"HTTP/1.1 503") and b'"reason":"queue_full"' in full, full[:400]
+    assert b"retry-after:" in full.lower() and b"connection: close" not in full.lower()
+    assert compressed.startswith(b"HTTP/1.1 415"), compressed[:300]
+    assert served.startswith(b"HTTP/1.1 200") and b'"worlds"' in served, served[:300]
+    assert 'vrd_rejections_total{reason="queue_full"} 1.0' in metrics
