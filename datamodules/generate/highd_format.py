@@ -34,18 +34,19 @@ import polars as pl
 
 from datamodules.generate.demand import DemandLevel
 from datamodules.generate.ind_format import (
+    DEFAULT_DURATION_S,
     FRAME_RATE,
     WARMUP_S,
     _write_csv,
     recording_settings,
     write_generation_summary,
+    write_recordings,
 )
 from datamodules.generate.lane_neighbours import lane_neighbours
 from datamodules.generate.networks import NetworkKind, NetworkSpec
 from datamodules.generate.provenance import generating_into
 from datamodules.generate.recording import AgentClass, RoadMap
 from datamodules.generate.simulation import draw_network, run_sumo
-from datamodules.parallel import parallel_map
 
 #: Length of road the drone sees (highD: about 420 m), centred on the simulated road.
 VISIBLE_ROAD_M = 420.0
@@ -228,16 +229,12 @@ def write_recording(out_dir: Path, index: int, location_id: int, seed: int, dura
             "num_tracks": len(starts), "num_rows": tracks.height}  # fmt: skip
 
 
-def _write_job(job: tuple) -> dict:
-    return write_recording(*job)
-
-
 def generate_highd_dataset(
     out_dir: str | Path,
     num_recordings: int,
     seed: int,
     *,
-    duration_s: float = 120.0,
+    duration_s: float = DEFAULT_DURATION_S,
     num_workers: int | None = None,
     progress: bool = True,
     level: DemandLevel | None = None,
@@ -249,7 +246,7 @@ def generate_highd_dataset(
     out = Path(out_dir)
     with generating_into(out, recording_settings("highd", num_recordings, seed, duration_s, level)):
         jobs = [(out, i, LOCATION_IDS[i % len(LOCATION_IDS)], seed, duration_s, level) for i in range(num_recordings)]
-        recordings = list(
-            parallel_map(_write_job, jobs, num_workers=num_workers, desc="highD recordings", progress=progress, chunksize=1)
+        recordings = write_recordings(
+            write_recording, jobs, desc="highD recordings", num_workers=num_workers, progress=progress
         )
         return write_generation_summary(out, "highd", seed, duration_s, recordings, start)

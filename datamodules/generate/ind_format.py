@@ -20,6 +20,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Callable, Optional
 from xml.sax.saxutils import quoteattr
@@ -40,6 +41,8 @@ from datamodules.scene import write_atomic
 FRAME_RATE = 25
 #: Simulated seconds before a recording starts, so the junction is already busy at frame 0.
 WARMUP_S = 30.0
+#: A generated recording's length by default (real ones are ~15-20 min; 120 s keeps tests fast).
+DEFAULT_DURATION_S = 120.0
 SPEED_LIMIT = 13.88889
 
 #: locationId -> (folder, xUtmOrigin, yUtmOrigin, orthoPxToMeter, junction kind) from real recordingMeta files
@@ -417,8 +420,31 @@ def write_recording(
     }
 
 
-def _write_job(job: tuple) -> dict:
-    return write_recording(*job)
+def write_recordings(
+    write: Callable[..., dict], jobs: list[tuple], *, desc: str, num_workers: int | None, progress: bool
+) -> list[dict]:
+    """The recordings of a generator's run: ``write(*job)`` for each job, over ``num_workers`` processes.
+
+    Parameters
+    ----------
+    write : a recording writer (``write_recording`` of a format module); module-level, as each job is pickled to
+        a spawned worker.
+    jobs : its arguments, one tuple per recording.
+    desc, num_workers, progress : as :func:`datamodules.parallel.parallel_map`'s.
+
+    Returns
+    -------
+    list[dict]
+        ``write``'s summaries, in the order of ``jobs``.
+    """
+    # One job per chunk: a recording is a whole SUMO run, so a worker handed several would leave the others idle.
+    return list(
+        parallel_map(partial(_write_job, write), jobs, num_workers=num_workers, desc=desc, progress=progress, chunksize=1)
+    )
+
+
+def _write_job(write: Callable[..., dict], job: tuple) -> dict:
+    return write(*job)
 
 
 def generate_ind_dataset(out_dir: str | Path, num_recordings: int, seed: int, **kwargs) -> dict:
@@ -433,7 +459,7 @@ def generate_levelx_dataset(
     num_recordings: int,
     seed: int,
     *,
-    duration_s: float = 120.0,
+    duration_s: float = DEFAULT_DURATION_S,
     num_workers: int | None = None,
     progress: bool = True,
     level: DemandLevel | None = None,
@@ -443,7 +469,7 @@ def generate_levelx_dataset(
     Parameters
     ----------
     out_dir : the dataset root (gets ``data/`` and the maps folder).
-    duration_s : length of each recording (real ones are ~15-20 min; 120 s keeps tests fast).
+    duration_s : length of each recording (default :data:`DEFAULT_DURATION_S`).
     num_workers : processes for the recordings (default: CPU count); 0 or 1 runs in this process.
     level : the demand (:class:`datamodules.generate.demand.DemandLevel`); default the generator's.
 
@@ -472,9 +498,7 @@ def generate_levelx_dataset(
             maps[path.parent.name] = write_lanelet_osm(path, road_map, site.x_utm_origin, site.y_utm_origin, offset)
         jobs = [(out, i, loc, seed, duration_s, level, generator) for i, loc in enumerate(locations)]
         desc = f"{generator.fmt.title} recordings"
-        recordings = list(
-            parallel_map(_write_job, jobs, num_workers=num_workers, desc=desc, progress=progress, chunksize=1)
-        )
+        recordings = write_recordings(write_recording, jobs, desc=desc, num_workers=num_workers, progress=progress)
         return write_generation_summary(out, generator.fmt.name, seed, duration_s, recordings, start, maps=maps)
 
 

@@ -26,6 +26,7 @@ import polars as pl
 
 from datamodules.generate.demand import DemandLevel
 from datamodules.generate.ind_format import (
+    DEFAULT_DURATION_S,
     WARMUP_S,
     _write_csv,
     network_road_map,
@@ -33,6 +34,7 @@ from datamodules.generate.ind_format import (
     site_centre,
     write_generation_summary,
     write_lanelet_osm,
+    write_recordings,
 )
 from datamodules.generate.networks import NetworkKind, NetworkSpec
 from datamodules.generate.provenance import generating_into
@@ -40,7 +42,6 @@ from datamodules.generate.recording import AgentClass, Recording
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import INTERACTION_UTM_ZONE, interaction_origin
 from datamodules.interaction_reader import CASE_FOLDERS
-from datamodules.parallel import parallel_map
 
 STEP_MS = 100
 #: Scenario names (INTERACTION's) and the network each is generated on; recordings cycle through them.
@@ -157,16 +158,12 @@ def _write_case_files(out: Path, scenario: str, tables: dict[str, list[pl.DataFr
     return counts
 
 
-def _write_job(job: tuple) -> dict:
-    return write_recording(*job)
-
-
 def generate_interaction_dataset(
     out_dir: str | Path,
     num_recordings: int,
     seed: int,
     *,
-    duration_s: float = 120.0,
+    duration_s: float = DEFAULT_DURATION_S,
     num_workers: int | None = None,
     progress: bool = True,
     level: DemandLevel | None = None,
@@ -188,8 +185,8 @@ def generate_interaction_dataset(
         jobs = [
             (out, index, scenario_of[:i].count(index), i, seed, duration_s, level) for i, index in enumerate(scenario_of)
         ]
-        recordings = list(
-            parallel_map(_write_job, jobs, num_workers=num_workers, desc="INTERACTION", progress=progress, chunksize=1)
+        recordings = write_recordings(
+            write_recording, jobs, desc="INTERACTION", num_workers=num_workers, progress=progress
         )
         cases = {}
         for index in sorted(set(scenario_of)):
