@@ -177,6 +177,21 @@ def _with_recording_id(header: list[str], columns: tuple[str, ...], column: str 
     return columns + ((column,) if column and column in header and column not in columns else ())
 
 
+def _read_recording_csv(
+    path: Path, kind: str, header: list[str], columns: tuple[str, ...], types: dict[str, pa.DataType],
+    fmt: LevelXFormat,
+) -> pa.Table:
+    """``columns`` of a recording's ``kind`` file (``tracks`` or ``tracksMeta``) as ``types``, with its recording-id
+    column where the header has one, checked against the file's name (:func:`_check_recording_id`)."""
+    recording_column = recording_id_column(fmt, kind)
+    columns = _with_recording_id(header, columns, recording_column)
+    if recording_column:
+        types = {**types, recording_column: pa.float64()}  # a float: only compared with the file name's id
+    table = _read_csv(path, columns, types)
+    _check_recording_id(path, table, recording_column)
+    return table
+
+
 @dataclass(frozen=True)
 class RecordingFiles:
     recording_id: int
@@ -748,16 +763,11 @@ def read_tracks_meta(path: str | Path, fmt: LevelXFormat = IND) -> TracksMeta:
     tid = fmt.track_id_column
     size_cols = tuple(dict.fromkeys(c for c in (fmt.width_column, fmt.length_column) if c in header))
     cols = required_tracks_meta(fmt) + size_cols + (("numFrames",) if "numFrames" in header else ())
-    recording_column = recording_id_column(fmt, "tracksMeta")
-    cols = _with_recording_id(header, cols, recording_column)
     # Integers read as floats, so that a whole-number float (0.0) is its integer (whole_numbers).
     types = {tid: pa.float64(), "initialFrame": pa.float64(), "finalFrame": pa.float64(), "numFrames": pa.float64(),
              "class": pa.string()}  # fmt: skip
     types.update({c: pa.float64() for c in size_cols})
-    if recording_column:
-        types[recording_column] = pa.float64()  # a float: only compared with the file name's id
-    table = _read_csv(path, cols, types)
-    _check_recording_id(path, table, recording_column)
+    table = _read_recording_csv(path, "tracksMeta", header, cols, types, fmt)
     track_id = whole_numbers(path, table, tid)
     initial = whole_numbers(path, table, "initialFrame")
     final = whole_numbers(path, table, "finalFrame")
@@ -834,12 +844,7 @@ def read_tracks(path: str | Path, fmt: LevelXFormat = IND) -> Tracks:
     float_cols = tuple(c for c in required_tracks(fmt) if c not in (tid, "frame"))
     types = {c: pa.float64() for c in float_cols}
     types.update({tid: pa.float64(), "frame": pa.float64()})  # integers: whole_numbers
-    recording_column = recording_id_column(fmt, "tracks")
-    columns = _with_recording_id(_header(path), required_tracks(fmt), recording_column)
-    if recording_column:
-        types[recording_column] = pa.float64()  # a float: only compared with the file name's id
-    table = _read_csv(path, columns, types)
-    _check_recording_id(path, table, recording_column)
+    table = _read_recording_csv(path, "tracks", _header(path), required_tracks(fmt), types, fmt)
     track_id = whole_numbers(path, table, tid)
     frame = whole_numbers(path, table, "frame")
     floats = {c: _numeric(path, table, c, np.float64) for c in float_cols}
