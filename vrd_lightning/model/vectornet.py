@@ -98,14 +98,7 @@ class VectorNetEncoder(nn.Module):
     #: ``bench_inference.py``'s lever).
     export_fused_attention = True
 
-    def __init__(
-        self,
-        hidden_dim: int = 64,
-        subgraph_layers: int = 3,
-        global_layers: int = 2,
-        num_heads: int = 4,
-        history_stride: int = 1,
-    ):
+    def __init__(self, hidden_dim: int, subgraph_layers: int, global_layers: int, num_heads: int, history_stride: int):
         super().__init__()
         if history_stride < 1:
             raise ValueError(f"history_stride must be at least 1, got {history_stride}")
