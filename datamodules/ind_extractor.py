@@ -189,9 +189,11 @@ def resample_tracks(tracks, frame_rate: float, grid_hz: float = GRID_HZ, frame_l
 
 @dataclass(frozen=True)
 class WindowSettings:
-    window_s: float = 11.0
-    window_future_s: float = 6.0
-    window_stride_s: float = 1.0
+    """The windows' lengths (s), always :attr:`IndSettings.windows`: their defaults are IndSettings'."""
+
+    window_s: float
+    window_future_s: float
+    window_stride_s: float
 
     @property
     def window_steps(self) -> int:
