@@ -144,6 +144,22 @@ def generated_drone_root(tmp_path_factory):
     return get
 
 
+@pytest.fixture
+def failing_sumo(tmp_path, monkeypatch) -> None:
+    """Every ``sumo`` run of the test fails (given a route file that does not exist), as a real failure would: SUMO
+    itself says why, netconvert and the other tools run as they do."""
+    from datamodules.generate import sumo_engine
+
+    real_run_tool = sumo_engine.run_tool
+
+    def run_tool(tool, arguments, cwd):
+        if tool == "sumo":
+            arguments = [*arguments, "--route-files", str(tmp_path / "missing.rou.xml")]
+        return real_run_tool(tool, arguments, cwd)
+
+    monkeypatch.setattr(sumo_engine, "run_tool", run_tool)
+
+
 @pytest.fixture(scope="session")
 def generated_av2_root(tmp_path_factory) -> Path:
     """A small generated Argoverse 2 dataset (train/val/test), written once per session."""

@@ -300,15 +300,7 @@ def test_same_seed_same_bytes(name, tmp_path):
 
 
 @pytest.mark.parametrize("name", ["round", "exid", "highd", "interaction"])
-def test_a_failing_sumo_run_raises_and_leaves_no_recording(name, tmp_path, monkeypatch):
-    real_run_tool = sumo_engine.run_tool
-
-    def failing_sumo(tool, arguments, cwd):
-        if tool == "sumo":
-            arguments = [*arguments, "--route-files", str(tmp_path / "missing.rou.xml")]
-        return real_run_tool(tool, arguments, cwd)
-
-    monkeypatch.setattr(sumo_engine, "run_tool", failing_sumo)
+def test_a_failing_sumo_run_raises_and_leaves_no_recording(name, tmp_path, failing_sumo):
     out = tmp_path / "out"
     with pytest.raises(sumo_engine.SumoError, match="SUMO said:"):
         recording_generator(name)(out, 1, 0, duration_s=8.0, num_workers=1, progress=False)

@@ -119,15 +119,7 @@ def test_missing_binary_fails_clearly_and_writes_no_scenario(tmp_path, monkeypat
     assert not [p for p in out.rglob("*") if p.is_file()]
 
 
-def test_sumo_error_in_a_run_leaves_no_half_written_scenario(tmp_path, monkeypatch):
-    real_run_tool = sumo_engine.run_tool
-
-    def failing_sumo(name, arguments, cwd):
-        if name == "sumo":
-            arguments = [*arguments, "--route-files", str(tmp_path / "missing.rou.xml")]
-        return real_run_tool(name, arguments, cwd)
-
-    monkeypatch.setattr(sumo_engine, "run_tool", failing_sumo)
+def test_sumo_error_in_a_run_leaves_no_half_written_scenario(tmp_path, failing_sumo):
     with pytest.raises(sumo_engine.SumoError) as caught:
         av2_format.generate_av2_dataset(tmp_path / "out", 2, 0, num_workers=1, progress=False)
     assert "sumo" in str(caught.value) and "SUMO said:" in str(caught.value)
