@@ -303,17 +303,9 @@ def main(argv=None) -> dict:
 
     artifacts = opts.artifacts
     if artifacts is None:
-        import torch
+        from bench_inference import random_model_artifacts
 
-        from datamodules.av2_datamodule import Av2DataModule
-        from vrd_lightning.export import export_model, input_contract
-        from vrd_lightning.model.world_model import VRDModel
-
-        torch.manual_seed(0)
-        artifacts = tempfile.mkdtemp(prefix="vrd-bench-http-")
-        model = VRDModel().eval()
-        # A random model has no training data: the AV2 DataModule's default settings stand in for them.
-        export_model(model, artifacts, input_contract(Av2DataModule("unused"), model.config))
+        artifacts = random_model_artifacts("vrd-bench-http-")
 
     body = json.dumps(request_body(opts.agents, num_worlds=opts.num_worlds)).encode()
     common = ["--intra-op-threads", str(opts.intra_op_threads), *opts.server_args.split()]

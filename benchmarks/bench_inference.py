@@ -147,6 +147,23 @@ def paper_model(dt: float):
     return VRDModel(VRDConfig(hidden_dim=128, model_dt_s=dt)).eval()
 
 
+def random_model_artifacts(prefix: str) -> str:
+    """A new temporary folder (its name starting ``prefix``) of `vrd export` artifacts of a random-init VRD of the
+    default size (seed 0), for a benchmark given no ``--artifacts``."""
+    import torch
+
+    from datamodules.av2_datamodule import Av2DataModule
+    from vrd_lightning.export import export_model, input_contract
+    from vrd_lightning.model.world_model import VRDModel
+
+    torch.manual_seed(0)
+    artifacts = tempfile.mkdtemp(prefix=prefix)
+    model = VRDModel().eval()
+    # A random model has no training data: the AV2 DataModule's default settings stand in for them.
+    export_model(model, artifacts, input_contract(Av2DataModule("unused"), model.config))
+    return artifacts
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--ckpt", action="append", default=[], metavar="DT=PATH",

@@ -16,7 +16,6 @@ import argparse
 import json
 import os
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -43,17 +42,9 @@ def main(argv=None) -> dict:
 
     artifacts = opts.artifacts
     if artifacts is None:
-        import torch
+        from bench_inference import random_model_artifacts
 
-        from datamodules.av2_datamodule import Av2DataModule
-        from vrd_lightning.export import export_model, input_contract
-        from vrd_lightning.model.world_model import VRDModel
-
-        torch.manual_seed(0)
-        artifacts = tempfile.mkdtemp(prefix="vrd-bench-sessions-")
-        model = VRDModel().eval()
-        # a random model has no training data: the AV2 DataModule's default settings stand in for them
-        export_model(model, artifacts, input_contract(Av2DataModule("unused"), model.config))
+        artifacts = random_model_artifacts("vrd-bench-sessions-")
 
     folder = next(p for p in sorted(Path(opts.data).iterdir()) if p.is_dir())
     parquet, map_json = scenario_files(folder)
