@@ -106,9 +106,9 @@ def main(argv=None) -> dict:
 
     artifacts = opts.artifacts
     if artifacts is None:
-        from bench_http import export_random_model
+        from bench_inference import random_model_artifacts
 
-        artifacts = export_random_model()
+        artifacts = random_model_artifacts("vrd-bench-rejections-")
     body_path = Path(tempfile.mkdtemp(prefix="vrd-bench-rejections-")) / "body.json"
     body_path.write_bytes(json.dumps(request_body(opts.agents)).encode())
 
