@@ -7,7 +7,9 @@
   each file is a source, each case a scene with 1 s observed and a 3 s horizon (``configs/interaction_cases.yaml``).
   The splits are the release's own; ``test`` has no ground truth (``vrd predict`` only).
 - ``layout="auto"`` (default) reads the layout from the folders: ``recorded_trackfiles/`` means recordings,
-  ``train/`` or ``val/`` cases; the checkpoint records the layout found, so ``vrd export`` needs no data folder.
+  ``train/``, ``val/``, ``test_multi-agent/`` or ``test_conditional-multi-agent/`` cases; a root that holds both
+  layouts (as ``vrd generate interaction`` writes) is refused, naming both, since which one is meant is not known.
+  The checkpoint records the layout found, so ``vrd export`` needs no data folder.
 """
 
 from __future__ import annotations
@@ -20,33 +22,86 @@ from datamodules.errors import DataError, NoSourcesError, SettingsError
 from datamodules.ind_extractor import IndSettings, recording_splits
 from datamodules.interaction_extractor import EXTRACTOR_VERSION, InteractionSettings, extract
 from datamodules.ind_map import resolve_map_backend
-from datamodules.interaction_reader import CASE_FOLDERS, case_files, map_candidates, pedestrian_file, recording_files
+from datamodules.interaction_reader import (
+    CASE_FOLDERS,
+    CONDITIONAL_TEST_FOLDER,
+    case_files,
+    map_candidates,
+    pedestrian_file,
+    recording_files,
+)
 from datamodules.levelx_datamodule import segmenter_values
 from datamodules.nested_root import (
     NestedRootHint,
     holds_layout,
     missing_root_problem,
+    nested_root,
     nested_root_hint,
     other_dataset_hint,
 )
 
-#: The folders of each layout under the data root (layout A's, layout B's that detect_layout reads).
-LAYOUT_FOLDERS = {"recordings": ("recorded_trackfiles",), "cases": ("train", "val")}
+#: The folders of each layout under the data root, any one of which tells the layout (a download of the test set
+#: alone holds ``test_multi-agent/``; one of the conditional test set alone is told so that its error says why its
+#: cases are not read).
+LAYOUT_FOLDERS = {
+    "recordings": ("recorded_trackfiles",),
+    "cases": tuple(folder for folder, _ in CASE_FOLDERS.values()) + (CONDITIONAL_TEST_FOLDER,),
+}
+#: How messages name each layout.
+LAYOUT_NAMES = {"recordings": "full recordings", "cases": "the challenge's cases"}
 
 
-def detect_layout(root: Path, root_flag: str) -> str:
-    """The layout ``root`` holds, or a DataError naming ``root`` and (for a root that is no folder) ``root_flag``."""
+def layouts_held(root: Path) -> list[str]:
+    """The layouts (of :data:`LAYOUT_FOLDERS`) whose folders ``root`` has."""
+    return [layout for layout, folders in LAYOUT_FOLDERS.items() if holds_layout(root, folders)]
+
+
+def layout_folders_held(root: Path, layout: str) -> str:
+    """``"train/ and val/"``: the folders of ``layout`` that ``root`` has, for messages."""
+    return " and ".join(f"{name}/" for name in LAYOUT_FOLDERS[layout] if (root / name).is_dir())
+
+
+def detect_layout(root: Path, root_flag: str, layout_flag: str = "--data.layout") -> str:
+    """The layout ``root`` holds.
+
+    Raises
+    ------
+    DataError
+        ``root`` is no folder (naming ``root_flag``), holds neither layout, or holds both (as a generated folder
+        does, or a download of both unzipped into one folder): reading the recordings there, without a word, trained
+        on other scenes than a user of the cases meant. The error names both layouts' folders, ``layout_flag`` and
+        ``root_flag``.
+    """
     problem = missing_root_problem(root, root_flag)
     if problem:
         raise NoSourcesError(root, problem)
-    for layout, folders in LAYOUT_FOLDERS.items():  # recordings first
-        if holds_layout(root, folders):
-            return layout
+    held = layouts_held(root)
+    if len(held) == 1:
+        return held[0]
+    if held:
+        both = " and ".join(f"{layout_folders_held(root, layout)} ({LAYOUT_NAMES[layout]}, layout {layout!r})"
+                            for layout in held)  # fmt: skip
+        raise DataError(
+            root, f"holds both INTERACTION layouts: {both}; set {layout_flag} to 'recordings' or 'cases' "
+            f"(configs/interaction.yaml and configs/interaction_cases.yaml set it), or point {root_flag} at a folder "
+            f"that holds one of them"
+        )
     raise DataError(
-        root, "neither recorded_trackfiles/ (full recordings) nor train/ or val/ (cases) is here"
-        + (nested_root_hint(root, LAYOUT_FOLDERS["recordings"] + LAYOUT_FOLDERS["cases"])
+        root, "neither recorded_trackfiles/ (full recordings) nor train/, val/ or test_multi-agent/ (cases) is here"
+        + (nested_layouts_hint(root) or nested_root_hint(root, sum(LAYOUT_FOLDERS.values(), ()))
            or other_dataset_hint(root, InteractionDataModule.generated_format, "--data is InteractionDataModule"))
     )
+
+
+def nested_layouts_hint(root: Path) -> str:
+    """``"; did you mean data_root DIR/A (full recordings) or DIR/B (the challenge's cases)?"`` where one folder
+    under ``root`` holds each layout (both downloads unzipped side by side), else ``""``; the hint of one folder for
+    both found none there, as two folders held "the layout"."""
+    found = {layout: nested_root(root, folders) for layout, folders in LAYOUT_FOLDERS.items()}
+    if None in found.values() or len(set(found.values())) != len(found):
+        return ""
+    choices = " or ".join(f"{path} ({LAYOUT_NAMES[layout]})" for layout, path in found.items())
+    return f"; did you mean data_root {choices}?"
 
 
 class InteractionDataModule(NestedRootHint, SettingsSceneDataModule):
@@ -95,7 +150,9 @@ class InteractionDataModule(NestedRootHint, SettingsSceneDataModule):
         **kwargs,
     ):
         root = Path(data_root).expanduser()
-        self.layout = detect_layout(root, self.data_root_flag) if layout == "auto" else layout
+        if layout == "auto":
+            layout = detect_layout(root, self.data_root_flag, self.setting_flag("layout"))
+        self.layout = layout
         self.map_backend = resolve_map_backend(map_backend)
         # Cases have ground truth in train and val only; recordings in every split.
         default_test = "val" if self.layout == "cases" else "test"
@@ -138,6 +195,34 @@ class InteractionDataModule(NestedRootHint, SettingsSceneDataModule):
         if self.layout == "cases":
             return (CASE_FOLDERS[split][0],) if split in CASE_FOLDERS else LAYOUT_FOLDERS["cases"]
         return LAYOUT_FOLDERS["recordings"]
+
+    def no_sources_error(self, split: str) -> DataError:
+        """The base's error, saying which files the layout reads for ``split`` and what else ``data_root`` holds (the
+        other layout; the conditional test cases, which are not read), then :class:`NestedRootHint`'s hint: a
+        download of the conditional test set alone said "no scenarios found", which named neither."""
+        error = super(NestedRootHint, self).no_sources_error(split)  # the hint goes last, after what is added here
+        problem = error.problem + f"; {self._expected_files(split)}"
+        if self.data_root.is_dir():
+            problem += self._other_folders_note(split)
+        return self.with_nested_root_hint(type(error)(error.path, problem), split)
+
+    def _expected_files(self, split: str) -> str:
+        if self.layout == "recordings":
+            return "the recordings are read from recorded_trackfiles/<SCENARIO>/vehicle_tracks_NNN.csv"
+        folder, suffix = CASE_FOLDERS[split]
+        return f"the {split} cases are read from {folder}/<SCENARIO>{suffix}"
+
+    def _other_folders_note(self, split: str) -> str:
+        """What ``data_root`` holds that this layout does not read, for :meth:`no_sources_error`."""
+        other = [layout for layout in layouts_held(self.data_root) if layout != self.layout]
+        if other:
+            return (f"; it holds {layout_folders_held(self.data_root, other[0])} ({LAYOUT_NAMES[other[0]]}): set "
+                    f"{self.setting_flag('layout')} {other[0]!r} to read them")  # fmt: skip
+        if self.layout == "cases" and split == "test" and (self.data_root / CONDITIONAL_TEST_FOLDER).is_dir():
+            return (f"; {CONDITIONAL_TEST_FOLDER}/ is here, but its cases are not read: what they give as the "
+                    f"condition is unverified (INTERACTION_FORMAT.md), and read as {CASE_FOLDERS['test'][0]}/'s cases "
+                    f"its rows would become observed or future frames without a word")
+        return ""
 
     def _keep(self, scenario: str) -> bool:
         return self.scenarios is None or scenario in self.scenarios or scenario.rsplit("_", 1)[0] in self.scenarios

@@ -38,6 +38,7 @@ from datamodules.ind_extractor import (
 from datamodules.ind_map import INTERACTION_UTM_ZONE, LaneletMap, interaction_origin, load_lanelet_map
 from datamodules.ind_reader import Tracks
 from datamodules.interaction_reader import (
+    CONDITIONAL_TEST_FOLDER,
     PEDESTRIAN_ID_BASE,
     InteractionTracks,
     find_interaction_map,
@@ -194,6 +195,8 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
         if has_future_file and int(k.max()) + 1 < num_steps:
             too_short += 1  # no agent can have the whole horizon: the case yields no scene
             continue
+        if not has_future_file:
+            check_observed_span(path, case_id, lo, k, observed)
         inside = k < num_steps
         states = np.zeros((len(t_starts), num_steps, 5))
         valid = np.zeros((len(t_starts), num_steps), bool)
@@ -252,6 +255,31 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
             raise DataError(path, f"{what}; INTERACTION's cases hold 40 frames, a 3 s horizon after 1 s observed")
         log.warning("%s: %s; they are left out", path, what)
     return scenes
+
+
+def check_observed_span(path: Path, case_id: int, first_row: int, k: np.ndarray, observed: int) -> None:
+    """A DataError where a test case (``k``: its rows' steps from the case's first, ``first_row`` its first row) does
+    not span ``observed`` frames (``num_observed_frames``).
+
+    A test file holds the observed frames alone (10, INTERACTION_FORMAT.md). Frames past them (a conditional test
+    file's given rows, or ``num_observed_frames`` below the file's) were put in the scene's future, which a test
+    scene masks: observed data was thrown away and the prediction began before the file's last frame. Fewer frames
+    (``num_observed_frames`` above the file's) said that the interesting agent was not observed at the present."""
+    span = int(k.max()) + 1
+    if span == observed:
+        return
+    fix = (f"INTERACTION's test cases hold their 10 observed frames alone: set num_observed_frames to the file's "
+           f"(conditional test cases, of {CONDITIONAL_TEST_FOLDER}/, are not read)")  # fmt: skip
+    if span > observed:
+        row = first_row + int(np.argmax(k >= observed))
+        raise DataError(
+            path, f"row {row + 1} (line {row + 2}): case {case_id} has a frame {int(k[row - first_row])} frames after "
+            f"its first, past num_observed_frames ({observed}): a test case holds its observed frames alone; {fix}"
+        )
+    raise DataError(
+        path, f"row {first_row + 1} (line {first_row + 2}): case {case_id} spans {span} frames, fewer than "
+        f"num_observed_frames ({observed}), so it has no frame at the present; {fix}"
+    )
 
 
 def extract_cases(source: Source, settings: InteractionSettings) -> list[SceneArrays]:

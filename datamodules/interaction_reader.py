@@ -372,6 +372,7 @@ def recording_files(root: str | Path) -> list[tuple[str, Path, Path | None]]:
     base = Path(root) / "recorded_trackfiles"
     files = [*base.glob("*/vehicle_tracks_*.csv"), *base.glob("*/pedestrian_tracks_*.csv")]
     files = [p for p in files if not p.parent.name.startswith(".")]
+    _check_recording_numbers(files)
     vehicles = {p if p.name.startswith("vehicle_") else vehicle_file(p) for p in files}
     out = []
     for vehicle in sorted(vehicles):
@@ -381,15 +382,52 @@ def recording_files(root: str | Path) -> list[tuple[str, Path, Path | None]]:
     return out
 
 
+def _check_recording_numbers(files: list[Path]) -> None:
+    """A DataError for a track file whose ``NNN`` is not a number (``vehicle_tracks_000 (1).csv``, a copy) or names
+    the recording of another file of its folder (``vehicle_tracks_7.csv`` beside ``vehicle_tracks_007.csv``): each
+    was read as a recording of its own, so the same frames were trained on twice and could land in two splits."""
+    by_number: dict[tuple[Path, str, int], list[Path]] = {}
+    for path in sorted(files):
+        kind, _, number = path.stem.partition("_tracks_")
+        if not (number.isascii() and number.isdigit()):
+            raise DataError(
+                path, f"its name is not {kind}_tracks_NNN.csv (NNN the recording's number, 000, 001, ...: "
+                f"INTERACTION_FORMAT.md); rename it, or move it out of {path.parent.name}/ if it is a copy"
+            )
+        by_number.setdefault((path.parent, kind, int(number)), []).append(path)
+    for (folder, kind, number), named in by_number.items():
+        if len(named) > 1:
+            raise DataError(
+                folder, f"recording {number} has {len(named)} {kind} files ({', '.join(p.name for p in named)}); "
+                f"keep one (INTERACTION numbers its files 000, 001, ...)"
+            )
+
+
 #: Layout B: split -> (folder, file suffix).
 CASE_FOLDERS = {"train": ("train", "_train.csv"), "val": ("val", "_val.csv"), "test": ("test_multi-agent", "_obs.csv")}
+#: Layout B's conditional test cases, which are not read: what their condition is, is unverified
+#: (INTERACTION_FORMAT.md), and read as multi-agent cases its rows became observed or future frames without a word.
+CONDITIONAL_TEST_FOLDER = "test_conditional-multi-agent"
 
 
 def case_files(root: str | Path, split: str) -> list[tuple[str, Path]]:
     """Layout B: (scenario, file) of a split, sorted; hidden files (macOS's ``._<name>`` AppleDouble files, which
-    ``*_train.csv`` matches) are none."""
+    ``*_train.csv`` matches) are none.
+
+    Raises
+    ------
+    DataError
+        A CSV of the split's folder not named ``<SCENARIO><suffix>`` (``X_val.csv`` in ``train/``, ``X_train
+        (1).csv``): it was left out without a word.
+    """
     folder, suffix = CASE_FOLDERS[split]
-    paths = sorted(p for p in (Path(root) / folder).glob(f"*{suffix}") if not p.name.startswith("."))
+    paths = sorted(p for p in (Path(root) / folder).glob("*.csv") if not p.name.startswith("."))
+    for path in paths:
+        if not path.name.endswith(suffix) or path.name == suffix:
+            raise DataError(
+                path, f"its name is not <SCENARIO>{suffix}, as the {split} files of {folder}/ are named "
+                f"(INTERACTION_FORMAT.md); rename it, or move it out of {folder}/"
+            )
     return [(p.name[: -len(suffix)], p) for p in paths]
 
 
@@ -408,4 +446,7 @@ def find_interaction_map(maps_dir: Path, scenario: str) -> Path:
     for path in tried:
         if path.is_file():
             return path
-    raise DataError(maps_dir, f"no map for scenario {scenario!r}: looked for {[p.name for p in tried]}")
+    local = [p.with_suffix(".osm_xy") for p in tried if p.with_suffix(".osm_xy").is_file()]
+    note = (f"; {local[0].name} is here, but this reader reads the Lanelet2 .osm (lat/lon) alone: the .osm_xy's "
+            f"local x/y attributes are unverified (INTERACTION_FORMAT.md)") if local else ""  # fmt: skip
+    raise DataError(maps_dir, f"no map for scenario {scenario!r}: looked for {[p.name for p in tried]}{note}")

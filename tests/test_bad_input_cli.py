@@ -991,13 +991,14 @@ def test_a_validation_split_that_does_not_exist_is_refused_before_the_training_s
 def test_a_split_name_the_dataset_does_not_have_names_the_setting(data, generated_ind_root, tmp_path, capsys):
     from datamodules.generate.interaction_format import generate_interaction_dataset
 
-    root = generated_ind_root
+    root, layout = generated_ind_root, []
     if data == "InteractionDataModule":
         root = tmp_path / "interaction"
         generate_interaction_dataset(root, 1, seed=0, num_workers=1, progress=False)
+        layout = ["--data.layout", "recordings"]  # the generator writes both layouts, which "auto" refuses to guess
     with pytest.raises(SystemExit) as exit_info:
         vrd_main([
-            "test", "--model=ConstantVelocity", f"--data={data}", "--data.data_root", str(root),
+            "test", "--model=ConstantVelocity", f"--data={data}", "--data.data_root", str(root), *layout,
             "--data.test_split", "testing", "--data.num_workers", "0", "--data.cache_dir", str(tmp_path / "cache"),
             "--trainer.logger", "false", "--trainer.default_root_dir", str(tmp_path / "run"),
         ])

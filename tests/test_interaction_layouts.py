@@ -1,0 +1,224 @@
+"""INTERACTION's folder layouts as users' downloads hold them (``shared/data/INTERACTION_FORMAT.md``): the test set
+alone, the conditional test set, both layouts in one root (as ``vrd generate interaction`` writes them), copies and
+misnamed files, and the ``.osm_xy`` maps. Each is read, or refused naming the folder or file and what was expected.
+
+The fixtures are :mod:`tests.drone_files`' hand-made files and the project's generator.
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+import drone_files as files
+from datamodules.errors import DataError, NoSourcesError
+
+TEST_FOLDER, CONDITIONAL = "test_multi-agent", "test_conditional-multi-agent"
+
+
+def _datamodule(root: Path, tmp_path: Path, **kwargs):
+    from datamodules.interaction_datamodule import InteractionDataModule
+
+    return InteractionDataModule(str(root), cache_dir=str(tmp_path / "cache"), preprocess_workers=1, horizon_s=3.0,
+                                 **kwargs)  # fmt: skip
+
+
+def _test_set_alone(root: Path, num_cases: int = 2) -> Path:
+    """``test_multi-agent/`` and ``maps/`` alone: a download of the test set."""
+    files.write_interaction_cases(root, num_cases=num_cases)
+    for folder in ("train", "val"):
+        shutil.rmtree(root / folder)
+    return root
+
+
+def test_a_download_of_the_test_set_alone_is_read_as_cases(tmp_path):
+    """``test_multi-agent/`` without ``train/`` or ``val/`` (what `vrd predict` reads) was refused by the layout
+    detection: "neither recorded_trackfiles/ (full recordings) nor train/ or val/ (cases) is here"."""
+    from datamodules.scene import SceneArrays
+
+    root = _test_set_alone(tmp_path / "test_only", num_cases=3)
+    dm = _datamodule(root, tmp_path)
+    assert dm.layout == "cases"
+    scenes = [SceneArrays.load(f) for f in dm.scene_files("test")]
+    # One scene per case of the file, ego its interesting_agent (track 1), scored its track_to_predict (1 and 2).
+    assert [s.scenario_id for s in scenes] == [f"interaction-{files.SCENARIO}-case{c:06d}" for c in (1, 2, 3)]
+    for scene in scenes:
+        assert not scene.has_future
+        assert list(scene.track_ids[scene.scored_mask]) == ["1", "2"]
+        assert scene.track_ids[scene.ego_index] == "1"
+
+
+def test_a_root_of_both_layouts_is_refused_naming_both(generated_drone_root, tmp_path):
+    """The generator writes both layouts into one folder (as a user who unzips both downloads into one root gets):
+    ``layout: auto`` read the recordings without a word, though the user may have meant the cases."""
+    root = generated_drone_root("interaction")
+    with pytest.raises(DataError) as info:
+        _datamodule(root, tmp_path)
+    assert info.value.path == str(root)
+    assert info.value.problem == (
+        "holds both INTERACTION layouts: recorded_trackfiles/ (full recordings, layout 'recordings') and train/ and "
+        "val/ (the challenge's cases, layout 'cases'); set --data.layout to 'recordings' or 'cases' "
+        "(configs/interaction.yaml and configs/interaction_cases.yaml set it), or point --data.data_root at a folder "
+        "that holds one of them"
+    )
+    # The setting reads what it names.
+    recordings = _datamodule(root, tmp_path, layout="recordings").list_sources("train")
+    assert [Path(s.path).relative_to(root).parts[0] for s in recordings] == ["recorded_trackfiles"]
+    cases = _datamodule(root, tmp_path, layout="cases").list_sources("train")
+    assert [Path(s.path).relative_to(root).as_posix() for s in cases] == ["train/DR_USA_Roundabout_FT_train.csv"]
+
+
+def test_two_downloads_side_by_side_name_both_roots(tmp_path):
+    """``DIR/INTERACTION-Dataset-DR-v1_1/recorded_trackfiles`` beside ``DIR/INTERACTION-Dataset-DR-multi-v1_2/train``
+    given as ``DIR``: two folders held "the layout", so the error gave no hint at all."""
+    root = tmp_path / "DIR"
+    (root / "INTERACTION-Dataset-DR-v1_1" / "recorded_trackfiles").mkdir(parents=True)
+    (root / "INTERACTION-Dataset-DR-multi-v1_2" / "train").mkdir(parents=True)
+    with pytest.raises(DataError) as info:
+        _datamodule(root, tmp_path)
+    assert info.value.problem == (
+        "neither recorded_trackfiles/ (full recordings) nor train/, val/ or test_multi-agent/ (cases) is here; did you "
+        f"mean data_root {root / 'INTERACTION-Dataset-DR-v1_1'} (full recordings) or "
+        f"{root / 'INTERACTION-Dataset-DR-multi-v1_2'} (the challenge's cases)?"
+    )
+
+
+def test_the_conditional_test_set_alone_says_it_is_not_read(tmp_path):
+    """``test_conditional-multi-agent/`` alone: its condition is unverified, so its cases are not read; the error
+    said "neither ... is here", naming neither the folder nor why."""
+    root = _test_set_alone(tmp_path / "conditional")
+    (root / TEST_FOLDER).rename(root / CONDITIONAL)
+    dm = _datamodule(root, tmp_path)
+    assert dm.layout == "cases"
+    with pytest.raises(NoSourcesError) as info:
+        dm.check_split_exists("test")
+    assert info.value.problem == (
+        "no scenarios found for split 'test' (--data.predict_split is 'test'; is --data.data_root an "
+        "InteractionDataModule dataset?); the test cases are read from test_multi-agent/<SCENARIO>_obs.csv; "
+        "test_conditional-multi-agent/ is here, but its cases are not read: what they give as the condition is "
+        "unverified (INTERACTION_FORMAT.md), and read as test_multi-agent/'s cases its rows would become observed or "
+        "future frames without a word"
+    )
+
+
+@pytest.mark.parametrize("layout", ["recordings", "cases"])
+def test_a_layout_set_to_the_other_one_names_what_the_root_holds(tmp_path, layout):
+    """``layout: cases`` on a root of recordings (or the reverse) said "no scenarios found" alone."""
+    if layout == "cases":
+        root = files.write_interaction_recording(tmp_path / "r", 5.0)
+        expected = "the train cases are read from train/<SCENARIO>_train.csv"
+        held = "recorded_trackfiles/ (full recordings): set --data.layout 'recordings'"
+    else:
+        root = files.write_interaction_cases(tmp_path / "c", 1)
+        expected = "the recordings are read from recorded_trackfiles/<SCENARIO>/vehicle_tracks_NNN.csv"
+        held = "train/ and val/ and test_multi-agent/ (the challenge's cases): set --data.layout 'cases'"
+    with pytest.raises(NoSourcesError) as info:
+        _datamodule(root, tmp_path, layout=layout).check_split_exists("train")
+    assert info.value.problem == (
+        "no scenarios found for split 'train' (--data.train_split is 'train'; is --data.data_root an "
+        f"InteractionDataModule dataset?); {expected}; it holds {held} to read them"
+    )
+
+
+def _test_file(root: Path) -> Path:
+    return root / TEST_FOLDER / f"{files.SCENARIO}_obs.csv"
+
+
+def test_a_test_case_with_frames_past_the_observed_ones_is_refused(tmp_path):
+    """A test file whose cases hold more than their observed frames (a conditional test file's given future, copied
+    into test_multi-agent/): the frames past them went into the scene's future, which a test scene masks, so they
+    were thrown away without a word."""
+    root = _test_set_alone(tmp_path / "t")
+    path = _test_file(root)
+    table = pd.read_csv(path)
+    first_case = table[table.case_id == 1]
+    # Case 1's ego (track 1) with one more frame, frame 11: inserted after its last row.
+    ego_last = first_case[first_case.track_id == 1].index[-1]
+    extra = table.loc[[ego_last]].assign(frame_id=11, timestamp_ms=1100)
+    table = pd.concat([table.loc[:ego_last], extra, table.loc[ego_last + 1 :]], ignore_index=True)
+    table.to_csv(path, index=False)
+    row = ego_last + 1  # its data row index (0-based) in the edited file
+    with pytest.raises(DataError) as info:
+        _datamodule(root, tmp_path).scene_files("test")
+    assert info.value.path == str(path)
+    assert info.value.problem == (
+        f"row {row + 1} (line {row + 2}): case 1 has a frame 10 frames after its first, past num_observed_frames (10): "
+        "a test case holds its observed frames alone; INTERACTION's test cases hold their 10 observed frames alone: "
+        "set num_observed_frames to the file's (conditional test cases, of test_conditional-multi-agent/, are not read)"
+    )
+
+
+def test_num_observed_frames_beyond_the_test_cases_names_the_setting(tmp_path):
+    """num_observed_frames 20 on the challenge's 10-frame test cases said that case 1's interesting_agent is not
+    observed at its last observed frame, which named neither the setting nor the file's 10 frames."""
+    root = _test_set_alone(tmp_path / "t")
+    with pytest.raises(DataError) as info:
+        _datamodule(root, tmp_path, num_observed_frames=20).scene_files("test")
+    assert info.value.problem == (
+        "row 1 (line 2): case 1 spans 10 frames, fewer than num_observed_frames (20), so it has no frame at the "
+        "present; INTERACTION's test cases hold their 10 observed frames alone: set num_observed_frames to the file's "
+        "(conditional test cases, of test_conditional-multi-agent/, are not read)"
+    )
+
+
+@pytest.mark.parametrize("copy", ["vehicle_tracks_000 (1).csv", "vehicle_tracks_0.csv", "pedestrian_tracks_00.csv"])
+def test_a_copy_of_a_recordings_file_is_refused(tmp_path, copy):
+    """A copy beside the file (``vehicle_tracks_000 (1).csv``) or the number written another way
+    (``vehicle_tracks_0.csv``) was read as a recording of its own: the same frames twice, in two splits."""
+    from datamodules.interaction_reader import recording_files
+
+    root = files.write_interaction_recording(tmp_path / "i", duration_s=5.0)
+    folder = root / "recorded_trackfiles" / files.SCENARIO
+    kind = copy.split("_")[0]
+    shutil.copy(folder / f"{kind}_tracks_000.csv", folder / copy)
+    with pytest.raises(DataError) as info:
+        recording_files(root)
+    if "(" in copy:
+        assert info.value.path == str(folder / copy)
+        assert info.value.problem == (
+            "its name is not vehicle_tracks_NNN.csv (NNN the recording's number, 000, 001, ...: "
+            f"INTERACTION_FORMAT.md); rename it, or move it out of {files.SCENARIO}/ if it is a copy"
+        )
+    else:
+        assert info.value.path == str(folder)
+        assert info.value.problem == (
+            f"recording 0 has 2 {kind} files ({', '.join(sorted([f'{kind}_tracks_000.csv', copy]))}); keep one "
+            "(INTERACTION numbers its files 000, 001, ...)"
+        )
+
+
+def test_a_case_file_named_for_another_split_is_refused(tmp_path):
+    """``X_val.csv`` in ``train/`` (or ``X_train (1).csv``) was left out without a word."""
+    from datamodules.interaction_reader import case_files
+
+    root = files.write_interaction_cases(tmp_path / "c", num_cases=1)
+    misplaced = root / "train" / f"{files.SCENARIO}_val.csv"
+    shutil.copy(root / "val" / f"{files.SCENARIO}_val.csv", misplaced)
+    with pytest.raises(DataError) as info:
+        case_files(root, "train")
+    assert info.value.path == str(misplaced)
+    assert info.value.problem == (
+        "its name is not <SCENARIO>_train.csv, as the train files of train/ are named (INTERACTION_FORMAT.md); rename "
+        "it, or move it out of train/"
+    )
+    assert [name for name, _ in case_files(root, "val")] == [files.SCENARIO]
+
+
+def test_a_map_as_osm_xy_alone_is_named(tmp_path):
+    """v1.2's ``maps/<SCENARIO>.osm_xy`` (local x/y, unverified) without the ``.osm``: the error listed the names
+    looked for, not the file that is there."""
+    from datamodules.interaction_reader import find_interaction_map
+
+    root = files.write_interaction_cases(tmp_path / "c", num_cases=1)
+    scenario = files.SCENARIO
+    (root / "maps" / f"{scenario}.osm").rename(root / "maps" / f"{scenario}.osm_xy")
+    with pytest.raises(DataError) as info:
+        find_interaction_map(root / "maps", scenario)
+    assert info.value.problem == (
+        f"no map for scenario {scenario!r}: looked for ['{scenario}.osm']; {scenario}.osm_xy is here, but this reader "
+        "reads the Lanelet2 .osm (lat/lon) alone: the .osm_xy's local x/y attributes are unverified "
+        "(INTERACTION_FORMAT.md)"
+    )
