@@ -6,10 +6,12 @@
   map's centre).
 - ``cases`` (layout B): each case of a ``<SCENARIO>_{train,val,obs}.csv`` is one scene. Its first
   ``num_observed_frames`` (10, 1 s) frames are observed and the present is the last of them; the model's longer
-  history is masked before them. The rest (30 frames, 3 s) is the future. Ego: the case's ``interesting_agent``
-  where the file has one (test files); otherwise the car observed at the present and over the whole horizon that is
-  nearest to the mean position of the case's agents at the present. Scored: ``track_to_predict`` where the file
-  has it, otherwise every pedestrian or car observed at the present and over the whole horizon.
+  history is masked before them. The rest (30 frames, 3 s) is the future; a test file (``_obs.csv``) holds the
+  observed frames alone. Ego: the case's ``interesting_agent`` where the file has it and ``track_to_predict`` (test
+  files must); otherwise the car observed at the present and over the whole horizon that is nearest to the mean
+  position of the case's agents at the present. Scored: ``track_to_predict`` where the file has both (in train and
+  val, those with their whole future), otherwise every pedestrian or car observed at the present and over the whole
+  horizon.
 
 Maps: ``maps/<SCENARIO>.osm`` in UTM zone 31 about (lat 0, lon 0) (INTERACTION_FORMAT.md), i.e. already in the tracks'
 frame, with the lanelet outlines as the drivable area.
@@ -53,7 +55,8 @@ log = logging.getLogger(__name__)
 
 LAYOUTS = ("recordings", "cases")
 #: Bump when this module changes what it extracts (it keys the cache). 2: recordings' steps count from their start.
-EXTRACTOR_VERSION = 2
+#: 3: a train or val file with the test columns keeps its future.
+EXTRACTOR_VERSION = 3
 
 
 @dataclass(frozen=True)
@@ -166,8 +169,11 @@ def extract_recording(source: Source, settings: InteractionSettings) -> list[Sce
         raise DataError(source.path, str(error)) from None
 
 
-def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_map, settings: InteractionSettings):
-    """Layout B: every case of one file as a scene (see the module docstring for the ego and scoring rules)."""
+def case_scenes(
+    path: Path, scenario: str, tracks: InteractionTracks, lanelet_map, settings: InteractionSettings, has_future: bool
+):
+    """Layout B: every case of one file as a scene (see the module docstring for the ego and scoring rules);
+    ``has_future``: the file's cases hold their future (train and val), not their observed frames alone (test)."""
     seg = settings.segmenter
     history, future = seg.num_history_steps, seg.num_future_steps
     observed = settings.num_observed_frames
@@ -175,7 +181,9 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
     polyline_types = lanelet_map.types if lanelet_map is not None else []
     drivable = lanelet_map.drivable if lanelet_map is not None else []
     dynamic = np.isin(tracks.agent_type, [int(t) for t in DYNAMIC_AGENT_TYPES])
-    has_future_file = tracks.to_predict is None or tracks.interesting is None
+    # The file's marks where it has both columns (test files must); whether a file has its cases' future is told by
+    # its split alone: a train file with the test columns was read as a test file, its future masked without a word.
+    marks = tracks.to_predict is not None and tracks.interesting is not None
     case_starts = np.flatnonzero(np.r_[True, tracks.case[1:] != tracks.case[:-1]])
     case_ends = np.r_[case_starts[1:], tracks.num_rows]
     seen: set[int] = set()
@@ -192,10 +200,10 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
         t_index = np.searchsorted(t_starts, rows, side="right") - 1
         num_steps = observed + future
         k = tracks.step[rows] - first_step
-        if has_future_file and int(k.max()) + 1 < num_steps:
+        if has_future and int(k.max()) + 1 < num_steps:
             too_short += 1  # no agent can have the whole horizon: the case yields no scene
             continue
-        if not has_future_file:
+        if not has_future:
             check_observed_span(path, case_id, lo, k, observed)
         inside = k < num_steps
         states = np.zeros((len(t_starts), num_steps, 5))
@@ -206,7 +214,7 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
         keep = valid[:, :observed].any(axis=1)
         at_present = valid[:, observed - 1]
         full_future = at_present & valid[:, observed:].all(axis=1)
-        if has_future_file:
+        if not marks:
             scored = dynamic[t_starts] & full_future
             ego_ok = tracks.is_car[t_starts] & full_future
             candidates = np.flatnonzero(ego_ok & keep)
@@ -216,6 +224,8 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
             ego = int(candidates[np.argmin(np.linalg.norm(states[candidates, observed - 1, :2] - centre, axis=1))])
         else:
             scored = np.logical_or.reduceat(tracks.to_predict[lo:hi], t_starts - lo)
+            if has_future:
+                scored &= full_future  # a target without its whole future cannot be scored
             marked = np.flatnonzero(np.logical_or.reduceat(tracks.interesting[lo:hi], t_starts - lo))
             if len(marked) != 1:
                 raise DataError(path, f"row {lo + 1} (line {lo + 2}): case {case_id} marks {len(marked)} "
@@ -242,7 +252,7 @@ def case_scenes(path: Path, scenario: str, tracks: InteractionTracks, lanelet_ma
                 polyline_types=polyline_types,
                 map_radius_m=seg.map_radius_m,
                 max_polyline_points=seg.max_polyline_points,
-                has_future=has_future_file,
+                has_future=has_future,
                 agent_size=np.stack([tracks.length[t_starts[kept]], tracks.width[t_starts[kept]]], -1),
                 drivable_polygons=drivable,
             )
@@ -292,7 +302,7 @@ def extract_cases(source: Source, settings: InteractionSettings) -> list[SceneAr
         raise DataError(path, f"cases must be at 10 Hz (100 ms, INTERACTION_FORMAT.md); this file steps {tracks.step_ms} ms")
     lanelet_map = load_map(settings, scenario, path.name, tracks)
     try:
-        return case_scenes(path, scenario, tracks, lanelet_map, settings)
+        return case_scenes(path, scenario, tracks, lanelet_map, settings, has_future=source.split != "test")
     except ValueError as error:
         if isinstance(error, DataError):
             raise

@@ -10,6 +10,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -222,3 +223,24 @@ def test_a_map_as_osm_xy_alone_is_named(tmp_path):
         "reads the Lanelet2 .osm (lat/lon) alone: the .osm_xy's local x/y attributes are unverified "
         "(INTERACTION_FORMAT.md)"
     )
+
+
+def test_a_train_file_with_the_test_columns_keeps_its_future(tmp_path):
+    """A train file that also has track_to_predict and interesting_agent was read as a test file: its scenes had no
+    future (has_future false, every future step masked), so training on them learnt nothing, without a word. Its
+    marks are still the ego and the targets (those with their whole future)."""
+    from datamodules.scene import SceneArrays
+
+    root = files.write_interaction_cases(tmp_path / "c", num_cases=2)
+    path = root / "train" / f"{files.SCENARIO}_train.csv"
+    table = pd.read_csv(path)
+    table["track_to_predict"] = (table.track_id == 2).astype(float)
+    table["interesting_agent"] = (table.track_id == 3).astype(float)
+    table.to_csv(path, index=False)
+    scenes = [SceneArrays.load(f) for f in _datamodule(root, tmp_path).scene_files("train")]
+    assert len(scenes) == 2
+    for scene in scenes:
+        assert scene.has_future
+        assert scene.track_ids[scene.ego_index] == "3" and list(scene.track_ids[scene.scored_mask]) == ["2"]
+        # Every agent is in all 40 frames of the case: its 30 future steps are the file's frames 11-40.
+        np.testing.assert_array_equal(scene.agent_future_mask.sum(axis=1), [30, 30, 30])
