@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Callable
 
 from datamodules.errors import DataError
+from datamodules.interaction_reader import CASE_FOLDERS
 from datamodules.levelx_formats import EXID, HIGHD, IND, ROUND
 
 #: The most entries of ``data_root`` looked at: an unzip leaves one or a few folders; a folder of thousands (AV2's
@@ -100,9 +101,14 @@ def _holds_levelx_recordings(root: Path) -> bool:
     return any(entry.name.endswith("_tracks.csv") for entry in _first_entries(root / "data"))
 
 
-def _holds_interaction_recordings(root: Path) -> bool:
-    """``root/recorded_trackfiles/`` (INTERACTION's full recordings)."""
-    return (root / "recorded_trackfiles").is_dir()
+def _holds_interaction(root: Path) -> bool:
+    """``root/recorded_trackfiles/`` (INTERACTION's full recordings), or a case file of its challenge layout
+    (``train/<SCENARIO>_train.csv``, ``val/..._val.csv``, ``test_multi-agent/..._obs.csv``): a folder of the cases
+    given to another DataModule got no hint, as its ``train/`` and ``val/`` are no AV2 scenario folders."""
+    if (root / "recorded_trackfiles").is_dir():
+        return True
+    return any(entry.name.endswith(suffix) for folder, suffix in CASE_FOLDERS.values()
+               for entry in _first_entries(root / folder))  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -121,7 +127,7 @@ DATASET_LAYOUTS = (
     DatasetLayout("an Argoverse 2", ("av2",), _holds_av2_scenarios),
     DatasetLayout("a levelX (inD, rounD, exiD or highD)", tuple(f.name for f in (IND, ROUND, EXID, HIGHD)),
                   _holds_levelx_recordings),
-    DatasetLayout("an INTERACTION", ("interaction",), _holds_interaction_recordings),
+    DatasetLayout("an INTERACTION", ("interaction",), _holds_interaction),
 )
 
 

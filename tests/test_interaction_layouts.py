@@ -244,3 +244,20 @@ def test_a_train_file_with_the_test_columns_keeps_its_future(tmp_path):
         assert scene.track_ids[scene.ego_index] == "3" and list(scene.track_ids[scene.scored_mask]) == ["2"]
         # Every agent is in all 40 frames of the case: its 30 future steps are the file's frames 11-40.
         np.testing.assert_array_equal(scene.agent_future_mask.sum(axis=1), [30, 30, 30])
+
+
+@pytest.mark.parametrize("folder", ["train", TEST_FOLDER])
+def test_a_folder_of_cases_given_to_another_datamodule_names_interaction(tmp_path, folder):
+    """A root of the challenge's cases (its train/ and val/, or test_multi-agent/ alone) given to inD's DataModule
+    said that data/ was not found, and no more: only recorded_trackfiles/ told an INTERACTION root."""
+    from datamodules.ind_datamodule import InDDataModule
+
+    root = files.write_interaction_cases(tmp_path / "c", num_cases=1)
+    for other in {"train", "val", TEST_FOLDER} - {folder}:
+        shutil.rmtree(root / other)
+    with pytest.raises(DataError) as info:
+        InDDataModule(str(root), cache_dir=str(tmp_path / "cache")).check_split_exists("train")
+    assert info.value.problem == (
+        "not found (expected data_root/data/XX_tracks.csv, ...); it looks like an INTERACTION dataset, but --data is "
+        "InDDataModule"
+    )
