@@ -218,10 +218,17 @@ class InteractionDataModule(NestedRootHint, SettingsSceneDataModule):
         if other:
             return (f"; it holds {layout_folders_held(self.data_root, other[0])} ({LAYOUT_NAMES[other[0]]}): set "
                     f"{self.setting_flag('layout')} {other[0]!r} to read them")  # fmt: skip
-        if self.layout == "cases" and split == "test" and (self.data_root / CONDITIONAL_TEST_FOLDER).is_dir():
+        if self.layout != "cases" or split != "test":
+            return ""
+        if (self.data_root / CONDITIONAL_TEST_FOLDER).is_dir():
             return (f"; {CONDITIONAL_TEST_FOLDER}/ is here, but its cases are not read: what they give as the "
                     f"condition is unverified (INTERACTION_FORMAT.md), and read as {CASE_FOLDERS['test'][0]}/'s cases "
                     f"its rows would become observed or future frames without a word")
+        # Another release's test folder (the single-agent one's, say), which the format notes do not describe.
+        others = sorted(f"{p.name}/" for p in self.data_root.glob("test*") if p.is_dir())
+        if others:
+            return (f"; {' and '.join(others)} {'is' if len(others) == 1 else 'are'} here, but INTERACTION_FORMAT.md "
+                    f"describes no such test folder, so {'it is' if len(others) == 1 else 'they are'} not read")
         return ""
 
     def _keep(self, scenario: str) -> bool:

@@ -261,3 +261,16 @@ def test_a_folder_of_cases_given_to_another_datamodule_names_interaction(tmp_pat
         "not found (expected data_root/data/XX_tracks.csv, ...); it looks like an INTERACTION dataset, but --data is "
         "InDDataModule"
     )
+
+
+def test_a_test_folder_the_notes_do_not_describe_is_named(tmp_path):
+    """``test_single-agent/`` (another release's test folder, which the format notes do not describe) in place of
+    ``test_multi-agent/``: the split had "no scenarios found", naming neither folder."""
+    root = files.write_interaction_cases(tmp_path / "c", num_cases=1)
+    (root / TEST_FOLDER).rename(root / "test_single-agent")
+    with pytest.raises(NoSourcesError) as info:
+        _datamodule(root, tmp_path).check_split_exists("test")
+    assert info.value.problem.endswith(
+        "; the test cases are read from test_multi-agent/<SCENARIO>_obs.csv; test_single-agent/ is here, but "
+        "INTERACTION_FORMAT.md describes no such test folder, so it is not read"
+    )
