@@ -13,6 +13,7 @@ first line after the header, file line 2). Columns are read with pyarrow's CSV r
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bou
 from datamodules.errors import DataError
 from datamodules.ind_reader import (
     HEADING_READINGS_DIFFER_DEG,
+    MAX_EXACT_WHOLE,
     Tracks,
     _check_columns,
     _header,
@@ -198,6 +200,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     if empty.any():
         row = int(np.argmax(empty))
         raise DataError(path, f"row {row + 1} (line {row + 2}): empty track_id")
+    dictionary, codes = _whole_number_names(path, dictionary, codes)
     agent_type, is_car = _classes(path, table)
     timestamp = whole_numbers(path, table, "timestamp_ms")
     x, y = _numeric(path, table, "x", np.float64), _numeric(path, table, "y", np.float64)
@@ -247,7 +250,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         # one track when the recording's files were merged); else number the tracks as above.
         try:
             as_int = np.asarray(dictionary, dtype=np.int64)
-        except ValueError:
+        except (ValueError, OverflowError):  # an id past int64 crashed the read with an OverflowError
             as_int = None
         below_pedestrians = as_int is not None and ((as_int >= 0) & (as_int < PEDESTRIAN_ID_BASE)).all()
         if below_pedestrians and len(np.unique(as_int)) == len(as_int):
@@ -279,6 +282,38 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     # After the velocity's sign: the yaw's unit is told by the velocity's direction.
     _check_psi_in_radians(path, psi, vx, vy, is_car)
     return out
+
+
+def _whole_number_names(path: Path, dictionary: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The file's distinct ``track_id`` strings (``dictionary``, indexed by each row's ``codes``) with a whole-number
+    float (``1.0``, as pandas writes an integer column that held a NaN) as its integer (``1``), and the codes on them.
+
+    INTERACTION's vehicle and case track_ids are integers: written as floats, they named the scene's agents ``1.0``,
+    lost their ids (the tracks were numbered in order instead), and a fraction (``2.5``) was a track of its own. A
+    fraction, or a float past 2**53, is a DataError naming its first row; other strings (a pedestrian's ``P1``), and
+    integers however long, are kept as written."""
+    names = [str(value) for value in dictionary]
+    for i, text in enumerate(names):
+        if _INTEGER_LITERAL.fullmatch(text.strip()):
+            continue
+        try:
+            number = float(text)
+        except ValueError:
+            continue
+        if not np.isfinite(number) or number != round(number) or abs(number) > MAX_EXACT_WHOLE:
+            row = int(np.argmax(codes == i))
+            raise DataError(
+                path, f"row {row + 1} (line {row + 2}): track_id must be a whole number, got {clipped(text)}"
+            )
+        names[i] = str(int(number))
+    canonical = {name: j for j, name in enumerate(dict.fromkeys(names))}
+    if len(canonical) == len(names):
+        return np.asarray(names, dtype=object), codes
+    # "1" and "1.0" in one file are one track, written two ways.
+    return np.asarray(list(canonical), dtype=object), np.asarray([canonical[n] for n in names], dtype=np.int64)[codes]
+
+
+_INTEGER_LITERAL = re.compile(r"[+-]?\d+")
 
 
 def _check_motion(path: Path, tracks: InteractionTracks) -> None:

@@ -1,6 +1,7 @@
-"""INTERACTION's folder layouts as users' downloads hold them (``shared/data/INTERACTION_FORMAT.md``): the test set
-alone, the conditional test set, both layouts in one root (as ``vrd generate interaction`` writes them), copies and
-misnamed files, and the ``.osm_xy`` maps. Each is read, or refused naming the folder or file and what was expected.
+"""INTERACTION's folder layouts and file forms as users' downloads hold them (``shared/data/INTERACTION_FORMAT.md``):
+the test set alone, the conditional test set, both layouts in one root (as ``vrd generate interaction`` writes them),
+copies and misnamed files, the ``.osm_xy`` maps, track ids written as floats. Each is read, or refused naming the
+folder or file and what was expected.
 
 The fixtures are :mod:`tests.drone_files`' hand-made files and the project's generator.
 """
@@ -274,3 +275,45 @@ def test_a_test_folder_the_notes_do_not_describe_is_named(tmp_path):
         "; the test cases are read from test_multi-agent/<SCENARIO>_obs.csv; test_single-agent/ is here, but "
         "INTERACTION_FORMAT.md describes no such test folder, so it is not read"
     )
+
+
+@pytest.mark.parametrize("kind", ["vehicle", "case"])
+def test_track_ids_written_as_floats_are_their_integers(tmp_path, kind):
+    """track_id written as ``1.0`` (pandas writes an integer column that held a NaN so): the agents were named
+    ``1.0``, vehicles lost their ids (numbered in order instead), and ``2.5`` was read as a track of its own."""
+    from datamodules.interaction_reader import read_interaction_csv
+
+    if kind == "vehicle":
+        path = files.write_interaction_recording(tmp_path / "i", 5.0) / "recorded_trackfiles" / files.SCENARIO
+        path = path / "vehicle_tracks_000.csv"
+    else:
+        path = files.write_interaction_cases(tmp_path / "c", num_cases=2) / "train" / f"{files.SCENARIO}_train.csv"
+    clean = read_interaction_csv(path, kind)
+    table = pd.read_csv(path)
+    table.assign(track_id=table.track_id.astype(float)).to_csv(path, index=False)
+    got = read_interaction_csv(path, kind)
+    assert "1.0" in path.read_text()
+    np.testing.assert_array_equal(got.name, clean.name)
+    np.testing.assert_array_equal(got.track, clean.track)
+    table = table.astype({"track_id": object})
+    row = int(np.flatnonzero(table.track_id == 2)[0])
+    table.loc[table.track_id == 2, "track_id"] = 2.5
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path, kind)
+    assert info.value.problem == f"row {row + 1} (line {row + 2}): track_id must be a whole number, got '2.5'"
+
+
+def test_a_vehicle_id_past_int64_is_read_not_crashed_on(tmp_path):
+    """A vehicle track_id of 20 digits crashed the read with an OverflowError (not a DataError): it is a name, kept
+    as written, the tracks numbered in order."""
+    from datamodules.interaction_reader import read_interaction_csv
+
+    path = files.write_interaction_recording(tmp_path / "i", 5.0) / "recorded_trackfiles" / files.SCENARIO
+    path = path / "vehicle_tracks_000.csv"
+    table = pd.read_csv(path).astype({"track_id": object})
+    table.loc[table.track_id == 2, "track_id"] = "99999999999999999999"
+    table.to_csv(path, index=False)
+    tracks = read_interaction_csv(path)
+    assert list(dict.fromkeys(tracks.name)) == ["1", "99999999999999999999", "3"]
+    assert list(dict.fromkeys(tracks.track)) == [0, 1, 2]
