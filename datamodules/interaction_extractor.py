@@ -284,7 +284,7 @@ def check_observed_span(path: Path, case_id: int, first_row: int, k: np.ndarray,
         row = first_row + int(np.argmax(k >= observed))
         raise DataError(
             path, f"row {row + 1} (line {row + 2}): case {case_id} has a frame {int(k[row - first_row])} frames after "
-            f"its first, past num_observed_frames ({observed}): a test case holds its observed frames alone; {fix}"
+            f"its first, past num_observed_frames ({observed}); {fix}"
         )
     raise DataError(
         path, f"row {first_row + 1} (line {first_row + 2}): case {case_id} spans {span} frames, fewer than "

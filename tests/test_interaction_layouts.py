@@ -147,9 +147,9 @@ def test_a_test_case_with_frames_past_the_observed_ones_is_refused(tmp_path):
         _datamodule(root, tmp_path).scene_files("test")
     assert info.value.path == str(path)
     assert info.value.problem == (
-        f"row {row + 1} (line {row + 2}): case 1 has a frame 10 frames after its first, past num_observed_frames (10): "
-        "a test case holds its observed frames alone; INTERACTION's test cases hold their 10 observed frames alone: "
-        "set num_observed_frames to the file's (conditional test cases, of test_conditional-multi-agent/, are not read)"
+        f"row {row + 1} (line {row + 2}): case 1 has a frame 10 frames after its first, past num_observed_frames (10); "
+        "INTERACTION's test cases hold their 10 observed frames alone: set num_observed_frames to the file's "
+        "(conditional test cases, of test_conditional-multi-agent/, are not read)"
     )
 
 
