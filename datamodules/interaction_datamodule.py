@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from datamodules.base import SPLITS, SettingsSceneDataModule
@@ -76,6 +77,10 @@ def detect_layout(root: Path, root_flag: str, layout_flag: str = "--data.layout"
     if problem:
         raise NoSourcesError(root, problem)
     held = layouts_held(root)
+    if len(held) > 1:
+        # The official scripts' repository, which the data is copied into, has recorded_trackfiles/ with only its
+        # hidden toy scenario: a release of the cases copied there is no root of both layouts.
+        held = [layout for layout in held if _layout_has_entries(root, layout)] or held
     if len(held) == 1:
         return held[0]
     if held:
@@ -91,6 +96,18 @@ def detect_layout(root: Path, root_flag: str, layout_flag: str = "--data.layout"
         + (nested_layouts_hint(root) or nested_root_hint(root, sum(LAYOUT_FOLDERS.values(), ()))
            or other_dataset_hint(root, InteractionDataModule.generated_format, "--data is InteractionDataModule"))
     )
+
+
+def _layout_has_entries(root: Path, layout: str) -> bool:
+    """Whether a folder of ``layout`` under ``root`` holds an entry that is not hidden."""
+    for name in LAYOUT_FOLDERS[layout]:
+        try:
+            with os.scandir(root / name) as entries:
+                if any(not entry.name.startswith(".") for entry in entries):
+                    return True
+        except OSError:  # absent, or not a folder
+            continue
+    return False
 
 
 def nested_layouts_hint(root: Path) -> str:

@@ -317,3 +317,19 @@ def test_a_vehicle_id_past_int64_is_read_not_crashed_on(tmp_path):
     tracks = read_interaction_csv(path)
     assert list(dict.fromkeys(tracks.name)) == ["1", "99999999999999999999", "3"]
     assert list(dict.fromkeys(tracks.track)) == [0, 1, 2]
+
+
+def test_cases_copied_into_the_official_scripts_repository_are_read_as_cases(tmp_path):
+    """The official scripts' repository, which the data is copied into, has recorded_trackfiles/ holding only its
+    hidden toy scenario (.TestScenarioForScripts/): the challenge's cases copied there are one layout, not both."""
+    from datamodules.interaction_reader import VEHICLE_COLUMNS
+
+    root = files.write_interaction_cases(tmp_path / "interaction-dataset", num_cases=1)
+    toy = root / "recorded_trackfiles" / ".TestScenarioForScripts"
+    toy.mkdir(parents=True)
+    (toy / "vehicle_tracks_000.csv").write_text(",".join(VEHICLE_COLUMNS) + "\n")
+    assert _datamodule(root, tmp_path).layout == "cases"
+    # A recording there too: both layouts.
+    files.write_interaction_recording(root, 5.0)
+    with pytest.raises(DataError, match="holds both INTERACTION layouts"):
+        _datamodule(root, tmp_path)
