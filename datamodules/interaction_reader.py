@@ -302,9 +302,9 @@ def _whole_number_names(path: Path, dictionary: np.ndarray, codes: np.ndarray) -
             continue
         if not np.isfinite(number) or number != round(number) or abs(number) > MAX_EXACT_WHOLE:
             row = int(np.argmax(codes == i))
-            raise DataError(
-                path, f"row {row + 1} (line {row + 2}): track_id must be a whole number, got {clipped(text)}"
-            )
+            problem = ("is beyond +-2**53, past which the file's number is not read exactly"
+                       if np.isfinite(number) and number == round(number) else "must be a whole number")  # fmt: skip
+            raise DataError(path, f"row {row + 1} (line {row + 2}): track_id {problem}, got {clipped(text)}")
         names[i] = str(int(number))
     canonical = {name: j for j, name in enumerate(dict.fromkeys(names))}
     if len(canonical) == len(names):

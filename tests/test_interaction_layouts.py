@@ -302,6 +302,14 @@ def test_track_ids_written_as_floats_are_their_integers(tmp_path, kind):
     with pytest.raises(DataError) as info:
         read_interaction_csv(path, kind)
     assert info.value.problem == f"row {row + 1} (line {row + 2}): track_id must be a whole number, got '2.5'"
+    table.loc[table.track_id == 2.5, "track_id"] = "1e20"  # whole, but past the floats that hold integers exactly
+    table.to_csv(path, index=False)
+    with pytest.raises(DataError) as info:
+        read_interaction_csv(path, kind)
+    assert info.value.problem == (
+        f"row {row + 1} (line {row + 2}): track_id is beyond +-2**53, past which the file's number is not read "
+        "exactly, got '1e20'"
+    )
 
 
 def test_a_vehicle_id_past_int64_is_read_not_crashed_on(tmp_path):
