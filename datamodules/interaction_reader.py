@@ -13,6 +13,7 @@ first line after the header, file line 2). Columns are read with pyarrow's CSV r
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from datamodules.bounds import MAX_COORDINATE_M, MAX_SPEED_MPS, first_out_of_bou
 from datamodules.errors import DataError
 from datamodules.ind_reader import (
     HEADING_READINGS_DIFFER_DEG,
+    MAX_EXACT_WHOLE,
     Tracks,
     _check_columns,
     _header,
@@ -198,6 +200,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     if empty.any():
         row = int(np.argmax(empty))
         raise DataError(path, f"row {row + 1} (line {row + 2}): empty track_id")
+    dictionary, codes = _whole_number_names(path, dictionary, codes)
     agent_type, is_car = _classes(path, table)
     timestamp = whole_numbers(path, table, "timestamp_ms")
     x, y = _numeric(path, table, "x", np.float64), _numeric(path, table, "y", np.float64)
@@ -247,7 +250,7 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
         # one track when the recording's files were merged); else number the tracks as above.
         try:
             as_int = np.asarray(dictionary, dtype=np.int64)
-        except ValueError:
+        except (ValueError, OverflowError):  # an id past int64 crashed the read with an OverflowError
             as_int = None
         below_pedestrians = as_int is not None and ((as_int >= 0) & (as_int < PEDESTRIAN_ID_BASE)).all()
         if below_pedestrians and len(np.unique(as_int)) == len(as_int):
@@ -279,6 +282,38 @@ def read_interaction_csv(path: str | Path, kind: str = "vehicle", id_base: int =
     # After the velocity's sign: the yaw's unit is told by the velocity's direction.
     _check_psi_in_radians(path, psi, vx, vy, is_car)
     return out
+
+
+def _whole_number_names(path: Path, dictionary: np.ndarray, codes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The file's distinct ``track_id`` strings (``dictionary``, indexed by each row's ``codes``) with a whole-number
+    float (``1.0``, as pandas writes an integer column that held a NaN) as its integer (``1``), and the codes on them.
+
+    INTERACTION's vehicle and case track_ids are integers: written as floats, they named the scene's agents ``1.0``,
+    lost their ids (the tracks were numbered in order instead), and a fraction (``2.5``) was a track of its own. A
+    fraction, or a float past 2**53, is a DataError naming its first row; other strings (a pedestrian's ``P1``), and
+    integers however long, are kept as written."""
+    names = [str(value) for value in dictionary]
+    for i, text in enumerate(names):
+        if _INTEGER_LITERAL.fullmatch(text.strip()):
+            continue
+        try:
+            number = float(text)
+        except ValueError:
+            continue
+        if not np.isfinite(number) or number != round(number) or abs(number) > MAX_EXACT_WHOLE:
+            row = int(np.argmax(codes == i))
+            problem = ("is beyond +-2**53, past which the file's number is not read exactly"
+                       if np.isfinite(number) and number == round(number) else "must be a whole number")  # fmt: skip
+            raise DataError(path, f"row {row + 1} (line {row + 2}): track_id {problem}, got {clipped(text)}")
+        names[i] = str(int(number))
+    canonical = {name: j for j, name in enumerate(dict.fromkeys(names))}
+    if len(canonical) == len(names):
+        return np.asarray(names, dtype=object), codes
+    # "1" and "1.0" in one file are one track, written two ways.
+    return np.asarray(list(canonical), dtype=object), np.asarray([canonical[n] for n in names], dtype=np.int64)[codes]
+
+
+_INTEGER_LITERAL = re.compile(r"[+-]?\d+")
 
 
 def _check_motion(path: Path, tracks: InteractionTracks) -> None:
@@ -372,6 +407,7 @@ def recording_files(root: str | Path) -> list[tuple[str, Path, Path | None]]:
     base = Path(root) / "recorded_trackfiles"
     files = [*base.glob("*/vehicle_tracks_*.csv"), *base.glob("*/pedestrian_tracks_*.csv")]
     files = [p for p in files if not p.parent.name.startswith(".")]
+    _check_recording_numbers(files)
     vehicles = {p if p.name.startswith("vehicle_") else vehicle_file(p) for p in files}
     out = []
     for vehicle in sorted(vehicles):
@@ -381,15 +417,52 @@ def recording_files(root: str | Path) -> list[tuple[str, Path, Path | None]]:
     return out
 
 
+def _check_recording_numbers(files: list[Path]) -> None:
+    """A DataError for a track file whose ``NNN`` is not a number (``vehicle_tracks_000 (1).csv``, a copy) or names
+    the recording of another file of its folder (``vehicle_tracks_7.csv`` beside ``vehicle_tracks_007.csv``): each
+    was read as a recording of its own, so the same frames were trained on twice and could land in two splits."""
+    by_number: dict[tuple[Path, str, int], list[Path]] = {}
+    for path in sorted(files):
+        kind, _, number = path.stem.partition("_tracks_")
+        if not (number.isascii() and number.isdigit()):
+            raise DataError(
+                path, f"its name is not {kind}_tracks_NNN.csv (NNN the recording's number, 000, 001, ...: "
+                f"INTERACTION_FORMAT.md); rename it, or move it out of {path.parent.name}/ if it is a copy"
+            )
+        by_number.setdefault((path.parent, kind, int(number)), []).append(path)
+    for (folder, kind, number), named in by_number.items():
+        if len(named) > 1:
+            raise DataError(
+                folder, f"recording {number} has {len(named)} {kind} files ({', '.join(p.name for p in named)}); "
+                f"keep one (INTERACTION numbers its files 000, 001, ...)"
+            )
+
+
 #: Layout B: split -> (folder, file suffix).
 CASE_FOLDERS = {"train": ("train", "_train.csv"), "val": ("val", "_val.csv"), "test": ("test_multi-agent", "_obs.csv")}
+#: Layout B's conditional test cases, which are not read: what their condition is, is unverified
+#: (INTERACTION_FORMAT.md), and read as multi-agent cases its rows became observed or future frames without a word.
+CONDITIONAL_TEST_FOLDER = "test_conditional-multi-agent"
 
 
 def case_files(root: str | Path, split: str) -> list[tuple[str, Path]]:
     """Layout B: (scenario, file) of a split, sorted; hidden files (macOS's ``._<name>`` AppleDouble files, which
-    ``*_train.csv`` matches) are none."""
+    ``*_train.csv`` matches) are none.
+
+    Raises
+    ------
+    DataError
+        A CSV of the split's folder not named ``<SCENARIO><suffix>`` (``X_val.csv`` in ``train/``, ``X_train
+        (1).csv``): it was left out without a word.
+    """
     folder, suffix = CASE_FOLDERS[split]
-    paths = sorted(p for p in (Path(root) / folder).glob(f"*{suffix}") if not p.name.startswith("."))
+    paths = sorted(p for p in (Path(root) / folder).glob("*.csv") if not p.name.startswith("."))
+    for path in paths:
+        if not path.name.endswith(suffix) or path.name == suffix:
+            raise DataError(
+                path, f"its name is not <SCENARIO>{suffix}, as the {split} files of {folder}/ are named "
+                f"(INTERACTION_FORMAT.md); rename it, or move it out of {folder}/"
+            )
     return [(p.name[: -len(suffix)], p) for p in paths]
 
 
@@ -408,4 +481,7 @@ def find_interaction_map(maps_dir: Path, scenario: str) -> Path:
     for path in tried:
         if path.is_file():
             return path
-    raise DataError(maps_dir, f"no map for scenario {scenario!r}: looked for {[p.name for p in tried]}")
+    local = [p.with_suffix(".osm_xy") for p in tried if p.with_suffix(".osm_xy").is_file()]
+    note = (f"; {local[0].name} is here, but this reader reads the Lanelet2 .osm (lat/lon) alone: the .osm_xy's "
+            f"local x/y attributes are unverified (INTERACTION_FORMAT.md)") if local else ""  # fmt: skip
+    raise DataError(maps_dir, f"no map for scenario {scenario!r}: looked for {[p.name for p in tried]}{note}")
