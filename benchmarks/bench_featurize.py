@@ -7,8 +7,10 @@
 The bodies are ``benchmarks/bench_http.py``'s ``request_body(N)`` (N agents of 4 s histories, 12 lanes of 153
 points; 199 KB at 64 agents), featurized with the AV2 DataModule's default inputs (its map rule, 150 m, lane
 boundaries). Each row is a p50 and p99 over ``--repeats`` calls of: the whole ``featurize_forecast``, and its parts
-alone on the same body: ``validate`` (``ForecastRequest.model_validate_json``, the model validators included),
-``unique_keys`` (``check_unique_keys``) and ``request_to_scene``.
+alone on the same body, each as ``featurize_forecast`` calls it: ``validate`` (``ForecastRequest.model_validate_json``
+with the model validators, through ``serve.schemas.validate_forecast_json`` where the code has it),
+``unique_keys`` (``check_unique_keys``) and ``request_to_scene`` (given the validator's arrays, where it takes
+them); each also as CPU time (``time.thread_time``), which a loaded machine moves less than the wall time.
 
 Every code (this checkout and, with ``--baseline_ref``, the files of that ref, exported as ``bench_train.py`` exports
 them) runs in a process of its own, each importing its own ``serve``; the parent sends them the same bodies in
@@ -35,6 +37,9 @@ from results_file import save_results
 
 REPO = Path(__file__).resolve().parents[1]
 PARTS = ("featurize", "validate", "unique_keys", "request_to_scene")
+#: The suffix of a part's CPU times (``time.thread_time``): the time its thread ran, which other processes' load
+#: moves far less than the wall time (on a loaded machine a call waits for a core, and the wait is no part of it).
+CPU = "_cpu"
 
 
 def default_inputs() -> dict:
@@ -53,10 +58,10 @@ def default_inputs() -> dict:
 # --- the worker: one code's featurizing, timed ------------------------------------------------------------------
 def part_functions(raw: bytes, inputs: dict) -> dict:
     """The four timed calls on body ``raw``, with the code this process imported; checks that it is featurized."""
+    from serve import schemas
     from serve.featurize import request_to_scene
     from serve.featurize_pool import Featurized, RequestLimits, check_unique_keys, featurize_forecast
     from serve.runtime import InputSettings
-    from serve.schemas import ForecastRequest
 
     settings = InputSettings(**inputs)
     limits = RequestLimits(settings, horizon_s=6.0, horizon_steps=60, num_targets=6, max_agents=1024,
@@ -64,13 +69,18 @@ def part_functions(raw: bytes, inputs: dict) -> dict:
     first = featurize_forecast(raw, time.monotonic(), limits)
     if not isinstance(first, Featurized):  # a refusal is not what is being measured
         raise SystemExit(f"the body was refused: {first}")
-    body = ForecastRequest.model_validate_json(raw)
-    return {
-        "featurize": lambda: featurize_forecast(raw, time.monotonic(), limits),
-        "validate": lambda: ForecastRequest.model_validate_json(raw),
-        "unique_keys": lambda: check_unique_keys(raw, body),
-        "request_to_scene": lambda: request_to_scene(body, settings, max_polylines=limits.max_polylines),
-    }
+    # Each part as featurize_forecast calls it: code since validate_forecast_json hands the validator's arrays on.
+    if hasattr(schemas, "validate_forecast_json"):
+        validate = lambda: schemas.validate_forecast_json(raw)  # noqa: E731
+        body, histories = validate()
+        scene = lambda: request_to_scene(body, settings, max_polylines=limits.max_polylines,  # noqa: E731
+                                         histories=histories)
+    else:
+        validate = lambda: schemas.ForecastRequest.model_validate_json(raw)  # noqa: E731
+        body = validate()
+        scene = lambda: request_to_scene(body, settings, max_polylines=limits.max_polylines)  # noqa: E731
+    return {"featurize": lambda: featurize_forecast(raw, time.monotonic(), limits), "validate": validate,
+            "unique_keys": lambda: check_unique_keys(raw, body), "request_to_scene": scene}
 
 
 def worker(opts) -> None:
@@ -81,12 +91,14 @@ def worker(opts) -> None:
         ask = json.loads(line)
         if ask["body"] not in functions:
             functions[ask["body"]] = part_functions(Path(ask["body"]).read_bytes(), inputs)
-        samples = {part: [] for part in PARTS}
+        samples = {f"{part}{clock}": [] for part in PARTS for clock in ("", CPU)}
         for _ in range(ask["repeats"]):
             for part, fn in functions[ask["body"]].items():
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.thread_time()
                 fn()
-                samples[part].append((time.perf_counter() - t0) * 1e3)
+                c1, t1 = time.thread_time(), time.perf_counter()
+                samples[part].append((t1 - t0) * 1e3)
+                samples[part + CPU].append((c1 - c0) * 1e3)
         print(json.dumps(samples), flush=True)
 
 
@@ -121,7 +133,7 @@ def percentiles(samples_ms: list[float]) -> dict:
 
 def measure(workers: dict, bodies: dict, repeats: int, chunk: int, warmup: int) -> list[dict]:
     """Every (code, agents) timed ``repeats`` times, in rounds of ``chunk`` calls, round-robin over both."""
-    samples = {(code, agents): {part: [] for part in PARTS} for code in workers for agents in bodies}
+    samples = {(code, agents): {} for code in workers for agents in bodies}
     for agents, path in bodies.items():
         for w in workers.values():
             w.time(path, warmup)
@@ -131,7 +143,7 @@ def measure(workers: dict, bodies: dict, repeats: int, chunk: int, warmup: int) 
         for agents, path in bodies.items():
             for code, w in workers.items():
                 for part, times in w.time(path, n).items():
-                    samples[(code, agents)][part] += times
+                    samples[(code, agents)].setdefault(part, []).extend(times)
         done += n
     rows = []
     for (code, agents), parts in samples.items():
@@ -141,11 +153,12 @@ def measure(workers: dict, bodies: dict, repeats: int, chunk: int, warmup: int) 
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| code | agents | body KB | " + " | ".join(f"{part} p50 / p99 ms" for part in PARTS) + " |",
+    """Per code and body: each part's wall p50 / p99 and CPU p50 (ms)."""
+    lines = ["| code | agents | body KB | " + " | ".join(f"{part} p50 / p99 (CPU p50) ms" for part in PARTS) + " |",
              "|---|---|---|" + "---|" * len(PARTS)]
     for r in sorted(rows, key=lambda r: (r["agents"], r["code"] != "current")):
-        lines.append(f"| {r['code']} | {r['agents']} | {r['body_bytes'] / 1e3:.0f} | "
-                     + " | ".join(f"{r[p]['p50_ms']:.2f} / {r[p]['p99_ms']:.2f}" for p in PARTS) + " |")
+        lines.append(f"| {r['code']} | {r['agents']} | {r['body_bytes'] / 1e3:.0f} | " + " | ".join(
+            f"{r[p]['p50_ms']:.2f} / {r[p]['p99_ms']:.2f} ({r[p + CPU]['p50_ms']:.2f})" for p in PARTS) + " |")
     return "\n".join(lines)
 
 

@@ -23,7 +23,7 @@ from datamodules.scene import (
 )
 from datamodules.vocabulary import AgentType, PolylineType
 from serve.runtime import InputSettings, encoder_inputs, observable_steps
-from serve.schemas import CrosswalkIn, ForecastRequest
+from serve.schemas import CrosswalkIn, ForecastRequest, StackedRows, numbers_array, stack_rows
 
 
 class RequestError(ValueError):
@@ -47,8 +47,8 @@ def as_request_error(error: ValueError, what: str) -> RequestError:
 def _xyz(points) -> np.ndarray:
     """(N, 2 or 3) request points -> (N, 3) float64, z = 0 where not given."""
     out = np.zeros((len(points), 3))
-    try:
-        given = np.asarray(points, dtype=np.float64)  # one conversion for the usual case, every point of one length
+    try:  # one conversion for the usual case, every point of one length (numbers_array: one pass over the numbers)
+        given = numbers_array(points, len(points[0])) if len(points) else np.asarray(points, dtype=np.float64)
     except ValueError:  # points of 2 and of 3 mixed
         for i, point in enumerate(points):
             out[i, : len(point)] = point
@@ -179,34 +179,27 @@ def _lanelet_lines(lanes, crossings: list, include_lane_boundaries: bool) -> tup
     return polylines, types
 
 
-def request_to_scene(request: ForecastRequest, settings: InputSettings, *, max_polylines: int = 1024) -> SceneArrays:
+def request_to_scene(request: ForecastRequest, settings: InputSettings, *, max_polylines: int = 1024,
+                     histories: StackedRows | None = None) -> SceneArrays:
     """Tracks and map of a request (any fixed metric frame) to a scene in the ego-centred frame.
 
     Histories are right-aligned on the present (the last row of each) and keep their last ``num_history_steps``
     rows; null rows and missing steps are masked. As in the DataModules, an agent with no observed row in that
-    window is left out.
+    window is left out. ``histories``: this request's agents' histories as its validator converted them
+    (:func:`serve.schemas.validate_forecast_json`); without them, they are converted here.
     """
     steps = settings.num_history_steps
     states = np.zeros((len(request.agents), steps, 5), dtype=np.float64)
     valid = np.zeros((len(request.agents), steps), dtype=bool)
-    windows = [agent.history[-steps:] for agent in request.agents]
-    if all(len(rows) == steps for rows in windows):
-        try:  # the usual request, every agent observed at every step of a full window: one conversion
-            states[:] = windows
-            valid[:] = True
-            windows = []
-        except (TypeError, ValueError):  # a null row: row by row below
-            pass
-    for i, rows in enumerate(windows):
-        offset = steps - len(rows)
-        if rows and all(row is not None for row in rows):
-            states[i, offset:] = rows
-            valid[i, offset:] = True
-            continue
-        for j, row in enumerate(rows):
-            if row is not None:
-                states[i, offset + j] = row
-                valid[i, offset + j] = True
+    lengths = [len(agent.history) for agent in request.agents]
+    if histories is None or not np.array_equal(np.diff(histories.starts), lengths):
+        histories = stack_rows([agent.history for agent in request.agents])
+    if histories is not None:  # else no row is observed (the validator refuses that request: the ego is observed)
+        for i, length in enumerate(lengths):
+            rows, observed = histories.of_list(i)
+            kept = min(length, steps)
+            states[i, steps - kept:] = rows[length - kept:]  # zeros where a row is null, as states was
+            valid[i, steps - kept:] = observed[length - kept:]
     return tracks_to_scene(request.scenario_id or "request", request.agents, states, valid, request, settings,
                            max_polylines=max_polylines)
 

@@ -30,7 +30,7 @@ from datamodules.json_text import without_bom
 from datamodules.scene import SceneArrays
 from serve.featurize import RequestError, as_request_error, plan_to_scene, request_to_scene
 from serve.runtime import InputSettings
-from serve.schemas import ForecastRequest
+from serve.schemas import validate_forecast_json
 
 log = logging.getLogger("serve")
 
@@ -179,9 +179,9 @@ def _kept_keys(value) -> int:
 
 def check_unique_keys(raw: bytes | str, parsed: BaseModel, loc: tuple = ("body",)) -> None:
     """A body whose JSON gives an object a key twice is a 422 naming the key and where (pydantic's parser kept the
-    last value and dropped the others silently). Cheap where no key is repeated: the text's keys are counted (a
-    scan for strings, well under a millisecond for a 0.6 MB request) against those the parse kept; only a
-    difference parses the text again to find the key.
+    last value and dropped the others silently). Cheap where no key is repeated: the text's colons, then (where
+    strings hold colons too) its keys (a scan for strings, well under a millisecond for a 0.6 MB request), are
+    counted against the keys the parse kept; only a difference parses the text again to find the key.
 
     Raises
     ------
@@ -189,7 +189,11 @@ def check_unique_keys(raw: bytes | str, parsed: BaseModel, loc: tuple = ("body",
         If an object of ``raw`` gives a key more than once.
     """
     raw = raw.encode() if isinstance(raw, str) else raw
-    if _JSON_STRING.findall(raw).count(b":") <= _kept_keys(parsed):
+    kept = _kept_keys(parsed)
+    # Every key is followed by a colon, so the text's colons bound its keys from above: when they are no more than
+    # the kept keys (a body of numbers and plain ids: the usual request), no key can repeat, and the scan for
+    # strings (half of this check's time) is not needed.
+    if raw.count(b":") <= kept or _JSON_STRING.findall(raw).count(b":") <= kept:
         return
     error = repeated_key_error(raw, loc)
     if error is not None:
@@ -239,13 +243,13 @@ def featurize_forecast(raw: bytes, received: float, limits: RequestLimits) -> Fe
         return Refused("late", waited_s=started - received)
     t0 = time.perf_counter()
     try:
-        body = ForecastRequest.model_validate_json(without_bom(raw))
+        body, histories = validate_forecast_json(without_bom(raw))
     except ValidationError as error:
         return Refused("invalid", errors=body_errors(error))
     try:
         check_unique_keys(without_bom(raw), body)
         check_scene_options(limits, body, len(body.agents), len(body.lanes) + len(body.crosswalks))
-        scene = request_to_scene(body, limits.inputs, max_polylines=limits.max_polylines)
+        scene = request_to_scene(body, limits.inputs, max_polylines=limits.max_polylines, histories=histories)
         plan = None if body.ego_plan is None else plan_to_scene(body.ego_plan, scene)
     except ValueError as error:  # a RequestError names its field; any other is not blamed on one
         located = as_request_error(error, "the request")

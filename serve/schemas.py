@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import operator
+from itertools import chain, repeat
 from typing import Annotated, Any, NamedTuple, Optional, Union
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 
 from datamodules.bounds import MAX_COORDINATE_M, MAX_HEADING_RAD, MAX_SPEED_MPS, OutOfBounds
 from datamodules.vocabulary import AgentType
@@ -82,23 +84,61 @@ def first_unphysical_row(rows, ego_xy, columns=ROW_COLUMNS) -> Unphysical | None
     return Unphysical(i, OutOfBounds(i, columns[c], float(rows[i, c]), float(limits[c])).problem, False)
 
 
-def check_near_ego(row_lists, ego_xy, names) -> None:
+class StackedRows(NamedTuple):
+    """Every row of some row lists in one array: ``rows`` (N, W) float64, zeros where a row is ``None``;
+    ``observed`` (N,) bool, False there; list ``i`` is ``rows[starts[i]:starts[i + 1]]``."""
+
+    rows: np.ndarray
+    observed: np.ndarray
+    starts: np.ndarray
+
+    def of_list(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """List ``i``'s rows and observed mask (views)."""
+        start, stop = self.starts[i], self.starts[i + 1]
+        return self.rows[start:stop], self.observed[start:stop]
+
+
+def numbers_array(rows: list, width: int) -> np.ndarray:
+    """(N, ``width``) float64 of N rows of ``width`` numbers each (lists or tuples): numpy's ``np.array`` of them,
+    read in one pass over the numbers (``np.fromiter``, twice as fast as ``np.array`` on nested lists; a request
+    holds thousands of rows). Rows of other widths go to ``np.array``, which refuses them as it always did."""
+    if set(map(len, rows)) == {width}:
+        return np.fromiter(chain.from_iterable(rows), np.float64, len(rows) * width).reshape(len(rows), width)
+    return np.array(rows, dtype=np.float64).reshape(-1, width)
+
+
+def stack_rows(row_lists) -> StackedRows | None:
+    """:class:`StackedRows` of ``row_lists`` (lists of [x, y, ...] rows of one width, ``None`` where unobserved);
+    None when no row is observed. The one conversion of a request's histories: the validators read it, and
+    :func:`serve.featurize.request_to_scene` reuses it (:func:`validate_forecast_json`)."""
+    flat = [row for rows in row_lists for row in rows]
+    observed = np.fromiter(map(operator.is_not, flat, repeat(None)), bool, len(flat))
+    if not observed.any():
+        return None
+    starts = np.cumsum([0, *map(len, row_lists)])
+    if observed.all():
+        return StackedRows(numbers_array(flat, len(flat[0])), observed, starts)
+    given = [row for row in flat if row is not None]
+    rows = np.zeros((len(flat), len(given[0])))
+    rows[observed] = numbers_array(given, len(given[0]))
+    return StackedRows(rows, observed, starts)
+
+
+def check_near_ego(row_lists, ego_xy, names) -> StackedRows | None:
     """ValueError naming the first row of ``row_lists`` (lists of [x, y, ...] rows of one width, ``None`` where
     unobserved) that :func:`first_unphysical_row` refuses; ``names[i]`` names list ``i`` (e.g.
-    ``agents[3].history``). All rows are tested in one array: a request holds thousands."""
-    lengths = [len(rows) for rows in row_lists]
-    flat = [row for rows in row_lists for row in rows]
-    observed = [row is not None for row in flat]
-    if not any(observed):
-        return
-    width = len(next(row for row in flat if row is not None))
-    rows = np.array([row for row in flat if row is not None], dtype=np.float64).reshape(-1, width)
-    found = first_unphysical_row(rows, ego_xy, ROW_COLUMNS[:width])
+    ``agents[3].history``). All rows are tested in one array: a request holds thousands. Returns that array
+    (:func:`stack_rows`)."""
+    stacked = stack_rows(row_lists)
+    if stacked is None:
+        return None
+    rows = stacked.rows if stacked.observed.all() else stacked.rows[stacked.observed]
+    found = first_unphysical_row(rows, ego_xy, ROW_COLUMNS[: rows.shape[1]])
     if found is None:
-        return
+        return stacked
     # Back from the observed rows to (list, row): null rows keep their place in the index.
-    position = int(np.flatnonzero(observed)[found.row])
-    starts = np.cumsum([0, *lengths])
+    position = int(np.flatnonzero(stacked.observed)[found.row])
+    starts = stacked.starts
     i = int(np.searchsorted(starts, position, side="right") - 1)
     where = f"{names[i]}[{position - starts[i]}]"
     raise ValueError(f"{where} is {found.problem}" if found.far else f"{where}: {found.problem}")
@@ -195,8 +235,9 @@ EgoPlan = Annotated[
 ]
 
 
-def check_agents(agents, rows_of, what: str):
-    """Exactly one ego, unique ids, and every row of ``rows_of(agent)`` near the ego's present; ValueError else."""
+def check_agents(agents, rows_of, what: str) -> StackedRows | None:
+    """Exactly one ego, unique ids, and every row of ``rows_of(agent)`` near the ego's present; ValueError else.
+    Returns the rows as one array (:func:`check_near_ego`)."""
     egos = [i for i, a in enumerate(agents) if a.is_ego]
     if len(egos) != 1:  # which ones: in a list of hundreds, "found 2" alone left the client to search
         which = f" ({', '.join(f'agents[{i}]' for i in egos[:5])}{', ...' if len(egos) > 5 else ''})" if egos else ""
@@ -210,8 +251,8 @@ def check_agents(agents, rows_of, what: str):
             raise ValueError(f"duplicate agent id {agent.id!r}: agents[{i}] and agents[{first_with[agent.id]}]")
         first_with[agent.id] = i
     ego_xy = rows_of(ego)[-1]
-    check_near_ego([rows_of(agent) for agent in agents], ego_xy, [f"agents[{i}].{what}" for i in range(len(agents))])
-    return agents
+    return check_near_ego([rows_of(agent) for agent in agents], ego_xy,
+                          [f"agents[{i}].{what}" for i in range(len(agents))])
 
 
 def check_plan(plan, info, rows_of):
@@ -234,13 +275,30 @@ class ForecastRequest(BaseModel):
 
     @field_validator("agents")
     @classmethod
-    def _one_ego_unique_ids_near(cls, agents: list[AgentIn]) -> list[AgentIn]:
-        return check_agents(agents, lambda a: a.history, "history")
+    def _one_ego_unique_ids_near(cls, agents: list[AgentIn], info: ValidationInfo) -> list[AgentIn]:
+        stacked = check_agents(agents, lambda a: a.history, "history")
+        if isinstance(info.context, dict):  # converted once: see validate_forecast_json
+            info.context[HISTORIES] = stacked
+        return agents
 
     @field_validator("ego_plan")
     @classmethod
     def _plan_near_ego(cls, plan, info):
         return check_plan(plan, info, lambda a: a.history)
+
+
+#: The key of a validation context dict under which :class:`ForecastRequest` leaves its agents' histories as
+#: :class:`StackedRows` (:func:`validate_forecast_json`).
+HISTORIES = "histories"
+
+
+def validate_forecast_json(raw: bytes | str) -> tuple[ForecastRequest, StackedRows | None]:
+    """A ``POST /v1/forecast`` body validated (:class:`ForecastRequest`; pydantic's ValidationError else), with its
+    agents' histories as the validator converted them to check them (:func:`stack_rows`, None when no row is
+    observed): :func:`serve.featurize.request_to_scene` reads them instead of converting the histories again."""
+    context: dict = {}
+    request = ForecastRequest.model_validate_json(raw, context=context)
+    return request, context.get(HISTORIES)
 
 
 # --- streaming sessions ------------------------------------------------------------------------------------------
@@ -285,7 +343,8 @@ class ObserveRequest(BaseModel):
     @field_validator("agents")
     @classmethod
     def _one_ego_unique_ids_near(cls, agents: list[FrameAgent]) -> list[FrameAgent]:
-        return check_agents(agents, lambda a: [a.state], "state")
+        check_agents(agents, lambda a: [a.state], "state")
+        return agents
 
     @field_validator("ego_plan")
     @classmethod

@@ -285,6 +285,51 @@ def test_a_line_of_coinciding_points_is_featurized_as_the_datamodules_do(rule):
     assert got == want and scene.map_type.tolist() == kinds
 
 
+def test_a_request_is_featurized_as_make_scene_featurizes_the_arrays_it_was_built_from():
+    """The histories and lanes of a JSON body (null rows, short and long histories, 2D and 3D points) reach the scene
+    exactly as the numpy arrays the body was written from reach :func:`datamodules.scene.make_scene`, the datasets'
+    one scene builder: each history right-aligned on the present, cut to the window, null rows masked (and zero)."""
+    from datamodules.scene import MAP_RULE_EUCLIDEAN, make_scene
+    from datamodules.vocabulary import AgentType, PolylineType
+    from serve.featurize import request_to_scene
+    from serve.runtime import InputSettings
+    from serve.schemas import ForecastRequest
+
+    rng = np.random.default_rng(7)
+    steps, lengths = 10, [10, 10, 4, 13, 10]  # a short history and one longer than the window
+    histories = [np.column_stack([rng.uniform(-60, 60, (n, 2)), rng.uniform(-3, 3, n), rng.uniform(-20, 20, (n, 2))])
+                 for n in lengths]
+    observed = [np.ones(n, bool) for n in lengths]
+    observed[1][[0, 3, 4]] = False
+    observed[3][[1, 2, 8]] = False  # row 1 and 2 are older than the window
+    observed[4][-1] = False  # not observed at the present
+    lanes = [rng.uniform(-70, 70, (n, width)) for n, width in ((7, 2), (5, 3), (2, 2))]
+    body = {"agents": [{"id": f"a{i}", "is_ego": i == 0,
+                        "history": [row.tolist() if seen else None for row, seen in zip(rows, observed[i])]}
+                       for i, rows in enumerate(histories)],
+            "lanes": [{"centerline": lane.tolist()} for lane in lanes]}
+    request = ForecastRequest.model_validate_json(json.dumps(body))  # floats round-trip through JSON exactly
+    scene = request_to_scene(request, InputSettings(steps, 80.0, MAP_RULE_EUCLIDEAN, False, 20))
+
+    states, valid = np.zeros((len(lengths), steps, 5)), np.zeros((len(lengths), steps), bool)
+    for i, (rows, seen) in enumerate(zip(histories, observed)):
+        window = slice(max(0, len(rows) - steps), None)
+        states[i, steps - len(rows[window]):] = np.where(seen[window, None], rows[window], 0.0)
+        valid[i, steps - len(rows[window]):] = seen[window]
+    expected = make_scene(
+        scenario_id="request", track_ids=[f"a{i}" for i in range(len(lengths))], states=states, valid=valid,
+        agent_type=np.full(len(lengths), int(AgentType.VEHICLE)), scored_mask=np.ones(len(lengths), bool), ego_index=0,
+        present_index=steps - 1, num_history_steps=steps, num_future_steps=0,
+        polylines=[lane[:, :2] for lane in lanes], polyline_types=[int(PolylineType.LANE_CENTERLINE)] * len(lanes),
+        map_radius_m=80.0, max_polyline_points=20, has_future=False,
+    )
+    for field in ("agent_history", "agent_history_mask", "agent_type", "map_points", "map_point_mask", "map_type",
+                  "origin", "track_ids"):
+        got, want = getattr(scene, field), getattr(expected, field)
+        assert got.dtype == want.dtype and got.shape == want.shape and got.tobytes() == want.tobytes(), field
+    assert scene.rotation == expected.rotation and scene.ego_index == expected.ego_index
+
+
 def test_lanes_by_centerline_and_by_boundaries_mix(client):
     """One request may give some lanes by centerline and others by boundaries ([x, y] or [x, y, z] points): its map is
     the centerline lanes' followed by the boundary lanes' as the extractor's own function gives them."""
