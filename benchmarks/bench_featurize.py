@@ -70,15 +70,17 @@ def part_functions(raw: bytes, inputs: dict) -> dict:
     if not isinstance(first, Featurized):  # a refusal is not what is being measured
         raise SystemExit(f"the body was refused: {first}")
     # Each part as featurize_forecast calls it: code since validate_forecast_json hands the validator's arrays on.
-    if hasattr(schemas, "validate_forecast_json"):
-        validate = lambda: schemas.validate_forecast_json(raw)  # noqa: E731
-        body, histories = validate()
-        scene = lambda: request_to_scene(body, settings, max_polylines=limits.max_polylines,  # noqa: E731
-                                         histories=histories)
-    else:
-        validate = lambda: schemas.ForecastRequest.model_validate_json(raw)  # noqa: E731
-        body = validate()
-        scene = lambda: request_to_scene(body, settings, max_polylines=limits.max_polylines)  # noqa: E731
+    handed_on = hasattr(schemas, "validate_forecast_json")
+
+    def validate():
+        return schemas.validate_forecast_json(raw) if handed_on else (schemas.ForecastRequest.model_validate_json(raw),)
+
+    body, *histories = validate()
+
+    def scene():
+        given = {"histories": histories[0]} if handed_on else {}
+        return request_to_scene(body, settings, max_polylines=limits.max_polylines, **given)
+
     return {"featurize": lambda: featurize_forecast(raw, time.monotonic(), limits), "validate": validate,
             "unique_keys": lambda: check_unique_keys(raw, body), "request_to_scene": scene}
 

@@ -7,6 +7,7 @@ import math
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -285,13 +286,16 @@ def test_a_line_of_coinciding_points_is_featurized_as_the_datamodules_do(rule):
     assert got == want and scene.map_type.tolist() == kinds
 
 
-def test_a_request_is_featurized_as_make_scene_featurizes_the_arrays_it_was_built_from():
+@pytest.mark.parametrize("route", ["featurize_forecast", "request_to_scene alone"])
+def test_a_request_is_featurized_as_make_scene_featurizes_the_arrays_it_was_built_from(route):
     """The histories and lanes of a JSON body (null rows, short and long histories, 2D and 3D points) reach the scene
     exactly as the numpy arrays the body was written from reach :func:`datamodules.scene.make_scene`, the datasets'
-    one scene builder: each history right-aligned on the present, cut to the window, null rows masked (and zero)."""
+    one scene builder: each history right-aligned on the present, cut to the window, null rows masked (and zero).
+    Both ways: with the arrays the validator converted handed on (the route's), and converted by request_to_scene."""
     from datamodules.scene import MAP_RULE_EUCLIDEAN, make_scene
     from datamodules.vocabulary import AgentType, PolylineType
     from serve.featurize import request_to_scene
+    from serve.featurize_pool import Featurized, RequestLimits, featurize_forecast
     from serve.runtime import InputSettings
     from serve.schemas import ForecastRequest
 
@@ -308,8 +312,14 @@ def test_a_request_is_featurized_as_make_scene_featurizes_the_arrays_it_was_buil
                         "history": [row.tolist() if seen else None for row, seen in zip(rows, observed[i])]}
                        for i, rows in enumerate(histories)],
             "lanes": [{"centerline": lane.tolist()} for lane in lanes]}
-    request = ForecastRequest.model_validate_json(json.dumps(body))  # floats round-trip through JSON exactly
-    scene = request_to_scene(request, InputSettings(steps, 80.0, MAP_RULE_EUCLIDEAN, False, 20))
+    raw = json.dumps(body).encode()  # floats round-trip through JSON exactly
+    settings = InputSettings(steps, 80.0, MAP_RULE_EUCLIDEAN, False, 20)
+    if route == "featurize_forecast":
+        featurized = featurize_forecast(raw, time.monotonic(), RequestLimits(settings, 6.0, 60, 6, 64, 64, 1e9))
+        assert isinstance(featurized, Featurized), featurized
+        scene = featurized.scene
+    else:
+        scene = request_to_scene(ForecastRequest.model_validate_json(raw), settings)
 
     states, valid = np.zeros((len(lengths), steps, 5)), np.zeros((len(lengths), steps), bool)
     for i, (rows, seen) in enumerate(zip(histories, observed)):
