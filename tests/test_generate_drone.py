@@ -9,6 +9,7 @@ writes the same bytes, and a failing SUMO run leaves no recording behind.
 
 from __future__ import annotations
 
+import json
 import math
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -20,7 +21,7 @@ from matplotlib.path import Path as PolygonPath
 from pyproj import Transformer
 
 from conftest import GENERATED_DRONE_DURATION_S
-from datamodules.generate import sumo_engine
+from datamodules.generate import highd_format, ind_format, interaction_format, sumo_engine
 from test_drone_datasets import vrd_test
 from vrd_lightning.cli import main as vrd_main
 from vrd_lightning.cli import recording_generator
@@ -339,6 +340,38 @@ def test_generating_into_a_folder_of_another_seed_is_refused(generated, name, ca
     assert f'"generator": "{name}", "num_recordings": 1, "seed": 0, "duration_s": {DURATION_S}' in line
     assert line.endswith(f"generate into another folder (--out), or delete {root} to generate it anew")
     assert _files(root) == before
+
+
+@pytest.mark.parametrize("name", ["round", "highd", "interaction"])
+def test_a_generation_killed_after_its_first_recording_simulates_only_the_rest(name, tmp_path, monkeypatch):
+    """A recording generator killed mid-way (a KeyboardInterrupt in the second recording's SUMO run: the point a
+    kill lands in) simulated every recording again on the next run, the finished ones too. Now the rerun simulates
+    only the recordings not finished, and the folder ends byte for byte as an uninterrupted run's (INTERACTION's
+    case files too, cut from every recording of a scenario)."""
+    generate = recording_generator(name)
+    module = {"highd": highd_format, "interaction": interaction_format}.get(name, ind_format)
+    options = dict(duration_s=8.0, num_workers=1, progress=False)
+    generate(tmp_path / "whole", 2, 3, **options)
+    real_run_sumo, calls = module.run_sumo, []
+
+    def killed_in_the_second_run(*args, **kwargs):
+        calls.append(args[1])
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_run_sumo(*args, **kwargs)
+
+    monkeypatch.setattr(module, "run_sumo", killed_in_the_second_run)
+    with pytest.raises(KeyboardInterrupt):
+        generate(tmp_path / "resumed", 2, 3, **options)
+    first_seed = calls[0]
+    calls.clear()
+    counted = lambda *args, **kwargs: (calls.append(args[1]), real_run_sumo(*args, **kwargs))[1]  # noqa: E731
+    monkeypatch.setattr(module, "run_sumo", counted)
+    generate(tmp_path / "resumed", 2, 3, **options)
+    assert len(calls) == 1 and calls[0] != first_seed, calls  # the second recording only
+    assert _files(tmp_path / "resumed") == _files(tmp_path / "whole")
+    summary = lambda folder: json.loads((tmp_path / folder / "generation.json").read_text())["recordings"]  # noqa: E731
+    assert summary("resumed") == summary("whole")
 
 
 def test_generating_again_with_the_same_settings_rewrites_the_same_files(tmp_path):

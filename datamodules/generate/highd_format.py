@@ -42,7 +42,7 @@ from datamodules.generate.ind_format import (
 )
 from datamodules.generate.lane_neighbours import lane_neighbours
 from datamodules.generate.networks import NetworkKind, NetworkSpec
-from datamodules.generate.provenance import generating_into
+from datamodules.generate.provenance import finished_part, generating_into, record_finished
 from datamodules.generate.recording import AgentClass, RoadMap
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.parallel import parallel_map
@@ -111,8 +111,15 @@ def lane_ids(y: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> np.ndarray:
 
 
 def write_recording(out_dir: Path, index: int, location_id: int, seed: int, duration_s: float, level=None) -> dict:
-    """Simulate and write recording ``index + 1``; returns its summary."""
+    """Simulate and write recording ``index + 1``; returns its summary. One an earlier run of the same settings
+    finished is not simulated again (:func:`~datamodules.generate.provenance.finished_part`)."""
     recording_id = index + 1
+    data = Path(out_dir) / "data"
+    prefix = f"{recording_id:02d}"
+    files = [data / f"{prefix}_tracksMeta.csv", data / f"{prefix}_recordingMeta.csv", data / f"{prefix}_tracks.csv"]
+    finished = finished_part(out_dir, prefix)
+    if finished is not None:
+        return finished
     rng = np.random.default_rng([int(seed), int(recording_id), 7])
     spec = location_network(location_id, seed)
     num_frames = int(round(duration_s * FRAME_RATE))
@@ -218,14 +225,13 @@ def write_recording(out_dir: Path, index: int, location_id: int, seed: int, dura
         "upperLaneMarkings": [";".join(f"{v:.2f}" for v in upper)],
         "lowerLaneMarkings": [";".join(f"{v:.2f}" for v in lower)],
     })  # fmt: skip
-    data = Path(out_dir) / "data"
     data.mkdir(parents=True, exist_ok=True)
-    prefix = f"{recording_id:02d}"
-    _write_csv(meta, data / f"{prefix}_tracksMeta.csv", float_precision=5)
-    _write_csv(rec, data / f"{prefix}_recordingMeta.csv")
-    _write_csv(tracks, data / f"{prefix}_tracks.csv", float_precision=5)
-    return {"recording_id": recording_id, "location_id": location_id, "num_frames": num_frames,
-            "num_tracks": len(starts), "num_rows": tracks.height}  # fmt: skip
+    _write_csv(meta, files[0], float_precision=5)
+    _write_csv(rec, files[1])
+    _write_csv(tracks, files[2], float_precision=5)
+    summary = {"recording_id": recording_id, "location_id": location_id, "num_frames": num_frames,
+               "num_tracks": len(starts), "num_rows": tracks.height}  # fmt: skip
+    return record_finished(out_dir, prefix, summary, files)
 
 
 def _write_job(job: tuple) -> dict:

@@ -29,7 +29,7 @@ import polars as pl
 
 from datamodules.generate.demand import DemandLevel
 from datamodules.generate.networks import NetworkKind, NetworkSpec
-from datamodules.generate.provenance import demand_setting, generating_into
+from datamodules.generate.provenance import demand_setting, finished_part, generating_into, record_finished
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import UTM_ZONE, local_to_latlon
@@ -355,8 +355,16 @@ def write_recording(
     """Simulate (one SUMO run) and write one recording's three CSVs; returns its summary.
 
     The tracks file is written last: a recording is only listed (``*_tracks.csv``) once all three files exist, and
-    each file appears whole (written aside, then renamed).
+    each file appears whole (written aside, then renamed). A recording an earlier run of the same settings finished
+    (killed later) is not simulated again: its recorded summary is returned
+    (:func:`~datamodules.generate.provenance.finished_part`).
     """
+    data = Path(out_dir) / "data"
+    prefix = f"{recording_id:02d}"
+    files = [data / f"{prefix}_tracksMeta.csv", data / f"{prefix}_recordingMeta.csv", data / f"{prefix}_tracks.csv"]
+    finished = finished_part(out_dir, prefix)
+    if finished is not None:
+        return finished
     generator = generator or IND_GENERATOR
     site = generator.site(location_id)
     rng = np.random.default_rng([int(seed), int(recording_id)])
@@ -401,13 +409,11 @@ def write_recording(
             **{name: [value] for name, value in generator.recording_meta_extra},
         }
     )
-    data = out_dir / "data"
     data.mkdir(parents=True, exist_ok=True)
-    prefix = f"{recording_id:02d}"
-    _write_csv(meta, data / f"{prefix}_tracksMeta.csv")
-    _write_csv(rec, data / f"{prefix}_recordingMeta.csv", float_precision=None)
-    _write_csv(tracks, data / f"{prefix}_tracks.csv", float_precision=5)
-    return {
+    _write_csv(meta, files[0])
+    _write_csv(rec, files[1], float_precision=None)
+    _write_csv(tracks, files[2], float_precision=5)
+    summary = {
         "recording_id": recording_id,
         "location_id": location_id,
         "num_frames": num_frames,
@@ -415,6 +421,7 @@ def write_recording(
         "num_vrus": num_vrus,
         "num_rows": tracks.height,
     }
+    return record_finished(out_dir, prefix, summary, files)
 
 
 def _write_job(job: tuple) -> dict:

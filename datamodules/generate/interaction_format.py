@@ -35,12 +35,13 @@ from datamodules.generate.ind_format import (
     write_lanelet_osm,
 )
 from datamodules.generate.networks import NetworkKind, NetworkSpec
-from datamodules.generate.provenance import generating_into
+from datamodules.generate.provenance import FINISHED_FOLDER, finished_part, generating_into, record_finished
 from datamodules.generate.recording import AgentClass, Recording
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import INTERACTION_UTM_ZONE, interaction_origin
 from datamodules.interaction_reader import CASE_FOLDERS
 from datamodules.parallel import parallel_map
+from datamodules.scene import write_atomic
 
 STEP_MS = 100
 #: Scenario names (INTERACTION's) and the network each is generated on; recordings cycle through them.
@@ -95,7 +96,17 @@ def _ordinal_names(agent: np.ndarray) -> np.ndarray:
 
 def write_recording(out_dir: Path, scenario_index: int, number: int, recording_index: int, seed: int,
                     duration_s: float, level=None) -> dict:  # fmt: skip
-    """Simulate one recording of scenario ``scenario_index`` and write its track files and its cases."""
+    """Simulate one recording of scenario ``scenario_index`` and write its track files; returns its summary with its
+    cases (which :func:`generate_interaction_dataset` writes, with every other recording's of the scenario).
+
+    A recording an earlier run of the same settings finished (killed later) is not simulated again: its summary and
+    its cases come back from what that run recorded (:func:`~datamodules.generate.provenance.finished_part`).
+    """
+    name = f"recording_{recording_index:03d}"
+    cases_file = Path(out_dir) / FINISHED_FOLDER / f"{name}.cases.parquet"  # one of its files: checked as they are
+    finished = finished_part(out_dir, name)
+    if finished is not None:
+        return {**finished, "cases": _read_cases(cases_file)}
     scenario = SCENARIOS[scenario_index][0]
     num_steps = int(round(duration_s * 1000 / STEP_MS))
     run = run_sumo(
@@ -111,18 +122,44 @@ def write_recording(out_dir: Path, scenario_index: int, number: int, recording_i
     folder.mkdir(parents=True, exist_ok=True)
     rows = _agent_rows(sim, offset, vehicles, 0, num_steps - 1)
     vehicle_table = _table(rows, _ordinal_names(rows["agent"]), lambda s: s + 1, "car", VEHICLE_COLUMNS)
-    num_pedestrians = 0
+    num_pedestrians, files = 0, []
     if len(vrus):
         ped = _agent_rows(sim, offset, vrus, 0, num_steps - 1)
         names = np.array([f"P{k}" for k in _ordinal_names(ped["agent"])], dtype=object)
         num_pedestrians = len(np.unique(ped["agent"]))
         table = _table(ped, names, lambda s: s + 1, "pedestrian/bicycle", VEHICLE_COLUMNS[:8])
-        _write_csv(table, folder / f"pedestrian_tracks_{number:03d}.csv", float_precision=3)
+        files.append(folder / f"pedestrian_tracks_{number:03d}.csv")
+        _write_csv(table, files[-1], float_precision=3)
     # The vehicle file last: a recording is listed by its vehicle file.
-    _write_csv(vehicle_table, folder / f"vehicle_tracks_{number:03d}.csv", float_precision=3)
+    files.append(folder / f"vehicle_tracks_{number:03d}.csv")
+    _write_csv(vehicle_table, files[-1], float_precision=3)
     cases = _cases(sim, offset, is_vru, num_steps)
-    return {"scenario": scenario, "number": number, "num_steps": num_steps, "num_vehicles": len(np.unique(rows["agent"])),
-            "num_pedestrians": num_pedestrians, "num_rows": vehicle_table.height, "cases": cases}  # fmt: skip
+    _write_cases(cases_file, cases)
+    summary = {"scenario": scenario, "number": number, "num_steps": num_steps,
+               "num_vehicles": len(np.unique(rows["agent"])), "num_pedestrians": num_pedestrians,
+               "num_rows": vehicle_table.height}  # fmt: skip
+    record_finished(out_dir, name, summary, [*files, cases_file])
+    return {**summary, "cases": cases}
+
+
+def _write_cases(path: Path, cases: dict[str, list[pl.DataFrame]]) -> None:
+    """A recording's cases (:func:`_cases`) in one parquet file, each row tagged with its split and case number, so
+    that a resumed run writes the case files as the run that simulated the recording would have."""
+    tagged = [table.with_columns(_split=pl.lit(split), _case=pl.lit(k))
+              for split, tables in cases.items() for k, table in enumerate(tables)]  # fmt: skip
+    empty = pl.DataFrame(schema={"_split": pl.Utf8, "_case": pl.Int32})
+    table = pl.concat(tagged, how="vertical") if tagged else empty
+    write_atomic(path, lambda handle: table.write_parquet(handle))
+
+
+def _read_cases(path: Path) -> dict[str, list[pl.DataFrame]]:
+    """The cases :func:`_write_cases` wrote, as :func:`_cases` returned them."""
+    table = pl.read_parquet(path)
+    cases: dict[str, list[pl.DataFrame]] = {"train": [], "val": []}
+    if table.height:
+        for part in table.partition_by(["_split", "_case"], maintain_order=True):
+            cases[part["_split"][0]].append(part.drop("_split", "_case"))
+    return cases
 
 
 def _cases(sim: Recording, offset: np.ndarray, is_vru: np.ndarray, num_steps: int) -> dict[str, list[pl.DataFrame]]:

@@ -1,9 +1,10 @@
 """What generated a folder: the generator's settings, recorded in ``generator.json`` before any data is written, so
 that a later run with other settings (another seed, count, length or demand) never adds its data to the folder.
 
-Every generator runs inside :func:`generating_into`. A run with the same settings goes on (the AV2 generator then
-skips the scenarios already complete, the recording generators write the same files again); a run with other
-settings stops with a :class:`~datamodules.errors.DataError` naming the folder and both settings, before it writes anything.
+Every generator runs inside :func:`generating_into`. A run with the same settings goes on where an earlier one (killed,
+say) stopped: the AV2 generator skips the scenarios already complete, the recording generators the recordings an
+earlier run finished (:func:`finished_part`); a run with other settings stops with a
+:class:`~datamodules.errors.DataError` naming the folder and both settings, before it writes anything.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from datamodules.scene import write_atomic
 
 #: The marker file in a generated folder's root.
 GENERATOR_FILE = "generator.json"
+#: The folder of a generated folder's per-recording completion markers (hidden: no dataset reader lists it).
+FINISHED_FOLDER = ".finished"
 
 
 def demand_setting(level) -> dict | str:
@@ -93,3 +96,36 @@ def _differences(recorded, wanted: dict) -> str:
 
 def _settings(settings) -> str:
     return json.dumps(settings, separators=(", ", ": "))
+
+
+def _finished_marker(out: str | Path, name: str) -> Path:
+    return Path(out) / FINISHED_FOLDER / f"{name}.json"
+
+
+def finished_part(out: str | Path, name: str) -> dict | None:
+    """The summary :func:`record_finished` recorded for part ``name`` of the folder ``out`` (a recording), or None
+    where that part is still to be written: no marker (a run killed before it finished the part), an unreadable one,
+    or one of its files gone since.
+
+    :func:`claim_folder` has checked that ``out`` holds data of these settings, so a finished part is the part this
+    run would write, byte for byte.
+    """
+    try:
+        record = json.loads(_finished_marker(out, name).read_bytes())
+    except (OSError, ValueError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        return None
+    if not (isinstance(record, dict) and isinstance(record.get("files"), list) and isinstance(record.get("summary"), dict)):
+        return None
+    if not all(isinstance(file, str) and (Path(out) / file).is_file() for file in record["files"]):
+        return None
+    return record["summary"]
+
+
+def record_finished(out: str | Path, name: str, summary: dict, files: list[Path]) -> dict:
+    """Record that part ``name`` of ``out`` is complete: its ``summary`` (JSON values) and its ``files``, each
+    already written whole. The marker is written last, atomically, so a run killed at any point before leaves the
+    part to be written again, never a part taken as finished with a file missing. Returns ``summary``."""
+    relative = [str(Path(file).relative_to(out)) for file in files]
+    record = {"summary": summary, "files": relative}
+    write_atomic(_finished_marker(out, name), lambda handle: handle.write(json.dumps(record, indent=1).encode()))
+    return summary
