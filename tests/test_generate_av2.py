@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -191,6 +192,32 @@ def test_determinism_and_resume(dataset: Path, tmp_path: Path):
     assert other.scenario_id not in first
     summary = generate_av2_dataset(again, 2, SEED, num_workers=1, progress=False)
     assert summary["written"] == 0 and summary["skipped"] == 2
+
+
+def test_a_resumed_generation_removes_only_the_temp_files_of_dead_writers(tmp_path: Path):
+    """Writing a scenario first removed every ``*.tmp*`` file of its folder: the temp file of a live writer (a second
+    `vrd generate` into the same folder, whose rename then failed) and a file of the user's of such a name went too.
+    Now only the temp files of dead writers go (:func:`datamodules.scene.remove_stale_temp_files`, the rule of every
+    atomic writer of the project)."""
+    import socket
+    import subprocess
+    import sys
+
+    generate_av2_dataset(tmp_path, 1, SEED, num_workers=1, progress=False)
+    (folder,) = _scenario_dirs(tmp_path)
+    parquet = next(folder.glob("scenario_*.parquet"))
+    complete = parquet.read_bytes()
+    parquet.unlink()  # what a kill before the scenario's parquet left
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    host = socket.gethostname().replace(".", "_")[:32]
+    killed = folder / f".{parquet.name}.{host}-{int(dead.stdout)}.abc123.tmp"
+    live = folder / f".{parquet.name}.{host}-{os.getpid()}.def456.tmp"  # this process: a live writer
+    mine = folder / "notes.tmp.txt"
+    for path in (killed, live, mine):
+        path.write_bytes(b"kept?")
+    summary = generate_av2_dataset(tmp_path, 1, SEED, num_workers=1, progress=False)
+    assert summary["written"] == 1 and parquet.read_bytes() == complete
+    assert not killed.exists() and live.read_bytes() == b"kept?" and mine.read_bytes() == b"kept?"
 
 
 def test_fast_serializer_writes_what_av2_writes(tmp_path: Path):

@@ -36,7 +36,7 @@ from datamodules.generate.networks import NetworkKind
 from datamodules.generate.provenance import generating_into
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
 from datamodules.generate.simulation import SimulationRun, draw_network, run_sumo
-from datamodules.scene import write_atomic
+from datamodules.scene import remove_stale_temp_files, write_atomic
 
 NUM_STEPS = 110
 PRESENT_INDEX = 49
@@ -614,8 +614,7 @@ def _write_scenario(parquet_path: Path, map_path: Path, scenario, map_json: dict
     The map goes first and the parquet last, so "both exist" means the scenario is complete.
     """
     parquet_path.parent.mkdir(parents=True, exist_ok=True)
-    for stale in parquet_path.parent.glob("*.tmp*"):  # left by a killed run
-        stale.unlink(missing_ok=True)
+    remove_stale_temp_files(parquet_path.parent)  # left by a killed run (a live writer's are kept)
     write_atomic(map_path, lambda handle: handle.write(map_json_text(map_json).encode()))
     write_atomic(parquet_path, lambda handle: serialize_scenario_parquet(handle, scenario))
 
