@@ -11,7 +11,7 @@ from typing import Callable, Sequence
 
 from datamodules.errors import DataError
 from datamodules.parallel import parallel_map
-from datamodules.scene import SceneArrays, write_atomic
+from datamodules.scene import SceneArrays, remove_stale_temp_files, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -131,7 +131,8 @@ class SceneCache:
     """Scenes of one dataset under ``root/<name>-<settings hash>/<split>/``.
 
     A source counts as done once its marker ``_done/<source_id>.json`` exists; the marker is written last, so a
-    killed run redoes at most the sources it was working on, and never reads a half-written file.
+    killed run redoes at most the sources it was working on, and never reads a half-written file. The temporary
+    files its killed writers left are removed by the next build of the split.
     """
 
     def __init__(self, root: str | Path, name: str, settings: dict):
@@ -168,6 +169,8 @@ class SceneCache:
         """
         split_dir = self.split_dir(split)
         (split_dir / "_done").mkdir(parents=True, exist_ok=True)
+        for folder in (split_dir, split_dir / "_done"):
+            remove_stale_temp_files(folder)  # what killed runs left mid-write (a scene file each): never renamed
         settings_file = self.directory / "settings.json"
         if not settings_file.exists():
             write_json_atomic(settings_file, self.settings)

@@ -786,6 +786,31 @@ def test_cache_atomic_writes(tmp_path: Path, scenario_dir: Path, monkeypatch):
     assert SceneArrays.load(files[0]).scenario_id == SCENARIO_ID
 
 
+def test_a_build_removes_the_temp_files_its_killed_writers_left(tmp_path: Path, scenario_dir: Path):
+    """A preprocessing run killed mid-write left its scene's (or marker's) temporary file in the cache for ever, one
+    more each kill, as large as a scene. The next build of the split removes those of dead writers, and keeps a live
+    writer's (another process building the same cache) and every other file."""
+    import subprocess
+    import sys
+
+    from datamodules.scene import _writer_tag
+
+    root = make_root(tmp_path, scenario_dir)
+    dm = Av2DataModule(str(root), preprocess_workers=1)
+    split_dir = dm.cache.split_dir("val")
+    (split_dir / "_done").mkdir(parents=True)
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead_tag = f"{_writer_tag().rsplit('-', 1)[0]}-{int(dead.stdout)}"
+    killed = [split_dir / f".{SCENARIO_ID}.npz.{dead_tag}.a1.tmp",
+              split_dir / "_done" / f".{SCENARIO_ID}.json.{dead_tag}.b2.tmp"]  # fmt: skip
+    live = split_dir / f".other.npz.{_writer_tag()}.c3.tmp"  # this process: a writer still at work
+    for path in (*killed, live):
+        path.write_bytes(b"half a file")
+    files = dm.scene_files("val")
+    assert [path.exists() for path in killed] == [False, False] and live.read_bytes() == b"half a file"
+    assert SceneArrays.load(files[0]).scenario_id == SCENARIO_ID
+
+
 def test_parallel_build(tmp_path: Path, scenario_dir: Path):
     ids = [f"{SCENARIO_ID[:-1]}{i}" for i in range(3)]
     root = make_root(tmp_path, scenario_dir, split="train", ids=ids)

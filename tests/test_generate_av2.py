@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -199,9 +198,10 @@ def test_a_resumed_generation_removes_only_the_temp_files_of_dead_writers(tmp_pa
     `vrd generate` into the same folder, whose rename then failed) and a file of the user's of such a name went too.
     Now only the temp files of dead writers go (:func:`datamodules.scene.remove_stale_temp_files`, the rule of every
     atomic writer of the project)."""
-    import socket
     import subprocess
     import sys
+
+    from datamodules.scene import _writer_tag
 
     generate_av2_dataset(tmp_path, 1, SEED, num_workers=1, progress=False)
     (folder,) = _scenario_dirs(tmp_path)
@@ -209,9 +209,8 @@ def test_a_resumed_generation_removes_only_the_temp_files_of_dead_writers(tmp_pa
     complete = parquet.read_bytes()
     parquet.unlink()  # what a kill before the scenario's parquet left
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    host = socket.gethostname().replace(".", "_")[:32]
-    killed = folder / f".{parquet.name}.{host}-{int(dead.stdout)}.abc123.tmp"
-    live = folder / f".{parquet.name}.{host}-{os.getpid()}.def456.tmp"  # this process: a live writer
+    killed = folder / f".{parquet.name}.{_writer_tag().rsplit('-', 1)[0]}-{int(dead.stdout)}.abc123.tmp"
+    live = folder / f".{parquet.name}.{_writer_tag()}.def456.tmp"  # this process: a live writer
     mine = folder / "notes.tmp.txt"
     for path in (killed, live, mine):
         path.write_bytes(b"kept?")
