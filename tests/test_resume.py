@@ -198,19 +198,21 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
 
 
 def test_demo_config_resumes_from_its_first_epoch_checkpoint(generated_av2_root, tmp_path):
-    """The shipped demo config (which `vrd demo` runs) writes last.ckpt every epoch: killed right after its first
-    checkpoint, `--ckpt_path last` carries on from the next epoch instead of starting over."""
+    """The shipped demo config, run as `vrd demo` runs it (its `vrd fit` arguments, ``demo.fit_arguments``), writes
+    last.ckpt every epoch: killed right after its first checkpoint, the same command carries on from the next epoch
+    instead of starting over."""
+    from vrd_lightning.demo import fit_arguments
+
     (tmp_path / "slowcb.py").write_text(SLOW_CALLBACK)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
     run, epochs, steps_per_epoch = tmp_path / "run", 3, 2
-    command = vrd_command(
-        "fit", "--config", str(REPO / "configs" / "demo_fit.yaml"),
+    command = vrd_command(*fit_arguments(str(REPO / "configs" / "demo_fit.yaml"), run, [
         "--data.init_args.data_root", str(generated_av2_root), "--data.init_args.cache_dir", str(tmp_path / "cache"),
         "--data.init_args.preprocess_workers", "1", "--data.init_args.batch_size", "2",
         "--model.init_args.hidden_dim", "16", "--trainer.max_epochs", str(epochs), "--trainer.max_time", "null",
         "--trainer.limit_train_batches", str(steps_per_epoch), "--trainer.enable_progress_bar", "false",
-        "--trainer.default_root_dir", str(run), "--trainer.callbacks+=slowcb.SlowSteps", "--ckpt_path", "last",
-    )
+        "--trainer.callbacks+=slowcb.SlowSteps",
+    ]))  # fmt: skip
     last = run / "checkpoints" / "last.ckpt"
     log_file = tmp_path / "run1.log"
     with log_file.open("wb") as log:

@@ -124,13 +124,17 @@ def load_demo_config(path: str | Path) -> tuple[dict, dict]:
     return config, fit_config
 
 
+def fit_arguments(fit_config: str, root_dir: Path, overrides: list[str]) -> list[str]:
+    """The ``vrd`` arguments of :func:`fit` (``tests/test_resume.py`` kills and resumes that very command)."""
+    return ["fit", "--config", fit_config, "--trainer.default_root_dir", str(root_dir), *overrides, "--ckpt_path", "last"]
+
+
 def fit(fit_config: str, root_dir: Path, overrides: list[str]) -> Path:
-    """``vrd fit --config fit_config`` into ``root_dir``, resuming from its last checkpoint; returns last.ckpt."""
+    """``vrd fit --config fit_config`` into ``root_dir``, resuming from its last checkpoint (a killed demo goes on
+    from its last epoch: ``--ckpt_path last`` of a folder without one starts afresh); returns last.ckpt."""
     from vrd_lightning.cli import run_lightning_cli
 
-    run_lightning_cli(
-        ["fit", "--config", fit_config, "--trainer.default_root_dir", str(root_dir), *overrides, "--ckpt_path", "last"]
-    )
+    run_lightning_cli(fit_arguments(fit_config, root_dir, overrides))
     return root_dir / "checkpoints" / "last.ckpt"
 
 
