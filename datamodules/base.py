@@ -339,6 +339,7 @@ class SceneDataModule(pl.LightningDataModule):
     def scene_files(self, split: str) -> list[Path]:
         """Preprocess a split (cached, parallel, resumable) and return its scene files."""
         self.check_data_root()
+        self.warn_if_generation_unfinished()
         sources = self.list_sources(split)
         if self.max_scenes_per_split is not None:
             sources = sources[: self.max_scenes_per_split]
@@ -363,6 +364,18 @@ class SceneDataModule(pl.LightningDataModule):
         problem = missing_root_problem(self.data_root, self.data_root_flag)
         if problem:
             raise NoSourcesError(self.data_root, problem)
+
+    def warn_if_generation_unfinished(self) -> None:
+        """Warn, once, where ``data_root`` is a folder that ``vrd generate`` began and did not finish (killed): its
+        splits hold part of the data, each scenario whole, and a run would read them as if they were all of it."""
+        from datamodules.generate.provenance import unfinished_generation
+
+        if getattr(self, "_generation_checked", False):
+            return
+        self._generation_checked = True
+        problem = unfinished_generation(self.data_root)
+        if problem:
+            log.warning("%s", problem)
 
     def no_sources_error(self, split: str) -> NoSourcesError:
         """The error for a split with nothing to read, naming the folder and the setting that chose the split."""

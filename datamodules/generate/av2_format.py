@@ -33,7 +33,7 @@ import numpy as np
 
 from datamodules.parallel import parallel_map
 from datamodules.generate.networks import NetworkKind
-from datamodules.generate.provenance import generating_into
+from datamodules.generate.provenance import generating_into, write_summary
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
 from datamodules.generate.simulation import SimulationRun, draw_network, run_sumo
 from datamodules.scene import remove_stale_temp_files, write_atomic
@@ -671,7 +671,7 @@ def generate_av2_dataset(
     -------
     dict
         ``out_dir``, ``num_scenarios``, ``written``, ``skipped`` (already complete), ``splits`` (count per split),
-        ``seconds``.
+        ``seconds``; also written, last, to ``out_dir/generation.json`` (the generation is complete).
 
     Raises
     ------
@@ -693,11 +693,11 @@ def generate_av2_dataset(
         written = sum(
             parallel_map(_write_run, tasks, num_workers=num_workers, desc="generate av2 (SUMO runs)", progress=progress, chunksize=1)
         )
-    return {
-        "out_dir": str(out),
-        "num_scenarios": num_scenarios,
-        "written": written,
-        "skipped": num_scenarios - written,
-        "splits": {name: splits.count(name) for name in SPLITS},
-        "seconds": round(time.perf_counter() - started, 3),
-    }
+        return write_summary(out, {
+            "out_dir": str(out),
+            "num_scenarios": num_scenarios,
+            "written": written,
+            "skipped": num_scenarios - written,
+            "splits": {name: splits.count(name) for name in SPLITS},
+            "seconds": round(time.perf_counter() - started, 3),
+        })  # fmt: skip

@@ -17,7 +17,6 @@ file name, exiD's extra columns) is a :class:`LevelXGenerator`, :data:`IND_GENER
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +28,13 @@ import polars as pl
 
 from datamodules.generate.demand import DemandLevel
 from datamodules.generate.networks import NetworkKind, NetworkSpec
-from datamodules.generate.provenance import demand_setting, finished_part, generating_into, record_finished
+from datamodules.generate.provenance import (
+    demand_setting,
+    finished_part,
+    generating_into,
+    record_finished,
+    write_summary,
+)
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import UTM_ZONE, local_to_latlon
@@ -508,8 +513,7 @@ def write_generation_summary(
         "recordings": recordings,
         "seconds": round(time.perf_counter() - started, 3),
     }
-    write_atomic(out / "generation.json", lambda handle: handle.write(json.dumps(summary, indent=2).encode()))
-    return summary
+    return write_summary(out, summary)
 
 
 #: inD: its classes and locations (LOCATIONS), each junction at :data:`JUNCTION_OFFSET`.
