@@ -374,7 +374,25 @@ def test_a_generation_killed_after_its_first_recording_simulates_only_the_rest(n
     assert summary("resumed") == summary("whole")
 
 
-def test_generating_again_with_the_same_settings_rewrites_the_same_files(tmp_path):
+@pytest.mark.parametrize("name", ["round", "interaction"])
+def test_a_rerun_of_a_finished_generation_leaves_every_data_file_untouched(name, tmp_path):
+    """A rerun (one finishing a killed generation) rewrote the maps (and INTERACTION's case files) with the same bytes
+    and a new modification time, so the DataModule's preprocessing cache, keyed on its sources' sizes and times,
+    extracted every recording again. Now a file the rerun would write again is left as it is."""
+    generate = recording_generator(name)
+    options = dict(duration_s=8.0, num_workers=1, progress=False)
+    generate(tmp_path, 1, 3, **options)
+    times = lambda: {path: path.stat().st_mtime_ns for path in _files_by_path(tmp_path)}  # noqa: E731
+    before = times()
+    generate(tmp_path, 1, 3, **options)
+    assert times() == before and any(p.suffix == ".osm" for p in before)
+
+
+def _files_by_path(root: Path) -> list[Path]:
+    return [p for p in sorted(root.rglob("*")) if p.is_file() and p.name != "generation.json"]
+
+
+def test_generating_again_with_the_same_settings_leaves_the_same_files(tmp_path):
     generate = recording_generator("highd")
     options = dict(duration_s=8.0, num_workers=1, progress=False)
     generate(tmp_path, 1, 3, **options)

@@ -33,6 +33,7 @@ from datamodules.generate.provenance import (
     finished_part,
     generating_into,
     record_finished,
+    write_if_changed,
     write_summary,
 )
 from datamodules.generate.recording import AgentClass, Recording, RoadMap
@@ -258,8 +259,7 @@ def write_lanelet_osm(
         lines.append('    <tag k="one_way" v="yes"/>')
         lines.append("  </relation>")
     lines.append("</osm>")
-    text = ("\n".join(lines) + "\n").encode()
-    write_atomic(path, lambda handle: handle.write(text))
+    write_if_changed(path, ("\n".join(lines) + "\n").encode())  # a rerun keeps the map's cache valid
     return {"nodes": len(nodes), "ways": len(ways), "lanelets": len(relations)}
 
 

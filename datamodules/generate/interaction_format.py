@@ -35,7 +35,13 @@ from datamodules.generate.ind_format import (
     write_lanelet_osm,
 )
 from datamodules.generate.networks import NetworkKind, NetworkSpec
-from datamodules.generate.provenance import FINISHED_FOLDER, finished_part, generating_into, record_finished
+from datamodules.generate.provenance import (
+    FINISHED_FOLDER,
+    finished_part,
+    generating_into,
+    record_finished,
+    write_if_changed,
+)
 from datamodules.generate.recording import AgentClass, Recording
 from datamodules.generate.simulation import draw_network, run_sumo
 from datamodules.ind_map import INTERACTION_UTM_ZONE, interaction_origin
@@ -189,7 +195,8 @@ def _write_case_files(out: Path, scenario: str, tables: dict[str, list[pl.DataFr
         numbered = [t.with_columns(case_id=pl.lit(float(i + 1))) for i, t in enumerate(parts)]
         table = pl.concat(numbered).select(["case_id", *VEHICLE_COLUMNS])
         (out / folder).mkdir(parents=True, exist_ok=True)
-        _write_csv(table, out / folder / f"{scenario}{suffix}", float_precision=3)
+        # As the maps: a rerun keeps the file (and its preprocessing cache) of cases it would write again.
+        write_if_changed(out / folder / f"{scenario}{suffix}", table.write_csv(float_precision=3).encode())
         counts[split] = len(parts)
     return counts
 
