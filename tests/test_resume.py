@@ -285,6 +285,32 @@ def test_every_shipped_config_writes_last_ckpt_every_epoch(config, tmp_path):
     assert torch.load(checkpoints / "last.ckpt", weights_only=True)["epoch"] == 2, config
 
 
+@pytest.mark.parametrize("total_steps", [9, 10, 11])
+def test_a_fit_of_ten_steps_builds_its_lr_schedule(total_steps):
+    """A fit of exactly 10 steps (`--trainer.max_steps 10`) died with a ZeroDivisionError traceback inside
+    OneCycleLR, whose warm-up (10 % of the steps) then ends at step 0. Now its warm-up is two steps, from max_lr / 25
+    to max_lr (torch's defaults), and its last step is at max_lr / 25e4, as the budgets around it."""
+    from types import SimpleNamespace
+
+    from lightning.pytorch.trainer.states import TrainerFn
+
+    from vrd_lightning.module import VRD
+
+    module = VRD(hidden_dim=16, model_dt_s=0.5)
+    module._trainer = SimpleNamespace(estimated_stepping_batches=total_steps, state=SimpleNamespace(fn=TrainerFn.FITTING))
+    optimizers = module.configure_optimizers()
+    optimizer, scheduler = optimizers["optimizer"], optimizers["lr_scheduler"]["scheduler"]
+    lrs = []
+    for _ in range(total_steps):
+        lrs.append(scheduler.get_last_lr()[0])
+        optimizer.step()
+        scheduler.step()
+    peak = module.hparams.learning_rate
+    assert all(0 < lr <= peak * (1 + 1e-12) for lr in lrs) and lrs[-1] == pytest.approx(peak / 25e4)
+    if total_steps == 10:
+        assert lrs[:2] == pytest.approx([peak / 25, peak])
+
+
 def test_resuming_with_a_longer_budget_stretches_the_lr_schedule(tmp_path):
     """`vrd fit --ckpt_path last` with a raised --trainer.max_steps (or max_epochs) died at the old total with
     OneCycleLR's "Tried to step N times. The specified number of total steps is M": the checkpoint's scheduler

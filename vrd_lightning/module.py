@@ -195,8 +195,11 @@ class VRD(ForecastModule):
         optimizer = torch.optim.AdamW(
             self.parameters(), lr=self.hparams.learning_rate, weight_decay=self.hparams.weight_decay
         )
-        total = self.trainer.estimated_stepping_batches if self.trainer is not None else 1000
+        total = max(int(self.trainer.estimated_stepping_batches if self.trainer is not None else 1000), 1)
+        # OneCycleLR divides by its warm-up's end step, pct_start * total - 1: zero at 10 steps, a ZeroDivisionError
+        # (`vrd fit --trainer.max_steps 10`); there the warm-up is two steps.
+        pct_start = 0.1 if 0.1 * total != 1 else 2 / total
         scheduler = torch.optim.lr_scheduler.OneCycleLR(
-            optimizer, max_lr=self.hparams.learning_rate, total_steps=max(int(total), 1), pct_start=0.1
+            optimizer, max_lr=self.hparams.learning_rate, total_steps=total, pct_start=pct_start
         )
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": scheduler, "interval": "step"}}
