@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from typing import Callable, Iterator, Sequence, TypeVar
 
@@ -11,6 +13,28 @@ from tqdm.auto import tqdm
 
 T = TypeVar("T")
 R = TypeVar("R")
+
+
+#: How often a worker checks that the process that started it is still there (:func:`_exit_with_parent`).
+PARENT_POLL_S = 0.5
+
+
+def _exit_with_parent(parent_pid: int) -> None:
+    """A worker's initializer: end the worker once ``parent_pid``, the process whose pool it is in, is gone.
+
+    A parent killed with SIGKILL (or by the OOM killer) runs no cleanup, and its idle workers waited on their task
+    queue for ever, as orphans holding their memory, and busy ones went on writing the parent's outputs. A thread
+    polls the worker's parent id (it changes when the parent dies, on every POSIX system and in containers alike)
+    and ends the process; what it was writing is a temporary file that the next run removes
+    (:func:`datamodules.scene.remove_stale_temp_files`).
+    """
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="exit-with-parent", daemon=True).start()
 
 
 def default_workers() -> int:
@@ -30,7 +54,8 @@ def parallel_map(
 
     The first exception a worker raises (it must pickle) is raised here, and the items not yet started are
     cancelled. Workers are spawned, not forked: the caller may hold torch's or polars' thread pools, whose locks a forked
-    child inherits in whatever state they were, and can then wait on forever.
+    child inherits in whatever state they were, and can then wait on forever. They end with the caller, even one
+    killed with SIGKILL (:func:`_exit_with_parent`).
     """
     workers = min(num_workers if num_workers is not None else default_workers(), len(items))
     bar = tqdm(total=len(items), desc=desc, disable=not progress)
@@ -42,7 +67,9 @@ def parallel_map(
             return
         chunk = chunksize or max(1, min(16, len(items) // (4 * workers)))
         context = multiprocessing.get_context("spawn")
-        pool = ProcessPoolExecutor(max_workers=workers, mp_context=context)
+        pool = ProcessPoolExecutor(
+            max_workers=workers, mp_context=context, initializer=_exit_with_parent, initargs=(os.getpid(),)
+        )
         try:
             for result in pool.map(function, items, chunksize=chunk):
                 yield result

@@ -820,6 +820,59 @@ def test_parallel_build(tmp_path: Path, scenario_dir: Path):
     assert dm.num_skipped == {"train": 0}
 
 
+SLOW_TASK = """
+import os, time
+from pathlib import Path
+
+def slow_task(folder):
+    (Path(folder) / f"{os.getpid()}.pid").write_text("")
+    time.sleep(60)
+"""
+
+
+def _running(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, ended but not yet reaped by whoever adopted it, does not)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
+
+
+def test_the_workers_of_a_killed_run_end_with_it(tmp_path: Path):
+    """A preprocessing run (or `vrd generate`) killed with SIGKILL left its pool's workers behind: busy ones went on
+    with their sources, idle ones waited on their task queue for ever, orphans holding their memory, one more set
+    each kill. Now each worker ends within a second of its parent."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    (tmp_path / "slowtask.py").write_text(SLOW_TASK)
+    run = ("import sys; from datamodules.parallel import parallel_map; from slowtask import slow_task; "
+           "list(parallel_map(slow_task, [sys.argv[1]] * 2, num_workers=2, progress=False, chunksize=1))")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
+    parent = subprocess.Popen([sys.executable, "-c", run, str(tmp_path)], env=env, cwd=Path(__file__).parent.parent)
+    try:
+        deadline = time.monotonic() + 60
+        while len(list(tmp_path.glob("*.pid"))) < 2 and time.monotonic() < deadline and parent.poll() is None:
+            time.sleep(0.05)
+        workers = [int(path.stem) for path in tmp_path.glob("*.pid")]
+        assert len(workers) == 2, "the workers did not start"
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+    started = time.monotonic()
+    while any(_running(pid) for pid in workers) and time.monotonic() < started + 10:
+        time.sleep(0.05)
+    print(f"the workers ended {time.monotonic() - started:.2f} s after their parent")
+    alive = [pid for pid in workers if _running(pid)]
+    for pid in alive:  # the old behaviour: end them, so that the failed test leaves none behind either
+        os.kill(pid, signal.SIGKILL)
+    assert alive == [], f"workers {alive} outlived their killed parent"
+
+
 # --- the DataModule end to end -----------------------------------------------------------------------------------
 def _truncate_at_present(table: pa.Table) -> pa.Table:
     return table.filter(pc.less_equal(table.column("timestep"), PRESENT))
