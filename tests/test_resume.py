@@ -297,7 +297,8 @@ def test_a_fit_of_ten_steps_builds_its_lr_schedule(total_steps):
     from vrd_lightning.module import VRD
 
     module = VRD(hidden_dim=16, model_dt_s=0.5)
-    module._trainer = SimpleNamespace(estimated_stepping_batches=total_steps, state=SimpleNamespace(fn=TrainerFn.FITTING))
+    fitting = SimpleNamespace(fn=TrainerFn.FITTING)
+    module._trainer = SimpleNamespace(estimated_stepping_batches=total_steps, state=fitting)
     optimizers = module.configure_optimizers()
     optimizer, scheduler = optimizers["optimizer"], optimizers["lr_scheduler"]["scheduler"]
     lrs = []

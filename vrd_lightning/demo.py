@@ -126,7 +126,8 @@ def load_demo_config(path: str | Path) -> tuple[dict, dict]:
 
 def fit_arguments(fit_config: str, root_dir: Path, overrides: list[str]) -> list[str]:
     """The ``vrd`` arguments of :func:`fit` (``tests/test_resume.py`` kills and resumes that very command)."""
-    return ["fit", "--config", fit_config, "--trainer.default_root_dir", str(root_dir), *overrides, "--ckpt_path", "last"]
+    return ["fit", "--config", fit_config, "--trainer.default_root_dir", str(root_dir), *overrides,
+            "--ckpt_path", "last"]  # fmt: skip
 
 
 def fit(fit_config: str, root_dir: Path, overrides: list[str]) -> Path:

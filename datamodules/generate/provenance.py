@@ -116,7 +116,9 @@ def finished_part(out: str | Path, name: str) -> dict | None:
         record = json.loads(_finished_marker(out, name).read_bytes())
     except (OSError, ValueError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
         return None
-    if not (isinstance(record, dict) and isinstance(record.get("files"), list) and isinstance(record.get("summary"), dict)):
+    if not isinstance(record, dict) or not isinstance(record.get("summary"), dict):
+        return None
+    if not isinstance(record.get("files"), list):
         return None
     if not all(isinstance(file, str) and (Path(out) / file).is_file() for file in record["files"]):
         return None
