@@ -198,19 +198,21 @@ def test_sigkill_then_resume_from_last(generated_av2_root, tmp_path):
 
 
 def test_demo_config_resumes_from_its_first_epoch_checkpoint(generated_av2_root, tmp_path):
-    """The shipped demo config (which `vrd demo` runs) writes last.ckpt every epoch: killed right after its first
-    checkpoint, `--ckpt_path last` carries on from the next epoch instead of starting over."""
+    """The shipped demo config, run as `vrd demo` runs it (its `vrd fit` arguments, ``demo.fit_arguments``), writes
+    last.ckpt every epoch: killed right after its first checkpoint, the same command carries on from the next epoch
+    instead of starting over."""
+    from vrd_lightning.demo import fit_arguments
+
     (tmp_path / "slowcb.py").write_text(SLOW_CALLBACK)
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])}
     run, epochs, steps_per_epoch = tmp_path / "run", 3, 2
-    command = vrd_command(
-        "fit", "--config", str(REPO / "configs" / "demo_fit.yaml"),
+    command = vrd_command(*fit_arguments(str(REPO / "configs" / "demo_fit.yaml"), run, [
         "--data.init_args.data_root", str(generated_av2_root), "--data.init_args.cache_dir", str(tmp_path / "cache"),
         "--data.init_args.preprocess_workers", "1", "--data.init_args.batch_size", "2",
         "--model.init_args.hidden_dim", "16", "--trainer.max_epochs", str(epochs), "--trainer.max_time", "null",
         "--trainer.limit_train_batches", str(steps_per_epoch), "--trainer.enable_progress_bar", "false",
-        "--trainer.default_root_dir", str(run), "--trainer.callbacks+=slowcb.SlowSteps", "--ckpt_path", "last",
-    )
+        "--trainer.callbacks+=slowcb.SlowSteps",
+    ]))  # fmt: skip
     last = run / "checkpoints" / "last.ckpt"
     log_file = tmp_path / "run1.log"
     with log_file.open("wb") as log:
@@ -281,6 +283,33 @@ def test_every_shipped_config_writes_last_ckpt_every_epoch(config, tmp_path):
     )  # fmt: skip
     trainer.fit(Worsening())
     assert torch.load(checkpoints / "last.ckpt", weights_only=True)["epoch"] == 2, config
+
+
+@pytest.mark.parametrize("total_steps", [9, 10, 11])
+def test_a_fit_of_ten_steps_builds_its_lr_schedule(total_steps):
+    """A fit of exactly 10 steps (`--trainer.max_steps 10`) died with a ZeroDivisionError traceback inside
+    OneCycleLR, whose warm-up (10 % of the steps) then ends at step 0. Now its warm-up is two steps, from max_lr / 25
+    to max_lr (torch's defaults), and its last step is at max_lr / 25e4, as the budgets around it."""
+    from types import SimpleNamespace
+
+    from lightning.pytorch.trainer.states import TrainerFn
+
+    from vrd_lightning.module import VRD
+
+    module = VRD(hidden_dim=16, model_dt_s=0.5)
+    fitting = SimpleNamespace(fn=TrainerFn.FITTING)
+    module._trainer = SimpleNamespace(estimated_stepping_batches=total_steps, state=fitting)
+    optimizers = module.configure_optimizers()
+    optimizer, scheduler = optimizers["optimizer"], optimizers["lr_scheduler"]["scheduler"]
+    lrs = []
+    for _ in range(total_steps):
+        lrs.append(scheduler.get_last_lr()[0])
+        optimizer.step()
+        scheduler.step()
+    peak = module.hparams.learning_rate
+    assert all(0 < lr <= peak * (1 + 1e-12) for lr in lrs) and lrs[-1] == pytest.approx(peak / 25e4)
+    if total_steps == 10:
+        assert lrs[:2] == pytest.approx([peak / 25, peak])
 
 
 def test_resuming_with_a_longer_budget_stretches_the_lr_schedule(tmp_path):
