@@ -50,6 +50,9 @@ DESIGN = {
     "fused_graph_hoists_loop_invariants": True,
     "fused_graph_hoists_shapes": True,
     "fused_graph_drops_dead_nodes": True,
+    "step_lean_context": True,
+    "step_lean_replan": True,
+    "fused_graph_reads_carried_values_as_made": True,
     "plan_free_dream_graph": True,
     "encoder_masked_max_as_product": True,
     "encoder_split_subgraph_layers": True,
@@ -371,9 +374,10 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
 
     The levers off: the step graph traced from ``dream_step`` itself (no :class:`InferenceStep`), the attention as
     plain ops (no fused ``Attention`` node), the GRU cell as torch exports it (no merged Gemm), the feature scales
-    as divisions (no folding), no shape hoisting, no hoisting at all, the dream with the plan's arithmetic
-    (``dream.onnx``) for a request without a plan, the encoder without its max-pool rewrite, without its split
-    subgraph layers, or without its fused attention nodes; session options.
+    as divisions (no folding), the context's and the replan's rotations as ops (no lean context, no lean replan),
+    the fused graph reshaping and slicing the carried values back each step, no shape hoisting, no hoisting at
+    all, the dream with the plan's arithmetic (``dream.onnx``) for a request without a plan, the encoder without
+    its max-pool rewrite, without its split subgraph layers, or without its fused attention nodes; session options.
     """
     from vrd_lightning.export import reference_step_graph, step_graph
 
@@ -387,6 +391,13 @@ def measure_levers(fp32_dir: Path, model, feeds: dict, opts, Runtime) -> list[di
             (_variant(fp32_dir, "no-merged-gru", model, step_graph(model, merge_gru=False)), {}),
         "InferenceStep without folded scales":
             (_variant(fp32_dir, "no-fold", model, step_graph(model, fold=False)), {}),
+        "InferenceStep without the lean context (rotated features)":
+            (_variant(fp32_dir, "no-lean-context", model, step_graph(model, lean_context=False)), {}),
+        "InferenceStep without the lean replan (rotations as ops)":
+            (_variant(fp32_dir, "no-lean-replan", model, step_graph(model, lean_replan=False)), {}),
+        "fused graph reshaping and slicing carried values back (no carried-form reads)":
+            (_variant(fp32_dir, "no-carried-form", model, skip_reshapes=False, slice_concats=False,
+                      positions_from_states=False), {}),
         "fused graph without shape hoisting": (_variant(fp32_dir, "no-shape-hoist", model, hoist_shapes=False), {}),
         "fused graph without any hoisting": (_variant(fp32_dir, "no-hoist", model, hoist=False), {}),
         "no plan-free dream (dream.onnx, plan off)": (fp32_dir, {"plan_free": False}),

@@ -192,7 +192,9 @@ def test_fused_graph_hoists_loop_invariant_work(export_artifacts, torch_model, t
 
     spec = io_spec(torch_model.config, 40)["dream"]
     plain, no_shapes = tmp_path / "plain.onnx", tmp_path / "no_shapes.onnx"
-    build_fused_dream(export_artifacts / "rssm_step.onnx", plain, torch_model.schedule, spec, hoist=False)
+    # without the rewrites between steps too (their common subexpressions would hoist the invariant work again)
+    build_fused_dream(export_artifacts / "rssm_step.onnx", plain, torch_model.schedule, spec, hoist=False,
+                      skip_reshapes=False, slice_concats=False)
     build_fused_dream(export_artifacts / "rssm_step.onnx", no_shapes, torch_model.schedule, spec, hoist_shapes=False)
     steps = torch_model.config.num_model_steps
     step = onnx.load(str(export_artifacts / "rssm_step.onnx")).graph
@@ -486,3 +488,56 @@ def test_interaction_cases_record_and_serve_the_one_second_they_observe(export_a
         (copy / "manifest.json").write_text(json.dumps(edited))
         with pytest.raises(ArtifactError, match=message):
             Runtime(copy)
+
+
+def test_a_fused_dream_at_one_substep_reads_rows_and_states_without_reshaping(tmp_path):
+    """At dt 0.1 (one substep a step): each step reads the previous step's h and z rows as they are (no
+    Reshape(Reshape(rows)) round trip) and its state's parts as the previous step wrote them (no Slice of a Concat),
+    and the positions are the steps' states concatenated once (no per-step substates); the dream matches torch's,
+    and equals the graph built without these levers exactly."""
+    import onnxruntime as ort
+
+    from vrd_lightning.export import _export_one, _NoPlanDream, dream_example, example_inputs, io_spec, step_graph
+    from vrd_lightning.fused_graph import build_fused_dream
+    from vrd_lightning.model.world_model import VRDConfig, VRDModel
+
+    torch.manual_seed(0)
+    model = VRDModel(VRDConfig(hidden_dim=16, model_dt_s=0.1, horizon_s=1.0)).eval()
+    steps = model.config.num_model_steps
+    assert model.config.substeps == 1 and steps == 10
+    spec = io_spec(model.config, 40)
+    _, step_inputs = example_inputs(model.config, 40)
+    with torch.no_grad():
+        _export_one(step_graph(model), step_inputs, spec["rssm_step"], tmp_path / "step.onnx")
+    paths = {"lean": tmp_path / "lean.onnx", "plain": tmp_path / "plain.onnx"}
+    build_fused_dream(tmp_path / "step.onnx", paths["lean"], model.schedule, spec["dream_no_plan"], ego_plan=False)
+    build_fused_dream(tmp_path / "step.onnx", paths["plain"], model.schedule, spec["dream_no_plan"], ego_plan=False,
+                      skip_reshapes=False, positions_from_states=False, slice_concats=False)
+    graphs = {name: onnx.load(str(path)).graph for name, path in paths.items()}
+
+    def round_trips(graph):
+        producer = {o: n.op_type for n in graph.node for o in n.output}
+        return sum(n.op_type == "Reshape" and producer.get(n.input[0]) == "Reshape" for n in graph.node)
+
+    # every step but the first reads h and z back from (B, A, D) as rows
+    assert round_trips(graphs["plain"]) == 2 * (steps - 1) and round_trips(graphs["lean"]) == 0
+    unsqueezes = {name: sum(n.op_type == "Unsqueeze" for n in g.node) for name, g in graphs.items()}
+    assert unsqueezes["plain"] - unsqueezes["lean"] >= steps  # each step's substates = its state[:, :, None]
+    producer = {o: n.op_type for n in graphs["lean"].node for o in n.output}
+    final = [n for n in graphs["lean"].node if n.op_type == "Concat" and len(n.input) == steps]
+    assert len(final) == 1 and "Unsqueeze" not in {producer[name] for name in final[0].input}
+    # the carried state is read from its parts, not sliced back out of Concat(position, yaw_speed): each step's
+    # context takes the cos and sin of the yaw that the previous step's integrator computed
+    trig = {name: sum(n.op_type in ("Sin", "Cos") for n in g.node) for name, g in graphs.items()}
+    assert trig["plain"] - trig["lean"] == 2 * (steps - 1)
+    _, step_inputs = example_inputs(model.config, 40, batch=2, agents=5, seed=2)
+    named = dict(zip(DREAM_INPUTS, dream_example(model.config, step_inputs, seed=2)))
+    inputs = [named[name] for name in DREAM_NO_PLAN_INPUTS]
+    feeds = {name: x.numpy() for name, x in zip(DREAM_NO_PLAN_INPUTS, inputs)}
+    lean, plain = (ort.InferenceSession(str(paths[name]), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+                   for name in ("lean", "plain"))
+    with torch.no_grad():
+        expected = _NoPlanDream(model)(*inputs)[0].numpy()
+    assert lean.shape == expected.shape == (2, 5, steps, 2)
+    np.testing.assert_allclose(lean, expected, atol=1e-4, rtol=1e-4)  # the export's parity check
+    np.testing.assert_array_equal(lean, plain)

@@ -13,7 +13,8 @@ from vrd_lightning.model.world_model import VRDConfig, VRDModel
 
 @pytest.mark.parametrize("dt", [0.1, 0.5])
 @pytest.mark.parametrize("interaction", ["attention", "none"])
-@pytest.mark.parametrize("lean", [{}, {"merge_gru": False}, {"fold": False}, {"fused_attention": False}])
+@pytest.mark.parametrize("lean", [{}, {"merge_gru": False}, {"fold": False}, {"fused_attention": False},
+                                  {"lean_context": False}, {"lean_replan": False}])
 def test_inference_step_computes_dream_step(dt, interaction, lean):
     """Every form the export can trace (the default, and each lever of ``bench_inference.py`` off)."""
     torch.manual_seed(0)

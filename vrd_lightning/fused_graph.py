@@ -14,12 +14,19 @@ and shared by all steps. So is every ``Shape`` (``hoist_shapes=True``): a step's
 every step, so each of its tensors does too, and the shape arithmetic that torch's tracer emits around every
 reshape (``Shape``, ``Gather``, ``Unsqueeze``, ``Concat``: a third of the step graph's nodes) is computed once, from
 the first step's tensors. (A step graph with an op whose output shape depends on values is refused that.)
+
+Between steps, a step reads what the previous one carried in the form it was computed in: the ``h`` and ``z`` rows
+without their reshape to (B, A, D) and back, the ``state`` from the parts it was concatenated from (so its yaw's
+cos and sin are the previous step's integrator's); and at one substep per step the positions are the steps' states
+concatenated once. Each is exact (the same values), and onnxruntime runs about five nodes fewer per step.
 """
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
+import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
@@ -48,8 +55,6 @@ class _Builder:
         return out
 
     def constant(self, value, hint: str) -> str:
-        import numpy as np
-
         name = self.fresh(hint)
         self.initializers.append(numpy_helper.from_array(np.asarray(value), name))
         return name
@@ -114,6 +119,7 @@ class _StepInliner:
         self.carried_shapes_from = carried_shapes_from
         self.invariant: dict[str, str] = {init.name: init.name for init in self.graph.initializer}
         self.calls = 0
+        self.outputs: list[dict[str, _Value]] = []  # each step's, in step order
 
     def __call__(self, **inputs: _Value) -> dict[str, _Value]:
         k, self.calls = self.calls, self.calls + 1
@@ -151,9 +157,9 @@ class _StepInliner:
                 if hoistable:
                     self.invariant[old] = new
                     invariant_here.add(old)
-        return {
-            out.name.removesuffix("_next"): _Value(self.builder, names[out.name]) for out in self.graph.output
-        }
+        outputs = {out.name.removesuffix("_next"): _Value(self.builder, names[out.name]) for out in self.graph.output}
+        self.outputs.append(outputs)
+        return outputs
 
 
 #: Ops that only move or reshape values: all-False in, all-False out (for :func:`_without_ego_plan`).
@@ -187,6 +193,150 @@ def _without_ego_plan(nodes: list[onnx.NodeProto], use_ego_plan: str) -> list[on
     return kept
 
 
+def _step_tensor(name: str) -> str:
+    """The step graph's name of a fused graph tensor (``fused/s3//Add_output_0`` -> ``/Add_output_0``)."""
+    return re.sub(r"^fused/(s\d+|inv)/", "", name)
+
+
+def _skip_reshape_round_trips(
+    nodes: list[onnx.NodeProto], constants: dict, static_shapes: dict, outputs: set[str]
+) -> list[onnx.NodeProto]:
+    """``nodes`` with every ``Reshape(Reshape(x, any), [-1, D])`` read as ``x`` itself where ``x`` is (N, D).
+
+    Exact: both reshapes keep the elements' order, and the first one holds N D elements, so the second makes
+    (N, D) of the same values. Between unrolled steps this is the carried ``h`` and ``z``: a step writes its
+    (B A, D) rows as (B, A, D), and the next step reads them back as rows. ``static_shapes`` are the step graph's
+    inferred shapes (a dimension an int where it is static), ``constants`` its initializers' values.
+    """
+    producer: dict[str, onnx.NodeProto] = {}
+    alias: dict[str, str] = {}
+    kept = []
+    for node in nodes:
+        if any(i in alias for i in node.input):
+            inputs = [alias.get(i, i) for i in node.input]
+            del node.input[:]
+            node.input.extend(inputs)
+        if node.op_type == "Reshape" and node.output[0] not in outputs:
+            target = constants.get(node.input[1])
+            source = producer.get(node.input[0])
+            if (target is not None and target.tolist()[:1] == [-1] and len(target) == 2 and target[1] > 0
+                    and source is not None and source.op_type == "Reshape"):
+                shape = static_shapes.get(_step_tensor(source.input[0]))
+                if shape is not None and len(shape) == 2 and shape[1] == int(target[1]):
+                    alias[node.output[0]] = source.input[0]
+                    continue
+        for out in node.output:
+            producer[out] = node
+        kept.append(node)
+    return kept
+
+
+def _constant_ints(constants: dict, name: str) -> list[int] | None:
+    value = constants.get(name)
+    return None if value is None or value.dtype.kind not in "iu" else [int(v) for v in value.ravel()]
+
+
+def _concat_part(node: onnx.NodeProto, producer: dict, constants: dict, static_shapes: dict):
+    """For a ``Slice`` of one axis of a ``Concat`` along that axis, inside one of its inputs: that input's name and
+    the slice's start, end and the input's width along the axis; else None."""
+    source = producer.get(node.input[0])
+    if source is None or source.op_type != "Concat" or len(node.input) not in (4, 5):
+        return None
+    starts, ends, axes = (_constant_ints(constants, node.input[i]) for i in (1, 2, 3))
+    steps = _constant_ints(constants, node.input[4]) if len(node.input) == 5 else [1]
+    rank = len(static_shapes.get(_step_tensor(source.output[0])) or [])
+    if not (rank and starts and ends and axes and steps == [1] and len(starts) == len(ends) == len(axes) == 1):
+        return None
+    axis = next(a.i for a in source.attribute if a.name == "axis") % rank
+    widths = [(static_shapes.get(_step_tensor(i)) or [None] * rank)[axis] for i in source.input]
+    if axes[0] % rank != axis or starts[0] < 0 or ends[0] < 0 or None in widths:
+        return None
+    offset = 0
+    for name, width in zip(source.input, widths):
+        start, end = starts[0] - offset, min(ends[0], sum(widths)) - offset
+        if 0 <= start < end <= width:
+            return name, start, end, width
+        offset += width
+    return None
+
+
+def _slice_through_concat(
+    nodes: list[onnx.NodeProto], constants: dict, static_shapes: dict, builder: "_Builder", outputs: set[str]
+) -> list[onnx.NodeProto]:
+    """``nodes`` with every ``Slice`` of one axis of a ``Concat`` along that axis that stays inside one of its
+    inputs read from that input: the input itself if the slice is all of it, else a ``Slice`` of it.
+
+    Between unrolled steps this is the carried ``state``: a step writes it as ``Concat(position, yaw_speed)``, and
+    the next one slices it back apart (so its cos and sin of the yaw become the previous step's own:
+    :func:`_common_subexpressions`). Exact: the same elements. Input widths come from ``static_shapes``
+    (:func:`_static_shapes`); a slice with steps, or of an input of unknown width, is left as it is.
+    """
+    producer: dict[str, onnx.NodeProto] = {}
+    alias: dict[str, str] = {}
+    kept = []
+    for node in nodes:
+        if any(i in alias for i in node.input):
+            inputs = [alias.get(i, i) for i in node.input]
+            del node.input[:]
+            node.input.extend(inputs)
+        part = None
+        if node.op_type == "Slice" and node.output[0] not in outputs:
+            part = _concat_part(node, producer, constants, static_shapes)
+        if part is not None:
+            name, start, end, width = part
+            if (start, end) == (0, width):
+                alias[node.output[0]] = name
+                continue
+            bounds = [builder.constant([start], "starts"), builder.constant([end], "ends")]
+            for bound, value in zip(bounds, (start, end)):
+                constants[bound] = np.asarray([value], np.int64)
+            inputs = [name, *bounds, *node.input[3:]]  # the same axes (and steps of 1)
+            node = helper.make_node("Slice", inputs, list(node.output), name=node.name)
+        for out in node.output:
+            producer[out] = node
+        kept.append(node)
+    return kept
+
+
+def _common_subexpressions(nodes: list[onnx.NodeProto], constants: dict, outputs: set[str]) -> list[onnx.NodeProto]:
+    """``nodes`` with each node that repeats an earlier one (same op, attributes and inputs, constant inputs
+    compared by value) read from the earlier one. onnxruntime's own pass compares constants by name, so it misses
+    a ``Slice`` made by :func:`_slice_through_concat` that repeats one of the step graph's."""
+    seen: dict[tuple, onnx.NodeProto] = {}
+    alias: dict[str, str] = {}
+    kept = []
+    for node in nodes:
+        if any(i in alias for i in node.input):
+            inputs = [alias.get(i, i) for i in node.input]
+            del node.input[:]
+            node.input.extend(inputs)
+
+        def canonical(name):
+            value = constants.get(name)
+            return ("const", value.dtype.str, value.shape, value.tobytes()) if value is not None else name
+
+        key = (node.op_type, node.domain, tuple(canonical(i) for i in node.input),
+               tuple(a.SerializeToString() for a in node.attribute))  # fmt: skip
+        earlier = seen.get(key)
+        if earlier is not None and not set(node.output) & outputs and len(earlier.output) == len(node.output):
+            alias.update(zip(node.output, earlier.output))
+            continue
+        seen[key] = node
+        kept.append(node)
+    return kept
+
+
+def _static_shapes(step: onnx.ModelProto) -> dict[str, list]:
+    """Each tensor of the step graph that onnx's shape inference gives a shape: its dimensions (ints where static)."""
+    inferred = onnx.shape_inference.infer_shapes(step, data_prop=True)
+    shapes = {}
+    for value in list(inferred.graph.value_info) + list(inferred.graph.output):
+        if value.type.tensor_type.HasField("shape"):
+            dims = value.type.tensor_type.shape.dim
+            shapes[value.name] = [d.dim_value if d.HasField("dim_value") else None for d in dims]
+    return shapes
+
+
 def build_fused_dream(
     step_path: str | Path,
     out_path: str | Path,
@@ -195,13 +345,22 @@ def build_fused_dream(
     hoist: bool = True,
     hoist_shapes: bool = True,
     ego_plan: bool = True,
+    skip_reshapes: bool = True,
+    positions_from_states: bool = True,
+    slice_concats: bool = True,
 ) -> None:
     """Write the fused dream graph for ``schedule``'s whole horizon from the step graph at ``step_path``.
 
     ``spec`` is :func:`vrd_lightning.export.io_spec`'s ``"dream"`` entry (input and output names, dtypes, shapes).
     ``ego_plan=False`` writes the dream without a given ego plan (``spec`` is then ``"dream_no_plan"``'s, without the
     ``ego_plan`` and ``use_ego_plan`` inputs): the same function with ``use_ego_plan`` all False, less the nodes that
-    only the plan needs.
+    only the plan needs. ``skip_reshapes``: a step reads the previous step's ``h`` and ``z`` rows without reshaping
+    them back and forth (:func:`_skip_reshape_round_trips`). ``positions_from_states``: with one substep per model
+    step, the positions are the steps' ``state`` outputs (a step's last substate, so its only one) concatenated
+    once, not each step's ``substates`` (its ``state`` with an axis added). ``slice_concats`` (with ``hoist``): a
+    step reads the previous step's ``state`` from the parts it was concatenated from
+    (:func:`_slice_through_concat`), and work that repeats the previous step's is done once
+    (:func:`_common_subexpressions`).
     """
     step = onnx.load(str(step_path))
     builder = _Builder()
@@ -213,12 +372,25 @@ def build_fused_dream(
     substates, _ = run_dream(
         inliner, initial, inputs["ego_plan"], schedule.num_model_steps, schedule, _OnnxOps(builder, batch_shape)
     )
-    all_substates = builder.node("Concat", [s.name for s in substates], "substates", axis=2)
+    if positions_from_states and schedule.substeps == 1:
+        states = builder.node("Concat", [out["state"].name for out in inliner.outputs], "states", axis=2)  # (B, A, 4 T)
+        all_substates = builder.node("Reshape", [states, builder.constant([0, 0, -1, 4], "shape")], "substates")
+    else:
+        all_substates = builder.node("Concat", [s.name for s in substates], "substates", axis=2)
     positions = _Value(builder, all_substates)[:, :, :, 0:2]
     builder.nodes.append(helper.make_node("Identity", [positions.name], ["positions"], name="positions"))
 
     if not ego_plan:
         builder.nodes = _without_ego_plan(builder.nodes, "use_ego_plan")
+    if skip_reshapes:
+        constants = {init.name: numpy_helper.to_array(init) for init in step.graph.initializer}
+        outputs = {e["name"] for e in spec["outputs"]}
+        builder.nodes = _skip_reshape_round_trips(builder.nodes, constants, _static_shapes(step), outputs)
+    if slice_concats and hoist:  # its common subexpressions would hoist what hoist=False leaves in each step
+        constants = {t.name: numpy_helper.to_array(t) for t in list(step.graph.initializer) + builder.initializers}
+        outputs = {e["name"] for e in spec["outputs"]}
+        builder.nodes = _slice_through_concat(builder.nodes, constants, _static_shapes(step), builder, outputs)
+        builder.nodes = _common_subexpressions(builder.nodes, constants, outputs)
     # with shapes hoisted, a step's copy of a tensor that only fed a Shape is dead (so is the last replan)
     builder.nodes = live_nodes(builder.nodes, [e["name"] for e in spec["outputs"]])
     read = {i for node in builder.nodes for i in node.input}

@@ -18,7 +18,16 @@ same parameters (it holds the model, not a copy), with these re-expressions:
 * the context MLP's last layer folded into the GRU cell's input product (:func:`merged_gru`);
 * constant scales folded into the weights they multiply (the context's feature scales, the controls' bound and
   order, the planner's position scale), and the replan's action without ``to_scene``'s ``+ ego_xy - ego_xy``;
-* a given plan writes the ego's row only where ``use_ego_plan``, so the plan-free fused dream has no row replace.
+* a given plan writes the ego's row only where ``use_ego_plan``, so the plan-free fused dream has no row replace;
+* (``lean_context``) the context's rotations in the context layer's weight: it reads ``[state, cos, sin,
+  pair cos, pair sin]`` (``pair`` = ``(ego - state, action)``) through a constant map (:data:`LEAN_CONTEXT_MAP`)
+  instead of the rotated features, and the ego's row is one product with the one-hot mask (:func:`ego_rows`), the
+  same product the previous step's replan makes of the same state;
+* (``lean_replan``) the replan's two rotations in the planner's first and last layers
+  (:meth:`InferenceStep.lean_replan_action`);
+* ``state`` is the integrator's last state itself, not a gather of ``substates``, and the carried ``h`` and ``z``
+  are read as rows with a constant ``(-1, width)`` shape (what lets :mod:`vrd_lightning.fused_graph` skip the
+  reshape round trip between steps).
 
 Every step is the same function as :meth:`VRDModel.dream_step` up to the order of float sums and products;
 ``tests/test_inference_step.py`` checks the two against each other in torch, and the export's parity tests check the
@@ -47,6 +56,33 @@ def _rotate(v: torch.Tensor, cos: torch.Tensor, signed_sin: torch.Tensor, swap: 
     (a subtraction of a product is the addition of its negation, exactly).
     """
     return v * cos + v[..., swap] * signed_sin
+
+
+def _lean_context_map() -> list[list[float]]:
+    """(9, 18): the folded context's features ``[x/P, y/P, cos, sin, v/V, rotate(ego - xy, -yaw)/P,
+    rotate(action, -yaw)]`` from ``[state, cos, sin, pair cos, pair sin]``, ``pair`` = ``(ego - state, action)``
+    (6 columns: the yaw's and the speed's differences get no weight).
+
+    ``rotate(u, -yaw)_j`` is ``u_j cos + sign_j u_swap(j) sin`` (:func:`_rotate` with ``sin * (1, -1, 1, -1)``)."""
+    p, v = 1.0 / POSITION_SCALE, 1.0 / SPEED_SCALE
+    scale = [p, p, 1.0, 1.0, v, p, p, 1.0, 1.0]
+    rows = [[0.0] * 18 for _ in range(9)]
+    for feature, column in enumerate([0, 1, 4, 5, 3]):  # x, y, cos, sin, v
+        rows[feature][column] = scale[feature]
+    in_pair = [0, 1, 4, 5]  # (ego - x, ego - y, action x, action y) among pair's six columns
+    for j, sign in enumerate([1.0, -1.0, 1.0, -1.0]):
+        rows[5 + j][6 + in_pair[j]] = scale[5 + j]  # pair_j cos
+        rows[5 + j][12 + in_pair[_SWAP_PAIR[j]]] = sign * scale[5 + j]  # sign_j pair_swap(j) sin
+    return rows
+
+
+LEAN_CONTEXT_MAP = _lean_context_map()
+
+
+def ego_rows(values: torch.Tensor, ego_mask: torch.Tensor) -> torch.Tensor:
+    """(B, A, F) -> (B, 1, F): the ego's row as one product with the one-hot ``ego_mask`` (B, A), exactly
+    :func:`~vrd_lightning.model.world_model.select_rows` (the other rows add zeros) in one node instead of three."""
+    return ego_mask.to(values.dtype)[:, None, :] @ values
 
 
 class FusedSelfAttention(torch.autograd.Function):
@@ -92,11 +128,13 @@ def merged_gru_weights(recurrent) -> tuple[torch.Tensor, torch.Tensor]:
 
 def context_hidden(recurrent, context_rows, context_scale=None) -> torch.Tensor:
     """The context MLP's last hidden activations; ``context_scale`` (F,) multiplies the context's features first,
-    folded into the first layer's weight columns (``x_i s_i w_i`` as ``x_i (s_i w_i)``)."""
+    folded into the first layer's weight columns (``x_i s_i w_i`` as ``x_i (s_i w_i)``); a (F, G) matrix maps
+    ``context_rows``' G features to the F the layer reads (``W (M x)`` as ``(W M) x``)."""
     net = recurrent.context.net
     if context_scale is None:
         return net[:-1](context_rows)
-    return net[1:-1](F.linear(context_rows, net[0].weight * context_scale, net[0].bias))
+    weight = net[0].weight * context_scale if context_scale.dim() == 1 else net[0].weight @ context_scale
+    return net[1:-1](F.linear(context_rows, weight, net[0].bias))
 
 
 def merged_gru(recurrent, z_rows, context_rows, h_rows, context_scale=None) -> torch.Tensor:
@@ -125,15 +163,21 @@ def recurrent_step(
     """
     b, a, d = h.shape
     if not fused_attention:
-        scaled = context if context_scale is None else context * context_scale
+        if context_scale is None:
+            scaled = context
+        else:
+            scaled = context * context_scale if context_scale.dim() == 1 else context @ context_scale.T
         return recurrent(h, z, scaled, agent_mask).reshape(b * a, d)
     context_rows = context.reshape(b * a, -1)
+    # (-1, width) with the width a Python int: a constant shape, so the fused dream can see that these read back
+    # the rows the previous step wrote (vrd_lightning.fused_graph._skip_reshape_round_trips)
+    h_rows = h.reshape(-1, recurrent.cell.hidden_size)
+    z_rows = z.reshape(-1, recurrent.cell.input_size - recurrent.context.net[-1].out_features)
     if merge_gru:
-        h_next = merged_gru(recurrent, z.reshape(b * a, d), context_rows, h.reshape(b * a, d), context_scale)
+        h_next = merged_gru(recurrent, z_rows, context_rows, h_rows, context_scale)
     else:
         hidden = context_hidden(recurrent, context_rows, context_scale)
-        inputs = torch.cat([z.reshape(b * a, d), recurrent.context.net[-1](hidden)], dim=-1)
-        h_next = recurrent.cell(inputs, h.reshape(b * a, d))
+        h_next = recurrent.cell(torch.cat([z_rows, recurrent.context.net[-1](hidden)], dim=-1), h_rows)
     block = recurrent.interaction
     if block is None:
         return h_next
@@ -155,15 +199,66 @@ class InferenceStep(nn.Module):
 
     ``fused_attention=False`` keeps the attention as the block's own ops, ``merge_gru=False`` the GRU cell as
     torch exports it after the context MLP, ``fold=False`` the feature scales, the controls' swap and the replan's
-    round trip through the scene frame as separate ops (``benchmarks/bench_inference.py`` measures each alone).
+    round trip through the scene frame as separate ops (``benchmarks/bench_inference.py`` measures each alone);
+    ``lean_context=False`` and ``lean_replan=False`` keep the context's and the replan's rotations as ops of
+    their own (both need ``fold``).
     """
 
-    def __init__(self, model, fused_attention: bool = True, merge_gru: bool = True, fold: bool = True):
+    def __init__(
+        self, model, fused_attention: bool = True, merge_gru: bool = True, fold: bool = True,
+        lean_context: bool = True, lean_replan: bool = True,
+    ):
         super().__init__()
         self.model = model
         self.fused_attention = fused_attention
         self.merge_gru = merge_gru
         self.fold = fold
+        self.lean_context = lean_context
+        self.lean_replan = lean_replan
+
+    def replan_action(self, ego_next, ego_z, target, remaining) -> torch.Tensor:
+        """The replan toward the original target from the ego's state after the step (B, 4); only its first point
+        (the next action) is read."""
+        trajectory = self.model.planner.trajectory.net
+        last = trajectory[-1]
+        ego_xy = ego_next[:, :2]
+        ego_cos, ego_sin = torch.cos(ego_next[:, 2:3]), torch.sin(ego_next[:, 2:3])
+        to_local_sign = ego_xy.new_tensor([1.0, -1.0])
+        target_local = _rotate(target - ego_xy, ego_cos, ego_sin * to_local_sign, _SWAP)
+        if self.fold:
+            # 1 / P into the first layer's target columns and P into the last layer; the action is the first point
+            # rotated back (to_scene's "+ ego_xy" then "- ego_xy" cancel).
+            inputs = torch.cat([ego_z, target_local, remaining[:, None]], dim=-1)
+            first = trajectory[0]
+            columns = inputs.new_tensor([1.0] * (first.in_features - 3) + [1.0 / POSITION_SCALE] * 2 + [1.0])
+            hidden = trajectory[1:-1](F.linear(inputs, first.weight * columns, first.bias))
+            first_point = F.linear(hidden, last.weight[:2] * POSITION_SCALE, last.bias[:2] * POSITION_SCALE)
+            return _rotate(first_point, ego_cos, ego_sin * -to_local_sign, _SWAP)
+        inputs = torch.cat([ego_z, target_local / POSITION_SCALE, remaining[:, None]], dim=-1)
+        first_point = F.linear(trajectory[:-1](inputs), last.weight[:2], last.bias[:2]) * POSITION_SCALE
+        planned = _rotate(first_point, ego_cos, ego_sin * -to_local_sign, _SWAP) + ego_xy
+        return planned - ego_xy
+
+    def lean_replan_action(self, ego_next, ego_z, target, remaining) -> torch.Tensor:
+        """:meth:`replan_action` (folded) with both rotations in the planner's weights: ``rotate(u, -yaw)_j`` is
+        ``u_j cos + sign_j u_swap(j) sin``, so the first layer reads ``delta cos`` and ``delta sin`` (``delta`` =
+        target - ego) with its target columns mapped, and the last layer writes the first point and its swapped,
+        signed copy, which the action adds times cos and times sin."""
+        trajectory = self.model.planner.trajectory.net
+        first, last = trajectory[0], trajectory[-1]
+        ego_cos, ego_sin = torch.cos(ego_next[:, 2:3]), torch.sin(ego_next[:, 2:3])
+        delta = target - ego_next[:, :2]
+        inputs = torch.cat([ego_z, delta * ego_cos, delta * ego_sin, remaining[:, None]], dim=-1)
+        d = first.in_features - 3  # Python ints: the weights' arithmetic folds into constants at export
+        w = first.weight
+        to_local = w[:, d : d + 2] / POSITION_SCALE  # target_local's columns, sign (1, -1) on the swapped sin
+        weight = torch.cat([w[:, :d], to_local, to_local[:, _SWAP] * w.new_tensor([-1.0, 1.0]), w[:, d + 2 :]], 1)
+        hidden = trajectory[1:-1](F.linear(inputs, weight, first.bias))
+        to_scene = w.new_tensor([-1.0, 1.0])[:, None]  # rotate back: sign (-1, 1) on the swapped sin
+        point_w, point_b = last.weight[:2] * POSITION_SCALE, last.bias[:2] * POSITION_SCALE
+        weight = torch.cat([point_w, point_w[_SWAP] * to_scene])
+        both = F.linear(hidden, weight, torch.cat([point_b, point_b[_SWAP] * to_scene[:, 0]]))
+        return both[:, :2] * ego_cos + both[:, 2:] * ego_sin
 
     def forward(
         self,
@@ -187,14 +282,23 @@ class InferenceStep(nn.Module):
         # transition_context: [x, y] / P, cos, sin, v / V, rotate(ego - x, -yaw) / P, rotate(action, -yaw).
         xy = state[..., :2]
         cos, sin = torch.cos(state[..., 2:3]), torch.sin(state[..., 2:3])
-        pair = torch.cat([ego_state[:, None, :2] - xy, action[:, None, :].expand_as(xy)], dim=-1)
-        rotated = _rotate(pair, cos, sin * pair.new_tensor([1.0, -1.0, 1.0, -1.0]), _SWAP_PAIR)
-        if self.fold:
+        if self.fold and self.lean_context:
+            # The rotations' swap and signs, and the scales, are a linear map into the context layer's weight:
+            # its features are the state, cos, sin and (ego - state, action) times cos and times sin.
+            ego_row = ego_rows(state, ego_mask)  # (B, 1, 4)
+            pair = torch.cat([ego_row - state, action[:, None, :].expand(*state.shape[:2], 2)], dim=-1)
+            context = torch.cat([state, cos, sin, pair * cos, pair * sin], dim=-1)
+            context_scale = state.new_tensor(LEAN_CONTEXT_MAP)
+        elif self.fold:
+            pair = torch.cat([ego_state[:, None, :2] - xy, action[:, None, :].expand_as(xy)], dim=-1)
+            rotated = _rotate(pair, cos, sin * pair.new_tensor([1.0, -1.0, 1.0, -1.0]), _SWAP_PAIR)
             # the scales multiply the context layer's weight columns instead (one Gemm, no divisions)
             context = torch.cat([xy, cos, sin, state[..., 3:4], rotated], dim=-1)
             p, v = 1.0 / POSITION_SCALE, 1.0 / SPEED_SCALE
             context_scale = context.new_tensor([p, p, 1.0, 1.0, v, p, p, 1.0, 1.0])
         else:
+            pair = torch.cat([ego_state[:, None, :2] - xy, action[:, None, :].expand_as(xy)], dim=-1)
+            rotated = _rotate(pair, cos, sin * pair.new_tensor([1.0, -1.0, 1.0, -1.0]), _SWAP_PAIR)
             scale = pair.new_tensor([POSITION_SCALE, POSITION_SCALE, 1.0, 1.0])
             context = torch.cat([xy / POSITION_SCALE, cos, sin, state[..., 3:4] / SPEED_SCALE, rotated / scale], dim=-1)
             context_scale = None
@@ -229,37 +333,24 @@ class InferenceStep(nn.Module):
         # A given ego future replaces the ego's own dream (as in VRDModel.dream_step): only the ego's row of a
         # row with a plan is written, so without a plan (the fused no-plan dream) nothing is.
         plan_states = given_plan_states(ego_state[:, :2], ego_plan, substeps)
-        planned_rows = (use_ego_plan[:, None] & ego_mask)[:, :, None, None]
-        substates = torch.where(planned_rows, plan_states[:, None], substates)
-        ego_next = select_rows(substates[:, :, -1], ego_mask)
-
-        # The replan toward the original target; only its first point (the next action) is read.
-        ego_xy = ego_next[:, :2]
-        ego_cos, ego_sin = torch.cos(ego_next[:, 2:3]), torch.sin(ego_next[:, 2:3])
-        to_local_sign = ego_xy.new_tensor([1.0, -1.0])
-        target_local = _rotate(target - ego_xy, ego_cos, ego_sin * to_local_sign, _SWAP)
-        trajectory = model.planner.trajectory.net
-        last = trajectory[-1]
-        if self.fold:
-            # 1 / P into the first layer's target columns and P into the last layer; the action is the first point
-            # rotated back (to_scene's "+ ego_xy" then "- ego_xy" cancel).
-            inputs = torch.cat([select_rows(z_next, ego_mask), target_local, remaining[:, None]], dim=-1)
-            first = trajectory[0]
-            columns = inputs.new_tensor([1.0] * (first.in_features - 3) + [1.0 / POSITION_SCALE] * 2 + [1.0])
-            hidden = trajectory[1:-1](F.linear(inputs, first.weight * columns, first.bias))
-            first_point = F.linear(hidden, last.weight[:2] * POSITION_SCALE, last.bias[:2] * POSITION_SCALE)
-            planned_action = _rotate(first_point, ego_cos, ego_sin * -to_local_sign, _SWAP)
+        planned = (use_ego_plan[:, None] & ego_mask)[:, :, None]
+        substates = torch.where(planned[..., None], plan_states[:, None], substates)
+        # substates[:, :, -1] without the gather: in the plan-free dream, the integrator's last state itself
+        state_next = torch.where(planned, plan_states[:, None, -1], out[-1])
+        if self.fold and self.lean_replan:
+            # the ego's row as the product the next step's context makes of the same state (one node for both)
+            ego_next = ego_rows(state_next, ego_mask).reshape(-1, state_next.shape[-1])
+            planned_action = self.lean_replan_action(ego_next, select_rows(z_next, ego_mask), target, remaining)
         else:
-            inputs = torch.cat([select_rows(z_next, ego_mask), target_local / POSITION_SCALE, remaining[:, None]], dim=-1)
-            first_point = F.linear(trajectory[:-1](inputs), last.weight[:2], last.bias[:2]) * POSITION_SCALE
-            planned = _rotate(first_point, ego_cos, ego_sin * -to_local_sign, _SWAP) + ego_xy
-            planned_action = planned - ego_xy
+            ego_next = select_rows(state_next, ego_mask)
+            planned_action = self.replan_action(ego_next, select_rows(z_next, ego_mask), target, remaining)
+        ego_xy = ego_next[:, :2]
         given_action = ego_plan[:, 2 * substeps - 1] - ego_xy
         return {
             "h": h_next,
             "z": z_next,
             "controls": controls,
-            "state": substates[:, :, -1],
+            "state": state_next,
             "substates": substates,
             "action": torch.where(use_ego_plan[:, None], given_action, planned_action),
         }
