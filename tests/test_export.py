@@ -497,7 +497,8 @@ def test_a_fused_dream_at_one_substep_reads_rows_and_states_without_reshaping(tm
     and equals the graph built without these levers exactly."""
     import onnxruntime as ort
 
-    from vrd_lightning.export import _export_one, _NoPlanDream, dream_example, example_inputs, io_spec, step_graph
+    from vrd_lightning.export import _export_one, _NoPlanDream, dream_example, dream_graph, example_inputs, io_spec
+    from vrd_lightning.export import step_graph
     from vrd_lightning.fused_graph import build_fused_dream
     from vrd_lightning.model.world_model import VRDConfig, VRDModel
 
@@ -541,3 +542,11 @@ def test_a_fused_dream_at_one_substep_reads_rows_and_states_without_reshaping(tm
     assert lean.shape == expected.shape == (2, 5, steps, 2)
     np.testing.assert_allclose(lean, expected, atol=1e-4, rtol=1e-4)  # the export's parity check
     np.testing.assert_array_equal(lean, plain)
+    # with a given plan (rows with and without one): the dream graph against torch's
+    build_fused_dream(tmp_path / "step.onnx", tmp_path / "dream.onnx", model.schedule, spec["dream"])
+    named["use_ego_plan"] = torch.tensor([True, False])
+    inputs = [named[name] for name in DREAM_INPUTS]
+    got = ort.InferenceSession(str(tmp_path / "dream.onnx"), providers=["CPUExecutionProvider"]).run(
+        None, {name: x.numpy() for name, x in zip(DREAM_INPUTS, inputs)})[0]
+    with torch.no_grad():
+        np.testing.assert_allclose(got, dream_graph(model)(*inputs)[0].numpy(), atol=1e-4, rtol=1e-4)
