@@ -550,3 +550,21 @@ def test_a_fused_dream_at_one_substep_reads_rows_and_states_without_reshaping(tm
         None, {name: x.numpy() for name, x in zip(DREAM_INPUTS, inputs)})[0]
     with torch.no_grad():
         np.testing.assert_allclose(got, dream_graph(model)(*inputs)[0].numpy(), atol=1e-4, rtol=1e-4)
+
+
+def test_common_subexpressions_compare_constants_by_value_and_keep_random_ops():
+    from onnx import helper
+
+    from vrd_lightning.fused_graph import _common_subexpressions
+
+    constants = {name: np.asarray(value, np.int64) for name, value in
+                 {"s0": [0], "e0": [1], "a0": [2], "s1": [0], "e1": [1], "a1": [2], "e2": [2]}.items()}
+    nodes = [helper.make_node("Slice", ["x", "s0", "e0", "a0"], ["y0"]),
+             helper.make_node("Slice", ["x", "s1", "e1", "a1"], ["y1"]),  # the same slice, other constants' names
+             helper.make_node("Slice", ["x", "s1", "e2", "a1"], ["y2"]),  # another slice
+             helper.make_node("Sin", ["y1"], ["z1"]), helper.make_node("Sin", ["y0"], ["z0"]),
+             helper.make_node("RandomUniformLike", ["x"], ["r0"]), helper.make_node("RandomUniformLike", ["x"], ["r1"]),
+             helper.make_node("Concat", ["z0", "z1", "y2", "r0", "r1"], ["out"], axis=2)]
+    kept = _common_subexpressions(nodes, constants, {"out"})
+    assert [n.op_type for n in kept] == ["Slice", "Slice", "Sin", "RandomUniformLike", "RandomUniformLike", "Concat"]
+    assert list(kept[-1].input) == ["z1", "z1", "y2", "r0", "r1"]

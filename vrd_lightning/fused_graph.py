@@ -298,10 +298,15 @@ def _slice_through_concat(
     return kept
 
 
+#: Ops whose outputs differ between two calls with the same inputs: never merged.
+_RANDOM = frozenset({"RandomNormal", "RandomNormalLike", "RandomUniform", "RandomUniformLike", "Multinomial",
+                     "Bernoulli", "Dropout"})
+
+
 def _common_subexpressions(nodes: list[onnx.NodeProto], constants: dict, outputs: set[str]) -> list[onnx.NodeProto]:
     """``nodes`` with each node that repeats an earlier one (same op, attributes and inputs, constant inputs
     compared by value) read from the earlier one. onnxruntime's own pass compares constants by name, so it misses
-    a ``Slice`` made by :func:`_slice_through_concat` that repeats one of the step graph's."""
+    a ``Slice`` made by :func:`_slice_through_concat` that repeats one of the step graph's. Random ops are kept."""
     seen: dict[tuple, onnx.NodeProto] = {}
     alias: dict[str, str] = {}
     kept = []
@@ -317,7 +322,7 @@ def _common_subexpressions(nodes: list[onnx.NodeProto], constants: dict, outputs
 
         key = (node.op_type, node.domain, tuple(canonical(i) for i in node.input),
                tuple(a.SerializeToString() for a in node.attribute))  # fmt: skip
-        earlier = seen.get(key)
+        earlier = None if node.op_type in _RANDOM else seen.get(key)
         if earlier is not None and not set(node.output) & outputs and len(earlier.output) == len(node.output):
             alias.update(zip(node.output, earlier.output))
             continue
