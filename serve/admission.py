@@ -156,7 +156,8 @@ class ArrivalAdmission:
     """Pure ASGI: a request to one of ``paths`` (POST) that arrives while the service would turn it away
     (``check``, e.g. :meth:`serve.batching.Batcher.check_admissible`, raises :class:`Rejected`) gets its 503 at
     once, before its body is read or any route runs; the server discards the body as it arrives, and the
-    connection stays open.
+    connection stays open. A client that sent ``Expect: 100-continue`` is told before it sends its body at all
+    (uvicorn answers "100 Continue" only once the app reads the body), and that connection is closed.
 
     Under overload most requests are these: each one read its body (a forecast's is some 200 KB) and went through
     the routing only to be told the same, which took CPU from the requests being served. A request that passes is
@@ -170,11 +171,17 @@ class ArrivalAdmission:
 
     async def __call__(self, scope, receive, send):
         if scope["type"] == "http" and scope["method"] == "POST" and scope["path"] in self.paths:
-            coding = dict(scope.get("headers") or []).get(b"content-encoding", b"").decode("latin-1")
+            headers = dict(scope.get("headers") or [])
             try:
-                if is_identity_coding(coding):  # a compressed body's 415 comes first: no retry cures it
+                # a compressed body's 415 comes first: no retry cures it
+                if is_identity_coding(headers.get(b"content-encoding", b"").decode("latin-1")):
                     self.check()
             except Rejected as error:
+                if headers.get(b"expect", b"").lower() == b"100-continue":
+                    # The client waits for "100 Continue" before it sends its body, and never gets it: the
+                    # connection is closed after the 503 (RFC 9110 10.1.1), or the body it may still send would be
+                    # read as its next request.
+                    error.close = True
                 return await error.response()(scope, receive, send)
         return await self.app(scope, receive, send)
 

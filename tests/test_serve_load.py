@@ -1474,7 +1474,8 @@ def test_a_full_queue_answers_at_arrival_and_keeps_the_connection_for_the_next_r
     """Over real HTTP (uvicorn's parser, one raw keep-alive socket): with every queue place held, a forecast's whole
     body is sent and the 503 ``queue_full`` comes without the body being read; the server drops the unread body,
     so the same connection's next request, once a place is free, is served 200 (the body was not taken for a
-    request of its own). The rejection is counted under its reason, and a gzip body still gets its 415."""
+    request of its own). The rejection is counted under its reason, and a gzip body still gets its 415. A client
+    sending ``Expect: 100-continue`` gets the 503 before it sends any of its body."""
     import socket
 
     import uvicorn
@@ -1518,6 +1519,23 @@ def test_a_full_queue_answers_at_arrival_and_keeps_the_connection_for_the_next_r
                 place.release()
             sock.sendall(head + b"\r\n" + body)
             served = response(sock)
+        # A client that waits for "100 Continue" before sending its body: told at once while the queue is full, and
+        # never asked for the body (the connection then closes); with a free place, asked for it, and served.
+        expecting = head + b"Expect: 100-continue\r\n\r\n"
+        held = [app.state.batcher.admit() for _ in range(settings.max_queue)]
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            sock.settimeout(20)
+            sock.sendall(expecting)
+            refused = response(sock)
+            closed = sock.recv(65536)
+        for place in held:
+            place.release()
+        with socket.create_connection(("127.0.0.1", port)) as sock:
+            sock.settimeout(20)
+            sock.sendall(expecting)
+            interim = sock.recv(65536)
+            sock.sendall(body)
+            continued = response(sock)
         metrics = httpx.get(f"http://127.0.0.1:{port}/metrics", timeout=10).text
     finally:
         for place in held:
@@ -1529,4 +1547,8 @@ def test_a_full_queue_answers_at_arrival_and_keeps_the_connection_for_the_next_r
     assert b"retry-after:" in full.lower() and b"connection: close" not in full.lower()
     assert compressed.startswith(b"HTTP/1.1 415"), compressed[:300]
     assert served.startswith(b"HTTP/1.1 200") and b'"worlds"' in served, served[:300]
-    assert 'vrd_rejections_total{reason="queue_full"} 1.0' in metrics
+    assert refused.startswith(b"HTTP/1.1 503") and b"connection: close" in refused.lower(), refused[:400]
+    assert b"100 Continue" not in refused and closed == b""
+    assert interim.startswith(b"HTTP/1.1 100 Continue"), interim[:200]
+    assert continued.startswith(b"HTTP/1.1 200") and b'"worlds"' in continued, continued[:300]
+    assert 'vrd_rejections_total{reason="queue_full"} 2.0' in metrics
