@@ -57,6 +57,7 @@ DESIGN = {
     "encoder_masked_max_as_product": True,
     "encoder_split_subgraph_layers": True,
     "encoder_fused_attention": True,
+    "int8_one_row_products_fp32": True,
     "session": {"graph_optimization": "all", "memory_arena": True, "allow_spinning": False, "intra_op_threads": 1},
 }
 

@@ -115,6 +115,29 @@ def test_int8_export_is_quantized_and_reports_its_validation(int8_artifacts, tor
         assert report["fp32"][f"minADE1_{label}"] == pytest.approx(float(expected["minADE"]), abs=2e-3)
 
 
+def test_int8_keeps_the_planners_one_row_products_in_fp32(int8_artifacts, export_artifacts, torch_model):
+    """The replan's planner runs on one row per scene (the ego's): dynamic quantization of a 1-row input costs as
+    much as the product and moved the int8 forecast most, so those products stay fp32 and every other weight
+    product is int8. ``batch_row_products`` finds, in the fp32 step graph, as many products as the planner's
+    trajectory MLP has linear layers (counted in torch), and in the int8 step graph they are the only float
+    products of a weight."""
+    from vrd_lightning.precision import batch_row_products
+
+    out, manifest, _ = int8_artifacts
+    fp32_manifest = json.loads((export_artifacts / "manifest.json").read_text())
+    fp32_step = onnx.load(str(export_artifacts / fp32_manifest["graphs"]["rssm_step"]["file"]))
+    one_row = batch_row_products(fp32_step)
+    planner_layers = sum(isinstance(m, torch.nn.Linear) for m in torch_model.planner.trajectory.net)
+    assert len(one_row) == planner_layers >= 2
+    int8_step = onnx.load(str(out / manifest["graphs"]["rssm_step"]["file"])).graph
+    weights = {t.name for t in int8_step.initializer}
+    # the quantizer writes each Gemm as a MatMul named NAME_MatMul and its bias's Add, quantized or not
+    float_products = {n.name.removesuffix("_MatMul") for n in int8_step.node
+                      if n.op_type in ("Gemm", "MatMul") and n.input[1] in weights}
+    assert float_products == set(one_row)  # those stayed fp32, and every other weight product was quantized
+    assert sum(n.op_type in ("DynamicQuantizeMatMul", "MatMulInteger") for n in int8_step.node) > planner_layers
+
+
 def test_int8_runtime_serves_and_stays_near_fp32(int8_artifacts, export_artifacts):
     from datamodules.scene import pad_scenes
     from model_fixtures import straight_road_scene

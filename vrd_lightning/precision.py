@@ -77,9 +77,32 @@ def check_supported(precision: Precision) -> None:
         )
 
 
-def convert_graph(source: Path, dest: Path, precision: Precision, per_channel: bool = False) -> None:
+def batch_row_products(model) -> list[str]:
+    """The ``Gemm`` and ``MatMul`` nodes of ``model`` (an ONNX graph) with a weight whose input has one row per
+    batch row (the ego's planner, in the step graph): onnx's shape inference gives that (B, F) input's first axis
+    the graph inputs' batch axis.
+
+    Dynamic quantization of such a product quantizes one row per call, and the product is too small to gain from
+    int8: onnxruntime runs it faster in fp32."""
+    import onnx
+
+    batch = {i.type.tensor_type.shape.dim[0].dim_param for i in model.graph.input if i.type.tensor_type.shape.dim}
+    batch.discard("")
+    inferred = onnx.shape_inference.infer_shapes(model, data_prop=True)
+    # (B, F) inputs only: a (B, N, F) one has N rows per batch row
+    first_axis = {v.name: v.type.tensor_type.shape.dim[0].dim_param for v in inferred.graph.value_info
+                  if v.type.tensor_type.HasField("shape") and len(v.type.tensor_type.shape.dim) == 2}  # fmt: skip
+    weights = {init.name for init in model.graph.initializer}
+    return [n.name for n in model.graph.node
+            if n.op_type in ("Gemm", "MatMul") and n.input[1] in weights and first_axis.get(n.input[0]) in batch]
+
+
+def convert_graph(
+    source: Path, dest: Path, precision: Precision, per_channel: bool = False, batch_rows_fp32: bool = True
+) -> None:
     """Write ``source`` (an fp32 graph) at ``precision`` to ``dest`` (int8: one scale per weight tensor, or per
-    output channel with ``per_channel=True``)."""
+    output channel with ``per_channel=True``; with ``batch_rows_fp32`` the products of one row per batch row
+    stay fp32, :func:`batch_row_products`)."""
     check_supported(precision)
     if precision is not Precision.INT8:
         raise ValueError(f"nothing to convert for {precision.value}")
@@ -91,8 +114,14 @@ def convert_graph(source: Path, dest: Path, precision: Precision, per_channel: b
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)
+    import onnx
+
+    # the quantizer first rewrites each Gemm as a MatMul named NAME_MatMul (and an Add), then picks nodes by name
+    exclude = [f"{name}{suffix}" for name in batch_row_products(onnx.load(str(source))) if batch_rows_fp32
+               for suffix in ("", "_MatMul")]  # fmt: skip
     try:
-        quantize_dynamic(str(source), str(dest), per_channel=per_channel, weight_type=QuantType.QInt8)
+        quantize_dynamic(str(source), str(dest), per_channel=per_channel, weight_type=QuantType.QInt8,
+                         nodes_to_exclude=exclude)
     finally:
         root.setLevel(level)
 
