@@ -82,8 +82,8 @@ def batch_row_products(model) -> list[str]:
     batch row (the ego's planner, in the step graph): onnx's shape inference gives that (B, F) input's first axis
     the graph inputs' batch axis.
 
-    Dynamic quantization of such a product quantizes one row per call, and the product is too small to gain from
-    int8: onnxruntime runs it faster in fp32."""
+    Dynamic quantization of such a product quantizes one row per call, which costs as much as the product: in fp32
+    the forecast is as fast (docs/benchmarks.md), and those products were where int8 moved it most."""
     import onnx
 
     batch = {i.type.tensor_type.shape.dim[0].dim_param for i in model.graph.input if i.type.tensor_type.shape.dim}
