@@ -4,6 +4,7 @@ run must not leave half-written or serve stale."""
 from __future__ import annotations
 
 import builtins
+import json
 import os
 from pathlib import Path
 import pickle
@@ -1768,3 +1769,26 @@ def test_a_split_that_yields_no_scenes_is_a_data_error_naming_the_folder_and_spl
         datamodule.dataset("val")
     assert str(error.value) == (f"{tmp_path}: split 'val' yields no scenes with these settings (--data.val_split and "
                                 f"--data.test_split are 'val'; skipped as bad: 0)")
+
+
+def test_an_export_whose_graphs_disagree_with_torch_is_one_line_and_keeps_the_folder(export_checkpoint, tmp_path,
+                                                                                       capsys, monkeypatch):
+    """A failed parity check is the exporter's fault: ``vrd export`` says so in one line naming the graph, exit 2,
+    and the folder keeps the export it held (it was a RuntimeError traceback)."""
+    import vrd_lightning.export as export_module
+
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "manifest.json").write_text('{"kept": true}')
+
+    def disagree(model, artifacts, num_history_steps):
+        raise export_module.ParityError("encoder.onnx: output 'agent_tokens' differs from torch (0.5)")
+
+    monkeypatch.setattr(export_module, "check_parity", disagree)
+    with pytest.raises(SystemExit) as exit_info:
+        export_main(["--ckpt_path", str(export_checkpoint), "--out_dir", str(out)])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert "the exported graphs disagree with torch (encoder.onnx: output 'agent_tokens' differs" in err
+    assert f"so {out} is left as it was" in err
+    assert sorted(p.name for p in out.iterdir()) == ["manifest.json"] and json.loads((out / "manifest.json").read_text())

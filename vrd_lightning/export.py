@@ -541,8 +541,13 @@ def _write_manifest(folder: Path, config, inputs: dict, spec: dict, precision: d
     return manifest
 
 
+class ParityError(RuntimeError):
+    """An exported graph's onnxruntime answer differs from torch's: the export is not written."""
+
+
 def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1e-4) -> None:
-    """Run every graph with onnxruntime on inputs of other sizes than the export's; raise if they disagree."""
+    """Run every graph with onnxruntime on inputs of other sizes than the export's; raise :class:`ParityError`
+    naming the graph and the output if they disagree."""
     import onnxruntime as ort
 
     enc_in, step_in = example_inputs(model.config, num_history_steps, batch=3, agents=9, polylines=4, points=12, seed=1)
@@ -564,7 +569,7 @@ def check_parity(model, artifacts: Path, num_history_steps: int, atol: float = 1
             e = e.numpy()
             if e.shape != g.shape or not np.allclose(e, g, atol=atol, rtol=1e-4):
                 diff = np.abs(e.astype(np.float64) - g).max() if e.shape == g.shape else f"shape {g.shape} != {e.shape}"
-                raise RuntimeError(f"{name}: output {out_name!r} differs from torch ({diff})")
+                raise ParityError(f"{name}: output {out_name!r} differs from torch ({diff})")
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -613,6 +618,10 @@ def main(argv: list[str] | None = None) -> None:
         )
     except (PrecisionRejected, ExportBusy) as error:
         parser.exit(2, f"vrd export: {error}\n")
+    except ParityError as error:  # the exporter's fault, not the user's: one line that says so, not a traceback
+        parser.exit(2, f"vrd export: the exported graphs disagree with torch ({error}), so {opts.out_dir} is left "
+                       "as it was; export again with --no-check to inspect them, and please report it with the "
+                       "checkpoint\n")
     summary = {
         "out_dir": str(Path(opts.out_dir)),
         "files": {k: {"file": v["file"], "sha256": v["sha256"]} for k, v in manifest["graphs"].items()},
