@@ -195,6 +195,19 @@ def test_every_av2_object_type_is_accepted(client):
 AGENT_TYPE_NAMES = ["vehicle", "pedestrian", "motorcyclist", "cyclist", "bus", "static", "background",
                     "construction", "riderless_bicycle", "unknown"]
 
+def post_av2_with_column(client, table, column: str, values: list, vector_map: dict):
+    """``POST /v1/forecast/av2`` of ``table`` with ``column`` replaced by ``values``, and the scene's map."""
+    import io
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    edited = table.set_column(table.column_names.index(column), column, pa.array(values))
+    buffer = io.BytesIO()
+    pq.write_table(edited, buffer)
+    return client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(), "map": json.dumps(vector_map).encode()})
+
+
 
 @pytest.mark.parametrize("name", [" BUS\n", "Vehicle", "PEDESTRIAN", "bus "])
 def test_an_agent_type_is_avs_exact_name_on_every_route(av2_upload, name):
@@ -203,7 +216,6 @@ def test_an_agent_type_is_avs_exact_name_on_every_route(av2_upload, name):
     naming the field and the valid names."""
     import io
 
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     client, parquet_bytes, vector_map = av2_upload
@@ -226,11 +238,7 @@ def test_an_agent_type_is_avs_exact_name_on_every_route(av2_upload, name):
     for row in (int(rows[0]), int(rows[-1])):
         types = table["object_type"].to_pylist()
         types[row] = name
-        edited = table.set_column(table.column_names.index("object_type"), "object_type", pa.array(types))
-        buffer = io.BytesIO()
-        pq.write_table(edited, buffer)
-        uploaded = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
-                                                          "map": json.dumps(vector_map).encode()})
+        uploaded = post_av2_with_column(client, table, "object_type", types, vector_map)
         assert uploaded.status_code == 422 and uploaded.json()["detail"] == [{
             "loc": ["body", "scenario"], "type": "value_error",
             "msg": f"row {row} (track {str(track_ids[row])!r}): object_type: {said}"}], uploaded.text
@@ -568,19 +576,14 @@ def test_an_av2_track_id_holding_a_nul_is_a_422_naming_its_row(av2_upload):
     as a second ego "AV" (answered, and scored, as "AV")."""
     import io
 
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     client, parquet_bytes, vector_map = av2_upload
     table = pq.read_table(io.BytesIO(parquet_bytes))
     ids = table["track_id"].to_pylist()
     other = next(i for i in ids if i != "AV")
-    table = table.set_column(table.column_names.index("track_id"), "track_id",
-                             pa.array(["AV\x00" if i == other else i for i in ids]))
-    buffer = io.BytesIO()
-    pq.write_table(table, buffer)
-    response = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
-                                                      "map": json.dumps(vector_map).encode()})
+    response = post_av2_with_column(client, table, "track_id", ["AV\x00" if i == other else i for i in ids],
+                                    vector_map)
     assert response.status_code == 422 and response.json()["detail"] == [{
         "loc": ["body", "scenario"], "type": "value_error",
         "msg": f"row {ids.index(other)}: track_id 'AV\\x00' holds a NUL character (\\u0000), which a track id "
@@ -594,7 +597,6 @@ def test_an_av2_object_type_or_scenario_id_holding_a_nul_is_a_422_naming_its_row
     as its ``track_id`` is (above): the reader's one check, shown on the route too."""
     import io
 
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     client, parquet_bytes, vector_map = av2_upload
@@ -602,12 +604,8 @@ def test_an_av2_object_type_or_scenario_id_holding_a_nul_is_a_422_naming_its_row
     values = table[column].to_pylist()
     row = 3
     held = values[row] + "\x00"
-    table = table.set_column(table.column_names.index(column), column,
-                             pa.array([held if i == row else v for i, v in enumerate(values)]))
-    buffer = io.BytesIO()
-    pq.write_table(table, buffer)
-    response = client.post("/v1/forecast/av2", files={"scenario": buffer.getvalue(),
-                                                      "map": json.dumps(vector_map).encode()})
+    response = post_av2_with_column(client, table, column, [held if i == row else v for i, v in enumerate(values)],
+                                    vector_map)
     assert response.status_code == 422 and response.json()["detail"] == [{
         "loc": ["body", "scenario"], "type": "value_error",
         "msg": f"row {row}: {column} {held!r} holds a NUL character (\\u0000), which {label} cannot hold"}], response.text
@@ -974,16 +972,11 @@ def test_an_av2_upload_is_observed_once_in_every_stage(av2_upload):
 def test_an_av2_parquet_state_column_of_no_numbers_is_a_422_naming_it(av2_upload, column, values, arrow_type):
     import io
 
-    import pyarrow as pa
     import pyarrow.parquet as pq
 
     client, parquet_bytes, vector_map = av2_upload
     table = pq.read_table(io.BytesIO(parquet_bytes))
-    table = table.set_column(table.column_names.index(column), column, pa.array(values(table[column].to_pylist())))
-    buffer = io.BytesIO()
-    pq.write_table(table, buffer)
-    files = {"scenario": buffer.getvalue(), "map": json.dumps(vector_map).encode()}
-    response = client.post("/v1/forecast/av2", files=files)
+    response = post_av2_with_column(client, table, column, values(table[column].to_pylist()), vector_map)
     assert response.status_code == 422 and response.json()["detail"] == [{
         "loc": ["body", "scenario"], "type": "value_error",
         "msg": f"column {column!r} holds {arrow_type}, not numbers"}], response.text

@@ -198,6 +198,13 @@ def _step_tensor(name: str) -> str:
     return re.sub(r"^fused/(s\d+|inv)/", "", name)
 
 
+def _read_through(node: onnx.NodeProto, alias: dict[str, str]) -> None:
+    """Make ``node`` read, for each of its inputs that ``alias`` maps, the value that input stands for."""
+    if any(i in alias for i in node.input):
+        inputs = [alias.get(i, i) for i in node.input]
+        del node.input[:]
+        node.input.extend(inputs)
+
 def _skip_reshape_round_trips(
     nodes: list[onnx.NodeProto], constants: dict, static_shapes: dict, outputs: set[str]
 ) -> list[onnx.NodeProto]:
@@ -212,10 +219,7 @@ def _skip_reshape_round_trips(
     alias: dict[str, str] = {}
     kept = []
     for node in nodes:
-        if any(i in alias for i in node.input):
-            inputs = [alias.get(i, i) for i in node.input]
-            del node.input[:]
-            node.input.extend(inputs)
+        _read_through(node, alias)
         if node.op_type == "Reshape" and node.output[0] not in outputs:
             target = constants.get(node.input[1])
             source = producer.get(node.input[0])
@@ -275,10 +279,7 @@ def _slice_through_concat(
     alias: dict[str, str] = {}
     kept = []
     for node in nodes:
-        if any(i in alias for i in node.input):
-            inputs = [alias.get(i, i) for i in node.input]
-            del node.input[:]
-            node.input.extend(inputs)
+        _read_through(node, alias)
         part = None
         if node.op_type == "Slice" and node.output[0] not in outputs:
             part = _concat_part(node, producer, constants, static_shapes)
@@ -311,10 +312,7 @@ def _common_subexpressions(nodes: list[onnx.NodeProto], constants: dict, outputs
     alias: dict[str, str] = {}
     kept = []
     for node in nodes:
-        if any(i in alias for i in node.input):
-            inputs = [alias.get(i, i) for i in node.input]
-            del node.input[:]
-            node.input.extend(inputs)
+        _read_through(node, alias)
 
         def canonical(name):
             value = constants.get(name)

@@ -40,6 +40,7 @@ from datamodules.generate.ind_format import (
     _write_csv,
     recording_settings,
     write_generation_summary,
+    recording_files,
     write_recordings,
 )
 from datamodules.generate.lane_neighbours import lane_neighbours
@@ -115,9 +116,7 @@ def write_recording(out_dir: Path, index: int, location_id: int, seed: int, dura
     """Simulate and write recording ``index + 1``; returns its summary. One an earlier run of the same settings
     finished is not simulated again (:func:`~datamodules.generate.provenance.finished_part`)."""
     recording_id = index + 1
-    data = Path(out_dir) / "data"
-    prefix = f"{recording_id:02d}"
-    files = [data / f"{prefix}_tracksMeta.csv", data / f"{prefix}_recordingMeta.csv", data / f"{prefix}_tracks.csv"]
+    prefix, files = recording_files(out_dir, recording_id)
     finished = finished_part(out_dir, prefix)
     if finished is not None:
         return finished
@@ -226,7 +225,7 @@ def write_recording(out_dir: Path, index: int, location_id: int, seed: int, dura
         "upperLaneMarkings": [";".join(f"{v:.2f}" for v in upper)],
         "lowerLaneMarkings": [";".join(f"{v:.2f}" for v in lower)],
     })  # fmt: skip
-    data.mkdir(parents=True, exist_ok=True)
+    files[0].parent.mkdir(parents=True, exist_ok=True)
     _write_csv(meta, files[0], float_precision=5)
     _write_csv(rec, files[1])
     _write_csv(tracks, files[2], float_precision=5)

@@ -357,6 +357,14 @@ def _write_csv(df: pl.DataFrame, path: Path, float_precision: int | None = None)
     write_atomic(path, lambda handle: df.write_csv(handle, float_precision=float_precision))
 
 
+def recording_files(out_dir: str | Path, recording_id: int) -> tuple[str, list[Path]]:
+    """A levelX recording's file prefix (``"07"``) and its three files under ``out_dir/data``: the tracks' meta,
+    the recording's meta and the tracks, in the order they are written (the tracks last)."""
+    data = Path(out_dir) / "data"
+    prefix = f"{recording_id:02d}"
+    return prefix, [data / f"{prefix}_{name}.csv" for name in ("tracksMeta", "recordingMeta", "tracks")]
+
+
 def write_recording(
     out_dir: Path, recording_id: int, location_id: int, seed: int, duration_s: float, level=None, generator=None
 ) -> dict:
@@ -367,9 +375,7 @@ def write_recording(
     (killed later) is not simulated again: its recorded summary is returned
     (:func:`~datamodules.generate.provenance.finished_part`).
     """
-    data = Path(out_dir) / "data"
-    prefix = f"{recording_id:02d}"
-    files = [data / f"{prefix}_tracksMeta.csv", data / f"{prefix}_recordingMeta.csv", data / f"{prefix}_tracks.csv"]
+    prefix, files = recording_files(out_dir, recording_id)
     finished = finished_part(out_dir, prefix)
     if finished is not None:
         return finished
@@ -417,7 +423,7 @@ def write_recording(
             **{name: [value] for name, value in generator.recording_meta_extra},
         }
     )
-    data.mkdir(parents=True, exist_ok=True)
+    files[0].parent.mkdir(parents=True, exist_ok=True)
     _write_csv(meta, files[0])
     _write_csv(rec, files[1], float_precision=None)
     _write_csv(tracks, files[2], float_precision=5)
