@@ -366,6 +366,31 @@ def test_a_generation_killed_after_its_first_recording_simulates_only_the_rest(n
     assert summary("resumed") == summary("whole")
 
 
+def test_interaction_test_cases_are_resumed_from_their_finished_recordings(tmp_path, monkeypatch):
+    """INTERACTION's test cases (test_multi-agent/) resume as its train and val cases do: a rerun whose recording is
+    finished writes them from what .finished/ recorded, byte for byte, without simulating it again; a recording whose
+    recorded cases are an older generator's (no test cases, no marks) is simulated again, so they are not lost."""
+    import polars as pl
+
+    from datamodules.interaction_reader import TEST_COLUMNS
+
+    options = dict(duration_s=GENERATED_DRONE_DURATION_S, num_workers=1, progress=False)
+    interaction_format.generate_interaction_dataset(tmp_path, 1, 3, **options)
+    [test_file] = (tmp_path / "test_multi-agent").glob("*_obs.csv")
+    written = test_file.read_bytes()
+    real_run_sumo, calls = interaction_format.run_sumo, []
+    counted = lambda *args, **kwargs: (calls.append(args[1]), real_run_sumo(*args, **kwargs))[1]  # noqa: E731
+    monkeypatch.setattr(interaction_format, "run_sumo", counted)
+    test_file.unlink()
+    interaction_format.generate_interaction_dataset(tmp_path, 1, 3, **options)
+    assert calls == [] and test_file.read_bytes() == written
+    cases_file = tmp_path / ".finished" / "recording_000.cases.parquet"
+    pl.read_parquet(cases_file).filter(pl.col("_split") != "test").drop(TEST_COLUMNS).write_parquet(cases_file)
+    test_file.unlink()
+    interaction_format.generate_interaction_dataset(tmp_path, 1, 3, **options)
+    assert len(calls) == 1 and test_file.read_bytes() == written
+
+
 @pytest.mark.parametrize("name", ["round", "interaction"])
 def test_a_rerun_of_a_finished_generation_leaves_every_data_file_untouched(name, tmp_path):
     """A rerun (one finishing a killed generation) rewrote the maps (and INTERACTION's case files) with the same bytes

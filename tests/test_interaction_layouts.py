@@ -8,17 +8,20 @@ The fixtures are :mod:`tests.drone_files`' hand-made files and the project's gen
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import polars as pl
 import pytest
 
 import drone_files as files
 from datamodules.errors import DataError, NoSourcesError
 
 TEST_FOLDER, CONDITIONAL = "test_multi-agent", "test_conditional-multi-agent"
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 
 
 def _datamodule(root: Path, tmp_path: Path, **kwargs):
@@ -53,6 +56,93 @@ def test_a_download_of_the_test_set_alone_is_read_as_cases(tmp_path):
         assert scene.track_ids[scene.ego_index] == "1"
 
 
+def _recording_rows(folder: Path) -> pl.DataFrame:
+    """A generated recording's vehicle and pedestrian rows (layout A, the simulation's states as the generator
+    writes them), read with polars; ``recording_track`` is the file's id (``P1`` for a pedestrian)."""
+    parts = [pl.read_csv(folder / "vehicle_tracks_000.csv", infer_schema=False)]
+    if (folder / "pedestrian_tracks_000.csv").exists():
+        parts.append(pl.read_csv(folder / "pedestrian_tracks_000.csv", infer_schema=False))
+    columns = ["track_id", "frame_id", "agent_type", "x", "y", "vx", "vy"]
+    return pl.concat([p.select(columns) for p in parts]).rename({"track_id": "recording_track"}).with_columns(
+        pl.col("frame_id").cast(pl.Int64))
+
+
+def _case_window(case: pl.DataFrame, recording: pl.DataFrame) -> pl.DataFrame:
+    """``case``'s rows joined to the recording's rows they were cut from: the recording frame is the case's frame
+    plus the case's start, found from its first row's position and velocity (unique in the recording)."""
+    first = case.row(0, named=True)
+    keys = ["x", "y", "vx", "vy"]
+    start = recording.filter(*[pl.col(k) == first[k] for k in keys])["frame_id"] - int(first["frame_id"])
+    assert start.len() == 1, start
+    return case.with_columns(frame_id=pl.col("frame_id").cast(pl.Int64) + start[0]).join(
+        recording, on=["frame_id", *keys], how="left").with_columns(start=pl.lit(start[0]))
+
+
+def test_vrd_predict_forecasts_the_generated_test_cases(tmp_path):
+    """`vrd generate interaction` wrote train/ and val/ cases but no test_multi-agent/, so `vrd predict` had no
+    INTERACTION test case to read. Now each test case is its 10 observed frames of the simulated traffic, as the
+    recording (layout A) holds them, with track_to_predict the agents observed at the present and over the 3 s
+    future, and one interesting_agent (a car observed over all 40 frames); `vrd predict` forecasts each case, its
+    scored agents those marked, ConstantVelocity's forecasts the file's present rows carried on."""
+    from vrd_lightning.cli import main as vrd_main
+
+    root = tmp_path / "generated"
+    # 60 s: 15 cases, the last 2 of them test cases.
+    vrd_main(["generate", "interaction", "--out", str(root), "--num-recordings", "1", "--seed", "0",
+              "--duration-s", "60", "--workers", "1"])  # fmt: skip
+    [path] = sorted((root / TEST_FOLDER).glob("*_obs.csv"))
+    scenario = path.name[: -len("_obs.csv")]
+    cases = pl.read_csv(path, infer_schema=False)
+    assert cases.columns == ["case_id", "track_id", "frame_id", "timestamp_ms", "agent_type", "x", "y", "vx", "vy",
+                             "psi_rad", "length", "width", "track_to_predict", "interesting_agent"]  # fmt: skip
+    assert cases["case_id"].unique(maintain_order=True).to_list() == ["1.000", "2.000"]
+    assert set(cases["frame_id"].cast(pl.Int64)) == set(range(1, 11))  # the observed frames alone
+    recording = _recording_rows(root / "recorded_trackfiles" / scenario)
+    frames = recording.group_by("recording_track").agg(pl.col("frame_id"))
+    frames = dict(zip(frames["recording_track"], (set(f) for f in frames["frame_id"])))
+    for (case_id,), case in cases.group_by("case_id", maintain_order=True):
+        joined = _case_window(case, recording)
+        start = joined["start"][0]
+        # Every row is the recording's, and each case track one recording track (a pedestrian's P<n> is one).
+        assert joined["recording_track"].null_count() == 0
+        pairs = joined.select("track_id", "recording_track").unique()
+        assert pairs["track_id"].is_unique().all() and pairs["recording_track"].is_unique().all()
+        assert (joined["agent_type"] == joined["agent_type_right"]).all()
+        # ... and every agent the recording has in the observed frames is in the case.
+        observed = recording.filter(pl.col("frame_id").is_between(start + 1, start + 10))
+        assert joined.height == observed.height
+        for (track,), rows in joined.group_by("recording_track"):
+            marks = rows.select(pl.col("track_to_predict", "interesting_agent").unique().cast(pl.Float64))
+            assert marks.height == 1, marks
+            to_predict, interesting = marks.row(0)
+            assert to_predict == float(set(range(start + 10, start + 41)) <= frames[track])
+            if interesting:
+                assert not track.startswith("P") and set(range(start + 1, start + 41)) <= frames[track]
+        assert case.filter(pl.col("interesting_agent") == "1.000")["track_id"].n_unique() == 1, case_id
+
+    out = tmp_path / "forecasts.jsonl"
+    vrd_main(["predict", "--config", str(CONFIGS / "interaction_cases.yaml"), "--model=ConstantVelocity",
+              "--data.data_root", str(root), "--data.cache_dir", str(tmp_path / "cache"), "--data.num_workers", "0",
+              "--data.preprocess_workers", "1", "--trainer.logger", "false", "--trainer.enable_progress_bar", "false",
+              "--trainer.default_root_dir", str(tmp_path / "run"), "--predictions_out", str(out)])  # fmt: skip
+    forecasts = pl.DataFrame([json.loads(line) for line in out.read_text().splitlines()[1:]])
+    marked = cases.filter(pl.col("track_to_predict") == "1.000").with_columns(
+        scenario_id=pl.format(f"interaction-{scenario}-case{{}}", pl.col("case_id").cast(pl.Float64).cast(pl.Int64)
+                              .cast(pl.Utf8).str.zfill(6)))  # fmt: skip
+    scored = forecasts.filter(pl.col("scored"))
+    # One group per case, its scored tracks its track_to_predict ones.
+    assert sorted(forecasts["scenario_id"].unique()) == sorted(marked["scenario_id"].unique())
+    by_case = lambda table: {k: set(v) for k, v in table.group_by("scenario_id").agg("track_id").iter_rows()}  # noqa: E731
+    assert by_case(scored) == by_case(marked)
+    # Constant velocity from the file's present (frame 10) row.
+    present = marked.filter(pl.col("frame_id") == "10").select(
+        "scenario_id", "track_id", *[pl.col(c).cast(pl.Float64).alias(f"{c}0") for c in ("x", "y", "vx", "vy")])
+    joined = scored.join(present, on=["scenario_id", "track_id"])
+    assert joined.height == scored.height == present.height * 30
+    np.testing.assert_allclose(joined["x"], joined["x0"] + joined["vx0"] * joined["time_s"], atol=1e-4)
+    np.testing.assert_allclose(joined["y"], joined["y0"] + joined["vy0"] * joined["time_s"], atol=1e-4)
+
+
 def test_a_root_of_both_layouts_is_refused_naming_both(generated_drone_root, tmp_path):
     """The generator writes both layouts into one folder (as a user who unzips both downloads into one root gets):
     ``layout: auto`` read the recordings without a word, though the user may have meant the cases."""
@@ -62,7 +152,7 @@ def test_a_root_of_both_layouts_is_refused_naming_both(generated_drone_root, tmp
     assert info.value.path == str(root)
     assert info.value.problem == (
         "holds both INTERACTION layouts: recorded_trackfiles/ (full recordings, layout 'recordings') and train/ and "
-        "val/ (the challenge's cases, layout 'cases'); set --data.layout to 'recordings' or 'cases' "
+        "val/ and test_multi-agent/ (the challenge's cases, layout 'cases'); set --data.layout to 'recordings' or 'cases' "
         "(configs/interaction.yaml and configs/interaction_cases.yaml set it), or point --data.data_root at a folder "
         "that holds one of them"
     )
