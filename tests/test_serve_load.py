@@ -10,6 +10,7 @@ import logging
 import signal
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import numpy as np
@@ -1552,3 +1553,50 @@ def test_a_full_queue_answers_at_arrival_and_keeps_the_connection_for_the_next_r
     assert interim.startswith(b"HTTP/1.1 100 Continue"), interim[:200]
     assert continued.startswith(b"HTTP/1.1 200") and b'"worlds"' in continued, continued[:300]
     assert 'vrd_rejections_total{reason="queue_full"} 2.0' in metrics
+
+
+def test_featurize_threads_sets_the_size_of_the_featurizing_pool(export_artifacts, monkeypatch):
+    """README: ``--featurize-threads N`` is the number of threads that featurize. N tasks on the server's featurizing
+    pool all run at once (each waits at a barrier of N, which a smaller pool never opens), and never more than N."""
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    pools = []
+
+    class RecordingPool(ThreadPoolExecutor):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            pools.append(self)
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            self.app = config.app
+
+        def run(self):
+            self.app.state.batcher.close(5)  # served nothing
+
+    monkeypatch.setattr(serve.app, "ThreadPoolExecutor", RecordingPool)
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    monkeypatch.setenv("VRD_WARMUP", "off")
+    monkeypatch.setenv("VRD_FEATURIZE_PROCESSES", "0")
+    threads = 3
+    main(["--artifacts", str(export_artifacts), "--featurize-threads", str(threads)])
+    [pool] = [p for p in pools if p._thread_name_prefix == "vrd-featurize"]
+    barrier, lock, running, most = threading.Barrier(threads, timeout=2.0), threading.Lock(), [0], [0]
+
+    def task():
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        barrier.wait()  # raises BrokenBarrierError after 2 s unless `threads` tasks run at once
+        time.sleep(0.05)
+        with lock:
+            running[0] -= 1
+
+    try:
+        for future in [pool.submit(task) for _ in range(2 * threads)]:
+            future.result()
+    finally:
+        pool.shutdown(wait=True)
+    assert most[0] == threads
