@@ -820,6 +820,33 @@ def test_parallel_build(tmp_path: Path, scenario_dir: Path):
     assert dm.num_skipped == {"train": 0}
 
 
+def test_preprocessing_uses_all_cores_by_default(tmp_path: Path, scenario_dir: Path, monkeypatch):
+    """README: preprocessing runs on all cores. With no ``preprocess_workers``, the cache is built by a pool of one
+    process per core (here a machine of 3 cores, and 4 scenarios), run in this process to observe it."""
+    import os
+    from concurrent.futures import Executor, Future
+
+    import datamodules.parallel
+
+    sizes = []
+
+    class InProcessPool(Executor):
+        def __init__(self, max_workers, **kwargs):
+            sizes.append(max_workers)
+
+        def submit(self, fn, /, *args, **kwargs):
+            future = Future()
+            future.set_result(fn(*args, **kwargs))
+            return future
+
+    monkeypatch.setattr(os, "cpu_count", lambda: 3)
+    monkeypatch.setattr(datamodules.parallel, "ProcessPoolExecutor", InProcessPool)
+    ids = [f"{SCENARIO_ID[:-1]}{i}" for i in range(4)]
+    files = Av2DataModule(str(make_root(tmp_path, scenario_dir, split="train", ids=ids))).scene_files("train")
+    assert sorted(f.stem for f in files) == ids
+    assert sizes == [3]
+
+
 SLOW_TASK = """
 import os, time
 from pathlib import Path
