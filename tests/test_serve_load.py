@@ -602,6 +602,29 @@ def test_a_fault_of_the_server_is_a_json_500_with_the_request_id(export_artifact
     assert sample(scrape, "vrd_requests_total", route="/v1/sessions", status="500") == 1
 
 
+def test_each_request_writes_one_json_line_to_stderr_with_the_id_of_its_response(export_artifacts, monkeypatch,
+                                                                                   capsys):
+    """docs/serving.md: each request writes one JSON line to stderr (id, path, status, duration, timings), and its
+    response's ``X-Request-ID`` is that id. The service's handler is set up afresh on this test's stderr (one made
+    by an earlier test holds the stderr of its time), as ``vrd serve`` sets it up on the process's."""
+    import serve.app
+
+    fresh = [h for h in serve.app.log.handlers if not getattr(h, "_vrd_serve", False)]
+    monkeypatch.setattr(serve.app.log, "handlers", fresh)  # restored, with the earlier handler, after the test
+    app = create_app(export_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")
+    capsys.readouterr()
+    with TestClient(app) as local:
+        sent = [local.post("/v1/forecast", json=make_request(num_agents=3)), local.get("/v1/model"),
+                local.post("/v1/forecast", json={"agents": []}), local.get("/no/such/path")]
+    out, err = capsys.readouterr()
+    requests = [json.loads(line) for line in err.splitlines() if '"event": "request"' in line]
+    assert [(r["request_id"], r["path"], r["status"]) for r in requests] == [
+        (response.headers["x-request-id"], response.request.url.path, response.status_code) for response in sent]
+    assert len({r["request_id"] for r in requests}) == len(sent)
+    assert all(r["duration_ms"] > 0 for r in requests) and "timing_ms" in requests[0]
+    assert '"event": "request"' not in out
+
+
 def test_requests_answered_before_routing_are_counted_under_their_route(export_artifacts):
     """``vrd_requests_total`` counts each request under its route template, also those the middleware answers before
     routing (a 413 by Content-Length, a bad Content-Length's 400, the API key's 401); they were all ``unmatched``,
