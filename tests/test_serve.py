@@ -286,6 +286,40 @@ def test_a_line_of_coinciding_points_is_featurized_as_the_datamodules_do(rule):
     assert got == want and scene.map_type.tolist() == kinds
 
 
+def _resampled_by_arc_length(points: np.ndarray, count: int) -> np.ndarray:
+    """``count`` points of the polyline ``points`` at equal steps of its 3D arc length: the test's own closed form
+    (linear interpolation along each segment), independent of av2's ``interp_arc``."""
+    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    at = np.concatenate([[0.0], np.cumsum(steps)])
+    wanted = np.linspace(0.0, at[-1], count)
+    return np.stack([np.interp(wanted, at, points[:, k]) for k in range(points.shape[1])], axis=1)
+
+
+@pytest.mark.parametrize("with_a_centerline_lane", [False, True], ids=["boundaries only", "mixed with a centerline"])
+def test_a_lane_without_a_centerline_gets_the_mean_of_its_boundaries_resampled_at_10_points(with_a_centerline_lane):
+    """docs/serving.md: a lane given by its boundaries alone gets av2's centerline, both boundaries resampled at 10
+    points by 3D arc length and averaged. Here the left boundary climbs 50 m over its first half (so its 3D arc
+    length, 70.7 m then 50 m, is not its 2D one), and the right one is flat and sampled unevenly; the mean line is
+    computed here segment by segment."""
+    from serve.featurize import map_lines
+    from serve.runtime import InputSettings
+    from serve.schemas import ForecastRequest
+
+    left = np.array([[-50.0, 2.0, 0.0], [0.0, 2.0, 50.0], [50.0, 2.0, 50.0]])
+    right = np.array([[-50.0, -2.0, 0.0], [-45.0, -2.0, 0.0], [20.0, -2.0, 0.0], [50.0, -2.0, 0.0]])
+    lanes = [{"left_boundary": left.tolist(), "right_boundary": right.tolist()}]
+    if with_a_centerline_lane:
+        lanes.insert(0, {"centerline": [[-50.0, 6.0], [50.0, 6.0]]})
+    ego = {"id": "AV", "is_ego": True, "history": [[0.0, 0.0, 0.0, 1.0, 0.0]]}
+    request = ForecastRequest(agents=[ego], lanes=lanes, crosswalks=[])
+    polylines, types = map_lines(request, np.zeros(2), InputSettings(10, 100.0, "av2_nearby_linf", False, 20))
+    want = (_resampled_by_arc_length(left, 10) + _resampled_by_arc_length(right, 10))[:, :2] / 2
+    by_2d_length = (_resampled_by_arc_length(left[:, :2], 10) + _resampled_by_arc_length(right[:, :2], 10)) / 2
+    assert np.abs(want - by_2d_length).max() > 3.0  # the test tells the 3D arc length from the 2D one
+    assert types == [0] * len(lanes)  # lane centerlines only (boundaries off)
+    np.testing.assert_allclose(polylines[-1], want, atol=1e-9)
+
+
 @pytest.mark.parametrize("route", ["featurize_forecast", "request_to_scene alone"])
 def test_a_request_is_featurized_as_make_scene_featurizes_the_arrays_it_was_built_from(route):
     """The histories and lanes of a JSON body (null rows, short and long histories, 2D and 3D points) reach the scene
