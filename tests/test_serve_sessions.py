@@ -287,6 +287,36 @@ def test_a_real_av2_maps_arrays_are_a_fifth_of_its_json(real_av2_dir):
     assert 0.15 < kept / map_path.stat().st_size < 0.25 and round(kept / 1000) == 19  # 19 KB of 100 KB
 
 
+def test_the_default_budget_holds_15_sessions_of_a_body_of_short_numbers(client):
+    """docs/serving.md: "a body of short numbers can hold four times its size (32 MiB in an 8 MiB body), so the
+    default budget holds 15 of those sessions". A map of the shortest points (``[0,0],``: 6 bytes for 24 as three
+    float64) is parsed as the route parses it, in an eighth of the body limit; the whole limit's map, at the same
+    bytes per body byte, is opened on a store of the default settings until it is refused for memory."""
+    from serve.admission import Reason, Rejected
+    from serve.app import _parse
+    from serve.featurize import MapArrays
+    from serve.schemas import SessionCreate
+
+    defaults, mib = Settings(), 1024 * 1024
+    lane = '{"centerline":[' + ",".join(["[0,0]"] * 10_000) + "]}"
+    lanes = (defaults.max_body_bytes // 8) // len(lane)
+    raw = ('{"lanes":[' + ",".join([lane] * lanes) + "]}").encode()
+    ratio = MapArrays.of(_parse(SessionCreate, raw)).nbytes / len(raw)
+    assert 3.99 < ratio <= 4.0  # four times its size, less the few bytes around the points
+    full_body_map = int(ratio * defaults.max_body_bytes)
+    assert round(full_body_map / mib) == 32
+
+    class MapOfTheFullBody:  # what the store counts of a map: its arrays' bytes
+        nbytes = full_body_map
+
+    store = SessionStore(defaults.max_sessions, defaults.session_ttl_s, client.app.state.runtime.inputs.num_history_steps,
+                         defaults.max_agents, max_bytes=defaults.max_session_bytes)
+    with pytest.raises(Rejected) as refused:
+        for _ in range(defaults.max_sessions):
+            store.create(MapOfTheFullBody())
+    assert refused.value.reason == Reason.SESSION_MEMORY_FULL and len(store) == 15
+
+
 def test_sessions_have_a_memory_budget(export_artifacts):
     """Past the budget of the open sessions' bytes (numpy nbytes: their maps, 24 a point of 3 float64, and their
     windows at their most, 57 a row of 40 frames of max_agents agents), opening one more gets 503
