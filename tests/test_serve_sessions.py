@@ -309,8 +309,9 @@ def test_the_default_budget_holds_15_sessions_of_a_body_of_short_numbers(client)
     class MapOfTheFullBody:  # what the store counts of a map: its arrays' bytes
         nbytes = full_body_map
 
-    store = SessionStore(defaults.max_sessions, defaults.session_ttl_s, client.app.state.runtime.inputs.num_history_steps,
-                         defaults.max_agents, max_bytes=defaults.max_session_bytes)
+    history = client.app.state.runtime.inputs.num_history_steps
+    store = SessionStore(defaults.max_sessions, defaults.session_ttl_s, history, defaults.max_agents,
+                         max_bytes=defaults.max_session_bytes)
     with pytest.raises(Rejected) as refused:
         for _ in range(defaults.max_sessions):
             store.create(MapOfTheFullBody())
