@@ -515,9 +515,11 @@ def test_predict_writes_a_3s_ind_models_forecasts_as_a_self_describing_table(suf
 
 def test_a_forecast_table_names_the_checkpoint_file_last_resolved_to(generated_av2_root, tmp_path):
     """`vrd predict --ckpt_path last --predictions_out x.parquet` recorded ``ckpt_path: last`` in the table, which
-    says nothing of which weights made it once the run has saved another last.ckpt; it records the file read."""
+    says nothing of which weights made it once the run has saved another last.ckpt; it records the file read. The
+    run's folder gets the command's config as config_predict.yaml."""
     import lightning
     import torch
+    import yaml
 
     from vrd_lightning.cli import main as vrd_main
 
@@ -533,6 +535,9 @@ def test_a_forecast_table_names_the_checkpoint_file_last_resolved_to(generated_a
               "--predictions_out", str(out)])  # fmt: skip
     description, _ = _read_forecast_file(out)
     assert description["ckpt_path"] == str(checkpoint)
+    # docs/cli.md: `vrd predict` saves its config in the run's log folder as config_predict.yaml
+    assert sorted(p.name for p in (tmp_path / "run").glob("*.yaml")) == ["config_predict.yaml"]
+    assert yaml.safe_load((tmp_path / "run" / "config_predict.yaml").read_text())["predictions_out"] == str(out)
 
 
 def test_predict_writes_an_av2_6s_models_submission_of_its_forecasts(export_checkpoint, generated_av2_root, tmp_path):
