@@ -10,6 +10,7 @@ import logging
 import signal
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import httpx
 import numpy as np
@@ -599,6 +600,29 @@ def test_a_fault_of_the_server_is_a_json_500_with_the_request_id(export_artifact
     record = next(json.loads(line) for line in lines if request_id in line)
     assert (record["status"], record["error"]) == (500, "RuntimeError: a bug")
     assert sample(scrape, "vrd_requests_total", route="/v1/sessions", status="500") == 1
+
+
+def test_each_request_writes_one_json_line_to_stderr_with_the_id_of_its_response(export_artifacts, monkeypatch,
+                                                                                   capsys):
+    """docs/serving.md: each request writes one JSON line to stderr (id, path, status, duration, timings), and its
+    response's ``X-Request-ID`` is that id. The service's handler is set up afresh on this test's stderr (one made
+    by an earlier test holds the stderr of its time), as ``vrd serve`` sets it up on the process's."""
+    import serve.app
+
+    fresh = [h for h in serve.app.log.handlers if not getattr(h, "_vrd_serve", False)]
+    monkeypatch.setattr(serve.app.log, "handlers", fresh)  # restored, with the earlier handler, after the test
+    app = create_app(export_artifacts, Settings(warmup=False, featurize_processes=0), api_key="")
+    capsys.readouterr()
+    with TestClient(app) as local:
+        sent = [local.post("/v1/forecast", json=make_request(num_agents=3)), local.get("/v1/model"),
+                local.post("/v1/forecast", json={"agents": []}), local.get("/no/such/path")]
+    out, err = capsys.readouterr()
+    requests = [json.loads(line) for line in err.splitlines() if '"event": "request"' in line]
+    assert [(r["request_id"], r["path"], r["status"]) for r in requests] == [
+        (response.headers["x-request-id"], response.request.url.path, response.status_code) for response in sent]
+    assert len({r["request_id"] for r in requests}) == len(sent)
+    assert all(r["duration_ms"] > 0 for r in requests) and "timing_ms" in requests[0]
+    assert '"event": "request"' not in out
 
 
 def test_requests_answered_before_routing_are_counted_under_their_route(export_artifacts):
@@ -1552,3 +1576,50 @@ def test_a_full_queue_answers_at_arrival_and_keeps_the_connection_for_the_next_r
     assert interim.startswith(b"HTTP/1.1 100 Continue"), interim[:200]
     assert continued.startswith(b"HTTP/1.1 200") and b'"worlds"' in continued, continued[:300]
     assert 'vrd_rejections_total{reason="queue_full"} 2.0' in metrics
+
+
+def test_featurize_threads_sets_the_size_of_the_featurizing_pool(export_artifacts, monkeypatch):
+    """README: ``--featurize-threads N`` is the number of threads that featurize. N tasks on the server's featurizing
+    pool all run at once (each waits at a barrier of N, which a smaller pool never opens), and never more than N."""
+    import serve.app
+    import serve.lifecycle
+    from serve.__main__ import main
+
+    pools = []
+
+    class RecordingPool(ThreadPoolExecutor):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            pools.append(self)
+
+    class Server:
+        def __init__(self, config, lifecycle, shutdown_delay_s):
+            self.app = config.app
+
+        def run(self):
+            self.app.state.batcher.close(5)  # served nothing
+
+    monkeypatch.setattr(serve.app, "ThreadPoolExecutor", RecordingPool)
+    monkeypatch.setattr(serve.lifecycle, "DrainingServer", Server)
+    monkeypatch.setenv("VRD_WARMUP", "off")
+    monkeypatch.setenv("VRD_FEATURIZE_PROCESSES", "0")
+    threads = 3
+    main(["--artifacts", str(export_artifacts), "--featurize-threads", str(threads)])
+    [pool] = [p for p in pools if p._thread_name_prefix == "vrd-featurize"]
+    barrier, lock, running, most = threading.Barrier(threads, timeout=2.0), threading.Lock(), [0], [0]
+
+    def task():
+        with lock:
+            running[0] += 1
+            most[0] = max(most[0], running[0])
+        barrier.wait()  # raises BrokenBarrierError after 2 s unless `threads` tasks run at once
+        time.sleep(0.05)
+        with lock:
+            running[0] -= 1
+
+    try:
+        for future in [pool.submit(task) for _ in range(2 * threads)]:
+            future.result()
+    finally:
+        pool.shutdown(wait=True)
+    assert most[0] == threads
