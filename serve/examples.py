@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from datamodules.av2_extractor import EGO_TRACK_ID, PRESENT_INDEX
+from datamodules.scene import write_atomic
 
 EXAMPLES_DIR = Path(__file__).resolve().parent / "static" / "examples"
 #: The map kept around the ego: enough for a 6 s forecast at city speeds, small enough to ship.
@@ -91,10 +92,12 @@ def write_examples(out_dir: Path, seed: int, indices: list[int]) -> list[dict]:
     for index in indices:
         body = example_body(seed, index)
         name = f"generated_{seed}_{index}.json"
-        (out_dir / name).write_text(json.dumps(body, separators=(",", ":")))
+        text = json.dumps(body, separators=(",", ":")).encode()
+        write_atomic(out_dir / name, lambda handle, text=text: handle.write(text))
         title = f"generated scene {seed}/{index}: {len(body['agents'])} agents, {len(body['lanes'])} lanes"
         entries.append({"file": name, "title": title})
-    (out_dir / "index.json").write_text(json.dumps(entries, indent=1) + "\n")
+    index = (json.dumps(entries, indent=1) + "\n").encode()
+    write_atomic(out_dir / "index.json", lambda handle: handle.write(index))
     return entries
 
 
