@@ -30,7 +30,7 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 CLIENT = """
-import http.client, sys, time
+import http.client, json, sys, time
 port, count, path = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 body = open(path, "rb").read()
 connection = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
@@ -40,7 +40,7 @@ for _ in range(count):
     response = connection.getresponse()
     response.read()
     statuses[response.status] = statuses.get(response.status, 0) + 1
-print(repr((statuses, time.perf_counter() - started, time.process_time())))
+print(json.dumps({"statuses": statuses, "wall_s": time.perf_counter() - started, "cpu_s": time.process_time()}))
 """
 
 
@@ -82,12 +82,12 @@ def one_round(artifacts: str, arrival: bool, body_path: str, requests: int) -> d
             place.release()
         server.should_exit = True
         thread.join(30)
-    statuses, wall, client_cpu = eval(out.strip(), {})  # noqa: S307 (our own client's repr of plain numbers)
+    client = json.loads(out)
     return {
-        "statuses": {str(k): v for k, v in statuses.items()},
+        "statuses": client["statuses"],  # JSON's keys: the statuses as strings
         "server_cpu_ms_per_request": round(1e3 * server_cpu / requests, 3),
-        "client_cpu_ms_per_request": round(1e3 * client_cpu / requests, 3),
-        "wall_ms_per_request": round(1e3 * wall / requests, 3),
+        "client_cpu_ms_per_request": round(1e3 * client["cpu_s"] / requests, 3),
+        "wall_ms_per_request": round(1e3 * client["wall_s"] / requests, 3),
     }
 
 

@@ -108,17 +108,18 @@ def convert_graph(
         raise ValueError(f"nothing to convert for {precision.value}")
     import logging
 
+    import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    exclude = []
+    if batch_rows_fp32:
+        # the quantizer first rewrites each Gemm as a MatMul named NAME_MatMul (and an Add), then picks nodes by name
+        one_row = batch_row_products(onnx.load(str(source)))
+        exclude = [f"{name}{suffix}" for name in one_row for suffix in ("", "_MatMul")]
     # quantize_dynamic logs a pre-processing hint on the root logger for every graph; it does not apply here.
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)
-    import onnx
-
-    # the quantizer first rewrites each Gemm as a MatMul named NAME_MatMul (and an Add), then picks nodes by name
-    exclude = [f"{name}{suffix}" for name in batch_row_products(onnx.load(str(source))) if batch_rows_fp32
-               for suffix in ("", "_MatMul")]  # fmt: skip
     try:
         quantize_dynamic(str(source), str(dest), per_channel=per_channel, weight_type=QuantType.QInt8,
                          nodes_to_exclude=exclude)
